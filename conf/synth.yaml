@@ -1,0 +1,11 @@
+# python -m cmde.synth out=DIR sequences=4 frames=50 width=320 height=256 seed=0
+defaults:
+  - paths: default
+  - hydra: default
+  - benchmark@_here_: default
+  - _self_
+
+task_name: synth
+out: ${paths.cache_dir}/synthetic
+workers: 2          # render processes
+overwrite: false    # replace a folder that holds a benchmark made with another config

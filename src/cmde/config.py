@@ -1,0 +1,44 @@
+"""Hydra plumbing shared by every entry point: where ``conf/`` is, and the ``cmde.*`` resolvers."""
+
+from __future__ import annotations
+
+import functools
+import os
+from pathlib import Path
+from typing import Any, Callable
+
+from omegaconf import DictConfig, OmegaConf
+
+ROOT = Path(__file__).resolve().parents[2]
+CONFIG_DIR = Path(os.environ.get("CMDE_CONFIG_DIR", ROOT / "conf"))
+
+if not OmegaConf.has_resolver("cmde.root"):
+    OmegaConf.register_new_resolver("cmde.root", lambda: str(ROOT))
+
+
+def hydra_main(config_name: str) -> Callable:
+    """``@hydra.main`` bound to the project's ``conf/`` folder (Hydra 1.3 semantics, no chdir)."""
+    import hydra
+
+    if not (CONFIG_DIR / f"{config_name}.yaml").exists():
+        raise FileNotFoundError(f"{CONFIG_DIR / (config_name + '.yaml')} not found: cmde's entry points read "
+                                "the conf/ folder of a source checkout (pip install -e .) or CMDE_CONFIG_DIR")
+
+    def wrap(fn: Callable) -> Callable:
+        return functools.wraps(fn)(hydra.main(version_base="1.3", config_path=str(CONFIG_DIR),
+                                              config_name=config_name)(fn))
+
+    return wrap
+
+
+def compose(config_name: str, overrides: list[str] | None = None) -> DictConfig:
+    """The config an entry point would see, for tests and notebooks."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONFIG_DIR)):
+        return hydra_compose(config_name=config_name, overrides=overrides or [])
+
+
+def to_dict(node: Any) -> Any:
+    return OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node

@@ -1,0 +1,8 @@
+"""The synthetic surgical stereo benchmark (DESIGN.md §5)."""
+
+from cmde.synth.benchmark import SynthConfig, ensure_benchmark, generate
+from cmde.synth.render import ARTIFACT_BITS, ARTIFACTS, Frame, Renderer
+from cmde.synth.scene import Sequence, sample_sequence
+
+__all__ = ["ARTIFACTS", "ARTIFACT_BITS", "Frame", "Renderer", "Sequence", "SynthConfig", "ensure_benchmark",
+           "generate", "sample_sequence"]

@@ -1,0 +1,200 @@
+"""Writing the synthetic benchmark to disk in the StereoKP layout (see README, "Data layouts").
+
+``generate(out, config)`` renders every frame of every sequence (in parallel worker processes)
+into a hidden sibling folder and renames it to ``out`` only when everything is written, so a
+benchmark folder is either complete or absent. ``benchmark.json`` records the generator version
+and the full config; :func:`ensure_benchmark` uses it as the cache key.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from cmde import io
+from cmde.synth.render import ARTIFACT_BITS, DEFAULT_PROBABILITIES, Renderer
+from cmde.synth.scene import sample_sequence
+
+GENERATOR_VERSION = 1
+
+
+@dataclass
+class SynthConfig:
+    """Everything that determines the benchmark's files (the cache key)."""
+
+    sequences: int = 4
+    frames: int = 50
+    width: int = 320
+    height: int = 256
+    seed: int = 0
+    supersample: int = 2
+    depth_range: tuple[float, float] = (30.0, 150.0)
+    max_instruments: int = 2
+    artifacts: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_PROBABILITIES))
+    val_sequences: int = 1
+    test_sequences: int = 1
+
+    def __post_init__(self):
+        self.depth_range = tuple(float(d) for d in self.depth_range)
+        self.artifacts = {str(k): float(v) for k, v in dict(self.artifacts).items()}
+        checks = {"sequences": self.sequences >= 1, "frames": self.frames >= 1,
+                  "width": self.width >= 32, "height": self.height >= 32, "supersample": self.supersample >= 1,
+                  "depth_range": 5.0 < self.depth_range[0] < self.depth_range[1],
+                  "max_instruments": self.max_instruments >= 0,
+                  "artifacts": all(0.0 <= p <= 1.0 for p in self.artifacts.values()),
+                  "val_sequences": self.val_sequences >= 0, "test_sequences": self.test_sequences >= 0}
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"synthetic benchmark config: invalid {bad} in {asdict(self)} "
+                             "(sizes ≥ 32 px, counts ≥ 1, 5 < min depth < max depth, probabilities in [0, 1])")
+        Renderer.check_probabilities(self.artifacts)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "SynthConfig":
+        """Build from a config mapping, ignoring keys that are not benchmark fields."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in values.items() if k in names})
+
+    def splits(self) -> dict[str, list[str]]:
+        """Sequence names per split: the last ``test_sequences`` test, the ones before them val."""
+        names = [sequence_name(i) for i in range(self.sequences)]
+        n_test = min(self.test_sequences, max(len(names) - 1, 0))
+        n_val = min(self.val_sequences, max(len(names) - 1 - n_test, 0))
+        train = names[: len(names) - n_val - n_test]
+        val = names[len(train): len(train) + n_val]
+        test = names[len(train) + n_val:]
+        return {"train": train, "val": val or train, "test": test or val or train}
+
+
+def sequence_name(index: int) -> str:
+    return f"seq_{index:03d}"
+
+
+def frame_name(index: int) -> str:
+    return f"{index:06d}"
+
+
+def _point_list(uv: np.ndarray, visible: np.ndarray) -> list:
+    return [[float(u), float(v)] if ok else None for (u, v), ok in zip(uv, visible)]
+
+
+_RENDERERS: dict[tuple, Renderer] = {}
+
+
+def _render_chunk(args: tuple) -> list[dict]:
+    """Worker: render and write ``frames`` of one sequence; returns per-frame metadata."""
+    cfg, seq_dir, index, frames = args
+    cv2.setNumThreads(1)
+    key = (json.dumps(asdict(cfg), sort_keys=True), index)
+    if key not in _RENDERERS:
+        seq = sample_sequence(cfg.seed, index, cfg.width, cfg.height, cfg.depth_range, cfg.max_instruments)
+        _RENDERERS.clear()
+        _RENDERERS[key] = Renderer(seq, cfg.artifacts, cfg.supersample)
+    renderer = _RENDERERS[key]
+    seq_dir = Path(seq_dir)
+    out = []
+    for t in frames:
+        f = renderer.render(t)
+        name = frame_name(t)
+        io.write_image(seq_dir / "left" / f"{name}.png", f.left)
+        io.write_image(seq_dir / "right" / f"{name}.png", f.right)
+        io.write_depth(seq_dir / "gt_depth" / f"{name}.tiff", f.depth)
+        io.write_mask(seq_dir / "masks" / "left" / f"{name}.png", f.mask)
+        io.write_mask(seq_dir / "masks" / "right" / f"{name}.png", f.mask_right)
+        out.append({"frame": name, "flags": f.flags, "params": f.params,
+                    "left": _point_list(f.keypoints_left, f.keypoints_visible[:, 0]),
+                    "right": _point_list(f.keypoints_right, f.keypoints_visible[:, 1]),
+                    "xyz_mm": f.keypoints_xyz.tolist()})
+    return out
+
+
+def _write_sequence_files(cfg: SynthConfig, seq_dir: Path, index: int, frames: list[dict]) -> None:
+    seq = sample_sequence(cfg.seed, index, cfg.width, cfg.height, cfg.depth_range, cfg.max_instruments)
+    cam = seq.camera
+    io.write_calibration(seq_dir / "calibration.yaml", K1=cam.K, K2=cam.K, baseline_mm=cam.baseline_mm,
+                         width=cam.width, height=cam.height)
+    names = [f"instrument{i}_{part}" for i in range(len(seq.tools)) for part in ("tip", "shaft")]
+    io.write_json(seq_dir / "keypoints.json", {
+        "names": names,
+        "frames": {f["frame"]: {"left": f["left"], "right": f["right"], "xyz_mm": f["xyz_mm"]} for f in frames}})
+    io.write_json(seq_dir / "artifacts.json", {
+        "probabilities": cfg.artifacts, "mask_bits": ARTIFACT_BITS,
+        "frames": {f["frame"]: {"flags": f["flags"], "params": f["params"]} for f in frames}})
+
+
+def generate(out: str | Path, cfg: SynthConfig, workers: int = 1) -> Path:
+    """Render the benchmark into ``out`` (which must not exist yet); returns ``out``."""
+    out = Path(out)
+    if out.exists():
+        raise FileExistsError(f"{out} already exists; remove it or choose another folder")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
+    try:
+        chunk = max(1, min(cfg.frames, 25))
+        jobs = [(cfg, str(tmp / sequence_name(i)), i, list(range(s, min(s + chunk, cfg.frames))))
+                for i in range(cfg.sequences) for s in range(0, cfg.frames, chunk)]
+        if workers > 1:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                results = list(pool.map(_render_chunk, jobs))
+        else:
+            results = [_render_chunk(job) for job in jobs]
+        per_seq: dict[int, list[dict]] = {}
+        for job, frames in zip(jobs, results):
+            per_seq.setdefault(job[2], []).extend(frames)
+        for index, frames in per_seq.items():
+            _write_sequence_files(cfg, tmp / sequence_name(index), index, frames)
+        for split, names in cfg.splits().items():
+            (tmp / "splits").mkdir(exist_ok=True)
+            (tmp / "splits" / f"{split}.txt").write_text("".join(f"{n}\n" for n in names))
+        io.write_json(tmp / "benchmark.json", {"generator_version": GENERATOR_VERSION, "config": asdict(cfg)})
+        os.replace(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def read_benchmark_config(root: str | Path) -> dict | None:
+    """The recorded ``benchmark.json`` of a benchmark folder, or None if there is none."""
+    path = Path(root) / "benchmark.json"
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise io.DataError(f"{path}: not valid JSON ({err}); delete the benchmark folder to rebuild it") from err
+
+
+def ensure_benchmark(root: str | Path, cfg: SynthConfig, workers: int = 1, rebuild: bool = True) -> bool:
+    """Make sure ``root`` holds the benchmark for ``cfg``; returns True if it (re)generated it.
+
+    A folder written for another config is replaced when ``rebuild`` (the default for the
+    cache under ``logs/``) and is an error otherwise, so hand-made data is never overwritten.
+    """
+    root = Path(root)
+    wanted = json.loads(json.dumps({"generator_version": GENERATOR_VERSION, "config": asdict(cfg)}))
+    recorded = read_benchmark_config(root)
+    if recorded == wanted:
+        return False
+    if root.exists():
+        if not rebuild or recorded is None:
+            raise io.DataError(f"{root} holds a {'different ' if recorded else 'non-'}benchmark; "
+                               "pass overwrite=true (CLI) or choose another folder")
+        old = root.parent / f".{root.name}.old-{uuid.uuid4().hex[:8]}"
+        os.replace(root, old)
+        try:
+            generate(root, cfg, workers)
+        except BaseException:
+            os.replace(old, root)
+            raise
+        shutil.rmtree(old, ignore_errors=True)
+        return True
+    generate(root, cfg, workers)
+    return True

@@ -1,0 +1,308 @@
+"""Rendering one stereo frame of a :class:`~cmde.synth.scene.Sequence`, with artifacts.
+
+Each view is ray-cast on its own (the right image is a render, not a warp of the left): rays
+meet the tissue height field and the instrument capsules, and the hit is shaded with the
+endoscope light at the rig centre — Lambertian diffuse with inverse-square falloff (the same in
+both views, as for one physical light) plus a Blinn-Phong specular that depends on each view's
+direction, so highlights land on different surface points in the two views. Colour is
+supersampled (``supersample``² rays per pixel, area-averaged); depth is the z of the first hit
+through each pixel centre.
+
+Artifacts, each drawn per frame with its own probability and saved as one bit of a per-view
+mask (see :data:`ARTIFACT_BITS`): ``specular`` highlights, ``smoke`` (a semi-transparent,
+lit haze layer in 3D), ``motion_blur`` (the same camera-motion kernel in both views),
+``defocus`` (depth-dependent blur away from the focus distance), ``smudge`` (a veiling blur on
+one lens), ``exposure`` (over- or under-exposure; the mask holds the clipped pixels) and
+``noise`` (independent shot + read noise per view). Bit 7 marks instrument pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from cmde.synth.scene import Instrument, Sequence, noise_tile, sample_tile, smoothstep
+
+ARTIFACTS = ("specular", "smoke", "motion_blur", "defocus", "smudge", "exposure", "noise")
+ARTIFACT_BITS = {name: 1 << i for i, name in enumerate(ARTIFACTS)} | {"instrument": 1 << 7}
+DEFAULT_PROBABILITIES = {"specular": 0.5, "smoke": 0.25, "motion_blur": 0.15, "defocus": 0.15,
+                         "smudge": 0.15, "exposure": 0.15, "noise": 0.5}
+FALLOFF_REF_MM = 50.0
+SPECULAR_MASK_LEVEL = 0.1  # linear radiance a highlight must add to count as one (1.0 = full scale)
+
+
+@dataclass
+class Frame:
+    """One rendered stereo frame (all arrays are the left view unless named ``*_right``)."""
+
+    left: np.ndarray  # uint8 [H, W, 3] RGB
+    right: np.ndarray
+    depth: np.ndarray  # float32 [H, W] true z in mm (left view)
+    depth_right: np.ndarray
+    mask: np.ndarray  # uint8 [H, W] artifact bits (left view)
+    mask_right: np.ndarray
+    flags: dict[str, bool]
+    keypoints_xyz: np.ndarray  # float64 [N, 3], left camera frame, mm
+    keypoints_left: np.ndarray  # float64 [N, 2] (u, v)
+    keypoints_right: np.ndarray
+    keypoints_visible: np.ndarray  # bool [N, 2]: visible in (left, right)
+    params: dict = field(default_factory=dict)
+
+
+@dataclass
+class _Hit:
+    z: np.ndarray  # [h, w] depth of the first hit
+    albedo: np.ndarray  # [h, w, 3]
+    normal: np.ndarray  # [h, w, 3] geometric, facing the camera
+    shiny_normal: np.ndarray  # with wet micro-bumps on tissue
+    instrument: np.ndarray  # bool [h, w]
+    tissue_albedo: np.ndarray
+    tissue_normal: np.ndarray
+    tissue_z: np.ndarray
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+class Renderer:
+    """Renders frames of one sequence. ``render(frame, flags)`` is deterministic in its inputs."""
+
+    def __init__(self, seq: Sequence, probabilities: dict[str, float] | None = None, supersample: int = 2,
+                 instruments: bool = True):
+        self.seq = seq
+        self.cam = seq.camera
+        self.probabilities = dict(DEFAULT_PROBABILITIES if probabilities is None else probabilities)
+        self.check_probabilities(self.probabilities)
+        self.supersample = supersample
+        self.instruments = instruments
+        self.light = np.array([seq.camera.baseline_mm / 2.0, 0.0, 0.0])
+        self._rays = {s: self.cam.rays(s) for s in {1, supersample}}
+        rng = np.random.default_rng([seq.seed, seq.index, 1])
+        self._smoke_tile = noise_tile(rng, 1, 4.0)
+        self._metal_tile = noise_tile(rng, 1, 24.0)
+        self.scale = self.cam.width / 320.0  # artifact sizes are given at 320 px width
+
+    @staticmethod
+    def check_probabilities(probabilities: dict[str, float]) -> None:
+        unknown = set(probabilities) - set(ARTIFACTS)
+        if unknown:
+            raise ValueError(f"unknown artifact(s) {sorted(unknown)}; expected a subset of {list(ARTIFACTS)}")
+
+    # -- geometry and shading -------------------------------------------------------------
+    def _instrument_albedo(self, inst: Instrument, normal: np.ndarray, from_tip: np.ndarray) -> np.ndarray:
+        a = inst.axis
+        e1 = _unit(np.cross(a, [0.0, 0.0, 1.0] if abs(a[2]) < 0.9 else [1.0, 0.0, 0.0]))
+        e2 = np.cross(a, e1)
+        arc = np.arctan2(normal @ e2, normal @ e1) * inst.radius
+        grain = sample_tile(self._metal_tile, from_tip, arc, 20.0, 0.0)[..., 0]
+        grey = 0.2 + 0.04 * grain
+        grey = np.where(from_tip < 8.0, 0.07 + 0.02 * grain, grey)
+        ring = (from_tip > 10.0) & (np.mod(from_tip, 6.0) < 0.8)
+        grey = np.where(ring, 0.04, grey)
+        return (grey[..., None] * np.array([0.95, 0.98, 1.0])).astype(np.float32)
+
+    def _depth(self, camera_x: float, dx: np.ndarray, dy: np.ndarray, state) -> tuple[np.ndarray, np.ndarray]:
+        """z of the first hit and the instrument mask, geometry only."""
+        z = self.seq.tissue.intersect(camera_x, dx, dy, state.shift)
+        on_instrument = np.zeros(z.shape, bool)
+        if self.instruments:
+            origin = np.array([camera_x, 0.0, 0.0], np.float32)
+            dirs = _unit(np.stack([dx, dy, np.ones_like(dx)], axis=-1))
+            for inst in state.instruments:
+                z_i = inst.intersect(origin, dirs)[0] * dirs[..., 2]
+                on_instrument |= z_i < z
+                z = np.minimum(z, z_i).astype(np.float32)
+        return z, on_instrument
+
+    def _hit(self, camera_x: float, dx: np.ndarray, dy: np.ndarray, state) -> _Hit:
+        tissue = self.seq.tissue
+        shift = state.shift
+        z_t = tissue.intersect(camera_x, dx, dy, shift)
+        tx, ty = (camera_x - float(shift[0])) + dx * z_t, dy * z_t - float(shift[1])
+        t_albedo = tissue.albedo(tx, ty, z_t / self.cam.fx)
+        t_normal = tissue.normal(tx, ty)
+        t_shiny = tissue.bump_normal(t_normal, tx, ty, strength=0.3)
+        z, albedo, normal, shiny = z_t, t_albedo, t_normal, t_shiny
+        on_instrument = np.zeros(z.shape, bool)
+        if self.instruments:
+            origin = np.array([camera_x, 0.0, 0.0], np.float32)
+            dirs = _unit(np.stack([dx, dy, np.ones_like(dx)], axis=-1))
+            for inst in state.instruments:
+                t, n_i, from_tip = inst.intersect(origin, dirs)
+                closer = t * dirs[..., 2] < z
+                if not closer.any():
+                    continue
+                z = np.where(closer, t * dirs[..., 2], z).astype(np.float32)
+                a_i = self._instrument_albedo(inst, n_i[closer], from_tip[closer])
+                albedo, normal, shiny = albedo.copy(), normal.copy(), shiny.copy()
+                albedo[closer], normal[closer], shiny[closer] = a_i, n_i[closer], n_i[closer]
+                on_instrument |= closer
+        return _Hit(z=z, albedo=albedo, normal=normal, shiny_normal=shiny, instrument=on_instrument,
+                    tissue_albedo=t_albedo, tissue_normal=t_normal, tissue_z=z_t)
+
+    def _shade(self, camera_x: float, dx, dy, z, albedo, normal, shiny, instrument):
+        points = np.stack([camera_x + dx * z, dy * z, z], axis=-1)
+        to_light = self.light - points
+        r2 = np.sum(to_light**2, axis=-1, keepdims=True)
+        light_dir = to_light / np.sqrt(r2)
+        falloff = FALLOFF_REF_MM**2 / r2
+        lambert = np.clip(np.sum(normal * light_dir, axis=-1, keepdims=True), 0.0, None)
+        diffuse = albedo * (0.04 + lambert) * falloff
+        view = _unit(np.array([camera_x, 0.0, 0.0]) - points)
+        half = _unit(light_dir + view)
+        cos_h = np.clip(np.sum(shiny * half, axis=-1, keepdims=True), 0.0, 1.0)
+        # a thin wet film on tissue is nearly a mirror; brushed metal spreads its highlight more
+        wet = 8.0 * cos_h**8000
+        metal = 3.0 * cos_h**300
+        specular = np.where(instrument[..., None], metal, wet) * falloff
+        return diffuse.astype(np.float32), np.repeat(specular, 3, axis=-1).astype(np.float32)
+
+    def _down(self, image: np.ndarray) -> np.ndarray:
+        s = self.supersample
+        if s == 1:
+            return image
+        return cv2.resize(image, (self.cam.width, self.cam.height), interpolation=cv2.INTER_AREA)
+
+    def _view(self, camera_x: float, state, exposure_reference: bool) -> dict:
+        dx, dy = self._rays[self.supersample]
+        hit = self._hit(camera_x, dx, dy, state)
+        diffuse, specular = self._shade(camera_x, dx, dy, hit.z, hit.albedo, hit.normal, hit.shiny_normal,
+                                        hit.instrument)
+        depth, instrument = self._depth(camera_x, *self._rays[1], state)
+        view = {"diffuse": self._down(diffuse), "specular": self._down(specular), "depth": depth,
+                "instrument": instrument}
+        if exposure_reference:  # the tissue alone, so that instruments never change the exposure
+            view["tissue_diffuse"] = self._shade(camera_x, dx, dy, hit.tissue_z, hit.tissue_albedo,
+                                                 hit.tissue_normal, hit.tissue_normal,
+                                                 np.zeros(hit.tissue_z.shape, bool))[0]
+        return view
+
+    # -- artifacts ----------------------------------------------------------------------
+    def draw_flags(self, frame: int) -> dict[str, bool]:
+        u = np.random.default_rng([self.seq.seed, self.seq.index, frame, 1]).uniform(size=len(ARTIFACTS))
+        return {name: bool(u[i] < self.probabilities.get(name, 0.0)) for i, name in enumerate(ARTIFACTS)}
+
+    def _rng(self, frame: int, artifact: str) -> np.random.Generator:
+        return np.random.default_rng([self.seq.seed, self.seq.index, frame, 10 + ARTIFACTS.index(artifact)])
+
+    def _smoke(self, rng, camera_x: float, depth: np.ndarray, state) -> tuple[np.ndarray, np.ndarray]:
+        """Opacity and lit colour of a haze layer at one depth in front of the tissue."""
+        z_s = rng.uniform(0.35, 0.7) * float(np.median(depth))
+        offset = rng.uniform(-200, 200, size=2)
+        dx, dy = self._rays[1]
+        x, y = camera_x + dx * z_s, dy * z_s
+        density = sample_tile(self._smoke_tile, x + offset[0], y + offset[1], 60.0, 0.0)[..., 0]
+        alpha = rng.uniform(0.35, 0.7) * smoothstep(0.0, 1.5, density)
+        alpha = np.where(depth > z_s, alpha, 0.0).astype(np.float32)
+        colour = 0.9 * (FALLOFF_REF_MM / z_s) ** 2 * np.array([0.92, 0.92, 0.95], np.float32)
+        return alpha, colour
+
+    @staticmethod
+    def _disk(radius: float) -> np.ndarray:
+        r = max(int(np.ceil(radius)), 1)
+        yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+        k = (xx**2 + yy**2 <= radius**2 + 0.5).astype(np.float32)
+        return k / k.sum()
+
+    # -- the frame ----------------------------------------------------------------------
+    def render(self, frame: int, flags: dict[str, bool] | None = None) -> Frame:
+        """Render ``frame``; ``flags`` forces artifacts on/off (missing names are drawn)."""
+        drawn = self.draw_flags(frame)
+        flags = drawn | dict(flags or {})
+        state = self.seq.state(frame)
+        b = self.cam.baseline_mm
+        views = [self._view(0.0, state, True), self._view(b, state, False)]
+        left_tissue = views[0]["tissue_diffuse"]
+        gain = 0.22 / max(float(np.median(left_tissue)), 1e-6)  # auto-exposure, tissue only
+        masks = [np.where(v["instrument"], ARTIFACT_BITS["instrument"], 0).astype(np.uint8) for v in views]
+        params: dict = {"gain": gain}
+        linear = []
+        for i, view in enumerate(views):
+            img = view["diffuse"] * gain
+            if flags["specular"]:
+                spec = view["specular"] * gain
+                img = img + spec
+                masks[i] |= np.where(spec[..., 0] > SPECULAR_MASK_LEVEL, ARTIFACT_BITS["specular"], 0).astype(np.uint8)
+            linear.append(img)
+        if flags["smoke"]:
+            for i, cam_x in enumerate((0.0, b)):
+                alpha, colour = self._smoke(self._rng(frame, "smoke"), cam_x, views[i]["depth"], state)
+                linear[i] = (1 - alpha[..., None]) * linear[i] + alpha[..., None] * colour * gain
+                masks[i] |= np.where(alpha > 0.05, ARTIFACT_BITS["smoke"], 0).astype(np.uint8)
+        if flags["exposure"]:
+            rng = self._rng(frame, "exposure")
+            factor = rng.uniform(2.5, 4.0) if rng.uniform() < 0.5 else rng.uniform(0.12, 0.25)
+            params["exposure"] = factor
+            linear = [img * factor for img in linear]
+        if flags["defocus"]:
+            rng = self._rng(frame, "defocus")
+            focus = float(np.median(views[0]["depth"])) * rng.uniform(0.9, 1.3)
+            strength = rng.uniform(2.0, 4.0) * self.scale
+            radius_max = 2.0 * strength
+            blurred = [cv2.filter2D(img, -1, self._disk(radius_max)) for img in linear]
+            for i in range(2):
+                coc = strength * np.abs(focus / views[i]["depth"] - 1.0)
+                w = np.clip(coc / radius_max, 0.0, 1.0)[..., None]
+                linear[i] = (1 - w) * linear[i] + w * blurred[i]
+                masks[i] |= np.where(coc > 1.0, ARTIFACT_BITS["defocus"], 0).astype(np.uint8)
+        if flags["motion_blur"]:
+            rng = self._rng(frame, "motion_blur")
+            length = rng.uniform(4.0, 10.0) * self.scale
+            angle = rng.uniform(0, np.pi)
+            size = int(np.ceil(length)) | 1
+            kernel = np.zeros((size, size), np.float32)
+            c = size // 2
+            for t in np.linspace(-0.5, 0.5, 4 * size):
+                kernel[int(round(c + t * length * np.sin(angle))), int(round(c + t * length * np.cos(angle)))] = 1.0
+            kernel /= kernel.sum()
+            linear = [cv2.filter2D(img, -1, kernel) for img in linear]
+            for m in masks:
+                m |= ARTIFACT_BITS["motion_blur"]
+        if flags["smudge"]:
+            rng = self._rng(frame, "smudge")
+            i = int(rng.integers(2))
+            h, w = self.cam.height, self.cam.width
+            cu, cv_ = rng.uniform(0.2, 0.8) * w, rng.uniform(0.2, 0.8) * h
+            ru, rv = rng.uniform(0.12, 0.3) * w, rng.uniform(0.12, 0.3) * h
+            vv, uu = np.mgrid[0:h, 0:w]
+            dist = np.sqrt(((uu - cu) / ru) ** 2 + ((vv - cv_) / rv) ** 2)
+            alpha = (rng.uniform(0.5, 0.8) * (1.0 - smoothstep(0.6, 1.0, dist))).astype(np.float32)
+            veil = cv2.GaussianBlur(linear[i], (0, 0), 4.0 * self.scale) * 0.7 + 0.3 * float(linear[i].mean()) * 1.5
+            linear[i] = (1 - alpha[..., None]) * linear[i] + alpha[..., None] * veil
+            masks[i] |= np.where(alpha > 0.05, ARTIFACT_BITS["smudge"], 0).astype(np.uint8)
+            params["smudge_view"] = "left" if i == 0 else "right"
+        out = [np.clip(img, 0.0, None) ** (1 / 2.2) for img in linear]
+        if flags["exposure"]:
+            for i in range(2):
+                clipped = (out[i].max(axis=-1) >= 1.0) | (out[i].max(axis=-1) <= 2.0 / 255)
+                masks[i] |= np.where(clipped, ARTIFACT_BITS["exposure"], 0).astype(np.uint8)
+        if flags["noise"]:
+            rng = self._rng(frame, "noise")
+            read, shot = rng.uniform(1.5, 5.0) / 255, rng.uniform(0.01, 0.03)
+            for i in range(2):
+                sd = read + shot * np.sqrt(np.clip(out[i], 0, 1))
+                out[i] = out[i] + sd * rng.standard_normal(out[i].shape).astype(np.float32)
+                masks[i] |= ARTIFACT_BITS["noise"]
+        images = [np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8) for img in out]
+        kp = self._keypoints(state)
+        return Frame(left=images[0], right=images[1], depth=views[0]["depth"], depth_right=views[1]["depth"],
+                     mask=masks[0], mask_right=masks[1], flags=flags, params=params, **kp)
+
+    def _keypoints(self, state) -> dict:
+        rig_centre = self.light
+        xyz = (np.concatenate([inst.keypoints(rig_centre) for inst in state.instruments])
+               if self.instruments else np.zeros((0, 3)))
+        uv, visible = [], []
+        for cam_x in (0.0, self.cam.baseline_mm):
+            p = self.cam.project(xyz, cam_x)
+            dx = ((p[:, 0] - self.cam.cx) / self.cam.fx).astype(np.float32)
+            dy = ((p[:, 1] - self.cam.cy) / self.cam.fy).astype(np.float32)
+            hit_z = self._depth(cam_x, dx, dy, state)[0]
+            inside = (p[:, 0] >= 0) & (p[:, 0] <= self.cam.width - 1) & (p[:, 1] >= 0) & (p[:, 1] <= self.cam.height - 1)
+            uv.append(p)
+            visible.append(inside & (np.abs(hit_z - xyz[:, 2]) < 0.05))
+        return {"keypoints_xyz": xyz, "keypoints_left": uv[0], "keypoints_right": uv[1],
+                "keypoints_visible": np.stack(visible, axis=-1)}

@@ -166,6 +166,11 @@ def write_json(path: PathLike, obj: Any) -> Path:
     return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
 
 
+def json_round_trip(obj: Any) -> Any:
+    """``obj`` as it reads back from JSON (tuples become lists, numpy values Python ones)."""
+    return json.loads(json.dumps(obj, default=_json_default))
+
+
 def read_json(path: PathLike) -> Any:
     """Parse a JSON file; a missing or malformed file raises :class:`DataError`."""
     path = Path(path)

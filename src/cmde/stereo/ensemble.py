@@ -1,0 +1,132 @@
+"""The stereo ensemble: K members → per-pixel mean disparity and disparity variance.
+
+**The rule for members that give no answer.** A member may reject a pixel (SGBM's invalid
+value, out of its search range, NaN). That is disagreement, not absence. With n of the K
+members answering at a pixel:
+
+* n < ``min_members``: no label there (mean 0) and no confidence (variance +inf → P_c = 0);
+* otherwise the mean is taken over the n answers, and the variance over all K members, each
+  missing member counting as a squared deviation of ``missing_disagreement``² px²:
+  ``var = (Σ_answered (D^k − mean)² + (K − n)·missing_disagreement²) / K``.
+
+With every member answering this is the paper's D_v = mean_k (D^k − mean)². A pixel one
+member rejects thus keeps its label but gets a low P_c (with the defaults, 4 px and K = 5,
+at least 3.2 px² → P_c ≤ 0.04 at σ_eff = 0.7 px).
+
+:class:`Ensemble` is a LightningModule whose ``predict_step`` runs every member on a batch of
+rectified pairs; :class:`SidecarWriter` writes its outputs as sidecars (atomic, one file per
+frame); :class:`StereoPairs` is the work list, fixed on every rank before any rank writes.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import BasePredictionWriter
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+
+from cmde import io
+
+
+def combine(disparities: torch.Tensor, min_members: int, missing_disagreement: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean disparity and disparity variance over the member axis 0 (see the module docstring).
+
+    >>> d = torch.tensor([[[1.0, 2.0]], [[3.0, float("nan")]]])  # K=2 members, 1×2 pixels
+    >>> mean, var = combine(d, min_members=1, missing_disagreement=4.0)
+    >>> mean.tolist(), var.tolist()
+    ([[2.0, 2.0]], [[1.0, 8.0]])
+    """
+    k = disparities.shape[0]
+    answered = torch.isfinite(disparities) & (disparities > 0)
+    n = answered.sum(0)
+    d = torch.where(answered, disparities, torch.zeros_like(disparities))
+    mean = d.sum(0) / n.clamp(min=1)
+    squared = torch.where(answered, (disparities - mean) ** 2, torch.zeros_like(disparities)).sum(0)
+    var = (squared + (k - n) * missing_disagreement**2) / k
+    enough = n >= min_members
+    return torch.where(enough, mean, 0.0), torch.where(enough, var, float("inf"))
+
+
+class Ensemble(L.LightningModule):
+    """K stereo members run on each batch. Members expose ``predict_disparity(left, right)``
+    on RGB in [0, 1], B×3×H×W → B×1×H×W px (NaN = no answer) and ``describe()`` → dict."""
+
+    def __init__(self, members: list, min_members: int | None = None, missing_disagreement: float = 4.0):
+        super().__init__()
+        if not members:
+            raise ValueError("ensemble: expected at least one member")
+        self.members = list(members)
+        self.torch_members = nn.ModuleList([m for m in self.members if isinstance(m, nn.Module)])
+        self.min_members = (len(members) + 1) // 2 if min_members is None else int(min_members)
+        if not 1 <= self.min_members <= len(members):
+            raise ValueError(f"ensemble.min_members={self.min_members}: expected 1..{len(members)}")
+        self.missing_disagreement = float(missing_disagreement)
+
+    def describe(self) -> dict:
+        """What the manifest records and a rerun compares."""
+        return {"K": len(self.members), "members": [m.describe() for m in self.members],
+                "combine": {"min_members": self.min_members, "missing_disagreement_px": self.missing_disagreement}}
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        disparities = torch.stack([m.predict_disparity(left, right)[:, 0].float() for m in self.members])
+        return combine(disparities, self.min_members, self.missing_disagreement)
+
+    def predict_step(self, batch: dict, batch_idx: int) -> dict:
+        mean, var = self(batch["left"], batch["right"])
+        return {"disparity_mean": mean, "disparity_var": var, "sidecar": batch["sidecar"]}
+
+
+class SidecarWriter(BasePredictionWriter):
+    """Writes each predicted frame's sidecar as soon as its batch is done."""
+
+    def __init__(self, disparity_scale: float):
+        super().__init__(write_interval="batch")
+        self.disparity_scale = disparity_scale
+        self.written = 0
+
+    def write(self, prediction: dict) -> None:
+        for mean, var, path in zip(prediction["disparity_mean"], prediction["disparity_var"], prediction["sidecar"]):
+            io.write_sidecar(path, mean.cpu().numpy(), var.cpu().numpy(), self.disparity_scale)
+            self.written += 1
+
+    def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx=0):
+        self.write(prediction)
+
+
+class StereoPairs(Dataset):
+    """Rectified pairs (RGB in [0, 1]) with the sidecar path each one's result goes to."""
+
+    def __init__(self, pairs: list[tuple[Path, Path, Path]]):
+        self.pairs = pairs
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def __getitem__(self, i: int) -> dict:
+        left, right, sidecar = self.pairs[i]
+        images = [io.read_image(p) for p in (left, right)]
+        if images[0].shape != images[1].shape:
+            raise io.DataError(f"stereo pair '{left}' / '{right}': sizes {images[0].shape} and {images[1].shape} differ")
+        l, r = (torch.from_numpy(np.ascontiguousarray(im)).permute(2, 0, 1).float() / 255.0 for im in images)
+        return {"left": l, "right": r, "sidecar": str(sidecar)}
+
+
+class PairsDataModule(L.LightningDataModule):
+    """The frames still to do, listed in ``setup`` on every rank — before Lightning's post-setup
+    barrier, so no rank has written anything yet and all ranks shard the same list."""
+
+    def __init__(self, pairs: list[tuple[Path, Path, Path]], batch_size: int = 1, num_workers: int = 0):
+        super().__init__()
+        self.all_pairs, self.batch_size, self.num_workers = pairs, batch_size, num_workers
+        self.todo: list = []
+
+    def setup(self, stage: str) -> None:
+        self.todo = [p for p in self.all_pairs if not Path(p[2]).is_file()]
+
+    def predict_dataloader(self) -> DataLoader:
+        return DataLoader(StereoPairs(self.todo), batch_size=self.batch_size, num_workers=self.num_workers,
+                          shuffle=False)

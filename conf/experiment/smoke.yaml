@@ -1,0 +1,19 @@
+# @package _global_
+# CI-sized run: a tiny benchmark, a few steps. python train.py experiment=smoke
+data:
+  benchmark:
+    sequences: 3
+    frames: 4
+    width: 128
+    height: 96
+  reader:
+    root: ${paths.cache_dir}/synthetic-smoke
+    sidecar_root: ${paths.cache_dir}/sidecars/synthetic-smoke
+  batch_size: 2
+  num_workers: 0
+trainer:
+  max_epochs: 2
+  log_every_n_steps: 1
+model:
+  encoder: tiny
+  panels: 2

@@ -1,0 +1,22 @@
+# python train.py                                  synthetic benchmark, CPU scale, minutes
+# python train.py -m model.ch=true,false loss.cal=true,false     the CH × CAL grid
+defaults:
+  - paths: default
+  - hydra: default
+  - data: synthetic
+  - ensemble: sgbm          # labels + confidence of generated data (data.ensemble)
+  - confidence: default
+  - model: depth_anything
+  - loss: default
+  - trainer: default
+  - logger: tensorboard
+  - callbacks: default
+  - _self_
+  - experiment: null
+  - debug: null
+
+task_name: train
+seed: 42
+test: true                      # test the best checkpoint after training
+ckpt_path: null                 # resume from a Lightning checkpoint
+optimized_metric: val/are       # returned to Hydra sweepers

@@ -1,0 +1,9 @@
+# Multi-GPU: python train.py trainer=ddp trainer.devices=4
+defaults:
+  - default
+accelerator: gpu
+devices: 4
+strategy: ddp
+sync_batchnorm: false
+precision: bf16-mixed
+use_distributed_sampler: true

@@ -1,0 +1,171 @@
+"""Depth Anything V1: a DINOv2 ViT encoder (from timm) + the DPT decoder, in millimetres.
+
+Read top to bottom: the sizes, the encoder with the DINOv2 position-embedding rule, the DPT
+decoder (``depth_head``), and the model that joins them with the optional confidence head.
+
+Attribute names mirror the official ``DPT_DINOv2`` (``pretrained`` = encoder, ``depth_head`` =
+decoder), so an official ``depth_anything_vit{s,b,l}14.pth`` state dict loads unchanged once its
+unused ``pretrained.mask_token`` is dropped.
+
+**Output.** ``output="relative"`` keeps the official head: relative inverse depth ≥ 0 (ReLU).
+``output="metric"`` (default, for training on mm labels) ends in ``max_depth · sigmoid(x)``:
+depth in (0, max_depth) mm, never 0 or negative, so log losses are always defined.
+"""
+
+from __future__ import annotations
+
+import math
+import types
+from dataclasses import dataclass
+
+import timm
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cmde.models.heads import ConfidenceHead, FeatureFusionBlock
+
+PATCH = 14
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class Size:
+    timm_name: str
+    features: int
+    out_channels: tuple[int, int, int, int]
+    timm_kwargs: tuple = ()
+
+
+SIZES = {
+    "vits": Size("vit_small_patch14_dinov2", 64, (48, 96, 192, 384)),
+    "vitb": Size("vit_base_patch14_dinov2", 128, (96, 192, 384, 768)),
+    "vitl": Size("vit_large_patch14_dinov2", 256, (256, 512, 1024, 1024)),
+    # not an official size: a 4-block, 96-dim ViT for CPU smoke runs and tests
+    "tiny": Size("vit_small_patch14_dinov2", 32, (24, 48, 96, 96),
+                 (("embed_dim", 96), ("depth", 4), ("num_heads", 3))),
+}
+
+
+# --------------------------------------------------------------------------- encoder
+def dinov2_position_embedding(pos_embed: torch.Tensor, grid_h: int, grid_w: int) -> torch.Tensor:
+    """DINOv2's rule for the position embedding of a ``grid_h × grid_w`` patch grid.
+
+    The stored square grid is resized bicubically (no antialias) with
+    ``scale_factor = ((grid + 0.1) / stored)``, and left as it is only when the grid is the
+    stored square. timm's size-based resampling differs at every other size.
+    """
+    cls_pos, patch_pos = pos_embed[:, :1], pos_embed[:, 1:]
+    stored = int(math.sqrt(patch_pos.shape[1]))
+    if grid_h == stored and grid_w == stored:
+        return pos_embed
+    dim = patch_pos.shape[-1]
+    grid = patch_pos.reshape(1, stored, stored, dim).permute(0, 3, 1, 2)
+    grid = F.interpolate(grid, scale_factor=((grid_h + 0.1) / stored, (grid_w + 0.1) / stored),
+                         mode="bicubic", align_corners=False)
+    if grid.shape[-2:] != (grid_h, grid_w):
+        raise RuntimeError(f"position embedding resized to {tuple(grid.shape[-2:])}, expected {(grid_h, grid_w)}")
+    return torch.cat([cls_pos, grid.permute(0, 2, 3, 1).reshape(1, grid_h * grid_w, dim)], dim=1)
+
+
+def _dinov2_pos_embed(self, x: torch.Tensor) -> torch.Tensor:
+    """Replacement for timm's ``VisionTransformer._pos_embed`` (x: B×gh×gw×C patch tokens)."""
+    b, gh, gw, c = x.shape
+    tokens = torch.cat([self.cls_token.expand(b, -1, -1), x.reshape(b, gh * gw, c)], dim=1)
+    return self.pos_drop(tokens + dinov2_position_embedding(self.pos_embed, gh, gw))
+
+
+def build_encoder(size: Size) -> nn.Module:
+    """timm's DINOv2 ViT (random init) with the DINOv2 position-embedding rule."""
+    vit = timm.create_model(size.timm_name, pretrained=False, num_classes=0, dynamic_img_size=True,
+                            **dict(size.timm_kwargs))
+    vit._pos_embed = types.MethodType(_dinov2_pos_embed, vit)
+    return vit
+
+
+# --------------------------------------------------------------------------- decoder
+class DPTHead(nn.Module):
+    """DPT decoder on four ViT feature maps; returns (last feature map, head output)."""
+
+    def __init__(self, in_channels: int, features: int, out_channels: tuple[int, ...], metric: bool,
+                 max_depth: float):
+        super().__init__()
+        self.projects = nn.ModuleList(nn.Conv2d(in_channels, c, 1) for c in out_channels)
+        self.resize_layers = nn.ModuleList([
+            nn.ConvTranspose2d(out_channels[0], out_channels[0], 4, stride=4),
+            nn.ConvTranspose2d(out_channels[1], out_channels[1], 2, stride=2),
+            nn.Identity(),
+            nn.Conv2d(out_channels[3], out_channels[3], 3, stride=2, padding=1)])
+        self.scratch = nn.Module()
+        for i, c in enumerate(out_channels, start=1):
+            setattr(self.scratch, f"layer{i}_rn", nn.Conv2d(c, features, 3, padding=1, bias=False))
+            setattr(self.scratch, f"refinenet{i}", FeatureFusionBlock(features))
+        half = features // 2
+        self.scratch.output_conv1 = nn.Conv2d(features, half, 3, padding=1)
+        self.scratch.output_conv2 = nn.Sequential(
+            nn.Conv2d(half, 32, 3, padding=1), nn.ReLU(), nn.Conv2d(32, 1, 1),
+            nn.Sigmoid() if metric else nn.ReLU())
+        self.scale = float(max_depth) if metric else 1.0
+        self.feature_channels = half
+
+    def forward(self, tokens: list[torch.Tensor], grid: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        gh, gw = grid
+        layers = []
+        for i, x in enumerate(tokens):
+            x = x.permute(0, 2, 1).reshape(x.shape[0], x.shape[-1], gh, gw)
+            x = self.resize_layers[i](self.projects[i](x))
+            layers.append(getattr(self.scratch, f"layer{i + 1}_rn")(x))
+        s = self.scratch
+        path = s.refinenet4(layers[3], size=layers[2].shape[-2:])
+        path = s.refinenet3(path, layers[2], size=layers[1].shape[-2:])
+        path = s.refinenet2(path, layers[1], size=layers[0].shape[-2:])
+        path = s.refinenet1(path, layers[0])
+        features = F.interpolate(s.output_conv1(path), size=(gh * PATCH, gw * PATCH), mode="bilinear",
+                                 align_corners=True)
+        return features, s.output_conv2(features) * self.scale
+
+
+# --------------------------------------------------------------------------- model
+class DepthAnything(nn.Module):
+    """Image in [0, 1], B×3×H×W (H, W multiples of 14) → {"depth": B×1×H×W} plus, with the
+    confidence head, "confidence" (P̂ in (0, 1)) and its "confidence_logits".
+
+    ``encoder``: vits / vitb / vitl (official) or tiny (CPU). ``confidence_head`` adds the
+    paper's CH. ``output``: "metric" (mm, ``max_depth·sigmoid``) or "relative" (official ReLU).
+    """
+
+    def __init__(self, encoder: str = "vits", confidence_head: bool = False, output: str = "metric",
+                 max_depth: float = 200.0):
+        super().__init__()
+        if encoder not in SIZES:
+            raise ValueError(f"model.encoder={encoder!r}: expected one of {sorted(SIZES)}")
+        if output not in ("metric", "relative"):
+            raise ValueError(f"model.output={output!r}: expected 'metric' or 'relative'")
+        if output == "metric" and not max_depth > 0:
+            raise ValueError(f"model.max_depth={max_depth}: expected > 0 mm")
+        size = SIZES[encoder]
+        self.encoder_name, self.output = encoder, output
+        self.pretrained = build_encoder(size)
+        self.depth_head = DPTHead(self.pretrained.embed_dim, size.features, size.out_channels,
+                                  metric=output == "metric", max_depth=max_depth)
+        self.confidence_head = ConfidenceHead(self.depth_head.feature_channels) if confidence_head else None
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def encode(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """Patch tokens B×N×C of the last four blocks, each through the final norm (V1)."""
+        return self.pretrained.forward_intermediates(x, indices=4, norm=True, output_fmt="NLC",
+                                                     intermediates_only=True)
+
+    def forward(self, image: torch.Tensor, normalized: bool = False) -> dict[str, torch.Tensor]:
+        h, w = image.shape[-2:]
+        if h % PATCH or w % PATCH:
+            raise ValueError(f"input {h}×{w}: height and width must be multiples of {PATCH} (use Resize)")
+        x = image if normalized else (image - self.mean) / self.std
+        features, depth = self.depth_head(self.encode(x), (h // PATCH, w // PATCH))
+        out = {"depth": depth}
+        if self.confidence_head is not None:
+            logits = self.confidence_head.logits(features)
+            out["confidence_logits"], out["confidence"] = logits, torch.sigmoid(logits)
+        return out

@@ -1,0 +1,67 @@
+"""Small reusable decoder blocks (DPT, Ranftl et al. 2021) and the paper's confidence head.
+
+Module and parameter names follow the official Depth Anything ``depth_head`` so that its
+checkpoints load unchanged (see ``shared/official-keys``).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class ResidualConvUnit(nn.Module):
+    """Pre-activation residual unit: x + conv2(relu(conv1(relu(x))))."""
+
+    def __init__(self, features: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(features, features, 3, padding=1)
+        self.conv2 = nn.Conv2d(features, features, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.conv2(F.relu(self.conv1(F.relu(x))))
+
+
+class FeatureFusionBlock(nn.Module):
+    """Adds a refined skip feature to the coarser path, refines, resizes, projects (1×1).
+
+    ``resConfUnit1`` refines the skip input; the coarsest block has none but keeps the unit so
+    that official checkpoints load strictly.
+    """
+
+    def __init__(self, features: int):
+        super().__init__()
+        self.resConfUnit1 = ResidualConvUnit(features)
+        self.resConfUnit2 = ResidualConvUnit(features)
+        self.out_conv = nn.Conv2d(features, features, 1)
+
+    def forward(self, path: torch.Tensor, skip: torch.Tensor | None = None,
+                size: tuple[int, int] | None = None) -> torch.Tensor:
+        if skip is not None:
+            path = path + self.resConfUnit1(skip)
+        path = self.resConfUnit2(path)
+        if size is None:
+            path = F.interpolate(path, scale_factor=2.0, mode="bilinear", align_corners=True)
+        else:
+            path = F.interpolate(path, size=size, mode="bilinear", align_corners=True)
+        return self.out_conv(path)
+
+
+class ConfidenceHead(nn.Module):
+    """The paper's confidence head: conv3×3 (32 ch) → ReLU → conv1×1 → sigmoid.
+
+    It reads the decoder's last feature map (the input of the depth output convolutions) and
+    returns P̂ in (0, 1), trained with BCE against the ensemble's P_c.
+    """
+
+    def __init__(self, in_channels: int, hidden: int = 32):
+        super().__init__()
+        self.conv1 = nn.Conv2d(in_channels, hidden, 3, padding=1)
+        self.conv2 = nn.Conv2d(hidden, 1, 1)
+
+    def logits(self, features: torch.Tensor) -> torch.Tensor:
+        return self.conv2(F.relu(self.conv1(features)))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.logits(features))

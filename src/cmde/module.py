@@ -1,0 +1,118 @@
+"""The MDE LightningModule: DAv1 (+ confidence head) trained with the confidence-aware loss.
+
+Logs ``train/*`` every step, ``val/*`` and ``test/*`` per epoch: the loss terms, ARE and δ1
+against the training label (``val/are``) and, where samples carry ``eval_depth`` (the
+synthetic true depth), against it too (``val/true/are``), keypoint MAE and Acc@2mm; plus image
+panels (RGB, label depth, predicted depth, label confidence, predicted confidence, error).
+"""
+
+from __future__ import annotations
+
+import lightning as L
+import numpy as np
+import torch
+from matplotlib import colormaps
+
+from cmde.losses import ConfidenceAwareLoss
+from cmde.metrics import DepthErrors, KeypointErrors
+from cmde.models.depth_anything import DepthAnything
+
+
+def colorize(x: torch.Tensor, lo: float, hi: float, cmap: str, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """[1, H, W] → [3, H, W] uint8 with a matplotlib colour map; invalid pixels black."""
+    t = ((x[0].float() - lo) / max(hi - lo, 1e-12)).clamp(0, 1).cpu().numpy()
+    rgb = colormaps[cmap](t)[..., :3]
+    if valid is not None:
+        rgb = rgb * valid[0].cpu().numpy()[..., None]
+    return torch.from_numpy((rgb * 255).astype(np.uint8)).permute(2, 0, 1)
+
+
+class DepthModule(L.LightningModule):
+    """``encoder``/``ch``/``output``/``max_depth`` configure :class:`DepthAnything`; ``loss`` is a
+    :class:`ConfidenceAwareLoss`; AdamW + OneCycleLR (``pct_start`` linear warm-up, stepped per
+    optimizer step over ``trainer.estimated_stepping_batches``)."""
+
+    def __init__(self, loss: ConfidenceAwareLoss, encoder: str = "tiny", ch: bool = True, output: str = "metric",
+                 max_depth: float = 200.0, min_depth: float = 1.0, lr: float = 1e-5, weight_decay: float = 0.01,
+                 pct_start: float = 0.01, panels: int = 4):
+        super().__init__()
+        self.save_hyperparameters(ignore=["loss"])
+        self.net = DepthAnything(encoder, confidence_head=ch, output=output, max_depth=max_depth)
+        self.loss = loss
+        self.metrics = torch.nn.ModuleDict()
+        for stage in ("val", "test"):
+            for ref in ("label", "true"):
+                self.metrics[f"{stage}_{ref}"] = DepthErrors(min_depth, max_depth)
+            self.metrics[f"{stage}_kp"] = KeypointErrors()
+        self._seen = set()
+
+    def forward(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
+        return self.net(image)
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        terms = self.loss(self(batch["image"]), batch)
+        n = len(batch["image"])
+        self.log_dict({f"train/{k}": v for k, v in terms.items() if k != "loss"}, batch_size=n)
+        self.log("train/loss", terms["loss"], prog_bar=True, batch_size=n)
+        return terms["loss"]
+
+    def _eval_step(self, batch: dict, batch_idx: int, stage: str) -> None:
+        out = self(batch["image"])
+        terms = self.loss(out, batch)
+        n = len(batch["image"])
+        self.log_dict({f"{stage}/{k}": v for k, v in terms.items()}, batch_size=n, sync_dist=True)
+        depth = out["depth"].float()
+        self.metrics[f"{stage}_label"].update(depth, batch["depth"])
+        if "eval_depth" in batch:
+            self._seen.add(f"{stage}_true")
+            self.metrics[f"{stage}_true"].update(depth, batch["eval_depth"])
+        if "keypoints" in batch:
+            self._seen.add(f"{stage}_kp")
+            self.metrics[f"{stage}_kp"].update(depth, batch["keypoints"])
+        if batch_idx == 0:
+            self._log_panels(batch, out, stage)
+
+    def _log_epoch(self, stage: str) -> None:
+        names = {"label": f"{stage}/", "true": f"{stage}/true/", "kp": f"{stage}/"}
+        for ref, prefix in names.items():
+            key = f"{stage}_{ref}"
+            if ref == "label" or key in self._seen:
+                self.log_dict({prefix + k: v for k, v in self.metrics[key].compute().items()}, sync_dist=False)
+            self.metrics[key].reset()
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, batch_idx, "val")
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, batch_idx, "test")
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_epoch("val")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_epoch("test")
+
+    @torch.no_grad()
+    def _log_panels(self, batch: dict, out: dict, stage: str) -> None:
+        writer = getattr(self.logger, "experiment", None)
+        if not hasattr(writer, "add_image") or not self.trainer.is_global_zero:
+            return
+        for i in range(min(self.hparams.panels, len(batch["image"]))):
+            valid = batch["valid"][i]
+            label, pred = batch["depth"][i], out["depth"][i].float()
+            lo = float(label[valid].min()) if valid.any() else 0.0
+            hi = float(label[valid].max()) if valid.any() else float(pred.max())
+            error = ((pred - label).abs() / label.clamp(min=1e-6))
+            tiles = [(batch["image"][i].clamp(0, 1) * 255).byte().cpu(), colorize(label, lo, hi, "turbo", valid),
+                     colorize(pred, lo, hi, "turbo"), colorize(batch["confidence"][i], 0, 1, "viridis", valid)]
+            if "confidence" in out:
+                tiles.append(colorize(out["confidence"][i], 0, 1, "viridis"))
+            tiles.append(colorize(error, 0, 0.3, "magma", valid))
+            writer.add_image(f"{stage}/panel_{i}", torch.cat(tiles, dim=2), self.global_step)
+
+    def configure_optimizers(self):
+        optimizer = torch.optim.AdamW(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+        scheduler = torch.optim.lr_scheduler.OneCycleLR(
+            optimizer, max_lr=self.hparams.lr, total_steps=int(self.trainer.estimated_stepping_batches),
+            pct_start=self.hparams.pct_start, anneal_strategy="linear", cycle_momentum=False)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

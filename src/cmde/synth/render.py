@@ -64,7 +64,7 @@ class _Hit:
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.sqrt(v[..., 0:1] ** 2 + v[..., 1:2] ** 2 + v[..., 2:3] ** 2)
 
 
 class Renderer:
@@ -110,11 +110,13 @@ class Renderer:
         on_instrument = np.zeros(z.shape, bool)
         if self.instruments:
             origin = np.array([camera_x, 0.0, 0.0], np.float32)
-            dirs = _unit(np.stack([dx, dy, np.ones_like(dx)], axis=-1))
             for inst in state.instruments:
+                sel = inst.footprint(camera_x, dx, dy)
+                dirs = _unit(np.stack([dx[sel], dy[sel], np.ones_like(dx[sel])], axis=-1))
                 z_i = inst.intersect(origin, dirs)[0] * dirs[..., 2]
-                on_instrument |= z_i < z
-                z = np.minimum(z, z_i).astype(np.float32)
+                closer = z_i < z[sel]
+                on_instrument[sel] |= closer
+                z[sel] = np.where(closer, z_i, z[sel])
         return z, on_instrument
 
     def _hit(self, camera_x: float, dx: np.ndarray, dy: np.ndarray, state) -> _Hit:
@@ -129,36 +131,43 @@ class Renderer:
         on_instrument = np.zeros(z.shape, bool)
         if self.instruments:
             origin = np.array([camera_x, 0.0, 0.0], np.float32)
-            dirs = _unit(np.stack([dx, dy, np.ones_like(dx)], axis=-1))
+            z, albedo, normal, shiny = z.copy(), albedo.copy(), normal.copy(), shiny.copy()
             for inst in state.instruments:
+                sel = inst.footprint(camera_x, dx, dy)
+                dirs = _unit(np.stack([dx[sel], dy[sel], np.ones_like(dx[sel])], axis=-1))
                 t, n_i, from_tip = inst.intersect(origin, dirs)
-                closer = t * dirs[..., 2] < z
+                closer = t * dirs[..., 2] < z[sel]
                 if not closer.any():
                     continue
-                z = np.where(closer, t * dirs[..., 2], z).astype(np.float32)
-                a_i = self._instrument_albedo(inst, n_i[closer], from_tip[closer])
-                albedo, normal, shiny = albedo.copy(), normal.copy(), shiny.copy()
-                albedo[closer], normal[closer], shiny[closer] = a_i, n_i[closer], n_i[closer]
-                on_instrument |= closer
+                hit = np.zeros_like(sel)
+                hit[sel] = closer
+                z[hit] = (t * dirs[..., 2])[closer]
+                albedo[hit] = self._instrument_albedo(inst, n_i[closer], from_tip[closer])
+                normal[hit], shiny[hit] = n_i[closer], n_i[closer]
+                on_instrument |= hit
         return _Hit(z=z, albedo=albedo, normal=normal, shiny_normal=shiny, instrument=on_instrument,
                     tissue_albedo=t_albedo, tissue_normal=t_normal, tissue_z=z_t)
 
-    def _shade(self, camera_x: float, dx, dy, z, albedo, normal, shiny, instrument):
-        points = np.stack([camera_x + dx * z, dy * z, z], axis=-1)
-        to_light = self.light - points
-        r2 = np.sum(to_light**2, axis=-1, keepdims=True)
-        light_dir = to_light / np.sqrt(r2)
-        falloff = FALLOFF_REF_MM**2 / r2
-        lambert = np.clip(np.sum(normal * light_dir, axis=-1, keepdims=True), 0.0, None)
-        diffuse = albedo * (0.04 + lambert) * falloff
-        view = _unit(np.array([camera_x, 0.0, 0.0]) - points)
-        half = _unit(light_dir + view)
-        cos_h = np.clip(np.sum(shiny * half, axis=-1, keepdims=True), 0.0, 1.0)
+    def _shade(self, camera_x: float, dx, dy, z, albedo, normal, shiny, instrument, specular: bool = True):
+        """Diffuse and specular radiance [h, w, 3] (specular None when not asked for)."""
+        lx, ly, lz = self.light[0] - (camera_x + dx * z), self.light[1] - dy * z, self.light[2] - z
+        r2 = lx * lx + ly * ly + lz * lz
+        inv_r = 1.0 / np.sqrt(r2)
+        lx, ly, lz = lx * inv_r, ly * inv_r, lz * inv_r
+        falloff = (FALLOFF_REF_MM**2 / r2)[..., None]
+        lambert = np.clip(normal[..., 0] * lx + normal[..., 1] * ly + normal[..., 2] * lz, 0.0, None)
+        diffuse = (albedo * (0.04 + lambert[..., None]) * falloff).astype(np.float32)
+        if not specular:
+            return diffuse, None
+        vx, vy, vz = -dx * z, -dy * z, -z  # towards this view's camera
+        inv_v = 1.0 / np.sqrt(vx * vx + vy * vy + vz * vz)
+        hx, hy, hz = lx + vx * inv_v, ly + vy * inv_v, lz + vz * inv_v
+        inv_h = 1.0 / np.sqrt(hx * hx + hy * hy + hz * hz)
+        cos_h = np.clip((shiny[..., 0] * hx + shiny[..., 1] * hy + shiny[..., 2] * hz) * inv_h, 1e-6, 1.0)
         # a thin wet film on tissue is nearly a mirror; brushed metal spreads its highlight more
-        wet = 8.0 * cos_h**8000
-        metal = 3.0 * cos_h**300
-        specular = np.where(instrument[..., None], metal, wet) * falloff
-        return diffuse.astype(np.float32), np.repeat(specular, 3, axis=-1).astype(np.float32)
+        gain, exponent = np.where(instrument, 3.0, 8.0), np.where(instrument, 300.0, 8000.0)
+        spec = (gain * np.exp(exponent * np.log(cos_h)))[..., None] * falloff
+        return diffuse, np.repeat(spec, 3, axis=-1).astype(np.float32)
 
     def _down(self, image: np.ndarray) -> np.ndarray:
         s = self.supersample
@@ -176,8 +185,8 @@ class Renderer:
                 "instrument": instrument}
         if exposure_reference:  # the tissue alone, so that instruments never change the exposure
             view["tissue_diffuse"] = self._shade(camera_x, dx, dy, hit.tissue_z, hit.tissue_albedo,
-                                                 hit.tissue_normal, hit.tissue_normal,
-                                                 np.zeros(hit.tissue_z.shape, bool))[0]
+                                                 hit.tissue_normal, hit.tissue_normal, hit.instrument,
+                                                 specular=False)[0]
         return view
 
     # -- artifacts ----------------------------------------------------------------------

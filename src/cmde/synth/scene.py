@@ -199,6 +199,19 @@ class Instrument:
         from_tip = (1.0 - s) * np.sqrt(baba)
         return t, normal, from_tip
 
+    def footprint(self, camera_x: float, sx: np.ndarray, sy: np.ndarray) -> np.ndarray:
+        """Rays (slopes x/z, y/z from the camera at ``camera_x``) that may hit the capsule.
+
+        A conservative screen-space test: within 1.5× the capsule's projected radius (plus a
+        margin) of its projected axis, so that exact intersection runs only where it can hit.
+        """
+        ends = np.stack([self.entry, self.tip])
+        p = np.stack([(ends[:, 0] - camera_x) / ends[:, 2], ends[:, 1] / ends[:, 2]], axis=-1)
+        radius = 1.5 * self.radius / max(float(ends[:, 2].min()) - self.radius, 1e-3) + 1e-3
+        seg = p[1] - p[0]
+        t = np.clip(((sx - p[0, 0]) * seg[0] + (sy - p[0, 1]) * seg[1]) / max(float(seg @ seg), 1e-12), 0.0, 1.0)
+        return (sx - p[0, 0] - t * seg[0]) ** 2 + (sy - p[0, 1] - t * seg[1]) ** 2 <= radius**2
+
     def keypoints(self, towards: np.ndarray) -> np.ndarray:
         """Surface points facing ``towards`` (the rig centre) at the tip and on the shaft, (2, 3)."""
         a = self.axis

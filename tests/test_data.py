@@ -413,9 +413,12 @@ def test_datamodule_from_config(tmp_path) -> None:
         batches = list(loader)
         assert len(batches) == 1, stage
         batch = batches[0]
-        assert batch["image"].shape == (2, 3, 80, 96) and batch["image"].dtype == torch.float32
+        reader = dm.dataset(stage)
+        # the stored 96×80, or what the configured transform makes of it (e.g. multiples of 14)
+        size = (80, 96) if reader.transform is None else tuple(reader.transform(reader.load(0))["image"].shape[-2:])
+        assert batch["image"].shape == (2, 3, *size) and batch["image"].dtype == torch.float32
         for key in ("depth", "variance", "confidence", "eval_depth"):
-            assert batch[key].shape == (2, 1, 80, 96) and batch[key].dtype == torch.float32, key
+            assert batch[key].shape == (2, 1, *size) and batch[key].dtype == torch.float32, key
         assert batch["valid"].dtype == torch.bool and batch["valid"].any()
         assert batch["keypoints"].ndim == 3 and batch["keypoints"].shape[0] == 2
         assert batch["keypoints"].shape[2] == 3

@@ -14,7 +14,8 @@ not accurate enough). Shapes: B×1×H×W; ``mask`` is the boolean label-validity
   L = Σ_k Σ (|∂x R_k|·w_x + |∂y R_k|·w_y) / Σ m over 4 scales (stride 2^k), where a gradient's
   weight is the product of its two pixels' masks and weights.
 * :func:`edge_aware_smoothness` — monodepth2: on the mean-normalised inverse depth d̄,
-  mean(|∂x d̄|·e^{−|∂x I|}) + mean(|∂y d̄|·e^{−|∂y I|}), each gradient weighted as above.
+  mean(|∂x d̄|·e^{−|∂x I|}) + mean(|∂y d̄|·e^{−|∂y I|}), each gradient weighted as above
+  (with weights, d̄ is normalised by the weighted mean).
 * :func:`confidence_bce` — BCE of the confidence head's logits against the soft target P_c,
   averaged over valid pixels.
 """
@@ -96,14 +97,18 @@ def gradient_matching_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch
 def edge_aware_smoothness(pred: torch.Tensor, image: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
     """monodepth2's edge-aware smoothness of the mean-normalised inverse depth."""
     disp = 1.0 / pred.float().clamp(min=EPS)
-    disp = disp / (disp.mean((2, 3), keepdim=True) + EPS)
+    if weight is None:
+        scale = disp.mean((2, 3), keepdim=True)
+    else:  # normalise by the mean over the pixels that count, so zero-weight pixels stay out
+        w = weight.float()
+        scale = (w * disp).sum((2, 3), keepdim=True) / w.sum((2, 3), keepdim=True).clamp(min=EPS)
+    disp = disp / (scale + EPS)
     img = image.float()
     ex = torch.exp(-(img[..., :, 1:] - img[..., :, :-1]).abs().mean(1, keepdim=True))
     ey = torch.exp(-(img[..., 1:, :] - img[..., :-1, :]).abs().mean(1, keepdim=True))
     gx = (disp[..., :, 1:] - disp[..., :, :-1]).abs() * ex
     gy = (disp[..., 1:, :] - disp[..., :-1, :]).abs() * ey
     if weight is not None:
-        w = weight.float()
         gx, gy = gx * (w[..., :, 1:] * w[..., :, :-1]), gy * (w[..., 1:, :] * w[..., :-1, :])
     return gx.mean() + gy.mean()
 

@@ -1,0 +1,145 @@
+"""Losses: hand-computed values, CAL with all-ones confidence equals the plain loss, and a
+zero-confidence pixel contributes zero gradient."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from cmde.losses import (ConfidenceAwareLoss, confidence_bce, edge_aware_smoothness, gradient_matching_loss,
+                         silog_loss)
+
+
+def _batch(seed: int = 0, h: int = 16, w: int = 20) -> tuple[torch.Tensor, dict]:
+    g = torch.Generator().manual_seed(seed)
+    depth = 40 + 60 * torch.rand(2, 1, h, w, generator=g)
+    valid = torch.rand(2, 1, h, w, generator=g) > 0.2
+    batch = {"image": torch.rand(2, 3, h, w, generator=g), "depth": torch.where(valid, depth, 0.0), "valid": valid,
+             "confidence": torch.rand(2, 1, h, w, generator=g)}
+    pred = (depth * (1 + 0.2 * torch.randn(2, 1, h, w, generator=g))).clamp(min=5).requires_grad_()
+    return pred, batch
+
+
+def test_silog_hand_computed():
+    pred = torch.tensor([[[[2.0, 3.0, 8.0]]]])
+    target = torch.tensor([[[[1.0, 3.0, 4.0]]]])
+    g = [math.log(2), 0.0, math.log(2)]
+    mean = sum(g) / 3
+    var = sum((x - mean) ** 2 for x in g) / 3
+    expected = 10 * math.sqrt(var + 0.15 * mean**2)
+    assert silog_loss(pred, target, torch.ones_like(pred, dtype=torch.bool)).item() == pytest.approx(expected, rel=1e-5)
+
+
+def test_silog_weighted_moments():
+    pred = torch.tensor([[[[2.0, 3.0, 8.0]]]])
+    target = torch.tensor([[[[1.0, 3.0, 4.0]]]])
+    w = torch.tensor([[[[0.5, 1.0, 0.25]]]])
+    g = torch.tensor([math.log(2), 0.0, math.log(2)])
+    ww = w.flatten()
+    mean = (ww * g).sum() / ww.sum()
+    var = (ww * (g - mean) ** 2).sum() / ww.sum()
+    expected = 10 * torch.sqrt(var + 0.15 * mean**2)
+    got = silog_loss(pred, target, torch.ones_like(pred, dtype=torch.bool), w)
+    assert got.item() == pytest.approx(expected.item(), rel=1e-5)
+
+
+def test_gradient_matching_hand_computed():
+    # 1×3 image; the label is inverse depth [1, 2, 4] (m⁻¹), the prediction [1, 1, 1] (m⁻¹).
+    target = 1000.0 / torch.tensor([[[[1.0, 2.0, 4.0]]]])
+    pred = 1000.0 / torch.tensor([[[[1.0, 1.0, 1.0]]]])
+    mask = torch.ones_like(pred, dtype=torch.bool)
+    # A constant prediction cannot be aligned (singular system): s = t = 0, R = −label.
+    # |∂x R| = |−2 + 1| + |−4 + 2| = 3 at scale 1; scale 2 keeps columns 0, 2: |−4 + 1| = 3.
+    # Scales 4 and 8 keep one column (no gradient). Sum / 3 valid pixels.
+    assert gradient_matching_loss(pred, target, mask).item() == pytest.approx((3 + 3) / 3, rel=1e-5)
+
+
+def test_gradient_matching_is_scale_and_shift_invariant():
+    pred, batch = _batch()
+    inv = 1000.0 / batch["depth"].clamp(min=1e-3)
+    aligned = 1000.0 / (2.5 * inv + 3.0)
+    loss = gradient_matching_loss(aligned, batch["depth"], batch["valid"])
+    assert loss.item() == pytest.approx(0.0, abs=1e-3)
+    assert gradient_matching_loss(pred, batch["depth"], batch["valid"]).item() > 0.01
+
+
+def test_edge_aware_smoothness_hand_computed():
+    pred = 1.0 / torch.tensor([[[[1.0, 2.0], [1.0, 2.0]]]])  # inverse depth [[1, 2], [1, 2]], mean 1.5
+    image = torch.zeros(1, 3, 2, 2)
+    image[..., :, 1] = 0.5  # an edge between the columns: weight exp(−0.5) on x-gradients
+    expected = (1 / 1.5) * math.exp(-0.5) + 0.0  # mean over the two x-gradients; y-gradients are 0
+    assert edge_aware_smoothness(pred, image).item() == pytest.approx(expected, rel=1e-5)
+
+
+def test_confidence_bce_soft_target():
+    logits = torch.tensor([[[[0.0, 2.0]]]])
+    target = torch.tensor([[[[0.3, 0.9]]]])
+    mask = torch.tensor([[[[True, False]]]])
+    expected = -(0.3 * math.log(0.5) + 0.7 * math.log(0.5))
+    assert confidence_bce(logits, target, mask).item() == pytest.approx(expected, rel=1e-6)
+
+
+@pytest.mark.parametrize("term", ["silog", "gradient", "smoothness"])
+def test_all_ones_confidence_equals_plain_loss(term):
+    pred, batch = _batch()
+    ones = dict(batch, confidence=torch.ones_like(batch["confidence"]))
+    weights = {"silog": 0.0, "gradient": 0.0, "smoothness": 0.0, "bce": 0.0} | {term: 1.0}
+    cal = ConfidenceAwareLoss(cal=True, **weights)({"depth": pred}, ones)["loss"]
+    plain = ConfidenceAwareLoss(cal=False, **weights)({"depth": pred}, batch)["loss"]
+    assert cal.item() == pytest.approx(plain.item(), rel=1e-6)
+    assert plain.item() > 0
+
+
+@pytest.mark.parametrize("term", ["silog", "gradient", "smoothness"])
+def test_zero_confidence_pixel_has_zero_gradient(term):
+    pred, batch = _batch(1)
+    batch["confidence"][0, 0, 5, 7] = 0.0
+    weights = {"silog": 0.0, "gradient": 0.0, "smoothness": 0.0, "bce": 0.0} | {term: 1.0}
+    loss = ConfidenceAwareLoss(cal=True, **weights)({"depth": pred}, batch)["loss"]
+    loss.backward()
+    assert pred.grad[0, 0, 5, 7].item() == 0.0
+    assert pred.grad.abs().sum().item() > 0  # other pixels do get gradient
+    # and without CAL the same pixel does get gradient (where it is valid / for smoothness)
+    pred.grad = None
+    batch["valid"][0, 0, 5, 7] = True
+    batch["depth"][0, 0, 5, 7] = 50.0
+    ConfidenceAwareLoss(cal=False, **weights)({"depth": pred}, batch)["loss"].backward()
+    assert pred.grad[0, 0, 5, 7].item() != 0.0
+
+
+def test_total_is_plain_sum_and_bce_only_with_head():
+    pred, batch = _batch(2)
+    loss = ConfidenceAwareLoss(cal=True)
+    out = loss({"depth": pred}, batch)
+    assert "bce" not in out
+    assert out["loss"].item() == pytest.approx((out["silog"] + out["gradient"] + out["smoothness"]).item(), rel=1e-6)
+    logits = torch.zeros_like(pred)
+    out = loss({"depth": pred, "confidence_logits": logits}, batch)
+    assert out["bce"].item() > 0
+    assert out["loss"].item() == pytest.approx(sum(out[k].item() for k in ("silog", "gradient", "smoothness", "bce")),
+                                               rel=1e-6)
+
+
+def test_empty_mask_gives_zero_not_nan():
+    pred, batch = _batch(3)
+    batch["valid"][:] = False
+    out = ConfidenceAwareLoss(cal=True)({"depth": pred, "confidence_logits": torch.zeros_like(pred)}, batch)
+    for k in ("silog", "gradient", "bce"):
+        assert out[k].item() == 0.0
+    out["loss"].backward()
+    assert torch.isfinite(pred.grad).all()
+
+
+def test_negative_weights_rejected():
+    with pytest.raises(ValueError, match="smoothness"):
+        ConfidenceAwareLoss(smoothness=-1.0)
+
+
+def test_loss_runs_in_float32_under_autocast():
+    pred, batch = _batch(4)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = ConfidenceAwareLoss()({"depth": pred.to(torch.bfloat16), "confidence_logits": torch.zeros_like(pred)},
+                                    batch)
+    assert out["loss"].dtype == torch.float32

@@ -1,0 +1,82 @@
+"""Metrics: hand-computed ARE/δ1/MAE/Acc@2mm, batch-wise accumulation equals one shot."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from cmde.metrics import DepthErrors, KeypointErrors, depth_errors, keypoint_errors
+
+
+def test_are_delta1_hand_computed_median_scaling():
+    # image 1: prediction 2× the label except one pixel → after median scaling that pixel is 1.5× off
+    y1 = torch.tensor([[[10.0, 20.0], [30.0, 40.0]]])
+    p1 = y1 * 2.0
+    p1[0, 0, 0] = 30.0  # 1.5 × 10 after dividing by 2
+    # image 2: exact up to scale
+    y2 = torch.tensor([[[50.0, 60.0], [70.0, 0.0]]])  # one invalid pixel (0)
+    p2 = y2 * 0.5 + torch.tensor([[[0.0, 0.0], [0.0, 99.0]]])
+    pred, target = torch.stack([p1, p2]), torch.stack([y1, y2])
+    # median(y1) = 25, median(p1) = 50 (30, 40, 60, 80 → 50): scale 0.5 → 15, 20, 30, 40
+    are1 = (5 / 10) / 4
+    d1_1 = 3 / 4  # 15/10 = 1.5 fails
+    are2, d1_2 = 0.0, 1.0
+    out = depth_errors(pred, target, 1.0, 150.0)
+    assert out["are"].item() == pytest.approx((are1 + are2) / 2, rel=1e-6)
+    assert out["delta1"].item() == pytest.approx((d1_1 + d1_2) / 2, rel=1e-6)
+
+
+def test_alignment_options_and_range():
+    y = torch.tensor([[[[10.0, 20.0, 30.0, 200.0]]]])  # 200 is outside (1, 150)
+    p = 2 * y + 5
+    assert depth_errors(p, y, 1.0, 150.0, "scale_shift")["are"].item() == pytest.approx(0.0, abs=1e-5)
+    assert depth_errors(p, y, 1.0, 150.0, "median")["are"].item() > 0.01
+    none = depth_errors(p, y, 1.0, 150.0, "none")["are"].item()
+    assert none == pytest.approx(((25 - 10) / 10 + (45 - 20) / 20 + (65 - 30) / 30) / 3, rel=1e-5)
+    with pytest.raises(ValueError, match="alignment"):
+        DepthErrors(alignment="mean")
+
+
+def test_keypoints_hand_computed_bilinear():
+    pred = torch.tensor([[[[10.0, 20.0], [30.0, 40.0]]]])
+    kp = torch.tensor([[[0.5, 0.5, 26.0], [1.0, 0.0, 19.0], [float("nan")] * 3]])  # centre → 25; (1, 0) → 20
+    out = keypoint_errors(pred, kp)
+    assert out["kp_mae"].item() == pytest.approx(1.0, rel=1e-6)
+    assert out["kp_acc2mm"].item() == pytest.approx(1.0)
+    kp[0, 1, 2] = 23.0  # now 3 mm off
+    out = keypoint_errors(pred, kp)
+    assert out["kp_mae"].item() == pytest.approx(2.0, rel=1e-6)
+    assert out["kp_acc2mm"].item() == pytest.approx(0.5)
+
+
+def test_batchwise_accumulation_equals_one_shot():
+    g = torch.Generator().manual_seed(0)
+    target = 20 + 100 * torch.rand(6, 1, 8, 10, generator=g)
+    target[target > 110] = 0
+    pred = target * (1 + 0.3 * torch.rand(6, 1, 8, 10, generator=g)) + 1
+    kp = torch.cat([torch.rand(6, 3, 2, generator=g) * 7, 20 + 100 * torch.rand(6, 3, 1, generator=g)], dim=-1)
+    kp[1, 2] = float("nan")
+    depth, keypoints = DepthErrors(1.0, 150.0), KeypointErrors()
+    for i in range(0, 6, 2):
+        depth.update(pred[i:i + 2], target[i:i + 2])
+        keypoints.update(pred[i:i + 2], kp[i:i + 2])
+    for k, v in depth_errors(pred, target, 1.0, 150.0).items():
+        assert depth.compute()[k].item() == pytest.approx(v.item(), rel=1e-6)
+    for k, v in keypoint_errors(pred, kp).items():
+        assert keypoints.compute()[k].item() == pytest.approx(v.item(), rel=1e-6)
+
+
+def test_prediction_is_resized_to_the_label():
+    y = torch.full((1, 1, 4, 6), 50.0)
+    p = torch.full((1, 1, 2, 3), 100.0)
+    assert depth_errors(p, y, 1.0, 150.0)["are"].item() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_image_without_valid_pixels_is_skipped():
+    y = torch.zeros(2, 1, 3, 3)
+    y[1] = 40.0
+    p = torch.full_like(y, 40.0)
+    m = DepthErrors(1.0, 150.0)
+    m.update(p, y)
+    assert m.images.item() == 1
+    assert m.compute()["delta1"].item() == 1.0

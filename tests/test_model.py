@@ -1,0 +1,96 @@
+"""Model: the DPT decoder's and encoder's keys and shapes equal the official Depth Anything V1
+layout (shared/official-keys), the confidence head, metric output and input checks."""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+
+import pytest
+import timm
+import torch
+
+from cmde.models.depth_anything import SIZES, DepthAnything, dinov2_position_embedding
+
+KEYS = Path(__file__).parent / "fixtures" / "official-keys"  # every key and shape of the official checkpoints
+
+
+def _official(encoder: str) -> list[tuple[str, tuple]]:
+    return [(k, tuple(s)) for k, s in json.loads((KEYS / f"depth_anything_v1_{encoder}.json").read_text())["keys"]]
+
+
+@functools.lru_cache
+def _shapes(encoder: str) -> dict[str, tuple]:
+    with torch.device("meta"):  # shapes only: no memory, no init time
+        model = DepthAnything(encoder, output="relative")
+    return {k: tuple(v.shape) for k, v in model.state_dict().items()}
+
+
+@pytest.mark.parametrize("encoder", ["vits", "vitb", "vitl"])
+def test_decoder_keys_and_shapes_equal_official(encoder):
+    official = {k: s for k, s in _official(encoder) if k.startswith("depth_head.")}
+    mine = {k: s for k, s in _shapes(encoder).items() if k.startswith("depth_head.")}
+    assert mine == official
+
+
+@pytest.mark.parametrize("encoder", ["vits", "vitb", "vitl"])
+def test_encoder_keys_equal_official_and_timm(encoder):
+    official = {k[len("pretrained."):]: s for k, s in _official(encoder)
+                if k.startswith("pretrained.") and k != "pretrained.mask_token"}
+    mine = {k[len("pretrained."):]: s for k, s in _shapes(encoder).items() if k.startswith("pretrained.")}
+    with torch.device("meta"):
+        reference = timm.create_model(SIZES[encoder].timm_name, pretrained=False, num_classes=0,
+                                      dynamic_img_size=True)
+    assert mine == official == {k: tuple(v.shape) for k, v in reference.state_dict().items()}
+
+
+def test_official_layout_state_dict_loads_strictly():
+    keys = _official("vits")
+    state = {k: torch.randn(s) for k, s in keys if k != "pretrained.mask_token"}
+    model = DepthAnything("vits", output="relative")
+    model.load_state_dict(state, strict=True)
+    assert torch.equal(model.depth_head.scratch.output_conv2[2].weight, state["depth_head.scratch.output_conv2.2.weight"])
+
+
+def test_forward_shapes_metric_range_and_confidence():
+    model = DepthAnything("tiny", confidence_head=True, max_depth=150.0).eval()
+    with torch.no_grad():
+        out = model(torch.rand(2, 3, 56, 70))
+    assert out["depth"].shape == (2, 1, 56, 70)
+    assert ((out["depth"] > 0) & (out["depth"] < 150.0)).all()
+    assert out["confidence"].shape == (2, 1, 56, 70)
+    assert ((out["confidence"] > 0) & (out["confidence"] < 1)).all()
+    assert torch.allclose(out["confidence"], torch.sigmoid(out["confidence_logits"]))
+    assert "confidence" not in DepthAnything("tiny")(torch.rand(1, 3, 28, 28))
+
+
+def test_confidence_head_layout():
+    head = DepthAnything("tiny", confidence_head=True).confidence_head
+    assert head.conv1.kernel_size == (3, 3) and head.conv1.out_channels == 32
+    assert head.conv2.kernel_size == (1, 1) and head.conv2.out_channels == 1
+
+
+def test_relative_output_is_relu():
+    model = DepthAnything("tiny", output="relative").eval()
+    assert isinstance(model.depth_head.scratch.output_conv2[3], torch.nn.ReLU)
+    with torch.no_grad():
+        assert (model(torch.rand(1, 3, 28, 42))["depth"] >= 0).all()
+
+
+def test_bad_inputs_and_config():
+    model = DepthAnything("tiny")
+    with pytest.raises(ValueError, match="multiples of 14"):
+        model(torch.rand(1, 3, 30, 28))
+    with pytest.raises(ValueError, match="encoder"):
+        DepthAnything("vitg")
+    with pytest.raises(ValueError, match="output"):
+        DepthAnything("tiny", output="disparity")
+
+
+def test_position_embedding_rule_identity_on_stored_grid_and_shape_elsewhere():
+    pos = torch.randn(1, 1 + 37 * 37, 8)
+    assert dinov2_position_embedding(pos, 37, 37) is pos
+    out = dinov2_position_embedding(pos, 19, 25)
+    assert out.shape == (1, 1 + 19 * 25, 8)
+    assert torch.equal(out[:, :1], pos[:, :1])

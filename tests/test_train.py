@@ -1,0 +1,73 @@
+"""End to end through the real entry point: ``train.py`` in a subprocess, a smoke run and the
+CH × CAL multirun, checking metrics.json and the TensorBoard event files."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+ROOT = Path(__file__).resolve().parents[1]
+SCALARS = {"train/loss", "train/silog", "train/gradient", "train/smoothness", "val/loss", "val/are", "val/delta1",
+           "val/true/are", "val/true/delta1", "val/kp_mae", "val/kp_acc2mm", "test/are", "test/true/are"}
+
+
+def run_train(tmp: Path, *overrides: str, multirun: bool = False) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, str(ROOT / "train.py"), *(["-m"] if multirun else []), "experiment=smoke",
+           f"paths.log_dir={tmp}", "trainer.enable_progress_bar=false", *overrides]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc
+
+
+def tags(run_dir: Path) -> tuple[set, set]:
+    scalars, images = set(), set()
+    for f in (run_dir / "tensorboard").glob("events.out.tfevents.*"):
+        acc = EventAccumulator(str(f), size_guidance={"images": 0, "scalars": 0})
+        acc.Reload()
+        scalars |= set(acc.Tags()["scalars"])
+        images |= set(acc.Tags()["images"])
+    return scalars, images
+
+
+def test_smoke_run_writes_metrics_and_tensorboard(tmp_path):
+    run_train(tmp_path)
+    (metrics_file,) = tmp_path.glob("train/runs/*/metrics.json")
+    metrics = json.loads(metrics_file.read_text())
+    for key in ("val/are", "val/delta1", "val/true/are", "val/kp_mae", "val/kp_acc2mm"):
+        assert 0 <= metrics["val"][key] < float("inf")
+    assert 0 < metrics["val"]["val/delta1"] <= 1
+    assert "test/true/are" in metrics["test"]
+    assert metrics["overrides"][0] == "experiment=smoke"
+    assert Path(metrics["checkpoint"]).is_file()
+    scalars, images = tags(metrics_file.parent)
+    assert SCALARS | {"train/bce"} <= scalars
+    assert {"val/panel_0", "test/panel_0"} <= images
+
+
+def test_ch_cal_multirun_leaves_four_runs(tmp_path):
+    run_train(tmp_path, "model.ch=true,false", "loss.cal=true,false", multirun=True)
+    runs = sorted(tmp_path.glob("train/multiruns/*/*/metrics.json"))
+    assert len(runs) == 4
+    cells = set()
+    for path in runs:
+        metrics = json.loads(path.read_text())
+        ch, cal = metrics["config"]["model"]["ch"], metrics["config"]["loss"]["cal"]
+        cells.add((ch, cal))
+        scalars, _ = tags(path.parent)
+        assert SCALARS <= scalars
+        assert ("train/bce" in scalars) == ch
+    assert cells == {(True, True), (True, False), (False, True), (False, False)}
+
+
+@pytest.mark.parametrize("bad, message", [("model.encoder=vitx", "encoder"), ("loss.silog=-1", "loss weights"),
+                                          ("confidence.sigma=0", "sigma")])
+def test_bad_config_values_fail_clearly(tmp_path, bad, message):
+    cmd = [sys.executable, str(ROOT / "train.py"), "experiment=smoke", f"paths.log_dir={tmp_path}", bad]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert proc.returncode != 0
+    assert message in proc.stdout + proc.stderr

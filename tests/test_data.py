@@ -146,6 +146,19 @@ def test_sample_fields_from_sidecars(bench, sidecars) -> None:
     assert discriminating  # the check above would notice σ used without the W/W_ref scaling
 
 
+def test_depth_range_decides_validity(bench, sidecars) -> None:
+    full = ensemble_reader(bench, sidecars)[0]
+    narrow = ensemble_reader(bench, sidecars, min_depth=40.0, max_depth=60.0)[0]
+    z = full["depth"][0].numpy()
+    inside = (z > 40.0) & (z < 60.0)
+    assert inside.any() and ((z > 0) & (z <= 40.0)).any() and (z >= 60.0).any()  # all three cases occur
+    np.testing.assert_array_equal(narrow["valid"][0].numpy(), inside)
+    np.testing.assert_array_equal(narrow["depth"][0].numpy(), np.where(inside, z, 0.0))
+    ev = full["eval_depth"][0].numpy()
+    np.testing.assert_array_equal(narrow["eval_depth"][0].numpy(), np.where((ev > 40.0) & (ev < 60.0), ev, 0.0))
+    torch.testing.assert_close(narrow["variance"], full["variance"])  # confidence does not depend on the range
+
+
 def test_labels_from_depth_files_without_sidecars(with_depth) -> None:
     for label in ("auto", "depth"):
         reader = StereoKP(with_depth, label=label, depth_scale=0.1, max_depth=MAX_DEPTH)

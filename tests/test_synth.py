@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import cv2
@@ -66,12 +68,27 @@ def files_under(root: Path) -> list[Path]:
     return sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file())
 
 
+def run_python(args: list[str], cwd: Path, timeout: float) -> subprocess.CompletedProcess:
+    """Run ``python args`` in its own process group; on a timeout kill that group (so render
+    workers it forked cannot outlive it) and fail instead of hanging the suite."""
+    env = {k: v for k, v in os.environ.items() if k != "CMDE_CONFIG_DIR"}
+    proc = subprocess.Popen([sys.executable, *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate()
+        pytest.fail(f"python {' '.join(args)} did not finish in {timeout:.0f} s (killed)\n{out}\n{err}")
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory) -> tuple[Path, SynthConfig]:
     """A small generated benchmark in which every artifact is on in about half the frames."""
     cfg = SynthConfig(sequences=2, frames=16, width=160, height=128, seed=0,
                       artifacts={name: 0.5 for name in ARTIFACTS})
-    root = generate(tmp_path_factory.mktemp("bench") / "synthetic", cfg, workers=2)
+    root = generate(tmp_path_factory.mktemp("bench") / "synthetic", cfg, workers=1)
     return root, cfg
 
 
@@ -183,7 +200,7 @@ def test_keypoints_triangulate_to_their_3d_positions(bench) -> None:
 def test_same_seed_gives_identical_files_and_other_seed_differs(tmp_path: Path) -> None:
     cfg = SynthConfig(sequences=2, frames=2, width=96, height=80, seed=0)
     a = generate(tmp_path / "a", cfg, workers=1)
-    b = generate(tmp_path / "b", SynthConfig(sequences=2, frames=2, width=96, height=80, seed=0), workers=2)
+    b = generate(tmp_path / "b", SynthConfig(sequences=2, frames=2, width=96, height=80, seed=0), workers=1)
     listing = files_under(a)
     assert listing == files_under(b)
     assert Path("benchmark.json") in listing and len(listing) > 20
@@ -197,6 +214,29 @@ def test_same_seed_gives_identical_files_and_other_seed_differs(tmp_path: Path) 
         if len(p.parts) == 3 and p.parts[1] in ("left", "right"):
             assert not np.array_equal(io.read_image(a / p), io.read_image(c / p)), f"seed 0 and 1 share {p}"
     assert json.loads((c / "benchmark.json").read_text())["config"]["seed"] == 1
+
+
+def test_parallel_generation_after_opencv_use_matches_serial(tmp_path: Path) -> None:
+    """``generate(workers=2)`` from a process that has already used OpenCV (as a training or
+    test process has) must finish, and write the same bytes as a serial run."""
+    serial = generate(tmp_path / "serial", SynthConfig(sequences=2, frames=2, width=96, height=80), workers=1)
+    script = textwrap.dedent(f"""
+        import time
+        import cmde.synth as synth
+        renderer = synth.Renderer(synth.sample_sequence(0, 0, 320, 256))
+        renderer.render(0, {{name: False for name in synth.ARTIFACTS}})  # OpenCV's thread pool is now up
+        time.sleep(1.0)  # ... and its threads are idle, waiting
+        synth.generate({str(tmp_path / "parallel")!r},
+                       synth.SynthConfig(sequences=2, frames=2, width=96, height=80), workers=2)
+        print("done")
+    """)
+    result = run_python(["-c", script], cwd=tmp_path, timeout=20)
+    assert result.returncode == 0 and "done" in result.stdout, result.stderr
+    parallel = tmp_path / "parallel"
+    listing = files_under(serial)
+    assert files_under(parallel) == listing
+    different = [str(p) for p in listing if (serial / p).read_bytes() != (parallel / p).read_bytes()]
+    assert not different, f"workers=2 wrote different files: {different}"
 
 
 # --------------------------------------------------------------------------- artifact statistics
@@ -315,9 +355,9 @@ def test_exposure_mask_holds_the_newly_clipped_pixels() -> None:
             missed = clipped & ~was_clipped & ~m
             assert not missed.any(), (f"frame {t} {view} ({kind}-exposed ×{factor:.2f}): {int(missed.sum())} newly "
                                       f"clipped pixels outside the exposure mask (brightest channel {np.unique(image[missed].max(-1))[:8]})")
-            # and the mask marks nothing that is not at the ends of the range
+            # and the mask marks nothing but saturated or crushed pixels (brightest channel < 8/255)
             peak = image.max(-1)
-            assert ((peak == 255) | (peak <= 2))[m].all()
+            assert ((peak == 255) | (peak < 8))[m].all()
             if kind == "over":
                 assert m.any()
         if kinds_seen == {"over", "under"} and t >= 3:
@@ -364,9 +404,10 @@ def test_sgbm_fails_where_the_artifacts_are() -> None:
 
 
 def _cli(out: Path, *overrides: str, cwd: Path) -> subprocess.CompletedProcess:
-    args = [sys.executable, "-m", "cmde.synth", f"out={out}", *overrides, f"hydra.run.dir={cwd / 'hydra'}"]
-    env = {k: v for k, v in os.environ.items() if k != "CMDE_CONFIG_DIR"}
-    return subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=120)
+    # run outside the repository: the entry point must find conf/ by itself; Hydra's own run
+    # folder goes to tmp too, not into the repository's logs/
+    return run_python(["-m", "cmde.synth", f"out={out}", *overrides, f"hydra.run.dir={cwd / 'hydra'}"],
+                      cwd=cwd, timeout=120)
 
 
 def _stamps(root: Path) -> dict[str, int]:

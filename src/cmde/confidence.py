@@ -11,6 +11,7 @@ the dataset reader when a sample is loaded (``label: ensemble``).
 
 from __future__ import annotations
 
+import hashlib
 import shutil
 import uuid
 from pathlib import Path
@@ -23,7 +24,21 @@ from cmde.config import hydra_main, to_dict
 from cmde.data.base import DepthReader
 from cmde.stereo.ensemble import Ensemble, PairsDataModule, SidecarWriter
 
-_COMPARED = ("K", "members", "combine", "disparity_scale", "resolution")
+_COMPARED = ("K", "members", "combine", "disparity_scale", "resolution", "source")
+
+
+def source_fingerprint(reader: DepthReader, pairs: list) -> dict:
+    """What the sidecars were computed from: frame count and a hash of every input image's
+    relative path and size (plus the benchmark's ``benchmark.json``, if any), so sidecars of a
+    regenerated or edited dataset are never taken for current."""
+    digest = hashlib.sha256()
+    for left, right, _ in pairs:
+        for path in (left, right):
+            digest.update(f"{path.relative_to(reader.root)}:{path.stat().st_size};".encode())
+    recorded = reader.root / "benchmark.json"
+    if recorded.is_file():
+        digest.update(recorded.read_bytes())
+    return {"frames": len(pairs), "sha256": digest.hexdigest()}
 
 
 def _image_size(path: Path) -> tuple[int, int]:
@@ -44,12 +59,14 @@ def prepare_root(reader: DepthReader, ensemble: Ensemble, overwrite: bool = Fals
     pairs = reader.stereo_pairs()
     width, height = _image_size(pairs[0][0])
     wanted = {"dataset": {"name": reader.dataset, "root": str(reader.root)}, **ensemble.describe(),
-              "disparity_scale": io.disparity_scale_for(width), "resolution": [width, height]}
+              "disparity_scale": io.disparity_scale_for(width), "resolution": [width, height],
+              "source": source_fingerprint(reader, pairs)}
     if (root / io.MANIFEST_NAME).is_file():
         existing = io.read_manifest(root)
         differs = [k for k in _COMPARED if existing.get(k) != io.json_round_trip(wanted[k])]
         if differs and not overwrite:
-            raise io.DataError(f"sidecars '{root}' were made by another ensemble (differs in {differs}); "
+            raise io.DataError(f"sidecars '{root}' were made by another ensemble or from other frames (differs in "
+                               f"{differs}); "
                                "pass overwrite=true to replace them, or choose another data.reader.sidecar_root")
         if differs:
             trash = root.parent / f".{root.name}.old-{uuid.uuid4().hex[:8]}"

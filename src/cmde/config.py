@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import os
+import sys
 from pathlib import Path
 from typing import Any, Callable
 
@@ -25,10 +26,36 @@ def hydra_main(config_name: str) -> Callable:
                                 "the conf/ folder of a source checkout (pip install -e .) or CMDE_CONFIG_DIR")
 
     def wrap(fn: Callable) -> Callable:
-        return functools.wraps(fn)(hydra.main(version_base="1.3", config_path=str(CONFIG_DIR),
-                                              config_name=config_name)(fn))
+        @functools.wraps(fn)
+        def clean_errors(cfg: DictConfig) -> Any:
+            try:
+                return fn(cfg)
+            except Exception as err:
+                cause = _user_error(err)
+                if cause is None:
+                    raise
+                print(f"error: {cause}", file=sys.stderr)
+                sys.exit(2)
+
+        return hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name=config_name)(clean_errors)
 
     return wrap
+
+
+def _user_error(err: BaseException) -> BaseException | None:
+    """The bad-input error behind ``err`` (bad file or config value), or None for a bug.
+
+    Hydra wraps errors raised while instantiating a config in its own exception; bad files
+    (``cmde.io.DataError``), bad values (ValueError) and existing outputs are reported as one
+    line instead of a traceback.
+    """
+    from cmde.io import DataError
+
+    while err is not None:
+        if isinstance(err, (DataError, ValueError, FileExistsError, FileNotFoundError)):
+            return err
+        err = err.__cause__
+    return None
 
 
 def compose(config_name: str, overrides: list[str] | None = None) -> DictConfig:

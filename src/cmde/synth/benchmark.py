@@ -9,6 +9,7 @@ and the full config; :func:`ensure_benchmark` uses it as the cache key.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import shutil
 import uuid
@@ -142,7 +143,8 @@ def generate(out: str | Path, cfg: SynthConfig, workers: int = 1) -> Path:
         jobs = [(cfg, str(tmp / sequence_name(i)), i, list(range(s, min(s + chunk, cfg.frames))))
                 for i in range(cfg.sequences) for s in range(0, cfg.frames, chunk)]
         if workers > 1:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
+            # spawn, not fork: a forked child inherits OpenCV's thread pool and can deadlock in it
+            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
                 results = list(pool.map(_render_chunk, jobs))
         else:
             results = [_render_chunk(job) for job in jobs]

@@ -13,7 +13,9 @@ mask (see :data:`ARTIFACT_BITS`): ``specular`` highlights, ``smoke`` (a semi-tra
 lit haze layer in 3D), ``motion_blur`` (the same camera-motion kernel in both views),
 ``defocus`` (depth-dependent blur away from the focus distance), ``smudge`` (a veiling blur on
 one lens), ``exposure`` (over- or under-exposure; the mask holds the clipped pixels) and
-``noise`` (independent shot + read noise per view). Bit 7 marks instrument pixels.
+``noise`` (independent shot + read noise per view). Bit 7 marks instrument pixels. The
+exposure mask holds the saturated pixels (255) and, when under-exposed, the crushed ones
+(brightest channel below 8 of 255).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ ARTIFACT_BITS = {name: 1 << i for i, name in enumerate(ARTIFACTS)} | {"instrumen
 DEFAULT_PROBABILITIES = {"specular": 0.5, "smoke": 0.25, "motion_blur": 0.15, "defocus": 0.15,
                          "smudge": 0.15, "exposure": 0.15, "noise": 0.5}
 FALLOFF_REF_MM = 50.0
+CRUSHED_LEVEL = 8  # (of 255) an under-exposed pixel darker than this has lost its texture
 SPECULAR_MASK_LEVEL = 0.1  # linear radiance a highlight must add to count as one (1.0 = full scale)
 
 
@@ -243,7 +246,7 @@ class Renderer:
                 masks[i] |= np.where(alpha > 0.05, ARTIFACT_BITS["smoke"], 0).astype(np.uint8)
         if flags["exposure"]:
             rng = self._rng(frame, "exposure")
-            factor = rng.uniform(2.5, 4.0) if rng.uniform() < 0.5 else rng.uniform(0.12, 0.25)
+            factor = rng.uniform(2.5, 4.0) if rng.uniform() < 0.5 else rng.uniform(0.02, 0.06)
             params["exposure"] = factor
             linear = [img * factor for img in linear]
         if flags["defocus"]:
@@ -254,7 +257,8 @@ class Renderer:
             blurred = [cv2.filter2D(img, -1, self._disk(radius_max)) for img in linear]
             for i in range(2):
                 coc = strength * np.abs(focus / views[i]["depth"] - 1.0)
-                w = np.clip(coc / radius_max, 0.0, 1.0)[..., None]
+                # blend weight (coc/R)² gives the blend the second moment of a coc-radius disk
+                w = (np.clip(coc / radius_max, 0.0, 1.0) ** 2)[..., None]
                 linear[i] = (1 - w) * linear[i] + w * blurred[i]
                 masks[i] |= np.where(coc > 1.0, ARTIFACT_BITS["defocus"], 0).astype(np.uint8)
         if flags["motion_blur"]:
@@ -284,10 +288,6 @@ class Renderer:
             masks[i] |= np.where(alpha > 0.05, ARTIFACT_BITS["smudge"], 0).astype(np.uint8)
             params["smudge_view"] = "left" if i == 0 else "right"
         out = [np.clip(img, 0.0, None) ** (1 / 2.2) for img in linear]
-        if flags["exposure"]:
-            for i in range(2):
-                clipped = (out[i].max(axis=-1) >= 1.0) | (out[i].max(axis=-1) <= 2.0 / 255)
-                masks[i] |= np.where(clipped, ARTIFACT_BITS["exposure"], 0).astype(np.uint8)
         if flags["noise"]:
             rng = self._rng(frame, "noise")
             read, shot = rng.uniform(1.5, 5.0) / 255, rng.uniform(0.01, 0.03)
@@ -296,14 +296,21 @@ class Renderer:
                 out[i] = out[i] + sd * rng.standard_normal(out[i].shape).astype(np.float32)
                 masks[i] |= ARTIFACT_BITS["noise"]
         images = [np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8) for img in out]
+        if flags["exposure"]:
+            for i in range(2):
+                brightest = images[i].max(axis=-1)
+                clipped = (brightest == 255) | (brightest < CRUSHED_LEVEL)
+                masks[i] |= np.where(clipped, ARTIFACT_BITS["exposure"], 0).astype(np.uint8)
         kp = self._keypoints(state)
         return Frame(left=images[0], right=images[1], depth=views[0]["depth"], depth_right=views[1]["depth"],
                      mask=masks[0], mask_right=masks[1], flags=flags, params=params, **kp)
 
     def _keypoints(self, state) -> dict:
-        rig_centre = self.light
-        xyz = (np.concatenate([inst.keypoints(rig_centre) for inst in state.instruments])
-               if self.instruments else np.zeros((0, 3)))
+        if not (self.instruments and state.instruments):
+            none = np.zeros((0, 2))
+            return {"keypoints_xyz": np.zeros((0, 3)), "keypoints_left": none, "keypoints_right": none,
+                    "keypoints_visible": np.zeros((0, 2), bool)}
+        xyz = np.concatenate([inst.keypoints(self.light) for inst in state.instruments])
         uv, visible = [], []
         for cam_x in (0.0, self.cam.baseline_mm):
             p = self.cam.project(xyz, cam_x)

@@ -44,6 +44,8 @@ def noise_tile(rng: np.random.Generator, channels: int, cycles: float) -> np.nda
 def remap(image: np.ndarray, u: np.ndarray, v: np.ndarray, border: int) -> np.ndarray:
     """Bilinear look-up of ``image`` [h, w(, c)] at texel coordinates of any shape → [*u.shape(, c)]."""
     shape = u.shape
+    if u.size == 0:
+        return np.zeros(shape + image.shape[2:], image.dtype)
     u, v = np.asarray(u, np.float32), np.asarray(v, np.float32)
     if u.ndim != 2:  # cv2 wants 2-D maps, each side < 32767: fold into rows of 4096
         n = u.size
@@ -344,7 +346,7 @@ def sample_sequence(seed: int, index: int, width: int, height: int,
     tissue = sample_tissue(rng, depth_range)
     tissue_depth = float(tissue.sample(tissue.height, np.zeros(1, np.float32), np.zeros(1, np.float32))[0])
     tools = [sample_tool(rng, camera, tissue_depth, depth_range[0])
-             for _ in range(int(rng.integers(1, max_instruments + 1)))]
+             for _ in range(int(rng.integers(min(1, max_instruments), max_instruments + 1)))]
     return Sequence(camera=camera, tissue=tissue, seed=seed, index=index,
                     drift=rng.uniform(-0.4, 0.4, size=2),
                     breathing=(float(rng.uniform(0.5, 2.0)), float(rng.uniform(25, 60)), float(rng.uniform(0, 6.3))),

@@ -1,0 +1,12 @@
+# σ sensitivity (paper: 0.2, 0.5, 0.7, 1.0), CAL + CH on. Sidecars store variance, so the
+# ensemble runs once and each job derives its own P_c.
+#   python train.py -m --config-dir sweeps --config-name sigma [any other overrides]
+defaults:
+  - train
+  - _self_
+
+task_name: sigma
+hydra:
+  sweeper:
+    params:
+      confidence.sigma: 0.2,0.5,0.7,1.0

@@ -139,7 +139,7 @@ def generate(out: str | Path, cfg: SynthConfig, workers: int = 1) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
     try:
-        chunk = max(1, min(cfg.frames, 25))
+        chunk = max(1, min(25, -(-cfg.frames // workers)))  # frames per job
         jobs = [(cfg, str(tmp / sequence_name(i)), i, list(range(s, min(s + chunk, cfg.frames))))
                 for i in range(cfg.sequences) for s in range(0, cfg.frames, chunk)]
         if workers > 1:

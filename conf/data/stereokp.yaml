@@ -1,0 +1,26 @@
+# StereoKP (README "Data layouts"): rectified stereo video with instrument keypoints.
+# Label depth from depth/ where present, else from the ensemble's sidecars.
+_target_: cmde.data.datamodule.DepthDataModule
+name: stereokp
+batch_size: 4
+num_workers: 4
+reader:
+  _target_: cmde.data.stereokp.StereoKP
+  _partial_: true
+  name: stereokp
+  root: ${paths.data_dir}/stereokp
+  sidecar_root: ${paths.data_dir}/sidecars/stereokp
+  label: auto
+  min_depth: 1.0
+  max_depth: 300.0
+  sigma: ${confidence.sigma}
+  w_ref: ${confidence.w_ref}
+train_transform:
+  _target_: cmde.data.transforms.Compose
+  transforms:
+    - {_target_: cmde.data.transforms.Resize, scale: 1.0, multiple: 14}
+    - {_target_: cmde.data.transforms.RandomHorizontalFlip, p: 0.5}
+eval_transform:
+  _target_: cmde.data.transforms.Compose
+  transforms:
+    - {_target_: cmde.data.transforms.Resize, scale: 1.0, multiple: 14}

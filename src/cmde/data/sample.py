@@ -1,0 +1,92 @@
+"""The Sample contract: what every dataset reader returns (units: millimetres, pixels).
+
+=============  ===========================  ==================================================
+key            type                         meaning
+=============  ===========================  ==================================================
+image          float32 [3, H, W] in [0, 1]  left RGB (normalisation belongs to the model)
+depth          float32 [1, H, W]            training label, mm; 0 where invalid
+valid          bool [1, H, W]               label present and inside the dataset's depth range
+variance       float32 [1, H, W]            ensemble disparity variance, px² at this resolution;
+                                            0 where the dataset has no ensemble (P_c = 1),
+                                            ``VAR_MAX`` where the ensemble gave no confidence
+confidence     float32 [1, H, W]            P_c = exp(−variance / (2 σ_eff²)) for the run's σ
+eval_depth     float32 [1, H, W] (optional) separate evaluation reference (synthetic true depth)
+keypoints      float32 [N, 3] (optional)    (u, v, Z mm) of triangulated instrument keypoints
+camera         dict of float                fx, fy, cx, cy (px), baseline_mm
+meta           dict of str                  dataset, sequence, frame
+=============  ===========================  ==================================================
+
+:func:`collate` batches samples; keypoints are padded with NaN rows to the batch's largest N,
+and a missing optional field is filled (eval_depth with zeros = invalid) only when some other
+sample of the batch has it.
+"""
+
+from __future__ import annotations
+
+from typing import NotRequired, TypedDict
+
+import torch
+from torch.utils.data import default_collate
+
+IMAGE_FIELDS = ("image", "depth", "valid", "variance", "confidence", "eval_depth")  # all [C, H, W]
+
+
+class Camera(TypedDict):
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    baseline_mm: float
+
+
+class Sample(TypedDict):
+    image: torch.Tensor
+    depth: torch.Tensor
+    valid: torch.Tensor
+    variance: torch.Tensor
+    confidence: torch.Tensor
+    eval_depth: NotRequired[torch.Tensor]
+    keypoints: NotRequired[torch.Tensor]
+    camera: Camera
+    meta: dict[str, str]
+
+
+_DTYPES = {"image": torch.float32, "depth": torch.float32, "valid": torch.bool, "variance": torch.float32,
+           "confidence": torch.float32, "eval_depth": torch.float32}
+_CHANNELS = {"image": 3}
+
+
+def check_sample(sample: dict) -> None:
+    """Raise ValueError naming the field if ``sample`` breaks the contract."""
+    where = "/".join(str(sample.get("meta", {}).get(k, "?")) for k in ("dataset", "sequence", "frame"))
+    missing = [k for k in ("image", "depth", "valid", "variance", "confidence", "camera", "meta") if k not in sample]
+    if missing:
+        raise ValueError(f"sample {where}: missing {missing}")
+    size = tuple(sample["image"].shape[-2:])
+    for key in IMAGE_FIELDS:
+        if key not in sample:
+            continue
+        t = sample[key]
+        if t.dtype != _DTYPES[key] or t.ndim != 3 or t.shape[0] != _CHANNELS.get(key, 1) or tuple(t.shape[1:]) != size:
+            raise ValueError(f"sample {where}: {key} is {t.dtype} {tuple(t.shape)}, expected {_DTYPES[key]} "
+                             f"[{_CHANNELS.get(key, 1)}, {size[0]}, {size[1]}]")
+    if "keypoints" in sample and (sample["keypoints"].ndim != 2 or sample["keypoints"].shape[1] != 3):
+        raise ValueError(f"sample {where}: keypoints {tuple(sample['keypoints'].shape)}, expected [N, 3]")
+    missing_cam = {"fx", "fy", "cx", "cy", "baseline_mm"} - set(sample["camera"])
+    if missing_cam:
+        raise ValueError(f"sample {where}: camera lacks {sorted(missing_cam)}")
+
+
+def collate(samples: list[dict]) -> dict:
+    """Batch samples (see the module docstring for keypoints and optional fields)."""
+    batch_keys = set().union(*samples)
+    samples = [dict(s) for s in samples]
+    if "keypoints" in batch_keys:
+        n = max(len(s.get("keypoints", ())) for s in samples)
+        for s in samples:
+            kp = s.get("keypoints", torch.zeros(0, 3))
+            s["keypoints"] = torch.cat([kp, torch.full((n - len(kp), 3), float("nan"))])
+    if "eval_depth" in batch_keys:
+        for s in samples:
+            s.setdefault("eval_depth", torch.zeros_like(s["depth"]))
+    return default_collate(samples)

@@ -1,0 +1,157 @@
+"""Transforms on a Sample: every field moves together.
+
+* Images are resampled bilinearly (antialiased when shrinking); label and evaluation depth and
+  the valid mask by nearest neighbour, so depths are never blended across an edge or with the
+  0 of an invalid pixel.
+* Resizing by (sx, sy) scales fx, cx by sx and fy, cy by sy, keypoint u by sx and v by sy,
+  and the disparity variance by sx² (disparity is horizontal). P_c is resampled as it is:
+  σ_eff scales with the image too, so P_c does not change with resolution.
+* Cropping shifts cx, cy and keypoints; flipping mirrors u and cx (a flipped left image is a
+  valid monocular input; stereo training never flips, see cmde.stereo).
+
+Pixel centres are at integer coordinates, so a resize maps u ↦ (u + 0.5)·sx − 0.5.
+"""
+
+from __future__ import annotations
+
+import random
+
+import torch
+import torch.nn.functional as F
+
+from cmde.data.sample import IMAGE_FIELDS
+
+_NEAREST = {"depth", "valid", "eval_depth"}
+
+
+def _resize_field(key: str, t: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    if key in _NEAREST:
+        out = F.interpolate(t[None].float(), size=size, mode="nearest-exact")[0]
+        return out.bool() if t.dtype == torch.bool else out
+    shrink = size[0] < t.shape[-2] or size[1] < t.shape[-1]
+    return F.interpolate(t[None], size=size, mode="bilinear", align_corners=False, antialias=shrink)[0]
+
+
+def resize(sample: dict, height: int, width: int) -> dict:
+    """Resize every field to ``height × width``."""
+    h, w = sample["image"].shape[-2:]
+    sx, sy = width / w, height / h
+    out = dict(sample)
+    for key in IMAGE_FIELDS:
+        if key in sample:
+            out[key] = _resize_field(key, sample[key], (height, width))
+    out["image"] = out["image"].clamp(0.0, 1.0)
+    out["variance"] = out["variance"] * sx**2
+    cam = dict(sample["camera"])
+    cam.update(fx=cam["fx"] * sx, fy=cam["fy"] * sy, cx=(cam["cx"] + 0.5) * sx - 0.5, cy=(cam["cy"] + 0.5) * sy - 0.5)
+    out["camera"] = cam
+    if "keypoints" in sample:
+        kp = sample["keypoints"].clone()
+        kp[:, 0] = (kp[:, 0] + 0.5) * sx - 0.5
+        kp[:, 1] = (kp[:, 1] + 0.5) * sy - 0.5
+        out["keypoints"] = kp
+    return out
+
+
+def crop(sample: dict, top: int, left: int, height: int, width: int) -> dict:
+    """Cut the window [top, top + height) × [left, left + width); keypoints outside are dropped."""
+    h, w = sample["image"].shape[-2:]
+    if not (0 <= top and 0 <= left and top + height <= h and left + width <= w):
+        raise ValueError(f"crop {height}×{width} at ({top}, {left}) does not fit a {h}×{w} sample")
+    out = dict(sample)
+    for key in IMAGE_FIELDS:
+        if key in sample:
+            out[key] = sample[key][:, top:top + height, left:left + width]
+    cam = dict(sample["camera"])
+    cam.update(cx=cam["cx"] - left, cy=cam["cy"] - top)
+    out["camera"] = cam
+    if "keypoints" in sample:
+        kp = sample["keypoints"] - torch.tensor([left, top, 0.0])
+        inside = (kp[:, 0] >= 0) & (kp[:, 0] <= width - 1) & (kp[:, 1] >= 0) & (kp[:, 1] <= height - 1)
+        out["keypoints"] = kp[inside]
+    return out
+
+
+def hflip(sample: dict) -> dict:
+    """Mirror left-right."""
+    w = sample["image"].shape[-1]
+    out = dict(sample)
+    for key in IMAGE_FIELDS:
+        if key in sample:
+            out[key] = sample[key].flip(-1)
+    cam = dict(sample["camera"])
+    cam["cx"] = (w - 1) - cam["cx"]
+    out["camera"] = cam
+    if "keypoints" in sample:
+        kp = sample["keypoints"].clone()
+        kp[:, 0] = (w - 1) - kp[:, 0]
+        out["keypoints"] = kp
+    return out
+
+
+class Resize:
+    """Resize to ``height × width``, or scale by ``scale`` and round each side to ``multiple``."""
+
+    def __init__(self, height: int | None = None, width: int | None = None, scale: float = 1.0, multiple: int = 14):
+        if (height is None) != (width is None):
+            raise ValueError("Resize: give both height and width, or neither (then scale + multiple apply)")
+        if height is not None and (height % multiple or width % multiple):
+            raise ValueError(f"Resize: {height}×{width} is not a multiple of {multiple}")
+        self.height, self.width, self.scale, self.multiple = height, width, scale, multiple
+
+    def size_for(self, h: int, w: int) -> tuple[int, int]:
+        if self.height is not None:
+            return self.height, self.width
+        m = self.multiple
+        return max(m, round(h * self.scale / m) * m), max(m, round(w * self.scale / m) * m)
+
+    def __call__(self, sample: dict) -> dict:
+        h, w = self.size_for(*sample["image"].shape[-2:])
+        return resize(sample, h, w)
+
+
+class RandomCrop:
+    def __init__(self, height: int, width: int):
+        self.height, self.width = height, width
+
+    def __call__(self, sample: dict) -> dict:
+        h, w = sample["image"].shape[-2:]
+        if h < self.height or w < self.width:
+            raise ValueError(f"RandomCrop {self.height}×{self.width} is larger than the {h}×{w} sample; resize first")
+        return crop(sample, random.randint(0, h - self.height), random.randint(0, w - self.width), self.height,
+                    self.width)
+
+
+class RandomHorizontalFlip:
+    def __init__(self, p: float = 0.5):
+        self.p = p
+
+    def __call__(self, sample: dict) -> dict:
+        return hflip(sample) if random.random() < self.p else sample
+
+
+class ColorJitter:
+    """Brightness, contrast and saturation jitter of the image only (factors in [1 − s, 1 + s])."""
+
+    def __init__(self, brightness: float = 0.2, contrast: float = 0.2, saturation: float = 0.2):
+        self.strength = (brightness, contrast, saturation)
+
+    def __call__(self, sample: dict) -> dict:
+        b, c, s = (1.0 + random.uniform(-x, x) for x in self.strength)
+        img = sample["image"] * b
+        mean = img.mean()
+        img = (img - mean) * c + mean
+        grey = img.mean(0, keepdim=True)
+        img = (img - grey) * s + grey
+        return dict(sample, image=img.clamp(0.0, 1.0))
+
+
+class Compose:
+    def __init__(self, transforms: list):
+        self.transforms = list(transforms)
+
+    def __call__(self, sample: dict) -> dict:
+        for t in self.transforms:
+            sample = t(sample)
+        return sample
+

@@ -5,3 +5,6 @@ sweep:
   subdir: ${hydra.job.num}
 job:
   chdir: false
+job_logging:
+  root:
+    handlers: [file]   # the console gets Lightning's own messages once; <run dir>/<task>.log gets all

@@ -15,11 +15,11 @@ depth in (0, max_depth) mm, never 0 or negative, so log losses are always define
 from __future__ import annotations
 
 import math
-import types
 from dataclasses import dataclass
 
 import timm
 import torch
+from timm.models.vision_transformer import VisionTransformer
 import torch.nn.functional as F
 from torch import nn
 
@@ -61,26 +61,28 @@ def dinov2_position_embedding(pos_embed: torch.Tensor, grid_h: int, grid_w: int)
     if grid_h == stored and grid_w == stored:
         return pos_embed
     dim = patch_pos.shape[-1]
-    grid = patch_pos.reshape(1, stored, stored, dim).permute(0, 3, 1, 2)
+    grid = patch_pos.reshape(1, stored, stored, dim).permute(0, 3, 1, 2).float()  # resized in fp32, as DINOv2
     grid = F.interpolate(grid, scale_factor=((grid_h + 0.1) / stored, (grid_w + 0.1) / stored),
-                         mode="bicubic", align_corners=False)
+                         mode="bicubic", align_corners=False).to(patch_pos.dtype)
     if grid.shape[-2:] != (grid_h, grid_w):
         raise RuntimeError(f"position embedding resized to {tuple(grid.shape[-2:])}, expected {(grid_h, grid_w)}")
     return torch.cat([cls_pos, grid.permute(0, 2, 3, 1).reshape(1, grid_h * grid_w, dim)], dim=1)
 
 
-def _dinov2_pos_embed(self, x: torch.Tensor) -> torch.Tensor:
-    """Replacement for timm's ``VisionTransformer._pos_embed`` (x: B×gh×gw×C patch tokens)."""
-    b, gh, gw, c = x.shape
-    tokens = torch.cat([self.cls_token.expand(b, -1, -1), x.reshape(b, gh * gw, c)], dim=1)
-    return self.pos_drop(tokens + dinov2_position_embedding(self.pos_embed, gh, gw))
+class DINOv2ViT(VisionTransformer):
+    """timm's ViT with DINOv2's position-embedding rule (x: B×gh×gw×C patch tokens)."""
+
+    def _pos_embed(self, x: torch.Tensor) -> torch.Tensor:
+        b, gh, gw, c = x.shape
+        tokens = torch.cat([self.cls_token.expand(b, -1, -1), x.reshape(b, gh * gw, c)], dim=1)
+        return self.pos_drop(tokens + dinov2_position_embedding(self.pos_embed, gh, gw))
 
 
 def build_encoder(size: Size) -> nn.Module:
     """timm's DINOv2 ViT (random init) with the DINOv2 position-embedding rule."""
     vit = timm.create_model(size.timm_name, pretrained=False, num_classes=0, dynamic_img_size=True,
                             **dict(size.timm_kwargs))
-    vit._pos_embed = types.MethodType(_dinov2_pos_embed, vit)
+    vit.__class__ = DINOv2ViT  # same modules and weights; only the position rule differs
     return vit
 
 

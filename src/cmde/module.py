@@ -4,6 +4,11 @@ Logs ``train/*`` every step, ``val/*`` and ``test/*`` per epoch: the loss terms,
 against the training label (``val/are``) and, where samples carry ``eval_depth`` (the
 synthetic true depth), against it too (``val/true/are``), keypoint MAE and Acc@2mm; plus image
 panels (RGB, label depth, predicted depth, label confidence, predicted confidence, error).
+
+Confidence quality (AUSE/AURG for abs_rel, RMSE and outlier rate, ECE, Spearman ρ of
+confidence with error; Poggi et al. 2020) is logged for the confidence head's P̂ against the
+best reference the sample has (``eval_depth``, else the label) as ``val/ch/*``, and for the
+ensemble's P_c as a confidence of the label itself against ``eval_depth`` as ``val/ensemble/*``.
 """
 
 from __future__ import annotations
@@ -14,8 +19,15 @@ import torch
 from matplotlib import colormaps
 
 from cmde.losses import ConfidenceAwareLoss
-from cmde.metrics import DepthErrors, KeypointErrors
+from cmde.metrics import (CalibrationError, ConfidenceErrorSpearman, DepthErrors, KeypointErrors,
+                          SparsificationErrors)
 from cmde.models.depth_anything import DepthAnything
+
+
+def confidence_quality(min_depth: float, max_depth: float) -> torch.nn.ModuleDict:
+    return torch.nn.ModuleDict({"sparsification": SparsificationErrors(min_depth, max_depth),
+                                "calibration": CalibrationError(min_depth=min_depth, max_depth=max_depth),
+                                "spearman": ConfidenceErrorSpearman(min_depth, max_depth)})
 
 
 def colorize(x: torch.Tensor, lo: float, hi: float, cmap: str, valid: torch.Tensor | None = None) -> torch.Tensor:
@@ -44,6 +56,8 @@ class DepthModule(L.LightningModule):
             for ref in ("label", "true"):
                 self.metrics[f"{stage}_{ref}"] = DepthErrors(min_depth, max_depth)
             self.metrics[f"{stage}_kp"] = KeypointErrors()
+            for source in ("ch", "ensemble"):
+                self.metrics[f"{stage}_{source}"] = confidence_quality(min_depth, max_depth)
         self._seen = set()
 
     def forward(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -69,16 +83,30 @@ class DepthModule(L.LightningModule):
         if "keypoints" in batch:
             self._seen.add(f"{stage}_kp")
             self.metrics[f"{stage}_kp"].update(depth, batch["keypoints"])
+        if "confidence" in out:
+            self._seen.add(f"{stage}_ch")
+            reference = batch.get("eval_depth", batch["depth"])
+            for metric in self.metrics[f"{stage}_ch"].values():
+                metric.update(depth, reference, out["confidence"].float())
+        if "eval_depth" in batch:
+            self._seen.add(f"{stage}_ensemble")
+            for metric in self.metrics[f"{stage}_ensemble"].values():
+                metric.update(batch["depth"], batch["eval_depth"], batch["confidence"], batch["valid"])
         if batch_idx == 0:
             self._log_panels(batch, out, stage)
 
     def _log_epoch(self, stage: str) -> None:
-        names = {"label": f"{stage}/", "true": f"{stage}/true/", "kp": f"{stage}/"}
+        names = {"label": f"{stage}/", "true": f"{stage}/true/", "kp": f"{stage}/", "ch": f"{stage}/ch/",
+                 "ensemble": f"{stage}/ensemble/"}
         for ref, prefix in names.items():
             key = f"{stage}_{ref}"
-            if ref == "label" or key in self._seen:
-                self.log_dict({prefix + k: v for k, v in self.metrics[key].compute().items()}, sync_dist=False)
-            self.metrics[key].reset()
+            metrics = self.metrics[key]
+            metrics = metrics.values() if isinstance(metrics, torch.nn.ModuleDict) else [metrics]
+            for metric in metrics:
+                if ref == "label" or key in self._seen:
+                    scalars = {k: v for k, v in metric.compute().items() if v.ndim == 0}
+                    self.log_dict({prefix + k: v for k, v in scalars.items()}, sync_dist=False)
+                metric.reset()
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         self._eval_step(batch, batch_idx, "val")

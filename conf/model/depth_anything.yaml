@@ -2,9 +2,11 @@
 _target_: cmde.module.DepthModule
 encoder: tiny          # tiny (CPU) | vits | vitb | vitl
 ch: true               # confidence head (BCE against P_c)
-output: metric         # depth = max_depth · sigmoid(x), mm
-max_depth: ${data.reader.max_depth}
-min_depth: ${data.reader.min_depth}
+output: metric         # metric (mm) | relative (official inverse-depth head)
+max_depth: ${data.reader.max_depth}     # metric output: depth = max_depth · sigmoid(x), mm
+depth_range: ["${data.reader.min_depth}", "${data.reader.max_depth}"]   # evaluation range, mm
+alignment: median      # per-image alignment before ARE/δ1: median | scale_shift | none
+pretrained: null       # official depth_anything_vit{s,b,l}14.pth to fine-tune from
 lr: 3.0e-4             # from scratch on CPU; the paper fine-tunes at 1e-5 (experiment=paper)
 weight_decay: 0.01
 pct_start: 0.01        # OneCycleLR: linear warm-up over the first 1% of steps

@@ -21,13 +21,14 @@ from matplotlib import colormaps
 from cmde.losses import ConfidenceAwareLoss
 from cmde.metrics import (CalibrationError, ConfidenceErrorSpearman, DepthErrors, KeypointErrors,
                           SparsificationErrors)
-from cmde.models.depth_anything import DepthAnything
+from cmde.models import DepthAnything, load_depth_anything
 
 
-def confidence_quality(min_depth: float, max_depth: float) -> torch.nn.ModuleDict:
-    return torch.nn.ModuleDict({"sparsification": SparsificationErrors(min_depth, max_depth),
-                                "calibration": CalibrationError(min_depth=min_depth, max_depth=max_depth),
-                                "spearman": ConfidenceErrorSpearman(min_depth, max_depth)})
+def confidence_quality(min_depth: float, max_depth: float, alignment: str) -> torch.nn.ModuleDict:
+    return torch.nn.ModuleDict({
+        "sparsification": SparsificationErrors(min_depth, max_depth, alignment),
+        "calibration": CalibrationError(min_depth=min_depth, max_depth=max_depth, alignment=alignment),
+        "spearman": ConfidenceErrorSpearman(min_depth, max_depth, alignment)})
 
 
 def colorize(x: torch.Tensor, lo: float, hi: float, cmap: str, valid: torch.Tensor | None = None) -> torch.Tensor:
@@ -40,24 +41,34 @@ def colorize(x: torch.Tensor, lo: float, hi: float, cmap: str, valid: torch.Tens
 
 
 class DepthModule(L.LightningModule):
-    """``encoder``/``ch``/``output``/``max_depth`` configure :class:`DepthAnything`; ``loss`` is a
-    :class:`ConfidenceAwareLoss`; AdamW + OneCycleLR (``pct_start`` linear warm-up, stepped per
-    optimizer step over ``trainer.estimated_stepping_batches``)."""
+    """``encoder``/``ch``/``output``/``max_depth`` configure :class:`DepthAnything` (or, with
+    ``pretrained``, the official checkpoint it starts from: encoder and decoder load, the output
+    becomes metric, the confidence head starts fresh); ``loss`` is a :class:`ConfidenceAwareLoss`;
+    metrics use the dataset's ``depth_range`` (mm) and ``alignment`` (median / scale_shift /
+    none); AdamW + OneCycleLR (``pct_start`` linear warm-up, stepped per optimizer step over
+    ``trainer.estimated_stepping_batches``)."""
 
     def __init__(self, loss: ConfidenceAwareLoss, encoder: str = "tiny", ch: bool = True, output: str = "metric",
-                 max_depth: float = 200.0, min_depth: float = 1.0, lr: float = 1e-5, weight_decay: float = 0.01,
-                 pct_start: float = 0.01, panels: int = 4):
+                 max_depth: float = 200.0, depth_range: tuple[float, float] = (1.0, 200.0),
+                 alignment: str = "median", pretrained: str | None = None, lr: float = 1e-5,
+                 weight_decay: float = 0.01, pct_start: float = 0.01, panels: int = 4):
         super().__init__()
+        depth_range = tuple(float(d) for d in depth_range)  # plain values: checkpoints load with weights_only
         self.save_hyperparameters(ignore=["loss"])
-        self.net = DepthAnything(encoder, confidence_head=ch, output=output, max_depth=max_depth)
+        if pretrained:
+            self.net = load_depth_anything(pretrained, encoder=encoder, output=output, max_depth=max_depth,
+                                           confidence_head=ch)
+        else:
+            self.net = DepthAnything(encoder, confidence_head=ch, output=output, max_depth=max_depth)
         self.loss = loss
+        lo, hi = depth_range
         self.metrics = torch.nn.ModuleDict()
         for stage in ("val", "test"):
             for ref in ("label", "true"):
-                self.metrics[f"{stage}_{ref}"] = DepthErrors(min_depth, max_depth)
+                self.metrics[f"{stage}_{ref}"] = DepthErrors(lo, hi, alignment)
             self.metrics[f"{stage}_kp"] = KeypointErrors()
             for source in ("ch", "ensemble"):
-                self.metrics[f"{stage}_{source}"] = confidence_quality(min_depth, max_depth)
+                self.metrics[f"{stage}_{source}"] = confidence_quality(lo, hi, alignment)
         self._seen = set()
 
     def forward(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -88,7 +99,8 @@ class DepthModule(L.LightningModule):
             reference = batch.get("eval_depth", batch["depth"])
             for metric in self.metrics[f"{stage}_ch"].values():
                 metric.update(depth, reference, out["confidence"].float())
-        if "eval_depth" in batch:
+        if "eval_depth" in batch and batch["confidence"].min() < batch["confidence"].max():
+            # (a constant P_c means the dataset has no ensemble: nothing to rank)
             self._seen.add(f"{stage}_ensemble")
             for metric in self.metrics[f"{stage}_ensemble"].values():
                 metric.update(batch["depth"], batch["eval_depth"], batch["confidence"], batch["valid"])

@@ -91,18 +91,26 @@ def hflip(sample: dict) -> dict:
 
 
 class Resize:
-    """Resize to ``height × width``, or scale by ``scale`` and round each side to ``multiple``."""
+    """Resize to ``height × width``; or keep the aspect ratio with the shorter side ``short_side``
+    (Depth Anything's official rule: both sides ≥ short_side and multiples of ``multiple``); or
+    scale by ``scale`` and round each side to ``multiple``."""
 
-    def __init__(self, height: int | None = None, width: int | None = None, scale: float = 1.0, multiple: int = 14):
+    def __init__(self, height: int | None = None, width: int | None = None, scale: float = 1.0, multiple: int = 14,
+                 short_side: int | None = None):
         if (height is None) != (width is None):
             raise ValueError("Resize: give both height and width, or neither (then scale + multiple apply)")
         if height is not None and (height % multiple or width % multiple):
             raise ValueError(f"Resize: {height}×{width} is not a multiple of {multiple}")
         self.height, self.width, self.scale, self.multiple = height, width, scale, multiple
+        self.short_side = short_side
 
     def size_for(self, h: int, w: int) -> tuple[int, int]:
         if self.height is not None:
             return self.height, self.width
+        if self.short_side is not None:
+            from cmde.models.checkpoints import official_resize
+
+            return official_resize(h, w, self.short_side, self.multiple)
         m = self.multiple
         return max(m, round(h * self.scale / m) * m), max(m, round(w * self.scale / m) * m)
 

@@ -1,0 +1,93 @@
+"""One checkpoint on several datasets in one run, as a Table-4-style table.
+
+    python -m cmde.evaluate ckpt=PATH data=[synthetic,stereokp] [alignment=median|scale_shift|none]
+        [+stereokp.reader.root=/data/stereokp]        # a setting of one dataset only
+
+For each dataset the test split is run through the model (a Lightning test loop, so
+``trainer.devices`` works as in training) with that dataset's depth range and the chosen
+per-image alignment; the rows are written to ``results.md``, ``results.csv`` and
+``results.json`` in the run directory, which also state the alignment and the depth range.
+"""
+
+from __future__ import annotations
+
+import csv
+import io as text_io
+from pathlib import Path
+
+from hydra import compose
+from hydra.core.hydra_config import HydraConfig
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.utils import instantiate
+from omegaconf import DictConfig
+
+from cmde import io
+from cmde.config import hydra_main, to_dict
+
+COLUMNS = ("are", "delta1", "true/are", "true/delta1", "kp_mae", "kp_acc2mm", "ch/ause_abs_rel", "ch/aurg_abs_rel",
+           "ch/ece", "ch/spearman", "ensemble/ause_abs_rel", "ensemble/ece")
+DEFAULT_DATASETS = ["synthetic"]  # as in conf/evaluate.yaml
+PASSED_ON = ("paths.", "confidence.", "data.", "ensemble")  # overrides that also shape each dataset
+
+
+def _dataset_config(name: str, overrides: list[str]) -> DictConfig:
+    """The training config with ``data=<name>``, so the dataset resolves exactly as in training;
+    ``+<name>.KEY=V`` overrides become ``data.KEY=V`` for that dataset only."""
+    own = [f"data.{o[len(name) + 2:]}" for o in overrides if o.startswith(f"+{name}.")]
+    return compose("train", overrides=[f"data={name}", *[o for o in overrides if o.startswith(PASSED_ON)], *own])
+
+
+def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, overrides: list[str]) -> list[dict]:
+    import lightning as L
+
+    from cmde.module import DepthModule
+
+    if not Path(ckpt).is_file():
+        raise io.DataError(f"checkpoint '{ckpt}': not found")
+    rows = []
+    for name in datasets:
+        cfg = _dataset_config(name, overrides)
+        lo, hi = float(cfg.data.reader.min_depth), float(cfg.data.reader.max_depth)
+        module = DepthModule.load_from_checkpoint(ckpt, map_location="cpu", loss=instantiate(cfg.loss),
+                                                  pretrained=None, depth_range=(lo, hi), alignment=alignment,
+                                                  panels=0)
+        trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_model_summary=False,
+                            enable_progress_bar=False, **trainer_cfg)
+        metrics = trainer.test(module, datamodule=instantiate(cfg.data), verbose=False)[0]
+        row = {"dataset": name, "alignment": alignment, "depth_range_mm": f"{lo:g}-{hi:g}"}
+        row |= {c: float(metrics[f"test/{c}"]) for c in COLUMNS if f"test/{c}" in metrics}
+        rows.append(row)
+    return rows
+
+
+def write_table(rows: list[dict], out_dir: Path, ckpt: str) -> None:
+    columns = ["dataset", "alignment", "depth_range_mm", *[c for c in COLUMNS if any(c in r for r in rows)]]
+    cell = lambda v: "–" if v is None else (f"{v:.4f}" if isinstance(v, float) else str(v))  # noqa: E731
+    lines = [f"Checkpoint: `{ckpt}`. ARE and δ1 after per-image {rows[0]['alignment']} alignment on label pixels "
+             "inside the depth range; `true/` against the evaluation reference depth; kp_* metric (mm).", "",
+             "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(cell(r.get(c)) for c in columns) + " |" for r in rows]
+    io.atomic_write(out_dir / "results.md", lambda tmp: tmp.write_text("\n".join(lines) + "\n"))
+    buffer = text_io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=columns)
+    writer.writeheader()
+    writer.writerows(rows)
+    io.atomic_write(out_dir / "results.csv", lambda tmp: tmp.write_text(buffer.getvalue()))
+    io.write_json(out_dir / "results.json", {"checkpoint": ckpt, "rows": rows})
+
+
+@hydra_main("evaluate")
+def main(cfg: DictConfig) -> None:
+    task = list(HydraConfig.get().overrides.task)
+    selected = [o for o in OverridesParser.create().parse_overrides(task) if o.key_or_group == "data"]
+    value = selected[-1].value() if selected else DEFAULT_DATASETS  # data=[a,b] selects several configs
+    datasets = [str(v) for v in value] if isinstance(value, list) else [str(value)]
+    overrides = [o for o in task if not o.startswith("data=")]
+    rows = evaluate(cfg.ckpt, datasets, cfg.alignment, to_dict(cfg.trainer), overrides)
+    out_dir = Path(cfg.paths.output_dir)
+    write_table(rows, out_dir, cfg.ckpt)
+    print((out_dir / "results.md").read_text())
+
+
+if __name__ == "__main__":
+    main()

@@ -14,3 +14,4 @@ num_workers: 1
 trainer:              # Lightning Trainer arguments: e.g. trainer.devices=4 trainer.strategy=ddp
   accelerator: auto
   devices: 1
+  strategy: auto

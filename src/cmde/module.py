@@ -24,6 +24,19 @@ from cmde.metrics import (CalibrationError, ConfidenceErrorSpearman, DepthErrors
 from cmde.models import DepthAnything, load_depth_anything
 
 
+def one_cycle(optimizer: torch.optim.Optimizer, max_lr: float, total_steps: int, pct_start: float,
+              anneal_strategy: str) -> torch.optim.lr_scheduler.LRScheduler:
+    """OneCycleLR stepped per optimizer step. Its warm-up spans ``pct_start`` of the steps but at
+    least 2 (OneCycleLR divides by zero below that), so tiny runs work; under 4 steps the LR is
+    constant."""
+    if total_steps < 4:
+        return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
+    warmup = min(max(2, round(pct_start * total_steps)), total_steps - 2)
+    return torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=max_lr, total_steps=total_steps,
+                                               pct_start=warmup / total_steps, anneal_strategy=anneal_strategy,
+                                               cycle_momentum=False)
+
+
 def confidence_quality(min_depth: float, max_depth: float, alignment: str) -> torch.nn.ModuleDict:
     return torch.nn.ModuleDict({
         "sparsification": SparsificationErrors(min_depth, max_depth, alignment),
@@ -152,7 +165,6 @@ class DepthModule(L.LightningModule):
 
     def configure_optimizers(self):
         optimizer = torch.optim.AdamW(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
-        scheduler = torch.optim.lr_scheduler.OneCycleLR(
-            optimizer, max_lr=self.hparams.lr, total_steps=int(self.trainer.estimated_stepping_batches),
-            pct_start=self.hparams.pct_start, anneal_strategy="linear", cycle_momentum=False)
+        scheduler = one_cycle(optimizer, self.hparams.lr, int(self.trainer.estimated_stepping_batches),
+                              self.hparams.pct_start, "linear")
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

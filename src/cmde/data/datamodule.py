@@ -30,6 +30,26 @@ def file_lock(path: Path):
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
+def prepare_generated(reader: Callable[..., DepthReader], benchmark: dict | None = None,
+                      ensemble: Ensemble | None = None, render_workers: int = 1, name: str = "") -> None:
+    """Build generated data on first use, cached: ``benchmark`` (a SynthConfig mapping) renders
+    the synthetic benchmark into the reader's root; ``ensemble`` writes missing sidecars. A file
+    lock keeps concurrent multirun jobs from building the same data twice."""
+    if benchmark is None and ensemble is None:
+        return
+    from cmde.confidence import ensure_sidecars
+    from cmde.synth import SynthConfig, ensure_benchmark
+
+    root = Path(getattr(reader, "keywords", {}).get("root", ""))
+    if not root.name:
+        raise ValueError(f"data '{name}': generated data needs the reader as a partial with a root")
+    with file_lock(root.parent / f".{root.name}.lock"):
+        if benchmark is not None:
+            ensure_benchmark(root, SynthConfig.from_dict(to_dict(benchmark)), workers=render_workers)
+        if ensemble is not None:
+            ensure_sidecars(reader(split="all"), ensemble)
+
+
 class DepthDataModule(L.LightningDataModule):
     """``reader`` is a partial reader constructor (``_partial_: true`` in the data config); the
     datamodule calls it once per split with ``split=`` and that split's transform.
@@ -53,19 +73,7 @@ class DepthDataModule(L.LightningDataModule):
         self.datasets: dict[str, DepthReader] = {}
 
     def prepare_data(self) -> None:
-        if self.benchmark is None and self.ensemble is None:
-            return
-        from cmde.confidence import ensure_sidecars
-        from cmde.synth import SynthConfig, ensure_benchmark
-
-        root = Path(getattr(self.reader, "keywords", {}).get("root", ""))
-        if not root.name:
-            raise ValueError(f"data '{self.name}': generated data needs the reader as a partial with a root")
-        with file_lock(root.parent / f".{root.name}.lock"):
-            if self.benchmark is not None:
-                ensure_benchmark(root, SynthConfig.from_dict(self.benchmark), workers=self.render_workers)
-            if self.ensemble is not None:
-                ensure_sidecars(self.reader(split="all"), self.ensemble)
+        prepare_generated(self.reader, self.benchmark, self.ensemble, self.render_workers, self.name)
 
     def dataset(self, stage: str) -> DepthReader:
         if stage not in self.datasets:

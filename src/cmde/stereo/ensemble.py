@@ -130,3 +130,14 @@ class PairsDataModule(L.LightningDataModule):
     def predict_dataloader(self) -> DataLoader:
         return DataLoader(StereoPairs(self.todo), batch_size=self.batch_size, num_workers=self.num_workers,
                           shuffle=False)
+
+
+def unimatch_ensemble(checkpoints: list[str], config: str = "scale2-regrefine3", min_members: int | None = None,
+                      missing_disagreement: float = 4.0) -> Ensemble:
+    """K GMStereo members from their checkpoints (official ``gmstereo-*.pth`` or ``member.pth``)."""
+    from cmde.stereo.unimatch import load_unimatch
+
+    if not checkpoints:
+        raise ValueError("ensemble.checkpoints: expected a list of member checkpoints, e.g. "
+                         "ensemble.checkpoints=[a/member.pth,b/member.pth]")
+    return Ensemble([load_unimatch(path, config) for path in checkpoints], min_members, missing_disagreement)

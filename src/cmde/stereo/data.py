@@ -1,0 +1,115 @@
+"""Stereo training data: rectified pairs with a reference disparity, and stereo-safe augmentation.
+
+The reference disparity is ``fx·B / Z`` of the frame's ``eval_depth`` (the synthetic true depth)
+or, failing that, of its label depth file; 0 where there is none. Augmentation never flips
+horizontally (that swaps which view is left) and scales only along x, where the disparity
+lives: x-only random scale (disparity × s), a random crop of both views at the same place,
+asymmetric colour jitter (each view its own, as the two sensors differ) and a vertical flip.
+"""
+
+from __future__ import annotations
+
+import random
+
+import lightning as L
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader, Dataset
+
+from cmde import io
+from cmde.data.base import DepthReader
+from cmde.data.datamodule import prepare_generated
+from cmde.geometry import depth_to_disparity
+
+
+class StereoAugment:
+    def __init__(self, crop: tuple[int, int] = (128, 192), scale: tuple[float, float] = (0.8, 1.2),
+                 jitter: float = 0.2, asymmetric_p: float = 0.2, vflip_p: float = 0.1):
+        self.crop, self.scale, self.jitter = tuple(crop), tuple(scale), jitter
+        self.asymmetric_p, self.vflip_p = asymmetric_p, vflip_p
+
+    def _colour(self, img: torch.Tensor, factors: tuple[float, float, float]) -> torch.Tensor:
+        b, c, s = factors
+        img = img * b
+        mean = img.mean()
+        img = (img - mean) * c + mean
+        grey = img.mean(0, keepdim=True)
+        return ((img - grey) * s + grey).clamp(0, 1)
+
+    def __call__(self, sample: dict) -> dict:
+        left, right, disp = sample["left"], sample["right"], sample["disparity"]
+        h, w = left.shape[-2:]
+        s = random.uniform(*self.scale)
+        new_w = max(self.crop[1], int(round(w * s)))
+        s = new_w / w
+        if new_w != w:
+            left, right = (F.interpolate(v[None], size=(h, new_w), mode="bilinear", align_corners=False)[0]
+                           for v in (left, right))
+            disp = F.interpolate(disp[None], size=(h, new_w), mode="nearest")[0] * s
+        ch, cw = self.crop
+        if h < ch or new_w < cw:
+            raise ValueError(f"stereo crop {ch}×{cw} is larger than the {h}×{new_w} pair")
+        top, lft = random.randint(0, h - ch), random.randint(0, new_w - cw)
+        left, right, disp = (t[:, top:top + ch, lft:lft + cw] for t in (left, right, disp))
+        factors = [tuple(1 + random.uniform(-self.jitter, self.jitter) for _ in range(3))]
+        factors.append(tuple(1 + random.uniform(-self.jitter, self.jitter) for _ in range(3))
+                       if random.random() < self.asymmetric_p else factors[0])
+        left, right = self._colour(left, factors[0]), self._colour(right, factors[1])
+        if random.random() < self.vflip_p:
+            left, right, disp = (t.flip(-2) for t in (left, right, disp))
+        return {"left": left.contiguous(), "right": right.contiguous(), "disparity": disp.contiguous()}
+
+
+class StereoPairsWithDisparity(Dataset):
+    """(left, right, disparity) from a depth reader's frames; RGB in [0, 1], disparity [1, H, W] px."""
+
+    def __init__(self, reader: DepthReader, transform=None):
+        self.reader, self.transform = reader, transform
+        missing = [ref.left for ref in reader.frames if ref.right is None]
+        if missing:
+            raise io.DataError(f"{reader.dataset}: {len(missing)} frame(s) have no right image, e.g. '{missing[0]}'")
+        no_reference = [ref.left for ref in reader.frames if ref.eval_depth is None and ref.depth is None]
+        if no_reference:
+            raise io.DataError(f"{reader.dataset}: stereo training needs a reference depth (gt_depth/ or depth/); "
+                               f"'{no_reference[0]}' has none")
+
+    def __len__(self) -> int:
+        return len(self.reader.frames)
+
+    def __getitem__(self, i: int) -> dict:
+        ref = self.reader.frames[i]
+        left, right = io.read_image(ref.left), io.read_image(ref.right)
+        depth = io.read_depth(ref.eval_depth or ref.depth, self.reader.depth_scale)
+        cam = self.reader.camera(ref)
+        disp = depth_to_disparity(depth, cam["fx"], cam["baseline_mm"])
+        as_tensor = lambda im: torch.from_numpy(np.ascontiguousarray(im)).permute(2, 0, 1).float() / 255.0  # noqa: E731
+        sample = {"left": as_tensor(left), "right": as_tensor(right), "disparity": torch.from_numpy(disp)[None]}
+        return self.transform(sample) if self.transform else sample
+
+
+class StereoDataModule(L.LightningDataModule):
+    """Stereo pairs for fine-tuning a member: ``reader`` is a partial reader and ``benchmark`` the
+    synthetic benchmark config, if any (both as for :class:`~cmde.data.datamodule.DepthDataModule`)."""
+
+    def __init__(self, reader, benchmark: dict | None = None, render_workers: int = 1,
+                 augment: StereoAugment | None = None, batch_size: int = 4, num_workers: int = 2,
+                 splits: dict | None = None):
+        super().__init__()
+        self.reader, self.benchmark, self.render_workers, self.augment = reader, benchmark, render_workers, augment
+        self.batch_size, self.num_workers = batch_size, num_workers
+        self.splits = {"train": "train", "val": "val"} | dict(splits or {})
+
+    def prepare_data(self) -> None:
+        prepare_generated(self.reader, self.benchmark, None, self.render_workers)
+
+    def setup(self, stage: str | None = None) -> None:
+        self.train = StereoPairsWithDisparity(self.reader(split=self.splits["train"]), self.augment)
+        self.val = StereoPairsWithDisparity(self.reader(split=self.splits["val"]))
+
+    def train_dataloader(self) -> DataLoader:
+        return DataLoader(self.train, batch_size=self.batch_size, shuffle=True, drop_last=True,
+                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
+
+    def val_dataloader(self) -> DataLoader:
+        return DataLoader(self.val, batch_size=1, num_workers=self.num_workers)

@@ -1,0 +1,153 @@
+"""Stereo members: the official sequence loss, stereo-safe augmentation, fine-tuning from
+scratch on a tiny synthetic set, members per seed through the CLI, and the UniMatch ensemble
+writing sidecars — in one process and as a 2-process CPU DDP run (gloo)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cmde import io
+from cmde.data.stereokp import StereoKP
+from cmde.stereo.data import StereoAugment, StereoPairsWithDisparity
+from cmde.stereo.module import StereoMember, disparity_errors, sequence_loss
+from cmde.stereo.unimatch import load_unimatch
+from cmde.synth import SynthConfig, generate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # see conftest.py
+
+
+def test_sequence_loss_weights_and_mask():
+    gt = torch.tensor([[[1.0, 2.0, 0.0, 500.0]]])  # 0 and ≥ max_disparity are masked out
+    p1 = torch.tensor([[[1.0, 4.0, 9.0, 9.0]]])    # smooth-L1 on the valid pair: (0 + 1.5) / 2
+    p2 = torch.tensor([[[1.5, 2.0, 9.0, 9.0]]])    # (0.125 + 0) / 2
+    expected = 0.9 * 0.75 + 1.0 * 0.0625
+    assert sequence_loss([p1, p2], gt, max_disparity=400, gamma=0.9).item() == pytest.approx(expected)
+    assert sequence_loss([p1], torch.zeros_like(gt)).item() == 0.0
+    errors = disparity_errors(torch.tensor([[1.0, 6.0, 3.0]]), torch.tensor([[1.0, 2.0, 0.0]]))
+    assert errors["epe"].item() == pytest.approx(2.0) and errors["bad3"].item() == pytest.approx(0.5)
+
+
+def test_augmentation_is_stereo_safe():
+    torch.manual_seed(0)
+    left, right = torch.rand(3, 40, 60), torch.rand(3, 40, 60)
+    disp = torch.arange(60.0).repeat(40, 1)[None]
+    aug = StereoAugment(crop=(32, 48), scale=(1.5, 1.5), jitter=0.0, asymmetric_p=0.0, vflip_p=0.0)
+    out = aug({"left": left, "right": right, "disparity": disp})
+    assert out["left"].shape == out["right"].shape == (3, 32, 48) and out["disparity"].shape == (1, 32, 48)
+    # x-only scaling by 1.5: disparities grow by 1.5 and keep increasing to the right (no horizontal flip)
+    row = out["disparity"][0, 0]
+    assert (row[1:] >= row[:-1]).all() and row.max() <= 59 * 1.5 + 1e-4 and row.min() >= 0
+    flipped = StereoAugment(crop=(40, 60), scale=(1.0, 1.0), jitter=0.0, vflip_p=1.0)(
+        {"left": left, "right": right, "disparity": disp + torch.arange(40.0)[:, None]})
+    assert torch.allclose(flipped["left"], left.flip(-2), atol=1e-6)
+    assert torch.allclose(flipped["right"], right.flip(-2), atol=1e-6)
+    assert torch.equal(flipped["disparity"], (disp + torch.arange(40.0)[:, None]).flip(-2))
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    return generate(tmp_path_factory.mktemp("stereo") / "bench",
+                    SynthConfig(sequences=3, frames=3, width=96, height=64, seed=1, max_instruments=1))
+
+
+def test_fine_tuning_from_scratch_lowers_loss_and_epe(tiny):
+    torch.manual_seed(0)
+    data = StereoPairsWithDisparity(StereoKP(tiny, split="train"))
+    batch = torch.utils.data.default_collate([data[i] for i in range(len(data))])
+    member = StereoMember("scale1", lr=1e-3)
+    opt = torch.optim.AdamW(member.parameters(), lr=1e-3, weight_decay=1e-4)
+    gt = batch["disparity"][:, 0]
+
+    def evaluate() -> tuple[float, float]:
+        member.model.train()
+        with torch.no_grad():
+            loss = sequence_loss(member.model(member.normalize(batch["left"]), member.normalize(batch["right"])), gt)
+            epe = disparity_errors(member.model.predict_disparity(batch["left"], batch["right"])[:, 0], gt)["epe"]
+        return loss.item(), epe.item()
+
+    loss0, epe0 = evaluate()
+    member.model.train()
+    for _ in range(30):
+        loss = sequence_loss(member.model(member.normalize(batch["left"]), member.normalize(batch["right"])), gt)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(member.parameters(), 1.0)
+        opt.step()
+    loss1, epe1 = evaluate()
+    assert loss1 < 0.7 * loss0 and epe1 < 0.8 * epe0, (loss0, loss1, epe0, epe1)
+
+
+def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=900, cwd=cwd)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc
+
+
+TINY_DATA = ["data.benchmark.sequences=3", "data.benchmark.frames=2", "data.benchmark.width=96",
+             "data.benchmark.height=64", "data.reader.root=${paths.cache_dir}/tiny",
+             "data.reader.sidecar_root=${paths.cache_dir}/sidecars/tiny"]
+
+
+@pytest.fixture(scope="module")
+def members(tmp_path_factory):
+    """Two scale1 members, one per seed, from the real CLI (a Hydra multirun)."""
+    tmp = tmp_path_factory.mktemp("members")
+    _run(["-m", "cmde.stereo.train", "-m", "seed=0,1", f"paths.log_dir={tmp}", *TINY_DATA, "stereo_data.num_workers=0",
+          "stereo_data.batch_size=2", "stereo_data.augment.crop=[48,64]", "trainer.max_steps=4",
+          "trainer.val_check_interval=2", "trainer.enable_progress_bar=false"], tmp)
+    runs = sorted(tmp.glob("train_stereo/multiruns/*/*/metrics.json"))
+    return tmp, [json.loads(p.read_text()) for p in runs]
+
+
+def test_members_per_seed_leave_loadable_checkpoints(members):
+    _, runs = members
+    assert [r["seed"] for r in runs] == [0, 1]
+    for r in runs:
+        assert {"val/epe", "val/bad3"} <= set(r["before"]) and {"val/epe", "val/bad3"} <= set(r["after"])
+        model = load_unimatch(r["member"], "scale1")
+        assert model.describe()["seed"] == r["seed"] and len(model.describe()["checkpoint_sha256"]) == 64
+    a, b = (load_unimatch(r["member"], "scale1").state_dict() for r in runs)
+    assert any(not torch.equal(a[k], b[k]) for k in a)  # different seeds → different members
+
+
+def test_unimatch_ensemble_sidecars_one_process_and_ddp(members):
+    tmp, runs = members
+    checkpoints = "[" + ",".join(r["member"] for r in runs) + "]"
+    common = ["-m", "cmde.confidence", f"paths.log_dir={tmp}", *TINY_DATA, "ensemble=unimatch",
+              f"ensemble.checkpoints={checkpoints}", "ensemble.config=scale1", "num_workers=0",
+              "trainer.accelerator=cpu"]
+    one = tmp / "cache" / "sidecars" / "one"
+    two = tmp / "cache" / "sidecars" / "two"
+    _run([*common, f"data.reader.sidecar_root={one}"], tmp)
+    _run([*common, f"data.reader.sidecar_root={two}", "trainer.devices=2", "trainer.strategy=ddp"], tmp)
+    manifest = io.read_manifest(one)
+    assert manifest["K"] == 2 and [m["seed"] for m in manifest["members"]] == [0, 1]
+    assert all(m["type"] == "unimatch" and len(m["checkpoint_sha256"]) == 64 for m in manifest["members"])
+    scale = manifest["disparity_scale"]
+    first = {p.relative_to(one): io.read_sidecar(p, scale) for p in sorted(one.rglob("*.png"))}
+    second = {p.relative_to(two): io.read_sidecar(p, scale) for p in sorted(two.rglob("*.png"))}
+    assert len(first) == 3 * 2 and first.keys() == second.keys()
+    for key in first:  # the same sidecars, up to float round-off between 1 and 2 processes
+        np.testing.assert_allclose(first[key]["disparity_mean"], second[key]["disparity_mean"], atol=2.0 / scale)
+        np.testing.assert_allclose(first[key]["disparity_var"], second[key]["disparity_var"], rtol=1e-2, atol=1e-5)
+    # the sidecars equal the members run directly on a frame
+    frame = sorted((tmp / "cache" / "tiny").glob("seq_000/left/*.png"))[0]
+    left = torch.from_numpy(io.read_image(frame)).permute(2, 0, 1)[None].float() / 255
+    right = torch.from_numpy(io.read_image(frame.parent.parent / "right" / frame.name)).permute(2, 0, 1)[None].float() / 255
+    d = torch.stack([load_unimatch(r["member"], "scale1").predict_disparity(left, right)[0, 0] for r in runs])
+    side = io.read_sidecar(io.sidecar_path(one, frame.relative_to(tmp / "cache" / "tiny")), manifest["disparity_scale"])
+    np.testing.assert_allclose(side["disparity_mean"], d.mean(0).numpy(), atol=0.5 / manifest["disparity_scale"] + 1e-5)
+    var = ((d - d.mean(0)) ** 2).mean(0).numpy()
+    np.testing.assert_allclose(side["disparity_var"], var, rtol=2e-4, atol=1e-6)
+    # a rerun writes nothing new
+    assert "wrote 0 sidecar" in _run([*common, f"data.reader.sidecar_root={one}"], tmp).stdout

@@ -64,7 +64,18 @@ def depth_errors(pred: torch.Tensor, target: torch.Tensor, min_depth: float, max
     return _depth_errors_compute(*_depth_errors_update(pred, target, min_depth, max_depth, alignment))
 
 
-class DepthErrors(Metric):
+class RangeMetric(Metric):
+    """Base of the metrics evaluated on label pixels inside (min_depth, max_depth) mm after a
+    per-image ``alignment`` of the prediction (median, scale_shift or none)."""
+
+    def __init__(self, min_depth: float, max_depth: float, alignment: str, **kwargs):
+        super().__init__(**kwargs)
+        if alignment not in ALIGNMENTS:
+            raise ValueError(f"alignment={alignment!r}: expected one of {ALIGNMENTS}")
+        self.min_depth, self.max_depth, self.alignment = float(min_depth), float(max_depth), alignment
+
+
+class DepthErrors(RangeMetric):
     """ARE and δ1 after per-image alignment, averaged over images."""
 
     is_differentiable = False
@@ -72,10 +83,7 @@ class DepthErrors(Metric):
     full_state_update = False
 
     def __init__(self, min_depth: float = 1e-3, max_depth: float = 150.0, alignment: str = "median", **kwargs):
-        super().__init__(**kwargs)
-        if alignment not in ALIGNMENTS:
-            raise ValueError(f"alignment={alignment!r}: expected one of {ALIGNMENTS}")
-        self.min_depth, self.max_depth, self.alignment = float(min_depth), float(max_depth), alignment
+        super().__init__(min_depth, max_depth, alignment, **kwargs)
         self.add_state("are_sum", torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("delta1_sum", torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("images", torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
@@ -293,7 +301,7 @@ def sparsification_errors(pred: torch.Tensor, target: torch.Tensor, confidence: 
                                                            alignment), return_curves=return_curves)
 
 
-class SparsificationErrors(Metric):
+class SparsificationErrors(RangeMetric):
     """AUSE and AURG of a confidence map for abs_rel, rmse and outlier rate (1 − δ1).
 
     ``update(pred, target, confidence, mask=None)``: B×1×H×W (or B×H×W) prediction, label and
@@ -318,10 +326,7 @@ class SparsificationErrors(Metric):
 
     def __init__(self, min_depth: float = 1e-3, max_depth: float = 150.0, alignment: str = "median",
                  return_curves: bool = False, **kwargs):
-        super().__init__(**kwargs)
-        if alignment not in ALIGNMENTS:
-            raise ValueError(f"alignment={alignment!r}: expected one of {ALIGNMENTS}")
-        self.min_depth, self.max_depth, self.alignment = float(min_depth), float(max_depth), alignment
+        super().__init__(min_depth, max_depth, alignment, **kwargs)
         self.return_curves = return_curves
         metrics, points = len(SPARSIFICATION_METRICS), SPARSIFICATION_STEPS + 1
         self.add_state("ause_sum", torch.zeros(metrics, dtype=torch.float64), dist_reduce_fx="sum")
@@ -399,7 +404,7 @@ def calibration_error(pred: torch.Tensor, target: torch.Tensor, confidence: torc
                                                      alignment, n_bins))
 
 
-class CalibrationError(Metric):
+class CalibrationError(RangeMetric):
     """ECE of a confidence map in [0, 1] (δ1 event as "correct") with reliability-diagram bins.
 
     ``update(pred, target, confidence, mask=None)`` as :class:`SparsificationErrors`; confidences
@@ -416,13 +421,10 @@ class CalibrationError(Metric):
 
     def __init__(self, n_bins: int = ECE_BINS, min_depth: float = 1e-3, max_depth: float = 150.0,
                  alignment: str = "median", **kwargs):
-        super().__init__(**kwargs)
-        if alignment not in ALIGNMENTS:
-            raise ValueError(f"alignment={alignment!r}: expected one of {ALIGNMENTS}")
+        super().__init__(min_depth, max_depth, alignment, **kwargs)
         if n_bins < 1:
             raise ValueError(f"n_bins={n_bins}: expected ≥ 1")
-        self.n_bins, self.min_depth, self.max_depth, self.alignment = int(n_bins), float(min_depth), \
-            float(max_depth), alignment
+        self.n_bins = int(n_bins)
         for name in ("bin_count_sum", "bin_confidence_sum", "bin_correct_sum"):
             self.add_state(name, torch.zeros(self.n_bins, dtype=torch.float64), dist_reduce_fx="sum")
 
@@ -486,7 +488,7 @@ def confidence_error_spearman(pred: torch.Tensor, target: torch.Tensor, confiden
     return _spearman_compute(*_spearman_update(pred, target, confidence, mask, min_depth, max_depth, alignment))
 
 
-class ConfidenceErrorSpearman(Metric):
+class ConfidenceErrorSpearman(RangeMetric):
     """Per-image Spearman ρ of confidence vs abs_rel error, averaged over images (good ⇒ ρ < 0).
 
     ``update(pred, target, confidence, mask=None)`` as :class:`SparsificationErrors`.
@@ -498,10 +500,7 @@ class ConfidenceErrorSpearman(Metric):
     full_state_update = False
 
     def __init__(self, min_depth: float = 1e-3, max_depth: float = 150.0, alignment: str = "median", **kwargs):
-        super().__init__(**kwargs)
-        if alignment not in ALIGNMENTS:
-            raise ValueError(f"alignment={alignment!r}: expected one of {ALIGNMENTS}")
-        self.min_depth, self.max_depth, self.alignment = float(min_depth), float(max_depth), alignment
+        super().__init__(min_depth, max_depth, alignment, **kwargs)
         self.add_state("rho_sum", torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("images", torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
 

@@ -94,3 +94,17 @@ def test_position_embedding_rule_identity_on_stored_grid_and_shape_elsewhere():
     out = dinov2_position_embedding(pos, 19, 25)
     assert out.shape == (1, 1 + 19 * 25, 8)
     assert torch.equal(out[:, :1], pos[:, :1])
+
+
+def test_version_2_decodes_its_intermediate_blocks():
+    torch.manual_seed(0)
+    v1, v2 = DepthAnything("vits", output="relative"), DepthAnything("vits", output="relative", version=2)
+    v2.load_state_dict(v1.state_dict())  # same keys: V2 checkpoints load the same way
+    x = torch.randn(1, 3, 28, 42)
+    with torch.no_grad():
+        blocks = v1.pretrained.forward_intermediates(x, indices=[2, 5, 8, 11], norm=True, output_fmt="NLC",
+                                                     intermediates_only=True)
+        assert all(torch.equal(a, b) for a, b in zip(v2.encode(x), blocks))
+        assert not torch.equal(v1.encode(x)[0], v2.encode(x)[0])  # V1: blocks 8..11
+    with pytest.raises(ValueError, match="version"):
+        DepthAnything("tiny", version=3)

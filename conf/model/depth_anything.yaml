@@ -7,6 +7,7 @@ max_depth: ${data.reader.max_depth}     # metric output: depth = max_depth · si
 depth_range: ["${data.reader.min_depth}", "${data.reader.max_depth}"]   # evaluation range, mm
 alignment: median      # per-image alignment before ARE/δ1: median | scale_shift | none
 pretrained: null       # official depth_anything_vit{s,b,l}14.pth to fine-tune from
+version: 1             # 2 for Depth Anything V2 checkpoints
 lr: 3.0e-4             # from scratch on CPU; the paper fine-tunes at 1e-5 (experiment=paper)
 weight_decay: 0.01
 pct_start: 0.01        # OneCycleLR: linear warm-up over the first 1% of steps

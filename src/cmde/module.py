@@ -55,7 +55,8 @@ def colorize(x: torch.Tensor, lo: float, hi: float, cmap: str, valid: torch.Tens
 
 class DepthModule(L.LightningModule):
     """``encoder``/``ch``/``output``/``max_depth`` configure :class:`DepthAnything` (or, with
-    ``pretrained``, the official checkpoint it starts from: encoder and decoder load, the output
+    ``pretrained``, the official checkpoint it starts from — V1 or, with ``version=2``, V2:
+    encoder and decoder load, the output
     becomes metric, the confidence head starts fresh); ``loss`` is a :class:`ConfidenceAwareLoss`;
     metrics use the dataset's ``depth_range`` (mm) and ``alignment`` (median / scale_shift /
     none); AdamW + OneCycleLR (``pct_start`` linear warm-up, stepped per optimizer step over
@@ -63,16 +64,16 @@ class DepthModule(L.LightningModule):
 
     def __init__(self, loss: ConfidenceAwareLoss, encoder: str = "tiny", ch: bool = True, output: str = "metric",
                  max_depth: float = 200.0, depth_range: tuple[float, float] = (1.0, 200.0),
-                 alignment: str = "median", pretrained: str | None = None, lr: float = 1e-5,
+                 alignment: str = "median", pretrained: str | None = None, version: int = 1, lr: float = 1e-5,
                  weight_decay: float = 0.01, pct_start: float = 0.01, panels: int = 4):
         super().__init__()
         depth_range = tuple(float(d) for d in depth_range)  # plain values: checkpoints load with weights_only
         self.save_hyperparameters(ignore=["loss"])
         if pretrained:
             self.net = load_depth_anything(pretrained, encoder=encoder, output=output, max_depth=max_depth,
-                                           confidence_head=ch)
+                                           confidence_head=ch, version=version)
         else:
-            self.net = DepthAnything(encoder, confidence_head=ch, output=output, max_depth=max_depth)
+            self.net = DepthAnything(encoder, confidence_head=ch, output=output, max_depth=max_depth, version=version)
         self.loss = loss
         lo, hi = depth_range
         self.metrics = torch.nn.ModuleDict()

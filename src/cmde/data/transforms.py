@@ -139,6 +139,15 @@ class RandomHorizontalFlip:
         return hflip(sample) if random.random() < self.p else sample
 
 
+def jitter_colour(img: torch.Tensor, brightness: float, contrast: float, saturation: float) -> torch.Tensor:
+    """Scale an RGB image's brightness, then its contrast about the mean, then its saturation."""
+    img = img * brightness
+    mean = img.mean()
+    img = (img - mean) * contrast + mean
+    grey = img.mean(0, keepdim=True)
+    return ((img - grey) * saturation + grey).clamp(0.0, 1.0)
+
+
 class ColorJitter:
     """Brightness, contrast and saturation jitter of the image only (factors in [1 − s, 1 + s])."""
 
@@ -147,12 +156,7 @@ class ColorJitter:
 
     def __call__(self, sample: dict) -> dict:
         b, c, s = (1.0 + random.uniform(-x, x) for x in self.strength)
-        img = sample["image"] * b
-        mean = img.mean()
-        img = (img - mean) * c + mean
-        grey = img.mean(0, keepdim=True)
-        img = (img - grey) * s + grey
-        return dict(sample, image=img.clamp(0.0, 1.0))
+        return dict(sample, image=jitter_colour(sample["image"], b, c, s))
 
 
 class Compose:

@@ -138,13 +138,15 @@ def _shapes(state: Mapping[str, torch.Tensor]) -> dict[str, tuple[int, ...]]:
 
 # --------------------------------------------------------------------------- loading
 def load_depth_anything(path: str | os.PathLike, encoder: str | None = None, output: str = "relative",
-                        max_depth: float | None = None, confidence_head: bool = False) -> DepthAnything:
+                        max_depth: float | None = None, confidence_head: bool = False,
+                        version: int = 1) -> DepthAnything:
     """A :class:`DepthAnything` with the weights of the checkpoint at ``path``.
 
     ``encoder``: vits / vitb / vitl (or tiny, for cmde's own saves); ``None`` infers it from the
     checkpoint. ``output``: "relative" (official head, inverse depth ≥ 0) or "metric"
     (``max_depth · sigmoid``, mm; ``max_depth`` required). ``confidence_head``: add the paper's
-    confidence head; it starts fresh unless the checkpoint holds its keys.
+    confidence head; it starts fresh unless the checkpoint holds its keys. ``version``: 1 for
+    ``depth_anything_vit*14.pth``, 2 for V2 checkpoints (same keys, other decoded blocks).
 
     Accepts a plain state dict, a ``{"state_dict": …}`` / ``{"model": …}`` wrapper and
     ``module.`` (DDP) prefixes (``net.`` too inside ``state_dict``). Loading is strict: problems
@@ -167,7 +169,8 @@ def load_depth_anything(path: str | os.PathLike, encoder: str | None = None, out
             inferred = encoder  # e.g. cmde's own "tiny" saves
     state = {k: v for k, v in state.items() if k not in DROPPED}
 
-    kwargs = dict(confidence_head=confidence_head, output=output, max_depth=200.0 if max_depth is None else max_depth)
+    kwargs = dict(confidence_head=confidence_head, output=output, max_depth=200.0 if max_depth is None else max_depth,
+                  version=version)
     with torch.device("meta"):  # check the keys on a skeleton first: no init cost on the error path
         expected = _shapes(DepthAnything(encoder, **kwargs).state_dict())
     has_head = any(k.startswith(FRESH_PREFIX) for k in state)

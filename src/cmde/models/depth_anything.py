@@ -35,15 +35,16 @@ class Size:
     timm_name: str
     features: int
     out_channels: tuple[int, int, int, int]
+    v2_blocks: tuple[int, int, int, int]  # the blocks V2 decodes (V1 takes the last four)
     timm_kwargs: tuple = ()
 
 
 SIZES = {
-    "vits": Size("vit_small_patch14_dinov2", 64, (48, 96, 192, 384)),
-    "vitb": Size("vit_base_patch14_dinov2", 128, (96, 192, 384, 768)),
-    "vitl": Size("vit_large_patch14_dinov2", 256, (256, 512, 1024, 1024)),
+    "vits": Size("vit_small_patch14_dinov2", 64, (48, 96, 192, 384), (2, 5, 8, 11)),
+    "vitb": Size("vit_base_patch14_dinov2", 128, (96, 192, 384, 768), (2, 5, 8, 11)),
+    "vitl": Size("vit_large_patch14_dinov2", 256, (256, 512, 1024, 1024), (4, 11, 17, 23)),
     # not an official size: a 4-block, 96-dim ViT for CPU smoke runs and tests
-    "tiny": Size("vit_small_patch14_dinov2", 32, (24, 48, 96, 96),
+    "tiny": Size("vit_small_patch14_dinov2", 32, (24, 48, 96, 96), (0, 1, 2, 3),
                  (("embed_dim", 96), ("depth", 4), ("num_heads", 3))),
 }
 
@@ -135,10 +136,12 @@ class DepthAnything(nn.Module):
 
     ``encoder``: vits / vitb / vitl (official) or tiny (CPU). ``confidence_head`` adds the
     paper's CH. ``output``: "metric" (mm, ``max_depth·sigmoid``) or "relative" (official ReLU).
+    ``version``: 1 decodes the last four blocks (Depth Anything V1), 2 the blocks V2 uses; the
+    checkpoints of both have the same keys.
     """
 
     def __init__(self, encoder: str = "vits", confidence_head: bool = False, output: str = "metric",
-                 max_depth: float = 200.0):
+                 max_depth: float = 200.0, version: int = 1):
         super().__init__()
         if encoder not in SIZES:
             raise ValueError(f"model.encoder={encoder!r}: expected one of {sorted(SIZES)}")
@@ -146,8 +149,11 @@ class DepthAnything(nn.Module):
             raise ValueError(f"model.output={output!r}: expected 'metric' or 'relative'")
         if output == "metric" and not max_depth > 0:
             raise ValueError(f"model.max_depth={max_depth}: expected > 0 mm")
+        if version not in (1, 2):
+            raise ValueError(f"model.version={version}: expected 1 or 2")
         size = SIZES[encoder]
         self.encoder_name, self.output = encoder, output
+        self.blocks = 4 if version == 1 else list(size.v2_blocks)
         self.pretrained = build_encoder(size)
         self.depth_head = DPTHead(self.pretrained.embed_dim, size.features, size.out_channels,
                                   metric=output == "metric", max_depth=max_depth)
@@ -156,8 +162,8 @@ class DepthAnything(nn.Module):
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     def encode(self, x: torch.Tensor) -> list[torch.Tensor]:
-        """Patch tokens B×N×C of the last four blocks, each through the final norm (V1)."""
-        return self.pretrained.forward_intermediates(x, indices=4, norm=True, output_fmt="NLC",
+        """Patch tokens B×N×C of the decoded blocks, each through the final norm."""
+        return self.pretrained.forward_intermediates(x, indices=self.blocks, norm=True, output_fmt="NLC",
                                                      intermediates_only=True)
 
     def forward(self, image: torch.Tensor, normalized: bool = False) -> dict[str, torch.Tensor]:

@@ -20,6 +20,7 @@ from torch.utils.data import DataLoader, Dataset
 from cmde import io
 from cmde.data.base import DepthReader
 from cmde.data.datamodule import prepare_generated
+from cmde.data.transforms import jitter_colour
 from cmde.geometry import depth_to_disparity
 
 
@@ -28,14 +29,6 @@ class StereoAugment:
                  jitter: float = 0.2, asymmetric_p: float = 0.2, vflip_p: float = 0.1):
         self.crop, self.scale, self.jitter = tuple(crop), tuple(scale), jitter
         self.asymmetric_p, self.vflip_p = asymmetric_p, vflip_p
-
-    def _colour(self, img: torch.Tensor, factors: tuple[float, float, float]) -> torch.Tensor:
-        b, c, s = factors
-        img = img * b
-        mean = img.mean()
-        img = (img - mean) * c + mean
-        grey = img.mean(0, keepdim=True)
-        return ((img - grey) * s + grey).clamp(0, 1)
 
     def __call__(self, sample: dict) -> dict:
         left, right, disp = sample["left"], sample["right"], sample["disparity"]
@@ -55,7 +48,7 @@ class StereoAugment:
         factors = [tuple(1 + random.uniform(-self.jitter, self.jitter) for _ in range(3))]
         factors.append(tuple(1 + random.uniform(-self.jitter, self.jitter) for _ in range(3))
                        if random.random() < self.asymmetric_p else factors[0])
-        left, right = self._colour(left, factors[0]), self._colour(right, factors[1])
+        left, right = jitter_colour(left, *factors[0]), jitter_colour(right, *factors[1])
         if random.random() < self.vflip_p:
             left, right, disp = (t.flip(-2) for t in (left, right, disp))
         return {"left": left.contiguous(), "right": right.contiguous(), "disparity": disp.contiguous()}

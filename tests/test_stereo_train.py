@@ -1,9 +1,11 @@
 """Stereo members: the official sequence loss, stereo-safe augmentation, fine-tuning from
-scratch on a tiny synthetic set, members per seed through the CLI, and the UniMatch ensemble
+scratch on a tiny synthetic set, starting from an official-layout checkpoint, members per seed
+through the CLI, and the UniMatch ensemble
 writing sidecars — in one process and as a 2-process CPU DDP run (gloo)."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import subprocess
 import sys
@@ -17,7 +19,7 @@ from cmde import io
 from cmde.data.stereokp import StereoKP
 from cmde.stereo.data import StereoAugment, StereoPairsWithDisparity
 from cmde.stereo.module import StereoMember, disparity_errors, sequence_loss
-from cmde.stereo.unimatch import load_unimatch
+from cmde.stereo.unimatch import GMStereo, load_unimatch
 from cmde.synth import SynthConfig, generate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -98,11 +100,32 @@ TINY_DATA = ["data.benchmark.sequences=3", "data.benchmark.frames=2", "data.benc
              "data.reader.sidecar_root=${paths.cache_dir}/sidecars/tiny"]
 
 
+def official_training_checkpoint(path: Path) -> Path:
+    """A checkpoint in the layout of upstream's training output: the official model keys under
+    "model", next to the optimizer state, step and epoch (random weights)."""
+    model = GMStereo("scale1", seed=7)
+    optimizer = torch.optim.AdamW(model.parameters())
+    torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": 1000, "epoch": 3}, path)
+    return path
+
+
+def test_member_starts_from_an_official_checkpoint(tmp_path):
+    path = official_training_checkpoint(tmp_path / "gmstereo-scale1-sceneflow.pth")
+    member = StereoMember("scale1", checkpoint=str(path))
+    reference = torch.load(path, weights_only=True)["model"]
+    assert member.model.state_dict().keys() == reference.keys()
+    assert all(torch.equal(v, reference[k]) for k, v in member.model.state_dict().items())
+    assert member.model.describe()["checkpoint_sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+
+
 @pytest.fixture(scope="module")
 def members(tmp_path_factory):
-    """Two scale1 members, one per seed, from the real CLI (a Hydra multirun)."""
+    """Two scale1 members, one per seed, fine-tuned from one official-layout checkpoint by the
+    real CLI (a Hydra multirun)."""
     tmp = tmp_path_factory.mktemp("members")
+    start = official_training_checkpoint(tmp / "gmstereo-scale1.pth")
     _run(["-m", "cmde.stereo.train", "-m", "seed=0,1", f"paths.log_dir={tmp}", *TINY_DATA, "stereo_data.num_workers=0",
+          f"member.checkpoint={start}",
           "stereo_data.batch_size=2", "stereo_data.augment.crop=[48,64]", "trainer.max_steps=4",
           "trainer.val_check_interval=2", "trainer.enable_progress_bar=false"], tmp)
     runs = sorted(tmp.glob("train_stereo/multiruns/*/*/metrics.json"))
@@ -116,8 +139,11 @@ def test_members_per_seed_leave_loadable_checkpoints(members):
         assert {"val/epe", "val/bad3"} <= set(r["before"]) and {"val/epe", "val/bad3"} <= set(r["after"])
         model = load_unimatch(r["member"], "scale1")
         assert model.describe()["seed"] == r["seed"] and len(model.describe()["checkpoint_sha256"]) == 64
+    # both start from the same checkpoint (same validation errors before), and the seeds
+    # (data order, augmentation) give different members
+    assert runs[0]["before"] == runs[1]["before"] and runs[0]["after"] != runs[0]["before"]
     a, b = (load_unimatch(r["member"], "scale1").state_dict() for r in runs)
-    assert any(not torch.equal(a[k], b[k]) for k in a)  # different seeds → different members
+    assert any(not torch.equal(a[k], b[k]) for k in a)
 
 
 def test_unimatch_ensemble_sidecars_one_process_and_ddp(members):

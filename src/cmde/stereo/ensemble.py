@@ -30,6 +30,8 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from cmde import io
+from cmde.stereo import stacked
+from cmde.stereo.unimatch import GMStereo, load_unimatch
 
 
 def combine(disparities: torch.Tensor, min_members: int, missing_disagreement: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -53,27 +55,56 @@ def combine(disparities: torch.Tensor, min_members: int, missing_disagreement: f
 
 class Ensemble(L.LightningModule):
     """K stereo members run on each batch. Members expose ``predict_disparity(left, right)``
-    on RGB in [0, 1], B×3×H×W → B×1×H×W px (NaN = no answer) and ``describe()`` → dict."""
+    on RGB in [0, 1], B×3×H×W → B×1×H×W px (NaN = no answer) and ``describe()`` → dict.
 
-    def __init__(self, members: list, min_members: int | None = None, missing_disagreement: float = 4.0):
+    ``batched``: GMStereo members of one config run as one stacked, vmapped call
+    (:mod:`cmde.stereo.stacked`) when True, one by one when False; ``"auto"`` stacks on CUDA
+    only (measured slower on CPU). Other members (SGBM) always run one by one.
+    """
+
+    def __init__(self, members: list, min_members: int | None = None, missing_disagreement: float = 4.0,
+                 batched: bool | str = "auto"):
         super().__init__()
         if not members:
             raise ValueError("ensemble: expected at least one member")
+        if batched not in (True, False, "auto"):
+            raise ValueError(f"ensemble.batched={batched!r}: expected true, false or auto")
         self.members = list(members)
         self.torch_members = nn.ModuleList([m for m in self.members if isinstance(m, nn.Module)])
         self.min_members = (len(members) + 1) // 2 if min_members is None else int(min_members)
         if not 1 <= self.min_members <= len(members):
             raise ValueError(f"ensemble.min_members={self.min_members}: expected 1..{len(members)}")
         self.missing_disagreement = float(missing_disagreement)
+        self.batched = batched
+        groups: dict = {}
+        for i, m in enumerate(self.members):
+            if isinstance(m, GMStereo):
+                groups.setdefault(m.cfg, []).append(i)
+        self.stackable = [g for g in groups.values() if stacked.can_stack([self.members[i] for i in g])]
 
     def describe(self) -> dict:
         """What the manifest records and a rerun compares."""
         return {"K": len(self.members), "members": [m.describe() for m in self.members],
                 "combine": {"min_members": self.min_members, "missing_disagreement_px": self.missing_disagreement}}
 
+    def stacks(self) -> list[list[int]]:
+        """The member groups that run as one stacked call on this ensemble's device."""
+        on_cuda = any(p.is_cuda for p in self.torch_members.parameters())
+        return self.stackable if self.batched is True or (self.batched == "auto" and on_cuda) else []
+
+    def member_disparities(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        """K×B×H×W disparities (px, NaN = no answer), in member order."""
+        out: list = [None] * len(self.members)
+        for group in self.stacks():
+            for i, d in zip(group, stacked.stacked_disparity([self.members[i] for i in group], left, right)):
+                out[i] = d
+        for i, m in enumerate(self.members):
+            if out[i] is None:
+                out[i] = m.predict_disparity(left, right)
+        return torch.stack([d[:, 0].float() for d in out])
+
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        disparities = torch.stack([m.predict_disparity(left, right)[:, 0].float() for m in self.members])
-        return combine(disparities, self.min_members, self.missing_disagreement)
+        return combine(self.member_disparities(left, right), self.min_members, self.missing_disagreement)
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
         mean, var = self(batch["left"], batch["right"])
@@ -133,11 +164,9 @@ class PairsDataModule(L.LightningDataModule):
 
 
 def unimatch_ensemble(checkpoints: list[str], config: str = "scale2-regrefine3", min_members: int | None = None,
-                      missing_disagreement: float = 4.0) -> Ensemble:
+                      missing_disagreement: float = 4.0, batched: bool | str = "auto") -> Ensemble:
     """K GMStereo members from their checkpoints (official ``gmstereo-*.pth`` or ``member.pth``)."""
-    from cmde.stereo.unimatch import load_unimatch
-
     if not checkpoints:
         raise ValueError("ensemble.checkpoints: expected a list of member checkpoints, e.g. "
                          "ensemble.checkpoints=[a/member.pth,b/member.pth]")
-    return Ensemble([load_unimatch(path, config) for path in checkpoints], min_members, missing_disagreement)
+    return Ensemble([load_unimatch(path, config) for path in checkpoints], min_members, missing_disagreement, batched)

@@ -22,6 +22,8 @@ the upstream training loss weights them.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -140,12 +142,6 @@ class GMStereo(nn.Module):
 
     # ------------------------------------------------------------------ ensemble member
 
-    def _padding(self, h: int, w: int) -> tuple[int, int, int, int]:
-        """Replicate padding (left, right, top, bottom), centred, to the padding factor."""
-        p = self.padding_factor
-        ph, pw = (-h) % p, (-w) % p
-        return pw // 2, pw - pw // 2, ph // 2, ph - ph // 2
-
     @torch.no_grad()
     def predict_disparity(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """RGB in [0, 1], B×3×H×W of any size → B×1×H×W disparity (px, ≥ 0) on left's device.
@@ -153,26 +149,36 @@ class GMStereo(nn.Module):
         Upstream's evaluation path: ImageNet mean/std normalisation, centred replicate padding
         to a multiple of :attr:`padding_factor`, forward in eval mode, crop back.
         """
-        if left.shape != right.shape or left.dim() != 4 or left.shape[1] != 3:
-            raise ValueError(f"GMStereo.predict_disparity expects two B×3×H×W RGB images of one shape, got "
-                             f"{tuple(left.shape)} and {tuple(right.shape)}")
         param = next(self.parameters())
-        mean = torch.tensor(IMAGENET_MEAN, device=param.device, dtype=param.dtype).view(1, 3, 1, 1)
-        std = torch.tensor(IMAGENET_STD, device=param.device, dtype=param.dtype).view(1, 3, 1, 1)
-        h, w = left.shape[-2:]
-        pad = self._padding(h, w)
-        views = [F.pad((x.to(param.device, param.dtype) - mean) / std, pad, mode="replicate") for x in (left, right)]
+        views, crop = evaluation_views(left, right, self.padding_factor, param.device, param.dtype)
         was_training = self.training
         self.eval()
         try:
             disparity = self(*views)[-1]
         finally:
             self.train(was_training)
-        l, _, t, _ = pad
-        return disparity[:, None, t:t + h, l:l + w].to(left.device)
+        return crop(disparity[:, None]).to(left.device)
 
     def describe(self) -> dict:
         """What the manifest records about this member."""
         return {"type": "unimatch", "config": self.config_name, "padding_factor": self.padding_factor,
                 "checkpoint": self.checkpoint_path, "checkpoint_sha256": self.checkpoint_sha256,
                 "seed": self.seed}
+
+
+def evaluation_views(left: torch.Tensor, right: torch.Tensor, padding_factor: int, device: torch.device,
+                     dtype: torch.dtype) -> tuple[tuple[torch.Tensor, torch.Tensor], Callable]:
+    """RGB views in [0, 1] → the normalised views upstream's evaluation feeds the network
+    (ImageNet mean/std, replicate padding centred to a multiple of ``padding_factor``) and the
+    function that crops a ``…×H′×W′`` result back to the input's H×W."""
+    if left.shape != right.shape or left.dim() != 4 or left.shape[1] != 3:
+        raise ValueError(f"GMStereo.predict_disparity expects two B×3×H×W RGB images of one shape, got "
+                         f"{tuple(left.shape)} and {tuple(right.shape)}")
+    mean = torch.tensor(IMAGENET_MEAN, device=device, dtype=dtype).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, device=device, dtype=dtype).view(1, 3, 1, 1)
+    h, w = left.shape[-2:]
+    ph, pw = (-h) % padding_factor, (-w) % padding_factor
+    top, lft = ph // 2, pw // 2
+    pad = (lft, pw - lft, top, ph - top)
+    views = tuple(F.pad((x.to(device, dtype) - mean) / std, pad, mode="replicate") for x in (left, right))
+    return views, lambda x: x[..., top:top + h, lft:lft + w]

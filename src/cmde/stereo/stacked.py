@@ -1,0 +1,60 @@
+"""K GMStereo members of one configuration run as one batched call.
+
+The members' weights are stacked on a leading K axis and the network's forward is vmapped
+over it (``torch.func.vmap`` of ``functional_call``): every layer runs once for all K members
+(convolutions become one grouped convolution, linear layers one batched matmul), the inputs are
+normalised and padded once, and the K disparities come out as one K×B×1×H×W tensor. The
+result equals running the members one by one up to float round-off (float64: ≤ 1e-10 px).
+
+When it pays: on a GPU, a member at batch 1 is a long chain of small kernels, and stacking
+issues K× fewer, larger ones. On CPU each member's kernels already keep every core busy and
+the grouped/batched kernels are slower than K plain ones (GMStereo scale1, K = 5, 192×256, 2
+threads: 0.97 s stacked vs 0.71 s one by one), which is why :class:`cmde.stereo.ensemble.Ensemble`
+stacks only on CUDA unless told otherwise (``batched``). The stacked call holds K members'
+activations at once.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import torch
+from torch.func import functional_call
+
+from cmde.stereo.unimatch.config import GMStereoConfig
+from cmde.stereo.unimatch.model import GMStereo, evaluation_views
+
+
+def can_stack(members: list) -> bool:
+    """Whether ``members`` are two or more GMStereo models of one configuration."""
+    return (len(members) >= 2 and all(type(m) is GMStereo for m in members)
+            and len({m.cfg for m in members}) == 1)
+
+
+@lru_cache(maxsize=None)
+def _template(config: GMStereoConfig) -> GMStereo:
+    """A weightless (meta-device) GMStereo in eval mode: the code the stacked weights run through."""
+    with torch.device("meta"):
+        return GMStereo(config).eval()
+
+
+def _stacked_state(members: list[GMStereo]) -> dict[str, torch.Tensor]:
+    states = [dict(m.named_parameters()) | dict(m.named_buffers()) for m in members]
+    return {name: torch.stack([s[name] for s in states]) for name in states[0]}
+
+
+@torch.no_grad()
+def stacked_disparity(members: list[GMStereo], left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+    """K members' ``predict_disparity(left, right)`` in one vmapped call → K×B×1×H×W (px)."""
+    if not can_stack(members):
+        raise ValueError("stacked_disparity: expected two or more GMStereo members of one config, got "
+                         f"{[getattr(m, 'config_name', type(m).__name__) for m in members]}")
+    param = next(members[0].parameters())
+    template = _template(members[0].cfg)
+    views, crop = evaluation_views(left, right, template.padding_factor, param.device, param.dtype)
+
+    def one(state: dict[str, torch.Tensor]) -> torch.Tensor:
+        return functional_call(template, state, views)[-1]
+
+    disparities = torch.vmap(one)(_stacked_state(members))
+    return crop(disparities[:, :, None]).to(left.device)

@@ -7,7 +7,9 @@ ratio = time(ensemble of K GMStereo members on one pair) / (K × time(one member
 also combines the K disparities (mean, variance). Measured for the ensemble's default
 (``batched="auto"``) and for both modes: members one by one, and stacked into one vmapped call.
 Sidecar write overhead = time to encode and atomically write one sidecar as a percentage of the
-default ensemble's time for that pair.
+default ensemble's time for that pair; combine_percent = the ensemble's own work beyond its
+members (mean and variance of the K disparities), likewise. On a shared machine the ratio moves
+by ±10 % between runs; the functions take turns in every round to keep that fair.
 """
 
 from __future__ import annotations
@@ -22,22 +24,25 @@ from pathlib import Path
 import torch
 
 from cmde import io
-from cmde.stereo.ensemble import Ensemble
+from cmde.stereo.ensemble import Ensemble, combine
 from cmde.stereo.unimatch import GMStereo
 
 
-def median_time(fn, repeat: int, device: torch.device) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        start = time.perf_counter()
-        fn()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+def median_times(fns: dict, repeat: int, device: torch.device) -> dict[str, float]:
+    """Median wall time of each function; the functions take turns in every round, so that a
+    change in machine load hits them all alike."""
+    times: dict = {name: [] for name in fns}
+    for round_ in range(repeat + 1):  # round 0 warms up
+        for name, fn in fns.items():
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            start = time.perf_counter()
+            fn()
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            if round_:
+                times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
 def main() -> None:
@@ -58,19 +63,26 @@ def main() -> None:
     g = torch.Generator().manual_seed(0)
     left, right = (torch.rand(1, 3, h, w, generator=g).to(device) for _ in range(2))
     with torch.inference_mode():
-        one = median_time(lambda: members[0].predict_disparity(left, right), args.repeat, device)
-        times = {mode: median_time(lambda e=e: e(left, right), args.repeat, device) for mode, e in modes.items()}
-        mean, var = (t[0].cpu().numpy() for t in modes["auto"](left, right))
+        fns = {"one": lambda: members[0].predict_disparity(left, right)}
+        fns |= {str(mode): (lambda e=e: e(left, right)) for mode, e in modes.items()}
+        t = median_times(fns, args.repeat, device)
+        disparities = modes["auto"].member_disparities(left, right)
+        e = modes["auto"]
+        t |= median_times({"combine": lambda: combine(disparities, e.min_members, e.missing_disagreement)},
+                          10 * args.repeat, device)
+        mean, var = (x[0].cpu().numpy() for x in e(left, right))
     with tempfile.TemporaryDirectory() as tmp:
-        write = median_time(lambda: io.write_sidecar(Path(tmp) / "frame.png", mean, var), 10 * args.repeat,
-                            torch.device("cpu"))
+        write = median_times({"write": lambda: io.write_sidecar(Path(tmp) / "frame.png", mean, var)},
+                             10 * args.repeat, torch.device("cpu"))["write"]
+    one = t["one"]
     results = {"config": args.config, "K": args.k, "size": [h, w], "threads": args.threads, "device": str(device),
                "load_average": list(os.getloadavg()), "one_member_s": one,
                "default_stacks": bool(modes["auto"].stacks()),
-               "ensemble_s": times["auto"], "ratio_ensemble_over_K_members": times["auto"] / (args.k * one),
-               "one_by_one_s": times[False], "ratio_one_by_one": times[False] / (args.k * one),
-               "stacked_s": times[True], "ratio_stacked": times[True] / (args.k * one),
-               "sidecar_write_s": write, "sidecar_write_overhead_percent": 100.0 * write / times["auto"]}
+               "ensemble_s": t["auto"], "ratio_ensemble_over_K_members": t["auto"] / (args.k * one),
+               "one_by_one_s": t["False"], "ratio_one_by_one": t["False"] / (args.k * one),
+               "stacked_s": t["True"], "ratio_stacked": t["True"] / (args.k * one),
+               "combine_s": t["combine"], "combine_percent": 100.0 * t["combine"] / t["auto"],
+               "sidecar_write_s": write, "sidecar_write_overhead_percent": 100.0 * write / t["auto"]}
     io.write_json(args.out, results)
     print(results)
 

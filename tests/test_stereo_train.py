@@ -1,7 +1,7 @@
 """Stereo members: the official sequence loss, stereo-safe augmentation, fine-tuning from
 scratch on a tiny synthetic set, starting from an official-layout checkpoint, members per seed
-through the CLI, and the UniMatch ensemble
-writing sidecars — in one process and as a 2-process CPU DDP run (gloo)."""
+through the CLI, and the UniMatch ensemble writing sidecars — in one process and as a 2-process
+CPU DDP run (gloo)."""
 
 from __future__ import annotations
 

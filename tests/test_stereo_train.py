@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -176,5 +177,10 @@ def test_unimatch_ensemble_sidecars_one_process_and_ddp(members):
     np.testing.assert_allclose(side["disparity_mean"], d.mean(0).numpy(), atol=0.5 / manifest["disparity_scale"] + 1e-3)
     var = ((d - d.mean(0)) ** 2).mean(0).numpy()
     np.testing.assert_allclose(side["disparity_var"], var, rtol=2e-4, atol=3e-3)
-    # a rerun writes nothing new
+    # a rerun writes nothing new, also with the member checkpoints moved (same sha256)
     assert "wrote 0 sidecar" in _run([*common, f"data.reader.sidecar_root={one}"], tmp).stdout
+    moved = tmp / "moved"
+    moved.mkdir()
+    paths = [shutil.copy(r["member"], moved / f"member{i}.pth") for i, r in enumerate(runs)]
+    rerun = [*common, f"ensemble.checkpoints=[{','.join(map(str, paths))}]", f"data.reader.sidecar_root={one}"]
+    assert "wrote 0 sidecar" in _run(rerun, tmp).stdout

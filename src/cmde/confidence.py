@@ -27,6 +27,17 @@ from cmde.stereo.ensemble import Ensemble, PairsDataModule, SidecarWriter
 _COMPARED = ("K", "members", "combine", "disparity_scale", "resolution", "source")
 
 
+def _compared(manifest: dict) -> dict:
+    """The manifest fields that decide whether existing sidecars are current. Members are
+    compared without their checkpoint paths: a member checkpoint is identified by its sha256,
+    so moving the files does not invalidate the sidecars."""
+    fields = {k: manifest.get(k) for k in _COMPARED}
+    if isinstance(fields["members"], list):
+        fields["members"] = [{k: v for k, v in m.items() if k != "checkpoint"} if isinstance(m, dict) else m
+                             for m in fields["members"]]
+    return fields
+
+
 def source_fingerprint(reader: DepthReader, pairs: list) -> dict:
     """What the sidecars were computed from: frame count and a hash of every input image's
     relative path and size (plus the benchmark's ``benchmark.json``, if any), so sidecars of a
@@ -63,7 +74,8 @@ def prepare_root(reader: DepthReader, ensemble: Ensemble, overwrite: bool = Fals
               "source": source_fingerprint(reader, pairs)}
     if (root / io.MANIFEST_NAME).is_file():
         existing = io.read_manifest(root)
-        differs = [k for k in _COMPARED if existing.get(k) != io.json_round_trip(wanted[k])]
+        have, want = _compared(existing), _compared(io.json_round_trip(wanted))
+        differs = [k for k in _COMPARED if have[k] != want[k]]
         if differs and not overwrite:
             raise io.DataError(f"sidecars '{root}' were made by another ensemble or from other frames (differs in "
                                f"{differs}); "

@@ -62,3 +62,20 @@ def test_ensemble_batched_and_one_by_one_agree_in_member_order():
 def test_ensemble_rejects_bad_batched_value():
     with pytest.raises(ValueError, match=r"ensemble.batched='yes'"):
         Ensemble([GMStereo("scale1")], batched="yes")
+
+
+def test_out_of_memory_when_stacked_falls_back_to_one_by_one(monkeypatch):
+    members = [GMStereo("scale1", seed=s).eval() for s in (0, 1)]
+    ensemble = Ensemble(members, batched=True)
+    left, right = views(32, 48, batch=1)
+
+    def out_of_memory(*args):
+        raise torch.cuda.OutOfMemoryError("CUDA out of memory (simulated)")
+
+    monkeypatch.setattr("cmde.stereo.stacked.stacked_disparity", out_of_memory)
+    with torch.inference_mode(), pytest.warns(UserWarning, match="one by one"):
+        out = ensemble.member_disparities(left, right)
+    assert ensemble.stacks() == []  # stays one by one for the following batches
+    with torch.inference_mode():
+        direct = torch.stack([m.predict_disparity(left, right)[:, 0] for m in members])
+    assert torch.allclose(out, direct, atol=1e-5)

@@ -26,6 +26,7 @@ import lightning as L
 import numpy as np
 import torch
 from lightning.pytorch.callbacks import BasePredictionWriter
+from lightning.pytorch.utilities import rank_zero_warn
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
@@ -59,7 +60,8 @@ class Ensemble(L.LightningModule):
 
     ``batched``: GMStereo members of one config run as one stacked, vmapped call
     (:mod:`cmde.stereo.stacked`) when True, one by one when False; ``"auto"`` stacks on CUDA
-    only (measured slower on CPU). Other members (SGBM) always run one by one.
+    only (measured slower on CPU). Other members (SGBM) always run one by one. If the stacked
+    call runs out of memory, the ensemble warns and runs its members one by one from then on.
     """
 
     def __init__(self, members: list, min_members: int | None = None, missing_disagreement: float = 4.0,
@@ -96,7 +98,15 @@ class Ensemble(L.LightningModule):
         """K×B×H×W disparities (px, NaN = no answer), in member order."""
         out: list = [None] * len(self.members)
         for group in self.stacks():
-            for i, d in zip(group, stacked.stacked_disparity([self.members[i] for i in group], left, right)):
+            try:
+                disparities = stacked.stacked_disparity([self.members[i] for i in group], left, right)
+            except torch.cuda.OutOfMemoryError:
+                rank_zero_warn("ensemble: out of memory running the members stacked; running them one by one from "
+                               "now on (set ensemble.batched=false to start so)")
+                self.batched = False
+                torch.cuda.empty_cache()
+                break
+            for i, d in zip(group, disparities):
                 out[i] = d
         for i, m in enumerate(self.members):
             if out[i] is None:

@@ -1,14 +1,16 @@
-"""CPU forward latency of cmde's Depth Anything V1 (S and B): fused vs eager attention.
+"""Forward latency of cmde's Depth Anything V1 (S and B): fused vs eager attention.
 
     python benchmarks/bench_depth_anything.py [--out benchmarks/results/depth_anything.json]
-        [--encoders vits vitb] [--runs 7] [--warmup 2] [--threads 2]
+        [--encoders vits vitb] [--runs 7] [--warmup 2] [--threads 2] [--device cpu|cuda] [--bf16]
 
 Random weights, eval mode, no grad, batch 1, at 1×3×266×350 and 1×3×518×518. "fused" is the path
 the model uses (timm attention with ``fused_attn=True`` → ``F.scaled_dot_product_attention``);
 "eager" sets every attention module's ``fused_attn = False`` (softmax(QKᵀ/√d)·V written out).
 The two paths alternate run by run (so both see the same machine load); reports the median and
 minimum of ``--runs`` timed forwards each after ``--warmup`` untimed ones, and the max |Δ| between
-the two paths' outputs. On a shared machine trust the minimum more than the median.
+the two paths' outputs. On a shared machine trust the minimum more than the median. ``--bf16``
+runs the forwards under bf16 autocast (as ``trainer=gpu`` trains); on CUDA each timing ends
+with a device synchronisation.
 """
 
 from __future__ import annotations
@@ -38,17 +40,20 @@ def set_fused(model: torch.nn.Module, fused: bool) -> int:
     return n
 
 
-def latency(model: torch.nn.Module, x: torch.Tensor, runs: int, warmup: int
+def latency(model: torch.nn.Module, x: torch.Tensor, runs: int, warmup: int, bf16: bool = False
             ) -> tuple[dict[str, list[float]], dict[str, torch.Tensor]]:
     """Timed forwards, alternating fused / eager each run so both see the same machine load."""
     times: dict[str, list[float]] = {"fused": [], "eager": []}
     outputs: dict[str, torch.Tensor] = {}
-    with torch.inference_mode():
+    sync = torch.cuda.synchronize if x.is_cuda else (lambda: None)
+    with torch.inference_mode(), torch.autocast(x.device.type, torch.bfloat16, enabled=bf16):
         for i in range(warmup + runs):
             for mode in ("fused", "eager") if i % 2 == 0 else ("eager", "fused"):
                 set_fused(model, mode == "fused")
+                sync()
                 start = time.perf_counter()
-                outputs[mode] = model(x)["depth"]
+                outputs[mode] = model(x)["depth"].float()
+                sync()
                 if i >= warmup:
                     times[mode].append(time.perf_counter() - start)
     set_fused(model, True)
@@ -62,25 +67,29 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=7)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--bf16", action="store_true")
     args = parser.parse_args()
+    device = torch.device(args.device)
     torch.set_num_threads(args.threads)
     results = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
                            "torch": torch.__version__, "timm": timm.__version__,
-                           "loadavg_1min_start": os.getloadavg()[0]},
-               "protocol": f"eval, inference_mode, batch 1, random weights, fused/eager alternating, median and min of {args.runs} "
-                           f"after {args.warmup} warm-up",
+                           "loadavg_1min_start": os.getloadavg()[0], "device": str(device),
+                           "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None},
+               "protocol": f"eval, inference_mode, batch 1, random weights, {'bf16 autocast' if args.bf16 else 'fp32'}, "
+                           f"fused/eager alternating, median and min of {args.runs} after {args.warmup} warm-up",
                "runs": args.runs, "warmup": args.warmup, "results": []}
     for encoder in args.encoders:
         torch.manual_seed(0)
-        model = DepthAnything(encoder, output="relative").eval()
+        model = DepthAnything(encoder, output="relative").eval().to(device)
         with torch.no_grad():  # random init can leave the final ReLU all zero, which would hide any Δ
             model.depth_head.scratch.output_conv2[2].bias.fill_(0.05)
         params = sum(p.numel() for p in model.parameters())
         for h, w in SIZES:
-            x = torch.rand(1, 3, h, w)
+            x = torch.rand(1, 3, h, w, device=device)
             row = {"encoder": encoder, "params": params, "input": [1, 3, h, w]}
             row["attention_modules"] = set_fused(model, True)
-            times, outputs = latency(model, x, args.runs, args.warmup)
+            times, outputs = latency(model, x, args.runs, args.warmup, args.bf16)
             for mode in ("fused", "eager"):
                 row[f"{mode}_median_ms"] = 1000 * statistics.median(times[mode])
                 row[f"{mode}_min_ms"] = 1000 * min(times[mode])

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# The GPU check, as one script (sized for about 5 minutes on one H100; not yet run on one): a CUDA training step in bf16
-# autocast (DAv1 + confidence head and a GMStereo member), the UniMatch ensemble's predict loop
-# stacked and one by one, and the benchmarks with --device cuda. Results land in $OUT
-# (default benchmarks/results/device/): JSON per benchmark and one log.
+# The GPU check, as one script (sized for about 5 minutes on one H100; not yet run on one):
+# a CUDA training step in bf16 autocast (DAv1 + confidence head, and a GMStereo member), the
+# UniMatch ensemble's predict loop stacked and one by one, and the benchmarks with --device
+# cuda. Results land in $OUT (default benchmarks/results/device/): JSON per benchmark, one log.
 #
 # On a machine with torch, lightning, timm, torchmetrics, opencv and tensorboard but no
 # hydra-core / omegaconf, carry them as wheels in .whl/ (built here once, pure Python):

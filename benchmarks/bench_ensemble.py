@@ -81,6 +81,7 @@ def main() -> None:
                "ensemble_s": t["auto"], "ratio_ensemble_over_K_members": t["auto"] / (args.k * one),
                "one_by_one_s": t["False"], "ratio_one_by_one": t["False"] / (args.k * one),
                "stacked_s": t["True"], "ratio_stacked": t["True"] / (args.k * one),
+               "stacked_ran_stacked": modes[True].batched is True,  # False: it ran out of memory
                "combine_s": t["combine"], "combine_percent": 100.0 * t["combine"] / t["auto"],
                "sidecar_write_s": write, "sidecar_write_overhead_percent": 100.0 * write / t["auto"]}
     io.write_json(args.out, results)

@@ -62,6 +62,38 @@ def test_ensemble_batched_and_one_by_one_agree_in_member_order():
 def test_ensemble_rejects_bad_batched_value():
     with pytest.raises(ValueError, match=r"ensemble.batched='yes'"):
         Ensemble([GMStereo("scale1")], batched="yes")
+    with pytest.raises(ValueError, match=r"ensemble.batched=1"):
+        Ensemble([GMStereo("scale1")], batched=1)
+
+
+def test_auto_stacks_on_cuda_and_never_under_autocast(monkeypatch):
+    members = [GMStereo("scale1", seed=s).eval() for s in (0, 1)]
+    auto, forced = Ensemble(members), Ensemble(members, batched=True)
+    monkeypatch.setattr(Ensemble, "device_type", lambda self: "cuda")
+    assert auto.stacks() == [[0, 1]] and forced.stacks() == [[0, 1]]
+    monkeypatch.undo()
+    left, right = views(32, 48, batch=1)
+    with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16):
+        assert forced.stacks() == []  # vmap would skip autocast for convolutions and linear layers
+        under_autocast = forced.member_disparities(left, right)
+        one_by_one = Ensemble(members, batched=False).member_disparities(left, right)
+    assert torch.equal(under_autocast, one_by_one)
+
+
+def test_stacked_weights_are_kept_until_a_member_changes():
+    members = [GMStereo("scale1", seed=s).double().eval() for s in (0, 1)]
+    ensemble = Ensemble(members, batched=True)
+    left, right = views(32, 48, batch=1, dtype=torch.float64)
+    first = ensemble.weights_of([0, 1])
+    assert ensemble.weights_of([0, 1]) is first
+    with torch.no_grad():
+        next(members[1].parameters()).mul_(1.5)  # in place: a new version of the same tensor
+    assert ensemble.weights_of([0, 1]) is not first
+    with torch.inference_mode():
+        out = ensemble.member_disparities(left, right)
+        direct = torch.stack([m.predict_disparity(left, right)[:, 0].float() for m in members])
+    assert torch.allclose(out, direct, atol=1e-5)
+    assert not can_stack([members[0], GMStereo("scale1", seed=1).eval()])  # float64 and float32
 
 
 def test_out_of_memory_when_stacked_falls_back_to_one_by_one(monkeypatch):

@@ -184,3 +184,6 @@ def test_unimatch_ensemble_sidecars_one_process_and_ddp(members):
     paths = [shutil.copy(r["member"], moved / f"member{i}.pth") for i, r in enumerate(runs)]
     rerun = [*common, f"ensemble.checkpoints=[{','.join(map(str, paths))}]", f"data.reader.sidecar_root={one}"]
     assert "wrote 0 sidecar" in _run(rerun, tmp).stdout
+    moved_manifest = io.read_manifest(one)
+    assert [m["checkpoint"] for m in moved_manifest["members"]] == [str(p) for p in paths]
+    assert moved_manifest["created"] == manifest["created"]

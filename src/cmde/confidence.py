@@ -30,7 +30,8 @@ _COMPARED = ("K", "members", "combine", "disparity_scale", "resolution", "source
 def _compared(manifest: dict) -> dict:
     """The manifest fields that decide whether existing sidecars are current. Members are
     compared without their checkpoint paths: a member checkpoint is identified by its sha256,
-    so moving the files does not invalidate the sidecars."""
+    so moving the files does not invalidate the sidecars (the manifest then records the new
+    paths)."""
     fields = {k: manifest.get(k) for k in _COMPARED}
     if isinstance(fields["members"], list):
         fields["members"] = [{k: v for k, v in m.items() if k != "checkpoint"} if isinstance(m, dict) else m
@@ -84,6 +85,8 @@ def prepare_root(reader: DepthReader, ensemble: Ensemble, overwrite: bool = Fals
             trash = root.parent / f".{root.name}.old-{uuid.uuid4().hex[:8]}"
             root.rename(trash)
             shutil.rmtree(trash)
+        elif existing["members"] != io.json_round_trip(wanted["members"]):  # moved checkpoints: record where now
+            io.write_manifest(root, existing | {"members": wanted["members"]})
     if not (root / io.MANIFEST_NAME).is_file():
         io.write_manifest(root, wanted)
     return pairs, float(wanted["disparity_scale"])

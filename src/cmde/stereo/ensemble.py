@@ -20,13 +20,13 @@ frame); :class:`StereoPairs` is the work list, fixed on every rank before any ra
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import lightning as L
 import numpy as np
 import torch
 from lightning.pytorch.callbacks import BasePredictionWriter
-from lightning.pytorch.utilities import rank_zero_warn
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
@@ -60,8 +60,9 @@ class Ensemble(L.LightningModule):
 
     ``batched``: GMStereo members of one config run as one stacked, vmapped call
     (:mod:`cmde.stereo.stacked`) when True, one by one when False; ``"auto"`` stacks on CUDA
-    only (measured slower on CPU). Other members (SGBM) always run one by one. If the stacked
-    call runs out of memory, the ensemble warns and runs its members one by one from then on.
+    only (measured slower on CPU), and never under autocast. Other members (SGBM) always run
+    one by one. If the stacked call runs out of memory, the ensemble warns and runs its members
+    one by one from then on.
     """
 
     def __init__(self, members: list, min_members: int | None = None, missing_disagreement: float = 4.0,
@@ -69,7 +70,7 @@ class Ensemble(L.LightningModule):
         super().__init__()
         if not members:
             raise ValueError("ensemble: expected at least one member")
-        if batched not in (True, False, "auto"):
+        if not (isinstance(batched, bool) or batched == "auto"):
             raise ValueError(f"ensemble.batched={batched!r}: expected true, false or auto")
         self.members = list(members)
         self.torch_members = nn.ModuleList([m for m in self.members if isinstance(m, nn.Module)])
@@ -83,31 +84,55 @@ class Ensemble(L.LightningModule):
             if isinstance(m, GMStereo):
                 groups.setdefault(m.cfg, []).append(i)
         self.stackable = [g for g in groups.values() if stacked.can_stack([self.members[i] for i in g])]
+        self._stacked_weights: dict = {}
 
     def describe(self) -> dict:
         """What the manifest records and a rerun compares."""
         return {"K": len(self.members), "members": [m.describe() for m in self.members],
                 "combine": {"min_members": self.min_members, "missing_disagreement_px": self.missing_disagreement}}
 
+    def device_type(self) -> str:
+        """Where the torch members' weights are ("cpu" when there are none)."""
+        first = next(iter(self.torch_members.parameters()), None)
+        return "cpu" if first is None else first.device.type
+
     def stacks(self) -> list[list[int]]:
-        """The member groups that run as one stacked call on this ensemble's device."""
-        on_cuda = any(p.is_cuda for p in self.torch_members.parameters())
-        return self.stackable if self.batched is True or (self.batched == "auto" and on_cuda) else []
+        """The member groups that run as one stacked call now (none under autocast: see
+        :mod:`cmde.stereo.stacked`)."""
+        device = self.device_type()
+        if self.batched is False or torch.is_autocast_enabled(device):
+            return []
+        return self.stackable if self.batched is True or device == "cuda" else []
+
+    def weights_of(self, group: list[int]) -> dict[str, torch.Tensor]:
+        """The group's stacked weights, kept until a member's weights move or change."""
+        members = [self.members[i] for i in group]
+        key = tuple((p.data_ptr(), p._version) for m in members for p in m.parameters())
+        kept = self._stacked_weights.get(tuple(group))
+        if kept is None or kept[0] != key:
+            kept = (key, stacked.stack_weights(members))
+            self._stacked_weights[tuple(group)] = kept
+        return kept[1]
 
     def member_disparities(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """K×B×H×W disparities (px, NaN = no answer), in member order."""
         out: list = [None] * len(self.members)
+        out_of_memory = False
         for group in self.stacks():
             try:
-                disparities = stacked.stacked_disparity([self.members[i] for i in group], left, right)
+                disparities = stacked.stacked_disparity([self.members[i] for i in group], left, right,
+                                                        self.weights_of(group))
             except torch.cuda.OutOfMemoryError:
-                rank_zero_warn("ensemble: out of memory running the members stacked; running them one by one from "
-                               "now on (set ensemble.batched=false to start so)")
-                self.batched = False
-                torch.cuda.empty_cache()
+                out_of_memory = True
                 break
             for i, d in zip(group, disparities):
                 out[i] = d
+        if out_of_memory:  # outside the except block, so that the failed call's memory is freed
+            warnings.warn(f"ensemble (rank {self.global_rank}): out of memory running the members stacked; running "
+                          "them one by one from now on (ensemble.batched=false starts so)", stacklevel=2)
+            self.batched = False
+            self._stacked_weights.clear()
+            torch.cuda.empty_cache()
         for i, m in enumerate(self.members):
             if out[i] is None:
                 out[i] = m.predict_disparity(left, right)

@@ -12,6 +12,10 @@ the grouped/batched kernels are slower than K plain ones (``benchmarks/bench_ens
 2 threads: scale1 at 384×480 takes 1.75× the time of K single members stacked, 1.05× one by
 one), which is why :class:`cmde.stereo.ensemble.Ensemble` stacks only on CUDA unless told
 otherwise (``batched``). The stacked call holds K members' activations at once.
+
+Not under autocast: inside ``vmap`` convolutions and linear layers skip autocast while other
+ops do not, so a stacked bf16-autocast run would compute in another mix of precisions than the
+members one by one; the ensemble then runs them one by one.
 """
 
 from __future__ import annotations
@@ -26,9 +30,12 @@ from cmde.stereo.unimatch.model import GMStereo, evaluation_views
 
 
 def can_stack(members: list) -> bool:
-    """Whether ``members`` are two or more GMStereo models of one configuration."""
-    return (len(members) >= 2 and all(type(m) is GMStereo for m in members)
-            and len({m.cfg for m in members}) == 1)
+    """Whether ``members`` are two or more GMStereo models of one configuration, with their
+    weights on one device in one dtype."""
+    if len(members) < 2 or not all(type(m) is GMStereo for m in members):
+        return False
+    placements = {(p.device, p.dtype) for m in members for p in m.parameters()}
+    return len({m.cfg for m in members}) == 1 and len(placements) == 1
 
 
 @lru_cache(maxsize=None)
@@ -38,17 +45,21 @@ def _template(config: GMStereoConfig) -> GMStereo:
         return GMStereo(config).eval()
 
 
-def _stacked_state(members: list[GMStereo]) -> dict[str, torch.Tensor]:
+@torch.no_grad()
+def stack_weights(members: list[GMStereo]) -> dict[str, torch.Tensor]:
+    """The members' parameters and buffers, name → K×… tensor (a copy)."""
     states = [dict(m.named_parameters()) | dict(m.named_buffers()) for m in members]
     return {name: torch.stack([s[name] for s in states]) for name in states[0]}
 
 
 @torch.no_grad()
-def stacked_disparity(members: list[GMStereo], left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
-    """K members' ``predict_disparity(left, right)`` in one vmapped call → K×B×1×H×W (px)."""
+def stacked_disparity(members: list[GMStereo], left: torch.Tensor, right: torch.Tensor,
+                      weights: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+    """K members' ``predict_disparity(left, right)`` in one vmapped call → K×B×1×H×W (px).
+    ``weights``: the members' :func:`stack_weights`, if the caller keeps them between calls."""
     if not can_stack(members):
-        raise ValueError("stacked_disparity: expected two or more GMStereo members of one config, got "
-                         f"{[getattr(m, 'config_name', type(m).__name__) for m in members]}")
+        raise ValueError("stacked_disparity: expected two or more GMStereo members of one config on one device "
+                         f"and dtype, got {[getattr(m, 'config_name', type(m).__name__) for m in members]}")
     param = next(members[0].parameters())
     template = _template(members[0].cfg)
     views, crop = evaluation_views(left, right, template.padding_factor, param.device, param.dtype)
@@ -56,5 +67,5 @@ def stacked_disparity(members: list[GMStereo], left: torch.Tensor, right: torch.
     def one(state: dict[str, torch.Tensor]) -> torch.Tensor:
         return functional_call(template, state, views)[-1]
 
-    disparities = torch.vmap(one)(_stacked_state(members))
+    disparities = torch.vmap(one)(stack_weights(members) if weights is None else weights)
     return crop(disparities[:, :, None]).to(left.device)

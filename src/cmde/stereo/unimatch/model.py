@@ -172,7 +172,7 @@ def evaluation_views(left: torch.Tensor, right: torch.Tensor, padding_factor: in
     (ImageNet mean/std, replicate padding centred to a multiple of ``padding_factor``) and the
     function that crops a ``…×H′×W′`` result back to the input's H×W."""
     if left.shape != right.shape or left.dim() != 4 or left.shape[1] != 3:
-        raise ValueError(f"GMStereo.predict_disparity expects two B×3×H×W RGB images of one shape, got "
+        raise ValueError(f"GMStereo: expected left and right as two B×3×H×W RGB images of one shape, got "
                          f"{tuple(left.shape)} and {tuple(right.shape)}")
     mean = torch.tensor(IMAGENET_MEAN, device=device, dtype=dtype).view(1, 3, 1, 1)
     std = torch.tensor(IMAGENET_STD, device=device, dtype=dtype).view(1, 3, 1, 1)

@@ -194,6 +194,15 @@ def test_predict_disparity_any_size(loaded, size):
     assert not model.training
 
 
+@pytest.mark.parametrize("name", NAMES)
+def test_bf16_weights_run(name):
+    """``precision=bf16-true``: every op, the shifted-window attention bias included, follows the weights' dtype."""
+    model = GMStereo(name, seed=0).eval().to(torch.bfloat16)
+    out = model.predict_disparity(*pair(48, 64))
+    assert out.shape == (1, 1, 48, 64) and out.dtype == torch.bfloat16
+    assert bool(torch.isfinite(out).all()) and bool((out >= 0).all())
+
+
 def test_predict_disparity_is_the_official_evaluation_path(loaded):
     """ImageNet normalisation, centred replicate padding, eval forward, crop back."""
     name, model, _ = loaded

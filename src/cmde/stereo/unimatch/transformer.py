@@ -97,7 +97,7 @@ def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tenso
     """softmax(q·kᵀ/√C + bias)·v over the last two axes (any leading batch axes)."""
     scores = torch.matmul(q, k.transpose(-2, -1)) / math.sqrt(q.shape[-1])
     if bias is not None:
-        scores = scores + bias
+        scores = scores + bias.to(scores.dtype)
     return torch.matmul(torch.softmax(scores, dim=-1), v)
 
 

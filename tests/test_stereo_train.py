@@ -15,10 +15,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hydra.utils import instantiate
 
 from cmde import io
+from cmde.config import compose
 from cmde.data.stereokp import StereoKP
 from cmde.stereo.data import StereoAugment, StereoPairsWithDisparity
+from cmde.stereo.ensemble import combine
 from cmde.stereo.module import StereoMember, disparity_errors, sequence_loss
 from cmde.stereo.unimatch import GMStereo, load_unimatch
 from cmde.synth import SynthConfig, generate
@@ -187,3 +190,33 @@ def test_unimatch_ensemble_sidecars_one_process_and_ddp(members):
     moved_manifest = io.read_manifest(one)
     assert [m["checkpoint"] for m in moved_manifest["members"]] == [str(p) for p in paths]
     assert moved_manifest["created"] == manifest["created"]
+
+
+def test_mixed_ensemble_of_gmstereo_and_sgbm_through_the_cli(members):
+    tmp, runs = members
+    root = tmp / "cache" / "sidecars" / "mixed"
+    _run(["-m", "cmde.confidence", f"paths.log_dir={tmp}", *TINY_DATA, "ensemble=mixed",
+          f"ensemble.checkpoints=[{','.join(r['member'] for r in runs)}]", "ensemble.config=scale1", "num_workers=0",
+          "trainer.accelerator=cpu", f"data.reader.sidecar_root={root}"], tmp)
+    manifest = io.read_manifest(root)
+    assert [m["type"] for m in manifest["members"]] == ["unimatch", "unimatch", "sgbm", "sgbm"]
+    assert manifest["K"] == 4 and manifest["combine"]["min_members"] == 2
+    # one frame against the four members run directly and the documented combine rule
+    frame = sorted((tmp / "cache" / "tiny").glob("seq_000/left/*.png"))[0]
+    images = [io.read_image(f) for f in (frame, frame.parent.parent / "right" / frame.name)]
+    left, right = (torch.from_numpy(im).permute(2, 0, 1)[None].float() / 255 for im in images)
+    ensemble = instantiate(compose("confidence", ["ensemble=mixed", "ensemble.config=scale1",
+                                                  f"ensemble.checkpoints=[{','.join(r['member'] for r in runs)}]"]).ensemble)
+    with torch.inference_mode():
+        disparities = ensemble.member_disparities(left, right)[:, 0]
+    rule = manifest["combine"]
+    mean, var = (t.numpy() for t in combine(disparities, rule["min_members"], rule["missing_disagreement_px"]))
+    side = io.read_sidecar(io.sidecar_path(root, frame.relative_to(tmp / "cache" / "tiny")), manifest["disparity_scale"])
+    np.testing.assert_allclose(side["disparity_mean"], mean, atol=0.5 / manifest["disparity_scale"] + 1e-3)
+    np.testing.assert_allclose(side["disparity_var"], var, rtol=2e-4, atol=3e-3)
+    # GMStereo always answers, so every pixel has a label; where SGBM rejects, its missing
+    # answers count as 4 px deviations each: var ≥ (K − n)·4² / K
+    answered = (torch.isfinite(disparities) & (disparities > 0)).sum(0).numpy()
+    assert (side["disparity_mean"] > 0).all() and (answered < 4).mean() > 0.01
+    rejected = answered < 4
+    assert (side["disparity_var"][rejected] >= (4 - answered[rejected]) * 16 / 4 * (1 - 1e-3)).all()

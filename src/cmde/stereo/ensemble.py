@@ -199,9 +199,12 @@ class PairsDataModule(L.LightningDataModule):
 
 
 def unimatch_ensemble(checkpoints: list[str], config: str = "scale2-regrefine3", min_members: int | None = None,
-                      missing_disagreement: float = 4.0, batched: bool | str = "auto") -> Ensemble:
-    """K GMStereo members from their checkpoints (official ``gmstereo-*.pth`` or ``member.pth``)."""
+                      missing_disagreement: float = 4.0, batched: bool | str = "auto",
+                      other_members: list | None = None) -> Ensemble:
+    """K GMStereo members from their checkpoints (official ``gmstereo-*.pth`` or ``member.pth``),
+    followed by ``other_members`` (e.g. SGBM) for a mixed ensemble."""
     if not checkpoints:
         raise ValueError("ensemble.checkpoints: expected a list of member checkpoints, e.g. "
                          "ensemble.checkpoints=[a/member.pth,b/member.pth]")
-    return Ensemble([load_unimatch(path, config) for path in checkpoints], min_members, missing_disagreement, batched)
+    members = [load_unimatch(path, config) for path in checkpoints] + list(other_members or [])
+    return Ensemble(members, min_members, missing_disagreement, batched)

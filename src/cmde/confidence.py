@@ -75,7 +75,8 @@ def prepare_root(reader: DepthReader, ensemble: Ensemble, overwrite: bool = Fals
               "source": source_fingerprint(reader, pairs)}
     if (root / io.MANIFEST_NAME).is_file():
         existing = io.read_manifest(root)
-        have, want = _compared(existing), _compared(io.json_round_trip(wanted))
+        as_written = io.json_round_trip(wanted)
+        have, want = _compared(existing), _compared(as_written)
         differs = [k for k in _COMPARED if have[k] != want[k]]
         if differs and not overwrite:
             raise io.DataError(f"sidecars '{root}' were made by another ensemble or from other frames (differs in "
@@ -85,7 +86,7 @@ def prepare_root(reader: DepthReader, ensemble: Ensemble, overwrite: bool = Fals
             trash = root.parent / f".{root.name}.old-{uuid.uuid4().hex[:8]}"
             root.rename(trash)
             shutil.rmtree(trash)
-        elif existing["members"] != io.json_round_trip(wanted["members"]):  # moved checkpoints: record where now
+        elif existing["members"] != as_written["members"]:  # moved checkpoints: record where now
             io.write_manifest(root, existing | {"members": wanted["members"]})
     if not (root / io.MANIFEST_NAME).is_file():
         io.write_manifest(root, wanted)

@@ -14,9 +14,8 @@ import torch.nn.functional as F
 
 from cmde.module import one_cycle
 from cmde.stereo.unimatch import GMStereo, load_unimatch
+from cmde.stereo.unimatch.model import IMAGENET_MEAN, IMAGENET_STD
 
-IMAGENET_MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
-IMAGENET_STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
 
 
 def sequence_loss(preds: list[torch.Tensor], gt: torch.Tensor, max_disparity: float = 400.0,
@@ -49,7 +48,9 @@ class StereoMember(L.LightningModule):
 
     @staticmethod
     def normalize(rgb: torch.Tensor) -> torch.Tensor:
-        return (rgb - IMAGENET_MEAN.to(rgb)) / IMAGENET_STD.to(rgb)
+        mean, std = (torch.tensor(v, device=rgb.device, dtype=rgb.dtype).view(1, 3, 1, 1)
+                     for v in (IMAGENET_MEAN, IMAGENET_STD))
+        return (rgb - mean) / std
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         preds = self.model(self.normalize(batch["left"]), self.normalize(batch["right"]))

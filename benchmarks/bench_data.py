@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from hydra.utils import instantiate
 
-from cmde import io
+from cmde import files
 from cmde.config import compose
 from cmde.synth import Renderer, SynthConfig, generate, sample_sequence
 
@@ -60,7 +60,7 @@ def main() -> None:
 
         ensemble = instantiate(compose("confidence").ensemble)
         seq = Path(tmp) / "bench" / "seq_000"
-        pairs = [(io.read_image(seq / "left" / f"{i:06d}.png"), io.read_image(seq / "right" / f"{i:06d}.png"))
+        pairs = [(files.read_image(seq / "left" / f"{i:06d}.png"), files.read_image(seq / "right" / f"{i:06d}.png"))
                  for i in range(args.frames)]
         tensors = [tuple(torch.from_numpy(v).permute(2, 0, 1)[None].float() / 255 for v in p) for p in pairs]
         ensemble(*tensors[0])
@@ -72,16 +72,16 @@ def main() -> None:
 
         side_dir = Path(tmp) / "sidecars"
         mean, var = (t[0].numpy() for t in ensemble(*tensors[0]))
-        paths = [io.write_sidecar(side_dir / f"{i:06d}.png", mean, var) for i in range(args.frames)]
-        seconds = timed(lambda i: io.read_sidecar(paths[i], 256.0), args.frames)
+        paths = [files.write_sidecar(side_dir / f"{i:06d}.png", mean, var) for i in range(args.frames)]
+        seconds = timed(lambda i: files.read_sidecar(paths[i], 256.0), args.frames)
         results["sidecar_read_frames_per_s"] = args.frames / seconds
-        seconds = timed(lambda i: io.write_sidecar(paths[i], mean, var), args.frames)
+        seconds = timed(lambda i: files.write_sidecar(paths[i], mean, var), args.frames)
         results["sidecar_write_frames_per_s"] = args.frames / seconds
         results["sidecar_bytes_per_frame"] = int(np.mean([p.stat().st_size for p in paths]))
 
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    io.write_json(out, results)
+    files.write_json(out, results)
     print(json.dumps(results, indent=2))
 
 

@@ -24,7 +24,7 @@ import time
 import timm
 import torch
 
-from cmde import io
+from cmde import files
 from cmde.models import DepthAnything
 
 SIZES = ((266, 350), (518, 518))
@@ -101,7 +101,7 @@ def main() -> None:
                   f"min fused {row['fused_min_ms']:.1f} ms, eager {row['eager_min_ms']:.1f} ms "
                   f"(×{row['eager_over_fused']:.2f}), max|Δ| {row['max_abs_diff_fused_vs_eager']:.2e}", flush=True)
     results["machine"]["loadavg_1min_end"] = os.getloadavg()[0]
-    io.write_json(args.out, results)
+    files.write_json(args.out, results)
     print(f"wrote {args.out}")
 
 

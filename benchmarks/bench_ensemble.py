@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from cmde import io
+from cmde import files
 from cmde.stereo.ensemble import Ensemble, combine
 from cmde.stereo.unimatch import GMStereo
 
@@ -72,7 +72,7 @@ def main() -> None:
                           10 * args.repeat, device)
         mean, var = (x[0].cpu().numpy() for x in e(left, right))
     with tempfile.TemporaryDirectory() as tmp:
-        write = median_times({"write": lambda: io.write_sidecar(Path(tmp) / "frame.png", mean, var)},
+        write = median_times({"write": lambda: files.write_sidecar(Path(tmp) / "frame.png", mean, var)},
                              10 * args.repeat, torch.device("cpu"))["write"]
     one = t["one"]
     results = {"config": args.config, "K": args.k, "size": [h, w], "threads": args.threads, "device": str(device),
@@ -84,7 +84,7 @@ def main() -> None:
                "stacked_ran_stacked": modes[True].batched is True,  # False: it ran out of memory
                "combine_s": t["combine"], "combine_percent": 100.0 * t["combine"] / t["auto"],
                "sidecar_write_s": write, "sidecar_write_overhead_percent": 100.0 * write / t["auto"]}
-    io.write_json(args.out, results)
+    files.write_json(args.out, results)
     print(results)
 
 

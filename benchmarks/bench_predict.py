@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cmde import io
+from cmde import files
 from cmde.confidence import write_sidecars
 from cmde.data.stereokp import StereoKP
 from cmde.stereo.ensemble import unimatch_ensemble
@@ -75,14 +75,14 @@ def main() -> None:
             results["modes"]["stacked" if batched else "one_by_one"] = {
                 "frames_per_s": written / seconds, "seconds": seconds, "frames": written, "warmup_s": warmup_s,
                 "stacks_on_this_device": bool(ensemble.stacks())}
-            scale = io.read_manifest(root)["disparity_scale"]
-            sidecars[batched] = {p.relative_to(root): io.read_sidecar(p, scale) for p in sorted(root.rglob("*.png"))}
+            scale = files.read_manifest(root)["disparity_scale"]
+            sidecars[batched] = {p.relative_to(root): files.read_sidecar(p, scale) for p in sorted(root.rglob("*.png"))}
         a, b = sidecars[False], sidecars[True]
         results["max_abs_diff_mean_px"] = max(float(np.abs(a[k]["disparity_mean"] - b[k]["disparity_mean"]).max())
                                               for k in a)
         results["disparity_quantum_px"] = 1.0 / scale
     results["load_average"] = list(os.getloadavg())
-    io.write_json(args.out, results)
+    files.write_json(args.out, results)
     print(results)
 
 

@@ -21,7 +21,7 @@ import time
 import torch
 import torch.nn.functional as F
 
-from cmde import io
+from cmde import files
 from cmde.stereo.unimatch import CONFIGS, GMStereo
 from cmde.stereo.unimatch.matching import displaced_window_correlation, row_window_correlation
 
@@ -112,7 +112,7 @@ def main() -> None:
             print(f"{threads} thread(s) {h}x{w} correlations: {run['local_correlation']}", flush=True)
             run["load_average_after"] = os.getloadavg()
             results["runs"].append(run)
-    io.write_json(args.out, results)
+    files.write_json(args.out, results)
     print(f"wrote {args.out}")
 
 

@@ -26,9 +26,9 @@ echo "== 1. training steps on CUDA in bf16 autocast (trainer=gpu: precision bf16
 python3 train.py experiment=smoke trainer=gpu paths.log_dir="$logs" trainer.enable_progress_bar=false
 python3 -m cmde.stereo.train trainer.accelerator=gpu +trainer.precision=bf16-mixed trainer.max_steps=20 \
     trainer.val_check_interval=10 trainer.enable_progress_bar=false paths.log_dir="$logs" \
-    stereo_data.augment.crop=[96,160] data.benchmark.sequences=3 data.benchmark.frames=4 \
-    data.benchmark.width=192 data.benchmark.height=128 \
-    data.reader.root='${paths.cache_dir}/tiny' data.reader.sidecar_root='${paths.cache_dir}/sidecars/tiny'
+    stereo_data.augment.crop=[96,160] data.prepare.benchmark.sequences=3 data.prepare.benchmark.frames=4 \
+    data.prepare.benchmark.width=192 data.prepare.benchmark.height=128 \
+    data.root='${paths.cache_dir}/tiny' data.sidecar_root='${paths.cache_dir}/sidecars/tiny'
 python3 -c "import json, sys; [print(f, {k: v for k, v in json.load(open(f)).items() if k != 'config'}) for f in sys.argv[1:]]" \
     "$logs"/train*/runs/*/metrics.json
 

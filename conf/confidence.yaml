@@ -4,7 +4,6 @@ defaults:
   - hydra: default
   - data: synthetic
   - ensemble: sgbm
-  - confidence: default
   - _self_
 
 task_name: confidence

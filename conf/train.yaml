@@ -4,7 +4,7 @@ defaults:
   - paths: default
   - hydra: default
   - data: synthetic
-  - ensemble: sgbm          # labels + confidence of generated data (data.ensemble)
+  - ensemble: sgbm          # labels + confidence of generated data (data.prepare.ensemble)
   - confidence: default
   - model: depth_anything
   - loss: default
@@ -16,6 +16,8 @@ defaults:
   - debug: null
 
 task_name: train
+data:
+  confidence: ${confidence}     # the run's P_c rule (σ, W_ref) goes to the readers
 seed: 42
 test: true                      # test the best checkpoint after training
 ckpt_path: null                 # resume from a Lightning checkpoint

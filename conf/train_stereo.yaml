@@ -3,9 +3,10 @@
 defaults:
   - paths: default
   - hydra: default
-  - data: synthetic
-  - ensemble: sgbm          # only referenced by the data config; stereo training needs no sidecars
-  - confidence: default
+  - data: synthetic         # its preparer renders the benchmark; no ensemble here, so no sidecars
+  - trainer: default
+  - logger: tensorboard
+  - callbacks: stereo
   - _self_
 
 task_name: train_stereo
@@ -24,8 +25,8 @@ member:
 stereo_data:
   _target_: cmde.stereo.data.StereoDataModule
   reader: ${data.reader}
-  benchmark: ${oc.select:data.benchmark,null}   # generated on first use (no sidecars needed)
-  render_workers: ${oc.select:data.render_workers,1}
+  root: ${data.root}
+  prepare: ${oc.select:data.prepare,null}
   batch_size: 4
   num_workers: 2
   augment:
@@ -36,26 +37,9 @@ stereo_data:
     asymmetric_p: 0.2
     vflip_p: 0.1
 
-trainer:
-  _target_: lightning.pytorch.Trainer
-  default_root_dir: ${paths.output_dir}
-  accelerator: auto
-  devices: 1
+trainer:                    # the shared trainer group, run by steps
+  max_epochs: null
   max_steps: 2000
   gradient_clip_val: 1.0
   val_check_interval: 500
   check_val_every_n_epoch: null
-  log_every_n_steps: 10
-  enable_progress_bar: true
-
-logger:
-  _target_: lightning.pytorch.loggers.TensorBoardLogger
-  save_dir: ${paths.output_dir}
-  name: tensorboard
-  version: ""
-  default_hp_metric: false
-
-callbacks:
-  lr_monitor:
-    _target_: lightning.pytorch.callbacks.LearningRateMonitor
-    logging_interval: step

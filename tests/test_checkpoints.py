@@ -13,9 +13,11 @@ import timm
 import torch
 import torch.nn.functional as F
 
-from cmde.io import DataError
-from cmde.models import DepthAnything, OfficialResize, load_depth_anything, official_resize, resize_back
-from cmde.models.checkpoints import compare_keys, infer_encoder, read_state_dict
+from cmde.errors import DataError
+from cmde.data.transforms import OfficialResize, official_resize, resize_back
+from cmde.files.checkpoint import compare_keys, read_state_dict
+from cmde.models import DepthAnything, load_depth_anything
+from cmde.models.checkpoints import infer_encoder
 from cmde.models.depth_anything import SIZES
 
 KEYS = Path(__file__).parent / "fixtures" / "official-keys"
@@ -73,7 +75,7 @@ def test_wrappers_and_prefixes_are_unwrapped(tmp_path):
                              {f"module.{k}": v for k, v in state.items()},
                              {"state_dict": {f"net.{k}": v for k, v in state.items()}, "epoch": 1}]):
         torch.save(obj, tmp_path / f"{i}.pth")
-        assert set(read_state_dict(tmp_path / f"{i}.pth")) == set(state), obj.keys()
+        assert set(read_state_dict(tmp_path / f"{i}.pth", prefixes=("module.", "net."))) == set(state), obj.keys()
 
 
 @pytest.mark.parametrize("case", ["renamed", "missing", "shape"])

@@ -7,14 +7,14 @@ import subprocess
 import sys
 from pathlib import Path
 
-from cmde import io
+from cmde import files
 
 
 def run_cli(tmp_path: Path) -> str:
     cmd = [sys.executable, "-m", "cmde.confidence", f"paths.cache_dir={tmp_path / 'cache'}",
            f"paths.log_dir={tmp_path / 'logs'}",  # keep Hydra's run folder out of the checkout
-           "data.benchmark.sequences=2", "data.benchmark.frames=2", "data.benchmark.width=96",
-           "data.benchmark.height=80", "num_workers=0", "trainer.accelerator=cpu"]
+           "data.prepare.benchmark.sequences=2", "data.prepare.benchmark.frames=2", "data.prepare.benchmark.width=96",
+           "data.prepare.benchmark.height=80", "num_workers=0", "trainer.accelerator=cpu"]
     proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     output = proc.stdout + proc.stderr
     assert proc.returncode == 0, output
@@ -28,10 +28,10 @@ def test_confidence_cli_writes_sidecars_and_resumes(tmp_path: Path) -> None:
     frames = sorted(p.relative_to(bench) for p in bench.glob("seq_*/left/*.png"))
     assert len(frames) == 4  # 2 sequences × 2 frames, every split
     for rel in frames:
-        side = io.read_sidecar(io.sidecar_path(sidecars, rel))
+        side = files.read_sidecar(files.sidecar_path(sidecars, rel))
         assert side["disparity_mean"].shape == (80, 96)
         assert (side["disparity_mean"] > 0).mean() > 0.3
-    manifest = io.read_manifest(sidecars)
+    manifest = files.read_manifest(sidecars)
     assert manifest["K"] == 5 and len(manifest["members"]) == 5
     assert manifest["resolution"] == [96, 80]
     assert re.search(r"wrote 4 sidecar", output), output

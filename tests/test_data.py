@@ -16,12 +16,14 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 import cmde.synth
-from cmde import io
+from cmde import files
 from cmde.config import CONFIG_DIR, compose
-from cmde.confidence import ensure_sidecars
 from cmde.data.sample import check_sample, collate
 from cmde.data.stereokp import StereoKP
 from cmde.data.transforms import Resize, crop, hflip, resize
+from cmde.errors import DataError
+from cmde.label_confidence import ConfidenceRule, label_confidence
+from cmde.prepare import ensure_sidecars
 
 SIGMA, W_REF = 2.0, 320.0  # σ_eff = 2 · 96 / 320 = 0.6 px at the benchmark's width
 MIN_DEPTH, MAX_DEPTH = 1.0, 200.0
@@ -49,7 +51,7 @@ def sidecars(bench) -> Path:
 
 def ensemble_reader(bench: Path, sidecars: Path, **kwargs) -> StereoKP:
     args = dict(split="all", sidecar_root=sidecars, label="ensemble", name="synthetic", min_depth=MIN_DEPTH,
-                max_depth=MAX_DEPTH, sigma=SIGMA, w_ref=W_REF) | kwargs
+                max_depth=MAX_DEPTH, confidence=ConfidenceRule(SIGMA, W_REF)) | kwargs
     return StereoKP(bench, **args)
 
 
@@ -64,7 +66,7 @@ def with_depth(bench, tmp_path) -> Path:
     root = tmp_path / "stereokp"
     shutil.copytree(bench / "seq_000", root / "seq_000", ignore=shutil.ignore_patterns("masks"))
     for gt in sorted((root / "seq_000" / "gt_depth").iterdir()):
-        io.write_depth(root / "seq_000" / "depth" / f"{gt.stem}.png", io.read_depth(gt) * 10.0)
+        files.write_depth(root / "seq_000" / "depth" / f"{gt.stem}.png", files.read_depth(gt) * 10.0)
     return root
 
 
@@ -74,7 +76,7 @@ def with_depth(bench, tmp_path) -> Path:
 def test_sample_fields_from_sidecars(bench, sidecars) -> None:
     reader = ensemble_reader(bench, sidecars)
     assert len(reader) == 6
-    scale = io.read_manifest(sidecars)["disparity_scale"]
+    scale = files.read_manifest(sidecars)["disparity_scale"]
     sigma_eff = SIGMA * 96 / W_REF
     discriminating = False
     for i in range(len(reader)):
@@ -82,23 +84,24 @@ def test_sample_fields_from_sidecars(bench, sidecars) -> None:
         ref = reader.frames[i]
         seq, frame = ref.sequence, ref.frame
         assert s["meta"] == {"dataset": "synthetic", "sequence": seq, "frame": frame}
-        assert set(s) == {"image", "depth", "valid", "variance", "confidence", "eval_depth", "keypoints",
+        assert set(s) == {"image", "depth", "valid", "variance", "confidence", "ensemble", "eval_depth", "keypoints",
                           "camera", "meta"}
+        assert s["ensemble"] is True
 
         image = s["image"]
         assert image.dtype == torch.float32 and image.shape == (3, 80, 96)
         assert 0.0 <= image.min() and image.max() <= 1.0
-        rgb = io.read_image(bench / seq / "left" / f"{frame}.png")
+        rgb = files.read_image(bench / seq / "left" / f"{frame}.png")
         np.testing.assert_allclose(image.permute(1, 2, 0).numpy(), rgb / 255.0, atol=1e-6)
 
-        cal = io.read_calibration(bench / seq / "calibration.yaml")
+        cal = files.read_calibration(bench / seq / "calibration.yaml")
         cam = cmde.synth.sample_sequence(0, int(seq[-3:]), 96, 80).camera
         for key in CAMERA_KEYS:
             assert isinstance(s["camera"][key], float)
             assert s["camera"][key] == pytest.approx(cal[key], rel=1e-12)
             assert s["camera"][key] == pytest.approx(getattr(cam, key), rel=1e-9)
 
-        side = io.read_sidecar(sidecars / seq / "left" / f"{frame}.png", scale)
+        side = files.read_sidecar(sidecars / seq / "left" / f"{frame}.png", scale)
         mean, var = side["disparity_mean"].astype(np.float64), side["disparity_var"]
         with np.errstate(divide="ignore"):
             z = np.where(mean > 0, cal["fx"] * cal["baseline_mm"] / mean, 0.0)
@@ -121,7 +124,7 @@ def test_sample_fields_from_sidecars(bench, sidecars) -> None:
         finite = np.isfinite(var)
         assert (~finite).any()
         np.testing.assert_array_equal(variance[finite], var[finite])
-        assert (variance[~finite] == io.VAR_MAX).all()  # "no confidence" is stored as VAR_MAX
+        assert (variance[~finite] == files.VAR_MAX).all()  # "no confidence" is stored as VAR_MAX
 
         conf = s["confidence"][0].numpy()
         assert s["confidence"].dtype == torch.float32
@@ -130,14 +133,14 @@ def test_sample_fields_from_sidecars(bench, sidecars) -> None:
         unscaled = np.exp(-np.where(finite, var, np.inf).astype(np.float64) / (2 * SIGMA**2))
         discriminating |= bool(np.abs(unscaled - conf).max() > 0.05)
 
-        gt = io.read_depth(bench / seq / "gt_depth" / f"{frame}.tiff")
+        gt = files.read_depth(bench / seq / "gt_depth" / f"{frame}.tiff")
         assert s["eval_depth"].dtype == torch.float32
         expected_eval = np.where((gt > MIN_DEPTH) & (gt < MAX_DEPTH), gt, 0.0)
         np.testing.assert_array_equal(s["eval_depth"][0].numpy(), expected_eval)
 
         kp = s["keypoints"]
         assert kp.dtype == torch.float32 and kp.ndim == 2 and kp.shape[1] == 3
-        entry = io.read_json(bench / seq / "keypoints.json")["frames"][frame]
+        entry = files.read_json(bench / seq / "keypoints.json")["frames"][frame]
         both = [i for i, (l, r) in enumerate(zip(entry["left"], entry["right"])) if l is not None and r is not None]
         assert len(kp) == len(both) > 0
         for row, k in zip(kp.numpy(), both):
@@ -164,21 +167,22 @@ def test_labels_from_depth_files_without_sidecars(with_depth) -> None:
         reader = StereoKP(with_depth, label=label, depth_scale=0.1, max_depth=MAX_DEPTH)
         assert reader.dataset == "stereokp" and len(reader) == 3
         s = reader[1]
-        gt = io.read_depth(with_depth / "seq_000" / "gt_depth" / "000001.tiff")
+        gt = files.read_depth(with_depth / "seq_000" / "gt_depth" / "000001.tiff")
         valid = s["valid"][0].numpy()
         assert valid.mean() > 0.99
         np.testing.assert_allclose(s["depth"][0].numpy()[valid], gt[valid], atol=0.05 + 1e-4)
         assert (s["variance"] == 0).all() and s["variance"].dtype == torch.float32
         assert (s["confidence"] == 1).all() and s["confidence"].dtype == torch.float32
+        assert s["ensemble"] is False
         assert s["meta"] == {"dataset": "stereokp", "sequence": "seq_000", "frame": "000001"}
 
 
 def test_label_ensemble_without_sidecars_is_a_data_error(bench, with_depth) -> None:
-    with pytest.raises(io.DataError, match="sidecar"):
+    with pytest.raises(DataError, match="sidecar"):
         StereoKP(bench, split="all", label="ensemble")[0]
-    with pytest.raises(io.DataError, match="sidecar"):  # no depth files and no sidecar root
+    with pytest.raises(DataError, match="sidecar"):  # no depth files and no sidecar root
         StereoKP(bench, split="all", label="auto")[0]
-    with pytest.raises(io.DataError, match="sidecar"):  # depth files do not make label='ensemble' work
+    with pytest.raises(DataError, match="sidecar"):  # depth files do not make label='ensemble' work
         StereoKP(with_depth, label="ensemble")[0]
     with pytest.raises(ValueError):
         StereoKP(bench, split="all", label="stereo")
@@ -191,7 +195,7 @@ def test_missing_sidecar_names_file_and_command(bench, sidecars, tmp_path) -> No
     victim.unlink()
     reader = ensemble_reader(bench, root)
     reader[0]  # other frames still load
-    with pytest.raises(io.DataError) as info:
+    with pytest.raises(DataError) as info:
         reader[len(reader) - 1]
     message = str(info.value)
     assert str(victim) in message
@@ -207,15 +211,14 @@ def test_resize_scales_variance_camera_and_keypoints(sample) -> None:
         sx, sy = new_w / w, new_h / h
         s = dict(sample)
         s["variance"] = torch.full((1, h, w), 0.3)
-        sigma_eff = SIGMA * w / W_REF
-        s["confidence"] = io.confidence_from_variance(s["variance"], sigma_eff)
+        s["confidence"] = torch.from_numpy(label_confidence(s["variance"], SIGMA, w, W_REF))
         out = resize(s, new_h, new_w)
         check_sample(out)
         for key in ("image", "depth", "valid", "variance", "confidence", "eval_depth"):
             assert out[key].shape[-2:] == (new_h, new_w) and out[key].dtype == sample[key].dtype, key
         torch.testing.assert_close(out["variance"], torch.full((1, new_h, new_w), 0.3 * sx**2))
         # P_c needs no recomputation: the scaled variance with the scaled σ_eff gives the same P_c
-        recomputed = io.confidence_from_variance(out["variance"], SIGMA * new_w / W_REF)
+        recomputed = torch.from_numpy(label_confidence(out["variance"], SIGMA, new_w, W_REF))
         torch.testing.assert_close(out["confidence"], recomputed, atol=1e-6, rtol=0)
 
         cam, cam0 = out["camera"], sample["camera"]
@@ -316,7 +319,7 @@ def test_resize_to_multiples_of_14(sample) -> None:
 
 def test_missing_root(tmp_path) -> None:
     missing = tmp_path / "nowhere"
-    with pytest.raises(io.DataError) as info:
+    with pytest.raises(DataError) as info:
         StereoKP(missing)
     assert str(missing) in str(info.value)
 
@@ -324,10 +327,10 @@ def test_missing_root(tmp_path) -> None:
 def test_empty_split(with_depth) -> None:
     (with_depth / "splits").mkdir()
     (with_depth / "splits" / "train.txt").write_text("\n")
-    with pytest.raises(io.DataError) as info:
+    with pytest.raises(DataError) as info:
         StereoKP(with_depth, split="train")
     assert str(with_depth) in str(info.value) and "train" in str(info.value)
-    with pytest.raises(io.DataError) as info:  # no listing for this split
+    with pytest.raises(DataError) as info:  # no listing for this split
         StereoKP(with_depth, split="val")
     assert str(with_depth / "splits" / "val.txt") in str(info.value)
 
@@ -335,17 +338,17 @@ def test_empty_split(with_depth) -> None:
 def test_empty_sequence_folder(with_depth) -> None:
     for p in (with_depth / "seq_000" / "left").iterdir():
         p.unlink()
-    with pytest.raises(io.DataError) as info:
+    with pytest.raises(DataError) as info:
         StereoKP(with_depth)
     assert str(with_depth) in str(info.value)
 
 
 def test_depth_file_of_wrong_size(with_depth) -> None:
     bad = with_depth / "seq_000" / "depth" / "000001.png"
-    io.write_depth(bad, np.full((40, 48), 500.0, np.float32))
+    files.write_depth(bad, np.full((40, 48), 500.0, np.float32))
     reader = StereoKP(with_depth, label="depth", depth_scale=0.1, max_depth=MAX_DEPTH)
     reader[0]
-    with pytest.raises(io.DataError) as info:
+    with pytest.raises(DataError) as info:
         reader[1]
     assert str(bad) in str(info.value)
 
@@ -354,14 +357,14 @@ def test_corrupt_image(with_depth) -> None:
     bad = with_depth / "seq_000" / "left" / "000002.png"
     bad.write_bytes(np.random.default_rng(0).integers(0, 256, 2000, dtype=np.uint8).tobytes())
     reader = StereoKP(with_depth, label="depth", depth_scale=0.1, max_depth=MAX_DEPTH)
-    with pytest.raises(io.DataError) as info:
+    with pytest.raises(DataError) as info:
         reader[2]
     assert str(bad) in str(info.value)
 
 
 def test_depth_scale_leaving_no_valid_pixel(with_depth) -> None:
     reader = StereoKP(with_depth, label="depth", depth_scale=1e-4, max_depth=MAX_DEPTH, name="hand")
-    with pytest.raises(io.DataError) as info:
+    with pytest.raises(DataError) as info:
         reader[0]
     message = str(info.value)
     assert "hand" in message and "seq_000" in message and "000000" in message
@@ -400,17 +403,17 @@ def _tree(root: Path) -> dict[str, int]:
 
 def test_datamodule_from_config(tmp_path) -> None:
     cfg = compose("confidence", overrides=[
-        f"paths.cache_dir={tmp_path}", "data.benchmark.sequences=3", "data.benchmark.frames=2",
-        "data.benchmark.width=96", "data.benchmark.height=80", "data.num_workers=0", "data.batch_size=2"])
+        f"paths.cache_dir={tmp_path}", "data.prepare.benchmark.sequences=3", "data.prepare.benchmark.frames=2",
+        "data.prepare.benchmark.width=96", "data.prepare.benchmark.height=80", "data.num_workers=0", "data.batch_size=2"])
     dm = instantiate(cfg.data)
-    assert dm.ensemble is not None and len(dm.ensemble.members) == 5
+    assert dm.prepare.ensemble is not None and len(dm.prepare.ensemble.members) == 5
     dm.prepare_data()
     bench, sidecars = tmp_path / "synthetic", tmp_path / "sidecars" / "synthetic"
     frames = sorted(str(p.relative_to(bench)) for p in bench.glob("seq_*/left/*.png"))
     assert len(frames) == 6
     written = _tree(sidecars)
-    assert set(written) == {io.MANIFEST_NAME} | set(frames)
-    assert io.read_manifest(sidecars)["resolution"] == [96, 80]
+    assert set(written) == {files.MANIFEST_NAME} | set(frames)
+    assert files.read_manifest(sidecars)["resolution"] == [96, 80]
     before = _tree(tmp_path)
 
     dm2 = instantiate(cfg.data)

@@ -19,10 +19,12 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 import cmde.synth
-from cmde import io
+from cmde import files
 from cmde.config import CONFIG_DIR
-from cmde.confidence import write_sidecars
 from cmde.data.stereokp import StereoKP
+from cmde.errors import DataError
+from cmde.label_confidence import label_confidence
+from cmde.prepare import stereo_pairs, write_sidecars
 from cmde.stereo.ensemble import Ensemble, combine
 from cmde.stereo.sgbm import SGBM
 
@@ -176,15 +178,15 @@ def test_ensemble_rejects_bad_configuration() -> None:
 def test_sidecars_equal_members_run_directly(written, ensemble, bench) -> None:
     reader, root, count = written
     assert count == len(reader) == 6
-    manifest = io.read_manifest(root)
+    manifest = files.read_manifest(root)
     scale = manifest["disparity_scale"]
     assert scale == 256.0
     n_inf = n_checked = 0
-    for left, right, sidecar in reader.stereo_pairs():
+    for left, right, sidecar in stereo_pairs(reader):
         assert sidecar.is_file(), sidecar
-        l_img, r_img = io.read_image(left), io.read_image(right)
+        l_img, r_img = files.read_image(left), files.read_image(right)
         ref_mean, ref_var = members_direct(ensemble, l_img, r_img)
-        side = io.read_sidecar(sidecar)  # scale from the manifest
+        side = files.read_sidecar(sidecar)  # scale from the manifest
         mean, var = side["disparity_mean"], side["disparity_var"]
         assert mean.shape == var.shape == l_img.shape[:2]
 
@@ -193,8 +195,8 @@ def test_sidecars_equal_members_run_directly(written, ensemble, bench) -> None:
         np.testing.assert_allclose(mean[labelled], ref_mean[labelled], rtol=0, atol=0.5 / scale + 1e-6)
         assert (mean[~labelled] == 0).all()
 
-        no_conf = ~np.isfinite(ref_var) | (ref_var >= io.VAR_MAX)
-        tiny = ref_var < io.VAR_MIN
+        no_conf = ~np.isfinite(ref_var) | (ref_var >= files.VAR_MAX)
+        tiny = ref_var < files.VAR_MIN
         normal = ~no_conf & ~tiny
         assert np.isposinf(var[no_conf]).all()
         assert (var[tiny] == 0).all()
@@ -213,11 +215,11 @@ def test_sidecars_equal_members_run_directly(written, ensemble, bench) -> None:
 
 def test_manifest_records_the_ensemble(written, ensemble, bench) -> None:
     reader, root, _ = written
-    manifest = io.read_manifest(root)
-    assert manifest["format_version"] == io.SIDECAR_FORMAT_VERSION
+    manifest = files.read_manifest(root)
+    assert manifest["format_version"] == files.SIDECAR_FORMAT_VERSION
     assert "created" in manifest
     assert manifest["K"] == 5
-    assert manifest["members"] == io.json_round_trip([m.describe() for m in ensemble.members])
+    assert manifest["members"] == files.json_round_trip([m.describe() for m in ensemble.members])
     assert [m["block_size"] for m in manifest["members"]] == [3, 5, 7, 9, 11]
     assert manifest["combine"] == {"min_members": 3, "missing_disagreement_px": 4.0}
     assert manifest["disparity_scale"] == 256.0
@@ -225,7 +227,7 @@ def test_manifest_records_the_ensemble(written, ensemble, bench) -> None:
     assert manifest["dataset"]["name"] == "synthetic"
     # exactly one sidecar per frame, mirroring the frame's path, plus the manifest; no temp files
     expected = {f"{seq}/left/{frame:06d}.png" for seq in ("seq_000", "seq_001") for frame in range(3)}
-    assert set(sidecar_files(root)) == expected | {io.MANIFEST_NAME}
+    assert set(sidecar_files(root)) == expected | {files.MANIFEST_NAME}
     assert temp_files(root) == []
     # a sidecar is one 16-bit PNG of 2H × W
     raw = cv2.imread(str(root / "seq_000/left/000000.png"), cv2.IMREAD_UNCHANGED)
@@ -241,14 +243,14 @@ def test_rerun_writes_nothing_and_a_deleted_sidecar_is_rewritten(bench, ensemble
     assert sidecar_files(root) == before  # no file touched, manifest included
 
     victim = root / "seq_001" / "left" / "000001.png"
-    victim_content = io.read_sidecar(victim)
+    victim_content = files.read_sidecar(victim)
     victim.unlink()
     assert write_sidecars(reader, ensemble, trainer=CPU) == 1
     after = sidecar_files(root)
     assert set(after) == set(before)
     changed = {k for k in after if after[k] != before[k]}
     assert changed == {"seq_001/left/000001.png"}
-    again = io.read_sidecar(victim)
+    again = files.read_sidecar(victim)
     np.testing.assert_array_equal(again["disparity_mean"], victim_content["disparity_mean"])
     np.testing.assert_array_equal(again["disparity_var"], victim_content["disparity_var"])
 
@@ -261,13 +263,13 @@ def test_sidecars_of_another_ensemble_are_refused_unless_overwrite(bench, ensemb
 
     other_members = [SGBM(block_size=b) for b in (3, 5, 7, 9, 13)]
     other = Ensemble(other_members, min_members=3, missing_disagreement=4.0)
-    with pytest.raises(io.DataError) as info:
+    with pytest.raises(DataError) as info:
         write_sidecars(reader, other, trainer=CPU)
     message = str(info.value)
     assert str(root) in message and "overwrite" in message
     assert "['members']" in message  # only the members differ (K, combine, scale, resolution agree)
 
-    with pytest.raises(io.DataError) as info:
+    with pytest.raises(DataError) as info:
         write_sidecars(reader, make_ensemble(min_members=4), trainer=CPU)
     assert "['combine']" in str(info.value)
     assert sidecar_files(root) == before  # a refusal touches nothing
@@ -276,10 +278,10 @@ def test_sidecars_of_another_ensemble_are_refused_unless_overwrite(bench, ensemb
     after = sidecar_files(root)
     assert set(after) == set(before)
     assert all(after[k] > before[k] for k in before)  # every file rewritten
-    assert io.read_manifest(root)["members"] == io.json_round_trip([m.describe() for m in other_members])
-    left, right, sidecar = reader.stereo_pairs()[0]
-    ref_mean, _ = members_direct(other, io.read_image(left), io.read_image(right))
-    np.testing.assert_allclose(io.read_sidecar(sidecar)["disparity_mean"], ref_mean, atol=0.5 / 256 + 1e-6)
+    assert files.read_manifest(root)["members"] == files.json_round_trip([m.describe() for m in other_members])
+    left, right, sidecar = stereo_pairs(reader)[0]
+    ref_mean, _ = members_direct(other, files.read_image(left), files.read_image(right))
+    np.testing.assert_allclose(files.read_sidecar(sidecar)["disparity_mean"], ref_mean, atol=0.5 / 256 + 1e-6)
     # and the new root is now the accepted one
     assert write_sidecars(reader, other, trainer=CPU) == 0
 
@@ -297,17 +299,17 @@ def test_interrupted_sidecar_write_leaves_no_partial_file(bench, ensemble, writt
             raise RuntimeError("simulated crash during a sidecar write")
         return real_imwrite(path, data, *args)
 
-    monkeypatch.setattr(io.cv2, "imwrite", failing_imwrite)
+    monkeypatch.setattr(cv2, "imwrite", failing_imwrite)
     with pytest.raises(RuntimeError, match="simulated crash"):
         write_sidecars(reader, ensemble, trainer=CPU)
     monkeypatch.undo()
 
     assert len(calls) == 3
     assert all(".tmp-" in Path(p).name for p in calls)  # writes went to temp names, not final ones
-    pairs = reader.stereo_pairs()
+    pairs = stereo_pairs(reader)
     done, failed = [p[2] for p in pairs[:2]], pairs[2][2]
     for path in done:  # earlier frames: complete, decodable files
-        assert io.read_sidecar(path)["disparity_mean"].shape == (80, 96)
+        assert files.read_sidecar(path)["disparity_mean"].shape == (80, 96)
     assert not failed.exists()
     assert not any(p[2].exists() for p in pairs[3:])
     assert temp_files(root) == []
@@ -317,8 +319,8 @@ def test_interrupted_sidecar_write_leaves_no_partial_file(bench, ensemble, writt
     assert {p: p.stat().st_mtime_ns for p in done} == mtimes
     _, complete_root, _ = written
     for _, _, path in pairs:  # identical to an uninterrupted run
-        ref = io.read_sidecar(complete_root / path.relative_to(root))
-        got = io.read_sidecar(path)
+        ref = files.read_sidecar(complete_root / path.relative_to(root))
+        got = files.read_sidecar(path)
         np.testing.assert_array_equal(got["disparity_mean"], ref["disparity_mean"])
         np.testing.assert_array_equal(got["disparity_var"], ref["disparity_var"])
     assert temp_files(root) == []
@@ -347,7 +349,7 @@ def test_ensemble_failing_mid_run_resumes(bench, tmp_path) -> None:
     flaky = Ensemble([members[0], _FailsOnSecondBatch(members[1])], min_members=1)
     with pytest.raises(RuntimeError, match="batch 2"):
         write_sidecars(reader, flaky, batch_size=2, trainer=CPU)
-    pairs = reader.stereo_pairs()
+    pairs = stereo_pairs(reader)
     assert all(p[2].is_file() for p in pairs[:2])  # batch 1 (two frames) was written
     assert not any(p[2].exists() for p in pairs[2:])
     assert temp_files(root) == []
@@ -360,13 +362,13 @@ def test_confidence_from_sidecar_matches_in_memory(written, ensemble) -> None:
     sigmas = np.geomspace(0.05, 5.0, 21)
     worst = 0.0
     informative = False
-    for left, right, sidecar in reader.stereo_pairs():
-        _, var_mem = ensemble(as_batch(io.read_image(left)), as_batch(io.read_image(right)))
+    for left, right, sidecar in stereo_pairs(reader):
+        _, var_mem = ensemble(as_batch(files.read_image(left)), as_batch(files.read_image(right)))
         var_mem = var_mem[0].numpy()
-        var_read = io.read_sidecar(sidecar)["disparity_var"]
+        var_read = files.read_sidecar(sidecar)["disparity_var"]
         for sigma in sigmas:
-            p_mem = io.confidence_from_variance(var_mem, sigma)
-            p_read = io.confidence_from_variance(var_read, sigma)
+            p_mem = label_confidence(var_mem, sigma, width=640, w_ref=640)  # σ_eff = σ
+            p_read = label_confidence(var_read, sigma, width=640, w_ref=640)
             worst = max(worst, float(np.abs(p_mem - p_read).max()))
             informative |= bool(((p_mem > 0.05) & (p_mem < 0.95)).any())
     assert informative  # P_c is not trivially 0/1 for these σ
@@ -405,8 +407,8 @@ def test_sgbm_rejects_with_nan() -> None:
 
 
 def test_sgbm_nan_and_positive_on_a_synthetic_frame(bench) -> None:
-    left = io.read_image(bench / "seq_000/left/000000.png")
-    right = io.read_image(bench / "seq_000/right/000000.png")
+    left = files.read_image(bench / "seq_000/left/000000.png")
+    right = files.read_image(bench / "seq_000/right/000000.png")
     for member in make_ensemble().members:
         disp = member(left, right)
         finite = np.isfinite(disp)

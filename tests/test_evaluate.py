@@ -13,7 +13,7 @@ import pytest
 import torch
 from hydra.utils import instantiate
 
-from cmde import io
+from cmde import files
 from cmde.config import compose
 from cmde.synth import SynthConfig, generate
 
@@ -33,12 +33,13 @@ def test_evaluate_two_datasets_writes_one_table(tmp_path):
     (ckpt,) = tmp_path.glob("logs/train/runs/*/checkpoints/last.ckpt")
     fixture = generate(tmp_path / "stereokp", SynthConfig(sequences=2, frames=2, width=128, height=96, seed=5))
     for gt in fixture.glob("seq_*/gt_depth/*.tiff"):  # a StereoKP copy with depth labels, no sidecars
-        io.write_depth(gt.parent.parent / "depth" / f"{gt.stem}.png", io.read_depth(gt))
+        files.write_depth(gt.parent.parent / "depth" / f"{gt.stem}.png", files.read_depth(gt))
     proc = _run(["-m", "cmde.evaluate", f"ckpt={ckpt}", "data=[synthetic,stereokp]", f"paths.log_dir={tmp_path}/logs",
-                 "+synthetic.benchmark.sequences=3", "+synthetic.benchmark.frames=4", "+synthetic.benchmark.width=128",
-                 "+synthetic.benchmark.height=96", "+synthetic.reader.root=${paths.cache_dir}/synthetic-smoke",
-                 "+synthetic.reader.sidecar_root=${paths.cache_dir}/sidecars/synthetic-smoke",
-                 "+synthetic.num_workers=0", f"+stereokp.reader.root={fixture}", "+stereokp.reader.sidecar_root=null",
+                 "+synthetic.prepare.benchmark.sequences=3", "+synthetic.prepare.benchmark.frames=4",
+                 "+synthetic.prepare.benchmark.width=128", "+synthetic.prepare.benchmark.height=96",
+                 "+synthetic.root=${paths.cache_dir}/synthetic-smoke",
+                 "+synthetic.sidecar_root=${paths.cache_dir}/sidecars/synthetic-smoke",
+                 "+synthetic.num_workers=0", f"+stereokp.root={fixture}", "+stereokp.sidecar_root=null",
                  "+stereokp.num_workers=0", "alignment=scale_shift"], tmp_path)
     (out_dir,) = {p.parent for p in tmp_path.glob("logs/evaluate/runs/*/results.json")}
     rows = json.loads((out_dir / "results.json").read_text())["rows"]

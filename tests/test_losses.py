@@ -69,8 +69,28 @@ def test_edge_aware_smoothness_hand_computed():
     pred = 1.0 / torch.tensor([[[[1.0, 2.0], [1.0, 2.0]]]])  # inverse depth [[1, 2], [1, 2]], mean 1.5
     image = torch.zeros(1, 3, 2, 2)
     image[..., :, 1] = 0.5  # an edge between the columns: weight exp(−0.5) on x-gradients
-    expected = (1 / 1.5) * math.exp(-0.5) + 0.0  # mean over the two x-gradients; y-gradients are 0
-    assert edge_aware_smoothness(pred, image).item() == pytest.approx(expected, rel=1e-5)
+    mask = torch.ones_like(pred, dtype=torch.bool)
+    # two x-gradients of |2 − 1| / 1.5 each (y-gradients are 0), summed, over 4 valid pixels
+    expected = 2 * (1 / 1.5) * math.exp(-0.5) / 4
+    assert edge_aware_smoothness(pred, image, mask).item() == pytest.approx(expected, rel=1e-5)
+
+
+def test_edge_aware_smoothness_honours_the_mask():
+    """Invalid pixels neither count nor normalise: the loss on a masked map equals the loss on
+    the valid part alone (normalised by the 30 valid pixels, not all 48), whatever the
+    prediction is at invalid pixels."""
+    torch.manual_seed(0)
+    pred = torch.rand(1, 1, 6, 8) * 50 + 20
+    image = torch.rand(1, 3, 6, 8)
+    mask = torch.zeros(1, 1, 6, 8, dtype=torch.bool)
+    mask[..., :, :5] = True  # the left 5 columns are valid
+    masked = edge_aware_smoothness(pred, image, mask)
+    alone = edge_aware_smoothness(pred[..., :5], image[..., :5], mask[..., :5])
+    assert masked.item() == pytest.approx(alone.item(), rel=1e-6)
+    scrambled = pred.clone()
+    scrambled[..., 5:] = torch.rand(1, 1, 6, 3) * 1000 + 1
+    assert edge_aware_smoothness(scrambled, image, mask).item() == pytest.approx(masked.item(), rel=1e-6)
+    assert edge_aware_smoothness(pred, image, torch.zeros_like(mask)).item() == 0.0
 
 
 def test_confidence_bce_soft_target():

@@ -17,7 +17,7 @@ import pytest
 import torch
 from hydra.utils import instantiate
 
-from cmde import io
+from cmde import files
 from cmde.config import compose
 from cmde.data.stereokp import StereoKP
 from cmde.stereo.data import StereoAugment, StereoPairsWithDisparity
@@ -99,9 +99,9 @@ def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     return proc
 
 
-TINY_DATA = ["data.benchmark.sequences=3", "data.benchmark.frames=2", "data.benchmark.width=96",
-             "data.benchmark.height=64", "data.reader.root=${paths.cache_dir}/tiny",
-             "data.reader.sidecar_root=${paths.cache_dir}/sidecars/tiny"]
+TINY_DATA = ["data.prepare.benchmark.sequences=3", "data.prepare.benchmark.frames=2", "data.prepare.benchmark.width=96",
+             "data.prepare.benchmark.height=64", "data.root=${paths.cache_dir}/tiny",
+             "data.sidecar_root=${paths.cache_dir}/sidecars/tiny"]
 
 
 def official_training_checkpoint(path: Path) -> Path:
@@ -158,36 +158,36 @@ def test_unimatch_ensemble_sidecars_one_process_and_ddp(members):
               "trainer.accelerator=cpu"]
     one = tmp / "cache" / "sidecars" / "one"
     two = tmp / "cache" / "sidecars" / "two"
-    _run([*common, f"data.reader.sidecar_root={one}"], tmp)
-    _run([*common, f"data.reader.sidecar_root={two}", "trainer.devices=2", "trainer.strategy=ddp"], tmp)
-    manifest = io.read_manifest(one)
+    _run([*common, f"data.sidecar_root={one}"], tmp)
+    _run([*common, f"data.sidecar_root={two}", "trainer.devices=2", "trainer.strategy=ddp"], tmp)
+    manifest = files.read_manifest(one)
     assert manifest["K"] == 2 and [m["seed"] for m in manifest["members"]] == [0, 1]
     assert all(m["type"] == "unimatch" and len(m["checkpoint_sha256"]) == 64 for m in manifest["members"])
     scale = manifest["disparity_scale"]
-    first = {p.relative_to(one): io.read_sidecar(p, scale) for p in sorted(one.rglob("*.png"))}
-    second = {p.relative_to(two): io.read_sidecar(p, scale) for p in sorted(two.rglob("*.png"))}
+    first = {p.relative_to(one): files.read_sidecar(p, scale) for p in sorted(one.rglob("*.png"))}
+    second = {p.relative_to(two): files.read_sidecar(p, scale) for p in sorted(two.rglob("*.png"))}
     assert len(first) == 3 * 2 and first.keys() == second.keys()
     for key in first:  # the same sidecars, up to float round-off between 1 and 2 processes
         np.testing.assert_allclose(first[key]["disparity_mean"], second[key]["disparity_mean"], atol=2.0 / scale)
         np.testing.assert_allclose(first[key]["disparity_var"], second[key]["disparity_var"], rtol=1e-2, atol=1e-5)
     # the sidecars equal the members run directly on a frame
     frame = sorted((tmp / "cache" / "tiny").glob("seq_000/left/*.png"))[0]
-    left = torch.from_numpy(io.read_image(frame)).permute(2, 0, 1)[None].float() / 255
-    right = torch.from_numpy(io.read_image(frame.parent.parent / "right" / frame.name)).permute(2, 0, 1)[None].float() / 255
+    left = torch.from_numpy(files.read_image(frame)).permute(2, 0, 1)[None].float() / 255
+    right = torch.from_numpy(files.read_image(frame.parent.parent / "right" / frame.name)).permute(2, 0, 1)[None].float() / 255
     d = torch.stack([load_unimatch(r["member"], "scale1").predict_disparity(left, right)[0, 0] for r in runs])
-    side = io.read_sidecar(io.sidecar_path(one, frame.relative_to(tmp / "cache" / "tiny")), manifest["disparity_scale"])
+    side = files.read_sidecar(files.sidecar_path(one, frame.relative_to(tmp / "cache" / "tiny")), manifest["disparity_scale"])
     # (up to the format's precision and float round-off between this process and the CLI's threads)
     np.testing.assert_allclose(side["disparity_mean"], d.mean(0).numpy(), atol=0.5 / manifest["disparity_scale"] + 1e-3)
     var = ((d - d.mean(0)) ** 2).mean(0).numpy()
     np.testing.assert_allclose(side["disparity_var"], var, rtol=2e-4, atol=3e-3)
     # a rerun writes nothing new, also with the member checkpoints moved (same sha256)
-    assert "wrote 0 sidecar" in _run([*common, f"data.reader.sidecar_root={one}"], tmp).stdout
+    assert "wrote 0 sidecar" in _run([*common, f"data.sidecar_root={one}"], tmp).stdout
     moved = tmp / "moved"
     moved.mkdir()
     paths = [shutil.copy(r["member"], moved / f"member{i}.pth") for i, r in enumerate(runs)]
-    rerun = [*common, f"ensemble.checkpoints=[{','.join(map(str, paths))}]", f"data.reader.sidecar_root={one}"]
+    rerun = [*common, f"ensemble.checkpoints=[{','.join(map(str, paths))}]", f"data.sidecar_root={one}"]
     assert "wrote 0 sidecar" in _run(rerun, tmp).stdout
-    moved_manifest = io.read_manifest(one)
+    moved_manifest = files.read_manifest(one)
     assert [m["checkpoint"] for m in moved_manifest["members"]] == [str(p) for p in paths]
     assert moved_manifest["created"] == manifest["created"]
 
@@ -197,13 +197,13 @@ def test_mixed_ensemble_of_gmstereo_and_sgbm_through_the_cli(members):
     root = tmp / "cache" / "sidecars" / "mixed"
     _run(["-m", "cmde.confidence", f"paths.log_dir={tmp}", *TINY_DATA, "ensemble=mixed",
           f"ensemble.checkpoints=[{','.join(r['member'] for r in runs)}]", "ensemble.config=scale1", "num_workers=0",
-          "trainer.accelerator=cpu", f"data.reader.sidecar_root={root}"], tmp)
-    manifest = io.read_manifest(root)
+          "trainer.accelerator=cpu", f"data.sidecar_root={root}"], tmp)
+    manifest = files.read_manifest(root)
     assert [m["type"] for m in manifest["members"]] == ["unimatch", "unimatch", "sgbm", "sgbm"]
     assert manifest["K"] == 4 and manifest["combine"]["min_members"] == 2
     # one frame against the four members run directly and the documented combine rule
     frame = sorted((tmp / "cache" / "tiny").glob("seq_000/left/*.png"))[0]
-    images = [io.read_image(f) for f in (frame, frame.parent.parent / "right" / frame.name)]
+    images = [files.read_image(f) for f in (frame, frame.parent.parent / "right" / frame.name)]
     left, right = (torch.from_numpy(im).permute(2, 0, 1)[None].float() / 255 for im in images)
     ensemble = instantiate(compose("confidence", ["ensemble=mixed", "ensemble.config=scale1",
                                                   f"ensemble.checkpoints=[{','.join(r['member'] for r in runs)}]"]).ensemble)
@@ -211,7 +211,7 @@ def test_mixed_ensemble_of_gmstereo_and_sgbm_through_the_cli(members):
         disparities = ensemble.member_disparities(left, right)[:, 0]
     rule = manifest["combine"]
     mean, var = (t.numpy() for t in combine(disparities, rule["min_members"], rule["missing_disagreement_px"]))
-    side = io.read_sidecar(io.sidecar_path(root, frame.relative_to(tmp / "cache" / "tiny")), manifest["disparity_scale"])
+    side = files.read_sidecar(files.sidecar_path(root, frame.relative_to(tmp / "cache" / "tiny")), manifest["disparity_scale"])
     np.testing.assert_allclose(side["disparity_mean"], mean, atol=0.5 / manifest["disparity_scale"] + 1e-3)
     np.testing.assert_allclose(side["disparity_var"], var, rtol=2e-4, atol=3e-3)
     # GMStereo always answers, so every pixel has a label; where SGBM rejects, its missing

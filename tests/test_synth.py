@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 import cmde.synth as synth
-from cmde import geometry, io
+from cmde import files, geometry
 from cmde.stereo.sgbm import SGBM
 from cmde.synth import ARTIFACT_BITS, ARTIFACTS, Renderer, SynthConfig, generate, sample_sequence
 
@@ -174,9 +174,9 @@ def test_keypoints_triangulate_to_their_3d_positions(bench) -> None:
     root, cfg = bench
     checked = 0
     for seq_dir in sorted(root.glob("seq_*")):
-        cal = io.read_calibration(seq_dir / "calibration.yaml")
+        cal = files.read_calibration(seq_dir / "calibration.yaml")
         assert (cal["width"], cal["height"]) == (cfg.width, cfg.height)
-        keypoints = io.read_json(seq_dir / "keypoints.json")
+        keypoints = files.read_json(seq_dir / "keypoints.json")
         assert len(keypoints["frames"]) == cfg.frames
         for name, kp in keypoints["frames"].items():
             assert len(kp["left"]) == len(kp["right"]) == len(kp["xyz_mm"]) == len(keypoints["names"])
@@ -212,7 +212,7 @@ def test_same_seed_gives_identical_files_and_other_seed_differs(tmp_path: Path) 
     assert files_under(c) == listing
     for p in listing:
         if len(p.parts) == 3 and p.parts[1] in ("left", "right"):
-            assert not np.array_equal(io.read_image(a / p), io.read_image(c / p)), f"seed 0 and 1 share {p}"
+            assert not np.array_equal(files.read_image(a / p), files.read_image(c / p)), f"seed 0 and 1 share {p}"
     assert json.loads((c / "benchmark.json").read_text())["config"]["seed"] == 1
 
 
@@ -269,14 +269,14 @@ def test_written_flags_match_written_masks(bench) -> None:
     root, cfg = bench
     seen = {name: [0, 0] for name in ARTIFACTS}  # [off, on]
     for seq_dir in sorted(root.glob("seq_*")):
-        record = io.read_json(seq_dir / "artifacts.json")
+        record = files.read_json(seq_dir / "artifacts.json")
         assert record["mask_bits"] == ARTIFACT_BITS
         assert record["probabilities"] == cfg.artifacts
         assert len(record["frames"]) == cfg.frames
         for name, entry in record["frames"].items():
             flags, params = entry["flags"], entry["params"]
             assert set(flags) == set(ARTIFACTS)
-            masks = [io.read_mask(seq_dir / "masks" / side / f"{name}.png") for side in ("left", "right")]
+            masks = [files.read_mask(seq_dir / "masks" / side / f"{name}.png") for side in ("left", "right")]
             where = f"{seq_dir.name}/{name}"
             for artifact, on in flags.items():
                 seen[artifact][on] += 1
@@ -436,17 +436,17 @@ def test_cli_writes_the_layout_and_caches(tmp_path: Path) -> None:
         d = out / seq
         for f in ("calibration.yaml", "keypoints.json", "artifacts.json"):
             assert (d / f).is_file(), f"{seq}/{f} missing"
-        cal = io.read_calibration(d / "calibration.yaml")
+        cal = files.read_calibration(d / "calibration.yaml")
         assert (cal["width"], cal["height"]) == (96, 80) and 4.0 <= cal["baseline_mm"] <= 6.0
         for frame in ("000000", "000001", "000002"):
-            left, right = io.read_image(d / "left" / f"{frame}.png"), io.read_image(d / "right" / f"{frame}.png")
+            left, right = files.read_image(d / "left" / f"{frame}.png"), files.read_image(d / "right" / f"{frame}.png")
             assert left.shape == right.shape == (80, 96, 3)
             raw = cv2.imread(str(d / "gt_depth" / f"{frame}.tiff"), cv2.IMREAD_UNCHANGED)
             assert raw.dtype == np.float32 and raw.shape == (80, 96)
-            depth = io.read_depth(d / "gt_depth" / f"{frame}.tiff")
+            depth = files.read_depth(d / "gt_depth" / f"{frame}.tiff")
             np.testing.assert_array_equal(depth, raw)
-            mask = io.read_mask(d / "masks" / "left" / f"{frame}.png")
-            assert io.read_mask(d / "masks" / "right" / f"{frame}.png").shape == mask.shape == (80, 96)
+            mask = files.read_mask(d / "masks" / "left" / f"{frame}.png")
+            assert files.read_mask(d / "masks" / "right" / f"{frame}.png").shape == mask.shape == (80, 96)
             tissue = (mask & INSTRUMENT) == 0
             assert np.isfinite(depth).all() and (depth > 0).all()
             assert lo <= depth[tissue].min() and depth[tissue].max() <= hi, "tissue depth outside depth_range"
@@ -498,6 +498,6 @@ def test_config_without_instruments_is_rejected_or_works(tmp_path: Path) -> None
         assert "max_instruments" in str(err)
         return
     root = generate(tmp_path / "b", cfg)
-    mask = io.read_mask(root / "seq_000" / "masks" / "left" / "000000.png")
+    mask = files.read_mask(root / "seq_000" / "masks" / "left" / "000000.png")
     assert not (mask & INSTRUMENT).any()
-    assert io.read_json(root / "seq_000" / "keypoints.json")["frames"]["000000"]["xyz_mm"] == []
+    assert files.read_json(root / "seq_000" / "keypoints.json")["frames"]["000000"]["xyz_mm"] == []

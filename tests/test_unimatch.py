@@ -18,7 +18,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from cmde.io import DataError
+from cmde.errors import DataError
 from cmde.stereo.unimatch import CONFIGS, GMStereo, load_unimatch
 from cmde.stereo.unimatch.matching import (displaced_window_correlation, global_disparity, local_disparity,
                                            row_window_correlation, warp_by_disparity)
@@ -133,7 +133,7 @@ def test_renamed_key_and_wrong_shape_are_named(tmp_path):
 def test_checkpoint_of_another_config_is_refused(tmp_path):
     path = tmp_path / "scale1.pth"
     torch.save({"model": official_state_dict("scale1")}, path)
-    with pytest.raises(DataError, match=r"scale2-regrefine3.*missing.*refine_proj\.weight.*unexpected.*upsampler"):
+    with pytest.raises(DataError, match=r"(?s)scale2-regrefine3.*33 missing keys: .*refine\.encoder.*… and 13 more.*unexpected keys: upsampler"):
         load_unimatch(path)  # default config: scale2-regrefine3
 
 

@@ -1,20 +1,19 @@
 # StereoKP (README "Data layouts"): rectified stereo video with instrument keypoints.
-# Label depth from depth/ where present, else from the ensemble's sidecars.
+# Label depth from depth/ where present, else from the ensemble's sidecars
+# (python -m cmde.confidence data=stereokp writes them).   python train.py data=stereokp data.root=DIR
 _target_: cmde.data.datamodule.DepthDataModule
 name: stereokp
+root: ${paths.data_dir}/stereokp
+sidecar_root: ${paths.data_dir}/sidecars/stereokp
 batch_size: 4
 num_workers: 4
 reader:
   _target_: cmde.data.stereokp.StereoKP
   _partial_: true
   name: stereokp
-  root: ${paths.data_dir}/stereokp
-  sidecar_root: ${paths.data_dir}/sidecars/stereokp
   label: auto
   min_depth: 1.0
   max_depth: 300.0
-  sigma: ${confidence.sigma}
-  w_ref: ${confidence.w_ref}
 train_transform:
   _target_: cmde.data.transforms.Compose
   transforms:

@@ -1,26 +1,28 @@
 # The synthetic surgical stereo benchmark (StereoKP layout), generated on first use under
-# logs/cache and rebuilt only when `data.benchmark` changes. Labels come from the ensemble;
+# logs/cache: `prepare` renders it (config: prepare.benchmark) and writes the ensemble's
+# sidecars, and rebuilds both when their config changes. Labels come from the ensemble;
 # eval_depth is the true depth.
 defaults:
-  - /benchmark@benchmark: default
+  - /benchmark@prepare.benchmark: default
 
 _target_: cmde.data.datamodule.DepthDataModule
 name: synthetic
+root: ${paths.cache_dir}/synthetic
+sidecar_root: ${paths.cache_dir}/sidecars/synthetic
 batch_size: 4
 num_workers: 2
-render_workers: 2
-ensemble: ${ensemble}       # writes the missing sidecars in prepare_data
+prepare:                      # derived data, built in prepare_data (cmde.prepare.Preparer)
+  _target_: cmde.prepare.Preparer
+  ensemble: ${oc.select:ensemble,null}   # the entry point's ensemble writes the missing sidecars
+  overwrite: true             # a cache: replace what another benchmark or ensemble config made
+  render_workers: 2
 reader:
   _target_: cmde.data.stereokp.StereoKP
   _partial_: true
   name: synthetic
-  root: ${paths.cache_dir}/synthetic
-  sidecar_root: ${paths.cache_dir}/sidecars/synthetic
   label: ensemble
   min_depth: 1.0
   max_depth: 200.0
-  sigma: ${confidence.sigma}
-  w_ref: ${confidence.w_ref}
 train_transform:
   _target_: cmde.data.transforms.Compose
   transforms:

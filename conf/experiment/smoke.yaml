@@ -1,14 +1,14 @@
 # @package _global_
 # CI-sized run: a tiny benchmark, a few steps. python train.py experiment=smoke
 data:
-  benchmark:
-    sequences: 3
-    frames: 4
-    width: 128
-    height: 96
-  reader:
-    root: ${paths.cache_dir}/synthetic-smoke
-    sidecar_root: ${paths.cache_dir}/sidecars/synthetic-smoke
+  root: ${paths.cache_dir}/synthetic-smoke
+  sidecar_root: ${paths.cache_dir}/sidecars/synthetic-smoke
+  prepare:
+    benchmark:
+      sequences: 3
+      frames: 4
+      width: 128
+      height: 96
   batch_size: 2
   num_workers: 0
 trainer:

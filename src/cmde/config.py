@@ -1,4 +1,5 @@
-"""Hydra plumbing shared by every entry point: where ``conf/`` is, and the ``cmde.*`` resolvers."""
+"""Hydra plumbing shared by every entry point: where ``conf/`` is, the ``cmde.*`` resolvers, and
+the rule that only a :class:`~cmde.errors.UserError` becomes a one-line message."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 from omegaconf import DictConfig, OmegaConf
+
+from cmde.errors import ConfigError, UserError
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG_DIR = Path(os.environ.get("CMDE_CONFIG_DIR", ROOT / "conf"))
@@ -22,8 +25,8 @@ def hydra_main(config_name: str) -> Callable:
     import hydra
 
     if not (CONFIG_DIR / f"{config_name}.yaml").exists():
-        raise FileNotFoundError(f"{CONFIG_DIR / (config_name + '.yaml')} not found: cmde's entry points read "
-                                "the conf/ folder of a source checkout (pip install -e .) or CMDE_CONFIG_DIR")
+        raise ConfigError(f"{CONFIG_DIR / (config_name + '.yaml')} not found: cmde's entry points read "
+                          "the conf/ folder of a source checkout (pip install -e .) or CMDE_CONFIG_DIR")
 
     def wrap(fn: Callable) -> Callable:
         @functools.wraps(fn)
@@ -42,17 +45,12 @@ def hydra_main(config_name: str) -> Callable:
     return wrap
 
 
-def _user_error(err: BaseException) -> BaseException | None:
-    """The bad-input error behind ``err`` (bad file or config value), or None for a bug.
-
-    Hydra wraps errors raised while instantiating a config in its own exception; bad files
-    (``cmde.io.DataError``), bad values (ValueError) and existing outputs are reported as one
-    line instead of a traceback.
-    """
-    from cmde.io import DataError
-
+def _user_error(err: BaseException | None) -> UserError | None:
+    """The :class:`~cmde.errors.UserError` behind ``err``, or None for a bug (which keeps its
+    traceback). Hydra wraps errors raised while instantiating a config in its own exception,
+    with the original as ``__cause__``."""
     while err is not None:
-        if isinstance(err, (DataError, ValueError, FileExistsError, FileNotFoundError)):
+        if isinstance(err, UserError):
             return err
         err = err.__cause__
     return None

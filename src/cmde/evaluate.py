@@ -1,7 +1,7 @@
 """One checkpoint on several datasets in one run, as a Table-4-style table.
 
     python -m cmde.evaluate ckpt=PATH data=[synthetic,stereokp] [alignment=median|scale_shift|none]
-        [+stereokp.reader.root=/data/stereokp]        # a setting of one dataset only
+        [+stereokp.root=/data/stereokp]        # a setting of one dataset only
 
 For each dataset the test split is run through the model (a Lightning test loop, so
 ``trainer.devices`` works as in training) with that dataset's depth range and the chosen
@@ -12,7 +12,7 @@ per-image alignment; the rows are written to ``results.md``, ``results.csv`` and
 from __future__ import annotations
 
 import csv
-import io as text_io
+import io
 from pathlib import Path
 
 from hydra import compose
@@ -21,8 +21,9 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 
-from cmde import io
+from cmde import files
 from cmde.config import hydra_main, to_dict
+from cmde.errors import DataError
 
 COLUMNS = ("are", "delta1", "true/are", "true/delta1", "kp_mae", "kp_acc2mm", "ch/ause_abs_rel", "ch/aurg_abs_rel",
            "ch/ece", "ch/spearman", "ensemble/ause_abs_rel", "ensemble/ece")
@@ -43,7 +44,7 @@ def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, 
     from cmde.module import DepthModule
 
     if not Path(ckpt).is_file():
-        raise io.DataError(f"checkpoint '{ckpt}': not found")
+        raise DataError(f"checkpoint '{ckpt}': not found")
     rows = []
     for name in datasets:
         cfg = _dataset_config(name, overrides)
@@ -67,13 +68,13 @@ def write_table(rows: list[dict], out_dir: Path, ckpt: str) -> None:
              "inside the depth range; `true/` against the evaluation reference depth; kp_* metric (mm).", "",
              "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     lines += ["| " + " | ".join(cell(r.get(c)) for c in columns) + " |" for r in rows]
-    io.atomic_write(out_dir / "results.md", lambda tmp: tmp.write_text("\n".join(lines) + "\n"))
-    buffer = text_io.StringIO()
+    files.write_text(out_dir / "results.md", "\n".join(lines) + "\n")
+    buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=columns)
     writer.writeheader()
     writer.writerows(rows)
-    io.atomic_write(out_dir / "results.csv", lambda tmp: tmp.write_text(buffer.getvalue()))
-    io.write_json(out_dir / "results.json", {"checkpoint": ckpt, "rows": rows})
+    files.write_text(out_dir / "results.csv", buffer.getvalue())
+    files.write_json(out_dir / "results.json", {"checkpoint": ckpt, "rows": rows})
 
 
 @hydra_main("evaluate")

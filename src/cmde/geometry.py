@@ -1,4 +1,4 @@
-"""Rectified stereo geometry: disparity ↔ depth, σ scaling, keypoint triangulation.
+"""Rectified stereo geometry: the camera type, disparity ↔ depth, keypoint triangulation.
 
 Units: millimetres and pixels. For a rectified pair with focal length ``fx`` (px) and
 baseline ``B`` (mm), a point at depth ``Z`` has disparity ``d = fx·B / Z``.
@@ -6,7 +6,31 @@ baseline ``B`` (mm), a point at depth ``Z`` has disparity ``d = fx·B / Z``.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import TypedDict
+
 import numpy as np
+
+CAMERA_FIELDS = ("fx", "fy", "cx", "cy", "baseline_mm")
+
+
+class Camera(TypedDict):
+    """A rectified (left) camera: focal lengths and principal point in px, baseline in mm."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    baseline_mm: float
+
+
+def as_camera(values: Mapping[str, float]) -> Camera:
+    """The :data:`CAMERA_FIELDS` of ``values`` as plain floats (other keys are dropped).
+
+    >>> as_camera({"fx": 256, "fy": 256, "cx": 159.5, "cy": 127.5, "baseline_mm": 5, "width": 320})
+    {'fx': 256.0, 'fy': 256.0, 'cx': 159.5, 'cy': 127.5, 'baseline_mm': 5.0}
+    """
+    return Camera(**{k: float(values[k]) for k in CAMERA_FIELDS})
 
 
 def disparity_to_depth(disparity: np.ndarray, fx: float, baseline_mm: float) -> np.ndarray:
@@ -20,16 +44,6 @@ def disparity_to_depth(disparity: np.ndarray, fx: float, baseline_mm: float) -> 
 def depth_to_disparity(depth: np.ndarray, fx: float, baseline_mm: float) -> np.ndarray:
     """Disparity (px) from depth (mm); 0 where the depth is not positive and finite."""
     return disparity_to_depth(depth, fx, baseline_mm)  # the map is its own inverse
-
-
-def sigma_eff(sigma: float, width: int, w_ref: float) -> float:
-    """σ in pixels at image width ``width`` for a σ given at reference width ``w_ref``.
-
-    Disparity scales linearly with image width, so its spread does too: σ_eff = σ·W/W_ref.
-    """
-    if not (sigma > 0 and w_ref > 0 and width > 0):
-        raise ValueError(f"sigma={sigma}, w_ref={w_ref}, width={width}: all must be > 0")
-    return float(sigma) * float(width) / float(w_ref)
 
 
 def triangulate(left_uv: np.ndarray, right_uv: np.ndarray, fx: float, fy: float, cx: float, cy: float,

@@ -1,8 +1,8 @@
 """Confidence-aware losses (paper Eq. 2): each per-pixel term × P_c, normalised by valid pixels.
 
-Every loss is a pure function plus a thin ``nn.Module``. ``weight`` is the per-pixel P_c when
-confidence-aware loss (CAL) is on and None (all ones) otherwise, so CAL-off equals the plain
-loss exactly. All losses run in float32 with autocast off (logs and square roots in bf16 are
+Every term is a pure function; :class:`ConfidenceAwareLoss` is the one ``nn.Module``, which
+holds the configuration and sums them. ``weight`` is the per-pixel P_c when confidence-aware
+loss (CAL) is on and None (all ones) otherwise, so CAL-off equals the plain loss exactly. All losses run in float32 with autocast off (logs and square roots in bf16 are
 not accurate enough). Shapes: B×1×H×W; ``mask`` is the boolean label-validity map.
 
 * :func:`silog_loss` — scale-invariant log loss (ZoeDepth / DAv1 metric):
@@ -13,9 +13,9 @@ not accurate enough). Shapes: B×1×H×W; ``mask`` is the boolean label-validity
   the prediction to the label, R = m·(s·p̂ + t − ŷ), and
   L = Σ_k Σ (|∂x R_k|·w_x + |∂y R_k|·w_y) / Σ m over 4 scales (stride 2^k), where a gradient's
   weight is the product of its two pixels' masks and weights.
-* :func:`edge_aware_smoothness` — monodepth2: on the mean-normalised inverse depth d̄,
-  mean(|∂x d̄|·e^{−|∂x I|}) + mean(|∂y d̄|·e^{−|∂y I|}), each gradient weighted as above
-  (with weights, d̄ is normalised by the weighted mean).
+* :func:`edge_aware_smoothness` — monodepth2's edge-aware smoothness on valid pixels: per
+  image the inverse depth is divided by its (weighted) mean over valid pixels, d̄, and
+  L = Σ (|∂x d̄|·e^{−|∂x I|}·w_x + |∂y d̄|·e^{−|∂y I|}·w_y) / Σ m, each gradient weighted as above.
 * :func:`confidence_bce` — BCE of the confidence head's logits against the soft target P_c,
   averaged over valid pixels.
 """
@@ -25,6 +25,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from cmde.errors import ConfigError
 
 EPS = 1e-7
 
@@ -94,23 +96,31 @@ def gradient_matching_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch
     return loss / n
 
 
-def edge_aware_smoothness(pred: torch.Tensor, image: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
-    """monodepth2's edge-aware smoothness of the mean-normalised inverse depth."""
+def edge_aware_smoothness(pred: torch.Tensor, image: torch.Tensor, mask: torch.Tensor,
+                          weight: torch.Tensor | None = None) -> torch.Tensor:
+    """monodepth2's edge-aware smoothness of the mean-normalised inverse depth, on valid pixels.
+
+    Inverse depth [[1, 2], [1, 2]] (mean 1.5) with an image edge between the columns: the two
+    x-gradients are 2/3 each, weighted exp(−0.5); four valid pixels.
+
+    >>> pred = 1.0 / torch.tensor([[[[1.0, 2.0], [1.0, 2.0]]]])
+    >>> image = torch.zeros(1, 3, 2, 2); image[..., 1] = 0.5
+    >>> round(edge_aware_smoothness(pred, image, torch.ones_like(pred, dtype=torch.bool)).item(), 5)  # (4/3)·e^−½ / 4
+    0.20218
+    """
+    n = mask.float().sum()
+    if n <= 0:
+        return pred.sum() * 0.0
+    w = _weights(mask, weight)
     disp = 1.0 / pred.float().clamp(min=EPS)
-    if weight is None:
-        scale = disp.mean((2, 3), keepdim=True)
-    else:  # normalise by the mean over the pixels that count, so zero-weight pixels stay out
-        w = weight.float()
-        scale = (w * disp).sum((2, 3), keepdim=True) / w.sum((2, 3), keepdim=True).clamp(min=EPS)
+    scale = (w * disp).sum((2, 3), keepdim=True) / w.sum((2, 3), keepdim=True).clamp(min=EPS)
     disp = disp / (scale + EPS)
     img = image.float()
     ex = torch.exp(-(img[..., :, 1:] - img[..., :, :-1]).abs().mean(1, keepdim=True))
     ey = torch.exp(-(img[..., 1:, :] - img[..., :-1, :]).abs().mean(1, keepdim=True))
-    gx = (disp[..., :, 1:] - disp[..., :, :-1]).abs() * ex
-    gy = (disp[..., 1:, :] - disp[..., :-1, :]).abs() * ey
-    if weight is not None:
-        gx, gy = gx * (w[..., :, 1:] * w[..., :, :-1]), gy * (w[..., 1:, :] * w[..., :-1, :])
-    return gx.mean() + gy.mean()
+    gx = (disp[..., :, 1:] - disp[..., :, :-1]).abs() * ex * (w[..., :, 1:] * w[..., :, :-1])
+    gy = (disp[..., 1:, :] - disp[..., :-1, :]).abs() * ey * (w[..., 1:, :] * w[..., :-1, :])
+    return (gx.sum() + gy.sum()) / n
 
 
 def confidence_bce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -120,29 +130,6 @@ def confidence_bce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tenso
         return logits.sum() * 0.0
     bce = F.binary_cross_entropy_with_logits(logits.float(), target.float().clamp(0.0, 1.0), reduction="none")
     return (bce * mask).sum() / n
-
-
-class SiLogLoss(nn.Module):
-    def __init__(self, variance_focus: float = 0.85):
-        super().__init__()
-        self.variance_focus = variance_focus
-
-    def forward(self, pred, target, mask, weight=None):
-        return silog_loss(pred, target, mask, weight, self.variance_focus)
-
-
-class GradientMatchingLoss(nn.Module):
-    def __init__(self, scales: int = 4):
-        super().__init__()
-        self.scales = scales
-
-    def forward(self, pred, target, mask, weight=None):
-        return gradient_matching_loss(pred, target, mask, weight, self.scales)
-
-
-class EdgeAwareSmoothness(nn.Module):
-    def forward(self, pred, image, weight=None):
-        return edge_aware_smoothness(pred, image, weight)
 
 
 class ConfidenceAwareLoss(nn.Module):
@@ -157,19 +144,18 @@ class ConfidenceAwareLoss(nn.Module):
                  bce: float = 1.0, variance_focus: float = 0.85, scales: int = 4):
         super().__init__()
         if any(w < 0 for w in (silog, gradient, smoothness, bce)):
-            raise ValueError(f"loss weights must be ≥ 0, got silog={silog} gradient={gradient} "
-                             f"smoothness={smoothness} bce={bce}")
-        self.cal = cal
+            raise ConfigError(f"loss weights must be ≥ 0, got silog={silog} gradient={gradient} "
+                              f"smoothness={smoothness} bce={bce}")
+        self.cal, self.variance_focus, self.scales = cal, variance_focus, scales
         self.weights = {"silog": silog, "gradient": gradient, "smoothness": smoothness, "bce": bce}
-        self.silog, self.gradient, self.smoothness = SiLogLoss(variance_focus), GradientMatchingLoss(scales), EdgeAwareSmoothness()
 
     def forward(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
         with torch.autocast(device_type=batch["depth"].device.type, enabled=False):
             pred, target, mask = outputs["depth"].float(), batch["depth"], batch["valid"]
             weight = batch["confidence"] if self.cal else None
-            terms = {"silog": self.silog(pred, target, mask, weight),
-                     "gradient": self.gradient(pred, target, mask, weight),
-                     "smoothness": self.smoothness(pred, batch["image"], weight)}
+            terms = {"silog": silog_loss(pred, target, mask, weight, self.variance_focus),
+                     "gradient": gradient_matching_loss(pred, target, mask, weight, self.scales),
+                     "smoothness": edge_aware_smoothness(pred, batch["image"], mask, weight)}
             if "confidence_logits" in outputs:
                 terms["bce"] = confidence_bce(outputs["confidence_logits"], batch["confidence"], mask)
             terms["loss"] = sum(self.weights[k] * v for k, v in terms.items())

@@ -16,6 +16,8 @@ import torch
 import torch.nn.functional as F
 from torchmetrics import Metric
 
+from cmde.errors import ConfigError
+
 ALIGNMENTS = ("median", "scale_shift", "none")
 
 
@@ -71,7 +73,7 @@ class RangeMetric(Metric):
     def __init__(self, min_depth: float, max_depth: float, alignment: str, **kwargs):
         super().__init__(**kwargs)
         if alignment not in ALIGNMENTS:
-            raise ValueError(f"alignment={alignment!r}: expected one of {ALIGNMENTS}")
+            raise ConfigError(f"alignment={alignment!r}: expected one of {ALIGNMENTS}")
         self.min_depth, self.max_depth, self.alignment = float(min_depth), float(max_depth), alignment
 
 
@@ -186,7 +188,7 @@ def _aligned_pixels(pred: torch.Tensor, target: torch.Tensor, confidence: torch.
                     mask: torch.Tensor | None, min_depth: float, max_depth: float, alignment: str):
     """Yield (p, y, c): 1-D float64 valid pixels of each image, p aligned and clamped (see above)."""
     if alignment not in ALIGNMENTS:
-        raise ValueError(f"alignment={alignment!r}: expected one of {ALIGNMENTS}")
+        raise ConfigError(f"alignment={alignment!r}: expected one of {ALIGNMENTS}")
     pred, target = _as_4d(pred, "pred"), _as_4d(target, "target")
     confidence, mask = _as_4d(confidence, "confidence"), _as_4d(mask, "mask")
     if not (len(pred) == len(target) == len(confidence)) or (mask is not None and mask.shape != target.shape):

@@ -17,31 +17,76 @@ import lightning as L
 import numpy as np
 import torch
 from matplotlib import colormaps
+from torch import nn
+from torchmetrics import MetricCollection
 
 from cmde.losses import ConfidenceAwareLoss
 from cmde.metrics import (CalibrationError, ConfidenceErrorSpearman, DepthErrors, KeypointErrors,
                           SparsificationErrors)
 from cmde.models import DepthAnything, load_depth_anything
+from cmde.optim import one_cycle
 
 
-def one_cycle(optimizer: torch.optim.Optimizer, max_lr: float, total_steps: int, pct_start: float,
-              anneal_strategy: str) -> torch.optim.lr_scheduler.LRScheduler:
-    """OneCycleLR stepped per optimizer step. Its warm-up spans ``pct_start`` of the steps but at
-    least 2 (OneCycleLR divides by zero below that), so tiny runs work; under 4 steps the LR is
-    constant."""
-    if total_steps < 4:
-        return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
-    warmup = min(max(2, round(pct_start * total_steps)), total_steps - 2)
-    return torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=max_lr, total_steps=total_steps,
-                                               pct_start=warmup / total_steps, anneal_strategy=anneal_strategy,
-                                               cycle_momentum=False)
+def confidence_quality(min_depth: float, max_depth: float, alignment: str, prefix: str) -> MetricCollection:
+    """AUSE/AURG, ECE and Spearman ρ of a confidence map (``update(pred, target, confidence, mask)``)."""
+    return MetricCollection([SparsificationErrors(min_depth, max_depth, alignment),
+                             CalibrationError(min_depth=min_depth, max_depth=max_depth, alignment=alignment),
+                             ConfidenceErrorSpearman(min_depth, max_depth, alignment)],
+                            prefix=prefix, compute_groups=False)
 
 
-def confidence_quality(min_depth: float, max_depth: float, alignment: str) -> torch.nn.ModuleDict:
-    return torch.nn.ModuleDict({
-        "sparsification": SparsificationErrors(min_depth, max_depth, alignment),
-        "calibration": CalibrationError(min_depth=min_depth, max_depth=max_depth, alignment=alignment),
-        "spearman": ConfidenceErrorSpearman(min_depth, max_depth, alignment)})
+class StageMetrics(nn.Module):
+    """The metrics of one evaluation stage (``val`` or ``test``), one torchmetrics collection per
+    reference, since each reference's ``update`` takes other inputs:
+
+    * ``label`` — ARE, δ1 against the training label (``<stage>/are``);
+    * ``true`` — the same against ``eval_depth`` where samples have it (``<stage>/true/are``);
+    * ``keypoints`` — keypoint MAE and Acc@2mm (``<stage>/kp_mae``);
+    * ``head`` — confidence quality of the confidence head's P̂ against the best reference the
+      sample has (``eval_depth``, else the label) (``<stage>/ch/*``);
+    * ``ensemble`` — confidence quality of the ensemble's P_c as a confidence of the label itself,
+      against ``eval_depth``, on samples whose ``ensemble`` flag is set (``<stage>/ensemble/*``).
+
+    :meth:`compute` returns the scalars of the collections that were updated since the last
+    :meth:`reset`. The metrics return dicts (several values each), which Lightning cannot log
+    as metric objects, so the module computes and resets them at the epoch's end.
+    """
+
+    def __init__(self, stage: str, min_depth: float, max_depth: float, alignment: str):
+        super().__init__()
+        lo, hi = min_depth, max_depth
+        self.label = MetricCollection([DepthErrors(lo, hi, alignment)], prefix=f"{stage}/")
+        self.true = MetricCollection([DepthErrors(lo, hi, alignment)], prefix=f"{stage}/true/")
+        self.keypoints = MetricCollection([KeypointErrors()], prefix=f"{stage}/")
+        self.head = confidence_quality(lo, hi, alignment, f"{stage}/ch/")
+        self.ensemble = confidence_quality(lo, hi, alignment, f"{stage}/ensemble/")
+
+    def collections(self) -> list[MetricCollection]:
+        return [self.label, self.true, self.keypoints, self.head, self.ensemble]
+
+    def update(self, out: dict, batch: dict) -> None:
+        depth = out["depth"].float()
+        self.label.update(depth, batch["depth"])
+        if "eval_depth" in batch:
+            self.true.update(depth, batch["eval_depth"])
+        if "keypoints" in batch:
+            self.keypoints.update(depth, batch["keypoints"])
+        if "confidence" in out:
+            self.head.update(depth, batch.get("eval_depth", batch["depth"]), out["confidence"].float())
+        if "eval_depth" in batch and batch["ensemble"].any():
+            mask = batch["valid"] & batch["ensemble"].view(-1, 1, 1, 1)
+            self.ensemble.update(batch["depth"], batch["eval_depth"], batch["confidence"], mask)
+
+    def compute(self) -> dict[str, torch.Tensor]:
+        values = {}
+        for collection in self.collections():
+            if any(metric.update_called for metric in collection.values()):
+                values |= {k: v for k, v in collection.compute().items() if v.ndim == 0}
+        return values
+
+    def reset(self) -> None:
+        for collection in self.collections():
+            collection.reset()
 
 
 def colorize(x: torch.Tensor, lo: float, hi: float, cmap: str, valid: torch.Tensor | None = None) -> torch.Tensor:
@@ -75,15 +120,7 @@ class DepthModule(L.LightningModule):
         else:
             self.net = DepthAnything(encoder, confidence_head=ch, output=output, max_depth=max_depth, version=version)
         self.loss = loss
-        lo, hi = depth_range
-        self.metrics = torch.nn.ModuleDict()
-        for stage in ("val", "test"):
-            for ref in ("label", "true"):
-                self.metrics[f"{stage}_{ref}"] = DepthErrors(lo, hi, alignment)
-            self.metrics[f"{stage}_kp"] = KeypointErrors()
-            for source in ("ch", "ensemble"):
-                self.metrics[f"{stage}_{source}"] = confidence_quality(lo, hi, alignment)
-        self._seen = set()
+        self.metrics = nn.ModuleDict({stage: StageMetrics(stage, *depth_range, alignment) for stage in ("val", "test")})
 
     def forward(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         return self.net(image)
@@ -98,41 +135,14 @@ class DepthModule(L.LightningModule):
     def _eval_step(self, batch: dict, batch_idx: int, stage: str) -> None:
         out = self(batch["image"])
         terms = self.loss(out, batch)
-        n = len(batch["image"])
-        self.log_dict({f"{stage}/{k}": v for k, v in terms.items()}, batch_size=n, sync_dist=True)
-        depth = out["depth"].float()
-        self.metrics[f"{stage}_label"].update(depth, batch["depth"])
-        if "eval_depth" in batch:
-            self._seen.add(f"{stage}_true")
-            self.metrics[f"{stage}_true"].update(depth, batch["eval_depth"])
-        if "keypoints" in batch:
-            self._seen.add(f"{stage}_kp")
-            self.metrics[f"{stage}_kp"].update(depth, batch["keypoints"])
-        if "confidence" in out:
-            self._seen.add(f"{stage}_ch")
-            reference = batch.get("eval_depth", batch["depth"])
-            for metric in self.metrics[f"{stage}_ch"].values():
-                metric.update(depth, reference, out["confidence"].float())
-        if "eval_depth" in batch and batch["confidence"].min() < batch["confidence"].max():
-            # (a constant P_c means the dataset has no ensemble: nothing to rank)
-            self._seen.add(f"{stage}_ensemble")
-            for metric in self.metrics[f"{stage}_ensemble"].values():
-                metric.update(batch["depth"], batch["eval_depth"], batch["confidence"], batch["valid"])
+        self.log_dict({f"{stage}/{k}": v for k, v in terms.items()}, batch_size=len(batch["image"]), sync_dist=True)
+        self.metrics[stage].update(out, batch)
         if batch_idx == 0:
             self._log_panels(batch, out, stage)
 
     def _log_epoch(self, stage: str) -> None:
-        names = {"label": f"{stage}/", "true": f"{stage}/true/", "kp": f"{stage}/", "ch": f"{stage}/ch/",
-                 "ensemble": f"{stage}/ensemble/"}
-        for ref, prefix in names.items():
-            key = f"{stage}_{ref}"
-            metrics = self.metrics[key]
-            metrics = metrics.values() if isinstance(metrics, torch.nn.ModuleDict) else [metrics]
-            for metric in metrics:
-                if ref == "label" or key in self._seen:
-                    scalars = {k: v for k, v in metric.compute().items() if v.ndim == 0}
-                    self.log_dict({prefix + k: v for k, v in scalars.items()}, sync_dist=False)
-                metric.reset()
+        self.log_dict(self.metrics[stage].compute(), sync_dist=False)  # torchmetrics has synced the states
+        self.metrics[stage].reset()
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         self._eval_step(batch, batch_idx, "val")

@@ -10,7 +10,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from cmde import io
+from cmde import files
 
 
 def _scalars(metrics: dict) -> dict[str, float]:
@@ -35,6 +35,6 @@ def train(cfg: DictConfig) -> float | None:
                 "overrides": list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else [],
                 "config": OmegaConf.to_container(cfg, resolve=True)}
     if trainer.is_global_zero:
-        io.write_json(out_dir / "metrics.json", results)
+        files.write_json(out_dir / "metrics.json", results)
     metric = cfg.get("optimized_metric")
     return results["val"].get(metric) if metric else None

@@ -9,7 +9,9 @@ valid          bool [1, H, W]               label present and inside the dataset
 variance       float32 [1, H, W]            ensemble disparity variance, px² at this resolution;
                                             0 where the dataset has no ensemble (P_c = 1),
                                             ``VAR_MAX`` where the ensemble gave no confidence
-confidence     float32 [1, H, W]            P_c = exp(−variance / (2 σ_eff²)) for the run's σ
+confidence     float32 [1, H, W]            P_c for the run's σ (:mod:`cmde.label_confidence`)
+ensemble       bool                         True when variance and confidence come from an
+                                            ensemble sidecar, False when the dataset has none
 eval_depth     float32 [1, H, W] (optional) separate evaluation reference (synthetic true depth)
 keypoints      float32 [N, 3] (optional)    (u, v, Z mm) of triangulated instrument keypoints
 camera         dict of float                fx, fy, cx, cy (px), baseline_mm
@@ -25,18 +27,13 @@ from __future__ import annotations
 
 from typing import NotRequired, TypedDict
 
+import numpy as np
 import torch
 from torch.utils.data import default_collate
 
+from cmde.geometry import CAMERA_FIELDS, Camera
+
 IMAGE_FIELDS = ("image", "depth", "valid", "variance", "confidence", "eval_depth")  # all [C, H, W]
-
-
-class Camera(TypedDict):
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    baseline_mm: float
 
 
 class Sample(TypedDict):
@@ -45,6 +42,7 @@ class Sample(TypedDict):
     valid: torch.Tensor
     variance: torch.Tensor
     confidence: torch.Tensor
+    ensemble: bool
     eval_depth: NotRequired[torch.Tensor]
     keypoints: NotRequired[torch.Tensor]
     camera: Camera
@@ -54,12 +52,18 @@ class Sample(TypedDict):
 _DTYPES = {"image": torch.float32, "depth": torch.float32, "valid": torch.bool, "variance": torch.float32,
            "confidence": torch.float32, "eval_depth": torch.float32}
 _CHANNELS = {"image": 3}
+REQUIRED = ("image", "depth", "valid", "variance", "confidence", "ensemble", "camera", "meta")
+
+
+def image_tensor(rgb: np.ndarray) -> torch.Tensor:
+    """An ``H × W × 3`` uint8 RGB array as the contract's float32 [3, H, W] image in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0)
 
 
 def check_sample(sample: dict) -> None:
     """Raise ValueError naming the field if ``sample`` breaks the contract."""
     where = "/".join(str(sample.get("meta", {}).get(k, "?")) for k in ("dataset", "sequence", "frame"))
-    missing = [k for k in ("image", "depth", "valid", "variance", "confidence", "camera", "meta") if k not in sample]
+    missing = [k for k in REQUIRED if k not in sample]
     if missing:
         raise ValueError(f"sample {where}: missing {missing}")
     size = tuple(sample["image"].shape[-2:])
@@ -72,7 +76,9 @@ def check_sample(sample: dict) -> None:
                              f"[{_CHANNELS.get(key, 1)}, {size[0]}, {size[1]}]")
     if "keypoints" in sample and (sample["keypoints"].ndim != 2 or sample["keypoints"].shape[1] != 3):
         raise ValueError(f"sample {where}: keypoints {tuple(sample['keypoints'].shape)}, expected [N, 3]")
-    missing_cam = {"fx", "fy", "cx", "cy", "baseline_mm"} - set(sample["camera"])
+    if not isinstance(sample["ensemble"], bool):
+        raise ValueError(f"sample {where}: ensemble is {type(sample['ensemble']).__name__}, expected bool")
+    missing_cam = set(CAMERA_FIELDS) - set(sample["camera"])
     if missing_cam:
         raise ValueError(f"sample {where}: camera lacks {sorted(missing_cam)}")
 

@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from cmde import io
+from cmde import files
 from cmde.data.base import DepthReader, FrameRef
-from cmde.geometry import triangulate
+from cmde.errors import DataError
+from cmde.geometry import Camera, triangulate
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 DEPTH_SUFFIXES = (".png", ".tiff", ".tif", ".npy")
@@ -38,7 +39,7 @@ class StereoKP(DepthReader):
     dataset = "stereokp"
 
     def __init__(self, *args, **kwargs):
-        self._cameras: dict[str, dict] = {}
+        self._cameras: dict[str, Camera] = {}
         self._keypoints: dict[str, dict] = {}
         super().__init__(*args, **kwargs)
 
@@ -47,7 +48,7 @@ class StereoKP(DepthReader):
         for seq in self.sequences:
             folder = self.root / seq
             if not (folder / "left").is_dir():
-                raise io.DataError(f"{self.dataset} sequence '{folder}': no left/ folder")
+                raise DataError(f"{self.dataset} sequence '{folder}': no left/ folder")
             for left in sorted(p for p in (folder / "left").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
                 refs.append(FrameRef(sequence=seq, frame=left.stem, left=left,
                                      right=_first(folder / "right", left.stem, IMAGE_SUFFIXES),
@@ -55,15 +56,15 @@ class StereoKP(DepthReader):
                                      eval_depth=_first(folder / "gt_depth", left.stem, DEPTH_SUFFIXES)))
         return refs
 
-    def camera(self, ref: FrameRef) -> dict:
+    def camera(self, ref: FrameRef) -> Camera:
         if ref.sequence not in self._cameras:
-            self._cameras[ref.sequence] = io.read_calibration(self.root / ref.sequence / "calibration.yaml")
+            self._cameras[ref.sequence] = files.read_calibration(self.root / ref.sequence / "calibration.yaml")
         return self._cameras[ref.sequence]
 
     def keypoints(self, ref: FrameRef) -> np.ndarray | None:
         if ref.sequence not in self._keypoints:
             path = self.root / ref.sequence / "keypoints.json"
-            self._keypoints[ref.sequence] = io.read_json(path).get("frames", {}) if path.is_file() else {}
+            self._keypoints[ref.sequence] = files.read_json(path).get("frames", {}) if path.is_file() else {}
         entry = self._keypoints[ref.sequence].get(ref.frame)
         if entry is None:
             return None

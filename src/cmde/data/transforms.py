@@ -10,16 +10,22 @@
   valid monocular input; stereo training never flips, see cmde.stereo).
 
 Pixel centres are at integer coordinates, so a resize maps u ↦ (u + 0.5)·sx − 0.5.
+
+Depth Anything's official test-time preprocessing is here too: :func:`official_resize` (the
+size rule), :class:`OfficialResize` (bicubic, on image tensors) and :func:`resize_back` (the
+prediction back to the input size).
 """
 
 from __future__ import annotations
 
+import math
 import random
 
 import torch
 import torch.nn.functional as F
 
 from cmde.data.sample import IMAGE_FIELDS
+from cmde.errors import ConfigError
 
 _NEAREST = {"depth", "valid", "eval_depth"}
 
@@ -90,6 +96,58 @@ def hflip(sample: dict) -> dict:
     return out
 
 
+def official_resize(h: int, w: int, size: int = 518, multiple: int = 14) -> tuple[int, int]:
+    """Target (height, width) of Depth Anything's official preprocessing for an ``h × w`` image.
+
+    Scale by ``max(size / h, size / w)`` (aspect ratio kept, the shorter side becomes ``size``),
+    round each side to a multiple of ``multiple`` (half to even, as NumPy), and take the next
+    multiple up instead if that falls below ``size``.
+
+    >>> official_resize(480, 640)
+    (518, 686)
+    >>> official_resize(1080, 1920)
+    (518, 924)
+    """
+    if h <= 0 or w <= 0:
+        raise ValueError(f"official_resize: image size {h}×{w} must be positive")
+    scale = max(size / h, size / w)
+
+    def side(x: float) -> int:
+        y = round(x / multiple) * multiple  # Python's round is half-to-even, like np.round
+        return y if y >= size else math.ceil(x / multiple) * multiple
+
+    return side(scale * h), side(scale * w)
+
+
+class OfficialResize:
+    """Resize an image tensor (…×C×H×W, values in [0, 1]) to :func:`official_resize`'s size, bicubic.
+
+    Bicubic resampling may overshoot [0, 1] slightly; like the official code this does not clamp.
+    Resize the prediction back to the input size bilinearly with :func:`resize_back`.
+    """
+
+    def __init__(self, size: int = 518, multiple: int = 14):
+        self.size, self.multiple = size, multiple
+
+    def __call__(self, image: torch.Tensor) -> torch.Tensor:
+        if image.dim() not in (3, 4):
+            raise ValueError(f"OfficialResize: expected C×H×W or B×C×H×W, got shape {tuple(image.shape)}")
+        target = official_resize(*image.shape[-2:], size=self.size, multiple=self.multiple)
+        batch = image if image.dim() == 4 else image[None]
+        out = F.interpolate(batch.float(), size=target, mode="bicubic", align_corners=False)
+        return out if image.dim() == 4 else out[0]
+
+    def __repr__(self) -> str:
+        return f"OfficialResize(size={self.size}, multiple={self.multiple})"
+
+
+def resize_back(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Bilinear resize (align_corners=False, as the official demo) of B×1×h×w / B×h×w to ``size``."""
+    batch = depth if depth.dim() == 4 else depth[:, None]
+    out = F.interpolate(batch, size=tuple(size), mode="bilinear", align_corners=False)
+    return out if depth.dim() == 4 else out[:, 0]
+
+
 class Resize:
     """Resize to ``height × width``; or keep the aspect ratio with the shorter side ``short_side``
     (Depth Anything's official rule: both sides ≥ short_side and multiples of ``multiple``); or
@@ -98,9 +156,9 @@ class Resize:
     def __init__(self, height: int | None = None, width: int | None = None, scale: float = 1.0, multiple: int = 14,
                  short_side: int | None = None):
         if (height is None) != (width is None):
-            raise ValueError("Resize: give both height and width, or neither (then scale + multiple apply)")
+            raise ConfigError("Resize: give both height and width, or neither (then scale + multiple apply)")
         if height is not None and (height % multiple or width % multiple):
-            raise ValueError(f"Resize: {height}×{width} is not a multiple of {multiple}")
+            raise ConfigError(f"Resize: {height}×{width} is not a multiple of {multiple}")
         self.height, self.width, self.scale, self.multiple = height, width, scale, multiple
         self.short_side = short_side
 
@@ -108,8 +166,6 @@ class Resize:
         if self.height is not None:
             return self.height, self.width
         if self.short_side is not None:
-            from cmde.models.checkpoints import official_resize
-
             return official_resize(h, w, self.short_side, self.multiple)
         m = self.multiple
         return max(m, round(h * self.scale / m) * m), max(m, round(w * self.scale / m) * m)
@@ -126,7 +182,7 @@ class RandomCrop:
     def __call__(self, sample: dict) -> dict:
         h, w = sample["image"].shape[-2:]
         if h < self.height or w < self.width:
-            raise ValueError(f"RandomCrop {self.height}×{self.width} is larger than the {h}×{w} sample; resize first")
+            raise ConfigError(f"RandomCrop {self.height}×{self.width} is larger than the {h}×{w} sample; resize first")
         return crop(sample, random.randint(0, h - self.height), random.randint(0, w - self.width), self.height,
                     self.width)
 

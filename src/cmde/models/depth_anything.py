@@ -19,15 +19,15 @@ from dataclasses import dataclass
 
 import timm
 import torch
-from timm.models.vision_transformer import VisionTransformer
 import torch.nn.functional as F
+from timm.data import IMAGENET_DEFAULT_MEAN, IMAGENET_DEFAULT_STD
+from timm.models.vision_transformer import VisionTransformer
 from torch import nn
 
+from cmde.errors import ConfigError
 from cmde.models.heads import ConfidenceHead, FeatureFusionBlock
 
 PATCH = 14
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 @dataclass(frozen=True)
@@ -144,13 +144,13 @@ class DepthAnything(nn.Module):
                  max_depth: float = 200.0, version: int = 1):
         super().__init__()
         if encoder not in SIZES:
-            raise ValueError(f"model.encoder={encoder!r}: expected one of {sorted(SIZES)}")
+            raise ConfigError(f"model.encoder={encoder!r}: expected one of {sorted(SIZES)}")
         if output not in ("metric", "relative"):
-            raise ValueError(f"model.output={output!r}: expected 'metric' or 'relative'")
+            raise ConfigError(f"model.output={output!r}: expected 'metric' or 'relative'")
         if output == "metric" and not max_depth > 0:
-            raise ValueError(f"model.max_depth={max_depth}: expected > 0 mm")
+            raise ConfigError(f"model.max_depth={max_depth}: expected > 0 mm")
         if version not in (1, 2):
-            raise ValueError(f"model.version={version}: expected 1 or 2")
+            raise ConfigError(f"model.version={version}: expected 1 or 2")
         size = SIZES[encoder]
         self.encoder_name, self.output = encoder, output
         self.blocks = 4 if version == 1 else list(size.v2_blocks)
@@ -158,8 +158,8 @@ class DepthAnything(nn.Module):
         self.depth_head = DPTHead(self.pretrained.embed_dim, size.features, size.out_channels,
                                   metric=output == "metric", max_depth=max_depth)
         self.confidence_head = ConfidenceHead(self.depth_head.feature_channels) if confidence_head else None
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("mean", torch.tensor(IMAGENET_DEFAULT_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_DEFAULT_STD).view(1, 3, 1, 1), persistent=False)
 
     def encode(self, x: torch.Tensor) -> list[torch.Tensor]:
         """Patch tokens B×N×C of the decoded blocks, each through the final norm."""

@@ -11,16 +11,18 @@ from __future__ import annotations
 
 import random
 
+from collections.abc import Callable
+
 import lightning as L
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
-from cmde import io
+from cmde import files
 from cmde.data.base import DepthReader
-from cmde.data.datamodule import prepare_generated
+from cmde.data.sample import image_tensor
 from cmde.data.transforms import jitter_colour
+from cmde.errors import ConfigError, DataError
 from cmde.geometry import depth_to_disparity
 
 
@@ -42,7 +44,7 @@ class StereoAugment:
             disp = F.interpolate(disp[None], size=(h, new_w), mode="nearest")[0] * s
         ch, cw = self.crop
         if h < ch or new_w < cw:
-            raise ValueError(f"stereo crop {ch}×{cw} is larger than the {h}×{new_w} pair")
+            raise ConfigError(f"stereo crop {ch}×{cw} is larger than the {h}×{new_w} pair")
         top, lft = random.randint(0, h - ch), random.randint(0, new_w - cw)
         left, right, disp = (t[:, top:top + ch, lft:lft + cw] for t in (left, right, disp))
         factors = [tuple(1 + random.uniform(-self.jitter, self.jitter) for _ in range(3))]
@@ -59,46 +61,45 @@ class StereoPairsWithDisparity(Dataset):
 
     def __init__(self, reader: DepthReader, transform=None):
         self.reader, self.transform = reader, transform
-        missing = [ref.left for ref in reader.frames if ref.right is None]
-        if missing:
-            raise io.DataError(f"{reader.dataset}: {len(missing)} frame(s) have no right image, e.g. '{missing[0]}'")
-        no_reference = [ref.left for ref in reader.frames if ref.eval_depth is None and ref.depth is None]
+        no_reference = [ref.left for ref in reader.stereo_frames() if ref.eval_depth is None and ref.depth is None]
         if no_reference:
-            raise io.DataError(f"{reader.dataset}: stereo training needs a reference depth (gt_depth/ or depth/); "
-                               f"'{no_reference[0]}' has none")
+            raise DataError(f"{reader.dataset}: stereo training needs a reference depth (gt_depth/ or depth/); "
+                            f"'{no_reference[0]}' has none")
 
     def __len__(self) -> int:
         return len(self.reader.frames)
 
     def __getitem__(self, i: int) -> dict:
         ref = self.reader.frames[i]
-        left, right = io.read_image(ref.left), io.read_image(ref.right)
-        depth = io.read_depth(ref.eval_depth or ref.depth, self.reader.depth_scale)
+        depth = files.read_depth(ref.eval_depth or ref.depth, self.reader.depth_scale)
         cam = self.reader.camera(ref)
         disp = depth_to_disparity(depth, cam["fx"], cam["baseline_mm"])
-        as_tensor = lambda im: torch.from_numpy(np.ascontiguousarray(im)).permute(2, 0, 1).float() / 255.0  # noqa: E731
-        sample = {"left": as_tensor(left), "right": as_tensor(right), "disparity": torch.from_numpy(disp)[None]}
+        sample = {"left": image_tensor(files.read_image(ref.left)), "right": image_tensor(files.read_image(ref.right)),
+                  "disparity": torch.from_numpy(disp)[None]}
         return self.transform(sample) if self.transform else sample
 
 
 class StereoDataModule(L.LightningDataModule):
-    """Stereo pairs for fine-tuning a member: ``reader`` is a partial reader and ``benchmark`` the
-    synthetic benchmark config, if any (both as for :class:`~cmde.data.datamodule.DepthDataModule`)."""
+    """Stereo pairs for fine-tuning a member: ``reader``, ``root`` and ``prepare`` as for
+    :class:`~cmde.data.datamodule.DepthDataModule` (the training config passes the data
+    config's; its preparer renders a synthetic benchmark and, without an ensemble, nothing else)."""
 
-    def __init__(self, reader, benchmark: dict | None = None, render_workers: int = 1,
+    def __init__(self, reader: Callable[..., DepthReader], root: str,
+                 prepare: Callable[[str, Callable[[], DepthReader]], object] | None = None,
                  augment: StereoAugment | None = None, batch_size: int = 4, num_workers: int = 2,
                  splits: dict | None = None):
         super().__init__()
-        self.reader, self.benchmark, self.render_workers, self.augment = reader, benchmark, render_workers, augment
+        self.reader, self.root, self.prepare, self.augment = reader, root, prepare, augment
         self.batch_size, self.num_workers = batch_size, num_workers
         self.splits = {"train": "train", "val": "val"} | dict(splits or {})
 
     def prepare_data(self) -> None:
-        prepare_generated(self.reader, self.benchmark, None, self.render_workers)
+        if self.prepare is not None:
+            self.prepare(self.root, lambda: self.reader(root=self.root, split="all"))
 
     def setup(self, stage: str | None = None) -> None:
-        self.train = StereoPairsWithDisparity(self.reader(split=self.splits["train"]), self.augment)
-        self.val = StereoPairsWithDisparity(self.reader(split=self.splits["val"]))
+        self.train = StereoPairsWithDisparity(self.reader(root=self.root, split=self.splits["train"]), self.augment)
+        self.val = StereoPairsWithDisparity(self.reader(root=self.root, split=self.splits["val"]))
 
     def train_dataloader(self) -> DataLoader:
         return DataLoader(self.train, batch_size=self.batch_size, shuffle=True, drop_last=True,

@@ -14,23 +14,19 @@ member rejects thus keeps its label but gets a low P_c (with the defaults, 4 px 
 at least 3.2 px² → P_c ≤ 0.04 at σ_eff = 0.7 px).
 
 :class:`Ensemble` is a LightningModule whose ``predict_step`` runs every member on a batch of
-rectified pairs; :class:`SidecarWriter` writes its outputs as sidecars (atomic, one file per
-frame); :class:`StereoPairs` is the work list, fixed on every rank before any rank writes.
+rectified pairs; :mod:`cmde.prepare` runs it over a dataset and writes the sidecars.
 """
 
 from __future__ import annotations
 
 import warnings
-from pathlib import Path
 
 import lightning as L
-import numpy as np
 import torch
-from lightning.pytorch.callbacks import BasePredictionWriter
 from torch import nn
-from torch.utils.data import DataLoader, Dataset
+from torch.func import stack_module_state
 
-from cmde import io
+from cmde.errors import ConfigError
 from cmde.stereo import stacked
 from cmde.stereo.unimatch import GMStereo, load_unimatch
 
@@ -69,14 +65,14 @@ class Ensemble(L.LightningModule):
                  batched: bool | str = "auto"):
         super().__init__()
         if not members:
-            raise ValueError("ensemble: expected at least one member")
+            raise ConfigError("ensemble: expected at least one member")
         if not (isinstance(batched, bool) or batched == "auto"):
-            raise ValueError(f"ensemble.batched={batched!r}: expected true, false or auto")
+            raise ConfigError(f"ensemble.batched={batched!r}: expected true, false or auto")
         self.members = list(members)
         self.torch_members = nn.ModuleList([m for m in self.members if isinstance(m, nn.Module)])
         self.min_members = (len(members) + 1) // 2 if min_members is None else int(min_members)
         if not 1 <= self.min_members <= len(members):
-            raise ValueError(f"ensemble.min_members={self.min_members}: expected 1..{len(members)}")
+            raise ConfigError(f"ensemble.min_members={self.min_members}: expected 1..{len(members)}")
         self.missing_disagreement = float(missing_disagreement)
         self.batched = batched
         groups: dict = {}
@@ -104,13 +100,14 @@ class Ensemble(L.LightningModule):
             return []
         return self.stackable if self.batched is True or device == "cuda" else []
 
-    def weights_of(self, group: list[int]) -> dict[str, torch.Tensor]:
+    def weights_of(self, group: list[int]) -> stacked.Weights:
         """The group's stacked weights, kept until a member's weights move or change."""
         members = [self.members[i] for i in group]
         key = tuple((p.data_ptr(), p._version) for m in members for p in m.parameters())
         kept = self._stacked_weights.get(tuple(group))
         if kept is None or kept[0] != key:
-            kept = (key, stacked.stack_weights(members))
+            with torch.no_grad():
+                kept = (key, stack_module_state(members))
             self._stacked_weights[tuple(group)] = kept
         return kept[1]
 
@@ -146,65 +143,13 @@ class Ensemble(L.LightningModule):
         return {"disparity_mean": mean, "disparity_var": var, "sidecar": batch["sidecar"]}
 
 
-class SidecarWriter(BasePredictionWriter):
-    """Writes each predicted frame's sidecar as soon as its batch is done."""
-
-    def __init__(self, disparity_scale: float):
-        super().__init__(write_interval="batch")
-        self.disparity_scale = disparity_scale
-        self.written = 0
-
-    def write(self, prediction: dict) -> None:
-        for mean, var, path in zip(prediction["disparity_mean"], prediction["disparity_var"], prediction["sidecar"]):
-            io.write_sidecar(path, mean.cpu().numpy(), var.cpu().numpy(), self.disparity_scale)
-            self.written += 1
-
-    def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx=0):
-        self.write(prediction)
-
-
-class StereoPairs(Dataset):
-    """Rectified pairs (RGB in [0, 1]) with the sidecar path each one's result goes to."""
-
-    def __init__(self, pairs: list[tuple[Path, Path, Path]]):
-        self.pairs = pairs
-
-    def __len__(self) -> int:
-        return len(self.pairs)
-
-    def __getitem__(self, i: int) -> dict:
-        left, right, sidecar = self.pairs[i]
-        images = [io.read_image(p) for p in (left, right)]
-        if images[0].shape != images[1].shape:
-            raise io.DataError(f"stereo pair '{left}' / '{right}': sizes {images[0].shape} and {images[1].shape} differ")
-        l, r = (torch.from_numpy(np.ascontiguousarray(im)).permute(2, 0, 1).float() / 255.0 for im in images)
-        return {"left": l, "right": r, "sidecar": str(sidecar)}
-
-
-class PairsDataModule(L.LightningDataModule):
-    """The frames still to do, listed in ``setup`` on every rank — before Lightning's post-setup
-    barrier, so no rank has written anything yet and all ranks shard the same list."""
-
-    def __init__(self, pairs: list[tuple[Path, Path, Path]], batch_size: int = 1, num_workers: int = 0):
-        super().__init__()
-        self.all_pairs, self.batch_size, self.num_workers = pairs, batch_size, num_workers
-        self.todo: list = []
-
-    def setup(self, stage: str) -> None:
-        self.todo = [p for p in self.all_pairs if not Path(p[2]).is_file()]
-
-    def predict_dataloader(self) -> DataLoader:
-        return DataLoader(StereoPairs(self.todo), batch_size=self.batch_size, num_workers=self.num_workers,
-                          shuffle=False)
-
-
 def unimatch_ensemble(checkpoints: list[str], config: str = "scale2-regrefine3", min_members: int | None = None,
                       missing_disagreement: float = 4.0, batched: bool | str = "auto",
                       other_members: list | None = None) -> Ensemble:
     """K GMStereo members from their checkpoints (official ``gmstereo-*.pth`` or ``member.pth``),
     followed by ``other_members`` (e.g. SGBM) for a mixed ensemble."""
     if not checkpoints:
-        raise ValueError("ensemble.checkpoints: expected a list of member checkpoints, e.g. "
-                         "ensemble.checkpoints=[a/member.pth,b/member.pth]")
+        raise ConfigError("ensemble.checkpoints: expected a list of member checkpoints, e.g. "
+                          "ensemble.checkpoints=[a/member.pth,b/member.pth]")
     members = [load_unimatch(path, config) for path in checkpoints] + list(other_members or [])
     return Ensemble(members, min_members, missing_disagreement, batched)

@@ -1,4 +1,4 @@
-"""Fine-tuning one GMStereo ensemble member (the official recipe, FACTS.md).
+"""Fine-tuning one GMStereo ensemble member (the official recipe, ``docs/checkpoints.md``).
 
 Loss: Σ_k γ^(N−1−k) · smooth_L1(pred_k, gt) over the N predictions of a train-mode forward,
 on pixels with 0 < gt < max_disparity (γ = 0.9); AdamW (weight decay 1e-4), gradient-norm clip
@@ -12,10 +12,9 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 
-from cmde.module import one_cycle
+from cmde.optim import one_cycle
 from cmde.stereo.unimatch import GMStereo, load_unimatch
-from cmde.stereo.unimatch.model import IMAGENET_MEAN, IMAGENET_STD
-
+from cmde.stereo.unimatch.model import normalize
 
 
 def sequence_loss(preds: list[torch.Tensor], gt: torch.Tensor, max_disparity: float = 400.0,
@@ -46,14 +45,8 @@ class StereoMember(L.LightningModule):
         self.save_hyperparameters()
         self.model = load_unimatch(checkpoint, config) if checkpoint else GMStereo(config)
 
-    @staticmethod
-    def normalize(rgb: torch.Tensor) -> torch.Tensor:
-        mean, std = (torch.tensor(v, device=rgb.device, dtype=rgb.dtype).view(1, 3, 1, 1)
-                     for v in (IMAGENET_MEAN, IMAGENET_STD))
-        return (rgb - mean) / std
-
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        preds = self.model(self.normalize(batch["left"]), self.normalize(batch["right"]))
+        preds = self.model(normalize(batch["left"]), normalize(batch["right"]))
         gt = batch["disparity"][:, 0]
         loss = sequence_loss(preds, gt, self.hparams.max_disparity, self.hparams.gamma)
         errors = disparity_errors(preds[-1].detach(), gt, self.hparams.max_disparity)

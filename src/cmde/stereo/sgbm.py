@@ -14,6 +14,8 @@ import cv2
 import numpy as np
 import torch
 
+from cmde.errors import ConfigError
+
 DEFAULT_RANGE = 0.3  # search range as a fraction of the image width when max_disparity is None
 MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
          "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY, "hh4": cv2.STEREO_SGBM_MODE_HH4}
@@ -38,11 +40,11 @@ class SGBM:
 
     def __post_init__(self):
         if self.mode not in MODES:
-            raise ValueError(f"SGBM mode {self.mode!r}: expected one of {sorted(MODES)}")
+            raise ConfigError(f"SGBM mode {self.mode!r}: expected one of {sorted(MODES)}")
         if self.block_size < 1 or self.block_size % 2 == 0:
-            raise ValueError(f"SGBM block_size={self.block_size}: expected an odd number ≥ 1")
+            raise ConfigError(f"SGBM block_size={self.block_size}: expected an odd number ≥ 1")
         if self.max_disparity is not None and not self.max_disparity > 0:
-            raise ValueError(f"SGBM max_disparity={self.max_disparity}: expected > 0 or None")
+            raise ConfigError(f"SGBM max_disparity={self.max_disparity}: expected > 0 or None")
         self._matchers: dict[int, cv2.StereoSGBM] = {}
 
     def num_disparities(self, width: int) -> int:

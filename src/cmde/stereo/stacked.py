@@ -23,7 +23,7 @@ from __future__ import annotations
 from functools import lru_cache
 
 import torch
-from torch.func import functional_call
+from torch.func import functional_call, stack_module_state
 
 from cmde.stereo.unimatch.config import GMStereoConfig
 from cmde.stereo.unimatch.model import GMStereo, evaluation_views
@@ -45,18 +45,14 @@ def _template(config: GMStereoConfig) -> GMStereo:
         return GMStereo(config).eval()
 
 
-@torch.no_grad()
-def stack_weights(members: list[GMStereo]) -> dict[str, torch.Tensor]:
-    """The members' parameters and buffers, name → K×… tensor (a copy)."""
-    states = [dict(m.named_parameters()) | dict(m.named_buffers()) for m in members]
-    return {name: torch.stack([s[name] for s in states]) for name in states[0]}
+Weights = tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]  # what stack_module_state returns
 
 
 @torch.no_grad()
 def stacked_disparity(members: list[GMStereo], left: torch.Tensor, right: torch.Tensor,
-                      weights: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+                      weights: Weights | None = None) -> torch.Tensor:
     """K members' ``predict_disparity(left, right)`` in one vmapped call → K×B×1×H×W (px).
-    ``weights``: the members' :func:`stack_weights`, if the caller keeps them between calls."""
+    ``weights``: the members' ``torch.func.stack_module_state``, if the caller keeps them between calls."""
     if not can_stack(members):
         raise ValueError("stacked_disparity: expected two or more GMStereo members of one config on one device "
                          f"and dtype, got {[getattr(m, 'config_name', type(m).__name__) for m in members]}")
@@ -64,8 +60,8 @@ def stacked_disparity(members: list[GMStereo], left: torch.Tensor, right: torch.
     template = _template(members[0].cfg)
     views, crop = evaluation_views(left, right, template.padding_factor, param.device, param.dtype)
 
-    def one(state: dict[str, torch.Tensor]) -> torch.Tensor:
-        return functional_call(template, state, views)[-1]
+    def one(params: dict[str, torch.Tensor], buffers: dict[str, torch.Tensor]) -> torch.Tensor:
+        return functional_call(template, (params, buffers), views)[-1]
 
-    disparities = torch.vmap(one)(stack_weights(members) if weights is None else weights)
+    disparities = torch.vmap(one)(*(stack_module_state(members) if weights is None else weights))
     return crop(disparities[:, :, None]).to(left.device)

@@ -16,7 +16,7 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from cmde import io
+from cmde import files
 from cmde.config import hydra_main
 
 
@@ -33,9 +33,9 @@ def main(cfg: DictConfig) -> float:
     after = trainer.validate(member, datamodule=datamodule, verbose=False)[0]
     if trainer.is_global_zero:
         path = out_dir / "member.pth"
-        io.atomic_write(path, lambda tmp: torch.save({"model": member.model.state_dict(), "seed": cfg.seed,
+        files.atomic_write(path, lambda tmp: torch.save({"model": member.model.state_dict(), "seed": cfg.seed,
                                                       "config": cfg.member.config}, tmp))
-        io.write_json(out_dir / "metrics.json", {
+        files.write_json(out_dir / "metrics.json", {
             "before": {k: float(v) for k, v in before.items()}, "after": {k: float(v) for k, v in after.items()},
             "member": str(path), "seed": cfg.seed, "config": OmegaConf.to_container(cfg, resolve=True)})
     return float(after["val/epe"])

@@ -9,6 +9,7 @@ and the full config; :func:`ensure_benchmark` uses it as the cache key.
 from __future__ import annotations
 
 import json
+import logging
 import multiprocessing
 import os
 import shutil
@@ -20,11 +21,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cmde import io
+from cmde import files
+from cmde.errors import ConfigError, DataError
 from cmde.synth.render import ARTIFACT_BITS, DEFAULT_PROBABILITIES, Renderer
 from cmde.synth.scene import sample_sequence
 
 GENERATOR_VERSION = 1
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -54,8 +57,8 @@ class SynthConfig:
                   "val_sequences": self.val_sequences >= 0, "test_sequences": self.test_sequences >= 0}
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
-            raise ValueError(f"synthetic benchmark config: invalid {bad} in {asdict(self)} "
-                             "(sizes ≥ 32 px, counts ≥ 1, 5 < min depth < max depth, probabilities in [0, 1])")
+            raise ConfigError(f"synthetic benchmark config: invalid {bad} in {asdict(self)} "
+                              "(sizes ≥ 32 px, counts ≥ 1, 5 < min depth < max depth, probabilities in [0, 1])")
         Renderer.check_probabilities(self.artifacts)
 
     @classmethod
@@ -105,11 +108,11 @@ def _render_chunk(args: tuple) -> list[dict]:
     for t in frames:
         f = renderer.render(t)
         name = frame_name(t)
-        io.write_image(seq_dir / "left" / f"{name}.png", f.left)
-        io.write_image(seq_dir / "right" / f"{name}.png", f.right)
-        io.write_depth(seq_dir / "gt_depth" / f"{name}.tiff", f.depth)
-        io.write_mask(seq_dir / "masks" / "left" / f"{name}.png", f.mask)
-        io.write_mask(seq_dir / "masks" / "right" / f"{name}.png", f.mask_right)
+        files.write_image(seq_dir / "left" / f"{name}.png", f.left)
+        files.write_image(seq_dir / "right" / f"{name}.png", f.right)
+        files.write_depth(seq_dir / "gt_depth" / f"{name}.tiff", f.depth)
+        files.write_mask(seq_dir / "masks" / "left" / f"{name}.png", f.mask)
+        files.write_mask(seq_dir / "masks" / "right" / f"{name}.png", f.mask_right)
         out.append({"frame": name, "flags": f.flags, "params": f.params,
                     "left": _point_list(f.keypoints_left, f.keypoints_visible[:, 0]),
                     "right": _point_list(f.keypoints_right, f.keypoints_visible[:, 1]),
@@ -120,13 +123,13 @@ def _render_chunk(args: tuple) -> list[dict]:
 def _write_sequence_files(cfg: SynthConfig, seq_dir: Path, index: int, frames: list[dict]) -> None:
     seq = sample_sequence(cfg.seed, index, cfg.width, cfg.height, cfg.depth_range, cfg.max_instruments)
     cam = seq.camera
-    io.write_calibration(seq_dir / "calibration.yaml", K1=cam.K, K2=cam.K, baseline_mm=cam.baseline_mm,
+    files.write_calibration(seq_dir / "calibration.yaml", K1=cam.K, K2=cam.K, baseline_mm=cam.baseline_mm,
                          width=cam.width, height=cam.height)
     names = [f"instrument{i}_{part}" for i in range(len(seq.tools)) for part in ("tip", "shaft")]
-    io.write_json(seq_dir / "keypoints.json", {
+    files.write_json(seq_dir / "keypoints.json", {
         "names": names,
         "frames": {f["frame"]: {"left": f["left"], "right": f["right"], "xyz_mm": f["xyz_mm"]} for f in frames}})
-    io.write_json(seq_dir / "artifacts.json", {
+    files.write_json(seq_dir / "artifacts.json", {
         "probabilities": cfg.artifacts, "mask_bits": ARTIFACT_BITS,
         "frames": {f["frame"]: {"flags": f["flags"], "params": f["params"]} for f in frames}})
 
@@ -135,7 +138,7 @@ def generate(out: str | Path, cfg: SynthConfig, workers: int = 1) -> Path:
     """Render the benchmark into ``out`` (which must not exist yet); returns ``out``."""
     out = Path(out)
     if out.exists():
-        raise FileExistsError(f"{out} already exists; remove it or choose another folder")
+        raise DataError(f"benchmark folder '{out}' already exists; remove it or choose another folder")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
     try:
@@ -156,7 +159,7 @@ def generate(out: str | Path, cfg: SynthConfig, workers: int = 1) -> Path:
         for split, names in cfg.splits().items():
             (tmp / "splits").mkdir(exist_ok=True)
             (tmp / "splits" / f"{split}.txt").write_text("".join(f"{n}\n" for n in names))
-        io.write_json(tmp / "benchmark.json", {"generator_version": GENERATOR_VERSION, "config": asdict(cfg)})
+        files.write_json(tmp / "benchmark.json", {"generator_version": GENERATOR_VERSION, "config": asdict(cfg)})
         os.replace(tmp, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -171,14 +174,16 @@ def read_benchmark_config(root: str | Path) -> dict | None:
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as err:
-        raise io.DataError(f"{path}: not valid JSON ({err}); delete the benchmark folder to rebuild it") from err
+        raise DataError(f"{path}: not valid JSON ({err}); delete the benchmark folder to rebuild it") from err
 
 
-def ensure_benchmark(root: str | Path, cfg: SynthConfig, workers: int = 1, rebuild: bool = True) -> bool:
+def ensure_benchmark(root: str | Path, cfg: SynthConfig, workers: int = 1, rebuild: bool = False,
+                     overwrite_key: str = "overwrite") -> bool:
     """Make sure ``root`` holds the benchmark for ``cfg``; returns True if it (re)generated it.
 
-    A folder written for another config is replaced when ``rebuild`` (the default for the
-    cache under ``logs/``) and is an error otherwise, so hand-made data is never overwritten.
+    A benchmark written with another config is replaced only when ``rebuild`` (and logged),
+    and is an error naming ``overwrite_key`` otherwise; a folder that holds no benchmark is
+    never replaced, so hand-made data is never overwritten.
     """
     root = Path(root)
     wanted = json.loads(json.dumps({"generator_version": GENERATOR_VERSION, "config": asdict(cfg)}))
@@ -186,9 +191,13 @@ def ensure_benchmark(root: str | Path, cfg: SynthConfig, workers: int = 1, rebui
     if recorded == wanted:
         return False
     if root.exists():
-        if not rebuild or recorded is None:
-            raise io.DataError(f"{root} holds a {'different ' if recorded else 'non-'}benchmark; "
-                               "pass overwrite=true (CLI) or choose another folder")
+        if recorded is None:
+            raise DataError(f"'{root}' exists and holds no synthetic benchmark (no benchmark.json); "
+                            "choose another folder")
+        if not rebuild:
+            raise DataError(f"'{root}' holds a different benchmark (generator version or config differ); "
+                            f"pass {overwrite_key}=true to replace it, or choose another folder")
+        log.warning("replacing the benchmark in %s: it was made with another config (%s=true)", root, overwrite_key)
         old = root.parent / f".{root.name}.old-{uuid.uuid4().hex[:8]}"
         os.replace(root, old)
         try:

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from cmde.errors import ConfigError
 from cmde.synth.scene import Instrument, Sequence, noise_tile, sample_tile, smoothstep
 
 ARTIFACTS = ("specular", "smoke", "motion_blur", "defocus", "smudge", "exposure", "noise")
@@ -92,7 +93,7 @@ class Renderer:
     def check_probabilities(probabilities: dict[str, float]) -> None:
         unknown = set(probabilities) - set(ARTIFACTS)
         if unknown:
-            raise ValueError(f"unknown artifact(s) {sorted(unknown)}; expected a subset of {list(ARTIFACTS)}")
+            raise ConfigError(f"unknown artifact(s) {sorted(unknown)}; expected a subset of {list(ARTIFACTS)}")
 
     # -- geometry and shading -------------------------------------------------------------
     def _instrument_albedo(self, inst: Instrument, normal: np.ndarray, from_tip: np.ndarray) -> np.ndarray:

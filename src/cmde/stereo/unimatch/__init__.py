@@ -8,8 +8,8 @@ checkpoints strictly and reproduces their outputs.
 * :data:`CONFIGS` -- the released hyper-parameters.
 """
 
-from cmde.stereo.unimatch.checkpoint import check_state_dict, load_unimatch, sha256_of
+from cmde.stereo.unimatch.checkpoint import load_unimatch
 from cmde.stereo.unimatch.config import CONFIGS, GMStereoConfig
 from cmde.stereo.unimatch.model import GMStereo
 
-__all__ = ["CONFIGS", "GMStereo", "GMStereoConfig", "check_state_dict", "load_unimatch", "sha256_of"]
+__all__ = ["CONFIGS", "GMStereo", "GMStereoConfig", "load_unimatch"]

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+from cmde.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class GMStereoConfig:
@@ -77,5 +79,5 @@ def get_config(name: str | GMStereoConfig) -> tuple[str, GMStereoConfig]:
         known = [k for k, v in CONFIGS.items() if v == name]
         return (known[0] if known else "custom"), name
     if name not in CONFIGS:
-        raise ValueError(f"GMStereo config {name!r}: expected one of {sorted(CONFIGS)}")
+        raise ConfigError(f"GMStereo config {name!r}: expected one of {sorted(CONFIGS)}")
     return name, CONFIGS[name]

@@ -26,6 +26,7 @@ from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
+from timm.data import IMAGENET_DEFAULT_MEAN, IMAGENET_DEFAULT_STD
 from torch import nn
 
 from cmde.stereo.unimatch.backbone import FeatureEncoder
@@ -36,8 +37,6 @@ from cmde.stereo.unimatch.propagation import DisparityPropagation
 from cmde.stereo.unimatch.refine import RefinementStep, bilinear_upsample, convex_upsample
 from cmde.stereo.unimatch.transformer import FeatureTransformer, add_window_position
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 REFINE_RADIUS = 4  # 9×9 cost window of the regression refinement
 
 
@@ -166,6 +165,14 @@ class GMStereo(nn.Module):
                 "seed": self.seed}
 
 
+def normalize(rgb: torch.Tensor) -> torch.Tensor:
+    """RGB in [0, 1], B×3×H×W → ImageNet-normalised views (timm's mean and std), what
+    :meth:`GMStereo.forward` takes."""
+    mean = torch.tensor(IMAGENET_DEFAULT_MEAN, device=rgb.device, dtype=rgb.dtype).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_DEFAULT_STD, device=rgb.device, dtype=rgb.dtype).view(1, 3, 1, 1)
+    return (rgb - mean) / std
+
+
 def evaluation_views(left: torch.Tensor, right: torch.Tensor, padding_factor: int, device: torch.device,
                      dtype: torch.dtype) -> tuple[tuple[torch.Tensor, torch.Tensor], Callable]:
     """RGB views in [0, 1] → the normalised views upstream's evaluation feeds the network
@@ -174,11 +181,9 @@ def evaluation_views(left: torch.Tensor, right: torch.Tensor, padding_factor: in
     if left.shape != right.shape or left.dim() != 4 or left.shape[1] != 3:
         raise ValueError(f"GMStereo: expected left and right as two B×3×H×W RGB images of one shape, got "
                          f"{tuple(left.shape)} and {tuple(right.shape)}")
-    mean = torch.tensor(IMAGENET_MEAN, device=device, dtype=dtype).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD, device=device, dtype=dtype).view(1, 3, 1, 1)
     h, w = left.shape[-2:]
     ph, pw = (-h) % padding_factor, (-w) % padding_factor
     top, lft = ph // 2, pw // 2
     pad = (lft, pw - lft, top, ph - top)
-    views = tuple(F.pad((x.to(device, dtype) - mean) / std, pad, mode="replicate") for x in (left, right))
+    views = tuple(F.pad(normalize(x.to(device, dtype)), pad, mode="replicate") for x in (left, right))
     return views, lambda x: x[..., top:top + h, lft:lft + w]

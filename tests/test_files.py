@@ -1,4 +1,4 @@
-"""Tests for cmde.io: real files in tmp_path, round trips, precision bounds and failures."""
+"""Tests for cmde.files: real files in tmp_path, round trips, precision bounds and failures."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import torch
 
-from cmde import io
-from cmde.io import DataError
+from cmde import files
+from cmde.errors import DataError
+from cmde.label_confidence import label_confidence
 
 
 def _listing(directory: Path) -> list[str]:
@@ -23,8 +23,8 @@ def _listing(directory: Path) -> list[str]:
 def test_image_round_trip_exact(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, size=(17, 23, 3), dtype=np.uint8)
-    path = io.write_image(tmp_path / "a" / "img.png", rgb)
-    back = io.read_image(path)
+    path = files.write_image(tmp_path / "a" / "img.png", rgb)
+    back = files.read_image(path)
     assert back.dtype == np.uint8 and back.shape == (17, 23, 3)
     np.testing.assert_array_equal(back, rgb)
     # the file really is RGB-ordered on disk (cv2 itself reads it as BGR)
@@ -35,42 +35,42 @@ def test_image_round_trip_exact(tmp_path: Path) -> None:
 def test_read_image_expands_grey_to_rgb(tmp_path: Path) -> None:
     grey = np.arange(12, dtype=np.uint8).reshape(3, 4)
     cv2.imwrite(str(tmp_path / "g.png"), grey)
-    rgb = io.read_image(tmp_path / "g.png")
+    rgb = files.read_image(tmp_path / "g.png")
     assert rgb.shape == (3, 4, 3)
     np.testing.assert_array_equal(rgb[..., 1], grey)
 
 
 def test_read_image_missing_and_corrupt(tmp_path: Path) -> None:
     with pytest.raises(DataError, match="not found"):
-        io.read_image(tmp_path / "missing.png")
+        files.read_image(tmp_path / "missing.png")
     bad = tmp_path / "bad.jpg"
     bad.write_bytes(b"definitely not a jpeg")
     with pytest.raises(DataError) as info:
-        io.read_image(bad)
+        files.read_image(bad)
     assert str(bad) in str(info.value)
 
 
 def test_write_image_rejects_wrong_array(tmp_path: Path) -> None:
     with pytest.raises(DataError, match="uint8 H x W x 3"):
-        io.write_image(tmp_path / "x.png", np.zeros((4, 4), np.uint8))
+        files.write_image(tmp_path / "x.png", np.zeros((4, 4), np.uint8))
     with pytest.raises(DataError, match="uint8 H x W x 3"):
-        io.write_image(tmp_path / "x.png", np.zeros((4, 4, 3), np.float32))
+        files.write_image(tmp_path / "x.png", np.zeros((4, 4, 3), np.float32))
     assert _listing(tmp_path) == []
 
 
 def test_mask_round_trip(tmp_path: Path) -> None:
     mask = (np.arange(30).reshape(5, 6) % 3 * 100).astype(np.uint8)
-    io.write_mask(tmp_path / "m.png", mask)
-    back = io.read_mask(tmp_path / "m.png")
+    files.write_mask(tmp_path / "m.png", mask)
+    back = files.read_mask(tmp_path / "m.png")
     assert back.dtype == np.uint8
     np.testing.assert_array_equal(back, mask)
     with pytest.raises(DataError, match="uint8 H x W"):
-        io.write_mask(tmp_path / "m2.png", mask.astype(bool))
+        files.write_mask(tmp_path / "m2.png", mask.astype(bool))
     with pytest.raises(DataError, match="suffix"):
-        io.write_mask(tmp_path / "m.jpg", mask)
+        files.write_mask(tmp_path / "m.jpg", mask)
     cv2.imwrite(str(tmp_path / "rgb.png"), np.zeros((5, 6, 3), np.uint8))
     with pytest.raises(DataError, match="single-channel"):
-        io.read_mask(tmp_path / "rgb.png")
+        files.read_mask(tmp_path / "rgb.png")
 
 
 # --------------------------------------------------------------------------- depth
@@ -79,8 +79,8 @@ def test_mask_round_trip(tmp_path: Path) -> None:
 def test_depth_tiff_round_trip_exact(tmp_path: Path) -> None:
     rng = np.random.default_rng(1)
     depth = rng.uniform(1.0, 300.0, size=(9, 11)).astype(np.float32)
-    io.write_depth(tmp_path / "d.tiff", depth)
-    back = io.read_depth(tmp_path / "d.tiff")
+    files.write_depth(tmp_path / "d.tiff", depth)
+    back = files.read_depth(tmp_path / "d.tiff")
     assert back.dtype == np.float32 and back.shape == depth.shape
     np.testing.assert_array_equal(back, depth)
 
@@ -88,13 +88,13 @@ def test_depth_tiff_round_trip_exact(tmp_path: Path) -> None:
 def test_depth_png_round_trip_within_half_mm(tmp_path: Path) -> None:
     rng = np.random.default_rng(2)
     depth = rng.uniform(0.6, 60000.0, size=(20, 20))
-    io.write_depth(tmp_path / "d.png", depth)
+    files.write_depth(tmp_path / "d.png", depth)
     raw = cv2.imread(str(tmp_path / "d.png"), cv2.IMREAD_UNCHANGED)
     assert raw.dtype == np.uint16
-    back = io.read_depth(tmp_path / "d.png")
+    back = files.read_depth(tmp_path / "d.png")
     assert np.abs(back - depth).max() <= 0.5 + 1e-3
     with pytest.raises(DataError, match="65535"):
-        io.write_depth(tmp_path / "far.png", np.full((2, 2), 70000.0))
+        files.write_depth(tmp_path / "far.png", np.full((2, 2), 70000.0))
 
 
 @pytest.mark.parametrize("suffix", [".png", ".tif", ".npy"])
@@ -104,23 +104,23 @@ def test_depth_invalid_values_become_zero(tmp_path: Path, suffix: str) -> None:
     if suffix == ".npy":
         np.save(path, depth)
     else:
-        io.write_depth(path, depth)
-    back = io.read_depth(path)
+        files.write_depth(path, depth)
+    back = files.read_depth(path)
     np.testing.assert_array_equal(back, [[0, 0, 0], [0, 12, 0]])
 
 
 def test_depth_raw_tiff_with_nan_is_cleaned(tmp_path: Path) -> None:
     depth = np.array([[np.nan, -1.0], [np.inf, 42.5]], dtype=np.float32)
     cv2.imwrite(str(tmp_path / "raw.tiff"), depth)
-    np.testing.assert_array_equal(io.read_depth(tmp_path / "raw.tiff"), [[0, 0], [0, 42.5]])
+    np.testing.assert_array_equal(files.read_depth(tmp_path / "raw.tiff"), [[0, 0], [0, 42.5]])
 
 
 def test_depth_uint16_png_scale(tmp_path: Path) -> None:
     raw = np.array([[0, 100], [65535, 7]], dtype=np.uint16)
     cv2.imwrite(str(tmp_path / "d.png"), raw)
-    np.testing.assert_allclose(io.read_depth(tmp_path / "d.png", scale=0.1), raw * 0.1, rtol=1e-6)
+    np.testing.assert_allclose(files.read_depth(tmp_path / "d.png", scale=0.1), raw * 0.1, rtol=1e-6)
     with pytest.raises(ValueError, match="scale"):
-        io.read_depth(tmp_path / "d.png", scale=0.0)
+        files.read_depth(tmp_path / "d.png", scale=0.0)
 
 
 def test_depth_xyz_tiff_gives_z(tmp_path: Path) -> None:
@@ -132,7 +132,7 @@ def test_depth_xyz_tiff_gives_z(tmp_path: Path) -> None:
     # cv2 reverses channels on write; store uncompressed so the on-disk order can be checked
     cv2.imwrite(str(path), xyz[..., ::-1].copy(), [cv2.IMWRITE_TIFF_COMPRESSION, 1])
     assert xyz.tobytes() in path.read_bytes()  # the file holds X, Y, Z interleaved
-    z = io.read_depth(path)
+    z = files.read_depth(path)
     expected = np.nan_to_num(xyz[..., 2], nan=0.0)
     np.testing.assert_array_equal(z, expected)
 
@@ -140,18 +140,18 @@ def test_depth_xyz_tiff_gives_z(tmp_path: Path) -> None:
 def test_depth_rejects_wrong_channels_and_dtype(tmp_path: Path) -> None:
     cv2.imwrite(str(tmp_path / "rgb16.png"), np.ones((3, 3, 3), np.uint16))
     with pytest.raises(DataError, match="single-channel") as info:
-        io.read_depth(tmp_path / "rgb16.png")
+        files.read_depth(tmp_path / "rgb16.png")
     assert "rgb16.png" in str(info.value)
     cv2.imwrite(str(tmp_path / "d8.png"), np.ones((3, 3), np.uint8))
     with pytest.raises(DataError, match="uint16 or float"):
-        io.read_depth(tmp_path / "d8.png")
+        files.read_depth(tmp_path / "d8.png")
     np.save(tmp_path / "xyz.npy", np.ones((3, 3, 3), np.float32))
     with pytest.raises(DataError, match="single-channel"):
-        io.read_depth(tmp_path / "xyz.npy")
+        files.read_depth(tmp_path / "xyz.npy")
     with pytest.raises(DataError, match="not found"):
-        io.read_depth(tmp_path / "missing.npy")
+        files.read_depth(tmp_path / "missing.npy")
     with pytest.raises(DataError, match="suffix"):
-        io.read_depth(tmp_path / "d.jpg")
+        files.read_depth(tmp_path / "d.jpg")
 
 
 # --------------------------------------------------------------------------- sidecars
@@ -164,11 +164,11 @@ def test_sidecar_round_trip(tmp_path: Path) -> None:
     var = np.geomspace(1e-5, 1e3, h * w).reshape(h, w)
     mean[0, :3] = [np.nan, -1.0, 0.0]
     var[1, :4] = [0.0, np.inf, np.nan, -1e-12]
-    path = io.write_sidecar(tmp_path / "s.png", mean, var, disparity_scale=scale)
+    path = files.write_sidecar(tmp_path / "s.png", mean, var, disparity_scale=scale)
 
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     assert raw.dtype == np.uint16 and raw.shape == (2 * h, w)
-    out = io.read_sidecar(path, disparity_scale=scale)
+    out = files.read_sidecar(path, disparity_scale=scale)
     d, v = out["disparity_mean"], out["disparity_var"]
     assert d.dtype == np.float32 and v.dtype == np.float32 and d.shape == v.shape == (h, w)
 
@@ -184,20 +184,20 @@ def test_sidecar_round_trip(tmp_path: Path) -> None:
 
 
 def test_sidecar_tiny_positive_disparity_keeps_label(tmp_path: Path) -> None:
-    io.write_sidecar(tmp_path / "s.png", np.array([[1e-4, 5.0]]), np.ones((1, 2)))
-    d = io.read_sidecar(tmp_path / "s.png", disparity_scale=256.0)["disparity_mean"]
+    files.write_sidecar(tmp_path / "s.png", np.array([[1e-4, 5.0]]), np.ones((1, 2)))
+    d = files.read_sidecar(tmp_path / "s.png", disparity_scale=256.0)["disparity_mean"]
     assert d[0, 0] == pytest.approx(1 / 256) and d[0, 1] == pytest.approx(5.0)
 
 
 def test_sidecar_confidence_within_1e_3(tmp_path: Path) -> None:
     var = np.concatenate([[0.0], np.geomspace(1e-8, 1e3, 4999)])
     var2d = var.reshape(50, 100)
-    io.write_sidecar(tmp_path / "s.png", np.full(var2d.shape, 10.0), var2d)
-    decoded = io.read_sidecar(tmp_path / "s.png", disparity_scale=256.0)["disparity_var"]
+    files.write_sidecar(tmp_path / "s.png", np.full(var2d.shape, 10.0), var2d)
+    decoded = files.read_sidecar(tmp_path / "s.png", disparity_scale=256.0)["disparity_var"]
     worst = 0.0
     for sigma in np.geomspace(0.05, 5, 25):
         exact = np.exp(-var2d / (2 * sigma**2))
-        got = io.confidence_from_variance(decoded, sigma)
+        got = label_confidence(decoded, sigma, width=640, w_ref=640)  # σ_eff = σ
         assert got.dtype == np.float32
         worst = max(worst, float(np.abs(got - exact).max()))
     assert worst <= 1e-3
@@ -206,32 +206,32 @@ def test_sidecar_confidence_within_1e_3(tmp_path: Path) -> None:
 def test_sidecar_disparity_too_large(tmp_path: Path) -> None:
     mean = np.array([[10.0, 300.0]])
     with pytest.raises(DataError) as info:
-        io.write_sidecar(tmp_path / "s.png", mean, np.ones((1, 2)), disparity_scale=256.0)
+        files.write_sidecar(tmp_path / "s.png", mean, np.ones((1, 2)), disparity_scale=256.0)
     message = str(info.value)
     assert "s.png" in message and "255.996" in message
     assert _listing(tmp_path) == []
-    scale = io.disparity_scale_for(300.0)
+    scale = files.disparity_scale_for(300.0)
     assert scale == 218.0 and 300.0 * scale <= 65535
-    io.write_sidecar(tmp_path / "s.png", mean, np.ones((1, 2)), disparity_scale=scale)
-    d = io.read_sidecar(tmp_path / "s.png", disparity_scale=scale)["disparity_mean"]
+    files.write_sidecar(tmp_path / "s.png", mean, np.ones((1, 2)), disparity_scale=scale)
+    d = files.read_sidecar(tmp_path / "s.png", disparity_scale=scale)["disparity_mean"]
     np.testing.assert_allclose(d, mean, atol=0.5 / scale)
 
 
 def test_disparity_scale_for() -> None:
-    assert io.disparity_scale_for(1.0) == 256.0
-    assert io.disparity_scale_for(65535 / 256) == 256.0
+    assert files.disparity_scale_for(1.0) == 256.0
+    assert files.disparity_scale_for(65535 / 256) == 256.0
     for m in (256.0, 300.0, 1234.5, 65535.0):
-        s = io.disparity_scale_for(m)
+        s = files.disparity_scale_for(m)
         assert s < 256 and s == int(s) and round(m * s) <= 65535
     with pytest.raises(ValueError, match="max_disparity"):
-        io.disparity_scale_for(0.0)
+        files.disparity_scale_for(0.0)
 
 
 def test_sidecar_shape_validation(tmp_path: Path) -> None:
     with pytest.raises(DataError, match="equal"):
-        io.write_sidecar(tmp_path / "s.png", np.ones((2, 3)), np.ones((3, 2)))
+        files.write_sidecar(tmp_path / "s.png", np.ones((2, 3)), np.ones((3, 2)))
     with pytest.raises(DataError, match="equal"):
-        io.write_sidecar(tmp_path / "s.png", np.ones(6), np.ones(6))
+        files.write_sidecar(tmp_path / "s.png", np.ones(6), np.ones(6))
     assert _listing(tmp_path) == []
 
 
@@ -241,7 +241,7 @@ def test_interrupted_write_leaves_nothing(
 ) -> None:
     final = tmp_path / "seq" / "000001.png"
     if existing:
-        io.write_sidecar(final, np.full((2, 2), 3.0), np.ones((2, 2)))
+        files.write_sidecar(final, np.full((2, 2), 3.0), np.ones((2, 2)))
         old_bytes = final.read_bytes()
     temp_names: list[str] = []
 
@@ -252,7 +252,7 @@ def test_interrupted_write_leaves_nothing(
 
     monkeypatch.setattr(cv2, "imwrite", partial_imwrite)
     with pytest.raises(RuntimeError, match="mid-write"):
-        io.write_sidecar(final, np.full((2, 2), 7.0), np.ones((2, 2)))
+        files.write_sidecar(final, np.full((2, 2), 7.0), np.ones((2, 2)))
     monkeypatch.undo()
 
     assert temp_names and temp_names[0].startswith(".000001.png.tmp")
@@ -260,7 +260,7 @@ def test_interrupted_write_leaves_nothing(
     if existing:
         assert _listing(final.parent) == ["000001.png"]
         assert final.read_bytes() == old_bytes
-        np.testing.assert_array_equal(io.read_sidecar(final)["disparity_mean"], 3.0)
+        np.testing.assert_array_equal(files.read_sidecar(final)["disparity_mean"], 3.0)
     else:
         assert _listing(final.parent) == []
 
@@ -271,7 +271,7 @@ def test_atomic_write_cleans_up_on_interrupt(tmp_path: Path) -> None:
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        io.atomic_write(tmp_path / "f.json", write)
+        files.atomic_write(tmp_path / "f.json", write)
     assert _listing(tmp_path) == []
 
 
@@ -280,64 +280,46 @@ def test_corrupt_sidecar(tmp_path: Path) -> None:
     path.parent.mkdir()
     path.write_bytes(np.random.default_rng(5).bytes(300))
     with pytest.raises(DataError) as info:
-        io.read_sidecar(path)
+        files.read_sidecar(path)
     assert str(path) in str(info.value)
 
     cv2.imwrite(str(tmp_path / "odd.png"), np.ones((3, 4), np.uint16))
     with pytest.raises(DataError, match="even height") as info:
-        io.read_sidecar(tmp_path / "odd.png")
+        files.read_sidecar(tmp_path / "odd.png")
     assert "odd.png" in str(info.value)
     cv2.imwrite(str(tmp_path / "u8.png"), np.ones((4, 4), np.uint8))
     with pytest.raises(DataError, match="16-bit"):
-        io.read_sidecar(tmp_path / "u8.png")
+        files.read_sidecar(tmp_path / "u8.png")
     with pytest.raises(DataError, match="not found"):
-        io.read_sidecar(tmp_path / "missing.png")
+        files.read_sidecar(tmp_path / "missing.png")
 
 
 def test_read_sidecar_scale_from_parent_manifest(tmp_path: Path) -> None:
     root = tmp_path / "sidecars"
-    io.write_manifest(root, {"disparity_scale": 100.0, "K": 5})
+    files.write_manifest(root, {"disparity_scale": 100.0, "K": 5})
     mean = np.array([[400.0, 12.34]])  # 400 px does not fit at scale 256
-    frame = io.sidecar_path(root, "seq_000/left/000001.png")
-    io.write_sidecar(frame, mean, np.ones((1, 2)), disparity_scale=100.0)
-    np.testing.assert_allclose(io.read_sidecar(frame)["disparity_mean"], mean, atol=0.005)
+    frame = files.sidecar_path(root, "seq_000/left/000001.png")
+    files.write_sidecar(frame, mean, np.ones((1, 2)), disparity_scale=100.0)
+    np.testing.assert_allclose(files.read_sidecar(frame)["disparity_mean"], mean, atol=0.005)
 
     # a closer manifest wins
-    io.write_manifest(root / "seq_000", {"disparity_scale": 50.0})
-    np.testing.assert_allclose(io.read_sidecar(frame)["disparity_mean"], mean * 2, atol=0.01)
+    files.write_manifest(root / "seq_000", {"disparity_scale": 50.0})
+    np.testing.assert_allclose(files.read_sidecar(frame)["disparity_mean"], mean * 2, atol=0.01)
 
 
 def test_read_sidecar_without_manifest_uses_256(tmp_path: Path) -> None:
-    io.write_sidecar(tmp_path / "s.png", np.array([[12.5]]), np.array([[0.5]]))
-    assert io.read_sidecar(tmp_path / "s.png")["disparity_mean"][0, 0] == pytest.approx(12.5)
+    files.write_sidecar(tmp_path / "s.png", np.array([[12.5]]), np.array([[0.5]]))
+    assert files.read_sidecar(tmp_path / "s.png")["disparity_mean"][0, 0] == pytest.approx(12.5)
 
 
 def test_sidecar_path() -> None:
     root = Path("/data/sidecars")
-    assert io.sidecar_path(root, "seq_000/left/000001.jpg") == root / "seq_000/left/000001.png"
-    assert io.sidecar_path(root, Path("a/0000000001.png")) == root / "a/0000000001.png"
+    assert files.sidecar_path(root, "seq_000/left/000001.jpg") == root / "seq_000/left/000001.png"
+    assert files.sidecar_path(root, Path("a/0000000001.png")) == root / "a/0000000001.png"
     with pytest.raises(ValueError):
-        io.sidecar_path(root, "/abs/000001.png")
+        files.sidecar_path(root, "/abs/000001.png")
     with pytest.raises(ValueError):
-        io.sidecar_path(root, "../escape/000001.png")
-
-
-def test_confidence_from_variance_numpy_and_torch() -> None:
-    var = np.array([0.0, 0.01, 0.5, 2.0, np.inf, np.nan, -1e-9])
-    sigma = 0.7
-    expected = np.exp(-np.array([0.0, 0.01, 0.5, 2.0]) / (2 * sigma**2))
-    got_np = io.confidence_from_variance(var, sigma)
-    assert isinstance(got_np, np.ndarray) and got_np.dtype == np.float32
-    np.testing.assert_allclose(got_np[:4], expected, rtol=1e-6)
-    np.testing.assert_array_equal(got_np[4:], [0.0, 0.0, 1.0])
-
-    got_t = io.confidence_from_variance(torch.from_numpy(var), sigma)
-    assert isinstance(got_t, torch.Tensor) and got_t.dtype == torch.float32
-    np.testing.assert_allclose(got_t.numpy(), got_np, rtol=1e-6)
-
-    for bad in (0.0, -1.0, float("nan")):
-        with pytest.raises(ValueError, match="sigma"):
-            io.confidence_from_variance(var, bad)
+        files.sidecar_path(root, "../escape/000001.png")
 
 
 # --------------------------------------------------------------------------- manifest and JSON
@@ -345,11 +327,11 @@ def test_confidence_from_variance_numpy_and_torch() -> None:
 
 def test_manifest_round_trip(tmp_path: Path) -> None:
     content = {"K": 5, "members": [{"type": "sgbm", "seed": np.int64(3)}], "w_ref": 384}
-    path = io.write_manifest(tmp_path, content)
+    path = files.write_manifest(tmp_path, content)
     assert path == tmp_path / "manifest.json"
     assert "format_version" not in content  # the caller's dict is untouched
-    back = io.read_manifest(tmp_path)
-    assert back["format_version"] == io.SIDECAR_FORMAT_VERSION
+    back = files.read_manifest(tmp_path)
+    assert back["format_version"] == files.SIDECAR_FORMAT_VERSION
     assert back["members"] == [{"type": "sgbm", "seed": 3}] and back["K"] == 5
     assert back["created"].endswith("+00:00")
     assert _listing(tmp_path) == ["manifest.json"]
@@ -357,18 +339,18 @@ def test_manifest_round_trip(tmp_path: Path) -> None:
 
 def test_manifest_errors(tmp_path: Path) -> None:
     with pytest.raises(DataError, match="not found"):
-        io.read_manifest(tmp_path)
-    io.write_json(tmp_path / "manifest.json", {"format_version": 99})
+        files.read_manifest(tmp_path)
+    files.write_json(tmp_path / "manifest.json", {"format_version": 99})
     with pytest.raises(DataError, match="format_version") as info:
-        io.read_manifest(tmp_path)
+        files.read_manifest(tmp_path)
     assert str(tmp_path / "manifest.json") in str(info.value)
     (tmp_path / "manifest.json").write_text("{not json")
     with pytest.raises(DataError, match="not valid JSON"):
-        io.read_manifest(tmp_path)
+        files.read_manifest(tmp_path)
     with pytest.raises(DataError, match="format_version"):
-        io.write_manifest(tmp_path / "new", {"format_version": 2})
+        files.write_manifest(tmp_path / "new", {"format_version": 2})
     with pytest.raises(DataError, match="serialise"):
-        io.write_json(tmp_path / "x.json", {"bad": object()})
+        files.write_json(tmp_path / "x.json", {"bad": object()})
     assert not (tmp_path / "x.json").exists()
 
 
@@ -385,12 +367,12 @@ def _opencv_matrix(name: str, m: np.ndarray) -> str:
 
 
 def test_calibration_round_trip(tmp_path: Path) -> None:
-    path = io.write_calibration(tmp_path / "calib.yaml", _K, _K, 5.3, 640, 480)
+    path = files.write_calibration(tmp_path / "calib.yaml", _K, _K, 5.3, 640, 480)
     text = path.read_text()
     for key in ("K1", "D1", "K2", "D2", "R", "T", "P1", "P2", "Q", "baseline_mm"):
         assert f"\n{key}:" in text
     assert "!!opencv-matrix" in text
-    cal = io.read_calibration(path)
+    cal = files.read_calibration(path)
     assert cal == {
         "fx": 500.0, "fy": 505.0, "cx": 320.5, "cy": 240.25,
         "baseline_mm": pytest.approx(5.3), "width": 640, "height": 480,
@@ -413,7 +395,7 @@ def test_calibration_from_q_only(tmp_path: Path) -> None:
     Q = np.array([[1, 0, 0, -311.0], [0, 1, 0, -199.5], [0, 0, 0, 612.0], [0, 0, 1 / 4.8, 0]])
     path = tmp_path / "q.yaml"
     path.write_text("%YAML:1.0\n---\n" + _opencv_matrix("Q", Q))
-    cal = io.read_calibration(path)
+    cal = files.read_calibration(path)
     assert cal["fx"] == cal["fy"] == 612.0
     assert (cal["cx"], cal["cy"]) == (311.0, 199.5)
     assert cal["baseline_mm"] == pytest.approx(4.8)
@@ -428,7 +410,7 @@ def test_calibration_from_k1_and_t(tmp_path: Path) -> None:
         + _opencv_matrix("K1", _K)
         + _opencv_matrix("T", T)
     )
-    cal = io.read_calibration(path)
+    cal = files.read_calibration(path)
     assert (cal["fx"], cal["fy"], cal["cx"], cal["cy"]) == (500.0, 505.0, 320.5, 240.25)
     assert cal["baseline_mm"] == pytest.approx(float(np.linalg.norm(T)))
     assert (cal["width"], cal["height"]) == (384, 192)
@@ -438,18 +420,18 @@ def test_calibration_errors(tmp_path: Path) -> None:
     path = tmp_path / "k_only.yaml"
     path.write_text("%YAML:1.0\n---\n" + _opencv_matrix("K1", _K))  # no baseline anywhere
     with pytest.raises(DataError) as info:
-        io.read_calibration(path)
+        files.read_calibration(path)
     message = str(info.value)
     assert str(path) in message
     for key in ("P1", "P2", "K1", "baseline_mm", "T", "Q"):
         assert key in message
 
     with pytest.raises(DataError, match="not found"):
-        io.read_calibration(tmp_path / "missing.yaml")
+        files.read_calibration(tmp_path / "missing.yaml")
     garbage = tmp_path / "garbage.yaml"
     garbage.write_bytes(b"\x00\xff: [ }")
     with pytest.raises(DataError) as info:
-        io.read_calibration(garbage)
+        files.read_calibration(garbage)
     assert str(garbage) in str(info.value)
 
     flipped = tmp_path / "flipped.yaml"
@@ -459,7 +441,7 @@ def test_calibration_errors(tmp_path: Path) -> None:
         + _opencv_matrix("P2", P2)
     )
     with pytest.raises(DataError, match="baseline"):
-        io.read_calibration(flipped)
+        files.read_calibration(flipped)
     with pytest.raises(DataError, match="baseline_mm"):
-        io.write_calibration(tmp_path / "c.yaml", _K, _K, 0.0, 640, 480)
+        files.write_calibration(tmp_path / "c.yaml", _K, _K, 0.0, 640, 480)
     assert not (tmp_path / "c.yaml").exists()

@@ -1,0 +1,119 @@
+"""Atomic file writes, JSON files and the sidecar manifest.
+
+:func:`atomic_write` writes to a hidden temporary file in the target's directory
+(``.<name>.tmp-<random><suffix>``; the suffix is kept so OpenCV picks the format) and then
+``os.replace``-s it onto the final name. On any exception (``KeyboardInterrupt`` included) the
+temporary file is deleted, so the final name either keeps its old content or holds the complete
+new file, never a partial one; a rerun can treat "the final file exists" as "this frame is
+done". Files are not fsync-ed: the guarantee covers an interrupted or crashing process, not
+power loss. Only a ``SIGKILL`` can leave a ``.*.tmp-*`` file behind; such files are never read.
+
+The manifest is one ``manifest.json`` per sidecar root (``docs/sidecar-format.md``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+from collections.abc import Callable
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cmde.errors import DataError
+
+PathLike = str | os.PathLike[str]
+
+SIDECAR_FORMAT_VERSION = 1
+MANIFEST_NAME = "manifest.json"
+
+
+def atomic_write(path: PathLike, write_fn: Callable[[Path], object]) -> Path:
+    """Create ``path`` atomically: ``write_fn(tmp)`` writes a temp file that then replaces it.
+
+    The temp file lives in the same directory (so ``os.replace`` is atomic), is hidden, and
+    ends with ``path``'s suffix. Parent directories are created. If ``write_fn`` raises, the
+    temp file is removed, the exception propagates, and ``path`` is left as it was.
+    Returns ``path`` as a :class:`~pathlib.Path`.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{secrets.token_hex(4)}{path.suffix}")
+    try:
+        write_fn(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_text(path: PathLike, text: str) -> Path:
+    """Write UTF-8 text atomically."""
+    return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"object of type {type(obj).__name__} is not JSON serialisable")
+
+
+def write_json(path: PathLike, obj: Any) -> Path:
+    """Write ``obj`` as indented JSON, atomically. numpy scalars/arrays are converted."""
+    try:
+        text = json.dumps(obj, indent=2, default=_json_default) + "\n"
+    except (TypeError, ValueError) as err:
+        raise DataError(f"JSON file '{path}': cannot serialise the data: {err}") from err
+    return write_text(path, text)
+
+
+def json_round_trip(obj: Any) -> Any:
+    """``obj`` as it reads back from JSON (tuples become lists, numpy values Python ones)."""
+    return json.loads(json.dumps(obj, default=_json_default))
+
+
+def read_json(path: PathLike) -> Any:
+    """Parse a JSON file; a missing or malformed file raises :class:`DataError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"JSON file '{path}': not found")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise DataError(f"JSON file '{path}': not valid JSON: {err}") from err
+
+
+def write_manifest(root: PathLike, manifest: dict[str, Any]) -> Path:
+    """Write ``root/manifest.json`` atomically, adding ``format_version`` and ``created``
+    (ISO-8601 UTC) when absent. The input dict is not modified."""
+    content = dict(manifest)
+    content.setdefault("format_version", SIDECAR_FORMAT_VERSION)
+    content.setdefault("created", datetime.now(timezone.utc).isoformat(timespec="seconds"))
+    path = Path(root) / MANIFEST_NAME
+    if content["format_version"] != SIDECAR_FORMAT_VERSION:
+        raise DataError(
+            f"manifest '{path}': format_version {content['format_version']!r} would be "
+            f"unreadable; this version of cmde writes {SIDECAR_FORMAT_VERSION}"
+        )
+    return write_json(path, content)
+
+
+def read_manifest(root: PathLike) -> dict[str, Any]:
+    """Read ``root/manifest.json``; it must be a JSON object with a supported format_version."""
+    path = Path(root) / MANIFEST_NAME
+    manifest = read_json(path)
+    if not isinstance(manifest, dict):
+        raise DataError(f"manifest '{path}': expected a JSON object, got {type(manifest).__name__}")
+    version = manifest.get("format_version")
+    if version != SIDECAR_FORMAT_VERSION:
+        raise DataError(
+            f"manifest '{path}': unsupported format_version {version!r}; "
+            f"this version of cmde reads format_version {SIDECAR_FORMAT_VERSION}"
+        )
+    return manifest

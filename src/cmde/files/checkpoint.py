@@ -1,0 +1,132 @@
+"""PyTorch checkpoints: safe reading and one strict key check for every model family.
+
+:func:`read_state_dict` loads with ``torch.load(weights_only=True)``, so a file carrying a
+pickled payload is refused, never executed. It accepts a bare state dict or one wrapped under
+``"state_dict"`` (Lightning) or ``"model"`` (UniMatch and training saves), and strips a
+``module.`` (DistributedDataParallel) or other given prefix that every key shares.
+
+:func:`load_strict` loads a state dict into a model only if it fits exactly: any missing key,
+unexpected key or shape mismatch raises one :class:`~cmde.errors.DataError` that names the file
+and lists the offending keys (the first 20 of each kind). Upstream loaders use
+``strict=False``, which silently keeps random weights for every key that does not fit.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from cmde.errors import DataError
+from cmde.files.atomic import PathLike
+
+LIST_LIMIT = 20
+WRAPPERS = ("state_dict", "model")
+
+
+def sha256_of(path: PathLike) -> str:
+    """Hex sha256 of a file's bytes (how sidecar manifests identify member checkpoints)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def read_checkpoint(path: PathLike, what: str = "checkpoint") -> object:
+    """``torch.load(path, weights_only=True)`` onto the CPU; a missing, unreadable or unsafe
+    file raises :class:`DataError` naming it (``what`` says which kind of checkpoint)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{what} '{path}': not found")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # pickle, zip and weights-only errors all mean "not a usable torch file"
+        first_line = str(err).splitlines()[0] if str(err) else ""
+        raise DataError(f"{what} '{path}': not a readable PyTorch file ({type(err).__name__}: {first_line})") from err
+
+
+def unwrap_state_dict(obj: object, source: str, prefixes: Iterable[str] = ("module.",)) -> dict[str, torch.Tensor]:
+    """The state dict in ``obj`` (bare, or under ``"state_dict"`` / ``"model"``), with any of
+    ``prefixes`` that every key shares removed, repeatedly (``module.net.`` → ``net.`` → …)."""
+    if isinstance(obj, Mapping):
+        wrapper = next((k for k in WRAPPERS if isinstance(obj.get(k), Mapping)), None)
+        if wrapper is not None:
+            obj = obj[wrapper]
+    if not isinstance(obj, Mapping) or not obj:
+        raise DataError(f"{source}: expected a state dict (name → tensor), or one under "
+                        f"{' / '.join(map(repr, WRAPPERS))}, got {type(obj).__name__}"
+                        f"{' (empty)' if isinstance(obj, Mapping) else ''}")
+    bad = [str(k) for k, v in obj.items() if not isinstance(k, str) or not isinstance(v, torch.Tensor)]
+    if bad:
+        raise DataError(f"{source}: expected a state dict of tensors; non-tensor entries: {names(bad)}")
+    state = dict(obj)
+    prefixes = tuple(prefixes)
+    changed = True
+    while changed:
+        changed = False
+        for prefix in prefixes:
+            if all(k.startswith(prefix) for k in state):
+                state = {k[len(prefix):]: v for k, v in state.items()}
+                changed = True
+    return state
+
+
+def read_state_dict(path: PathLike, what: str = "checkpoint",
+                    prefixes: Iterable[str] = ("module.",)) -> dict[str, torch.Tensor]:
+    """:func:`read_checkpoint` + :func:`unwrap_state_dict`."""
+    return unwrap_state_dict(read_checkpoint(path, what), f"{what} '{path}'", prefixes)
+
+
+def names(keys: Iterable[str], limit: int = LIST_LIMIT) -> str:
+    """``a, b, c … and N more``."""
+    keys = list(keys)
+    more = f" … and {len(keys) - limit} more" if len(keys) > limit else ""
+    return ", ".join(keys[:limit]) + more
+
+
+def shapes(state: Mapping[str, torch.Tensor]) -> dict[str, tuple[int, ...]]:
+    return {k: tuple(v.shape) for k, v in state.items()}
+
+
+def compare_keys(expected: Mapping[str, tuple[int, ...]], found: Mapping[str, tuple[int, ...]],
+                 allowed_missing: frozenset[str] = frozenset()) -> tuple[list[str], list[str], list[str]]:
+    """(missing, unexpected, shape mismatches "key: checkpoint (…) vs model (…)") of ``found``
+    against ``expected``; ``allowed_missing`` keys may be absent from ``found``.
+
+    >>> compare_keys({"a": (2,), "b": (3,)}, {"a": (4,), "c": (1,)})
+    (['b'], ['c'], ['a: checkpoint (4,) vs model (2,)'])
+    """
+    missing = sorted(k for k in expected if k not in found and k not in allowed_missing)
+    unexpected = sorted(k for k in found if k not in expected)
+    mismatched = sorted(f"{k}: checkpoint {tuple(found[k])} vs model {tuple(expected[k])}"
+                        for k in expected if k in found and tuple(found[k]) != tuple(expected[k]))
+    return missing, unexpected, mismatched
+
+
+def check_keys(expected: Mapping[str, tuple[int, ...]], found: Mapping[str, tuple[int, ...]], source: str,
+               model: str, allowed_missing: frozenset[str] = frozenset(), hint: str = "") -> None:
+    """Raise one :class:`DataError` "``source`` does not match ``model``:" listing every kind of
+    mismatch (see :func:`compare_keys`), or return if the keys fit."""
+    missing, unexpected, mismatched = compare_keys(expected, found, allowed_missing)
+    if not (missing or unexpected or mismatched):
+        return
+    lines = [f"{source} does not match {model}{hint}:"]
+    for what, keys in (("missing keys", missing), ("unexpected keys", unexpected), ("shape mismatches", mismatched)):
+        if keys:
+            lines.append(f"  {len(keys)} {what}: {names(keys)}")
+    raise DataError("\n".join(lines))
+
+
+def load_strict(model: nn.Module, state: Mapping[str, torch.Tensor], source: str, model_name: str,
+                allowed_missing: frozenset[str] = frozenset(), hint: str = "") -> nn.Module:
+    """Load ``state`` into ``model`` if every key fits (:func:`check_keys`); ``allowed_missing``
+    keys keep their initialisation (e.g. a fresh confidence head). Returns ``model``."""
+    check_keys(shapes(model.state_dict()), shapes(state), source, model_name, allowed_missing, hint)
+    result = model.load_state_dict(state, strict=False)
+    if result.unexpected_keys or not set(result.missing_keys) <= allowed_missing:
+        raise RuntimeError(f"{source}: load_state_dict disagrees with the key check: {result}")
+    return model

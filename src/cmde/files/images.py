@@ -1,0 +1,183 @@
+"""Images, masks and depth maps, plus the OpenCV helpers the other formats share.
+
+Readers return numpy arrays in the units of the Sample contract (RGB ``uint8``, millimetres);
+writers are atomic (:func:`cmde.files.atomic.atomic_write`). Any problem with a file -- missing,
+undecodable, wrong dtype/shape/channels, unstorable values -- raises
+:class:`~cmde.errors.DataError` naming the file and what was expected.
+
+Depth maps: :func:`read_depth` accepts ``uint16`` PNG/TIFF (Hamlyn convention: millimetres,
+0 = invalid), float TIFF and float ``.npy``; stored values are multiplied by ``scale`` (mm per
+stored unit). A 3-channel float TIFF is read as SCARED-style XYZ and its Z channel returned.
+NaN, +-inf and values <= 0 become 0 (invalid). :func:`write_depth` writes float32 TIFF
+(lossless) or ``uint16`` PNG in whole millimetres: ``round(depth_mm)``, so the error is at most
+0.5 mm, a positive depth below 0.5 mm is stored as 1 (never silently turned into "invalid"),
+and depths that round above 65535 mm are refused.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from cmde.errors import ConfigError, DataError
+from cmde.files.atomic import PathLike, atomic_write
+
+UINT16_MAX = 65535
+DEPTH_SUFFIXES = (".png", ".tif", ".tiff", ".npy")
+
+
+def imread(path: PathLike, flags: int, kind: str) -> np.ndarray:
+    """``cv2.imread`` that raises :class:`DataError` naming the ``kind`` of file and its path."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{kind} '{path}': not found")
+    try:
+        data = cv2.imread(str(path), flags)
+    except cv2.error as err:
+        raise DataError(f"{kind} '{path}': could not be decoded: {err}") from err
+    if data is None:
+        raise DataError(f"{kind} '{path}': could not be read or decoded (corrupt or unsupported)")
+    return data
+
+
+def imwrite(path: PathLike, data: np.ndarray, kind: str) -> Path:
+    """``cv2.imwrite``, atomically; a failure raises :class:`DataError`."""
+
+    def write(tmp: Path) -> None:
+        try:
+            ok = cv2.imwrite(str(tmp), data)
+        except cv2.error as err:
+            raise DataError(f"{kind} '{path}': cv2.imwrite failed: {err}") from err
+        if not ok:
+            raise DataError(
+                f"{kind} '{path}': cv2.imwrite failed (unwritable directory or full disk?)"
+            )
+
+    return atomic_write(path, write)
+
+
+def require_suffix(path: PathLike, kind: str, suffixes: tuple[str, ...]) -> str:
+    """The lower-case suffix of ``path``, which must be one of ``suffixes``."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in suffixes:
+        raise DataError(
+            f"{kind} '{path}': unsupported suffix {suffix!r}, expected one of {suffixes}"
+        )
+    return suffix
+
+
+def quantise(
+    values: np.ndarray, scale: float, path: PathLike, kind: str, unit: str
+) -> NDArray[np.uint16]:
+    """``round(values * scale)`` as uint16; non-finite and <= 0 -> 0, positive -> at least 1."""
+    present = np.isfinite(values) & (values > 0)
+    with np.errstate(over="ignore"):  # huge values overflow to inf and are refused below
+        scaled = np.rint(np.where(present, values, 0.0) * scale)
+    if scaled.size and scaled.max() > UINT16_MAX:
+        raise DataError(
+            f"{kind} '{path}': value {values[present].max():.6g} {unit} cannot be stored; "
+            f"the largest storable value at scale {scale:g} is {UINT16_MAX / scale:.6g} {unit}"
+        )
+    return np.where(present, np.maximum(scaled, 1), 0).astype(np.uint16)
+
+
+# --------------------------------------------------------------------------- images and masks
+
+
+def read_image(path: PathLike) -> NDArray[np.uint8]:
+    """Read an image as ``uint8`` RGB ``H x W x 3`` (grey images are expanded, alpha dropped)."""
+    bgr = imread(path, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION, "image")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def write_image(path: PathLike, rgb: ArrayLike) -> Path:
+    """Write a ``uint8`` RGB ``H x W x 3`` image atomically; the suffix picks the format."""
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise DataError(
+            f"image '{path}': expected uint8 H x W x 3 RGB, got {rgb.dtype} {rgb.shape}"
+        )
+    return imwrite(path, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), "image")
+
+
+def read_mask(path: PathLike) -> NDArray[np.uint8]:
+    """Read an 8-bit single-channel mask as ``uint8 H x W``."""
+    mask = imread(path, cv2.IMREAD_UNCHANGED, "mask")
+    if mask.dtype != np.uint8 or mask.ndim != 2:
+        raise DataError(
+            f"mask '{path}': expected an 8-bit single-channel image, got {mask.dtype} {mask.shape}"
+        )
+    return mask
+
+
+def write_mask(path: PathLike, mask: ArrayLike) -> Path:
+    """Write a ``uint8 H x W`` mask as an 8-bit single-channel PNG, atomically."""
+    require_suffix(path, "mask", (".png",))
+    mask = np.asarray(mask)
+    if mask.dtype != np.uint8 or mask.ndim != 2:
+        raise DataError(f"mask '{path}': expected uint8 H x W, got {mask.dtype} {mask.shape}")
+    return imwrite(path, mask, "mask")
+
+
+# --------------------------------------------------------------------------- depth
+
+
+def read_depth(path: PathLike, scale: float = 1.0) -> NDArray[np.float32]:
+    """Read a depth map as ``float32 H x W`` millimetres, 0 where invalid.
+
+    ``scale`` is millimetres per stored unit and applies to every format. Accepted: ``uint16``
+    or float PNG/TIFF and float ``.npy``; single-channel, or 3-channel float TIFF holding
+    SCARED-style XYZ (Z is returned). NaN, +-inf and values <= 0 become 0.
+    """
+    if not (math.isfinite(scale) and scale > 0):
+        raise ConfigError(f"depth_scale must be a finite number of mm per stored unit > 0, got {scale}")
+    suffix = require_suffix(path, "depth map", DEPTH_SUFFIXES)
+    if suffix == ".npy":
+        if not Path(path).is_file():
+            raise DataError(f"depth map '{path}': not found")
+        try:
+            raw = np.load(path, allow_pickle=False)
+        except (OSError, ValueError, EOFError) as err:
+            raise DataError(f"depth map '{path}': not a readable .npy array: {err}") from err
+    else:
+        raw = imread(path, cv2.IMREAD_UNCHANGED, "depth map")
+
+    if raw.dtype != np.uint16 and raw.dtype.kind != "f":
+        raise DataError(f"depth map '{path}': expected uint16 or float values, got {raw.dtype}")
+    is_xyz_tiff = suffix in (".tif", ".tiff") and raw.dtype.kind == "f"
+    if raw.ndim == 3 and raw.shape[2] == 1:
+        raw = raw[:, :, 0]
+    elif raw.ndim == 3 and raw.shape[2] == 3 and is_xyz_tiff:
+        # On disk the channels are X, Y, Z; cv2.imread returns them reversed (its BGR order),
+        # so the file's channel 2 (Z) is array channel 0.
+        raw = raw[:, :, 0]
+    if raw.ndim != 2:
+        raise DataError(
+            f"depth map '{path}': expected a single-channel H x W map "
+            f"(or a 3-channel XYZ float TIFF), got shape {raw.shape}"
+        )
+    with np.errstate(over="ignore"):  # values beyond float32 become inf, i.e. invalid
+        depth = raw.astype(np.float32) * np.float32(scale)
+    depth[~(np.isfinite(depth) & (depth > 0))] = 0.0
+    return depth
+
+
+def write_depth(path: PathLike, depth_mm: ArrayLike) -> Path:
+    """Write ``H x W`` depth in mm atomically: ``.tif``/``.tiff`` float32 (lossless) or
+    ``.png`` uint16 whole millimetres (error <= 0.5 mm; see the module docstring).
+    Invalid values (NaN, +-inf, <= 0) are written as 0."""
+    suffix = require_suffix(path, "depth map", (".png", ".tif", ".tiff"))
+    depth = np.asarray(depth_mm, dtype=np.float64)
+    if depth.ndim != 2:
+        raise DataError(f"depth map '{path}': expected an H x W array, got shape {depth.shape}")
+    if suffix == ".png":
+        data = quantise(depth, 1.0, path, "depth map", "mm")
+    else:
+        with np.errstate(over="ignore"):  # beyond float32 -> inf -> written as invalid
+            data = depth.astype(np.float32)
+        data[~(np.isfinite(data) & (data > 0))] = 0.0
+    return imwrite(path, data, "depth map")

@@ -1,0 +1,29 @@
+"""The learning-rate schedule every cmde LightningModule uses."""
+
+from __future__ import annotations
+
+import torch
+
+
+def one_cycle(optimizer: torch.optim.Optimizer, max_lr: float, total_steps: int, pct_start: float,
+              anneal_strategy: str) -> torch.optim.lr_scheduler.LRScheduler:
+    """OneCycleLR stepped per optimizer step (the paper's schedule: ``pct_start`` = 1 % linear
+    warm-up for the depth model; UniMatch's recipe uses 5 %, cosine, for stereo members).
+
+    The warm-up spans ``pct_start`` of the steps but at least 2 (OneCycleLR divides by zero
+    below that), so tiny runs work; under 4 steps the LR is constant.
+
+    >>> opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+    >>> sched = one_cycle(opt, 1.0, total_steps=100, pct_start=0.01, anneal_strategy="linear")
+    >>> lrs = []
+    >>> for _ in range(3):
+    ...     lrs.append(round(sched.get_last_lr()[0], 3)); opt.step(); sched.step()
+    >>> lrs  # 1 % of 100 steps is 1, raised to 2: max_lr / 25 at step 0, max_lr at step 1, then decay
+    [0.04, 1.0, 0.99]
+    """
+    if total_steps < 4:
+        return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
+    warmup = min(max(2, round(pct_start * total_steps)), total_steps - 2)
+    return torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=max_lr, total_steps=total_steps,
+                                               pct_start=warmup / total_steps, anneal_strategy=anneal_strategy,
+                                               cycle_momentum=False)

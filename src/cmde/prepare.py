@@ -1,0 +1,234 @@
+"""Derived data: what cmde computes once and caches on disk, and the only code that writes it.
+
+* the synthetic benchmark (rendered by :mod:`cmde.synth` into the dataset root),
+* the ensemble's sidecars and their ``manifest.json`` (``docs/sidecar-format.md``),
+* the file locks that let parallel multirun jobs and DDP ranks share both.
+
+Two ways in. ``python -m cmde.confidence`` calls :func:`write_sidecars`, a Lightning predict
+loop (frames sharded over ``trainer.devices``). A DataModule is given a :class:`Preparer` (the
+``prepare`` node of a data config) and calls it in ``prepare_data`` before any reader opens the
+files; it builds what is missing in-process (:func:`ensure_sidecars`, no Trainer, so it is safe
+inside a training job).
+
+**One replacement rule** (:func:`prepare_root`): sidecars (or a benchmark) made by another
+ensemble, from other frames, or with another config are replaced only with ``overwrite``; the
+CLI's ``overwrite=true`` and a data config's ``prepare.overwrite`` are the same switch, so
+building never deletes anything the CLI would refuse to replace. Only the generated cache under
+``logs/cache`` (``conf/data/synthetic.yaml``) sets it, and says so in the log when it replaces.
+Finished frames are skipped, so an interrupted run resumes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import logging
+import shutil
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import cv2
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import BasePredictionWriter
+from torch.utils.data import DataLoader, Dataset
+
+from cmde import files
+from cmde.config import to_dict
+from cmde.data.base import DepthReader
+from cmde.data.sample import image_tensor
+from cmde.errors import DataError
+from cmde.files.images import imread
+from cmde.stereo.ensemble import Ensemble
+from cmde.synth import SynthConfig, ensure_benchmark
+
+log = logging.getLogger(__name__)
+
+Pair = tuple[Path, Path, Path]  # left image, right image, sidecar
+_COMPARED = ("K", "members", "combine", "disparity_scale", "resolution", "source")
+
+
+@contextlib.contextmanager
+def file_lock(path: Path) -> Iterator[None]:
+    """An exclusive lock held by one process at a time (multirun jobs, DDP ranks)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+# --------------------------------------------------------------------------- the sidecar root
+def stereo_pairs(reader: DepthReader) -> list[Pair]:
+    """(left, right, sidecar) of every frame: the ensemble's work list."""
+    return [(ref.left, ref.right, reader.sidecar_file(ref)) for ref in reader.stereo_frames()]
+
+
+def source_fingerprint(reader: DepthReader, pairs: list[Pair]) -> dict:
+    """What the sidecars were computed from: frame count and a hash of every input image's
+    relative path and size (plus the benchmark's ``benchmark.json``, if any), so sidecars of a
+    regenerated or edited dataset are never taken for current."""
+    digest = hashlib.sha256()
+    for left, right, _ in pairs:
+        for path in (left, right):
+            digest.update(f"{path.relative_to(reader.root)}:{path.stat().st_size};".encode())
+    recorded = reader.root / "benchmark.json"
+    if recorded.is_file():
+        digest.update(recorded.read_bytes())
+    return {"frames": len(pairs), "sha256": digest.hexdigest()}
+
+
+def _compared(manifest: dict) -> dict:
+    """The manifest fields that decide whether existing sidecars are current. Members are
+    compared without their checkpoint paths: a member checkpoint is identified by its sha256,
+    so moving the files does not invalidate the sidecars (the manifest then records the new
+    paths)."""
+    fields = {k: manifest.get(k) for k in _COMPARED}
+    if isinstance(fields["members"], list):
+        fields["members"] = [{k: v for k, v in m.items() if k != "checkpoint"} if isinstance(m, dict) else m
+                             for m in fields["members"]]
+    return fields
+
+
+def prepare_root(reader: DepthReader, ensemble: Ensemble, overwrite: bool = False,
+                 overwrite_key: str = "overwrite") -> tuple[list[Pair], float]:
+    """Check or write the manifest of ``reader.sidecar_root``; returns (all pairs, disparity scale).
+
+    Sidecars made by another ensemble or from other frames raise :class:`DataError` naming the
+    root, the differing fields and ``overwrite_key``; with ``overwrite`` they are deleted first.
+    The disparity scale is chosen so that any disparity up to the image width is storable.
+    """
+    root = reader.sidecar_root
+    if root is None:
+        raise DataError(f"data '{reader.dataset}': no sidecar root configured; set data.sidecar_root")
+    pairs = stereo_pairs(reader)
+    height, width = imread(pairs[0][0], cv2.IMREAD_UNCHANGED, "image").shape[:2]
+    wanted = {"dataset": {"name": reader.dataset, "root": str(reader.root)}, **ensemble.describe(),
+              "disparity_scale": files.disparity_scale_for(width), "resolution": [width, height],
+              "source": source_fingerprint(reader, pairs)}
+    if (root / files.MANIFEST_NAME).is_file():
+        existing = files.read_manifest(root)
+        as_written = files.json_round_trip(wanted)
+        have, want = _compared(existing), _compared(as_written)
+        differs = [k for k in _COMPARED if have[k] != want[k]]
+        if differs and not overwrite:
+            raise DataError(f"sidecars '{root}' were made by another ensemble or from other frames (differs in "
+                            f"{differs}); pass {overwrite_key}=true to replace them, or choose another "
+                            "data.sidecar_root")
+        if differs:
+            log.warning("replacing the sidecars under %s: they differ in %s (%s=true)", root, differs, overwrite_key)
+            trash = root.parent / f".{root.name}.old-{uuid.uuid4().hex[:8]}"
+            root.rename(trash)
+            shutil.rmtree(trash)
+        elif existing["members"] != as_written["members"]:  # moved checkpoints: record where now
+            files.write_manifest(root, existing | {"members": wanted["members"]})
+    if not (root / files.MANIFEST_NAME).is_file():
+        files.write_manifest(root, wanted)
+    return pairs, float(wanted["disparity_scale"])
+
+
+# --------------------------------------------------------------------------- the predict loop
+class StereoPairs(Dataset):
+    """Rectified pairs (RGB in [0, 1]) with the sidecar path each one's result goes to."""
+
+    def __init__(self, pairs: list[Pair]):
+        self.pairs = pairs
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def __getitem__(self, i: int) -> dict:
+        left, right, sidecar = self.pairs[i]
+        images = [files.read_image(p) for p in (left, right)]
+        if images[0].shape != images[1].shape:
+            raise DataError(f"stereo pair '{left}' / '{right}': sizes {images[0].shape} and {images[1].shape} differ")
+        return {"left": image_tensor(images[0]), "right": image_tensor(images[1]), "sidecar": str(sidecar)}
+
+
+class PairsDataModule(L.LightningDataModule):
+    """The frames still to do, listed in ``setup`` on every rank — before Lightning's post-setup
+    barrier, so no rank has written anything yet and all ranks shard the same list."""
+
+    def __init__(self, pairs: list[Pair], batch_size: int = 1, num_workers: int = 0):
+        super().__init__()
+        self.all_pairs, self.batch_size, self.num_workers = pairs, batch_size, num_workers
+        self.todo: list[Pair] = []
+
+    def setup(self, stage: str) -> None:
+        self.todo = [p for p in self.all_pairs if not Path(p[2]).is_file()]
+
+    def predict_dataloader(self) -> DataLoader:
+        return DataLoader(StereoPairs(self.todo), batch_size=self.batch_size, num_workers=self.num_workers,
+                          shuffle=False)
+
+
+class SidecarWriter(BasePredictionWriter):
+    """Writes each predicted frame's sidecar as soon as its batch is done."""
+
+    def __init__(self, disparity_scale: float):
+        super().__init__(write_interval="batch")
+        self.disparity_scale = disparity_scale
+        self.written = 0
+
+    def write(self, prediction: dict) -> None:
+        for mean, var, path in zip(prediction["disparity_mean"], prediction["disparity_var"], prediction["sidecar"]):
+            files.write_sidecar(path, mean.cpu().numpy(), var.cpu().numpy(), self.disparity_scale)
+            self.written += 1
+
+    def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx=0):
+        self.write(prediction)
+
+
+def write_sidecars(reader: DepthReader, ensemble: Ensemble, overwrite: bool = False, batch_size: int = 1,
+                   num_workers: int = 0, trainer: dict | None = None) -> int:
+    """Run the ensemble as a Lightning predict loop; returns how many sidecars this process wrote."""
+    pairs, scale = prepare_root(reader, ensemble, overwrite)
+    writer = SidecarWriter(scale)
+    kwargs = {"accelerator": "auto", "devices": 1, "logger": False, "enable_checkpointing": False,
+              "enable_model_summary": False, "enable_progress_bar": False} | dict(trainer or {})
+    L.Trainer(callbacks=[writer], **kwargs).predict(
+        ensemble, datamodule=PairsDataModule(pairs, batch_size, num_workers), return_predictions=False)
+    return writer.written
+
+
+def ensure_sidecars(reader: DepthReader, ensemble: Ensemble, overwrite: bool = False,
+                    overwrite_key: str = "overwrite") -> int:
+    """Write the missing sidecars in this process (no Trainer: safe inside another job, e.g.
+    while a training run prepares its cached synthetic data); returns how many it wrote."""
+    pairs, scale = prepare_root(reader, ensemble, overwrite, overwrite_key)
+    dm = PairsDataModule(pairs)
+    dm.setup("predict")
+    writer = SidecarWriter(scale)
+    with torch.inference_mode():
+        for i, batch in enumerate(dm.predict_dataloader()):
+            writer.write(ensemble.predict_step(batch, i))
+    return writer.written
+
+
+# --------------------------------------------------------------------------- the preparer
+class Preparer:
+    """What a data config derives on first use, cached: ``benchmark`` (a
+    :class:`~cmde.synth.SynthConfig` mapping) is rendered into the dataset root, and
+    ``ensemble`` writes the sidecars that are missing. ``overwrite`` lets it replace a benchmark
+    or sidecars made with another config (the rule of :func:`prepare_root`). A file lock next to
+    the root keeps concurrent multirun jobs from building the same data twice."""
+
+    def __init__(self, benchmark: dict | None = None, ensemble: Ensemble | None = None, overwrite: bool = False,
+                 render_workers: int = 1):
+        self.benchmark = None if benchmark is None else SynthConfig.from_dict(to_dict(benchmark))
+        self.ensemble, self.overwrite, self.render_workers = ensemble, bool(overwrite), render_workers
+
+    def __call__(self, root: str | Path, make_reader: Callable[[], DepthReader]) -> None:
+        if self.benchmark is None and self.ensemble is None:
+            return
+        root = Path(root)
+        with file_lock(root.parent / f".{root.name}.lock"):
+            if self.benchmark is not None:
+                ensure_benchmark(root, self.benchmark, workers=self.render_workers, rebuild=self.overwrite,
+                                 overwrite_key="data.prepare.overwrite")
+            if self.ensemble is not None:
+                ensure_sidecars(make_reader(), self.ensemble, self.overwrite, "data.prepare.overwrite")

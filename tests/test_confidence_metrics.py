@@ -198,3 +198,34 @@ def test_resizes_prediction_and_confidence_to_label_size():
     out = sparsification_errors(small_p, y, small_c)
     assert all(torch.isfinite(v).all() for v in out.values())
     assert calibration_error(small_p, y, small_c)["bin_count"].sum() == y.numel()
+
+
+def test_ece_equals_torchmetrics_binary_calibration_error_on_one_image():
+    """cmde's ECE is torchmetrics' binary ECE of (confidence, δ1-correct) on pooled pixels; it
+    keeps per-bin sums instead of every pixel (see cmde.metrics), which changes nothing here."""
+    from torchmetrics.functional.classification import binary_calibration_error
+
+    g = torch.Generator().manual_seed(3)
+    y = torch.rand(1, 1, 40, 50, generator=g) * 90 + 10
+    p = y * torch.exp(torch.randn(1, 1, 40, 50, generator=g) * 0.25)
+    c = torch.rand(1, 1, 40, 50, generator=g) * 0.999  # below 1.0, where the two bin the same way
+    ours = calibration_error(p, y, c, alignment="none", n_bins=15)["ece"]
+    correct = (torch.maximum(y / p, p / y) < 1.25).long()
+    theirs = binary_calibration_error(c.flatten().double(), correct.flatten(), n_bins=15, norm="l1")
+    assert ours.item() == pytest.approx(theirs.item(), abs=1e-6)
+
+
+def test_spearman_equals_torchmetrics_per_image():
+    """Per image, ρ is torchmetrics' Spearman coefficient of confidence and abs_rel (which adds
+    1e-6 to its denominator); cmde averages it over images with two scalar states."""
+    from torchmetrics.functional import spearman_corrcoef
+
+    g = torch.Generator().manual_seed(4)
+    y = torch.rand(2, 1, 30, 40, generator=g) * 90 + 10
+    p = y * torch.exp(torch.randn(2, 1, 30, 40, generator=g) * 0.2)
+    c = ((p - y).abs() / y + 0.1 * torch.rand(2, 1, 30, 40, generator=g)).neg().round(decimals=2)  # with ties
+    per_image = [spearman_corrcoef(c[i].flatten().double(), ((p[i] - y[i]).abs() / y[i]).flatten().double())
+                 for i in range(2)]
+    ours = confidence_error_spearman(p, y, c, alignment="none")["spearman"]
+    assert ours.item() == pytest.approx(sum(r.item() for r in per_image) / 2, abs=1e-5)
+    assert ours.item() < -0.5

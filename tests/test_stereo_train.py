@@ -24,6 +24,7 @@ from cmde.stereo.data import StereoAugment, StereoPairsWithDisparity
 from cmde.stereo.ensemble import combine
 from cmde.stereo.module import StereoMember, disparity_errors, sequence_loss
 from cmde.stereo.unimatch import GMStereo, load_unimatch
+from cmde.stereo.unimatch.model import normalize
 from cmde.synth import SynthConfig, generate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -77,14 +78,14 @@ def test_fine_tuning_from_scratch_lowers_loss_and_epe(tiny):
     def evaluate() -> tuple[float, float]:
         member.model.train()
         with torch.no_grad():
-            loss = sequence_loss(member.model(member.normalize(batch["left"]), member.normalize(batch["right"])), gt)
+            loss = sequence_loss(member.model(normalize(batch["left"]), normalize(batch["right"])), gt)
             epe = disparity_errors(member.model.predict_disparity(batch["left"], batch["right"])[:, 0], gt)["epe"]
         return loss.item(), epe.item()
 
     loss0, epe0 = evaluate()
     member.model.train()
     for _ in range(30):
-        loss = sequence_loss(member.model(member.normalize(batch["left"]), member.normalize(batch["right"])), gt)
+        loss = sequence_loss(member.model(normalize(batch["left"]), normalize(batch["right"])), gt)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(member.parameters(), 1.0)

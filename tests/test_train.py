@@ -8,7 +8,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,12 +61,3 @@ def test_ch_cal_multirun_leaves_four_runs(tmp_path):
         assert SCALARS <= scalars
         assert ("train/bce" in scalars) == ch
     assert cells == {(True, True), (True, False), (False, True), (False, False)}
-
-
-@pytest.mark.parametrize("bad, message", [("model.encoder=vitx", "encoder"), ("loss.silog=-1", "loss weights"),
-                                          ("confidence.sigma=0", "sigma")])
-def test_bad_config_values_fail_clearly(tmp_path, bad, message):
-    cmd = [sys.executable, str(ROOT / "train.py"), "experiment=smoke", f"paths.log_dir={tmp_path}", bad]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
-    assert proc.returncode != 0
-    assert message in proc.stdout + proc.stderr

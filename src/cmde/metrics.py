@@ -409,6 +409,12 @@ def calibration_error(pred: torch.Tensor, target: torch.Tensor, confidence: torc
 class CalibrationError(RangeMetric):
     """ECE of a confidence map in [0, 1] (δ1 event as "correct") with reliability-diagram bins.
 
+    Not torchmetrics' ``BinaryCalibrationError``, though on one image the ECE is the same
+    (tested): that metric keeps every pixel's confidence and outcome as concatenated states
+    (memory and DDP gathers grow with the pixels: 268k per 518×518 image), and it puts a
+    confidence of exactly 1.0 into a bin of its own, while the ensemble's P_c is exactly 1 on
+    every pixel where the members agree (variance 0). Here the states are per-bin sums.
+
     ``update(pred, target, confidence, mask=None)`` as :class:`SparsificationErrors`; confidences
     outside [0, 1] raise ValueError. compute() → ``ece`` (a scalar, lower is better) and the
     per-bin ``bin_accuracy``, ``bin_confidence`` (NaN when empty), ``bin_count`` and ``bin_edges``
@@ -492,6 +498,11 @@ def confidence_error_spearman(pred: torch.Tensor, target: torch.Tensor, confiden
 
 class ConfidenceErrorSpearman(RangeMetric):
     """Per-image Spearman ρ of confidence vs abs_rel error, averaged over images (good ⇒ ρ < 0).
+
+    Not torchmetrics' ``SpearmanCorrCoef``: it pools all pixels of all images into concatenated
+    states and returns one pooled ρ, while the protocol averages a ρ per image (with two scalar
+    states); per image the values agree (tested), up to the 1e-6 torchmetrics adds to its
+    denominator.
 
     ``update(pred, target, confidence, mask=None)`` as :class:`SparsificationErrors`.
     States: Σ ρ and the image count (sum reduction).

@@ -1,0 +1,87 @@
+"""Only a UserError becomes a one-line message (exit status 2); a bug keeps its traceback."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+from hydra.errors import InstantiationException
+
+from cmde.config import _user_error
+from cmde.errors import ConfigError, DataError, UserError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_user_errors_are_found_behind_hydra_wrappers():
+    cause = ConfigError("confidence.sigma=0: must be > 0")
+    try:
+        try:
+            raise cause
+        except ConfigError as err:
+            raise InstantiationException("Error in call to target 'ConfidenceRule'") from err
+    except InstantiationException as wrapped:
+        assert _user_error(wrapped) is cause
+    assert issubclass(DataError, UserError) and issubclass(ConfigError, UserError)
+    assert _user_error(ValueError("operands could not be broadcast together")) is None
+    assert _user_error(RuntimeError("CUDA error")) is None
+
+
+def _run(code: str, tmp_path: Path) -> subprocess.CompletedProcess:
+    script = tmp_path / "entry.py"
+    script.write_text(textwrap.dedent(code))
+    return subprocess.run([sys.executable, str(script), f"paths.log_dir={tmp_path}"], capture_output=True,
+                          text=True, timeout=600, cwd=tmp_path)
+
+
+def test_a_user_error_is_one_line_and_exit_2(tmp_path):
+    proc = _run("""
+        from cmde.config import hydra_main
+        from cmde.errors import DataError
+
+        @hydra_main("synth")
+        def main(cfg):
+            raise DataError("depth map '/data/x.png': expected uint16 or float values, got int8")
+
+        main()
+    """, tmp_path)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == ["error: depth map '/data/x.png': expected uint16 or float values, "
+                                                "got int8"]
+
+
+def test_a_bug_keeps_its_traceback(tmp_path):
+    """A NumPy broadcasting error inside cmde's own data path, during a real training run: it is
+    a ValueError, but not bad input, so it must reach the user with its traceback."""
+    proc = _run(f"""
+        import runpy, sys
+        import numpy as np
+        import cmde.data.base
+
+        def broken(disparity, fx, baseline_mm):
+            return np.ones((2, 3)) + np.ones((4, 5))  # a real bug: shapes that do not broadcast
+
+        cmde.data.base.disparity_to_depth = broken
+        sys.argv = [{str(ROOT / 'train.py')!r}, "experiment=smoke", sys.argv[1], "trainer.enable_progress_bar=false"]
+        runpy.run_path(sys.argv[0], run_name="__main__")
+    """, tmp_path)
+    assert proc.returncode not in (0, 2)
+    assert "Traceback" in proc.stderr and "could not be broadcast" in proc.stderr
+    assert "in broken" in proc.stderr  # the frame where the bug is
+    assert not any(line.startswith("error: ") for line in proc.stderr.splitlines())
+
+
+@pytest.mark.parametrize("override, key", [("confidence.sigma=0", "confidence.sigma"),
+                                           ("confidence.w_ref=-640", "confidence.w_ref"),
+                                           ("data.reader.label=stereo", "data.reader.label"),
+                                           ("loss.silog=-1", "loss weights"),
+                                           ("model.encoder=vitx", "model.encoder")])
+def test_bad_config_values_name_their_key(tmp_path, override, key):
+    cmd = [sys.executable, str(ROOT / "train.py"), "experiment=smoke", f"paths.log_dir={tmp_path}", override]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    (line,) = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
+    assert key in line and "Traceback" not in proc.stderr

@@ -22,6 +22,7 @@ from hydra.utils import instantiate
 
 from cmde import files
 from cmde.config import compose
+from cmde.data.sample import image_tensor
 from cmde.synth import Renderer, SynthConfig, generate, sample_sequence
 
 
@@ -62,7 +63,7 @@ def main() -> None:
         seq = Path(tmp) / "bench" / "seq_000"
         pairs = [(files.read_image(seq / "left" / f"{i:06d}.png"), files.read_image(seq / "right" / f"{i:06d}.png"))
                  for i in range(args.frames)]
-        tensors = [tuple(torch.from_numpy(v).permute(2, 0, 1)[None].float() / 255 for v in p) for p in pairs]
+        tensors = [tuple(image_tensor(v)[None] for v in p) for p in pairs]
         ensemble(*tensors[0])
         seconds = timed(lambda i: ensemble(*tensors[i]), args.frames)
         results["sgbm_ensemble_K"] = len(ensemble.members)

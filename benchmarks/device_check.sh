@@ -24,7 +24,7 @@ logs=$(mktemp -d)
 
 echo "== 1. training steps on CUDA in bf16 autocast (trainer=gpu: precision bf16-mixed)"
 python3 train.py experiment=smoke trainer=gpu paths.log_dir="$logs" trainer.enable_progress_bar=false
-python3 -m cmde.stereo.train trainer.accelerator=gpu +trainer.precision=bf16-mixed trainer.max_steps=20 \
+python3 -m cmde.stereo.train trainer.accelerator=gpu trainer.precision=bf16-mixed trainer.max_steps=20 \
     trainer.val_check_interval=10 trainer.enable_progress_bar=false paths.log_dir="$logs" \
     stereo_data.augment.crop=[96,160] data.prepare.benchmark.sequences=3 data.prepare.benchmark.frames=4 \
     data.prepare.benchmark.width=192 data.prepare.benchmark.height=128 \

@@ -133,7 +133,8 @@ def test_the_check_catches_what_it_forbids(graph):
     modules, edges = graph
     assert ("cmde.data.datamodule", "cmde.data.base") in edges
     assert ("cmde.models.checkpoints", "cmde.files.checkpoint") in edges
-    assert any("data/ only reads" in v for v in violations(edges | {("cmde.data.base", "cmde.stereo.ensemble")}, modules))
+    upward = {("cmde.data.base", "cmde.stereo.ensemble")}
+    assert any("data/ only reads" in v for v in violations(edges | upward, modules))
     assert any("higher layer" in v for v in violations(edges | {("cmde.metrics", "cmde.module")}, modules))
     assert any("import each other" in v for v in violations(edges | {("cmde.models.heads", "cmde.stereo.sgbm"),
                                                                       ("cmde.stereo.sgbm", "cmde.models.heads")},

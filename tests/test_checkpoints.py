@@ -13,8 +13,8 @@ import timm
 import torch
 import torch.nn.functional as F
 
-from cmde.errors import DataError
 from cmde.data.transforms import OfficialResize, official_resize, resize_back
+from cmde.errors import DataError
 from cmde.files.checkpoint import compare_keys, read_state_dict
 from cmde.models import DepthAnything, load_depth_anything
 from cmde.models.checkpoints import infer_encoder
@@ -205,7 +205,7 @@ def test_position_rule_matches_independent_dinov2_and_not_timm(vits_model, size)
 
 # --------------------------------------------------------------------------- preprocessing
 @pytest.mark.parametrize("hw, expected", [
-    ((480, 640), (518, 686)),    # FACTS example
+    ((480, 640), (518, 686)),    # the example of docs/checkpoints.md
     ((640, 480), (686, 518)),
     ((518, 518), (518, 518)),
     ((100, 100), (518, 518)),    # upscaled

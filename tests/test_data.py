@@ -404,7 +404,8 @@ def _tree(root: Path) -> dict[str, int]:
 def test_datamodule_from_config(tmp_path) -> None:
     cfg = compose("confidence", overrides=[
         f"paths.cache_dir={tmp_path}", "data.prepare.benchmark.sequences=3", "data.prepare.benchmark.frames=2",
-        "data.prepare.benchmark.width=96", "data.prepare.benchmark.height=80", "data.num_workers=0", "data.batch_size=2"])
+        "data.prepare.benchmark.width=96", "data.prepare.benchmark.height=80", "data.num_workers=0",
+        "data.batch_size=2"])
     dm = instantiate(cfg.data)
     assert dm.prepare.ensemble is not None and len(dm.prepare.ensemble.members) == 5
     dm.prepare_data()

@@ -21,6 +21,7 @@ from omegaconf import OmegaConf
 import cmde.synth
 from cmde import files
 from cmde.config import CONFIG_DIR
+from cmde.data.sample import image_tensor
 from cmde.data.stereokp import StereoKP
 from cmde.errors import DataError
 from cmde.label_confidence import label_confidence
@@ -78,7 +79,7 @@ def members_direct(ensemble: Ensemble, left: np.ndarray, right: np.ndarray) -> t
 
 
 def as_batch(image: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float() / 255.0
+    return image_tensor(image)[None]
 
 
 def shifted_pair(height: int, width: int, disparity: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

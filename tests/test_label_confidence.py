@@ -54,7 +54,8 @@ def _sample(h: int = 40, w: int = 64) -> dict:
     var[10:20, 20:30] = files.VAR_MAX
     var[:, 48:] = 0.05  # a region where the variance is locally constant
     rule = ConfidenceRule(0.7, 64)  # σ_eff = 0.7 px at the stored width, so P_c spans (0, 1)
-    return {"image": torch.rand(3, h, w), "depth": torch.full((1, h, w), 50.0), "valid": torch.ones(1, h, w, dtype=bool),
+    return {"image": torch.rand(3, h, w), "depth": torch.full((1, h, w), 50.0),
+            "valid": torch.ones(1, h, w, dtype=torch.bool),
             "variance": torch.from_numpy(var)[None], "confidence": torch.from_numpy(rule(var))[None], "ensemble": True,
             "camera": {"fx": 50.0, "fy": 50.0, "cx": 31.5, "cy": 19.5, "baseline_mm": 5.0},
             "meta": {"dataset": "t", "sequence": "s", "frame": "0"}}

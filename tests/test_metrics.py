@@ -80,3 +80,37 @@ def test_image_without_valid_pixels_is_skipped():
     m.update(p, y)
     assert m.images.item() == 1
     assert m.compute()["delta1"].item() == 1.0
+
+
+def test_stage_metrics_report_what_the_batches_had():
+    """The module's metric collections: each reference is computed only where batches had it,
+    the ensemble's P_c only for samples whose ``ensemble`` flag is set, and a reset forgets."""
+    from cmde.metrics import calibration_error
+    from cmde.module import StageMetrics
+
+    g = torch.Generator().manual_seed(0)
+    label = torch.rand(2, 1, 12, 16, generator=g) * 100 + 20
+    pred = label * (1 + 0.1 * torch.randn(2, 1, 12, 16, generator=g))
+    plain = {"depth": label, "valid": label > 0, "confidence": torch.ones_like(label),
+             "ensemble": torch.tensor([False, False])}
+    metrics = StageMetrics("val", 1.0, 200.0, "median")
+    metrics.update({"depth": pred}, plain)
+    values = metrics.compute()
+    assert set(values) == {"val/are", "val/delta1"}
+    assert values["val/are"].item() == pytest.approx(depth_errors(pred, label, 1.0, 200.0)["are"].item(), rel=1e-6)
+
+    metrics.reset()
+    assert metrics.compute() == {}
+    truth = label * (1 + 0.05 * torch.randn(2, 1, 12, 16, generator=g))
+    p_c = torch.rand(2, 1, 12, 16, generator=g)
+    full = plain | {"eval_depth": truth, "keypoints": torch.tensor([[[3.0, 4.0, 50.0]], [[5.0, 6.0, 60.0]]]),
+                    "confidence": p_c, "ensemble": torch.tensor([True, False])}
+    metrics.update({"depth": pred, "confidence": torch.rand(2, 1, 12, 16, generator=g)}, full)
+    values = metrics.compute()
+    for key in ("val/are", "val/true/are", "val/kp_mae", "val/kp_acc2mm", "val/ch/ause_abs_rel", "val/ch/ece",
+                "val/ch/spearman", "val/ensemble/aurg_rmse", "val/ensemble/ece", "val/ensemble/spearman"):
+        assert key in values and values[key].ndim == 0, key
+    assert not any("bin_" in k for k in values)  # only scalars are logged
+    # the ensemble's P_c is judged on the flagged sample only
+    alone = calibration_error(label[:1], truth[:1], p_c[:1], min_depth=1.0, max_depth=200.0)["ece"]
+    assert values["val/ensemble/ece"].item() == pytest.approx(alone.item(), rel=1e-6)

@@ -1,5 +1,5 @@
 """Model: the DPT decoder's and encoder's keys and shapes equal the official Depth Anything V1
-layout (shared/official-keys), the confidence head, metric output and input checks."""
+layout (tests/fixtures/official-keys), the confidence head, metric output and input checks."""
 
 from __future__ import annotations
 

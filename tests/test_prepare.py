@@ -83,7 +83,8 @@ def test_a_folder_that_is_not_a_benchmark_is_never_replaced(tmp_path):
     (root / "notes.txt").write_text("hand-made data")
     with pytest.raises(DataError, match="holds no synthetic benchmark"):
         Preparer(benchmark=SMALL, overwrite=True)(root, lambda: None)
-    assert (root / "notes.txt").read_text() == "hand-made data" and sorted(p.name for p in root.iterdir()) == ["notes.txt"]
+    assert sorted(p.name for p in root.iterdir()) == ["notes.txt"]
+    assert (root / "notes.txt").read_text() == "hand-made data"
 
 
 def test_only_the_generated_cache_overwrites():

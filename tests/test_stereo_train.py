@@ -19,6 +19,7 @@ from hydra.utils import instantiate
 
 from cmde import files
 from cmde.config import compose
+from cmde.data.sample import image_tensor
 from cmde.data.stereokp import StereoKP
 from cmde.stereo.data import StereoAugment, StereoPairsWithDisparity
 from cmde.stereo.ensemble import combine
@@ -173,10 +174,11 @@ def test_unimatch_ensemble_sidecars_one_process_and_ddp(members):
         np.testing.assert_allclose(first[key]["disparity_var"], second[key]["disparity_var"], rtol=1e-2, atol=1e-5)
     # the sidecars equal the members run directly on a frame
     frame = sorted((tmp / "cache" / "tiny").glob("seq_000/left/*.png"))[0]
-    left = torch.from_numpy(files.read_image(frame)).permute(2, 0, 1)[None].float() / 255
-    right = torch.from_numpy(files.read_image(frame.parent.parent / "right" / frame.name)).permute(2, 0, 1)[None].float() / 255
+    left = image_tensor(files.read_image(frame))[None]
+    right = image_tensor(files.read_image(frame.parent.parent / "right" / frame.name))[None]
     d = torch.stack([load_unimatch(r["member"], "scale1").predict_disparity(left, right)[0, 0] for r in runs])
-    side = files.read_sidecar(files.sidecar_path(one, frame.relative_to(tmp / "cache" / "tiny")), manifest["disparity_scale"])
+    side = files.read_sidecar(files.sidecar_path(one, frame.relative_to(tmp / "cache" / "tiny")),
+                              manifest["disparity_scale"])
     # (up to the format's precision and float round-off between this process and the CLI's threads)
     np.testing.assert_allclose(side["disparity_mean"], d.mean(0).numpy(), atol=0.5 / manifest["disparity_scale"] + 1e-3)
     var = ((d - d.mean(0)) ** 2).mean(0).numpy()
@@ -205,14 +207,15 @@ def test_mixed_ensemble_of_gmstereo_and_sgbm_through_the_cli(members):
     # one frame against the four members run directly and the documented combine rule
     frame = sorted((tmp / "cache" / "tiny").glob("seq_000/left/*.png"))[0]
     images = [files.read_image(f) for f in (frame, frame.parent.parent / "right" / frame.name)]
-    left, right = (torch.from_numpy(im).permute(2, 0, 1)[None].float() / 255 for im in images)
+    left, right = (image_tensor(im)[None] for im in images)
     ensemble = instantiate(compose("confidence", ["ensemble=mixed", "ensemble.config=scale1",
                                                   f"ensemble.checkpoints=[{','.join(r['member'] for r in runs)}]"]).ensemble)
     with torch.inference_mode():
         disparities = ensemble.member_disparities(left, right)[:, 0]
     rule = manifest["combine"]
     mean, var = (t.numpy() for t in combine(disparities, rule["min_members"], rule["missing_disagreement_px"]))
-    side = files.read_sidecar(files.sidecar_path(root, frame.relative_to(tmp / "cache" / "tiny")), manifest["disparity_scale"])
+    side = files.read_sidecar(files.sidecar_path(root, frame.relative_to(tmp / "cache" / "tiny")),
+                              manifest["disparity_scale"])
     np.testing.assert_allclose(side["disparity_mean"], mean, atol=0.5 / manifest["disparity_scale"] + 1e-3)
     np.testing.assert_allclose(side["disparity_var"], var, rtol=2e-4, atol=3e-3)
     # GMStereo always answers, so every pixel has a label; where SGBM rejects, its missing

@@ -1,4 +1,4 @@
-"""Tests for cmde.synth, the synthetic surgical stereo benchmark (DESIGN.md §5).
+"""Tests for cmde.synth, the synthetic surgical stereo benchmark (README: "The synthetic benchmark").
 
 The benchmark is only useful if its geometry is exact and its artifacts are where its masks say
 they are, so most tests check a physical property of rendered frames against the ground truth

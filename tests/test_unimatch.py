@@ -20,12 +20,16 @@ import torch.nn.functional as F
 
 from cmde.errors import DataError
 from cmde.stereo.unimatch import CONFIGS, GMStereo, load_unimatch
-from cmde.stereo.unimatch.matching import (displaced_window_correlation, global_disparity, local_disparity,
-                                           row_window_correlation, warp_by_disparity)
+from cmde.stereo.unimatch.matching import (
+    displaced_window_correlation,
+    global_disparity,
+    local_disparity,
+    row_window_correlation,
+    warp_by_disparity,
+)
 from cmde.stereo.unimatch.propagation import DisparityPropagation
 from cmde.stereo.unimatch.refine import convex_upsample
-from cmde.stereo.unimatch.transformer import (shifted_window_bias_1d, shifted_window_bias_2d,
-                                              sine_position_encoding)
+from cmde.stereo.unimatch.transformer import shifted_window_bias_1d, shifted_window_bias_2d, sine_position_encoding
 
 KEYS_DIR = Path(__file__).parent / "fixtures" / "official-keys"
 NAMES = ["scale1", "scale2", "scale2-regrefine3"]

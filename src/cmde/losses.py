@@ -2,8 +2,9 @@
 
 Every term is a pure function; :class:`ConfidenceAwareLoss` is the one ``nn.Module``, which
 holds the configuration and sums them. ``weight`` is the per-pixel P_c when confidence-aware
-loss (CAL) is on and None (all ones) otherwise, so CAL-off equals the plain loss exactly. All losses run in float32 with autocast off (logs and square roots in bf16 are
-not accurate enough). Shapes: B×1×H×W; ``mask`` is the boolean label-validity map.
+loss (CAL) is on and None (all ones) otherwise, so CAL-off equals the plain loss exactly. All
+losses run in float32 with autocast off (logs and square roots in bf16 are not accurate
+enough). Shapes: B×1×H×W; ``mask`` is the boolean label-validity map.
 
 * :func:`silog_loss` — scale-invariant log loss (ZoeDepth / DAv1 metric):
   g = log p − log y on valid pixels of the batch; with weights w the moments are weighted,

@@ -1,7 +1,7 @@
 """Small reusable decoder blocks (DPT, Ranftl et al. 2021) and the paper's confidence head.
 
 Module and parameter names follow the official Depth Anything ``depth_head`` so that its
-checkpoints load unchanged (see ``shared/official-keys``).
+checkpoints load unchanged (``docs/checkpoints.md``).
 """
 
 from __future__ import annotations

@@ -10,7 +10,6 @@ asymmetric colour jitter (each view its own, as the two sensors differ) and a ve
 from __future__ import annotations
 
 import random
-
 from collections.abc import Callable
 
 import lightning as L

@@ -1,4 +1,4 @@
-"""The synthetic surgical stereo benchmark (DESIGN.md §5)."""
+"""The synthetic surgical stereo benchmark (README: "The synthetic surgical stereo benchmark")."""
 
 from cmde.synth.benchmark import SynthConfig, ensure_benchmark, generate
 from cmde.synth.render import ARTIFACT_BITS, ARTIFACTS, Frame, Renderer

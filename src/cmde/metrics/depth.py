@@ -1,0 +1,140 @@
+"""ARE and δ1 after per-image alignment (the monodepth2 / EndoDAC protocol), and the pixel
+protocol the confidence-quality metrics share with them.
+
+On label pixels with ``min_depth < y < max_depth`` the prediction is scaled by
+median(y)/median(p) (``alignment="median"``; ``"scale_shift"`` fits s, t by least squares;
+``"none"`` keeps metric depth) and clamped to the range; per image ARE = mean |y − p| / y and
+δ1 = mean[max(y/p, p/y) < 1.25], averaged over images.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torchmetrics import Metric
+
+from cmde.errors import ConfigError
+
+ALIGNMENTS = ("median", "scale_shift", "none")
+
+
+def align_image(p: torch.Tensor, y: torch.Tensor, alignment: str) -> torch.Tensor:
+    if alignment == "median":
+        return p * (torch.quantile(y, 0.5) / torch.quantile(p, 0.5).clamp(min=1e-12))  # = np.median
+    if alignment == "scale_shift":
+        a = torch.stack([p, torch.ones_like(p)], dim=1)
+        s, t = torch.linalg.lstsq(a, y[:, None]).solution[:, 0]
+        return s * p + t
+    return p
+
+
+def _depth_errors_update(pred: torch.Tensor, target: torch.Tensor, min_depth: float, max_depth: float,
+                         alignment: str = "median") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-batch sums: (Σ_images ARE, Σ_images δ1, number of images with a valid pixel)."""
+    if pred.shape[-2:] != target.shape[-2:]:
+        pred = F.interpolate(pred, size=target.shape[-2:], mode="bilinear", align_corners=False)
+    are_sum, d1_sum, n = pred.new_zeros((), dtype=torch.float64), pred.new_zeros((), dtype=torch.float64), 0
+    for p_img, y_img in zip(pred.float(), target.float()):
+        valid = (y_img > min_depth) & (y_img < max_depth) & torch.isfinite(p_img)
+        if not valid.any():
+            continue
+        y, p = y_img[valid], p_img[valid]
+        p = align_image(p, y, alignment).clamp(min_depth, max_depth)
+        are_sum += ((y - p).abs() / y).mean().double()
+        d1_sum += (torch.maximum(y / p, p / y) < 1.25).float().mean().double()
+        n += 1
+    return are_sum, d1_sum, pred.new_tensor(n, dtype=torch.long)
+
+
+def _depth_errors_compute(are_sum: torch.Tensor, d1_sum: torch.Tensor, n: torch.Tensor) -> dict[str, torch.Tensor]:
+    n = n.clamp(min=1).double()
+    return {"are": (are_sum / n).float(), "delta1": (d1_sum / n).float()}
+
+
+def depth_errors(pred: torch.Tensor, target: torch.Tensor, min_depth: float, max_depth: float,
+                 alignment: str = "median") -> dict[str, torch.Tensor]:
+    """Functional ARE and δ1 (see the module docstring).
+
+    >>> y = torch.tensor([[[[10.0, 20.0], [40.0, 80.0]]]])
+    >>> p = y * 3.0; p[..., 0, 0] = 60.0  # 3× too far everywhere, one pixel 2× off after scaling
+    >>> {k: round(v.item(), 4) for k, v in depth_errors(p, y, 1.0, 150.0).items()}
+    {'are': 0.25, 'delta1': 0.75}
+    """
+    return _depth_errors_compute(*_depth_errors_update(pred, target, min_depth, max_depth, alignment))
+
+
+class RangeMetric(Metric):
+    """Base of the metrics evaluated on label pixels inside (min_depth, max_depth) mm after a
+    per-image ``alignment`` of the prediction (median, scale_shift or none)."""
+
+    def __init__(self, min_depth: float, max_depth: float, alignment: str, **kwargs):
+        super().__init__(**kwargs)
+        if alignment not in ALIGNMENTS:
+            raise ConfigError(f"alignment={alignment!r}: expected one of {ALIGNMENTS}")
+        self.min_depth, self.max_depth, self.alignment = float(min_depth), float(max_depth), alignment
+
+
+class DepthErrors(RangeMetric):
+    """ARE and δ1 after per-image alignment, averaged over images."""
+
+    is_differentiable = False
+    higher_is_better = None  # ARE lower, δ1 higher
+    full_state_update = False
+
+    def __init__(self, min_depth: float = 1e-3, max_depth: float = 150.0, alignment: str = "median", **kwargs):
+        super().__init__(min_depth, max_depth, alignment, **kwargs)
+        self.add_state("are_sum", torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("delta1_sum", torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("images", torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
+
+    def update(self, pred: torch.Tensor, target: torch.Tensor) -> None:
+        are, d1, n = _depth_errors_update(pred, target, self.min_depth, self.max_depth, self.alignment)
+        self.are_sum += are
+        self.delta1_sum += d1
+        self.images += n
+
+    def compute(self) -> dict[str, torch.Tensor]:
+        return _depth_errors_compute(self.are_sum, self.delta1_sum, self.images)
+
+
+def _as_4d(x: torch.Tensor | None, name: str) -> torch.Tensor | None:
+    if x is None or x.dim() == 4:
+        return x
+    if x.dim() == 3:
+        return x[:, None]
+    raise ValueError(f"{name}: expected B×1×H×W or B×H×W, got shape {tuple(x.shape)}")
+
+
+def aligned_pixels(pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor,
+                    mask: torch.Tensor | None, min_depth: float, max_depth: float, alignment: str):
+    """Yield (p, y, c): 1-D float64 valid pixels of each image, p aligned and clamped.
+
+    The confidence-quality metrics judge a per-pixel confidence map against the prediction's
+    true error on :class:`DepthErrors`' pixels: ``min_depth < y < max_depth``, finite prediction
+    and confidence, and ``mask`` if given; per image the prediction is aligned (``"none"`` if the
+    caller already aligned it) and clamped to the range; prediction and confidence of another
+    size are resized bilinearly to the label.
+    """
+    if alignment not in ALIGNMENTS:
+        raise ConfigError(f"alignment={alignment!r}: expected one of {ALIGNMENTS}")
+    pred, target = _as_4d(pred, "pred"), _as_4d(target, "target")
+    confidence, mask = _as_4d(confidence, "confidence"), _as_4d(mask, "mask")
+    if not (len(pred) == len(target) == len(confidence)) or (mask is not None and mask.shape != target.shape):
+        raise ValueError(f"pred {tuple(pred.shape)}, target {tuple(target.shape)}, confidence "
+                         f"{tuple(confidence.shape)}, mask {None if mask is None else tuple(mask.shape)}: "
+                         "batch sizes (and the mask's shape) must match the target")
+    size = target.shape[-2:]
+    if pred.shape[-2:] != size:
+        pred = F.interpolate(pred.float(), size=size, mode="bilinear", align_corners=False)
+    if confidence.shape[-2:] != size:
+        confidence = F.interpolate(confidence.float(), size=size, mode="bilinear", align_corners=False)
+    for i in range(len(target)):
+        p, y, c = pred[i].float(), target[i].float(), confidence[i].float()
+        valid = (y > min_depth) & (y < max_depth) & torch.isfinite(p) & torch.isfinite(c)
+        if mask is not None:
+            valid &= mask[i].bool()
+        if not valid.any():
+            continue
+        y_v = y[valid]
+        p_v = align_image(p[valid], y_v, alignment).clamp(min_depth, max_depth)
+        yield p_v.double(), y_v.double(), c[valid].double()

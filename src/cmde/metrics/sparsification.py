@@ -1,0 +1,150 @@
+"""AUSE and AURG of a confidence map (Poggi et al., CVPR 2020) for abs_rel, rmse and outlier rate."""
+
+from __future__ import annotations
+
+import torch
+
+from cmde.metrics.depth import RangeMetric, aligned_pixels
+
+SPARSIFICATION_METRICS = ("abs_rel", "rmse", "outlier")
+SPARSIFICATION_STEPS = 50  # removal fractions 0, 2, ..., 98 %; the curve ends with 0 at 100 %
+
+
+def _pixel_errors(p: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-pixel abs_rel |y − p|/y, squared error (y − p)² and δ ratio max(y/p, p/y)."""
+    return (y - p).abs() / y, (y - p) ** 2, torch.maximum(y / p, p / y)
+
+
+def _removal_curve(values: torch.Tensor, order: torch.Tensor, root: bool) -> torch.Tensor:
+    """Mean of ``values`` over the pixels kept after removing k_i = ⌊2i·n/100⌋ pixels from the
+    end of ``order`` (kept first … removed first), i = 0..49, then 0 (51 points)."""
+    n = values.numel()
+    removed = torch.div(torch.arange(SPARSIFICATION_STEPS, device=values.device) * 2 * n, 100,
+                        rounding_mode="floor")
+    kept = n - removed  # ≥ ⌈0.02 n⌉ ≥ 1
+    # index_select, not values[order]: advanced indexing stalls for milliseconds with 2 busy CPU threads
+    means = values.index_select(0, order).cumsum(0).index_select(0, kept - 1) / kept
+    if root:
+        means = means.sqrt()
+    return torch.cat([means, means.new_zeros(1)])
+
+
+def _image_sparsification(p: torch.Tensor, y: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(curve, oracle), each [3, 51], for abs_rel, rmse and outlier rate on one image's pixels."""
+    abs_rel, sq, ratio = _pixel_errors(p, y)
+    by_confidence = torch.sort(c, descending=True, stable=True).indices  # most confident kept longest
+    curves, oracles = [], []
+    for values, rank_by, root in ((abs_rel, abs_rel, False), (sq, sq, True),
+                                  ((ratio >= 1.25).double(), ratio, False)):
+        curves.append(_removal_curve(values, by_confidence, root))
+        oracles.append(_removal_curve(values, torch.sort(rank_by, stable=True).indices, root))
+    return torch.stack(curves), torch.stack(oracles)
+
+
+def _sparsification_update(pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor,
+                           mask: torch.Tensor | None = None, min_depth: float = 1e-3, max_depth: float = 150.0,
+                           alignment: str = "median"):
+    """Per-batch sums over images: (Σ AUSE [3], Σ AURG [3], Σ curve [3, 51], Σ oracle [3, 51], #images)."""
+    ause = torch.zeros(3, dtype=torch.float64, device=target.device)
+    aurg = torch.zeros_like(ause)
+    curve_sum = torch.zeros(3, SPARSIFICATION_STEPS + 1, dtype=torch.float64, device=target.device)
+    oracle_sum = torch.zeros_like(curve_sum)
+    n = 0
+    for p, y, c in aligned_pixels(pred, target, confidence, mask, min_depth, max_depth, alignment):
+        curve, oracle = _image_sparsification(p, y, c)
+        area = torch.trapezoid(curve, dx=1.0 / SPARSIFICATION_STEPS, dim=-1)
+        ause += area - torch.trapezoid(oracle, dx=1.0 / SPARSIFICATION_STEPS, dim=-1)
+        aurg += curve[:, 0] - area
+        curve_sum += curve
+        oracle_sum += oracle
+        n += 1
+    return ause, aurg, curve_sum, oracle_sum, torch.tensor(n, dtype=torch.long, device=target.device)
+
+
+def _sparsification_compute(ause_sum, aurg_sum, curve_sum=None, oracle_sum=None, n=None,
+                            return_curves: bool = False) -> dict[str, torch.Tensor]:
+    images = n.clamp(min=1).double()
+    out = {}
+    for i, name in enumerate(SPARSIFICATION_METRICS):
+        out[f"ause_{name}"] = (ause_sum[i] / images).float()
+        out[f"aurg_{name}"] = (aurg_sum[i] / images).float()
+    if return_curves:
+        out["fraction_removed"] = torch.linspace(0, 1, SPARSIFICATION_STEPS + 1, device=ause_sum.device)
+        for i, name in enumerate(SPARSIFICATION_METRICS):
+            out[f"curve_{name}"] = (curve_sum[i] / images).float()
+            out[f"oracle_{name}"] = (oracle_sum[i] / images).float()
+    return out
+
+
+def sparsification_errors(pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor,
+                          mask: torch.Tensor | None = None, min_depth: float = 1e-3, max_depth: float = 150.0,
+                          alignment: str = "median", return_curves: bool = False) -> dict[str, torch.Tensor]:
+    """Functional AUSE / AURG (Poggi et al., CVPR 2020) for abs_rel, rmse and outlier rate 1 − δ1.
+
+    Per image, on its n valid pixels (see :class:`SparsificationErrors`): for q = 0, 2, …, 98 %
+    remove the k = ⌊q·n/100⌋ least confident pixels and compute the metric on the rest (the
+    sparsification curve), append 0 at 100 %; the oracle curve removes by the true per-pixel
+    error instead. With x = 0, 0.02, …, 1 and trapezoidal areas A(·):
+    AUSE = A(curve) − A(oracle) ≥ 0, AURG = metric(all pixels) − A(curve); both averaged over images.
+
+    Four pixels, label 10, prediction 11, 12, 13, 15 (abs_rel 0.1, 0.2, 0.3, 0.5), confidence
+    4, 1, 3, 2 — curve 0.275 (q < 25 %), 0.3, 0.2, 0.1 (q ≥ 76 %); oracle 0.275, 0.2, 0.15, 0.1:
+
+    >>> y = torch.full((1, 1, 1, 4), 10.0)
+    >>> p = torch.tensor([[[[11.0, 12.0, 13.0, 15.0]]]])
+    >>> c = torch.tensor([[[[4.0, 1.0, 3.0, 2.0]]]])
+    >>> out = sparsification_errors(p, y, c, alignment="none")
+    >>> round(out["ause_abs_rel"].item(), 5), round(out["aurg_abs_rel"].item(), 5)
+    (0.037, 0.05825)
+    """
+    return _sparsification_compute(*_sparsification_update(pred, target, confidence, mask, min_depth, max_depth,
+                                                           alignment), return_curves=return_curves)
+
+
+class SparsificationErrors(RangeMetric):
+    """AUSE and AURG of a confidence map for abs_rel, rmse and outlier rate (1 − δ1).
+
+    ``update(pred, target, confidence, mask=None)``: B×1×H×W (or B×H×W) prediction, label and
+    confidence (higher = more certain; only its per-image ranking matters, so −uncertainty works);
+    ``mask`` optionally restricts the valid pixels further. Pixels and alignment follow
+    :class:`DepthErrors` (``alignment="none"`` if ``pred`` is already aligned). Ties in confidence
+    are broken by pixel order. The removal count for fraction q of n pixels is ⌊q·n⌋.
+
+    compute() → ``ause_{abs_rel,rmse,outlier}`` (lower is better, 0 = oracle ranking) and
+    ``aurg_{…}`` (higher is better). A ranking independent of the error gives AURG ≈ metric/100,
+    not 0: the appended point at 100 % adds a last trapezoid of area metric/100.
+    ``return_curves=True`` adds the mean curves (``fraction_removed``, ``curve_*``, ``oracle_*``,
+    51 points) for plotting.
+
+    States: per-metric sums of AUSE, AURG and of the 51-point curves, and the image count, all with
+    sum reduction — their size is independent of the number of pixels.
+    """
+
+    is_differentiable = False
+    higher_is_better = None  # AUSE lower, AURG higher
+    full_state_update = False
+
+    def __init__(self, min_depth: float = 1e-3, max_depth: float = 150.0, alignment: str = "median",
+                 return_curves: bool = False, **kwargs):
+        super().__init__(min_depth, max_depth, alignment, **kwargs)
+        self.return_curves = return_curves
+        metrics, points = len(SPARSIFICATION_METRICS), SPARSIFICATION_STEPS + 1
+        self.add_state("ause_sum", torch.zeros(metrics, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("aurg_sum", torch.zeros(metrics, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("curve_sum", torch.zeros(metrics, points, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("oracle_sum", torch.zeros(metrics, points, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("images", torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
+
+    def update(self, pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor,
+               mask: torch.Tensor | None = None) -> None:
+        ause, aurg, curve, oracle, n = _sparsification_update(pred, target, confidence, mask, self.min_depth,
+                                                              self.max_depth, self.alignment)
+        self.ause_sum += ause.to(self.ause_sum.device)
+        self.aurg_sum += aurg.to(self.aurg_sum.device)
+        self.curve_sum += curve.to(self.curve_sum.device)
+        self.oracle_sum += oracle.to(self.oracle_sum.device)
+        self.images += n.to(self.images.device)
+
+    def compute(self) -> dict[str, torch.Tensor]:
+        return _sparsification_compute(self.ause_sum, self.aurg_sum, self.curve_sum, self.oracle_sum, self.images,
+                                       self.return_curves)

@@ -6,6 +6,6 @@ defaults:
   - _self_
 
 task_name: synth
-out: ${paths.cache_dir}/synthetic
+out: ${paths.output_dir}/synthetic   # default: inside this run's folder (data=synthetic caches its own)
 workers: 2          # render processes
 overwrite: false    # replace a folder that holds a benchmark made with another config

@@ -17,7 +17,8 @@ import pytest
 SRC = Path(__file__).resolve().parents[1] / "src"
 PACKAGE = SRC / "cmde"
 
-# (layer name, module prefixes); the longest matching prefix decides a module's layer
+# (layer name, module prefixes); the longest matching prefix decides a module's layer ("cmde"
+# itself is only the package's __init__, so that a new module must be placed here explicitly)
 LAYERS = [
     ("foundations", ["cmde", "cmde.errors", "cmde.config", "cmde.optim", "cmde.geometry", "cmde.label_confidence",
                      "cmde.files"]),
@@ -68,7 +69,8 @@ def layer(module: str) -> int:
     best, found = -1, None
     for index, (_, prefixes) in enumerate(LAYERS):
         for prefix in prefixes:
-            if (module == prefix or module.startswith(prefix + ".")) and len(prefix) > best:
+            inside = module == prefix or (prefix != "cmde" and module.startswith(prefix + "."))
+            if inside and len(prefix) > best:
                 best, found = len(prefix), index
     assert found is not None, module
     return found
@@ -127,6 +129,8 @@ def test_every_module_has_a_layer(graph):
     modules, _ = graph
     for name in modules:
         layer(name)
+    with pytest.raises(AssertionError):  # an unplaced module is an error, not the bottom layer
+        layer("cmde.newcomer")
 
 
 def test_the_check_catches_what_it_forbids(graph):

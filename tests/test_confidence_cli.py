@@ -23,8 +23,8 @@ def run_cli(tmp_path: Path) -> str:
 
 def test_confidence_cli_writes_sidecars_and_resumes(tmp_path: Path) -> None:
     output = run_cli(tmp_path)
-    bench = tmp_path / "cache" / "synthetic"
-    sidecars = tmp_path / "cache" / "sidecars" / "synthetic"
+    (bench,) = (tmp_path / "cache" / "synthetic").glob("[!.]*")  # one folder per benchmark config (+ its lock)
+    (sidecars,) = (tmp_path / "cache" / "sidecars" / "synthetic").glob("[!.]*")  # … and ensemble config
     frames = sorted(p.relative_to(bench) for p in bench.glob("seq_*/left/*.png"))
     assert len(frames) == 4  # 2 sequences × 2 frames, every split
     for rel in frames:

@@ -409,7 +409,8 @@ def test_datamodule_from_config(tmp_path) -> None:
     dm = instantiate(cfg.data)
     assert dm.prepare.ensemble is not None and len(dm.prepare.ensemble.members) == 5
     dm.prepare_data()
-    bench, sidecars = tmp_path / "synthetic", tmp_path / "sidecars" / "synthetic"
+    bench, sidecars = Path(dm.root), Path(dm.sidecar_root)
+    assert bench.parent == tmp_path / "synthetic" and sidecars.parent == tmp_path / "sidecars" / "synthetic"
     frames = sorted(str(p.relative_to(bench)) for p in bench.glob("seq_*/left/*.png"))
     assert len(frames) == 6
     written = _tree(sidecars)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -77,7 +78,7 @@ def test_a_bug_keeps_its_traceback(tmp_path):
 @pytest.mark.parametrize("override, key", [("confidence.sigma=0", "confidence.sigma"),
                                            ("confidence.w_ref=-640", "confidence.w_ref"),
                                            ("data.reader.label=stereo", "data.reader.label"),
-                                           ("loss.silog=-1", "loss weights"),
+                                           ("loss.silog=-1", "loss.silog=-1"),
                                            ("model.encoder=vitx", "model.encoder")])
 def test_bad_config_values_name_their_key(tmp_path, override, key):
     cmd = [sys.executable, str(ROOT / "train.py"), "experiment=smoke", f"paths.log_dir={tmp_path}", override]
@@ -85,3 +86,48 @@ def test_bad_config_values_name_their_key(tmp_path, override, key):
     assert proc.returncode == 2, proc.stderr[-2000:]
     (line,) = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
     assert key in line and "Traceback" not in proc.stderr
+
+
+def test_a_user_error_in_a_dataloader_worker_is_still_one_line(tmp_path):
+    """torch re-raises a worker's exception with the worker's traceback in its message; the
+    user sees only the original message."""
+    proc = _run("""
+        from torch.utils.data import DataLoader, Dataset
+
+        from cmde.config import hydra_main
+        from cmde.errors import DataError
+
+        class Broken(Dataset):
+            def __len__(self):
+                return 2
+
+            def __getitem__(self, i):
+                raise DataError(f"image '/data/{i:06d}.png': could not be read or decoded (corrupt or unsupported)")
+
+        @hydra_main("synth")
+        def main(cfg):
+            list(DataLoader(Broken(), num_workers=1))
+
+        main()
+    """, tmp_path)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1] == ("error: image '/data/000000.png': could not be read or decoded "
+                                                   "(corrupt or unsupported)")
+    assert "Traceback" not in proc.stderr
+
+
+def test_a_multirun_error_names_the_job(tmp_path):
+    cmd = [sys.executable, str(ROOT / "train.py"), "-m", "experiment=smoke", f"paths.log_dir={tmp_path}",
+           "confidence.sigma=0,0.7"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert proc.returncode == 2
+    (line,) = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
+    assert line.startswith("error: (job 0: confidence.sigma=0") and "confidence.sigma=0" in line
+
+
+def test_a_missing_config_folder_is_a_user_error(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "cmde.synth"], capture_output=True, text=True, timeout=120,
+                          cwd=tmp_path, env={**os.environ, "CMDE_CONFIG_DIR": str(tmp_path / "nowhere")})
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == (f"error: {tmp_path / 'nowhere' / 'synth.yaml'} not found: cmde's entry points "
+                                   "read the conf/ folder of a source checkout (pip install -e .) or CMDE_CONFIG_DIR")

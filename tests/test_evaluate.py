@@ -37,8 +37,6 @@ def test_evaluate_two_datasets_writes_one_table(tmp_path):
     proc = _run(["-m", "cmde.evaluate", f"ckpt={ckpt}", "data=[synthetic,stereokp]", f"paths.log_dir={tmp_path}/logs",
                  "+synthetic.prepare.benchmark.sequences=3", "+synthetic.prepare.benchmark.frames=4",
                  "+synthetic.prepare.benchmark.width=128", "+synthetic.prepare.benchmark.height=96",
-                 "+synthetic.root=${paths.cache_dir}/synthetic-smoke",
-                 "+synthetic.sidecar_root=${paths.cache_dir}/sidecars/synthetic-smoke",
                  "+synthetic.num_workers=0", f"+stereokp.root={fixture}", "+stereokp.sidecar_root=null",
                  "+stereokp.num_workers=0", "alignment=scale_shift"], tmp_path)
     (out_dir,) = {p.parent for p in tmp_path.glob("logs/evaluate/runs/*/results.json")}

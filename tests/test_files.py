@@ -349,7 +349,7 @@ def test_manifest_errors(tmp_path: Path) -> None:
         files.read_manifest(tmp_path)
     with pytest.raises(DataError, match="format_version"):
         files.write_manifest(tmp_path / "new", {"format_version": 2})
-    with pytest.raises(DataError, match="serialise"):
+    with pytest.raises(TypeError, match="serialisable"):  # a bug, not bad input: no DataError
         files.write_json(tmp_path / "x.json", {"bad": object()})
     assert not (tmp_path / "x.json").exists()
 

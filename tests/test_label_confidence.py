@@ -90,6 +90,13 @@ def test_sigma_reaches_the_readers_from_the_training_config(tmp_path):
                             "confidence.w_ref=320"])
     datamodule = instantiate(cfg.data)
     assert datamodule.confidence == ConfidenceRule(0.3, 320)
+    datamodule.prepare_data()
+    reader = datamodule.make_reader("val")
+    assert reader.confidence == ConfidenceRule(0.3, 320)
+    sample = reader.load(0)
+    expected = label_confidence(sample["variance"], 0.3, sample["image"].shape[-1], 320)
+    np.testing.assert_array_equal(sample["confidence"].numpy(), expected)
+    assert 0.01 < float(sample["confidence"].mean()) < 0.99
     # entry points that never use σ do not load the group
     for name in ("confidence", "train_stereo"):
         assert "confidence" not in compose(name) and "confidence" not in compose(name).data

@@ -114,3 +114,47 @@ def test_stage_metrics_report_what_the_batches_had():
     # the ensemble's P_c is judged on the flagged sample only
     alone = calibration_error(label[:1], truth[:1], p_c[:1], min_depth=1.0, max_depth=200.0)["ece"]
     assert values["val/ensemble/ece"].item() == pytest.approx(alone.item(), rel=1e-6)
+
+
+def _stage_batches():
+    g = torch.Generator().manual_seed(1)
+    label = torch.rand(2, 1, 10, 12, generator=g) * 100 + 20
+    pred = label * (1 + 0.1 * torch.randn(2, 1, 10, 12, generator=g))
+    base = {"depth": label, "valid": label > 0, "confidence": torch.ones_like(label),
+            "ensemble": torch.tensor([False, False])}
+    with_keypoints = base | {"keypoints": torch.tensor([[[3.0, 4.0, 50.0]], [[5.0, 6.0, 60.0]]])}
+    return [({"depth": pred}, with_keypoints), ({"depth": pred * 1.1}, base)]
+
+
+def _ddp_worker(rank: int, init: str, out: str) -> None:
+    import torch.distributed as dist
+
+    from cmde.module import StageMetrics
+
+    dist.init_process_group("gloo", init_method=init, rank=rank, world_size=2)
+    metrics = StageMetrics("val", 1.0, 200.0, "median")
+    metrics.update(*_stage_batches()[rank])  # only rank 0's shard has keypoints
+    torch.save({k: v.item() for k, v in metrics.compute().items()}, f"{out}.{rank}")
+    dist.destroy_process_group()
+
+
+@pytest.mark.timeout(180)  # a regression hangs in the reduction: fail instead
+def test_stage_metrics_under_ddp_when_one_shard_lacks_a_reference(tmp_path):
+    """Rank 1 never sees keypoints: it must still take part in their reduction (no hang), and
+    both ranks report what one process reports on both shards."""
+    import torch.multiprocessing as mp
+
+    from cmde.module import StageMetrics
+
+    mp.start_processes(_ddp_worker, args=(f"file://{tmp_path / 'init'}", str(tmp_path / "out")), nprocs=2,
+                       start_method="spawn", join=True)
+    single = StageMetrics("val", 1.0, 200.0, "median")
+    for out, batch in _stage_batches():
+        single.update(out, batch)
+    expected = {k: v.item() for k, v in single.compute().items()}
+    assert {"val/are", "val/kp_mae"} <= set(expected)
+    for rank in (0, 1):
+        got = torch.load(tmp_path / f"out.{rank}")
+        assert got.keys() == expected.keys()
+        for key in expected:
+            assert got[key] == pytest.approx(expected[key], abs=1e-6), key

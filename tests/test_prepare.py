@@ -46,9 +46,11 @@ def test_builds_once_then_only_reads(layout):
     before = snapshot(tmp)
     Preparer(benchmark=SMALL, ensemble=sgbm())(bench, make_reader)
     assert snapshot(tmp) == before
-    # without an ensemble (stereo training), only the benchmark: no sidecar root appears
+    # without an ensemble (stereo training), only the benchmark: nothing else appears
     Preparer(benchmark=SMALL)(tmp / "other", lambda: pytest.fail("no reader is needed without an ensemble"))
-    assert (tmp / "other" / "benchmark.json").is_file() and not (tmp / "other-sidecars").exists()
+    assert (tmp / "other" / "benchmark.json").is_file()
+    assert set(snapshot(tmp)) - set(before) == {str(p.relative_to(tmp)) for p in (tmp / "other").rglob("*")
+                                                if p.is_file()}
 
 
 def test_refuses_to_replace_without_overwrite_and_touches_nothing(layout):
@@ -87,7 +89,35 @@ def test_a_folder_that_is_not_a_benchmark_is_never_replaced(tmp_path):
     assert (root / "notes.txt").read_text() == "hand-made data"
 
 
-def test_only_the_generated_cache_overwrites():
-    assert compose("train").data.prepare.overwrite is True  # logs/cache: a cache
+def test_nothing_overwrites_by_default():
+    assert compose("train").data.prepare.overwrite is False
+    assert compose("confidence").overwrite is False
     assert "prepare" not in compose("train", ["data=stereokp"]).data  # a user's dataset: read only
-    assert compose("confidence").overwrite is False  # the CLI: only when asked
+
+
+def test_each_benchmark_and_ensemble_config_has_its_own_cache(tmp_path):
+    """Sidecars the CLI wrote for one ensemble survive training with another, and a sweep over
+    benchmark configs builds one benchmark folder each: the cache folders are named by a hash of
+    the configs. Where a folder's manifest disagrees anyway, training refuses and touches nothing."""
+    small = [f"paths.cache_dir={tmp_path}"] + [f"data.prepare.benchmark.{k}={v}" for k, v in SMALL.items()]
+
+    def prepared(*overrides: str):
+        datamodule = instantiate(compose("train", [*small, *overrides]).data)
+        datamodule.prepare_data()
+        return Path(datamodule.root), Path(datamodule.sidecar_root)
+
+    bench, first = prepared()
+    before = snapshot(tmp_path)
+    bench_again, second = prepared("ensemble.min_members=4")
+    assert bench_again == bench and second != first
+    assert {k: v for k, v in snapshot(tmp_path).items() if k in before} == before  # nothing was replaced
+    assert files.read_manifest(second)["combine"]["min_members"] == 4
+    other_bench, _ = prepared("data.prepare.benchmark.seed=1")
+    assert other_bench != bench and (bench / "benchmark.json").is_file()
+
+    manifest = files.read_manifest(first)
+    files.write_manifest(first, manifest | {"K": 7})  # sidecars that disagree with their folder's config
+    stale = snapshot(tmp_path)
+    with pytest.raises(DataError, match="data.prepare.overwrite=true"):
+        prepared()
+    assert snapshot(tmp_path) == stale

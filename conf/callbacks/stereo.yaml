@@ -1,4 +1,5 @@
-# python -m cmde.stereo.train: the shared callbacks, keeping the member with the lowest EPE
+# python -m cmde.stereo.train: the shared callbacks. checkpoints/ keeps last.ckpt (to resume) and
+# the Lightning checkpoint with the lowest validation EPE; member.pth holds the final weights.
 defaults:
   - default
 

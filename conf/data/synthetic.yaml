@@ -1,20 +1,22 @@
 # The synthetic surgical stereo benchmark (StereoKP layout), generated on first use under
 # logs/cache: `prepare` renders it (config: prepare.benchmark) and writes the ensemble's
-# sidecars, and rebuilds both when their config changes. Labels come from the ensemble;
-# eval_depth is the true depth.
+# sidecars. Each benchmark config and each ensemble config gets its own folder (a short hash
+# of the config), so changing either, or sweeping over it, never replaces anything.
+# Labels come from the ensemble; eval_depth is the true depth.
 defaults:
   - /benchmark@prepare.benchmark: default
 
 _target_: cmde.data.datamodule.DepthDataModule
 name: synthetic
-root: ${paths.cache_dir}/synthetic
-sidecar_root: ${paths.cache_dir}/sidecars/synthetic
+root: ${paths.cache_dir}/synthetic/${cmde.digest:${.prepare.benchmark}}
+sidecar_root: ${paths.cache_dir}/sidecars/synthetic/${cmde.digest:${.prepare.benchmark}}-${cmde.digest:${oc.select:ensemble,null}}
 batch_size: 4
 num_workers: 2
 prepare:                      # derived data, built in prepare_data (cmde.prepare.Preparer)
   _target_: cmde.prepare.Preparer
+  _recursive_: false          # the ensemble is built only when sidecars are written
   ensemble: ${oc.select:ensemble,null}   # the entry point's ensemble writes the missing sidecars
-  overwrite: true             # a cache: replace what another benchmark or ensemble config made
+  overwrite: false            # true: replace a benchmark / sidecars that disagree with this config
   render_workers: 2
 reader:
   _target_: cmde.data.stereokp.StereoKP

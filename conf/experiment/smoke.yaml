@@ -1,8 +1,6 @@
 # @package _global_
 # CI-sized run: a tiny benchmark, a few steps. python train.py experiment=smoke
 data:
-  root: ${paths.cache_dir}/synthetic-smoke
-  sidecar_root: ${paths.cache_dir}/sidecars/synthetic-smoke
   prepare:
     benchmark:
       sequences: 3

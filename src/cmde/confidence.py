@@ -24,9 +24,11 @@ def build(cfg: DictConfig) -> tuple[DepthReader, Ensemble]:
     """The all-splits reader of ``cfg.data`` and the ensemble of ``cfg.ensemble``. The data
     config's preparer runs first without its ensemble (the sidecars are this command's job),
     so a synthetic benchmark is rendered if it is missing."""
-    datamodule = instantiate(cfg.data, prepare=None)
-    if cfg.data.get("prepare") is not None:
-        instantiate(cfg.data.prepare, ensemble=None)(datamodule.root, lambda: datamodule.make_reader("all"))
+    data = cfg.data  # (the roots are resolved first: the cache's folder names hash the preparer's config)
+    datamodule = instantiate(data, prepare=None, root=data.root, sidecar_root=data.get("sidecar_root"))
+    if data.get("prepare") is not None:
+        prepare = instantiate(data.prepare, ensemble=None, overwrite=cfg.overwrite)
+        prepare(datamodule.root, lambda: datamodule.make_reader("all"))
     return datamodule.make_reader("all"), instantiate(cfg.ensemble)
 
 

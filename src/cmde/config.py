@@ -4,29 +4,49 @@ the rule that only a :class:`~cmde.errors.UserError` becomes a one-line message.
 from __future__ import annotations
 
 import functools
+import hashlib
+import json
 import os
 import sys
 from pathlib import Path
 from typing import Any, Callable
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from cmde.errors import ConfigError, UserError
+from cmde.errors import UserError
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG_DIR = Path(os.environ.get("CMDE_CONFIG_DIR", ROOT / "conf"))
 
+
+
+def digest(node: Any) -> str:
+    """A short hash of a config node's resolved content, e.g. one folder per benchmark config
+    in the generated-data cache: ``${cmde.digest:${.prepare.benchmark}}``.
+
+    >>> digest({"frames": 4, "seed": 0}) == digest({"seed": 0, "frames": 4}) != digest({"frames": 5, "seed": 0})
+    True
+    """
+    data = OmegaConf.to_container(node, resolve=True) if isinstance(node, (DictConfig, ListConfig)) else node
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:10]
+
+
 if not OmegaConf.has_resolver("cmde.root"):
     OmegaConf.register_new_resolver("cmde.root", lambda: str(ROOT))
+    OmegaConf.register_new_resolver("cmde.digest", digest)
 
 
 def hydra_main(config_name: str) -> Callable:
-    """``@hydra.main`` bound to the project's ``conf/`` folder (Hydra 1.3 semantics, no chdir)."""
+    """``@hydra.main`` bound to the project's ``conf/`` folder (Hydra 1.3 semantics, no chdir).
+
+    A :class:`~cmde.errors.UserError` ends the run with ``error: <message>`` on stderr and exit
+    status 2 (in a multirun the line names the job's overrides); any other exception is a bug
+    and keeps its traceback."""
     import hydra
 
-    if not (CONFIG_DIR / f"{config_name}.yaml").exists():
-        raise ConfigError(f"{CONFIG_DIR / (config_name + '.yaml')} not found: cmde's entry points read "
-                          "the conf/ folder of a source checkout (pip install -e .) or CMDE_CONFIG_DIR")
+    def fail(message: str) -> None:
+        print(f"error: {message}", file=sys.stderr)
+        sys.exit(2)
 
     def wrap(fn: Callable) -> Callable:
         @functools.wraps(fn)
@@ -37,9 +57,11 @@ def hydra_main(config_name: str) -> Callable:
                 cause = _user_error(err)
                 if cause is None:
                     raise
-                print(f"error: {cause}", file=sys.stderr)
-                sys.exit(2)
+                fail(_job() + user_message(cause))
 
+        if not (CONFIG_DIR / f"{config_name}.yaml").exists():
+            return lambda: fail(f"{CONFIG_DIR / (config_name + '.yaml')} not found: cmde's entry points read the "
+                                "conf/ folder of a source checkout (pip install -e .) or CMDE_CONFIG_DIR")
         return hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name=config_name)(clean_errors)
 
     return wrap
@@ -54,6 +76,42 @@ def _user_error(err: BaseException | None) -> UserError | None:
             return err
         err = err.__cause__
     return None
+
+
+def user_message(err: UserError) -> str:
+    r"""The error's message. An error raised in a DataLoader worker comes back from torch as
+    ``Caught DataError in DataLoader worker process 0. Original Traceback (…)``; its original
+    message is the traceback's last line, after the exception's name.
+
+    >>> user_message(UserError("Caught DataError in DataLoader worker process 0.\nOriginal Traceback "
+    ...                        "(most recent call last):\n  ...\ncmde.errors.DataError: image 'a.png': not found"))
+    "image 'a.png': not found"
+    """
+    text = str(err)
+    if text.startswith("Caught ") and "\nOriginal Traceback" in text:
+        last = text.rstrip().splitlines()[-1]
+        return last.split(": ", 1)[1] if ": " in last else last
+    return text
+
+
+def _job() -> str:
+    """``(job N: overrides) `` inside a Hydra multirun, else nothing."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    if not HydraConfig.initialized() or HydraConfig.get().mode != RunMode.MULTIRUN:
+        return ""
+    job = HydraConfig.get().job
+    return f"(job {job.num}: {job.override_dirname or 'no overrides'}) "
+
+
+def instantiate_trainer(cfg: DictConfig) -> Any:
+    """The config's Lightning ``trainer`` with its ``callbacks`` group and ``logger`` (none if null)."""
+    from hydra.utils import instantiate
+
+    callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values()]
+    logger = instantiate(cfg.logger) if cfg.get("logger") else False
+    return instantiate(cfg.trainer, callbacks=callbacks, logger=logger)
 
 
 def compose(config_name: str, overrides: list[str] | None = None) -> DictConfig:

@@ -45,9 +45,18 @@ def sigma_eff(sigma: float, width: int, w_ref: float) -> float:
     0.35
     """
     _check(sigma, w_ref)
+    return _sigma_eff(sigma, width, w_ref)
+
+
+def _sigma_eff(sigma: float, width: int, w_ref: float) -> float:
     if not width > 0:
         raise ValueError(f"image width {width}: expected > 0")
     return float(sigma) * float(width) / float(w_ref)
+
+
+def _p_c(variance: np.ndarray, s: float) -> NDArray[np.float32]:
+    conf = np.exp(-np.maximum(variance, np.float32(0.0)) / np.float32(2.0 * s * s))
+    return np.nan_to_num(conf, nan=0.0).astype(np.float32, copy=False)
 
 
 def label_confidence(variance: ArrayLike, sigma: float, width: int, w_ref: float) -> NDArray[np.float32]:
@@ -56,17 +65,15 @@ def label_confidence(variance: ArrayLike, sigma: float, width: int, w_ref: float
     >>> [round(float(p), 4) for p in label_confidence([0.0, 0.245, float("inf")], 0.7, width=320, w_ref=640)]
     [1.0, 0.3679, 0.0]
     """
-    s = sigma_eff(sigma, width, w_ref)
-    v = np.asarray(variance, dtype=np.float32)
-    conf = np.exp(-np.maximum(v, np.float32(0.0)) / np.float32(2.0 * s * s))
-    return np.nan_to_num(conf, nan=0.0).astype(np.float32, copy=False)
+    return _p_c(np.asarray(variance, dtype=np.float32), sigma_eff(sigma, width, w_ref))
 
 
 @dataclass(frozen=True)
 class ConfidenceRule:
     """σ and W_ref of a run (the ``confidence`` config group), validated once, here.
 
-    ``rule(variance)`` is :func:`label_confidence` at the map's own width (its last axis).
+    ``rule(variance)`` is :func:`label_confidence` at the map's own width (its last axis),
+    without validating σ again.
     """
 
     sigma: float = 0.7
@@ -77,4 +84,4 @@ class ConfidenceRule:
 
     def __call__(self, variance: ArrayLike) -> NDArray[np.float32]:
         variance = np.asarray(variance, dtype=np.float32)
-        return label_confidence(variance, self.sigma, variance.shape[-1], self.w_ref)
+        return _p_c(variance, _sigma_eff(self.sigma, variance.shape[-1], self.w_ref))

@@ -1,4 +1,4 @@
-"""Confidence-aware losses (paper Eq. 2): each per-pixel term × P_c, normalised by valid pixels.
+"""Confidence-aware losses (paper Eq. 2): each per-pixel term × P_c, over the valid label pixels.
 
 Every term is a pure function; :class:`ConfidenceAwareLoss` is the one ``nn.Module``, which
 holds the configuration and sums them. ``weight`` is the per-pixel P_c when confidence-aware
@@ -67,10 +67,14 @@ def _align(pred: torch.Tensor, target: torch.Tensor, w: torch.Tensor) -> torch.T
     return s.view(-1, 1, 1, 1) * pred + t.view(-1, 1, 1, 1)
 
 
-def _weighted_gradients(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """Σ |∂x x|·w_x + Σ |∂y x|·w_y with pair weights w_x = w_left·w_right."""
+def _weighted_gradients(x: torch.Tensor, w: torch.Tensor,
+                        edges: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    """Σ |∂x x|·w_x + Σ |∂y x|·w_y with pair weights w_x = w_left·w_right, each gradient also
+    multiplied by ``edges`` (its x and y factors) if given."""
     gx = (x[..., :, 1:] - x[..., :, :-1]).abs() * (w[..., :, 1:] * w[..., :, :-1])
     gy = (x[..., 1:, :] - x[..., :-1, :]).abs() * (w[..., 1:, :] * w[..., :-1, :])
+    if edges is not None:
+        gx, gy = gx * edges[0], gy * edges[1]
     return gx.sum() + gy.sum()
 
 
@@ -119,9 +123,7 @@ def edge_aware_smoothness(pred: torch.Tensor, image: torch.Tensor, mask: torch.T
     img = image.float()
     ex = torch.exp(-(img[..., :, 1:] - img[..., :, :-1]).abs().mean(1, keepdim=True))
     ey = torch.exp(-(img[..., 1:, :] - img[..., :-1, :]).abs().mean(1, keepdim=True))
-    gx = (disp[..., :, 1:] - disp[..., :, :-1]).abs() * ex * (w[..., :, 1:] * w[..., :, :-1])
-    gy = (disp[..., 1:, :] - disp[..., :-1, :]).abs() * ey * (w[..., 1:, :] * w[..., :-1, :])
-    return (gx.sum() + gy.sum()) / n
+    return _weighted_gradients(disp, w, (ex, ey)) / n
 
 
 def confidence_bce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -144,11 +146,12 @@ class ConfidenceAwareLoss(nn.Module):
     def __init__(self, cal: bool = True, silog: float = 1.0, gradient: float = 1.0, smoothness: float = 1.0,
                  bce: float = 1.0, variance_focus: float = 0.85, scales: int = 4):
         super().__init__()
-        if any(w < 0 for w in (silog, gradient, smoothness, bce)):
-            raise ConfigError(f"loss weights must be ≥ 0, got silog={silog} gradient={gradient} "
-                              f"smoothness={smoothness} bce={bce}")
+        weights = {"silog": silog, "gradient": gradient, "smoothness": smoothness, "bce": bce}
+        negative = [f"loss.{k}={w}" for k, w in weights.items() if w < 0]
+        if negative:
+            raise ConfigError(f"{', '.join(negative)}: loss weights must be ≥ 0")
         self.cal, self.variance_focus, self.scales = cal, variance_focus, scales
-        self.weights = {"silog": silog, "gradient": gradient, "smoothness": smoothness, "bce": bce}
+        self.weights = weights
 
     def forward(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
         with torch.autocast(device_type=batch["depth"].device.type, enabled=False):

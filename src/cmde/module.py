@@ -13,6 +13,8 @@ ensemble's P_c as a confidence of the label itself against ``eval_depth`` as ``v
 
 from __future__ import annotations
 
+import warnings
+
 import lightning as L
 import numpy as np
 import torch
@@ -42,14 +44,16 @@ class StageMetrics(nn.Module):
     * ``label`` — ARE, δ1 against the training label (``<stage>/are``);
     * ``true`` — the same against ``eval_depth`` where samples have it (``<stage>/true/are``);
     * ``keypoints`` — keypoint MAE and Acc@2mm (``<stage>/kp_mae``);
-    * ``head`` — confidence quality of the confidence head's P̂ against the best reference the
-      sample has (``eval_depth``, else the label) (``<stage>/ch/*``);
+    * ``head`` — confidence quality of the confidence head's P̂ against the best reference each
+      sample has (its ``eval_depth``, else its label) (``<stage>/ch/*``);
     * ``ensemble`` — confidence quality of the ensemble's P_c as a confidence of the label itself,
       against ``eval_depth``, on samples whose ``ensemble`` flag is set (``<stage>/ensemble/*``).
 
     :meth:`compute` returns the scalars of the collections that were updated since the last
-    :meth:`reset`. The metrics return dicts (several values each), which Lightning cannot log
-    as metric objects, so the module computes and resets them at the epoch's end.
+    :meth:`reset` on any process (under DDP every rank then computes them, so that all take part
+    in the same state reductions). The metrics return dicts (several values each), which
+    Lightning cannot log as metric objects, so the module computes and resets them at the
+    epoch's end.
     """
 
     def __init__(self, stage: str, min_depth: float, max_depth: float, alignment: str):
@@ -72,16 +76,27 @@ class StageMetrics(nn.Module):
         if "keypoints" in batch:
             self.keypoints.update(depth, batch["keypoints"])
         if "confidence" in out:
-            self.head.update(depth, batch.get("eval_depth", batch["depth"]), out["confidence"].float())
+            reference = batch["depth"]
+            if "eval_depth" in batch:  # per sample: collate fills a missing eval_depth with zeros
+                has_eval = (batch["eval_depth"] > 0).flatten(1).any(1).view(-1, 1, 1, 1)
+                reference = torch.where(has_eval, batch["eval_depth"], batch["depth"])
+            self.head.update(depth, reference, out["confidence"].float())
         if "eval_depth" in batch and batch["ensemble"].any():
             mask = batch["valid"] & batch["ensemble"].view(-1, 1, 1, 1)
             self.ensemble.update(batch["depth"], batch["eval_depth"], batch["confidence"], mask)
 
     def compute(self) -> dict[str, torch.Tensor]:
+        collections = self.collections()
+        updated = torch.tensor([any(m.update_called for m in c.values()) for c in collections], dtype=torch.int32,
+                               device=self.label["DepthErrors"].device)
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            torch.distributed.all_reduce(updated, op=torch.distributed.ReduceOp.MAX)
         values = {}
-        for collection in self.collections():
-            if any(metric.update_called for metric in collection.values()):
-                values |= {k: v for k, v in collection.compute().items() if v.ndim == 0}
+        with warnings.catch_warnings():  # a rank whose shard had none of a reference computes it too
+            warnings.filterwarnings("ignore", message=".*compute.*before.*update.*")
+            for collection, used in zip(collections, updated.tolist()):
+                if used:
+                    values |= {k: v for k, v in collection.compute().items() if v.ndim == 0}
         return values
 
     def reset(self) -> None:

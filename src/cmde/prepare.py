@@ -10,12 +10,14 @@ loop (frames sharded over ``trainer.devices``). A DataModule is given a :class:`
 files; it builds what is missing in-process (:func:`ensure_sidecars`, no Trainer, so it is safe
 inside a training job).
 
-**One replacement rule** (:func:`prepare_root`): sidecars (or a benchmark) made by another
-ensemble, from other frames, or with another config are replaced only with ``overwrite``; the
-CLI's ``overwrite=true`` and a data config's ``prepare.overwrite`` are the same switch, so
-building never deletes anything the CLI would refuse to replace. Only the generated cache under
-``logs/cache`` (``conf/data/synthetic.yaml``) sets it, and says so in the log when it replaces.
-Finished frames are skipped, so an interrupted run resumes.
+**One replacement rule** (:func:`prepare_root`, :func:`cmde.synth.ensure_benchmark`): sidecars
+made by another ensemble or from other frames, and a benchmark made with another config, are
+replaced only with ``overwrite``. The CLI's ``overwrite=true`` and a data config's
+``prepare.overwrite`` are the same switch and both default to false, so building never deletes
+anything the CLI would refuse to replace. The generated cache needs no replacing: its folders
+are named by a hash of the benchmark and ensemble configs (``conf/data/synthetic.yaml``).
+Finished frames are skipped, so an interrupted run resumes; a lock per sidecar root keeps
+concurrent processes (DDP ranks, the CLI beside a training job) from racing on its manifest.
 """
 
 from __future__ import annotations
@@ -32,14 +34,16 @@ from pathlib import Path
 import cv2
 import lightning as L
 import torch
+from hydra.utils import instantiate
 from lightning.pytorch.callbacks import BasePredictionWriter
+from omegaconf import DictConfig
 from torch.utils.data import DataLoader, Dataset
 
 from cmde import files
 from cmde.config import to_dict
 from cmde.data.base import DepthReader
 from cmde.data.sample import image_tensor
-from cmde.errors import DataError
+from cmde.errors import ConfigError, DataError
 from cmde.files.images import imread
 from cmde.stereo.ensemble import Ensemble
 from cmde.synth import SynthConfig, ensure_benchmark
@@ -102,10 +106,15 @@ def prepare_root(reader: DepthReader, ensemble: Ensemble, overwrite: bool = Fals
     root, the differing fields and ``overwrite_key``; with ``overwrite`` they are deleted first.
     The disparity scale is chosen so that any disparity up to the image width is storable.
     """
+    pairs = stereo_pairs(reader)  # (a reader without a sidecar root raises here)
     root = reader.sidecar_root
-    if root is None:
-        raise DataError(f"data '{reader.dataset}': no sidecar root configured; set data.sidecar_root")
-    pairs = stereo_pairs(reader)
+    with file_lock(root.parent / f".{root.name}.lock"):
+        return pairs, _check_or_write_manifest(reader, ensemble, pairs, overwrite, overwrite_key)
+
+
+def _check_or_write_manifest(reader: DepthReader, ensemble: Ensemble, pairs: list[Pair], overwrite: bool,
+                             overwrite_key: str) -> float:
+    root = reader.sidecar_root
     height, width = imread(pairs[0][0], cv2.IMREAD_UNCHANGED, "image").shape[:2]
     wanted = {"dataset": {"name": reader.dataset, "root": str(reader.root)}, **ensemble.describe(),
               "disparity_scale": files.disparity_scale_for(width), "resolution": [width, height],
@@ -128,7 +137,7 @@ def prepare_root(reader: DepthReader, ensemble: Ensemble, overwrite: bool = Fals
             files.write_manifest(root, existing | {"members": wanted["members"]})
     if not (root / files.MANIFEST_NAME).is_file():
         files.write_manifest(root, wanted)
-    return pairs, float(wanted["disparity_scale"])
+    return float(wanted["disparity_scale"])
 
 
 # --------------------------------------------------------------------------- the predict loop
@@ -213,12 +222,16 @@ def ensure_sidecars(reader: DepthReader, ensemble: Ensemble, overwrite: bool = F
 class Preparer:
     """What a data config derives on first use, cached: ``benchmark`` (a
     :class:`~cmde.synth.SynthConfig` mapping) is rendered into the dataset root, and
-    ``ensemble`` writes the sidecars that are missing. ``overwrite`` lets it replace a benchmark
-    or sidecars made with another config (the rule of :func:`prepare_root`). A file lock next to
-    the root keeps concurrent multirun jobs from building the same data twice."""
+    ``ensemble`` writes the sidecars that are missing. ``ensemble`` is an :class:`Ensemble` or
+    its config, built only when sidecars are written (so DDP ranks and evaluation runs that find
+    them done never load the members). ``overwrite`` lets it replace a benchmark or sidecars
+    made with another config (the rule of :func:`prepare_root`). A file lock next to the root
+    keeps concurrent multirun jobs from building the same data twice."""
 
-    def __init__(self, benchmark: dict | None = None, ensemble: Ensemble | None = None, overwrite: bool = False,
-                 render_workers: int = 1):
+    def __init__(self, benchmark: dict | None = None, ensemble: Ensemble | DictConfig | None = None,
+                 overwrite: bool = False, render_workers: int = 1):
+        if not (isinstance(render_workers, int) and render_workers >= 1):
+            raise ConfigError(f"data.prepare.render_workers={render_workers!r}: expected a number of processes ≥ 1")
         self.benchmark = None if benchmark is None else SynthConfig.from_dict(to_dict(benchmark))
         self.ensemble, self.overwrite, self.render_workers = ensemble, bool(overwrite), render_workers
 
@@ -231,4 +244,5 @@ class Preparer:
                 ensure_benchmark(root, self.benchmark, workers=self.render_workers, rebuild=self.overwrite,
                                  overwrite_key="data.prepare.overwrite")
             if self.ensemble is not None:
-                ensure_sidecars(make_reader(), self.ensemble, self.overwrite, "data.prepare.overwrite")
+                ensemble = self.ensemble if isinstance(self.ensemble, Ensemble) else instantiate(self.ensemble)
+                ensure_sidecars(make_reader(), ensemble, self.overwrite, "data.prepare.overwrite")

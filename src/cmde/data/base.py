@@ -19,6 +19,7 @@ W_ref = 640), at the frame's stored width; pixels where the ensemble had too few
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,6 +69,8 @@ class DepthReader(Dataset):
             raise DataError(f"{self.dataset} root '{self.root}': not found (expected a folder; set data.root)")
         if label not in LABELS:
             raise ConfigError(f"data.reader.label={label!r}: expected one of {LABELS}")
+        if not (math.isfinite(depth_scale) and depth_scale > 0):
+            raise ConfigError(f"data.reader.depth_scale={depth_scale}: expected mm per stored depth unit > 0")
         if not 0 <= min_depth < max_depth:
             raise ConfigError(f"data.reader.min_depth={min_depth}, max_depth={max_depth} (mm): expected "
                               "0 ≤ min_depth < max_depth")
@@ -119,7 +122,8 @@ class DepthReader(Dataset):
             raise DataError(f"{self.dataset}: {len(missing)} frame(s) have no right image, e.g. '{missing[0]}'")
         return self.frames
 
-    def _depth_file(self, path: Path, shape: tuple[int, int]) -> np.ndarray:
+    def depth_file(self, path: Path, shape: tuple[int, int]) -> np.ndarray:
+        """A depth map in mm (``depth_scale`` applied), which must have the image's ``shape``."""
         depth = files.read_depth(path, self.depth_scale)
         if depth.shape != shape:
             raise DataError(f"depth '{path}': {depth.shape[1]}×{depth.shape[0]}, expected the image's "
@@ -144,7 +148,7 @@ class DepthReader(Dataset):
             if ref.depth is None:
                 raise DataError(f"{self.dataset} {ref.sequence}/{ref.frame}: label='depth' but the frame has no "
                                 "depth file")
-            return self._depth_file(ref.depth, shape)
+            return self.depth_file(ref.depth, shape)
         if mean_disparity is None:
             raise DataError(f"{self.dataset} {ref.sequence}/{ref.frame}: no depth file and no sidecar root; set "
                             "data.sidecar_root (labels from the ensemble) or give depth files")
@@ -178,7 +182,7 @@ class DepthReader(Dataset):
                   "ensemble": self.sidecar_root is not None, "camera": cam,
                   "meta": {"dataset": self.dataset, "sequence": ref.sequence, "frame": ref.frame}}
         if ref.eval_depth is not None:
-            ev = self._depth_file(ref.eval_depth, shape)
+            ev = self.depth_file(ref.eval_depth, shape)
             sample["eval_depth"] = plane(np.where(self._in_range(ev), ev, 0.0).astype(np.float32))
         kp = self.keypoints(ref)
         if kp is not None:

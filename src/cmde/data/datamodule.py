@@ -1,4 +1,8 @@
-"""One LightningDataModule for every dataset: a reader (paths → Sample) per split + transforms."""
+"""One LightningDataModule for every dataset: a reader (paths → Sample) per split + transforms.
+
+:class:`ReaderDataModule` is what every cmde DataModule shares (the stereo members' training
+data too): a reader factory, the dataset's folders, the run's P_c rule and a preparer.
+"""
 
 from __future__ import annotations
 
@@ -14,14 +18,15 @@ from cmde.label_confidence import ConfidenceRule
 
 DEFAULT_SPLITS = {"train": "train", "val": "val", "test": "test"}
 ReaderFactory = Callable[..., DepthReader]
+PrepareFn = Callable[[str, Callable[[], DepthReader]], object]
 
 
-class DepthDataModule(L.LightningDataModule):
+class ReaderDataModule(L.LightningDataModule):
     """A dataset's frames under ``root`` (and its sidecars under ``sidecar_root``, if any).
 
-    ``reader`` is a partial reader constructor (``_partial_: true`` in the data config); the
-    datamodule calls it once per split with the roots, ``split=``, that split's transform and
-    the run's ``confidence`` rule (σ, W_ref; the training config passes it in).
+    ``reader`` is a partial reader constructor (``_partial_: true`` in the data config), called
+    with the roots, ``split=``, a transform and the run's ``confidence`` rule (σ, W_ref; the
+    training config passes it in).
 
     ``prepare`` builds derived data before any reader opens the files, in :meth:`prepare_data`
     (once per node), as ``prepare(root, make_reader)`` with ``make_reader()`` giving the
@@ -29,18 +34,11 @@ class DepthDataModule(L.LightningDataModule):
     synthetic benchmark and writes the missing ensemble sidecars, cached. Readers only read.
     """
 
-    def __init__(self, reader: ReaderFactory, root: str, sidecar_root: str | None = None, name: str = "",
-                 batch_size: int = 4, num_workers: int = 2, train_transform: Callable | None = None,
-                 eval_transform: Callable | None = None, splits: dict[str, str] | None = None,
-                 prepare: Callable[[str, Callable[[], DepthReader]], object] | None = None,
-                 confidence: ConfidenceRule | None = None):
+    def __init__(self, reader: ReaderFactory, root: str, sidecar_root: str | None = None,
+                 prepare: PrepareFn | None = None, confidence: ConfidenceRule | None = None):
         super().__init__()
-        self.reader, self.root, self.sidecar_root, self.name = reader, root, sidecar_root, name
+        self.reader, self.root, self.sidecar_root = reader, root, sidecar_root
         self.prepare, self.confidence = prepare, confidence
-        self.batch_size, self.num_workers = batch_size, num_workers
-        self.train_transform, self.eval_transform = train_transform, eval_transform
-        self.splits = dict(DEFAULT_SPLITS | dict(splits or {}))
-        self.datasets: dict[str, DepthReader] = {}
 
     def make_reader(self, split: str, transform: Callable | None = None) -> DepthReader:
         """The reader of ``split`` ("all" for every frame) with this dataset's roots and P_c rule."""
@@ -50,6 +48,22 @@ class DepthDataModule(L.LightningDataModule):
     def prepare_data(self) -> None:
         if self.prepare is not None:
             self.prepare(self.root, lambda: self.make_reader("all"))
+
+
+class DepthDataModule(ReaderDataModule):
+    """Samples for the depth model: one reader per split with that split's transform, and
+    batches collated by :func:`~cmde.data.sample.collate`."""
+
+    def __init__(self, reader: ReaderFactory, root: str, sidecar_root: str | None = None, name: str = "",
+                 batch_size: int = 4, num_workers: int = 2, train_transform: Callable | None = None,
+                 eval_transform: Callable | None = None, splits: dict[str, str] | None = None,
+                 prepare: PrepareFn | None = None, confidence: ConfidenceRule | None = None):
+        super().__init__(reader, root, sidecar_root, prepare, confidence)
+        self.name = name
+        self.batch_size, self.num_workers = batch_size, num_workers
+        self.train_transform, self.eval_transform = train_transform, eval_transform
+        self.splits = dict(DEFAULT_SPLITS | dict(splits or {}))
+        self.datasets: dict[str, DepthReader] = {}
 
     def dataset(self, stage: str) -> DepthReader:
         if stage not in self.datasets:

@@ -25,7 +25,7 @@ sample of the batch has it.
 
 from __future__ import annotations
 
-from typing import NotRequired, TypedDict
+from typing import TypedDict
 
 import numpy as np
 import torch
@@ -36,15 +36,18 @@ from cmde.geometry import CAMERA_FIELDS, Camera
 IMAGE_FIELDS = ("image", "depth", "valid", "variance", "confidence", "eval_depth")  # all [C, H, W]
 
 
-class Sample(TypedDict):
+class _Optional(TypedDict, total=False):
+    eval_depth: torch.Tensor
+    keypoints: torch.Tensor
+
+
+class Sample(_Optional):
     image: torch.Tensor
     depth: torch.Tensor
     valid: torch.Tensor
     variance: torch.Tensor
     confidence: torch.Tensor
     ensemble: bool
-    eval_depth: NotRequired[torch.Tensor]
-    keypoints: NotRequired[torch.Tensor]
     camera: Camera
     meta: dict[str, str]
 

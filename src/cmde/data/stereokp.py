@@ -21,10 +21,10 @@ import numpy as np
 from cmde import files
 from cmde.data.base import DepthReader, FrameRef
 from cmde.errors import DataError
+from cmde.files.images import DEPTH_SUFFIXES
 from cmde.geometry import Camera, triangulate
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
-DEPTH_SUFFIXES = (".png", ".tiff", ".tif", ".npy")
 
 
 def _first(folder, stem: str, suffixes: tuple[str, ...]):

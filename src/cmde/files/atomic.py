@@ -65,12 +65,9 @@ def _json_default(obj: Any) -> Any:
 
 
 def write_json(path: PathLike, obj: Any) -> Path:
-    """Write ``obj`` as indented JSON, atomically. numpy scalars/arrays are converted."""
-    try:
-        text = json.dumps(obj, indent=2, default=_json_default) + "\n"
-    except (TypeError, ValueError) as err:
-        raise DataError(f"JSON file '{path}': cannot serialise the data: {err}") from err
-    return write_text(path, text)
+    """Write ``obj`` as indented JSON, atomically. numpy scalars/arrays are converted; anything
+    else that JSON cannot hold is a bug (TypeError)."""
+    return write_text(path, json.dumps(obj, indent=2, default=_json_default) + "\n")
 
 
 def json_round_trip(obj: Any) -> Any:

@@ -10,15 +10,13 @@ asymmetric colour jitter (each view its own, as the two sensors differ) and a ve
 from __future__ import annotations
 
 import random
-from collections.abc import Callable
-
-import lightning as L
 import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
 from cmde import files
 from cmde.data.base import DepthReader
+from cmde.data.datamodule import PrepareFn, ReaderDataModule, ReaderFactory
 from cmde.data.sample import image_tensor
 from cmde.data.transforms import jitter_colour
 from cmde.errors import ConfigError, DataError
@@ -43,7 +41,7 @@ class StereoAugment:
             disp = F.interpolate(disp[None], size=(h, new_w), mode="nearest")[0] * s
         ch, cw = self.crop
         if h < ch or new_w < cw:
-            raise ConfigError(f"stereo crop {ch}×{cw} is larger than the {h}×{new_w} pair")
+            raise ConfigError(f"stereo_data.augment.crop={list(self.crop)} is larger than the {h}×{new_w} pair")
         top, lft = random.randint(0, h - ch), random.randint(0, new_w - cw)
         left, right, disp = (t[:, top:top + ch, lft:lft + cw] for t in (left, right, disp))
         factors = [tuple(1 + random.uniform(-self.jitter, self.jitter) for _ in range(3))]
@@ -70,35 +68,29 @@ class StereoPairsWithDisparity(Dataset):
 
     def __getitem__(self, i: int) -> dict:
         ref = self.reader.frames[i]
-        depth = files.read_depth(ref.eval_depth or ref.depth, self.reader.depth_scale)
+        left, right = files.read_image(ref.left), files.read_image(ref.right)
+        depth = self.reader.depth_file(ref.eval_depth or ref.depth, left.shape[:2])
         cam = self.reader.camera(ref)
         disp = depth_to_disparity(depth, cam["fx"], cam["baseline_mm"])
-        sample = {"left": image_tensor(files.read_image(ref.left)), "right": image_tensor(files.read_image(ref.right)),
-                  "disparity": torch.from_numpy(disp)[None]}
+        sample = {"left": image_tensor(left), "right": image_tensor(right), "disparity": torch.from_numpy(disp)[None]}
         return self.transform(sample) if self.transform else sample
 
 
-class StereoDataModule(L.LightningDataModule):
+class StereoDataModule(ReaderDataModule):
     """Stereo pairs for fine-tuning a member: ``reader``, ``root`` and ``prepare`` as for
     :class:`~cmde.data.datamodule.DepthDataModule` (the training config passes the data
     config's; its preparer renders a synthetic benchmark and, without an ensemble, nothing else)."""
 
-    def __init__(self, reader: Callable[..., DepthReader], root: str,
-                 prepare: Callable[[str, Callable[[], DepthReader]], object] | None = None,
+    def __init__(self, reader: ReaderFactory, root: str, prepare: PrepareFn | None = None,
                  augment: StereoAugment | None = None, batch_size: int = 4, num_workers: int = 2,
                  splits: dict | None = None):
-        super().__init__()
-        self.reader, self.root, self.prepare, self.augment = reader, root, prepare, augment
-        self.batch_size, self.num_workers = batch_size, num_workers
+        super().__init__(reader, root, prepare=prepare)
+        self.augment, self.batch_size, self.num_workers = augment, batch_size, num_workers
         self.splits = {"train": "train", "val": "val"} | dict(splits or {})
 
-    def prepare_data(self) -> None:
-        if self.prepare is not None:
-            self.prepare(self.root, lambda: self.reader(root=self.root, split="all"))
-
     def setup(self, stage: str | None = None) -> None:
-        self.train = StereoPairsWithDisparity(self.reader(root=self.root, split=self.splits["train"]), self.augment)
-        self.val = StereoPairsWithDisparity(self.reader(root=self.root, split=self.splits["val"]))
+        self.train = StereoPairsWithDisparity(self.make_reader(self.splits["train"]), self.augment)
+        self.val = StereoPairsWithDisparity(self.make_reader(self.splits["val"]))
 
     def train_dataloader(self) -> DataLoader:
         return DataLoader(self.train, batch_size=self.batch_size, shuffle=True, drop_last=True,

@@ -17,7 +17,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from cmde import files
-from cmde.config import hydra_main
+from cmde.config import hydra_main, instantiate_trainer
 
 
 @hydra_main("train_stereo")
@@ -26,8 +26,7 @@ def main(cfg: DictConfig) -> float:
     out_dir = Path(cfg.paths.output_dir)
     datamodule = instantiate(cfg.stereo_data)
     member = instantiate(cfg.member)
-    callbacks = [instantiate(c) for c in cfg.get("callbacks", {}).values()]
-    trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=instantiate(cfg.logger))
+    trainer = instantiate_trainer(cfg)
     before = trainer.validate(member, datamodule=datamodule, verbose=False)[0]
     trainer.fit(member, datamodule=datamodule)
     after = trainer.validate(member, datamodule=datamodule, verbose=False)[0]

@@ -137,6 +137,8 @@ def _write_sequence_files(cfg: SynthConfig, seq_dir: Path, index: int, frames: l
 def generate(out: str | Path, cfg: SynthConfig, workers: int = 1) -> Path:
     """Render the benchmark into ``out`` (which must not exist yet); returns ``out``."""
     out = Path(out)
+    if not (isinstance(workers, int) and workers >= 1):
+        raise ConfigError(f"workers={workers!r}: expected a number of render processes ≥ 1")
     if out.exists():
         raise DataError(f"benchmark folder '{out}' already exists; remove it or choose another folder")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -166,17 +168,6 @@ def generate(out: str | Path, cfg: SynthConfig, workers: int = 1) -> Path:
     return out
 
 
-def read_benchmark_config(root: str | Path) -> dict | None:
-    """The recorded ``benchmark.json`` of a benchmark folder, or None if there is none."""
-    path = Path(root) / "benchmark.json"
-    if not path.exists():
-        return None
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise DataError(f"{path}: not valid JSON ({err}); delete the benchmark folder to rebuild it") from err
-
-
 def ensure_benchmark(root: str | Path, cfg: SynthConfig, workers: int = 1, rebuild: bool = False,
                      overwrite_key: str = "overwrite") -> bool:
     """Make sure ``root`` holds the benchmark for ``cfg``; returns True if it (re)generated it.
@@ -186,8 +177,8 @@ def ensure_benchmark(root: str | Path, cfg: SynthConfig, workers: int = 1, rebui
     never replaced, so hand-made data is never overwritten.
     """
     root = Path(root)
-    wanted = json.loads(json.dumps({"generator_version": GENERATOR_VERSION, "config": asdict(cfg)}))
-    recorded = read_benchmark_config(root)
+    wanted = files.json_round_trip({"generator_version": GENERATOR_VERSION, "config": asdict(cfg)})
+    recorded = files.read_json(root / "benchmark.json") if (root / "benchmark.json").is_file() else None
     if recorded == wanted:
         return False
     if root.exists():

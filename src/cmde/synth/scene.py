@@ -226,7 +226,11 @@ class Instrument:
 
 
 @dataclass
-class Camera:
+class Endoscope:
+    """The simulated rectified stereo endoscope that renders a sequence (both views share K; the
+    right one sits ``baseline_mm`` along +x). What it writes is a calibration file, read back as
+    :class:`cmde.geometry.Camera`."""
+
     width: int
     height: int
     fx: float
@@ -264,7 +268,7 @@ class FrameState:
 
 @dataclass
 class Sequence:
-    camera: Camera
+    camera: Endoscope
     tissue: Tissue
     seed: int
     index: int
@@ -284,9 +288,9 @@ class Sequence:
         return FrameState(shift=shift, instruments=instruments)
 
 
-def sample_camera(rng: np.random.Generator, width: int, height: int) -> Camera:
+def sample_camera(rng: np.random.Generator, width: int, height: int) -> Endoscope:
     f = 0.8 * width * rng.uniform(0.95, 1.05)
-    return Camera(width=width, height=height, fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0,
+    return Endoscope(width=width, height=height, fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0,
                   baseline_mm=float(rng.uniform(4.0, 6.0)))
 
 
@@ -323,7 +327,7 @@ def sample_tissue(rng: np.random.Generator, depth_range: tuple[float, float]) ->
                   fat_colour=np.array([0.92, 0.72, 0.50], np.float32))
 
 
-def sample_tool(rng: np.random.Generator, camera: Camera, tissue_depth: float, min_depth: float) -> dict:
+def sample_tool(rng: np.random.Generator, camera: Endoscope, tissue_depth: float, min_depth: float) -> dict:
     """An instrument entering from an image border and ending in front of the tissue."""
     side = rng.integers(4)
     along = rng.uniform(0.25, 0.75)

@@ -27,7 +27,8 @@ LAYERS = [
     ("losses, metrics", ["cmde.losses", "cmde.metrics"]),
     ("LightningModules", ["cmde.module"]),
     ("builder", ["cmde.prepare"]),
-    ("entry points", ["cmde.train", "cmde.evaluate", "cmde.confidence", "cmde.synth.__main__", "cmde.stereo.train"]),
+    ("entry points", ["cmde.train", "cmde.evaluate", "cmde.confidence", "cmde.synth.__main__", "cmde.stereo.train",
+                      "cmde.data.check"]),
 ]
 
 

@@ -183,9 +183,9 @@ def test_sidecars_equal_members_run_directly(written, ensemble, bench) -> None:
     scale = manifest["disparity_scale"]
     assert scale == 256.0
     n_inf = n_checked = 0
-    for left, right, sidecar in stereo_pairs(reader):
+    for ref, sidecar in stereo_pairs(reader):
         assert sidecar.is_file(), sidecar
-        l_img, r_img = files.read_image(left), files.read_image(right)
+        l_img, r_img = files.read_image(ref.left), files.read_image(ref.right)
         ref_mean, ref_var = members_direct(ensemble, l_img, r_img)
         side = files.read_sidecar(sidecar)  # scale from the manifest
         mean, var = side["disparity_mean"], side["disparity_var"]
@@ -280,8 +280,8 @@ def test_sidecars_of_another_ensemble_are_refused_unless_overwrite(bench, ensemb
     assert set(after) == set(before)
     assert all(after[k] > before[k] for k in before)  # every file rewritten
     assert files.read_manifest(root)["members"] == files.json_round_trip([m.describe() for m in other_members])
-    left, right, sidecar = stereo_pairs(reader)[0]
-    ref_mean, _ = members_direct(other, files.read_image(left), files.read_image(right))
+    ref, sidecar = stereo_pairs(reader)[0]
+    ref_mean, _ = members_direct(other, files.read_image(ref.left), files.read_image(ref.right))
     np.testing.assert_allclose(files.read_sidecar(sidecar)["disparity_mean"], ref_mean, atol=0.5 / 256 + 1e-6)
     # and the new root is now the accepted one
     assert write_sidecars(reader, other, trainer=CPU) == 0
@@ -308,18 +308,18 @@ def test_interrupted_sidecar_write_leaves_no_partial_file(bench, ensemble, writt
     assert len(calls) == 3
     assert all(".tmp-" in Path(p).name for p in calls)  # writes went to temp names, not final ones
     pairs = stereo_pairs(reader)
-    done, failed = [p[2] for p in pairs[:2]], pairs[2][2]
+    done, failed = [p[1] for p in pairs[:2]], pairs[2][1]
     for path in done:  # earlier frames: complete, decodable files
         assert files.read_sidecar(path)["disparity_mean"].shape == (80, 96)
     assert not failed.exists()
-    assert not any(p[2].exists() for p in pairs[3:])
+    assert not any(p[1].exists() for p in pairs[3:])
     assert temp_files(root) == []
     mtimes = {p: p.stat().st_mtime_ns for p in done}
 
     assert write_sidecars(reader, ensemble, trainer=CPU) == 4  # a rerun completes the rest
     assert {p: p.stat().st_mtime_ns for p in done} == mtimes
     _, complete_root, _ = written
-    for _, _, path in pairs:  # identical to an uninterrupted run
+    for _, path in pairs:  # identical to an uninterrupted run
         ref = files.read_sidecar(complete_root / path.relative_to(root))
         got = files.read_sidecar(path)
         np.testing.assert_array_equal(got["disparity_mean"], ref["disparity_mean"])
@@ -351,11 +351,11 @@ def test_ensemble_failing_mid_run_resumes(bench, tmp_path) -> None:
     with pytest.raises(RuntimeError, match="batch 2"):
         write_sidecars(reader, flaky, batch_size=2, trainer=CPU)
     pairs = stereo_pairs(reader)
-    assert all(p[2].is_file() for p in pairs[:2])  # batch 1 (two frames) was written
-    assert not any(p[2].exists() for p in pairs[2:])
+    assert all(p[1].is_file() for p in pairs[:2])  # batch 1 (two frames) was written
+    assert not any(p[1].exists() for p in pairs[2:])
     assert temp_files(root) == []
     assert write_sidecars(reader, Ensemble(members, min_members=1), batch_size=2, trainer=CPU) == 4
-    assert all(p[2].is_file() for p in pairs)
+    assert all(p[1].is_file() for p in pairs)
 
 
 def test_confidence_from_sidecar_matches_in_memory(written, ensemble) -> None:
@@ -363,8 +363,8 @@ def test_confidence_from_sidecar_matches_in_memory(written, ensemble) -> None:
     sigmas = np.geomspace(0.05, 5.0, 21)
     worst = 0.0
     informative = False
-    for left, right, sidecar in stereo_pairs(reader):
-        _, var_mem = ensemble(as_batch(files.read_image(left)), as_batch(files.read_image(right)))
+    for ref, sidecar in stereo_pairs(reader):
+        _, var_mem = ensemble(as_batch(files.read_image(ref.left)), as_batch(files.read_image(ref.right)))
         var_mem = var_mem[0].numpy()
         var_read = files.read_sidecar(sidecar)["disparity_var"]
         for sigma in sigmas:

@@ -3,3 +3,4 @@
 _target_: cmde.label_confidence.ConfidenceRule
 sigma: 0.7      # the paper's σ, in px at the reference width
 w_ref: 640      # reference image width for sigma (px)
+required: true  # a stereo frame without its sidecar is an error; false: P_c = 1 there (warned once)

@@ -5,6 +5,7 @@ _target_: cmde.data.datamodule.DepthDataModule
 name: stereokp
 root: ${paths.data_dir}/stereokp
 sidecar_root: ${paths.data_dir}/sidecars/stereokp
+depth_range: [1.0, 300.0]     # mm: label validity, evaluation range and the metric output's maximum
 batch_size: 4
 num_workers: 4
 reader:
@@ -12,8 +13,6 @@ reader:
   _partial_: true
   name: stereokp
   label: auto
-  min_depth: 1.0
-  max_depth: 300.0
 train_transform:
   _target_: cmde.data.transforms.Compose
   transforms:

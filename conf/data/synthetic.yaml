@@ -10,6 +10,7 @@ _target_: cmde.data.datamodule.DepthDataModule
 name: synthetic
 root: ${paths.cache_dir}/synthetic/${cmde.digest:${.prepare.benchmark}}
 sidecar_root: ${paths.cache_dir}/sidecars/synthetic/${cmde.digest:${.prepare.benchmark}}-${cmde.digest:${oc.select:ensemble,null}}
+depth_range: [1.0, 200.0]     # mm: label validity, evaluation range and the metric output's maximum
 batch_size: 4
 num_workers: 2
 prepare:                      # derived data, built in prepare_data (cmde.prepare.Preparer)
@@ -23,8 +24,6 @@ reader:
   _partial_: true
   name: synthetic
   label: ensemble
-  min_depth: 1.0
-  max_depth: 200.0
 train_transform:
   _target_: cmde.data.transforms.Compose
   transforms:

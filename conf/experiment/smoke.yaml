@@ -1,12 +1,10 @@
 # @package _global_
-# CI-sized run: a tiny benchmark, a few steps. python train.py experiment=smoke
+# CI-sized run: a tiny benchmark (or any data=… given on the command line), a few steps.
+#   python train.py experiment=smoke [data=hamlyn data.root=DIR]
+defaults:
+  - override /data: synthetic_smoke
+
 data:
-  prepare:
-    benchmark:
-      sequences: 3
-      frames: 4
-      width: 128
-      height: 96
   batch_size: 2
   num_workers: 0
 trainer:

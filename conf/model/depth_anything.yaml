@@ -3,8 +3,8 @@ _target_: cmde.module.DepthModule
 encoder: tiny          # tiny (CPU) | vits | vitb | vitl
 ch: true               # confidence head (BCE against P_c)
 output: metric         # metric (mm) | relative (official inverse-depth head)
-max_depth: ${data.reader.max_depth}     # metric output: depth = max_depth · sigmoid(x), mm
-depth_range: ["${data.reader.min_depth}", "${data.reader.max_depth}"]   # evaluation range, mm
+max_depth: ${data.depth_range.1}     # metric output: depth = max_depth · sigmoid(x), mm
+depth_range: ${data.depth_range}     # evaluation range, mm
 alignment: median      # per-image alignment before ARE/δ1: median | scale_shift | none
 pretrained: null       # official depth_anything_vit{s,b,l}14.pth to fine-tune from
 version: 1             # 2 for Depth Anything V2 checkpoints

@@ -34,6 +34,9 @@ def digest(node: Any) -> str:
 if not OmegaConf.has_resolver("cmde.root"):
     OmegaConf.register_new_resolver("cmde.root", lambda: str(ROOT))
     OmegaConf.register_new_resolver("cmde.digest", digest)
+    # depth (mm) at disparity d (px) for focal length f (px) and baseline b (mm): a dataset
+    # without a published camera (DaVinci) states its depth range as disparities
+    OmegaConf.register_new_resolver("cmde.depth", lambda f, b, d: float(f) * float(b) / float(d))
 
 
 def hydra_main(config_name: str) -> Callable:

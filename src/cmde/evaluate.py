@@ -48,7 +48,7 @@ def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, 
     rows = []
     for name in datasets:
         cfg = _dataset_config(name, overrides)
-        lo, hi = float(cfg.data.reader.min_depth), float(cfg.data.reader.max_depth)
+        lo, hi = (float(d) for d in cfg.data.depth_range)
         module = DepthModule.load_from_checkpoint(ckpt, map_location="cpu", loss=instantiate(cfg.loss),
                                                   pretrained=None, depth_range=(lo, hi), alignment=alignment,
                                                   panels=0)

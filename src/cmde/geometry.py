@@ -1,4 +1,4 @@
-"""Rectified stereo geometry: the camera type, disparity ↔ depth, keypoint triangulation.
+"""Stereo geometry: the camera type, disparity ↔ depth, keypoint triangulation, rectification.
 
 Units: millimetres and pixels. For a rectified pair with focal length ``fx`` (px) and
 baseline ``B`` (mm), a point at depth ``Z`` has disparity ``d = fx·B / Z``.
@@ -7,8 +7,10 @@ baseline ``B`` (mm), a point at depth ``Z`` has disparity ``d = fx·B / Z``.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import TypedDict
 
+import cv2
 import numpy as np
 
 CAMERA_FIELDS = ("fx", "fy", "cx", "cy", "baseline_mm")
@@ -60,3 +62,45 @@ def triangulate(left_uv: np.ndarray, right_uv: np.ndarray, fx: float, fy: float,
     x = (left_uv[:, 0] - cx) * z / fx
     y = (left_uv[:, 1] - cy) * z / fy
     return np.stack([x, y, z], axis=-1)
+
+
+@dataclass(frozen=True)
+class Rectification:
+    """How to rectify one unrectified stereo rig at one image size (``cv2.stereoRectify`` with
+    zero disparity at infinity and ``alpha=0``, so every output pixel sees the scene).
+
+    ``camera`` is the rectified left camera; ``R1`` rotates left-camera points into its frame.
+    :meth:`left` / :meth:`right` remap the views bilinearly; :meth:`depth` maps the left view's
+    3D points (H×W×3 mm, NaN unknown) to depth in the rectified view, nearest-neighbour so depths
+    are never blended across an edge.
+    """
+
+    camera: Camera
+    R1: np.ndarray
+    left_maps: tuple[np.ndarray, np.ndarray]
+    right_maps: tuple[np.ndarray, np.ndarray]
+
+    @classmethod
+    def of(cls, M1, D1, M2, D2, R, T, size: tuple[int, int]) -> "Rectification":
+        """From intrinsics M, distortion D, the right camera's pose (R, T mm: X_right = R·X_left + T)
+        and the image size (width, height)."""
+        R1, R2, P1, P2, *_ = cv2.stereoRectify(M1, D1, M2, D2, size, R, np.reshape(T, (3, 1)),
+                                               flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+        maps = [cv2.initUndistortRectifyMap(M, D, Rr, P, size, cv2.CV_32FC1)
+                for M, D, Rr, P in ((M1, D1, R1, P1), (M2, D2, R2, P2))]
+        camera = Camera(fx=float(P1[0, 0]), fy=float(P1[1, 1]), cx=float(P1[0, 2]), cy=float(P1[1, 2]),
+                        baseline_mm=float(-P2[0, 3] / P2[0, 0]))
+        return cls(camera, R1, maps[0], maps[1])
+
+    def left(self, image: np.ndarray) -> np.ndarray:
+        return cv2.remap(image, *self.left_maps, cv2.INTER_LINEAR)
+
+    def right(self, image: np.ndarray) -> np.ndarray:
+        return cv2.remap(image, *self.right_maps, cv2.INTER_LINEAR)
+
+    def depth(self, points: np.ndarray) -> np.ndarray:
+        """Depth (mm, float32, 0 where unknown) in the rectified left view."""
+        moved = cv2.remap(np.ascontiguousarray(points, np.float32), *self.left_maps, cv2.INTER_NEAREST,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=(np.nan, np.nan, np.nan))
+        z = moved @ self.R1[2].astype(np.float32)
+        return np.where(np.isfinite(z) & (z > 0), z, 0.0).astype(np.float32)

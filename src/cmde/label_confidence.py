@@ -73,11 +73,13 @@ class ConfidenceRule:
     """σ and W_ref of a run (the ``confidence`` config group), validated once, here.
 
     ``rule(variance)`` is :func:`label_confidence` at the map's own width (its last axis),
-    without validating σ again.
+    without validating σ again. ``required``: a frame with a right view but no sidecar is an
+    error (True) or gets P_c = 1 (False).
     """
 
     sigma: float = 0.7
     w_ref: float = 640.0
+    required: bool = True
 
     def __post_init__(self) -> None:
         _check(self.sigma, self.w_ref)

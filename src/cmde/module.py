@@ -58,7 +58,7 @@ class StageMetrics(nn.Module):
 
     def __init__(self, stage: str, min_depth: float, max_depth: float, alignment: str):
         super().__init__()
-        lo, hi = min_depth, max_depth
+        lo, hi = min_depth, max_depth  # ``stage`` is the key prefix: "val", or "val/<dataset>" per dataset
         self.label = MetricCollection([DepthErrors(lo, hi, alignment)], prefix=f"{stage}/")
         self.true = MetricCollection([DepthErrors(lo, hi, alignment)], prefix=f"{stage}/true/")
         self.keypoints = MetricCollection([KeypointErrors()], prefix=f"{stage}/")
@@ -136,6 +136,18 @@ class DepthModule(L.LightningModule):
             self.net = DepthAnything(encoder, confidence_head=ch, output=output, max_depth=max_depth, version=version)
         self.loss = loss
         self.metrics = nn.ModuleDict({stage: StageMetrics(stage, *depth_range, alignment) for stage in ("val", "test")})
+        self.members: list[str] = []
+        self.member_metrics = nn.ModuleDict()
+
+    def setup(self, stage: str) -> None:
+        """With several datasets (``data=mix``: one dataloader each, ``datamodule.names``), also
+        keep metrics per dataset, each in its own depth range: ``val/<name>/*``."""
+        datamodule = getattr(self.trainer, "datamodule", None)
+        self.members = list(getattr(datamodule, "names", []))
+        if self.members and not len(self.member_metrics):
+            self.member_metrics = nn.ModuleDict({stage: nn.ModuleDict({
+                name: StageMetrics(f"{stage}/{name}", *datamodule.members[name].depth_range, self.hparams.alignment)
+                for name in self.members}) for stage in ("val", "test")}).to(self.device)
 
     def forward(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         return self.net(image)
@@ -147,23 +159,28 @@ class DepthModule(L.LightningModule):
         self.log("train/loss", terms["loss"], prog_bar=True, batch_size=n)
         return terms["loss"]
 
-    def _eval_step(self, batch: dict, batch_idx: int, stage: str) -> None:
+    def _eval_step(self, batch: dict, batch_idx: int, stage: str, dataloader_idx: int) -> None:
         out = self(batch["image"])
         terms = self.loss(out, batch)
-        self.log_dict({f"{stage}/{k}": v for k, v in terms.items()}, batch_size=len(batch["image"]), sync_dist=True)
+        prefix = f"{stage}/{self.members[dataloader_idx]}" if self.members else stage
+        self.log_dict({f"{prefix}/{k}": v for k, v in terms.items()}, batch_size=len(batch["image"]), sync_dist=True,
+                      add_dataloader_idx=False)
         self.metrics[stage].update(out, batch)
+        if self.members:
+            self.member_metrics[stage][self.members[dataloader_idx]].update(out, batch)
         if batch_idx == 0:
-            self._log_panels(batch, out, stage)
+            self._log_panels(batch, out, prefix)
 
     def _log_epoch(self, stage: str) -> None:
-        self.log_dict(self.metrics[stage].compute(), sync_dist=False)  # torchmetrics has synced the states
-        self.metrics[stage].reset()
+        for metrics in [self.metrics[stage], *(self.member_metrics[stage].values() if self.members else [])]:
+            self.log_dict(metrics.compute(), sync_dist=False)  # torchmetrics has synced the states
+            metrics.reset()
 
-    def validation_step(self, batch: dict, batch_idx: int) -> None:
-        self._eval_step(batch, batch_idx, "val")
+    def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
+        self._eval_step(batch, batch_idx, "val", dataloader_idx)
 
-    def test_step(self, batch: dict, batch_idx: int) -> None:
-        self._eval_step(batch, batch_idx, "test")
+    def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
+        self._eval_step(batch, batch_idx, "test", dataloader_idx)
 
     def on_validation_epoch_end(self) -> None:
         self._log_epoch("val")
@@ -172,7 +189,7 @@ class DepthModule(L.LightningModule):
         self._log_epoch("test")
 
     @torch.no_grad()
-    def _log_panels(self, batch: dict, out: dict, stage: str) -> None:
+    def _log_panels(self, batch: dict, out: dict, prefix: str) -> None:
         writer = getattr(self.logger, "experiment", None)
         if not hasattr(writer, "add_image") or not self.trainer.is_global_zero:
             return
@@ -187,7 +204,7 @@ class DepthModule(L.LightningModule):
             if "confidence" in out:
                 tiles.append(colorize(out["confidence"][i], 0, 1, "viridis"))
             tiles.append(colorize(error, 0, 0.3, "magma", valid))
-            writer.add_image(f"{stage}/panel_{i}", torch.cat(tiles, dim=2), self.global_step)
+            writer.add_image(f"{prefix}/panel_{i}", torch.cat(tiles, dim=2), self.global_step)
 
     def configure_optimizers(self):
         optimizer = torch.optim.AdamW(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)

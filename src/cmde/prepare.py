@@ -24,14 +24,12 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
 import logging
 import shutil
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-import cv2
 import lightning as L
 import torch
 from hydra.utils import instantiate
@@ -41,16 +39,15 @@ from torch.utils.data import DataLoader, Dataset
 
 from cmde import files
 from cmde.config import to_dict
-from cmde.data.base import DepthReader
+from cmde.data.base import DepthReader, FrameRef
 from cmde.data.sample import image_tensor
 from cmde.errors import ConfigError, DataError
-from cmde.files.images import imread
 from cmde.stereo.ensemble import Ensemble
 from cmde.synth import SynthConfig, ensure_benchmark
 
 log = logging.getLogger(__name__)
 
-Pair = tuple[Path, Path, Path]  # left image, right image, sidecar
+Pair = tuple[FrameRef, Path]  # a stereo frame and its sidecar
 _COMPARED = ("K", "members", "combine", "disparity_scale", "resolution", "source")
 
 
@@ -68,22 +65,8 @@ def file_lock(path: Path) -> Iterator[None]:
 
 # --------------------------------------------------------------------------- the sidecar root
 def stereo_pairs(reader: DepthReader) -> list[Pair]:
-    """(left, right, sidecar) of every frame: the ensemble's work list."""
-    return [(ref.left, ref.right, reader.sidecar_file(ref)) for ref in reader.stereo_frames()]
-
-
-def source_fingerprint(reader: DepthReader, pairs: list[Pair]) -> dict:
-    """What the sidecars were computed from: frame count and a hash of every input image's
-    relative path and size (plus the benchmark's ``benchmark.json``, if any), so sidecars of a
-    regenerated or edited dataset are never taken for current."""
-    digest = hashlib.sha256()
-    for left, right, _ in pairs:
-        for path in (left, right):
-            digest.update(f"{path.relative_to(reader.root)}:{path.stat().st_size};".encode())
-    recorded = reader.root / "benchmark.json"
-    if recorded.is_file():
-        digest.update(recorded.read_bytes())
-    return {"frames": len(pairs), "sha256": digest.hexdigest()}
+    """(frame, sidecar) of every frame with a right view: the ensemble's work list."""
+    return [(ref, reader.sidecar_file(ref)) for ref in reader.stereo_frames()]
 
 
 def _compared(manifest: dict) -> dict:
@@ -115,10 +98,10 @@ def prepare_root(reader: DepthReader, ensemble: Ensemble, overwrite: bool = Fals
 def _check_or_write_manifest(reader: DepthReader, ensemble: Ensemble, pairs: list[Pair], overwrite: bool,
                              overwrite_key: str) -> float:
     root = reader.sidecar_root
-    height, width = imread(pairs[0][0], cv2.IMREAD_UNCHANGED, "image").shape[:2]
+    height, width = reader.left_image(pairs[0][0]).shape[:2]
     wanted = {"dataset": {"name": reader.dataset, "root": str(reader.root)}, **ensemble.describe(),
               "disparity_scale": files.disparity_scale_for(width), "resolution": [width, height],
-              "source": source_fingerprint(reader, pairs)}
+              "source": reader.fingerprint()}
     if (root / files.MANIFEST_NAME).is_file():
         existing = files.read_manifest(root)
         as_written = files.json_round_trip(wanted)
@@ -142,37 +125,39 @@ def _check_or_write_manifest(reader: DepthReader, ensemble: Ensemble, pairs: lis
 
 # --------------------------------------------------------------------------- the predict loop
 class StereoPairs(Dataset):
-    """Rectified pairs (RGB in [0, 1]) with the sidecar path each one's result goes to."""
+    """Rectified pairs (RGB in [0, 1], read by the dataset's reader) with the sidecar path each
+    one's result goes to."""
 
-    def __init__(self, pairs: list[Pair]):
-        self.pairs = pairs
+    def __init__(self, reader: DepthReader, pairs: list[Pair]):
+        self.reader, self.pairs = reader, pairs
 
     def __len__(self) -> int:
         return len(self.pairs)
 
     def __getitem__(self, i: int) -> dict:
-        left, right, sidecar = self.pairs[i]
-        images = [files.read_image(p) for p in (left, right)]
-        if images[0].shape != images[1].shape:
-            raise DataError(f"stereo pair '{left}' / '{right}': sizes {images[0].shape} and {images[1].shape} differ")
-        return {"left": image_tensor(images[0]), "right": image_tensor(images[1]), "sidecar": str(sidecar)}
+        ref, sidecar = self.pairs[i]
+        left, right = self.reader.left_image(ref), self.reader.right_image(ref)
+        if left.shape != right.shape:
+            raise DataError(f"stereo pair '{ref.left}' / '{ref.right}': sizes {left.shape[1]}×{left.shape[0]} and "
+                            f"{right.shape[1]}×{right.shape[0]} differ")
+        return {"left": image_tensor(left), "right": image_tensor(right), "sidecar": str(sidecar)}
 
 
 class PairsDataModule(L.LightningDataModule):
     """The frames still to do, listed in ``setup`` on every rank — before Lightning's post-setup
     barrier, so no rank has written anything yet and all ranks shard the same list."""
 
-    def __init__(self, pairs: list[Pair], batch_size: int = 1, num_workers: int = 0):
+    def __init__(self, reader: DepthReader, pairs: list[Pair], batch_size: int = 1, num_workers: int = 0):
         super().__init__()
-        self.all_pairs, self.batch_size, self.num_workers = pairs, batch_size, num_workers
+        self.reader, self.all_pairs, self.batch_size, self.num_workers = reader, pairs, batch_size, num_workers
         self.todo: list[Pair] = []
 
     def setup(self, stage: str) -> None:
-        self.todo = [p for p in self.all_pairs if not Path(p[2]).is_file()]
+        self.todo = [p for p in self.all_pairs if not p[1].is_file()]
 
     def predict_dataloader(self) -> DataLoader:
-        return DataLoader(StereoPairs(self.todo), batch_size=self.batch_size, num_workers=self.num_workers,
-                          shuffle=False)
+        return DataLoader(StereoPairs(self.reader, self.todo), batch_size=self.batch_size,
+                          num_workers=self.num_workers, shuffle=False)
 
 
 class SidecarWriter(BasePredictionWriter):
@@ -200,7 +185,7 @@ def write_sidecars(reader: DepthReader, ensemble: Ensemble, overwrite: bool = Fa
     kwargs = {"accelerator": "auto", "devices": 1, "logger": False, "enable_checkpointing": False,
               "enable_model_summary": False, "enable_progress_bar": False} | dict(trainer or {})
     L.Trainer(callbacks=[writer], **kwargs).predict(
-        ensemble, datamodule=PairsDataModule(pairs, batch_size, num_workers), return_predictions=False)
+        ensemble, datamodule=PairsDataModule(reader, pairs, batch_size, num_workers), return_predictions=False)
     return writer.written
 
 
@@ -209,7 +194,7 @@ def ensure_sidecars(reader: DepthReader, ensemble: Ensemble, overwrite: bool = F
     """Write the missing sidecars in this process (no Trainer: safe inside another job, e.g.
     while a training run prepares its cached synthetic data); returns how many it wrote."""
     pairs, scale = prepare_root(reader, ensemble, overwrite, overwrite_key)
-    dm = PairsDataModule(pairs)
+    dm = PairsDataModule(reader, pairs)
     dm.setup("predict")
     writer = SidecarWriter(scale)
     with torch.inference_mode():

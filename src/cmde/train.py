@@ -14,8 +14,9 @@ from cmde import files
 from cmde.config import instantiate_trainer
 
 
-def _scalars(metrics: dict) -> dict[str, float]:
-    return {k: float(v) for k, v in sorted(metrics.items())}
+def _scalars(per_dataloader: list[dict]) -> dict[str, float]:
+    """The metrics of every dataloader (one per dataset with ``data=mix``) as one flat dict."""
+    return {k: float(v) for k, v in sorted({k: v for d in per_dataloader for k, v in d.items()}.items())}
 
 
 def train(cfg: DictConfig) -> float | None:
@@ -27,9 +28,9 @@ def train(cfg: DictConfig) -> float | None:
     trainer.fit(module, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
     best = trainer.checkpoint_callback.best_model_path if trainer.checkpoint_callback else ""
     ckpt = best or None
-    results = {"val": _scalars(trainer.validate(module, datamodule=datamodule, ckpt_path=ckpt, verbose=False)[0])}
+    results = {"val": _scalars(trainer.validate(module, datamodule=datamodule, ckpt_path=ckpt, verbose=False))}
     if cfg.get("test", True):
-        results["test"] = _scalars(trainer.test(module, datamodule=datamodule, ckpt_path=ckpt, verbose=False)[0])
+        results["test"] = _scalars(trainer.test(module, datamodule=datamodule, ckpt_path=ckpt, verbose=False))
     results |= {"checkpoint": best, "epochs": trainer.current_epoch, "steps": trainer.global_step,
                 "overrides": list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else [],
                 "config": OmegaConf.to_container(cfg, resolve=True)}

@@ -1,9 +1,15 @@
 """The one base every dataset reader shares: paths → :class:`~cmde.data.sample.Sample`.
 
-A layout's reader only says where its frames are (:meth:`DepthReader.index`), what its camera
-is (:meth:`DepthReader.camera`) and, if it has them, its keypoints. Loading, labels, the
-ensemble sidecar, P_c, validity, transforms and the contract check live here. Readers only
-read: sidecars and generated data are made by :mod:`cmde.prepare`.
+A layout's reader says where its frames are (:meth:`DepthReader.index`), what its camera is
+(:meth:`DepthReader.camera`) and, where they differ from the defaults, which sequences exist
+(:meth:`~DepthReader.available_sequences`), how its views and depth maps are read (a layout
+stored unrectified rectifies here) and its keypoints. Loading, labels, the ensemble sidecar,
+P_c, validity, splits, transforms and the contract check live in the base. Readers only read:
+sidecars and generated data are made by :mod:`cmde.prepare`.
+
+**Splits.** ``sequences`` (a list) wins; else ``splits`` (split → sequence names; a split it
+does not name, usually ``train``, is every other sequence); else ``ROOT/splits/<split>.txt``;
+else every sequence. ``exclude`` sequences are never used; ``split="all"`` is every sequence.
 
 **Labels.** ``label="depth"`` reads the frame's depth file; ``label="ensemble"`` derives the
 depth from the sidecar's mean disparity, ``Z = fx·B / d̄``; ``"auto"`` takes the depth file
@@ -13,14 +19,20 @@ or without a label are invalid (depth 0).
 **Confidence.** With a ``sidecar_root`` the sidecar's disparity variance gives P_c by the
 run's :class:`~cmde.label_confidence.ConfidenceRule` (default: the paper's σ = 0.7 px at
 W_ref = 640), at the frame's stored width; pixels where the ensemble had too few answers carry
-``VAR_MAX`` and P_c = 0. Without one, variance is 0, P_c = 1 everywhere and the sample's
-``ensemble`` flag is False (plain training).
+``VAR_MAX`` and P_c = 0. A frame without a right view, a dataset without a ``sidecar_root``,
+and (with ``confidence.required=false``) a frame whose sidecar is missing get variance 0,
+P_c = 1 and ``ensemble`` False; each case is said once. A sidecar root whose manifest
+disagrees with the frames (resolution, frame set) is refused.
 """
 
 from __future__ import annotations
 
+import copy
+import hashlib
+import logging
 import math
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -36,6 +48,7 @@ from cmde.geometry import Camera, as_camera, disparity_to_depth
 from cmde.label_confidence import ConfidenceRule
 
 LABELS = ("auto", "depth", "ensemble")
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -54,12 +67,15 @@ class DepthReader(Dataset):
     """Base class of the dataset readers (a map-style torch Dataset of Samples).
 
     ``name`` (default: the layout's) is the dataset name written to ``meta`` and used in messages;
-    ``confidence`` is the run's P_c rule.
+    ``confidence`` is the run's P_c rule. A layout whose frames must all have a right view sets
+    ``needs_right``: a missing one is then an error naming the file.
     """
 
     dataset = "base"
+    needs_right = False
 
     def __init__(self, root: str | os.PathLike, split: str = "train", sequences: list[str] | None = None,
+                 splits: dict[str, list[str]] | None = None, exclude: list[str] | None = None,
                  min_depth: float = 1.0, max_depth: float = 150.0, sidecar_root: str | os.PathLike | None = None,
                  label: str = "auto", confidence: ConfidenceRule = ConfidenceRule(), depth_scale: float = 1.0,
                  transform: Callable[[dict], dict] | None = None, name: str | None = None):
@@ -72,87 +88,185 @@ class DepthReader(Dataset):
         if not (math.isfinite(depth_scale) and depth_scale > 0):
             raise ConfigError(f"data.reader.depth_scale={depth_scale}: expected mm per stored depth unit > 0")
         if not 0 <= min_depth < max_depth:
-            raise ConfigError(f"data.reader.min_depth={min_depth}, max_depth={max_depth} (mm): expected "
-                              "0 ≤ min_depth < max_depth")
+            raise ConfigError(f"data.depth_range=[{min_depth}, {max_depth}] (mm): expected 0 ≤ min < max")
         self.split, self.label = split, label
         self.min_depth, self.max_depth = float(min_depth), float(max_depth)
         self.confidence, self.depth_scale = confidence, float(depth_scale)
         self.transform = transform
         self.sidecar_root = Path(sidecar_root) if sidecar_root is not None else None
-        self.sequences = list(sequences) if sequences is not None else self.split_sequences(split)
+        self.splits = {k: [str(s) for s in v] for k, v in (splits or {}).items()}
+        self.exclude = [str(s) for s in exclude or []]
+        self.sequences = [str(s) for s in sequences] if sequences is not None else self.split_sequences(split)
         self.frames = self.index()
         if not self.frames:
             raise DataError(f"{self.dataset} root '{self.root}': no frames for split {split!r} "
                             f"(sequences {self.sequences})")
+        self._check_right_views()
         self._disparity_scale: float | None = None  # read from the sidecar manifest on first load
+        self._said: set[str] = set()
 
     # -- what a layout provides ---------------------------------------------------------
     def index(self) -> list[FrameRef]:
-        """Every frame of ``self.sequences``, in order."""
+        """Every frame of ``self.sequences`` (of ``self.split``), in order."""
         raise NotImplementedError
 
     def camera(self, ref: FrameRef) -> Camera:
-        """fx, fy, cx, cy (px) and baseline_mm of the frame's (rectified) camera."""
+        """fx, fy, cx, cy (px) and baseline_mm of the frame's (rectified) camera (baseline 0 if mono)."""
         raise NotImplementedError
 
     def keypoints(self, ref: FrameRef) -> np.ndarray | None:
         """(u, v, Z mm) of the frame's triangulated keypoints, [N, 3]; None if the layout has none."""
         return None
 
-    def split_sequences(self, split: str) -> list[str]:
-        """Sequences of ``split``: ``root/splits/<split>.txt`` if present, else every sub-folder."""
-        listing = self.root / "splits" / f"{split}.txt"
-        if listing.is_file():
-            return [line.strip() for line in listing.read_text().splitlines() if line.strip()]
-        if split != "all" and (self.root / "splits").is_dir():
-            raise DataError(f"'{listing}': not found (split {split!r}; expected one sequence name per line)")
+    def available_sequences(self) -> list[str]:
+        """Every sequence the root holds (default: its sub-folders but ``splits/``)."""
         return sorted(p.name for p in self.root.iterdir() if p.is_dir() and p.name != "splits")
 
-    # -- shared machinery ---------------------------------------------------------------
+    def left_image(self, ref: FrameRef) -> np.ndarray:
+        """The rectified left view, uint8 RGB H×W×3."""
+        return files.read_image(ref.left)
+
+    def right_image(self, ref: FrameRef) -> np.ndarray:
+        """The rectified right view, uint8 RGB H×W×3."""
+        return files.read_image(ref.right)
+
+    def depth_map(self, ref: FrameRef, path: Path, shape: tuple[int, int]) -> np.ndarray:
+        """A depth map of the frame in mm in the rectified left view (``depth_scale`` applied)."""
+        return self.checked_shape(files.read_depth(path, self.depth_scale), path, shape)
+
+    @staticmethod
+    def checked_shape(depth: np.ndarray, path: Path, shape: tuple[int, int]) -> np.ndarray:
+        """``depth``, which must have the image's ``shape``."""
+        if depth.shape != shape:
+            raise DataError(f"depth '{path}': {depth.shape[1]}×{depth.shape[0]}, expected the image's "
+                            f"{shape[1]}×{shape[0]}")
+        return depth
+
+    # -- splits -------------------------------------------------------------------------
+    def split_sequences(self, split: str) -> list[str]:
+        """Sequences of ``split`` (the rule in the module docstring)."""
+        listing = self.root / "splits" / f"{split}.txt"
+        if listing.is_file() and not self.splits:
+            return [s for s in (line.strip() for line in listing.read_text().splitlines()) if s and s not in self.exclude]
+        if not self.splits and split != "all" and (self.root / "splits").is_dir():
+            raise DataError(f"'{listing}': not found (split {split!r}; expected one sequence name per line)")
+        available = [s for s in self.available_sequences() if s not in self.exclude]
+        if self.splits:
+            if split in self.splits:
+                named = self.splits[split]
+                present = [s for s in named if s in available]
+                if not present:
+                    raise DataError(f"{self.dataset} root '{self.root}': split {split!r} is {named} "
+                                    f"(data.reader.splits), none of which it holds (it has {available})")
+                if len(present) < len(named):
+                    log.warning("%s: split %r lacks %s under %s", self.dataset, split,
+                                sorted(set(named) - set(present)), self.root)
+                return present
+            if split == "all":
+                return available
+            held_out = {s for names in self.splits.values() for s in names}
+            return [s for s in available if s not in held_out]
+        return available
+
+    def all_frames(self) -> list[FrameRef]:
+        """The frames of every split."""
+        if self.split == "all":
+            return self.frames
+        everything = copy.copy(self)
+        everything.split, everything.sequences = "all", self.split_sequences("all")
+        return everything.index()
+
+    # -- stereo -------------------------------------------------------------------------
+    def _check_right_views(self) -> None:
+        missing = [ref for ref in self.frames if ref.right is None or not ref.right.is_file()]
+        if self.needs_right and missing:
+            ref = missing[0]
+            raise DataError(f"right image '{ref.right}': not found (the right view of '{ref.left}'; "
+                            f"{len(missing)} frame(s) of {self.dataset} lack theirs)")
+        if missing and self.sidecar_root is not None:
+            log.info("%s: %d of %d frames have no right view; they get P_c = 1 (no ensemble)",
+                     self.dataset, len(missing), len(self.frames))
+
+    def stereo_frames(self) -> list[FrameRef]:
+        """The frames that have a right view (what stereo matching needs)."""
+        frames = [ref for ref in self.frames if ref.right is not None and ref.right.is_file()]
+        if not frames:
+            raise DataError(f"{self.dataset} root '{self.root}': no frame has a right view, so there is nothing "
+                            "for a stereo ensemble to match")
+        return frames
+
+    def fingerprint(self) -> dict:
+        """What sidecars are computed from: the frame count and a hash of every input image's
+        relative path and size (plus a synthetic benchmark's ``benchmark.json``), over all splits."""
+        digest = hashlib.sha256()
+        frames = [ref for ref in self.all_frames() if ref.right is not None and ref.right.is_file()]
+        for ref in frames:
+            for path in (ref.left, ref.right):
+                digest.update(f"{path.relative_to(self.root)}:{path.stat().st_size};".encode())
+        recorded = self.root / "benchmark.json"
+        if recorded.is_file():
+            digest.update(recorded.read_bytes())
+        return {"frames": len(frames), "sha256": digest.hexdigest()}
+
+    # -- sidecars -----------------------------------------------------------------------
     def sidecar_file(self, ref: FrameRef) -> Path:
         """Where the frame's sidecar is (its left image's relative path under ``sidecar_root``)."""
         if self.sidecar_root is None:
             raise ConfigError(f"data '{self.dataset}': no sidecar root configured; set data.sidecar_root")
         return files.sidecar_path(self.sidecar_root, ref.left.relative_to(self.root))
 
-    def stereo_frames(self) -> list[FrameRef]:
-        """Every frame, each with a right view (what stereo matching needs)."""
-        missing = [ref.left for ref in self.frames if ref.right is None]
-        if missing:
-            raise DataError(f"{self.dataset}: {len(missing)} frame(s) have no right image, e.g. '{missing[0]}'")
-        return self.frames
+    def _manifest_scale(self, shape: tuple[int, int]) -> float:
+        """The sidecar root's disparity scale, once its manifest is checked against the frames."""
+        path = self.sidecar_root / files.MANIFEST_NAME
+        manifest = files.read_manifest(self.sidecar_root)
+        width_height = [shape[1], shape[0]]
+        if manifest.get("resolution") not in (None, width_height):
+            raise DataError(f"manifest '{path}': its sidecars are {manifest['resolution']} (W, H), the frames of "
+                            f"{self.dataset} {width_height}; rerun `python -m cmde.confidence data={self.dataset} "
+                            "overwrite=true`")
+        if "source" in manifest and manifest["source"] != self.fingerprint():
+            raise DataError(f"manifest '{path}': its sidecars were made from other frames than {self.dataset} now "
+                            f"holds under '{self.root}'; rerun `python -m cmde.confidence data={self.dataset} "
+                            "overwrite=true`")
+        return files.manifest_disparity_scale(manifest, path)
 
-    def depth_file(self, path: Path, shape: tuple[int, int]) -> np.ndarray:
-        """A depth map in mm (``depth_scale`` applied), which must have the image's ``shape``."""
-        depth = files.read_depth(path, self.depth_scale)
-        if depth.shape != shape:
-            raise DataError(f"depth '{path}': {depth.shape[1]}×{depth.shape[0]}, expected the image's "
-                            f"{shape[1]}×{shape[0]}")
-        return depth
-
-    def _sidecar(self, ref: FrameRef, shape: tuple[int, int]) -> dict[str, np.ndarray]:
+    def _sidecar(self, ref: FrameRef, shape: tuple[int, int]) -> dict[str, np.ndarray] | None:
+        """The frame's sidecar, or None where it gets P_c = 1 (no right view; missing and not required)."""
+        if ref.right is None or not ref.right.is_file():
+            return None
         path = self.sidecar_file(ref)
         if not path.is_file():
-            raise DataError(f"sidecar '{path}': not found; run `python -m cmde.confidence data={self.dataset}` "
-                            "to write the ensemble's sidecars")
+            if not self.confidence.required:
+                self._say_once("missing", f"{self.dataset}: frames without a sidecar under '{self.sidecar_root}' get "
+                                          "P_c = 1 (confidence.required=false)")
+                return None
+            raise DataError(f"sidecar '{path}': not found; run `python -m cmde.confidence data={self.dataset} "
+                            f"data.root={self.root}` "
+                            "to write the ensemble's sidecars (or set confidence.required=false for P_c = 1)")
         if self._disparity_scale is None:
-            manifest = files.read_manifest(self.sidecar_root)
-            self._disparity_scale = files.manifest_disparity_scale(manifest, self.sidecar_root / files.MANIFEST_NAME)
+            self._disparity_scale = self._manifest_scale(shape)
         side = files.read_sidecar(path, self._disparity_scale)
         if side["disparity_mean"].shape != shape:
             raise DataError(f"sidecar '{path}': {side['disparity_mean'].shape}, expected the image's {shape}")
         return side
 
+    def _say_once(self, key: str, message: str) -> None:
+        if key not in self._said:
+            self._said.add(key)
+            warnings.warn(message, stacklevel=3)
+
+    # -- loading ------------------------------------------------------------------------
     def _label(self, ref: FrameRef, cam: Camera, shape: tuple[int, int], mean_disparity: np.ndarray | None):
         if self.label == "depth" or (self.label == "auto" and ref.depth is not None):
             if ref.depth is None:
                 raise DataError(f"{self.dataset} {ref.sequence}/{ref.frame}: label='depth' but the frame has no "
                                 "depth file")
-            return self.depth_file(ref.depth, shape)
+            return self.depth_map(ref, ref.depth, shape), ref.depth
         if mean_disparity is None:
-            raise DataError(f"{self.dataset} {ref.sequence}/{ref.frame}: no depth file and no sidecar root; set "
-                            "data.sidecar_root (labels from the ensemble) or give depth files")
-        return disparity_to_depth(mean_disparity, cam["fx"], cam["baseline_mm"])
+            raise DataError(f"{self.dataset} {ref.sequence}/{ref.frame}: no depth file and no sidecar; set "
+                            "data.sidecar_root and run `python -m cmde.confidence` (labels from the ensemble), or "
+                            "give depth files")
+        return disparity_to_depth(mean_disparity, cam["fx"], cam["baseline_mm"]), self.sidecar_file(ref)
 
     def _in_range(self, depth: np.ndarray) -> np.ndarray:
         return (depth > self.min_depth) & (depth < self.max_depth)
@@ -160,29 +274,28 @@ class DepthReader(Dataset):
     def load(self, index: int) -> dict:
         """The Sample of frame ``index`` at its stored resolution, before transforms."""
         ref = self.frames[index]
-        image = files.read_image(ref.left)
+        image = self.left_image(ref)
         shape = image.shape[:2]
         cam = as_camera(self.camera(ref))
-        variance, mean_disparity = np.zeros(shape, np.float32), None
-        if self.sidecar_root is not None:
-            side = self._sidecar(ref, shape)
-            mean_disparity = side["disparity_mean"]
+        side = self._sidecar(ref, shape) if self.sidecar_root is not None else None
+        variance = np.zeros(shape, np.float32)
+        if side is not None:
             variance = np.minimum(side["disparity_var"], files.VAR_MAX).astype(np.float32)
-        depth = self._label(ref, cam, shape, mean_disparity)
+        depth, source = self._label(ref, cam, shape, None if side is None else side["disparity_mean"])
         valid = self._in_range(depth)
         if not valid.any():
-            raise DataError(f"{self.dataset} {ref.sequence}/{ref.frame}: no label pixel inside "
-                            f"({self.min_depth}, {self.max_depth}) mm; check depth_scale and the depth range")
+            raise DataError(f"'{source}': no label pixel of {self.dataset} {ref.sequence}/{ref.frame} inside "
+                            f"({self.min_depth:g}, {self.max_depth:g}) mm; check data.depth_range and depth_scale")
 
         def plane(a: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(np.ascontiguousarray(a))[None]
 
         sample = {"image": image_tensor(image), "depth": plane(np.where(valid, depth, 0.0).astype(np.float32)),
                   "valid": plane(valid), "variance": plane(variance), "confidence": plane(self.confidence(variance)),
-                  "ensemble": self.sidecar_root is not None, "camera": cam,
+                  "ensemble": side is not None, "camera": cam,
                   "meta": {"dataset": self.dataset, "sequence": ref.sequence, "frame": ref.frame}}
         if ref.eval_depth is not None:
-            ev = self.depth_file(ref.eval_depth, shape)
+            ev = self.depth_map(ref, ref.eval_depth, shape)
             sample["eval_depth"] = plane(np.where(self._in_range(ev), ev, 0.0).astype(np.float32))
         kp = self.keypoints(ref)
         if kp is not None:

@@ -22,11 +22,12 @@ PrepareFn = Callable[[str, Callable[[], DepthReader]], object]
 
 
 class ReaderDataModule(L.LightningDataModule):
-    """A dataset's frames under ``root`` (and its sidecars under ``sidecar_root``, if any).
+    """A dataset's frames under ``root``, its sidecars under ``sidecar_root`` (if any) and its
+    ``depth_range`` (mm: label validity and evaluation range).
 
     ``reader`` is a partial reader constructor (``_partial_: true`` in the data config), called
-    with the roots, ``split=``, a transform and the run's ``confidence`` rule (σ, W_ref; the
-    training config passes it in).
+    with the roots, the depth range, ``split=``, a transform and the run's ``confidence`` rule
+    (σ, W_ref; the training config passes it in).
 
     ``prepare`` builds derived data before any reader opens the files, in :meth:`prepare_data`
     (once per node), as ``prepare(root, make_reader)`` with ``make_reader()`` giving the
@@ -35,15 +36,19 @@ class ReaderDataModule(L.LightningDataModule):
     """
 
     def __init__(self, reader: ReaderFactory, root: str, sidecar_root: str | None = None,
-                 prepare: PrepareFn | None = None, confidence: ConfidenceRule | None = None):
+                 depth_range: tuple[float, float] | None = None, prepare: PrepareFn | None = None,
+                 confidence: ConfidenceRule | None = None):
         super().__init__()
         self.reader, self.root, self.sidecar_root = reader, root, sidecar_root
+        self.depth_range = None if depth_range is None else tuple(float(d) for d in depth_range)
         self.prepare, self.confidence = prepare, confidence
 
     def make_reader(self, split: str, transform: Callable | None = None) -> DepthReader:
-        """The reader of ``split`` ("all" for every frame) with this dataset's roots and P_c rule."""
-        rule = {} if self.confidence is None else {"confidence": self.confidence}
-        return self.reader(root=self.root, sidecar_root=self.sidecar_root, split=split, transform=transform, **rule)
+        """The reader of ``split`` ("all" for every frame) with this dataset's roots, range and P_c rule."""
+        given = {} if self.confidence is None else {"confidence": self.confidence}
+        if self.depth_range is not None:
+            given |= {"min_depth": self.depth_range[0], "max_depth": self.depth_range[1]}
+        return self.reader(root=self.root, sidecar_root=self.sidecar_root, split=split, transform=transform, **given)
 
     def prepare_data(self) -> None:
         if self.prepare is not None:
@@ -54,11 +59,12 @@ class DepthDataModule(ReaderDataModule):
     """Samples for the depth model: one reader per split with that split's transform, and
     batches collated by :func:`~cmde.data.sample.collate`."""
 
-    def __init__(self, reader: ReaderFactory, root: str, sidecar_root: str | None = None, name: str = "",
-                 batch_size: int = 4, num_workers: int = 2, train_transform: Callable | None = None,
-                 eval_transform: Callable | None = None, splits: dict[str, str] | None = None,
-                 prepare: PrepareFn | None = None, confidence: ConfidenceRule | None = None):
-        super().__init__(reader, root, sidecar_root, prepare, confidence)
+    def __init__(self, reader: ReaderFactory, root: str, sidecar_root: str | None = None,
+                 depth_range: tuple[float, float] | None = None, name: str = "", batch_size: int = 4,
+                 num_workers: int = 2, train_transform: Callable | None = None, eval_transform: Callable | None = None,
+                 splits: dict[str, str] | None = None, prepare: PrepareFn | None = None,
+                 confidence: ConfidenceRule | None = None):
+        super().__init__(reader, root, sidecar_root, depth_range, prepare, confidence)
         self.name = name
         self.batch_size, self.num_workers = batch_size, num_workers
         self.train_transform, self.eval_transform = train_transform, eval_transform

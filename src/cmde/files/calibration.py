@@ -1,14 +1,21 @@
-"""Rectified stereo calibration files: OpenCV FileStorage YAML with ``!!opencv-matrix`` nodes.
+"""Camera calibration files.
 
-Read and written through ``cv2.FileStorage`` (OpenCV 5 writes the header ``%YAML 1.2``; files
-with ``%YAML:1.0`` or no header read the same). :func:`write_calibration` lists the keys it
-writes, :func:`read_calibration` the order in which it tries them.
+* OpenCV FileStorage YAML with ``!!opencv-matrix`` nodes, read and written through
+  ``cv2.FileStorage`` (OpenCV 5 writes the header ``%YAML 1.2``; files with ``%YAML:1.0`` or no
+  header read the same): a rectified stereo camera (:func:`read_calibration`,
+  :func:`write_calibration`), an unrectified stereo rig (:func:`read_stereo_rig`, SCARED's
+  ``endoscope_calibration.yaml``) and a monocular camera (:func:`read_intrinsics`);
+* whitespace-separated text matrices (:func:`read_text_matrix`, Hamlyn's ``intrinsics.txt`` and
+  ``extrinsics.txt``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 from pathlib import Path
+from typing import TypedDict
 
 import cv2
 import numpy as np
@@ -24,6 +31,34 @@ class Calibration(Camera):
 
     width: int | None
     height: int | None
+
+
+class StereoRig(TypedDict):
+    """An unrectified stereo rig: intrinsics M1, M2 (3×3), distortion D1, D2, and the right
+    camera's pose R (3×3), T (3, mm) relative to the left."""
+
+    M1: np.ndarray
+    D1: np.ndarray
+    M2: np.ndarray
+    D2: np.ndarray
+    R: np.ndarray
+    T: np.ndarray
+
+
+@contextlib.contextmanager
+def _storage(path: Path) -> Iterator[cv2.FileStorage]:
+    if not path.is_file():
+        raise DataError(f"calibration '{path}': not found")
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as err:  # cv2 reports parse errors as either
+        raise DataError(f"calibration '{path}': not a parsable OpenCV FileStorage file") from err
+    if not fs.isOpened():
+        raise DataError(f"calibration '{path}': could not be opened")
+    try:
+        yield fs
+    finally:
+        fs.release()
 
 
 def _matrix_arg(value: ArrayLike, shape: tuple[int, ...], name: str, path: PathLike) -> np.ndarray:
@@ -138,15 +173,7 @@ def read_calibration(path: PathLike) -> Calibration:
     plain Python numbers; focal lengths and the baseline must be > 0.
     """
     path = Path(path)
-    if not path.is_file():
-        raise DataError(f"calibration '{path}': not found")
-    try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except (cv2.error, SystemError) as err:  # cv2 reports parse errors as either
-        raise DataError(f"calibration '{path}': not a parsable OpenCV FileStorage file") from err
-    if not fs.isOpened():
-        raise DataError(f"calibration '{path}': could not be opened")
-    try:
+    with _storage(path) as fs:
         P1 = _node_matrix(fs, "P1", (3, 4), path)
         P2 = _node_matrix(fs, "P2", (3, 4), path)
         K1 = _node_matrix(fs, "K1", (3, 3), path)
@@ -158,8 +185,6 @@ def read_calibration(path: PathLike) -> Calibration:
         width = _node_number(fs, "image_width", path)
         height = _node_number(fs, "image_height", path)
         present = fs.root().keys()
-    finally:
-        fs.release()
 
     if P1 is not None and P2 is not None:
         fx, fy, cx, cy = P1[0, 0], P1[1, 1], P1[0, 2], P1[1, 2]
@@ -191,3 +216,76 @@ def read_calibration(path: PathLike) -> Calibration:
         width=None if width is None else int(width),
         height=None if height is None else int(height),
     )
+
+
+def _checked_focal(K: np.ndarray, path: Path, key: str) -> np.ndarray:
+    if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
+        raise DataError(f"calibration '{path}': {key} must be finite with fx, fy > 0, got {K.tolist()}")
+    return K
+
+
+def read_intrinsics(path: PathLike) -> Camera:
+    """A monocular (or rectified) camera from OpenCV FileStorage: ``K`` (or ``K1`` / ``M1`` /
+    ``camera_matrix``, 3×3) and, for stereo captures, ``baseline_mm`` (0 when absent)."""
+    path = Path(path)
+    with _storage(path) as fs:
+        K = next((m for m in (_node_matrix(fs, k, (3, 3), path) for k in ("K", "K1", "M1", "camera_matrix"))
+                  if m is not None), None)
+        baseline = _node_number(fs, "baseline_mm", path)
+        present = fs.root().keys()
+    if K is None:
+        raise DataError(f"calibration '{path}': no K (or K1, M1, camera_matrix) 3×3 matrix; keys present: "
+                        f"{list(present)}")
+    K = _checked_focal(K, path, "K")
+    if baseline is not None and not (math.isfinite(baseline) and baseline >= 0):
+        raise DataError(f"calibration '{path}': baseline_mm must be ≥ 0, got {baseline:g}")
+    return Camera(fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]), cy=float(K[1, 2]),
+                  baseline_mm=float(baseline or 0.0))
+
+
+def read_stereo_rig(path: PathLike) -> StereoRig:
+    """An unrectified stereo rig from OpenCV FileStorage (SCARED's ``endoscope_calibration.yaml``):
+    ``M1``, ``D1``, ``M2``, ``D2``, ``R``, ``T`` (``K1`` / ``K2`` accepted for ``M1`` / ``M2``;
+    distortion may have 4, 5, 8, 12 or 14 coefficients)."""
+    path = Path(path)
+    with _storage(path) as fs:
+        rig = {}
+        for key, alias, shape in (("M1", "K1", (3, 3)), ("M2", "K2", (3, 3)), ("R", None, (3, 3)), ("T", None, (3,))):
+            rig[key] = _node_matrix(fs, key, shape, path)
+            if rig[key] is None and alias:
+                rig[key] = _node_matrix(fs, alias, shape, path)
+        for key in ("D1", "D2"):
+            node = fs.getNode(key)
+            rig[key] = None if node.isNone() else np.asarray(node.mat(), np.float64).reshape(1, -1)
+        present = fs.root().keys()
+    missing = [k for k in ("M1", "M2", "R", "T") if rig[k] is None]
+    if missing:
+        raise DataError(f"calibration '{path}': expected an unrectified stereo rig with M1, D1, M2, D2, R, T; "
+                        f"missing {missing}; keys present: {list(present)}")
+    for key in ("D1", "D2"):
+        rig[key] = np.zeros((1, 5)) if rig[key] is None else rig[key]
+        if rig[key].shape[1] not in (4, 5, 8, 12, 14):
+            raise DataError(f"calibration '{path}': {key} has {rig[key].shape[1]} coefficients, expected 4, 5, 8, "
+                            "12 or 14")
+    _checked_focal(rig["M1"], path, "M1")
+    _checked_focal(rig["M2"], path, "M2")
+    if not (np.all(np.isfinite(rig["T"])) and np.linalg.norm(rig["T"]) > 0):
+        raise DataError(f"calibration '{path}': T must be a finite, non-zero translation (mm), got {rig['T']}")
+    return StereoRig(**rig)
+
+
+def read_text_matrix(path: PathLike, rows: int, columns: int) -> np.ndarray:
+    """The first ``columns`` numbers of each of the first ``rows`` lines of a whitespace- (or
+    comma-) separated text file, float64 ``rows × columns``; longer rows (e.g. Hamlyn's 3×4
+    ``intrinsics.txt`` variant) are cut."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"calibration '{path}': not found")
+    try:
+        lines = [line.replace(",", " ").split() for line in path.read_text().splitlines() if line.strip()]
+        values = [[float(x) for x in line[:columns]] for line in lines[:rows]]
+    except (UnicodeDecodeError, ValueError) as err:
+        raise DataError(f"calibration '{path}': expected rows of numbers: {err}") from err
+    if len(values) < rows or any(len(row) < columns for row in values) or not np.all(np.isfinite(values)):
+        raise DataError(f"calibration '{path}': expected at least {rows} rows of {columns} finite numbers")
+    return np.asarray(values, np.float64)

@@ -166,6 +166,16 @@ def read_depth(path: PathLike, scale: float = 1.0) -> NDArray[np.float32]:
     return depth
 
 
+def read_points(path: PathLike) -> NDArray[np.float32]:
+    """A 3-channel float TIFF of per-pixel 3D points (SCARED's ``left_depth_map.tiff``: X, Y, Z in
+    mm in the left camera's frame, NaN where unknown) as ``float32 H x W x 3`` in X, Y, Z order."""
+    require_suffix(path, "point map", (".tif", ".tiff"))
+    raw = imread(path, cv2.IMREAD_UNCHANGED, "point map")
+    if raw.dtype.kind != "f" or raw.ndim != 3 or raw.shape[2] != 3:
+        raise DataError(f"point map '{path}': expected a 3-channel float TIFF (X, Y, Z), got {raw.dtype} {raw.shape}")
+    return np.ascontiguousarray(raw[..., ::-1], dtype=np.float32)  # cv2 returns the channels reversed
+
+
 def write_depth(path: PathLike, depth_mm: ArrayLike) -> Path:
     """Write ``H x W`` depth in mm atomically: ``.tif``/``.tiff`` float32 (lossless) or
     ``.png`` uint16 whole millimetres (error <= 0.5 mm; see the module docstring).

@@ -14,7 +14,6 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
-from cmde import files
 from cmde.data.base import DepthReader
 from cmde.data.datamodule import PrepareFn, ReaderDataModule, ReaderFactory
 from cmde.data.sample import image_tensor
@@ -58,18 +57,19 @@ class StereoPairsWithDisparity(Dataset):
 
     def __init__(self, reader: DepthReader, transform=None):
         self.reader, self.transform = reader, transform
-        no_reference = [ref.left for ref in reader.stereo_frames() if ref.eval_depth is None and ref.depth is None]
+        self.frames = reader.stereo_frames()
+        no_reference = [ref.left for ref in self.frames if ref.eval_depth is None and ref.depth is None]
         if no_reference:
             raise DataError(f"{reader.dataset}: stereo training needs a reference depth (gt_depth/ or depth/); "
                             f"'{no_reference[0]}' has none")
 
     def __len__(self) -> int:
-        return len(self.reader.frames)
+        return len(self.frames)
 
     def __getitem__(self, i: int) -> dict:
-        ref = self.reader.frames[i]
-        left, right = files.read_image(ref.left), files.read_image(ref.right)
-        depth = self.reader.depth_file(ref.eval_depth or ref.depth, left.shape[:2])
+        ref = self.frames[i]
+        left, right = self.reader.left_image(ref), self.reader.right_image(ref)
+        depth = self.reader.depth_map(ref, ref.eval_depth or ref.depth, left.shape[:2])
         cam = self.reader.camera(ref)
         disp = depth_to_disparity(depth, cam["fx"], cam["baseline_mm"])
         sample = {"left": image_tensor(left), "right": image_tensor(right), "disparity": torch.from_numpy(disp)[None]}

@@ -1,0 +1,10 @@
+# python -m cmde.data.check data=<name> data.root=DIR [confidence.required=false]
+defaults:
+  - paths: default
+  - hydra: default
+  - data: synthetic
+  - confidence: default
+  - _self_
+
+task_name: check
+num_workers: 2      # reading processes

@@ -1,0 +1,29 @@
+# Rectified Hamlyn (README "Data layouts"):   python train.py data=hamlyn data.root=DIR
+# Labels: the distributed depth01/ maps; P_c from the ensemble's sidecars
+# (python -m cmde.confidence data=hamlyn data.root=DIR writes them).
+_target_: cmde.data.datamodule.DepthDataModule
+name: hamlyn
+root: ${paths.data_dir}/hamlyn
+sidecar_root: ${paths.data_dir}/sidecars/hamlyn
+depth_range: [1.0, 150.0]     # mm: the usual Hamlyn evaluation range (some papers use 300)
+batch_size: 4
+num_workers: 4
+reader:
+  _target_: cmde.data.hamlyn.Hamlyn
+  _partial_: true
+  name: hamlyn
+  label: auto
+  exclude: [rectified09]        # usually left out
+  splits:                       # validation videos 1, 4, 19, 20 (also the test set); train = the rest
+    val: [rectified01, rectified04, rectified19, rectified20]
+    test: [rectified01, rectified04, rectified19, rectified20]
+train_transform:
+  _target_: cmde.data.transforms.Compose
+  transforms:
+    - {_target_: cmde.data.transforms.Resize, scale: 1.0, multiple: 14}
+    - {_target_: cmde.data.transforms.RandomHorizontalFlip, p: 0.5}
+    - {_target_: cmde.data.transforms.ColorJitter, brightness: 0.2, contrast: 0.2, saturation: 0.2}
+eval_transform:
+  _target_: cmde.data.transforms.Compose
+  transforms:
+    - {_target_: cmde.data.transforms.Resize, scale: 1.0, multiple: 14}

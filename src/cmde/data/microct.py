@@ -1,0 +1,63 @@
+"""Reader for the MicroCT captures (MicroCT-SE: one folder per organ; MicroCT-PK: one per
+sequence): monocular endoscope video registered to micro-CT depth::
+
+    ROOT/GROUP/images/000000.png    left (monocular) RGB, PNG or JPEG
+    ROOT/GROUP/right/000000.png     right view, optional: stereo captures only, same names
+    ROOT/GROUP/depth/000000.tiff    CT depth in the left view: float32 TIFF mm, or uint16 PNG mm
+                                    (× data.reader.depth_scale); 0 or NaN = invalid
+    ROOT/GROUP/intrinsics.yaml      OpenCV FileStorage: K (3×3); baseline_mm for stereo captures
+                                    (a ROOT/intrinsics.yaml serves every group without its own)
+
+The CT depth is the label. Frames with a right view get sidecars from the ensemble as in any
+stereo set; frames without one get P_c = 1 (said once in the log). Unless ``splits`` names
+them, the last group (in name order) is held out as ``val`` and ``test``.
+"""
+
+from __future__ import annotations
+
+from cmde import files
+from cmde.data.base import DepthReader, FrameRef
+from cmde.errors import DataError
+from cmde.files.images import DEPTH_SUFFIXES
+from cmde.geometry import Camera
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+class MicroCT(DepthReader):
+    dataset = "microct"
+
+    def __init__(self, *args, **kwargs):
+        self._cameras: dict[str, Camera] = {}
+        super().__init__(*args, **kwargs)
+
+    def available_sequences(self) -> list[str]:
+        return sorted(p.name for p in self.root.iterdir() if (p / "images").is_dir())
+
+    def split_sequences(self, split: str) -> list[str]:
+        if self.splits or split == "all":
+            return super().split_sequences(split)
+        groups = [s for s in self.available_sequences() if s not in self.exclude]
+        if len(groups) < 2:
+            return groups  # one group: every split is that group
+        return groups[:-1] if split == "train" else groups[-1:]
+
+    def index(self) -> list[FrameRef]:
+        refs = []
+        for seq in self.sequences:
+            folder = self.root / seq
+            if not (folder / "images").is_dir():
+                raise DataError(f"{self.dataset} group '{folder}': no images/ folder")
+            for left in sorted(p for p in (folder / "images").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
+                depth = next((folder / "depth" / f"{left.stem}{s}" for s in DEPTH_SUFFIXES
+                              if (folder / "depth" / f"{left.stem}{s}").is_file()), None)
+                right = folder / "right" / left.name
+                refs.append(FrameRef(sequence=seq, frame=left.stem, left=left, right=right if right.is_file() else None,
+                                     depth=depth))
+        return refs
+
+    def camera(self, ref: FrameRef) -> Camera:
+        if ref.sequence not in self._cameras:
+            own = self.root / ref.sequence / "intrinsics.yaml"
+            self._cameras[ref.sequence] = files.read_intrinsics(own if own.is_file() else self.root / "intrinsics.yaml")
+        return self._cameras[ref.sequence]

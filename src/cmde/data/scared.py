@@ -1,0 +1,81 @@
+"""Reader for SCARED (the MICCAI 2019 stereo-correspondence challenge), keyframes::
+
+    ROOT/dataset_N/keyframe_M/Left_Image.png             left RGB, unrectified (Right_Image.png: right)
+    ROOT/dataset_N/keyframe_M/left_depth_map.tiff        float32 X, Y, Z (mm) per left pixel, NaN unknown
+    ROOT/dataset_N/keyframe_M/endoscope_calibration.yaml OpenCV FileStorage: M1, D1, M2, D2, R, T
+
+SCARED is distributed unrectified. cmde rectifies every keyframe with OpenCV from its own
+calibration (``cv2.stereoRectify``, zero disparity at infinity, ``alpha=0``: no black borders)
+when it reads it: both views are remapped bilinearly, the 3D points nearest-neighbour and
+rotated into the rectified left camera, whose Z is the depth; the camera is the rectified one.
+So the ensemble, the labels and the metrics all see rectified frames. A dataset is a sequence:
+by default datasets 1–6 train, 7 validates, 8 and 9 test (the challenge's test datasets).
+"""
+
+from __future__ import annotations
+
+import re
+
+import cv2
+import numpy as np
+
+from cmde import files
+from cmde.data.base import DepthReader, FrameRef
+from cmde.errors import DataError
+from cmde.files.images import imread
+from cmde.geometry import Camera, Rectification
+
+DATASET = re.compile(r"dataset_?(\d+)$")
+KEYFRAME = re.compile(r"keyframe_?(\d+)$")
+
+
+def _numbered(names, pattern: re.Pattern) -> list[str]:
+    return sorted((n for n in names if pattern.match(n)), key=lambda n: int(pattern.match(n).group(1)))
+
+
+class SCARED(DepthReader):
+    dataset = "scared"
+    needs_right = True
+
+    def __init__(self, *args, **kwargs):
+        self._rectifications: dict[str, Rectification] = {}
+        super().__init__(*args, **kwargs)
+
+    def available_sequences(self) -> list[str]:
+        return _numbered((p.name for p in self.root.iterdir() if p.is_dir()), DATASET)
+
+    def index(self) -> list[FrameRef]:
+        refs = []
+        for seq in self.sequences:
+            for key in _numbered((p.name for p in (self.root / seq).iterdir() if p.is_dir()), KEYFRAME):
+                folder = self.root / seq / key
+                depth = folder / "left_depth_map.tiff"
+                refs.append(FrameRef(sequence=seq, frame=key, left=folder / "Left_Image.png",
+                                     right=folder / "Right_Image.png", depth=depth if depth.is_file() else None))
+        return refs
+
+    def rectification(self, ref: FrameRef) -> Rectification:
+        """The keyframe's rectification, from its calibration at its image size (cached)."""
+        if ref.left not in self._rectifications:
+            path = ref.left.parent / "endoscope_calibration.yaml"
+            rig = files.read_stereo_rig(path)
+            h, w = imread(ref.left, cv2.IMREAD_UNCHANGED, "image").shape[:2]
+            rect = Rectification.of(rig["M1"], rig["D1"], rig["M2"], rig["D2"], rig["R"], rig["T"], (w, h))
+            if not rect.camera["baseline_mm"] > 0:
+                raise DataError(f"calibration '{path}': after rectification the right camera is not to the right of "
+                                f"the left one (T = {rig['T'].tolist()} mm); are the views swapped?")
+            self._rectifications[ref.left] = rect
+        return self._rectifications[ref.left]
+
+    def camera(self, ref: FrameRef) -> Camera:
+        return self.rectification(ref).camera
+
+    def left_image(self, ref: FrameRef) -> np.ndarray:
+        return self.rectification(ref).left(files.read_image(ref.left))
+
+    def right_image(self, ref: FrameRef) -> np.ndarray:
+        return self.rectification(ref).right(files.read_image(ref.right))
+
+    def depth_map(self, ref: FrameRef, path, shape: tuple[int, int]) -> np.ndarray:
+        depth = self.rectification(ref).depth(files.read_points(path)) * np.float32(self.depth_scale)
+        return self.checked_shape(depth, path, shape)

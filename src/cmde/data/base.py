@@ -220,14 +220,13 @@ class DepthReader(Dataset):
         path = self.sidecar_root / files.MANIFEST_NAME
         manifest = files.read_manifest(self.sidecar_root)
         width_height = [shape[1], shape[0]]
+        rerun = f"rerun `python -m cmde.confidence data={self.dataset} data.root={self.root} overwrite=true`"
         if manifest.get("resolution") not in (None, width_height):
             raise DataError(f"manifest '{path}': its sidecars are {manifest['resolution']} (W, H), the frames of "
-                            f"{self.dataset} {width_height}; rerun `python -m cmde.confidence data={self.dataset} "
-                            "overwrite=true`")
+                            f"{self.dataset} {width_height}; {rerun}")
         if "source" in manifest and manifest["source"] != self.fingerprint():
             raise DataError(f"manifest '{path}': its sidecars were made from other frames than {self.dataset} now "
-                            f"holds under '{self.root}'; rerun `python -m cmde.confidence data={self.dataset} "
-                            "overwrite=true`")
+                            f"holds under '{self.root}'; {rerun}")
         return files.manifest_disparity_scale(manifest, path)
 
     def _sidecar(self, ref: FrameRef, shape: tuple[int, int]) -> dict[str, np.ndarray] | None:

@@ -96,8 +96,8 @@ def table(rows: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-@hydra_main("check")
-def main(cfg: DictConfig) -> None:
+def report(cfg: DictConfig) -> tuple[str, list[str]]:
+    """(the report's text, its problems) for the ``check`` config."""
     data = cfg.data
     datamodule = instantiate(data, prepare=None, root=data.root, sidecar_root=data.get("sidecar_root"),
                              confidence=cfg.confidence)
@@ -110,15 +110,19 @@ def main(cfg: DictConfig) -> None:
             continue
         rows[split], found = check_split(reader, cfg.num_workers)
         problems += [f"{split}: {p}" for p in dict.fromkeys(found)]
-    print(f"{datamodule.name} under {datamodule.root}" + (f", sidecars under {datamodule.sidecar_root}"
-                                                            if datamodule.sidecar_root else ""))
-    if rows:
-        print(table(rows))
-    for problem in problems[:LISTED]:
-        print(f"problem: {problem}")
-    if len(problems) > LISTED:
-        print(f"… and {len(problems) - LISTED} more problems")
-    print("usable" if not problems else f"not usable: {len(problems)} problem(s)")
+    lines = [f"{datamodule.name} under {datamodule.root}"
+             + (f", sidecars under {datamodule.sidecar_root}" if datamodule.sidecar_root else "")]
+    lines += [table(rows)] if rows else []
+    lines += [f"problem: {problem}" for problem in problems[:LISTED]]
+    lines += [f"… and {len(problems) - LISTED} more problems"] if len(problems) > LISTED else []
+    lines.append("usable" if not problems else f"not usable: {len(problems)} problem(s)")
+    return "\n".join(lines), problems
+
+
+@hydra_main("check")
+def main(cfg: DictConfig) -> None:
+    text, problems = report(cfg)
+    print(text)
     if problems:
         sys.exit(1)
 

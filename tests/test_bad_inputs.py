@@ -1,0 +1,169 @@
+"""Bad input in the real dataset layouts: each case gives one clear error that names the file,
+through the path a user takes (reading a sample, the sidecar command, the data checker), and
+leaves every file on disk as it was."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from hydra.utils import instantiate
+
+import layouts
+from cmde import files
+from cmde.config import compose
+from cmde.data.check import report
+from cmde.errors import DataError
+from cmde.prepare import StereoPairs, stereo_pairs, write_sidecars
+
+CPU = {"accelerator": "cpu"}
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory) -> dict[str, Path]:
+    """Valid fixtures; the Hamlyn and DaVinci ones with their sidecars."""
+    tmp = tmp_path_factory.mktemp("clean")
+    bench = layouts.render(tmp / "bench", sequences=6)
+    out = {"hamlyn": layouts.hamlyn(bench, tmp / "hamlyn"), "davinci": layouts.davinci(bench, tmp / "davinci"),
+           "microct_se": layouts.microct(bench, tmp / "microct"), "scared": layouts.scared(bench, tmp / "scared")}
+    ensemble = instantiate(compose("confidence").ensemble)
+    for name in ("hamlyn", "davinci"):
+        write_sidecars(datamodule(name, out[name], tmp / f"{name}-sidecars").make_reader("all"), ensemble, trainer=CPU)
+        out[f"{name}-sidecars"] = tmp / f"{name}-sidecars"
+    return out
+
+
+def datamodule(name: str, root: Path, sidecars: Path | None = None, *overrides: str):
+    sidecar = f"data.sidecar_root={sidecars}" if sidecars else "data.sidecar_root=null"
+    return instantiate(compose("train", [f"data={name}", f"data.root={root}", sidecar, *overrides]).data)
+
+
+def copy(clean: dict, name: str, tmp: Path) -> tuple[Path, Path | None]:
+    root = Path(shutil.copytree(clean[name], tmp / name))
+    sidecars = clean.get(f"{name}-sidecars")
+    return root, None if sidecars is None else Path(shutil.copytree(sidecars, tmp / f"{name}-sidecars"))
+
+
+def snapshot(tmp: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(tmp)): p.read_bytes() for p in sorted(tmp.rglob("*")) if p.is_file()}
+
+
+def check(name: str, root: Path, sidecars: Path | None, *overrides: str) -> tuple[str, list[str]]:
+    sidecar = f"data.sidecar_root={sidecars}" if sidecars else "data.sidecar_root=null"
+    return report(compose("check", [f"data={name}", f"data.root={root}", sidecar, "num_workers=0", *overrides]))
+
+
+def fails(tmp: Path, call, *names: str) -> str:
+    """``call()`` raises one DataError naming each of ``names`` and changes no file under ``tmp``."""
+    before = snapshot(tmp)
+    with pytest.raises(DataError) as info:
+        call()
+    message = str(info.value)
+    for name in names:
+        assert str(name) in message, message
+    assert snapshot(tmp) == before
+    return message
+
+
+def test_a_missing_right_image(clean, tmp_path):
+    root, sidecars = copy(clean, "hamlyn", tmp_path)
+    victim = root / "rectified05" / "image02" / "0000000001.jpg"
+    victim.unlink()
+    fails(tmp_path, lambda: datamodule("hamlyn", root, sidecars).make_reader("train"), victim)
+
+
+def test_a_truncated_png(clean, tmp_path):
+    root, _ = copy(clean, "microct_se", tmp_path)
+    victim = root / "kidney" / "images" / "000001.png"
+    victim.write_bytes(victim.read_bytes()[:200])
+    reader = datamodule("microct_se", root).make_reader("train")
+    reader[0]  # the other frames still load
+    fails(tmp_path, lambda: reader[1], victim)
+    _, problems = check("microct_se", root, None)
+    assert any(str(victim) in p for p in problems)
+
+
+def test_left_and_right_of_different_sizes(clean, tmp_path):
+    root, sidecars = copy(clean, "davinci", tmp_path)
+    victim = root / "train" / "image_1" / "000002.png"
+    files.write_image(victim, np.zeros((40, 48, 3), np.uint8))
+    reader = datamodule("davinci", root, sidecars).make_reader("all")
+    pairs = StereoPairs(reader, stereo_pairs(reader))
+    fails(tmp_path, lambda: pairs[1], victim, root / "train" / "image_0" / "000002.png")
+    text, problems = check("davinci", root, sidecars)
+    assert any(str(victim) in p and "48×40" in p for p in problems) and "not usable" in text
+
+
+def test_depth_of_the_wrong_dtype(clean, tmp_path):
+    root, _ = copy(clean, "microct_se", tmp_path)
+    victim = root / "kidney" / "depth" / "000001.tiff"
+    victim.unlink()
+    victim = victim.with_suffix(".png")
+    cv2.imwrite(str(victim), np.full((80, 96), 50, np.uint8))
+    reader = datamodule("microct_se", root).make_reader("train")
+    assert "expected uint16 or float" in fails(tmp_path, lambda: reader[1], victim)
+
+
+def test_an_all_invalid_depth_frame(clean, tmp_path):
+    root, _ = copy(clean, "microct_se", tmp_path)
+    victim = root / "kidney" / "depth" / "000000.tiff"
+    files.write_depth(victim, np.zeros((80, 96), np.float32))
+    reader = datamodule("microct_se", root).make_reader("train")
+    assert "no label pixel" in fails(tmp_path, lambda: reader[0], victim)
+    _, problems = check("microct_se", root, None)
+    assert any(str(victim) in p for p in problems)
+
+
+def test_an_empty_split(clean, tmp_path):
+    root, sidecars = copy(clean, "davinci", tmp_path)
+    dm = datamodule("davinci", root, sidecars, "data.reader.val_fraction=0")
+    assert "no frames for split 'val'" in fails(tmp_path, lambda: dm.make_reader("val"), root)
+    hamlyn, _ = copy(clean, "hamlyn", tmp_path)
+    dm = datamodule("hamlyn", hamlyn, None, "data.reader.splits.test=[rectified77]")
+    assert "none of which it holds" in fails(tmp_path, lambda: dm.make_reader("test"), hamlyn)
+
+
+def test_a_sidecar_of_the_wrong_shape(clean, tmp_path):
+    root, sidecars = copy(clean, "hamlyn", tmp_path)
+    victim = sidecars / "rectified05" / "image01" / "0000000000.png"
+    files.write_sidecar(victim, np.full((40, 48), 5.0), np.full((40, 48), 0.1))
+    reader = datamodule("hamlyn", root, sidecars).make_reader("train")
+    fails(tmp_path, lambda: reader[0], victim)
+
+
+def test_a_stale_manifest(clean, tmp_path):
+    root, sidecars = copy(clean, "hamlyn", tmp_path)
+    shutil.rmtree(root / "rectified20")  # the frames changed since the sidecars were written
+    reader = datamodule("hamlyn", root, sidecars).make_reader("train")
+    message = fails(tmp_path, lambda: reader[0], sidecars / files.MANIFEST_NAME)
+    assert "other frames" in message and "overwrite=true" in message
+    manifest = files.read_manifest(sidecars)
+    files.write_manifest(sidecars, manifest | {"resolution": [640, 480], "source": None})
+    message = fails(tmp_path, lambda: datamodule("hamlyn", root, sidecars).make_reader("train")[0],
+                    sidecars / files.MANIFEST_NAME)
+    assert "[640, 480]" in message
+
+
+def test_a_missing_sidecar_names_the_command_unless_not_required(clean, tmp_path):
+    root, sidecars = copy(clean, "hamlyn", tmp_path)
+    victim = sidecars / "rectified05" / "image01" / "0000000001.png"
+    victim.unlink()
+    reader = datamodule("hamlyn", root, sidecars).make_reader("train")
+    message = fails(tmp_path, lambda: reader[1], victim)
+    assert f"python -m cmde.confidence data=hamlyn data.root={root}" in message
+    lenient = datamodule("hamlyn", root, sidecars, "confidence.required=false").make_reader("train")
+    with pytest.warns(UserWarning, match="confidence.required=false"):
+        sample = lenient[1]
+    assert sample["ensemble"] is False and (sample["confidence"] == 1).all()
+    assert lenient[0]["ensemble"] is True
+
+
+@pytest.mark.parametrize("name", ["hamlyn", "davinci", "microct_se", "scared"])
+def test_the_checker_passes_each_valid_fixture(clean, name):
+    sidecars = clean.get(f"{name}-sidecars")
+    text, problems = check(name, clean[name], sidecars, *([] if sidecars else ["confidence.required=false"]))
+    assert problems == [] and text.endswith("usable"), text
+    assert "| train |" in text and "| test |" in text

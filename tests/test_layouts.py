@@ -1,0 +1,211 @@
+"""The real dataset layouts (Hamlyn, DaVinci, MicroCT, SCARED, StereoKP splits), read from tiny
+fixtures written in their real file formats (tests/layouts.py) through the DataModules the
+configs build: splits, shapes, units, cameras parsed from each calibration format, sidecars."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from hydra.utils import instantiate
+
+import layouts
+from cmde import files
+from cmde.config import compose
+from cmde.geometry import Rectification
+from cmde.metrics import depth_errors
+from cmde.prepare import write_sidecars
+
+CPU = {"accelerator": "cpu"}
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def fx(tmp_path_factory) -> dict[str, Path]:
+    tmp = tmp_path_factory.mktemp("layouts")
+    bench = layouts.render(tmp / "bench", sequences=6)
+    return {"tmp": tmp, "bench": bench, "hamlyn": layouts.hamlyn(bench, tmp / "hamlyn"),
+            "davinci": layouts.davinci(bench, tmp / "davinci"), "microct_se": layouts.microct(bench, tmp / "microct"),
+            "scared": layouts.scared(bench, tmp / "scared")}
+
+
+def datamodule(name: str, root: Path, sidecars: Path | None = None, *overrides: str):
+    sidecar = [f"data.sidecar_root={sidecars}"] if sidecars else ["data.sidecar_root=null"]
+    return instantiate(compose("train", [f"data={name}", f"data.root={root}", *sidecar, "data.num_workers=0",
+                                         *overrides]).data)
+
+
+def frames(dm, split: str) -> list[tuple[str, str]]:
+    return [(r.sequence, r.frame) for r in dm.make_reader(dm.splits[split]).frames]
+
+
+def calibration(bench: Path, seq: int) -> dict:
+    return files.read_calibration(bench / f"seq_{seq:03d}" / "calibration.yaml")
+
+
+def test_hamlyn_splits_cameras_and_both_folder_variants(fx):
+    dm = datamodule("hamlyn", fx["hamlyn"])
+    counts = {split: sorted({s for s, _ in frames(dm, split)}) for split in ("train", "val", "test")}
+    assert counts == {"train": ["rectified05"], "val": ["rectified01", "rectified04", "rectified19", "rectified20"],
+                      "test": ["rectified01", "rectified04", "rectified19", "rectified20"]}  # 09 excluded
+    reader = dm.make_reader("all")
+    assert len(reader) == 10 and "rectified09" not in reader.sequences
+    nested = [r for r in reader.frames if r.sequence == "rectified04"]
+    assert len(nested) == 2 and all("rectified04/rectified04/image01" in str(r.left) for r in nested)
+    for i, ref in enumerate(reader.frames[::2]):  # one frame per sequence: fixture sequence order 1, 4, 5, 19, 20
+        seq = [0, 1, 2, 4, 5][i]
+        cal = calibration(fx["bench"], seq)
+        cam = reader.camera(ref)  # rectified05 has the 4-column intrinsics.txt
+        for key in ("fx", "fy", "cx", "cy", "baseline_mm"):
+            assert cam[key] == pytest.approx(cal[key], abs=1e-5), (ref.sequence, key)
+    sample = reader[0]
+    gt = files.read_depth(fx["bench"] / "seq_000" / "gt_depth" / "000000.tiff")
+    valid = sample["valid"][0].numpy()
+    assert sample["image"].shape == (3, 80, 96) and valid.mean() > 0.95
+    np.testing.assert_allclose(sample["depth"][0].numpy()[valid], gt[valid], atol=0.5 + 1e-4)  # uint16 mm
+    assert "eval_depth" not in sample  # the depth is the label; with label=ensemble it is the reference
+    ensemble_labels = datamodule("hamlyn", fx["hamlyn"], fx["tmp"] / "unused", "data.reader.label=ensemble")
+    assert ensemble_labels.make_reader("all").frames[0].eval_depth == reader.frames[0].depth
+
+
+def test_davinci_splits_and_metrics_that_do_not_depend_on_f_and_b(fx):
+    sidecars = fx["tmp"] / "sidecars" / "davinci"
+    dm = datamodule("davinci", fx["davinci"], sidecars)
+    assert [len(frames(dm, s)) for s in ("train", "val", "test")] == [3, 1, 2]
+    assert frames(dm, "val") == [("train", "000004")] and frames(dm, "test")[0] == ("test", "000001")
+    ensemble = instantiate(compose("confidence").ensemble)
+    assert write_sidecars(dm.make_reader("all"), ensemble, trainer=CPU) == 6
+    other = datamodule("davinci", fx["davinci"], sidecars, "data.reader.focal_px=512", "data.reader.baseline_mm=3.5")
+    a, b = dm.make_reader("test")[0], other.make_reader("test")[0]
+    torch.testing.assert_close(b["depth"], a["depth"] * (512 * 3.5) / (373.0 * 5.0), rtol=1e-5, atol=0)
+    torch.testing.assert_close(a["valid"], b["valid"])  # the range is stated as disparities through f·B
+    assert a["camera"]["cx"] == pytest.approx(47.5) and b["camera"]["fx"] == 512
+    prediction = a["depth"][None] * torch.exp(0.2 * torch.randn(1, 1, 80, 96, generator=torch.Generator().manual_seed(0)))
+    first = depth_errors(prediction.clamp(min=1.0), a["depth"][None], *dm.depth_range)
+    second = depth_errors(prediction.clamp(min=1.0) * 1.9, b["depth"][None], *other.depth_range)
+    for key in first:
+        assert first[key].item() == pytest.approx(second[key].item(), rel=1e-5), key
+
+
+def test_microct_groups_depth_formats_and_mono_confidence(fx, caplog):
+    dm = datamodule("microct_se", fx["microct_se"], fx["tmp"] / "sidecars" / "microct", "confidence.required=false")
+    assert sorted({s for s, _ in frames(dm, "train")}) == ["kidney", "liver"]
+    assert {s for s, _ in frames(dm, "val")} == {s for s, _ in frames(dm, "test")} == {"stomach"}  # held out
+    with caplog.at_level("INFO", logger="cmde"):
+        reader = dm.make_reader("all")
+    assert "have no right view; they get P_c = 1" in caplog.text
+    for seq, index in (("kidney", 0), ("stomach", 4)):  # float32 TIFF and uint16 PNG depth, both mm
+        s = reader[index]
+        gt = files.read_depth(fx["bench"] / f"seq_{index // 2:03d}" / "gt_depth" / "000000.tiff")
+        valid = s["valid"][0].numpy()
+        np.testing.assert_allclose(s["depth"][0].numpy()[valid], gt[valid], atol=0.5 + 1e-4)
+        assert s["ensemble"] is False and (s["confidence"] == 1).all() and s["camera"]["baseline_mm"] == 0.0
+    assert [r.right is not None for r in reader.frames] == [False, False, True, True, False, False]  # liver: stereo
+    assert reader.camera(reader.frames[2])["baseline_mm"] == pytest.approx(calibration(fx["bench"], 1)["baseline_mm"])
+
+
+def test_scared_rectifies_from_the_calibration(fx):
+    reader = datamodule("scared", fx["scared"], None, "data.reader.label=depth").make_reader("all")
+    assert [(r.sequence, r.frame) for r in reader.frames] == [(f"dataset_{n}", f"keyframe_{m}")
+                                                              for n in (1, 7, 8) for m in (1, 2)]
+    cal = calibration(fx["bench"], 0)
+    cam = reader.camera(reader.frames[0])
+    for key in ("fx", "fy", "cx", "cy", "baseline_mm"):  # an already rectified rig: rectification keeps it
+        assert cam[key] == pytest.approx(cal[key], rel=1e-6, abs=1e-6), key
+    sample = reader[0]
+    gt = files.read_depth(fx["bench"] / "seq_000" / "gt_depth" / "000000.tiff")
+    np.testing.assert_allclose(sample["depth"][0].numpy(), np.where((gt > 1) & (gt < 150), gt, 0), rtol=1e-5)
+    left = files.read_image(fx["bench"] / "seq_000" / "left" / "000000.png")
+    assert np.abs(reader.left_image(reader.frames[0]).astype(int) - left).max() <= 1
+
+
+def test_rectification_of_a_rotated_rig():
+    """A plane 60 mm in front of the *rectified* left camera, seen by an unrectified rig (rotated
+    views, distortion): rectifying its texture and points gives the texture back and depth 60 mm."""
+    w, h = 160, 120
+    K = np.array([[150.0, 0, 80.0], [0, 150.0, 60.0], [0, 0, 1]])
+    D = np.array([[0.05, -0.02, 0.0, 0.0, 0.0]])
+    R = cv2.Rodrigues(np.array([0.01, 0.03, -0.02]))[0]
+    rect = Rectification.of(K, D, K, D, R, np.array([-5.0, 0.1, 0.2]), (w, h))
+    R1 = rect.R1
+    P1 = np.array([[rect.camera["fx"], 0, rect.camera["cx"]], [0, rect.camera["fy"], rect.camera["cy"]], [0, 0, 1]])
+    # for every unrectified pixel: where it lands in the rectified view, and its 3D point
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    q = cv2.undistortPoints(np.stack([u, v], -1).reshape(-1, 1, 2), K, D, R=R1, P=P1).reshape(h, w, 2)
+    ray = np.linalg.solve(P1, np.concatenate([q, np.ones((h, w, 1))], -1).reshape(-1, 3).T).T
+    points = (ray * 60.0) @ R1  # rectified point (ray · 60) rotated back into the unrectified left frame
+    depth = rect.depth(points.reshape(h, w, 3).astype(np.float32))
+    inner = depth[10:-10, 10:-10]
+    assert rect.camera["baseline_mm"] == pytest.approx(np.linalg.norm([-5.0, 0.1, 0.2]), rel=1e-6)
+    assert (inner > 0).mean() > 0.99 and np.abs(inner[inner > 0] - 60.0).max() < 1e-3
+    texture = ((np.sin(q[..., 0] / 7.0) * np.cos(q[..., 1] / 5.0) + 1) * 120).astype(np.uint8)  # a function of q
+    rectified = rect.left(np.repeat(texture[..., None], 3, -1))[..., 0].astype(float)
+    uu, vv = np.meshgrid(np.arange(w), np.arange(h))
+    expected = (np.sin(uu / 7.0) * np.cos(vv / 5.0) + 1) * 120
+    assert np.abs(rectified - expected)[15:-15, 15:-15].mean() < 2.0
+
+
+def test_stereokp_paper_style_split_lists(fx, tmp_path):
+    root = tmp_path / "stereokp"
+    for seq in ("pre01", "pre02", "pre03", "clin01"):
+        (root / seq / "left").mkdir(parents=True)
+        files.write_image(root / seq / "left" / "000000.png", np.zeros((8, 8, 3), np.uint8))
+    dm = datamodule("stereokp", root, None, "+data.reader.splits={val:[pre03],test:[clin01]}")
+    assert [frames(dm, s) for s in ("train", "val", "test")] == [[("pre01", "000000"), ("pre02", "000000")],
+                                                                 [("pre03", "000000")], [("clin01", "000000")]]
+    (root / "splits").mkdir()
+    for split, names in (("train", "pre01\npre02\n"), ("val", "pre03\n"), ("test", "clin01\n")):
+        (root / "splits" / f"{split}.txt").write_text(names)
+    listed = datamodule("stereokp", root)
+    assert [frames(listed, s) for s in ("train", "val", "test")] == [frames(dm, s) for s in ("train", "val", "test")]
+
+
+@pytest.fixture(scope="module")
+def with_sidecars(fx) -> dict[str, Path]:
+    """Each stereo fixture's sidecars, written by the SGBM ensemble."""
+    ensemble = instantiate(compose("confidence").ensemble)
+    out = {}
+    for name in ("hamlyn", "davinci", "microct_se", "scared"):
+        out[name] = fx["tmp"] / "trained-sidecars" / name
+        write_sidecars(datamodule(name, fx[name], out[name]).make_reader("all"), ensemble, trainer=CPU)
+    return out
+
+
+def _train(tmp: Path, *overrides: str) -> dict:
+    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "experiment=smoke", f"paths.log_dir={tmp}",
+                           "trainer.enable_progress_bar=false", "trainer.max_epochs=1", *overrides],
+                          capture_output=True, text=True, timeout=600, cwd=tmp)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    (metrics,) = tmp.glob("train/runs/*/metrics.json")
+    return json.loads(metrics.read_text())
+
+
+@pytest.mark.parametrize("name", ["hamlyn", "davinci", "microct_se", "scared"])
+def test_smoke_training_on_each_layout(fx, with_sidecars, tmp_path, name):
+    size = ["data.train_transform.transforms.0.scale=1.0", "data.eval_transform.transforms.0.scale=1.0"]
+    metrics = _train(tmp_path, f"data={name}", f"data.root={fx[name]}", f"data.sidecar_root={with_sidecars[name]}",
+                     *(size if name == "scared" else []))
+    assert metrics["config"]["data"]["name"] == name
+    assert 0 < metrics["test"]["test/are"] < 1 and 0 < metrics["test"]["test/delta1"] <= 1
+    # the label is the only reference here, so the ensemble's P_c is not judged (synthetic data has gt_depth)
+    assert "test/true/are" not in metrics["test"] and "test/ensemble/ece" not in metrics["test"]
+    assert "test/ch/ece" in metrics["test"]
+
+
+def test_smoke_training_on_a_mix_with_per_dataset_validation(fx, with_sidecars, tmp_path):
+    members = []
+    for name in ("hamlyn", "davinci"):
+        members += [f"+data@data.members.{name}={name}", f"data.members.{name}.root={fx[name]}",
+                    f"data.members.{name}.sidecar_root={with_sidecars[name]}", f"data.members.{name}.num_workers=0"]
+    metrics = _train(tmp_path, "data=mix", "~data.members.synthetic", "~data.members.synthetic_small", *members,
+                     "+data.weights.davinci=3", "data.train_crop=[56,56]", "data.num_workers=0")
+    for stage in ("val", "test"):
+        for key in ("are", "delta1", "hamlyn/are", "hamlyn/delta1", "davinci/are", "davinci/ch/ece"):
+            assert f"{stage}/{key}" in metrics[stage], (stage, key)
+    assert metrics["config"]["data"]["members"]["hamlyn"]["depth_range"] == [1.0, 150.0]

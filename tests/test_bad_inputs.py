@@ -5,6 +5,8 @@ leaves every file on disk as it was."""
 from __future__ import annotations
 
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -56,6 +58,12 @@ def check(name: str, root: Path, sidecars: Path | None, *overrides: str) -> tupl
     return report(compose("check", [f"data={name}", f"data.root={root}", sidecar, "num_workers=0", *overrides]))
 
 
+def flagged(victim: Path, name: str, root: Path, sidecars: Path | None, *overrides: str) -> None:
+    """The data checker reports the tree as not usable and names ``victim``."""
+    text, problems = check(name, root, sidecars, *overrides)
+    assert "not usable" in text and any(str(victim) in p for p in problems), text
+
+
 def fails(tmp: Path, call, *names: str) -> str:
     """``call()`` raises one DataError naming each of ``names`` and changes no file under ``tmp``."""
     before = snapshot(tmp)
@@ -73,6 +81,7 @@ def test_a_missing_right_image(clean, tmp_path):
     victim = root / "rectified05" / "image02" / "0000000001.jpg"
     victim.unlink()
     fails(tmp_path, lambda: datamodule("hamlyn", root, sidecars).make_reader("train"), victim)
+    flagged(victim, "hamlyn", root, sidecars)
 
 
 def test_a_truncated_png(clean, tmp_path):
@@ -82,8 +91,7 @@ def test_a_truncated_png(clean, tmp_path):
     reader = datamodule("microct_se", root).make_reader("train")
     reader[0]  # the other frames still load
     fails(tmp_path, lambda: reader[1], victim)
-    _, problems = check("microct_se", root, None)
-    assert any(str(victim) in p for p in problems)
+    flagged(victim, "microct_se", root, None)
 
 
 def test_left_and_right_of_different_sizes(clean, tmp_path):
@@ -105,6 +113,7 @@ def test_depth_of_the_wrong_dtype(clean, tmp_path):
     cv2.imwrite(str(victim), np.full((80, 96), 50, np.uint8))
     reader = datamodule("microct_se", root).make_reader("train")
     assert "expected uint16 or float" in fails(tmp_path, lambda: reader[1], victim)
+    flagged(victim, "microct_se", root, None)
 
 
 def test_an_all_invalid_depth_frame(clean, tmp_path):
@@ -113,14 +122,14 @@ def test_an_all_invalid_depth_frame(clean, tmp_path):
     files.write_depth(victim, np.zeros((80, 96), np.float32))
     reader = datamodule("microct_se", root).make_reader("train")
     assert "no label pixel" in fails(tmp_path, lambda: reader[0], victim)
-    _, problems = check("microct_se", root, None)
-    assert any(str(victim) in p for p in problems)
+    flagged(victim, "microct_se", root, None)
 
 
 def test_an_empty_split(clean, tmp_path):
     root, sidecars = copy(clean, "davinci", tmp_path)
     dm = datamodule("davinci", root, sidecars, "data.reader.val_fraction=0")
     assert "no frames for split 'val'" in fails(tmp_path, lambda: dm.make_reader("val"), root)
+    flagged(root, "davinci", root, sidecars, "data.reader.val_fraction=0")
     hamlyn, _ = copy(clean, "hamlyn", tmp_path)
     dm = datamodule("hamlyn", hamlyn, None, "data.reader.splits.test=[rectified77]")
     assert "none of which it holds" in fails(tmp_path, lambda: dm.make_reader("test"), hamlyn)
@@ -132,6 +141,7 @@ def test_a_sidecar_of_the_wrong_shape(clean, tmp_path):
     files.write_sidecar(victim, np.full((40, 48), 5.0), np.full((40, 48), 0.1))
     reader = datamodule("hamlyn", root, sidecars).make_reader("train")
     fails(tmp_path, lambda: reader[0], victim)
+    flagged(victim, "hamlyn", root, sidecars)
 
 
 def test_a_stale_manifest(clean, tmp_path):
@@ -140,6 +150,7 @@ def test_a_stale_manifest(clean, tmp_path):
     reader = datamodule("hamlyn", root, sidecars).make_reader("train")
     message = fails(tmp_path, lambda: reader[0], sidecars / files.MANIFEST_NAME)
     assert "other frames" in message and "overwrite=true" in message
+    flagged(sidecars / files.MANIFEST_NAME, "hamlyn", root, sidecars)
     manifest = files.read_manifest(sidecars)
     files.write_manifest(sidecars, manifest | {"resolution": [640, 480], "source": None})
     message = fails(tmp_path, lambda: datamodule("hamlyn", root, sidecars).make_reader("train")[0],
@@ -167,3 +178,16 @@ def test_the_checker_passes_each_valid_fixture(clean, name):
     text, problems = check(name, clean[name], sidecars, *([] if sidecars else ["confidence.required=false"]))
     assert problems == [] and text.endswith("usable"), text
     assert "| train |" in text and "| test |" in text
+
+
+def test_the_checker_command(clean, tmp_path):
+    root, sidecars = copy(clean, "hamlyn", tmp_path)
+    cmd = [sys.executable, "-m", "cmde.data.check", "data=hamlyn", f"data.root={root}", f"data.sidecar_root={sidecars}",
+           f"paths.log_dir={tmp_path / 'logs'}"]
+    ok = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert ok.returncode == 0 and "| val | 4 | 8 | 0 | 0 |" in ok.stdout and ok.stdout.strip().endswith("usable")
+    victim = root / "rectified19" / "depth01" / "0000000001.png"
+    victim.write_bytes(b"not a png")
+    broken = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert broken.returncode == 1 and str(victim) in broken.stdout and "not usable" in broken.stdout
+

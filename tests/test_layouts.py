@@ -86,7 +86,8 @@ def test_davinci_splits_and_metrics_that_do_not_depend_on_f_and_b(fx):
     torch.testing.assert_close(b["depth"], a["depth"] * (512 * 3.5) / (373.0 * 5.0), rtol=1e-5, atol=0)
     torch.testing.assert_close(a["valid"], b["valid"])  # the range is stated as disparities through f·B
     assert a["camera"]["cx"] == pytest.approx(47.5) and b["camera"]["fx"] == 512
-    prediction = a["depth"][None] * torch.exp(0.2 * torch.randn(1, 1, 80, 96, generator=torch.Generator().manual_seed(0)))
+    noise = torch.randn(1, 1, 80, 96, generator=torch.Generator().manual_seed(0))
+    prediction = a["depth"][None] * torch.exp(0.2 * noise)
     first = depth_errors(prediction.clamp(min=1.0), a["depth"][None], *dm.depth_range)
     second = depth_errors(prediction.clamp(min=1.0) * 1.9, b["depth"][None], *other.depth_range)
     for key in first:
@@ -209,3 +210,34 @@ def test_smoke_training_on_a_mix_with_per_dataset_validation(fx, with_sidecars, 
         for key in ("are", "delta1", "hamlyn/are", "hamlyn/delta1", "davinci/are", "davinci/ch/ece"):
             assert f"{stage}/{key}" in metrics[stage], (stage, key)
     assert metrics["config"]["data"]["members"]["hamlyn"]["depth_range"] == [1.0, 150.0]
+
+
+def test_evaluate_covers_every_layout(fx, with_sidecars, tmp_path):
+    metrics = _train(tmp_path)  # the smoke model, trained on the synthetic benchmark
+    names = ["hamlyn", "davinci", "microct_se", "scared"]
+    roots = [f"+{n}.{key}={value}" for n in names
+             for key, value in (("root", fx[n]), ("sidecar_root", with_sidecars[n]), ("num_workers", 0))]
+    proc = subprocess.run([sys.executable, "-m", "cmde.evaluate", f"ckpt={metrics['checkpoint']}",
+                           f"data=[synthetic_smoke,{','.join(names)}]", f"paths.log_dir={tmp_path}", *roots,
+                           "+scared.eval_transform.transforms.0.scale=1.0"],
+                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (results,) = tmp_path.glob("evaluate/runs/*/results.json")
+    rows = json.loads(results.read_text())["rows"]
+    assert [r["dataset"] for r in rows] == ["synthetic_smoke", *names]  # (stereokp: tests/test_evaluate.py)
+    assert all(0 < r["are"] < 1 and 0 < r["delta1"] <= 1 for r in rows)
+
+
+def test_the_sidecar_command_on_a_real_layout(fx, with_sidecars, tmp_path):
+    """``python -m cmde.confidence data=scared data.root=DIR`` matches on the rectified views and
+    writes what the in-process writer wrote, frame for frame."""
+    out = tmp_path / "sidecars"
+    proc = subprocess.run([sys.executable, "-m", "cmde.confidence", "data=scared", f"data.root={fx['scared']}",
+                           f"data.sidecar_root={out}", f"paths.log_dir={tmp_path}", "num_workers=0",
+                           "trainer.accelerator=cpu"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert proc.returncode == 0 and "scared: wrote 6 sidecar(s)" in proc.stdout, proc.stderr[-2000:]
+    written = sorted(p.relative_to(out) for p in out.rglob("*.png"))
+    assert [str(p) for p in written[:2]] == ["dataset_1/keyframe_1/Left_Image.png",
+                                             "dataset_1/keyframe_2/Left_Image.png"]
+    for rel in written:
+        assert (out / rel).read_bytes() == (with_sidecars["scared"] / rel).read_bytes()

@@ -147,7 +147,8 @@ class DepthReader(Dataset):
         """Sequences of ``split`` (the rule in the module docstring)."""
         listing = self.root / "splits" / f"{split}.txt"
         if listing.is_file() and not self.splits:
-            return [s for s in (line.strip() for line in listing.read_text().splitlines()) if s and s not in self.exclude]
+            listed = (line.strip() for line in listing.read_text().splitlines())
+            return [s for s in listed if s and s not in self.exclude]
         if not self.splits and split != "all" and (self.root / "splits").is_dir():
             raise DataError(f"'{listing}': not found (split {split!r}; expected one sequence name per line)")
         available = [s for s in self.available_sequences() if s not in self.exclude]

@@ -58,7 +58,8 @@ class MixDataModule(L.LightningDataModule):
                                              Compose([t for t in (self.members[m].train_transform, self.fit) if t]))
                  for m in self.names]
         per_sample = torch.cat([torch.full((len(p),), self.weights[m] / len(p)) for m, p in zip(self.names, parts)])
-        sampler = WeightedRandomSampler(per_sample.double(), self.samples_per_epoch or len(per_sample), replacement=True)
+        sampler = WeightedRandomSampler(per_sample.double(), self.samples_per_epoch or len(per_sample),
+                                        replacement=True)
         return DataLoader(ConcatDataset(parts), batch_size=self.batch_size, sampler=sampler, drop_last=True,
                           num_workers=self.num_workers, collate_fn=collate, persistent_workers=self.num_workers > 0)
 

@@ -3,6 +3,7 @@ defaults:
   - paths: default
   - hydra: default
   - data: synthetic
+  - ensemble: sgbm          # only names data=synthetic's sidecar folder (a hash of the ensemble config)
   - confidence: default
   - _self_
 

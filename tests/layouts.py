@@ -19,9 +19,9 @@ from cmde import files
 SIZE = (96, 80)  # width, height of the rendered frames
 
 
-def render(out: Path, sequences: int, frames: int = 2, seed: int = 0) -> Path:
+def render(out: Path, sequences: int, frames: int = 2, seed: int = 0, size: tuple[int, int] | None = None) -> Path:
     """A synthetic benchmark (StereoKP layout) to copy frames from."""
-    w, h = SIZE
+    w, h = size or SIZE
     return cmde.synth.generate(out, cmde.synth.SynthConfig(sequences=sequences, frames=frames, width=w, height=h,
                                                            seed=seed, val_sequences=0, test_sequences=0))
 
@@ -47,13 +47,16 @@ def write_storage(path: Path, values: dict) -> None:
     fs.release()
 
 
-def hamlyn(bench: Path, out: Path, numbers=(1, 4, 5, 9, 19, 20), nested=(4,), four_columns=(5,)) -> Path:
+def hamlyn(bench: Path, out: Path, numbers=(1, 4, 5, 9, 19, 20), nested=(4,), four_columns=(5,),
+           other: Path | None = None, from_other=(20,)) -> Path:
     """``rectifiedNN`` sequences (one benchmark sequence each), some nested one level deeper,
-    some with a 4-column intrinsics.txt."""
+    some with a 4-column intrinsics.txt; those in ``from_other`` come from the benchmark
+    ``other`` (rendered at another size: Hamlyn's groups differ in resolution)."""
     for i, nn in enumerate(numbers):
         name = f"rectified{nn:02d}"
         folder = out / name / name if nn in nested else out / name
-        for frame, (_, left, right, depth, cal) in enumerate(frames_of(bench, i)):
+        source, seq = (other, 0) if other is not None and nn in from_other else (bench, i)
+        for frame, (_, left, right, depth, cal) in enumerate(frames_of(source, seq)):
             stem = f"{frame:010d}"
             files.write_image(folder / "image01" / f"{stem}.jpg", left)
             files.write_image(folder / "image02" / f"{stem}.jpg", right)
@@ -106,19 +109,45 @@ def points_of(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=-1).astype(np.float32)
 
 
-def scared(bench: Path, out: Path, datasets=(1, 7, 8)) -> Path:
-    """``dataset_N/keyframe_M`` folders (one benchmark sequence per dataset) with a rectified rig:
-    equal intrinsics, no distortion, R = I, T = (−B, 0, 0), so rectification keeps the frames."""
+ROTATED_LEFT = cv2.Rodrigues(np.array([0.02, -0.015, 0.01]))[0]  # unrectified views of SCARED's rotated rig
+ROTATED_RIGHT = cv2.Rodrigues(np.array([-0.015, 0.02, -0.01]))[0]
+DISTORTION = np.array([[0.04, -0.01, 0.0, 0.0, 0.0]])
+
+
+def unrectified(image: np.ndarray, K: np.ndarray, rotation: np.ndarray, interpolation: int) -> np.ndarray:
+    """What a camera rotated by ``rotation`` (from the rendering camera) with lens distortion
+    ``DISTORTION`` sees of a rendered view: each of its pixels looks along
+    ``rotationᵀ · undistorted ray`` into the render."""
+    h, w = image.shape[:2]
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays = cv2.undistortPoints(np.stack([u, v], -1).reshape(-1, 1, 2), K, DISTORTION).reshape(-1, 2)
+    direction = np.concatenate([rays, np.ones((len(rays), 1))], 1) @ rotation  # rows: Rᵀ·ray
+    q = direction @ K.T
+    q = (q[:, :2] / q[:, 2:]).reshape(h, w, 2).astype(np.float32)
+    return cv2.remap(image, q[..., 0], q[..., 1], interpolation, borderMode=cv2.BORDER_REPLICATE)
+
+
+def scared(bench: Path, out: Path, datasets=(1, 7, 8), rotated=(8,)) -> Path:
+    """``dataset_N/keyframe_M`` folders (one benchmark sequence per dataset). Most have a
+    rectified rig (equal intrinsics, no distortion, R = I, T = (−B, 0, 0)); the ``rotated`` ones
+    are seen through cameras rotated off the rendering cameras with lens distortion, so they
+    only match after rectification: R = R_r·R_lᵀ, T = −B·R_r·e₁, and the 3D points are rotated
+    into the unrectified left camera."""
     for i, n in enumerate(datasets):
         for m, (_, left, right, depth, cal) in enumerate(frames_of(bench, i), start=1):
             folder = out / f"dataset_{n}" / f"keyframe_{m}"
+            K, b = K_of(cal), cal["baseline_mm"]
+            xyz = points_of(depth, K)
+            rig = {"M1": K, "D1": np.zeros((1, 5)), "M2": K, "D2": np.zeros((1, 5)), "R": np.eye(3),
+                   "T": np.array([[-b], [0.0], [0.0]])}
+            if n in rotated:
+                left = unrectified(left, K, ROTATED_LEFT, cv2.INTER_LINEAR)
+                right = unrectified(right, K, ROTATED_RIGHT, cv2.INTER_LINEAR)
+                xyz = unrectified(xyz, K, ROTATED_LEFT, cv2.INTER_NEAREST) @ ROTATED_LEFT.T.astype(np.float32)
+                rig |= {"D1": DISTORTION, "D2": DISTORTION, "R": ROTATED_RIGHT @ ROTATED_LEFT.T,
+                        "T": -b * ROTATED_RIGHT[:, :1]}
             files.write_image(folder / "Left_Image.png", left)
             files.write_image(folder / "Right_Image.png", right)
-            K = K_of(cal)
-            xyz = points_of(depth, K)
-            folder.mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(folder / "left_depth_map.tiff"), xyz[..., ::-1].copy())  # on disk: X, Y, Z
-            write_storage(folder / "endoscope_calibration.yaml",
-                          {"M1": K, "D1": np.zeros((1, 5)), "M2": K, "D2": np.zeros((1, 5)), "R": np.eye(3),
-                           "T": np.array([[-cal["baseline_mm"]], [0.0], [0.0]])})
+            cv2.imwrite(str(folder / "left_depth_map.tiff"), np.ascontiguousarray(xyz[..., ::-1]))  # on disk: X, Y, Z
+            write_storage(folder / "endoscope_calibration.yaml", rig)
     return out

@@ -7,6 +7,7 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import cv2
@@ -58,8 +59,8 @@ def check(name: str, root: Path, sidecars: Path | None, *overrides: str) -> tupl
     return report(compose("check", [f"data={name}", f"data.root={root}", sidecar, "num_workers=0", *overrides]))
 
 
-def flagged(victim: Path, name: str, root: Path, sidecars: Path | None, *overrides: str) -> None:
-    """The data checker reports the tree as not usable and names ``victim``."""
+def flagged(victim: Path | str, name: str, root: Path, sidecars: Path | None, *overrides: str) -> None:
+    """The data checker reports the tree as not usable, with a problem that names ``victim``."""
     text, problems = check(name, root, sidecars, *overrides)
     assert "not usable" in text and any(str(victim) in p for p in problems), text
 
@@ -129,7 +130,8 @@ def test_an_empty_split(clean, tmp_path):
     root, sidecars = copy(clean, "davinci", tmp_path)
     dm = datamodule("davinci", root, sidecars, "data.reader.val_fraction=0")
     assert "no frames for split 'val'" in fails(tmp_path, lambda: dm.make_reader("val"), root)
-    flagged(root, "davinci", root, sidecars, "data.reader.val_fraction=0")
+    flagged(f"davinci root '{root}': no frames for split 'val'", "davinci", root, sidecars,
+            "data.reader.val_fraction=0")
     hamlyn, _ = copy(clean, "hamlyn", tmp_path)
     dm = datamodule("hamlyn", hamlyn, None, "data.reader.splits.test=[rectified77]")
     assert "none of which it holds" in fails(tmp_path, lambda: dm.make_reader("test"), hamlyn)
@@ -149,13 +151,51 @@ def test_a_stale_manifest(clean, tmp_path):
     shutil.rmtree(root / "rectified20")  # the frames changed since the sidecars were written
     reader = datamodule("hamlyn", root, sidecars).make_reader("train")
     message = fails(tmp_path, lambda: reader[0], sidecars / files.MANIFEST_NAME)
-    assert "other frames" in message and "overwrite=true" in message
+    assert "other frames" in message and f"data.sidecar_root={sidecars} overwrite=true" in message
     flagged(sidecars / files.MANIFEST_NAME, "hamlyn", root, sidecars)
-    manifest = files.read_manifest(sidecars)
-    files.write_manifest(sidecars, manifest | {"resolution": [640, 480], "source": None})
-    message = fails(tmp_path, lambda: datamodule("hamlyn", root, sidecars).make_reader("train")[0],
-                    sidecars / files.MANIFEST_NAME)
-    assert "[640, 480]" in message
+    # the command the message names replaces the root, and then the frames read
+    ensemble = instantiate(compose("confidence").ensemble)
+    assert write_sidecars(datamodule("hamlyn", root, sidecars).make_reader("all"), ensemble, overwrite=True,
+                          trainer=CPU) == 8
+    assert datamodule("hamlyn", root, sidecars).make_reader("train")[0]["ensemble"] is True
+
+
+def test_a_changed_calibration_makes_the_sidecars_stale(clean, tmp_path):
+    """SCARED's views are rectified from their calibration, so the calibration is part of what
+    its sidecars were made from."""
+    root, _ = copy(clean, "scared", tmp_path)
+    sidecars = tmp_path / "scared-sidecars"
+    write_sidecars(datamodule("scared", root, sidecars).make_reader("all"), instantiate(compose("confidence").ensemble),
+                   trainer=CPU)
+    calibration = root / "dataset_1" / "keyframe_1" / "endoscope_calibration.yaml"
+    storage = cv2.FileStorage(str(calibration), cv2.FILE_STORAGE_READ)
+    rig = {k: storage.getNode(k).mat() for k in ("M1", "D1", "M2", "D2", "R", "T")}
+    storage.release()
+    size = calibration.stat().st_size
+    layouts.write_storage(calibration, rig | {"T": rig["T"] * 1.02})  # a recalibrated baseline
+    assert calibration.stat().st_size == size  # (the same size: only its content tells)
+    reader = datamodule("scared", root, sidecars).make_reader("train")
+    assert "other frames" in fails(tmp_path, lambda: reader[0], sidecars / files.MANIFEST_NAME)
+
+
+def test_broken_calibrations(clean, tmp_path):
+    root, _ = copy(clean, "hamlyn", tmp_path)
+    garbled = root / "calibration" / "05" / "intrinsics.txt"
+    garbled.write_text("fx 0 cx\n")
+    reader = datamodule("hamlyn", root, None, "confidence.required=false").make_reader("train")
+    fails(tmp_path, lambda: reader[0], garbled)
+    no_baseline = root / "calibration" / "01" / "extrinsics.txt"
+    no_baseline.write_text("1 0 0 0\n0 1 0 0\n0 0 1 0\n")
+    reader = datamodule("hamlyn", root, None, "confidence.required=false").make_reader("val")
+    assert "non-zero translation" in fails(tmp_path, lambda: reader[0], no_baseline.parent)
+    scared, _ = copy(clean, "scared", tmp_path)
+    swapped = scared / "dataset_7" / "keyframe_1" / "endoscope_calibration.yaml"
+    storage = cv2.FileStorage(str(swapped), cv2.FILE_STORAGE_READ)
+    rig = {k: storage.getNode(k).mat() for k in ("M1", "D1", "M2", "D2", "R", "T")}
+    storage.release()
+    layouts.write_storage(swapped, rig | {"T": -rig["T"]})  # the right camera on the left: views swapped
+    reader = datamodule("scared", scared, None, "confidence.required=false").make_reader("val")
+    assert "views swapped" in fails(tmp_path, lambda: reader[0], swapped)
 
 
 def test_a_missing_sidecar_names_the_command_unless_not_required(clean, tmp_path):
@@ -170,6 +210,10 @@ def test_a_missing_sidecar_names_the_command_unless_not_required(clean, tmp_path
         sample = lenient[1]
     assert sample["ensemble"] is False and (sample["confidence"] == 1).all()
     assert lenient[0]["ensemble"] is True
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # said once: a second missing frame and a new reader stay quiet
+        lenient[1]
+        datamodule("hamlyn", root, sidecars, "confidence.required=false").make_reader("train")[1]
 
 
 @pytest.mark.parametrize("name", ["hamlyn", "davinci", "microct_se", "scared"])

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import cv2
@@ -30,7 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def fx(tmp_path_factory) -> dict[str, Path]:
     tmp = tmp_path_factory.mktemp("layouts")
     bench = layouts.render(tmp / "bench", sequences=6)
-    return {"tmp": tmp, "bench": bench, "hamlyn": layouts.hamlyn(bench, tmp / "hamlyn"),
+    other = layouts.render(tmp / "other", sequences=1, seed=3, size=(128, 96))  # rectified20: another size
+    return {"tmp": tmp, "bench": bench, "other": other, "hamlyn": layouts.hamlyn(bench, tmp / "hamlyn", other=other),
             "davinci": layouts.davinci(bench, tmp / "davinci"), "microct_se": layouts.microct(bench, tmp / "microct"),
             "scared": layouts.scared(bench, tmp / "scared")}
 
@@ -59,8 +61,7 @@ def test_hamlyn_splits_cameras_and_both_folder_variants(fx):
     nested = [r for r in reader.frames if r.sequence == "rectified04"]
     assert len(nested) == 2 and all("rectified04/rectified04/image01" in str(r.left) for r in nested)
     for i, ref in enumerate(reader.frames[::2]):  # one frame per sequence: fixture sequence order 1, 4, 5, 19, 20
-        seq = [0, 1, 2, 4, 5][i]
-        cal = calibration(fx["bench"], seq)
+        cal = calibration(fx["bench"], [0, 1, 2, 4][i]) if i < 4 else calibration(fx["other"], 0)
         cam = reader.camera(ref)  # rectified05 has the 4-column intrinsics.txt
         for key in ("fx", "fy", "cx", "cy", "baseline_mm"):
             assert cam[key] == pytest.approx(cal[key], abs=1e-5), (ref.sequence, key)
@@ -68,6 +69,8 @@ def test_hamlyn_splits_cameras_and_both_folder_variants(fx):
     gt = files.read_depth(fx["bench"] / "seq_000" / "gt_depth" / "000000.tiff")
     valid = sample["valid"][0].numpy()
     assert sample["image"].shape == (3, 80, 96) and valid.mean() > 0.95
+    assert reader[len(reader) - 1]["image"].shape == (3, 96, 128)  # rectified20
+    assert dm.make_reader("val", dm.eval_transform)[7]["image"].shape == (3, 280, 350)  # one size for batches
     np.testing.assert_allclose(sample["depth"][0].numpy()[valid], gt[valid], atol=0.5 + 1e-4)  # uint16 mm
     assert "eval_depth" not in sample  # the depth is the label; with label=ensemble it is the reference
     ensemble_labels = datamodule("hamlyn", fx["hamlyn"], fx["tmp"] / "unused", "data.reader.label=ensemble")
@@ -94,13 +97,14 @@ def test_davinci_splits_and_metrics_that_do_not_depend_on_f_and_b(fx):
         assert first[key].item() == pytest.approx(second[key].item(), rel=1e-5), key
 
 
-def test_microct_groups_depth_formats_and_mono_confidence(fx, caplog):
+def test_microct_groups_depth_formats_and_mono_confidence(fx):
     dm = datamodule("microct_se", fx["microct_se"], fx["tmp"] / "sidecars" / "microct", "confidence.required=false")
-    assert sorted({s for s, _ in frames(dm, "train")}) == ["kidney", "liver"]
-    assert {s for s, _ in frames(dm, "val")} == {s for s, _ in frames(dm, "test")} == {"stomach"}  # held out
-    with caplog.at_level("INFO", logger="cmde"):
+    with pytest.warns(UserWarning, match="2 of 4 train frames have no right view; they get P_c = 1"):
+        assert sorted({s for s, _ in frames(dm, "train")}) == ["kidney", "liver"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # said once per process
+        assert {s for s, _ in frames(dm, "val")} == {s for s, _ in frames(dm, "test")} == {"stomach"}  # held out
         reader = dm.make_reader("all")
-    assert "have no right view; they get P_c = 1" in caplog.text
     for seq, index in (("kidney", 0), ("stomach", 4)):  # float32 TIFF and uint16 PNG depth, both mm
         s = reader[index]
         gt = files.read_depth(fx["bench"] / f"seq_{index // 2:03d}" / "gt_depth" / "000000.tiff")
@@ -127,29 +131,62 @@ def test_scared_rectifies_from_the_calibration(fx):
 
 
 def test_rectification_of_a_rotated_rig():
-    """A plane 60 mm in front of the *rectified* left camera, seen by an unrectified rig (rotated
-    views, distortion): rectifying its texture and points gives the texture back and depth 60 mm."""
+    """A slanted plane Z' = 60 + 0.2·X' (mm) in front of the *rectified* left camera, seen by an
+    unrectified rig (rotated views, lens distortion): rectifying its points gives the plane's
+    depth at every rectified pixel, and a point's rectified right pixel lies on the same row,
+    f·B/Z' to the left, where the right view's rectification map fetches it from."""
     w, h = 160, 120
     K = np.array([[150.0, 0, 80.0], [0, 150.0, 60.0], [0, 0, 1]])
     D = np.array([[0.05, -0.02, 0.0, 0.0, 0.0]])
-    R = cv2.Rodrigues(np.array([0.01, 0.03, -0.02]))[0]
-    rect = Rectification.of(K, D, K, D, R, np.array([-5.0, 0.1, 0.2]), (w, h))
-    R1 = rect.R1
-    P1 = np.array([[rect.camera["fx"], 0, rect.camera["cx"]], [0, rect.camera["fy"], rect.camera["cy"]], [0, 0, 1]])
-    # for every unrectified pixel: where it lands in the rectified view, and its 3D point
+    R, T = cv2.Rodrigues(np.array([0.01, 0.03, -0.02]))[0], np.array([-5.0, 0.1, 0.2])
+    rect = Rectification.of(K, D, K, D, R, T, (w, h))
+    f, cx, cy, b = (rect.camera[k] for k in ("fx", "cx", "cy", "baseline_mm"))
+    P1 = np.array([[f, 0, cx], [0, rect.camera["fy"], cy], [0, 0, 1]])
+
+    def plane(rays: np.ndarray) -> np.ndarray:  # rectified rays (x/z, y/z, 1) → points on the plane
+        return rays * (60.0 / (1.0 - 0.2 * rays[:, :1]))
+
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    q = cv2.undistortPoints(np.stack([u, v], -1).reshape(-1, 1, 2), K, D, R=R1, P=P1).reshape(h, w, 2)
-    ray = np.linalg.solve(P1, np.concatenate([q, np.ones((h, w, 1))], -1).reshape(-1, 3).T).T
-    points = (ray * 60.0) @ R1  # rectified point (ray · 60) rotated back into the unrectified left frame
+    pixels = np.stack([u, v], -1).reshape(-1, 1, 2)
+    q = cv2.undistortPoints(pixels, K, D, R=rect.R1, P=P1).reshape(-1, 2)  # unrectified → rectified pixel
+    rays = np.concatenate([(q - [cx, cy]) / [f, rect.camera["fy"]], np.ones((len(q), 1))], 1)
+    points = plane(rays) @ rect.R1  # rows: R1ᵀ·X', the points in the unrectified left camera
     depth = rect.depth(points.reshape(h, w, 3).astype(np.float32))
-    inner = depth[10:-10, 10:-10]
-    assert rect.camera["baseline_mm"] == pytest.approx(np.linalg.norm([-5.0, 0.1, 0.2]), rel=1e-6)
-    assert (inner > 0).mean() > 0.99 and np.abs(inner[inner > 0] - 60.0).max() < 1e-3
-    texture = ((np.sin(q[..., 0] / 7.0) * np.cos(q[..., 1] / 5.0) + 1) * 120).astype(np.uint8)  # a function of q
-    rectified = rect.left(np.repeat(texture[..., None], 3, -1))[..., 0].astype(float)
-    uu, vv = np.meshgrid(np.arange(w), np.arange(h))
-    expected = (np.sin(uu / 7.0) * np.cos(vv / 5.0) + 1) * 120
-    assert np.abs(rectified - expected)[15:-15, 15:-15].mean() < 2.0
+    expected = plane(np.stack([(u - cx) / f, (v - cy) / rect.camera["fy"], np.ones_like(u)], -1).reshape(-1, 3))
+    inner = (slice(12, -12), slice(12, -12))
+    assert b == pytest.approx(np.linalg.norm(T), rel=1e-6)
+    np.testing.assert_allclose(depth[inner], expected[:, 2].reshape(h, w)[inner], atol=0.5)
+    # the right view: rectified (u − f·B/Z', v) must fetch the unrectified right pixel of the same point
+    grid = np.stack([u, v], -1)[inner].reshape(-1, 2)[::37]
+    X = plane(np.concatenate([(grid - [cx, cy]) / [f, rect.camera["fy"]], np.ones((len(grid), 1))], 1))
+    seen, _ = cv2.projectPoints(X @ rect.R1, cv2.Rodrigues(R)[0], T, K, D)  # X_right = R·X_left + T
+    ur = grid[:, 0] - f * b / X[:, 2]
+    inside = (ur >= 0) & (ur <= w - 1)
+    assert inside.mean() > 0.8
+    grid, seen, ur = grid[inside], seen[inside], ur[inside]
+    fetched = np.stack([cv2.remap(m, ur.astype(np.float32)[None], grid[:, 1].astype(np.float32)[None],
+                                  cv2.INTER_LINEAR)[0] for m in rect.right_maps], -1)
+    np.testing.assert_allclose(fetched, seen.reshape(-1, 2), atol=0.05)
+
+
+def test_scared_rotated_rig_matches_only_after_rectification(fx):
+    """dataset_8's views come from rotated, distorted cameras: on the rectified views an SGBM
+    member's depth f·B/d agrees with the rectified CT-style depth; on the raw views it does not."""
+    from cmde.stereo.sgbm import SGBM
+
+    reader = datamodule("scared", fx["scared"], None, "data.reader.label=depth").make_reader("all")
+    ref = [r for r in reader.frames if r.sequence == "dataset_8"][0]
+    depth = reader.load(reader.frames.index(ref))["depth"][0].numpy()
+    cam = reader.camera(ref)
+
+    def agreement(left: np.ndarray, right: np.ndarray) -> float:
+        d = SGBM(block_size=5)(left, right)
+        ok = np.isfinite(d) & (d > 1) & (depth > 0)
+        return float(np.median(np.abs(cam["fx"] * cam["baseline_mm"] / d[ok] - depth[ok]) / depth[ok]))
+
+    rectified = agreement(reader.left_image(ref), reader.right_image(ref))
+    raw = agreement(files.read_image(ref.left), files.read_image(ref.right))
+    assert rectified < 0.03 and raw > 2 * rectified, (rectified, raw)
 
 
 def test_stereokp_paper_style_split_lists(fx, tmp_path):
@@ -187,12 +224,18 @@ def _train(tmp: Path, *overrides: str) -> dict:
     return json.loads(metrics.read_text())
 
 
+SMALLER = {"scared": [f"data.{t}.transforms.0.scale=1.0" for t in ("train_transform", "eval_transform")],
+           "hamlyn": [f"data.{t}.transforms.0.{k}={v}" for t in ("train_transform", "eval_transform")
+                      for k, v in (("height", 84), ("width", 98))]}
+
+
 @pytest.mark.parametrize("name", ["hamlyn", "davinci", "microct_se", "scared"])
 def test_smoke_training_on_each_layout(fx, with_sidecars, tmp_path, name):
-    size = ["data.train_transform.transforms.0.scale=1.0", "data.eval_transform.transforms.0.scale=1.0"]
     metrics = _train(tmp_path, f"data={name}", f"data.root={fx[name]}", f"data.sidecar_root={with_sidecars[name]}",
-                     *(size if name == "scared" else []))
+                     *SMALLER.get(name, []))
     assert metrics["config"]["data"]["name"] == name
+    if name == "hamlyn":  # sequences of two sizes: one manifest, the scale of the widest
+        assert files.read_manifest(with_sidecars[name])["resolution"] == [[96, 80], [128, 96]]
     assert 0 < metrics["test"]["test/are"] < 1 and 0 < metrics["test"]["test/delta1"] <= 1
     # the label is the only reference here, so the ensemble's P_c is not judged (synthetic data has gt_depth)
     assert "test/true/are" not in metrics["test"] and "test/ensemble/ece" not in metrics["test"]
@@ -203,7 +246,8 @@ def test_smoke_training_on_a_mix_with_per_dataset_validation(fx, with_sidecars, 
     members = []
     for name in ("hamlyn", "davinci"):
         members += [f"+data@data.members.{name}={name}", f"data.members.{name}.root={fx[name]}",
-                    f"data.members.{name}.sidecar_root={with_sidecars[name]}", f"data.members.{name}.num_workers=0"]
+                    f"data.members.{name}.sidecar_root={with_sidecars[name]}",
+                    *(o.replace("data.", f"data.members.{name}.", 1) for o in SMALLER.get(name, []))]
     metrics = _train(tmp_path, "data=mix", "~data.members.synthetic", "~data.members.synthetic_small", *members,
                      "+data.weights.davinci=3", "data.train_crop=[56,56]", "data.num_workers=0")
     for stage in ("val", "test"):
@@ -217,6 +261,7 @@ def test_evaluate_covers_every_layout(fx, with_sidecars, tmp_path):
     names = ["hamlyn", "davinci", "microct_se", "scared"]
     roots = [f"+{n}.{key}={value}" for n in names
              for key, value in (("root", fx[n]), ("sidecar_root", with_sidecars[n]), ("num_workers", 0))]
+    roots += ["+hamlyn.eval_transform.transforms.0.height=84", "+hamlyn.eval_transform.transforms.0.width=98"]
     proc = subprocess.run([sys.executable, "-m", "cmde.evaluate", f"ckpt={metrics['checkpoint']}",
                            f"data=[synthetic_smoke,{','.join(names)}]", f"paths.log_dir={tmp_path}", *roots,
                            "+scared.eval_transform.transforms.0.scale=1.0"],

@@ -4,9 +4,9 @@ _target_: cmde.data.datamodule.DepthDataModule
 name: davinci
 root: ${paths.data_dir}/daVinci
 sidecar_root: ${paths.data_dir}/sidecars/davinci
-depth_range:                   # mm, as disparities through the reader's f·B: 384 px (the width) … 0.5 px
+depth_range:                   # mm, as disparities through the reader's f·B: 384 px (the width) … 2 px
   - ${cmde.depth:${..reader.focal_px},${..reader.baseline_mm},384}
-  - ${cmde.depth:${..reader.focal_px},${..reader.baseline_mm},0.5}
+  - ${cmde.depth:${..reader.focal_px},${..reader.baseline_mm},2}
 batch_size: 4
 num_workers: 4
 reader:

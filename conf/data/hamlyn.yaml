@@ -17,13 +17,13 @@ reader:
   splits:                       # validation videos 1, 4, 19, 20 (also the test set); train = the rest
     val: [rectified01, rectified04, rectified19, rectified20]
     test: [rectified01, rectified04, rectified19, rectified20]
-train_transform:
+train_transform:               # sequence groups differ in resolution: one size for every batch
   _target_: cmde.data.transforms.Compose
   transforms:
-    - {_target_: cmde.data.transforms.Resize, scale: 1.0, multiple: 14}
+    - {_target_: cmde.data.transforms.Resize, height: 280, width: 350}
     - {_target_: cmde.data.transforms.RandomHorizontalFlip, p: 0.5}
     - {_target_: cmde.data.transforms.ColorJitter, brightness: 0.2, contrast: 0.2, saturation: 0.2}
 eval_transform:
   _target_: cmde.data.transforms.Compose
   transforms:
-    - {_target_: cmde.data.transforms.Resize, scale: 1.0, multiple: 14}
+    - {_target_: cmde.data.transforms.Resize, height: 280, width: 350}

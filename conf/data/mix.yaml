@@ -14,6 +14,6 @@ name: mix
 weights: {}                 # member → relative sampling weight
 train_crop: [224, 224]      # every training sample is resized (shorter side) and cropped to this
 samples_per_epoch: null     # null: the members' training frames together
-depth_range: [1.0, 300.0]   # mm: the model's metric output spans every member's range
+depth_range: ["${cmde.min_depth:${..members}}", "${cmde.max_depth:${..members}}"]   # mm: spans every member's
 batch_size: 4
 num_workers: 2

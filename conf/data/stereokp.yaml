@@ -13,11 +13,13 @@ reader:
   _partial_: true
   name: stereokp
   label: auto
+  splits: null                 # or {val: [SEQ, ...], test: [SEQ, ...]}; else ROOT/splits/*.txt, else all
 train_transform:
   _target_: cmde.data.transforms.Compose
   transforms:
     - {_target_: cmde.data.transforms.Resize, scale: 1.0, multiple: 14}
     - {_target_: cmde.data.transforms.RandomHorizontalFlip, p: 0.5}
+    - {_target_: cmde.data.transforms.ColorJitter, brightness: 0.2, contrast: 0.2, saturation: 0.2}
 eval_transform:
   _target_: cmde.data.transforms.Compose
   transforms:

@@ -16,6 +16,7 @@ from omegaconf import DictConfig
 
 from cmde.config import hydra_main, to_dict
 from cmde.data.base import DepthReader
+from cmde.errors import ConfigError
 from cmde.prepare import write_sidecars
 from cmde.stereo.ensemble import Ensemble
 
@@ -25,6 +26,8 @@ def build(cfg: DictConfig) -> tuple[DepthReader, Ensemble]:
     config's preparer runs first without its ensemble (the sidecars are this command's job),
     so a synthetic benchmark is rendered if it is missing."""
     data = cfg.data  # (the roots are resolved first: the cache's folder names hash the preparer's config)
+    if "root" not in data:
+        raise ConfigError(f"data={data.get('name')}: write the sidecars of one dataset at a time (data=<name>)")
     datamodule = instantiate(data, prepare=None, root=data.root, sidecar_root=data.get("sidecar_root"))
     if data.get("prepare") is not None:
         prepare = instantiate(data.prepare, ensemble=None, overwrite=cfg.overwrite)

@@ -98,9 +98,13 @@ def prepare_root(reader: DepthReader, ensemble: Ensemble, overwrite: bool = Fals
 def _check_or_write_manifest(reader: DepthReader, ensemble: Ensemble, pairs: list[Pair], overwrite: bool,
                              overwrite_key: str) -> float:
     root = reader.sidecar_root
-    height, width = reader.left_image(pairs[0][0]).shape[:2]
+    first = {}
+    for ref, _ in pairs:  # sequences may differ in size (Hamlyn): look at one frame of each
+        first.setdefault(ref.sequence, ref)
+    sizes = sorted({reader.left_image(ref).shape[1::-1] for ref in first.values()})
     wanted = {"dataset": {"name": reader.dataset, "root": str(reader.root)}, **ensemble.describe(),
-              "disparity_scale": files.disparity_scale_for(width), "resolution": [width, height],
+              "disparity_scale": files.disparity_scale_for(max(w for w, _ in sizes)),
+              "resolution": list(sizes[0]) if len(sizes) == 1 else [list(s) for s in sizes],
               "source": reader.fingerprint()}
     if (root / files.MANIFEST_NAME).is_file():
         existing = files.read_manifest(root)

@@ -7,8 +7,8 @@ stored unrectified rectifies here) and its keypoints. Loading, labels, the ensem
 P_c, validity, splits, transforms and the contract check live in the base. Readers only read:
 sidecars and generated data are made by :mod:`cmde.prepare`.
 
-**Splits.** ``sequences`` (a list) wins; else ``splits`` (split → sequence names; a split it
-does not name, usually ``train``, is every other sequence); else ``ROOT/splits/<split>.txt``;
+**Splits.** ``sequences`` (a list) wins; else ``splits`` (``val`` and ``test`` → sequence
+names; ``train`` is every other sequence unless named too); else ``ROOT/splits/<split>.txt``;
 else every sequence. ``exclude`` sequences are never used; ``split="all"`` is every sequence.
 
 **Labels.** ``label="depth"`` reads the frame's depth file; ``label="ensemble"`` derives the
@@ -21,8 +21,9 @@ run's :class:`~cmde.label_confidence.ConfidenceRule` (default: the paper's σ = 
 W_ref = 640), at the frame's stored width; pixels where the ensemble had too few answers carry
 ``VAR_MAX`` and P_c = 0. A frame without a right view, a dataset without a ``sidecar_root``,
 and (with ``confidence.required=false``) a frame whose sidecar is missing get variance 0,
-P_c = 1 and ``ensemble`` False; each case is said once. A sidecar root whose manifest
-disagrees with the frames (resolution, frame set) is refused.
+P_c = 1 and ``ensemble`` False; each case is said once per process. A sidecar root whose
+manifest disagrees with the frames (:meth:`~DepthReader.fingerprint`) is refused, and a sidecar
+of another size than its frame.
 """
 
 from __future__ import annotations
@@ -49,6 +50,14 @@ from cmde.label_confidence import ConfidenceRule
 
 LABELS = ("auto", "depth", "ensemble")
 log = logging.getLogger(__name__)
+_SAID: set[tuple] = set()  # what has been said once in this process
+
+
+def say_once(key: tuple, message: str) -> None:
+    """Warn with ``message`` the first time this process meets ``key``."""
+    if key not in _SAID:
+        _SAID.add(key)
+        warnings.warn(message, stacklevel=3)
 
 
 @dataclass(frozen=True)
@@ -102,8 +111,7 @@ class DepthReader(Dataset):
             raise DataError(f"{self.dataset} root '{self.root}': no frames for split {split!r} "
                             f"(sequences {self.sequences})")
         self._check_right_views()
-        self._disparity_scale: float | None = None  # read from the sidecar manifest on first load
-        self._said: set[str] = set()
+        self._disparity_scale: float | None = None  # set once the sidecar manifest is checked
 
     # -- what a layout provides ---------------------------------------------------------
     def index(self) -> list[FrameRef]:
@@ -153,6 +161,8 @@ class DepthReader(Dataset):
             raise DataError(f"'{listing}': not found (split {split!r}; expected one sequence name per line)")
         available = [s for s in self.available_sequences() if s not in self.exclude]
         if self.splits:
+            if split != "train" and split != "all" and split not in self.splits:
+                raise ConfigError(f"data.reader.splits={self.splits} names no {split!r} split; name its sequences")
             if split in self.splits:
                 named = self.splits[split]
                 present = [s for s in named if s in available]
@@ -170,11 +180,9 @@ class DepthReader(Dataset):
         return available
 
     def all_frames(self) -> list[FrameRef]:
-        """The frames of every split."""
-        if self.split == "all":
-            return self.frames
+        """The frames of every sequence the root holds, excluded ones too."""
         everything = copy.copy(self)
-        everything.split, everything.sequences = "all", self.split_sequences("all")
+        everything.split, everything.sequences = "all", self.available_sequences()
         return everything.index()
 
     # -- stereo -------------------------------------------------------------------------
@@ -184,9 +192,10 @@ class DepthReader(Dataset):
             ref = missing[0]
             raise DataError(f"right image '{ref.right}': not found (the right view of '{ref.left}'; "
                             f"{len(missing)} frame(s) of {self.dataset} lack theirs)")
-        if missing and self.sidecar_root is not None:
-            log.info("%s: %d of %d frames have no right view; they get P_c = 1 (no ensemble)",
-                     self.dataset, len(missing), len(self.frames))
+        if missing:
+            say_once(("no right view", self.dataset, str(self.root)),
+                     f"{self.dataset}: {len(missing)} of {len(self.frames)} {self.split} frames have no right view; "
+                     "they get P_c = 1 (no ensemble)")
 
     def stereo_frames(self) -> list[FrameRef]:
         """The frames that have a right view (what stereo matching needs)."""
@@ -196,14 +205,24 @@ class DepthReader(Dataset):
                             "for a stereo ensemble to match")
         return frames
 
+    def rectifying_files(self, ref: FrameRef) -> list[Path]:
+        """Files the frame's rectified views are computed from besides the images (a layout
+        that rectifies names its calibration)."""
+        return []
+
     def fingerprint(self) -> dict:
-        """What sidecars are computed from: the frame count and a hash of every input image's
-        relative path and size (plus a synthetic benchmark's ``benchmark.json``), over all splits."""
+        """What sidecars are computed from: the stereo frame count and a hash of the relative path
+        and size of every view, the content of every :meth:`rectifying_files` and a synthetic
+        benchmark's ``benchmark.json``, over every sequence the root holds, so that choosing
+        other splits or exclusions keeps the sidecars current. Images are compared by size, not
+        content: a copied dataset stays current; an edited one that keeps its sizes is not noticed."""
         digest = hashlib.sha256()
         frames = [ref for ref in self.all_frames() if ref.right is not None and ref.right.is_file()]
         for ref in frames:
             for path in (ref.left, ref.right):
                 digest.update(f"{path.relative_to(self.root)}:{path.stat().st_size};".encode())
+            for path in self.rectifying_files(ref):
+                digest.update(path.read_bytes())
         recorded = self.root / "benchmark.json"
         if recorded.is_file():
             digest.update(recorded.read_bytes())
@@ -216,19 +235,24 @@ class DepthReader(Dataset):
             raise ConfigError(f"data '{self.dataset}': no sidecar root configured; set data.sidecar_root")
         return files.sidecar_path(self.sidecar_root, ref.left.relative_to(self.root))
 
-    def _manifest_scale(self, shape: tuple[int, int]) -> float:
-        """The sidecar root's disparity scale, once its manifest is checked against the frames."""
+    def _command(self, *extra: str) -> str:
+        return " ".join(["python -m cmde.confidence", f"data={self.dataset}", f"data.root={self.root}",
+                         f"data.sidecar_root={self.sidecar_root}", *extra])
+
+    def check_sidecars(self) -> None:
+        """Check the sidecar root's manifest against the frames, once (a DataModule calls this in
+        the main process, so its workers inherit the result). A root without a manifest is
+        checked frame by frame instead (missing sidecars)."""
+        if self._disparity_scale is not None or self.sidecar_root is None:
+            return
         path = self.sidecar_root / files.MANIFEST_NAME
+        if not path.is_file():
+            return
         manifest = files.read_manifest(self.sidecar_root)
-        width_height = [shape[1], shape[0]]
-        rerun = f"rerun `python -m cmde.confidence data={self.dataset} data.root={self.root} overwrite=true`"
-        if manifest.get("resolution") not in (None, width_height):
-            raise DataError(f"manifest '{path}': its sidecars are {manifest['resolution']} (W, H), the frames of "
-                            f"{self.dataset} {width_height}; {rerun}")
         if "source" in manifest and manifest["source"] != self.fingerprint():
             raise DataError(f"manifest '{path}': its sidecars were made from other frames than {self.dataset} now "
-                            f"holds under '{self.root}'; {rerun}")
-        return files.manifest_disparity_scale(manifest, path)
+                            f"holds under '{self.root}'; rerun `{self._command('overwrite=true')}`")
+        self._disparity_scale = files.manifest_disparity_scale(manifest, path)
 
     def _sidecar(self, ref: FrameRef, shape: tuple[int, int]) -> dict[str, np.ndarray] | None:
         """The frame's sidecar, or None where it gets P_c = 1 (no right view; missing and not required)."""
@@ -237,35 +261,29 @@ class DepthReader(Dataset):
         path = self.sidecar_file(ref)
         if not path.is_file():
             if not self.confidence.required:
-                self._say_once("missing", f"{self.dataset}: frames without a sidecar under '{self.sidecar_root}' get "
-                                          "P_c = 1 (confidence.required=false)")
+                say_once(("no sidecar", self.dataset, str(self.sidecar_root)),
+                         f"{self.dataset}: frames without a sidecar under '{self.sidecar_root}' get P_c = 1 "
+                         "(confidence.required=false)")
                 return None
-            raise DataError(f"sidecar '{path}': not found; run `python -m cmde.confidence data={self.dataset} "
-                            f"data.root={self.root}` "
-                            "to write the ensemble's sidecars (or set confidence.required=false for P_c = 1)")
-        if self._disparity_scale is None:
-            self._disparity_scale = self._manifest_scale(shape)
+            raise DataError(f"sidecar '{path}': not found; run `{self._command()}` to write the ensemble's sidecars "
+                            "(or set confidence.required=false for P_c = 1)")
+        self.check_sidecars()
         side = files.read_sidecar(path, self._disparity_scale)
         if side["disparity_mean"].shape != shape:
-            raise DataError(f"sidecar '{path}': {side['disparity_mean'].shape}, expected the image's {shape}")
+            raise DataError(f"sidecar '{path}': {side['disparity_mean'].shape[1]}×{side['disparity_mean'].shape[0]}, "
+                            f"expected the image's {shape[1]}×{shape[0]}; rerun `{self._command('overwrite=true')}`")
         return side
-
-    def _say_once(self, key: str, message: str) -> None:
-        if key not in self._said:
-            self._said.add(key)
-            warnings.warn(message, stacklevel=3)
 
     # -- loading ------------------------------------------------------------------------
     def _label(self, ref: FrameRef, cam: Camera, shape: tuple[int, int], mean_disparity: np.ndarray | None):
         if self.label == "depth" or (self.label == "auto" and ref.depth is not None):
             if ref.depth is None:
-                raise DataError(f"{self.dataset} {ref.sequence}/{ref.frame}: label='depth' but the frame has no "
-                                "depth file")
+                raise DataError(f"image '{ref.left}': no depth file beside it ({self.dataset} reads labels from depth "
+                                "files here, data.reader.label=depth)")
             return self.depth_map(ref, ref.depth, shape), ref.depth
         if mean_disparity is None:
-            raise DataError(f"{self.dataset} {ref.sequence}/{ref.frame}: no depth file and no sidecar; set "
-                            "data.sidecar_root and run `python -m cmde.confidence` (labels from the ensemble), or "
-                            "give depth files")
+            raise DataError(f"image '{ref.left}': no depth file and no sidecar; set data.sidecar_root and run "
+                            "`python -m cmde.confidence` (labels from the ensemble), or give depth files")
         return disparity_to_depth(mean_disparity, cam["fx"], cam["baseline_mm"]), self.sidecar_file(ref)
 
     def _in_range(self, depth: np.ndarray) -> np.ndarray:

@@ -5,7 +5,8 @@ the sidecar and its manifest) plus the right view, in parallel workers with a pr
 and prints a table: sequences and frames, missing right views, problems, label depth
 statistics (valid fraction, min / median / max mm inside the depth range) and sidecar
 coverage. Then it lists each problem with the file it is about. Exit status 0 when the tree is
-usable, 1 when it is not. It writes nothing.
+usable, 1 when it is not. It changes nothing in the dataset or its sidecars (Hydra keeps its
+usual run folder under ``logs/check``).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from tqdm import tqdm
 
 from cmde.config import hydra_main
 from cmde.data.base import DepthReader
-from cmde.errors import UserError
+from cmde.errors import ConfigError, UserError
 
 SPLITS = ("train", "val", "test")
 LISTED = 30  # problems printed in full
@@ -99,6 +100,8 @@ def table(rows: dict[str, dict]) -> str:
 def report(cfg: DictConfig) -> tuple[str, list[str]]:
     """(the report's text, its problems) for the ``check`` config."""
     data = cfg.data
+    if "root" not in data:
+        raise ConfigError(f"data={data.get('name')}: check one dataset at a time (data=<name>), e.g. each member")
     datamodule = instantiate(data, prepare=None, root=data.root, sidecar_root=data.get("sidecar_root"),
                              confidence=cfg.confidence)
     rows, problems = {}, []

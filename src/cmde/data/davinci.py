@@ -7,7 +7,8 @@ There is no depth and no published camera: labels are the ensemble's ``Z = f·B 
 ``focal_px`` and ``baseline_mm`` config values (principal point at the image centre). The
 data config states the depth range as disparities through the same f·B, so validity, and with
 it every median-scaled metric, does not depend on them. Splits: ``train`` is ``train/`` but its
-last ``val_fraction`` of frames, ``val`` those frames, ``test`` is ``test/``.
+last ``val_fraction`` of frames, ``val`` those frames (one contiguous block of the video, so
+only its first frame neighbours a training frame), ``test`` is ``test/``.
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ class DaVinci(DepthReader):
         if not (focal_px > 0 and baseline_mm > 0 and 0 <= val_fraction < 1):
             raise ConfigError(f"data.reader.focal_px={focal_px}, baseline_mm={baseline_mm}, "
                               f"val_fraction={val_fraction}: expected f, B > 0 and 0 ≤ val_fraction < 1")
+        if kwargs.get("splits") or kwargs.get("exclude"):
+            raise ConfigError("data.reader.splits / exclude: DaVinci's splits are fixed (train/, its last "
+                              "val_fraction, test/); set data.reader.val_fraction instead")
         self.focal_px, self.baseline_mm, self.val_fraction = float(focal_px), float(baseline_mm), float(val_fraction)
         self._size: tuple[int, int] | None = None
         super().__init__(*args, **kwargs)

@@ -39,7 +39,8 @@ class MicroCT(DepthReader):
             return super().split_sequences(split)
         groups = [s for s in self.available_sequences() if s not in self.exclude]
         if len(groups) < 2:
-            return groups  # one group: every split is that group
+            raise DataError(f"{self.dataset} root '{self.root}': {len(groups)} group folder(s) with images/; holding "
+                            "one out needs two, or name the splits (data.reader.splits={val: [...], test: [...]})")
         return groups[:-1] if split == "train" else groups[-1:]
 
     def index(self) -> list[FrameRef]:

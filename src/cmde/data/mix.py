@@ -5,8 +5,8 @@ every sample keeps its own depth range, camera and σ_eff. Training draws sample
 members in proportion to ``weights`` (each member's frames equally likely within it; with
 replacement, ``samples_per_epoch`` per epoch, default the members' total), and each sample gets
 the member's train transform, then one shared ``train_crop`` so that batches can mix sizes.
-Validation and test keep one dataloader per member, in member order: the module logs
-``val/<member>/*`` for each and ``val/*`` over all of them.
+Validation and test keep one dataloader per member, in member order, with the mix's batch size
+and worker count: the module logs ``val/<member>/*`` for each and ``val/*`` over all of them.
 """
 
 from __future__ import annotations
@@ -39,6 +39,9 @@ class MixDataModule(L.LightningDataModule):
         if unknown or any(not w >= 0 for w in weights.values()) or not any(weights.get(m, 1.0) > 0 for m in members):
             raise ConfigError(f"data.weights={weights}: expected weights ≥ 0 (not all 0) for members of "
                               f"{sorted(members)}" + (f"; unknown: {unknown}" if unknown else ""))
+        no_range = [m for m, dm in members.items() if dm.depth_range is None]
+        if no_range:
+            raise ConfigError(f"data.members {no_range}: each member needs its depth_range")
         self.members, self.names = dict(members), list(members)
         self.weights = {m: float(weights.get(m, 1.0)) for m in self.names}
         self.batch_size, self.num_workers, self.samples_per_epoch = batch_size, num_workers, samples_per_epoch
@@ -46,6 +49,7 @@ class MixDataModule(L.LightningDataModule):
         h, w = (int(v) for v in train_crop)
         self.fit = Compose([Resize(short_side=max(h, w), multiple=14), RandomCrop(h, w)])
         for member in self.members.values():
+            member.batch_size, member.num_workers = batch_size, num_workers
             if member.confidence is None:
                 member.confidence = confidence
 
@@ -57,9 +61,13 @@ class MixDataModule(L.LightningDataModule):
         parts = [self.members[m].make_reader(self.members[m].splits["train"],
                                              Compose([t for t in (self.members[m].train_transform, self.fit) if t]))
                  for m in self.names]
+        for part in parts:
+            part.check_sidecars()
         per_sample = torch.cat([torch.full((len(p),), self.weights[m] / len(p)) for m, p in zip(self.names, parts)])
+        # seeded from the run's seed: under DDP every rank draws the same sequence, which Lightning then shards
+        generator = torch.Generator().manual_seed(torch.initial_seed())
         sampler = WeightedRandomSampler(per_sample.double(), self.samples_per_epoch or len(per_sample),
-                                        replacement=True)
+                                        replacement=True, generator=generator)
         return DataLoader(ConcatDataset(parts), batch_size=self.batch_size, sampler=sampler, drop_last=True,
                           num_workers=self.num_workers, collate_fn=collate, persistent_workers=self.num_workers > 0)
 

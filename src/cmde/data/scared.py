@@ -15,6 +15,7 @@ by default datasets 1–6 train, 7 validates, 8 and 9 test (the challenge's test
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -38,7 +39,8 @@ class SCARED(DepthReader):
     needs_right = True
 
     def __init__(self, *args, **kwargs):
-        self._rectifications: dict[str, Rectification] = {}
+        self._rectifications: dict[tuple[bytes, tuple[int, int]], Rectification] = {}
+        self._sizes: dict[bytes, tuple[int, int]] = {}
         super().__init__(*args, **kwargs)
 
     def available_sequences(self) -> list[str]:
@@ -54,27 +56,41 @@ class SCARED(DepthReader):
                                      right=folder / "Right_Image.png", depth=depth if depth.is_file() else None))
         return refs
 
-    def rectification(self, ref: FrameRef) -> Rectification:
-        """The keyframe's rectification, from its calibration at its image size (cached)."""
-        if ref.left not in self._rectifications:
-            path = ref.left.parent / "endoscope_calibration.yaml"
+    @staticmethod
+    def calibration_file(ref: FrameRef) -> Path:
+        return ref.left.parent / "endoscope_calibration.yaml"
+
+    def rectifying_files(self, ref: FrameRef) -> list[Path]:
+        return [self.calibration_file(ref)]
+
+    def rectification(self, ref: FrameRef, size: tuple[int, int] | None = None) -> Rectification:
+        """The keyframe's rectification from its calibration at its image size (``size``, else
+        the size last seen with this calibration, else the left image's). Kept per distinct
+        calibration and size: a SCARED dataset's keyframes share one."""
+        path = self.calibration_file(ref)
+        text = path.read_bytes() if path.is_file() else b""
+        if size is None:
+            size = self._sizes.get(text) or imread(ref.left, cv2.IMREAD_UNCHANGED, "image").shape[1::-1]
+        self._sizes[text] = size = tuple(size)
+        if (text, size) not in self._rectifications:
             rig = files.read_stereo_rig(path)
-            h, w = imread(ref.left, cv2.IMREAD_UNCHANGED, "image").shape[:2]
-            rect = Rectification.of(rig["M1"], rig["D1"], rig["M2"], rig["D2"], rig["R"], rig["T"], (w, h))
+            rect = Rectification.of(rig["M1"], rig["D1"], rig["M2"], rig["D2"], rig["R"], rig["T"], size)
             if not rect.camera["baseline_mm"] > 0:
                 raise DataError(f"calibration '{path}': after rectification the right camera is not to the right of "
                                 f"the left one (T = {rig['T'].tolist()} mm); are the views swapped?")
-            self._rectifications[ref.left] = rect
-        return self._rectifications[ref.left]
+            self._rectifications[(text, size)] = rect
+        return self._rectifications[(text, size)]
 
     def camera(self, ref: FrameRef) -> Camera:
         return self.rectification(ref).camera
 
     def left_image(self, ref: FrameRef) -> np.ndarray:
-        return self.rectification(ref).left(files.read_image(ref.left))
+        image = files.read_image(ref.left)
+        return self.rectification(ref, image.shape[1::-1]).left(image)
 
     def right_image(self, ref: FrameRef) -> np.ndarray:
-        return self.rectification(ref).right(files.read_image(ref.right))
+        image = files.read_image(ref.right)
+        return self.rectification(ref, image.shape[1::-1]).right(image)
 
     def depth_map(self, ref: FrameRef, path, shape: tuple[int, int]) -> np.ndarray:
         depth = self.rectification(ref).depth(files.read_points(path)) * np.float32(self.depth_scale)

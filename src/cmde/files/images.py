@@ -152,9 +152,7 @@ def read_depth(path: PathLike, scale: float = 1.0) -> NDArray[np.float32]:
     if raw.ndim == 3 and raw.shape[2] == 1:
         raw = raw[:, :, 0]
     elif raw.ndim == 3 and raw.shape[2] == 3 and is_xyz_tiff:
-        # On disk the channels are X, Y, Z; cv2.imread returns them reversed (its BGR order),
-        # so the file's channel 2 (Z) is array channel 0.
-        raw = raw[:, :, 0]
+        raw = _xyz(raw)[..., 2]
     if raw.ndim != 2:
         raise DataError(
             f"depth map '{path}': expected a single-channel H x W map "
@@ -173,7 +171,13 @@ def read_points(path: PathLike) -> NDArray[np.float32]:
     raw = imread(path, cv2.IMREAD_UNCHANGED, "point map")
     if raw.dtype.kind != "f" or raw.ndim != 3 or raw.shape[2] != 3:
         raise DataError(f"point map '{path}': expected a 3-channel float TIFF (X, Y, Z), got {raw.dtype} {raw.shape}")
-    return np.ascontiguousarray(raw[..., ::-1], dtype=np.float32)  # cv2 returns the channels reversed
+    return np.ascontiguousarray(_xyz(raw), dtype=np.float32)
+
+
+def _xyz(raw: np.ndarray) -> np.ndarray:
+    """A decoded 3-channel point TIFF in X, Y, Z order: cv2.imread returns the file's channels
+    reversed (its BGR order)."""
+    return raw[..., ::-1]
 
 
 def write_depth(path: PathLike, depth_mm: ArrayLike) -> Path:

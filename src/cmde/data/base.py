@@ -49,6 +49,7 @@ from cmde.geometry import Camera, as_camera, disparity_to_depth
 from cmde.label_confidence import ConfidenceRule
 
 LABELS = ("auto", "depth", "ensemble")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 log = logging.getLogger(__name__)
 _SAID: set[tuple] = set()  # what has been said once in this process
 
@@ -58,6 +59,11 @@ def say_once(key: tuple, message: str) -> None:
     if key not in _SAID:
         _SAID.add(key)
         warnings.warn(message, stacklevel=3)
+
+
+def find(folder: Path, stem: str, suffixes: tuple[str, ...]) -> Path | None:
+    """``folder/<stem><suffix>`` for the first of ``suffixes`` that exists, else None."""
+    return next((folder / f"{stem}{s}" for s in suffixes if (folder / f"{stem}{s}").is_file()), None)
 
 
 @dataclass(frozen=True)
@@ -129,6 +135,12 @@ class DepthReader(Dataset):
     def available_sequences(self) -> list[str]:
         """Every sequence the root holds (default: its sub-folders but ``splits/``)."""
         return sorted(p.name for p in self.root.iterdir() if p.is_dir() and p.name != "splits")
+
+    def images_in(self, folder: Path) -> list[Path]:
+        """The images (PNG, JPEG) of a sequence's view folder, in name order."""
+        if not folder.is_dir():
+            raise DataError(f"{self.dataset} folder '{folder}': not found (expected the frames' images)")
+        return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
 
     def left_image(self, ref: FrameRef) -> np.ndarray:
         """The rectified left view, uint8 RGB H×W×3."""

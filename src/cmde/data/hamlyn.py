@@ -24,7 +24,6 @@ from cmde.errors import DataError
 from cmde.geometry import Camera
 
 SEQUENCE = re.compile(r"rectified(\d+)$")
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
 class Hamlyn(DepthReader):
@@ -47,9 +46,7 @@ class Hamlyn(DepthReader):
         refs = []
         for seq in self.sequences:
             folder = self._folder(seq)
-            if not (folder / "image01").is_dir():
-                raise DataError(f"{self.dataset} sequence '{self.root / seq}': no image01/ folder (left views)")
-            for left in sorted(p for p in (folder / "image01").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
+            for left in self.images_in(folder / "image01"):
                 depth = folder / "depth01" / f"{left.stem}.png"
                 depth = depth if depth.is_file() else None
                 refs.append(FrameRef(sequence=seq, frame=left.stem, left=left, right=folder / "image02" / left.name,

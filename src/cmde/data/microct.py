@@ -16,12 +16,10 @@ them, the last group (in name order) is held out as ``val`` and ``test``.
 from __future__ import annotations
 
 from cmde import files
-from cmde.data.base import DepthReader, FrameRef
+from cmde.data.base import DepthReader, FrameRef, find
 from cmde.errors import DataError
 from cmde.files.images import DEPTH_SUFFIXES
 from cmde.geometry import Camera
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
 class MicroCT(DepthReader):
@@ -47,14 +45,10 @@ class MicroCT(DepthReader):
         refs = []
         for seq in self.sequences:
             folder = self.root / seq
-            if not (folder / "images").is_dir():
-                raise DataError(f"{self.dataset} group '{folder}': no images/ folder")
-            for left in sorted(p for p in (folder / "images").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
-                depth = next((folder / "depth" / f"{left.stem}{s}" for s in DEPTH_SUFFIXES
-                              if (folder / "depth" / f"{left.stem}{s}").is_file()), None)
+            for left in self.images_in(folder / "images"):
                 right = folder / "right" / left.name
                 refs.append(FrameRef(sequence=seq, frame=left.stem, left=left, right=right if right.is_file() else None,
-                                     depth=depth))
+                                     depth=find(folder / "depth", left.stem, DEPTH_SUFFIXES)))
         return refs
 
     def camera(self, ref: FrameRef) -> Camera:

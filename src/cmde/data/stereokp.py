@@ -19,20 +19,9 @@ from __future__ import annotations
 import numpy as np
 
 from cmde import files
-from cmde.data.base import DepthReader, FrameRef
-from cmde.errors import DataError
+from cmde.data.base import IMAGE_SUFFIXES, DepthReader, FrameRef, find
 from cmde.files.images import DEPTH_SUFFIXES
 from cmde.geometry import Camera, triangulate
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
-
-
-def _first(folder, stem: str, suffixes: tuple[str, ...]):
-    for suffix in suffixes:
-        path = folder / f"{stem}{suffix}"
-        if path.is_file():
-            return path
-    return None
 
 
 class StereoKP(DepthReader):
@@ -47,13 +36,11 @@ class StereoKP(DepthReader):
         refs = []
         for seq in self.sequences:
             folder = self.root / seq
-            if not (folder / "left").is_dir():
-                raise DataError(f"{self.dataset} sequence '{folder}': no left/ folder")
-            for left in sorted(p for p in (folder / "left").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
+            for left in self.images_in(folder / "left"):
                 refs.append(FrameRef(sequence=seq, frame=left.stem, left=left,
-                                     right=_first(folder / "right", left.stem, IMAGE_SUFFIXES),
-                                     depth=_first(folder / "depth", left.stem, DEPTH_SUFFIXES),
-                                     eval_depth=_first(folder / "gt_depth", left.stem, DEPTH_SUFFIXES)))
+                                     right=find(folder / "right", left.stem, IMAGE_SUFFIXES),
+                                     depth=find(folder / "depth", left.stem, DEPTH_SUFFIXES),
+                                     eval_depth=find(folder / "gt_depth", left.stem, DEPTH_SUFFIXES)))
         return refs
 
     def camera(self, ref: FrameRef) -> Camera:

@@ -28,7 +28,7 @@ LAYERS = [
     ("LightningModules", ["cmde.module"]),
     ("builder", ["cmde.prepare"]),
     ("entry points", ["cmde.train", "cmde.evaluate", "cmde.confidence", "cmde.synth.__main__", "cmde.stereo.train",
-                      "cmde.data.check"]),
+                      "cmde.data.check", "cmde.report", "cmde.predict", "cmde.export"]),
 ]
 
 

@@ -8,3 +8,6 @@ job:
 job_logging:
   root:
     handlers: [file]   # the console gets Lightning's own messages once; <run dir>/<task>.log gets all
+callbacks:
+  summary:
+    _target_: cmde.config.MultirunSummary   # prints the report command; exit 2 if a job had bad input

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
+from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from cmde.errors import UserError
@@ -44,12 +45,17 @@ if not OmegaConf.has_resolver("cmde.root"):
                                                                           for m in members.values()))
 
 
+ERROR_FILE = "error.txt"  # a multirun job that stopped on a user error leaves its message here
+
+
 def hydra_main(config_name: str) -> Callable:
     """``@hydra.main`` bound to the project's ``conf/`` folder (Hydra 1.3 semantics, no chdir).
 
     A :class:`~cmde.errors.UserError` ends the run with ``error: <message>`` on stderr and exit
-    status 2 (in a multirun the line names the job's overrides); any other exception is a bug
-    and keeps its traceback."""
+    status 2; any other exception is a bug and keeps its traceback. In a multirun a job's user
+    error is that line, naming the job's overrides, and its ``error.txt`` (what
+    ``python -m cmde.report`` lists); the other jobs still run, and the multirun then exits 2
+    (:class:`MultirunSummary`)."""
     import hydra
 
     def fail(message: str) -> None:
@@ -65,7 +71,14 @@ def hydra_main(config_name: str) -> Callable:
                 cause = _user_error(err)
                 if cause is None:
                     raise
-                fail(_job() + user_message(cause))
+                job = _job()
+                if not job:
+                    fail(user_message(cause))
+                print(f"error: {job}{user_message(cause)}", file=sys.stderr)
+                from hydra.core.hydra_config import HydraConfig
+
+                (Path(HydraConfig.get().runtime.output_dir) / ERROR_FILE).write_text(user_message(cause) + "\n")
+                return None
 
         if not (CONFIG_DIR / f"{config_name}.yaml").exists():
             return lambda: fail(f"{CONFIG_DIR / (config_name + '.yaml')} not found: cmde's entry points read the "
@@ -133,3 +146,18 @@ def compose(config_name: str, overrides: list[str] | None = None) -> DictConfig:
 
 def to_dict(node: Any) -> Any:
     return OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node
+
+
+class MultirunSummary(Callback):
+    """Hydra callback (``conf/hydra/default.yaml``): at the end of a multirun, the command that
+    turns its folder into tables, and exit status 2 when a job stopped on a user error."""
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        sweep = Path(config.hydra.sweep.dir)
+        print(f"report: python -m cmde.report {sweep}")
+        failed = sorted(p.parent.name for p in sweep.glob(f"*/{ERROR_FILE}"))
+        if failed:
+            print(f"error: {len(failed)} job(s) stopped on bad input: {', '.join(failed)} "
+                  f"(their {ERROR_FILE}; the report lists them)", file=sys.stderr)
+            sys.exit(2)
+

@@ -31,7 +31,7 @@ from cmde.optim import one_cycle
 
 def confidence_quality(min_depth: float, max_depth: float, alignment: str, prefix: str) -> MetricCollection:
     """AUSE/AURG, ECE and Spearman ρ of a confidence map (``update(pred, target, confidence, mask)``)."""
-    return MetricCollection([SparsificationErrors(min_depth, max_depth, alignment),
+    return MetricCollection([SparsificationErrors(min_depth, max_depth, alignment, return_curves=True),
                              CalibrationError(min_depth=min_depth, max_depth=max_depth, alignment=alignment),
                              ConfidenceErrorSpearman(min_depth, max_depth, alignment)],
                             prefix=prefix, compute_groups=False)
@@ -49,7 +49,8 @@ class StageMetrics(nn.Module):
     * ``ensemble`` — confidence quality of the ensemble's P_c as a confidence of the label itself,
       against ``eval_depth``, on samples whose ``ensemble`` flag is set (``<stage>/ensemble/*``).
 
-    :meth:`compute` returns the scalars of the collections that were updated since the last
+    :meth:`compute` returns the values (scalars, and the sparsification curves and reliability
+    bins of the confidence metrics) of the collections that were updated since the last
     :meth:`reset` on any process (under DDP every rank then computes them, so that all take part
     in the same state reductions). The metrics return dicts (several values each), which
     Lightning cannot log as metric objects, so the module computes and resets them at the
@@ -96,7 +97,7 @@ class StageMetrics(nn.Module):
             warnings.filterwarnings("ignore", message=".*compute.*before.*update.*")
             for collection, used in zip(collections, updated.tolist()):
                 if used:
-                    values |= {k: v for k, v in collection.compute().items() if v.ndim == 0}
+                    values |= collection.compute()
         return values
 
     def reset(self) -> None:
@@ -138,6 +139,7 @@ class DepthModule(L.LightningModule):
         self.metrics = nn.ModuleDict({stage: StageMetrics(stage, *depth_range, alignment) for stage in ("val", "test")})
         self.members: list[str] = []
         self.member_metrics = nn.ModuleDict()
+        self.curves: dict[str, list] = {}  # the last epoch's curves and reliability bins
 
     def setup(self, stage: str) -> None:
         """With several datasets (``data=mix``: one dataloader each, ``datamodule.names``), also
@@ -172,8 +174,12 @@ class DepthModule(L.LightningModule):
             self._log_panels(batch, out, prefix)
 
     def _log_epoch(self, stage: str) -> None:
+        """Log the stage's scalars; keep its curves and bins (the test stage's, for curves.json)."""
+        self.curves = {}
         for metrics in [self.metrics[stage], *(self.member_metrics[stage].values() if self.members else [])]:
-            self.log_dict(metrics.compute(), sync_dist=False)  # torchmetrics has synced the states
+            values = metrics.compute()
+            self.log_dict({k: v for k, v in values.items() if v.ndim == 0}, sync_dist=False)  # (states are synced)
+            self.curves |= {k: v.tolist() for k, v in values.items() if v.ndim > 0}
             metrics.reset()
 
     def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:

@@ -1,8 +1,12 @@
-"""Training: config → datamodule, module, trainer → fit, validate and test the best checkpoint,
-and write ``metrics.json`` (final metrics + the run's overrides) into the run directory."""
+"""Training: config → datamodule, module, trainer → fit, validate and test the best checkpoint;
+write ``metrics.json`` (final metrics, the overrides, the resolved config) and ``curves.json``
+(the test split's sparsification curves and reliability bins) into the run directory, log the
+run's hyper-parameters with its final metrics for TensorBoard's HPARAMS tab, and print the run
+directory with its headline metrics."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import lightning as L
@@ -13,10 +17,42 @@ from omegaconf import DictConfig, OmegaConf
 from cmde import files
 from cmde.config import instantiate_trainer
 
+HEADLINE = [("are", "ARE"), ("delta1", "δ1"), ("true/are", "ARE true"), ("true/delta1", "δ1 true"),
+            ("kp_mae", "kp MAE mm"), ("kp_acc2mm", "Acc@2mm"), ("ch/ece", "CH ECE")]
+HPARAMS = ("data.name", "model.encoder", "model.ch", "loss.cal", "confidence.sigma", "confidence.w_ref", "seed",
+           "model.lr", "trainer.max_epochs")
+
 
 def _scalars(per_dataloader: list[dict]) -> dict[str, float]:
     """The metrics of every dataloader (one per dataset with ``data=mix``) as one flat dict."""
     return {k: float(v) for k, v in sorted({k: v for d in per_dataloader for k, v in d.items()}.items())}
+
+
+def _overrides() -> list[str]:
+    return list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
+
+
+def hparams(cfg: DictConfig) -> dict:
+    """The run's key hyper-parameters and every overridden key (paths and Hydra's own excepted)."""
+    chosen = {key: OmegaConf.select(cfg, key) for key in HPARAMS}
+    for override in _overrides():
+        key, _, value = override.lstrip("+~").partition("=")
+        if not key.startswith(("paths.", "hydra.", "trainer.enable_progress_bar")):
+            chosen[key] = OmegaConf.select(cfg, key, default=value)
+    return {k: v if isinstance(v, (int, float, bool, str)) else str(v) for k, v in chosen.items()}
+
+
+def summary(out_dir: Path, results: dict) -> str:
+    """The run directory and a small table of the headline metrics of each split."""
+    columns = [(m, h) for m, h in HEADLINE if any(f"{s}/{m}" in results.get(s, {}) for s in ("val", "test"))]
+    lines = [f"run: {out_dir}", "| split | " + " | ".join(h for _, h in columns) + " |",
+             "|" + "---|" * (len(columns) + 1)]
+    for split in ("val", "test"):
+        if split in results:
+            cells = [f"{results[split][f'{split}/{m}']:.4f}" if f"{split}/{m}" in results[split] else "–"
+                     for m, _ in columns]
+            lines.append(f"| {split} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def train(cfg: DictConfig) -> float | None:
@@ -32,9 +68,15 @@ def train(cfg: DictConfig) -> float | None:
     if cfg.get("test", True):
         results["test"] = _scalars(trainer.test(module, datamodule=datamodule, ckpt_path=ckpt, verbose=False))
     results |= {"checkpoint": best, "epochs": trainer.current_epoch, "steps": trainer.global_step,
-                "overrides": list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else [],
-                "config": OmegaConf.to_container(cfg, resolve=True)}
+                "overrides": _overrides(), "config": OmegaConf.to_container(cfg, resolve=True)}
     if trainer.is_global_zero:
         files.write_json(out_dir / "metrics.json", results)
+        files.write_json(out_dir / "curves.json", {k: [None if isinstance(x, float) and math.isnan(x) else x
+                                                       for x in v] for k, v in module.curves.items()})
+        final = {f"final/{k}": v for split in ("val", "test") for k, v in results.get(split, {}).items()
+                 if any(k == f"{split}/{m}" for m, _ in HEADLINE)}
+        if trainer.logger is not None:
+            trainer.logger.log_hyperparams(hparams(cfg), final)
+        print(summary(out_dir, results))
     metric = cfg.get("optimized_metric")
     return results["val"].get(metric) if metric else None

@@ -70,13 +70,47 @@ def dinov2_position_embedding(pos_embed: torch.Tensor, grid_h: int, grid_w: int)
     return torch.cat([cls_pos, grid.permute(0, 2, 3, 1).reshape(1, grid_h * grid_w, dim)], dim=1)
 
 
+def _bicubic_matrix(steps: torch.Tensor, stored: int, identity: torch.Tensor) -> torch.Tensor:
+    """The n × stored matrix of PyTorch's bicubic resampling (A = −0.75, align_corners=False,
+    clamped borders) with DINOv2's ``scale_factor = (n + 0.1) / stored``, or the identity;
+    ``steps`` is ``arange(n)``. Made of tensor operations only, so an exported graph keeps n free."""
+    n = torch.ones_like(steps).sum()
+    scale = torch.where(identity, torch.ones_like(n), (n + 0.1) / stored)
+    src = (steps + 0.5) / scale - 0.5
+    left = torch.floor(src)
+    t = (src - left)[:, None] + torch.tensor([1.0, 0.0, -1.0, -2.0], dtype=steps.dtype)  # distance to each tap
+    a, t = -0.75, t.abs()
+    weights = torch.where(t <= 1, ((a + 2) * t - (a + 3)) * t * t + 1, ((a * t - 5 * a) * t + 8 * a) * t - 4 * a)
+    taps = (left.long()[:, None] + torch.arange(-1, 3)).clamp(0, stored - 1)
+    return torch.zeros(steps.shape[0], stored, dtype=steps.dtype).scatter_add(1, taps, weights)
+
+
+def traceable_position_embedding(pos_embed: torch.Tensor, grid_h: int, grid_w: int) -> torch.Tensor:
+    """:func:`dinov2_position_embedding` as a graph of tensor operations, for export with a free
+    input size (ONNX, ``torch.export``): the grid is resampled by two bicubic matrices. It
+    agrees with the exact rule to float64 round-off; PyTorch's float32 bicubic kernel, which
+    the model otherwise uses (as DINOv2 does), is itself off by up to ~1e-5."""
+    cls_pos, patch_pos = pos_embed[:, :1], pos_embed[:, 1:]
+    stored, dim = int(math.sqrt(patch_pos.shape[1])), patch_pos.shape[-1]
+    rows, cols = torch.arange(grid_h, dtype=torch.float32), torch.arange(grid_w, dtype=torch.float32)
+    identity = (torch.ones_like(rows).sum() == stored) & (torch.ones_like(cols).sum() == stored)
+    grid = patch_pos.reshape(stored, stored, dim).float()
+    grid = torch.einsum("hi,ijc,wj->hwc", _bicubic_matrix(rows, stored, identity), grid,
+                        _bicubic_matrix(cols, stored, identity)).to(patch_pos.dtype)
+    return torch.cat([cls_pos, grid.reshape(1, grid_h * grid_w, dim)], dim=1)
+
+
 class DINOv2ViT(VisionTransformer):
-    """timm's ViT with DINOv2's position-embedding rule (x: B×gh×gw×C patch tokens)."""
+    """timm's ViT with DINOv2's position-embedding rule (x: B×gh×gw×C patch tokens). With
+    ``traceable`` (set by ``cmde.export``) the rule is built from tensor operations."""
+
+    traceable = False
 
     def _pos_embed(self, x: torch.Tensor) -> torch.Tensor:
         b, gh, gw, c = x.shape
         tokens = torch.cat([self.cls_token.expand(b, -1, -1), x.reshape(b, gh * gw, c)], dim=1)
-        return self.pos_drop(tokens + dinov2_position_embedding(self.pos_embed, gh, gw))
+        rule = traceable_position_embedding if self.traceable else dinov2_position_embedding
+        return self.pos_drop(tokens + rule(self.pos_embed, gh, gw))
 
 
 def build_encoder(size: Size) -> nn.Module:

@@ -1,0 +1,15 @@
+# python -m cmde.predict ckpt=PATH input=IMAGE|DIR|VIDEO [out=DIR]
+defaults:
+  - paths: default
+  - hydra: default
+  - _self_
+
+task_name: predict
+ckpt: ???             # a cmde checkpoint (checkpoints/*.ckpt) or an official depth_anything_vit*14.pth
+input: ???            # an image, a folder of images, or a video
+out: ${paths.output_dir}
+batch_size: 4
+size: null            # the model input's shorter side (multiples of 14); null: the frame's size (518 for official)
+depth_png_scale: 10   # metric depth PNGs store round(depth_mm · 10): 0.1 mm units
+fps: null             # the output video's frame rate; null: the input's
+device: auto          # auto (cuda if available) | cpu | cuda

@@ -1,0 +1,103 @@
+"""A trained model as one ONNX graph: ``python -m cmde.export ckpt=PATH format=onnx [out=FILE]``.
+
+The graph takes ``image`` (float32 B×3×H×W, RGB in [0, 1]; H and W any multiples of 14, B
+free) and returns ``depth`` (B×1×H×W: mm for a cmde checkpoint, relative inverse depth for an
+official Depth Anything file) and, with a confidence head, ``confidence`` (P̂ in (0, 1)). The
+ImageNet normalisation is inside. DINOv2's position-embedding resampling is exported as tensor
+operations so the input size stays free. After writing, the file is checked against PyTorch
+with onnxruntime at two sizes (``check_sizes``); the largest difference is printed and a
+difference above ``tolerance`` (relative to the output's range) is an error. Writes are
+atomic. Running it::
+
+    import onnxruntime, numpy as np
+    session = onnxruntime.InferenceSession("model.onnx")
+    depth, confidence = session.run(None, {"image": rgb.transpose(2, 0, 1)[None].astype(np.float32) / 255})
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+from torch import nn
+
+from cmde import files
+from cmde.config import hydra_main
+from cmde.errors import ConfigError, DataError
+from cmde.models import DepthAnything
+from cmde.predict import load_model
+
+FORMATS = ("onnx",)
+
+
+class Exported(nn.Module):
+    """The model with plain tensor outputs (depth[, confidence]) and the traceable position rule."""
+
+    def __init__(self, model: DepthAnything):
+        super().__init__()
+        self.model = model.eval()
+        self.model.pretrained.traceable = True
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        out = self.model(image)
+        return (out["depth"], out["confidence"]) if "confidence" in out else (out["depth"],)
+
+
+def export_onnx(model: DepthAnything, out: Path, example: tuple[int, int] = (252, 336)) -> list[str]:
+    """Write ``model`` to ``out`` as ONNX with a free batch size and free H, W (multiples of 14);
+    returns the output names."""
+    wrapped = Exported(model)
+    names = ["depth", "confidence"] if model.confidence_head is not None else ["depth"]
+    rows, cols = torch.export.Dim("rows", min=2, max=256), torch.export.Dim("cols", min=2, max=256)
+    image = torch.rand(2, 3, *example)  # (a batch of 1 would be specialised: size-1 dims are)
+
+    def write(tmp: Path) -> None:
+        torch.onnx.export(wrapped, (image,), str(tmp), dynamo=True, input_names=["image"], output_names=names,
+                          dynamic_shapes={"image": {0: torch.export.Dim("batch", min=1, max=64), 2: 14 * rows,
+                                                    3: 14 * cols}}, verbose=False)
+
+    files.atomic_write(out, write)
+    return names
+
+
+def check_onnx(model: DepthAnything, path: Path, sizes: list[tuple[int, int]]) -> dict[str, float]:
+    """Largest |ONNX − PyTorch| of each output over ``sizes``, relative to the PyTorch output's range."""
+    import onnxruntime
+
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    wrapped, worst = Exported(model), {}
+    wrapped.model.pretrained.traceable = False  # against the model as it runs in PyTorch
+    for h, w in sizes:
+        image = torch.rand(2, 3, h, w, generator=torch.Generator().manual_seed(h * w))
+        with torch.no_grad():
+            reference = wrapped(image)
+        got = session.run(None, {"image": image.numpy()})
+        for name, ref, mine in zip(("depth", "confidence"), reference, got):
+            ref = ref.numpy()
+            diff = float(np.abs(mine - ref).max() / max(float(ref.max() - ref.min()), 1e-12))
+            worst[name] = max(worst.get(name, 0.0), diff)
+    return worst
+
+
+@hydra_main("export")
+def main(cfg: DictConfig) -> None:
+    if cfg.format not in FORMATS:
+        raise ConfigError(f"format={cfg.format!r}: expected one of {FORMATS}")
+    sizes = [tuple(int(v) for v in s) for s in cfg.check_sizes]
+    if any(v % 14 or v <= 0 for s in sizes for v in s):
+        raise ConfigError(f"check_sizes={sizes}: expected positive multiples of 14")
+    model, metric = load_model(cfg.ckpt)
+    out = Path(cfg.out) if cfg.out else Path(cfg.ckpt).with_suffix(".onnx")
+    names = export_onnx(model, out)
+    worst = check_onnx(model, out, sizes)
+    print(f"{out}: outputs {names} ({'mm' if metric else 'relative inverse depth'}); onnxruntime vs PyTorch at "
+          f"{sizes}: " + ", ".join(f"{k} {v:.2e}" for k, v in worst.items()) + " (max |Δ| / range)")
+    if max(worst.values()) > cfg.tolerance:
+        raise DataError(f"'{out}': onnxruntime differs from PyTorch by {max(worst.values()):.2e} of the output "
+                        f"range, more than tolerance={cfg.tolerance}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,214 @@
+"""Depth and confidence for your own images and videos:
+``python -m cmde.predict ckpt=PATH input=IMAGE|DIR|VIDEO [out=DIR]``.
+
+``ckpt`` is a cmde training checkpoint (``checkpoints/*.ckpt``: metric depth in mm, and the
+confidence head's P̂ if it has one) or an official ``depth_anything_vit{s,b,l}14.pth``
+(relative inverse depth, no confidence). Files are read with ``weights_only=True``. ``input`` is
+an image, a folder of images (PNG/JPEG, name order) or a video (anything OpenCV reads: mp4,
+avi, mov, mkv). Frames go through the model in batches (``batch_size``) with a progress bar.
+
+Per frame ``<name>``, under ``out``:
+
+* ``depth/<name>.png`` — 16-bit depth: metric models store ``round(depth_mm · depth_png_scale)``
+  (default 10, i.e. 0.1 mm units: ``depth_mm = png / 10``); relative models store the inverse
+  depth normalised to the frame's own range, ``round(65535 · (d − min) / (max − min))``;
+* ``depth_color/<name>.png`` — the depth colour-mapped (turbo, near = warm);
+* ``confidence/<name>.png`` — 8-bit P̂ (``round(255 · P̂)``), with a confidence head only;
+* ``overlay/<name>.png`` — the colour-mapped depth over the image, half and half;
+
+and for a video, ``<video>.mp4`` with the image | depth | confidence side by side at the
+input's frame rate. Frames are sized to multiples of 14 for the model (``size``: the shorter
+side, default: the frame's own size for cmde checkpoints, 518 for official ones, DAv1's rule)
+and the outputs resized back to the frame's size.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from matplotlib import colormaps
+from omegaconf import DictConfig
+from tqdm import tqdm
+
+from cmde import files
+from cmde.config import hydra_main
+from cmde.data.sample import image_tensor
+from cmde.data.transforms import official_resize, resize_back
+from cmde.errors import ConfigError, DataError
+from cmde.files.checkpoint import read_checkpoint
+from cmde.files.images import imwrite
+from cmde.models import DepthAnything, load_depth_anything
+
+IMAGES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+VIDEOS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
+
+
+def load_model(path: str | Path) -> tuple[DepthAnything, bool]:
+    """The model of a cmde training checkpoint or an official Depth Anything file, and whether
+    its output is metric (mm)."""
+    obj = read_checkpoint(path, "checkpoint")
+    hp = obj.get("hyper_parameters") if isinstance(obj, dict) else None
+    if hp is None:  # an official (or any bare) Depth Anything state dict
+        return load_depth_anything(path, output="relative").eval(), False
+    model = load_depth_anything(path, encoder=hp["encoder"], output=hp["output"], max_depth=hp["max_depth"],
+                                confidence_head=hp["ch"], version=hp.get("version", 1))
+    return model.eval(), hp["output"] == "metric"
+
+
+def frames(source: Path) -> tuple[Iterator[tuple[str, np.ndarray]], int, float | None]:
+    """(name, RGB uint8) of every frame of an image, a folder or a video; their count; the fps."""
+    if not source.exists():
+        raise DataError(f"input '{source}': not found")
+    if source.is_dir():
+        paths = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGES)
+        if not paths:
+            raise DataError(f"input '{source}': no images ({', '.join(IMAGES)})")
+        return ((p.stem, files.read_image(p)) for p in paths), len(paths), None
+    if source.suffix.lower() in IMAGES:
+        return iter([(source.stem, files.read_image(source))]), 1, None
+    if source.suffix.lower() not in VIDEOS:
+        raise DataError(f"input '{source}': expected an image ({', '.join(IMAGES)}), a folder or a video "
+                        f"({', '.join(VIDEOS)})")
+    video = cv2.VideoCapture(str(source))
+    if not video.isOpened():
+        raise DataError(f"video '{source}': OpenCV cannot open it")
+    count, fps = int(video.get(cv2.CAP_PROP_FRAME_COUNT)), video.get(cv2.CAP_PROP_FPS) or 25.0
+
+    def read() -> Iterator[tuple[str, np.ndarray]]:
+        index = 0
+        while True:
+            ok, bgr = video.read()
+            if not ok:
+                break
+            yield f"{index:06d}", cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            index += 1
+        video.release()
+
+    return read(), count, fps
+
+
+def model_size(h: int, w: int, size: int | None) -> tuple[int, int]:
+    """The model's input size for an ``h × w`` frame: multiples of 14 of the frame's own size,
+    or with ``size`` as the shorter side (DAv1's rule)."""
+    if size is not None:
+        return official_resize(h, w, size)
+    return max(14, round(h / 14) * 14), max(14, round(w / 14) * 14)
+
+
+def batches(stream: Iterator[tuple[str, np.ndarray]], batch_size: int):
+    """Lists of frames of one size, at most ``batch_size`` long."""
+    batch: list[tuple[str, np.ndarray]] = []
+    for name, rgb in stream:
+        if batch and (len(batch) == batch_size or rgb.shape != batch[0][1].shape):
+            yield batch
+            batch = []
+        batch.append((name, rgb))
+    if batch:
+        yield batch
+
+
+def colorize(values: np.ndarray, cmap: str, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    """H×W floats → uint8 RGB with a matplotlib colour map over [lo, hi] (default: the values' range)."""
+    lo = float(np.nanmin(values)) if lo is None else lo
+    hi = float(np.nanmax(values)) if hi is None else hi
+    scaled = np.clip((values - lo) / max(hi - lo, 1e-12), 0, 1)
+    return (colormaps[cmap](scaled)[..., :3] * 255).astype(np.uint8)
+
+
+class Writer:
+    """Writes each frame's outputs (module docstring) and, for a video, the side-by-side mp4."""
+
+    def __init__(self, out: Path, metric: bool, confidence: bool, png_scale: float, video: Path | None, fps: float):
+        self.out, self.metric, self.confidence, self.png_scale = out, metric, confidence, png_scale
+        self.video_path, self.fps, self.video = video, fps, None
+
+    def __call__(self, name: str, rgb: np.ndarray, depth: np.ndarray, confidence: np.ndarray | None) -> None:
+        if self.metric:
+            stored = np.clip(np.rint(depth * self.png_scale), 0, 65535).astype(np.uint16)
+            colour = colorize(-depth, "turbo")  # near = warm
+        else:
+            lo, hi = float(depth.min()), float(depth.max())
+            stored = np.rint(65535 * (depth - lo) / max(hi - lo, 1e-12)).astype(np.uint16)
+            colour = colorize(depth, "turbo")  # inverse depth: near = high = warm
+        imwrite(self.out / "depth" / f"{name}.png", stored, "depth map")
+        files.write_image(self.out / "depth_color" / f"{name}.png", colour)
+        files.write_image(self.out / "overlay" / f"{name}.png", (rgb // 2 + colour // 2).astype(np.uint8))
+        tiles = [rgb, colour]
+        if confidence is not None:
+            imwrite(self.out / "confidence" / f"{name}.png",
+                                 np.rint(confidence * 255).astype(np.uint8), "confidence map")
+            tiles.append(colorize(confidence, "viridis", 0.0, 1.0))
+        if self.video_path is not None:
+            self._video_frame(np.concatenate(tiles, axis=1))
+
+    def _video_frame(self, rgb: np.ndarray) -> None:
+        if self.video is None:
+            self.tmp = self.video_path.with_name(f".{self.video_path.name}.tmp-{time.time_ns()}.mp4")
+            self.video = cv2.VideoWriter(str(self.tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps,
+                                         (rgb.shape[1], rgb.shape[0]))
+            if not self.video.isOpened():
+                raise DataError(f"video '{self.video_path}': OpenCV cannot write mp4 here")
+        self.video.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+
+    def close(self) -> None:
+        if self.video is not None:
+            self.video.release()
+            self.tmp.replace(self.video_path)  # complete, or absent
+
+
+@torch.no_grad()
+def predict(ckpt: str, source: Path, out: Path, batch_size: int = 4, size: int | None = None,
+            png_scale: float = 10.0, device: str = "cpu", fps: float | None = None) -> dict:
+    """Run the model of ``ckpt`` over ``source`` into ``out``; returns counts and the frame rate."""
+    if not (batch_size >= 1 and png_scale > 0):
+        raise ConfigError(f"batch_size={batch_size}, depth_png_scale={png_scale}: expected ≥ 1 and > 0")
+    model, metric = load_model(ckpt)
+    model.to(device)
+    has_head = model.confidence_head is not None
+    if not has_head:
+        warnings.warn(f"'{ckpt}' has no confidence head: depth only, no confidence outputs", stacklevel=2)
+    size = size if size is not None or metric else 518
+    stream, count, video_fps = frames(source)
+    is_video = video_fps is not None
+    writer = Writer(out, metric, has_head, png_scale, out / f"{source.stem}.mp4" if is_video else None,
+                    fps or video_fps or 25.0)
+    done, start = 0, time.perf_counter()
+    try:
+        with tqdm(total=count, desc="predict", unit="frame") as bar:
+            for batch in batches(stream, batch_size):
+                h, w = batch[0][1].shape[:2]
+                images = torch.stack([image_tensor(rgb) for _, rgb in batch]).to(device)
+                resized = torch.nn.functional.interpolate(images, size=model_size(h, w, size), mode="bicubic",
+                                                          align_corners=False)
+                outputs = model(resized)
+                depth = resize_back(outputs["depth"].float(), (h, w))[:, 0].cpu().numpy()
+                conf = resize_back(outputs["confidence"].float(), (h, w))[:, 0].clamp(0, 1).cpu().numpy() \
+                    if has_head else [None] * len(batch)
+                for (name, rgb), d, c in zip(batch, depth, conf):
+                    writer(name, rgb, d, c)
+                done += len(batch)
+                bar.update(len(batch))
+    finally:
+        writer.close()
+    seconds = time.perf_counter() - start
+    return {"frames": done, "frames_per_s": done / max(seconds, 1e-9), "metric": metric, "confidence": has_head,
+            "video": str(writer.video_path) if is_video else None}
+
+
+@hydra_main("predict")
+def main(cfg: DictConfig) -> None:
+    device = cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
+    out = Path(cfg.out)
+    result = predict(cfg.ckpt, Path(cfg.input), out, cfg.batch_size, cfg.size, cfg.depth_png_scale, device, cfg.fps)
+    print(f"{result['frames']} frame(s) at {result['frames_per_s']:.2f} frames/s → {out}"
+          + (f" (video: {result['video']})" if result["video"] else ""))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,369 @@
+"""The paper's tables from runs: ``python -m cmde.report DIR [DIR ...] [out=DIR]``.
+
+Each DIR is a multirun folder (``logs/train/multiruns/<time>``, one job per sub-folder) or a
+single run. From every job's ``.hydra/overrides.yaml``, ``metrics.json`` and ``curves.json`` the
+report chooses its tables by what the jobs vary:
+
+* ``confidence.sigma`` → the σ table (Table 2): σ, ARE, δ1;
+* ``model.ch`` / ``loss.cal`` → the ablation table (Table 3): CH and CAL as ✓/✗, keypoint MAE,
+  Acc@2mm, ARE, δ1;
+* ``data`` → the per-dataset table (Table 4): per dataset, ARE and δ1 of each CH × CAL variant
+  that ran (the baseline: neither; CA: both), the better variant bold per dataset;
+* runs that differ only in ``seed`` are one row: mean ± std and the seed count.
+
+A key's value is the job's override, else its resolved config (``metrics.json``), so a sweep that
+ties CAL to CH (``sweeps/datasets.yaml``) still shows both.
+
+Metrics are the test split's (the validation split's where a run has no test), against the
+labels and, where runs have it, against the true depth, each under its own heading. The best
+value of each column is bold. Every job is listed with its overrides and status; a failed or
+unfinished one is never dropped silently. Plots (PNG): ARE and δ1 against σ, the sparsification
+curves (and oracle) of the confidence head and of the ensemble's P_c, the reliability diagram.
+Writes ``report.md``, one CSV per table and the plots into ``out`` (default ``DIR/report``).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import statistics
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from cmde import files
+from cmde.config import ERROR_FILE
+from cmde.errors import DataError, UserError
+
+# (metric, heading, higher is better)
+LABEL = [("are", "ARE", False), ("delta1", "δ1", True)]
+TRUE = [("true/are", "ARE", False), ("true/delta1", "δ1", True)]
+KEYPOINTS = [("kp_mae", "kp MAE (mm)", False), ("kp_acc2mm", "Acc@2mm", True)]
+HEAD = [("ch/ece", "CH ECE", False)]
+STUDY_KEYS = ("confidence.sigma", "model.ch", "loss.cal", "data")
+
+
+@dataclass
+class Job:
+    """One run: where it is, its overrides, how it ended and what it measured."""
+
+    path: Path
+    overrides: dict[str, str]
+    status: str  # done | failed | unfinished
+    error: str = ""
+    metrics: dict[str, float] = field(default_factory=dict)  # "are", "true/are", … of the reported split
+    split: str = "test"
+    curves: dict[str, list] = field(default_factory=dict)
+    config: dict = field(default_factory=dict)
+
+    def value(self, key: str) -> str:
+        """The key's override, else its value in the resolved config ("" if neither has it)."""
+        if key in self.overrides:
+            return self.overrides[key]
+        node = self.config
+        for part in ("data", "name") if key == "data" else key.split("."):
+            node = node.get(part, {}) if isinstance(node, dict) else {}
+        return "" if node == {} else str(node)
+
+
+def _overrides(path: Path) -> dict[str, str]:
+    listing = path / ".hydra" / "overrides.yaml"
+    if not listing.is_file():
+        return {}
+    try:
+        items = yaml.safe_load(listing.read_text()) or []
+    except yaml.YAMLError as err:
+        raise DataError(f"overrides '{listing}': not valid YAML: {err}") from err
+    pairs = (str(item).lstrip("+~").split("=", 1) for item in items)
+    return {k: v for k, v in (p if len(p) == 2 else (p[0], "") for p in pairs)
+            if not k.startswith(("paths.", "hydra.", "trainer.enable_progress_bar"))}
+
+
+def read_job(path: Path) -> Job:
+    overrides = _overrides(path)
+    if (path / "metrics.json").is_file():
+        results = files.read_json(path / "metrics.json")
+        split = "test" if results.get("test") else "val"
+        metrics = {k[len(split) + 1:]: v for k, v in results.get(split, {}).items()}
+        curves = files.read_json(path / "curves.json") if (path / "curves.json").is_file() else {}
+        curves = {k[len("test/"):]: v for k, v in curves.items() if k.startswith("test/")}
+        return Job(path, overrides, "done", metrics=metrics, split=split, curves=curves,
+                   config=results.get("config") or {})
+    if (path / ERROR_FILE).is_file():
+        return Job(path, overrides, "failed", error=(path / ERROR_FILE).read_text().strip())
+    logs = sorted(path.glob("*.log"))
+    failed = logs and "Traceback" in logs[0].read_text(errors="replace")
+    return Job(path, overrides, "failed" if failed else "unfinished",
+               error=f"a bug: see {logs[0]}" if failed else "no metrics.json (still running, or killed)")
+
+
+def collect(dirs: list[Path]) -> list[Job]:
+    """Every job under ``dirs``: a folder with a ``.hydra/`` (or a ``metrics.json``) is a run."""
+    jobs = []
+    for folder in dirs:
+        if not folder.is_dir():
+            raise DataError(f"run folder '{folder}': not found")
+        runs = [folder] if (folder / ".hydra").is_dir() or (folder / "metrics.json").is_file() else sorted(
+            (p for p in folder.iterdir() if (p / ".hydra").is_dir()), key=lambda p: (len(p.name), p.name))
+        if not runs:
+            raise DataError(f"'{folder}': no runs (sub-folders with .hydra/ or metrics.json)")
+        jobs += [read_job(p) for p in runs]
+    return jobs
+
+
+# --------------------------------------------------------------------------- tables
+def varying(jobs: list[Job]) -> list[str]:
+    """Keys (overridden, or the study keys and ``seed``) whose value differs between finished jobs."""
+    done = [j for j in jobs if j.status == "done"] or jobs
+    keys = list(dict.fromkeys([k for j in jobs for k in j.overrides] + [*STUDY_KEYS, "seed"]))
+    return [k for k in keys if len({j.value(k) for j in done}) > 1]
+
+
+def _cell(values: list[float]) -> str:
+    if not values:
+        return "–"
+    if len(values) == 1:
+        return f"{values[0]:.4f}"
+    return f"{statistics.mean(values):.4f} ± {statistics.stdev(values):.4f}"
+
+
+def _mark(value: str) -> str:
+    return "✓" if value.lower() in ("true", "1") else "✗"
+
+
+@dataclass
+class Table:
+    name: str
+    title: str
+    keys: list[tuple[str, str]]  # (override key, heading) that make a row
+    columns: list[tuple[str, str, bool, str]]  # (metric, heading, higher is better, group heading)
+    rows: list[dict] = field(default_factory=list)
+
+    def fill(self, jobs: list[Job]) -> "Table":
+        """One row per distinct value of the keys (seeds pooled)."""
+        done = [j for j in jobs if j.status == "done"]
+        groups: dict[tuple, list[Job]] = {}
+        for job in done:
+            groups.setdefault(tuple(job.value(k) for k, _ in self.keys), []).append(job)
+        self.columns = [c for c in self.columns if any(c[0] in j.metrics for j in done)]
+        for group, members in sorted(groups.items(), key=lambda kv: [_sortable(v) for v in kv[0]]):
+            row = {"key": group, "n": len(members)}
+            for metric, *_ in self.columns:
+                row[metric] = [j.metrics[metric] for j in members if metric in j.metrics]
+            self.rows.append(row)
+        return self
+
+    def best(self, metric: str, higher: bool) -> float | None:
+        """The column's best mean, or None when there is nothing to choose (all rows equal)."""
+        means = [statistics.mean(r[metric]) for r in self.rows if r[metric]]
+        return (max if higher else min)(means) if len(set(means)) > 1 else None
+
+    def markdown(self) -> str:
+        heads = [h for _, h in self.keys] + [f"{h} ({g})" if g else h for _, h, _, g in self.columns] + ["runs"]
+        lines = [f"### {self.title}", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+        bests = {m: self.best(m, hi) for m, _, hi, _ in self.columns}
+        for row in self.rows:
+            cells = [_mark(v) if k in ("model.ch", "loss.cal") else v for (k, _), v in zip(self.keys, row["key"])]
+            for metric, *_ in self.columns:
+                text = _cell(row[metric])
+                top = row[metric] and bests[metric] is not None and math.isclose(statistics.mean(row[metric]),
+                                                                                 bests[metric], rel_tol=1e-12)
+                cells.append(f"**{text}**" if top else text)
+            cells.append(str(row["n"]))
+            lines.append("| " + " | ".join(cells) + " |")
+        return "\n".join(lines)
+
+    def csv(self) -> str:
+        out = io.StringIO()
+        writer = csv.writer(out)
+        metrics = [m for m, *_ in self.columns]
+        writer.writerow([k for k, _ in self.keys] + [c for m in metrics for c in (m, f"{m}_std")] + ["runs"])
+        for row in self.rows:
+            stats = [(statistics.mean(v), statistics.stdev(v) if len(v) > 1 else 0.0) if v else ("", "")
+                     for v in (row[m] for m in metrics)]
+            writer.writerow(list(row["key"]) + [x for s in stats for x in s] + [row["n"]])
+        return out.getvalue()
+
+
+VARIANTS = {("false", "false"): "baseline", ("true", "true"): "CA", ("true", "false"): "CH only",
+            ("false", "true"): "CAL only"}
+
+
+class DatasetTable(Table):
+    """Rows: datasets; columns: each metric of each CH × CAL variant that ran; per dataset and
+    metric the better variant is bold."""
+
+    def fill(self, jobs: list[Job]) -> "Table":
+        done = [j for j in jobs if j.status == "done"]
+        variants = sorted({(j.value("model.ch").lower(), j.value("loss.cal").lower()) for j in done},
+                          key=lambda v: list(VARIANTS).index(v) if v in VARIANTS else 9)
+        names = {v: VARIANTS.get(v, f"CH={v[0]} CAL={v[1]}") for v in variants}
+        base = [c for c in self.columns if any(c[0] in j.metrics for j in done)]
+        self.columns = [(f"{names[v]}|{m}", h, hi, f"{g}, {names[v]}" if len(variants) > 1 else g)
+                        for m, h, hi, g in base for v in variants]
+        for dataset in sorted({j.value("data") for j in done}):
+            row = {"key": (dataset,), "n": 0}
+            for v in variants:
+                members = [j for j in done if j.value("data") == dataset
+                           and (j.value("model.ch").lower(), j.value("loss.cal").lower()) == v]
+                row["n"] += len(members)
+                for m, *_ in base:
+                    row[f"{names[v]}|{m}"] = [j.metrics[m] for j in members if m in j.metrics]
+            self.rows.append(row)
+        return self
+
+    def markdown(self) -> str:
+        heads = ["dataset"] + [f"{h} ({g})" for _, h, _, g in self.columns] + ["runs"]
+        lines = [f"### {self.title}", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+        for row in self.rows:
+            cells = [row["key"][0]]
+            for column, _, higher, _ in self.columns:
+                metric = column.split("|", 1)[1]
+                rivals = [statistics.mean(row[c]) for c, *_ in self.columns if c.endswith(f"|{metric}") and row[c]]
+                best = (max if higher else min)(rivals) if len(set(rivals)) > 1 else None
+                text = _cell(row[column])
+                top = row[column] and best is not None and math.isclose(statistics.mean(row[column]), best)
+                cells.append(f"**{text}**" if top else text)
+            lines.append("| " + " | ".join(cells + [str(row["n"])]) + " |")
+        return "\n".join(lines)
+
+
+def _sortable(value: str):
+    try:
+        return (0, float(value), "")
+    except ValueError:
+        return (1, 0.0, value)
+
+
+def _columns(*groups: tuple[list, str]) -> list[tuple[str, str, bool, str]]:
+    return [(m, h, hi, name) for metrics, name in groups for m, h, hi in metrics]
+
+
+def tables(jobs: list[Job]) -> list[Table]:
+    """The tables the jobs call for (module docstring)."""
+    vary = varying(jobs)
+    metrics = _columns((LABEL, "labels"), (TRUE, "true depth"))
+    found = []
+    if "confidence.sigma" in vary:
+        found.append(Table("sigma", "σ sensitivity (Table 2)", [("confidence.sigma", "σ")], metrics))
+    if "model.ch" in vary or "loss.cal" in vary:
+        found.append(Table("ablation", "CH × CAL ablation (Table 3)", [("model.ch", "CH"), ("loss.cal", "CAL")],
+                           _columns((KEYPOINTS, "")) + metrics))
+    if "data" in vary:
+        found.append(DatasetTable("datasets", "Per dataset (Table 4)", [("data", "dataset")], metrics))
+    if not found:
+        keys = [(k, k) for k in vary if k != "seed"]
+        found.append(Table("runs", "Runs" + (" (seeds pooled)" if "seed" in vary else ""), keys,
+                           _columns((KEYPOINTS, "")) + metrics + _columns((HEAD, ""))))
+    return [t.fill(jobs) for t in found]
+
+
+def jobs_table(jobs: list[Job]) -> str:
+    lines = ["### Jobs", "", "| job | overrides | status | ARE | δ1 |", "|---|---|---|---|---|"]
+    for job in jobs:
+        overrides = " ".join(f"{k}={v}" for k, v in job.overrides.items()) or "–"
+        status = job.status if job.status == "done" else f"**{job.status}**: {job.error}"
+        are, d1 = (f"{job.metrics[m]:.4f}" if m in job.metrics else "–" for m in ("are", "delta1"))
+        lines.append(f"| {job.path.name} | {overrides} | {status} | {are} | {d1} |")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- plots
+def plots(jobs: list[Job], found: list[Table], out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    written = []
+    done = [j for j in jobs if j.status == "done"]
+    sigma = next((t for t in found if t.name == "sigma"), None)
+    if sigma is not None and sigma.rows:
+        fig, axes = plt.subplots(1, 2, figsize=(8, 3))
+        xs = [float(r["key"][0]) for r in sigma.rows]
+        for ax, (metric, heading) in zip(axes, (("are", "ARE"), ("delta1", "δ1"))):
+            for prefix, label in (("", "labels"), ("true/", "true depth")):
+                ys = [statistics.mean(r[prefix + metric]) if r.get(prefix + metric) else math.nan for r in sigma.rows]
+                if not all(math.isnan(y) for y in ys):
+                    ax.plot(xs, ys, "o-", label=label)
+            ax.set(xlabel="σ (px at W_ref)", ylabel=heading)
+            ax.legend()
+        written.append(_save(fig, out / "sigma.png"))
+    for source, title in (("ch", "confidence head"), ("ensemble", "ensemble P_c")):
+        with_curves = [j for j in done if f"{source}/curve_abs_rel" in j.curves]
+        if not with_curves:
+            continue
+        fig, (spars, reliability) = plt.subplots(1, 2, figsize=(9, 3.5))
+        for job in with_curves[:8]:
+            name = " ".join(f"{k}={v}" for k, v in job.overrides.items() if k in STUDY_KEYS + ("seed",)) or job.path.name
+            x = job.curves[f"{source}/fraction_removed"]
+            line, = spars.plot(x, job.curves[f"{source}/curve_abs_rel"], label=name)
+            spars.plot(x, job.curves[f"{source}/oracle_abs_rel"], "--", color=line.get_color())
+            conf, acc = job.curves.get(f"{source}/bin_confidence", []), job.curves.get(f"{source}/bin_accuracy", [])
+            pairs = [(c, a) for c, a in zip(conf, acc) if c is not None and a is not None]
+            if pairs:
+                reliability.plot(*zip(*pairs), "o-", color=line.get_color())
+        spars.set(xlabel="fraction removed (least confident first)", ylabel="abs_rel of the rest",
+                  title=f"sparsification, {title} (dashed: oracle)")
+        spars.legend(fontsize=7)
+        reliability.plot([0, 1], [0, 1], ":", color="grey")
+        reliability.set(xlabel="confidence", ylabel="fraction with δ < 1.25", title="reliability")
+        written.append(_save(fig, out / f"sparsification_{source}.png"))
+    return written
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    files.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110))
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return path
+
+
+# --------------------------------------------------------------------------- the command
+def report(dirs: list[Path], out: Path | None = None) -> tuple[str, Path]:
+    """Write the report of ``dirs`` into ``out``; returns (its Markdown, the folder)."""
+    jobs = collect(dirs)
+    out = out or dirs[0] / "report"
+    found = tables(jobs)
+    split = {j.split for j in jobs if j.status == "done"} or {"test"}
+    lines = [f"# Report: {', '.join(str(d) for d in dirs)}", "",
+             f"{len(jobs)} job(s): {sum(j.status == 'done' for j in jobs)} done, "
+             f"{sum(j.status == 'failed' for j in jobs)} failed, {sum(j.status == 'unfinished' for j in jobs)} unfinished. "
+             f"Metrics of the {'/'.join(sorted(split))} split; ARE and δ1 after per-image median scaling, against "
+             "the labels and (where runs have it) the true depth; bold: the best of each column; "
+             "mean ± std over seeds.", ""]
+    for table in found:
+        lines += [table.markdown(), ""]
+        files.write_text(out / f"{table.name}.csv", table.csv())
+    lines += [jobs_table(jobs), ""]
+    images = plots(jobs, found, out)
+    lines += [f"![{p.stem}]({p.name})" for p in images]
+    text = "\n".join(lines).rstrip() + "\n"
+    files.write_text(out / "report.md", text)
+    return text, out
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = sys.argv[1:] if argv is None else argv
+    options = dict(a.split("=", 1) for a in args if "=" in a)
+    dirs = [Path(a) for a in args if "=" not in a]
+    try:
+        unknown = sorted(set(options) - {"out"})
+        if unknown or not dirs:
+            raise UserError(f"usage: python -m cmde.report DIR [DIR ...] [out=DIR]"
+                            + (f"; unknown option(s) {unknown}" if unknown else ""))
+        text, out = report(dirs, Path(options["out"]) if "out" in options else None)
+    except UserError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+    print(text)
+    print(f"written to {out}")
+
+
+if __name__ == "__main__":
+    main()

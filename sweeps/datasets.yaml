@@ -1,0 +1,17 @@
+# Baseline (no CH, no CAL) vs CA (CH + CAL) on each dataset (Table 4). Each dataset is looked
+# for under paths.data_dir in its distributed layout (README "Data layouts"), e.g. data/hamlyn:
+#   python train.py -m --config-dir sweeps --config-name datasets paths.data_dir=/data
+#   python -m cmde.report logs/datasets/multiruns/<time>
+# Write each stereo dataset's sidecars first (python -m cmde.confidence data=<name> ...).
+defaults:
+  - train
+  - _self_
+
+task_name: datasets
+loss:
+  cal: ${model.ch}            # CAL with CH: the two variants of the paper's Table 4
+hydra:
+  sweeper:
+    params:
+      data: stereokp,microct_se,microct_pk,hamlyn,davinci
+      model.ch: false,true

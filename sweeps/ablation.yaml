@@ -1,5 +1,6 @@
 # The CH × CAL grid (baseline, +CAL, +CH, +CAL+CH):
 #   python train.py -m --config-dir sweeps --config-name ablation
+#   python -m cmde.report logs/ablation/multiruns/<time>    (its table, printed at the end of the sweep)
 defaults:
   - train
   - _self_

@@ -1,6 +1,7 @@
 # σ sensitivity (paper: 0.2, 0.5, 0.7, 1.0), CAL + CH on. Sidecars store variance, so the
 # ensemble runs once and each job derives its own P_c.
 #   python train.py -m --config-dir sweeps --config-name sigma [any other overrides]
+#   python -m cmde.report logs/sigma/multiruns/<time>    (its table, printed at the end of the sweep)
 defaults:
   - train
   - _self_

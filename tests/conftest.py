@@ -1,5 +1,9 @@
 """Shared fixtures."""
 
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -12,3 +16,16 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def smoke_checkpoints(tmp_path_factory) -> dict[bool, Path]:
+    """``last.ckpt`` of two real one-epoch smoke runs, with (True) and without (False) the confidence head."""
+    tmp = tmp_path_factory.mktemp("smoke")
+    proc = subprocess.run([sys.executable, str(Path(__file__).resolve().parents[1] / "train.py"), "-m",
+                           "experiment=smoke", f"paths.log_dir={tmp}", "trainer.enable_progress_bar=false",
+                           "trainer.max_epochs=1", "model.ch=true,false"],
+                          capture_output=True, text=True, timeout=900, cwd=tmp)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (sweep,) = (tmp / "train" / "multiruns").iterdir()
+    return {True: sweep / "0" / "checkpoints" / "last.ckpt", False: sweep / "1" / "checkpoints" / "last.ckpt"}

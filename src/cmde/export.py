@@ -16,6 +16,7 @@ atomic. Running it::
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -37,8 +38,9 @@ class Exported(nn.Module):
 
     def __init__(self, model: DepthAnything):
         super().__init__()
-        self.model = model.eval()
+        self.model = model
         self.model.pretrained.traceable = True
+        self.eval()
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
         out = self.model(image)
@@ -55,6 +57,7 @@ def export_onnx(model: DepthAnything, out: Path, example: tuple[int, int] = (252
 
     def write(tmp: Path) -> None:
         torch.onnx.export(wrapped, (image,), str(tmp), dynamo=True, input_names=["image"], output_names=names,
+                          external_data=False,  # one self-contained file (ViT-L: 1.3 GB, under protobuf's 2 GB)
                           dynamic_shapes={"image": {0: torch.export.Dim("batch", min=1, max=64), 2: 14 * rows,
                                                     3: 14 * cols}}, verbose=False)
 
@@ -81,10 +84,20 @@ def check_onnx(model: DepthAnything, path: Path, sizes: list[tuple[int, int]]) -
     return worst
 
 
+def check_environment() -> None:
+    """The exporter's requirements, as one message naming what is missing."""
+    needs = [m for m in ("onnx", "onnxscript", "onnxruntime") if importlib.util.find_spec(m) is None]
+    if torch.__version__ < "2.6":  # the dynamo exporter with dynamic shapes and external_data
+        needs.insert(0, f"torch>=2.6 (have {torch.__version__})")
+    if needs:
+        raise ConfigError(f"format=onnx needs {', '.join(needs)}: pip install 'cmde[export]'")
+
+
 @hydra_main("export")
 def main(cfg: DictConfig) -> None:
     if cfg.format not in FORMATS:
         raise ConfigError(f"format={cfg.format!r}: expected one of {FORMATS}")
+    check_environment()
     sizes = [tuple(int(v) for v in s) for s in cfg.check_sizes]
     if any(v % 14 or v <= 0 for s in sizes for v in s):
         raise ConfigError(f"check_sizes={sizes}: expected positive multiples of 14")

@@ -172,7 +172,7 @@ def predict(ckpt: str, source: Path, out: Path, batch_size: int = 4, size: int |
     model.to(device)
     has_head = model.confidence_head is not None
     if not has_head:
-        warnings.warn(f"'{ckpt}' has no confidence head: depth only, no confidence outputs", stacklevel=2)
+        warnings.warn(f"'{ckpt}' has no confidence head: depth only, no confidence outputs", stacklevel=3)
     size = size if size is not None or metric else 518
     stream, count, video_fps = frames(source)
     is_video = video_fps is not None

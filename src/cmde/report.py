@@ -7,8 +7,9 @@ report chooses its tables by what the jobs vary:
 * ``confidence.sigma`` → the σ table (Table 2): σ, ARE, δ1;
 * ``model.ch`` / ``loss.cal`` → the ablation table (Table 3): CH and CAL as ✓/✗, keypoint MAE,
   Acc@2mm, ARE, δ1;
-* ``data`` → the per-dataset table (Table 4): per dataset, ARE and δ1 of each CH × CAL variant
-  that ran (the baseline: neither; CA: both), the better variant bold per dataset;
+* ``data`` → the per-dataset table (Table 4) instead of both: per dataset, ARE and δ1 of each
+  CH × CAL variant that ran (the baseline: neither; CA: both), the better variant bold per dataset
+  (σ or CH × CAL pooled over datasets would average unlike numbers);
 * runs that differ only in ``seed`` are one row: mean ± std and the seed count.
 
 A key's value is the job's override, else its resolved config (``metrics.json``), so a sweep that
@@ -247,13 +248,14 @@ def tables(jobs: list[Job]) -> list[Table]:
     vary = varying(jobs)
     metrics = _columns((LABEL, "labels"), (TRUE, "true depth"))
     found = []
-    if "confidence.sigma" in vary:
-        found.append(Table("sigma", "σ sensitivity (Table 2)", [("confidence.sigma", "σ")], metrics))
-    if "model.ch" in vary or "loss.cal" in vary:
-        found.append(Table("ablation", "CH × CAL ablation (Table 3)", [("model.ch", "CH"), ("loss.cal", "CAL")],
-                           _columns((KEYPOINTS, "")) + metrics))
-    if "data" in vary:
+    if "data" in vary:  # pooling σ or CH × CAL over datasets would mix unlike numbers: one row per dataset
         found.append(DatasetTable("datasets", "Per dataset (Table 4)", [("data", "dataset")], metrics))
+    else:
+        if "confidence.sigma" in vary:
+            found.append(Table("sigma", "σ sensitivity (Table 2)", [("confidence.sigma", "σ")], metrics))
+        if "model.ch" in vary or "loss.cal" in vary:
+            found.append(Table("ablation", "CH × CAL ablation (Table 3)", [("model.ch", "CH"), ("loss.cal", "CAL")],
+                               _columns((KEYPOINTS, "")) + metrics))
     if not found:
         keys = [(k, k) for k in vary if k != "seed"]
         found.append(Table("runs", "Runs" + (" (seeds pooled)" if "seed" in vary else ""), keys,
@@ -297,8 +299,9 @@ def plots(jobs: list[Job], found: list[Table], out: Path) -> list[Path]:
         if not with_curves:
             continue
         fig, (spars, reliability) = plt.subplots(1, 2, figsize=(9, 3.5))
+        shown = [k for k in varying(done) if k in STUDY_KEYS + ("seed",)]
         for job in with_curves[:8]:
-            name = " ".join(f"{k}={v}" for k, v in job.overrides.items() if k in STUDY_KEYS + ("seed",)) or job.path.name
+            name = " ".join(f"{k}={job.value(k)}" for k in shown) or job.path.name
             x = job.curves[f"{source}/fraction_removed"]
             line, = spars.plot(x, job.curves[f"{source}/curve_abs_rel"], label=name)
             spars.plot(x, job.curves[f"{source}/oracle_abs_rel"], "--", color=line.get_color())
@@ -333,7 +336,8 @@ def report(dirs: list[Path], out: Path | None = None) -> tuple[str, Path]:
     split = {j.split for j in jobs if j.status == "done"} or {"test"}
     lines = [f"# Report: {', '.join(str(d) for d in dirs)}", "",
              f"{len(jobs)} job(s): {sum(j.status == 'done' for j in jobs)} done, "
-             f"{sum(j.status == 'failed' for j in jobs)} failed, {sum(j.status == 'unfinished' for j in jobs)} unfinished. "
+             f"{sum(j.status == 'failed' for j in jobs)} failed, "
+             f"{sum(j.status == 'unfinished' for j in jobs)} unfinished. "
              f"Metrics of the {'/'.join(sorted(split))} split; ARE and δ1 after per-image median scaling, against "
              "the labels and (where runs have it) the true depth; bold: the best of each column; "
              "mean ± std over seeds.", ""]
@@ -355,7 +359,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         unknown = sorted(set(options) - {"out"})
         if unknown or not dirs:
-            raise UserError(f"usage: python -m cmde.report DIR [DIR ...] [out=DIR]"
+            raise UserError("usage: python -m cmde.report DIR [DIR ...] [out=DIR]"
                             + (f"; unknown option(s) {unknown}" if unknown else ""))
         text, out = report(dirs, Path(options["out"]) if "out" in options else None)
     except UserError as err:

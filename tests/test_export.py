@@ -1,0 +1,63 @@
+"""``python -m cmde.export``: ONNX graphs of real smoke checkpoints that onnxruntime runs at any
+batch and any multiple-of-14 size, equal to PyTorch; bad options are one clear error."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnxruntime
+import pytest
+import torch
+
+from cmde.export import export_onnx
+from cmde.predict import load_model
+
+
+def run_export(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "cmde.export", *args, f"paths.log_dir={cwd / 'logs'}"],
+                          capture_output=True, text=True, timeout=600, cwd=cwd)
+
+
+def test_export_with_confidence_head_matches_pytorch_at_other_sizes(smoke_checkpoints, tmp_path):
+    out = tmp_path / "model.onnx"
+    proc = run_export(f"ckpt={smoke_checkpoints[True]}", f"out={out}", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert f"{out}: outputs ['depth', 'confidence'] (mm)" in proc.stdout and "(max |Δ| / range)" in proc.stdout
+    assert [p.name for p in tmp_path.iterdir() if p.name != "logs"] == ["model.onnx"]  # no temp file left
+    session = onnxruntime.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    assert [i.name for i in session.get_inputs()] == ["image"]
+    assert [o.name for o in session.get_outputs()] == ["depth", "confidence"]
+    model, _ = load_model(smoke_checkpoints[True])
+    for batch, h, w in [(1, 140, 182), (3, 98, 126)]:  # neither the example nor the checked sizes
+        image = torch.rand(batch, 3, h, w, generator=torch.Generator().manual_seed(h))
+        with torch.no_grad():
+            ref = model(image)
+        depth, confidence = session.run(None, {"image": image.numpy()})
+        assert depth.shape == confidence.shape == (batch, 1, h, w)
+        for name, got in (("depth", depth), ("confidence", confidence)):
+            want = ref[name].numpy()
+            assert np.abs(got - want).max() <= 1e-4 * (want.max() - want.min()), name
+        assert 0 < confidence.min() and confidence.max() < 1
+
+
+def test_export_without_confidence_head_has_depth_only(smoke_checkpoints, tmp_path):
+    model, _ = load_model(smoke_checkpoints[False])
+    assert export_onnx(model, tmp_path / "depth.onnx") == ["depth"]
+    session = onnxruntime.InferenceSession(str(tmp_path / "depth.onnx"), providers=["CPUExecutionProvider"])
+    (depth,) = session.run(None, {"image": np.full((2, 3, 112, 112), 0.5, np.float32)})
+    with torch.no_grad():
+        want = model(torch.full((2, 3, 112, 112), 0.5))["depth"].numpy()
+    np.testing.assert_allclose(depth, want, rtol=1e-4, atol=1e-4 * float(np.abs(want).max()))
+
+
+@pytest.mark.parametrize("override, message", [
+    ("format=tflite", "format='tflite': expected one of ('onnx',)"),
+    ("check_sizes=[[100,140]]", "check_sizes=[(100, 140)]: expected positive multiples of 14"),
+])
+def test_bad_options_are_one_clear_error(smoke_checkpoints, tmp_path, override, message):
+    proc = run_export(f"ckpt={smoke_checkpoints[True]}", override, cwd=tmp_path)
+    assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
+    assert not list(tmp_path.glob("*.onnx"))

@@ -1,0 +1,138 @@
+"""``python -m cmde.predict`` on real checkpoints of smoke runs: a video in, one output per frame
+and a side-by-side mp4 out, depth PNGs that decode to the model's millimetres, image folders of
+mixed sizes, a model without confidence head, an official relative checkpoint, bad input."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from cmde import files
+from cmde.data.sample import image_tensor
+from cmde.errors import DataError
+from cmde.predict import load_model, predict
+from cmde.synth import SynthConfig, generate
+
+KEYS = Path(__file__).parent / "fixtures" / "official-keys"
+H, W = 98, 126  # multiples of 14: the model sees each frame as it is, so the reference needs no resizing
+
+
+@pytest.fixture(scope="module")
+def lefts(tmp_path_factory) -> list[np.ndarray]:
+    """Seven rendered surgical frames of the synthetic benchmark."""
+    config = SynthConfig(sequences=1, frames=7, width=W, height=H, seed=2)
+    root = generate(tmp_path_factory.mktemp("bench") / "synthetic", config)
+    return [files.read_image(p) for p in sorted(root.glob("seq_*/left/*.png"))]
+
+
+def model_output(ckpt: Path, rgb: np.ndarray) -> dict[str, np.ndarray]:
+    model, _ = load_model(ckpt)
+    with torch.no_grad():
+        out = model(image_tensor(rgb)[None])
+    return {k: v[0, 0].numpy() for k, v in out.items()}
+
+
+def write_video(path: Path, frames: list[np.ndarray], fps: float = 12.0) -> list[np.ndarray]:
+    """Encode ``frames`` as mp4 and return them as a reader decodes them (mp4 is lossy)."""
+    video = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (W, H))
+    for rgb in frames:
+        video.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    video.release()
+    return read_video(path)
+
+
+def read_video(path: Path) -> list[np.ndarray]:
+    video, decoded = cv2.VideoCapture(str(path)), []
+    while (frame := video.read())[0]:
+        decoded.append(cv2.cvtColor(frame[1], cv2.COLOR_BGR2RGB))
+    video.release()
+    return decoded
+
+
+def test_a_video_gives_every_frame_and_a_side_by_side_mp4(smoke_checkpoints, lefts, tmp_path):
+    decoded = write_video(tmp_path / "clip.mp4", lefts)
+    assert len(decoded) == 7
+    proc = subprocess.run([sys.executable, "-m", "cmde.predict", f"ckpt={smoke_checkpoints[True]}",
+                           f"input={tmp_path / 'clip.mp4'}", f"out={tmp_path / 'out'}", "batch_size=3",
+                           f"paths.log_dir={tmp_path / 'logs'}"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = tmp_path / "out"
+    assert "7 frame(s) at" in proc.stdout and f"(video: {out / 'clip.mp4'})" in proc.stdout
+    names = [f"{i:06d}.png" for i in range(7)]
+    for folder in ("depth", "depth_color", "confidence", "overlay"):
+        assert sorted(p.name for p in (out / folder).iterdir()) == names
+    side_by_side = read_video(out / "clip.mp4")
+    assert len(side_by_side) == 7 and side_by_side[0].shape == (H, 3 * W, 3)
+    assert not list(out.glob(".*tmp*"))
+    for i in (0, 6):  # batches of 3, 3, 1: first and last
+        ref = model_output(smoke_checkpoints[True], decoded[i])
+        depth = cv2.imread(str(out / "depth" / names[i]), cv2.IMREAD_UNCHANGED)
+        assert depth.dtype == np.uint16 and depth.shape == (H, W)
+        np.testing.assert_allclose(depth / 10.0, ref["depth"], atol=0.05 + 1e-3)  # 0.1 mm units
+        conf = cv2.imread(str(out / "confidence" / names[i]), cv2.IMREAD_UNCHANGED)
+        assert conf.dtype == np.uint8
+        np.testing.assert_allclose(conf / 255.0, ref["confidence"], atol=0.5 / 255 + 1e-3)
+
+
+def test_a_folder_of_two_sizes_without_confidence_head(smoke_checkpoints, lefts, tmp_path):
+    frames = tmp_path / "frames"
+    for i, rgb in enumerate(lefts[:3]):
+        files.write_image(frames / f"f{i}.png", rgb)
+    files.write_image(frames / "f3.png", cv2.resize(lefts[3], (2 * W, 2 * H)))  # its own batch, its own size
+    with pytest.warns(UserWarning, match="no confidence head"):
+        result = predict(str(smoke_checkpoints[False]), frames, tmp_path / "out", batch_size=8, png_scale=4)
+    assert result == {"frames": 4, "frames_per_s": result["frames_per_s"], "metric": True, "confidence": False,
+                      "video": None}
+    out = tmp_path / "out"
+    assert sorted(p.name for p in out.iterdir()) == ["depth", "depth_color", "overlay"]
+    assert cv2.imread(str(out / "depth" / "f3.png"), cv2.IMREAD_UNCHANGED).shape == (2 * H, 2 * W)
+    ref = model_output(smoke_checkpoints[False], lefts[1])
+    assert "confidence" not in ref
+    np.testing.assert_allclose(cv2.imread(str(out / "depth" / "f1.png"), cv2.IMREAD_UNCHANGED) / 4.0, ref["depth"],
+                               atol=0.125 + 1e-3)
+
+
+def test_an_official_checkpoint_gives_relative_depth(lefts, tmp_path):
+    import json
+
+    layout = json.loads((KEYS / "depth_anything_v1_vits.json").read_text())["keys"]
+    g = torch.Generator().manual_seed(0)
+    state = {k: torch.randn(s, generator=g) * 0.02 for k, s in layout}
+    state["depth_head.scratch.output_conv2.0.bias"] += 1.0  # random weights, yet above the heads' ReLUs
+    state["depth_head.scratch.output_conv2.2.weight"] += 0.1
+    torch.save(state, tmp_path / "depth_anything_vits14.pth")
+    files.write_image(tmp_path / "frame.png", lefts[0])
+    with pytest.warns(UserWarning, match="no confidence head"):
+        result = predict(str(tmp_path / "depth_anything_vits14.pth"), tmp_path / "frame.png", tmp_path / "out")
+    assert result["frames"] == 1 and not result["metric"]
+    depth = cv2.imread(str(tmp_path / "out" / "depth" / "frame.png"), cv2.IMREAD_UNCHANGED)
+    assert depth.shape == (H, W) and depth.min() == 0 and depth.max() == 65535  # normalised per frame
+
+
+@pytest.mark.parametrize("name, content, message", [
+    ("missing.mp4", None, "not found"),
+    ("notes.txt", b"hello", "expected an image"),
+    ("broken.mp4", b"\x00not a video" * 10, "OpenCV cannot open it"),
+])
+def test_bad_input_is_one_clear_error(smoke_checkpoints, tmp_path, name, content, message):
+    if content is not None:
+        (tmp_path / name).write_bytes(content)
+    with pytest.raises(DataError, match=message) as info:
+        predict(str(smoke_checkpoints[True]), tmp_path / name, tmp_path / "out")
+    assert name in str(info.value)
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_cli_names_a_foreign_checkpoint(tmp_path):
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pth")
+    files.write_image(tmp_path / "frame.png", np.zeros((H, W, 3), np.uint8))
+    proc = subprocess.run([sys.executable, "-m", "cmde.predict", f"ckpt={tmp_path / 'other.pth'}",
+                           f"input={tmp_path / 'frame.png'}", f"paths.log_dir={tmp_path / 'logs'}"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "other.pth" in proc.stderr and "Traceback" not in proc.stderr

@@ -1,0 +1,129 @@
+"""``python -m cmde.report`` on real multiruns of the smoke config (a CH × CAL grid, a σ sweep
+with one job that stops on bad input), the run summary, HPARAMS, and the per-dataset table."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from cmde import files
+from cmde.report import collect, report, tables
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def multirun(tmp: Path, *overrides: str) -> tuple[Path, subprocess.CompletedProcess]:
+    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "-m", "experiment=smoke", f"paths.log_dir={tmp}",
+                           "trainer.enable_progress_bar=false", "trainer.max_epochs=1", *overrides],
+                          capture_output=True, text=True, timeout=900, cwd=tmp)
+    (sweep,) = (tmp / "train" / "multiruns").iterdir()
+    return sweep, proc
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory):
+    sweep, proc = multirun(tmp_path_factory.mktemp("grid"), "model.ch=true,false", "loss.cal=true,false")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return sweep, proc
+
+
+def rows(markdown: str, title: str) -> list[list[str]]:
+    block = markdown.split(f"### {title}")[1].split("###")[0]
+    return [[c.strip() for c in line.strip("|").split("|")] for line in block.strip().splitlines()[2:]
+            if line.startswith("|")]
+
+
+def test_a_run_prints_its_folder_and_headline_metrics(grid):
+    sweep, proc = grid
+    assert f"run: {sweep / '0'}" in proc.stdout
+    assert "| split | ARE | δ1 | ARE true | δ1 true | kp MAE mm | Acc@2mm | CH ECE |" in proc.stdout
+    assert f"report: python -m cmde.report {sweep}" in proc.stdout  # the multirun's last word
+
+
+def test_hparams_and_test_panels_of_each_run(grid):
+    sweep, _ = grid
+    for job in ("0", "3"):
+        acc = EventAccumulator(str(sweep / job / "tensorboard"), size_guidance={"tensors": 0})
+        acc.Reload()
+        plugin = acc.PluginTagToContent("hparams")
+        assert "_hparams_/session_start_info" in plugin and "_hparams_/experiment" in plugin
+        assert {"final/test/are", "final/val/delta1"} <= set(acc.Tags()["scalars"])
+        assert {"val/panel_0", "test/panel_0", "test/panel_1"} <= set(acc.Tags()["images"])  # panels at test time too
+        start = plugin["_hparams_/session_start_info"].decode("latin-1")
+        assert "model.ch" in start and "confidence.sigma" in start
+
+
+def test_the_ablation_table_of_a_grid(grid, tmp_path):
+    sweep, _ = grid
+    proc = subprocess.run([sys.executable, "-m", "cmde.report", str(sweep), f"out={tmp_path / 'r'}"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert proc.stdout.startswith(text.splitlines()[0])
+    table = rows(text, "CH × CAL ablation (Table 3)")
+    assert [r[:2] for r in table] == [["✗", "✗"], ["✗", "✓"], ["✓", "✗"], ["✓", "✓"]]
+    heads = text.split("### CH × CAL ablation (Table 3)")[1].strip().splitlines()[0]
+    assert "ARE (labels)" in heads and "ARE (true depth)" in heads and "kp MAE (mm)" in heads
+    metrics = {(json.loads((sweep / j / "metrics.json").read_text())["config"]["model"]["ch"],
+                json.loads((sweep / j / "metrics.json").read_text())["config"]["loss"]["cal"]):
+               json.loads((sweep / j / "metrics.json").read_text())["test"] for j in "0123"}
+    column = heads.strip("|").split("|").index(" ARE (labels) ")
+    ares = {k: v["test/are"] for k, v in metrics.items()}
+    best = min(ares, key=ares.get)
+    for row, key in zip(table, [(False, False), (False, True), (True, False), (True, True)]):
+        assert row[column] == (f"**{ares[key]:.4f}**" if key == best else f"{ares[key]:.4f}")
+    csv = (tmp_path / "r" / "ablation.csv").read_text().splitlines()
+    assert csv[0].startswith("model.ch,loss.cal,kp_mae,kp_mae_std") and len(csv) == 5
+    assert {"sparsification_ch.png", "sparsification_ensemble.png"} <= {p.name for p in (tmp_path / "r").iterdir()}
+
+
+def test_a_sigma_sweep_with_a_failed_job(tmp_path):
+    sweep, proc = multirun(tmp_path, "confidence.sigma=0,0.4,0.9")
+    assert proc.returncode == 2 and "1 job(s) stopped on bad input: 0" in proc.stderr
+    assert (sweep / "0" / "error.txt").read_text().startswith("confidence.sigma=0")
+    text, out = report([sweep])
+    assert [r[0] for r in rows(text, "σ sensitivity (Table 2)")] == ["0.4", "0.9"]
+    jobs = rows(text, "Jobs")
+    assert jobs[0][0] == "0" and jobs[0][2].startswith("**failed**: confidence.sigma=0")
+    assert [j[2] for j in jobs[1:]] == ["done", "done"]
+    assert "3 job(s): 2 done, 1 failed, 0 unfinished" in text
+    assert (out / "sigma.png").is_file() and (out / "sigma.csv").read_text().startswith("confidence.sigma,are")
+
+
+def _job(folder: Path, overrides: list[str], data: str, ch: bool, cal: bool, seed: int, are: float) -> None:
+    (folder / ".hydra").mkdir(parents=True)
+    (folder / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(overrides))
+    files.write_json(folder / "metrics.json", {"val": {}, "test": {"test/are": are, "test/delta1": 1 - are},
+                                               "config": {"data": {"name": data}, "model": {"ch": ch},
+                                                          "loss": {"cal": cal}, "seed": seed}})
+
+
+def test_the_per_dataset_table_pools_seeds_and_bolds_the_better_variant(tmp_path):
+    """A datasets sweep that ties CAL to CH: the report reads CAL from each run's config."""
+    sweep = tmp_path / "sweep"
+    values = {("hamlyn", False): [0.20, 0.22], ("hamlyn", True): [0.15, 0.17], ("davinci", False): [0.10, 0.12],
+              ("davinci", True): [0.13, 0.11]}
+    n = 0
+    for (data, ca), ares in values.items():
+        for seed, are in enumerate(ares):
+            _job(sweep / str(n), [f"data={data}", f"model.ch={str(ca).lower()}", f"seed={seed}"], data, ca, ca, seed,
+                 are)
+            n += 1
+    (sweep / str(n) / ".hydra").mkdir(parents=True)  # a job that never finished
+    (sweep / str(n) / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(["data=scared", "model.ch=true"]))
+    jobs = collect([sweep])
+    assert [t.name for t in tables(jobs)] == ["datasets"]
+    text, _ = report([sweep])
+    table = rows(text, "Per dataset (Table 4)")
+    heads = text.split("### Per dataset (Table 4)")[1].strip().splitlines()[0]
+    assert "ARE (labels, baseline)" in heads and "ARE (labels, CA)" in heads
+    assert table[0][:3] == ["davinci", "**0.1100 ± 0.0141**", "0.1200 ± 0.0141"]
+    assert table[1][:3] == ["hamlyn", "0.2100 ± 0.0141", "**0.1600 ± 0.0141**"]
+    assert table[0][-1] == "4"
+    assert "**unfinished**" in rows(text, "Jobs")[-1][2]

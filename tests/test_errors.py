@@ -121,8 +121,10 @@ def test_a_multirun_error_names_the_job(tmp_path):
            "confidence.sigma=0,0.7"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert proc.returncode == 2
-    (line,) = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
-    assert line.startswith("error: (job 0: confidence.sigma=0") and "confidence.sigma=0" in line
+    job, summary = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
+    assert job.startswith("error: (job 0: confidence.sigma=0") and "confidence.sigma" in job.split(")", 1)[1]
+    assert summary.startswith("error: 1 job(s) stopped on bad input: 0")
+    assert len(list(tmp_path.glob("train/multiruns/*/1/metrics.json"))) == 1  # the other job still ran
 
 
 def test_a_missing_config_folder_is_a_user_error(tmp_path):

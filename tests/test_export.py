@@ -12,7 +12,8 @@ import onnxruntime
 import pytest
 import torch
 
-from cmde.export import export_onnx
+from cmde.export import check_onnx, export_onnx
+from cmde.models import DepthAnything
 from cmde.predict import load_model
 
 
@@ -51,6 +52,18 @@ def test_export_without_confidence_head_has_depth_only(smoke_checkpoints, tmp_pa
     with torch.no_grad():
         want = model(torch.full((2, 3, 112, 112), 0.5))["depth"].numpy()
     np.testing.assert_allclose(depth, want, rtol=1e-4, atol=1e-4 * float(np.abs(want).max()))
+
+
+def test_an_official_relative_checkpoint_exports_too(tmp_path):
+    torch.manual_seed(0)
+    model = DepthAnything("vits", output="relative")
+    with torch.no_grad():  # random weights, yet above the head's final ReLU
+        model.depth_head.scratch.output_conv2[2].bias.fill_(0.05)
+    torch.save(model.state_dict(), tmp_path / "depth_anything_vits14.pth")  # the official layout
+    loaded, metric = load_model(tmp_path / "depth_anything_vits14.pth")
+    assert not metric and export_onnx(loaded, tmp_path / "vits.onnx") == ["depth"]
+    worst = check_onnx(loaded, tmp_path / "vits.onnx", [(196, 252), (266, 350)])
+    assert set(worst) == {"depth"} and worst["depth"] <= 1e-4
 
 
 @pytest.mark.parametrize("override, message", [

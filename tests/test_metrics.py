@@ -110,7 +110,9 @@ def test_stage_metrics_report_what_the_batches_had():
     for key in ("val/are", "val/true/are", "val/kp_mae", "val/kp_acc2mm", "val/ch/ause_abs_rel", "val/ch/ece",
                 "val/ch/spearman", "val/ensemble/aurg_rmse", "val/ensemble/ece", "val/ensemble/spearman"):
         assert key in values and values[key].ndim == 0, key
-    assert not any("bin_" in k for k in values)  # only scalars are logged
+    arrays = {k.split("/")[-1] for k, v in values.items() if v.ndim > 0}  # kept for curves.json, not logged
+    assert {"bin_accuracy", "bin_count", "curve_abs_rel", "oracle_abs_rel", "fraction_removed"} <= arrays
+    assert all(k.startswith(("bin_", "curve_", "oracle_", "fraction_")) for k in arrays)
     # the ensemble's P_c is judged on the flagged sample only
     alone = calibration_error(label[:1], truth[:1], p_c[:1], min_depth=1.0, max_depth=200.0)["ece"]
     assert values["val/ensemble/ece"].item() == pytest.approx(alone.item(), rel=1e-6)

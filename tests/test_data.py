@@ -18,7 +18,7 @@ from omegaconf import OmegaConf
 import cmde.synth
 from cmde import files
 from cmde.config import CONFIG_DIR, compose
-from cmde.data.sample import check_sample, collate
+from cmde.data.sample import REGION_BITS, check_sample, collate
 from cmde.data.stereokp import StereoKP
 from cmde.data.transforms import Resize, crop, hflip, resize
 from cmde.errors import DataError
@@ -84,8 +84,11 @@ def test_sample_fields_from_sidecars(bench, sidecars) -> None:
         ref = reader.frames[i]
         seq, frame = ref.sequence, ref.frame
         assert s["meta"] == {"dataset": "synthetic", "sequence": seq, "frame": frame}
-        assert set(s) == {"image", "depth", "valid", "variance", "confidence", "ensemble", "eval_depth", "keypoints",
-                          "camera", "meta"}
+        assert set(s) == {"image", "depth", "valid", "variance", "confidence", "ensemble", "eval_depth", "regions",
+                          "keypoints", "camera", "meta"}
+        assert s["regions"].dtype == torch.int16 and s["regions"].shape == (1, 80, 96)
+        np.testing.assert_array_equal(s["regions"][0].numpy(),
+                                      files.read_mask(bench / seq / "masks" / "left" / f"{frame}.png"))
         assert s["ensemble"] is True
 
         image = s["image"]
@@ -388,6 +391,8 @@ def test_collate_pads_keypoints_with_nan(sample, with_depth) -> None:
     assert torch.isnan(batch["keypoints"][2]).all()
     assert batch["eval_depth"].shape == (3, 1, 80, 96)
     assert (batch["eval_depth"][2] == 0).all() and (batch["eval_depth"][0] > 0).any()
+    assert "regions" not in plain and batch["regions"].dtype == torch.int16
+    assert (batch["regions"][2] == -1).all() and torch.equal(batch["regions"][0], sample["regions"])  # −1: no mask
     assert batch["image"].shape == (3, 3, 80, 96) and batch["valid"].dtype == torch.bool
     assert batch["camera"]["fx"].shape == (3,)
     assert batch["meta"]["dataset"] == ["synthetic", "synthetic", "stereokp"]
@@ -446,3 +451,19 @@ def test_datamodule_from_config(tmp_path) -> None:
         assert ((batch["confidence"] > 0) & (batch["confidence"] < 1)).any()  # P_c from the sidecars
         assert (batch["depth"][~batch["valid"]] == 0).all()
         assert math.isclose(float(batch["camera"]["fx"][0]), 0.8 * 96, rel_tol=0.25)
+
+
+def test_region_masks_follow_transforms_and_their_bits_are_checked(bench, sidecars, tmp_path) -> None:
+    assert cmde.synth.ARTIFACT_BITS == REGION_BITS  # the generator writes the contract's bits
+    s = ensemble_reader(bench, sidecars)[0]
+    values = set(s["regions"].unique().tolist())
+    for out in (resize(s, 40, 48), resize(s, 160, 192), crop(s, 10, 20, 30, 40), hflip(s)):
+        assert out["regions"].dtype == torch.int16 and set(out["regions"].unique().tolist()) <= values
+        check_sample(out)
+    torch.testing.assert_close(resize(s, 160, 192)["regions"][:, ::2, ::2], s["regions"])  # nearest
+    copy = tmp_path / "bench"
+    shutil.copytree(bench, copy)
+    record = files.read_json(copy / "seq_001" / "artifacts.json")
+    files.write_json(copy / "seq_001" / "artifacts.json", record | {"mask_bits": {"smoke": 1}})
+    with pytest.raises(DataError, match=r"seq_001/artifacts.json': mask_bits \{'smoke': 1\}, expected"):
+        StereoKP(copy, split="all")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from cmde.metrics import DepthErrors, KeypointErrors, depth_errors, keypoint_errors
+from cmde.metrics import DepthErrors, KeypointErrors, RegionDepthErrors, depth_errors, keypoint_errors, region_errors
 
 
 def test_are_delta1_hand_computed_median_scaling():
@@ -160,3 +160,79 @@ def test_stage_metrics_under_ddp_when_one_shard_lacks_a_reference(tmp_path):
         assert got.keys() == expected.keys()
         for key in expected:
             assert got[key] == pytest.approx(expected[key], abs=1e-6), key
+
+
+# --------------------------------------------------------------------------- per-region errors
+def _region_case(seed: int = 3):
+    g = torch.Generator().manual_seed(seed)
+    y = 20 + 100 * torch.rand(3, 1, 10, 12, generator=g)
+    y[0, 0, :2] = 0.0  # invalid label pixels
+    p = y * (1.4 + 0.3 * torch.randn(3, 1, 10, 12, generator=g)).clamp(0.5, 3.0)
+    masks = torch.randint(0, 8, (3, 1, 10, 12), generator=g, dtype=torch.int16)  # bits 0–2 of 3 names
+    masks[1] &= 0b011  # image 1 shows no region 2
+    masks[2] = -1  # image 2 has no mask
+    return p, y, masks
+
+
+def test_region_errors_equal_an_independent_numpy_computation():
+    import numpy as np
+
+    p, y, masks = _region_case()
+    out = region_errors(p, y, masks, ("smoke", "glare", "blur"), 1.0, 150.0)
+    expected = {}
+    for name, select in [("smoke", lambda m: m & 1 > 0), ("glare", lambda m: m & 2 > 0),
+                         ("blur", lambda m: m & 4 > 0), ("clean", lambda m: m == 0)]:
+        ares, d1s = [], []
+        for i in range(2):  # image 2 has no mask
+            yi, pi, mi = y[i, 0].numpy().astype(np.float64), p[i, 0].numpy().astype(np.float64), masks[i, 0].numpy()
+            valid = (yi > 1) & (yi < 150)
+            scaled = np.clip(pi * np.median(yi[valid]) / np.median(pi[valid]), 1, 150)
+            inside = valid & select(mi)
+            if inside.any():
+                ares.append(np.mean(np.abs(yi[inside] - scaled[inside]) / yi[inside]))
+                d1s.append(np.mean(np.maximum(yi[inside] / scaled[inside], scaled[inside] / yi[inside]) < 1.25))
+        expected |= {f"{name}/are": np.mean(ares), f"{name}/delta1": np.mean(d1s)}
+    assert set(out) == set(expected)
+    for key, value in expected.items():
+        assert out[key].item() == pytest.approx(value, rel=1e-5), key
+
+
+def test_region_errors_cover_the_plain_metric_and_leave_out_unseen_regions():
+    p, y, _ = _region_case()
+    plain = depth_errors(p, y, 1.0, 150.0)
+    everywhere = torch.ones_like(y, dtype=torch.int16)  # region 0 covers every pixel
+    out = region_errors(p, y, everywhere, ("smoke", "glare"), 1.0, 150.0)
+    assert set(out) == {"smoke/are", "smoke/delta1"}  # glare and clean never shown: absent, not 0
+    assert out["smoke/are"].item() == pytest.approx(plain["are"].item(), rel=1e-6)
+    assert out["smoke/delta1"].item() == pytest.approx(plain["delta1"].item(), rel=1e-6)
+    clean = region_errors(p, y, torch.zeros_like(everywhere), ("smoke",), 1.0, 150.0)
+    assert clean["clean/are"].item() == pytest.approx(plain["are"].item(), rel=1e-6)
+    assert region_errors(p, y, torch.full_like(everywhere, -1), ("smoke",), 1.0, 150.0) == {}
+
+
+def test_region_metric_accumulates_batches_like_one_shot():
+    p, y, masks = _region_case()
+    metric = RegionDepthErrors(("smoke", "glare", "blur"), 1.0, 150.0)
+    for i in range(3):
+        metric.update(p[i:i + 1], y[i:i + 1], masks[i:i + 1])
+    once = region_errors(p, y, masks, ("smoke", "glare", "blur"), 1.0, 150.0)
+    got = metric.compute()
+    assert set(got) == set(once)
+    for key in once:
+        assert got[key].item() == pytest.approx(once[key].item(), rel=1e-6)
+
+
+def test_stage_metrics_report_the_regions_a_split_shows():
+    from cmde.data.sample import REGIONS
+    from cmde.module import StageMetrics
+
+    p, y, masks = _region_case()
+    masks[masks >= 0] &= 0b010  # smoke (bit 1 of REGIONS) or clean only
+    batch = {"depth": y, "eval_depth": y, "regions": masks, "valid": y > 0, "confidence": torch.ones_like(y),
+             "ensemble": torch.tensor([False] * 3)}
+    metrics = StageMetrics("test", 1.0, 150.0, "median")
+    metrics.update({"depth": p}, batch)
+    values = metrics.compute()
+    assert {"test/true/smoke/are", "test/true/clean/delta1"} <= set(values)
+    assert not any(k.startswith(("test/true/specular", "test/true/instrument")) for k in values)
+    assert values["test/true/smoke/are"] == region_errors(p, y, masks, REGIONS, 1.0, 150.0)["smoke/are"]

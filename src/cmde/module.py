@@ -2,8 +2,10 @@
 
 Logs ``train/*`` every step, ``val/*`` and ``test/*`` per epoch: the loss terms, ARE and δ1
 against the training label (``val/are``) and, where samples carry ``eval_depth`` (the
-synthetic true depth), against it too (``val/true/are``), keypoint MAE and Acc@2mm; plus image
-panels (RGB, label depth, predicted depth, label confidence, predicted confidence, error).
+synthetic true depth), against it too (``val/true/are``) and, where they carry artifact masks,
+inside each artifact and in clean pixels (``val/true/smoke/are``, ``val/true/clean/are``),
+keypoint MAE and Acc@2mm; plus image panels (RGB, label depth, predicted depth, label
+confidence, predicted confidence, error).
 
 Confidence quality (AUSE/AURG for abs_rel, RMSE and outlier rate, ECE, Spearman ρ of
 confidence with error; Poggi et al. 2020) is logged for the confidence head's P̂ against the
@@ -23,8 +25,9 @@ from torch import nn
 from torchmetrics import MetricCollection
 
 from cmde.losses import ConfidenceAwareLoss
+from cmde.data.sample import REGIONS
 from cmde.metrics import (CalibrationError, ConfidenceErrorSpearman, DepthErrors, KeypointErrors,
-                          SparsificationErrors)
+                          RegionDepthErrors, SparsificationErrors)
 from cmde.models import DepthAnything, load_depth_anything
 from cmde.optim import one_cycle
 
@@ -43,6 +46,9 @@ class StageMetrics(nn.Module):
 
     * ``label`` — ARE, δ1 against the training label (``<stage>/are``);
     * ``true`` — the same against ``eval_depth`` where samples have it (``<stage>/true/are``);
+    * ``regions`` — the same inside each artifact region and in clean pixels, where samples have
+      ``eval_depth`` and ``regions`` (``<stage>/true/smoke/are``, ``<stage>/true/clean/delta1``);
+      a region the split never shows is absent;
     * ``keypoints`` — keypoint MAE and Acc@2mm (``<stage>/kp_mae``);
     * ``head`` — confidence quality of the confidence head's P̂ against the best reference each
       sample has (its ``eval_depth``, else its label) (``<stage>/ch/*``);
@@ -62,18 +68,21 @@ class StageMetrics(nn.Module):
         lo, hi = min_depth, max_depth  # ``stage`` is the key prefix: "val", or "val/<dataset>" per dataset
         self.label = MetricCollection([DepthErrors(lo, hi, alignment)], prefix=f"{stage}/")
         self.true = MetricCollection([DepthErrors(lo, hi, alignment)], prefix=f"{stage}/true/")
+        self.regions = MetricCollection([RegionDepthErrors(REGIONS, lo, hi, alignment)], prefix=f"{stage}/true/")
         self.keypoints = MetricCollection([KeypointErrors()], prefix=f"{stage}/")
         self.head = confidence_quality(lo, hi, alignment, f"{stage}/ch/")
         self.ensemble = confidence_quality(lo, hi, alignment, f"{stage}/ensemble/")
 
     def collections(self) -> list[MetricCollection]:
-        return [self.label, self.true, self.keypoints, self.head, self.ensemble]
+        return [self.label, self.true, self.regions, self.keypoints, self.head, self.ensemble]
 
     def update(self, out: dict, batch: dict) -> None:
         depth = out["depth"].float()
         self.label.update(depth, batch["depth"])
         if "eval_depth" in batch:
             self.true.update(depth, batch["eval_depth"])
+            if "regions" in batch:
+                self.regions.update(depth, batch["eval_depth"], batch["regions"])
         if "keypoints" in batch:
             self.keypoints.update(depth, batch["keypoints"])
         if "confidence" in out:

@@ -76,6 +76,7 @@ class FrameRef:
     right: Path | None = None
     depth: Path | None = None
     eval_depth: Path | None = None
+    regions: Path | None = None  # 8-bit mask of REGIONS bits
 
 
 class DepthReader(Dataset):
@@ -327,6 +328,12 @@ class DepthReader(Dataset):
         if ref.eval_depth is not None:
             ev = self.depth_map(ref, ref.eval_depth, shape)
             sample["eval_depth"] = plane(np.where(self._in_range(ev), ev, 0.0).astype(np.float32))
+        if ref.regions is not None:
+            regions = files.read_mask(ref.regions)
+            if regions.shape != shape:
+                raise DataError(f"mask '{ref.regions}': {regions.shape[1]}×{regions.shape[0]}, expected the image's "
+                                f"{shape[1]}×{shape[0]}")
+            sample["regions"] = plane(regions.astype(np.int16))
         kp = self.keypoints(ref)
         if kp is not None:
             sample["keypoints"] = torch.from_numpy(np.asarray(kp, np.float32).reshape(-1, 3))

@@ -13,14 +13,16 @@ confidence     float32 [1, H, W]            P_c for the run's σ (:mod:`cmde.lab
 ensemble       bool                         True when variance and confidence come from an
                                             ensemble sidecar, False when the dataset has none
 eval_depth     float32 [1, H, W] (optional) separate evaluation reference (synthetic true depth)
+regions        int16 [1, H, W] (optional)   artifact bit mask of the image: bit i set where region
+                                            ``REGIONS[i]`` is (0: clean; −1: no mask, batch fill)
 keypoints      float32 [N, 3] (optional)    (u, v, Z mm) of triangulated instrument keypoints
 camera         dict of float                fx, fy, cx, cy (px), baseline_mm
 meta           dict of str                  dataset, sequence, frame
 =============  ===========================  ==================================================
 
 :func:`collate` batches samples; keypoints are padded with NaN rows to the batch's largest N,
-and a missing optional field is filled (eval_depth with zeros = invalid) only when some other
-sample of the batch has it.
+and a missing optional field is filled (eval_depth with zeros = invalid, regions with −1 = no
+mask) only when some other sample of the batch has it.
 """
 
 from __future__ import annotations
@@ -33,11 +35,14 @@ from torch.utils.data import default_collate
 
 from cmde.geometry import CAMERA_FIELDS, Camera
 
-IMAGE_FIELDS = ("image", "depth", "valid", "variance", "confidence", "eval_depth")  # all [C, H, W]
+IMAGE_FIELDS = ("image", "depth", "valid", "variance", "confidence", "eval_depth", "regions")  # all [C, H, W]
+REGIONS = ("specular", "smoke", "motion_blur", "defocus", "smudge", "exposure", "noise", "instrument")
+REGION_BITS = {name: 1 << i for i, name in enumerate(REGIONS)}  # the synthetic benchmark's mask bits
 
 
 class _Optional(TypedDict, total=False):
     eval_depth: torch.Tensor
+    regions: torch.Tensor
     keypoints: torch.Tensor
 
 
@@ -53,7 +58,7 @@ class Sample(_Optional):
 
 
 _DTYPES = {"image": torch.float32, "depth": torch.float32, "valid": torch.bool, "variance": torch.float32,
-           "confidence": torch.float32, "eval_depth": torch.float32}
+           "confidence": torch.float32, "eval_depth": torch.float32, "regions": torch.int16}
 _CHANNELS = {"image": 3}
 REQUIRED = ("image", "depth", "valid", "variance", "confidence", "ensemble", "camera", "meta")
 
@@ -98,4 +103,7 @@ def collate(samples: list[dict]) -> dict:
     if "eval_depth" in batch_keys:
         for s in samples:
             s.setdefault("eval_depth", torch.zeros_like(s["depth"]))
+    if "regions" in batch_keys:
+        for s in samples:
+            s.setdefault("regions", torch.full_like(s["depth"], -1, dtype=torch.int16))
     return default_collate(samples)

@@ -7,6 +7,8 @@
     ROOT/SEQ/left/NNNNNN.png             rectified left RGB (right/ the same names)
     ROOT/SEQ/depth/NNNNNN.{png,tiff}     label depth (uint16 mm × depth_scale, or float32 mm), optional
     ROOT/SEQ/gt_depth/NNNNNN.tiff        evaluation reference depth (float32 mm), optional
+    ROOT/SEQ/masks/left/NNNNNN.png       8-bit artifact mask (bits: cmde.data.sample.REGION_BITS), optional
+    ROOT/SEQ/artifacts.json              {"mask_bits": {name: bit}, ...}: must equal REGION_BITS if masks exist
     ROOT/SEQ/keypoints.json              {"names": [...], "frames": {"NNNNNN": {"left": [[u, v] | null, ...],
                                           "right": [...], "xyz_mm": [...] (optional)}}}
 
@@ -16,10 +18,14 @@ triangulating them with the calibration.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from cmde import files
 from cmde.data.base import IMAGE_SUFFIXES, DepthReader, FrameRef, find
+from cmde.data.sample import REGION_BITS
+from cmde.errors import DataError
 from cmde.files.images import DEPTH_SUFFIXES
 from cmde.geometry import Camera, triangulate
 
@@ -36,12 +42,26 @@ class StereoKP(DepthReader):
         refs = []
         for seq in self.sequences:
             folder = self.root / seq
+            masks = self.region_masks(folder)
             for left in self.images_in(folder / "left"):
                 refs.append(FrameRef(sequence=seq, frame=left.stem, left=left,
                                      right=find(folder / "right", left.stem, IMAGE_SUFFIXES),
                                      depth=find(folder / "depth", left.stem, DEPTH_SUFFIXES),
-                                     eval_depth=find(folder / "gt_depth", left.stem, DEPTH_SUFFIXES)))
+                                     eval_depth=find(folder / "gt_depth", left.stem, DEPTH_SUFFIXES),
+                                     regions=find(masks, left.stem, (".png",)) if masks else None))
         return refs
+
+    @staticmethod
+    def region_masks(folder: Path) -> Path | None:
+        """The sequence's mask folder, if it has one whose bits mean what the contract says."""
+        if not (folder / "masks" / "left").is_dir():
+            return None
+        path = folder / "artifacts.json"
+        bits = files.read_json(path).get("mask_bits") if path.is_file() else None
+        if bits != REGION_BITS:
+            raise DataError(f"'{path}': mask_bits {bits}, expected {REGION_BITS} for the masks in "
+                            f"'{folder / 'masks' / 'left'}'")
+        return folder / "masks" / "left"
 
     def camera(self, ref: FrameRef) -> Camera:
         if ref.sequence not in self._cameras:

@@ -1,8 +1,8 @@
 """Transforms on a Sample: every field moves together.
 
-* Images are resampled bilinearly (antialiased when shrinking); label and evaluation depth and
-  the valid mask by nearest neighbour, so depths are never blended across an edge or with the
-  0 of an invalid pixel.
+* Images are resampled bilinearly (antialiased when shrinking); label and evaluation depth, the
+  valid mask and the region masks by nearest neighbour, so depths are never blended across an
+  edge or with the 0 of an invalid pixel.
 * Resizing by (sx, sy) scales fx, cx by sx and fy, cy by sy, keypoint u by sx and v by sy,
   and the disparity variance by sx² (disparity is horizontal). P_c is resampled as it is:
   σ_eff scales with the image too, so P_c does not change with resolution.
@@ -27,13 +27,12 @@ import torch.nn.functional as F
 from cmde.data.sample import IMAGE_FIELDS
 from cmde.errors import ConfigError
 
-_NEAREST = {"depth", "valid", "eval_depth"}
+_NEAREST = {"depth", "valid", "eval_depth", "regions"}
 
 
 def _resize_field(key: str, t: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     if key in _NEAREST:
-        out = F.interpolate(t[None].float(), size=size, mode="nearest-exact")[0]
-        return out.bool() if t.dtype == torch.bool else out
+        return F.interpolate(t[None].float(), size=size, mode="nearest-exact")[0].to(t.dtype)
     shrink = size[0] < t.shape[-2] or size[1] < t.shape[-1]
     return F.interpolate(t[None], size=size, mode="bilinear", align_corners=False, antialias=shrink)[0]
 

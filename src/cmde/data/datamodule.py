@@ -43,12 +43,14 @@ class ReaderDataModule(L.LightningDataModule):
         self.depth_range = None if depth_range is None else tuple(float(d) for d in depth_range)
         self.prepare, self.confidence = prepare, confidence
 
-    def make_reader(self, split: str, transform: Callable | None = None) -> DepthReader:
-        """The reader of ``split`` ("all" for every frame) with this dataset's roots, range and P_c rule."""
+    def make_reader(self, split: str, transform: Callable | None = None, **kwargs) -> DepthReader:
+        """The reader of ``split`` ("all" for every frame) with this dataset's roots, range and P_c
+        rule; ``kwargs`` override the config's reader arguments (e.g. ``label="ensemble"``)."""
         given = {} if self.confidence is None else {"confidence": self.confidence}
         if self.depth_range is not None:
             given |= {"min_depth": self.depth_range[0], "max_depth": self.depth_range[1]}
-        return self.reader(root=self.root, sidecar_root=self.sidecar_root, split=split, transform=transform, **given)
+        return self.reader(root=self.root, sidecar_root=self.sidecar_root, split=split, transform=transform,
+                           **given | kwargs)
 
     def prepare_data(self) -> None:
         if self.prepare is not None:

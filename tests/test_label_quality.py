@@ -1,0 +1,150 @@
+"""``python -m cmde.label_quality``: per-region label statistics on a tiny generated benchmark
+with real SGBM sidecars, each number recomputed here with numpy from the files."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+
+import cmde.synth
+from cmde import files
+from cmde.config import CONFIG_DIR
+from cmde.data.sample import REGION_BITS
+from cmde.data.stereokp import StereoKP
+from cmde.errors import DataError
+from cmde.geometry import disparity_to_depth
+from cmde.label_confidence import ConfidenceRule
+from cmde.label_quality import label_quality
+from cmde.prepare import ensure_sidecars
+
+LO, HI = 1.0, 200.0
+RULE = ConfidenceRule(0.7, 640.0)
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("lq") / "bench"
+    config = cmde.synth.SynthConfig(sequences=2, frames=3, width=96, height=80, seed=4,
+                                    artifacts={"smoke": 0.7, "specular": 0.7})
+    cmde.synth.generate(root, config)
+    sidecars = root.parent / "sidecars"
+    reader = StereoKP(root, split="all", sidecar_root=sidecars, label="ensemble", max_depth=HI)
+    ensure_sidecars(reader, instantiate(OmegaConf.load(CONFIG_DIR / "ensemble" / "sgbm.yaml")))
+    return root, sidecars
+
+
+def _pixels(root: Path, sidecars: Path):
+    """Per frame, straight from the files: label, P_c, true depth, mask."""
+    scale = files.read_manifest(sidecars)["disparity_scale"]
+    for seq in sorted(p for p in root.iterdir() if p.name.startswith("seq_")):
+        cam = files.read_calibration(seq / "calibration.yaml")
+        for left in sorted((seq / "left").iterdir()):
+            side = files.read_sidecar(sidecars / seq.name / "left" / f"{left.stem}.png", scale)
+            label = disparity_to_depth(side["disparity_mean"], cam["fx"], cam["baseline_mm"])
+            variance = np.minimum(side["disparity_var"], files.VAR_MAX)
+            p_c = np.exp(-variance / (2 * (0.7 * 96 / 640) ** 2))
+            yield (label, p_c, files.read_depth(seq / "gt_depth" / f"{left.stem}.tiff"),
+                   files.read_mask(seq / "masks" / "left" / f"{left.stem}.png"))
+
+
+def _ause_abs_rel(err: np.ndarray, conf: np.ndarray) -> tuple[float, float]:
+    """(AUSE, AURG) of one image: remove ⌊2i·n/100⌋ least confident (or largest-error) pixels."""
+    n = err.size
+    kept = n - (np.arange(50) * 2 * n) // 100
+
+    def curve(order):
+        means = np.cumsum(err[order])[kept - 1] / kept
+        return np.append(means, 0.0)
+
+    by_conf, oracle = curve(np.argsort(-conf, kind="stable")), curve(np.argsort(err, kind="stable"))
+    area = np.trapezoid(by_conf, dx=0.02)
+    return area - np.trapezoid(oracle, dx=0.02), err.mean() - area
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
+    ends = np.cumsum(counts)
+    return (ends - (counts - 1) / 2)[inverse]
+
+
+def test_every_number_matches_numpy(bench):
+    root, sidecars = bench
+    reader = StereoKP(root, split="all", sidecar_root=sidecars, label="ensemble", min_depth=LO, max_depth=HI,
+                      confidence=RULE)
+    rows = label_quality(reader)
+    assert list(rows)[:2] == ["all", "clean"] and {"smoke", "specular"} <= set(rows)
+    assert "motion_blur" not in rows  # never rendered: absent, not zero
+    frames = list(_pixels(root, sidecars))
+    total = sum(((y > LO) & (y < HI)).sum() for _, _, y, _ in frames)
+    for name, select in [("all", lambda m: np.ones_like(m, bool)), ("clean", lambda m: m == 0),
+                         ("smoke", lambda m: m & REGION_BITS["smoke"] > 0)]:
+        errs, confs, inside_n, covered_n, ause, aurg, rho = [], [], 0, 0, [], [], []
+        for label, p_c, y, mask in frames:
+            inside = (y > LO) & (y < HI) & select(mask)
+            covered = inside & (label > LO) & (label < HI)
+            inside_n, covered_n = inside_n + inside.sum(), covered_n + covered.sum()
+            if not covered.any():
+                continue
+            e = np.abs(y[covered].astype(np.float64) - label[covered]) / y[covered]
+            errs.append(e)
+            confs.append(p_c[covered])
+            a, g = _ause_abs_rel(e, p_c[covered].astype(np.float64))
+            ause.append(a)
+            aurg.append(g)
+            rc, re = _ranks(p_c[covered].astype(np.float32)), _ranks(e.astype(np.float64))
+            rc, re = rc - rc.mean(), re - re.mean()
+            rho.append((rc * re).sum() / np.sqrt((rc ** 2).sum() * (re ** 2).sum()))
+        err, conf = np.concatenate(errs), np.concatenate(confs)
+        row = rows[name]
+        expected = {"share": inside_n / total, "coverage": covered_n / inside_n, "abs_rel_mean": err.mean(),
+                    "abs_rel_median": np.median(err), "outlier_share": (err > 0.1).mean(),
+                    "confidence_mean": conf.mean(), "ause_abs_rel": np.mean(ause), "aurg_abs_rel": np.mean(aurg),
+                    "spearman": np.mean(rho)}
+        expected["oracle_gain_share"] = expected["aurg_abs_rel"] / (expected["aurg_abs_rel"] + expected["ause_abs_rel"])
+        for key, value in expected.items():
+            assert row[key] == pytest.approx(value, rel=2e-4, abs=1e-6), (name, key)
+    assert rows["smoke"]["abs_rel_mean"] > rows["clean"]["abs_rel_mean"]  # the benchmark's premise
+
+
+def test_the_command_writes_table_json_and_plot(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "cmde.label_quality", "data=synthetic_smoke",
+                           f"paths.log_dir={tmp_path}", f"out={tmp_path / 'lq'}", "split=val", "num_workers=0"],
+                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    record = json.loads((tmp_path / "lq" / "label_quality.json").read_text())
+    assert record["split"] == "val" and record["frames"] == 4 and record["sigma"] == 0.7
+    assert list(record["regions"])[:2] == ["all", "clean"]
+    text = (tmp_path / "lq" / "label_quality.md").read_text()
+    assert text.splitlines()[2].startswith("| region | pixels % | coverage % | abs_rel mean |")
+    assert "| all | 100.0 |" in text and text.strip() in proc.stdout
+    assert (tmp_path / "lq" / "label_error_vs_confidence.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("override, message", [
+    ("split=holdout", "split='holdout': expected all or one of ['test', 'train', 'val']"),
+    ("outlier=0", "outlier=0: expected an abs_rel threshold"),
+    ("data=mix", "data=mix: judge one dataset's labels at a time"),
+])
+def test_bad_options_are_one_line(tmp_path, override, message):
+    proc = subprocess.run([sys.executable, "-m", "cmde.label_quality", "data=synthetic_smoke", override,
+                           f"paths.log_dir={tmp_path}"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_a_dataset_without_reference_depth_is_named(bench, tmp_path):
+    import shutil
+
+    root, sidecars = bench
+    shutil.copytree(root, tmp_path / "bench")
+    for gt in (tmp_path / "bench").glob("seq_*/gt_depth"):
+        shutil.rmtree(gt)
+    reader = StereoKP(tmp_path / "bench", split="all", sidecar_root=sidecars, label="ensemble", max_depth=HI)
+    with pytest.raises(DataError, match="no reference depth"):
+        label_quality(reader)

@@ -20,5 +20,6 @@ data:
   confidence: ${confidence}     # the run's P_c rule (σ, W_ref) goes to the readers
 seed: 42
 test: true                      # test the best checkpoint after training
+calibrate: true                 # fit the confidence head's post-hoc calibration on val (cmde.calibrate)
 ckpt_path: null                 # resume from a Lightning checkpoint
 optimized_metric: val/are       # returned to Hydra sweepers

@@ -1,5 +1,6 @@
 """Shared fixtures."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -20,7 +21,8 @@ def one_thread():
 
 @pytest.fixture(scope="session")
 def smoke_checkpoints(tmp_path_factory) -> dict[bool, Path]:
-    """``last.ckpt`` of two real one-epoch smoke runs, with (True) and without (False) the confidence head."""
+    """The best checkpoints of two real one-epoch smoke runs, with (True, its head calibrated) and
+    without (False) the confidence head."""
     tmp = tmp_path_factory.mktemp("smoke")
     proc = subprocess.run([sys.executable, str(Path(__file__).resolve().parents[1] / "train.py"), "-m",
                            "experiment=smoke", f"paths.log_dir={tmp}", "trainer.enable_progress_bar=false",
@@ -28,4 +30,5 @@ def smoke_checkpoints(tmp_path_factory) -> dict[bool, Path]:
                           capture_output=True, text=True, timeout=900, cwd=tmp)
     assert proc.returncode == 0, proc.stderr[-3000:]
     (sweep,) = (tmp / "train" / "multiruns").iterdir()
-    return {True: sweep / "0" / "checkpoints" / "last.ckpt", False: sweep / "1" / "checkpoints" / "last.ckpt"}
+    return {ch: Path(json.loads((sweep / job / "metrics.json").read_text())["checkpoint"])
+            for ch, job in ((True, "0"), (False, "1"))}

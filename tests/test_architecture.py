@@ -25,10 +25,10 @@ LAYERS = [
     ("data readers", ["cmde.data", "cmde.synth"]),
     ("stereo matchers, depth models", ["cmde.stereo", "cmde.models"]),
     ("losses, metrics", ["cmde.losses", "cmde.metrics"]),
-    ("LightningModules", ["cmde.module"]),
+    ("LightningModules", ["cmde.module", "cmde.calibrate"]),
     ("builder", ["cmde.prepare"]),
     ("entry points", ["cmde.train", "cmde.evaluate", "cmde.confidence", "cmde.synth.__main__", "cmde.stereo.train",
-                      "cmde.data.check", "cmde.report", "cmde.predict", "cmde.export"]),
+                      "cmde.data.check", "cmde.report", "cmde.predict", "cmde.export", "cmde.label_quality"]),
 ]
 
 

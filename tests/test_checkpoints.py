@@ -144,11 +144,13 @@ def test_metric_mode_loads_same_weights_with_fresh_confidence_head(vits_file, vi
 def test_own_save_with_confidence_head_round_trips(tmp_path):
     torch.manual_seed(0)
     model = DepthAnything("tiny", confidence_head=True)
+    model.confidence_head.calibration.copy_(torch.tensor([2.0, -1.0]))  # a fitted post-hoc calibration
     torch.save({"state_dict": {f"net.{k}": v for k, v in model.state_dict().items()}}, tmp_path / "own.ckpt")
     loaded = load_depth_anything(tmp_path / "own.ckpt", encoder="tiny", output="metric", max_depth=200.0,
                                  confidence_head=True)
     assert torch.equal(loaded.confidence_head.conv1.weight, model.confidence_head.conv1.weight)
-    with pytest.raises(DataError, match="unexpected keys: confidence_head.conv1.bias"):
+    assert loaded.confidence_head.calibration.tolist() == [2.0, -1.0]
+    with pytest.raises(DataError, match="unexpected keys: confidence_head.calibration, confidence_head.conv1.bias"):
         load_depth_anything(tmp_path / "own.ckpt", encoder="tiny")  # head in file, not requested
 
 

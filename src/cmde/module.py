@@ -24,20 +24,35 @@ from matplotlib import colormaps
 from torch import nn
 from torchmetrics import MetricCollection
 
-from cmde.losses import ConfidenceAwareLoss
 from cmde.data.sample import REGIONS
+from cmde.losses import ConfidenceAwareLoss
 from cmde.metrics import (CalibrationError, ConfidenceErrorSpearman, DepthErrors, KeypointErrors,
                           RegionDepthErrors, SparsificationErrors)
 from cmde.models import DepthAnything, load_depth_anything
 from cmde.optim import one_cycle
 
 
-def confidence_quality(min_depth: float, max_depth: float, alignment: str, prefix: str) -> MetricCollection:
-    """AUSE/AURG, ECE and Spearman ρ of a confidence map (``update(pred, target, confidence, mask)``)."""
+def confidence_ranking(min_depth: float, max_depth: float, alignment: str, prefix: str) -> MetricCollection:
+    """AUSE/AURG and Spearman ρ of a confidence map (``update(pred, target, confidence, mask)``):
+    they depend only on its ranking."""
     return MetricCollection([SparsificationErrors(min_depth, max_depth, alignment, return_curves=True),
-                             CalibrationError(min_depth=min_depth, max_depth=max_depth, alignment=alignment),
-                             ConfidenceErrorSpearman(min_depth, max_depth, alignment)],
-                            prefix=prefix, compute_groups=False)
+                             ConfidenceErrorSpearman(min_depth, max_depth, alignment)], prefix=prefix,
+                            compute_groups=False)
+
+
+def confidence_calibration(min_depth: float, max_depth: float, alignment: str, prefix: str) -> MetricCollection:
+    """ECE and reliability bins of a confidence in [0, 1] (``update(pred, target, confidence, mask)``)."""
+    return MetricCollection([CalibrationError(min_depth=min_depth, max_depth=max_depth, alignment=alignment)],
+                            prefix=prefix)
+
+
+def head_reference(batch: dict) -> torch.Tensor:
+    """What the confidence head is judged against, per sample: its ``eval_depth`` where it has
+    one (collate fills a missing one with zeros), else its label."""
+    if "eval_depth" not in batch:
+        return batch["depth"]
+    has_eval = (batch["eval_depth"] > 0).flatten(1).any(1).view(-1, 1, 1, 1)
+    return torch.where(has_eval, batch["eval_depth"], batch["depth"])
 
 
 class StageMetrics(nn.Module):
@@ -50,8 +65,11 @@ class StageMetrics(nn.Module):
       ``eval_depth`` and ``regions`` (``<stage>/true/smoke/are``, ``<stage>/true/clean/delta1``);
       a region the split never shows is absent;
     * ``keypoints`` — keypoint MAE and Acc@2mm (``<stage>/kp_mae``);
-    * ``head`` — confidence quality of the confidence head's P̂ against the best reference each
-      sample has (its ``eval_depth``, else its label) (``<stage>/ch/*``);
+    * ``head``, ``head_calibration``, ``head_raw`` — confidence quality of the confidence head
+      against the best reference each sample has (its ``eval_depth``, else its label): the
+      ranking of its logits (AUSE/AURG, Spearman; a post-hoc calibration cannot change it) and the
+      calibration of its P̂ (``<stage>/ch/*``), and of sigmoid(logits), the head before its
+      post-hoc calibration (``<stage>/ch_raw/ece``, bins);
     * ``ensemble`` — confidence quality of the ensemble's P_c as a confidence of the label itself,
       against ``eval_depth``, on samples whose ``ensemble`` flag is set (``<stage>/ensemble/*``).
 
@@ -70,11 +88,15 @@ class StageMetrics(nn.Module):
         self.true = MetricCollection([DepthErrors(lo, hi, alignment)], prefix=f"{stage}/true/")
         self.regions = MetricCollection([RegionDepthErrors(REGIONS, lo, hi, alignment)], prefix=f"{stage}/true/")
         self.keypoints = MetricCollection([KeypointErrors()], prefix=f"{stage}/")
-        self.head = confidence_quality(lo, hi, alignment, f"{stage}/ch/")
-        self.ensemble = confidence_quality(lo, hi, alignment, f"{stage}/ensemble/")
+        self.head = confidence_ranking(lo, hi, alignment, f"{stage}/ch/")
+        self.head_calibration = confidence_calibration(lo, hi, alignment, f"{stage}/ch/")
+        self.head_raw = confidence_calibration(lo, hi, alignment, f"{stage}/ch_raw/")
+        self.ensemble = confidence_ranking(lo, hi, alignment, f"{stage}/ensemble/")
+        self.ensemble_calibration = confidence_calibration(lo, hi, alignment, f"{stage}/ensemble/")
 
     def collections(self) -> list[MetricCollection]:
-        return [self.label, self.true, self.regions, self.keypoints, self.head, self.ensemble]
+        return [self.label, self.true, self.regions, self.keypoints, self.head, self.head_calibration, self.head_raw,
+                self.ensemble, self.ensemble_calibration]
 
     def update(self, out: dict, batch: dict) -> None:
         depth = out["depth"].float()
@@ -86,14 +108,16 @@ class StageMetrics(nn.Module):
         if "keypoints" in batch:
             self.keypoints.update(depth, batch["keypoints"])
         if "confidence" in out:
-            reference = batch["depth"]
-            if "eval_depth" in batch:  # per sample: collate fills a missing eval_depth with zeros
-                has_eval = (batch["eval_depth"] > 0).flatten(1).any(1).view(-1, 1, 1, 1)
-                reference = torch.where(has_eval, batch["eval_depth"], batch["depth"])
-            self.head.update(depth, reference, out["confidence"].float())
+            reference = head_reference(batch)
+            logits = out.get("confidence_logits")
+            self.head.update(depth, reference, (out["confidence"] if logits is None else logits).float())
+            self.head_calibration.update(depth, reference, out["confidence"].float())
+            if logits is not None:
+                self.head_raw.update(depth, reference, torch.sigmoid(logits.float()))
         if "eval_depth" in batch and batch["ensemble"].any():
             mask = batch["valid"] & batch["ensemble"].view(-1, 1, 1, 1)
             self.ensemble.update(batch["depth"], batch["eval_depth"], batch["confidence"], mask)
+            self.ensemble_calibration.update(batch["depth"], batch["eval_depth"], batch["confidence"], mask)
 
     def compute(self) -> dict[str, torch.Tensor]:
         collections = self.collections()

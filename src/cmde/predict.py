@@ -2,7 +2,7 @@
 ``python -m cmde.predict ckpt=PATH input=IMAGE|DIR|VIDEO [out=DIR]``.
 
 ``ckpt`` is a cmde training checkpoint (``checkpoints/*.ckpt``: metric depth in mm, and the
-confidence head's P̂ if it has one) or an official ``depth_anything_vit{s,b,l}14.pth``
+confidence head's P̂ if it has one — calibrated in a run's best checkpoint, :mod:`cmde.calibrate`) or an official ``depth_anything_vit{s,b,l}14.pth``
 (relative inverse depth, no confidence). Files are read with ``weights_only=True``. ``input`` is
 an image, a folder of images (PNG/JPEG, name order) or a video (anything OpenCV reads: mp4,
 avi, mov, mkv). Frames go through the model in batches (``batch_size``) with a progress bar.
@@ -173,6 +173,10 @@ def predict(ckpt: str, source: Path, out: Path, batch_size: int = 4, size: int |
     has_head = model.confidence_head is not None
     if not has_head:
         warnings.warn(f"'{ckpt}' has no confidence head: depth only, no confidence outputs", stacklevel=3)
+    elif model.confidence_head.calibration.tolist() == [1.0, 0.0]:
+        warnings.warn(f"'{ckpt}': the confidence head has no post-hoc calibration (P̂ tracks P_c, not the chance "
+                      "that the depth is right); the best checkpoint of a run (metrics.json: checkpoint) holds it",
+                      stacklevel=3)
     size = size if size is not None or metric else 518
     stream, count, video_fps = frames(source)
     is_video = video_fps is not None

@@ -1,4 +1,6 @@
-"""Training: config → datamodule, module, trainer → fit, validate and test the best checkpoint;
+"""Training: config → datamodule, module, trainer → fit, validate the best checkpoint, fit the
+confidence head's post-hoc calibration on the validation split (stored in the best checkpoint;
+``calibrate=false`` skips it), test the calibrated model;
 write ``metrics.json`` (final metrics, the overrides, the resolved config) and ``curves.json``
 (the test split's sparsification curves and reliability bins) into the run directory, log the
 run's hyper-parameters with its final metrics for TensorBoard's HPARAMS tab, and print the run
@@ -10,15 +12,17 @@ import math
 from pathlib import Path
 
 import lightning as L
+import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from cmde import files
+from cmde.calibrate import calibration_pixels, fit_platt
 from cmde.config import instantiate_trainer
 
 HEADLINE = [("are", "ARE"), ("delta1", "δ1"), ("true/are", "ARE true"), ("true/delta1", "δ1 true"),
-            ("kp_mae", "kp MAE mm"), ("kp_acc2mm", "Acc@2mm"), ("ch/ece", "CH ECE")]
+            ("kp_mae", "kp MAE mm"), ("kp_acc2mm", "Acc@2mm"), ("ch/ece", "CH ECE"), ("ch_raw/ece", "CH ECE raw")]
 HPARAMS = ("data.name", "model.encoder", "model.ch", "loss.cal", "confidence.sigma", "confidence.w_ref", "seed",
            "model.lr", "trainer.max_epochs")
 
@@ -55,6 +59,26 @@ def summary(out_dir: Path, results: dict) -> str:
     return "\n".join(lines)
 
 
+def calibrate_head(module, datamodule, trainer, checkpoint: str) -> dict[str, float]:
+    """Fit the confidence head's post-hoc calibration (:mod:`cmde.calibrate`) on the validation
+    split with the module's current (best) weights, set it, and store it in ``checkpoint``."""
+    head = module.net.confidence_head
+    device = trainer.strategy.root_device
+    module.to(device).eval()
+    loaders = datamodule.val_dataloader()
+    batches = (b for loader in (loaders if isinstance(loaders, list) else [loaders]) for b in loader)
+    lo, hi = module.hparams.depth_range
+    logits, events = calibration_pixels(module.net, batches, lo, hi, module.hparams.alignment, device,
+                                        trainer.precision_plugin.forward_context)
+    a, b = fit_platt(logits, events)
+    head.calibration.copy_(torch.tensor([a, b]))
+    if trainer.is_global_zero and checkpoint:
+        saved = torch.load(checkpoint, map_location="cpu", weights_only=False)  # our own file
+        saved["state_dict"]["net.confidence_head.calibration"] = head.calibration.detach().cpu().clone()
+        files.atomic_write(checkpoint, lambda tmp: torch.save(saved, tmp))
+    return {"a": a, "b": b, "pixels": len(logits), "val_event_rate": float(events.mean())}
+
+
 def train(cfg: DictConfig) -> float | None:
     L.seed_everything(cfg.seed, workers=True)
     out_dir = Path(cfg.paths.output_dir)
@@ -65,8 +89,10 @@ def train(cfg: DictConfig) -> float | None:
     best = trainer.checkpoint_callback.best_model_path if trainer.checkpoint_callback else ""
     ckpt = best or None
     results = {"val": _scalars(trainer.validate(module, datamodule=datamodule, ckpt_path=ckpt, verbose=False))}
+    if cfg.get("calibrate", True) and module.net.confidence_head is not None:  # module now holds the best weights
+        results["calibration"] = calibrate_head(module, datamodule, trainer, best)
     if cfg.get("test", True):
-        results["test"] = _scalars(trainer.test(module, datamodule=datamodule, ckpt_path=ckpt, verbose=False))
+        results["test"] = _scalars(trainer.test(module, datamodule=datamodule, verbose=False))
     results |= {"checkpoint": best, "epochs": trainer.current_epoch, "steps": trainer.global_step,
                 "overrides": _overrides(), "config": OmegaConf.to_container(cfg, resolve=True)}
     if trainer.is_global_zero:

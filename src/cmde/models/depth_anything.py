@@ -166,7 +166,8 @@ class DPTHead(nn.Module):
 # --------------------------------------------------------------------------- model
 class DepthAnything(nn.Module):
     """Image in [0, 1], B×3×H×W (H, W multiples of 14) → {"depth": B×1×H×W} plus, with the
-    confidence head, "confidence" (P̂ in (0, 1)) and its "confidence_logits".
+    confidence head, "confidence" (P̂ in (0, 1), after the head's calibration) and its raw
+    "confidence_logits".
 
     ``encoder``: vits / vitb / vitl (official) or tiny (CPU). ``confidence_head`` adds the
     paper's CH. ``output``: "metric" (mm, ``max_depth·sigmoid``) or "relative" (official ReLU).
@@ -209,5 +210,5 @@ class DepthAnything(nn.Module):
         out = {"depth": depth}
         if self.confidence_head is not None:
             logits = self.confidence_head.logits(features)
-            out["confidence_logits"], out["confidence"] = logits, torch.sigmoid(logits)
+            out["confidence_logits"], out["confidence"] = logits, self.confidence_head.calibrated(logits)
         return out

@@ -52,16 +52,23 @@ class ConfidenceHead(nn.Module):
     """The paper's confidence head: conv3×3 (32 ch) → ReLU → conv1×1 → sigmoid.
 
     It reads the decoder's last feature map (the input of the depth output convolutions) and
-    returns P̂ in (0, 1), trained with BCE against the ensemble's P_c.
+    returns P̂ in (0, 1); its logits z are trained with BCE against the ensemble's P_c. The
+    buffer ``calibration`` = (a, b) maps them to P̂ = sigmoid(a·z + b): (1, 0) until a post-hoc
+    calibration is fitted (:mod:`cmde.calibrate`), saved with the weights.
     """
 
     def __init__(self, in_channels: int, hidden: int = 32):
         super().__init__()
         self.conv1 = nn.Conv2d(in_channels, hidden, 3, padding=1)
         self.conv2 = nn.Conv2d(hidden, 1, 1)
+        self.register_buffer("calibration", torch.tensor([1.0, 0.0]))
 
     def logits(self, features: torch.Tensor) -> torch.Tensor:
         return self.conv2(F.relu(self.conv1(features)))
 
+    def calibrated(self, logits: torch.Tensor) -> torch.Tensor:
+        a, b = self.calibration.to(logits.dtype)
+        return torch.sigmoid(a * logits + b)
+
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return torch.sigmoid(self.logits(features))
+        return self.calibrated(self.logits(features))

@@ -78,6 +78,14 @@ def test_the_ablation_table_of_a_grid(grid, tmp_path):
     best = min(ares, key=ares.get)
     for row, key in zip(table, [(False, False), (False, True), (True, False), (True, True)]):
         assert row[column] == (f"**{ares[key]:.4f}**" if key == best else f"{ares[key]:.4f}")
+    regions = rows(text, "CH × CAL ablation: ARE against the true depth per region")
+    assert [r[:2] for r in regions] == [r[:2] for r in table]
+    region_heads = text.split("per region")[1].strip().splitlines()[0]
+    assert region_heads.startswith("| CH | CAL | clean |")
+    column = region_heads.strip("|").split("|").index(" clean ")
+    for row, key in zip(regions, [(False, False), (False, True), (True, False), (True, True)]):
+        clean = {k: v["test/true/clean/are"] for k, v in metrics.items()}
+        assert row[column].strip("*") == f"{clean[key]:.4f}"
     csv = (tmp_path / "r" / "ablation.csv").read_text().splitlines()
     assert csv[0].startswith("model.ch,loss.cal,kp_mae,kp_mae_std") and len(csv) == 5
     assert {"sparsification_ch.png", "sparsification_ensemble.png"} <= {p.name for p in (tmp_path / "r").iterdir()}

@@ -10,7 +10,10 @@ report chooses its tables by what the jobs vary:
 * ``data`` → the per-dataset table (Table 4) instead of both: per dataset, ARE and δ1 of each
   CH × CAL variant that ran (the baseline: neither; CA: both), the better variant bold per dataset
   (σ or CH × CAL pooled over datasets would average unlike numbers);
-* runs that differ only in ``seed`` are one row: mean ± std and the seed count.
+* runs that differ only in ``seed`` are one row: mean ± std and the seed count;
+* where runs report per-region metrics (the synthetic benchmark's artifact masks), each table
+  but the per-dataset one gets a twin with the ARE against the true depth in clean pixels and
+  inside each artifact.
 
 A key's value is the job's override, else its resolved config (``metrics.json``), so a sweep that
 ties CAL to CH (``sweeps/datasets.yaml``) still shows both.
@@ -37,13 +40,15 @@ import yaml
 
 from cmde import files
 from cmde.config import ERROR_FILE
+from cmde.data.sample import REGIONS
 from cmde.errors import DataError, UserError
+from cmde.metrics.regions import CLEAN
 
 # (metric, heading, higher is better)
 LABEL = [("are", "ARE", False), ("delta1", "δ1", True)]
 TRUE = [("true/are", "ARE", False), ("true/delta1", "δ1", True)]
 KEYPOINTS = [("kp_mae", "kp MAE (mm)", False), ("kp_acc2mm", "Acc@2mm", True)]
-HEAD = [("ch/ece", "CH ECE", False)]
+HEAD = [("ch/ece", "CH ECE", False), ("ch_raw/ece", "CH ECE raw", False)]
 STUDY_KEYS = ("confidence.sigma", "model.ch", "loss.cal", "data")
 
 
@@ -260,6 +265,10 @@ def tables(jobs: list[Job]) -> list[Table]:
         keys = [(k, k) for k in vary if k != "seed"]
         found.append(Table("runs", "Runs" + (" (seeds pooled)" if "seed" in vary else ""), keys,
                            _columns((KEYPOINTS, "")) + metrics + _columns((HEAD, ""))))
+    regions = [r for r in (CLEAN, *REGIONS) if any(f"true/{r}/are" in j.metrics for j in jobs)]
+    for table in [t for t in found if regions and not isinstance(t, DatasetTable)]:
+        found.append(Table(f"{table.name}_regions", f"{table.title.split(' (')[0]}: ARE against the true depth per "
+                           "region", table.keys, [(f"true/{r}/are", r, False, "") for r in regions]))
     return [t.fill(jobs) for t in found]
 
 
@@ -305,15 +314,17 @@ def plots(jobs: list[Job], found: list[Table], out: Path) -> list[Path]:
             x = job.curves[f"{source}/fraction_removed"]
             line, = spars.plot(x, job.curves[f"{source}/curve_abs_rel"], label=name)
             spars.plot(x, job.curves[f"{source}/oracle_abs_rel"], "--", color=line.get_color())
-            conf, acc = job.curves.get(f"{source}/bin_confidence", []), job.curves.get(f"{source}/bin_accuracy", [])
-            pairs = [(c, a) for c, a in zip(conf, acc) if c is not None and a is not None]
-            if pairs:
-                reliability.plot(*zip(*pairs), "o-", color=line.get_color())
+            for bins, style in ((source, "o-"), (f"{source}_raw", "x--")):  # the head after and before calibration
+                conf, acc = job.curves.get(f"{bins}/bin_confidence", []), job.curves.get(f"{bins}/bin_accuracy", [])
+                pairs = [(c, a) for c, a in zip(conf, acc) if c is not None and a is not None]
+                if pairs:
+                    reliability.plot(*zip(*pairs), style, color=line.get_color())
         spars.set(xlabel="fraction removed (least confident first)", ylabel="abs_rel of the rest",
                   title=f"sparsification, {title} (dashed: oracle)")
         spars.legend(fontsize=7)
         reliability.plot([0, 1], [0, 1], ":", color="grey")
-        reliability.set(xlabel="confidence", ylabel="fraction with δ < 1.25", title="reliability")
+        reliability.set(xlabel="confidence", ylabel="fraction with δ < 1.25",
+                        title="reliability" + (" (x dashed: before calibration)" if source == "ch" else ""))
         written.append(_save(fig, out / f"sparsification_{source}.png"))
     return written
 

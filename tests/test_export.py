@@ -26,21 +26,27 @@ def test_export_with_confidence_head_matches_pytorch_at_other_sizes(smoke_checkp
     out = tmp_path / "model.onnx"
     proc = run_export(f"ckpt={smoke_checkpoints[True]}", f"out={out}", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert f"{out}: outputs ['depth', 'confidence'] (mm)" in proc.stdout and "(max |Δ| / range)" in proc.stdout
+    assert f"{out}: outputs ['depth', 'confidence'] (mm)" in proc.stdout and "(max |Δ|, depth / range)" in proc.stdout
     assert [p.name for p in tmp_path.iterdir() if p.name != "logs"] == ["model.onnx"]  # no temp file left
     session = onnxruntime.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == ["image"]
     assert [o.name for o in session.get_outputs()] == ["depth", "confidence"]
     model, _ = load_model(smoke_checkpoints[True])
+    # the smoke head's Platt slope is ~0 (nothing to rank after one epoch), so its confidence is
+    # nearly constant; a slope of 2 makes the exported calibration visible in the outputs
+    model.confidence_head.calibration.copy_(torch.tensor([2.0, 0.5]))
+    export_onnx(model, tmp_path / "sloped.onnx")
+    sloped = onnxruntime.InferenceSession(str(tmp_path / "sloped.onnx"), providers=["CPUExecutionProvider"])
     for batch, h, w in [(1, 140, 182), (3, 98, 126)]:  # neither the example nor the checked sizes
         image = torch.rand(batch, 3, h, w, generator=torch.Generator().manual_seed(h))
         with torch.no_grad():
             ref = model(image)
-        depth, confidence = session.run(None, {"image": image.numpy()})
+        depth, confidence = sloped.run(None, {"image": image.numpy()})
         assert depth.shape == confidence.shape == (batch, 1, h, w)
-        for name, got in (("depth", depth), ("confidence", confidence)):
-            want = ref[name].numpy()
-            assert np.abs(got - want).max() <= 1e-4 * (want.max() - want.min()), name
+        want = ref["depth"].numpy()
+        assert np.abs(depth - want).max() <= 1e-4 * (want.max() - want.min())
+        assert np.abs(confidence - ref["confidence"].numpy()).max() <= 1e-5
+        assert confidence.max() - confidence.min() > 1e-3
         assert 0 < confidence.min() and confidence.max() < 1
 
 

@@ -6,8 +6,9 @@ official Depth Anything file) and, with a confidence head, ``confidence`` (P̂ i
 ImageNet normalisation is inside. DINOv2's position-embedding resampling is exported as tensor
 operations so the input size stays free. After writing, the file is checked against PyTorch
 with onnxruntime at two sizes (``check_sizes``); the largest difference is printed and a
-difference above ``tolerance`` (relative to the output's range) is an error. Writes are
-atomic. Running it::
+difference above ``tolerance`` is an error: for depth relative to the output's range, for
+the confidence absolute (its range is (0, 1); a calibrated head can be nearly constant on an
+image, so its own range says nothing). Writes are atomic. Running it::
 
     import onnxruntime, numpy as np
     session = onnxruntime.InferenceSession("model.onnx")
@@ -66,7 +67,8 @@ def export_onnx(model: DepthAnything, out: Path, example: tuple[int, int] = (252
 
 
 def check_onnx(model: DepthAnything, path: Path, sizes: list[tuple[int, int]]) -> dict[str, float]:
-    """Largest |ONNX − PyTorch| of each output over ``sizes``, relative to the PyTorch output's range."""
+    """Largest |ONNX − PyTorch| of each output over ``sizes``: depth relative to the PyTorch output's
+    range, confidence absolute (a probability)."""
     import onnxruntime
 
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
@@ -79,7 +81,8 @@ def check_onnx(model: DepthAnything, path: Path, sizes: list[tuple[int, int]]) -
         got = session.run(None, {"image": image.numpy()})
         for name, ref, mine in zip(("depth", "confidence"), reference, got):
             ref = ref.numpy()
-            diff = float(np.abs(mine - ref).max() / max(float(ref.max() - ref.min()), 1e-12))
+            scale = 1.0 if name == "confidence" else max(float(ref.max() - ref.min()), 1e-12)
+            diff = float(np.abs(mine - ref).max() / scale)
             worst[name] = max(worst.get(name, 0.0), diff)
     return worst
 
@@ -106,10 +109,10 @@ def main(cfg: DictConfig) -> None:
     names = export_onnx(model, out)
     worst = check_onnx(model, out, sizes)
     print(f"{out}: outputs {names} ({'mm' if metric else 'relative inverse depth'}); onnxruntime vs PyTorch at "
-          f"{sizes}: " + ", ".join(f"{k} {v:.2e}" for k, v in worst.items()) + " (max |Δ| / range)")
+          f"{sizes}: " + ", ".join(f"{k} {v:.2e}" for k, v in worst.items()) + " (max |Δ|, depth / range)")
     if max(worst.values()) > cfg.tolerance:
-        raise DataError(f"'{out}': onnxruntime differs from PyTorch by {max(worst.values()):.2e} of the output "
-                        f"range, more than tolerance={cfg.tolerance}")
+        raise DataError(f"'{out}': onnxruntime differs from PyTorch by {max(worst.values()):.2e} (depth: of "
+                        f"its range; confidence: absolute), more than tolerance={cfg.tolerance}")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,26 @@
+# K = 5 GMStereo (scale1) members from scratch, one per seed — the CPU stand-in for the paper's
+# fine-tuned UniMatch ensemble (docs/science.md). They learn on a benchmark of their own (seed
+# 100: other scenes), never on the frames they will label, as a real ensemble is trained on
+# other data than the videos it labels. CPU-sized: 64×96 crops, batch 4, 600 steps.
+#   python -m cmde.stereo.train -m --config-dir sweeps --config-name stereo_members
+#   python -m cmde.confidence ensemble=unimatch ensemble.checkpoints=[logs/stereo_members/multiruns/<time>/0/member.pth,...]
+defaults:
+  - train_stereo
+  - _self_
+
+task_name: stereo_members
+data:
+  prepare:
+    benchmark:
+      seed: 100
+stereo_data:
+  augment:
+    crop: [64, 96]
+trainer:
+  max_steps: 600
+  val_check_interval: 200
+  limit_val_batches: 10
+hydra:
+  sweeper:
+    params:
+      seed: 0,1,2,3,4

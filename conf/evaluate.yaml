@@ -13,3 +13,4 @@ alignment: median       # median | scale_shift | none (per image, before ARE / Î
 trainer:
   accelerator: auto
   devices: 1
+  use_distributed_sampler: false   # cmde.data.sampling: every test frame once over all ranks

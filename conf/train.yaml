@@ -18,8 +18,9 @@ defaults:
 task_name: train
 data:
   confidence: ${confidence}     # the run's P_c rule (σ, W_ref) goes to the readers
+  seed: ${seed}                 # the training order and every augmentation follow from it
 seed: 42
 test: true                      # test the best checkpoint after training
 calibrate: true                 # fit the confidence head's post-hoc calibration on val (cmde.calibrate)
-ckpt_path: null                 # resume from a Lightning checkpoint
+ckpt_path: null                 # resume: 'last' (this run directory's checkpoints/last.ckpt, if any) or a path
 optimized_metric: val/are       # returned to Hydra sweepers

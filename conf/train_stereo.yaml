@@ -11,6 +11,7 @@ defaults:
 
 task_name: train_stereo
 seed: 0
+ckpt_path: null           # resume: 'last' (this run directory's checkpoints/last.ckpt) or a path
 
 member:
   _target_: cmde.stereo.module.StereoMember
@@ -27,6 +28,7 @@ stereo_data:
   reader: ${data.reader}
   root: ${data.root}
   prepare: ${oc.select:data.prepare,null}
+  seed: ${seed}             # the training order and every augmentation follow from it
   batch_size: 4
   num_workers: 2
   augment:

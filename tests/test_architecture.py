@@ -20,8 +20,8 @@ PACKAGE = SRC / "cmde"
 # (layer name, module prefixes); the longest matching prefix decides a module's layer ("cmde"
 # itself is only the package's __init__, so that a new module must be placed here explicitly)
 LAYERS = [
-    ("foundations", ["cmde", "cmde.errors", "cmde.config", "cmde.optim", "cmde.geometry", "cmde.label_confidence",
-                     "cmde.files"]),
+    ("foundations", ["cmde", "cmde.errors", "cmde.config", "cmde.resume", "cmde.optim", "cmde.geometry",
+                     "cmde.label_confidence", "cmde.files"]),
     ("data readers", ["cmde.data", "cmde.synth"]),
     ("stereo matchers, depth models", ["cmde.stereo", "cmde.models"]),
     ("losses, metrics", ["cmde.losses", "cmde.metrics"]),

@@ -4,6 +4,8 @@ leaves every file on disk as it was."""
 
 from __future__ import annotations
 
+import errno
+import os
 import shutil
 import subprocess
 import sys
@@ -13,6 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 from hydra.utils import instantiate
 
 import layouts
@@ -23,6 +26,7 @@ from cmde.errors import DataError
 from cmde.prepare import StereoPairs, stereo_pairs, write_sidecars
 
 CPU = {"accelerator": "cpu"}
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -235,3 +239,164 @@ def test_the_checker_command(clean, tmp_path):
     broken = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert broken.returncode == 1 and str(victim) in broken.stdout and "not usable" in broken.stdout
 
+
+
+# ---- NaN / negative depth, corrupt sidecars ----------------------------------------------------
+
+def test_nan_and_negative_depth_are_invalid_pixels_and_an_all_nan_frame_is_refused(clean, tmp_path):
+    root, _ = copy(clean, "microct_se", tmp_path)
+    victim = root / "kidney" / "depth" / "000000.tiff"
+    depth = files.read_depth(victim)
+    depth[:20], depth[20:30] = np.nan, -5.0
+    cv2.imwrite(str(victim), depth.astype(np.float32))  # raw float TIFF (write_depth would zero them)
+    sample = datamodule("microct_se", root).make_reader("train")[0]
+    assert not sample["valid"][0, :30].any() and sample["valid"][0, 30:].any()
+    assert torch.isfinite(sample["depth"]).all()
+    cv2.imwrite(str(victim), np.full(depth.shape, np.nan, np.float32))
+    reader = datamodule("microct_se", root).make_reader("train")
+    assert "no label pixel" in fails(tmp_path, lambda: reader[0], victim)
+
+
+def test_a_sidecar_that_is_not_an_image(clean, tmp_path):
+    root, sidecars = copy(clean, "hamlyn", tmp_path)
+    victim = sidecars / "rectified05" / "image01" / "0000000000.png"
+    victim.write_bytes(b"\x89PNG garbage")
+    reader = datamodule("hamlyn", root, sidecars).make_reader("train")
+    fails(tmp_path, lambda: reader[0], victim)
+    flagged(victim, "hamlyn", root, sidecars)
+
+
+# ---- the disk: full, read-only ------------------------------------------------------------------
+
+@pytest.mark.parametrize("err", [errno.ENOSPC, errno.EACCES])
+def test_a_full_disk_or_read_only_folder_mid_sidecar_pass_keeps_what_was_written(clean, tmp_path, monkeypatch, err):
+    """Simulated: the third sidecar file fails to land. The error names it; the two written
+    before are whole and decode; no temp file is left; rerunning finishes the rest."""
+    root, _ = copy(clean, "davinci", tmp_path)
+    sidecars = tmp_path / "sidecars"
+    reader = datamodule("davinci", root, sidecars).make_reader("all")
+    ensemble = instantiate(compose("confidence").ensemble)
+    real_replace, calls = os.replace, []
+
+    def failing_replace(src, dst):
+        if str(dst).endswith(".png"):
+            calls.append(dst)
+            if len(calls) == 3:
+                raise OSError(err, os.strerror(err), str(dst))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", failing_replace)
+    with pytest.raises(DataError) as info:
+        write_sidecars(reader, ensemble, trainer=CPU)
+    assert str(calls[2]) in str(info.value) and os.strerror(err) in str(info.value)
+    assert not [p for p in sidecars.rglob("*") if ".tmp-" in p.name]
+    for done in calls[:2]:
+        files.read_sidecar(done)
+    monkeypatch.setattr(os, "replace", real_replace)
+    write_sidecars(reader, ensemble, trainer=CPU)
+    assert report(compose("check", ["data=davinci", f"data.root={root}", f"data.sidecar_root={sidecars}",
+                                    "num_workers=0"]))[1] == []
+
+
+def test_an_unwritable_file_keeps_its_old_content(tmp_path, monkeypatch):
+    target = tmp_path / "metrics.json"
+    files.write_json(target, {"kept": 1})
+    monkeypatch.setattr(os, "replace", lambda src, dst: (_ for _ in ()).throw(PermissionError(errno.EROFS, "ro")))
+    with pytest.raises(DataError, match=r"metrics\.json': cannot write it \(Read-only file system\)"):
+        files.write_json(target, {"kept": 2})
+    assert files.read_json(target) == {"kept": 1} and sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json"]
+
+
+# ---- configs and command-line arguments ---------------------------------------------------------
+
+def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, *args, f"paths.log_dir={cwd / 'logs'}"], capture_output=True, text=True,
+                          timeout=600, cwd=cwd)
+
+
+def one_error_line(proc: subprocess.CompletedProcess) -> str:
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    (line,) = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
+    return line
+
+
+@pytest.mark.parametrize("override, key", [("confidence.sigma=0", "confidence.sigma"),
+                                           ("confidence.w_ref=-640", "confidence.w_ref"),
+                                           ("data.reader.label=stereo", "data.reader.label"),
+                                           ("loss.silog=-1", "loss.silog=-1"),
+                                           ("model.encoder=vitx", "model.encoder"),
+                                           ("data.batch_size=64", "data.batch_size=64"),
+                                           ("callbacks.resume.every_n_train_steps=0",
+                                            "callbacks.resume.every_n_train_steps=0")])
+def test_bad_config_values_name_their_key(tmp_path, override, key):
+    line = one_error_line(cli(str(ROOT / "train.py"), "experiment=smoke", "trainer.enable_progress_bar=false",
+                              override, cwd=tmp_path))
+    assert key in line, line
+
+
+def test_an_unknown_dataset_lists_the_known_ones(tmp_path):
+    proc = cli(str(ROOT / "train.py"), "data=nonesuch", cwd=tmp_path)
+    assert proc.returncode != 0 and "Could not find 'data/nonesuch'" in proc.stderr and "hamlyn" in proc.stderr
+
+
+def test_a_missing_dataset_root(tmp_path):
+    line = one_error_line(cli(str(ROOT / "train.py"), "experiment=smoke", "data=hamlyn",
+                              f"data.root={tmp_path / 'nowhere'}", cwd=tmp_path))
+    assert f"'{tmp_path / 'nowhere'}': not found" in line and "data.root" in line
+
+
+# ---- checkpoints --------------------------------------------------------------------------------
+
+class Payload:
+    """Unpickling this creates ``marker``: what a checkpoint carrying code would do."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return Path.touch, (self.marker,)
+
+
+def payload_checkpoint(tmp: Path) -> tuple[Path, Path]:
+    marker, path = tmp / "payload-ran", tmp / "payload.ckpt"
+    torch.save({"state_dict": {"w": torch.zeros(1)}, "global_step": 3, "extra": Payload(marker)}, path)
+    return path, marker
+
+
+@pytest.mark.parametrize("entry", ["load_depth_anything", "load_unimatch"])
+def test_a_pickle_payload_is_refused_by_the_loaders(tmp_path, entry):
+    from cmde.models import load_depth_anything
+    from cmde.stereo.unimatch import load_unimatch
+
+    path, marker = payload_checkpoint(tmp_path)
+    with pytest.raises(DataError, match=r"payload\.ckpt.*not a readable PyTorch file"):
+        {"load_depth_anything": load_depth_anything, "load_unimatch": load_unimatch}[entry](path)
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("entry", ["evaluate", "predict", "resume"])
+def test_a_pickle_payload_is_refused_by_the_commands(tmp_path, entry):
+    path, marker = payload_checkpoint(tmp_path)
+    image = files.write_image(tmp_path / "frame.png", np.zeros((28, 28, 3), np.uint8))
+    args = {"evaluate": ["-m", "cmde.evaluate", f"ckpt={path}", "data=synthetic_smoke"],
+            "predict": ["-m", "cmde.predict", f"ckpt={path}", f"input={image}", f"out={tmp_path / 'out'}"],
+            "resume": [str(ROOT / "train.py"), "experiment=smoke", f"ckpt_path={path}"]}[entry]
+    line = one_error_line(cli(*args, cwd=tmp_path))
+    assert str(path) in line and "not a readable PyTorch file" in line
+    assert not marker.exists()
+
+
+def test_a_truncated_checkpoint_to_resume_from(tmp_path):
+    path = tmp_path / "last.ckpt"
+    torch.save({"state_dict": {"w": torch.zeros(1000)}, "global_step": 3}, path)
+    path.write_bytes(path.read_bytes()[:300])
+    line = one_error_line(cli(str(ROOT / "train.py"), "experiment=smoke", f"ckpt_path={path}", cwd=tmp_path))
+    assert f"ckpt_path '{path}': not a readable PyTorch file" in line
+
+
+def test_a_checkpoint_of_another_model_to_resume_from(tmp_path):
+    member = tmp_path / "member.pth"
+    torch.save({"model": {"w": torch.zeros(1)}, "seed": 0, "config": "scale1"}, member)
+    line = one_error_line(cli(str(ROOT / "train.py"), "experiment=smoke", f"ckpt_path={member}", cwd=tmp_path))
+    assert line == f"error: ckpt_path '{member}': not a Lightning training checkpoint (no global_step)"

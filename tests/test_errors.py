@@ -8,7 +8,6 @@ import sys
 import textwrap
 from pathlib import Path
 
-import pytest
 from hydra.errors import InstantiationException
 
 from cmde.config import _user_error
@@ -73,19 +72,6 @@ def test_a_bug_keeps_its_traceback(tmp_path):
     assert "Traceback" in proc.stderr and "could not be broadcast" in proc.stderr
     assert "in broken" in proc.stderr  # the frame where the bug is
     assert not any(line.startswith("error: ") for line in proc.stderr.splitlines())
-
-
-@pytest.mark.parametrize("override, key", [("confidence.sigma=0", "confidence.sigma"),
-                                           ("confidence.w_ref=-640", "confidence.w_ref"),
-                                           ("data.reader.label=stereo", "data.reader.label"),
-                                           ("loss.silog=-1", "loss.silog=-1"),
-                                           ("model.encoder=vitx", "model.encoder")])
-def test_bad_config_values_name_their_key(tmp_path, override, key):
-    cmd = [sys.executable, str(ROOT / "train.py"), "experiment=smoke", f"paths.log_dir={tmp_path}", override]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
-    assert proc.returncode == 2, proc.stderr[-2000:]
-    (line,) = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
-    assert key in line and "Traceback" not in proc.stderr
 
 
 def test_a_user_error_in_a_dataloader_worker_is_still_one_line(tmp_path):

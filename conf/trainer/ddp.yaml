@@ -6,4 +6,3 @@ devices: 4
 strategy: ddp
 sync_batchnorm: false
 precision: bf16-mixed
-use_distributed_sampler: true

@@ -8,3 +8,4 @@ log_every_n_steps: 10
 check_val_every_n_epoch: 1
 deterministic: false
 enable_progress_bar: true
+use_distributed_sampler: false   # cmde.data.sampling orders, resumes and shards the loaders itself

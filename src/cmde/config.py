@@ -126,13 +126,24 @@ def _job() -> str:
     return f"(job {job.num}: {job.override_dirname or 'no overrides'}) "
 
 
-def instantiate_trainer(cfg: DictConfig) -> Any:
-    """The config's Lightning ``trainer`` with its ``callbacks`` group and ``logger`` (none if null)."""
+def instantiate_trainer(cfg: DictConfig) -> tuple[Any, str | None]:
+    """The config's Lightning ``trainer`` with its ``callbacks`` group and ``logger`` (none if
+    null), and the checkpoint to resume from (:func:`resume_from`). Resuming, a TensorBoard
+    logger hides what the stopped run logged from the checkpoint's step on (``purge_step``), so
+    the curves have each step once."""
     from hydra.utils import instantiate
 
+    from cmde.resume import resume_from
+
+    ckpt, step = resume_from(cfg)
     callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values()]
-    logger = instantiate(cfg.logger) if cfg.get("logger") else False
-    return instantiate(cfg.trainer, callbacks=callbacks, logger=logger)
+    logger = False
+    if cfg.get("logger"):
+        extra = {}
+        if ckpt and cfg.logger.get("_target_", "").endswith("TensorBoardLogger"):
+            extra["purge_step"] = step
+        logger = instantiate(cfg.logger, **extra)
+    return instantiate(cfg.trainer, callbacks=callbacks, logger=logger), ckpt
 
 
 def compose(config_name: str, overrides: list[str] | None = None) -> DictConfig:

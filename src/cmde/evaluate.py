@@ -23,7 +23,7 @@ from omegaconf import DictConfig
 
 from cmde import files
 from cmde.config import hydra_main, to_dict
-from cmde.errors import DataError
+from cmde.files.checkpoint import read_checkpoint
 
 COLUMNS = ("are", "delta1", "true/are", "true/delta1", "kp_mae", "kp_acc2mm", "ch/ause_abs_rel", "ch/aurg_abs_rel",
            "ch/ece", "ch/spearman", "ensemble/ause_abs_rel", "ensemble/ece")
@@ -43,15 +43,14 @@ def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, 
 
     from cmde.module import DepthModule
 
-    if not Path(ckpt).is_file():
-        raise DataError(f"checkpoint '{ckpt}': not found")
+    read_checkpoint(ckpt)  # missing, unreadable or carrying a pickle payload: one error naming the file
     rows = []
     for name in datasets:
         cfg = _dataset_config(name, overrides)
         lo, hi = (float(d) for d in cfg.data.depth_range)
         module = DepthModule.load_from_checkpoint(ckpt, map_location="cpu", loss=instantiate(cfg.loss),
                                                   pretrained=None, depth_range=(lo, hi), alignment=alignment,
-                                                  panels=0)
+                                                  panels=0, weights_only=True)
         trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_model_summary=False,
                             enable_progress_bar=False, **trainer_cfg)
         metrics = trainer.test(module, datamodule=instantiate(cfg.data), verbose=False)[0]

@@ -230,6 +230,8 @@ class Preparer:
         root = Path(root)
         with file_lock(root.parent / f".{root.name}.lock"):
             if self.benchmark is not None:
+                for stale in root.parent.glob(f".{root.name}.partial-*"):  # left by a killed render (we hold the lock)
+                    shutil.rmtree(stale, ignore_errors=True)
                 ensure_benchmark(root, self.benchmark, workers=self.render_workers, rebuild=self.overwrite,
                                  overwrite_key="data.prepare.overwrite")
             if self.ensemble is not None:

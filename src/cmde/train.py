@@ -20,6 +20,8 @@ from omegaconf import DictConfig, OmegaConf
 from cmde import files
 from cmde.calibrate import calibration_pixels, fit_platt
 from cmde.config import instantiate_trainer
+from cmde.files.checkpoint import read_checkpoint
+from cmde.resume import LAST_CHECKPOINT
 
 HEADLINE = [("are", "ARE"), ("delta1", "δ1"), ("true/are", "ARE true"), ("true/delta1", "δ1 true"),
             ("kp_mae", "kp MAE mm"), ("kp_acc2mm", "Acc@2mm"), ("ch/ece", "CH ECE"), ("ch_raw/ece", "CH ECE raw")]
@@ -73,7 +75,7 @@ def calibrate_head(module, datamodule, trainer, checkpoint: str) -> dict[str, fl
     a, b = fit_platt(logits, events)
     head.calibration.copy_(torch.tensor([a, b]))
     if trainer.is_global_zero and checkpoint:
-        saved = torch.load(checkpoint, map_location="cpu", weights_only=False)  # our own file
+        saved = read_checkpoint(checkpoint)
         saved["state_dict"]["net.confidence_head.calibration"] = head.calibration.detach().cpu().clone()
         files.atomic_write(checkpoint, lambda tmp: torch.save(saved, tmp))
     return {"a": a, "b": b, "pixels": len(logits), "val_event_rate": float(events.mean())}
@@ -84,8 +86,9 @@ def train(cfg: DictConfig) -> float | None:
     out_dir = Path(cfg.paths.output_dir)
     datamodule = instantiate(cfg.data)
     module = instantiate(cfg.model)
-    trainer = instantiate_trainer(cfg)
-    trainer.fit(module, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+    trainer, resume = instantiate_trainer(cfg)
+    trainer.fit(module, datamodule=datamodule, ckpt_path=resume, weights_only=True)
+    trainer.save_checkpoint(out_dir / LAST_CHECKPOINT)  # the final state: ckpt_path=last of a finished run is a no-op
     best = trainer.checkpoint_callback.best_model_path if trainer.checkpoint_callback else ""
     ckpt = best or None
     results = {"val": _scalars(trainer.validate(module, datamodule=datamodule, ckpt_path=ckpt, verbose=False))}
@@ -103,6 +106,7 @@ def train(cfg: DictConfig) -> float | None:
                  if any(k == f"{split}/{m}" for m, _ in HEADLINE)}
         if trainer.logger is not None:
             trainer.logger.log_hyperparams(hparams(cfg), final)
+            trainer.logger.finalize("success")  # written now, not by a writer thread the process may outlive
         print(summary(out_dir, results))
     metric = cfg.get("optimized_metric")
     return results["val"].get(metric) if metric else None

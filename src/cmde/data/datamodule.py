@@ -13,6 +13,7 @@ from torch.utils.data import DataLoader
 
 from cmde.data.base import DepthReader
 from cmde.data.sample import collate
+from cmde.data.sampling import eval_loader, train_loader
 from cmde.errors import ConfigError
 from cmde.label_confidence import ConfidenceRule
 
@@ -33,15 +34,20 @@ class ReaderDataModule(L.LightningDataModule):
     (once per node), as ``prepare(root, make_reader)`` with ``make_reader()`` giving the
     all-splits reader. In the configs it is a :class:`cmde.prepare.Preparer`, which renders the
     synthetic benchmark and writes the missing ensemble sidecars, cached. Readers only read.
+
+    Loaders come from :func:`~cmde.data.sampling.train_loader` and ``eval_loader``: the training
+    order and every augmentation follow from ``seed`` and the epoch, a resumed run continues
+    mid-epoch where it was stopped, and under DDP each rank reads its own shard (the trainer runs
+    with ``use_distributed_sampler: false``).
     """
 
     def __init__(self, reader: ReaderFactory, root: str, sidecar_root: str | None = None,
                  depth_range: tuple[float, float] | None = None, prepare: PrepareFn | None = None,
-                 confidence: ConfidenceRule | None = None):
+                 confidence: ConfidenceRule | None = None, seed: int = 0):
         super().__init__()
         self.reader, self.root, self.sidecar_root = reader, root, sidecar_root
         self.depth_range = None if depth_range is None else tuple(float(d) for d in depth_range)
-        self.prepare, self.confidence = prepare, confidence
+        self.prepare, self.confidence, self.seed = prepare, confidence, int(seed)
 
     def make_reader(self, split: str, transform: Callable | None = None, **kwargs) -> DepthReader:
         """The reader of ``split`` ("all" for every frame) with this dataset's roots, range and P_c
@@ -65,8 +71,8 @@ class DepthDataModule(ReaderDataModule):
                  depth_range: tuple[float, float] | None = None, name: str = "", batch_size: int = 4,
                  num_workers: int = 2, train_transform: Callable | None = None, eval_transform: Callable | None = None,
                  splits: dict[str, str] | None = None, prepare: PrepareFn | None = None,
-                 confidence: ConfidenceRule | None = None):
-        super().__init__(reader, root, sidecar_root, depth_range, prepare, confidence)
+                 confidence: ConfidenceRule | None = None, seed: int = 0):
+        super().__init__(reader, root, sidecar_root, depth_range, prepare, confidence, seed)
         self.name = name
         self.batch_size, self.num_workers = batch_size, num_workers
         self.train_transform, self.eval_transform = train_transform, eval_transform
@@ -85,19 +91,15 @@ class DepthDataModule(ReaderDataModule):
         for split in wanted.get(stage, ("train", "val", "test")):
             self.dataset(split)
 
-    def _loader(self, stage: str, shuffle: bool) -> DataLoader:
-        dataset = self.dataset(stage)
-        if shuffle and len(dataset) < self.batch_size:
-            raise ConfigError(f"data '{self.name}': the {stage} split has {len(dataset)} frames, fewer than "
-                              f"data.batch_size={self.batch_size} (full batches only); lower the batch size")
-        return DataLoader(dataset, batch_size=self.batch_size, shuffle=shuffle, drop_last=shuffle,
-                          num_workers=self.num_workers, collate_fn=collate, persistent_workers=self.num_workers > 0)
-
     def train_dataloader(self) -> DataLoader:
-        return self._loader("train", shuffle=True)
+        dataset = self.dataset("train")
+        if len(dataset) < self.batch_size:
+            raise ConfigError(f"data '{self.name}': the train split has {len(dataset)} frames, fewer than "
+                              f"data.batch_size={self.batch_size} (full batches only); lower the batch size")
+        return train_loader(dataset, self.trainer, self.seed, self.batch_size, self.num_workers, collate)
 
     def val_dataloader(self) -> DataLoader:
-        return self._loader("val", shuffle=False)
+        return eval_loader(self.dataset("val"), self.trainer, self.batch_size, self.num_workers, collate)
 
     def test_dataloader(self) -> DataLoader:
-        return self._loader("test", shuffle=False)
+        return eval_loader(self.dataset("test"), self.trainer, self.batch_size, self.num_workers, collate)

@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import lightning as L
 import torch
-from torch.utils.data import ConcatDataset, DataLoader, WeightedRandomSampler
+from torch.utils.data import ConcatDataset, DataLoader
 
 from cmde.data.datamodule import DepthDataModule
 from cmde.data.sample import collate
+from cmde.data.sampling import train_loader
 from cmde.data.transforms import Compose, RandomCrop, Resize
 from cmde.errors import ConfigError
 from cmde.label_confidence import ConfidenceRule
@@ -30,7 +31,7 @@ class MixDataModule(L.LightningDataModule):
     def __init__(self, members: dict[str, DepthDataModule], weights: dict[str, float] | None = None,
                  train_crop: tuple[int, int] = (224, 224), batch_size: int = 4, num_workers: int = 2,
                  samples_per_epoch: int | None = None, depth_range: tuple[float, float] | None = None,
-                 confidence: ConfidenceRule | None = None, name: str = "mix"):
+                 confidence: ConfidenceRule | None = None, name: str = "mix", seed: int = 0):
         super().__init__()
         if not members:
             raise ConfigError("data.members: expected at least one dataset config")
@@ -45,7 +46,7 @@ class MixDataModule(L.LightningDataModule):
         self.members, self.names = dict(members), list(members)
         self.weights = {m: float(weights.get(m, 1.0)) for m in self.names}
         self.batch_size, self.num_workers, self.samples_per_epoch = batch_size, num_workers, samples_per_epoch
-        self.depth_range, self.name = depth_range, name
+        self.depth_range, self.name, self.seed = depth_range, name, int(seed)
         h, w = (int(v) for v in train_crop)
         self.fit = Compose([Resize(short_side=max(h, w), multiple=14), RandomCrop(h, w)])
         for member in self.members.values():
@@ -57,6 +58,10 @@ class MixDataModule(L.LightningDataModule):
         for member in self.members.values():
             member.prepare_data()
 
+    def setup(self, stage: str | None = None) -> None:
+        for member in self.members.values():
+            member.trainer = self.trainer  # the members' evaluation loaders shard by this run's ranks
+
     def train_dataloader(self) -> DataLoader:
         parts = [self.members[m].make_reader(self.members[m].splits["train"],
                                              Compose([t for t in (self.members[m].train_transform, self.fit) if t]))
@@ -64,12 +69,8 @@ class MixDataModule(L.LightningDataModule):
         for part in parts:
             part.check_sidecars()
         per_sample = torch.cat([torch.full((len(p),), self.weights[m] / len(p)) for m, p in zip(self.names, parts)])
-        # seeded from the run's seed: under DDP every rank draws the same sequence, which Lightning then shards
-        generator = torch.Generator().manual_seed(torch.initial_seed())
-        sampler = WeightedRandomSampler(per_sample.double(), self.samples_per_epoch or len(per_sample),
-                                        replacement=True, generator=generator)
-        return DataLoader(ConcatDataset(parts), batch_size=self.batch_size, sampler=sampler, drop_last=True,
-                          num_workers=self.num_workers, collate_fn=collate, persistent_workers=self.num_workers > 0)
+        return train_loader(ConcatDataset(parts), self.trainer, self.seed, self.batch_size, self.num_workers, collate,
+                            weights=per_sample, num_samples=self.samples_per_epoch or len(per_sample))
 
     def val_dataloader(self) -> list[DataLoader]:
         return [self.members[m].val_dataloader() for m in self.names]

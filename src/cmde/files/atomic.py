@@ -13,6 +13,8 @@ The manifest is one ``manifest.json`` per sidecar root (``docs/sidecar-format.md
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import os
 import secrets
@@ -29,6 +31,7 @@ PathLike = str | os.PathLike[str]
 
 SIDECAR_FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
+UNWRITABLE = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM}  # the disk or folder, not a bug
 
 
 def atomic_write(path: PathLike, write_fn: Callable[[Path], object]) -> Path:
@@ -36,17 +39,21 @@ def atomic_write(path: PathLike, write_fn: Callable[[Path], object]) -> Path:
 
     The temp file lives in the same directory (so ``os.replace`` is atomic), is hidden, and
     ends with ``path``'s suffix. Parent directories are created. If ``write_fn`` raises, the
-    temp file is removed, the exception propagates, and ``path`` is left as it was.
-    Returns ``path`` as a :class:`~pathlib.Path`.
+    temp file is removed, the exception propagates, and ``path`` is left as it was; a full
+    disk, a read-only folder or a missing permission (:data:`UNWRITABLE`) becomes one
+    :class:`DataError` naming ``path``. Returns ``path`` as a :class:`~pathlib.Path`.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{secrets.token_hex(4)}{path.suffix}")
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         write_fn(tmp)
         os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
+    except BaseException as err:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        if isinstance(err, OSError) and err.errno in UNWRITABLE:
+            raise DataError(f"'{path}': cannot write it ({os.strerror(err.errno)}); nothing there was changed") from err
         raise
     return path
 

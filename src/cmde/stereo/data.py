@@ -17,6 +17,7 @@ from torch.utils.data import DataLoader, Dataset
 from cmde.data.base import DepthReader
 from cmde.data.datamodule import PrepareFn, ReaderDataModule, ReaderFactory
 from cmde.data.sample import image_tensor
+from cmde.data.sampling import eval_loader, train_loader
 from cmde.data.transforms import jitter_colour
 from cmde.errors import ConfigError, DataError
 from cmde.geometry import depth_to_disparity
@@ -83,8 +84,8 @@ class StereoDataModule(ReaderDataModule):
 
     def __init__(self, reader: ReaderFactory, root: str, prepare: PrepareFn | None = None,
                  augment: StereoAugment | None = None, batch_size: int = 4, num_workers: int = 2,
-                 splits: dict | None = None):
-        super().__init__(reader, root, prepare=prepare)
+                 splits: dict | None = None, seed: int = 0):
+        super().__init__(reader, root, prepare=prepare, seed=seed)
         self.augment, self.batch_size, self.num_workers = augment, batch_size, num_workers
         self.splits = {"train": "train", "val": "val"} | dict(splits or {})
 
@@ -93,8 +94,7 @@ class StereoDataModule(ReaderDataModule):
         self.val = StereoPairsWithDisparity(self.make_reader(self.splits["val"]))
 
     def train_dataloader(self) -> DataLoader:
-        return DataLoader(self.train, batch_size=self.batch_size, shuffle=True, drop_last=True,
-                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
+        return train_loader(self.train, self.trainer, self.seed, self.batch_size, self.num_workers)
 
     def val_dataloader(self) -> DataLoader:
-        return DataLoader(self.val, batch_size=1, num_workers=self.num_workers)
+        return eval_loader(self.val, self.trainer, 1, self.num_workers)

@@ -4,7 +4,8 @@
 
 Each run leaves ``member.pth`` (``{"model": state_dict}``, what ``load_unimatch`` reads) and
 ``metrics.json`` (EPE and bad-3px on the validation split before and after fine-tuning) in its
-run directory.
+run directory. ``ckpt_path=last`` with the same run directory resumes a stopped run exactly
+(see ``python train.py``).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from cmde import files
 from cmde.config import hydra_main, instantiate_trainer
+from cmde.resume import LAST_CHECKPOINT
 
 
 @hydra_main("train_stereo")
@@ -26,16 +28,23 @@ def main(cfg: DictConfig) -> float:
     out_dir = Path(cfg.paths.output_dir)
     datamodule = instantiate(cfg.stereo_data)
     member = instantiate(cfg.member)
-    trainer = instantiate_trainer(cfg)
-    before = trainer.validate(member, datamodule=datamodule, verbose=False)[0]
-    trainer.fit(member, datamodule=datamodule)
+    trainer, resume = instantiate_trainer(cfg)
+    start = out_dir / "before.json"  # the starting weights' validation, kept for a resumed run
+    if resume and start.is_file():
+        before = files.read_json(start)
+    else:
+        before = {k: float(v) for k, v in trainer.validate(member, datamodule=datamodule, verbose=False)[0].items()}
+        if trainer.is_global_zero:
+            files.write_json(start, before)
+    trainer.fit(member, datamodule=datamodule, ckpt_path=resume, weights_only=True)
+    trainer.save_checkpoint(out_dir / LAST_CHECKPOINT)  # the final state: ckpt_path=last of a finished run is a no-op
     after = trainer.validate(member, datamodule=datamodule, verbose=False)[0]
     if trainer.is_global_zero:
         path = out_dir / "member.pth"
         files.atomic_write(path, lambda tmp: torch.save({"model": member.model.state_dict(), "seed": cfg.seed,
                                                       "config": cfg.member.config}, tmp))
         files.write_json(out_dir / "metrics.json", {
-            "before": {k: float(v) for k, v in before.items()}, "after": {k: float(v) for k, v in after.items()},
+            "before": before, "after": {k: float(v) for k, v in after.items()},
             "member": str(path), "seed": cfg.seed, "config": OmegaConf.to_container(cfg, resolve=True)})
     return float(after["val/epe"])
 

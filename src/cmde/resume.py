@@ -1,0 +1,85 @@
+"""Exact resume of a stopped run: ``python train.py <same overrides> hydra.run.dir=<run>
+ckpt_path=last`` (the same for ``python -m cmde.stereo.train``; a multirun resumes every job
+with ``hydra.sweep.dir=<sweep>``).
+
+A run directory's ``checkpoints/last.ckpt`` holds its latest state, written by
+:class:`ResumeCheckpoint` every ``every_n_train_steps`` steps and by the entry point at the end.
+What makes the resumed run equal the uninterrupted one:
+
+* the data order and every augmentation follow from (seed, epoch, position)
+  (:mod:`cmde.data.sampling`), and the loader starts after the batches already trained on;
+* a save due on the last batch of an epoch waits for the epoch's end (Lightning resumes a
+  checkpoint of an epoch's last batch as if that epoch's validation had run, and skips it);
+* the loggers are flushed before each save and again at the next step, and a resumed
+  TensorBoard logger hides what the stopped run logged from the saved step on
+  (``purge_step``, :func:`cmde.config.instantiate_trainer`): each step appears once.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning as L
+from omegaconf import DictConfig
+
+from cmde.errors import ConfigError, DataError
+from cmde.files.checkpoint import read_checkpoint
+
+LAST_CHECKPOINT = "checkpoints/last.ckpt"  # in the run directory
+
+
+def resume_from(cfg: DictConfig) -> tuple[str | None, int]:
+    """The checkpoint ``cfg.ckpt_path`` names and its global step. ``last`` is this run
+    directory's own ``checkpoints/last.ckpt`` if there is one, else a fresh start (so a requeued
+    job resumes and a new one starts); any other value is a path that must exist. The file is
+    read with ``weights_only=True`` (a pickle payload is refused, naming the file)."""
+    given = cfg.get("ckpt_path")
+    if given == "last":
+        last = Path(cfg.paths.output_dir) / LAST_CHECKPOINT
+        given = str(last) if last.is_file() else None
+    elif given and not Path(given).is_file():
+        raise ConfigError(f"ckpt_path='{given}': not found (a Lightning checkpoint, or 'last' for this run's own)")
+    if not given:
+        return None, 0
+    saved = read_checkpoint(given, "ckpt_path")
+    if not isinstance(saved, dict) or not isinstance(saved.get("global_step"), int):
+        raise DataError(f"ckpt_path '{given}': not a Lightning training checkpoint (no global_step)")
+    return given, saved["global_step"]
+
+
+class ResumeCheckpoint(L.Callback):
+    """Writes ``<run_dir>/checkpoints/last.ckpt`` every ``every_n_train_steps`` optimizer steps
+    (a kill loses at most that many), atomically (Lightning writes a temporary file and renames)."""
+
+    def __init__(self, run_dir: str, every_n_train_steps: int = 50):
+        if every_n_train_steps < 1:
+            raise ConfigError(f"callbacks.resume.every_n_train_steps={every_n_train_steps}: expected ≥ 1")
+        self.path, self.every = Path(run_dir) / LAST_CHECKPOINT, int(every_n_train_steps)
+        self._due = self._flush = False
+        self._saved_step = -1
+
+    def _save(self, trainer: L.Trainer) -> None:
+        for logger in trainer.loggers:
+            logger.save()
+        trainer.save_checkpoint(self.path)
+        self._saved_step, self._flush = trainer.global_step, True
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        if self._flush:  # the saved step's own training metrics were logged after the save
+            for logger in trainer.loggers:
+                logger.save()
+            self._flush = False
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        step = trainer.global_step
+        if step % self.every or step == self._saved_step:
+            return
+        if batch_idx + 1 < trainer.num_training_batches:
+            self._save(trainer)
+        else:
+            self._due = True
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        if self._due:
+            self._due = False
+            self._save(trainer)

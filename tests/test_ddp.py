@@ -1,0 +1,53 @@
+"""Distributed runs: test metrics under 2-process CPU DDP (gloo) equal one process on an uneven
+split, and the SLURM multirun of multi-GPU DDP jobs composes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+
+from cmde.config import CONFIG_DIR
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def evaluate(tmp: Path, ckpt: Path, *extra: str) -> dict:
+    out = tmp / f"run{len(list(tmp.glob('run*')))}"
+    proc = subprocess.run([sys.executable, "-m", "cmde.evaluate", f"ckpt={ckpt}", "data=synthetic_smoke",
+                           "+synthetic_smoke.prepare.benchmark.frames=5", "trainer.accelerator=cpu",
+                           f"paths.log_dir={tmp / 'logs'}", f"hydra.run.dir={out}", *extra],
+                          capture_output=True, text=True, timeout=900, cwd=tmp)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (row,) = json.loads((out / "results.json").read_text())["rows"]
+    return row
+
+
+@pytest.mark.slow
+def test_two_process_ddp_test_metrics_equal_one_process_on_an_uneven_split(smoke_checkpoints, tmp_path):
+    """5 test frames over 2 ranks (3 + 2): none dropped, none repeated, so every metric agrees."""
+    one = evaluate(tmp_path, smoke_checkpoints[True], "trainer.devices=1")
+    two = evaluate(tmp_path, smoke_checkpoints[True], "trainer.devices=2", "trainer.strategy=ddp")
+    numbers = [k for k, v in one.items() if isinstance(v, float)]
+    assert {"are", "true/are", "kp_mae", "ch/aurg_abs_rel", "ch/ece", "ensemble/ece"} <= set(numbers)
+    worst = max(abs(one[k] - two[k]) for k in numbers)
+    assert worst <= 1e-6, {k: (one[k], two[k]) for k in numbers if abs(one[k] - two[k]) > 1e-6}
+
+
+def test_the_slurm_multirun_of_ddp_jobs_composes():
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONFIG_DIR)):
+        cfg = compose("train", ["hydra/launcher=slurm_ddp", "trainer=slurm_ddp", "trainer.devices=4",
+                                "hydra.launcher.partition=gpu", "ckpt_path=last"], return_hydra_config=True)
+    launcher = cfg.hydra.launcher
+    assert launcher.tasks_per_node == launcher.gpus_per_node == 4 and launcher.nodes == 1
+    assert launcher.max_num_timeout > 0 and cfg.ckpt_path == "last"
+    assert type(instantiate(launcher)).__name__ == "SlurmLauncher"
+    assert cfg.trainer.strategy == "ddp" and cfg.trainer.use_distributed_sampler is False
+    (plugin,) = [instantiate(p) for p in cfg.trainer.plugins]
+    assert type(plugin).__name__ == "SLURMEnvironment" and plugin.auto_requeue is False

@@ -1,0 +1,170 @@
+"""Exact resume after SIGKILL: a run killed at a random step and rerun with ``ckpt_path=last`` in
+its run directory ends with the weights, metrics and TensorBoard curves of an uninterrupted run
+(``python train.py`` and ``python -m cmde.stereo.train``)."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+ROOT = Path(__file__).resolve().parents[1]
+TRAIN = ["experiment=smoke", "trainer.max_epochs=8", "seed=3", "callbacks.resume.every_n_train_steps=3",
+         "trainer.enable_progress_bar=false"]
+STEREO = ["data.prepare.benchmark.sequences=3", "data.prepare.benchmark.frames=4", "data.prepare.benchmark.width=96",
+          "data.prepare.benchmark.height=64", "stereo_data.augment.crop=[32,64]", "stereo_data.num_workers=0",
+          "stereo_data.batch_size=2", "trainer.max_steps=16", "trainer.val_check_interval=4",
+          "callbacks.resume.every_n_train_steps=3", "trainer.enable_progress_bar=false", "seed=1"]
+
+
+def command(entry: list[str], args: list[str], run_dir: Path, log_dir: Path) -> list[str]:
+    return [sys.executable, *entry, *args, f"hydra.run.dir={run_dir}", f"paths.log_dir={log_dir}"]
+
+
+def step_of(checkpoint: Path) -> int:
+    return int(torch.load(checkpoint, map_location="cpu", weights_only=True)["global_step"])
+
+
+def kill_after(cmd: list[str], cwd: Path, last: Path, first_step: int, rng: random.Random) -> int:
+    """Start ``cmd``; SIGKILL it a random moment after its checkpoint reached ``first_step``;
+    the step of the checkpoint it left."""
+    proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 600
+    while proc.poll() is None and time.monotonic() < deadline:
+        if last.is_file() and step_of(last) >= first_step:
+            time.sleep(rng.uniform(0.0, 1.5))
+            proc.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.05)
+    proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL, f"the run ended before the kill: {proc.stderr.read()[-2000:]}"
+    return step_of(last)
+
+
+def run(cmd: list[str], cwd: Path) -> None:
+    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+
+def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
+    """Every scalar tag's (step, value) series as TensorBoard shows it (purged steps hidden)."""
+    acc = EventAccumulator(str(run_dir / "tensorboard"), size_guidance={"scalars": 0})
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def assert_same_run(a: Path, b: Path, metrics: list[str]) -> None:
+    wa = torch.load(a / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    wb = torch.load(b / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert wa["global_step"] == wb["global_step"]
+    assert wa["state_dict"].keys() == wb["state_dict"].keys()
+    worst = max(float((wa["state_dict"][k].double() - wb["state_dict"][k].double()).abs().max())
+                for k in wa["state_dict"])
+    assert worst <= 1e-6, worst
+    ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (a, b))
+    for key in metrics:
+        section, _, name = key.partition(":")
+        assert ma[section][name] == pytest.approx(mb[section][name], abs=1e-6), key
+    sa, sb = scalars(a), scalars(b)
+    assert sa.keys() == sb.keys()
+    for tag in sa:
+        assert [s for s, _ in sb[tag]] == [s for s, _ in sa[tag]], tag  # no step missing or twice
+        assert [v for _, v in sb[tag]] == pytest.approx([v for _, v in sa[tag]], abs=1e-5), tag
+
+
+@pytest.mark.slow
+def test_a_killed_training_run_resumes_exactly(tmp_path):
+    entry = [str(ROOT / "train.py")]
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    run(command(entry, TRAIN, whole, tmp_path / "logs"), tmp_path)
+    rng = random.Random(int(os.environ.get("CMDE_KILL_SEED", "0")))
+    left = kill_after(command(entry, TRAIN, killed, tmp_path / "logs"), tmp_path,
+                      killed / "checkpoints" / "last.ckpt", rng.choice([3, 6, 9]), rng)
+    assert 3 <= left < 16
+    run(command(entry, [*TRAIN, "ckpt_path=last"], killed, tmp_path / "logs"), tmp_path)
+    assert_same_run(whole, killed, ["val:val/are", "test:test/are", "test:test/true/are", "test:test/ch/ece"])
+
+
+@pytest.mark.slow
+def test_a_killed_stereo_member_resumes_exactly(tmp_path):
+    entry = ["-m", "cmde.stereo.train"]
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    run(command(entry, STEREO, whole, tmp_path / "logs"), tmp_path)
+    rng = random.Random(int(os.environ.get("CMDE_KILL_SEED", "0")) + 1)
+    kill_after(command(entry, STEREO, killed, tmp_path / "logs"), tmp_path, killed / "checkpoints" / "last.ckpt",
+               rng.choice([3, 6, 9]), rng)
+    run(command(entry, [*STEREO, "ckpt_path=last"], killed, tmp_path / "logs"), tmp_path)
+    assert_same_run(whole, killed, ["before:val/epe", "after:val/epe", "after:val/bad3"])
+
+
+def test_ckpt_path_last_without_a_checkpoint_starts_afresh_and_a_missing_path_is_one_error(tmp_path):
+    args = ["experiment=smoke", "trainer.max_epochs=1", "trainer.enable_progress_bar=false", "test=false"]
+    run(command([str(ROOT / "train.py")], [*args, "ckpt_path=last"], tmp_path / "fresh", tmp_path / "logs"), tmp_path)
+    assert step_of(tmp_path / "fresh" / "checkpoints" / "last.ckpt") == 2
+    missing = tmp_path / "nowhere.ckpt"
+    proc = subprocess.run(command([str(ROOT / "train.py")], [*args, f"ckpt_path={missing}"], tmp_path / "bad",
+                                  tmp_path / "logs"), cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1] == (f"error: ckpt_path='{missing}': not found (a Lightning "
+                                                     "checkpoint, or 'last' for this run's own)")
+
+
+def scratch(path: Path) -> bool:
+    """A killed run's hidden temporary file or render folder (``.name.tmp-…``, ``.name.partial-…``)."""
+    return any(part.startswith(".") and (".tmp-" in part or ".partial-" in part) for part in path.parts)
+
+
+def results(root: Path) -> list[Path]:
+    return [p for p in root.rglob("*") if p.is_file() and not scratch(p)] if root.exists() else []
+
+
+def pngs(root: Path, sidecars: bool) -> list[Path]:
+    return [p for p in results(root) if p.suffix == ".png" and ("sidecars" in p.parts) == sidecars]
+
+
+@pytest.mark.slow
+def test_the_sidecar_command_killed_at_ten_random_moments(tmp_path):
+    """SIGKILL once while the benchmark renders, then nine times while sidecars are written (a
+    random number of files into each rerun). After each kill every file on disk is whole: frames
+    and sidecars equal an uninterrupted run's bytes, the manifests parse (only hidden scratch
+    files may be left: a temp file whose rename the kill prevented, or the render folder, which
+    the next run removes); the last rerun writes only the sidecars that are still missing."""
+    data = ["data=synthetic_smoke", "data.prepare.benchmark.frames=12"]
+    ref = tmp_path / "whole"
+    run([sys.executable, "-m", "cmde.confidence", *data, f"paths.log_dir={ref}"], tmp_path)
+    expected = {p.relative_to(ref): p.read_bytes() for p in results(ref) if p.suffix == ".png"}
+    assert len(pngs(ref, sidecars=True)) == 36
+    logs, rng, kills = tmp_path / "killed", random.Random(int(os.environ.get("CMDE_KILL_SEED", "0"))), 0
+    cmd = [sys.executable, "-m", "cmde.confidence", *data, f"paths.log_dir={logs}"]
+    for attempt in range(10):
+        rendering = attempt == 0
+        target = len(pngs(logs, not rendering)) + (rng.randint(5, 40) if rendering else rng.randint(1, 3))
+        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        while proc.poll() is None and len(pngs(logs, not rendering)) < target:
+            time.sleep(0.01)
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+            kills += 1
+        proc.wait(timeout=60)
+        for path in results(logs):
+            if path.suffix == ".png":
+                assert path.read_bytes() == expected[path.relative_to(logs)], path
+            elif path.suffix == ".json":
+                json.loads(path.read_text())
+    assert kills == 10, f"only {kills} of 10 runs were still running when killed"
+    present = len(pngs(logs, sidecars=True))
+    assert 0 < present < 36
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert f"wrote {36 - present} sidecar(s)" in proc.stdout
+    assert {p.relative_to(logs): p.read_bytes() for p in results(logs) if p.suffix == ".png"} == expected
+    assert not list((logs / "cache").rglob(".*.partial-*"))

@@ -13,4 +13,5 @@ alignment: median       # median | scale_shift | none (per image, before ARE / Î
 trainer:
   accelerator: auto
   devices: 1
+  strategy: auto          # ddp with devices > 1
   use_distributed_sampler: false   # cmde.data.sampling: every test frame once over all ranks

@@ -65,8 +65,8 @@ def synthetic_batch(batch: int, h: int, w: int) -> dict:
     g = torch.Generator().manual_seed(0)
     depth = 30 + 120 * torch.rand(batch, 1, h, w, generator=g)
     return {"image": torch.rand(batch, 3, h, w, generator=g), "depth": depth, "eval_depth": depth.clone(),
-            "valid": torch.ones(batch, 1, h, w, dtype=torch.bool), "confidence": torch.rand(batch, 1, h, w, generator=g),
-            "ensemble": torch.ones(batch, dtype=torch.bool)}
+            "valid": torch.ones(batch, 1, h, w, dtype=torch.bool),
+            "confidence": torch.rand(batch, 1, h, w, generator=g), "ensemble": torch.ones(batch, dtype=torch.bool)}
 
 
 def model_rates(encoder: str, cfg, shape: tuple[int, int, int], args, peak: float) -> dict:

@@ -61,7 +61,7 @@ class ResumeCheckpoint(L.Callback):
     def _save(self, trainer: L.Trainer) -> None:
         for logger in trainer.loggers:
             logger.save()
-        trainer.save_checkpoint(self.path)
+        trainer.save_checkpoint(self.path, weights_only=False)  # the whole state, optimizer included
         self._saved_step, self._flush = trainer.global_step, True
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:

@@ -88,7 +88,8 @@ def train(cfg: DictConfig) -> float | None:
     module = instantiate(cfg.model)
     trainer, resume = instantiate_trainer(cfg)
     trainer.fit(module, datamodule=datamodule, ckpt_path=resume, weights_only=True)
-    trainer.save_checkpoint(out_dir / LAST_CHECKPOINT)  # the final state: ckpt_path=last of a finished run is a no-op
+    # the final state (optimizer included): ckpt_path=last of a finished run is a no-op
+    trainer.save_checkpoint(out_dir / LAST_CHECKPOINT, weights_only=False)
     best = trainer.checkpoint_callback.best_model_path if trainer.checkpoint_callback else ""
     ckpt = best or None
     results = {"val": _scalars(trainer.validate(module, datamodule=datamodule, ckpt_path=ckpt, verbose=False))}

@@ -37,7 +37,8 @@ def main(cfg: DictConfig) -> float:
         if trainer.is_global_zero:
             files.write_json(start, before)
     trainer.fit(member, datamodule=datamodule, ckpt_path=resume, weights_only=True)
-    trainer.save_checkpoint(out_dir / LAST_CHECKPOINT)  # the final state: ckpt_path=last of a finished run is a no-op
+    # the final state (optimizer included): ckpt_path=last of a finished run is a no-op
+    trainer.save_checkpoint(out_dir / LAST_CHECKPOINT, weights_only=False)
     after = trainer.validate(member, datamodule=datamodule, verbose=False)[0]
     if trainer.is_global_zero:
         path = out_dir / "member.pth"

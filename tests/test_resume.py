@@ -50,9 +50,10 @@ def kill_after(cmd: list[str], cwd: Path, last: Path, first_step: int, rng: rand
     return step_of(last)
 
 
-def run(cmd: list[str], cwd: Path) -> None:
+def run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess:
     proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
 
 
 def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
@@ -90,7 +91,8 @@ def test_a_killed_training_run_resumes_exactly(tmp_path):
     left = kill_after(command(entry, TRAIN, killed, tmp_path / "logs"), tmp_path,
                       killed / "checkpoints" / "last.ckpt", rng.choice([3, 6, 9]), rng)
     assert 3 <= left < 16
-    run(command(entry, [*TRAIN, "ckpt_path=last"], killed, tmp_path / "logs"), tmp_path)
+    resumed = run(command(entry, [*TRAIN, "ckpt_path=last"], killed, tmp_path / "logs"), tmp_path)
+    assert "dataloader is not resumable" not in resumed.stderr  # (it is: Lightning cannot tell)
     assert_same_run(whole, killed, ["val:val/are", "test:test/are", "test:test/true/are", "test:test/ch/ece"])
 
 

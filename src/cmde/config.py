@@ -8,6 +8,7 @@ import hashlib
 import json
 import os
 import sys
+import warnings
 from pathlib import Path
 from typing import Any, Callable
 
@@ -136,6 +137,8 @@ def instantiate_trainer(cfg: DictConfig) -> tuple[Any, str | None]:
     from cmde.resume import resume_from
 
     ckpt, step = resume_from(cfg)
+    if ckpt:  # Lightning cannot see that cmde's loaders continue mid-epoch (cmde.data.sampling)
+        warnings.filterwarnings("ignore", message="You're resuming from a checkpoint that ended before the epoch")
     callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values()]
     logger = False
     if cfg.get("logger"):

@@ -43,7 +43,7 @@ from cmde.data.base import DepthReader, FrameRef
 from cmde.data.sample import image_tensor
 from cmde.errors import ConfigError, DataError
 from cmde.stereo.ensemble import Ensemble
-from cmde.synth import SynthConfig, ensure_benchmark
+from cmde.synth import SynthConfig, ensure_benchmark, remove_partial_renders
 
 log = logging.getLogger(__name__)
 
@@ -230,8 +230,7 @@ class Preparer:
         root = Path(root)
         with file_lock(root.parent / f".{root.name}.lock"):
             if self.benchmark is not None:
-                for stale in root.parent.glob(f".{root.name}.partial-*"):  # left by a killed render (we hold the lock)
-                    shutil.rmtree(stale, ignore_errors=True)
+                remove_partial_renders(root)  # left by a killed render (we hold the lock)
                 ensure_benchmark(root, self.benchmark, workers=self.render_workers, rebuild=self.overwrite,
                                  overwrite_key="data.prepare.overwrite")
             if self.ensemble is not None:

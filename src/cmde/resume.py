@@ -47,6 +47,19 @@ def resume_from(cfg: DictConfig) -> tuple[str | None, int]:
     return given, saved["global_step"]
 
 
+def fit(trainer: L.Trainer, module: L.LightningModule, datamodule: L.LightningDataModule, ckpt_path: str | None,
+        run_dir: str | Path) -> None:
+    """``trainer.fit`` from ``ckpt_path`` (read with ``weights_only=True``), then the final state
+    into ``run_dir``'s ``last.ckpt``, optimizer included, so that resuming a finished run is a no-op."""
+    trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=True)
+    trainer.save_checkpoint(Path(run_dir) / LAST_CHECKPOINT, weights_only=False)
+
+
+def _flush_loggers(trainer: L.Trainer) -> None:
+    for logger in trainer.loggers:
+        logger.save()
+
+
 class ResumeCheckpoint(L.Callback):
     """Writes ``<run_dir>/checkpoints/last.ckpt`` every ``every_n_train_steps`` optimizer steps
     (a kill loses at most that many), atomically (Lightning writes a temporary file and renames)."""
@@ -59,15 +72,13 @@ class ResumeCheckpoint(L.Callback):
         self._saved_step = -1
 
     def _save(self, trainer: L.Trainer) -> None:
-        for logger in trainer.loggers:
-            logger.save()
+        _flush_loggers(trainer)
         trainer.save_checkpoint(self.path, weights_only=False)  # the whole state, optimizer included
         self._saved_step, self._flush = trainer.global_step, True
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
         if self._flush:  # the saved step's own training metrics were logged after the save
-            for logger in trainer.loggers:
-                logger.save()
+            _flush_loggers(trainer)
             self._flush = False
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:

@@ -21,7 +21,7 @@ from cmde import files
 from cmde.calibrate import calibration_pixels, fit_platt
 from cmde.config import instantiate_trainer
 from cmde.files.checkpoint import read_checkpoint
-from cmde.resume import LAST_CHECKPOINT
+from cmde.resume import fit
 
 HEADLINE = [("are", "ARE"), ("delta1", "δ1"), ("true/are", "ARE true"), ("true/delta1", "δ1 true"),
             ("kp_mae", "kp MAE mm"), ("kp_acc2mm", "Acc@2mm"), ("ch/ece", "CH ECE"), ("ch_raw/ece", "CH ECE raw")]
@@ -87,9 +87,7 @@ def train(cfg: DictConfig) -> float | None:
     datamodule = instantiate(cfg.data)
     module = instantiate(cfg.model)
     trainer, resume = instantiate_trainer(cfg)
-    trainer.fit(module, datamodule=datamodule, ckpt_path=resume, weights_only=True)
-    # the final state (optimizer included): ckpt_path=last of a finished run is a no-op
-    trainer.save_checkpoint(out_dir / LAST_CHECKPOINT, weights_only=False)
+    fit(trainer, module, datamodule, resume, out_dir)
     best = trainer.checkpoint_callback.best_model_path if trainer.checkpoint_callback else ""
     ckpt = best or None
     results = {"val": _scalars(trainer.validate(module, datamodule=datamodule, ckpt_path=ckpt, verbose=False))}

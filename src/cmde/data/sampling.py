@@ -70,13 +70,13 @@ class EvalShard(Sampler[int]):
     """Frames ``rank, rank + world, …`` of ``size``, in order."""
 
     def __init__(self, size: int, rank: int = 0, world: int = 1):
-        self.size, self.rank, self.world = size, rank, world
+        self.frames = range(rank, size, world)
 
     def __len__(self) -> int:
-        return len(range(self.rank, self.size, self.world))
+        return len(self.frames)
 
     def __iter__(self) -> Iterator[int]:
-        return iter(range(self.rank, self.size, self.world))
+        return iter(self.frames)
 
 
 class Seeded(Dataset):

@@ -19,7 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from cmde import files
 from cmde.config import hydra_main, instantiate_trainer
-from cmde.resume import LAST_CHECKPOINT
+from cmde.resume import fit
 
 
 @hydra_main("train_stereo")
@@ -36,9 +36,7 @@ def main(cfg: DictConfig) -> float:
         before = {k: float(v) for k, v in trainer.validate(member, datamodule=datamodule, verbose=False)[0].items()}
         if trainer.is_global_zero:
             files.write_json(start, before)
-    trainer.fit(member, datamodule=datamodule, ckpt_path=resume, weights_only=True)
-    # the final state (optimizer included): ckpt_path=last of a finished run is a no-op
-    trainer.save_checkpoint(out_dir / LAST_CHECKPOINT, weights_only=False)
+    fit(trainer, member, datamodule, resume, out_dir)
     after = trainer.validate(member, datamodule=datamodule, verbose=False)[0]
     if trainer.is_global_zero:
         path = out_dir / "member.pth"

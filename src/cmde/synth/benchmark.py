@@ -27,6 +27,7 @@ from cmde.synth.render import ARTIFACT_BITS, DEFAULT_PROBABILITIES, Renderer
 from cmde.synth.scene import sample_sequence
 
 GENERATOR_VERSION = 1
+PARTIAL = ".partial-"  # a render in progress: hidden .<out>.partial-<id> next to ``out``, renamed when done
 log = logging.getLogger(__name__)
 
 
@@ -134,6 +135,14 @@ def _write_sequence_files(cfg: SynthConfig, seq_dir: Path, index: int, frames: l
         "frames": {f["frame"]: {"flags": f["flags"], "params": f["params"]} for f in frames}})
 
 
+def remove_partial_renders(out: str | Path) -> None:
+    """Delete the hidden folders that killed :func:`generate` calls for ``out`` left behind; only
+    safe while no other process renders ``out`` (the preparer holds the root's lock)."""
+    out = Path(out)
+    for stale in out.parent.glob(f".{out.name}{PARTIAL}*"):
+        shutil.rmtree(stale, ignore_errors=True)
+
+
 def generate(out: str | Path, cfg: SynthConfig, workers: int = 1) -> Path:
     """Render the benchmark into ``out`` (which must not exist yet); returns ``out``."""
     out = Path(out)
@@ -142,7 +151,7 @@ def generate(out: str | Path, cfg: SynthConfig, workers: int = 1) -> Path:
     if out.exists():
         raise DataError(f"benchmark folder '{out}' already exists; remove it or choose another folder")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
+    tmp = out.parent / f".{out.name}{PARTIAL}{uuid.uuid4().hex[:8]}"
     try:
         chunk = max(1, min(25, -(-cfg.frames // workers)))  # frames per job
         jobs = [(cfg, str(tmp / sequence_name(i)), i, list(range(s, min(s + chunk, cfg.frames))))

@@ -19,7 +19,7 @@ exactly once over all ranks (shards may differ by one frame), none padded or dro
 from __future__ import annotations
 
 import random
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 import torch
@@ -38,11 +38,13 @@ class TrainOrder(Sampler[tuple[int, int]]):
     epoch; ``resume`` also skips the batches an interrupted epoch already trained on."""
 
     def __init__(self, size: int, seed: int, batch_size: int = 1, weights: torch.Tensor | None = None,
-                 num_samples: int | None = None, rank: int = 0, world: int = 1):
+                 num_samples: int | None = None, rank: int = 0, world: int = 1,
+                 start: Callable[[], tuple[int, int]] | None = None):
         self.size, self.seed, self.batch_size, self.rank, self.world = size, int(seed), batch_size, rank, world
         self.weights = None if weights is None else torch.as_tensor(weights, dtype=torch.double)
         self.num_samples = int(num_samples or size)
         self.epoch, self.skip = 0, 0
+        self.start = start  # (epoch, batches done), asked once, when the first pass begins
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -55,6 +57,9 @@ class TrainOrder(Sampler[tuple[int, int]]):
         return self.num_samples // self.world
 
     def __iter__(self) -> Iterator[tuple[int, int]]:
+        if self.start is not None:
+            self.resume(*self.start())
+            self.start = None
         g = _epoch_generator(self.seed, self.epoch)
         if self.weights is None:
             order = torch.randperm(self.size, generator=g)
@@ -123,8 +128,9 @@ def train_loader(dataset: Dataset, trainer, seed: int, batch_size: int, num_work
     ``num_samples``), this rank's share, placed where ``trainer`` (or None) resumes."""
     rank, world = _ranks(trainer)
     sampler = TrainOrder(len(dataset), seed, batch_size, rank=rank, world=world, **order)
-    if trainer is not None:
-        sampler.resume(*resume_position(trainer, len(sampler) // batch_size))
+    if trainer is not None:  # asked when training starts: Lightning builds the loader (to count its
+        # batches for the schedule) before it restores a checkpoint's progress
+        sampler.start = lambda: resume_position(trainer, len(sampler) // batch_size)
     return DataLoader(Seeded(dataset), batch_size=batch_size, sampler=sampler, drop_last=True,
                       num_workers=num_workers, collate_fn=collate_fn, persistent_workers=num_workers > 0)
 

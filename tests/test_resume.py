@@ -1,4 +1,5 @@
-"""Exact resume after SIGKILL: a run killed at a random step and rerun with ``ckpt_path=last`` in
+"""Exact resume after SIGKILL: a run killed at the checkpoint placements that are hard to resume
+(mid-epoch, an epoch's last batch, just after a validation) and rerun with ``ckpt_path=last`` in
 its run directory ends with the weights, metrics and TensorBoard curves of an uninterrupted run
 (``python train.py`` and ``python -m cmde.stereo.train``)."""
 
@@ -22,7 +23,7 @@ TRAIN = ["experiment=smoke", "trainer.max_epochs=8", "seed=3", "callbacks.resume
          "trainer.enable_progress_bar=false"]
 STEREO = ["data.prepare.benchmark.sequences=3", "data.prepare.benchmark.frames=4", "data.prepare.benchmark.width=96",
           "data.prepare.benchmark.height=64", "stereo_data.augment.crop=[32,64]", "stereo_data.num_workers=0",
-          "stereo_data.batch_size=2", "trainer.max_steps=16", "trainer.val_check_interval=4",
+          "trainer.max_steps=16", "trainer.val_check_interval=4",
           "callbacks.resume.every_n_train_steps=3", "trainer.enable_progress_bar=false", "seed=1"]
 
 
@@ -34,20 +35,18 @@ def step_of(checkpoint: Path) -> int:
     return int(torch.load(checkpoint, map_location="cpu", weights_only=True)["global_step"])
 
 
-def kill_after(cmd: list[str], cwd: Path, last: Path, first_step: int, rng: random.Random) -> int:
-    """Start ``cmd``; SIGKILL it a random moment after its checkpoint reached ``first_step``;
-    the step of the checkpoint it left."""
+def kill_at(cmd: list[str], cwd: Path, last: Path, step: int) -> None:
+    """Start ``cmd`` and SIGKILL it as soon as its checkpoint holds ``step``."""
     proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 600
     while proc.poll() is None and time.monotonic() < deadline:
-        if last.is_file() and step_of(last) >= first_step:
-            time.sleep(rng.uniform(0.0, 1.5))
+        if last.is_file() and step_of(last) >= step:
             proc.send_signal(signal.SIGKILL)
             break
-        time.sleep(0.05)
+        time.sleep(0.01)
     proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL, f"the run ended before the kill: {proc.stderr.read()[-2000:]}"
-    return step_of(last)
+    assert step_of(last) == step, f"killed with the checkpoint of step {step_of(last)}, not {step}"
 
 
 def run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess:
@@ -82,29 +81,36 @@ def assert_same_run(a: Path, b: Path, metrics: list[str]) -> None:
         assert [v for _, v in sb[tag]] == pytest.approx([v for _, v in sa[tag]], abs=1e-5), tag
 
 
+def kill_and_resume(entry: list[str], args: list[str], tmp_path: Path, steps: list[int]) -> tuple[Path, Path, str]:
+    """An uninterrupted run, and one killed at each of ``steps`` in turn (each kill in the run
+    resumed from the one before), then resumed to the end; the two run directories and the last
+    resume's stderr."""
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    run(command(entry, args, whole, tmp_path / "logs"), tmp_path)
+    for i, step in enumerate(steps):
+        kill_at(command(entry, [*args, *(["ckpt_path=last"] if i else [])], killed, tmp_path / "logs"), tmp_path,
+                killed / "checkpoints" / "last.ckpt", step)
+    return whole, killed, run(command(entry, [*args, "ckpt_path=last"], killed, tmp_path / "logs"), tmp_path).stderr
+
+
 @pytest.mark.slow
 def test_a_killed_training_run_resumes_exactly(tmp_path):
-    entry = [str(ROOT / "train.py")]
-    whole, killed = tmp_path / "whole", tmp_path / "killed"
-    run(command(entry, TRAIN, whole, tmp_path / "logs"), tmp_path)
-    rng = random.Random(int(os.environ.get("CMDE_KILL_SEED", "0")))
-    left = kill_after(command(entry, TRAIN, killed, tmp_path / "logs"), tmp_path,
-                      killed / "checkpoints" / "last.ckpt", rng.choice([3, 6, 9]), rng)
-    assert 3 <= left < 16
-    resumed = run(command(entry, [*TRAIN, "ckpt_path=last"], killed, tmp_path / "logs"), tmp_path)
-    assert "dataloader is not resumable" not in resumed.stderr  # (it is: Lightning cannot tell)
+    """Two batches an epoch, a save every 3 steps, validation each epoch: killed mid-epoch
+    (step 3), then after a validation (step 6, the epoch's last batch, saved after it)."""
+    whole, killed, stderr = kill_and_resume([str(ROOT / "train.py")], TRAIN, tmp_path, [3, 6])
+    assert "dataloader is not resumable" not in stderr  # (it is: Lightning cannot tell)
     assert_same_run(whole, killed, ["val:val/are", "test:test/are", "test:test/true/are", "test:test/ch/ece"])
 
 
 @pytest.mark.slow
-def test_a_killed_stereo_member_resumes_exactly(tmp_path):
-    entry = ["-m", "cmde.stereo.train"]
-    whole, killed = tmp_path / "whole", tmp_path / "killed"
-    run(command(entry, STEREO, whole, tmp_path / "logs"), tmp_path)
-    rng = random.Random(int(os.environ.get("CMDE_KILL_SEED", "0")) + 1)
-    kill_after(command(entry, STEREO, killed, tmp_path / "logs"), tmp_path, killed / "checkpoints" / "last.ckpt",
-               rng.choice([3, 6, 9]), rng)
-    run(command(entry, [*STEREO, "ckpt_path=last"], killed, tmp_path / "logs"), tmp_path)
+@pytest.mark.parametrize("batch_size", [2, 4])
+def test_a_killed_stereo_member_resumes_exactly(tmp_path, batch_size):
+    """A run by steps (validation every 4), a save every 3: killed mid-epoch (step 9), at an
+    epoch's last batch with no validation (6) and with one (12); with one batch an epoch (4 frames
+    of 4) every step is an epoch's last (3, 12)."""
+    steps = [6, 9, 12] if batch_size == 2 else [3, 12]
+    whole, killed, _ = kill_and_resume(["-m", "cmde.stereo.train"], [*STEREO, f"stereo_data.batch_size={batch_size}"],
+                                       tmp_path, steps)
     assert_same_run(whole, killed, ["before:val/epe", "after:val/epe", "after:val/bad3"])
 
 
@@ -126,7 +132,10 @@ def scratch(path: Path) -> bool:
 
 
 def results(root: Path) -> list[Path]:
-    return [p for p in root.rglob("*") if p.is_file() and not scratch(p)] if root.exists() else []
+    """The finished files under ``root``, read while a run may rename or remove folders in it
+    (``os.walk`` skips a folder that is gone by the time it is listed; ``rglob`` raises)."""
+    found = (Path(top) / name for top, _, names in os.walk(root) for name in names)
+    return [p for p in found if not scratch(p) and p.is_file()]
 
 
 def pngs(root: Path, sidecars: bool) -> list[Path]:

@@ -8,8 +8,9 @@ What makes the resumed run equal the uninterrupted one:
 
 * the data order and every augmentation follow from (seed, epoch, position)
   (:mod:`cmde.data.sampling`), and the loader starts after the batches already trained on;
-* a save due on the last batch of an epoch waits for the epoch's end (Lightning resumes a
-  checkpoint of an epoch's last batch as if that epoch's validation had run, and skips it);
+* a save due at a step that validation follows waits for the validation's end (Lightning
+  resumes a checkpoint written before it as if it had run, and skips it); it is written after
+  the best-model checkpoint's update, so that state is saved too;
 * the loggers are flushed before each save and again at the next step, and a resumed
   TensorBoard logger hides what the stopped run logged from the saved step on
   (``purge_step``, :func:`cmde.config.instantiate_trainer`): each step appears once.
@@ -20,6 +21,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import lightning as L
+from lightning.pytorch.callbacks import Checkpoint
 from omegaconf import DictConfig
 
 from cmde.errors import ConfigError, DataError
@@ -60,7 +62,7 @@ def _flush_loggers(trainer: L.Trainer) -> None:
         logger.save()
 
 
-class ResumeCheckpoint(L.Callback):
+class ResumeCheckpoint(Checkpoint):
     """Writes ``<run_dir>/checkpoints/last.ckpt`` every ``every_n_train_steps`` optimizer steps
     (a kill loses at most that many), atomically (Lightning writes a temporary file and renames)."""
 
@@ -74,7 +76,7 @@ class ResumeCheckpoint(L.Callback):
     def _save(self, trainer: L.Trainer) -> None:
         _flush_loggers(trainer)
         trainer.save_checkpoint(self.path, weights_only=False)  # the whole state, optimizer included
-        self._saved_step, self._flush = trainer.global_step, True
+        self._saved_step, self._flush, self._due = trainer.global_step, True, False
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
         if self._flush:  # the saved step's own training metrics were logged after the save
@@ -83,14 +85,12 @@ class ResumeCheckpoint(L.Callback):
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         step = trainer.global_step
-        if step % self.every or step == self._saved_step:
-            return
-        if batch_idx + 1 < trainer.num_training_batches:
+        self._due |= step % self.every == 0 and step != self._saved_step
+        # the test Lightning's training loop applies next, with this batch's progress
+        validation_follows = trainer.fit_loop.epoch_loop._should_check_val_fx(trainer.fit_loop._data_fetcher)
+        if self._due and not validation_follows:
             self._save(trainer)
-        else:
-            self._due = True
 
-    def on_train_epoch_end(self, trainer, pl_module) -> None:
-        if self._due:
-            self._due = False
+    def on_validation_end(self, trainer, pl_module) -> None:
+        if self._due and trainer.state.fn == "fit" and not trainer.sanity_checking:
             self._save(trainer)

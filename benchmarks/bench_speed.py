@@ -62,11 +62,15 @@ def flops(fn) -> float:
 
 
 def synthetic_batch(batch: int, h: int, w: int) -> dict:
+    """A validation batch with what the benchmark's carry: a label off the true depth by a few
+    percent, the ensemble's P_c, artifact region bits."""
     g = torch.Generator().manual_seed(0)
-    depth = 30 + 120 * torch.rand(batch, 1, h, w, generator=g)
-    return {"image": torch.rand(batch, 3, h, w, generator=g), "depth": depth, "eval_depth": depth.clone(),
+    true = 30 + 120 * torch.rand(batch, 1, h, w, generator=g)
+    return {"image": torch.rand(batch, 3, h, w, generator=g), "eval_depth": true,
+            "depth": true * (1 + 0.05 * torch.randn(true.shape, generator=g)),
             "valid": torch.ones(batch, 1, h, w, dtype=torch.bool),
-            "confidence": torch.rand(batch, 1, h, w, generator=g), "ensemble": torch.ones(batch, dtype=torch.bool)}
+            "confidence": torch.rand(batch, 1, h, w, generator=g), "ensemble": torch.ones(batch, dtype=torch.bool),
+            "regions": torch.randint(0, 256, (batch, 1, h, w), generator=g, dtype=torch.int16)}
 
 
 def model_rates(encoder: str, cfg, shape: tuple[int, int, int], args, peak: float) -> dict:

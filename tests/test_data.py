@@ -440,11 +440,14 @@ def test_datamodule_from_config(tmp_path) -> None:
         # the stored 96×80, or what the configured transform makes of it (e.g. multiples of 14)
         size = (80, 96) if reader.transform is None else tuple(reader.transform(reader.load(0))["image"].shape[-2:])
         assert batch["image"].shape == (2, 3, *size) and batch["image"].dtype == torch.float32
-        for key in ("depth", "variance", "confidence", "eval_depth"):
+        references = ("eval_depth", "regions", "keypoints")  # what only evaluation reads
+        assert all((key in batch) == (stage != "train") for key in references), (stage, list(batch))
+        for key in ("depth", "variance", "confidence", *(("eval_depth",) if stage != "train" else ())):
             assert batch[key].shape == (2, 1, *size) and batch[key].dtype == torch.float32, key
         assert batch["valid"].dtype == torch.bool and batch["valid"].any()
-        assert batch["keypoints"].ndim == 3 and batch["keypoints"].shape[0] == 2
-        assert batch["keypoints"].shape[2] == 3
+        if stage != "train":
+            assert batch["keypoints"].ndim == 3 and batch["keypoints"].shape[0] == 2
+            assert batch["keypoints"].shape[2] == 3
         assert set(batch["camera"]) == set(CAMERA_KEYS)
         assert batch["meta"]["dataset"] == ["synthetic", "synthetic"]
         assert batch["meta"]["sequence"] == [expected_seq[stage]] * 2

@@ -236,3 +236,43 @@ def test_stage_metrics_report_the_regions_a_split_shows():
     assert {"test/true/smoke/are", "test/true/clean/delta1"} <= set(values)
     assert not any(k.startswith(("test/true/specular", "test/true/instrument")) for k in values)
     assert values["test/true/smoke/are"] == region_errors(p, y, masks, REGIONS, 1.0, 150.0)["smoke/are"]
+
+
+@pytest.mark.parametrize("alignment", ["median", "scale_shift", "none"])
+def test_one_shared_alignment_gives_the_metrics_of_self_aligning_ones_bit_for_bit(alignment):
+    """align_batch (what StageMetrics applies once per reference) + alignment="none" equals
+    each metric aligning on its own: out-of-range and non-finite pixels, a mask, a smaller
+    prediction that is resized, and an image with no valid pixel."""
+    from cmde.metrics import (CalibrationError, ConfidenceErrorSpearman, SparsificationErrors, align_batch)
+
+    g = torch.Generator().manual_seed(3)
+    y = 5 + 160 * torch.rand(3, 1, 24, 32, generator=g)  # part of it above max_depth 150
+    y[2] = 0.0
+    p = (y[:, :, ::2, ::2] * (1.7 + 0.3 * torch.randn(3, 1, 12, 16, generator=g))).abs()
+    p[0, 0, 0, :3] = float("nan")
+    c = torch.rand(3, 1, 24, 32, generator=g)
+    mask = torch.rand(3, 1, 24, 32, generator=g) > 0.3
+    for make, extra in ((lambda a: DepthErrors(1.0, 150.0, a), ()),
+                        (lambda a: SparsificationErrors(1.0, 150.0, a, return_curves=True), (c, mask)),
+                        (lambda a: ConfidenceErrorSpearman(1.0, 150.0, a), (c, mask)),
+                        (lambda a: CalibrationError(min_depth=1.0, max_depth=150.0, alignment=a), (c, mask))):
+        own, shared = make(alignment), make("none")
+        own.update(p, y, *extra)
+        shared.update(align_batch(p, y, 1.0, 150.0, alignment, extra[1] if extra else None), y, *extra)
+        a, b = own.compute(), shared.compute()
+        assert a.keys() == b.keys()
+        for key in a:
+            assert torch.equal(a[key], b[key]), (type(own).__name__, key)
+
+
+def test_rank_key_sorts_like_the_floats_with_ties_negatives_and_signed_zeros():
+    from cmde.metrics.sparsification import rank_key
+
+    g = torch.Generator().manual_seed(0)
+    for dtype in (torch.float32, torch.float64):
+        x = torch.randn(5000, generator=g, dtype=dtype)
+        x[::7], x[::11], x[::13], x[::17] = 0.0, -0.0, 1.5, -2.25  # ties, both zeros
+        for descending in (False, True):
+            by_float = torch.sort(x, descending=descending, stable=True).indices
+            key = rank_key(x)
+            assert torch.equal(torch.sort(~key if descending else key, stable=True).indices, by_float)

@@ -67,9 +67,9 @@ def assert_same_run(a: Path, b: Path, metrics: list[str]) -> None:
     wb = torch.load(b / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
     assert wa["global_step"] == wb["global_step"]
     assert wa["state_dict"].keys() == wb["state_dict"].keys()
-    worst = max(float((wa["state_dict"][k].double() - wb["state_dict"][k].double()).abs().max())
-                for k in wa["state_dict"])
-    assert worst <= 1e-6, worst
+    worst, key = max((float((wa["state_dict"][k].double() - wb["state_dict"][k].double()).abs().max()), k)
+                     for k in wa["state_dict"])
+    assert worst <= 1e-6, f"{key}: {worst}"
     ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (a, b))
     for key in metrics:
         section, _, name = key.partition(":")

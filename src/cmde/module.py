@@ -27,7 +27,7 @@ from torchmetrics import MetricCollection
 from cmde.data.sample import REGIONS
 from cmde.losses import ConfidenceAwareLoss
 from cmde.metrics import (CalibrationError, ConfidenceErrorSpearman, DepthErrors, KeypointErrors,
-                          RegionDepthErrors, SparsificationErrors)
+                          RegionDepthErrors, SparsificationErrors, align_batch)
 from cmde.models import DepthAnything, load_depth_anything
 from cmde.optim import one_cycle
 
@@ -52,7 +52,7 @@ def head_reference(batch: dict) -> torch.Tensor:
     if "eval_depth" not in batch:
         return batch["depth"]
     has_eval = (batch["eval_depth"] > 0).flatten(1).any(1).view(-1, 1, 1, 1)
-    return torch.where(has_eval, batch["eval_depth"], batch["depth"])
+    return batch["eval_depth"] if has_eval.all() else torch.where(has_eval, batch["eval_depth"], batch["depth"])
 
 
 class StageMetrics(nn.Module):
@@ -73,6 +73,11 @@ class StageMetrics(nn.Module):
     * ``ensemble`` — confidence quality of the ensemble's P_c as a confidence of the label itself,
       against ``eval_depth``, on samples whose ``ensemble`` flag is set (``<stage>/ensemble/*``).
 
+    The prediction is aligned once per reference (:func:`~cmde.metrics.align_batch`) and every
+    metric of that reference takes it with ``alignment="none"`` (the values equal those of
+    metrics that align themselves; the alignment of a confidence metric's prediction is fitted on
+    all valid pixels, also those whose confidence is not finite, which the metric then leaves out).
+
     :meth:`compute` returns the values (scalars, and the sparsification curves and reliability
     bins of the confidence metrics) of the collections that were updated since the last
     :meth:`reset` on any process (under DDP every rank then computes them, so that all take part
@@ -84,15 +89,16 @@ class StageMetrics(nn.Module):
     def __init__(self, stage: str, min_depth: float, max_depth: float, alignment: str):
         super().__init__()
         lo, hi = min_depth, max_depth  # ``stage`` is the key prefix: "val", or "val/<dataset>" per dataset
-        self.label = MetricCollection([DepthErrors(lo, hi, alignment)], prefix=f"{stage}/")
-        self.true = MetricCollection([DepthErrors(lo, hi, alignment)], prefix=f"{stage}/true/")
-        self.regions = MetricCollection([RegionDepthErrors(REGIONS, lo, hi, alignment)], prefix=f"{stage}/true/")
+        self.range, self.alignment = (lo, hi), alignment  # applied once per reference (align_batch), so
+        self.label = MetricCollection([DepthErrors(lo, hi, "none")], prefix=f"{stage}/")  # the metrics get "none"
+        self.true = MetricCollection([DepthErrors(lo, hi, "none")], prefix=f"{stage}/true/")
+        self.regions = MetricCollection([RegionDepthErrors(REGIONS, lo, hi, "none")], prefix=f"{stage}/true/")
         self.keypoints = MetricCollection([KeypointErrors()], prefix=f"{stage}/")
-        self.head = confidence_ranking(lo, hi, alignment, f"{stage}/ch/")
-        self.head_calibration = confidence_calibration(lo, hi, alignment, f"{stage}/ch/")
-        self.head_raw = confidence_calibration(lo, hi, alignment, f"{stage}/ch_raw/")
-        self.ensemble = confidence_ranking(lo, hi, alignment, f"{stage}/ensemble/")
-        self.ensemble_calibration = confidence_calibration(lo, hi, alignment, f"{stage}/ensemble/")
+        self.head = confidence_ranking(lo, hi, "none", f"{stage}/ch/")
+        self.head_calibration = confidence_calibration(lo, hi, "none", f"{stage}/ch/")
+        self.head_raw = confidence_calibration(lo, hi, "none", f"{stage}/ch_raw/")
+        self.ensemble = confidence_ranking(lo, hi, "none", f"{stage}/ensemble/")
+        self.ensemble_calibration = confidence_calibration(lo, hi, "none", f"{stage}/ensemble/")
 
     def collections(self) -> list[MetricCollection]:
         return [self.label, self.true, self.regions, self.keypoints, self.head, self.head_calibration, self.head_raw,
@@ -100,24 +106,31 @@ class StageMetrics(nn.Module):
 
     def update(self, out: dict, batch: dict) -> None:
         depth = out["depth"].float()
-        self.label.update(depth, batch["depth"])
+
+        def aligned(pred: torch.Tensor, reference: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+            return align_batch(pred, reference, *self.range, self.alignment, mask)
+
+        self.label.update(aligned(depth, batch["depth"]), batch["depth"])
         if "eval_depth" in batch:
-            self.true.update(depth, batch["eval_depth"])
+            on_true = aligned(depth, batch["eval_depth"])
+            self.true.update(on_true, batch["eval_depth"])
             if "regions" in batch:
-                self.regions.update(depth, batch["eval_depth"], batch["regions"])
+                self.regions.update(on_true, batch["eval_depth"], batch["regions"])
         if "keypoints" in batch:
             self.keypoints.update(depth, batch["keypoints"])
         if "confidence" in out:
             reference = head_reference(batch)
+            on_reference = on_true if reference is batch.get("eval_depth") else aligned(depth, reference)
             logits = out.get("confidence_logits")
-            self.head.update(depth, reference, (out["confidence"] if logits is None else logits).float())
-            self.head_calibration.update(depth, reference, out["confidence"].float())
+            self.head.update(on_reference, reference, (out["confidence"] if logits is None else logits).float())
+            self.head_calibration.update(on_reference, reference, out["confidence"].float())
             if logits is not None:
-                self.head_raw.update(depth, reference, torch.sigmoid(logits.float()))
+                self.head_raw.update(on_reference, reference, torch.sigmoid(logits.float()))
         if "eval_depth" in batch and batch["ensemble"].any():
             mask = batch["valid"] & batch["ensemble"].view(-1, 1, 1, 1)
-            self.ensemble.update(batch["depth"], batch["eval_depth"], batch["confidence"], mask)
-            self.ensemble_calibration.update(batch["depth"], batch["eval_depth"], batch["confidence"], mask)
+            label = aligned(batch["depth"], batch["eval_depth"], mask)
+            self.ensemble.update(label, batch["eval_depth"], batch["confidence"], mask)
+            self.ensemble_calibration.update(label, batch["eval_depth"], batch["confidence"], mask)
 
     def compute(self) -> dict[str, torch.Tensor]:
         collections = self.collections()

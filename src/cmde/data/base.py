@@ -61,6 +61,10 @@ def say_once(key: tuple, message: str) -> None:
         warnings.warn(message, stacklevel=3)
 
 
+def _plane(a: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(a))[None]
+
+
 def find(folder: Path, stem: str, suffixes: tuple[str, ...]) -> Path | None:
     """``folder/<stem><suffix>`` for the first of ``suffixes`` that exists, else None."""
     return next((folder / f"{stem}{s}" for s in suffixes if (folder / f"{stem}{s}").is_file()), None)
@@ -83,7 +87,8 @@ class DepthReader(Dataset):
     """Base class of the dataset readers (a map-style torch Dataset of Samples).
 
     ``name`` (default: the layout's) is the dataset name written to ``meta`` and used in messages;
-    ``confidence`` is the run's P_c rule. A layout whose frames must all have a right view sets
+    ``confidence`` is the run's P_c rule; ``references=False`` leaves out what only evaluation
+    reads (``eval_depth``, ``regions``, ``keypoints``), as the training splits do. A layout whose frames must all have a right view sets
     ``needs_right``: a missing one is then an error naming the file.
     """
 
@@ -94,8 +99,10 @@ class DepthReader(Dataset):
                  splits: dict[str, list[str]] | None = None, exclude: list[str] | None = None,
                  min_depth: float = 1.0, max_depth: float = 150.0, sidecar_root: str | os.PathLike | None = None,
                  label: str = "auto", confidence: ConfidenceRule = ConfidenceRule(), depth_scale: float = 1.0,
-                 transform: Callable[[dict], dict] | None = None, name: str | None = None):
+                 transform: Callable[[dict], dict] | None = None, name: str | None = None,
+                 references: bool = True):
         self.dataset = name or self.dataset
+        self.references = references
         self.root = Path(root)
         if not self.root.is_dir():
             raise DataError(f"{self.dataset} root '{self.root}': not found (expected a folder; set data.root)")
@@ -318,22 +325,25 @@ class DepthReader(Dataset):
             raise DataError(f"'{source}': no label pixel of {self.dataset} {ref.sequence}/{ref.frame} inside "
                             f"({self.min_depth:g}, {self.max_depth:g}) mm; check data.depth_range and depth_scale")
 
-        def plane(a: np.ndarray) -> torch.Tensor:
-            return torch.from_numpy(np.ascontiguousarray(a))[None]
-
-        sample = {"image": image_tensor(image), "depth": plane(np.where(valid, depth, 0.0).astype(np.float32)),
-                  "valid": plane(valid), "variance": plane(variance), "confidence": plane(self.confidence(variance)),
+        sample = {"image": image_tensor(image), "depth": _plane(np.where(valid, depth, 0.0).astype(np.float32)),
+                  "valid": _plane(valid), "variance": _plane(variance), "confidence": _plane(self.confidence(variance)),
                   "ensemble": side is not None, "camera": cam,
                   "meta": {"dataset": self.dataset, "sequence": ref.sequence, "frame": ref.frame}}
+        if self.references:
+            sample |= self._references(ref, shape)
+        return sample
+
+    def _references(self, ref: FrameRef, shape: tuple[int, int]) -> dict:
+        sample = {}
         if ref.eval_depth is not None:
             ev = self.depth_map(ref, ref.eval_depth, shape)
-            sample["eval_depth"] = plane(np.where(self._in_range(ev), ev, 0.0).astype(np.float32))
+            sample["eval_depth"] = _plane(np.where(self._in_range(ev), ev, 0.0).astype(np.float32))
         if ref.regions is not None:
             regions = files.read_mask(ref.regions)
             if regions.shape != shape:
                 raise DataError(f"mask '{ref.regions}': {regions.shape[1]}×{regions.shape[0]}, expected the image's "
                                 f"{shape[1]}×{shape[0]}")
-            sample["regions"] = plane(regions.astype(np.int16))
+            sample["regions"] = _plane(regions.astype(np.int16))
         kp = self.keypoints(ref)
         if kp is not None:
             sample["keypoints"] = torch.from_numpy(np.asarray(kp, np.float32).reshape(-1, 3))

@@ -82,7 +82,7 @@ class DepthDataModule(ReaderDataModule):
     def dataset(self, stage: str) -> DepthReader:
         if stage not in self.datasets:
             transform = self.train_transform if stage == "train" else self.eval_transform
-            self.datasets[stage] = self.make_reader(self.splits[stage], transform)
+            self.datasets[stage] = self.make_reader(self.splits[stage], transform, references=stage != "train")
             self.datasets[stage].check_sidecars()  # here, not once per DataLoader worker
         return self.datasets[stage]
 

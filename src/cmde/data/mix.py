@@ -64,7 +64,8 @@ class MixDataModule(L.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         parts = [self.members[m].make_reader(self.members[m].splits["train"],
-                                             Compose([t for t in (self.members[m].train_transform, self.fit) if t]))
+                                             Compose([t for t in (self.members[m].train_transform, self.fit) if t]),
+                                             references=False)
                  for m in self.names]
         for part in parts:
             part.check_sidecars()

@@ -2,7 +2,8 @@
 (``_update`` / ``_compute``) plus a thin ``Metric`` with sum states of fixed size
 (DDP-correct, ``full_state_update=False``).
 
-* :mod:`~cmde.metrics.depth` — :class:`DepthErrors`: ARE and δ1 after per-image alignment;
+* :mod:`~cmde.metrics.depth` — :class:`DepthErrors`: ARE and δ1 after per-image alignment
+  (:func:`align_batch`: one alignment for many metrics);
 * :mod:`~cmde.metrics.regions` — :class:`RegionDepthErrors`: ARE and δ1 per artifact region;
 * :mod:`~cmde.metrics.keypoints` — :class:`KeypointErrors`: MAE and Acc@2mm at keypoints (mm);
 * :mod:`~cmde.metrics.sparsification` — :class:`SparsificationErrors`: AUSE / AURG;
@@ -11,7 +12,7 @@
 """
 
 from cmde.metrics.calibration import ECE_BINS, CalibrationError, calibration_error
-from cmde.metrics.depth import ALIGNMENTS, DepthErrors, RangeMetric, depth_errors
+from cmde.metrics.depth import ALIGNMENTS, DepthErrors, RangeMetric, align_batch, depth_errors
 from cmde.metrics.keypoints import KeypointErrors, keypoint_errors, sample_at
 from cmde.metrics.regions import RegionDepthErrors, region_errors
 from cmde.metrics.sparsification import (SPARSIFICATION_METRICS, SPARSIFICATION_STEPS, SparsificationErrors,
@@ -20,5 +21,5 @@ from cmde.metrics.spearman import ConfidenceErrorSpearman, confidence_error_spea
 
 __all__ = ["ALIGNMENTS", "ECE_BINS", "SPARSIFICATION_METRICS", "SPARSIFICATION_STEPS", "CalibrationError",
            "ConfidenceErrorSpearman", "DepthErrors", "KeypointErrors", "RangeMetric", "RegionDepthErrors",
-           "SparsificationErrors", "calibration_error", "confidence_error_spearman", "depth_errors",
+           "SparsificationErrors", "align_batch", "calibration_error", "confidence_error_spearman", "depth_errors",
            "keypoint_errors", "region_errors", "sample_at", "sparsification_errors"]

@@ -18,14 +18,45 @@ from cmde.errors import ConfigError
 ALIGNMENTS = ("median", "scale_shift", "none")
 
 
-def align_image(p: torch.Tensor, y: torch.Tensor, alignment: str) -> torch.Tensor:
+def fit_alignment(p: torch.Tensor, y: torch.Tensor, alignment: str) -> tuple[torch.Tensor | float, ...]:
+    """(s, t) such that s·p + t is ``p`` aligned to ``y`` (1-D valid pixels of one image)."""
     if alignment == "median":
-        return p * (torch.quantile(y, 0.5) / torch.quantile(p, 0.5).clamp(min=1e-12))  # = np.median
+        return torch.quantile(y, 0.5) / torch.quantile(p, 0.5).clamp(min=1e-12), 0.0  # = np.median
     if alignment == "scale_shift":
         a = torch.stack([p, torch.ones_like(p)], dim=1)
         s, t = torch.linalg.lstsq(a, y[:, None]).solution[:, 0]
-        return s * p + t
-    return p
+        return s, t
+    return 1.0, 0.0
+
+
+def align_image(p: torch.Tensor, y: torch.Tensor, alignment: str) -> torch.Tensor:
+    if alignment == "none":
+        return p
+    s, t = fit_alignment(p, y, alignment)
+    return s * p + t
+
+
+def align_batch(pred: torch.Tensor, target: torch.Tensor, min_depth: float, max_depth: float, alignment: str,
+                mask: torch.Tensor | None = None) -> torch.Tensor:
+    """``pred`` (B×1×H×W float, resized bilinearly to ``target`` if needed) with each image
+    aligned as the metrics align it, fitted on its pixels with ``min_depth < y < max_depth``, a
+    finite prediction and ``mask``; an image without such pixels is left as it is. Metrics given
+    the result with ``alignment="none"`` equal those that align themselves, bit for bit, so many
+    metrics can share one alignment."""
+    pred, target, mask = _as_4d(pred, "pred").float(), _as_4d(target, "target").float(), _as_4d(mask, "mask")
+    if pred.shape[-2:] != target.shape[-2:]:
+        pred = F.interpolate(pred, size=target.shape[-2:], mode="bilinear", align_corners=False)
+    if alignment == "none":
+        return pred
+    aligned = pred.clone()
+    for i in range(len(target)):
+        valid = (target[i] > min_depth) & (target[i] < max_depth) & torch.isfinite(pred[i])
+        if mask is not None:
+            valid &= mask[i].bool()
+        if valid.any():
+            s, t = fit_alignment(pred[i][valid], target[i][valid], alignment)
+            aligned[i] = s * pred[i] + t
+    return aligned
 
 
 def _depth_errors_update(pred: torch.Tensor, target: torch.Tensor, min_depth: float, max_depth: float,

@@ -10,18 +10,30 @@ SPARSIFICATION_METRICS = ("abs_rel", "rmse", "outlier")
 SPARSIFICATION_STEPS = 50  # removal fractions 0, 2, ..., 98 %; the curve ends with 0 at 100 %
 
 
+def rank_key(x: torch.Tensor) -> torch.Tensor:
+    """Integers that sort as the finite floats ``x`` do (equal where the floats are equal, −0
+    included): a CPU sort orders integers by radix, about 4× faster than floats. Only an
+    ascending sort is fast: sort ``~rank_key(x)`` for a descending order (ties keep their order
+    under ``stable=True`` either way)."""
+    bits = (x + 0.0).view(torch.int64 if x.element_size() == 8 else torch.int32)
+    return torch.where(bits < 0, bits ^ torch.iinfo(bits.dtype).max, bits)
+
+
 def _pixel_errors(p: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per-pixel abs_rel |y − p|/y, squared error (y − p)² and δ ratio max(y/p, p/y)."""
     return (y - p).abs() / y, (y - p) ** 2, torch.maximum(y / p, p / y)
 
 
+def _kept(n: int, device: torch.device) -> torch.Tensor:
+    """Pixels kept at each removal fraction: n − ⌊2i·n/100⌋, i = 0..49 (≥ ⌈0.02 n⌉ ≥ 1)."""
+    removed = torch.div(torch.arange(SPARSIFICATION_STEPS, device=device) * 2 * n, 100, rounding_mode="floor")
+    return n - removed
+
+
 def _removal_curve(values: torch.Tensor, order: torch.Tensor, root: bool) -> torch.Tensor:
     """Mean of ``values`` over the pixels kept after removing k_i = ⌊2i·n/100⌋ pixels from the
     end of ``order`` (kept first … removed first), i = 0..49, then 0 (51 points)."""
-    n = values.numel()
-    removed = torch.div(torch.arange(SPARSIFICATION_STEPS, device=values.device) * 2 * n, 100,
-                        rounding_mode="floor")
-    kept = n - removed  # ≥ ⌈0.02 n⌉ ≥ 1
+    kept = _kept(values.numel(), values.device)
     # index_select, not values[order]: advanced indexing stalls for milliseconds with 2 busy CPU threads
     means = values.index_select(0, order).cumsum(0).index_select(0, kept - 1) / kept
     if root:
@@ -29,16 +41,24 @@ def _removal_curve(values: torch.Tensor, order: torch.Tensor, root: bool) -> tor
     return torch.cat([means, means.new_zeros(1)])
 
 
+def _outlier_oracle(outlier: torch.Tensor) -> torch.Tensor:
+    """The outlier rate's oracle curve without a sort: removing the largest δ ratios first removes
+    every outlier (ratio ≥ 1.25) before any inlier, so max(kept − inliers, 0) outliers remain."""
+    kept = _kept(outlier.numel(), outlier.device)
+    means = (kept - (outlier.numel() - outlier.sum())).clamp(min=0) / kept
+    return torch.cat([means, means.new_zeros(1)])
+
+
 def _image_sparsification(p: torch.Tensor, y: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(curve, oracle), each [3, 51], for abs_rel, rmse and outlier rate on one image's pixels."""
     abs_rel, sq, ratio = _pixel_errors(p, y)
-    by_confidence = torch.sort(c, descending=True, stable=True).indices  # most confident kept longest
-    curves, oracles = [], []
-    for values, rank_by, root in ((abs_rel, abs_rel, False), (sq, sq, True),
-                                  ((ratio >= 1.25).double(), ratio, False)):
-        curves.append(_removal_curve(values, by_confidence, root))
-        oracles.append(_removal_curve(values, torch.sort(rank_by, stable=True).indices, root))
-    return torch.stack(curves), torch.stack(oracles)
+    outlier = (ratio >= 1.25).double()
+    by_confidence = torch.sort(~rank_key(c), stable=True).indices  # most confident kept longest
+    curves = [_removal_curve(values, by_confidence, root) for values, root in ((abs_rel, False), (sq, True),
+                                                                               (outlier, False))]
+    oracles = [_removal_curve(values, torch.sort(rank_key(values), stable=True).indices, root)
+               for values, root in ((abs_rel, False), (sq, True))]
+    return torch.stack(curves), torch.stack([*oracles, _outlier_oracle(outlier)])
 
 
 def _sparsification_update(pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor,

@@ -5,11 +5,12 @@ from __future__ import annotations
 import torch
 
 from cmde.metrics.depth import RangeMetric, aligned_pixels
+from cmde.metrics.sparsification import rank_key
 
 
 def _average_ranks(x: torch.Tensor) -> torch.Tensor:
     """1-based ranks of a 1-D tensor, ties sharing their average rank."""
-    _, inverse, counts = torch.unique(x, sorted=True, return_inverse=True, return_counts=True)
+    _, inverse, counts = torch.unique(rank_key(x), sorted=True, return_inverse=True, return_counts=True)
     ends = counts.cumsum(0).double()
     return (ends - (counts.double() - 1) / 2).index_select(0, inverse.flatten())
 

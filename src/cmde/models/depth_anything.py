@@ -141,8 +141,8 @@ class DPTHead(nn.Module):
         half = features // 2
         self.scratch.output_conv1 = nn.Conv2d(features, half, 3, padding=1)
         self.scratch.output_conv2 = nn.Sequential(
-            nn.Conv2d(half, 32, 3, padding=1), nn.ReLU(), nn.Conv2d(32, 1, 1),
-            nn.Sigmoid() if metric else nn.ReLU())
+            nn.Conv2d(half, 32, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(32, 1, 1),
+            nn.Sigmoid() if metric else nn.ReLU())  # in place: a full-resolution map not allocated twice
         self.scale = float(max_depth) if metric else 1.0
         self.feature_channels = half
 

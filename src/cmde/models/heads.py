@@ -20,7 +20,7 @@ class ResidualConvUnit(nn.Module):
         self.conv2 = nn.Conv2d(features, features, 3, padding=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x + self.conv2(F.relu(self.conv1(F.relu(x))))
+        return x + self.conv2(F.relu(self.conv1(F.relu(x)), inplace=True))
 
 
 class FeatureFusionBlock(nn.Module):
@@ -64,7 +64,7 @@ class ConfidenceHead(nn.Module):
         self.register_buffer("calibration", torch.tensor([1.0, 0.0]))
 
     def logits(self, features: torch.Tensor) -> torch.Tensor:
-        return self.conv2(F.relu(self.conv1(features)))
+        return self.conv2(F.relu(self.conv1(features), inplace=True))
 
     def calibrated(self, logits: torch.Tensor) -> torch.Tensor:
         a, b = self.calibration.to(logits.dtype)

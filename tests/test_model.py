@@ -108,3 +108,33 @@ def test_version_2_decodes_its_intermediate_blocks():
         assert not torch.equal(v1.encode(x)[0], v2.encode(x)[0])  # V1: blocks 8..11
     with pytest.raises(ValueError, match="version"):
         DepthAnything("tiny", version=3)
+
+
+def _module(**options):
+    from cmde.losses import ConfidenceAwareLoss
+    from cmde.module import DepthModule
+
+    torch.manual_seed(0)
+    return DepthModule(loss=ConfidenceAwareLoss(), encoder="tiny", **options)
+
+
+def test_channels_last_gives_the_same_depth_and_confidence_and_weight_names():
+    x = torch.rand(2, 3, 56, 70, generator=torch.Generator().manual_seed(1))
+    plain, cl = _module(), _module(channels_last=True)
+    assert plain.state_dict().keys() == cl.state_dict().keys()
+    assert cl.net.depth_head.scratch.output_conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        a, b = plain.eval()(x), cl.eval()(x)
+    for key in ("depth", "confidence"):
+        assert torch.allclose(a[key], b[key], rtol=1e-4, atol=1e-4), key
+
+
+@pytest.mark.slow
+def test_compiled_forward_equals_eager_and_adds_no_weights():
+    x = torch.rand(2, 3, 56, 70, generator=torch.Generator().manual_seed(1))
+    plain, compiled = _module(), _module(compile=True)
+    assert plain.state_dict().keys() == compiled.state_dict().keys()
+    with torch.no_grad():
+        a, b = plain.eval()(x), compiled.eval()(x)
+    for key in ("depth", "confidence"):
+        assert torch.allclose(a[key], b[key], rtol=1e-4, atol=1e-4), key

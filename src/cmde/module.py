@@ -167,12 +167,16 @@ class DepthModule(L.LightningModule):
     becomes metric, the confidence head starts fresh); ``loss`` is a :class:`ConfidenceAwareLoss`;
     metrics use the dataset's ``depth_range`` (mm) and ``alignment`` (median / scale_shift /
     none); AdamW + OneCycleLR (``pct_start`` linear warm-up, stepped per optimizer step over
-    ``trainer.estimated_stepping_batches``)."""
+    ``trainer.estimated_stepping_batches``). ``compile`` runs the network's forward through
+    ``torch.compile`` and ``channels_last`` keeps its convolutions in channels-last memory format;
+    both off by default (on this project's CPU benchmark neither wins, ``benchmarks/bench_speed.py``);
+    neither changes the weights' names."""
 
     def __init__(self, loss: ConfidenceAwareLoss, encoder: str = "tiny", ch: bool = True, output: str = "metric",
                  max_depth: float = 200.0, depth_range: tuple[float, float] = (1.0, 200.0),
                  alignment: str = "median", pretrained: str | None = None, version: int = 1, lr: float = 1e-5,
-                 weight_decay: float = 0.01, pct_start: float = 0.01, panels: int = 4):
+                 weight_decay: float = 0.01, pct_start: float = 0.01, panels: int = 4, compile: bool = False,
+                 channels_last: bool = False):
         super().__init__()
         depth_range = tuple(float(d) for d in depth_range)  # plain values: checkpoints load with weights_only
         self.save_hyperparameters(ignore=["loss"])
@@ -181,6 +185,9 @@ class DepthModule(L.LightningModule):
                                            confidence_head=ch, version=version)
         else:
             self.net = DepthAnything(encoder, confidence_head=ch, output=output, max_depth=max_depth, version=version)
+        if channels_last:
+            self.net.to(memory_format=torch.channels_last)
+        self._compiled = torch.compile(self.net.forward) if compile else None  # a function: no second set of weights
         self.loss = loss
         self.metrics = nn.ModuleDict({stage: StageMetrics(stage, *depth_range, alignment) for stage in ("val", "test")})
         self.members: list[str] = []
@@ -198,7 +205,9 @@ class DepthModule(L.LightningModule):
                 for name in self.members}) for stage in ("val", "test")}).to(self.device)
 
     def forward(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
-        return self.net(image)
+        if self.hparams.channels_last:
+            image = image.contiguous(memory_format=torch.channels_last)
+        return self.net(image) if self._compiled is None else self._compiled(image)
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         terms = self.loss(self(batch["image"]), batch)

@@ -1,7 +1,7 @@
 """Speed against this machine's limit: how close cmde's hot paths come to the fp32 matmul peak.
 
     python benchmarks/bench_speed.py [--out benchmarks/results/speed.json] [--encoders tiny vits vitb]
-        [--runs 5] [--warmup 2] [--threads N] [--loader-batches 30] [--compile] [--channels-last]
+        [--runs 5] [--warmup 2] [--threads N] [--loader-batches 100] [--compile] [--channels-last]
 
 * ``peak``: the best fp32 GFLOP/s of a 2048³ ``torch.mm`` (the roof every other number is a
   fraction of);
@@ -151,7 +151,7 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
-    parser.add_argument("--loader-batches", type=int, default=30)
+    parser.add_argument("--loader-batches", type=int, default=100)
     parser.add_argument("--compile", action="store_true")
     parser.add_argument("--channels-last", action="store_true")
     args = parser.parse_args()

@@ -21,7 +21,7 @@ import contextlib
 import torch
 import torch.nn.functional as F
 
-from cmde.metrics.depth import aligned_pixels
+from cmde.metrics.depth import aligned_pixels, delta1_event
 from cmde.module import head_reference
 
 MAX_PIXELS = 2_000_000  # a uniform subsample of the validation pixels is fitted
@@ -40,7 +40,7 @@ def calibration_pixels(model: torch.nn.Module, batches, min_depth: float, max_de
         for p, y, z in aligned_pixels(out["depth"].float(), reference, out["confidence_logits"].float(), None,
                                       min_depth, max_depth, alignment):
             logits.append(z.float().cpu())
-            events.append((torch.maximum(y / p, p / y) < 1.25).float().cpu())
+            events.append(delta1_event(p, y).float().cpu())
     if not logits:
         raise ValueError("calibration: the validation batches have no valid pixel")
     z, e = torch.cat(logits), torch.cat(events)

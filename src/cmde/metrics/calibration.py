@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from cmde.metrics.depth import RangeMetric, aligned_pixels
+from cmde.metrics.depth import RangeMetric, aligned_pixels, delta1_event
 
 ECE_BINS = 15
 
@@ -18,7 +18,7 @@ def _calibration_update(pred: torch.Tensor, target: torch.Tensor, confidence: to
     for p, y, c in aligned_pixels(pred, target, confidence, mask, min_depth, max_depth, alignment):
         if c.min() < 0 or c.max() > 1:
             raise ValueError(f"calibration: confidence must lie in [0, 1], got {c.min().item():g}..{c.max().item():g}")
-        correct = (torch.maximum(y / p, p / y) < 1.25).double()
+        correct = delta1_event(p, y).double()
         bins = (c * n_bins).long().clamp(max=n_bins - 1)  # [b/n, (b+1)/n); 1.0 in the last bin
         count.index_add_(0, bins, torch.ones_like(c))
         conf_sum.index_add_(0, bins, c)

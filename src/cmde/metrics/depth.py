@@ -16,6 +16,12 @@ from torchmetrics import Metric
 from cmde.errors import ConfigError
 
 ALIGNMENTS = ("median", "scale_shift", "none")
+DELTA1 = 1.25
+
+
+def delta1_event(p: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Whether each pixel's depth is right by the δ1 criterion: max(y/p, p/y) < 1.25 (bool)."""
+    return torch.maximum(y / p, p / y) < DELTA1
 
 
 def fit_alignment(p: torch.Tensor, y: torch.Tensor, alignment: str) -> tuple[torch.Tensor | float, ...]:
@@ -72,7 +78,7 @@ def _depth_errors_update(pred: torch.Tensor, target: torch.Tensor, min_depth: fl
         y, p = y_img[valid], p_img[valid]
         p = align_image(p, y, alignment).clamp(min_depth, max_depth)
         are_sum += ((y - p).abs() / y).mean().double()
-        d1_sum += (torch.maximum(y / p, p / y) < 1.25).float().mean().double()
+        d1_sum += delta1_event(p, y).float().mean().double()
         n += 1
     return are_sum, d1_sum, pred.new_tensor(n, dtype=torch.long)
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from cmde.metrics.depth import RangeMetric, align_image
+from cmde.metrics.depth import RangeMetric, align_image, delta1_event
 
 CLEAN = "clean"
 
@@ -38,7 +38,7 @@ def _region_errors_update(pred: torch.Tensor, target: torch.Tensor, regions: tor
         y, p, m = y_img[valid], p_img[valid], m_img[valid].long()
         p = align_image(p, y, alignment).clamp(min_depth, max_depth)
         are = ((y - p).abs() / y).double()
-        d1 = (torch.maximum(y / p, p / y) < 1.25).double()
+        d1 = delta1_event(p, y).double()
         member = torch.cat([(m[None] & powers[:, None]) > 0, (m == 0)[None]]).double() * (m >= 0)  # [bits + 1, N]
         count = member.sum(1)
         seen = count > 0

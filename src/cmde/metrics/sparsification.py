@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from cmde.metrics.depth import RangeMetric, aligned_pixels
+from cmde.metrics.depth import DELTA1, RangeMetric, aligned_pixels
 
 SPARSIFICATION_METRICS = ("abs_rel", "rmse", "outlier")
 SPARSIFICATION_STEPS = 50  # removal fractions 0, 2, ..., 98 %; the curve ends with 0 at 100 %
@@ -52,7 +52,7 @@ def _outlier_oracle(outlier: torch.Tensor) -> torch.Tensor:
 def _image_sparsification(p: torch.Tensor, y: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(curve, oracle), each [3, 51], for abs_rel, rmse and outlier rate on one image's pixels."""
     abs_rel, sq, ratio = _pixel_errors(p, y)
-    outlier = (ratio >= 1.25).double()
+    outlier = (ratio >= DELTA1).double()
     by_confidence = torch.sort(~rank_key(c), stable=True).indices  # most confident kept longest
     curves = [_removal_curve(values, by_confidence, root) for values, root in ((abs_rel, False), (sq, True),
                                                                                (outlier, False))]

@@ -36,6 +36,7 @@ def test_two_process_ddp_test_metrics_equal_one_process_on_an_uneven_split(smoke
     numbers = [k for k, v in one.items() if isinstance(v, float)]
     assert {"are", "true/are", "kp_mae", "ch/aurg_abs_rel", "ch/ece", "ensemble/ece"} <= set(numbers)
     worst = max(abs(one[k] - two[k]) for k in numbers)
+    print(f"2-process DDP vs 1 process: max |Δ| over {len(numbers)} metrics = {worst:.3g}")  # shown with -s
     assert worst <= 1e-6, {k: (one[k], two[k]) for k in numbers if abs(one[k] - two[k]) > 1e-6}
 
 

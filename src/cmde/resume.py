@@ -10,7 +10,9 @@ What makes the resumed run equal the uninterrupted one:
   (:mod:`cmde.data.sampling`), and the loader starts after the batches already trained on;
 * a save due at a step that validation follows waits for the validation's end (Lightning
   resumes a checkpoint written before it as if it had run, and skips it); it is written after
-  the best-model checkpoint's update, so that state is saved too;
+  the best-model checkpoint's update, so that state is saved too; otherwise it is written at the
+  batch's end, never at an epoch's end (a run by steps resumes that one with the next epoch a
+  batch short, ``docs/design.md``);
 * the loggers are flushed before each save and again at the next step, and a resumed
   TensorBoard logger hides what the stopped run logged from the saved step on
   (``purge_step``, :func:`cmde.config.instantiate_trainer`): each step appears once.

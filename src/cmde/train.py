@@ -13,6 +13,7 @@ from pathlib import Path
 
 import lightning as L
 import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
@@ -88,7 +89,9 @@ def train(cfg: DictConfig) -> float | None:
     module = instantiate(cfg.model)
     trainer, resume = instantiate_trainer(cfg)
     fit(trainer, module, datamodule, resume, out_dir)
-    best = trainer.checkpoint_callback.best_model_path if trainer.checkpoint_callback else ""
+    # the best-model checkpoint (trainer.checkpoint_callback is whichever Checkpoint comes first,
+    # and cmde's ResumeCheckpoint is one too)
+    best = next((c.best_model_path for c in trainer.checkpoint_callbacks if isinstance(c, ModelCheckpoint)), "")
     ckpt = best or None
     results = {"val": _scalars(trainer.validate(module, datamodule=datamodule, ckpt_path=ckpt, verbose=False))}
     if cfg.get("calibrate", True) and module.net.confidence_head is not None:  # module now holds the best weights

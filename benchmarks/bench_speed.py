@@ -62,7 +62,7 @@ def flops(fn) -> float:
 
 
 def synthetic_batch(batch: int, h: int, w: int) -> dict:
-    """A validation batch with what the benchmark's carry: a label off the true depth by a few
+    """A validation batch with what the benchmark's batches carry: a label off the true depth by a few
     percent, the ensemble's P_c, artifact region bits."""
     g = torch.Generator().manual_seed(0)
     true = 30 + 120 * torch.rand(batch, 1, h, w, generator=g)

@@ -89,8 +89,8 @@ class StageMetrics(nn.Module):
     def __init__(self, stage: str, min_depth: float, max_depth: float, alignment: str):
         super().__init__()
         lo, hi = min_depth, max_depth  # ``stage`` is the key prefix: "val", or "val/<dataset>" per dataset
-        self.range, self.alignment = (lo, hi), alignment  # applied once per reference (align_batch), so
-        self.label = MetricCollection([DepthErrors(lo, hi, "none")], prefix=f"{stage}/")  # the metrics get "none"
+        self.range, self.alignment = (lo, hi), alignment  # applied by update(), so every metric gets "none"
+        self.label = MetricCollection([DepthErrors(lo, hi, "none")], prefix=f"{stage}/")
         self.true = MetricCollection([DepthErrors(lo, hi, "none")], prefix=f"{stage}/true/")
         self.regions = MetricCollection([RegionDepthErrors(REGIONS, lo, hi, "none")], prefix=f"{stage}/true/")
         self.keypoints = MetricCollection([KeypointErrors()], prefix=f"{stage}/")
@@ -106,21 +106,23 @@ class StageMetrics(nn.Module):
 
     def update(self, out: dict, batch: dict) -> None:
         depth = out["depth"].float()
+        aligned: dict[int, torch.Tensor] = {}  # the prediction aligned to each reference, once
 
-        def aligned(pred: torch.Tensor, reference: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-            return align_batch(pred, reference, *self.range, self.alignment, mask)
+        def on(reference: torch.Tensor) -> torch.Tensor:
+            if id(reference) not in aligned:
+                aligned[id(reference)] = align_batch(depth, reference, *self.range, self.alignment)
+            return aligned[id(reference)]
 
-        self.label.update(aligned(depth, batch["depth"]), batch["depth"])
+        self.label.update(on(batch["depth"]), batch["depth"])
         if "eval_depth" in batch:
-            on_true = aligned(depth, batch["eval_depth"])
-            self.true.update(on_true, batch["eval_depth"])
+            self.true.update(on(batch["eval_depth"]), batch["eval_depth"])
             if "regions" in batch:
-                self.regions.update(on_true, batch["eval_depth"], batch["regions"])
+                self.regions.update(on(batch["eval_depth"]), batch["eval_depth"], batch["regions"])
         if "keypoints" in batch:
             self.keypoints.update(depth, batch["keypoints"])
         if "confidence" in out:
-            reference = head_reference(batch)
-            on_reference = on_true if reference is batch.get("eval_depth") else aligned(depth, reference)
+            reference = head_reference(batch)  # the label or eval_depth tensor itself where it can
+            on_reference = on(reference)
             logits = out.get("confidence_logits")
             self.head.update(on_reference, reference, (out["confidence"] if logits is None else logits).float())
             self.head_calibration.update(on_reference, reference, out["confidence"].float())
@@ -128,7 +130,7 @@ class StageMetrics(nn.Module):
                 self.head_raw.update(on_reference, reference, torch.sigmoid(logits.float()))
         if "eval_depth" in batch and batch["ensemble"].any():
             mask = batch["valid"] & batch["ensemble"].view(-1, 1, 1, 1)
-            label = aligned(batch["depth"], batch["eval_depth"], mask)
+            label = align_batch(batch["depth"], batch["eval_depth"], *self.range, self.alignment, mask)
             self.ensemble.update(label, batch["eval_depth"], batch["confidence"], mask)
             self.ensemble_calibration.update(label, batch["eval_depth"], batch["confidence"], mask)
 

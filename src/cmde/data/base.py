@@ -88,8 +88,9 @@ class DepthReader(Dataset):
 
     ``name`` (default: the layout's) is the dataset name written to ``meta`` and used in messages;
     ``confidence`` is the run's P_c rule; ``references=False`` leaves out what only evaluation
-    reads (``eval_depth``, ``regions``, ``keypoints``), as the training splits do. A layout whose frames must all have a right view sets
-    ``needs_right``: a missing one is then an error naming the file.
+    reads (``eval_depth``, ``regions``, ``keypoints``), as the training splits do. A layout whose
+    frames must all have a right view sets ``needs_right``: a missing one is then an error naming
+    the file.
     """
 
     dataset = "base"

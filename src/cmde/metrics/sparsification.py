@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from cmde.metrics.depth import DELTA1, RangeMetric, aligned_pixels
+from cmde.metrics.depth import RangeMetric, aligned_pixels, delta1_event
 
 SPARSIFICATION_METRICS = ("abs_rel", "rmse", "outlier")
 SPARSIFICATION_STEPS = 50  # removal fractions 0, 2, ..., 98 %; the curve ends with 0 at 100 %
@@ -20,8 +20,8 @@ def rank_key(x: torch.Tensor) -> torch.Tensor:
 
 
 def _pixel_errors(p: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Per-pixel abs_rel |y − p|/y, squared error (y − p)² and δ ratio max(y/p, p/y)."""
-    return (y - p).abs() / y, (y - p) ** 2, torch.maximum(y / p, p / y)
+    """Per-pixel abs_rel |y − p|/y, squared error (y − p)² and outlier (not δ1) as 0/1."""
+    return (y - p).abs() / y, (y - p) ** 2, (~delta1_event(p, y)).double()
 
 
 def _kept(n: int, device: torch.device) -> torch.Tensor:
@@ -43,7 +43,7 @@ def _removal_curve(values: torch.Tensor, order: torch.Tensor, root: bool) -> tor
 
 def _outlier_oracle(outlier: torch.Tensor) -> torch.Tensor:
     """The outlier rate's oracle curve without a sort: removing the largest δ ratios first removes
-    every outlier (ratio ≥ 1.25) before any inlier, so max(kept − inliers, 0) outliers remain."""
+    every outlier (ratio ≥ 1.25, not δ1) before any inlier, so max(kept − inliers, 0) outliers remain."""
     kept = _kept(outlier.numel(), outlier.device)
     means = (kept - (outlier.numel() - outlier.sum())).clamp(min=0) / kept
     return torch.cat([means, means.new_zeros(1)])
@@ -51,8 +51,7 @@ def _outlier_oracle(outlier: torch.Tensor) -> torch.Tensor:
 
 def _image_sparsification(p: torch.Tensor, y: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(curve, oracle), each [3, 51], for abs_rel, rmse and outlier rate on one image's pixels."""
-    abs_rel, sq, ratio = _pixel_errors(p, y)
-    outlier = (ratio >= DELTA1).double()
+    abs_rel, sq, outlier = _pixel_errors(p, y)
     by_confidence = torch.sort(~rank_key(c), stable=True).indices  # most confident kept longest
     curves = [_removal_curve(values, by_confidence, root) for values, root in ((abs_rel, False), (sq, True),
                                                                                (outlier, False))]

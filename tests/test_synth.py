@@ -27,6 +27,7 @@ import cmde.synth as synth
 from cmde import files, geometry
 from cmde.stereo.sgbm import SGBM
 from cmde.synth import ARTIFACT_BITS, ARTIFACTS, Renderer, SynthConfig, generate, sample_sequence
+from cmde.synth.benchmark import sequence_name
 
 OFF = {name: False for name in ARTIFACTS}
 INSTRUMENT = ARTIFACT_BITS["instrument"]
@@ -501,3 +502,16 @@ def test_config_without_instruments_is_rejected_or_works(tmp_path: Path) -> None
     mask = files.read_mask(root / "seq_000" / "masks" / "left" / "000000.png")
     assert not (mask & INSTRUMENT).any()
     assert files.read_json(root / "seq_000" / "keypoints.json")["frames"]["000000"]["xyz_mm"] == []
+
+
+@pytest.mark.parametrize(("counts", "expected"), [
+    ((4, 1, 1), ([0, 1], [2], [3])),
+    ((8, 1, 5), ([0, 1], [2], [3, 4, 5, 6, 7])),  # the default: more test sequences, same train and val
+    ((3, 1, 5), ([0], [1], [2])),  # too few: one trains, validation before test
+    ((2, 1, 5), ([0], [1], [1])),  # an empty test split reads the validation split
+    ((1, 1, 1), ([0], [0], [0])),
+])
+def test_splits_count_from_the_end_and_fill_validation_first(counts, expected) -> None:
+    sequences, val, test = counts
+    splits = SynthConfig(sequences=sequences, val_sequences=val, test_sequences=test).splits()
+    assert [splits[k] for k in ("train", "val", "test")] == [[sequence_name(i) for i in e] for e in expected]

@@ -1,6 +1,6 @@
 # The synthetic surgical stereo benchmark (cmde.synth.SynthConfig). Every value is part of the
 # cache key: change one and the benchmark (and its sidecars) is rebuilt on next use.
-sequences: 4
+sequences: 8         # splits are taken from the end: train 0–1, val 2, test 3–7
 frames: 50
 width: 320
 height: 256
@@ -9,7 +9,7 @@ supersample: 2      # rays per pixel side for anti-aliased colour
 depth_range: [30.0, 150.0]
 max_instruments: 2
 val_sequences: 1
-test_sequences: 1
+test_sequences: 5    # 250 test frames: seed noise well below the studies' effects
 artifacts:          # per-frame probability of each artifact
   specular: 0.5
   smoke: 0.25

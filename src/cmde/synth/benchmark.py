@@ -35,7 +35,7 @@ log = logging.getLogger(__name__)
 class SynthConfig:
     """Everything that determines the benchmark's files (the cache key)."""
 
-    sequences: int = 4
+    sequences: int = 8
     frames: int = 50
     width: int = 320
     height: int = 256
@@ -45,7 +45,7 @@ class SynthConfig:
     max_instruments: int = 2
     artifacts: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_PROBABILITIES))
     val_sequences: int = 1
-    test_sequences: int = 1
+    test_sequences: int = 5
 
     def __post_init__(self):
         self.depth_range = tuple(float(d) for d in self.depth_range)
@@ -69,10 +69,17 @@ class SynthConfig:
         return cls(**{k: v for k, v in values.items() if k in names})
 
     def splits(self) -> dict[str, list[str]]:
-        """Sequence names per split: the last ``test_sequences`` test, the ones before them val."""
+        """Sequence names per split: the last ``test_sequences`` test, the ``val_sequences`` before
+        them validate, the rest train. Too few sequences: one trains, then validation is filled
+        before test (a run needs its validation split more than a large test split), e.g.
+        (8, 1, 5) → 2 / 1 / 5 and (3, 1, 5) → 1 / 1 / 1; an empty split reads its neighbour.
+
+        >>> {k: len(v) for k, v in SynthConfig(sequences=3, val_sequences=1, test_sequences=5).splits().items()}
+        {'train': 1, 'val': 1, 'test': 1}
+        """
         names = [sequence_name(i) for i in range(self.sequences)]
-        n_test = min(self.test_sequences, max(len(names) - 1, 0))
-        n_val = min(self.val_sequences, max(len(names) - 1 - n_test, 0))
+        n_val = min(self.val_sequences, max(len(names) - 1, 0))
+        n_test = min(self.test_sequences, max(len(names) - 1 - n_val, 0))
         train = names[: len(names) - n_val - n_test]
         val = names[len(train): len(train) + n_val]
         test = names[len(train) + n_val:]

@@ -1,0 +1,18 @@
+# Does the gain of confidence-awareness grow with the training budget? The baseline against CA
+# (CH + CAL) at twice the default schedule (20 epochs; OneCycleLR stretches with it), 3 seeds:
+#   python train.py -m --config-dir sweeps --config-name budget [trainer.max_epochs=N]
+#   python -m cmde.report logs/budget/multiruns/<time>    (its table, printed at the end of the sweep)
+defaults:
+  - train
+  - _self_
+
+task_name: budget
+loss:
+  cal: ${model.ch}            # CAL with CH: baseline vs CA
+trainer:
+  max_epochs: 20
+hydra:
+  sweeper:
+    params:
+      model.ch: false,true
+      seed: 0,1,2

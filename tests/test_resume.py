@@ -126,6 +126,28 @@ def test_ckpt_path_last_without_a_checkpoint_starts_afresh_and_a_missing_path_is
                                                      "checkpoint, or 'last' for this run's own)")
 
 
+@pytest.mark.slow
+def test_a_finished_run_re_evaluates_its_best_checkpoint_on_a_larger_test_split(tmp_path):
+    """The README's re-evaluation recipe: a new run resuming a finished one from its last.ckpt,
+    with the best-model folder pointed at the old run's, validates and tests the old best
+    checkpoint (here, by ``mode=max``, not the last epoch's) on a benchmark with one more test
+    sequence: the same validation metrics, other test metrics, no training step."""
+    args = ["experiment=smoke", "trainer.max_epochs=3", "seed=3", "model.ch=false", "callbacks.checkpoint.mode=max",
+            "trainer.enable_progress_bar=false"]
+    first, again = tmp_path / "first", tmp_path / "again"
+    run(command([str(ROOT / "train.py")], args, first, tmp_path / "logs"), tmp_path)
+    before = json.loads((first / "metrics.json").read_text())
+    assert Path(before["checkpoint"]).name != "epoch002.ckpt"  # the best is not the last weights
+    larger = ["data.prepare.benchmark.sequences=4", "data.prepare.benchmark.test_sequences=2",
+              f"ckpt_path={first}/checkpoints/last.ckpt", f"callbacks.checkpoint.dirpath={first}/checkpoints"]
+    run(command([str(ROOT / "train.py")], [*args, *larger], again, tmp_path / "logs"), tmp_path)
+    after = json.loads((again / "metrics.json").read_text())
+    assert after["checkpoint"] == before["checkpoint"] and after["steps"] == before["steps"]
+    assert after["val"] == before["val"]
+    assert after["test"]["test/true/are"] != before["test"]["test/true/are"]
+    assert after["config"]["data"]["root"] != before["config"]["data"]["root"]
+
+
 def scratch(path: Path) -> bool:
     """A killed run's hidden temporary file or render folder (``.name.tmp-…``, ``.name.partial-…``)."""
     return any(part.startswith(".") and (".tmp-" in part or ".partial-" in part) for part in path.parts)

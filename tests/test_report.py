@@ -88,7 +88,8 @@ def test_the_ablation_table_of_a_grid(grid, tmp_path):
         assert row[column].strip("*") == f"{clean[key]:.4f}"
     csv = (tmp_path / "r" / "ablation.csv").read_text().splitlines()
     assert csv[0].startswith("model.ch,loss.cal,kp_mae,kp_mae_std") and len(csv) == 5
-    assert {"sparsification_ch.png", "sparsification_ensemble.png"} <= {p.name for p in (tmp_path / "r").iterdir()}
+    assert {"sparsification_ch.png", "sparsification_ensemble.png", "ablation_regions.png"} <= {
+        p.name for p in (tmp_path / "r").iterdir()}
 
 
 def test_a_sigma_sweep_with_a_failed_job(tmp_path):

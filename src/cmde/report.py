@@ -21,8 +21,9 @@ ties CAL to CH (``sweeps/datasets.yaml``) still shows both.
 Metrics are the test split's (the validation split's where a run has no test), against the
 labels and, where runs have it, against the true depth, each under its own heading. The best
 value of each column is bold. Every job is listed with its overrides and status; a failed or
-unfinished one is never dropped silently. Plots (PNG): ARE and δ1 against σ, the sparsification
-curves (and oracle) of the confidence head and of the ensemble's P_c, the reliability diagram.
+unfinished one is never dropped silently. Plots (PNG): ARE and δ1 against σ, the per-region ARE
+of each row as bars (mean ± std over seeds), the sparsification curves (and oracle) of the
+confidence head and of the ensemble's P_c, the reliability diagram.
 Writes ``report.md``, one CSV per table and the plots into ``out`` (default ``DIR/report``).
 """
 
@@ -303,6 +304,20 @@ def plots(jobs: list[Job], found: list[Table], out: Path) -> list[Path]:
             ax.set(xlabel="σ (px at W_ref)", ylabel=heading)
             ax.legend()
         written.append(_save(fig, out / "sigma.png"))
+    for table in (t for t in found if t.name.endswith("_regions") and t.rows):
+        fig, ax = plt.subplots(figsize=(10, 3.4))
+        width = 0.8 / len(table.rows)
+        for i, row in enumerate(table.rows):
+            label = " ".join(f"{h} {_mark(v) if k in ('model.ch', 'loss.cal') else v}"
+                             for (k, h), v in zip(table.keys, row["key"]))
+            means = [statistics.mean(row[m]) if row[m] else math.nan for m, *_ in table.columns]
+            spread = [statistics.stdev(row[m]) if len(row[m]) > 1 else 0.0 for m, *_ in table.columns]
+            ax.bar([x + i * width for x in range(len(means))], means, width, yerr=spread, capsize=2, label=label)
+        ax.set_xticks([x + width * (len(table.rows) - 1) / 2 for x in range(len(table.columns))],
+                      [h for _, h, *_ in table.columns], rotation=15)
+        ax.set(ylabel="ARE against true depth", title=f"{table.title.split(':')[0]}: per region (mean ± std over seeds)")
+        ax.legend(fontsize=7)
+        written.append(_save(fig, out / f"{table.name}.png"))
     for source, title in (("ch", "confidence head"), ("ensemble", "ensemble P_c")):
         with_curves = [j for j in done if f"{source}/curve_abs_rel" in j.curves]
         if not with_curves:

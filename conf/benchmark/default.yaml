@@ -9,7 +9,7 @@ supersample: 2      # rays per pixel side for anti-aliased colour
 depth_range: [30.0, 150.0]
 max_instruments: 2
 val_sequences: 1
-test_sequences: 5    # 250 test frames: seed noise well below the studies' effects
+test_sequences: 5    # 250 test frames, so a study's numbers do not hang on one sequence's scenes
 artifacts:          # per-frame probability of each artifact
   specular: 0.5
   smoke: 0.25

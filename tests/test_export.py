@@ -22,6 +22,7 @@ def run_export(*args: str, cwd: Path) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=600, cwd=cwd)
 
 
+@pytest.mark.slow  # 36 s: the default suite keeps the no-head export, CI runs this one
 def test_export_with_confidence_head_matches_pytorch_at_other_sizes(smoke_checkpoints, tmp_path):
     out = tmp_path / "model.onnx"
     proc = run_export(f"ckpt={smoke_checkpoints[True]}", f"out={out}", cwd=tmp_path)
@@ -60,6 +61,7 @@ def test_export_without_confidence_head_has_depth_only(smoke_checkpoints, tmp_pa
     np.testing.assert_allclose(depth, want, rtol=1e-4, atol=1e-4 * float(np.abs(want).max()))
 
 
+@pytest.mark.slow  # 22 s
 def test_an_official_relative_checkpoint_exports_too(tmp_path):
     torch.manual_seed(0)
     model = DepthAnything("vits", output="relative")

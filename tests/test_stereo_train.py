@@ -152,6 +152,7 @@ def test_members_per_seed_leave_loadable_checkpoints(members):
     assert any(not torch.equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.slow  # 30 s: 2-process DDP, with the other DDP tests
 def test_unimatch_ensemble_sidecars_one_process_and_ddp(members):
     tmp, runs = members
     checkpoints = "[" + ",".join(r["member"] for r in runs) + "]"

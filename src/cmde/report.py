@@ -141,6 +141,11 @@ def _mark(value: str) -> str:
     return "✓" if value.lower() in ("true", "1") else "✗"
 
 
+def _key_cell(key: str, value: str) -> str:
+    """A row key's value as shown: CH and CAL as ✓/✗, anything else as it is."""
+    return _mark(value) if key in ("model.ch", "loss.cal") else value
+
+
 @dataclass
 class Table:
     name: str
@@ -173,7 +178,7 @@ class Table:
         lines = [f"### {self.title}", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
         bests = {m: self.best(m, hi) for m, _, hi, _ in self.columns}
         for row in self.rows:
-            cells = [_mark(v) if k in ("model.ch", "loss.cal") else v for (k, _), v in zip(self.keys, row["key"])]
+            cells = [_key_cell(k, v) for (k, _), v in zip(self.keys, row["key"])]
             for metric, *_ in self.columns:
                 text = _cell(row[metric])
                 top = row[metric] and bests[metric] is not None and math.isclose(statistics.mean(row[metric]),
@@ -308,8 +313,7 @@ def plots(jobs: list[Job], found: list[Table], out: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(10, 3.4))
         width = 0.8 / len(table.rows)
         for i, row in enumerate(table.rows):
-            label = " ".join(f"{h} {_mark(v) if k in ('model.ch', 'loss.cal') else v}"
-                             for (k, h), v in zip(table.keys, row["key"]))
+            label = " ".join(f"{h} {_key_cell(k, v)}" for (k, h), v in zip(table.keys, row["key"]))
             means = [statistics.mean(row[m]) if row[m] else math.nan for m, *_ in table.columns]
             spread = [statistics.stdev(row[m]) if len(row[m]) > 1 else 0.0 for m, *_ in table.columns]
             ax.bar([x + i * width for x in range(len(means))], means, width, yerr=spread, capsize=2, label=label)

@@ -3,12 +3,11 @@
 from omegaconf import DictConfig
 
 from cmde.config import hydra_main
+from cmde.train import TrainConfig, train
 
 
-@hydra_main("train")
+@hydra_main("train", TrainConfig)
 def main(cfg: DictConfig) -> float | None:
-    from cmde.train import train
-
     return train(cfg)
 
 

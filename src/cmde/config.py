@@ -9,6 +9,7 @@ import json
 import os
 import sys
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -17,6 +18,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from cmde.allocator import keep_freed_memory
 from cmde.errors import UserError
+from cmde.schema import check, problems, plain
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG_DIR = Path(os.environ.get("CMDE_CONFIG_DIR", ROOT / "conf"))
@@ -50,8 +52,27 @@ if not OmegaConf.has_resolver("cmde.root"):
 ERROR_FILE = "error.txt"  # a multirun job that stopped on a user error leaves its message here
 
 
-def hydra_main(config_name: str) -> Callable:
+@dataclass
+class Paths:
+    """``paths``: where cmde reads and writes (``conf/paths/default.yaml``)."""
+
+    root_dir: str
+    log_dir: str
+    cache_dir: str
+    data_dir: str
+    output_dir: str
+
+
+_ENTRY: dict[str, Any] = {}  # the running entry point's schema, for MultirunSummary
+
+
+def hydra_main(config_name: str, schema: type | None = None) -> Callable:
     """``@hydra.main`` bound to the project's ``conf/`` folder (Hydra 1.3 semantics, no chdir).
+
+    Before the function runs, the composed config is checked (:func:`cmde.schema.check`; ``schema``
+    is the dataclass of the entry point's own top-level keys): a bad value stops the run before
+    anything is rendered, written or built. In a multirun, a bad value that every job shares
+    (not one of the swept keys) stops the sweep once, before its first job.
 
     A :class:`~cmde.errors.UserError` ends the run with ``error: <message>`` on stderr and exit
     status 2; any other exception is a bug and keeps its traceback. In a multirun a job's user
@@ -69,6 +90,7 @@ def hydra_main(config_name: str) -> Callable:
         def clean_errors(cfg: DictConfig) -> Any:
             keep_freed_memory()
             try:
+                check(cfg, schema)
                 return fn(cfg)
             except Exception as err:
                 cause = _user_error(err)
@@ -86,7 +108,14 @@ def hydra_main(config_name: str) -> Callable:
         if not (CONFIG_DIR / f"{config_name}.yaml").exists():
             return lambda: fail(f"{CONFIG_DIR / (config_name + '.yaml')} not found: cmde's entry points read the "
                                 "conf/ folder of a source checkout (pip install -e .) or CMDE_CONFIG_DIR")
-        return hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name=config_name)(clean_errors)
+        main = hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name=config_name)(clean_errors)
+
+        @functools.wraps(main)
+        def entry() -> Any:
+            _ENTRY["schema"] = schema
+            return main()
+
+        return entry
 
     return wrap
 
@@ -164,9 +193,33 @@ def to_dict(node: Any) -> Any:
     return OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node
 
 
+SWEEP_SYNTAX = ("range(", "choice(", "interval(", "glob(", "tag(", "shuffle(", "sort(")
+
+
+def swept_keys(config: DictConfig) -> set[str]:
+    """The keys a multirun sweeps over: command-line overrides with several values and the
+    sweeper's ``params``."""
+    keys = set((OmegaConf.select(config, "hydra.sweeper.params") or {}).keys())
+    for override in OmegaConf.select(config, "hydra.overrides.task") or []:
+        key, _, value = str(override).lstrip("+~").partition("=")
+        if "," in value.strip("[]{}") and not value.startswith(("[", "{")) or value.startswith(SWEEP_SYNTAX):
+            keys.add(key)
+    return keys
+
+
 class MultirunSummary(Callback):
-    """Hydra callback (``conf/hydra/default.yaml``): at the end of a multirun, the command that
-    turns its folder into tables, and exit status 2 when a job stopped on a user error."""
+    """Hydra callback (``conf/hydra/default.yaml``): before a multirun, a bad value that every
+    job shares stops it once (exit status 2); at its end, the command that turns its folder into
+    tables, and exit status 2 when a job stopped on a user error."""
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        swept = swept_keys(config)
+        values = plain(OmegaConf.masked_copy(config, [k for k in config if k != "hydra"]))
+        shared = [p for p in problems(values, _ENTRY.get("schema"))
+                  if not any(p == k or p.startswith((f"{k}=", f"{k}:", f"{k}.")) for k in swept)]
+        if shared:
+            print(f"error: every job of this sweep would stop: {shared[0]}", file=sys.stderr)
+            sys.exit(2)
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         sweep = Path(config.hydra.sweep.dir)

@@ -41,14 +41,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cmde.errors import ConfigError
+from cmde.schema import NonNegative, PositiveFloat
 
 
-MISSING_RULES = ("penalty", "answers", "fraction")
+MissingRule = Literal["penalty", "answers", "fraction"]  # how members without an answer lower P_c
+MISSING_RULES = get_args(MissingRule)
 
 
 def _check(sigma: float, w_ref: float, missing: str = "fraction", missing_disagreement: float = 8.0) -> None:
@@ -123,10 +126,10 @@ class ConfidenceRule:
     is an error (True) or gets P_c = 1 (False).
     """
 
-    sigma: float = 0.7
-    w_ref: float = 640.0
-    missing: str = "fraction"
-    missing_disagreement: float = 8.0
+    sigma: PositiveFloat = 0.7
+    w_ref: PositiveFloat = 640.0
+    missing: MissingRule = "fraction"
+    missing_disagreement: NonNegative = 8.0
     required: bool = True
 
     def __post_init__(self) -> None:

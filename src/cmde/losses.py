@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cmde.errors import ConfigError
+from cmde.schema import NonNegative, PositiveInt, Probability
 
 EPS = 1e-7
 
@@ -143,8 +144,9 @@ class ConfidenceAwareLoss(nn.Module):
     with ``loss`` (the total) and each term.
     """
 
-    def __init__(self, cal: bool = True, silog: float = 1.0, gradient: float = 1.0, smoothness: float = 1.0,
-                 bce: float = 1.0, variance_focus: float = 0.85, scales: int = 4):
+    def __init__(self, cal: bool = True, silog: NonNegative = 1.0, gradient: NonNegative = 1.0,
+                 smoothness: NonNegative = 1.0, bce: NonNegative = 1.0, variance_focus: Probability = 0.85,
+                 scales: PositiveInt = 4):
         super().__init__()
         weights = {"silog": silog, "gradient": gradient, "smoothness": smoothness, "bce": bce}
         negative = [f"loss.{k}={w}" for k, w in weights.items() if w < 0]

@@ -28,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import warnings
 from collections.abc import Iterator
+from typing import Annotated, Literal, get_args
 
 import lightning as L
 import numpy as np
@@ -42,10 +43,14 @@ from cmde.errors import ConfigError
 from cmde.losses import ConfidenceAwareLoss
 from cmde.metrics import (CalibrationError, ConfidenceErrorSpearman, DepthErrors, KeypointErrors,
                           RegionDepthErrors, SparsificationErrors, align_batch)
+from cmde.metrics.depth import Alignment
 from cmde.models import DepthAnything, load_depth_anything
+from cmde.models.depth_anything import Encoder, Output
 from cmde.optim import one_cycle
+from cmde.schema import Count, DepthRange, NonNegative, PositiveFloat, Range
 
-FIT_METRICS = ("depth", "all")
+FitMetrics = Literal["depth", "all"]  # what the validation inside fit computes
+FIT_METRICS = get_args(FitMetrics)
 STAGES = ("val", "test", "test_last")
 
 
@@ -197,11 +202,13 @@ class DepthModule(L.LightningModule):
     both off by default (on this project's CPU benchmark neither wins, ``benchmarks/bench_speed.py``);
     neither changes the weights' names."""
 
-    def __init__(self, loss: ConfidenceAwareLoss, encoder: str = "tiny", ch: bool = True, output: str = "metric",
-                 max_depth: float = 200.0, depth_range: tuple[float, float] = (1.0, 200.0),
-                 alignment: str = "median", pretrained: str | None = None, version: int = 1, lr: float = 1e-5,
-                 weight_decay: float = 0.01, pct_start: float = 0.01, panels: int = 4, compile: bool = False,
-                 channels_last: bool = False, fit_metrics: str = "depth", ch_detach: bool = False):
+    def __init__(self, loss: ConfidenceAwareLoss, encoder: Encoder = "tiny", ch: bool = True,
+                 output: Output = "metric", max_depth: PositiveFloat = 200.0, depth_range: DepthRange = (1.0, 200.0),
+                 alignment: Alignment = "median", pretrained: str | None = None, version: Literal[1, 2] = 1,
+                 lr: PositiveFloat = 1e-5, weight_decay: NonNegative = 0.01,
+                 pct_start: Annotated[float, Range(0, 1, lo_open=True, hi_open=True)] = 0.01, panels: Count = 4,
+                 compile: bool = False, channels_last: bool = False, fit_metrics: FitMetrics = "depth",
+                 ch_detach: bool = False):
         super().__init__()
         if fit_metrics not in FIT_METRICS:
             raise ConfigError(f"model.fit_metrics={fit_metrics!r}: expected one of {', '.join(FIT_METRICS)}")

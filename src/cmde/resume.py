@@ -28,6 +28,7 @@ from omegaconf import DictConfig
 
 from cmde.errors import ConfigError, DataError
 from cmde.files.checkpoint import read_checkpoint
+from cmde.schema import PositiveInt
 
 LAST_CHECKPOINT = "checkpoints/last.ckpt"  # in the run directory
 
@@ -68,7 +69,7 @@ class ResumeCheckpoint(Checkpoint):
     """Writes ``<run_dir>/checkpoints/last.ckpt`` every ``every_n_train_steps`` optimizer steps
     (a kill loses at most that many), atomically (Lightning writes a temporary file and renames)."""
 
-    def __init__(self, run_dir: str, every_n_train_steps: int = 50):
+    def __init__(self, run_dir: str, every_n_train_steps: PositiveInt = 50):
         if every_n_train_steps < 1:
             raise ConfigError(f"callbacks.resume.every_n_train_steps={every_n_train_steps}: expected ≥ 1")
         self.path, self.every = Path(run_dir) / LAST_CHECKPOINT, int(every_n_train_steps)

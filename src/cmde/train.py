@@ -10,7 +10,9 @@ directory with its headline metrics."""
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import lightning as L
 import torch
@@ -21,7 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from cmde import files
 from cmde.calibrate import calibration_pixels, fit_platt
-from cmde.config import instantiate_trainer
+from cmde.config import Paths, instantiate_trainer
 from cmde.files.checkpoint import read_checkpoint
 from cmde.resume import fit
 
@@ -30,6 +32,28 @@ HEADLINE = [("are", "ARE"), ("delta1", "δ1"), ("true/are", "ARE true"), ("true/
 SPLITS = ("val", "test", "test_last")  # test_last: the weights at the end of fitting
 HPARAMS = ("data.name", "model.encoder", "model.ch", "loss.cal", "confidence.sigma", "confidence.w_ref", "seed",
            "model.lr", "trainer.max_epochs")
+
+
+@dataclass
+class TrainConfig:
+    """``conf/train.yaml``'s own keys; each group is checked against what it builds."""
+
+    task_name: str
+    paths: Paths
+    data: Any
+    model: Any
+    trainer: Any
+    seed: int
+    loss: Any = None
+    confidence: Any = None
+    ensemble: Any = None
+    logger: Any = None
+    callbacks: dict[str, Any] | None = None
+    test: bool = True
+    test_last: bool = False
+    calibrate: bool = True
+    ckpt_path: str | None = None
+    optimized_metric: str | None = None
 
 
 def _scalars(per_dataloader: list[dict]) -> dict[str, float]:

@@ -34,10 +34,11 @@ import hashlib
 import logging
 import math
 import os
+import typing
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Literal
 
 import numpy as np
 import torch
@@ -48,8 +49,10 @@ from cmde.data.sample import check_sample, image_tensor
 from cmde.errors import ConfigError, DataError
 from cmde.geometry import Camera, as_camera, disparity_to_depth
 from cmde.label_confidence import ConfidenceRule
+from cmde.schema import NonNegative, PositiveFloat
 
-LABELS = ("auto", "depth", "ensemble")
+Label = Literal["auto", "depth", "ensemble"]
+LABELS = typing.get_args(Label)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 log = logging.getLogger(__name__)
 _SAID: set[tuple] = set()  # what has been said once in this process
@@ -99,8 +102,9 @@ class DepthReader(Dataset):
 
     def __init__(self, root: str | os.PathLike, split: str = "train", sequences: list[str] | None = None,
                  splits: dict[str, list[str]] | None = None, exclude: list[str] | None = None,
-                 min_depth: float = 1.0, max_depth: float = 150.0, sidecar_root: str | os.PathLike | None = None,
-                 label: str = "auto", confidence: ConfidenceRule = ConfidenceRule(), depth_scale: float = 1.0,
+                 min_depth: NonNegative = 1.0, max_depth: PositiveFloat = 150.0,
+                 sidecar_root: str | os.PathLike | None = None, label: Label = "auto",
+                 confidence: ConfidenceRule = ConfidenceRule(), depth_scale: PositiveFloat = 1.0,
                  transform: Callable[[dict], dict] | None = None, name: str | None = None,
                  references: bool = True):
         self.dataset = name or self.dataset

@@ -16,6 +16,7 @@ from cmde.data.sample import collate
 from cmde.data.sampling import eval_loader, train_loader
 from cmde.errors import ConfigError
 from cmde.label_confidence import ConfidenceRule
+from cmde.schema import Count, DepthRange, PositiveInt
 
 DEFAULT_SPLITS = {"train": "train", "val": "val", "test": "test"}
 ReaderFactory = Callable[..., DepthReader]
@@ -42,7 +43,7 @@ class ReaderDataModule(L.LightningDataModule):
     """
 
     def __init__(self, reader: ReaderFactory, root: str, sidecar_root: str | None = None,
-                 depth_range: tuple[float, float] | None = None, prepare: PrepareFn | None = None,
+                 depth_range: DepthRange | None = None, prepare: PrepareFn | None = None,
                  confidence: ConfidenceRule | None = None, seed: int = 0):
         super().__init__()
         self.reader, self.root, self.sidecar_root = reader, root, sidecar_root
@@ -68,8 +69,8 @@ class DepthDataModule(ReaderDataModule):
     batches collated by :func:`~cmde.data.sample.collate`."""
 
     def __init__(self, reader: ReaderFactory, root: str, sidecar_root: str | None = None,
-                 depth_range: tuple[float, float] | None = None, name: str = "", batch_size: int = 4,
-                 num_workers: int = 2, train_transform: Callable | None = None, eval_transform: Callable | None = None,
+                 depth_range: DepthRange | None = None, name: str = "", batch_size: PositiveInt = 4,
+                 num_workers: Count = 2, train_transform: Callable | None = None, eval_transform: Callable | None = None,
                  splits: dict[str, str] | None = None, prepare: PrepareFn | None = None,
                  confidence: ConfidenceRule | None = None, seed: int = 0):
         super().__init__(reader, root, sidecar_root, depth_range, prepare, confidence, seed)

@@ -13,10 +13,13 @@ only its first frame neighbours a training frame), ``test`` is ``test/``.
 
 from __future__ import annotations
 
+from typing import Annotated
+
 from cmde import files
 from cmde.data.base import DepthReader, FrameRef
 from cmde.errors import ConfigError
 from cmde.geometry import Camera
+from cmde.schema import PositiveFloat, Range
 
 SPLITS = {"train": ["train"], "val": ["train"], "test": ["test"], "all": ["train", "test"]}
 
@@ -25,8 +28,8 @@ class DaVinci(DepthReader):
     dataset = "davinci"
     needs_right = True
 
-    def __init__(self, *args, focal_px: float = 373.0, baseline_mm: float = 5.0, val_fraction: float = 0.1,
-                 **kwargs):
+    def __init__(self, *args, focal_px: PositiveFloat = 373.0, baseline_mm: PositiveFloat = 5.0,
+                 val_fraction: Annotated[float, Range(0, 1, hi_open=True)] = 0.1, **kwargs):
         if not (focal_px > 0 and baseline_mm > 0 and 0 <= val_fraction < 1):
             raise ConfigError(f"data.reader.focal_px={focal_px}, baseline_mm={baseline_mm}, "
                               f"val_fraction={val_fraction}: expected f, B > 0 and 0 ≤ val_fraction < 1")

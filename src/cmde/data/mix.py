@@ -21,6 +21,7 @@ from cmde.data.sampling import train_loader
 from cmde.data.transforms import Compose, RandomCrop, Resize
 from cmde.errors import ConfigError
 from cmde.label_confidence import ConfidenceRule
+from cmde.schema import Count, DepthRange, NonNegative, PositiveInt
 
 
 class MixDataModule(L.LightningDataModule):
@@ -28,9 +29,10 @@ class MixDataModule(L.LightningDataModule):
     name → relative sampling weight (default 1 each); ``train_crop``: (height, width), multiples
     of 14, that every training sample is resized (shorter side, aspect kept) and cropped to."""
 
-    def __init__(self, members: dict[str, DepthDataModule], weights: dict[str, float] | None = None,
-                 train_crop: tuple[int, int] = (224, 224), batch_size: int = 4, num_workers: int = 2,
-                 samples_per_epoch: int | None = None, depth_range: tuple[float, float] | None = None,
+    def __init__(self, members: dict[str, DepthDataModule], weights: dict[str, NonNegative] | None = None,
+                 train_crop: tuple[PositiveInt, PositiveInt] = (224, 224), batch_size: PositiveInt = 4,
+                 num_workers: Count = 2, samples_per_epoch: PositiveInt | None = None,
+                 depth_range: DepthRange | None = None,
                  confidence: ConfidenceRule | None = None, name: str = "mix", seed: int = 0):
         super().__init__()
         if not members:

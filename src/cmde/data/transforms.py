@@ -26,6 +26,7 @@ import torch.nn.functional as F
 
 from cmde.data.sample import IMAGE_FIELDS
 from cmde.errors import ConfigError
+from cmde.schema import NonNegative, PositiveFloat, PositiveInt, Probability
 
 _NEAREST = {"depth", "valid", "eval_depth", "regions"}
 
@@ -126,7 +127,7 @@ class OfficialResize:
     Resize the prediction back to the input size bilinearly with :func:`resize_back`.
     """
 
-    def __init__(self, size: int = 518, multiple: int = 14):
+    def __init__(self, size: PositiveInt = 518, multiple: PositiveInt = 14):
         self.size, self.multiple = size, multiple
 
     def __call__(self, image: torch.Tensor) -> torch.Tensor:
@@ -153,7 +154,8 @@ class Resize:
     (Depth Anything's official rule: both sides ≥ short_side and multiples of ``multiple``); or
     scale by ``scale`` and round each side to ``multiple``."""
 
-    def __init__(self, height: int | None = None, width: int | None = None, scale: float = 1.0, multiple: int = 14,
+    def __init__(self, height: PositiveInt | None = None, width: PositiveInt | None = None, scale: PositiveFloat = 1.0,
+                 multiple: PositiveInt = 14,
                  short_side: int | None = None):
         if (height is None) != (width is None):
             raise ConfigError("Resize: give both height and width, or neither (then scale + multiple apply)")
@@ -176,7 +178,7 @@ class Resize:
 
 
 class RandomCrop:
-    def __init__(self, height: int, width: int):
+    def __init__(self, height: PositiveInt, width: PositiveInt):
         self.height, self.width = height, width
 
     def __call__(self, sample: dict) -> dict:
@@ -188,7 +190,7 @@ class RandomCrop:
 
 
 class RandomHorizontalFlip:
-    def __init__(self, p: float = 0.5):
+    def __init__(self, p: Probability = 0.5):
         self.p = p
 
     def __call__(self, sample: dict) -> dict:
@@ -207,7 +209,7 @@ def jitter_colour(img: torch.Tensor, brightness: float, contrast: float, saturat
 class ColorJitter:
     """Brightness, contrast and saturation jitter of the image only (factors in [1 − s, 1 + s])."""
 
-    def __init__(self, brightness: float = 0.2, contrast: float = 0.2, saturation: float = 0.2):
+    def __init__(self, brightness: NonNegative = 0.2, contrast: NonNegative = 0.2, saturation: NonNegative = 0.2):
         self.strength = (brightness, contrast, saturation)
 
     def __call__(self, sample: dict) -> dict:

@@ -9,13 +9,16 @@ median(y)/median(p) (``alignment="median"``; ``"scale_shift"`` fits s, t by leas
 
 from __future__ import annotations
 
+from typing import Literal, get_args
+
 import torch
 import torch.nn.functional as F
 from torchmetrics import Metric
 
 from cmde.errors import ConfigError
 
-ALIGNMENTS = ("median", "scale_shift", "none")
+Alignment = Literal["median", "scale_shift", "none"]
+ALIGNMENTS = get_args(Alignment)
 DELTA1 = 1.25
 
 

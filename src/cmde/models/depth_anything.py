@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import timm
 import torch
@@ -39,6 +40,8 @@ class Size:
     timm_kwargs: tuple = ()
 
 
+Encoder = Literal["tiny", "vits", "vitb", "vitl"]  # the keys of SIZES
+Output = Literal["metric", "relative"]
 SIZES = {
     "vits": Size("vit_small_patch14_dinov2", 64, (48, 96, 192, 384), (2, 5, 8, 11)),
     "vitb": Size("vit_base_patch14_dinov2", 128, (96, 192, 384, 768), (2, 5, 8, 11)),

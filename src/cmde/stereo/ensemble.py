@@ -19,6 +19,7 @@ rectified pairs; :mod:`cmde.prepare` runs it over a dataset and writes the sidec
 from __future__ import annotations
 
 import warnings
+from typing import Literal
 
 import lightning as L
 import torch
@@ -26,6 +27,7 @@ from torch import nn
 from torch.func import stack_module_state
 
 from cmde.errors import ConfigError
+from cmde.schema import PositiveInt
 from cmde.stereo import stacked
 from cmde.stereo.unimatch import GMStereo, load_unimatch
 
@@ -59,7 +61,7 @@ class Ensemble(L.LightningModule):
     one by one from then on.
     """
 
-    def __init__(self, members: list, min_members: int | None = None, batched: bool | str = "auto"):
+    def __init__(self, members: list, min_members: PositiveInt | None = None, batched: bool | Literal["auto"] = "auto"):
         super().__init__()
         if not members:
             raise ConfigError("ensemble: expected at least one member")

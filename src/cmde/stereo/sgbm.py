@@ -9,12 +9,14 @@ left-right check fails, or it lies in the left border it cannot search) comes ba
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import cv2
 import numpy as np
 import torch
 
 from cmde.errors import ConfigError
+from cmde.schema import PositiveFloat, PositiveInt
 
 DEFAULT_RANGE = 0.3  # search range as a fraction of the image width when max_disparity is None
 MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
@@ -27,8 +29,8 @@ class SGBM:
     None searches up to ``DEFAULT_RANGE ×`` the image width (with an endoscope's f ≈ 0.8·W and
     B ≈ 5 mm that reaches down to about 13 mm depth)."""
 
-    max_disparity: float | None = None
-    block_size: int = 5
+    max_disparity: PositiveFloat | None = None
+    block_size: PositiveInt = 5
     p1: int = 8  # × channels × block_size²: penalty for ±1 px disparity changes
     p2: int = 32  # × channels × block_size²: penalty for larger jumps
     uniqueness: int = 10
@@ -36,7 +38,7 @@ class SGBM:
     speckle_range: int = 2
     disp12_max_diff: int = 1
     pre_filter_cap: int = 63
-    mode: str = "sgbm"
+    mode: Literal["sgbm", "hh", "3way", "hh4"] = "sgbm"  # the keys of MODES
 
     def __post_init__(self):
         if self.mode not in MODES:

@@ -17,12 +17,14 @@ import uuid
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from typing import Annotated
 
 import cv2
 import numpy as np
 
 from cmde import files
 from cmde.errors import ConfigError, DataError
+from cmde.schema import Count, Ordered, PositiveInt, Probability, Range
 from cmde.synth.render import ARTIFACT_BITS, DEFAULT_PROBABILITIES, Renderer
 from cmde.synth.scene import sample_sequence
 
@@ -35,18 +37,18 @@ log = logging.getLogger(__name__)
 class SynthConfig:
     """Everything that determines the benchmark's files (the cache key)."""
 
-    sequences: int = 8
-    frames: int = 50
-    width: int = 320
-    height: int = 256
+    sequences: PositiveInt = 8
+    frames: PositiveInt = 50
+    width: Annotated[int, Range(32)] = 320
+    height: Annotated[int, Range(32)] = 256
     seed: int = 0
-    supersample: int = 2
-    depth_range: tuple[float, float] = (30.0, 150.0)
-    max_instruments: int = 2
-    artifacts: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_PROBABILITIES))
-    val_sequences: int = 1
-    test_sequences: int = 5
-    smoke_layers: int = 8
+    supersample: PositiveInt = 2
+    depth_range: Annotated[tuple[float, float], Ordered(Range(5, lo_open=True))] = (30.0, 150.0)  # mm
+    max_instruments: Count = 2
+    artifacts: dict[str, Probability] = field(default_factory=lambda: dict(DEFAULT_PROBABILITIES))
+    val_sequences: Count = 1
+    test_sequences: Count = 5
+    smoke_layers: PositiveInt = 8
 
     def __post_init__(self):
         self.depth_range = tuple(float(d) for d in self.depth_range)

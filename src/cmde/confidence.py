@@ -11,14 +11,33 @@ unless ``overwrite=true``. Labels for datasets without depth are the ensemble's
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any
+
+import lightning as L
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 
-from cmde.config import hydra_main, to_dict
+from cmde.config import Paths, hydra_main, to_dict
 from cmde.data.base import DepthReader
 from cmde.errors import ConfigError
 from cmde.prepare import write_sidecars
+from cmde.schema import Count, PositiveInt
 from cmde.stereo.ensemble import Ensemble
+
+
+@dataclass
+class ConfidenceConfig:
+    """``conf/confidence.yaml``'s own keys."""
+
+    task_name: str
+    paths: Paths
+    data: Any
+    ensemble: Any
+    trainer: L.Trainer
+    overwrite: bool = False
+    batch_size: PositiveInt = 1
+    num_workers: Count = 1
 
 
 def build(cfg: DictConfig) -> tuple[DepthReader, Ensemble]:
@@ -35,7 +54,7 @@ def build(cfg: DictConfig) -> tuple[DepthReader, Ensemble]:
     return datamodule.make_reader("all"), instantiate(cfg.ensemble)
 
 
-@hydra_main("confidence")
+@hydra_main("confidence", ConfidenceConfig)
 def main(cfg: DictConfig) -> None:
     reader, ensemble = build(cfg)
     written = write_sidecars(reader, ensemble, overwrite=cfg.overwrite, batch_size=cfg.batch_size,

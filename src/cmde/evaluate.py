@@ -13,7 +13,11 @@ from __future__ import annotations
 
 import csv
 import io
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+
+import lightning as L
 
 from hydra import compose
 from hydra.core.hydra_config import HydraConfig
@@ -22,13 +26,26 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig
 
 from cmde import files
-from cmde.config import hydra_main, to_dict
+from cmde.config import Paths, hydra_main, to_dict
 from cmde.files.checkpoint import read_checkpoint
+from cmde.metrics.depth import Alignment
 
 COLUMNS = ("are", "delta1", "true/are", "true/delta1", "kp_mae", "kp_acc2mm", "ch/ause_abs_rel", "ch/aurg_abs_rel",
            "ch/ece", "ch/spearman", "ensemble/ause_abs_rel", "ensemble/ece")
 DEFAULT_DATASETS = ["synthetic"]  # as in conf/evaluate.yaml
 PASSED_ON = ("paths.", "confidence.", "data.", "ensemble")  # overrides that also shape each dataset
+
+
+@dataclass
+class EvaluateConfig:
+    """``conf/evaluate.yaml``'s own keys."""
+
+    task_name: str
+    paths: Paths
+    ckpt: str
+    data: Any
+    trainer: L.Trainer
+    alignment: Alignment = "median"
 
 
 def _dataset_config(name: str, overrides: list[str]) -> DictConfig:
@@ -76,7 +93,7 @@ def write_table(rows: list[dict], out_dir: Path, ckpt: str) -> None:
     files.write_json(out_dir / "results.json", {"checkpoint": ckpt, "rows": rows})
 
 
-@hydra_main("evaluate")
+@hydra_main("evaluate", EvaluateConfig)
 def main(cfg: DictConfig) -> None:
     task = list(HydraConfig.get().overrides.task)
     selected = [o for o in OverridesParser.create().parse_overrides(task) if o.key_or_group == "data"]

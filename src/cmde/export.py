@@ -18,7 +18,9 @@ image, so its own range says nothing). Writes are atomic. Running it::
 from __future__ import annotations
 
 import importlib.util
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, get_args
 
 import numpy as np
 import torch
@@ -26,12 +28,27 @@ from omegaconf import DictConfig
 from torch import nn
 
 from cmde import files
-from cmde.config import hydra_main
+from cmde.config import Paths, hydra_main
 from cmde.errors import ConfigError, DataError
 from cmde.models import DepthAnything
 from cmde.predict import load_model
+from cmde.schema import PositiveFloat, PositiveInt
 
-FORMATS = ("onnx",)
+Format = Literal["onnx"]
+FORMATS = get_args(Format)
+
+
+@dataclass
+class ExportConfig:
+    """``conf/export.yaml``'s own keys."""
+
+    task_name: str
+    paths: Paths
+    ckpt: str
+    format: Format = "onnx"
+    out: str | None = None
+    check_sizes: list[tuple[PositiveInt, PositiveInt]] | None = None  # H, W, multiples of 14
+    tolerance: PositiveFloat = 1e-4
 
 
 class Exported(nn.Module):
@@ -96,10 +113,8 @@ def check_environment() -> None:
         raise ConfigError(f"format=onnx needs {', '.join(needs)}: pip install 'cmde[export]'")
 
 
-@hydra_main("export")
+@hydra_main("export", ExportConfig)
 def main(cfg: DictConfig) -> None:
-    if cfg.format not in FORMATS:
-        raise ConfigError(f"format={cfg.format!r}: expected one of {FORMATS}")
     check_environment()
     sizes = [tuple(int(v) for v in s) for s in cfg.check_sizes]
     if any(v % 14 or v <= 0 for s in sizes for v in s):

@@ -30,7 +30,9 @@ the run folder, ``logs/label_quality/runs/<time>``). The data config's preparer 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated, Any
 
 import numpy as np
 import torch
@@ -41,15 +43,35 @@ from torchmetrics import MetricCollection
 from tqdm import tqdm
 
 from cmde import files
-from cmde.config import hydra_main
+from cmde.config import Paths, hydra_main
 from cmde.data.base import DepthReader
 from cmde.data.sample import REGIONS
 from cmde.errors import ConfigError, DataError
 from cmde.label_confidence import missing_term
 from cmde.metrics import ConfidenceErrorSpearman, SparsificationErrors
+from cmde.schema import Count, Range
 
 ALL, CLEAN = "all", "clean"
 BINS = 20  # P_c bins of the plot
+Threshold = Annotated[float, Range(0, 10, lo_open=True, hi_open=True)]  # an abs_rel
+
+
+@dataclass
+class LabelQualityConfig:
+    """``conf/label_quality.yaml``'s own keys."""
+
+    task_name: str
+    paths: Paths
+    data: Any
+    confidence: Any
+    out: str
+    ensemble: Any = None
+    split: str | list[str] = "all"
+    outlier: Threshold = 0.1
+    correct: Threshold = 0.05
+    num_workers: Count = 2
+
+
 POOLED = ("abs_rel", "confidence", "answered", "variance_spread", "variance_missing")  # per covered pixel
 
 
@@ -209,14 +231,11 @@ def plot(rows: dict[str, dict], title: str, path: Path) -> None:
     plt.close(fig)
 
 
-@hydra_main("label_quality")
+@hydra_main("label_quality", LabelQualityConfig)
 def main(cfg: DictConfig) -> None:
     data = cfg.data
     if "root" not in data:
         raise ConfigError(f"data={data.get('name')}: judge one dataset's labels at a time (data=<name>)")
-    for key in ("outlier", "correct"):
-        if not 0 < cfg[key] < 10:
-            raise ConfigError(f"{key}={cfg[key]}: expected an abs_rel threshold in (0, 10), e.g. 0.1")
     datamodule = instantiate(data, root=data.root, sidecar_root=data.get("sidecar_root"), confidence=cfg.confidence)
     splits = getattr(datamodule, "splits", {})
     chosen = [cfg.split] if isinstance(cfg.split, str) else list(cfg.split)

@@ -27,7 +27,9 @@ from __future__ import annotations
 import time
 import warnings
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -37,16 +39,33 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from cmde import files
-from cmde.config import hydra_main
+from cmde.config import Paths, hydra_main
 from cmde.data.sample import image_tensor
 from cmde.data.transforms import official_resize, resize_back
 from cmde.errors import ConfigError, DataError
 from cmde.files.checkpoint import read_checkpoint
 from cmde.files.images import imwrite
 from cmde.models import DepthAnything, load_depth_anything
+from cmde.schema import PositiveFloat, PositiveInt
 
 IMAGES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 VIDEOS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
+
+
+@dataclass
+class PredictConfig:
+    """``conf/predict.yaml``'s own keys."""
+
+    task_name: str
+    paths: Paths
+    ckpt: str
+    input: str
+    out: str
+    batch_size: PositiveInt = 4
+    size: PositiveInt | None = None
+    depth_png_scale: PositiveFloat = 10
+    fps: PositiveFloat | None = None
+    device: Literal["auto", "cpu", "cuda"] = "auto"
 
 
 def load_model(path: str | Path) -> tuple[DepthAnything, bool]:
@@ -205,7 +224,7 @@ def predict(ckpt: str, source: Path, out: Path, batch_size: int = 4, size: int |
             "video": str(writer.video_path) if is_video else None}
 
 
-@hydra_main("predict")
+@hydra_main("predict", PredictConfig)
 def main(cfg: DictConfig) -> None:
     device = cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     out = Path(cfg.out)

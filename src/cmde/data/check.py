@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from hydra.utils import instantiate
@@ -20,12 +21,25 @@ from omegaconf import DictConfig
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
-from cmde.config import hydra_main
+from cmde.config import Paths, hydra_main
 from cmde.data.base import DepthReader
 from cmde.errors import ConfigError, UserError
+from cmde.schema import Count
 
 SPLITS = ("train", "val", "test")
 LISTED = 30  # problems printed in full
+
+
+@dataclass
+class CheckConfig:
+    """``conf/check.yaml``'s own keys."""
+
+    task_name: str
+    paths: Paths
+    data: Any
+    confidence: Any
+    ensemble: Any = None
+    num_workers: Count = 2
 
 
 @dataclass
@@ -122,7 +136,7 @@ def report(cfg: DictConfig) -> tuple[str, list[str]]:
     return "\n".join(lines), problems
 
 
-@hydra_main("check")
+@hydra_main("check", CheckConfig)
 def main(cfg: DictConfig) -> None:
     text, problems = report(cfg)
     print(text)

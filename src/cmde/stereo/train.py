@@ -10,7 +10,9 @@ run directory. ``ckpt_path=last`` with the same run directory resumes a stopped 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import lightning as L
 import torch
@@ -18,11 +20,27 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from cmde import files
-from cmde.config import hydra_main, instantiate_trainer
+from cmde.config import Paths, hydra_main, instantiate_trainer
 from cmde.resume import fit
 
 
-@hydra_main("train_stereo")
+@dataclass
+class TrainStereoConfig:
+    """``conf/train_stereo.yaml``'s own keys."""
+
+    task_name: str
+    paths: Paths
+    data: Any
+    member: Any
+    stereo_data: Any
+    trainer: Any
+    seed: int
+    logger: Any = None
+    callbacks: dict[str, Any] | None = None
+    ckpt_path: str | None = None
+
+
+@hydra_main("train_stereo", TrainStereoConfig)
 def main(cfg: DictConfig) -> float:
     L.seed_everything(cfg.seed, workers=True)
     out_dir = Path(cfg.paths.output_dir)

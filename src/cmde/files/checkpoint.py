@@ -14,7 +14,6 @@ and lists the offending keys (the first 20 of each kind). Upstream loaders use
 from __future__ import annotations
 
 import hashlib
-import pickle
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
@@ -45,9 +44,9 @@ def read_checkpoint(path: PathLike, what: str = "checkpoint") -> object:
         raise DataError(f"{what} '{path}': not found")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError) as err:
-        # unpickling (a refused payload included), zip-archive and truncation errors: not a usable torch file
-        first_line = str(err).splitlines()[0] if str(err) else ""
+    except Exception as err:  # noqa: BLE001 — whatever torch's reader raises (a refused payload, a truncated
+        # archive, bytes that are no pickle: UnpicklingError, RuntimeError, EOFError, KeyError…), the file is at fault
+        first_line = str(err).splitlines()[0].split(". ")[0] if str(err) else ""
         raise DataError(f"{what} '{path}': not a readable PyTorch file ({type(err).__name__}: {first_line})") from err
 
 

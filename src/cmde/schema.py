@@ -27,10 +27,11 @@ import difflib
 import functools
 import inspect
 import math
+import os
 import re
 import types
 import typing
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
@@ -151,33 +152,51 @@ def plain(node: Any, key: str = "") -> Any:
 def check(cfg: DictConfig | Mapping, schema: type | None = None) -> None:
     """Raise a :class:`ConfigError` for the first bad value of ``cfg`` (with how many more there
     are); ``schema``: the dataclass of the entry point's own top-level keys."""
-    values = plain(cfg) if isinstance(cfg, (DictConfig, ListConfig)) else cfg
-    found = problems(values, schema)
+    found = problems(plain(cfg) if isinstance(cfg, (DictConfig, ListConfig)) else cfg, schema)
     if found:
-        more = f" (and {len(found) - 1} more: {', '.join(p.split(':')[0].split('=')[0] for p in found[1:])})" \
-            if len(found) > 1 else ""
+        more = f" (and {len(found) - 1} more: {', '.join(_key(p) for p in found[1:])})" if len(found) > 1 else ""
         raise ConfigError(found[0] + more)
+
+
+def _key(message: str) -> str:
+    return re.split(r"[=:]", message, maxsplit=1)[0]
+
+
+@dataclass(frozen=True)
+class Leaf:
+    """A value of a config and the annotation it is checked against (``hint``)."""
+
+    key: str
+    value: Any
+    hint: Any
+
+
+def walk(values: Mapping, schema: type | None = None) -> Iterator[Leaf | str]:
+    """The leaves of a plain config with their annotations, in order, and a message (str) for
+    each key that is not a parameter of its target or cannot be imported. A mapping is never a
+    leaf unless its annotation is a scalar's."""
+    values = {k: v for k, v in values.items() if k != "hydra"}
+    if schema is None:
+        yield from _walk_value(values, Any, "")
+    else:
+        yield from _walk_call(schema, values, "", partial=False)
 
 
 def problems(values: Mapping, schema: type | None = None) -> list[str]:
     """Every bad value of a plain config: one message per key."""
-    out: list[str] = []
-    if schema is None:
-        for k, v in values.items():
-            _value(v, Any, str(k), out)
-    else:
-        _call(schema, {k: v for k, v in values.items() if k != "hydra"}, "", out, partial=False)
+    out = []
+    for item in walk(values, schema):
+        if isinstance(item, str):
+            out.append(item)
+        elif item.value is MISSING:
+            out.append(f"{item.key}: required, no value given ({item.key}=…)")
+        elif item.value is not _UNRESOLVABLE and (expected := mismatch(item.value, item.hint)):
+            out.append(f"{item.key}={_show(item.value)}: expected {expected}")
     return out
 
 
-def _target(path: str, name: Any, out: list[str]) -> Any:
-    from hydra.utils import get_object
-
-    try:
-        return get_object(name)
-    except Exception as err:  # noqa: BLE001 — whatever the import raised, the key is what the user must fix
-        out.append(f"{path}._target_={name!r}: cannot be imported ({type(err).__name__})")
-        return None
+def _join(path: str, key: Any) -> str:
+    return f"{path}.{key}" if path else str(key)
 
 
 def _hints(fn: Any) -> tuple[dict[str, inspect.Parameter], dict[str, Any], bool]:
@@ -208,71 +227,111 @@ def _hints(fn: Any) -> tuple[dict[str, inspect.Parameter], dict[str, Any], bool]
     return params, hints, free
 
 
-def _call(fn: Any, kwargs: Mapping, path: str, out: list[str], partial: bool) -> None:
+def _walk_call(fn: Any, kwargs: Mapping, path: str, partial: bool) -> Iterator[Leaf | str]:
     """``kwargs`` as the keyword arguments of ``fn`` (a class, a function or a dataclass)."""
     params, hints, free = _hints(fn)
-    where = f"{path}." if path else ""
     for key, value in kwargs.items():
         if key in HYDRA_KEYS:
             continue
         if key not in params:
             if not free:
-                names = list(params)
-                close = difflib.get_close_matches(str(key), names, n=1)
-                hint = f"; did you mean {close[0]}?" if close else f"; its keys: {', '.join(names)}"
-                out.append(f"{where}{key}: not a key of {path or 'the config'} ({_name(fn)}){hint}")
+                close = difflib.get_close_matches(str(key), list(params), n=1)
+                hint = f"; did you mean {close[0]}?" if close else f"; its keys: {', '.join(params)}"
+                yield f"{_join(path, key)}: not a key of {path or 'the config'} ({_name(fn)}){hint}"
             continue
-        _value(value, hints.get(key, Any), f"{where}{key}", out)
-    if not partial:
+        yield from _walk_value(value, hints.get(key, Any), _join(path, key))
+    if not partial and dataclasses.is_dataclass(fn):
         for name, p in params.items():
-            if p.default is inspect.Parameter.empty and name not in kwargs and dataclasses.is_dataclass(fn):
-                out.append(f"{where}{name}: required")
+            if p.default is inspect.Parameter.empty and name not in kwargs:
+                yield Leaf(_join(path, name), MISSING, hints.get(name, Any))
+
+
+def _walk_value(value: Any, hint: Any, path: str) -> Iterator[Leaf | str]:
+    if isinstance(value, Mapping) and "_target_" in value:
+        from hydra.utils import get_object
+
+        try:
+            fn = get_object(value["_target_"])
+        except Exception as err:  # noqa: BLE001 — whatever the import raised, the key is what the user must fix
+            yield f"{_join(path, '_target_')}={value['_target_']!r}: cannot be imported ({type(err).__name__})"
+            return
+        yield from _walk_call(fn, value, path, partial=bool(value.get("_partial_", False)))
+        return
+    inner = _node_hint(hint)
+    if isinstance(value, Mapping) and inner is not None:
+        if _is_schema_class(inner):
+            yield from _walk_call(inner, value, path, partial=False)
+        else:
+            for k, v in value.items():
+                yield from _walk_value(v, inner, _join(path, k))
+        return
+    if isinstance(value, list) and _bare(hint) is Any:
+        for i, v in enumerate(value):
+            yield from _walk_value(v, Any, f"{path}[{i}]")
+        return
+    yield Leaf(path, value, hint)
+
+
+def _bare(hint: Any) -> Any:
+    """``hint`` without Annotated and without None."""
+    if typing.get_origin(hint) is Annotated:
+        return _bare(typing.get_args(hint)[0])
+    if typing.get_origin(hint) in (Union, types.UnionType):
+        options = [a for a in typing.get_args(hint) if a is not type(None)]
+        return _bare(options[0]) if len(options) == 1 else hint
+    return hint
+
+
+def _node_hint(hint: Any) -> Any:
+    """What a mapping's values are checked against under ``hint``: the class it builds (a schema
+    class), the value type of a ``dict[str, T]``, Any for an untyped node; None if ``hint``
+    does not take a mapping (then the mapping is a leaf, and a type error)."""
+    hint = _bare(hint)
+    if hint is Any or hint is inspect.Parameter.empty or hint is Callable or typing.get_origin(hint) is Callable:
+        return Any
+    if typing.get_origin(hint) in (Union, types.UnionType):
+        found = [n for a in typing.get_args(hint) if (n := _node_hint(a)) is not None]
+        return found[0] if found else None
+    if _is_schema_class(hint):
+        return hint
+    if typing.get_origin(hint) in (dict, Mapping) or hint in (dict, Mapping):
+        args = typing.get_args(hint)
+        return args[1] if len(args) == 2 else Any
+    if inspect.isclass(hint) and not issubclass(hint, (str, int, float, bool, list, tuple, Path)):
+        return Any  # another object built from a node: its own _target_ is checked
+    return None
 
 
 def _name(fn: Any) -> str:
     return f"{fn.__module__}.{fn.__qualname__}"
 
 
-def _value(value: Any, hint: Any, path: str, out: list[str]) -> None:
-    if value is _UNRESOLVABLE:
-        return
-    if value is MISSING:
-        out.append(f"{path}: required, no value given ({path}=…)")
-        return
-    if isinstance(value, Mapping) and "_target_" in value:
-        fn = _target(path, value["_target_"], out)
-        if fn is not None:
-            _call(fn, value, path, out, partial=bool(value.get("_partial_", False)))
-        return
-    message = _mismatch(value, hint, path, out)
-    if message:
-        out.append(f"{path}={_show(value)}: expected {message}")
-
-
 def _show(value: Any) -> str:
-    return repr(value) if isinstance(value, str) else str(value).replace("True", "true").replace("False", "false") \
-        .replace("None", "null")
+    if isinstance(value, str):
+        return repr(value)
+    return re.sub(r"\b(True|False|None)\b", lambda m: {"True": "true", "False": "false", "None": "null"}[m[0]],
+                  str(value))
 
 
-def _mismatch(value: Any, hint: Any, path: str, out: list[str]) -> str | None:
-    """None if ``value`` fits ``hint`` (nested nodes append their own problems to ``out``),
-    else what was expected."""
+def mismatch(value: Any, hint: Any) -> str | None:
+    """None if ``value`` (a plain value, not a node) fits ``hint``, else what was expected.
+
+    >>> mismatch("flase", bool), mismatch(2, bool), mismatch(True, bool)
+    ('a boolean (true or false)', 'a boolean (true or false)', None)
+    >>> mismatch(0, PositiveInt), mismatch(3, float), mismatch([5.0, 1.0], DepthRange)
+    ('an integer ≥ 1', None, 'a list [lo, hi] with lo < hi, both ≥ 0')
+    """
     origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if hint is Any or hint is inspect.Parameter.empty or isinstance(hint, typing.TypeVar):
-        if isinstance(value, Mapping):  # untyped: still check the targets inside
-            for k, v in value.items():
-                _value(v, Any, f"{path}.{k}", out)
-        elif isinstance(value, list):
-            for i, v in enumerate(value):
-                _value(v, Any, f"{path}[{i}]", out)
+    if hint is Any or hint is inspect.Parameter.empty or isinstance(hint, typing.TypeVar) or hint is Callable \
+            or origin is Callable:
         return None
     if origin is Annotated:
-        base, constraints = args[0], args[1:]
-        message = _mismatch(value, base, path, out)
+        base, constraints = args[0], [c for c in args[1:] if hasattr(c, "allows")]
+        message = mismatch(value, base)
         if message:
-            return message + "".join(f" {c}" for c in constraints if hasattr(c, "allows"))
+            return message + "".join(f" {c}" for c in constraints)
         for c in constraints:
-            if hasattr(c, "allows") and value is not None and not c.allows(value):
+            if value is not None and not c.allows(value):
                 union = typing.get_origin(base) in (Union, types.UnionType)
                 options = [a for a in typing.get_args(base) if a is not type(None)] if union else [base]
                 null = " (or null)" if union and type(None) in typing.get_args(base) else ""
@@ -282,20 +341,13 @@ def _mismatch(value: Any, hint: Any, path: str, out: list[str]) -> str | None:
         if value is None and type(None) in args:
             return None
         options = [a for a in args if a is not type(None)]
-        classes = [a for a in options if _is_schema_class(a)]
-        if isinstance(value, Mapping) and classes:  # a node: checked as the class it builds
-            return _mismatch(value, classes[0], path, out)
-        for option in options:
-            scratch: list[str] = []
-            if _mismatch(value, option, path, scratch) is None and not scratch:
-                return None
+        if any(mismatch(value, a) is None for a in options):
+            return None
         if len(options) == 1:
-            return _mismatch(value, options[0], path, out)
-        kinds = " or ".join(dict.fromkeys(_kind(a) for a in options))
-        return kinds + (" or null" if type(None) in args else "")
+            return mismatch(value, options[0]) + (" (or null)" if type(None) in args else "")
+        return " or ".join(dict.fromkeys(_kind(a) for a in options)) + (" or null" if type(None) in args else "")
     if origin is Literal:
-        return None if any(value == a and type(value) is type(a) for a in args) else \
-            "one of " + ", ".join(_show(a) for a in args)
+        return None if any(value == a and type(value) is type(a) for a in args) else _kind(hint)
     if hint is type(None):
         return None if value is None else "null"
     if hint is bool:
@@ -306,8 +358,8 @@ def _mismatch(value: Any, hint: Any, path: str, out: list[str]) -> str | None:
         return None if isinstance(value, (int, float)) and not isinstance(value, bool) else "a number"
     if hint is str:
         return None if isinstance(value, str) else "a string"
-    if hint in (Path, object):
-        return None if isinstance(value, (str, Path)) or hint is object else "a path"
+    if hint is Path or hint is os.PathLike:
+        return None if isinstance(value, (str, Path)) else "a path"
     if origin in (tuple, list, Sequence) or hint in (tuple, list):
         if not isinstance(value, (list, tuple)):
             return _kind(hint)
@@ -317,25 +369,25 @@ def _mismatch(value: Any, hint: Any, path: str, out: list[str]) -> str | None:
                 return f"{_kind(hint)} of {len(items)} values"
         else:
             items = [items[0] if items else Any] * len(value)
-        bad = [m for i, (v, h) in enumerate(zip(value, items)) if (m := _mismatch(v, h, f"{path}[{i}]", out))]
-        return f"{_kind(hint)} of {_kind(items[0])}" if bad else None
-    if origin in (dict, Mapping) or hint in (dict, Mapping):
-        if not isinstance(value, Mapping):
-            return "a mapping"
-        inner = args[1] if len(args) == 2 else Any
-        for k, v in value.items():
-            _value(v, inner, f"{path}.{k}", out)
-        return None
-    if origin is Callable or hint is Callable:
-        return None  # built by Hydra from a node, or given in Python
-    if _is_schema_class(hint):
-        if isinstance(value, Mapping):
-            _call(hint, value, path, out, partial=False)
-            return None
-        return None if isinstance(value, hint) else f"a mapping of {_name(hint)}'s keys"
+        bad = [v for v, h in zip(value, items) if not _fits_item(v, h)]
+        return f"{_kind(hint)} of {_kind(items[0])}" + _constraint_text(items[0]) if bad else None
+    if isinstance(value, Mapping):  # a mapping where a scalar is expected
+        return _kind(hint)
     if inspect.isclass(hint):
-        return None if isinstance(value, hint) or isinstance(value, Mapping) else _kind(hint)
+        return None if isinstance(value, hint) else _kind(hint)
     return None
+
+
+def _fits_item(value: Any, hint: Any) -> bool:
+    if isinstance(value, Mapping):
+        return _node_hint(hint) is not None
+    return mismatch(value, hint) is None
+
+
+def _constraint_text(hint: Any) -> str:
+    if typing.get_origin(hint) is Annotated:
+        return "".join(f" {c}" for c in typing.get_args(hint)[1:] if hasattr(c, "allows"))
+    return ""
 
 
 def _is_schema_class(hint: Any) -> bool:
@@ -368,16 +420,11 @@ def checked(fn: Callable) -> Callable:
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        bound = signature.bind(*args, **kwargs)
         hints = typing.get_type_hints(fn, include_extras=True)
-        out: list[str] = []
-        for name, value in bound.arguments.items():
-            if name in hints and name != "return" and not isinstance(value, (DictConfig, ListConfig)):
-                message = _mismatch(value, hints[name], name, out)
-                if message:
-                    out.append(f"{name}={_show(value)}: expected {message}")
-        if out:
-            raise ConfigError(f"{fn.__qualname__.split('.')[0]}: {out[0]}")
+        for name, value in signature.bind(*args, **kwargs).arguments.items():
+            expected = None if isinstance(value, Mapping) or name not in hints else mismatch(value, hints[name])
+            if expected:
+                raise ConfigError(f"{fn.__qualname__.split('.')[0]}: {name}={_show(value)}: expected {expected}")
         return fn(*args, **kwargs)
 
     return wrapper

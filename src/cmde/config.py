@@ -63,7 +63,7 @@ class Paths:
     output_dir: str
 
 
-_ENTRY: dict[str, Any] = {}  # the running entry point's schema, for MultirunSummary
+ENTRY_POINTS: dict[str, type | None] = {}  # config name → the schema of its entry point's own keys
 
 
 def hydra_main(config_name: str, schema: type | None = None) -> Callable:
@@ -84,6 +84,8 @@ def hydra_main(config_name: str, schema: type | None = None) -> Callable:
     def fail(message: str) -> None:
         print(f"error: {message}", file=sys.stderr)
         sys.exit(2)
+
+    ENTRY_POINTS[config_name] = schema
 
     def wrap(fn: Callable) -> Callable:
         @functools.wraps(fn)
@@ -108,14 +110,7 @@ def hydra_main(config_name: str, schema: type | None = None) -> Callable:
         if not (CONFIG_DIR / f"{config_name}.yaml").exists():
             return lambda: fail(f"{CONFIG_DIR / (config_name + '.yaml')} not found: cmde's entry points read the "
                                 "conf/ folder of a source checkout (pip install -e .) or CMDE_CONFIG_DIR")
-        main = hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name=config_name)(clean_errors)
-
-        @functools.wraps(main)
-        def entry() -> Any:
-            _ENTRY["schema"] = schema
-            return main()
-
-        return entry
+        return hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name=config_name)(clean_errors)
 
     return wrap
 
@@ -215,7 +210,7 @@ class MultirunSummary(Callback):
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         swept = swept_keys(config)
         values = plain(OmegaConf.masked_copy(config, [k for k in config if k != "hydra"]))
-        shared = [p for p in problems(values, _ENTRY.get("schema"))
+        shared = [p for p in problems(values, ENTRY_POINTS.get(config.hydra.job.config_name))
                   if not any(p == k or p.startswith((f"{k}=", f"{k}:", f"{k}.")) for k in swept)]
         if shared:
             print(f"error: every job of this sweep would stop: {shared[0]}", file=sys.stderr)

@@ -118,7 +118,7 @@ class _Missing:
 
 
 MISSING = _Missing()
-_UNRESOLVABLE = object()  # not checked here: a reference to another key, or ``${hydra:…}`` outside a run
+UNRESOLVED = object()  # not checked here: a reference to another key, or ``${hydra:…}`` outside a run
 _REFERENCE = re.compile(r"\$\{(oc\.select:)?[\w.\[\]]+(,[^${}]*)?\}")  # ${key}, ${oc.select:key,default}
 
 
@@ -133,13 +133,13 @@ def plain(node: Any, key: str = "") -> Any:
                 out[k] = MISSING
                 continue
             if OmegaConf.is_interpolation(node, k) and _REFERENCE.fullmatch(str(node._get_node(k)._value())):
-                out[k] = _UNRESOLVABLE  # another key's value (``${loss}``, ``${seed}``): checked there
+                out[k] = UNRESOLVED  # another key's value (``${loss}``, ``${seed}``): checked there
                 continue
             try:
                 value = node[k]
             except InterpolationResolutionError as err:
                 if "HydraConfig was not set" in str(err):  # Hydra's runtime keys, outside a job
-                    out[k] = _UNRESOLVABLE
+                    out[k] = UNRESOLVED
                     continue
                 raise ConfigError(f"{path}: {str(err).splitlines()[0]}") from None
             out[k] = plain(value, path)
@@ -190,7 +190,7 @@ def problems(values: Mapping, schema: type | None = None) -> list[str]:
             out.append(item)
         elif item.value is MISSING:
             out.append(f"{item.key}: required, no value given ({item.key}=…)")
-        elif item.value is not _UNRESOLVABLE and (expected := mismatch(item.value, item.hint)):
+        elif item.value is not UNRESOLVED and (expected := mismatch(item.value, item.hint)):
             out.append(f"{item.key}={_show(item.value)}: expected {expected}")
     return out
 
@@ -257,7 +257,7 @@ def _walk_value(value: Any, hint: Any, path: str) -> Iterator[Leaf | str]:
             return
         yield from _walk_call(fn, value, path, partial=bool(value.get("_partial_", False)))
         return
-    inner = _node_hint(hint)
+    inner = node_hint(hint)
     if isinstance(value, Mapping) and inner is not None:
         if _is_schema_class(inner):
             yield from _walk_call(inner, value, path, partial=False)
@@ -265,7 +265,7 @@ def _walk_value(value: Any, hint: Any, path: str) -> Iterator[Leaf | str]:
             for k, v in value.items():
                 yield from _walk_value(v, inner, _join(path, k))
         return
-    if isinstance(value, list) and _bare(hint) is Any:
+    if isinstance(value, list) and (_bare(hint) is Any or any(isinstance(v, Mapping) and "_target_" in v for v in value)):
         for i, v in enumerate(value):
             yield from _walk_value(v, Any, f"{path}[{i}]")
         return
@@ -282,7 +282,7 @@ def _bare(hint: Any) -> Any:
     return hint
 
 
-def _node_hint(hint: Any) -> Any:
+def node_hint(hint: Any) -> Any:
     """What a mapping's values are checked against under ``hint``: the class it builds (a schema
     class), the value type of a ``dict[str, T]``, Any for an untyped node; None if ``hint``
     does not take a mapping (then the mapping is a leaf, and a type error)."""
@@ -290,7 +290,7 @@ def _node_hint(hint: Any) -> Any:
     if hint is Any or hint is inspect.Parameter.empty or hint is Callable or typing.get_origin(hint) is Callable:
         return Any
     if typing.get_origin(hint) in (Union, types.UnionType):
-        found = [n for a in typing.get_args(hint) if (n := _node_hint(a)) is not None]
+        found = [n for a in typing.get_args(hint) if (n := node_hint(a)) is not None]
         return found[0] if found else None
     if _is_schema_class(hint):
         return hint
@@ -380,7 +380,7 @@ def mismatch(value: Any, hint: Any) -> str | None:
 
 def _fits_item(value: Any, hint: Any) -> bool:
     if isinstance(value, Mapping):
-        return _node_hint(hint) is not None
+        return node_hint(hint) is not None
     return mismatch(value, hint) is None
 
 
@@ -410,6 +410,39 @@ def _kind(hint: Any) -> str:
     if origin is Literal:
         return "one of " + ", ".join(_show(a) for a in typing.get_args(hint))
     return getattr(hint, "__name__", str(hint))
+
+
+def describe(hint: Any) -> str:
+    """What a key accepts, in words (the key docs).
+
+    >>> describe(PositiveInt | None), describe(Literal["depth", "all"]), describe(DepthRange)
+    ('an integer ≥ 1, or null', "one of 'depth', 'all'", 'a list [lo, hi] with lo < hi, both ≥ 0')
+    """
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is Annotated:
+        constraints = [c for c in args[1:] if hasattr(c, "allows")]
+        base = args[0]
+        if any(isinstance(c, Ordered) for c in constraints):
+            text = f"a list {constraints[0]}"
+        else:
+            text = describe(_bare(base)) + "".join(f" {c}" for c in constraints)
+        return text + (", or null" if base is not _bare(base) and _nullable(base) else "")
+    if origin in (Union, types.UnionType):
+        options = [a for a in args if a is not type(None)]
+        text = " or ".join(dict.fromkeys(describe(a) for a in options))
+        return text + (", or null" if len(options) < len(args) else "")
+    if origin in (tuple, list, Sequence) and args:
+        return f"a list of {describe(args[0])}" if origin is not tuple or args[-1] is Ellipsis \
+            else f"a list of {len(args)}: {', '.join(describe(a) for a in args)}"
+    if origin in (dict, Mapping):
+        return f"a mapping of {describe(args[1])}" if len(args) == 2 else "a mapping"
+    if hint is Any or hint is inspect.Parameter.empty:
+        return "any value"
+    return _kind(hint)
+
+
+def _nullable(hint: Any) -> bool:
+    return typing.get_origin(hint) in (Union, types.UnionType) and type(None) in typing.get_args(hint)
 
 
 def checked(fn: Callable) -> Callable:

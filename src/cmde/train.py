@@ -23,7 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from cmde import files
 from cmde.calibrate import calibration_pixels, fit_platt
-from cmde.config import Paths, instantiate_trainer
+from cmde.config import Paths, hydra_main, instantiate_trainer
 from cmde.files.checkpoint import read_checkpoint
 from cmde.resume import fit
 
@@ -142,3 +142,9 @@ def train(cfg: DictConfig) -> float | None:
         print(summary(out_dir, results))
     metric = cfg.get("optimized_metric")
     return results["val"].get(metric) if metric else None
+
+
+@hydra_main("train", TrainConfig)
+def main(cfg: DictConfig) -> float | None:
+    """``python train.py [overrides]``."""
+    return train(cfg)

@@ -12,7 +12,7 @@ unless ``overwrite=true``. Labels for datasets without depth are the ensemble's
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import lightning as L
 from hydra.utils import instantiate
@@ -22,7 +22,7 @@ from cmde.config import Paths, hydra_main, to_dict
 from cmde.data.base import DepthReader
 from cmde.errors import ConfigError
 from cmde.prepare import write_sidecars
-from cmde.schema import Count, PositiveInt
+from cmde.schema import Count, KwargsOf, PositiveInt
 from cmde.stereo.ensemble import Ensemble
 
 
@@ -34,7 +34,7 @@ class ConfidenceConfig:
     paths: Paths
     data: Any
     ensemble: Any
-    trainer: L.Trainer
+    trainer: Annotated[dict, KwargsOf(L.Trainer)]  # Lightning Trainer arguments
     overwrite: bool = False
     batch_size: PositiveInt = 1
     num_workers: Count = 1

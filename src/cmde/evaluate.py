@@ -15,7 +15,7 @@ import csv
 import io
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import lightning as L
 
@@ -29,6 +29,7 @@ from cmde import files
 from cmde.config import Paths, hydra_main, to_dict
 from cmde.files.checkpoint import read_checkpoint
 from cmde.metrics.depth import Alignment
+from cmde.schema import KwargsOf
 
 COLUMNS = ("are", "delta1", "true/are", "true/delta1", "kp_mae", "kp_acc2mm", "ch/ause_abs_rel", "ch/aurg_abs_rel",
            "ch/ece", "ch/spearman", "ensemble/ause_abs_rel", "ensemble/ece")
@@ -44,7 +45,7 @@ class EvaluateConfig:
     paths: Paths
     ckpt: str
     data: Any
-    trainer: L.Trainer
+    trainer: Annotated[dict, KwargsOf(L.Trainer)]  # Lightning Trainer arguments
     alignment: Alignment = "median"
 
 

@@ -73,6 +73,14 @@ class Range:
 
 
 @dataclass(frozen=True)
+class KwargsOf:
+    """A mapping that the code passes as keyword arguments to ``target`` (no ``_target_``), e.g.
+    ``trainer: Annotated[dict, KwargsOf(L.Trainer)]``: its keys are checked as ``target``'s."""
+
+    target: Any
+
+
+@dataclass(frozen=True)
 class Ordered:
     """A pair [lo, hi] with lo < hi, each within ``within``."""
 
@@ -112,13 +120,24 @@ THIRD_PARTY: dict[str, dict[str, Any]] = {
 }
 
 
-class _Missing:
+class _Sentinel:
+    """A marker value that copies as itself."""
+
+    def __init__(self, text: str):
+        self.text = text
+
     def __repr__(self) -> str:
-        return "???"
+        return self.text
+
+    def __copy__(self) -> "_Sentinel":
+        return self
+
+    def __deepcopy__(self, memo: dict) -> "_Sentinel":
+        return self
 
 
-MISSING = _Missing()
-UNRESOLVED = object()  # not checked here: a reference to another key, or ``${hydra:…}`` outside a run
+MISSING = _Sentinel("???")  # a required value not given
+UNRESOLVED = _Sentinel("(unresolved)")  # not checked here: a reference to another key, or ``${hydra:…}`` outside a run
 _REFERENCE = re.compile(r"\$\{(oc\.select:)?[\w.\[\]]+(,[^${}]*)?\}")  # ${key}, ${oc.select:key,default}
 
 
@@ -199,6 +218,7 @@ def _join(path: str, key: Any) -> str:
     return f"{path}.{key}" if path else str(key)
 
 
+@functools.cache
 def _hints(fn: Any) -> tuple[dict[str, inspect.Parameter], dict[str, Any], bool]:
     """``fn``'s keyword parameters, their annotations and whether it takes any other keyword. A
     class whose ``__init__`` passes ``**kwargs`` on to its base's has the base's parameters too."""
@@ -246,24 +266,29 @@ def _walk_call(fn: Any, kwargs: Mapping, path: str, partial: bool) -> Iterator[L
                 yield Leaf(_join(path, name), MISSING, hints.get(name, Any))
 
 
+@functools.cache
+def _locate(target: str) -> Any:
+    from hydra.utils import get_object
+
+    return get_object(target)
+
+
 def _walk_value(value: Any, hint: Any, path: str) -> Iterator[Leaf | str]:
     if isinstance(value, Mapping) and "_target_" in value:
-        from hydra.utils import get_object
-
         try:
-            fn = get_object(value["_target_"])
+            fn = _locate(value["_target_"])
         except Exception as err:  # noqa: BLE001 — whatever the import raised, the key is what the user must fix
             yield f"{_join(path, '_target_')}={value['_target_']!r}: cannot be imported ({type(err).__name__})"
             return
         yield from _walk_call(fn, value, path, partial=bool(value.get("_partial_", False)))
         return
-    inner = node_hint(hint)
-    if isinstance(value, Mapping) and inner is not None:
-        if _is_schema_class(inner):
-            yield from _walk_call(inner, value, path, partial=False)
+    node = node_hint(hint)
+    if isinstance(value, Mapping) and node is not None:
+        if node.builds is not None:
+            yield from _walk_call(node.builds, value, path, partial=False)
         else:
             for k, v in value.items():
-                yield from _walk_value(v, inner, _join(path, k))
+                yield from _walk_value(v, node.values, _join(path, k))
         return
     if isinstance(value, list) and (_bare(hint) is Any or any(isinstance(v, Mapping) and "_target_" in v for v in value)):
         for i, v in enumerate(value):
@@ -282,23 +307,38 @@ def _bare(hint: Any) -> Any:
     return hint
 
 
-def node_hint(hint: Any) -> Any:
-    """What a mapping's values are checked against under ``hint``: the class it builds (a schema
-    class), the value type of a ``dict[str, T]``, Any for an untyped node; None if ``hint``
-    does not take a mapping (then the mapping is a leaf, and a type error)."""
-    hint = _bare(hint)
+@dataclass(frozen=True)
+class Node:
+    """How a mapping without ``_target_`` is checked under an annotation: as the keyword
+    arguments of ``builds`` (a dataclass, or :class:`KwargsOf`'s target), else each value
+    against ``values``."""
+
+    builds: Any = None
+    values: Any = Any
+
+
+def node_hint(hint: Any) -> Node | None:
+    """How ``hint`` checks a mapping without ``_target_``; None if it takes none (then the
+    mapping is a leaf, and a type error)."""
+    while True:
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+        if origin is Annotated:
+            kwargs = [c.target for c in args[1:] if isinstance(c, KwargsOf)]
+            if kwargs:
+                return Node(builds=kwargs[0])
+            hint = args[0]
+        elif origin in (Union, types.UnionType):
+            found = [n for a in args if a is not type(None) and (n := node_hint(a)) is not None]
+            return found[0] if found else None
+        else:
+            break
     if hint is Any or hint is inspect.Parameter.empty or hint is Callable or typing.get_origin(hint) is Callable:
-        return Any
-    if typing.get_origin(hint) in (Union, types.UnionType):
-        found = [n for a in typing.get_args(hint) if (n := node_hint(a)) is not None]
-        return found[0] if found else None
+        return Node()
     if _is_schema_class(hint):
-        return hint
+        return Node(builds=hint)
     if typing.get_origin(hint) in (dict, Mapping) or hint in (dict, Mapping):
         args = typing.get_args(hint)
-        return args[1] if len(args) == 2 else Any
-    if inspect.isclass(hint) and not issubclass(hint, (str, int, float, bool, list, tuple, Path)):
-        return Any  # another object built from a node: its own _target_ is checked
+        return Node(values=args[1] if len(args) == 2 else Any)
     return None
 
 
@@ -391,8 +431,7 @@ def _constraint_text(hint: Any) -> str:
 
 
 def _is_schema_class(hint: Any) -> bool:
-    return inspect.isclass(hint) and (dataclasses.is_dataclass(hint) or getattr(hint, "__module__", "").startswith(
-        ("cmde.", "lightning.")))
+    return inspect.isclass(hint) and dataclasses.is_dataclass(hint)
 
 
 def _kind(hint: Any) -> str:

@@ -1,0 +1,170 @@
+"""Every config value is checked before a command starts: a fuzz over every leaf of every entry
+point's default config, the schema rules by hand, the generated key docs, and the commands
+themselves on bad values (exit 2, the key named, nothing rendered or written)."""
+
+from __future__ import annotations
+
+import copy
+import importlib
+import math
+import re
+import subprocess
+import sys
+import typing
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import pytest
+import torch
+from cmde import config_keys
+from cmde.config import ENTRY_POINTS, ROOT, compose
+from cmde.errors import ConfigError
+from cmde.schema import (MISSING, UNRESOLVED, DepthRange, Leaf, Ordered, PositiveInt, Range, check, mismatch, plain,
+                         problems, walk)
+
+for module in config_keys.ENTRY_MODULES:
+    importlib.import_module(module)
+
+
+def _bad_values(hint: Any) -> list[Any]:
+    """Values that ``hint`` must refuse: one of another type and, where it has a range or
+    choices, one outside them."""
+    constraints: list[Any] = []
+    while typing.get_origin(hint) is Annotated:
+        constraints += list(typing.get_args(hint)[1:])
+        hint = typing.get_args(hint)[0]
+    options = [a for a in typing.get_args(hint) if a is not type(None)] \
+        if typing.get_origin(hint) in (typing.Union, __import__("types").UnionType) else [hint]
+    if len(options) > 1:
+        return [{"not": "this"}]
+    base = options[0]
+    out: list[Any] = {bool: ["flase", 2], int: ["x", 1.5], float: ["abc", True], str: [[1, 2]]}.get(base, [])
+    if typing.get_origin(base) is Literal:
+        out = ["nonsense" if isinstance(typing.get_args(base)[0], str) else 99]
+    if typing.get_origin(base) in (tuple, list):
+        out = ["x"]
+    for c in constraints:
+        if isinstance(c, Range) and c.lo is not None:
+            out.append(c.lo if c.lo_open else (c.lo - 1 if base is int else c.lo - 0.5))
+        if isinstance(c, Range) and c.hi is not None:
+            out.append(c.hi if c.hi_open else c.hi + 1)
+        if isinstance(c, Ordered):
+            out.append([5.0, 1.0])
+    return out
+
+
+REQUIRED = {"evaluate": ["ckpt=a.ckpt"], "export": ["ckpt=a.ckpt"], "predict": ["ckpt=a.ckpt", "input=b"]}
+VALUES = {name: plain(compose(name, REQUIRED.get(name, []))) for name in ENTRY_POINTS}
+
+
+def _cases() -> list:
+    """Every bad value of every leaf; the first of each leaf runs in the default suite, the
+    others are ``slow``."""
+    cases = []
+    for name, schema in ENTRY_POINTS.items():
+        for leaf in walk(VALUES[name], schema):
+            if isinstance(leaf, Leaf) and leaf.value is not MISSING and leaf.value is not UNRESOLVED:
+                cases += [pytest.param(name, leaf.key, bad, id=f"{name}:{leaf.key}={bad!r}",
+                                       marks=[pytest.mark.slow] if i else [])
+                          for i, bad in enumerate(_bad_values(leaf.hint))]
+    return cases
+
+
+CASES = _cases()
+
+
+def _set(values: dict, key: str, value: Any) -> None:
+    parts = [int(p) if p.isdigit() else p for p in re.findall(r"[^.\[\]]+", key)]
+    node = values
+    for part in parts[:-1]:
+        node = node[part]
+    node[parts[-1]] = value
+
+
+def test_the_fuzz_covers_every_entry_point_with_enough_cases() -> None:
+    assert {case.values[0] for case in CASES} == set(ENTRY_POINTS)
+    assert len(CASES) >= 200, len(CASES)
+
+
+@pytest.mark.parametrize("name,key,bad", CASES)
+def test_a_bad_value_is_one_config_error_naming_its_key(name: str, key: str, bad: Any) -> None:
+    values = copy.deepcopy(VALUES[name])
+    _set(values, key, bad)
+    with pytest.raises(ConfigError) as err:
+        check(values, ENTRY_POINTS[name])
+    message = str(err.value)
+    assert message.startswith(key), message
+    assert "\n" not in message
+
+
+@pytest.mark.parametrize("name", list(ENTRY_POINTS))
+def test_the_default_configs_pass(name: str) -> None:
+    check(compose(name, REQUIRED.get(name, [])), ENTRY_POINTS[name])
+
+
+def test_the_rules_by_hand() -> None:
+    assert mismatch(True, bool) is None and mismatch("true", bool) and mismatch(1, bool)
+    assert mismatch(3, float) is None and mismatch(3.5, int) and mismatch(True, int)
+    assert mismatch(0, PositiveInt) == "an integer ≥ 1" and mismatch(None, PositiveInt | None) is None
+    assert mismatch(math.nan, Annotated[float, Range(0)]) and mismatch(math.inf, Annotated[float, Range(0)])
+    assert mismatch([1.0, 2.0], DepthRange) is None and mismatch([2.0, 2.0], DepthRange) and mismatch([1.0], DepthRange)
+    assert mismatch("median", Literal["median", "none"]) is None and mismatch(1, Literal["1"])
+    assert mismatch([1, 2], list[PositiveInt]) is None and mismatch([1, 0], list[PositiveInt])
+
+
+def test_a_misspelt_key_is_an_error_with_the_close_match() -> None:
+    cfg = compose("train", ["+model.chh=true", "+data.reader.lable=depth", "+data.prepare.benchmark.framez=3"])
+    found = problems(plain(cfg), ENTRY_POINTS["train"])
+    assert any(p.startswith("model.chh: not a key") and "did you mean ch?" in p for p in found), found
+    assert any(p.startswith("data.reader.lable") and "did you mean label?" in p for p in found), found  # via **kwargs
+    assert any(p.startswith("data.prepare.benchmark.framez") and "frames" in p for p in found), found
+    assert len(found) == 3
+
+
+def test_every_bad_value_is_counted_in_the_one_line() -> None:
+    cfg = compose("train", ["model.ch=flase", "loss.cal=2", "seed=x"])
+    with pytest.raises(ConfigError, match=r"^model\.ch='flase': expected a boolean .* \(and 2 more: loss\.cal, seed\)$"):
+        check(cfg, ENTRY_POINTS["train"])
+
+
+def test_the_key_docs_are_generated_from_the_schemas() -> None:
+    assert (ROOT / "docs" / "config-keys.md").read_text(encoding="utf-8") == config_keys.document() + "\n", \
+        "docs/config-keys.md is stale: python -m cmde.config_keys out=docs/config-keys.md"
+
+
+def _run(args: list[str], tmp_path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, *args, f"paths.log_dir={tmp_path / 'logs'}"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_bad_training_values_stop_before_anything_is_built(tmp_path: Path) -> None:
+    bad = ["model.ch=flase", "loss.cal=2", "trainer.max_epochs=-3", "data.batch_size=0", "seed=x"]
+    proc = _run(["train.py", *bad], tmp_path)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    line = proc.stderr.strip().splitlines()[-1]
+    assert line.startswith("error: ") and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    for key in ("model.ch", "loss.cal", "trainer.max_epochs", "data.batch_size", "seed"):
+        assert key in line, line
+    assert not (tmp_path / "logs" / "cache").exists()  # no benchmark rendered, no sidecar written
+
+
+def test_a_sweep_whose_every_job_shares_a_bad_value_stops_once_before_its_first_job(tmp_path: Path) -> None:
+    proc = _run(["train.py", "-m", "model.ch=flase", "seed=0,1", f"hydra.sweep.dir={tmp_path / 'sweep'}"], tmp_path)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert proc.stderr.count("error: ") == 1 and "every job of this sweep would stop: model.ch='flase'" in proc.stderr
+    assert not list((tmp_path / "sweep").glob("*/train.log"))  # no job started
+
+
+@pytest.mark.parametrize("name", ["not-a-checkpoint.ckpt", "empty.pth", "truncated.safetensors"])
+def test_a_file_that_is_not_a_checkpoint_stops_predict_naming_it(name: str, tmp_path: Path) -> None:
+    path = tmp_path / name
+    if name.endswith(".ckpt"):
+        path.write_text("hello, I am a text file")
+    elif name.endswith(".safetensors"):
+        torch.save({"state_dict": {"w": torch.zeros(256, 256)}}, path)
+        path.write_bytes(path.read_bytes()[:1000])
+    else:
+        path.write_bytes(b"")
+    proc = _run(["-m", "cmde.predict", f"ckpt={path}", f"input={tmp_path}", f"out={tmp_path / 'out'}"], tmp_path)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert str(path) in proc.stderr.strip().splitlines()[-1] and "Traceback" not in proc.stderr

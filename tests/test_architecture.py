@@ -20,15 +20,16 @@ PACKAGE = SRC / "cmde"
 # (layer name, module prefixes); the longest matching prefix decides a module's layer ("cmde"
 # itself is only the package's __init__, so that a new module must be placed here explicitly)
 LAYERS = [
-    ("foundations", ["cmde", "cmde.errors", "cmde.allocator", "cmde.config", "cmde.resume", "cmde.optim", "cmde.geometry",
-                     "cmde.label_confidence", "cmde.files"]),
+    ("foundations", ["cmde", "cmde.errors", "cmde.schema", "cmde.allocator", "cmde.config", "cmde.resume", "cmde.optim",
+                     "cmde.geometry", "cmde.label_confidence", "cmde.files"]),
     ("data readers", ["cmde.data", "cmde.synth"]),
     ("stereo matchers, depth models", ["cmde.stereo", "cmde.models"]),
     ("losses, metrics", ["cmde.losses", "cmde.metrics"]),
     ("LightningModules", ["cmde.module", "cmde.calibrate"]),
     ("builder", ["cmde.prepare"]),
     ("entry points", ["cmde.train", "cmde.evaluate", "cmde.confidence", "cmde.synth.__main__", "cmde.stereo.train",
-                      "cmde.data.check", "cmde.report", "cmde.predict", "cmde.export", "cmde.label_quality"]),
+                      "cmde.data.check", "cmde.report", "cmde.predict", "cmde.export", "cmde.label_quality",
+                      "cmde.config_keys"]),
 ]
 
 

@@ -142,8 +142,8 @@ def test_the_command_writes_table_json_and_plot(tmp_path):
 @pytest.mark.parametrize("override, message", [
     ("split=holdout", "split='holdout': expected all, one of ['test', 'train', 'val'] or a list of them"),
     ("split=[train,all]", "split=['train', 'all']: expected all, one of"),
-    ("correct=0", "correct=0: expected an abs_rel threshold"),
-    ("outlier=0", "outlier=0: expected an abs_rel threshold"),
+    ("correct=0", "correct=0: expected a number in (0, 10)"),
+    ("outlier=0", "outlier=0: expected a number in (0, 10)"),
     ("data=mix", "data=mix: judge one dataset's labels at a time"),
 ])
 def test_bad_options_are_one_line(tmp_path, override, message):

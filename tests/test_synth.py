@@ -538,12 +538,14 @@ def test_cli_writes_the_layout_and_caches(tmp_path: Path) -> None:
 
 
 def test_bad_config_names_the_field() -> None:
-    with pytest.raises(ValueError, match=r"invalid \['width'\]"):
+    with pytest.raises(ValueError, match=r"^SynthConfig: width=8: expected an integer ≥ 32$"):
         SynthConfig(width=8)
-    with pytest.raises(ValueError, match=r"invalid \['height'\]"):
+    with pytest.raises(ValueError, match=r"^SynthConfig: height=8: expected an integer ≥ 32$"):
         SynthConfig(height=8)
-    with pytest.raises(ValueError, match=r"invalid \['artifacts'\]"):
+    with pytest.raises(ValueError, match=r"^SynthConfig: artifacts\.specular=1\.5: expected a number in \[0, 1\]$"):
         SynthConfig(artifacts={"specular": 1.5})
+    with pytest.raises(ValueError, match=r"^SynthConfig: depth_range=\(150\.0, 30\.0\): expected a list"):
+        SynthConfig(depth_range=(150.0, 30.0))
     with pytest.raises(ValueError, match="glare"):
         SynthConfig(artifacts={"specular": 0.5, "glare": 0.2})
     with pytest.raises(ValueError, match="glare"):

@@ -27,8 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cmde.errors import ConfigError
-from cmde.schema import NonNegative, PositiveInt, Probability
+from cmde.schema import NonNegative, PositiveInt, Probability, checked
 
 EPS = 1e-7
 
@@ -144,14 +143,12 @@ class ConfidenceAwareLoss(nn.Module):
     with ``loss`` (the total) and each term.
     """
 
+    @checked
     def __init__(self, cal: bool = True, silog: NonNegative = 1.0, gradient: NonNegative = 1.0,
                  smoothness: NonNegative = 1.0, bce: NonNegative = 1.0, variance_focus: Probability = 0.85,
                  scales: PositiveInt = 4):
         super().__init__()
         weights = {"silog": silog, "gradient": gradient, "smoothness": smoothness, "bce": bce}
-        negative = [f"loss.{k}={w}" for k, w in weights.items() if w < 0]
-        if negative:
-            raise ConfigError(f"{', '.join(negative)}: loss weights must be ≥ 0")
         self.cal, self.variance_focus, self.scales = cal, variance_focus, scales
         self.weights = weights
 

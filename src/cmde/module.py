@@ -28,7 +28,7 @@ from __future__ import annotations
 import contextlib
 import warnings
 from collections.abc import Iterator
-from typing import Annotated, Literal, get_args
+from typing import Annotated, Literal
 
 import lightning as L
 import numpy as np
@@ -39,7 +39,6 @@ from torch import nn
 from torchmetrics import MetricCollection
 
 from cmde.data.sample import REGIONS
-from cmde.errors import ConfigError
 from cmde.losses import ConfidenceAwareLoss
 from cmde.metrics import (CalibrationError, ConfidenceErrorSpearman, DepthErrors, KeypointErrors,
                           RegionDepthErrors, SparsificationErrors, align_batch)
@@ -47,10 +46,9 @@ from cmde.metrics.depth import Alignment
 from cmde.models import DepthAnything, load_depth_anything
 from cmde.models.depth_anything import Encoder, Output
 from cmde.optim import one_cycle
-from cmde.schema import Count, DepthRange, NonNegative, PositiveFloat, Range
+from cmde.schema import Count, DepthRange, NonNegative, PositiveFloat, Range, checked
 
 FitMetrics = Literal["depth", "all"]  # what the validation inside fit computes
-FIT_METRICS = get_args(FitMetrics)
 STAGES = ("val", "test", "test_last")
 
 
@@ -202,6 +200,7 @@ class DepthModule(L.LightningModule):
     both off by default (on this project's CPU benchmark neither wins, ``benchmarks/bench_speed.py``);
     neither changes the weights' names."""
 
+    @checked
     def __init__(self, loss: ConfidenceAwareLoss, encoder: Encoder = "tiny", ch: bool = True,
                  output: Output = "metric", max_depth: PositiveFloat = 200.0, depth_range: DepthRange = (1.0, 200.0),
                  alignment: Alignment = "median", pretrained: str | None = None, version: Literal[1, 2] = 1,
@@ -210,8 +209,6 @@ class DepthModule(L.LightningModule):
                  compile: bool = False, channels_last: bool = False, fit_metrics: FitMetrics = "depth",
                  ch_detach: bool = False):
         super().__init__()
-        if fit_metrics not in FIT_METRICS:
-            raise ConfigError(f"model.fit_metrics={fit_metrics!r}: expected one of {', '.join(FIT_METRICS)}")
         depth_range = tuple(float(d) for d in depth_range)  # plain values: checkpoints load with weights_only
         self.save_hyperparameters(ignore=["loss"])
         if pretrained:

@@ -42,11 +42,11 @@ from cmde import files
 from cmde.config import Paths, hydra_main
 from cmde.data.sample import image_tensor
 from cmde.data.transforms import official_resize, resize_back
-from cmde.errors import ConfigError, DataError
+from cmde.errors import DataError
 from cmde.files.checkpoint import read_checkpoint
 from cmde.files.images import imwrite
 from cmde.models import DepthAnything, load_depth_anything
-from cmde.schema import PositiveFloat, PositiveInt
+from cmde.schema import PositiveFloat, PositiveInt, checked
 
 IMAGES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 VIDEOS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
@@ -182,11 +182,10 @@ class Writer:
 
 
 @torch.no_grad()
-def predict(ckpt: str, source: Path, out: Path, batch_size: int = 4, size: int | None = None,
-            png_scale: float = 10.0, device: str = "cpu", fps: float | None = None) -> dict:
+@checked
+def predict(ckpt: str | Path, source: Path, out: Path, batch_size: PositiveInt = 4, size: PositiveInt | None = None,
+            png_scale: PositiveFloat = 10.0, device: str = "cpu", fps: PositiveFloat | None = None) -> dict:
     """Run the model of ``ckpt`` over ``source`` into ``out``; returns counts and the frame rate."""
-    if not (batch_size >= 1 and png_scale > 0):
-        raise ConfigError(f"batch_size={batch_size}, depth_png_scale={png_scale}: expected ≥ 1 and > 0")
     model, metric = load_model(ckpt)
     model.to(device)
     has_head = model.confidence_head is not None

@@ -41,8 +41,8 @@ from cmde import files
 from cmde.config import to_dict
 from cmde.data.base import DepthReader, FrameRef
 from cmde.data.sample import image_tensor
-from cmde.errors import ConfigError, DataError
-from cmde.schema import PositiveInt
+from cmde.errors import DataError
+from cmde.schema import PositiveInt, checked
 from cmde.stereo.ensemble import Ensemble
 from cmde.synth import SynthConfig, ensure_benchmark, remove_partial_renders
 
@@ -226,10 +226,9 @@ class Preparer:
     made with another config (the rule of :func:`prepare_root`). A file lock next to the root
     keeps concurrent multirun jobs from building the same data twice."""
 
+    @checked
     def __init__(self, benchmark: SynthConfig | None = None, ensemble: Ensemble | DictConfig | None = None,
                  overwrite: bool = False, render_workers: PositiveInt = 1):
-        if not (isinstance(render_workers, int) and render_workers >= 1):
-            raise ConfigError(f"data.prepare.render_workers={render_workers!r}: expected a number of processes ≥ 1")
         self.benchmark = None if benchmark is None else SynthConfig.from_dict(to_dict(benchmark))
         self.ensemble, self.overwrite, self.render_workers = ensemble, bool(overwrite), render_workers
 

@@ -28,7 +28,7 @@ from omegaconf import DictConfig
 
 from cmde.errors import ConfigError, DataError
 from cmde.files.checkpoint import read_checkpoint
-from cmde.schema import PositiveInt
+from cmde.schema import PositiveInt, checked
 
 LAST_CHECKPOINT = "checkpoints/last.ckpt"  # in the run directory
 
@@ -69,9 +69,8 @@ class ResumeCheckpoint(Checkpoint):
     """Writes ``<run_dir>/checkpoints/last.ckpt`` every ``every_n_train_steps`` optimizer steps
     (a kill loses at most that many), atomically (Lightning writes a temporary file and renames)."""
 
+    @checked
     def __init__(self, run_dir: str, every_n_train_steps: PositiveInt = 50):
-        if every_n_train_steps < 1:
-            raise ConfigError(f"callbacks.resume.every_n_train_steps={every_n_train_steps}: expected ≥ 1")
         self.path, self.every = Path(run_dir) / LAST_CHECKPOINT, int(every_n_train_steps)
         self._due = self._flush = False
         self._saved_step = -1

@@ -484,6 +484,14 @@ def _nullable(hint: Any) -> bool:
     return typing.get_origin(hint) in (Union, types.UnionType) and type(None) in typing.get_args(hint)
 
 
+def check_fields(obj: Any) -> None:
+    """A dataclass instance against its own annotations (call it in ``__post_init__``): a
+    :class:`ConfigError` naming the class, the field and what is allowed."""
+    found = problems(dataclasses.asdict(obj), type(obj))
+    if found:
+        raise ConfigError(f"{type(obj).__name__}: {found[0]}")
+
+
 def checked(fn: Callable) -> Callable:
     """Check a function's (or ``__init__``'s) arguments against its annotations on every call,
     with the same rules as a config: a Python caller gets the same :class:`ConfigError`, naming

@@ -25,8 +25,8 @@ from timm.data import IMAGENET_DEFAULT_MEAN, IMAGENET_DEFAULT_STD
 from timm.models.vision_transformer import VisionTransformer
 from torch import nn
 
-from cmde.errors import ConfigError
 from cmde.models.heads import ConfidenceHead, FeatureFusionBlock
+from cmde.schema import PositiveFloat, checked
 
 PATCH = 14
 
@@ -178,17 +178,10 @@ class DepthAnything(nn.Module):
     checkpoints of both have the same keys.
     """
 
-    def __init__(self, encoder: str = "vits", confidence_head: bool = False, output: str = "metric",
-                 max_depth: float = 200.0, version: int = 1):
+    @checked
+    def __init__(self, encoder: Encoder = "vits", confidence_head: bool = False, output: Output = "metric",
+                 max_depth: PositiveFloat = 200.0, version: Literal[1, 2] = 1):
         super().__init__()
-        if encoder not in SIZES:
-            raise ConfigError(f"model.encoder={encoder!r}: expected one of {sorted(SIZES)}")
-        if output not in ("metric", "relative"):
-            raise ConfigError(f"model.output={output!r}: expected 'metric' or 'relative'")
-        if output == "metric" and not max_depth > 0:
-            raise ConfigError(f"model.max_depth={max_depth}: expected > 0 mm")
-        if version not in (1, 2):
-            raise ConfigError(f"model.version={version}: expected 1 or 2")
         size = SIZES[encoder]
         self.encoder_name, self.output = encoder, output
         self.blocks = 4 if version == 1 else list(size.v2_blocks)

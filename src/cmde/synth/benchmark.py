@@ -24,7 +24,7 @@ import numpy as np
 
 from cmde import files
 from cmde.errors import ConfigError, DataError
-from cmde.schema import Count, Ordered, PositiveInt, Probability, Range
+from cmde.schema import Count, Ordered, PositiveInt, Probability, Range, check_fields
 from cmde.synth.render import ARTIFACT_BITS, DEFAULT_PROBABILITIES, Renderer
 from cmde.synth.scene import sample_sequence
 
@@ -53,17 +53,7 @@ class SynthConfig:
     def __post_init__(self):
         self.depth_range = tuple(float(d) for d in self.depth_range)
         self.artifacts = {str(k): float(v) for k, v in dict(self.artifacts).items()}
-        checks = {"sequences": self.sequences >= 1, "frames": self.frames >= 1,
-                  "width": self.width >= 32, "height": self.height >= 32, "supersample": self.supersample >= 1,
-                  "depth_range": 5.0 < self.depth_range[0] < self.depth_range[1],
-                  "max_instruments": self.max_instruments >= 0,
-                  "artifacts": all(0.0 <= p <= 1.0 for p in self.artifacts.values()),
-                  "val_sequences": self.val_sequences >= 0, "test_sequences": self.test_sequences >= 0,
-                  "smoke_layers": self.smoke_layers >= 1}
-        bad = [k for k, ok in checks.items() if not ok]
-        if bad:
-            raise ConfigError(f"synthetic benchmark config: invalid {bad} in {asdict(self)} "
-                              "(sizes ≥ 32 px, counts ≥ 1, 5 < min depth < max depth, probabilities in [0, 1])")
+        check_fields(self)
         Renderer.check_probabilities(self.artifacts)
 
     @classmethod

@@ -41,16 +41,17 @@ def test_one_sigma_means_the_same_at_every_width():
 
 @pytest.mark.parametrize("sigma, w_ref", [(0.0, 640), (-0.7, 640), (float("nan"), 640), (0.7, 0), (0.7, float("inf"))])
 def test_bad_values_are_config_errors_naming_the_keys(sigma, w_ref):
-    with pytest.raises(ConfigError, match=r"confidence\.sigma=.*confidence\.w_ref="):
+    key = "sigma" if not sigma > 0 or sigma != sigma else "w_ref"
+    with pytest.raises(ConfigError, match=rf"^ConfidenceRule: {key}=\S+: expected a number > 0$"):
         ConfidenceRule(sigma, w_ref)
-    with pytest.raises(ConfigError, match="confidence.sigma"):
+    with pytest.raises(ConfigError, match=rf"^label_confidence: {key}=\S+: expected a number > 0$"):
         label_confidence(np.zeros(3), sigma, 320, w_ref)
 
 
 def test_bad_missing_answer_rules_are_config_errors():
-    with pytest.raises(ConfigError, match="confidence.missing='count': expected one of penalty, answers, fraction"):
+    with pytest.raises(ConfigError, match="missing='count': expected one of 'penalty', 'answers', 'fraction'"):
         ConfidenceRule(missing="count")
-    with pytest.raises(ConfigError, match="confidence.missing_disagreement=-1"):
+    with pytest.raises(ConfigError, match="missing_disagreement=-1: expected a number ≥ 0"):
         ConfidenceRule(missing_disagreement=-1)
 
 

@@ -39,39 +39,26 @@ locally constant both choices agree, because var·sx² with σ_eff·sx gives the
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Literal, get_args
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cmde.errors import ConfigError
-from cmde.schema import NonNegative, PositiveFloat
+from cmde.schema import NonNegative, PositiveFloat, check_fields, checked
 
 
 MissingRule = Literal["penalty", "answers", "fraction"]  # how members without an answer lower P_c
 MISSING_RULES = get_args(MissingRule)
 
 
-def _check(sigma: float, w_ref: float, missing: str = "fraction", missing_disagreement: float = 8.0) -> None:
-    if not all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in (sigma, w_ref)):
-        raise ConfigError(f"confidence.sigma={sigma}, confidence.w_ref={w_ref}: both must be finite numbers > 0 "
-                          "(σ in px at the reference width w_ref)")
-    if missing not in MISSING_RULES:
-        raise ConfigError(f"confidence.missing={missing!r}: expected one of {', '.join(MISSING_RULES)}")
-    m = missing_disagreement
-    if not (isinstance(m, (int, float)) and math.isfinite(m) and m >= 0):
-        raise ConfigError(f"confidence.missing_disagreement={m}: expected a finite number of px ≥ 0 (at w_ref)")
-
-
-def sigma_eff(sigma: float, width: int, w_ref: float) -> float:
+@checked
+def sigma_eff(sigma: PositiveFloat, width: PositiveFloat, w_ref: PositiveFloat) -> float:
     """σ in pixels at image width ``width`` for a σ given at reference width ``w_ref``.
 
     >>> sigma_eff(0.7, 320, 640)
     0.35
     """
-    _check(sigma, w_ref)
     return _sigma_eff(sigma, width, w_ref)
 
 
@@ -97,8 +84,10 @@ def _p_c(variance: np.ndarray, answered: np.ndarray, s: float, missing: str, m_e
     return np.nan_to_num(conf, nan=0.0).astype(np.float32, copy=False)
 
 
-def label_confidence(variance: ArrayLike, sigma: float, width: int, w_ref: float, answered: ArrayLike = 1.0,
-                     missing: str = "fraction", missing_disagreement: float = 8.0) -> NDArray[np.float32]:
+@checked
+def label_confidence(variance: ArrayLike, sigma: PositiveFloat, width: PositiveFloat, w_ref: PositiveFloat,
+                     answered: ArrayLike = 1.0, missing: MissingRule = "fraction",
+                     missing_disagreement: NonNegative = 8.0) -> NDArray[np.float32]:
     """P_c (float32, the variance's shape) of a disparity-variance map stored at image width
     ``width``, with ``answered`` the fraction of members that answered (broadcast; 1 = all).
 
@@ -108,7 +97,6 @@ def label_confidence(variance: ArrayLike, sigma: float, width: int, w_ref: float
     >>> [round(float(label_confidence(0.0, 0.7, 640, 640, 0.8, rule, 4.0)), 4) for rule in MISSING_RULES]
     [0.0382, 1.0, 0.8]
     """
-    _check(sigma, w_ref, missing, missing_disagreement)
     variance = np.asarray(variance, dtype=np.float32)
     answered = np.broadcast_to(np.asarray(answered, dtype=np.float32), variance.shape)
     return _p_c(variance, answered, _sigma_eff(sigma, width, w_ref), missing,
@@ -133,7 +121,7 @@ class ConfidenceRule:
     required: bool = True
 
     def __post_init__(self) -> None:
-        _check(self.sigma, self.w_ref, self.missing, self.missing_disagreement)
+        check_fields(self)
 
     def missing_disagreement_eff(self, width: int) -> float:
         """``missing_disagreement`` in px at image width ``width``."""

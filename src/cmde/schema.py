@@ -27,6 +27,7 @@ import difflib
 import functools
 import inspect
 import math
+import numbers
 import os
 import re
 import types
@@ -392,10 +393,10 @@ def mismatch(value: Any, hint: Any) -> str | None:
         return None if value is None else "null"
     if hint is bool:
         return None if isinstance(value, bool) else "a boolean (true or false)"
-    if hint is int:
-        return None if isinstance(value, int) and not isinstance(value, bool) else "an integer"
+    if hint is int:  # numbers.Integral: numpy's integers too, for Python callers
+        return None if isinstance(value, numbers.Integral) and not isinstance(value, bool) else "an integer"
     if hint is float:
-        return None if isinstance(value, (int, float)) and not isinstance(value, bool) else "a number"
+        return None if isinstance(value, numbers.Real) and not isinstance(value, bool) else "a number"
     if hint is str:
         return None if isinstance(value, str) else "a string"
     if hint is Path or hint is os.PathLike:
@@ -497,10 +498,11 @@ def checked(fn: Callable) -> Callable:
     with the same rules as a config: a Python caller gets the same :class:`ConfigError`, naming
     the parameter."""
     signature = inspect.signature(fn)
+    hints_of = functools.cache(lambda: typing.get_type_hints(fn, include_extras=True))  # once the module is loaded
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        hints = typing.get_type_hints(fn, include_extras=True)
+        hints = hints_of()
         for name, value in signature.bind(*args, **kwargs).arguments.items():
             expected = None if isinstance(value, Mapping) or name not in hints else mismatch(value, hints[name])
             if expected:

@@ -32,9 +32,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import logging
-import math
 import os
-import typing
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,10 +47,9 @@ from cmde.data.sample import check_sample, image_tensor
 from cmde.errors import ConfigError, DataError
 from cmde.geometry import Camera, as_camera, disparity_to_depth
 from cmde.label_confidence import ConfidenceRule
-from cmde.schema import NonNegative, PositiveFloat
+from cmde.schema import NonNegative, PositiveFloat, checked
 
-Label = Literal["auto", "depth", "ensemble"]
-LABELS = typing.get_args(Label)
+Label = Literal["auto", "depth", "ensemble"]  # where labels come from (the class docstring)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 log = logging.getLogger(__name__)
 _SAID: set[tuple] = set()  # what has been said once in this process
@@ -100,6 +97,7 @@ class DepthReader(Dataset):
     dataset = "base"
     needs_right = False
 
+    @checked
     def __init__(self, root: str | os.PathLike, split: str = "train", sequences: list[str] | None = None,
                  splits: dict[str, list[str]] | None = None, exclude: list[str] | None = None,
                  min_depth: NonNegative = 1.0, max_depth: PositiveFloat = 150.0,
@@ -112,11 +110,7 @@ class DepthReader(Dataset):
         self.root = Path(root)
         if not self.root.is_dir():
             raise DataError(f"{self.dataset} root '{self.root}': not found (expected a folder; set data.root)")
-        if label not in LABELS:
-            raise ConfigError(f"data.reader.label={label!r}: expected one of {LABELS}")
-        if not (math.isfinite(depth_scale) and depth_scale > 0):
-            raise ConfigError(f"data.reader.depth_scale={depth_scale}: expected mm per stored depth unit > 0")
-        if not 0 <= min_depth < max_depth:
+        if not min_depth < max_depth:
             raise ConfigError(f"data.depth_range=[{min_depth}, {max_depth}] (mm): expected 0 ≤ min < max")
         self.split, self.label = split, label
         self.min_depth, self.max_depth = float(min_depth), float(max_depth)

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torchmetrics import Metric
 
-from cmde.errors import ConfigError
+from cmde.schema import checked
 
 Alignment = Literal["median", "scale_shift", "none"]
 ALIGNMENTS = get_args(Alignment)
@@ -107,10 +107,9 @@ class RangeMetric(Metric):
     """Base of the metrics evaluated on label pixels inside (min_depth, max_depth) mm after a
     per-image ``alignment`` of the prediction (median, scale_shift or none)."""
 
-    def __init__(self, min_depth: float, max_depth: float, alignment: str, **kwargs):
+    @checked
+    def __init__(self, min_depth: float, max_depth: float, alignment: Alignment, **kwargs):
         super().__init__(**kwargs)
-        if alignment not in ALIGNMENTS:
-            raise ConfigError(f"alignment={alignment!r}: expected one of {ALIGNMENTS}")
         self.min_depth, self.max_depth, self.alignment = float(min_depth), float(max_depth), alignment
 
 
@@ -145,8 +144,9 @@ def _as_4d(x: torch.Tensor | None, name: str) -> torch.Tensor | None:
     raise ValueError(f"{name}: expected B×1×H×W or B×H×W, got shape {tuple(x.shape)}")
 
 
+@checked
 def aligned_pixels(pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor,
-                    mask: torch.Tensor | None, min_depth: float, max_depth: float, alignment: str):
+                   mask: torch.Tensor | None, min_depth: float, max_depth: float, alignment: Alignment):
     """Yield (p, y, c): 1-D float64 valid pixels of each image, p aligned and clamped.
 
     The confidence-quality metrics judge a per-pixel confidence map against the prediction's
@@ -155,8 +155,6 @@ def aligned_pixels(pred: torch.Tensor, target: torch.Tensor, confidence: torch.T
     caller already aligned it) and clamped to the range; prediction and confidence of another
     size are resized bilinearly to the label.
     """
-    if alignment not in ALIGNMENTS:
-        raise ConfigError(f"alignment={alignment!r}: expected one of {ALIGNMENTS}")
     pred, target = _as_4d(pred, "pred"), _as_4d(target, "target")
     confidence, mask = _as_4d(confidence, "confidence"), _as_4d(mask, "mask")
     if not (len(pred) == len(target) == len(confidence)) or (mask is not None and mask.shape != target.shape):

@@ -27,7 +27,7 @@ from torch import nn
 from torch.func import stack_module_state
 
 from cmde.errors import ConfigError
-from cmde.schema import PositiveInt
+from cmde.schema import PositiveInt, checked
 from cmde.stereo import stacked
 from cmde.stereo.unimatch import GMStereo, load_unimatch
 
@@ -61,12 +61,11 @@ class Ensemble(L.LightningModule):
     one by one from then on.
     """
 
+    @checked
     def __init__(self, members: list, min_members: PositiveInt | None = None, batched: bool | Literal["auto"] = "auto"):
         super().__init__()
         if not members:
             raise ConfigError("ensemble: expected at least one member")
-        if not (isinstance(batched, bool) or batched == "auto"):
-            raise ConfigError(f"ensemble.batched={batched!r}: expected true, false or auto")
         self.members = list(members)
         self.torch_members = nn.ModuleList([m for m in self.members if isinstance(m, nn.Module)])
         self.min_members = (len(members) + 1) // 2 if min_members is None else int(min_members)

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from cmde.errors import ConfigError
-from cmde.schema import PositiveFloat, PositiveInt
+from cmde.schema import PositiveFloat, PositiveInt, check_fields
 
 DEFAULT_RANGE = 0.3  # search range as a fraction of the image width when max_disparity is None
 MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
@@ -41,12 +41,9 @@ class SGBM:
     mode: Literal["sgbm", "hh", "3way", "hh4"] = "sgbm"  # the keys of MODES
 
     def __post_init__(self):
-        if self.mode not in MODES:
-            raise ConfigError(f"SGBM mode {self.mode!r}: expected one of {sorted(MODES)}")
-        if self.block_size < 1 or self.block_size % 2 == 0:
-            raise ConfigError(f"SGBM block_size={self.block_size}: expected an odd number ≥ 1")
-        if self.max_disparity is not None and not self.max_disparity > 0:
-            raise ConfigError(f"SGBM max_disparity={self.max_disparity}: expected > 0 or None")
+        check_fields(self)
+        if self.block_size % 2 == 0:
+            raise ConfigError(f"SGBM: block_size={self.block_size}: expected an odd number")
         self._matchers: dict[int, cv2.StereoSGBM] = {}
 
     def num_disparities(self, width: int) -> int:

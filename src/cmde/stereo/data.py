@@ -10,6 +10,8 @@ asymmetric colour jitter (each view its own, as the two sensors differ) and a ve
 from __future__ import annotations
 
 import random
+from typing import Annotated
+
 import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
@@ -21,11 +23,13 @@ from cmde.data.sampling import eval_loader, train_loader
 from cmde.data.transforms import jitter_colour
 from cmde.errors import ConfigError, DataError
 from cmde.geometry import depth_to_disparity
+from cmde.schema import Count, NonNegative, Ordered, PositiveInt, Probability, Range
 
 
 class StereoAugment:
-    def __init__(self, crop: tuple[int, int] = (128, 192), scale: tuple[float, float] = (0.8, 1.2),
-                 jitter: float = 0.2, asymmetric_p: float = 0.2, vflip_p: float = 0.1):
+    def __init__(self, crop: tuple[PositiveInt, PositiveInt] = (128, 192),
+                 scale: Annotated[tuple[float, float], Ordered(Range(0, lo_open=True))] = (0.8, 1.2),
+                 jitter: NonNegative = 0.2, asymmetric_p: Probability = 0.2, vflip_p: Probability = 0.1):
         self.crop, self.scale, self.jitter = tuple(crop), tuple(scale), jitter
         self.asymmetric_p, self.vflip_p = asymmetric_p, vflip_p
 
@@ -83,7 +87,7 @@ class StereoDataModule(ReaderDataModule):
     config's; its preparer renders a synthetic benchmark and, without an ensemble, nothing else)."""
 
     def __init__(self, reader: ReaderFactory, root: str, prepare: PrepareFn | None = None,
-                 augment: StereoAugment | None = None, batch_size: int = 4, num_workers: int = 2,
+                 augment: StereoAugment | None = None, batch_size: PositiveInt = 4, num_workers: Count = 2,
                  splits: dict | None = None, seed: int = 0):
         super().__init__(reader, root, prepare=prepare, seed=seed)
         self.augment, self.batch_size, self.num_workers = augment, batch_size, num_workers

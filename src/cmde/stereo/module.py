@@ -8,11 +8,14 @@ Validation: EPE and bad-3px of the evaluation-mode disparity.
 
 from __future__ import annotations
 
+from typing import Annotated, Literal
+
 import lightning as L
 import torch
 import torch.nn.functional as F
 
 from cmde.optim import one_cycle
+from cmde.schema import NonNegative, PositiveFloat, Range
 from cmde.stereo.unimatch import GMStereo, load_unimatch
 from cmde.stereo.unimatch.model import normalize
 
@@ -38,9 +41,10 @@ class StereoMember(L.LightningModule):
     """One member: ``config`` is a GMStereo config; ``checkpoint`` an official (or cmde) ``.pth``
     to start from, or None to train from scratch."""
 
-    def __init__(self, config: str = "scale1", checkpoint: str | None = None, lr: float = 4e-4,
-                 weight_decay: float = 1e-4, pct_start: float = 0.05, max_disparity: float = 400.0,
-                 gamma: float = 0.9):
+    def __init__(self, config: Literal["scale1", "scale2", "scale2-regrefine3"] = "scale1",
+                 checkpoint: str | None = None, lr: PositiveFloat = 4e-4, weight_decay: NonNegative = 1e-4,
+                 pct_start: Annotated[float, Range(0, 1, lo_open=True, hi_open=True)] = 0.05,
+                 max_disparity: PositiveFloat = 400.0, gamma: Annotated[float, Range(0, 1, lo_open=True)] = 0.9):
         super().__init__()
         self.save_hyperparameters()
         self.model = load_unimatch(checkpoint, config) if checkpoint else GMStereo(config)

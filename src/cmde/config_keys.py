@@ -69,7 +69,9 @@ def document() -> str:
              "not listed here stops the command with one line naming the key, e.g.", "",
              "```", "error: model.ch='flase': expected a boolean (true or false)", "```", "",
              "(exit status 2; in a multirun the job's `error.txt`, or, when every job shares the bad value, once",
-             "before the first job). `paths.*` are strings; Hydra's own keys (`hydra.*`) are Hydra's.", ""]
+             "before the first job). `paths.*` are strings; Hydra's own keys (`hydra.*`) are Hydra's, and an",
+             "override of a key that no config has (`model.chh=1`, without `+`) is refused by Hydra itself,",
+             "with its own message.", ""]
     for name in COMMANDS:
         lines += [f"## `{COMMANDS[name]}` (`conf/{name}.yaml`)", ""]
         lines += _section(name, skip=tuple(f"{g}." for g in GROUPS) if name == "train" else ())

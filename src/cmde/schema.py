@@ -402,7 +402,7 @@ def mismatch(value: Any, hint: Any) -> str | None:
     if hint is Path or hint is os.PathLike:
         return None if isinstance(value, (str, Path)) else "a path"
     if origin in (tuple, list, Sequence) or hint in (tuple, list):
-        if not isinstance(value, (list, tuple)):
+        if not isinstance(value, Sequence) or isinstance(value, str):
             return _kind(hint)
         items = list(args)
         if origin is tuple and items and items[-1] is not Ellipsis:
@@ -504,6 +504,8 @@ def checked(fn: Callable) -> Callable:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         hints = hints_of()
         for name, value in signature.bind(*args, **kwargs).arguments.items():
+            if isinstance(value, ListConfig):  # Hydra passes lists as ListConfig unless _convert_ says otherwise
+                value = OmegaConf.to_container(value, resolve=True)
             expected = None if isinstance(value, Mapping) or name not in hints else mismatch(value, hints[name])
             if expected:
                 raise ConfigError(f"{fn.__qualname__.split('.')[0]}: {name}={_show(value)}: expected {expected}")

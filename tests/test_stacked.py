@@ -60,9 +60,9 @@ def test_ensemble_batched_and_one_by_one_agree_in_member_order():
 
 
 def test_ensemble_rejects_bad_batched_value():
-    with pytest.raises(ValueError, match=r"ensemble.batched='yes'"):
+    with pytest.raises(ValueError, match=r"^Ensemble: batched='yes': expected a boolean or one of 'auto'$"):
         Ensemble([GMStereo("scale1")], batched="yes")
-    with pytest.raises(ValueError, match=r"ensemble.batched=1"):
+    with pytest.raises(ValueError, match=r"^Ensemble: batched=1: "):
         Ensemble([GMStereo("scale1")], batched=1)
 
 

@@ -15,7 +15,7 @@ import csv
 import io
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, ClassVar
 
 import lightning as L
 
@@ -29,7 +29,8 @@ from cmde import files
 from cmde.config import Paths, hydra_main, to_dict
 from cmde.files.checkpoint import read_checkpoint
 from cmde.metrics.depth import Alignment
-from cmde.schema import KwargsOf
+from cmde.schema import KwargsOf, Unchecked, check
+from cmde.train import TrainConfig
 
 COLUMNS = ("are", "delta1", "true/are", "true/delta1", "kp_mae", "kp_acc2mm", "ch/ause_abs_rel", "ch/aurg_abs_rel",
            "ch/ece", "ch/spearman", "ensemble/ause_abs_rel", "ensemble/ece")
@@ -39,12 +40,14 @@ PASSED_ON = ("paths.", "confidence.", "data.", "ensemble")  # overrides that als
 
 @dataclass
 class EvaluateConfig:
-    """``conf/evaluate.yaml``'s own keys."""
+    """``conf/evaluate.yaml``'s own keys; ``+<dataset>.KEY=V`` nodes are the user's own
+    (``open_keys``), and each dataset's training config is checked as ``train``'s."""
 
+    open_keys: ClassVar[bool] = True
     task_name: str
     paths: Paths
     ckpt: str
-    data: Any
+    data: Annotated[Any, Unchecked("the selected datasets' merged node is not used; each is checked alone")]
     trainer: Annotated[dict, KwargsOf(L.Trainer)]  # Lightning Trainer arguments
     alignment: Alignment = "median"
 
@@ -62,9 +65,11 @@ def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, 
     from cmde.module import DepthModule
 
     read_checkpoint(ckpt)  # missing, unreadable or carrying a pickle payload: one error naming the file
+    configs = {name: _dataset_config(name, overrides) for name in datasets}
+    for cfg in configs.values():  # every dataset's config, before any is evaluated
+        check(cfg, TrainConfig)
     rows = []
-    for name in datasets:
-        cfg = _dataset_config(name, overrides)
+    for name, cfg in configs.items():
         lo, hi = (float(d) for d in cfg.data.depth_range)
         module = DepthModule.load_from_checkpoint(ckpt, map_location="cpu", loss=instantiate(cfg.loss),
                                                   pretrained=None, depth_range=(lo, hi), alignment=alignment,

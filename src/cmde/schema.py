@@ -74,6 +74,14 @@ class Range:
 
 
 @dataclass(frozen=True)
+class Unchecked:
+    """A key this check leaves alone, e.g. ``Annotated[Any, Unchecked("…")]``: the command checks
+    it itself (``why`` says how)."""
+
+    why: str = ""
+
+
+@dataclass(frozen=True)
 class KwargsOf:
     """A mapping that the code passes as keyword arguments to ``target`` (no ``_target_``), e.g.
     ``trainer: Annotated[dict, KwargsOf(L.Trainer)]``: its keys are checked as ``target``'s."""
@@ -251,6 +259,7 @@ def _hints(fn: Any) -> tuple[dict[str, inspect.Parameter], dict[str, Any], bool]
 def _walk_call(fn: Any, kwargs: Mapping, path: str, partial: bool) -> Iterator[Leaf | str]:
     """``kwargs`` as the keyword arguments of ``fn`` (a class, a function or a dataclass)."""
     params, hints, free = _hints(fn)
+    free = free or bool(getattr(fn, "open_keys", False))  # an entry point that takes keys of the user's own
     for key, value in kwargs.items():
         if key in HYDRA_KEYS:
             continue
@@ -275,6 +284,8 @@ def _locate(target: str) -> Any:
 
 
 def _walk_value(value: Any, hint: Any, path: str) -> Iterator[Leaf | str]:
+    if typing.get_origin(hint) is Annotated and any(isinstance(c, Unchecked) for c in typing.get_args(hint)[1:]):
+        return
     if isinstance(value, Mapping) and "_target_" in value:
         try:
             fn = _locate(value["_target_"])

@@ -4,6 +4,8 @@
 pickled payload is refused, never executed. It accepts a bare state dict or one wrapped under
 ``"state_dict"`` (Lightning) or ``"model"`` (UniMatch and training saves), and strips a
 ``module.`` (DistributedDataParallel) or other given prefix that every key shares.
+:func:`read_safetensors` / :func:`write_safetensors` read and write ``.safetensors`` files (tensors
+plus a string → string metadata header, never pickle) with the ``safetensors`` library.
 
 :func:`load_strict` loads a state dict into a model only if it fits exactly: any missing key,
 unexpected key or shape mismatch raises one :class:`~cmde.errors.DataError` that names the file
@@ -17,11 +19,13 @@ import hashlib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
+import safetensors
+import safetensors.torch
 import torch
 from torch import nn
 
 from cmde.errors import DataError
-from cmde.files.atomic import PathLike
+from cmde.files.atomic import PathLike, atomic_write
 
 LIST_LIMIT = 20
 WRAPPERS = ("state_dict", "model")
@@ -48,6 +52,25 @@ def read_checkpoint(path: PathLike, what: str = "checkpoint") -> object:
         # archive, bytes that are no pickle: UnpicklingError, RuntimeError, EOFError, KeyError…), the file is at fault
         first_line = str(err).splitlines()[0].split(". ")[0] if str(err) else ""
         raise DataError(f"{what} '{path}': not a readable PyTorch file ({type(err).__name__}: {first_line})") from err
+
+
+def read_safetensors(path: PathLike, what: str = "checkpoint") -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """The tensors (on the CPU) and the metadata of a ``.safetensors`` file; a missing or
+    unreadable file raises :class:`DataError` naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{what} '{path}': not found")
+    try:
+        with safetensors.safe_open(str(path), framework="pt", device="cpu") as f:
+            return {k: f.get_tensor(k) for k in f.keys()}, dict(f.metadata() or {})
+    except Exception as err:  # noqa: BLE001 — safetensors raises its own error types for a bad header or size
+        raise DataError(f"{what} '{path}': not a readable safetensors file ({type(err).__name__}: {err})") from err
+
+
+def write_safetensors(path: PathLike, state: Mapping[str, torch.Tensor], metadata: Mapping[str, str]) -> Path:
+    """Write ``state`` (contiguous copies; shared tensors stored apart) and ``metadata`` atomically."""
+    tensors = {k: v.detach().cpu().contiguous().clone() for k, v in state.items()}
+    return atomic_write(path, lambda tmp: safetensors.torch.save_file(tensors, str(tmp), metadata=dict(metadata)))
 
 
 def unwrap_state_dict(obj: object, source: str, prefixes: Iterable[str] = ("module.",)) -> dict[str, torch.Tensor]:

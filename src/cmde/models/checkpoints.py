@@ -1,18 +1,29 @@
-"""Loading official Depth Anything checkpoints into :class:`~cmde.models.depth_anything.DepthAnything`.
+"""Loading Depth Anything weights into :class:`~cmde.models.depth_anything.DepthAnything`.
 
-:func:`load_depth_anything` reads ``depth_anything_vit{s,b,l}14.pth`` (a plain state dict with the
-prefixes ``pretrained.`` = DINOv2 encoder and ``depth_head.`` = DPT decoder; key layout in
-``docs/checkpoints.md``), safely (weights only). It also accepts a wrapper dict
-``{"state_dict": {...}}`` or ``{"model": {...}}`` (training / Lightning saves) and keys prefixed
-``module.`` (``DistributedDataParallel``) or ``net.`` (a cmde Lightning checkpoint: the module
-keeps the model as ``self.net``).
+:func:`load_depth_anything` takes any of
 
-The encoder size is inferred from the width of ``pretrained.cls_token`` (384 / 768 / 1024 →
-vits / vitb / vitl) unless given. The unused ``pretrained.mask_token`` is dropped and every
-remaining key is loaded strictly (:func:`cmde.files.checkpoint.load_strict`): any missing key,
-unexpected key or shape mismatch raises one :class:`~cmde.errors.DataError` that names the file
-and lists the offending keys. The only keys allowed to be absent are those of a freshly
-initialised confidence head (``confidence_head=True`` with a checkpoint that has no
+* the official release ``depth_anything_vit{s,b,l}14.pth`` (V1) or ``depth_anything_v2_vit*.pth``
+  (V2): a plain state dict with the prefixes ``pretrained.`` = DINOv2 encoder and ``depth_head.``
+  = DPT decoder (key layout in ``docs/checkpoints.md``), read safely (weights only); also
+  wrapped as ``{"state_dict": {...}}`` or ``{"model": {...}}`` and with keys prefixed
+  ``module.`` (``DistributedDataParallel``) or ``net.`` (a cmde Lightning checkpoint);
+* a Hugging Face transformers folder (``config.json`` + ``model.safetensors`` or
+  ``pytorch_model.bin``) or a lone ``.safetensors`` file in that layout
+  (:mod:`cmde.models.transformers_layout`), V1 or V2, relative or metric;
+* a ``.safetensors`` file written by ``cmde.export format=safetensors`` (cmde's keys; its
+  metadata declares the rest);
+* ``hf://<repo_id>[/<file>]``: any of these on the hub (:mod:`cmde.models.hub`).
+
+The layout is told by the keys. The encoder size is inferred from the width of the CLS token
+(384 / 768 / 1024 → vits / vitb / vitl) unless given. What the keys cannot tell — V1 or V2,
+relative or metric, the max depth, the position rule — comes from the file's declaration
+(``config.json`` or the export's metadata) where it has one; an explicit ``version`` that
+contradicts it is an error, an explicit ``output`` / ``max_depth`` is the caller's choice (a
+relative model fine-tuned with a metric head). Unused mask tokens are dropped and every remaining
+key is loaded strictly (:func:`cmde.files.checkpoint.load_strict`): any missing key, unexpected
+key or shape mismatch raises one :class:`~cmde.errors.DataError` that names the file and lists
+the offending keys in the file's own names. The only keys allowed to be absent are those of a
+freshly initialised confidence head (``confidence_head=True`` with a file that has no
 ``confidence_head.*`` keys, as every official one).
 
 ``output="metric"`` loads the same encoder and decoder weights; only the parameter-free last
@@ -24,6 +35,7 @@ meaningful after fine-tuning. The official test-time preprocessing is
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -31,14 +43,17 @@ from pathlib import Path
 import torch
 
 from cmde.errors import ConfigError, DataError
-from cmde.files.checkpoint import check_keys, load_strict, read_state_dict, shapes
+from cmde.files.checkpoint import check_keys, load_strict, read_safetensors, read_state_dict, shapes
+from cmde.models import transformers_layout as hf
 from cmde.models.depth_anything import DepthAnything
+from cmde.models.hub import is_hub_name, resolve
 
-#: ``pretrained.cls_token`` width → official encoder name
+#: CLS token width → official encoder name
 WIDTHS = {384: "vits", 768: "vitb", 1024: "vitl"}
 PREFIXES = ("pretrained.", "depth_head.")
-DROPPED = ("pretrained.mask_token",)  # DINOv2's masked-token embedding, unused at inference
+DROPPED = ("pretrained.mask_token", *hf.IGNORED)  # DINOv2's masked-token embedding, unused at inference
 FRESH_PREFIX = "confidence_head."
+METADATA_KEY = "cmde"  # the safetensors metadata entry of a cmde export: JSON (cmde.export)
 
 
 def infer_encoder(shapes: Mapping[str, tuple[int, ...]], source: str = "checkpoint") -> str:
@@ -47,12 +62,13 @@ def infer_encoder(shapes: Mapping[str, tuple[int, ...]], source: str = "checkpoi
     >>> infer_encoder({"pretrained.cls_token": (1, 1, 768), "depth_head.projects.0.weight": (96, 768, 1, 1)})
     'vitb'
     """
-    if not any(k.startswith(PREFIXES) for k in shapes):
+    if not any(k.startswith(PREFIXES + hf.PREFIXES) for k in shapes):
         sample = ", ".join(list(shapes)[:3])
         raise DataError(f"{source}: not a Depth Anything checkpoint: expected keys starting with "
-                        f"'pretrained.' (DINOv2 encoder) and 'depth_head.' (DPT decoder), found e.g. {sample}")
+                        f"'pretrained.' (DINOv2 encoder) and 'depth_head.' (DPT decoder), or the transformers "
+                        f"layout's 'backbone.', 'neck.' and 'head.', found e.g. {sample}")
     for key, dim in (("pretrained.cls_token", -1), ("pretrained.pos_embed", -1),
-                     ("pretrained.patch_embed.proj.weight", 0)):
+                     ("pretrained.patch_embed.proj.weight", 0), ("backbone.embeddings.cls_token", -1)):
         if key in shapes:
             width = tuple(shapes[key])[dim]
             if width not in WIDTHS:
@@ -63,22 +79,47 @@ def infer_encoder(shapes: Mapping[str, tuple[int, ...]], source: str = "checkpoi
                     f"(width 384 / 768 / 1024 for vits / vitb / vitl); pass encoder=...")
 
 
-def load_depth_anything(path: str | os.PathLike, encoder: str | None = None, output: str = "relative",
-                        max_depth: float | None = None, confidence_head: bool = False,
-                        version: int = 1) -> DepthAnything:
-    """A :class:`DepthAnything` with the weights of the checkpoint at ``path``.
+def read_weights(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], str, Path | None, hf.Declared]:
+    """The state dict of a weights file, folder or hub name (module docstring); the name to report
+    it by; the ``config.json`` that comes with it (transformers folders); what its metadata declares."""
+    source = f"checkpoint '{path}'"
+    if is_hub_name(path):
+        local = resolve(str(path))
+        source = f"checkpoint '{path}' (cached at '{local}')"
+    else:
+        local = Path(path)
+    if local.is_dir():
+        weights, config = hf.weight_file(local), local / "config.json"
+        if not config.is_file():
+            raise DataError(f"model folder '{local}': no config.json; expected a transformers Depth Anything folder "
+                            "(config.json + model.safetensors)")
+        source = source if is_hub_name(path) else f"checkpoint '{weights}'"
+    else:
+        weights, config = local, None
+    if weights.suffix == ".safetensors":
+        state, metadata = read_safetensors(weights)
+        declared = hf.Declared(**json.loads(metadata[METADATA_KEY])["model"]) if METADATA_KEY in metadata \
+            else hf.Declared()
+        return state, source, config, declared
+    return read_state_dict(weights, "checkpoint", prefixes=("module.", "net.")), source, config, hf.Declared()
+
+
+def load_depth_anything(path: str | os.PathLike, encoder: str | None = None, output: str | None = None,
+                        max_depth: float | None = None, confidence_head: bool | None = False,
+                        version: int | None = None) -> DepthAnything:
+    """A :class:`DepthAnything` with the weights at ``path`` (a file, a transformers folder or an
+    ``hf://`` name).
 
     ``encoder``: vits / vitb / vitl (or tiny, for cmde's own saves); ``None`` infers it from the
     checkpoint. ``output``: "relative" (official head, inverse depth ≥ 0) or "metric"
-    (``max_depth · sigmoid``, mm; ``max_depth`` required). ``confidence_head``: add the paper's
-    confidence head; it starts fresh unless the checkpoint holds its keys. ``version``: 1 for
-    ``depth_anything_vit*14.pth``, 2 for V2 checkpoints (same keys, other decoded blocks).
+    (``max_depth · sigmoid``, mm; ``max_depth`` required unless the file declares it); ``None``:
+    as the file declares, else relative. ``confidence_head``: add the paper's confidence head; it
+    starts fresh unless the checkpoint holds its keys; ``None``: if and only if it holds them.
+    ``version``: 1 or 2 (Depth Anything V1 / V2: same keys, other decoded blocks); ``None``: as the
+    file declares, else 1.
     """
-    path = Path(path)
-    if output == "metric" and max_depth is None:
-        raise ConfigError("load_depth_anything(output='metric'): max_depth (mm) is required")
-    source = f"checkpoint '{path}'"
-    state = read_state_dict(path, "checkpoint", prefixes=("module.", "net."))
+    state, source, config, declared = read_weights(path)
+    transformers = hf.is_transformers_layout(state)
     if encoder is None:
         encoder = inferred = infer_encoder(shapes(state), source)
     else:
@@ -88,16 +129,33 @@ def load_depth_anything(path: str | os.PathLike, encoder: str | None = None, out
             if not any(k.startswith(PREFIXES) for k in state):
                 raise
             inferred = encoder  # e.g. cmde's own "tiny" saves
+    if transformers:
+        declared = hf.read_config(config, inferred) if config else hf.Declared(position_rule="transformers")
+    if version is not None and declared.version is not None and version != declared.version:
+        raise DataError(f"{source} is Depth Anything V{declared.version} ({config or 'its metadata'} says so); "
+                        f"version={version} was asked for")
+    version = version or declared.version or 1
+    output = output or declared.output or "relative"
+    max_depth = max_depth or declared.max_depth
+    if output == "metric" and max_depth is None:
+        raise ConfigError(f"load_depth_anything('{path}', output='metric'): max_depth (mm) is required")
     state = {k: v for k, v in state.items() if k not in DROPPED}
+    has_head = any(k.startswith(FRESH_PREFIX) for k in state)
+    confidence_head = has_head if confidence_head is None else confidence_head
 
     kwargs = dict(confidence_head=confidence_head, output=output, max_depth=200.0 if max_depth is None else max_depth,
-                  version=version)
+                  version=version, position_rule=declared.position_rule or "dinov2")
     with torch.device("meta"):  # check the keys on a skeleton first: no init cost on the error path
-        skeleton = DepthAnything(encoder, **kwargs)
-    has_head = any(k.startswith(FRESH_PREFIX) for k in state)
-    fresh = frozenset(k for k in skeleton.state_dict() if k.startswith(FRESH_PREFIX)) \
+        skeleton = shapes(DepthAnything(encoder, **kwargs).state_dict())
+    fresh = frozenset(k for k in skeleton if k.startswith(FRESH_PREFIX)) \
         if confidence_head and not has_head else frozenset()
     name = f"DepthAnything(encoder={encoder!r}{', confidence_head=True' if confidence_head else ''})"
     hint = f" (the checkpoint looks like {inferred})" if inferred != encoder else ""
-    check_keys(shapes(skeleton.state_dict()), shapes(state), source, name, fresh, hint)
+    if transformers:
+        name = f"Depth Anything {encoder} in the transformers layout"
+        kept = [k for k in skeleton if k not in fresh]
+        check_keys(hf.expected_shapes({k: skeleton[k] for k in kept}), shapes(state), source, name, hint=hint)
+        state = hf.from_transformers(state, kept)
+    else:
+        check_keys(skeleton, shapes(state), source, name, fresh, hint)
     return load_strict(DepthAnything(encoder, **kwargs), state, source, name, fresh, hint)

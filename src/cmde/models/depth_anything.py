@@ -53,12 +53,20 @@ SIZES = {
 
 
 # --------------------------------------------------------------------------- encoder
-def dinov2_position_embedding(pos_embed: torch.Tensor, grid_h: int, grid_w: int) -> torch.Tensor:
-    """DINOv2's rule for the position embedding of a ``grid_h × grid_w`` patch grid.
+PositionRule = Literal["dinov2", "transformers"]
+#: the offset added to the grid size in the resampling scale of each rule
+POSITION_OFFSETS = {"dinov2": 0.1, "transformers": 0.0}
+
+
+def dinov2_position_embedding(pos_embed: torch.Tensor, grid_h: int, grid_w: int,
+                              rule: PositionRule = "dinov2") -> torch.Tensor:
+    """The position embedding of a ``grid_h × grid_w`` patch grid, by DINOv2's rule.
 
     The stored square grid is resized bicubically (no antialias) with
     ``scale_factor = ((grid + 0.1) / stored)``, and left as it is only when the grid is the
-    stored square. timm's size-based resampling differs at every other size.
+    stored square. ``rule="transformers"`` is the Hugging Face port's variant: resized to the
+    grid's size (a scale of ``grid / stored``), which differs slightly at every other size; timm's
+    own resampling differs from both.
     """
     cls_pos, patch_pos = pos_embed[:, :1], pos_embed[:, 1:]
     stored = int(math.sqrt(patch_pos.shape[1]))
@@ -66,19 +74,22 @@ def dinov2_position_embedding(pos_embed: torch.Tensor, grid_h: int, grid_w: int)
         return pos_embed
     dim = patch_pos.shape[-1]
     grid = patch_pos.reshape(1, stored, stored, dim).permute(0, 3, 1, 2).float()  # resized in fp32, as DINOv2
-    grid = F.interpolate(grid, scale_factor=((grid_h + 0.1) / stored, (grid_w + 0.1) / stored),
-                         mode="bicubic", align_corners=False).to(patch_pos.dtype)
+    offset = POSITION_OFFSETS[rule]
+    scale = {"scale_factor": ((grid_h + offset) / stored, (grid_w + offset) / stored)} if offset \
+        else {"size": (grid_h, grid_w)}
+    grid = F.interpolate(grid, **scale, mode="bicubic", align_corners=False).to(patch_pos.dtype)
     if grid.shape[-2:] != (grid_h, grid_w):
         raise RuntimeError(f"position embedding resized to {tuple(grid.shape[-2:])}, expected {(grid_h, grid_w)}")
     return torch.cat([cls_pos, grid.permute(0, 2, 3, 1).reshape(1, grid_h * grid_w, dim)], dim=1)
 
 
-def _bicubic_matrix(steps: torch.Tensor, stored: int, identity: torch.Tensor) -> torch.Tensor:
+def _bicubic_matrix(steps: torch.Tensor, stored: int, identity: torch.Tensor, offset: float) -> torch.Tensor:
     """The n × stored matrix of PyTorch's bicubic resampling (A = −0.75, align_corners=False,
-    clamped borders) with DINOv2's ``scale_factor = (n + 0.1) / stored``, or the identity;
-    ``steps`` is ``arange(n)``. Made of tensor operations only, so an exported graph keeps n free."""
+    clamped borders) with ``scale_factor = (n + offset) / stored`` (DINOv2: offset 0.1), or the
+    identity; ``steps`` is ``arange(n)``. Made of tensor operations only, so an exported graph
+    keeps n free."""
     n = torch.ones_like(steps).sum()
-    scale = torch.where(identity, torch.ones_like(n), (n + 0.1) / stored)
+    scale = torch.where(identity, torch.ones_like(n), (n + offset) / stored)
     src = (steps + 0.5) / scale - 0.5
     left = torch.floor(src)
     t = (src - left)[:, None] + torch.tensor([1.0, 0.0, -1.0, -2.0], dtype=steps.dtype)  # distance to each tap
@@ -88,7 +99,8 @@ def _bicubic_matrix(steps: torch.Tensor, stored: int, identity: torch.Tensor) ->
     return torch.zeros(steps.shape[0], stored, dtype=steps.dtype).scatter_add(1, taps, weights)
 
 
-def traceable_position_embedding(pos_embed: torch.Tensor, grid_h: int, grid_w: int) -> torch.Tensor:
+def traceable_position_embedding(pos_embed: torch.Tensor, grid_h: int, grid_w: int,
+                                  rule: PositionRule = "dinov2") -> torch.Tensor:
     """:func:`dinov2_position_embedding` as a graph of tensor operations, for export with a free
     input size (ONNX, ``torch.export``): the grid is resampled by two bicubic matrices. It
     agrees with the exact rule to float64 round-off; PyTorch's float32 bicubic kernel, which
@@ -98,22 +110,26 @@ def traceable_position_embedding(pos_embed: torch.Tensor, grid_h: int, grid_w: i
     rows, cols = torch.arange(grid_h, dtype=torch.float32), torch.arange(grid_w, dtype=torch.float32)
     identity = (torch.ones_like(rows).sum() == stored) & (torch.ones_like(cols).sum() == stored)
     grid = patch_pos.reshape(stored, stored, dim).float()
-    grid = torch.einsum("hi,ijc,wj->hwc", _bicubic_matrix(rows, stored, identity), grid,
-                        _bicubic_matrix(cols, stored, identity)).to(patch_pos.dtype)
+    offset = POSITION_OFFSETS[rule]
+    grid = torch.einsum("hi,ijc,wj->hwc", _bicubic_matrix(rows, stored, identity, offset), grid,
+                        _bicubic_matrix(cols, stored, identity, offset)).to(patch_pos.dtype)
     return torch.cat([cls_pos, grid.reshape(1, grid_h * grid_w, dim)], dim=1)
 
 
 class DINOv2ViT(VisionTransformer):
-    """timm's ViT with DINOv2's position-embedding rule (x: B×gh×gw×C patch tokens). With
-    ``traceable`` (set by ``cmde.export``) the rule is built from tensor operations."""
+    """timm's ViT with DINOv2's position-embedding rule (x: B×gh×gw×C patch tokens).
+    ``position_rule``: "dinov2" (the official models') or "transformers" (the Hugging Face
+    port's, set when its weights are loaded). With ``traceable`` (set by ``cmde.export``) the
+    rule is built from tensor operations."""
 
     traceable = False
+    position_rule: PositionRule = "dinov2"
 
     def _pos_embed(self, x: torch.Tensor) -> torch.Tensor:
         b, gh, gw, c = x.shape
         tokens = torch.cat([self.cls_token.expand(b, -1, -1), x.reshape(b, gh * gw, c)], dim=1)
         rule = traceable_position_embedding if self.traceable else dinov2_position_embedding
-        return self.pos_drop(tokens + rule(self.pos_embed, gh, gw))
+        return self.pos_drop(tokens + rule(self.pos_embed, gh, gw, self.position_rule))
 
 
 def build_encoder(size: Size) -> nn.Module:
@@ -175,17 +191,19 @@ class DepthAnything(nn.Module):
     ``encoder``: vits / vitb / vitl (official) or tiny (CPU). ``confidence_head`` adds the
     paper's CH. ``output``: "metric" (mm, ``max_depth·sigmoid``) or "relative" (official ReLU).
     ``version``: 1 decodes the last four blocks (Depth Anything V1), 2 the blocks V2 uses; the
-    checkpoints of both have the same keys.
+    checkpoints of both have the same keys. ``position_rule``: how the position embedding is
+    resized to the input's patch grid (:func:`dinov2_position_embedding`).
     """
 
     @checked
     def __init__(self, encoder: Encoder = "vits", confidence_head: bool = False, output: Output = "metric",
-                 max_depth: PositiveFloat = 200.0, version: Literal[1, 2] = 1):
+                 max_depth: PositiveFloat = 200.0, version: Literal[1, 2] = 1, position_rule: PositionRule = "dinov2"):
         super().__init__()
         size = SIZES[encoder]
-        self.encoder_name, self.output = encoder, output
+        self.encoder_name, self.output, self.max_depth, self.version = encoder, output, float(max_depth), version
         self.blocks = 4 if version == 1 else list(size.v2_blocks)
         self.pretrained = build_encoder(size)
+        self.pretrained.position_rule = position_rule
         self.depth_head = DPTHead(self.pretrained.embed_dim, size.features, size.out_channels,
                                   metric=output == "metric", max_depth=max_depth)
         self.confidence_head = ConfidenceHead(self.depth_head.feature_channels) if confidence_head else None

@@ -37,7 +37,8 @@ from cmde.config import compose
 from cmde.data.transforms import official_resize
 from cmde.export import export_onnx
 from cmde.models import DepthAnything
-from cmde.predict import load_model, model_size, predict
+from cmde.api import load, model_size
+from cmde.predict import predict
 from cmde.synth import SynthConfig, generate
 
 
@@ -133,7 +134,8 @@ def main() -> None:
         clip = video(tmp, args.frames, h, w)
         for name in args.models:
             ckpt = save_model(name, tmp)
-            model, metric = load_model(ckpt)
+            predictor = load(ckpt)
+            model, metric = predictor.net, predictor.metric
             size = model_size(h, w, None) if metric else official_resize(h, w)
             result = predict(str(ckpt), clip, tmp / f"out_{name}", batch_size=args.batch_size,
                              size=None if metric else 518)

@@ -1,7 +1,7 @@
 """The shape of the package: imports run one way.
 
 file formats → data readers → stereo, models → losses, metrics → LightningModules → builder →
-entry points. Every import in ``src/cmde`` is parsed (function-local ones included); an import
+Python API → entry points → the package's ``__init__``. Every import in ``src/cmde`` is parsed (function-local ones included); an import
 may only reach the same layer or a lower one, ``data/`` never imports ``stereo/`` or the
 derived-data builder, and the graph of folders and top-level modules has no cycle.
 """
@@ -20,16 +20,18 @@ PACKAGE = SRC / "cmde"
 # (layer name, module prefixes); the longest matching prefix decides a module's layer ("cmde"
 # itself is only the package's __init__, so that a new module must be placed here explicitly)
 LAYERS = [
-    ("foundations", ["cmde", "cmde.errors", "cmde.schema", "cmde.allocator", "cmde.config", "cmde.resume", "cmde.optim",
+    ("foundations", ["cmde.errors", "cmde.schema", "cmde.allocator", "cmde.config", "cmde.resume", "cmde.optim",
                      "cmde.geometry", "cmde.label_confidence", "cmde.files"]),
     ("data readers", ["cmde.data", "cmde.synth"]),
     ("stereo matchers, depth models", ["cmde.stereo", "cmde.models"]),
     ("losses, metrics", ["cmde.losses", "cmde.metrics"]),
     ("LightningModules", ["cmde.module", "cmde.calibrate"]),
     ("builder", ["cmde.prepare"]),
+    ("Python API", ["cmde.api"]),
     ("entry points", ["cmde.train", "cmde.evaluate", "cmde.confidence", "cmde.synth.__main__", "cmde.stereo.train",
                       "cmde.data.check", "cmde.report", "cmde.predict", "cmde.export", "cmde.label_quality",
                       "cmde.config_keys"]),
+    ("the package's own names (cmde.load)", ["cmde"]),
 ]
 
 

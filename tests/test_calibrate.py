@@ -14,11 +14,12 @@ import pytest
 import torch
 
 from cmde import files
+from cmde.api import load
 from cmde.calibrate import fit_platt
 from cmde.export import export_onnx
 from cmde.metrics import calibration_error
 from cmde.module import StageMetrics
-from cmde.predict import load_model, predict
+from cmde.predict import predict
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -62,7 +63,7 @@ def test_a_run_fits_stores_and_applies_the_calibration(smoke_checkpoints, tmp_pa
     assert test["test/ch/ece"] < test["test/ch_raw/ece"]  # held-out split: calibrated better than raw
     stored = torch.load(ckpt, map_location="cpu", weights_only=True)["state_dict"]["net.confidence_head.calibration"]
     assert stored.tolist() == pytest.approx([fitted["a"], fitted["b"]])
-    model, _ = load_model(ckpt)
+    model = load(ckpt).net
     image = torch.rand(1, 3, 98, 126, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         out = model(image)

@@ -14,7 +14,7 @@ import torch
 
 from cmde.export import check_onnx, export_onnx
 from cmde.models import DepthAnything
-from cmde.predict import load_model
+from cmde.api import load
 
 
 def run_export(*args: str, cwd: Path) -> subprocess.CompletedProcess:
@@ -32,7 +32,7 @@ def test_export_with_confidence_head_matches_pytorch_at_other_sizes(smoke_checkp
     session = onnxruntime.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == ["image"]
     assert [o.name for o in session.get_outputs()] == ["depth", "confidence"]
-    model, _ = load_model(smoke_checkpoints[True])
+    model = load(smoke_checkpoints[True]).net
     # the smoke head's Platt slope is ~0 (nothing to rank after one epoch), so its confidence is
     # nearly constant; a slope of 2 makes the exported calibration visible in the outputs
     model.confidence_head.calibration.copy_(torch.tensor([2.0, 0.5]))
@@ -52,7 +52,7 @@ def test_export_with_confidence_head_matches_pytorch_at_other_sizes(smoke_checkp
 
 
 def test_export_without_confidence_head_has_depth_only(smoke_checkpoints, tmp_path):
-    model, _ = load_model(smoke_checkpoints[False])
+    model = load(smoke_checkpoints[False]).net
     assert export_onnx(model, tmp_path / "depth.onnx") == ["depth"]
     session = onnxruntime.InferenceSession(str(tmp_path / "depth.onnx"), providers=["CPUExecutionProvider"])
     (depth,) = session.run(None, {"image": np.full((2, 3, 112, 112), 0.5, np.float32)})
@@ -68,7 +68,8 @@ def test_an_official_relative_checkpoint_exports_too(tmp_path):
     with torch.no_grad():  # random weights, yet above the head's final ReLU
         model.depth_head.scratch.output_conv2[2].bias.fill_(0.05)
     torch.save(model.state_dict(), tmp_path / "depth_anything_vits14.pth")  # the official layout
-    loaded, metric = load_model(tmp_path / "depth_anything_vits14.pth")
+    predictor = load(tmp_path / "depth_anything_vits14.pth")
+    loaded, metric = predictor.net, predictor.metric
     assert not metric and export_onnx(loaded, tmp_path / "vits.onnx") == ["depth"]
     worst = check_onnx(loaded, tmp_path / "vits.onnx", [(196, 252), (266, 350)])
     assert set(worst) == {"depth"} and worst["depth"] <= 1e-4

@@ -14,9 +14,10 @@ import pytest
 import torch
 
 from cmde import files
+from cmde.api import load
 from cmde.data.sample import image_tensor
 from cmde.errors import DataError
-from cmde.predict import load_model, predict
+from cmde.predict import predict
 from cmde.synth import SynthConfig, generate
 
 KEYS = Path(__file__).parent / "fixtures" / "official-keys"
@@ -32,7 +33,7 @@ def lefts(tmp_path_factory) -> list[np.ndarray]:
 
 
 def model_output(ckpt: Path, rgb: np.ndarray) -> dict[str, np.ndarray]:
-    model, _ = load_model(ckpt)
+    model = load(ckpt).net
     with torch.no_grad():
         out = model(image_tensor(rgb)[None])
     return {k: v[0, 0].numpy() for k, v in out.items()}

@@ -7,8 +7,15 @@ output: metric         # metric (mm) | relative (official inverse-depth head)
 max_depth: ${data.depth_range.1}     # metric output: depth = max_depth · sigmoid(x), mm
 depth_range: ${data.depth_range}     # evaluation range, mm
 alignment: median      # per-image alignment before ARE/δ1: median | scale_shift | none
-pretrained: null       # official depth_anything_vit{s,b,l}14.pth to fine-tune from
-version: 1             # 2 for Depth Anything V2 checkpoints
+pretrained: null       # weights to fine-tune from: official .pth, transformers folder / .safetensors, hf://<repo_id>
+version: null          # 1 | 2 (Depth Anything V1 / V2); null: as the pretrained file declares, else 1
+position_rule: null    # dinov2 | transformers (position-embedding resize); null: as the pretrained file's layout
+finetune: full         # full (the paper's) | lora (adapters in the encoder) | frozen_encoder; decoder and head train in all
+lora:                  # with finetune=lora (peft): W x + alpha/rank · B A x in each block's projections
+  rank: 8
+  alpha: 16.0
+  dropout: 0.0
+  target_modules: [attn.qkv, attn.proj, mlp.fc1, mlp.fc2]
 lr: 3.0e-4             # from scratch on CPU; the paper fine-tunes at 1e-5 (experiment=paper)
 weight_decay: 0.01
 pct_start: 0.01        # OneCycleLR: linear warm-up over the first 1% of steps

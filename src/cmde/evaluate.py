@@ -3,7 +3,8 @@
     python -m cmde.evaluate ckpt=PATH data=[synthetic,stereokp] [alignment=median|scale_shift|none]
         [+stereokp.root=/data/stereokp]        # a setting of one dataset only
 
-For each dataset the test split is run through the model (a Lightning test loop, so
+``ckpt`` is any metric model :func:`cmde.load` takes (a training checkpoint or its
+safetensors export), read once. For each dataset the test split is run through the model (a Lightning test loop, so
 ``trainer.devices`` works as in training) with that dataset's depth range and the chosen
 per-image alignment; the rows are written to ``results.md``, ``results.csv`` and
 ``results.json`` in the run directory, which also state the alignment and the depth range.
@@ -27,7 +28,8 @@ from omegaconf import DictConfig
 
 from cmde import files
 from cmde.config import Paths, hydra_main, to_dict
-from cmde.files.checkpoint import read_checkpoint
+from cmde.api import load
+from cmde.errors import DataError
 from cmde.metrics.depth import Alignment
 from cmde.schema import KwargsOf, Unchecked, check
 from cmde.train import TrainConfig
@@ -64,16 +66,21 @@ def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, 
 
     from cmde.module import DepthModule
 
-    read_checkpoint(ckpt)  # missing, unreadable or carrying a pickle payload: one error naming the file
+    model = load(ckpt)  # missing, unreadable or foreign: one error naming the file
+    if not model.metric:
+        raise DataError(f"checkpoint '{ckpt}': a relative model (inverse depth up to scale and shift); cmde.evaluate "
+                        "needs a metric one (mm): a cmde training checkpoint or its export")
+    net = model.net
     configs = {name: _dataset_config(name, overrides) for name in datasets}
     for cfg in configs.values():  # every dataset's config, before any is evaluated
         check(cfg, TrainConfig)
     rows = []
     for name, cfg in configs.items():
         lo, hi = (float(d) for d in cfg.data.depth_range)
-        module = DepthModule.load_from_checkpoint(ckpt, map_location="cpu", loss=instantiate(cfg.loss),
-                                                  pretrained=None, depth_range=(lo, hi), alignment=alignment,
-                                                  panels=0, weights_only=True)
+        module = DepthModule(instantiate(cfg.loss), encoder=net.encoder_name, ch=model.confidence, output=net.output,
+                             max_depth=net.max_depth, depth_range=(lo, hi), alignment=alignment, version=net.version,
+                             position_rule=net.pretrained.position_rule, panels=0)
+        module.net = net
         trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_model_summary=False,
                             enable_progress_bar=False, **trainer_cfg)
         metrics = trainer.test(module, datamodule=instantiate(cfg.data), verbose=False)[0]

@@ -1,6 +1,15 @@
-"""A trained model as one ONNX graph: ``python -m cmde.export ckpt=PATH format=onnx [out=FILE]``.
+"""A trained model as one file: ``python -m cmde.export ckpt=PATH format=onnx|safetensors [out=FILE]``.
 
-The graph takes ``image`` (float32 B×3×H×W, RGB in [0, 1]; H and W any multiples of 14, B
+``ckpt`` is anything :func:`cmde.load` takes (LoRA adapters are merged into the weights).
+
+**safetensors** writes the weights under cmde's keys and, in the file's metadata (key
+``cmde``), the JSON :func:`cmde.load` needs — the model (encoder, version, output, max depth,
+position rule), the confidence head's calibration and the preprocessing (input size rule,
+ImageNet mean and std, bicubic resize); the same JSON is written beside it as
+``<out>.json`` for people to read. The file is read back with :func:`cmde.load` and its outputs
+compared with the checkpoint's at ``check_sizes`` (same bound as ONNX).
+
+**ONNX**: the graph takes ``image`` (float32 B×3×H×W, RGB in [0, 1]; H and W any multiples of 14, B
 free) and returns ``depth`` (B×1×H×W: mm for a cmde checkpoint, relative inverse depth for an
 official Depth Anything file) and, with a confidence head, ``confidence`` (P̂ in (0, 1)). The
 ImageNet normalisation is inside. DINOv2's position-embedding resampling is exported as tensor
@@ -17,7 +26,9 @@ image, so its own range says nothing). Writes are atomic. Running it::
 
 from __future__ import annotations
 
+import importlib.metadata
 import importlib.util
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, get_args
@@ -28,13 +39,15 @@ from omegaconf import DictConfig
 from torch import nn
 
 from cmde import files
+from cmde.api import Predictor, load
 from cmde.config import Paths, hydra_main
 from cmde.errors import ConfigError, DataError
+from cmde.files.checkpoint import write_safetensors
 from cmde.models import DepthAnything
-from cmde.predict import load_model
+from cmde.models.checkpoints import METADATA_KEY
 from cmde.schema import PositiveFloat, PositiveInt
 
-Format = Literal["onnx"]
+Format = Literal["onnx", "safetensors"]
 FORMATS = get_args(Format)
 
 
@@ -104,6 +117,45 @@ def check_onnx(model: DepthAnything, path: Path, sizes: list[tuple[int, int]]) -
     return worst
 
 
+def export_description(model: Predictor) -> dict:
+    """What :func:`cmde.load` needs to rebuild ``model`` from its weights, as plain JSON values."""
+    net = model.net
+    head = net.confidence_head
+    return {"format": 1, "cmde_version": importlib.metadata.version("cmde"), "source": model.source,
+            "model": {"encoder": net.encoder_name, "version": net.version, "output": net.output,
+                      "max_depth": net.max_depth if net.output == "metric" else None,
+                      "position_rule": net.pretrained.position_rule},
+            "confidence_head": head is not None,
+            "calibration": None if head is None else [float(v) for v in head.calibration],
+            "preprocessing": {"input": "RGB in [0, 1], B×3×H×W", "input_size": model.input_size,
+                              "input_size_rule": "shorter side, DAv1's rule" if model.input_size else
+                              "the frame's own size rounded to multiples of 14",
+                              "resize": "bicubic", "mean": net.mean.flatten().tolist(), "std": net.std.flatten().tolist()},
+            "units": "mm" if net.output == "metric" else "relative inverse depth"}
+
+
+def export_safetensors(model: Predictor, out: Path) -> dict:
+    """Write ``model`` to ``out`` (weights + metadata) and its description to ``<out>.json``."""
+    description = export_description(model)
+    text = json.dumps(description)
+    write_safetensors(out, model.net.state_dict(), {METADATA_KEY: text, "format": "pt"})
+    files.write_json(out.with_suffix(".json"), description)
+    return description
+
+
+def check_reloaded(model: Predictor, out: Path, sizes: list[tuple[int, int]]) -> dict[str, float]:
+    """Largest |reloaded − original| of each output over ``sizes``, as :func:`check_onnx` measures it."""
+    reloaded, worst = load(out), {}
+    for h, w in sizes:
+        image = torch.rand(2, 3, h, w, generator=torch.Generator().manual_seed(h * w))
+        for name, ref, mine in zip(("depth", "confidence"), model.predict(image), reloaded.predict(image)):
+            if ref is None:
+                continue
+            scale = 1.0 if name == "confidence" else max(float(ref.max() - ref.min()), 1e-12)
+            worst[name] = max(worst.get(name, 0.0), float((mine - ref).abs().max()) / scale)
+    return worst
+
+
 def check_environment() -> None:
     """The exporter's requirements, as one message naming what is missing."""
     needs = [m for m in ("onnx", "onnxscript", "onnxruntime") if importlib.util.find_spec(m) is None]
@@ -115,19 +167,27 @@ def check_environment() -> None:
 
 @hydra_main("export", ExportConfig)
 def main(cfg: DictConfig) -> None:
-    check_environment()
+    if cfg.format == "onnx":
+        check_environment()
     sizes = [tuple(int(v) for v in s) for s in cfg.check_sizes]
     if any(v % 14 or v <= 0 for s in sizes for v in s):
         raise ConfigError(f"check_sizes={sizes}: expected positive multiples of 14")
-    model, metric = load_model(cfg.ckpt)
-    out = Path(cfg.out) if cfg.out else Path(cfg.ckpt).with_suffix(".onnx")
-    names = export_onnx(model, out)
-    worst = check_onnx(model, out, sizes)
-    print(f"{out}: outputs {names} ({'mm' if metric else 'relative inverse depth'}); onnxruntime vs PyTorch at "
-          f"{sizes}: " + ", ".join(f"{k} {v:.2e}" for k, v in worst.items()) + " (max |Δ|, depth / range)")
+    model = load(cfg.ckpt)
+    out = Path(cfg.out) if cfg.out else Path(cfg.ckpt).with_suffix(f".{cfg.format}")
+    units = "mm" if model.metric else "relative inverse depth"
+    if cfg.format == "safetensors":
+        export_safetensors(model, out)
+        worst = check_reloaded(model, out, sizes)
+        print(f"{out} (+ {out.with_suffix('.json').name}): {units}; cmde.load of the file vs the checkpoint at "
+              f"{sizes}: " + ", ".join(f"{k} {v:.2e}" for k, v in worst.items()) + " (max |Δ|, depth / range)")
+    else:
+        names = export_onnx(model.net, out)
+        worst = check_onnx(model.net, out, sizes)
+        print(f"{out}: outputs {names} ({units}); onnxruntime vs PyTorch at "
+              f"{sizes}: " + ", ".join(f"{k} {v:.2e}" for k, v in worst.items()) + " (max |Δ|, depth / range)")
     if max(worst.values()) > cfg.tolerance:
-        raise DataError(f"'{out}': onnxruntime differs from PyTorch by {max(worst.values()):.2e} (depth: of "
-                        f"its range; confidence: absolute), more than tolerance={cfg.tolerance}")
+        raise DataError(f"'{out}': the exported model differs from the checkpoint by {max(worst.values()):.2e} "
+                        f"(depth: of its range; confidence: absolute), more than tolerance={cfg.tolerance}")
 
 
 if __name__ == "__main__":

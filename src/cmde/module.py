@@ -26,6 +26,7 @@ weights at the end of fitting, beside the best checkpoint's ``test/*`` (:mod:`cm
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import warnings
 from collections.abc import Iterator
 from typing import Annotated, Literal
@@ -44,9 +45,10 @@ from cmde.metrics import (CalibrationError, ConfidenceErrorSpearman, DepthErrors
                           RegionDepthErrors, SparsificationErrors, align_batch)
 from cmde.metrics.depth import Alignment
 from cmde.models import DepthAnything, load_depth_anything
-from cmde.models.depth_anything import Encoder, Output
+from cmde.models.depth_anything import Encoder, Output, PositionRule
+from cmde.models.finetune import Finetune, LoraSettings, apply_finetune
 from cmde.optim import one_cycle
-from cmde.schema import Count, DepthRange, NonNegative, PositiveFloat, Range, checked
+from cmde.schema import Count, DepthRange, KwargsOf, NonNegative, PositiveFloat, Range, checked
 
 FitMetrics = Literal["depth", "all"]  # what the validation inside fit computes
 STAGES = ("val", "test", "test_last")
@@ -188,9 +190,13 @@ def colorize(x: torch.Tensor, lo: float, hi: float, cmap: str, valid: torch.Tens
 
 class DepthModule(L.LightningModule):
     """``encoder``/``ch``/``output``/``max_depth`` configure :class:`DepthAnything` (or, with
-    ``pretrained``, the official checkpoint it starts from — V1 or, with ``version=2``, V2:
-    encoder and decoder load, the output
-    becomes metric, the confidence head starts fresh); ``loss`` is a :class:`ConfidenceAwareLoss`;
+    ``pretrained``, the weights it starts from: an official ``.pth``, a transformers folder or
+    ``.safetensors`` file, an ``hf://`` name (:func:`~cmde.models.load_depth_anything`) — encoder
+    and decoder load, the output becomes metric, the confidence head starts fresh).
+    ``version`` (1 / 2) and ``position_rule`` left ``None`` follow what the pretrained file
+    declares (else V1, DINOv2's rule) and are recorded resolved. ``finetune`` (full | lora |
+    frozen_encoder) and ``lora`` (:class:`~cmde.models.finetune.LoraSettings`) set what trains;
+    only trainable parameters reach the optimiser. ``loss`` is a :class:`ConfidenceAwareLoss`;
     metrics use the dataset's ``depth_range`` (mm) and ``alignment`` (median / scale_shift /
     none); AdamW + OneCycleLR (``pct_start`` linear warm-up, stepped per optimizer step over
     ``trainer.estimated_stepping_batches``). ``fit_metrics`` (``depth`` | ``all``): what the
@@ -203,19 +209,28 @@ class DepthModule(L.LightningModule):
     @checked
     def __init__(self, loss: ConfidenceAwareLoss, encoder: Encoder = "tiny", ch: bool = True,
                  output: Output = "metric", max_depth: PositiveFloat = 200.0, depth_range: DepthRange = (1.0, 200.0),
-                 alignment: Alignment = "median", pretrained: str | None = None, version: Literal[1, 2] = 1,
+                 alignment: Alignment = "median", pretrained: str | None = None, version: Literal[1, 2] | None = None,
+                 position_rule: PositionRule | None = None, finetune: Finetune = "full",
+                 lora: Annotated[dict, KwargsOf(LoraSettings)] | None = None,
                  lr: PositiveFloat = 1e-5, weight_decay: NonNegative = 0.01,
                  pct_start: Annotated[float, Range(0, 1, lo_open=True, hi_open=True)] = 0.01, panels: Count = 4,
                  compile: bool = False, channels_last: bool = False, fit_metrics: FitMetrics = "depth",
                  ch_detach: bool = False):
         super().__init__()
         depth_range = tuple(float(d) for d in depth_range)  # plain values: checkpoints load with weights_only
+        lora_settings = LoraSettings.of(lora)
+        lora = dataclasses.asdict(lora_settings)
         self.save_hyperparameters(ignore=["loss"])
         if pretrained:
             self.net = load_depth_anything(pretrained, encoder=encoder, output=output, max_depth=max_depth,
                                            confidence_head=ch, version=version)
+            if position_rule is not None:
+                self.net.pretrained.position_rule = position_rule
         else:
-            self.net = DepthAnything(encoder, confidence_head=ch, output=output, max_depth=max_depth, version=version)
+            self.net = DepthAnything(encoder, confidence_head=ch, output=output, max_depth=max_depth,
+                                     version=version or 1, position_rule=position_rule or "dinov2")
+        self.hparams.version, self.hparams.position_rule = self.net.version, self.net.pretrained.position_rule
+        apply_finetune(self.net, finetune, lora_settings)
         if self.net.confidence_head is not None:
             self.net.confidence_head.detach = bool(ch_detach)
         if channels_last:
@@ -317,7 +332,8 @@ class DepthModule(L.LightningModule):
             writer.add_image(f"{prefix}/panel_{i}", torch.cat(tiles, dim=2), self.global_step)
 
     def configure_optimizers(self):
-        optimizer = torch.optim.AdamW(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+        trainable = [p for p in self.parameters() if p.requires_grad]
+        optimizer = torch.optim.AdamW(trainable, lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
         scheduler = one_cycle(optimizer, self.hparams.lr, int(self.trainer.estimated_stepping_batches),
                               self.hparams.pct_start, "linear")
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

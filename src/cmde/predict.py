@@ -1,9 +1,10 @@
 """Depth and confidence for your own images and videos:
 ``python -m cmde.predict ckpt=PATH input=IMAGE|DIR|VIDEO [out=DIR]``.
 
-``ckpt`` is a cmde training checkpoint (``checkpoints/*.ckpt``: metric depth in mm, and the
-confidence head's P̂ if it has one — calibrated in a run's best checkpoint, :mod:`cmde.calibrate`) or an official ``depth_anything_vit{s,b,l}14.pth``
-(relative inverse depth, no confidence). Files are read with ``weights_only=True``. ``input`` is
+``ckpt`` is anything :func:`cmde.load` takes: a cmde training checkpoint (``checkpoints/*.ckpt``:
+metric depth in mm, and the confidence head's P̂ if it has one — calibrated in a run's best
+checkpoint, :mod:`cmde.calibrate`), its ``cmde.export format=safetensors`` file, or an official
+or Hugging Face Depth Anything model (relative inverse depth, no confidence). ``input`` is
 an image, a folder of images (PNG/JPEG, name order) or a video (anything OpenCV reads: mp4,
 avi, mov, mkv). Frames go through the model in batches (``batch_size``) with a progress bar.
 
@@ -18,8 +19,8 @@ Per frame ``<name>``, under ``out``:
 
 and for a video, ``<video>.mp4`` with the image | depth | confidence side by side at the
 input's frame rate. Frames are sized to multiples of 14 for the model (``size``: the shorter
-side, default: the frame's own size for cmde checkpoints, 518 for official ones, DAv1's rule)
-and the outputs resized back to the frame's size.
+side, default: the model's own preprocessing, :class:`cmde.api.Predictor`) and the outputs
+resized back to the frame's size.
 """
 
 from __future__ import annotations
@@ -39,13 +40,11 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from cmde import files
+from cmde.api import load
 from cmde.config import Paths, hydra_main
 from cmde.data.sample import image_tensor
-from cmde.data.transforms import official_resize, resize_back
 from cmde.errors import DataError
-from cmde.files.checkpoint import read_checkpoint
 from cmde.files.images import imwrite
-from cmde.models import DepthAnything, load_depth_anything
 from cmde.schema import PositiveFloat, PositiveInt, checked
 
 IMAGES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -66,18 +65,6 @@ class PredictConfig:
     depth_png_scale: PositiveFloat = 10
     fps: PositiveFloat | None = None
     device: Literal["auto", "cpu", "cuda"] = "auto"
-
-
-def load_model(path: str | Path) -> tuple[DepthAnything, bool]:
-    """The model of a cmde training checkpoint or an official Depth Anything file, and whether
-    its output is metric (mm)."""
-    obj = read_checkpoint(path, "checkpoint")
-    hp = obj.get("hyper_parameters") if isinstance(obj, dict) else None
-    if hp is None:  # an official (or any bare) Depth Anything state dict
-        return load_depth_anything(path, output="relative").eval(), False
-    model = load_depth_anything(path, encoder=hp["encoder"], output=hp["output"], max_depth=hp["max_depth"],
-                                confidence_head=hp["ch"], version=hp.get("version", 1))
-    return model.eval(), hp["output"] == "metric"
 
 
 def frames(source: Path) -> tuple[Iterator[tuple[str, np.ndarray]], int, float | None]:
@@ -110,14 +97,6 @@ def frames(source: Path) -> tuple[Iterator[tuple[str, np.ndarray]], int, float |
         video.release()
 
     return read(), count, fps
-
-
-def model_size(h: int, w: int, size: int | None) -> tuple[int, int]:
-    """The model's input size for an ``h × w`` frame: multiples of 14 of the frame's own size,
-    or with ``size`` as the shorter side (DAv1's rule)."""
-    if size is not None:
-        return official_resize(h, w, size)
-    return max(14, round(h / 14) * 14), max(14, round(w / 14) * 14)
 
 
 def batches(stream: Iterator[tuple[str, np.ndarray]], batch_size: int):
@@ -186,16 +165,14 @@ class Writer:
 def predict(ckpt: str | Path, source: Path, out: Path, batch_size: PositiveInt = 4, size: PositiveInt | None = None,
             png_scale: PositiveFloat = 10.0, device: str = "cpu", fps: PositiveFloat | None = None) -> dict:
     """Run the model of ``ckpt`` over ``source`` into ``out``; returns counts and the frame rate."""
-    model, metric = load_model(ckpt)
-    model.to(device)
-    has_head = model.confidence_head is not None
+    model = load(ckpt, device)
+    has_head, metric = model.confidence, model.metric
     if not has_head:
         warnings.warn(f"'{ckpt}' has no confidence head: depth only, no confidence outputs", stacklevel=3)
-    elif model.confidence_head.calibration.tolist() == [1.0, 0.0]:
+    elif model.net.confidence_head.calibration.tolist() == [1.0, 0.0]:
         warnings.warn(f"'{ckpt}': the confidence head has no post-hoc calibration (P̂ tracks P_c, not the chance "
                       "that the depth is right); the best checkpoint of a run (metrics.json: checkpoint) holds it",
                       stacklevel=3)
-    size = size if size is not None or metric else 518
     stream, count, video_fps = frames(source)
     is_video = video_fps is not None
     writer = Writer(out, metric, has_head, png_scale, out / f"{source.stem}.mp4" if is_video else None,
@@ -204,14 +181,9 @@ def predict(ckpt: str | Path, source: Path, out: Path, batch_size: PositiveInt =
     try:
         with tqdm(total=count, desc="predict", unit="frame") as bar:
             for batch in batches(stream, batch_size):
-                h, w = batch[0][1].shape[:2]
-                images = torch.stack([image_tensor(rgb) for _, rgb in batch]).to(device)
-                resized = torch.nn.functional.interpolate(images, size=model_size(h, w, size), mode="bicubic",
-                                                          align_corners=False)
-                outputs = model(resized)
-                depth = resize_back(outputs["depth"].float(), (h, w))[:, 0].cpu().numpy()
-                conf = resize_back(outputs["confidence"].float(), (h, w))[:, 0].clamp(0, 1).cpu().numpy() \
-                    if has_head else [None] * len(batch)
+                depth, conf = model.predict(torch.stack([image_tensor(rgb) for _, rgb in batch]), size)
+                depth = depth.cpu().numpy()
+                conf = conf.cpu().numpy() if has_head else [None] * len(batch)
                 for (name, rgb), d, c in zip(batch, depth, conf):
                     writer(name, rgb, d, c)
                 done += len(batch)

@@ -46,6 +46,7 @@ from cmde.errors import ConfigError, DataError
 from cmde.files.checkpoint import check_keys, load_strict, read_safetensors, read_state_dict, shapes
 from cmde.models import transformers_layout as hf
 from cmde.models.depth_anything import DepthAnything
+from cmde.models.finetune import LoraSettings, apply_finetune
 from cmde.models.hub import is_hub_name, resolve
 
 #: CLS token width → official encoder name
@@ -62,11 +63,11 @@ def infer_encoder(shapes: Mapping[str, tuple[int, ...]], source: str = "checkpoi
     >>> infer_encoder({"pretrained.cls_token": (1, 1, 768), "depth_head.projects.0.weight": (96, 768, 1, 1)})
     'vitb'
     """
-    if not any(k.startswith(PREFIXES + hf.PREFIXES) for k in shapes):
+    if not (any(k.startswith(PREFIXES) for k in shapes) or hf.is_transformers_layout(shapes)):
         sample = ", ".join(list(shapes)[:3])
         raise DataError(f"{source}: not a Depth Anything checkpoint: expected keys starting with "
                         f"'pretrained.' (DINOv2 encoder) and 'depth_head.' (DPT decoder), or the transformers "
-                        f"layout's 'backbone.', 'neck.' and 'head.', found e.g. {sample}")
+                        f"layout's 'backbone.embeddings.', 'neck.' and 'head.', found e.g. {sample}")
     for key, dim in (("pretrained.cls_token", -1), ("pretrained.pos_embed", -1),
                      ("pretrained.patch_embed.proj.weight", 0), ("backbone.embeddings.cls_token", -1)):
         if key in shapes:
@@ -77,6 +78,16 @@ def infer_encoder(shapes: Mapping[str, tuple[int, ...]], source: str = "checkpoi
             return WIDTHS[width]
     raise DataError(f"{source}: cannot infer the encoder size: no 'pretrained.cls_token' "
                     f"(width 384 / 768 / 1024 for vits / vitb / vitl); pass encoder=...")
+
+
+def declared_by(metadata: Mapping[str, str], source: str) -> hf.Declared:
+    """What a cmde export's safetensors metadata declares about its model (none for other files)."""
+    if METADATA_KEY not in metadata:
+        return hf.Declared()
+    try:
+        return hf.Declared(**json.loads(metadata[METADATA_KEY])["model"])
+    except (ValueError, KeyError, TypeError) as err:
+        raise DataError(f"{source}: its '{METADATA_KEY}' metadata is not a cmde export's ({err})") from err
 
 
 def read_weights(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], str, Path | None, hf.Declared]:
@@ -98,9 +109,7 @@ def read_weights(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], str,
         weights, config = local, None
     if weights.suffix == ".safetensors":
         state, metadata = read_safetensors(weights)
-        declared = hf.Declared(**json.loads(metadata[METADATA_KEY])["model"]) if METADATA_KEY in metadata \
-            else hf.Declared()
-        return state, source, config, declared
+        return state, source, config, declared_by(metadata, source)
     return read_state_dict(weights, "checkpoint", prefixes=("module.", "net.")), source, config, hf.Declared()
 
 
@@ -119,7 +128,20 @@ def load_depth_anything(path: str | os.PathLike, encoder: str | None = None, out
     file declares, else 1.
     """
     state, source, config, declared = read_weights(path)
+    return from_state_dict(state, source, encoder, output, max_depth, confidence_head, version, config=config,
+                           declared=declared)
+
+
+def from_state_dict(state: Mapping[str, torch.Tensor], source: str, encoder: str | None = None,
+                    output: str | None = None, max_depth: float | None = None, confidence_head: bool | None = False,
+                    version: int | None = None, position_rule: str | None = None, finetune: str = "full",
+                    lora: Mapping | None = None, config: Path | None = None,
+                    declared: hf.Declared = hf.Declared()) -> DepthAnything:
+    """:func:`load_depth_anything` on a state dict already read (``source`` names its file).
+    ``finetune``/``lora``: the adapters a LoRA run's checkpoint holds (they stay unmerged:
+    :func:`~cmde.models.finetune.merge_lora`)."""
     transformers = hf.is_transformers_layout(state)
+    encoder = encoder or declared.encoder
     if encoder is None:
         encoder = inferred = infer_encoder(shapes(state), source)
     else:
@@ -138,19 +160,23 @@ def load_depth_anything(path: str | os.PathLike, encoder: str | None = None, out
     output = output or declared.output or "relative"
     max_depth = max_depth or declared.max_depth
     if output == "metric" and max_depth is None:
-        raise ConfigError(f"load_depth_anything('{path}', output='metric'): max_depth (mm) is required")
+        raise ConfigError(f"{source}: output='metric' needs max_depth (mm)")
     state = {k: v for k, v in state.items() if k not in DROPPED}
     has_head = any(k.startswith(FRESH_PREFIX) for k in state)
     confidence_head = has_head if confidence_head is None else confidence_head
 
     kwargs = dict(confidence_head=confidence_head, output=output, max_depth=200.0 if max_depth is None else max_depth,
-                  version=version, position_rule=declared.position_rule or "dinov2")
+                  version=version, position_rule=position_rule or declared.position_rule or "dinov2")
+    name = f"DepthAnything(encoder={encoder!r}{', confidence_head=True' if confidence_head else ''}" \
+           f"{', finetune=' + repr(finetune) if finetune != 'full' else ''})"
+    hint = f" (the checkpoint looks like {inferred})" if inferred != encoder else ""
+    if finetune == "lora":  # the adapters' keys: checked on the adapted model itself
+        model = apply_finetune(DepthAnything(encoder, **kwargs), finetune, LoraSettings.of(lora))
+        return load_strict(model, state, source, name, hint=hint)
     with torch.device("meta"):  # check the keys on a skeleton first: no init cost on the error path
         skeleton = shapes(DepthAnything(encoder, **kwargs).state_dict())
     fresh = frozenset(k for k in skeleton if k.startswith(FRESH_PREFIX)) \
         if confidence_head and not has_head else frozenset()
-    name = f"DepthAnything(encoder={encoder!r}{', confidence_head=True' if confidence_head else ''})"
-    hint = f" (the checkpoint looks like {inferred})" if inferred != encoder else ""
     if transformers:
         name = f"Depth Anything {encoder} in the transformers layout"
         kept = [k for k in skeleton if k not in fresh]

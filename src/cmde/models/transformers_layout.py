@@ -106,7 +106,7 @@ class Declared:
     output: str | None = None
     max_depth: float | None = None  # mm
     position_rule: str | None = None
-    confidence_head: bool | None = None
+    encoder: str | None = None
 
 
 def read_config(path: Path, encoder: str) -> Declared:

@@ -1,0 +1,97 @@
+"""What trains: the whole model, the decoder with LoRA adapters in the encoder, or the decoder alone.
+
+``finetune="full"`` (the paper's) trains every weight. ``"lora"`` freezes the encoder and adds
+low-rank adapters (Hu et al. 2022, through ``peft``) to the projections named in
+:class:`LoraSettings` inside every transformer block: ``W x`` becomes ``W x + (alpha / rank)·B A x``
+with ``A`` (rank × in) and ``B`` (out × rank, starting at zero, so training starts from the loaded
+model's output). ``"frozen_encoder"`` freezes the encoder. In every mode the DPT decoder and the
+confidence head train fully.
+
+The adapters live inside the encoder's modules (``….attn.qkv.base_layer.weight``,
+``….attn.qkv.lora_A.default.weight``), so a LoRA run's checkpoints hold them and resume exactly;
+:func:`merge_lora` folds them into plain weights for inference and export.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Literal
+
+from omegaconf import DictConfig, OmegaConf
+from torch import nn
+
+from cmde.errors import ConfigError
+from cmde.schema import PositiveFloat, PositiveInt, Probability, check_fields
+
+Finetune = Literal["full", "lora", "frozen_encoder"]
+
+
+@dataclass
+class LoraSettings:
+    """``model.lora``: the adapters' rank, scale ``alpha`` (the update is ``alpha / rank · BA``),
+    dropout on their input, and the projections of each block they adapt (timm's names)."""
+
+    rank: PositiveInt = 8
+    alpha: PositiveFloat = 16.0
+    dropout: Probability = 0.0
+    target_modules: list[str] = field(default_factory=lambda: ["attn.qkv", "attn.proj", "mlp.fc1", "mlp.fc2"])
+
+    def __post_init__(self):
+        check_fields(self)
+        if not self.target_modules:
+            raise ConfigError("model.lora.target_modules: expected at least one of attn.qkv, attn.proj, mlp.fc1, "
+                              "mlp.fc2")
+
+    @classmethod
+    def of(cls, value: LoraSettings | Mapping | None) -> LoraSettings:
+        """The settings from a config node, a dict of plain values or None (the defaults)."""
+        if isinstance(value, LoraSettings):
+            return value
+        value = OmegaConf.to_container(value, resolve=True) if isinstance(value, DictConfig) else dict(value or {})
+        return cls(**{k: list(v) if k == "target_modules" else v for k, v in value.items()})
+
+    def pattern(self) -> str:
+        """The regular expression of the adapted modules' names inside the encoder."""
+        return r"blocks\.\d+\.(?:" + "|".join(re.escape(m) for m in self.target_modules) + ")"
+
+
+def apply_finetune(model: nn.Module, mode: Finetune, lora: LoraSettings | None = None) -> nn.Module:
+    """Set what trains in a :class:`~cmde.models.depth_anything.DepthAnything` (in place)."""
+    if mode == "frozen_encoder":
+        model.pretrained.requires_grad_(False)
+    elif mode == "lora":
+        try:
+            from peft import LoraConfig, inject_adapter_in_model
+        except ImportError as err:
+            raise ConfigError("model.finetune=lora needs peft: pip install 'cmde[lora]'") from err
+        lora = lora or LoraSettings()
+        config = LoraConfig(r=lora.rank, lora_alpha=lora.alpha, lora_dropout=lora.dropout,
+                            target_modules=lora.pattern())
+        encoder = model.pretrained
+        names = [n for n, _ in encoder.named_modules() if re.fullmatch(lora.pattern(), n)]
+        if not names:
+            raise ConfigError(f"model.lora.target_modules={lora.target_modules}: no module of the encoder matches "
+                              f"(each block has attn.qkv, attn.proj, mlp.fc1, mlp.fc2)")
+        inject_adapter_in_model(config, encoder)  # freezes the rest of the encoder
+    return model
+
+
+def merge_lora(model: nn.Module) -> nn.Module:
+    """Fold every LoRA adapter into its base weight and put the plain module back (in place):
+    the model's keys are a plain model's again, its outputs unchanged up to round-off."""
+    from peft.tuners.tuners_utils import BaseTunerLayer
+
+    adapted = [(name, module) for name, module in model.named_modules() if isinstance(module, BaseTunerLayer)]
+    for name, module in adapted:
+        module.merge()
+        parent, _, child = name.rpartition(".")
+        setattr(model.get_submodule(parent), child, module.get_base_layer())
+    return model
+
+
+def trainable_parameters(model: nn.Module) -> tuple[int, int]:
+    """(trainable, all) parameter counts."""
+    counts = [(p.numel(), p.requires_grad) for p in model.parameters()]
+    return sum(n for n, g in counts if g), sum(n for n, _ in counts)

@@ -1,0 +1,116 @@
+"""What trains: LoRA adapters (peft) in the encoder with the decoder and head training fully, a
+frozen encoder, merging for export; a real LoRA smoke run whose checkpoint loads strictly,
+predicts merged as it trained unmerged, and exports to safetensors with equal outputs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import cmde
+from cmde.errors import ConfigError
+from cmde.models import DepthAnything
+from cmde.models.finetune import LoraSettings, apply_finetune, merge_lora, trainable_parameters
+
+pytest.importorskip("peft")  # the lora extra (in dev)
+ROOT = Path(__file__).resolve().parents[1]
+UNUSED = "depth_head.scratch.refinenet4.resConfUnit1."  # kept for strict loading of official files, never run
+
+
+def backward(model: DepthAnything) -> set[str]:
+    """The parameters that receive a gradient from one training step's losses (depth + head)."""
+    out = model(torch.rand(2, 3, 56, 70, generator=torch.Generator().manual_seed(0)))
+    (out["depth"].mean() + out["confidence_logits"].mean()).backward()
+    return {n for n, p in model.named_parameters() if p.grad is not None}
+
+
+def trainable(model: DepthAnything) -> set[str]:
+    return {n for n, p in model.named_parameters() if p.requires_grad and not n.startswith(UNUSED)}
+
+
+def test_lora_trains_adapters_decoder_and_head_only():
+    torch.manual_seed(0)
+    model = apply_finetune(DepthAnything("tiny", confidence_head=True), "lora", LoraSettings(rank=4))
+    graded = backward(model)
+    assert graded == trainable(model)
+    encoder = {n for n in graded if n.startswith("pretrained.")}
+    assert encoder and all(".lora_A." in n or ".lora_B." in n for n in encoder)
+    assert len(encoder) == 4 * 4 * 2  # 4 blocks × (qkv, proj, fc1, fc2) × (A, B)
+    everything_else = {n for n, _ in model.named_parameters() if not n.startswith(("pretrained.", UNUSED))}
+    assert everything_else <= graded  # decoder and confidence head train fully
+    count, total = trainable_parameters(model)
+    assert count == sum(p.numel() for n, p in model.named_parameters() if p.requires_grad) and count < total
+
+
+def test_frozen_encoder_trains_decoder_and_head():
+    model = apply_finetune(DepthAnything("tiny", confidence_head=True), "frozen_encoder")
+    graded = backward(model)
+    assert graded == trainable(model) == {n for n, _ in model.named_parameters()
+                                          if not n.startswith(("pretrained.", UNUSED))}
+
+
+def test_merged_model_equals_the_adapted_one():
+    torch.manual_seed(0)
+    model = apply_finetune(DepthAnything("tiny", confidence_head=True, output="metric"), "lora",
+                           LoraSettings(rank=4, alpha=8.0, target_modules=["attn.qkv", "mlp.fc2"])).eval()
+    with torch.no_grad():  # B starts at zero (the adapters start as the identity); make them matter
+        for name, p in model.named_parameters():
+            if ".lora_B." in name:
+                p.normal_(0, 0.05)
+    x = torch.rand(2, 3, 70, 56, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        adapted = model(x)
+        plain = DepthAnything("tiny", confidence_head=True, output="metric").eval()
+        assert (plain(x)["depth"] - adapted["depth"]).abs().max() > 1e-3  # the adapters change the output
+        merge_lora(model)
+        merged = model(x)
+    assert set(model.state_dict()) == set(plain.state_dict())  # a plain model's keys again
+    for key in ("depth", "confidence"):
+        torch.testing.assert_close(merged[key], adapted[key], rtol=1e-5, atol=1e-5)
+
+
+def test_bad_lora_settings_name_the_key():
+    with pytest.raises(ConfigError, match="rank"):
+        LoraSettings(rank=0)
+    with pytest.raises(ConfigError, match=r"target_modules=\['attn.q'\]: no module of the encoder matches"):
+        apply_finetune(DepthAnything("tiny"), "lora", LoraSettings(target_modules=["attn.q"]))
+
+
+def test_lora_smoke_run_loads_predicts_and_exports(tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "experiment=smoke", f"paths.log_dir={tmp_path}",
+                           "trainer.enable_progress_bar=false", "trainer.max_epochs=1", "model.finetune=lora",
+                           "model.lora.rank=4"], capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (run,) = (tmp_path / "train" / "runs").iterdir()
+    ckpt = Path(json.loads((run / "metrics.json").read_text())["checkpoint"])
+    saved = torch.load(ckpt, map_location="cpu", weights_only=True)
+    assert saved["hyper_parameters"]["finetune"] == "lora" and saved["hyper_parameters"]["lora"]["rank"] == 4
+    assert any(".lora_A.default." in k for k in saved["state_dict"])
+
+    from cmde.losses import ConfidenceAwareLoss
+    from cmde.module import DepthModule
+
+    module = DepthModule.load_from_checkpoint(ckpt, loss=ConfidenceAwareLoss(), weights_only=True).eval()  # strict
+    model = cmde.load(ckpt)  # merged
+    assert not any(".lora_" in k for k in model.net.state_dict())
+    x = torch.rand(1, 3, 98, 126, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        unmerged = module(x)
+        merged = model.net(x)
+    torch.testing.assert_close(merged["depth"], unmerged["depth"], rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(merged["confidence"], unmerged["confidence"], rtol=1e-5, atol=1e-5)
+
+    out = tmp_path / "lora.safetensors"
+    export = subprocess.run([sys.executable, "-m", "cmde.export", f"ckpt={ckpt}", "format=safetensors", f"out={out}",
+                             f"paths.log_dir={tmp_path / 'logs'}"], capture_output=True, text=True, timeout=600,
+                            cwd=tmp_path)
+    assert export.returncode == 0, export.stderr[-3000:]
+    rgb = (np.random.default_rng(0).random((98, 126, 3)) * 255).astype(np.uint8)
+    for a, b in zip(model.predict(rgb), cmde.load(out).predict(rgb)):
+        np.testing.assert_array_equal(a, b)

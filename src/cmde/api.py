@@ -110,7 +110,18 @@ def export_metadata(path: Path) -> dict:
 
 
 def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Predictor:
-    """The model at ``path`` ready to predict on ``device`` (module docstring)."""
+    """The model at ``path`` ready to predict on ``device`` (module docstring).
+
+    >>> import tempfile, numpy as np, cmde
+    >>> from cmde.export import export_safetensors
+    >>> tiny = Predictor(DepthAnything("tiny", confidence_head=True).eval(), True, None, torch.device("cpu"), "tiny")
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     _ = export_safetensors(tiny, Path(folder) / "tiny.safetensors")
+    ...     model = cmde.load(Path(folder) / "tiny.safetensors")
+    ...     depth_mm, confidence = model.predict(np.zeros((100, 130, 3), np.uint8))
+    >>> depth_mm.shape, confidence.shape, bool((depth_mm > 0).all() and (confidence < 1).all())
+    ((100, 130), (100, 130), True)
+    """
     device = torch.device(device)
     local = None if is_hub_name(path) else Path(path)
     meta = {}

@@ -1,11 +1,14 @@
 """What ``model.finetune`` costs: trainable parameters, peak memory and time of a training step.
 
     python benchmarks/bench_finetune.py [--out benchmarks/results/finetune.json] [--encoder vitb]
-        [--size 518] [--batch 2] [--steps 3] [--modes full lora frozen_encoder]
+        [--size 518] [--batch 2] [--steps 3]
+        [--modes full lora frozen_encoder lora+decoder full+checkpointing lora+checkpointing]
 
 Per mode, in a fresh process (so each peak is its own): DAv1 (``--encoder``, random weights, the
 confidence head, metric output) at ``--size``² with batch ``--batch``, the default LoRA settings
-(``LoraSettings``: rank 8, alpha 16 on attn.qkv/attn.proj/mlp.fc1/mlp.fc2); one warm-up step
+(``LoraSettings``: rank 8, alpha 16 on attn.qkv/attn.proj/mlp.fc1/mlp.fc2); a mode is a
+``model.finetune`` value, with ``+decoder`` for ``model.lora.decoder=true`` and
+``+checkpointing`` for ``model.grad_checkpointing=true``; one warm-up step
 (it allocates AdamW's state) and ``--steps`` timed steps of forward + loss + backward + AdamW on
 the CPU. The loss is the paper's on a random target (SiLog + gradient + smoothness weighted by a
 random P_c, and the head's BCE), as :class:`cmde.losses.ConfidenceAwareLoss` computes it.
@@ -42,9 +45,11 @@ def measure(mode: str, encoder: str, size: int, batch: int, steps: int) -> dict:
     from cmde.models import DepthAnything
     from cmde.models.finetune import LoraSettings, apply_finetune, trainable_parameters
 
+    finetune, *options = mode.split("+")
     torch.manual_seed(0)
-    model = apply_finetune(DepthAnything(encoder, confidence_head=True, output="metric", max_depth=200.0), mode,
-                           LoraSettings()).train()
+    model = apply_finetune(DepthAnything(encoder, confidence_head=True, output="metric", max_depth=200.0), finetune,
+                           LoraSettings(decoder="decoder" in options)).train()
+    model.pretrained.set_grad_checkpointing("checkpointing" in options)
     trainable, total = trainable_parameters(model)
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
     loss_fn = ConfidenceAwareLoss()
@@ -77,7 +82,8 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=518)
     parser.add_argument("--batch", type=int, default=2)
     parser.add_argument("--steps", type=int, default=3)
-    parser.add_argument("--modes", nargs="+", default=["full", "lora", "frozen_encoder"])
+    parser.add_argument("--modes", nargs="+", default=["full", "lora", "frozen_encoder", "lora+decoder",
+                                                       "full+checkpointing", "lora+checkpointing"])
     parser.add_argument("--one", help=argparse.SUPPRESS)  # the child process: one mode, JSON on stdout
     args = parser.parse_args()
     if args.one:
@@ -92,7 +98,7 @@ def main() -> None:
                               capture_output=True, text=True, check=True)
         rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
         r = rows[-1]
-        print(f"{mode:15s} trainable {r['trainable_params'] / 1e6:7.2f} M / {r['total_params'] / 1e6:.2f} M "
+        print(f"{mode:20s} trainable {r['trainable_params'] / 1e6:7.2f} M / {r['total_params'] / 1e6:.2f} M "
               f"({100 * r['trainable_share']:.1f} %), peak RSS {r['peak_rss_mb']:.0f} MB (step +{r['step_memory_mb']:.0f} "
               f"MB), step {r['step_s_median']:.2f} s")
     result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__,

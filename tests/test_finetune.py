@@ -55,10 +55,40 @@ def test_frozen_encoder_trains_decoder_and_head():
                                           if not n.startswith(("pretrained.", UNUSED))}
 
 
+def test_decoder_adapters_leave_the_fewest_parameters_training():
+    torch.manual_seed(0)
+    model = apply_finetune(DepthAnything("tiny", confidence_head=True), "lora", LoraSettings(rank=2, decoder=True))
+    graded = backward(model)
+    assert graded == trainable(model)
+    full = {n for n in graded if ".lora_" not in n}  # what trains fully
+    assert {n.split(".weight")[0].split(".bias")[0] for n in full} == {
+        "depth_head.resize_layers.0", "depth_head.resize_layers.1", "depth_head.scratch.output_conv1",
+        "depth_head.scratch.output_conv2.0", "depth_head.scratch.output_conv2.2", "confidence_head.conv1",
+        "confidence_head.conv2"}
+    assert any(n.startswith("depth_head.scratch.refinenet1.resConfUnit2.conv1.lora_A") for n in graded)
+
+
+def test_gradient_checkpointing_gives_the_same_gradients():
+    grads = []
+    for checkpointing in (False, True):
+        torch.manual_seed(0)
+        model = apply_finetune(DepthAnything("tiny", confidence_head=True), "lora", LoraSettings(rank=2))
+        with torch.no_grad():
+            for name, p in model.named_parameters():
+                if ".lora_B." in name:
+                    p.normal_(0, 0.05)
+        model.pretrained.set_grad_checkpointing(checkpointing)
+        backward(model)
+        grads.append({n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys()
+    for name in grads[0]:
+        torch.testing.assert_close(grads[1][name], grads[0][name], rtol=1e-5, atol=1e-7)
+
+
 def test_merged_model_equals_the_adapted_one():
     torch.manual_seed(0)
     model = apply_finetune(DepthAnything("tiny", confidence_head=True, output="metric"), "lora",
-                           LoraSettings(rank=4, alpha=8.0, target_modules=["attn.qkv", "mlp.fc2"])).eval()
+                           LoraSettings(rank=4, alpha=8.0, target_modules=["attn.qkv", "mlp.fc2"], decoder=True)).eval()
     with torch.no_grad():  # B starts at zero (the adapters start as the identity); make them matter
         for name, p in model.named_parameters():
             if ".lora_B." in name:

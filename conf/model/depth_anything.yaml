@@ -16,6 +16,8 @@ lora:                  # with finetune=lora (peft): W x + alpha/rank · B A x in
   alpha: 16.0
   dropout: 0.0
   target_modules: [attn.qkv, attn.proj, mlp.fc1, mlp.fc2]
+  decoder: false       # true: adapters in the decoder's convolutions too (fewest trainable parameters)
+grad_checkpointing: false  # recompute encoder activations in the backward pass: less memory, slower, same weights
 lr: 3.0e-4             # from scratch on CPU; the paper fine-tunes at 1e-5 (experiment=paper)
 weight_decay: 0.01
 pct_start: 0.01        # OneCycleLR: linear warm-up over the first 1% of steps

@@ -196,7 +196,9 @@ class DepthModule(L.LightningModule):
     ``version`` (1 / 2) and ``position_rule`` left ``None`` follow what the pretrained file
     declares (else V1, DINOv2's rule) and are recorded resolved. ``finetune`` (full | lora |
     frozen_encoder) and ``lora`` (:class:`~cmde.models.finetune.LoraSettings`) set what trains;
-    only trainable parameters reach the optimiser. ``loss`` is a :class:`ConfidenceAwareLoss`;
+    only trainable parameters reach the optimiser. ``grad_checkpointing`` recomputes each encoder
+    block's activations in the backward pass instead of keeping them (timm's): less memory, the
+    same weights, a slower step. ``loss`` is a :class:`ConfidenceAwareLoss`;
     metrics use the dataset's ``depth_range`` (mm) and ``alignment`` (median / scale_shift /
     none); AdamW + OneCycleLR (``pct_start`` linear warm-up, stepped per optimizer step over
     ``trainer.estimated_stepping_batches``). ``fit_metrics`` (``depth`` | ``all``): what the
@@ -211,7 +213,7 @@ class DepthModule(L.LightningModule):
                  output: Output = "metric", max_depth: PositiveFloat = 200.0, depth_range: DepthRange = (1.0, 200.0),
                  alignment: Alignment = "median", pretrained: str | None = None, version: Literal[1, 2] | None = None,
                  position_rule: PositionRule | None = None, finetune: Finetune = "full",
-                 lora: Annotated[dict, KwargsOf(LoraSettings)] | None = None,
+                 lora: Annotated[dict, KwargsOf(LoraSettings)] | None = None, grad_checkpointing: bool = False,
                  lr: PositiveFloat = 1e-5, weight_decay: NonNegative = 0.01,
                  pct_start: Annotated[float, Range(0, 1, lo_open=True, hi_open=True)] = 0.01, panels: Count = 4,
                  compile: bool = False, channels_last: bool = False, fit_metrics: FitMetrics = "depth",
@@ -231,6 +233,7 @@ class DepthModule(L.LightningModule):
                                      version=version or 1, position_rule=position_rule or "dinov2")
         self.hparams.version, self.hparams.position_rule = self.net.version, self.net.pretrained.position_rule
         apply_finetune(self.net, finetune, lora_settings)
+        self.net.pretrained.set_grad_checkpointing(grad_checkpointing)
         if self.net.confidence_head is not None:
             self.net.confidence_head.detach = bool(ch_detach)
         if channels_last:

@@ -5,7 +5,10 @@ low-rank adapters (Hu et al. 2022, through ``peft``) to the projections named in
 :class:`LoraSettings` inside every transformer block: ``W x`` becomes ``W x + (alpha / rank)·B A x``
 with ``A`` (rank × in) and ``B`` (out × rank, starting at zero, so training starts from the loaded
 model's output). ``"frozen_encoder"`` freezes the encoder. In every mode the DPT decoder and the
-confidence head train fully.
+confidence head train fully — except with ``lora.decoder``, which also freezes the decoder's
+convolutions behind adapters of the same rank and keeps only its two transposed convolutions
+(which peft cannot adapt), its output convolutions (the metric head) and the confidence head
+training fully: the smallest trainable set, for when even the decoder (11 % of DAv1-B) is too much.
 
 The adapters live inside the encoder's modules (``….attn.qkv.base_layer.weight``,
 ``….attn.qkv.lora_A.default.weight``), so a LoRA run's checkpoints hold them and resume exactly;
@@ -31,12 +34,14 @@ Finetune = Literal["full", "lora", "frozen_encoder"]
 @dataclass
 class LoraSettings:
     """``model.lora``: the adapters' rank, scale ``alpha`` (the update is ``alpha / rank · BA``),
-    dropout on their input, and the projections of each block they adapt (timm's names)."""
+    dropout on their input, the projections of each block they adapt (timm's names), and whether
+    the decoder's convolutions get adapters too (module docstring)."""
 
     rank: PositiveInt = 8
     alpha: PositiveFloat = 16.0
     dropout: Probability = 0.0
     target_modules: list[str] = field(default_factory=lambda: ["attn.qkv", "attn.proj", "mlp.fc1", "mlp.fc2"])
+    decoder: bool = False
 
     def __post_init__(self):
         check_fields(self)
@@ -57,6 +62,12 @@ class LoraSettings:
         return r"blocks\.\d+\.(?:" + "|".join(re.escape(m) for m in self.target_modules) + ")"
 
 
+#: the decoder's convolutions ``lora.decoder`` adapts (inside ``depth_head``)
+DECODER_PATTERN = r"projects\.\d|resize_layers\.3|scratch\.layer\d_rn|scratch\.refinenet\d\.(?:resConfUnit\d\.conv\d|out_conv)"
+#: the decoder's modules that train fully beside its adapters
+DECODER_TRAINED = ("resize_layers.0", "resize_layers.1", "scratch.output_conv1", "scratch.output_conv2")
+
+
 def apply_finetune(model: nn.Module, mode: Finetune, lora: LoraSettings | None = None) -> nn.Module:
     """Set what trains in a :class:`~cmde.models.depth_anything.DepthAnything` (in place)."""
     if mode == "frozen_encoder":
@@ -75,6 +86,11 @@ def apply_finetune(model: nn.Module, mode: Finetune, lora: LoraSettings | None =
             raise ConfigError(f"model.lora.target_modules={lora.target_modules}: no module of the encoder matches "
                               f"(each block has attn.qkv, attn.proj, mlp.fc1, mlp.fc2)")
         inject_adapter_in_model(config, encoder)  # freezes the rest of the encoder
+        if lora.decoder:
+            inject_adapter_in_model(LoraConfig(r=lora.rank, lora_alpha=lora.alpha, lora_dropout=lora.dropout,
+                                               target_modules=DECODER_PATTERN), model.depth_head)
+            for name in DECODER_TRAINED:
+                model.depth_head.get_submodule(name).requires_grad_(True)
     return model
 
 

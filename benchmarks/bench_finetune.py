@@ -13,7 +13,12 @@ confidence head, metric output) at ``--size``² with batch ``--batch``, the defa
 the CPU. The loss is the paper's on a random target (SiLog + gradient + smoothness weighted by a
 random P_c, and the head's BCE), as :class:`cmde.losses.ConfidenceAwareLoss` computes it.
 Memory is the process's peak resident set (``ru_maxrss``) and its growth over the model's own
-footprint after it was built: the step's activations, gradients and optimiser state.
+footprint after it was built: the step's activations, gradients and optimiser state. The
+children run with ``MALLOC_MMAP_THRESHOLD_=131072``: every block of 128 KiB or more (every
+tensor that matters) is mapped on allocation and unmapped when freed, so the resident set
+follows the live tensors as a GPU allocator's ``max_memory_allocated`` would, instead of glibc's
+high-water mark of reused heap (with the default, dynamic threshold, blocks up to 32 MiB stay in
+the heap and every mode peaks alike).
 """
 
 from __future__ import annotations
@@ -95,7 +100,8 @@ def main() -> None:
     for mode in args.modes:
         proc = subprocess.run([sys.executable, __file__, "--one", mode, "--encoder", args.encoder, "--size",
                                str(args.size), "--batch", str(args.batch), "--steps", str(args.steps)],
-                              capture_output=True, text=True, check=True)
+                              capture_output=True, text=True, check=True,
+                              env={**os.environ, "MALLOC_MMAP_THRESHOLD_": "131072"})
         rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
         r = rows[-1]
         print(f"{mode:20s} trainable {r['trainable_params'] / 1e6:7.2f} M / {r['total_params'] / 1e6:.2f} M "
@@ -104,6 +110,7 @@ def main() -> None:
     result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__,
                           "threads": torch.get_num_threads()},
               "encoder": args.encoder, "input": [args.batch, 3, args.size, args.size], "steps": args.steps,
+              "malloc_mmap_threshold": 131072,
               "results": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))

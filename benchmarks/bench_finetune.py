@@ -13,12 +13,13 @@ confidence head, metric output) at ``--size``² with batch ``--batch``, the defa
 the CPU. The loss is the paper's on a random target (SiLog + gradient + smoothness weighted by a
 random P_c, and the head's BCE), as :class:`cmde.losses.ConfidenceAwareLoss` computes it.
 Memory is the process's peak resident set (``ru_maxrss``) and its growth over the model's own
-footprint after it was built: the step's activations, gradients and optimiser state. The
-children run with ``MALLOC_MMAP_THRESHOLD_=131072``: every block of 128 KiB or more (every
+footprint after it was built: the step's activations, gradients and optimiser state, measured
+in a second child (warm-up + one step) run with ``MALLOC_MMAP_THRESHOLD_=131072``: every block of 128 KiB or more (every
 tensor that matters) is mapped on allocation and unmapped when freed, so the resident set
 follows the live tensors as a GPU allocator's ``max_memory_allocated`` would, instead of glibc's
 high-water mark of reused heap (with the default, dynamic threshold, blocks up to 32 MiB stay in
-the heap and every mode peaks alike).
+the heap and every mode peaks alike). Times come from the first child, with the default
+allocator (mapping every block makes a step up to 3× slower).
 """
 
 from __future__ import annotations
@@ -98,12 +99,17 @@ def main() -> None:
 
     rows = []
     for mode in args.modes:
-        proc = subprocess.run([sys.executable, __file__, "--one", mode, "--encoder", args.encoder, "--size",
-                               str(args.size), "--batch", str(args.batch), "--steps", str(args.steps)],
-                              capture_output=True, text=True, check=True,
-                              env={**os.environ, "MALLOC_MMAP_THRESHOLD_": "131072"})
-        rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
-        r = rows[-1]
+        def child(steps: int, env: dict) -> dict:
+            proc = subprocess.run([sys.executable, __file__, "--one", mode, "--encoder", args.encoder, "--size",
+                                   str(args.size), "--batch", str(args.batch), "--steps", str(steps)],
+                                  capture_output=True, text=True, check=True, env={**os.environ, **env})
+            return json.loads(proc.stdout.strip().splitlines()[-1])
+
+        timed = child(args.steps, {})
+        memory = child(1, {"MALLOC_MMAP_THRESHOLD_": "131072"})
+        r = timed | {k: memory[k] for k in ("model_rss_mb", "peak_rss_mb", "step_memory_mb")}
+        r["default_malloc_peak_rss_mb"] = timed["peak_rss_mb"]
+        rows.append(r)
         print(f"{mode:20s} trainable {r['trainable_params'] / 1e6:7.2f} M / {r['total_params'] / 1e6:.2f} M "
               f"({100 * r['trainable_share']:.1f} %), peak RSS {r['peak_rss_mb']:.0f} MB (step +{r['step_memory_mb']:.0f} "
               f"MB), step {r['step_s_median']:.2f} s")

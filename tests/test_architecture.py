@@ -21,7 +21,7 @@ PACKAGE = SRC / "cmde"
 # itself is only the package's __init__, so that a new module must be placed here explicitly)
 LAYERS = [
     ("foundations", ["cmde.errors", "cmde.schema", "cmde.allocator", "cmde.config", "cmde.resume", "cmde.optim",
-                     "cmde.geometry", "cmde.label_confidence", "cmde.files"]),
+                     "cmde.geometry", "cmde.label_confidence", "cmde.files", "cmde.video"]),
     ("data readers", ["cmde.data", "cmde.synth"]),
     ("stereo matchers, depth models", ["cmde.stereo", "cmde.models"]),
     ("losses, metrics", ["cmde.losses", "cmde.metrics"]),

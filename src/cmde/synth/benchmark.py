@@ -88,6 +88,26 @@ def frame_name(index: int) -> str:
     return f"{index:06d}"
 
 
+def tissue_motions(root: str | Path, sequence: str) -> np.ndarray:
+    """The true motion of the tissue between adjacent frames of ``sequence`` in the benchmark at
+    ``root``: (frames − 1) × 4 × 4 rigid transforms from frame t's camera coordinates to frame
+    t + 1's. The camera is still and the tissue translates (drift and breathing,
+    :meth:`cmde.synth.scene.Sequence.state`), so each is a translation; recomputed from the
+    generator's config in ``benchmark.json``. Instruments move on their own (not described here)."""
+    root = Path(root)
+    recorded = files.read_json(root / "benchmark.json")
+    if recorded.get("generator_version") != GENERATOR_VERSION:
+        raise DataError(f"'{root / 'benchmark.json'}': generator version {recorded.get('generator_version')}, "
+                        f"this code knows the motion of version {GENERATOR_VERSION}")
+    cfg = SynthConfig.from_dict(recorded["config"])
+    index = int(sequence.removeprefix("seq_"))
+    seq = sample_sequence(cfg.seed, index, cfg.width, cfg.height, cfg.depth_range, cfg.max_instruments)
+    shifts = np.stack([seq.state(t).shift for t in range(cfg.frames)])
+    motions = np.tile(np.eye(4), (cfg.frames - 1, 1, 1))
+    motions[:, :3, 3] = shifts[1:] - shifts[:-1]
+    return motions
+
+
 def _point_list(uv: np.ndarray, visible: np.ndarray) -> list:
     return [[float(u), float(v)] if ok else None for (u, v), ok in zip(uv, visible)]
 

@@ -1,0 +1,121 @@
+"""Depth as video: optical flow between frames, flicker without ground truth, and an online
+stabiliser.
+
+**Flow.** OpenCV's DIS optical flow (Kroeger et al. 2016) in both directions between adjacent
+grey frames; a pixel of the current frame is *consistent* when the backward flow to the previous
+frame and the forward flow from where it lands cancel (``|b + f(x + b)|² < 0.01 (|b|² + |f|²) + 0.5``
+px², the forward–backward check of Sundaram et al. 2010) and it lands inside the image.
+Disoccluded pixels and pixels on moving boundaries fail the check.
+
+**Flicker** of frame t: the mean relative change ``|d_t − w(d_{t−1})| / d_t`` (× 100, %) over its
+consistent pixels, where ``w`` warps the previous prediction into the current frame along the
+flow. It needs no ground truth, so it works on a user's own video; a still video gives 0, and a
+prediction that follows the scene exactly gives ≈ 0.
+
+**Stabiliser** (:class:`Stabiliser`, ``cmde.predict temporal=true``): online (frame t sees only
+frames ≤ t). Its state is a depth map S and a weight W. At each frame the new prediction d is
+first scaled to the state by the median of ``w(S) / d`` over consistent pixels (one scale for the
+whole sequence: the first frame's), then fused per pixel ``(c·d + m·w(W)·w(S)) / (c + m·w(W))``
+with c the model's confidence P̂ (1 without a head), m the ``memory`` (the past's weight decays
+by it each frame) and w(W) = 0 where the flow is inconsistent: a confident pixel keeps its own
+value, an unsure one borrows from the past, a disoccluded one takes none. P̂ is fused with the same
+weights. The first frame passes through unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+FB_RELATIVE, FB_ABSOLUTE = 0.01, 0.5  # forward–backward check: |b + f|² < 0.01 (|b|² + |f|²) + 0.5 px²
+
+
+def grey(rgb: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
+
+
+@dataclass
+class Flow:
+    """Backward flow of the current frame (where each pixel was in the previous one) and its check."""
+
+    map_x: np.ndarray  # float32 H×W: x in the previous frame
+    map_y: np.ndarray
+    consistent: np.ndarray  # bool H×W
+
+    def warp(self, previous: np.ndarray) -> np.ndarray:
+        """A map of the previous frame seen from the current one (bilinear)."""
+        return cv2.remap(previous.astype(np.float32), self.map_x, self.map_y, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+
+
+class FlowEstimator:
+    """DIS optical flow (``preset``: ultrafast | fast | medium) with the forward–backward check."""
+
+    PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+               "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+
+    def __init__(self, preset: str = "fast"):
+        self.dis = cv2.DISOpticalFlow_create(self.PRESETS[preset])
+
+    def __call__(self, previous: np.ndarray, current: np.ndarray) -> Flow:
+        """Flow between two grey uint8 frames of one size."""
+        h, w = current.shape
+        backward = self.dis.calc(current, previous, None)  # current → previous
+        forward = self.dis.calc(previous, current, None)  # previous → current
+        xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        map_x, map_y = xs + backward[..., 0], ys + backward[..., 1]
+        back_again = cv2.remap(forward, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        loop = ((backward + back_again) ** 2).sum(-1)
+        bound = FB_RELATIVE * ((backward**2).sum(-1) + (back_again**2).sum(-1)) + FB_ABSOLUTE
+        inside = (map_x >= 0) & (map_x <= w - 1) & (map_y >= 0) & (map_y <= h - 1)
+        return Flow(map_x, map_y, (loop < bound) & inside)
+
+
+def flicker(current: np.ndarray, previous: np.ndarray, flow: Flow) -> float:
+    """Mean relative change (%) of a positive map (depth, or a relative model's inverse depth)
+    from the previous frame to the current one over the flow's consistent pixels (NaN: none)."""
+    warped = flow.warp(previous)
+    keep = flow.consistent & (current > 0) & (warped > 0)
+    if not keep.any():
+        return float("nan")
+    return float(100.0 * np.mean(np.abs(current[keep] - warped[keep]) / current[keep]))
+
+
+@dataclass
+class Stabiliser:
+    """The online fusion of the module docstring; call it once per frame, in order."""
+
+    memory: float = 0.7
+    preset: str = "fast"
+    flow: FlowEstimator = field(init=False)
+    _grey: np.ndarray | None = field(default=None, init=False)
+    _depth: np.ndarray | None = field(default=None, init=False)
+    _confidence: np.ndarray | None = field(default=None, init=False)
+    _weight: np.ndarray | None = field(default=None, init=False)
+
+    def __post_init__(self):
+        if not 0 <= self.memory < 1:
+            raise ValueError(f"memory={self.memory}: expected a number in [0, 1)")
+        self.flow = FlowEstimator(self.preset)
+
+    def __call__(self, rgb: np.ndarray, depth: np.ndarray,
+                 confidence: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None, Flow | None]:
+        """(stabilised depth, stabilised confidence, the flow from the previous frame) of one frame."""
+        g = grey(rgb)
+        c = np.ones_like(depth, dtype=np.float32) if confidence is None else confidence.astype(np.float32)
+        if self._grey is None or self._grey.shape != g.shape:  # the first frame (or a new size): as it is
+            self._grey, self._depth, self._confidence, self._weight = g, depth.astype(np.float32), c, c
+            return depth, confidence, None
+        flow = self.flow(self._grey, g)
+        past = flow.warp(self._depth)
+        past_weight = np.where(flow.consistent, self.memory * flow.warp(self._weight), 0.0).astype(np.float32)
+        keep = flow.consistent & (depth > 0) & (past > 0)
+        scale = float(np.median(past[keep] / depth[keep])) if keep.any() else 1.0
+        d = depth.astype(np.float32) * scale
+        total = c + past_weight
+        fused = (c * d + past_weight * past) / np.maximum(total, 1e-6)
+        fused_confidence = (c * c + past_weight * flow.warp(self._confidence)) / np.maximum(total, 1e-6)
+        self._grey, self._depth, self._confidence, self._weight = g, fused, fused_confidence, total
+        return fused, None if confidence is None else fused_confidence, flow

@@ -27,7 +27,7 @@ LAYERS = [
     ("losses, metrics", ["cmde.losses", "cmde.metrics"]),
     ("LightningModules", ["cmde.module", "cmde.calibrate"]),
     ("builder", ["cmde.prepare"]),
-    ("Python API", ["cmde.api"]),
+    ("Python API", ["cmde.api", "cmde.sequences"]),
     ("entry points", ["cmde.train", "cmde.evaluate", "cmde.confidence", "cmde.synth.__main__", "cmde.stereo.train",
                       "cmde.data.check", "cmde.report", "cmde.predict", "cmde.export", "cmde.label_quality",
                       "cmde.config_keys"]),

@@ -61,10 +61,14 @@ def test_a_video_gives_every_frame_and_a_side_by_side_mp4(smoke_checkpoints, lef
     assert len(decoded) == 7
     proc = subprocess.run([sys.executable, "-m", "cmde.predict", f"ckpt={smoke_checkpoints[True]}",
                            f"input={tmp_path / 'clip.mp4'}", f"out={tmp_path / 'out'}", "batch_size=3",
-                           f"paths.log_dir={tmp_path / 'logs'}"], capture_output=True, text=True, timeout=600)
+                           "temporal=false", f"paths.log_dir={tmp_path / 'logs'}"],
+                          capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = tmp_path / "out"
     assert "7 frame(s) at" in proc.stdout and f"(video: {out / 'clip.mp4'})" in proc.stdout
+    report = json.loads((out / "predict.json").read_text())
+    assert report["frames"] == 7 and report["temporal"] is False and len(report["flicker"]["per_frame"]) == 6
+    assert f"flicker: {report['flicker']['mean']:.2f} %" in proc.stdout and (out / "flicker.png").stat().st_size > 0
     names = [f"{i:06d}.png" for i in range(7)]
     for folder in ("depth", "depth_color", "confidence", "overlay"):
         assert sorted(p.name for p in (out / folder).iterdir()) == names
@@ -79,6 +83,21 @@ def test_a_video_gives_every_frame_and_a_side_by_side_mp4(smoke_checkpoints, lef
         conf = cv2.imread(str(out / "confidence" / names[i]), cv2.IMREAD_UNCHANGED)
         assert conf.dtype == np.uint8
         np.testing.assert_allclose(conf / 255.0, ref["confidence"], atol=0.5 / 255 + 1e-3)
+
+
+def test_a_stabilised_video_passes_its_first_frame_through_and_flickers_less(smoke_checkpoints, lefts, tmp_path):
+    write_video(tmp_path / "clip.mp4", lefts)
+    runs = {}
+    for temporal in ("false", "true"):
+        result = predict(smoke_checkpoints[True], tmp_path / "clip.mp4", tmp_path / temporal, batch_size=4,
+                         temporal=temporal == "true")
+        runs[temporal] = result
+    assert runs["true"]["temporal"] and not runs["false"]["temporal"]
+    first = [cv2.imread(str(tmp_path / t / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED) for t in ("false", "true")]
+    np.testing.assert_array_equal(first[0], first[1])
+    later = [cv2.imread(str(tmp_path / t / "depth" / "000005.png"), cv2.IMREAD_UNCHANGED) for t in ("false", "true")]
+    assert not np.array_equal(later[0], later[1])
+    assert runs["true"]["flicker"]["mean"] < runs["false"]["flicker"]["mean"]
 
 
 def test_a_folder_of_two_sizes_without_confidence_head(smoke_checkpoints, lefts, tmp_path):

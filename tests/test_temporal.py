@@ -150,3 +150,17 @@ def test_the_stabiliser_is_causal_and_passes_the_first_frame_through():
         np.testing.assert_array_equal(changed[t][0], out[t][0])
     assert not np.array_equal(changed[2][0], out[2][0])
     assert np.abs(out[1][0] - depth[1]).max() > 0  # the second frame borrows from the first
+
+
+def test_video_metrics_of_a_model_on_the_benchmark(benchmark):
+    from cmde.api import Predictor
+    from cmde.models import DepthAnything
+    from cmde.sequences import video_metrics
+
+    torch.manual_seed(0)
+    model = Predictor(DepthAnything("tiny", confidence_head=True).eval(), True, None, torch.device("cpu"), "tiny")
+    raw, steady = video_metrics(model, benchmark, "test"), video_metrics(model, benchmark, "test", temporal=True)
+    for result in (raw, steady):
+        assert set(result) == {"tae", "flicker", "frames_per_s", "true/are", "true/delta1", "ch/temporal_change"}
+        assert all(np.isfinite(v) and v >= 0 for v in result.values())
+    assert steady["flicker"] <= raw["flicker"]  # fused along the flow it is measured along

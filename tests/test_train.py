@@ -53,6 +53,9 @@ def test_smoke_run_writes_metrics_and_tensorboard(tmp_path):
         assert 0 <= metrics["val"][key] < float("inf")
     assert 0 < metrics["val"]["val/delta1"] <= 1
     assert "test/true/are" in metrics["test"]
+    # the test sequences in order: temporal consistency against the generator's motion
+    assert {"test/tae", "test/flicker", "test/ch/temporal_change"} <= set(metrics["test"])
+    assert metrics["test"]["test/tae"] > 0
     # the last weights are tested too (depth metrics only), beside the best checkpoint
     assert {"test_last/are", "test_last/true/are", "test_last/true/clean/are", "test_last/kp_mae"} <= set(
         metrics["test_last"])

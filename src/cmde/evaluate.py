@@ -28,14 +28,17 @@ from omegaconf import DictConfig
 
 from cmde import files
 from cmde.config import Paths, hydra_main, to_dict
-from cmde.api import load
+from cmde.api import Predictor, load
 from cmde.errors import DataError
 from cmde.metrics.depth import Alignment
 from cmde.schema import KwargsOf, Unchecked, check
+from cmde.sequences import has_motion, video_metrics
 from cmde.train import TrainConfig
 
 COLUMNS = ("are", "delta1", "true/are", "true/delta1", "kp_mae", "kp_acc2mm", "ch/ause_abs_rel", "ch/aurg_abs_rel",
            "ch/ece", "ch/spearman", "ensemble/ause_abs_rel", "ensemble/ece")
+VIDEO_COLUMNS = ("tae", "flicker", "ch/temporal_change", "stabilised/tae", "stabilised/flicker",
+                 "stabilised/ch/temporal_change", "stabilised/true/are")
 DEFAULT_DATASETS = ["synthetic"]  # as in conf/evaluate.yaml
 PASSED_ON = ("paths.", "confidence.", "data.", "ensemble")  # overrides that also shape each dataset
 
@@ -86,12 +89,18 @@ def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, 
         metrics = trainer.test(module, datamodule=instantiate(cfg.data), verbose=False)[0]
         row = {"dataset": name, "alignment": alignment, "depth_range_mm": f"{lo:g}-{hi:g}"}
         row |= {c: float(metrics[f"test/{c}"]) for c in COLUMNS if f"test/{c}" in metrics}
+        root = cfg.data.get("root")
+        if root and has_motion(root):  # the synthetic benchmark: its test sequences in order, raw and stabilised
+            video = Predictor(net.eval(), True, None, next(net.parameters()).device, ckpt)
+            raw, steady = video_metrics(video, root, "test"), video_metrics(video, root, "test", temporal=True)
+            row |= {c: v for c, v in raw.items() if c in VIDEO_COLUMNS}
+            row |= {f"stabilised/{c}": v for c, v in steady.items() if f"stabilised/{c}" in VIDEO_COLUMNS}
         rows.append(row)
     return rows
 
 
 def write_table(rows: list[dict], out_dir: Path, ckpt: str) -> None:
-    columns = ["dataset", "alignment", "depth_range_mm", *[c for c in COLUMNS if any(c in r for r in rows)]]
+    columns = ["dataset", "alignment", "depth_range_mm", *[c for c in COLUMNS + VIDEO_COLUMNS if any(c in r for r in rows)]]
     cell = lambda v: "–" if v is None else (f"{v:.4f}" if isinstance(v, float) else str(v))  # noqa: E731
     lines = [f"Checkpoint: `{ckpt}`. ARE and δ1 after per-image {rows[0]['alignment']} alignment on label pixels "
              "inside the depth range; `true/` against the evaluation reference depth; kp_* metric (mm).", "",

@@ -18,7 +18,11 @@ Per frame ``<name>``, under ``out``:
 * ``overlay/<name>.png`` — the colour-mapped depth over the image, half and half;
 
 and for a video, ``<video>.mp4`` with the image | depth | confidence side by side at the
-input's frame rate. Frames are sized to multiples of 14 for the model (``size``: the shorter
+input's frame rate, ``predict.json`` (frame rate, and the flicker of every frame: the mean
+relative change of depth from the previous frame along the optical flow, %, on the pixels the
+flow can follow, :func:`cmde.video.flicker`) and ``flicker.png`` (it per frame). With
+``temporal=true`` (default: on for a video, off otherwise) each frame is fused online with the
+flow-warped past (:class:`cmde.video.Stabiliser`; ``memory``: the past's weight). Frames are sized to multiples of 14 for the model (``size``: the shorter
 side, default: the model's own preprocessing, :class:`cmde.api.Predictor`) and the outputs
 resized back to the frame's size.
 """
@@ -30,7 +34,7 @@ import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import cv2
 import numpy as np
@@ -45,7 +49,8 @@ from cmde.config import Paths, hydra_main
 from cmde.data.sample import image_tensor
 from cmde.errors import DataError
 from cmde.files.images import imwrite
-from cmde.schema import PositiveFloat, PositiveInt, checked
+from cmde.schema import PositiveFloat, PositiveInt, Range, checked
+from cmde.video import FlowEstimator, Stabiliser, flicker, grey
 
 IMAGES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 VIDEOS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
@@ -65,6 +70,8 @@ class PredictConfig:
     depth_png_scale: PositiveFloat = 10
     fps: PositiveFloat | None = None
     device: Literal["auto", "cpu", "cuda"] = "auto"
+    temporal: bool | None = None
+    memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.7
 
 
 def frames(source: Path) -> tuple[Iterator[tuple[str, np.ndarray]], int, float | None]:
@@ -163,8 +170,10 @@ class Writer:
 @torch.no_grad()
 @checked
 def predict(ckpt: str | Path, source: Path, out: Path, batch_size: PositiveInt = 4, size: PositiveInt | None = None,
-            png_scale: PositiveFloat = 10.0, device: str = "cpu", fps: PositiveFloat | None = None) -> dict:
-    """Run the model of ``ckpt`` over ``source`` into ``out``; returns counts and the frame rate."""
+            png_scale: PositiveFloat = 10.0, device: str = "cpu", fps: PositiveFloat | None = None,
+            temporal: bool | None = None, memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.7) -> dict:
+    """Run the model of ``ckpt`` over ``source`` into ``out``; returns counts, the frame rate and,
+    for a video, the flicker (module docstring)."""
     model = load(ckpt, device)
     has_head, metric = model.confidence, model.metric
     if not has_head:
@@ -175,8 +184,10 @@ def predict(ckpt: str | Path, source: Path, out: Path, batch_size: PositiveInt =
                       stacklevel=3)
     stream, count, video_fps = frames(source)
     is_video = video_fps is not None
+    temporal = is_video if temporal is None else temporal
     writer = Writer(out, metric, has_head, png_scale, out / f"{source.stem}.mp4" if is_video else None,
                     fps or video_fps or 25.0)
+    stabiliser, estimator, previous, last, flickers = Stabiliser(memory=memory), FlowEstimator(), None, None, []
     done, start = 0, time.perf_counter()
     try:
         with tqdm(total=count, desc="predict", unit="frame") as bar:
@@ -185,23 +196,62 @@ def predict(ckpt: str | Path, source: Path, out: Path, batch_size: PositiveInt =
                 depth = depth.cpu().numpy()
                 conf = conf.cpu().numpy() if has_head else [None] * len(batch)
                 for (name, rgb), d, c in zip(batch, depth, conf):
+                    flow = None
+                    if temporal:
+                        d, c, flow = stabiliser(rgb, d, c)
+                    elif is_video:
+                        g = grey(rgb)
+                        flow, previous = (None if previous is None or previous.shape != g.shape
+                                          else estimator(previous, g)), g
+                    if is_video and flow is not None:
+                        flickers.append(flicker(d, last, flow))
+                    last = d
                     writer(name, rgb, d, c)
                 done += len(batch)
                 bar.update(len(batch))
     finally:
         writer.close()
     seconds = time.perf_counter() - start
-    return {"frames": done, "frames_per_s": done / max(seconds, 1e-9), "metric": metric, "confidence": has_head,
-            "video": str(writer.video_path) if is_video else None}
+    result = {"frames": done, "frames_per_s": done / max(seconds, 1e-9), "metric": metric, "confidence": has_head,
+              "video": str(writer.video_path) if is_video else None, "temporal": temporal}
+    if is_video:
+        result["flicker"] = {"mean": float(np.nanmean(flickers)) if flickers else None,
+                             "per_frame": [None if np.isnan(f) else f for f in flickers]}
+        files.write_json(out / "predict.json", result)
+        plot_flicker(flickers, out / "flicker.png", temporal)
+    return result
+
+
+def plot_flicker(values: list[float], path: Path, temporal: bool) -> None:
+    """The per-frame flicker as a line plot (PNG, written atomically)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 2.6), dpi=120)
+    ax.plot(range(1, len(values) + 1), values, lw=1.2)
+    ax.set_xlabel("frame")
+    ax.set_ylabel("flicker (%)")
+    ax.set_title(f"relative change from the previous frame along the flow{' (stabilised)' if temporal else ''}",
+                 fontsize=9)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    files.atomic_write(path, lambda tmp: fig.savefig(tmp))
+    plt.close(fig)
 
 
 @hydra_main("predict", PredictConfig)
 def main(cfg: DictConfig) -> None:
     device = cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     out = Path(cfg.out)
-    result = predict(cfg.ckpt, Path(cfg.input), out, cfg.batch_size, cfg.size, cfg.depth_png_scale, device, cfg.fps)
+    result = predict(cfg.ckpt, Path(cfg.input), out, cfg.batch_size, cfg.size, cfg.depth_png_scale, device, cfg.fps,
+                     cfg.temporal, cfg.memory)
     print(f"{result['frames']} frame(s) at {result['frames_per_s']:.2f} frames/s → {out}"
           + (f" (video: {result['video']})" if result["video"] else ""))
+    if result.get("flicker") and result["flicker"]["mean"] is not None:
+        print(f"flicker: {result['flicker']['mean']:.2f} % mean relative change from frame to frame along the optical "
+              f"flow{' (stabilised, temporal=true)' if result['temporal'] else ''}; per frame in predict.json, flicker.png")
 
 
 if __name__ == "__main__":

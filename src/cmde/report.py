@@ -58,6 +58,7 @@ LABEL = [("are", "ARE", False), ("delta1", "δ1", True)]
 TRUE = [("true/are", "ARE", False), ("true/delta1", "δ1", True)]
 KEYPOINTS = [("kp_mae", "kp MAE (mm)", False), ("kp_acc2mm", "Acc@2mm", True)]
 HEAD = [("ch/ece", "CH ECE", False), ("ch_raw/ece", "CH ECE raw", False)]
+VIDEO = [("tae", "TAE", False), ("flicker", "flicker %", False), ("ch/temporal_change", "|ΔP̂|", False)]
 STUDY_KEYS = ("confidence.sigma", "model.ch", "loss.cal", "data")
 
 
@@ -281,11 +282,11 @@ def tables(jobs: list[Job]) -> list[Table]:
             found.append(Table("sigma", "σ sensitivity (Table 2)", [("confidence.sigma", "σ")], metrics))
         if "model.ch" in vary or "loss.cal" in vary:
             found.append(Table("ablation", "CH × CAL ablation (Table 3)", [("model.ch", "CH"), ("loss.cal", "CAL")],
-                               _columns((KEYPOINTS, "")) + metrics))
+                               _columns((KEYPOINTS, "")) + metrics + _columns((VIDEO, "video"))))
     if not found:
         keys = [(k, k) for k in vary if k != "seed"]
         found.append(Table("runs", "Runs" + (" (seeds pooled)" if "seed" in vary else ""), keys,
-                           _columns((KEYPOINTS, "")) + metrics + _columns((HEAD, ""))))
+                           _columns((KEYPOINTS, "")) + metrics + _columns((HEAD, ""), (VIDEO, "video"))))
     ablation = next((t for t in found if t.name == "ablation"), None)
     has_base = any(j.value("model.ch").lower() == j.value("loss.cal").lower() == "false" for j in jobs)
     if ablation is not None and "seed" in vary and has_base:

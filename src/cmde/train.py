@@ -24,7 +24,9 @@ from omegaconf import DictConfig, OmegaConf
 from cmde import files
 from cmde.calibrate import calibration_pixels, fit_platt
 from cmde.config import Paths, hydra_main, instantiate_trainer
+from cmde.api import Predictor
 from cmde.files.checkpoint import read_checkpoint
+from cmde.sequences import has_motion, video_metrics
 from cmde.resume import fit
 
 HEADLINE = [("are", "ARE"), ("delta1", "δ1"), ("true/are", "ARE true"), ("true/delta1", "δ1 true"),
@@ -52,6 +54,7 @@ class TrainConfig:
     test: bool = True
     test_last: bool = False
     calibrate: bool = True
+    video_metrics: bool = True
     ckpt_path: str | None = None
     optimized_metric: str | None = None
 
@@ -128,6 +131,10 @@ def train(cfg: DictConfig) -> float | None:
         results["calibration"] = calibrate_head(module, datamodule, trainer, best)
     if cfg.get("test", True):
         results["test"] = _scalars(trainer.test(module, datamodule=datamodule, verbose=False))
+        root = cfg.data.get("root")
+        if cfg.get("video_metrics", True) and trainer.is_global_zero and root and has_motion(root):
+            model = Predictor(module.net.eval(), module.net.output == "metric", None, module.device, best)
+            results["test"] |= {f"test/{k}": v for k, v in video_metrics(model, root, "test").items()}
     results |= {"checkpoint": best, "epochs": trainer.current_epoch, "steps": trainer.global_step,
                 "overrides": _overrides(), "config": OmegaConf.to_container(cfg, resolve=True)}
     if trainer.is_global_zero:

@@ -51,24 +51,47 @@ class Flow:
 
 
 class FlowEstimator:
-    """DIS optical flow (``preset``: ultrafast | fast | medium) with the forward–backward check."""
+    """DIS optical flow (``preset``: ultrafast | fast | medium) with the forward–backward check,
+    estimated on the frames resized by ``scale`` (half size by default: a quarter of the cost;
+    depth maps are smooth at that scale) and brought back to full size."""
 
     PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
                "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
 
-    def __init__(self, preset: str = "fast"):
+    def __init__(self, preset: str = "fast", scale: float = 0.5):
         self.dis = cv2.DISOpticalFlow_create(self.PRESETS[preset])
+        self.scale = scale
+        self._grid: tuple[np.ndarray, np.ndarray] | None = None
+
+    def grid(self, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+        if self._grid is None or self._grid[0].shape != (h, w):
+            self._grid = tuple(np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)))
+        return self._grid
+
+    def _flow(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Flow from ``a`` to ``b`` at full size."""
+        if self.scale == 1:
+            return self.dis.calc(a, b, None)
+        h, w = a.shape
+        small = (max(8, round(w * self.scale)), max(8, round(h * self.scale)))
+        flow = self.dis.calc(cv2.resize(a, small, interpolation=cv2.INTER_AREA),
+                             cv2.resize(b, small, interpolation=cv2.INTER_AREA), None)
+        flow = cv2.resize(flow, (w, h), interpolation=cv2.INTER_LINEAR)
+        flow[..., 0] *= w / small[0]
+        flow[..., 1] *= h / small[1]
+        return flow
 
     def __call__(self, previous: np.ndarray, current: np.ndarray) -> Flow:
         """Flow between two grey uint8 frames of one size."""
         h, w = current.shape
-        backward = self.dis.calc(current, previous, None)  # current → previous
-        forward = self.dis.calc(previous, current, None)  # previous → current
-        xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        backward = self._flow(current, previous)  # current → previous
+        forward = self._flow(previous, current)  # previous → current
+        xs, ys = self.grid(h, w)
         map_x, map_y = xs + backward[..., 0], ys + backward[..., 1]
         back_again = cv2.remap(forward, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        loop = ((backward + back_again) ** 2).sum(-1)
-        bound = FB_RELATIVE * ((backward**2).sum(-1) + (back_again**2).sum(-1)) + FB_ABSOLUTE
+        bx, by, fx, fy = backward[..., 0], backward[..., 1], back_again[..., 0], back_again[..., 1]
+        loop = cv2.magnitude(bx + fx, by + fy) ** 2
+        bound = FB_RELATIVE * (cv2.magnitude(bx, by) ** 2 + cv2.magnitude(fx, fy) ** 2) + FB_ABSOLUTE
         inside = (map_x >= 0) & (map_x <= w - 1) & (map_y >= 0) & (map_y <= h - 1)
         return Flow(map_x, map_y, (loop < bound) & inside)
 
@@ -109,13 +132,14 @@ class Stabiliser:
             self._grey, self._depth, self._confidence, self._weight = g, depth.astype(np.float32), c, c
             return depth, confidence, None
         flow = self.flow(self._grey, g)
-        past = flow.warp(self._depth)
-        past_weight = np.where(flow.consistent, self.memory * flow.warp(self._weight), 0.0).astype(np.float32)
+        past, weight, past_confidence = np.moveaxis(flow.warp(np.dstack([self._depth, self._weight,
+                                                                         self._confidence])), -1, 0)
+        past_weight = np.where(flow.consistent, self.memory * weight, 0.0).astype(np.float32)
         keep = flow.consistent & (depth > 0) & (past > 0)
         scale = float(np.median(past[keep] / depth[keep])) if keep.any() else 1.0
         d = depth.astype(np.float32) * scale
         total = c + past_weight
         fused = (c * d + past_weight * past) / np.maximum(total, 1e-6)
-        fused_confidence = (c * c + past_weight * flow.warp(self._confidence)) / np.maximum(total, 1e-6)
+        fused_confidence = (c * c + past_weight * past_confidence) / np.maximum(total, 1e-6)
         self._grey, self._depth, self._confidence, self._weight = g, fused, fused_confidence, total
         return fused, None if confidence is None else fused_confidence, flow

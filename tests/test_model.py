@@ -160,3 +160,18 @@ def test_a_detached_confidence_head_trains_itself_but_not_the_decoder():
         else:
             assert grad is None, name  # nothing reaches the decoder or the encoder
     assert grads[False]["depth_head.scratch.refinenet1.out_conv.weight"].abs().sum() > 0  # attached: it does
+
+
+@pytest.mark.parametrize("rule", ["dinov2", "transformers"])
+@pytest.mark.parametrize("grid", [(37, 37), (9, 12), (40, 29)])
+def test_the_traceable_position_rule_equals_the_exact_one(rule, grid):
+    """What ONNX export runs (two bicubic matrices) against F.interpolate, for both rules."""
+    from cmde.models.depth_anything import dinov2_position_embedding, traceable_position_embedding
+
+    pos = torch.randn(1, 1 + 37 * 37, 16, generator=torch.Generator().manual_seed(0))
+    exact = dinov2_position_embedding(pos, *grid, rule)
+    traced = traceable_position_embedding(pos, *grid, rule)
+    torch.testing.assert_close(traced, exact, rtol=0, atol=5e-5)  # PyTorch's fp32 bicubic kernel: ~1e-5 off
+    if grid != (37, 37):
+        other = "transformers" if rule == "dinov2" else "dinov2"
+        assert (dinov2_position_embedding(pos, *grid, other) - exact).abs().max() > 1e-3

@@ -103,6 +103,17 @@ def test_a_killed_training_run_resumes_exactly(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_killed_lora_run_resumes_exactly(tmp_path):
+    """LoRA adapters (and AdamW's state over trainable parameters only) resume as full weights do."""
+    pytest.importorskip("peft")
+    whole, killed, _ = kill_and_resume([str(ROOT / "train.py")], [*TRAIN, "model.finetune=lora", "model.lora.rank=4"],
+                                       tmp_path, [3])
+    assert any(".lora_A." in k for k in torch.load(whole / "checkpoints" / "last.ckpt", map_location="cpu",
+                                                    weights_only=True)["state_dict"])
+    assert_same_run(whole, killed, ["val:val/are", "test:test/are", "test:test/true/are"])
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("batch_size", [2, 4])
 def test_a_killed_stereo_member_resumes_exactly(tmp_path, batch_size):
     """A run by steps (validation every 4), a save every 3: killed mid-epoch (step 9), at an

@@ -276,3 +276,18 @@ def test_rank_key_sorts_like_the_floats_with_ties_negatives_and_signed_zeros():
             by_float = torch.sort(x, descending=descending, stable=True).indices
             key = rank_key(x)
             assert torch.equal(torch.sort(~key if descending else key, stable=True).indices, by_float)
+
+
+@pytest.mark.parametrize("metric, args", [
+    ("depth", lambda: (torch.ones(3, 1, 4, 4), torch.ones(2, 1, 4, 4))),
+    ("regions", lambda: (torch.ones(2, 1, 4, 4), torch.ones(2, 1, 4, 4), torch.zeros(3, 1, 4, 4, dtype=torch.long))),
+    ("keypoints", lambda: (torch.ones(2, 1, 4, 4), torch.zeros(1, 2, 3))),
+    ("calibration", lambda: (torch.ones(2, 1, 4, 4), torch.ones(3, 1, 4, 4), torch.ones(2, 1, 4, 4))),
+])
+def test_a_batch_size_mismatch_names_both_shapes(metric, args):
+    from cmde.metrics import CalibrationError, DepthErrors, KeypointErrors, RegionDepthErrors
+
+    make = {"depth": DepthErrors, "regions": lambda: RegionDepthErrors(("smoke",)), "keypoints": KeypointErrors,
+            "calibration": CalibrationError}[metric]
+    with pytest.raises(ValueError, match=r"\(\d, 1, 4, 4\).*\(\d, [\d, ]+\).*(batch sizes|must match)"):
+        make().update(*args())

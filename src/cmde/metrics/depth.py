@@ -22,6 +22,20 @@ ALIGNMENTS = get_args(Alignment)
 DELTA1 = 1.25
 
 
+def check_batch(**tensors: torch.Tensor | None) -> None:
+    """One error naming every shape when the tensors' batch sizes (first dimension) differ, so a
+    mismatch never drops images silently (``zip`` would stop at the shorter).
+
+    >>> check_batch(pred=torch.zeros(4, 1, 2, 2), target=torch.zeros(3, 1, 2, 2))
+    Traceback (most recent call last):
+    ...
+    ValueError: pred (4, 1, 2, 2), target (3, 1, 2, 2): batch sizes differ
+    """
+    given = {k: v for k, v in tensors.items() if v is not None}
+    if len({len(v) for v in given.values()}) > 1:
+        raise ValueError(", ".join(f"{k} {tuple(v.shape)}" for k, v in given.items()) + ": batch sizes differ")
+
+
 def delta1_event(p: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Whether each pixel's depth is right by the δ1 criterion: max(y/p, p/y) < 1.25 (bool)."""
     return torch.maximum(y / p, p / y) < DELTA1
@@ -53,6 +67,7 @@ def align_batch(pred: torch.Tensor, target: torch.Tensor, min_depth: float, max_
     the result with ``alignment="none"`` equal those that align themselves, bit for bit, so many
     metrics can share one alignment."""
     pred, target, mask = _as_4d(pred, "pred").float(), _as_4d(target, "target").float(), _as_4d(mask, "mask")
+    check_batch(pred=pred, target=target, mask=mask)
     if pred.shape[-2:] != target.shape[-2:]:
         pred = F.interpolate(pred, size=target.shape[-2:], mode="bilinear", align_corners=False)
     if alignment == "none":
@@ -71,6 +86,7 @@ def align_batch(pred: torch.Tensor, target: torch.Tensor, min_depth: float, max_
 def _depth_errors_update(pred: torch.Tensor, target: torch.Tensor, min_depth: float, max_depth: float,
                          alignment: str = "median") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per-batch sums: (Σ_images ARE, Σ_images δ1, number of images with a valid pixel)."""
+    check_batch(pred=pred, target=target)
     if pred.shape[-2:] != target.shape[-2:]:
         pred = F.interpolate(pred, size=target.shape[-2:], mode="bilinear", align_corners=False)
     are_sum, d1_sum, n = pred.new_zeros((), dtype=torch.float64), pred.new_zeros((), dtype=torch.float64), 0

@@ -10,6 +10,8 @@ import torch
 import torch.nn.functional as F
 from torchmetrics import Metric
 
+from cmde.metrics.depth import check_batch
+
 
 def sample_at(depth: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     """Bilinear samples of depth [1, H, W] at pixel coordinates uv [N, 2] (centres at integers)."""
@@ -21,6 +23,7 @@ def sample_at(depth: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
 def _keypoint_errors_update(pred: torch.Tensor, keypoints: torch.Tensor, threshold_mm: float = 2.0
                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Sums over a batch: (Σ |Z − p|, #(|Z − p| < threshold), #keypoints); NaN rows are padding."""
+    check_batch(pred=pred, keypoints=keypoints)
     abs_sum = pred.new_zeros((), dtype=torch.float64)
     hits = pred.new_zeros((), dtype=torch.long)
     count = pred.new_zeros((), dtype=torch.long)

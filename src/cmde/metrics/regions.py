@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from cmde.metrics.depth import RangeMetric, align_image, delta1_event
+from cmde.metrics.depth import RangeMetric, align_image, check_batch, delta1_event
 
 CLEAN = "clean"
 
@@ -26,6 +26,7 @@ def _region_errors_update(pred: torch.Tensor, target: torch.Tensor, regions: tor
                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per-batch sums over images, one entry per bit and a last one for clean pixels:
     (Σ ARE_r, Σ δ1_r, number of images with a valid pixel in r)."""
+    check_batch(pred=pred, target=target, regions=regions)
     if pred.shape[-2:] != target.shape[-2:]:
         pred = F.interpolate(pred, size=target.shape[-2:], mode="bilinear", align_corners=False)
     are_sum = torch.zeros(bits + 1, dtype=torch.float64, device=pred.device)

@@ -36,6 +36,14 @@ import torch
 from torchmetrics import Metric
 
 
+def check_sequence(motions: torch.Tensor, **frames: torch.Tensor) -> None:
+    """N frames of equal shape and N − 1 motions, or one error naming every shape."""
+    shapes = {tuple(v.shape) for v in frames.values()}
+    if len(shapes) > 1 or motions.shape != (len(next(iter(frames.values()))) - 1, 4, 4):
+        raise ValueError(", ".join(f"{k} {tuple(v.shape)}" for k, v in {**frames, "motions": motions}.items())
+                         + ": expected N×H×W frames of one shape and (N − 1)×4×4 motions")
+
+
 def align_sequence(pred_disparity: torch.Tensor, gt_depth: torch.Tensor, valid: torch.Tensor,
                    max_depth: float) -> torch.Tensor:
     """Step 1: the sequence's prediction as aligned depth (N×H×W), one scale and shift in disparity."""
@@ -85,6 +93,7 @@ def _tae_update(pred_depth: torch.Tensor, gt_depth: torch.Tensor, K: torch.Tenso
                 masks: torch.Tensor, max_depth: float = 1e9) -> tuple[torch.Tensor, int]:
     """(Σ pair errors, number of pairs) of one sequence: N×H×W predicted depth (> 0), true depth
     (0 where unknown), ``motions`` (N−1)×4×4 from frame t to t+1, ``masks`` N×H×W bool."""
+    check_sequence(pred_depth=pred_depth, gt_depth=gt_depth, masks=masks, motions=motions)
     valid = masks & (gt_depth > 1e-3) & (gt_depth < max_depth) & torch.isfinite(pred_depth) & (pred_depth > 0)
     aligned = align_sequence(1.0 / pred_depth.clamp(min=1e-12), gt_depth, valid, max_depth)
     total, pairs = pred_depth.new_zeros((), dtype=torch.float64), 0
@@ -107,6 +116,7 @@ def temporal_alignment_error(pred_depth: torch.Tensor, gt_depth: torch.Tensor, K
 def _confidence_change_update(confidence: torch.Tensor, gt_depth: torch.Tensor, K: torch.Tensor,
                               motions: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, int]:
     """(Σ |ΔP̂| over corresponding pixels, their count) of one sequence, both directions."""
+    check_sequence(confidence=confidence, gt_depth=gt_depth, masks=masks, motions=motions)
     total, count = confidence.new_zeros((), dtype=torch.float64), 0
     for t in range(len(confidence) - 1):
         for a, b, m in ((t, t + 1, motions[t]), (t + 1, t, torch.linalg.inv(motions[t].double()).to(motions.dtype))):

@@ -11,8 +11,8 @@ format=safetensors``, an official Depth Anything ``.pth``, a transformers folder
 is read once, with ``weights_only`` (PyTorch files) or by the ``safetensors`` library.
 
 :meth:`Predictor.predict` applies the model's own preprocessing — the frame resized (bicubic)
-to multiples of 14: its own size for cmde models, 518 on the shorter side for relative
-(official and hub) models, DAv1's rule — and the outputs resized back to the frame. Depth is in
+to multiples of 14: its own size for cmde models, 518 on the shorter side for official and hub
+models (relative or metric), DAv1's rule — and the outputs resized back to the frame. Depth is in
 mm for a metric model and relative inverse depth (affine-invariant) for a relative one; the
 confidence is the head's calibrated P̂ (None without a head). ``cmde.predict``, ``cmde.evaluate``
 and ``cmde.export`` load their models with :func:`load`.
@@ -124,24 +124,22 @@ def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Predict
     """
     device = torch.device(device)
     local = None if is_hub_name(path) else Path(path)
-    meta = {}
     if local is not None and local.is_file() and local.suffix != ".safetensors":  # a PyTorch file: read once
         source = f"checkpoint '{path}'"
         obj = read_checkpoint(local, "checkpoint")
         hp = obj.get("hyper_parameters") if isinstance(obj, dict) else None
         state = unwrap_state_dict(obj, source, ("module.", "net."))
-        if hp is None:  # an official (or any bare) Depth Anything state dict
-            net = from_state_dict(state, source, confidence_head=None)
-        else:  # a cmde training checkpoint
+        if hp is not None:  # a cmde training checkpoint: frames at their own size
             net = from_state_dict(state, source, encoder=hp["encoder"], output=hp["output"], max_depth=hp["max_depth"],
                                   confidence_head=hp["ch"], version=hp.get("version") or 1,
                                   position_rule=hp.get("position_rule"), finetune=hp.get("finetune", "full"),
                                   lora=hp.get("lora"))
             if hp.get("finetune") == "lora":
                 merge_lora(net)
-    else:
-        meta = export_metadata(local) if local is not None else {}
-        net = load_depth_anything(path, confidence_head=None)
-    metric = net.output == "metric"
-    size = meta["preprocessing"]["input_size"] if meta else (None if metric else OFFICIAL_SIZE)
-    return Predictor(net.eval().to(device), metric, size, device, str(path))
+            return Predictor(net.eval().to(device), hp["output"] == "metric", None, device, str(path))
+        net = from_state_dict(state, source, confidence_head=None)  # an official (or any bare) state dict
+        return Predictor(net.eval().to(device), net.output == "metric", OFFICIAL_SIZE, device, str(path))
+    meta = export_metadata(local) if local is not None else {}
+    net = load_depth_anything(path, confidence_head=None)
+    size = meta["preprocessing"]["input_size"] if meta else OFFICIAL_SIZE  # a cmde export says its rule; hub: 518
+    return Predictor(net.eval().to(device), net.output == "metric", size, device, str(path))

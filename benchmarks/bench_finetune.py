@@ -81,6 +81,14 @@ def measure(mode: str, encoder: str, size: int, batch: int, steps: int) -> dict:
             "step_memory_mb": peak - built, "step_s_median": statistics.median(times), "step_s": times}
 
 
+def child(args: argparse.Namespace, mode: str, steps: int, env: dict) -> dict:
+    """:func:`measure` in a fresh process with ``env`` added."""
+    proc = subprocess.run([sys.executable, __file__, "--one", mode, "--encoder", args.encoder, "--size",
+                           str(args.size), "--batch", str(args.batch), "--steps", str(steps)],
+                          capture_output=True, text=True, check=True, env={**os.environ, **env})
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=RESULTS / "finetune.json")
@@ -99,14 +107,8 @@ def main() -> None:
 
     rows = []
     for mode in args.modes:
-        def child(steps: int, env: dict) -> dict:
-            proc = subprocess.run([sys.executable, __file__, "--one", mode, "--encoder", args.encoder, "--size",
-                                   str(args.size), "--batch", str(args.batch), "--steps", str(steps)],
-                                  capture_output=True, text=True, check=True, env={**os.environ, **env})
-            return json.loads(proc.stdout.strip().splitlines()[-1])
-
-        timed = child(args.steps, {})
-        memory = child(1, {"MALLOC_MMAP_THRESHOLD_": "131072"})
+        timed = child(args, mode, args.steps, {})
+        memory = child(args, mode, 1, {"MALLOC_MMAP_THRESHOLD_": "131072"})
         r = timed | {k: memory[k] for k in ("model_rss_mb", "peak_rss_mb", "step_memory_mb")}
         r["default_malloc_peak_rss_mb"] = timed["peak_rss_mb"]
         rows.append(r)

@@ -4,6 +4,7 @@ mixed sizes, a model without confidence head, an official relative checkpoint, b
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -119,8 +120,6 @@ def test_a_folder_of_two_sizes_without_confidence_head(smoke_checkpoints, lefts,
 
 
 def test_an_official_checkpoint_gives_relative_depth(lefts, tmp_path):
-    import json
-
     layout = json.loads((KEYS / "depth_anything_v1_vits.json").read_text())["keys"]
     g = torch.Generator().manual_seed(0)
     state = {k: torch.randn(s, generator=g) * 0.02 for k, s in layout}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import cv2
@@ -452,3 +453,22 @@ def test_calibration_errors(tmp_path: Path) -> None:
     with pytest.raises(DataError, match="baseline_mm"):
         files.write_calibration(tmp_path / "c.yaml", _K, _K, 0.0, 640, 480)
     assert not (tmp_path / "c.yaml").exists()
+
+
+def test_a_killed_writes_temporary_file_is_removed_by_the_next_write(tmp_path):
+    import subprocess
+    import sys
+
+    from cmde.files.atomic import HOST
+
+    target = tmp_path / "frame.png"
+    proc = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = int(proc.stdout)  # a process that has ended
+    stale = tmp_path / f".frame.png.tmp-{HOST}-{dead}-abcd1234.png"
+    alive = tmp_path / f".frame.png.tmp-{HOST}-{os.getpid()}-abcd1234.png"  # a writer still running
+    other_host = tmp_path / ".frame.png.tmp-elsewhere-1-abcd1234.png"
+    for f in (stale, alive, other_host):
+        f.write_bytes(b"partial")
+    files.write_text(target, "done")
+    assert target.read_text() == "done"
+    assert not stale.exists() and alive.exists() and other_host.exists()

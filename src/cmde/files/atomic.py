@@ -1,12 +1,14 @@
 """Atomic file writes, JSON files and the sidecar manifest.
 
 :func:`atomic_write` writes to a hidden temporary file in the target's directory
-(``.<name>.tmp-<random><suffix>``; the suffix is kept so OpenCV picks the format) and then
-``os.replace``-s it onto the final name. On any exception (``KeyboardInterrupt`` included) the
-temporary file is deleted, so the final name either keeps its old content or holds the complete
-new file, never a partial one; a rerun can treat "the final file exists" as "this frame is
-done". Files are not fsync-ed: the guarantee covers an interrupted or crashing process, not
-power loss. Only a ``SIGKILL`` can leave a ``.*.tmp-*`` file behind; such files are never read.
+(``.<name>.tmp-<host>-<pid>-<random><suffix>``; the suffix is kept so OpenCV picks the format)
+and then ``os.replace``-s it onto the final name. On any exception (``KeyboardInterrupt``
+included) the temporary file is deleted, so the final name either keeps its old content or holds
+the complete new file, never a partial one; a rerun can treat "the final file exists" as "this
+frame is done". Files are not fsync-ed: the guarantee covers an interrupted or crashing process,
+not power loss. Only a ``SIGKILL`` can leave a temporary file behind; such files are never read,
+and the next write to the same path removes those of processes of this host that no longer run
+(a writer on another host of a shared file system, or still running, keeps its own).
 
 The manifest is one ``manifest.json`` per sidecar root (``docs/sidecar-format.md``).
 """
@@ -15,9 +17,11 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import glob
 import json
 import os
 import secrets
+import socket
 from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
@@ -34,6 +38,33 @@ MANIFEST_NAME = "manifest.json"
 UNWRITABLE = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM}  # the disk or folder, not a bug
 
 
+HOST = socket.gethostname().replace("-", "_")
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def remove_stale_temporaries(path: Path) -> list[Path]:
+    """Delete the temporary files that killed writes to ``path`` left behind (module docstring)."""
+    removed = []
+    if not path.parent.is_dir():
+        return removed
+    for tmp in path.parent.glob(f".{glob.escape(path.name)}.tmp-{glob.escape(HOST)}-*"):
+        pid = tmp.name[len(f".{path.name}.tmp-{HOST}-"):].split("-", 1)[0]
+        if pid.isdigit() and not _running(int(pid)):
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+                removed.append(tmp)
+    return removed
+
+
 def atomic_write(path: PathLike, write_fn: Callable[[Path], object]) -> Path:
     """Create ``path`` atomically: ``write_fn(tmp)`` writes a temp file that then replaces it.
 
@@ -44,7 +75,8 @@ def atomic_write(path: PathLike, write_fn: Callable[[Path], object]) -> Path:
     :class:`DataError` naming ``path``. Returns ``path`` as a :class:`~pathlib.Path`.
     """
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{secrets.token_hex(4)}{path.suffix}")
+    tmp = path.with_name(f".{path.name}.tmp-{HOST}-{os.getpid()}-{secrets.token_hex(4)}{path.suffix}")
+    remove_stale_temporaries(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         write_fn(tmp)

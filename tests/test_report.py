@@ -116,7 +116,7 @@ def test_a_sigma_sweep_with_a_failed_job(tmp_path):
     jobs = rows(text, "Jobs")
     assert jobs[0][0] == "0" and jobs[0][2].startswith("**failed**: confidence.sigma=0")
     assert [j[2] for j in jobs[1:]] == ["done", "done"]
-    assert "3 job(s): 2 done, 1 failed, 0 unfinished" in text
+    assert "3 job(s): 2 done, 1 failed, 0 stopped, 0 unfinished" in text
     assert (out / "sigma.png").is_file() and (out / "sigma.csv").read_text().startswith("confidence.sigma,are")
 
 
@@ -169,3 +169,31 @@ def test_the_paired_table_compares_each_seed_with_its_own_baseline(tmp_path):
     lines = (out / "paired.csv").read_text().splitlines()
     assert lines[0] == "model.ch,loss.cal,metric,seed,change_percent" and len(lines) == 4
     assert lines[3].startswith("true,true,are,2,-25.0")
+
+
+@pytest.mark.slow
+def test_a_multirun_stopped_by_sigterm_lists_its_job_as_stopped(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen([sys.executable, str(root / "train.py"), "-m", "experiment=smoke", f"paths.log_dir={tmp_path}",
+                             "trainer.enable_progress_bar=false", "trainer.max_epochs=100", "model.ch=true,false"],
+                            cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 600
+    while proc.poll() is None and time.monotonic() < deadline and not list(tmp_path.glob(
+            "train/multiruns/*/0/checkpoints/*.ckpt")):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 143, stderr[-3000:]
+    (sweep,) = (tmp_path / "train" / "multiruns").iterdir()
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith("stopped: (job 0: ") and last.endswith("stopped by signal SIGTERM"), last
+    assert (sweep / "0" / "stopped.txt").read_text().startswith("stopped by signal SIGTERM at ")
+    report = subprocess.run([sys.executable, "-m", "cmde.report", str(sweep), f"out={tmp_path / 'report'}"],
+                            capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert "1 stopped" in text and "**stopped**: stopped by signal SIGTERM" in text, report.stdout + report.stderr

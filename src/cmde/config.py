@@ -7,9 +7,12 @@ import functools
 import hashlib
 import json
 import os
+import signal
 import sys
+import threading
 import warnings
 from dataclasses import dataclass
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
 
@@ -50,6 +53,15 @@ if not OmegaConf.has_resolver("cmde.root"):
 
 
 ERROR_FILE = "error.txt"  # a multirun job that stopped on a user error leaves its message here
+STOPPED_FILE = "stopped.txt"  # a run stopped by SIGTERM (a cluster's time limit, pre-emption, kill) says so here
+
+
+class Stopped(BaseException):
+    """SIGTERM arrived (a BaseException, as KeyboardInterrupt: nothing catches it by accident)."""
+
+
+def _stop(signum: int, frame: Any) -> None:
+    raise Stopped(f"stopped by signal {signal.Signals(signum).name}")
 
 
 @dataclass
@@ -78,7 +90,9 @@ def hydra_main(config_name: str, schema: type | None = None) -> Callable:
     status 2; any other exception is a bug and keeps its traceback. In a multirun a job's user
     error is that line, naming the job's overrides, and its ``error.txt`` (what
     ``python -m cmde.report`` lists); the other jobs still run, and the multirun then exits 2
-    (:class:`MultirunSummary`). Every run first tunes the allocator (:mod:`cmde.allocator`)."""
+    (:class:`MultirunSummary`). SIGTERM stops the run (and a multirun's remaining jobs) with exit
+    status 143 and leaves ``stopped.txt`` in the run's folder, so the report tells a stopped job
+    from an unfinished or failed one. Every run first tunes the allocator (:mod:`cmde.allocator`)."""
     import hydra
 
     def fail(message: str) -> None:
@@ -91,9 +105,19 @@ def hydra_main(config_name: str, schema: type | None = None) -> Callable:
         @functools.wraps(fn)
         def clean_errors(cfg: DictConfig) -> Any:
             keep_freed_memory()
+            main_thread = threading.current_thread() is threading.main_thread()
+            previous = signal.signal(signal.SIGTERM, _stop) if main_thread else None
             try:
                 check(cfg, schema)
                 return fn(cfg)
+            except Stopped as stop:
+                from hydra.core.hydra_config import HydraConfig
+
+                if HydraConfig.initialized():
+                    stamp = datetime.now(timezone.utc).isoformat(timespec="seconds")
+                    (Path(HydraConfig.get().runtime.output_dir) / STOPPED_FILE).write_text(f"{stop} at {stamp}\n")
+                print(f"stopped: {_job()}{stop}", file=sys.stderr)
+                raise SystemExit(143) from None
             except Exception as err:
                 cause = _user_error(err)
                 if cause is None:
@@ -106,6 +130,9 @@ def hydra_main(config_name: str, schema: type | None = None) -> Callable:
 
                 (Path(HydraConfig.get().runtime.output_dir) / ERROR_FILE).write_text(user_message(cause) + "\n")
                 return None
+            finally:
+                if main_thread:
+                    signal.signal(signal.SIGTERM, previous)
 
         if not (CONFIG_DIR / f"{config_name}.yaml").exists():
             return lambda: fail(f"{CONFIG_DIR / (config_name + '.yaml')} not found: cmde's entry points read the "

@@ -28,8 +28,9 @@ labels and, where runs have it, against the true depth, each under its own headi
 checkpoint by ``val/are`` (``checkpoint=best``, the default) or of the weights at the end of
 training (``checkpoint=last``: each job's ``test_last`` metrics, depth only; a job without them
 is listed as failed). The best
-value of each column is bold. Every job is listed with its overrides and status; a failed or
-unfinished one is never dropped silently. Plots (PNG): ARE and δ1 against σ, the per-region ARE
+value of each column is bold. Every job is listed with its overrides (long values shortened)
+and status; a failed, stopped (SIGTERM: ``stopped.txt``) or unfinished one is never dropped
+silently. Plots (PNG): ARE and δ1 against σ, the per-region ARE
 of each row as bars (mean ± std over seeds), the sparsification curves (and oracle) of the
 confidence head and of the ensemble's P_c, the reliability diagram.
 Writes ``report.md``, one CSV per table and the plots into ``out`` (default ``DIR/report``).
@@ -48,7 +49,7 @@ from pathlib import Path
 import yaml
 
 from cmde import files
-from cmde.config import ERROR_FILE
+from cmde.config import ERROR_FILE, STOPPED_FILE
 from cmde.data.sample import REGIONS
 from cmde.errors import DataError, UserError
 from cmde.metrics.regions import CLEAN
@@ -68,7 +69,7 @@ class Job:
 
     path: Path
     overrides: dict[str, str]
-    status: str  # done | failed | unfinished
+    status: str  # done | failed | stopped (SIGTERM) | unfinished
     error: str = ""
     metrics: dict[str, float] = field(default_factory=dict)  # "are", "true/are", … of the reported split
     split: str = "test"
@@ -117,6 +118,8 @@ def read_job(path: Path, checkpoint: str = "best") -> Job:
                    config=results.get("config") or {})
     if (path / ERROR_FILE).is_file():
         return Job(path, overrides, "failed", error=(path / ERROR_FILE).read_text().strip())
+    if (path / STOPPED_FILE).is_file():
+        return Job(path, overrides, "stopped", error=(path / STOPPED_FILE).read_text().strip())
     logs = sorted(path.glob("*.log"))
     failed = logs and "Traceback" in logs[0].read_text(errors="replace")
     return Job(path, overrides, "failed" if failed else "unfinished",
@@ -352,10 +355,22 @@ class PairedTable(Table):
         return out.getvalue()
 
 
+def shorten(value: str, limit: int = 40) -> str:
+    """A long override value as its start and end (the full one is in the job's .hydra/overrides.yaml).
+
+    >>> shorten("[" + ",".join(f"runs/member_{i}.pth" for i in range(5)) + "]")
+    '[runs/member_0.pth,…,runs/member_4.pth]'
+    """
+    if len(value) <= limit:
+        return value
+    half = (limit - 1) // 2
+    return f"{value[:half]}…{value[-half:]}"
+
+
 def jobs_table(jobs: list[Job]) -> str:
     lines = ["### Jobs", "", "| job | overrides | status | ARE | δ1 |", "|---|---|---|---|---|"]
     for job in jobs:
-        overrides = " ".join(f"{k}={v}" for k, v in job.overrides.items()) or "–"
+        overrides = " ".join(f"{k}={shorten(v)}" for k, v in job.overrides.items()) or "–"
         status = job.status if job.status == "done" else f"**{job.status}**: {job.error}"
         are, d1 = (f"{job.metrics[m]:.4f}" if m in job.metrics else "–" for m in ("are", "delta1"))
         lines.append(f"| {job.path.name} | {overrides} | {status} | {are} | {d1} |")
@@ -443,6 +458,7 @@ def report(dirs: list[Path], out: Path | None = None, checkpoint: str = "best") 
     lines = [f"# Report: {', '.join(str(d) for d in dirs)}", "",
              f"{len(jobs)} job(s): {sum(j.status == 'done' for j in jobs)} done, "
              f"{sum(j.status == 'failed' for j in jobs)} failed, "
+             f"{sum(j.status == 'stopped' for j in jobs)} stopped, "
              f"{sum(j.status == 'unfinished' for j in jobs)} unfinished. "
              f"Metrics of the {'/'.join(sorted(split))} split, {checkpoint} checkpoint; ARE and δ1 after per-image "
              "median scaling, against "

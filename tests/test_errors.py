@@ -119,3 +119,30 @@ def test_a_missing_config_folder_is_a_user_error(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip() == (f"error: {tmp_path / 'nowhere' / 'synth.yaml'} not found: cmde's entry points "
                                    "read the conf/ folder of a source checkout (pip install -e .) or CMDE_CONFIG_DIR")
+
+
+def test_a_second_command_on_a_small_machine_warns_once(tmp_path, monkeypatch):
+    import warnings
+
+    import pytest
+
+    from cmde import config
+
+    monkeypatch.setattr(config, "RUNNING", tmp_path / "running")
+    monkeypatch.setattr(config, "_warned_busy", False)
+    monkeypatch.setattr(config, "SMALL_MACHINE", 10_000)
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        (tmp_path / "running").mkdir()
+        (tmp_path / "running" / str(other.pid)).write_text("train.py -m seed=0,1")
+        dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+        (tmp_path / "running" / dead.stdout.strip()).write_text("a killed run")
+        with pytest.warns(UserWarning, match=rf"another cmde command is running .*pid {other.pid}: train.py -m seed=0,1"):
+            first = config.announce_run("train.py")
+        assert first.read_text() == "train.py" and not (tmp_path / "running" / dead.stdout.strip()).exists()
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            config.announce_run("train.py")  # once per process
+    finally:
+        other.kill()
+    assert str(os.getpid()) in {p.name for p in (tmp_path / "running").iterdir()}

@@ -9,6 +9,7 @@ import json
 import os
 import signal
 import sys
+import tempfile
 import threading
 import warnings
 from dataclasses import dataclass
@@ -54,6 +55,48 @@ if not OmegaConf.has_resolver("cmde.root"):
 
 ERROR_FILE = "error.txt"  # a multirun job that stopped on a user error leaves its message here
 STOPPED_FILE = "stopped.txt"  # a run stopped by SIGTERM (a cluster's time limit, pre-emption, kill) says so here
+
+
+SMALL_MACHINE = 4  # CPU cores: two jobs at once on a machine this small run several times slower each
+RUNNING = Path(tempfile.gettempdir()) / f"cmde-running-{os.getuid() if hasattr(os, 'getuid') else 'user'}"
+_warned_busy = False
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def announce_run(command: str) -> Path | None:
+    """Record this process as a running cmde command (``RUNNING/<pid>``) and, on a machine of at
+    most :data:`SMALL_MACHINE` cores, warn once per process when another one runs already
+    (measured here: two jobs side by side on 2 cores run ~8× slower). Returns the record to
+    remove when the run ends (entries of killed processes are ignored and cleared)."""
+    global _warned_busy
+    try:
+        RUNNING.mkdir(parents=True, exist_ok=True)
+        others = []
+        for entry in RUNNING.iterdir():
+            if entry.name.isdigit() and int(entry.name) != os.getpid():
+                if _alive(int(entry.name)):
+                    others.append(f"pid {entry.name}: {entry.read_text().strip()}")
+                else:
+                    entry.unlink(missing_ok=True)
+        record = RUNNING / str(os.getpid())
+        record.write_text(command)
+    except OSError:  # a read-only or shared temp folder: no bookkeeping, no warning
+        return None
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if others and cores <= SMALL_MACHINE and not _warned_busy:
+        _warned_busy = True
+        warnings.warn(f"another cmde command is running on this {cores}-core machine ({'; '.join(others)}); two at "
+                      "once run several times slower each (~8× measured on 2 cores)", stacklevel=2)
+    return record
 
 
 class Stopped(BaseException):
@@ -105,6 +148,7 @@ def hydra_main(config_name: str, schema: type | None = None) -> Callable:
         @functools.wraps(fn)
         def clean_errors(cfg: DictConfig) -> Any:
             keep_freed_memory()
+            record = announce_run(" ".join(sys.argv))
             main_thread = threading.current_thread() is threading.main_thread()
             previous = signal.signal(signal.SIGTERM, _stop) if main_thread else None
             try:
@@ -133,6 +177,8 @@ def hydra_main(config_name: str, schema: type | None = None) -> Callable:
             finally:
                 if main_thread:
                     signal.signal(signal.SIGTERM, previous)
+                if record is not None:
+                    record.unlink(missing_ok=True)
 
         if not (CONFIG_DIR / f"{config_name}.yaml").exists():
             return lambda: fail(f"{CONFIG_DIR / (config_name + '.yaml')} not found: cmde's entry points read the "

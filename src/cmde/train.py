@@ -153,5 +153,9 @@ def train(cfg: DictConfig) -> float | None:
 
 @hydra_main("train", TrainConfig)
 def main(cfg: DictConfig) -> float | None:
-    """``python train.py [overrides]``."""
+    """``python train.py [overrides]`` (or ``python -m cmde.train``)."""
     return train(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -121,11 +121,7 @@ def test_a_missing_config_folder_is_a_user_error(tmp_path):
                                    "read the conf/ folder of a source checkout (pip install -e .) or CMDE_CONFIG_DIR")
 
 
-def test_a_second_command_on_a_small_machine_warns_once(tmp_path, monkeypatch):
-    import warnings
-
-    import pytest
-
+def test_a_second_command_on_a_small_machine_warns_once(tmp_path, monkeypatch, capsys):
     from cmde import config
 
     monkeypatch.setattr(config, "RUNNING", tmp_path / "running")
@@ -137,12 +133,13 @@ def test_a_second_command_on_a_small_machine_warns_once(tmp_path, monkeypatch):
         (tmp_path / "running" / str(other.pid)).write_text("train.py -m seed=0,1")
         dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
         (tmp_path / "running" / dead.stdout.strip()).write_text("a killed run")
-        with pytest.warns(UserWarning, match=rf"another cmde command is running .*pid {other.pid}: train.py -m seed=0,1"):
-            first = config.announce_run("train.py")
+        first = config.announce_run("train.py")
+        warned = capsys.readouterr().err
+        assert warned.startswith("warning: another cmde command is running") and \
+            f"pid {other.pid}: train.py -m seed=0,1" in warned
         assert first.read_text() == "train.py" and not (tmp_path / "running" / dead.stdout.strip()).exists()
-        with warnings.catch_warnings():
-            warnings.simplefilter("error")
-            config.announce_run("train.py")  # once per process
+        config.announce_run("train.py")
+        assert capsys.readouterr().err == ""  # once per process
     finally:
         other.kill()
     assert str(os.getpid()) in {p.name for p in (tmp_path / "running").iterdir()}

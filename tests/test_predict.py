@@ -109,7 +109,7 @@ def test_a_folder_of_two_sizes_without_confidence_head(smoke_checkpoints, lefts,
     with pytest.warns(UserWarning, match="no confidence head"):
         result = predict(str(smoke_checkpoints[False]), frames, tmp_path / "out", batch_size=8, png_scale=4)
     assert result == {"frames": 4, "frames_per_s": result["frames_per_s"], "metric": True, "confidence": False,
-                      "video": None}
+                      "video": None, "temporal": False}  # a folder: no flicker, never stabilised
     out = tmp_path / "out"
     assert sorted(p.name for p in out.iterdir()) == ["depth", "depth_color", "overlay"]
     assert cv2.imread(str(out / "depth" / "f3.png"), cv2.IMREAD_UNCHANGED).shape == (2 * H, 2 * W)

@@ -161,6 +161,6 @@ def test_video_metrics_of_a_model_on_the_benchmark(benchmark):
     model = Predictor(DepthAnything("tiny", confidence_head=True).eval(), True, None, torch.device("cpu"), "tiny")
     raw, steady = video_metrics(model, benchmark, "test"), video_metrics(model, benchmark, "test", temporal=True)
     for result in (raw, steady):
-        assert set(result) == {"tae", "flicker", "frames_per_s", "true/are", "true/delta1", "ch/temporal_change"}
+        assert set(result) == {"tae", "flicker", "true/are", "true/delta1", "ch/temporal_change"}
         assert all(np.isfinite(v) and v >= 0 for v in result.values())
     assert steady["flicker"] <= raw["flicker"]  # fused along the flow it is measured along

@@ -94,8 +94,8 @@ def announce_run(command: str) -> Path | None:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     if others and cores <= SMALL_MACHINE and not _warned_busy:
         _warned_busy = True
-        warnings.warn(f"another cmde command is running on this {cores}-core machine ({'; '.join(others)}); two at "
-                      "once run several times slower each (~8× measured on 2 cores)", stacklevel=2)
+        print(f"warning: another cmde command is running on this {cores}-core machine ({'; '.join(others)}); two "
+              "at once run several times slower each (~8× measured on 2 cores)", file=sys.stderr)
     return record
 
 

@@ -9,8 +9,7 @@ and reports, averaged over sequences:
 * ``ch/temporal_change`` — the mean |ΔP̂| between truly corresponding tissue pixels;
 * ``flicker`` — the ground-truth-free flicker (%, :func:`cmde.video.flicker`, optical flow);
 * ``true/are``, ``true/delta1`` — against the true depth after per-image median alignment over
-  the benchmark's depth range (every pixel, as the test split's ``true/*``);
-* ``frames_per_s`` — of the whole loop (model, and the stabiliser with ``temporal``).
+  the benchmark's depth range (every pixel, as the test split's ``true/*``).
 
 Only the synthetic benchmark knows its motion; other datasets get flicker through
 ``cmde.predict``.
@@ -91,10 +90,10 @@ def video_metrics(model: Predictor, root: str | Path, split: str = "test", tempo
     root = Path(root)
     tae, change = TemporalAlignmentError(max_depth=TRUE_DEPTH_RANGE[1]), ConfidenceTemporalChange()
     errors = DepthErrors(*TRUE_DEPTH_RANGE, alignment="median")
-    flickers, frames, seconds = [], 0, 0.0
+    flickers = []
     for sequence in split_sequences(root, split):
         rgb, true_depth, masks, K = read_sequence(root, sequence)
-        depth, confidence, flicker_per_frame, rate = predict_sequence(model, rgb, temporal, memory)
+        depth, confidence, flicker_per_frame, _ = predict_sequence(model, rgb, temporal, memory)
         pred = torch.from_numpy(depth).double()
         tae.update(pred, true_depth.double(), K, torch.from_numpy(tissue_motions(root, sequence)), masks)
         if confidence is not None:
@@ -102,8 +101,7 @@ def video_metrics(model: Predictor, root: str | Path, split: str = "test", tempo
                           torch.from_numpy(tissue_motions(root, sequence)), masks)
         errors.update(pred[:, None].float(), true_depth[:, None])
         flickers.append(float(np.nanmean(flicker_per_frame)))
-        frames, seconds = frames + len(rgb), seconds + len(rgb) / rate
-    out = {"tae": float(tae.compute()), "flicker": float(np.mean(flickers)), "frames_per_s": frames / seconds}
+    out = {"tae": float(tae.compute()), "flicker": float(np.mean(flickers))}
     out |= {f"true/{k}": float(v) for k, v in errors.compute().items()}
     if model.confidence:
         out["ch/temporal_change"] = float(change.compute())

@@ -164,3 +164,17 @@ def test_video_metrics_of_a_model_on_the_benchmark(benchmark):
         assert set(result) == {"tae", "flicker", "true/are", "true/delta1", "ch/temporal_change"}
         assert all(np.isfinite(v) and v >= 0 for v in result.values())
     assert steady["flicker"] <= raw["flicker"]  # fused along the flow it is measured along
+
+
+def test_a_frame_the_flow_cannot_follow_does_not_shift_the_scale():
+    """A flash (an unrelated frame) with a wrong prediction: it restarts the state, and the frames
+    after it keep the sequence's scale."""
+    big = textured()
+    frames = [big[20:116, 20 + s:148 + s] for s in range(3)] + [textured(seed=5)[:96, :128]] + \
+        [big[20:116, 23 + s:151 + s] for s in range(3)]
+    depth = [np.full((96, 128), 50.0, np.float32) for _ in frames]
+    depth[3] = np.full((96, 128), 80.0, np.float32)
+    stabiliser = Stabiliser(memory=0.9)
+    out = [stabiliser(f, d, None)[0] for f, d in zip(frames, depth)]
+    for t in (4, 5, 6):
+        assert abs(float(np.median(out[t])) - 50.0) < 0.5, t

@@ -17,7 +17,11 @@ stabiliser (``temporal=True``). Then:
 * ``speed``: frames/s of the predict loop (batches of 4, the model only: today's rate) against
   the same loop with the stabiliser, on the first sequence, best of 3, on this machine;
 * the figure: one image row (the middle one) over time — depth raw, stabilised and true, and
-  P̂ raw and stabilised — for the first checkpoint's first sequence.
+  P̂ raw and stabilised — for the first checkpoint's first sequence;
+* ``still_scene``: a real image no one here made — Middlebury's motorcycle, as scikit-image ships
+  it (``pip install scikit-image``; skipped without it) — as two 30-frame clips of a still scene:
+  the same frame with fresh sensor noise (σ = 2 grey levels) each time, and a slow pan (1 px per
+  frame); the flicker (%) of the first checkpoint raw and stabilised on each.
 """
 
 from __future__ import annotations
@@ -110,6 +114,28 @@ def row_figure(model, root: Path, sequence: str, memory: float, path: Path) -> N
     plt.close(fig)
 
 
+def still_scene(model, memory: float, frames: int = 30) -> dict | None:
+    """The module docstring's still-scene check, or None without scikit-image."""
+    try:
+        from skimage import data
+    except ImportError:
+        return None
+    from cmde.sequences import predict_sequence
+
+    left = data.stereo_motorcycle()[0]
+    rng = np.random.default_rng(0)
+    h, w = 252, 364  # a crop of the 500 × 741 image, a multiple of 14 on both sides
+    noisy = [np.clip(left[100:100 + h, 150:150 + w] + rng.normal(0, 2, (h, w, 3)), 0, 255).astype(np.uint8)
+             for _ in range(frames)]
+    pan = [np.ascontiguousarray(left[100:100 + h, 150 + t:150 + t + w]) for t in range(frames)]
+    out = {}
+    for name, clip in (("noise", noisy), ("pan", pan)):
+        raw = predict_sequence(model, clip)[2]
+        steady = predict_sequence(model, clip, temporal=True, memory=memory)[2]
+        out[name] = {"raw": float(np.nanmean(raw)), "stabilised": float(np.nanmean(steady))}
+    return {"image": "skimage.data.stereo_motorcycle (Middlebury), left view", "crop": [h, w], "frames": frames} | out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("folders", nargs="+", type=Path)
@@ -160,6 +186,11 @@ def main() -> None:
     print(f"Spearman(flicker, TAE) = {result['spearman_flicker_tae']:.3f} over {len(rows)} checkpoints; TAE "
           f"{100 * result['tae_change']:+.1f} %, ARE {100 * result['are_change']:+.2f} % (mean over checkpoints); "
           f"speed {speed['stabilised']:.1f} / {speed['today']:.1f} frames/s = {100 * speed['ratio']:.0f} %")
+    result["still_scene"] = still_scene(model, memory)
+    if result["still_scene"]:
+        print("still scene (Middlebury motorcycle): flicker " + ", ".join(
+            f"{k} {v['raw']:.2f} → {v['stabilised']:.2f} %" for k, v in result["still_scene"].items()
+            if isinstance(v, dict)))
     if args.figure:
         row_figure(model, root, sequence, memory, args.figure)
     args.out.parent.mkdir(parents=True, exist_ok=True)

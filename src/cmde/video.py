@@ -19,10 +19,10 @@ whole sequence: the first frame's), then fused per pixel ``(c·d + m·w(W)·w(S)
 with c the model's confidence P̂ (1 without a head), m the ``memory`` (the past's weight decays
 by it each frame) and w(W) = 0 where the flow is inconsistent: a confident pixel keeps its own
 value, an unsure one borrows from the past, a disoccluded one takes none. P̂ is fused with the same
-weights. The first frame passes through unchanged. A frame the flow cannot follow (fewer than
-``min_consistent`` of its pixels consistent: a flash, a cut, a smoke burst) restarts the state: it
-passes through at the current scale, which is kept (a scale measured on a handful of pixels would
-shift every later frame).
+weights. The first frame passes through unchanged. On a frame the flow cannot follow (fewer than
+``min_consistent`` of its pixels consistent: a flash, a cut, a smoke burst) the scale stays what it
+was — one measured on a handful of pixels would shift every later frame — and only the pixels the
+flow follows borrow from the past.
 """
 
 from __future__ import annotations
@@ -139,15 +139,12 @@ class Stabiliser:
             self._grey, self._depth, self._confidence, self._weight = g, depth.astype(np.float32), c, c
             return depth, confidence, None
         flow = self.flow(self._grey, g)
-        if flow.consistent.mean() < self.min_consistent:  # the flow lost the scene: start again from here
-            d = depth.astype(np.float32) * self._scale
-            self._grey, self._depth, self._confidence, self._weight = g, d, c, c
-            return d, confidence, flow
         past, weight, past_confidence = np.moveaxis(flow.warp(np.dstack([self._depth, self._weight,
                                                                          self._confidence])), -1, 0)
         past_weight = np.where(flow.consistent, self.memory * weight, 0.0).astype(np.float32)
         keep = flow.consistent & (depth > 0) & (past > 0)
-        self._scale = float(np.median(past[keep] / depth[keep])) if keep.any() else self._scale
+        if keep.mean() >= self.min_consistent:  # else the flow lost most of the scene: the scale stays
+            self._scale = float(np.median(past[keep] / depth[keep]))
         d = depth.astype(np.float32) * self._scale
         total = c + past_weight
         fused = (c * d + past_weight * past) / np.maximum(total, 1e-6)

@@ -38,8 +38,7 @@ import numpy as np
 import torch
 
 import cmde
-from cmde.data.sample import image_tensor
-from cmde.sequences import read_sequence, split_sequences, video_metrics
+from cmde.sequences import frame_predictions, read_sequence, split_sequences, video_metrics
 from cmde.video import Stabiliser
 
 RESULTS = Path(__file__).parent / "results"
@@ -69,14 +68,9 @@ def loop_rate(model, frames: list[np.ndarray], stabilise: bool, memory: float, b
     for _ in range(3):
         stabiliser = Stabiliser(memory=memory)
         start = time.perf_counter()
-        for i in range(0, len(frames), batch_size):
-            chunk = frames[i:i + batch_size]
-            depth, confidence = model.predict(torch.stack([image_tensor(f) for f in chunk]))
-            depth = depth.cpu().numpy()
-            confidence = None if confidence is None else confidence.cpu().numpy()
+        for rgb, depth, confidence in frame_predictions(model, frames, batch_size):
             if stabilise:
-                for j, rgb in enumerate(chunk):
-                    stabiliser(rgb, depth[j], None if confidence is None else confidence[j])
+                stabiliser(rgb, depth, confidence)
         best = max(best, len(frames) / (time.perf_counter() - start))
     return best
 

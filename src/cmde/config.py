@@ -22,6 +22,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from cmde.allocator import keep_freed_memory
 from cmde.errors import UserError
+from cmde.files.atomic import process_running
 from cmde.schema import check, problems, plain
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -62,16 +63,6 @@ RUNNING = Path(tempfile.gettempdir()) / f"cmde-running-{os.getuid() if hasattr(o
 _warned_busy = False
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def announce_run(command: str) -> Path | None:
     """Record this process as a running cmde command (``RUNNING/<pid>``) and, on a machine of at
     most :data:`SMALL_MACHINE` cores, warn once per process when another one runs already
@@ -83,7 +74,7 @@ def announce_run(command: str) -> Path | None:
         others = []
         for entry in RUNNING.iterdir():
             if entry.name.isdigit() and int(entry.name) != os.getpid():
-                if _alive(int(entry.name)):
+                if process_running(int(entry.name)):
                     others.append(f"pid {entry.name}: {entry.read_text().strip()}")
                 else:
                     entry.unlink(missing_ok=True)

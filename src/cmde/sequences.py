@@ -56,6 +56,17 @@ def read_sequence(root: Path, sequence: str) -> tuple[list[np.ndarray], torch.Te
     return rgb, depth, masks, K
 
 
+def frame_predictions(model: Predictor, frames: list[np.ndarray], batch_size: int = 8):
+    """(rgb, depth, confidence or None) of each frame in order, the model run in batches."""
+    for i in range(0, len(frames), batch_size):
+        chunk = frames[i:i + batch_size]
+        depth, confidence = model.predict(torch.stack([image_tensor(f) for f in chunk]))
+        depth = depth.cpu().numpy()
+        confidence = None if confidence is None else confidence.cpu().numpy()
+        for j, rgb in enumerate(chunk):
+            yield rgb, depth[j], None if confidence is None else confidence[j]
+
+
 def predict_sequence(model: Predictor, frames: list[np.ndarray], temporal: bool = False, memory: float = 0.7,
                      batch_size: int = 8) -> tuple[np.ndarray, np.ndarray | None, list[float], float]:
     """Depth (N×H×W), confidence (or None), per-frame flicker (from frame 1) and frames/s of
@@ -63,23 +74,17 @@ def predict_sequence(model: Predictor, frames: list[np.ndarray], temporal: bool 
     stabiliser, estimator, previous = Stabiliser(memory=memory), FlowEstimator(), None
     depths, confidences, flickers = [], [], []
     start = time.perf_counter()
-    for i in range(0, len(frames), batch_size):
-        chunk = frames[i:i + batch_size]
-        depth, confidence = model.predict(torch.stack([image_tensor(f) for f in chunk]))
-        depth = depth.cpu().numpy()
-        confidence = None if confidence is None else confidence.cpu().numpy()
-        for j, rgb in enumerate(chunk):
-            d, c = depth[j], None if confidence is None else confidence[j]
-            if temporal:  # flicker along the stabiliser's own flow
-                d, c, flow = stabiliser(rgb, d, c)
-            else:
-                g = grey(rgb)
-                flow = None if previous is None else estimator(previous, g)
-                previous = g
-            if depths and flow is not None:
-                flickers.append(flicker(d, depths[-1], flow))
-            depths.append(d)
-            confidences.append(c)
+    for rgb, d, c in frame_predictions(model, frames, batch_size):
+        if temporal:  # flicker along the stabiliser's own flow
+            d, c, flow = stabiliser(rgb, d, c)
+        else:
+            g = grey(rgb)
+            flow = None if previous is None else estimator(previous, g)
+            previous = g
+        if depths and flow is not None:
+            flickers.append(flicker(d, depths[-1], flow))
+        depths.append(d)
+        confidences.append(c)
     rate = len(frames) / max(time.perf_counter() - start, 1e-9)
     return np.stack(depths), None if confidences[0] is None else np.stack(confidences), flickers, rate
 
@@ -94,11 +99,10 @@ def video_metrics(model: Predictor, root: str | Path, split: str = "test", tempo
     for sequence in split_sequences(root, split):
         rgb, true_depth, masks, K = read_sequence(root, sequence)
         depth, confidence, flicker_per_frame, _ = predict_sequence(model, rgb, temporal, memory)
-        pred = torch.from_numpy(depth).double()
-        tae.update(pred, true_depth.double(), K, torch.from_numpy(tissue_motions(root, sequence)), masks)
+        pred, motions = torch.from_numpy(depth).double(), torch.from_numpy(tissue_motions(root, sequence))
+        tae.update(pred, true_depth.double(), K, motions, masks)
         if confidence is not None:
-            change.update(torch.from_numpy(confidence).double(), true_depth.double(), K,
-                          torch.from_numpy(tissue_motions(root, sequence)), masks)
+            change.update(torch.from_numpy(confidence).double(), true_depth.double(), K, motions, masks)
         errors.update(pred[:, None].float(), true_depth[:, None])
         flickers.append(float(np.nanmean(flicker_per_frame)))
     out = {"tae": float(tae.compute()), "flicker": float(np.mean(flickers))}

@@ -41,7 +41,8 @@ UNWRITABLE = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM
 HOST = socket.gethostname().replace("-", "_")
 
 
-def _running(pid: int) -> bool:
+def process_running(pid: int) -> bool:
+    """Whether a process ``pid`` runs on this host (another user's counts)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -58,7 +59,7 @@ def remove_stale_temporaries(path: Path) -> list[Path]:
         return removed
     for tmp in path.parent.glob(f".{glob.escape(path.name)}.tmp-{glob.escape(HOST)}-*"):
         pid = tmp.name[len(f".{path.name}.tmp-{HOST}-"):].split("-", 1)[0]
-        if pid.isdigit() and not _running(int(pid)):
+        if pid.isdigit() and not process_running(int(pid)):
             with contextlib.suppress(OSError):
                 tmp.unlink()
                 removed.append(tmp)

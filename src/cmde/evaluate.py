@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Annotated, Any, ClassVar
 
 import lightning as L
-
+from lightning.pytorch.utilities import rank_zero_only
 from hydra import compose
 from hydra.core.hydra_config import HydraConfig
 from hydra.core.override_parser.overrides_parser import OverridesParser
@@ -65,8 +65,6 @@ def _dataset_config(name: str, overrides: list[str]) -> DictConfig:
 
 
 def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, overrides: list[str]) -> list[dict]:
-    import lightning as L
-
     from cmde.module import DepthModule
 
     model = load(ckpt)  # missing, unreadable or foreign: one error naming the file
@@ -90,7 +88,8 @@ def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, 
         row = {"dataset": name, "alignment": alignment, "depth_range_mm": f"{lo:g}-{hi:g}"}
         row |= {c: float(metrics[f"test/{c}"]) for c in COLUMNS if f"test/{c}" in metrics}
         root = cfg.data.get("root")
-        if root and has_motion(root):  # the synthetic benchmark: its test sequences in order, raw and stabilised
+        if root and has_motion(root) and trainer.is_global_zero:  # the synthetic benchmark's test sequences in order,
+            # raw and stabilised (rank 0 alone writes the table)
             video = Predictor(net.eval(), True, None, next(net.parameters()).device, ckpt)
             raw, steady = video_metrics(video, root, "test"), video_metrics(video, root, "test", temporal=True)
             row |= {c: v for c, v in raw.items() if c in VIDEO_COLUMNS}
@@ -123,6 +122,8 @@ def main(cfg: DictConfig) -> None:
     datasets = [str(v) for v in value] if isinstance(value, list) else [str(value)]
     overrides = [o for o in task if not o.startswith("data=")]
     rows = evaluate(cfg.ckpt, datasets, cfg.alignment, to_dict(cfg.trainer), overrides)
+    if rank_zero_only.rank != 0:  # under DDP every rank runs this; rank 0 alone has the video columns and writes
+        return
     out_dir = Path(cfg.paths.output_dir)
     write_table(rows, out_dir, cfg.ckpt)
     print((out_dir / "results.md").read_text())

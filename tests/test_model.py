@@ -102,10 +102,12 @@ def test_version_2_decodes_its_intermediate_blocks():
     v2.load_state_dict(v1.state_dict())  # same keys: V2 checkpoints load the same way
     x = torch.randn(1, 3, 28, 42)
     with torch.no_grad():
-        blocks = v1.pretrained.forward_intermediates(x, indices=[2, 5, 8, 11], norm=True, output_fmt="NLC",
-                                                     intermediates_only=True)
-        assert all(torch.equal(a, b) for a, b in zip(v2.encode(x), blocks))
-        assert not torch.equal(v1.encode(x)[0], v2.encode(x)[0])  # V1: blocks 8..11
+        v1.blocks = tuple(range(12))  # every block's tokens, through the final norm
+        every = v1.encode(x)
+        assert len(every) == 12
+        assert all(torch.equal(a, every[i]) for a, i in zip(v2.encode(x), (2, 5, 8, 11), strict=True))
+        v1.blocks = (8, 9, 10, 11)  # V1: the last four
+        assert all(torch.equal(a, every[i]) for a, i in zip(v1.encode(x), (8, 9, 10, 11), strict=True))
     with pytest.raises(ValueError, match="version"):
         DepthAnything("tiny", version=3)
 

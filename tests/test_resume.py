@@ -14,9 +14,14 @@ import sys
 import time
 from pathlib import Path
 
+import lightning as L
 import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from torch.utils.data import DataLoader, TensorDataset
+
+from cmde.errors import ConfigError
+from cmde.resume import ResumeCheckpoint, validation_follows
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN = ["experiment=smoke", "trainer.max_epochs=8", "seed=3", "callbacks.resume.every_n_train_steps=3",
@@ -212,3 +217,68 @@ def test_the_sidecar_command_killed_at_ten_random_moments(tmp_path):
     assert f"wrote {36 - present} sidecar(s)" in proc.stdout
     assert {p.relative_to(logs): p.read_bytes() for p in results(logs) if p.suffix == ".png"} == expected
     assert not list((logs / "cache").rglob(".*.partial-*"))
+
+
+class _Regression(L.LightningModule):
+    """A linear regression on fixed random tensors: a real, fast Lightning fit."""
+
+    def __init__(self):
+        super().__init__()
+        self.layer = torch.nn.Linear(4, 1)
+        self.data = TensorDataset(torch.randn(14, 4), torch.randn(14, 1))
+
+    def training_step(self, batch, batch_idx):
+        return torch.nn.functional.mse_loss(self.layer(batch[0]), batch[1])
+
+    def validation_step(self, batch, batch_idx):
+        self.log("val/loss", torch.nn.functional.mse_loss(self.layer(batch[0]), batch[1]))
+
+    def configure_optimizers(self):
+        return torch.optim.SGD(self.parameters(), lr=0.01)
+
+    def train_dataloader(self):
+        return DataLoader(self.data, batch_size=2)
+
+    def val_dataloader(self):
+        return DataLoader(self.data, batch_size=7)
+
+
+class _Recorder(L.Callback):
+    """Each training batch's prediction of :func:`validation_follows` and whether it did."""
+
+    def __init__(self):
+        self.predicted, self.validated = [], []
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        self.predicted.append(validation_follows(trainer, batch_idx))
+        self.validated.append(False)
+
+    def on_validation_start(self, trainer, pl_module):
+        if not trainer.sanity_checking:
+            self.validated[-1] = True
+
+
+@pytest.mark.parametrize("settings", [
+    {"val_check_interval": 3},  # 7 batches an epoch: mid-epoch checks, not at the epoch's end
+    {"val_check_interval": 0.5},
+    {"val_check_interval": 1.0, "check_val_every_n_epoch": 2},
+    {"val_check_interval": 5, "check_val_every_n_epoch": None},  # counted across epochs
+    {"val_check_interval": 1.0, "limit_train_batches": 4, "max_steps": 10},  # stops mid-epoch
+    {"val_check_interval": 2, "limit_val_batches": 0},  # no validation at all
+])
+def test_validation_follows_predicts_lightning_s_validation_at_every_batch(settings, tmp_path):
+    recorder = _Recorder()
+    trainer = L.Trainer(max_epochs=3, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
+                        callbacks=[recorder], default_root_dir=tmp_path, **settings)
+    trainer.fit(_Regression())
+    assert len(recorder.predicted) >= 10 and recorder.predicted == recorder.validated
+    assert any(recorder.validated) == (settings.get("limit_val_batches") != 0)
+
+
+def test_a_time_interval_for_validation_is_refused_before_training(tmp_path):
+    trainer = L.Trainer(max_epochs=1, accelerator="cpu", logger=False, enable_progress_bar=False,
+                        val_check_interval="00:00:00:01",
+                        callbacks=[ResumeCheckpoint(str(tmp_path))], default_root_dir=tmp_path)
+    with pytest.raises(ConfigError, match="trainer.val_check_interval"):
+        trainer.fit(_Regression())

@@ -70,7 +70,7 @@ def test_outputs_equal_transformers(hub_models, version, output):
     folder, reference = hub_models[version, output]
     model = load_depth_anything(folder).eval()
     assert (model.encoder_name, model.version, model.output) == ("vits", version, output)
-    assert model.pretrained.position_rule == "transformers"
+    assert model.position_rule == "transformers"
     if output == "metric":
         assert model.max_depth == 20_000.0  # config.json's 20 m, in mm
     for h, w in SIZES:
@@ -87,7 +87,7 @@ def test_official_position_rule_would_differ(hub_models):
     """Why a transformers model keeps the port's rule: DINOv2's own differs by far more than 1e-4."""
     folder, reference = hub_models[1, "relative"]
     model = load_depth_anything(folder).eval()
-    model.pretrained.position_rule = "dinov2"
+    model.position_rule = "dinov2"
     x = torch.randn(1, 3, *SIZES[0], generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         theirs = reference(pixel_values=x).predicted_depth

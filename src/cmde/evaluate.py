@@ -80,7 +80,7 @@ def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, 
         lo, hi = (float(d) for d in cfg.data.depth_range)
         module = DepthModule(instantiate(cfg.loss), encoder=net.encoder_name, ch=model.confidence, output=net.output,
                              max_depth=net.max_depth, depth_range=(lo, hi), alignment=alignment, version=net.version,
-                             position_rule=net.pretrained.position_rule, panels=0)
+                             position_rule=net.position_rule, panels=0)
         module.net = net
         trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_model_summary=False,
                             enable_progress_bar=False, **trainer_cfg)

@@ -70,7 +70,7 @@ class Exported(nn.Module):
     def __init__(self, model: DepthAnything):
         super().__init__()
         self.model = model
-        self.model.pretrained.traceable = True
+        self.model.traceable = True
         self.eval()
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -103,7 +103,7 @@ def check_onnx(model: DepthAnything, path: Path, sizes: list[tuple[int, int]]) -
 
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     wrapped, worst = Exported(model), {}
-    wrapped.model.pretrained.traceable = False  # against the model as it runs in PyTorch
+    wrapped.model.traceable = False  # against the model as it runs in PyTorch
     for h, w in sizes:
         image = torch.rand(2, 3, h, w, generator=torch.Generator().manual_seed(h * w))
         with torch.no_grad():
@@ -124,7 +124,7 @@ def export_description(model: Predictor) -> dict:
     return {"format": 1, "cmde_version": importlib.metadata.version("cmde"), "source": model.source,
             "model": {"encoder": net.encoder_name, "version": net.version, "output": net.output,
                       "max_depth": net.max_depth if net.output == "metric" else None,
-                      "position_rule": net.pretrained.position_rule},
+                      "position_rule": net.position_rule},
             "confidence_head": head is not None,
             "calibration": None if head is None else [float(v) for v in head.calibration],
             "preprocessing": {"input": "RGB in [0, 1], B×3×H×W", "input_size": model.input_size,

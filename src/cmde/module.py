@@ -227,11 +227,11 @@ class DepthModule(L.LightningModule):
             self.net = load_depth_anything(pretrained, encoder=encoder, output=output, max_depth=max_depth,
                                            confidence_head=ch, version=version)
             if position_rule is not None:
-                self.net.pretrained.position_rule = position_rule
+                self.net.position_rule = position_rule
         else:
             self.net = DepthAnything(encoder, confidence_head=ch, output=output, max_depth=max_depth,
                                      version=version or 1, position_rule=position_rule or "dinov2")
-        self.hparams.version, self.hparams.position_rule = self.net.version, self.net.pretrained.position_rule
+        self.hparams.version, self.hparams.position_rule = self.net.version, self.net.position_rule
         apply_finetune(self.net, finetune, lora_settings)
         self.net.pretrained.set_grad_checkpointing(grad_checkpointing)
         if self.net.confidence_head is not None:

@@ -60,6 +60,24 @@ def fit(trainer: L.Trainer, module: L.LightningModule, datamodule: L.LightningDa
     trainer.save_checkpoint(Path(run_dir) / LAST_CHECKPOINT, weights_only=False)
 
 
+def validation_follows(trainer: L.Trainer, batch_idx: int) -> bool:
+    """Whether Lightning validates right after training batch ``batch_idx`` (called at that
+    batch's end), from the trainer's public state: the test its training loop applies for a
+    sized loader with ``val_check_interval`` in batches or as a fraction of an epoch."""
+    every_epochs = trainer.check_val_every_n_epoch
+    if not trainer.enable_validation or (every_epochs is not None and (trainer.current_epoch + 1) % every_epochs):
+        return False
+    fit = trainer.fit_loop
+    if trainer.should_stop and trainer.global_step >= (fit.min_steps or 0) \
+            and trainer.current_epoch >= (fit.min_epochs or 0):
+        return True  # a requested stop validates once more
+    last = batch_idx + 1 == trainer.num_training_batches
+    if trainer.val_check_batch == float("inf"):
+        return last
+    count = fit.epoch_loop.total_batch_idx if every_epochs is None else batch_idx
+    return (count + 1) % trainer.val_check_batch == 0
+
+
 def _flush_loggers(trainer: L.Trainer) -> None:
     for logger in trainer.loggers:
         logger.save()
@@ -75,6 +93,12 @@ class ResumeCheckpoint(Checkpoint):
         self._due = self._flush = False
         self._saved_step = -1
 
+    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        interval = getattr(trainer, "val_check_interval", None)  # Lightning leaves it unset for a time interval
+        if isinstance(interval, bool) or not isinstance(interval, (int, float)):
+            raise ConfigError("trainer.val_check_interval: exact resume needs a number of batches or a fraction of "
+                              "an epoch (a time interval validates at no fixed step)")
+
     def _save(self, trainer: L.Trainer) -> None:
         _flush_loggers(trainer)
         trainer.save_checkpoint(self.path, weights_only=False)  # the whole state, optimizer included
@@ -88,9 +112,7 @@ class ResumeCheckpoint(Checkpoint):
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         step = trainer.global_step
         self._due |= step % self.every == 0 and step != self._saved_step
-        # the test Lightning's training loop applies next, with this batch's progress
-        validation_follows = trainer.fit_loop.epoch_loop._should_check_val_fx(trainer.fit_loop._data_fetcher)
-        if self._due and not validation_follows:
+        if self._due and not validation_follows(trainer, batch_idx):
             self._save(trainer)
 
     def on_validation_end(self, trainer, pl_module) -> None:

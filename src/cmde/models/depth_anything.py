@@ -1,6 +1,6 @@
 """Depth Anything V1: a DINOv2 ViT encoder (from timm) + the DPT decoder, in millimetres.
 
-Read top to bottom: the sizes, the encoder with the DINOv2 position-embedding rule, the DPT
+Read top to bottom: the sizes, the DINOv2 position-embedding rule, the encoder, the DPT
 decoder (``depth_head``), and the model that joins them with the optional confidence head.
 
 Attribute names mirror the official ``DPT_DINOv2`` (``pretrained`` = encoder, ``depth_head`` =
@@ -22,8 +22,8 @@ import timm
 import torch
 import torch.nn.functional as F
 from timm.data import IMAGENET_DEFAULT_MEAN, IMAGENET_DEFAULT_STD
-from timm.models.vision_transformer import VisionTransformer
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from cmde.models.heads import ConfidenceHead, FeatureFusionBlock
 from cmde.schema import PositiveFloat, checked
@@ -116,28 +116,11 @@ def traceable_position_embedding(pos_embed: torch.Tensor, grid_h: int, grid_w: i
     return torch.cat([cls_pos, grid.reshape(1, grid_h * grid_w, dim)], dim=1)
 
 
-class DINOv2ViT(VisionTransformer):
-    """timm's ViT with DINOv2's position-embedding rule (x: B×gh×gw×C patch tokens).
-    ``position_rule``: "dinov2" (the official models') or "transformers" (the Hugging Face
-    port's, set when its weights are loaded). With ``traceable`` (set by ``cmde.export``) the
-    rule is built from tensor operations."""
-
-    traceable = False
-    position_rule: PositionRule = "dinov2"
-
-    def _pos_embed(self, x: torch.Tensor) -> torch.Tensor:
-        b, gh, gw, c = x.shape
-        tokens = torch.cat([self.cls_token.expand(b, -1, -1), x.reshape(b, gh * gw, c)], dim=1)
-        rule = traceable_position_embedding if self.traceable else dinov2_position_embedding
-        return self.pos_drop(tokens + rule(self.pos_embed, gh, gw, self.position_rule))
-
-
 def build_encoder(size: Size) -> nn.Module:
-    """timm's DINOv2 ViT (random init) with the DINOv2 position-embedding rule."""
-    vit = timm.create_model(size.timm_name, pretrained=False, num_classes=0, dynamic_img_size=True,
-                            **dict(size.timm_kwargs))
-    vit.__class__ = DINOv2ViT  # same modules and weights; only the position rule differs
-    return vit
+    """timm's DINOv2 ViT (random init); :meth:`DepthAnything.encode` runs its modules with the
+    DINOv2 position-embedding rule."""
+    return timm.create_model(size.timm_name, pretrained=False, num_classes=0, dynamic_img_size=True,
+                             **dict(size.timm_kwargs))
 
 
 # --------------------------------------------------------------------------- decoder
@@ -201,9 +184,11 @@ class DepthAnything(nn.Module):
         super().__init__()
         size = SIZES[encoder]
         self.encoder_name, self.output, self.max_depth, self.version = encoder, output, float(max_depth), version
-        self.blocks = 4 if version == 1 else list(size.v2_blocks)
         self.pretrained = build_encoder(size)
-        self.pretrained.position_rule = position_rule
+        depth = len(self.pretrained.blocks)
+        self.blocks = tuple(range(depth - 4, depth)) if version == 1 else size.v2_blocks
+        self.position_rule: PositionRule = position_rule
+        self.traceable = False  # set by cmde.export: the position rule as tensor operations
         self.depth_head = DPTHead(self.pretrained.embed_dim, size.features, size.out_channels,
                                   metric=output == "metric", max_depth=max_depth)
         self.confidence_head = ConfidenceHead(self.depth_head.feature_channels) if confidence_head else None
@@ -211,9 +196,22 @@ class DepthAnything(nn.Module):
         self.register_buffer("std", torch.tensor(IMAGENET_DEFAULT_STD).view(1, 3, 1, 1), persistent=False)
 
     def encode(self, x: torch.Tensor) -> list[torch.Tensor]:
-        """Patch tokens B×N×C of the decoded blocks, each through the final norm."""
-        return self.pretrained.forward_intermediates(x, indices=self.blocks, norm=True, output_fmt="NLC",
-                                                     intermediates_only=True)
+        """Patch tokens B×N×C of the decoded blocks, each through the final norm: timm's patch
+        embedding, blocks and norm, with DINOv2's position rule (timm resamples differently).
+        With timm's ``set_grad_checkpointing()``, each block is recomputed in the backward pass."""
+        vit = self.pretrained
+        patches = vit.patch_embed(x)  # B×gh×gw×C (dynamic image size)
+        b, gh, gw, c = patches.shape
+        rule = traceable_position_embedding if self.traceable else dinov2_position_embedding
+        x = torch.cat([vit.cls_token.expand(b, -1, -1), patches.reshape(b, gh * gw, c)], dim=1)
+        x = vit.norm_pre(vit.patch_drop(vit.pos_drop(x + rule(vit.pos_embed, gh, gw, self.position_rule))))
+        tokens = []
+        for i, block in enumerate(vit.blocks[:max(self.blocks) + 1]):
+            recompute = vit.grad_checkpointing and torch.is_grad_enabled()
+            x = checkpoint(block, x, use_reentrant=False) if recompute else block(x)
+            if i in self.blocks:
+                tokens.append(vit.norm(x)[:, 1:])  # without the class token
+        return tokens
 
     def forward(self, image: torch.Tensor, normalized: bool = False) -> dict[str, torch.Tensor]:
         h, w = image.shape[-2:]

@@ -59,7 +59,7 @@ def main() -> None:
         generate(Path(tmp) / "bench2", cfg, workers=2)
         results["generator_write_frames_per_s_2_workers"] = args.frames / (time.perf_counter() - start)
 
-        ensemble = instantiate(compose("confidence").ensemble)
+        ensemble = instantiate(compose("sidecars").ensemble)
         seq = Path(tmp) / "bench" / "seq_000"
         pairs = [(files.read_image(seq / "left" / f"{i:06d}.png"), files.read_image(seq / "right" / f"{i:06d}.png"))
                  for i in range(args.frames)]

@@ -29,7 +29,7 @@ def render(out: Path, sequences: int, frames: int = 2, seed: int = 0, size: tupl
 def frames_of(bench: Path, seq: int):
     """(name, left RGB, right RGB, true depth mm, calibration) of a benchmark sequence's frames."""
     folder = bench / f"seq_{seq:03d}"
-    cal = files.read_calibration(folder / "calibration.yaml")
+    cal = files.read_camera(folder / "calibration.yaml")
     for left in sorted((folder / "left").glob("*.png")):
         yield (left.stem, files.read_image(left), files.read_image(folder / "right" / left.name),
                files.read_depth(folder / "gt_depth" / f"{left.stem}.tiff"), cal)

@@ -1,5 +1,5 @@
 """``cmde.load`` + ``predict``: from a Lightning checkpoint of a real smoke run and from its
-safetensors export, with the same outputs as ``python -m cmde.predict``; the export's JSON."""
+safetensors export, with the same outputs as ``cmde-predict``; the export's JSON."""
 
 from __future__ import annotations
 

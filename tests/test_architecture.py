@@ -28,9 +28,9 @@ LAYERS = [
     ("LightningModules", ["cmde.module", "cmde.calibrate"]),
     ("builder", ["cmde.prepare"]),
     ("Python API", ["cmde.api", "cmde.sequences"]),
-    ("entry points", ["cmde.train", "cmde.evaluate", "cmde.confidence", "cmde.synth.__main__", "cmde.stereo.train",
+    ("entry points", ["cmde.train", "cmde.evaluate", "cmde.sidecars", "cmde.synth.__main__", "cmde.stereo.train",
                       "cmde.data.check", "cmde.report", "cmde.predict", "cmde.export", "cmde.label_quality",
-                      "cmde.config_keys"]),
+                      "cmde.config_keys", "cmde.confidence"]),
     ("the package's own names (cmde.load)", ["cmde"]),
 ]
 

@@ -36,7 +36,7 @@ def clean(tmp_path_factory) -> dict[str, Path]:
     bench = layouts.render(tmp / "bench", sequences=6)
     out = {"hamlyn": layouts.hamlyn(bench, tmp / "hamlyn"), "davinci": layouts.davinci(bench, tmp / "davinci"),
            "microct_se": layouts.microct(bench, tmp / "microct"), "scared": layouts.scared(bench, tmp / "scared")}
-    ensemble = instantiate(compose("confidence").ensemble)
+    ensemble = instantiate(compose("sidecars").ensemble)
     for name in ("hamlyn", "davinci"):
         write_sidecars(datamodule(name, out[name], tmp / f"{name}-sidecars").make_reader("all"), ensemble, trainer=CPU)
         out[f"{name}-sidecars"] = tmp / f"{name}-sidecars"
@@ -158,7 +158,7 @@ def test_a_stale_manifest(clean, tmp_path):
     assert "other frames" in message and f"data.sidecar_root={sidecars} overwrite=true" in message
     flagged(sidecars / files.MANIFEST_NAME, "hamlyn", root, sidecars)
     # the command the message names replaces the root, and then the frames read
-    ensemble = instantiate(compose("confidence").ensemble)
+    ensemble = instantiate(compose("sidecars").ensemble)
     assert write_sidecars(datamodule("hamlyn", root, sidecars).make_reader("all"), ensemble, overwrite=True,
                           trainer=CPU) == 8
     assert datamodule("hamlyn", root, sidecars).make_reader("train")[0]["ensemble"] is True
@@ -169,7 +169,7 @@ def test_a_changed_calibration_makes_the_sidecars_stale(clean, tmp_path):
     its sidecars were made from."""
     root, _ = copy(clean, "scared", tmp_path)
     sidecars = tmp_path / "scared-sidecars"
-    write_sidecars(datamodule("scared", root, sidecars).make_reader("all"), instantiate(compose("confidence").ensemble),
+    write_sidecars(datamodule("scared", root, sidecars).make_reader("all"), instantiate(compose("sidecars").ensemble),
                    trainer=CPU)
     calibration = root / "dataset_1" / "keyframe_1" / "endoscope_calibration.yaml"
     storage = cv2.FileStorage(str(calibration), cv2.FILE_STORAGE_READ)
@@ -186,11 +186,11 @@ def test_broken_calibrations(clean, tmp_path):
     root, _ = copy(clean, "hamlyn", tmp_path)
     garbled = root / "calibration" / "05" / "intrinsics.txt"
     garbled.write_text("fx 0 cx\n")
-    reader = datamodule("hamlyn", root, None, "confidence.required=false").make_reader("train")
+    reader = datamodule("hamlyn", root, None, "label_confidence.required=false").make_reader("train")
     fails(tmp_path, lambda: reader[0], garbled)
     no_baseline = root / "calibration" / "01" / "extrinsics.txt"
     no_baseline.write_text("1 0 0 0\n0 1 0 0\n0 0 1 0\n")
-    reader = datamodule("hamlyn", root, None, "confidence.required=false").make_reader("val")
+    reader = datamodule("hamlyn", root, None, "label_confidence.required=false").make_reader("val")
     assert "non-zero translation" in fails(tmp_path, lambda: reader[0], no_baseline.parent)
     scared, _ = copy(clean, "scared", tmp_path)
     swapped = scared / "dataset_7" / "keyframe_1" / "endoscope_calibration.yaml"
@@ -198,7 +198,7 @@ def test_broken_calibrations(clean, tmp_path):
     rig = {k: storage.getNode(k).mat() for k in ("M1", "D1", "M2", "D2", "R", "T")}
     storage.release()
     layouts.write_storage(swapped, rig | {"T": -rig["T"]})  # the right camera on the left: views swapped
-    reader = datamodule("scared", scared, None, "confidence.required=false").make_reader("val")
+    reader = datamodule("scared", scared, None, "label_confidence.required=false").make_reader("val")
     assert "views swapped" in fails(tmp_path, lambda: reader[0], swapped)
 
 
@@ -208,22 +208,22 @@ def test_a_missing_sidecar_names_the_command_unless_not_required(clean, tmp_path
     victim.unlink()
     reader = datamodule("hamlyn", root, sidecars).make_reader("train")
     message = fails(tmp_path, lambda: reader[1], victim)
-    assert f"python -m cmde.confidence data=hamlyn data.root={root}" in message
-    lenient = datamodule("hamlyn", root, sidecars, "confidence.required=false").make_reader("train")
-    with pytest.warns(UserWarning, match="confidence.required=false"):
+    assert f"cmde-sidecars data=hamlyn data.root={root}" in message
+    lenient = datamodule("hamlyn", root, sidecars, "label_confidence.required=false").make_reader("train")
+    with pytest.warns(UserWarning, match="label_confidence.required=false"):
         sample = lenient[1]
     assert sample["ensemble"] is False and (sample["confidence"] == 1).all()
     assert lenient[0]["ensemble"] is True
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # said once: a second missing frame and a new reader stay quiet
         lenient[1]
-        datamodule("hamlyn", root, sidecars, "confidence.required=false").make_reader("train")[1]
+        datamodule("hamlyn", root, sidecars, "label_confidence.required=false").make_reader("train")[1]
 
 
 @pytest.mark.parametrize("name", ["hamlyn", "davinci", "microct_se", "scared"])
 def test_the_checker_passes_each_valid_fixture(clean, name):
     sidecars = clean.get(f"{name}-sidecars")
-    text, problems = check(name, clean[name], sidecars, *([] if sidecars else ["confidence.required=false"]))
+    text, problems = check(name, clean[name], sidecars, *([] if sidecars else ["label_confidence.required=false"]))
     assert problems == [] and text.endswith("usable"), text
     assert "| train |" in text and "| test |" in text
 
@@ -275,7 +275,7 @@ def test_a_full_disk_or_read_only_folder_mid_sidecar_pass_keeps_what_was_written
     root, _ = copy(clean, "davinci", tmp_path)
     sidecars = tmp_path / "sidecars"
     reader = datamodule("davinci", root, sidecars).make_reader("all")
-    ensemble = instantiate(compose("confidence").ensemble)
+    ensemble = instantiate(compose("sidecars").ensemble)
     real_replace, calls = os.replace, []
 
     def failing_replace(src, dst):
@@ -321,8 +321,8 @@ def one_error_line(proc: subprocess.CompletedProcess) -> str:
     return line
 
 
-@pytest.mark.parametrize("override, key", [("confidence.sigma=0", "confidence.sigma"),
-                                           ("confidence.w_ref=-640", "confidence.w_ref"),
+@pytest.mark.parametrize("override, key", [("label_confidence.sigma=0", "label_confidence.sigma"),
+                                           ("label_confidence.w_ref=-640", "label_confidence.w_ref"),
                                            ("data.reader.label=stereo", "data.reader.label"),
                                            ("loss.silog=-1", "loss.silog=-1"),
                                            ("model.encoder=vitx", "model.encoder"),

@@ -17,10 +17,12 @@ from typing import Annotated, Any, Literal
 import pytest
 import torch
 from cmde import config_keys
-from cmde.config import ENTRY_POINTS, ROOT, compose
+from cmde.config import ENTRY_POINTS, compose
 from cmde.errors import ConfigError
 from cmde.schema import (MISSING, UNRESOLVED, DepthRange, Leaf, Ordered, PositiveInt, Range, check, mismatch, plain,
                          problems, walk)
+
+ROOT = Path(__file__).resolve().parents[1]
 
 for module in config_keys.ENTRY_MODULES:
     importlib.import_module(module)

@@ -97,7 +97,7 @@ def test_sample_fields_from_sidecars(bench, sidecars) -> None:
         rgb = files.read_image(bench / seq / "left" / f"{frame}.png")
         np.testing.assert_allclose(image.permute(1, 2, 0).numpy(), rgb / 255.0, atol=1e-6)
 
-        cal = files.read_calibration(bench / seq / "calibration.yaml")
+        cal = files.read_camera(bench / seq / "calibration.yaml")
         cam = cmde.synth.sample_sequence(0, int(seq[-3:]), 96, 80).camera
         for key in CAMERA_KEYS:
             assert isinstance(s["camera"][key], float)
@@ -207,7 +207,7 @@ def test_missing_sidecar_names_file_and_command(bench, sidecars, tmp_path) -> No
         reader[len(reader) - 1]
     message = str(info.value)
     assert str(victim) in message
-    assert "python -m cmde.confidence" in message
+    assert "cmde-sidecars" in message
 
 
 # --------------------------------------------------------------------------- transforms
@@ -412,7 +412,7 @@ def _tree(root: Path) -> dict[str, int]:
 
 
 def test_datamodule_from_config(tmp_path) -> None:
-    cfg = compose("confidence", overrides=[
+    cfg = compose("sidecars", overrides=[
         f"paths.cache_dir={tmp_path}", "data.prepare.benchmark.sequences=3", "data.prepare.benchmark.frames=2",
         "data.prepare.benchmark.width=96", "data.prepare.benchmark.height=80", "data.num_workers=0",
         "data.batch_size=2"])

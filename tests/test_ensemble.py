@@ -1,5 +1,5 @@
 """Tests for the stereo ensemble (cmde.stereo.ensemble, cmde.stereo.sgbm) and its sidecars
-(cmde.confidence): hand-computed combine cases, sidecars written by the Lightning predict loop
+(cmde.sidecars): hand-computed combine cases, sidecars written by the Lightning predict loop
 against the members run directly, reruns, refusals, interrupted writes and P_c precision.
 
 All data is real files in tmp dirs: a tiny synthetic benchmark (2 sequences × 3 frames, 96×80)

@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_user_errors_are_found_behind_hydra_wrappers():
-    cause = ConfigError("confidence.sigma=0: must be > 0")
+    cause = ConfigError("label_confidence.sigma=0: must be > 0")
     try:
         try:
             raise cause
@@ -104,11 +104,11 @@ def test_a_user_error_in_a_dataloader_worker_is_still_one_line(tmp_path):
 
 def test_a_multirun_error_names_the_job(tmp_path):
     cmd = [sys.executable, str(ROOT / "train.py"), "-m", "experiment=smoke", f"paths.log_dir={tmp_path}",
-           "confidence.sigma=0,0.7"]
+           "label_confidence.sigma=0,0.7"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert proc.returncode == 2
     job, summary = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
-    assert job.startswith("error: (job 0: confidence.sigma=0") and "confidence.sigma" in job.split(")", 1)[1]
+    assert job.startswith("error: (job 0: label_confidence.sigma=0") and "label_confidence.sigma" in job.split(")", 1)[1]
     assert summary.startswith("error: 1 job(s) stopped on bad input: 0")
     assert len(list(tmp_path.glob("train/multiruns/*/1/metrics.json"))) == 1  # the other job still ran
 

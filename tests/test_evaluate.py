@@ -1,4 +1,4 @@
-"""``python -m cmde.evaluate``: one checkpoint, two fixture datasets, one table; the paper
+"""``cmde-evaluate``: one checkpoint, two fixture datasets, one table; the paper
 experiment configs compose; ``model.pretrained`` starts from an official-layout checkpoint."""
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ def test_missing_checkpoint_is_one_clear_error(tmp_path):
 def test_paper_experiments_compose(experiment, ch, cal):
     cfg = compose("train", [f"experiment={experiment}", "model.pretrained=/weights/depth_anything_vitb14.pth"])
     assert (cfg.model.encoder, cfg.model.lr, cfg.model.pct_start) == ("vitb", 1e-5, 0.01)
-    assert (cfg.model.ch, cfg.loss.cal, cfg.confidence.sigma, cfg.trainer.max_epochs) == (ch, cal, 0.7, 90)
+    assert (cfg.model.ch, cfg.loss.cal, cfg.label_confidence.sigma, cfg.trainer.max_epochs) == (ch, cal, 0.7, 90)
     resize = cfg.data.eval_transform.transforms[0]
     assert resize.short_side == 518 and cfg.trainer.precision == "bf16-mixed"
 

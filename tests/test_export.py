@@ -1,4 +1,4 @@
-"""``python -m cmde.export``: ONNX graphs of real smoke checkpoints that onnxruntime runs at any
+"""``cmde-export``: ONNX graphs of real smoke checkpoints that onnxruntime runs at any
 batch and any multiple-of-14 size, equal to PyTorch; bad options are one clear error."""
 
 from __future__ import annotations

@@ -43,7 +43,7 @@ def _sidecar(path: Path) -> None:
 
 def _calibration(path: Path) -> None:
     k = np.array([[400.0, 0, 16], [0, 400.0, 12], [0, 0, 1]])
-    files.write_calibration(path, k, k, 5.0, 32, 24)
+    files.write_camera(path, k, k, 5.0, 32, 24)
 
 
 def _json(path: Path) -> None:
@@ -66,7 +66,7 @@ READERS: dict[str, tuple[str, Callable[[Path], None], Callable[[Path], object]]]
     "depth npy": ("depth.npy", _depth_npy, files.read_depth),
     "point map": ("points.tiff", _points, files.read_points),
     "sidecar": ("sidecar.png", _sidecar, lambda p: files.read_sidecar(p, 256.0)),
-    "calibration": ("calib.yaml", _calibration, files.read_calibration),
+    "calibration": ("calib.yaml", _calibration, files.read_camera),
     "manifest": ("manifest.json", _json, lambda p: files.read_manifest(p.parent)),
     "json": ("metrics.json", _json, files.read_json),
     "checkpoint": ("model.ckpt", _checkpoint, read_checkpoint),

@@ -375,12 +375,12 @@ def _opencv_matrix(name: str, m: np.ndarray) -> str:
 
 
 def test_calibration_round_trip(tmp_path: Path) -> None:
-    path = files.write_calibration(tmp_path / "calib.yaml", _K, _K, 5.3, 640, 480)
+    path = files.write_camera(tmp_path / "calib.yaml", _K, _K, 5.3, 640, 480)
     text = path.read_text()
     for key in ("K1", "D1", "K2", "D2", "R", "T", "P1", "P2", "Q", "baseline_mm"):
         assert f"\n{key}:" in text
     assert "!!opencv-matrix" in text
-    cal = files.read_calibration(path)
+    cal = files.read_camera(path)
     assert cal == {
         "fx": 500.0, "fy": 505.0, "cx": 320.5, "cy": 240.25,
         "baseline_mm": pytest.approx(5.3), "width": 640, "height": 480,
@@ -403,7 +403,7 @@ def test_calibration_from_q_only(tmp_path: Path) -> None:
     Q = np.array([[1, 0, 0, -311.0], [0, 1, 0, -199.5], [0, 0, 0, 612.0], [0, 0, 1 / 4.8, 0]])
     path = tmp_path / "q.yaml"
     path.write_text("%YAML:1.0\n---\n" + _opencv_matrix("Q", Q))
-    cal = files.read_calibration(path)
+    cal = files.read_camera(path)
     assert cal["fx"] == cal["fy"] == 612.0
     assert (cal["cx"], cal["cy"]) == (311.0, 199.5)
     assert cal["baseline_mm"] == pytest.approx(4.8)
@@ -418,7 +418,7 @@ def test_calibration_from_k1_and_t(tmp_path: Path) -> None:
         + _opencv_matrix("K1", _K)
         + _opencv_matrix("T", T)
     )
-    cal = files.read_calibration(path)
+    cal = files.read_camera(path)
     assert (cal["fx"], cal["fy"], cal["cx"], cal["cy"]) == (500.0, 505.0, 320.5, 240.25)
     assert cal["baseline_mm"] == pytest.approx(float(np.linalg.norm(T)))
     assert (cal["width"], cal["height"]) == (384, 192)
@@ -428,18 +428,18 @@ def test_calibration_errors(tmp_path: Path) -> None:
     path = tmp_path / "k_only.yaml"
     path.write_text("%YAML:1.0\n---\n" + _opencv_matrix("K1", _K))  # no baseline anywhere
     with pytest.raises(DataError) as info:
-        files.read_calibration(path)
+        files.read_camera(path)
     message = str(info.value)
     assert str(path) in message
     for key in ("P1", "P2", "K1", "baseline_mm", "T", "Q"):
         assert key in message
 
     with pytest.raises(DataError, match="not found"):
-        files.read_calibration(tmp_path / "missing.yaml")
+        files.read_camera(tmp_path / "missing.yaml")
     garbage = tmp_path / "garbage.yaml"
     garbage.write_bytes(b"\x00\xff: [ }")
     with pytest.raises(DataError) as info:
-        files.read_calibration(garbage)
+        files.read_camera(garbage)
     assert str(garbage) in str(info.value)
 
     flipped = tmp_path / "flipped.yaml"
@@ -449,9 +449,9 @@ def test_calibration_errors(tmp_path: Path) -> None:
         + _opencv_matrix("P2", P2)
     )
     with pytest.raises(DataError, match="baseline"):
-        files.read_calibration(flipped)
+        files.read_camera(flipped)
     with pytest.raises(DataError, match="baseline_mm"):
-        files.write_calibration(tmp_path / "c.yaml", _K, _K, 0.0, 640, 480)
+        files.write_camera(tmp_path / "c.yaml", _K, _K, 0.0, 640, 480)
     assert not (tmp_path / "c.yaml").exists()
 
 

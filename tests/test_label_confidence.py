@@ -110,8 +110,8 @@ def test_resizing_resamples_p_c_and_keeps_it_consistent_with_the_rule(new_h, new
 
 
 def test_sigma_and_the_missing_answer_rule_reach_the_readers_from_the_training_config(tmp_path):
-    cfg = compose("train", ["experiment=smoke", f"paths.cache_dir={tmp_path}", "confidence.sigma=0.3",
-                            "confidence.w_ref=320", "confidence.missing=penalty", "confidence.missing_disagreement=2"])
+    cfg = compose("train", ["experiment=smoke", f"paths.cache_dir={tmp_path}", "label_confidence.sigma=0.3",
+                            "label_confidence.w_ref=320", "label_confidence.missing=penalty", "label_confidence.missing_disagreement=2"])
     datamodule = instantiate(cfg.data)
     assert datamodule.confidence == ConfidenceRule(0.3, 320, "penalty", 2.0)
     datamodule.prepare_data()

@@ -1,4 +1,4 @@
-"""``python -m cmde.label_quality``: per-region label statistics and the decomposition of the
+"""``cmde-label-quality``: per-region label statistics and the decomposition of the
 variance on a tiny generated benchmark with real SGBM sidecars, each number recomputed here with
 numpy from the files, under each missing-answer rule."""
 
@@ -45,7 +45,7 @@ def _pixels(root: Path, sidecars: Path, rule: str):
     """Per frame, straight from the files: label, P_c, true depth, mask, answered fraction, variance."""
     manifest = files.read_manifest(sidecars)
     for seq in sorted(p for p in root.iterdir() if p.name.startswith("seq_")):
-        cam = files.read_calibration(seq / "calibration.yaml")
+        cam = files.read_camera(seq / "calibration.yaml")
         for left in sorted((seq / "left").iterdir()):
             side = files.read_sidecar(sidecars / seq.name / "left" / f"{left.stem}.png", manifest["disparity_scale"])
             label = disparity_to_depth(side["disparity_mean"], cam["fx"], cam["baseline_mm"])

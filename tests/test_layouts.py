@@ -48,7 +48,7 @@ def frames(dm, split: str) -> list[tuple[str, str]]:
 
 
 def calibration(bench: Path, seq: int) -> dict:
-    return files.read_calibration(bench / f"seq_{seq:03d}" / "calibration.yaml")
+    return files.read_camera(bench / f"seq_{seq:03d}" / "calibration.yaml")
 
 
 def test_hamlyn_splits_cameras_and_both_folder_variants(fx):
@@ -82,7 +82,7 @@ def test_davinci_splits_and_metrics_that_do_not_depend_on_f_and_b(fx):
     dm = datamodule("davinci", fx["davinci"], sidecars)
     assert [len(frames(dm, s)) for s in ("train", "val", "test")] == [3, 1, 2]
     assert frames(dm, "val") == [("train", "000004")] and frames(dm, "test")[0] == ("test", "000001")
-    ensemble = instantiate(compose("confidence").ensemble)
+    ensemble = instantiate(compose("sidecars").ensemble)
     assert write_sidecars(dm.make_reader("all"), ensemble, trainer=CPU) == 6
     other = datamodule("davinci", fx["davinci"], sidecars, "data.reader.focal_px=512", "data.reader.baseline_mm=3.5")
     a, b = dm.make_reader("test")[0], other.make_reader("test")[0]
@@ -98,7 +98,7 @@ def test_davinci_splits_and_metrics_that_do_not_depend_on_f_and_b(fx):
 
 
 def test_microct_groups_depth_formats_and_mono_confidence(fx):
-    dm = datamodule("microct_se", fx["microct_se"], fx["tmp"] / "sidecars" / "microct", "confidence.required=false")
+    dm = datamodule("microct_se", fx["microct_se"], fx["tmp"] / "sidecars" / "microct", "label_confidence.required=false")
     with pytest.warns(UserWarning, match="2 of 4 train frames have no right view; they get P_c = 1"):
         assert sorted({s for s, _ in frames(dm, "train")}) == ["kidney", "liver"]
     with warnings.catch_warnings():
@@ -207,7 +207,7 @@ def test_stereokp_paper_style_split_lists(fx, tmp_path):
 @pytest.fixture(scope="module")
 def with_sidecars(fx) -> dict[str, Path]:
     """Each stereo fixture's sidecars, written by the SGBM ensemble."""
-    ensemble = instantiate(compose("confidence").ensemble)
+    ensemble = instantiate(compose("sidecars").ensemble)
     out = {}
     for name in ("hamlyn", "davinci", "microct_se", "scared"):
         out[name] = fx["tmp"] / "trained-sidecars" / name
@@ -274,10 +274,10 @@ def test_evaluate_covers_every_layout(fx, with_sidecars, tmp_path):
 
 
 def test_the_sidecar_command_on_a_real_layout(fx, with_sidecars, tmp_path):
-    """``python -m cmde.confidence data=scared data.root=DIR`` matches on the rectified views and
+    """``cmde-sidecars data=scared data.root=DIR`` matches on the rectified views and
     writes what the in-process writer wrote, frame for frame."""
     out = tmp_path / "sidecars"
-    proc = subprocess.run([sys.executable, "-m", "cmde.confidence", "data=scared", f"data.root={fx['scared']}",
+    proc = subprocess.run([sys.executable, "-m", "cmde.sidecars", "data=scared", f"data.root={fx['scared']}",
                            f"data.sidecar_root={out}", f"paths.log_dir={tmp_path}", "num_workers=0",
                            "trainer.accelerator=cpu"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert proc.returncode == 0 and "scared: wrote 6 sidecar(s)" in proc.stdout, proc.stderr[-2000:]

@@ -1,4 +1,4 @@
-"""``python -m cmde.predict`` on real checkpoints of smoke runs: a video in, one output per frame
+"""``cmde-predict`` on real checkpoints of smoke runs: a video in, one output per frame
 and a side-by-side mp4 out, depth PNGs that decode to the model's millimetres, image folders of
 mixed sizes, a model without confidence head, an official relative checkpoint, bad input."""
 

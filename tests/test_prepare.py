@@ -91,7 +91,7 @@ def test_a_folder_that_is_not_a_benchmark_is_never_replaced(tmp_path):
 
 def test_nothing_overwrites_by_default():
     assert compose("train").data.prepare.overwrite is False
-    assert compose("confidence").overwrite is False
+    assert compose("sidecars").overwrite is False
     assert "prepare" not in compose("train", ["data=stereokp"]).data  # a user's dataset: read only
 
 

@@ -1,4 +1,4 @@
-"""``python -m cmde.report`` on real multiruns of the smoke config (a CH × CAL grid, a σ sweep
+"""``cmde-report`` on real multiruns of the smoke config (a CH × CAL grid, a σ sweep
 with one job that stops on bad input), the run summary, HPARAMS, and the per-dataset table."""
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ def test_a_run_prints_its_folder_and_headline_metrics(grid):
     sweep, proc = grid
     assert f"run: {sweep / '0'}" in proc.stdout
     assert "| split | ARE | δ1 | ARE true | δ1 true | kp MAE mm | Acc@2mm | CH ECE |" in proc.stdout
-    assert f"report: python -m cmde.report {sweep}" in proc.stdout  # the multirun's last word
+    assert f"report: cmde-report {sweep}" in proc.stdout  # the multirun's last word
 
 
 def test_hparams_and_test_panels_of_each_run(grid):
@@ -57,12 +57,12 @@ def test_hparams_and_test_panels_of_each_run(grid):
         assert {"final/test/are", "final/val/delta1"} <= set(acc.Tags()["scalars"])
         assert {"val/panel_0", "test/panel_0", "test/panel_1"} <= set(acc.Tags()["images"])  # panels at test time too
         start = plugin["_hparams_/session_start_info"].decode("latin-1")
-        assert "model.ch" in start and "confidence.sigma" in start
+        assert "model.ch" in start and "label_confidence.sigma" in start
 
 
 def test_the_ablation_table_of_a_grid(grid, tmp_path):
     sweep, _ = grid
-    proc = subprocess.run([sys.executable, "-m", "cmde.report", str(sweep), f"out={tmp_path / 'r'}"],
+    proc = subprocess.run([sys.executable, "-m", "cmde.report", str(sweep), "--out", str(tmp_path / 'r')],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     text = (tmp_path / "r" / "report.md").read_text()
@@ -108,16 +108,16 @@ def test_the_last_checkpoint_report_reads_the_last_weights_test(grid, tmp_path):
 
 
 def test_a_sigma_sweep_with_a_failed_job(tmp_path):
-    sweep, proc = multirun(tmp_path, "confidence.sigma=0,0.4,0.9")
+    sweep, proc = multirun(tmp_path, "label_confidence.sigma=0,0.4,0.9")
     assert proc.returncode == 2 and "1 job(s) stopped on bad input: 0" in proc.stderr
-    assert (sweep / "0" / "error.txt").read_text().startswith("confidence.sigma=0")
+    assert (sweep / "0" / "error.txt").read_text().startswith("label_confidence.sigma=0")
     text, out = report([sweep])
     assert [r[0] for r in rows(text, "σ sensitivity (Table 2)")] == ["0.4", "0.9"]
     jobs = rows(text, "Jobs")
-    assert jobs[0][0] == "0" and jobs[0][2].startswith("**failed**: confidence.sigma=0")
+    assert jobs[0][0] == "0" and jobs[0][2].startswith("**failed**: label_confidence.sigma=0")
     assert [j[2] for j in jobs[1:]] == ["done", "done"]
     assert "3 job(s): 2 done, 1 failed, 0 stopped, 0 unfinished" in text
-    assert (out / "sigma.png").is_file() and (out / "sigma.csv").read_text().startswith("confidence.sigma,are")
+    assert (out / "sigma.png").is_file() and (out / "sigma.csv").read_text().startswith("label_confidence.sigma,are")
 
 
 def _job(folder: Path, overrides: list[str], data: str, ch: bool, cal: bool, seed: int, are: float) -> None:
@@ -193,7 +193,7 @@ def test_a_multirun_stopped_by_sigterm_lists_its_job_as_stopped(tmp_path):
     last = stderr.strip().splitlines()[-1]
     assert last.startswith("stopped: (job 0: ") and last.endswith("stopped by signal SIGTERM"), last
     assert (sweep / "0" / "stopped.txt").read_text().startswith("stopped by signal SIGTERM at ")
-    report = subprocess.run([sys.executable, "-m", "cmde.report", str(sweep), f"out={tmp_path / 'report'}"],
+    report = subprocess.run([sys.executable, "-m", "cmde.report", str(sweep), "--out", str(tmp_path / 'report')],
                             capture_output=True, text=True, timeout=300, cwd=tmp_path)
     text = (tmp_path / "report" / "report.md").read_text()
     assert "1 stopped" in text and "**stopped**: stopped by signal SIGTERM" in text, report.stdout + report.stderr

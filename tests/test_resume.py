@@ -1,7 +1,7 @@
 """Exact resume after SIGKILL: a run killed at the checkpoint placements that are hard to resume
 (mid-epoch, an epoch's last batch, just after a validation) and rerun with ``ckpt_path=last`` in
 its run directory ends with the weights, metrics and TensorBoard curves of an uninterrupted run
-(``python train.py`` and ``python -m cmde.stereo.train``)."""
+(``python train.py`` and ``cmde-train-stereo``)."""
 
 from __future__ import annotations
 
@@ -189,11 +189,11 @@ def test_the_sidecar_command_killed_at_ten_random_moments(tmp_path):
     the next run removes); the last rerun writes only the sidecars that are still missing."""
     data = ["data=synthetic_smoke", "data.prepare.benchmark.frames=12"]
     ref = tmp_path / "whole"
-    run([sys.executable, "-m", "cmde.confidence", *data, f"paths.log_dir={ref}"], tmp_path)
+    run([sys.executable, "-m", "cmde.sidecars", *data, f"paths.log_dir={ref}"], tmp_path)
     expected = {p.relative_to(ref): p.read_bytes() for p in results(ref) if p.suffix == ".png"}
     assert len(pngs(ref, sidecars=True)) == 36
     logs, rng, kills = tmp_path / "killed", random.Random(int(os.environ.get("CMDE_KILL_SEED", "0"))), 0
-    cmd = [sys.executable, "-m", "cmde.confidence", *data, f"paths.log_dir={logs}"]
+    cmd = [sys.executable, "-m", "cmde.sidecars", *data, f"paths.log_dir={logs}"]
     for attempt in range(10):
         rendering = attempt == 0
         target = len(pngs(logs, not rendering)) + (rng.randint(5, 40) if rendering else rng.randint(1, 3))

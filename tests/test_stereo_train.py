@@ -156,7 +156,7 @@ def test_members_per_seed_leave_loadable_checkpoints(members):
 def test_unimatch_ensemble_sidecars_one_process_and_ddp(members):
     tmp, runs = members
     checkpoints = "[" + ",".join(r["member"] for r in runs) + "]"
-    common = ["-m", "cmde.confidence", f"paths.log_dir={tmp}", *TINY_DATA, "ensemble=unimatch",
+    common = ["-m", "cmde.sidecars", f"paths.log_dir={tmp}", *TINY_DATA, "ensemble=unimatch",
               f"ensemble.checkpoints={checkpoints}", "ensemble.config=scale1", "num_workers=0",
               "trainer.accelerator=cpu"]
     one = tmp / "cache" / "sidecars" / "one"
@@ -199,7 +199,7 @@ def test_unimatch_ensemble_sidecars_one_process_and_ddp(members):
 def test_mixed_ensemble_of_gmstereo_and_sgbm_through_the_cli(members):
     tmp, runs = members
     root = tmp / "cache" / "sidecars" / "mixed"
-    _run(["-m", "cmde.confidence", f"paths.log_dir={tmp}", *TINY_DATA, "ensemble=mixed",
+    _run(["-m", "cmde.sidecars", f"paths.log_dir={tmp}", *TINY_DATA, "ensemble=mixed",
           f"ensemble.checkpoints=[{','.join(r['member'] for r in runs)}]", "ensemble.config=scale1", "num_workers=0",
           "trainer.accelerator=cpu", f"data.sidecar_root={root}"], tmp)
     manifest = files.read_manifest(root)
@@ -209,7 +209,7 @@ def test_mixed_ensemble_of_gmstereo_and_sgbm_through_the_cli(members):
     frame = sorted((tmp / "cache" / "tiny").glob("seq_000/left/*.png"))[0]
     images = [files.read_image(f) for f in (frame, frame.parent.parent / "right" / frame.name)]
     left, right = (image_tensor(im)[None] for im in images)
-    ensemble = instantiate(compose("confidence", ["ensemble=mixed", "ensemble.config=scale1",
+    ensemble = instantiate(compose("sidecars", ["ensemble=mixed", "ensemble.config=scale1",
                                                   f"ensemble.checkpoints=[{','.join(r['member'] for r in runs)}]"]).ensemble)
     with torch.inference_mode():
         disparities = ensemble.member_disparities(left, right)[:, 0]

@@ -175,7 +175,7 @@ def test_keypoints_triangulate_to_their_3d_positions(bench) -> None:
     root, cfg = bench
     checked = 0
     for seq_dir in sorted(root.glob("seq_*")):
-        cal = files.read_calibration(seq_dir / "calibration.yaml")
+        cal = files.read_camera(seq_dir / "calibration.yaml")
         assert (cal["width"], cal["height"]) == (cfg.width, cfg.height)
         keypoints = files.read_json(seq_dir / "keypoints.json")
         assert len(keypoints["frames"]) == cfg.frames
@@ -499,7 +499,7 @@ def test_cli_writes_the_layout_and_caches(tmp_path: Path) -> None:
         d = out / seq
         for f in ("calibration.yaml", "keypoints.json", "artifacts.json"):
             assert (d / f).is_file(), f"{seq}/{f} missing"
-        cal = files.read_calibration(d / "calibration.yaml")
+        cal = files.read_camera(d / "calibration.yaml")
         assert (cal["width"], cal["height"]) == (96, 80) and 4.0 <= cal["baseline_mm"] <= 6.0
         for frame in ("000000", "000001", "000002"):
             left, right = files.read_image(d / "left" / f"{frame}.png"), files.read_image(d / "right" / f"{frame}.png")

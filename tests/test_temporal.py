@@ -89,7 +89,7 @@ def test_correspondences_follow_the_generators_geometry(benchmark):
     the motion is off by 20× more."""
     seq = benchmark / "seq_000"
     motions = torch.from_numpy(tissue_motions(benchmark, "seq_000"))
-    cal = files.read_calibration(seq / "calibration.yaml")
+    cal = files.read_camera(seq / "calibration.yaml")
     k = torch.tensor([[cal["fx"], 0, cal["cx"]], [0, cal["fy"], cal["cy"]], [0, 0, 1]], dtype=torch.float64)
     assert motions.shape == (3, 4, 4) and torch.equal(motions[:, :3, :3], torch.eye(3, dtype=torch.float64).expand(3, 3, 3))
     import cv2

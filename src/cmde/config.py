@@ -1,4 +1,4 @@
-"""Hydra plumbing shared by every entry point: where ``conf/`` is, the ``cmde.*`` resolvers, and
+"""Hydra plumbing shared by every entry point: where the configs are (``cmde/conf``, packaged), the ``cmde.*`` resolvers, and
 the rule that only a :class:`~cmde.errors.UserError` becomes a one-line message."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import warnings
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NoReturn
 
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -25,9 +25,15 @@ from cmde.errors import UserError
 from cmde.files.atomic import process_running
 from cmde.schema import check, problems, plain
 
-ROOT = Path(__file__).resolve().parents[2]
-CONFIG_DIR = Path(os.environ.get("CMDE_CONFIG_DIR", ROOT / "conf"))
+CONFIG_DIR = Path(os.environ.get("CMDE_CONFIG_DIR", Path(__file__).resolve().parent / "conf"))  # in the package
+_CHECKOUT = Path(__file__).resolve().parents[2]  # the source checkout, when the package runs from one
 
+
+def root_dir() -> Path:
+    """``paths.root_dir``: the source checkout an editable install runs from (its ``logs/``,
+    ``data/``), else the current folder (an installed wheel writes ``./logs``)."""
+    return _CHECKOUT if (_CHECKOUT / "pyproject.toml").is_file() and (_CHECKOUT / "src" / "cmde").is_dir() \
+        else Path.cwd()
 
 
 def digest(node: Any) -> str:
@@ -42,7 +48,7 @@ def digest(node: Any) -> str:
 
 
 if not OmegaConf.has_resolver("cmde.root"):
-    OmegaConf.register_new_resolver("cmde.root", lambda: str(ROOT))
+    OmegaConf.register_new_resolver("cmde.root", lambda: str(root_dir()))
     OmegaConf.register_new_resolver("cmde.digest", digest)
     # depth (mm) at disparity d (px) for focal length f (px) and baseline b (mm): a dataset
     # without a published camera (DaVinci) states its depth range as disparities
@@ -123,15 +129,11 @@ def hydra_main(config_name: str, schema: type | None = None) -> Callable:
     A :class:`~cmde.errors.UserError` ends the run with ``error: <message>`` on stderr and exit
     status 2; any other exception is a bug and keeps its traceback. In a multirun a job's user
     error is that line, naming the job's overrides, and its ``error.txt`` (what
-    ``python -m cmde.report`` lists); the other jobs still run, and the multirun then exits 2
+    ``cmde-report`` lists); the other jobs still run, and the multirun then exits 2
     (:class:`MultirunSummary`). SIGTERM stops the run (and a multirun's remaining jobs) with exit
     status 143 and leaves ``stopped.txt`` in the run's folder, so the report tells a stopped job
     from an unfinished or failed one. Every run first tunes the allocator (:mod:`cmde.allocator`)."""
     import hydra
-
-    def fail(message: str) -> None:
-        print(f"error: {message}", file=sys.stderr)
-        sys.exit(2)
 
     ENTRY_POINTS[config_name] = schema
 
@@ -159,7 +161,7 @@ def hydra_main(config_name: str, schema: type | None = None) -> Callable:
                     raise
                 job = _job()
                 if not job:
-                    fail(user_message(cause))
+                    exit_with_error(user_message(cause))
                 print(f"error: {job}{user_message(cause)}", file=sys.stderr)
                 from hydra.core.hydra_config import HydraConfig
 
@@ -172,8 +174,8 @@ def hydra_main(config_name: str, schema: type | None = None) -> Callable:
                     record.unlink(missing_ok=True)
 
         if not (CONFIG_DIR / f"{config_name}.yaml").exists():
-            return lambda: fail(f"{CONFIG_DIR / (config_name + '.yaml')} not found: cmde's entry points read the "
-                                "conf/ folder of a source checkout (pip install -e .) or CMDE_CONFIG_DIR")
+            return lambda: exit_with_error(f"{CONFIG_DIR / (config_name + '.yaml')} not found: CMDE_CONFIG_DIR names a folder "
+                                "without cmde's configs (unset it to use the packaged ones)")
         return hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name=config_name)(clean_errors)
 
     return wrap
@@ -188,6 +190,12 @@ def _user_error(err: BaseException | None) -> UserError | None:
             return err
         err = err.__cause__
     return None
+
+
+def exit_with_error(message: str) -> NoReturn:
+    """How every command ends on a user error: ``error: <message>`` on stderr, exit status 2."""
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
 
 
 def user_message(err: UserError) -> str:
@@ -277,15 +285,13 @@ class MultirunSummary(Callback):
         shared = [p for p in problems(values, ENTRY_POINTS.get(config.hydra.job.config_name))
                   if not any(p == k or p.startswith((f"{k}=", f"{k}:", f"{k}.")) for k in swept)]
         if shared:
-            print(f"error: every job of this sweep would stop: {shared[0]}", file=sys.stderr)
-            sys.exit(2)
+            exit_with_error(f"every job of this sweep would stop: {shared[0]}")
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         sweep = Path(config.hydra.sweep.dir)
-        print(f"report: python -m cmde.report {sweep}")
+        print(f"report: cmde-report {sweep}")
         failed = sorted(p.parent.name for p in sweep.glob(f"*/{ERROR_FILE}"))
         if failed:
-            print(f"error: {len(failed)} job(s) stopped on bad input: {', '.join(failed)} "
-                  f"(their {ERROR_FILE}; the report lists them)", file=sys.stderr)
-            sys.exit(2)
+            exit_with_error(f"{len(failed)} job(s) stopped on bad input: {', '.join(failed)} "
+                            f"(their {ERROR_FILE}; the report lists them)")
 

@@ -18,12 +18,12 @@ from cmde import files
 from cmde.config import CONFIG_DIR, ENTRY_POINTS, compose
 from cmde.schema import MISSING, UNRESOLVED, Leaf, describe, node_hint, plain, walk
 
-ENTRY_MODULES = ("cmde.train", "cmde.stereo.train", "cmde.confidence", "cmde.evaluate", "cmde.label_quality",
+ENTRY_MODULES = ("cmde.train", "cmde.stereo.train", "cmde.sidecars", "cmde.evaluate", "cmde.label_quality",
                  "cmde.data.check", "cmde.predict", "cmde.export", "cmde.synth.__main__")
-COMMANDS = {"train": "python train.py", "train_stereo": "python -m cmde.stereo.train",
-            "confidence": "python -m cmde.confidence", "evaluate": "python -m cmde.evaluate",
-            "label_quality": "python -m cmde.label_quality", "check": "python -m cmde.data.check",
-            "predict": "python -m cmde.predict", "export": "python -m cmde.export", "synth": "python -m cmde.synth"}
+COMMANDS = {"train": "python train.py", "train_stereo": "cmde-train-stereo",
+            "sidecars": "cmde-sidecars", "evaluate": "cmde-evaluate",
+            "label_quality": "cmde-label-quality", "check": "cmde-check",
+            "predict": "cmde-predict", "export": "cmde-export", "synth": "cmde-synth"}
 GROUPS = ("data", "ensemble")  # groups whose every config is listed (under train)
 
 

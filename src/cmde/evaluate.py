@@ -1,6 +1,6 @@
 """One checkpoint on several datasets in one run, as a Table-4-style table.
 
-    python -m cmde.evaluate ckpt=PATH data=[synthetic,stereokp] [alignment=median|scale_shift|none]
+    cmde-evaluate ckpt=PATH data=[synthetic,stereokp] [alignment=median|scale_shift|none]
         [+stereokp.root=/data/stereokp]        # a setting of one dataset only
 
 ``ckpt`` is any metric model :func:`cmde.load` takes (a training checkpoint or its
@@ -40,7 +40,7 @@ COLUMNS = ("are", "delta1", "true/are", "true/delta1", "kp_mae", "kp_acc2mm", "c
 VIDEO_COLUMNS = ("tae", "flicker", "ch/temporal_change", "stabilised/tae", "stabilised/flicker",
                  "stabilised/ch/temporal_change", "stabilised/true/are")
 DEFAULT_DATASETS = ["synthetic"]  # as in conf/evaluate.yaml
-PASSED_ON = ("paths.", "confidence.", "data.", "ensemble")  # overrides that also shape each dataset
+PASSED_ON = ("paths.", "label_confidence.", "data.", "ensemble")  # overrides that also shape each dataset
 
 
 @dataclass

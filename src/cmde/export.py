@@ -1,4 +1,4 @@
-"""A trained model as one file: ``python -m cmde.export ckpt=PATH format=onnx|safetensors [out=FILE]``.
+"""A trained model as one file: ``cmde-export ckpt=PATH format=onnx|safetensors [out=FILE]``.
 
 ``ckpt`` is anything :func:`cmde.load` takes (LoRA adapters are merged into the weights).
 

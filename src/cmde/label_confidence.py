@@ -4,12 +4,12 @@ confidence (paper Eq. 1, plus the rule for members that gave no answer).
     P_c = exp(−var / (2 σ_eff²)),    σ_eff = σ · W / W_ref
 
 ``var`` is the disparity variance in px² at the frame's stored width ``W``; σ (px) is given at
-the reference width ``W_ref`` (config ``confidence.sigma`` and ``confidence.w_ref``; the paper's
+the reference width ``W_ref`` (config ``label_confidence.sigma`` and ``label_confidence.w_ref``; the paper's
 σ = 0.7 at 640 px). Disparity in pixels scales linearly with the image width and its variance
 with the square, so one σ means the same disagreement on every dataset. A variance of +inf or
 NaN ("no confidence") gives 0, a negative one (round-off) counts as 0 and gives 1.
 
-**Members that gave no answer** (``confidence.missing``). The sidecar holds the variance ``v``
+**Members that gave no answer** (``label_confidence.missing``). The sidecar holds the variance ``v``
 over the members that answered and their fraction ``f = n / K``; where all answered, every
 rule is the paper's. Where some did not (SGBM rejects pixels; GMStereo never does):
 

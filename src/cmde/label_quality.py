@@ -1,10 +1,10 @@
-"""How good are the ensemble's labels, and does P_c know? ``python -m cmde.label_quality data=<name>``
+"""How good are the ensemble's labels, and does P_c know? ``cmde-label-quality data=<name>``
 
 For a dataset with ensemble sidecars and a reference depth (``eval_depth``, the synthetic true
 depth; else the dataset's own depth files), every frame of ``split`` (one split, ``all``, or a
 list such as ``[train,val]``) at its stored resolution: the label is the ensemble's
 ``Z = fx·B / mean disparity``, P_c the run's confidence rule (σ and the missing-answer rule,
-``confidence.missing``). On the pixels where the reference is inside the depth range, per region
+``label_confidence.missing``). On the pixels where the reference is inside the depth range, per region
 (every pixel; clean pixels; each artifact of the frame's mask, where the dataset has masks):
 
 * ``share``: the region's fraction of those pixels; ``coverage``: the fraction of them with a
@@ -63,7 +63,7 @@ class LabelQualityConfig:
     task_name: str
     paths: Paths
     data: Any
-    confidence: Any
+    label_confidence: Any
     out: str
     ensemble: Any = None
     split: str | list[str] = "all"
@@ -90,7 +90,7 @@ class LabelFrames(Dataset):
         sample = reader.load(i)
         if not sample["ensemble"]:
             raise DataError(f"image '{ref.left}': no ensemble sidecar under '{reader.sidecar_root}' (the labels to "
-                            "judge); run `python -m cmde.confidence` for this dataset")
+                            "judge); run `cmde-sidecars` for this dataset")
         if "eval_depth" in sample:
             reference = sample["eval_depth"][0].numpy()
         elif ref.depth is not None:
@@ -236,7 +236,7 @@ def main(cfg: DictConfig) -> None:
     data = cfg.data
     if "root" not in data:
         raise ConfigError(f"data={data.get('name')}: judge one dataset's labels at a time (data=<name>)")
-    datamodule = instantiate(data, root=data.root, sidecar_root=data.get("sidecar_root"), confidence=cfg.confidence)
+    datamodule = instantiate(data, root=data.root, sidecar_root=data.get("sidecar_root"), confidence=cfg.label_confidence)
     splits = getattr(datamodule, "splits", {})
     chosen = [cfg.split] if isinstance(cfg.split, str) else list(cfg.split)
     for split in chosen:
@@ -246,7 +246,7 @@ def main(cfg: DictConfig) -> None:
     datamodule.prepare_data()
     readers = [datamodule.make_reader(splits.get(split, "all"), label="ensemble") for split in chosen]
     rows = label_quality(readers, cfg.outlier, cfg.num_workers, cfg.correct)
-    name, frames, rule = "+".join(chosen), sum(len(r) for r in readers), cfg.confidence
+    name, frames, rule = "+".join(chosen), sum(len(r) for r in readers), cfg.label_confidence
     title = (f"{readers[0].dataset} ({name}, {frames} frames): ensemble labels against the reference, "
              f"σ = {rule.sigma:g} at W_ref {rule.w_ref:g}, missing answers: {rule.missing}")
     out = Path(cfg.out)

@@ -1,8 +1,11 @@
-"""The learning-rate schedule every cmde LightningModule uses."""
+"""The learning-rate schedule every cmde LightningModule uses, and the record of an optimiser."""
 
 from __future__ import annotations
 
+import functools
+
 import torch
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
 
 def one_cycle(optimizer: torch.optim.Optimizer, max_lr: float, total_steps: int, pct_start: float,
@@ -27,3 +30,15 @@ def one_cycle(optimizer: torch.optim.Optimizer, max_lr: float, total_steps: int,
     return torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=max_lr, total_steps=total_steps,
                                                pct_start=warmup / total_steps, anneal_strategy=anneal_strategy,
                                                cycle_momentum=False)
+
+
+def optimizer_record(optimizer: functools.partial) -> dict:
+    """A partial optimiser (``optimizer=`` config) as plain values, kept in a checkpoint's
+    hyperparameters (which load with ``weights_only``).
+
+    >>> optimizer_record(functools.partial(torch.optim.AdamW, weight_decay=0.01))
+    {'_target_': 'torch.optim.adamw.AdamW', 'weight_decay': 0.01}
+    """
+    fn = optimizer.func
+    plain = lambda v: OmegaConf.to_container(v) if isinstance(v, (DictConfig, ListConfig)) else v  # noqa: E731
+    return {"_target_": f"{fn.__module__}.{fn.__qualname__}", **{k: plain(v) for k, v in optimizer.keywords.items()}}

@@ -1,5 +1,5 @@
 """Depth and confidence for your own images and videos:
-``python -m cmde.predict ckpt=PATH input=IMAGE|DIR|VIDEO [out=DIR]``.
+``cmde-predict ckpt=PATH input=IMAGE|DIR|VIDEO [out=DIR]``.
 
 ``ckpt`` is anything :func:`cmde.load` takes: a cmde training checkpoint (``checkpoints/*.ckpt``:
 metric depth in mm, and the confidence head's P̂ if it has one — calibrated in a run's best

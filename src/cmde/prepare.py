@@ -4,7 +4,7 @@
 * the ensemble's sidecars and their ``manifest.json`` (``docs/sidecar-format.md``),
 * the file locks that let parallel multirun jobs and DDP ranks share both.
 
-Two ways in. ``python -m cmde.confidence`` calls :func:`write_sidecars`, a Lightning predict
+Two ways in. ``cmde-sidecars`` calls :func:`write_sidecars`, a Lightning predict
 loop (frames sharded over ``trainer.devices``). A DataModule is given a :class:`Preparer` (the
 ``prepare`` node of a data config) and calls it in ``prepare_data`` before any reader opens the
 files; it builds what is missing in-process (:func:`ensure_sidecars`, no Trainer, so it is safe

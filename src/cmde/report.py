@@ -1,10 +1,10 @@
-"""The paper's tables from runs: ``python -m cmde.report DIR [DIR ...] [out=DIR] [checkpoint=best|last]``.
+"""The paper's tables from runs: ``cmde-report DIR [DIR ...] [--out DIR] [--checkpoint best|last]``.
 
 Each DIR is a multirun folder (``logs/train/multiruns/<time>``, one job per sub-folder) or a
 single run. From every job's ``.hydra/overrides.yaml``, ``metrics.json`` and ``curves.json`` the
 report chooses its tables by what the jobs vary:
 
-* ``confidence.sigma`` → the σ table (Table 2): σ, ARE, δ1;
+* ``label_confidence.sigma`` → the σ table (Table 2): σ, ARE, δ1;
 * ``model.ch`` / ``loss.cal`` → the ablation table (Table 3): CH and CAL as ✓/✗, keypoint MAE,
   Acc@2mm, ARE, δ1;
 * ``data`` → the per-dataset table (Table 4) instead of both: per dataset, ARE and δ1 of each
@@ -25,8 +25,8 @@ ties CAL to CH (``sweeps/datasets.yaml``) still shows both.
 
 Metrics are the test split's (the validation split's where a run has no test), against the
 labels and, where runs have it, against the true depth, each under its own heading; of the best
-checkpoint by ``val/are`` (``checkpoint=best``, the default) or of the weights at the end of
-training (``checkpoint=last``: each job's ``test_last`` metrics, depth only; a job without them
+checkpoint by ``val/are`` (``--checkpoint best``, the default) or of the weights at the end of
+training (``--checkpoint last``: each job's ``test_last`` metrics, depth only; a job without them
 is listed as failed). The best
 value of each column is bold. Every job is listed with its overrides (long values shortened)
 and status; a failed, stopped (SIGTERM: ``stopped.txt``) or unfinished one is never dropped
@@ -40,16 +40,16 @@ from __future__ import annotations
 
 import csv
 import io
+import argparse
 import math
 import statistics
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
 
 from cmde import files
-from cmde.config import ERROR_FILE, STOPPED_FILE
+from cmde.config import ERROR_FILE, STOPPED_FILE, exit_with_error, user_message
 from cmde.data.sample import REGIONS
 from cmde.errors import DataError, UserError
 from cmde.metrics.regions import CLEAN
@@ -60,7 +60,7 @@ TRUE = [("true/are", "ARE", False), ("true/delta1", "δ1", True)]
 KEYPOINTS = [("kp_mae", "kp MAE (mm)", False), ("kp_acc2mm", "Acc@2mm", True)]
 HEAD = [("ch/ece", "CH ECE", False), ("ch_raw/ece", "CH ECE raw", False)]
 VIDEO = [("tae", "TAE", False), ("flicker", "flicker %", False), ("ch/temporal_change", "|ΔP̂|", False)]
-STUDY_KEYS = ("confidence.sigma", "model.ch", "loss.cal", "data")
+STUDY_KEYS = ("label_confidence.sigma", "model.ch", "loss.cal", "data")
 
 
 @dataclass
@@ -281,8 +281,8 @@ def tables(jobs: list[Job]) -> list[Table]:
     if "data" in vary:  # pooling σ or CH × CAL over datasets would mix unlike numbers: one row per dataset
         found.append(DatasetTable("datasets", "Per dataset (Table 4)", [("data", "dataset")], metrics))
     else:
-        if "confidence.sigma" in vary:
-            found.append(Table("sigma", "σ sensitivity (Table 2)", [("confidence.sigma", "σ")], metrics))
+        if "label_confidence.sigma" in vary:
+            found.append(Table("sigma", "σ sensitivity (Table 2)", [("label_confidence.sigma", "σ")], metrics))
         if "model.ch" in vary or "loss.cal" in vary:
             found.append(Table("ablation", "CH × CAL ablation (Table 3)", [("model.ch", "CH"), ("loss.cal", "CAL")],
                                _columns((KEYPOINTS, "")) + metrics + _columns((VIDEO, "video"))))
@@ -476,19 +476,16 @@ def report(dirs: list[Path], out: Path | None = None, checkpoint: str = "best") 
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = sys.argv[1:] if argv is None else argv
-    options = dict(a.split("=", 1) for a in args if "=" in a)
-    dirs = [Path(a) for a in args if "=" not in a]
+    parser = argparse.ArgumentParser(prog="cmde-report", description="The paper's tables and plots from runs.")
+    parser.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="a multirun folder or a single run")
+    parser.add_argument("--out", type=Path, help="the report's folder (default: DIR/report, DIR/report-last)")
+    parser.add_argument("--checkpoint", choices=CHECKPOINTS, default="best",
+                        help="each job's best checkpoint by val/are, or its last weights (test_last)")
+    args = parser.parse_args(argv)
     try:
-        unknown = sorted(set(options) - {"out", "checkpoint"})
-        if unknown or not dirs:
-            raise UserError("usage: python -m cmde.report DIR [DIR ...] [out=DIR] [checkpoint=best|last]"
-                            + (f"; unknown option(s) {unknown}" if unknown else ""))
-        text, out = report(dirs, Path(options["out"]) if "out" in options else None,
-                           options.get("checkpoint", "best"))
+        text, out = report(args.dirs, args.out, args.checkpoint)
     except UserError as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
+        exit_with_error(user_message(err))
     print(text)
     print(f"written to {out}")
 

@@ -1,5 +1,5 @@
 """Exact resume of a stopped run: ``python train.py <same overrides> hydra.run.dir=<run>
-ckpt_path=last`` (the same for ``python -m cmde.stereo.train``; a multirun resumes every job
+ckpt_path=last`` (the same for ``cmde-train-stereo``; a multirun resumes every job
 with ``hydra.sweep.dir=<sweep>``).
 
 A run directory's ``checkpoints/last.ckpt`` holds its latest state, written by

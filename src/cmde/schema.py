@@ -126,6 +126,8 @@ THIRD_PARTY: dict[str, dict[str, Any]] = {
     "lightning.pytorch.callbacks.model_checkpoint.ModelCheckpoint": {
         "mode": Literal["min", "max"], "save_top_k": Annotated[int, Range(-1)],
         "every_n_train_steps": Annotated[int | None, Range(0)], "every_n_epochs": Annotated[int | None, Range(0)]},
+    "torch.optim.adamw.AdamW": {"weight_decay": Annotated[float, Range(0)], "eps": Annotated[float, Range(0, lo_open=True)]},
+    "torch.optim.sgd.SGD": {"weight_decay": Annotated[float, Range(0)], "momentum": Annotated[float, Range(0, 1)]},
 }
 
 

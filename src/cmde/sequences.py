@@ -51,7 +51,7 @@ def read_sequence(root: Path, sequence: str) -> tuple[list[np.ndarray], torch.Te
     depth = torch.from_numpy(np.stack([files.read_depth(folder / "gt_depth" / f"{n}.tiff") for n in names]))
     masks = torch.from_numpy(np.stack([(files.read_mask(folder / "masks" / "left" / f"{n}.png")
                                         & ARTIFACT_BITS["instrument"]) == 0 for n in names]))
-    cal = files.read_calibration(folder / "calibration.yaml")
+    cal = files.read_camera(folder / "calibration.yaml")
     K = torch.tensor([[cal["fx"], 0, cal["cx"]], [0, cal["fy"], cal["cy"]], [0, 0, 1]], dtype=torch.float64)
     return rgb, depth, masks, K
 

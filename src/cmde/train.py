@@ -32,7 +32,7 @@ from cmde.resume import fit
 HEADLINE = [("are", "ARE"), ("delta1", "δ1"), ("true/are", "ARE true"), ("true/delta1", "δ1 true"),
             ("kp_mae", "kp MAE mm"), ("kp_acc2mm", "Acc@2mm"), ("ch/ece", "CH ECE"), ("ch_raw/ece", "CH ECE raw")]
 SPLITS = ("val", "test", "test_last")  # test_last: the weights at the end of fitting
-HPARAMS = ("data.name", "model.encoder", "model.ch", "loss.cal", "confidence.sigma", "confidence.w_ref", "seed",
+HPARAMS = ("data.name", "model.encoder", "model.ch", "loss.cal", "label_confidence.sigma", "label_confidence.w_ref", "seed",
            "model.lr", "trainer.max_epochs")
 
 
@@ -47,7 +47,8 @@ class TrainConfig:
     trainer: Any
     seed: int
     loss: Any = None
-    confidence: Any = None
+    label_confidence: Any = None
+    optimizer: Any = None
     ensemble: Any = None
     logger: Any = None
     callbacks: dict[str, Any] | None = None

@@ -21,7 +21,7 @@ members that answered (its answer count over the manifest's ``K``; without a man
 frame's largest count) give P_c by the run's :class:`~cmde.label_confidence.ConfidenceRule`
 (default: the paper's σ = 0.7 px at W_ref = 640), at the frame's stored width; pixels where the
 ensemble had too few answers carry ``VAR_MAX`` and P_c = 0. A frame without a right view, a
-dataset without a ``sidecar_root``, and (with ``confidence.required=false``) a frame whose
+dataset without a ``sidecar_root``, and (with ``label_confidence.required=false``) a frame whose
 sidecar is missing get variance 0, answered 1, P_c = 1 and ``ensemble`` False; each case is said
 once per process. A sidecar root whose manifest disagrees with the frames
 (:meth:`~DepthReader.fingerprint`) is refused, and a sidecar of another size than its frame.
@@ -257,7 +257,7 @@ class DepthReader(Dataset):
         return files.sidecar_path(self.sidecar_root, ref.left.relative_to(self.root))
 
     def _command(self, *extra: str) -> str:
-        return " ".join(["python -m cmde.confidence", f"data={self.dataset}", f"data.root={self.root}",
+        return " ".join(["cmde-sidecars", f"data={self.dataset}", f"data.root={self.root}",
                          f"data.sidecar_root={self.sidecar_root}", *extra])
 
     def check_sidecars(self) -> None:
@@ -288,10 +288,10 @@ class DepthReader(Dataset):
             if not self.confidence.required:
                 say_once(("no sidecar", self.dataset, str(self.sidecar_root)),
                          f"{self.dataset}: frames without a sidecar under '{self.sidecar_root}' get P_c = 1 "
-                         "(confidence.required=false)")
+                         "(label_confidence.required=false)")
                 return None
             raise DataError(f"sidecar '{path}': not found; run `{self._command()}` to write the ensemble's sidecars "
-                            "(or set confidence.required=false for P_c = 1)")
+                            "(or set label_confidence.required=false for P_c = 1)")
         self.check_sidecars()
         side = files.read_sidecar(path, self._disparity_scale)
         if side["disparity_mean"].shape != shape:
@@ -308,7 +308,7 @@ class DepthReader(Dataset):
             return self.depth_map(ref, ref.depth, shape), ref.depth
         if mean_disparity is None:
             raise DataError(f"image '{ref.left}': no depth file and no sidecar; set data.sidecar_root and run "
-                            "`python -m cmde.confidence` (labels from the ensemble), or give depth files")
+                            "`cmde-sidecars` (labels from the ensemble), or give depth files")
         return disparity_to_depth(mean_disparity, cam["fx"], cam["baseline_mm"]), self.sidecar_file(ref)
 
     def _in_range(self, depth: np.ndarray) -> np.ndarray:

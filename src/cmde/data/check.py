@@ -1,4 +1,4 @@
-"""Is a dataset usable? ``python -m cmde.data.check data=<name> data.root=DIR [confidence.required=false]``
+"""Is a dataset usable? ``cmde-check data=<name> data.root=DIR [label_confidence.required=false]``
 
 Per split it reads every frame as training would (the left view, label and evaluation depth,
 the sidecar and its manifest) plus the right view, in parallel workers with a progress bar,
@@ -37,7 +37,7 @@ class CheckConfig:
     task_name: str
     paths: Paths
     data: Any
-    confidence: Any
+    label_confidence: Any
     ensemble: Any = None
     num_workers: Count = 2
 
@@ -117,7 +117,7 @@ def report(cfg: DictConfig) -> tuple[str, list[str]]:
     if "root" not in data:
         raise ConfigError(f"data={data.get('name')}: check one dataset at a time (data=<name>), e.g. each member")
     datamodule = instantiate(data, prepare=None, root=data.root, sidecar_root=data.get("sidecar_root"),
-                             confidence=cfg.confidence)
+                             confidence=cfg.label_confidence)
     rows, problems = {}, []
     for split in SPLITS:
         try:

@@ -60,7 +60,7 @@ class Hamlyn(DepthReader):
             t = files.read_text_matrix(folder / "extrinsics.txt", 3, 4)[:, 3]
             baseline = float(np.linalg.norm(t))
             if not (K[0, 0] > 0 and K[1, 1] > 0 and baseline > 0):
-                raise DataError(f"calibration '{folder}': expected fx, fy > 0 in intrinsics.txt and a non-zero "
+                raise DataError(f"camera files in '{folder}': expected fx, fy > 0 in intrinsics.txt and a non-zero "
                                 f"translation in extrinsics.txt, got fx={K[0, 0]:g} fy={K[1, 1]:g} |t|={baseline:g}")
             self._cameras[ref.sequence] = Camera(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], baseline_mm=baseline)
         return self._cameras[ref.sequence]

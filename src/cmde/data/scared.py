@@ -76,7 +76,7 @@ class SCARED(DepthReader):
             rig = files.read_stereo_rig(path)
             rect = Rectification.of(rig["M1"], rig["D1"], rig["M2"], rig["D2"], rig["R"], rig["T"], size)
             if not rect.camera["baseline_mm"] > 0:
-                raise DataError(f"calibration '{path}': after rectification the right camera is not to the right of "
+                raise DataError(f"camera file '{path}': after rectification the right camera is not to the right of "
                                 f"the left one (T = {rig['T'].tolist()} mm); are the views swapped?")
             self._rectifications[(text, size)] = rect
         return self._rectifications[(text, size)]

@@ -65,7 +65,7 @@ class StereoKP(DepthReader):
 
     def camera(self, ref: FrameRef) -> Camera:
         if ref.sequence not in self._cameras:
-            self._cameras[ref.sequence] = files.read_calibration(self.root / ref.sequence / "calibration.yaml")
+            self._cameras[ref.sequence] = files.read_camera(self.root / ref.sequence / "calibration.yaml")
         return self._cameras[ref.sequence]
 
     def keypoints(self, ref: FrameRef) -> np.ndarray | None:

@@ -1,6 +1,6 @@
 """Fine-tune one stereo ensemble member; K members are one multirun over seeds:
 
-    python -m cmde.stereo.train -m seed=0,1,2,3,4 [member.checkpoint=gmstereo-....pth]
+    cmde-train-stereo -m seed=0,1,2,3,4 [member.checkpoint=gmstereo-....pth]
 
 Each run leaves ``member.pth`` (``{"model": state_dict}``, what ``load_unimatch`` reads) and
 ``metrics.json`` (EPE and bad-3px on the validation split before and after fine-tuning) in its

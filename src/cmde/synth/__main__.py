@@ -1,4 +1,4 @@
-"""``python -m cmde.synth out=DIR sequences=4 frames=50 width=320 height=256 seed=0``."""
+"""``cmde-synth out=DIR sequences=4 frames=50 width=320 height=256 seed=0``."""
 
 from dataclasses import dataclass
 

@@ -145,7 +145,7 @@ def _render_chunk(args: tuple) -> list[dict]:
 def _write_sequence_files(cfg: SynthConfig, seq_dir: Path, index: int, frames: list[dict]) -> None:
     seq = sample_sequence(cfg.seed, index, cfg.width, cfg.height, cfg.depth_range, cfg.max_instruments)
     cam = seq.camera
-    files.write_calibration(seq_dir / "calibration.yaml", K1=cam.K, K2=cam.K, baseline_mm=cam.baseline_mm,
+    files.write_camera(seq_dir / "calibration.yaml", K1=cam.K, K2=cam.K, baseline_mm=cam.baseline_mm,
                          width=cam.width, height=cam.height)
     names = [f"instrument{i}_{part}" for i in range(len(seq.tools)) for part in ("tip", "shaft")]
     files.write_json(seq_dir / "keypoints.json", {

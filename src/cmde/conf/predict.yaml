@@ -1,0 +1,17 @@
+# cmde-predict ckpt=PATH input=IMAGE|DIR|VIDEO [out=DIR]
+defaults:
+  - paths: default
+  - hydra: default
+  - _self_
+
+task_name: predict
+ckpt: ???             # anything cmde.load takes: a cmde checkpoint or export, an official or Hugging Face model
+input: ???            # an image, a folder of images, or a video
+out: ${paths.output_dir}
+batch_size: 4
+size: null            # the model input's shorter side (multiples of 14); null: the frame's size (518 for official)
+depth_png_scale: 10   # metric depth PNGs store round(depth_mm · 10): 0.1 mm units
+fps: null             # the output video's frame rate; null: the input's
+device: auto          # auto (cuda if available) | cpu | cuda
+temporal: null        # stabilise a video online along the optical flow; null: on for a video, off for images
+memory: 0.7           # the stabiliser's weight of the past, in [0, 1)

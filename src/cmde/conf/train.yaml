@@ -1,0 +1,30 @@
+# python train.py                                  synthetic benchmark, CPU scale, minutes
+# python train.py -m model.ch=true,false loss.cal=true,false     the CH × CAL grid (= sweep=ablation)
+defaults:
+  - paths: default
+  - hydra: default
+  - data: synthetic
+  - ensemble: sgbm          # labels + confidence of generated data (data.prepare.ensemble)
+  - label_confidence: default
+  - model: depth_anything
+  - loss: default
+  - optimizer: adamw
+  - trainer: default
+  - logger: tensorboard
+  - callbacks: default
+  - _self_
+  - sweep: null            # a study's grid: python train.py -m sweep=ablation (conf/sweep/)
+  - experiment: null       # the scale of every run, after the sweep's: experiment=smoke sweep=ablation is a smoke grid
+  - debug: null
+
+task_name: train
+data:
+  confidence: ${label_confidence}     # the run's P_c rule (σ, W_ref) goes to the readers
+  seed: ${seed}                 # the training order and every augmentation follow from it
+seed: 42
+test: true                      # test the best checkpoint after training
+test_last: false                # also test the last weights (test_last/*, depth metrics; the studies' sweeps do)
+calibrate: true                 # fit the confidence head's post-hoc calibration on val (cmde.calibrate)
+video_metrics: true             # the synthetic benchmark's test sequences in order: TAE, flicker (cmde.sequences)
+ckpt_path: null                 # resume: 'last' (this run directory's checkpoints/last.ckpt, if any) or a path
+optimized_metric: val/are       # returned to Hydra sweepers

@@ -1,0 +1,44 @@
+"""End-to-end test of ``cmde-sidecars`` (ensemble → sidecars) in a subprocess."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+from cmde import files
+
+
+def run_cli(tmp_path: Path) -> str:
+    cmd = [sys.executable, "-m", "cmde.sidecars", f"paths.cache_dir={tmp_path / 'cache'}",
+           f"paths.log_dir={tmp_path / 'logs'}",  # keep Hydra's run folder out of the checkout
+           "data.prepare.benchmark.sequences=2", "data.prepare.benchmark.frames=2", "data.prepare.benchmark.width=96",
+           "data.prepare.benchmark.height=80", "num_workers=0", "trainer.accelerator=cpu"]
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    output = proc.stdout + proc.stderr
+    assert proc.returncode == 0, output
+    return output
+
+
+def test_sidecars_writes_sidecars_and_resumes(tmp_path: Path) -> None:
+    output = run_cli(tmp_path)
+    (bench,) = (tmp_path / "cache" / "synthetic").glob("[!.]*")  # one folder per benchmark config (+ its lock)
+    (sidecars,) = (tmp_path / "cache" / "sidecars" / "synthetic").glob("[!.]*")  # … and ensemble config
+    frames = sorted(p.relative_to(bench) for p in bench.glob("seq_*/left/*.png"))
+    assert len(frames) == 4  # 2 sequences × 2 frames, every split
+    for rel in frames:
+        side = files.read_sidecar(files.sidecar_path(sidecars, rel))
+        assert side["disparity_mean"].shape == (80, 96)
+        assert (side["disparity_mean"] > 0).mean() > 0.3
+    manifest = files.read_manifest(sidecars)
+    assert manifest["K"] == 5 and len(manifest["members"]) == 5
+    assert manifest["resolution"] == [96, 80]
+    assert re.search(r"wrote 4 sidecar", output), output
+    assert str(sidecars) in output
+    mtimes = {p: p.stat().st_mtime_ns for p in sidecars.rglob("*") if p.is_file()}
+
+    output = run_cli(tmp_path)
+    assert re.search(r"wrote 0 sidecar", output), output
+    assert {p: p.stat().st_mtime_ns for p in sidecars.rglob("*") if p.is_file()} == mtimes
+    assert (tmp_path / "logs" / "confidence").is_dir()  # Hydra's run folder went where it was told

@@ -321,14 +321,18 @@ def one_error_line(proc: subprocess.CompletedProcess) -> str:
     return line
 
 
+SLOW = pytest.mark.slow  # the schema's own test checks every key in-process; one value per kind runs here
+
+
 @pytest.mark.parametrize("override, key", [("label_confidence.sigma=0", "label_confidence.sigma"),
-                                           ("label_confidence.w_ref=-640", "label_confidence.w_ref"),
+                                           pytest.param("label_confidence.w_ref=-640", "label_confidence.w_ref",
+                                                        marks=SLOW),
                                            ("data.reader.label=stereo", "data.reader.label"),
-                                           ("loss.silog=-1", "loss.silog=-1"),
-                                           ("model.encoder=vitx", "model.encoder"),
+                                           pytest.param("loss.silog=-1", "loss.silog=-1", marks=SLOW),
+                                           pytest.param("model.encoder=vitx", "model.encoder", marks=SLOW),
                                            ("data.batch_size=64", "data.batch_size=64"),
-                                           ("callbacks.resume.every_n_train_steps=0",
-                                            "callbacks.resume.every_n_train_steps=0")])
+                                           pytest.param("callbacks.resume.every_n_train_steps=0",
+                                                        "callbacks.resume.every_n_train_steps=0", marks=SLOW)])
 def test_bad_config_values_name_their_key(tmp_path, override, key):
     line = one_error_line(cli(str(ROOT / "train.py"), "experiment=smoke", "trainer.enable_progress_bar=false",
                               override, cwd=tmp_path))
@@ -375,8 +379,9 @@ def test_a_pickle_payload_is_refused_by_the_loaders(tmp_path, entry):
     assert not marker.exists()
 
 
-@pytest.mark.parametrize("entry", ["evaluate", "predict", "resume"])
+@pytest.mark.parametrize("entry", ["evaluate", pytest.param("predict", marks=SLOW), pytest.param("resume", marks=SLOW)])
 def test_a_pickle_payload_is_refused_by_the_commands(tmp_path, entry):
+    """Every command reads checkpoints through the same reader (the loaders' test above)."""
     path, marker = payload_checkpoint(tmp_path)
     image = files.write_image(tmp_path / "frame.png", np.zeros((28, 28, 3), np.uint8))
     args = {"evaluate": ["-m", "cmde.evaluate", f"ckpt={path}", "data=synthetic_smoke"],
@@ -387,6 +392,7 @@ def test_a_pickle_payload_is_refused_by_the_commands(tmp_path, entry):
     assert not marker.exists()
 
 
+@pytest.mark.slow  # the reader's truncation error is tested in-process (test_file_errors)
 def test_a_truncated_checkpoint_to_resume_from(tmp_path):
     path = tmp_path / "last.ckpt"
     torch.save({"state_dict": {"w": torch.zeros(1000)}, "global_step": 3}, path)

@@ -74,6 +74,7 @@ def test_a_run_fits_stores_and_applies_the_calibration(smoke_checkpoints, tmp_pa
     np.testing.assert_allclose(confidence, out["confidence"].numpy(), atol=1e-5)
 
 
+@pytest.mark.slow  # a run of its own; the fit itself is covered by the test above
 def test_calibrate_false_leaves_the_head_as_trained(tmp_path):
     proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "experiment=smoke", f"paths.log_dir={tmp_path}",
                            "trainer.enable_progress_bar=false", "trainer.max_epochs=1", "calibrate=false"],

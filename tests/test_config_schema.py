@@ -157,7 +157,8 @@ def test_a_sweep_whose_every_job_shares_a_bad_value_stops_once_before_its_first_
     assert not list((tmp_path / "sweep").glob("*/train.log"))  # no job started
 
 
-@pytest.mark.parametrize("name", ["not-a-checkpoint.ckpt", "empty.pth", "truncated.safetensors"])
+@pytest.mark.parametrize("name", ["not-a-checkpoint.ckpt", pytest.param("empty.pth", marks=pytest.mark.slow),
+                                  pytest.param("truncated.safetensors", marks=pytest.mark.slow)])  # test_file_errors
 def test_a_file_that_is_not_a_checkpoint_stops_predict_naming_it(name: str, tmp_path: Path) -> None:
     path = tmp_path / name
     if name.endswith(".ckpt"):

@@ -102,23 +102,23 @@ def test_a_user_error_in_a_dataloader_worker_is_still_one_line(tmp_path):
     assert "Traceback" not in proc.stderr
 
 
-def test_a_multirun_error_names_the_job(tmp_path):
-    cmd = [sys.executable, str(ROOT / "train.py"), "-m", "experiment=smoke", f"paths.log_dir={tmp_path}",
-           "label_confidence.sigma=0,0.7"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+def test_a_multirun_error_names_the_job(sigma_sweep):
+    sweep, proc = sigma_sweep  # conftest.py: label_confidence.sigma=0,0.4,0.9
     assert proc.returncode == 2
     job, summary = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
-    assert job.startswith("error: (job 0: label_confidence.sigma=0") and "label_confidence.sigma" in job.split(")", 1)[1]
+    label, message = job.split(") ", 1)
+    assert label.startswith("error: (job 0: ") and "label_confidence.sigma=0," in label  # the job's overrides
+    assert message.startswith("label_confidence.sigma=0: expected a number > 0")
     assert summary.startswith("error: 1 job(s) stopped on bad input: 0")
-    assert len(list(tmp_path.glob("train/multiruns/*/1/metrics.json"))) == 1  # the other job still ran
+    assert (sweep / "1" / "metrics.json").is_file() and (sweep / "2" / "metrics.json").is_file()  # the others ran
 
 
 def test_a_missing_config_folder_is_a_user_error(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "cmde.synth"], capture_output=True, text=True, timeout=120,
                           cwd=tmp_path, env={**os.environ, "CMDE_CONFIG_DIR": str(tmp_path / "nowhere")})
     assert proc.returncode == 2
-    assert proc.stderr.strip() == (f"error: {tmp_path / 'nowhere' / 'synth.yaml'} not found: cmde's entry points "
-                                   "read the conf/ folder of a source checkout (pip install -e .) or CMDE_CONFIG_DIR")
+    assert proc.stderr.strip() == (f"error: {tmp_path / 'nowhere' / 'synth.yaml'} not found: CMDE_CONFIG_DIR names a "
+                                   "folder without cmde's configs (unset it to use the packaged ones)")
 
 
 def test_a_second_command_on_a_small_machine_warns_once(tmp_path, monkeypatch, capsys):

@@ -27,10 +27,8 @@ def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     return proc
 
 
-def test_evaluate_two_datasets_writes_one_table(tmp_path):
-    _run([str(ROOT / "train.py"), "experiment=smoke", f"paths.log_dir={tmp_path}/logs", "trainer.max_epochs=1",
-          "trainer.enable_progress_bar=false"], tmp_path)
-    (ckpt,) = tmp_path.glob("logs/train/runs/*/checkpoints/last.ckpt")
+def test_evaluate_two_datasets_writes_one_table(smoke_checkpoints, tmp_path):
+    ckpt = smoke_checkpoints[True]
     fixture = generate(tmp_path / "stereokp", SynthConfig(sequences=2, frames=2, width=128, height=96, seed=5))
     for gt in fixture.glob("seq_*/gt_depth/*.tiff"):  # a StereoKP copy with depth labels, no sidecars
         files.write_depth(gt.parent.parent / "depth" / f"{gt.stem}.png", files.read_depth(gt))

@@ -77,7 +77,8 @@ def test_an_official_relative_checkpoint_exports_too(tmp_path):
 
 @pytest.mark.parametrize("override, message", [
     ("format=tflite", "format='tflite': expected one of 'onnx', 'safetensors'"),
-    ("check_sizes=[[100,140]]", "check_sizes=[(100, 140)]: expected positive multiples of 14"),
+    pytest.param("check_sizes=[[100,140]]", "check_sizes=[(100, 140)]: expected positive multiples of 14",
+                 marks=pytest.mark.slow),  # the schema's own test checks every key in-process
 ])
 def test_bad_options_are_one_clear_error(smoke_checkpoints, tmp_path, override, message):
     proc = run_export(f"ckpt={smoke_checkpoints[True]}", override, cwd=tmp_path)

@@ -124,5 +124,5 @@ def test_sigma_and_the_missing_answer_rule_reach_the_readers_from_the_training_c
     np.testing.assert_array_equal(sample["confidence"].numpy(), expected)
     assert 0.01 < float(sample["confidence"].mean()) < 0.99
     # entry points that never use σ do not load the group
-    for name in ("confidence", "train_stereo"):
-        assert "confidence" not in compose(name) and "confidence" not in compose(name).data
+    for name in ("sidecars", "train_stereo"):
+        assert "label_confidence" not in compose(name) and "confidence" not in compose(name).data

@@ -229,7 +229,8 @@ SMALLER = {"scared": [f"data.{t}.transforms.0.scale=1.0" for t in ("train_transf
                       for k, v in (("height", 84), ("width", 98))]}
 
 
-@pytest.mark.parametrize("name", ["hamlyn", "davinci", "microct_se", "scared"])
+@pytest.mark.parametrize("name", [pytest.param("hamlyn", marks=pytest.mark.slow),  # both trained in the mix below
+                                  pytest.param("davinci", marks=pytest.mark.slow), "microct_se", "scared"])
 def test_smoke_training_on_each_layout(fx, with_sidecars, tmp_path, name):
     metrics = _train(tmp_path, f"data={name}", f"data.root={fx[name]}", f"data.sidecar_root={with_sidecars[name]}",
                      *SMALLER.get(name, []))
@@ -256,8 +257,8 @@ def test_smoke_training_on_a_mix_with_per_dataset_validation(fx, with_sidecars, 
     assert metrics["config"]["data"]["members"]["hamlyn"]["depth_range"] == [1.0, 150.0]
 
 
-def test_evaluate_covers_every_layout(fx, with_sidecars, tmp_path):
-    metrics = _train(tmp_path)  # the smoke model, trained on the synthetic benchmark
+def test_evaluate_covers_every_layout(fx, with_sidecars, smoke_checkpoints, tmp_path):
+    metrics = {"checkpoint": smoke_checkpoints[True]}  # the smoke model, trained on the synthetic benchmark
     names = ["hamlyn", "davinci", "microct_se", "scared"]
     roots = [f"+{n}.{key}={value}" for n in names
              for key, value in (("root", fx[n]), ("sidecar_root", with_sidecars[n]), ("num_workers", 0))]

@@ -28,10 +28,8 @@ def multirun(tmp: Path, *overrides: str) -> tuple[Path, subprocess.CompletedProc
 
 
 @pytest.fixture(scope="module")
-def grid(tmp_path_factory):
-    sweep, proc = multirun(tmp_path_factory.mktemp("grid"), "model.ch=true,false", "loss.cal=true,false", "test_last=true")
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return sweep, proc
+def grid(ablation_grid):
+    return ablation_grid  # conftest.py: the CH × CAL grid through sweep=ablation
 
 
 def rows(markdown: str, title: str) -> list[list[str]]:
@@ -107,8 +105,8 @@ def test_the_last_checkpoint_report_reads_the_last_weights_test(grid, tmp_path):
         report([sweep], tmp_path / "x", checkpoint="newest")
 
 
-def test_a_sigma_sweep_with_a_failed_job(tmp_path):
-    sweep, proc = multirun(tmp_path, "label_confidence.sigma=0,0.4,0.9")
+def test_a_sigma_sweep_with_a_failed_job(sigma_sweep):
+    sweep, proc = sigma_sweep  # conftest.py
     assert proc.returncode == 2 and "1 job(s) stopped on bad input: 0" in proc.stderr
     assert (sweep / "0" / "error.txt").read_text().startswith("label_confidence.sigma=0")
     text, out = report([sweep])

@@ -17,11 +17,12 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
+from omegaconf import OmegaConf
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from torch.utils.data import DataLoader, TensorDataset
 
 from cmde.errors import ConfigError
-from cmde.resume import ResumeCheckpoint, validation_follows
+from cmde.resume import ResumeCheckpoint, resume_from, validation_follows
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN = ["experiment=smoke", "trainer.max_epochs=8", "seed=3", "callbacks.resume.every_n_train_steps=3",
@@ -134,12 +135,10 @@ def test_ckpt_path_last_without_a_checkpoint_starts_afresh_and_a_missing_path_is
     args = ["experiment=smoke", "trainer.max_epochs=1", "trainer.enable_progress_bar=false", "test=false"]
     run(command([str(ROOT / "train.py")], [*args, "ckpt_path=last"], tmp_path / "fresh", tmp_path / "logs"), tmp_path)
     assert step_of(tmp_path / "fresh" / "checkpoints" / "last.ckpt") == 2
-    missing = tmp_path / "nowhere.ckpt"
-    proc = subprocess.run(command([str(ROOT / "train.py")], [*args, f"ckpt_path={missing}"], tmp_path / "bad",
-                                  tmp_path / "logs"), cwd=tmp_path, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines()[-1] == (f"error: ckpt_path='{missing}': not found (a Lightning "
-                                                     "checkpoint, or 'last' for this run's own)")
+    missing = tmp_path / "nowhere.ckpt"  # (the one-line exit of a ConfigError: tests/test_bad_inputs.py)
+    with pytest.raises(ConfigError) as err:
+        resume_from(OmegaConf.create({"ckpt_path": str(missing), "paths": {"output_dir": str(tmp_path / "bad")}}))
+    assert str(err.value) == f"ckpt_path='{missing}': not found (a Lightning checkpoint, or 'last' for this run's own)"
 
 
 @pytest.mark.slow

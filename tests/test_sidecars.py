@@ -41,4 +41,4 @@ def test_sidecars_writes_sidecars_and_resumes(tmp_path: Path) -> None:
     output = run_cli(tmp_path)
     assert re.search(r"wrote 0 sidecar", output), output
     assert {p: p.stat().st_mtime_ns for p in sidecars.rglob("*") if p.is_file()} == mtimes
-    assert (tmp_path / "logs" / "confidence").is_dir()  # Hydra's run folder went where it was told
+    assert (tmp_path / "logs" / "sidecars").is_dir()  # Hydra's run folder went where it was told

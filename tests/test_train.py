@@ -1,5 +1,5 @@
 """End to end through the real entry point: ``train.py`` in a subprocess, a smoke run and the
-CH × CAL multirun, checking metrics.json and the TensorBoard event files, and that the cheap
+CH × CAL multirun (``sweep=ablation``), checking metrics.json and the TensorBoard event files, and that the cheap
 per-epoch validation (``model.fit_metrics=depth``) picks the same checkpoint and reports the same
 final metrics as computing everything every epoch."""
 
@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -72,9 +73,9 @@ def test_smoke_run_writes_metrics_and_tensorboard(tmp_path):
     assert {"val/ch/aurg_abs_rel", "val/ensemble/aurg_abs_rel"} <= set(metrics["val"])
 
 
-def test_ch_cal_multirun_leaves_four_runs(tmp_path):
-    run_train(tmp_path, "model.ch=true,false", "loss.cal=true,false", multirun=True)
-    runs = sorted(tmp_path.glob("train/multiruns/*/*/metrics.json"))
+def test_the_ablation_sweep_leaves_four_runs(ablation_grid):
+    sweep, _ = ablation_grid  # conftest.py: python train.py -m sweep=ablation experiment=smoke
+    runs = sorted(sweep.glob("*/metrics.json"))
     assert len(runs) == 4
     cells = set()
     for path in runs:
@@ -87,6 +88,7 @@ def test_ch_cal_multirun_leaves_four_runs(tmp_path):
     assert cells == {(True, True), (True, False), (False, True), (False, False)}
 
 
+@pytest.mark.slow  # two runs; every default-suite run already validates with fit_metrics=depth
 def test_depth_only_epochs_pick_the_same_checkpoint_with_the_same_final_metrics(tmp_path):
     results = {}
     for level in ("depth", "all"):

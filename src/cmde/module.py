@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import functools
 import warnings
 from collections.abc import Callable, Iterator
 from typing import Annotated, Literal
@@ -49,7 +48,7 @@ from cmde.metrics.depth import Alignment
 from cmde.models import DepthAnything, load_depth_anything
 from cmde.models.depth_anything import Encoder, Output, PositionRule
 from cmde.models.finetune import Finetune, LoraSettings, apply_finetune
-from cmde.optim import one_cycle, optimizer_record
+from cmde.optim import one_cycle, optimizer_partial, optimizer_record
 from cmde.schema import Count, DepthRange, KwargsOf, PositiveFloat, Range, checked
 
 FitMetrics = Literal["depth", "all"]  # what the validation inside fit computes
@@ -202,8 +201,8 @@ class DepthModule(L.LightningModule):
     block's activations in the backward pass instead of keeping them (timm's): less memory, the
     same weights, a slower step. ``loss`` is a :class:`ConfidenceAwareLoss`;
     metrics use the dataset's ``depth_range`` (mm) and ``alignment`` (median / scale_shift /
-    none); ``optimizer`` (a partial taking the parameters and ``lr``; default AdamW, weight decay
-    0.01) with OneCycleLR peaking at ``lr`` (``pct_start`` linear warm-up, stepped per optimizer step over
+    none); ``optimizer`` (a partial taking the parameters and ``lr``, or its record as a checkpoint
+    keeps it; default AdamW, weight decay 0.01) with OneCycleLR peaking at ``lr`` (``pct_start`` linear warm-up, stepped per optimizer step over
     ``trainer.estimated_stepping_batches``). ``fit_metrics`` (``depth`` | ``all``): what the
     validation inside ``fit`` computes (module docstring). ``ch_detach``: the confidence head's
     BCE does not reach the shared decoder (:class:`~cmde.models.heads.ConfidenceHead`). ``compile`` runs the network's forward through
@@ -217,7 +216,7 @@ class DepthModule(L.LightningModule):
                  alignment: Alignment = "median", pretrained: str | None = None, version: Literal[1, 2] | None = None,
                  position_rule: PositionRule | None = None, finetune: Finetune = "full",
                  lora: Annotated[dict, KwargsOf(LoraSettings)] | None = None, grad_checkpointing: bool = False,
-                 lr: PositiveFloat = 1e-5, optimizer: Callable[..., torch.optim.Optimizer] | None = None,
+                 lr: PositiveFloat = 1e-5, optimizer: Callable[..., torch.optim.Optimizer] | dict | None = None,
                  pct_start: Annotated[float, Range(0, 1, lo_open=True, hi_open=True)] = 0.01, panels: Count = 4,
                  compile: bool = False, channels_last: bool = False, fit_metrics: FitMetrics = "depth",
                  ch_detach: bool = False):
@@ -225,8 +224,7 @@ class DepthModule(L.LightningModule):
         depth_range = tuple(float(d) for d in depth_range)  # plain values: checkpoints load with weights_only
         lora_settings = LoraSettings.of(lora)
         lora = dataclasses.asdict(lora_settings)
-        optimizer = optimizer or functools.partial(torch.optim.AdamW, weight_decay=0.01)
-        self.build_optimizer = optimizer if isinstance(optimizer, functools.partial) else functools.partial(optimizer)
+        self.build_optimizer = optimizer_partial(optimizer or {"_target_": "torch.optim.AdamW", "weight_decay": 0.01})
         if "lr" in self.build_optimizer.keywords:
             raise ConfigError("optimizer.lr: the learning rate is model.lr (OneCycleLR's peak); remove optimizer.lr")
         self.save_hyperparameters(ignore=["loss", "optimizer"])

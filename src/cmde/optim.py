@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 
 import torch
+from hydra.utils import get_object
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 
@@ -42,3 +44,16 @@ def optimizer_record(optimizer: functools.partial) -> dict:
     fn = optimizer.func
     plain = lambda v: OmegaConf.to_container(v) if isinstance(v, (DictConfig, ListConfig)) else v  # noqa: E731
     return {"_target_": f"{fn.__module__}.{fn.__qualname__}", **{k: plain(v) for k, v in optimizer.keywords.items()}}
+
+
+def optimizer_partial(optimizer: Callable | dict) -> functools.partial:
+    """The optimiser to call with (parameters, lr=…): a partial as configured, or rebuilt from its
+    :func:`optimizer_record` (a checkpoint's hyperparameters).
+
+    >>> optimizer_partial({"_target_": "torch.optim.SGD", "momentum": 0.9}).keywords
+    {'momentum': 0.9}
+    """
+    if isinstance(optimizer, dict):
+        target, kwargs = optimizer["_target_"], {k: v for k, v in optimizer.items() if k != "_target_"}
+        return functools.partial(get_object(target), **kwargs)
+    return optimizer if isinstance(optimizer, functools.partial) else functools.partial(optimizer)

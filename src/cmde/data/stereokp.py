@@ -1,4 +1,4 @@
-"""Reader for the StereoKP layout (the synthetic benchmark writes it too; see README).
+"""Reader for the StereoKP layout (the synthetic benchmark writes it too; docs/data.md).
 
 ::
 

@@ -1,4 +1,4 @@
-"""The synthetic surgical stereo benchmark (README: "The synthetic surgical stereo benchmark")."""
+"""The synthetic surgical stereo benchmark (docs/data.md, "The synthetic surgical stereo benchmark")."""
 
 from cmde.synth.benchmark import SynthConfig, ensure_benchmark, generate, remove_partial_renders, tissue_motions
 from cmde.synth.render import ARTIFACT_BITS, ARTIFACTS, Frame, Renderer

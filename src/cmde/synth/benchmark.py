@@ -1,4 +1,4 @@
-"""Writing the synthetic benchmark to disk in the StereoKP layout (see README, "Data layouts").
+"""Writing the synthetic benchmark to disk in the StereoKP layout (docs/data.md).
 
 ``generate(out, config)`` renders every frame of every sequence (in parallel worker processes)
 into a hidden sibling folder and renames it to ``out`` only when everything is written, so a

@@ -1,4 +1,4 @@
-# DaVinci stereo (README "Data layouts"), no depth:  cmde-sidecars data=davinci data.root=DIR
+# DaVinci stereo (docs/data.md), no depth:  cmde-sidecars data=davinci data.root=DIR
 # then python train.py data=davinci data.root=DIR. Labels are the ensemble's Z = f·B / d̄.
 _target_: cmde.data.datamodule.DepthDataModule
 name: davinci

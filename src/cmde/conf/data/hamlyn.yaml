@@ -1,4 +1,4 @@
-# Rectified Hamlyn (README "Data layouts"):   python train.py data=hamlyn data.root=DIR
+# Rectified Hamlyn (docs/data.md):   python train.py data=hamlyn data.root=DIR
 # Labels: the distributed depth01/ maps; P_c from the ensemble's sidecars
 # (cmde-sidecars data=hamlyn data.root=DIR writes them).
 _target_: cmde.data.datamodule.DepthDataModule

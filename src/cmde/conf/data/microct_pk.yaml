@@ -1,4 +1,4 @@
-# MicroCT-PK: one folder per sequence (README "Data layouts"):   python train.py data=microct_pk data.root=DIR
+# MicroCT-PK: one folder per sequence (docs/data.md):   python train.py data=microct_pk data.root=DIR
 # Labels: the micro-CT depth; P_c from sidecars where a right view exists, else 1.
 _target_: cmde.data.datamodule.DepthDataModule
 name: microct_pk

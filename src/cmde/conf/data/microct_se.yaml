@@ -1,4 +1,4 @@
-# MicroCT-SE: one folder per organ (README "Data layouts"):   python train.py data=microct_se data.root=DIR
+# MicroCT-SE: one folder per organ (docs/data.md):   python train.py data=microct_se data.root=DIR
 # Labels: the micro-CT depth; P_c from sidecars where a right view exists, else 1.
 _target_: cmde.data.datamodule.DepthDataModule
 name: microct_se

@@ -1,4 +1,4 @@
-# SCARED keyframes (README "Data layouts"), rectified by cmde from each keyframe's calibration:
+# SCARED keyframes (docs/data.md), rectified by cmde from each keyframe's calibration:
 #   cmde-sidecars data=scared data.root=DIR, then python train.py data=scared data.root=DIR
 _target_: cmde.data.datamodule.DepthDataModule
 name: scared

@@ -1,4 +1,4 @@
-# StereoKP (README "Data layouts"): rectified stereo video with instrument keypoints.
+# StereoKP (docs/data.md): rectified stereo video with instrument keypoints.
 # Label depth from depth/ where present, else from the ensemble's sidecars
 # (cmde-sidecars data=stereokp writes them).   python train.py data=stereokp data.root=DIR
 _target_: cmde.data.datamodule.DepthDataModule

@@ -1,6 +1,6 @@
 # @package _global_
 # Baseline (no CH, no CAL) vs CA (CH + CAL) on each dataset (Table 4). Each dataset is looked
-# for under paths.data_dir in its distributed layout (README "Data layouts"), e.g. data/hamlyn:
+# for under paths.data_dir in its distributed layout (docs/data.md), e.g. data/hamlyn:
 #   python train.py -m sweep=datasets paths.data_dir=/data
 #   cmde-report logs/datasets/multiruns/<time>
 # Write each stereo dataset's sidecars first (cmde-sidecars data=<name> ...).

@@ -41,9 +41,16 @@ def main() -> None:
     parser.add_argument("--height", type=int, default=256)
     args = parser.parse_args()
     threads = torch.get_num_threads()
-    results = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": threads,
-                           "opencv_threads": cv2.getNumThreads()},
-               "size": [args.width, args.height], "frames": args.frames}
+    results = {
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "torch_threads": threads,
+            "opencv_threads": cv2.getNumThreads(),
+        },
+        "size": [args.width, args.height],
+        "frames": args.frames,
+    }
 
     renderer = Renderer(sample_sequence(0, 0, args.width, args.height))
     renderer.render(0)
@@ -61,8 +68,10 @@ def main() -> None:
 
         ensemble = instantiate(compose("sidecars").ensemble)
         seq = Path(tmp) / "bench" / "seq_000"
-        pairs = [(files.read_image(seq / "left" / f"{i:06d}.png"), files.read_image(seq / "right" / f"{i:06d}.png"))
-                 for i in range(args.frames)]
+        pairs = [
+            (files.read_image(seq / "left" / f"{i:06d}.png"), files.read_image(seq / "right" / f"{i:06d}.png"))
+            for i in range(args.frames)
+        ]
         tensors = [tuple(image_tensor(v)[None] for v in p) for p in pairs]
         ensemble(*tensors[0])
         seconds = timed(lambda i: ensemble(*tensors[i]), args.frames)

@@ -33,11 +33,11 @@ import numpy as np
 import torch
 
 from cmde import files
+from cmde.api import load, model_size
 from cmde.config import compose
 from cmde.data.transforms import official_resize
 from cmde.export import export_onnx
 from cmde.models import DepthAnything
-from cmde.api import load, model_size
 from cmde.predict import predict
 from cmde.synth import SynthConfig, generate
 
@@ -49,9 +49,19 @@ def save_model(name: str, folder: Path) -> Path:
         m = compose("train").model
         model = DepthAnything(m.encoder, confidence_head=m.ch, output=m.output, max_depth=float(m.max_depth))
         path = folder / "default.ckpt"
-        torch.save({"state_dict": {f"net.{k}": v for k, v in model.state_dict().items()},
-                    "hyper_parameters": {"encoder": m.encoder, "output": m.output, "max_depth": float(m.max_depth),
-                                         "ch": m.ch, "version": 1}}, path)
+        torch.save(
+            {
+                "state_dict": {f"net.{k}": v for k, v in model.state_dict().items()},
+                "hyper_parameters": {
+                    "encoder": m.encoder,
+                    "output": m.output,
+                    "max_depth": float(m.max_depth),
+                    "ch": m.ch,
+                    "version": 1,
+                },
+            },
+            path,
+        )
         return path
     model = DepthAnything(name, output="relative")
     with torch.no_grad():  # random init can leave the final ReLU all zero
@@ -82,8 +92,7 @@ def forward_rate(model: DepthAnything, batch: int, size: tuple[int, int], frames
     return max(1, frames // batch) * batch / (time.perf_counter() - start)
 
 
-def onnx_latency(model: DepthAnything, path: Path, size: tuple[int, int], runs: int, warmup: int,
-                 threads: int) -> dict:
+def onnx_latency(model: DepthAnything, path: Path, size: tuple[int, int], runs: int, warmup: int, threads: int) -> dict:
     import onnxruntime
 
     export_start = time.perf_counter()
@@ -99,13 +108,18 @@ def onnx_latency(model: DepthAnything, path: Path, size: tuple[int, int], runs: 
         for i in range(warmup + runs):
             for mode in ("pytorch", "onnxruntime") if i % 2 == 0 else ("onnxruntime", "pytorch"):
                 start = time.perf_counter()
-                outputs[mode] = (model(x)["depth"].numpy() if mode == "pytorch"
-                                 else session.run(["depth"], {"image": x.numpy()})[0])
+                outputs[mode] = (
+                    model(x)["depth"].numpy() if mode == "pytorch" else session.run(["depth"], {"image": x.numpy()})[0]
+                )
                 if i >= warmup:
                     times[mode].append(time.perf_counter() - start)
     ref = outputs["pytorch"]
-    row = {"export_s": export_s, "onnx_mb": path.stat().st_size / 2**20, "input": [1, 3, *size],
-           "max_diff_over_range": float(np.abs(outputs["onnxruntime"] - ref).max() / max(np.ptp(ref), 1e-12))}
+    row = {
+        "export_s": export_s,
+        "onnx_mb": path.stat().st_size / 2**20,
+        "input": [1, 3, *size],
+        "max_diff_over_range": float(np.abs(outputs["onnxruntime"] - ref).max() / max(np.ptp(ref), 1e-12)),
+    }
     for mode, values in times.items():
         row[f"{mode}_median_ms"] = 1000 * statistics.median(values)
         row[f"{mode}_min_ms"] = 1000 * min(values)
@@ -126,9 +140,19 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     h, w = (int(v) for v in args.size.split("x"))
-    results = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__,
-                           "threads": args.threads, "loadavg_1min_start": os.getloadavg()[0]},
-               "frame": [h, w], "frames": args.frames, "batch_size": args.batch_size, "results": []}
+    results = {
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "torch": torch.__version__,
+            "threads": args.threads,
+            "loadavg_1min_start": os.getloadavg()[0],
+        },
+        "frame": [h, w],
+        "frames": args.frames,
+        "batch_size": args.batch_size,
+        "results": [],
+    }
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         clip = video(tmp, args.frames, h, w)
@@ -137,21 +161,29 @@ def main() -> None:
             predictor = load(ckpt)
             model, metric = predictor.net, predictor.metric
             size = model_size(h, w, None) if metric else official_resize(h, w)
-            result = predict(str(ckpt), clip, tmp / f"out_{name}", batch_size=args.batch_size,
-                             size=None if metric else 518)
-            row = {"model": name, "params": sum(p.numel() for p in model.parameters()), "model_input": list(size),
-                   "confidence_head": result["confidence"], "predict_frames_per_s": result["frames_per_s"],
-                   "forward_frames_per_s": forward_rate(model, args.batch_size, size, args.frames)}
+            result = predict(
+                str(ckpt), clip, tmp / f"out_{name}", batch_size=args.batch_size, size=None if metric else 518
+            )
+            row = {
+                "model": name,
+                "params": sum(p.numel() for p in model.parameters()),
+                "model_input": list(size),
+                "confidence_head": result["confidence"],
+                "predict_frames_per_s": result["frames_per_s"],
+                "forward_frames_per_s": forward_rate(model, args.batch_size, size, args.frames),
+            }
             row["onnx"] = onnx_latency(model, tmp / f"{name}.onnx", size, args.runs, args.warmup, args.threads)
             results["results"].append(row)
             o = row["onnx"]
-            print(f"{name} ({row['params'] / 1e6:.1f} M params) {h}x{w} frames → model {size[0]}x{size[1]}: predict "
-                  f"{row['predict_frames_per_s']:.2f} frames/s end to end, forward alone "
-                  f"{row['forward_frames_per_s']:.2f} frames/s; batch 1: PyTorch {o['pytorch_median_ms']:.1f} ms "
-                  f"(min {o['pytorch_min_ms']:.1f}), onnxruntime {o['onnxruntime_median_ms']:.1f} ms "
-                  f"(min {o['onnxruntime_min_ms']:.1f}), ×{o['onnxruntime_over_pytorch']:.2f}, "
-                  f"max|Δ|/range {o['max_diff_over_range']:.1e}; export {o['export_s']:.0f} s, {o['onnx_mb']:.0f} MB",
-                  flush=True)
+            print(
+                f"{name} ({row['params'] / 1e6:.1f} M params) {h}x{w} frames → model {size[0]}x{size[1]}: predict "
+                f"{row['predict_frames_per_s']:.2f} frames/s end to end, forward alone "
+                f"{row['forward_frames_per_s']:.2f} frames/s; batch 1: PyTorch {o['pytorch_median_ms']:.1f} ms "
+                f"(min {o['pytorch_min_ms']:.1f}), onnxruntime {o['onnxruntime_median_ms']:.1f} ms "
+                f"(min {o['onnxruntime_min_ms']:.1f}), ×{o['onnxruntime_over_pytorch']:.2f}, "
+                f"max|Δ|/range {o['max_diff_over_range']:.1e}; export {o['export_s']:.0f} s, {o['onnx_mb']:.0f} MB",
+                flush=True,
+            )
     results["machine"]["loadavg_1min_end"] = os.getloadavg()[0]
     files.write_json(args.out, results)
     print(f"wrote {args.out}")

@@ -40,8 +40,9 @@ def set_fused(model: torch.nn.Module, fused: bool) -> int:
     return n
 
 
-def latency(model: torch.nn.Module, x: torch.Tensor, runs: int, warmup: int, bf16: bool = False
-            ) -> tuple[dict[str, list[float]], dict[str, torch.Tensor]]:
+def latency(
+    model: torch.nn.Module, x: torch.Tensor, runs: int, warmup: int, bf16: bool = False
+) -> tuple[dict[str, list[float]], dict[str, torch.Tensor]]:
     """Timed forwards, alternating fused / eager each run so both see the same machine load."""
     times: dict[str, list[float]] = {"fused": [], "eager": []}
     outputs: dict[str, torch.Tensor] = {}
@@ -72,13 +73,23 @@ def main() -> None:
     args = parser.parse_args()
     device = torch.device(args.device)
     torch.set_num_threads(args.threads)
-    results = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-                           "torch": torch.__version__, "timm": timm.__version__,
-                           "loadavg_1min_start": os.getloadavg()[0], "device": str(device),
-                           "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None},
-               "protocol": f"eval, inference_mode, batch 1, random weights, {'bf16 autocast' if args.bf16 else 'fp32'}, "
-                           f"fused/eager alternating, median and min of {args.runs} after {args.warmup} warm-up",
-               "runs": args.runs, "warmup": args.warmup, "results": []}
+    results = {
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(),
+            "torch": torch.__version__,
+            "timm": timm.__version__,
+            "loadavg_1min_start": os.getloadavg()[0],
+            "device": str(device),
+            "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+        },
+        "protocol": f"eval, inference_mode, batch 1, random weights, {'bf16 autocast' if args.bf16 else 'fp32'}, "
+        f"fused/eager alternating, median and min of {args.runs} after {args.warmup} warm-up",
+        "runs": args.runs,
+        "warmup": args.warmup,
+        "results": [],
+    }
     for encoder in args.encoders:
         torch.manual_seed(0)
         model = DepthAnything(encoder, output="relative").eval().to(device)
@@ -97,9 +108,13 @@ def main() -> None:
             row["eager_over_fused"] = row["eager_median_ms"] / row["fused_median_ms"]
             row["max_abs_diff_fused_vs_eager"] = (outputs["fused"] - outputs["eager"]).abs().max().item()
             results["results"].append(row)
-            print(f"{encoder} {h}x{w}: median fused {row['fused_median_ms']:.1f} ms, eager {row['eager_median_ms']:.1f} ms; "
-                  f"min fused {row['fused_min_ms']:.1f} ms, eager {row['eager_min_ms']:.1f} ms "
-                  f"(×{row['eager_over_fused']:.2f}), max|Δ| {row['max_abs_diff_fused_vs_eager']:.2e}", flush=True)
+            print(
+                f"{encoder} {h}x{w}: median fused {row['fused_median_ms']:.1f} ms, "
+                f"eager {row['eager_median_ms']:.1f} ms; "
+                f"min fused {row['fused_min_ms']:.1f} ms, eager {row['eager_min_ms']:.1f} ms "
+                f"(×{row['eager_over_fused']:.2f}), max|Δ| {row['max_abs_diff_fused_vs_eager']:.2e}",
+                flush=True,
+            )
     results["machine"]["loadavg_1min_end"] = os.getloadavg()[0]
     files.write_json(args.out, results)
     print(f"wrote {args.out}")

@@ -71,18 +71,33 @@ def main() -> None:
         t |= median_times({"combine": lambda: combine(disparities, e.min_members)}, 10 * args.repeat, device)
         mean, var, answered = (x[0].cpu().numpy() for x in e(left, right))
     with tempfile.TemporaryDirectory() as tmp:
-        write = median_times({"write": lambda: files.write_sidecar(Path(tmp) / "frame.png", mean, var, answered)},
-                             10 * args.repeat, torch.device("cpu"))["write"]
+        write = median_times(
+            {"write": lambda: files.write_sidecar(Path(tmp) / "frame.png", mean, var, answered)},
+            10 * args.repeat,
+            torch.device("cpu"),
+        )["write"]
     one = t["one"]
-    results = {"config": args.config, "K": args.k, "size": [h, w], "threads": args.threads, "device": str(device),
-               "load_average": list(os.getloadavg()), "one_member_s": one,
-               "default_stacks": bool(modes["auto"].stacks()),
-               "ensemble_s": t["auto"], "ratio_ensemble_over_K_members": t["auto"] / (args.k * one),
-               "one_by_one_s": t["False"], "ratio_one_by_one": t["False"] / (args.k * one),
-               "stacked_s": t["True"], "ratio_stacked": t["True"] / (args.k * one),
-               "stacked_ran_stacked": modes[True].batched is True,  # False: it ran out of memory
-               "combine_s": t["combine"], "combine_percent": 100.0 * t["combine"] / t["auto"],
-               "sidecar_write_s": write, "sidecar_write_overhead_percent": 100.0 * write / t["auto"]}
+    results = {
+        "config": args.config,
+        "K": args.k,
+        "size": [h, w],
+        "threads": args.threads,
+        "device": str(device),
+        "load_average": list(os.getloadavg()),
+        "one_member_s": one,
+        "default_stacks": bool(modes["auto"].stacks()),
+        "ensemble_s": t["auto"],
+        "ratio_ensemble_over_K_members": t["auto"] / (args.k * one),
+        "one_by_one_s": t["False"],
+        "ratio_one_by_one": t["False"] / (args.k * one),
+        "stacked_s": t["True"],
+        "ratio_stacked": t["True"] / (args.k * one),
+        "stacked_ran_stacked": modes[True].batched is True,  # False: it ran out of memory
+        "combine_s": t["combine"],
+        "combine_percent": 100.0 * t["combine"] / t["auto"],
+        "sidecar_write_s": write,
+        "sidecar_write_overhead_percent": 100.0 * write / t["auto"],
+    }
     files.write_json(args.out, results)
     print(results)
 

@@ -53,17 +53,23 @@ def measure(mode: str, encoder: str, size: int, batch: int, steps: int) -> dict:
 
     finetune, *options = mode.split("+")
     torch.manual_seed(0)
-    model = apply_finetune(DepthAnything(encoder, confidence_head=True, output="metric", max_depth=200.0), finetune,
-                           LoraSettings(decoder="decoder" in options)).train()
+    model = apply_finetune(
+        DepthAnything(encoder, confidence_head=True, output="metric", max_depth=200.0),
+        finetune,
+        LoraSettings(decoder="decoder" in options),
+    ).train()
     model.pretrained.set_grad_checkpointing("checkpointing" in options)
     trainable, total = trainable_parameters(model)
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
     loss_fn = ConfidenceAwareLoss()
     g = torch.Generator().manual_seed(1)
     image = torch.rand(batch, 3, size, size, generator=g)
-    target = {"image": image, "depth": 20 + 180 * torch.rand(batch, 1, size, size, generator=g),
-              "valid": torch.ones(batch, 1, size, size, dtype=torch.bool),
-              "confidence": torch.rand(batch, 1, size, size, generator=g)}
+    target = {
+        "image": image,
+        "depth": 20 + 180 * torch.rand(batch, 1, size, size, generator=g),
+        "valid": torch.ones(batch, 1, size, size, dtype=torch.bool),
+        "confidence": torch.rand(batch, 1, size, size, generator=g),
+    }
     built = rss_mb()
     times = []
     for step in range(steps + 1):
@@ -76,16 +82,41 @@ def measure(mode: str, encoder: str, size: int, batch: int, steps: int) -> dict:
         if step:
             times.append(time.perf_counter() - start)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"mode": mode, "trainable_params": trainable, "total_params": total,
-            "trainable_share": trainable / total, "model_rss_mb": built, "peak_rss_mb": peak,
-            "step_memory_mb": peak - built, "step_s_median": statistics.median(times), "step_s": times}
+    return {
+        "mode": mode,
+        "trainable_params": trainable,
+        "total_params": total,
+        "trainable_share": trainable / total,
+        "model_rss_mb": built,
+        "peak_rss_mb": peak,
+        "step_memory_mb": peak - built,
+        "step_s_median": statistics.median(times),
+        "step_s": times,
+    }
 
 
 def child(args: argparse.Namespace, mode: str, steps: int, env: dict) -> dict:
     """:func:`measure` in a fresh process with ``env`` added."""
-    proc = subprocess.run([sys.executable, __file__, "--one", mode, "--encoder", args.encoder, "--size",
-                           str(args.size), "--batch", str(args.batch), "--steps", str(steps)],
-                          capture_output=True, text=True, check=True, env={**os.environ, **env})
+    proc = subprocess.run(
+        [
+            sys.executable,
+            __file__,
+            "--one",
+            mode,
+            "--encoder",
+            args.encoder,
+            "--size",
+            str(args.size),
+            "--batch",
+            str(args.batch),
+            "--steps",
+            str(steps),
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={**os.environ, **env},
+    )
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
@@ -96,8 +127,11 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=518)
     parser.add_argument("--batch", type=int, default=2)
     parser.add_argument("--steps", type=int, default=3)
-    parser.add_argument("--modes", nargs="+", default=["full", "lora", "frozen_encoder", "lora+decoder",
-                                                       "full+checkpointing", "lora+checkpointing"])
+    parser.add_argument(
+        "--modes",
+        nargs="+",
+        default=["full", "lora", "frozen_encoder", "lora+decoder", "full+checkpointing", "lora+checkpointing"],
+    )
     parser.add_argument("--one", help=argparse.SUPPRESS)  # the child process: one mode, JSON on stdout
     args = parser.parse_args()
     if args.one:
@@ -112,14 +146,24 @@ def main() -> None:
         r = timed | {k: memory[k] for k in ("model_rss_mb", "peak_rss_mb", "step_memory_mb")}
         r["default_malloc_peak_rss_mb"] = timed["peak_rss_mb"]
         rows.append(r)
-        print(f"{mode:20s} trainable {r['trainable_params'] / 1e6:7.2f} M / {r['total_params'] / 1e6:.2f} M "
-              f"({100 * r['trainable_share']:.1f} %), peak RSS {r['peak_rss_mb']:.0f} MB (step +{r['step_memory_mb']:.0f} "
-              f"MB), step {r['step_s_median']:.2f} s")
-    result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__,
-                          "threads": torch.get_num_threads()},
-              "encoder": args.encoder, "input": [args.batch, 3, args.size, args.size], "steps": args.steps,
-              "malloc_mmap_threshold": 131072,
-              "results": rows}
+        print(
+            f"{mode:20s} trainable {r['trainable_params'] / 1e6:7.2f} M / {r['total_params'] / 1e6:.2f} M "
+            f"({100 * r['trainable_share']:.1f} %), peak RSS {r['peak_rss_mb']:.0f} MB "
+            f"(step +{r['step_memory_mb']:.0f} MB), step {r['step_s_median']:.2f} s"
+        )
+    result = {
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "torch": torch.__version__,
+            "threads": torch.get_num_threads(),
+        },
+        "encoder": args.encoder,
+        "input": [args.batch, 3, args.size, args.size],
+        "steps": args.steps,
+        "malloc_mmap_threshold": 131072,
+        "results": rows,
+    }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
     print(f"→ {args.out}")

@@ -40,9 +40,20 @@ SETTINGS = {"before": (["model.fit_metrics=all"], {"CMDE_MALLOC_TUNING": "0"}), 
 def run(name: str, overrides: list[str], run_dir: Path) -> tuple[float, dict]:
     extra, env = SETTINGS[name]
     start = time.perf_counter()
-    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "trainer.enable_progress_bar=false",
-                           f"hydra.run.dir={run_dir}", *extra, *overrides], cwd=ROOT, env=os.environ | env,
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "train.py"),
+            "trainer.enable_progress_bar=false",
+            f"hydra.run.dir={run_dir}",
+            *extra,
+            *overrides,
+        ],
+        cwd=ROOT,
+        env=os.environ | env,
+        capture_output=True,
+        text=True,
+    )
     seconds = time.perf_counter() - start
     if proc.returncode != 0:
         sys.exit(f"{name} run failed:\n{proc.stderr[-3000:]}")
@@ -67,15 +78,24 @@ def main() -> None:
     keys = [(split, k) for split in ("val", "test") for k in before[split]]
     differences = [abs(before[s][k] - after[s].get(k, float("nan"))) for s, k in keys]
     wall = {name: statistics.median(t) for name, t in times.items()}
-    result = {"overrides": args.overrides, "repeats": args.repeats, "load_average": list(os.getloadavg()),
-              "wall_s": wall, "all_wall_s": times, "speedup": wall["before"] / wall["after"],
-              "checkpoint": {name: Path(m["checkpoint"]).name for name, m in metrics.items()},
-              "same_checkpoint": Path(before["checkpoint"]).name == Path(after["checkpoint"]).name,
-              "final_metrics_compared": len(keys), "max_abs_difference": max(differences),
-              "missing_after": [f"{s}/{k}" for s, k in keys if k not in after[s]],
-              "test_true_are": {name: m["test"].get("test/true/are") for name, m in metrics.items()}}
-    print(f"before {wall['before']:.1f} s, after {wall['after']:.1f} s: {result['speedup']:.2f}×; same checkpoint: "
-          f"{result['same_checkpoint']}; {len(keys)} final metrics, largest difference {result['max_abs_difference']:.3g}")
+    result = {
+        "overrides": args.overrides,
+        "repeats": args.repeats,
+        "load_average": list(os.getloadavg()),
+        "wall_s": wall,
+        "all_wall_s": times,
+        "speedup": wall["before"] / wall["after"],
+        "checkpoint": {name: Path(m["checkpoint"]).name for name, m in metrics.items()},
+        "same_checkpoint": Path(before["checkpoint"]).name == Path(after["checkpoint"]).name,
+        "final_metrics_compared": len(keys),
+        "max_abs_difference": max(differences),
+        "missing_after": [f"{s}/{k}" for s, k in keys if k not in after[s]],
+        "test_true_are": {name: m["test"].get("test/true/are") for name, m in metrics.items()},
+    }
+    print(
+        f"before {wall['before']:.1f} s, after {wall['after']:.1f} s: {result['speedup']:.2f}×; same checkpoint: "
+        f"{result['same_checkpoint']}; {len(keys)} final metrics, largest difference {result['max_abs_difference']:.3g}"
+    )
     files.write_json(Path(args.out), result)
     print(f"wrote {args.out}")
 

@@ -24,8 +24,8 @@ import numpy as np
 import torch
 
 from cmde import files
-from cmde.prepare import write_sidecars
 from cmde.data.stereokp import StereoKP
+from cmde.prepare import write_sidecars
 from cmde.stereo.ensemble import unimatch_ensemble
 from cmde.stereo.unimatch import GMStereo
 from cmde.synth import SynthConfig, generate
@@ -45,20 +45,30 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     h, w = (int(v) for v in args.size.split("x"))
     trainer = {"accelerator": args.accelerator}
-    results: dict = {"config": args.config, "K": args.k, "size": [h, w], "frames": args.frames,
-                     "batch_size": args.batch_size, "threads": args.threads,
-                     "gpu": torch.cuda.get_device_name() if torch.cuda.is_available() else None, "modes": {}}
+    results: dict = {
+        "config": args.config,
+        "K": args.k,
+        "size": [h, w],
+        "frames": args.frames,
+        "batch_size": args.batch_size,
+        "threads": args.threads,
+        "gpu": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
+        "modes": {},
+    }
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        bench = generate(tmp / "bench", SynthConfig(sequences=1, frames=args.frames, width=w,
-                                                    height=h, seed=0, val_sequences=0, test_sequences=0))
+        bench = generate(
+            tmp / "bench",
+            SynthConfig(sequences=1, frames=args.frames, width=w, height=h, seed=0, val_sequences=0, test_sequences=0),
+        )
         checkpoints = []
         for seed in range(args.k):
             path = tmp / f"member{seed}.pth"
             torch.save({"model": GMStereo(args.config, seed=seed).state_dict()}, path)
             checkpoints.append(str(path))
-        device = torch.device("cuda" if args.accelerator in ("auto", "gpu", "cuda") and torch.cuda.is_available()
-                              else "cpu")
+        device = torch.device(
+            "cuda" if args.accelerator in ("auto", "gpu", "cuda") and torch.cuda.is_available() else "cpu"
+        )
         sidecars = {}
         for batched in (False, True):
             root = tmp / f"sidecars-{batched}"
@@ -69,17 +79,26 @@ def main() -> None:
                 ensemble(left, left)
                 warmup_s = time.perf_counter() - start
             start = time.perf_counter()
-            written = write_sidecars(StereoKP(bench, split="all", sidecar_root=root, label="ensemble", name="bench"),
-                                     ensemble, batch_size=args.batch_size, trainer=trainer)
+            written = write_sidecars(
+                StereoKP(bench, split="all", sidecar_root=root, label="ensemble", name="bench"),
+                ensemble,
+                batch_size=args.batch_size,
+                trainer=trainer,
+            )
             seconds = time.perf_counter() - start
             results["modes"]["stacked" if batched else "one_by_one"] = {
-                "frames_per_s": written / seconds, "seconds": seconds, "frames": written, "warmup_s": warmup_s,
-                "stacks_on_this_device": bool(ensemble.stacks())}
+                "frames_per_s": written / seconds,
+                "seconds": seconds,
+                "frames": written,
+                "warmup_s": warmup_s,
+                "stacks_on_this_device": bool(ensemble.stacks()),
+            }
             scale = files.read_manifest(root)["disparity_scale"]
             sidecars[batched] = {p.relative_to(root): files.read_sidecar(p, scale) for p in sorted(root.rglob("*.png"))}
         a, b = sidecars[False], sidecars[True]
-        results["max_abs_diff_mean_px"] = max(float(np.abs(a[k]["disparity_mean"] - b[k]["disparity_mean"]).max())
-                                              for k in a)
+        results["max_abs_diff_mean_px"] = max(
+            float(np.abs(a[k]["disparity_mean"] - b[k]["disparity_mean"]).max()) for k in a
+        )
         results["disparity_quantum_px"] = 1.0 / scale
     results["load_average"] = list(os.getloadavg())
     files.write_json(args.out, results)

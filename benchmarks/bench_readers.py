@@ -42,19 +42,36 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--batch-size", type=int, default=4)
     args = parser.parse_args()
-    results = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                           "torch_threads": torch.get_num_threads()},
-               "size": [args.width, args.height], "workers": args.workers, "batch_size": args.batch_size}
+    results = {
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads()},
+        "size": [args.width, args.height],
+        "workers": args.workers,
+        "batch_size": args.batch_size,
+    }
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         layouts.SIZE = (args.width, args.height)
-        bench = generate(tmp / "bench", SynthConfig(sequences=2, frames=args.frames, width=args.width,
-                                                    height=args.height, val_sequences=0, test_sequences=0), workers=2)
+        bench = generate(
+            tmp / "bench",
+            SynthConfig(
+                sequences=2, frames=args.frames, width=args.width, height=args.height, val_sequences=0, test_sequences=0
+            ),
+            workers=2,
+        )
         root = layouts.hamlyn(bench, tmp / "hamlyn", numbers=(5, 6), nested=(), four_columns=())
-        cfg = compose("train", ["experiment=smoke", "data=hamlyn", f"data.root={root}",
-                                f"data.sidecar_root={tmp / 'sidecars'}", "data.reader.splits.val=[rectified06]",
-                                "data.reader.splits.test=[rectified06]", f"data.num_workers={args.workers}",
-                                f"data.batch_size={args.batch_size}"])
+        cfg = compose(
+            "train",
+            [
+                "experiment=smoke",
+                "data=hamlyn",
+                f"data.root={root}",
+                f"data.sidecar_root={tmp / 'sidecars'}",
+                "data.reader.splits.val=[rectified06]",
+                "data.reader.splits.test=[rectified06]",
+                f"data.num_workers={args.workers}",
+                f"data.batch_size={args.batch_size}",
+            ],
+        )
         datamodule = instantiate(cfg.data)
         start = time.perf_counter()
         write_sidecars(datamodule.make_reader("all"), instantiate(cfg.ensemble), trainer={"accelerator": "cpu"})

@@ -66,17 +66,26 @@ def synthetic_batch(batch: int, h: int, w: int) -> dict:
     percent, the ensemble's P_c, artifact region bits."""
     g = torch.Generator().manual_seed(0)
     true = 30 + 120 * torch.rand(batch, 1, h, w, generator=g)
-    return {"image": torch.rand(batch, 3, h, w, generator=g), "eval_depth": true,
-            "depth": true * (1 + 0.05 * torch.randn(true.shape, generator=g)),
-            "valid": torch.ones(batch, 1, h, w, dtype=torch.bool),
-            "confidence": torch.rand(batch, 1, h, w, generator=g), "ensemble": torch.ones(batch, dtype=torch.bool),
-            "regions": torch.randint(0, 256, (batch, 1, h, w), generator=g, dtype=torch.int16)}
+    return {
+        "image": torch.rand(batch, 3, h, w, generator=g),
+        "eval_depth": true,
+        "depth": true * (1 + 0.05 * torch.randn(true.shape, generator=g)),
+        "valid": torch.ones(batch, 1, h, w, dtype=torch.bool),
+        "confidence": torch.rand(batch, 1, h, w, generator=g),
+        "ensemble": torch.ones(batch, dtype=torch.bool),
+        "regions": torch.randint(0, 256, (batch, 1, h, w), generator=g, dtype=torch.int16),
+    }
 
 
 def model_rates(encoder: str, cfg, shape: tuple[int, int, int], args, peak: float) -> dict:
     torch.manual_seed(0)
-    module = DepthModule(loss=instantiate(cfg.loss), encoder=encoder, ch=True, max_depth=float(cfg.model.max_depth),
-                         depth_range=tuple(cfg.model.depth_range))
+    module = DepthModule(
+        loss=instantiate(cfg.loss),
+        encoder=encoder,
+        ch=True,
+        max_depth=float(cfg.model.max_depth),
+        depth_range=tuple(cfg.model.depth_range),
+    )
     net, loss = module.net, module.loss
     batch = synthetic_batch(*shape)
     if args.channels_last:
@@ -105,13 +114,24 @@ def model_rates(encoder: str, cfg, shape: tuple[int, int, int], args, peak: floa
     step_flops = flops(step)
     train = timed(step, args.runs, args.warmup)
     samples = shape[0]
-    return {"input": list(shape), "params_m": sum(p.numel() for p in net.parameters()) / 1e6,
-            "forward": fwd | {"gflop": forward_flops / 1e9, "gflops_per_s": forward_flops / fwd["min_s"] / 1e9,
-                              "share_of_peak": forward_flops / fwd["min_s"] / 1e9 / peak,
-                              "decoder_share": statistics.median(decoder[args.warmup:]) / fwd["median_s"]},
-            "train_step": train | {"gflop": step_flops / 1e9, "gflops_per_s": step_flops / train["min_s"] / 1e9,
-                                   "share_of_peak": step_flops / train["min_s"] / 1e9 / peak,
-                                   "samples_per_s": samples / train["median_s"]}}
+    return {
+        "input": list(shape),
+        "params_m": sum(p.numel() for p in net.parameters()) / 1e6,
+        "forward": fwd
+        | {
+            "gflop": forward_flops / 1e9,
+            "gflops_per_s": forward_flops / fwd["min_s"] / 1e9,
+            "share_of_peak": forward_flops / fwd["min_s"] / 1e9 / peak,
+            "decoder_share": statistics.median(decoder[args.warmup :]) / fwd["median_s"],
+        },
+        "train_step": train
+        | {
+            "gflop": step_flops / 1e9,
+            "gflops_per_s": step_flops / train["min_s"] / 1e9,
+            "share_of_peak": step_flops / train["min_s"] / 1e9 / peak,
+            "samples_per_s": samples / train["median_s"],
+        },
+    }
 
 
 def loader_rate(cfg, batches: int) -> dict:
@@ -127,14 +147,22 @@ def loader_rate(cfg, batches: int) -> dict:
             n += len(next(it)["image"])
         except StopIteration:
             it = iter(loader)
-    return {"workers": loader.num_workers, "batch_size": loader.batch_size,
-            "samples_per_s": n / (time.perf_counter() - start)}
+    return {
+        "workers": loader.num_workers,
+        "batch_size": loader.batch_size,
+        "samples_per_s": n / (time.perf_counter() - start),
+    }
 
 
 def validation_share(cfg, shape: tuple[int, int, int], runs: int) -> dict:
     torch.manual_seed(0)
-    module = DepthModule(loss=instantiate(cfg.loss), encoder=cfg.model.encoder, ch=True,
-                         max_depth=float(cfg.model.max_depth), depth_range=tuple(cfg.model.depth_range)).eval()
+    module = DepthModule(
+        loss=instantiate(cfg.loss),
+        encoder=cfg.model.encoder,
+        ch=True,
+        max_depth=float(cfg.model.max_depth),
+        depth_range=tuple(cfg.model.depth_range),
+    ).eval()
     metrics = StageMetrics("val", *cfg.model.depth_range, cfg.model.alignment)
     batch = synthetic_batch(*shape)
     with torch.no_grad():
@@ -165,21 +193,34 @@ def main() -> None:
     for encoder in args.encoders:
         models[encoder] = model_rates(encoder, cfg, shape, args, peak)
         f, t = models[encoder]["forward"], models[encoder]["train_step"]
-        print(f"{encoder}: forward {f['gflops_per_s']:.1f} GFLOP/s ({100 * f['share_of_peak']:.0f} % of peak, decoder "
-              f"{100 * f['decoder_share']:.0f} % of the time); training step {t['gflops_per_s']:.1f} GFLOP/s "
-              f"({100 * t['share_of_peak']:.0f} %), {t['samples_per_s']:.2f} samples/s")
+        print(
+            f"{encoder}: forward {f['gflops_per_s']:.1f} GFLOP/s ({100 * f['share_of_peak']:.0f} % of peak, decoder "
+            f"{100 * f['decoder_share']:.0f} % of the time); training step {t['gflops_per_s']:.1f} GFLOP/s "
+            f"({100 * t['share_of_peak']:.0f} %), {t['samples_per_s']:.2f} samples/s"
+        )
     loader = loader_rate(cfg, args.loader_batches)
     train = models.get(cfg.model.encoder, {}).get("train_step", {}).get("samples_per_s")
     if train:
         loader["ahead_of_training"] = loader["samples_per_s"] / train
-    print(f"loader: {loader['samples_per_s']:.1f} samples/s with {loader['workers']} workers"
-          + (f", {loader['ahead_of_training']:.1f}× the training step" if train else ""))
+    print(
+        f"loader: {loader['samples_per_s']:.1f} samples/s with {loader['workers']} workers"
+        + (f", {loader['ahead_of_training']:.1f}× the training step" if train else "")
+    )
     validation = validation_share(cfg, shape, args.runs)
     print(f"validation: metrics {100 * validation['metrics_share']:.0f} % of a validation step")
-    result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "threads": args.threads,
-                          "torch": torch.__version__}, "options": {"compile": args.compile,
-                                                                   "channels_last": args.channels_last},
-              "peak_gflops_per_s": peak, "models": models, "loader": loader, "validation": validation}
+    result = {
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "threads": args.threads,
+            "torch": torch.__version__,
+        },
+        "options": {"compile": args.compile, "channels_last": args.channels_last},
+        "peak_gflops_per_s": peak,
+        "models": models,
+        "loader": loader,
+        "validation": validation,
+    }
     files.write_json(Path(args.out), result)
     print(f"wrote {args.out}")
 

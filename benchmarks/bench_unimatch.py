@@ -68,8 +68,10 @@ def bench_correlations(h: int, w: int, repeat: int) -> dict:
     gx, gy = correlation_grids(1, fh, fw, ox, 0.0, zero)
 
     def matmul_refine():
-        rows = [matmul_window_correlation(f0, f1, *correlation_grids(1, fh, fw, ox, float(dy), disparity))
-                for dy in range(-r, r + 1)]
+        rows = [
+            matmul_window_correlation(f0, f1, *correlation_grids(1, fh, fw, ox, float(dy), disparity))
+            for dy in range(-r, r + 1)
+        ]
         return torch.cat(rows, dim=-1)
 
     out = {"feature_size": [fh, fw]}
@@ -94,9 +96,13 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args()
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes]
-    results = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__},
-               "weights": "random (seed 0)", "mode": "eval, no grad, predict_disparity (RGB in [0, 1])",
-               "repeat": args.repeat, "runs": []}
+    results = {
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__},
+        "weights": "random (seed 0)",
+        "mode": "eval, no grad, predict_disparity (RGB in [0, 1])",
+        "repeat": args.repeat,
+        "runs": [],
+    }
     models = {name: GMStereo(name, seed=0).eval() for name in args.configs}
     for threads in args.threads:
         torch.set_num_threads(threads)
@@ -106,7 +112,7 @@ def main() -> None:
             left = torch.rand(1, 3, h, w, generator=g)
             right = torch.roll(left, -8, dims=3)
             for name, model in models.items():
-                run[name] = timed(lambda m=model: m.predict_disparity(left, right), args.repeat)
+                run[name] = timed(lambda m=model, a=left, b=right: m.predict_disparity(a, b), args.repeat)
                 print(f"{threads} thread(s) {h}x{w} {name}: {run[name]}", flush=True)
             run["local_correlation"] = bench_correlations(h, w, max(args.repeat, 5))
             print(f"{threads} thread(s) {h}x{w} correlations: {run['local_correlation']}", flush=True)

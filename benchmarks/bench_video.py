@@ -93,10 +93,16 @@ def row_figure(model, root: Path, sequence: str, memory: float, path: Path) -> N
         panels += [("P̂, raw", raw_c[:, row]), ("P̂, stabilised", steady_c[:, row])]
     lo, hi = float(np.percentile(true[:, row], 1)), float(np.percentile(true[:, row], 99))
     fig, axes = plt.subplots(1, len(panels), figsize=(3.1 * len(panels), 3.2), dpi=120, sharey=True)
-    for ax, (title, image) in zip(axes, panels):
+    for ax, (title, image) in zip(axes, panels, strict=True):
         conf = title.startswith("P̂")
-        shown = ax.imshow(image, aspect="auto", cmap="viridis" if conf else "turbo_r",
-                          vmin=0 if conf else lo, vmax=1 if conf else hi, interpolation="nearest")
+        shown = ax.imshow(
+            image,
+            aspect="auto",
+            cmap="viridis" if conf else "turbo_r",
+            vmin=0 if conf else lo,
+            vmax=1 if conf else hi,
+            interpolation="nearest",
+        )
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("column")
         fig.colorbar(shown, ax=ax, fraction=0.05)
@@ -119,9 +125,11 @@ def still_scene(model, memory: float, frames: int = 30) -> dict | None:
     left = data.stereo_motorcycle()[0]
     rng = np.random.default_rng(0)
     h, w = 252, 364  # a crop of the 500 × 741 image, a multiple of 14 on both sides
-    noisy = [np.clip(left[100:100 + h, 150:150 + w] + rng.normal(0, 2, (h, w, 3)), 0, 255).astype(np.uint8)
-             for _ in range(frames)]
-    pan = [np.ascontiguousarray(left[100:100 + h, 150 + t:150 + t + w]) for t in range(frames)]
+    noisy = [
+        np.clip(left[100 : 100 + h, 150 : 150 + w] + rng.normal(0, 2, (h, w, 3)), 0, 255).astype(np.uint8)
+        for _ in range(frames)
+    ]
+    pan = [np.ascontiguousarray(left[100 : 100 + h, 150 + t : 150 + t + w]) for t in range(frames)]
     out = {}
     for name, clip in (("noise", noisy), ("pan", pan)):
         raw = predict_sequence(model, clip)[2]
@@ -142,8 +150,16 @@ def main() -> None:
     jobs = runs(args.folders)
     if not jobs:
         raise SystemExit(f"no metrics.json under {', '.join(map(str, args.folders))}")
-    result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__,
-                          "threads": torch.get_num_threads()}, "split": args.split, "runs": []}
+    result = {
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "torch": torch.__version__,
+            "threads": torch.get_num_threads(),
+        },
+        "split": args.split,
+        "runs": [],
+    }
     memory = args.memory
     first = json.loads((jobs[0] / "metrics.json").read_text())
     root = Path(first["config"]["data"]["root"])
@@ -153,20 +169,37 @@ def main() -> None:
         tuning = {m: video_metrics(model, root, "val", temporal=True, memory=m) for m in args.tune}
         allowed = [m for m, r in tuning.items() if r["true/are"] <= 1.01 * raw["true/are"]] or list(tuning)
         memory = min(allowed, key=lambda m: tuning[m]["tae"])
-        result["tuning"] = {"split": "val", "checkpoint": first["checkpoint"], "raw": raw,
-                            "stabilised": {str(m): r for m, r in tuning.items()}, "chosen": memory}
-        print(f"memory {memory} (val: " + ", ".join(f"{m}: TAE {r['tae']:.3f} ARE {r['true/are']:.4f}"
-                                               for m, r in tuning.items()) + f"; raw TAE {raw['tae']:.3f})")
+        result["tuning"] = {
+            "split": "val",
+            "checkpoint": first["checkpoint"],
+            "raw": raw,
+            "stabilised": {str(m): r for m, r in tuning.items()},
+            "chosen": memory,
+        }
+        print(
+            f"memory {memory} (val: "
+            + ", ".join(f"{m}: TAE {r['tae']:.3f} ARE {r['true/are']:.4f}" for m, r in tuning.items())
+            + f"; raw TAE {raw['tae']:.3f})"
+        )
     result["memory"] = memory
     for job in jobs:
         metrics = json.loads((job / "metrics.json").read_text())
         model = cmde.load(metrics["checkpoint"])
         raw = video_metrics(model, Path(metrics["config"]["data"]["root"]), args.split)
         steady = video_metrics(model, Path(metrics["config"]["data"]["root"]), args.split, temporal=True, memory=memory)
-        result["runs"].append({"run": str(job), "overrides": metrics.get("overrides", []),
-                               "checkpoint": metrics["checkpoint"], "raw": raw, "stabilised": steady})
-        print(f"{job}: TAE {raw['tae']:.3f} → {steady['tae']:.3f}, flicker {raw['flicker']:.2f} → "
-              f"{steady['flicker']:.2f} %, ARE {raw['true/are']:.4f} → {steady['true/are']:.4f}")
+        result["runs"].append(
+            {
+                "run": str(job),
+                "overrides": metrics.get("overrides", []),
+                "checkpoint": metrics["checkpoint"],
+                "raw": raw,
+                "stabilised": steady,
+            }
+        )
+        print(
+            f"{job}: TAE {raw['tae']:.3f} → {steady['tae']:.3f}, flicker {raw['flicker']:.2f} → "
+            f"{steady['flicker']:.2f} %, ARE {raw['true/are']:.4f} → {steady['true/are']:.4f}"
+        )
     rows = result["runs"]
     result["spearman_flicker_tae"] = spearman([r["raw"]["flicker"] for r in rows], [r["raw"]["tae"] for r in rows])
     result["tae_change"] = statistics.mean(r["stabilised"]["tae"] / r["raw"]["tae"] - 1 for r in rows)
@@ -177,14 +210,21 @@ def main() -> None:
     speed = {"today": loop_rate(model, frames, False, memory), "stabilised": loop_rate(model, frames, True, memory)}
     speed["ratio"] = speed["stabilised"] / speed["today"]
     result["speed"] = speed | {"sequence": sequence, "frames": len(frames)}
-    print(f"Spearman(flicker, TAE) = {result['spearman_flicker_tae']:.3f} over {len(rows)} checkpoints; TAE "
-          f"{100 * result['tae_change']:+.1f} %, ARE {100 * result['are_change']:+.2f} % (mean over checkpoints); "
-          f"speed {speed['stabilised']:.1f} / {speed['today']:.1f} frames/s = {100 * speed['ratio']:.0f} %")
+    print(
+        f"Spearman(flicker, TAE) = {result['spearman_flicker_tae']:.3f} over {len(rows)} checkpoints; TAE "
+        f"{100 * result['tae_change']:+.1f} %, ARE {100 * result['are_change']:+.2f} % (mean over checkpoints); "
+        f"speed {speed['stabilised']:.1f} / {speed['today']:.1f} frames/s = {100 * speed['ratio']:.0f} %"
+    )
     result["still_scene"] = still_scene(model, memory)
     if result["still_scene"]:
-        print("still scene (Middlebury motorcycle): flicker " + ", ".join(
-            f"{k} {v['raw']:.2f} → {v['stabilised']:.2f} %" for k, v in result["still_scene"].items()
-            if isinstance(v, dict)))
+        print(
+            "still scene (Middlebury motorcycle): flicker "
+            + ", ".join(
+                f"{k} {v['raw']:.2f} → {v['stabilised']:.2f} %"
+                for k, v in result["still_scene"].items()
+                if isinstance(v, dict)
+            )
+        )
     if args.figure:
         row_figure(model, root, sequence, memory, args.figure)
     args.out.parent.mkdir(parents=True, exist_ok=True)

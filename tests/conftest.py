@@ -36,10 +36,22 @@ def ablation_grid(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
     grid as four real one-epoch smoke runs (jobs 0-3: CH × CAL = on on, on off, off on, off off),
     the last weights tested too. Returns the sweep folder and the finished process."""
     tmp = tmp_path_factory.mktemp("grid")
-    proc = subprocess.run([sys.executable, str(Path(__file__).resolve().parents[1] / "train.py"), "-m",
-                           "sweep=ablation", "experiment=smoke", f"paths.log_dir={tmp}",
-                           "trainer.enable_progress_bar=false", "trainer.max_epochs=1"],
-                          capture_output=True, text=True, timeout=900, cwd=tmp)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(Path(__file__).resolve().parents[1] / "train.py"),
+            "-m",
+            "sweep=ablation",
+            "experiment=smoke",
+            f"paths.log_dir={tmp}",
+            "trainer.enable_progress_bar=false",
+            "trainer.max_epochs=1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=tmp,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (sweep,) = (tmp / "ablation" / "multiruns").iterdir()
     return sweep, proc
@@ -50,8 +62,10 @@ def smoke_checkpoints(ablation_grid) -> dict[bool, Path]:
     """The best checkpoints of two of those runs: with the confidence head (True: CH + CAL, its
     head calibrated) and without (False: the baseline)."""
     sweep, _ = ablation_grid
-    return {ch: Path(json.loads((sweep / job / "metrics.json").read_text())["checkpoint"])
-            for ch, job in ((True, "0"), (False, "3"))}
+    return {
+        ch: Path(json.loads((sweep / job / "metrics.json").read_text())["checkpoint"])
+        for ch, job in ((True, "0"), (False, "3"))
+    }
 
 
 @pytest.fixture(scope="session")
@@ -59,9 +73,21 @@ def sigma_sweep(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
     """``python train.py -m experiment=smoke label_confidence.sigma=0,0.4,0.9``: a σ sweep whose
     job 0 stops on a bad value while jobs 1 and 2 run (one epoch each)."""
     tmp = tmp_path_factory.mktemp("sigma")
-    proc = subprocess.run([sys.executable, str(Path(__file__).resolve().parents[1] / "train.py"), "-m",
-                           "experiment=smoke", f"paths.log_dir={tmp}", "trainer.enable_progress_bar=false",
-                           "trainer.max_epochs=1", "label_confidence.sigma=0,0.4,0.9"],
-                          capture_output=True, text=True, timeout=900, cwd=tmp)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(Path(__file__).resolve().parents[1] / "train.py"),
+            "-m",
+            "experiment=smoke",
+            f"paths.log_dir={tmp}",
+            "trainer.enable_progress_bar=false",
+            "trainer.max_epochs=1",
+            "label_confidence.sigma=0,0.4,0.9",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=tmp,
+    )
     (sweep,) = (tmp / "train" / "multiruns").iterdir()
     return sweep, proc

@@ -22,8 +22,12 @@ SIZE = (96, 80)  # width, height of the rendered frames
 def render(out: Path, sequences: int, frames: int = 2, seed: int = 0, size: tuple[int, int] | None = None) -> Path:
     """A synthetic benchmark (StereoKP layout) to copy frames from."""
     w, h = size or SIZE
-    return cmde.synth.generate(out, cmde.synth.SynthConfig(sequences=sequences, frames=frames, width=w, height=h,
-                                                           seed=seed, val_sequences=0, test_sequences=0))
+    return cmde.synth.generate(
+        out,
+        cmde.synth.SynthConfig(
+            sequences=sequences, frames=frames, width=w, height=h, seed=seed, val_sequences=0, test_sequences=0
+        ),
+    )
 
 
 def frames_of(bench: Path, seq: int):
@@ -31,8 +35,13 @@ def frames_of(bench: Path, seq: int):
     folder = bench / f"seq_{seq:03d}"
     cal = files.read_camera(folder / "calibration.yaml")
     for left in sorted((folder / "left").glob("*.png")):
-        yield (left.stem, files.read_image(left), files.read_image(folder / "right" / left.name),
-               files.read_depth(folder / "gt_depth" / f"{left.stem}.tiff"), cal)
+        yield (
+            left.stem,
+            files.read_image(left),
+            files.read_image(folder / "right" / left.name),
+            files.read_depth(folder / "gt_depth" / f"{left.stem}.tiff"),
+            cal,
+        )
 
 
 def K_of(cal: dict) -> np.ndarray:
@@ -47,8 +56,15 @@ def write_storage(path: Path, values: dict) -> None:
     fs.release()
 
 
-def hamlyn(bench: Path, out: Path, numbers=(1, 4, 5, 9, 19, 20), nested=(4,), four_columns=(5,),
-           other: Path | None = None, from_other=(20,)) -> Path:
+def hamlyn(
+    bench: Path,
+    out: Path,
+    numbers=(1, 4, 5, 9, 19, 20),
+    nested=(4,),
+    four_columns=(5,),
+    other: Path | None = None,
+    from_other=(20,),
+) -> Path:
     """``rectifiedNN`` sequences (one benchmark sequence each), some nested one level deeper,
     some with a 4-column intrinsics.txt; those in ``from_other`` come from the benchmark
     ``other`` (rendered at another size: Hamlyn's groups differ in resolution)."""
@@ -56,7 +72,7 @@ def hamlyn(bench: Path, out: Path, numbers=(1, 4, 5, 9, 19, 20), nested=(4,), fo
         name = f"rectified{nn:02d}"
         folder = out / name / name if nn in nested else out / name
         source, seq = (other, 0) if other is not None and nn in from_other else (bench, i)
-        for frame, (_, left, right, depth, cal) in enumerate(frames_of(source, seq)):
+        for frame, (_, left, right, depth, cal) in enumerate(frames_of(source, seq)):  # noqa: B007 (cal: after)
             stem = f"{frame:010d}"
             files.write_image(folder / "image01" / f"{stem}.jpg", left)
             files.write_image(folder / "image02" / f"{stem}.jpg", right)
@@ -83,14 +99,15 @@ def davinci(bench: Path, out: Path, train=(0, 1), test=(2,)) -> Path:
     return out
 
 
-def microct(bench: Path, out: Path, groups=("kidney", "liver", "stomach"), stereo=("liver",),
-            png_depth=("stomach",)) -> Path:
+def microct(
+    bench: Path, out: Path, groups=("kidney", "liver", "stomach"), stereo=("liver",), png_depth=("stomach",)
+) -> Path:
     """One folder per organ: images/, depth/ (float32 TIFF, or uint16 PNG), intrinsics.yaml;
     ``stereo`` groups also have right/ and a baseline."""
     for i, group in enumerate(groups):
         folder = out / group
         cal = None
-        for name, left, right, depth, cal in frames_of(bench, i):
+        for name, left, right, depth, cal in frames_of(bench, i):  # noqa: B007 (cal: used after the loop)
             files.write_image(folder / "images" / f"{name}.png", left)
             if group in stereo:
                 files.write_image(folder / "right" / f"{name}.png", right)
@@ -138,14 +155,24 @@ def scared(bench: Path, out: Path, datasets=(1, 7, 8), rotated=(8,)) -> Path:
             folder = out / f"dataset_{n}" / f"keyframe_{m}"
             K, b = K_of(cal), cal["baseline_mm"]
             xyz = points_of(depth, K)
-            rig = {"M1": K, "D1": np.zeros((1, 5)), "M2": K, "D2": np.zeros((1, 5)), "R": np.eye(3),
-                   "T": np.array([[-b], [0.0], [0.0]])}
+            rig = {
+                "M1": K,
+                "D1": np.zeros((1, 5)),
+                "M2": K,
+                "D2": np.zeros((1, 5)),
+                "R": np.eye(3),
+                "T": np.array([[-b], [0.0], [0.0]]),
+            }
             if n in rotated:
                 left = unrectified(left, K, ROTATED_LEFT, cv2.INTER_LINEAR)
                 right = unrectified(right, K, ROTATED_RIGHT, cv2.INTER_LINEAR)
                 xyz = unrectified(xyz, K, ROTATED_LEFT, cv2.INTER_NEAREST) @ ROTATED_LEFT.T.astype(np.float32)
-                rig |= {"D1": DISTORTION, "D2": DISTORTION, "R": ROTATED_RIGHT @ ROTATED_LEFT.T,
-                        "T": -b * ROTATED_RIGHT[:, :1]}
+                rig |= {
+                    "D1": DISTORTION,
+                    "D2": DISTORTION,
+                    "R": ROTATED_RIGHT @ ROTATED_LEFT.T,
+                    "T": -b * ROTATED_RIGHT[:, :1],
+                }
             files.write_image(folder / "Left_Image.png", left)
             files.write_image(folder / "Right_Image.png", right)
             cv2.imwrite(str(folder / "left_depth_map.tiff"), np.ascontiguousarray(xyz[..., ::-1]))  # on disk: X, Y, Z

@@ -21,15 +21,22 @@ from cmde.synth import SynthConfig, generate
 def frame(tmp_path_factory) -> tuple[Path, np.ndarray]:
     """One rendered frame of the synthetic benchmark (100 × 130: not multiples of 14, so the
     resize to the model and back is exercised)."""
-    root = generate(tmp_path_factory.mktemp("bench") / "synthetic", SynthConfig(sequences=1, frames=1, width=130,
-                                                                                 height=100, seed=3))
+    root = generate(
+        tmp_path_factory.mktemp("bench") / "synthetic",
+        SynthConfig(sequences=1, frames=1, width=130, height=100, seed=3),
+    )
     (path,) = sorted(root.glob("seq_*/left/*.png"))
     return path, files.read_image(path)
 
 
 def run(module: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, "-m", module, *args, f"paths.log_dir={cwd / 'logs'}"],
-                          capture_output=True, text=True, timeout=600, cwd=cwd)
+    proc = subprocess.run(
+        [sys.executable, "-m", module, *args, f"paths.log_dir={cwd / 'logs'}"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=cwd,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return proc
 
@@ -72,12 +79,17 @@ def test_safetensors_export_round_trips(smoke_checkpoints, frame, tmp_path):
     assert f"{out} (+ model.json): mm" in proc.stdout
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "logs") == ["model.json", "model.safetensors"]
     description = json.loads((tmp_path / "model.json").read_text())
-    assert description["model"] == {"encoder": "tiny", "version": 1, "output": "metric", "max_depth": 200.0,
-                                     "position_rule": "dinov2"}
+    assert description["model"] == {
+        "encoder": "tiny",
+        "version": 1,
+        "output": "metric",
+        "max_depth": 200.0,
+        "position_rule": "dinov2",
+    }
     assert description["preprocessing"]["input_size"] is None and description["confidence_head"] is True
     original, exported = cmde.load(smoke_checkpoints[True]), cmde.load(out)
     assert exported.metric and exported.confidence and exported.input_size is None
-    for a, b in zip(original.predict(rgb), exported.predict(rgb)):
+    for a, b in zip(original.predict(rgb), exported.predict(rgb), strict=True):
         np.testing.assert_array_equal(a, b)
     assert exported.net.confidence_head.calibration.tolist() == description["calibration"]
 

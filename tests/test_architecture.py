@@ -1,9 +1,10 @@
 """The shape of the package: imports run one way.
 
 file formats → data readers → stereo, models → losses, metrics → LightningModules → builder →
-Python API → entry points → the package's ``__init__``. Every import in ``src/cmde`` is parsed (function-local ones included); an import
-may only reach the same layer or a lower one, ``data/`` never imports ``stereo/`` or the
-derived-data builder, and the graph of folders and top-level modules has no cycle.
+Python API → entry points → the package's ``__init__``. Every import in ``src/cmde`` is parsed
+(function-local ones included); an import may only reach the same layer or a lower one,
+``data/`` never imports ``stereo/`` or the derived-data builder, and the graph of folders and
+top-level modules has no cycle.
 """
 
 from __future__ import annotations
@@ -20,17 +21,44 @@ PACKAGE = SRC / "cmde"
 # (layer name, module prefixes); the longest matching prefix decides a module's layer ("cmde"
 # itself is only the package's __init__, so that a new module must be placed here explicitly)
 LAYERS = [
-    ("foundations", ["cmde.errors", "cmde.schema", "cmde.allocator", "cmde.config", "cmde.resume", "cmde.optim",
-                     "cmde.geometry", "cmde.label_confidence", "cmde.files", "cmde.video"]),
+    (
+        "foundations",
+        [
+            "cmde.errors",
+            "cmde.schema",
+            "cmde.allocator",
+            "cmde.config",
+            "cmde.resume",
+            "cmde.optim",
+            "cmde.geometry",
+            "cmde.label_confidence",
+            "cmde.files",
+            "cmde.video",
+        ],
+    ),
     ("data readers", ["cmde.data", "cmde.synth"]),
     ("stereo matchers, depth models", ["cmde.stereo", "cmde.models"]),
     ("losses, metrics", ["cmde.losses", "cmde.metrics"]),
     ("LightningModules", ["cmde.module", "cmde.calibrate"]),
     ("builder", ["cmde.prepare"]),
     ("Python API", ["cmde.api", "cmde.sequences"]),
-    ("entry points", ["cmde.train", "cmde.evaluate", "cmde.sidecars", "cmde.synth.__main__", "cmde.stereo.train",
-                      "cmde.data.check", "cmde.report", "cmde.predict", "cmde.export", "cmde.label_quality",
-                      "cmde.config_keys", "cmde.confidence"]),
+    (
+        "entry points",
+        [
+            "cmde.train",
+            "cmde.evaluate",
+            "cmde.sidecars",
+            "cmde.synth.__main__",
+            "cmde.stereo.train",
+            "cmde.data.check",
+            "cmde.report",
+            "cmde.predict",
+            "cmde.export",
+            "cmde.label_quality",
+            "cmde.config_keys",
+            "cmde.confidence",
+        ],
+    ),
     ("the package's own names (cmde.load)", ["cmde"]),
 ]
 
@@ -106,7 +134,7 @@ def violations(edges: set[tuple[str, str]], modules: dict[str, Path]) -> list[st
         state[node] = 1
         for nxt in sorted(graph.get(node, ())):
             if state.get(nxt) == 1:
-                found.append("import cycle: " + " → ".join(path[path.index(nxt):] + [nxt]))
+                found.append("import cycle: " + " → ".join(path[path.index(nxt) :] + [nxt]))
             elif nxt not in state:
                 visit(nxt, path + [nxt])
         state[node] = 2
@@ -144,12 +172,24 @@ def test_the_check_catches_what_it_forbids(graph):
     upward = {("cmde.data.base", "cmde.stereo.ensemble")}
     assert any("data/ only reads" in v for v in violations(edges | upward, modules))
     assert any("higher layer" in v for v in violations(edges | {("cmde.metrics", "cmde.module")}, modules))
-    assert any("import each other" in v for v in violations(edges | {("cmde.models.heads", "cmde.stereo.sgbm"),
-                                                                      ("cmde.stereo.sgbm", "cmde.models.heads")},
-                                                            modules))
-    assert any("cycle" in v for v in violations(edges | {("cmde.files.images", "cmde.geometry"),
-                                                         ("cmde.geometry", "cmde.label_confidence"),
-                                                         ("cmde.label_confidence", "cmde.files.atomic")}, modules))
+    assert any(
+        "import each other" in v
+        for v in violations(
+            edges | {("cmde.models.heads", "cmde.stereo.sgbm"), ("cmde.stereo.sgbm", "cmde.models.heads")}, modules
+        )
+    )
+    assert any(
+        "cycle" in v
+        for v in violations(
+            edges
+            | {
+                ("cmde.files.images", "cmde.geometry"),
+                ("cmde.geometry", "cmde.label_confidence"),
+                ("cmde.label_confidence", "cmde.files.atomic"),
+            },
+            modules,
+        )
+    )
 
 
 def test_lazy_imports_are_seen(tmp_path, monkeypatch):

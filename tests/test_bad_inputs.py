@@ -13,12 +13,12 @@ import warnings
 from pathlib import Path
 
 import cv2
+import layouts
 import numpy as np
 import pytest
 import torch
 from hydra.utils import instantiate
 
-import layouts
 from cmde import files
 from cmde.config import compose
 from cmde.data.check import report
@@ -34,8 +34,12 @@ def clean(tmp_path_factory) -> dict[str, Path]:
     """Valid fixtures; the Hamlyn and DaVinci ones with their sidecars."""
     tmp = tmp_path_factory.mktemp("clean")
     bench = layouts.render(tmp / "bench", sequences=6)
-    out = {"hamlyn": layouts.hamlyn(bench, tmp / "hamlyn"), "davinci": layouts.davinci(bench, tmp / "davinci"),
-           "microct_se": layouts.microct(bench, tmp / "microct"), "scared": layouts.scared(bench, tmp / "scared")}
+    out = {
+        "hamlyn": layouts.hamlyn(bench, tmp / "hamlyn"),
+        "davinci": layouts.davinci(bench, tmp / "davinci"),
+        "microct_se": layouts.microct(bench, tmp / "microct"),
+        "scared": layouts.scared(bench, tmp / "scared"),
+    }
     ensemble = instantiate(compose("sidecars").ensemble)
     for name in ("hamlyn", "davinci"):
         write_sidecars(datamodule(name, out[name], tmp / f"{name}-sidecars").make_reader("all"), ensemble, trainer=CPU)
@@ -134,8 +138,9 @@ def test_an_empty_split(clean, tmp_path):
     root, sidecars = copy(clean, "davinci", tmp_path)
     dm = datamodule("davinci", root, sidecars, "data.reader.val_fraction=0")
     assert "no frames for split 'val'" in fails(tmp_path, lambda: dm.make_reader("val"), root)
-    flagged(f"davinci root '{root}': no frames for split 'val'", "davinci", root, sidecars,
-            "data.reader.val_fraction=0")
+    flagged(
+        f"davinci root '{root}': no frames for split 'val'", "davinci", root, sidecars, "data.reader.val_fraction=0"
+    )
     hamlyn, _ = copy(clean, "hamlyn", tmp_path)
     dm = datamodule("hamlyn", hamlyn, None, "data.reader.splits.test=[rectified77]")
     assert "none of which it holds" in fails(tmp_path, lambda: dm.make_reader("test"), hamlyn)
@@ -159,8 +164,10 @@ def test_a_stale_manifest(clean, tmp_path):
     flagged(sidecars / files.MANIFEST_NAME, "hamlyn", root, sidecars)
     # the command the message names replaces the root, and then the frames read
     ensemble = instantiate(compose("sidecars").ensemble)
-    assert write_sidecars(datamodule("hamlyn", root, sidecars).make_reader("all"), ensemble, overwrite=True,
-                          trainer=CPU) == 8
+    assert (
+        write_sidecars(datamodule("hamlyn", root, sidecars).make_reader("all"), ensemble, overwrite=True, trainer=CPU)
+        == 8
+    )
     assert datamodule("hamlyn", root, sidecars).make_reader("train")[0]["ensemble"] is True
 
 
@@ -169,8 +176,9 @@ def test_a_changed_calibration_makes_the_sidecars_stale(clean, tmp_path):
     its sidecars were made from."""
     root, _ = copy(clean, "scared", tmp_path)
     sidecars = tmp_path / "scared-sidecars"
-    write_sidecars(datamodule("scared", root, sidecars).make_reader("all"), instantiate(compose("sidecars").ensemble),
-                   trainer=CPU)
+    write_sidecars(
+        datamodule("scared", root, sidecars).make_reader("all"), instantiate(compose("sidecars").ensemble), trainer=CPU
+    )
     calibration = root / "dataset_1" / "keyframe_1" / "endoscope_calibration.yaml"
     storage = cv2.FileStorage(str(calibration), cv2.FILE_STORAGE_READ)
     rig = {k: storage.getNode(k).mat() for k in ("M1", "D1", "M2", "D2", "R", "T")}
@@ -230,8 +238,15 @@ def test_the_checker_passes_each_valid_fixture(clean, name):
 
 def test_the_checker_command(clean, tmp_path):
     root, sidecars = copy(clean, "hamlyn", tmp_path)
-    cmd = [sys.executable, "-m", "cmde.data.check", "data=hamlyn", f"data.root={root}", f"data.sidecar_root={sidecars}",
-           f"paths.log_dir={tmp_path / 'logs'}"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "cmde.data.check",
+        "data=hamlyn",
+        f"data.root={root}",
+        f"data.sidecar_root={sidecars}",
+        f"paths.log_dir={tmp_path / 'logs'}",
+    ]
     ok = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert ok.returncode == 0 and "| val | 4 | 8 | 0 | 0 |" in ok.stdout and ok.stdout.strip().endswith("usable")
     victim = root / "rectified19" / "depth01" / "0000000001.png"
@@ -240,8 +255,8 @@ def test_the_checker_command(clean, tmp_path):
     assert broken.returncode == 1 and str(victim) in broken.stdout and "not usable" in broken.stdout
 
 
-
 # ---- NaN / negative depth, corrupt sidecars ----------------------------------------------------
+
 
 def test_nan_and_negative_depth_are_invalid_pixels_and_an_all_nan_frame_is_refused(clean, tmp_path):
     root, _ = copy(clean, "microct_se", tmp_path)
@@ -267,6 +282,7 @@ def test_a_sidecar_that_is_not_an_image(clean, tmp_path):
 
 
 # ---- the disk: full, read-only ------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("err", [errno.ENOSPC, errno.EACCES])
 def test_a_full_disk_or_read_only_folder_mid_sidecar_pass_keeps_what_was_written(clean, tmp_path, monkeypatch, err):
@@ -294,8 +310,12 @@ def test_a_full_disk_or_read_only_folder_mid_sidecar_pass_keeps_what_was_written
         files.read_sidecar(done)
     monkeypatch.setattr(os, "replace", real_replace)
     write_sidecars(reader, ensemble, trainer=CPU)
-    assert report(compose("check", ["data=davinci", f"data.root={root}", f"data.sidecar_root={sidecars}",
-                                    "num_workers=0"]))[1] == []
+    assert (
+        report(
+            compose("check", ["data=davinci", f"data.root={root}", f"data.sidecar_root={sidecars}", "num_workers=0"])
+        )[1]
+        == []
+    )
 
 
 def test_an_unwritable_file_keeps_its_old_content(tmp_path, monkeypatch):
@@ -309,9 +329,11 @@ def test_an_unwritable_file_keeps_its_old_content(tmp_path, monkeypatch):
 
 # ---- configs and command-line arguments ---------------------------------------------------------
 
+
 def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, *args, f"paths.log_dir={cwd / 'logs'}"], capture_output=True, text=True,
-                          timeout=600, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, *args, f"paths.log_dir={cwd / 'logs'}"], capture_output=True, text=True, timeout=600, cwd=cwd
+    )
 
 
 def one_error_line(proc: subprocess.CompletedProcess) -> str:
@@ -324,18 +346,22 @@ def one_error_line(proc: subprocess.CompletedProcess) -> str:
 SLOW = pytest.mark.slow  # the schema's own test checks every key in-process; one value per kind runs here
 
 
-@pytest.mark.parametrize("override, key", [("label_confidence.sigma=0", "label_confidence.sigma"),
-                                           pytest.param("label_confidence.w_ref=-640", "label_confidence.w_ref",
-                                                        marks=SLOW),
-                                           ("data.reader.label=stereo", "data.reader.label"),
-                                           pytest.param("loss.silog=-1", "loss.silog=-1", marks=SLOW),
-                                           pytest.param("model.encoder=vitx", "model.encoder", marks=SLOW),
-                                           ("data.batch_size=64", "data.batch_size=64"),
-                                           pytest.param("callbacks.resume.every_n_train_steps=0",
-                                                        "callbacks.resume.every_n_train_steps=0", marks=SLOW)])
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("label_confidence.sigma=0", "label_confidence.sigma"),
+        pytest.param("label_confidence.w_ref=-640", "label_confidence.w_ref", marks=SLOW),
+        ("data.reader.label=stereo", "data.reader.label"),
+        pytest.param("loss.silog=-1", "loss.silog=-1", marks=SLOW),
+        pytest.param("model.encoder=vitx", "model.encoder", marks=SLOW),
+        ("data.batch_size=64", "data.batch_size=64"),
+        pytest.param("callbacks.resume.every_n_train_steps=0", "callbacks.resume.every_n_train_steps=0", marks=SLOW),
+    ],
+)
 def test_bad_config_values_name_their_key(tmp_path, override, key):
-    line = one_error_line(cli(str(ROOT / "train.py"), "experiment=smoke", "trainer.enable_progress_bar=false",
-                              override, cwd=tmp_path))
+    line = one_error_line(
+        cli(str(ROOT / "train.py"), "experiment=smoke", "trainer.enable_progress_bar=false", override, cwd=tmp_path)
+    )
     assert key in line, line
 
 
@@ -345,12 +371,16 @@ def test_an_unknown_dataset_lists_the_known_ones(tmp_path):
 
 
 def test_a_missing_dataset_root(tmp_path):
-    line = one_error_line(cli(str(ROOT / "train.py"), "experiment=smoke", "data=hamlyn",
-                              f"data.root={tmp_path / 'nowhere'}", cwd=tmp_path))
+    line = one_error_line(
+        cli(
+            str(ROOT / "train.py"), "experiment=smoke", "data=hamlyn", f"data.root={tmp_path / 'nowhere'}", cwd=tmp_path
+        )
+    )
     assert f"'{tmp_path / 'nowhere'}': not found" in line and "data.root" in line
 
 
 # ---- checkpoints --------------------------------------------------------------------------------
+
 
 class Payload:
     """Unpickling this creates ``marker``: what a checkpoint carrying code would do."""
@@ -384,9 +414,11 @@ def test_a_pickle_payload_is_refused_by_the_commands(tmp_path, entry):
     """Every command reads checkpoints through the same reader (the loaders' test above)."""
     path, marker = payload_checkpoint(tmp_path)
     image = files.write_image(tmp_path / "frame.png", np.zeros((28, 28, 3), np.uint8))
-    args = {"evaluate": ["-m", "cmde.evaluate", f"ckpt={path}", "data=synthetic_smoke"],
-            "predict": ["-m", "cmde.predict", f"ckpt={path}", f"input={image}", f"out={tmp_path / 'out'}"],
-            "resume": [str(ROOT / "train.py"), "experiment=smoke", f"ckpt_path={path}"]}[entry]
+    args = {
+        "evaluate": ["-m", "cmde.evaluate", f"ckpt={path}", "data=synthetic_smoke"],
+        "predict": ["-m", "cmde.predict", f"ckpt={path}", f"input={image}", f"out={tmp_path / 'out'}"],
+        "resume": [str(ROOT / "train.py"), "experiment=smoke", f"ckpt_path={path}"],
+    }[entry]
     line = one_error_line(cli(*args, cwd=tmp_path))
     assert str(path) in line and "not a readable PyTorch file" in line
     assert not marker.exists()

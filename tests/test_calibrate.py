@@ -39,8 +39,13 @@ def test_calibration_moves_ece_only():
     y = 20 + 100 * torch.rand(2, 1, 12, 16, generator=g)
     p = y * (1 + 0.3 * torch.randn(2, 1, 12, 16, generator=g))
     z = torch.randn(2, 1, 12, 16, generator=g)
-    batch = {"depth": y, "eval_depth": y, "valid": y > 0, "confidence": torch.ones_like(y),
-             "ensemble": torch.tensor([False, False])}
+    batch = {
+        "depth": y,
+        "eval_depth": y,
+        "valid": y > 0,
+        "confidence": torch.ones_like(y),
+        "ensemble": torch.tensor([False, False]),
+    }
     values = []
     for a, b in ((1.0, 0.0), (3.0, 2.0)):
         metrics = StageMetrics("val", 1.0, 150.0, "median")
@@ -76,9 +81,21 @@ def test_a_run_fits_stores_and_applies_the_calibration(smoke_checkpoints, tmp_pa
 
 @pytest.mark.slow  # a run of its own; the fit itself is covered by the test above
 def test_calibrate_false_leaves_the_head_as_trained(tmp_path):
-    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "experiment=smoke", f"paths.log_dir={tmp_path}",
-                           "trainer.enable_progress_bar=false", "trainer.max_epochs=1", "calibrate=false"],
-                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "train.py"),
+            "experiment=smoke",
+            f"paths.log_dir={tmp_path}",
+            "trainer.enable_progress_bar=false",
+            "trainer.max_epochs=1",
+            "calibrate=false",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (metrics,) = tmp_path.glob("train/runs/*/metrics.json")
     results = json.loads(metrics.read_text())

@@ -71,9 +71,15 @@ def test_official_checkpoint_loads_strictly_and_encoder_is_inferred(vits_file, v
 
 def test_wrappers_and_prefixes_are_unwrapped(tmp_path):
     state = {"pretrained.cls_token": torch.zeros(1, 1, 384), "depth_head.projects.0.bias": torch.zeros(48)}
-    for i, obj in enumerate([state, {"model": state, "step": 3}, {"state_dict": state},
-                             {f"module.{k}": v for k, v in state.items()},
-                             {"state_dict": {f"net.{k}": v for k, v in state.items()}, "epoch": 1}]):
+    for i, obj in enumerate(
+        [
+            state,
+            {"model": state, "step": 3},
+            {"state_dict": state},
+            {f"module.{k}": v for k, v in state.items()},
+            {"state_dict": {f"net.{k}": v for k, v in state.items()}, "epoch": 1},
+        ]
+    ):
         torch.save(obj, tmp_path / f"{i}.pth")
         assert set(read_state_dict(tmp_path / f"{i}.pth", prefixes=("module.", "net."))) == set(state), obj.keys()
 
@@ -82,8 +88,9 @@ def test_wrappers_and_prefixes_are_unwrapped(tmp_path):
 def test_mismatches_are_reported_by_name(case, vits_state, tmp_path):
     state = dict(vits_state)
     if case == "renamed":
-        state["depth_head.scratch.refinenet2.resConfUnit1.conv1.weightt"] = \
-            state.pop("depth_head.scratch.refinenet2.resConfUnit1.conv1.weight")
+        state["depth_head.scratch.refinenet2.resConfUnit1.conv1.weightt"] = state.pop(
+            "depth_head.scratch.refinenet2.resConfUnit1.conv1.weight"
+        )
     elif case == "missing":
         del state["pretrained.blocks.7.ls2.gamma"]
     else:
@@ -100,7 +107,10 @@ def test_mismatches_are_reported_by_name(case, vits_state, tmp_path):
     elif case == "missing":
         assert "1 missing keys: pretrained.blocks.7.ls2.gamma" in msg and "unexpected" not in msg
     else:
-        assert "1 shape mismatches: depth_head.projects.3.weight: checkpoint (384, 384, 3, 3) vs model (384, 384, 1, 1)" in msg
+        assert (
+            "1 shape mismatches: depth_head.projects.3.weight: checkpoint (384, 384, 3, 3) vs model (384, 384, 1, 1)"
+            in msg
+        )
 
 
 def test_foreign_and_broken_files_are_rejected(tmp_path):
@@ -124,8 +134,11 @@ def test_foreign_and_broken_files_are_rejected(tmp_path):
 
 
 def test_encoder_given_explicitly_must_fit(vits_file):
-    with pytest.raises(DataError, match=r"(?s)encoder='tiny'.*looks like vits.*shape mismatches: "
-                                        r"depth_head.projects.0.bias: checkpoint \(48,\) vs model \(24,\)"):
+    with pytest.raises(
+        DataError,
+        match=r"(?s)encoder='tiny'.*looks like vits.*shape mismatches: "
+        r"depth_head.projects.0.bias: checkpoint \(48,\) vs model \(24,\)",
+    ):
         load_depth_anything(vits_file, encoder="tiny")
 
 
@@ -134,7 +147,9 @@ def test_metric_mode_loads_same_weights_with_fresh_confidence_head(vits_file, vi
         load_depth_anything(vits_file, output="metric")
     model = load_depth_anything(vits_file, output="metric", max_depth=150.0, confidence_head=True).eval()
     assert torch.equal(model.pretrained.blocks[3].attn.qkv.weight, vits_state["pretrained.blocks.3.attn.qkv.weight"])
-    assert torch.equal(model.depth_head.scratch.output_conv2[2].bias, vits_state["depth_head.scratch.output_conv2.2.bias"])
+    assert torch.equal(
+        model.depth_head.scratch.output_conv2[2].bias, vits_state["depth_head.scratch.output_conv2.2.bias"]
+    )
     with torch.no_grad():
         out = model(torch.rand(2, 3, 56, 70))
     assert ((out["depth"] > 0) & (out["depth"] < 150.0)).all()
@@ -146,8 +161,9 @@ def test_own_save_with_confidence_head_round_trips(tmp_path):
     model = DepthAnything("tiny", confidence_head=True)
     model.confidence_head.calibration.copy_(torch.tensor([2.0, -1.0]))  # a fitted post-hoc calibration
     torch.save({"state_dict": {f"net.{k}": v for k, v in model.state_dict().items()}}, tmp_path / "own.ckpt")
-    loaded = load_depth_anything(tmp_path / "own.ckpt", encoder="tiny", output="metric", max_depth=200.0,
-                                 confidence_head=True)
+    loaded = load_depth_anything(
+        tmp_path / "own.ckpt", encoder="tiny", output="metric", max_depth=200.0, confidence_head=True
+    )
     assert torch.equal(loaded.confidence_head.conv1.weight, model.confidence_head.conv1.weight)
     assert loaded.confidence_head.calibration.tolist() == [2.0, -1.0]
     with pytest.raises(DataError, match="unexpected keys: confidence_head.calibration, confidence_head.conv1.bias"):
@@ -165,8 +181,9 @@ def _reference_tokens(vit, x: torch.Tensor) -> list[torch.Tensor]:
     pos = vit.pos_embed
     grid = pos[:, 1:].reshape(1, 37, 37, -1).permute(0, 3, 1, 2)
     if (gh, gw) != (37, 37):
-        grid = F.interpolate(grid, scale_factor=((gh + 0.1) / 37, (gw + 0.1) / 37), mode="bicubic",
-                             align_corners=False, antialias=False)
+        grid = F.interpolate(
+            grid, scale_factor=((gh + 0.1) / 37, (gw + 0.1) / 37), mode="bicubic", align_corners=False, antialias=False
+        )
     grid = grid.flatten(2).transpose(1, 2)
     tokens = torch.cat([vit.cls_token + pos[:, :1], patches + grid], dim=1)
     out = []
@@ -194,28 +211,32 @@ def test_position_rule_matches_independent_dinov2_and_not_timm(vits_model, size)
         mine = vits_model.encode(x)
         ref = _reference_tokens(vits_model.pretrained, x)
     assert [t.shape for t in mine] == [(1, (size[0] // 14) * (size[1] // 14), 384)] * 4
-    assert max((a - b).abs().max().item() for a, b in zip(mine, ref)) < 1e-4
+    assert max((a - b).abs().max().item() for a, b in zip(mine, ref, strict=True)) < 1e-4
     if size != (518, 518):  # (on the stored 37×37 grid neither rule resamples)
         timm_vit = timm.create_model(SIZES["vits"].timm_name, pretrained=False, num_classes=0, dynamic_img_size=True)
         timm_vit.load_state_dict(vits_model.pretrained.state_dict())
         with torch.no_grad():
-            timm_default = timm_vit.eval().forward_intermediates(x, indices=4, norm=True, output_fmt="NLC",
-                                                                 intermediates_only=True)
+            timm_default = timm_vit.eval().forward_intermediates(
+                x, indices=4, norm=True, output_fmt="NLC", intermediates_only=True
+            )
         # timm's size-based, antialiased resampling is a different rule: a regression to it fails here
-        assert max((a - b).abs().max().item() for a, b in zip(mine, timm_default)) > 1e-2
+        assert max((a - b).abs().max().item() for a, b in zip(mine, timm_default, strict=True)) > 1e-2
 
 
 # --------------------------------------------------------------------------- preprocessing
-@pytest.mark.parametrize("hw, expected", [
-    ((480, 640), (518, 686)),    # the example of docs/checkpoints.md
-    ((640, 480), (686, 518)),
-    ((518, 518), (518, 518)),
-    ((100, 100), (518, 518)),    # upscaled
-    ((1024, 1280), (518, 644)),  # downscaled: 647.5 / 14 = 46.25 → 46
-    ((518, 525), (518, 532)),    # 525 / 14 = 37.5 → 38 (half to even, as np.round)
-    ((518, 539), (518, 532)),    # 539 / 14 = 38.5 → 38
-    ((1080, 1920), (518, 924)),
-])
+@pytest.mark.parametrize(
+    "hw, expected",
+    [
+        ((480, 640), (518, 686)),  # the example of docs/checkpoints.md
+        ((640, 480), (686, 518)),
+        ((518, 518), (518, 518)),
+        ((100, 100), (518, 518)),  # upscaled
+        ((1024, 1280), (518, 644)),  # downscaled: 647.5 / 14 = 46.25 → 46
+        ((518, 525), (518, 532)),  # 525 / 14 = 37.5 → 38 (half to even, as np.round)
+        ((518, 539), (518, 532)),  # 539 / 14 = 38.5 → 38
+        ((1080, 1920), (518, 924)),
+    ],
+)
 def test_official_resize_examples(hw, expected):
     out = official_resize(*hw)
     assert out == expected

@@ -61,20 +61,20 @@ def test_hand_computed_four_pixel_example():
     # i = 0..12 → k = 0 (13 points), 13..24 → 1 (12), 25..37 → 2 (13), 38..49 → 3 (12), then 0 at 100 %.
     y = torch.full((1, 1, 2, 2), 10.0)
     p = torch.tensor([11.0, 12.0, 13.0, 15.0]).view(1, 1, 2, 2)  # abs_rel 0.1, 0.2, 0.3, 0.5
-    c = torch.tensor([4.0, 1.0, 3.0, 2.0]).view(1, 1, 2, 2)     # removal order: 0.2, 0.5, 0.3 (then 0.1)
-    curve_levels = [1.1 / 4, 0.9 / 3, 0.4 / 2, 0.1]              # 0.275, 0.3, 0.2, 0.1
-    oracle_levels = [1.1 / 4, 0.6 / 3, 0.3 / 2, 0.1]             # remove 0.5, 0.3, 0.2: 0.275, 0.2, 0.15, 0.1
+    c = torch.tensor([4.0, 1.0, 3.0, 2.0]).view(1, 1, 2, 2)  # removal order: 0.2, 0.5, 0.3 (then 0.1)
+    curve_levels = [1.1 / 4, 0.9 / 3, 0.4 / 2, 0.1]  # 0.275, 0.3, 0.2, 0.1
+    oracle_levels = [1.1 / 4, 0.6 / 3, 0.3 / 2, 0.1]  # remove 0.5, 0.3, 0.2: 0.275, 0.2, 0.15, 0.1
     counts = [13, 12, 13, 12]
 
     def trapz(levels):  # 0.02 · (Σ points − (first + last) / 2), last = 0
-        return 0.02 * (sum(n * v for n, v in zip(counts, levels)) - levels[0] / 2)
+        return 0.02 * (sum(n * v for n, v in zip(counts, levels, strict=True)) - levels[0] / 2)
 
     ause, aurg = trapz(curve_levels) - trapz(oracle_levels), curve_levels[0] - trapz(curve_levels)
     assert ause == pytest.approx(0.21675 - 0.17975) and aurg == pytest.approx(0.275 - 0.21675)
     out = sparsification_errors(p, y, c, alignment="none", return_curves=True)
     assert out["ause_abs_rel"].item() == pytest.approx(ause, abs=1e-6)
     assert out["aurg_abs_rel"].item() == pytest.approx(aurg, abs=1e-6)
-    expected_curve = torch.tensor(sum(([v] * n for v, n in zip(curve_levels, counts)), []) + [0.0])
+    expected_curve = torch.tensor(sum(([v] * n for v, n in zip(curve_levels, counts, strict=True)), []) + [0.0])
     assert torch.allclose(out["curve_abs_rel"], expected_curve)
     assert torch.allclose(out["fraction_removed"], torch.arange(51) * 0.02)
     # outlier rate: 13 and 15 mm are outliers (ratios 1.3, 1.5 ≥ 1.25). Confidence removes 12, 15, 13:
@@ -93,8 +93,10 @@ def test_median_alignment_and_mask_follow_depth_errors():
     mask = torch.zeros_like(y, dtype=torch.bool)
     mask[..., :12, :] = True
     y_masked = torch.where(mask, y, torch.zeros_like(y))  # invalid label = 0
-    assert all(torch.allclose(sparsification_errors(p, y, conf, mask=mask)[k],
-                              sparsification_errors(p, y_masked, conf)[k]) for k in plain)
+    assert all(
+        torch.allclose(sparsification_errors(p, y, conf, mask=mask)[k], sparsification_errors(p, y_masked, conf)[k])
+        for k in plain
+    )
 
 
 # --------------------------------------------------------------------------- ECE
@@ -134,6 +136,7 @@ def test_ece_exact_gap_and_bin_edges():
 def _spearman_reference(c, e):
     def ranks(x):  # average ranks by brute force
         return torch.tensor([(x < v).sum().item() + ((x == v).sum().item() + 1) / 2 for v in x], dtype=torch.float64)
+
     rc, re = ranks(c), ranks(e)
     rc, re = rc - rc.mean(), re - re.mean()
     return ((rc * re).sum() / (rc.square().sum() * re.square().sum()).sqrt()).item()
@@ -146,7 +149,9 @@ def test_spearman_sign_ties_and_reference():
     assert confidence_error_spearman(p, y, err, alignment="none")["spearman"].item() == pytest.approx(1.0)
     conf = torch.randint(0, 4, p.shape, generator=g).float()  # many ties
     expected = sum(_spearman_reference(conf[i].flatten(), err[i].flatten()) for i in range(2)) / 2
-    assert confidence_error_spearman(p, y, conf, alignment="none")["spearman"].item() == pytest.approx(expected, abs=1e-6)
+    assert confidence_error_spearman(p, y, conf, alignment="none")["spearman"].item() == pytest.approx(
+        expected, abs=1e-6
+    )
     p, y, g = _images(n=32, seed=3)
     assert abs(confidence_error_spearman(p, y, torch.rand(p.shape, generator=g))["spearman"]) < 0.02
     constant = confidence_error_spearman(p[:1], y[:1], torch.ones_like(p[:1]))  # undefined → image skipped
@@ -162,7 +167,7 @@ def test_batchwise_accumulation_equals_one_shot_and_merge():
     p, y, g = _images(n=6, seed=4)
     conf = torch.sigmoid(-((y - p).abs() / y) * 5 + 0.3 * torch.randn(p.shape, generator=g))
     mask = torch.rand(p.shape, generator=g) > 0.2
-    for batched, one, (a, b) in zip(_metrics(), _metrics(), zip(_metrics(), _metrics())):
+    for batched, one, (a, b) in zip(_metrics(), _metrics(), zip(_metrics(), _metrics(), strict=True), strict=True):
         for sl in (slice(0, 1), slice(1, 4), slice(4, 6)):
             batched.update(p[sl], y[sl], conf[sl], mask[sl])
         one.update(p, y, conf, mask)
@@ -224,8 +229,9 @@ def test_spearman_equals_torchmetrics_per_image():
     y = torch.rand(2, 1, 30, 40, generator=g) * 90 + 10
     p = y * torch.exp(torch.randn(2, 1, 30, 40, generator=g) * 0.2)
     c = ((p - y).abs() / y + 0.1 * torch.rand(2, 1, 30, 40, generator=g)).neg().round(decimals=2)  # with ties
-    per_image = [spearman_corrcoef(c[i].flatten().double(), ((p[i] - y[i]).abs() / y[i]).flatten().double())
-                 for i in range(2)]
+    per_image = [
+        spearman_corrcoef(c[i].flatten().double(), ((p[i] - y[i]).abs() / y[i]).flatten().double()) for i in range(2)
+    ]
     ours = confidence_error_spearman(p, y, c, alignment="none")["spearman"]
     assert ours.item() == pytest.approx(sum(r.item() for r in per_image) / 2, abs=1e-5)
     assert ours.item() < -0.5

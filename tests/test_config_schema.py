@@ -16,11 +16,24 @@ from typing import Annotated, Any, Literal
 
 import pytest
 import torch
+
 from cmde import config_keys
 from cmde.config import ENTRY_POINTS, compose
 from cmde.errors import ConfigError
-from cmde.schema import (MISSING, UNRESOLVED, DepthRange, Leaf, Ordered, PositiveInt, Range, check, mismatch, plain,
-                         problems, walk)
+from cmde.schema import (
+    MISSING,
+    UNRESOLVED,
+    DepthRange,
+    Leaf,
+    Ordered,
+    PositiveInt,
+    Range,
+    check,
+    mismatch,
+    plain,
+    problems,
+    walk,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,8 +48,11 @@ def _bad_values(hint: Any) -> list[Any]:
     while typing.get_origin(hint) is Annotated:
         constraints += list(typing.get_args(hint)[1:])
         hint = typing.get_args(hint)[0]
-    options = [a for a in typing.get_args(hint) if a is not type(None)] \
-        if typing.get_origin(hint) in (typing.Union, __import__("types").UnionType) else [hint]
+    options = (
+        [a for a in typing.get_args(hint) if a is not type(None)]
+        if typing.get_origin(hint) in (typing.Union, __import__("types").UnionType)
+        else [hint]
+    )
     if len(options) > 1:
         return [{"not": "this"}]
     base = options[0]
@@ -66,9 +82,12 @@ def _cases() -> list:
     for name, schema in ENTRY_POINTS.items():
         for leaf in walk(VALUES[name], schema):
             if isinstance(leaf, Leaf) and leaf.value is not MISSING and leaf.value is not UNRESOLVED:
-                cases += [pytest.param(name, leaf.key, bad, id=f"{name}:{leaf.key}={bad!r}",
-                                       marks=[pytest.mark.slow] if i else [])
-                          for i, bad in enumerate(_bad_values(leaf.hint))]
+                cases += [
+                    pytest.param(
+                        name, leaf.key, bad, id=f"{name}:{leaf.key}={bad!r}", marks=[pytest.mark.slow] if i else []
+                    )
+                    for i, bad in enumerate(_bad_values(leaf.hint))
+                ]
     return cases
 
 
@@ -125,18 +144,26 @@ def test_a_misspelt_key_is_an_error_with_the_close_match() -> None:
 
 def test_every_bad_value_is_counted_in_the_one_line() -> None:
     cfg = compose("train", ["model.ch=flase", "loss.cal=2", "seed=x"])
-    with pytest.raises(ConfigError, match=r"^model\.ch='flase': expected a boolean .* \(and 2 more: loss\.cal, seed\)$"):
+    with pytest.raises(
+        ConfigError, match=r"^model\.ch='flase': expected a boolean .* \(and 2 more: loss\.cal, seed\)$"
+    ):
         check(cfg, ENTRY_POINTS["train"])
 
 
 def test_the_key_docs_are_generated_from_the_schemas() -> None:
-    assert (ROOT / "docs" / "config-keys.md").read_text(encoding="utf-8") == config_keys.document() + "\n", \
+    assert (ROOT / "docs" / "config-keys.md").read_text(encoding="utf-8") == config_keys.document() + "\n", (
         "docs/config-keys.md is stale: python -m cmde.config_keys out=docs/config-keys.md"
+    )
 
 
 def _run(args: list[str], tmp_path: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, *args, f"paths.log_dir={tmp_path / 'logs'}"], cwd=ROOT,
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, *args, f"paths.log_dir={tmp_path / 'logs'}"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def test_bad_training_values_stop_before_anything_is_built(tmp_path: Path) -> None:
@@ -157,8 +184,14 @@ def test_a_sweep_whose_every_job_shares_a_bad_value_stops_once_before_its_first_
     assert not list((tmp_path / "sweep").glob("*/train.log"))  # no job started
 
 
-@pytest.mark.parametrize("name", ["not-a-checkpoint.ckpt", pytest.param("empty.pth", marks=pytest.mark.slow),
-                                  pytest.param("truncated.safetensors", marks=pytest.mark.slow)])  # test_file_errors
+@pytest.mark.parametrize(
+    "name",
+    [
+        "not-a-checkpoint.ckpt",
+        pytest.param("empty.pth", marks=pytest.mark.slow),
+        pytest.param("truncated.safetensors", marks=pytest.mark.slow),
+    ],
+)  # test_file_errors
 def test_a_file_that_is_not_a_checkpoint_stops_predict_naming_it(name: str, tmp_path: Path) -> None:
     path = tmp_path / name
     if name.endswith(".ckpt"):

@@ -60,14 +60,28 @@ def params() -> list:
         if key == "sweep":
             continue
         fast = first.setdefault((key, option), name) == name
-        out.append(pytest.param(name, key, option, id=f"{name}:{key}={option}", marks=[] if fast else [pytest.mark.slow]))
+        out.append(
+            pytest.param(name, key, option, id=f"{name}:{key}={option}", marks=[] if fast else [pytest.mark.slow])
+        )
     return out
 
 
 def test_the_cases_cover_every_group_and_command():
     groups = {key.split("@")[0] for _, key, _ in CASES}
-    assert {"data", "model", "loss", "optimizer", "trainer", "label_confidence", "ensemble", "sweep", "experiment",
-            "debug", "hydra/launcher", "benchmark"} <= groups
+    assert {
+        "data",
+        "model",
+        "loss",
+        "optimizer",
+        "trainer",
+        "label_confidence",
+        "ensemble",
+        "sweep",
+        "experiment",
+        "debug",
+        "hydra/launcher",
+        "benchmark",
+    } <= groups
     assert {name for name, _, _ in CASES} >= {"train", "train_stereo", "sidecars", "evaluate", "label_quality", "check"}
     assert ("train", "optimizer", "sgd") in CASES and ("train", "data", "mix") in CASES
 

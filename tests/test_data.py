@@ -43,15 +43,24 @@ def bench(tmp_path_factory) -> Path:
 def sidecars(bench) -> Path:
     root = bench.parent / "sidecars"
     ensemble = instantiate(OmegaConf.load(CONFIG_DIR / "ensemble" / "sgbm.yaml"))
-    reader = StereoKP(bench, split="all", sidecar_root=root, label="ensemble", name="synthetic",
-                      max_depth=MAX_DEPTH)
+    reader = StereoKP(bench, split="all", sidecar_root=root, label="ensemble", name="synthetic", max_depth=MAX_DEPTH)
     assert ensure_sidecars(reader, ensemble) == 6
     return root
 
 
 def ensemble_reader(bench: Path, sidecars: Path, **kwargs) -> StereoKP:
-    args = dict(split="all", sidecar_root=sidecars, label="ensemble", name="synthetic", min_depth=MIN_DEPTH,
-                max_depth=MAX_DEPTH, confidence=ConfidenceRule(SIGMA, W_REF)) | kwargs
+    args = (
+        dict(
+            split="all",
+            sidecar_root=sidecars,
+            label="ensemble",
+            name="synthetic",
+            min_depth=MIN_DEPTH,
+            max_depth=MAX_DEPTH,
+            confidence=ConfidenceRule(SIGMA, W_REF),
+        )
+        | kwargs
+    )
     return StereoKP(bench, **args)
 
 
@@ -84,11 +93,24 @@ def test_sample_fields_from_sidecars(bench, sidecars) -> None:
         ref = reader.frames[i]
         seq, frame = ref.sequence, ref.frame
         assert s["meta"] == {"dataset": "synthetic", "sequence": seq, "frame": frame}
-        assert set(s) == {"image", "depth", "valid", "variance", "answered", "confidence", "ensemble", "eval_depth",
-                          "regions", "keypoints", "camera", "meta"}
+        assert set(s) == {
+            "image",
+            "depth",
+            "valid",
+            "variance",
+            "answered",
+            "confidence",
+            "ensemble",
+            "eval_depth",
+            "regions",
+            "keypoints",
+            "camera",
+            "meta",
+        }
         assert s["regions"].dtype == torch.int16 and s["regions"].shape == (1, 80, 96)
-        np.testing.assert_array_equal(s["regions"][0].numpy(),
-                                      files.read_mask(bench / seq / "masks" / "left" / f"{frame}.png"))
+        np.testing.assert_array_equal(
+            s["regions"][0].numpy(), files.read_mask(bench / seq / "masks" / "left" / f"{frame}.png")
+        )
         assert s["ensemble"] is True
 
         image = s["image"]
@@ -148,9 +170,10 @@ def test_sample_fields_from_sidecars(bench, sidecars) -> None:
         kp = s["keypoints"]
         assert kp.dtype == torch.float32 and kp.ndim == 2 and kp.shape[1] == 3
         entry = files.read_json(bench / seq / "keypoints.json")["frames"][frame]
-        both = [i for i, (l, r) in enumerate(zip(entry["left"], entry["right"])) if l is not None and r is not None]
+        pairs = enumerate(zip(entry["left"], entry["right"], strict=True))
+        both = [i for i, (a, b) in pairs if a is not None and b is not None]
         assert len(kp) == len(both) > 0
-        for row, k in zip(kp.numpy(), both):
+        for row, k in zip(kp.numpy(), both, strict=True):
             assert row[:2] == pytest.approx(entry["left"][k], abs=1e-4)
             assert abs(row[2] - entry["xyz_mm"][k][2]) <= 0.05
     assert discriminating  # the check above would notice σ used without the W/W_ref scaling
@@ -280,7 +303,7 @@ def test_crop_shifts_camera_and_drops_outside_keypoints(sample) -> None:
     out = crop(sample, top, left, h, w)
     check_sample(out)
     for key in ("image", "depth", "valid", "variance", "confidence", "eval_depth"):
-        torch.testing.assert_close(out[key], sample[key][:, top:top + h, left:left + w], rtol=0, atol=0)
+        torch.testing.assert_close(out[key], sample[key][:, top : top + h, left : left + w], rtol=0, atol=0)
     assert out["camera"]["cx"] == sample["camera"]["cx"] - left
     assert out["camera"]["cy"] == sample["camera"]["cy"] - top
     assert out["camera"]["fx"] == sample["camera"]["fx"]
@@ -407,15 +430,26 @@ def test_collate_pads_keypoints_with_nan(sample, with_depth) -> None:
 
 def _tree(root: Path) -> dict[str, int]:
     """relative path → mtime_ns of every data file (the build lock file is reopened on each call)."""
-    return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in sorted(root.rglob("*"))
-            if p.is_file() and not p.name.endswith(".lock")}
+    return {
+        str(p.relative_to(root)): p.stat().st_mtime_ns
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and not p.name.endswith(".lock")
+    }
 
 
 def test_datamodule_from_config(tmp_path) -> None:
-    cfg = compose("sidecars", overrides=[
-        f"paths.cache_dir={tmp_path}", "data.prepare.benchmark.sequences=3", "data.prepare.benchmark.frames=2",
-        "data.prepare.benchmark.width=96", "data.prepare.benchmark.height=80", "data.num_workers=0",
-        "data.batch_size=2"])
+    cfg = compose(
+        "sidecars",
+        overrides=[
+            f"paths.cache_dir={tmp_path}",
+            "data.prepare.benchmark.sequences=3",
+            "data.prepare.benchmark.frames=2",
+            "data.prepare.benchmark.width=96",
+            "data.prepare.benchmark.height=80",
+            "data.num_workers=0",
+            "data.batch_size=2",
+        ],
+    )
     dm = instantiate(cfg.data)
     assert dm.prepare.ensemble is not None and len(dm.prepare.ensemble.members) == 5
     dm.prepare_data()
@@ -436,8 +470,11 @@ def test_datamodule_from_config(tmp_path) -> None:
     dm.setup("fit")
     dm.setup("test")
     expected_seq = {"train": "seq_000", "val": "seq_001", "test": "seq_002"}
-    for stage, loader in (("train", dm.train_dataloader()), ("val", dm.val_dataloader()),
-                          ("test", dm.test_dataloader())):
+    for stage, loader in (
+        ("train", dm.train_dataloader()),
+        ("val", dm.val_dataloader()),
+        ("test", dm.test_dataloader()),
+    ):
         batches = list(loader)
         assert len(batches) == 1, stage
         batch = batches[0]

@@ -20,10 +20,24 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def evaluate(tmp: Path, ckpt: Path, *extra: str) -> dict:
     out = tmp / f"run{len(list(tmp.glob('run*')))}"
-    proc = subprocess.run([sys.executable, "-m", "cmde.evaluate", f"ckpt={ckpt}", "data=synthetic_smoke",
-                           "+synthetic_smoke.prepare.benchmark.frames=5", "trainer.accelerator=cpu",
-                           f"paths.log_dir={tmp / 'logs'}", f"hydra.run.dir={out}", *extra],
-                          capture_output=True, text=True, timeout=900, cwd=tmp)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cmde.evaluate",
+            f"ckpt={ckpt}",
+            "data=synthetic_smoke",
+            "+synthetic_smoke.prepare.benchmark.frames=5",
+            "trainer.accelerator=cpu",
+            f"paths.log_dir={tmp / 'logs'}",
+            f"hydra.run.dir={out}",
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=tmp,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (row,) = json.loads((out / "results.json").read_text())["rows"]
     return row
@@ -48,8 +62,17 @@ def test_two_process_ddp_test_metrics_equal_one_process_on_an_uneven_split(smoke
 def test_the_slurm_multirun_of_ddp_jobs_composes():
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
     with initialize_config_dir(version_base="1.3", config_dir=str(CONFIG_DIR)):
-        cfg = compose("train", ["hydra/launcher=slurm_ddp", "trainer=slurm_ddp", "trainer.devices=4",
-                                "hydra.launcher.partition=gpu", "ckpt_path=last"], return_hydra_config=True)
+        cfg = compose(
+            "train",
+            [
+                "hydra/launcher=slurm_ddp",
+                "trainer=slurm_ddp",
+                "trainer.devices=4",
+                "hydra.launcher.partition=gpu",
+                "ckpt_path=last",
+            ],
+            return_hydra_config=True,
+        )
     launcher = cfg.hydra.launcher
     assert launcher.tasks_per_node == launcher.gpus_per_node == 4 and launcher.nodes == 1
     assert launcher.max_num_timeout > 0 and cfg.ckpt_path == "last"

@@ -46,8 +46,7 @@ def make_ensemble(**changes) -> Ensemble:
 
 
 def make_reader(bench: Path, sidecar_root: Path) -> StereoKP:
-    return StereoKP(bench, split="all", sidecar_root=sidecar_root, label="ensemble", name="synthetic",
-                    max_depth=200.0)
+    return StereoKP(bench, split="all", sidecar_root=sidecar_root, label="ensemble", name="synthetic", max_depth=200.0)
 
 
 def sidecar_files(root: Path) -> dict[str, int]:
@@ -143,11 +142,15 @@ def test_one_rejection_among_four_agreeing_members_under_each_rule() -> None:
     assert mean.tolist() == [[7.0, 7.0]] and answered.tolist() == [[4, 5]]
     torch.testing.assert_close(var, torch.tensor([[0.0, 0.4]]))
     f = answered.numpy() / 5.0
-    expected = {"penalty": [math.exp(-3.2 / 0.245), math.exp(-0.4 / 0.245)],
-                "answers": [1.0, math.exp(-0.4 / 0.245)], "fraction": [0.8, math.exp(-0.4 / 0.245)]}
+    expected = {
+        "penalty": [math.exp(-3.2 / 0.245), math.exp(-0.4 / 0.245)],
+        "answers": [1.0, math.exp(-0.4 / 0.245)],
+        "fraction": [0.8, math.exp(-0.4 / 0.245)],
+    }
     for rule, want in expected.items():
-        got = ConfidenceRule(0.7, 640.0, missing=rule, missing_disagreement=8.0)(np.tile(var.numpy(), (1, 160)),
-                                                                               np.tile(f, (1, 160)))
+        got = ConfidenceRule(0.7, 640.0, missing=rule, missing_disagreement=8.0)(
+            np.tile(var.numpy(), (1, 160)), np.tile(f, (1, 160))
+        )
         np.testing.assert_allclose(got[0, :2], want, rtol=1e-5, atol=1e-9)
 
 

@@ -33,12 +33,18 @@ def test_user_errors_are_found_behind_hydra_wrappers():
 def _run(code: str, tmp_path: Path) -> subprocess.CompletedProcess:
     script = tmp_path / "entry.py"
     script.write_text(textwrap.dedent(code))
-    return subprocess.run([sys.executable, str(script), f"paths.log_dir={tmp_path}"], capture_output=True,
-                          text=True, timeout=600, cwd=tmp_path)
+    return subprocess.run(
+        [sys.executable, str(script), f"paths.log_dir={tmp_path}"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,
+    )
 
 
 def test_a_user_error_is_one_line_and_exit_2(tmp_path):
-    proc = _run("""
+    proc = _run(
+        """
         from cmde.config import hydra_main
         from cmde.errors import DataError
 
@@ -47,16 +53,20 @@ def test_a_user_error_is_one_line_and_exit_2(tmp_path):
             raise DataError("depth map '/data/x.png': expected uint16 or float values, got int8")
 
         main()
-    """, tmp_path)
+    """,
+        tmp_path,
+    )
     assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines() == ["error: depth map '/data/x.png': expected uint16 or float values, "
-                                                "got int8"]
+    assert proc.stderr.strip().splitlines() == [
+        "error: depth map '/data/x.png': expected uint16 or float values, got int8"
+    ]
 
 
 def test_a_bug_keeps_its_traceback(tmp_path):
     """A NumPy broadcasting error inside cmde's own data path, during a real training run: it is
     a ValueError, but not bad input, so it must reach the user with its traceback."""
-    proc = _run(f"""
+    proc = _run(
+        f"""
         import runpy, sys
         import numpy as np
         import cmde.data.base
@@ -65,9 +75,11 @@ def test_a_bug_keeps_its_traceback(tmp_path):
             return np.ones((2, 3)) + np.ones((4, 5))  # a real bug: shapes that do not broadcast
 
         cmde.data.base.disparity_to_depth = broken
-        sys.argv = [{str(ROOT / 'train.py')!r}, "experiment=smoke", sys.argv[1], "trainer.enable_progress_bar=false"]
+        sys.argv = [{str(ROOT / "train.py")!r}, "experiment=smoke", sys.argv[1], "trainer.enable_progress_bar=false"]
         runpy.run_path(sys.argv[0], run_name="__main__")
-    """, tmp_path)
+    """,
+        tmp_path,
+    )
     assert proc.returncode not in (0, 2)
     assert "Traceback" in proc.stderr and "could not be broadcast" in proc.stderr
     assert "in broken" in proc.stderr  # the frame where the bug is
@@ -77,7 +89,8 @@ def test_a_bug_keeps_its_traceback(tmp_path):
 def test_a_user_error_in_a_dataloader_worker_is_still_one_line(tmp_path):
     """torch re-raises a worker's exception with the worker's traceback in its message; the
     user sees only the original message."""
-    proc = _run("""
+    proc = _run(
+        """
         from torch.utils.data import DataLoader, Dataset
 
         from cmde.config import hydra_main
@@ -95,10 +108,13 @@ def test_a_user_error_in_a_dataloader_worker_is_still_one_line(tmp_path):
             list(DataLoader(Broken(), num_workers=1))
 
         main()
-    """, tmp_path)
+    """,
+        tmp_path,
+    )
     assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines()[-1] == ("error: image '/data/000000.png': could not be read or decoded "
-                                                   "(corrupt or unsupported)")
+    assert proc.stderr.strip().splitlines()[-1] == (
+        "error: image '/data/000000.png': could not be read or decoded (corrupt or unsupported)"
+    )
     assert "Traceback" not in proc.stderr
 
 
@@ -114,11 +130,19 @@ def test_a_multirun_error_names_the_job(sigma_sweep):
 
 
 def test_a_missing_config_folder_is_a_user_error(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "cmde.synth"], capture_output=True, text=True, timeout=120,
-                          cwd=tmp_path, env={**os.environ, "CMDE_CONFIG_DIR": str(tmp_path / "nowhere")})
+    proc = subprocess.run(
+        [sys.executable, "-m", "cmde.synth"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+        env={**os.environ, "CMDE_CONFIG_DIR": str(tmp_path / "nowhere")},
+    )
     assert proc.returncode == 2
-    assert proc.stderr.strip() == (f"error: {tmp_path / 'nowhere' / 'synth.yaml'} not found: CMDE_CONFIG_DIR names a "
-                                   "folder without cmde's configs (unset it to use the packaged ones)")
+    assert proc.stderr.strip() == (
+        f"error: {tmp_path / 'nowhere' / 'synth.yaml'} not found: CMDE_CONFIG_DIR names a "
+        "folder without cmde's configs (unset it to use the packaged ones)"
+    )
 
 
 def test_a_second_command_on_a_small_machine_warns_once(tmp_path, monkeypatch, capsys):
@@ -135,8 +159,10 @@ def test_a_second_command_on_a_small_machine_warns_once(tmp_path, monkeypatch, c
         (tmp_path / "running" / dead.stdout.strip()).write_text("a killed run")
         first = config.announce_run("train.py")
         warned = capsys.readouterr().err
-        assert warned.startswith("warning: another cmde command is running") and \
-            f"pid {other.pid}: train.py -m seed=0,1" in warned
+        assert (
+            warned.startswith("warning: another cmde command is running")
+            and f"pid {other.pid}: train.py -m seed=0,1" in warned
+        )
         assert first.read_text() == "train.py" and not (tmp_path / "running" / dead.stdout.strip()).exists()
         config.announce_run("train.py")
         assert capsys.readouterr().err == ""  # once per process

@@ -32,11 +32,25 @@ def test_evaluate_two_datasets_writes_one_table(smoke_checkpoints, tmp_path):
     fixture = generate(tmp_path / "stereokp", SynthConfig(sequences=2, frames=2, width=128, height=96, seed=5))
     for gt in fixture.glob("seq_*/gt_depth/*.tiff"):  # a StereoKP copy with depth labels, no sidecars
         files.write_depth(gt.parent.parent / "depth" / f"{gt.stem}.png", files.read_depth(gt))
-    proc = _run(["-m", "cmde.evaluate", f"ckpt={ckpt}", "data=[synthetic,stereokp]", f"paths.log_dir={tmp_path}/logs",
-                 "+synthetic.prepare.benchmark.sequences=3", "+synthetic.prepare.benchmark.frames=4",
-                 "+synthetic.prepare.benchmark.width=128", "+synthetic.prepare.benchmark.height=96",
-                 "+synthetic.num_workers=0", f"+stereokp.root={fixture}", "+stereokp.sidecar_root=null",
-                 "+stereokp.num_workers=0", "alignment=scale_shift"], tmp_path)
+    proc = _run(
+        [
+            "-m",
+            "cmde.evaluate",
+            f"ckpt={ckpt}",
+            "data=[synthetic,stereokp]",
+            f"paths.log_dir={tmp_path}/logs",
+            "+synthetic.prepare.benchmark.sequences=3",
+            "+synthetic.prepare.benchmark.frames=4",
+            "+synthetic.prepare.benchmark.width=128",
+            "+synthetic.prepare.benchmark.height=96",
+            "+synthetic.num_workers=0",
+            f"+stereokp.root={fixture}",
+            "+stereokp.sidecar_root=null",
+            "+stereokp.num_workers=0",
+            "alignment=scale_shift",
+        ],
+        tmp_path,
+    )
     (out_dir,) = {p.parent for p in tmp_path.glob("logs/evaluate/runs/*/results.json")}
     rows = json.loads((out_dir / "results.json").read_text())["rows"]
     assert [r["dataset"] for r in rows] == ["synthetic", "stereokp"]
@@ -53,8 +67,13 @@ def test_evaluate_two_datasets_writes_one_table(smoke_checkpoints, tmp_path):
 
 
 def test_missing_checkpoint_is_one_clear_error(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "cmde.evaluate", f"ckpt={tmp_path}/nope.ckpt",
-                           f"paths.log_dir={tmp_path}"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    proc = subprocess.run(
+        [sys.executable, "-m", "cmde.evaluate", f"ckpt={tmp_path}/nope.ckpt", f"paths.log_dir={tmp_path}"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
     assert proc.returncode != 0 and "nope.ckpt" in proc.stderr and "not found" in proc.stderr
 
 

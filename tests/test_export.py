@@ -12,14 +12,19 @@ import onnxruntime
 import pytest
 import torch
 
+from cmde.api import load
 from cmde.export import check_onnx, export_onnx
 from cmde.models import DepthAnything
-from cmde.api import load
 
 
 def run_export(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "cmde.export", *args, f"paths.log_dir={cwd / 'logs'}"],
-                          capture_output=True, text=True, timeout=600, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "cmde.export", *args, f"paths.log_dir={cwd / 'logs'}"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=cwd,
+    )
 
 
 @pytest.mark.slow  # 36 s: the default suite keeps the no-head export, CI runs this one
@@ -75,11 +80,17 @@ def test_an_official_relative_checkpoint_exports_too(tmp_path):
     assert set(worst) == {"depth"} and worst["depth"] <= 1e-4
 
 
-@pytest.mark.parametrize("override, message", [
-    ("format=tflite", "format='tflite': expected one of 'onnx', 'safetensors'"),
-    pytest.param("check_sizes=[[100,140]]", "check_sizes=[(100, 140)]: expected positive multiples of 14",
-                 marks=pytest.mark.slow),  # the schema's own test checks every key in-process
-])
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("format=tflite", "format='tflite': expected one of 'onnx', 'safetensors'"),
+        pytest.param(
+            "check_sizes=[[100,140]]",
+            "check_sizes=[(100, 140)]: expected positive multiples of 14",
+            marks=pytest.mark.slow,
+        ),  # the schema's own test checks every key in-process
+    ],
+)
 def test_bad_options_are_one_clear_error(smoke_checkpoints, tmp_path, override, message):
     proc = run_export(f"ckpt={smoke_checkpoints[True]}", override, cwd=tmp_path)
     assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr

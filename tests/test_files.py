@@ -244,9 +244,7 @@ def test_sidecar_shape_validation(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("existing", [False, True])
-def test_interrupted_write_leaves_nothing(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, existing: bool
-) -> None:
+def test_interrupted_write_leaves_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, existing: bool) -> None:
     final = tmp_path / "seq" / "000001.png"
     if existing:
         files.write_sidecar(final, np.full((2, 2), 3.0), np.ones((2, 2)), np.ones((2, 2)))
@@ -382,8 +380,13 @@ def test_calibration_round_trip(tmp_path: Path) -> None:
     assert "!!opencv-matrix" in text
     cal = files.read_camera(path)
     assert cal == {
-        "fx": 500.0, "fy": 505.0, "cx": 320.5, "cy": 240.25,
-        "baseline_mm": pytest.approx(5.3), "width": 640, "height": 480,
+        "fx": 500.0,
+        "fy": 505.0,
+        "cx": 320.5,
+        "cy": 240.25,
+        "baseline_mm": pytest.approx(5.3),
+        "width": 640,
+        "height": 480,
     }
     assert all(type(cal[k]) is float for k in ("fx", "fy", "cx", "cy", "baseline_mm"))
 
@@ -414,9 +417,7 @@ def test_calibration_from_k1_and_t(tmp_path: Path) -> None:
     path = tmp_path / "kt.yaml"
     T = np.array([[-5.0], [0.3], [0.1]])
     path.write_text(
-        "%YAML:1.0\n---\nimage_width: 384\nimage_height: 192\n"
-        + _opencv_matrix("K1", _K)
-        + _opencv_matrix("T", T)
+        "%YAML:1.0\n---\nimage_width: 384\nimage_height: 192\n" + _opencv_matrix("K1", _K) + _opencv_matrix("T", T)
     )
     cal = files.read_camera(path)
     assert (cal["fx"], cal["fy"], cal["cx"], cal["cy"]) == (500.0, 505.0, 320.5, 240.25)
@@ -445,8 +446,7 @@ def test_calibration_errors(tmp_path: Path) -> None:
     flipped = tmp_path / "flipped.yaml"
     P2 = np.hstack([_K, [[500.0 * 5.0], [0], [0]]])  # positive P2[0,3] -> negative baseline
     flipped.write_text(
-        "%YAML:1.0\n---\n" + _opencv_matrix("P1", np.hstack([_K, np.zeros((3, 1))]))
-        + _opencv_matrix("P2", P2)
+        "%YAML:1.0\n---\n" + _opencv_matrix("P1", np.hstack([_K, np.zeros((3, 1))])) + _opencv_matrix("P2", P2)
     )
     with pytest.raises(DataError, match="baseline"):
         files.read_camera(flipped)

@@ -51,8 +51,11 @@ def test_lora_trains_adapters_decoder_and_head_only():
 def test_frozen_encoder_trains_decoder_and_head():
     model = apply_finetune(DepthAnything("tiny", confidence_head=True), "frozen_encoder")
     graded = backward(model)
-    assert graded == trainable(model) == {n for n, _ in model.named_parameters()
-                                          if not n.startswith(("pretrained.", UNUSED))}
+    assert (
+        graded
+        == trainable(model)
+        == {n for n, _ in model.named_parameters() if not n.startswith(("pretrained.", UNUSED))}
+    )
 
 
 def test_decoder_adapters_leave_the_fewest_parameters_training():
@@ -62,9 +65,14 @@ def test_decoder_adapters_leave_the_fewest_parameters_training():
     assert graded == trainable(model)
     full = {n for n in graded if ".lora_" not in n}  # what trains fully
     assert {n.split(".weight")[0].split(".bias")[0] for n in full} == {
-        "depth_head.resize_layers.0", "depth_head.resize_layers.1", "depth_head.scratch.output_conv1",
-        "depth_head.scratch.output_conv2.0", "depth_head.scratch.output_conv2.2", "confidence_head.conv1",
-        "confidence_head.conv2"}
+        "depth_head.resize_layers.0",
+        "depth_head.resize_layers.1",
+        "depth_head.scratch.output_conv1",
+        "depth_head.scratch.output_conv2.0",
+        "depth_head.scratch.output_conv2.2",
+        "confidence_head.conv1",
+        "confidence_head.conv2",
+    }
     assert any(n.startswith("depth_head.scratch.refinenet1.resConfUnit2.conv1.lora_A") for n in graded)
 
 
@@ -87,8 +95,11 @@ def test_gradient_checkpointing_gives_the_same_gradients():
 
 def test_merged_model_equals_the_adapted_one():
     torch.manual_seed(0)
-    model = apply_finetune(DepthAnything("tiny", confidence_head=True, output="metric"), "lora",
-                           LoraSettings(rank=4, alpha=8.0, target_modules=["attn.qkv", "mlp.fc2"], decoder=True)).eval()
+    model = apply_finetune(
+        DepthAnything("tiny", confidence_head=True, output="metric"),
+        "lora",
+        LoraSettings(rank=4, alpha=8.0, target_modules=["attn.qkv", "mlp.fc2"], decoder=True),
+    ).eval()
     with torch.no_grad():  # B starts at zero (the adapters start as the identity); make them matter
         for name, p in model.named_parameters():
             if ".lora_B." in name:
@@ -113,9 +124,22 @@ def test_bad_lora_settings_name_the_key():
 
 
 def test_lora_smoke_run_loads_predicts_and_exports(tmp_path):
-    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "experiment=smoke", f"paths.log_dir={tmp_path}",
-                           "trainer.enable_progress_bar=false", "trainer.max_epochs=1", "model.finetune=lora",
-                           "model.lora.rank=4"], capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "train.py"),
+            "experiment=smoke",
+            f"paths.log_dir={tmp_path}",
+            "trainer.enable_progress_bar=false",
+            "trainer.max_epochs=1",
+            "model.finetune=lora",
+            "model.lora.rank=4",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run,) = (tmp_path / "train" / "runs").iterdir()
     ckpt = Path(json.loads((run / "metrics.json").read_text())["checkpoint"])
@@ -137,10 +161,22 @@ def test_lora_smoke_run_loads_predicts_and_exports(tmp_path):
     torch.testing.assert_close(merged["confidence"], unmerged["confidence"], rtol=1e-5, atol=1e-5)
 
     out = tmp_path / "lora.safetensors"
-    export = subprocess.run([sys.executable, "-m", "cmde.export", f"ckpt={ckpt}", "format=safetensors", f"out={out}",
-                             f"paths.log_dir={tmp_path / 'logs'}"], capture_output=True, text=True, timeout=600,
-                            cwd=tmp_path)
+    export = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cmde.export",
+            f"ckpt={ckpt}",
+            "format=safetensors",
+            f"out={out}",
+            f"paths.log_dir={tmp_path / 'logs'}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,
+    )
     assert export.returncode == 0, export.stderr[-3000:]
     rgb = (np.random.default_rng(0).random((98, 126, 3)) * 255).astype(np.uint8)
-    for a, b in zip(model.predict(rgb), cmde.load(out).predict(rgb)):
+    for a, b in zip(model.predict(rgb), cmde.load(out).predict(rgb), strict=True):
         np.testing.assert_array_equal(a, b)

@@ -32,8 +32,9 @@ M_EFF = 8.0 * 96 / 640  # missing_disagreement 8 px at W_ref 640, on 96 px wide 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("lq") / "bench"
-    config = cmde.synth.SynthConfig(sequences=2, frames=3, width=96, height=80, seed=4,
-                                    artifacts={"smoke": 0.7, "specular": 0.7})
+    config = cmde.synth.SynthConfig(
+        sequences=2, frames=3, width=96, height=80, seed=4, artifacts={"smoke": 0.7, "specular": 0.7}
+    )
     cmde.synth.generate(root, config)
     sidecars = root.parent / "sidecars"
     reader = StereoKP(root, split="all", sidecar_root=sidecars, label="ensemble", max_depth=HI)
@@ -52,10 +53,19 @@ def _pixels(root: Path, sidecars: Path, rule: str):
             v = np.minimum(side["disparity_var"], files.VAR_MAX).astype(np.float64)
             f = side["answered"] / manifest["K"]
             two_s2 = 2 * (0.7 * 96 / 640) ** 2
-            p_c = {"penalty": np.exp(-(f * v + (1 - f) * M_EFF**2) / two_s2), "answers": np.exp(-v / two_s2),
-                   "fraction": f * np.exp(-v / two_s2)}[rule].astype(np.float32)  # cmde's precision: same ties
-            yield (label, p_c, files.read_depth(seq / "gt_depth" / f"{left.stem}.tiff"),
-                   files.read_mask(seq / "masks" / "left" / f"{left.stem}.png"), f, v)
+            p_c = {
+                "penalty": np.exp(-(f * v + (1 - f) * M_EFF**2) / two_s2),
+                "answers": np.exp(-v / two_s2),
+                "fraction": f * np.exp(-v / two_s2),
+            }[rule].astype(np.float32)  # cmde's precision: same ties
+            yield (
+                label,
+                p_c,
+                files.read_depth(seq / "gt_depth" / f"{left.stem}.tiff"),
+                files.read_mask(seq / "masks" / "left" / f"{left.stem}.png"),
+                f,
+                v,
+            )
 
 
 def _ause_abs_rel(err: np.ndarray, conf: np.ndarray) -> tuple[float, float]:
@@ -81,16 +91,26 @@ def _ranks(x: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("rule", ["penalty", "answers", "fraction"])
 def test_every_number_matches_numpy(bench, rule):
     root, sidecars = bench
-    reader = StereoKP(root, split="all", sidecar_root=sidecars, label="ensemble", min_depth=LO, max_depth=HI,
-                      confidence=ConfidenceRule(0.7, 640.0, rule, 8.0))
+    reader = StereoKP(
+        root,
+        split="all",
+        sidecar_root=sidecars,
+        label="ensemble",
+        min_depth=LO,
+        max_depth=HI,
+        confidence=ConfidenceRule(0.7, 640.0, rule, 8.0),
+    )
     rows = label_quality(reader)
     assert list(rows)[:2] == ["all", "clean"] and {"smoke", "specular"} <= set(rows)
     assert "motion_blur" not in rows  # never rendered: absent, not zero
     frames = list(_pixels(root, sidecars, rule))
     total = sum(((y > LO) & (y < HI)).sum() for _, _, y, _, _, _ in frames)
-    for name, select in [("all", lambda m: np.ones_like(m, bool)), ("clean", lambda m: m == 0),
-                         ("smoke", lambda m: m & REGION_BITS["smoke"] > 0),
-                         ("instrument", lambda m: m & REGION_BITS["instrument"] > 0)]:
+    for name, select in [
+        ("all", lambda m: np.ones_like(m, bool)),
+        ("clean", lambda m: m == 0),
+        ("smoke", lambda m: m & REGION_BITS["smoke"] > 0),
+        ("instrument", lambda m: m & REGION_BITS["instrument"] > 0),
+    ]:
         errs, confs, fs, spread, inside_n, covered_n, ause, aurg, rho = [], [], [], [], 0, 0, [], [], []
         for label, p_c, y, mask, f, v in frames:
             inside = (y > LO) & (y < HI) & select(mask)
@@ -108,15 +128,24 @@ def test_every_number_matches_numpy(bench, rule):
             aurg.append(g)
             rc, re = _ranks(p_c[covered].astype(np.float32)), _ranks(e.astype(np.float64))
             rc, re = rc - rc.mean(), re - re.mean()
-            rho.append((rc * re).sum() / np.sqrt((rc ** 2).sum() * (re ** 2).sum()))
+            rho.append((rc * re).sum() / np.sqrt((rc**2).sum() * (re**2).sum()))
         err, conf, f = np.concatenate(errs), np.concatenate(confs), np.concatenate(fs)
         row = rows[name]
-        expected = {"share": inside_n / total, "coverage": covered_n / inside_n, "abs_rel_mean": err.mean(),
-                    "abs_rel_median": np.median(err), "outlier_share": (err > 0.1).mean(),
-                    "confidence_mean": conf.mean(), "confidence_correct": conf[err < 0.05].mean(),
-                    "partial_share": (f < 1).mean(), "variance_spread": np.concatenate(spread).mean(),
-                    "variance_missing": ((1 - f) * M_EFF**2).mean(),
-                    "ause_abs_rel": np.mean(ause), "aurg_abs_rel": np.mean(aurg), "spearman": np.mean(rho)}
+        expected = {
+            "share": inside_n / total,
+            "coverage": covered_n / inside_n,
+            "abs_rel_mean": err.mean(),
+            "abs_rel_median": np.median(err),
+            "outlier_share": (err > 0.1).mean(),
+            "confidence_mean": conf.mean(),
+            "confidence_correct": conf[err < 0.05].mean(),
+            "partial_share": (f < 1).mean(),
+            "variance_spread": np.concatenate(spread).mean(),
+            "variance_missing": ((1 - f) * M_EFF**2).mean(),
+            "ause_abs_rel": np.mean(ause),
+            "aurg_abs_rel": np.mean(aurg),
+            "spearman": np.mean(rho),
+        }
         assert 0 < expected["partial_share"] < 1, name  # the decomposition has both kinds of pixels
         expected["oracle_gain_share"] = expected["aurg_abs_rel"] / (expected["aurg_abs_rel"] + expected["ause_abs_rel"])
         for key, value in expected.items():
@@ -125,9 +154,22 @@ def test_every_number_matches_numpy(bench, rule):
 
 
 def test_the_command_writes_table_json_and_plot(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "cmde.label_quality", "data=synthetic_smoke",
-                           f"paths.log_dir={tmp_path}", f"out={tmp_path / 'lq'}", "split=[train,val]", "num_workers=0"],
-                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cmde.label_quality",
+            "data=synthetic_smoke",
+            f"paths.log_dir={tmp_path}",
+            f"out={tmp_path / 'lq'}",
+            "split=[train,val]",
+            "num_workers=0",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     record = json.loads((tmp_path / "lq" / "label_quality.json").read_text())
     assert record["split"] == "train+val" and record["frames"] == 8 and record["sigma"] == 0.7
@@ -139,16 +181,26 @@ def test_the_command_writes_table_json_and_plot(tmp_path):
     assert (tmp_path / "lq" / "label_error_vs_confidence.png").stat().st_size > 1000
 
 
-@pytest.mark.parametrize("override, message", [
-    ("split=holdout", "split='holdout': expected all, one of ['test', 'train', 'val'] or a list of them"),
-    pytest.param("split=[train,all]", "split=['train', 'all']: expected all, one of", marks=pytest.mark.slow),
-    pytest.param("correct=0", "correct=0: expected a number in (0, 10)", marks=pytest.mark.slow),  # the schema's
-    pytest.param("outlier=0", "outlier=0: expected a number in (0, 10)", marks=pytest.mark.slow),  # own test has them
-    ("data=mix", "data=mix: judge one dataset's labels at a time"),
-])
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("split=holdout", "split='holdout': expected all, one of ['test', 'train', 'val'] or a list of them"),
+        pytest.param("split=[train,all]", "split=['train', 'all']: expected all, one of", marks=pytest.mark.slow),
+        pytest.param("correct=0", "correct=0: expected a number in (0, 10)", marks=pytest.mark.slow),  # the schema's
+        pytest.param(
+            "outlier=0", "outlier=0: expected a number in (0, 10)", marks=pytest.mark.slow
+        ),  # own test has them
+        ("data=mix", "data=mix: judge one dataset's labels at a time"),
+    ],
+)
 def test_bad_options_are_one_line(tmp_path, override, message):
-    proc = subprocess.run([sys.executable, "-m", "cmde.label_quality", "data=synthetic_smoke", override,
-                           f"paths.log_dir={tmp_path}"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    proc = subprocess.run(
+        [sys.executable, "-m", "cmde.label_quality", "data=synthetic_smoke", override, f"paths.log_dir={tmp_path}"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
     assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
 
 

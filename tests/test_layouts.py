@@ -11,12 +11,12 @@ import warnings
 from pathlib import Path
 
 import cv2
+import layouts
 import numpy as np
 import pytest
 import torch
 from hydra.utils import instantiate
 
-import layouts
 from cmde import files
 from cmde.config import compose
 from cmde.geometry import Rectification
@@ -32,15 +32,22 @@ def fx(tmp_path_factory) -> dict[str, Path]:
     tmp = tmp_path_factory.mktemp("layouts")
     bench = layouts.render(tmp / "bench", sequences=6)
     other = layouts.render(tmp / "other", sequences=1, seed=3, size=(128, 96))  # rectified20: another size
-    return {"tmp": tmp, "bench": bench, "other": other, "hamlyn": layouts.hamlyn(bench, tmp / "hamlyn", other=other),
-            "davinci": layouts.davinci(bench, tmp / "davinci"), "microct_se": layouts.microct(bench, tmp / "microct"),
-            "scared": layouts.scared(bench, tmp / "scared")}
+    return {
+        "tmp": tmp,
+        "bench": bench,
+        "other": other,
+        "hamlyn": layouts.hamlyn(bench, tmp / "hamlyn", other=other),
+        "davinci": layouts.davinci(bench, tmp / "davinci"),
+        "microct_se": layouts.microct(bench, tmp / "microct"),
+        "scared": layouts.scared(bench, tmp / "scared"),
+    }
 
 
 def datamodule(name: str, root: Path, sidecars: Path | None = None, *overrides: str):
     sidecar = [f"data.sidecar_root={sidecars}"] if sidecars else ["data.sidecar_root=null"]
-    return instantiate(compose("train", [f"data={name}", f"data.root={root}", *sidecar, "data.num_workers=0",
-                                         *overrides]).data)
+    return instantiate(
+        compose("train", [f"data={name}", f"data.root={root}", *sidecar, "data.num_workers=0", *overrides]).data
+    )
 
 
 def frames(dm, split: str) -> list[tuple[str, str]]:
@@ -54,8 +61,11 @@ def calibration(bench: Path, seq: int) -> dict:
 def test_hamlyn_splits_cameras_and_both_folder_variants(fx):
     dm = datamodule("hamlyn", fx["hamlyn"])
     counts = {split: sorted({s for s, _ in frames(dm, split)}) for split in ("train", "val", "test")}
-    assert counts == {"train": ["rectified05"], "val": ["rectified01", "rectified04", "rectified19", "rectified20"],
-                      "test": ["rectified01", "rectified04", "rectified19", "rectified20"]}  # 09 excluded
+    assert counts == {
+        "train": ["rectified05"],
+        "val": ["rectified01", "rectified04", "rectified19", "rectified20"],
+        "test": ["rectified01", "rectified04", "rectified19", "rectified20"],
+    }  # 09 excluded
     reader = dm.make_reader("all")
     assert len(reader) == 10 and "rectified09" not in reader.sequences
     nested = [r for r in reader.frames if r.sequence == "rectified04"]
@@ -98,14 +108,16 @@ def test_davinci_splits_and_metrics_that_do_not_depend_on_f_and_b(fx):
 
 
 def test_microct_groups_depth_formats_and_mono_confidence(fx):
-    dm = datamodule("microct_se", fx["microct_se"], fx["tmp"] / "sidecars" / "microct", "label_confidence.required=false")
+    dm = datamodule(
+        "microct_se", fx["microct_se"], fx["tmp"] / "sidecars" / "microct", "label_confidence.required=false"
+    )
     with pytest.warns(UserWarning, match="2 of 4 train frames have no right view; they get P_c = 1"):
         assert sorted({s for s, _ in frames(dm, "train")}) == ["kidney", "liver"]
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # said once per process
         assert {s for s, _ in frames(dm, "val")} == {s for s, _ in frames(dm, "test")} == {"stomach"}  # held out
         reader = dm.make_reader("all")
-    for seq, index in (("kidney", 0), ("stomach", 4)):  # float32 TIFF and uint16 PNG depth, both mm
+    for index in (0, 4):  # kidney: float32 TIFF, stomach: uint16 PNG depth, both mm
         s = reader[index]
         gt = files.read_depth(fx["bench"] / f"seq_{index // 2:03d}" / "gt_depth" / "000000.tiff")
         valid = s["valid"][0].numpy()
@@ -117,8 +129,9 @@ def test_microct_groups_depth_formats_and_mono_confidence(fx):
 
 def test_scared_rectifies_from_the_calibration(fx):
     reader = datamodule("scared", fx["scared"], None, "data.reader.label=depth").make_reader("all")
-    assert [(r.sequence, r.frame) for r in reader.frames] == [(f"dataset_{n}", f"keyframe_{m}")
-                                                              for n in (1, 7, 8) for m in (1, 2)]
+    assert [(r.sequence, r.frame) for r in reader.frames] == [
+        (f"dataset_{n}", f"keyframe_{m}") for n in (1, 7, 8) for m in (1, 2)
+    ]
     cal = calibration(fx["bench"], 0)
     cam = reader.camera(reader.frames[0])
     for key in ("fx", "fy", "cx", "cy", "baseline_mm"):  # an already rectified rig: rectification keeps it
@@ -164,8 +177,13 @@ def test_rectification_of_a_rotated_rig():
     inside = (ur >= 0) & (ur <= w - 1)
     assert inside.mean() > 0.8
     grid, seen, ur = grid[inside], seen[inside], ur[inside]
-    fetched = np.stack([cv2.remap(m, ur.astype(np.float32)[None], grid[:, 1].astype(np.float32)[None],
-                                  cv2.INTER_LINEAR)[0] for m in rect.right_maps], -1)
+    fetched = np.stack(
+        [
+            cv2.remap(m, ur.astype(np.float32)[None], grid[:, 1].astype(np.float32)[None], cv2.INTER_LINEAR)[0]
+            for m in rect.right_maps
+        ],
+        -1,
+    )
     np.testing.assert_allclose(fetched, seen.reshape(-1, 2), atol=0.05)
 
 
@@ -195,8 +213,11 @@ def test_stereokp_paper_style_split_lists(fx, tmp_path):
         (root / seq / "left").mkdir(parents=True)
         files.write_image(root / seq / "left" / "000000.png", np.zeros((8, 8, 3), np.uint8))
     dm = datamodule("stereokp", root, None, "+data.reader.splits={val:[pre03],test:[clin01]}")
-    assert [frames(dm, s) for s in ("train", "val", "test")] == [[("pre01", "000000"), ("pre02", "000000")],
-                                                                 [("pre03", "000000")], [("clin01", "000000")]]
+    assert [frames(dm, s) for s in ("train", "val", "test")] == [
+        [("pre01", "000000"), ("pre02", "000000")],
+        [("pre03", "000000")],
+        [("clin01", "000000")],
+    ]
     (root / "splits").mkdir()
     for split, names in (("train", "pre01\npre02\n"), ("val", "pre03\n"), ("test", "clin01\n")):
         (root / "splits" / f"{split}.txt").write_text(names)
@@ -216,24 +237,53 @@ def with_sidecars(fx) -> dict[str, Path]:
 
 
 def _train(tmp: Path, *overrides: str) -> dict:
-    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "experiment=smoke", f"paths.log_dir={tmp}",
-                           "trainer.enable_progress_bar=false", "trainer.max_epochs=1", *overrides],
-                          capture_output=True, text=True, timeout=600, cwd=tmp)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "train.py"),
+            "experiment=smoke",
+            f"paths.log_dir={tmp}",
+            "trainer.enable_progress_bar=false",
+            "trainer.max_epochs=1",
+            *overrides,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp,
+    )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     (metrics,) = tmp.glob("train/runs/*/metrics.json")
     return json.loads(metrics.read_text())
 
 
-SMALLER = {"scared": [f"data.{t}.transforms.0.scale=1.0" for t in ("train_transform", "eval_transform")],
-           "hamlyn": [f"data.{t}.transforms.0.{k}={v}" for t in ("train_transform", "eval_transform")
-                      for k, v in (("height", 84), ("width", 98))]}
+SMALLER = {
+    "scared": [f"data.{t}.transforms.0.scale=1.0" for t in ("train_transform", "eval_transform")],
+    "hamlyn": [
+        f"data.{t}.transforms.0.{k}={v}"
+        for t in ("train_transform", "eval_transform")
+        for k, v in (("height", 84), ("width", 98))
+    ],
+}
 
 
-@pytest.mark.parametrize("name", [pytest.param("hamlyn", marks=pytest.mark.slow),  # both trained in the mix below
-                                  pytest.param("davinci", marks=pytest.mark.slow), "microct_se", "scared"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param("hamlyn", marks=pytest.mark.slow),  # both trained in the mix below
+        pytest.param("davinci", marks=pytest.mark.slow),
+        "microct_se",
+        "scared",
+    ],
+)
 def test_smoke_training_on_each_layout(fx, with_sidecars, tmp_path, name):
-    metrics = _train(tmp_path, f"data={name}", f"data.root={fx[name]}", f"data.sidecar_root={with_sidecars[name]}",
-                     *SMALLER.get(name, []))
+    metrics = _train(
+        tmp_path,
+        f"data={name}",
+        f"data.root={fx[name]}",
+        f"data.sidecar_root={with_sidecars[name]}",
+        *SMALLER.get(name, []),
+    )
     assert metrics["config"]["data"]["name"] == name
     if name == "hamlyn":  # sequences of two sizes: one manifest, the scale of the widest
         assert files.read_manifest(with_sidecars[name])["resolution"] == [[96, 80], [128, 96]]
@@ -246,11 +296,22 @@ def test_smoke_training_on_each_layout(fx, with_sidecars, tmp_path, name):
 def test_smoke_training_on_a_mix_with_per_dataset_validation(fx, with_sidecars, tmp_path):
     members = []
     for name in ("hamlyn", "davinci"):
-        members += [f"+data@data.members.{name}={name}", f"data.members.{name}.root={fx[name]}",
-                    f"data.members.{name}.sidecar_root={with_sidecars[name]}",
-                    *(o.replace("data.", f"data.members.{name}.", 1) for o in SMALLER.get(name, []))]
-    metrics = _train(tmp_path, "data=mix", "~data.members.synthetic", "~data.members.synthetic_small", *members,
-                     "+data.weights.davinci=3", "data.train_crop=[56,56]", "data.num_workers=0")
+        members += [
+            f"+data@data.members.{name}={name}",
+            f"data.members.{name}.root={fx[name]}",
+            f"data.members.{name}.sidecar_root={with_sidecars[name]}",
+            *(o.replace("data.", f"data.members.{name}.", 1) for o in SMALLER.get(name, [])),
+        ]
+    metrics = _train(
+        tmp_path,
+        "data=mix",
+        "~data.members.synthetic",
+        "~data.members.synthetic_small",
+        *members,
+        "+data.weights.davinci=3",
+        "data.train_crop=[56,56]",
+        "data.num_workers=0",
+    )
     for stage in ("val", "test"):
         for key in ("are", "delta1", "hamlyn/are", "hamlyn/delta1", "davinci/are", "davinci/ch/ece"):
             assert f"{stage}/{key}" in metrics[stage], (stage, key)
@@ -260,13 +321,28 @@ def test_smoke_training_on_a_mix_with_per_dataset_validation(fx, with_sidecars, 
 def test_evaluate_covers_every_layout(fx, with_sidecars, smoke_checkpoints, tmp_path):
     metrics = {"checkpoint": smoke_checkpoints[True]}  # the smoke model, trained on the synthetic benchmark
     names = ["hamlyn", "davinci", "microct_se", "scared"]
-    roots = [f"+{n}.{key}={value}" for n in names
-             for key, value in (("root", fx[n]), ("sidecar_root", with_sidecars[n]), ("num_workers", 0))]
+    roots = [
+        f"+{n}.{key}={value}"
+        for n in names
+        for key, value in (("root", fx[n]), ("sidecar_root", with_sidecars[n]), ("num_workers", 0))
+    ]
     roots += ["+hamlyn.eval_transform.transforms.0.height=84", "+hamlyn.eval_transform.transforms.0.width=98"]
-    proc = subprocess.run([sys.executable, "-m", "cmde.evaluate", f"ckpt={metrics['checkpoint']}",
-                           f"data=[synthetic_smoke,{','.join(names)}]", f"paths.log_dir={tmp_path}", *roots,
-                           "+scared.eval_transform.transforms.0.scale=1.0"],
-                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cmde.evaluate",
+            f"ckpt={metrics['checkpoint']}",
+            f"data=[synthetic_smoke,{','.join(names)}]",
+            f"paths.log_dir={tmp_path}",
+            *roots,
+            "+scared.eval_transform.transforms.0.scale=1.0",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (results,) = tmp_path.glob("evaluate/runs/*/results.json")
     rows = json.loads(results.read_text())["rows"]
@@ -278,12 +354,28 @@ def test_the_sidecar_command_on_a_real_layout(fx, with_sidecars, tmp_path):
     """``cmde-sidecars data=scared data.root=DIR`` matches on the rectified views and
     writes what the in-process writer wrote, frame for frame."""
     out = tmp_path / "sidecars"
-    proc = subprocess.run([sys.executable, "-m", "cmde.sidecars", "data=scared", f"data.root={fx['scared']}",
-                           f"data.sidecar_root={out}", f"paths.log_dir={tmp_path}", "num_workers=0",
-                           "trainer.accelerator=cpu"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cmde.sidecars",
+            "data=scared",
+            f"data.root={fx['scared']}",
+            f"data.sidecar_root={out}",
+            f"paths.log_dir={tmp_path}",
+            "num_workers=0",
+            "trainer.accelerator=cpu",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0 and "scared: wrote 6 sidecar(s)" in proc.stdout, proc.stderr[-2000:]
     written = sorted(p.relative_to(out) for p in out.rglob("*.png"))
-    assert [str(p) for p in written[:2]] == ["dataset_1/keyframe_1/Left_Image.png",
-                                             "dataset_1/keyframe_2/Left_Image.png"]
+    assert [str(p) for p in written[:2]] == [
+        "dataset_1/keyframe_1/Left_Image.png",
+        "dataset_1/keyframe_2/Left_Image.png",
+    ]
     for rel in written:
         assert (out / rel).read_bytes() == (with_sidecars["scared"] / rel).read_bytes()

@@ -8,16 +8,19 @@ import math
 import pytest
 import torch
 
-from cmde.losses import (ConfidenceAwareLoss, confidence_bce, edge_aware_smoothness, gradient_matching_loss,
-                         silog_loss)
+from cmde.losses import ConfidenceAwareLoss, confidence_bce, edge_aware_smoothness, gradient_matching_loss, silog_loss
 
 
 def _batch(seed: int = 0, h: int = 16, w: int = 20) -> tuple[torch.Tensor, dict]:
     g = torch.Generator().manual_seed(seed)
     depth = 40 + 60 * torch.rand(2, 1, h, w, generator=g)
     valid = torch.rand(2, 1, h, w, generator=g) > 0.2
-    batch = {"image": torch.rand(2, 3, h, w, generator=g), "depth": torch.where(valid, depth, 0.0), "valid": valid,
-             "confidence": torch.rand(2, 1, h, w, generator=g)}
+    batch = {
+        "image": torch.rand(2, 3, h, w, generator=g),
+        "depth": torch.where(valid, depth, 0.0),
+        "valid": valid,
+        "confidence": torch.rand(2, 1, h, w, generator=g),
+    }
     pred = (depth * (1 + 0.2 * torch.randn(2, 1, h, w, generator=g))).clamp(min=5).requires_grad_()
     return pred, batch
 
@@ -138,8 +141,9 @@ def test_total_is_plain_sum_and_bce_only_with_head():
     logits = torch.zeros_like(pred)
     out = loss({"depth": pred, "confidence_logits": logits}, batch)
     assert out["bce"].item() > 0
-    assert out["loss"].item() == pytest.approx(sum(out[k].item() for k in ("silog", "gradient", "smoothness", "bce")),
-                                               rel=1e-6)
+    assert out["loss"].item() == pytest.approx(
+        sum(out[k].item() for k in ("silog", "gradient", "smoothness", "bce")), rel=1e-6
+    )
 
 
 def test_empty_mask_gives_zero_not_nan():
@@ -160,6 +164,7 @@ def test_negative_weights_rejected():
 def test_loss_runs_in_float32_under_autocast():
     pred, batch = _batch(4)
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        out = ConfidenceAwareLoss()({"depth": pred.to(torch.bfloat16), "confidence_logits": torch.zeros_like(pred)},
-                                    batch)
+        out = ConfidenceAwareLoss()(
+            {"depth": pred.to(torch.bfloat16), "confidence_logits": torch.zeros_like(pred)}, batch
+        )
     assert out["loss"].dtype == torch.float32

@@ -58,8 +58,8 @@ def test_batchwise_accumulation_equals_one_shot():
     kp[1, 2] = float("nan")
     depth, keypoints = DepthErrors(1.0, 150.0), KeypointErrors()
     for i in range(0, 6, 2):
-        depth.update(pred[i:i + 2], target[i:i + 2])
-        keypoints.update(pred[i:i + 2], kp[i:i + 2])
+        depth.update(pred[i : i + 2], target[i : i + 2])
+        keypoints.update(pred[i : i + 2], kp[i : i + 2])
     for k, v in depth_errors(pred, target, 1.0, 150.0).items():
         assert depth.compute()[k].item() == pytest.approx(v.item(), rel=1e-6)
     for k, v in keypoint_errors(pred, kp).items():
@@ -91,8 +91,12 @@ def test_stage_metrics_report_what_the_batches_had():
     g = torch.Generator().manual_seed(0)
     label = torch.rand(2, 1, 12, 16, generator=g) * 100 + 20
     pred = label * (1 + 0.1 * torch.randn(2, 1, 12, 16, generator=g))
-    plain = {"depth": label, "valid": label > 0, "confidence": torch.ones_like(label),
-             "ensemble": torch.tensor([False, False])}
+    plain = {
+        "depth": label,
+        "valid": label > 0,
+        "confidence": torch.ones_like(label),
+        "ensemble": torch.tensor([False, False]),
+    }
     metrics = StageMetrics("val", 1.0, 200.0, "median")
     metrics.update({"depth": pred}, plain)
     values = metrics.compute()
@@ -103,12 +107,26 @@ def test_stage_metrics_report_what_the_batches_had():
     assert metrics.compute() == {}
     truth = label * (1 + 0.05 * torch.randn(2, 1, 12, 16, generator=g))
     p_c = torch.rand(2, 1, 12, 16, generator=g)
-    full = plain | {"eval_depth": truth, "keypoints": torch.tensor([[[3.0, 4.0, 50.0]], [[5.0, 6.0, 60.0]]]),
-                    "confidence": p_c, "ensemble": torch.tensor([True, False])}
+    full = plain | {
+        "eval_depth": truth,
+        "keypoints": torch.tensor([[[3.0, 4.0, 50.0]], [[5.0, 6.0, 60.0]]]),
+        "confidence": p_c,
+        "ensemble": torch.tensor([True, False]),
+    }
     metrics.update({"depth": pred, "confidence": torch.rand(2, 1, 12, 16, generator=g)}, full)
     values = metrics.compute()
-    for key in ("val/are", "val/true/are", "val/kp_mae", "val/kp_acc2mm", "val/ch/ause_abs_rel", "val/ch/ece",
-                "val/ch/spearman", "val/ensemble/aurg_rmse", "val/ensemble/ece", "val/ensemble/spearman"):
+    for key in (
+        "val/are",
+        "val/true/are",
+        "val/kp_mae",
+        "val/kp_acc2mm",
+        "val/ch/ause_abs_rel",
+        "val/ch/ece",
+        "val/ch/spearman",
+        "val/ensemble/aurg_rmse",
+        "val/ensemble/ece",
+        "val/ensemble/spearman",
+    ):
         assert key in values and values[key].ndim == 0, key
     arrays = {k.split("/")[-1] for k, v in values.items() if v.ndim > 0}  # kept for curves.json, not logged
     assert {"bin_accuracy", "bin_count", "curve_abs_rel", "oracle_abs_rel", "fraction_removed"} <= arrays
@@ -122,8 +140,12 @@ def _stage_batches():
     g = torch.Generator().manual_seed(1)
     label = torch.rand(2, 1, 10, 12, generator=g) * 100 + 20
     pred = label * (1 + 0.1 * torch.randn(2, 1, 10, 12, generator=g))
-    base = {"depth": label, "valid": label > 0, "confidence": torch.ones_like(label),
-            "ensemble": torch.tensor([False, False])}
+    base = {
+        "depth": label,
+        "valid": label > 0,
+        "confidence": torch.ones_like(label),
+        "ensemble": torch.tensor([False, False]),
+    }
     with_keypoints = base | {"keypoints": torch.tensor([[[3.0, 4.0, 50.0]], [[5.0, 6.0, 60.0]]])}
     return [({"depth": pred}, with_keypoints), ({"depth": pred * 1.1}, base)]
 
@@ -148,8 +170,13 @@ def test_stage_metrics_under_ddp_when_one_shard_lacks_a_reference(tmp_path):
 
     from cmde.module import StageMetrics
 
-    mp.start_processes(_ddp_worker, args=(f"file://{tmp_path / 'init'}", str(tmp_path / "out")), nprocs=2,
-                       start_method="spawn", join=True)
+    mp.start_processes(
+        _ddp_worker,
+        args=(f"file://{tmp_path / 'init'}", str(tmp_path / "out")),
+        nprocs=2,
+        start_method="spawn",
+        join=True,
+    )
     single = StageMetrics("val", 1.0, 200.0, "median")
     for out, batch in _stage_batches():
         single.update(out, batch)
@@ -180,8 +207,12 @@ def test_region_errors_equal_an_independent_numpy_computation():
     p, y, masks = _region_case()
     out = region_errors(p, y, masks, ("smoke", "glare", "blur"), 1.0, 150.0)
     expected = {}
-    for name, select in [("smoke", lambda m: m & 1 > 0), ("glare", lambda m: m & 2 > 0),
-                         ("blur", lambda m: m & 4 > 0), ("clean", lambda m: m == 0)]:
+    for name, select in [
+        ("smoke", lambda m: m & 1 > 0),
+        ("glare", lambda m: m & 2 > 0),
+        ("blur", lambda m: m & 4 > 0),
+        ("clean", lambda m: m == 0),
+    ]:
         ares, d1s = [], []
         for i in range(2):  # image 2 has no mask
             yi, pi, mi = y[i, 0].numpy().astype(np.float64), p[i, 0].numpy().astype(np.float64), masks[i, 0].numpy()
@@ -214,7 +245,7 @@ def test_region_metric_accumulates_batches_like_one_shot():
     p, y, masks = _region_case()
     metric = RegionDepthErrors(("smoke", "glare", "blur"), 1.0, 150.0)
     for i in range(3):
-        metric.update(p[i:i + 1], y[i:i + 1], masks[i:i + 1])
+        metric.update(p[i : i + 1], y[i : i + 1], masks[i : i + 1])
     once = region_errors(p, y, masks, ("smoke", "glare", "blur"), 1.0, 150.0)
     got = metric.compute()
     assert set(got) == set(once)
@@ -228,8 +259,14 @@ def test_stage_metrics_report_the_regions_a_split_shows():
 
     p, y, masks = _region_case()
     masks[masks >= 0] &= 0b010  # smoke (bit 1 of REGIONS) or clean only
-    batch = {"depth": y, "eval_depth": y, "regions": masks, "valid": y > 0, "confidence": torch.ones_like(y),
-             "ensemble": torch.tensor([False] * 3)}
+    batch = {
+        "depth": y,
+        "eval_depth": y,
+        "regions": masks,
+        "valid": y > 0,
+        "confidence": torch.ones_like(y),
+        "ensemble": torch.tensor([False] * 3),
+    }
     metrics = StageMetrics("test", 1.0, 150.0, "median")
     metrics.update({"depth": p}, batch)
     values = metrics.compute()
@@ -243,7 +280,7 @@ def test_one_shared_alignment_gives_the_metrics_of_self_aligning_ones_bit_for_bi
     """align_batch (what StageMetrics applies once per reference) + alignment="none" equals
     each metric aligning on its own: out-of-range and non-finite pixels, a mask, a smaller
     prediction that is resized, and an image with no valid pixel."""
-    from cmde.metrics import (CalibrationError, ConfidenceErrorSpearman, SparsificationErrors, align_batch)
+    from cmde.metrics import CalibrationError, ConfidenceErrorSpearman, SparsificationErrors, align_batch
 
     g = torch.Generator().manual_seed(3)
     y = 5 + 160 * torch.rand(3, 1, 24, 32, generator=g)  # part of it above max_depth 150
@@ -252,10 +289,12 @@ def test_one_shared_alignment_gives_the_metrics_of_self_aligning_ones_bit_for_bi
     p[0, 0, 0, :3] = float("nan")
     c = torch.rand(3, 1, 24, 32, generator=g)
     mask = torch.rand(3, 1, 24, 32, generator=g) > 0.3
-    for make, extra in ((lambda a: DepthErrors(1.0, 150.0, a), ()),
-                        (lambda a: SparsificationErrors(1.0, 150.0, a, return_curves=True), (c, mask)),
-                        (lambda a: ConfidenceErrorSpearman(1.0, 150.0, a), (c, mask)),
-                        (lambda a: CalibrationError(min_depth=1.0, max_depth=150.0, alignment=a), (c, mask))):
+    for make, extra in (
+        (lambda a: DepthErrors(1.0, 150.0, a), ()),
+        (lambda a: SparsificationErrors(1.0, 150.0, a, return_curves=True), (c, mask)),
+        (lambda a: ConfidenceErrorSpearman(1.0, 150.0, a), (c, mask)),
+        (lambda a: CalibrationError(min_depth=1.0, max_depth=150.0, alignment=a), (c, mask)),
+    ):
         own, shared = make(alignment), make("none")
         own.update(p, y, *extra)
         shared.update(align_batch(p, y, 1.0, 150.0, alignment, extra[1] if extra else None), y, *extra)
@@ -278,16 +317,26 @@ def test_rank_key_sorts_like_the_floats_with_ties_negatives_and_signed_zeros():
             assert torch.equal(torch.sort(~key if descending else key, stable=True).indices, by_float)
 
 
-@pytest.mark.parametrize("metric, args", [
-    ("depth", lambda: (torch.ones(3, 1, 4, 4), torch.ones(2, 1, 4, 4))),
-    ("regions", lambda: (torch.ones(2, 1, 4, 4), torch.ones(2, 1, 4, 4), torch.zeros(3, 1, 4, 4, dtype=torch.long))),
-    ("keypoints", lambda: (torch.ones(2, 1, 4, 4), torch.zeros(1, 2, 3))),
-    ("calibration", lambda: (torch.ones(2, 1, 4, 4), torch.ones(3, 1, 4, 4), torch.ones(2, 1, 4, 4))),
-])
+@pytest.mark.parametrize(
+    "metric, args",
+    [
+        ("depth", lambda: (torch.ones(3, 1, 4, 4), torch.ones(2, 1, 4, 4))),
+        (
+            "regions",
+            lambda: (torch.ones(2, 1, 4, 4), torch.ones(2, 1, 4, 4), torch.zeros(3, 1, 4, 4, dtype=torch.long)),
+        ),
+        ("keypoints", lambda: (torch.ones(2, 1, 4, 4), torch.zeros(1, 2, 3))),
+        ("calibration", lambda: (torch.ones(2, 1, 4, 4), torch.ones(3, 1, 4, 4), torch.ones(2, 1, 4, 4))),
+    ],
+)
 def test_a_batch_size_mismatch_names_both_shapes(metric, args):
     from cmde.metrics import CalibrationError, DepthErrors, KeypointErrors, RegionDepthErrors
 
-    make = {"depth": DepthErrors, "regions": lambda: RegionDepthErrors(("smoke",)), "keypoints": KeypointErrors,
-            "calibration": CalibrationError}[metric]
+    make = {
+        "depth": DepthErrors,
+        "regions": lambda: RegionDepthErrors(("smoke",)),
+        "keypoints": KeypointErrors,
+        "calibration": CalibrationError,
+    }[metric]
     with pytest.raises(ValueError, match=r"\(\d, 1, 4, 4\).*\(\d, [\d, ]+\).*(batch sizes|must match)"):
         make().update(*args())

@@ -36,12 +36,14 @@ def test_decoder_keys_and_shapes_equal_official(encoder):
 
 @pytest.mark.parametrize("encoder", ["vits", "vitb", "vitl"])
 def test_encoder_keys_equal_official_and_timm(encoder):
-    official = {k[len("pretrained."):]: s for k, s in _official(encoder)
-                if k.startswith("pretrained.") and k != "pretrained.mask_token"}
-    mine = {k[len("pretrained."):]: s for k, s in _shapes(encoder).items() if k.startswith("pretrained.")}
+    official = {
+        k[len("pretrained.") :]: s
+        for k, s in _official(encoder)
+        if k.startswith("pretrained.") and k != "pretrained.mask_token"
+    }
+    mine = {k[len("pretrained.") :]: s for k, s in _shapes(encoder).items() if k.startswith("pretrained.")}
     with torch.device("meta"):
-        reference = timm.create_model(SIZES[encoder].timm_name, pretrained=False, num_classes=0,
-                                      dynamic_img_size=True)
+        reference = timm.create_model(SIZES[encoder].timm_name, pretrained=False, num_classes=0, dynamic_img_size=True)
     assert mine == official == {k: tuple(v.shape) for k, v in reference.state_dict().items()}
 
 
@@ -50,7 +52,9 @@ def test_official_layout_state_dict_loads_strictly():
     state = {k: torch.randn(s) for k, s in keys if k != "pretrained.mask_token"}
     model = DepthAnything("vits", output="relative")
     model.load_state_dict(state, strict=True)
-    assert torch.equal(model.depth_head.scratch.output_conv2[2].weight, state["depth_head.scratch.output_conv2.2.weight"])
+    assert torch.equal(
+        model.depth_head.scratch.output_conv2[2].weight, state["depth_head.scratch.output_conv2.2.weight"]
+    )
 
 
 def test_forward_shapes_metric_range_and_confidence():
@@ -146,16 +150,15 @@ def test_a_detached_confidence_head_trains_itself_but_not_the_decoder():
     torch.manual_seed(0)
     model = DepthAnything("tiny", confidence_head=True)
     image = torch.rand(1, 3, 42, 56)
-    grads = {}
+    grads, outputs = {}, {}
     for detach in (False, True):
         model.confidence_head.detach = detach
         model.zero_grad()
         out = model(image)
         out["confidence_logits"].square().mean().backward()  # a loss of the head's output alone
         grads[detach] = {name: p.grad for name, p in model.named_parameters()}
-        if detach:
-            torch.testing.assert_close(out["confidence"], first["confidence"])  # the same outputs
-        first = out
+        outputs[detach] = out["confidence"]
+    torch.testing.assert_close(outputs[True], outputs[False])  # detaching changes no output
     for name, grad in grads[True].items():
         if name.startswith("confidence_head."):
             assert grad is not None and grad.abs().sum() > 0, name

@@ -60,10 +60,22 @@ def read_video(path: Path) -> list[np.ndarray]:
 def test_a_video_gives_every_frame_and_a_side_by_side_mp4(smoke_checkpoints, lefts, tmp_path):
     decoded = write_video(tmp_path / "clip.mp4", lefts)
     assert len(decoded) == 7
-    proc = subprocess.run([sys.executable, "-m", "cmde.predict", f"ckpt={smoke_checkpoints[True]}",
-                           f"input={tmp_path / 'clip.mp4'}", f"out={tmp_path / 'out'}", "batch_size=3",
-                           "temporal=false", f"paths.log_dir={tmp_path / 'logs'}"],
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cmde.predict",
+            f"ckpt={smoke_checkpoints[True]}",
+            f"input={tmp_path / 'clip.mp4'}",
+            f"out={tmp_path / 'out'}",
+            "batch_size=3",
+            "temporal=false",
+            f"paths.log_dir={tmp_path / 'logs'}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = tmp_path / "out"
     assert "7 frame(s) at" in proc.stdout and f"(video: {out / 'clip.mp4'})" in proc.stdout
@@ -90,8 +102,13 @@ def test_a_stabilised_video_passes_its_first_frame_through_and_flickers_less(smo
     write_video(tmp_path / "clip.mp4", lefts)
     runs = {}
     for temporal in ("false", "true"):
-        result = predict(smoke_checkpoints[True], tmp_path / "clip.mp4", tmp_path / temporal, batch_size=4,
-                         temporal=temporal == "true")
+        result = predict(
+            smoke_checkpoints[True],
+            tmp_path / "clip.mp4",
+            tmp_path / temporal,
+            batch_size=4,
+            temporal=temporal == "true",
+        )
         runs[temporal] = result
     assert runs["true"]["temporal"] and not runs["false"]["temporal"]
     first = [cv2.imread(str(tmp_path / t / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED) for t in ("false", "true")]
@@ -108,15 +125,22 @@ def test_a_folder_of_two_sizes_without_confidence_head(smoke_checkpoints, lefts,
     files.write_image(frames / "f3.png", cv2.resize(lefts[3], (2 * W, 2 * H)))  # its own batch, its own size
     with pytest.warns(UserWarning, match="no confidence head"):
         result = predict(str(smoke_checkpoints[False]), frames, tmp_path / "out", batch_size=8, png_scale=4)
-    assert result == {"frames": 4, "frames_per_s": result["frames_per_s"], "metric": True, "confidence": False,
-                      "video": None, "temporal": False}  # a folder: no flicker, never stabilised
+    assert result == {
+        "frames": 4,
+        "frames_per_s": result["frames_per_s"],
+        "metric": True,
+        "confidence": False,
+        "video": None,
+        "temporal": False,
+    }  # a folder: no flicker, never stabilised
     out = tmp_path / "out"
     assert sorted(p.name for p in out.iterdir()) == ["depth", "depth_color", "overlay"]
     assert cv2.imread(str(out / "depth" / "f3.png"), cv2.IMREAD_UNCHANGED).shape == (2 * H, 2 * W)
     ref = model_output(smoke_checkpoints[False], lefts[1])
     assert "confidence" not in ref
-    np.testing.assert_allclose(cv2.imread(str(out / "depth" / "f1.png"), cv2.IMREAD_UNCHANGED) / 4.0, ref["depth"],
-                               atol=0.125 + 1e-3)
+    np.testing.assert_allclose(
+        cv2.imread(str(out / "depth" / "f1.png"), cv2.IMREAD_UNCHANGED) / 4.0, ref["depth"], atol=0.125 + 1e-3
+    )
 
 
 def test_an_official_checkpoint_gives_relative_depth(lefts, tmp_path):
@@ -134,11 +158,14 @@ def test_an_official_checkpoint_gives_relative_depth(lefts, tmp_path):
     assert depth.shape == (H, W) and depth.min() == 0 and depth.max() == 65535  # normalised per frame
 
 
-@pytest.mark.parametrize("name, content, message", [
-    ("missing.mp4", None, "not found"),
-    ("notes.txt", b"hello", "expected an image"),
-    ("broken.mp4", b"\x00not a video" * 10, "OpenCV cannot open it"),
-])
+@pytest.mark.parametrize(
+    "name, content, message",
+    [
+        ("missing.mp4", None, "not found"),
+        ("notes.txt", b"hello", "expected an image"),
+        ("broken.mp4", b"\x00not a video" * 10, "OpenCV cannot open it"),
+    ],
+)
 def test_bad_input_is_one_clear_error(smoke_checkpoints, tmp_path, name, content, message):
     if content is not None:
         (tmp_path / name).write_bytes(content)
@@ -151,7 +178,17 @@ def test_bad_input_is_one_clear_error(smoke_checkpoints, tmp_path, name, content
 def test_the_cli_names_a_foreign_checkpoint(tmp_path):
     torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pth")
     files.write_image(tmp_path / "frame.png", np.zeros((H, W, 3), np.uint8))
-    proc = subprocess.run([sys.executable, "-m", "cmde.predict", f"ckpt={tmp_path / 'other.pth'}",
-                           f"input={tmp_path / 'frame.png'}", f"paths.log_dir={tmp_path / 'logs'}"],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cmde.predict",
+            f"ckpt={tmp_path / 'other.pth'}",
+            f"input={tmp_path / 'frame.png'}",
+            f"paths.log_dir={tmp_path / 'logs'}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 2 and "other.pth" in proc.stderr and "Traceback" not in proc.stderr

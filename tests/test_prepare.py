@@ -28,8 +28,11 @@ def sgbm(**changes):
 
 
 def snapshot(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file() and not p.name.endswith(".lock")}
+    return {
+        str(p.relative_to(root)): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and not p.name.endswith(".lock")
+    }
 
 
 @pytest.fixture()
@@ -49,8 +52,9 @@ def test_builds_once_then_only_reads(layout):
     # without an ensemble (stereo training), only the benchmark: nothing else appears
     Preparer(benchmark=SMALL)(tmp / "other", lambda: pytest.fail("no reader is needed without an ensemble"))
     assert (tmp / "other" / "benchmark.json").is_file()
-    assert set(snapshot(tmp)) - set(before) == {str(p.relative_to(tmp)) for p in (tmp / "other").rglob("*")
-                                                if p.is_file()}
+    assert set(snapshot(tmp)) - set(before) == {
+        str(p.relative_to(tmp)) for p in (tmp / "other").rglob("*") if p.is_file()
+    }
 
 
 def test_refuses_to_replace_without_overwrite_and_touches_nothing(layout):

@@ -20,9 +20,22 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def multirun(tmp: Path, *overrides: str) -> tuple[Path, subprocess.CompletedProcess]:
-    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "-m", "experiment=smoke", f"paths.log_dir={tmp}",
-                           "trainer.enable_progress_bar=false", "trainer.max_epochs=1", *overrides],
-                          capture_output=True, text=True, timeout=900, cwd=tmp)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "train.py"),
+            "-m",
+            "experiment=smoke",
+            f"paths.log_dir={tmp}",
+            "trainer.enable_progress_bar=false",
+            "trainer.max_epochs=1",
+            *overrides,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=tmp,
+    )
     (sweep,) = (tmp / "train" / "multiruns").iterdir()
     return sweep, proc
 
@@ -34,8 +47,11 @@ def grid(ablation_grid):
 
 def rows(markdown: str, title: str) -> list[list[str]]:
     block = markdown.split(f"### {title}")[1].split("###")[0]
-    return [[c.strip() for c in line.strip("|").split("|")] for line in block.strip().splitlines()[2:]
-            if line.startswith("|")]
+    return [
+        [c.strip() for c in line.strip("|").split("|")]
+        for line in block.strip().splitlines()[2:]
+        if line.startswith("|")
+    ]
 
 
 def test_a_run_prints_its_folder_and_headline_metrics(grid):
@@ -60,8 +76,12 @@ def test_hparams_and_test_panels_of_each_run(grid):
 
 def test_the_ablation_table_of_a_grid(grid, tmp_path):
     sweep, _ = grid
-    proc = subprocess.run([sys.executable, "-m", "cmde.report", str(sweep), "--out", str(tmp_path / 'r')],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", "cmde.report", str(sweep), "--out", str(tmp_path / "r")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     text = (tmp_path / "r" / "report.md").read_text()
     assert proc.stdout.startswith(text.splitlines()[0])
@@ -69,26 +89,31 @@ def test_the_ablation_table_of_a_grid(grid, tmp_path):
     assert [r[:2] for r in table] == [["✗", "✗"], ["✗", "✓"], ["✓", "✗"], ["✓", "✓"]]
     heads = text.split("### CH × CAL ablation (Table 3)")[1].strip().splitlines()[0]
     assert "ARE (labels)" in heads and "ARE (true depth)" in heads and "kp MAE (mm)" in heads
-    metrics = {(json.loads((sweep / j / "metrics.json").read_text())["config"]["model"]["ch"],
-                json.loads((sweep / j / "metrics.json").read_text())["config"]["loss"]["cal"]):
-               json.loads((sweep / j / "metrics.json").read_text())["test"] for j in "0123"}
+    metrics = {
+        (
+            json.loads((sweep / j / "metrics.json").read_text())["config"]["model"]["ch"],
+            json.loads((sweep / j / "metrics.json").read_text())["config"]["loss"]["cal"],
+        ): json.loads((sweep / j / "metrics.json").read_text())["test"]
+        for j in "0123"
+    }
     column = heads.strip("|").split("|").index(" ARE (labels) ")
     ares = {k: v["test/are"] for k, v in metrics.items()}
     best = min(ares, key=ares.get)
-    for row, key in zip(table, [(False, False), (False, True), (True, False), (True, True)]):
+    for row, key in zip(table, [(False, False), (False, True), (True, False), (True, True)], strict=True):
         assert row[column] == (f"**{ares[key]:.4f}**" if key == best else f"{ares[key]:.4f}")
     regions = rows(text, "CH × CAL ablation: ARE against the true depth per region")
     assert [r[:2] for r in regions] == [r[:2] for r in table]
     region_heads = text.split("per region")[1].strip().splitlines()[0]
     assert region_heads.startswith("| CH | CAL | clean |")
     column = region_heads.strip("|").split("|").index(" clean ")
-    for row, key in zip(regions, [(False, False), (False, True), (True, False), (True, True)]):
+    for row, key in zip(regions, [(False, False), (False, True), (True, False), (True, True)], strict=True):
         clean = {k: v["test/true/clean/are"] for k, v in metrics.items()}
         assert row[column].strip("*") == f"{clean[key]:.4f}"
     csv = (tmp_path / "r" / "ablation.csv").read_text().splitlines()
     assert csv[0].startswith("model.ch,loss.cal,kp_mae,kp_mae_std") and len(csv) == 5
     assert {"sparsification_ch.png", "sparsification_ensemble.png", "ablation_regions.png"} <= {
-        p.name for p in (tmp_path / "r").iterdir()}
+        p.name for p in (tmp_path / "r").iterdir()
+    }
 
 
 def test_the_last_checkpoint_report_reads_the_last_weights_test(grid, tmp_path):
@@ -98,7 +123,7 @@ def test_the_last_checkpoint_report_reads_the_last_weights_test(grid, tmp_path):
     table = rows(text, "CH × CAL ablation (Table 3)")
     heads = text.split("### CH × CAL ablation (Table 3)")[1].strip().splitlines()[0].strip("|").split("|")
     column = heads.index(" ARE (true depth) ")
-    for job, row in zip("3210", table):  # job 3 = CH ✗ CAL ✗, …, job 0 = CH ✓ CAL ✓
+    for job, row in zip("3210", table, strict=True):  # job 3 = CH ✗ CAL ✗, …, job 0 = CH ✓ CAL ✓
         last = json.loads((sweep / job / "metrics.json").read_text())["test_last"]["test_last/true/are"]
         assert row[column].strip("*") == f"{last:.4f}"
     with pytest.raises(UserError, match="checkpoint=newest: expected one of best, last"):
@@ -121,21 +146,31 @@ def test_a_sigma_sweep_with_a_failed_job(sigma_sweep):
 def _job(folder: Path, overrides: list[str], data: str, ch: bool, cal: bool, seed: int, are: float) -> None:
     (folder / ".hydra").mkdir(parents=True)
     (folder / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(overrides))
-    files.write_json(folder / "metrics.json", {"val": {}, "test": {"test/are": are, "test/delta1": 1 - are},
-                                               "config": {"data": {"name": data}, "model": {"ch": ch},
-                                                          "loss": {"cal": cal}, "seed": seed}})
+    files.write_json(
+        folder / "metrics.json",
+        {
+            "val": {},
+            "test": {"test/are": are, "test/delta1": 1 - are},
+            "config": {"data": {"name": data}, "model": {"ch": ch}, "loss": {"cal": cal}, "seed": seed},
+        },
+    )
 
 
 def test_the_per_dataset_table_pools_seeds_and_bolds_the_better_variant(tmp_path):
     """A datasets sweep that ties CAL to CH: the report reads CAL from each run's config."""
     sweep = tmp_path / "sweep"
-    values = {("hamlyn", False): [0.20, 0.22], ("hamlyn", True): [0.15, 0.17], ("davinci", False): [0.10, 0.12],
-              ("davinci", True): [0.13, 0.11]}
+    values = {
+        ("hamlyn", False): [0.20, 0.22],
+        ("hamlyn", True): [0.15, 0.17],
+        ("davinci", False): [0.10, 0.12],
+        ("davinci", True): [0.13, 0.11],
+    }
     n = 0
     for (data, ca), ares in values.items():
         for seed, are in enumerate(ares):
-            _job(sweep / str(n), [f"data={data}", f"model.ch={str(ca).lower()}", f"seed={seed}"], data, ca, ca, seed,
-                 are)
+            _job(
+                sweep / str(n), [f"data={data}", f"model.ch={str(ca).lower()}", f"seed={seed}"], data, ca, ca, seed, are
+            )
             n += 1
     (sweep / str(n) / ".hydra").mkdir(parents=True)  # a job that never finished
     (sweep / str(n) / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(["data=scared", "model.ch=true"]))
@@ -157,8 +192,15 @@ def test_the_paired_table_compares_each_seed_with_its_own_baseline(tmp_path):
     n = 0
     for (ch, cal), values in ares.items():
         for seed, are in enumerate(values):
-            _job(sweep / str(n), [f"model.ch={str(ch).lower()}", f"loss.cal={str(cal).lower()}", f"seed={seed}"],
-                 "synthetic", ch, cal, seed, are)
+            _job(
+                sweep / str(n),
+                [f"model.ch={str(ch).lower()}", f"loss.cal={str(cal).lower()}", f"seed={seed}"],
+                "synthetic",
+                ch,
+                cal,
+                seed,
+                are,
+            )
             n += 1
     text, out = report([sweep])
     (row,) = rows(text, "Against the baseline of the same seed (change in %)")
@@ -177,12 +219,28 @@ def test_a_multirun_stopped_by_sigterm_lists_its_job_as_stopped(tmp_path):
     import time
 
     root = Path(__file__).resolve().parents[1]
-    proc = subprocess.Popen([sys.executable, str(root / "train.py"), "-m", "experiment=smoke", f"paths.log_dir={tmp_path}",
-                             "trainer.enable_progress_bar=false", "trainer.max_epochs=100", "model.ch=true,false"],
-                            cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            str(root / "train.py"),
+            "-m",
+            "experiment=smoke",
+            f"paths.log_dir={tmp_path}",
+            "trainer.enable_progress_bar=false",
+            "trainer.max_epochs=100",
+            "model.ch=true,false",
+        ],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.monotonic() + 600
-    while proc.poll() is None and time.monotonic() < deadline and not list(tmp_path.glob(
-            "train/multiruns/*/0/checkpoints/*.ckpt")):
+    while (
+        proc.poll() is None
+        and time.monotonic() < deadline
+        and not list(tmp_path.glob("train/multiruns/*/0/checkpoints/*.ckpt"))
+    ):
         time.sleep(0.2)
     proc.send_signal(signal.SIGTERM)
     _, stderr = proc.communicate(timeout=300)
@@ -191,7 +249,12 @@ def test_a_multirun_stopped_by_sigterm_lists_its_job_as_stopped(tmp_path):
     last = stderr.strip().splitlines()[-1]
     assert last.startswith("stopped: (job 0: ") and last.endswith("stopped by signal SIGTERM"), last
     assert (sweep / "0" / "stopped.txt").read_text().startswith("stopped by signal SIGTERM at ")
-    report = subprocess.run([sys.executable, "-m", "cmde.report", str(sweep), "--out", str(tmp_path / 'report')],
-                            capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    report = subprocess.run(
+        [sys.executable, "-m", "cmde.report", str(sweep), "--out", str(tmp_path / "report")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
     text = (tmp_path / "report" / "report.md").read_text()
     assert "1 stopped" in text and "**stopped**: stopped by signal SIGTERM" in text, report.stdout + report.stderr

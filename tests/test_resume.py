@@ -25,12 +25,26 @@ from cmde.errors import ConfigError
 from cmde.resume import ResumeCheckpoint, resume_from, validation_follows
 
 ROOT = Path(__file__).resolve().parents[1]
-TRAIN = ["experiment=smoke", "trainer.max_epochs=8", "seed=3", "callbacks.resume.every_n_train_steps=3",
-         "trainer.enable_progress_bar=false"]
-STEREO = ["data.prepare.benchmark.sequences=3", "data.prepare.benchmark.frames=4", "data.prepare.benchmark.width=96",
-          "data.prepare.benchmark.height=64", "stereo_data.augment.crop=[32,64]", "stereo_data.num_workers=0",
-          "trainer.max_steps=16", "trainer.val_check_interval=4",
-          "callbacks.resume.every_n_train_steps=3", "trainer.enable_progress_bar=false", "seed=1"]
+TRAIN = [
+    "experiment=smoke",
+    "trainer.max_epochs=8",
+    "seed=3",
+    "callbacks.resume.every_n_train_steps=3",
+    "trainer.enable_progress_bar=false",
+]
+STEREO = [
+    "data.prepare.benchmark.sequences=3",
+    "data.prepare.benchmark.frames=4",
+    "data.prepare.benchmark.width=96",
+    "data.prepare.benchmark.height=64",
+    "stereo_data.augment.crop=[32,64]",
+    "stereo_data.num_workers=0",
+    "trainer.max_steps=16",
+    "trainer.val_check_interval=4",
+    "callbacks.resume.every_n_train_steps=3",
+    "trainer.enable_progress_bar=false",
+    "seed=1",
+]
 
 
 def command(entry: list[str], args: list[str], run_dir: Path, log_dir: Path) -> list[str]:
@@ -73,8 +87,9 @@ def assert_same_run(a: Path, b: Path, metrics: list[str]) -> None:
     wb = torch.load(b / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
     assert wa["global_step"] == wb["global_step"]
     assert wa["state_dict"].keys() == wb["state_dict"].keys()
-    worst, key = max((float((wa["state_dict"][k].double() - wb["state_dict"][k].double()).abs().max()), k)
-                     for k in wa["state_dict"])
+    worst, key = max(
+        (float((wa["state_dict"][k].double() - wb["state_dict"][k].double()).abs().max()), k) for k in wa["state_dict"]
+    )
     assert worst <= 1e-6, f"{key}: {worst}"
     ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (a, b))
     for key in metrics:
@@ -94,8 +109,12 @@ def kill_and_resume(entry: list[str], args: list[str], tmp_path: Path, steps: li
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     run(command(entry, args, whole, tmp_path / "logs"), tmp_path)
     for i, step in enumerate(steps):
-        kill_at(command(entry, [*args, *(["ckpt_path=last"] if i else [])], killed, tmp_path / "logs"), tmp_path,
-                killed / "checkpoints" / "last.ckpt", step)
+        kill_at(
+            command(entry, [*args, *(["ckpt_path=last"] if i else [])], killed, tmp_path / "logs"),
+            tmp_path,
+            killed / "checkpoints" / "last.ckpt",
+            step,
+        )
     return whole, killed, run(command(entry, [*args, "ckpt_path=last"], killed, tmp_path / "logs"), tmp_path).stderr
 
 
@@ -112,10 +131,13 @@ def test_a_killed_training_run_resumes_exactly(tmp_path):
 def test_a_killed_lora_run_resumes_exactly(tmp_path):
     """LoRA adapters (and AdamW's state over trainable parameters only) resume as full weights do."""
     pytest.importorskip("peft")
-    whole, killed, _ = kill_and_resume([str(ROOT / "train.py")], [*TRAIN, "model.finetune=lora", "model.lora.rank=4"],
-                                       tmp_path, [3])
-    assert any(".lora_A." in k for k in torch.load(whole / "checkpoints" / "last.ckpt", map_location="cpu",
-                                                    weights_only=True)["state_dict"])
+    whole, killed, _ = kill_and_resume(
+        [str(ROOT / "train.py")], [*TRAIN, "model.finetune=lora", "model.lora.rank=4"], tmp_path, [3]
+    )
+    assert any(
+        ".lora_A." in k
+        for k in torch.load(whole / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)["state_dict"]
+    )
     assert_same_run(whole, killed, ["val:val/are", "test:test/are", "test:test/true/are"])
 
 
@@ -126,8 +148,9 @@ def test_a_killed_stereo_member_resumes_exactly(tmp_path, batch_size):
     epoch's last batch with no validation (6) and with one (12); with one batch an epoch (4 frames
     of 4) every step is an epoch's last (3, 12)."""
     steps = [6, 9, 12] if batch_size == 2 else [3, 12]
-    whole, killed, _ = kill_and_resume(["-m", "cmde.stereo.train"], [*STEREO, f"stereo_data.batch_size={batch_size}"],
-                                       tmp_path, steps)
+    whole, killed, _ = kill_and_resume(
+        ["-m", "cmde.stereo.train"], [*STEREO, f"stereo_data.batch_size={batch_size}"], tmp_path, steps
+    )
     assert_same_run(whole, killed, ["before:val/epe", "after:val/epe", "after:val/bad3"])
 
 
@@ -147,14 +170,24 @@ def test_a_finished_run_re_evaluates_its_best_checkpoint_on_a_larger_test_split(
     with the best-model folder pointed at the old run's, validates and tests the old best
     checkpoint (here, by ``mode=max``, not the last epoch's) on a benchmark with one more test
     sequence: the same validation metrics, other test metrics, no training step."""
-    args = ["experiment=smoke", "trainer.max_epochs=3", "seed=3", "model.ch=false", "callbacks.checkpoint.mode=max",
-            "trainer.enable_progress_bar=false"]
+    args = [
+        "experiment=smoke",
+        "trainer.max_epochs=3",
+        "seed=3",
+        "model.ch=false",
+        "callbacks.checkpoint.mode=max",
+        "trainer.enable_progress_bar=false",
+    ]
     first, again = tmp_path / "first", tmp_path / "again"
     run(command([str(ROOT / "train.py")], args, first, tmp_path / "logs"), tmp_path)
     before = json.loads((first / "metrics.json").read_text())
     assert Path(before["checkpoint"]).name != "epoch002.ckpt"  # the best is not the last weights
-    larger = ["data.prepare.benchmark.sequences=4", "data.prepare.benchmark.test_sequences=2",
-              f"ckpt_path={first}/checkpoints/last.ckpt", f"callbacks.checkpoint.dirpath={first}/checkpoints"]
+    larger = [
+        "data.prepare.benchmark.sequences=4",
+        "data.prepare.benchmark.test_sequences=2",
+        f"ckpt_path={first}/checkpoints/last.ckpt",
+        f"callbacks.checkpoint.dirpath={first}/checkpoints",
+    ]
     run(command([str(ROOT / "train.py")], [*args, *larger], again, tmp_path / "logs"), tmp_path)
     after = json.loads((again / "metrics.json").read_text())
     assert after["checkpoint"] == before["checkpoint"] and after["steps"] == before["steps"]
@@ -257,27 +290,45 @@ class _Recorder(L.Callback):
             self.validated[-1] = True
 
 
-@pytest.mark.parametrize("settings", [
-    {"val_check_interval": 3},  # 7 batches an epoch: mid-epoch checks, not at the epoch's end
-    {"val_check_interval": 0.5},
-    {"val_check_interval": 1.0, "check_val_every_n_epoch": 2},
-    {"val_check_interval": 5, "check_val_every_n_epoch": None},  # counted across epochs
-    {"val_check_interval": 1.0, "limit_train_batches": 4, "max_steps": 10},  # stops mid-epoch
-    {"val_check_interval": 2, "limit_val_batches": 0},  # no validation at all
-])
+@pytest.mark.parametrize(
+    "settings",
+    [
+        {"val_check_interval": 3},  # 7 batches an epoch: mid-epoch checks, not at the epoch's end
+        {"val_check_interval": 0.5},
+        {"val_check_interval": 1.0, "check_val_every_n_epoch": 2},
+        {"val_check_interval": 5, "check_val_every_n_epoch": None},  # counted across epochs
+        {"val_check_interval": 1.0, "limit_train_batches": 4, "max_steps": 10},  # stops mid-epoch
+        {"val_check_interval": 2, "limit_val_batches": 0},  # no validation at all
+    ],
+)
 def test_validation_follows_predicts_lightning_s_validation_at_every_batch(settings, tmp_path):
     recorder = _Recorder()
-    trainer = L.Trainer(max_epochs=3, accelerator="cpu", logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
-                        callbacks=[recorder], default_root_dir=tmp_path, **settings)
+    trainer = L.Trainer(
+        max_epochs=3,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        callbacks=[recorder],
+        default_root_dir=tmp_path,
+        **settings,
+    )
     trainer.fit(_Regression())
     assert len(recorder.predicted) >= 10 and recorder.predicted == recorder.validated
     assert any(recorder.validated) == (settings.get("limit_val_batches") != 0)
 
 
 def test_a_time_interval_for_validation_is_refused_before_training(tmp_path):
-    trainer = L.Trainer(max_epochs=1, accelerator="cpu", logger=False, enable_progress_bar=False,
-                        val_check_interval="00:00:00:01",
-                        callbacks=[ResumeCheckpoint(str(tmp_path))], default_root_dir=tmp_path)
+    trainer = L.Trainer(
+        max_epochs=1,
+        accelerator="cpu",
+        logger=False,
+        enable_progress_bar=False,
+        val_check_interval="00:00:00:01",
+        callbacks=[ResumeCheckpoint(str(tmp_path))],
+        default_root_dir=tmp_path,
+    )
     with pytest.raises(ConfigError, match="trainer.val_check_interval"):
         trainer.fit(_Regression())

@@ -66,7 +66,7 @@ def test_augmentation_draws_follow_the_item_not_the_worker():
     in_main = list(DataLoader(Seeded(Jittered()), batch_size=2, sampler=order, num_workers=0))
     in_workers = list(DataLoader(Seeded(Jittered()), batch_size=2, sampler=order, num_workers=2))
     for a, b in zip(in_main, in_workers, strict=True):
-        for x, y in zip(a, b):
+        for x, y in zip(a, b, strict=True):
             torch.testing.assert_close(x, y, rtol=0, atol=0)
     state = random.getstate(), torch.get_rng_state()
     Seeded(Jittered())[(0, 123)]
@@ -94,8 +94,10 @@ def test_loader_workers_yield_to_a_cpu_training_and_load_the_same_samples():
 
     trainer = L.Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False)
     own = os.nice(0)
-    for make in (lambda w: eval_loader(_Priority(), trainer, 2, w),
-                 lambda w: train_loader(_Priority(), trainer, 0, 2, w)):
+    for make in (
+        lambda w: eval_loader(_Priority(), trainer, 2, w),
+        lambda w: train_loader(_Priority(), trainer, 0, 2, w),
+    ):
         assert {int(x) for batch in make(1) for x in batch} == {19}  # the worker: lowest priority
         assert {int(x) for batch in make(0) for x in batch} == {own}  # in-process loading: untouched
     assert os.nice(0) == own

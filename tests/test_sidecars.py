@@ -11,10 +11,19 @@ from cmde import files
 
 
 def run_cli(tmp_path: Path) -> str:
-    cmd = [sys.executable, "-m", "cmde.sidecars", f"paths.cache_dir={tmp_path / 'cache'}",
-           f"paths.log_dir={tmp_path / 'logs'}",  # keep Hydra's run folder out of the checkout
-           "data.prepare.benchmark.sequences=2", "data.prepare.benchmark.frames=2", "data.prepare.benchmark.width=96",
-           "data.prepare.benchmark.height=80", "num_workers=0", "trainer.accelerator=cpu"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "cmde.sidecars",
+        f"paths.cache_dir={tmp_path / 'cache'}",
+        f"paths.log_dir={tmp_path / 'logs'}",  # keep Hydra's run folder out of the checkout
+        "data.prepare.benchmark.sequences=2",
+        "data.prepare.benchmark.frames=2",
+        "data.prepare.benchmark.width=96",
+        "data.prepare.benchmark.height=80",
+        "num_workers=0",
+        "trainer.accelerator=cpu",
+    ]
     proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     output = proc.stdout + proc.stderr
     assert proc.returncode == 0, output

@@ -36,8 +36,8 @@ pytestmark = pytest.mark.usefixtures("one_thread")  # see conftest.py
 
 def test_sequence_loss_weights_and_mask():
     gt = torch.tensor([[[1.0, 2.0, 0.0, 500.0]]])  # 0 and ≥ max_disparity are masked out
-    p1 = torch.tensor([[[1.0, 4.0, 9.0, 9.0]]])    # smooth-L1 on the valid pair: (0 + 1.5) / 2
-    p2 = torch.tensor([[[1.5, 2.0, 9.0, 9.0]]])    # (0.125 + 0) / 2
+    p1 = torch.tensor([[[1.0, 4.0, 9.0, 9.0]]])  # smooth-L1 on the valid pair: (0 + 1.5) / 2
+    p2 = torch.tensor([[[1.5, 2.0, 9.0, 9.0]]])  # (0.125 + 0) / 2
     expected = 0.9 * 0.75 + 1.0 * 0.0625
     assert sequence_loss([p1, p2], gt, max_disparity=400, gamma=0.9).item() == pytest.approx(expected)
     assert sequence_loss([p1], torch.zeros_like(gt)).item() == 0.0
@@ -56,7 +56,8 @@ def test_augmentation_is_stereo_safe():
     row = out["disparity"][0, 0]
     assert (row[1:] >= row[:-1]).all() and row.max() <= 59 * 1.5 + 1e-4 and row.min() >= 0
     flipped = StereoAugment(crop=(40, 60), scale=(1.0, 1.0), jitter=0.0, vflip_p=1.0)(
-        {"left": left, "right": right, "disparity": disp + torch.arange(40.0)[:, None]})
+        {"left": left, "right": right, "disparity": disp + torch.arange(40.0)[:, None]}
+    )
     assert torch.allclose(flipped["left"], left.flip(-2), atol=1e-6)
     assert torch.allclose(flipped["right"], right.flip(-2), atol=1e-6)
     assert torch.equal(flipped["disparity"], (disp + torch.arange(40.0)[:, None]).flip(-2))
@@ -64,8 +65,10 @@ def test_augmentation_is_stereo_safe():
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    return generate(tmp_path_factory.mktemp("stereo") / "bench",
-                    SynthConfig(sequences=3, frames=3, width=96, height=64, seed=1, max_instruments=1))
+    return generate(
+        tmp_path_factory.mktemp("stereo") / "bench",
+        SynthConfig(sequences=3, frames=3, width=96, height=64, seed=1, max_instruments=1),
+    )
 
 
 def test_fine_tuning_from_scratch_lowers_loss_and_epe(tiny):
@@ -101,9 +104,14 @@ def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     return proc
 
 
-TINY_DATA = ["data.prepare.benchmark.sequences=3", "data.prepare.benchmark.frames=2", "data.prepare.benchmark.width=96",
-             "data.prepare.benchmark.height=64", "data.root=${paths.cache_dir}/tiny",
-             "data.sidecar_root=${paths.cache_dir}/sidecars/tiny"]
+TINY_DATA = [
+    "data.prepare.benchmark.sequences=3",
+    "data.prepare.benchmark.frames=2",
+    "data.prepare.benchmark.width=96",
+    "data.prepare.benchmark.height=64",
+    "data.root=${paths.cache_dir}/tiny",
+    "data.sidecar_root=${paths.cache_dir}/sidecars/tiny",
+]
 
 
 def official_training_checkpoint(path: Path) -> Path:
@@ -130,10 +138,24 @@ def members(tmp_path_factory):
     real CLI (a Hydra multirun)."""
     tmp = tmp_path_factory.mktemp("members")
     start = official_training_checkpoint(tmp / "gmstereo-scale1.pth")
-    _run(["-m", "cmde.stereo.train", "-m", "seed=0,1", f"paths.log_dir={tmp}", *TINY_DATA, "stereo_data.num_workers=0",
-          f"member.checkpoint={start}",
-          "stereo_data.batch_size=2", "stereo_data.augment.crop=[48,64]", "trainer.max_steps=4",
-          "trainer.val_check_interval=2", "trainer.enable_progress_bar=false"], tmp)
+    _run(
+        [
+            "-m",
+            "cmde.stereo.train",
+            "-m",
+            "seed=0,1",
+            f"paths.log_dir={tmp}",
+            *TINY_DATA,
+            "stereo_data.num_workers=0",
+            f"member.checkpoint={start}",
+            "stereo_data.batch_size=2",
+            "stereo_data.augment.crop=[48,64]",
+            "trainer.max_steps=4",
+            "trainer.val_check_interval=2",
+            "trainer.enable_progress_bar=false",
+        ],
+        tmp,
+    )
     runs = sorted(tmp.glob("train_stereo/multiruns/*/*/metrics.json"))
     return tmp, [json.loads(p.read_text()) for p in runs]
 
@@ -156,9 +178,17 @@ def test_members_per_seed_leave_loadable_checkpoints(members):
 def test_unimatch_ensemble_sidecars_one_process_and_ddp(members):
     tmp, runs = members
     checkpoints = "[" + ",".join(r["member"] for r in runs) + "]"
-    common = ["-m", "cmde.sidecars", f"paths.log_dir={tmp}", *TINY_DATA, "ensemble=unimatch",
-              f"ensemble.checkpoints={checkpoints}", "ensemble.config=scale1", "num_workers=0",
-              "trainer.accelerator=cpu"]
+    common = [
+        "-m",
+        "cmde.sidecars",
+        f"paths.log_dir={tmp}",
+        *TINY_DATA,
+        "ensemble=unimatch",
+        f"ensemble.checkpoints={checkpoints}",
+        "ensemble.config=scale1",
+        "num_workers=0",
+        "trainer.accelerator=cpu",
+    ]
     one = tmp / "cache" / "sidecars" / "one"
     two = tmp / "cache" / "sidecars" / "two"
     _run([*common, f"data.sidecar_root={one}"], tmp)
@@ -178,8 +208,9 @@ def test_unimatch_ensemble_sidecars_one_process_and_ddp(members):
     left = image_tensor(files.read_image(frame))[None]
     right = image_tensor(files.read_image(frame.parent.parent / "right" / frame.name))[None]
     d = torch.stack([load_unimatch(r["member"], "scale1").predict_disparity(left, right)[0, 0] for r in runs])
-    side = files.read_sidecar(files.sidecar_path(one, frame.relative_to(tmp / "cache" / "tiny")),
-                              manifest["disparity_scale"])
+    side = files.read_sidecar(
+        files.sidecar_path(one, frame.relative_to(tmp / "cache" / "tiny")), manifest["disparity_scale"]
+    )
     # (up to the format's precision and float round-off between this process and the CLI's threads)
     np.testing.assert_allclose(side["disparity_mean"], d.mean(0).numpy(), atol=0.5 / manifest["disparity_scale"] + 1e-3)
     var = ((d - d.mean(0)) ** 2).mean(0).numpy()
@@ -199,9 +230,21 @@ def test_unimatch_ensemble_sidecars_one_process_and_ddp(members):
 def test_mixed_ensemble_of_gmstereo_and_sgbm_through_the_cli(members):
     tmp, runs = members
     root = tmp / "cache" / "sidecars" / "mixed"
-    _run(["-m", "cmde.sidecars", f"paths.log_dir={tmp}", *TINY_DATA, "ensemble=mixed",
-          f"ensemble.checkpoints=[{','.join(r['member'] for r in runs)}]", "ensemble.config=scale1", "num_workers=0",
-          "trainer.accelerator=cpu", f"data.sidecar_root={root}"], tmp)
+    _run(
+        [
+            "-m",
+            "cmde.sidecars",
+            f"paths.log_dir={tmp}",
+            *TINY_DATA,
+            "ensemble=mixed",
+            f"ensemble.checkpoints=[{','.join(r['member'] for r in runs)}]",
+            "ensemble.config=scale1",
+            "num_workers=0",
+            "trainer.accelerator=cpu",
+            f"data.sidecar_root={root}",
+        ],
+        tmp,
+    )
     manifest = files.read_manifest(root)
     assert [m["type"] for m in manifest["members"]] == ["unimatch", "unimatch", "sgbm", "sgbm"]
     assert manifest["K"] == 4 and manifest["combine"]["min_members"] == 2
@@ -209,13 +252,22 @@ def test_mixed_ensemble_of_gmstereo_and_sgbm_through_the_cli(members):
     frame = sorted((tmp / "cache" / "tiny").glob("seq_000/left/*.png"))[0]
     images = [files.read_image(f) for f in (frame, frame.parent.parent / "right" / frame.name)]
     left, right = (image_tensor(im)[None] for im in images)
-    ensemble = instantiate(compose("sidecars", ["ensemble=mixed", "ensemble.config=scale1",
-                                                  f"ensemble.checkpoints=[{','.join(r['member'] for r in runs)}]"]).ensemble)
+    ensemble = instantiate(
+        compose(
+            "sidecars",
+            [
+                "ensemble=mixed",
+                "ensemble.config=scale1",
+                f"ensemble.checkpoints=[{','.join(r['member'] for r in runs)}]",
+            ],
+        ).ensemble
+    )
     with torch.inference_mode():
         disparities = ensemble.member_disparities(left, right)[:, 0]
     mean, var, count = (t.numpy() for t in combine(disparities, manifest["combine"]["min_members"]))
-    side = files.read_sidecar(files.sidecar_path(root, frame.relative_to(tmp / "cache" / "tiny")),
-                              manifest["disparity_scale"])
+    side = files.read_sidecar(
+        files.sidecar_path(root, frame.relative_to(tmp / "cache" / "tiny")), manifest["disparity_scale"]
+    )
     np.testing.assert_allclose(side["disparity_mean"], mean, atol=0.5 / manifest["disparity_scale"] + 1e-3)
     np.testing.assert_allclose(side["disparity_var"], var, rtol=2e-4, atol=3e-3)
     # GMStereo always answers, so every pixel has a label and at least the two GMStereo answers;

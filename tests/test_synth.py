@@ -73,8 +73,15 @@ def run_python(args: list[str], cwd: Path, timeout: float) -> subprocess.Complet
     """Run ``python args`` in its own process group; on a timeout kill that group (so render
     workers it forked cannot outlive it) and fail instead of hanging the suite."""
     env = {k: v for k, v in os.environ.items() if k != "CMDE_CONFIG_DIR"}
-    proc = subprocess.Popen([sys.executable, *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, *args],
+        cwd=cwd,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -87,8 +94,9 @@ def run_python(args: list[str], cwd: Path, timeout: float) -> subprocess.Complet
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory) -> tuple[Path, SynthConfig]:
     """A small generated benchmark in which every artifact is on in about half the frames."""
-    cfg = SynthConfig(sequences=2, frames=16, width=160, height=128, seed=0,
-                      artifacts={name: 0.5 for name in ARTIFACTS})
+    cfg = SynthConfig(
+        sequences=2, frames=16, width=160, height=128, seed=0, artifacts={name: 0.5 for name in ARTIFACTS}
+    )
     root = generate(tmp_path_factory.mktemp("bench") / "synthetic", cfg, workers=1)
     return root, cfg
 
@@ -103,14 +111,14 @@ def test_right_view_warps_onto_left_with_true_disparity(seed: int) -> None:
     assert frame.left.shape == frame.right.shape == (256, 320, 3) and frame.left.dtype == np.uint8
     assert not (frame.mask & np.uint8(0x7F)).any(), "artifacts were forced off, yet a mask bit is set"
     u_right, rows, valid = correspondence(frame, seq.camera)
-    warped = cv2.remap(frame.right.astype(np.float32), u_right, rows, cv2.INTER_CUBIC,
-                       borderMode=cv2.BORDER_REPLICATE)
+    warped = cv2.remap(frame.right.astype(np.float32), u_right, rows, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
     assert valid.mean() > 0.6, f"only {valid.mean():.0%} of the left pixels are non-occluded"
     mae = float(np.abs(warped - frame.left.astype(np.float32)).mean(axis=-1)[valid].mean())
     assert mae <= 2.0, f"seed {seed}: warp MAE {mae:.2f}/255 on non-occluded pixels"
     # the check has teeth: a disparity off by one pixel is clearly worse
-    shifted = cv2.remap(frame.right.astype(np.float32), u_right + 1.0, rows, cv2.INTER_CUBIC,
-                        borderMode=cv2.BORDER_REPLICATE)
+    shifted = cv2.remap(
+        frame.right.astype(np.float32), u_right + 1.0, rows, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE
+    )
     mae_shifted = float(np.abs(shifted - frame.left.astype(np.float32)).mean(axis=-1)[valid].mean())
     assert mae_shifted > 1.5 * mae
 
@@ -129,8 +137,9 @@ def test_right_view_is_a_render_with_correct_disoccluded_tissue(supersample: int
         assert tool_right.any() and tool_left.any()
         # With one ray per pixel the instrument bit is exactly where instrument colour is; with
         # supersampling the anti-aliased rim (≤ 1 px) mixes in instrument colour as well.
-        near_tool = tool_right if supersample == 1 else cv2.dilate(
-            tool_right.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        near_tool = (
+            tool_right if supersample == 1 else cv2.dilate(tool_right.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        )
         keep = ~near_tool
         differs = (with_tools.right != without.right).any(axis=-1)
         assert not (differs & keep).any(), f"seed {seed}: {int((differs & keep).sum())} tissue pixels differ"
@@ -181,7 +190,8 @@ def test_keypoints_triangulate_to_their_3d_positions(bench) -> None:
         assert len(keypoints["frames"]) == cfg.frames
         for name, kp in keypoints["frames"].items():
             assert len(kp["left"]) == len(kp["right"]) == len(kp["xyz_mm"]) == len(keypoints["names"])
-            both = [i for i, (a, b) in enumerate(zip(kp["left"], kp["right"])) if a is not None and b is not None]
+            pairs = enumerate(zip(kp["left"], kp["right"], strict=True))
+            both = [i for i, (a, b) in pairs if a is not None and b is not None]
             if not both:
                 continue
             left = np.array([kp["left"][i] for i in both])
@@ -243,11 +253,21 @@ def test_parallel_generation_after_opencv_use_matches_serial(tmp_path: Path) -> 
 # --------------------------------------------------------------------------- artifact statistics
 
 
-@pytest.mark.parametrize("probabilities", [
-    None,  # the defaults
-    {"specular": 0.9, "smoke": 0.05, "motion_blur": 0.3, "defocus": 0.6, "smudge": 0.0,
-     "exposure": 1.0, "noise": 0.5},
-])
+@pytest.mark.parametrize(
+    "probabilities",
+    [
+        None,  # the defaults
+        {
+            "specular": 0.9,
+            "smoke": 0.05,
+            "motion_blur": 0.3,
+            "defocus": 0.6,
+            "smudge": 0.0,
+            "exposure": 1.0,
+            "noise": 0.5,
+        },
+    ],
+)
 def test_artifacts_are_drawn_at_their_probabilities(probabilities) -> None:
     n = 400
     counts = dict.fromkeys(ARTIFACTS, 0)
@@ -292,7 +312,9 @@ def test_written_flags_match_written_masks(bench) -> None:
                 elif artifact == "exposure" and not any(m.any() for m in in_view):
                     # the exposure mask holds the *clipped* pixels: under-exposure by 0.12–0.25
                     # rarely pushes any pixel to black, so an empty mask is fine there, and only there
-                    assert params["exposure"] < 1.0, f"{where}: over-exposed ×{params['exposure']:.2f} but nothing clipped"
+                    assert params["exposure"] < 1.0, (
+                        f"{where}: over-exposed ×{params['exposure']:.2f} but nothing clipped"
+                    )
                 else:
                     assert any(m.any() for m in in_view), f"{where}: {artifact} on but its mask is empty"
             if "smudge_view" in params:
@@ -363,8 +385,9 @@ def test_smoke_transmittance_is_in_0_1_and_leaves_the_tissue_depth_alone() -> No
     # the tissue's texture fades behind dense smoke: its local contrast (Laplacian) drops there
     dense = t_left < 0.3
     assert dense.sum() > 50
-    contrast = [np.abs(cv2.Laplacian(f.left.astype(np.float32).mean(-1), cv2.CV_32F))[dense].mean()
-                for f in (clean, smoky)]
+    contrast = [
+        np.abs(cv2.Laplacian(f.left.astype(np.float32).mean(-1), cv2.CV_32F))[dense].mean() for f in (clean, smoky)
+    ]
     assert contrast[1] < 0.5 * contrast[0], contrast
 
 
@@ -416,8 +439,10 @@ def test_exposure_mask_holds_the_newly_clipped_pixels() -> None:
             was_clipped = ((before == 255) | (before == 0)).any(-1)
             m = bit(mask, "exposure")
             missed = clipped & ~was_clipped & ~m
-            assert not missed.any(), (f"frame {t} {view} ({kind}-exposed ×{factor:.2f}): {int(missed.sum())} newly "
-                                      f"clipped pixels outside the exposure mask (brightest channel {np.unique(image[missed].max(-1))[:8]})")
+            assert not missed.any(), (
+                f"frame {t} {view} ({kind}-exposed ×{factor:.2f}): {int(missed.sum())} newly "
+                f"clipped pixels outside the exposure mask (brightest channel {np.unique(image[missed].max(-1))[:8]})"
+            )
             # and the mask marks nothing but saturated or crushed pixels (brightest channel < 8/255)
             peak = image.max(-1)
             assert ((peak == 255) | (peak < 8))[m].all()
@@ -469,8 +494,9 @@ def test_sgbm_fails_where_the_artifacts_are() -> None:
 def _cli(out: Path, *overrides: str, cwd: Path) -> subprocess.CompletedProcess:
     # run outside the repository: the entry point must find conf/ by itself; Hydra's own run
     # folder goes to tmp too, not into the repository's logs/
-    return run_python(["-m", "cmde.synth", f"out={out}", *overrides, f"hydra.run.dir={cwd / 'hydra'}"],
-                      cwd=cwd, timeout=120)
+    return run_python(
+        ["-m", "cmde.synth", f"out={out}", *overrides, f"hydra.run.dir={cwd / 'hydra'}"], cwd=cwd, timeout=120
+    )
 
 
 def _stamps(root: Path) -> dict[str, int]:
@@ -568,13 +594,16 @@ def test_config_without_instruments_is_rejected_or_works(tmp_path: Path) -> None
     assert files.read_json(root / "seq_000" / "keypoints.json")["frames"]["000000"]["xyz_mm"] == []
 
 
-@pytest.mark.parametrize(("counts", "expected"), [
-    ((4, 1, 1), ([0, 1], [2], [3])),
-    ((8, 1, 5), ([0, 1], [2], [3, 4, 5, 6, 7])),  # the default: more test sequences, same train and val
-    ((3, 1, 5), ([0], [1], [2])),  # too few: one trains, validation before test
-    ((2, 1, 5), ([0], [1], [1])),  # an empty test split reads the validation split
-    ((1, 1, 1), ([0], [0], [0])),
-])
+@pytest.mark.parametrize(
+    ("counts", "expected"),
+    [
+        ((4, 1, 1), ([0, 1], [2], [3])),
+        ((8, 1, 5), ([0, 1], [2], [3, 4, 5, 6, 7])),  # the default: more test sequences, same train and val
+        ((3, 1, 5), ([0], [1], [2])),  # too few: one trains, validation before test
+        ((2, 1, 5), ([0], [1], [1])),  # an empty test split reads the validation split
+        ((1, 1, 1), ([0], [0], [0])),
+    ],
+)
 def test_splits_count_from_the_end_and_fill_validation_first(counts, expected) -> None:
     sequences, val, test = counts
     splits = SynthConfig(sequences=sequences, val_sequences=val, test_sequences=test).splits()

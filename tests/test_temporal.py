@@ -9,8 +9,13 @@ import pytest
 import torch
 
 from cmde import files
-from cmde.metrics.temporal import (ConfidenceTemporalChange, TemporalAlignmentError, confidence_change,
-                                   correspondences, temporal_alignment_error)
+from cmde.metrics.temporal import (
+    ConfidenceTemporalChange,
+    TemporalAlignmentError,
+    confidence_change,
+    correspondences,
+    temporal_alignment_error,
+)
 from cmde.synth import ARTIFACT_BITS, SynthConfig, generate, tissue_motions
 from cmde.video import FlowEstimator, Stabiliser, flicker
 
@@ -34,8 +39,9 @@ def everywhere(n: int) -> torch.Tensor:
 def test_a_static_scene_and_a_constant_prediction_give_zero():
     z = ramp()
     assert float(temporal_alignment_error(2.0 * z, z, K, still(3), everywhere(3))) == pytest.approx(0, abs=1e-9)
-    assert float(confidence_change(torch.full((3, H, W), 0.4, dtype=torch.float64), z, K, still(3),
-                                   everywhere(3))) == 0.0
+    assert (
+        float(confidence_change(torch.full((3, H, W), 0.4, dtype=torch.float64), z, K, still(3), everywhere(3))) == 0.0
+    )
 
 
 def test_a_scale_jump_gives_the_hand_computed_value():
@@ -71,7 +77,8 @@ def test_metric_classes_average_sequences():
     tae.update(z, z, K, still(2), everywhere(2))
     tae.update(torch.stack([z[0], 1.5 * z[1]]), z, K, still(2), everywhere(2))
     assert float(tae.compute()) == pytest.approx(
-        float(temporal_alignment_error(torch.stack([z[0], 1.5 * z[1]]), z, K, still(2), everywhere(2))) / 2)
+        float(temporal_alignment_error(torch.stack([z[0], 1.5 * z[1]]), z, K, still(2), everywhere(2))) / 2
+    )
     confidence = torch.stack([torch.full((H, W), 0.2), torch.full((H, W), 0.5)]).double()
     change.update(confidence, z, K, still(2), everywhere(2))
     assert float(change.compute()) == pytest.approx(0.3)
@@ -79,8 +86,10 @@ def test_metric_classes_average_sequences():
 
 @pytest.fixture(scope="module")
 def benchmark(tmp_path_factory):
-    return generate(tmp_path_factory.mktemp("bench") / "b",
-                    SynthConfig(sequences=1, frames=4, width=96, height=80, seed=0, val_sequences=0, test_sequences=1))
+    return generate(
+        tmp_path_factory.mktemp("bench") / "b",
+        SynthConfig(sequences=1, frames=4, width=96, height=80, seed=0, val_sequences=0, test_sequences=1),
+    )
 
 
 def test_correspondences_follow_the_generators_geometry(benchmark):
@@ -91,17 +100,22 @@ def test_correspondences_follow_the_generators_geometry(benchmark):
     motions = torch.from_numpy(tissue_motions(benchmark, "seq_000"))
     cal = files.read_camera(seq / "calibration.yaml")
     k = torch.tensor([[cal["fx"], 0, cal["cx"]], [0, cal["fy"], cal["cy"]], [0, 0, 1]], dtype=torch.float64)
-    assert motions.shape == (3, 4, 4) and torch.equal(motions[:, :3, :3], torch.eye(3, dtype=torch.float64).expand(3, 3, 3))
+    assert motions.shape == (3, 4, 4) and torch.equal(
+        motions[:, :3, :3], torch.eye(3, dtype=torch.float64).expand(3, 3, 3)
+    )
     import cv2
 
     for t in range(3):
         z0, z1 = (files.read_depth(seq / "gt_depth" / f"{i:06d}.tiff") for i in (t, t + 1))
-        tissue0, tissue1 = ((files.read_mask(seq / "masks" / "left" / f"{i:06d}.png") & ARTIFACT_BITS["instrument"]) == 0
-                            for i in (t, t + 1))
+        tissue0, tissue1 = (
+            (files.read_mask(seq / "masks" / "left" / f"{i:06d}.png") & ARTIFACT_BITS["instrument"]) == 0
+            for i in (t, t + 1)
+        )
         errors = []
         for motion in (motions[t], torch.eye(4, dtype=torch.float64)):
-            _, rows, cols, z = correspondences(torch.from_numpy(z0).double(), k, motion,
-                                               torch.from_numpy(tissue0 & (z0 > 0)), rounded=False)
+            _, rows, cols, z = correspondences(
+                torch.from_numpy(z0).double(), k, motion, torch.from_numpy(tissue0 & (z0 > 0)), rounded=False
+            )
             rows, cols = rows.numpy().astype(np.float32)[None], cols.numpy().astype(np.float32)[None]
             there = cv2.remap(z1, cols, rows, cv2.INTER_LINEAR)[0]
             inside = cv2.remap((tissue1 & (z1 > 0)).astype(np.float32), cols, rows, cv2.INTER_LINEAR)[0] == 1
@@ -133,14 +147,14 @@ def test_flicker_of_a_still_video_is_zero_and_of_a_followed_shift_near_zero():
 
 def test_the_stabiliser_is_causal_and_passes_the_first_frame_through():
     big = textured()
-    rgb = [big[20:116, 20 + s:148 + s] for s in (0, 1, 2, 3)]
+    rgb = [big[20:116, 20 + s : 148 + s] for s in (0, 1, 2, 3)]
     rng = np.random.default_rng(1)
     depth = [40 + 5 * rng.random((96, 128)).astype(np.float32) for _ in rgb]
     confidence = [rng.random((96, 128)).astype(np.float32) for _ in rgb]
 
     def run(frames, depths, confidences):
         stabiliser = Stabiliser()
-        return [stabiliser(f, d, c)[:2] for f, d, c in zip(frames, depths, confidences)]
+        return [stabiliser(f, d, c)[:2] for f, d, c in zip(frames, depths, confidences, strict=True)]
 
     out = run(rgb, depth, confidence)
     np.testing.assert_array_equal(out[0][0], depth[0])
@@ -170,11 +184,14 @@ def test_a_frame_the_flow_cannot_follow_does_not_shift_the_scale():
     """A flash (an unrelated frame) with a wrong prediction: it restarts the state, and the frames
     after it keep the sequence's scale."""
     big = textured()
-    frames = [big[20:116, 20 + s:148 + s] for s in range(3)] + [textured(seed=5)[:96, :128]] + \
-        [big[20:116, 23 + s:151 + s] for s in range(3)]
+    frames = (
+        [big[20:116, 20 + s : 148 + s] for s in range(3)]
+        + [textured(seed=5)[:96, :128]]
+        + [big[20:116, 23 + s : 151 + s] for s in range(3)]
+    )
     depth = [np.full((96, 128), 50.0, np.float32) for _ in frames]
     depth[3] = np.full((96, 128), 80.0, np.float32)
     stabiliser = Stabiliser(memory=0.9)
-    out = [stabiliser(f, d, None)[0] for f, d in zip(frames, depth)]
+    out = [stabiliser(f, d, None)[0] for f, d in zip(frames, depth, strict=True)]
     for t in (4, 5, 6):
         assert abs(float(np.median(out[t])) - 50.0) < 0.5, t

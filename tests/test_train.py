@@ -14,13 +14,33 @@ import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = Path(__file__).resolve().parents[1]
-SCALARS = {"train/loss", "train/silog", "train/gradient", "train/smoothness", "val/loss", "val/are", "val/delta1",
-           "val/true/are", "val/true/delta1", "val/kp_mae", "val/kp_acc2mm", "test/are", "test/true/are"}
+SCALARS = {
+    "train/loss",
+    "train/silog",
+    "train/gradient",
+    "train/smoothness",
+    "val/loss",
+    "val/are",
+    "val/delta1",
+    "val/true/are",
+    "val/true/delta1",
+    "val/kp_mae",
+    "val/kp_acc2mm",
+    "test/are",
+    "test/true/are",
+}
 
 
 def run_train(tmp: Path, *overrides: str, multirun: bool = False) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, str(ROOT / "train.py"), *(["-m"] if multirun else []), "experiment=smoke",
-           f"paths.log_dir={tmp}", "trainer.enable_progress_bar=false", *overrides]
+    cmd = [
+        sys.executable,
+        str(ROOT / "train.py"),
+        *(["-m"] if multirun else []),
+        "experiment=smoke",
+        f"paths.log_dir={tmp}",
+        "trainer.enable_progress_bar=false",
+        *overrides,
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc
@@ -59,7 +79,8 @@ def test_smoke_run_writes_metrics_and_tensorboard(tmp_path):
     assert metrics["test"]["test/tae"] > 0
     # the last weights are tested too (depth metrics only), beside the best checkpoint
     assert {"test_last/are", "test_last/true/are", "test_last/true/clean/are", "test_last/kp_mae"} <= set(
-        metrics["test_last"])
+        metrics["test_last"]
+    )
     assert not any("/ch/" in k or "/ensemble/" in k for k in metrics["test_last"])
     assert metrics["overrides"][0] == "experiment=smoke"
     assert Path(metrics["checkpoint"]).is_file()

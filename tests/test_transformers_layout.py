@@ -23,8 +23,11 @@ from cmde.models import transformers_layout as hf
 transformers = pytest.importorskip("transformers")  # the dev extra installs it
 
 SIZES = [(126, 168), (182, 140)]  # two patch grids, neither the stored 37 × 37: the position rule is exercised
-WIDTHS = {"vits": (384, 12, 6, [48, 96, 192, 384], 64), "vitb": (768, 12, 12, [96, 192, 384, 768], 128),
-          "vitl": (1024, 24, 16, [256, 512, 1024, 1024], 256)}
+WIDTHS = {
+    "vits": (384, 12, 6, [48, 96, 192, 384], 64),
+    "vitb": (768, 12, 12, [96, 192, 384, 768], 128),
+    "vitl": (1024, 24, 16, [256, 512, 1024, 1024], 256),
+}
 V2_STAGES = {"vits": [3, 6, 9, 12], "vitb": [3, 6, 9, 12], "vitl": [5, 12, 18, 24]}
 
 
@@ -33,12 +36,24 @@ def hub_config(encoder: str, version: int, output: str):
     and the metric V2 variants), written from the documented sizes."""
     hidden, layers, heads, neck, fusion = WIDTHS[encoder]
     stages = list(range(layers - 3, layers + 1)) if version == 1 else V2_STAGES[encoder]
-    backbone = transformers.Dinov2Config(image_size=518, patch_size=14, hidden_size=hidden, num_hidden_layers=layers,
-                                         num_attention_heads=heads, out_indices=stages, reshape_hidden_states=False,
-                                         apply_layernorm=True)
-    return transformers.DepthAnythingConfig(backbone_config=backbone, reassemble_hidden_size=hidden,
-                                            neck_hidden_sizes=neck, fusion_hidden_size=fusion,
-                                            depth_estimation_type=output, max_depth=20 if output == "metric" else 1)
+    backbone = transformers.Dinov2Config(
+        image_size=518,
+        patch_size=14,
+        hidden_size=hidden,
+        num_hidden_layers=layers,
+        num_attention_heads=heads,
+        out_indices=stages,
+        reshape_hidden_states=False,
+        apply_layernorm=True,
+    )
+    return transformers.DepthAnythingConfig(
+        backbone_config=backbone,
+        reassemble_hidden_size=hidden,
+        neck_hidden_sizes=neck,
+        fusion_hidden_size=fusion,
+        depth_estimation_type=output,
+        max_depth=20 if output == "metric" else 1,
+    )
 
 
 def saved_model(folder: Path, encoder: str, version: int, output: str, seed: int = 0):
@@ -60,8 +75,11 @@ def saved_model(folder: Path, encoder: str, version: int, output: str, seed: int
 @pytest.fixture(scope="module")
 def hub_models(tmp_path_factory) -> dict[tuple[int, str], tuple[Path, object]]:
     root = tmp_path_factory.mktemp("hub")
-    return {(v, o): (root / f"v{v}-{o}", saved_model(root / f"v{v}-{o}", "vits", v, o, seed=v))
-            for v in (1, 2) for o in ("relative", "metric")}
+    return {
+        (v, o): (root / f"v{v}-{o}", saved_model(root / f"v{v}-{o}", "vits", v, o, seed=v))
+        for v in (1, 2)
+        for o in ("relative", "metric")
+    }
 
 
 @pytest.mark.parametrize("output", ["relative", "metric"])
@@ -103,8 +121,9 @@ def test_lone_safetensors_file_takes_version_from_the_caller(hub_models, tmp_pat
     model = load_depth_anything(lone, version=2).eval()
     x = torch.randn(1, 3, *SIZES[1], generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
-        assert torch.allclose(model(x, normalized=True)["depth"][:, 0], reference(pixel_values=x).predicted_depth,
-                              atol=1e-6)
+        assert torch.allclose(
+            model(x, normalized=True)["depth"][:, 0], reference(pixel_values=x).predicted_depth, atol=1e-6
+        )
     with pytest.raises(DataError, match=r"is Depth Anything V2 .*config.json says so.*version=1"):
         load_depth_anything(folder, version=1)
 
@@ -159,8 +178,11 @@ def test_config_names_the_unsupported_key(tmp_path):
     assert hf.read_config(path, "vitl") == hf.Declared(2, "metric", 20_000.0, "transformers")
     config["backbone_config"]["out_indices"] = [1, 2, 3, 4]
     path.write_text(json.dumps(config))
-    with pytest.raises(DataError, match=r"out_indices \[1, 2, 3, 4\] are neither .*V1's \[21, 22, 23, 24\] nor "
-                                        r"V2's \[5, 12, 18, 24\]"):
+    with pytest.raises(
+        DataError,
+        match=r"out_indices \[1, 2, 3, 4\] are neither .*V1's \[21, 22, 23, 24\] nor "
+        r"V2's \[5, 12, 18, 24\]",
+    ):
         hf.read_config(path, "vitl")
     path.write_text(json.dumps({"model_type": "dpt"}))
     with pytest.raises(DataError, match="model_type 'dpt', expected 'depth_anything'"):
@@ -180,15 +202,19 @@ def test_hub_name_from_an_offline_cache(hub_models, tmp_path):
     pytest.importorskip("huggingface_hub")
     folder, reference = hub_models[2, "metric"]
     _populate_cache(tmp_path / "cache", "depth-anything/Depth-Anything-V2-Small-hf", folder)
-    script = ("from cmde.models import load_depth_anything\n"
-              "m = load_depth_anything('hf://depth-anything/Depth-Anything-V2-Small-hf')\n"
-              "print(m.encoder_name, m.version, m.output, m.max_depth)\n"
-              "load_depth_anything('hf://depth-anything/not-cached')\n")
+    script = (
+        "from cmde.models import load_depth_anything\n"
+        "m = load_depth_anything('hf://depth-anything/Depth-Anything-V2-Small-hf')\n"
+        "print(m.encoder_name, m.version, m.output, m.max_depth)\n"
+        "load_depth_anything('hf://depth-anything/not-cached')\n"
+    )
     env = {**os.environ, "HF_HUB_CACHE": str(tmp_path / "cache"), "HF_HUB_OFFLINE": "1"}
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
     assert proc.stdout.split() == ["vits", "2", "metric", "20000.0"], proc.stderr[-2000:]
-    assert "'hf://depth-anything/not-cached': cannot get it from the Hugging Face hub (HF_HUB_OFFLINE is set" \
+    assert (
+        "'hf://depth-anything/not-cached': cannot get it from the Hugging Face hub (HF_HUB_OFFLINE is set"
         in proc.stderr
+    )
 
 
 @pytest.mark.slow

@@ -109,8 +109,13 @@ def test_round_trip_wrapped_and_bare(loaded, tmp_path):
     left, right = pair(64, 96)
     expected = model.predict_disparity(left, right)
     state = model.state_dict()
-    training = {"model": state, "optimizer": torch.optim.AdamW(model.parameters()).state_dict(),
-                "step": 10, "epoch": 1, "seed": 7}
+    training = {
+        "model": state,
+        "optimizer": torch.optim.AdamW(model.parameters()).state_dict(),
+        "step": 10,
+        "epoch": 1,
+        "seed": 7,
+    }
     for i, obj in enumerate([training, state]):
         path = tmp_path / f"ckpt{i}.pth"
         torch.save(obj, path)
@@ -129,15 +134,27 @@ def test_renamed_key_and_wrong_shape_are_named(tmp_path):
         load_unimatch(path, config="scale2")
     message = str(err.value)
     assert isinstance(err.value, ValueError)
-    for part in (str(path), "scale2", "missing", "backbone.conv2.weight", "unexpected", "backbone.conv9.weight",
-                 "feature_flow_attn.q_proj.bias", "(7,)", "(128,)"):
+    for part in (
+        str(path),
+        "scale2",
+        "missing",
+        "backbone.conv2.weight",
+        "unexpected",
+        "backbone.conv9.weight",
+        "feature_flow_attn.q_proj.bias",
+        "(7,)",
+        "(128,)",
+    ):
         assert part in message, part
 
 
 def test_checkpoint_of_another_config_is_refused(tmp_path):
     path = tmp_path / "scale1.pth"
     torch.save({"model": official_state_dict("scale1")}, path)
-    with pytest.raises(DataError, match=r"(?s)scale2-regrefine3.*33 missing keys: .*refine\.encoder.*… and 13 more.*unexpected keys: upsampler"):
+    with pytest.raises(
+        DataError,
+        match=r"(?s)scale2-regrefine3.*33 missing keys: .*refine\.encoder.*… and 13 more.*unexpected keys: upsampler",
+    ):
         load_unimatch(path)  # default config: scale2-regrefine3
 
 
@@ -219,7 +236,7 @@ def test_predict_disparity_is_the_official_evaluation_path(loaded):
     views = [F.pad((x - mean) / std, pad, mode="replicate") for x in (left, right)]
     with torch.no_grad():
         full = model(*views)[-1]
-    expected = full[:, pad[2]:pad[2] + 50, pad[0]:pad[0] + 70]
+    expected = full[:, pad[2] : pad[2] + 50, pad[0] : pad[0] + 70]
     model.train()  # predict_disparity runs in eval mode and restores the mode
     try:
         got = model.predict_disparity(left, right)
@@ -231,7 +248,7 @@ def test_predict_disparity_is_the_official_evaluation_path(loaded):
 
 def test_seeded_models_are_reproducible():
     a, b = GMStereo("scale1", seed=3), GMStereo("scale1", seed=3)
-    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True))
     assert a.describe()["seed"] == 3 and a.describe()["checkpoint"] is None
 
 
@@ -327,8 +344,8 @@ def test_local_propagation_matches_reference():
     expected = torch.zeros(1, 1, 4, 5)
     for y in range(4):
         for x in range(5):
-            scores = (q[0, :, y, x, None, None] * k[0, :, y:y + 3, x:x + 3]).sum(0).flatten() / math.sqrt(8)
-            expected[0, 0, y, x] = (torch.softmax(scores, 0) * v[0, 0, y:y + 3, x:x + 3].flatten()).sum()
+            scores = (q[0, :, y, x, None, None] * k[0, :, y : y + 3, x : x + 3]).sum(0).flatten() / math.sqrt(8)
+            expected[0, 0, y, x] = (torch.softmax(scores, 0) * v[0, 0, y : y + 3, x : x + 3].flatten()).sum()
     with torch.no_grad():
         torch.testing.assert_close(prop(feat, disp, radius=1), expected, atol=1e-5, rtol=1e-5)
 
@@ -362,6 +379,14 @@ def test_position_encoding_formula():
     assert pos.shape == (1, 8, 3, 4)
     y, x = 2, 1
     py, px = (y + 1) / 3 * 2 * math.pi, (x + 1) / 4 * 2 * math.pi
-    expected = [math.sin(py), math.cos(py), math.sin(py / 100), math.cos(py / 100),
-                math.sin(px), math.cos(px), math.sin(px / 100), math.cos(px / 100)]
+    expected = [
+        math.sin(py),
+        math.cos(py),
+        math.sin(py / 100),
+        math.cos(py / 100),
+        math.sin(px),
+        math.cos(px),
+        math.sin(px / 100),
+        math.cos(px / 100),
+    ]
     torch.testing.assert_close(pos[0, :, y, x], torch.tensor(expected), atol=1e-5, rtol=1e-5)

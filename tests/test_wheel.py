@@ -25,8 +25,19 @@ def run(*args: str, cwd: Path, env: dict | None = None) -> subprocess.CompletedP
 
 @pytest.mark.slow
 def test_a_wheel_in_a_fresh_venv_runs_the_smoke_job_from_an_empty_folder(tmp_path):
-    run(sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path / "dist"),
-        str(ROOT), cwd=tmp_path)
+    run(
+        sys.executable,
+        "-m",
+        "pip",
+        "wheel",
+        "--no-deps",
+        "--no-build-isolation",
+        "-q",
+        "-w",
+        str(tmp_path / "dist"),
+        str(ROOT),
+        cwd=tmp_path,
+    )
     (wheel,) = (tmp_path / "dist").glob("cmde-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     assert "cmde/conf/train.yaml" in names and "cmde/conf/sweep/ablation.yaml" in names
@@ -46,16 +57,33 @@ def test_a_wheel_in_a_fresh_venv_runs_the_smoke_job_from_an_empty_folder(tmp_pat
     empty.mkdir()
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "CMDE_CONFIG_DIR")}
     env["PATH"] = f"{bin_dir}{os.pathsep}{env['PATH']}"
-    where = run(str(python), "-c", "import cmde, cmde.config; print(cmde.__file__); print(cmde.config.CONFIG_DIR)",
-                cwd=empty, env=env).stdout.split()
+    where = run(
+        str(python),
+        "-c",
+        "import cmde, cmde.config; print(cmde.__file__); print(cmde.config.CONFIG_DIR)",
+        cwd=empty,
+        env=env,
+    ).stdout.split()
     assert all(str(theirs) in w for w in where), where  # the installed package, not this checkout
-    run(str(bin_dir / "cmde-train"), "experiment=smoke", "trainer.max_epochs=1", "trainer.enable_progress_bar=false",
-        cwd=empty, env=env)
+    run(
+        str(bin_dir / "cmde-train"),
+        "experiment=smoke",
+        "trainer.max_epochs=1",
+        "trainer.enable_progress_bar=false",
+        cwd=empty,
+        env=env,
+    )
     (metrics,) = empty.glob("logs/train/runs/*/metrics.json")
     assert json.loads(metrics.read_text())["test"]["test/are"] > 0
     assert (empty / "logs" / "cache").is_dir() and not (ROOT / "logs" / "train" / "runs" / metrics.parent.name).exists()
     report = run(str(bin_dir / "cmde-report"), str(metrics.parent), cwd=empty, env=env)
     assert "written to" in report.stdout
-    deprecated = subprocess.run([str(python), "-m", "cmde.confidence", "--help"], capture_output=True, text=True,
-                                timeout=300, cwd=empty, env=env)
+    deprecated = subprocess.run(
+        [str(python), "-m", "cmde.confidence", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=empty,
+        env=env,
+    )
     assert "deprecated" in deprecated.stderr and "cmde-sidecars" in deprecated.stderr

@@ -83,13 +83,17 @@ class Predictor:
             batch = image_tensor(image)[None]
         else:
             if image.ndim != 4 or image.shape[1] != 3 or not image.is_floating_point():
-                raise ValueError(f"predict: expected a B×3×H×W float batch in [0, 1], got {image.dtype} "
-                                 f"{tuple(image.shape)}")
+                raise ValueError(
+                    f"predict: expected a B×3×H×W float batch in [0, 1], got {image.dtype} {tuple(image.shape)}"
+                )
             batch = image
         h, w = batch.shape[-2:]
-        batch = F.interpolate(batch.to(self.device, torch.float32),
-                              size=model_size(h, w, size if size is not None else self.input_size),
-                              mode="bicubic", align_corners=False)
+        batch = F.interpolate(
+            batch.to(self.device, torch.float32),
+            size=model_size(h, w, size if size is not None else self.input_size),
+            mode="bicubic",
+            align_corners=False,
+        )
         out = self.net(batch)
         depth = resize_back(out["depth"].float(), (h, w))[:, 0]
         confidence = resize_back(out["confidence"].float(), (h, w))[:, 0].clamp(0, 1) if self.confidence else None
@@ -130,10 +134,18 @@ def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Predict
         hp = obj.get("hyper_parameters") if isinstance(obj, dict) else None
         state = unwrap_state_dict(obj, source, ("module.", "net."))
         if hp is not None:  # a cmde training checkpoint: frames at their own size
-            net = from_state_dict(state, source, encoder=hp["encoder"], output=hp["output"], max_depth=hp["max_depth"],
-                                  confidence_head=hp["ch"], version=hp.get("version") or 1,
-                                  position_rule=hp.get("position_rule"), finetune=hp.get("finetune", "full"),
-                                  lora=hp.get("lora"))
+            net = from_state_dict(
+                state,
+                source,
+                encoder=hp["encoder"],
+                output=hp["output"],
+                max_depth=hp["max_depth"],
+                confidence_head=hp["ch"],
+                version=hp.get("version") or 1,
+                position_rule=hp.get("position_rule"),
+                finetune=hp.get("finetune", "full"),
+                lora=hp.get("lora"),
+            )
             if hp.get("finetune") == "lora":
                 merge_lora(net)
             return Predictor(net.eval().to(device), hp["output"] == "metric", None, device, str(path))

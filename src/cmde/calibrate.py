@@ -28,17 +28,26 @@ MAX_PIXELS = 2_000_000  # a uniform subsample of the validation pixels is fitted
 
 
 @torch.no_grad()
-def calibration_pixels(model: torch.nn.Module, batches, min_depth: float, max_depth: float, alignment: str,
-                       device: torch.device | str = "cpu", forward_context=contextlib.nullcontext,
-                       max_pixels: int = MAX_PIXELS, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+def calibration_pixels(
+    model: torch.nn.Module,
+    batches,
+    min_depth: float,
+    max_depth: float,
+    alignment: str,
+    device: torch.device | str = "cpu",
+    forward_context=contextlib.nullcontext,
+    max_pixels: int = MAX_PIXELS,
+    seed: int = 0,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(logits, δ1 events) of the valid pixels of ``batches`` (at most ``max_pixels``, uniformly)."""
     logits, events = [], []
     for batch in batches:
         with forward_context():
             out = model(batch["image"].to(device))
         reference = head_reference(batch).to(device)
-        for p, y, z in aligned_pixels(out["depth"].float(), reference, out["confidence_logits"].float(), None,
-                                      min_depth, max_depth, alignment):
+        for p, y, z in aligned_pixels(
+            out["depth"].float(), reference, out["confidence_logits"].float(), None, min_depth, max_depth, alignment
+        ):
             logits.append(z.float().cpu())
             events.append(delta1_event(p, y).float().cpu())
     if not logits:

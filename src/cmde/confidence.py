@@ -6,6 +6,9 @@ import sys
 from cmde.sidecars import main
 
 if __name__ == "__main__":
-    print("warning: 'python -m cmde.confidence' is deprecated and will be removed in cmde 0.2: use 'cmde-sidecars' "
-          "(or 'python -m cmde.sidecars'), which takes the same arguments", file=sys.stderr)
+    print(
+        "warning: 'python -m cmde.confidence' is deprecated and will be removed in cmde 0.2: use 'cmde-sidecars' "
+        "(or 'python -m cmde.sidecars'), which takes the same arguments",
+        file=sys.stderr,
+    )
     main()

@@ -1,5 +1,6 @@
-"""Hydra plumbing shared by every entry point: where the configs are (``cmde/conf``, packaged), the ``cmde.*`` resolvers, and
-the rule that only a :class:`~cmde.errors.UserError` becomes a one-line message."""
+"""Hydra plumbing shared by every entry point: where the configs are (``cmde/conf``, packaged),
+the ``cmde.*`` resolvers, and the rule that only a :class:`~cmde.errors.UserError` becomes a
+one-line message."""
 
 from __future__ import annotations
 
@@ -12,10 +13,11 @@ import sys
 import tempfile
 import threading
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, NoReturn
+from typing import Any, NoReturn
 
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -23,7 +25,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from cmde.allocator import keep_freed_memory
 from cmde.errors import UserError
 from cmde.files.atomic import process_running
-from cmde.schema import check, problems, plain
+from cmde.schema import check, plain, problems
 
 CONFIG_DIR = Path(os.environ.get("CMDE_CONFIG_DIR", Path(__file__).resolve().parent / "conf"))  # in the package
 _CHECKOUT = Path(__file__).resolve().parents[2]  # the source checkout, when the package runs from one
@@ -32,8 +34,9 @@ _CHECKOUT = Path(__file__).resolve().parents[2]  # the source checkout, when the
 def root_dir() -> Path:
     """``paths.root_dir``: the source checkout an editable install runs from (its ``logs/``,
     ``data/``), else the current folder (an installed wheel writes ``./logs``)."""
-    return _CHECKOUT if (_CHECKOUT / "pyproject.toml").is_file() and (_CHECKOUT / "src" / "cmde").is_dir() \
-        else Path.cwd()
+    return (
+        _CHECKOUT if (_CHECKOUT / "pyproject.toml").is_file() and (_CHECKOUT / "src" / "cmde").is_dir() else Path.cwd()
+    )
 
 
 def digest(node: Any) -> str:
@@ -54,10 +57,12 @@ if not OmegaConf.has_resolver("cmde.root"):
     # without a published camera (DaVinci) states its depth range as disparities
     OmegaConf.register_new_resolver("cmde.depth", lambda f, b, d: float(f) * float(b) / float(d))
     # the depth range that spans every member of data=mix: [min of the minima, max of the maxima]
-    OmegaConf.register_new_resolver("cmde.min_depth", lambda members: min(float(m["depth_range"][0])
-                                                                          for m in members.values()))
-    OmegaConf.register_new_resolver("cmde.max_depth", lambda members: max(float(m["depth_range"][1])
-                                                                          for m in members.values()))
+    OmegaConf.register_new_resolver(
+        "cmde.min_depth", lambda members: min(float(m["depth_range"][0]) for m in members.values())
+    )
+    OmegaConf.register_new_resolver(
+        "cmde.max_depth", lambda members: max(float(m["depth_range"][1]) for m in members.values())
+    )
 
 
 ERROR_FILE = "error.txt"  # a multirun job that stopped on a user error leaves its message here
@@ -91,8 +96,11 @@ def announce_run(command: str) -> Path | None:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     if others and cores <= SMALL_MACHINE and not _warned_busy:
         _warned_busy = True
-        print(f"warning: another cmde command is running on this {cores}-core machine ({'; '.join(others)}); two "
-              "at once run several times slower each (~8× measured on 2 cores)", file=sys.stderr)
+        print(
+            f"warning: another cmde command is running on this {cores}-core machine ({'; '.join(others)}); two "
+            "at once run several times slower each (~8× measured on 2 cores)",
+            file=sys.stderr,
+        )
     return record
 
 
@@ -174,8 +182,10 @@ def hydra_main(config_name: str, schema: type | None = None) -> Callable:
                     record.unlink(missing_ok=True)
 
         if not (CONFIG_DIR / f"{config_name}.yaml").exists():
-            return lambda: exit_with_error(f"{CONFIG_DIR / (config_name + '.yaml')} not found: CMDE_CONFIG_DIR names a folder "
-                                "without cmde's configs (unset it to use the packaged ones)")
+            return lambda: exit_with_error(
+                f"{CONFIG_DIR / (config_name + '.yaml')} not found: CMDE_CONFIG_DIR names a folder "
+                "without cmde's configs (unset it to use the packaged ones)"
+            )
         return hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name=config_name)(clean_errors)
 
     return wrap
@@ -282,8 +292,11 @@ class MultirunSummary(Callback):
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         swept = swept_keys(config)
         values = plain(OmegaConf.masked_copy(config, [k for k in config if k != "hydra"]))
-        shared = [p for p in problems(values, ENTRY_POINTS.get(config.hydra.job.config_name))
-                  if not any(p == k or p.startswith((f"{k}=", f"{k}:", f"{k}.")) for k in swept)]
+        shared = [
+            p
+            for p in problems(values, ENTRY_POINTS.get(config.hydra.job.config_name))
+            if not any(p == k or p.startswith((f"{k}=", f"{k}:", f"{k}.")) for k in swept)
+        ]
         if shared:
             exit_with_error(f"every job of this sweep would stop: {shared[0]}")
 
@@ -292,6 +305,7 @@ class MultirunSummary(Callback):
         print(f"report: cmde-report {sweep}")
         failed = sorted(p.parent.name for p in sweep.glob(f"*/{ERROR_FILE}"))
         if failed:
-            exit_with_error(f"{len(failed)} job(s) stopped on bad input: {', '.join(failed)} "
-                            f"(their {ERROR_FILE}; the report lists them)")
-
+            exit_with_error(
+                f"{len(failed)} job(s) stopped on bad input: {', '.join(failed)} "
+                f"(their {ERROR_FILE}; the report lists them)"
+            )

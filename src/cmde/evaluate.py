@@ -19,26 +19,45 @@ from pathlib import Path
 from typing import Annotated, Any, ClassVar
 
 import lightning as L
-from lightning.pytorch.utilities import rank_zero_only
 from hydra import compose
 from hydra.core.hydra_config import HydraConfig
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.utils import instantiate
+from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig
 
 from cmde import files
-from cmde.config import Paths, hydra_main, to_dict
 from cmde.api import Predictor, load
+from cmde.config import Paths, hydra_main, to_dict
 from cmde.errors import DataError
 from cmde.metrics.depth import Alignment
 from cmde.schema import KwargsOf, Unchecked, check
 from cmde.sequences import has_motion, video_metrics
 from cmde.train import TrainConfig
 
-COLUMNS = ("are", "delta1", "true/are", "true/delta1", "kp_mae", "kp_acc2mm", "ch/ause_abs_rel", "ch/aurg_abs_rel",
-           "ch/ece", "ch/spearman", "ensemble/ause_abs_rel", "ensemble/ece")
-VIDEO_COLUMNS = ("tae", "flicker", "ch/temporal_change", "stabilised/tae", "stabilised/flicker",
-                 "stabilised/ch/temporal_change", "stabilised/true/are")
+COLUMNS = (
+    "are",
+    "delta1",
+    "true/are",
+    "true/delta1",
+    "kp_mae",
+    "kp_acc2mm",
+    "ch/ause_abs_rel",
+    "ch/aurg_abs_rel",
+    "ch/ece",
+    "ch/spearman",
+    "ensemble/ause_abs_rel",
+    "ensemble/ece",
+)
+VIDEO_COLUMNS = (
+    "tae",
+    "flicker",
+    "ch/temporal_change",
+    "stabilised/tae",
+    "stabilised/flicker",
+    "stabilised/ch/temporal_change",
+    "stabilised/true/are",
+)
 DEFAULT_DATASETS = ["synthetic"]  # as in conf/evaluate.yaml
 PASSED_ON = ("paths.", "label_confidence.", "data.", "ensemble")  # overrides that also shape each dataset
 
@@ -60,7 +79,7 @@ class EvaluateConfig:
 def _dataset_config(name: str, overrides: list[str]) -> DictConfig:
     """The training config with ``data=<name>``, so the dataset resolves exactly as in training;
     ``+<name>.KEY=V`` overrides become ``data.KEY=V`` for that dataset only."""
-    own = [f"data.{o[len(name) + 2:]}" for o in overrides if o.startswith(f"+{name}.")]
+    own = [f"data.{o[len(name) + 2 :]}" for o in overrides if o.startswith(f"+{name}.")]
     return compose("train", overrides=[f"data={name}", *[o for o in overrides if o.startswith(PASSED_ON)], *own])
 
 
@@ -69,8 +88,10 @@ def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, 
 
     model = load(ckpt)  # missing, unreadable or foreign: one error naming the file
     if not model.metric:
-        raise DataError(f"checkpoint '{ckpt}': a relative model (inverse depth up to scale and shift); cmde.evaluate "
-                        "needs a metric one (mm): a cmde training checkpoint or its export")
+        raise DataError(
+            f"checkpoint '{ckpt}': a relative model (inverse depth up to scale and shift); cmde.evaluate "
+            "needs a metric one (mm): a cmde training checkpoint or its export"
+        )
     net = model.net
     configs = {name: _dataset_config(name, overrides) for name in datasets}
     for cfg in configs.values():  # every dataset's config, before any is evaluated
@@ -78,12 +99,26 @@ def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, 
     rows = []
     for name, cfg in configs.items():
         lo, hi = (float(d) for d in cfg.data.depth_range)
-        module = DepthModule(instantiate(cfg.loss), encoder=net.encoder_name, ch=model.confidence, output=net.output,
-                             max_depth=net.max_depth, depth_range=(lo, hi), alignment=alignment, version=net.version,
-                             position_rule=net.position_rule, panels=0)
+        module = DepthModule(
+            instantiate(cfg.loss),
+            encoder=net.encoder_name,
+            ch=model.confidence,
+            output=net.output,
+            max_depth=net.max_depth,
+            depth_range=(lo, hi),
+            alignment=alignment,
+            version=net.version,
+            position_rule=net.position_rule,
+            panels=0,
+        )
         module.net = net
-        trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_model_summary=False,
-                            enable_progress_bar=False, **trainer_cfg)
+        trainer = L.Trainer(
+            logger=False,
+            enable_checkpointing=False,
+            enable_model_summary=False,
+            enable_progress_bar=False,
+            **trainer_cfg,
+        )
         metrics = trainer.test(module, datamodule=instantiate(cfg.data), verbose=False)[0]
         row = {"dataset": name, "alignment": alignment, "depth_range_mm": f"{lo:g}-{hi:g}"}
         row |= {c: float(metrics[f"test/{c}"]) for c in COLUMNS if f"test/{c}" in metrics}
@@ -99,11 +134,20 @@ def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, 
 
 
 def write_table(rows: list[dict], out_dir: Path, ckpt: str) -> None:
-    columns = ["dataset", "alignment", "depth_range_mm", *[c for c in COLUMNS + VIDEO_COLUMNS if any(c in r for r in rows)]]
+    columns = [
+        "dataset",
+        "alignment",
+        "depth_range_mm",
+        *[c for c in COLUMNS + VIDEO_COLUMNS if any(c in r for r in rows)],
+    ]
     cell = lambda v: "–" if v is None else (f"{v:.4f}" if isinstance(v, float) else str(v))  # noqa: E731
-    lines = [f"Checkpoint: `{ckpt}`. ARE and δ1 after per-image {rows[0]['alignment']} alignment on label pixels "
-             "inside the depth range; `true/` against the evaluation reference depth; kp_* metric (mm).", "",
-             "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines = [
+        f"Checkpoint: `{ckpt}`. ARE and δ1 after per-image {rows[0]['alignment']} alignment on label pixels "
+        "inside the depth range; `true/` against the evaluation reference depth; kp_* metric (mm).",
+        "",
+        "| " + " | ".join(columns) + " |",
+        "|" + "---|" * len(columns),
+    ]
     lines += ["| " + " | ".join(cell(r.get(c)) for c in columns) + " |" for r in rows]
     files.write_text(out_dir / "results.md", "\n".join(lines) + "\n")
     buffer = io.StringIO()

@@ -87,10 +87,17 @@ def export_onnx(model: DepthAnything, out: Path, example: tuple[int, int] = (252
     image = torch.rand(2, 3, *example)  # (a batch of 1 would be specialised: size-1 dims are)
 
     def write(tmp: Path) -> None:
-        torch.onnx.export(wrapped, (image,), str(tmp), dynamo=True, input_names=["image"], output_names=names,
-                          external_data=False,  # one self-contained file (ViT-L: 1.3 GB, under protobuf's 2 GB)
-                          dynamic_shapes={"image": {0: torch.export.Dim("batch", min=1, max=64), 2: 14 * rows,
-                                                    3: 14 * cols}}, verbose=False)
+        torch.onnx.export(
+            wrapped,
+            (image,),
+            str(tmp),
+            dynamo=True,
+            input_names=["image"],
+            output_names=names,
+            external_data=False,  # one self-contained file (ViT-L: 1.3 GB, under protobuf's 2 GB)
+            dynamic_shapes={"image": {0: torch.export.Dim("batch", min=1, max=64), 2: 14 * rows, 3: 14 * cols}},
+            verbose=False,
+        )
 
     files.atomic_write(out, write)
     return names
@@ -109,7 +116,7 @@ def check_onnx(model: DepthAnything, path: Path, sizes: list[tuple[int, int]]) -
         with torch.no_grad():
             reference = wrapped(image)
         got = session.run(None, {"image": image.numpy()})
-        for name, ref, mine in zip(("depth", "confidence"), reference, got):
+        for name, ref, mine in zip(("depth", "confidence"), reference, got, strict=False):
             ref = ref.numpy()
             scale = 1.0 if name == "confidence" else max(float(ref.max() - ref.min()), 1e-12)
             diff = float(np.abs(mine - ref).max() / scale)
@@ -121,17 +128,31 @@ def export_description(model: Predictor) -> dict:
     """What :func:`cmde.load` needs to rebuild ``model`` from its weights, as plain JSON values."""
     net = model.net
     head = net.confidence_head
-    return {"format": 1, "cmde_version": importlib.metadata.version("cmde"), "source": model.source,
-            "model": {"encoder": net.encoder_name, "version": net.version, "output": net.output,
-                      "max_depth": net.max_depth if net.output == "metric" else None,
-                      "position_rule": net.position_rule},
-            "confidence_head": head is not None,
-            "calibration": None if head is None else [float(v) for v in head.calibration],
-            "preprocessing": {"input": "RGB in [0, 1], B×3×H×W", "input_size": model.input_size,
-                              "input_size_rule": "shorter side, DAv1's rule" if model.input_size else
-                              "the frame's own size rounded to multiples of 14",
-                              "resize": "bicubic", "mean": net.mean.flatten().tolist(), "std": net.std.flatten().tolist()},
-            "units": "mm" if net.output == "metric" else "relative inverse depth"}
+    return {
+        "format": 1,
+        "cmde_version": importlib.metadata.version("cmde"),
+        "source": model.source,
+        "model": {
+            "encoder": net.encoder_name,
+            "version": net.version,
+            "output": net.output,
+            "max_depth": net.max_depth if net.output == "metric" else None,
+            "position_rule": net.position_rule,
+        },
+        "confidence_head": head is not None,
+        "calibration": None if head is None else [float(v) for v in head.calibration],
+        "preprocessing": {
+            "input": "RGB in [0, 1], B×3×H×W",
+            "input_size": model.input_size,
+            "input_size_rule": "shorter side, DAv1's rule"
+            if model.input_size
+            else "the frame's own size rounded to multiples of 14",
+            "resize": "bicubic",
+            "mean": net.mean.flatten().tolist(),
+            "std": net.std.flatten().tolist(),
+        },
+        "units": "mm" if net.output == "metric" else "relative inverse depth",
+    }
 
 
 def export_safetensors(model: Predictor, out: Path) -> dict:
@@ -148,7 +169,8 @@ def check_reloaded(model: Predictor, out: Path, sizes: list[tuple[int, int]]) ->
     reloaded, worst = load(out), {}
     for h, w in sizes:
         image = torch.rand(2, 3, h, w, generator=torch.Generator().manual_seed(h * w))
-        for name, ref, mine in zip(("depth", "confidence"), model.predict(image), reloaded.predict(image)):
+        pairs = zip(model.predict(image), reloaded.predict(image), strict=True)
+        for name, (ref, mine) in zip(("depth", "confidence"), pairs, strict=False):  # (no confidence: depth only)
             if ref is None:
                 continue
             scale = 1.0 if name == "confidence" else max(float(ref.max() - ref.min()), 1e-12)
@@ -178,16 +200,22 @@ def main(cfg: DictConfig) -> None:
     if cfg.format == "safetensors":
         export_safetensors(model, out)
         worst = check_reloaded(model, out, sizes)
-        print(f"{out} (+ {out.with_suffix('.json').name}): {units}; cmde.load of the file vs the checkpoint at "
-              f"{sizes}: " + ", ".join(f"{k} {v:.2e}" for k, v in worst.items()) + " (max |Δ|, depth / range)")
+        print(
+            f"{out} (+ {out.with_suffix('.json').name}): {units}; cmde.load of the file vs the checkpoint at "
+            f"{sizes}: " + ", ".join(f"{k} {v:.2e}" for k, v in worst.items()) + " (max |Δ|, depth / range)"
+        )
     else:
         names = export_onnx(model.net, out)
         worst = check_onnx(model.net, out, sizes)
-        print(f"{out}: outputs {names} ({units}); onnxruntime vs PyTorch at "
-              f"{sizes}: " + ", ".join(f"{k} {v:.2e}" for k, v in worst.items()) + " (max |Δ|, depth / range)")
+        print(
+            f"{out}: outputs {names} ({units}); onnxruntime vs PyTorch at "
+            f"{sizes}: " + ", ".join(f"{k} {v:.2e}" for k, v in worst.items()) + " (max |Δ|, depth / range)"
+        )
     if max(worst.values()) > cfg.tolerance:
-        raise DataError(f"'{out}': the exported model differs from the checkpoint by {max(worst.values()):.2e} "
-                        f"(depth: of its range; confidence: absolute), more than tolerance={cfg.tolerance}")
+        raise DataError(
+            f"'{out}': the exported model differs from the checkpoint by {max(worst.values()):.2e} "
+            f"(depth: of its range; confidence: absolute), more than tolerance={cfg.tolerance}"
+        )
 
 
 if __name__ == "__main__":

@@ -48,8 +48,9 @@ def depth_to_disparity(depth: np.ndarray, fx: float, baseline_mm: float) -> np.n
     return disparity_to_depth(depth, fx, baseline_mm)  # the map is its own inverse
 
 
-def triangulate(left_uv: np.ndarray, right_uv: np.ndarray, fx: float, fy: float, cx: float, cy: float,
-                baseline_mm: float) -> np.ndarray:
+def triangulate(
+    left_uv: np.ndarray, right_uv: np.ndarray, fx: float, fy: float, cx: float, cy: float, baseline_mm: float
+) -> np.ndarray:
     """3D points (mm, left camera frame) of matched rectified keypoints [N, 2] → [N, 3].
 
     Rows whose disparity u_left − u_right is not positive come back as NaN.
@@ -81,15 +82,23 @@ class Rectification:
     right_maps: tuple[np.ndarray, np.ndarray]
 
     @classmethod
-    def of(cls, M1, D1, M2, D2, R, T, size: tuple[int, int]) -> "Rectification":
+    def of(cls, M1, D1, M2, D2, R, T, size: tuple[int, int]) -> Rectification:
         """From intrinsics M, distortion D, the right camera's pose (R, T mm: X_right = R·X_left + T)
         and the image size (width, height)."""
-        R1, R2, P1, P2, *_ = cv2.stereoRectify(M1, D1, M2, D2, size, R, np.reshape(T, (3, 1)),
-                                               flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
-        maps = [cv2.initUndistortRectifyMap(M, D, Rr, P, size, cv2.CV_32FC1)
-                for M, D, Rr, P in ((M1, D1, R1, P1), (M2, D2, R2, P2))]
-        camera = Camera(fx=float(P1[0, 0]), fy=float(P1[1, 1]), cx=float(P1[0, 2]), cy=float(P1[1, 2]),
-                        baseline_mm=float(-P2[0, 3] / P2[0, 0]))
+        R1, R2, P1, P2, *_ = cv2.stereoRectify(
+            M1, D1, M2, D2, size, R, np.reshape(T, (3, 1)), flags=cv2.CALIB_ZERO_DISPARITY, alpha=0
+        )
+        maps = [
+            cv2.initUndistortRectifyMap(M, D, Rr, P, size, cv2.CV_32FC1)
+            for M, D, Rr, P in ((M1, D1, R1, P1), (M2, D2, R2, P2))
+        ]
+        camera = Camera(
+            fx=float(P1[0, 0]),
+            fy=float(P1[1, 1]),
+            cx=float(P1[0, 2]),
+            cy=float(P1[1, 2]),
+            baseline_mm=float(-P2[0, 3] / P2[0, 0]),
+        )
         return cls(camera, R1, maps[0], maps[1])
 
     def left(self, image: np.ndarray) -> np.ndarray:
@@ -100,7 +109,12 @@ class Rectification:
 
     def depth(self, points: np.ndarray) -> np.ndarray:
         """Depth (mm, float32, 0 where unknown) in the rectified left view."""
-        moved = cv2.remap(np.ascontiguousarray(points, np.float32), *self.left_maps, cv2.INTER_NEAREST,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=(np.nan, np.nan, np.nan))
+        moved = cv2.remap(
+            np.ascontiguousarray(points, np.float32),
+            *self.left_maps,
+            cv2.INTER_NEAREST,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=(np.nan, np.nan, np.nan),
+        )
         z = moved @ self.R1[2].astype(np.float32)
         return np.where(np.isfinite(z) & (z > 0), z, 0.0).astype(np.float32)

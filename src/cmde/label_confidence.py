@@ -47,7 +47,6 @@ from numpy.typing import ArrayLike, NDArray
 
 from cmde.schema import NonNegative, PositiveFloat, check_fields, checked
 
-
 MissingRule = Literal["penalty", "answers", "fraction"]  # how members without an answer lower P_c
 MISSING_RULES = get_args(MissingRule)
 
@@ -85,9 +84,15 @@ def _p_c(variance: np.ndarray, answered: np.ndarray, s: float, missing: str, m_e
 
 
 @checked
-def label_confidence(variance: ArrayLike, sigma: PositiveFloat, width: PositiveFloat, w_ref: PositiveFloat,
-                     answered: ArrayLike = 1.0, missing: MissingRule = "fraction",
-                     missing_disagreement: NonNegative = 8.0) -> NDArray[np.float32]:
+def label_confidence(
+    variance: ArrayLike,
+    sigma: PositiveFloat,
+    width: PositiveFloat,
+    w_ref: PositiveFloat,
+    answered: ArrayLike = 1.0,
+    missing: MissingRule = "fraction",
+    missing_disagreement: NonNegative = 8.0,
+) -> NDArray[np.float32]:
     """P_c (float32, the variance's shape) of a disparity-variance map stored at image width
     ``width``, with ``answered`` the fraction of members that answered (broadcast; 1 = all).
 
@@ -99,8 +104,9 @@ def label_confidence(variance: ArrayLike, sigma: PositiveFloat, width: PositiveF
     """
     variance = np.asarray(variance, dtype=np.float32)
     answered = np.broadcast_to(np.asarray(answered, dtype=np.float32), variance.shape)
-    return _p_c(variance, answered, _sigma_eff(sigma, width, w_ref), missing,
-                _sigma_eff(missing_disagreement, width, w_ref))
+    return _p_c(
+        variance, answered, _sigma_eff(sigma, width, w_ref), missing, _sigma_eff(missing_disagreement, width, w_ref)
+    )
 
 
 @dataclass(frozen=True)
@@ -131,5 +137,10 @@ class ConfidenceRule:
         variance = np.asarray(variance, dtype=np.float32)
         answered = np.broadcast_to(np.asarray(1.0 if answered is None else answered, np.float32), variance.shape)
         width = variance.shape[-1]
-        return _p_c(variance, answered, _sigma_eff(self.sigma, width, self.w_ref), self.missing,
-                    self.missing_disagreement_eff(width))
+        return _p_c(
+            variance,
+            answered,
+            _sigma_eff(self.sigma, width, self.w_ref),
+            self.missing,
+            self.missing_disagreement_eff(width),
+        )

@@ -37,8 +37,13 @@ def _weights(mask: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
     return m if weight is None else m * weight.float()
 
 
-def silog_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor | None = None,
-               variance_focus: float = 0.85) -> torch.Tensor:
+def silog_loss(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor,
+    weight: torch.Tensor | None = None,
+    variance_focus: float = 0.85,
+) -> torch.Tensor:
     """Scale-invariant log loss with optional per-pixel weights.
 
     >>> p = torch.tensor([[[[2.0, 4.0]]]]); y = torch.tensor([[[[1.0, 2.0]]]])
@@ -67,8 +72,9 @@ def _align(pred: torch.Tensor, target: torch.Tensor, w: torch.Tensor) -> torch.T
     return s.view(-1, 1, 1, 1) * pred + t.view(-1, 1, 1, 1)
 
 
-def _weighted_gradients(x: torch.Tensor, w: torch.Tensor,
-                        edges: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+def _weighted_gradients(
+    x: torch.Tensor, w: torch.Tensor, edges: tuple[torch.Tensor, torch.Tensor] | None = None
+) -> torch.Tensor:
     """Σ |∂x x|·w_x + Σ |∂y x|·w_y with pair weights w_x = w_left·w_right, each gradient also
     multiplied by ``edges`` (its x and y factors) if given."""
     gx = (x[..., :, 1:] - x[..., :, :-1]).abs() * (w[..., :, 1:] * w[..., :, :-1])
@@ -78,8 +84,9 @@ def _weighted_gradients(x: torch.Tensor, w: torch.Tensor,
     return gx.sum() + gy.sum()
 
 
-def gradient_matching_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
-                           weight: torch.Tensor | None = None, scales: int = 4) -> torch.Tensor:
+def gradient_matching_loss(
+    pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor | None = None, scales: int = 4
+) -> torch.Tensor:
     """MiDaS multi-scale gradient matching on aligned inverse depth (module docstring).
 
     >>> y = torch.full((1, 1, 2, 2), 100.0); m = torch.ones_like(y, dtype=torch.bool)
@@ -101,8 +108,9 @@ def gradient_matching_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch
     return loss / n
 
 
-def edge_aware_smoothness(pred: torch.Tensor, image: torch.Tensor, mask: torch.Tensor,
-                          weight: torch.Tensor | None = None) -> torch.Tensor:
+def edge_aware_smoothness(
+    pred: torch.Tensor, image: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor | None = None
+) -> torch.Tensor:
     """monodepth2's edge-aware smoothness of the mean-normalised inverse depth, on valid pixels.
 
     Inverse depth [[1, 2], [1, 2]] (mean 1.5) with an image edge between the columns: the two
@@ -144,9 +152,16 @@ class ConfidenceAwareLoss(nn.Module):
     """
 
     @checked
-    def __init__(self, cal: bool = True, silog: NonNegative = 1.0, gradient: NonNegative = 1.0,
-                 smoothness: NonNegative = 1.0, bce: NonNegative = 1.0, variance_focus: Probability = 0.85,
-                 scales: PositiveInt = 4):
+    def __init__(
+        self,
+        cal: bool = True,
+        silog: NonNegative = 1.0,
+        gradient: NonNegative = 1.0,
+        smoothness: NonNegative = 1.0,
+        bce: NonNegative = 1.0,
+        variance_focus: Probability = 0.85,
+        scales: PositiveInt = 4,
+    ):
         super().__init__()
         weights = {"silog": silog, "gradient": gradient, "smoothness": smoothness, "bce": bce}
         self.cal, self.variance_focus, self.scales = cal, variance_focus, scales
@@ -156,9 +171,11 @@ class ConfidenceAwareLoss(nn.Module):
         with torch.autocast(device_type=batch["depth"].device.type, enabled=False):
             pred, target, mask = outputs["depth"].float(), batch["depth"], batch["valid"]
             weight = batch["confidence"] if self.cal else None
-            terms = {"silog": silog_loss(pred, target, mask, weight, self.variance_focus),
-                     "gradient": gradient_matching_loss(pred, target, mask, weight, self.scales),
-                     "smoothness": edge_aware_smoothness(pred, batch["image"], mask, weight)}
+            terms = {
+                "silog": silog_loss(pred, target, mask, weight, self.variance_focus),
+                "gradient": gradient_matching_loss(pred, target, mask, weight, self.scales),
+                "smoothness": edge_aware_smoothness(pred, batch["image"], mask, weight),
+            }
             if "confidence_logits" in outputs:
                 terms["bce"] = confidence_bce(outputs["confidence_logits"], batch["confidence"], mask)
             terms["loss"] = sum(self.weights[k] * v for k, v in terms.items())

@@ -16,9 +16,10 @@ ensemble's P_c as a confidence of the label itself against ``eval_depth`` as ``v
 picks the best checkpoint by ``val/are``; by default (``depth``) it computes the depth metrics
 only (ARE, δ1 against the labels, the true depth and per region; keypoints), and the confidence
 metrics — three quarters of the metrics' time (189 of 250 ms per validation batch on 2 cores),
-sorting every pixel — run where a result is reported: ``trainer.validate`` and ``trainer.test`` (:mod:`cmde.train` validates the best
-checkpoint after fitting). ``all`` computes everything every epoch (their TensorBoard curves).
-The checkpoint chosen and the final metrics are the same either way. Inside
+sorting every pixel — run where a result is reported: ``trainer.validate`` and ``trainer.test``
+(:mod:`cmde.train` validates the best checkpoint after fitting). ``all`` computes everything
+every epoch (their TensorBoard curves). The checkpoint chosen and the final metrics are the same
+either way. Inside
 :meth:`last_weights_test`, a test call logs and returns ``test_last/*``, depth metrics only: the
 weights at the end of fitting, beside the best checkpoint's ``test/*`` (:mod:`cmde.train`).
 """
@@ -42,8 +43,15 @@ from torchmetrics import MetricCollection
 from cmde.data.sample import REGIONS
 from cmde.errors import ConfigError
 from cmde.losses import ConfidenceAwareLoss
-from cmde.metrics import (CalibrationError, ConfidenceErrorSpearman, DepthErrors, KeypointErrors,
-                          RegionDepthErrors, SparsificationErrors, align_batch)
+from cmde.metrics import (
+    CalibrationError,
+    ConfidenceErrorSpearman,
+    DepthErrors,
+    KeypointErrors,
+    RegionDepthErrors,
+    SparsificationErrors,
+    align_batch,
+)
 from cmde.metrics.depth import Alignment
 from cmde.models import DepthAnything, load_depth_anything
 from cmde.models.depth_anything import Encoder, Output, PositionRule
@@ -58,15 +66,21 @@ STAGES = ("val", "test", "test_last")
 def confidence_ranking(min_depth: float, max_depth: float, alignment: str, prefix: str) -> MetricCollection:
     """AUSE/AURG and Spearman ρ of a confidence map (``update(pred, target, confidence, mask)``):
     they depend only on its ranking."""
-    return MetricCollection([SparsificationErrors(min_depth, max_depth, alignment, return_curves=True),
-                             ConfidenceErrorSpearman(min_depth, max_depth, alignment)], prefix=prefix,
-                            compute_groups=False)
+    return MetricCollection(
+        [
+            SparsificationErrors(min_depth, max_depth, alignment, return_curves=True),
+            ConfidenceErrorSpearman(min_depth, max_depth, alignment),
+        ],
+        prefix=prefix,
+        compute_groups=False,
+    )
 
 
 def confidence_calibration(min_depth: float, max_depth: float, alignment: str, prefix: str) -> MetricCollection:
     """ECE and reliability bins of a confidence in [0, 1] (``update(pred, target, confidence, mask)``)."""
-    return MetricCollection([CalibrationError(min_depth=min_depth, max_depth=max_depth, alignment=alignment)],
-                            prefix=prefix)
+    return MetricCollection(
+        [CalibrationError(min_depth=min_depth, max_depth=max_depth, alignment=alignment)], prefix=prefix
+    )
 
 
 def head_reference(batch: dict) -> torch.Tensor:
@@ -124,8 +138,17 @@ class StageMetrics(nn.Module):
         self.ensemble_calibration = confidence_calibration(lo, hi, "none", f"{stage}/ensemble/")
 
     def collections(self) -> list[MetricCollection]:
-        return [self.label, self.true, self.regions, self.keypoints, self.head, self.head_calibration, self.head_raw,
-                self.ensemble, self.ensemble_calibration]
+        return [
+            self.label,
+            self.true,
+            self.regions,
+            self.keypoints,
+            self.head,
+            self.head_calibration,
+            self.head_raw,
+            self.ensemble,
+            self.ensemble_calibration,
+        ]
 
     def update(self, out: dict, batch: dict, confidence: bool = True) -> None:
         """Update every collection the batch has inputs for; ``confidence=False`` leaves out the
@@ -163,14 +186,17 @@ class StageMetrics(nn.Module):
 
     def compute(self) -> dict[str, torch.Tensor]:
         collections = self.collections()
-        updated = torch.tensor([any(m.update_called for m in c.values()) for c in collections], dtype=torch.int32,
-                               device=self.label["DepthErrors"].device)
+        updated = torch.tensor(
+            [any(m.update_called for m in c.values()) for c in collections],
+            dtype=torch.int32,
+            device=self.label["DepthErrors"].device,
+        )
         if torch.distributed.is_available() and torch.distributed.is_initialized():
             torch.distributed.all_reduce(updated, op=torch.distributed.ReduceOp.MAX)
         values = {}
         with warnings.catch_warnings():  # a rank whose shard had none of a reference computes it too
             warnings.filterwarnings("ignore", message=".*compute.*before.*update.*")
-            for collection, used in zip(collections, updated.tolist()):
+            for collection, used in zip(collections, updated.tolist(), strict=True):
                 if used:
                     values |= collection.compute()
         return values
@@ -202,24 +228,40 @@ class DepthModule(L.LightningModule):
     same weights, a slower step. ``loss`` is a :class:`ConfidenceAwareLoss`;
     metrics use the dataset's ``depth_range`` (mm) and ``alignment`` (median / scale_shift /
     none); ``optimizer`` (a partial taking the parameters and ``lr``, or its record as a checkpoint
-    keeps it; default AdamW, weight decay 0.01) with OneCycleLR peaking at ``lr`` (``pct_start`` linear warm-up, stepped per optimizer step over
-    ``trainer.estimated_stepping_batches``). ``fit_metrics`` (``depth`` | ``all``): what the
-    validation inside ``fit`` computes (module docstring). ``ch_detach``: the confidence head's
-    BCE does not reach the shared decoder (:class:`~cmde.models.heads.ConfidenceHead`). ``compile`` runs the network's forward through
+    keeps it; default AdamW, weight decay 0.01) with OneCycleLR peaking at ``lr`` (``pct_start``
+    linear warm-up, stepped per optimizer step over ``trainer.estimated_stepping_batches``).
+    ``fit_metrics`` (``depth`` | ``all``): what the validation inside ``fit`` computes (module
+    docstring). ``ch_detach``: the confidence head's BCE does not reach the shared decoder
+    (:class:`~cmde.models.heads.ConfidenceHead`). ``compile`` runs the network's forward through
     ``torch.compile`` and ``channels_last`` keeps its convolutions in channels-last memory format;
     both off by default (on this project's CPU benchmark neither wins, ``benchmarks/bench_speed.py``);
     neither changes the weights' names."""
 
     @checked
-    def __init__(self, loss: ConfidenceAwareLoss, encoder: Encoder = "tiny", ch: bool = True,
-                 output: Output = "metric", max_depth: PositiveFloat = 200.0, depth_range: DepthRange = (1.0, 200.0),
-                 alignment: Alignment = "median", pretrained: str | None = None, version: Literal[1, 2] | None = None,
-                 position_rule: PositionRule | None = None, finetune: Finetune = "full",
-                 lora: Annotated[dict, KwargsOf(LoraSettings)] | None = None, grad_checkpointing: bool = False,
-                 lr: PositiveFloat = 1e-5, optimizer: Callable[..., torch.optim.Optimizer] | dict | None = None,
-                 pct_start: Annotated[float, Range(0, 1, lo_open=True, hi_open=True)] = 0.01, panels: Count = 4,
-                 compile: bool = False, channels_last: bool = False, fit_metrics: FitMetrics = "depth",
-                 ch_detach: bool = False):
+    def __init__(
+        self,
+        loss: ConfidenceAwareLoss,
+        encoder: Encoder = "tiny",
+        ch: bool = True,
+        output: Output = "metric",
+        max_depth: PositiveFloat = 200.0,
+        depth_range: DepthRange = (1.0, 200.0),
+        alignment: Alignment = "median",
+        pretrained: str | None = None,
+        version: Literal[1, 2] | None = None,
+        position_rule: PositionRule | None = None,
+        finetune: Finetune = "full",
+        lora: Annotated[dict, KwargsOf(LoraSettings)] | None = None,
+        grad_checkpointing: bool = False,
+        lr: PositiveFloat = 1e-5,
+        optimizer: Callable[..., torch.optim.Optimizer] | dict | None = None,
+        pct_start: Annotated[float, Range(0, 1, lo_open=True, hi_open=True)] = 0.01,
+        panels: Count = 4,
+        compile: bool = False,
+        channels_last: bool = False,
+        fit_metrics: FitMetrics = "depth",
+        ch_detach: bool = False,
+    ):
         super().__init__()
         depth_range = tuple(float(d) for d in depth_range)  # plain values: checkpoints load with weights_only
         lora_settings = LoraSettings.of(lora)
@@ -230,13 +272,20 @@ class DepthModule(L.LightningModule):
         self.save_hyperparameters(ignore=["loss", "optimizer"])
         self.hparams.optimizer = optimizer_record(self.build_optimizer)  # plain values: checkpoints load weights_only
         if pretrained:
-            self.net = load_depth_anything(pretrained, encoder=encoder, output=output, max_depth=max_depth,
-                                           confidence_head=ch, version=version)
+            self.net = load_depth_anything(
+                pretrained, encoder=encoder, output=output, max_depth=max_depth, confidence_head=ch, version=version
+            )
             if position_rule is not None:
                 self.net.position_rule = position_rule
         else:
-            self.net = DepthAnything(encoder, confidence_head=ch, output=output, max_depth=max_depth,
-                                     version=version or 1, position_rule=position_rule or "dinov2")
+            self.net = DepthAnything(
+                encoder,
+                confidence_head=ch,
+                output=output,
+                max_depth=max_depth,
+                version=version or 1,
+                position_rule=position_rule or "dinov2",
+            )
         self.hparams.version, self.hparams.position_rule = self.net.version, self.net.position_rule
         apply_finetune(self.net, finetune, lora_settings)
         self.net.pretrained.set_grad_checkpointing(grad_checkpointing)
@@ -258,9 +307,19 @@ class DepthModule(L.LightningModule):
         datamodule = getattr(self.trainer, "datamodule", None)
         self.members = list(getattr(datamodule, "names", []))
         if self.members and not len(self.member_metrics):
-            self.member_metrics = nn.ModuleDict({stage: nn.ModuleDict({
-                name: StageMetrics(f"{stage}/{name}", *datamodule.members[name].depth_range, self.hparams.alignment)
-                for name in self.members}) for stage in STAGES}).to(self.device)
+            self.member_metrics = nn.ModuleDict(
+                {
+                    stage: nn.ModuleDict(
+                        {
+                            name: StageMetrics(
+                                f"{stage}/{name}", *datamodule.members[name].depth_range, self.hparams.alignment
+                            )
+                            for name in self.members
+                        }
+                    )
+                    for stage in STAGES
+                }
+            ).to(self.device)
 
     @contextlib.contextmanager
     def last_weights_test(self) -> Iterator[None]:
@@ -292,8 +351,12 @@ class DepthModule(L.LightningModule):
         out = self(batch["image"])
         terms = self.loss(out, batch)
         prefix = f"{stage}/{self.members[dataloader_idx]}" if self.members else stage
-        self.log_dict({f"{prefix}/{k}": v for k, v in terms.items()}, batch_size=len(batch["image"]), sync_dist=True,
-                      add_dataloader_idx=False)
+        self.log_dict(
+            {f"{prefix}/{k}": v for k, v in terms.items()},
+            batch_size=len(batch["image"]),
+            sync_dist=True,
+            add_dataloader_idx=False,
+        )
         confidence = self.confidence_metrics(stage)
         self.metrics[stage].update(out, batch, confidence)
         if self.members:
@@ -332,9 +395,13 @@ class DepthModule(L.LightningModule):
             label, pred = batch["depth"][i], out["depth"][i].float()
             lo = float(label[valid].min()) if valid.any() else 0.0
             hi = float(label[valid].max()) if valid.any() else float(pred.max())
-            error = ((pred - label).abs() / label.clamp(min=1e-6))
-            tiles = [(batch["image"][i].clamp(0, 1) * 255).byte().cpu(), colorize(label, lo, hi, "turbo", valid),
-                     colorize(pred, lo, hi, "turbo"), colorize(batch["confidence"][i], 0, 1, "viridis", valid)]
+            error = (pred - label).abs() / label.clamp(min=1e-6)
+            tiles = [
+                (batch["image"][i].clamp(0, 1) * 255).byte().cpu(),
+                colorize(label, lo, hi, "turbo", valid),
+                colorize(pred, lo, hi, "turbo"),
+                colorize(batch["confidence"][i], 0, 1, "viridis", valid),
+            ]
             if "confidence" in out:
                 tiles.append(colorize(out["confidence"][i], 0, 1, "viridis"))
             tiles.append(colorize(error, 0, 0.3, "magma", valid))
@@ -343,6 +410,7 @@ class DepthModule(L.LightningModule):
     def configure_optimizers(self):
         trainable = [p for p in self.parameters() if p.requires_grad]
         optimizer = self.build_optimizer(trainable, lr=self.hparams.lr)
-        scheduler = one_cycle(optimizer, self.hparams.lr, int(self.trainer.estimated_stepping_batches),
-                              self.hparams.pct_start, "linear")
+        scheduler = one_cycle(
+            optimizer, self.hparams.lr, int(self.trainer.estimated_stepping_batches), self.hparams.pct_start, "linear"
+        )
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

@@ -10,8 +10,9 @@ from hydra.utils import get_object
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 
-def one_cycle(optimizer: torch.optim.Optimizer, max_lr: float, total_steps: int, pct_start: float,
-              anneal_strategy: str) -> torch.optim.lr_scheduler.LRScheduler:
+def one_cycle(
+    optimizer: torch.optim.Optimizer, max_lr: float, total_steps: int, pct_start: float, anneal_strategy: str
+) -> torch.optim.lr_scheduler.LRScheduler:
     """OneCycleLR stepped per optimizer step (the paper's schedule: ``pct_start`` = 1 % linear
     warm-up for the depth model; UniMatch's recipe uses 5 %, cosine, for stereo members).
 
@@ -29,9 +30,14 @@ def one_cycle(optimizer: torch.optim.Optimizer, max_lr: float, total_steps: int,
     if total_steps < 4:
         return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
     warmup = min(max(2, round(pct_start * total_steps)), total_steps - 2)
-    return torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=max_lr, total_steps=total_steps,
-                                               pct_start=warmup / total_steps, anneal_strategy=anneal_strategy,
-                                               cycle_momentum=False)
+    return torch.optim.lr_scheduler.OneCycleLR(
+        optimizer,
+        max_lr=max_lr,
+        total_steps=total_steps,
+        pct_start=warmup / total_steps,
+        anneal_strategy=anneal_strategy,
+        cycle_momentum=False,
+    )
 
 
 def optimizer_record(optimizer: functools.partial) -> dict:

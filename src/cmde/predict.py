@@ -22,9 +22,9 @@ input's frame rate, ``predict.json`` (frame rate, and the flicker of every frame
 relative change of depth from the previous frame along the optical flow, %, on the pixels the
 flow can follow, :func:`cmde.video.flicker`) and ``flicker.png`` (it per frame). With
 ``temporal=true`` (default: on for a video, off otherwise) each frame is fused online with the
-flow-warped past (:class:`cmde.video.Stabiliser`; ``memory``: the past's weight). Frames are sized to multiples of 14 for the model (``size``: the shorter
-side, default: the model's own preprocessing, :class:`cmde.api.Predictor`) and the outputs
-resized back to the frame's size.
+flow-warped past (:class:`cmde.video.Stabiliser`; ``memory``: the past's weight). Frames are
+sized to multiples of 14 for the model (``size``: the shorter side, default: the model's own
+preprocessing, :class:`cmde.api.Predictor`) and the outputs resized back to the frame's size.
 """
 
 from __future__ import annotations
@@ -86,8 +86,9 @@ def frames(source: Path) -> tuple[Iterator[tuple[str, np.ndarray]], int, float |
     if source.suffix.lower() in IMAGES:
         return iter([(source.stem, files.read_image(source))]), 1, None
     if source.suffix.lower() not in VIDEOS:
-        raise DataError(f"input '{source}': expected an image ({', '.join(IMAGES)}), a folder or a video "
-                        f"({', '.join(VIDEOS)})")
+        raise DataError(
+            f"input '{source}': expected an image ({', '.join(IMAGES)}), a folder or a video ({', '.join(VIDEOS)})"
+        )
     video = cv2.VideoCapture(str(source))
     if not video.isOpened():
         raise DataError(f"video '{source}': OpenCV cannot open it")
@@ -146,8 +147,9 @@ class Writer:
         files.write_image(self.out / "overlay" / f"{name}.png", (rgb // 2 + colour // 2).astype(np.uint8))
         tiles = [rgb, colour]
         if confidence is not None:
-            imwrite(self.out / "confidence" / f"{name}.png",
-                                 np.rint(confidence * 255).astype(np.uint8), "confidence map")
+            imwrite(
+                self.out / "confidence" / f"{name}.png", np.rint(confidence * 255).astype(np.uint8), "confidence map"
+            )
             tiles.append(colorize(confidence, "viridis", 0.0, 1.0))
         if self.video_path is not None:
             self._video_frame(np.concatenate(tiles, axis=1))
@@ -155,8 +157,9 @@ class Writer:
     def _video_frame(self, rgb: np.ndarray) -> None:
         if self.video is None:
             self.tmp = self.video_path.with_name(f".{self.video_path.name}.tmp-{time.time_ns()}.mp4")
-            self.video = cv2.VideoWriter(str(self.tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps,
-                                         (rgb.shape[1], rgb.shape[0]))
+            self.video = cv2.VideoWriter(
+                str(self.tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (rgb.shape[1], rgb.shape[0])
+            )
             if not self.video.isOpened():
                 raise DataError(f"video '{self.video_path}': OpenCV cannot write mp4 here")
         self.video.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
@@ -169,9 +172,18 @@ class Writer:
 
 @torch.no_grad()
 @checked
-def predict(ckpt: str | Path, source: Path, out: Path, batch_size: PositiveInt = 4, size: PositiveInt | None = None,
-            png_scale: PositiveFloat = 10.0, device: str = "cpu", fps: PositiveFloat | None = None,
-            temporal: bool | None = None, memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.7) -> dict:
+def predict(
+    ckpt: str | Path,
+    source: Path,
+    out: Path,
+    batch_size: PositiveInt = 4,
+    size: PositiveInt | None = None,
+    png_scale: PositiveFloat = 10.0,
+    device: str = "cpu",
+    fps: PositiveFloat | None = None,
+    temporal: bool | None = None,
+    memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.7,
+) -> dict:
     """Run the model of ``ckpt`` over ``source`` into ``out``; returns counts, the frame rate and,
     for a video, the flicker (module docstring)."""
     model = load(ckpt, device)
@@ -179,14 +191,17 @@ def predict(ckpt: str | Path, source: Path, out: Path, batch_size: PositiveInt =
     if not has_head:
         warnings.warn(f"'{ckpt}' has no confidence head: depth only, no confidence outputs", stacklevel=3)
     elif model.net.confidence_head.calibration.tolist() == [1.0, 0.0]:
-        warnings.warn(f"'{ckpt}': the confidence head has no post-hoc calibration (P̂ tracks P_c, not the chance "
-                      "that the depth is right); the best checkpoint of a run (metrics.json: checkpoint) holds it",
-                      stacklevel=3)
+        warnings.warn(
+            f"'{ckpt}': the confidence head has no post-hoc calibration (P̂ tracks P_c, not the chance "
+            "that the depth is right); the best checkpoint of a run (metrics.json: checkpoint) holds it",
+            stacklevel=3,
+        )
     stream, count, video_fps = frames(source)
     is_video = video_fps is not None
     temporal = is_video if temporal is None else temporal
-    writer = Writer(out, metric, has_head, png_scale, out / f"{source.stem}.mp4" if is_video else None,
-                    fps or video_fps or 25.0)
+    writer = Writer(
+        out, metric, has_head, png_scale, out / f"{source.stem}.mp4" if is_video else None, fps or video_fps or 25.0
+    )
     stabiliser, estimator, previous, last, flickers = Stabiliser(memory=memory), FlowEstimator(), None, None, []
     done, start = 0, time.perf_counter()
     try:
@@ -195,14 +210,16 @@ def predict(ckpt: str | Path, source: Path, out: Path, batch_size: PositiveInt =
                 depth, conf = model.predict(torch.stack([image_tensor(rgb) for _, rgb in batch]), size)
                 depth = depth.cpu().numpy()
                 conf = conf.cpu().numpy() if has_head else [None] * len(batch)
-                for (name, rgb), d, c in zip(batch, depth, conf):
+                for (name, rgb), d, c in zip(batch, depth, conf, strict=True):
                     flow = None
                     if temporal:
                         d, c, flow = stabiliser(rgb, d, c)
                     elif is_video:
                         g = grey(rgb)
-                        flow, previous = (None if previous is None or previous.shape != g.shape
-                                          else estimator(previous, g)), g
+                        flow, previous = (
+                            (None if previous is None or previous.shape != g.shape else estimator(previous, g)),
+                            g,
+                        )
                     if is_video and flow is not None:
                         flickers.append(flicker(d, last, flow))
                     last = d
@@ -212,11 +229,19 @@ def predict(ckpt: str | Path, source: Path, out: Path, batch_size: PositiveInt =
     finally:
         writer.close()
     seconds = time.perf_counter() - start
-    result = {"frames": done, "frames_per_s": done / max(seconds, 1e-9), "metric": metric, "confidence": has_head,
-              "video": str(writer.video_path) if is_video else None, "temporal": temporal}
+    result = {
+        "frames": done,
+        "frames_per_s": done / max(seconds, 1e-9),
+        "metric": metric,
+        "confidence": has_head,
+        "video": str(writer.video_path) if is_video else None,
+        "temporal": temporal,
+    }
     if is_video:
-        result["flicker"] = {"mean": float(np.nanmean(flickers)) if flickers else None,
-                             "per_frame": [None if np.isnan(f) else f for f in flickers]}
+        result["flicker"] = {
+            "mean": float(np.nanmean(flickers)) if flickers else None,
+            "per_frame": [None if np.isnan(f) else f for f in flickers],
+        }
         files.write_json(out / "predict.json", result)
         plot_flicker(flickers, out / "flicker.png", temporal)
     return result
@@ -233,8 +258,9 @@ def plot_flicker(values: list[float], path: Path, temporal: bool) -> None:
     ax.plot(range(1, len(values) + 1), values, lw=1.2)
     ax.set_xlabel("frame")
     ax.set_ylabel("flicker (%)")
-    ax.set_title(f"relative change from the previous frame along the flow{' (stabilised)' if temporal else ''}",
-                 fontsize=9)
+    ax.set_title(
+        f"relative change from the previous frame along the flow{' (stabilised)' if temporal else ''}", fontsize=9
+    )
     ax.grid(alpha=0.3)
     fig.tight_layout()
     files.atomic_write(path, lambda tmp: fig.savefig(tmp))
@@ -245,13 +271,28 @@ def plot_flicker(values: list[float], path: Path, temporal: bool) -> None:
 def main(cfg: DictConfig) -> None:
     device = cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     out = Path(cfg.out)
-    result = predict(cfg.ckpt, Path(cfg.input), out, cfg.batch_size, cfg.size, cfg.depth_png_scale, device, cfg.fps,
-                     cfg.temporal, cfg.memory)
-    print(f"{result['frames']} frame(s) at {result['frames_per_s']:.2f} frames/s → {out}"
-          + (f" (video: {result['video']})" if result["video"] else ""))
+    result = predict(
+        cfg.ckpt,
+        Path(cfg.input),
+        out,
+        cfg.batch_size,
+        cfg.size,
+        cfg.depth_png_scale,
+        device,
+        cfg.fps,
+        cfg.temporal,
+        cfg.memory,
+    )
+    print(
+        f"{result['frames']} frame(s) at {result['frames_per_s']:.2f} frames/s → {out}"
+        + (f" (video: {result['video']})" if result["video"] else "")
+    )
     if result.get("flicker") and result["flicker"]["mean"] is not None:
-        print(f"flicker: {result['flicker']['mean']:.2f} % mean relative change from frame to frame along the optical "
-              f"flow{' (stabilised, temporal=true)' if result['temporal'] else ''}; per frame in predict.json, flicker.png")
+        print(
+            f"flicker: {result['flicker']['mean']:.2f} % mean relative change from frame to frame along the optical "
+            f"flow{' (stabilised, temporal=true)' if result['temporal'] else ''}; "
+            "per frame in predict.json, flicker.png"
+        )
 
 
 if __name__ == "__main__":

@@ -77,13 +77,15 @@ def _compared(manifest: dict) -> dict:
     paths)."""
     fields = {k: manifest.get(k) for k in _COMPARED}
     if isinstance(fields["members"], list):
-        fields["members"] = [{k: v for k, v in m.items() if k != "checkpoint"} if isinstance(m, dict) else m
-                             for m in fields["members"]]
+        fields["members"] = [
+            {k: v for k, v in m.items() if k != "checkpoint"} if isinstance(m, dict) else m for m in fields["members"]
+        ]
     return fields
 
 
-def prepare_root(reader: DepthReader, ensemble: Ensemble, overwrite: bool = False,
-                 overwrite_key: str = "overwrite") -> tuple[list[Pair], float]:
+def prepare_root(
+    reader: DepthReader, ensemble: Ensemble, overwrite: bool = False, overwrite_key: str = "overwrite"
+) -> tuple[list[Pair], float]:
     """Check or write the manifest of ``reader.sidecar_root``; returns (all pairs, disparity scale).
 
     Sidecars made by another ensemble or from other frames raise :class:`DataError` naming the
@@ -96,17 +98,21 @@ def prepare_root(reader: DepthReader, ensemble: Ensemble, overwrite: bool = Fals
         return pairs, _check_or_write_manifest(reader, ensemble, pairs, overwrite, overwrite_key)
 
 
-def _check_or_write_manifest(reader: DepthReader, ensemble: Ensemble, pairs: list[Pair], overwrite: bool,
-                             overwrite_key: str) -> float:
+def _check_or_write_manifest(
+    reader: DepthReader, ensemble: Ensemble, pairs: list[Pair], overwrite: bool, overwrite_key: str
+) -> float:
     root = reader.sidecar_root
     first = {}
     for ref, _ in pairs:  # sequences may differ in size (Hamlyn): look at one frame of each
         first.setdefault(ref.sequence, ref)
     sizes = sorted({reader.left_image(ref).shape[1::-1] for ref in first.values()})
-    wanted = {"dataset": {"name": reader.dataset, "root": str(reader.root)}, **ensemble.describe(),
-              "disparity_scale": files.disparity_scale_for(max(w for w, _ in sizes)),
-              "resolution": list(sizes[0]) if len(sizes) == 1 else [list(s) for s in sizes],
-              "source": reader.fingerprint()}
+    wanted = {
+        "dataset": {"name": reader.dataset, "root": str(reader.root)},
+        **ensemble.describe(),
+        "disparity_scale": files.disparity_scale_for(max(w for w, _ in sizes)),
+        "resolution": list(sizes[0]) if len(sizes) == 1 else [list(s) for s in sizes],
+        "source": reader.fingerprint(),
+    }
     if (root / files.MANIFEST_NAME).is_file():
         as_written = files.json_round_trip(wanted)
         try:
@@ -119,9 +125,11 @@ def _check_or_write_manifest(reader: DepthReader, ensemble: Ensemble, pairs: lis
             have, want = _compared(existing), _compared(as_written)
             differs = [k for k in _COMPARED if have[k] != want[k]]
         if differs and not overwrite:
-            raise DataError(f"sidecars '{root}' were made by another ensemble or from other frames (differs in "
-                            f"{differs}); pass {overwrite_key}=true to replace them, or choose another "
-                            "data.sidecar_root")
+            raise DataError(
+                f"sidecars '{root}' were made by another ensemble or from other frames (differs in "
+                f"{differs}); pass {overwrite_key}=true to replace them, or choose another "
+                "data.sidecar_root"
+            )
         if differs:
             log.warning("replacing the sidecars under %s: they differ in %s (%s=true)", root, differs, overwrite_key)
             trash = root.parent / f".{root.name}.old-{uuid.uuid4().hex[:8]}"
@@ -149,8 +157,10 @@ class StereoPairs(Dataset):
         ref, sidecar = self.pairs[i]
         left, right = self.reader.left_image(ref), self.reader.right_image(ref)
         if left.shape != right.shape:
-            raise DataError(f"stereo pair '{ref.left}' / '{ref.right}': sizes {left.shape[1]}×{left.shape[0]} and "
-                            f"{right.shape[1]}×{right.shape[0]} differ")
+            raise DataError(
+                f"stereo pair '{ref.left}' / '{ref.right}': sizes {left.shape[1]}×{left.shape[0]} and "
+                f"{right.shape[1]}×{right.shape[0]} differ"
+            )
         return {"left": image_tensor(left), "right": image_tensor(right), "sidecar": str(sidecar)}
 
 
@@ -167,8 +177,9 @@ class PairsDataModule(L.LightningDataModule):
         self.todo = [p for p in self.all_pairs if not p[1].is_file()]
 
     def predict_dataloader(self) -> DataLoader:
-        return DataLoader(StereoPairs(self.reader, self.todo), batch_size=self.batch_size,
-                          num_workers=self.num_workers, shuffle=False)
+        return DataLoader(
+            StereoPairs(self.reader, self.todo), batch_size=self.batch_size, num_workers=self.num_workers, shuffle=False
+        )
 
 
 class SidecarWriter(BasePredictionWriter):
@@ -180,30 +191,45 @@ class SidecarWriter(BasePredictionWriter):
         self.written = 0
 
     def write(self, prediction: dict) -> None:
-        for mean, var, answered, path in zip(prediction["disparity_mean"], prediction["disparity_var"],
-                                             prediction["answered"], prediction["sidecar"]):
-            files.write_sidecar(path, mean.cpu().numpy(), var.cpu().numpy(), answered.cpu().numpy(),
-                                self.disparity_scale)
+        columns = ("disparity_mean", "disparity_var", "answered", "sidecar")
+        for mean, var, answered, path in zip(*(prediction[c] for c in columns), strict=True):
+            files.write_sidecar(
+                path, mean.cpu().numpy(), var.cpu().numpy(), answered.cpu().numpy(), self.disparity_scale
+            )
             self.written += 1
 
     def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx=0):
         self.write(prediction)
 
 
-def write_sidecars(reader: DepthReader, ensemble: Ensemble, overwrite: bool = False, batch_size: int = 1,
-                   num_workers: int = 0, trainer: dict | None = None) -> int:
+def write_sidecars(
+    reader: DepthReader,
+    ensemble: Ensemble,
+    overwrite: bool = False,
+    batch_size: int = 1,
+    num_workers: int = 0,
+    trainer: dict | None = None,
+) -> int:
     """Run the ensemble as a Lightning predict loop; returns how many sidecars this process wrote."""
     pairs, scale = prepare_root(reader, ensemble, overwrite)
     writer = SidecarWriter(scale)
-    kwargs = {"accelerator": "auto", "devices": 1, "logger": False, "enable_checkpointing": False,
-              "enable_model_summary": False, "enable_progress_bar": False} | dict(trainer or {})
+    kwargs = {
+        "accelerator": "auto",
+        "devices": 1,
+        "logger": False,
+        "enable_checkpointing": False,
+        "enable_model_summary": False,
+        "enable_progress_bar": False,
+    } | dict(trainer or {})
     L.Trainer(callbacks=[writer], **kwargs).predict(
-        ensemble, datamodule=PairsDataModule(reader, pairs, batch_size, num_workers), return_predictions=False)
+        ensemble, datamodule=PairsDataModule(reader, pairs, batch_size, num_workers), return_predictions=False
+    )
     return writer.written
 
 
-def ensure_sidecars(reader: DepthReader, ensemble: Ensemble, overwrite: bool = False,
-                    overwrite_key: str = "overwrite") -> int:
+def ensure_sidecars(
+    reader: DepthReader, ensemble: Ensemble, overwrite: bool = False, overwrite_key: str = "overwrite"
+) -> int:
     """Write the missing sidecars in this process (no Trainer: safe inside another job, e.g.
     while a training run prepares its cached synthetic data); returns how many it wrote."""
     pairs, scale = prepare_root(reader, ensemble, overwrite, overwrite_key)
@@ -227,8 +253,13 @@ class Preparer:
     keeps concurrent multirun jobs from building the same data twice."""
 
     @checked
-    def __init__(self, benchmark: SynthConfig | None = None, ensemble: Ensemble | DictConfig | None = None,
-                 overwrite: bool = False, render_workers: PositiveInt = 1):
+    def __init__(
+        self,
+        benchmark: SynthConfig | None = None,
+        ensemble: Ensemble | DictConfig | None = None,
+        overwrite: bool = False,
+        render_workers: PositiveInt = 1,
+    ):
         self.benchmark = None if benchmark is None else SynthConfig.from_dict(to_dict(benchmark))
         self.ensemble, self.overwrite, self.render_workers = ensemble, bool(overwrite), render_workers
 
@@ -239,8 +270,13 @@ class Preparer:
         with file_lock(root.parent / f".{root.name}.lock"):
             if self.benchmark is not None:
                 remove_partial_renders(root)  # left by a killed render (we hold the lock)
-                ensure_benchmark(root, self.benchmark, workers=self.render_workers, rebuild=self.overwrite,
-                                 overwrite_key="data.prepare.overwrite")
+                ensure_benchmark(
+                    root,
+                    self.benchmark,
+                    workers=self.render_workers,
+                    rebuild=self.overwrite,
+                    overwrite_key="data.prepare.overwrite",
+                )
             if self.ensemble is not None:
                 ensemble = self.ensemble if isinstance(self.ensemble, Ensemble) else instantiate(self.ensemble)
                 ensure_sidecars(make_reader(), ensemble, self.overwrite, "data.prepare.overwrite")

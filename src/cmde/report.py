@@ -38,9 +38,9 @@ Writes ``report.md``, one CSV per table and the plots into ``out`` (default ``DI
 
 from __future__ import annotations
 
+import argparse
 import csv
 import io
-import argparse
 import math
 import statistics
 from dataclasses import dataclass, field
@@ -95,8 +95,11 @@ def _overrides(path: Path) -> dict[str, str]:
     except yaml.YAMLError as err:
         raise DataError(f"overrides '{listing}': not valid YAML: {err}") from err
     pairs = (str(item).lstrip("+~").split("=", 1) for item in items)
-    return {k: v for k, v in (p if len(p) == 2 else (p[0], "") for p in pairs)
-            if not k.startswith(("paths.", "hydra.", "trainer.enable_progress_bar"))}
+    return {
+        k: v
+        for k, v in (p if len(p) == 2 else (p[0], "") for p in pairs)
+        if not k.startswith(("paths.", "hydra.", "trainer.enable_progress_bar"))
+    }
 
 
 CHECKPOINTS = {"best": "test", "last": "test_last"}  # report option → metrics.json split
@@ -111,19 +114,24 @@ def read_job(path: Path, checkpoint: str = "best") -> Job:
             split = CHECKPOINTS[checkpoint]
             if not results.get(split):
                 return Job(path, overrides, "failed", error="no test_last metrics (trained with test_last=false)")
-        metrics = {k[len(split) + 1:]: v for k, v in results.get(split, {}).items()}
+        metrics = {k[len(split) + 1 :]: v for k, v in results.get(split, {}).items()}
         curves = files.read_json(path / "curves.json") if (path / "curves.json").is_file() else {}
-        curves = {k[len("test/"):]: v for k, v in curves.items() if k.startswith("test/") and checkpoint == "best"}
-        return Job(path, overrides, "done", metrics=metrics, split=split, curves=curves,
-                   config=results.get("config") or {})
+        curves = {k[len("test/") :]: v for k, v in curves.items() if k.startswith("test/") and checkpoint == "best"}
+        return Job(
+            path, overrides, "done", metrics=metrics, split=split, curves=curves, config=results.get("config") or {}
+        )
     if (path / ERROR_FILE).is_file():
         return Job(path, overrides, "failed", error=(path / ERROR_FILE).read_text().strip())
     if (path / STOPPED_FILE).is_file():
         return Job(path, overrides, "stopped", error=(path / STOPPED_FILE).read_text().strip())
     logs = sorted(path.glob("*.log"))
     failed = logs and "Traceback" in logs[0].read_text(errors="replace")
-    return Job(path, overrides, "failed" if failed else "unfinished",
-               error=f"a bug: see {logs[0]}" if failed else "no metrics.json (still running, or killed)")
+    return Job(
+        path,
+        overrides,
+        "failed" if failed else "unfinished",
+        error=f"a bug: see {logs[0]}" if failed else "no metrics.json (still running, or killed)",
+    )
 
 
 def collect(dirs: list[Path], checkpoint: str = "best") -> list[Job]:
@@ -132,8 +140,11 @@ def collect(dirs: list[Path], checkpoint: str = "best") -> list[Job]:
     for folder in dirs:
         if not folder.is_dir():
             raise DataError(f"run folder '{folder}': not found")
-        runs = [folder] if (folder / ".hydra").is_dir() or (folder / "metrics.json").is_file() else sorted(
-            (p for p in folder.iterdir() if (p / ".hydra").is_dir()), key=lambda p: (len(p.name), p.name))
+        runs = (
+            [folder]
+            if (folder / ".hydra").is_dir() or (folder / "metrics.json").is_file()
+            else sorted((p for p in folder.iterdir() if (p / ".hydra").is_dir()), key=lambda p: (len(p.name), p.name))
+        )
         if not runs:
             raise DataError(f"'{folder}': no runs (sub-folders with .hydra/ or metrics.json)")
         jobs += [read_job(p, checkpoint) for p in runs]
@@ -173,7 +184,7 @@ class Table:
     columns: list[tuple[str, str, bool, str]]  # (metric, heading, higher is better, group heading)
     rows: list[dict] = field(default_factory=list)
 
-    def fill(self, jobs: list[Job]) -> "Table":
+    def fill(self, jobs: list[Job]) -> Table:
         """One row per distinct value of the keys (seeds pooled)."""
         done = [j for j in jobs if j.status == "done"]
         groups: dict[tuple, list[Job]] = {}
@@ -197,11 +208,14 @@ class Table:
         lines = [f"### {self.title}", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
         bests = {m: self.best(m, hi) for m, _, hi, _ in self.columns}
         for row in self.rows:
-            cells = [_key_cell(k, v) for (k, _), v in zip(self.keys, row["key"])]
+            cells = [_key_cell(k, v) for (k, _), v in zip(self.keys, row["key"], strict=True)]
             for metric, *_ in self.columns:
                 text = _cell(row[metric])
-                top = row[metric] and bests[metric] is not None and math.isclose(statistics.mean(row[metric]),
-                                                                                 bests[metric], rel_tol=1e-12)
+                top = (
+                    row[metric]
+                    and bests[metric] is not None
+                    and math.isclose(statistics.mean(row[metric]), bests[metric], rel_tol=1e-12)
+                )
                 cells.append(f"**{text}**" if top else text)
             cells.append(str(row["n"]))
             lines.append("| " + " | ".join(cells) + " |")
@@ -213,33 +227,47 @@ class Table:
         metrics = [m for m, *_ in self.columns]
         writer.writerow([k for k, _ in self.keys] + [c for m in metrics for c in (m, f"{m}_std")] + ["runs"])
         for row in self.rows:
-            stats = [(statistics.mean(v), statistics.stdev(v) if len(v) > 1 else 0.0) if v else ("", "")
-                     for v in (row[m] for m in metrics)]
+            stats = [
+                (statistics.mean(v), statistics.stdev(v) if len(v) > 1 else 0.0) if v else ("", "")
+                for v in (row[m] for m in metrics)
+            ]
             writer.writerow(list(row["key"]) + [x for s in stats for x in s] + [row["n"]])
         return out.getvalue()
 
 
-VARIANTS = {("false", "false"): "baseline", ("true", "true"): "CA", ("true", "false"): "CH only",
-            ("false", "true"): "CAL only"}
+VARIANTS = {
+    ("false", "false"): "baseline",
+    ("true", "true"): "CA",
+    ("true", "false"): "CH only",
+    ("false", "true"): "CAL only",
+}
 
 
 class DatasetTable(Table):
     """Rows: datasets; columns: each metric of each CH × CAL variant that ran; per dataset and
     metric the better variant is bold."""
 
-    def fill(self, jobs: list[Job]) -> "Table":
+    def fill(self, jobs: list[Job]) -> Table:
         done = [j for j in jobs if j.status == "done"]
-        variants = sorted({(j.value("model.ch").lower(), j.value("loss.cal").lower()) for j in done},
-                          key=lambda v: list(VARIANTS).index(v) if v in VARIANTS else 9)
+        variants = sorted(
+            {(j.value("model.ch").lower(), j.value("loss.cal").lower()) for j in done},
+            key=lambda v: list(VARIANTS).index(v) if v in VARIANTS else 9,
+        )
         names = {v: VARIANTS.get(v, f"CH={v[0]} CAL={v[1]}") for v in variants}
         base = [c for c in self.columns if any(c[0] in j.metrics for j in done)]
-        self.columns = [(f"{names[v]}|{m}", h, hi, f"{g}, {names[v]}" if len(variants) > 1 else g)
-                        for m, h, hi, g in base for v in variants]
+        self.columns = [
+            (f"{names[v]}|{m}", h, hi, f"{g}, {names[v]}" if len(variants) > 1 else g)
+            for m, h, hi, g in base
+            for v in variants
+        ]
         for dataset in sorted({j.value("data") for j in done}):
             row = {"key": (dataset,), "n": 0}
             for v in variants:
-                members = [j for j in done if j.value("data") == dataset
-                           and (j.value("model.ch").lower(), j.value("loss.cal").lower()) == v]
+                members = [
+                    j
+                    for j in done
+                    if j.value("data") == dataset and (j.value("model.ch").lower(), j.value("loss.cal").lower()) == v
+                ]
                 row["n"] += len(members)
                 for m, *_ in base:
                     row[f"{names[v]}|{m}"] = [j.metrics[m] for j in members if m in j.metrics]
@@ -284,22 +312,46 @@ def tables(jobs: list[Job]) -> list[Table]:
         if "label_confidence.sigma" in vary:
             found.append(Table("sigma", "σ sensitivity (Table 2)", [("label_confidence.sigma", "σ")], metrics))
         if "model.ch" in vary or "loss.cal" in vary:
-            found.append(Table("ablation", "CH × CAL ablation (Table 3)", [("model.ch", "CH"), ("loss.cal", "CAL")],
-                               _columns((KEYPOINTS, "")) + metrics + _columns((VIDEO, "video"))))
+            found.append(
+                Table(
+                    "ablation",
+                    "CH × CAL ablation (Table 3)",
+                    [("model.ch", "CH"), ("loss.cal", "CAL")],
+                    _columns((KEYPOINTS, "")) + metrics + _columns((VIDEO, "video")),
+                )
+            )
     if not found:
         keys = [(k, k) for k in vary if k != "seed"]
-        found.append(Table("runs", "Runs" + (" (seeds pooled)" if "seed" in vary else ""), keys,
-                           _columns((KEYPOINTS, "")) + metrics + _columns((HEAD, ""), (VIDEO, "video"))))
+        found.append(
+            Table(
+                "runs",
+                "Runs" + (" (seeds pooled)" if "seed" in vary else ""),
+                keys,
+                _columns((KEYPOINTS, "")) + metrics + _columns((HEAD, ""), (VIDEO, "video")),
+            )
+        )
     ablation = next((t for t in found if t.name == "ablation"), None)
     has_base = any(j.value("model.ch").lower() == j.value("loss.cal").lower() == "false" for j in jobs)
     if ablation is not None and "seed" in vary and has_base:
         are = ("true/are", "ARE true", False) if any("true/are" in j.metrics for j in jobs) else ("are", "ARE", False)
-        found.append(PairedTable("paired", "Against the baseline of the same seed (change in %)", ablation.keys,
-                                 [(*are, ""), ("kp_mae", "kp MAE", False, "")]))
+        found.append(
+            PairedTable(
+                "paired",
+                "Against the baseline of the same seed (change in %)",
+                ablation.keys,
+                [(*are, ""), ("kp_mae", "kp MAE", False, "")],
+            )
+        )
     regions = [r for r in (CLEAN, *REGIONS) if any(f"true/{r}/are" in j.metrics for j in jobs)]
     for table in [t for t in found if regions and not isinstance(t, (DatasetTable, PairedTable))]:
-        found.append(Table(f"{table.name}_regions", f"{table.title.split(' (')[0]}: ARE against the true depth per "
-                           "region", table.keys, [(f"true/{r}/are", r, False, "") for r in regions]))
+        found.append(
+            Table(
+                f"{table.name}_regions",
+                f"{table.title.split(' (')[0]}: ARE against the true depth per region",
+                table.keys,
+                [(f"true/{r}/are", r, False, "") for r in regions],
+            )
+        )
     return [t.fill(jobs) for t in found]
 
 
@@ -307,7 +359,7 @@ class PairedTable(Table):
     """Rows: the ablation's non-baseline variants; per metric, the change against the baseline run
     of the same seed (module docstring). ``columns`` are the metrics compared."""
 
-    def fill(self, jobs: list[Job]) -> "Table":
+    def fill(self, jobs: list[Job]) -> Table:
         done = [j for j in jobs if j.status == "done"]
         key = [k for k, _ in self.keys]
 
@@ -319,20 +371,30 @@ class PairedTable(Table):
         for group in sorted({variant(j) for j in done} - {("false",) * len(key)}):
             row = {"key": group, "n": 0}
             for metric, *_ in self.columns:
-                pairs = {j.value("seed"): (j.metrics[metric], base[j.value("seed")].metrics[metric]) for j in done
-                         if variant(j) == group and j.value("seed") in base and metric in j.metrics
-                         and metric in base[j.value("seed")].metrics}
-                row[metric] = {seed: 100.0 * (v / b - 1.0) for seed, (v, b) in sorted(pairs.items(), key=lambda kv: _sortable(kv[0]))
-                               if b}
+                pairs = {
+                    j.value("seed"): (j.metrics[metric], base[j.value("seed")].metrics[metric])
+                    for j in done
+                    if variant(j) == group
+                    and j.value("seed") in base
+                    and metric in j.metrics
+                    and metric in base[j.value("seed")].metrics
+                }
+                row[metric] = {
+                    seed: 100.0 * (v / b - 1.0)
+                    for seed, (v, b) in sorted(pairs.items(), key=lambda kv: _sortable(kv[0]))
+                    if b
+                }
                 row["n"] = max(row["n"], len(row[metric]))
             self.rows.append(row)
         return self
 
     def markdown(self) -> str:
-        heads = [h for _, h in self.keys] + [f"{h}: per seed, mean, better in" for _, h, _, _ in self.columns] + ["pairs"]
+        heads = (
+            [h for _, h in self.keys] + [f"{h}: per seed, mean, better in" for _, h, _, _ in self.columns] + ["pairs"]
+        )
         lines = [f"### {self.title}", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
         for row in self.rows:
-            cells = [_key_cell(k, v) for (k, _), v in zip(self.keys, row["key"])]
+            cells = [_key_cell(k, v) for (k, _), v in zip(self.keys, row["key"], strict=True)]
             for metric, _, higher, _ in self.columns:
                 change = row[metric]
                 if not change:
@@ -390,7 +452,7 @@ def plots(jobs: list[Job], found: list[Table], out: Path) -> list[Path]:
     if sigma is not None and sigma.rows:
         fig, axes = plt.subplots(1, 2, figsize=(8, 3))
         xs = [float(r["key"][0]) for r in sigma.rows]
-        for ax, (metric, heading) in zip(axes, (("are", "ARE"), ("delta1", "δ1"))):
+        for ax, (metric, heading) in zip(axes, (("are", "ARE"), ("delta1", "δ1")), strict=True):
             for prefix, label in (("", "labels"), ("true/", "true depth")):
                 ys = [statistics.mean(r[prefix + metric]) if r.get(prefix + metric) else math.nan for r in sigma.rows]
                 if not all(math.isnan(y) for y in ys):
@@ -402,13 +464,18 @@ def plots(jobs: list[Job], found: list[Table], out: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(10, 3.4))
         width = 0.8 / len(table.rows)
         for i, row in enumerate(table.rows):
-            label = " ".join(f"{h} {_key_cell(k, v)}" for (k, h), v in zip(table.keys, row["key"]))
+            label = " ".join(f"{h} {_key_cell(k, v)}" for (k, h), v in zip(table.keys, row["key"], strict=True))
             means = [statistics.mean(row[m]) if row[m] else math.nan for m, *_ in table.columns]
             spread = [statistics.stdev(row[m]) if len(row[m]) > 1 else 0.0 for m, *_ in table.columns]
             ax.bar([x + i * width for x in range(len(means))], means, width, yerr=spread, capsize=2, label=label)
-        ax.set_xticks([x + width * (len(table.rows) - 1) / 2 for x in range(len(table.columns))],
-                      [h for _, h, *_ in table.columns], rotation=15)
-        ax.set(ylabel="ARE against true depth", title=f"{table.title.split(':')[0]}: per region (mean ± std over seeds)")
+        ax.set_xticks(
+            [x + width * (len(table.rows) - 1) / 2 for x in range(len(table.columns))],
+            [h for _, h, *_ in table.columns],
+            rotation=15,
+        )
+        ax.set(
+            ylabel="ARE against true depth", title=f"{table.title.split(':')[0]}: per region (mean ± std over seeds)"
+        )
         ax.legend(fontsize=7)
         written.append(_save(fig, out / f"{table.name}.png"))
     for source, title in (("ch", "confidence head"), ("ensemble", "ensemble P_c")):
@@ -420,19 +487,25 @@ def plots(jobs: list[Job], found: list[Table], out: Path) -> list[Path]:
         for job in with_curves[:8]:
             name = " ".join(f"{k}={job.value(k)}" for k in shown) or job.path.name
             x = job.curves[f"{source}/fraction_removed"]
-            line, = spars.plot(x, job.curves[f"{source}/curve_abs_rel"], label=name)
+            (line,) = spars.plot(x, job.curves[f"{source}/curve_abs_rel"], label=name)
             spars.plot(x, job.curves[f"{source}/oracle_abs_rel"], "--", color=line.get_color())
             for bins, style in ((source, "o-"), (f"{source}_raw", "x--")):  # the head after and before calibration
                 conf, acc = job.curves.get(f"{bins}/bin_confidence", []), job.curves.get(f"{bins}/bin_accuracy", [])
-                pairs = [(c, a) for c, a in zip(conf, acc) if c is not None and a is not None]
+                pairs = [(c, a) for c, a in zip(conf, acc, strict=True) if c is not None and a is not None]
                 if pairs:
-                    reliability.plot(*zip(*pairs), style, color=line.get_color())
-        spars.set(xlabel="fraction removed (least confident first)", ylabel="abs_rel of the rest",
-                  title=f"sparsification, {title} (dashed: oracle)")
+                    reliability.plot(*zip(*pairs, strict=True), style, color=line.get_color())
+        spars.set(
+            xlabel="fraction removed (least confident first)",
+            ylabel="abs_rel of the rest",
+            title=f"sparsification, {title} (dashed: oracle)",
+        )
         spars.legend(fontsize=7)
         reliability.plot([0, 1], [0, 1], ":", color="grey")
-        reliability.set(xlabel="confidence", ylabel="fraction with δ < 1.25",
-                        title="reliability" + (" (x dashed: before calibration)" if source == "ch" else ""))
+        reliability.set(
+            xlabel="confidence",
+            ylabel="fraction with δ < 1.25",
+            title="reliability" + (" (x dashed: before calibration)" if source == "ch" else ""),
+        )
         written.append(_save(fig, out / f"sparsification_{source}.png"))
     return written
 
@@ -455,15 +528,19 @@ def report(dirs: list[Path], out: Path | None = None, checkpoint: str = "best") 
     out = out or dirs[0] / ("report" if checkpoint == "best" else f"report-{checkpoint}")
     found = tables(jobs)
     split = {j.split for j in jobs if j.status == "done"} or {"test"}
-    lines = [f"# Report: {', '.join(str(d) for d in dirs)}", "",
-             f"{len(jobs)} job(s): {sum(j.status == 'done' for j in jobs)} done, "
-             f"{sum(j.status == 'failed' for j in jobs)} failed, "
-             f"{sum(j.status == 'stopped' for j in jobs)} stopped, "
-             f"{sum(j.status == 'unfinished' for j in jobs)} unfinished. "
-             f"Metrics of the {'/'.join(sorted(split))} split, {checkpoint} checkpoint; ARE and δ1 after per-image "
-             "median scaling, against "
-             "the labels and (where runs have it) the true depth; bold: the best of each column; "
-             "mean ± std over seeds.", ""]
+    lines = [
+        f"# Report: {', '.join(str(d) for d in dirs)}",
+        "",
+        f"{len(jobs)} job(s): {sum(j.status == 'done' for j in jobs)} done, "
+        f"{sum(j.status == 'failed' for j in jobs)} failed, "
+        f"{sum(j.status == 'stopped' for j in jobs)} stopped, "
+        f"{sum(j.status == 'unfinished' for j in jobs)} unfinished. "
+        f"Metrics of the {'/'.join(sorted(split))} split, {checkpoint} checkpoint; ARE and δ1 after per-image "
+        "median scaling, against "
+        "the labels and (where runs have it) the true depth; bold: the best of each column; "
+        "mean ± std over seeds.",
+        "",
+    ]
     for table in found:
         lines += [table.markdown(), ""]
         files.write_text(out / f"{table.name}.csv", table.csv())
@@ -479,8 +556,12 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="cmde-report", description="The paper's tables and plots from runs.")
     parser.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="a multirun folder or a single run")
     parser.add_argument("--out", type=Path, help="the report's folder (default: DIR/report, DIR/report-last)")
-    parser.add_argument("--checkpoint", choices=CHECKPOINTS, default="best",
-                        help="each job's best checkpoint by val/are, or its last weights (test_last)")
+    parser.add_argument(
+        "--checkpoint",
+        choices=CHECKPOINTS,
+        default="best",
+        help="each job's best checkpoint by val/are, or its last weights (test_last)",
+    )
     args = parser.parse_args(argv)
     try:
         text, out = report(args.dirs, args.out, args.checkpoint)

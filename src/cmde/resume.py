@@ -52,8 +52,13 @@ def resume_from(cfg: DictConfig) -> tuple[str | None, int]:
     return given, saved["global_step"]
 
 
-def fit(trainer: L.Trainer, module: L.LightningModule, datamodule: L.LightningDataModule, ckpt_path: str | None,
-        run_dir: str | Path) -> None:
+def fit(
+    trainer: L.Trainer,
+    module: L.LightningModule,
+    datamodule: L.LightningDataModule,
+    ckpt_path: str | None,
+    run_dir: str | Path,
+) -> None:
     """``trainer.fit`` from ``ckpt_path`` (read with ``weights_only=True``), then the final state
     into ``run_dir``'s ``last.ckpt``, optimizer included, so that resuming a finished run is a no-op."""
     trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=True)
@@ -68,8 +73,11 @@ def validation_follows(trainer: L.Trainer, batch_idx: int) -> bool:
     if not trainer.enable_validation or (every_epochs is not None and (trainer.current_epoch + 1) % every_epochs):
         return False
     fit = trainer.fit_loop
-    if trainer.should_stop and trainer.global_step >= (fit.min_steps or 0) \
-            and trainer.current_epoch >= (fit.min_epochs or 0):
+    if (
+        trainer.should_stop
+        and trainer.global_step >= (fit.min_steps or 0)
+        and trainer.current_epoch >= (fit.min_epochs or 0)
+    ):
         return True  # a requested stop validates once more
     last = batch_idx + 1 == trainer.num_training_batches
     if trainer.val_check_batch == float("inf"):
@@ -96,8 +104,10 @@ class ResumeCheckpoint(Checkpoint):
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
         interval = getattr(trainer, "val_check_interval", None)  # Lightning leaves it unset for a time interval
         if isinstance(interval, bool) or not isinstance(interval, (int, float)):
-            raise ConfigError("trainer.val_check_interval: exact resume needs a number of batches or a fraction of "
-                              "an epoch (a time interval validates at no fixed step)")
+            raise ConfigError(
+                "trainer.val_check_interval: exact resume needs a number of batches or a fraction of "
+                "an epoch (a time interval validates at no fixed step)"
+            )
 
     def _save(self, trainer: L.Trainer) -> None:
         _flush_loggers(trainer)

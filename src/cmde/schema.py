@@ -69,7 +69,9 @@ class Range:
         lo = None if self.lo is None else f"{'>' if self.lo_open else '≥'} {_number(self.lo)}"
         hi = None if self.hi is None else f"{'<' if self.hi_open else '≤'} {_number(self.hi)}"
         if lo and hi:
-            return f"in {'(' if self.lo_open else '['}{_number(self.lo)}, {_number(self.hi)}{')' if self.hi_open else ']'}"
+            return (
+                f"in {'(' if self.lo_open else '['}{_number(self.lo)}, {_number(self.hi)}{')' if self.hi_open else ']'}"
+            )
         return lo or hi or "any number"
 
 
@@ -108,25 +110,34 @@ def _number(x: float) -> str:
 
 
 # Annotated aliases for the common cases
-Count = Annotated[int, Range(0)]                         # ≥ 0
-PositiveInt = Annotated[int, Range(1)]                   # ≥ 1
+Count = Annotated[int, Range(0)]  # ≥ 0
+PositiveInt = Annotated[int, Range(1)]  # ≥ 1
 PositiveFloat = Annotated[float, Range(0, lo_open=True)]  # > 0
-NonNegative = Annotated[float, Range(0)]                 # ≥ 0
-Probability = Annotated[float, Range(0, 1)]              # in [0, 1]
+NonNegative = Annotated[float, Range(0)]  # ≥ 0
+Probability = Annotated[float, Range(0, 1)]  # in [0, 1]
 DepthRange = Annotated[tuple[float, float], Ordered(Range(0))]  # mm, 0 ≤ lo < hi
 
 # ranges cmde relies on for arguments of other libraries' classes (their annotations give the types)
 THIRD_PARTY: dict[str, dict[str, Any]] = {
     "lightning.pytorch.trainer.trainer.Trainer": {
-        "max_epochs": Annotated[int | None, Range(1)], "max_steps": Annotated[int, Range(-1)],
-        "num_nodes": PositiveInt, "log_every_n_steps": Annotated[int | None, Range(1)],
+        "max_epochs": Annotated[int | None, Range(1)],
+        "max_steps": Annotated[int, Range(-1)],
+        "num_nodes": PositiveInt,
+        "log_every_n_steps": Annotated[int | None, Range(1)],
         "check_val_every_n_epoch": Annotated[int | None, Range(1)],
         "gradient_clip_val": Annotated[float | None, Range(0)],
-        "accumulate_grad_batches": PositiveInt},
+        "accumulate_grad_batches": PositiveInt,
+    },
     "lightning.pytorch.callbacks.model_checkpoint.ModelCheckpoint": {
-        "mode": Literal["min", "max"], "save_top_k": Annotated[int, Range(-1)],
-        "every_n_train_steps": Annotated[int | None, Range(0)], "every_n_epochs": Annotated[int | None, Range(0)]},
-    "torch.optim.adamw.AdamW": {"weight_decay": Annotated[float, Range(0)], "eps": Annotated[float, Range(0, lo_open=True)]},
+        "mode": Literal["min", "max"],
+        "save_top_k": Annotated[int, Range(-1)],
+        "every_n_train_steps": Annotated[int | None, Range(0)],
+        "every_n_epochs": Annotated[int | None, Range(0)],
+    },
+    "torch.optim.adamw.AdamW": {
+        "weight_decay": Annotated[float, Range(0)],
+        "eps": Annotated[float, Range(0, lo_open=True)],
+    },
     "torch.optim.sgd.SGD": {"weight_decay": Annotated[float, Range(0)], "momentum": Annotated[float, Range(0, 1)]},
 }
 
@@ -140,10 +151,10 @@ class _Sentinel:
     def __repr__(self) -> str:
         return self.text
 
-    def __copy__(self) -> "_Sentinel":
+    def __copy__(self) -> _Sentinel:
         return self
 
-    def __deepcopy__(self, memo: dict) -> "_Sentinel":
+    def __deepcopy__(self, memo: dict) -> _Sentinel:
         return self
 
 
@@ -304,7 +315,9 @@ def _walk_value(value: Any, hint: Any, path: str) -> Iterator[Leaf | str]:
             for k, v in value.items():
                 yield from _walk_value(v, node.values, _join(path, k))
         return
-    if isinstance(value, list) and (_bare(hint) is Any or any(isinstance(v, Mapping) and "_target_" in v for v in value)):
+    if isinstance(value, list) and (
+        _bare(hint) is Any or any(isinstance(v, Mapping) and "_target_" in v for v in value)
+    ):
         for i, v in enumerate(value):
             yield from _walk_value(v, Any, f"{path}[{i}]")
         return
@@ -363,8 +376,9 @@ def _name(fn: Any) -> str:
 def _show(value: Any) -> str:
     if isinstance(value, str):
         return repr(value)
-    return re.sub(r"\b(True|False|None)\b", lambda m: {"True": "true", "False": "false", "None": "null"}[m[0]],
-                  str(value))
+    return re.sub(
+        r"\b(True|False|None)\b", lambda m: {"True": "true", "False": "false", "None": "null"}[m[0]], str(value)
+    )
 
 
 def mismatch(value: Any, hint: Any) -> str | None:
@@ -376,8 +390,13 @@ def mismatch(value: Any, hint: Any) -> str | None:
     ('an integer ≥ 1', None, 'a list [lo, hi] with lo < hi, both ≥ 0')
     """
     origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if hint is Any or hint is inspect.Parameter.empty or isinstance(hint, typing.TypeVar) or hint is Callable \
-            or origin is Callable:
+    if (
+        hint is Any
+        or hint is inspect.Parameter.empty
+        or isinstance(hint, typing.TypeVar)
+        or hint is Callable
+        or origin is Callable
+    ):
         return None
     if origin is Annotated:
         base, constraints = args[0], [c for c in args[1:] if hasattr(c, "allows")]
@@ -423,7 +442,7 @@ def mismatch(value: Any, hint: Any) -> str | None:
                 return f"{_kind(hint)} of {len(items)} values"
         else:
             items = [items[0] if items else Any] * len(value)
-        bad = [v for v, h in zip(value, items) if not _fits_item(v, h)]
+        bad = [v for v, h in zip(value, items, strict=True) if not _fits_item(v, h)]
         return f"{_kind(hint)} of {_kind(items[0])}" + _constraint_text(items[0]) if bad else None
     if isinstance(value, Mapping):  # a mapping where a scalar is expected
         return _kind(hint)
@@ -454,8 +473,14 @@ def _kind(hint: Any) -> str:
         return _kind(typing.get_args(hint)[0])
     if origin in (Union, types.UnionType):
         return " or ".join(_kind(a) for a in typing.get_args(hint))
-    names = {bool: "a boolean", int: "an integer", float: "a number", str: "a string", type(None): "null",
-             Path: "a path"}
+    names = {
+        bool: "a boolean",
+        int: "an integer",
+        float: "a number",
+        str: "a string",
+        type(None): "null",
+        Path: "a path",
+    }
     if hint in names:
         return names[hint]
     if origin in (tuple, list, Sequence) or hint in (tuple, list):
@@ -485,8 +510,11 @@ def describe(hint: Any) -> str:
         text = " or ".join(dict.fromkeys(describe(a) for a in options))
         return text + (", or null" if len(options) < len(args) else "")
     if origin in (tuple, list, Sequence) and args:
-        return f"a list of {describe(args[0])}" if origin is not tuple or args[-1] is Ellipsis \
+        return (
+            f"a list of {describe(args[0])}"
+            if origin is not tuple or args[-1] is Ellipsis
             else f"a list of {len(args)}: {', '.join(describe(a) for a in args)}"
+        )
     if origin in (dict, Mapping):
         return f"a mapping of {describe(args[1])}" if len(args) == 2 else "a mapping"
     if hint is Any or hint is inspect.Parameter.empty:

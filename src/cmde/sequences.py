@@ -49,8 +49,14 @@ def read_sequence(root: Path, sequence: str) -> tuple[list[np.ndarray], torch.Te
     names = sorted(p.stem for p in (folder / "left").glob("*.png"))
     rgb = [files.read_image(folder / "left" / f"{n}.png") for n in names]
     depth = torch.from_numpy(np.stack([files.read_depth(folder / "gt_depth" / f"{n}.tiff") for n in names]))
-    masks = torch.from_numpy(np.stack([(files.read_mask(folder / "masks" / "left" / f"{n}.png")
-                                        & ARTIFACT_BITS["instrument"]) == 0 for n in names]))
+    masks = torch.from_numpy(
+        np.stack(
+            [
+                (files.read_mask(folder / "masks" / "left" / f"{n}.png") & ARTIFACT_BITS["instrument"]) == 0
+                for n in names
+            ]
+        )
+    )
     cal = files.read_camera(folder / "calibration.yaml")
     K = torch.tensor([[cal["fx"], 0, cal["cx"]], [0, cal["fy"], cal["cy"]], [0, 0, 1]], dtype=torch.float64)
     return rgb, depth, masks, K
@@ -59,7 +65,7 @@ def read_sequence(root: Path, sequence: str) -> tuple[list[np.ndarray], torch.Te
 def frame_predictions(model: Predictor, frames: list[np.ndarray], batch_size: int = 8):
     """(rgb, depth, confidence or None) of each frame in order, the model run in batches."""
     for i in range(0, len(frames), batch_size):
-        chunk = frames[i:i + batch_size]
+        chunk = frames[i : i + batch_size]
         depth, confidence = model.predict(torch.stack([image_tensor(f) for f in chunk]))
         depth = depth.cpu().numpy()
         confidence = None if confidence is None else confidence.cpu().numpy()
@@ -67,8 +73,9 @@ def frame_predictions(model: Predictor, frames: list[np.ndarray], batch_size: in
             yield rgb, depth[j], None if confidence is None else confidence[j]
 
 
-def predict_sequence(model: Predictor, frames: list[np.ndarray], temporal: bool = False, memory: float = 0.7,
-                     batch_size: int = 8) -> tuple[np.ndarray, np.ndarray | None, list[float], float]:
+def predict_sequence(
+    model: Predictor, frames: list[np.ndarray], temporal: bool = False, memory: float = 0.7, batch_size: int = 8
+) -> tuple[np.ndarray, np.ndarray | None, list[float], float]:
     """Depth (N×H×W), confidence (or None), per-frame flicker (from frame 1) and frames/s of
     ``frames`` in order; the model runs in batches, the stabiliser (``temporal``) frame by frame."""
     stabiliser, estimator, previous = Stabiliser(memory=memory), FlowEstimator(), None
@@ -89,8 +96,9 @@ def predict_sequence(model: Predictor, frames: list[np.ndarray], temporal: bool 
     return np.stack(depths), None if confidences[0] is None else np.stack(confidences), flickers, rate
 
 
-def video_metrics(model: Predictor, root: str | Path, split: str = "test", temporal: bool = False,
-                  memory: float = 0.7) -> dict[str, float]:
+def video_metrics(
+    model: Predictor, root: str | Path, split: str = "test", temporal: bool = False, memory: float = 0.7
+) -> dict[str, float]:
     """The module docstring's metrics of ``model`` on ``split`` of the benchmark at ``root``."""
     root = Path(root)
     tae, change = TemporalAlignmentError(max_depth=TRUE_DEPTH_RANGE[1]), ConfidenceTemporalChange()

@@ -57,10 +57,18 @@ def build(cfg: DictConfig) -> tuple[DepthReader, Ensemble]:
 @hydra_main("sidecars", SidecarsConfig)
 def main(cfg: DictConfig) -> None:
     reader, ensemble = build(cfg)
-    written = write_sidecars(reader, ensemble, overwrite=cfg.overwrite, batch_size=cfg.batch_size,
-                             num_workers=cfg.num_workers, trainer=to_dict(cfg.trainer))
-    print(f"{reader.dataset}: wrote {written} sidecar(s) under {reader.sidecar_root} "
-          f"({len(reader)} frames, K={len(ensemble.members)})")
+    written = write_sidecars(
+        reader,
+        ensemble,
+        overwrite=cfg.overwrite,
+        batch_size=cfg.batch_size,
+        num_workers=cfg.num_workers,
+        trainer=to_dict(cfg.trainer),
+    )
+    print(
+        f"{reader.dataset}: wrote {written} sidecar(s) under {reader.sidecar_root} "
+        f"({len(reader)} frames, K={len(ensemble.members)})"
+    )
 
 
 if __name__ == "__main__":

@@ -16,24 +16,41 @@ from typing import Any
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import ModelCheckpoint
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
+from lightning.pytorch.callbacks import ModelCheckpoint
 from omegaconf import DictConfig, OmegaConf
 
 from cmde import files
+from cmde.api import Predictor
 from cmde.calibrate import calibration_pixels, fit_platt
 from cmde.config import Paths, hydra_main, instantiate_trainer
-from cmde.api import Predictor
 from cmde.files.checkpoint import read_checkpoint
-from cmde.sequences import has_motion, video_metrics
 from cmde.resume import fit
+from cmde.sequences import has_motion, video_metrics
 
-HEADLINE = [("are", "ARE"), ("delta1", "δ1"), ("true/are", "ARE true"), ("true/delta1", "δ1 true"),
-            ("kp_mae", "kp MAE mm"), ("kp_acc2mm", "Acc@2mm"), ("ch/ece", "CH ECE"), ("ch_raw/ece", "CH ECE raw")]
+HEADLINE = [
+    ("are", "ARE"),
+    ("delta1", "δ1"),
+    ("true/are", "ARE true"),
+    ("true/delta1", "δ1 true"),
+    ("kp_mae", "kp MAE mm"),
+    ("kp_acc2mm", "Acc@2mm"),
+    ("ch/ece", "CH ECE"),
+    ("ch_raw/ece", "CH ECE raw"),
+]
 SPLITS = ("val", "test", "test_last")  # test_last: the weights at the end of fitting
-HPARAMS = ("data.name", "model.encoder", "model.ch", "loss.cal", "label_confidence.sigma", "label_confidence.w_ref", "seed",
-           "model.lr", "trainer.max_epochs")
+HPARAMS = (
+    "data.name",
+    "model.encoder",
+    "model.ch",
+    "loss.cal",
+    "label_confidence.sigma",
+    "label_confidence.w_ref",
+    "seed",
+    "model.lr",
+    "trainer.max_epochs",
+)
 
 
 @dataclass
@@ -82,12 +99,16 @@ def hparams(cfg: DictConfig) -> dict:
 def summary(out_dir: Path, results: dict) -> str:
     """The run directory and a small table of the headline metrics of each split."""
     columns = [(m, h) for m, h in HEADLINE if any(f"{s}/{m}" in results.get(s, {}) for s in SPLITS)]
-    lines = [f"run: {out_dir}", "| split | " + " | ".join(h for _, h in columns) + " |",
-             "|" + "---|" * (len(columns) + 1)]
+    lines = [
+        f"run: {out_dir}",
+        "| split | " + " | ".join(h for _, h in columns) + " |",
+        "|" + "---|" * (len(columns) + 1),
+    ]
     for split in SPLITS:
         if split in results:
-            cells = [f"{results[split][f'{split}/{m}']:.4f}" if f"{split}/{m}" in results[split] else "–"
-                     for m, _ in columns]
+            cells = [
+                f"{results[split][f'{split}/{m}']:.4f}" if f"{split}/{m}" in results[split] else "–" for m, _ in columns
+            ]
             lines.append(f"| {split} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -101,8 +122,9 @@ def calibrate_head(module, datamodule, trainer, checkpoint: str) -> dict[str, fl
     loaders = datamodule.val_dataloader()
     batches = (b for loader in (loaders if isinstance(loaders, list) else [loaders]) for b in loader)
     lo, hi = module.hparams.depth_range
-    logits, events = calibration_pixels(module.net, batches, lo, hi, module.hparams.alignment, device,
-                                        trainer.precision_plugin.forward_context)
+    logits, events = calibration_pixels(
+        module.net, batches, lo, hi, module.hparams.alignment, device, trainer.precision_plugin.forward_context
+    )
     a, b = fit_platt(logits, events)
     head.calibration.copy_(torch.tensor([a, b]))
     if trainer.is_global_zero and checkpoint:
@@ -136,14 +158,25 @@ def train(cfg: DictConfig) -> float | None:
         if cfg.get("video_metrics", True) and trainer.is_global_zero and root and has_motion(root):
             model = Predictor(module.net.eval(), module.net.output == "metric", None, module.device, best)
             results["test"] |= {f"test/{k}": v for k, v in video_metrics(model, root, "test").items()}
-    results |= {"checkpoint": best, "epochs": trainer.current_epoch, "steps": trainer.global_step,
-                "overrides": _overrides(), "config": OmegaConf.to_container(cfg, resolve=True)}
+    results |= {
+        "checkpoint": best,
+        "epochs": trainer.current_epoch,
+        "steps": trainer.global_step,
+        "overrides": _overrides(),
+        "config": OmegaConf.to_container(cfg, resolve=True),
+    }
     if trainer.is_global_zero:
         files.write_json(out_dir / "metrics.json", results)
-        files.write_json(out_dir / "curves.json", {k: [None if isinstance(x, float) and math.isnan(x) else x
-                                                       for x in v] for k, v in module.curves.items()})
-        final = {f"final/{k}": v for split in SPLITS for k, v in results.get(split, {}).items()
-                 if any(k == f"{split}/{m}" for m, _ in HEADLINE)}
+        files.write_json(
+            out_dir / "curves.json",
+            {k: [None if isinstance(x, float) and math.isnan(x) else x for x in v] for k, v in module.curves.items()},
+        )
+        final = {
+            f"final/{k}": v
+            for split in SPLITS
+            for k, v in results.get(split, {}).items()
+            if any(k == f"{split}/{m}" for m, _ in HEADLINE)
+        }
         if trainer.logger is not None:
             trainer.logger.log_hyperparams(hparams(cfg), final)
             trainer.logger.finalize("success")  # written now, not by a writer thread the process may outlive

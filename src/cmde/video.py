@@ -49,8 +49,9 @@ class Flow:
 
     def warp(self, previous: np.ndarray) -> np.ndarray:
         """A map of the previous frame seen from the current one (bilinear)."""
-        return cv2.remap(previous.astype(np.float32), self.map_x, self.map_y, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE)
+        return cv2.remap(
+            previous.astype(np.float32), self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
 
 
 class FlowEstimator:
@@ -58,8 +59,11 @@ class FlowEstimator:
     estimated on the frames resized by ``scale`` (half size by default: a quarter of the cost;
     depth maps are smooth at that scale) and brought back to full size."""
 
-    PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-               "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+    PRESETS = {
+        "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+        "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+        "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+    }
 
     def __init__(self, preset: str = "fast", scale: float = 0.5):
         self.dis = cv2.DISOpticalFlow_create(self.PRESETS[preset])
@@ -77,8 +81,9 @@ class FlowEstimator:
             return self.dis.calc(a, b, None)
         h, w = a.shape
         small = (max(8, round(w * self.scale)), max(8, round(h * self.scale)))
-        flow = self.dis.calc(cv2.resize(a, small, interpolation=cv2.INTER_AREA),
-                             cv2.resize(b, small, interpolation=cv2.INTER_AREA), None)
+        flow = self.dis.calc(
+            cv2.resize(a, small, interpolation=cv2.INTER_AREA), cv2.resize(b, small, interpolation=cv2.INTER_AREA), None
+        )
         flow = cv2.resize(flow, (w, h), interpolation=cv2.INTER_LINEAR)
         flow[..., 0] *= w / small[0]
         flow[..., 1] *= h / small[1]
@@ -130,8 +135,9 @@ class Stabiliser:
             raise ValueError(f"min_consistent={self.min_consistent}: expected a number in [0, 1]")
         self.flow = FlowEstimator(self.preset)
 
-    def __call__(self, rgb: np.ndarray, depth: np.ndarray,
-                 confidence: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None, Flow | None]:
+    def __call__(
+        self, rgb: np.ndarray, depth: np.ndarray, confidence: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray | None, Flow | None]:
         """(stabilised depth, stabilised confidence, the flow from the previous frame) of one frame."""
         g = grey(rgb)
         c = np.ones_like(depth, dtype=np.float32) if confidence is None else confidence.astype(np.float32)
@@ -139,8 +145,9 @@ class Stabiliser:
             self._grey, self._depth, self._confidence, self._weight = g, depth.astype(np.float32), c, c
             return depth, confidence, None
         flow = self.flow(self._grey, g)
-        past, weight, past_confidence = np.moveaxis(flow.warp(np.dstack([self._depth, self._weight,
-                                                                         self._confidence])), -1, 0)
+        past, weight, past_confidence = np.moveaxis(
+            flow.warp(np.dstack([self._depth, self._weight, self._confidence])), -1, 0
+        )
         past_weight = np.where(flow.consistent, self.memory * weight, 0.0).astype(np.float32)
         keep = flow.consistent & (depth > 0) & (past > 0)
         if keep.mean() >= self.min_consistent:  # else the flow lost most of the scene: the scale stays

@@ -34,9 +34,10 @@ import hashlib
 import logging
 import os
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Literal
 
 import numpy as np
 import torch
@@ -98,13 +99,23 @@ class DepthReader(Dataset):
     needs_right = False
 
     @checked
-    def __init__(self, root: str | os.PathLike, split: str = "train", sequences: list[str] | None = None,
-                 splits: dict[str, list[str]] | None = None, exclude: list[str] | None = None,
-                 min_depth: NonNegative = 1.0, max_depth: PositiveFloat = 150.0,
-                 sidecar_root: str | os.PathLike | None = None, label: Label = "auto",
-                 confidence: ConfidenceRule = ConfidenceRule(), depth_scale: PositiveFloat = 1.0,
-                 transform: Callable[[dict], dict] | None = None, name: str | None = None,
-                 references: bool = True):
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        split: str = "train",
+        sequences: list[str] | None = None,
+        splits: dict[str, list[str]] | None = None,
+        exclude: list[str] | None = None,
+        min_depth: NonNegative = 1.0,
+        max_depth: PositiveFloat = 150.0,
+        sidecar_root: str | os.PathLike | None = None,
+        label: Label = "auto",
+        confidence: ConfidenceRule = ConfidenceRule(),
+        depth_scale: PositiveFloat = 1.0,
+        transform: Callable[[dict], dict] | None = None,
+        name: str | None = None,
+        references: bool = True,
+    ):
         self.dataset = name or self.dataset
         self.references = references
         self.root = Path(root)
@@ -122,8 +133,9 @@ class DepthReader(Dataset):
         self.sequences = [str(s) for s in sequences] if sequences is not None else self.split_sequences(split)
         self.frames = self.index()
         if not self.frames:
-            raise DataError(f"{self.dataset} root '{self.root}': no frames for split {split!r} "
-                            f"(sequences {self.sequences})")
+            raise DataError(
+                f"{self.dataset} root '{self.root}': no frames for split {split!r} (sequences {self.sequences})"
+            )
         self._check_right_views()
         self._disparity_scale: float | None = None  # set once the sidecar manifest is checked
         self._members: int | None = None  # the manifest's K
@@ -167,8 +179,9 @@ class DepthReader(Dataset):
     def checked_shape(depth: np.ndarray, path: Path, shape: tuple[int, int]) -> np.ndarray:
         """``depth``, which must have the image's ``shape``."""
         if depth.shape != shape:
-            raise DataError(f"depth '{path}': {depth.shape[1]}×{depth.shape[0]}, expected the image's "
-                            f"{shape[1]}×{shape[0]}")
+            raise DataError(
+                f"depth '{path}': {depth.shape[1]}×{depth.shape[0]}, expected the image's {shape[1]}×{shape[0]}"
+            )
         return depth
 
     # -- splits -------------------------------------------------------------------------
@@ -188,11 +201,18 @@ class DepthReader(Dataset):
                 named = self.splits[split]
                 present = [s for s in named if s in available]
                 if not present:
-                    raise DataError(f"{self.dataset} root '{self.root}': split {split!r} is {named} "
-                                    f"(data.reader.splits), none of which it holds (it has {available})")
+                    raise DataError(
+                        f"{self.dataset} root '{self.root}': split {split!r} is {named} "
+                        f"(data.reader.splits), none of which it holds (it has {available})"
+                    )
                 if len(present) < len(named):
-                    log.warning("%s: split %r lacks %s under %s", self.dataset, split,
-                                sorted(set(named) - set(present)), self.root)
+                    log.warning(
+                        "%s: split %r lacks %s under %s",
+                        self.dataset,
+                        split,
+                        sorted(set(named) - set(present)),
+                        self.root,
+                    )
                 return present
             if split == "all":
                 return available
@@ -211,19 +231,25 @@ class DepthReader(Dataset):
         missing = [ref for ref in self.frames if ref.right is None or not ref.right.is_file()]
         if self.needs_right and missing:
             ref = missing[0]
-            raise DataError(f"right image '{ref.right}': not found (the right view of '{ref.left}'; "
-                            f"{len(missing)} frame(s) of {self.dataset} lack theirs)")
+            raise DataError(
+                f"right image '{ref.right}': not found (the right view of '{ref.left}'; "
+                f"{len(missing)} frame(s) of {self.dataset} lack theirs)"
+            )
         if missing:
-            say_once(("no right view", self.dataset, str(self.root)),
-                     f"{self.dataset}: {len(missing)} of {len(self.frames)} {self.split} frames have no right view; "
-                     "they get P_c = 1 (no ensemble)")
+            say_once(
+                ("no right view", self.dataset, str(self.root)),
+                f"{self.dataset}: {len(missing)} of {len(self.frames)} {self.split} frames have no right view; "
+                "they get P_c = 1 (no ensemble)",
+            )
 
     def stereo_frames(self) -> list[FrameRef]:
         """The frames that have a right view (what stereo matching needs)."""
         frames = [ref for ref in self.frames if ref.right is not None and ref.right.is_file()]
         if not frames:
-            raise DataError(f"{self.dataset} root '{self.root}': no frame has a right view, so there is nothing "
-                            "for a stereo ensemble to match")
+            raise DataError(
+                f"{self.dataset} root '{self.root}': no frame has a right view, so there is nothing "
+                "for a stereo ensemble to match"
+            )
         return frames
 
     def rectifying_files(self, ref: FrameRef) -> list[Path]:
@@ -257,8 +283,15 @@ class DepthReader(Dataset):
         return files.sidecar_path(self.sidecar_root, ref.left.relative_to(self.root))
 
     def _command(self, *extra: str) -> str:
-        return " ".join(["cmde-sidecars", f"data={self.dataset}", f"data.root={self.root}",
-                         f"data.sidecar_root={self.sidecar_root}", *extra])
+        return " ".join(
+            [
+                "cmde-sidecars",
+                f"data={self.dataset}",
+                f"data.root={self.root}",
+                f"data.sidecar_root={self.sidecar_root}",
+                *extra,
+            ]
+        )
 
     def check_sidecars(self) -> None:
         """Check the sidecar root's manifest against the frames, once (a DataModule calls this in
@@ -271,8 +304,10 @@ class DepthReader(Dataset):
             return
         manifest = files.read_manifest(self.sidecar_root)
         if "source" in manifest and manifest["source"] != self.fingerprint():
-            raise DataError(f"manifest '{path}': its sidecars were made from other frames than {self.dataset} now "
-                            f"holds under '{self.root}'; rerun `{self._command('overwrite=true')}`")
+            raise DataError(
+                f"manifest '{path}': its sidecars were made from other frames than {self.dataset} now "
+                f"holds under '{self.root}'; rerun `{self._command('overwrite=true')}`"
+            )
         self._disparity_scale = files.manifest_disparity_scale(manifest, path)
         k = manifest.get("K")
         if k is not None and not (isinstance(k, int) and not isinstance(k, bool) and k >= 1):
@@ -286,29 +321,39 @@ class DepthReader(Dataset):
         path = self.sidecar_file(ref)
         if not path.is_file():
             if not self.confidence.required:
-                say_once(("no sidecar", self.dataset, str(self.sidecar_root)),
-                         f"{self.dataset}: frames without a sidecar under '{self.sidecar_root}' get P_c = 1 "
-                         "(label_confidence.required=false)")
+                say_once(
+                    ("no sidecar", self.dataset, str(self.sidecar_root)),
+                    f"{self.dataset}: frames without a sidecar under '{self.sidecar_root}' get P_c = 1 "
+                    "(label_confidence.required=false)",
+                )
                 return None
-            raise DataError(f"sidecar '{path}': not found; run `{self._command()}` to write the ensemble's sidecars "
-                            "(or set label_confidence.required=false for P_c = 1)")
+            raise DataError(
+                f"sidecar '{path}': not found; run `{self._command()}` to write the ensemble's sidecars "
+                "(or set label_confidence.required=false for P_c = 1)"
+            )
         self.check_sidecars()
         side = files.read_sidecar(path, self._disparity_scale)
         if side["disparity_mean"].shape != shape:
-            raise DataError(f"sidecar '{path}': {side['disparity_mean'].shape[1]}×{side['disparity_mean'].shape[0]}, "
-                            f"expected the image's {shape[1]}×{shape[0]}; rerun `{self._command('overwrite=true')}`")
+            raise DataError(
+                f"sidecar '{path}': {side['disparity_mean'].shape[1]}×{side['disparity_mean'].shape[0]}, "
+                f"expected the image's {shape[1]}×{shape[0]}; rerun `{self._command('overwrite=true')}`"
+            )
         return side
 
     # -- loading ------------------------------------------------------------------------
     def _label(self, ref: FrameRef, cam: Camera, shape: tuple[int, int], mean_disparity: np.ndarray | None):
         if self.label == "depth" or (self.label == "auto" and ref.depth is not None):
             if ref.depth is None:
-                raise DataError(f"image '{ref.left}': no depth file beside it ({self.dataset} reads labels from depth "
-                                "files here, data.reader.label=depth)")
+                raise DataError(
+                    f"image '{ref.left}': no depth file beside it ({self.dataset} reads labels from depth "
+                    "files here, data.reader.label=depth)"
+                )
             return self.depth_map(ref, ref.depth, shape), ref.depth
         if mean_disparity is None:
-            raise DataError(f"image '{ref.left}': no depth file and no sidecar; set data.sidecar_root and run "
-                            "`cmde-sidecars` (labels from the ensemble), or give depth files")
+            raise DataError(
+                f"image '{ref.left}': no depth file and no sidecar; set data.sidecar_root and run "
+                "`cmde-sidecars` (labels from the ensemble), or give depth files"
+            )
         return disparity_to_depth(mean_disparity, cam["fx"], cam["baseline_mm"]), self.sidecar_file(ref)
 
     def _in_range(self, depth: np.ndarray) -> np.ndarray:
@@ -329,14 +374,22 @@ class DepthReader(Dataset):
         depth, source = self._label(ref, cam, shape, None if side is None else side["disparity_mean"])
         valid = self._in_range(depth)
         if not valid.any():
-            raise DataError(f"'{source}': no label pixel of {self.dataset} {ref.sequence}/{ref.frame} inside "
-                            f"({self.min_depth:g}, {self.max_depth:g}) mm; check data.depth_range and depth_scale")
+            raise DataError(
+                f"'{source}': no label pixel of {self.dataset} {ref.sequence}/{ref.frame} inside "
+                f"({self.min_depth:g}, {self.max_depth:g}) mm; check data.depth_range and depth_scale"
+            )
 
-        sample = {"image": image_tensor(image), "depth": _plane(np.where(valid, depth, 0.0).astype(np.float32)),
-                  "valid": _plane(valid), "variance": _plane(variance), "answered": _plane(answered),
-                  "confidence": _plane(self.confidence(variance, answered)),
-                  "ensemble": side is not None, "camera": cam,
-                  "meta": {"dataset": self.dataset, "sequence": ref.sequence, "frame": ref.frame}}
+        sample = {
+            "image": image_tensor(image),
+            "depth": _plane(np.where(valid, depth, 0.0).astype(np.float32)),
+            "valid": _plane(valid),
+            "variance": _plane(variance),
+            "answered": _plane(answered),
+            "confidence": _plane(self.confidence(variance, answered)),
+            "ensemble": side is not None,
+            "camera": cam,
+            "meta": {"dataset": self.dataset, "sequence": ref.sequence, "frame": ref.frame},
+        }
         if self.references:
             sample |= self._references(ref, shape)
         return sample
@@ -349,8 +402,10 @@ class DepthReader(Dataset):
         if ref.regions is not None:
             regions = files.read_mask(ref.regions)
             if regions.shape != shape:
-                raise DataError(f"mask '{ref.regions}': {regions.shape[1]}×{regions.shape[0]}, expected the image's "
-                                f"{shape[1]}×{shape[0]}")
+                raise DataError(
+                    f"mask '{ref.regions}': {regions.shape[1]}×{regions.shape[0]}, expected the image's "
+                    f"{shape[1]}×{shape[0]}"
+                )
             sample["regions"] = _plane(regions.astype(np.int16))
         kp = self.keypoints(ref)
         if kp is not None:

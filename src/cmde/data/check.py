@@ -77,8 +77,10 @@ class FrameCheck(Dataset):
             try:
                 left, right = reader.left_image(ref), reader.right_image(ref)
                 if left.shape != right.shape:
-                    found.problems.append(f"right image '{ref.right}': {right.shape[1]}×{right.shape[0]}, expected the "
-                                          f"left view's {left.shape[1]}×{left.shape[0]}")
+                    found.problems.append(
+                        f"right image '{ref.right}': {right.shape[1]}×{right.shape[0]}, expected the "
+                        f"left view's {left.shape[1]}×{left.shape[0]}"
+                    )
             except UserError as err:
                 found.problems.append(str(err))
         return found
@@ -95,12 +97,17 @@ def check_split(reader: DepthReader, workers: int) -> tuple[dict, list[str]]:
     depths = np.concatenate([f.depths for f in frames]) if frames else np.zeros(0)
     problems = [p for f in frames for p in f.problems]
     stereo = sum(f.has_right for f in frames)
-    row = {"sequences": len(reader.sequences), "frames": len(frames), "no right view": len(frames) - stereo,
-           "problems": len(problems),
-           "valid %": f"{100 * np.mean([f.valid_fraction for f in frames]):.1f}",
-           "depth min/median/max mm": (f"{depths.min():.1f} / {np.median(depths):.1f} / {depths.max():.1f}"
-                                       if depths.size else "–"),
-           "sidecars": f"{sum(f.has_sidecar for f in frames)}/{stereo}" if reader.sidecar_root is not None else "–"}
+    row = {
+        "sequences": len(reader.sequences),
+        "frames": len(frames),
+        "no right view": len(frames) - stereo,
+        "problems": len(problems),
+        "valid %": f"{100 * np.mean([f.valid_fraction for f in frames]):.1f}",
+        "depth min/median/max mm": (
+            f"{depths.min():.1f} / {np.median(depths):.1f} / {depths.max():.1f}" if depths.size else "–"
+        ),
+        "sidecars": f"{sum(f.has_sidecar for f in frames)}/{stereo}" if reader.sidecar_root is not None else "–",
+    }
     return row, problems
 
 
@@ -116,8 +123,9 @@ def report(cfg: DictConfig) -> tuple[str, list[str]]:
     data = cfg.data
     if "root" not in data:
         raise ConfigError(f"data={data.get('name')}: check one dataset at a time (data=<name>), e.g. each member")
-    datamodule = instantiate(data, prepare=None, root=data.root, sidecar_root=data.get("sidecar_root"),
-                             confidence=cfg.label_confidence)
+    datamodule = instantiate(
+        data, prepare=None, root=data.root, sidecar_root=data.get("sidecar_root"), confidence=cfg.label_confidence
+    )
     rows, problems = {}, []
     for split in SPLITS:
         try:
@@ -127,8 +135,10 @@ def report(cfg: DictConfig) -> tuple[str, list[str]]:
             continue
         rows[split], found = check_split(reader, cfg.num_workers)
         problems += [f"{split}: {p}" for p in dict.fromkeys(found)]
-    lines = [f"{datamodule.name} under {datamodule.root}"
-             + (f", sidecars under {datamodule.sidecar_root}" if datamodule.sidecar_root else "")]
+    lines = [
+        f"{datamodule.name} under {datamodule.root}"
+        + (f", sidecars under {datamodule.sidecar_root}" if datamodule.sidecar_root else "")
+    ]
     lines += [table(rows)] if rows else []
     lines += [f"problem: {problem}" for problem in problems[:LISTED]]
     lines += [f"… and {len(problems) - LISTED} more problems"] if len(problems) > LISTED else []

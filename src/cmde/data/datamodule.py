@@ -6,7 +6,7 @@ data too): a reader factory, the dataset's folders, the run's P_c rule and a pre
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import lightning as L
 from torch.utils.data import DataLoader
@@ -42,9 +42,16 @@ class ReaderDataModule(L.LightningDataModule):
     with ``use_distributed_sampler: false``).
     """
 
-    def __init__(self, reader: ReaderFactory, root: str, sidecar_root: str | None = None,
-                 depth_range: DepthRange | None = None, prepare: PrepareFn | None = None,
-                 confidence: ConfidenceRule | None = None, seed: int = 0):
+    def __init__(
+        self,
+        reader: ReaderFactory,
+        root: str,
+        sidecar_root: str | None = None,
+        depth_range: DepthRange | None = None,
+        prepare: PrepareFn | None = None,
+        confidence: ConfidenceRule | None = None,
+        seed: int = 0,
+    ):
         super().__init__()
         self.reader, self.root, self.sidecar_root = reader, root, sidecar_root
         self.depth_range = None if depth_range is None else tuple(float(d) for d in depth_range)
@@ -56,8 +63,9 @@ class ReaderDataModule(L.LightningDataModule):
         given = {} if self.confidence is None else {"confidence": self.confidence}
         if self.depth_range is not None:
             given |= {"min_depth": self.depth_range[0], "max_depth": self.depth_range[1]}
-        return self.reader(root=self.root, sidecar_root=self.sidecar_root, split=split, transform=transform,
-                           **given | kwargs)
+        return self.reader(
+            root=self.root, sidecar_root=self.sidecar_root, split=split, transform=transform, **given | kwargs
+        )
 
     def prepare_data(self) -> None:
         if self.prepare is not None:
@@ -68,11 +76,22 @@ class DepthDataModule(ReaderDataModule):
     """Samples for the depth model: one reader per split with that split's transform, and
     batches collated by :func:`~cmde.data.sample.collate`."""
 
-    def __init__(self, reader: ReaderFactory, root: str, sidecar_root: str | None = None,
-                 depth_range: DepthRange | None = None, name: str = "", batch_size: PositiveInt = 4,
-                 num_workers: Count = 2, train_transform: Callable | None = None, eval_transform: Callable | None = None,
-                 splits: dict[str, str] | None = None, prepare: PrepareFn | None = None,
-                 confidence: ConfidenceRule | None = None, seed: int = 0):
+    def __init__(
+        self,
+        reader: ReaderFactory,
+        root: str,
+        sidecar_root: str | None = None,
+        depth_range: DepthRange | None = None,
+        name: str = "",
+        batch_size: PositiveInt = 4,
+        num_workers: Count = 2,
+        train_transform: Callable | None = None,
+        eval_transform: Callable | None = None,
+        splits: dict[str, str] | None = None,
+        prepare: PrepareFn | None = None,
+        confidence: ConfidenceRule | None = None,
+        seed: int = 0,
+    ):
         super().__init__(reader, root, sidecar_root, depth_range, prepare, confidence, seed)
         self.name = name
         self.batch_size, self.num_workers = batch_size, num_workers
@@ -95,8 +114,10 @@ class DepthDataModule(ReaderDataModule):
     def train_dataloader(self) -> DataLoader:
         dataset = self.dataset("train")
         if len(dataset) < self.batch_size:
-            raise ConfigError(f"data '{self.name}': the train split has {len(dataset)} frames, fewer than "
-                              f"data.batch_size={self.batch_size} (full batches only); lower the batch size")
+            raise ConfigError(
+                f"data '{self.name}': the train split has {len(dataset)} frames, fewer than "
+                f"data.batch_size={self.batch_size} (full batches only); lower the batch size"
+            )
         return train_loader(dataset, self.trainer, self.seed, self.batch_size, self.num_workers, collate)
 
     def val_dataloader(self) -> DataLoader:

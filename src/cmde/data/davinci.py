@@ -28,14 +28,24 @@ class DaVinci(DepthReader):
     dataset = "davinci"
     needs_right = True
 
-    def __init__(self, *args, focal_px: PositiveFloat = 373.0, baseline_mm: PositiveFloat = 5.0,
-                 val_fraction: Annotated[float, Range(0, 1, hi_open=True)] = 0.1, **kwargs):
+    def __init__(
+        self,
+        *args,
+        focal_px: PositiveFloat = 373.0,
+        baseline_mm: PositiveFloat = 5.0,
+        val_fraction: Annotated[float, Range(0, 1, hi_open=True)] = 0.1,
+        **kwargs,
+    ):
         if not (focal_px > 0 and baseline_mm > 0 and 0 <= val_fraction < 1):
-            raise ConfigError(f"data.reader.focal_px={focal_px}, baseline_mm={baseline_mm}, "
-                              f"val_fraction={val_fraction}: expected f, B > 0 and 0 ≤ val_fraction < 1")
+            raise ConfigError(
+                f"data.reader.focal_px={focal_px}, baseline_mm={baseline_mm}, "
+                f"val_fraction={val_fraction}: expected f, B > 0 and 0 ≤ val_fraction < 1"
+            )
         if kwargs.get("splits") or kwargs.get("exclude"):
-            raise ConfigError("data.reader.splits / exclude: DaVinci's splits are fixed (train/, its last "
-                              "val_fraction, test/); set data.reader.val_fraction instead")
+            raise ConfigError(
+                "data.reader.splits / exclude: DaVinci's splits are fixed (train/, its last "
+                "val_fraction, test/); set data.reader.val_fraction instead"
+            )
         self.focal_px, self.baseline_mm, self.val_fraction = float(focal_px), float(baseline_mm), float(val_fraction)
         self._size: tuple[int, int] | None = None
         super().__init__(*args, **kwargs)
@@ -56,8 +66,9 @@ class DaVinci(DepthReader):
                 held_out = max(1, round(len(lefts) * self.val_fraction)) if self.val_fraction > 0 else 0
                 cut = len(lefts) - held_out
                 lefts = lefts[:cut] if self.split == "train" else lefts[cut:]
-            refs += [FrameRef(sequence=seq, frame=p.stem, left=p, right=self.root / seq / "image_1" / p.name)
-                     for p in lefts]
+            refs += [
+                FrameRef(sequence=seq, frame=p.stem, left=p, right=self.root / seq / "image_1" / p.name) for p in lefts
+            ]
         return refs
 
     def camera(self, ref: FrameRef) -> Camera:
@@ -65,5 +76,6 @@ class DaVinci(DepthReader):
             h, w = files.read_image(ref.left).shape[:2]
             self._size = (w, h)
         w, h = self._size
-        return Camera(fx=self.focal_px, fy=self.focal_px, cx=(w - 1) / 2.0, cy=(h - 1) / 2.0,
-                      baseline_mm=self.baseline_mm)
+        return Camera(
+            fx=self.focal_px, fy=self.focal_px, cx=(w - 1) / 2.0, cy=(h - 1) / 2.0, baseline_mm=self.baseline_mm
+        )

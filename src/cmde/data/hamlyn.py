@@ -35,8 +35,10 @@ class Hamlyn(DepthReader):
         super().__init__(*args, **kwargs)
 
     def available_sequences(self) -> list[str]:
-        return sorted((p.name for p in self.root.iterdir() if p.is_dir() and SEQUENCE.match(p.name)),
-                      key=lambda name: int(SEQUENCE.match(name).group(1)))
+        return sorted(
+            (p.name for p in self.root.iterdir() if p.is_dir() and SEQUENCE.match(p.name)),
+            key=lambda name: int(SEQUENCE.match(name).group(1)),
+        )
 
     def _folder(self, sequence: str) -> Path:
         nested = self.root / sequence / sequence
@@ -49,8 +51,16 @@ class Hamlyn(DepthReader):
             for left in self.images_in(folder / "image01"):
                 depth = folder / "depth01" / f"{left.stem}.png"
                 depth = depth if depth.is_file() else None
-                refs.append(FrameRef(sequence=seq, frame=left.stem, left=left, right=folder / "image02" / left.name,
-                                     depth=depth, eval_depth=depth if self.label == "ensemble" else None))
+                refs.append(
+                    FrameRef(
+                        sequence=seq,
+                        frame=left.stem,
+                        left=left,
+                        right=folder / "image02" / left.name,
+                        depth=depth,
+                        eval_depth=depth if self.label == "ensemble" else None,
+                    )
+                )
         return refs
 
     def camera(self, ref: FrameRef) -> Camera:
@@ -60,7 +70,9 @@ class Hamlyn(DepthReader):
             t = files.read_text_matrix(folder / "extrinsics.txt", 3, 4)[:, 3]
             baseline = float(np.linalg.norm(t))
             if not (K[0, 0] > 0 and K[1, 1] > 0 and baseline > 0):
-                raise DataError(f"camera files in '{folder}': expected fx, fy > 0 in intrinsics.txt and a non-zero "
-                                f"translation in extrinsics.txt, got fx={K[0, 0]:g} fy={K[1, 1]:g} |t|={baseline:g}")
+                raise DataError(
+                    f"camera files in '{folder}': expected fx, fy > 0 in intrinsics.txt and a non-zero "
+                    f"translation in extrinsics.txt, got fx={K[0, 0]:g} fy={K[1, 1]:g} |t|={baseline:g}"
+                )
             self._cameras[ref.sequence] = Camera(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], baseline_mm=baseline)
         return self._cameras[ref.sequence]

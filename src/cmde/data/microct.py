@@ -37,8 +37,10 @@ class MicroCT(DepthReader):
             return super().split_sequences(split)
         groups = [s for s in self.available_sequences() if s not in self.exclude]
         if len(groups) < 2:
-            raise DataError(f"{self.dataset} root '{self.root}': {len(groups)} group folder(s) with images/; holding "
-                            "one out needs two, or name the splits (data.reader.splits={val: [...], test: [...]})")
+            raise DataError(
+                f"{self.dataset} root '{self.root}': {len(groups)} group folder(s) with images/; holding "
+                "one out needs two, or name the splits (data.reader.splits={val: [...], test: [...]})"
+            )
         return groups[:-1] if split == "train" else groups[-1:]
 
     def index(self) -> list[FrameRef]:
@@ -47,8 +49,15 @@ class MicroCT(DepthReader):
             folder = self.root / seq
             for left in self.images_in(folder / "images"):
                 right = folder / "right" / left.name
-                refs.append(FrameRef(sequence=seq, frame=left.stem, left=left, right=right if right.is_file() else None,
-                                     depth=find(folder / "depth", left.stem, DEPTH_SUFFIXES)))
+                refs.append(
+                    FrameRef(
+                        sequence=seq,
+                        frame=left.stem,
+                        left=left,
+                        right=right if right.is_file() else None,
+                        depth=find(folder / "depth", left.stem, DEPTH_SUFFIXES),
+                    )
+                )
         return refs
 
     def camera(self, ref: FrameRef) -> Camera:

@@ -29,19 +29,29 @@ class MixDataModule(L.LightningDataModule):
     name → relative sampling weight (default 1 each); ``train_crop``: (height, width), multiples
     of 14, that every training sample is resized (shorter side, aspect kept) and cropped to."""
 
-    def __init__(self, members: dict[str, DepthDataModule], weights: dict[str, NonNegative] | None = None,
-                 train_crop: tuple[PositiveInt, PositiveInt] = (224, 224), batch_size: PositiveInt = 4,
-                 num_workers: Count = 2, samples_per_epoch: PositiveInt | None = None,
-                 depth_range: DepthRange | None = None,
-                 confidence: ConfidenceRule | None = None, name: str = "mix", seed: int = 0):
+    def __init__(
+        self,
+        members: dict[str, DepthDataModule],
+        weights: dict[str, NonNegative] | None = None,
+        train_crop: tuple[PositiveInt, PositiveInt] = (224, 224),
+        batch_size: PositiveInt = 4,
+        num_workers: Count = 2,
+        samples_per_epoch: PositiveInt | None = None,
+        depth_range: DepthRange | None = None,
+        confidence: ConfidenceRule | None = None,
+        name: str = "mix",
+        seed: int = 0,
+    ):
         super().__init__()
         if not members:
             raise ConfigError("data.members: expected at least one dataset config")
         weights = dict(weights or {})
         unknown = sorted(set(weights) - set(members))
         if unknown or any(not w >= 0 for w in weights.values()) or not any(weights.get(m, 1.0) > 0 for m in members):
-            raise ConfigError(f"data.weights={weights}: expected weights ≥ 0 (not all 0) for members of "
-                              f"{sorted(members)}" + (f"; unknown: {unknown}" if unknown else ""))
+            raise ConfigError(
+                f"data.weights={weights}: expected weights ≥ 0 (not all 0) for members of "
+                f"{sorted(members)}" + (f"; unknown: {unknown}" if unknown else "")
+            )
         no_range = [m for m, dm in members.items() if dm.depth_range is None]
         if no_range:
             raise ConfigError(f"data.members {no_range}: each member needs its depth_range")
@@ -65,15 +75,29 @@ class MixDataModule(L.LightningDataModule):
             member.trainer = self.trainer  # the members' evaluation loaders shard by this run's ranks
 
     def train_dataloader(self) -> DataLoader:
-        parts = [self.members[m].make_reader(self.members[m].splits["train"],
-                                             Compose([t for t in (self.members[m].train_transform, self.fit) if t]),
-                                             references=False)
-                 for m in self.names]
+        parts = [
+            self.members[m].make_reader(
+                self.members[m].splits["train"],
+                Compose([t for t in (self.members[m].train_transform, self.fit) if t]),
+                references=False,
+            )
+            for m in self.names
+        ]
         for part in parts:
             part.check_sidecars()
-        per_sample = torch.cat([torch.full((len(p),), self.weights[m] / len(p)) for m, p in zip(self.names, parts)])
-        return train_loader(ConcatDataset(parts), self.trainer, self.seed, self.batch_size, self.num_workers, collate,
-                            weights=per_sample, num_samples=self.samples_per_epoch or len(per_sample))
+        per_sample = torch.cat(
+            [torch.full((len(p),), self.weights[m] / len(p)) for m, p in zip(self.names, parts, strict=True)]
+        )
+        return train_loader(
+            ConcatDataset(parts),
+            self.trainer,
+            self.seed,
+            self.batch_size,
+            self.num_workers,
+            collate,
+            weights=per_sample,
+            num_samples=self.samples_per_epoch or len(per_sample),
+        )
 
     def val_dataloader(self) -> list[DataLoader]:
         return [self.members[m].val_dataloader() for m in self.names]

@@ -38,7 +38,16 @@ from torch.utils.data import default_collate
 
 from cmde.geometry import CAMERA_FIELDS, Camera
 
-IMAGE_FIELDS = ("image", "depth", "valid", "variance", "answered", "confidence", "eval_depth", "regions")  # all [C, H, W]
+IMAGE_FIELDS = (
+    "image",
+    "depth",
+    "valid",
+    "variance",
+    "answered",
+    "confidence",
+    "eval_depth",
+    "regions",
+)  # all [C, H, W]
 REGIONS = ("specular", "smoke", "motion_blur", "defocus", "smudge", "exposure", "noise", "instrument")
 REGION_BITS = {name: 1 << i for i, name in enumerate(REGIONS)}  # the synthetic benchmark's mask bits
 
@@ -61,9 +70,16 @@ class Sample(_Optional):
     meta: dict[str, str]
 
 
-_DTYPES = {"image": torch.float32, "depth": torch.float32, "valid": torch.bool, "variance": torch.float32,
-           "answered": torch.float32,
-           "confidence": torch.float32, "eval_depth": torch.float32, "regions": torch.int16}
+_DTYPES = {
+    "image": torch.float32,
+    "depth": torch.float32,
+    "valid": torch.bool,
+    "variance": torch.float32,
+    "answered": torch.float32,
+    "confidence": torch.float32,
+    "eval_depth": torch.float32,
+    "regions": torch.int16,
+}
 _CHANNELS = {"image": 3}
 REQUIRED = ("image", "depth", "valid", "variance", "answered", "confidence", "ensemble", "camera", "meta")
 
@@ -85,8 +101,10 @@ def check_sample(sample: dict) -> None:
             continue
         t = sample[key]
         if t.dtype != _DTYPES[key] or t.ndim != 3 or t.shape[0] != _CHANNELS.get(key, 1) or tuple(t.shape[1:]) != size:
-            raise ValueError(f"sample {where}: {key} is {t.dtype} {tuple(t.shape)}, expected {_DTYPES[key]} "
-                             f"[{_CHANNELS.get(key, 1)}, {size[0]}, {size[1]}]")
+            raise ValueError(
+                f"sample {where}: {key} is {t.dtype} {tuple(t.shape)}, expected {_DTYPES[key]} "
+                f"[{_CHANNELS.get(key, 1)}, {size[0]}, {size[1]}]"
+            )
     if "keypoints" in sample and (sample["keypoints"].ndim != 2 or sample["keypoints"].shape[1] != 3):
         raise ValueError(f"sample {where}: keypoints {tuple(sample['keypoints'].shape)}, expected [N, 3]")
     if not isinstance(sample["ensemble"], bool):

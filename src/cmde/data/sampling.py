@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import os
 import random
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import torch
@@ -44,9 +44,17 @@ class TrainOrder(Sampler[tuple[int, int]]):
     items are ``(index, sample seed)``. ``set_epoch`` (called by Lightning each epoch) picks the
     epoch; ``resume`` also skips the batches an interrupted epoch already trained on."""
 
-    def __init__(self, size: int, seed: int, batch_size: int = 1, weights: torch.Tensor | None = None,
-                 num_samples: int | None = None, rank: int = 0, world: int = 1,
-                 start: Callable[[], tuple[int, int]] | None = None):
+    def __init__(
+        self,
+        size: int,
+        seed: int,
+        batch_size: int = 1,
+        weights: torch.Tensor | None = None,
+        num_samples: int | None = None,
+        rank: int = 0,
+        world: int = 1,
+        start: Callable[[], tuple[int, int]] | None = None,
+    ):
         self.size, self.seed, self.batch_size, self.rank, self.world = size, int(seed), batch_size, rank, world
         self.weights = None if weights is None else torch.as_tensor(weights, dtype=torch.double)
         self.num_samples = int(num_samples or size)
@@ -75,7 +83,7 @@ class TrainOrder(Sampler[tuple[int, int]]):
         seeds = torch.randint(SEED_SPACE, (len(order),), generator=g)
         mine = slice(self.rank, len(self) * self.world, self.world)
         skip, self.skip = self.skip * self.batch_size, 0
-        yield from list(zip(order[mine].tolist(), seeds[mine].tolist()))[skip:]
+        yield from list(zip(order[mine].tolist(), seeds[mine].tolist(), strict=True))[skip:]
 
 
 class EvalShard(Sampler[int]):
@@ -140,8 +148,9 @@ def _worker_init(trainer):
     return yield_to_training if on_cpu else None
 
 
-def train_loader(dataset: Dataset, trainer, seed: int, batch_size: int, num_workers: int, collate_fn=None,
-                 **order) -> DataLoader:
+def train_loader(
+    dataset: Dataset, trainer, seed: int, batch_size: int, num_workers: int, collate_fn=None, **order
+) -> DataLoader:
     """Full batches of ``dataset`` in :class:`TrainOrder` (``order``: its ``weights`` and
     ``num_samples``), this rank's share, placed where ``trainer`` (or None) resumes."""
     rank, world = _ranks(trainer)
@@ -149,13 +158,26 @@ def train_loader(dataset: Dataset, trainer, seed: int, batch_size: int, num_work
     if trainer is not None:  # asked when training starts: Lightning builds the loader (to count its
         # batches for the schedule) before it restores a checkpoint's progress
         sampler.start = lambda: resume_position(trainer, len(sampler) // batch_size)
-    return DataLoader(Seeded(dataset), batch_size=batch_size, sampler=sampler, drop_last=True,
-                      num_workers=num_workers, collate_fn=collate_fn, persistent_workers=num_workers > 0,
-                      worker_init_fn=_worker_init(trainer))
+    return DataLoader(
+        Seeded(dataset),
+        batch_size=batch_size,
+        sampler=sampler,
+        drop_last=True,
+        num_workers=num_workers,
+        collate_fn=collate_fn,
+        persistent_workers=num_workers > 0,
+        worker_init_fn=_worker_init(trainer),
+    )
 
 
 def eval_loader(dataset: Dataset, trainer, batch_size: int, num_workers: int, collate_fn=None) -> DataLoader:
     """``dataset`` in order, this rank's :class:`EvalShard` (every frame once over all ranks)."""
-    return DataLoader(dataset, batch_size=batch_size, sampler=EvalShard(len(dataset), *_ranks(trainer)),
-                      num_workers=num_workers, collate_fn=collate_fn, persistent_workers=num_workers > 0,
-                      worker_init_fn=_worker_init(trainer))
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=EvalShard(len(dataset), *_ranks(trainer)),
+        num_workers=num_workers,
+        collate_fn=collate_fn,
+        persistent_workers=num_workers > 0,
+        worker_init_fn=_worker_init(trainer),
+    )

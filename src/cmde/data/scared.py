@@ -52,8 +52,15 @@ class SCARED(DepthReader):
             for key in _numbered((p.name for p in (self.root / seq).iterdir() if p.is_dir()), KEYFRAME):
                 folder = self.root / seq / key
                 depth = folder / "left_depth_map.tiff"
-                refs.append(FrameRef(sequence=seq, frame=key, left=folder / "Left_Image.png",
-                                     right=folder / "Right_Image.png", depth=depth if depth.is_file() else None))
+                refs.append(
+                    FrameRef(
+                        sequence=seq,
+                        frame=key,
+                        left=folder / "Left_Image.png",
+                        right=folder / "Right_Image.png",
+                        depth=depth if depth.is_file() else None,
+                    )
+                )
         return refs
 
     @staticmethod
@@ -76,8 +83,10 @@ class SCARED(DepthReader):
             rig = files.read_stereo_rig(path)
             rect = Rectification.of(rig["M1"], rig["D1"], rig["M2"], rig["D2"], rig["R"], rig["T"], size)
             if not rect.camera["baseline_mm"] > 0:
-                raise DataError(f"camera file '{path}': after rectification the right camera is not to the right of "
-                                f"the left one (T = {rig['T'].tolist()} mm); are the views swapped?")
+                raise DataError(
+                    f"camera file '{path}': after rectification the right camera is not to the right of "
+                    f"the left one (T = {rig['T'].tolist()} mm); are the views swapped?"
+                )
             self._rectifications[(text, size)] = rect
         return self._rectifications[(text, size)]
 

@@ -44,11 +44,17 @@ class StereoKP(DepthReader):
             folder = self.root / seq
             masks = self.region_masks(folder)
             for left in self.images_in(folder / "left"):
-                refs.append(FrameRef(sequence=seq, frame=left.stem, left=left,
-                                     right=find(folder / "right", left.stem, IMAGE_SUFFIXES),
-                                     depth=find(folder / "depth", left.stem, DEPTH_SUFFIXES),
-                                     eval_depth=find(folder / "gt_depth", left.stem, DEPTH_SUFFIXES),
-                                     regions=find(masks, left.stem, (".png",)) if masks else None))
+                refs.append(
+                    FrameRef(
+                        sequence=seq,
+                        frame=left.stem,
+                        left=left,
+                        right=find(folder / "right", left.stem, IMAGE_SUFFIXES),
+                        depth=find(folder / "depth", left.stem, DEPTH_SUFFIXES),
+                        eval_depth=find(folder / "gt_depth", left.stem, DEPTH_SUFFIXES),
+                        regions=find(masks, left.stem, (".png",)) if masks else None,
+                    )
+                )
         return refs
 
     @staticmethod
@@ -59,8 +65,9 @@ class StereoKP(DepthReader):
         path = folder / "artifacts.json"
         bits = files.read_json(path).get("mask_bits") if path.is_file() else None
         if bits != REGION_BITS:
-            raise DataError(f"'{path}': mask_bits {bits}, expected {REGION_BITS} for the masks in "
-                            f"'{folder / 'masks' / 'left'}'")
+            raise DataError(
+                f"'{path}': mask_bits {bits}, expected {REGION_BITS} for the masks in '{folder / 'masks' / 'left'}'"
+            )
         return folder / "masks" / "left"
 
     def camera(self, ref: FrameRef) -> Camera:
@@ -75,7 +82,13 @@ class StereoKP(DepthReader):
         entry = self._keypoints[ref.sequence].get(ref.frame)
         if entry is None:
             return None
-        pairs = [(l, r) for l, r in zip(entry.get("left", []), entry.get("right", [])) if l is not None and r is not None]
+        lefts, rights = entry.get("left", []), entry.get("right", [])
+        if len(lefts) != len(rights):
+            raise DataError(
+                f"keypoints '{self.root / ref.sequence / 'keypoints.json'}': frame {ref.frame} has {len(lefts)} left "
+                f"and {len(rights)} right keypoints; expected one entry (or null) per keypoint in each view"
+            )
+        pairs = [(a, b) for a, b in zip(lefts, rights, strict=True) if a is not None and b is not None]
         if not pairs:
             return np.zeros((0, 3), np.float32)
         left, right = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])

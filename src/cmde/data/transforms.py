@@ -69,7 +69,7 @@ def crop(sample: dict, top: int, left: int, height: int, width: int) -> dict:
     out = dict(sample)
     for key in IMAGE_FIELDS:
         if key in sample:
-            out[key] = sample[key][:, top:top + height, left:left + width]
+            out[key] = sample[key][:, top : top + height, left : left + width]
     cam = dict(sample["camera"])
     cam.update(cx=cam["cx"] - left, cy=cam["cy"] - top)
     out["camera"] = cam
@@ -154,9 +154,14 @@ class Resize:
     (Depth Anything's official rule: both sides ≥ short_side and multiples of ``multiple``); or
     scale by ``scale`` and round each side to ``multiple``."""
 
-    def __init__(self, height: PositiveInt | None = None, width: PositiveInt | None = None, scale: PositiveFloat = 1.0,
-                 multiple: PositiveInt = 14,
-                 short_side: int | None = None):
+    def __init__(
+        self,
+        height: PositiveInt | None = None,
+        width: PositiveInt | None = None,
+        scale: PositiveFloat = 1.0,
+        multiple: PositiveInt = 14,
+        short_side: int | None = None,
+    ):
         if (height is None) != (width is None):
             raise ConfigError("Resize: give both height and width, or neither (then scale + multiple apply)")
         if height is not None and (height % multiple or width % multiple):
@@ -185,8 +190,9 @@ class RandomCrop:
         h, w = sample["image"].shape[-2:]
         if h < self.height or w < self.width:
             raise ConfigError(f"RandomCrop {self.height}×{self.width} is larger than the {h}×{w} sample; resize first")
-        return crop(sample, random.randint(0, h - self.height), random.randint(0, w - self.width), self.height,
-                    self.width)
+        return crop(
+            sample, random.randint(0, h - self.height), random.randint(0, w - self.width), self.height, self.width
+        )
 
 
 class RandomHorizontalFlip:
@@ -225,4 +231,3 @@ class Compose:
         for t in self.transforms:
             sample = t(sample)
         return sample
-

@@ -58,7 +58,7 @@ def remove_stale_temporaries(path: Path) -> list[Path]:
     if not path.parent.is_dir():
         return removed
     for tmp in path.parent.glob(f".{glob.escape(path.name)}.tmp-{glob.escape(HOST)}-*"):
-        pid = tmp.name[len(f".{path.name}.tmp-{HOST}-"):].split("-", 1)[0]
+        pid = tmp.name[len(f".{path.name}.tmp-{HOST}-") :].split("-", 1)[0]
         if pid.isdigit() and not process_running(int(pid)):
             with contextlib.suppress(OSError):
                 tmp.unlink()

@@ -66,9 +66,7 @@ def _storage(path: Path) -> Iterator[cv2.FileStorage]:
 def _matrix_arg(value: ArrayLike, shape: tuple[int, ...], name: str, path: PathLike) -> np.ndarray:
     arr = np.asarray(value, dtype=np.float64)
     if arr.size != math.prod(shape) or not np.all(np.isfinite(arr)):
-        raise DataError(
-            f"camera file '{path}': {name} must be finite with shape {shape}, got {arr.shape}"
-        )
+        raise DataError(f"camera file '{path}': {name} must be finite with shape {shape}, got {arr.shape}")
     return arr.reshape(shape)
 
 
@@ -122,8 +120,17 @@ def write_camera(
         try:
             fs.write("image_width", int(width))
             fs.write("image_height", int(height))
-            for key, value in (("K1", K1), ("D1", D1), ("K2", K2), ("D2", D2), ("R", R),
-                               ("T", T), ("P1", P1), ("P2", P2), ("Q", Q)):
+            for key, value in (
+                ("K1", K1),
+                ("D1", D1),
+                ("K2", K2),
+                ("D2", D2),
+                ("R", R),
+                ("T", T),
+                ("P1", P1),
+                ("P2", P2),
+                ("Q", Q),
+            ):
                 fs.write(key, value)
             fs.write("baseline_mm", b)
         finally:
@@ -132,9 +139,7 @@ def write_camera(
     return atomic_write(path, write)
 
 
-def _node_matrix(
-    fs: cv2.FileStorage, key: str, shape: tuple[int, ...], path: Path
-) -> np.ndarray | None:
+def _node_matrix(fs: cv2.FileStorage, key: str, shape: tuple[int, ...], path: Path) -> np.ndarray | None:
     node = fs.getNode(key)
     if node.isNone():
         return None
@@ -231,18 +236,26 @@ def read_intrinsics(path: PathLike) -> Camera:
     ``camera_matrix``, 3×3) and, for stereo captures, ``baseline_mm`` (0 when absent)."""
     path = Path(path)
     with _storage(path) as fs:
-        K = next((m for m in (_node_matrix(fs, k, (3, 3), path) for k in ("K", "K1", "M1", "camera_matrix"))
-                  if m is not None), None)
+        K = next(
+            (
+                m
+                for m in (_node_matrix(fs, k, (3, 3), path) for k in ("K", "K1", "M1", "camera_matrix"))
+                if m is not None
+            ),
+            None,
+        )
         baseline = _node_number(fs, "baseline_mm", path)
         present = fs.root().keys()
     if K is None:
-        raise DataError(f"camera file '{path}': no K (or K1, M1, camera_matrix) 3×3 matrix; keys present: "
-                        f"{list(present)}")
+        raise DataError(
+            f"camera file '{path}': no K (or K1, M1, camera_matrix) 3×3 matrix; keys present: {list(present)}"
+        )
     K = _checked_focal(K, path, "K")
     if baseline is not None and not (math.isfinite(baseline) and baseline >= 0):
         raise DataError(f"camera file '{path}': baseline_mm must be ≥ 0, got {baseline:g}")
-    return Camera(fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]), cy=float(K[1, 2]),
-                  baseline_mm=float(baseline or 0.0))
+    return Camera(
+        fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]), cy=float(K[1, 2]), baseline_mm=float(baseline or 0.0)
+    )
 
 
 def read_stereo_rig(path: PathLike) -> StereoRig:
@@ -262,13 +275,16 @@ def read_stereo_rig(path: PathLike) -> StereoRig:
         present = fs.root().keys()
     missing = [k for k in ("M1", "M2", "R", "T") if rig[k] is None]
     if missing:
-        raise DataError(f"camera file '{path}': expected an unrectified stereo rig with M1, D1, M2, D2, R, T; "
-                        f"missing {missing}; keys present: {list(present)}")
+        raise DataError(
+            f"camera file '{path}': expected an unrectified stereo rig with M1, D1, M2, D2, R, T; "
+            f"missing {missing}; keys present: {list(present)}"
+        )
     for key in ("D1", "D2"):
         rig[key] = np.zeros((1, 5)) if rig[key] is None else rig[key]
         if rig[key].shape[1] not in (4, 5, 8, 12, 14):
-            raise DataError(f"camera file '{path}': {key} has {rig[key].shape[1]} coefficients, expected 4, 5, 8, "
-                            "12 or 14")
+            raise DataError(
+                f"camera file '{path}': {key} has {rig[key].shape[1]} coefficients, expected 4, 5, 8, 12 or 14"
+            )
     _checked_focal(rig["M1"], path, "M1")
     _checked_focal(rig["M2"], path, "M2")
     if not (np.all(np.isfinite(rig["T"])) and np.linalg.norm(rig["T"]) > 0):

@@ -81,9 +81,11 @@ def unwrap_state_dict(obj: object, source: str, prefixes: Iterable[str] = ("modu
         if wrapper is not None:
             obj = obj[wrapper]
     if not isinstance(obj, Mapping) or not obj:
-        raise DataError(f"{source}: expected a state dict (name → tensor), or one under "
-                        f"{' / '.join(map(repr, WRAPPERS))}, got {type(obj).__name__}"
-                        f"{' (empty)' if isinstance(obj, Mapping) else ''}")
+        raise DataError(
+            f"{source}: expected a state dict (name → tensor), or one under "
+            f"{' / '.join(map(repr, WRAPPERS))}, got {type(obj).__name__}"
+            f"{' (empty)' if isinstance(obj, Mapping) else ''}"
+        )
     bad = [str(k) for k, v in obj.items() if not isinstance(k, str) or not isinstance(v, torch.Tensor)]
     if bad:
         raise DataError(f"{source}: expected a state dict of tensors; non-tensor entries: {names(bad)}")
@@ -94,13 +96,14 @@ def unwrap_state_dict(obj: object, source: str, prefixes: Iterable[str] = ("modu
         changed = False
         for prefix in prefixes:
             if all(k.startswith(prefix) for k in state):
-                state = {k[len(prefix):]: v for k, v in state.items()}
+                state = {k[len(prefix) :]: v for k, v in state.items()}
                 changed = True
     return state
 
 
-def read_state_dict(path: PathLike, what: str = "checkpoint",
-                    prefixes: Iterable[str] = ("module.",)) -> dict[str, torch.Tensor]:
+def read_state_dict(
+    path: PathLike, what: str = "checkpoint", prefixes: Iterable[str] = ("module.",)
+) -> dict[str, torch.Tensor]:
     """:func:`read_checkpoint` + :func:`unwrap_state_dict`."""
     return unwrap_state_dict(read_checkpoint(path, what), f"{what} '{path}'", prefixes)
 
@@ -116,8 +119,11 @@ def shapes(state: Mapping[str, torch.Tensor]) -> dict[str, tuple[int, ...]]:
     return {k: tuple(v.shape) for k, v in state.items()}
 
 
-def compare_keys(expected: Mapping[str, tuple[int, ...]], found: Mapping[str, tuple[int, ...]],
-                 allowed_missing: frozenset[str] = frozenset()) -> tuple[list[str], list[str], list[str]]:
+def compare_keys(
+    expected: Mapping[str, tuple[int, ...]],
+    found: Mapping[str, tuple[int, ...]],
+    allowed_missing: frozenset[str] = frozenset(),
+) -> tuple[list[str], list[str], list[str]]:
     """(missing, unexpected, shape mismatches "key: checkpoint (…) vs model (…)") of ``found``
     against ``expected``; ``allowed_missing`` keys may be absent from ``found``.
 
@@ -126,13 +132,22 @@ def compare_keys(expected: Mapping[str, tuple[int, ...]], found: Mapping[str, tu
     """
     missing = sorted(k for k in expected if k not in found and k not in allowed_missing)
     unexpected = sorted(k for k in found if k not in expected)
-    mismatched = sorted(f"{k}: checkpoint {tuple(found[k])} vs model {tuple(expected[k])}"
-                        for k in expected if k in found and tuple(found[k]) != tuple(expected[k]))
+    mismatched = sorted(
+        f"{k}: checkpoint {tuple(found[k])} vs model {tuple(expected[k])}"
+        for k in expected
+        if k in found and tuple(found[k]) != tuple(expected[k])
+    )
     return missing, unexpected, mismatched
 
 
-def check_keys(expected: Mapping[str, tuple[int, ...]], found: Mapping[str, tuple[int, ...]], source: str,
-               model: str, allowed_missing: frozenset[str] = frozenset(), hint: str = "") -> None:
+def check_keys(
+    expected: Mapping[str, tuple[int, ...]],
+    found: Mapping[str, tuple[int, ...]],
+    source: str,
+    model: str,
+    allowed_missing: frozenset[str] = frozenset(),
+    hint: str = "",
+) -> None:
     """Raise one :class:`DataError` "``source`` does not match ``model``:" listing every kind of
     mismatch (see :func:`compare_keys`), or return if the keys fit."""
     missing, unexpected, mismatched = compare_keys(expected, found, allowed_missing)
@@ -145,8 +160,14 @@ def check_keys(expected: Mapping[str, tuple[int, ...]], found: Mapping[str, tupl
     raise DataError("\n".join(lines))
 
 
-def load_strict(model: nn.Module, state: Mapping[str, torch.Tensor], source: str, model_name: str,
-                allowed_missing: frozenset[str] = frozenset(), hint: str = "") -> nn.Module:
+def load_strict(
+    model: nn.Module,
+    state: Mapping[str, torch.Tensor],
+    source: str,
+    model_name: str,
+    allowed_missing: frozenset[str] = frozenset(),
+    hint: str = "",
+) -> nn.Module:
     """Load ``state`` into ``model`` if every key fits (:func:`check_keys`); ``allowed_missing``
     keys keep their initialisation (e.g. a fresh confidence head). Returns ``model``."""
     check_keys(shapes(model.state_dict()), shapes(state), source, model_name, allowed_missing, hint)

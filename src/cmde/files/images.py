@@ -53,9 +53,7 @@ def imwrite(path: PathLike, data: np.ndarray, kind: str) -> Path:
         except cv2.error as err:
             raise DataError(f"{kind} '{path}': cv2.imwrite failed: {err}") from err
         if not ok:
-            raise DataError(
-                f"{kind} '{path}': cv2.imwrite failed (unwritable directory or full disk?)"
-            )
+            raise DataError(f"{kind} '{path}': cv2.imwrite failed (unwritable directory or full disk?)")
 
     return atomic_write(path, write)
 
@@ -64,15 +62,11 @@ def require_suffix(path: PathLike, kind: str, suffixes: tuple[str, ...]) -> str:
     """The lower-case suffix of ``path``, which must be one of ``suffixes``."""
     suffix = Path(path).suffix.lower()
     if suffix not in suffixes:
-        raise DataError(
-            f"{kind} '{path}': unsupported suffix {suffix!r}, expected one of {suffixes}"
-        )
+        raise DataError(f"{kind} '{path}': unsupported suffix {suffix!r}, expected one of {suffixes}")
     return suffix
 
 
-def quantise(
-    values: np.ndarray, scale: float, path: PathLike, kind: str, unit: str
-) -> NDArray[np.uint16]:
+def quantise(values: np.ndarray, scale: float, path: PathLike, kind: str, unit: str) -> NDArray[np.uint16]:
     """``round(values * scale)`` as uint16; non-finite and <= 0 -> 0, positive -> at least 1."""
     present = np.isfinite(values) & (values > 0)
     with np.errstate(over="ignore"):  # huge values overflow to inf and are refused below
@@ -98,9 +92,7 @@ def write_image(path: PathLike, rgb: ArrayLike) -> Path:
     """Write a ``uint8`` RGB ``H x W x 3`` image atomically; the suffix picks the format."""
     rgb = np.asarray(rgb)
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise DataError(
-            f"image '{path}': expected uint8 H x W x 3 RGB, got {rgb.dtype} {rgb.shape}"
-        )
+        raise DataError(f"image '{path}': expected uint8 H x W x 3 RGB, got {rgb.dtype} {rgb.shape}")
     return imwrite(path, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), "image")
 
 
@@ -108,9 +100,7 @@ def read_mask(path: PathLike) -> NDArray[np.uint8]:
     """Read an 8-bit single-channel mask as ``uint8 H x W``."""
     mask = imread(path, cv2.IMREAD_UNCHANGED, "mask")
     if mask.dtype != np.uint8 or mask.ndim != 2:
-        raise DataError(
-            f"mask '{path}': expected an 8-bit single-channel image, got {mask.dtype} {mask.shape}"
-        )
+        raise DataError(f"mask '{path}': expected an 8-bit single-channel image, got {mask.dtype} {mask.shape}")
     return mask
 
 

@@ -121,9 +121,7 @@ def manifest_disparity_scale(manifest: dict, path: PathLike) -> float:
     return float(scale)
 
 
-def read_sidecar(
-    path: PathLike, disparity_scale: float | None = None
-) -> dict[str, NDArray[np.float32]]:
+def read_sidecar(path: PathLike, disparity_scale: float | None = None) -> dict[str, NDArray[np.float32]]:
     """Read a sidecar PNG.
 
     Returns ``{"disparity_mean": float32 H x W px (0 = no label),
@@ -144,8 +142,8 @@ def read_sidecar(
     h = data.shape[0] // 3
     return {
         "disparity_mean": data[:h].astype(np.float32) / np.float32(scale),
-        "disparity_var": _VARIANCE_DECODE[data[h:2 * h]],
-        "answered": data[2 * h:].astype(np.int32),
+        "disparity_var": _VARIANCE_DECODE[data[h : 2 * h]],
+        "answered": data[2 * h :].astype(np.int32),
     }
 
 

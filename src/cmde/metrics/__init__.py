@@ -15,11 +15,32 @@ from cmde.metrics.calibration import ECE_BINS, CalibrationError, calibration_err
 from cmde.metrics.depth import ALIGNMENTS, DepthErrors, RangeMetric, align_batch, depth_errors
 from cmde.metrics.keypoints import KeypointErrors, keypoint_errors, sample_at
 from cmde.metrics.regions import RegionDepthErrors, region_errors
-from cmde.metrics.sparsification import (SPARSIFICATION_METRICS, SPARSIFICATION_STEPS, SparsificationErrors,
-                                         sparsification_errors)
+from cmde.metrics.sparsification import (
+    SPARSIFICATION_METRICS,
+    SPARSIFICATION_STEPS,
+    SparsificationErrors,
+    sparsification_errors,
+)
 from cmde.metrics.spearman import ConfidenceErrorSpearman, confidence_error_spearman
 
-__all__ = ["ALIGNMENTS", "ECE_BINS", "SPARSIFICATION_METRICS", "SPARSIFICATION_STEPS", "CalibrationError",
-           "ConfidenceErrorSpearman", "DepthErrors", "KeypointErrors", "RangeMetric", "RegionDepthErrors",
-           "SparsificationErrors", "align_batch", "calibration_error", "confidence_error_spearman", "depth_errors",
-           "keypoint_errors", "region_errors", "sample_at", "sparsification_errors"]
+__all__ = [
+    "ALIGNMENTS",
+    "ECE_BINS",
+    "SPARSIFICATION_METRICS",
+    "SPARSIFICATION_STEPS",
+    "CalibrationError",
+    "ConfidenceErrorSpearman",
+    "DepthErrors",
+    "KeypointErrors",
+    "RangeMetric",
+    "RegionDepthErrors",
+    "SparsificationErrors",
+    "align_batch",
+    "calibration_error",
+    "confidence_error_spearman",
+    "depth_errors",
+    "keypoint_errors",
+    "region_errors",
+    "sample_at",
+    "sparsification_errors",
+]

@@ -9,9 +9,16 @@ from cmde.metrics.depth import RangeMetric, aligned_pixels, delta1_event
 ECE_BINS = 15
 
 
-def _calibration_update(pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor,
-                        mask: torch.Tensor | None = None, min_depth: float = 1e-3, max_depth: float = 150.0,
-                        alignment: str = "median", n_bins: int = ECE_BINS):
+def _calibration_update(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    confidence: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    min_depth: float = 1e-3,
+    max_depth: float = 150.0,
+    alignment: str = "median",
+    n_bins: int = ECE_BINS,
+):
     """Per-bin sums over all valid pixels: (count, Σ confidence, Σ correct), each [n_bins]."""
     count = torch.zeros(n_bins, dtype=torch.float64, device=target.device)
     conf_sum, correct_sum = torch.zeros_like(count), torch.zeros_like(count)
@@ -26,8 +33,9 @@ def _calibration_update(pred: torch.Tensor, target: torch.Tensor, confidence: to
     return count, conf_sum, correct_sum
 
 
-def _calibration_compute(count: torch.Tensor, conf_sum: torch.Tensor, correct_sum: torch.Tensor
-                         ) -> dict[str, torch.Tensor]:
+def _calibration_compute(
+    count: torch.Tensor, conf_sum: torch.Tensor, correct_sum: torch.Tensor
+) -> dict[str, torch.Tensor]:
     count = count.double()
     filled = count > 0
     nan = torch.full_like(count, float("nan"))
@@ -36,13 +44,25 @@ def _calibration_compute(count: torch.Tensor, conf_sum: torch.Tensor, correct_su
     gaps = torch.where(filled, (accuracy - mean_conf).abs(), torch.zeros_like(count))
     ece = (count * gaps).sum() / count.sum().clamp(min=1)
     n_bins = len(count)
-    return {"ece": ece.float(), "bin_accuracy": accuracy.float(), "bin_confidence": mean_conf.float(),
-            "bin_count": count.long(), "bin_edges": torch.linspace(0, 1, n_bins + 1, device=count.device)}
+    return {
+        "ece": ece.float(),
+        "bin_accuracy": accuracy.float(),
+        "bin_confidence": mean_conf.float(),
+        "bin_count": count.long(),
+        "bin_edges": torch.linspace(0, 1, n_bins + 1, device=count.device),
+    }
 
 
-def calibration_error(pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor,
-                      mask: torch.Tensor | None = None, min_depth: float = 1e-3, max_depth: float = 150.0,
-                      alignment: str = "median", n_bins: int = ECE_BINS) -> dict[str, torch.Tensor]:
+def calibration_error(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    confidence: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    min_depth: float = 1e-3,
+    max_depth: float = 150.0,
+    alignment: str = "median",
+    n_bins: int = ECE_BINS,
+) -> dict[str, torch.Tensor]:
     """Functional expected calibration error of a confidence in [0, 1] and reliability-diagram data.
 
     A pixel is "correct" when its δ ratio max(y/p, p/y) < 1.25 (after alignment, as for δ1).
@@ -58,8 +78,9 @@ def calibration_error(pred: torch.Tensor, target: torch.Tensor, confidence: torc
     >>> round(out["ece"].item(), 4), out["bin_count"][13].item()
     (0.15, 8)
     """
-    return _calibration_compute(*_calibration_update(pred, target, confidence, mask, min_depth, max_depth,
-                                                     alignment, n_bins))
+    return _calibration_compute(
+        *_calibration_update(pred, target, confidence, mask, min_depth, max_depth, alignment, n_bins)
+    )
 
 
 class CalibrationError(RangeMetric):
@@ -83,8 +104,14 @@ class CalibrationError(RangeMetric):
     higher_is_better = False
     full_state_update = False
 
-    def __init__(self, n_bins: int = ECE_BINS, min_depth: float = 1e-3, max_depth: float = 150.0,
-                 alignment: str = "median", **kwargs):
+    def __init__(
+        self,
+        n_bins: int = ECE_BINS,
+        min_depth: float = 1e-3,
+        max_depth: float = 150.0,
+        alignment: str = "median",
+        **kwargs,
+    ):
         super().__init__(min_depth, max_depth, alignment, **kwargs)
         if n_bins < 1:
             raise ValueError(f"n_bins={n_bins}: expected ≥ 1")
@@ -92,10 +119,12 @@ class CalibrationError(RangeMetric):
         for name in ("bin_count_sum", "bin_confidence_sum", "bin_correct_sum"):
             self.add_state(name, torch.zeros(self.n_bins, dtype=torch.float64), dist_reduce_fx="sum")
 
-    def update(self, pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor,
-               mask: torch.Tensor | None = None) -> None:
-        count, conf, correct = _calibration_update(pred, target, confidence, mask, self.min_depth, self.max_depth,
-                                                   self.alignment, self.n_bins)
+    def update(
+        self, pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> None:
+        count, conf, correct = _calibration_update(
+            pred, target, confidence, mask, self.min_depth, self.max_depth, self.alignment, self.n_bins
+        )
         self.bin_count_sum += count.to(self.bin_count_sum.device)
         self.bin_confidence_sum += conf.to(self.bin_confidence_sum.device)
         self.bin_correct_sum += correct.to(self.bin_correct_sum.device)

@@ -59,8 +59,14 @@ def align_image(p: torch.Tensor, y: torch.Tensor, alignment: str) -> torch.Tenso
     return s * p + t
 
 
-def align_batch(pred: torch.Tensor, target: torch.Tensor, min_depth: float, max_depth: float, alignment: str,
-                mask: torch.Tensor | None = None) -> torch.Tensor:
+def align_batch(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    min_depth: float,
+    max_depth: float,
+    alignment: str,
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
     """``pred`` (B×1×H×W float, resized bilinearly to ``target`` if needed) with each image
     aligned as the metrics align it, fitted on its pixels with ``min_depth < y < max_depth``, a
     finite prediction and ``mask``; an image without such pixels is left as it is. Metrics given
@@ -83,14 +89,15 @@ def align_batch(pred: torch.Tensor, target: torch.Tensor, min_depth: float, max_
     return aligned
 
 
-def _depth_errors_update(pred: torch.Tensor, target: torch.Tensor, min_depth: float, max_depth: float,
-                         alignment: str = "median") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _depth_errors_update(
+    pred: torch.Tensor, target: torch.Tensor, min_depth: float, max_depth: float, alignment: str = "median"
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per-batch sums: (Σ_images ARE, Σ_images δ1, number of images with a valid pixel)."""
     check_batch(pred=pred, target=target)
     if pred.shape[-2:] != target.shape[-2:]:
         pred = F.interpolate(pred, size=target.shape[-2:], mode="bilinear", align_corners=False)
     are_sum, d1_sum, n = pred.new_zeros((), dtype=torch.float64), pred.new_zeros((), dtype=torch.float64), 0
-    for p_img, y_img in zip(pred.float(), target.float()):
+    for p_img, y_img in zip(pred.float(), target.float(), strict=True):
         valid = (y_img > min_depth) & (y_img < max_depth) & torch.isfinite(p_img)
         if not valid.any():
             continue
@@ -107,8 +114,9 @@ def _depth_errors_compute(are_sum: torch.Tensor, d1_sum: torch.Tensor, n: torch.
     return {"are": (are_sum / n).float(), "delta1": (d1_sum / n).float()}
 
 
-def depth_errors(pred: torch.Tensor, target: torch.Tensor, min_depth: float, max_depth: float,
-                 alignment: str = "median") -> dict[str, torch.Tensor]:
+def depth_errors(
+    pred: torch.Tensor, target: torch.Tensor, min_depth: float, max_depth: float, alignment: str = "median"
+) -> dict[str, torch.Tensor]:
     """Functional ARE and δ1 (see the module docstring).
 
     >>> y = torch.tensor([[[[10.0, 20.0], [40.0, 80.0]]]])
@@ -161,8 +169,15 @@ def _as_4d(x: torch.Tensor | None, name: str) -> torch.Tensor | None:
 
 
 @checked
-def aligned_pixels(pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor,
-                   mask: torch.Tensor | None, min_depth: float, max_depth: float, alignment: Alignment):
+def aligned_pixels(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    confidence: torch.Tensor,
+    mask: torch.Tensor | None,
+    min_depth: float,
+    max_depth: float,
+    alignment: Alignment,
+):
     """Yield (p, y, c): 1-D float64 valid pixels of each image, p aligned and clamped.
 
     The confidence-quality metrics judge a per-pixel confidence map against the prediction's
@@ -174,9 +189,11 @@ def aligned_pixels(pred: torch.Tensor, target: torch.Tensor, confidence: torch.T
     pred, target = _as_4d(pred, "pred"), _as_4d(target, "target")
     confidence, mask = _as_4d(confidence, "confidence"), _as_4d(mask, "mask")
     if not (len(pred) == len(target) == len(confidence)) or (mask is not None and mask.shape != target.shape):
-        raise ValueError(f"pred {tuple(pred.shape)}, target {tuple(target.shape)}, confidence "
-                         f"{tuple(confidence.shape)}, mask {None if mask is None else tuple(mask.shape)}: "
-                         "batch sizes (and the mask's shape) must match the target")
+        raise ValueError(
+            f"pred {tuple(pred.shape)}, target {tuple(target.shape)}, confidence "
+            f"{tuple(confidence.shape)}, mask {None if mask is None else tuple(mask.shape)}: "
+            "batch sizes (and the mask's shape) must match the target"
+        )
     size = target.shape[-2:]
     if pred.shape[-2:] != size:
         pred = F.interpolate(pred.float(), size=size, mode="bilinear", align_corners=False)

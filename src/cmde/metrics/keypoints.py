@@ -20,14 +20,15 @@ def sample_at(depth: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(depth[None].float(), grid[None, None].float(), mode="bilinear", align_corners=True)[0, 0, 0]
 
 
-def _keypoint_errors_update(pred: torch.Tensor, keypoints: torch.Tensor, threshold_mm: float = 2.0
-                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _keypoint_errors_update(
+    pred: torch.Tensor, keypoints: torch.Tensor, threshold_mm: float = 2.0
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Sums over a batch: (Σ |Z − p|, #(|Z − p| < threshold), #keypoints); NaN rows are padding."""
     check_batch(pred=pred, keypoints=keypoints)
     abs_sum = pred.new_zeros((), dtype=torch.float64)
     hits = pred.new_zeros((), dtype=torch.long)
     count = pred.new_zeros((), dtype=torch.long)
-    for p_img, kp in zip(pred, keypoints):
+    for p_img, kp in zip(pred, keypoints, strict=True):
         kp = kp[torch.isfinite(kp).all(dim=1)]
         if len(kp) == 0:
             continue

@@ -21,9 +21,15 @@ from cmde.metrics.depth import RangeMetric, align_image, check_batch, delta1_eve
 CLEAN = "clean"
 
 
-def _region_errors_update(pred: torch.Tensor, target: torch.Tensor, regions: torch.Tensor, bits: int,
-                          min_depth: float, max_depth: float, alignment: str = "median"
-                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _region_errors_update(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    regions: torch.Tensor,
+    bits: int,
+    min_depth: float,
+    max_depth: float,
+    alignment: str = "median",
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per-batch sums over images, one entry per bit and a last one for clean pixels:
     (Σ ARE_r, Σ δ1_r, number of images with a valid pixel in r)."""
     check_batch(pred=pred, target=target, regions=regions)
@@ -32,7 +38,7 @@ def _region_errors_update(pred: torch.Tensor, target: torch.Tensor, regions: tor
     are_sum = torch.zeros(bits + 1, dtype=torch.float64, device=pred.device)
     d1_sum, images = torch.zeros_like(are_sum), torch.zeros(bits + 1, dtype=torch.long, device=pred.device)
     powers = 2 ** torch.arange(bits, device=pred.device)
-    for p_img, y_img, m_img in zip(pred.float(), target.float(), regions):
+    for p_img, y_img, m_img in zip(pred.float(), target.float(), regions, strict=True):
         valid = (y_img > min_depth) & (y_img < max_depth) & torch.isfinite(p_img)
         if not valid.any() or (m_img < 0).all():
             continue
@@ -49,8 +55,9 @@ def _region_errors_update(pred: torch.Tensor, target: torch.Tensor, regions: tor
     return are_sum, d1_sum, images
 
 
-def _region_errors_compute(are_sum: torch.Tensor, d1_sum: torch.Tensor, images: torch.Tensor,
-                           names: tuple[str, ...]) -> dict[str, torch.Tensor]:
+def _region_errors_compute(
+    are_sum: torch.Tensor, d1_sum: torch.Tensor, images: torch.Tensor, names: tuple[str, ...]
+) -> dict[str, torch.Tensor]:
     out = {}
     for i, name in enumerate((*names, CLEAN)):
         if images[i] > 0:
@@ -59,8 +66,15 @@ def _region_errors_compute(are_sum: torch.Tensor, d1_sum: torch.Tensor, images: 
     return out
 
 
-def region_errors(pred: torch.Tensor, target: torch.Tensor, regions: torch.Tensor, names: tuple[str, ...],
-                  min_depth: float, max_depth: float, alignment: str = "median") -> dict[str, torch.Tensor]:
+def region_errors(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    regions: torch.Tensor,
+    names: tuple[str, ...],
+    min_depth: float,
+    max_depth: float,
+    alignment: str = "median",
+) -> dict[str, torch.Tensor]:
     """Functional per-region ARE and δ1 (see the module docstring).
 
     >>> y = torch.tensor([[[[10.0, 20.0], [40.0, 80.0]]]])
@@ -80,8 +94,14 @@ class RegionDepthErrors(RangeMetric):
     higher_is_better = None  # ARE lower, δ1 higher
     full_state_update = False
 
-    def __init__(self, names: tuple[str, ...], min_depth: float = 1e-3, max_depth: float = 150.0,
-                 alignment: str = "median", **kwargs):
+    def __init__(
+        self,
+        names: tuple[str, ...],
+        min_depth: float = 1e-3,
+        max_depth: float = 150.0,
+        alignment: str = "median",
+        **kwargs,
+    ):
         super().__init__(min_depth, max_depth, alignment, **kwargs)
         self.names = tuple(names)
         n = len(self.names) + 1
@@ -90,8 +110,9 @@ class RegionDepthErrors(RangeMetric):
         self.add_state("images", torch.zeros(n, dtype=torch.long), dist_reduce_fx="sum")
 
     def update(self, pred: torch.Tensor, target: torch.Tensor, regions: torch.Tensor) -> None:
-        are, d1, n = _region_errors_update(pred, target, regions, len(self.names), self.min_depth, self.max_depth,
-                                           self.alignment)
+        are, d1, n = _region_errors_update(
+            pred, target, regions, len(self.names), self.min_depth, self.max_depth, self.alignment
+        )
         self.are_sum += are
         self.delta1_sum += d1
         self.images += n

@@ -53,16 +53,25 @@ def _image_sparsification(p: torch.Tensor, y: torch.Tensor, c: torch.Tensor) -> 
     """(curve, oracle), each [3, 51], for abs_rel, rmse and outlier rate on one image's pixels."""
     abs_rel, sq, outlier = _pixel_errors(p, y)
     by_confidence = torch.sort(~rank_key(c), stable=True).indices  # most confident kept longest
-    curves = [_removal_curve(values, by_confidence, root) for values, root in ((abs_rel, False), (sq, True),
-                                                                               (outlier, False))]
-    oracles = [_removal_curve(values, torch.sort(rank_key(values), stable=True).indices, root)
-               for values, root in ((abs_rel, False), (sq, True))]
+    curves = [
+        _removal_curve(values, by_confidence, root) for values, root in ((abs_rel, False), (sq, True), (outlier, False))
+    ]
+    oracles = [
+        _removal_curve(values, torch.sort(rank_key(values), stable=True).indices, root)
+        for values, root in ((abs_rel, False), (sq, True))
+    ]
     return torch.stack(curves), torch.stack([*oracles, _outlier_oracle(outlier)])
 
 
-def _sparsification_update(pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor,
-                           mask: torch.Tensor | None = None, min_depth: float = 1e-3, max_depth: float = 150.0,
-                           alignment: str = "median"):
+def _sparsification_update(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    confidence: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    min_depth: float = 1e-3,
+    max_depth: float = 150.0,
+    alignment: str = "median",
+):
     """Per-batch sums over images: (Σ AUSE [3], Σ AURG [3], Σ curve [3, 51], Σ oracle [3, 51], #images)."""
     ause = torch.zeros(3, dtype=torch.float64, device=target.device)
     aurg = torch.zeros_like(ause)
@@ -80,8 +89,9 @@ def _sparsification_update(pred: torch.Tensor, target: torch.Tensor, confidence:
     return ause, aurg, curve_sum, oracle_sum, torch.tensor(n, dtype=torch.long, device=target.device)
 
 
-def _sparsification_compute(ause_sum, aurg_sum, curve_sum=None, oracle_sum=None, n=None,
-                            return_curves: bool = False) -> dict[str, torch.Tensor]:
+def _sparsification_compute(
+    ause_sum, aurg_sum, curve_sum=None, oracle_sum=None, n=None, return_curves: bool = False
+) -> dict[str, torch.Tensor]:
     images = n.clamp(min=1).double()
     out = {}
     for i, name in enumerate(SPARSIFICATION_METRICS):
@@ -95,9 +105,16 @@ def _sparsification_compute(ause_sum, aurg_sum, curve_sum=None, oracle_sum=None,
     return out
 
 
-def sparsification_errors(pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor,
-                          mask: torch.Tensor | None = None, min_depth: float = 1e-3, max_depth: float = 150.0,
-                          alignment: str = "median", return_curves: bool = False) -> dict[str, torch.Tensor]:
+def sparsification_errors(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    confidence: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    min_depth: float = 1e-3,
+    max_depth: float = 150.0,
+    alignment: str = "median",
+    return_curves: bool = False,
+) -> dict[str, torch.Tensor]:
     """Functional AUSE / AURG (Poggi et al., CVPR 2020) for abs_rel, rmse and outlier rate 1 − δ1.
 
     Per image, on its n valid pixels (see :class:`SparsificationErrors`): for q = 0, 2, …, 98 %
@@ -116,8 +133,10 @@ def sparsification_errors(pred: torch.Tensor, target: torch.Tensor, confidence: 
     >>> round(out["ause_abs_rel"].item(), 5), round(out["aurg_abs_rel"].item(), 5)
     (0.037, 0.05825)
     """
-    return _sparsification_compute(*_sparsification_update(pred, target, confidence, mask, min_depth, max_depth,
-                                                           alignment), return_curves=return_curves)
+    return _sparsification_compute(
+        *_sparsification_update(pred, target, confidence, mask, min_depth, max_depth, alignment),
+        return_curves=return_curves,
+    )
 
 
 class SparsificationErrors(RangeMetric):
@@ -143,8 +162,14 @@ class SparsificationErrors(RangeMetric):
     higher_is_better = None  # AUSE lower, AURG higher
     full_state_update = False
 
-    def __init__(self, min_depth: float = 1e-3, max_depth: float = 150.0, alignment: str = "median",
-                 return_curves: bool = False, **kwargs):
+    def __init__(
+        self,
+        min_depth: float = 1e-3,
+        max_depth: float = 150.0,
+        alignment: str = "median",
+        return_curves: bool = False,
+        **kwargs,
+    ):
         super().__init__(min_depth, max_depth, alignment, **kwargs)
         self.return_curves = return_curves
         metrics, points = len(SPARSIFICATION_METRICS), SPARSIFICATION_STEPS + 1
@@ -154,10 +179,12 @@ class SparsificationErrors(RangeMetric):
         self.add_state("oracle_sum", torch.zeros(metrics, points, dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("images", torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
 
-    def update(self, pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor,
-               mask: torch.Tensor | None = None) -> None:
-        ause, aurg, curve, oracle, n = _sparsification_update(pred, target, confidence, mask, self.min_depth,
-                                                              self.max_depth, self.alignment)
+    def update(
+        self, pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> None:
+        ause, aurg, curve, oracle, n = _sparsification_update(
+            pred, target, confidence, mask, self.min_depth, self.max_depth, self.alignment
+        )
         self.ause_sum += ause.to(self.ause_sum.device)
         self.aurg_sum += aurg.to(self.aurg_sum.device)
         self.curve_sum += curve.to(self.curve_sum.device)
@@ -165,5 +192,6 @@ class SparsificationErrors(RangeMetric):
         self.images += n.to(self.images.device)
 
     def compute(self) -> dict[str, torch.Tensor]:
-        return _sparsification_compute(self.ause_sum, self.aurg_sum, self.curve_sum, self.oracle_sum, self.images,
-                                       self.return_curves)
+        return _sparsification_compute(
+            self.ause_sum, self.aurg_sum, self.curve_sum, self.oracle_sum, self.images, self.return_curves
+        )

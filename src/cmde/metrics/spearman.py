@@ -15,9 +15,15 @@ def _average_ranks(x: torch.Tensor) -> torch.Tensor:
     return (ends - (counts.double() - 1) / 2).index_select(0, inverse.flatten())
 
 
-def _spearman_update(pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor,
-                     mask: torch.Tensor | None = None, min_depth: float = 1e-3, max_depth: float = 150.0,
-                     alignment: str = "median") -> tuple[torch.Tensor, torch.Tensor]:
+def _spearman_update(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    confidence: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    min_depth: float = 1e-3,
+    max_depth: float = 150.0,
+    alignment: str = "median",
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(Σ_images ρ, #images with a defined ρ)."""
     rho_sum = torch.zeros((), dtype=torch.float64, device=target.device)
     n = 0
@@ -36,9 +42,15 @@ def _spearman_compute(rho_sum: torch.Tensor, n: torch.Tensor) -> dict[str, torch
     return {"spearman": (rho_sum / n.clamp(min=1).double()).float()}
 
 
-def confidence_error_spearman(pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor,
-                              mask: torch.Tensor | None = None, min_depth: float = 1e-3, max_depth: float = 150.0,
-                              alignment: str = "median") -> dict[str, torch.Tensor]:
+def confidence_error_spearman(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    confidence: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    min_depth: float = 1e-3,
+    max_depth: float = 150.0,
+    alignment: str = "median",
+) -> dict[str, torch.Tensor]:
     """Functional Spearman rank correlation ρ between confidence and abs_rel error |y − p|/y.
 
     Per image: ρ = Pearson correlation of the ranks (ties get average ranks) over its valid
@@ -76,8 +88,9 @@ class ConfidenceErrorSpearman(RangeMetric):
         self.add_state("rho_sum", torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("images", torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
 
-    def update(self, pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor,
-               mask: torch.Tensor | None = None) -> None:
+    def update(
+        self, pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> None:
         rho, n = _spearman_update(pred, target, confidence, mask, self.min_depth, self.max_depth, self.alignment)
         self.rho_sum += rho.to(self.rho_sum.device)
         self.images += n.to(self.images.device)

@@ -40,12 +40,15 @@ def check_sequence(motions: torch.Tensor, **frames: torch.Tensor) -> None:
     """N frames of equal shape and N − 1 motions, or one error naming every shape."""
     shapes = {tuple(v.shape) for v in frames.values()}
     if len(shapes) > 1 or motions.shape != (len(next(iter(frames.values()))) - 1, 4, 4):
-        raise ValueError(", ".join(f"{k} {tuple(v.shape)}" for k, v in {**frames, "motions": motions}.items())
-                         + ": expected N×H×W frames of one shape and (N − 1)×4×4 motions")
+        raise ValueError(
+            ", ".join(f"{k} {tuple(v.shape)}" for k, v in {**frames, "motions": motions}.items())
+            + ": expected N×H×W frames of one shape and (N − 1)×4×4 motions"
+        )
 
 
-def align_sequence(pred_disparity: torch.Tensor, gt_depth: torch.Tensor, valid: torch.Tensor,
-                   max_depth: float) -> torch.Tensor:
+def align_sequence(
+    pred_disparity: torch.Tensor, gt_depth: torch.Tensor, valid: torch.Tensor, max_depth: float
+) -> torch.Tensor:
     """Step 1: the sequence's prediction as aligned depth (N×H×W), one scale and shift in disparity."""
     p = pred_disparity[valid].double()
     a = torch.stack([p, torch.ones_like(p)], dim=1)
@@ -54,8 +57,9 @@ def align_sequence(pred_disparity: torch.Tensor, gt_depth: torch.Tensor, valid: 
     return (1.0 / aligned).clamp(1e-3, max_depth).to(pred_disparity.dtype)
 
 
-def correspondences(depth: torch.Tensor, K: torch.Tensor, motion: torch.Tensor, mask: torch.Tensor,
-                    rounded: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def correspondences(
+    depth: torch.Tensor, K: torch.Tensor, motion: torch.Tensor, mask: torch.Tensor, rounded: bool = True
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Where each masked pixel of a frame (its ``depth``, H×W) lands in the next: (source flat
     index, target row, target column, depth in the target camera), inside the image only; rows
     and columns rounded to the nearest pixel (long), or with ``rounded=False`` the exact
@@ -77,8 +81,14 @@ def correspondences(depth: torch.Tensor, K: torch.Tensor, motion: torch.Tensor, 
     return index, v[keep].long(), u[keep].long(), z[keep]
 
 
-def pair_error(source: torch.Tensor, target: torch.Tensor, K: torch.Tensor, motion: torch.Tensor,
-               source_mask: torch.Tensor, target_mask: torch.Tensor) -> torch.Tensor | None:
+def pair_error(
+    source: torch.Tensor,
+    target: torch.Tensor,
+    K: torch.Tensor,
+    motion: torch.Tensor,
+    source_mask: torch.Tensor,
+    target_mask: torch.Tensor,
+) -> torch.Tensor | None:
     """Step 2 for one direction: AbsRel of the source's depth moved into the target (None: no overlap)."""
     _, rows, cols, z = correspondences(source, K, motion, source_mask)
     projected = torch.zeros_like(target)
@@ -89,8 +99,14 @@ def pair_error(source: torch.Tensor, target: torch.Tensor, K: torch.Tensor, moti
     return ((target[valid] - projected[valid]).abs() / target[valid]).mean()
 
 
-def _tae_update(pred_depth: torch.Tensor, gt_depth: torch.Tensor, K: torch.Tensor, motions: torch.Tensor,
-                masks: torch.Tensor, max_depth: float = 1e9) -> tuple[torch.Tensor, int]:
+def _tae_update(
+    pred_depth: torch.Tensor,
+    gt_depth: torch.Tensor,
+    K: torch.Tensor,
+    motions: torch.Tensor,
+    masks: torch.Tensor,
+    max_depth: float = 1e9,
+) -> tuple[torch.Tensor, int]:
     """(Σ pair errors, number of pairs) of one sequence: N×H×W predicted depth (> 0), true depth
     (0 where unknown), ``motions`` (N−1)×4×4 from frame t to t+1, ``masks`` N×H×W bool."""
     check_sequence(pred_depth=pred_depth, gt_depth=gt_depth, masks=masks, motions=motions)
@@ -106,15 +122,22 @@ def _tae_update(pred_depth: torch.Tensor, gt_depth: torch.Tensor, K: torch.Tenso
     return total, pairs
 
 
-def temporal_alignment_error(pred_depth: torch.Tensor, gt_depth: torch.Tensor, K: torch.Tensor,
-                             motions: torch.Tensor, masks: torch.Tensor, max_depth: float = 1e9) -> torch.Tensor:
+def temporal_alignment_error(
+    pred_depth: torch.Tensor,
+    gt_depth: torch.Tensor,
+    K: torch.Tensor,
+    motions: torch.Tensor,
+    masks: torch.Tensor,
+    max_depth: float = 1e9,
+) -> torch.Tensor:
     """TAE (× 100) of one sequence (module docstring; arguments as :func:`_tae_update`)."""
     total, pairs = _tae_update(pred_depth, gt_depth, K, motions, masks, max_depth)
     return 100.0 * total / max(pairs, 1)
 
 
-def _confidence_change_update(confidence: torch.Tensor, gt_depth: torch.Tensor, K: torch.Tensor,
-                              motions: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, int]:
+def _confidence_change_update(
+    confidence: torch.Tensor, gt_depth: torch.Tensor, K: torch.Tensor, motions: torch.Tensor, masks: torch.Tensor
+) -> tuple[torch.Tensor, int]:
     """(Σ |ΔP̂| over corresponding pixels, their count) of one sequence, both directions."""
     check_sequence(confidence=confidence, gt_depth=gt_depth, masks=masks, motions=motions)
     total, count = confidence.new_zeros((), dtype=torch.float64), 0
@@ -127,8 +150,9 @@ def _confidence_change_update(confidence: torch.Tensor, gt_depth: torch.Tensor, 
     return total, count
 
 
-def confidence_change(confidence: torch.Tensor, gt_depth: torch.Tensor, K: torch.Tensor, motions: torch.Tensor,
-                      masks: torch.Tensor) -> torch.Tensor:
+def confidence_change(
+    confidence: torch.Tensor, gt_depth: torch.Tensor, K: torch.Tensor, motions: torch.Tensor, masks: torch.Tensor
+) -> torch.Tensor:
     """Mean |P̂_b(q) − P̂_a(p)| over true correspondences of adjacent frames (module docstring)."""
     total, count = _confidence_change_update(confidence, gt_depth, K, motions, masks)
     return total / max(count, 1)

@@ -65,19 +65,29 @@ def infer_encoder(shapes: Mapping[str, tuple[int, ...]], source: str = "checkpoi
     """
     if not (any(k.startswith(PREFIXES) for k in shapes) or hf.is_transformers_layout(shapes)):
         sample = ", ".join(list(shapes)[:3])
-        raise DataError(f"{source}: not a Depth Anything checkpoint: expected keys starting with "
-                        f"'pretrained.' (DINOv2 encoder) and 'depth_head.' (DPT decoder), or the transformers "
-                        f"layout's 'backbone.embeddings.', 'neck.' and 'head.', found e.g. {sample}")
-    for key, dim in (("pretrained.cls_token", -1), ("pretrained.pos_embed", -1),
-                     ("pretrained.patch_embed.proj.weight", 0), ("backbone.embeddings.cls_token", -1)):
+        raise DataError(
+            f"{source}: not a Depth Anything checkpoint: expected keys starting with "
+            f"'pretrained.' (DINOv2 encoder) and 'depth_head.' (DPT decoder), or the transformers "
+            f"layout's 'backbone.embeddings.', 'neck.' and 'head.', found e.g. {sample}"
+        )
+    for key, dim in (
+        ("pretrained.cls_token", -1),
+        ("pretrained.pos_embed", -1),
+        ("pretrained.patch_embed.proj.weight", 0),
+        ("backbone.embeddings.cls_token", -1),
+    ):
         if key in shapes:
             width = tuple(shapes[key])[dim]
             if width not in WIDTHS:
-                raise DataError(f"{source}: {key} has width {width}; expected one of "
-                                + ", ".join(f"{w} ({n})" for w, n in WIDTHS.items()))
+                raise DataError(
+                    f"{source}: {key} has width {width}; expected one of "
+                    + ", ".join(f"{w} ({n})" for w, n in WIDTHS.items())
+                )
             return WIDTHS[width]
-    raise DataError(f"{source}: cannot infer the encoder size: no 'pretrained.cls_token' "
-                    f"(width 384 / 768 / 1024 for vits / vitb / vitl); pass encoder=...")
+    raise DataError(
+        f"{source}: cannot infer the encoder size: no 'pretrained.cls_token' "
+        f"(width 384 / 768 / 1024 for vits / vitb / vitl); pass encoder=..."
+    )
 
 
 def declared_by(metadata: Mapping[str, str], source: str) -> hf.Declared:
@@ -102,8 +112,10 @@ def read_weights(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], str,
     if local.is_dir():
         weights, config = hf.weight_file(local), local / "config.json"
         if not config.is_file():
-            raise DataError(f"model folder '{local}': no config.json; expected a transformers Depth Anything folder "
-                            "(config.json + model.safetensors)")
+            raise DataError(
+                f"model folder '{local}': no config.json; expected a transformers Depth Anything folder "
+                "(config.json + model.safetensors)"
+            )
         source = source if is_hub_name(path) else f"checkpoint '{weights}'"
     else:
         weights, config = local, None
@@ -113,9 +125,14 @@ def read_weights(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], str,
     return read_state_dict(weights, "checkpoint", prefixes=("module.", "net.")), source, config, hf.Declared()
 
 
-def load_depth_anything(path: str | os.PathLike, encoder: str | None = None, output: str | None = None,
-                        max_depth: float | None = None, confidence_head: bool | None = False,
-                        version: int | None = None) -> DepthAnything:
+def load_depth_anything(
+    path: str | os.PathLike,
+    encoder: str | None = None,
+    output: str | None = None,
+    max_depth: float | None = None,
+    confidence_head: bool | None = False,
+    version: int | None = None,
+) -> DepthAnything:
     """A :class:`DepthAnything` with the weights at ``path`` (a file, a transformers folder or an
     ``hf://`` name).
 
@@ -128,15 +145,25 @@ def load_depth_anything(path: str | os.PathLike, encoder: str | None = None, out
     file declares, else 1.
     """
     state, source, config, declared = read_weights(path)
-    return from_state_dict(state, source, encoder, output, max_depth, confidence_head, version, config=config,
-                           declared=declared)
+    return from_state_dict(
+        state, source, encoder, output, max_depth, confidence_head, version, config=config, declared=declared
+    )
 
 
-def from_state_dict(state: Mapping[str, torch.Tensor], source: str, encoder: str | None = None,
-                    output: str | None = None, max_depth: float | None = None, confidence_head: bool | None = False,
-                    version: int | None = None, position_rule: str | None = None, finetune: str = "full",
-                    lora: Mapping | None = None, config: Path | None = None,
-                    declared: hf.Declared = hf.Declared()) -> DepthAnything:
+def from_state_dict(
+    state: Mapping[str, torch.Tensor],
+    source: str,
+    encoder: str | None = None,
+    output: str | None = None,
+    max_depth: float | None = None,
+    confidence_head: bool | None = False,
+    version: int | None = None,
+    position_rule: str | None = None,
+    finetune: str = "full",
+    lora: Mapping | None = None,
+    config: Path | None = None,
+    declared: hf.Declared = hf.Declared(),
+) -> DepthAnything:
     """:func:`load_depth_anything` on a state dict already read (``source`` names its file).
     ``finetune``/``lora``: the adapters a LoRA run's checkpoint holds (they stay unmerged:
     :func:`~cmde.models.finetune.merge_lora`)."""
@@ -154,8 +181,10 @@ def from_state_dict(state: Mapping[str, torch.Tensor], source: str, encoder: str
     if transformers:
         declared = hf.read_config(config, inferred) if config else hf.Declared(position_rule="transformers")
     if version is not None and declared.version is not None and version != declared.version:
-        raise DataError(f"{source} is Depth Anything V{declared.version} ({config or 'its metadata'} says so); "
-                        f"version={version} was asked for")
+        raise DataError(
+            f"{source} is Depth Anything V{declared.version} ({config or 'its metadata'} says so); "
+            f"version={version} was asked for"
+        )
     version = version or declared.version or 1
     output = output or declared.output or "relative"
     max_depth = max_depth or declared.max_depth
@@ -165,18 +194,28 @@ def from_state_dict(state: Mapping[str, torch.Tensor], source: str, encoder: str
     has_head = any(k.startswith(FRESH_PREFIX) for k in state)
     confidence_head = has_head if confidence_head is None else confidence_head
 
-    kwargs = dict(confidence_head=confidence_head, output=output, max_depth=200.0 if max_depth is None else max_depth,
-                  version=version, position_rule=position_rule or declared.position_rule or "dinov2")
-    name = f"DepthAnything(encoder={encoder!r}{', confidence_head=True' if confidence_head else ''}" \
-           f"{', finetune=' + repr(finetune) if finetune != 'full' else ''})"
+    kwargs = dict(
+        confidence_head=confidence_head,
+        output=output,
+        max_depth=200.0 if max_depth is None else max_depth,
+        version=version,
+        position_rule=position_rule or declared.position_rule or "dinov2",
+    )
+    name = (
+        f"DepthAnything(encoder={encoder!r}{', confidence_head=True' if confidence_head else ''}"
+        f"{', finetune=' + repr(finetune) if finetune != 'full' else ''})"
+    )
     hint = f" (the checkpoint looks like {inferred})" if inferred != encoder else ""
     if finetune == "lora":  # the adapters' keys: checked on the adapted model itself
         model = apply_finetune(DepthAnything(encoder, **kwargs), finetune, LoraSettings.of(lora))
         return load_strict(model, state, source, name, hint=hint)
     with torch.device("meta"):  # check the keys on a skeleton first: no init cost on the error path
         skeleton = shapes(DepthAnything(encoder, **kwargs).state_dict())
-    fresh = frozenset(k for k in skeleton if k.startswith(FRESH_PREFIX)) \
-        if confidence_head and not has_head else frozenset()
+    fresh = (
+        frozenset(k for k in skeleton if k.startswith(FRESH_PREFIX))
+        if confidence_head and not has_head
+        else frozenset()
+    )
     if transformers:
         name = f"Depth Anything {encoder} in the transformers layout"
         kept = [k for k in skeleton if k not in fresh]

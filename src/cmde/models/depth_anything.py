@@ -47,8 +47,13 @@ SIZES = {
     "vitb": Size("vit_base_patch14_dinov2", 128, (96, 192, 384, 768), (2, 5, 8, 11)),
     "vitl": Size("vit_large_patch14_dinov2", 256, (256, 512, 1024, 1024), (4, 11, 17, 23)),
     # not an official size: a 4-block, 96-dim ViT for CPU smoke runs and tests
-    "tiny": Size("vit_small_patch14_dinov2", 32, (24, 48, 96, 96), (0, 1, 2, 3),
-                 (("embed_dim", 96), ("depth", 4), ("num_heads", 3))),
+    "tiny": Size(
+        "vit_small_patch14_dinov2",
+        32,
+        (24, 48, 96, 96),
+        (0, 1, 2, 3),
+        (("embed_dim", 96), ("depth", 4), ("num_heads", 3)),
+    ),
 }
 
 
@@ -58,8 +63,9 @@ PositionRule = Literal["dinov2", "transformers"]
 POSITION_OFFSETS = {"dinov2": 0.1, "transformers": 0.0}
 
 
-def dinov2_position_embedding(pos_embed: torch.Tensor, grid_h: int, grid_w: int,
-                              rule: PositionRule = "dinov2") -> torch.Tensor:
+def dinov2_position_embedding(
+    pos_embed: torch.Tensor, grid_h: int, grid_w: int, rule: PositionRule = "dinov2"
+) -> torch.Tensor:
     """The position embedding of a ``grid_h × grid_w`` patch grid, by DINOv2's rule.
 
     The stored square grid is resized bicubically (no antialias) with
@@ -75,8 +81,11 @@ def dinov2_position_embedding(pos_embed: torch.Tensor, grid_h: int, grid_w: int,
     dim = patch_pos.shape[-1]
     grid = patch_pos.reshape(1, stored, stored, dim).permute(0, 3, 1, 2).float()  # resized in fp32, as DINOv2
     offset = POSITION_OFFSETS[rule]
-    scale = {"scale_factor": ((grid_h + offset) / stored, (grid_w + offset) / stored)} if offset \
+    scale = (
+        {"scale_factor": ((grid_h + offset) / stored, (grid_w + offset) / stored)}
+        if offset
         else {"size": (grid_h, grid_w)}
+    )
     grid = F.interpolate(grid, **scale, mode="bicubic", align_corners=False).to(patch_pos.dtype)
     if grid.shape[-2:] != (grid_h, grid_w):
         raise RuntimeError(f"position embedding resized to {tuple(grid.shape[-2:])}, expected {(grid_h, grid_w)}")
@@ -99,8 +108,9 @@ def _bicubic_matrix(steps: torch.Tensor, stored: int, identity: torch.Tensor, of
     return torch.zeros(steps.shape[0], stored, dtype=steps.dtype).scatter_add(1, taps, weights)
 
 
-def traceable_position_embedding(pos_embed: torch.Tensor, grid_h: int, grid_w: int,
-                                  rule: PositionRule = "dinov2") -> torch.Tensor:
+def traceable_position_embedding(
+    pos_embed: torch.Tensor, grid_h: int, grid_w: int, rule: PositionRule = "dinov2"
+) -> torch.Tensor:
     """:func:`dinov2_position_embedding` as a graph of tensor operations, for export with a free
     input size (ONNX, ``torch.export``): the grid is resampled by two bicubic matrices. It
     agrees with the exact rule to float64 round-off; PyTorch's float32 bicubic kernel, which
@@ -111,31 +121,38 @@ def traceable_position_embedding(pos_embed: torch.Tensor, grid_h: int, grid_w: i
     identity = (torch.ones_like(rows).sum() == stored) & (torch.ones_like(cols).sum() == stored)
     grid = patch_pos.reshape(stored, stored, dim).float()
     offset = POSITION_OFFSETS[rule]
-    grid = torch.einsum("hi,ijc,wj->hwc", _bicubic_matrix(rows, stored, identity, offset), grid,
-                        _bicubic_matrix(cols, stored, identity, offset)).to(patch_pos.dtype)
+    grid = torch.einsum(
+        "hi,ijc,wj->hwc",
+        _bicubic_matrix(rows, stored, identity, offset),
+        grid,
+        _bicubic_matrix(cols, stored, identity, offset),
+    ).to(patch_pos.dtype)
     return torch.cat([cls_pos, grid.reshape(1, grid_h * grid_w, dim)], dim=1)
 
 
 def build_encoder(size: Size) -> nn.Module:
     """timm's DINOv2 ViT (random init); :meth:`DepthAnything.encode` runs its modules with the
     DINOv2 position-embedding rule."""
-    return timm.create_model(size.timm_name, pretrained=False, num_classes=0, dynamic_img_size=True,
-                             **dict(size.timm_kwargs))
+    return timm.create_model(
+        size.timm_name, pretrained=False, num_classes=0, dynamic_img_size=True, **dict(size.timm_kwargs)
+    )
 
 
 # --------------------------------------------------------------------------- decoder
 class DPTHead(nn.Module):
     """DPT decoder on four ViT feature maps; returns (last feature map, head output)."""
 
-    def __init__(self, in_channels: int, features: int, out_channels: tuple[int, ...], metric: bool,
-                 max_depth: float):
+    def __init__(self, in_channels: int, features: int, out_channels: tuple[int, ...], metric: bool, max_depth: float):
         super().__init__()
         self.projects = nn.ModuleList(nn.Conv2d(in_channels, c, 1) for c in out_channels)
-        self.resize_layers = nn.ModuleList([
-            nn.ConvTranspose2d(out_channels[0], out_channels[0], 4, stride=4),
-            nn.ConvTranspose2d(out_channels[1], out_channels[1], 2, stride=2),
-            nn.Identity(),
-            nn.Conv2d(out_channels[3], out_channels[3], 3, stride=2, padding=1)])
+        self.resize_layers = nn.ModuleList(
+            [
+                nn.ConvTranspose2d(out_channels[0], out_channels[0], 4, stride=4),
+                nn.ConvTranspose2d(out_channels[1], out_channels[1], 2, stride=2),
+                nn.Identity(),
+                nn.Conv2d(out_channels[3], out_channels[3], 3, stride=2, padding=1),
+            ]
+        )
         self.scratch = nn.Module()
         for i, c in enumerate(out_channels, start=1):
             setattr(self.scratch, f"layer{i}_rn", nn.Conv2d(c, features, 3, padding=1, bias=False))
@@ -143,8 +160,11 @@ class DPTHead(nn.Module):
         half = features // 2
         self.scratch.output_conv1 = nn.Conv2d(features, half, 3, padding=1)
         self.scratch.output_conv2 = nn.Sequential(
-            nn.Conv2d(half, 32, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(32, 1, 1),
-            nn.Sigmoid() if metric else nn.ReLU())  # in place: a full-resolution map not allocated twice
+            nn.Conv2d(half, 32, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(32, 1, 1),
+            nn.Sigmoid() if metric else nn.ReLU(),
+        )  # in place: a full-resolution map not allocated twice
         self.scale = float(max_depth) if metric else 1.0
         self.feature_channels = half
 
@@ -160,8 +180,9 @@ class DPTHead(nn.Module):
         path = s.refinenet3(path, layers[2], size=layers[1].shape[-2:])
         path = s.refinenet2(path, layers[1], size=layers[0].shape[-2:])
         path = s.refinenet1(path, layers[0])
-        features = F.interpolate(s.output_conv1(path), size=(gh * PATCH, gw * PATCH), mode="bilinear",
-                                 align_corners=True)
+        features = F.interpolate(
+            s.output_conv1(path), size=(gh * PATCH, gw * PATCH), mode="bilinear", align_corners=True
+        )
         return features, s.output_conv2(features) * self.scale
 
 
@@ -179,8 +200,15 @@ class DepthAnything(nn.Module):
     """
 
     @checked
-    def __init__(self, encoder: Encoder = "vits", confidence_head: bool = False, output: Output = "metric",
-                 max_depth: PositiveFloat = 200.0, version: Literal[1, 2] = 1, position_rule: PositionRule = "dinov2"):
+    def __init__(
+        self,
+        encoder: Encoder = "vits",
+        confidence_head: bool = False,
+        output: Output = "metric",
+        max_depth: PositiveFloat = 200.0,
+        version: Literal[1, 2] = 1,
+        position_rule: PositionRule = "dinov2",
+    ):
         super().__init__()
         size = SIZES[encoder]
         self.encoder_name, self.output, self.max_depth, self.version = encoder, output, float(max_depth), version
@@ -189,8 +217,9 @@ class DepthAnything(nn.Module):
         self.blocks = tuple(range(depth - 4, depth)) if version == 1 else size.v2_blocks
         self.position_rule: PositionRule = position_rule
         self.traceable = False  # set by cmde.export: the position rule as tensor operations
-        self.depth_head = DPTHead(self.pretrained.embed_dim, size.features, size.out_channels,
-                                  metric=output == "metric", max_depth=max_depth)
+        self.depth_head = DPTHead(
+            self.pretrained.embed_dim, size.features, size.out_channels, metric=output == "metric", max_depth=max_depth
+        )
         self.confidence_head = ConfidenceHead(self.depth_head.feature_channels) if confidence_head else None
         self.register_buffer("mean", torch.tensor(IMAGENET_DEFAULT_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_DEFAULT_STD).view(1, 3, 1, 1), persistent=False)
@@ -206,7 +235,7 @@ class DepthAnything(nn.Module):
         x = torch.cat([vit.cls_token.expand(b, -1, -1), patches.reshape(b, gh * gw, c)], dim=1)
         x = vit.norm_pre(vit.patch_drop(vit.pos_drop(x + rule(vit.pos_embed, gh, gw, self.position_rule))))
         tokens = []
-        for i, block in enumerate(vit.blocks[:max(self.blocks) + 1]):
+        for i, block in enumerate(vit.blocks[: max(self.blocks) + 1]):
             recompute = vit.grad_checkpointing and torch.is_grad_enabled()
             x = checkpoint(block, x, use_reentrant=False) if recompute else block(x)
             if i in self.blocks:

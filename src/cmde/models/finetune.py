@@ -46,8 +46,9 @@ class LoraSettings:
     def __post_init__(self):
         check_fields(self)
         if not self.target_modules:
-            raise ConfigError("model.lora.target_modules: expected at least one of attn.qkv, attn.proj, mlp.fc1, "
-                              "mlp.fc2")
+            raise ConfigError(
+                "model.lora.target_modules: expected at least one of attn.qkv, attn.proj, mlp.fc1, mlp.fc2"
+            )
 
     @classmethod
     def of(cls, value: LoraSettings | Mapping | None) -> LoraSettings:
@@ -63,7 +64,9 @@ class LoraSettings:
 
 
 #: the decoder's convolutions ``lora.decoder`` adapts (inside ``depth_head``)
-DECODER_PATTERN = r"projects\.\d|resize_layers\.3|scratch\.layer\d_rn|scratch\.refinenet\d\.(?:resConfUnit\d\.conv\d|out_conv)"
+DECODER_PATTERN = (
+    r"projects\.\d|resize_layers\.3|scratch\.layer\d_rn|scratch\.refinenet\d\.(?:resConfUnit\d\.conv\d|out_conv)"
+)
 #: the decoder's modules that train fully beside its adapters
 DECODER_TRAINED = ("resize_layers.0", "resize_layers.1", "scratch.output_conv1", "scratch.output_conv2")
 
@@ -78,17 +81,24 @@ def apply_finetune(model: nn.Module, mode: Finetune, lora: LoraSettings | None =
         except ImportError as err:
             raise ConfigError("model.finetune=lora needs peft: pip install 'cmde[lora]'") from err
         lora = lora or LoraSettings()
-        config = LoraConfig(r=lora.rank, lora_alpha=lora.alpha, lora_dropout=lora.dropout,
-                            target_modules=lora.pattern())
+        config = LoraConfig(
+            r=lora.rank, lora_alpha=lora.alpha, lora_dropout=lora.dropout, target_modules=lora.pattern()
+        )
         encoder = model.pretrained
         names = [n for n, _ in encoder.named_modules() if re.fullmatch(lora.pattern(), n)]
         if not names:
-            raise ConfigError(f"model.lora.target_modules={lora.target_modules}: no module of the encoder matches "
-                              f"(each block has attn.qkv, attn.proj, mlp.fc1, mlp.fc2)")
+            raise ConfigError(
+                f"model.lora.target_modules={lora.target_modules}: no module of the encoder matches "
+                f"(each block has attn.qkv, attn.proj, mlp.fc1, mlp.fc2)"
+            )
         inject_adapter_in_model(config, encoder)  # freezes the rest of the encoder
         if lora.decoder:
-            inject_adapter_in_model(LoraConfig(r=lora.rank, lora_alpha=lora.alpha, lora_dropout=lora.dropout,
-                                               target_modules=DECODER_PATTERN), model.depth_head)
+            inject_adapter_in_model(
+                LoraConfig(
+                    r=lora.rank, lora_alpha=lora.alpha, lora_dropout=lora.dropout, target_modules=DECODER_PATTERN
+                ),
+                model.depth_head,
+            )
             for name in DECODER_TRAINED:
                 model.depth_head.get_submodule(name).requires_grad_(True)
     return model

@@ -23,7 +23,7 @@ def is_hub_name(path: object) -> bool:
 
 def resolve(name: str) -> Path:
     """The local path of a hub name: the snapshot folder of a repository, or one file in it."""
-    parts = name[len(SCHEME):].strip("/").split("/")
+    parts = name[len(SCHEME) :].strip("/").split("/")
     if len(parts) < 2 or not all(parts):
         raise ConfigError(f"'{name}': expected hf://<owner>/<repository>[/<file>]")
     repo_id, filename = "/".join(parts[:2]), "/".join(parts[2:]) or None
@@ -38,5 +38,7 @@ def resolve(name: str) -> Path:
         return Path(huggingface_hub.snapshot_download(repo_id, allow_patterns=SNAPSHOT_FILES))
     except Exception as err:  # noqa: BLE001 — not found, offline without a cached copy, no access: the name is at fault
         offline = " (HF_HUB_OFFLINE is set: only cached files are used)" if constants.is_offline_mode() else ""
-        raise DataError(f"'{name}': cannot get it from the Hugging Face hub{offline}: "
-                        f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}") from err
+        raise DataError(
+            f"'{name}': cannot get it from the Hugging Face hub{offline}: "
+            f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
+        ) from err

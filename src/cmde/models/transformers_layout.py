@@ -48,8 +48,10 @@ _RENAMES = [
     (r"depth_head\.resize_layers\.(\d)\.(\w+)", r"neck.reassemble_stage.layers.\1.resize.\2"),
     (r"depth_head\.scratch\.layer(\d)_rn\.(\w+)", "neck.convs.{i}.\\2"),
     (r"depth_head\.scratch\.refinenet(\d)\.out_conv\.(\w+)", "neck.fusion_stage.layers.{j}.projection.\\2"),
-    (r"depth_head\.scratch\.refinenet(\d)\.resConfUnit([12])\.conv([12])\.(\w+)",
-     "neck.fusion_stage.layers.{j}.residual_layer\\2.convolution\\3.\\4"),
+    (
+        r"depth_head\.scratch\.refinenet(\d)\.resConfUnit([12])\.conv([12])\.(\w+)",
+        "neck.fusion_stage.layers.{j}.residual_layer\\2.convolution\\3.\\4",
+    ),
     (r"depth_head\.scratch\.output_conv1\.(\w+)", r"head.conv1.\1"),
     (r"depth_head\.scratch\.output_conv2\.0\.(\w+)", r"head.conv2.\1"),
     (r"depth_head\.scratch\.output_conv2\.2\.(\w+)", r"head.conv3.\1"),
@@ -68,8 +70,10 @@ def transformers_names(key: str) -> list[str]:
      'backbone.encoder.layer.3.attention.attention.value.bias']
     """
     if match := _QKV.fullmatch(key):
-        return [f"backbone.encoder.layer.{match[1]}.attention.attention.{part}.{match[2]}"
-                for part in ("query", "key", "value")]
+        return [
+            f"backbone.encoder.layer.{match[1]}.attention.attention.{part}.{match[2]}"
+            for part in ("query", "key", "value")
+        ]
     for pattern, template in _RENAMES:
         if match := re.fullmatch(pattern, key):
             index = int(match[1]) if "{" in template else 0
@@ -89,8 +93,11 @@ def expected_shapes(shapes: Mapping[str, tuple[int, ...]]) -> dict[str, tuple[in
 
 def from_transformers(state: Mapping[str, torch.Tensor], keys: list[str]) -> dict[str, torch.Tensor]:
     """The cmde state dict for ``keys`` from a transformers one whose keys were checked."""
-    return {key: torch.cat([state[n] for n in names]) if len(names) > 1 else state[names[0]]
-            for key in keys for names in [transformers_names(key)]}
+    return {
+        key: torch.cat([state[n] for n in names]) if len(names) > 1 else state[names[0]]
+        for key in keys
+        for names in [transformers_names(key)]
+    }
 
 
 def is_transformers_layout(keys) -> bool:
@@ -116,8 +123,10 @@ def read_config(path: Path, encoder: str) -> Declared:
     except (OSError, ValueError) as err:
         raise DataError(f"config '{path}': not readable JSON ({err})") from err
     if cfg.get("model_type") != "depth_anything":
-        raise DataError(f"config '{path}': model_type {cfg.get('model_type')!r}, expected 'depth_anything' "
-                        "(a transformers DepthAnythingForDepthEstimation)")
+        raise DataError(
+            f"config '{path}': model_type {cfg.get('model_type')!r}, expected 'depth_anything' "
+            "(a transformers DepthAnythingForDepthEstimation)"
+        )
     backbone = cfg.get("backbone_config") or {}
     indices = backbone.get("out_indices")
     if indices is None and backbone.get("out_features"):
@@ -129,17 +138,22 @@ def read_config(path: Path, encoder: str) -> Declared:
         by_version = {1: list(range(depth - 4, depth)), 2: list(SIZES[encoder].v2_blocks)}
         version = next((v for v, b in by_version.items() if b == blocks), None)
         if version is None:
-            raise DataError(f"config '{path}': backbone_config.out_indices {indices} are neither Depth Anything V1's "
-                            f"{[b + 1 for b in by_version[1]]} nor V2's {[b + 1 for b in by_version[2]]} for {encoder}")
+            raise DataError(
+                f"config '{path}': backbone_config.out_indices {indices} are neither Depth Anything V1's "
+                f"{[b + 1 for b in by_version[1]]} nor V2's {[b + 1 for b in by_version[2]]} for {encoder}"
+            )
     output = cfg.get("depth_estimation_type", "relative")
     if output not in ("relative", "metric"):
         raise DataError(f"config '{path}': depth_estimation_type {output!r}, expected 'relative' or 'metric'")
     max_depth = cfg.get("max_depth")
     if output == "relative" and max_depth not in (None, 1):
-        raise DataError(f"config '{path}': a relative model with max_depth {max_depth}; transformers scales its "
-                        "relative output by it, cmde expects 1")
-    return Declared(version, output, 1000.0 * float(max_depth) if output == "metric" and max_depth else None,
-                    "transformers")
+        raise DataError(
+            f"config '{path}': a relative model with max_depth {max_depth}; transformers scales its "
+            "relative output by it, cmde expects 1"
+        )
+    return Declared(
+        version, output, 1000.0 * float(max_depth) if output == "metric" and max_depth else None, "transformers"
+    )
 
 
 def weight_file(folder: Path) -> Path:
@@ -147,5 +161,7 @@ def weight_file(folder: Path) -> Path:
     for name in WEIGHT_FILES:
         if (folder / name).is_file():
             return folder / name
-    raise DataError(f"model folder '{folder}': no weights ({' or '.join(WEIGHT_FILES)}); expected a transformers "
-                    "Depth Anything folder (config.json + model.safetensors)")
+    raise DataError(
+        f"model folder '{folder}': no weights ({' or '.join(WEIGHT_FILES)}); expected a transformers "
+        "Depth Anything folder (config.json + model.safetensors)"
+    )

@@ -27,9 +27,14 @@ from cmde.schema import Count, NonNegative, Ordered, PositiveInt, Probability, R
 
 
 class StereoAugment:
-    def __init__(self, crop: tuple[PositiveInt, PositiveInt] = (128, 192),
-                 scale: Annotated[tuple[float, float], Ordered(Range(0, lo_open=True))] = (0.8, 1.2),
-                 jitter: NonNegative = 0.2, asymmetric_p: Probability = 0.2, vflip_p: Probability = 0.1):
+    def __init__(
+        self,
+        crop: tuple[PositiveInt, PositiveInt] = (128, 192),
+        scale: Annotated[tuple[float, float], Ordered(Range(0, lo_open=True))] = (0.8, 1.2),
+        jitter: NonNegative = 0.2,
+        asymmetric_p: Probability = 0.2,
+        vflip_p: Probability = 0.1,
+    ):
         self.crop, self.scale, self.jitter = tuple(crop), tuple(scale), jitter
         self.asymmetric_p, self.vflip_p = asymmetric_p, vflip_p
 
@@ -40,17 +45,21 @@ class StereoAugment:
         new_w = max(self.crop[1], int(round(w * s)))
         s = new_w / w
         if new_w != w:
-            left, right = (F.interpolate(v[None], size=(h, new_w), mode="bilinear", align_corners=False)[0]
-                           for v in (left, right))
+            left, right = (
+                F.interpolate(v[None], size=(h, new_w), mode="bilinear", align_corners=False)[0] for v in (left, right)
+            )
             disp = F.interpolate(disp[None], size=(h, new_w), mode="nearest")[0] * s
         ch, cw = self.crop
         if h < ch or new_w < cw:
             raise ConfigError(f"stereo_data.augment.crop={list(self.crop)} is larger than the {h}×{new_w} pair")
         top, lft = random.randint(0, h - ch), random.randint(0, new_w - cw)
-        left, right, disp = (t[:, top:top + ch, lft:lft + cw] for t in (left, right, disp))
+        left, right, disp = (t[:, top : top + ch, lft : lft + cw] for t in (left, right, disp))
         factors = [tuple(1 + random.uniform(-self.jitter, self.jitter) for _ in range(3))]
-        factors.append(tuple(1 + random.uniform(-self.jitter, self.jitter) for _ in range(3))
-                       if random.random() < self.asymmetric_p else factors[0])
+        factors.append(
+            tuple(1 + random.uniform(-self.jitter, self.jitter) for _ in range(3))
+            if random.random() < self.asymmetric_p
+            else factors[0]
+        )
         left, right = jitter_colour(left, *factors[0]), jitter_colour(right, *factors[1])
         if random.random() < self.vflip_p:
             left, right, disp = (t.flip(-2) for t in (left, right, disp))
@@ -65,8 +74,10 @@ class StereoPairsWithDisparity(Dataset):
         self.frames = reader.stereo_frames()
         no_reference = [ref.left for ref in self.frames if ref.eval_depth is None and ref.depth is None]
         if no_reference:
-            raise DataError(f"{reader.dataset}: stereo training needs a reference depth (gt_depth/ or depth/); "
-                            f"'{no_reference[0]}' has none")
+            raise DataError(
+                f"{reader.dataset}: stereo training needs a reference depth (gt_depth/ or depth/); "
+                f"'{no_reference[0]}' has none"
+            )
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -86,9 +97,17 @@ class StereoDataModule(ReaderDataModule):
     :class:`~cmde.data.datamodule.DepthDataModule` (the training config passes the data
     config's; its preparer renders a synthetic benchmark and, without an ensemble, nothing else)."""
 
-    def __init__(self, reader: ReaderFactory, root: str, prepare: PrepareFn | None = None,
-                 augment: StereoAugment | None = None, batch_size: PositiveInt = 4, num_workers: Count = 2,
-                 splits: dict | None = None, seed: int = 0):
+    def __init__(
+        self,
+        reader: ReaderFactory,
+        root: str,
+        prepare: PrepareFn | None = None,
+        augment: StereoAugment | None = None,
+        batch_size: PositiveInt = 4,
+        num_workers: Count = 2,
+        splits: dict | None = None,
+        seed: int = 0,
+    ):
         super().__init__(reader, root, prepare=prepare, seed=seed)
         self.augment, self.batch_size, self.num_workers = augment, batch_size, num_workers
         self.splits = {"train": "train", "val": "val"} | dict(splits or {})

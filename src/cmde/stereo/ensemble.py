@@ -81,8 +81,11 @@ class Ensemble(L.LightningModule):
 
     def describe(self) -> dict:
         """What the manifest records and a rerun compares."""
-        return {"K": len(self.members), "members": [m.describe() for m in self.members],
-                "combine": {"min_members": self.min_members}}
+        return {
+            "K": len(self.members),
+            "members": [m.describe() for m in self.members],
+            "combine": {"min_members": self.min_members},
+        }
 
     def device_type(self) -> str:
         """Where the torch members' weights are ("cpu" when there are none)."""
@@ -114,16 +117,20 @@ class Ensemble(L.LightningModule):
         out_of_memory = False
         for group in self.stacks():
             try:
-                disparities = stacked.stacked_disparity([self.members[i] for i in group], left, right,
-                                                        self.weights_of(group))
+                disparities = stacked.stacked_disparity(
+                    [self.members[i] for i in group], left, right, self.weights_of(group)
+                )
             except torch.cuda.OutOfMemoryError:
                 out_of_memory = True
                 break
-            for i, d in zip(group, disparities):
+            for i, d in zip(group, disparities, strict=True):
                 out[i] = d
         if out_of_memory:  # outside the except block, so that the failed call's memory is freed
-            warnings.warn(f"ensemble (rank {self.global_rank}): out of memory running the members stacked; running "
-                          "them one by one from now on (ensemble.batched=false starts so)", stacklevel=2)
+            warnings.warn(
+                f"ensemble (rank {self.global_rank}): out of memory running the members stacked; running "
+                "them one by one from now on (ensemble.batched=false starts so)",
+                stacklevel=2,
+            )
             self.batched = False
             self._stacked_weights.clear()
             torch.cuda.empty_cache()
@@ -140,12 +147,19 @@ class Ensemble(L.LightningModule):
         return {"disparity_mean": mean, "disparity_var": var, "answered": answered, "sidecar": batch["sidecar"]}
 
 
-def unimatch_ensemble(checkpoints: list[str], config: str = "scale2-regrefine3", min_members: int | None = None,
-                      batched: bool | str = "auto", other_members: list | None = None) -> Ensemble:
+def unimatch_ensemble(
+    checkpoints: list[str],
+    config: str = "scale2-regrefine3",
+    min_members: int | None = None,
+    batched: bool | str = "auto",
+    other_members: list | None = None,
+) -> Ensemble:
     """K GMStereo members from their checkpoints (official ``gmstereo-*.pth`` or ``member.pth``),
     followed by ``other_members`` (e.g. SGBM) for a mixed ensemble."""
     if not checkpoints:
-        raise ConfigError("ensemble.checkpoints: expected a list of member checkpoints, e.g. "
-                          "ensemble.checkpoints=[a/member.pth,b/member.pth]")
+        raise ConfigError(
+            "ensemble.checkpoints: expected a list of member checkpoints, e.g. "
+            "ensemble.checkpoints=[a/member.pth,b/member.pth]"
+        )
     members = [load_unimatch(path, config) for path in checkpoints] + list(other_members or [])
     return Ensemble(members, min_members, batched)

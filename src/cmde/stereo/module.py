@@ -20,8 +20,9 @@ from cmde.stereo.unimatch import GMStereo, load_unimatch
 from cmde.stereo.unimatch.model import normalize
 
 
-def sequence_loss(preds: list[torch.Tensor], gt: torch.Tensor, max_disparity: float = 400.0,
-                  gamma: float = 0.9) -> torch.Tensor:
+def sequence_loss(
+    preds: list[torch.Tensor], gt: torch.Tensor, max_disparity: float = 400.0, gamma: float = 0.9
+) -> torch.Tensor:
     """γ-weighted smooth-L1 over the predictions (B×H×W each) on valid reference pixels."""
     mask = (gt > 0) & (gt < max_disparity)
     if not mask.any():
@@ -41,10 +42,16 @@ class StereoMember(L.LightningModule):
     """One member: ``config`` is a GMStereo config; ``checkpoint`` an official (or cmde) ``.pth``
     to start from, or None to train from scratch."""
 
-    def __init__(self, config: Literal["scale1", "scale2", "scale2-regrefine3"] = "scale1",
-                 checkpoint: str | None = None, lr: PositiveFloat = 4e-4, weight_decay: NonNegative = 1e-4,
-                 pct_start: Annotated[float, Range(0, 1, lo_open=True, hi_open=True)] = 0.05,
-                 max_disparity: PositiveFloat = 400.0, gamma: Annotated[float, Range(0, 1, lo_open=True)] = 0.9):
+    def __init__(
+        self,
+        config: Literal["scale1", "scale2", "scale2-regrefine3"] = "scale1",
+        checkpoint: str | None = None,
+        lr: PositiveFloat = 4e-4,
+        weight_decay: NonNegative = 1e-4,
+        pct_start: Annotated[float, Range(0, 1, lo_open=True, hi_open=True)] = 0.05,
+        max_disparity: PositiveFloat = 400.0,
+        gamma: Annotated[float, Range(0, 1, lo_open=True)] = 0.9,
+    ):
         super().__init__()
         self.save_hyperparameters()
         self.model = load_unimatch(checkpoint, config) if checkpoint else GMStereo(config)
@@ -66,6 +73,7 @@ class StereoMember(L.LightningModule):
 
     def configure_optimizers(self):
         optimizer = torch.optim.AdamW(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
-        scheduler = one_cycle(optimizer, self.hparams.lr, int(self.trainer.estimated_stepping_batches),
-                              self.hparams.pct_start, "cos")
+        scheduler = one_cycle(
+            optimizer, self.hparams.lr, int(self.trainer.estimated_stepping_batches), self.hparams.pct_start, "cos"
+        )
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

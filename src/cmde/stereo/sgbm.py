@@ -19,8 +19,12 @@ from cmde.errors import ConfigError
 from cmde.schema import PositiveFloat, PositiveInt, check_fields
 
 DEFAULT_RANGE = 0.3  # search range as a fraction of the image width when max_disparity is None
-MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
-         "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY, "hh4": cv2.STEREO_SGBM_MODE_HH4}
+MODES = {
+    "sgbm": cv2.STEREO_SGBM_MODE_SGBM,
+    "hh": cv2.STEREO_SGBM_MODE_HH,
+    "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    "hh4": cv2.STEREO_SGBM_MODE_HH4,
+}
 
 
 @dataclass
@@ -55,10 +59,18 @@ class SGBM:
         if n not in self._matchers:
             area = 3 * self.block_size**2
             self._matchers[n] = cv2.StereoSGBM_create(
-                minDisparity=0, numDisparities=n, blockSize=self.block_size, P1=self.p1 * area,
-                P2=self.p2 * area, disp12MaxDiff=self.disp12_max_diff, preFilterCap=self.pre_filter_cap,
-                uniquenessRatio=self.uniqueness, speckleWindowSize=self.speckle_window,
-                speckleRange=self.speckle_range, mode=MODES[self.mode])
+                minDisparity=0,
+                numDisparities=n,
+                blockSize=self.block_size,
+                P1=self.p1 * area,
+                P2=self.p2 * area,
+                disp12MaxDiff=self.disp12_max_diff,
+                preFilterCap=self.pre_filter_cap,
+                uniquenessRatio=self.uniqueness,
+                speckleWindowSize=self.speckle_window,
+                speckleRange=self.speckle_range,
+                mode=MODES[self.mode],
+            )
         return self._matchers[n]
 
     def describe(self) -> dict:
@@ -68,13 +80,17 @@ class SGBM:
     def __call__(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """Disparity (px, float32 H×W, NaN where rejected) of a rectified RGB uint8 pair."""
         if left.shape != right.shape or left.ndim != 3 or left.shape[2] != 3 or left.dtype != np.uint8:
-            raise ValueError(f"SGBM expects two uint8 H×W×3 images of one size, got {left.shape} {left.dtype} "
-                             f"and {right.shape} {right.dtype}")
+            raise ValueError(
+                f"SGBM expects two uint8 H×W×3 images of one size, got {left.shape} {left.dtype} "
+                f"and {right.shape} {right.dtype}"
+            )
         # OpenCV leaves the first num_disparities columns empty; padding both views on the left
         # lets it match every pixel whose partner lies inside the right image.
         pad = self.num_disparities(left.shape[1])
-        views = [cv2.copyMakeBorder(np.ascontiguousarray(v[..., ::-1]), 0, 0, pad, 0, cv2.BORDER_REPLICATE)
-                 for v in (left, right)]
+        views = [
+            cv2.copyMakeBorder(np.ascontiguousarray(v[..., ::-1]), 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+            for v in (left, right)
+        ]
         raw = self._matcher(left.shape[1]).compute(*views)[:, pad:]
         disparity = raw.astype(np.float32) / 16.0
         disparity[raw <= 0] = np.nan  # rejected, outside the search range, or at infinity
@@ -82,8 +98,9 @@ class SGBM:
 
     def predict_disparity(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """Batched interface of the ensemble: RGB in [0, 1], B×3×H×W → B×1×H×W (NaN = rejected)."""
+
         def to_uint8(x: torch.Tensor) -> np.ndarray:
             return (x.detach().float().clamp(0, 1) * 255.0).round().byte().permute(0, 2, 3, 1).cpu().numpy()
 
-        out = [self(a, b) for a, b in zip(to_uint8(left), to_uint8(right))]
+        out = [self(a, b) for a, b in zip(to_uint8(left), to_uint8(right), strict=True)]
         return torch.from_numpy(np.stack(out))[:, None].to(left.device)

@@ -20,7 +20,7 @@ members one by one; the ensemble then runs them one by one.
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import torch
 from torch.func import functional_call, stack_module_state
@@ -38,7 +38,7 @@ def can_stack(members: list) -> bool:
     return len({m.cfg for m in members}) == 1 and len(placements) == 1
 
 
-@lru_cache(maxsize=None)
+@cache
 def _template(config: GMStereoConfig) -> GMStereo:
     """A weightless (meta-device) GMStereo in eval mode: the code the stacked weights run through."""
     with torch.device("meta"):
@@ -49,13 +49,16 @@ Weights = tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]  # what stack_
 
 
 @torch.no_grad()
-def stacked_disparity(members: list[GMStereo], left: torch.Tensor, right: torch.Tensor,
-                      weights: Weights | None = None) -> torch.Tensor:
+def stacked_disparity(
+    members: list[GMStereo], left: torch.Tensor, right: torch.Tensor, weights: Weights | None = None
+) -> torch.Tensor:
     """K members' ``predict_disparity(left, right)`` in one vmapped call → K×B×1×H×W (px).
     ``weights``: the members' ``torch.func.stack_module_state``, if the caller keeps them between calls."""
     if not can_stack(members):
-        raise ValueError("stacked_disparity: expected two or more GMStereo members of one config on one device "
-                         f"and dtype, got {[getattr(m, 'config_name', type(m).__name__) for m in members]}")
+        raise ValueError(
+            "stacked_disparity: expected two or more GMStereo members of one config on one device "
+            f"and dtype, got {[getattr(m, 'config_name', type(m).__name__) for m in members]}"
+        )
     param = next(members[0].parameters())
     template = _template(members[0].cfg)
     views, crop = evaluation_views(left, right, template.padding_factor, param.device, param.dtype)

@@ -58,11 +58,22 @@ def main(cfg: DictConfig) -> float:
     after = trainer.validate(member, datamodule=datamodule, verbose=False)[0]
     if trainer.is_global_zero:
         path = out_dir / "member.pth"
-        files.atomic_write(path, lambda tmp: torch.save({"model": member.model.state_dict(), "seed": cfg.seed,
-                                                      "config": cfg.member.config}, tmp))
-        files.write_json(out_dir / "metrics.json", {
-            "before": before, "after": {k: float(v) for k, v in after.items()},
-            "member": str(path), "seed": cfg.seed, "config": OmegaConf.to_container(cfg, resolve=True)})
+        files.atomic_write(
+            path,
+            lambda tmp: torch.save(
+                {"model": member.model.state_dict(), "seed": cfg.seed, "config": cfg.member.config}, tmp
+            ),
+        )
+        files.write_json(
+            out_dir / "metrics.json",
+            {
+                "before": before,
+                "after": {k: float(v) for k, v in after.items()},
+                "member": str(path),
+                "seed": cfg.seed,
+                "config": OmegaConf.to_container(cfg, resolve=True),
+            },
+        )
     return float(after["val/epe"])
 
 

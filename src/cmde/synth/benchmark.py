@@ -57,7 +57,7 @@ class SynthConfig:
         Renderer.check_probabilities(self.artifacts)
 
     @classmethod
-    def from_dict(cls, values: dict) -> "SynthConfig":
+    def from_dict(cls, values: dict) -> SynthConfig:
         """Build from a config mapping, ignoring keys that are not benchmark fields."""
         names = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in values.items() if k in names})
@@ -75,8 +75,8 @@ class SynthConfig:
         n_val = min(self.val_sequences, max(len(names) - 1, 0))
         n_test = min(self.test_sequences, max(len(names) - 1 - n_val, 0))
         train = names[: len(names) - n_val - n_test]
-        val = names[len(train): len(train) + n_val]
-        test = names[len(train) + n_val:]
+        val = names[len(train) : len(train) + n_val]
+        test = names[len(train) + n_val :]
         return {"train": train, "val": val or train, "test": test or val or train}
 
 
@@ -97,8 +97,10 @@ def tissue_motions(root: str | Path, sequence: str) -> np.ndarray:
     root = Path(root)
     recorded = files.read_json(root / "benchmark.json")
     if recorded.get("generator_version") != GENERATOR_VERSION:
-        raise DataError(f"'{root / 'benchmark.json'}': generator version {recorded.get('generator_version')}, "
-                        f"this code knows the motion of version {GENERATOR_VERSION}")
+        raise DataError(
+            f"'{root / 'benchmark.json'}': generator version {recorded.get('generator_version')}, "
+            f"this code knows the motion of version {GENERATOR_VERSION}"
+        )
     cfg = SynthConfig.from_dict(recorded["config"])
     index = int(sequence.removeprefix("seq_"))
     seq = sample_sequence(cfg.seed, index, cfg.width, cfg.height, cfg.depth_range, cfg.max_instruments)
@@ -109,7 +111,7 @@ def tissue_motions(root: str | Path, sequence: str) -> np.ndarray:
 
 
 def _point_list(uv: np.ndarray, visible: np.ndarray) -> list:
-    return [[float(u), float(v)] if ok else None for (u, v), ok in zip(uv, visible)]
+    return [[float(u), float(v)] if ok else None for (u, v), ok in zip(uv, visible, strict=True)]
 
 
 _RENDERERS: dict[tuple, Renderer] = {}
@@ -135,25 +137,46 @@ def _render_chunk(args: tuple) -> list[dict]:
         files.write_depth(seq_dir / "gt_depth" / f"{name}.tiff", f.depth)
         files.write_mask(seq_dir / "masks" / "left" / f"{name}.png", f.mask)
         files.write_mask(seq_dir / "masks" / "right" / f"{name}.png", f.mask_right)
-        out.append({"frame": name, "flags": f.flags, "params": f.params,
-                    "left": _point_list(f.keypoints_left, f.keypoints_visible[:, 0]),
-                    "right": _point_list(f.keypoints_right, f.keypoints_visible[:, 1]),
-                    "xyz_mm": f.keypoints_xyz.tolist()})
+        out.append(
+            {
+                "frame": name,
+                "flags": f.flags,
+                "params": f.params,
+                "left": _point_list(f.keypoints_left, f.keypoints_visible[:, 0]),
+                "right": _point_list(f.keypoints_right, f.keypoints_visible[:, 1]),
+                "xyz_mm": f.keypoints_xyz.tolist(),
+            }
+        )
     return out
 
 
 def _write_sequence_files(cfg: SynthConfig, seq_dir: Path, index: int, frames: list[dict]) -> None:
     seq = sample_sequence(cfg.seed, index, cfg.width, cfg.height, cfg.depth_range, cfg.max_instruments)
     cam = seq.camera
-    files.write_camera(seq_dir / "calibration.yaml", K1=cam.K, K2=cam.K, baseline_mm=cam.baseline_mm,
-                         width=cam.width, height=cam.height)
+    files.write_camera(
+        seq_dir / "calibration.yaml",
+        K1=cam.K,
+        K2=cam.K,
+        baseline_mm=cam.baseline_mm,
+        width=cam.width,
+        height=cam.height,
+    )
     names = [f"instrument{i}_{part}" for i in range(len(seq.tools)) for part in ("tip", "shaft")]
-    files.write_json(seq_dir / "keypoints.json", {
-        "names": names,
-        "frames": {f["frame"]: {"left": f["left"], "right": f["right"], "xyz_mm": f["xyz_mm"]} for f in frames}})
-    files.write_json(seq_dir / "artifacts.json", {
-        "probabilities": cfg.artifacts, "mask_bits": ARTIFACT_BITS,
-        "frames": {f["frame"]: {"flags": f["flags"], "params": f["params"]} for f in frames}})
+    files.write_json(
+        seq_dir / "keypoints.json",
+        {
+            "names": names,
+            "frames": {f["frame"]: {"left": f["left"], "right": f["right"], "xyz_mm": f["xyz_mm"]} for f in frames},
+        },
+    )
+    files.write_json(
+        seq_dir / "artifacts.json",
+        {
+            "probabilities": cfg.artifacts,
+            "mask_bits": ARTIFACT_BITS,
+            "frames": {f["frame"]: {"flags": f["flags"], "params": f["params"]} for f in frames},
+        },
+    )
 
 
 def remove_partial_renders(out: str | Path) -> None:
@@ -175,8 +198,11 @@ def generate(out: str | Path, cfg: SynthConfig, workers: int = 1) -> Path:
     tmp = out.parent / f".{out.name}{PARTIAL}{uuid.uuid4().hex[:8]}"
     try:
         chunk = max(1, min(25, -(-cfg.frames // workers)))  # frames per job
-        jobs = [(cfg, str(tmp / sequence_name(i)), i, list(range(s, min(s + chunk, cfg.frames))))
-                for i in range(cfg.sequences) for s in range(0, cfg.frames, chunk)]
+        jobs = [
+            (cfg, str(tmp / sequence_name(i)), i, list(range(s, min(s + chunk, cfg.frames))))
+            for i in range(cfg.sequences)
+            for s in range(0, cfg.frames, chunk)
+        ]
         if workers > 1:
             # spawn, not fork: a forked child inherits OpenCV's thread pool and can deadlock in it
             with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
@@ -184,7 +210,7 @@ def generate(out: str | Path, cfg: SynthConfig, workers: int = 1) -> Path:
         else:
             results = [_render_chunk(job) for job in jobs]
         per_seq: dict[int, list[dict]] = {}
-        for job, frames in zip(jobs, results):
+        for job, frames in zip(jobs, results, strict=True):
             per_seq.setdefault(job[2], []).extend(frames)
         for index, frames in per_seq.items():
             _write_sequence_files(cfg, tmp / sequence_name(index), index, frames)
@@ -198,8 +224,9 @@ def generate(out: str | Path, cfg: SynthConfig, workers: int = 1) -> Path:
     return out
 
 
-def ensure_benchmark(root: str | Path, cfg: SynthConfig, workers: int = 1, rebuild: bool = False,
-                     overwrite_key: str = "overwrite") -> bool:
+def ensure_benchmark(
+    root: str | Path, cfg: SynthConfig, workers: int = 1, rebuild: bool = False, overwrite_key: str = "overwrite"
+) -> bool:
     """Make sure ``root`` holds the benchmark for ``cfg``; returns True if it (re)generated it.
 
     A benchmark written with another config is replaced only when ``rebuild`` (and logged),
@@ -213,11 +240,14 @@ def ensure_benchmark(root: str | Path, cfg: SynthConfig, workers: int = 1, rebui
         return False
     if root.exists():
         if recorded is None:
-            raise DataError(f"'{root}' exists and holds no synthetic benchmark (no benchmark.json); "
-                            "choose another folder")
+            raise DataError(
+                f"'{root}' exists and holds no synthetic benchmark (no benchmark.json); choose another folder"
+            )
         if not rebuild:
-            raise DataError(f"'{root}' holds a different benchmark (generator version or config differ); "
-                            f"pass {overwrite_key}=true to replace it, or choose another folder")
+            raise DataError(
+                f"'{root}' holds a different benchmark (generator version or config differ); "
+                f"pass {overwrite_key}=true to replace it, or choose another folder"
+            )
         log.warning("replacing the benchmark in %s: it was made with another config (%s=true)", root, overwrite_key)
         old = root.parent / f".{root.name}.old-{uuid.uuid4().hex[:8]}"
         os.replace(root, old)

@@ -32,8 +32,15 @@ from cmde.synth.scene import Instrument, Sequence, noise_tile, sample_tile, smoo
 
 ARTIFACTS = ("specular", "smoke", "motion_blur", "defocus", "smudge", "exposure", "noise")
 ARTIFACT_BITS = {name: 1 << i for i, name in enumerate(ARTIFACTS)} | {"instrument": 1 << 7}
-DEFAULT_PROBABILITIES = {"specular": 0.5, "smoke": 0.25, "motion_blur": 0.15, "defocus": 0.15,
-                         "smudge": 0.15, "exposure": 0.15, "noise": 0.5}
+DEFAULT_PROBABILITIES = {
+    "specular": 0.5,
+    "smoke": 0.25,
+    "motion_blur": 0.15,
+    "defocus": 0.15,
+    "smudge": 0.15,
+    "exposure": 0.15,
+    "noise": 0.5,
+}
 FALLOFF_REF_MM = 50.0
 CRUSHED_LEVEL = 8  # (of 255) an under-exposed pixel darker than this has lost its texture
 SPECULAR_MASK_LEVEL = 0.1  # linear radiance a highlight must add to count as one (1.0 = full scale)
@@ -76,8 +83,14 @@ def _unit(v: np.ndarray) -> np.ndarray:
 class Renderer:
     """Renders frames of one sequence. ``render(frame, flags)`` is deterministic in its inputs."""
 
-    def __init__(self, seq: Sequence, probabilities: dict[str, float] | None = None, supersample: int = 2,
-                 instruments: bool = True, smoke_layers: int = 8):
+    def __init__(
+        self,
+        seq: Sequence,
+        probabilities: dict[str, float] | None = None,
+        supersample: int = 2,
+        instruments: bool = True,
+        smoke_layers: int = 8,
+    ):
         self.seq = seq
         self.cam = seq.camera
         self.probabilities = dict(DEFAULT_PROBABILITIES if probabilities is None else probabilities)
@@ -151,8 +164,16 @@ class Renderer:
                 albedo[hit] = self._instrument_albedo(inst, n_i[closer], from_tip[closer])
                 normal[hit], shiny[hit] = n_i[closer], n_i[closer]
                 on_instrument |= hit
-        return _Hit(z=z, albedo=albedo, normal=normal, shiny_normal=shiny, instrument=on_instrument,
-                    tissue_albedo=t_albedo, tissue_normal=t_normal, tissue_z=z_t)
+        return _Hit(
+            z=z,
+            albedo=albedo,
+            normal=normal,
+            shiny_normal=shiny,
+            instrument=on_instrument,
+            tissue_albedo=t_albedo,
+            tissue_normal=t_normal,
+            tissue_z=z_t,
+        )
 
     def _shade(self, camera_x: float, dx, dy, z, albedo, normal, shiny, instrument, specular: bool = True):
         """Diffuse and specular radiance [h, w, 3] (specular None when not asked for)."""
@@ -184,15 +205,28 @@ class Renderer:
     def _view(self, camera_x: float, state, exposure_reference: bool) -> dict:
         dx, dy = self._rays[self.supersample]
         hit = self._hit(camera_x, dx, dy, state)
-        diffuse, specular = self._shade(camera_x, dx, dy, hit.z, hit.albedo, hit.normal, hit.shiny_normal,
-                                        hit.instrument)
+        diffuse, specular = self._shade(
+            camera_x, dx, dy, hit.z, hit.albedo, hit.normal, hit.shiny_normal, hit.instrument
+        )
         depth, instrument = self._depth(camera_x, *self._rays[1], state)
-        view = {"diffuse": self._down(diffuse), "specular": self._down(specular), "depth": depth,
-                "instrument": instrument}
+        view = {
+            "diffuse": self._down(diffuse),
+            "specular": self._down(specular),
+            "depth": depth,
+            "instrument": instrument,
+        }
         if exposure_reference:  # the tissue alone, so that instruments never change the exposure
-            view["tissue_diffuse"] = self._shade(camera_x, dx, dy, hit.tissue_z, hit.tissue_albedo,
-                                                 hit.tissue_normal, hit.tissue_normal, hit.instrument,
-                                                 specular=False)[0]
+            view["tissue_diffuse"] = self._shade(
+                camera_x,
+                dx,
+                dy,
+                hit.tissue_z,
+                hit.tissue_albedo,
+                hit.tissue_normal,
+                hit.tissue_normal,
+                hit.instrument,
+                specular=False,
+            )[0]
         return view
 
     # -- artifacts ----------------------------------------------------------------------
@@ -208,13 +242,15 @@ class Renderer:
         ``frame``; the slabs' depths follow the left view's median depth, so both views see one
         volume."""
         median = float(np.median(views[0]["depth"]))
-        return [self.plume.march(frame, cam_x, *self._rays[1], view["depth"], median)
-                for cam_x, view in zip((0.0, self.cam.baseline_mm), views)]
+        return [
+            self.plume.march(frame, cam_x, *self._rays[1], view["depth"], median)
+            for cam_x, view in zip((0.0, self.cam.baseline_mm), views, strict=True)
+        ]
 
     @staticmethod
     def _disk(radius: float) -> np.ndarray:
         r = max(int(np.ceil(radius)), 1)
-        yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+        yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
         k = (xx**2 + yy**2 <= radius**2 + 0.5).astype(np.float32)
         return k / k.sum()
 
@@ -241,7 +277,9 @@ class Renderer:
         if flags["smoke"]:
             for i, (transmittance, airlight) in enumerate(self.smoke_medium(frame, views)):
                 linear[i] = smoke.composite(linear[i], transmittance, airlight, gain, self.scale)
-                masks[i] |= np.where(1.0 - transmittance > smoke.MASK_OPACITY, ARTIFACT_BITS["smoke"], 0).astype(np.uint8)
+                masks[i] |= np.where(1.0 - transmittance > smoke.MASK_OPACITY, ARTIFACT_BITS["smoke"], 0).astype(
+                    np.uint8
+                )
         if flags["exposure"]:
             rng = self._rng(frame, "exposure")
             factor = rng.uniform(2.5, 4.0) if rng.uniform() < 0.5 else rng.uniform(0.02, 0.06)
@@ -300,14 +338,27 @@ class Renderer:
                 clipped = (brightest == 255) | (brightest < CRUSHED_LEVEL)
                 masks[i] |= np.where(clipped, ARTIFACT_BITS["exposure"], 0).astype(np.uint8)
         kp = self._keypoints(state)
-        return Frame(left=images[0], right=images[1], depth=views[0]["depth"], depth_right=views[1]["depth"],
-                     mask=masks[0], mask_right=masks[1], flags=flags, params=params, **kp)
+        return Frame(
+            left=images[0],
+            right=images[1],
+            depth=views[0]["depth"],
+            depth_right=views[1]["depth"],
+            mask=masks[0],
+            mask_right=masks[1],
+            flags=flags,
+            params=params,
+            **kp,
+        )
 
     def _keypoints(self, state) -> dict:
         if not (self.instruments and state.instruments):
             none = np.zeros((0, 2))
-            return {"keypoints_xyz": np.zeros((0, 3)), "keypoints_left": none, "keypoints_right": none,
-                    "keypoints_visible": np.zeros((0, 2), bool)}
+            return {
+                "keypoints_xyz": np.zeros((0, 3)),
+                "keypoints_left": none,
+                "keypoints_right": none,
+                "keypoints_visible": np.zeros((0, 2), bool),
+            }
         xyz = np.concatenate([inst.keypoints(self.light) for inst in state.instruments])
         uv, visible = [], []
         for cam_x in (0.0, self.cam.baseline_mm):
@@ -315,8 +366,14 @@ class Renderer:
             dx = ((p[:, 0] - self.cam.cx) / self.cam.fx).astype(np.float32)
             dy = ((p[:, 1] - self.cam.cy) / self.cam.fy).astype(np.float32)
             hit_z = self._depth(cam_x, dx, dy, state)[0]
-            inside = (p[:, 0] >= 0) & (p[:, 0] <= self.cam.width - 1) & (p[:, 1] >= 0) & (p[:, 1] <= self.cam.height - 1)
+            inside = (
+                (p[:, 0] >= 0) & (p[:, 0] <= self.cam.width - 1) & (p[:, 1] >= 0) & (p[:, 1] <= self.cam.height - 1)
+            )
             uv.append(p)
             visible.append(inside & (np.abs(hit_z - xyz[:, 2]) < 0.05))
-        return {"keypoints_xyz": xyz, "keypoints_left": uv[0], "keypoints_right": uv[1],
-                "keypoints_visible": np.stack(visible, axis=-1)}
+        return {
+            "keypoints_xyz": xyz,
+            "keypoints_left": uv[0],
+            "keypoints_right": uv[1],
+            "keypoints_visible": np.stack(visible, axis=-1),
+        }

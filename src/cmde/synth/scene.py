@@ -88,11 +88,11 @@ class Tissue:
 
     def sample(self, field: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Bilinear look-up of a grid field (height, gradient) at world (x, y)."""
-        return remap(field, (x - self.origin[0]) / self.step, (y - self.origin[1]) / self.step,
-                     cv2.BORDER_REPLICATE)
+        return remap(field, (x - self.origin[0]) / self.step, (y - self.origin[1]) / self.step, cv2.BORDER_REPLICATE)
 
-    def intersect(self, origin_x: float, dx: np.ndarray, dy: np.ndarray, shift: np.ndarray,
-                  iterations: int = 40) -> np.ndarray:
+    def intersect(
+        self, origin_x: float, dx: np.ndarray, dy: np.ndarray, shift: np.ndarray, iterations: int = 40
+    ) -> np.ndarray:
         """Depth z where the rays ``(origin_x + dx·z, dy·z, z)`` meet the (shifted) surface.
 
         ``shift`` = (sx, sy, sz) moves the tissue in the camera frame. Fixed-point iteration
@@ -112,8 +112,9 @@ class Tissue:
 
     def normal(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Unit normal facing the camera (−z side), [..., 3]."""
-        n = np.stack([self.sample(self.grad_x, x, y), self.sample(self.grad_y, x, y),
-                      -np.ones(x.shape, np.float32)], axis=-1)
+        n = np.stack(
+            [self.sample(self.grad_x, x, y), self.sample(self.grad_y, x, y), -np.ones(x.shape, np.float32)], axis=-1
+        )
         return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
     def bump_normal(self, n: np.ndarray, x: np.ndarray, y: np.ndarray, strength: float) -> np.ndarray:
@@ -141,11 +142,17 @@ class Tissue:
             fade = smoothstep(1.5, 3.0, (period / DETAIL_CYCLES) / footprint)[..., None]
             detail += (0.8**k) * fade * sample_tile(tile, x, y, period, angle)
         contrast = 0.22 * (1.0 - 0.85 * low_texture)
-        tint = np.stack([detail[..., 0] + 0.15 * detail[..., 1], detail[..., 0] + 0.15 * detail[..., 2],
-                         detail[..., 0] - 0.15 * detail[..., 1]], axis=-1)
+        tint = np.stack(
+            [
+                detail[..., 0] + 0.15 * detail[..., 1],
+                detail[..., 0] + 0.15 * detail[..., 2],
+                detail[..., 0] - 0.15 * detail[..., 1],
+            ],
+            axis=-1,
+        )
         colour = colour * (1.0 + contrast * tint)
         v = sample_tile(self.vessel_tile, x, y, 40.0, 0.3)
-        vessels = np.maximum(np.exp(-(v[..., 0] / 0.1) ** 2), 0.7 * np.exp(-(v[..., 1] / 0.07) ** 2))
+        vessels = np.maximum(np.exp(-((v[..., 0] / 0.1) ** 2)), 0.7 * np.exp(-((v[..., 1] / 0.07) ** 2)))
         colour = colour * (1.0 - vessels[..., None] * np.array([0.35, 0.65, 0.6], np.float32))
         return np.clip(colour, 0.0, 1.0).astype(np.float32)
 
@@ -254,8 +261,9 @@ class Endoscope:
     def project(self, points: np.ndarray, camera_x: float) -> np.ndarray:
         """Pixel coordinates (u, v) of points [..., 3] in the camera at (camera_x, 0, 0)."""
         z = points[..., 2]
-        return np.stack([self.fx * (points[..., 0] - camera_x) / z + self.cx,
-                         self.fy * points[..., 1] / z + self.cy], axis=-1)
+        return np.stack(
+            [self.fx * (points[..., 0] - camera_x) / z + self.cx, self.fy * points[..., 1] / z + self.cy], axis=-1
+        )
 
 
 @dataclass
@@ -278,20 +286,27 @@ class Sequence:
 
     def state(self, frame: int) -> FrameState:
         amp, period, phase = self.breathing
-        shift = np.array([self.drift[0] * frame, self.drift[1] * frame,
-                          amp * np.sin(2 * np.pi * frame / period + phase)])
+        shift = np.array(
+            [self.drift[0] * frame, self.drift[1] * frame, amp * np.sin(2 * np.pi * frame / period + phase)]
+        )
         instruments = []
         for tool in self.tools:
             wobble = tool["motion"] * np.sin(2 * np.pi * frame / tool["period"] + tool["phase"])
-            instruments.append(Instrument(entry=tool["entry"], tip=tool["tip"] + wobble,
-                                          radius=tool["radius"]))
+            instruments.append(Instrument(entry=tool["entry"], tip=tool["tip"] + wobble, radius=tool["radius"]))
         return FrameState(shift=shift, instruments=instruments)
 
 
 def sample_camera(rng: np.random.Generator, width: int, height: int) -> Endoscope:
     f = 0.8 * width * rng.uniform(0.95, 1.05)
-    return Endoscope(width=width, height=height, fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0,
-                  baseline_mm=float(rng.uniform(4.0, 6.0)))
+    return Endoscope(
+        width=width,
+        height=height,
+        fx=f,
+        fy=f,
+        cx=(width - 1) / 2.0,
+        cy=(height - 1) / 2.0,
+        baseline_mm=float(rng.uniform(4.0, 6.0)),
+    )
 
 
 def sample_tissue(rng: np.random.Generator, depth_range: tuple[float, float]) -> Tissue:
@@ -317,14 +332,23 @@ def sample_tissue(rng: np.random.Generator, depth_range: tuple[float, float]) ->
     for period in (96.0, 48.0, 24.0, 12.0):
         tiles.append((noise_tile(rng, 3, DETAIL_CYCLES), period, rng.uniform(0, np.pi)))
     bump = noise_tile(rng, 1, 6.0)[..., 0]
-    bump_grad = np.stack([np.roll(bump, -1, 1) - np.roll(bump, 1, 1),
-                          np.roll(bump, -1, 0) - np.roll(bump, 1, 0)], axis=-1) * 0.5
-    return Tissue(height=h.astype(np.float32), grad_x=gx.astype(np.float32), grad_y=gy.astype(np.float32),
-                  origin=(float(xs[0]), float(ys[0])), step=step, tiles=tiles,
-                  vessel_tile=noise_tile(rng, 2, 5.0), bump_tile=bump_grad.astype(np.float32),
-                  bump_period=60.0,
-                  base_colour=np.array([0.80, 0.30, 0.26], np.float32) * rng.uniform(0.85, 1.1),
-                  fat_colour=np.array([0.92, 0.72, 0.50], np.float32))
+    bump_grad = (
+        np.stack([np.roll(bump, -1, 1) - np.roll(bump, 1, 1), np.roll(bump, -1, 0) - np.roll(bump, 1, 0)], axis=-1)
+        * 0.5
+    )
+    return Tissue(
+        height=h.astype(np.float32),
+        grad_x=gx.astype(np.float32),
+        grad_y=gy.astype(np.float32),
+        origin=(float(xs[0]), float(ys[0])),
+        step=step,
+        tiles=tiles,
+        vessel_tile=noise_tile(rng, 2, 5.0),
+        bump_tile=bump_grad.astype(np.float32),
+        bump_period=60.0,
+        base_colour=np.array([0.80, 0.30, 0.26], np.float32) * rng.uniform(0.85, 1.1),
+        fat_colour=np.array([0.92, 0.72, 0.50], np.float32),
+    )
 
 
 def sample_tool(rng: np.random.Generator, camera: Endoscope, tissue_depth: float, min_depth: float) -> dict:
@@ -334,24 +358,47 @@ def sample_tool(rng: np.random.Generator, camera: Endoscope, tissue_depth: float
     border = {0: (along, -0.15), 1: (along, 1.15), 2: (-0.15, along), 3: (1.15, along)}[int(side)]
     z_tip = rng.uniform(max(min_depth + 5.0, 0.45 * tissue_depth), 0.8 * tissue_depth)
     z_entry = max(rng.uniform(0.5, 0.75) * z_tip, 15.0)
-    entry = np.array([(border[0] * camera.width - camera.cx) / camera.fx * z_entry,
-                      (border[1] * camera.height - camera.cy) / camera.fy * z_entry, z_entry])
+    entry = np.array(
+        [
+            (border[0] * camera.width - camera.cx) / camera.fx * z_entry,
+            (border[1] * camera.height - camera.cy) / camera.fy * z_entry,
+            z_entry,
+        ]
+    )
     target = np.array([rng.uniform(0.3, 0.7) * camera.width, rng.uniform(0.3, 0.7) * camera.height])
     tip = np.array([(target[0] - camera.cx) / camera.fx * z_tip, (target[1] - camera.cy) / camera.fy * z_tip, z_tip])
-    return {"entry": entry, "tip": tip, "radius": float(rng.uniform(2.5, 4.0)),
-            "motion": rng.uniform(-3.0, 3.0, size=3) * np.array([1.0, 1.0, 0.5]),
-            "period": float(rng.uniform(20, 60)), "phase": float(rng.uniform(0, 2 * np.pi))}
+    return {
+        "entry": entry,
+        "tip": tip,
+        "radius": float(rng.uniform(2.5, 4.0)),
+        "motion": rng.uniform(-3.0, 3.0, size=3) * np.array([1.0, 1.0, 0.5]),
+        "period": float(rng.uniform(20, 60)),
+        "phase": float(rng.uniform(0, 2 * np.pi)),
+    }
 
 
-def sample_sequence(seed: int, index: int, width: int, height: int,
-                    depth_range: tuple[float, float] = (30.0, 150.0), max_instruments: int = 2) -> Sequence:
+def sample_sequence(
+    seed: int,
+    index: int,
+    width: int,
+    height: int,
+    depth_range: tuple[float, float] = (30.0, 150.0),
+    max_instruments: int = 2,
+) -> Sequence:
     rng = np.random.default_rng([seed, index, 0])
     camera = sample_camera(rng, width, height)
     tissue = sample_tissue(rng, depth_range)
     tissue_depth = float(tissue.sample(tissue.height, np.zeros(1, np.float32), np.zeros(1, np.float32))[0])
-    tools = [sample_tool(rng, camera, tissue_depth, depth_range[0])
-             for _ in range(int(rng.integers(min(1, max_instruments), max_instruments + 1)))]
-    return Sequence(camera=camera, tissue=tissue, seed=seed, index=index,
-                    drift=rng.uniform(-0.4, 0.4, size=2),
-                    breathing=(float(rng.uniform(0.5, 2.0)), float(rng.uniform(25, 60)), float(rng.uniform(0, 6.3))),
-                    tools=tools)
+    tools = [
+        sample_tool(rng, camera, tissue_depth, depth_range[0])
+        for _ in range(int(rng.integers(min(1, max_instruments), max_instruments + 1)))
+    ]
+    return Sequence(
+        camera=camera,
+        tissue=tissue,
+        seed=seed,
+        index=index,
+        drift=rng.uniform(-0.4, 0.4, size=2),
+        breathing=(float(rng.uniform(0.5, 2.0)), float(rng.uniform(25, 60)), float(rng.uniform(0, 6.3))),
+        tools=tools,
+    )

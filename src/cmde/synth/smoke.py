@@ -60,15 +60,21 @@ class Plume:
     tiles: tuple[np.ndarray, np.ndarray]  # coarse and fine density tiles
 
     @staticmethod
-    def sample(rng: np.random.Generator, layers: int) -> "Plume":
-        return Plume(near=float(rng.uniform(0.3, 0.45)), far=float(rng.uniform(0.75, 0.95)), layers=layers,
-                     extinction=float(rng.uniform(0.05, 0.09)),
-                     puff=(float(rng.uniform(15.0, 40.0)), float(rng.uniform(0.0, 2.0 * np.pi))),
-                     centre=rng.uniform(-0.25, 0.25, size=2), radius=float(rng.uniform(0.35, 0.6)),
-                     velocity=rng.uniform(-0.006, 0.006, size=2),
-                     offsets=rng.uniform(-200, 200, size=(layers, 2)),
-                     winds=rng.uniform(-0.6, 0.6, size=(layers, 2)), angles=rng.uniform(0, np.pi, size=layers),
-                     tiles=(noise_tile(rng, 1, 4.0), noise_tile(rng, 1, 14.0)))
+    def sample(rng: np.random.Generator, layers: int) -> Plume:
+        return Plume(
+            near=float(rng.uniform(0.3, 0.45)),
+            far=float(rng.uniform(0.75, 0.95)),
+            layers=layers,
+            extinction=float(rng.uniform(0.05, 0.09)),
+            puff=(float(rng.uniform(15.0, 40.0)), float(rng.uniform(0.0, 2.0 * np.pi))),
+            centre=rng.uniform(-0.25, 0.25, size=2),
+            radius=float(rng.uniform(0.35, 0.6)),
+            velocity=rng.uniform(-0.006, 0.006, size=2),
+            offsets=rng.uniform(-200, 200, size=(layers, 2)),
+            winds=rng.uniform(-0.6, 0.6, size=(layers, 2)),
+            angles=rng.uniform(0, np.pi, size=layers),
+            tiles=(noise_tile(rng, 1, 4.0), noise_tile(rng, 1, 14.0)),
+        )
 
     def strength(self, frame: int) -> float:
         """The puff's strength at ``frame``, between 0.3 and 1.7 times the mean (cautery bursts
@@ -92,8 +98,9 @@ class Plume:
         envelope = 1.0 - smoothstep(0.3, 1.0, r)
         return envelope * np.clip(0.75 + 0.35 * coarse + 0.15 * fine, 0.0, None)
 
-    def march(self, frame: int, camera_x: float, dx: np.ndarray, dy: np.ndarray, depth: np.ndarray,
-              median_depth: float) -> tuple[np.ndarray, np.ndarray]:
+    def march(
+        self, frame: int, camera_x: float, dx: np.ndarray, dy: np.ndarray, depth: np.ndarray, median_depth: float
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Transmittance T [h, w] in [0, 1] and airlight S [h, w] (linear, before the tint and the
         exposure gain) along the rays ``(camera_x + dx·z, dy·z, z)`` of one view, in front of
         ``depth`` (the first surface each ray hits)."""
@@ -112,8 +119,9 @@ class Plume:
         return transmittance, airlight.astype(np.float32)
 
 
-def composite(image: np.ndarray, transmittance: np.ndarray, airlight: np.ndarray, gain: float,
-              scale: float) -> np.ndarray:
+def composite(
+    image: np.ndarray, transmittance: np.ndarray, airlight: np.ndarray, gain: float, scale: float
+) -> np.ndarray:
     """The linear image [h, w, 3] seen through the smoke: direct, forward-scattered and airlight."""
     t = transmittance[..., None]
     blurred = cv2.GaussianBlur(image, (0, 0), FORWARD_BLUR_PX * scale)

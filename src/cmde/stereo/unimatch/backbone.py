@@ -24,8 +24,9 @@ class ResidualBlock(nn.Module):
         self.downsample = None
         if stride != 1 or in_channels != out_channels:
             # key names fixed by the checkpoints: downsample.0 is the 1×1 projection (with bias)
-            self.downsample = nn.Sequential(nn.Conv2d(in_channels, out_channels, 1, stride=stride),
-                                            nn.InstanceNorm2d(out_channels))
+            self.downsample = nn.Sequential(
+                nn.Conv2d(in_channels, out_channels, 1, stride=stride), nn.InstanceNorm2d(out_channels)
+            )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = F.relu(self.norm1(self.conv1(x)))

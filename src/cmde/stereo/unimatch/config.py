@@ -38,11 +38,14 @@ class GMStereoConfig:
             raise ValueError(f"GMStereo num_scales={self.num_scales}: expected 1 or 2")
         lengths = {len(self.attn_splits), len(self.corr_radius), len(self.prop_radius)}
         if lengths != {self.num_scales}:
-            raise ValueError(f"GMStereo: attn_splits, corr_radius and prop_radius need one entry per scale "
-                             f"({self.num_scales}), got {self.attn_splits}, {self.corr_radius}, {self.prop_radius}")
+            raise ValueError(
+                f"GMStereo: attn_splits, corr_radius and prop_radius need one entry per scale "
+                f"({self.num_scales}), got {self.attn_splits}, {self.corr_radius}, {self.prop_radius}"
+            )
         if self.attn_type not in ("self_swin2d_cross_1d", "self_swin2d_cross_swin1d"):
-            raise ValueError(f"GMStereo attn_type={self.attn_type!r}: expected 'self_swin2d_cross_1d' or "
-                             "'self_swin2d_cross_swin1d'")
+            raise ValueError(
+                f"GMStereo attn_type={self.attn_type!r}: expected 'self_swin2d_cross_1d' or 'self_swin2d_cross_swin1d'"
+            )
         if self.num_head != 1:
             raise ValueError(f"GMStereo num_head={self.num_head}: only single-head attention exists upstream")
 
@@ -63,13 +66,31 @@ class GMStereoConfig:
 
 
 CONFIGS: dict[str, GMStereoConfig] = {
-    "scale1": GMStereoConfig(num_scales=1, upsample_factor=8, attn_type="self_swin2d_cross_1d",
-                             attn_splits=(2,), corr_radius=(-1,), prop_radius=(-1,)),
-    "scale2": GMStereoConfig(num_scales=2, upsample_factor=4, attn_type="self_swin2d_cross_swin1d",
-                             attn_splits=(2, 8), corr_radius=(-1, 4), prop_radius=(-1, 1)),
-    "scale2-regrefine3": GMStereoConfig(num_scales=2, upsample_factor=4, attn_type="self_swin2d_cross_swin1d",
-                                        attn_splits=(2, 8), corr_radius=(-1, 4), prop_radius=(-1, 1),
-                                        num_reg_refine=3),
+    "scale1": GMStereoConfig(
+        num_scales=1,
+        upsample_factor=8,
+        attn_type="self_swin2d_cross_1d",
+        attn_splits=(2,),
+        corr_radius=(-1,),
+        prop_radius=(-1,),
+    ),
+    "scale2": GMStereoConfig(
+        num_scales=2,
+        upsample_factor=4,
+        attn_type="self_swin2d_cross_swin1d",
+        attn_splits=(2, 8),
+        corr_radius=(-1, 4),
+        prop_radius=(-1, 1),
+    ),
+    "scale2-regrefine3": GMStereoConfig(
+        num_scales=2,
+        upsample_factor=4,
+        attn_type="self_swin2d_cross_swin1d",
+        attn_splits=(2, 8),
+        corr_radius=(-1, 4),
+        prop_radius=(-1, 1),
+        num_reg_refine=3,
+    ),
 }
 
 

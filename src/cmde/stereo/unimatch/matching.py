@@ -61,8 +61,11 @@ def _dot(f0: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
 
 def _pixel_grid(h: int, w: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Row and column index maps (h×w each) in like's dtype and device."""
-    ys, xs = torch.meshgrid(torch.arange(h, device=like.device, dtype=like.dtype),
-                            torch.arange(w, device=like.device, dtype=like.dtype), indexing="ij")
+    ys, xs = torch.meshgrid(
+        torch.arange(h, device=like.device, dtype=like.dtype),
+        torch.arange(w, device=like.device, dtype=like.dtype),
+        indexing="ij",
+    )
     return ys, xs
 
 
@@ -104,8 +107,9 @@ def warp_by_disparity(f1: torch.Tensor, disparity: torch.Tensor) -> torch.Tensor
     return F.grid_sample(f1, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
 
 
-def displaced_window_correlation(f0: torch.Tensor, f1: torch.Tensor, disparity: torch.Tensor,
-                                 radius: int = 4) -> torch.Tensor:
+def displaced_window_correlation(
+    f0: torch.Tensor, f1: torch.Tensor, disparity: torch.Tensor, radius: int = 4
+) -> torch.Tensor:
     """Correlation of f0 at (x, y) with f1 sampled bilinearly (zeros outside, corner-aligned)
     at (x − d + i, y + j) for i, j in −radius … radius: B×(2r+1)²×h×w, channel
     ``(j + r)·(2r+1) + (i + r)`` (rows outer, columns inner), divided by √C. Sampled one

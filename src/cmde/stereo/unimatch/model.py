@@ -31,8 +31,12 @@ from torch import nn
 
 from cmde.stereo.unimatch.backbone import FeatureEncoder
 from cmde.stereo.unimatch.config import GMStereoConfig, get_config
-from cmde.stereo.unimatch.matching import (displaced_window_correlation, global_disparity, local_disparity,
-                                           warp_by_disparity)
+from cmde.stereo.unimatch.matching import (
+    displaced_window_correlation,
+    global_disparity,
+    local_disparity,
+    warp_by_disparity,
+)
 from cmde.stereo.unimatch.propagation import DisparityPropagation
 from cmde.stereo.unimatch.refine import RefinementStep, bilinear_upsample, convex_upsample
 from cmde.stereo.unimatch.transformer import FeatureTransformer, add_window_position
@@ -71,8 +75,11 @@ class GMStereo(nn.Module):
         self.feature_flow_attn = DisparityPropagation(c)
         if not cfg.reg_refine:
             # input: [−d, 0] (upstream's flow layout) and the left features
-            self.upsampler = nn.Sequential(nn.Conv2d(2 + c, 256, 3, padding=1), nn.ReLU(inplace=True),
-                                           nn.Conv2d(256, cfg.upsample_factor ** 2 * 9, 1))
+            self.upsampler = nn.Sequential(
+                nn.Conv2d(2 + c, 256, 3, padding=1),
+                nn.ReLU(inplace=True),
+                nn.Conv2d(256, cfg.upsample_factor**2 * 9, 1),
+            )
         else:
             self.refine_proj = nn.Conv2d(c, 256, 1)
             self.refine = RefinementStep((2 * REFINE_RADIUS + 1) ** 2, 128, 128, cfg.upsample_factor)
@@ -131,13 +138,16 @@ class GMStereo(nn.Module):
 
     def _check_inputs(self, left: torch.Tensor, right: torch.Tensor) -> None:
         if left.shape != right.shape or left.dim() != 4 or left.shape[1] != 3:
-            raise ValueError(f"GMStereo expects two B×3×H×W views of one shape, got {tuple(left.shape)} "
-                             f"and {tuple(right.shape)}")
+            raise ValueError(
+                f"GMStereo expects two B×3×H×W views of one shape, got {tuple(left.shape)} and {tuple(right.shape)}"
+            )
         h, w = left.shape[-2:]
         p = self.padding_factor
         if h % p or w % p:
-            raise ValueError(f"GMStereo ({self.config_name}): H and W must be multiples of {p}, got {h}×{w}; "
-                             "use predict_disparity for other sizes")
+            raise ValueError(
+                f"GMStereo ({self.config_name}): H and W must be multiples of {p}, got {h}×{w}; "
+                "use predict_disparity for other sizes"
+            )
 
     # ------------------------------------------------------------------ ensemble member
 
@@ -160,9 +170,14 @@ class GMStereo(nn.Module):
 
     def describe(self) -> dict:
         """What the manifest records about this member."""
-        return {"type": "unimatch", "config": self.config_name, "padding_factor": self.padding_factor,
-                "checkpoint": self.checkpoint_path, "checkpoint_sha256": self.checkpoint_sha256,
-                "seed": self.seed}
+        return {
+            "type": "unimatch",
+            "config": self.config_name,
+            "padding_factor": self.padding_factor,
+            "checkpoint": self.checkpoint_path,
+            "checkpoint_sha256": self.checkpoint_sha256,
+            "seed": self.seed,
+        }
 
 
 def normalize(rgb: torch.Tensor) -> torch.Tensor:
@@ -173,17 +188,20 @@ def normalize(rgb: torch.Tensor) -> torch.Tensor:
     return (rgb - mean) / std
 
 
-def evaluation_views(left: torch.Tensor, right: torch.Tensor, padding_factor: int, device: torch.device,
-                     dtype: torch.dtype) -> tuple[tuple[torch.Tensor, torch.Tensor], Callable]:
+def evaluation_views(
+    left: torch.Tensor, right: torch.Tensor, padding_factor: int, device: torch.device, dtype: torch.dtype
+) -> tuple[tuple[torch.Tensor, torch.Tensor], Callable]:
     """RGB views in [0, 1] → the normalised views upstream's evaluation feeds the network
     (ImageNet mean/std, replicate padding centred to a multiple of ``padding_factor``) and the
     function that crops a ``…×H′×W′`` result back to the input's H×W."""
     if left.shape != right.shape or left.dim() != 4 or left.shape[1] != 3:
-        raise ValueError(f"GMStereo: expected left and right as two B×3×H×W RGB images of one shape, got "
-                         f"{tuple(left.shape)} and {tuple(right.shape)}")
+        raise ValueError(
+            f"GMStereo: expected left and right as two B×3×H×W RGB images of one shape, got "
+            f"{tuple(left.shape)} and {tuple(right.shape)}"
+        )
     h, w = left.shape[-2:]
     ph, pw = (-h) % padding_factor, (-w) % padding_factor
     top, lft = ph // 2, pw // 2
     pad = (lft, pw - lft, top, ph - top)
     views = tuple(F.pad(normalize(x.to(device, dtype)), pad, mode="replicate") for x in (left, right))
-    return views, lambda x: x[..., top:top + h, lft:lft + w]
+    return views, lambda x: x[..., top : top + h, lft : lft + w]

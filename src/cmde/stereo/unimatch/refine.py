@@ -88,8 +88,9 @@ class RefinementStep(nn.Module):
         self.encoder = MotionEncoder(corr_channels, 1)
         self.gru = SeparableConvGRU(hidden, context + hidden)
         self.flow_head = DisparityHead(hidden, 256, 1)
-        self.mask = nn.Sequential(nn.Conv2d(hidden, 256, 3, padding=1), nn.ReLU(inplace=True),
-                                  nn.Conv2d(256, upsample_factor ** 2 * 9, 1))
+        self.mask = nn.Sequential(
+            nn.Conv2d(hidden, 256, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(256, upsample_factor**2 * 9, 1)
+        )
 
     def forward(self, hidden, context, corr, disparity):
         x = torch.cat((context, self.encoder(disparity, corr)), dim=1)

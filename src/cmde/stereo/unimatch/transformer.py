@@ -63,8 +63,8 @@ def _region_labels(n: int, window: int, shift: int, device=None) -> torch.Tensor
     part) each position of a cyclically shifted axis belongs to."""
     labels = torch.zeros(n, device=device)
     if shift > 0:
-        labels[n - window:n - shift] = 1
-        labels[n - shift:] = 2
+        labels[n - window : n - shift] = 1
+        labels[n - shift :] = 2
     return labels
 
 
@@ -160,8 +160,9 @@ class AttentionLayer(nn.Module):
         self.mlp = None
         if with_ffn:
             hidden = 2 * dim * ffn_dim_expansion
-            self.mlp = nn.Sequential(nn.Linear(2 * dim, hidden, bias=False), nn.GELU(),
-                                     nn.Linear(hidden, dim, bias=False))
+            self.mlp = nn.Sequential(
+                nn.Linear(2 * dim, hidden, bias=False), nn.GELU(), nn.Linear(hidden, dim, bias=False)
+            )
             self.norm2 = nn.LayerNorm(dim)
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor, attend) -> torch.Tensor:

@@ -63,20 +63,21 @@ def test_a_user_error_is_one_line_and_exit_2(tmp_path):
 
 
 def test_a_bug_keeps_its_traceback(tmp_path):
-    """A NumPy broadcasting error inside cmde's own data path, during a real training run: it is
-    a ValueError, but not bad input, so it must reach the user with its traceback."""
+    """A NumPy broadcasting error inside a real command (``cmde-synth``; every command has the
+    same wrapper): it is a ValueError, but not bad input, so it must reach the user with its
+    traceback."""
     proc = _run(
         f"""
         import runpy, sys
         import numpy as np
-        import cmde.data.base
+        import cmde.synth
 
-        def broken(disparity, fx, baseline_mm):
+        def broken(*args, **kwargs):
             return np.ones((2, 3)) + np.ones((4, 5))  # a real bug: shapes that do not broadcast
 
-        cmde.data.base.disparity_to_depth = broken
-        sys.argv = [{str(ROOT / "train.py")!r}, "experiment=smoke", sys.argv[1], "trainer.enable_progress_bar=false"]
-        runpy.run_path(sys.argv[0], run_name="__main__")
+        cmde.synth.ensure_benchmark = broken
+        sys.argv = ["cmde-synth", sys.argv[1], "out={tmp_path / "bench"}", "sequences=1", "frames=1"]
+        runpy.run_module("cmde.synth", run_name="__main__")
     """,
         tmp_path,
     )

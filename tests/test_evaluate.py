@@ -27,6 +27,7 @@ def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     return proc
 
 
+@pytest.mark.slow  # StereoKP without sidecars; the other layouts' table: tests/test_layouts.py
 def test_evaluate_two_datasets_writes_one_table(smoke_checkpoints, tmp_path):
     ckpt = smoke_checkpoints[True]
     fixture = generate(tmp_path / "stereokp", SynthConfig(sequences=2, frames=2, width=128, height=96, seed=5))

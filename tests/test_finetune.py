@@ -147,6 +147,7 @@ def test_lora_smoke_run_loads_predicts_and_exports(tmp_path):
     assert saved["hyper_parameters"]["finetune"] == "lora" and saved["hyper_parameters"]["lora"]["rank"] == 4
     assert any(".lora_A.default." in k for k in saved["state_dict"])
 
+    from cmde.export import export_safetensors
     from cmde.losses import ConfidenceAwareLoss
     from cmde.module import DepthModule
 
@@ -160,23 +161,8 @@ def test_lora_smoke_run_loads_predicts_and_exports(tmp_path):
     torch.testing.assert_close(merged["depth"], unmerged["depth"], rtol=1e-5, atol=1e-4)
     torch.testing.assert_close(merged["confidence"], unmerged["confidence"], rtol=1e-5, atol=1e-5)
 
-    out = tmp_path / "lora.safetensors"
-    export = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "cmde.export",
-            f"ckpt={ckpt}",
-            "format=safetensors",
-            f"out={out}",
-            f"paths.log_dir={tmp_path / 'logs'}",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        cwd=tmp_path,
-    )
-    assert export.returncode == 0, export.stderr[-3000:]
+    out = tmp_path / "lora.safetensors"  # (the export command itself: tests/test_export.py, tests/test_api.py)
+    export_safetensors(model, out)
     rgb = (np.random.default_rng(0).random((98, 126, 3)) * 255).astype(np.uint8)
     for a, b in zip(model.predict(rgb), cmde.load(out).predict(rgb), strict=True):
         np.testing.assert_array_equal(a, b)

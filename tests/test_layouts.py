@@ -4,6 +4,7 @@ configs build: splits, shapes, units, cameras parsed from each calibration forma
 
 from __future__ import annotations
 
+import csv
 import json
 import subprocess
 import sys
@@ -337,6 +338,7 @@ def test_evaluate_covers_every_layout(fx, with_sidecars, smoke_checkpoints, tmp_
             f"paths.log_dir={tmp_path}",
             *roots,
             "+scared.eval_transform.transforms.0.scale=1.0",
+            "alignment=scale_shift",
         ],
         capture_output=True,
         text=True,
@@ -347,7 +349,14 @@ def test_evaluate_covers_every_layout(fx, with_sidecars, smoke_checkpoints, tmp_
     (results,) = tmp_path.glob("evaluate/runs/*/results.json")
     rows = json.loads(results.read_text())["rows"]
     assert [r["dataset"] for r in rows] == ["synthetic_smoke", *names]  # (stereokp: tests/test_evaluate.py)
-    assert all(0 < r["are"] < 1 and 0 < r["delta1"] <= 1 for r in rows)
+    assert all(0 < r["are"] < 1 and 0 < r["delta1"] <= 1 and r["alignment"] == "scale_shift" for r in rows)
+    assert rows[1]["depth_range_mm"] == "1-150"  # Hamlyn's own range, not the training benchmark's
+    assert "ensemble/ece" in rows[0] and "tae" in rows[0] and "tae" not in rows[1]  # motion: the benchmark only
+    with open(results.parent / "results.csv") as f:
+        assert [r["dataset"] for r in csv.DictReader(f)] == ["synthetic_smoke", *names]
+    table = (results.parent / "results.md").read_text()
+    assert "scale_shift alignment" in table and "| hamlyn | scale_shift | 1-150 |" in table
+    assert "| synthetic_smoke |" in proc.stdout
 
 
 def test_the_sidecar_command_on_a_real_layout(fx, with_sidecars, tmp_path):

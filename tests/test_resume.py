@@ -154,10 +154,8 @@ def test_a_killed_stereo_member_resumes_exactly(tmp_path, batch_size):
     assert_same_run(whole, killed, ["before:val/epe", "after:val/epe", "after:val/bad3"])
 
 
-def test_ckpt_path_last_without_a_checkpoint_starts_afresh_and_a_missing_path_is_one_error(tmp_path):
-    args = ["experiment=smoke", "trainer.max_epochs=1", "trainer.enable_progress_bar=false", "test=false"]
-    run(command([str(ROOT / "train.py")], [*args, "ckpt_path=last"], tmp_path / "fresh", tmp_path / "logs"), tmp_path)
-    assert step_of(tmp_path / "fresh" / "checkpoints" / "last.ckpt") == 2
+def test_a_missing_ckpt_path_is_one_error(tmp_path):
+    """(``ckpt_path=last`` without a checkpoint starts afresh: tests/test_train.py's smoke run.)"""
     missing = tmp_path / "nowhere.ckpt"  # (the one-line exit of a ConfigError: tests/test_bad_inputs.py)
     with pytest.raises(ConfigError) as err:
         resume_from(OmegaConf.create({"ckpt_path": str(missing), "paths": {"output_dir": str(tmp_path / "bad")}}))

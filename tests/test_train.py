@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,9 +68,11 @@ def events(run_dir: Path, tag: str) -> int:
 
 
 def test_smoke_run_writes_metrics_and_tensorboard(tmp_path):
-    run_train(tmp_path, "test_last=true")
+    run_train(tmp_path, "test_last=true", "ckpt_path=last")  # 'last' without a checkpoint: a fresh start
     (metrics_file,) = tmp_path.glob("train/runs/*/metrics.json")
     metrics = json.loads(metrics_file.read_text())
+    last = torch.load(metrics_file.parent / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert last["global_step"] == metrics["steps"] > 0  # the final state, for a later ckpt_path=last
     for key in ("val/are", "val/delta1", "val/true/are", "val/kp_mae", "val/kp_acc2mm"):
         assert 0 <= metrics["val"][key] < float("inf")
     assert 0 < metrics["val"]["val/delta1"] <= 1

@@ -101,8 +101,10 @@ def video_metrics(
 ) -> dict[str, float]:
     """The module docstring's metrics of ``model`` on ``split`` of the benchmark at ``root``."""
     root = Path(root)
-    tae, change = TemporalAlignmentError(max_depth=TRUE_DEPTH_RANGE[1]), ConfidenceTemporalChange()
-    errors = DepthErrors(*TRUE_DEPTH_RANGE, alignment="median")
+    alone = {"sync_on_compute": False}  # one process runs every sequence (rank 0 under DDP): nothing to gather
+    tae = TemporalAlignmentError(max_depth=TRUE_DEPTH_RANGE[1], **alone)
+    change = ConfidenceTemporalChange(**alone)
+    errors = DepthErrors(*TRUE_DEPTH_RANGE, alignment="median", **alone)
     flickers = []
     for sequence in split_sequences(root, split):
         rgb, true_depth, masks, K = read_sequence(root, sequence)

@@ -6,6 +6,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from subprocess import CompletedProcess
 
 if os.environ.get("PYTEST_XDIST_WORKER"):  # before torch: one core per worker, for its subprocesses too
     os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = "1"
@@ -18,6 +19,9 @@ if os.environ.get("PYTEST_XDIST_WORKER"):  # before torch: one core per worker, 
 
 import pytest  # noqa: E402
 import torch  # noqa: E402
+from filelock import FileLock  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -30,27 +34,40 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
+def built_once(tmp_path_factory, worker_id: str, name: str, command: list[str]) -> tuple[Path, CompletedProcess]:
+    """``python command`` run once per test session in a folder of its own, whichever
+    pytest-xdist worker asks first; the others wait for it and share its folder (to read, not to
+    change). A real interpreter, unlike :func:`commands.run`, so the suite starts one for real.
+    Returns the folder and the finished process."""
+    if worker_id == "master":  # no xdist: a folder of this session
+        folder = tmp_path_factory.mktemp(name)
+    else:  # the session's folder above the workers' own
+        folder = tmp_path_factory.getbasetemp().parent / name
+    record = folder / "process.json"
+    with FileLock(f"{folder}.lock"):
+        if not record.exists():
+            folder.mkdir(exist_ok=True)
+            done = subprocess.run(
+                [sys.executable, *command, f"paths.log_dir={folder}"],
+                capture_output=True,
+                text=True,
+                cwd=folder,
+                timeout=900,
+            )
+            record.write_text(json.dumps([done.args, done.returncode, done.stdout, done.stderr]))
+    return folder, CompletedProcess(*json.loads(record.read_text()))
+
+
+SMOKE_MULTIRUN = [str(ROOT / "train.py"), "-m", "experiment=smoke", "trainer.enable_progress_bar=false"]
+
+
 @pytest.fixture(scope="session")
-def ablation_grid(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
+def ablation_grid(tmp_path_factory, worker_id) -> tuple[Path, CompletedProcess]:
     """``python train.py -m sweep=ablation experiment=smoke trainer.max_epochs=1``: the CH × CAL
     grid as four real one-epoch smoke runs (jobs 0-3: CH × CAL = on on, on off, off on, off off),
     the last weights tested too. Returns the sweep folder and the finished process."""
-    tmp = tmp_path_factory.mktemp("grid")
-    proc = subprocess.run(
-        [
-            sys.executable,
-            str(Path(__file__).resolve().parents[1] / "train.py"),
-            "-m",
-            "sweep=ablation",
-            "experiment=smoke",
-            f"paths.log_dir={tmp}",
-            "trainer.enable_progress_bar=false",
-            "trainer.max_epochs=1",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=900,
-        cwd=tmp,
+    tmp, proc = built_once(
+        tmp_path_factory, worker_id, "grid", [*SMOKE_MULTIRUN, "sweep=ablation", "trainer.max_epochs=1"]
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (sweep,) = (tmp / "ablation" / "multiruns").iterdir()
@@ -69,25 +86,14 @@ def smoke_checkpoints(ablation_grid) -> dict[bool, Path]:
 
 
 @pytest.fixture(scope="session")
-def sigma_sweep(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
+def sigma_sweep(tmp_path_factory, worker_id) -> tuple[Path, CompletedProcess]:
     """``python train.py -m experiment=smoke label_confidence.sigma=0,0.4,0.9``: a σ sweep whose
     job 0 stops on a bad value while jobs 1 and 2 run (one epoch each)."""
-    tmp = tmp_path_factory.mktemp("sigma")
-    proc = subprocess.run(
-        [
-            sys.executable,
-            str(Path(__file__).resolve().parents[1] / "train.py"),
-            "-m",
-            "experiment=smoke",
-            f"paths.log_dir={tmp}",
-            "trainer.enable_progress_bar=false",
-            "trainer.max_epochs=1",
-            "label_confidence.sigma=0,0.4,0.9",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=900,
-        cwd=tmp,
+    tmp, proc = built_once(
+        tmp_path_factory,
+        worker_id,
+        "sigma",
+        [*SMOKE_MULTIRUN, "trainer.max_epochs=1", "label_confidence.sigma=0,0.4,0.9"],
     )
     (sweep,) = (tmp / "train" / "multiruns").iterdir()
     return sweep, proc

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
+import commands
 import numpy as np
 import pytest
 import torch
@@ -30,13 +30,7 @@ def frame(tmp_path_factory) -> tuple[Path, np.ndarray]:
 
 
 def run(module: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
-    proc = subprocess.run(
-        [sys.executable, "-m", module, *args, f"paths.log_dir={cwd / 'logs'}"],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        cwd=cwd,
-    )
+    proc = commands.run(["-m", module, *args, f"paths.log_dir={cwd / 'logs'}"], cwd=cwd, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return proc
 

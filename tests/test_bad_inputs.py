@@ -8,10 +8,10 @@ import errno
 import os
 import shutil
 import subprocess
-import sys
 import warnings
 from pathlib import Path
 
+import commands
 import cv2
 import layouts
 import numpy as np
@@ -239,7 +239,6 @@ def test_the_checker_passes_each_valid_fixture(clean, name):
 def test_the_checker_command(clean, tmp_path):
     root, sidecars = copy(clean, "hamlyn", tmp_path)
     cmd = [
-        sys.executable,
         "-m",
         "cmde.data.check",
         "data=hamlyn",
@@ -247,11 +246,11 @@ def test_the_checker_command(clean, tmp_path):
         f"data.sidecar_root={sidecars}",
         f"paths.log_dir={tmp_path / 'logs'}",
     ]
-    ok = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    ok = commands.run(cmd, cwd=tmp_path, timeout=300)
     assert ok.returncode == 0 and "| val | 4 | 8 | 0 | 0 |" in ok.stdout and ok.stdout.strip().endswith("usable")
     victim = root / "rectified19" / "depth01" / "0000000001.png"
     victim.write_bytes(b"not a png")
-    broken = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    broken = commands.run(cmd, cwd=tmp_path, timeout=300)
     assert broken.returncode == 1 and str(victim) in broken.stdout and "not usable" in broken.stdout
 
 
@@ -331,9 +330,7 @@ def test_an_unwritable_file_keeps_its_old_content(tmp_path, monkeypatch):
 
 
 def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, *args, f"paths.log_dir={cwd / 'logs'}"], capture_output=True, text=True, timeout=600, cwd=cwd
-    )
+    return commands.run([*args, f"paths.log_dir={cwd / 'logs'}"], cwd=cwd, timeout=600)
 
 
 def one_error_line(proc: subprocess.CompletedProcess) -> str:

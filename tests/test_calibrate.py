@@ -4,10 +4,9 @@ in its best checkpoint, applied by evaluation, predict and the ONNX graph; ranki
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
+import commands
 import numpy as np
 import onnxruntime
 import pytest
@@ -81,9 +80,8 @@ def test_a_run_fits_stores_and_applies_the_calibration(smoke_checkpoints, tmp_pa
 
 @pytest.mark.slow  # a run of its own; the fit itself is covered by the test above
 def test_calibrate_false_leaves_the_head_as_trained(tmp_path):
-    proc = subprocess.run(
+    proc = commands.run(
         [
-            sys.executable,
             str(ROOT / "train.py"),
             "experiment=smoke",
             f"paths.log_dir={tmp_path}",
@@ -91,10 +89,8 @@ def test_calibrate_false_leaves_the_head_as_trained(tmp_path):
             "trainer.max_epochs=1",
             "calibrate=false",
         ],
-        capture_output=True,
-        text=True,
-        timeout=600,
         cwd=tmp_path,
+        timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (metrics,) = tmp_path.glob("train/runs/*/metrics.json")

@@ -9,11 +9,11 @@ import importlib
 import math
 import re
 import subprocess
-import sys
 import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
+import commands
 import pytest
 import torch
 
@@ -157,13 +157,7 @@ def test_the_key_docs_are_generated_from_the_schemas() -> None:
 
 
 def _run(args: list[str], tmp_path: Path) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, *args, f"paths.log_dir={tmp_path / 'logs'}"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    return commands.run([*args, f"paths.log_dir={tmp_path / 'logs'}"], cwd=ROOT, timeout=300)
 
 
 def test_bad_training_values_stop_before_anything_is_built(tmp_path: Path) -> None:

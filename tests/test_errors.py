@@ -8,6 +8,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import commands
 from hydra.errors import InstantiationException
 
 from cmde.config import _user_error
@@ -33,13 +34,7 @@ def test_user_errors_are_found_behind_hydra_wrappers():
 def _run(code: str, tmp_path: Path) -> subprocess.CompletedProcess:
     script = tmp_path / "entry.py"
     script.write_text(textwrap.dedent(code))
-    return subprocess.run(
-        [sys.executable, str(script), f"paths.log_dir={tmp_path}"],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        cwd=tmp_path,
-    )
+    return commands.run([str(script), f"paths.log_dir={tmp_path}"], cwd=tmp_path, timeout=600)
 
 
 def test_a_user_error_is_one_line_and_exit_2(tmp_path):

@@ -6,9 +6,9 @@ from __future__ import annotations
 import csv
 import json
 import subprocess
-import sys
 from pathlib import Path
 
+import commands
 import pytest
 import torch
 from hydra.utils import instantiate
@@ -22,7 +22,7 @@ KEYS = Path(__file__).parent / "fixtures" / "official-keys"
 
 
 def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=600, cwd=cwd)
+    proc = commands.run(args, cwd=cwd, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc
 
@@ -68,12 +68,8 @@ def test_evaluate_two_datasets_writes_one_table(smoke_checkpoints, tmp_path):
 
 
 def test_missing_checkpoint_is_one_clear_error(tmp_path):
-    proc = subprocess.run(
-        [sys.executable, "-m", "cmde.evaluate", f"ckpt={tmp_path}/nope.ckpt", f"paths.log_dir={tmp_path}"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=tmp_path,
+    proc = commands.run(
+        ["-m", "cmde.evaluate", f"ckpt={tmp_path}/nope.ckpt", f"paths.log_dir={tmp_path}"], cwd=tmp_path, timeout=300
     )
     assert proc.returncode != 0 and "nope.ckpt" in proc.stderr and "not found" in proc.stderr
 

@@ -4,9 +4,9 @@ batch and any multiple-of-14 size, equal to PyTorch; bad options are one clear e
 from __future__ import annotations
 
 import subprocess
-import sys
 from pathlib import Path
 
+import commands
 import numpy as np
 import onnxruntime
 import pytest
@@ -18,13 +18,7 @@ from cmde.models import DepthAnything
 
 
 def run_export(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "cmde.export", *args, f"paths.log_dir={cwd / 'logs'}"],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        cwd=cwd,
-    )
+    return commands.run(["-m", "cmde.export", *args, f"paths.log_dir={cwd / 'logs'}"], cwd=cwd, timeout=600)
 
 
 @pytest.mark.slow  # 36 s: the default suite keeps the no-head export, CI runs this one

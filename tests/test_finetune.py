@@ -5,10 +5,9 @@ predicts merged as it trained unmerged, and exports to safetensors with equal ou
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
+import commands
 import numpy as np
 import pytest
 import torch
@@ -124,9 +123,8 @@ def test_bad_lora_settings_name_the_key():
 
 
 def test_lora_smoke_run_loads_predicts_and_exports(tmp_path):
-    proc = subprocess.run(
+    proc = commands.run(
         [
-            sys.executable,
             str(ROOT / "train.py"),
             "experiment=smoke",
             f"paths.log_dir={tmp_path}",
@@ -135,10 +133,8 @@ def test_lora_smoke_run_loads_predicts_and_exports(tmp_path):
             "model.finetune=lora",
             "model.lora.rank=4",
         ],
-        capture_output=True,
-        text=True,
-        timeout=900,
         cwd=tmp_path,
+        timeout=900,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run,) = (tmp_path / "train" / "runs").iterdir()

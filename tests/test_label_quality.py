@@ -5,10 +5,9 @@ numpy from the files, under each missing-answer rule."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
+import commands
 import numpy as np
 import pytest
 from hydra.utils import instantiate
@@ -154,9 +153,8 @@ def test_every_number_matches_numpy(bench, rule):
 
 
 def test_the_command_writes_table_json_and_plot(tmp_path):
-    proc = subprocess.run(
+    proc = commands.run(
         [
-            sys.executable,
             "-m",
             "cmde.label_quality",
             "data=synthetic_smoke",
@@ -165,10 +163,8 @@ def test_the_command_writes_table_json_and_plot(tmp_path):
             "split=[train,val]",
             "num_workers=0",
         ],
-        capture_output=True,
-        text=True,
-        timeout=600,
         cwd=tmp_path,
+        timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     record = json.loads((tmp_path / "lq" / "label_quality.json").read_text())
@@ -194,12 +190,10 @@ def test_the_command_writes_table_json_and_plot(tmp_path):
     ],
 )
 def test_bad_options_are_one_line(tmp_path, override, message):
-    proc = subprocess.run(
-        [sys.executable, "-m", "cmde.label_quality", "data=synthetic_smoke", override, f"paths.log_dir={tmp_path}"],
-        capture_output=True,
-        text=True,
-        timeout=300,
+    proc = commands.run(
+        ["-m", "cmde.label_quality", "data=synthetic_smoke", override, f"paths.log_dir={tmp_path}"],
         cwd=tmp_path,
+        timeout=300,
     )
     assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
 

@@ -6,11 +6,10 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 import warnings
 from pathlib import Path
 
+import commands
 import cv2
 import layouts
 import numpy as np
@@ -238,9 +237,8 @@ def with_sidecars(fx) -> dict[str, Path]:
 
 
 def _train(tmp: Path, *overrides: str) -> dict:
-    proc = subprocess.run(
+    proc = commands.run(
         [
-            sys.executable,
             str(ROOT / "train.py"),
             "experiment=smoke",
             f"paths.log_dir={tmp}",
@@ -248,10 +246,8 @@ def _train(tmp: Path, *overrides: str) -> dict:
             "trainer.max_epochs=1",
             *overrides,
         ],
-        capture_output=True,
-        text=True,
-        timeout=600,
         cwd=tmp,
+        timeout=600,
     )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     (metrics,) = tmp.glob("train/runs/*/metrics.json")
@@ -328,9 +324,8 @@ def test_evaluate_covers_every_layout(fx, with_sidecars, smoke_checkpoints, tmp_
         for key, value in (("root", fx[n]), ("sidecar_root", with_sidecars[n]), ("num_workers", 0))
     ]
     roots += ["+hamlyn.eval_transform.transforms.0.height=84", "+hamlyn.eval_transform.transforms.0.width=98"]
-    proc = subprocess.run(
+    proc = commands.run(
         [
-            sys.executable,
             "-m",
             "cmde.evaluate",
             f"ckpt={metrics['checkpoint']}",
@@ -340,10 +335,8 @@ def test_evaluate_covers_every_layout(fx, with_sidecars, smoke_checkpoints, tmp_
             "+scared.eval_transform.transforms.0.scale=1.0",
             "alignment=scale_shift",
         ],
-        capture_output=True,
-        text=True,
-        timeout=600,
         cwd=tmp_path,
+        timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (results,) = tmp_path.glob("evaluate/runs/*/results.json")
@@ -363,9 +356,8 @@ def test_the_sidecar_command_on_a_real_layout(fx, with_sidecars, tmp_path):
     """``cmde-sidecars data=scared data.root=DIR`` matches on the rectified views and
     writes what the in-process writer wrote, frame for frame."""
     out = tmp_path / "sidecars"
-    proc = subprocess.run(
+    proc = commands.run(
         [
-            sys.executable,
             "-m",
             "cmde.sidecars",
             "data=scared",
@@ -375,10 +367,8 @@ def test_the_sidecar_command_on_a_real_layout(fx, with_sidecars, tmp_path):
             "num_workers=0",
             "trainer.accelerator=cpu",
         ],
-        capture_output=True,
-        text=True,
-        timeout=300,
         cwd=tmp_path,
+        timeout=300,
     )
     assert proc.returncode == 0 and "scared: wrote 6 sidecar(s)" in proc.stdout, proc.stderr[-2000:]
     written = sorted(p.relative_to(out) for p in out.rglob("*.png"))

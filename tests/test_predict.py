@@ -5,10 +5,9 @@ mixed sizes, a model without confidence head, an official relative checkpoint, b
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
+import commands
 import cv2
 import numpy as np
 import pytest
@@ -60,9 +59,8 @@ def read_video(path: Path) -> list[np.ndarray]:
 def test_a_video_gives_every_frame_and_a_side_by_side_mp4(smoke_checkpoints, lefts, tmp_path):
     decoded = write_video(tmp_path / "clip.mp4", lefts)
     assert len(decoded) == 7
-    proc = subprocess.run(
+    proc = commands.run(
         [
-            sys.executable,
             "-m",
             "cmde.predict",
             f"ckpt={smoke_checkpoints[True]}",
@@ -72,8 +70,6 @@ def test_a_video_gives_every_frame_and_a_side_by_side_mp4(smoke_checkpoints, lef
             "temporal=false",
             f"paths.log_dir={tmp_path / 'logs'}",
         ],
-        capture_output=True,
-        text=True,
         timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -178,17 +174,14 @@ def test_bad_input_is_one_clear_error(smoke_checkpoints, tmp_path, name, content
 def test_the_cli_names_a_foreign_checkpoint(tmp_path):
     torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pth")
     files.write_image(tmp_path / "frame.png", np.zeros((H, W, 3), np.uint8))
-    proc = subprocess.run(
+    proc = commands.run(
         [
-            sys.executable,
             "-m",
             "cmde.predict",
             f"ckpt={tmp_path / 'other.pth'}",
             f"input={tmp_path / 'frame.png'}",
             f"paths.log_dir={tmp_path / 'logs'}",
         ],
-        capture_output=True,
-        text=True,
         timeout=300,
     )
     assert proc.returncode == 2 and "other.pth" in proc.stderr and "Traceback" not in proc.stderr

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import commands
 import pytest
 import yaml
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -20,9 +21,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def multirun(tmp: Path, *overrides: str) -> tuple[Path, subprocess.CompletedProcess]:
-    proc = subprocess.run(
+    proc = commands.run(
         [
-            sys.executable,
             str(ROOT / "train.py"),
             "-m",
             "experiment=smoke",
@@ -31,10 +31,8 @@ def multirun(tmp: Path, *overrides: str) -> tuple[Path, subprocess.CompletedProc
             "trainer.max_epochs=1",
             *overrides,
         ],
-        capture_output=True,
-        text=True,
-        timeout=900,
         cwd=tmp,
+        timeout=900,
     )
     (sweep,) = (tmp / "train" / "multiruns").iterdir()
     return sweep, proc
@@ -76,12 +74,7 @@ def test_hparams_and_test_panels_of_each_run(grid):
 
 def test_the_ablation_table_of_a_grid(grid, tmp_path):
     sweep, _ = grid
-    proc = subprocess.run(
-        [sys.executable, "-m", "cmde.report", str(sweep), "--out", str(tmp_path / "r")],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    proc = commands.run(["-m", "cmde.report", str(sweep), "--out", str(tmp_path / "r")], timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     text = (tmp_path / "r" / "report.md").read_text()
     assert proc.stdout.startswith(text.splitlines()[0])
@@ -215,7 +208,6 @@ def test_the_paired_table_compares_each_seed_with_its_own_baseline(tmp_path):
 def test_a_multirun_stopped_by_sigterm_lists_its_job_as_stopped(tmp_path):
     import signal
     import subprocess
-    import sys
     import time
 
     root = Path(__file__).resolve().parents[1]
@@ -249,12 +241,8 @@ def test_a_multirun_stopped_by_sigterm_lists_its_job_as_stopped(tmp_path):
     last = stderr.strip().splitlines()[-1]
     assert last.startswith("stopped: (job 0: ") and last.endswith("stopped by signal SIGTERM"), last
     assert (sweep / "0" / "stopped.txt").read_text().startswith("stopped by signal SIGTERM at ")
-    report = subprocess.run(
-        [sys.executable, "-m", "cmde.report", str(sweep), "--out", str(tmp_path / "report")],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=tmp_path,
+    report = commands.run(
+        ["-m", "cmde.report", str(sweep), "--out", str(tmp_path / "report")], cwd=tmp_path, timeout=300
     )
     text = (tmp_path / "report" / "report.md").read_text()
     assert "1 stopped" in text and "**stopped**: stopped by signal SIGTERM" in text, report.stdout + report.stderr

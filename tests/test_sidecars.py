@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import re
-import subprocess
-import sys
 from pathlib import Path
+
+import commands
 
 from cmde import files
 
 
 def run_cli(tmp_path: Path) -> str:
     cmd = [
-        sys.executable,
         "-m",
         "cmde.sidecars",
         f"paths.cache_dir={tmp_path / 'cache'}",
@@ -24,7 +23,7 @@ def run_cli(tmp_path: Path) -> str:
         "num_workers=0",
         "trainer.accelerator=cpu",
     ]
-    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    proc = commands.run(cmd, cwd=tmp_path, timeout=300)
     output = proc.stdout + proc.stderr
     assert proc.returncode == 0, output
     return output

@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
+import commands
 import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -34,7 +34,6 @@ SCALARS = {
 
 def run_train(tmp: Path, *overrides: str, multirun: bool = False) -> subprocess.CompletedProcess:
     cmd = [
-        sys.executable,
         str(ROOT / "train.py"),
         *(["-m"] if multirun else []),
         "experiment=smoke",
@@ -42,7 +41,7 @@ def run_train(tmp: Path, *overrides: str, multirun: bool = False) -> subprocess.
         "trainer.enable_progress_bar=false",
         *overrides,
     ]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp)
+    proc = commands.run(cmd, cwd=tmp, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc
 

@@ -1,0 +1,192 @@
+"""Run cmde's commands as the tests' subprocesses, without paying their imports every time.
+
+``run(["-m", "cmde.train", ...], cwd=...)`` returns what ``subprocess.run([sys.executable, ...],
+capture_output=True, text=True)`` would. Starting Python and importing torch, Lightning and
+torchmetrics costs a command about 7 s on 2 cores, more than most test commands then do. So
+the first call starts a *command server* (this file run as a script): one process per test
+worker that imports every cmde entry point once and then forks a child per command. The child
+is the command's own process, as fresh as a new interpreter after those imports: it gets the
+test's working folder, environment, argv, ``sys.path[0]``, new random seeds and files as
+stdin/stdout/stderr, runs the module (``-m``) or script as ``__main__`` and exits as Python
+does (``atexit``, flushed streams, a traceback and status 1 on an uncaught exception, the
+status of ``SystemExit``).
+
+What a forked child cannot share falls back to a real subprocess: ``-c`` snippets, and any
+environment that differs from the server's in a variable read at import time
+(:data:`IMPORT_TIME_ENV`). The real interpreter start is still tested: the shared training
+fixtures (``conftest.py``), the DDP and kill tests and the wheel test run real processes.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import os
+import runpy
+import select
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from importlib import metadata
+from pathlib import Path
+
+IMPORT_TIME_ENV = ("CMDE_CONFIG_DIR", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "PYTHONPATH", "CUDA_VISIBLE_DEVICES")
+
+
+class Server:
+    """The command server of this test process, started at its first command."""
+
+    def __init__(self):
+        self.env = dict(os.environ)
+        self.proc = subprocess.Popen([sys.executable, __file__], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        self.pending = b""
+        atexit.register(self.proc.kill)
+
+    def serves(self, args: list[str], env: dict[str, str]) -> bool:
+        return (args[0] == "-m" or args[0].endswith(".py")) and all(
+            env.get(k) == self.env.get(k) for k in IMPORT_TIME_ENV
+        )
+
+    def run(self, args: list[str], cwd: Path, env: dict[str, str], timeout: float) -> subprocess.CompletedProcess:
+        with tempfile.TemporaryDirectory() as tmp:
+            out, err = Path(tmp) / "stdout", Path(tmp) / "stderr"
+            request = {"args": args, "cwd": str(cwd), "env": env, "stdout": str(out), "stderr": str(err)}
+            self.proc.stdin.write(json.dumps(request).encode() + b"\n")
+            self.proc.stdin.flush()
+            pid = self.reply(None)["pid"]
+            done = self.reply(timeout)
+            if done is None:  # ran past the timeout: killed, as subprocess.run kills it
+                os.kill(pid, signal.SIGKILL)
+                self.reply(None)
+            stdout, stderr = out.read_text(errors="replace"), err.read_text(errors="replace")
+        if done is None:
+            raise subprocess.TimeoutExpired([sys.executable, *args], timeout, stdout, stderr)
+        return subprocess.CompletedProcess([sys.executable, *args], done["status"], stdout, stderr)
+
+    def reply(self, timeout: float | None) -> dict | None:
+        """The server's next JSON line; None if none came within ``timeout`` seconds."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        fd = self.proc.stdout.fileno()
+        while b"\n" not in self.pending:
+            wait = None if deadline is None else max(deadline - time.monotonic(), 0)
+            if not select.select([fd], [], [], wait)[0]:
+                return None
+            chunk = os.read(fd, 65536)
+            if not chunk:
+                raise RuntimeError(f"the command server stopped (status {self.proc.wait()})")
+            self.pending += chunk
+        line, self.pending = self.pending.split(b"\n", 1)
+        return json.loads(line)
+
+
+_server: Server | None = None
+
+
+def run(
+    args: list[str], cwd: Path | None = None, timeout: float = 600, env: dict[str, str] | None = None
+) -> subprocess.CompletedProcess:
+    """``subprocess.run([sys.executable, *args], capture_output=True, text=True, ...)``, served
+    by a forked child of the command server where it can be (module docstring)."""
+    global _server
+    env = dict(os.environ if env is None else env)
+    if _server is None:
+        _server = Server()
+    if not _server.serves(args, env):
+        return subprocess.run(
+            [sys.executable, *args], capture_output=True, text=True, timeout=timeout, cwd=cwd, env=env
+        )
+    return _server.run(list(args), Path(cwd or os.getcwd()), env, timeout)
+
+
+def entry_modules() -> list[str]:
+    """The modules of cmde's console scripts (pyproject.toml's ``[project.scripts]``)."""
+    scripts = metadata.entry_points(group="console_scripts")
+    return sorted({s.value.split(":")[0] for s in scripts if s.name.startswith("cmde-")})
+
+
+def execute(request: dict) -> None:
+    """In the forked child: become the command of ``request`` and run it to its exit."""
+    import random
+
+    import numpy as np
+
+    for fd, path, mode in ((0, os.devnull, os.O_RDONLY), (1, request["stdout"], 0), (2, request["stderr"], 0)):
+        flags = mode or os.O_WRONLY | os.O_CREAT | os.O_TRUNC
+        os.dup2(os.open(path, flags), fd)
+    os.chdir(request["cwd"])
+    os.environ.clear()
+    os.environ.update(request["env"])
+    tempfile.tempdir = None
+    random.seed()
+    np.random.seed()
+    args = request["args"]
+    if args[0] == "-m":
+        name, sys.argv = args[1], [args[1], *args[2:]]
+        for loaded in (name, f"{name}.__main__"):  # run afresh as __main__, as ``python -m`` does
+            sys.modules.pop(loaded, None)
+        sys.path[0] = os.getcwd()
+        runpy.run_module(name, run_name="__main__", alter_sys=True)
+    else:
+        sys.argv = list(args)
+        sys.path[0] = str(Path(args[0]).resolve().parent)
+        runpy.run_path(args[0], run_name="__main__")
+
+
+def exit_as_python(run) -> None:
+    """Run ``run()`` and end the process as the interpreter ends a program: the status of its
+    ``SystemExit`` (a message printed, status 1), or the traceback and status 1; then its other
+    threads joined, ``atexit`` run and the streams flushed. The teardown of every module that
+    follows in a real interpreter is skipped (half a second with torch loaded)."""
+    import threading
+    import traceback
+
+    try:
+        run()
+        status = 0
+    except SystemExit as stop:
+        status = stop.code
+        if not (status is None or isinstance(status, int)):
+            print(status, file=sys.stderr)
+            status = 1
+    except BaseException:
+        traceback.print_exc()
+        status = 1
+    for thread in threading.enumerate():
+        if thread is not threading.main_thread() and not thread.daemon:
+            thread.join()
+    atexit._run_exitfuncs()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status or 0)
+
+
+def serve() -> None:
+    """The server's loop: one JSON request per line on stdin, the child's pid and then its
+    status as JSON lines on stdout."""
+    import gc
+    import importlib
+
+    for name in entry_modules():
+        importlib.import_module(name)
+    gc.freeze()  # the imports stay out of every child's collections: its pages stay shared
+    requests, replies = os.fdopen(os.dup(0)), os.fdopen(os.dup(1), "w")
+    for line in requests:
+        request = json.loads(line)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        pid = os.fork()
+        if pid == 0:
+            requests.close()
+            replies.close()
+            exit_as_python(lambda: execute(request))  # noqa: B023 (the child runs it at once)
+        replies.write(json.dumps({"pid": pid}) + "\n")
+        replies.flush()
+        _, status = os.waitpid(pid, 0)
+        replies.write(json.dumps({"status": os.waitstatus_to_exitcode(status)}) + "\n")
+        replies.flush()
+
+
+if __name__ == "__main__":
+    serve()

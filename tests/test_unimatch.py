@@ -304,7 +304,7 @@ def test_global_disparity_matches_reference_and_is_positive():
 
 
 def test_global_disparity_finds_a_shift():
-    f1 = torch.randn(1, 32, 4, 24) * 4
+    f1 = torch.randn(1, 32, 4, 24, generator=torch.Generator().manual_seed(0)) * 4  # seeded: not the suite's order
     f0 = torch.roll(f1, 3, dims=3)  # left pixel x matches right pixel x - 3
     d = global_disparity(f0, f1)[0, 0, :, 3:]
     assert torch.allclose(d, torch.full_like(d, 3.0), atol=1e-3)

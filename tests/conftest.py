@@ -2,6 +2,7 @@
 
 import json
 import os
+import random
 import subprocess
 import sys
 import tempfile
@@ -17,11 +18,21 @@ if os.environ.get("PYTEST_XDIST_WORKER"):  # before torch: one core per worker, 
     os.environ["TMPDIR"] = str(own)
     tempfile.tempdir = None
 
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 from filelock import FileLock  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True)
+def same_draws():
+    """Every test draws the same numbers whatever ran before it in its worker: the global
+    generators of torch, NumPy and Python seeded at 0 (a test's own generators still decide)."""
+    torch.manual_seed(0)
+    np.random.seed(0)
+    random.seed(0)
 
 
 @pytest.fixture(scope="module")

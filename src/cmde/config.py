@@ -291,7 +291,10 @@ class MultirunSummary(Callback):
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         swept = swept_keys(config)
-        values = plain(OmegaConf.masked_copy(config, [k for k in config if k != "hydra"]))
+        job = OmegaConf.masked_copy(config, [k for k in config if k != "hydra"])
+        if "paths" in job:  # each job's own folder is made when it starts (Hydra 1.4 leaves it unset until then)
+            job.paths.output_dir = str(config.hydra.sweep.dir)
+        values = plain(job)
         shared = [
             p
             for p in problems(values, ENTRY_POINTS.get(config.hydra.job.config_name))

@@ -32,6 +32,8 @@ import time
 from importlib import metadata
 from pathlib import Path
 
+TRAIN = str(Path(__file__).resolve().parents[1] / "train.py")  # the card's entry
+SMOKE = ["experiment=smoke", "trainer.enable_progress_bar=false"]
 IMPORT_TIME_ENV = ("CMDE_CONFIG_DIR", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "PYTHONPATH", "CUDA_VISIBLE_DEVICES")
 
 
@@ -98,6 +100,11 @@ def run(
             [sys.executable, *args], capture_output=True, text=True, timeout=timeout, cwd=cwd, env=env
         )
     return _server.run(list(args), Path(cwd or os.getcwd()), env, timeout)
+
+
+def smoke_training(tmp: Path, *overrides: str, multirun: bool = False, timeout: float = 900):
+    """``python train.py [-m] experiment=smoke paths.log_dir=<tmp> <overrides>`` run in ``tmp``."""
+    return run([TRAIN, *(["-m"] if multirun else []), *SMOKE, f"paths.log_dir={tmp}", *overrides], tmp, timeout)
 
 
 def entry_modules() -> list[str]:

@@ -18,12 +18,11 @@ if os.environ.get("PYTEST_XDIST_WORKER"):  # before torch: one core per worker, 
     os.environ["TMPDIR"] = str(own)
     tempfile.tempdir = None
 
+import commands  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 from filelock import FileLock  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(autouse=True)
@@ -69,7 +68,7 @@ def built_once(tmp_path_factory, worker_id: str, name: str, command: list[str]) 
     return folder, CompletedProcess(*json.loads(record.read_text()))
 
 
-SMOKE_MULTIRUN = [str(ROOT / "train.py"), "-m", "experiment=smoke", "trainer.enable_progress_bar=false"]
+SMOKE_MULTIRUN = [commands.TRAIN, "-m", *commands.SMOKE]
 
 
 @pytest.fixture(scope="session")

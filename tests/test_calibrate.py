@@ -4,7 +4,6 @@ in its best checkpoint, applied by evaluation, predict and the ONNX graph; ranki
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import commands
 import numpy as np
@@ -19,8 +18,6 @@ from cmde.export import export_onnx
 from cmde.metrics import calibration_error
 from cmde.module import StageMetrics
 from cmde.predict import predict
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_platt_fit_recovers_a_known_map_and_keeps_a_positive():
@@ -80,18 +77,7 @@ def test_a_run_fits_stores_and_applies_the_calibration(smoke_checkpoints, tmp_pa
 
 @pytest.mark.slow  # a run of its own; the fit itself is covered by the test above
 def test_calibrate_false_leaves_the_head_as_trained(tmp_path):
-    proc = commands.run(
-        [
-            str(ROOT / "train.py"),
-            "experiment=smoke",
-            f"paths.log_dir={tmp_path}",
-            "trainer.enable_progress_bar=false",
-            "trainer.max_epochs=1",
-            "calibrate=false",
-        ],
-        cwd=tmp_path,
-        timeout=600,
-    )
+    proc = commands.smoke_training(tmp_path, "trainer.max_epochs=1", "calibrate=false")
     assert proc.returncode == 0, proc.stderr[-3000:]
     (metrics,) = tmp_path.glob("train/runs/*/metrics.json")
     results = json.loads(metrics.read_text())

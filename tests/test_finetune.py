@@ -18,7 +18,6 @@ from cmde.models import DepthAnything
 from cmde.models.finetune import LoraSettings, apply_finetune, merge_lora, trainable_parameters
 
 pytest.importorskip("peft")  # the lora extra (in dev)
-ROOT = Path(__file__).resolve().parents[1]
 UNUSED = "depth_head.scratch.refinenet4.resConfUnit1."  # kept for strict loading of official files, never run
 
 
@@ -123,19 +122,7 @@ def test_bad_lora_settings_name_the_key():
 
 
 def test_lora_smoke_run_loads_predicts_and_exports(tmp_path):
-    proc = commands.run(
-        [
-            str(ROOT / "train.py"),
-            "experiment=smoke",
-            f"paths.log_dir={tmp_path}",
-            "trainer.enable_progress_bar=false",
-            "trainer.max_epochs=1",
-            "model.finetune=lora",
-            "model.lora.rank=4",
-        ],
-        cwd=tmp_path,
-        timeout=900,
-    )
+    proc = commands.smoke_training(tmp_path, "trainer.max_epochs=1", "model.finetune=lora", "model.lora.rank=4")
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run,) = (tmp_path / "train" / "runs").iterdir()
     ckpt = Path(json.loads((run / "metrics.json").read_text())["checkpoint"])

@@ -24,7 +24,6 @@ from cmde.metrics import depth_errors
 from cmde.prepare import write_sidecars
 
 CPU = {"accelerator": "cpu"}
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -237,18 +236,7 @@ def with_sidecars(fx) -> dict[str, Path]:
 
 
 def _train(tmp: Path, *overrides: str) -> dict:
-    proc = commands.run(
-        [
-            str(ROOT / "train.py"),
-            "experiment=smoke",
-            f"paths.log_dir={tmp}",
-            "trainer.enable_progress_bar=false",
-            "trainer.max_epochs=1",
-            *overrides,
-        ],
-        cwd=tmp,
-        timeout=600,
-    )
+    proc = commands.smoke_training(tmp, "trainer.max_epochs=1", *overrides, timeout=600)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     (metrics,) = tmp.glob("train/runs/*/metrics.json")
     return json.loads(metrics.read_text())

@@ -17,23 +17,9 @@ from cmde import files
 from cmde.errors import UserError
 from cmde.report import collect, report, tables
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def multirun(tmp: Path, *overrides: str) -> tuple[Path, subprocess.CompletedProcess]:
-    proc = commands.run(
-        [
-            str(ROOT / "train.py"),
-            "-m",
-            "experiment=smoke",
-            f"paths.log_dir={tmp}",
-            "trainer.enable_progress_bar=false",
-            "trainer.max_epochs=1",
-            *overrides,
-        ],
-        cwd=tmp,
-        timeout=900,
-    )
+    proc = commands.smoke_training(tmp, "trainer.max_epochs=1", *overrides, multirun=True)
     (sweep,) = (tmp / "train" / "multiruns").iterdir()
     return sweep, proc
 

@@ -14,7 +14,6 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-ROOT = Path(__file__).resolve().parents[1]
 SCALARS = {
     "train/loss",
     "train/silog",
@@ -33,15 +32,7 @@ SCALARS = {
 
 
 def run_train(tmp: Path, *overrides: str, multirun: bool = False) -> subprocess.CompletedProcess:
-    cmd = [
-        str(ROOT / "train.py"),
-        *(["-m"] if multirun else []),
-        "experiment=smoke",
-        f"paths.log_dir={tmp}",
-        "trainer.enable_progress_bar=false",
-        *overrides,
-    ]
-    proc = commands.run(cmd, cwd=tmp, timeout=600)
+    proc = commands.smoke_training(tmp, *overrides, multirun=multirun, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc
 

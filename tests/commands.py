@@ -13,8 +13,10 @@ status of ``SystemExit``).
 
 What a forked child cannot share falls back to a real subprocess: ``-c`` snippets, and any
 environment that differs from the server's in a variable read at import time
-(:data:`IMPORT_TIME_ENV`). The real interpreter start is still tested: the shared training
-fixtures (``conftest.py``), the DDP and kill tests and the wheel test run real processes.
+(:data:`IMPORT_TIME_ENV`); so does every command off Linux (forking a process that has loaded
+system frameworks is unsafe on macOS) or with ``CMDE_TEST_FORK=0`` (to rule the server out).
+The real interpreter start is still tested: the shared training fixtures (``conftest.py``), the
+DDP and kill tests and the wheel test run real processes.
 """
 
 from __future__ import annotations
@@ -93,9 +95,10 @@ def run(
     by a forked child of the command server where it can be (module docstring)."""
     global _server
     env = dict(os.environ if env is None else env)
-    if _server is None:
+    forks = sys.platform == "linux" and os.environ.get("CMDE_TEST_FORK", "1") != "0"
+    if forks and _server is None:
         _server = Server()
-    if not _server.serves(args, env):
+    if not forks or not _server.serves(args, env):
         return subprocess.run(
             [sys.executable, *args], capture_output=True, text=True, timeout=timeout, cwd=cwd, env=env
         )

@@ -22,17 +22,24 @@ DDP and kill tests and the wheel test run real processes.
 from __future__ import annotations
 
 import atexit
+import gc
+import importlib
 import json
 import os
+import random
 import runpy
 import select
 import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+import traceback
 from importlib import metadata
 from pathlib import Path
+
+import numpy as np
 
 TRAIN = str(Path(__file__).resolve().parents[1] / "train.py")  # the card's entry
 SMOKE = ["experiment=smoke", "trainer.enable_progress_bar=false"]
@@ -64,10 +71,11 @@ class Server:
             if done is None:  # ran past the timeout: killed, as subprocess.run kills it
                 os.kill(pid, signal.SIGKILL)
                 self.reply(None)
+            argv = [sys.executable, *args]
             stdout, stderr = out.read_text(errors="replace"), err.read_text(errors="replace")
-        if done is None:
-            raise subprocess.TimeoutExpired([sys.executable, *args], timeout, stdout, stderr)
-        return subprocess.CompletedProcess([sys.executable, *args], done["status"], stdout, stderr)
+            if done is None:
+                raise subprocess.TimeoutExpired(argv, timeout, stdout, stderr)
+            return subprocess.CompletedProcess(argv, done["status"], stdout, stderr)
 
     def reply(self, timeout: float | None) -> dict | None:
         """The server's next JSON line; None if none came within ``timeout`` seconds."""
@@ -118,13 +126,14 @@ def entry_modules() -> list[str]:
 
 def execute(request: dict) -> None:
     """In the forked child: become the command of ``request`` and run it to its exit."""
-    import random
-
-    import numpy as np
-
-    for fd, path, mode in ((0, os.devnull, os.O_RDONLY), (1, request["stdout"], 0), (2, request["stderr"], 0)):
-        flags = mode or os.O_WRONLY | os.O_CREAT | os.O_TRUNC
-        os.dup2(os.open(path, flags), fd)
+    for fd, path, flags in (
+        (0, os.devnull, os.O_RDONLY),
+        (1, request["stdout"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC),
+        (2, request["stderr"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC),
+    ):
+        opened = os.open(path, flags)
+        os.dup2(opened, fd)
+        os.close(opened)
     os.chdir(request["cwd"])
     os.environ.clear()
     os.environ.update(request["env"])
@@ -144,16 +153,13 @@ def execute(request: dict) -> None:
         runpy.run_path(args[0], run_name="__main__")
 
 
-def exit_as_python(run) -> None:
-    """Run ``run()`` and end the process as the interpreter ends a program: the status of its
+def exit_as_python(main) -> None:
+    """Run ``main()`` and end the process as the interpreter ends a program: the status of its
     ``SystemExit`` (a message printed, status 1), or the traceback and status 1; then its other
     threads joined, ``atexit`` run and the streams flushed. The teardown of every module that
     follows in a real interpreter is skipped (half a second with torch loaded)."""
-    import threading
-    import traceback
-
     try:
-        run()
+        main()
         status = 0
     except SystemExit as stop:
         status = stop.code
@@ -175,9 +181,6 @@ def exit_as_python(run) -> None:
 def serve() -> None:
     """The server's loop: one JSON request per line on stdin, the child's pid and then its
     status as JSON lines on stdout."""
-    import gc
-    import importlib
-
     for name in entry_modules():
         importlib.import_module(name)
     gc.freeze()  # the imports stay out of every child's collections: its pages stay shared

@@ -50,11 +50,12 @@ def test_two_process_ddp_test_metrics_equal_one_process_on_an_uneven_split(smoke
     two = evaluate(tmp_path, smoke_checkpoints[True], "trainer.devices=2", "trainer.strategy=ddp")
     numbers = [k for k, v in one.items() if isinstance(v, float) and k not in VIDEO_COLUMNS]
     assert {"are", "true/are", "kp_mae", "ch/aurg_abs_rel", "ch/ece", "ensemble/ece"} <= set(numbers)
-    worst = max(abs(one[k] - two[k]) / max(abs(one[k]), 1.0) for k in numbers)
+    relative = {k: abs(one[k] - two[k]) / max(abs(one[k]), 1.0) for k in numbers}
+    worst = max(relative.values())
     print(f"2-process DDP vs 1 process: max relative |Δ| over {len(numbers)} metrics = {worst:.3g}")  # with -s
     # Lightning gives each of the 2 processes half the CPU threads, so float32 convolutions round
     # differently (kp_mae ~50 mm moved by 4e-6 mm, 8e-8 relative); a dropped or repeated frame of 5 moves far more
-    assert worst <= 1e-6, {k: (one[k], two[k]) for k in numbers if one[k] != pytest.approx(two[k], rel=1e-6, abs=1e-6)}
+    assert worst <= 1e-6, {k: (one[k], two[k]) for k, r in relative.items() if r > 1e-6}
     # the video metrics run whole sequences on rank 0 alone: nothing is split, but the same rounding
     # compounds over the frames of a sequence (~3e-6 relative)
     video = [k for k in VIDEO_COLUMNS if k in one]

@@ -65,7 +65,12 @@ def test_mask_round_trip(tmp_path: Path) -> None:
     back = files.read_mask(tmp_path / "m.png")
     assert back.dtype == np.uint8
     np.testing.assert_array_equal(back, mask)
-    with pytest.raises(DataError, match="uint8 H x W"):
+    wide = mask.astype(np.uint16) * 300  # bits above 255 (fluid, bit 8) need 16 bits
+    files.write_mask(tmp_path / "w.png", wide)
+    back = files.read_mask(tmp_path / "w.png")
+    assert back.dtype == np.uint16
+    np.testing.assert_array_equal(back, wide)
+    with pytest.raises(DataError, match="uint8 or uint16 H x W"):
         files.write_mask(tmp_path / "m2.png", mask.astype(bool))
     with pytest.raises(DataError, match="suffix"):
         files.write_mask(tmp_path / "m.jpg", mask)

@@ -280,7 +280,7 @@ def test_artifacts_are_drawn_at_their_probabilities(probabilities) -> None:
             for name, on in flags.items():
                 counts[name] += on
     for name in ARTIFACTS:
-        p = renderer.probabilities[name]
+        p = renderer.probabilities.get(name, 0.0)
         freq = counts[name] / n
         tol = 4.0 * np.sqrt(p * (1.0 - p) / n)
         assert abs(freq - p) <= tol, f"{name}: drawn in {freq:.3f} of {n} frames, p = {p} (± {tol:.3f})"
@@ -298,6 +298,7 @@ def test_written_flags_match_written_masks(bench) -> None:
             flags, params = entry["flags"], entry["params"]
             assert set(flags) == set(ARTIFACTS)
             masks = [files.read_mask(seq_dir / "masks" / side / f"{name}.png") for side in ("left", "right")]
+            assert all(m.dtype == np.uint16 for m in masks)  # fluid (bit 8) can occur: 16-bit masks
             where = f"{seq_dir.name}/{name}"
             for artifact, on in flags.items():
                 seen[artifact][on] += 1
@@ -358,6 +359,45 @@ def test_artifact_effect_lies_inside_its_mask(artifact: str) -> None:
     ratio = (inside_sum / inside_n) / max(outside_sum / outside_n, 1e-9)
     assert fraction >= 0.85, f"{artifact}: only {fraction:.1%} of the image change lies inside its mask"
     assert ratio >= 5.0, f"{artifact}: mean change inside / outside the mask = {ratio:.1f}"
+
+
+def test_the_default_benchmark_renders_as_before_the_scene_keys_existed() -> None:
+    """The scene and artifact keys added since generator version 2 (focal, palettes, textures,
+    tool counts and sizes, blur length, highlight width, fluid) draw nothing new at their
+    defaults: frames are byte-identical to the generator's before them (hashes recorded from it)."""
+    import hashlib
+
+    everything = {name: 1.0 for name in ARTIFACTS if name != "fluid"}
+    found = []
+    for index, frame, probabilities in ((0, 0, None), (1, 3, everything), (2, 5, None)):
+        f = Renderer(sample_sequence(0, index, 96, 80), probabilities).render(frame)
+        digest = hashlib.sha256()
+        for array in (f.left, f.right, f.depth, f.mask.astype(np.uint8), f.mask_right.astype(np.uint8)):
+            digest.update(np.ascontiguousarray(array).tobytes())
+        found.append(digest.hexdigest()[:16])
+    assert found == ["dd53f881080c050e", "cc890ab87492a884", "205e5cbed980e315"]
+
+
+def test_a_fluid_film_lies_on_the_tissue_in_both_views_hides_its_texture_and_glints() -> None:
+    seq = sample_sequence(0, 0, 160, 128)
+    renderer = Renderer(seq)
+    frame = renderer.render(0, only("fluid"))
+    clean = renderer.render(0, OFF)
+    np.testing.assert_array_equal(frame.depth, clean.depth)  # a thin film: the true depth stays the tissue's
+    left, right = bit(frame.mask, "fluid"), bit(frame.mask_right, "fluid")
+    assert 0.005 < left.mean() < 0.5 and right.any()
+    u_right, rows, valid = correspondence(frame, seq.camera)
+    cols = np.clip(np.rint(u_right).astype(int), 0, 159)
+    inner = cv2.erode(left.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    seen = right[rows.astype(int), cols][inner & valid]
+    assert seen.mean() > 0.95  # the right view sees the same pool on the same surface
+    # the film hides the tissue's texture (the median local contrast; its sparse glints aside)
+    grey = [cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32) for img in (clean.left, frame.left)]
+    contrast = [np.median(np.abs(cv2.Laplacian(g, cv2.CV_32F))[inner]) for g in grey]
+    assert contrast[1] < 0.3 * contrast[0]
+    assert frame.left[inner].mean(axis=0)[0] > 2 * frame.left[inner].mean(axis=0)[1]  # and it is red
+    glints = (frame.left.max(-1) == 255) & inner  # a wet film glints even where highlights are off
+    assert glints.any() and not bit(frame.mask, "specular").any()  # (they are marked as fluid, not specular)
 
 
 # --------------------------------------------------------------------------- smoke as a medium

@@ -3,6 +3,7 @@ defaults:
   - paths: default
   - hydra: default
   - data: synthetic
+  - benchmark: null        # benchmark=wild: another synthetic benchmark (conf/benchmark/)
   - ensemble: sgbm          # only names data=synthetic's sidecar folder (a hash of the ensemble config)
   - label_confidence: default
   - _self_

@@ -4,6 +4,7 @@ defaults:
   - paths: default
   - hydra: default
   - data: synthetic
+  - benchmark: null        # benchmark=wild: another synthetic benchmark (conf/benchmark/)
   - ensemble: sgbm          # data=synthetic: the ensemble whose sidecars are judged (built if missing)
   - label_confidence: default
   - _self_

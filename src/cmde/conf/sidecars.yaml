@@ -3,6 +3,7 @@ defaults:
   - paths: default
   - hydra: default
   - data: synthetic
+  - benchmark: null        # benchmark=wild: another synthetic benchmark (conf/benchmark/)
   - ensemble: sgbm
   - _self_
 

@@ -4,6 +4,7 @@ defaults:
   - paths: default
   - hydra: default
   - data: synthetic         # its preparer renders the benchmark; no ensemble here, so no sidecars
+  - benchmark: null        # benchmark=wild: another synthetic benchmark (conf/benchmark/)
   - trainer: default
   - logger: tensorboard
   - callbacks: stereo

@@ -48,7 +48,7 @@ IMAGE_FIELDS = (
     "eval_depth",
     "regions",
 )  # all [C, H, W]
-REGIONS = ("specular", "smoke", "motion_blur", "defocus", "smudge", "exposure", "noise", "instrument")
+REGIONS = ("specular", "smoke", "motion_blur", "defocus", "smudge", "exposure", "noise", "instrument", "fluid")
 REGION_BITS = {name: 1 << i for i, name in enumerate(REGIONS)}  # the synthetic benchmark's mask bits
 
 

@@ -7,13 +7,15 @@
     ROOT/SEQ/left/NNNNNN.png             rectified left RGB (right/ the same names)
     ROOT/SEQ/depth/NNNNNN.{png,tiff}     label depth (uint16 mm × depth_scale, or float32 mm), optional
     ROOT/SEQ/gt_depth/NNNNNN.tiff        evaluation reference depth (float32 mm), optional
-    ROOT/SEQ/masks/left/NNNNNN.png       8-bit artifact mask (bits: cmde.data.sample.REGION_BITS), optional
-    ROOT/SEQ/artifacts.json              {"mask_bits": {name: bit}, ...}: must equal REGION_BITS if masks exist
+    ROOT/SEQ/masks/left/NNNNNN.png       8- or 16-bit artifact mask (bits: cmde.data.sample.REGION_BITS), optional
+    ROOT/SEQ/artifacts.json              {"mask_bits": {name: bit}, ...}: each must be REGION_BITS' if masks exist
     ROOT/SEQ/keypoints.json              {"names": [...], "frames": {"NNNNNN": {"left": [[u, v] | null, ...],
                                           "right": [...], "xyz_mm": [...] (optional)}}}
 
 A keypoint counts where both its left and right projections are given; its depth comes from
-triangulating them with the calibration.
+triangulating them with the calibration. ``depth_folder`` names the folder of the label depth
+files (the synthetic benchmark's are its true depth, ``gt_depth``: ``label=depth`` then trains on
+the truth).
 """
 
 from __future__ import annotations
@@ -33,9 +35,10 @@ from cmde.geometry import Camera, triangulate
 class StereoKP(DepthReader):
     dataset = "stereokp"
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args, depth_folder: str = "depth", **kwargs):
         self._cameras: dict[str, Camera] = {}
         self._keypoints: dict[str, dict] = {}
+        self.depth_folder = depth_folder
         super().__init__(*args, **kwargs)
 
     def index(self) -> list[FrameRef]:
@@ -50,7 +53,7 @@ class StereoKP(DepthReader):
                         frame=left.stem,
                         left=left,
                         right=find(folder / "right", left.stem, IMAGE_SUFFIXES),
-                        depth=find(folder / "depth", left.stem, DEPTH_SUFFIXES),
+                        depth=find(folder / self.depth_folder, left.stem, DEPTH_SUFFIXES),
                         eval_depth=find(folder / "gt_depth", left.stem, DEPTH_SUFFIXES),
                         regions=find(masks, left.stem, (".png",)) if masks else None,
                     )
@@ -59,12 +62,13 @@ class StereoKP(DepthReader):
 
     @staticmethod
     def region_masks(folder: Path) -> Path | None:
-        """The sequence's mask folder, if it has one whose bits mean what the contract says."""
+        """The sequence's mask folder, if it has one whose bits mean what the contract says (a
+        mask may name fewer regions than the contract, e.g. 8-bit masks without fluid)."""
         if not (folder / "masks" / "left").is_dir():
             return None
         path = folder / "artifacts.json"
         bits = files.read_json(path).get("mask_bits") if path.is_file() else None
-        if bits != REGION_BITS:
+        if not (isinstance(bits, dict) and bits and all(REGION_BITS.get(k) == v for k, v in bits.items())):
             raise DataError(
                 f"'{path}': mask_bits {bits}, expected {REGION_BITS} for the masks in '{folder / 'masks' / 'left'}'"
             )

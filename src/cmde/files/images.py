@@ -96,20 +96,23 @@ def write_image(path: PathLike, rgb: ArrayLike) -> Path:
     return imwrite(path, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), "image")
 
 
-def read_mask(path: PathLike) -> NDArray[np.uint8]:
-    """Read an 8-bit single-channel mask as ``uint8 H x W``."""
+MASK_DTYPES = (np.uint8, np.uint16)  # bit masks: 8 or 16 bits
+
+
+def read_mask(path: PathLike) -> NDArray[np.uint8] | NDArray[np.uint16]:
+    """Read an 8- or 16-bit single-channel mask as ``uint8`` / ``uint16 H x W``."""
     mask = imread(path, cv2.IMREAD_UNCHANGED, "mask")
-    if mask.dtype != np.uint8 or mask.ndim != 2:
-        raise DataError(f"mask '{path}': expected an 8-bit single-channel image, got {mask.dtype} {mask.shape}")
+    if mask.dtype not in MASK_DTYPES or mask.ndim != 2:
+        raise DataError(f"mask '{path}': expected an 8- or 16-bit single-channel image, got {mask.dtype} {mask.shape}")
     return mask
 
 
 def write_mask(path: PathLike, mask: ArrayLike) -> Path:
-    """Write a ``uint8 H x W`` mask as an 8-bit single-channel PNG, atomically."""
+    """Write a ``uint8`` or ``uint16 H x W`` mask as a single-channel PNG of that depth, atomically."""
     require_suffix(path, "mask", (".png",))
     mask = np.asarray(mask)
-    if mask.dtype != np.uint8 or mask.ndim != 2:
-        raise DataError(f"mask '{path}': expected uint8 H x W, got {mask.dtype} {mask.shape}")
+    if mask.dtype not in MASK_DTYPES or mask.ndim != 2:
+        raise DataError(f"mask '{path}': expected uint8 or uint16 H x W, got {mask.dtype} {mask.shape}")
     return imwrite(path, mask, "mask")
 
 

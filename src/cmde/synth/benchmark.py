@@ -24,18 +24,25 @@ import numpy as np
 
 from cmde import files
 from cmde.errors import ConfigError, DataError
-from cmde.schema import Count, Ordered, PositiveInt, Probability, Range, check_fields
+from cmde.schema import Count, Ordered, PositiveFloat, PositiveInt, Probability, Range, check_fields
 from cmde.synth.render import ARTIFACT_BITS, DEFAULT_PROBABILITIES, Renderer
-from cmde.synth.scene import sample_sequence
+from cmde.synth.scene import SceneStyle, Sequence, sample_sequence
 
 GENERATOR_VERSION = 2  # 2: smoke is a scattering volume (cmde.synth.smoke); 1: one haze plane
 PARTIAL = ".partial-"  # a render in progress: hidden .<out>.partial-<id> next to ``out``, renamed when done
 log = logging.getLogger(__name__)
 
 
+Colour = tuple[Probability, Probability, Probability]  # linear RGB
+Lengths = Annotated[tuple[float, float], Ordered(Range(0, lo_open=True))]
+
+
 @dataclass
 class SynthConfig:
-    """Everything that determines the benchmark's files (the cache key)."""
+    """Everything that determines the benchmark's files (the cache key). The scene keys
+    (``focal`` … ``texture_contrast``) are :class:`~cmde.synth.scene.SceneStyle`'s;
+    ``motion_blur_px`` is the range of the motion-blur kernel's length at 320 px width and
+    ``specular_exponent`` wet tissue's Blinn-Phong exponent (lower: broader highlights)."""
 
     sequences: PositiveInt = 8
     frames: PositiveInt = 50
@@ -44,17 +51,64 @@ class SynthConfig:
     seed: int = 0
     supersample: PositiveInt = 2
     depth_range: Annotated[tuple[float, float], Ordered(Range(5, lo_open=True))] = (30.0, 150.0)  # mm
+    min_instruments: Count = 1
     max_instruments: Count = 2
     artifacts: dict[str, Probability] = field(default_factory=lambda: dict(DEFAULT_PROBABILITIES))
     val_sequences: Count = 1
     test_sequences: Count = 5
     smoke_layers: PositiveInt = 8
+    focal: PositiveFloat = 0.8
+    focal_spread: Annotated[float, Range(0, 1, hi_open=True)] = 0.05
+    instrument_radius: Lengths = (2.5, 4.0)
+    tissue_colours: list[Colour] = field(default_factory=lambda: [tuple(c) for c in SceneStyle.tissue_colours])
+    texture_scale: PositiveFloat = 1.0
+    texture_contrast: Annotated[float, Range(0, 1)] = 0.22
+    motion_blur_px: Lengths = (4.0, 10.0)
+    specular_exponent: Annotated[float, Range(1)] = 8000.0
 
     def __post_init__(self):
         self.depth_range = tuple(float(d) for d in self.depth_range)
+        self.instrument_radius = tuple(float(r) for r in self.instrument_radius)
+        self.motion_blur_px = tuple(float(r) for r in self.motion_blur_px)
+        self.tissue_colours = [tuple(float(c) for c in colour) for colour in self.tissue_colours]
         self.artifacts = {str(k): float(v) for k, v in dict(self.artifacts).items()}
         check_fields(self)
+        if not self.tissue_colours:
+            raise ConfigError("SynthConfig: tissue_colours=[]: expected at least one colour")
         Renderer.check_probabilities(self.artifacts)
+
+    def style(self) -> SceneStyle:
+        """The scene keys as the scene sampler takes them."""
+        return SceneStyle(
+            focal=self.focal,
+            focal_spread=self.focal_spread,
+            min_instruments=self.min_instruments,
+            max_instruments=self.max_instruments,
+            instrument_radius=self.instrument_radius,
+            tissue_colours=tuple(self.tissue_colours),
+            texture_scale=self.texture_scale,
+            texture_contrast=self.texture_contrast,
+        )
+
+    def sequence(self, index: int) -> Sequence:
+        """The scene and motion of sequence ``index``."""
+        return sample_sequence(self.seed, index, self.width, self.height, self.depth_range, self.style())
+
+    def renderer(self, index: int) -> Renderer:
+        """The renderer of sequence ``index``."""
+        return Renderer(
+            self.sequence(index),
+            self.artifacts,
+            self.supersample,
+            smoke_layers=self.smoke_layers,
+            motion_blur_px=self.motion_blur_px,
+            specular_exponent=self.specular_exponent,
+        )
+
+    @property
+    def wide_masks(self) -> bool:
+        """Whether the masks need 16 bits (fluid, bit 8, can occur); else they are 8-bit."""
+        return self.artifacts.get("fluid", 0.0) > 0.0
 
     @classmethod
     def from_dict(cls, values: dict) -> SynthConfig:
@@ -102,8 +156,7 @@ def tissue_motions(root: str | Path, sequence: str) -> np.ndarray:
             f"this code knows the motion of version {GENERATOR_VERSION}"
         )
     cfg = SynthConfig.from_dict(recorded["config"])
-    index = int(sequence.removeprefix("seq_"))
-    seq = sample_sequence(cfg.seed, index, cfg.width, cfg.height, cfg.depth_range, cfg.max_instruments)
+    seq = cfg.sequence(int(sequence.removeprefix("seq_")))
     shifts = np.stack([seq.state(t).shift for t in range(cfg.frames)])
     motions = np.tile(np.eye(4), (cfg.frames - 1, 1, 1))
     motions[:, :3, 3] = shifts[1:] - shifts[:-1]
@@ -123,9 +176,8 @@ def _render_chunk(args: tuple) -> list[dict]:
     cv2.setNumThreads(1)
     key = (json.dumps(asdict(cfg), sort_keys=True), index)
     if key not in _RENDERERS:
-        seq = sample_sequence(cfg.seed, index, cfg.width, cfg.height, cfg.depth_range, cfg.max_instruments)
         _RENDERERS.clear()
-        _RENDERERS[key] = Renderer(seq, cfg.artifacts, cfg.supersample, smoke_layers=cfg.smoke_layers)
+        _RENDERERS[key] = cfg.renderer(index)
     renderer = _RENDERERS[key]
     seq_dir = Path(seq_dir)
     out = []
@@ -135,8 +187,9 @@ def _render_chunk(args: tuple) -> list[dict]:
         files.write_image(seq_dir / "left" / f"{name}.png", f.left)
         files.write_image(seq_dir / "right" / f"{name}.png", f.right)
         files.write_depth(seq_dir / "gt_depth" / f"{name}.tiff", f.depth)
-        files.write_mask(seq_dir / "masks" / "left" / f"{name}.png", f.mask)
-        files.write_mask(seq_dir / "masks" / "right" / f"{name}.png", f.mask_right)
+        dtype = np.uint16 if cfg.wide_masks else np.uint8
+        files.write_mask(seq_dir / "masks" / "left" / f"{name}.png", f.mask.astype(dtype))
+        files.write_mask(seq_dir / "masks" / "right" / f"{name}.png", f.mask_right.astype(dtype))
         out.append(
             {
                 "frame": name,
@@ -151,7 +204,7 @@ def _render_chunk(args: tuple) -> list[dict]:
 
 
 def _write_sequence_files(cfg: SynthConfig, seq_dir: Path, index: int, frames: list[dict]) -> None:
-    seq = sample_sequence(cfg.seed, index, cfg.width, cfg.height, cfg.depth_range, cfg.max_instruments)
+    seq = cfg.sequence(index)
     cam = seq.camera
     files.write_camera(
         seq_dir / "calibration.yaml",
@@ -173,7 +226,7 @@ def _write_sequence_files(cfg: SynthConfig, seq_dir: Path, index: int, frames: l
         seq_dir / "artifacts.json",
         {
             "probabilities": cfg.artifacts,
-            "mask_bits": ARTIFACT_BITS,
+            "mask_bits": ARTIFACT_BITS if cfg.wide_masks else {k: v for k, v in ARTIFACT_BITS.items() if v < 256},
             "frames": {f["frame"]: {"flags": f["flags"], "params": f["params"]} for f in frames},
         },
     )
@@ -224,6 +277,19 @@ def generate(out: str | Path, cfg: SynthConfig, workers: int = 1) -> Path:
     return out
 
 
+def _with_defaults(recorded: dict) -> dict:
+    """A recorded ``benchmark.json`` with the config keys it predates at their defaults: a key
+    added without a version change renders what the generator rendered before it existed."""
+    config = recorded.get("config")
+    if recorded.get("generator_version") != GENERATOR_VERSION or not isinstance(config, dict):
+        return recorded
+    names = {f.name for f in fields(SynthConfig)}
+    if not set(config) <= names:
+        return recorded
+    filled = asdict(SynthConfig()) | config
+    return files.json_round_trip(recorded | {"config": filled})
+
+
 def ensure_benchmark(
     root: str | Path, cfg: SynthConfig, workers: int = 1, rebuild: bool = False, overwrite_key: str = "overwrite"
 ) -> bool:
@@ -236,7 +302,7 @@ def ensure_benchmark(
     root = Path(root)
     wanted = files.json_round_trip({"generator_version": GENERATOR_VERSION, "config": asdict(cfg)})
     recorded = files.read_json(root / "benchmark.json") if (root / "benchmark.json").is_file() else None
-    if recorded == wanted:
+    if recorded is not None and _with_defaults(recorded) == wanted:
         return False
     if root.exists():
         if recorded is None:

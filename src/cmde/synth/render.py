@@ -14,9 +14,11 @@ between the endoscope and the tissue that drifts over the frames, :mod:`cmde.syn
 ``motion_blur`` (the same camera-motion kernel in both views),
 ``defocus`` (depth-dependent blur away from the focus distance), ``smudge`` (a veiling blur on
 one lens), ``exposure`` (over- or under-exposure; the mask holds the clipped pixels) and
-``noise`` (independent shot + read noise per view). Bit 7 marks instrument pixels. The
-exposure mask holds the saturated pixels (255) and, when under-exposed, the crushed ones
-(brightest channel below 8 of 255).
+``noise`` (independent shot + read noise per view) and ``fluid`` (pools of blood or irrigation
+fluid on the tissue, :class:`Film`: a dark, nearly textureless, rippled wet film whose glints
+differ between the views). Bit 7 marks instrument pixels, bit 8 fluid (so masks with fluid need
+16 bits). The exposure mask holds the saturated pixels (255) and, when under-exposed, the
+crushed ones (brightest channel below 8 of 255).
 """
 
 from __future__ import annotations
@@ -30,8 +32,9 @@ from cmde.errors import ConfigError
 from cmde.synth import smoke
 from cmde.synth.scene import Instrument, Sequence, noise_tile, sample_tile, smoothstep
 
-ARTIFACTS = ("specular", "smoke", "motion_blur", "defocus", "smudge", "exposure", "noise")
-ARTIFACT_BITS = {name: 1 << i for i, name in enumerate(ARTIFACTS)} | {"instrument": 1 << 7}
+MASK_LAYERS = ("specular", "smoke", "motion_blur", "defocus", "smudge", "exposure", "noise", "instrument", "fluid")
+ARTIFACT_BITS = {name: 1 << i for i, name in enumerate(MASK_LAYERS)}
+ARTIFACTS = tuple(name for name in MASK_LAYERS if name != "instrument")  # drawn per frame, in this order
 DEFAULT_PROBABILITIES = {
     "specular": 0.5,
     "smoke": 0.25,
@@ -40,10 +43,50 @@ DEFAULT_PROBABILITIES = {
     "smudge": 0.15,
     "exposure": 0.15,
     "noise": 0.5,
+    "fluid": 0.0,
 }
 FALLOFF_REF_MM = 50.0
 CRUSHED_LEVEL = 8  # (of 255) an under-exposed pixel darker than this has lost its texture
 SPECULAR_MASK_LEVEL = 0.1  # linear radiance a highlight must add to count as one (1.0 = full scale)
+FLUID_COLOUR = np.array([0.30, 0.03, 0.03], np.float32)  # linear albedo of a thin blood film
+FLUID_MASK_LEVEL = 0.5  # film coverage of a pixel that counts as fluid
+FLUID_EXPONENT = 1500.0  # Blinn-Phong exponent of the film's glints
+
+
+@dataclass
+class Film:
+    """Pools of fluid on the tissue: soft blobs at world (x, y) positions (mm) on the surface, with
+    ragged rims and surface ripples, so both views see one film on one surface.
+    :meth:`coverage` is the film's opacity at tissue points, :meth:`ripple` its surface slope."""
+
+    centres: np.ndarray  # [n, 2] mm, tissue coordinates
+    radii: np.ndarray  # [n] mm
+    rim: np.ndarray  # noise tile that makes the rims ragged
+    waves: np.ndarray  # 2-channel tile: the ripples' slope
+
+    @classmethod
+    def sample(cls, rng: np.random.Generator, half_view: tuple[float, float]) -> Film:
+        """1–3 pools centred inside the middle 70 % of the view (``half_view``: half its width and
+        height on the tissue, mm), 6–16 mm in radius."""
+        n = int(rng.integers(1, 4))
+        waves = noise_tile(rng, 2, 10.0)
+        reach = 0.7 * np.asarray(half_view)
+        return cls(
+            centres=rng.uniform(-reach, reach, size=(n, 2)),
+            radii=rng.uniform(6.0, 16.0, size=n),
+            rim=noise_tile(rng, 1, 4.0),
+            waves=waves,
+        )
+
+    def coverage(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        ragged = 1.0 + 0.25 * sample_tile(self.rim, x, y, 80.0, 0.0)[..., 0]
+        distance = np.full(x.shape, np.inf, np.float32)
+        for (cx, cy), r in zip(self.centres, self.radii, strict=True):
+            distance = np.minimum(distance, np.sqrt((x - cx) ** 2 + (y - cy) ** 2) / (r * ragged))
+        return (1.0 - smoothstep(0.85, 1.0, distance)).astype(np.float32)
+
+    def ripple(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return 0.12 * sample_tile(self.waves, x, y, 12.0, 0.0)
 
 
 @dataclass
@@ -54,7 +97,7 @@ class Frame:
     right: np.ndarray
     depth: np.ndarray  # float32 [H, W] true z in mm (left view)
     depth_right: np.ndarray
-    mask: np.ndarray  # uint8 [H, W] artifact bits (left view)
+    mask: np.ndarray  # uint16 [H, W] artifact bits (left view)
     mask_right: np.ndarray
     flags: dict[str, bool]
     keypoints_xyz: np.ndarray  # float64 [N, 3], left camera frame, mm
@@ -71,6 +114,7 @@ class _Hit:
     normal: np.ndarray  # [h, w, 3] geometric, facing the camera
     shiny_normal: np.ndarray  # with wet micro-bumps on tissue
     instrument: np.ndarray  # bool [h, w]
+    film: np.ndarray  # [h, w] fluid film coverage of the hit (0 on instruments)
     tissue_albedo: np.ndarray
     tissue_normal: np.ndarray
     tissue_z: np.ndarray
@@ -90,6 +134,8 @@ class Renderer:
         supersample: int = 2,
         instruments: bool = True,
         smoke_layers: int = 8,
+        motion_blur_px: tuple[float, float] = (4.0, 10.0),
+        specular_exponent: float = 8000.0,
     ):
         self.seq = seq
         self.cam = seq.camera
@@ -102,6 +148,12 @@ class Renderer:
         rng = np.random.default_rng([seq.seed, seq.index, 1])
         self._metal_tile = noise_tile(rng, 1, 24.0)
         self.plume = smoke.Plume.sample(np.random.default_rng([seq.seed, seq.index, 2]), smoke_layers)
+        zero = np.zeros(1, np.float32)
+        depth = float(seq.tissue.sample(seq.tissue.height, zero, zero)[0])  # the tissue at the optical axis
+        half_view = (self.cam.cx / self.cam.fx * depth, self.cam.cy / self.cam.fy * depth)
+        self.film = Film.sample(np.random.default_rng([seq.seed, seq.index, 3]), half_view)
+        self.motion_blur_px = motion_blur_px  # kernel length range at 320 px width
+        self.specular_exponent = specular_exponent  # wet tissue's Blinn-Phong exponent (lower: broader)
         self.scale = self.cam.width / 320.0  # artifact sizes are given at 320 px width
 
     @staticmethod
@@ -138,7 +190,7 @@ class Renderer:
                 z[sel] = np.where(closer, z_i, z[sel])
         return z, on_instrument
 
-    def _hit(self, camera_x: float, dx: np.ndarray, dy: np.ndarray, state) -> _Hit:
+    def _hit(self, camera_x: float, dx: np.ndarray, dy: np.ndarray, state, fluid: bool = False) -> _Hit:
         tissue = self.seq.tissue
         shift = state.shift
         z_t = tissue.intersect(camera_x, dx, dy, shift)
@@ -146,6 +198,17 @@ class Renderer:
         t_albedo = tissue.albedo(tx, ty, z_t / self.cam.fx)
         t_normal = tissue.normal(tx, ty)
         t_shiny = tissue.bump_normal(t_normal, tx, ty, strength=0.3)
+        film = np.zeros(z_t.shape, np.float32)
+        if fluid:  # the film hides the tissue's texture and bumps; its own ripples catch the light
+            film = self.film.coverage(tx, ty)
+            a = film[..., None]
+            blood = FLUID_COLOUR * (0.9 + 0.2 * t_albedo[..., :1])
+            t_albedo = (1.0 - a) * t_albedo + a * blood
+            wet = t_normal.copy()
+            wet[..., :2] += self.film.ripple(tx, ty)
+            wet /= np.linalg.norm(wet, axis=-1, keepdims=True)
+            t_shiny = (1.0 - a) * t_shiny + a * wet
+            t_shiny /= np.linalg.norm(t_shiny, axis=-1, keepdims=True)
         z, albedo, normal, shiny = z_t, t_albedo, t_normal, t_shiny
         on_instrument = np.zeros(z.shape, bool)
         if self.instruments:
@@ -170,13 +233,15 @@ class Renderer:
             normal=normal,
             shiny_normal=shiny,
             instrument=on_instrument,
+            film=np.where(on_instrument, 0.0, film).astype(np.float32),
             tissue_albedo=t_albedo,
             tissue_normal=t_normal,
             tissue_z=z_t,
         )
 
-    def _shade(self, camera_x: float, dx, dy, z, albedo, normal, shiny, instrument, specular: bool = True):
-        """Diffuse and specular radiance [h, w, 3] (specular None when not asked for)."""
+    def _shade(self, camera_x: float, dx, dy, z, albedo, normal, shiny, instrument, film=0.0, specular: bool = True):
+        """Diffuse and specular radiance [h, w, 3] (specular None when not asked for); ``film`` is
+        the fluid film's coverage, whose highlights are broader than wet tissue's."""
         lx, ly, lz = self.light[0] - (camera_x + dx * z), self.light[1] - dy * z, self.light[2] - z
         r2 = lx * lx + ly * ly + lz * lz
         inv_r = 1.0 / np.sqrt(r2)
@@ -192,7 +257,9 @@ class Renderer:
         inv_h = 1.0 / np.sqrt(hx * hx + hy * hy + hz * hz)
         cos_h = np.clip((shiny[..., 0] * hx + shiny[..., 1] * hy + shiny[..., 2] * hz) * inv_h, 1e-6, 1.0)
         # a thin wet film on tissue is nearly a mirror; brushed metal spreads its highlight more
-        gain, exponent = np.where(instrument, 3.0, 8.0), np.where(instrument, 300.0, 8000.0)
+        gain = np.where(instrument, 3.0, 8.0)
+        tissue = self.specular_exponent
+        exponent = np.where(instrument, 300.0, tissue - (tissue - FLUID_EXPONENT) * np.asarray(film, np.float32))
         spec = (gain * np.exp(exponent * np.log(cos_h)))[..., None] * falloff
         return diffuse, np.repeat(spec, 3, axis=-1).astype(np.float32)
 
@@ -202,11 +269,11 @@ class Renderer:
             return image
         return cv2.resize(image, (self.cam.width, self.cam.height), interpolation=cv2.INTER_AREA)
 
-    def _view(self, camera_x: float, state, exposure_reference: bool) -> dict:
+    def _view(self, camera_x: float, state, exposure_reference: bool, fluid: bool = False) -> dict:
         dx, dy = self._rays[self.supersample]
-        hit = self._hit(camera_x, dx, dy, state)
+        hit = self._hit(camera_x, dx, dy, state, fluid)
         diffuse, specular = self._shade(
-            camera_x, dx, dy, hit.z, hit.albedo, hit.normal, hit.shiny_normal, hit.instrument
+            camera_x, dx, dy, hit.z, hit.albedo, hit.normal, hit.shiny_normal, hit.instrument, hit.film
         )
         depth, instrument = self._depth(camera_x, *self._rays[1], state)
         view = {
@@ -214,6 +281,7 @@ class Renderer:
             "specular": self._down(specular),
             "depth": depth,
             "instrument": instrument,
+            "film": self._down(hit.film),
         }
         if exposure_reference:  # the tissue alone, so that instruments never change the exposure
             view["tissue_diffuse"] = self._shade(
@@ -225,6 +293,7 @@ class Renderer:
                 hit.tissue_normal,
                 hit.tissue_normal,
                 hit.instrument,
+                hit.film,
                 specular=False,
             )[0]
         return view
@@ -261,24 +330,29 @@ class Renderer:
         flags = drawn | dict(flags or {})
         state = self.seq.state(frame)
         b = self.cam.baseline_mm
-        views = [self._view(0.0, state, True), self._view(b, state, False)]
+        views = [self._view(0.0, state, True, flags["fluid"]), self._view(b, state, False, flags["fluid"])]
         left_tissue = views[0]["tissue_diffuse"]
         gain = 0.22 / max(float(np.median(left_tissue)), 1e-6)  # auto-exposure, tissue only
-        masks = [np.where(v["instrument"], ARTIFACT_BITS["instrument"], 0).astype(np.uint8) for v in views]
+        masks = [np.where(v["instrument"], ARTIFACT_BITS["instrument"], 0).astype(np.uint16) for v in views]
         params: dict = {"gain": gain}
         linear = []
         for i, view in enumerate(views):
             img = view["diffuse"] * gain
-            if flags["specular"]:
-                spec = view["specular"] * gain
+            if flags["specular"] or flags["fluid"]:  # a wet film always glints (its mask is fluid's)
+                spec = view["specular"] * gain * (1.0 if flags["specular"] else view["film"][..., None])
                 img = img + spec
-                masks[i] |= np.where(spec[..., 0] > SPECULAR_MASK_LEVEL, ARTIFACT_BITS["specular"], 0).astype(np.uint8)
+                if flags["specular"]:
+                    highlight = spec[..., 0] > SPECULAR_MASK_LEVEL
+                    masks[i] |= np.where(highlight, ARTIFACT_BITS["specular"], 0).astype(np.uint16)
+            if flags["fluid"]:
+                fluid = (view["film"] > FLUID_MASK_LEVEL) & ~view["instrument"]
+                masks[i] |= np.where(fluid, ARTIFACT_BITS["fluid"], 0).astype(np.uint16)
             linear.append(img)
         if flags["smoke"]:
             for i, (transmittance, airlight) in enumerate(self.smoke_medium(frame, views)):
                 linear[i] = smoke.composite(linear[i], transmittance, airlight, gain, self.scale)
                 masks[i] |= np.where(1.0 - transmittance > smoke.MASK_OPACITY, ARTIFACT_BITS["smoke"], 0).astype(
-                    np.uint8
+                    np.uint16
                 )
         if flags["exposure"]:
             rng = self._rng(frame, "exposure")
@@ -296,10 +370,10 @@ class Renderer:
                 # blend weight (coc/R)² gives the blend the second moment of a coc-radius disk
                 w = (np.clip(coc / radius_max, 0.0, 1.0) ** 2)[..., None]
                 linear[i] = (1 - w) * linear[i] + w * blurred[i]
-                masks[i] |= np.where(coc > 1.0, ARTIFACT_BITS["defocus"], 0).astype(np.uint8)
+                masks[i] |= np.where(coc > 1.0, ARTIFACT_BITS["defocus"], 0).astype(np.uint16)
         if flags["motion_blur"]:
             rng = self._rng(frame, "motion_blur")
-            length = rng.uniform(4.0, 10.0) * self.scale
+            length = rng.uniform(*self.motion_blur_px) * self.scale
             angle = rng.uniform(0, np.pi)
             size = int(np.ceil(length)) | 1
             kernel = np.zeros((size, size), np.float32)
@@ -321,7 +395,7 @@ class Renderer:
             alpha = (rng.uniform(0.5, 0.8) * (1.0 - smoothstep(0.6, 1.0, dist))).astype(np.float32)
             veil = cv2.GaussianBlur(linear[i], (0, 0), 4.0 * self.scale) * 0.7 + 0.3 * float(linear[i].mean()) * 1.5
             linear[i] = (1 - alpha[..., None]) * linear[i] + alpha[..., None] * veil
-            masks[i] |= np.where(alpha > 0.05, ARTIFACT_BITS["smudge"], 0).astype(np.uint8)
+            masks[i] |= np.where(alpha > 0.05, ARTIFACT_BITS["smudge"], 0).astype(np.uint16)
             params["smudge_view"] = "left" if i == 0 else "right"
         out = [np.clip(img, 0.0, None) ** (1 / 2.2) for img in linear]
         if flags["noise"]:
@@ -336,7 +410,7 @@ class Renderer:
             for i in range(2):
                 brightest = images[i].max(axis=-1)
                 clipped = (brightest == 255) | (brightest < CRUSHED_LEVEL)
-                masks[i] |= np.where(clipped, ARTIFACT_BITS["exposure"], 0).astype(np.uint8)
+                masks[i] |= np.where(clipped, ARTIFACT_BITS["exposure"], 0).astype(np.uint16)
         kp = self._keypoints(state)
         return Frame(
             left=images[0],

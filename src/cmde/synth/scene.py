@@ -11,6 +11,8 @@ endoscope light sits between the two lenses, at (baseline / 2, 0, 0).
   front of the tissue, with a keypoint at the tip and one on the shaft.
 * :class:`Sequence` -- one sampled scene plus its motion over the frames (camera drift over
   the tissue, breathing, instrument motion), deterministic in (seed, sequence index).
+* :class:`SceneStyle` -- what a domain's scenes look like (focal length, tool count and size,
+  tissue palette, texture): the benchmark's defaults, or another domain such as the prior's.
 """
 
 from __future__ import annotations
@@ -85,6 +87,8 @@ class Tissue:
     bump_period: float
     base_colour: np.ndarray  # (3,)
     fat_colour: np.ndarray  # (3,)
+    contrast: float = 0.22  # relative amplitude of the albedo detail
+    vessel_period: float = 40.0  # mm
 
     def sample(self, field: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Bilinear look-up of a grid field (height, gradient) at world (x, y)."""
@@ -141,7 +145,7 @@ class Tissue:
         for k, (tile, period, angle) in enumerate(self.tiles[1:]):
             fade = smoothstep(1.5, 3.0, (period / DETAIL_CYCLES) / footprint)[..., None]
             detail += (0.8**k) * fade * sample_tile(tile, x, y, period, angle)
-        contrast = 0.22 * (1.0 - 0.85 * low_texture)
+        contrast = self.contrast * (1.0 - 0.85 * low_texture)
         tint = np.stack(
             [
                 detail[..., 0] + 0.15 * detail[..., 1],
@@ -151,7 +155,7 @@ class Tissue:
             axis=-1,
         )
         colour = colour * (1.0 + contrast * tint)
-        v = sample_tile(self.vessel_tile, x, y, 40.0, 0.3)
+        v = sample_tile(self.vessel_tile, x, y, self.vessel_period, 0.3)
         vessels = np.maximum(np.exp(-((v[..., 0] / 0.1) ** 2)), 0.7 * np.exp(-((v[..., 1] / 0.07) ** 2)))
         colour = colour * (1.0 - vessels[..., None] * np.array([0.35, 0.65, 0.6], np.float32))
         return np.clip(colour, 0.0, 1.0).astype(np.float32)
@@ -296,8 +300,30 @@ class Sequence:
         return FrameState(shift=shift, instruments=instruments)
 
 
-def sample_camera(rng: np.random.Generator, width: int, height: int) -> Endoscope:
-    f = 0.8 * width * rng.uniform(0.95, 1.05)
+@dataclass(frozen=True)
+class SceneStyle:
+    """What the scenes of one synthetic domain look like; the defaults are the benchmark's
+    (the keys of the same names in ``conf/benchmark/``). Every choice is drawn per sequence.
+
+    ``focal``: fx as a fraction of the image width, spread uniformly by ± ``focal_spread``
+    (relative); ``min_instruments``–``max_instruments`` tools of radius ``instrument_radius`` (mm);
+    the tissue's base colour one of ``tissue_colours`` (linear RGB; no draw when there is one);
+    ``texture_scale`` multiplies the periods of the albedo detail and the vessels,
+    ``texture_contrast`` is the detail's relative amplitude.
+    """
+
+    focal: float = 0.8
+    focal_spread: float = 0.05
+    min_instruments: int = 1
+    max_instruments: int = 2
+    instrument_radius: tuple[float, float] = (2.5, 4.0)
+    tissue_colours: tuple[tuple[float, float, float], ...] = ((0.80, 0.30, 0.26),)
+    texture_scale: float = 1.0
+    texture_contrast: float = 0.22
+
+
+def sample_camera(rng: np.random.Generator, width: int, height: int, style: SceneStyle = SceneStyle()) -> Endoscope:
+    f = style.focal * width * rng.uniform(1.0 - style.focal_spread, 1.0 + style.focal_spread)
     return Endoscope(
         width=width,
         height=height,
@@ -309,7 +335,9 @@ def sample_camera(rng: np.random.Generator, width: int, height: int) -> Endoscop
     )
 
 
-def sample_tissue(rng: np.random.Generator, depth_range: tuple[float, float]) -> Tissue:
+def sample_tissue(
+    rng: np.random.Generator, depth_range: tuple[float, float], style: SceneStyle = SceneStyle()
+) -> Tissue:
     """A tilted, bumpy surface inside ``depth_range`` whose slope keeps ray casting unique."""
     step = 0.5
     half_x, half_y = 150.0, 130.0
@@ -330,12 +358,16 @@ def sample_tissue(rng: np.random.Generator, depth_range: tuple[float, float]) ->
     gy, gx = np.gradient(h, step)
     tiles = [(noise_tile(rng, 3, 6.0), 200.0, rng.uniform(0, np.pi))]
     for period in (96.0, 48.0, 24.0, 12.0):
-        tiles.append((noise_tile(rng, 3, DETAIL_CYCLES), period, rng.uniform(0, np.pi)))
+        tiles.append((noise_tile(rng, 3, DETAIL_CYCLES), period * style.texture_scale, rng.uniform(0, np.pi)))
     bump = noise_tile(rng, 1, 6.0)[..., 0]
     bump_grad = (
         np.stack([np.roll(bump, -1, 1) - np.roll(bump, 1, 1), np.roll(bump, -1, 0) - np.roll(bump, 1, 0)], axis=-1)
         * 0.5
     )
+    vessel_tile = noise_tile(rng, 2, 5.0)
+    brightness = rng.uniform(0.85, 1.1)
+    colours = style.tissue_colours
+    colour = colours[int(rng.integers(len(colours)))] if len(colours) > 1 else colours[0]
     return Tissue(
         height=h.astype(np.float32),
         grad_x=gx.astype(np.float32),
@@ -343,15 +375,23 @@ def sample_tissue(rng: np.random.Generator, depth_range: tuple[float, float]) ->
         origin=(float(xs[0]), float(ys[0])),
         step=step,
         tiles=tiles,
-        vessel_tile=noise_tile(rng, 2, 5.0),
+        vessel_tile=vessel_tile,
         bump_tile=bump_grad.astype(np.float32),
         bump_period=60.0,
-        base_colour=np.array([0.80, 0.30, 0.26], np.float32) * rng.uniform(0.85, 1.1),
+        base_colour=np.array(colour, np.float32) * brightness,
         fat_colour=np.array([0.92, 0.72, 0.50], np.float32),
+        contrast=style.texture_contrast,
+        vessel_period=40.0 * style.texture_scale,
     )
 
 
-def sample_tool(rng: np.random.Generator, camera: Endoscope, tissue_depth: float, min_depth: float) -> dict:
+def sample_tool(
+    rng: np.random.Generator,
+    camera: Endoscope,
+    tissue_depth: float,
+    min_depth: float,
+    radius: tuple[float, float] = SceneStyle.instrument_radius,
+) -> dict:
     """An instrument entering from an image border and ending in front of the tissue."""
     side = rng.integers(4)
     along = rng.uniform(0.25, 0.75)
@@ -370,7 +410,7 @@ def sample_tool(rng: np.random.Generator, camera: Endoscope, tissue_depth: float
     return {
         "entry": entry,
         "tip": tip,
-        "radius": float(rng.uniform(2.5, 4.0)),
+        "radius": float(rng.uniform(*radius)),
         "motion": rng.uniform(-3.0, 3.0, size=3) * np.array([1.0, 1.0, 0.5]),
         "period": float(rng.uniform(20, 60)),
         "phase": float(rng.uniform(0, 2 * np.pi)),
@@ -383,15 +423,16 @@ def sample_sequence(
     width: int,
     height: int,
     depth_range: tuple[float, float] = (30.0, 150.0),
-    max_instruments: int = 2,
+    style: SceneStyle = SceneStyle(),
 ) -> Sequence:
     rng = np.random.default_rng([seed, index, 0])
-    camera = sample_camera(rng, width, height)
-    tissue = sample_tissue(rng, depth_range)
+    camera = sample_camera(rng, width, height, style)
+    tissue = sample_tissue(rng, depth_range, style)
     tissue_depth = float(tissue.sample(tissue.height, np.zeros(1, np.float32), np.zeros(1, np.float32))[0])
+    lo, hi = min(style.min_instruments, style.max_instruments), style.max_instruments
     tools = [
-        sample_tool(rng, camera, tissue_depth, depth_range[0])
-        for _ in range(int(rng.integers(min(1, max_instruments), max_instruments + 1)))
+        sample_tool(rng, camera, tissue_depth, depth_range[0], style.instrument_radius)
+        for _ in range(int(rng.integers(lo, hi + 1)))
     ]
     return Sequence(
         camera=camera,

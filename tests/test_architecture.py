@@ -41,7 +41,7 @@ LAYERS = [
     ("losses, metrics", ["cmde.losses", "cmde.metrics"]),
     ("LightningModules", ["cmde.module", "cmde.calibrate"]),
     ("builder", ["cmde.prepare"]),
-    ("Python API", ["cmde.api", "cmde.sequences"]),
+    ("Python API", ["cmde.api", "cmde.sequences", "cmde.prior", "cmde.regime"]),
     (
         "entry points",
         [

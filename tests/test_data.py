@@ -208,6 +208,49 @@ def test_labels_from_depth_files_without_sidecars(with_depth) -> None:
         assert s["meta"] == {"dataset": "stereokp", "sequence": "seq_000", "frame": "000001"}
 
 
+def test_label_mask_ensemble_trains_on_exactly_the_ensembles_pixels(bench, sidecars) -> None:
+    """``label=depth label_mask=ensemble`` on the synthetic benchmark: its true depth (gt_depth),
+    on the pixels the ensemble labels and no others (the regime study's ceiling, arm D)."""
+    ensemble = ensemble_reader(bench, sidecars)
+    truth = {"label": "depth", "depth_folder": "gt_depth"}
+    masked = ensemble_reader(bench, sidecars, label_mask="ensemble", **truth)
+    everywhere = ensemble_reader(bench, sidecars, **truth)
+    counts = {"ensemble": 0, "masked": 0, "everywhere": 0}
+    for i in range(len(ensemble)):
+        e, m, a = ensemble[i], masked[i], everywhere[i]
+        ref = ensemble.frames[i]
+        gt = files.read_depth(bench / ref.sequence / "gt_depth" / f"{ref.frame}.tiff")
+        assert torch.equal(m["valid"], e["valid"])  # exactly the ensemble's pixels
+        np.testing.assert_array_equal(m["depth"][0].numpy(), np.where(e["valid"][0].numpy(), gt, 0.0))
+        np.testing.assert_array_equal(a["depth"][0].numpy(), np.where(a["valid"][0].numpy(), gt, 0.0))
+        torch.testing.assert_close(m["confidence"], e["confidence"])
+        counts["ensemble"] += int(e["valid"].sum())
+        counts["masked"] += int(m["valid"].sum())
+        counts["everywhere"] += int(a["valid"].sum())
+    assert counts["masked"] == counts["ensemble"] < counts["everywhere"]
+    no_sidecars = StereoKP(bench, split="all", label_mask="ensemble", max_depth=MAX_DEPTH, **truth)
+    with pytest.raises(DataError, match="label_mask=ensemble"):
+        no_sidecars[0]
+
+
+def test_evaluation_splits_read_the_evaluation_labels(bench, sidecars) -> None:
+    from functools import partial
+
+    from cmde.data.datamodule import DepthDataModule
+
+    reader = partial(StereoKP, name="synthetic", label="depth", label_mask="ensemble", depth_folder="gt_depth")
+    dm = DepthDataModule(reader, str(bench), str(sidecars), (MIN_DEPTH, MAX_DEPTH), eval_label="ensemble")
+    dm.splits = {"train": "all", "val": "all", "test": "all"}
+    train, val = dm.dataset("train"), dm.dataset("val")
+    assert (train.label, train.label_mask, train.references) == ("depth", "ensemble", False)
+    assert (val.label, val.label_mask, val.references) == ("ensemble", "all", True)
+    truth = dm.evaluation_reader("all")[0]
+    assert "eval_depth" in truth and truth["depth"].equal(ensemble_reader(bench, sidecars)[0]["depth"])
+    dm.train_references = True
+    dm.datasets.clear()
+    assert dm.dataset("train").references and "eval_depth" in dm.dataset("train")[0]
+
+
 def test_label_ensemble_without_sidecars_is_a_data_error(bench, with_depth) -> None:
     with pytest.raises(DataError, match="sidecar"):
         StereoKP(bench, split="all", label="ensemble")[0]

@@ -130,7 +130,7 @@ def test_lora_smoke_run_loads_predicts_and_exports(tmp_path):
     assert saved["hyper_parameters"]["finetune"] == "lora" and saved["hyper_parameters"]["lora"]["rank"] == 4
     assert any(".lora_A.default." in k for k in saved["state_dict"])
 
-    from cmde.export import export_safetensors
+    from cmde.api import save
     from cmde.losses import ConfidenceAwareLoss
     from cmde.module import DepthModule
 
@@ -145,7 +145,7 @@ def test_lora_smoke_run_loads_predicts_and_exports(tmp_path):
     torch.testing.assert_close(merged["confidence"], unmerged["confidence"], rtol=1e-5, atol=1e-5)
 
     out = tmp_path / "lora.safetensors"  # (the export command itself: tests/test_export.py, tests/test_api.py)
-    export_safetensors(model, out)
+    save(model, out)
     rgb = (np.random.default_rng(0).random((98, 126, 3)) * 255).astype(np.uint8)
     for a, b in zip(model.predict(rgb), cmde.load(out).predict(rgb), strict=True):
         np.testing.assert_array_equal(a, b)

@@ -1,5 +1,6 @@
-"""Losses: hand-computed values, CAL with all-ones confidence equals the plain loss, and a
-zero-confidence pixel contributes zero gradient."""
+"""Losses: hand-computed values, CAL with all-ones confidence equals the plain loss, a
+zero-confidence pixel contributes zero gradient, every term is linear in the weights' level (the
+paper's 1/N Σ P_c·l), and the controls' weights (shuffled, oracle)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,16 @@ import math
 import pytest
 import torch
 
-from cmde.losses import ConfidenceAwareLoss, confidence_bce, edge_aware_smoothness, gradient_matching_loss, silog_loss
+from cmde.errors import ConfigError
+from cmde.losses import (
+    ConfidenceAwareLoss,
+    confidence_bce,
+    edge_aware_smoothness,
+    gradient_matching_loss,
+    oracle_weights,
+    shuffled_weights,
+    silog_loss,
+)
 
 
 def _batch(seed: int = 0, h: int = 16, w: int = 20) -> tuple[torch.Tensor, dict]:
@@ -35,17 +45,18 @@ def test_silog_hand_computed():
     assert silog_loss(pred, target, torch.ones_like(pred, dtype=torch.bool)).item() == pytest.approx(expected, rel=1e-5)
 
 
-def test_silog_weighted_moments():
-    pred = torch.tensor([[[[2.0, 3.0, 8.0]]]])
-    target = torch.tensor([[[[1.0, 3.0, 4.0]]]])
-    w = torch.tensor([[[[0.5, 1.0, 0.25]]]])
-    g = torch.tensor([math.log(2), 0.0, math.log(2)])
-    ww = w.flatten()
-    mean = (ww * g).sum() / ww.sum()
-    var = (ww * (g - mean) ** 2).sum() / ww.sum()
-    expected = 10 * torch.sqrt(var + 0.15 * mean**2)
-    got = silog_loss(pred, target, torch.ones_like(pred, dtype=torch.bool), w)
-    assert got.item() == pytest.approx(expected.item(), rel=1e-5)
+def test_silog_weighted_as_the_paper_writes_it():
+    """D = 1/N Σ w g² − λ (1/N Σ w g)² over the N valid pixels: linear in the weights' level."""
+    pred = torch.tensor([[[[2.0, 3.0, 8.0, 5.0]]]])
+    target = torch.tensor([[[[1.0, 3.0, 4.0, 1.0]]]])
+    mask = torch.tensor([[[[True, True, True, False]]]])
+    w = torch.tensor([[[[0.5, 1.0, 0.25, 1.0]]]])
+    g = [math.log(2), 0.0, math.log(2)]
+    ww = [0.5, 1.0, 0.25]
+    mean_square = sum(a * x * x for a, x in zip(ww, g, strict=True)) / 3
+    mean = sum(a * x for a, x in zip(ww, g, strict=True)) / 3
+    expected = 10 * math.sqrt(mean_square - 0.85 * mean**2)
+    assert silog_loss(pred, target, mask, w).item() == pytest.approx(expected, rel=1e-5)
 
 
 def test_gradient_matching_hand_computed():
@@ -168,3 +179,79 @@ def test_loss_runs_in_float32_under_autocast():
             {"depth": pred.to(torch.bfloat16), "confidence_logits": torch.zeros_like(pred)}, batch
         )
     assert out["loss"].dtype == torch.float32
+
+
+@pytest.mark.parametrize("term", ["gradient", "smoothness"])
+def test_gradient_terms_scale_with_the_weights_level_not_its_square(term):
+    """Halving every weight halves the term (1/N Σ w·l): a gradient weighs the smaller of its two
+    pixels' weights, not their product (which made CAL weigh these terms by P_c²)."""
+    pred, batch = _batch(5)
+    weights = {"silog": 0.0, "gradient": 0.0, "smoothness": 0.0, "bce": 0.0} | {term: 1.0}
+    full = dict(batch, confidence=torch.ones_like(batch["confidence"]))
+    half = dict(batch, confidence=torch.full_like(batch["confidence"], 0.5))
+    loss = ConfidenceAwareLoss(cal=True, **weights)
+    assert loss({"depth": pred}, half)["loss"].item() == pytest.approx(0.5 * loss({"depth": pred}, full)["loss"].item())
+
+
+def test_gradient_pair_weight_is_the_smaller_weight():
+    # a 1×3 image: the label is inverse depth [1, 2, 4] (m⁻¹), the prediction constant (s = t = 0)
+    target = 1000.0 / torch.tensor([[[[1.0, 2.0, 4.0]]]])
+    pred = 1000.0 / torch.tensor([[[[1.0, 1.0, 1.0]]]])
+    mask = torch.ones_like(pred, dtype=torch.bool)
+    w = torch.tensor([[[[1.0, 0.5, 0.25]]]])
+    # scale 1: |−2 + 1|·min(1, ½) + |−4 + 2|·min(½, ¼); scale 2 keeps columns 0, 2: |−4 + 1|·min(1, ¼)
+    expected = (1 * 0.5 + 2 * 0.25 + 3 * 0.25) / 3
+    got = gradient_matching_loss(pred, target, mask, w)
+    # the weights also weight the alignment; a constant prediction stays unaligned (s = t = 0)
+    assert got.item() == pytest.approx(expected, rel=1e-5)
+
+
+def test_shuffled_weights_keep_each_images_histogram_and_the_frames_order():
+    pred, batch = _batch(6)
+    keys = ["synthetic/seq_000/000000", "synthetic/seq_001/000004"]
+    shuffled = shuffled_weights(batch["confidence"], batch["valid"], keys)
+    for i in range(2):
+        valid = batch["valid"][i]
+        before, after = batch["confidence"][i][valid], shuffled[i][valid]
+        assert torch.equal(torch.sort(before).values, torch.sort(after).values)  # the same values
+        assert not torch.equal(before, after)  # at other pixels
+        assert torch.equal(shuffled[i][~valid], batch["confidence"][i][~valid])
+    assert torch.equal(shuffled, shuffled_weights(batch["confidence"], batch["valid"], keys))  # every epoch alike
+    other = shuffled_weights(batch["confidence"], batch["valid"], keys[::-1])
+    assert not torch.equal(other[0][batch["valid"][0]], shuffled[0][batch["valid"][0]])
+
+
+def test_the_shuffled_loss_uses_the_permuted_values():
+    pred, batch = _batch(7)
+    batch["meta"] = {"dataset": ["synthetic"] * 2, "sequence": ["seq_000", "seq_001"], "frame": ["000000", "000001"]}
+    loss = ConfidenceAwareLoss(cal=True, cal_weights="shuffled")
+    keys = ["synthetic/seq_000/000000", "synthetic/seq_001/000001"]
+    by_hand = shuffled_weights(batch["confidence"], batch["valid"], keys)
+    assert torch.equal(loss.pixel_weights(batch), by_hand)
+    assert loss({"depth": pred}, batch)["loss"].item() == pytest.approx(
+        ConfidenceAwareLoss(cal=True)({"depth": pred}, dict(batch, confidence=by_hand))["loss"].item()
+    )
+
+
+def test_oracle_weights_equal_the_hand_computed_mask():
+    label = torch.tensor([[[[50.0, 52.4, 52.6, 40.0, 70.0, 0.0]]]])
+    truth = torch.tensor([[[[50.0, 50.0, 50.0, 42.0, 0.0, 60.0]]]])
+    valid = torch.tensor([[[[True, True, True, True, True, False]]]])
+    # |Δ|/truth: 0, 4.8 %, 5.2 %, 4.8 %; no truth; invalid label
+    expected = torch.tensor([[[[1.0, 1.0, 0.0, 1.0, 0.0, 0.0]]]])
+    assert torch.equal(oracle_weights(label, truth, valid), expected)
+    loss = ConfidenceAwareLoss(cal=True, cal_weights="oracle")
+    batch = {"depth": label, "eval_depth": truth, "valid": valid, "confidence": torch.rand_like(label)}
+    assert loss.needs_truth and torch.equal(loss.pixel_weights(batch), expected)
+    with pytest.raises(ConfigError, match="cal_weights=oracle"):
+        loss.pixel_weights({k: v for k, v in batch.items() if k != "eval_depth"})
+    assert not ConfidenceAwareLoss(cal=False, cal_weights="oracle").needs_truth
+
+
+def test_the_confidence_weighted_criterion_ignores_the_runs_own_weights():
+    pred, batch = _batch(8)
+    batch["eval_depth"] = batch["depth"] * 1.01
+    criterion = ConfidenceAwareLoss(cal=True)({"depth": pred}, batch)
+    terms = criterion["silog"] + criterion["gradient"] + criterion["smoothness"]
+    for loss in (ConfidenceAwareLoss(cal=False), ConfidenceAwareLoss(cal=True, cal_weights="oracle")):
+        assert loss.confidence_weighted({"depth": pred}, batch).item() == pytest.approx(terms.item(), rel=1e-6)

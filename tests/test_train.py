@@ -68,8 +68,11 @@ def test_smoke_run_writes_metrics_and_tensorboard(tmp_path):
     assert 0 < metrics["val"]["val/delta1"] <= 1
     assert "test/true/are" in metrics["test"]
     # the test sequences in order: temporal consistency against the generator's motion
-    assert {"test/tae", "test/flicker", "test/ch/temporal_change"} <= set(metrics["test"])
+    assert {"test/tae", "test/flicker", "test/ch/temporal_change", "test/video/true/are"} <= set(metrics["test"])
     assert metrics["test"]["test/tae"] > 0
+    # the share of the training frames' wrong labels each tested model learnt
+    assert 0 <= metrics["test"]["test/memorisation"] <= 1 and "test_last/memorisation" in metrics["test_last"]
+    assert 0 <= metrics["test"]["test/aligned/kp_mae"] < float("inf")
     # the last weights are tested too (depth metrics only), beside the best checkpoint
     assert {"test_last/are", "test_last/true/are", "test_last/true/clean/are", "test_last/kp_mae"} <= set(
         metrics["test_last"]
@@ -115,3 +118,16 @@ def test_depth_only_epochs_pick_the_same_checkpoint_with_the_same_final_metrics(
     for split in ("val", "test", "test_last"):
         assert depth[split] == every[split], split  # bit-identical, every key
     assert events(Path(every["checkpoint"]).parents[1], "val/ch/aurg_abs_rel") == 3  # 2 epochs + the final
+
+
+def test_zero_epochs_evaluate_the_starting_weights(tmp_path):
+    """``trainer.max_epochs=0`` (the regime study's arm A): no fit, no checkpoint; the test and
+    last-weights loops see the same weights and say the same (the video pass's ARE has its own
+    name and does not replace the test loop's)."""
+    run_train(tmp_path, "trainer.max_epochs=0", "test_last=true")
+    (metrics_file,) = tmp_path.glob("train/runs/*/metrics.json")
+    metrics = json.loads(metrics_file.read_text())
+    assert metrics["steps"] == 0 and metrics["checkpoint"] == ""
+    for key in ("true/are", "true/delta1", "are", "kp_mae", "memorisation"):
+        assert metrics["test"][f"test/{key}"] == metrics["test_last"][f"test_last/{key}"], key
+    assert metrics["test"]["test/video/true/are"] != metrics["test"]["test/true/are"]

@@ -15,11 +15,13 @@ to multiples of 14: its own size for cmde models, 518 on the shorter side for of
 models (relative or metric), DAv1's rule — and the outputs resized back to the frame. Depth is in
 mm for a metric model and relative inverse depth (affine-invariant) for a relative one; the
 confidence is the head's calibrated P̂ (None without a head). ``cmde.predict``, ``cmde.evaluate``
-and ``cmde.export`` load their models with :func:`load`.
+and ``cmde.export`` load their models with :func:`load`; :func:`save` writes the one file
+:func:`load` reads back the same (``cmde.export format=safetensors``, the prior's cache).
 """
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import os
 from dataclasses import dataclass
@@ -30,10 +32,11 @@ import safetensors
 import torch
 import torch.nn.functional as F
 
+from cmde import files
 from cmde.data.sample import image_tensor
 from cmde.data.transforms import official_resize, resize_back
 from cmde.errors import DataError
-from cmde.files.checkpoint import read_checkpoint, unwrap_state_dict
+from cmde.files.checkpoint import read_checkpoint, unwrap_state_dict, write_safetensors
 from cmde.models import DepthAnything, load_depth_anything
 from cmde.models.checkpoints import METADATA_KEY, from_state_dict
 from cmde.models.finetune import merge_lora
@@ -117,10 +120,9 @@ def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Predict
     """The model at ``path`` ready to predict on ``device`` (module docstring).
 
     >>> import tempfile, numpy as np, cmde
-    >>> from cmde.export import export_safetensors
     >>> tiny = Predictor(DepthAnything("tiny", confidence_head=True).eval(), True, None, torch.device("cpu"), "tiny")
     >>> with tempfile.TemporaryDirectory() as folder:
-    ...     _ = export_safetensors(tiny, Path(folder) / "tiny.safetensors")
+    ...     _ = save(tiny, Path(folder) / "tiny.safetensors")
     ...     model = cmde.load(Path(folder) / "tiny.safetensors")
     ...     depth_mm, confidence = model.predict(np.zeros((100, 130, 3), np.uint8))
     >>> depth_mm.shape, confidence.shape, bool((depth_mm > 0).all() and (confidence < 1).all())
@@ -155,3 +157,45 @@ def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Predict
     net = load_depth_anything(path, confidence_head=None)
     size = meta["preprocessing"]["input_size"] if meta else OFFICIAL_SIZE  # a cmde export says its rule; hub: 518
     return Predictor(net.eval().to(device), net.output == "metric", size, device, str(path))
+
+
+def describe(model: Predictor) -> dict:
+    """What :func:`load` needs to rebuild ``model`` from its weights, as plain JSON values."""
+    net = model.net
+    head = net.confidence_head
+    return {
+        "format": 1,
+        "cmde_version": importlib.metadata.version("cmde"),
+        "source": model.source,
+        "model": {
+            "encoder": net.encoder_name,
+            "version": net.version,
+            "output": net.output,
+            "max_depth": net.max_depth if net.output == "metric" else None,
+            "position_rule": net.position_rule,
+        },
+        "confidence_head": head is not None,
+        "calibration": None if head is None else [float(v) for v in head.calibration],
+        "preprocessing": {
+            "input": "RGB in [0, 1], B×3×H×W",
+            "input_size": model.input_size,
+            "input_size_rule": "shorter side, DAv1's rule"
+            if model.input_size
+            else "the frame's own size rounded to multiples of 14",
+            "resize": "bicubic",
+            "mean": net.mean.flatten().tolist(),
+            "std": net.std.flatten().tolist(),
+        },
+        "units": "mm" if net.output == "metric" else "relative inverse depth",
+    }
+
+
+def save(model: Predictor, out: str | os.PathLike) -> dict:
+    """Write ``model`` to ``out`` (a ``.safetensors`` file: weights under cmde's keys, the
+    :func:`describe` JSON in its metadata) and that description to ``<out>.json`` for people to
+    read, atomically; returns the description."""
+    out = Path(out)
+    description = describe(model)
+    write_safetensors(out, model.net.state_dict(), {METADATA_KEY: json.dumps(description), "format": "pt"})
+    files.write_json(out.with_suffix(".json"), description)
+    return description

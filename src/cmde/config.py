@@ -236,8 +236,9 @@ def _job() -> str:
 
 
 def instantiate_trainer(cfg: DictConfig) -> tuple[Any, str | None]:
-    """The config's Lightning ``trainer`` with its ``callbacks`` group and ``logger`` (none if
-    null), and the checkpoint to resume from (:func:`resume_from`). Resuming, a TensorBoard
+    """The config's Lightning ``trainer`` with its ``callbacks`` group (a callback set to null is
+    off, e.g. ``callbacks.checkpoint=null``) and ``logger`` (none if null), and the checkpoint to
+    resume from (:func:`resume_from`). Resuming, a TensorBoard
     logger hides what the stopped run logged from the checkpoint's step on (``purge_step``), so
     the curves have each step once."""
     from hydra.utils import instantiate
@@ -247,7 +248,7 @@ def instantiate_trainer(cfg: DictConfig) -> tuple[Any, str | None]:
     ckpt, step = resume_from(cfg)
     if ckpt:  # Lightning cannot see that cmde's loaders continue mid-epoch (cmde.data.sampling)
         warnings.filterwarnings("ignore", message="You're resuming from a checkpoint that ended before the epoch")
-    callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values()]
+    callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c is not None]
     logger = False
     if cfg.get("logger"):
         extra = {}

@@ -26,9 +26,7 @@ image, so its own range says nothing). Writes are atomic. Running it::
 
 from __future__ import annotations
 
-import importlib.metadata
 import importlib.util
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, get_args
@@ -39,12 +37,10 @@ from omegaconf import DictConfig
 from torch import nn
 
 from cmde import files
-from cmde.api import Predictor, load
+from cmde.api import Predictor, load, save
 from cmde.config import Paths, hydra_main
 from cmde.errors import ConfigError, DataError
-from cmde.files.checkpoint import write_safetensors
 from cmde.models import DepthAnything
-from cmde.models.checkpoints import METADATA_KEY
 from cmde.schema import PositiveFloat, PositiveInt
 
 Format = Literal["onnx", "safetensors"]
@@ -124,46 +120,6 @@ def check_onnx(model: DepthAnything, path: Path, sizes: list[tuple[int, int]]) -
     return worst
 
 
-def export_description(model: Predictor) -> dict:
-    """What :func:`cmde.load` needs to rebuild ``model`` from its weights, as plain JSON values."""
-    net = model.net
-    head = net.confidence_head
-    return {
-        "format": 1,
-        "cmde_version": importlib.metadata.version("cmde"),
-        "source": model.source,
-        "model": {
-            "encoder": net.encoder_name,
-            "version": net.version,
-            "output": net.output,
-            "max_depth": net.max_depth if net.output == "metric" else None,
-            "position_rule": net.position_rule,
-        },
-        "confidence_head": head is not None,
-        "calibration": None if head is None else [float(v) for v in head.calibration],
-        "preprocessing": {
-            "input": "RGB in [0, 1], B×3×H×W",
-            "input_size": model.input_size,
-            "input_size_rule": "shorter side, DAv1's rule"
-            if model.input_size
-            else "the frame's own size rounded to multiples of 14",
-            "resize": "bicubic",
-            "mean": net.mean.flatten().tolist(),
-            "std": net.std.flatten().tolist(),
-        },
-        "units": "mm" if net.output == "metric" else "relative inverse depth",
-    }
-
-
-def export_safetensors(model: Predictor, out: Path) -> dict:
-    """Write ``model`` to ``out`` (weights + metadata) and its description to ``<out>.json``."""
-    description = export_description(model)
-    text = json.dumps(description)
-    write_safetensors(out, model.net.state_dict(), {METADATA_KEY: text, "format": "pt"})
-    files.write_json(out.with_suffix(".json"), description)
-    return description
-
-
 def check_reloaded(model: Predictor, out: Path, sizes: list[tuple[int, int]]) -> dict[str, float]:
     """Largest |reloaded − original| of each output over ``sizes``, as :func:`check_onnx` measures it."""
     reloaded, worst = load(out), {}
@@ -198,7 +154,7 @@ def main(cfg: DictConfig) -> None:
     out = Path(cfg.out) if cfg.out else Path(cfg.ckpt).with_suffix(f".{cfg.format}")
     units = "mm" if model.metric else "relative inverse depth"
     if cfg.format == "safetensors":
-        export_safetensors(model, out)
+        save(model, out)
         worst = check_reloaded(model, out, sizes)
         print(
             f"{out} (+ {out.with_suffix('.json').name}): {units}; cmde.load of the file vs the checkpoint at "

@@ -12,14 +12,19 @@ confidence with error; Poggi et al. 2020) is logged for the confidence head's P�
 best reference the sample has (``eval_depth``, else the label) as ``val/ch/*``, and for the
 ensemble's P_c as a confidence of the label itself against ``eval_depth`` as ``val/ensemble/*``.
 
+Every evaluation also logs ``val/weighted_loss``: the depth terms weighted by P_c on the labels
+(:meth:`~cmde.losses.ConfidenceAwareLoss.confidence_weighted`), the same criterion whatever the
+run trains with, so that a study's runs can pick their checkpoints alike (``docs/science.md``).
+
 **Which metrics when** (``fit_metrics``). The validation inside ``fit`` runs every epoch and
-picks the best checkpoint by ``val/are``; by default (``depth``) it computes the depth metrics
-only (ARE, δ1 against the labels, the true depth and per region; keypoints), and the confidence
-metrics — three quarters of the metrics' time (189 of 250 ms per validation batch on 2 cores),
-sorting every pixel — run where a result is reported: ``trainer.validate`` and ``trainer.test``
-(:mod:`cmde.train` validates the best checkpoint after fitting). ``all`` computes everything
-every epoch (their TensorBoard curves). The checkpoint chosen and the final metrics are the same
-either way. Inside
+picks the best checkpoint (by ``val/are``, the checkpoint callback's monitor); by default
+(``depth``) it computes the depth metrics only (ARE, δ1 against the labels, the true depth and
+per region; keypoints), and the confidence metrics — three quarters of the metrics' time (189 of
+250 ms per validation batch on 2 cores), sorting every pixel — run where a result is reported:
+``trainer.validate`` and ``trainer.test`` (:mod:`cmde.train` validates the best checkpoint after
+fitting). ``all`` computes everything every epoch (their TensorBoard curves); ``loss`` only the
+losses (the cheapest: a checkpoint monitor of ``val/weighted_loss`` or ``val/loss``). The
+checkpoint chosen and the final metrics are the same for ``depth`` and ``all``. Inside
 :meth:`last_weights_test`, a test call logs and returns ``test_last/*``, depth metrics only: the
 weights at the end of fitting, beside the best checkpoint's ``test/*`` (:mod:`cmde.train`).
 """
@@ -59,7 +64,7 @@ from cmde.models.finetune import Finetune, LoraSettings, apply_finetune
 from cmde.optim import one_cycle, optimizer_partial, optimizer_record
 from cmde.schema import Count, DepthRange, KwargsOf, PositiveFloat, Range, checked
 
-FitMetrics = Literal["depth", "all"]  # what the validation inside fit computes
+FitMetrics = Literal["depth", "all", "loss"]  # what the validation inside fit computes
 STAGES = ("val", "test", "test_last")
 
 
@@ -101,7 +106,9 @@ class StageMetrics(nn.Module):
     * ``regions`` — the same inside each artifact region and in clean pixels, where samples have
       ``eval_depth`` and ``regions`` (``<stage>/true/smoke/are``, ``<stage>/true/clean/delta1``);
       a region the split never shows is absent;
-    * ``keypoints`` — keypoint MAE and Acc@2mm (``<stage>/kp_mae``);
+    * ``keypoints`` — keypoint MAE and Acc@2mm of the metric output (``<stage>/kp_mae``), and
+      ``keypoints_aligned`` — the same after the image's alignment to its label, so that a global
+      scale error is not counted as an instrument's (``<stage>/aligned/kp_mae``);
     * ``head``, ``head_calibration``, ``head_raw`` — confidence quality of the confidence head
       against the best reference each sample has (its ``eval_depth``, else its label): the
       ranking of its logits (AUSE/AURG, Spearman; a post-hoc calibration cannot change it) and the
@@ -131,6 +138,7 @@ class StageMetrics(nn.Module):
         self.true = MetricCollection([DepthErrors(lo, hi, "none")], prefix=f"{stage}/true/")
         self.regions = MetricCollection([RegionDepthErrors(REGIONS, lo, hi, "none")], prefix=f"{stage}/true/")
         self.keypoints = MetricCollection([KeypointErrors()], prefix=f"{stage}/")
+        self.keypoints_aligned = MetricCollection([KeypointErrors()], prefix=f"{stage}/aligned/")
         self.head = confidence_ranking(lo, hi, "none", f"{stage}/ch/")
         self.head_calibration = confidence_calibration(lo, hi, "none", f"{stage}/ch/")
         self.head_raw = confidence_calibration(lo, hi, "none", f"{stage}/ch_raw/")
@@ -143,6 +151,7 @@ class StageMetrics(nn.Module):
             self.true,
             self.regions,
             self.keypoints,
+            self.keypoints_aligned,
             self.head,
             self.head_calibration,
             self.head_raw,
@@ -168,6 +177,7 @@ class StageMetrics(nn.Module):
                 self.regions.update(on(batch["eval_depth"]), batch["eval_depth"], batch["regions"])
         if "keypoints" in batch:
             self.keypoints.update(depth, batch["keypoints"])
+            self.keypoints_aligned.update(on(batch["depth"]), batch["keypoints"])
         if not confidence:
             return
         if "confidence" in out:
@@ -330,10 +340,16 @@ class DepthModule(L.LightningModule):
         finally:
             self.test_stage = "test"
 
+    def _fitting(self) -> bool:
+        return self.trainer.state.fn == TrainerFn.FITTING
+
     def confidence_metrics(self, stage: str) -> bool:
         """Whether the evaluation of ``stage`` running now also computes the confidence metrics."""
-        fitting = self.trainer.state.fn == TrainerFn.FITTING
-        return stage != "test_last" and (not fitting or self.hparams.fit_metrics == "all")
+        return stage != "test_last" and (not self._fitting() or self.hparams.fit_metrics == "all")
+
+    def depth_metrics(self) -> bool:
+        """Whether the evaluation running now computes metrics at all (not only its losses)."""
+        return not (self._fitting() and self.hparams.fit_metrics == "loss")
 
     def forward(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         if self.hparams.channels_last:
@@ -349,7 +365,7 @@ class DepthModule(L.LightningModule):
 
     def _eval_step(self, batch: dict, batch_idx: int, stage: str, dataloader_idx: int) -> None:
         out = self(batch["image"])
-        terms = self.loss(out, batch)
+        terms = self.loss(out, batch) | {"weighted_loss": self.loss.confidence_weighted(out, batch)}
         prefix = f"{stage}/{self.members[dataloader_idx]}" if self.members else stage
         self.log_dict(
             {f"{prefix}/{k}": v for k, v in terms.items()},
@@ -357,12 +373,14 @@ class DepthModule(L.LightningModule):
             sync_dist=True,
             add_dataloader_idx=False,
         )
+        if batch_idx == 0:
+            self._log_panels(batch, out, prefix)
+        if not self.depth_metrics():
+            return
         confidence = self.confidence_metrics(stage)
         self.metrics[stage].update(out, batch, confidence)
         if self.members:
             self.member_metrics[stage][self.members[dataloader_idx]].update(out, batch, confidence)
-        if batch_idx == 0:
-            self._log_panels(batch, out, prefix)
 
     def _log_epoch(self, stage: str) -> None:
         """Log the stage's scalars; keep its curves and bins (the test stage's, for curves.json)."""

@@ -18,7 +18,15 @@ report chooses its tables by what the jobs vary:
   most differences between cells, and pairing removes the part they share;
 * where runs report per-region metrics (the synthetic benchmark's artifact masks), each table
   but the per-dataset one gets a twin with the ARE against the true depth in clean pixels and
-  inside each artifact.
+  inside each artifact;
+* runs that are arms of the regime study (:mod:`cmde.regime`: told from their configuration, so
+  ``sweep=regime`` or runs made by hand) → the regime tables instead of the σ and ablation ones:
+  the regime gate per benchmark seed, printed first; one row per benchmark seed and arm (ARE
+  against the true depth and — the paper's protocol — against the labels, the instruments'
+  ARE, keypoint MAE raw and after the image's alignment, the memorisation rate); the share of
+  the label-noise gap each arm closes, G = (B − X)/(B − D) paired by seed with its bootstrap 95 %
+  interval, overall and per region, and G/G_E against the oracle; and each arm against the
+  baseline of the same seed (change per seed, whether the ranges are apart).
 
 A key's value is the job's override, else its resolved config (``metrics.json``), so a sweep that
 ties CAL to CH (``sweeps/datasets.yaml``) still shows both.
@@ -53,6 +61,7 @@ from cmde.config import ERROR_FILE, STOPPED_FILE, exit_with_error, user_message
 from cmde.data.sample import REGIONS
 from cmde.errors import DataError, UserError
 from cmde.metrics.regions import CLEAN
+from cmde.regime import ARMS, Gate, arm_of, gap_closed
 
 # (metric, heading, higher is better)
 LABEL = [("are", "ARE", False), ("delta1", "δ1", True)]
@@ -60,7 +69,18 @@ TRUE = [("true/are", "ARE", False), ("true/delta1", "δ1", True)]
 KEYPOINTS = [("kp_mae", "kp MAE (mm)", False), ("kp_acc2mm", "Acc@2mm", True)]
 HEAD = [("ch/ece", "CH ECE", False), ("ch_raw/ece", "CH ECE raw", False)]
 VIDEO = [("tae", "TAE", False), ("flicker", "flicker %", False), ("ch/temporal_change", "|ΔP̂|", False)]
-STUDY_KEYS = ("label_confidence.sigma", "model.ch", "loss.cal", "data")
+STUDY_KEYS = ("label_confidence.sigma", "model.ch", "loss.cal", "data", "arm")
+BENCHMARK_SEED = "data.prepare.benchmark.seed"
+REGIME = [
+    ("true/are", "ARE", False, "true depth"),
+    ("true/delta1", "δ1", True, "true depth"),
+    ("are", "ARE", False, "labels, the paper's protocol"),
+    ("true/instrument/are", "instrument ARE", False, ""),
+    ("kp_mae", "kp MAE mm", False, "raw"),
+    ("aligned/kp_mae", "kp MAE mm", False, "aligned"),
+    ("memorisation", "memorisation", False, ""),
+]
+GAP_REGIONS = ("clean", "smoke", "specular", "instrument", "fluid")
 
 
 @dataclass
@@ -77,7 +97,10 @@ class Job:
     config: dict = field(default_factory=dict)
 
     def value(self, key: str) -> str:
-        """The key's override, else its value in the resolved config ("" if neither has it)."""
+        """The key's override, else its value in the resolved config ("" if neither has it);
+        ``arm``: the regime study's arm the run is (:func:`cmde.regime.arm_of`, "" if none)."""
+        if key == "arm":
+            return arm_of(self.value) or ""
         if key in self.overrides:
             return self.overrides[key]
         node = self.config
@@ -172,7 +195,10 @@ def _mark(value: str) -> str:
 
 
 def _key_cell(key: str, value: str) -> str:
-    """A row key's value as shown: CH and CAL as ✓/✗, anything else as it is."""
+    """A row key's value as shown: CH and CAL as ✓/✗, a regime arm with its name, anything else
+    as it is."""
+    if key == "arm":
+        return f"{value}: {ARMS[value]}" if value in ARMS else value
     return _mark(value) if key in ("model.ch", "loss.cal") else value
 
 
@@ -301,12 +327,26 @@ def _columns(*groups: tuple[list, str]) -> list[tuple[str, str, bool, str]]:
     return [(m, h, hi, name) for metrics, name in groups for m, h, hi in metrics]
 
 
+def is_regime(jobs: list[Job]) -> bool:
+    """Whether the jobs are a regime study: a baseline and an arm that the ablation has not."""
+    arms = {j.value("arm") for j in jobs if j.status == "done"}
+    return "B" in arms and bool(arms & {"A", "D", "D′", "E", "F"})
+
+
 def tables(jobs: list[Job]) -> list[Table]:
     """The tables the jobs call for (module docstring)."""
-    vary = varying(jobs)
+    vary = [k for k in varying(jobs) if k != "arm"]
     metrics = _columns((LABEL, "labels"), (TRUE, "true depth"))
     found = []
-    if "data" in vary:  # pooling σ or CH × CAL over datasets would mix unlike numbers: one row per dataset
+    if is_regime(jobs):
+        keys = [(BENCHMARK_SEED, "benchmark seed"), ("arm", "arm")]
+        found += [
+            GateTable("gate", "The regime gate (ARE against the true depth)", keys[:1], []),
+            Table("regime", "The regime study: every arm", keys, list(REGIME)),
+            GapTable("gap", "Share of the label-noise gap closed, G = (B − X)/(B − D)", keys, []),
+            RegimePairedTable("regime_paired", "Against the baseline (B) of the same seed (change in %)", keys, []),
+        ]
+    elif "data" in vary:  # pooling σ or CH × CAL over datasets would mix unlike numbers: one row per dataset
         found.append(DatasetTable("datasets", "Per dataset (Table 4)", [("data", "dataset")], metrics))
     else:
         if "label_confidence.sigma" in vary:
@@ -343,7 +383,7 @@ def tables(jobs: list[Job]) -> list[Table]:
             )
         )
     regions = [r for r in (CLEAN, *REGIONS) if any(f"true/{r}/are" in j.metrics for j in jobs)]
-    for table in [t for t in found if regions and not isinstance(t, (DatasetTable, PairedTable))]:
+    for table in [t for t in found if regions and type(t) is Table]:
         found.append(
             Table(
                 f"{table.name}_regions",
@@ -417,6 +457,174 @@ class PairedTable(Table):
         return out.getvalue()
 
 
+def _paired(jobs: list[Job], metric: str) -> dict[str, dict[str, dict[str, float]]]:
+    """benchmark seed → arm → training seed → the metric, of the finished jobs that have it."""
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for job in jobs:
+        if job.status == "done" and metric in job.metrics and job.value("arm"):
+            out.setdefault(job.value(BENCHMARK_SEED), {}).setdefault(job.value("arm"), {})[job.value("seed")] = (
+                job.metrics[metric]
+            )
+    return out
+
+
+def _arm_order(arm: str) -> int:
+    return list(ARMS).index(arm) if arm in ARMS else len(ARMS)
+
+
+def _common(*runs: dict[str, float]) -> list[str]:
+    """The training seeds every one of ``runs`` has, in order."""
+    return sorted(set.intersection(*(set(r) for r in runs)), key=_sortable) if runs else []
+
+
+def _show(value: float | None, spec: str) -> str:
+    return "–" if value is None else format(value, spec)
+
+
+class GateTable(Table):
+    """Rows: benchmark seeds; the regime gate (:class:`cmde.regime.Gate`) on each."""
+
+    def fill(self, jobs: list[Job]) -> Table:
+        by = _paired(jobs, "true/are")
+        for bench in sorted(by, key=_sortable):
+            arms = by[bench]
+            base, ceiling = arms.get("B", {}), arms.get("D", {})
+            seeds = _common(base, ceiling)
+            gate = Gate.of(list(arms.get("A", {}).values()), [base[s] for s in seeds], [ceiling[s] for s in seeds])
+            self.rows.append({"key": (bench,), "gate": gate, "n": len(seeds)})
+        return self
+
+    def markdown(self) -> str:
+        checks = list(Gate(None, None, None, None, None).checks())
+        heads = ["benchmark seed", "A", "B", "D", "(B − D)/B", "paired σ", *checks, "passed", "B–D pairs"]
+        lines = [f"### {self.title}", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+        for row in self.rows:
+            g = row["gate"]
+            marks = ["–" if ok is None else ("yes" if ok else "**no**") for ok in g.checks().values()]
+            cells = [row["key"][0], _show(g.prior, ".4f"), _show(g.baseline, ".4f"), _show(g.ceiling, ".4f")]
+            cells += [_show(g.gap, ".1%"), _show(g.sigmas, ".1f"), *marks]
+            cells += ["**yes**" if g.passed else "no", str(row["n"])]
+            lines.append("| " + " | ".join(cells) + " |")
+        return "\n".join(lines)
+
+    def csv(self) -> str:
+        out = io.StringIO()
+        writer = csv.writer(out)
+        writer.writerow(["benchmark_seed", "prior", "baseline", "ceiling", "gap", "sigmas", "passed", "pairs"])
+        for row in self.rows:
+            g = row["gate"]
+            writer.writerow([row["key"][0], g.prior, g.baseline, g.ceiling, g.gap, g.sigmas, g.passed, row["n"]])
+        return out.getvalue()
+
+
+class GapTable(Table):
+    """Rows: benchmark seed × arm (not B, D); per region, G with its interval (:func:`gap_closed`)
+    and, overall, G / G_E (the arm's share against the oracle's)."""
+
+    def fill(self, jobs: list[Job]) -> Table:
+        metrics = ["true/are"] + [f"true/{r}/are" for r in GAP_REGIONS]
+        values = {m: _paired(jobs, m) for m in metrics}
+        self.columns = [(m, "all" if m == "true/are" else m.split("/")[1], False, "") for m in metrics if values[m]]
+        benches = sorted(values["true/are"], key=_sortable)
+        for bench in benches:
+            arms = sorted(set(values["true/are"][bench]) - {"B", "D"}, key=_arm_order)
+            for arm in arms:
+                row = {"key": (bench, arm), "n": 0}
+                for metric, *_ in self.columns:
+                    runs = values[metric].get(bench, {})
+                    b, x, d = runs.get("B", {}), runs.get(arm, {}), runs.get("D", {})
+                    seeds = _common(b, x, d)
+                    paired = [[r[s] for s in seeds] for r in (b, x, d)]
+                    row[metric] = gap_closed(*paired) if seeds else None
+                    row["n"] = max(row["n"], len(seeds))
+                self.rows.append(row)
+        for row in self.rows:
+            oracle = next((r for r in self.rows if r["key"] == (row["key"][0], "E")), None)
+            mine, theirs = row.get("true/are"), oracle and oracle.get("true/are")
+            row["vs_oracle"] = mine[0] / theirs[0] if mine and theirs and theirs[0] else None
+        return self
+
+    def markdown(self) -> str:
+        heads = ["benchmark seed", "arm"] + [f"G {h} [95 %]" for _, h, _, _ in self.columns] + ["G / G_E", "seeds"]
+        lines = [f"### {self.title}", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+        for row in self.rows:
+            cells = [row["key"][0], _key_cell("arm", row["key"][1])]
+            for metric, *_ in self.columns:
+                g = row[metric]
+                cells.append("–" if g is None else f"{g[0]:+.2f} [{g[1]:+.2f}, {g[2]:+.2f}]")
+            cells += ["–" if row["vs_oracle"] is None else f"{row['vs_oracle']:.2f}", str(row["n"])]
+            lines.append("| " + " | ".join(cells) + " |")
+        return "\n".join(lines)
+
+    def csv(self) -> str:
+        out = io.StringIO()
+        writer = csv.writer(out)
+        writer.writerow(["benchmark_seed", "arm", "metric", "G", "low", "high", "G_over_G_E", "seeds"])
+        for row in self.rows:
+            for metric, *_ in self.columns:
+                g = row[metric] or (None, None, None)
+                writer.writerow([*row["key"], metric, *g, row["vs_oracle"], row["n"]])
+        return out.getvalue()
+
+
+class RegimePairedTable(Table):
+    """Rows: benchmark seed × arm (not B); per metric the change against B of the same training
+    seed, and for ARE whether the arm's range and the baseline's are apart."""
+
+    METRICS = [
+        ("true/are", "ARE true"),
+        ("true/instrument/are", "instrument ARE"),
+        ("aligned/kp_mae", "kp MAE aligned"),
+        ("memorisation", "memorisation"),
+    ]
+
+    def fill(self, jobs: list[Job]) -> Table:
+        values = {m: _paired(jobs, m) for m, _ in self.METRICS}
+        self.columns = [(m, h, False, "") for m, h in self.METRICS if values[m]]
+        for bench in sorted(values["true/are"], key=_sortable):
+            for arm in sorted(set(values["true/are"][bench]) - {"B"}, key=_arm_order):
+                row = {"key": (bench, arm), "n": 0}
+                for metric, *_ in self.columns:
+                    runs = values[metric].get(bench, {})
+                    b, x = runs.get("B", {}), runs.get(arm, {})
+                    seeds = _common(b, x)
+                    row[metric] = {s: 100.0 * (x[s] / b[s] - 1.0) for s in seeds if b[s]}
+                    row["n"] = max(row["n"], len(row[metric]))
+                    if metric == "true/are" and b and x:
+                        apart = max(x.values()) < min(b.values()) or min(x.values()) > max(b.values())
+                        row["apart"] = "yes" if apart else "no"
+                self.rows.append(row)
+        return self
+
+    def markdown(self) -> str:
+        heads = ["benchmark seed", "arm"] + [f"{h}: per seed; mean; better in" for _, h, _, _ in self.columns]
+        heads += ["ARE ranges apart", "pairs"]
+        lines = [f"### {self.title}", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+        for row in self.rows:
+            cells = [row["key"][0], _key_cell("arm", row["key"][1])]
+            for metric, *_ in self.columns:
+                change = row[metric]
+                if not change:
+                    cells.append("–")
+                    continue
+                better = sum(c < 0 for c in change.values())
+                per_seed = ", ".join(f"{c:+.1f}" for c in change.values())
+                cells.append(f"{per_seed}; {statistics.mean(change.values()):+.1f} %; {better}/{len(change)}")
+            cells += [row.get("apart", "–"), str(row["n"])]
+            lines.append("| " + " | ".join(cells) + " |")
+        return "\n".join(lines)
+
+    def csv(self) -> str:
+        out = io.StringIO()
+        writer = csv.writer(out)
+        writer.writerow(["benchmark_seed", "arm", "metric", "seed", "change_percent"])
+        for row in self.rows:
+            for metric, *_ in self.columns:
+                for seed, change in row[metric].items():
+                    writer.writerow([*row["key"], metric, seed, change])
+        return out.getvalue()
+
+
 def shorten(value: str, limit: int = 40) -> str:
     """A long override value as its start and end (the full one is in the job's .hydra/overrides.yaml).
 
@@ -486,9 +694,11 @@ def plots(jobs: list[Job], found: list[Table], out: Path) -> list[Path]:
         shown = [k for k in varying(done) if k in STUDY_KEYS + ("seed",)]
         for job in with_curves[:8]:
             name = " ".join(f"{k}={job.value(k)}" for k in shown) or job.path.name
-            x = job.curves[f"{source}/fraction_removed"]
-            (line,) = spars.plot(x, job.curves[f"{source}/curve_abs_rel"], label=name)
-            spars.plot(x, job.curves[f"{source}/oracle_abs_rel"], "--", color=line.get_color())
+            # the curves end with 0 at 100 % removed (for their areas): drawn up to the last kept pixels
+            kept = [i for i, x in enumerate(job.curves[f"{source}/fraction_removed"]) if x < 1.0]
+            x = [job.curves[f"{source}/fraction_removed"][i] for i in kept]
+            (line,) = spars.plot(x, [job.curves[f"{source}/curve_abs_rel"][i] for i in kept], label=name)
+            spars.plot(x, [job.curves[f"{source}/oracle_abs_rel"][i] for i in kept], "--", color=line.get_color())
             for bins, style in ((source, "o-"), (f"{source}_raw", "x--")):  # the head after and before calibration
                 conf, acc = job.curves.get(f"{bins}/bin_confidence", []), job.curves.get(f"{bins}/bin_accuracy", [])
                 pairs = [(c, a) for c, a in zip(conf, acc, strict=True) if c is not None and a is not None]

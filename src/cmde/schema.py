@@ -120,7 +120,7 @@ DepthRange = Annotated[tuple[float, float], Ordered(Range(0))]  # mm, 0 ≤ lo <
 # ranges cmde relies on for arguments of other libraries' classes (their annotations give the types)
 THIRD_PARTY: dict[str, dict[str, Any]] = {
     "lightning.pytorch.trainer.trainer.Trainer": {
-        "max_epochs": Annotated[int | None, Range(1)],
+        "max_epochs": Annotated[int | None, Range(0)],  # 0: cmde.train evaluates the starting weights (zero-shot)
         "max_steps": Annotated[int, Range(-1)],
         "num_nodes": PositiveInt,
         "log_every_n_steps": Annotated[int | None, Range(1)],

@@ -5,7 +5,13 @@ head's post-hoc calibration on the validation split (stored in the best checkpoi
 write ``metrics.json`` (final metrics, the overrides, the resolved config) and ``curves.json``
 (the test split's sparsification curves and reliability bins) into the run directory, log the
 run's hyper-parameters with its final metrics for TensorBoard's HPARAMS tab, and print the run
-directory with its headline metrics."""
+directory with its headline metrics.
+
+``model.pretrained=prior`` fine-tunes from the cached prior (:mod:`cmde.prior`, built first if
+missing); ``experiment=prior`` builds it. ``trainer.max_epochs=0`` evaluates the starting
+weights as they are (zero-shot: no fit). With ``memorisation=true`` (default), where the training
+frames have a true depth (the synthetic benchmark), each tested model is also measured on them:
+the share of their wrong labels it learnt (:class:`~cmde.metrics.Memorisation`, ``test/memorisation``)."""
 
 from __future__ import annotations
 
@@ -19,13 +25,17 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import ModelCheckpoint
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
+from torch.utils.data import DataLoader
 
-from cmde import files
+from cmde import files, prior
 from cmde.api import Predictor
 from cmde.calibrate import calibration_pixels, fit_platt
 from cmde.config import Paths, hydra_main, instantiate_trainer
+from cmde.data.sample import REGIONS, collate
 from cmde.files.checkpoint import read_checkpoint
+from cmde.metrics import Memorisation
+from cmde.prior import PriorRecipe
 from cmde.resume import fit
 from cmde.sequences import has_motion, video_metrics
 
@@ -73,8 +83,11 @@ class TrainConfig:
     test_last: bool = False
     calibrate: bool = True
     video_metrics: bool = True
+    memorisation: bool = True
     ckpt_path: str | None = None
     optimized_metric: str | None = None
+    prior: PriorRecipe | None = None
+    build_prior: bool = False
 
 
 def _scalars(per_dataloader: list[dict]) -> dict[str, float]:
@@ -134,17 +147,60 @@ def calibrate_head(module, datamodule, trainer, checkpoint: str) -> dict[str, fl
     return {"a": a, "b": b, "pixels": len(logits), "val_event_rate": float(events.mean())}
 
 
+def memorisation(module, datamodule, trainer, split: str) -> dict[str, float]:
+    """The memorisation rate of the module's current weights on the training frames, against the
+    evaluation labels (``<split>/memorisation``, per region ``<split>/<region>/memorisation``);
+    empty where the frames have no true depth or the datamodule no single training reader."""
+    if not hasattr(datamodule, "evaluation_reader"):
+        return {}
+    reader = datamodule.evaluation_reader(datamodule.splits["train"])
+    reader.check_sidecars()
+    loader = DataLoader(reader, datamodule.batch_size, num_workers=datamodule.num_workers, collate_fn=collate)
+    device = trainer.strategy.root_device
+    module.to(device).eval()
+    metric = Memorisation(REGIONS, *module.hparams.depth_range, module.hparams.alignment).to(device)
+    with torch.inference_mode(), trainer.precision_plugin.forward_context():
+        for batch in loader:
+            if "eval_depth" not in batch:
+                return {}
+            out = module(batch["image"].to(device))
+            regions = batch["regions"].to(device) if "regions" in batch else None
+            metric.update(out["depth"].float(), batch["depth"].to(device), batch["eval_depth"].to(device), regions)
+    return {f"{split}/{k}": float(v) for k, v in metric.compute().items()}
+
+
+def resolve_prior(cfg: DictConfig) -> None:
+    """``model.pretrained=prior`` → the cached prior's weights (built first if missing)."""
+    if cfg.model.get("pretrained") == prior.NAME:
+        path = prior.ensure_prior(cfg, _overrides())
+        with open_dict(cfg):
+            cfg.model.pretrained = str(path)
+
+
 def train(cfg: DictConfig) -> float | None:
     L.seed_everything(cfg.seed, workers=True)
     out_dir = Path(cfg.paths.output_dir)
+    if cfg.get("build_prior", False):
+        prior.check_build_overrides(_overrides())
+        built = prior.weights(cfg)
+        if built is not None:
+            print(f"prior: {built} (built before: its key is the prior.* recipe)")
+            return None
+    resolve_prior(cfg)
     datamodule = instantiate(cfg.data)
     module = instantiate(cfg.model)
+    if module.loss.needs_truth and hasattr(datamodule, "train_references"):
+        datamodule.train_references = True  # the oracle's weights come from the training frames' true depth
     trainer, resume = instantiate_trainer(cfg)
-    fit(trainer, module, datamodule, resume, out_dir)
+    if cfg.trainer.get("max_epochs") != 0:  # 0: the starting weights as they are (zero-shot)
+        fit(trainer, module, datamodule, resume, out_dir)
     results = {}
+    measure = cfg.get("memorisation", True) and trainer.is_global_zero
     if cfg.get("test", True) and cfg.get("test_last", False):  # the weights at the end of fitting, before the best load
         with module.last_weights_test():
             results["test_last"] = _scalars(trainer.test(module, datamodule=datamodule, verbose=False))
+        if measure:
+            results["test_last"] |= memorisation(module, datamodule, trainer, "test_last")
     # the best-model checkpoint (trainer.checkpoint_callback is whichever Checkpoint comes first,
     # and cmde's ResumeCheckpoint is one too)
     best = next((c.best_model_path for c in trainer.checkpoint_callbacks if isinstance(c, ModelCheckpoint)), "")
@@ -157,7 +213,11 @@ def train(cfg: DictConfig) -> float | None:
         root = cfg.data.get("root")
         if cfg.get("video_metrics", True) and trainer.is_global_zero and root and has_motion(root):
             model = Predictor(module.net.eval(), module.net.output == "metric", None, module.device, best)
-            results["test"] |= {f"test/{k}": v for k, v in video_metrics(model, root, "test").items()}
+            video = video_metrics(model, root, "test")  # its ARE is of whole frames in order: not test/true/are
+            names = {k: f"test/video/{k}" if k.startswith("true/") else f"test/{k}" for k in video}
+            results["test"] |= {names[k]: v for k, v in video.items()}
+        if measure:
+            results["test"] |= memorisation(module, datamodule, trainer, "test")
     results |= {
         "checkpoint": best,
         "epochs": trainer.current_epoch,
@@ -181,6 +241,8 @@ def train(cfg: DictConfig) -> float | None:
             trainer.logger.log_hyperparams(hparams(cfg), final)
             trainer.logger.finalize("success")  # written now, not by a writer thread the process may outlive
         print(summary(out_dir, results))
+        if cfg.get("build_prior", False):
+            print(f"prior: {prior.store(cfg, module.net, results)}")
     metric = cfg.get("optimized_metric")
     return results["val"].get(metric) if metric else None
 

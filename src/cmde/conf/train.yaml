@@ -4,8 +4,10 @@ defaults:
   - paths: default
   - hydra: default
   - data: synthetic
+  - benchmark: null        # the synthetic benchmark to generate: benchmark=wild (conf/benchmark/, into data.prepare.benchmark)
   - ensemble: sgbm          # labels + confidence of generated data (data.prepare.ensemble)
   - label_confidence: default
+  - prior: default          # the recipe of model.pretrained=prior (cmde.prior; built once, cached)
   - model: depth_anything
   - loss: default
   - optimizer: adamw
@@ -15,6 +17,7 @@ defaults:
   - _self_
   - sweep: null            # a study's grid: python train.py -m sweep=ablation (conf/sweep/)
   - experiment: null       # the scale of every run, after the sweep's: experiment=smoke sweep=ablation is a smoke grid
+  - arm: null              # one arm of the regime study (conf/arm/, sweep=regime)
   - debug: null
 
 task_name: train
@@ -26,5 +29,7 @@ test: true                      # test the best checkpoint after training
 test_last: false                # also test the last weights (test_last/*, depth metrics; the studies' sweeps do)
 calibrate: true                 # fit the confidence head's post-hoc calibration on val (cmde.calibrate)
 video_metrics: true             # the synthetic benchmark's test sequences in order: TAE, flicker (cmde.sequences)
+memorisation: true              # the share of the training frames' wrong labels each tested model learnt (needs their true depth)
+build_prior: false              # experiment=prior: store this run as the prior (cmde.prior)
 ckpt_path: null                 # resume: 'last' (this run directory's checkpoints/last.ckpt, if any) or a path
 optimized_metric: val/are       # returned to Hydra sweepers

@@ -14,7 +14,10 @@ else every sequence. ``exclude`` sequences are never used; ``split="all"`` is ev
 **Labels.** ``label="depth"`` reads the frame's depth file; ``label="ensemble"`` derives the
 depth from the sidecar's mean disparity, ``Z = fx·B / d̄``; ``"auto"`` takes the depth file
 where the frame has one and the ensemble otherwise. Pixels outside ``(min_depth, max_depth)``
-or without a label are invalid (depth 0).
+or without a label are invalid (depth 0). ``label_mask="ensemble"`` keeps a depth-file label
+only on the pixels the ensemble labels too (its mean disparity gives a depth inside the range):
+the same pixels as ``label="ensemble"``, other values — the studies' ceiling trains on the true
+depth where the ensemble has a label (``docs/science.md``); ``"all"`` (default) keeps every pixel.
 
 **Confidence.** With a ``sidecar_root`` the sidecar's disparity variance and the fraction of
 members that answered (its answer count over the manifest's ``K``; without a manifest, over the
@@ -50,7 +53,8 @@ from cmde.geometry import Camera, as_camera, disparity_to_depth
 from cmde.label_confidence import ConfidenceRule
 from cmde.schema import NonNegative, PositiveFloat, checked
 
-Label = Literal["auto", "depth", "ensemble"]  # where labels come from (the class docstring)
+Label = Literal["auto", "depth", "ensemble"]  # where labels come from (the module docstring)
+LabelMask = Literal["all", "ensemble"]  # which pixels a label keeps (the module docstring)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 log = logging.getLogger(__name__)
 _SAID: set[tuple] = set()  # what has been said once in this process
@@ -82,7 +86,7 @@ class FrameRef:
     right: Path | None = None
     depth: Path | None = None
     eval_depth: Path | None = None
-    regions: Path | None = None  # 8-bit mask of REGIONS bits
+    regions: Path | None = None  # 8- or 16-bit mask of REGIONS bits
 
 
 class DepthReader(Dataset):
@@ -110,6 +114,7 @@ class DepthReader(Dataset):
         max_depth: PositiveFloat = 150.0,
         sidecar_root: str | os.PathLike | None = None,
         label: Label = "auto",
+        label_mask: LabelMask = "all",
         confidence: ConfidenceRule = ConfidenceRule(),
         depth_scale: PositiveFloat = 1.0,
         transform: Callable[[dict], dict] | None = None,
@@ -123,7 +128,7 @@ class DepthReader(Dataset):
             raise DataError(f"{self.dataset} root '{self.root}': not found (expected a folder; set data.root)")
         if not min_depth < max_depth:
             raise ConfigError(f"data.depth_range=[{min_depth}, {max_depth}] (mm): expected 0 ≤ min < max")
-        self.split, self.label = split, label
+        self.split, self.label, self.label_mask = split, label, label_mask
         self.min_depth, self.max_depth = float(min_depth), float(max_depth)
         self.confidence, self.depth_scale = confidence, float(depth_scale)
         self.transform = transform
@@ -373,6 +378,13 @@ class DepthReader(Dataset):
             answered = np.minimum(side["answered"] / np.float32(k), 1.0).astype(np.float32)
         depth, source = self._label(ref, cam, shape, None if side is None else side["disparity_mean"])
         valid = self._in_range(depth)
+        if self.label_mask == "ensemble":  # (a no-op for the ensemble's own labels)
+            if side is None:
+                raise DataError(
+                    f"image '{ref.left}': no ensemble sidecar, so data.reader.label_mask=ensemble has no "
+                    "ensemble pixels to keep; write the sidecars (cmde-sidecars) or use label_mask=all"
+                )
+            valid &= self._in_range(disparity_to_depth(side["disparity_mean"], cam["fx"], cam["baseline_mm"]))
         if not valid.any():
             raise DataError(
                 f"'{source}': no label pixel of {self.dataset} {ref.sequence}/{ref.frame} inside "

@@ -11,7 +11,7 @@ from collections.abc import Callable
 import lightning as L
 from torch.utils.data import DataLoader
 
-from cmde.data.base import DepthReader
+from cmde.data.base import DepthReader, Label
 from cmde.data.sample import collate
 from cmde.data.sampling import eval_loader, train_loader
 from cmde.errors import ConfigError
@@ -74,7 +74,15 @@ class ReaderDataModule(L.LightningDataModule):
 
 class DepthDataModule(ReaderDataModule):
     """Samples for the depth model: one reader per split with that split's transform, and
-    batches collated by :func:`~cmde.data.sample.collate`."""
+    batches collated by :func:`~cmde.data.sample.collate`.
+
+    ``eval_label``: where the validation and test splits' labels come from, if not where the
+    training split's do (``data.reader.label``): the synthetic benchmark evaluates against the
+    ensemble's labels whatever a run trains on, so that every run of a study is judged alike and
+    picks its checkpoint alike. ``train_references``: the training split also carries the
+    evaluation references (``eval_depth``, masks, keypoints), for losses that need the truth
+    (:attr:`cmde.losses.ConfidenceAwareLoss.needs_truth`).
+    """
 
     def __init__(
         self,
@@ -91,8 +99,11 @@ class DepthDataModule(ReaderDataModule):
         prepare: PrepareFn | None = None,
         confidence: ConfidenceRule | None = None,
         seed: int = 0,
+        eval_label: Label | None = None,
+        train_references: bool = False,
     ):
         super().__init__(reader, root, sidecar_root, depth_range, prepare, confidence, seed)
+        self.eval_label, self.train_references = eval_label, train_references
         self.name = name
         self.batch_size, self.num_workers = batch_size, num_workers
         self.train_transform, self.eval_transform = train_transform, eval_transform
@@ -101,10 +112,20 @@ class DepthDataModule(ReaderDataModule):
 
     def dataset(self, stage: str) -> DepthReader:
         if stage not in self.datasets:
-            transform = self.train_transform if stage == "train" else self.eval_transform
-            self.datasets[stage] = self.make_reader(self.splits[stage], transform, references=stage != "train")
-            self.datasets[stage].check_sidecars()  # here, not once per DataLoader worker
+            if stage == "train":
+                reader = self.make_reader(self.splits[stage], self.train_transform, references=self.train_references)
+            else:
+                reader = self.evaluation_reader(self.splits[stage])
+            reader.check_sidecars()  # here, not once per DataLoader worker
+            self.datasets[stage] = reader
         return self.datasets[stage]
+
+    def evaluation_reader(self, split: str) -> DepthReader:
+        """``split`` as validation and test read theirs: the eval transform, the evaluation labels
+        (``eval_label``) on every pixel they have, and the references (e.g. the training frames,
+        to measure how much of their wrong labels a model learnt)."""
+        labels = {} if self.eval_label is None else {"label": self.eval_label, "label_mask": "all"}
+        return self.make_reader(split, self.eval_transform, references=True, **labels)
 
     def setup(self, stage: str | None = None) -> None:
         wanted = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("test",)}

@@ -6,6 +6,7 @@
   (:func:`align_batch`: one alignment for many metrics);
 * :mod:`~cmde.metrics.regions` — :class:`RegionDepthErrors`: ARE and δ1 per artifact region;
 * :mod:`~cmde.metrics.keypoints` — :class:`KeypointErrors`: MAE and Acc@2mm at keypoints (mm);
+* :mod:`~cmde.metrics.memorisation` — :class:`Memorisation`: the share of wrong labels a model learnt;
 * :mod:`~cmde.metrics.sparsification` — :class:`SparsificationErrors`: AUSE / AURG;
 * :mod:`~cmde.metrics.calibration` — :class:`CalibrationError`: ECE and reliability bins;
 * :mod:`~cmde.metrics.spearman` — :class:`ConfidenceErrorSpearman`: ρ(confidence, error).
@@ -14,6 +15,7 @@
 from cmde.metrics.calibration import ECE_BINS, CalibrationError, calibration_error
 from cmde.metrics.depth import ALIGNMENTS, DepthErrors, RangeMetric, align_batch, depth_errors
 from cmde.metrics.keypoints import KeypointErrors, keypoint_errors, sample_at
+from cmde.metrics.memorisation import Memorisation, memorisation
 from cmde.metrics.regions import RegionDepthErrors, region_errors
 from cmde.metrics.sparsification import (
     SPARSIFICATION_METRICS,
@@ -32,6 +34,7 @@ __all__ = [
     "ConfidenceErrorSpearman",
     "DepthErrors",
     "KeypointErrors",
+    "Memorisation",
     "RangeMetric",
     "RegionDepthErrors",
     "SparsificationErrors",
@@ -40,6 +43,7 @@ __all__ = [
     "confidence_error_spearman",
     "depth_errors",
     "keypoint_errors",
+    "memorisation",
     "region_errors",
     "sample_at",
     "sparsification_errors",

@@ -2,7 +2,7 @@
 # logs/cache: `prepare` renders it (config: prepare.benchmark) and writes the ensemble's
 # sidecars. Each benchmark config and each ensemble config gets its own folder (a short hash
 # of the config), so changing either, or sweeping over it, never replaces anything.
-# Labels come from the ensemble; eval_depth is the true depth.
+# Labels come from the ensemble; eval_depth is the true depth (data.reader.label=depth trains on it).
 defaults:
   - /benchmark@prepare.benchmark: default
 
@@ -19,11 +19,14 @@ prepare:                      # derived data, built in prepare_data (cmde.prepar
   ensemble: ${oc.select:ensemble,null}   # the entry point's ensemble writes the missing sidecars
   overwrite: false            # true: replace a benchmark / sidecars that disagree with this config
   render_workers: 2
+eval_label: ensemble          # val/test are judged against the ensemble's labels (and eval_depth), whatever trains
 reader:
   _target_: cmde.data.stereokp.StereoKP
   _partial_: true
   name: synthetic
-  label: ensemble
+  label: ensemble             # the paper's: labels from the ensemble; depth: the true depth (gt_depth/)
+  label_mask: all             # with label=depth: all | ensemble (only the pixels the ensemble labels)
+  depth_folder: gt_depth      # the benchmark's depth files are its true depth
 train_transform:
   _target_: cmde.data.transforms.Compose
   transforms:

@@ -1,0 +1,7 @@
+# @package _global_
+# Arm F (control): CAL with P_c permuted among each image's pixels — what re-weighting alone does.
+model:
+  ch: false
+loss:
+  cal: true
+  cal_weights: shuffled

@@ -1,0 +1,10 @@
+# @package _global_
+# Arm D, the ceiling: the baseline trained on the true depth, on the pixels the ensemble labels only.
+model:
+  ch: false
+loss:
+  cal: false
+data:
+  reader:
+    label: depth
+    label_mask: ensemble

@@ -1,0 +1,8 @@
+# @package _global_
+# Arm A of the regime study (docs/science.md): the starting weights (the prior) as they are.
+trainer:
+  max_epochs: 0
+model:
+  ch: false
+loss:
+  cal: false

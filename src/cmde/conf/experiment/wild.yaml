@@ -1,0 +1,24 @@
+# @package _global_
+# The paper's regime on a CPU (docs/science.md): the wild benchmark (StereoKP-like), fine-tuned
+# from the prior (model.pretrained=prior, built on first use) with the paper's schedule scaled
+# to the CPU — OneCycleLR with 1 % linear warm-up; its peak learning rate was chosen once, on the
+# validation split, for the baseline arm alone. Checkpoints are picked by the P_c-weighted
+# validation loss, the same criterion for every arm, and the last weights are tested too.
+#   python train.py experiment=wild [arm=baseline|ca|…]      (sweep=regime: the whole study)
+defaults:
+  - override /benchmark: wild
+
+task_name: wild
+model:
+  pretrained: prior
+  lr: 3.0e-4
+  pct_start: 0.01
+  fit_metrics: loss          # the validation inside fit computes its losses only: the cheapest
+  panels: 0
+trainer:
+  max_epochs: 5              # 24 sequences × 8 frames at batch 4: 240 steps
+callbacks:
+  checkpoint:
+    monitor: val/weighted_loss
+test_last: true
+video_metrics: false         # 8-frame sequences: the video study is docs/science.md §8's

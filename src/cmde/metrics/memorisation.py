@@ -1,0 +1,126 @@
+"""How much of its wrong labels a model has learnt: the memorisation rate (docs/science.md).
+
+On training frames with a label ``y`` and the true depth ``t``, a label pixel is *wrong* where
+its relative error exceeds ``outlier``: |y − t| / t > 0.1. The model *memorised* it where its
+prediction ``p`` — aligned per image to the true depth on all valid pixels, as ARE is — lies
+closer to the label than to the truth: |p − y| < |p − t|. The rate is memorised / wrong, pooled
+over the pixels of every image, overall and inside each region of a bit mask (the synthetic
+benchmark's artifact masks; bit i is region ``names[i]``, mask 0 is clean, a negative mask counts
+only overall). A region without a wrong label is absent from the result, not 0.
+"""
+
+from __future__ import annotations
+
+import torch
+from torchmetrics import Metric
+
+from cmde.metrics.depth import align_image, check_batch
+from cmde.metrics.regions import CLEAN
+
+OUTLIER = 0.1  # relative label error above which a label pixel counts as wrong
+
+
+def _memorisation_update(
+    pred: torch.Tensor,
+    label: torch.Tensor,
+    truth: torch.Tensor,
+    regions: torch.Tensor | None,
+    bits: int,
+    min_depth: float,
+    max_depth: float,
+    alignment: str = "median",
+    outlier: float = OUTLIER,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-batch counts (wrong, memorised), one entry per bit, then clean, then every pixel."""
+    check_batch(pred=pred, target=label)
+    check_batch(pred=pred, target=truth)
+    wrong = torch.zeros(bits + 2, dtype=torch.long, device=pred.device)
+    memorised = torch.zeros_like(wrong)
+    powers = 2 ** torch.arange(bits, device=pred.device)
+    for i, (p_img, y_img, t_img) in enumerate(zip(pred.float(), label.float(), truth.float(), strict=True)):
+        known = (t_img > min_depth) & (t_img < max_depth) & torch.isfinite(p_img)
+        if not known.any():
+            continue
+        p = torch.zeros_like(t_img)
+        p[known] = align_image(p_img[known], t_img[known], alignment).clamp(min_depth, max_depth)
+        labelled = known & (y_img > min_depth) & (y_img < max_depth)
+        bad = labelled & ((y_img - t_img).abs() > outlier * t_img)
+        kept = bad & ((p - y_img).abs() < (p - t_img).abs())
+        member = [bad.new_ones(bad.shape)]
+        if regions is not None and (regions[i] >= 0).all():
+            m = regions[i].long()
+            member = [(m & b) > 0 for b in powers] + [m == 0] + member
+        else:
+            member = [bad.new_zeros(bad.shape)] * (bits + 1) + member
+        inside = torch.stack(member).flatten(1)
+        wrong += (inside & bad.flatten()).sum(1)
+        memorised += (inside & kept.flatten()).sum(1)
+    return wrong, memorised
+
+
+def _memorisation_compute(wrong: torch.Tensor, memorised: torch.Tensor, names: tuple[str, ...]) -> dict:
+    keys = [f"{n}/memorisation" for n in (*names, CLEAN)] + ["memorisation"]
+    rate = memorised.double() / wrong.clamp(min=1).double()
+    return {k: rate[i].float() for i, k in enumerate(keys) if wrong[i] > 0}
+
+
+def memorisation(
+    pred: torch.Tensor,
+    label: torch.Tensor,
+    truth: torch.Tensor,
+    regions: torch.Tensor | None = None,
+    names: tuple[str, ...] = (),
+    min_depth: float = 1e-3,
+    max_depth: float = float("inf"),
+    alignment: str = "median",
+    outlier: float = OUTLIER,
+) -> dict[str, torch.Tensor]:
+    """Functional memorisation rate (module docstring).
+
+    Truth 50 mm everywhere; two labels are wrong (60 and 40 mm, 20 % off), the prediction follows
+    the first (58 mm after the median alignment) and not the second:
+
+    >>> truth = torch.full((1, 1, 1, 5), 50.0)
+    >>> label = torch.tensor([[[[50.0, 60.0, 40.0, 50.0, 50.0]]]])
+    >>> pred = torch.tensor([[[[50.0, 58.0, 49.0, 50.0, 50.0]]]])
+    >>> {k: round(v.item(), 3) for k, v in memorisation(pred, label, truth).items()}
+    {'memorisation': 0.5}
+    """
+    bits = len(names)
+    counts = _memorisation_update(pred, label, truth, regions, bits, min_depth, max_depth, alignment, outlier)
+    return _memorisation_compute(*counts, names)
+
+
+class Memorisation(Metric):
+    """The share of wrongly labelled pixels a model fits closer to the label than to the truth,
+    overall and per region (``update(pred, label, truth, regions=None)``)."""
+
+    is_differentiable = False
+    higher_is_better = False
+    full_state_update = False
+
+    def __init__(
+        self,
+        names: tuple[str, ...] = (),
+        min_depth: float = 1e-3,
+        max_depth: float = float("inf"),
+        alignment: str = "median",
+        outlier: float = OUTLIER,
+        **kwargs,
+    ):
+        super().__init__(**kwargs)
+        self.names, self.range, self.alignment, self.outlier = tuple(names), (min_depth, max_depth), alignment, outlier
+        self.add_state("wrong", torch.zeros(len(self.names) + 2, dtype=torch.long), dist_reduce_fx="sum")
+        self.add_state("memorised", torch.zeros(len(self.names) + 2, dtype=torch.long), dist_reduce_fx="sum")
+
+    def update(
+        self, pred: torch.Tensor, label: torch.Tensor, truth: torch.Tensor, regions: torch.Tensor | None = None
+    ) -> None:
+        wrong, memorised = _memorisation_update(
+            pred, label, truth, regions, len(self.names), *self.range, self.alignment, self.outlier
+        )
+        self.wrong += wrong
+        self.memorised += memorised
+
+    def compute(self) -> dict[str, torch.Tensor]:
+        return _memorisation_compute(self.wrong, self.memorised, self.names)

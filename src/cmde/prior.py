@@ -45,11 +45,21 @@ from cmde.synth import SynthConfig
 
 PRIOR_VERSION = 1  # part of the key: a change of how the prior is trained rebuilds it
 NAME = "prior"  # model.pretrained=prior
-WEIGHTS = "model.safetensors"  # a cmde export (cmde.export), with its description beside it
+WEIGHTS = "model.safetensors"  # written by cmde.api.save (cmde.load reads it), its description beside it
 PARTIAL = ".partial-"
 #: what an ``experiment=prior`` run may override besides ``prior.*`` (none of it changes the weights)
-FREE = ("prior.", "prior=", "paths.", "hydra.", "experiment=", "trainer.enable_progress_bar", "trainer.accelerator")
-FREE += ("trainer.devices", "data.num_workers", "data.prepare.render_workers")
+FREE = (
+    "prior.",
+    "prior=",
+    "paths.",
+    "hydra.",
+    "experiment=",
+    "trainer.enable_progress_bar",
+    "trainer.accelerator",
+    "trainer.devices",
+    "data.num_workers",
+    "data.prepare.render_workers",
+)
 #: variables of a distributed launch that the child build must not inherit (it is one process)
 LAUNCH = ("RANK", "LOCAL_RANK", "WORLD_SIZE", "NODE_RANK", "GROUP_RANK", "MASTER_ADDR", "MASTER_PORT")
 log = logging.getLogger(__name__)
@@ -64,7 +74,7 @@ class PriorRecipe:
 
     benchmark: SynthConfig
     encoder: Encoder = "tiny"
-    epochs: PositiveInt = 28
+    epochs: PositiveInt = 26
     batch_size: PositiveInt = 4
     lr: PositiveFloat = 5e-4
     seed: int = 0

@@ -16,7 +16,7 @@ model:
   fit_metrics: loss          # the validation inside fit computes its losses only: the cheapest
   panels: 0
 trainer:
-  max_epochs: 5              # 24 sequences × 8 frames at batch 4: 240 steps
+  max_epochs: 4              # 24 sequences × 8 frames at batch 4: 192 steps (a job ≤ 3 min on 2 CPU cores)
 callbacks:
   checkpoint:
     monitor: val/weighted_loss

@@ -74,7 +74,7 @@ class PriorRecipe:
 
     benchmark: SynthConfig
     encoder: Encoder = "tiny"
-    epochs: PositiveInt = 26
+    epochs: PositiveInt = 28
     batch_size: PositiveInt = 4
     lr: PositiveFloat = 5e-4
     seed: int = 0

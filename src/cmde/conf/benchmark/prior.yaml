@@ -2,7 +2,7 @@
 # The prior's synthetic domain (conf/prior/default.yaml): the stand-in for the pretraining data of
 # Depth Anything, trained on its exact depth. Disjoint from every benchmark — generator seed 1000
 # (the benchmarks use 0, 1, 2) — and unlike them: other tissue palettes and textures, a wider
-# range of focal lengths and depths, 0–4 instruments, and no smoke, fluid or lens
+# range of focal lengths and depths, 0–4 instruments of other sizes, and no smoke, fluid or lens
 # artifacts (only highlights, noise, a little blur and exposure).
 defaults:
   - default@_here_
@@ -18,7 +18,7 @@ val_sequences: 2
 test_sequences: 0
 min_instruments: 0
 max_instruments: 4
-instrument_radius: [2.5, 5.0]   # the same family of instruments as the target: their size is a depth cue
+instrument_radius: [1.5, 5.0]
 focal: 0.7
 focal_spread: 0.3
 tissue_colours: [[0.70, 0.42, 0.38], [0.86, 0.52, 0.40], [0.62, 0.34, 0.44], [0.78, 0.62, 0.52], [0.55, 0.40, 0.30]]

@@ -7,7 +7,7 @@ defaults:
   - _self_
 
 encoder: tiny
-epochs: 26             # over the domain's 512 training frames: 3328 steps, ≈ 28 min on 2 CPU cores with its rendering
+epochs: 28             # over the domain's 512 training frames: 3584 steps; the build took 30 min on 2 CPU cores
 batch_size: 4
 lr: 5.0e-4             # OneCycleLR's peak, 1 % linear warm-up
 seed: 0

@@ -251,6 +251,17 @@ def test_evaluation_splits_read_the_evaluation_labels(bench, sidecars) -> None:
     assert dm.dataset("train").references and "eval_depth" in dm.dataset("train")[0]
 
 
+def test_a_benchmark_for_data_without_a_preparer_is_a_config_error(tmp_path) -> None:
+    """``python train.py data=hamlyn benchmark=wild``: one line naming data.prepare, not a traceback."""
+    from cmde.config import compose
+    from cmde.errors import ConfigError
+
+    cfg = compose("train", ["data=hamlyn", "benchmark=wild", f"data.root={tmp_path}"])
+    with pytest.raises(Exception, match=r"data.prepare has \['benchmark'\] but no preparer") as info:
+        instantiate(cfg.data)
+    assert isinstance(info.value.__cause__, ConfigError)  # what the commands print as one line
+
+
 def test_label_ensemble_without_sidecars_is_a_data_error(bench, with_depth) -> None:
     with pytest.raises(DataError, match="sidecar"):
         StereoKP(bench, split="all", label="ensemble")[0]

@@ -59,7 +59,7 @@ VIDEO_COLUMNS = (
     "stabilised/true/are",
 )
 DEFAULT_DATASETS = ["synthetic"]  # as in conf/evaluate.yaml
-PASSED_ON = ("paths.", "label_confidence.", "data.", "ensemble")  # overrides that also shape each dataset
+PASSED_ON = ("paths.", "label_confidence.", "data.", "ensemble", "benchmark=")  # overrides that shape each dataset
 
 
 @dataclass

@@ -5,6 +5,7 @@ defaults:
   - paths: default
   - hydra: default
   - data: [synthetic]   # the datasets (one row each); their merged node is not used
+  - benchmark: null      # benchmark=wild: the synthetic dataset's benchmark (conf/benchmark/)
   - _self_
 
 task_name: evaluate

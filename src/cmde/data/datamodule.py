@@ -53,6 +53,11 @@ class ReaderDataModule(L.LightningDataModule):
         seed: int = 0,
     ):
         super().__init__()
+        if prepare is not None and not callable(prepare):  # e.g. benchmark=wild with data=hamlyn
+            raise ConfigError(
+                f"data.prepare has {sorted(prepare)} but no preparer (_target_) for the data under '{root}': "
+                "benchmark=… and data.prepare.* apply to generated data (data=synthetic)"
+            )
         self.reader, self.root, self.sidecar_root = reader, root, sidecar_root
         self.depth_range = None if depth_range is None else tuple(float(d) for d in depth_range)
         self.prepare, self.confidence, self.seed = prepare, confidence, int(seed)

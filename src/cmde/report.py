@@ -33,7 +33,8 @@ ties CAL to CH (``sweeps/datasets.yaml``) still shows both.
 
 Metrics are the test split's (the validation split's where a run has no test), against the
 labels and, where runs have it, against the true depth, each under its own heading; of the best
-checkpoint by ``val/are`` (``--checkpoint best``, the default) or of the weights at the end of
+checkpoint by the run's checkpoint monitor (``--checkpoint best``, the default: ``val/are``, or
+``val/weighted_loss`` in ``experiment=wild``) or of the weights at the end of
 training (``--checkpoint last``: each job's ``test_last`` metrics, depth only; a job without them
 is listed as failed). The best
 value of each column is bold. Every job is listed with its overrides (long values shortened)

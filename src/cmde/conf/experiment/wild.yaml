@@ -4,7 +4,8 @@
 # to the CPU — OneCycleLR with 1 % linear warm-up; its peak learning rate was chosen once, on the
 # validation split, for the baseline arm alone: of 3e-5, 1e-4 and 3e-4 (seeds 0 and 1) the one
 # whose baseline is nearest the true depth (docs/science.md R3). Checkpoints are picked by the
-# P_c-weighted validation loss, the same criterion for every arm; the last weights are tested too.
+# P_c-weighted validation loss, the same criterion for every arm; the last weights are tested too
+# (test_last: the less noisy of the two, docs/science.md R8).
 #   python train.py experiment=wild [arm=baseline|ca|…]      (sweep=regime: the whole study)
 defaults:
   - override /benchmark: wild

@@ -6,7 +6,8 @@
 # F shuffled (the control).
 #   python train.py -m sweep=regime                                                 (40 jobs)
 #   python train.py -m sweep=regime arm=baseline,ca,true_labelled data.prepare.benchmark.seed=1,2   (30 jobs)
-#   cmde-report logs/regime/multiruns/<time> [<time> …]   (the regime gate, G and the controls)
+#   cmde-report logs/regime/multiruns/<time> [<time> …] --checkpoint last   (the regime gate, G and the
+#   controls; the last weights are the less noisy choice, docs/science.md R8; without the flag: the best checkpoint)
 defaults:
   - /experiment/wild
 

@@ -21,7 +21,7 @@ import torch
 from hydra.utils import instantiate
 
 from cmde import files
-from cmde.config import compose
+from cmde.config.runner import compose
 from cmde.data.sample import image_tensor
 from cmde.synth import Renderer, SynthConfig, generate, sample_sequence
 

@@ -1,4 +1,4 @@
-"""Deployment speed: ``cmde.predict`` frames/s on a video, and onnxruntime vs PyTorch latency.
+"""Deployment speed: ``cmde-predict`` frames/s on a video, and onnxruntime vs PyTorch latency.
 
     python benchmarks/bench_deploy.py [--out benchmarks/results/deploy.json] [--models default vits]
         [--frames 24] [--size 256x320] [--batch-size 4] [--runs 7] [--warmup 2] [--threads 2]
@@ -8,11 +8,11 @@ default training config (``conf/model/depth_anything.yaml``: its encoder, metric
 confidence head) saved as a cmde checkpoint, run at the frames' own size (multiples of 14); and
 ``vits``, DAv1-S saved in the official layout, run by DAv1's rule (shorter side 518). For each:
 
-* ``predict``: ``cmde.predict.predict`` over an mp4 of ``--frames`` synthetic-benchmark frames
+* ``predict``: ``cmde.cli.predict.predict`` over an mp4 of ``--frames`` synthetic-benchmark frames
   (decode, batches of ``--batch-size``, the model, resizing back, every PNG and the
   side-by-side mp4 written): end-to-end frames/s, model load excluded; and the model's forward
   alone on the same batches (frames/s), so the I/O share is visible;
-* ``onnx``: ``cmde.export.export_onnx`` of the model, then batch-1 latency at the model input
+* ``onnx``: ``cmde.cli.export.export_onnx`` of the model, then batch-1 latency at the model input
   size of one frame, PyTorch (eval, inference mode) and onnxruntime (CPU provider, ``--threads``
   intra-op threads) alternating run by run; median and minimum of ``--runs`` after ``--warmup``,
   and their max |Δ| relative to the output's range.
@@ -33,12 +33,13 @@ import numpy as np
 import torch
 
 from cmde import files
-from cmde.api import load, model_size
-from cmde.config import compose
+from cmde.api import load
+from cmde.cli.export import export_onnx
+from cmde.cli.predict import predict
+from cmde.config.runner import compose
 from cmde.data.transforms import official_resize
-from cmde.export import export_onnx
 from cmde.models import DepthAnything
-from cmde.predict import predict
+from cmde.models.predictor import model_size
 from cmde.synth import SynthConfig, generate
 
 

@@ -11,7 +11,7 @@ confidence head, metric output) at ``--size``² with batch ``--batch``, the defa
 ``+checkpointing`` for ``model.grad_checkpointing=true``; one warm-up step
 (it allocates AdamW's state) and ``--steps`` timed steps of forward + loss + backward + AdamW on
 the CPU. The loss is the paper's on a random target (SiLog + gradient + smoothness weighted by a
-random P_c, and the head's BCE), as :class:`cmde.losses.ConfidenceAwareLoss` computes it.
+random P_c, and the head's BCE), as :class:`cmde.training.losses.ConfidenceAwareLoss` computes it.
 Memory is the process's peak resident set (``ru_maxrss``) and its growth over the model's own
 footprint after it was built: the step's activations, gradients and optimiser state, measured
 in a second child (warm-up + one step) run with ``MALLOC_MMAP_THRESHOLD_=131072``: every block of 128 KiB or more (every
@@ -47,9 +47,9 @@ def rss_mb() -> float:
 def measure(mode: str, encoder: str, size: int, batch: int, steps: int) -> dict:
     import torch
 
-    from cmde.losses import ConfidenceAwareLoss
     from cmde.models import DepthAnything
     from cmde.models.finetune import LoraSettings, apply_finetune, trainable_parameters
+    from cmde.training.losses import ConfidenceAwareLoss
 
     finetune, *options = mode.split("+")
     torch.manual_seed(0)

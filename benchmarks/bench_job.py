@@ -11,7 +11,7 @@ in two settings, one after the other, each into a fresh run folder under a tempo
   (``model.fit_metrics=all``) and glibc's allocator keeps its defaults (``CMDE_MALLOC_TUNING=0``),
   as cmde did before;
 * ``after``: today's defaults (depth metrics each epoch, the confidence metrics where a result is
-  reported; freed memory kept for reuse, :mod:`cmde.allocator`).
+  reported; freed memory kept for reuse, :mod:`cmde.core.allocator`).
 
 Records each run's wall time (median over ``--repeats``), the speed-up, the best checkpoint's
 file name and the largest difference between the two settings over every final metric

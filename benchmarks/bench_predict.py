@@ -7,7 +7,7 @@ members stacked and one by one, and how far the two modes' sidecars differ.
 
 A synthetic benchmark (1 sequence) and K random-weight members saved in the official checkpoint
 layout are made in a temp dir; each mode writes every frame's sidecar through
-``cmde.prepare.write_sidecars`` (Trainer set-up, data loading, the members, combine, atomic PNG
+``cmde.training.derived_data.write_sidecars`` (Trainer set-up, data loading, the members, combine, atomic PNG
 writes). Before that, one forward of the ensemble warms it up; ``warmup_s`` is its time, kept
 out of the rate.
 """
@@ -25,10 +25,10 @@ import torch
 
 from cmde import files
 from cmde.data.stereokp import StereoKP
-from cmde.prepare import write_sidecars
 from cmde.stereo.ensemble import unimatch_ensemble
 from cmde.stereo.unimatch import GMStereo
 from cmde.synth import SynthConfig, generate
+from cmde.training.derived_data import write_sidecars
 
 
 def main() -> None:

@@ -25,9 +25,9 @@ import torch
 from hydra.utils import instantiate
 
 from cmde import files
-from cmde.config import compose
-from cmde.prepare import write_sidecars
+from cmde.config.runner import compose
 from cmde.synth import SynthConfig, generate
+from cmde.training.derived_data import write_sidecars
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import layouts  # noqa: E402  (the tests' writer of the real layouts)

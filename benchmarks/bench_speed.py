@@ -34,8 +34,8 @@ from hydra.utils import instantiate
 from torch.utils.flop_counter import FlopCounterMode
 
 from cmde import files
-from cmde.config import compose
-from cmde.module import DepthModule, StageMetrics
+from cmde.config.runner import compose
+from cmde.training.depth_module import DepthModule, StageMetrics
 
 
 def timed(fn, runs: int, warmup: int) -> dict[str, float]:

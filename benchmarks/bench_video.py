@@ -5,7 +5,7 @@
         [--figure docs/science/video_row.png]
 
 For the best checkpoint of every run (``metrics.json``: ``checkpoint``) on the synthetic benchmark
-the run trained on (its resolved ``data.root``), through :func:`cmde.sequences.video_metrics`:
+the run trained on (its resolved ``data.root``), through :func:`cmde.video.sequences.video_metrics`:
 TAE (× 100, the generator's exact tissue motion), the ground-truth-free flicker (%), the
 confidence map's change |ΔP̂|, ARE / δ1 against the true depth — raw and with the online
 stabiliser (``temporal=True``). Then:
@@ -38,8 +38,8 @@ import numpy as np
 import torch
 
 import cmde
-from cmde.sequences import frame_predictions, read_sequence, split_sequences, video_metrics
 from cmde.video import Stabiliser
+from cmde.video.sequences import frame_predictions, read_sequence, split_sequences, video_metrics
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -81,7 +81,7 @@ def row_figure(model, root: Path, sequence: str, memory: float, path: Path) -> N
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from cmde.sequences import predict_sequence
+    from cmde.video.sequences import predict_sequence
 
     rgb, true_depth, _, _ = read_sequence(root, sequence)
     row = rgb[0].shape[0] // 2
@@ -120,7 +120,7 @@ def still_scene(model, memory: float, frames: int = 30) -> dict | None:
         from skimage import data
     except ImportError:
         return None
-    from cmde.sequences import predict_sequence
+    from cmde.video.sequences import predict_sequence
 
     left = data.stereo_motorcycle()[0]
     rng = np.random.default_rng(0)

@@ -1,6 +1,6 @@
 """Run cmde's commands as the tests' subprocesses, without paying their imports every time.
 
-``run(["-m", "cmde.train", ...], cwd=...)`` returns what ``subprocess.run([sys.executable, ...],
+``run(["-m", "cmde.cli.train", ...], cwd=...)`` returns what ``subprocess.run([sys.executable, ...],
 capture_output=True, text=True)`` would. Starting Python and importing torch, Lightning and
 torchmetrics costs a command about 7 s on 2 cores, more than most test commands then do. So
 the first call starts a *command server* (this file run as a script): one process per test
@@ -11,10 +11,14 @@ stdin/stdout/stderr, runs the module (``-m``) or script as ``__main__`` and exit
 does (``atexit``, flushed streams, a traceback and status 1 on an uncaught exception, the
 status of ``SystemExit``).
 
-What a forked child cannot share falls back to a real subprocess: ``-c`` snippets, and any
-environment that differs from the server's in a variable read at import time
-(:data:`IMPORT_TIME_ENV`); so does every command off Linux (forking a process that has loaded
-system frameworks is unsafe on macOS) or with ``CMDE_TEST_FORK=0`` (to rule the server out).
+The server fails closed. A command forks only when its environment equals the server's but for
+variables known to be read at run time, not at import (:data:`RUN_TIME_ENV`); any other
+difference (``TIMM_FUSED_ATTN``, ``PYTORCH_*``, a variable nobody listed) gets a real
+subprocess, as do ``-c`` snippets, every command off Linux (forking a process that has loaded
+system frameworks is unsafe on macOS) and ``CMDE_TEST_FORK=0`` (to rule the server out). Before
+each fork the server checks that it is still safe to fork (:func:`fork_hazard`: CUDA not
+initialised, no thread pool started since its imports, such as torch's OpenMP pool); if not, it
+refuses, and that command and every later one run as real subprocesses.
 The real interpreter start is still tested: the shared training fixtures (``conftest.py``), the
 DDP and kill tests and the wheel test run real processes.
 """
@@ -43,7 +47,36 @@ import numpy as np
 
 TRAIN = str(Path(__file__).resolve().parents[1] / "train.py")  # the card's entry
 SMOKE = ["experiment=smoke", "trainer.enable_progress_bar=false"]
-IMPORT_TIME_ENV = ("CMDE_CONFIG_DIR", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "PYTHONPATH", "CUDA_VISIBLE_DEVICES")
+# read when a command runs, never while the server imports: these may differ from the server's
+RUN_TIME_ENV = frozenset(
+    {"PYTEST_CURRENT_TEST", "PWD", "OLDPWD", "CMDE_MALLOC_TUNING", "CMDE_KILL_SEED", "HYDRA_FULL_ERROR"}
+)
+
+
+def can_fork(args: list[str], env: dict[str, str], server_env: dict[str, str]) -> bool:
+    """Whether the server (started with ``server_env``) may run ``args`` in ``env`` as a fork."""
+    if not (args and (args[0] == "-m" or args[0].endswith(".py"))):
+        return False
+    return all(env.get(k) == server_env.get(k) for k in (set(env) | set(server_env)) - RUN_TIME_ENV)
+
+
+def os_threads() -> int:
+    return len(os.listdir("/proc/self/task"))
+
+
+def fork_hazard(imported_threads: int) -> str | None:
+    """Why this process must not fork, or None: CUDA initialised, or more OS threads than it had
+    right after its imports (``imported_threads``). The pools imports start (OpenBLAS's,
+    OpenCV's) fork cleanly; one started later — torch's OpenMP pool after a parallel op — does
+    not: a forked child of it can hang in its first parallel region."""
+    import torch
+
+    if torch.cuda.is_initialized():
+        return "CUDA is initialised"
+    threads = os_threads()
+    if threads > imported_threads:
+        return f"{threads} OS threads, {imported_threads} after its imports: a thread pool started since"
+    return None
 
 
 class Server:
@@ -51,22 +84,29 @@ class Server:
 
     def __init__(self):
         self.env = dict(os.environ)
+        self.refused: str | None = None
         self.proc = subprocess.Popen([sys.executable, __file__], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
         self.pending = b""
         atexit.register(self.proc.kill)
 
     def serves(self, args: list[str], env: dict[str, str]) -> bool:
-        return (args[0] == "-m" or args[0].endswith(".py")) and all(
-            env.get(k) == self.env.get(k) for k in IMPORT_TIME_ENV
-        )
+        return self.refused is None and can_fork(args, env, self.env)
 
-    def run(self, args: list[str], cwd: Path, env: dict[str, str], timeout: float) -> subprocess.CompletedProcess:
+    def run(
+        self, args: list[str], cwd: Path, env: dict[str, str], timeout: float
+    ) -> subprocess.CompletedProcess | None:
+        """The command's result, or None when the server refuses to fork (:func:`fork_hazard`)."""
         with tempfile.TemporaryDirectory() as tmp:
             out, err = Path(tmp) / "stdout", Path(tmp) / "stderr"
             request = {"args": args, "cwd": str(cwd), "env": env, "stdout": str(out), "stderr": str(err)}
             self.proc.stdin.write(json.dumps(request).encode() + b"\n")
             self.proc.stdin.flush()
-            pid = self.reply(None)["pid"]
+            started = self.reply(None)
+            if "refused" in started:
+                self.refused = started["refused"]
+                print(f"tests/commands.py: the command server stopped forking: {self.refused}", file=sys.stderr)
+                return None
+            pid = started["pid"]
             done = self.reply(timeout)
             if done is None:  # ran past the timeout: killed, as subprocess.run kills it
                 os.kill(pid, signal.SIGKILL)
@@ -106,11 +146,14 @@ def run(
     forks = sys.platform == "linux" and os.environ.get("CMDE_TEST_FORK", "1") != "0"
     if forks and _server is None:
         _server = Server()
-    if not forks or not _server.serves(args, env):
+    served = (
+        _server.run(list(args), Path(cwd or os.getcwd()), env, timeout) if forks and _server.serves(args, env) else None
+    )
+    if served is None:
         return subprocess.run(
             [sys.executable, *args], capture_output=True, text=True, timeout=timeout, cwd=cwd, env=env
         )
-    return _server.run(list(args), Path(cwd or os.getcwd()), env, timeout)
+    return served
 
 
 def smoke_training(tmp: Path, *overrides: str, multirun: bool = False, timeout: float = 900):
@@ -183,10 +226,16 @@ def serve() -> None:
     status as JSON lines on stdout."""
     for name in entry_modules():
         importlib.import_module(name)
+    imported_threads = os_threads()
     gc.freeze()  # the imports stay out of every child's collections: its pages stay shared
     requests, replies = os.fdopen(os.dup(0)), os.fdopen(os.dup(1), "w")
     for line in requests:
         request = json.loads(line)
+        hazard = fork_hazard(imported_threads)
+        if hazard:
+            replies.write(json.dumps({"refused": hazard}) + "\n")
+            replies.flush()
+            continue
         sys.stdout.flush()
         sys.stderr.flush()
         pid = os.fork()

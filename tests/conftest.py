@@ -12,7 +12,7 @@ from subprocess import CompletedProcess
 if os.environ.get("PYTEST_XDIST_WORKER"):  # before torch: one core per worker, for its subprocesses too
     os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = "1"
     # each worker its own temp folder, so the commands it starts do not see the other worker's as
-    # "another cmde command running" (cmde.config.announce_run)
+    # "another cmde command running" (cmde.config.runner.announce_run)
     own = Path(tempfile.gettempdir()) / f"cmde-tests-{os.environ['PYTEST_XDIST_WORKER']}"
     own.mkdir(exist_ok=True)
     os.environ["TMPDIR"] = str(own)

@@ -1,4 +1,4 @@
-"""cmde.allocator: glibc's thresholds are raised in the process (and can be turned off)."""
+"""cmde.core.allocator: glibc's thresholds are raised in the process (and can be turned off)."""
 
 from __future__ import annotations
 
@@ -8,13 +8,13 @@ import sys
 
 import pytest
 
-from cmde.allocator import keep_freed_memory
+from cmde.core.allocator import keep_freed_memory
 
 pytestmark = pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's allocator only")
 
 PROBE = """
 import ctypes, ctypes.util, sys
-from cmde.allocator import keep_freed_memory
+from cmde.core.allocator import keep_freed_memory
 libc = ctypes.CDLL(ctypes.util.find_library("c"))
 class MallInfo2(ctypes.Structure):
     _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",

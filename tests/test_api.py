@@ -40,7 +40,7 @@ def test_three_lines_equal_the_predict_command(smoke_checkpoints, frame, tmp_pat
     model = cmde.load(smoke_checkpoints[True])
     depth_mm, confidence = model.predict(rgb)
     assert depth_mm.shape == confidence.shape == rgb.shape[:2] and depth_mm.dtype == np.float32
-    run("cmde.predict", f"ckpt={smoke_checkpoints[True]}", f"input={path}", f"out={tmp_path / 'out'}", cwd=tmp_path)
+    run("cmde.cli.predict", f"ckpt={smoke_checkpoints[True]}", f"input={path}", f"out={tmp_path / 'out'}", cwd=tmp_path)
     stored = cv2_read_gray(tmp_path / "out" / "depth" / f"{path.stem}.png")  # 0.1 mm units
     np.testing.assert_array_equal(stored, np.rint(depth_mm * 10).clip(0, 65535).astype(np.uint16))
     written = cv2_read_gray(tmp_path / "out" / "confidence" / f"{path.stem}.png")
@@ -69,7 +69,7 @@ def test_a_tensor_batch_gives_tensors_on_the_model_device(smoke_checkpoints, fra
 def test_safetensors_export_round_trips(smoke_checkpoints, frame, tmp_path):
     _, rgb = frame
     out = tmp_path / "model.safetensors"
-    proc = run("cmde.export", f"ckpt={smoke_checkpoints[True]}", "format=safetensors", f"out={out}", cwd=tmp_path)
+    proc = run("cmde.cli.export", f"ckpt={smoke_checkpoints[True]}", "format=safetensors", f"out={out}", cwd=tmp_path)
     assert f"{out} (+ model.json): mm" in proc.stdout
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "logs") == ["model.json", "model.safetensors"]
     description = json.loads((tmp_path / "model.json").read_text())

@@ -20,10 +20,10 @@ import torch
 from hydra.utils import instantiate
 
 from cmde import files
-from cmde.config import compose
-from cmde.data.check import report
-from cmde.errors import DataError
-from cmde.prepare import StereoPairs, stereo_pairs, write_sidecars
+from cmde.cli.check import report
+from cmde.config.runner import compose
+from cmde.core.errors import DataError
+from cmde.training.derived_data import StereoPairs, stereo_pairs, write_sidecars
 
 CPU = {"accelerator": "cpu"}
 ROOT = Path(__file__).resolve().parents[1]
@@ -240,7 +240,7 @@ def test_the_checker_command(clean, tmp_path):
     root, sidecars = copy(clean, "hamlyn", tmp_path)
     cmd = [
         "-m",
-        "cmde.data.check",
+        "cmde.cli.check",
         "data=hamlyn",
         f"data.root={root}",
         f"data.sidecar_root={sidecars}",
@@ -412,8 +412,8 @@ def test_a_pickle_payload_is_refused_by_the_commands(tmp_path, entry):
     path, marker = payload_checkpoint(tmp_path)
     image = files.write_image(tmp_path / "frame.png", np.zeros((28, 28, 3), np.uint8))
     args = {
-        "evaluate": ["-m", "cmde.evaluate", f"ckpt={path}", "data=synthetic_smoke"],
-        "predict": ["-m", "cmde.predict", f"ckpt={path}", f"input={image}", f"out={tmp_path / 'out'}"],
+        "evaluate": ["-m", "cmde.cli.evaluate", f"ckpt={path}", "data=synthetic_smoke"],
+        "predict": ["-m", "cmde.cli.predict", f"ckpt={path}", f"input={image}", f"out={tmp_path / 'out'}"],
         "resume": [str(ROOT / "train.py"), "experiment=smoke", f"ckpt_path={path}"],
     }[entry]
     line = one_error_line(cli(*args, cwd=tmp_path))

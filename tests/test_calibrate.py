@@ -13,11 +13,11 @@ import torch
 
 from cmde import files
 from cmde.api import load
-from cmde.calibrate import fit_platt
-from cmde.export import export_onnx
+from cmde.cli.export import export_onnx
+from cmde.cli.predict import predict
 from cmde.metrics import calibration_error
-from cmde.module import StageMetrics
-from cmde.predict import predict
+from cmde.training.calibration import fit_platt
+from cmde.training.depth_module import StageMetrics
 
 
 def test_platt_fit_recovers_a_known_map_and_keeps_a_positive():

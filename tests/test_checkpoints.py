@@ -13,12 +13,12 @@ import timm
 import torch
 import torch.nn.functional as F
 
+from cmde.core.errors import DataError
 from cmde.data.transforms import OfficialResize, official_resize, resize_back
-from cmde.errors import DataError
 from cmde.files.checkpoint import compare_keys, read_state_dict
 from cmde.models import DepthAnything, load_depth_anything
-from cmde.models.checkpoints import infer_encoder
 from cmde.models.depth_anything import SIZES
+from cmde.models.weights import infer_encoder
 
 KEYS = Path(__file__).parent / "fixtures" / "official-keys"
 

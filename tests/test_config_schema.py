@@ -17,10 +17,9 @@ import commands
 import pytest
 import torch
 
-from cmde import config_keys
-from cmde.config import ENTRY_POINTS, compose
-from cmde.errors import ConfigError
-from cmde.schema import (
+from cmde.cli import config_keys
+from cmde.config.runner import ENTRY_POINTS, compose
+from cmde.config.schema import (
     MISSING,
     UNRESOLVED,
     DepthRange,
@@ -34,6 +33,7 @@ from cmde.schema import (
     problems,
     walk,
 )
+from cmde.core.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -152,7 +152,7 @@ def test_every_bad_value_is_counted_in_the_one_line() -> None:
 
 def test_the_key_docs_are_generated_from_the_schemas() -> None:
     assert (ROOT / "docs" / "config-keys.md").read_text(encoding="utf-8") == config_keys.document() + "\n", (
-        "docs/config-keys.md is stale: python -m cmde.config_keys out=docs/config-keys.md"
+        "docs/config-keys.md is stale: python -m cmde.cli.config_keys out=docs/config-keys.md"
     )
 
 
@@ -195,6 +195,18 @@ def test_a_file_that_is_not_a_checkpoint_stops_predict_naming_it(name: str, tmp_
         path.write_bytes(path.read_bytes()[:1000])
     else:
         path.write_bytes(b"")
-    proc = _run(["-m", "cmde.predict", f"ckpt={path}", f"input={tmp_path}", f"out={tmp_path / 'out'}"], tmp_path)
+    proc = _run(["-m", "cmde.cli.predict", f"ckpt={path}", f"input={tmp_path}", f"out={tmp_path / 'out'}"], tmp_path)
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert str(path) in proc.stderr.strip().splitlines()[-1] and "Traceback" not in proc.stderr
+
+
+def test_hydra_runtime_keys_outside_a_job_are_left_unchecked():
+    """Outside a Hydra job, a key that resolves through ``${hydra:…}`` (even by way of another
+    key) is left for the job; ``plain`` knows it only from Hydra's wording, which this pins."""
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.create({"out": "${hydra:runtime.output_dir}", "ckpt": "${out}/checkpoints", "seed": "${s}", "s": 1})
+    values = plain(cfg)
+    assert values["out"] is UNRESOLVED and values["ckpt"] is UNRESOLVED and values["seed"] is UNRESOLVED
+    with pytest.raises(ConfigError, match="^bad: "):
+        plain(OmegaConf.create({"bad": "${oc.env:CMDE_NO_SUCH_VARIABLE}"}))

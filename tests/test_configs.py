@@ -13,9 +13,9 @@ import pytest
 from hydra import compose, initialize_config_dir
 from hydra.core.override_parser.overrides_parser import OverridesParser
 
-from cmde import config_keys
-from cmde.config import CONFIG_DIR, ENTRY_POINTS
-from cmde.schema import plain, problems
+from cmde.cli import config_keys
+from cmde.config.runner import CONFIG_DIR, ENTRY_POINTS
+from cmde.config.schema import plain, problems
 
 for module in config_keys.ENTRY_MODULES:  # each registers its config's schema
     importlib.import_module(module)

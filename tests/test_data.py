@@ -17,13 +17,13 @@ from omegaconf import OmegaConf
 
 import cmde.synth
 from cmde import files
-from cmde.config import CONFIG_DIR, compose
+from cmde.confidence.rule import ConfidenceRule, label_confidence
+from cmde.config.runner import CONFIG_DIR, compose
+from cmde.core.errors import DataError
 from cmde.data.sample import REGION_BITS, check_sample, collate
 from cmde.data.stereokp import StereoKP
 from cmde.data.transforms import Resize, crop, hflip, resize
-from cmde.errors import DataError
-from cmde.label_confidence import ConfidenceRule, label_confidence
-from cmde.prepare import ensure_sidecars
+from cmde.training.derived_data import ensure_sidecars
 
 SIGMA, W_REF = 2.0, 320.0  # σ_eff = 2 · 96 / 320 = 0.6 px at the benchmark's width
 MIN_DEPTH, MAX_DEPTH = 1.0, 200.0
@@ -253,8 +253,8 @@ def test_evaluation_splits_read_the_evaluation_labels(bench, sidecars) -> None:
 
 def test_a_benchmark_for_data_without_a_preparer_is_a_config_error(tmp_path) -> None:
     """``python train.py data=hamlyn benchmark=wild``: one line naming data.prepare, not a traceback."""
-    from cmde.config import compose
-    from cmde.errors import ConfigError
+    from cmde.config.runner import compose
+    from cmde.core.errors import ConfigError
 
     cfg = compose("train", ["data=hamlyn", "benchmark=wild", f"data.root={tmp_path}"])
     with pytest.raises(Exception, match=r"data.prepare has \['benchmark'\] but no preparer") as info:

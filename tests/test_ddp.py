@@ -12,8 +12,8 @@ import pytest
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
-from cmde.config import CONFIG_DIR
-from cmde.evaluate import VIDEO_COLUMNS
+from cmde.cli.evaluate import VIDEO_COLUMNS
+from cmde.config.runner import CONFIG_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -24,7 +24,7 @@ def evaluate(tmp: Path, ckpt: Path, *extra: str) -> dict:
         [
             sys.executable,
             "-m",
-            "cmde.evaluate",
+            "cmde.cli.evaluate",
             f"ckpt={ckpt}",
             "data=synthetic_smoke",
             "+synthetic_smoke.prepare.benchmark.frames=5",

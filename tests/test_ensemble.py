@@ -1,5 +1,5 @@
 """Tests for the stereo ensemble (cmde.stereo.ensemble, cmde.stereo.sgbm) and its sidecars
-(cmde.sidecars): hand-computed combine cases, sidecars written by the Lightning predict loop
+(cmde-sidecars): hand-computed combine cases, sidecars written by the Lightning predict loop
 against the members run directly, reruns, refusals, interrupted writes and P_c precision.
 
 All data is real files in tmp dirs: a tiny synthetic benchmark (2 sequences × 3 frames, 96×80)
@@ -20,14 +20,14 @@ from omegaconf import OmegaConf
 
 import cmde.synth
 from cmde import files
-from cmde.config import CONFIG_DIR
+from cmde.confidence.rule import ConfidenceRule, label_confidence
+from cmde.config.runner import CONFIG_DIR
+from cmde.core.errors import DataError
 from cmde.data.sample import image_tensor
 from cmde.data.stereokp import StereoKP
-from cmde.errors import DataError
-from cmde.label_confidence import ConfidenceRule, label_confidence
-from cmde.prepare import stereo_pairs, write_sidecars
 from cmde.stereo.ensemble import Ensemble, combine
 from cmde.stereo.sgbm import SGBM
+from cmde.training.derived_data import stereo_pairs, write_sidecars
 
 CPU = {"accelerator": "cpu"}
 INF = float("inf")

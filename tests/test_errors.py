@@ -11,8 +11,8 @@ from pathlib import Path
 import commands
 from hydra.errors import InstantiationException
 
-from cmde.config import _user_error
-from cmde.errors import ConfigError, DataError, UserError
+from cmde.config.runner import _user_error
+from cmde.core.errors import ConfigError, DataError, UserError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -40,8 +40,8 @@ def _run(code: str, tmp_path: Path) -> subprocess.CompletedProcess:
 def test_a_user_error_is_one_line_and_exit_2(tmp_path):
     proc = _run(
         """
-        from cmde.config import hydra_main
-        from cmde.errors import DataError
+        from cmde.config.runner import hydra_main
+        from cmde.core.errors import DataError
 
         @hydra_main("synth")
         def main(cfg):
@@ -72,7 +72,7 @@ def test_a_bug_keeps_its_traceback(tmp_path):
 
         cmde.synth.ensure_benchmark = broken
         sys.argv = ["cmde-synth", sys.argv[1], "out={tmp_path / "bench"}", "sequences=1", "frames=1"]
-        runpy.run_module("cmde.synth", run_name="__main__")
+        runpy.run_module("cmde.cli.synth", run_name="__main__")
     """,
         tmp_path,
     )
@@ -89,8 +89,8 @@ def test_a_user_error_in_a_dataloader_worker_is_still_one_line(tmp_path):
         """
         from torch.utils.data import DataLoader, Dataset
 
-        from cmde.config import hydra_main
-        from cmde.errors import DataError
+        from cmde.config.runner import hydra_main
+        from cmde.core.errors import DataError
 
         class Broken(Dataset):
             def __len__(self):
@@ -127,7 +127,7 @@ def test_a_multirun_error_names_the_job(sigma_sweep):
 
 def test_a_missing_config_folder_is_a_user_error(tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "cmde.synth"],
+        [sys.executable, "-m", "cmde.cli.synth"],
         capture_output=True,
         text=True,
         timeout=120,
@@ -142,25 +142,25 @@ def test_a_missing_config_folder_is_a_user_error(tmp_path):
 
 
 def test_a_second_command_on_a_small_machine_warns_once(tmp_path, monkeypatch, capsys):
-    from cmde import config
+    from cmde.config import runner
 
-    monkeypatch.setattr(config, "RUNNING", tmp_path / "running")
-    monkeypatch.setattr(config, "_warned_busy", False)
-    monkeypatch.setattr(config, "SMALL_MACHINE", 10_000)
+    monkeypatch.setattr(runner, "RUNNING", tmp_path / "running")
+    monkeypatch.setattr(runner, "_warned_busy", False)
+    monkeypatch.setattr(runner, "SMALL_MACHINE", 10_000)
     other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
     try:
         (tmp_path / "running").mkdir()
         (tmp_path / "running" / str(other.pid)).write_text("train.py -m seed=0,1")
         dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
         (tmp_path / "running" / dead.stdout.strip()).write_text("a killed run")
-        first = config.announce_run("train.py")
+        first = runner.announce_run("train.py")
         warned = capsys.readouterr().err
         assert (
             warned.startswith("warning: another cmde command is running")
             and f"pid {other.pid}: train.py -m seed=0,1" in warned
         )
         assert first.read_text() == "train.py" and not (tmp_path / "running" / dead.stdout.strip()).exists()
-        config.announce_run("train.py")
+        runner.announce_run("train.py")
         assert capsys.readouterr().err == ""  # once per process
     finally:
         other.kill()

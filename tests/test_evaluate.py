@@ -14,7 +14,7 @@ import torch
 from hydra.utils import instantiate
 
 from cmde import files
-from cmde.config import compose
+from cmde.config.runner import compose
 from cmde.synth import SynthConfig, generate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,7 +36,7 @@ def test_evaluate_two_datasets_writes_one_table(smoke_checkpoints, tmp_path):
     proc = _run(
         [
             "-m",
-            "cmde.evaluate",
+            "cmde.cli.evaluate",
             f"ckpt={ckpt}",
             "data=[synthetic,stereokp]",
             f"paths.log_dir={tmp_path}/logs",
@@ -69,7 +69,9 @@ def test_evaluate_two_datasets_writes_one_table(smoke_checkpoints, tmp_path):
 
 def test_missing_checkpoint_is_one_clear_error(tmp_path):
     proc = commands.run(
-        ["-m", "cmde.evaluate", f"ckpt={tmp_path}/nope.ckpt", f"paths.log_dir={tmp_path}"], cwd=tmp_path, timeout=300
+        ["-m", "cmde.cli.evaluate", f"ckpt={tmp_path}/nope.ckpt", f"paths.log_dir={tmp_path}"],
+        cwd=tmp_path,
+        timeout=300,
     )
     assert proc.returncode != 0 and "nope.ckpt" in proc.stderr and "not found" in proc.stderr
 

@@ -13,12 +13,12 @@ import pytest
 import torch
 
 from cmde.api import load
-from cmde.export import check_onnx, export_onnx
+from cmde.cli.export import check_onnx, export_onnx
 from cmde.models import DepthAnything
 
 
 def run_export(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return commands.run(["-m", "cmde.export", *args, f"paths.log_dir={cwd / 'logs'}"], cwd=cwd, timeout=600)
+    return commands.run(["-m", "cmde.cli.export", *args, f"paths.log_dir={cwd / 'logs'}"], cwd=cwd, timeout=600)
 
 
 @pytest.mark.slow  # 36 s: the default suite keeps the no-head export, CI runs this one

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from cmde import files
-from cmde.errors import DataError
+from cmde.core.errors import DataError
 from cmde.files.checkpoint import read_checkpoint
 
 

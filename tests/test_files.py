@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from cmde import files
-from cmde.errors import DataError
-from cmde.label_confidence import label_confidence
+from cmde.confidence.rule import label_confidence
+from cmde.core.errors import DataError
 
 
 def _listing(directory: Path) -> list[str]:

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import cmde
-from cmde.errors import ConfigError
+from cmde.core.errors import ConfigError
 from cmde.models import DepthAnything
 from cmde.models.finetune import LoraSettings, apply_finetune, merge_lora, trainable_parameters
 
@@ -130,9 +130,9 @@ def test_lora_smoke_run_loads_predicts_and_exports(tmp_path):
     assert saved["hyper_parameters"]["finetune"] == "lora" and saved["hyper_parameters"]["lora"]["rank"] == 4
     assert any(".lora_A.default." in k for k in saved["state_dict"])
 
-    from cmde.api import save
-    from cmde.losses import ConfidenceAwareLoss
-    from cmde.module import DepthModule
+    from cmde.models import save
+    from cmde.training.depth_module import DepthModule
+    from cmde.training.losses import ConfidenceAwareLoss
 
     module = DepthModule.load_from_checkpoint(ckpt, loss=ConfidenceAwareLoss(), weights_only=True).eval()  # strict
     model = cmde.load(ckpt)  # merged

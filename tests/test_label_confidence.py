@@ -1,4 +1,4 @@
-"""The one P_c rule (cmde.label_confidence): the formula, its validation, how σ reaches the
+"""The one P_c rule (cmde.confidence.rule): the formula, its validation, how σ reaches the
 readers, and what resizing does to P_c (it is resampled, not recomputed)."""
 
 from __future__ import annotations
@@ -10,11 +10,11 @@ import torch.nn.functional as F
 from hydra.utils import instantiate
 
 from cmde import files
-from cmde.config import compose
+from cmde.confidence.rule import ConfidenceRule, label_confidence, sigma_eff
+from cmde.config.runner import compose
+from cmde.core.errors import ConfigError
 from cmde.data.sample import check_sample
 from cmde.data.transforms import resize
-from cmde.errors import ConfigError
-from cmde.label_confidence import ConfidenceRule, label_confidence, sigma_eff
 
 
 def test_formula_and_special_values():

@@ -15,14 +15,14 @@ from omegaconf import OmegaConf
 
 import cmde.synth
 from cmde import files
-from cmde.config import CONFIG_DIR
+from cmde.cli.label_quality import label_quality
+from cmde.confidence.rule import ConfidenceRule
+from cmde.config.runner import CONFIG_DIR
+from cmde.core.errors import DataError
+from cmde.core.geometry import disparity_to_depth
 from cmde.data.sample import REGION_BITS
 from cmde.data.stereokp import StereoKP
-from cmde.errors import DataError
-from cmde.geometry import disparity_to_depth
-from cmde.label_confidence import ConfidenceRule
-from cmde.label_quality import label_quality
-from cmde.prepare import ensure_sidecars
+from cmde.training.derived_data import ensure_sidecars
 
 LO, HI = 1.0, 200.0
 M_EFF = 8.0 * 96 / 640  # missing_disagreement 8 px at W_ref 640, on 96 px wide frames
@@ -156,7 +156,7 @@ def test_the_command_writes_table_json_and_plot(tmp_path):
     proc = commands.run(
         [
             "-m",
-            "cmde.label_quality",
+            "cmde.cli.label_quality",
             "data=synthetic_smoke",
             f"paths.log_dir={tmp_path}",
             f"out={tmp_path / 'lq'}",
@@ -191,7 +191,7 @@ def test_the_command_writes_table_json_and_plot(tmp_path):
 )
 def test_bad_options_are_one_line(tmp_path, override, message):
     proc = commands.run(
-        ["-m", "cmde.label_quality", "data=synthetic_smoke", override, f"paths.log_dir={tmp_path}"],
+        ["-m", "cmde.cli.label_quality", "data=synthetic_smoke", override, f"paths.log_dir={tmp_path}"],
         cwd=tmp_path,
         timeout=300,
     )

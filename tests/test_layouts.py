@@ -18,10 +18,10 @@ import torch
 from hydra.utils import instantiate
 
 from cmde import files
-from cmde.config import compose
-from cmde.geometry import Rectification
+from cmde.config.runner import compose
+from cmde.core.geometry import Rectification
 from cmde.metrics import depth_errors
-from cmde.prepare import write_sidecars
+from cmde.training.derived_data import write_sidecars
 
 CPU = {"accelerator": "cpu"}
 
@@ -315,7 +315,7 @@ def test_evaluate_covers_every_layout(fx, with_sidecars, smoke_checkpoints, tmp_
     proc = commands.run(
         [
             "-m",
-            "cmde.evaluate",
+            "cmde.cli.evaluate",
             f"ckpt={metrics['checkpoint']}",
             f"data=[synthetic_smoke,{','.join(names)}]",
             f"paths.log_dir={tmp_path}",
@@ -347,7 +347,7 @@ def test_the_sidecar_command_on_a_real_layout(fx, with_sidecars, tmp_path):
     proc = commands.run(
         [
             "-m",
-            "cmde.sidecars",
+            "cmde.cli.sidecars",
             "data=scared",
             f"data.root={fx['scared']}",
             f"data.sidecar_root={out}",

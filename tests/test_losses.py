@@ -9,8 +9,8 @@ import math
 import pytest
 import torch
 
-from cmde.errors import ConfigError
-from cmde.losses import (
+from cmde.core.errors import ConfigError
+from cmde.training.losses import (
     ConfidenceAwareLoss,
     confidence_bce,
     edge_aware_smoothness,

@@ -117,8 +117,8 @@ def test_version_2_decodes_its_intermediate_blocks():
 
 
 def _module(**options):
-    from cmde.losses import ConfidenceAwareLoss
-    from cmde.module import DepthModule
+    from cmde.training.depth_module import DepthModule
+    from cmde.training.losses import ConfidenceAwareLoss
 
     torch.manual_seed(0)
     return DepthModule(loss=ConfidenceAwareLoss(), encoder="tiny", **options)

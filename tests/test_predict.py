@@ -15,9 +15,9 @@ import torch
 
 from cmde import files
 from cmde.api import load
+from cmde.cli.predict import predict
+from cmde.core.errors import DataError
 from cmde.data.sample import image_tensor
-from cmde.errors import DataError
-from cmde.predict import predict
 from cmde.synth import SynthConfig, generate
 
 KEYS = Path(__file__).parent / "fixtures" / "official-keys"
@@ -62,7 +62,7 @@ def test_a_video_gives_every_frame_and_a_side_by_side_mp4(smoke_checkpoints, lef
     proc = commands.run(
         [
             "-m",
-            "cmde.predict",
+            "cmde.cli.predict",
             f"ckpt={smoke_checkpoints[True]}",
             f"input={tmp_path / 'clip.mp4'}",
             f"out={tmp_path / 'out'}",
@@ -177,7 +177,7 @@ def test_the_cli_names_a_foreign_checkpoint(tmp_path):
     proc = commands.run(
         [
             "-m",
-            "cmde.predict",
+            "cmde.cli.predict",
             f"ckpt={tmp_path / 'other.pth'}",
             f"input={tmp_path / 'frame.png'}",
             f"paths.log_dir={tmp_path / 'logs'}",

@@ -1,4 +1,4 @@
-"""cmde.prepare, the one owner of derived data: the Preparer a data config injects into its
+"""cmde.training.derived_data, the one owner of derived data: the Preparer a data config injects into its
 DataModule builds the synthetic benchmark and the missing sidecars once, and never deletes what
 the CLI would refuse to replace (the same ``overwrite`` rule, off unless the config says so)."""
 
@@ -12,10 +12,10 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 from cmde import files
-from cmde.config import CONFIG_DIR, compose
+from cmde.config.runner import CONFIG_DIR, compose
+from cmde.core.errors import DataError
 from cmde.data.stereokp import StereoKP
-from cmde.errors import DataError
-from cmde.prepare import Preparer
+from cmde.training.derived_data import Preparer
 
 SMALL = {"sequences": 2, "frames": 1, "width": 96, "height": 80, "seed": 0}
 

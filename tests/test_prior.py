@@ -1,4 +1,4 @@
-"""The prior's cache (cmde.prior): one entry per recipe, reused by a second request, a new one for
+"""The prior's cache (cmde.training.prior): one entry per recipe, reused by a second request, a new one for
 a changed recipe, and nothing a killed build leaves is read as complete. The default suite checks
 the cache on stored weights; the slow suite builds real priors through the commands."""
 
@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 
 import cmde
-from cmde import prior
-from cmde.config import compose
-from cmde.errors import ConfigError
+from cmde.config.runner import compose
+from cmde.core.errors import ConfigError
 from cmde.files.atomic import HOST
 from cmde.models import DepthAnything
+from cmde.training import prior
 
 TINY = [  # a prior that builds in seconds: 3 sequences × 2 frames at 64×48, one epoch
     "prior.benchmark.sequences=3",
@@ -112,7 +112,7 @@ def test_fine_tuning_from_the_prior_builds_it_once_and_a_new_recipe_builds_anoth
 def test_a_killed_build_leaves_nothing_read_as_complete(tmp_path):
     long = [*TINY, "prior.epochs=200"]
     build = subprocess.Popen(
-        [sys.executable, "-m", "cmde.train", "experiment=prior", f"paths.log_dir={tmp_path}", *long],
+        [sys.executable, "-m", "cmde.cli.train", "experiment=prior", f"paths.log_dir={tmp_path}", *long],
         cwd=tmp_path,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,

@@ -1,4 +1,4 @@
-"""The regime study's arithmetic (cmde.regime) against independent computations on hand-made
+"""The regime study's arithmetic (cmde.studies.regime) against independent computations on hand-made
 numbers, and its tables in cmde-report on hand-made runs."""
 
 from __future__ import annotations
@@ -11,8 +11,9 @@ import pytest
 import yaml
 
 from cmde import files
-from cmde.regime import Gate, arm_of, gap_closed
-from cmde.report import collect, report, tables
+from cmde.studies.regime import Gate, arm_of, gap_closed
+from cmde.studies.report import report, tables
+from cmde.studies.runs import collect
 
 BASE = [0.100, 0.120, 0.110, 0.105, 0.115]
 ARM = [0.085, 0.090, 0.095, 0.080, 0.100]

@@ -14,8 +14,9 @@ import yaml
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from cmde import files
-from cmde.errors import UserError
-from cmde.report import collect, report, tables
+from cmde.core.errors import UserError
+from cmde.studies.report import report, tables
+from cmde.studies.runs import collect
 
 
 def multirun(tmp: Path, *overrides: str) -> tuple[Path, subprocess.CompletedProcess]:
@@ -60,7 +61,7 @@ def test_hparams_and_test_panels_of_each_run(grid):
 
 def test_the_ablation_table_of_a_grid(grid, tmp_path):
     sweep, _ = grid
-    proc = commands.run(["-m", "cmde.report", str(sweep), "--out", str(tmp_path / "r")], timeout=300)
+    proc = commands.run(["-m", "cmde.cli.report", str(sweep), "--out", str(tmp_path / "r")], timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     text = (tmp_path / "r" / "report.md").read_text()
     assert proc.stdout.startswith(text.splitlines()[0])
@@ -228,7 +229,7 @@ def test_a_multirun_stopped_by_sigterm_lists_its_job_as_stopped(tmp_path):
     assert last.startswith("stopped: (job 0: ") and last.endswith("stopped by signal SIGTERM"), last
     assert (sweep / "0" / "stopped.txt").read_text().startswith("stopped by signal SIGTERM at ")
     report = commands.run(
-        ["-m", "cmde.report", str(sweep), "--out", str(tmp_path / "report")], cwd=tmp_path, timeout=300
+        ["-m", "cmde.cli.report", str(sweep), "--out", str(tmp_path / "report")], cwd=tmp_path, timeout=300
     )
     text = (tmp_path / "report" / "report.md").read_text()
     assert "1 stopped" in text and "**stopped**: stopped by signal SIGTERM" in text, report.stdout + report.stderr

@@ -21,8 +21,8 @@ from omegaconf import OmegaConf
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from torch.utils.data import DataLoader, TensorDataset
 
-from cmde.errors import ConfigError
-from cmde.resume import ResumeCheckpoint, resume_from, validation_follows
+from cmde.core.errors import ConfigError
+from cmde.training.resume import ResumeCheckpoint, resume_from, validation_follows
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN = [
@@ -149,7 +149,7 @@ def test_a_killed_stereo_member_resumes_exactly(tmp_path, batch_size):
     of 4) every step is an epoch's last (3, 12)."""
     steps = [6, 9, 12] if batch_size == 2 else [3, 12]
     whole, killed, _ = kill_and_resume(
-        ["-m", "cmde.stereo.train"], [*STEREO, f"stereo_data.batch_size={batch_size}"], tmp_path, steps
+        ["-m", "cmde.cli.train_stereo"], [*STEREO, f"stereo_data.batch_size={batch_size}"], tmp_path, steps
     )
     assert_same_run(whole, killed, ["before:val/epe", "after:val/epe", "after:val/bad3"])
 
@@ -219,11 +219,11 @@ def test_the_sidecar_command_killed_at_ten_random_moments(tmp_path):
     the next run removes); the last rerun writes only the sidecars that are still missing."""
     data = ["data=synthetic_smoke", "data.prepare.benchmark.frames=12"]
     ref = tmp_path / "whole"
-    run([sys.executable, "-m", "cmde.sidecars", *data, f"paths.log_dir={ref}"], tmp_path)
+    run([sys.executable, "-m", "cmde.cli.sidecars", *data, f"paths.log_dir={ref}"], tmp_path)
     expected = {p.relative_to(ref): p.read_bytes() for p in results(ref) if p.suffix == ".png"}
     assert len(pngs(ref, sidecars=True)) == 36
     logs, rng, kills = tmp_path / "killed", random.Random(int(os.environ.get("CMDE_KILL_SEED", "0"))), 0
-    cmd = [sys.executable, "-m", "cmde.sidecars", *data, f"paths.log_dir={logs}"]
+    cmd = [sys.executable, "-m", "cmde.cli.sidecars", *data, f"paths.log_dir={logs}"]
     for attempt in range(10):
         rendering = attempt == 0
         target = len(pngs(logs, not rendering)) + (rng.randint(5, 40) if rendering else rng.randint(1, 3))

@@ -13,7 +13,7 @@ from cmde import files
 def run_cli(tmp_path: Path) -> str:
     cmd = [
         "-m",
-        "cmde.sidecars",
+        "cmde.cli.sidecars",
         f"paths.cache_dir={tmp_path / 'cache'}",
         f"paths.log_dir={tmp_path / 'logs'}",  # keep Hydra's run folder out of the checkout
         "data.prepare.benchmark.sequences=2",

@@ -18,15 +18,15 @@ import torch
 from hydra.utils import instantiate
 
 from cmde import files
-from cmde.config import compose
+from cmde.config.runner import compose
 from cmde.data.sample import image_tensor
 from cmde.data.stereokp import StereoKP
 from cmde.stereo.data import StereoAugment, StereoPairsWithDisparity
 from cmde.stereo.ensemble import combine
-from cmde.stereo.module import StereoMember, disparity_errors, sequence_loss
 from cmde.stereo.unimatch import GMStereo, load_unimatch
 from cmde.stereo.unimatch.model import normalize
 from cmde.synth import SynthConfig, generate
+from cmde.training.stereo_module import StereoMember, disparity_errors, sequence_loss
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -141,7 +141,7 @@ def members(tmp_path_factory):
     _run(
         [
             "-m",
-            "cmde.stereo.train",
+            "cmde.cli.train_stereo",
             "-m",
             "seed=0,1",
             f"paths.log_dir={tmp}",
@@ -180,7 +180,7 @@ def test_unimatch_ensemble_sidecars_one_process_and_ddp(members):
     checkpoints = "[" + ",".join(r["member"] for r in runs) + "]"
     common = [
         "-m",
-        "cmde.sidecars",
+        "cmde.cli.sidecars",
         f"paths.log_dir={tmp}",
         *TINY_DATA,
         "ensemble=unimatch",
@@ -233,7 +233,7 @@ def test_mixed_ensemble_of_gmstereo_and_sgbm_through_the_cli(members):
     _run(
         [
             "-m",
-            "cmde.sidecars",
+            "cmde.cli.sidecars",
             f"paths.log_dir={tmp}",
             *TINY_DATA,
             "ensemble=mixed",

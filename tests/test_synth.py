@@ -24,7 +24,8 @@ import numpy as np
 import pytest
 
 import cmde.synth as synth
-from cmde import files, geometry
+from cmde import files
+from cmde.core import geometry
 from cmde.stereo.sgbm import SGBM
 from cmde.synth import ARTIFACT_BITS, ARTIFACTS, Renderer, SynthConfig, generate, sample_sequence
 from cmde.synth.benchmark import sequence_name
@@ -535,7 +536,7 @@ def _cli(out: Path, *overrides: str, cwd: Path) -> subprocess.CompletedProcess:
     # run outside the repository: the entry point must find conf/ by itself; Hydra's own run
     # folder goes to tmp too, not into the repository's logs/
     return run_python(
-        ["-m", "cmde.synth", f"out={out}", *overrides, f"hydra.run.dir={cwd / 'hydra'}"], cwd=cwd, timeout=120
+        ["-m", "cmde.cli.synth", f"out={out}", *overrides, f"hydra.run.dir={cwd / 'hydra'}"], cwd=cwd, timeout=120
     )
 
 

@@ -16,7 +16,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from cmde.errors import DataError
+from cmde.core.errors import DataError
 from cmde.models import load_depth_anything
 from cmde.models import transformers_layout as hf
 

@@ -18,7 +18,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from cmde.errors import DataError
+from cmde.core.errors import DataError
 from cmde.stereo.unimatch import CONFIGS, GMStereo, load_unimatch
 from cmde.stereo.unimatch.matching import (
     displaced_window_correlation,

@@ -60,7 +60,7 @@ def test_a_wheel_in_a_fresh_venv_runs_the_smoke_job_from_an_empty_folder(tmp_pat
     where = run(
         str(python),
         "-c",
-        "import cmde, cmde.config; print(cmde.__file__); print(cmde.config.CONFIG_DIR)",
+        "import cmde, cmde.config.runner; print(cmde.__file__); print(cmde.config.runner.CONFIG_DIR)",
         cwd=empty,
         env=env,
     ).stdout.split()
@@ -78,12 +78,5 @@ def test_a_wheel_in_a_fresh_venv_runs_the_smoke_job_from_an_empty_folder(tmp_pat
     assert (empty / "logs" / "cache").is_dir() and not (ROOT / "logs" / "train" / "runs" / metrics.parent.name).exists()
     report = run(str(bin_dir / "cmde-report"), str(metrics.parent), cwd=empty, env=env)
     assert "written to" in report.stdout
-    deprecated = subprocess.run(
-        [str(python), "-m", "cmde.confidence", "--help"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=empty,
-        env=env,
-    )
-    assert "deprecated" in deprecated.stderr and "cmde-sidecars" in deprecated.stderr
+    module_form = run(str(python), "-m", "cmde.cli.sidecars", "--help", cwd=empty, env=env)
+    assert "sidecars is powered by Hydra" in module_form.stdout

@@ -12,7 +12,7 @@ __all__ = ["load"]
 
 
 def __getattr__(name: str):
-    if name == "load":  # imported on first use: ``python -m cmde.<command>`` does not pay for torch here
+    if name == "load":  # imported on first use: ``python -m cmde.cli.<command>`` does not pay for torch here
         from cmde.api import load
 
         return load

@@ -7,7 +7,7 @@ defaults:
   - benchmark: null        # the synthetic benchmark to generate: benchmark=wild (conf/benchmark/, into data.prepare.benchmark)
   - ensemble: sgbm          # labels + confidence of generated data (data.prepare.ensemble)
   - label_confidence: default
-  - prior: default          # the recipe of model.pretrained=prior (cmde.prior; built once, cached)
+  - prior: default          # the recipe of model.pretrained=prior (cmde.training.prior; built once, cached)
   - model: depth_anything
   - loss: default
   - optimizer: adamw
@@ -27,9 +27,9 @@ data:
 seed: 42
 test: true                      # test the best checkpoint after training
 test_last: false                # also test the last weights (test_last/*, depth metrics; the studies' sweeps do)
-calibrate: true                 # fit the confidence head's post-hoc calibration on val (cmde.calibrate)
-video_metrics: true             # the synthetic benchmark's test sequences in order: TAE, flicker (cmde.sequences)
+calibrate: true                 # fit the confidence head's post-hoc calibration on val (cmde.training.calibration)
+video_metrics: true             # the synthetic benchmark's test sequences in order: TAE, flicker (cmde.video.sequences)
 memorisation: true              # the share of the training frames' wrong labels each tested model learnt (needs their true depth)
-build_prior: false              # experiment=prior: store this run as the prior (cmde.prior)
+build_prior: false              # experiment=prior: store this run as the prior (cmde.training.prior)
 ckpt_path: null                 # resume: 'last' (this run directory's checkpoints/last.ckpt, if any) or a path
 optimized_metric: val/are       # returned to Hydra sweepers

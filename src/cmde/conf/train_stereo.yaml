@@ -16,7 +16,7 @@ seed: 0
 ckpt_path: null           # resume: 'last' (this run directory's checkpoints/last.ckpt) or a path
 
 member:
-  _target_: cmde.stereo.module.StereoMember
+  _target_: cmde.training.stereo_module.StereoMember
   config: scale1            # scale1 | scale2 | scale2-regrefine3
   checkpoint: null          # official gmstereo-*.pth to start from; null = from scratch
   lr: 4.0e-4

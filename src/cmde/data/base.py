@@ -5,7 +5,7 @@ A layout's reader says where its frames are (:meth:`DepthReader.index`), what it
 (:meth:`~DepthReader.available_sequences`), how its views and depth maps are read (a layout
 stored unrectified rectifies here) and its keypoints. Loading, labels, the ensemble sidecar,
 P_c, validity, splits, transforms and the contract check live in the base. Readers only read:
-sidecars and generated data are made by :mod:`cmde.prepare`.
+sidecars and generated data are made by :mod:`cmde.training.derived_data`.
 
 **Splits.** ``sequences`` (a list) wins; else ``splits`` (``val`` and ``test`` → sequence
 names; ``train`` is every other sequence unless named too); else ``ROOT/splits/<split>.txt``;
@@ -21,7 +21,7 @@ depth where the ensemble has a label (``docs/science.md``); ``"all"`` (default) 
 
 **Confidence.** With a ``sidecar_root`` the sidecar's disparity variance and the fraction of
 members that answered (its answer count over the manifest's ``K``; without a manifest, over the
-frame's largest count) give P_c by the run's :class:`~cmde.label_confidence.ConfidenceRule`
+frame's largest count) give P_c by the run's :class:`~cmde.confidence.rule.ConfidenceRule`
 (default: the paper's σ = 0.7 px at W_ref = 640), at the frame's stored width; pixels where the
 ensemble had too few answers carry ``VAR_MAX`` and P_c = 0. A frame without a right view, a
 dataset without a ``sidecar_root``, and (with ``label_confidence.required=false``) a frame whose
@@ -36,7 +36,6 @@ import copy
 import hashlib
 import logging
 import os
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,27 +43,21 @@ from typing import Literal
 
 import numpy as np
 import torch
+from lightning.pytorch.utilities.rank_zero import WarningCache
 from torch.utils.data import Dataset
 
 from cmde import files
+from cmde.confidence.rule import ConfidenceRule
+from cmde.config.schema import NonNegative, PositiveFloat, checked
+from cmde.core.errors import ConfigError, DataError
+from cmde.core.geometry import Camera, as_camera, disparity_to_depth
 from cmde.data.sample import check_sample, image_tensor
-from cmde.errors import ConfigError, DataError
-from cmde.geometry import Camera, as_camera, disparity_to_depth
-from cmde.label_confidence import ConfidenceRule
-from cmde.schema import NonNegative, PositiveFloat, checked
 
 Label = Literal["auto", "depth", "ensemble"]  # where labels come from (the module docstring)
 LabelMask = Literal["all", "ensemble"]  # which pixels a label keeps (the module docstring)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 log = logging.getLogger(__name__)
-_SAID: set[tuple] = set()  # what has been said once in this process
-
-
-def say_once(key: tuple, message: str) -> None:
-    """Warn with ``message`` the first time this process meets ``key``."""
-    if key not in _SAID:
-        _SAID.add(key)
-        warnings.warn(message, stacklevel=3)
+_WARNINGS = WarningCache()  # each message once per process, on rank 0 (Lightning's)
 
 
 def _plane(a: np.ndarray) -> torch.Tensor:
@@ -241,8 +234,7 @@ class DepthReader(Dataset):
                 f"{len(missing)} frame(s) of {self.dataset} lack theirs)"
             )
         if missing:
-            say_once(
-                ("no right view", self.dataset, str(self.root)),
+            _WARNINGS.warn(
                 f"{self.dataset}: {len(missing)} of {len(self.frames)} {self.split} frames have no right view; "
                 "they get P_c = 1 (no ensemble)",
             )
@@ -326,8 +318,7 @@ class DepthReader(Dataset):
         path = self.sidecar_file(ref)
         if not path.is_file():
             if not self.confidence.required:
-                say_once(
-                    ("no sidecar", self.dataset, str(self.sidecar_root)),
+                _WARNINGS.warn(
                     f"{self.dataset}: frames without a sidecar under '{self.sidecar_root}' get P_c = 1 "
                     "(label_confidence.required=false)",
                 )

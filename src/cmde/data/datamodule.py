@@ -11,12 +11,12 @@ from collections.abc import Callable
 import lightning as L
 from torch.utils.data import DataLoader
 
+from cmde.confidence.rule import ConfidenceRule
+from cmde.config.schema import Count, DepthRange, PositiveInt
+from cmde.core.errors import ConfigError
 from cmde.data.base import DepthReader, Label
 from cmde.data.sample import collate
 from cmde.data.sampling import eval_loader, train_loader
-from cmde.errors import ConfigError
-from cmde.label_confidence import ConfidenceRule
-from cmde.schema import Count, DepthRange, PositiveInt
 
 DEFAULT_SPLITS = {"train": "train", "val": "val", "test": "test"}
 ReaderFactory = Callable[..., DepthReader]
@@ -33,7 +33,7 @@ class ReaderDataModule(L.LightningDataModule):
 
     ``prepare`` builds derived data before any reader opens the files, in :meth:`prepare_data`
     (once per node), as ``prepare(root, make_reader)`` with ``make_reader()`` giving the
-    all-splits reader. In the configs it is a :class:`cmde.prepare.Preparer`, which renders the
+    all-splits reader. In the configs it is a :class:`cmde.training.derived_data.Preparer`, which renders the
     synthetic benchmark and writes the missing ensemble sidecars, cached. Readers only read.
 
     Loaders come from :func:`~cmde.data.sampling.train_loader` and ``eval_loader``: the training
@@ -86,7 +86,7 @@ class DepthDataModule(ReaderDataModule):
     ensemble's labels whatever a run trains on, so that every run of a study is judged alike and
     picks its checkpoint alike. ``train_references``: the training split also carries the
     evaluation references (``eval_depth``, masks, keypoints), for losses that need the truth
-    (:attr:`cmde.losses.ConfidenceAwareLoss.needs_truth`).
+    (:attr:`cmde.training.losses.ConfidenceAwareLoss.needs_truth`).
     """
 
     def __init__(

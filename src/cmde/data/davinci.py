@@ -16,10 +16,10 @@ from __future__ import annotations
 from typing import Annotated
 
 from cmde import files
+from cmde.config.schema import PositiveFloat, Range
+from cmde.core.errors import ConfigError
+from cmde.core.geometry import Camera
 from cmde.data.base import DepthReader, FrameRef
-from cmde.errors import ConfigError
-from cmde.geometry import Camera
-from cmde.schema import PositiveFloat, Range
 
 SPLITS = {"train": ["train"], "val": ["train"], "test": ["test"], "all": ["train", "test"]}
 

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from cmde import files
+from cmde.core.errors import DataError
+from cmde.core.geometry import Camera
 from cmde.data.base import DepthReader, FrameRef
-from cmde.errors import DataError
-from cmde.geometry import Camera
 
 SEQUENCE = re.compile(r"rectified(\d+)$")
 

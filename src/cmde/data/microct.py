@@ -16,10 +16,10 @@ them, the last group (in name order) is held out as ``val`` and ``test``.
 from __future__ import annotations
 
 from cmde import files
+from cmde.core.errors import DataError
+from cmde.core.geometry import Camera
 from cmde.data.base import DepthReader, FrameRef, find
-from cmde.errors import DataError
 from cmde.files.images import DEPTH_SUFFIXES
-from cmde.geometry import Camera
 
 
 class MicroCT(DepthReader):

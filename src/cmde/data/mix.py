@@ -15,13 +15,13 @@ import lightning as L
 import torch
 from torch.utils.data import ConcatDataset, DataLoader
 
+from cmde.confidence.rule import ConfidenceRule
+from cmde.config.schema import Count, DepthRange, NonNegative, PositiveInt
+from cmde.core.errors import ConfigError
 from cmde.data.datamodule import DepthDataModule
 from cmde.data.sample import collate
 from cmde.data.sampling import train_loader
 from cmde.data.transforms import Compose, RandomCrop, Resize
-from cmde.errors import ConfigError
-from cmde.label_confidence import ConfidenceRule
-from cmde.schema import Count, DepthRange, NonNegative, PositiveInt
 
 
 class MixDataModule(L.LightningDataModule):

@@ -12,7 +12,7 @@ variance       float32 [1, H, W]            ensemble disparity variance over the
                                             where the ensemble gave no confidence
 answered       float32 [1, H, W]            fraction of the ensemble's members that answered
                                             (1 where the dataset has no ensemble)
-confidence     float32 [1, H, W]            P_c for the run's rule (:mod:`cmde.label_confidence`)
+confidence     float32 [1, H, W]            P_c for the run's rule (:mod:`cmde.confidence.rule`)
 ensemble       bool                         True when variance and confidence come from an
                                             ensemble sidecar, False when the dataset has none
 eval_depth     float32 [1, H, W] (optional) separate evaluation reference (synthetic true depth)
@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch.utils.data import default_collate
 
-from cmde.geometry import CAMERA_FIELDS, Camera
+from cmde.core.geometry import CAMERA_FIELDS, Camera
 
 IMAGE_FIELDS = (
     "image",

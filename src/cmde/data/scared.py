@@ -21,10 +21,10 @@ import cv2
 import numpy as np
 
 from cmde import files
+from cmde.core.errors import DataError
+from cmde.core.geometry import Camera, Rectification
 from cmde.data.base import DepthReader, FrameRef
-from cmde.errors import DataError
 from cmde.files.images import imread
-from cmde.geometry import Camera, Rectification
 
 DATASET = re.compile(r"dataset_?(\d+)$")
 KEYFRAME = re.compile(r"keyframe_?(\d+)$")

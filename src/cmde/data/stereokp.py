@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 
 from cmde import files
+from cmde.core.errors import DataError
+from cmde.core.geometry import Camera, triangulate
 from cmde.data.base import IMAGE_SUFFIXES, DepthReader, FrameRef, find
 from cmde.data.sample import REGION_BITS
-from cmde.errors import DataError
 from cmde.files.images import DEPTH_SUFFIXES
-from cmde.geometry import Camera, triangulate
 
 
 class StereoKP(DepthReader):

@@ -24,9 +24,9 @@ import random
 import torch
 import torch.nn.functional as F
 
+from cmde.config.schema import NonNegative, PositiveFloat, PositiveInt, Probability
+from cmde.core.errors import ConfigError
 from cmde.data.sample import IMAGE_FIELDS
-from cmde.errors import ConfigError
-from cmde.schema import NonNegative, PositiveFloat, PositiveInt, Probability
 
 _NEAREST = {"depth", "valid", "eval_depth", "regions"}
 

@@ -6,7 +6,7 @@
 * :mod:`~cmde.files.camera` — rectified stereo calibration YAML;
 * :mod:`~cmde.files.checkpoint` — PyTorch checkpoints: safe reading and strict key checks.
 
-Every problem with a file raises :class:`cmde.errors.DataError` naming the file.
+Every problem with a file raises :class:`cmde.core.errors.DataError` naming the file.
 """
 
 from cmde.files.atomic import (
@@ -21,7 +21,7 @@ from cmde.files.atomic import (
     write_text,
 )
 from cmde.files.camera import (
-    Calibration,
+    CameraFile,
     StereoRig,
     read_camera,
     read_intrinsics,
@@ -47,7 +47,7 @@ __all__ = [
     "SIDECAR_FORMAT_VERSION",
     "VAR_MAX",
     "VAR_MIN",
-    "Calibration",
+    "CameraFile",
     "StereoRig",
     "atomic_write",
     "disparity_scale_for",

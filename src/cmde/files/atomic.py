@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from cmde.errors import DataError
+from cmde.core.errors import DataError
 
 PathLike = str | os.PathLike[str]
 

@@ -1,6 +1,7 @@
 """Camera files (intrinsics, baseline, rectification): cmde's ``calibration.yaml`` and the datasets' own.
 
-"Camera" throughout cmde; "calibration" alone is the confidence head's (:mod:`cmde.calibrate`).
+"Camera" throughout cmde's code; "calibration" alone is the confidence head's Platt scaling
+(:mod:`cmde.training.calibration`).
 
 * OpenCV FileStorage YAML with ``!!opencv-matrix`` nodes, read and written through
   ``cv2.FileStorage`` (OpenCV 5 writes the header ``%YAML 1.2``; files with ``%YAML:1.0`` or no
@@ -23,13 +24,14 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike
 
-from cmde.errors import DataError
+from cmde.core.errors import DataError
+from cmde.core.geometry import Camera
 from cmde.files.atomic import PathLike, atomic_write
-from cmde.geometry import Camera
 
 
-class Calibration(Camera):
-    """A rectified stereo camera with the image size it was calibrated for (None if unknown)."""
+class CameraFile(Camera):
+    """What a camera file holds: a rectified stereo camera and the image size it was calibrated
+    for (None if unknown)."""
 
     width: int | None
     height: int | None
@@ -166,7 +168,7 @@ def _node_number(fs: cv2.FileStorage, key: str, path: Path) -> float | None:
     return node.real()
 
 
-def read_camera(path: PathLike) -> Calibration:
+def read_camera(path: PathLike) -> CameraFile:
     """Read a rectified stereo calibration (OpenCV FileStorage YAML/XML/JSON).
 
     Keys are tried in this order:
@@ -214,7 +216,7 @@ def read_camera(path: PathLike) -> Calibration:
             f"camera file '{path}': expected finite fx, fy > 0 and baseline > 0 mm, got "
             f"fx={fx:g} fy={fy:g} cx={cx:g} cy={cy:g} baseline_mm={baseline:g}"
         )
-    return Calibration(
+    return CameraFile(
         fx=float(fx),
         fy=float(fy),
         cx=float(cx),

@@ -8,7 +8,7 @@ pickled payload is refused, never executed. It accepts a bare state dict or one 
 plus a string → string metadata header, never pickle) with the ``safetensors`` library.
 
 :func:`load_strict` loads a state dict into a model only if it fits exactly: any missing key,
-unexpected key or shape mismatch raises one :class:`~cmde.errors.DataError` that names the file
+unexpected key or shape mismatch raises one :class:`~cmde.core.errors.DataError` that names the file
 and lists the offending keys (the first 20 of each kind). Upstream loaders use
 ``strict=False``, which silently keeps random weights for every key that does not fit.
 """
@@ -24,7 +24,7 @@ import safetensors.torch
 import torch
 from torch import nn
 
-from cmde.errors import DataError
+from cmde.core.errors import DataError
 from cmde.files.atomic import PathLike, atomic_write
 
 LIST_LIMIT = 20

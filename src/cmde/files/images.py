@@ -3,7 +3,7 @@
 Readers return numpy arrays in the units of the Sample contract (RGB ``uint8``, millimetres);
 writers are atomic (:func:`cmde.files.atomic.atomic_write`). Any problem with a file -- missing,
 undecodable, wrong dtype/shape/channels, unstorable values -- raises
-:class:`~cmde.errors.DataError` naming the file and what was expected.
+:class:`~cmde.core.errors.DataError` naming the file and what was expected.
 
 Depth maps: :func:`read_depth` accepts ``uint16`` PNG/TIFF (Hamlyn convention: millimetres,
 0 = invalid), float TIFF and float ``.npy``; stored values are multiplied by ``scale`` (mm per
@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cmde.errors import ConfigError, DataError
+from cmde.core.errors import ConfigError, DataError
 from cmde.files.atomic import PathLike, atomic_write
 
 UINT16_MAX = 65535

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cmde.errors import DataError
+from cmde.core.errors import DataError
 from cmde.files.atomic import MANIFEST_NAME, PathLike, read_manifest
 from cmde.files.images import UINT16_MAX, imread, imwrite, quantise, require_suffix
 

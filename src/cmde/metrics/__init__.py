@@ -9,7 +9,9 @@
 * :mod:`~cmde.metrics.memorisation` — :class:`Memorisation`: the share of wrong labels a model learnt;
 * :mod:`~cmde.metrics.sparsification` — :class:`SparsificationErrors`: AUSE / AURG;
 * :mod:`~cmde.metrics.calibration` — :class:`CalibrationError`: ECE and reliability bins;
-* :mod:`~cmde.metrics.spearman` — :class:`ConfidenceErrorSpearman`: ρ(confidence, error).
+* :mod:`~cmde.metrics.spearman` — :class:`ConfidenceErrorSpearman`: ρ(confidence, error);
+* :mod:`~cmde.metrics.temporal` — :class:`TemporalAlignmentError` (TAE) and
+  :class:`ConfidenceTemporalChange` (|ΔP̂|): consistency over a video.
 """
 
 from cmde.metrics.calibration import ECE_BINS, CalibrationError, calibration_error
@@ -24,6 +26,12 @@ from cmde.metrics.sparsification import (
     sparsification_errors,
 )
 from cmde.metrics.spearman import ConfidenceErrorSpearman, confidence_error_spearman
+from cmde.metrics.temporal import (
+    ConfidenceTemporalChange,
+    TemporalAlignmentError,
+    confidence_change,
+    temporal_alignment_error,
+)
 
 __all__ = [
     "ALIGNMENTS",
@@ -32,14 +40,17 @@ __all__ = [
     "SPARSIFICATION_STEPS",
     "CalibrationError",
     "ConfidenceErrorSpearman",
+    "ConfidenceTemporalChange",
     "DepthErrors",
     "KeypointErrors",
     "Memorisation",
     "RangeMetric",
     "RegionDepthErrors",
     "SparsificationErrors",
+    "TemporalAlignmentError",
     "align_batch",
     "calibration_error",
+    "confidence_change",
     "confidence_error_spearman",
     "depth_errors",
     "keypoint_errors",
@@ -47,4 +58,5 @@ __all__ = [
     "region_errors",
     "sample_at",
     "sparsification_errors",
+    "temporal_alignment_error",
 ]

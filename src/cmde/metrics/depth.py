@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torchmetrics import Metric
 
-from cmde.schema import checked
+from cmde.config.schema import checked
 
 Alignment = Literal["median", "scale_shift", "none"]
 ALIGNMENTS = get_args(Alignment)

@@ -25,8 +25,8 @@ from timm.data import IMAGENET_DEFAULT_MEAN, IMAGENET_DEFAULT_STD
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
+from cmde.config.schema import PositiveFloat, checked
 from cmde.models.heads import ConfidenceHead, FeatureFusionBlock
-from cmde.schema import PositiveFloat, checked
 
 PATCH = 14
 
@@ -216,7 +216,7 @@ class DepthAnything(nn.Module):
         depth = len(self.pretrained.blocks)
         self.blocks = tuple(range(depth - 4, depth)) if version == 1 else size.v2_blocks
         self.position_rule: PositionRule = position_rule
-        self.traceable = False  # set by cmde.export: the position rule as tensor operations
+        self.traceable = False  # set by cmde-export: the position rule as tensor operations
         self.depth_head = DPTHead(
             self.pretrained.embed_dim, size.features, size.out_channels, metric=output == "metric", max_depth=max_depth
         )

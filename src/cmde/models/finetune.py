@@ -25,8 +25,8 @@ from typing import Literal
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
-from cmde.errors import ConfigError
-from cmde.schema import PositiveFloat, PositiveInt, Probability, check_fields
+from cmde.config.schema import PositiveFloat, PositiveInt, Probability, check_fields
+from cmde.core.errors import ConfigError
 
 Finetune = Literal["full", "lora", "frozen_encoder"]
 

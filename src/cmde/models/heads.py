@@ -55,7 +55,7 @@ class ConfidenceHead(nn.Module):
     It reads the decoder's last feature map (the input of the depth output convolutions) and
     returns P̂ in (0, 1); its logits z are trained with BCE against the ensemble's P_c. The
     buffer ``calibration`` = (a, b) maps them to P̂ = sigmoid(a·z + b): (1, 0) until a post-hoc
-    calibration is fitted (:mod:`cmde.calibrate`), saved with the weights. With ``detach`` the
+    calibration is fitted (:mod:`cmde.training.calibration`), saved with the weights. With ``detach`` the
     head reads the features without passing its gradient back into them: the BCE then trains the
     head alone and the shared decoder learns from the depth losses only (the outputs are the
     same; only training differs).

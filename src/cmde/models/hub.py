@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cmde.errors import ConfigError, DataError
+from cmde.core.errors import ConfigError, DataError
 
 SCHEME = "hf://"
 SNAPSHOT_FILES = ["config.json", "model.safetensors", "pytorch_model.bin"]

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-from cmde.errors import DataError
+from cmde.core.errors import DataError
 from cmde.models.depth_anything import SIZES
 
 PREFIXES = ("backbone.", "neck.", "head.")

@@ -16,14 +16,14 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
+from cmde.config.schema import Count, NonNegative, Ordered, PositiveInt, Probability, Range
+from cmde.core.errors import ConfigError, DataError
+from cmde.core.geometry import depth_to_disparity
 from cmde.data.base import DepthReader
 from cmde.data.datamodule import PrepareFn, ReaderDataModule, ReaderFactory
 from cmde.data.sample import image_tensor
 from cmde.data.sampling import eval_loader, train_loader
 from cmde.data.transforms import jitter_colour
-from cmde.errors import ConfigError, DataError
-from cmde.geometry import depth_to_disparity
-from cmde.schema import Count, NonNegative, Ordered, PositiveInt, Probability, Range
 
 
 class StereoAugment:

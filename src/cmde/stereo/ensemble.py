@@ -9,11 +9,11 @@ its search range, NaN). With n of the K members answering at a pixel:
 
 With every member answering this is the paper's D_v = mean_k (D^k − mean)². How much a
 rejection should lower P_c is decided when a sample is loaded, from (variance, n / K), by the
-run's missing-answer rule (:mod:`cmde.label_confidence`): the sidecar stores statistics, not a
+run's missing-answer rule (:mod:`cmde.confidence.rule`): the sidecar stores statistics, not a
 confidence, so neither a σ sweep nor a sweep over that rule reruns the ensemble.
 
 :class:`Ensemble` is a LightningModule whose ``predict_step`` runs every member on a batch of
-rectified pairs; :mod:`cmde.prepare` runs it over a dataset and writes the sidecars.
+rectified pairs; :mod:`cmde.training.derived_data` runs it over a dataset and writes the sidecars.
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ import torch
 from torch import nn
 from torch.func import stack_module_state
 
-from cmde.errors import ConfigError
-from cmde.schema import PositiveInt, checked
+from cmde.config.schema import PositiveInt, checked
+from cmde.core.errors import ConfigError
 from cmde.stereo import stacked
 from cmde.stereo.unimatch import GMStereo, load_unimatch
 

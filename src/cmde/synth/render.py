@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from cmde.errors import ConfigError
+from cmde.core.errors import ConfigError
 from cmde.synth import smoke
 from cmde.synth.scene import Instrument, Sequence, noise_tile, sample_tile, smoothstep
 

@@ -240,7 +240,7 @@ class Instrument:
 class Endoscope:
     """The simulated rectified stereo endoscope that renders a sequence (both views share K; the
     right one sits ``baseline_mm`` along +x). What it writes is a calibration file, read back as
-    :class:`cmde.geometry.Camera`."""
+    :class:`cmde.core.geometry.Camera`."""
 
     width: int
     height: int

@@ -6,8 +6,8 @@ checkpoint:             # the best epoch by val/are: what validation, test and p
   monitor: val/are
   mode: min
   save_last: false
-resume:                 # checkpoints/last.ckpt every N steps: a kill loses at most N (ckpt_path=last, cmde.resume)
-  _target_: cmde.resume.ResumeCheckpoint
+resume:                 # checkpoints/last.ckpt every N steps: a kill loses at most N (ckpt_path=last, cmde.training.resume)
+  _target_: cmde.training.resume.ResumeCheckpoint
   run_dir: ${paths.output_dir}
   every_n_train_steps: 50
 lr_monitor:

@@ -13,8 +13,8 @@ sidecar_root: ${paths.cache_dir}/sidecars/synthetic/${cmde.digest:${.prepare.ben
 depth_range: [1.0, 200.0]     # mm: label validity, evaluation range and the metric output's maximum
 batch_size: 4
 num_workers: 2
-prepare:                      # derived data, built in prepare_data (cmde.prepare.Preparer)
-  _target_: cmde.prepare.Preparer
+prepare:                      # derived data, built in prepare_data (cmde.training.derived_data.Preparer)
+  _target_: cmde.training.derived_data.Preparer
   _recursive_: false          # the ensemble is built only when sidecars are written
   ensemble: ${oc.select:ensemble,null}   # the entry point's ensemble writes the missing sidecars
   overwrite: false            # true: replace a benchmark / sidecars that disagree with this config

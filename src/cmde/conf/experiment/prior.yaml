@@ -1,5 +1,5 @@
 # @package _global_
-# Build the prior (conf/prior/default.yaml, cmde.prior) into logs/cache/prior/<digest>/, or say
+# Build the prior (conf/prior/default.yaml, cmde.training.prior) into logs/cache/prior/<digest>/, or say
 # where it already is: python train.py experiment=prior [prior.epochs=… prior.lr=…]
 # Every training value comes from prior.*, the cache key (other overrides that would change the
 # weights are refused). model.pretrained=prior in any run builds it the same way when missing.

@@ -10,4 +10,4 @@ job_logging:
     handlers: [file]   # the console gets Lightning's own messages once; <run dir>/<task>.log gets all
 callbacks:
   summary:
-    _target_: cmde.config.MultirunSummary   # prints the report command; exit 2 if a job had bad input
+    _target_: cmde.config.runner.MultirunSummary   # prints the report command; exit 2 if a job had bad input

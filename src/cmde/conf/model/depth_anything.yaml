@@ -1,5 +1,5 @@
-# DAv1 (DINOv2 ViT via timm + DPT) with the paper's confidence head; cmde.module.DepthModule.
-_target_: cmde.module.DepthModule
+# DAv1 (DINOv2 ViT via timm + DPT) with the paper's confidence head; cmde.training.depth_module.DepthModule.
+_target_: cmde.training.depth_module.DepthModule
 encoder: tiny          # tiny (CPU) | vits | vitb | vitl
 ch: true               # confidence head (BCE against P_c)
 ch_detach: false       # true: the head's BCE trains the head only, not the shared decoder (docs/science.md §5)

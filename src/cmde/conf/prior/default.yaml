@@ -1,4 +1,4 @@
-# The prior (cmde.prior.PriorRecipe): the stand-in for Depth Anything's pretraining — the CPU model
+# The prior (cmde.training.prior.PriorRecipe): the stand-in for Depth Anything's pretraining — the CPU model
 # trained on the exact depth of its own synthetic domain (conf/benchmark/prior.yaml). This node is
 # the cache key of logs/cache/prior/<digest>/: change a value and the next model.pretrained=prior
 # builds another prior (python train.py experiment=prior builds it without fine-tuning anything).

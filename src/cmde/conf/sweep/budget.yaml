@@ -8,7 +8,7 @@ loss:
   cal: ${model.ch}            # CAL with CH: baseline vs CA
 trainer:
   max_epochs: 20
-test_last: true             # the last weights too: best-by-val/are against last (cmde.report checkpoint=last)
+test_last: true             # the last weights too: best-by-val/are against last (cmde-report checkpoint=last)
 hydra:
   sweeper:                  # 10 jobs
     params:

@@ -5,7 +5,7 @@
 #   python train.py -m sweep=finetune
 #   cmde-report logs/finetune/multiruns/<time>    (its table, printed at the end of the sweep)
 task_name: finetune
-test_last: true             # the last weights too: best-by-val/are against last (cmde.report checkpoint=last)
+test_last: true             # the last weights too: best-by-val/are against last (cmde-report checkpoint=last)
 hydra:
   sweeper:                  # 6 jobs
     params:

@@ -11,7 +11,7 @@ data:
       seed: 1
 loss:
   cal: ${model.ch}            # CAL with CH: baseline vs CA
-test_last: true             # the last weights too: best-by-val/are against last (cmde.report checkpoint=last)
+test_last: true             # the last weights too: best-by-val/are against last (cmde-report checkpoint=last)
 hydra:
   sweeper:                  # 10 jobs
     params:

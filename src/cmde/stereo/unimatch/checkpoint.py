@@ -21,7 +21,7 @@ def load_unimatch(path: str | Path, config: str | GMStereoConfig = "scale2-regre
     Accepts ``{"model": state_dict, ...}`` (released and training checkpoints; optimizer, step,
     epoch are ignored, an integer ``seed`` is recorded), a bare state dict, and ``module.``
     (DDP) prefixes. Any problem -- missing file, not a safe torch file, keys or shapes that do not
-    fit -- raises :class:`cmde.errors.DataError` naming the file.
+    fit -- raises :class:`cmde.core.errors.DataError` naming the file.
     """
     path = Path(path)
     obj = read_checkpoint(path, "UniMatch checkpoint")

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from cmde.errors import ConfigError
+from cmde.core.errors import ConfigError
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,178 @@
+"""One checkpoint on several datasets in one run, as a Table-4-style table.
+
+    cmde-evaluate ckpt=PATH data=[synthetic,stereokp] [alignment=median|scale_shift|none]
+        [+stereokp.root=/data/stereokp]        # a setting of one dataset only
+
+``ckpt`` is any metric model :func:`cmde.load` takes (a training checkpoint or its
+safetensors export), read once. For each dataset the test split is run through the model (a Lightning test loop, so
+``trainer.devices`` works as in training) with that dataset's depth range and the chosen
+per-image alignment; the rows are written to ``results.md``, ``results.csv`` and
+``results.json`` in the run directory, which also state the alignment and the depth range.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, ClassVar
+
+import lightning as L
+from hydra import compose
+from hydra.core.hydra_config import HydraConfig
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.utils import instantiate
+from lightning.pytorch.utilities import rank_zero_only
+from omegaconf import DictConfig
+
+from cmde import files
+from cmde.api import load
+from cmde.cli.train import TrainConfig
+from cmde.config.runner import Paths, hydra_main, to_dict
+from cmde.config.schema import KwargsOf, Unchecked, check
+from cmde.core.errors import DataError
+from cmde.metrics.depth import Alignment
+from cmde.models import Predictor
+from cmde.video.sequences import has_motion, video_metrics
+
+COLUMNS = (
+    "are",
+    "delta1",
+    "true/are",
+    "true/delta1",
+    "kp_mae",
+    "kp_acc2mm",
+    "ch/ause_abs_rel",
+    "ch/aurg_abs_rel",
+    "ch/ece",
+    "ch/spearman",
+    "ensemble/ause_abs_rel",
+    "ensemble/ece",
+)
+VIDEO_COLUMNS = (
+    "tae",
+    "flicker",
+    "ch/temporal_change",
+    "stabilised/tae",
+    "stabilised/flicker",
+    "stabilised/ch/temporal_change",
+    "stabilised/true/are",
+)
+DEFAULT_DATASETS = ["synthetic"]  # as in conf/evaluate.yaml
+PASSED_ON = ("paths.", "label_confidence.", "data.", "ensemble", "benchmark=")  # overrides that shape each dataset
+
+
+@dataclass
+class EvaluateConfig:
+    """``conf/evaluate.yaml``'s own keys; ``+<dataset>.KEY=V`` nodes are the user's own
+    (``open_keys``), and each dataset's training config is checked as ``train``'s."""
+
+    open_keys: ClassVar[bool] = True
+    task_name: str
+    paths: Paths
+    ckpt: str
+    data: Annotated[Any, Unchecked("the selected datasets' merged node is not used; each is checked alone")]
+    trainer: Annotated[dict, KwargsOf(L.Trainer)]  # Lightning Trainer arguments
+    alignment: Alignment = "median"
+
+
+def _dataset_config(name: str, overrides: list[str]) -> DictConfig:
+    """The training config with ``data=<name>``, so the dataset resolves exactly as in training;
+    ``+<name>.KEY=V`` overrides become ``data.KEY=V`` for that dataset only."""
+    own = [f"data.{o[len(name) + 2 :]}" for o in overrides if o.startswith(f"+{name}.")]
+    return compose("train", overrides=[f"data={name}", *[o for o in overrides if o.startswith(PASSED_ON)], *own])
+
+
+def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, overrides: list[str]) -> list[dict]:
+    from cmde.training.depth_module import DepthModule
+
+    model = load(ckpt)  # missing, unreadable or foreign: one error naming the file
+    if not model.metric:
+        raise DataError(
+            f"checkpoint '{ckpt}': a relative model (inverse depth up to scale and shift); cmde-evaluate "
+            "needs a metric one (mm): a cmde training checkpoint or its export"
+        )
+    net = model.net
+    configs = {name: _dataset_config(name, overrides) for name in datasets}
+    for cfg in configs.values():  # every dataset's config, before any is evaluated
+        check(cfg, TrainConfig)
+    rows = []
+    for name, cfg in configs.items():
+        lo, hi = (float(d) for d in cfg.data.depth_range)
+        module = DepthModule(
+            instantiate(cfg.loss),
+            encoder=net.encoder_name,
+            ch=model.confidence,
+            output=net.output,
+            max_depth=net.max_depth,
+            depth_range=(lo, hi),
+            alignment=alignment,
+            version=net.version,
+            position_rule=net.position_rule,
+            panels=0,
+        )
+        module.net = net
+        trainer = L.Trainer(
+            logger=False,
+            enable_checkpointing=False,
+            enable_model_summary=False,
+            enable_progress_bar=False,
+            **trainer_cfg,
+        )
+        metrics = trainer.test(module, datamodule=instantiate(cfg.data), verbose=False)[0]
+        row = {"dataset": name, "alignment": alignment, "depth_range_mm": f"{lo:g}-{hi:g}"}
+        row |= {c: float(metrics[f"test/{c}"]) for c in COLUMNS if f"test/{c}" in metrics}
+        root = cfg.data.get("root")
+        if root and has_motion(root) and trainer.is_global_zero:  # the synthetic benchmark's test sequences in order,
+            # raw and stabilised (rank 0 alone writes the table)
+            video = Predictor(net.eval(), True, None, next(net.parameters()).device, ckpt)
+            raw, steady = video_metrics(video, root, "test"), video_metrics(video, root, "test", temporal=True)
+            row |= {c: v for c, v in raw.items() if c in VIDEO_COLUMNS}
+            row |= {f"stabilised/{c}": v for c, v in steady.items() if f"stabilised/{c}" in VIDEO_COLUMNS}
+        rows.append(row)
+    return rows
+
+
+def write_table(rows: list[dict], out_dir: Path, ckpt: str) -> None:
+    columns = [
+        "dataset",
+        "alignment",
+        "depth_range_mm",
+        *[c for c in COLUMNS + VIDEO_COLUMNS if any(c in r for r in rows)],
+    ]
+    cell = lambda v: "–" if v is None else (f"{v:.4f}" if isinstance(v, float) else str(v))  # noqa: E731
+    lines = [
+        f"Checkpoint: `{ckpt}`. ARE and δ1 after per-image {rows[0]['alignment']} alignment on label pixels "
+        "inside the depth range; `true/` against the evaluation reference depth; kp_* metric (mm).",
+        "",
+        "| " + " | ".join(columns) + " |",
+        "|" + "---|" * len(columns),
+    ]
+    lines += ["| " + " | ".join(cell(r.get(c)) for c in columns) + " |" for r in rows]
+    files.write_text(out_dir / "results.md", "\n".join(lines) + "\n")
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=columns)
+    writer.writeheader()
+    writer.writerows(rows)
+    files.write_text(out_dir / "results.csv", buffer.getvalue())
+    files.write_json(out_dir / "results.json", {"checkpoint": ckpt, "rows": rows})
+
+
+@hydra_main("evaluate", EvaluateConfig)
+def main(cfg: DictConfig) -> None:
+    task = list(HydraConfig.get().overrides.task)
+    selected = [o for o in OverridesParser.create().parse_overrides(task) if o.key_or_group == "data"]
+    value = selected[-1].value() if selected else DEFAULT_DATASETS  # data=[a,b] selects several configs
+    datasets = [str(v) for v in value] if isinstance(value, list) else [str(value)]
+    overrides = [o for o in task if not o.startswith("data=")]
+    rows = evaluate(cfg.ckpt, datasets, cfg.alignment, to_dict(cfg.trainer), overrides)
+    if rank_zero_only.rank != 0:  # under DDP every rank runs this; rank 0 alone has the video columns and writes
+        return
+    out_dir = Path(cfg.paths.output_dir)
+    write_table(rows, out_dir, cfg.ckpt)
+    print((out_dir / "results.md").read_text())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,299 @@
+"""Depth and confidence for your own images and videos:
+``cmde-predict ckpt=PATH input=IMAGE|DIR|VIDEO [out=DIR]``.
+
+``ckpt`` is anything :func:`cmde.load` takes: a cmde training checkpoint (``checkpoints/*.ckpt``:
+metric depth in mm, and the confidence head's P̂ if it has one — calibrated in a run's best
+checkpoint, :mod:`cmde.training.calibration`), its ``cmde-export format=safetensors`` file, or an official
+or Hugging Face Depth Anything model (relative inverse depth, no confidence). ``input`` is
+an image, a folder of images (PNG/JPEG, name order) or a video (anything OpenCV reads: mp4,
+avi, mov, mkv). Frames go through the model in batches (``batch_size``) with a progress bar.
+
+Per frame ``<name>``, under ``out``:
+
+* ``depth/<name>.png`` — 16-bit depth: metric models store ``round(depth_mm · depth_png_scale)``
+  (default 10, i.e. 0.1 mm units: ``depth_mm = png / 10``); relative models store the inverse
+  depth normalised to the frame's own range, ``round(65535 · (d − min) / (max − min))``;
+* ``depth_color/<name>.png`` — the depth colour-mapped (turbo, near = warm);
+* ``confidence/<name>.png`` — 8-bit P̂ (``round(255 · P̂)``), with a confidence head only;
+* ``overlay/<name>.png`` — the colour-mapped depth over the image, half and half;
+
+and for a video, ``<video>.mp4`` with the image | depth | confidence side by side at the
+input's frame rate, ``predict.json`` (frame rate, and the flicker of every frame: the mean
+relative change of depth from the previous frame along the optical flow, %, on the pixels the
+flow can follow, :func:`cmde.video.flicker`) and ``flicker.png`` (it per frame). With
+``temporal=true`` (default: on for a video, off otherwise) each frame is fused online with the
+flow-warped past (:class:`cmde.video.Stabiliser`; ``memory``: the past's weight). Frames are
+sized to multiples of 14 for the model (``size``: the shorter side, default: the model's own
+preprocessing, :class:`cmde.models.Predictor`) and the outputs resized back to the frame's size.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal
+
+import cv2
+import numpy as np
+import torch
+from matplotlib import colormaps
+from omegaconf import DictConfig
+from tqdm import tqdm
+
+from cmde import files
+from cmde.api import load
+from cmde.config.runner import Paths, hydra_main
+from cmde.config.schema import PositiveFloat, PositiveInt, Range, checked
+from cmde.core.errors import DataError
+from cmde.data.sample import image_tensor
+from cmde.files.images import imwrite
+from cmde.video import FlowEstimator, Stabiliser, flicker, grey
+
+IMAGES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+VIDEOS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
+
+
+@dataclass
+class PredictConfig:
+    """``conf/predict.yaml``'s own keys."""
+
+    task_name: str
+    paths: Paths
+    ckpt: str
+    input: str
+    out: str
+    batch_size: PositiveInt = 4
+    size: PositiveInt | None = None
+    depth_png_scale: PositiveFloat = 10
+    fps: PositiveFloat | None = None
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    temporal: bool | None = None
+    memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.7
+
+
+def frames(source: Path) -> tuple[Iterator[tuple[str, np.ndarray]], int, float | None]:
+    """(name, RGB uint8) of every frame of an image, a folder or a video; their count; the fps."""
+    if not source.exists():
+        raise DataError(f"input '{source}': not found")
+    if source.is_dir():
+        paths = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGES)
+        if not paths:
+            raise DataError(f"input '{source}': no images ({', '.join(IMAGES)})")
+        return ((p.stem, files.read_image(p)) for p in paths), len(paths), None
+    if source.suffix.lower() in IMAGES:
+        return iter([(source.stem, files.read_image(source))]), 1, None
+    if source.suffix.lower() not in VIDEOS:
+        raise DataError(
+            f"input '{source}': expected an image ({', '.join(IMAGES)}), a folder or a video ({', '.join(VIDEOS)})"
+        )
+    video = cv2.VideoCapture(str(source))
+    if not video.isOpened():
+        raise DataError(f"video '{source}': OpenCV cannot open it")
+    count, fps = int(video.get(cv2.CAP_PROP_FRAME_COUNT)), video.get(cv2.CAP_PROP_FPS) or 25.0
+
+    def read() -> Iterator[tuple[str, np.ndarray]]:
+        index = 0
+        while True:
+            ok, bgr = video.read()
+            if not ok:
+                break
+            yield f"{index:06d}", cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            index += 1
+        video.release()
+
+    return read(), count, fps
+
+
+def batches(stream: Iterator[tuple[str, np.ndarray]], batch_size: int):
+    """Lists of frames of one size, at most ``batch_size`` long."""
+    batch: list[tuple[str, np.ndarray]] = []
+    for name, rgb in stream:
+        if batch and (len(batch) == batch_size or rgb.shape != batch[0][1].shape):
+            yield batch
+            batch = []
+        batch.append((name, rgb))
+    if batch:
+        yield batch
+
+
+def colorize(values: np.ndarray, cmap: str, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    """H×W floats → uint8 RGB with a matplotlib colour map over [lo, hi] (default: the values' range)."""
+    lo = float(np.nanmin(values)) if lo is None else lo
+    hi = float(np.nanmax(values)) if hi is None else hi
+    scaled = np.clip((values - lo) / max(hi - lo, 1e-12), 0, 1)
+    return (colormaps[cmap](scaled)[..., :3] * 255).astype(np.uint8)
+
+
+class Writer:
+    """Writes each frame's outputs (module docstring) and, for a video, the side-by-side mp4."""
+
+    def __init__(self, out: Path, metric: bool, confidence: bool, png_scale: float, video: Path | None, fps: float):
+        self.out, self.metric, self.confidence, self.png_scale = out, metric, confidence, png_scale
+        self.video_path, self.fps, self.video = video, fps, None
+
+    def __call__(self, name: str, rgb: np.ndarray, depth: np.ndarray, confidence: np.ndarray | None) -> None:
+        if self.metric:
+            stored = np.clip(np.rint(depth * self.png_scale), 0, 65535).astype(np.uint16)
+            colour = colorize(-depth, "turbo")  # near = warm
+        else:
+            lo, hi = float(depth.min()), float(depth.max())
+            stored = np.rint(65535 * (depth - lo) / max(hi - lo, 1e-12)).astype(np.uint16)
+            colour = colorize(depth, "turbo")  # inverse depth: near = high = warm
+        imwrite(self.out / "depth" / f"{name}.png", stored, "depth map")
+        files.write_image(self.out / "depth_color" / f"{name}.png", colour)
+        files.write_image(self.out / "overlay" / f"{name}.png", (rgb // 2 + colour // 2).astype(np.uint8))
+        tiles = [rgb, colour]
+        if confidence is not None:
+            imwrite(
+                self.out / "confidence" / f"{name}.png", np.rint(confidence * 255).astype(np.uint8), "confidence map"
+            )
+            tiles.append(colorize(confidence, "viridis", 0.0, 1.0))
+        if self.video_path is not None:
+            self._video_frame(np.concatenate(tiles, axis=1))
+
+    def _video_frame(self, rgb: np.ndarray) -> None:
+        if self.video is None:
+            self.tmp = self.video_path.with_name(f".{self.video_path.name}.tmp-{time.time_ns()}.mp4")
+            self.video = cv2.VideoWriter(
+                str(self.tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (rgb.shape[1], rgb.shape[0])
+            )
+            if not self.video.isOpened():
+                raise DataError(f"video '{self.video_path}': OpenCV cannot write mp4 here")
+        self.video.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+
+    def close(self) -> None:
+        if self.video is not None:
+            self.video.release()
+            self.tmp.replace(self.video_path)  # complete, or absent
+
+
+@torch.no_grad()
+@checked
+def predict(
+    ckpt: str | Path,
+    source: Path,
+    out: Path,
+    batch_size: PositiveInt = 4,
+    size: PositiveInt | None = None,
+    png_scale: PositiveFloat = 10.0,
+    device: str = "cpu",
+    fps: PositiveFloat | None = None,
+    temporal: bool | None = None,
+    memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.7,
+) -> dict:
+    """Run the model of ``ckpt`` over ``source`` into ``out``; returns counts, the frame rate and,
+    for a video, the flicker (module docstring)."""
+    model = load(ckpt, device)
+    has_head, metric = model.confidence, model.metric
+    if not has_head:
+        warnings.warn(f"'{ckpt}' has no confidence head: depth only, no confidence outputs", stacklevel=3)
+    elif model.net.confidence_head.calibration.tolist() == [1.0, 0.0]:
+        warnings.warn(
+            f"'{ckpt}': the confidence head has no post-hoc calibration (P̂ tracks P_c, not the chance "
+            "that the depth is right); the best checkpoint of a run (metrics.json: checkpoint) holds it",
+            stacklevel=3,
+        )
+    stream, count, video_fps = frames(source)
+    is_video = video_fps is not None
+    temporal = is_video if temporal is None else temporal
+    writer = Writer(
+        out, metric, has_head, png_scale, out / f"{source.stem}.mp4" if is_video else None, fps or video_fps or 25.0
+    )
+    stabiliser, estimator, previous, last, flickers = Stabiliser(memory=memory), FlowEstimator(), None, None, []
+    done, start = 0, time.perf_counter()
+    try:
+        with tqdm(total=count, desc="predict", unit="frame") as bar:
+            for batch in batches(stream, batch_size):
+                depth, conf = model.predict(torch.stack([image_tensor(rgb) for _, rgb in batch]), size)
+                depth = depth.cpu().numpy()
+                conf = conf.cpu().numpy() if has_head else [None] * len(batch)
+                for (name, rgb), d, c in zip(batch, depth, conf, strict=True):
+                    flow = None
+                    if temporal:
+                        d, c, flow = stabiliser(rgb, d, c)
+                    elif is_video:
+                        g = grey(rgb)
+                        flow, previous = (
+                            (None if previous is None or previous.shape != g.shape else estimator(previous, g)),
+                            g,
+                        )
+                    if is_video and flow is not None:
+                        flickers.append(flicker(d, last, flow))
+                    last = d
+                    writer(name, rgb, d, c)
+                done += len(batch)
+                bar.update(len(batch))
+    finally:
+        writer.close()
+    seconds = time.perf_counter() - start
+    result = {
+        "frames": done,
+        "frames_per_s": done / max(seconds, 1e-9),
+        "metric": metric,
+        "confidence": has_head,
+        "video": str(writer.video_path) if is_video else None,
+        "temporal": temporal,
+    }
+    if is_video:
+        result["flicker"] = {
+            "mean": float(np.nanmean(flickers)) if flickers else None,
+            "per_frame": [None if np.isnan(f) else f for f in flickers],
+        }
+        files.write_json(out / "predict.json", result)
+        plot_flicker(flickers, out / "flicker.png", temporal)
+    return result
+
+
+def plot_flicker(values: list[float], path: Path, temporal: bool) -> None:
+    """The per-frame flicker as a line plot (PNG, written atomically)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 2.6), dpi=120)
+    ax.plot(range(1, len(values) + 1), values, lw=1.2)
+    ax.set_xlabel("frame")
+    ax.set_ylabel("flicker (%)")
+    ax.set_title(
+        f"relative change from the previous frame along the flow{' (stabilised)' if temporal else ''}", fontsize=9
+    )
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    files.atomic_write(path, lambda tmp: fig.savefig(tmp))
+    plt.close(fig)
+
+
+@hydra_main("predict", PredictConfig)
+def main(cfg: DictConfig) -> None:
+    device = cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
+    out = Path(cfg.out)
+    result = predict(
+        cfg.ckpt,
+        Path(cfg.input),
+        out,
+        cfg.batch_size,
+        cfg.size,
+        cfg.depth_png_scale,
+        device,
+        cfg.fps,
+        cfg.temporal,
+        cfg.memory,
+    )
+    print(
+        f"{result['frames']} frame(s) at {result['frames_per_s']:.2f} frames/s → {out}"
+        + (f" (video: {result['video']})" if result["video"] else "")
+    )
+    if result.get("flicker") and result["flicker"]["mean"] is not None:
+        print(
+            f"flicker: {result['flicker']['mean']:.2f} % mean relative change from frame to frame along the optical "
+            f"flow{' (stabilised, temporal=true)' if result['temporal'] else ''}; "
+            "per frame in predict.json, flicker.png"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,558 @@
+"""Config values checked against the types they are built into, before a command does any work.
+
+cmde's configs are Hydra ``_target_`` nodes, and the schema of a node is the signature of its
+target: the parameter names are its keys, the parameter annotations their types, and
+``Annotated[type, constraint]`` their ranges (:class:`Range`, :class:`Ordered`, ``Literal`` for
+enums). An entry point's own keys (``seed``, ``test``, ``ckpt``…) are a dataclass of the same
+kind. :func:`check` walks a composed config and raises one :class:`~cmde.core.errors.ConfigError`
+naming the full key, the value and what is allowed:
+
+* a key that is not a parameter of its target (a misspelt key) — unless the target takes
+  ``**kwargs``, which is how a node leaves room for keys of the user's own;
+* a value of another type: booleans are only ``true``/``false`` (``model.ch=flase`` or
+  ``loss.cal=2`` are errors, not a truthy string or number), integers are not floats, a float
+  accepts an integer;
+* a value outside its ``Literal`` choices or its constraint;
+* a required value left as ``???``, or an interpolation that does not resolve.
+
+The same annotations check a Python caller's arguments (:func:`checked`), so a rule is written
+once. Lightning's classes carry their own annotations; the ranges cmde relies on for them are in
+:data:`THIRD_PARTY`. Nothing here builds an object: checking imports the targets' modules only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import functools
+import inspect
+import math
+import numbers
+import os
+import re
+import types
+import typing
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf.errors import InterpolationResolutionError
+
+from cmde.core.errors import ConfigError
+
+HYDRA_KEYS = {"_target_", "_partial_", "_recursive_", "_convert_", "_args_"}
+
+
+@dataclass(frozen=True)
+class Range:
+    """A number in [lo, hi] (``open``: excluding the bounds given as open); None: unbounded.
+
+    >>> str(Range(1)), str(Range(0, 1)), str(Range(0, lo_open=True))
+    ('≥ 1', 'in [0, 1]', '> 0')
+    """
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def allows(self, value: float) -> bool:
+        if isinstance(value, float) and not math.isfinite(value):
+            return False
+        if self.lo is not None and (value < self.lo or (self.lo_open and value == self.lo)):
+            return False
+        return self.hi is None or not (value > self.hi or (self.hi_open and value == self.hi))
+
+    def __str__(self) -> str:
+        lo = None if self.lo is None else f"{'>' if self.lo_open else '≥'} {_number(self.lo)}"
+        hi = None if self.hi is None else f"{'<' if self.hi_open else '≤'} {_number(self.hi)}"
+        if lo and hi:
+            return (
+                f"in {'(' if self.lo_open else '['}{_number(self.lo)}, {_number(self.hi)}{')' if self.hi_open else ']'}"
+            )
+        return lo or hi or "any number"
+
+
+@dataclass(frozen=True)
+class Unchecked:
+    """A key this check leaves alone, e.g. ``Annotated[Any, Unchecked("…")]``: the command checks
+    it itself (``why`` says how)."""
+
+    why: str = ""
+
+
+@dataclass(frozen=True)
+class KwargsOf:
+    """A mapping that the code passes as keyword arguments to ``target`` (no ``_target_``), e.g.
+    ``trainer: Annotated[dict, KwargsOf(L.Trainer)]``: its keys are checked as ``target``'s."""
+
+    target: Any
+
+
+@dataclass(frozen=True)
+class Ordered:
+    """A pair [lo, hi] with lo < hi, each within ``within``."""
+
+    within: Range = Range()
+
+    def allows(self, value: Sequence[float]) -> bool:
+        return len(value) == 2 and all(self.within.allows(v) for v in value) and value[0] < value[1]
+
+    def __str__(self) -> str:
+        inner = "" if self.within == Range() else f", both {self.within}"
+        return f"[lo, hi] with lo < hi{inner}"
+
+
+def _number(x: float) -> str:
+    return f"{x:g}"
+
+
+# Annotated aliases for the common cases
+Count = Annotated[int, Range(0)]  # ≥ 0
+PositiveInt = Annotated[int, Range(1)]  # ≥ 1
+PositiveFloat = Annotated[float, Range(0, lo_open=True)]  # > 0
+NonNegative = Annotated[float, Range(0)]  # ≥ 0
+Probability = Annotated[float, Range(0, 1)]  # in [0, 1]
+DepthRange = Annotated[tuple[float, float], Ordered(Range(0))]  # mm, 0 ≤ lo < hi
+
+# ranges cmde relies on for arguments of other libraries' classes (their annotations give the types)
+THIRD_PARTY: dict[str, dict[str, Any]] = {
+    "lightning.pytorch.trainer.trainer.Trainer": {
+        "max_epochs": Annotated[int | None, Range(0)],  # 0: cmde-train evaluates the starting weights (zero-shot)
+        "max_steps": Annotated[int, Range(-1)],
+        "num_nodes": PositiveInt,
+        "log_every_n_steps": Annotated[int | None, Range(1)],
+        "check_val_every_n_epoch": Annotated[int | None, Range(1)],
+        "gradient_clip_val": Annotated[float | None, Range(0)],
+        "accumulate_grad_batches": PositiveInt,
+    },
+    "lightning.pytorch.callbacks.model_checkpoint.ModelCheckpoint": {
+        "mode": Literal["min", "max"],
+        "save_top_k": Annotated[int, Range(-1)],
+        "every_n_train_steps": Annotated[int | None, Range(0)],
+        "every_n_epochs": Annotated[int | None, Range(0)],
+    },
+    "torch.optim.adamw.AdamW": {
+        "weight_decay": Annotated[float, Range(0)],
+        "eps": Annotated[float, Range(0, lo_open=True)],
+    },
+    "torch.optim.sgd.SGD": {"weight_decay": Annotated[float, Range(0)], "momentum": Annotated[float, Range(0, 1)]},
+}
+
+
+class _Sentinel:
+    """A marker value that copies as itself."""
+
+    def __init__(self, text: str):
+        self.text = text
+
+    def __repr__(self) -> str:
+        return self.text
+
+    def __copy__(self) -> _Sentinel:
+        return self
+
+    def __deepcopy__(self, memo: dict) -> _Sentinel:
+        return self
+
+
+MISSING = _Sentinel("???")  # a required value not given
+UNRESOLVED = _Sentinel("(unresolved)")  # not checked here: a reference to another key, or ``${hydra:…}`` outside a run
+_REFERENCE = re.compile(r"\$\{(oc\.select:)?[\w.\[\]]+(,[^${}]*)?\}")  # ${key}, ${oc.select:key,default}
+
+
+def plain(node: Any, key: str = "") -> Any:
+    """The config as plain Python values, resolved key by key: a required value left as ``???``
+    is :data:`MISSING`, an interpolation that fails is a :class:`ConfigError` naming its key."""
+    if isinstance(node, DictConfig):
+        out = {}
+        written = OmegaConf.to_container(node, resolve=False, throw_on_missing=False)  # the values as written
+        for k in node.keys():
+            path = f"{key}.{k}" if key else str(k)
+            if OmegaConf.is_missing(node, k):
+                out[k] = MISSING
+                continue
+            if OmegaConf.is_interpolation(node, k) and _REFERENCE.fullmatch(str(written[k])):
+                out[k] = UNRESOLVED  # another key's value (``${loss}``, ``${seed}``): checked there
+                continue
+            try:
+                value = node[k]
+            except InterpolationResolutionError as err:
+                # Hydra's runtime keys outside a job; Hydra says so only in words (pinned by
+                # tests/test_config_schema.py::test_hydra_runtime_keys_outside_a_job_are_left_unchecked)
+                if "HydraConfig was not set" in str(err):
+                    out[k] = UNRESOLVED
+                    continue
+                raise ConfigError(f"{path}: {str(err).splitlines()[0]}") from None
+            out[k] = plain(value, path)
+        return out
+    if isinstance(node, ListConfig):
+        return [plain(node[i], f"{key}[{i}]") for i in range(len(node))]
+    return node
+
+
+def check(cfg: DictConfig | Mapping, schema: type | None = None) -> None:
+    """Raise a :class:`ConfigError` for the first bad value of ``cfg`` (with how many more there
+    are); ``schema``: the dataclass of the entry point's own top-level keys."""
+    found = problems(plain(cfg) if isinstance(cfg, (DictConfig, ListConfig)) else cfg, schema)
+    if found:
+        more = f" (and {len(found) - 1} more: {', '.join(_key(p) for p in found[1:])})" if len(found) > 1 else ""
+        raise ConfigError(found[0] + more)
+
+
+def _key(message: str) -> str:
+    return re.split(r"[=:]", message, maxsplit=1)[0]
+
+
+@dataclass(frozen=True)
+class Leaf:
+    """A value of a config and the annotation it is checked against (``hint``)."""
+
+    key: str
+    value: Any
+    hint: Any
+
+
+def walk(values: Mapping, schema: type | None = None) -> Iterator[Leaf | str]:
+    """The leaves of a plain config with their annotations, in order, and a message (str) for
+    each key that is not a parameter of its target or cannot be imported. A mapping is never a
+    leaf unless its annotation is a scalar's."""
+    values = {k: v for k, v in values.items() if k != "hydra"}
+    if schema is None:
+        yield from _walk_value(values, Any, "")
+    else:
+        yield from _walk_call(schema, values, "", partial=False)
+
+
+def problems(values: Mapping, schema: type | None = None) -> list[str]:
+    """Every bad value of a plain config: one message per key."""
+    out = []
+    for item in walk(values, schema):
+        if isinstance(item, str):
+            out.append(item)
+        elif item.value is MISSING:
+            out.append(f"{item.key}: required, no value given ({item.key}=…)")
+        elif item.value is not UNRESOLVED and (expected := mismatch(item.value, item.hint)):
+            out.append(f"{item.key}={_show(item.value)}: expected {expected}")
+    return out
+
+
+def _join(path: str, key: Any) -> str:
+    return f"{path}.{key}" if path else str(key)
+
+
+@functools.cache
+def _hints(fn: Any) -> tuple[dict[str, inspect.Parameter], dict[str, Any], bool]:
+    """``fn``'s keyword parameters, their annotations and whether it takes any other keyword. A
+    class whose ``__init__`` passes ``**kwargs`` on to its base's has the base's parameters too."""
+    params: dict[str, inspect.Parameter] = {}
+    hints: dict[str, Any] = {}
+    inits = [c.__init__ for c in fn.__mro__ if "__init__" in vars(c)] if inspect.isclass(fn) else [fn]
+    if inspect.isclass(fn) and dataclasses.is_dataclass(fn):
+        inits = [fn]
+    free = False
+    for init in inits:
+        signature = inspect.signature(init)
+        try:
+            own = typing.get_type_hints(init, include_extras=True)
+        except Exception:  # noqa: BLE001 — an annotation that does not evaluate: its names are still checked
+            own = {}
+        for name, p in signature.parameters.items():
+            if name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY):
+                params.setdefault(name, p)
+                if name in own:
+                    hints.setdefault(name, own[name])
+        free = any(p.kind is p.VAR_KEYWORD for p in signature.parameters.values())
+        if not free:
+            break
+    if inspect.isclass(fn):
+        hints |= THIRD_PARTY.get(f"{fn.__module__}.{fn.__qualname__}", {})
+    return params, hints, free
+
+
+def _walk_call(fn: Any, kwargs: Mapping, path: str, partial: bool) -> Iterator[Leaf | str]:
+    """``kwargs`` as the keyword arguments of ``fn`` (a class, a function or a dataclass)."""
+    params, hints, free = _hints(fn)
+    free = free or bool(getattr(fn, "open_keys", False))  # an entry point that takes keys of the user's own
+    for key, value in kwargs.items():
+        if key in HYDRA_KEYS:
+            continue
+        if key not in params:
+            if not free:
+                close = difflib.get_close_matches(str(key), list(params), n=1)
+                hint = f"; did you mean {close[0]}?" if close else f"; its keys: {', '.join(params)}"
+                yield f"{_join(path, key)}: not a key of {path or 'the config'} ({_name(fn)}){hint}"
+            continue
+        yield from _walk_value(value, hints.get(key, Any), _join(path, key))
+    if not partial and dataclasses.is_dataclass(fn):
+        for name, p in params.items():
+            if p.default is inspect.Parameter.empty and name not in kwargs:
+                yield Leaf(_join(path, name), MISSING, hints.get(name, Any))
+
+
+@functools.cache
+def _locate(target: str) -> Any:
+    from hydra.utils import get_object
+
+    return get_object(target)
+
+
+def _walk_value(value: Any, hint: Any, path: str) -> Iterator[Leaf | str]:
+    if typing.get_origin(hint) is Annotated and any(isinstance(c, Unchecked) for c in typing.get_args(hint)[1:]):
+        return
+    if isinstance(value, Mapping) and "_target_" in value:
+        try:
+            fn = _locate(value["_target_"])
+        except Exception as err:  # noqa: BLE001 — whatever the import raised, the key is what the user must fix
+            yield f"{_join(path, '_target_')}={value['_target_']!r}: cannot be imported ({type(err).__name__})"
+            return
+        yield from _walk_call(fn, value, path, partial=bool(value.get("_partial_", False)))
+        return
+    node = node_hint(hint)
+    if isinstance(value, Mapping) and node is not None:
+        if node.builds is not None:
+            yield from _walk_call(node.builds, value, path, partial=False)
+        else:
+            for k, v in value.items():
+                yield from _walk_value(v, node.values, _join(path, k))
+        return
+    if isinstance(value, list) and (
+        _bare(hint) is Any or any(isinstance(v, Mapping) and "_target_" in v for v in value)
+    ):
+        for i, v in enumerate(value):
+            yield from _walk_value(v, Any, f"{path}[{i}]")
+        return
+    yield Leaf(path, value, hint)
+
+
+def _bare(hint: Any) -> Any:
+    """``hint`` without Annotated and without None."""
+    if typing.get_origin(hint) is Annotated:
+        return _bare(typing.get_args(hint)[0])
+    if typing.get_origin(hint) in (Union, types.UnionType):
+        options = [a for a in typing.get_args(hint) if a is not type(None)]
+        return _bare(options[0]) if len(options) == 1 else hint
+    return hint
+
+
+@dataclass(frozen=True)
+class Node:
+    """How a mapping without ``_target_`` is checked under an annotation: as the keyword
+    arguments of ``builds`` (a dataclass, or :class:`KwargsOf`'s target), else each value
+    against ``values``."""
+
+    builds: Any = None
+    values: Any = Any
+
+
+def node_hint(hint: Any) -> Node | None:
+    """How ``hint`` checks a mapping without ``_target_``; None if it takes none (then the
+    mapping is a leaf, and a type error)."""
+    while True:
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+        if origin is Annotated:
+            kwargs = [c.target for c in args[1:] if isinstance(c, KwargsOf)]
+            if kwargs:
+                return Node(builds=kwargs[0])
+            hint = args[0]
+        elif origin in (Union, types.UnionType):
+            found = [n for a in args if a is not type(None) and (n := node_hint(a)) is not None]
+            return found[0] if found else None
+        else:
+            break
+    if hint is Any or hint is inspect.Parameter.empty or hint is Callable or typing.get_origin(hint) is Callable:
+        return Node()
+    if _is_schema_class(hint):
+        return Node(builds=hint)
+    if typing.get_origin(hint) in (dict, Mapping) or hint in (dict, Mapping):
+        args = typing.get_args(hint)
+        return Node(values=args[1] if len(args) == 2 else Any)
+    return None
+
+
+def _name(fn: Any) -> str:
+    return f"{fn.__module__}.{fn.__qualname__}"
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, str):
+        return repr(value)
+    return re.sub(
+        r"\b(True|False|None)\b", lambda m: {"True": "true", "False": "false", "None": "null"}[m[0]], str(value)
+    )
+
+
+def mismatch(value: Any, hint: Any) -> str | None:
+    """None if ``value`` (a plain value, not a node) fits ``hint``, else what was expected.
+
+    >>> mismatch("flase", bool), mismatch(2, bool), mismatch(True, bool)
+    ('a boolean (true or false)', 'a boolean (true or false)', None)
+    >>> mismatch(0, PositiveInt), mismatch(3, float), mismatch([5.0, 1.0], DepthRange)
+    ('an integer ≥ 1', None, 'a list [lo, hi] with lo < hi, both ≥ 0')
+    """
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if (
+        hint is Any
+        or hint is inspect.Parameter.empty
+        or isinstance(hint, typing.TypeVar)
+        or hint is Callable
+        or origin is Callable
+    ):
+        return None
+    if origin is Annotated:
+        base, constraints = args[0], [c for c in args[1:] if hasattr(c, "allows")]
+        message = mismatch(value, base)
+        if message:
+            return message + "".join(f" {c}" for c in constraints)
+        for c in constraints:
+            if value is not None and not c.allows(value):
+                union = typing.get_origin(base) in (Union, types.UnionType)
+                options = [a for a in typing.get_args(base) if a is not type(None)] if union else [base]
+                null = " (or null)" if union and type(None) in typing.get_args(base) else ""
+                return f"{' or '.join(_kind(a) for a in options)} {c}{null}"
+        return None
+    if origin in (Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        options = [a for a in args if a is not type(None)]
+        if any(mismatch(value, a) is None for a in options):
+            return None
+        if len(options) == 1:
+            return mismatch(value, options[0]) + (" (or null)" if type(None) in args else "")
+        return " or ".join(dict.fromkeys(_kind(a) for a in options)) + (" or null" if type(None) in args else "")
+    if origin is Literal:
+        return None if any(value == a and type(value) is type(a) for a in args) else _kind(hint)
+    if hint is type(None):
+        return None if value is None else "null"
+    if hint is bool:
+        return None if isinstance(value, bool) else "a boolean (true or false)"
+    if hint is int:  # numbers.Integral: numpy's integers too, for Python callers
+        return None if isinstance(value, numbers.Integral) and not isinstance(value, bool) else "an integer"
+    if hint is float:
+        return None if isinstance(value, numbers.Real) and not isinstance(value, bool) else "a number"
+    if hint is str:
+        return None if isinstance(value, str) else "a string"
+    if hint is Path or hint is os.PathLike:
+        return None if isinstance(value, (str, Path)) else "a path"
+    if origin in (tuple, list, Sequence) or hint in (tuple, list):
+        if not isinstance(value, Sequence) or isinstance(value, str):
+            return _kind(hint)
+        items = list(args)
+        if origin is tuple and items and items[-1] is not Ellipsis:
+            if len(value) != len(items):
+                return f"{_kind(hint)} of {len(items)} values"
+        else:
+            items = [items[0] if items else Any] * len(value)
+        bad = [v for v, h in zip(value, items, strict=True) if not _fits_item(v, h)]
+        return f"{_kind(hint)} of {_kind(items[0])}" + _constraint_text(items[0]) if bad else None
+    if isinstance(value, Mapping):  # a mapping where a scalar is expected
+        return _kind(hint)
+    if inspect.isclass(hint):
+        return None if isinstance(value, hint) else _kind(hint)
+    return None
+
+
+def _fits_item(value: Any, hint: Any) -> bool:
+    if isinstance(value, Mapping):
+        return node_hint(hint) is not None
+    return mismatch(value, hint) is None
+
+
+def _constraint_text(hint: Any) -> str:
+    if typing.get_origin(hint) is Annotated:
+        return "".join(f" {c}" for c in typing.get_args(hint)[1:] if hasattr(c, "allows"))
+    return ""
+
+
+def _is_schema_class(hint: Any) -> bool:
+    return inspect.isclass(hint) and dataclasses.is_dataclass(hint)
+
+
+def _kind(hint: Any) -> str:
+    origin = typing.get_origin(hint)
+    if origin is Annotated:
+        return _kind(typing.get_args(hint)[0])
+    if origin in (Union, types.UnionType):
+        return " or ".join(_kind(a) for a in typing.get_args(hint))
+    names = {
+        bool: "a boolean",
+        int: "an integer",
+        float: "a number",
+        str: "a string",
+        type(None): "null",
+        Path: "a path",
+    }
+    if hint in names:
+        return names[hint]
+    if origin in (tuple, list, Sequence) or hint in (tuple, list):
+        return "a list"
+    if origin is Literal:
+        return "one of " + ", ".join(_show(a) for a in typing.get_args(hint))
+    return getattr(hint, "__name__", str(hint))
+
+
+def describe(hint: Any) -> str:
+    """What a key accepts, in words (the key docs).
+
+    >>> describe(PositiveInt | None), describe(Literal["depth", "all"]), describe(DepthRange)
+    ('an integer ≥ 1, or null', "one of 'depth', 'all'", 'a list [lo, hi] with lo < hi, both ≥ 0')
+    """
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is Annotated:
+        constraints = [c for c in args[1:] if hasattr(c, "allows")]
+        base = args[0]
+        if any(isinstance(c, Ordered) for c in constraints):
+            text = f"a list {constraints[0]}"
+        else:
+            text = describe(_bare(base)) + "".join(f" {c}" for c in constraints)
+        return text + (", or null" if base is not _bare(base) and _nullable(base) else "")
+    if origin in (Union, types.UnionType):
+        options = [a for a in args if a is not type(None)]
+        text = " or ".join(dict.fromkeys(describe(a) for a in options))
+        return text + (", or null" if len(options) < len(args) else "")
+    if origin in (tuple, list, Sequence) and args:
+        return (
+            f"a list of {describe(args[0])}"
+            if origin is not tuple or args[-1] is Ellipsis
+            else f"a list of {len(args)}: {', '.join(describe(a) for a in args)}"
+        )
+    if origin in (dict, Mapping):
+        return f"a mapping of {describe(args[1])}" if len(args) == 2 else "a mapping"
+    if hint is Any or hint is inspect.Parameter.empty:
+        return "any value"
+    return _kind(hint)
+
+
+def _nullable(hint: Any) -> bool:
+    return typing.get_origin(hint) in (Union, types.UnionType) and type(None) in typing.get_args(hint)
+
+
+def check_fields(obj: Any) -> None:
+    """A dataclass instance against its own annotations (call it in ``__post_init__``): a
+    :class:`ConfigError` naming the class, the field and what is allowed."""
+    found = problems(dataclasses.asdict(obj), type(obj))
+    if found:
+        raise ConfigError(f"{type(obj).__name__}: {found[0]}")
+
+
+def checked(fn: Callable) -> Callable:
+    """Check a function's (or ``__init__``'s) arguments against its annotations on every call,
+    with the same rules as a config: a Python caller gets the same :class:`ConfigError`, naming
+    the parameter."""
+    signature = inspect.signature(fn)
+    hints_of = functools.cache(lambda: typing.get_type_hints(fn, include_extras=True))  # once the module is loaded
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        hints = hints_of()
+        for name, value in signature.bind(*args, **kwargs).arguments.items():
+            if isinstance(value, ListConfig):  # Hydra passes lists as ListConfig unless _convert_ says otherwise
+                value = OmegaConf.to_container(value, resolve=True)
+            expected = None if isinstance(value, Mapping) or name not in hints else mismatch(value, hints[name])
+            if expected:
+                raise ConfigError(f"{fn.__qualname__.split('.')[0]}: {name}={_show(value)}: expected {expected}")
+        return fn(*args, **kwargs)
+
+    return wrapper

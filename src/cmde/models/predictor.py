@@ -1,0 +1,146 @@
+"""A depth model ready to predict: :class:`Predictor` (the net, its preprocessing and its units)
+and the one file :func:`save` writes for :func:`cmde.load` to read back the same
+(``cmde.export format=safetensors``, the prior's cache).
+
+:meth:`Predictor.predict` applies the model's own preprocessing — the frame resized (bicubic)
+to multiples of 14: its own size for cmde models, 518 on the shorter side for official and hub
+models (relative or metric), DAv1's rule — and the outputs resized back to the frame. Depth is in
+mm for a metric model and relative inverse depth (affine-invariant) for a relative one; the
+confidence is the head's calibrated P̂ (None without a head).
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import safetensors
+import torch
+import torch.nn.functional as F
+
+from cmde import files
+from cmde.core.errors import DataError
+from cmde.data.sample import image_tensor
+from cmde.data.transforms import official_resize, resize_back
+from cmde.files.checkpoint import write_safetensors
+from cmde.models.depth_anything import DepthAnything
+from cmde.models.weights import METADATA_KEY
+
+OFFICIAL_SIZE = 518  # the shorter side relative (official) models are run at
+
+
+def model_size(h: int, w: int, size: int | None) -> tuple[int, int]:
+    """The model's input size for an ``h × w`` frame: multiples of 14 of the frame's own size,
+    or with ``size`` as the shorter side (DAv1's rule).
+
+    >>> model_size(480, 640, None), model_size(480, 640, 518)
+    ((476, 644), (518, 686))
+    """
+    if size is not None:
+        return official_resize(h, w, size)
+    return max(14, round(h / 14) * 14), max(14, round(w / 14) * 14)
+
+
+@dataclass
+class Predictor:
+    """A loaded model with its preprocessing: ``net`` (eval mode, on ``device``), whether its
+    depth is metric (mm), the shorter side frames are resized to (None: their own size)."""
+
+    net: DepthAnything
+    metric: bool
+    input_size: int | None
+    device: torch.device
+    source: str
+
+    @property
+    def confidence(self) -> bool:
+        """Whether the model has a confidence head."""
+        return self.net.confidence_head is not None
+
+    @torch.inference_mode()
+    def predict(self, image: np.ndarray | torch.Tensor, size: int | None = None):
+        """Depth and confidence of one H×W×3 uint8 RGB image (NumPy arrays back, H×W float32)
+        or of a B×3×H×W float batch in [0, 1] (tensors back, B×H×W, on the model's device).
+        ``size`` overrides the shorter side frames are resized to. The confidence is None
+        without a head."""
+        single = isinstance(image, np.ndarray)
+        if single:
+            if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+                raise ValueError(f"predict: expected an H×W×3 uint8 RGB image, got {image.dtype} {image.shape}")
+            batch = image_tensor(image)[None]
+        else:
+            if image.ndim != 4 or image.shape[1] != 3 or not image.is_floating_point():
+                raise ValueError(
+                    f"predict: expected a B×3×H×W float batch in [0, 1], got {image.dtype} {tuple(image.shape)}"
+                )
+            batch = image
+        h, w = batch.shape[-2:]
+        batch = F.interpolate(
+            batch.to(self.device, torch.float32),
+            size=model_size(h, w, size if size is not None else self.input_size),
+            mode="bicubic",
+            align_corners=False,
+        )
+        out = self.net(batch)
+        depth = resize_back(out["depth"].float(), (h, w))[:, 0]
+        confidence = resize_back(out["confidence"].float(), (h, w))[:, 0].clamp(0, 1) if self.confidence else None
+        if single:
+            return depth[0].cpu().numpy(), None if confidence is None else confidence[0].cpu().numpy()
+        return depth, confidence
+
+
+def export_metadata(path: Path) -> dict:
+    """The JSON a ``cmde.cli.export format=safetensors`` file carries ({} for other files)."""
+    if path.suffix != ".safetensors" or not path.is_file():
+        return {}
+    try:
+        with safetensors.safe_open(str(path), framework="pt") as f:
+            return json.loads((f.metadata() or {}).get(METADATA_KEY, "{}"))
+    except Exception as err:  # noqa: BLE001 — a bad header or bad JSON: the file is at fault
+        raise DataError(f"checkpoint '{path}': not a readable safetensors file ({type(err).__name__}: {err})") from err
+
+
+def describe(model: Predictor) -> dict:
+    """What :func:`load` needs to rebuild ``model`` from its weights, as plain JSON values."""
+    net = model.net
+    head = net.confidence_head
+    return {
+        "format": 1,
+        "cmde_version": importlib.metadata.version("cmde"),
+        "source": model.source,
+        "model": {
+            "encoder": net.encoder_name,
+            "version": net.version,
+            "output": net.output,
+            "max_depth": net.max_depth if net.output == "metric" else None,
+            "position_rule": net.position_rule,
+        },
+        "confidence_head": head is not None,
+        "calibration": None if head is None else [float(v) for v in head.calibration],
+        "preprocessing": {
+            "input": "RGB in [0, 1], B×3×H×W",
+            "input_size": model.input_size,
+            "input_size_rule": "shorter side, DAv1's rule"
+            if model.input_size
+            else "the frame's own size rounded to multiples of 14",
+            "resize": "bicubic",
+            "mean": net.mean.flatten().tolist(),
+            "std": net.std.flatten().tolist(),
+        },
+        "units": "mm" if net.output == "metric" else "relative inverse depth",
+    }
+
+
+def save(model: Predictor, out: str | os.PathLike) -> dict:
+    """Write ``model`` to ``out`` (a ``.safetensors`` file: weights under cmde's keys, the
+    :func:`describe` JSON in its metadata) and that description to ``<out>.json`` for people to
+    read, atomically; returns the description."""
+    out = Path(out)
+    description = describe(model)
+    write_safetensors(out, model.net.state_dict(), {METADATA_KEY: json.dumps(description), "format": "pt"})
+    files.write_json(out.with_suffix(".json"), description)
+    return description

@@ -1,0 +1,117 @@
+"""The runs of a study as :class:`Job` records: a folder's overrides, how it ended and what it
+measured (``metrics.json``, ``curves.json``), for :mod:`cmde.studies.report`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+from hydra.errors import HydraException
+
+from cmde import files
+from cmde.config.runner import ERROR_FILE, STOPPED_FILE, parse_overrides
+from cmde.core.errors import DataError
+from cmde.studies.regime import arm_of
+
+STUDY_KEYS = ("label_confidence.sigma", "model.ch", "loss.cal", "data", "arm")
+BENCHMARK_SEED = "data.prepare.benchmark.seed"
+
+
+@dataclass
+class Job:
+    """One run: where it is, its overrides, how it ended and what it measured."""
+
+    path: Path
+    overrides: dict[str, str]
+    status: str  # done | failed | stopped (SIGTERM) | unfinished
+    error: str = ""
+    metrics: dict[str, float] = field(default_factory=dict)  # "are", "true/are", … of the reported split
+    split: str = "test"
+    curves: dict[str, list] = field(default_factory=dict)
+    config: dict = field(default_factory=dict)
+
+    def value(self, key: str) -> str:
+        """The key's override, else its value in the resolved config ("" if neither has it);
+        ``arm``: the regime study's arm the run is (:func:`cmde.studies.regime.arm_of`, "" if none)."""
+        if key == "arm":
+            return arm_of(self.value) or ""
+        if key in self.overrides:
+            return self.overrides[key]
+        node = self.config
+        for part in ("data", "name") if key == "data" else key.split("."):
+            node = node.get(part, {}) if isinstance(node, dict) else {}
+        return "" if node == {} else str(node)
+
+
+def _overrides(path: Path) -> dict[str, str]:
+    listing = path / ".hydra" / "overrides.yaml"
+    if not listing.is_file():
+        return {}
+    try:
+        items = yaml.safe_load(listing.read_text()) or []
+    except yaml.YAMLError as err:
+        raise DataError(f"overrides '{listing}': not valid YAML: {err}") from err
+    try:
+        overrides = parse_overrides(items)
+    except HydraException as err:
+        raise DataError(f"overrides '{listing}': not Hydra overrides: {err}") from err
+    return {
+        o.key: o.text for o in overrides if not o.key.startswith(("paths.", "hydra.", "trainer.enable_progress_bar"))
+    }
+
+
+CHECKPOINTS = {"best": "test", "last": "test_last"}  # report option → metrics.json split
+
+
+def read_job(path: Path, checkpoint: str = "best") -> Job:
+    overrides = _overrides(path)
+    if (path / "metrics.json").is_file():
+        results = files.read_json(path / "metrics.json")
+        split = "test" if results.get("test") else "val"
+        if checkpoint == "last":
+            split = CHECKPOINTS[checkpoint]
+            if not results.get(split):
+                return Job(path, overrides, "failed", error="no test_last metrics (trained with test_last=false)")
+        metrics = {k[len(split) + 1 :]: v for k, v in results.get(split, {}).items()}
+        curves = files.read_json(path / "curves.json") if (path / "curves.json").is_file() else {}
+        curves = {k[len("test/") :]: v for k, v in curves.items() if k.startswith("test/") and checkpoint == "best"}
+        return Job(
+            path, overrides, "done", metrics=metrics, split=split, curves=curves, config=results.get("config") or {}
+        )
+    if (path / ERROR_FILE).is_file():
+        return Job(path, overrides, "failed", error=(path / ERROR_FILE).read_text().strip())
+    if (path / STOPPED_FILE).is_file():
+        return Job(path, overrides, "stopped", error=(path / STOPPED_FILE).read_text().strip())
+    logs = sorted(path.glob("*.log"))
+    failed = logs and "Traceback" in logs[0].read_text(errors="replace")
+    return Job(
+        path,
+        overrides,
+        "failed" if failed else "unfinished",
+        error=f"a bug: see {logs[0]}" if failed else "no metrics.json (still running, or killed)",
+    )
+
+
+def collect(dirs: list[Path], checkpoint: str = "best") -> list[Job]:
+    """Every job under ``dirs``: a folder with a ``.hydra/`` (or a ``metrics.json``) is a run."""
+    jobs = []
+    for folder in dirs:
+        if not folder.is_dir():
+            raise DataError(f"run folder '{folder}': not found")
+        runs = (
+            [folder]
+            if (folder / ".hydra").is_dir() or (folder / "metrics.json").is_file()
+            else sorted((p for p in folder.iterdir() if (p / ".hydra").is_dir()), key=lambda p: (len(p.name), p.name))
+        )
+        if not runs:
+            raise DataError(f"'{folder}': no runs (sub-folders with .hydra/ or metrics.json)")
+        jobs += [read_job(p, checkpoint) for p in runs]
+    return jobs
+
+
+def varying(jobs: list[Job]) -> list[str]:
+    """Keys (overridden, or the study keys and ``seed``) whose value differs between finished jobs."""
+    done = [j for j in jobs if j.status == "done"] or jobs
+    keys = list(dict.fromkeys([k for j in jobs for k in j.overrides] + [*STUDY_KEYS, "seed"]))
+    return [k for k in keys if len({j.value(k) for j in done}) > 1]

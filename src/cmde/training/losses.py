@@ -1,0 +1,281 @@
+"""Confidence-aware losses (paper Eq. 2): L = 1/N Σ_i w_i·l_i over the N valid label pixels.
+
+Every term is a pure function; :class:`ConfidenceAwareLoss` is the one ``nn.Module``, which
+holds the configuration and sums them. ``weight`` is the per-pixel CAL weight when
+confidence-aware loss (CAL) is on and None (all ones) otherwise, so CAL-off equals the plain
+loss exactly. Every term is normalised by N, the number of valid pixels, and is linear in the
+weights, as the paper writes it: lowering every weight lowers every term alike, so turning CAL
+on does not also re-weight the terms against each other (the shuffled-weight control measures
+what is left of that, ``docs/science.md``). All losses run in float32 with autocast off (logs
+and square roots in bf16 are not accurate enough). Shapes: B×1×H×W; ``mask`` is the boolean
+label-validity map.
+
+* :func:`silog_loss` — scale-invariant log loss (ZoeDepth / DAv1 metric):
+  g = log p − log y on valid pixels of the batch, D = 1/N Σ w g² − λ·(1/N Σ w g)² and
+  L = 10·sqrt(D), λ = 0.85 (unweighted: D = σ² + (1 − λ)·μ² of g).
+* :func:`gradient_matching_loss` — MiDaS (Ranftl et al. 2020) scale-and-shift-invariant
+  gradient matching in inverse depth (m⁻¹): per image the (weighted) least-squares s, t align
+  the prediction to the label, R = m·(s·p̂ + t − ŷ), and
+  L = Σ_k Σ (|∂x R_k|·w_x + |∂y R_k|·w_y) / N over 4 scales (stride 2^k), where a gradient is
+  valid where both its pixels are and weighs the smaller of their two weights.
+* :func:`edge_aware_smoothness` — monodepth2's edge-aware smoothness on valid pixels: per
+  image the inverse depth is divided by its weighted mean over valid pixels (a ratio: the
+  weights' level cancels, and a pixel of weight 0 takes no part), d̄, and
+  L = Σ (|∂x d̄|·e^{−|∂x I|}·w_x + |∂y d̄|·e^{−|∂y I|}·w_y) / N, each gradient weighted as above.
+* :func:`confidence_bce` — BCE of the confidence head's logits against the soft target P_c,
+  averaged over valid pixels.
+
+Which weights CAL uses (``cal_weights``): the label confidence P_c (``confidence``, the paper's),
+or two controls of the studies — :func:`shuffled_weights` (the same P_c values permuted among
+each image's valid pixels: what re-weighting does without knowing where the labels are wrong)
+and :func:`oracle_weights` (1 where the label is within 5 % of the true depth, else 0: what
+knowing it exactly would give).
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Sequence
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cmde.config.schema import NonNegative, PositiveInt, Probability, checked
+from cmde.core.errors import ConfigError
+
+EPS = 1e-7
+CalWeights = Literal["confidence", "shuffled", "oracle"]  # the weights CAL multiplies the terms by
+ORACLE_TOLERANCE = 0.05  # a label within this relative error of the true depth is correct
+
+
+def _weights(mask: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
+    m = mask.float()
+    return m if weight is None else m * weight.float()
+
+
+def silog_loss(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor,
+    weight: torch.Tensor | None = None,
+    variance_focus: float = 0.85,
+) -> torch.Tensor:
+    """Scale-invariant log loss with optional per-pixel weights (module docstring).
+
+    >>> p = torch.tensor([[[[2.0, 4.0]]]]); y = torch.tensor([[[[1.0, 2.0]]]])
+    >>> m = torch.ones_like(p, dtype=torch.bool)
+    >>> round(silog_loss(p, y, m).item(), 4)  # 10·sqrt(0.15)·log 2
+    2.6845
+    >>> round(silog_loss(p, y, m, torch.full_like(p, 0.25)).item(), 4)  # D = ¼·log²2 − 0.85·(¼·log 2)²
+    3.0755
+    """
+    n = mask.float().sum()
+    if n <= 0:
+        return pred.sum() * 0.0
+    w = _weights(mask, weight)
+    g = torch.where(mask, torch.log(pred.float() + EPS) - torch.log(target.float() + EPS), 0.0)
+    mean_square, mean = (w * g * g).sum() / n, (w * g).sum() / n
+    return 10.0 * torch.sqrt((mean_square - variance_focus * mean**2).clamp(min=1e-12))
+
+
+def _align(pred: torch.Tensor, target: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Per-image weighted least-squares scale and shift of ``pred`` onto ``target``."""
+    a00, a01, a11 = (w * pred * pred).sum((1, 2, 3)), (w * pred).sum((1, 2, 3)), w.sum((1, 2, 3))
+    b0, b1 = (w * pred * target).sum((1, 2, 3)), (w * target).sum((1, 2, 3))
+    det = a00 * a11 - a01 * a01
+    ok = det > 1e-12
+    det = torch.where(ok, det, torch.ones_like(det))
+    s = torch.where(ok, (a11 * b0 - a01 * b1) / det, 0.0)
+    t = torch.where(ok, (a00 * b1 - a01 * b0) / det, 0.0)
+    return s.view(-1, 1, 1, 1) * pred + t.view(-1, 1, 1, 1)
+
+
+def _weighted_gradients(
+    x: torch.Tensor, w: torch.Tensor, edges: tuple[torch.Tensor, torch.Tensor] | None = None
+) -> torch.Tensor:
+    """Σ |∂x x|·w_x + Σ |∂y x|·w_y with pair weights w_x = min(w_left, w_right) (0 where either
+    pixel is invalid: ``w`` is 0 there), each gradient also multiplied by ``edges`` (its x and y
+    factors) if given."""
+    gx = (x[..., :, 1:] - x[..., :, :-1]).abs() * torch.minimum(w[..., :, 1:], w[..., :, :-1])
+    gy = (x[..., 1:, :] - x[..., :-1, :]).abs() * torch.minimum(w[..., 1:, :], w[..., :-1, :])
+    if edges is not None:
+        gx, gy = gx * edges[0], gy * edges[1]
+    return gx.sum() + gy.sum()
+
+
+def gradient_matching_loss(
+    pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor | None = None, scales: int = 4
+) -> torch.Tensor:
+    """MiDaS multi-scale gradient matching on aligned inverse depth (module docstring).
+
+    >>> y = torch.full((1, 1, 2, 2), 100.0); m = torch.ones_like(y, dtype=torch.bool)
+    >>> gradient_matching_loss(y * 2.0, y, m).item()  # a pure scale is aligned away
+    0.0
+    """
+    m = mask.float()
+    n = m.sum()
+    if n <= 0:
+        return pred.sum() * 0.0
+    w = _weights(mask, weight)
+    inv_pred = 1000.0 / pred.float().clamp(min=EPS)
+    inv_target = torch.where(mask, 1000.0 / target.float().clamp(min=EPS), 0.0)
+    residual = m * (_align(inv_pred, inv_target, w) - inv_target)
+    loss = pred.new_zeros(())
+    for k in range(scales):
+        step = 2**k
+        loss = loss + _weighted_gradients(residual[..., ::step, ::step], w[..., ::step, ::step])
+    return loss / n
+
+
+def edge_aware_smoothness(
+    pred: torch.Tensor, image: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor | None = None
+) -> torch.Tensor:
+    """monodepth2's edge-aware smoothness of the mean-normalised inverse depth, on valid pixels.
+
+    Inverse depth [[1, 2], [1, 2]] (mean 1.5) with an image edge between the columns: the two
+    x-gradients are 2/3 each, weighted exp(−0.5); four valid pixels.
+
+    >>> pred = 1.0 / torch.tensor([[[[1.0, 2.0], [1.0, 2.0]]]])
+    >>> image = torch.zeros(1, 3, 2, 2); image[..., 1] = 0.5
+    >>> round(edge_aware_smoothness(pred, image, torch.ones_like(pred, dtype=torch.bool)).item(), 5)  # (4/3)·e^−½ / 4
+    0.20218
+    """
+    n = mask.float().sum()
+    if n <= 0:
+        return pred.sum() * 0.0
+    w = _weights(mask, weight)
+    disp = 1.0 / pred.float().clamp(min=EPS)
+    scale = (w * disp).sum((2, 3), keepdim=True) / w.sum((2, 3), keepdim=True).clamp(min=EPS)
+    disp = disp / (scale + EPS)
+    img = image.float()
+    ex = torch.exp(-(img[..., :, 1:] - img[..., :, :-1]).abs().mean(1, keepdim=True))
+    ey = torch.exp(-(img[..., 1:, :] - img[..., :-1, :]).abs().mean(1, keepdim=True))
+    return _weighted_gradients(disp, w, (ex, ey)) / n
+
+
+def frame_seed(key: str) -> int:
+    """A seed that depends on a frame's name only (the same in every process and epoch).
+
+    >>> frame_seed("seq_000/000003") == frame_seed("seq_000/000003") != frame_seed("seq_000/000004")
+    True
+    """
+    return zlib.crc32(key.encode())
+
+
+def shuffled_weights(confidence: torch.Tensor, mask: torch.Tensor, keys: Sequence[str]) -> torch.Tensor:
+    """P_c permuted among each image's valid pixels: every image keeps its histogram of P_c and
+    its mean, but a value no longer says where that pixel's label is wrong. The permutation of
+    image ``i`` is drawn from ``frame_seed(keys[i])``, so a frame gets the same one every epoch.
+
+    >>> c = torch.tensor([[[[0.1, 0.2, 0.9, 0.5]]]]); m = torch.tensor([[[[True, True, True, False]]]])
+    >>> s = shuffled_weights(c, m, ["seq/000"])
+    >>> sorted(s[m].tolist()) == sorted(c[m].tolist()), s[0, 0, 0, 3].item()
+    (True, 0.5)
+    """
+    out = confidence.clone()
+    for i, key in enumerate(keys):
+        values = confidence[i][mask[i]]
+        order = torch.randperm(len(values), generator=torch.Generator().manual_seed(frame_seed(key)))
+        out[i][mask[i]] = values[order.to(values.device)]
+    return out
+
+
+def oracle_weights(
+    label: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor, tolerance: float = ORACLE_TOLERANCE
+) -> torch.Tensor:
+    """1 where the label is within ``tolerance`` (relative) of the true depth, else 0 (also where
+    the truth is missing, 0).
+
+    >>> oracle_weights(torch.tensor([50.0, 54.0, 40.0]), torch.tensor([50.0, 50.0, 0.0]), torch.tensor([True] * 3))
+    tensor([1., 0., 0.])
+    """
+    known = mask & (truth > 0)
+    correct = (label - truth).abs() <= tolerance * truth
+    return (known & correct).float()
+
+
+def confidence_bce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """BCE of confidence logits against the soft target P_c on valid pixels."""
+    n = mask.sum()
+    if n <= 0:
+        return logits.sum() * 0.0
+    bce = F.binary_cross_entropy_with_logits(logits.float(), target.float().clamp(0.0, 1.0), reduction="none")
+    return (bce * mask).sum() / n
+
+
+class ConfidenceAwareLoss(nn.Module):
+    """The paper's training loss: weighted sum of the terms above.
+
+    ``cal``: multiply every depth term per pixel by a weight — ``cal_weights``: the label
+    confidence P_c (``confidence``), or a control: ``shuffled`` (:func:`shuffled_weights`) or
+    ``oracle`` (:func:`oracle_weights`, which needs the true depth, ``eval_depth``, in the training
+    batches: :attr:`needs_truth`). The BCE term is added when the model outputs confidence logits
+    (its confidence head is on); its target is always P_c. Returns a dict with ``loss`` (the
+    total) and each term.
+    """
+
+    @checked
+    def __init__(
+        self,
+        cal: bool = True,
+        cal_weights: CalWeights = "confidence",
+        silog: NonNegative = 1.0,
+        gradient: NonNegative = 1.0,
+        smoothness: NonNegative = 1.0,
+        bce: NonNegative = 1.0,
+        variance_focus: Probability = 0.85,
+        scales: PositiveInt = 4,
+    ):
+        super().__init__()
+        weights = {"silog": silog, "gradient": gradient, "smoothness": smoothness, "bce": bce}
+        self.cal, self.cal_weights, self.variance_focus, self.scales = cal, cal_weights, variance_focus, scales
+        self.weights = weights
+
+    @property
+    def needs_truth(self) -> bool:
+        """Whether the training batches must carry the true depth (the oracle's weights)."""
+        return self.cal and self.cal_weights == "oracle"
+
+    def pixel_weights(self, batch: dict) -> torch.Tensor | None:
+        """The per-pixel CAL weights of ``batch`` (None with CAL off)."""
+        if not self.cal:
+            return None
+        if self.cal_weights == "shuffled":
+            meta = batch["meta"]
+            keys = [f"{d}/{s}/{f}" for d, s, f in zip(meta["dataset"], meta["sequence"], meta["frame"], strict=True)]
+            return shuffled_weights(batch["confidence"], batch["valid"], keys)
+        if self.cal_weights == "oracle":
+            if "eval_depth" not in batch:
+                raise ConfigError(
+                    "loss.cal_weights=oracle: the batch has no true depth (eval_depth); the oracle needs a "
+                    "dataset with one, e.g. the synthetic benchmark"
+                )
+            return oracle_weights(batch["depth"], batch["eval_depth"], batch["valid"])
+        return batch["confidence"]
+
+    def _depth_terms(self, outputs: dict, batch: dict, weight: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        pred, target, mask = outputs["depth"].float(), batch["depth"], batch["valid"]
+        return {
+            "silog": silog_loss(pred, target, mask, weight, self.variance_focus),
+            "gradient": gradient_matching_loss(pred, target, mask, weight, self.scales),
+            "smoothness": edge_aware_smoothness(pred, batch["image"], mask, weight),
+        }
+
+    def confidence_weighted(self, outputs: dict, batch: dict) -> torch.Tensor:
+        """The depth terms weighted by P_c and summed, whatever ``cal`` and ``cal_weights`` say:
+        one criterion that judges every run of a study alike (checkpoint selection on the labels,
+        trusting each pixel as much as the ensemble does)."""
+        with torch.autocast(device_type=batch["depth"].device.type, enabled=False):
+            terms = self._depth_terms(outputs, batch, batch["confidence"])
+            return sum(self.weights[k] * v for k, v in terms.items())
+
+    def forward(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
+        with torch.autocast(device_type=batch["depth"].device.type, enabled=False):
+            mask = batch["valid"]
+            terms = self._depth_terms(outputs, batch, self.pixel_weights(batch))
+            if "confidence_logits" in outputs:
+                terms["bce"] = confidence_bce(outputs["confidence_logits"], batch["confidence"], mask)
+            terms["loss"] = sum(self.weights[k] * v for k, v in terms.items())
+        return terms

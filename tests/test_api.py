@@ -97,3 +97,22 @@ def test_an_official_file_is_relative_at_518(tmp_path):
     assert (model.metric, model.confidence, model.input_size) == (False, False, 518)
     depth, confidence = model.predict(np.zeros((60, 80, 3), np.uint8))
     assert depth.shape == (60, 80) and confidence is None
+
+
+OLD_CHECKPOINT = Path(__file__).parent / "fixtures" / "checkpoints" / "v1_smoke.ckpt"
+
+
+def test_a_checkpoint_written_before_the_layer_folders_still_loads():
+    """``v1_smoke.ckpt``: a smoke run's ``last.ckpt`` written by cmde before its modules moved
+    into layer folders, every tensor shrunk to one stored value (tests/fixtures/checkpoints/shrink.py)."""
+    from cmde.training.depth_module import DepthModule
+    from cmde.training.losses import ConfidenceAwareLoss
+
+    saved = torch.load(OLD_CHECKPOINT, map_location="cpu", weights_only=True)
+    model = cmde.load(OLD_CHECKPOINT)
+    depth, confidence = model.predict(np.zeros((70, 90, 3), np.uint8))
+    assert depth.shape == confidence.shape == (70, 90) and np.isfinite(depth).all()
+    assert model.metric and model.net.encoder_name == saved["hyper_parameters"]["encoder"]
+    hp = {k: v for k, v in saved["hyper_parameters"].items() if k != "optimizer"}
+    module = DepthModule(ConfidenceAwareLoss(), **hp)
+    module.load_state_dict(saved["state_dict"])  # strict: the training module's keys are the same

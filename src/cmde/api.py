@@ -24,8 +24,8 @@ import torch
 
 from cmde.files.checkpoint import read_checkpoint, unwrap_state_dict
 from cmde.models import Predictor, load_depth_anything
-from cmde.models.finetune import merge_lora
 from cmde.models.hub import is_hub_name
+from cmde.models.net import NetConfig
 from cmde.models.predictor import OFFICIAL_SIZE, export_metadata
 from cmde.models.weights import from_state_dict
 
@@ -53,20 +53,7 @@ def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Predict
         hp = obj.get("hyper_parameters") if isinstance(obj, dict) else None
         state = unwrap_state_dict(obj, source, ("module.", "net."))
         if hp is not None:  # a cmde training checkpoint: frames at their own size
-            net = from_state_dict(
-                state,
-                source,
-                encoder=hp["encoder"],
-                output=hp["output"],
-                max_depth=hp["max_depth"],
-                confidence_head=hp["ch"],
-                version=hp.get("version") or 1,
-                position_rule=hp.get("position_rule"),
-                finetune=hp.get("finetune", "full"),
-                lora=hp.get("lora"),
-            )
-            if hp.get("finetune") == "lora":
-                merge_lora(net)
+            net = NetConfig.of_hparams(hp).load(state, source)
             return Predictor(net.eval().to(device), hp["output"] == "metric", None, device, str(path))
         net = from_state_dict(state, source, confidence_head=None)  # an official (or any bare) state dict
         return Predictor(net.eval().to(device), net.output == "metric", OFFICIAL_SIZE, device, str(path))

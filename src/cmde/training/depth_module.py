@@ -58,9 +58,9 @@ from cmde.metrics import (
     align_batch,
 )
 from cmde.metrics.depth import Alignment
-from cmde.models import DepthAnything, load_depth_anything
 from cmde.models.depth_anything import Encoder, Output, PositionRule
-from cmde.models.finetune import Finetune, LoraSettings, apply_finetune
+from cmde.models.finetune import Finetune, LoraSettings
+from cmde.models.net import NetConfig
 from cmde.training.losses import ConfidenceAwareLoss
 from cmde.training.optim import one_cycle, optimizer_partial, optimizer_record
 
@@ -281,23 +281,10 @@ class DepthModule(L.LightningModule):
             raise ConfigError("optimizer.lr: the learning rate is model.lr (OneCycleLR's peak); remove optimizer.lr")
         self.save_hyperparameters(ignore=["loss", "optimizer"])
         self.hparams.optimizer = optimizer_record(self.build_optimizer)  # plain values: checkpoints load weights_only
-        if pretrained:
-            self.net = load_depth_anything(
-                pretrained, encoder=encoder, output=output, max_depth=max_depth, confidence_head=ch, version=version
-            )
-            if position_rule is not None:
-                self.net.position_rule = position_rule
-        else:
-            self.net = DepthAnything(
-                encoder,
-                confidence_head=ch,
-                output=output,
-                max_depth=max_depth,
-                version=version or 1,
-                position_rule=position_rule or "dinov2",
-            )
+        self.net = NetConfig(encoder, ch, output, max_depth, version, position_rule, finetune, lora_settings).build(
+            pretrained
+        )
         self.hparams.version, self.hparams.position_rule = self.net.version, self.net.position_rule
-        apply_finetune(self.net, finetune, lora_settings)
         self.net.pretrained.set_grad_checkpointing(grad_checkpointing)
         if self.net.confidence_head is not None:
             self.net.confidence_head.detach = bool(ch_detach)

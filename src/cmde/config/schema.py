@@ -37,6 +37,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
+import annotated_types
+import pydantic
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import InterpolationResolutionError
 
@@ -46,17 +48,28 @@ HYDRA_KEYS = {"_target_", "_partial_", "_recursive_", "_convert_", "_args_"}
 
 
 @dataclass(frozen=True)
-class Range:
-    """A number in [lo, hi] (``open``: excluding the bounds given as open); None: unbounded.
+class Range(annotated_types.GroupedMetadata):
+    """A finite number in [lo, hi] (``open``: excluding the bounds given as open); None:
+    unbounded. As annotated_types' ``Ge``/``Gt``/``Le``/``Lt`` (and a finiteness predicate), which
+    pydantic applies.
 
     >>> str(Range(1)), str(Range(0, 1)), str(Range(0, lo_open=True))
     ('≥ 1', 'in [0, 1]', '> 0')
+    >>> list(Range(0, 1, hi_open=True))[:2]
+    [Ge(ge=0), Lt(lt=1)]
     """
 
     lo: float | None = None
     hi: float | None = None
     lo_open: bool = False
     hi_open: bool = False
+
+    def __iter__(self) -> Iterator[Any]:
+        if self.lo is not None:
+            yield annotated_types.Gt(self.lo) if self.lo_open else annotated_types.Ge(self.lo)
+        if self.hi is not None:
+            yield annotated_types.Lt(self.hi) if self.hi_open else annotated_types.Le(self.hi)
+        yield annotated_types.Predicate(_finite)
 
     def allows(self, value: float) -> bool:
         if isinstance(value, float) and not math.isfinite(value):
@@ -92,13 +105,16 @@ class KwargsOf:
 
 
 @dataclass(frozen=True)
-class Ordered:
+class Ordered(annotated_types.GroupedMetadata):
     """A pair [lo, hi] with lo < hi, each within ``within``."""
 
     within: Range = Range()
 
     def allows(self, value: Sequence[float]) -> bool:
         return len(value) == 2 and all(self.within.allows(v) for v in value) and value[0] < value[1]
+
+    def __iter__(self) -> Iterator[Any]:
+        yield annotated_types.Predicate(self.allows)
 
     def __str__(self) -> str:
         inner = "" if self.within == Range() else f", both {self.within}"
@@ -107,6 +123,10 @@ class Ordered:
 
 def _number(x: float) -> str:
     return f"{x:g}"
+
+
+def _finite(value: Any) -> bool:
+    return not isinstance(value, float) or math.isfinite(value)
 
 
 # Annotated aliases for the common cases
@@ -385,85 +405,64 @@ def _show(value: Any) -> str:
 
 
 def mismatch(value: Any, hint: Any) -> str | None:
-    """None if ``value`` (a plain value, not a node) fits ``hint``, else what was expected.
+    """None if ``value`` (a plain value, not a node) fits ``hint``, else what was expected
+    (:func:`describe`). Pydantic decides, strict on scalars: booleans are only ``True``/``False``,
+    integers are not floats or booleans, a float accepts an integer, a ``Literal`` wants its own
+    values of their own types, a range wants a finite number.
 
     >>> mismatch("flase", bool), mismatch(2, bool), mismatch(True, bool)
     ('a boolean (true or false)', 'a boolean (true or false)', None)
     >>> mismatch(0, PositiveInt), mismatch(3, float), mismatch([5.0, 1.0], DepthRange)
     ('an integer ≥ 1', None, 'a list [lo, hi] with lo < hi, both ≥ 0')
     """
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if (
-        hint is Any
-        or hint is inspect.Parameter.empty
-        or isinstance(hint, typing.TypeVar)
-        or hint is Callable
-        or origin is Callable
-    ):
-        return None
-    if origin is Annotated:
-        base, constraints = args[0], [c for c in args[1:] if hasattr(c, "allows")]
-        message = mismatch(value, base)
-        if message:
-            return message + "".join(f" {c}" for c in constraints)
-        for c in constraints:
-            if value is not None and not c.allows(value):
-                union = typing.get_origin(base) in (Union, types.UnionType)
-                options = [a for a in typing.get_args(base) if a is not type(None)] if union else [base]
-                null = " (or null)" if union and type(None) in typing.get_args(base) else ""
-                return f"{' or '.join(_kind(a) for a in options)} {c}{null}"
-        return None
-    if origin in (Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        options = [a for a in args if a is not type(None)]
-        if any(mismatch(value, a) is None for a in options):
-            return None
-        if len(options) == 1:
-            return mismatch(value, options[0]) + (" (or null)" if type(None) in args else "")
-        return " or ".join(dict.fromkeys(_kind(a) for a in options)) + (" or null" if type(None) in args else "")
-    if origin is Literal:
-        return None if any(value == a and type(value) is type(a) for a in args) else _kind(hint)
-    if hint is type(None):
-        return None if value is None else "null"
-    if hint is bool:
-        return None if isinstance(value, bool) else "a boolean (true or false)"
-    if hint is int:  # numbers.Integral: numpy's integers too, for Python callers
-        return None if isinstance(value, numbers.Integral) and not isinstance(value, bool) else "an integer"
-    if hint is float:
-        return None if isinstance(value, numbers.Real) and not isinstance(value, bool) else "a number"
-    if hint is str:
-        return None if isinstance(value, str) else "a string"
-    if hint is Path or hint is os.PathLike:
-        return None if isinstance(value, (str, Path)) else "a path"
-    if origin in (tuple, list, Sequence) or hint in (tuple, list):
-        if not isinstance(value, Sequence) or isinstance(value, str):
-            return _kind(hint)
-        items = list(args)
-        if origin is tuple and items and items[-1] is not Ellipsis:
-            if len(value) != len(items):
-                return f"{_kind(hint)} of {len(items)} values"
-        else:
-            items = [items[0] if items else Any] * len(value)
-        bad = [v for v, h in zip(value, items, strict=True) if not _fits_item(v, h)]
-        return f"{_kind(hint)} of {_kind(items[0])}" + _constraint_text(items[0]) if bad else None
-    if isinstance(value, Mapping):  # a mapping where a scalar is expected
-        return _kind(hint)
-    if inspect.isclass(hint):
-        return None if isinstance(value, hint) else _kind(hint)
+    if isinstance(value, numbers.Number) and type(value).__module__ == "numpy":  # a Python caller's numpy scalar
+        value = value.item()
+    try:
+        _adapter(hint).validate_python(value)
+    except pydantic.ValidationError:
+        return "a boolean (true or false)" if hint is bool else describe(hint)
     return None
 
 
-def _fits_item(value: Any, hint: Any) -> bool:
-    if isinstance(value, Mapping):
-        return node_hint(hint) is not None
-    return mismatch(value, hint) is None
+@functools.cache
+def _adapter(hint: Any) -> pydantic.TypeAdapter:
+    return pydantic.TypeAdapter(_strict(hint))
 
 
-def _constraint_text(hint: Any) -> str:
-    if typing.get_origin(hint) is Annotated:
-        return "".join(f" {c}" for c in typing.get_args(hint)[1:] if hasattr(c, "allows"))
-    return ""
+def _strict(hint: Any) -> Any:
+    """``hint`` as pydantic checks a config value: scalars strict, ``Literal`` by value and type,
+    a path a string or a ``Path``, cmde's markers other than ranges left out."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint in (Any, inspect.Parameter.empty, Callable) or origin is Callable or isinstance(hint, typing.TypeVar):
+        return Any
+    if origin is Annotated:
+        constraints = [c for c in args[1:] if isinstance(c, annotated_types.GroupedMetadata)]
+        base = args[0]
+        if not constraints:
+            return _strict(base)
+        if typing.get_origin(base) in (Union, types.UnionType):  # the range is the numbers' (not None's)
+            options = [
+                Annotated[(_strict(a), *constraints)] if a in (int, float) else _strict(a)
+                for a in typing.get_args(base)
+            ]
+            return Union[tuple(options)]  # noqa: UP007 — built from a tuple
+        return Annotated[(_strict(base), *constraints)]
+    if origin in (Union, types.UnionType):
+        return Union[tuple(_strict(a) for a in args)]  # noqa: UP007 — built from a tuple
+    if origin is Literal:
+        kinds = tuple(dict.fromkeys(Annotated[type(a), pydantic.Strict()] for a in args))
+        return Annotated[Union[kinds], annotated_types.Predicate(lambda v: v in args)]  # noqa: UP007
+    if hint in (bool, int, float, str):
+        return Annotated[hint, pydantic.Strict()]
+    if hint in (Path, os.PathLike):
+        return Annotated[str, pydantic.Strict()] | pydantic.InstanceOf[Path]
+    if origin is tuple:
+        return tuple[tuple(a if a is Ellipsis else _strict(a) for a in args)] if args else tuple
+    if origin in (list, Sequence) or hint in (list, tuple, Sequence):
+        return list[_strict(args[0])] if args else list
+    if origin in (dict, Mapping) or hint in (dict, Mapping) or typing.is_typeddict(hint):
+        return dict[_strict(args[0]), _strict(args[1])] if len(args) == 2 else dict
+    return pydantic.InstanceOf[hint] if inspect.isclass(hint) else Any
 
 
 def _is_schema_class(hint: Any) -> bool:

@@ -43,7 +43,7 @@ from typing import Literal
 
 import numpy as np
 import torch
-from lightning.pytorch.utilities.rank_zero import WarningCache
+from lightning.pytorch.utilities.rank_zero import rank_zero_warn
 from torch.utils.data import Dataset
 
 from cmde import files
@@ -57,7 +57,15 @@ Label = Literal["auto", "depth", "ensemble"]  # where labels come from (the modu
 LabelMask = Literal["all", "ensemble"]  # which pixels a label keeps (the module docstring)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 log = logging.getLogger(__name__)
-_WARNINGS = WarningCache()  # each message once per process, on rank 0 (Lightning's)
+_SAID: set[tuple] = set()  # what has been said in this process
+
+
+def say_once(key: tuple, message: str) -> None:
+    """Warn with ``message`` (on rank 0: Lightning's ``rank_zero_warn``) the first time this
+    process meets ``key``."""
+    if key not in _SAID:
+        _SAID.add(key)
+        rank_zero_warn(message, stacklevel=5)
 
 
 def _plane(a: np.ndarray) -> torch.Tensor:
@@ -234,9 +242,10 @@ class DepthReader(Dataset):
                 f"{len(missing)} frame(s) of {self.dataset} lack theirs)"
             )
         if missing:
-            _WARNINGS.warn(
-                f"{self.dataset}: {len(missing)} of {len(self.frames)} {self.split} frames have no right view; "
-                "they get P_c = 1 (no ensemble)",
+            say_once(
+                ("no right view", str(self.root)),
+                f"{self.dataset} '{self.root}': {len(missing)} of {len(self.frames)} {self.split} frames have no "
+                "right view; they get P_c = 1 (no ensemble)",
             )
 
     def stereo_frames(self) -> list[FrameRef]:
@@ -318,7 +327,8 @@ class DepthReader(Dataset):
         path = self.sidecar_file(ref)
         if not path.is_file():
             if not self.confidence.required:
-                _WARNINGS.warn(
+                say_once(
+                    ("no sidecar", str(self.sidecar_root)),
                     f"{self.dataset}: frames without a sidecar under '{self.sidecar_root}' get P_c = 1 "
                     "(label_confidence.required=false)",
                 )

@@ -19,20 +19,8 @@ import torch
 
 from cmde.cli import config_keys
 from cmde.config.runner import ENTRY_POINTS, compose
-from cmde.config.schema import (
-    MISSING,
-    UNRESOLVED,
-    DepthRange,
-    Leaf,
-    Ordered,
-    PositiveInt,
-    Range,
-    check,
-    mismatch,
-    plain,
-    problems,
-    walk,
-)
+from cmde.config.schema import MISSING, UNRESOLVED, Leaf, check, plain, problems, walk
+from cmde.config.values import DepthRange, Ordered, PositiveInt, Range, mismatch
 from cmde.core.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]

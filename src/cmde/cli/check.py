@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from cmde.config.runner import Paths, hydra_main
-from cmde.config.schema import Count
+from cmde.config.values import Count
 from cmde.core.errors import ConfigError, UserError
 from cmde.data.base import DepthReader
 

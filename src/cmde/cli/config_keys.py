@@ -1,7 +1,7 @@
 """The list of config keys, generated from the schemas: ``python -m cmde.cli.config_keys [out=FILE]``.
 
 For every entry point, every key of its default config with what it accepts (type, choices,
-range: :func:`cmde.config.schema.describe`) and its default; for the ``data`` and ``ensemble`` groups,
+range: :func:`cmde.config.values.describe`) and its default; for the ``data`` and ``ensemble`` groups,
 the keys of each of their configs. ``docs/config-keys.md`` is this output, and a test keeps it so.
 """
 
@@ -16,7 +16,8 @@ from omegaconf import OmegaConf
 
 from cmde import files
 from cmde.config.runner import CONFIG_DIR, ENTRY_POINTS, compose
-from cmde.config.schema import MISSING, UNRESOLVED, Leaf, describe, node_hint, plain, walk
+from cmde.config.schema import MISSING, UNRESOLVED, Leaf, node_hint, plain, walk
+from cmde.config.values import describe
 
 ENTRY_MODULES = (
     "cmde.cli.train",

@@ -39,7 +39,7 @@ from torch import nn
 from cmde import files
 from cmde.api import load
 from cmde.config.runner import Paths, hydra_main
-from cmde.config.schema import PositiveFloat, PositiveInt
+from cmde.config.values import PositiveFloat, PositiveInt
 from cmde.core.errors import ConfigError, DataError
 from cmde.models import DepthAnything, Predictor, save
 

@@ -45,7 +45,7 @@ from tqdm import tqdm
 from cmde import files
 from cmde.confidence.rule import missing_term
 from cmde.config.runner import Paths, hydra_main
-from cmde.config.schema import Count, Range
+from cmde.config.values import Count, Range
 from cmde.core.errors import ConfigError, DataError
 from cmde.data.base import DepthReader
 from cmde.data.sample import REGIONS

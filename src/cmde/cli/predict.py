@@ -46,7 +46,8 @@ from tqdm import tqdm
 from cmde import files
 from cmde.api import load
 from cmde.config.runner import Paths, hydra_main
-from cmde.config.schema import PositiveFloat, PositiveInt, Range, checked
+from cmde.config.schema import checked
+from cmde.config.values import PositiveFloat, PositiveInt, Range
 from cmde.core.errors import DataError
 from cmde.data.sample import image_tensor
 from cmde.files.images import imwrite

@@ -19,7 +19,8 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig
 
 from cmde.config.runner import Paths, hydra_main, to_dict
-from cmde.config.schema import Count, KwargsOf, PositiveInt
+from cmde.config.schema import KwargsOf
+from cmde.config.values import Count, PositiveInt
 from cmde.core.errors import ConfigError
 from cmde.data.base import DepthReader
 from cmde.stereo.ensemble import Ensemble

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 from omegaconf import DictConfig
 
 from cmde.config.runner import Paths, hydra_main, to_dict
-from cmde.config.schema import PositiveInt
+from cmde.config.values import PositiveInt
 from cmde.synth import SynthConfig
 
 

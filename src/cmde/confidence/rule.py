@@ -45,7 +45,8 @@ from typing import Literal, get_args
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cmde.config.schema import NonNegative, PositiveFloat, check_fields, checked
+from cmde.config.schema import check_fields, checked
+from cmde.config.values import NonNegative, PositiveFloat
 
 MissingRule = Literal["penalty", "answers", "fraction"]  # how members without an answer lower P_c
 MISSING_RULES = get_args(MissingRule)

@@ -2,16 +2,16 @@
 
 cmde's configs are Hydra ``_target_`` nodes, and the schema of a node is the signature of its
 target: the parameter names are its keys, the parameter annotations their types, and
-``Annotated[type, constraint]`` their ranges (:class:`Range`, :class:`Ordered`, ``Literal`` for
-enums). An entry point's own keys (``seed``, ``test``, ``ckpt``…) are a dataclass of the same
+``Annotated[type, constraint]`` their ranges (:mod:`cmde.config.values`: what a value may be,
+checked by pydantic). An entry point's own keys (``seed``, ``test``, ``ckpt``…) are a dataclass of the same
 kind. :func:`check` walks a composed config and raises one :class:`~cmde.core.errors.ConfigError`
 naming the full key, the value and what is allowed:
 
 * a key that is not a parameter of its target (a misspelt key) — unless the target takes
   ``**kwargs``, which is how a node leaves room for keys of the user's own;
-* a value of another type: booleans are only ``true``/``false`` (``model.ch=flase`` or
-  ``loss.cal=2`` are errors, not a truthy string or number), integers are not floats, a float
-  accepts an integer;
+* a value of another type (:func:`~cmde.config.values.mismatch`): booleans are only
+  ``true``/``false`` (``model.ch=flase`` or ``loss.cal=2`` are errors, not a truthy string or
+  number), integers are not floats, a float accepts an integer;
 * a value outside its ``Literal`` choices or its constraint;
 * a required value left as ``???``, or an interpolation that does not resolve.
 
@@ -26,66 +26,20 @@ import dataclasses
 import difflib
 import functools
 import inspect
-import math
-import numbers
-import os
 import re
 import types
 import typing
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
-import annotated_types
-import pydantic
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import InterpolationResolutionError
 
+from cmde.config.values import PositiveInt, Range, bare, mismatch, show
 from cmde.core.errors import ConfigError
 
 HYDRA_KEYS = {"_target_", "_partial_", "_recursive_", "_convert_", "_args_"}
-
-
-@dataclass(frozen=True)
-class Range(annotated_types.GroupedMetadata):
-    """A finite number in [lo, hi] (``open``: excluding the bounds given as open); None:
-    unbounded. As annotated_types' ``Ge``/``Gt``/``Le``/``Lt`` (and a finiteness predicate), which
-    pydantic applies.
-
-    >>> str(Range(1)), str(Range(0, 1)), str(Range(0, lo_open=True))
-    ('≥ 1', 'in [0, 1]', '> 0')
-    >>> list(Range(0, 1, hi_open=True))[:2]
-    [Ge(ge=0), Lt(lt=1)]
-    """
-
-    lo: float | None = None
-    hi: float | None = None
-    lo_open: bool = False
-    hi_open: bool = False
-
-    def __iter__(self) -> Iterator[Any]:
-        if self.lo is not None:
-            yield annotated_types.Gt(self.lo) if self.lo_open else annotated_types.Ge(self.lo)
-        if self.hi is not None:
-            yield annotated_types.Lt(self.hi) if self.hi_open else annotated_types.Le(self.hi)
-        yield annotated_types.Predicate(_finite)
-
-    def allows(self, value: float) -> bool:
-        if isinstance(value, float) and not math.isfinite(value):
-            return False
-        if self.lo is not None and (value < self.lo or (self.lo_open and value == self.lo)):
-            return False
-        return self.hi is None or not (value > self.hi or (self.hi_open and value == self.hi))
-
-    def __str__(self) -> str:
-        lo = None if self.lo is None else f"{'>' if self.lo_open else '≥'} {_number(self.lo)}"
-        hi = None if self.hi is None else f"{'<' if self.hi_open else '≤'} {_number(self.hi)}"
-        if lo and hi:
-            return (
-                f"in {'(' if self.lo_open else '['}{_number(self.lo)}, {_number(self.hi)}{')' if self.hi_open else ']'}"
-            )
-        return lo or hi or "any number"
 
 
 @dataclass(frozen=True)
@@ -103,39 +57,6 @@ class KwargsOf:
 
     target: Any
 
-
-@dataclass(frozen=True)
-class Ordered(annotated_types.GroupedMetadata):
-    """A pair [lo, hi] with lo < hi, each within ``within``."""
-
-    within: Range = Range()
-
-    def allows(self, value: Sequence[float]) -> bool:
-        return len(value) == 2 and all(self.within.allows(v) for v in value) and value[0] < value[1]
-
-    def __iter__(self) -> Iterator[Any]:
-        yield annotated_types.Predicate(self.allows)
-
-    def __str__(self) -> str:
-        inner = "" if self.within == Range() else f", both {self.within}"
-        return f"[lo, hi] with lo < hi{inner}"
-
-
-def _number(x: float) -> str:
-    return f"{x:g}"
-
-
-def _finite(value: Any) -> bool:
-    return not isinstance(value, float) or math.isfinite(value)
-
-
-# Annotated aliases for the common cases
-Count = Annotated[int, Range(0)]  # ≥ 0
-PositiveInt = Annotated[int, Range(1)]  # ≥ 1
-PositiveFloat = Annotated[float, Range(0, lo_open=True)]  # > 0
-NonNegative = Annotated[float, Range(0)]  # ≥ 0
-Probability = Annotated[float, Range(0, 1)]  # in [0, 1]
-DepthRange = Annotated[tuple[float, float], Ordered(Range(0))]  # mm, 0 ≤ lo < hi
 
 # ranges cmde relies on for arguments of other libraries' classes (their annotations give the types)
 THIRD_PARTY: dict[str, dict[str, Any]] = {
@@ -255,7 +176,7 @@ def problems(values: Mapping, schema: type | None = None) -> list[str]:
         elif item.value is MISSING:
             out.append(f"{item.key}: required, no value given ({item.key}=…)")
         elif item.value is not UNRESOLVED and (expected := mismatch(item.value, item.hint)):
-            out.append(f"{item.key}={_show(item.value)}: expected {expected}")
+            out.append(f"{item.key}={show(item.value)}: expected {expected}")
     return out
 
 
@@ -339,22 +260,12 @@ def _walk_value(value: Any, hint: Any, path: str) -> Iterator[Leaf | str]:
                 yield from _walk_value(v, node.values, _join(path, k))
         return
     if isinstance(value, list) and (
-        _bare(hint) is Any or any(isinstance(v, Mapping) and "_target_" in v for v in value)
+        bare(hint) is Any or any(isinstance(v, Mapping) and "_target_" in v for v in value)
     ):
         for i, v in enumerate(value):
             yield from _walk_value(v, Any, f"{path}[{i}]")
         return
     yield Leaf(path, value, hint)
-
-
-def _bare(hint: Any) -> Any:
-    """``hint`` without Annotated and without None."""
-    if typing.get_origin(hint) is Annotated:
-        return _bare(typing.get_args(hint)[0])
-    if typing.get_origin(hint) in (Union, types.UnionType):
-        options = [a for a in typing.get_args(hint) if a is not type(None)]
-        return _bare(options[0]) if len(options) == 1 else hint
-    return hint
 
 
 @dataclass(frozen=True)
@@ -396,136 +307,8 @@ def _name(fn: Any) -> str:
     return f"{fn.__module__}.{fn.__qualname__}"
 
 
-def _show(value: Any) -> str:
-    if isinstance(value, str):
-        return repr(value)
-    return re.sub(
-        r"\b(True|False|None)\b", lambda m: {"True": "true", "False": "false", "None": "null"}[m[0]], str(value)
-    )
-
-
-def mismatch(value: Any, hint: Any) -> str | None:
-    """None if ``value`` (a plain value, not a node) fits ``hint``, else what was expected
-    (:func:`describe`). Pydantic decides, strict on scalars: booleans are only ``True``/``False``,
-    integers are not floats or booleans, a float accepts an integer, a ``Literal`` wants its own
-    values of their own types, a range wants a finite number.
-
-    >>> mismatch("flase", bool), mismatch(2, bool), mismatch(True, bool)
-    ('a boolean (true or false)', 'a boolean (true or false)', None)
-    >>> mismatch(0, PositiveInt), mismatch(3, float), mismatch([5.0, 1.0], DepthRange)
-    ('an integer ≥ 1', None, 'a list [lo, hi] with lo < hi, both ≥ 0')
-    """
-    if isinstance(value, numbers.Number) and type(value).__module__ == "numpy":  # a Python caller's numpy scalar
-        value = value.item()
-    try:
-        _adapter(hint).validate_python(value)
-    except pydantic.ValidationError:
-        return "a boolean (true or false)" if hint is bool else describe(hint)
-    return None
-
-
-@functools.cache
-def _adapter(hint: Any) -> pydantic.TypeAdapter:
-    return pydantic.TypeAdapter(_strict(hint))
-
-
-def _strict(hint: Any) -> Any:
-    """``hint`` as pydantic checks a config value: scalars strict, ``Literal`` by value and type,
-    a path a string or a ``Path``, cmde's markers other than ranges left out."""
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if hint in (Any, inspect.Parameter.empty, Callable) or origin is Callable or isinstance(hint, typing.TypeVar):
-        return Any
-    if origin is Annotated:
-        constraints = [c for c in args[1:] if isinstance(c, annotated_types.GroupedMetadata)]
-        base = args[0]
-        if not constraints:
-            return _strict(base)
-        if typing.get_origin(base) in (Union, types.UnionType):  # the range is the numbers' (not None's)
-            options = [
-                Annotated[(_strict(a), *constraints)] if a in (int, float) else _strict(a)
-                for a in typing.get_args(base)
-            ]
-            return Union[tuple(options)]  # noqa: UP007 — built from a tuple
-        return Annotated[(_strict(base), *constraints)]
-    if origin in (Union, types.UnionType):
-        return Union[tuple(_strict(a) for a in args)]  # noqa: UP007 — built from a tuple
-    if origin is Literal:
-        kinds = tuple(dict.fromkeys(Annotated[type(a), pydantic.Strict()] for a in args))
-        return Annotated[Union[kinds], annotated_types.Predicate(lambda v: v in args)]  # noqa: UP007
-    if hint in (bool, int, float, str):
-        return Annotated[hint, pydantic.Strict()]
-    if hint in (Path, os.PathLike):
-        return Annotated[str, pydantic.Strict()] | pydantic.InstanceOf[Path]
-    if origin is tuple:
-        return tuple[tuple(a if a is Ellipsis else _strict(a) for a in args)] if args else tuple
-    if origin in (list, Sequence) or hint in (list, tuple, Sequence):
-        return list[_strict(args[0])] if args else list
-    if origin in (dict, Mapping) or hint in (dict, Mapping) or typing.is_typeddict(hint):
-        return dict[_strict(args[0]), _strict(args[1])] if len(args) == 2 else dict
-    return pydantic.InstanceOf[hint] if inspect.isclass(hint) else Any
-
-
 def _is_schema_class(hint: Any) -> bool:
     return inspect.isclass(hint) and dataclasses.is_dataclass(hint)
-
-
-def _kind(hint: Any) -> str:
-    origin = typing.get_origin(hint)
-    if origin is Annotated:
-        return _kind(typing.get_args(hint)[0])
-    if origin in (Union, types.UnionType):
-        return " or ".join(_kind(a) for a in typing.get_args(hint))
-    names = {
-        bool: "a boolean",
-        int: "an integer",
-        float: "a number",
-        str: "a string",
-        type(None): "null",
-        Path: "a path",
-    }
-    if hint in names:
-        return names[hint]
-    if origin in (tuple, list, Sequence) or hint in (tuple, list):
-        return "a list"
-    if origin is Literal:
-        return "one of " + ", ".join(_show(a) for a in typing.get_args(hint))
-    return getattr(hint, "__name__", str(hint))
-
-
-def describe(hint: Any) -> str:
-    """What a key accepts, in words (the key docs).
-
-    >>> describe(PositiveInt | None), describe(Literal["depth", "all"]), describe(DepthRange)
-    ('an integer ≥ 1, or null', "one of 'depth', 'all'", 'a list [lo, hi] with lo < hi, both ≥ 0')
-    """
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin is Annotated:
-        constraints = [c for c in args[1:] if hasattr(c, "allows")]
-        base = args[0]
-        if any(isinstance(c, Ordered) for c in constraints):
-            text = f"a list {constraints[0]}"
-        else:
-            text = describe(_bare(base)) + "".join(f" {c}" for c in constraints)
-        return text + (", or null" if base is not _bare(base) and _nullable(base) else "")
-    if origin in (Union, types.UnionType):
-        options = [a for a in args if a is not type(None)]
-        text = " or ".join(dict.fromkeys(describe(a) for a in options))
-        return text + (", or null" if len(options) < len(args) else "")
-    if origin in (tuple, list, Sequence) and args:
-        return (
-            f"a list of {describe(args[0])}"
-            if origin is not tuple or args[-1] is Ellipsis
-            else f"a list of {len(args)}: {', '.join(describe(a) for a in args)}"
-        )
-    if origin in (dict, Mapping):
-        return f"a mapping of {describe(args[1])}" if len(args) == 2 else "a mapping"
-    if hint is Any or hint is inspect.Parameter.empty:
-        return "any value"
-    return _kind(hint)
-
-
-def _nullable(hint: Any) -> bool:
-    return typing.get_origin(hint) in (Union, types.UnionType) and type(None) in typing.get_args(hint)
 
 
 def check_fields(obj: Any) -> None:
@@ -551,7 +334,7 @@ def checked(fn: Callable) -> Callable:
                 value = OmegaConf.to_container(value, resolve=True)
             expected = None if isinstance(value, Mapping) or name not in hints else mismatch(value, hints[name])
             if expected:
-                raise ConfigError(f"{fn.__qualname__.split('.')[0]}: {name}={_show(value)}: expected {expected}")
+                raise ConfigError(f"{fn.__qualname__.split('.')[0]}: {name}={show(value)}: expected {expected}")
         return fn(*args, **kwargs)
 
     return wrapper

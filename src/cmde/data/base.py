@@ -48,7 +48,8 @@ from torch.utils.data import Dataset
 
 from cmde import files
 from cmde.confidence.rule import ConfidenceRule
-from cmde.config.schema import NonNegative, PositiveFloat, checked
+from cmde.config.schema import checked
+from cmde.config.values import NonNegative, PositiveFloat
 from cmde.core.errors import ConfigError, DataError
 from cmde.core.geometry import Camera, as_camera, disparity_to_depth
 from cmde.data.sample import check_sample, image_tensor

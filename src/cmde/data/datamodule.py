@@ -12,7 +12,7 @@ import lightning as L
 from torch.utils.data import DataLoader
 
 from cmde.confidence.rule import ConfidenceRule
-from cmde.config.schema import Count, DepthRange, PositiveInt
+from cmde.config.values import Count, DepthRange, PositiveInt
 from cmde.core.errors import ConfigError
 from cmde.data.base import DepthReader, Label
 from cmde.data.sample import collate

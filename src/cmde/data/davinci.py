@@ -16,7 +16,7 @@ from __future__ import annotations
 from typing import Annotated
 
 from cmde import files
-from cmde.config.schema import PositiveFloat, Range
+from cmde.config.values import PositiveFloat, Range
 from cmde.core.errors import ConfigError
 from cmde.core.geometry import Camera
 from cmde.data.base import DepthReader, FrameRef

@@ -16,7 +16,7 @@ import torch
 from torch.utils.data import ConcatDataset, DataLoader
 
 from cmde.confidence.rule import ConfidenceRule
-from cmde.config.schema import Count, DepthRange, NonNegative, PositiveInt
+from cmde.config.values import Count, DepthRange, NonNegative, PositiveInt
 from cmde.core.errors import ConfigError
 from cmde.data.datamodule import DepthDataModule
 from cmde.data.sample import collate

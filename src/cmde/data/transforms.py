@@ -24,7 +24,7 @@ import random
 import torch
 import torch.nn.functional as F
 
-from cmde.config.schema import NonNegative, PositiveFloat, PositiveInt, Probability
+from cmde.config.values import NonNegative, PositiveFloat, PositiveInt, Probability
 from cmde.core.errors import ConfigError
 from cmde.data.sample import IMAGE_FIELDS
 

@@ -25,7 +25,8 @@ from timm.data import IMAGENET_DEFAULT_MEAN, IMAGENET_DEFAULT_STD
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from cmde.config.schema import PositiveFloat, checked
+from cmde.config.schema import checked
+from cmde.config.values import PositiveFloat
 from cmde.models.heads import ConfidenceHead, FeatureFusionBlock
 
 PATCH = 14

@@ -25,7 +25,8 @@ from typing import Literal
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
-from cmde.config.schema import PositiveFloat, PositiveInt, Probability, check_fields
+from cmde.config.schema import check_fields
+from cmde.config.values import PositiveFloat, PositiveInt, Probability
 from cmde.core.errors import ConfigError
 
 Finetune = Literal["full", "lora", "frozen_encoder"]

@@ -16,7 +16,8 @@ from typing import Literal
 
 import torch
 
-from cmde.config.schema import PositiveFloat, check_fields
+from cmde.config.schema import check_fields
+from cmde.config.values import PositiveFloat
 from cmde.models.depth_anything import DepthAnything, Encoder, Output, PositionRule
 from cmde.models.finetune import Finetune, LoraSettings, apply_finetune, merge_lora
 from cmde.models.weights import from_state_dict, load_depth_anything

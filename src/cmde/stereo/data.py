@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
-from cmde.config.schema import Count, NonNegative, Ordered, PositiveInt, Probability, Range
+from cmde.config.values import Count, NonNegative, Ordered, PositiveInt, Probability, Range
 from cmde.core.errors import ConfigError, DataError
 from cmde.core.geometry import depth_to_disparity
 from cmde.data.base import DepthReader

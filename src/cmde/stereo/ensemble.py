@@ -26,7 +26,8 @@ import torch
 from torch import nn
 from torch.func import stack_module_state
 
-from cmde.config.schema import PositiveInt, checked
+from cmde.config.schema import checked
+from cmde.config.values import PositiveInt
 from cmde.core.errors import ConfigError
 from cmde.stereo import stacked
 from cmde.stereo.unimatch import GMStereo, load_unimatch

@@ -15,7 +15,8 @@ import cv2
 import numpy as np
 import torch
 
-from cmde.config.schema import PositiveFloat, PositiveInt, check_fields
+from cmde.config.schema import check_fields
+from cmde.config.values import PositiveFloat, PositiveInt
 from cmde.core.errors import ConfigError
 
 DEFAULT_RANGE = 0.3  # search range as a fraction of the image width when max_disparity is None

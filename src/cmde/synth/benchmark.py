@@ -23,7 +23,8 @@ import cv2
 import numpy as np
 
 from cmde import files
-from cmde.config.schema import Count, Ordered, PositiveFloat, PositiveInt, Probability, Range, check_fields
+from cmde.config.schema import check_fields
+from cmde.config.values import Count, Ordered, PositiveFloat, PositiveInt, Probability, Range
 from cmde.core.errors import ConfigError, DataError
 from cmde.synth.render import ARTIFACT_BITS, DEFAULT_PROBABILITIES, Renderer
 from cmde.synth.scene import SceneStyle, Sequence, sample_sequence

@@ -45,7 +45,8 @@ from matplotlib import colormaps
 from torch import nn
 from torchmetrics import MetricCollection
 
-from cmde.config.schema import Count, DepthRange, KwargsOf, PositiveFloat, Range, checked
+from cmde.config.schema import KwargsOf, checked
+from cmde.config.values import Count, DepthRange, PositiveFloat, Range
 from cmde.core.errors import ConfigError
 from cmde.data.sample import REGIONS
 from cmde.metrics import (

@@ -38,7 +38,8 @@ from torch.utils.data import DataLoader, Dataset
 
 from cmde import files
 from cmde.config.runner import to_dict
-from cmde.config.schema import PositiveInt, checked
+from cmde.config.schema import checked
+from cmde.config.values import PositiveInt
 from cmde.core.errors import DataError
 from cmde.data.base import DepthReader, FrameRef
 from cmde.data.sample import image_tensor

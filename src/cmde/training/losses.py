@@ -42,7 +42,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cmde.config.schema import NonNegative, PositiveInt, Probability, checked
+from cmde.config.schema import checked
+from cmde.config.values import NonNegative, PositiveInt, Probability
 from cmde.core.errors import ConfigError
 
 EPS = 1e-7

@@ -35,7 +35,7 @@ from omegaconf import DictConfig
 
 from cmde import files
 from cmde.config.runner import digest, parse_overrides, to_dict
-from cmde.config.schema import PositiveFloat, PositiveInt
+from cmde.config.values import PositiveFloat, PositiveInt
 from cmde.core.errors import ConfigError, DataError
 from cmde.files.atomic import HOST, process_running
 from cmde.models import Predictor, save

@@ -26,7 +26,8 @@ import lightning as L
 from lightning.pytorch.callbacks import Checkpoint
 from omegaconf import DictConfig
 
-from cmde.config.schema import PositiveInt, checked
+from cmde.config.schema import checked
+from cmde.config.values import PositiveInt
 from cmde.core.errors import ConfigError, DataError
 from cmde.files.checkpoint import read_checkpoint
 

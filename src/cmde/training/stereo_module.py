@@ -14,7 +14,7 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 
-from cmde.config.schema import NonNegative, PositiveFloat, Range
+from cmde.config.values import NonNegative, PositiveFloat, Range
 from cmde.stereo.unimatch import GMStereo, load_unimatch
 from cmde.stereo.unimatch.model import normalize
 from cmde.training.optim import one_cycle

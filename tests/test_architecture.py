@@ -111,3 +111,11 @@ def test_the_public_names(module):
         assert getattr(imported, name) is not None, f"{module}.{name}"
         if hasattr(imported, "__all__"):
             assert name in imported.__all__, f"{module}.{name}"
+
+
+def test_no_module_is_over_450_lines():
+    """A file a reader takes in whole: a longer one is two concepts, to be split by what it holds."""
+    long = {
+        str(p.relative_to(PACKAGE)): n for p in PACKAGE.rglob("*.py") if (n := len(p.read_text().splitlines())) > 450
+    }
+    assert long == {}

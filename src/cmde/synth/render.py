@@ -9,16 +9,13 @@ supersampled (``supersample``² rays per pixel, area-averaged); depth is the z o
 through each pixel centre.
 
 Artifacts, each drawn per frame with its own probability and saved as one bit of a per-view
-mask (see :data:`ARTIFACT_BITS`): ``specular`` highlights, ``smoke`` (a scattering volume
-between the endoscope and the tissue that drifts over the frames, :mod:`cmde.synth.smoke`),
-``motion_blur`` (the same camera-motion kernel in both views),
-``defocus`` (depth-dependent blur away from the focus distance), ``smudge`` (a veiling blur on
-one lens), ``exposure`` (over- or under-exposure; the mask holds the clipped pixels) and
-``noise`` (independent shot + read noise per view) and ``fluid`` (pools of blood or irrigation
-fluid on the tissue, :class:`Film`: a dark, nearly textureless, rippled wet film whose glints
-differ between the views). Bit 7 marks instrument pixels, bit 8 fluid (so masks with fluid need
-16 bits). The exposure mask holds the saturated pixels (255) and, when under-exposed, the
-crushed ones (brightest channel below 8 of 255).
+mask (:data:`ARTIFACT_BITS`; bit 7 marks instruments, bit 8 fluid, so such masks are 16-bit):
+``specular`` highlights, ``smoke`` (a drifting scattering volume, :mod:`cmde.synth.smoke`),
+``motion_blur`` (one camera-motion kernel for both views), ``defocus`` (blur away from the focus
+distance), ``smudge`` (a veiling blur on one lens), ``exposure`` (over- or under-exposure; the
+mask holds the saturated pixels and the crushed ones, brightest channel below 8 of 255),
+``noise`` (shot + read noise per view) and ``fluid`` (pools of blood or irrigation fluid,
+:class:`Film`: a dark, nearly textureless, rippled film whose glints differ between the views).
 """
 
 from __future__ import annotations

@@ -51,13 +51,6 @@ class Range(annotated_types.GroupedMetadata):
             yield annotated_types.Lt(self.hi) if self.hi_open else annotated_types.Le(self.hi)
         yield annotated_types.Predicate(_finite)
 
-    def allows(self, value: float) -> bool:
-        if isinstance(value, float) and not math.isfinite(value):
-            return False
-        if self.lo is not None and (value < self.lo or (self.lo_open and value == self.lo)):
-            return False
-        return self.hi is None or not (value > self.hi or (self.hi_open and value == self.hi))
-
     def __str__(self) -> str:
         lo = None if self.lo is None else f"{'>' if self.lo_open else '≥'} {_number(self.lo)}"
         hi = None if self.hi is None else f"{'<' if self.hi_open else '≤'} {_number(self.hi)}"
@@ -75,7 +68,8 @@ class Ordered(annotated_types.GroupedMetadata):
     within: Range = Range()
 
     def allows(self, value: Sequence[float]) -> bool:
-        return len(value) == 2 and all(self.within.allows(v) for v in value) and value[0] < value[1]
+        inside = Annotated[float, self.within]
+        return len(value) == 2 and all(mismatch(v, inside) is None for v in value) and value[0] < value[1]
 
     def __iter__(self) -> Iterator[Any]:
         yield annotated_types.Predicate(self.allows)
@@ -212,7 +206,7 @@ def describe(hint: Any) -> str:
     """
     origin, args = typing.get_origin(hint), typing.get_args(hint)
     if origin is Annotated:
-        constraints = [c for c in args[1:] if hasattr(c, "allows")]
+        constraints = [c for c in args[1:] if isinstance(c, annotated_types.GroupedMetadata)]
         base = args[0]
         if any(isinstance(c, Ordered) for c in constraints):
             text = f"a list {constraints[0]}"

@@ -63,7 +63,7 @@ class GateTable(Table):
     def markdown(self) -> str:
         checks = list(Gate(None, None, None, None, None).checks())
         heads = ["benchmark seed", "A", "B", "D", "(B − D)/B", "paired σ", *checks, "passed", "B–D pairs"]
-        lines = [f"### {self.title}", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+        lines = self.header(heads)
         for row in self.rows:
             g = row["gate"]
             marks = ["–" if ok is None else ("yes" if ok else "**no**") for ok in g.checks().values()]
@@ -112,7 +112,7 @@ class GapTable(Table):
 
     def markdown(self) -> str:
         heads = ["benchmark seed", "arm"] + [f"G {h} [95 %]" for _, h, _, _ in self.columns] + ["G / G_E", "seeds"]
-        lines = [f"### {self.title}", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+        lines = self.header(heads)
         for row in self.rows:
             cells = [row["key"][0], key_cell("arm", row["key"][1])]
             for metric, *_ in self.columns:
@@ -165,7 +165,7 @@ class RegimePairedTable(Table):
     def markdown(self) -> str:
         heads = ["benchmark seed", "arm"] + [f"{h}: per seed; mean; better in" for _, h, _, _ in self.columns]
         heads += ["ARE ranges apart", "pairs"]
-        lines = [f"### {self.title}", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+        lines = self.header(heads)
         for row in self.rows:
             cells = [row["key"][0], key_cell("arm", row["key"][1])]
             for metric, *_ in self.columns:

@@ -67,9 +67,13 @@ class Table:
         means = [statistics.mean(r[metric]) for r in self.rows if r[metric]]
         return (max if higher else min)(means) if len(set(means)) > 1 else None
 
+    def header(self, heads: list[str]) -> list[str]:
+        """The table's title and its Markdown head row."""
+        return [f"### {self.title}", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+
     def markdown(self) -> str:
         heads = [h for _, h in self.keys] + [f"{h} ({g})" if g else h for _, h, _, g in self.columns] + ["runs"]
-        lines = [f"### {self.title}", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+        lines = self.header(heads)
         bests = {m: self.best(m, hi) for m, _, hi, _ in self.columns}
         for row in self.rows:
             cells = [key_cell(k, v) for (k, _), v in zip(self.keys, row["key"], strict=True)]
@@ -140,7 +144,7 @@ class DatasetTable(Table):
 
     def markdown(self) -> str:
         heads = ["dataset"] + [f"{h} ({g})" for _, h, _, g in self.columns] + ["runs"]
-        lines = [f"### {self.title}", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+        lines = self.header(heads)
         for row in self.rows:
             cells = [row["key"][0]]
             for column, _, higher, _ in self.columns:
@@ -202,7 +206,7 @@ class PairedTable(Table):
         heads = (
             [h for _, h in self.keys] + [f"{h}: per seed, mean, better in" for _, h, _, _ in self.columns] + ["pairs"]
         )
-        lines = [f"### {self.title}", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+        lines = self.header(heads)
         for row in self.rows:
             cells = [key_cell(k, v) for (k, _), v in zip(self.keys, row["key"], strict=True)]
             for metric, _, higher, _ in self.columns:

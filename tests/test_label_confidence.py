@@ -147,3 +147,11 @@ def test_sigma_and_the_missing_answer_rule_reach_the_readers_from_the_training_c
     # entry points that never use σ do not load the group
     for name in ("sidecars", "train_stereo"):
         assert "label_confidence" not in compose(name) and "confidence" not in compose(name).data
+
+
+def test_checked_arguments_by_position_keyword_and_numpy_scalar():
+    assert sigma_eff(np.float32(0.7), 320, w_ref=np.int64(640)) == pytest.approx(0.35)
+    with pytest.raises(ConfigError, match=r"^sigma_eff: width=true: expected a number > 0$"):
+        sigma_eff(0.7, True, 640)
+    with pytest.raises(TypeError, match="w_ref"):  # a wrong call stays Python's own error
+        sigma_eff(0.7, 320)

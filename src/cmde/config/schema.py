@@ -26,6 +26,7 @@ import dataclasses
 import difflib
 import functools
 import inspect
+import itertools
 import re
 import types
 import typing
@@ -33,10 +34,12 @@ from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal, Union
 
+import pydantic
+import typing_extensions
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import InterpolationResolutionError
 
-from cmde.config.values import PositiveInt, Range, bare, mismatch, show
+from cmde.config.values import PositiveInt, Range, as_python, bare, mismatch, show, strict
 from cmde.core.errors import ConfigError
 
 HYDRA_KEYS = {"_target_", "_partial_", "_recursive_", "_convert_", "_args_"}
@@ -322,19 +325,33 @@ def check_fields(obj: Any) -> None:
 def checked(fn: Callable) -> Callable:
     """Check a function's (or ``__init__``'s) arguments against its annotations on every call,
     with the same rules as a config: a Python caller gets the same :class:`ConfigError`, naming
-    the parameter."""
-    signature = inspect.signature(fn)
-    hints_of = functools.cache(lambda: typing.get_type_hints(fn, include_extras=True))  # once the module is loaded
+    the parameter. The arguments of one call are one pydantic validation (a ``TypedDict`` of the
+    annotated parameters, built once); the words come from :func:`mismatch` only on a failure."""
+    parameters = inspect.signature(fn).parameters.values()
+    positional = [p.name for p in itertools.takewhile(lambda p: p.kind in _POSITIONAL, parameters)]
+    owner = fn.__qualname__.split(".")[0]
+
+    @functools.cache  # on the first call: the hints may name classes defined after ``fn``
+    def arguments() -> tuple[dict[str, Any], pydantic.TypeAdapter]:
+        hints = typing.get_type_hints(fn, include_extras=True)
+        fields = {p.name: strict(hints[p.name]) for p in parameters if p.name in hints}
+        fields = {name: hint for name, hint in fields.items() if hint is not Any}
+        return fields, pydantic.TypeAdapter(typing_extensions.TypedDict(f"{owner}Arguments", fields, total=False))
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        hints = hints_of()
-        for name, value in signature.bind(*args, **kwargs).arguments.items():
-            if isinstance(value, ListConfig):  # Hydra passes lists as ListConfig unless _convert_ says otherwise
-                value = OmegaConf.to_container(value, resolve=True)
-            expected = None if isinstance(value, Mapping) or name not in hints else mismatch(value, hints[name])
-            if expected:
-                raise ConfigError(f"{fn.__qualname__.split('.')[0]}: {name}={show(value)}: expected {expected}")
+        fields, adapter = arguments()
+        given = {**dict(zip(positional, args)), **kwargs}  # a wrong call is the call's own TypeError
+        values = {name: as_python(v) for name, v in given.items() if name in fields and not isinstance(v, Mapping)}
+        try:
+            adapter.validate_python(values)
+        except pydantic.ValidationError as err:
+            name = err.errors()[0]["loc"][0]
+            hint = typing.get_type_hints(fn, include_extras=True)[name]
+            raise ConfigError(f"{owner}: {name}={show(values[name])}: expected {mismatch(values[name], hint)}") from None
         return fn(*args, **kwargs)
 
     return wrapper
+
+
+_POSITIONAL = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)

@@ -25,6 +25,7 @@ from typing import Annotated, Any, Literal, Union
 
 import annotated_types
 import pydantic
+from omegaconf import ListConfig, OmegaConf
 
 
 @dataclass(frozen=True)
@@ -115,21 +116,28 @@ def mismatch(value: Any, hint: Any) -> str | None:
     >>> mismatch(0, PositiveInt), mismatch(3, float), mismatch([5.0, 1.0], DepthRange)
     ('an integer ≥ 1', None, 'a list [lo, hi] with lo < hi, both ≥ 0')
     """
-    if isinstance(value, numbers.Number) and type(value).__module__ == "numpy":  # a Python caller's numpy scalar
-        value = value.item()
     try:
-        _adapter(hint).validate_python(value)
+        _adapter(hint).validate_python(as_python(value))
     except pydantic.ValidationError:
         return "a boolean (true or false)" if hint is bool else describe(hint)
     return None
 
 
+def as_python(value: Any) -> Any:
+    """A Python caller's numpy scalar as its Python number; a Hydra ``ListConfig`` as a list."""
+    if isinstance(value, numbers.Number) and type(value).__module__ == "numpy":
+        return value.item()
+    if isinstance(value, ListConfig):  # Hydra passes lists as ListConfig unless _convert_ says otherwise
+        return OmegaConf.to_container(value, resolve=True)
+    return value
+
+
 @functools.cache
 def _adapter(hint: Any) -> pydantic.TypeAdapter:
-    return pydantic.TypeAdapter(_strict(hint))
+    return pydantic.TypeAdapter(strict(hint))
 
 
-def _strict(hint: Any) -> Any:
+def strict(hint: Any) -> Any:
     """``hint`` as pydantic checks a config value: scalars strict, ``Literal`` by value and type,
     a path a string or a ``Path``, cmde's markers other than ranges left out."""
     origin, args = typing.get_origin(hint), typing.get_args(hint)
@@ -139,16 +147,17 @@ def _strict(hint: Any) -> Any:
         constraints = [c for c in args[1:] if isinstance(c, annotated_types.GroupedMetadata)]
         base = args[0]
         if not constraints:
-            return _strict(base)
+            return strict(base)
         if typing.get_origin(base) in (Union, types.UnionType):  # the range is the numbers' (not None's)
             options = [
-                Annotated[(_strict(a), *constraints)] if a in (int, float) else _strict(a)
+                Annotated[(strict(a), *constraints)] if a in (int, float) else strict(a)
                 for a in typing.get_args(base)
             ]
             return Union[tuple(options)]  # noqa: UP007 — built from a tuple
-        return Annotated[(_strict(base), *constraints)]
+        return Annotated[(strict(base), *constraints)]
     if origin in (Union, types.UnionType):
-        return Union[tuple(_strict(a) for a in args)]  # noqa: UP007 — built from a tuple
+        options = tuple(strict(a) for a in args)
+        return Any if Any in options else Union[options]  # noqa: UP007 — built from a tuple
     if origin is Literal:
         kinds = tuple(dict.fromkeys(Annotated[type(a), pydantic.Strict()] for a in args))
         return Annotated[Union[kinds], annotated_types.Predicate(lambda v: v in args)]  # noqa: UP007
@@ -157,11 +166,11 @@ def _strict(hint: Any) -> Any:
     if hint in (Path, os.PathLike):
         return Annotated[str, pydantic.Strict()] | pydantic.InstanceOf[Path]
     if origin is tuple:
-        return tuple[tuple(a if a is Ellipsis else _strict(a) for a in args)] if args else tuple
+        return tuple[tuple(a if a is Ellipsis else strict(a) for a in args)] if args else tuple
     if origin in (list, Sequence) or hint in (list, tuple, Sequence):
-        return list[_strict(args[0])] if args else list
+        return list[strict(args[0])] if args else list
     if origin in (dict, Mapping) or hint in (dict, Mapping) or typing.is_typeddict(hint):
-        return dict[_strict(args[0]), _strict(args[1])] if len(args) == 2 else dict
+        return dict[strict(args[0]), strict(args[1])] if len(args) == 2 else dict
     return pydantic.InstanceOf[hint] if inspect.isclass(hint) else Any
 
 

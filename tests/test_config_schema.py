@@ -5,7 +5,9 @@ themselves on bad values (exit 2, the key named, nothing rendered or written).""
 from __future__ import annotations
 
 import copy
+import functools
 import importlib
+import json
 import math
 import re
 import subprocess
@@ -14,11 +16,13 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import commands
+import jsonschema
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 from cmde.cli import config_keys
-from cmde.config.runner import ENTRY_POINTS, compose
+from cmde.config.runner import CONFIG_DIR, ENTRY_POINTS, compose
 from cmde.config.schema import MISSING, UNRESOLVED, Leaf, check, plain, problems, walk
 from cmde.config.values import DepthRange, Ordered, PositiveInt, Range, mismatch
 from cmde.core.errors import ConfigError
@@ -138,10 +142,69 @@ def test_every_bad_value_is_counted_in_the_one_line() -> None:
         check(cfg, ENTRY_POINTS["train"])
 
 
+REGENERATE = "python -m cmde.cli.config_keys out=docs/config-keys.md schemas=docs/config-schema"
+
+
 def test_the_key_docs_are_generated_from_the_schemas() -> None:
     assert (ROOT / "docs" / "config-keys.md").read_text(encoding="utf-8") == config_keys.document() + "\n", (
-        "docs/config-keys.md is stale: python -m cmde.cli.config_keys out=docs/config-keys.md"
+        f"docs/config-keys.md is stale: {REGENERATE}"
     )
+    for name in ENTRY_POINTS:
+        written = json.loads((ROOT / "docs" / "config-schema" / f"{name}.schema.json").read_text(encoding="utf-8"))
+        generated = json.loads(json.dumps(config_keys.schema(name)))
+        assert written == generated, f"docs/config-schema/ is stale: {REGENERATE}"
+
+
+@functools.cache
+def _json_schema(name: str, overrides: tuple[str, ...] = ()) -> dict:
+    return config_keys.schema(name, [*REQUIRED.get(name, []), *overrides])
+
+
+def _resolved(name: str, overrides: list[str] = ()) -> dict:
+    """A composed config as a job resolves it (``paths`` set as a run would)."""
+    cfg = compose(name, [*REQUIRED.get(name, []), *overrides])
+    for key in cfg.paths:
+        cfg.paths[key] = f"/runs/{key}"
+    values = OmegaConf.to_container(cfg, resolve=True)
+    values.pop("hydra", None)
+    return values
+
+
+GIVEN = {"unimatch": ["ensemble.checkpoints=[a.pth,b.pth]"], "mixed": ["ensemble.checkpoints=[a.pth,b.pth]"]}
+SHIPPED = [
+    *[(name, []) for name in ENTRY_POINTS],
+    *[
+        ("train", [f"{group}={p.stem}", *GIVEN.get(p.stem, [])])
+        for group in config_keys.GROUPS
+        for p in (CONFIG_DIR / group).glob("*.yaml")
+    ],
+    *[("train", [f"experiment={p.stem}"]) for p in (CONFIG_DIR / "experiment").glob("*.yaml")],
+]
+
+
+@pytest.mark.parametrize("name,overrides", SHIPPED, ids=[f"{n}:{' '.join(o)}" for n, o in SHIPPED])
+def test_the_json_schemas_accept_every_shipped_config(name: str, overrides: list[str]) -> None:
+    validator = jsonschema.Draft202012Validator(_json_schema(name, tuple(overrides)))
+    errors = list(validator.iter_errors(_resolved(name, overrides)))
+    assert not errors, [f"{list(e.path)}: {e.message}" for e in errors]
+
+
+def test_the_json_schemas_refuse_the_fuzz_values_that_json_can_express() -> None:
+    """Every bad value of the default-suite fuzz, but a pair given as [hi, lo] (JSON Schema
+    cannot compare two items) and a mapping where a key also takes an object (e.g. Lightning's
+    ``Accelerator``), which a config writes as a node."""
+    validators = {name: jsonschema.Draft202012Validator(_json_schema(name)) for name in ENTRY_POINTS}
+    resolved = {name: _resolved(name) for name in ENTRY_POINTS}
+    accepted = []
+    for name, key, bad in (case.values for case in CASES if not case.marks):
+        values = copy.deepcopy(resolved[name])
+        _set(values, key, bad)
+        if validators[name].is_valid(values):
+            accepted.append((name, key, bad))
+    assert accepted and all(bad in ([5.0, 1.0], {"not": "this"}) for _, _, bad in accepted), accepted
+    values = copy.deepcopy(resolved["train"])
+    values["model"]["chh"] = True
+    assert not validators["train"].is_valid(values)  # a misspelt key, as check() refuses it
 
 
 def _run(args: list[str], tmp_path: Path) -> subprocess.CompletedProcess:
@@ -198,3 +261,14 @@ def test_hydra_runtime_keys_outside_a_job_are_left_unchecked():
     assert values["out"] is UNRESOLVED and values["ckpt"] is UNRESOLVED and values["seed"] is UNRESOLVED
     with pytest.raises(ConfigError, match="^bad: "):
         plain(OmegaConf.create({"bad": "${oc.env:CMDE_NO_SUCH_VARIABLE}"}))
+
+
+def test_the_schema_of_one_composition_is_printed(capsys) -> None:
+    config_keys.main(["schema=train", "data=hamlyn", "model.ch=false"])
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["title"] == "python train.py data=hamlyn model.ch=false"
+    assert printed["properties"]["data"]["properties"]["reader"]["additionalProperties"] is False
+    assert printed["properties"]["model"]["properties"]["ch"]["default"] is False
+    with pytest.raises(SystemExit) as exit_:
+        config_keys.main(["schema=trian"])
+    assert exit_.value.code == 2 and "schema=trian: not a command's config" in capsys.readouterr().err

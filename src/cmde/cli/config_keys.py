@@ -8,6 +8,7 @@ the keys of each of their configs. ``docs/config-keys.md`` is this output, and a
 from __future__ import annotations
 
 import importlib
+import json
 import re
 import sys
 from pathlib import Path
@@ -15,9 +16,10 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from cmde import files
-from cmde.config.runner import CONFIG_DIR, ENTRY_POINTS, compose
-from cmde.config.schema import MISSING, UNRESOLVED, Leaf, node_hint, plain, walk
-from cmde.config.values import describe
+from cmde.config.runner import CONFIG_DIR, ENTRY_POINTS, compose, exit_with_error, user_message
+from cmde.config.schema import HYDRA_KEYS, MISSING, UNRESOLVED, Call, Leaf, node_hint, plain, walk
+from cmde.config.values import describe, json_schema, mismatch
+from cmde.core.errors import ConfigError, UserError
 
 ENTRY_MODULES = (
     "cmde.cli.train",
@@ -58,31 +60,91 @@ def _raw(node: object, key: str) -> object:
     return node
 
 
-def _table(leaves: list[Leaf], raw: dict) -> list[str]:
-    rows = ["| key | accepts | default |", "|---|---|---|"]
-    for leaf in leaves:
-        if leaf.key.startswith(("paths.", "hydra.")) or (leaf.value is UNRESOLVED and node_hint(leaf.hint) is not None):
-            continue  # paths, and references to a whole node (``model.loss: ${loss}``, listed there)
-        default = leaf.value if leaf.value is MISSING else _raw(raw, leaf.key)
-        rows.append(f"| `{leaf.key}` | {describe(leaf.hint)} | {_show(default)} |".replace("\n", " "))
-    return rows
+def _listed(leaf: Leaf) -> bool:
+    """In the tables: not paths, and not a reference to a whole node (``model.loss: ${loss}``,
+    listed there)."""
+    return not leaf.key.startswith("paths.") and not (leaf.value is UNRESOLVED and node_hint(leaf.hint) is not None)
+
+
+def _items(config_name: str, overrides: list[str] | None = None, only: str = "", skip: tuple = ()):
+    """The leaves and calls of a composed config under ``only`` and not under ``skip``, and the
+    config as written (interpolations kept)."""
+    for module in ENTRY_MODULES:  # each registers its config's schema
+        importlib.import_module(module)
+    if config_name not in COMMANDS:
+        raise ConfigError(f"schema={config_name}: not a command's config; one of {', '.join(COMMANDS)}")
+    cfg = compose(config_name, overrides)
+    items = [
+        item
+        for item in walk(plain(cfg), ENTRY_POINTS[config_name])
+        if not isinstance(item, str) and f"{item.key}.".startswith(only) and not f"{item.key}.".startswith(skip)
+    ]
+    return items, OmegaConf.to_container(cfg, resolve=False)
 
 
 def _section(config_name: str, overrides: list[str] | None = None, only: str = "", skip: tuple = ()) -> list[str]:
-    cfg = compose(config_name, overrides)
-    raw = OmegaConf.to_container(cfg, resolve=False)
-    leaves = [
-        item
-        for item in walk(plain(cfg), ENTRY_POINTS[config_name])
-        if isinstance(item, Leaf) and item.key.startswith(only) and not item.key.startswith(skip)
-    ]
-    return [*_table(leaves, raw), ""]
+    items, raw = _items(config_name, overrides, only, skip)
+    rows = ["| key | accepts | default |", "|---|---|---|"]
+    for leaf in (item for item in items if isinstance(item, Leaf) and _listed(item)):
+        default = leaf.value if leaf.value is MISSING else _raw(raw, leaf.key)
+        rows.append(f"| `{leaf.key}` | {describe(leaf.hint)} | {_show(default)} |".replace("\n", " "))
+    return [*rows, ""]
+
+
+def _node(parent: dict, part: str) -> dict:
+    """The schema of ``parent``'s key or ``[index]`` ``part``, made on first use."""
+    if part.startswith("["):
+        items = parent.setdefault("prefixItems", [])
+        index = int(part[1:-1])
+        items += [{} for _ in range(index + 1 - len(items))]
+        parent["type"] = "array"
+        return items[index]
+    parent["type"] = "object"
+    return parent.setdefault("properties", {}).setdefault(part, {})
+
+
+HYDRA_KEY_PATTERN = "^(" + "|".join(sorted(HYDRA_KEYS)) + ")$"
+
+
+def _object(items: list[Leaf | Call], strip: str = "") -> dict:
+    """The JSON Schema of the mapping that ``items`` walk (keys relative to ``strip``): a
+    mapping built by a call that takes no keys of the user's own allows only its parameters
+    (and Hydra's ``_target_``-like keys), as :func:`~cmde.config.schema.check` does."""
+    root: dict = {}
+    for item in items:
+        *path, last = ["", *re.findall(r"[^.\[\]]+|\[\d+\]", f"{item.key}.".removeprefix(strip))]
+        parent = root
+        for part in path[1:]:
+            parent = _node(parent, part)
+        node = _node(parent, last) if last else parent
+        if isinstance(item, Call):
+            node.update(type=["object", "null"] if mismatch(None, item.hint) is None else "object")
+            node["patternProperties"] = {HYDRA_KEY_PATTERN: {}}
+            properties = node.setdefault("properties", {})
+            for name, hint in item.parameters.items():
+                properties.setdefault(name, json_schema(hint))
+            if not item.free:
+                node["additionalProperties"] = False
+            continue
+        node.update(json_schema(item.hint))
+        if item.value is MISSING:
+            parent.setdefault("required", []).append(last)
+        elif item.value is not UNRESOLVED:
+            node["default"] = item.value
+    return root
+
+
+def schema(config_name: str, overrides: list[str] | None = None) -> dict:
+    """The JSON Schema of a command's config as composed with ``overrides`` and resolved (as a
+    job sees it): every key with what it accepts and its default, every parameter of a node's
+    target, and no other key where the target takes none."""
+    items, _ = _items(config_name, overrides)
+    title = " ".join([COMMANDS[config_name], *(overrides or [])])
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title, **_object(items)}
 
 
 def document() -> str:
     """The markdown page."""
-    for module in ENTRY_MODULES:
-        importlib.import_module(module)
     lines = [
         "# Config keys",
         "",
@@ -99,6 +161,13 @@ def document() -> str:
         "override of a key that no config has (`model.chh=1`, without `+`) is refused by Hydra itself,",
         "with its own message.",
         "",
+        "The same schemas as JSON Schema (draft 2020-12), for tools outside Python: `docs/config-schema/<command>",
+        ".schema.json` is each command's default config, resolved as a job sees it (`.hydra/config.yaml` with its",
+        "interpolations resolved); `python -m cmde.cli.config_keys schema=train data=hamlyn` prints the schema of any",
+        "composition. It refuses what the check refuses, but that a pair [lo, hi] has lo < hi (JSON Schema cannot",
+        "compare two items; the description says it) and it takes any mapping where a key also takes an object built",
+        "by a node (Lightning's `accelerator`, `strategy`).",
+        "",
     ]
     for name in COMMANDS:
         lines += [f"## `{COMMANDS[name]}` (`conf/{name}.yaml`)", ""]
@@ -111,12 +180,26 @@ def document() -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    options = dict(a.split("=", 1) for a in (sys.argv[1:] if argv is None else argv))
+    """``out=FILE`` (the markdown page, else printed), ``schemas=DIR`` (each command's default
+    config's JSON Schema), or ``schema=COMMAND [OVERRIDES…]`` (one composition's, printed)."""
+    args = sys.argv[1:] if argv is None else argv
+    options = {k: v for k, _, v in (a.partition("=") for a in args) if k in ("out", "schemas", "schema")}
+    overrides = [a for a in args if a.partition("=")[0] not in options]
+    if "schema" in options:
+        try:
+            print(json.dumps(schema(options["schema"], overrides), indent=1, ensure_ascii=False))
+        except UserError as err:
+            exit_with_error(user_message(err))
+        return
     text = document()
     if "out" in options:
         files.atomic_write(Path(options["out"]), lambda tmp: tmp.write_text(text + "\n", encoding="utf-8"))
     else:
         print(text)
+    for name in COMMANDS if "schemas" in options else ():
+        body = json.dumps(schema(name), indent=1, ensure_ascii=False) + "\n"
+        path = Path(options["schemas"]) / f"{name}.schema.json"
+        files.atomic_write(path, lambda tmp, b=body: tmp.write_text(b, encoding="utf-8"))
 
 
 if __name__ == "__main__":

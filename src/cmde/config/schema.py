@@ -159,10 +159,22 @@ class Leaf:
     hint: Any
 
 
-def walk(values: Mapping, schema: type | None = None) -> Iterator[Leaf | str]:
-    """The leaves of a plain config with their annotations, in order, and a message (str) for
-    each key that is not a parameter of its target or cannot be imported. A mapping is never a
-    leaf unless its annotation is a scalar's."""
+@dataclass(frozen=True)
+class Call:
+    """A mapping of a config that is built as keyword arguments: the callee's ``parameters``
+    (name → annotation, ``Any`` where it has none); ``free``: it takes keys of the user's own
+    too; ``hint``: the annotation of the key the mapping is the value of."""
+
+    key: str
+    parameters: Mapping[str, Any]
+    free: bool
+    hint: Any = Any
+
+
+def walk(values: Mapping, schema: type | None = None) -> Iterator[Leaf | Call | str]:
+    """The leaves of a plain config with their annotations, in order, each mapping built by a
+    call before its keys, and a message (str) for each key that is not a parameter of its
+    target or cannot be imported. A mapping is never a leaf unless its annotation is a scalar's."""
     values = {k: v for k, v in values.items() if k != "hydra"}
     if schema is None:
         yield from _walk_value(values, Any, "")
@@ -176,6 +188,8 @@ def problems(values: Mapping, schema: type | None = None) -> list[str]:
     for item in walk(values, schema):
         if isinstance(item, str):
             out.append(item)
+        elif isinstance(item, Call):
+            continue
         elif item.value is MISSING:
             out.append(f"{item.key}: required, no value given ({item.key}=…)")
         elif item.value is not UNRESOLVED and (expected := mismatch(item.value, item.hint)):
@@ -216,10 +230,11 @@ def _hints(fn: Any) -> tuple[dict[str, inspect.Parameter], dict[str, Any], bool]
     return params, hints, free
 
 
-def _walk_call(fn: Any, kwargs: Mapping, path: str, partial: bool) -> Iterator[Leaf | str]:
+def _walk_call(fn: Any, kwargs: Mapping, path: str, partial: bool, hint: Any = Any) -> Iterator[Leaf | Call | str]:
     """``kwargs`` as the keyword arguments of ``fn`` (a class, a function or a dataclass)."""
     params, hints, free = _hints(fn)
     free = free or bool(getattr(fn, "open_keys", False))  # an entry point that takes keys of the user's own
+    yield Call(path, {name: hints.get(name, Any) for name in params}, free, hint)
     for key, value in kwargs.items():
         if key in HYDRA_KEYS:
             continue
@@ -243,7 +258,7 @@ def _locate(target: str) -> Any:
     return get_object(target)
 
 
-def _walk_value(value: Any, hint: Any, path: str) -> Iterator[Leaf | str]:
+def _walk_value(value: Any, hint: Any, path: str) -> Iterator[Leaf | Call | str]:
     if typing.get_origin(hint) is Annotated and any(isinstance(c, Unchecked) for c in typing.get_args(hint)[1:]):
         return
     if isinstance(value, Mapping) and "_target_" in value:
@@ -252,12 +267,12 @@ def _walk_value(value: Any, hint: Any, path: str) -> Iterator[Leaf | str]:
         except Exception as err:  # noqa: BLE001 — whatever the import raised, the key is what the user must fix
             yield f"{_join(path, '_target_')}={value['_target_']!r}: cannot be imported ({type(err).__name__})"
             return
-        yield from _walk_call(fn, value, path, partial=bool(value.get("_partial_", False)))
+        yield from _walk_call(fn, value, path, partial=bool(value.get("_partial_", False)), hint=hint)
         return
     node = node_hint(hint)
     if isinstance(value, Mapping) and node is not None:
         if node.builds is not None:
-            yield from _walk_call(node.builds, value, path, partial=False)
+            yield from _walk_call(node.builds, value, path, partial=False, hint=hint)
         else:
             for k, v in value.items():
                 yield from _walk_value(v, node.values, _join(path, k))
@@ -341,14 +356,16 @@ def checked(fn: Callable) -> Callable:
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         fields, adapter = arguments()
-        given = {**dict(zip(positional, args)), **kwargs}  # a wrong call is the call's own TypeError
+        given = {**dict(zip(positional, args, strict=False)), **kwargs}  # a wrong call is the call's own TypeError
         values = {name: as_python(v) for name, v in given.items() if name in fields and not isinstance(v, Mapping)}
         try:
             adapter.validate_python(values)
         except pydantic.ValidationError as err:
             name = err.errors()[0]["loc"][0]
             hint = typing.get_type_hints(fn, include_extras=True)[name]
-            raise ConfigError(f"{owner}: {name}={show(values[name])}: expected {mismatch(values[name], hint)}") from None
+            raise ConfigError(
+                f"{owner}: {name}={show(values[name])}: expected {mismatch(values[name], hint)}"
+            ) from None
         return fn(*args, **kwargs)
 
     return wrapper

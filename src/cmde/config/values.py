@@ -74,6 +74,8 @@ class Ordered(annotated_types.GroupedMetadata):
 
     def __iter__(self) -> Iterator[Any]:
         yield annotated_types.Predicate(self.allows)
+        item = json_schema(Annotated[float, self.within])
+        yield pydantic.WithJsonSchema({"type": "array", "prefixItems": [item, item], "minItems": 2, "maxItems": 2})
 
     def __str__(self) -> str:
         inner = "" if self.within == Range() else f", both {self.within}"
@@ -150,8 +152,7 @@ def strict(hint: Any) -> Any:
             return strict(base)
         if typing.get_origin(base) in (Union, types.UnionType):  # the range is the numbers' (not None's)
             options = [
-                Annotated[(strict(a), *constraints)] if a in (int, float) else strict(a)
-                for a in typing.get_args(base)
+                Annotated[(strict(a), *constraints)] if a in (int, float) else strict(a) for a in typing.get_args(base)
             ]
             return Union[tuple(options)]  # noqa: UP007 — built from a tuple
         return Annotated[(strict(base), *constraints)]
@@ -160,7 +161,8 @@ def strict(hint: Any) -> Any:
         return Any if Any in options else Union[options]  # noqa: UP007 — built from a tuple
     if origin is Literal:
         kinds = tuple(dict.fromkeys(Annotated[type(a), pydantic.Strict()] for a in args))
-        return Annotated[Union[kinds], annotated_types.Predicate(lambda v: v in args)]  # noqa: UP007
+        enum = pydantic.WithJsonSchema({"enum": list(args)})
+        return Annotated[Union[kinds], annotated_types.Predicate(lambda v: v in args), enum]  # noqa: UP007
     if hint in (bool, int, float, str):
         return Annotated[hint, pydantic.Strict()]
     if hint in (Path, os.PathLike):
@@ -171,7 +173,20 @@ def strict(hint: Any) -> Any:
         return list[strict(args[0])] if args else list
     if origin in (dict, Mapping) or hint in (dict, Mapping) or typing.is_typeddict(hint):
         return dict[strict(args[0]), strict(args[1])] if len(args) == 2 else dict
-    return pydantic.InstanceOf[hint] if inspect.isclass(hint) else Any
+    if hint is type(None):
+        return None
+    if inspect.isclass(hint):  # in a config file: a node that builds one
+        return Annotated[pydantic.InstanceOf[hint], pydantic.WithJsonSchema({"type": "object"})]
+    return Any
+
+
+def json_schema(hint: Any) -> dict[str, Any]:
+    """What :func:`mismatch` accepts as JSON Schema (pydantic's), with :func:`describe`'s words.
+
+    >>> json_schema(PositiveInt)
+    {'minimum': 1, 'type': 'integer', 'description': 'an integer ≥ 1'}
+    """
+    return {**_adapter(hint).json_schema(), "description": describe(hint)}
 
 
 def bare(hint: Any) -> Any:

@@ -106,13 +106,14 @@ def _node(parent: dict, part: str) -> dict:
 HYDRA_KEY_PATTERN = "^(" + "|".join(sorted(HYDRA_KEYS)) + ")$"
 
 
-def _object(items: list[Leaf | Call], strip: str = "") -> dict:
-    """The JSON Schema of the mapping that ``items`` walk (keys relative to ``strip``): a
+def _object(items: list[Leaf | Call], raw: dict) -> dict:
+    """The JSON Schema of the mapping that ``items`` walk: a
     mapping built by a call that takes no keys of the user's own allows only its parameters
-    (and Hydra's ``_target_``-like keys), as :func:`~cmde.config.schema.check` does."""
+    (and Hydra's ``_target_``-like keys), as :func:`~cmde.config.schema.check` does. Defaults
+    as the files write them (``raw``), so that no machine's paths end up in the schema."""
     root: dict = {}
     for item in items:
-        *path, last = ["", *re.findall(r"[^.\[\]]+|\[\d+\]", f"{item.key}.".removeprefix(strip))]
+        *path, last = ["", *re.findall(r"[^.\[\]]+|\[\d+\]", item.key)]
         parent = root
         for part in path[1:]:
             parent = _node(parent, part)
@@ -129,8 +130,8 @@ def _object(items: list[Leaf | Call], strip: str = "") -> dict:
         node.update(json_schema(item.hint))
         if item.value is MISSING:
             parent.setdefault("required", []).append(last)
-        elif item.value is not UNRESOLVED:
-            node["default"] = item.value
+        else:
+            node["default"] = _raw(raw, item.key)
     return root
 
 
@@ -138,9 +139,9 @@ def schema(config_name: str, overrides: list[str] | None = None) -> dict:
     """The JSON Schema of a command's config as composed with ``overrides`` and resolved (as a
     job sees it): every key with what it accepts and its default, every parameter of a node's
     target, and no other key where the target takes none."""
-    items, _ = _items(config_name, overrides)
+    items, raw = _items(config_name, overrides)
     title = " ".join([COMMANDS[config_name], *(overrides or [])])
-    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title, **_object(items)}
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title, **_object(items, raw)}
 
 
 def document() -> str:

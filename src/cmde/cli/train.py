@@ -105,7 +105,7 @@ def hparams(cfg: DictConfig) -> dict:
     """The run's key hyper-parameters and every overridden key (paths and Hydra's own excepted)."""
     chosen = {key: OmegaConf.select(cfg, key) for key in HPARAMS}
     for override in parse_overrides(_overrides()):
-        if not override.key.startswith(("paths.", "hydra.", "trainer.enable_progress_bar")):
+        if override.is_setting:
             chosen[override.key] = OmegaConf.select(cfg, override.key, default=override.text)
     return {k: v if isinstance(v, (int, float, bool, str)) else str(v) for k, v in chosen.items()}
 

@@ -257,6 +257,12 @@ class Override:
     text: str
     sweep: bool
 
+    @property
+    def is_setting(self) -> bool:
+        """Whether it changes what a run computes (not where it writes, Hydra's own keys or the
+        progress bar): the overrides a run records and a report shows."""
+        return not self.key.startswith(("paths.", "hydra.", "trainer.enable_progress_bar"))
+
 
 def parse_overrides(items: Iterable[Any]) -> list[Override]:
     """The overrides ``items`` (strings); Hydra's ``OverrideParseException`` on a malformed one.

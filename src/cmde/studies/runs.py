@@ -56,9 +56,7 @@ def _overrides(path: Path) -> dict[str, str]:
         overrides = parse_overrides(items)
     except HydraException as err:
         raise DataError(f"overrides '{listing}': not Hydra overrides: {err}") from err
-    return {
-        o.key: o.text for o in overrides if not o.key.startswith(("paths.", "hydra.", "trainer.enable_progress_bar"))
-    }
+    return {o.key: o.text for o in overrides if o.is_setting}
 
 
 CHECKPOINTS = {"best": "test", "last": "test_last"}  # report option → metrics.json split

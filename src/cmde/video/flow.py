@@ -1,15 +1,23 @@
-"""Optical flow between video frames and flicker without ground truth.
+"""Optical flow between video frames: where each pixel was, which pixels the flow follows, and
+the camera's global motion.
 
 **Flow.** OpenCV's DIS optical flow (Kroeger et al. 2016) in both directions between adjacent
-grey frames; a pixel of the current frame is *consistent* when the backward flow to the previous
-frame and the forward flow from where it lands cancel (``|b + f(x + b)|² < 0.01 (|b|² + |f|²) + 0.5``
-px², the forward–backward check of Sundaram et al. 2010) and it lands inside the image.
-Disoccluded pixels and pixels on moving boundaries fail the check.
+grey frames. A pixel of the current frame is *consistent* when
 
-**Flicker** of frame t: the mean relative change ``|d_t − w(d_{t−1})| / d_t`` (× 100, %) over its
-consistent pixels, where ``w`` warps the previous prediction into the current frame along the
-flow. It needs no ground truth, so it works on a user's own video; a still video gives 0, and a
-prediction that follows the scene exactly gives ≈ 0.
+* the backward flow to the previous frame and the forward flow from where it lands cancel
+  (``|b + f(x + b)|² < 0.01 (|b|² + |f|²) + 0.5`` px², the forward–backward check of Sundaram et
+  al. 2010) and it lands inside the image;
+* its grey level matches the previous frame's where it lands (``|I_t − w(I_{t−1})| ≤ 24``: a
+  flash, a cut, smoke or a specular highlight fails it);
+
+it is on a *motion boundary* when the backward flow's gradient is large
+(``|∇u|² + |∇v|² > 0.01 |b|² + 0.002``, Sundaram et al.'s test), dilated by 2 px.
+
+**Global motion** (:meth:`Flow.similarity`): a rotation, translation and uniform scale fitted to
+the consistent pixels' flow with RANSAC (OpenCV's ``estimateAffinePartial2D``). Its scale is the
+scene's zoom: a surface that comes closer by a factor k looks k times larger, so the depth of a
+pixel followed from the previous frame is the previous depth times the scale (``s < 1``:
+closer). Pixels that move otherwise — an instrument — are its outliers.
 """
 
 from __future__ import annotations
@@ -20,6 +28,9 @@ import cv2
 import numpy as np
 
 FB_RELATIVE, FB_ABSOLUTE = 0.01, 0.5  # forward–backward check: |b + f|² < 0.01 (|b|² + |f|²) + 0.5 px²
+PHOTOMETRIC = 24  # grey levels: the largest change of a followed pixel's brightness
+BOUNDARY_RELATIVE, BOUNDARY_ABSOLUTE = 0.01, 0.002  # motion boundary: |∇u|² + |∇v|² > 0.01 |b|² + 0.002
+SAMPLES = 4000  # pixels the global motion is fitted to
 
 
 def grey(rgb: np.ndarray) -> np.ndarray:
@@ -28,11 +39,31 @@ def grey(rgb: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Flow:
-    """Backward flow of the current frame (where each pixel was in the previous one) and its check."""
+    """Backward flow of the current frame (where each pixel was in the previous one) and its checks."""
 
     map_x: np.ndarray  # float32 H×W: x in the previous frame
     map_y: np.ndarray
-    consistent: np.ndarray  # bool H×W
+    consistent: np.ndarray  # bool H×W: forward–backward and photometric checks passed
+    boundary: np.ndarray  # bool H×W: on (or next to) a motion boundary
+
+    def similarity(self, tolerance: float = 1.0) -> tuple[float, np.ndarray]:
+        """(scale, inliers): the global motion's uniform scale (1.0 when it cannot be fitted) and
+        the consistent pixels whose flow it explains within ``tolerance`` px (bool H×W)."""
+        h, w = self.consistent.shape
+        ys, xs = np.nonzero(self.consistent)
+        if len(xs) < 16:
+            return 1.0, np.zeros((h, w), bool)
+        pick = np.random.default_rng(0).choice(len(xs), min(SAMPLES, len(xs)), replace=False)
+        here = np.stack([xs[pick], ys[pick]], axis=1).astype(np.float32)
+        there = np.stack([self.map_x[ys[pick], xs[pick]], self.map_y[ys[pick], xs[pick]]], axis=1)
+        model, _ = cv2.estimateAffinePartial2D(here, there, method=cv2.RANSAC, ransacReprojThreshold=tolerance)
+        if model is None:
+            return 1.0, np.zeros((h, w), bool)
+        grid_x, grid_y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        fitted_x = model[0, 0] * grid_x + model[0, 1] * grid_y + model[0, 2]
+        fitted_y = model[1, 0] * grid_x + model[1, 1] * grid_y + model[1, 2]
+        inliers = self.consistent & (cv2.magnitude(self.map_x - fitted_x, self.map_y - fitted_y) < tolerance)
+        return float(np.hypot(model[0, 0], model[1, 0])), inliers
 
     def warp(self, previous: np.ndarray) -> np.ndarray:
         """A map of the previous frame seen from the current one (bilinear)."""
@@ -77,7 +108,7 @@ class FlowEstimator:
         return flow
 
     def __call__(self, previous: np.ndarray, current: np.ndarray) -> Flow:
-        """Flow between two grey uint8 frames of one size."""
+        """Flow between two grey uint8 frames of one size (module docstring)."""
         h, w = current.shape
         backward = self._flow(current, previous)  # current → previous
         forward = self._flow(previous, current)  # previous → current
@@ -88,7 +119,16 @@ class FlowEstimator:
         loop = cv2.magnitude(bx + fx, by + fy) ** 2
         bound = FB_RELATIVE * (cv2.magnitude(bx, by) ** 2 + cv2.magnitude(fx, fy) ** 2) + FB_ABSOLUTE
         inside = (map_x >= 0) & (map_x <= w - 1) & (map_y >= 0) & (map_y <= h - 1)
-        return Flow(map_x, map_y, (loop < bound) & inside)
+        seen = cv2.remap(previous, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        same = cv2.absdiff(seen, current) <= PHOTOMETRIC
+        gradient = sum(
+            cv2.Sobel(backward[..., i], cv2.CV_32F, dx, 1 - dx, ksize=1, scale=0.5) ** 2
+            for i in (0, 1)
+            for dx in (0, 1)
+        )
+        edge = gradient > BOUNDARY_RELATIVE * (bx * bx + by * by) + BOUNDARY_ABSOLUTE
+        boundary = cv2.dilate(edge.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        return Flow(map_x, map_y, (loop < bound) & inside & same, boundary)
 
 
 def flicker(current: np.ndarray, previous: np.ndarray, flow: Flow) -> float:

@@ -1,46 +1,75 @@
-"""The online video stabiliser.
+"""The online video stabiliser: steadier depth that keeps the model's own scale.
 
 **Stabiliser** (:class:`Stabiliser`, ``cmde-predict temporal=true``): online (frame t sees only
-frames ≤ t). Its state is a depth map S and a weight W. At each frame the new prediction d is
-first scaled to the state by the median of ``w(S) / d`` over consistent pixels (one scale for the
-whole sequence: the first frame's), then fused per pixel ``(c·d + m·w(W)·w(S)) / (c + m·w(W))``
-with c the model's confidence P̂ (1 without a head), m the ``memory`` (the past's weight decays
-by it each frame) and w(W) = 0 where the flow is inconsistent: a confident pixel keeps its own
-value, an unsure one borrows from the past, a disoccluded one takes none. P̂ is fused with the same
-weights. The first frame passes through unchanged. On a frame the flow cannot follow (fewer than
-``min_consistent`` of its pixels consistent: a flash, a cut, a smoke burst) the scale stays what it
-was — one measured on a handful of pixels would shift every later frame — and only the pixels the
-flow follows borrow from the past.
+frames ≤ t). Its state is a log-depth map S, a weight W per pixel and a confidence map. At each
+frame, with the flow from the previous frame (:mod:`cmde.video.flow`):
+
+1. **Predict.** The state is warped into the current frame along the flow and its depth
+   multiplied by the flow's global zoom (a camera that comes closer sees the scene nearer):
+   ``P = w(S) + log s``.
+2. **Offset.** The frame's global log-offset ``δ = median(log d − P)`` is measured on pixels that
+   the flow follows (consistent), that the global motion explains (its inliers: an instrument,
+   which moves on its own, sets nothing), that are off motion boundaries and at least as
+   confident as the frame's median. ``δ`` is the model's scale change that the past did not
+   foresee: per-frame scale noise, or the state's own error.
+3. **Follow the model.** A share ``follow`` of ``δ`` moves the state, the rest is taken as noise:
+   the prediction becomes ``P + follow·δ`` and the frame ``log d − (1 − follow)·δ``, at one level.
+   So the output's scale is an exponential average of the model's with rate ``follow``: no offset
+   can last (it decays by ``1 − follow`` each frame), and i.i.d. scale noise shrinks. An offset far
+   beyond the recent ones (``outlier`` robust σ, at least 5 %) is taken at rate ``follow / 10``
+   instead — one frame whose scale jumps does not move the output — unless it persists for
+   ``persist`` frames, when it is the model's new scale and is taken in full.
+4. **Fuse.** Per pixel in log depth, ``(c·f + m·w(W)·P′) / (c + m·w(W))`` with c the model's
+   confidence (1 without a head), m the ``memory``; the past's weight is capped at ``cap`` times
+   the frame's, and is 0 where the flow does not follow the pixel or where the past disagrees
+   with the frame by more than ``gate`` robust σ of the frame's residuals (at least 1 %): a tool
+   that moves in depth takes the model's value instead of lagging. The confidence is fused with
+   the same weights.
+5. **Reset** when fewer than ``min_consistent`` of the pixels are consistent (a cut, a flash, a
+   burst of smoke): the frame passes through as the model gave it, and starts a new state.
+
+The first frame passes through unchanged. Defaults are measured in docs/science.md.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from cmde.video.flow import Flow, FlowEstimator, grey
 
+MIN_OUTLIER, MIN_NOISE = 0.05, 0.01  # log units: the floors of the outlier and the per-pixel gates
+
 
 @dataclass
 class Stabiliser:
     """The online fusion of the module docstring; call it once per frame, in order."""
 
-    memory: float = 0.7
-    preset: str = "fast"
+    memory: float = 0.8
+    follow: float = 0.35
+    cap: float = 4.0
+    gate: float = 3.0
+    outlier: float = 4.0
+    persist: int = 3
     min_consistent: float = 0.5
+    preset: str = "fast"
     flow: FlowEstimator = field(init=False)
-    _scale: float = field(default=1.0, init=False)
     _grey: np.ndarray | None = field(default=None, init=False)
-    _depth: np.ndarray | None = field(default=None, init=False)
-    _confidence: np.ndarray | None = field(default=None, init=False)
+    _log_depth: np.ndarray | None = field(default=None, init=False)
     _weight: np.ndarray | None = field(default=None, init=False)
+    _confidence: np.ndarray | None = field(default=None, init=False)
+    _offsets: deque = field(default_factory=lambda: deque(maxlen=20), init=False)
+    _jumps: int = field(default=0, init=False)
 
     def __post_init__(self):
-        if not 0 <= self.memory < 1:
-            raise ValueError(f"memory={self.memory}: expected a number in [0, 1)")
-        if not 0 <= self.min_consistent <= 1:
-            raise ValueError(f"min_consistent={self.min_consistent}: expected a number in [0, 1]")
+        for name, lo, hi in (("memory", 0, 1), ("follow", 0, 1), ("min_consistent", 0, 1)):
+            if not lo <= getattr(self, name) <= hi:
+                raise ValueError(f"{name}={getattr(self, name)}: expected a number in [{lo}, {hi}]")
+        for name in ("cap", "gate", "outlier"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}={getattr(self, name)}: expected a number > 0")
         self.flow = FlowEstimator(self.preset)
 
     def __call__(
@@ -49,20 +78,58 @@ class Stabiliser:
         """(stabilised depth, stabilised confidence, the flow from the previous frame) of one frame."""
         g = grey(rgb)
         c = np.ones_like(depth, dtype=np.float32) if confidence is None else confidence.astype(np.float32)
-        if self._grey is None or self._grey.shape != g.shape:  # the first frame (or a new size): as it is
-            self._grey, self._depth, self._confidence, self._weight = g, depth.astype(np.float32), c, c
-            return depth, confidence, None
-        flow = self.flow(self._grey, g)
-        past, weight, past_confidence = np.moveaxis(
-            flow.warp(np.dstack([self._depth, self._weight, self._confidence])), -1, 0
-        )
-        past_weight = np.where(flow.consistent, self.memory * weight, 0.0).astype(np.float32)
-        keep = flow.consistent & (depth > 0) & (past > 0)
-        if keep.mean() >= self.min_consistent:  # else the flow lost most of the scene: the scale stays
-            self._scale = float(np.median(past[keep] / depth[keep]))
-        d = depth.astype(np.float32) * self._scale
-        total = c + past_weight
-        fused = (c * d + past_weight * past) / np.maximum(total, 1e-6)
-        fused_confidence = (c * c + past_weight * past_confidence) / np.maximum(total, 1e-6)
-        self._grey, self._depth, self._confidence, self._weight = g, fused, fused_confidence, total
-        return fused, None if confidence is None else fused_confidence, flow
+        valid = np.isfinite(depth) & (depth > 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            log_depth = np.where(valid, np.log(np.where(valid, depth, 1.0)), np.nan).astype(np.float32)
+        first = self._grey is None or self._grey.shape != g.shape
+        flow = None if first else self.flow(self._grey, g)
+        if first or flow.consistent.mean() < self.min_consistent:  # a new scene: as the model gave it
+            self._start(g, log_depth, c)
+            return depth, confidence, flow
+        scale, inliers = flow.similarity()
+        state = np.dstack([np.nan_to_num(self._log_depth, nan=0.0), self._weight, self._confidence])
+        state = np.dstack([state, np.isfinite(self._log_depth).astype(np.float32)])
+        past, past_weight, past_confidence, known = np.moveaxis(flow.warp(state), -1, 0)
+        past = past + np.float32(np.log(scale))
+        follows = flow.consistent & (known > 0.999) & valid
+        steady = follows & inliers & ~flow.boundary
+        if valid.any():
+            steady &= c >= np.median(c[valid])
+        residual = log_depth - past
+        delta = float(np.median(residual[steady])) if steady.sum() >= 16 else 0.0
+        share = self._share(delta)
+        past = past + np.float32(share * delta)
+        frame = log_depth - np.float32((1.0 - share) * delta)
+        disagreement = np.abs(frame - past)
+        noise = max(MIN_NOISE, 1.4826 * float(np.median(disagreement[steady]))) if steady.any() else MIN_NOISE
+        w = np.minimum(self.memory * past_weight, self.cap * c)
+        w = np.where(follows & (disagreement <= self.gate * noise), w, 0.0).astype(np.float32)
+        total = np.maximum(c + w, 1e-6)
+        fused = np.where(valid, (c * frame + w * past) / total, np.nan).astype(np.float32)
+        fused_confidence = (c * c + w * past_confidence) / total
+        self._grey, self._log_depth, self._weight, self._confidence = g, fused, c + w, fused_confidence
+        out = np.where(valid, np.exp(np.nan_to_num(fused)), depth).astype(np.float32)
+        return out, None if confidence is None else fused_confidence, flow
+
+    def _start(self, g: np.ndarray, log_depth: np.ndarray, c: np.ndarray) -> None:
+        self._grey, self._log_depth, self._weight, self._confidence = g, log_depth, c, c
+        self._offsets.clear()
+        self._jumps = 0
+
+    def _share(self, delta: float) -> float:
+        """How much of the frame's global offset ``delta`` the output takes (module docstring, step 3)."""
+        recent = np.asarray(self._offsets)
+        self._offsets.append(delta)
+        if len(recent) < 5:
+            self._jumps = 0
+            return self.follow
+        centre = float(np.median(recent))
+        spread = 1.4826 * float(np.median(np.abs(recent - centre)))
+        self._jumps = self._jumps + 1 if abs(delta - centre) > max(MIN_OUTLIER, self.outlier * spread) else 0
+        if self._jumps == 0:
+            return self.follow
+        if self._jumps >= self.persist:  # not one frame: the model's new scale
+            self._jumps = 0
+            self._offsets.clear()
+            return 1.0
+        return self.follow / 10.0

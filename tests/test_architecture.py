@@ -36,6 +36,8 @@ PUBLIC = {
         "CalibrationError",
         "ConfidenceErrorSpearman",
         "TemporalAlignmentError",
+        "ScaleDrift",
+        "SequenceAbsRel",
         "ConfidenceTemporalChange",
     ],
     "cmde.files": [

@@ -141,8 +141,8 @@ def test_flicker_of_a_still_video_is_zero_and_of_a_followed_shift_near_zero():
     flow = FlowEstimator()(frames[0][..., 0], frames[1][..., 0])
     assert flow.consistent.mean() > 0.8
     followed = flicker(depth[20:116, 22:150], depth[20:116, 20:148], flow)
-    unfollowed = flicker(depth[20:116, 20:148], depth[20:116, 20:148] * 1.1, flow)
-    assert followed < 0.5 and unfollowed > 5
+    unfollowed = flicker(depth[20:116, 22:150], depth[20:116, 20:148] * 1.03, flow)  # a 3 % scale jump
+    assert followed < 0.2 and 2.5 < unfollowed < 3.5, (followed, unfollowed)
 
 
 def test_the_stabiliser_is_causal_and_passes_the_first_frame_through():
@@ -172,11 +172,12 @@ def test_video_metrics_of_a_model_on_the_benchmark(benchmark):
 
     torch.manual_seed(0)
     model = Predictor(DepthAnything("tiny", confidence_head=True).eval(), True, None, torch.device("cpu"), "tiny")
-    raw, steady = video_metrics(model, benchmark, "test"), video_metrics(model, benchmark, "test", temporal=True)
-    for result in (raw, steady):
-        assert set(result) == {"tae", "flicker", "true/are", "true/delta1", "ch/temporal_change"}
-        assert all(np.isfinite(v) and v >= 0 for v in result.values())
-    assert steady["flicker"] <= raw["flicker"]  # fused along the flow it is measured along
+    result = video_metrics(model, benchmark, "test")
+    keys = {"tae", "flicker", "scale_drift", "true/are", "true/delta1", "true/are_sequence", "true/are_unaligned"}
+    keys |= {"ch/temporal_change"}
+    assert set(result) == keys | {f"stabilised/{k}" for k in keys} | {"stabilised/scale_vs_raw"}
+    assert all(np.isfinite(v) and v >= 0 for v in result.values()), result
+    assert result["stabilised/flicker"] <= result["flicker"]  # fused along the flow it is measured along
 
 
 def test_a_frame_the_flow_cannot_follow_does_not_shift_the_scale():

@@ -50,15 +50,11 @@ COLUMNS = (
     "ensemble/ause_abs_rel",
     "ensemble/ece",
 )
-VIDEO_COLUMNS = (
-    "tae",
-    "flicker",
-    "ch/temporal_change",
-    "stabilised/tae",
-    "stabilised/flicker",
-    "stabilised/ch/temporal_change",
-    "stabilised/true/are",
-)
+VIDEO_COLUMNS = tuple(
+    f"{kind}{name}"
+    for kind in ("", "stabilised/")
+    for name in ("tae", "flicker", "scale_drift", "true/are_sequence", "true/are_unaligned", "ch/temporal_change")
+) + ("stabilised/true/are", "stabilised/scale_vs_raw")
 DEFAULT_DATASETS = ["synthetic"]  # as in conf/evaluate.yaml
 PASSED_ON = ("paths.", "label_confidence.", "data.", "ensemble", "benchmark=")  # overrides that shape each dataset
 
@@ -127,9 +123,7 @@ def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, 
         if root and has_motion(root) and trainer.is_global_zero:  # the synthetic benchmark's test sequences in order,
             # raw and stabilised (rank 0 alone writes the table)
             video = Predictor(net.eval(), True, None, next(net.parameters()).device, ckpt)
-            raw, steady = video_metrics(video, root, "test"), video_metrics(video, root, "test", temporal=True)
-            row |= {c: v for c, v in raw.items() if c in VIDEO_COLUMNS}
-            row |= {f"stabilised/{c}": v for c, v in steady.items() if f"stabilised/{c}" in VIDEO_COLUMNS}
+            row |= {c: v for c, v in video_metrics(video, root, "test").items() if c in VIDEO_COLUMNS}
         rows.append(row)
     return rows
 

@@ -72,7 +72,7 @@ class PredictConfig:
     fps: PositiveFloat | None = None
     device: Literal["auto", "cpu", "cuda"] = "auto"
     temporal: bool | None = None
-    memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.7
+    memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.8
 
 
 def frames(source: Path) -> tuple[Iterator[tuple[str, np.ndarray]], int, float | None]:
@@ -183,7 +183,7 @@ def predict(
     device: str = "cpu",
     fps: PositiveFloat | None = None,
     temporal: bool | None = None,
-    memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.7,
+    memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.8,
 ) -> dict:
     """Run the model of ``ckpt`` over ``source`` into ``out``; returns counts, the frame rate and,
     for a video, the flicker (module docstring)."""
@@ -222,7 +222,7 @@ def predict(
                             g,
                         )
                     if is_video and flow is not None:
-                        flickers.append(flicker(d, last, flow))
+                        flickers.append(flicker(d, last, flow, c))
                     last = d
                     writer(name, rgb, d, c)
                 done += len(batch)

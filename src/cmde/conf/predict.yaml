@@ -14,4 +14,4 @@ depth_png_scale: 10   # metric depth PNGs store round(depth_mm · 10): 0.1 mm un
 fps: null             # the output video's frame rate; null: the input's
 device: auto          # auto (cuda if available) | cpu | cuda
 temporal: null        # stabilise a video online along the optical flow; null: on for a video, off for images
-memory: 0.7           # the stabiliser's weight of the past, in [0, 1)
+memory: 0.8           # the stabiliser's weight of the past, in [0, 1)

@@ -10,8 +10,8 @@
 * :mod:`~cmde.metrics.sparsification` — :class:`SparsificationErrors`: AUSE / AURG;
 * :mod:`~cmde.metrics.calibration` — :class:`CalibrationError`: ECE and reliability bins;
 * :mod:`~cmde.metrics.spearman` — :class:`ConfidenceErrorSpearman`: ρ(confidence, error);
-* :mod:`~cmde.metrics.temporal` — :class:`TemporalAlignmentError` (TAE) and
-  :class:`ConfidenceTemporalChange` (|ΔP̂|): consistency over a video.
+* :mod:`~cmde.metrics.temporal` — :class:`TemporalAlignmentError` (TAE), :class:`ScaleDrift`,
+  :class:`SequenceAbsRel` and :class:`ConfidenceTemporalChange` (|ΔP̂|): consistency over a video.
 """
 
 from cmde.metrics.calibration import ECE_BINS, CalibrationError, calibration_error
@@ -28,8 +28,12 @@ from cmde.metrics.sparsification import (
 from cmde.metrics.spearman import ConfidenceErrorSpearman, confidence_error_spearman
 from cmde.metrics.temporal import (
     ConfidenceTemporalChange,
+    ScaleDrift,
+    SequenceAbsRel,
     TemporalAlignmentError,
     confidence_change,
+    scale_drift,
+    sequence_abs_rel,
     temporal_alignment_error,
 )
 
@@ -46,6 +50,8 @@ __all__ = [
     "Memorisation",
     "RangeMetric",
     "RegionDepthErrors",
+    "ScaleDrift",
+    "SequenceAbsRel",
     "SparsificationErrors",
     "TemporalAlignmentError",
     "align_batch",
@@ -57,6 +63,8 @@ __all__ = [
     "memorisation",
     "region_errors",
     "sample_at",
+    "scale_drift",
+    "sequence_abs_rel",
     "sparsification_errors",
     "temporal_alignment_error",
 ]

@@ -13,7 +13,7 @@ grey frames. A pixel of the current frame is *consistent* when
 it is on a *motion boundary* when the backward flow's gradient is large
 (``|∇u|² + |∇v|² > 0.01 |b|² + 0.002``, Sundaram et al.'s test), dilated by 2 px.
 
-**Global motion** (:meth:`Flow.similarity`): a rotation, translation and uniform scale fitted to
+**Global motion** (:attr:`Flow.similarity`): a rotation, translation and uniform scale fitted to
 the consistent pixels' flow with RANSAC (OpenCV's ``estimateAffinePartial2D``). Its scale is the
 scene's zoom: a surface that comes closer by a factor k looks k times larger, so the depth of a
 pixel followed from the previous frame is the previous depth times the scale (``s < 1``:
@@ -22,6 +22,7 @@ closer). Pixels that move otherwise — an instrument — are its outliers.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -31,6 +32,7 @@ FB_RELATIVE, FB_ABSOLUTE = 0.01, 0.5  # forward–backward check: |b + f|² < 0.
 PHOTOMETRIC = 24  # grey levels: the largest change of a followed pixel's brightness
 BOUNDARY_RELATIVE, BOUNDARY_ABSOLUTE = 0.01, 0.002  # motion boundary: |∇u|² + |∇v|² > 0.01 |b|² + 0.002
 SAMPLES = 4000  # pixels the global motion is fitted to
+TOLERANCE = 1.0  # px: a pixel the global motion explains
 
 
 def grey(rgb: np.ndarray) -> np.ndarray:
@@ -46,9 +48,10 @@ class Flow:
     consistent: np.ndarray  # bool H×W: forward–backward and photometric checks passed
     boundary: np.ndarray  # bool H×W: on (or next to) a motion boundary
 
-    def similarity(self, tolerance: float = 1.0) -> tuple[float, np.ndarray]:
+    @functools.cached_property
+    def similarity(self) -> tuple[float, np.ndarray]:
         """(scale, inliers): the global motion's uniform scale (1.0 when it cannot be fitted) and
-        the consistent pixels whose flow it explains within ``tolerance`` px (bool H×W)."""
+        the consistent pixels whose flow it explains within ``TOLERANCE`` px (bool H×W)."""
         h, w = self.consistent.shape
         ys, xs = np.nonzero(self.consistent)
         if len(xs) < 16:
@@ -56,13 +59,13 @@ class Flow:
         pick = np.random.default_rng(0).choice(len(xs), min(SAMPLES, len(xs)), replace=False)
         here = np.stack([xs[pick], ys[pick]], axis=1).astype(np.float32)
         there = np.stack([self.map_x[ys[pick], xs[pick]], self.map_y[ys[pick], xs[pick]]], axis=1)
-        model, _ = cv2.estimateAffinePartial2D(here, there, method=cv2.RANSAC, ransacReprojThreshold=tolerance)
+        model, _ = cv2.estimateAffinePartial2D(here, there, method=cv2.RANSAC, ransacReprojThreshold=TOLERANCE)
         if model is None:
             return 1.0, np.zeros((h, w), bool)
         grid_x, grid_y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         fitted_x = model[0, 0] * grid_x + model[0, 1] * grid_y + model[0, 2]
         fitted_y = model[1, 0] * grid_x + model[1, 1] * grid_y + model[1, 2]
-        inliers = self.consistent & (cv2.magnitude(self.map_x - fitted_x, self.map_y - fitted_y) < tolerance)
+        inliers = self.consistent & (cv2.magnitude(self.map_x - fitted_x, self.map_y - fitted_y) < TOLERANCE)
         return float(np.hypot(model[0, 0], model[1, 0])), inliers
 
     def warp(self, previous: np.ndarray) -> np.ndarray:
@@ -129,13 +132,3 @@ class FlowEstimator:
         edge = gradient > BOUNDARY_RELATIVE * (bx * bx + by * by) + BOUNDARY_ABSOLUTE
         boundary = cv2.dilate(edge.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
         return Flow(map_x, map_y, (loop < bound) & inside & same, boundary)
-
-
-def flicker(current: np.ndarray, previous: np.ndarray, flow: Flow) -> float:
-    """Mean relative change (%) of a positive map (depth, or a relative model's inverse depth)
-    from the previous frame to the current one over the flow's consistent pixels (NaN: none)."""
-    warped = flow.warp(previous)
-    keep = flow.consistent & (current > 0) & (warped > 0)
-    if not keep.any():
-        return float("nan")
-    return float(100.0 * np.mean(np.abs(current[keep] - warped[keep]) / current[keep]))

@@ -1,15 +1,20 @@
 """A model over the synthetic benchmark's sequences, frame by frame in order: temporal metrics.
 
 :func:`video_metrics` runs a :class:`~cmde.models.Predictor` over every sequence of a split (its
-own preprocessing; with ``temporal=True`` through the online :class:`~cmde.video.flow.Stabiliser`)
-and reports, averaged over sequences:
+own preprocessing), once, and reports its output raw and, under ``stabilised/``, through the
+online :class:`~cmde.video.stabiliser.Stabiliser`, averaged over sequences:
 
 * ``tae`` — the temporal alignment error (× 100, :mod:`cmde.metrics.temporal`) with the
   generator's exact tissue motion (:func:`cmde.synth.tissue_motions`), instruments masked out;
+* ``scale_drift`` — the range of the per-frame median of prediction / truth over a sequence (%);
 * ``ch/temporal_change`` — the mean |ΔP̂| between truly corresponding tissue pixels;
-* ``flicker`` — the ground-truth-free flicker (%, :func:`cmde.video.flow.flicker`, optical flow);
+* ``flicker`` — the ground-truth-free flicker (%, :mod:`cmde.video.flicker`, optical flow);
 * ``true/are``, ``true/delta1`` — against the true depth after per-image median alignment over
-  the benchmark's depth range (every pixel, as the test split's ``true/*``).
+  the benchmark's depth range (every pixel, as the test split's ``true/*``);
+  ``true/are_sequence`` after one scale and shift per sequence (Video Depth Anything's
+  protocol); ``true/are_unaligned`` as predicted (a metric model's own scale);
+* ``stabilised/scale_vs_raw`` — the largest change the stabiliser makes to a frame's median
+  depth, over every frame of every sequence (%).
 
 Only the synthetic benchmark knows its motion; other datasets get flicker through
 ``cmde-predict``.
@@ -17,8 +22,9 @@ Only the synthetic benchmark knows its motion; other datasets get flicker throug
 
 from __future__ import annotations
 
-import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -26,7 +32,13 @@ import torch
 from cmde import files
 from cmde.data.sample import image_tensor
 from cmde.metrics import DepthErrors
-from cmde.metrics.temporal import ConfidenceTemporalChange, TemporalAlignmentError
+from cmde.metrics.temporal import (
+    ConfidenceTemporalChange,
+    ScaleDrift,
+    SequenceAbsRel,
+    TemporalAlignmentError,
+    frame_scales,
+)
 from cmde.models import Predictor
 from cmde.synth import ARTIFACT_BITS, tissue_motions
 from cmde.video import FlowEstimator, Stabiliser, flicker, grey
@@ -73,50 +85,84 @@ def frame_predictions(model: Predictor, frames: list[np.ndarray], batch_size: in
             yield rgb, depth[j], None if confidence is None else confidence[j]
 
 
+@dataclass
+class Clip:
+    """A model's output over one sequence: depth (N×H×W), confidence (or None) and the flicker
+    of each frame from frame 1 (%)."""
+
+    depth: np.ndarray
+    confidence: np.ndarray | None
+    flicker: list[float]
+
+
 def predict_sequence(
-    model: Predictor, frames: list[np.ndarray], temporal: bool = False, memory: float = 0.7, batch_size: int = 8
-) -> tuple[np.ndarray, np.ndarray | None, list[float], float]:
-    """Depth (N×H×W), confidence (or None), per-frame flicker (from frame 1) and frames/s of
-    ``frames`` in order; the model runs in batches, the stabiliser (``temporal``) frame by frame."""
-    stabiliser, estimator, previous = Stabiliser(memory=memory), FlowEstimator(), None
-    depths, confidences, flickers = [], [], []
-    start = time.perf_counter()
+    model: Predictor, frames: list[np.ndarray], stabiliser: Stabiliser | None = None, batch_size: int = 8
+) -> tuple[Clip, Clip | None]:
+    """The raw output over ``frames`` in order and, with a ``stabiliser``, the stabilised one: one
+    pass of the model (in batches), one flow per pair of frames for both (the stabiliser online)."""
+    estimator, previous = FlowEstimator(), None
+    raw: list[tuple] = []
+    steady: list[tuple] = []
     for rgb, d, c in frame_predictions(model, frames, batch_size):
-        if temporal:  # flicker along the stabiliser's own flow
-            d, c, flow = stabiliser(rgb, d, c)
-        else:
-            g = grey(rgb)
-            flow = None if previous is None else estimator(previous, g)
-            previous = g
-        if depths and flow is not None:
-            flickers.append(flicker(d, depths[-1], flow))
-        depths.append(d)
-        confidences.append(c)
-    rate = len(frames) / max(time.perf_counter() - start, 1e-9)
-    return np.stack(depths), None if confidences[0] is None else np.stack(confidences), flickers, rate
+        g = grey(rgb)
+        flow = None if previous is None else estimator(previous, g)
+        previous = g
+        raw.append((d, c, None if flow is None else flicker(d, raw[-1][0], flow, c)))
+        if stabiliser is not None:
+            sd, sc, _ = stabiliser(rgb, d, c, flow)
+            steady.append((sd, sc, None if flow is None else flicker(sd, steady[-1][0], flow, sc)))
+    return _clip(raw), _clip(steady) if stabiliser is not None else None
 
 
-def video_metrics(
-    model: Predictor, root: str | Path, split: str = "test", temporal: bool = False, memory: float = 0.7
-) -> dict[str, float]:
-    """The module docstring's metrics of ``model`` on ``split`` of the benchmark at ``root``."""
+def _clip(frames: list[tuple]) -> Clip:
+    depth, confidence, flickers = zip(*frames, strict=True)
+    return Clip(np.stack(depth), None if confidence[0] is None else np.stack(confidence), list(flickers[1:]))
+
+
+def video_metrics(model: Predictor, root: str | Path, split: str = "test", **stabiliser: Any) -> dict[str, float]:
+    """The module docstring's metrics of ``model`` on ``split`` of the benchmark at ``root``, raw and
+    (``stabilised/…``) through a :class:`Stabiliser` made with the keyword arguments ``stabiliser``."""
     root = Path(root)
     alone = {"sync_on_compute": False}  # one process runs every sequence (rank 0 under DDP): nothing to gather
-    tae = TemporalAlignmentError(max_depth=TRUE_DEPTH_RANGE[1], **alone)
-    change = ConfidenceTemporalChange(**alone)
-    errors = DepthErrors(*TRUE_DEPTH_RANGE, alignment="median", **alone)
-    flickers = []
+    lo, hi = TRUE_DEPTH_RANGE
+    kinds = ("", "stabilised/")
+    metrics = {
+        kind: {
+            "tae": TemporalAlignmentError(max_depth=hi, **alone),
+            "ch/temporal_change": ConfidenceTemporalChange(**alone),
+            "scale_drift": ScaleDrift(**alone),
+            "true/are_sequence": SequenceAbsRel(max_depth=hi, **alone),
+            "true": DepthErrors(lo, hi, alignment="median", **alone),
+            "true/unaligned": DepthErrors(lo, hi, alignment="none", **alone),
+        }
+        for kind in kinds
+    }
+    flickers: dict[str, list[float]] = {kind: [] for kind in kinds}
+    scale_vs_raw = 0.0
     for sequence in split_sequences(root, split):
         rgb, true_depth, masks, K = read_sequence(root, sequence)
-        depth, confidence, flicker_per_frame, _ = predict_sequence(model, rgb, temporal, memory)
-        pred, motions = torch.from_numpy(depth).double(), torch.from_numpy(tissue_motions(root, sequence))
-        tae.update(pred, true_depth.double(), K, motions, masks)
-        if confidence is not None:
-            change.update(torch.from_numpy(confidence).double(), true_depth.double(), K, motions, masks)
-        errors.update(pred[:, None].float(), true_depth[:, None])
-        flickers.append(float(np.nanmean(flicker_per_frame)))
-    out = {"tae": float(tae.compute()), "flicker": float(np.mean(flickers))}
-    out |= {f"true/{k}": float(v) for k, v in errors.compute().items()}
-    if model.confidence:
-        out["ch/temporal_change"] = float(change.compute())
+        clips = dict(zip(kinds, predict_sequence(model, rgb, Stabiliser(**stabiliser)), strict=True))
+        motions, truth = torch.from_numpy(tissue_motions(root, sequence)), true_depth.double()
+        valid = (truth > lo) & (truth < hi)
+        for kind, clip in clips.items():
+            pred, m = torch.from_numpy(clip.depth).double(), metrics[kind]
+            m["tae"].update(pred, truth, K, motions, masks)
+            if clip.confidence is not None:
+                m["ch/temporal_change"].update(torch.from_numpy(clip.confidence).double(), truth, K, motions, masks)
+            m["scale_drift"].update(pred, truth, valid)
+            m["true/are_sequence"].update(pred, truth, valid)
+            m["true"].update(pred[:, None].float(), true_depth[:, None])
+            m["true/unaligned"].update(pred[:, None].float(), true_depth[:, None])
+            flickers[kind].append(float(np.nanmean(clip.flicker)))
+        ratio = frame_scales(torch.from_numpy(clips["stabilised/"].depth), torch.from_numpy(clips[""].depth), valid)
+        scale_vs_raw = max(scale_vs_raw, 100.0 * float(np.nanmax(np.abs(ratio.numpy() - 1.0))))
+    out: dict[str, float] = {"stabilised/scale_vs_raw": scale_vs_raw}
+    for kind in kinds:
+        m = metrics[kind]
+        out |= {f"{kind}{name}": float(m[name].compute()) for name in ("tae", "scale_drift", "true/are_sequence")}
+        out |= {f"{kind}true/{k}": float(v) for k, v in m["true"].compute().items()}
+        out[f"{kind}true/are_unaligned"] = float(m["true/unaligned"].compute()["are"])
+        out[f"{kind}flicker"] = float(np.mean(flickers[kind]))
+        if model.confidence:
+            out[f"{kind}ch/temporal_change"] = float(m["ch/temporal_change"].compute())
     return out

@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cmde.video.flicker import log_depth
 from cmde.video.flow import Flow, FlowEstimator, grey
 
 MIN_OUTLIER, MIN_NOISE = 0.05, 0.01  # log units: the floors of the outlier and the per-pixel gates
@@ -73,20 +74,21 @@ class Stabiliser:
         self.flow = FlowEstimator(self.preset)
 
     def __call__(
-        self, rgb: np.ndarray, depth: np.ndarray, confidence: np.ndarray | None = None
+        self, rgb: np.ndarray, depth: np.ndarray, confidence: np.ndarray | None = None, flow: Flow | None = None
     ) -> tuple[np.ndarray, np.ndarray | None, Flow | None]:
-        """(stabilised depth, stabilised confidence, the flow from the previous frame) of one frame."""
+        """(stabilised depth, stabilised confidence, the flow from the previous frame) of one frame;
+        ``flow``: that flow if the caller has it already (else it is estimated here)."""
         g = grey(rgb)
         c = np.ones_like(depth, dtype=np.float32) if confidence is None else confidence.astype(np.float32)
-        valid = np.isfinite(depth) & (depth > 0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            log_depth = np.where(valid, np.log(np.where(valid, depth, 1.0)), np.nan).astype(np.float32)
+        log_d = log_depth(depth)
+        valid = np.isfinite(log_d)
         first = self._grey is None or self._grey.shape != g.shape
-        flow = None if first else self.flow(self._grey, g)
+        if not first and flow is None:
+            flow = self.flow(self._grey, g)
         if first or flow.consistent.mean() < self.min_consistent:  # a new scene: as the model gave it
-            self._start(g, log_depth, c)
+            self._start(g, log_d, c)
             return depth, confidence, flow
-        scale, inliers = flow.similarity()
+        scale, inliers = flow.similarity
         state = np.dstack([np.nan_to_num(self._log_depth, nan=0.0), self._weight, self._confidence])
         state = np.dstack([state, np.isfinite(self._log_depth).astype(np.float32)])
         past, past_weight, past_confidence, known = np.moveaxis(flow.warp(state), -1, 0)
@@ -95,11 +97,11 @@ class Stabiliser:
         steady = follows & inliers & ~flow.boundary
         if valid.any():
             steady &= c >= np.median(c[valid])
-        residual = log_depth - past
+        residual = log_d - past
         delta = float(np.median(residual[steady])) if steady.sum() >= 16 else 0.0
         share = self._share(delta)
         past = past + np.float32(share * delta)
-        frame = log_depth - np.float32((1.0 - share) * delta)
+        frame = log_d - np.float32((1.0 - share) * delta)
         disagreement = np.abs(frame - past)
         noise = max(MIN_NOISE, 1.4826 * float(np.median(disagreement[steady]))) if steady.any() else MIN_NOISE
         w = np.minimum(self.memory * past_weight, self.cap * c)
@@ -111,8 +113,8 @@ class Stabiliser:
         out = np.where(valid, np.exp(np.nan_to_num(fused)), depth).astype(np.float32)
         return out, None if confidence is None else fused_confidence, flow
 
-    def _start(self, g: np.ndarray, log_depth: np.ndarray, c: np.ndarray) -> None:
-        self._grey, self._log_depth, self._weight, self._confidence = g, log_depth, c, c
+    def _start(self, g: np.ndarray, log_d: np.ndarray, c: np.ndarray) -> None:
+        self._grey, self._log_depth, self._weight, self._confidence = g, log_d, c, c
         self._offsets.clear()
         self._jumps = 0
 

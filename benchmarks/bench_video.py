@@ -1,36 +1,41 @@
-"""Depth as video: TAE, flicker and accuracy with and without the stabiliser, per checkpoint.
+"""Depth as video: TAE, scale drift, flicker and accuracy with and without the stabiliser.
 
-    python benchmarks/bench_video.py logs/ablation/multiruns/<time> [more multirun or run dirs…]
-        [--split test] [--memory 0.7] [--tune 0.5 0.7 0.9] [--out benchmarks/results/video.json]
-        [--figure docs/science/video_row.png]
+    python benchmarks/bench_video.py logs/<task>/multiruns/<time> [more multirun or run dirs…]
+        [--split test] [--tune] [--out benchmarks/results/video.json]
+        [--figure docs/science/video_row.png] [--drift-figure docs/science/video_drift.png]
 
 For the best checkpoint of every run (``metrics.json``: ``checkpoint``) on the synthetic benchmark
-the run trained on (its resolved ``data.root``), through :func:`cmde.video.sequences.video_metrics`:
-TAE (× 100, the generator's exact tissue motion), the ground-truth-free flicker (%), the
-confidence map's change |ΔP̂|, ARE / δ1 against the true depth — raw and with the online
-stabiliser (``temporal=True``). Then:
+the run trained on (its resolved ``data.root``), every sequence of ``--split`` through
+:func:`cmde.video.sequences.sequence_metrics` (raw and stabilised). Then:
 
-* ``spearman_flicker_tae``: Spearman's ρ between the raw flicker and the raw TAE over the
-  checkpoints (does the flicker, which needs no ground truth, order models as TAE does?);
-* ``memory``: with ``--tune``, the stabiliser's memory chosen on the *validation* split of the
-  first run's checkpoint (lowest TAE with val ARE no worse than +1 %), then used on ``--split``;
-* ``speed``: frames/s of the predict loop (batches of 4, the model only: today's rate) against
-  the same loop with the stabiliser, on the first sequence, best of 3, on this machine;
-* the figure: one image row (the middle one) over time — depth raw, stabilised and true, and
-  P̂ raw and stabilised — for the first checkpoint's first sequence;
+* ``tuning`` (``--tune``): the stabiliser's ``memory`` and ``follow`` chosen on the *validation*
+  split with the first checkpoint — the lowest TAE among the settings whose sequence-aligned and
+  unaligned AbsRel are no worse than raw + 1 % and whose frames keep the raw median depth within
+  2 % — and used on ``--split``; else the stabiliser's defaults;
+* ``summary``: per checkpoint the TAE change (mean over its sequences), the AbsRel changes and
+  the largest per-frame change of the median depth; the mean and worst over checkpoints;
+* ``flicker``: Spearman's ρ between the raw flicker and the raw TAE over the (checkpoint,
+  sequence) pairs, with a bootstrap 95 % interval (2000 resamplings of the pairs); and on the
+  *true* depth of each sequence with 0–4 % i.i.d. per-frame scale noise injected: flicker and TAE
+  per noise level and ρ between them (the flicker of the true depth is its level 0);
+* ``speed``: frames/s of the predict loop (batches of 4, the model only) against the same loop
+  with the stabiliser, on the first sequence, best of 3, on this machine;
 * ``still_scene``: a real image no one here made — Middlebury's motorcycle, as scikit-image ships
-  it (``pip install scikit-image``; skipped without it) — as two 30-frame clips of a still scene:
-  the same frame with fresh sensor noise (σ = 2 grey levels) each time, and a slow pan (1 px per
-  frame); the flicker (%) of the first checkpoint raw and stabilised on each.
+  it (skipped without it) — as two 30-frame clips of a still scene: the same frame with fresh
+  sensor noise (σ = 2 grey levels) each time, and a slow pan (1 px per frame); the flicker (%) of
+  the first checkpoint raw and stabilised on each;
+* the figures: one image row over time (depth raw, stabilised and true; P̂ raw and stabilised),
+  and the per-frame median scale (prediction / truth) of every sequence, raw and stabilised, for
+  the first checkpoint.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import platform
-import statistics
 import time
 from pathlib import Path
 
@@ -38,10 +43,22 @@ import numpy as np
 import torch
 
 import cmde
-from cmde.video import Stabiliser
-from cmde.video.sequences import frame_predictions, read_sequence, split_sequences, video_metrics
+from cmde.metrics import temporal_alignment_error
+from cmde.metrics.temporal import frame_scales
+from cmde.synth import tissue_motions
+from cmde.video import FlowEstimator, Stabiliser, flicker, grey
+from cmde.video.sequences import (
+    TRUE_DEPTH_RANGE,
+    frame_predictions,
+    predict_sequence,
+    read_sequence,
+    sequence_metrics,
+    split_sequences,
+)
 
 RESULTS = Path(__file__).parent / "results"
+GRID = {"memory": (0.7, 0.8, 0.9), "follow": (0.2, 0.35, 0.5)}
+NOISE = (0.0, 0.01, 0.02, 0.03, 0.04)
 
 
 def runs(folders: list[Path]) -> list[Path]:
@@ -51,184 +68,206 @@ def runs(folders: list[Path]) -> list[Path]:
     return found
 
 
-def ranks(values: list[float]) -> np.ndarray:
-    order = np.argsort(values, kind="stable")
-    out = np.empty(len(values))
-    out[order] = np.arange(len(values))
-    return out
+def spearman(a, b) -> float:
+    ra, rb = (np.argsort(np.argsort(x, kind="stable"), kind="stable") for x in (a, b))
+    return float(np.corrcoef(ra, rb)[0, 1])
 
 
-def spearman(a: list[float], b: list[float]) -> float:
-    return float(np.corrcoef(ranks(a), ranks(b))[0, 1])
+def bootstrap(a, b, resamples: int = 2000) -> list[float]:
+    """A 95 % interval of Spearman's ρ over resampled pairs."""
+    rng, a, b = np.random.default_rng(0), np.asarray(a), np.asarray(b)
+    draws = [spearman(a[i], b[i]) for i in (rng.integers(0, len(a), len(a)) for _ in range(resamples))]
+    return [float(np.nanpercentile(draws, 2.5)), float(np.nanpercentile(draws, 97.5))]
 
 
-def loop_rate(model, frames: list[np.ndarray], stabilise: bool, memory: float, batch_size: int = 4) -> float:
+def split_metrics(model, root: Path, split: str, **stabiliser) -> dict[str, dict[str, float]]:
+    return {s: sequence_metrics(model, root, s, **stabiliser) for s in split_sequences(root, split)}
+
+
+def change(per_sequence: dict[str, dict[str, float]], key: str) -> float:
+    """Stabilised / raw − 1 of the mean of ``key`` over sequences."""
+    raw = np.mean([m[key] for m in per_sequence.values()])
+    return float(np.mean([m[f"stabilised/{key}"] for m in per_sequence.values()]) / raw - 1.0)
+
+
+def admissible(per_sequence: dict[str, dict[str, float]]) -> bool:
+    return (
+        change(per_sequence, "true/are_sequence") <= 0.01
+        and change(per_sequence, "true/are_unaligned") <= 0.01
+        and max(m["stabilised/scale_vs_raw"] for m in per_sequence.values()) <= 2.0
+    )
+
+
+def tune(model, root: Path) -> dict:
+    """The module docstring's choice of ``memory`` and ``follow`` on the validation split."""
+    trials = []
+    for memory, follow in itertools.product(GRID["memory"], GRID["follow"]):
+        per_sequence = split_metrics(model, root, "val", memory=memory, follow=follow)
+        trials.append({"memory": memory, "follow": follow, "tae_change": change(per_sequence, "tae")})
+        trials[-1] |= {"admissible": admissible(per_sequence), "per_sequence": per_sequence}
+        print(f"  val memory {memory} follow {follow}: TAE {100 * trials[-1]['tae_change']:+.1f} %", flush=True)
+    best = min((t for t in trials if t["admissible"]) or trials, key=lambda t: t["tae_change"])
+    return {"split": "val", "trials": trials, "chosen": {"memory": best["memory"], "follow": best["follow"]}}
+
+
+def true_depth_flicker(root: Path, split: str) -> dict:
+    """Flicker and TAE of the true depth with per-frame scale noise (module docstring)."""
+    levels = {level: {"flicker": [], "tae": []} for level in NOISE}
+    for sequence in split_sequences(root, split):
+        rgb, true_depth, masks, K = read_sequence(root, sequence)
+        estimator, greys = FlowEstimator(), [grey(f) for f in rgb]
+        flows = [estimator(a, b) for a, b in itertools.pairwise(greys)]
+        motions = torch.from_numpy(tissue_motions(root, sequence))
+        for level in NOISE:
+            noise = 1.0 + level * np.random.default_rng(1).standard_normal(len(rgb))
+            depth = true_depth.numpy() * noise[:, None, None].astype(np.float32)
+            per_frame = [flicker(depth[t + 1], depth[t], flow) for t, flow in enumerate(flows)]
+            levels[level]["flicker"].append(float(np.nanmean(per_frame)))
+            tae = temporal_alignment_error(torch.from_numpy(depth).double(), true_depth.double(), K, motions, masks)
+            levels[level]["tae"].append(float(tae))
+    means = {str(k): {m: float(np.mean(v[m])) for m in ("flicker", "tae")} for k, v in levels.items()}
+    rho = spearman([means[str(k)]["flicker"] for k in NOISE], [means[str(k)]["tae"] for k in NOISE])
+    return {"levels": means, "spearman": rho, "per_sequence_flicker_true": levels[0.0]["flicker"]}
+
+
+def loop_rate(model, frames: list[np.ndarray], stabiliser: dict | None, batch_size: int = 4) -> float:
     """Frames/s of the predict loop over ``frames`` (best of 3)."""
     best = 0.0
     for _ in range(3):
-        stabiliser = Stabiliser(memory=memory)
+        fuse = None if stabiliser is None else Stabiliser(**stabiliser)
         start = time.perf_counter()
         for rgb, depth, confidence in frame_predictions(model, frames, batch_size):
-            if stabilise:
-                stabiliser(rgb, depth, confidence)
+            if fuse is not None:
+                fuse(rgb, depth, confidence)
         best = max(best, len(frames) / (time.perf_counter() - start))
     return best
 
 
-def row_figure(model, root: Path, sequence: str, memory: float, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from cmde.video.sequences import predict_sequence
-
-    rgb, true_depth, _, _ = read_sequence(root, sequence)
-    row = rgb[0].shape[0] // 2
-    raw, raw_c, _, _ = predict_sequence(model, rgb, temporal=False)
-    steady, steady_c, _, _ = predict_sequence(model, rgb, temporal=True, memory=memory)
-    true = true_depth.numpy()
-    panels = [("depth, raw (mm)", raw[:, row]), ("depth, stabilised", steady[:, row]), ("true depth", true[:, row])]
-    if raw_c is not None:
-        panels += [("P̂, raw", raw_c[:, row]), ("P̂, stabilised", steady_c[:, row])]
-    lo, hi = float(np.percentile(true[:, row], 1)), float(np.percentile(true[:, row], 99))
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.1 * len(panels), 3.2), dpi=120, sharey=True)
-    for ax, (title, image) in zip(axes, panels, strict=True):
-        conf = title.startswith("P̂")
-        shown = ax.imshow(
-            image,
-            aspect="auto",
-            cmap="viridis" if conf else "turbo_r",
-            vmin=0 if conf else lo,
-            vmax=1 if conf else hi,
-            interpolation="nearest",
-        )
-        ax.set_title(title, fontsize=9)
-        ax.set_xlabel("column")
-        fig.colorbar(shown, ax=ax, fraction=0.05)
-    axes[0].set_ylabel("frame")
-    fig.suptitle(f"{sequence}, image row {row} over time", fontsize=10)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-
-
-def still_scene(model, memory: float, frames: int = 30) -> dict | None:
+def still_scene(model, stabiliser: dict, frames: int = 30) -> dict | None:
     """The module docstring's still-scene check, or None without scikit-image."""
     try:
         from skimage import data
     except ImportError:
         return None
-    from cmde.video.sequences import predict_sequence
-
-    left = data.stereo_motorcycle()[0]
-    rng = np.random.default_rng(0)
+    left, rng = data.stereo_motorcycle()[0], np.random.default_rng(0)
     h, w = 252, 364  # a crop of the 500 × 741 image, a multiple of 14 on both sides
     noisy = [
         np.clip(left[100 : 100 + h, 150 : 150 + w] + rng.normal(0, 2, (h, w, 3)), 0, 255).astype(np.uint8)
         for _ in range(frames)
     ]
     pan = [np.ascontiguousarray(left[100 : 100 + h, 150 + t : 150 + t + w]) for t in range(frames)]
-    out = {}
+    out: dict = {"image": "skimage.data.stereo_motorcycle (Middlebury), left view", "crop": [h, w]}
     for name, clip in (("noise", noisy), ("pan", pan)):
-        raw = predict_sequence(model, clip)[2]
-        steady = predict_sequence(model, clip, temporal=True, memory=memory)[2]
-        out[name] = {"raw": float(np.nanmean(raw)), "stabilised": float(np.nanmean(steady))}
-    return {"image": "skimage.data.stereo_motorcycle (Middlebury), left view", "crop": [h, w], "frames": frames} | out
+        raw, steady = predict_sequence(model, clip, Stabiliser(**stabiliser))
+        out[name] = {"raw": float(np.nanmean(raw.flicker)), "stabilised": float(np.nanmean(steady.flicker))}
+    return out
+
+
+def figures(model, root: Path, split: str, stabiliser: dict, row_path: Path | None, drift_path: Path | None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sequences = split_sequences(root, split)
+    if drift_path:
+        fig, axes = plt.subplots(1, 2, figsize=(9, 3.2), dpi=120, sharey=True)
+        for sequence in sequences:
+            rgb, true_depth, _, _ = read_sequence(root, sequence)
+            valid = (true_depth > TRUE_DEPTH_RANGE[0]) & (true_depth < TRUE_DEPTH_RANGE[1])
+            for ax, clip in zip(axes, predict_sequence(model, rgb, Stabiliser(**stabiliser)), strict=True):
+                ax.plot(frame_scales(torch.from_numpy(clip.depth), true_depth, valid).numpy(), label=sequence)
+        for ax, title in zip(axes, ("raw", "stabilised"), strict=True):
+            ax.set_title(f"median prediction / truth per frame, {title}", fontsize=9)
+            ax.set_xlabel("frame")
+        axes[0].legend(fontsize=7)
+        fig.tight_layout()
+        drift_path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(drift_path)
+        plt.close(fig)
+    if row_path:
+        rgb, true_depth, _, _ = read_sequence(root, sequences[0])
+        raw, steady = predict_sequence(model, rgb, Stabiliser(**stabiliser))
+        row, true = rgb[0].shape[0] // 2, true_depth.numpy()
+        panels = [("depth, raw (mm)", raw.depth), ("depth, stabilised", steady.depth), ("true depth", true)]
+        if raw.confidence is not None:
+            panels += [("P̂, raw", raw.confidence), ("P̂, stabilised", steady.confidence)]
+        lo, hi = float(np.percentile(true[:, row], 1)), float(np.percentile(true[:, row], 99))
+        fig, axes = plt.subplots(1, len(panels), figsize=(3.1 * len(panels), 3.2), dpi=120, sharey=True)
+        for ax, (title, maps) in zip(axes, panels, strict=True):
+            conf = title.startswith("P̂")
+            shown = ax.imshow(
+                maps[:, row],
+                aspect="auto",
+                cmap="viridis" if conf else "turbo_r",
+                vmin=0 if conf else lo,
+                vmax=1 if conf else hi,
+                interpolation="nearest",
+            )
+            ax.set_title(title, fontsize=9)
+            ax.set_xlabel("column")
+            fig.colorbar(shown, ax=ax, fraction=0.05)
+        axes[0].set_ylabel("frame")
+        fig.suptitle(f"{sequences[0]}, image row {row} over time", fontsize=10)
+        fig.tight_layout()
+        row_path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(row_path)
+        plt.close(fig)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("folders", nargs="+", type=Path)
     parser.add_argument("--split", default="test")
-    parser.add_argument("--memory", type=float, default=0.7)
-    parser.add_argument("--tune", type=float, nargs="*", default=[])
+    parser.add_argument("--tune", action="store_true")
     parser.add_argument("--out", type=Path, default=RESULTS / "video.json")
     parser.add_argument("--figure", type=Path, default=None)
+    parser.add_argument("--drift-figure", type=Path, default=None)
     args = parser.parse_args()
     jobs = runs(args.folders)
     if not jobs:
         raise SystemExit(f"no metrics.json under {', '.join(map(str, args.folders))}")
-    result = {
-        "machine": {
-            "platform": platform.platform(),
-            "cpus": os.cpu_count(),
-            "torch": torch.__version__,
-            "threads": torch.get_num_threads(),
-        },
-        "split": args.split,
-        "runs": [],
-    }
-    memory = args.memory
+    machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__}
+    result: dict = {"machine": machine | {"threads": torch.get_num_threads()}, "split": args.split, "runs": []}
     first = json.loads((jobs[0] / "metrics.json").read_text())
     root = Path(first["config"]["data"]["root"])
+    model = cmde.load(first["checkpoint"])
+    stabiliser: dict = {}
     if args.tune:
-        model = cmde.load(first["checkpoint"])
-        raw = video_metrics(model, root, "val")
-        tuning = {m: video_metrics(model, root, "val", temporal=True, memory=m) for m in args.tune}
-        allowed = [m for m, r in tuning.items() if r["true/are"] <= 1.01 * raw["true/are"]] or list(tuning)
-        memory = min(allowed, key=lambda m: tuning[m]["tae"])
-        result["tuning"] = {
-            "split": "val",
-            "checkpoint": first["checkpoint"],
-            "raw": raw,
-            "stabilised": {str(m): r for m, r in tuning.items()},
-            "chosen": memory,
-        }
-        print(
-            f"memory {memory} (val: "
-            + ", ".join(f"{m}: TAE {r['tae']:.3f} ARE {r['true/are']:.4f}" for m, r in tuning.items())
-            + f"; raw TAE {raw['tae']:.3f})"
-        )
-    result["memory"] = memory
+        result["tuning"] = tune(model, root)
+        stabiliser = result["tuning"]["chosen"]
+    result["stabiliser"] = stabiliser
     for job in jobs:
         metrics = json.loads((job / "metrics.json").read_text())
-        model = cmde.load(metrics["checkpoint"])
-        raw = video_metrics(model, Path(metrics["config"]["data"]["root"]), args.split)
-        steady = video_metrics(model, Path(metrics["config"]["data"]["root"]), args.split, temporal=True, memory=memory)
-        result["runs"].append(
-            {
-                "run": str(job),
-                "overrides": metrics.get("overrides", []),
-                "checkpoint": metrics["checkpoint"],
-                "raw": raw,
-                "stabilised": steady,
-            }
-        )
-        print(
-            f"{job}: TAE {raw['tae']:.3f} → {steady['tae']:.3f}, flicker {raw['flicker']:.2f} → "
-            f"{steady['flicker']:.2f} %, ARE {raw['true/are']:.4f} → {steady['true/are']:.4f}"
-        )
-    rows = result["runs"]
-    result["spearman_flicker_tae"] = spearman([r["raw"]["flicker"] for r in rows], [r["raw"]["tae"] for r in rows])
-    result["tae_change"] = statistics.mean(r["stabilised"]["tae"] / r["raw"]["tae"] - 1 for r in rows)
-    result["are_change"] = statistics.mean(r["stabilised"]["true/are"] / r["raw"]["true/are"] - 1 for r in rows)
-    sequence = split_sequences(root, args.split)[0]
-    frames, _, _, _ = read_sequence(root, sequence)
-    model = cmde.load(first["checkpoint"])
-    speed = {"today": loop_rate(model, frames, False, memory), "stabilised": loop_rate(model, frames, True, memory)}
-    speed["ratio"] = speed["stabilised"] / speed["today"]
-    result["speed"] = speed | {"sequence": sequence, "frames": len(frames)}
-    print(
-        f"Spearman(flicker, TAE) = {result['spearman_flicker_tae']:.3f} over {len(rows)} checkpoints; TAE "
-        f"{100 * result['tae_change']:+.1f} %, ARE {100 * result['are_change']:+.2f} % (mean over checkpoints); "
-        f"speed {speed['stabilised']:.1f} / {speed['today']:.1f} frames/s = {100 * speed['ratio']:.0f} %"
-    )
-    result["still_scene"] = still_scene(model, memory)
-    if result["still_scene"]:
-        print(
-            "still scene (Middlebury motorcycle): flicker "
-            + ", ".join(
-                f"{k} {v['raw']:.2f} → {v['stabilised']:.2f} %"
-                for k, v in result["still_scene"].items()
-                if isinstance(v, dict)
-            )
-        )
-    if args.figure:
-        row_figure(model, root, sequence, memory, args.figure)
+        job_root = Path(metrics["config"]["data"]["root"])
+        per_sequence = split_metrics(cmde.load(metrics["checkpoint"]), job_root, args.split, **stabiliser)
+        summary = {
+            "tae_change": change(per_sequence, "tae"),
+            "are_sequence_change": change(per_sequence, "true/are_sequence"),
+            "are_unaligned_change": change(per_sequence, "true/are_unaligned"),
+            "scale_vs_raw_max": max(m["stabilised/scale_vs_raw"] for m in per_sequence.values()),
+        }
+        result["runs"].append({"run": str(job), "checkpoint": metrics["checkpoint"], "per_sequence": per_sequence})
+        result["runs"][-1] |= {"overrides": metrics.get("overrides", []), "summary": summary}
+        print(f"{job}: " + ", ".join(f"{k} {v:+.4f}" for k, v in summary.items()), flush=True)
+    summaries = [r["summary"] for r in result["runs"]]
+    result["summary"] = {
+        k: {"mean": float(np.mean([s[k] for s in summaries])), "worst": float(max(s[k] for s in summaries))}
+        for k in summaries[0]
+    }
+    pairs = [m for r in result["runs"] for m in r["per_sequence"].values()]
+    flickers, taes = [m["flicker"] for m in pairs], [m["tae"] for m in pairs]
+    result["flicker"] = {"pairs": len(pairs), "spearman_tae": spearman(flickers, taes)}
+    result["flicker"] |= {"interval": bootstrap(flickers, taes), "true_depth": true_depth_flicker(root, args.split)}
+    frames, _, _, _ = read_sequence(root, split_sequences(root, args.split)[0])
+    speed = {"raw": loop_rate(model, frames, None), "stabilised": loop_rate(model, frames, stabiliser)}
+    result["speed"] = speed | {"ratio": speed["stabilised"] / speed["raw"], "frames": len(frames)}
+    result["still_scene"] = still_scene(model, stabiliser)
+    figures(model, root, args.split, stabiliser, args.figure, args.drift_figure)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
+    print(json.dumps({k: result[k] for k in ("stabiliser", "summary", "speed", "still_scene")}, indent=1))
+    print(json.dumps({k: v for k, v in result["flicker"].items()}, indent=1))
     print(f"→ {args.out}")
 
 

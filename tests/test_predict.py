@@ -16,8 +16,9 @@ import torch
 from cmde import files
 from cmde.api import load
 from cmde.cli.predict import predict
-from cmde.core.errors import DataError
+from cmde.core.errors import ConfigError, DataError
 from cmde.data.sample import image_tensor
+from cmde.files.scene3d import cloud
 from cmde.synth import SynthConfig, generate
 
 KEYS = Path(__file__).parent / "fixtures" / "official-keys"
@@ -185,3 +186,60 @@ def test_the_cli_names_a_foreign_checkpoint(tmp_path):
         timeout=300,
     )
     assert proc.returncode == 2 and "other.pth" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_a_point_cloud_per_frame_back_projects_the_depth_png(smoke_checkpoints, lefts, tmp_path):
+    """Every pixel in the PLY (the confidence as a vertex property); one pixel's point where the
+    camera file's K and the depth PNG put it; ``min_confidence`` drops the unsure points."""
+    plyfile = pytest.importorskip("plyfile")
+    files.write_image(tmp_path / "frames" / "f0.png", lefts[0])
+    K = np.array([[90.0, 0, 60.0], [0, 88.0, 47.0], [0, 0, 1]])
+    files.write_camera(tmp_path / "cam.yaml", K1=K, K2=K, baseline_mm=4.0, width=W, height=H)
+    out = tmp_path / "out"
+    predict(smoke_checkpoints[True], tmp_path / "frames", out, pointcloud=True, camera=tmp_path / "cam.yaml")
+    vertex = plyfile.PlyData.read(str(out / "pointcloud" / "f0.ply"))["vertex"]
+    assert vertex.count == H * W
+    assert {p.name for p in vertex.properties} == {"x", "y", "z", "red", "green", "blue", "confidence"}
+    depth = cv2.imread(str(out / "depth" / "f0.png"), cv2.IMREAD_UNCHANGED) / 10.0  # 0.1 mm units
+    row, col = 40, 77
+    i = row * W + col
+    point = np.array([vertex["x"][i], vertex["y"][i], vertex["z"][i]])
+    z = depth[row, col]
+    np.testing.assert_allclose(point, [(col - 60.0) * z / 90.0, (row - 47.0) * z / 88.0, z], rtol=0, atol=0.06)
+    assert (vertex["red"][i], vertex["green"][i], vertex["blue"][i]) == tuple(lefts[0][row, col])
+    confidence = np.asarray(vertex["confidence"])
+    threshold = float(np.nextafter(confidence.max(), 1.0))  # above every point (this smoke head is near constant)
+    predict(smoke_checkpoints[True], tmp_path / "frames", tmp_path / "sure", pointcloud=True, min_confidence=threshold)
+    assert plyfile.PlyData.read(str(tmp_path / "sure" / "pointcloud" / "f0.ply"))["vertex"].count == 0
+
+
+def test_the_cloud_keeps_the_finite_points_at_or_above_min_confidence():
+    points = np.arange(2 * 3 * 3, dtype=np.float32).reshape(2, 3, 3)
+    points[0, 1] = np.nan  # no depth there
+    rgb = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
+    confidence = np.array([[0.9, 0.9, 0.2], [0.5, 0.6, 0.4]], np.float32)
+    kept, colours, kept_confidence = cloud(points, rgb, confidence, min_confidence=0.5)
+    np.testing.assert_array_equal(kept, points[[0, 1, 1], [0, 0, 1]])
+    np.testing.assert_array_equal(colours, rgb[[0, 1, 1], [0, 0, 1]])
+    np.testing.assert_array_equal(kept_confidence, confidence[[0, 1, 1], [0, 0, 1]])
+
+
+def test_a_rerun_recording_of_a_video_opens_with_reruns_reader(smoke_checkpoints, lefts, tmp_path):
+    chunk = pytest.importorskip("rerun.chunk")
+    write_video(tmp_path / "clip.mp4", lefts)
+    predict(smoke_checkpoints[True], tmp_path / "clip.mp4", tmp_path / "out", viewer="rerun")
+    reader = chunk.RrdReader(tmp_path / "out" / "clip.rrd")
+    assert [r.application_id for r in reader.recordings()] == ["cmde-predict"]
+    rows: dict[str, int] = {}
+    for c in reader.stream():
+        rows[str(c.entity_path)] = rows.get(str(c.entity_path), 0) + c.num_rows
+    for entity in ("/camera/image", "/camera/depth", "/camera/confidence", "/world/camera", "/world/points"):
+        assert rows.get(entity) == len(lefts), (entity, rows)
+    assert rows["/flicker"] == len(lefts) - 1  # from the second frame
+    assert not list((tmp_path / "out").glob(".*.tmp-*"))
+
+
+def test_3d_outputs_refuse_what_they_cannot_show(smoke_checkpoints, lefts, tmp_path):
+    files.write_image(tmp_path / "frames" / "f0.png", lefts[0])
+    with pytest.raises(ConfigError, match="min_confidence=0.5: .* has no confidence head"):
+        predict(smoke_checkpoints[False], tmp_path / "frames", tmp_path / "out", min_confidence=0.5)

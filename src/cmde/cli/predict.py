@@ -25,6 +25,15 @@ flow can follow, :func:`cmde.video.flicker`) and ``flicker.png`` (it per frame).
 flow-warped past (:class:`cmde.video.Stabiliser`; ``memory``: the past's weight). Frames are
 sized to multiples of 14 for the model (``size``: the shorter side, default: the model's own
 preprocessing, :class:`cmde.models.Predictor`) and the outputs resized back to the frame's size.
+
+In 3D (``pip install 'cmde[viz]'``, :mod:`cmde.files.scene3d`), for a metric model:
+``pointcloud=true`` writes ``pointcloud/<name>.ply`` per frame — every pixel back-projected with
+the intrinsics of ``camera`` (a camera file, :func:`cmde.files.read_intrinsics`, for the frames'
+own size) or else a pinhole camera of horizontal field of view ``fov`` (default 70°, a typical
+laparoscope's), coloured by the image, P̂ as a per-vertex ``confidence``, points with
+P̂ < ``min_confidence`` left out; ``viewer=rerun`` writes ``<input>.rrd``, one Rerun recording
+(``rerun <input>.rrd``) of the image, depth, confidence, camera and point cloud per frame and the
+flicker curve.
 """
 
 from __future__ import annotations
@@ -47,10 +56,13 @@ from cmde import files
 from cmde.api import load
 from cmde.config.runner import Paths, hydra_main
 from cmde.config.schema import checked
-from cmde.config.values import PositiveFloat, PositiveInt, Range
-from cmde.core.errors import DataError
+from cmde.config.values import PositiveFloat, PositiveInt, Probability, Range
+from cmde.core.errors import ConfigError, DataError
+from cmde.core.geometry import DEFAULT_FOV_DEG, backproject, pinhole
 from cmde.data.sample import image_tensor
+from cmde.files import read_intrinsics
 from cmde.files.images import imwrite
+from cmde.files.scene3d import Recording, cloud, write_ply
 from cmde.video import FlowEstimator, Stabiliser, flicker, grey
 
 IMAGES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -73,6 +85,11 @@ class PredictConfig:
     device: Literal["auto", "cpu", "cuda"] = "auto"
     temporal: bool | None = None
     memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.8
+    pointcloud: bool = False
+    min_confidence: Probability = 0.0
+    camera: str | None = None
+    fov: Annotated[float, Range(1, 179)] = DEFAULT_FOV_DEG
+    viewer: Literal["none", "rerun"] = "none"
 
 
 def frames(source: Path) -> tuple[Iterator[tuple[str, np.ndarray]], int, float | None]:
@@ -184,11 +201,21 @@ def predict(
     fps: PositiveFloat | None = None,
     temporal: bool | None = None,
     memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.8,
+    pointcloud: bool = False,
+    min_confidence: Probability = 0.0,
+    camera: str | Path | None = None,
+    fov: Annotated[float, Range(1, 179)] = DEFAULT_FOV_DEG,
+    viewer: Literal["none", "rerun"] = "none",
 ) -> dict:
     """Run the model of ``ckpt`` over ``source`` into ``out``; returns counts, the frame rate and,
     for a video, the flicker (module docstring)."""
     model = load(ckpt, device)
     has_head, metric = model.confidence, model.metric
+    if pointcloud and not metric:
+        raise ConfigError(f"pointcloud=true: '{ckpt}' gives relative depth; a point cloud needs metric depth")
+    if min_confidence > 0 and not has_head:
+        raise ConfigError(f"min_confidence={min_confidence:g}: '{ckpt}' has no confidence head")
+    intrinsics = read_intrinsics(camera) if camera is not None else None
     if not has_head:
         warnings.warn(f"'{ckpt}' has no confidence head: depth only, no confidence outputs", stacklevel=3)
     elif model.net.confidence_head.calibration.tolist() == [1.0, 0.0]:
@@ -204,7 +231,8 @@ def predict(
         out, metric, has_head, png_scale, out / f"{source.stem}.mp4" if is_video else None, fps or video_fps or 25.0
     )
     stabiliser, estimator, previous, last, flickers = Stabiliser(memory=memory), FlowEstimator(), None, None, []
-    done, start = 0, time.perf_counter()
+    recording = Recording(out / f"{source.stem}.rrd") if viewer == "rerun" else None
+    done, start, finished = 0, time.perf_counter(), False
     try:
         with tqdm(total=count, desc="predict", unit="frame") as bar:
             for batch in batches(stream, batch_size):
@@ -221,14 +249,25 @@ def predict(
                             (None if previous is None or previous.shape != g.shape else estimator(previous, g)),
                             g,
                         )
-                    if is_video and flow is not None:
-                        flickers.append(flicker(d, last, flow, c))
+                    change = flicker(d, last, flow, c) if is_video and flow is not None else None
+                    if change is not None:
+                        flickers.append(change)
                     last = d
                     writer(name, rgb, d, c)
+                    cam = (intrinsics or pinhole(d.shape[1], d.shape[0], fov)) if metric else None
+                    in_3d = cam is not None and (pointcloud or recording is not None)
+                    points = cloud(backproject(d, cam), rgb, c, min_confidence) if in_3d else None
+                    if pointcloud:
+                        write_ply(out / "pointcloud" / f"{name}.ply", *points)
+                    if recording is not None:
+                        recording.log(rgb, d, c, cam, points, change)
                 done += len(batch)
                 bar.update(len(batch))
+        finished = True
     finally:
         writer.close()
+        if recording is not None:
+            recording.close(finished)
     seconds = time.perf_counter() - start
     result = {
         "frames": done,
@@ -283,6 +322,11 @@ def main(cfg: DictConfig) -> None:
         cfg.fps,
         cfg.temporal,
         cfg.memory,
+        cfg.pointcloud,
+        cfg.min_confidence,
+        cfg.camera,
+        cfg.fov,
+        cfg.viewer,
     )
     print(
         f"{result['frames']} frame(s) at {result['frames_per_s']:.2f} frames/s → {out}"

@@ -15,3 +15,8 @@ fps: null             # the output video's frame rate; null: the input's
 device: auto          # auto (cuda if available) | cpu | cuda
 temporal: null        # stabilise a video online along the optical flow; null: on for a video, off for images
 memory: 0.8           # the stabiliser's weight of the past, in [0, 1)
+pointcloud: false     # a coloured PLY per frame (pointcloud/<name>.ply, metric models; pip install 'cmde[viz]')
+min_confidence: 0.0   # leave out of the point cloud the points whose P̂ is lower
+camera: null          # a camera file (K) for the point cloud; null: a pinhole camera of field of view fov
+fov: 70.0             # degrees, horizontal, when no camera is given
+viewer: none          # rerun: one <input>.rrd recording (rerun <input>.rrd) of the frames in 2D and 3D

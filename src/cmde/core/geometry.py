@@ -1,4 +1,5 @@
-"""Stereo geometry: the camera type, disparity ↔ depth, keypoint triangulation, rectification.
+"""Stereo geometry: the camera type, disparity ↔ depth, back-projection, keypoint triangulation,
+rectification.
 
 Units: millimetres and pixels. For a rectified pair with focal length ``fx`` (px) and
 baseline ``B`` (mm), a point at depth ``Z`` has disparity ``d = fx·B / Z``.
@@ -6,6 +7,7 @@ baseline ``B`` (mm), a point at depth ``Z`` has disparity ``d = fx·B / Z``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TypedDict
@@ -33,6 +35,36 @@ def as_camera(values: Mapping[str, float]) -> Camera:
     {'fx': 256.0, 'fy': 256.0, 'cx': 159.5, 'cy': 127.5, 'baseline_mm': 5.0}
     """
     return Camera(**{k: float(values[k]) for k in CAMERA_FIELDS})
+
+
+DEFAULT_FOV_DEG = 70.0  # horizontal field of view assumed when no camera is given: a typical laparoscope's
+
+
+def pinhole(width: int, height: int, fov_deg: float = DEFAULT_FOV_DEG) -> Camera:
+    """A camera with square pixels, the principal point at the image centre and horizontal field
+    of view ``fov_deg`` (no baseline).
+
+    >>> pinhole(640, 480, 90.0)
+    {'fx': 320.0, 'fy': 320.0, 'cx': 319.5, 'cy': 239.5, 'baseline_mm': 0.0}
+    """
+    f = round(width / 2 / math.tan(math.radians(fov_deg) / 2), 9)
+    return Camera(fx=f, fy=f, cx=(width - 1) / 2, cy=(height - 1) / 2, baseline_mm=0.0)
+
+
+def backproject(depth: np.ndarray, camera: Camera) -> np.ndarray:
+    """The 3D point (mm, camera coordinates: x right, y down, z forward) of every pixel of a
+    depth map (mm), H×W×3 float32; a pixel whose depth is not positive and finite gives NaN.
+
+    >>> p = backproject(np.full((2, 3), 100.0), {"fx": 50.0, "fy": 50.0, "cx": 1.0, "cy": 0.5, "baseline_mm": 0})
+    >>> p[0, 2].tolist()
+    [2.0, -1.0, 100.0]
+    """
+    h, w = depth.shape
+    z = np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float32)
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    x = (xs - np.float32(camera["cx"])) * z / np.float32(camera["fx"])
+    y = (ys - np.float32(camera["cy"])) * z / np.float32(camera["fy"])
+    return np.stack([x, y, z], axis=-1)
 
 
 def disparity_to_depth(disparity: np.ndarray, fx: float, baseline_mm: float) -> np.ndarray:

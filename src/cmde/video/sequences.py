@@ -31,14 +31,8 @@ import torch
 
 from cmde import files
 from cmde.data.sample import image_tensor
-from cmde.metrics import DepthErrors
-from cmde.metrics.temporal import (
-    ConfidenceTemporalChange,
-    ScaleDrift,
-    SequenceAbsRel,
-    TemporalAlignmentError,
-    frame_scales,
-)
+from cmde.metrics import confidence_change, depth_errors, scale_drift, sequence_abs_rel, temporal_alignment_error
+from cmde.metrics.temporal import frame_scales
 from cmde.models import Predictor
 from cmde.synth import ARTIFACT_BITS, tissue_motions
 from cmde.video import FlowEstimator, Stabiliser, flicker, grey
@@ -119,50 +113,39 @@ def _clip(frames: list[tuple]) -> Clip:
     return Clip(np.stack(depth), None if confidence[0] is None else np.stack(confidence), list(flickers[1:]))
 
 
-def video_metrics(model: Predictor, root: str | Path, split: str = "test", **stabiliser: Any) -> dict[str, float]:
-    """The module docstring's metrics of ``model`` on ``split`` of the benchmark at ``root``, raw and
+def sequence_metrics(model: Predictor, root: str | Path, sequence: str, **stabiliser: Any) -> dict[str, float]:
+    """The module docstring's metrics of one sequence of the benchmark at ``root``, raw and
     (``stabilised/…``) through a :class:`Stabiliser` made with the keyword arguments ``stabiliser``."""
     root = Path(root)
-    alone = {"sync_on_compute": False}  # one process runs every sequence (rank 0 under DDP): nothing to gather
     lo, hi = TRUE_DEPTH_RANGE
-    kinds = ("", "stabilised/")
-    metrics = {
-        kind: {
-            "tae": TemporalAlignmentError(max_depth=hi, **alone),
-            "ch/temporal_change": ConfidenceTemporalChange(**alone),
-            "scale_drift": ScaleDrift(**alone),
-            "true/are_sequence": SequenceAbsRel(max_depth=hi, **alone),
-            "true": DepthErrors(lo, hi, alignment="median", **alone),
-            "true/unaligned": DepthErrors(lo, hi, alignment="none", **alone),
+    rgb, true_depth, masks, K = read_sequence(root, sequence)
+    raw, steady = predict_sequence(model, rgb, Stabiliser(**stabiliser))
+    motions, truth = torch.from_numpy(tissue_motions(root, sequence)), true_depth.double()
+    valid = (truth > lo) & (truth < hi)
+    ratio = frame_scales(torch.from_numpy(steady.depth), torch.from_numpy(raw.depth), valid).numpy()
+    out = {"stabilised/scale_vs_raw": 100.0 * float(np.nanmax(np.abs(ratio - 1.0)))}
+    for kind, clip in (("", raw), ("stabilised/", steady)):
+        pred = torch.from_numpy(clip.depth).double()
+        found = {
+            "tae": temporal_alignment_error(pred, truth, K, motions, masks, hi),
+            "scale_drift": scale_drift(pred, truth, valid),
+            "true/are_sequence": sequence_abs_rel(pred, truth, valid, hi),
+            "true/are_unaligned": depth_errors(pred[:, None].float(), true_depth[:, None], lo, hi, "none")["are"],
+            "flicker": float(np.nanmean(clip.flicker)),
         }
-        for kind in kinds
-    }
-    flickers: dict[str, list[float]] = {kind: [] for kind in kinds}
-    scale_vs_raw = 0.0
-    for sequence in split_sequences(root, split):
-        rgb, true_depth, masks, K = read_sequence(root, sequence)
-        clips = dict(zip(kinds, predict_sequence(model, rgb, Stabiliser(**stabiliser)), strict=True))
-        motions, truth = torch.from_numpy(tissue_motions(root, sequence)), true_depth.double()
-        valid = (truth > lo) & (truth < hi)
-        for kind, clip in clips.items():
-            pred, m = torch.from_numpy(clip.depth).double(), metrics[kind]
-            m["tae"].update(pred, truth, K, motions, masks)
-            if clip.confidence is not None:
-                m["ch/temporal_change"].update(torch.from_numpy(clip.confidence).double(), truth, K, motions, masks)
-            m["scale_drift"].update(pred, truth, valid)
-            m["true/are_sequence"].update(pred, truth, valid)
-            m["true"].update(pred[:, None].float(), true_depth[:, None])
-            m["true/unaligned"].update(pred[:, None].float(), true_depth[:, None])
-            flickers[kind].append(float(np.nanmean(clip.flicker)))
-        ratio = frame_scales(torch.from_numpy(clips["stabilised/"].depth), torch.from_numpy(clips[""].depth), valid)
-        scale_vs_raw = max(scale_vs_raw, 100.0 * float(np.nanmax(np.abs(ratio.numpy() - 1.0))))
-    out: dict[str, float] = {"stabilised/scale_vs_raw": scale_vs_raw}
-    for kind in kinds:
-        m = metrics[kind]
-        out |= {f"{kind}{name}": float(m[name].compute()) for name in ("tae", "scale_drift", "true/are_sequence")}
-        out |= {f"{kind}true/{k}": float(v) for k, v in m["true"].compute().items()}
-        out[f"{kind}true/are_unaligned"] = float(m["true/unaligned"].compute()["are"])
-        out[f"{kind}flicker"] = float(np.mean(flickers[kind]))
-        if model.confidence:
-            out[f"{kind}ch/temporal_change"] = float(m["ch/temporal_change"].compute())
+        found |= {f"true/{k}": v for k, v in depth_errors(pred[:, None].float(), true_depth[:, None], lo, hi).items()}
+        if clip.confidence is not None:
+            found["ch/temporal_change"] = confidence_change(
+                torch.from_numpy(clip.confidence).double(), truth, K, motions, masks
+            )
+        out |= {f"{kind}{k}": float(v) for k, v in found.items()}
+    return out
+
+
+def video_metrics(model: Predictor, root: str | Path, split: str = "test", **stabiliser: Any) -> dict[str, float]:
+    """:func:`sequence_metrics` over every sequence of ``split``: the mean of each (the largest
+    ``stabilised/scale_vs_raw``)."""
+    per_sequence = [sequence_metrics(model, root, s, **stabiliser) for s in split_sequences(Path(root), split)]
+    out = {k: float(np.mean([m[k] for m in per_sequence])) for k in per_sequence[0]}
+    out["stabilised/scale_vs_raw"] = max(m["stabilised/scale_vs_raw"] for m in per_sequence)
     return out

@@ -1,0 +1,114 @@
+"""Depth and confidence in 3D: a coloured point cloud per frame (PLY) and one Rerun recording of a
+video — written with the field's libraries (``pip install cmde[viz]``: ``plyfile``, ``rerun-sdk``).
+
+* :func:`write_ply` — binary little-endian PLY, one ``vertex`` element with ``x y z`` (float32,
+  mm, camera coordinates: x right, y down, z forward), ``red green blue`` (uint8) and, with a
+  confidence map, ``confidence`` (float32 in [0, 1]): MeshLab, CloudCompare, Open3D and plyfile
+  read it; the confidence is one more per-vertex scalar field.
+* :class:`Recording` — a ``.rrd`` file that ``rerun`` opens: per frame (timeline ``frame``) the
+  RGB image, the depth image (mm), the confidence, the camera (``world/camera``, a pinhole) and
+  the point cloud in front of it (``world/points``), and the flicker curve (``flicker``, %).
+
+Both write to a temporary file and rename it when complete (:func:`~cmde.files.atomic.atomic_write`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cmde.core.errors import ConfigError
+from cmde.core.geometry import Camera
+from cmde.files.atomic import PathLike, atomic_write
+
+
+def _extra(module: str, option: str):
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise ConfigError(f"{option}: needs the {module!r} package (pip install 'cmde[viz]')") from None
+
+
+def cloud(
+    points: np.ndarray, rgb: np.ndarray, confidence: np.ndarray | None = None, min_confidence: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(points N×3, colours N×3 uint8, confidence N or None) of the pixels of an H×W×3 point map
+    with a finite point and, with a confidence map, P̂ ≥ ``min_confidence``."""
+    keep = np.isfinite(points).all(axis=-1)
+    if confidence is not None:
+        keep &= confidence >= min_confidence
+    return points[keep], rgb[keep], None if confidence is None else confidence[keep].astype(np.float32)
+
+
+def write_ply(path: PathLike, points: np.ndarray, colours: np.ndarray, confidence: np.ndarray | None = None) -> None:
+    """A coloured point cloud (module docstring) at ``path``."""
+    plyfile = _extra("plyfile", "pointcloud=true")
+    fields = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    fields += [] if confidence is None else [("confidence", "f4")]
+    vertex = np.empty(len(points), dtype=fields)
+    for i, axis in enumerate("xyz"):
+        vertex[axis] = points[:, i]
+    for i, channel in enumerate(("red", "green", "blue")):
+        vertex[channel] = colours[:, i]
+    if confidence is not None:
+        vertex["confidence"] = confidence
+    data = plyfile.PlyData([plyfile.PlyElement.describe(vertex, "vertex")], text=False, byte_order="<")
+    atomic_write(Path(path), lambda tmp: data.write(str(tmp)))
+
+
+class Recording:
+    """One ``.rrd`` recording (module docstring); :meth:`log` each frame in order (``camera`` None:
+    a relative model's output, shown as an image), then :meth:`close`."""
+
+    def __init__(self, path: PathLike, camera_name: str = "world/camera"):
+        rr = _extra("rerun", "viewer=rerun")
+        self.rr, self.path, self.camera_name = rr, Path(path), camera_name
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}-{time.time_ns()}.rrd")
+        self.stream = rr.RecordingStream("cmde-predict")
+        self.stream.save(str(self.tmp))
+        self.frame = 0
+
+    def log(
+        self,
+        rgb: np.ndarray,
+        depth: np.ndarray,
+        confidence: np.ndarray | None,
+        camera: Camera | None,
+        points: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None,
+        flicker: float | None,
+    ) -> None:
+        rr, s = self.rr, self.stream
+        s.set_time("frame", sequence=self.frame)
+        s.log("camera/image", rr.Image(rgb))
+        if camera is not None:  # metric depth (mm)
+            s.log("camera/depth", rr.DepthImage(depth, meter=1000.0))
+        else:  # a relative model's inverse depth, as a grey image of its own range
+            lo, hi = float(np.nanmin(depth)), float(np.nanmax(depth))
+            s.log("camera/depth", rr.Image(np.rint(255 * (depth - lo) / max(hi - lo, 1e-12)).astype(np.uint8)))
+        if confidence is not None:
+            s.log("camera/confidence", rr.Image(np.rint(255 * confidence).astype(np.uint8)))
+        if camera is not None:
+            h, w = depth.shape
+            s.log(self.camera_name, rr.Pinhole(focal_length=[camera["fx"], camera["fy"]], width=w, height=h))
+        if points is not None:
+            s.log("world/points", rr.Points3D(points[0], colors=points[1]))
+        if flicker is not None and np.isfinite(flicker):
+            s.log("flicker", rr.Scalars(flicker))
+        self.frame += 1
+
+    def close(self, complete: bool = True) -> None:
+        """Flush the file and give it its name (``complete``), else delete it."""
+        self.stream.flush()
+        self.stream.disconnect()
+        if complete:
+            self.tmp.replace(self.path)
+        else:
+            with contextlib.suppress(FileNotFoundError):
+                self.tmp.unlink()

@@ -8,8 +8,8 @@ For the best checkpoint of every run (``metrics.json``: ``checkpoint``) on the s
 the run trained on (its resolved ``data.root``), every sequence of ``--split`` through
 :func:`cmde.video.sequences.sequence_metrics` (raw and stabilised). Then:
 
-* ``tuning`` (``--tune``): the stabiliser's ``memory`` and ``follow`` chosen on the *validation*
-  split with the first checkpoint — the lowest TAE among the settings whose sequence-aligned and
+* ``tuning`` (``--tune``): the stabiliser's ``min_consistent``, ``gate`` and ``memory`` chosen on
+  the *validation* split with the first checkpoint — the lowest TAE among the settings whose sequence-aligned and
   unaligned AbsRel are no worse than raw + 1 % and whose frames keep the raw median depth within
   2 % — and used on ``--split``; else the stabiliser's defaults;
 * ``summary``: per checkpoint the TAE change (mean over its sequences), the AbsRel changes and
@@ -25,8 +25,9 @@ the run trained on (its resolved ``data.root``), every sequence of ``--split`` t
   sensor noise (σ = 2 grey levels) each time, and a slow pan (1 px per frame); the flicker (%) of
   the first checkpoint raw and stabilised on each;
 * the figures: one image row over time (depth raw, stabilised and true; P̂ raw and stabilised),
-  and the per-frame median scale (prediction / truth) of every sequence, raw and stabilised, for
-  the first checkpoint.
+  the per-frame median scale (prediction / truth) of every sequence, raw and stabilised, and the
+  point cloud that ``cmde-predict pointcloud=true`` writes for the first test frame, read back
+  from its PLY (coloured by the image and by P̂), for the first checkpoint.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ from cmde.video.sequences import (
 )
 
 RESULTS = Path(__file__).parent / "results"
-GRID = {"memory": (0.7, 0.8, 0.9), "follow": (0.2, 0.35, 0.5)}
+GRID = {"min_consistent": (0.2, 0.3), "gate": (3.0, 10.0), "memory": (0.8, 0.9)}  # each passes the drift tests
 NOISE = (0.0, 0.01, 0.02, 0.03, 0.04)
 
 
@@ -101,13 +102,14 @@ def admissible(per_sequence: dict[str, dict[str, float]]) -> bool:
 def tune(model, root: Path) -> dict:
     """The module docstring's choice of ``memory`` and ``follow`` on the validation split."""
     trials = []
-    for memory, follow in itertools.product(GRID["memory"], GRID["follow"]):
-        per_sequence = split_metrics(model, root, "val", memory=memory, follow=follow)
-        trials.append({"memory": memory, "follow": follow, "tae_change": change(per_sequence, "tae")})
+    for values in itertools.product(*GRID.values()):
+        setting = dict(zip(GRID, values, strict=True))
+        per_sequence = split_metrics(model, root, "val", **setting)
+        trials.append({"setting": setting, "tae_change": change(per_sequence, "tae")})
         trials[-1] |= {"admissible": admissible(per_sequence), "per_sequence": per_sequence}
-        print(f"  val memory {memory} follow {follow}: TAE {100 * trials[-1]['tae_change']:+.1f} %", flush=True)
+        print(f"  val {setting}: TAE {100 * trials[-1]['tae_change']:+.1f} %", flush=True)
     best = min((t for t in trials if t["admissible"]) or trials, key=lambda t: t["tae_change"])
-    return {"split": "val", "trials": trials, "chosen": {"memory": best["memory"], "follow": best["follow"]}}
+    return {"split": "val", "grid": GRID, "trials": trials, "chosen": best["setting"]}
 
 
 def true_depth_flicker(root: Path, split: str) -> dict:
@@ -215,6 +217,43 @@ def figures(model, root: Path, split: str, stabiliser: dict, row_path: Path | No
         plt.close(fig)
 
 
+def cloud_figure(checkpoint: str, lefts: Path, path: Path) -> None:
+    """The PLY of the first frame in ``lefts`` as cmde-predict writes it, drawn from two sides."""
+    import tempfile
+
+    import matplotlib
+    import plyfile
+
+    from cmde.cli.predict import predict
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with tempfile.TemporaryDirectory() as tmp:
+        frame = Path(tmp) / "frame"
+        frame.mkdir()
+        (frame / "f.png").write_bytes(sorted(lefts.glob("*.png"))[0].read_bytes())
+        predict(checkpoint, frame, Path(tmp) / "out", pointcloud=True)
+        v = plyfile.PlyData.read(str(Path(tmp) / "out" / "pointcloud" / "f.ply"))["vertex"]
+    xyz = np.stack([v["x"], v["z"], -v["y"]], axis=1)[::3]  # depth away from the viewer, up = −y
+    colours = np.stack([v["red"], v["green"], v["blue"]], axis=1)[::3] / 255
+    fig = plt.figure(figsize=(9, 4), dpi=120)
+    for i, (title, c) in enumerate((("coloured by the image", colours), ("coloured by P̂", v["confidence"][::3]))):
+        ax = fig.add_subplot(1, 2, i + 1, projection="3d")
+        shown = ax.scatter(*xyz.T, c=c, s=0.4, cmap=None if i == 0 else "viridis", vmin=None if i == 0 else 0, vmax=1)
+        ax.view_init(elev=18, azim=-62)
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("depth (mm)")
+        ax.set_zlabel("−y (mm)")
+        ax.set_title(f"pointcloud/f.ply, {title}", fontsize=9)
+        if i == 1:
+            fig.colorbar(shown, ax=ax, fraction=0.03)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("folders", nargs="+", type=Path)
@@ -223,6 +262,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=RESULTS / "video.json")
     parser.add_argument("--figure", type=Path, default=None)
     parser.add_argument("--drift-figure", type=Path, default=None)
+    parser.add_argument("--cloud-figure", type=Path, default=None)
     args = parser.parse_args()
     jobs = runs(args.folders)
     if not jobs:
@@ -264,6 +304,8 @@ def main() -> None:
     result["speed"] = speed | {"ratio": speed["stabilised"] / speed["raw"], "frames": len(frames)}
     result["still_scene"] = still_scene(model, stabiliser)
     figures(model, root, args.split, stabiliser, args.figure, args.drift_figure)
+    if args.cloud_figure:
+        cloud_figure(first["checkpoint"], root / split_sequences(root, args.split)[0] / "left", args.cloud_figure)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
     print(json.dumps({k: result[k] for k in ("stabiliser", "summary", "speed", "still_scene")}, indent=1))

@@ -55,7 +55,7 @@ def flicker(current: np.ndarray, previous: np.ndarray, flow: Flow, confidence: n
     now, before = log_depth(current), log_depth(previous)
     warped = flow.warp(np.dstack([np.nan_to_num(before, nan=0.0), np.isfinite(before).astype(np.float32)]))
     seen, known = warped[..., 0] + np.float32(np.log(flow.similarity[0])), warped[..., 1] > 0.999
-    keep = flow.consistent & ~flow.boundary & known & ~depth_edges(now)
+    keep = flow.consistent & flow.matching & ~flow.boundary & known & ~depth_edges(now)
     if confidence is not None and keep.any():
         keep &= confidence >= np.median(confidence[keep])
     if not keep.any():

@@ -4,14 +4,14 @@ the camera's global motion.
 **Flow.** OpenCV's DIS optical flow (Kroeger et al. 2016) in both directions between adjacent
 grey frames. A pixel of the current frame is *consistent* when
 
-* the backward flow to the previous frame and the forward flow from where it lands cancel
-  (``|b + f(x + b)|² < 0.01 (|b|² + |f|²) + 0.5`` px², the forward–backward check of Sundaram et
-  al. 2010) and it lands inside the image;
-* its grey level matches the previous frame's where it lands (``|I_t − w(I_{t−1})| ≤ 24``: a
-  flash, a cut, smoke or a specular highlight fails it);
-
-it is on a *motion boundary* when the backward flow's gradient is large
-(``|∇u|² + |∇v|² > 0.01 |b|² + 0.002``, Sundaram et al.'s test), dilated by 2 px.
+the backward flow to the previous frame and the forward flow from where it lands cancel
+(``|b + f(x + b)|² < 0.01 (|b|² + |f|²) + 0.5`` px², the forward–backward check of Sundaram et al.
+2010) and it lands inside the image. It *matches* when its grey level is the previous frame's
+where it lands, once a global gain and offset between the two frames (their consistent pixels'
+mean and spread) are taken out (``|I_t − (a·w(I_{t−1}) + b)| ≤ 24``: a flash, a cut, smoke or a
+specular highlight fails it; a change of exposure does not). It is on a *motion boundary* when
+the backward flow's gradient is large (``|∇u|² + |∇v|² > 0.01 |b|² + 0.002``, Sundaram et al.'s
+test), dilated by 2 px.
 
 **Global motion** (:attr:`Flow.similarity`): a rotation, translation and uniform scale fitted to
 the consistent pixels' flow with RANSAC (OpenCV's ``estimateAffinePartial2D``). Its scale is the
@@ -45,7 +45,8 @@ class Flow:
 
     map_x: np.ndarray  # float32 H×W: x in the previous frame
     map_y: np.ndarray
-    consistent: np.ndarray  # bool H×W: forward–backward and photometric checks passed
+    consistent: np.ndarray  # bool H×W: the forward–backward check passed, inside the image
+    matching: np.ndarray  # bool H×W: the photometric check passed
     boundary: np.ndarray  # bool H×W: on (or next to) a motion boundary
 
     @functools.cached_property
@@ -122,8 +123,14 @@ class FlowEstimator:
         loop = cv2.magnitude(bx + fx, by + fy) ** 2
         bound = FB_RELATIVE * (cv2.magnitude(bx, by) ** 2 + cv2.magnitude(fx, fy) ** 2) + FB_ABSOLUTE
         inside = (map_x >= 0) & (map_x <= w - 1) & (map_y >= 0) & (map_y <= h - 1)
-        seen = cv2.remap(previous, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        same = cv2.absdiff(seen, current) <= PHOTOMETRIC
+        consistent = (loop < bound) & inside
+        seen = cv2.remap(previous.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        now = current.astype(np.float32)
+        if consistent.any():  # a global change of brightness (exposure, light) is not a mismatch
+            a, b = seen[consistent], now[consistent]
+            gain = float(b.std() / max(a.std(), 1e-6))
+            seen = gain * (seen - a.mean()) + b.mean()
+        same = np.abs(seen - now) <= PHOTOMETRIC
         gradient = sum(
             cv2.Sobel(backward[..., i], cv2.CV_32F, dx, 1 - dx, ksize=1, scale=0.5) ** 2
             for i in (0, 1)
@@ -131,4 +138,4 @@ class FlowEstimator:
         )
         edge = gradient > BOUNDARY_RELATIVE * (bx * bx + by * by) + BOUNDARY_ABSOLUTE
         boundary = cv2.dilate(edge.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-        return Flow(map_x, map_y, (loop < bound) & inside & same, boundary)
+        return Flow(map_x, map_y, consistent, same, boundary)

@@ -25,8 +25,10 @@ frame, with the flow from the previous frame (:mod:`cmde.video.flow`):
    with the frame by more than ``gate`` robust σ of the frame's residuals (at least 1 %): a tool
    that moves in depth takes the model's value instead of lagging. The confidence is fused with
    the same weights.
-5. **Reset** when fewer than ``min_consistent`` of the pixels are consistent (a cut, a flash, a
-   burst of smoke): the frame passes through as the model gave it, and starts a new state.
+5. **Lost and reset.** When fewer than ``min_consistent`` of the pixels are consistent and
+   match (a cut, a flash, a burst of smoke), the frame passes through as the model gave it and the
+   state waits: the next frame is followed from the last frame that was. After ``persist`` such
+   frames in a row the scene has changed (a cut): the state starts again from the current frame.
 
 The first frame passes through unchanged. Defaults are measured in docs/science.md.
 """
@@ -63,6 +65,7 @@ class Stabiliser:
     _confidence: np.ndarray | None = field(default=None, init=False)
     _offsets: deque = field(default_factory=lambda: deque(maxlen=20), init=False)
     _jumps: int = field(default=0, init=False)
+    _lost: int = field(default=0, init=False)  # frames lost in a row
 
     def __post_init__(self):
         for name, lo, hi in (("memory", 0, 1), ("follow", 0, 1), ("min_consistent", 0, 1)):
@@ -83,18 +86,21 @@ class Stabiliser:
         log_d = log_depth(depth)
         valid = np.isfinite(log_d)
         first = self._grey is None or self._grey.shape != g.shape
-        if not first and flow is None:
+        if not first and (flow is None or self._lost):  # after a lost frame: from the last one followed
             flow = self.flow(self._grey, g)
-        if first or flow.consistent.mean() < self.min_consistent:  # a new scene: as the model gave it
-            self._start(g, log_d, c)
-            return depth, confidence, flow
+        if first or (flow.consistent & flow.matching).mean() < self.min_consistent:
+            self._lost += 1
+            if first or self._lost >= self.persist:  # lost for ``persist`` frames: a new scene, from here
+                self._start(g, log_d, c)
+            return depth, confidence, flow  # as the model gave it; the state waits
+        self._lost = 0
         scale, inliers = flow.similarity
         state = np.dstack([np.nan_to_num(self._log_depth, nan=0.0), self._weight, self._confidence])
         state = np.dstack([state, np.isfinite(self._log_depth).astype(np.float32)])
         past, past_weight, past_confidence, known = np.moveaxis(flow.warp(state), -1, 0)
         past = past + np.float32(np.log(scale))
         follows = flow.consistent & (known > 0.999) & valid
-        steady = follows & inliers & ~flow.boundary
+        steady = follows & flow.matching & inliers & ~flow.boundary
         if valid.any():
             steady &= c >= np.median(c[valid])
         residual = log_d - past
@@ -104,8 +110,10 @@ class Stabiliser:
         frame = log_d - np.float32((1.0 - share) * delta)
         disagreement = np.abs(frame - past)
         noise = max(MIN_NOISE, 1.4826 * float(np.median(disagreement[steady]))) if steady.any() else MIN_NOISE
-        w = np.minimum(self.memory * past_weight, self.cap * c)
-        w = np.where(follows & (disagreement <= self.gate * noise), w, 0.0).astype(np.float32)
+        w = np.minimum(self.memory * past_weight, self.cap * c) * np.exp(
+            -0.5 * (disagreement / (self.gate * noise)) ** 2
+        )
+        w = np.where(follows, w, 0.0).astype(np.float32)
         total = np.maximum(c + w, 1e-6)
         fused = np.where(valid, (c * frame + w * past) / total, np.nan).astype(np.float32)
         fused_confidence = (c * c + w * past_confidence) / total
@@ -116,7 +124,7 @@ class Stabiliser:
     def _start(self, g: np.ndarray, log_d: np.ndarray, c: np.ndarray) -> None:
         self._grey, self._log_depth, self._weight, self._confidence = g, log_d, c, c
         self._offsets.clear()
-        self._jumps = 0
+        self._jumps = self._lost = 0
 
     def _share(self, delta: float) -> float:
         """How much of the frame's global offset ``delta`` the output takes (module docstring, step 3)."""

@@ -58,7 +58,7 @@ from cmde.video.sequences import (
 )
 
 RESULTS = Path(__file__).parent / "results"
-GRID = {"min_consistent": (0.2, 0.3), "gate": (3.0, 10.0), "memory": (0.8, 0.9)}  # each passes the drift tests
+GRID = {"gate": (3.0, 10.0), "memory": (0.8, 0.9)}  # each passes the drift tests
 NOISE = (0.0, 0.01, 0.02, 0.03, 0.04)
 
 
@@ -91,12 +91,19 @@ def change(per_sequence: dict[str, dict[str, float]], key: str) -> float:
     return float(np.mean([m[f"stabilised/{key}"] for m in per_sequence.values()]) / raw - 1.0)
 
 
-def admissible(per_sequence: dict[str, dict[str, float]]) -> bool:
-    return (
-        change(per_sequence, "true/are_sequence") <= 0.01
-        and change(per_sequence, "true/are_unaligned") <= 0.01
-        and max(m["stabilised/scale_vs_raw"] for m in per_sequence.values()) <= 2.0
-    )
+def costs(per_sequence: dict[str, dict[str, float]]) -> dict[str, float]:
+    """What the stabiliser may cost: the AbsRel changes (≤ 1 %) and the largest change of a
+    frame's median depth (≤ 2 %)."""
+    return {
+        "are_sequence_change": change(per_sequence, "true/are_sequence"),
+        "are_unaligned_change": change(per_sequence, "true/are_unaligned"),
+        "scale_vs_raw_max": max(m["stabilised/scale_vs_raw"] for m in per_sequence.values()),
+    }
+
+
+def admissible(cost: dict[str, float]) -> bool:
+    limits = {"are_sequence_change": 0.01, "are_unaligned_change": 0.01, "scale_vs_raw_max": 2.0}
+    return all(cost[k] <= v for k, v in limits.items())
 
 
 def tune(model, root: Path) -> dict:
@@ -105,10 +112,11 @@ def tune(model, root: Path) -> dict:
     for values in itertools.product(*GRID.values()):
         setting = dict(zip(GRID, values, strict=True))
         per_sequence = split_metrics(model, root, "val", **setting)
-        trials.append({"setting": setting, "tae_change": change(per_sequence, "tae")})
-        trials[-1] |= {"admissible": admissible(per_sequence), "per_sequence": per_sequence}
-        print(f"  val {setting}: TAE {100 * trials[-1]['tae_change']:+.1f} %", flush=True)
-    best = min((t for t in trials if t["admissible"]) or trials, key=lambda t: t["tae_change"])
+        cost = costs(per_sequence)
+        trials.append({"setting": setting, "tae_change": change(per_sequence, "tae"), "costs": cost})
+        trials[-1] |= {"admissible": admissible(cost), "per_sequence": per_sequence}
+        print(f"  val {setting}: TAE {100 * trials[-1]['tae_change']:+.1f} %, {cost}", flush=True)
+    best = min([t for t in trials if t["admissible"]] or trials, key=lambda t: t["tae_change"])
     return {"split": "val", "grid": GRID, "trials": trials, "chosen": best["setting"]}
 
 
@@ -281,12 +289,7 @@ def main() -> None:
         metrics = json.loads((job / "metrics.json").read_text())
         job_root = Path(metrics["config"]["data"]["root"])
         per_sequence = split_metrics(cmde.load(metrics["checkpoint"]), job_root, args.split, **stabiliser)
-        summary = {
-            "tae_change": change(per_sequence, "tae"),
-            "are_sequence_change": change(per_sequence, "true/are_sequence"),
-            "are_unaligned_change": change(per_sequence, "true/are_unaligned"),
-            "scale_vs_raw_max": max(m["stabilised/scale_vs_raw"] for m in per_sequence.values()),
-        }
+        summary = {"tae_change": change(per_sequence, "tae")} | costs(per_sequence)
         result["runs"].append({"run": str(job), "checkpoint": metrics["checkpoint"], "per_sequence": per_sequence})
         result["runs"][-1] |= {"overrides": metrics.get("overrides", []), "summary": summary}
         print(f"{job}: " + ", ".join(f"{k} {v:+.4f}" for k, v in summary.items()), flush=True)

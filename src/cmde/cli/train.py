@@ -215,7 +215,7 @@ def train(cfg: DictConfig) -> float | None:
         if cfg.get("video_metrics", True) and trainer.is_global_zero and root and has_motion(root):
             model = Predictor(module.net.eval(), module.net.output == "metric", None, module.device, best)
             video = video_metrics(model, root, "test")  # its ARE is of whole frames in order: not test/true/are
-            names = {k: f"test/video/{k}" if k.startswith("true/") else f"test/{k}" for k in video}
+            names = {k: f"test/video/{k}" if "true/" in k else f"test/{k}" for k in video}
             results["test"] |= {names[k]: v for k, v in video.items()}
         if measure:
             results["test"] |= memorisation(module, datamodule, trainer, "test")

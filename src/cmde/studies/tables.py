@@ -17,7 +17,15 @@ LABEL = [("are", "ARE", False), ("delta1", "δ1", True)]
 TRUE = [("true/are", "ARE", False), ("true/delta1", "δ1", True)]
 KEYPOINTS = [("kp_mae", "kp MAE (mm)", False), ("kp_acc2mm", "Acc@2mm", True)]
 HEAD = [("ch/ece", "CH ECE", False), ("ch_raw/ece", "CH ECE raw", False)]
-VIDEO = [("tae", "TAE", False), ("flicker", "flicker %", False), ("ch/temporal_change", "|ΔP̂|", False)]
+VIDEO = [
+    ("tae", "TAE", False),
+    ("stabilised/tae", "TAE stabilised", False),
+    ("flicker", "flicker %", False),
+    ("stabilised/flicker", "flicker % stabilised", False),
+    ("scale_drift", "scale drift %", False),
+    ("video/true/are_sequence", "ARE seq.-aligned", False),
+    ("ch/temporal_change", "|ΔP̂|", False),
+]
 
 
 def _cell(values: list[float]) -> str:

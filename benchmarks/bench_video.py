@@ -58,7 +58,7 @@ from cmde.video.sequences import (
 )
 
 RESULTS = Path(__file__).parent / "results"
-GRID = {"gate": (3.0, 10.0), "memory": (0.8, 0.9)}  # each passes the drift tests
+GRID = {"min_consistent": (0.3, 0.5), "gate": (3.0, 10.0), "memory": (0.8, 0.9)}  # each passes the drift tests
 NOISE = (0.0, 0.01, 0.02, 0.03, 0.04)
 
 

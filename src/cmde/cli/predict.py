@@ -84,7 +84,7 @@ class PredictConfig:
     fps: PositiveFloat | None = None
     device: Literal["auto", "cpu", "cuda"] = "auto"
     temporal: bool | None = None
-    memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.8
+    memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.9
     pointcloud: bool = False
     min_confidence: Probability = 0.0
     camera: str | None = None
@@ -200,7 +200,7 @@ def predict(
     device: str = "cpu",
     fps: PositiveFloat | None = None,
     temporal: bool | None = None,
-    memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.8,
+    memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.9,
     pointcloud: bool = False,
     min_confidence: Probability = 0.0,
     camera: str | Path | None = None,

@@ -14,7 +14,7 @@ depth_png_scale: 10   # metric depth PNGs store round(depth_mm · 10): 0.1 mm un
 fps: null             # the output video's frame rate; null: the input's
 device: auto          # auto (cuda if available) | cpu | cuda
 temporal: null        # stabilise a video online along the optical flow; null: on for a video, off for images
-memory: 0.8           # the stabiliser's weight of the past, in [0, 1)
+memory: 0.9           # the stabiliser's weight of the past, in [0, 1) (docs/science.md §8)
 pointcloud: false     # a coloured PLY per frame (pointcloud/<name>.ply, metric models; pip install 'cmde[viz]')
 min_confidence: 0.0   # leave out of the point cloud the points whose P̂ is lower
 camera: null          # a camera file (K) for the point cloud; null: a pinhole camera of field of view fov

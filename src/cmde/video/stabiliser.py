@@ -50,13 +50,13 @@ MIN_OUTLIER, MIN_NOISE = 0.05, 0.01  # log units: the floors of the outlier and 
 class Stabiliser:
     """The online fusion of the module docstring; call it once per frame, in order."""
 
-    memory: float = 0.8
+    memory: float = 0.9
     follow: float = 0.35
     cap: float = 4.0
-    gate: float = 3.0
+    gate: float = 10.0
     outlier: float = 4.0
     persist: int = 3
-    min_consistent: float = 0.5
+    min_consistent: float = 0.3
     preset: str = "fast"
     flow: FlowEstimator = field(init=False)
     _grey: np.ndarray | None = field(default=None, init=False)

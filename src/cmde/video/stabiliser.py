@@ -53,7 +53,7 @@ class Stabiliser:
     memory: float = 0.9
     follow: float = 0.35
     cap: float = 4.0
-    gate: float = 10.0
+    gate: float = 3.0
     outlier: float = 4.0
     persist: int = 3
     min_consistent: float = 0.3

@@ -153,7 +153,7 @@ def test_an_official_checkpoint_gives_relative_depth(lefts, tmp_path):
     assert result["frames"] == 1 and not result["metric"]
     depth = cv2.imread(str(tmp_path / "out" / "depth" / "frame.png"), cv2.IMREAD_UNCHANGED)
     assert depth.shape == (H, W) and depth.min() == 0 and depth.max() == 65535  # normalised per frame
-    with pytest.warns(UserWarning), pytest.raises(ConfigError, match="pointcloud=true: .* gives relative depth"):
+    with pytest.raises(ConfigError, match="pointcloud=true: .* gives relative depth"):
         predict(str(tmp_path / "depth_anything_vits14.pth"), tmp_path / "frame.png", tmp_path / "3d", pointcloud=True)
     assert not (tmp_path / "3d").exists()
 

@@ -10,6 +10,8 @@ resume:                 # checkpoints/last.ckpt every N steps: a kill loses at m
   _target_: cmde.training.resume.ResumeCheckpoint
   run_dir: ${paths.output_dir}
   every_n_train_steps: 50
+divergence:             # the first non-finite loss or gradient ends the run with one line (cmde.training.divergence)
+  _target_: cmde.training.divergence.StopOnDivergence
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step

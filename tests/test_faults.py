@@ -25,6 +25,7 @@ def test_a_diverging_run_stops_at_its_first_non_finite_step_with_one_line(tmp_pa
     assert not (run / "metrics.json").exists()
 
 
+@pytest.mark.slow  # two more smoke jobs; the single run above is in the default suite
 def test_a_multirun_job_that_diverges_writes_its_error_and_the_sweep_exits_2(tmp_path):
     proc = commands.smoke_training(tmp_path, "model.lr=1e8,1e9", "trainer.max_epochs=1", multirun=True)
     assert proc.returncode == 2, proc.stderr[-3000:]

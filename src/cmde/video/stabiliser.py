@@ -8,7 +8,7 @@ frame, with the flow from the previous frame (:mod:`cmde.video.flow`):
    multiplied by the flow's global zoom (a camera that comes closer sees the scene nearer):
    ``P = w(S) + log s``.
 2. **Offset.** The frame's global log-offset ``δ = median(log d − P)`` is measured on pixels that
-   the flow follows (consistent), that the global motion explains (its inliers: an instrument,
+   the flow follows (consistent and matching), that the global motion explains (its inliers: an instrument,
    which moves on its own, sets nothing), that are off motion boundaries and at least as
    confident as the frame's median. ``δ`` is the model's scale change that the past did not
    foresee: per-frame scale noise, or the state's own error.
@@ -21,10 +21,10 @@ frame, with the flow from the previous frame (:mod:`cmde.video.flow`):
    ``persist`` frames, when it is the model's new scale and is taken in full.
 4. **Fuse.** Per pixel in log depth, ``(c·f + m·w(W)·P′) / (c + m·w(W))`` with c the model's
    confidence (1 without a head), m the ``memory``; the past's weight is capped at ``cap`` times
-   the frame's, and is 0 where the flow does not follow the pixel or where the past disagrees
-   with the frame by more than ``gate`` robust σ of the frame's residuals (at least 1 %): a tool
-   that moves in depth takes the model's value instead of lagging. The confidence is fused with
-   the same weights.
+   the frame's, is 0 where the flow does not follow the pixel, and falls off as
+   ``exp(−½ (r / (gate·σ))²)`` with the pixel's disagreement r between past and frame, σ the robust
+   spread of the frame's residuals (at least 1 %): a tool that moves in depth takes the model's
+   value instead of lagging. The confidence is fused with the same weights.
 5. **Lost and reset.** When fewer than ``min_consistent`` of the pixels are consistent and
    match (a cut, a flash, a burst of smoke), the frame passes through as the model gave it and the
    state waits: the next frame is followed from the last frame that was. After ``persist`` such

@@ -8,6 +8,10 @@ import lightning as L
 import pytest
 import torch
 
+from cmde import files
+from cmde.core.errors import DataError
+from cmde.data.base import FrameRef
+from cmde.training.derived_data import check_complete
 from cmde.training.divergence import StopOnDivergence, TrainingDiverged
 
 
@@ -61,3 +65,16 @@ def test_a_non_finite_gradient_with_a_finite_loss_stops_before_the_step(tmp_path
     with pytest.raises(TrainingDiverged, match=r"^training diverged at step 0: the gradient norm is nan .* 0\.1;"):
         trainer.fit(module, torch.utils.data.DataLoader(torch.ones(4, 1), batch_size=2))
     assert float(module.w) == 0.0  # the optimiser never applied it
+
+
+def test_a_sidecar_pass_that_misses_frames_fails_naming_them(tmp_path):
+    pairs = [
+        (FrameRef(sequence="seq_000", frame=f"{i:06d}", left=tmp_path / f"{i}.png"), tmp_path / "side" / f"{i}.png")
+        for i in range(3)
+    ]
+    for _, sidecar in pairs[:2]:
+        files.write_text(sidecar, "stands for a finished sidecar")
+    with pytest.raises(DataError, match=r"'.*side': 2 of 3 frames have one; missing: seq_000/000002 \(rerun"):
+        check_complete(tmp_path / "side", pairs)
+    files.write_text(pairs[2][1], "now every frame has one")
+    check_complete(tmp_path / "side", pairs)

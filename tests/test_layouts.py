@@ -358,7 +358,8 @@ def test_the_sidecar_command_on_a_real_layout(fx, with_sidecars, tmp_path):
         cwd=tmp_path,
         timeout=300,
     )
-    assert proc.returncode == 0 and "scared: wrote 6 sidecar(s)" in proc.stdout, proc.stderr[-2000:]
+    assert proc.returncode == 0 and "scared: 6 of 6 stereo frames have a sidecar" in proc.stdout, proc.stderr[-2000:]
+    assert "(6 written now, K=5)" in proc.stdout
     written = sorted(p.relative_to(out) for p in out.rglob("*.png"))
     assert [str(p) for p in written[:2]] == [
         "dataset_1/keyframe_1/Left_Image.png",

@@ -244,7 +244,7 @@ def test_the_sidecar_command_killed_at_ten_random_moments(tmp_path):
     assert 0 < present < 36
     proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert f"wrote {36 - present} sidecar(s)" in proc.stdout
+    assert "36 of 36 stereo frames have a sidecar" in proc.stdout and f"({36 - present} written now" in proc.stdout
     assert {p.relative_to(logs): p.read_bytes() for p in results(logs) if p.suffix == ".png"} == expected
     assert not list((logs / "cache").rglob(".*.partial-*"))
 

@@ -42,11 +42,11 @@ def test_sidecars_writes_sidecars_and_resumes(tmp_path: Path) -> None:
     manifest = files.read_manifest(sidecars)
     assert manifest["K"] == 5 and len(manifest["members"]) == 5
     assert manifest["resolution"] == [96, 80]
-    assert re.search(r"wrote 4 sidecar", output), output
+    assert re.search(r"4 of 4 stereo frames have a sidecar .*\(4 written now", output), output
     assert str(sidecars) in output
     mtimes = {p: p.stat().st_mtime_ns for p in sidecars.rglob("*") if p.is_file()}
 
     output = run_cli(tmp_path)
-    assert re.search(r"wrote 0 sidecar", output), output
+    assert re.search(r"4 of 4 stereo frames have a sidecar .*\(0 written now", output), output
     assert {p: p.stat().st_mtime_ns for p in sidecars.rglob("*") if p.is_file()} == mtimes
     assert (tmp_path / "logs" / "sidecars").is_dir()  # Hydra's run folder went where it was told

@@ -216,12 +216,12 @@ def test_unimatch_ensemble_sidecars_one_process_and_ddp(members):
     var = ((d - d.mean(0)) ** 2).mean(0).numpy()
     np.testing.assert_allclose(side["disparity_var"], var, rtol=2e-4, atol=3e-3)
     # a rerun writes nothing new, also with the member checkpoints moved (same sha256)
-    assert "wrote 0 sidecar" in _run([*common, f"data.sidecar_root={one}"], tmp).stdout
+    assert "(0 written now" in _run([*common, f"data.sidecar_root={one}"], tmp).stdout
     moved = tmp / "moved"
     moved.mkdir()
     paths = [shutil.copy(r["member"], moved / f"member{i}.pth") for i, r in enumerate(runs)]
     rerun = [*common, f"ensemble.checkpoints=[{','.join(map(str, paths))}]", f"data.sidecar_root={one}"]
-    assert "wrote 0 sidecar" in _run(rerun, tmp).stdout
+    assert "(0 written now" in _run(rerun, tmp).stdout
     moved_manifest = files.read_manifest(one)
     assert [m["checkpoint"] for m in moved_manifest["members"]] == [str(p) for p in paths]
     assert moved_manifest["created"] == manifest["created"]

@@ -24,7 +24,7 @@ from cmde.config.values import Count, PositiveInt
 from cmde.core.errors import ConfigError
 from cmde.data.base import DepthReader
 from cmde.stereo.ensemble import Ensemble
-from cmde.training.derived_data import write_sidecars
+from cmde.training.derived_data import stereo_pairs, write_sidecars
 
 
 @dataclass
@@ -66,9 +66,10 @@ def main(cfg: DictConfig) -> None:
         num_workers=cfg.num_workers,
         trainer=to_dict(cfg.trainer),
     )
+    total = len(stereo_pairs(reader))
     print(
-        f"{reader.dataset}: wrote {written} sidecar(s) under {reader.sidecar_root} "
-        f"({len(reader)} frames, K={len(ensemble.members)})"
+        f"{reader.dataset}: {total} of {total} stereo frames have a sidecar under {reader.sidecar_root} "
+        f"({written} written now, K={len(ensemble.members)})"
     )
 
 

@@ -159,8 +159,8 @@ class StereoPairs(Dataset):
 
 
 class PairsDataModule(L.LightningDataModule):
-    """The frames still to do, listed in ``setup`` on every rank — before Lightning's post-setup
-    barrier, so no rank has written anything yet and all ranks shard the same list."""
+    """The frames still to do, listed once in ``setup`` by rank 0 and broadcast to every rank, so
+    all ranks shard the same list however late each looks at the disk."""
 
     def __init__(self, reader: DepthReader, pairs: list[Pair], batch_size: int = 1, num_workers: int = 0):
         super().__init__()
@@ -168,7 +168,8 @@ class PairsDataModule(L.LightningDataModule):
         self.todo: list[Pair] = []
 
     def setup(self, stage: str) -> None:
-        self.todo = [p for p in self.all_pairs if not p[1].is_file()]
+        todo = [p for p in self.all_pairs if not p[1].is_file()]
+        self.todo = todo if self.trainer is None else self.trainer.strategy.broadcast(todo, src=0)
 
     def predict_dataloader(self) -> DataLoader:
         return DataLoader(
@@ -215,10 +216,25 @@ def write_sidecars(
         "enable_model_summary": False,
         "enable_progress_bar": False,
     } | dict(trainer or {})
-    L.Trainer(callbacks=[writer], **kwargs).predict(
+    trainer = L.Trainer(callbacks=[writer], **kwargs)
+    trainer.predict(
         ensemble, datamodule=PairsDataModule(reader, pairs, batch_size, num_workers), return_predictions=False
     )
+    trainer.strategy.barrier("sidecars written")  # every rank's frames are on disk before the check
+    check_complete(reader.sidecar_root, pairs)
     return writer.written
+
+
+def check_complete(root: Path, pairs: list[Pair]) -> None:
+    """Every pair has its sidecar, or a :class:`DataError` naming the missing frames. A sidecar
+    that exists is complete: each is written to a temporary file and renamed."""
+    missing = [ref for ref, path in pairs if not path.is_file()]
+    if missing:
+        shown = ", ".join(f"{ref.sequence}/{ref.frame}" for ref in missing[:5]) + (" …" if len(missing) > 5 else "")
+        raise DataError(
+            f"sidecars '{root}': {len(pairs) - len(missing)} of {len(pairs)} frames have one; "
+            f"missing: {shown} (rerun the command: finished frames are kept)"
+        )
 
 
 def ensure_sidecars(

@@ -15,6 +15,7 @@ Both write to a temporary file and rename it when complete (:func:`~cmde.files.a
 from __future__ import annotations
 
 import contextlib
+import importlib
 import os
 import time
 from pathlib import Path
@@ -27,8 +28,6 @@ from cmde.files.atomic import PathLike, atomic_write
 
 
 def _extra(module: str, option: str):
-    import importlib
-
     try:
         return importlib.import_module(module)
     except ImportError:

@@ -207,25 +207,57 @@ def confidence_change(
     return total / max(count, 1)
 
 
-class TemporalAlignmentError(Metric):
-    """TAE (× 100) averaged over sequences, each ``update`` one whole sequence (lower is better)."""
+class SequenceMean(Metric):
+    """A per-sequence value (:meth:`value`) averaged over sequences, each ``update`` one whole
+    sequence (lower is better)."""
 
     higher_is_better = False
     full_state_update = False
     is_differentiable = False
 
-    def __init__(self, max_depth: float = 1e9, **kwargs):
+    def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        self.max_depth = max_depth
         self.add_state("total", torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("sequences", torch.tensor(0), dist_reduce_fx="sum")
 
-    def update(self, pred_depth, gt_depth, K, motions, masks) -> None:
-        self.total += temporal_alignment_error(pred_depth, gt_depth, K, motions, masks, self.max_depth)
+    def value(self, *args) -> torch.Tensor:
+        raise NotImplementedError
+
+    def update(self, *args) -> None:
+        self.total += self.value(*args).double()
         self.sequences += 1
 
     def compute(self) -> torch.Tensor:
         return self.total / self.sequences.clamp(min=1)
+
+
+class TemporalAlignmentError(SequenceMean):
+    """TAE (× 100) averaged over sequences; ``update(pred_depth, gt_depth, K, motions, masks)``."""
+
+    def __init__(self, max_depth: float = 1e9, **kwargs):
+        super().__init__(**kwargs)
+        self.max_depth = max_depth
+
+    def value(self, pred_depth, gt_depth, K, motions, masks) -> torch.Tensor:
+        return temporal_alignment_error(pred_depth, gt_depth, K, motions, masks, self.max_depth)
+
+
+class ScaleDrift(SequenceMean):
+    """:func:`scale_drift` (%) averaged over sequences; ``update(pred_depth, gt_depth, valid)``."""
+
+    def value(self, pred_depth, gt_depth, valid) -> torch.Tensor:
+        return scale_drift(pred_depth, gt_depth, valid)
+
+
+class SequenceAbsRel(SequenceMean):
+    """:func:`sequence_abs_rel` averaged over sequences; ``update(pred_depth, gt_depth, valid)``."""
+
+    def __init__(self, max_depth: float = 1e9, **kwargs):
+        super().__init__(**kwargs)
+        self.max_depth = max_depth
+
+    def value(self, pred_depth, gt_depth, valid) -> torch.Tensor:
+        return sequence_abs_rel(pred_depth, gt_depth, valid, self.max_depth)
 
 
 class ConfidenceTemporalChange(Metric):
@@ -247,44 +279,3 @@ class ConfidenceTemporalChange(Metric):
 
     def compute(self) -> torch.Tensor:
         return self.total / self.count.clamp(min=1)
-
-
-class ScaleDrift(Metric):
-    """:func:`scale_drift` (%) averaged over sequences, each ``update`` one whole sequence."""
-
-    higher_is_better = False
-    full_state_update = False
-    is_differentiable = False
-
-    def __init__(self, **kwargs):
-        super().__init__(**kwargs)
-        self.add_state("total", torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
-        self.add_state("sequences", torch.tensor(0), dist_reduce_fx="sum")
-
-    def update(self, pred_depth, gt_depth, valid) -> None:
-        self.total += scale_drift(pred_depth, gt_depth, valid).double()
-        self.sequences += 1
-
-    def compute(self) -> torch.Tensor:
-        return self.total / self.sequences.clamp(min=1)
-
-
-class SequenceAbsRel(Metric):
-    """:func:`sequence_abs_rel` averaged over sequences, each ``update`` one whole sequence."""
-
-    higher_is_better = False
-    full_state_update = False
-    is_differentiable = False
-
-    def __init__(self, max_depth: float = 1e9, **kwargs):
-        super().__init__(**kwargs)
-        self.max_depth = max_depth
-        self.add_state("total", torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
-        self.add_state("sequences", torch.tensor(0), dist_reduce_fx="sum")
-
-    def update(self, pred_depth, gt_depth, valid) -> None:
-        self.total += sequence_abs_rel(pred_depth, gt_depth, valid, self.max_depth).double()
-        self.sequences += 1
-
-    def compute(self) -> torch.Tensor:
-        return self.total / self.sequences.clamp(min=1)

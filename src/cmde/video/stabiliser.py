@@ -95,16 +95,15 @@ class Stabiliser:
             return depth, confidence, flow  # as the model gave it; the state waits
         self._lost = 0
         scale, inliers = flow.similarity
-        state = np.dstack([np.nan_to_num(self._log_depth, nan=0.0), self._weight, self._confidence])
-        state = np.dstack([state, np.isfinite(self._log_depth).astype(np.float32)])
+        known_depth = np.isfinite(self._log_depth)
+        state = np.dstack([np.nan_to_num(self._log_depth, nan=0.0), self._weight, self._confidence, known_depth])
         past, past_weight, past_confidence, known = np.moveaxis(flow.warp(state), -1, 0)
         past = past + np.float32(np.log(scale))
         follows = flow.consistent & (known > 0.999) & valid
         steady = follows & flow.matching & inliers & ~flow.boundary
         if valid.any():
             steady &= c >= np.median(c[valid])
-        residual = log_d - past
-        delta = float(np.median(residual[steady])) if steady.sum() >= 16 else 0.0
+        delta = float(np.median((log_d - past)[steady])) if steady.sum() >= 16 else 0.0
         share = self._share(delta)
         past = past + np.float32(share * delta)
         frame = log_d - np.float32((1.0 - share) * delta)

@@ -3,14 +3,26 @@ what was already written checked afterwards."""
 
 from __future__ import annotations
 
+import os
+import re
+import resource
+import shutil
+import subprocess
+from pathlib import Path
+
 import commands
 import lightning as L
 import pytest
 import torch
+from omegaconf import DictConfig, OmegaConf
+from videos import read_video, rendered, write_video
 
 from cmde import files
+from cmde.cli.predict import predict
+from cmde.config.runner import CONFIG_DIR
 from cmde.core.errors import DataError
 from cmde.data.base import FrameRef
+from cmde.studies import provenance
 from cmde.training.derived_data import check_complete
 from cmde.training.divergence import StopOnDivergence, TrainingDiverged
 
@@ -78,3 +90,144 @@ def test_a_sidecar_pass_that_misses_frames_fails_naming_them(tmp_path):
         check_complete(tmp_path / "side", pairs)
     files.write_text(pairs[2][1], "now every frame has one")
     check_complete(tmp_path / "side", pairs)
+
+
+EDIT_AFTER_FIRST_JOB = '''
+from omegaconf import OmegaConf
+from hydra.experimental.callback import Callback
+
+
+class EditAfterFirstJob(Callback):
+    """The fault: a config file edited while a multirun runs, when its job 0 ends."""
+
+    def __init__(self, path, key, value):
+        self.path, self.key, self.value = path, key, value
+
+    def on_job_end(self, config, job_return, **kwargs):
+        if config.hydra.job.num == 0:
+            edited = OmegaConf.load(self.path)
+            OmegaConf.update(edited, self.key, self.value)
+            OmegaConf.save(edited, self.path)
+'''
+
+
+def edited_sweep(tmp_path, *extra: str) -> tuple[subprocess.CompletedProcess, Path]:
+    """A 2-job ``cmde-evaluate`` multirun (each job stops at once: its checkpoint is missing) from a
+    copy of the configs, whose ``evaluate.yaml`` is edited when job 0 ends; the run and its folder."""
+    conf = tmp_path / "conf"
+    shutil.copytree(CONFIG_DIR, conf)
+    (tmp_path / "edit_after_first_job.py").write_text(EDIT_AFTER_FIRST_JOB)
+    proc = commands.run(
+        [
+            "-m",
+            "cmde.cli.evaluate",
+            "-m",
+            f"ckpt={tmp_path / 'none.ckpt'}",
+            "alignment=median,none",
+            f"paths.log_dir={tmp_path / 'logs'}",
+            "+hydra.callbacks.edit._target_=edit_after_first_job.EditAfterFirstJob",
+            f"+hydra.callbacks.edit.path={conf / 'evaluate.yaml'}",
+            "+hydra.callbacks.edit.key=trainer.use_distributed_sampler",
+            "+hydra.callbacks.edit.value=true",
+            *extra,
+        ],
+        cwd=tmp_path,
+        env={**os.environ, "CMDE_CONFIG_DIR": str(conf)},
+    )
+    assert proc.returncode == 2 and "2 job(s) stopped on bad input" in proc.stderr, proc.stderr[-3000:]
+    assert OmegaConf.load(conf / "evaluate.yaml").trainer.use_distributed_sampler is True  # the edit happened
+    (sweep,) = (tmp_path / "logs" / "evaluate" / "multiruns").iterdir()
+    return proc, sweep
+
+
+def resolved(job: Path) -> DictConfig:
+    return OmegaConf.load(job / ".hydra" / "resolved.yaml")
+
+
+def test_a_config_edited_mid_sweep_changes_no_job_of_it(tmp_path):
+    _, sweep = edited_sweep(tmp_path)
+    assert [resolved(sweep / j).trainer.use_distributed_sampler for j in "01"] == [False, False]
+    taken = files.read_json(sweep / "configs" / "snapshot.json")
+    assert [files.read_json(sweep / j / ".hydra" / "config_tree.json")["hash"] for j in "01"] == [taken["hash"]] * 2
+    assert resolved(sweep / "1").alignment == "none"  # the swept key still differs
+    assert provenance.unexplained([sweep]) == []
+
+
+@pytest.mark.slow  # the control: the same sweep without the snapshot
+def test_without_the_snapshot_the_edit_reaches_the_next_job_and_the_report_says_so(tmp_path):
+    _, sweep = edited_sweep(tmp_path, "~hydra.callbacks.snapshot")
+    assert [resolved(sweep / j).trainer.use_distributed_sampler for j in "01"] == [False, True]
+    lines = provenance.unexplained([sweep])
+    assert len(lines) == 2, lines
+    assert lines[0].startswith(f"{sweep}: the jobs were composed from different config trees (job(s) 0 from ")
+    assert lines[1] == (
+        f"{sweep}: the jobs differ in trainer.use_distributed_sampler (0: False; 1: True), "
+        "which no override of theirs explains"
+    )
+
+
+@pytest.fixture(scope="module")
+def clip_frames(tmp_path_factory) -> list:
+    return rendered(tmp_path_factory.mktemp("bench"), frames=12)
+
+
+def test_a_truncated_video_keeps_the_frames_before_the_fault_and_names_it(smoke_checkpoints, clip_frames, tmp_path):
+    """An AVI cut at 60 % of its bytes: its container still says 12 frames, fewer decode."""
+    write_video(tmp_path / "whole.avi", clip_frames, fourcc="MJPG")
+    data = (tmp_path / "whole.avi").read_bytes()
+    clip = tmp_path / "clip.avi"
+    clip.write_bytes(data[: len(data) * 6 // 10])
+    decodable = len(read_video(clip))
+    assert 0 < decodable < 12
+    out = tmp_path / "out"
+    proc = commands.run(
+        [
+            "-m",
+            "cmde.cli.predict",
+            f"ckpt={smoke_checkpoints[True]}",
+            f"input={clip}",
+            f"out={out}",
+            "batch_size=4",
+            f"paths.log_dir={tmp_path / 'logs'}",
+        ]
+    )
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    fault = (
+        f"video '{clip}': frame {decodable} of 12 cannot be decoded (the file is truncated or corrupt); "
+        f"the {decodable} frame(s) before it were written"
+    )
+    assert proc.stderr.strip().splitlines()[-1] == f"error: {fault}"
+    assert "Traceback" not in proc.stderr and "mjpeg @" not in proc.stderr  # the decoder's own complaints are off
+    names = [f"{i:06d}.png" for i in range(decodable)]
+    for folder in ("depth", "depth_color", "confidence", "overlay"):
+        assert sorted(p.name for p in (out / folder).iterdir()) == names
+    assert len(read_video(out / "clip.mp4")) == decodable  # the side-by-side video plays, every frame in it
+    assert files.read_json(out / "predict.json")["fault"] == fault
+    assert not list(out.glob(".*tmp*"))
+
+
+def test_a_full_disk_while_the_mp4_is_written_keeps_every_frame_and_names_it(smoke_checkpoints, clip_frames, tmp_path):
+    """The disk fills as the mp4 grows: a file-size limit (``RLIMIT_FSIZE``) below the mp4's
+    size and above every PNG's, so OpenCV's writer fails (it reports nothing) and the PNGs do not."""
+    write_video(tmp_path / "clip.mp4", clip_frames)
+    ckpt, clip = smoke_checkpoints[True], tmp_path / "clip.mp4"
+    predict(ckpt, clip, tmp_path / "whole", temporal=False)
+    whole = tmp_path / "whole"
+    limit = (whole / "clip.mp4").stat().st_size // 2
+    pngs = sorted(p.relative_to(whole) for p in whole.rglob("*.png") if p.parent != whole)
+    assert len(pngs) == 4 * 12 and max((whole / p).stat().st_size for p in pngs) < limit
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, hard))
+    try:
+        with pytest.raises(DataError) as err:
+            predict(ckpt, clip, tmp_path / "out", temporal=False)
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+    out = tmp_path / "out"
+    assert re.fullmatch(
+        rf"video '{re.escape(str(out / 'clip.mp4'))}': not written \(\d+ of 12 frames read back: is the disk "
+        rf"full\?\); every frame's PNGs under '{re.escape(str(out))}' are complete",
+        str(err.value),
+    ), err.value
+    assert not (out / "clip.mp4").exists() and not list(out.glob(".*tmp*"))
+    assert all((out / p).read_bytes() == (whole / p).read_bytes() for p in pngs)

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from videos import H, W, read_video, rendered, write_video
 
 from cmde import files
 from cmde.api import load
@@ -19,18 +20,14 @@ from cmde.cli.predict import predict
 from cmde.core.errors import ConfigError, DataError
 from cmde.data.sample import image_tensor
 from cmde.files.scene3d import cloud
-from cmde.synth import SynthConfig, generate
 
 KEYS = Path(__file__).parent / "fixtures" / "official-keys"
-H, W = 98, 126  # multiples of 14: the model sees each frame as it is, so the reference needs no resizing
 
 
 @pytest.fixture(scope="module")
 def lefts(tmp_path_factory) -> list[np.ndarray]:
     """Seven rendered surgical frames of the synthetic benchmark."""
-    config = SynthConfig(sequences=1, frames=7, width=W, height=H, seed=2)
-    root = generate(tmp_path_factory.mktemp("bench") / "synthetic", config)
-    return [files.read_image(p) for p in sorted(root.glob("seq_*/left/*.png"))]
+    return rendered(tmp_path_factory.mktemp("bench"))
 
 
 def model_output(ckpt: Path, rgb: np.ndarray) -> dict[str, np.ndarray]:
@@ -38,23 +35,6 @@ def model_output(ckpt: Path, rgb: np.ndarray) -> dict[str, np.ndarray]:
     with torch.no_grad():
         out = model(image_tensor(rgb)[None])
     return {k: v[0, 0].numpy() for k, v in out.items()}
-
-
-def write_video(path: Path, frames: list[np.ndarray], fps: float = 12.0) -> list[np.ndarray]:
-    """Encode ``frames`` as mp4 and return them as a reader decodes them (mp4 is lossy)."""
-    video = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (W, H))
-    for rgb in frames:
-        video.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    video.release()
-    return read_video(path)
-
-
-def read_video(path: Path) -> list[np.ndarray]:
-    video, decoded = cv2.VideoCapture(str(path)), []
-    while (frame := video.read())[0]:
-        decoded.append(cv2.cvtColor(frame[1], cv2.COLOR_BGR2RGB))
-    video.release()
-    return decoded
 
 
 def test_a_video_gives_every_frame_and_a_side_by_side_mp4(smoke_checkpoints, lefts, tmp_path):

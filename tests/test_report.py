@@ -4,6 +4,7 @@ with one job that stops on bad input), the run summary, HPARAMS, and the per-dat
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,7 +15,9 @@ import yaml
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from cmde import files
-from cmde.core.errors import UserError
+from cmde.config.runner import CONFIG_DIR
+from cmde.core.errors import DataError, UserError
+from cmde.files.run_format import RUN_FORMAT
 from cmde.studies.report import report, tables
 from cmde.studies.runs import collect
 
@@ -121,6 +124,58 @@ def test_a_sigma_sweep_with_a_failed_job(sigma_sweep):
     assert [j[2] for j in jobs[1:]] == ["done", "done"]
     assert "3 job(s): 2 done, 1 failed, 0 stopped, 0 unfinished" in text
     assert (out / "sigma.png").is_file() and (out / "sigma.csv").read_text().startswith("label_confidence.sigma,are")
+
+
+FORMATS = Path(__file__).parent / "fixtures" / "runs"  # made by tests/fixtures/runs/make.py
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_a_sigma_sweep_of_an_earlier_format_reports_its_sigma(tmp_path, version):
+    """Format 1 wrote σ as ``confidence.sigma``: read as ``label_confidence.sigma``, the σ table."""
+    (job,) = {yaml.safe_load((FORMATS / f"format{version}" / "0" / ".hydra" / "overrides.yaml").read_text())[3]}
+    assert job.startswith("confidence.sigma=" if version == 1 else "label_confidence.sigma=")
+    text, out = report([FORMATS / f"format{version}"], tmp_path / "report")
+    assert [r[0] for r in rows(text, "σ sensitivity (Table 2)")] == ["0.5", "1.0"]
+    assert (out / "sigma.csv").read_text().startswith("label_confidence.sigma,are")
+    assert "**Warning**" not in text
+    assert all(j.value("label_confidence.sigma") in ("0.5", "1.0") for j in collect([FORMATS / f"format{version}"]))
+
+
+def test_a_run_of_a_newer_format_is_refused_naming_its_file(tmp_path):
+    shutil.copytree(FORMATS / "format2", tmp_path / "sweep")
+    metrics = tmp_path / "sweep" / "1" / "metrics.json"
+    files.write_json(metrics, files.read_json(metrics) | {"format_version": RUN_FORMAT + 1})
+    with pytest.raises(
+        DataError, match=f"'{metrics}': format_version {RUN_FORMAT + 1}; this cmde reads run formats 1 "
+    ):
+        report([tmp_path / "sweep"], tmp_path / "report")
+
+
+def _composed(folder: Path, overrides: list[str], choices: dict, config: dict) -> None:
+    """A job folder as Hydra leaves it (what the provenance check reads)."""
+    (folder / ".hydra").mkdir(parents=True)
+    (folder / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(overrides))
+    (folder / ".hydra" / "config.yaml").write_text(yaml.safe_dump(config))
+    hydra = {
+        "overrides": {"task": overrides},
+        "runtime": {"choices": choices, "config_sources": [{"path": str(CONFIG_DIR), "schema": "file"}]},
+    }
+    (folder / ".hydra" / "hydra.yaml").write_text(yaml.safe_dump({"hydra": hydra}))
+
+
+def test_the_report_names_a_key_that_differs_where_no_override_explains_it(tmp_path):
+    """``arm=`` options are ``_global_``: the keys their files set are explained; the edited lr is not."""
+    base = {"model": {"ch": False, "lr": 0.001}, "loss": {"cal": False}, "seed": 0}
+    _composed(tmp_path / "0", ["arm=baseline", "seed=0"], {"arm": "baseline"}, base)
+    _composed(
+        tmp_path / "1",
+        ["arm=ca", "seed=1"],
+        {"arm": "ca"},
+        base | {"model": {"ch": True, "lr": 0.002}, "loss": {"cal": True}, "seed": 1},
+    )
+    text, _ = report([tmp_path], tmp_path / "report")
+    assert f"**Warning**: {tmp_path}: the jobs differ in model.lr (0: 0.001; 1: 0.002), which no override" in text
+    assert "model.ch (" not in text and "loss.cal (" not in text and "seed (" not in text
 
 
 def _job(folder: Path, overrides: list[str], data: str, ch: bool, cal: bool, seed: int, are: float) -> None:

@@ -12,7 +12,12 @@ from pathlib import Path
 import commands
 import pytest
 import torch
+from omegaconf import OmegaConf
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from cmde.config.runner import CONFIG_DIR
+from cmde.config.snapshot import tree_hash
+from cmde.files.run_format import RUN_FORMAT
 
 SCALARS = {
     "train/loss",
@@ -63,6 +68,11 @@ def test_smoke_run_writes_metrics_and_tensorboard(tmp_path):
     metrics = json.loads(metrics_file.read_text())
     last = torch.load(metrics_file.parent / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
     assert last["global_step"] == metrics["steps"] > 0  # the final state, for a later ckpt_path=last
+    assert metrics["format_version"] == RUN_FORMAT
+    recorded = OmegaConf.load(metrics_file.parent / ".hydra" / "resolved.yaml")
+    assert OmegaConf.to_container(recorded) == metrics["config"]  # the resolved config, written at the start
+    tree = json.loads((metrics_file.parent / ".hydra" / "config_tree.json").read_text())
+    assert tree == {"hash": tree_hash([CONFIG_DIR]), "sources": [str(CONFIG_DIR)]}
     for key in ("val/are", "val/delta1", "val/true/are", "val/kp_mae", "val/kp_acc2mm"):
         assert 0 <= metrics["val"][key] < float("inf")
     assert 0 < metrics["val"]["val/delta1"] <= 1

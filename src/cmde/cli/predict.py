@@ -38,6 +38,7 @@ flicker curve.
 
 from __future__ import annotations
 
+import os
 import time
 import warnings
 from collections.abc import Iterator
@@ -67,6 +68,7 @@ from cmde.video import FlowEstimator, Stabiliser, flicker, grey
 
 IMAGES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 VIDEOS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
+INDEXED = (".mp4", ".avi", ".mov", ".m4v")  # containers whose frame count is exact
 
 
 @dataclass
@@ -92,27 +94,36 @@ class PredictConfig:
     viewer: Literal["none", "rerun"] = "none"
 
 
-def frames(source: Path) -> tuple[Iterator[tuple[str, np.ndarray]], int, float | None]:
-    """(name, RGB uint8) of every frame of an image, a folder or a video; their count; the fps."""
-    if not source.exists():
-        raise DataError(f"input '{source}': not found")
-    if source.is_dir():
-        paths = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGES)
-        if not paths:
-            raise DataError(f"input '{source}': no images ({', '.join(IMAGES)})")
-        return ((p.stem, files.read_image(p)) for p in paths), len(paths), None
-    if source.suffix.lower() in IMAGES:
-        return iter([(source.stem, files.read_image(source))]), 1, None
-    if source.suffix.lower() not in VIDEOS:
-        raise DataError(
-            f"input '{source}': expected an image ({', '.join(IMAGES)}), a folder or a video ({', '.join(VIDEOS)})"
-        )
-    video = cv2.VideoCapture(str(source))
-    if not video.isOpened():
-        raise DataError(f"video '{source}': OpenCV cannot open it")
-    count, fps = int(video.get(cv2.CAP_PROP_FRAME_COUNT)), video.get(cv2.CAP_PROP_FPS) or 25.0
+class Frames:
+    """(name, RGB uint8) of every frame of an image, a folder or a video, with their count and,
+    for a video, its frame rate. A video whose frames stop decoding before the count its
+    container's index gives (mp4, mov, m4v, avi; mkv and webm give estimates) ends the
+    iteration there and says so in ``fault``: the frames before it are still processed."""
 
-    def read() -> Iterator[tuple[str, np.ndarray]]:
+    def __init__(self, source: Path):
+        self.source, self.fps, self.fault = source, None, None
+        if not source.exists():
+            raise DataError(f"input '{source}': not found")
+        if source.is_dir():
+            paths = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGES)
+            if not paths:
+                raise DataError(f"input '{source}': no images ({', '.join(IMAGES)})")
+            self.items, self.count = ((p.stem, files.read_image(p)) for p in paths), len(paths)
+        elif source.suffix.lower() in IMAGES:
+            self.items, self.count = iter([(source.stem, files.read_image(source))]), 1
+        elif source.suffix.lower() in VIDEOS:
+            os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # a broken file: cmde's one line, not the decoder's
+            video = cv2.VideoCapture(str(source))
+            if not video.isOpened():
+                raise DataError(f"video '{source}': OpenCV cannot open it (not a video, or truncated)")
+            self.count, self.fps = int(video.get(cv2.CAP_PROP_FRAME_COUNT)), video.get(cv2.CAP_PROP_FPS) or 25.0
+            self.items = self._decode(video)
+        else:
+            raise DataError(
+                f"input '{source}': expected an image ({', '.join(IMAGES)}), a folder or a video ({', '.join(VIDEOS)})"
+            )
+
+    def _decode(self, video: cv2.VideoCapture) -> Iterator[tuple[str, np.ndarray]]:
         index = 0
         while True:
             ok, bgr = video.read()
@@ -121,8 +132,14 @@ def frames(source: Path) -> tuple[Iterator[tuple[str, np.ndarray]], int, float |
             yield f"{index:06d}", cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             index += 1
         video.release()
+        if index < self.count and self.source.suffix.lower() in INDEXED:
+            self.fault = (
+                f"video '{self.source}': frame {index} of {self.count} cannot be decoded (the file is truncated "
+                f"or corrupt); the {index} frame(s) before it were written"
+            )
 
-    return read(), count, fps
+    def __iter__(self) -> Iterator[tuple[str, np.ndarray]]:
+        return self.items
 
 
 def batches(stream: Iterator[tuple[str, np.ndarray]], batch_size: int):
@@ -150,7 +167,7 @@ class Writer:
 
     def __init__(self, out: Path, metric: bool, confidence: bool, png_scale: float, video: Path | None, fps: float):
         self.out, self.metric, self.confidence, self.png_scale = out, metric, confidence, png_scale
-        self.video_path, self.fps, self.video = video, fps, None
+        self.video_path, self.fps, self.video, self.written = video, fps, None, 0
 
     def __call__(self, name: str, rgb: np.ndarray, depth: np.ndarray, confidence: np.ndarray | None) -> None:
         if self.metric:
@@ -181,11 +198,26 @@ class Writer:
             if not self.video.isOpened():
                 raise DataError(f"video '{self.video_path}': OpenCV cannot write mp4 here")
         self.video.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        self.written += 1
 
-    def close(self) -> None:
-        if self.video is not None:
-            self.video.release()
-            self.tmp.replace(self.video_path)  # complete, or absent
+    def close(self) -> str | None:
+        """Finish the mp4: it takes its name when it reads back with every frame written, else
+        it is removed (OpenCV's writer reports no failed write, a full disk included). Returns
+        what went wrong, or None."""
+        if self.video is None:
+            return None
+        self.video.release()
+        check = cv2.VideoCapture(str(self.tmp))
+        readable = int(check.get(cv2.CAP_PROP_FRAME_COUNT)) if check.isOpened() else 0
+        check.release()
+        if readable != self.written:
+            self.tmp.unlink(missing_ok=True)
+            return (
+                f"video '{self.video_path}': not written ({readable} of {self.written} frames read back: is the "
+                f"disk full?); every frame's PNGs under '{self.out}' are complete"
+            )
+        self.tmp.replace(self.video_path)  # complete, or absent
+        return None
 
 
 @torch.no_grad()
@@ -224,7 +256,8 @@ def predict(
             "that the depth is right); the best checkpoint of a run (metrics.json: checkpoint) holds it",
             stacklevel=3,
         )
-    stream, count, video_fps = frames(source)
+    stream = Frames(source)
+    count, video_fps = stream.count, stream.fps
     is_video = video_fps is not None
     temporal = is_video if temporal is None else temporal
     writer = Writer(
@@ -265,9 +298,11 @@ def predict(
                 bar.update(len(batch))
         finished = True
     finally:
-        writer.close()
+        unwritten = writer.close()
         if recording is not None:
             recording.close(finished)
+    if unwritten:
+        raise DataError(unwritten)
     seconds = time.perf_counter() - start
     result = {
         "frames": done,
@@ -282,8 +317,12 @@ def predict(
             "mean": float(np.nanmean(flickers)) if flickers else None,
             "per_frame": [None if np.isnan(f) else f for f in flickers],
         }
+        if stream.fault:
+            result["fault"] = stream.fault
         files.write_json(out / "predict.json", result)
         plot_flicker(flickers, out / "flicker.png", temporal)
+    if stream.fault:
+        raise DataError(stream.fault)
     return result
 
 

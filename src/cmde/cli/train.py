@@ -32,6 +32,7 @@ from cmde import files
 from cmde.config.runner import Paths, hydra_main, parse_overrides
 from cmde.data.sample import REGIONS, collate
 from cmde.files.checkpoint import read_checkpoint
+from cmde.files.run_format import RUN_FORMAT
 from cmde.metrics import Memorisation
 from cmde.models import Predictor
 from cmde.training import prior
@@ -220,6 +221,7 @@ def train(cfg: DictConfig) -> float | None:
         if measure:
             results["test"] |= memorisation(module, datamodule, trainer, "test")
     results |= {
+        "format_version": RUN_FORMAT,
         "checkpoint": best,
         "epochs": trainer.current_epoch,
         "steps": trainer.global_step,

@@ -21,6 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from cmde import files
 from cmde.config.runner import Paths, hydra_main
+from cmde.files.run_format import RUN_FORMAT
 from cmde.training.resume import fit
 from cmde.training.trainer import instantiate_trainer
 
@@ -68,6 +69,7 @@ def main(cfg: DictConfig) -> float:
         files.write_json(
             out_dir / "metrics.json",
             {
+                "format_version": RUN_FORMAT,
                 "before": before,
                 "after": {k: float(v) for k, v in after.items()},
                 "member": str(path),

@@ -21,6 +21,7 @@ from typing import Any, NoReturn
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from cmde.config import snapshot
 from cmde.config.schema import check, plain, problems
 from cmde.core.allocator import keep_freed_memory
 from cmde.core.errors import UserError
@@ -153,6 +154,7 @@ def hydra_main(config_name: str, schema: type | None = None) -> Callable:
             previous = signal.signal(signal.SIGTERM, _stop) if main_thread else None
             try:
                 check(cfg, schema)
+                snapshot.record(cfg)
                 return fn(cfg)
             except Stopped as stop:
                 from hydra.core.hydra_config import HydraConfig

@@ -29,7 +29,10 @@ report chooses its tables by what the jobs vary:
   baseline of the same seed (change per seed, whether the ranges are apart).
 
 A key's value is the job's override, else its resolved config (``metrics.json``), so a sweep that
-ties CAL to CH (``sweeps/datasets.yaml``) still shows both.
+ties CAL to CH (``sweeps/datasets.yaml``) still shows both; keys of runs written by earlier cmde
+versions read under their current names (:mod:`cmde.files.run_format`). A warning heads the
+report when the jobs of one sweep folder came from different configs: different config trees,
+or a key that differs and no override explains (:mod:`cmde.studies.provenance`).
 
 Metrics are the test split's (the validation split's where a run has no test), against the
 labels and, where runs have it, against the true depth, each under its own heading; of the best
@@ -55,6 +58,7 @@ from cmde import files
 from cmde.core.errors import UserError
 from cmde.data.sample import REGIONS
 from cmde.metrics.regions import CLEAN
+from cmde.studies.provenance import unexplained
 from cmde.studies.regime_tables import REGIME, GapTable, GateTable, RegimePairedTable
 from cmde.studies.runs import BENCHMARK_SEED, CHECKPOINTS, STUDY_KEYS, Job, collect, varying
 from cmde.studies.tables import (
@@ -242,6 +246,9 @@ def report(dirs: list[Path], out: Path | None = None, checkpoint: str = "best") 
         "mean ± std over seeds.",
         "",
     ]
+    sweeps = [d for d in dirs if not ((d / ".hydra").is_dir() or (d / "metrics.json").is_file())]
+    warnings = unexplained(sweeps)
+    lines += [f"**Warning**: {line}." for line in warnings] + [""] * bool(warnings)
     for table in found:
         lines += [table.markdown(), ""]
         files.write_text(out / f"{table.name}.csv", table.csv())

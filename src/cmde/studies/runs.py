@@ -12,6 +12,7 @@ from hydra.errors import HydraException
 from cmde import files
 from cmde.config.runner import ERROR_FILE, STOPPED_FILE, parse_overrides
 from cmde.core.errors import DataError
+from cmde.files.run_format import format_of, upgrade_config, upgrade_overrides
 from cmde.studies.regime import arm_of
 
 STUDY_KEYS = ("label_confidence.sigma", "model.ch", "loss.cal", "data", "arm")
@@ -44,7 +45,7 @@ class Job:
         return "" if node == {} else str(node)
 
 
-def _overrides(path: Path) -> dict[str, str]:
+def _overrides(path: Path, version: int | None) -> dict[str, str]:
     listing = path / ".hydra" / "overrides.yaml"
     if not listing.is_file():
         return {}
@@ -53,7 +54,7 @@ def _overrides(path: Path) -> dict[str, str]:
     except yaml.YAMLError as err:
         raise DataError(f"overrides '{listing}': not valid YAML: {err}") from err
     try:
-        overrides = parse_overrides(items)
+        overrides = parse_overrides(upgrade_overrides(items, version))
     except HydraException as err:
         raise DataError(f"overrides '{listing}': not Hydra overrides: {err}") from err
     return {o.key: o.text for o in overrides if o.is_setting}
@@ -63,9 +64,11 @@ CHECKPOINTS = {"best": "test", "last": "test_last"}  # report option → metrics
 
 
 def read_job(path: Path, checkpoint: str = "best") -> Job:
-    overrides = _overrides(path)
-    if (path / "metrics.json").is_file():
-        results = files.read_json(path / "metrics.json")
+    """The run in ``path``, its keys under their current names (:mod:`cmde.files.run_format`)."""
+    results = files.read_json(path / "metrics.json") if (path / "metrics.json").is_file() else None
+    version = None if results is None else format_of(results, path / "metrics.json")
+    overrides = _overrides(path, version)
+    if results is not None:
         split = "test" if results.get("test") else "val"
         if checkpoint == "last":
             split = CHECKPOINTS[checkpoint]
@@ -75,7 +78,13 @@ def read_job(path: Path, checkpoint: str = "best") -> Job:
         curves = files.read_json(path / "curves.json") if (path / "curves.json").is_file() else {}
         curves = {k[len("test/") :]: v for k, v in curves.items() if k.startswith("test/") and checkpoint == "best"}
         return Job(
-            path, overrides, "done", metrics=metrics, split=split, curves=curves, config=results.get("config") or {}
+            path,
+            overrides,
+            "done",
+            metrics=metrics,
+            split=split,
+            curves=curves,
+            config=upgrade_config(results.get("config") or {}, version),
         )
     if (path / ERROR_FILE).is_file():
         return Job(path, overrides, "failed", error=(path / ERROR_FILE).read_text().strip())

@@ -11,3 +11,5 @@ job_logging:
 callbacks:
   summary:
     _target_: cmde.config.runner.MultirunSummary   # prints the report command; exit 2 if a job had bad input
+  snapshot:
+    _target_: cmde.config.snapshot.SweepSnapshot   # every job composes from <sweep>/configs, copied at the start

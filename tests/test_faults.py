@@ -3,11 +3,16 @@ what was already written checked afterwards."""
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import re
 import resource
 import shutil
+import signal
 import subprocess
+import sys
+import time
 from pathlib import Path
 
 import commands
@@ -231,3 +236,112 @@ def test_a_full_disk_while_the_mp4_is_written_keeps_every_frame_and_names_it(smo
     ), err.value
     assert not (out / "clip.mp4").exists() and not list(out.glob(".*tmp*"))
     assert all((out / p).read_bytes() == (whole / p).read_bytes() for p in pngs)
+
+
+def smoke_command(log_dir: Path, run_dir: Path) -> list[str]:
+    """A one-epoch smoke training that builds its benchmark cache under ``log_dir``."""
+    return [
+        sys.executable,
+        commands.TRAIN,
+        *commands.SMOKE,
+        "trainer.max_epochs=1",
+        f"paths.log_dir={log_dir}",
+        f"hydra.run.dir={run_dir}",
+    ]
+
+
+def cache_digests(log_dir: Path) -> dict[str, str]:
+    """Every file of the cache (hidden scratch folders included, locks excepted) by its SHA-256;
+    a sidecar manifest without its ``created`` time and with ``log_dir`` as ``<logs>``."""
+    cache, digests = log_dir / "cache", {}
+    for path in sorted(p for p in cache.rglob("*") if p.is_file() and not p.name.endswith(".lock")):
+        data = path.read_bytes()
+        if path.name == "manifest.json":  # it names the dataset's root: the same under each log folder
+            content = json.loads(path.read_text().replace(str(log_dir), "<logs>"))
+            data = json.dumps({k: v for k, v in content.items() if k != "created"}, sort_keys=True).encode()
+        digests[str(path.relative_to(cache))] = hashlib.sha256(data).hexdigest()
+    return digests
+
+
+def logged(run_dir: Path) -> str:
+    return "".join(p.read_text() for p in run_dir.glob("*.log"))
+
+
+@pytest.mark.slow  # four smoke trainings, three of which render the benchmark
+def test_the_benchmark_cache_built_by_two_runs_at_once_and_by_a_killed_one(tmp_path):
+    """One build alone is the reference. Two trainings started together: one builds, the other
+    waits for its lock, both train, the cache is the reference's. A training killed while it
+    renders, then run again: the rerun clears the partial render and builds the same cache."""
+    alone = tmp_path / "alone"
+    subprocess.run(smoke_command(alone, alone / "run"), check=True, capture_output=True, timeout=900)
+    reference = cache_digests(alone)
+    assert len(reference) > 50
+
+    together = tmp_path / "together"
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.PIPE, "text": True}
+    procs = [subprocess.Popen(smoke_command(together, together / f"run{i}"), **quiet) for i in range(2)]
+    for proc in procs:
+        _, stderr = proc.communicate(timeout=900)
+        assert proc.returncode == 0, stderr[-3000:]
+    logs = [logged(together / f"run{i}") for i in range(2)]
+    assert sum("rendered the synthetic benchmark into" in log for log in logs) == 1, logs
+    assert sum("wrote 12 sidecar(s) under" in log for log in logs) == 1
+    assert all((together / f"run{i}" / "metrics.json").is_file() for i in range(2))
+    assert cache_digests(together) == reference
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(smoke_command(killed, killed / "run0"), **quiet)
+    deadline = time.monotonic() + 600
+    while proc.poll() is None and time.monotonic() < deadline:
+        if list((killed / "cache").glob("synthetic/.*.partial-*/seq_000/left/*.png")):
+            proc.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.01)
+    assert proc.wait(timeout=60) == -signal.SIGKILL, "the run finished rendering before the kill"
+    assert list((killed / "cache").glob("synthetic/.*.partial-*"))  # the kill left a partial render
+    subprocess.run(smoke_command(killed, killed / "run1"), check=True, capture_output=True, timeout=900)
+    assert "rendered the synthetic benchmark into" in logged(killed / "run1")
+    assert cache_digests(killed) == reference  # the partial render is gone, nothing else differs
+
+
+@pytest.mark.slow  # a 2-job smoke sweep, stopped and resumed
+def test_a_sweep_stopped_mid_epoch_resumes_from_its_snapshot(tmp_path):
+    """SIGTERM while job 0 is in its second epoch (its last.ckpt at step 3 of 2 a epoch), then
+    ``model.panels`` edited in the configs; the same command with ``hydra.sweep.dir=<sweep>
+    ckpt_path=last`` resumes job 0 from step 3, runs job 1, and both compose from the snapshot."""
+    conf = tmp_path / "conf"
+    shutil.copytree(CONFIG_DIR, conf)
+    env = {**os.environ, "CMDE_CONFIG_DIR": str(conf)}
+    sweep = tmp_path / "sweep"
+    cmd = [
+        sys.executable,
+        commands.TRAIN,
+        "-m",
+        *commands.SMOKE,
+        "trainer.max_epochs=3",
+        "callbacks.resume.every_n_train_steps=3",
+        "model.ch=true,false",
+        f"paths.log_dir={tmp_path / 'logs'}",
+        f"hydra.sweep.dir={sweep}",
+    ]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    last, deadline = sweep / "0" / "checkpoints" / "last.ckpt", time.monotonic() + 600
+    while proc.poll() is None and time.monotonic() < deadline and not last.is_file():
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 143, stderr[-3000:]
+    assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == 3
+    assert (sweep / "0" / "stopped.txt").is_file() and not (sweep / "1").exists()
+    smoke = conf / "experiment" / "smoke.yaml"
+    smoke.write_text(smoke.read_text().replace("  panels: 2", "  panels: 3"))
+    assert "  panels: 3" in smoke.read_text()
+
+    resumed = subprocess.run([*cmd, "ckpt_path=last"], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "note: the configs changed since this sweep started" in resumed.stderr
+    assert f"Restoring states from the checkpoint path at {last}" in resumed.stderr  # Lightning says so
+    for job in "01":
+        assert files.read_json(sweep / job / "metrics.json")["steps"] == 6
+        assert resolved(sweep / job).model.panels == 2  # the snapshot's, not the edit
+    assert provenance.unexplained([sweep]) == []

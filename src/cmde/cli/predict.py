@@ -34,6 +34,12 @@ laparoscope's), coloured by the image, P̂ as a per-vertex ``confidence``, point
 P̂ < ``min_confidence`` left out; ``viewer=rerun`` writes ``<input>.rrd``, one Rerun recording
 (``rerun <input>.rrd``) of the image, depth, confidence, camera and point cloud per frame and the
 flicker curve.
+
+A video that stops decoding before its container's frame count (truncated, corrupt) keeps
+every frame before the fault — PNGs, a playable mp4 and ``predict.json`` with the fault — and
+then ends in one :class:`~cmde.core.errors.DataError` naming the file and the frame (exit 2).
+The mp4 takes its name only when it reads back with every frame written (a full disk makes
+OpenCV's writer fail silently); otherwise it is removed and named, the PNGs kept.
 """
 
 from __future__ import annotations

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import lightning as L
 import torch
-from filelock import FileLock
+from filelock import FileLock, Timeout
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import BasePredictionWriter
 from omegaconf import DictConfig
@@ -277,16 +277,28 @@ class Preparer:
         if self.benchmark is None and self.ensemble is None:
             return
         root = Path(root)
-        with file_lock(root.parent / f".{root.name}.lock"):
+        lock = file_lock(root.parent / f".{root.name}.lock")
+        try:
+            lock.acquire(timeout=0)
+        except Timeout:
+            log.info("waiting for another process that prepares %s", root)
+            lock.acquire()
+        try:
             if self.benchmark is not None:
                 remove_partial_renders(root)  # left by a killed render (we hold the lock)
-                ensure_benchmark(
+                if ensure_benchmark(
                     root,
                     self.benchmark,
                     workers=self.render_workers,
                     rebuild=self.overwrite,
                     overwrite_key="data.prepare.overwrite",
-                )
+                ):
+                    log.info("rendered the synthetic benchmark into %s", root)
             if self.ensemble is not None:
                 ensemble = self.ensemble if isinstance(self.ensemble, Ensemble) else instantiate(self.ensemble)
-                ensure_sidecars(make_reader(), ensemble, self.overwrite, "data.prepare.overwrite")
+                reader = make_reader()
+                written = ensure_sidecars(reader, ensemble, self.overwrite, "data.prepare.overwrite")
+                if written:
+                    log.info("wrote %d sidecar(s) under %s", written, reader.sidecar_root)
+        finally:
+            lock.release()

@@ -17,10 +17,11 @@ Per frame ``<name>``, under ``out``:
 * ``confidence/<name>.png`` — 8-bit P̂ (``round(255 · P̂)``), with a confidence head only;
 * ``overlay/<name>.png`` — the colour-mapped depth over the image, half and half;
 
-and for a video, ``<video>.mp4`` with the image | depth | confidence side by side at the
-input's frame rate, ``predict.json`` (frame rate, and the flicker of every frame: the mean
-relative change of depth from the previous frame along the optical flow, %, on the pixels the
-flow can follow, :func:`cmde.video.flicker`) and ``flicker.png`` (it per frame). With
+and for a video, ``<video>.mp4`` (``video_format=webm``: ``<video>.webm``, VP8, which browsers
+play) with the image | depth | confidence side by side at the input's frame rate,
+``predict.json`` (frame rate, and the flicker of every frame: the mean relative change of depth
+from the previous frame along the optical flow, %, on the pixels the flow can follow,
+:func:`cmde.video.flicker`) and ``flicker.png`` (it per frame). With
 ``temporal=true`` (default: on for a video, off otherwise) each frame is fused online with the
 flow-warped past (:class:`cmde.video.Stabiliser`; ``memory``: the past's weight). Frames are
 sized to multiples of 14 for the model (``size``: the shorter side, default: the model's own
@@ -70,11 +71,13 @@ from cmde.data.sample import image_tensor
 from cmde.files import read_intrinsics
 from cmde.files.images import imwrite
 from cmde.files.scene3d import Recording, cloud, write_ply
+from cmde.models import Predictor
 from cmde.video import FlowEstimator, Stabiliser, flicker, grey
 
 IMAGES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 VIDEOS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
 INDEXED = (".mp4", ".avi", ".mov", ".m4v")  # containers whose frame count is exact
+CODECS = {".mp4": "mp4v", ".webm": "VP80"}  # the side-by-side video: mp4 for players, webm (VP8) for browsers
 
 
 @dataclass
@@ -98,6 +101,7 @@ class PredictConfig:
     camera: str | None = None
     fov: Annotated[float, Range(1, 179)] = DEFAULT_FOV_DEG
     viewer: Literal["none", "rerun"] = "none"
+    video_format: Literal["mp4", "webm"] = "mp4"
 
 
 class Frames:
@@ -172,6 +176,7 @@ class Writer:
     """Writes each frame's outputs (module docstring) and, for a video, the side-by-side mp4."""
 
     def __init__(self, out: Path, metric: bool, confidence: bool, png_scale: float, video: Path | None, fps: float):
+        """``video``'s suffix picks the codec (:data:`CODECS`)."""
         self.out, self.metric, self.confidence, self.png_scale = out, metric, confidence, png_scale
         self.video_path, self.fps, self.video, self.written = video, fps, None, 0
 
@@ -197,12 +202,13 @@ class Writer:
 
     def _video_frame(self, rgb: np.ndarray) -> None:
         if self.video is None:
-            self.tmp = self.video_path.with_name(f".{self.video_path.name}.tmp-{time.time_ns()}.mp4")
+            suffix = self.video_path.suffix
+            self.tmp = self.video_path.with_name(f".{self.video_path.name}.tmp-{time.time_ns()}{suffix}")
             self.video = cv2.VideoWriter(
-                str(self.tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (rgb.shape[1], rgb.shape[0])
+                str(self.tmp), cv2.VideoWriter_fourcc(*CODECS[suffix]), self.fps, (rgb.shape[1], rgb.shape[0])
             )
             if not self.video.isOpened():
-                raise DataError(f"video '{self.video_path}': OpenCV cannot write mp4 here")
+                raise DataError(f"video '{self.video_path}': OpenCV cannot write {suffix[1:]} here")
         self.video.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         self.written += 1
 
@@ -213,8 +219,12 @@ class Writer:
         if self.video is None:
             return None
         self.video.release()
-        check = cv2.VideoCapture(str(self.tmp))
-        readable = int(check.get(cv2.CAP_PROP_FRAME_COUNT)) if check.isOpened() else 0
+        check, readable = cv2.VideoCapture(str(self.tmp)), 0
+        if check.isOpened() and self.tmp.suffix in INDEXED:
+            readable = int(check.get(cv2.CAP_PROP_FRAME_COUNT))
+        elif check.isOpened():  # webm: its count is an estimate, so count what decodes
+            while check.grab():
+                readable += 1
         check.release()
         if readable != self.written:
             self.tmp.unlink(missing_ok=True)
@@ -229,7 +239,7 @@ class Writer:
 @torch.no_grad()
 @checked
 def predict(
-    ckpt: str | Path,
+    ckpt: str | Path | Predictor,
     source: Path,
     out: Path,
     batch_size: PositiveInt = 4,
@@ -244,10 +254,13 @@ def predict(
     camera: str | Path | None = None,
     fov: Annotated[float, Range(1, 179)] = DEFAULT_FOV_DEG,
     viewer: Literal["none", "rerun"] = "none",
+    video_format: Literal["mp4", "webm"] = "mp4",
 ) -> dict:
-    """Run the model of ``ckpt`` over ``source`` into ``out``; returns counts, the frame rate and,
-    for a video, the flicker (module docstring)."""
-    model = load(ckpt, device)
+    """Run the model of ``ckpt`` (a path :func:`cmde.load` takes, or a model it loaded) over
+    ``source`` into ``out``; returns counts, the frame rate and, for a video, the flicker
+    (module docstring)."""
+    model = ckpt if isinstance(ckpt, Predictor) else load(ckpt, device)
+    ckpt = model.source
     has_head, metric = model.confidence, model.metric
     if pointcloud and not metric:
         raise ConfigError(f"pointcloud=true: '{ckpt}' gives relative depth; a point cloud needs metric depth")
@@ -267,7 +280,12 @@ def predict(
     is_video = video_fps is not None
     temporal = is_video if temporal is None else temporal
     writer = Writer(
-        out, metric, has_head, png_scale, out / f"{source.stem}.mp4" if is_video else None, fps or video_fps or 25.0
+        out,
+        metric,
+        has_head,
+        png_scale,
+        out / f"{source.stem}.{video_format}" if is_video else None,
+        fps or video_fps or 25.0,
     )
     stabiliser, estimator, previous, last, flickers = Stabiliser(memory=memory), FlowEstimator(), None, None, []
     recording = Recording(out / f"{source.stem}.rrd") if viewer == "rerun" else None
@@ -372,6 +390,7 @@ def main(cfg: DictConfig) -> None:
         cfg.camera,
         cfg.fov,
         cfg.viewer,
+        cfg.video_format,
     )
     print(
         f"{result['frames']} frame(s) at {result['frames_per_s']:.2f} frames/s → {out}"

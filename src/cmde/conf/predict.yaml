@@ -20,3 +20,4 @@ min_confidence: 0.0   # leave out of the point cloud the points whose P̂ is low
 camera: null          # a camera file (K) for the point cloud; null: a pinhole camera of field of view fov
 fov: 70.0             # degrees, horizontal, when no camera is given
 viewer: none          # rerun: one <input>.rrd recording (rerun <input>.rrd) of the frames in 2D and 3D
+video_format: mp4     # the side-by-side video: mp4 (mp4v, for players) | webm (VP8, plays in browsers)

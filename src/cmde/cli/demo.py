@@ -1,0 +1,293 @@
+"""A page to try a checkpoint on: ``cmde-demo ckpt=PATH|hf://… [port=7860] [share=false]``.
+
+A local Gradio app (``pip install 'cmde[demo]'``) on the model :func:`cmde.load` gives, run
+through :func:`cmde.cli.predict.predict` — the outputs are ``cmde-predict``'s, into the demo's
+run folder (``logs/demo/runs/<time>/<n>-<input>/``). Drop in an image or a short video (or pick
+one of the synthetic benchmark's frames or its clip, rendered into the cache on first use) and
+the page shows, for the frame the slider picks:
+
+* the depth, colour-mapped with a scale bar (mm for a metric model, relative inverse depth
+  otherwise), the confidence P̂, and the depth masked where P̂ is below the threshold slider;
+* the scene in 3D: the frame's point cloud (``cmde-predict pointcloud=true``'s PLY, the same
+  back-projection: a pinhole camera of ``fov``), its points with P̂ ≥ the threshold, coloured
+  by the image or by P̂;
+* for a video, the stabilised side-by-side video (webm) and its flicker curve;
+* downloads: the depth (16-bit PNG in 0.1 mm, ``depth_mm = png / 10``, as ``cmde-predict``
+  writes it: whole millimetres would band a 5 mm deep scene into five colours), the confidence
+  (8-bit PNG, ``round(255 · P̂)``) and the PLY;
+* the frame's inference time and the device (CUDA when available, else the CPU).
+
+Bad input (not an image or video, a video longer than ``max_video_frames``) gets the one line
+the command line prints, in the page. The checkpoint is loaded before the page is served: one
+that cannot be read ends ``cmde-demo`` with that line (exit 2).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+from cmde import files
+from cmde.api import load
+from cmde.cli.predict import Frames, colorize, predict
+from cmde.config.runner import Paths, hydra_main, user_message
+from cmde.config.values import PositiveInt, Range
+from cmde.core.errors import ConfigError, DataError, UserError
+from cmde.core.geometry import DEFAULT_FOV_DEG
+from cmde.files.scene3d import write_ply
+from cmde.models import Predictor
+from cmde.synth import SynthConfig, ensure_benchmark
+
+COLOUR_BY = ("image", "confidence")
+EXAMPLES = SynthConfig(sequences=1, frames=12, width=320, height=256, seed=0)  # the gallery's frames and clip
+MASKED = np.array([40, 40, 40], np.uint8)  # where P̂ is below the threshold
+PNG_SCALE = 10.0  # the depth PNGs in 0.1 mm, as cmde-predict's: depth_mm = png / 10
+
+
+@dataclass
+class DemoConfig:
+    """``conf/demo.yaml``'s own keys."""
+
+    task_name: str
+    paths: Paths
+    ckpt: str
+    port: Annotated[int, Range(1, 65535)] = 7860
+    host: str = "127.0.0.1"
+    share: bool = False
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    max_video_frames: PositiveInt = 300
+    fov: Annotated[float, Range(1, 179)] = DEFAULT_FOV_DEG
+
+
+def examples(cache: Path) -> tuple[list[Path], Path]:
+    """A few frames of the synthetic benchmark and a clip of its sequence (mp4), rendered into
+    ``cache`` on first use."""
+    import cv2
+
+    root = cache / "demo" / "synthetic"
+    ensure_benchmark(root, EXAMPLES)
+    frames = sorted((root / "seq_000" / "left").glob("*.png"))
+    clip = root.parent / "clip.mp4"
+    if not clip.is_file():
+
+        def encode(tmp: Path) -> None:
+            video = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), 6.0, (EXAMPLES.width, EXAMPLES.height))
+            for frame in frames:
+                video.write(cv2.imread(str(frame)))
+            video.release()
+
+        files.atomic_write(clip, encode)
+    return frames[::4], clip
+
+
+class Demo:
+    """The page's two actions on one loaded model: :meth:`run` an input, :meth:`view` one of its
+    frames (at a threshold, coloured by the image or P̂). A run's outputs go into a folder of
+    their own under ``folder``."""
+
+    def __init__(self, model: Predictor, folder: Path, max_video_frames: int = 300, fov: float = DEFAULT_FOV_DEG):
+        self.model, self.folder, self.max_video_frames, self.fov = model, Path(folder), max_video_frames, fov
+        self.runs = itertools.count()
+
+    def run(self, source: str | Path, threshold: float, colour_by: str) -> tuple:
+        """Predict ``source``; returns (its output folder, the frame names, the flicker plot or
+        None, the side-by-side video or None, a note) followed by :meth:`view` of its first frame."""
+        source = Path(source)
+        frames = Frames(source)
+        if frames.fps is not None and frames.count > self.max_video_frames:
+            raise DataError(
+                f"video '{source.name}': {frames.count} frames; this page takes at most {self.max_video_frames} "
+                "(max_video_frames; cmde-predict takes any length)"
+            )
+        out = self.folder / f"{next(self.runs):03d}-{source.stem}"
+        result = predict(
+            self.model,
+            source,
+            out,
+            png_scale=PNG_SCALE,
+            device=str(self.model.device),
+            pointcloud=self.model.metric,
+            fov=self.fov,
+            video_format="webm",
+        )
+        names = sorted(p.stem for p in (out / "depth").glob("*.png"))
+        video = result["video"]
+        note = (
+            f"{len(names)} frame(s) of {source.name}: {1000 / result['frames_per_s']:.0f} ms a frame on "
+            f"{self.model.device.type.upper()}"
+            + (
+                f", flicker {result['flicker']['mean']:.2f} %"
+                if video and result["flicker"]["mean"] is not None
+                else ""
+            )
+        )
+        flicker = out / "flicker.png" if video else None
+        return (
+            str(out),
+            names,
+            flicker and str(flicker),
+            video,
+            note,
+            *self.view(str(out), names[0], threshold, colour_by),
+        )
+
+    def view(self, out: str, name: str, threshold: float, colour_by: str) -> tuple:
+        """(the depth with its scale bar, the confidence, the masked depth, the point cloud, the
+        downloads) of frame ``name`` of the run in ``out``; paths of PNG and PLY files."""
+        if colour_by not in COLOUR_BY:
+            raise ConfigError(f"colour_by='{colour_by}': expected one of {', '.join(COLOUR_BY)}")
+        out = Path(out)
+        views = out / "views"
+        depth_png, conf_png = out / "depth" / f"{name}.png", out / "confidence" / f"{name}.png"
+        depth = files.read_depth(depth_png, 1 / PNG_SCALE)
+        scale_bar = views / f"{name}_depth.png"
+        if not scale_bar.is_file():
+            _plot_depth(depth, self.model.metric, scale_bar)
+        downloads = [depth_png]
+        if not conf_png.is_file():  # no confidence head
+            return str(scale_bar), None, None, None, [str(p) for p in downloads]
+        confidence = files.read_mask(conf_png).astype(np.float32) / 255
+        shown = views / f"{name}_confidence.png"
+        if not shown.is_file():
+            files.write_image(shown, colorize(confidence, "viridis", 0.0, 1.0))
+        masked = files.read_image(out / "depth_color" / f"{name}.png")
+        masked[confidence < threshold] = MASKED
+        masked_png = files.write_image(views / f"{name}_masked_{threshold:.2f}.png", masked)
+        downloads.append(conf_png)
+        cloud = None
+        if self.model.metric:
+            ply = out / "pointcloud" / f"{name}.ply"
+            cloud = views / f"{name}_{colour_by}_{threshold:.2f}.ply"
+            _recolour(ply, cloud, threshold, colour_by)
+            downloads.append(ply)
+        return str(scale_bar), str(shown), str(masked_png), cloud and str(cloud), [str(p) for p in downloads]
+
+
+def _plot_depth(depth: np.ndarray, metric: bool, path: Path) -> None:
+    """The depth colour-mapped as ``cmde-predict`` does (turbo, near = warm), with a scale bar."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    valid = depth > 0
+    height, width = depth.shape
+    fig, ax = plt.subplots(figsize=(5.2, 5.2 * height / width), dpi=100)
+    shown = np.where(valid, depth, np.nan)
+    image = ax.imshow(shown if metric else shown * PNG_SCALE / 65535, cmap="turbo_r" if metric else "turbo")
+    ax.set_axis_off()
+    bar = fig.colorbar(image, ax=ax, fraction=0.046, pad=0.02)
+    bar.set_label("depth (mm)" if metric else "relative inverse depth")
+    fig.tight_layout()
+    files.atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
+    plt.close(fig)
+
+
+def _recolour(ply: Path, out: Path, threshold: float, colour_by: str) -> None:
+    """``ply``'s points with P̂ ≥ ``threshold``, coloured by the image or by P̂ (viridis)."""
+    from plyfile import PlyData
+
+    vertex = PlyData.read(str(ply))["vertex"].data
+    keep = vertex["confidence"] >= threshold
+    points = np.stack([vertex[a][keep] for a in "xyz"], axis=1)
+    confidence = vertex["confidence"][keep]
+    if colour_by == "confidence":
+        colours = colorize(confidence, "viridis", 0.0, 1.0)
+    else:
+        colours = np.stack([vertex[c][keep] for c in ("red", "green", "blue")], axis=1)
+    write_ply(out, points, colours, confidence)
+
+
+def page(demo: Demo, gallery: list[Path], clip: Path):
+    """The Gradio page of ``demo``: layout and wiring only."""
+    import gradio as gr
+
+    def guarded(action):
+        def call(*args):
+            try:
+                return action(*args)
+            except UserError as err:
+                raise gr.Error(user_message(err)) from None
+
+        return call
+
+    def run(source, threshold, colour_by):
+        if source is None:
+            raise DataError("no input: drop an image or a video, or pick an example")
+        out, names, flicker, video, note, *views = demo.run(source, threshold, colour_by)
+        slider = gr.Slider(minimum=0, maximum=max(len(names) - 1, 1), value=0, step=1, visible=len(names) > 1)
+        return out, names, slider, flicker, video, note, *views
+
+    def view(out, names, index, threshold, colour_by):
+        if not out:
+            return (None,) * 5
+        return demo.view(out, names[int(index)], threshold, colour_by)
+
+    with gr.Blocks(title="cmde: depth and confidence") as app:
+        gr.Markdown(
+            "## cmde: depth and where the model is unsure\n"
+            f"Model: `{demo.model.source}` ({'metric depth, mm' if demo.model.metric else 'relative depth'}"
+            f"{', confidence head' if demo.model.confidence else ''})."
+        )
+        out, names = gr.State(""), gr.State([])
+        with gr.Row():
+            with gr.Column():
+                source = gr.File(label="an image or a short video", file_types=["image", "video"], type="filepath")
+                gr.Examples([[str(p)] for p in [*gallery, clip]], inputs=[source], label="synthetic benchmark")
+            with gr.Column():
+                threshold = gr.Slider(0, 1, value=0.5, step=0.05, label="confidence threshold")
+                colour_by = gr.Radio(list(COLOUR_BY), value="image", label="colour the point cloud by")
+                button = gr.Button("Run", variant="primary")
+                note = gr.Markdown()
+        frame = gr.Slider(0, 1, value=0, step=1, label="frame", visible=False)
+        with gr.Row():
+            depth = gr.Image(label="depth", format="png", elem_id="depth")
+            confidence = gr.Image(label="confidence P̂", format="png", elem_id="confidence")
+            masked = gr.Image(label="depth where P̂ ≥ threshold", format="png", elem_id="masked")
+        with gr.Row():
+            cloud = gr.Model3D(label="point cloud", display_mode="point_cloud", elem_id="cloud", height=420)
+            with gr.Column():
+                video = gr.Video(label="stabilised video: image | depth | confidence")
+                flicker = gr.Image(label="flicker per frame", format="png")
+        downloads = gr.File(label="downloads: depth (16-bit PNG, 0.1 mm), confidence, PLY", file_count="multiple")
+        views = [depth, confidence, masked, cloud, downloads]
+        button.click(
+            guarded(run),
+            [source, threshold, colour_by],
+            [out, names, frame, flicker, video, note, *views],
+            api_name="predict",
+        )
+        for control in (frame, threshold, colour_by):
+            control.change(guarded(view), [out, names, frame, threshold, colour_by], views, api_name=False)
+    return app
+
+
+@hydra_main("demo", DemoConfig)
+def main(cfg: DictConfig) -> None:
+    """``cmde-demo ckpt=…`` (or ``python -m cmde.cli.demo``)."""
+    try:
+        import gradio  # noqa: F401
+    except ImportError:
+        raise ConfigError("cmde-demo needs Gradio: pip install 'cmde[demo]'") from None
+    device = cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
+    model = load(cfg.ckpt, device)
+    folder = Path(cfg.paths.output_dir)
+    gallery, clip = examples(Path(cfg.paths.cache_dir))
+    app = page(Demo(model, folder, cfg.max_video_frames, cfg.fov), gallery, clip)
+    app.launch(
+        server_name=cfg.host,
+        server_port=cfg.port,
+        share=cfg.share,
+        allowed_paths=[str(folder), str(clip.parent)],
+        footer_links=["api"],
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -26,7 +26,7 @@ from cmde.confidence.rule import label_confidence, sigma_eff
 from cmde.config.runner import ENTRY_POINTS, compose
 from cmde.config.schema import check
 
-REQUIRED = {"evaluate": ["ckpt=a.ckpt"], "export": ["ckpt=a.ckpt"], "predict": ["ckpt=a.ckpt", "input=b"]}
+REQUIRED = {"evaluate": ["ckpt=a.ckpt"], "export": ["ckpt=a.ckpt"], "predict": ["ckpt=a.ckpt", "input=b"], "demo": ["ckpt=a.ckpt"]}
 
 
 def per_call(fn, repeat: int) -> float:

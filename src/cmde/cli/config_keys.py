@@ -31,6 +31,7 @@ ENTRY_MODULES = (
     "cmde.cli.predict",
     "cmde.cli.export",
     "cmde.cli.synth",
+    "cmde.cli.demo",
 )
 COMMANDS = {
     "train": "python train.py",
@@ -42,6 +43,7 @@ COMMANDS = {
     "predict": "cmde-predict",
     "export": "cmde-export",
     "synth": "cmde-synth",
+    "demo": "cmde-demo",
 }
 GROUPS = ("data", "ensemble")  # groups whose every config is listed (under train)
 

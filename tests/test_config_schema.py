@@ -63,7 +63,12 @@ def _bad_values(hint: Any) -> list[Any]:
     return out
 
 
-REQUIRED = {"evaluate": ["ckpt=a.ckpt"], "export": ["ckpt=a.ckpt"], "predict": ["ckpt=a.ckpt", "input=b"], "demo": ["ckpt=a.ckpt"]}
+REQUIRED = {
+    "evaluate": ["ckpt=a.ckpt"],
+    "export": ["ckpt=a.ckpt"],
+    "predict": ["ckpt=a.ckpt", "input=b"],
+    "demo": ["ckpt=a.ckpt"],
+}
 VALUES = {name: plain(compose(name, REQUIRED.get(name, []))) for name in ENTRY_POINTS}
 
 

@@ -77,21 +77,27 @@ def test_the_page_s_actions_give_predict_s_depth_and_confidence(smoke_checkpoint
     assert files.read_image(scale_bar).shape[2] == 3 and files.read_image(shown).shape == (H, W, 3)
 
 
-def test_a_video_longer_than_the_page_takes_is_one_line(smoke_checkpoints, tmp_path):
-    gallery, clip = examples(tmp_path / "cache")  # rendered on first use
-    assert len(gallery) == 3 and cv2.VideoCapture(str(clip)).get(cv2.CAP_PROP_FRAME_COUNT) == 12
-    with pytest.raises(DataError, match=r"^video 'clip.mp4': 12 frames; this page takes at most 5 \(max_video_frames"):
-        Demo(load(smoke_checkpoints[True]), tmp_path / "runs", max_video_frames=5).run(clip, 0.5, "image")
+@pytest.fixture(scope="module")
+def gallery(tmp_path_factory) -> tuple[list[Path], Path]:
+    """The page's examples, rendered on first use into a cache of this module."""
+    return examples(tmp_path_factory.mktemp("cache"))
+
+
+def test_a_video_longer_than_the_page_takes_is_one_line(smoke_checkpoints, gallery, tmp_path):
+    frames, clip = gallery
+    assert len(frames) == 3 and cv2.VideoCapture(str(clip)).get(cv2.CAP_PROP_FRAME_COUNT) == 8
+    with pytest.raises(DataError, match=r"^video 'clip.mp4': 8 frames; this page takes at most 5 \(max_video_frames"):
+        Demo(load(smoke_checkpoints[True]), tmp_path, max_video_frames=5).run(clip, 0.5, "image")
 
 
 @pytest.fixture(scope="module")
-def served(smoke_checkpoints, tmp_path_factory):
+def served(smoke_checkpoints, gallery, tmp_path_factory):
     """The page, launched on a free local port; its Gradio client."""
     folder = tmp_path_factory.mktemp("demo")
-    gallery, clip = examples(folder / "cache")
-    app = page(Demo(load(smoke_checkpoints[True]), folder / "runs", max_video_frames=20), gallery, clip)
+    frames, clip = gallery
+    app = page(Demo(load(smoke_checkpoints[True]), folder / "runs", max_video_frames=20), frames, clip)
     port = free_port()
-    app.launch(server_port=port, prevent_thread_lock=True, quiet=True, allowed_paths=[str(folder)])
+    app.launch(server_port=port, prevent_thread_lock=True, quiet=True, allowed_paths=[str(folder), str(clip.parent)])
     yield Client(f"http://127.0.0.1:{port}", verbose=False), clip
     app.close()
 
@@ -109,8 +115,8 @@ def test_the_served_page_round_trips_an_image(served, smoke_checkpoints, frame):
 def test_the_served_page_stabilises_a_video(served):
     client, clip = served
     slider, flicker, video, note, *_ = client.predict(handle_file(str(clip)), 0.5, "image", api_name="/predict")
-    assert slider["maximum"] == 11 and slider["visible"] is True
-    assert "12 frame(s) of clip.mp4" in note and ", flicker " in note
+    assert slider["maximum"] == 7 and slider["visible"] is True
+    assert "8 frame(s) of clip.mp4" in note and ", flicker " in note
     assert Path(flicker).is_file() and Path(video).suffix == ".webm"
 
 

@@ -98,49 +98,52 @@ def test_a_sidecar_pass_that_misses_frames_fails_naming_them(tmp_path):
 
 
 EDIT_AFTER_FIRST_JOB = '''
-from omegaconf import OmegaConf
+from pathlib import Path
+
 from hydra.experimental.callback import Callback
 
 
 class EditAfterFirstJob(Callback):
     """The fault: a config file edited while a multirun runs, when its job 0 ends."""
 
-    def __init__(self, path, key, value):
-        self.path, self.key, self.value = path, key, value
+    def __init__(self, path, old, new):
+        self.path, self.old, self.new = Path(path), old, new
 
     def on_job_end(self, config, job_return, **kwargs):
         if config.hydra.job.num == 0:
-            edited = OmegaConf.load(self.path)
-            OmegaConf.update(edited, self.key, self.value)
-            OmegaConf.save(edited, self.path)
+            self.path.write_text(self.path.read_text().replace(self.old, self.new))
 '''
+KNOB = "# @package _global_\ntrainer:\n  use_distributed_sampler: false\n"
 
 
 def edited_sweep(tmp_path, *extra: str) -> tuple[subprocess.CompletedProcess, Path]:
-    """A 2-job ``cmde-evaluate`` multirun (each job stops at once: its checkpoint is missing) from a
-    copy of the configs, whose ``evaluate.yaml`` is edited when job 0 ends; the run and its folder."""
-    conf = tmp_path / "conf"
-    shutil.copytree(CONFIG_DIR, conf)
+    """A 2-job ``cmde-evaluate`` multirun (each job stops at once: its checkpoint is missing) with a
+    config folder of the test's own (``--config-dir``, option ``knob=off``), whose file is edited
+    when job 0 ends; the run and its folder."""
+    knob = tmp_path / "extra" / "knob" / "off.yaml"
+    knob.parent.mkdir(parents=True)
+    knob.write_text(KNOB)
     (tmp_path / "edit_after_first_job.py").write_text(EDIT_AFTER_FIRST_JOB)
     proc = commands.run(
         [
             "-m",
             "cmde.cli.evaluate",
             "-m",
+            f"--config-dir={tmp_path / 'extra'}",
+            "+knob=off",
             f"ckpt={tmp_path / 'none.ckpt'}",
             "alignment=median,none",
             f"paths.log_dir={tmp_path / 'logs'}",
             "+hydra.callbacks.edit._target_=edit_after_first_job.EditAfterFirstJob",
-            f"+hydra.callbacks.edit.path={conf / 'evaluate.yaml'}",
-            "+hydra.callbacks.edit.key=trainer.use_distributed_sampler",
-            "+hydra.callbacks.edit.value=true",
+            f"+hydra.callbacks.edit.path={knob}",
+            "+hydra.callbacks.edit.old='false'",  # quoted: strings, not booleans
+            "+hydra.callbacks.edit.new='true'",
             *extra,
         ],
         cwd=tmp_path,
-        env={**os.environ, "CMDE_CONFIG_DIR": str(conf)},
     )
     assert proc.returncode == 2 and "2 job(s) stopped on bad input" in proc.stderr, proc.stderr[-3000:]
-    assert OmegaConf.load(conf / "evaluate.yaml").trainer.use_distributed_sampler is True  # the edit happened
+    assert "use_distributed_sampler: true" in knob.read_text()  # the edit happened
     (sweep,) = (tmp_path / "logs" / "evaluate" / "multiruns").iterdir()
     return proc, sweep
 
@@ -167,7 +170,7 @@ def test_without_the_snapshot_the_edit_reaches_the_next_job_and_the_report_says_
     assert lines[0].startswith(f"{sweep}: the jobs were composed from different config trees (job(s) 0 from ")
     assert lines[1] == (
         f"{sweep}: the jobs differ in trainer.use_distributed_sampler (0: False; 1: True), "
-        "which no override of theirs explains"
+        "which no swept override explains"
     )
 
 

@@ -174,7 +174,7 @@ def test_the_report_names_a_key_that_differs_where_no_override_explains_it(tmp_p
         base | {"model": {"ch": True, "lr": 0.002}, "loss": {"cal": True}, "seed": 1},
     )
     text, _ = report([tmp_path], tmp_path / "report")
-    assert f"**Warning**: {tmp_path}: the jobs differ in model.lr (0: 0.001; 1: 0.002), which no override" in text
+    assert f"**Warning**: {tmp_path}: the jobs differ in model.lr (0: 0.001; 1: 0.002), which no swept override" in text
     assert "model.ch (" not in text and "loss.cal (" not in text and "seed (" not in text
 
 

@@ -45,7 +45,7 @@ from cmde.models import Predictor
 from cmde.synth import SynthConfig, ensure_benchmark
 
 COLOUR_BY = ("image", "confidence")
-EXAMPLES = SynthConfig(sequences=1, frames=12, width=320, height=256, seed=0)  # the gallery's frames and clip
+EXAMPLES = SynthConfig(sequences=1, frames=8, width=320, height=256, seed=0)  # the gallery's frames and clip
 MASKED = np.array([40, 40, 40], np.uint8)  # where P̂ is below the threshold
 PNG_SCALE = 10.0  # the depth PNGs in 0.1 mm, as cmde-predict's: depth_mm = png / 10
 
@@ -83,7 +83,7 @@ def examples(cache: Path) -> tuple[list[Path], Path]:
             video.release()
 
         files.atomic_write(clip, encode)
-    return frames[::4], clip
+    return frames[::3], clip
 
 
 class Demo:

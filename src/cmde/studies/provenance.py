@@ -4,8 +4,9 @@ Two signs that they did not, for the jobs under one folder:
 
 * their ``.hydra/config_tree.json`` (:mod:`cmde.config.snapshot`) names different config trees;
 * their composed configs (Hydra's ``.hydra/config.yaml``, interpolations unresolved, so a
-  value derived from a swept key reads the same in every job) differ in a key that no override
-  of theirs explains. An override explains its key and everything under it; choosing an option
+  value derived from a swept key reads the same in every job) differ in a key that no swept
+  override explains (an override all the jobs share explains no difference between them). An
+  override explains its key and everything under it; choosing an option
   of a config group explains the group's node, and for an option of package ``_global_``
   (``arm=``, ``experiment=``) every key that option's file sets, and the nodes of the groups
   its defaults list overrides (an option whose file is no longer where the job found it
@@ -48,7 +49,8 @@ class Composition:
 
     tree: str | None  # the config tree's hash, None for a run of an earlier version
     config: dict[str, str]  # the composed config, flattened, values as written
-    explained: tuple[str, ...]  # the keys (and prefixes) its overrides explain
+    overrides: dict[str, str]  # override key → its value as written
+    explains: dict[str, tuple[str, ...]]  # override key → the keys (and prefixes) it explains
 
 
 def _option_keys(sources: list[Path], group: str, option: str) -> list[str] | None:
@@ -78,14 +80,14 @@ def composition(path: Path) -> Composition | None:
     runtime = hydra.get("runtime", {})
     choices = runtime.get("choices", {}) or {}
     sources = [Path(s["path"]) for s in runtime.get("config_sources", []) if s.get("schema") == "file"]
-    explained: list[str] = []
+    overrides, explains = {}, {}
     for override in parse_overrides(upgrade_overrides((hydra.get("overrides") or {}).get("task", []) or [])):
-        key = override.key.split("@")[-1]
-        explained.append(key.replace("/", "."))
+        keys = [override.key.split("@")[-1].replace("/", ".")]
         if override.key in choices and override.text:
-            keys = _option_keys(sources, override.key, override.text)
-            explained += [""] if keys is None else keys
-    return Composition(tree, _flat(upgrade_config(config)), tuple(explained))
+            option = _option_keys(sources, override.key, override.text)
+            keys += [""] if option is None else option
+        overrides[override.key], explains[override.key] = override.text, tuple(keys)
+    return Composition(tree, _flat(upgrade_config(config)), overrides, explains)
 
 
 def _is_explained(key: str, explained: set[str]) -> bool:
@@ -106,7 +108,9 @@ def unexplained(folders: list[Path]) -> list[str]:
         if len(trees) > 1:
             parts = "; ".join(f"job(s) {', '.join(names)} from {tree[:10]}" for tree, names in trees.items())
             lines.append(f"{folder}: the jobs were composed from different config trees ({parts})")
-        explained = {e for job in jobs.values() for e in job.explained}
+        swept = {k for job in jobs.values() for k in job.overrides}
+        swept = {k for k in swept if len({job.overrides.get(k) for job in jobs.values()}) > 1}
+        explained = {e for job in jobs.values() for k in swept for e in job.explains.get(k, ())}
         keys = sorted({k for job in jobs.values() for k in job.config})
         differ = [
             k
@@ -119,5 +123,5 @@ def unexplained(folders: list[Path]) -> list[str]:
                 for k in differ[:SHOWN]
             )
             more = f" and {len(differ) - SHOWN} more" if len(differ) > SHOWN else ""
-            lines.append(f"{folder}: the jobs differ in {named}{more}, which no override of theirs explains")
+            lines.append(f"{folder}: the jobs differ in {named}{more}, which no swept override explains")
     return lines

@@ -32,7 +32,7 @@ A key's value is the job's override, else its resolved config (``metrics.json``)
 ties CAL to CH (``sweeps/datasets.yaml``) still shows both; keys of runs written by earlier cmde
 versions read under their current names (:mod:`cmde.files.run_format`). A warning heads the
 report when the jobs of one sweep folder came from different configs: different config trees,
-or a key that differs and no override explains (:mod:`cmde.studies.provenance`).
+or a key that differs and no swept override explains (:mod:`cmde.studies.provenance`).
 
 Metrics are the test split's (the validation split's where a run has no test), against the
 labels and, where runs have it, against the true depth, each under its own heading; of the best

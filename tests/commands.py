@@ -49,7 +49,15 @@ TRAIN = str(Path(__file__).resolve().parents[1] / "train.py")  # the card's entr
 SMOKE = ["experiment=smoke", "trainer.enable_progress_bar=false"]
 # read when a command runs, never while the server imports: these may differ from the server's
 RUN_TIME_ENV = frozenset(
-    {"PYTEST_CURRENT_TEST", "PWD", "OLDPWD", "CMDE_MALLOC_TUNING", "CMDE_KILL_SEED", "HYDRA_FULL_ERROR"}
+    {
+        "PYTEST_CURRENT_TEST",
+        "PWD",
+        "OLDPWD",
+        "CMDE_MALLOC_TUNING",
+        "CMDE_KILL_SEED",
+        "HYDRA_FULL_ERROR",
+        "OPENCV_FFMPEG_LOGLEVEL",  # read by OpenCV when a process first opens a video
+    }
 )
 
 

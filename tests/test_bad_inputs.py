@@ -351,7 +351,7 @@ SLOW = pytest.mark.slow  # the schema's own test checks every key in-process; on
         ("data.reader.label=stereo", "data.reader.label"),
         pytest.param("loss.silog=-1", "loss.silog=-1", marks=SLOW),
         pytest.param("model.encoder=vitx", "model.encoder", marks=SLOW),
-        ("data.batch_size=64", "data.batch_size=64"),
+        pytest.param("data.batch_size=64", "data.batch_size=64", marks=SLOW),  # renders the benchmark first
         pytest.param("callbacks.resume.every_n_train_steps=0", "callbacks.resume.every_n_train_steps=0", marks=SLOW),
     ],
 )

@@ -35,7 +35,7 @@ from omegaconf import DictConfig
 
 from cmde import files
 from cmde.api import load
-from cmde.cli.predict import Frames, colorize, predict
+from cmde.cli.predict import Frames, colorize, predict, quiet_decoder
 from cmde.config.runner import Paths, hydra_main, user_message
 from cmde.config.values import PositiveInt, Range
 from cmde.core.errors import ConfigError, DataError, UserError
@@ -275,6 +275,7 @@ def main(cfg: DictConfig) -> None:
         import gradio  # noqa: F401
     except ImportError:
         raise ConfigError("cmde-demo needs Gradio: pip install 'cmde[demo]'") from None
+    quiet_decoder()
     device = cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     model = load(cfg.ckpt, device)
     folder = Path(cfg.paths.output_dir)

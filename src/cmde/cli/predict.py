@@ -104,6 +104,12 @@ class PredictConfig:
     video_format: Literal["mp4", "webm"] = "mp4"
 
 
+def quiet_decoder() -> None:
+    """A broken video gets cmde's one line, not FFmpeg's hundreds (the command's process only:
+    OpenCV reads this when it first opens a video; set it yourself to see FFmpeg's)."""
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+
+
 class Frames:
     """(name, RGB uint8) of every frame of an image, a folder or a video, with their count and,
     for a video, its frame rate. A video whose frames stop decoding before the count its
@@ -122,7 +128,6 @@ class Frames:
         elif source.suffix.lower() in IMAGES:
             self.items, self.count = iter([(source.stem, files.read_image(source))]), 1
         elif source.suffix.lower() in VIDEOS:
-            os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # a broken file: cmde's one line, not the decoder's
             video = cv2.VideoCapture(str(source))
             if not video.isOpened():
                 raise DataError(f"video '{source}': OpenCV cannot open it (not a video, or truncated)")
@@ -372,6 +377,7 @@ def plot_flicker(values: list[float], path: Path, temporal: bool) -> None:
 
 @hydra_main("predict", PredictConfig)
 def main(cfg: DictConfig) -> None:
+    quiet_decoder()
     device = cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     out = Path(cfg.out)
     result = predict(

@@ -79,7 +79,10 @@ def main() -> None:
             times.append(time.perf_counter() - start)
         proc.terminate()
         proc.wait(timeout=60)
-    result["image_round_trip_s"] = {"median": round(statistics.median(times[1:]), 3), "all": np.round(times, 3).tolist()}
+    result["image_round_trip_s"] = {
+        "median": round(statistics.median(times[1:]), 3),
+        "all": np.round(times, 3).tolist(),
+    }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))

@@ -26,7 +26,12 @@ from cmde.confidence.rule import label_confidence, sigma_eff
 from cmde.config.runner import ENTRY_POINTS, compose
 from cmde.config.schema import check
 
-REQUIRED = {"evaluate": ["ckpt=a.ckpt"], "export": ["ckpt=a.ckpt"], "predict": ["ckpt=a.ckpt", "input=b"], "demo": ["ckpt=a.ckpt"]}
+REQUIRED = {
+    "evaluate": ["ckpt=a.ckpt"],
+    "export": ["ckpt=a.ckpt"],
+    "predict": ["ckpt=a.ckpt", "input=b"],
+    "demo": ["ckpt=a.ckpt"],
+}
 
 
 def per_call(fn, repeat: int) -> float:

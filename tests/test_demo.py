@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import commands
 import cv2
 import numpy as np
 import pytest
@@ -190,3 +191,13 @@ def test_the_page_in_a_real_browser(smoke_checkpoints, frame, tmp_path):
         driver.quit()
         server.terminate()
         server.wait(timeout=60)
+
+
+def test_a_checkpoint_that_cannot_be_read_stops_the_command_before_it_serves(tmp_path):
+    bad = tmp_path / "model.ckpt"
+    bad.write_bytes(b"not a checkpoint")
+    proc = commands.run(["-m", "cmde.cli.demo", f"ckpt={bad}", f"paths.log_dir={tmp_path / 'logs'}"], cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: ") and str(bad) in last and "Traceback" not in proc.stderr, last
+    assert "Running on" not in proc.stdout

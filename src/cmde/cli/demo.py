@@ -158,12 +158,12 @@ class Demo:
             files.write_image(shown, colorize(confidence, "viridis", 0.0, 1.0))
         masked = files.read_image(out / "depth_color" / f"{name}.png")
         masked[confidence < threshold] = MASKED
-        masked_png = files.write_image(views / f"{name}_masked_{threshold:.2f}.png", masked)
+        masked_png = files.write_image(views / f"{name}_masked.png", masked)  # one per frame, rewritten
         downloads.append(conf_png)
         cloud = None
         if self.model.metric:
             ply = out / "pointcloud" / f"{name}.ply"
-            cloud = views / f"{name}_{colour_by}_{threshold:.2f}.ply"
+            cloud = views / f"{name}_cloud.ply"
             _recolour(ply, cloud, threshold, colour_by)
             downloads.append(ply)
         return str(scale_bar), str(shown), str(masked_png), cloud and str(cloud), [str(p) for p in downloads]

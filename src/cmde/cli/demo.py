@@ -35,7 +35,7 @@ from omegaconf import DictConfig
 
 from cmde import files
 from cmde.api import load
-from cmde.cli.predict import Frames, colorize, predict, quiet_decoder
+from cmde.cli.predict import VIDEOS, Frames, colorize, predict, quiet_decoder
 from cmde.config.runner import Paths, hydra_main, user_message
 from cmde.config.values import PositiveInt, Range
 from cmde.core.errors import ConfigError, DataError, UserError
@@ -99,10 +99,10 @@ class Demo:
         """Predict ``source``; returns (its output folder, the frame names, the flicker plot or
         None, the side-by-side video or None, a note) followed by :meth:`view` of its first frame."""
         source = Path(source)
-        frames = Frames(source)
-        if frames.fps is not None and frames.count > self.max_video_frames:
+        count = Frames(source).count if source.suffix.lower() in VIDEOS else 1  # a video's count, nothing decoded
+        if count > self.max_video_frames:
             raise DataError(
-                f"video '{source.name}': {frames.count} frames; this page takes at most {self.max_video_frames} "
+                f"video '{source.name}': {count} frames; this page takes at most {self.max_video_frames} "
                 "(max_video_frames; cmde-predict takes any length)"
             )
         out = self.folder / f"{next(self.runs):03d}-{source.stem}"
@@ -145,10 +145,9 @@ class Demo:
         out = Path(out)
         views = out / "views"
         depth_png, conf_png = out / "depth" / f"{name}.png", out / "confidence" / f"{name}.png"
-        depth = files.read_depth(depth_png, 1 / PNG_SCALE)
         scale_bar = views / f"{name}_depth.png"
-        if not scale_bar.is_file():
-            _plot_depth(depth, self.model.metric, scale_bar)
+        if not scale_bar.is_file():  # once per frame: the threshold and colouring leave it as it is
+            _plot_depth(files.read_depth(depth_png, 1 / PNG_SCALE), self.model.metric, scale_bar)
         downloads = [depth_png]
         if not conf_png.is_file():  # no confidence head
             return str(scale_bar), None, None, None, [str(p) for p in downloads]

@@ -60,7 +60,7 @@ from cmde.data.sample import REGIONS
 from cmde.metrics.regions import CLEAN
 from cmde.studies.provenance import unexplained
 from cmde.studies.regime_tables import REGIME, GapTable, GateTable, RegimePairedTable
-from cmde.studies.runs import BENCHMARK_SEED, CHECKPOINTS, STUDY_KEYS, Job, collect, varying
+from cmde.studies.runs import BENCHMARK_SEED, CHECKPOINTS, STUDY_KEYS, Job, collect, is_run, varying
 from cmde.studies.tables import (
     HEAD,
     KEYPOINTS,
@@ -246,8 +246,7 @@ def report(dirs: list[Path], out: Path | None = None, checkpoint: str = "best") 
         "mean ± std over seeds.",
         "",
     ]
-    sweeps = [d for d in dirs if not ((d / ".hydra").is_dir() or (d / "metrics.json").is_file())]
-    warnings = unexplained(sweeps)
+    warnings = unexplained([d for d in dirs if not is_run(d)])
     lines += [f"**Warning**: {line}." for line in warnings] + [""] * bool(warnings)
     for table in found:
         lines += [table.markdown(), ""]

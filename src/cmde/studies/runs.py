@@ -100,6 +100,11 @@ def read_job(path: Path, checkpoint: str = "best") -> Job:
     )
 
 
+def is_run(folder: Path) -> bool:
+    """Whether ``folder`` is one run (a ``.hydra/`` or a ``metrics.json``), not a multirun's folder."""
+    return (folder / ".hydra").is_dir() or (folder / "metrics.json").is_file()
+
+
 def collect(dirs: list[Path], checkpoint: str = "best") -> list[Job]:
     """Every job under ``dirs``: a folder with a ``.hydra/`` (or a ``metrics.json``) is a run."""
     jobs = []
@@ -108,7 +113,7 @@ def collect(dirs: list[Path], checkpoint: str = "best") -> list[Job]:
             raise DataError(f"run folder '{folder}': not found")
         runs = (
             [folder]
-            if (folder / ".hydra").is_dir() or (folder / "metrics.json").is_file()
+            if is_run(folder)
             else sorted((p for p in folder.iterdir() if (p / ".hydra").is_dir()), key=lambda p: (len(p.name), p.name))
         )
         if not runs:

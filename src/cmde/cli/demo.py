@@ -39,6 +39,7 @@ from cmde.cli.predict import VIDEOS, Frames, colorize, predict, quiet_decoder
 from cmde.config.runner import Paths, hydra_main, user_message
 from cmde.config.values import PositiveInt, Range
 from cmde.core.errors import ConfigError, DataError, UserError
+from cmde.core.extras import extra
 from cmde.core.geometry import DEFAULT_FOV_DEG
 from cmde.files.scene3d import write_ply
 from cmde.models import Predictor
@@ -190,7 +191,8 @@ def _plot_depth(depth: np.ndarray, metric: bool, path: Path) -> None:
 
 def _recolour(ply: Path, out: Path, threshold: float, colour_by: str) -> None:
     """``ply``'s points with P̂ ≥ ``threshold``, coloured by the image or by P̂ (viridis)."""
-    from plyfile import PlyData
+    with extra("demo", "cmde-demo"):
+        from plyfile import PlyData
 
     vertex = PlyData.read(str(ply))["vertex"].data
     keep = vertex["confidence"] >= threshold
@@ -205,7 +207,8 @@ def _recolour(ply: Path, out: Path, threshold: float, colour_by: str) -> None:
 
 def page(demo: Demo, gallery: list[Path], clip: Path):
     """The Gradio page of ``demo``: layout and wiring only."""
-    import gradio as gr
+    with extra("demo", "cmde-demo"):
+        import gradio as gr
 
     def guarded(action):
         def call(*args):
@@ -270,10 +273,8 @@ def page(demo: Demo, gallery: list[Path], clip: Path):
 @hydra_main("demo", DemoConfig)
 def main(cfg: DictConfig) -> None:
     """``cmde-demo ckpt=…`` (or ``python -m cmde.cli.demo``)."""
-    try:
+    with extra("demo", "cmde-demo"):
         import gradio  # noqa: F401
-    except ImportError:
-        raise ConfigError("cmde-demo needs Gradio: pip install 'cmde[demo]'") from None
     quiet_decoder()
     device = cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     model = load(cfg.ckpt, device)

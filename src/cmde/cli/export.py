@@ -41,6 +41,7 @@ from cmde.api import load
 from cmde.config.runner import Paths, hydra_main
 from cmde.config.values import PositiveFloat, PositiveInt
 from cmde.core.errors import ConfigError, DataError
+from cmde.core.extras import extra
 from cmde.models import DepthAnything, Predictor, save
 
 Format = Literal["onnx", "safetensors"]
@@ -102,7 +103,8 @@ def export_onnx(model: DepthAnything, out: Path, example: tuple[int, int] = (252
 def check_onnx(model: DepthAnything, path: Path, sizes: list[tuple[int, int]]) -> dict[str, float]:
     """Largest |ONNX − PyTorch| of each output over ``sizes``: depth relative to the PyTorch output's
     range, confidence absolute (a probability)."""
-    import onnxruntime
+    with extra("export", "format=onnx"):
+        import onnxruntime
 
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     wrapped, worst = Exported(model), {}

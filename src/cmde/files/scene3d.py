@@ -15,23 +15,15 @@ Both write to a temporary file and rename it when complete (:func:`~cmde.files.a
 from __future__ import annotations
 
 import contextlib
-import importlib
 import os
 import time
 from pathlib import Path
 
 import numpy as np
 
-from cmde.core.errors import ConfigError
+from cmde.core.extras import extra
 from cmde.core.geometry import Camera
 from cmde.files.atomic import PathLike, atomic_write
-
-
-def _extra(module: str, option: str):
-    try:
-        return importlib.import_module(module)
-    except ImportError:
-        raise ConfigError(f"{option}: needs the {module!r} package (pip install 'cmde[viz]')") from None
 
 
 def cloud(
@@ -47,7 +39,9 @@ def cloud(
 
 def write_ply(path: PathLike, points: np.ndarray, colours: np.ndarray, confidence: np.ndarray | None = None) -> None:
     """A coloured point cloud (module docstring) at ``path``."""
-    plyfile = _extra("plyfile", "pointcloud=true")
+    with extra("viz", "pointcloud=true"):
+        import plyfile
+
     fields = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
     fields += [] if confidence is None else [("confidence", "f4")]
     vertex = np.empty(len(points), dtype=fields)
@@ -66,7 +60,9 @@ class Recording:
     a relative model's output, shown as an image), then :meth:`close`."""
 
     def __init__(self, path: PathLike, camera_name: str = "world/camera"):
-        rr = _extra("rerun", "viewer=rerun")
+        with extra("viz", "viewer=rerun"):
+            import rerun as rr
+
         self.rr, self.path, self.camera_name = rr, Path(path), camera_name
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}-{time.time_ns()}.rrd")

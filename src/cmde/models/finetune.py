@@ -28,6 +28,7 @@ from torch import nn
 from cmde.config.schema import check_fields
 from cmde.config.values import PositiveFloat, PositiveInt, Probability
 from cmde.core.errors import ConfigError
+from cmde.core.extras import extra
 
 Finetune = Literal["full", "lora", "frozen_encoder"]
 
@@ -77,10 +78,8 @@ def apply_finetune(model: nn.Module, mode: Finetune, lora: LoraSettings | None =
     if mode == "frozen_encoder":
         model.pretrained.requires_grad_(False)
     elif mode == "lora":
-        try:
+        with extra("lora", "model.finetune=lora"):
             from peft import LoraConfig, inject_adapter_in_model
-        except ImportError as err:
-            raise ConfigError("model.finetune=lora needs peft: pip install 'cmde[lora]'") from err
         lora = lora or LoraSettings()
         config = LoraConfig(
             r=lora.rank, lora_alpha=lora.alpha, lora_dropout=lora.dropout, target_modules=lora.pattern()
@@ -108,7 +107,8 @@ def apply_finetune(model: nn.Module, mode: Finetune, lora: LoraSettings | None =
 def merge_lora(model: nn.Module) -> nn.Module:
     """Fold every LoRA adapter into its base weight and put the plain module back (in place):
     the model's keys are a plain model's again, its outputs unchanged up to round-off."""
-    from peft.tuners.tuners_utils import BaseTunerLayer
+    with extra("lora", "merging LoRA adapters"):
+        from peft.tuners.tuners_utils import BaseTunerLayer
 
     adapted = [(name, module) for name, module in model.named_modules() if isinstance(module, BaseTunerLayer)]
     for name, module in adapted:

@@ -12,6 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from cmde.core.errors import ConfigError, DataError
+from cmde.core.extras import extra
 
 SCHEME = "hf://"
 SNAPSHOT_FILES = ["config.json", "model.safetensors", "pytorch_model.bin"]
@@ -27,11 +28,9 @@ def resolve(name: str) -> Path:
     if len(parts) < 2 or not all(parts):
         raise ConfigError(f"'{name}': expected hf://<owner>/<repository>[/<file>]")
     repo_id, filename = "/".join(parts[:2]), "/".join(parts[2:]) or None
-    try:
+    with extra("hub", f"'{name}' (a hub name)"):
         import huggingface_hub
         from huggingface_hub import constants
-    except ImportError as err:
-        raise ConfigError(f"'{name}': hub names need huggingface_hub: pip install 'cmde[hub]'") from err
     try:
         if filename:
             return Path(huggingface_hub.hf_hub_download(repo_id, filename))

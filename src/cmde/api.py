@@ -35,15 +35,35 @@ __all__ = ["Predictor", "load"]
 def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Predictor:
     """The model at ``path`` ready to predict on ``device`` (module docstring).
 
-    >>> import tempfile, numpy as np, cmde
-    >>> from cmde.models import DepthAnything, save
-    >>> tiny = Predictor(DepthAnything("tiny", confidence_head=True).eval(), True, None, torch.device("cpu"), "tiny")
-    >>> with tempfile.TemporaryDirectory() as folder:
-    ...     _ = save(tiny, Path(folder) / "tiny.safetensors")
-    ...     model = cmde.load(Path(folder) / "tiny.safetensors")
-    ...     depth_mm, confidence = model.predict(np.zeros((100, 130, 3), np.uint8))
-    >>> depth_mm.shape, confidence.shape, bool((depth_mm > 0).all() and (confidence < 1).all())
-    ((100, 130), (100, 130), True)
+    Args:
+        path: A cmde training checkpoint (``.ckpt``), a ``cmde-export format=safetensors`` file, an
+            official Depth Anything ``.pth``, a transformers folder or ``.safetensors`` file, or an
+            ``hf://<owner>/<repository>[/<file>]`` name.
+        device: Where the model runs and its tensor outputs live (``"cpu"``, ``"cuda"``, a
+            :class:`torch.device`).
+
+    Returns:
+        The :class:`~cmde.models.Predictor`: the net in eval mode on ``device``, whether its depth is
+        metric, and the shorter side frames are resized to (None for a cmde training checkpoint: the
+        frame's own size; 518 for official and hub models; a cmde export's own rule).
+
+    Raises:
+        DataError: The file is missing or unreadable (not a PyTorch or safetensors file, a refused
+            pickled payload), holds no state dict, or its keys and shapes do not fit the model it
+            describes; a hub name that cannot be fetched.
+        ConfigError: A malformed ``hf://`` name, or a metric model without ``max_depth``.
+
+    Examples:
+        >>> import tempfile, numpy as np, cmde
+        >>> from cmde.models import DepthAnything, save
+        >>> net = DepthAnything("tiny", confidence_head=True).eval()
+        >>> tiny = Predictor(net, True, None, torch.device("cpu"), "tiny")
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     _ = save(tiny, Path(folder) / "tiny.safetensors")
+        ...     model = cmde.load(Path(folder) / "tiny.safetensors")
+        ...     depth_mm, confidence = model.predict(np.zeros((100, 130, 3), np.uint8))
+        >>> depth_mm.shape, confidence.shape, bool((depth_mm > 0).all() and (confidence < 1).all())
+        ((100, 130), (100, 130), True)
     """
     device = torch.device(device)
     local = None if is_hub_name(path) else Path(path)

@@ -1,5 +1,6 @@
-"""The label confidence P_c: the one rule from the ensemble's disparity statistics to a per-pixel
-confidence (paper Eq. 1, plus the rule for members that gave no answer).
+"""The label confidence P_c: the one rule from the ensemble's disparity statistics to a per-pixel confidence.
+
+The rule is the paper's Eq. 1, plus the rule for members that gave no answer:
 
     P_c = exp(−var / (2 σ_eff²)),    σ_eff = σ · W / W_ref
 
@@ -56,8 +57,20 @@ MISSING_RULES = get_args(MissingRule)
 def sigma_eff(sigma: PositiveFloat, width: PositiveFloat, w_ref: PositiveFloat) -> float:
     """σ in pixels at image width ``width`` for a σ given at reference width ``w_ref``.
 
-    >>> sigma_eff(0.7, 320, 640)
-    0.35
+    Args:
+        sigma: σ (px) at the reference width.
+        width: The image width (px) the disparities are stored at.
+        w_ref: The reference width (px).
+
+    Returns:
+        σ_eff = σ · ``width`` / ``w_ref`` (px).
+
+    Raises:
+        ConfigError: An argument that is not a positive number.
+
+    Examples:
+        >>> sigma_eff(0.7, 320, 640)
+        0.35
     """
     return _sigma_eff(sigma, width, w_ref)
 
@@ -69,7 +82,15 @@ def _sigma_eff(sigma: float, width: int, w_ref: float) -> float:
 
 
 def missing_term(answered: np.ndarray, m_eff: float) -> NDArray[np.float32]:
-    """The ``penalty`` rule's variance from members without an answer, ``(1 − f)·m_eff²`` px²."""
+    """The ``penalty`` rule's variance from members without an answer, ``(1 − f)·m_eff²`` px².
+
+    Args:
+        answered: The fraction f of members that answered (any shape).
+        m_eff: The deviation (px) a missing member counts as, at the map's width.
+
+    Returns:
+        The added variance (px², float32, ``answered``'s shape).
+    """
     return ((1.0 - np.asarray(answered, np.float32)) * np.float32(m_eff * m_eff)).astype(np.float32, copy=False)
 
 
@@ -94,14 +115,32 @@ def label_confidence(
     missing: MissingRule = "fraction",
     missing_disagreement: NonNegative = 8.0,
 ) -> NDArray[np.float32]:
-    """P_c (float32, the variance's shape) of a disparity-variance map stored at image width
-    ``width``, with ``answered`` the fraction of members that answered (broadcast; 1 = all).
+    """P_c (float32, the variance's shape) of a disparity-variance map stored at image width ``width``.
 
-    >>> [round(float(p), 4) for p in label_confidence([0.0, 0.245, float("inf")], 0.7, width=320, w_ref=640)]
-    [1.0, 0.3679, 0.0]
-    >>> # one member of five without an answer, the other four in full agreement (v = 0):
-    >>> [round(float(label_confidence(0.0, 0.7, 640, 640, 0.8, rule, 4.0)), 4) for rule in MISSING_RULES]
-    [0.0382, 1.0, 0.8]
+    Args:
+        variance: The ensemble's disparity variance (px²) over the members that answered; +inf
+            or NaN: no confidence.
+        sigma: σ (px) at the reference width ``w_ref``.
+        width: The image width (px) the variance is stored at.
+        w_ref: The reference width (px) of ``sigma`` and ``missing_disagreement``.
+        answered: The fraction of members that answered (broadcast; 1 = all).
+        missing: The rule for members without an answer: ``"penalty"``, ``"answers"`` or
+            ``"fraction"`` (module docstring).
+        missing_disagreement: The deviation (px at ``w_ref``) a missing member counts as under
+            ``"penalty"``.
+
+    Returns:
+        P_c in [0, 1], float32 of the variance's shape.
+
+    Raises:
+        ConfigError: An argument out of its range or of the wrong kind.
+
+    Examples:
+        >>> [round(float(p), 4) for p in label_confidence([0.0, 0.245, float("inf")], 0.7, width=320, w_ref=640)]
+        [1.0, 0.3679, 0.0]
+        >>> # one member of five without an answer, the other four in full agreement (v = 0):
+        >>> [round(float(label_confidence(0.0, 0.7, 640, 640, 0.8, rule, 4.0)), 4) for rule in MISSING_RULES]
+        [0.0382, 1.0, 0.8]
     """
     variance = np.asarray(variance, dtype=np.float32)
     answered = np.broadcast_to(np.asarray(answered, dtype=np.float32), variance.shape)
@@ -112,13 +151,24 @@ def label_confidence(
 
 @dataclass(frozen=True)
 class ConfidenceRule:
-    """σ, W_ref and the missing-answer rule of a run (the ``confidence`` config group),
-    validated once, here.
+    """σ, W_ref and the missing-answer rule of a run (the ``confidence`` config group), validated once, here.
 
     ``rule(variance, answered)`` is :func:`label_confidence` at the map's own width (its last
     axis), without validating again; ``answered`` (the fraction of members that answered) may be
     left out where every member answered. ``required``: a frame with a right view but no sidecar
     is an error (True) or gets P_c = 1 (False).
+
+    Args:
+        sigma: σ (px) at the reference width ``w_ref``.
+        w_ref: The reference width (px) of ``sigma`` and ``missing_disagreement``.
+        missing: The rule for members without an answer: ``"penalty"``, ``"answers"`` or
+            ``"fraction"``.
+        missing_disagreement: The deviation (px at ``w_ref``) a missing member counts as under
+            ``"penalty"``.
+        required: A frame with a right view but no sidecar is an error (True) or gets P_c = 1.
+
+    Raises:
+        ConfigError: A field out of its range or of the wrong kind.
     """
 
     sigma: PositiveFloat = 0.7
@@ -131,10 +181,30 @@ class ConfidenceRule:
         check_fields(self)
 
     def missing_disagreement_eff(self, width: int) -> float:
-        """``missing_disagreement`` in px at image width ``width``."""
+        """``missing_disagreement`` in px at image width ``width``.
+
+        Args:
+            width: The image width (px).
+
+        Returns:
+            ``missing_disagreement · width / w_ref`` (px).
+
+        Raises:
+            ValueError: ``width`` is not > 0.
+        """
         return _sigma_eff(self.missing_disagreement, width, self.w_ref)
 
     def __call__(self, variance: ArrayLike, answered: ArrayLike | None = None) -> NDArray[np.float32]:
+        """P_c of a disparity-variance map at its own width (its last axis), as :func:`label_confidence`.
+
+        Args:
+            variance: The disparity variance (px²) over the members that answered, at its stored
+                width; +inf or NaN: no confidence.
+            answered: The fraction of members that answered (broadcast); None: all of them.
+
+        Returns:
+            P_c in [0, 1], float32 of the variance's shape.
+        """
         variance = np.asarray(variance, dtype=np.float32)
         answered = np.broadcast_to(np.asarray(1.0 if answered is None else answered, np.float32), variance.shape)
         width = variance.shape[-1]

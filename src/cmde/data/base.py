@@ -62,8 +62,12 @@ _SAID: set[tuple] = set()  # what has been said in this process
 
 
 def say_once(key: tuple, message: str) -> None:
-    """Warn with ``message`` (on rank 0: Lightning's ``rank_zero_warn``) the first time this
-    process meets ``key``."""
+    """Warn with ``message`` (on rank 0: Lightning's ``rank_zero_warn``) the first time this process meets ``key``.
+
+    Args:
+        key: What the message is about; a later call with the same key says nothing.
+        message: The warning.
+    """
     if key not in _SAID:
         _SAID.add(key)
         rank_zero_warn(message, stacklevel=5)
@@ -74,13 +78,32 @@ def _plane(a: np.ndarray) -> torch.Tensor:
 
 
 def find(folder: Path, stem: str, suffixes: tuple[str, ...]) -> Path | None:
-    """``folder/<stem><suffix>`` for the first of ``suffixes`` that exists, else None."""
+    """``folder/<stem><suffix>`` for the first of ``suffixes`` that exists, else None.
+
+    Args:
+        folder: Where to look.
+        stem: The file name without its suffix.
+        suffixes: The suffixes to try, in order.
+
+    Returns:
+        The first file that exists, or None.
+    """
     return next((folder / f"{stem}{s}" for s in suffixes if (folder / f"{stem}{s}").is_file()), None)
 
 
 @dataclass(frozen=True)
 class FrameRef:
-    """Where one frame's files are."""
+    """Where one frame's files are.
+
+    Args:
+        sequence: The sequence's name.
+        frame: The frame's name within the sequence (its left image's stem).
+        left: The left (or only) view's image.
+        right: The right view's image (None or absent: no right view).
+        depth: The label depth file, if the frame has one.
+        eval_depth: The separate evaluation reference depth, if any (e.g. synthetic true depth).
+        regions: The 8- or 16-bit artifact mask of ``REGIONS`` bits, if any.
+    """
 
     sequence: str
     frame: str
@@ -99,6 +122,35 @@ class DepthReader(Dataset):
     reads (``eval_depth``, ``regions``, ``keypoints``), as the training splits do. A layout whose
     frames must all have a right view sets ``needs_right``: a missing one is then an error naming
     the file.
+
+    Args:
+        root: The dataset's root folder.
+        split: The split to read: ``train``, ``val``, ``test`` or ``all`` (module docstring).
+        sequences: The sequences to read, overriding the split's.
+        splits: ``val`` and ``test`` (and optionally ``train``) → sequence names.
+        exclude: Sequences never used.
+        min_depth: Lower end of the valid label range (mm, exclusive).
+        max_depth: Upper end of the valid label range (mm, exclusive).
+        sidecar_root: Where the ensemble's sidecars are (None: P_c = 1 everywhere).
+        label: Where labels come from: ``"auto"``, ``"depth"`` or ``"ensemble"``.
+        label_mask: Which pixels a label keeps: ``"all"`` or ``"ensemble"``.
+        confidence: The run's P_c rule.
+        depth_scale: Millimetres per stored unit of the depth files.
+        transform: Applied to each sample after loading (before the contract check).
+        name: The dataset name written to ``meta`` and used in messages (default: the layout's).
+        references: Also read what only evaluation reads (``eval_depth``, ``regions``,
+            ``keypoints``).
+
+    Attributes:
+        dataset: The layout's dataset name (the default ``name``).
+        needs_right: Whether every frame of the layout must have a right view.
+        frames: The frames of the chosen sequences, in order (:meth:`index`).
+
+    Raises:
+        DataError: The root is missing, the split lists or names sequences it does not hold, it
+            has no frame, or (``needs_right``) a right view is missing.
+        ConfigError: An argument out of its range or of the wrong kind, ``min_depth`` ≥
+            ``max_depth``, or ``splits`` that name no such split.
     """
 
     dataset = "base"
@@ -149,42 +201,124 @@ class DepthReader(Dataset):
 
     # -- what a layout provides ---------------------------------------------------------
     def index(self) -> list[FrameRef]:
-        """Every frame of ``self.sequences`` (of ``self.split``), in order."""
+        """Every frame of ``self.sequences`` (of ``self.split``), in order.
+
+        Returns:
+            The frames.
+
+        Raises:
+            NotImplementedError: Here, in the base: each layout says where its frames are.
+        """
         raise NotImplementedError
 
     def camera(self, ref: FrameRef) -> Camera:
-        """fx, fy, cx, cy (px) and baseline_mm of the frame's (rectified) camera (baseline 0 if mono)."""
+        """fx, fy, cx, cy (px) and baseline_mm of the frame's (rectified) camera (baseline 0 if mono).
+
+        Args:
+            ref: The frame.
+
+        Returns:
+            The camera.
+
+        Raises:
+            NotImplementedError: Here, in the base: each layout says what its camera is.
+        """
         raise NotImplementedError
 
     def keypoints(self, ref: FrameRef) -> np.ndarray | None:
-        """(u, v, Z mm) of the frame's triangulated keypoints, [N, 3]; None if the layout has none."""
+        """(u, v, Z mm) of the frame's triangulated keypoints, [N, 3]; None if the layout has none.
+
+        Args:
+            ref: The frame.
+
+        Returns:
+            The keypoints, or None.
+        """
         return None
 
     def available_sequences(self) -> list[str]:
-        """Every sequence the root holds (default: its sub-folders but ``splits/``)."""
+        """Every sequence the root holds (default: its sub-folders but ``splits/``).
+
+        Returns:
+            The sequences' names, sorted.
+        """
         return sorted(p.name for p in self.root.iterdir() if p.is_dir() and p.name != "splits")
 
     def images_in(self, folder: Path) -> list[Path]:
-        """The images (PNG, JPEG) of a sequence's view folder, in name order."""
+        """The images (PNG, JPEG) of a sequence's view folder, in name order.
+
+        Args:
+            folder: The view folder.
+
+        Returns:
+            The image files.
+
+        Raises:
+            DataError: The folder is missing.
+        """
         if not folder.is_dir():
             raise DataError(f"{self.dataset} folder '{folder}': not found (expected the frames' images)")
         return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
 
     def left_image(self, ref: FrameRef) -> np.ndarray:
-        """The rectified left view, uint8 RGB H×W×3."""
+        """The rectified left view, uint8 RGB H×W×3.
+
+        Args:
+            ref: The frame.
+
+        Returns:
+            The image.
+
+        Raises:
+            DataError: The file is missing or cannot be decoded.
+        """
         return files.read_image(ref.left)
 
     def right_image(self, ref: FrameRef) -> np.ndarray:
-        """The rectified right view, uint8 RGB H×W×3."""
+        """The rectified right view, uint8 RGB H×W×3.
+
+        Args:
+            ref: The frame (with a right view).
+
+        Returns:
+            The image.
+
+        Raises:
+            DataError: The file is missing or cannot be decoded.
+        """
         return files.read_image(ref.right)
 
     def depth_map(self, ref: FrameRef, path: Path, shape: tuple[int, int]) -> np.ndarray:
-        """A depth map of the frame in mm in the rectified left view (``depth_scale`` applied)."""
+        """A depth map of the frame in mm in the rectified left view (``depth_scale`` applied).
+
+        Args:
+            ref: The frame.
+            path: The depth file (its label or its evaluation reference).
+            shape: The image's (H, W).
+
+        Returns:
+            The depth, float32 H×W mm, 0 where invalid.
+
+        Raises:
+            DataError: The file is missing or unreadable, or not of the image's shape.
+        """
         return self.checked_shape(files.read_depth(path, self.depth_scale), path, shape)
 
     @staticmethod
     def checked_shape(depth: np.ndarray, path: Path, shape: tuple[int, int]) -> np.ndarray:
-        """``depth``, which must have the image's ``shape``."""
+        """``depth``, which must have the image's ``shape``.
+
+        Args:
+            depth: The depth map.
+            path: Its file, for messages.
+            shape: The image's (H, W).
+
+        Returns:
+            ``depth`` itself.
+
+        Raises:
+            DataError: Another shape.
+        """
         if depth.shape != shape:
             raise DataError(
                 f"depth '{path}': {depth.shape[1]}×{depth.shape[0]}, expected the image's {shape[1]}×{shape[0]}"
@@ -193,7 +327,19 @@ class DepthReader(Dataset):
 
     # -- splits -------------------------------------------------------------------------
     def split_sequences(self, split: str) -> list[str]:
-        """Sequences of ``split`` (the rule in the module docstring)."""
+        """Sequences of ``split`` (the rule in the module docstring).
+
+        Args:
+            split: ``train``, ``val``, ``test``, ``all`` or another split named in ``splits``.
+
+        Returns:
+            The split's sequences, without the excluded ones.
+
+        Raises:
+            DataError: A ``splits/`` folder without the split's listing, or a split in ``splits``
+                of which the root holds no sequence.
+            ConfigError: ``splits`` is given but names no such split.
+        """
         listing = self.root / "splits" / f"{split}.txt"
         if listing.is_file() and not self.splits:
             listed = (line.strip() for line in listing.read_text().splitlines())
@@ -228,7 +374,11 @@ class DepthReader(Dataset):
         return available
 
     def all_frames(self) -> list[FrameRef]:
-        """The frames of every sequence the root holds, excluded ones too."""
+        """The frames of every sequence the root holds, excluded ones too.
+
+        Returns:
+            The frames, in order.
+        """
         everything = copy.copy(self)
         everything.split, everything.sequences = "all", self.available_sequences()
         return everything.index()
@@ -250,7 +400,14 @@ class DepthReader(Dataset):
             )
 
     def stereo_frames(self) -> list[FrameRef]:
-        """The frames that have a right view (what stereo matching needs)."""
+        """The frames that have a right view (what stereo matching needs).
+
+        Returns:
+            The frames, in order.
+
+        Raises:
+            DataError: No frame has a right view.
+        """
         frames = [ref for ref in self.frames if ref.right is not None and ref.right.is_file()]
         if not frames:
             raise DataError(
@@ -260,16 +417,30 @@ class DepthReader(Dataset):
         return frames
 
     def rectifying_files(self, ref: FrameRef) -> list[Path]:
-        """Files the frame's rectified views are computed from besides the images (a layout
-        that rectifies names its calibration)."""
+        """Files the frame's rectified views are computed from besides the images.
+
+        A layout that rectifies names its calibration.
+
+        Args:
+            ref: The frame.
+
+        Returns:
+            The files (none by default).
+        """
         return []
 
     def fingerprint(self) -> dict:
-        """What sidecars are computed from: the stereo frame count and a hash of the relative path
-        and size of every view, the content of every :meth:`rectifying_files` and a synthetic
-        benchmark's ``benchmark.json``, over every sequence the root holds, so that choosing
-        other splits or exclusions keeps the sidecars current. Images are compared by size, not
-        content: a copied dataset stays current; an edited one that keeps its sizes is not noticed."""
+        """What sidecars are computed from, as the manifest records it.
+
+        The stereo frame count and a hash of the relative path and size of every view, the content
+        of every :meth:`rectifying_files` and a synthetic benchmark's ``benchmark.json``, over
+        every sequence the root holds, so that choosing other splits or exclusions keeps the
+        sidecars current. Images are compared by size, not content: a copied dataset stays
+        current; an edited one that keeps its sizes is not noticed.
+
+        Returns:
+            ``{"frames": the stereo frame count, "sha256": the hash}``.
+        """
         digest = hashlib.sha256()
         frames = [ref for ref in self.all_frames() if ref.right is not None and ref.right.is_file()]
         for ref in frames:
@@ -284,7 +455,17 @@ class DepthReader(Dataset):
 
     # -- sidecars -----------------------------------------------------------------------
     def sidecar_file(self, ref: FrameRef) -> Path:
-        """Where the frame's sidecar is (its left image's relative path under ``sidecar_root``)."""
+        """Where the frame's sidecar is (its left image's relative path under ``sidecar_root``).
+
+        Args:
+            ref: The frame.
+
+        Returns:
+            The sidecar's path (it may not exist).
+
+        Raises:
+            ConfigError: No ``sidecar_root`` is configured.
+        """
         if self.sidecar_root is None:
             raise ConfigError(f"data '{self.dataset}': no sidecar root configured; set data.sidecar_root")
         return files.sidecar_path(self.sidecar_root, ref.left.relative_to(self.root))
@@ -301,9 +482,15 @@ class DepthReader(Dataset):
         )
 
     def check_sidecars(self) -> None:
-        """Check the sidecar root's manifest against the frames, once (a DataModule calls this in
-        the main process, so its workers inherit the result). A root without a manifest is
-        checked frame by frame instead (missing sidecars)."""
+        """Check the sidecar root's manifest against the frames, once.
+
+        A DataModule calls this in the main process, so its workers inherit the result. A root
+        without a manifest is checked frame by frame instead (missing sidecars).
+
+        Raises:
+            DataError: The manifest is unreadable, was made from other frames (its ``source``
+                differs from :meth:`fingerprint`), or has a bad ``disparity_scale`` or ``K``.
+        """
         if self._disparity_scale is not None or self.sidecar_root is None:
             return
         path = self.sidecar_root / files.MANIFEST_NAME
@@ -367,7 +554,19 @@ class DepthReader(Dataset):
         return (depth > self.min_depth) & (depth < self.max_depth)
 
     def load(self, index: int) -> dict:
-        """The Sample of frame ``index`` at its stored resolution, before transforms."""
+        """The Sample of frame ``index`` at its stored resolution, before transforms.
+
+        Args:
+            index: The frame's position in :attr:`frames`.
+
+        Returns:
+            The sample (:mod:`cmde.data.sample`).
+
+        Raises:
+            DataError: A file of the frame is missing or unreadable, a sidecar is missing (while
+                required) or of another size, the frame has neither depth file nor sidecar for its
+                label, or no label pixel lies inside the depth range.
+        """
         ref = self.frames[index]
         image = self.left_image(ref)
         shape = image.shape[:2]
@@ -430,6 +629,18 @@ class DepthReader(Dataset):
         return len(self.frames)
 
     def __getitem__(self, index: int) -> dict:
+        """The Sample of frame ``index`` after the transform, checked against the contract.
+
+        Args:
+            index: The frame's position in :attr:`frames`.
+
+        Returns:
+            The sample.
+
+        Raises:
+            DataError: As :meth:`load`.
+            ValueError: The (transformed) sample breaks the contract.
+        """
         sample = self.load(index)
         if self.transform is not None:
             sample = self.transform(sample)

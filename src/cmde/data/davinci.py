@@ -1,4 +1,6 @@
-"""Reader for the DaVinci stereo set (Ye et al. 2017)::
+"""Reader for the DaVinci stereo set (Ye et al. 2017).
+
+::
 
     ROOT/train/image_0/000001.png   rectified left RGB, 384×192 (image_1/: right, same names)
     ROOT/test/image_0/000001.png    … the test frames the same way
@@ -25,6 +27,21 @@ SPLITS = {"train": ["train"], "val": ["train"], "test": ["test"], "all": ["train
 
 
 class DaVinci(DepthReader):
+    """The DaVinci stereo set (module docstring): labels from the ensemble only, fixed splits.
+
+    Args:
+        *args: :class:`~cmde.data.base.DepthReader`'s arguments (``root``, ``split``, …).
+        focal_px: The focal length (px) the ensemble's depth ``Z = f·B / d̄`` uses.
+        baseline_mm: The baseline (mm) the same depth uses.
+        val_fraction: The share of ``train/``'s frames, at its end, held out as ``val``, in [0, 1).
+        **kwargs: :class:`~cmde.data.base.DepthReader`'s arguments by name, without ``splits``
+            or ``exclude``.
+
+    Raises:
+        ConfigError: ``focal_px`` or ``baseline_mm`` not > 0, ``val_fraction`` outside [0, 1),
+            or ``splits`` / ``exclude`` given.
+    """
+
     dataset = "davinci"
     needs_right = True
 
@@ -51,14 +68,35 @@ class DaVinci(DepthReader):
         super().__init__(*args, **kwargs)
 
     def available_sequences(self) -> list[str]:
+        """``train`` and ``test``, those of them the root holds.
+
+        Returns:
+            The sequences' names.
+        """
         return [s for s in ("train", "test") if (self.root / s / "image_0").is_dir()]
 
     def split_sequences(self, split: str) -> list[str]:
+        """The fixed splits' folders: ``train`` and ``val`` read ``train/``, ``test`` ``test/``.
+
+        Args:
+            split: ``train``, ``val``, ``test`` or ``all``.
+
+        Returns:
+            The split's sequences that the root holds.
+
+        Raises:
+            ConfigError: Another split.
+        """
         if split not in SPLITS:
             raise ConfigError(f"{self.dataset}: split {split!r}: expected one of {sorted(SPLITS)}")
         return [s for s in SPLITS[split] if s in self.available_sequences()]
 
     def index(self) -> list[FrameRef]:
+        """Every frame of the split: ``image_0/`` left, ``image_1/`` right; ``val`` is ``train/``'s end.
+
+        Returns:
+            The frames, in order.
+        """
         refs = []
         for seq in self.sequences:
             lefts = sorted((self.root / seq / "image_0").glob("*.png"))
@@ -72,6 +110,17 @@ class DaVinci(DepthReader):
         return refs
 
     def camera(self, ref: FrameRef) -> Camera:
+        """``focal_px`` and ``baseline_mm`` with the principal point at the image centre.
+
+        Args:
+            ref: The frame (the first one read gives the image size for all).
+
+        Returns:
+            The camera.
+
+        Raises:
+            DataError: The first image cannot be read.
+        """
         if self._size is None:
             h, w = files.read_image(ref.left).shape[:2]
             self._size = (w, h)

@@ -1,4 +1,6 @@
-"""Reader for rectified Hamlyn (Recasens et al. 2021) as it is distributed::
+"""Reader for rectified Hamlyn (Recasens et al. 2021) as it is distributed.
+
+::
 
     ROOT/rectifiedNN/image01/0000000000.jpg   rectified left RGB (image02/: right, same names)
     ROOT/rectifiedNN/depth01/0000000000.png   depth of the left view, uint16 mm, 0 = invalid
@@ -27,6 +29,13 @@ SEQUENCE = re.compile(r"rectified(\d+)$")
 
 
 class Hamlyn(DepthReader):
+    """The rectified Hamlyn layout (module docstring); every frame has a right view.
+
+    Args:
+        *args: :class:`~cmde.data.base.DepthReader`'s arguments (``root``, ``split``, …).
+        **kwargs: :class:`~cmde.data.base.DepthReader`'s arguments by name.
+    """
+
     dataset = "hamlyn"
     needs_right = True
 
@@ -35,6 +44,11 @@ class Hamlyn(DepthReader):
         super().__init__(*args, **kwargs)
 
     def available_sequences(self) -> list[str]:
+        """The root's ``rectifiedNN`` folders, by number.
+
+        Returns:
+            The sequences' names.
+        """
         return sorted(
             (p.name for p in self.root.iterdir() if p.is_dir() and SEQUENCE.match(p.name)),
             key=lambda name: int(SEQUENCE.match(name).group(1)),
@@ -45,6 +59,16 @@ class Hamlyn(DepthReader):
         return nested if (nested / "image01").is_dir() else self.root / sequence
 
     def index(self) -> list[FrameRef]:
+        """Every frame of the chosen sequences: ``image01/`` left, ``image02/`` right, ``depth01/`` depth.
+
+        With ``label="ensemble"`` the distributed depth is the evaluation reference too.
+
+        Returns:
+            The frames, in order.
+
+        Raises:
+            DataError: A sequence has no ``image01/`` folder.
+        """
         refs = []
         for seq in self.sequences:
             folder = self._folder(seq)
@@ -64,6 +88,17 @@ class Hamlyn(DepthReader):
         return refs
 
     def camera(self, ref: FrameRef) -> Camera:
+        """The sequence's camera from ``calibration/NN/intrinsics.txt`` and ``extrinsics.txt``, read once.
+
+        Args:
+            ref: The frame.
+
+        Returns:
+            fx, fy, cx, cy (px) from the intrinsics; the baseline (mm) is |t| of the extrinsics.
+
+        Raises:
+            DataError: A file is missing or malformed, fx or fy is not > 0, or t is zero.
+        """
         if ref.sequence not in self._cameras:
             folder = self.root / "calibration" / SEQUENCE.match(ref.sequence).group(1)
             K = files.read_text_matrix(folder / "intrinsics.txt", 3, 3)

@@ -59,6 +59,11 @@ class _Optional(TypedDict, total=False):
 
 
 class Sample(_Optional):
+    """One sample of the contract: the keys, types and meanings of the module docstring's table.
+
+    ``eval_depth``, ``regions`` and ``keypoints`` are optional; every other key is required.
+    """
+
     image: torch.Tensor
     depth: torch.Tensor
     valid: torch.Tensor
@@ -85,12 +90,28 @@ REQUIRED = ("image", "depth", "valid", "variance", "answered", "confidence", "en
 
 
 def image_tensor(rgb: np.ndarray) -> torch.Tensor:
-    """An ``H × W × 3`` uint8 RGB array as the contract's float32 [3, H, W] image in [0, 1]."""
+    """An ``H × W × 3`` uint8 RGB array as the contract's float32 [3, H, W] image in [0, 1].
+
+    Args:
+        rgb: The image, uint8 RGB ``H × W × 3``.
+
+    Returns:
+        The image tensor, float32 [3, H, W] in [0, 1].
+    """
     return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0)
 
 
 def check_sample(sample: dict) -> None:
-    """Raise ValueError naming the field if ``sample`` breaks the contract."""
+    """Raise ValueError naming the field if ``sample`` breaks the contract.
+
+    Args:
+        sample: One sample (a dict of the module docstring's keys).
+
+    Raises:
+        ValueError: A required key is missing, an image field has another dtype or shape than the
+            image's, the keypoints are not [N, 3], ``ensemble`` is not a bool, or the camera
+            lacks a field.
+    """
     where = "/".join(str(sample.get("meta", {}).get(k, "?")) for k in ("dataset", "sequence", "frame"))
     missing = [k for k in REQUIRED if k not in sample]
     if missing:
@@ -115,7 +136,15 @@ def check_sample(sample: dict) -> None:
 
 
 def collate(samples: list[dict]) -> dict:
-    """Batch samples (see the module docstring for keypoints and optional fields)."""
+    """Batch samples (see the module docstring for keypoints and optional fields).
+
+    Args:
+        samples: The samples of one batch (not modified).
+
+    Returns:
+        The batch: tensors stacked along a new first dimension, keypoints padded with NaN rows,
+        missing optional fields filled where another sample has them.
+    """
     batch_keys = set().union(*samples)
     samples = [dict(s) for s in samples]
     if "keypoints" in batch_keys:

@@ -33,6 +33,15 @@ from cmde.files.images import DEPTH_SUFFIXES
 
 
 class StereoKP(DepthReader):
+    """The StereoKP layout (module docstring), which the synthetic benchmark writes too.
+
+    Args:
+        *args: :class:`~cmde.data.base.DepthReader`'s arguments (``root``, ``split``, …).
+        depth_folder: The folder of the label depth files in each sequence (``gt_depth`` for
+            the synthetic benchmark's true depth).
+        **kwargs: :class:`~cmde.data.base.DepthReader`'s arguments by name.
+    """
+
     dataset = "stereokp"
 
     def __init__(self, *args, depth_folder: str = "depth", **kwargs):
@@ -42,6 +51,15 @@ class StereoKP(DepthReader):
         super().__init__(*args, **kwargs)
 
     def index(self) -> list[FrameRef]:
+        """Every frame of the chosen sequences: ``left/``, with its right view, depth files and mask.
+
+        Returns:
+            The frames, in order.
+
+        Raises:
+            DataError: A sequence has no ``left/`` folder, or masks whose bits differ from the
+                contract's.
+        """
         refs = []
         for seq in self.sequences:
             folder = self.root / seq
@@ -62,8 +80,20 @@ class StereoKP(DepthReader):
 
     @staticmethod
     def region_masks(folder: Path) -> Path | None:
-        """The sequence's mask folder, if it has one whose bits mean what the contract says (a
-        mask may name fewer regions than the contract, e.g. 8-bit masks without fluid)."""
+        """The sequence's mask folder, if it has one whose bits mean what the contract says.
+
+        A mask may name fewer regions than the contract (e.g. 8-bit masks without fluid).
+
+        Args:
+            folder: The sequence's folder.
+
+        Returns:
+            ``folder/masks/left``, or None where there is no such folder.
+
+        Raises:
+            DataError: The masks' ``artifacts.json`` is missing or its ``mask_bits`` are not
+                :data:`~cmde.data.sample.REGION_BITS`'.
+        """
         if not (folder / "masks" / "left").is_dir():
             return None
         path = folder / "artifacts.json"
@@ -75,11 +105,35 @@ class StereoKP(DepthReader):
         return folder / "masks" / "left"
 
     def camera(self, ref: FrameRef) -> Camera:
+        """The sequence's rectified camera from its ``calibration.yaml``, read once.
+
+        Args:
+            ref: The frame.
+
+        Returns:
+            The camera.
+
+        Raises:
+            DataError: The calibration is missing or malformed (:func:`~cmde.files.read_camera`).
+        """
         if ref.sequence not in self._cameras:
             self._cameras[ref.sequence] = files.read_camera(self.root / ref.sequence / "calibration.yaml")
         return self._cameras[ref.sequence]
 
     def keypoints(self, ref: FrameRef) -> np.ndarray | None:
+        """The frame's keypoints given in both views, triangulated with the sequence's camera.
+
+        Args:
+            ref: The frame.
+
+        Returns:
+            (u, v, Z mm) of the left projections with a finite depth, float32 [N, 3]; None where
+            the frame has no entry in ``keypoints.json``.
+
+        Raises:
+            DataError: ``keypoints.json`` is unreadable, or the frame's left and right lists
+                differ in length.
+        """
         if ref.sequence not in self._keypoints:
             path = self.root / ref.sequence / "keypoints.json"
             self._keypoints[ref.sequence] = files.read_json(path).get("frames", {}) if path.is_file() else {}

@@ -42,7 +42,14 @@ HOST = socket.gethostname().replace("-", "_")
 
 
 def process_running(pid: int) -> bool:
-    """Whether a process ``pid`` runs on this host (another user's counts)."""
+    """Whether a process ``pid`` runs on this host (another user's counts).
+
+    Args:
+        pid: The process id.
+
+    Returns:
+        True if it runs.
+    """
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -53,7 +60,14 @@ def process_running(pid: int) -> bool:
 
 
 def remove_stale_temporaries(path: Path) -> list[Path]:
-    """Delete the temporary files that killed writes to ``path`` left behind (module docstring)."""
+    """Delete the temporary files that killed writes to ``path`` left behind (module docstring).
+
+    Args:
+        path: The final file whose stale temporaries (of this host's dead processes) go.
+
+    Returns:
+        The temporary files removed.
+    """
     removed = []
     if not path.parent.is_dir():
         return removed
@@ -74,6 +88,16 @@ def atomic_write(path: PathLike, write_fn: Callable[[Path], object]) -> Path:
     temp file is removed, the exception propagates, and ``path`` is left as it was; a full
     disk, a read-only folder or a missing permission (:data:`UNWRITABLE`) becomes one
     :class:`DataError` naming ``path``. Returns ``path`` as a :class:`~pathlib.Path`.
+
+    Args:
+        path: The file to create or replace.
+        write_fn: Writes the complete content to the temporary path it is given.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        DataError: A full disk, a read-only folder or a missing permission (:data:`UNWRITABLE`).
     """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{HOST}-{os.getpid()}-{secrets.token_hex(4)}{path.suffix}")
@@ -92,7 +116,18 @@ def atomic_write(path: PathLike, write_fn: Callable[[Path], object]) -> Path:
 
 
 def write_text(path: PathLike, text: str) -> Path:
-    """Write UTF-8 text atomically."""
+    """Write UTF-8 text atomically.
+
+    Args:
+        path: The file to write.
+        text: Its content.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        DataError: A full disk, a read-only folder or a missing permission (nothing there changes).
+    """
     return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
 
 
@@ -105,18 +140,51 @@ def _json_default(obj: Any) -> Any:
 
 
 def write_json(path: PathLike, obj: Any) -> Path:
-    """Write ``obj`` as indented JSON, atomically. numpy scalars/arrays are converted; anything
-    else that JSON cannot hold is a bug (TypeError)."""
+    """Write ``obj`` as indented JSON, atomically.
+
+    numpy scalars/arrays are converted; anything else that JSON cannot hold is a bug (TypeError).
+
+    Args:
+        path: The file to write.
+        obj: What to write: JSON values, numpy scalars and arrays.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        TypeError: ``obj`` holds something JSON cannot hold.
+        DataError: A full disk, a read-only folder or a missing permission (nothing there changes).
+    """
     return write_text(path, json.dumps(obj, indent=2, default=_json_default) + "\n")
 
 
 def json_round_trip(obj: Any) -> Any:
-    """``obj`` as it reads back from JSON (tuples become lists, numpy values Python ones)."""
+    """``obj`` as it reads back from JSON (tuples become lists, numpy values Python ones).
+
+    Args:
+        obj: JSON values, numpy scalars and arrays.
+
+    Returns:
+        A copy of ``obj`` made of JSON's Python types.
+
+    Raises:
+        TypeError: ``obj`` holds something JSON cannot hold.
+    """
     return json.loads(json.dumps(obj, default=_json_default))
 
 
 def read_json(path: PathLike) -> Any:
-    """Parse a JSON file; a missing or malformed file raises :class:`DataError`."""
+    """Parse a JSON file; a missing or malformed file raises :class:`DataError`.
+
+    Args:
+        path: The JSON file (UTF-8).
+
+    Returns:
+        Its content.
+
+    Raises:
+        DataError: The file is missing, unreadable or not valid JSON.
+    """
     path = Path(path)
     if not path.is_file():
         raise DataError(f"JSON file '{path}': not found")
@@ -127,8 +195,21 @@ def read_json(path: PathLike) -> Any:
 
 
 def write_manifest(root: PathLike, manifest: dict[str, Any]) -> Path:
-    """Write ``root/manifest.json`` atomically, adding ``format_version`` and ``created``
-    (ISO-8601 UTC) when absent. The input dict is not modified."""
+    """Write ``root/manifest.json`` atomically, adding ``format_version`` and ``created`` when absent.
+
+    ``created`` is ISO-8601 UTC. The input dict is not modified.
+
+    Args:
+        root: The sidecar root.
+        manifest: The manifest's entries (``docs/sidecar-format.md``).
+
+    Returns:
+        The manifest's path.
+
+    Raises:
+        DataError: ``manifest`` names a ``format_version`` this cmde cannot read back, or the file
+            cannot be written.
+    """
     content = dict(manifest)
     content.setdefault("format_version", SIDECAR_FORMAT_VERSION)
     content.setdefault("created", datetime.now(timezone.utc).isoformat(timespec="seconds"))
@@ -142,7 +223,18 @@ def write_manifest(root: PathLike, manifest: dict[str, Any]) -> Path:
 
 
 def read_manifest(root: PathLike) -> dict[str, Any]:
-    """Read ``root/manifest.json``; it must be a JSON object with a supported format_version."""
+    """Read ``root/manifest.json``; it must be a JSON object with a supported format_version.
+
+    Args:
+        root: The sidecar root.
+
+    Returns:
+        The manifest.
+
+    Raises:
+        DataError: The manifest is missing, not valid JSON, not an object, or of another
+            ``format_version``.
+    """
     path = Path(root) / MANIFEST_NAME
     manifest = read_json(path)
     if not isinstance(manifest, dict):

@@ -30,16 +30,30 @@ from cmde.files.atomic import PathLike, atomic_write
 
 
 class CameraFile(Camera):
-    """What a camera file holds: a rectified stereo camera and the image size it was calibrated
-    for (None if unknown)."""
+    """What a camera file holds: a rectified stereo camera and the image size it was calibrated for.
+
+    Besides :class:`~cmde.core.geometry.Camera`'s fx, fy, cx, cy (px) and baseline_mm:
+
+    Attributes:
+        width: The calibrated image width (px), None if unknown.
+        height: The calibrated image height (px), None if unknown.
+    """
 
     width: int | None
     height: int | None
 
 
 class StereoRig(TypedDict):
-    """An unrectified stereo rig: intrinsics M1, M2 (3×3), distortion D1, D2, and the right
-    camera's pose R (3×3), T (3, mm) relative to the left."""
+    """An unrectified stereo rig: intrinsics, distortion, and the right camera's pose relative to the left.
+
+    Attributes:
+        M1: The left camera's intrinsics, 3×3.
+        D1: The left camera's distortion coefficients, 1×N (N = 4, 5, 8, 12 or 14).
+        M2: The right camera's intrinsics, 3×3.
+        D2: The right camera's distortion coefficients, 1×N.
+        R: The right camera's rotation relative to the left, 3×3.
+        T: The right camera's translation relative to the left, (3,) mm.
+    """
 
     M1: np.ndarray
     D1: np.ndarray
@@ -90,6 +104,25 @@ def write_camera(
     ``R`` (default identity), ``T`` (default ``[-baseline, 0, 0]`` mm, left->right),
     ``P1 = [K1 | 0]``, ``P2 = [K2 | (-fx2 * baseline, 0, 0)]`` and the reprojection matrix
     ``Q`` exactly as ``cv2.stereoRectify`` builds them, and ``baseline_mm``.
+
+    Args:
+        path: The file to write (``.yaml``).
+        K1: The rectified left camera's intrinsics, 3×3.
+        K2: The rectified right camera's intrinsics, 3×3.
+        baseline_mm: The baseline (mm, > 0).
+        width: The image width (px, > 0).
+        height: The image height (px, > 0).
+        D1: The left distortion coefficients (default zeros 1x5).
+        D2: The right distortion coefficients (default zeros 1x5).
+        R: The rotation between the views, 3×3 (default identity).
+        T: The translation left->right, 3 values in mm (default ``[-baseline, 0, 0]``).
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        DataError: A matrix of the wrong size or not finite, a baseline or image size not > 0,
+            or a file that cannot be written.
     """
     K1 = _matrix_arg(K1, (3, 3), "K1", path)
     K2 = _matrix_arg(K2, (3, 3), "K2", path)
@@ -180,6 +213,16 @@ def read_camera(path: PathLike) -> CameraFile:
 
     ``width``/``height`` come from ``image_width``/``image_height`` (None if absent). Values are
     plain Python numbers; focal lengths and the baseline must be > 0.
+
+    Args:
+        path: The calibration file.
+
+    Returns:
+        The rectified camera (fx, fy, cx, cy in px, baseline_mm) and its image size.
+
+    Raises:
+        DataError: The file is missing or not parsable, a key is malformed, none of the three
+            key sets is present, or fx, fy or the baseline is not finite and > 0.
     """
     path = Path(path)
     with _storage(path) as fs:
@@ -234,8 +277,21 @@ def _checked_focal(K: np.ndarray, path: Path, key: str) -> np.ndarray:
 
 
 def read_intrinsics(path: PathLike) -> Camera:
-    """A monocular (or rectified) camera from OpenCV FileStorage: ``K`` (or ``K1`` / ``M1`` /
-    ``camera_matrix``, 3×3) and, for stereo captures, ``baseline_mm`` (0 when absent)."""
+    """A monocular (or rectified) camera from OpenCV FileStorage.
+
+    Read: ``K`` (or ``K1`` / ``M1`` / ``camera_matrix``, 3×3) and, for stereo captures,
+    ``baseline_mm`` (0 when absent).
+
+    Args:
+        path: The camera file.
+
+    Returns:
+        fx, fy, cx, cy (px) and baseline_mm (0 for a monocular camera).
+
+    Raises:
+        DataError: The file is missing or not parsable, it has no 3×3 K, fx or fy is not > 0, or
+            the baseline is negative.
+    """
     path = Path(path)
     with _storage(path) as fs:
         K = next(
@@ -261,9 +317,21 @@ def read_intrinsics(path: PathLike) -> Camera:
 
 
 def read_stereo_rig(path: PathLike) -> StereoRig:
-    """An unrectified stereo rig from OpenCV FileStorage (SCARED's ``endoscope_calibration.yaml``):
-    ``M1``, ``D1``, ``M2``, ``D2``, ``R``, ``T`` (``K1`` / ``K2`` accepted for ``M1`` / ``M2``;
-    distortion may have 4, 5, 8, 12 or 14 coefficients)."""
+    """An unrectified stereo rig from OpenCV FileStorage (SCARED's ``endoscope_calibration.yaml``).
+
+    Read: ``M1``, ``D1``, ``M2``, ``D2``, ``R``, ``T`` (``K1`` / ``K2`` accepted for ``M1`` /
+    ``M2``; distortion may have 4, 5, 8, 12 or 14 coefficients).
+
+    Args:
+        path: The calibration file.
+
+    Returns:
+        The rig; a missing distortion is zeros 1x5.
+
+    Raises:
+        DataError: The file is missing or not parsable, a matrix is missing or malformed, a
+            distortion has another number of coefficients, fx or fy is not > 0, or T is zero.
+    """
     path = Path(path)
     with _storage(path) as fs:
         rig = {}
@@ -295,9 +363,22 @@ def read_stereo_rig(path: PathLike) -> StereoRig:
 
 
 def read_text_matrix(path: PathLike, rows: int, columns: int) -> np.ndarray:
-    """The first ``columns`` numbers of each of the first ``rows`` lines of a whitespace- (or
-    comma-) separated text file, float64 ``rows × columns``; longer rows (e.g. Hamlyn's 3×4
-    ``intrinsics.txt`` variant) are cut."""
+    """The first ``columns`` numbers of each of the first ``rows`` lines of a text file.
+
+    The file is whitespace- (or comma-) separated; longer rows (e.g. Hamlyn's 3×4
+    ``intrinsics.txt`` variant) are cut.
+
+    Args:
+        path: The text file.
+        rows: The number of rows to read (the first non-empty lines).
+        columns: The number of values to read from each.
+
+    Returns:
+        The matrix, float64 ``rows × columns``.
+
+    Raises:
+        DataError: The file is missing, not text, or has fewer rows or columns of finite numbers.
+    """
     path = Path(path)
     if not path.is_file():
         raise DataError(f"camera file '{path}': not found")

@@ -32,7 +32,17 @@ WRAPPERS = ("state_dict", "model")
 
 
 def sha256_of(path: PathLike) -> str:
-    """Hex sha256 of a file's bytes (how sidecar manifests identify member checkpoints)."""
+    """Hex sha256 of a file's bytes (how sidecar manifests identify member checkpoints).
+
+    Args:
+        path: The file.
+
+    Returns:
+        The digest, 64 hex digits.
+
+    Raises:
+        OSError: The file cannot be read.
+    """
     digest = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -41,8 +51,21 @@ def sha256_of(path: PathLike) -> str:
 
 
 def read_checkpoint(path: PathLike, what: str = "checkpoint") -> object:
-    """``torch.load(path, weights_only=True)`` onto the CPU; a missing, unreadable or unsafe
-    file raises :class:`DataError` naming it (``what`` says which kind of checkpoint)."""
+    """``torch.load(path, weights_only=True)`` onto the CPU.
+
+    A missing, unreadable or unsafe file raises :class:`DataError` naming it (``what`` says which
+    kind of checkpoint).
+
+    Args:
+        path: The PyTorch file.
+        what: The kind of checkpoint, for messages.
+
+    Returns:
+        The loaded object (tensors on the CPU).
+
+    Raises:
+        DataError: The file is missing, not a readable PyTorch file, or carries a refused payload.
+    """
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{what} '{path}': not found")
@@ -55,8 +78,20 @@ def read_checkpoint(path: PathLike, what: str = "checkpoint") -> object:
 
 
 def read_safetensors(path: PathLike, what: str = "checkpoint") -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    """The tensors (on the CPU) and the metadata of a ``.safetensors`` file; a missing or
-    unreadable file raises :class:`DataError` naming it."""
+    """The tensors (on the CPU) and the metadata of a ``.safetensors`` file.
+
+    A missing or unreadable file raises :class:`DataError` naming it.
+
+    Args:
+        path: The ``.safetensors`` file.
+        what: The kind of checkpoint, for messages.
+
+    Returns:
+        ``(tensors, metadata)``: name → tensor, and the string → string metadata header.
+
+    Raises:
+        DataError: The file is missing or not a readable safetensors file.
+    """
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{what} '{path}': not found")
@@ -68,14 +103,40 @@ def read_safetensors(path: PathLike, what: str = "checkpoint") -> tuple[dict[str
 
 
 def write_safetensors(path: PathLike, state: Mapping[str, torch.Tensor], metadata: Mapping[str, str]) -> Path:
-    """Write ``state`` (contiguous copies; shared tensors stored apart) and ``metadata`` atomically."""
+    """Write ``state`` (contiguous copies; shared tensors stored apart) and ``metadata`` atomically.
+
+    Args:
+        path: The ``.safetensors`` file to write.
+        state: Name → tensor.
+        metadata: The string → string metadata header.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        DataError: A full disk, a read-only folder or a missing permission.
+    """
     tensors = {k: v.detach().cpu().contiguous().clone() for k, v in state.items()}
     return atomic_write(path, lambda tmp: safetensors.torch.save_file(tensors, str(tmp), metadata=dict(metadata)))
 
 
 def unwrap_state_dict(obj: object, source: str, prefixes: Iterable[str] = ("module.",)) -> dict[str, torch.Tensor]:
-    """The state dict in ``obj`` (bare, or under ``"state_dict"`` / ``"model"``), with any of
-    ``prefixes`` that every key shares removed, repeatedly (``module.net.`` → ``net.`` → …)."""
+    """The state dict in ``obj`` (bare, or under ``"state_dict"`` / ``"model"``), prefixes removed.
+
+    Any of ``prefixes`` that every key shares is removed, repeatedly (``module.net.`` → ``net.``
+    → …).
+
+    Args:
+        obj: What a checkpoint file held.
+        source: Names the file in messages (e.g. ``checkpoint 'x.ckpt'``).
+        prefixes: The key prefixes to strip where every key has one.
+
+    Returns:
+        Name → tensor.
+
+    Raises:
+        DataError: ``obj`` is no (or an empty) mapping of names to tensors.
+    """
     if isinstance(obj, Mapping):
         wrapper = next((k for k in WRAPPERS if isinstance(obj.get(k), Mapping)), None)
         if wrapper is not None:
@@ -104,18 +165,46 @@ def unwrap_state_dict(obj: object, source: str, prefixes: Iterable[str] = ("modu
 def read_state_dict(
     path: PathLike, what: str = "checkpoint", prefixes: Iterable[str] = ("module.",)
 ) -> dict[str, torch.Tensor]:
-    """:func:`read_checkpoint` + :func:`unwrap_state_dict`."""
+    """:func:`read_checkpoint` + :func:`unwrap_state_dict`.
+
+    Args:
+        path: The PyTorch file.
+        what: The kind of checkpoint, for messages.
+        prefixes: The key prefixes to strip where every key has one.
+
+    Returns:
+        Name → tensor.
+
+    Raises:
+        DataError: As :func:`read_checkpoint` and :func:`unwrap_state_dict`.
+    """
     return unwrap_state_dict(read_checkpoint(path, what), f"{what} '{path}'", prefixes)
 
 
 def names(keys: Iterable[str], limit: int = LIST_LIMIT) -> str:
-    """``a, b, c … and N more``."""
+    """``a, b, c … and N more``.
+
+    Args:
+        keys: The names to list.
+        limit: How many to list at most.
+
+    Returns:
+        The first ``limit`` names, comma-separated, and how many more there are.
+    """
     keys = list(keys)
     more = f" … and {len(keys) - limit} more" if len(keys) > limit else ""
     return ", ".join(keys[:limit]) + more
 
 
 def shapes(state: Mapping[str, torch.Tensor]) -> dict[str, tuple[int, ...]]:
+    """Each tensor's shape.
+
+    Args:
+        state: Name → tensor.
+
+    Returns:
+        Name → shape.
+    """
     return {k: tuple(v.shape) for k, v in state.items()}
 
 
@@ -124,11 +213,22 @@ def compare_keys(
     found: Mapping[str, tuple[int, ...]],
     allowed_missing: frozenset[str] = frozenset(),
 ) -> tuple[list[str], list[str], list[str]]:
-    """(missing, unexpected, shape mismatches "key: checkpoint (…) vs model (…)") of ``found``
-    against ``expected``; ``allowed_missing`` keys may be absent from ``found``.
+    """(missing, unexpected, shape mismatches) of ``found`` against ``expected``.
 
-    >>> compare_keys({"a": (2,), "b": (3,)}, {"a": (4,), "c": (1,)})
-    (['b'], ['c'], ['a: checkpoint (4,) vs model (2,)'])
+    A shape mismatch reads "key: checkpoint (…) vs model (…)"; ``allowed_missing`` keys may be
+    absent from ``found``.
+
+    Args:
+        expected: The model's name → shape.
+        found: The checkpoint's name → shape.
+        allowed_missing: Keys that may be absent from ``found``.
+
+    Returns:
+        Three sorted lists: the missing keys, the unexpected keys and the shape mismatches.
+
+    Examples:
+        >>> compare_keys({"a": (2,), "b": (3,)}, {"a": (4,), "c": (1,)})
+        (['b'], ['c'], ['a: checkpoint (4,) vs model (2,)'])
     """
     missing = sorted(k for k in expected if k not in found and k not in allowed_missing)
     unexpected = sorted(k for k in found if k not in expected)
@@ -148,8 +248,21 @@ def check_keys(
     allowed_missing: frozenset[str] = frozenset(),
     hint: str = "",
 ) -> None:
-    """Raise one :class:`DataError` "``source`` does not match ``model``:" listing every kind of
-    mismatch (see :func:`compare_keys`), or return if the keys fit."""
+    """Raise one :class:`DataError` listing every kind of mismatch, or return if the keys fit.
+
+    The message starts "``source`` does not match ``model``:" (see :func:`compare_keys`).
+
+    Args:
+        expected: The model's name → shape.
+        found: The checkpoint's name → shape.
+        source: Names the file (e.g. ``checkpoint 'x.ckpt'``).
+        model: Names the model.
+        allowed_missing: Keys that may be absent from ``found``.
+        hint: Added after the model's name (e.g. what to do instead).
+
+    Raises:
+        DataError: A key is missing or unexpected, or a shape differs.
+    """
     missing, unexpected, mismatched = compare_keys(expected, found, allowed_missing)
     if not (missing or unexpected or mismatched):
         return
@@ -168,8 +281,26 @@ def load_strict(
     allowed_missing: frozenset[str] = frozenset(),
     hint: str = "",
 ) -> nn.Module:
-    """Load ``state`` into ``model`` if every key fits (:func:`check_keys`); ``allowed_missing``
-    keys keep their initialisation (e.g. a fresh confidence head). Returns ``model``."""
+    """Load ``state`` into ``model`` if every key fits (:func:`check_keys`).
+
+    ``allowed_missing`` keys keep their initialisation (e.g. a fresh confidence head). Returns
+    ``model``.
+
+    Args:
+        model: The module to load into.
+        state: Name → tensor.
+        source: Names the file (e.g. ``checkpoint 'x.ckpt'``).
+        model_name: Names the model in messages.
+        allowed_missing: Keys that may be absent from ``state``.
+        hint: Added to the mismatch message.
+
+    Returns:
+        ``model``, with the weights loaded.
+
+    Raises:
+        DataError: The keys or shapes do not fit (:func:`check_keys`).
+        RuntimeError: ``load_state_dict`` disagrees with the key check (a bug).
+    """
     check_keys(shapes(model.state_dict()), shapes(state), source, model_name, allowed_missing, hint)
     result = model.load_state_dict(state, strict=False)
     if result.unexpected_keys or not set(result.missing_keys) <= allowed_missing:

@@ -31,7 +31,19 @@ DEPTH_SUFFIXES = (".png", ".tif", ".tiff", ".npy")
 
 
 def imread(path: PathLike, flags: int, kind: str) -> np.ndarray:
-    """``cv2.imread`` that raises :class:`DataError` naming the ``kind`` of file and its path."""
+    """``cv2.imread`` that raises :class:`DataError` naming the ``kind`` of file and its path.
+
+    Args:
+        path: The image file.
+        flags: ``cv2.IMREAD_*`` flags.
+        kind: The kind of file, for messages (``"image"``, ``"depth map"``, …).
+
+    Returns:
+        The decoded array, as ``cv2.imread`` returns it (BGR channel order).
+
+    Raises:
+        DataError: The file is missing or cannot be decoded.
+    """
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{kind} '{path}': not found")
@@ -45,7 +57,19 @@ def imread(path: PathLike, flags: int, kind: str) -> np.ndarray:
 
 
 def imwrite(path: PathLike, data: np.ndarray, kind: str) -> Path:
-    """``cv2.imwrite``, atomically; a failure raises :class:`DataError`."""
+    """``cv2.imwrite``, atomically; a failure raises :class:`DataError`.
+
+    Args:
+        path: The file to write; its suffix picks the format.
+        data: The array, as ``cv2.imwrite`` takes it (BGR channel order).
+        kind: The kind of file, for messages.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        DataError: OpenCV cannot write it, or the disk or folder refuses it.
+    """
 
     def write(tmp: Path) -> None:
         try:
@@ -59,7 +83,19 @@ def imwrite(path: PathLike, data: np.ndarray, kind: str) -> Path:
 
 
 def require_suffix(path: PathLike, kind: str, suffixes: tuple[str, ...]) -> str:
-    """The lower-case suffix of ``path``, which must be one of ``suffixes``."""
+    """The lower-case suffix of ``path``, which must be one of ``suffixes``.
+
+    Args:
+        path: The file.
+        kind: The kind of file, for messages.
+        suffixes: The accepted lower-case suffixes (with the dot).
+
+    Returns:
+        The suffix.
+
+    Raises:
+        DataError: Another suffix.
+    """
     suffix = Path(path).suffix.lower()
     if suffix not in suffixes:
         raise DataError(f"{kind} '{path}': unsupported suffix {suffix!r}, expected one of {suffixes}")
@@ -67,7 +103,21 @@ def require_suffix(path: PathLike, kind: str, suffixes: tuple[str, ...]) -> str:
 
 
 def quantise(values: np.ndarray, scale: float, path: PathLike, kind: str, unit: str) -> NDArray[np.uint16]:
-    """``round(values * scale)`` as uint16; non-finite and <= 0 -> 0, positive -> at least 1."""
+    """``round(values * scale)`` as uint16; non-finite and <= 0 -> 0, positive -> at least 1.
+
+    Args:
+        values: The values to store.
+        scale: Stored units per value unit.
+        path: The file they go to, for messages.
+        kind: The kind of file, for messages.
+        unit: The values' unit, for messages.
+
+    Returns:
+        The stored codes, uint16 of ``values``' shape.
+
+    Raises:
+        DataError: A value that rounds above 65535 at ``scale``.
+    """
     present = np.isfinite(values) & (values > 0)
     with np.errstate(over="ignore"):  # huge values overflow to inf and are refused below
         scaled = np.rint(np.where(present, values, 0.0) * scale)
@@ -83,13 +133,34 @@ def quantise(values: np.ndarray, scale: float, path: PathLike, kind: str, unit: 
 
 
 def read_image(path: PathLike) -> NDArray[np.uint8]:
-    """Read an image as ``uint8`` RGB ``H x W x 3`` (grey images are expanded, alpha dropped)."""
+    """Read an image as ``uint8`` RGB ``H x W x 3`` (grey images are expanded, alpha dropped).
+
+    Args:
+        path: The image file (PNG, JPEG, … whatever OpenCV decodes).
+
+    Returns:
+        The image, ``uint8`` RGB ``H x W x 3``.
+
+    Raises:
+        DataError: The file is missing or cannot be decoded.
+    """
     bgr = imread(path, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION, "image")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def write_image(path: PathLike, rgb: ArrayLike) -> Path:
-    """Write a ``uint8`` RGB ``H x W x 3`` image atomically; the suffix picks the format."""
+    """Write a ``uint8`` RGB ``H x W x 3`` image atomically; the suffix picks the format.
+
+    Args:
+        path: The file to write.
+        rgb: The image, ``uint8`` RGB ``H x W x 3``.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        DataError: ``rgb`` is not ``uint8 H x W x 3``, or the file cannot be written.
+    """
     rgb = np.asarray(rgb)
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise DataError(f"image '{path}': expected uint8 H x W x 3 RGB, got {rgb.dtype} {rgb.shape}")
@@ -100,7 +171,18 @@ MASK_DTYPES = (np.uint8, np.uint16)  # bit masks: 8 or 16 bits
 
 
 def read_mask(path: PathLike) -> NDArray[np.uint8] | NDArray[np.uint16]:
-    """Read an 8- or 16-bit single-channel mask as ``uint8`` / ``uint16 H x W``."""
+    """Read an 8- or 16-bit single-channel mask as ``uint8`` / ``uint16 H x W``.
+
+    Args:
+        path: The mask file (PNG).
+
+    Returns:
+        The mask, ``uint8`` or ``uint16 H x W``.
+
+    Raises:
+        DataError: The file is missing, cannot be decoded, or is not an 8- or 16-bit single
+            channel.
+    """
     mask = imread(path, cv2.IMREAD_UNCHANGED, "mask")
     if mask.dtype not in MASK_DTYPES or mask.ndim != 2:
         raise DataError(f"mask '{path}': expected an 8- or 16-bit single-channel image, got {mask.dtype} {mask.shape}")
@@ -108,7 +190,19 @@ def read_mask(path: PathLike) -> NDArray[np.uint8] | NDArray[np.uint16]:
 
 
 def write_mask(path: PathLike, mask: ArrayLike) -> Path:
-    """Write a ``uint8`` or ``uint16 H x W`` mask as a single-channel PNG of that depth, atomically."""
+    """Write a ``uint8`` or ``uint16 H x W`` mask as a single-channel PNG of that depth, atomically.
+
+    Args:
+        path: The ``.png`` file to write.
+        mask: The mask, ``uint8`` or ``uint16 H x W``.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        DataError: Another suffix than ``.png``, another dtype or shape, or the file cannot be
+            written.
+    """
     require_suffix(path, "mask", (".png",))
     mask = np.asarray(mask)
     if mask.dtype not in MASK_DTYPES or mask.ndim != 2:
@@ -125,6 +219,18 @@ def read_depth(path: PathLike, scale: float = 1.0) -> NDArray[np.float32]:
     ``scale`` is millimetres per stored unit and applies to every format. Accepted: ``uint16``
     or float PNG/TIFF and float ``.npy``; single-channel, or 3-channel float TIFF holding
     SCARED-style XYZ (Z is returned). NaN, +-inf and values <= 0 become 0.
+
+    Args:
+        path: The depth file (``.png``, ``.tif``, ``.tiff`` or ``.npy``).
+        scale: Millimetres per stored unit (> 0).
+
+    Returns:
+        The depth, ``float32 H x W`` mm, 0 where invalid.
+
+    Raises:
+        ConfigError: ``scale`` is not a finite number > 0.
+        DataError: Another suffix, a missing or undecodable file, another dtype (not uint16 or
+            float), or another shape (not one channel, or three for an XYZ float TIFF).
     """
     if not (math.isfinite(scale) and scale > 0):
         raise ConfigError(f"depth_scale must be a finite number of mm per stored unit > 0, got {scale}")
@@ -158,8 +264,20 @@ def read_depth(path: PathLike, scale: float = 1.0) -> NDArray[np.float32]:
 
 
 def read_points(path: PathLike) -> NDArray[np.float32]:
-    """A 3-channel float TIFF of per-pixel 3D points (SCARED's ``left_depth_map.tiff``: X, Y, Z in
-    mm in the left camera's frame, NaN where unknown) as ``float32 H x W x 3`` in X, Y, Z order."""
+    """A 3-channel float TIFF of per-pixel 3D points as ``float32 H x W x 3`` in X, Y, Z order.
+
+    The points are SCARED's ``left_depth_map.tiff``: X, Y, Z in mm in the left camera's frame,
+    NaN where unknown.
+
+    Args:
+        path: The ``.tif`` / ``.tiff`` file.
+
+    Returns:
+        The points, ``float32 H x W x 3`` (X, Y, Z).
+
+    Raises:
+        DataError: Another suffix, a missing or undecodable file, or not a 3-channel float TIFF.
+    """
     require_suffix(path, "point map", (".tif", ".tiff"))
     raw = imread(path, cv2.IMREAD_UNCHANGED, "point map")
     if raw.dtype.kind != "f" or raw.ndim != 3 or raw.shape[2] != 3:
@@ -168,15 +286,30 @@ def read_points(path: PathLike) -> NDArray[np.float32]:
 
 
 def _xyz(raw: np.ndarray) -> np.ndarray:
-    """A decoded 3-channel point TIFF in X, Y, Z order: cv2.imread returns the file's channels
-    reversed (its BGR order)."""
+    """A decoded 3-channel point TIFF in X, Y, Z order.
+
+    cv2.imread returns the file's channels reversed (its BGR order).
+    """
     return raw[..., ::-1]
 
 
 def write_depth(path: PathLike, depth_mm: ArrayLike) -> Path:
-    """Write ``H x W`` depth in mm atomically: ``.tif``/``.tiff`` float32 (lossless) or
-    ``.png`` uint16 whole millimetres (error <= 0.5 mm; see the module docstring).
-    Invalid values (NaN, +-inf, <= 0) are written as 0."""
+    """Write ``H x W`` depth in mm atomically.
+
+    ``.tif``/``.tiff``: float32 (lossless); ``.png``: uint16 whole millimetres (error <= 0.5 mm;
+    see the module docstring). Invalid values (NaN, +-inf, <= 0) are written as 0.
+
+    Args:
+        path: The file to write (``.png``, ``.tif`` or ``.tiff``).
+        depth_mm: The depth, ``H x W`` mm.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        DataError: Another suffix, another shape, a PNG depth that rounds above 65535 mm, or the
+            file cannot be written.
+    """
     suffix = require_suffix(path, "depth map", (".png", ".tif", ".tiff"))
     depth = np.asarray(depth_mm, dtype=np.float64)
     if depth.ndim != 2:

@@ -1,5 +1,6 @@
-"""Depth and confidence in 3D: a coloured point cloud per frame (PLY) and one Rerun recording of a
-video — written with the field's libraries (``pip install cmde[viz]``: ``plyfile``, ``rerun-sdk``).
+"""Depth and confidence in 3D: a coloured point cloud per frame (PLY) and one Rerun recording of a video.
+
+Both are written with the field's libraries (``pip install cmde[viz]``: ``plyfile``, ``rerun-sdk``).
 
 * :func:`write_ply` — binary little-endian PLY, one ``vertex`` element with ``x y z`` (float32,
   mm, camera coordinates: x right, y down, z forward), ``red green blue`` (uint8) and, with a
@@ -29,8 +30,20 @@ from cmde.files.atomic import PathLike, atomic_write
 def cloud(
     points: np.ndarray, rgb: np.ndarray, confidence: np.ndarray | None = None, min_confidence: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """(points N×3, colours N×3 uint8, confidence N or None) of the pixels of an H×W×3 point map
-    with a finite point and, with a confidence map, P̂ ≥ ``min_confidence``."""
+    """(points N×3, colours N×3 uint8, confidence N or None) of the pixels of an H×W×3 point map.
+
+    The pixels kept have a finite point and, with a confidence map, P̂ ≥ ``min_confidence``.
+
+    Args:
+        points: H×W×3 point map (mm, camera coordinates); non-finite where there is none.
+        rgb: H×W×3 uint8 colours.
+        confidence: Optional H×W confidence map P̂.
+        min_confidence: The least P̂ of a pixel kept (with a confidence map).
+
+    Returns:
+        ``(points, colours, confidence)`` of the N pixels kept; the confidence (float32) is None
+        without a confidence map.
+    """
     keep = np.isfinite(points).all(axis=-1)
     if confidence is not None:
         keep &= confidence >= min_confidence
@@ -38,7 +51,18 @@ def cloud(
 
 
 def write_ply(path: PathLike, points: np.ndarray, colours: np.ndarray, confidence: np.ndarray | None = None) -> None:
-    """A coloured point cloud (module docstring) at ``path``."""
+    """A coloured point cloud (module docstring) at ``path``.
+
+    Args:
+        path: The ``.ply`` file to write (atomically).
+        points: N×3 points (mm, camera coordinates: x right, y down, z forward).
+        colours: N×3 uint8 RGB colours.
+        confidence: Optional N confidences in [0, 1], one more per-vertex field.
+
+    Raises:
+        ConfigError: ``plyfile`` is not installed (``pip install cmde[viz]``).
+        DataError: The file cannot be written (a full disk, a read-only folder).
+    """
     with extra("viz", "pointcloud=true"):
         import plyfile
 
@@ -56,8 +80,17 @@ def write_ply(path: PathLike, points: np.ndarray, colours: np.ndarray, confidenc
 
 
 class Recording:
-    """One ``.rrd`` recording (module docstring); :meth:`log` each frame in order (``camera`` None:
-    a relative model's output, shown as an image), then :meth:`close`."""
+    """One ``.rrd`` recording (module docstring); :meth:`log` each frame in order, then :meth:`close`.
+
+    A frame logged with ``camera`` None is a relative model's output, shown as an image.
+
+    Args:
+        path: The ``.rrd`` file; it gets its name when :meth:`close` completes it.
+        camera_name: The entity path of the camera (the pinhole) in the recording.
+
+    Raises:
+        ConfigError: ``rerun-sdk`` is not installed (``pip install cmde[viz]``).
+    """
 
     def __init__(self, path: PathLike, camera_name: str = "world/camera"):
         with extra("viz", "viewer=rerun"):
@@ -79,6 +112,17 @@ class Recording:
         points: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None,
         flicker: float | None,
     ) -> None:
+        """Log the next frame (timeline ``frame``).
+
+        Args:
+            rgb: The frame, H×W×3 uint8 RGB.
+            depth: H×W depth: mm for a metric model, else a relative model's inverse depth (shown
+                as a grey image of its own range).
+            confidence: Optional H×W confidence P̂ in [0, 1].
+            camera: The frame's camera (a metric model), or None (a relative model: no pinhole).
+            points: Optional ``(points, colours, confidence)`` of the point cloud (:func:`cloud`).
+            flicker: The frame's flicker (%), or None / NaN where there is none.
+        """
         rr, s = self.rr, self.stream
         s.set_time("frame", sequence=self.frame)
         s.log("camera/image", rr.Image(rgb))
@@ -99,7 +143,12 @@ class Recording:
         self.frame += 1
 
     def close(self, complete: bool = True) -> None:
-        """Flush the file and give it its name (``complete``), else delete it."""
+        """Flush the file and give it its name (``complete``), else delete it.
+
+        Args:
+            complete: Keep the recording under its name (True) or delete it (False: an
+                interrupted run).
+        """
         self.stream.flush()
         self.stream.disconnect()
         if complete:

@@ -1,5 +1,4 @@
-"""The sidecar codec: one frame's ensemble mean disparity, disparity variance and answer count
-in one PNG.
+"""The sidecar codec: one frame's ensemble mean disparity, disparity variance and answer count in one PNG.
 
 A sidecar is a 16-bit single-channel PNG of shape ``(3H, W)`` for an ``H x W`` frame, at
 :func:`sidecar_path` (the frame's relative path mirrored under the sidecar root): the top third
@@ -64,8 +63,18 @@ def disparity_scale_for(max_disparity: float) -> float:
     readable manifest entry (precision ``0.5 / scale`` px, i.e. relative error < 1e-5 at the
     maximum). ``max_disparity`` must lie in ``(0, 65535]``.
 
-    >>> disparity_scale_for(200), disparity_scale_for(1280)
-    (256.0, 51.0)
+    Args:
+        max_disparity: The largest disparity (px) the sidecars must hold.
+
+    Returns:
+        The scale (stored units per px).
+
+    Raises:
+        ValueError: ``max_disparity`` outside ``(0, 65535]``.
+
+    Examples:
+        >>> disparity_scale_for(200), disparity_scale_for(1280)
+        (256.0, 51.0)
     """
     if not (math.isfinite(max_disparity) and 0 < max_disparity <= UINT16_MAX):
         raise ValueError(f"max_disparity must be in (0, {UINT16_MAX}] px, got {max_disparity}")
@@ -81,13 +90,28 @@ def write_sidecar(
     answered: ArrayLike,
     disparity_scale: float = DEFAULT_DISPARITY_SCALE,
 ) -> Path:
-    """Write one frame's ensemble mean disparity (px), variance over the answers (px^2) and
-    number of members that answered as a sidecar PNG.
+    """Write one frame's ensemble statistics as a sidecar PNG.
 
-    The three arrays must be ``H x W`` with the same shape, ``answered`` whole numbers in
-    [0, 65535]. Non-finite and non-positive disparities are stored as "no label" (0); a
-    disparity that does not fit at ``disparity_scale`` raises :class:`DataError`. The write is
+    The statistics: mean disparity (px), variance over the answers (px^2) and number of members
+    that answered. The three arrays must be ``H x W`` with the same shape, ``answered`` whole
+    numbers in [0, 65535]. Non-finite and non-positive disparities are stored as "no label" (0);
+    a disparity that does not fit at ``disparity_scale`` raises :class:`DataError`. The write is
     atomic.
+
+    Args:
+        path: The ``.png`` file to write (:func:`sidecar_path`).
+        disparity_mean: ``H x W`` mean disparity over the members that answered (px).
+        disparity_var: ``H x W`` disparity variance over them (px^2; NaN or +inf: no confidence).
+        answered: ``H x W`` number of members that answered.
+        disparity_scale: Stored units per px of disparity (the manifest's ``disparity_scale``).
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        DataError: Another suffix, arrays of other or unequal shapes, answer counts that are not
+            whole numbers in [0, 65535], a scale not > 0, a disparity that does not fit, or a
+            file that cannot be written.
     """
     require_suffix(path, "sidecar", (".png",))
     mean = np.asarray(disparity_mean, dtype=np.float64)
@@ -113,7 +137,18 @@ def _find_disparity_scale(start: Path) -> float:
 
 
 def manifest_disparity_scale(manifest: dict, path: PathLike) -> float:
-    """The manifest's ``disparity_scale`` (256 when absent), checked to be a positive number."""
+    """The manifest's ``disparity_scale`` (256 when absent), checked to be a positive number.
+
+    Args:
+        manifest: The sidecar root's manifest (:func:`~cmde.files.atomic.read_manifest`).
+        path: The manifest's file, for messages.
+
+    Returns:
+        The scale (stored units per px).
+
+    Raises:
+        DataError: A ``disparity_scale`` that is not a finite number > 0.
+    """
     scale = manifest.get("disparity_scale", DEFAULT_DISPARITY_SCALE)
     is_number = isinstance(scale, (int, float)) and not isinstance(scale, bool)
     if not (is_number and math.isfinite(scale) and scale > 0):
@@ -124,11 +159,22 @@ def manifest_disparity_scale(manifest: dict, path: PathLike) -> float:
 def read_sidecar(path: PathLike, disparity_scale: float | None = None) -> dict[str, NDArray[np.float32]]:
     """Read a sidecar PNG.
 
-    Returns ``{"disparity_mean": float32 H x W px (0 = no label),
-    "disparity_var": float32 H x W px^2 over the answers (inf = no confidence),
-    "answered": int32 H x W, the number of members that answered}``. Without ``disparity_scale``
-    it comes from the closest parent ``manifest.json`` (256 if there is none), read on every
-    call: readers of many frames read the manifest once and pass the scale.
+    Without ``disparity_scale`` it comes from the closest parent ``manifest.json`` (256 if there
+    is none), read on every call: readers of many frames read the manifest once and pass the scale.
+
+    Args:
+        path: The sidecar PNG.
+        disparity_scale: Stored units per px of disparity; None: the closest manifest's.
+
+    Returns:
+        ``{"disparity_mean": float32 H x W px (0 = no label),
+        "disparity_var": float32 H x W px^2 over the answers (inf = no confidence),
+        "answered": int32 H x W, the number of members that answered}``.
+
+    Raises:
+        DataError: The file is missing or undecodable, not a 16-bit single-channel PNG whose
+            height is a multiple of 3, the scale (given or the manifest's) is not > 0, or the
+            manifest found above it cannot be read.
     """
     data = imread(path, cv2.IMREAD_UNCHANGED, "sidecar")
     if data.dtype != np.uint16 or data.ndim != 2 or data.shape[0] % 3:
@@ -150,8 +196,19 @@ def read_sidecar(path: PathLike, disparity_scale: float | None = None) -> dict[s
 def sidecar_path(sidecar_root: PathLike, relative_frame_path: PathLike) -> Path:
     """Where the sidecar of a frame goes: its relative path under ``sidecar_root``, as ``.png``.
 
-    >>> sidecar_path("sc", "seq_000/left/000001.jpg").as_posix()
-    'sc/seq_000/left/000001.png'
+    Args:
+        sidecar_root: The sidecar root.
+        relative_frame_path: The frame's left image, relative to the dataset root.
+
+    Returns:
+        The sidecar's path.
+
+    Raises:
+        ValueError: ``relative_frame_path`` is absolute, leaves the root (``..``) or names no file.
+
+    Examples:
+        >>> sidecar_path("sc", "seq_000/left/000001.jpg").as_posix()
+        'sc/seq_000/left/000001.png'
     """
     rel = Path(relative_frame_path)
     if rel.is_absolute() or ".." in rel.parts or not rel.name:

@@ -1,6 +1,7 @@
-"""Depth and confidence metrics as torchmetrics, one file per metric: a pure functional twin
-(``_update`` / ``_compute``) plus a thin ``Metric`` with sum states of fixed size
-(DDP-correct, ``full_state_update=False``).
+"""Depth and confidence metrics as torchmetrics, one file per metric.
+
+Each is a pure functional twin (``_update`` / ``_compute``) plus a thin ``Metric`` with sum
+states of fixed size (DDP-correct, ``full_state_update=False``).
 
 * :mod:`~cmde.metrics.depth` — :class:`DepthErrors`: ARE and δ1 after per-image alignment
   (:func:`align_batch`: one alignment for many metrics);

@@ -36,6 +36,7 @@ def _calibration_update(
 def _calibration_compute(
     count: torch.Tensor, conf_sum: torch.Tensor, correct_sum: torch.Tensor
 ) -> dict[str, torch.Tensor]:
+    """ECE and the reliability-diagram bins from :func:`_calibration_update`'s per-bin sums."""
     count = count.double()
     filled = count > 0
     nan = torch.full_like(count, float("nan"))
@@ -70,13 +71,37 @@ def calibration_error(
     pixels of all images, ECE = Σ_b (n_b / N) · |acc_b − conf_b| with acc_b the fraction correct
     and conf_b the mean confidence of bin b. Empty bins have NaN accuracy and confidence.
 
-    Eight pixels at confidence 0.9, six correct (ratio 1) and two wrong (ratio 2): ECE = |0.75 − 0.9|.
+    Args:
+        pred: B×1×H×W (or B×H×W) predicted depth (mm), resized bilinearly to ``target`` if needed.
+        target: B×1×H×W (or B×H×W) label depth (mm); only pixels inside (``min_depth``,
+            ``max_depth``) count.
+        confidence: B×1×H×W (or B×H×W) confidence in [0, 1], resized bilinearly to ``target`` if
+            needed.
+        mask: Optional boolean map of ``target``'s shape that restricts the valid pixels further.
+        min_depth: Lower end of the valid label range (mm, exclusive).
+        max_depth: Upper end of the valid label range (mm, exclusive).
+        alignment: How each image's prediction is aligned to its label first: ``"median"``,
+            ``"scale_shift"`` or ``"none"`` (``pred`` already aligned).
+        n_bins: The number of equal confidence bins.
 
-    >>> y = torch.full((1, 1, 2, 4), 10.0)
-    >>> p = torch.tensor([[[[10.0, 10.0, 10.0, 20.0], [10.0, 10.0, 10.0, 20.0]]]])
-    >>> out = calibration_error(p, y, torch.full_like(y, 0.9), alignment="none")
-    >>> round(out["ece"].item(), 4), out["bin_count"][13].item()
-    (0.15, 8)
+    Returns:
+        ``ece`` (a scalar, lower is better), the per-bin ``bin_accuracy`` and ``bin_confidence``
+        ([n_bins], NaN where empty), ``bin_count`` ([n_bins], long) and ``bin_edges``
+        ([n_bins + 1], from 0 to 1).
+
+    Raises:
+        ValueError: A confidence outside [0, 1], or batch sizes (or the mask's shape) that do not
+            match the target.
+        ConfigError: ``alignment`` is not one of the three.
+
+    Examples:
+        Eight pixels at confidence 0.9, six correct (ratio 1) and two wrong (ratio 2): ECE = |0.75 − 0.9|.
+
+        >>> y = torch.full((1, 1, 2, 4), 10.0)
+        >>> p = torch.tensor([[[[10.0, 10.0, 10.0, 20.0], [10.0, 10.0, 10.0, 20.0]]]])
+        >>> out = calibration_error(p, y, torch.full_like(y, 0.9), alignment="none")
+        >>> round(out["ece"].item(), 4), out["bin_count"][13].item()
+        (0.15, 8)
     """
     return _calibration_compute(
         *_calibration_update(pred, target, confidence, mask, min_depth, max_depth, alignment, n_bins)
@@ -98,6 +123,18 @@ class CalibrationError(RangeMetric):
     for plotting. Pixels are pooled over all images (bins weighted by their pixel counts).
 
     States: per-bin count, Σ confidence and Σ correct (sum reduction), ``n_bins`` values each.
+
+    Args:
+        n_bins: The number of equal confidence bins.
+        min_depth: Lower end of the valid label range (mm, exclusive).
+        max_depth: Upper end of the valid label range (mm, exclusive).
+        alignment: How each image's prediction is aligned to its label first: ``"median"``,
+            ``"scale_shift"`` or ``"none"``.
+        **kwargs: Passed on to torchmetrics' ``Metric`` (e.g. ``dist_sync_on_step``).
+
+    Raises:
+        ValueError: ``n_bins`` < 1.
+        ConfigError: A depth bound or ``alignment`` of the wrong kind.
     """
 
     is_differentiable = False
@@ -122,6 +159,17 @@ class CalibrationError(RangeMetric):
     def update(
         self, pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor, mask: torch.Tensor | None = None
     ) -> None:
+        """Add a batch's valid pixels to the per-bin sums.
+
+        Args:
+            pred: B×1×H×W (or B×H×W) predicted depth (mm).
+            target: B×1×H×W (or B×H×W) label depth (mm).
+            confidence: B×1×H×W (or B×H×W) confidence in [0, 1].
+            mask: Optional boolean map that restricts the valid pixels further.
+
+        Raises:
+            ValueError: A confidence outside [0, 1], or shapes that do not match the target.
+        """
         count, conf, correct = _calibration_update(
             pred, target, confidence, mask, self.min_depth, self.max_depth, self.alignment, self.n_bins
         )
@@ -130,4 +178,10 @@ class CalibrationError(RangeMetric):
         self.bin_correct_sum += correct.to(self.bin_correct_sum.device)
 
     def compute(self) -> dict[str, torch.Tensor]:
+        """ECE and the reliability-diagram bins over every pixel seen.
+
+        Returns:
+            ``ece`` (a scalar) and the per-bin ``bin_accuracy``, ``bin_confidence`` (NaN where
+            empty), ``bin_count`` and ``bin_edges``, as :func:`calibration_error`.
+        """
         return _calibration_compute(self.bin_count_sum, self.bin_confidence_sum, self.bin_correct_sum)

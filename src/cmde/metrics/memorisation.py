@@ -59,6 +59,7 @@ def _memorisation_update(
 
 
 def _memorisation_compute(wrong: torch.Tensor, memorised: torch.Tensor, names: tuple[str, ...]) -> dict:
+    """The rates from :func:`_memorisation_update`'s counts; regions without a wrong label left out."""
     keys = [f"{n}/memorisation" for n in (*names, CLEAN)] + ["memorisation"]
     rate = memorised.double() / wrong.clamp(min=1).double()
     return {k: rate[i].float() for i, k in enumerate(keys) if wrong[i] > 0}
@@ -77,14 +78,35 @@ def memorisation(
 ) -> dict[str, torch.Tensor]:
     """Functional memorisation rate (module docstring).
 
-    Truth 50 mm everywhere; two labels are wrong (60 and 40 mm, 20 % off), the prediction follows
-    the first (58 mm after the median alignment) and not the second:
+    Args:
+        pred: B×1×H×W predicted depth (mm).
+        label: B×1×H×W training label (mm), the one that may be wrong.
+        truth: B×1×H×W true depth (mm); pixels outside (``min_depth``, ``max_depth``) are unknown.
+        regions: Optional B×1×H×W bit mask of regions (bit i: ``names[i]``; 0 clean; a negative
+            mask counts only overall).
+        names: The regions' names, one per bit.
+        min_depth: Lower end of the valid depth range (mm, exclusive).
+        max_depth: Upper end of the valid depth range (mm, exclusive).
+        alignment: How each image's prediction is aligned to the truth: ``"median"``,
+            ``"scale_shift"`` or ``"none"``.
+        outlier: The relative label error above which a label pixel is wrong.
 
-    >>> truth = torch.full((1, 1, 1, 5), 50.0)
-    >>> label = torch.tensor([[[[50.0, 60.0, 40.0, 50.0, 50.0]]]])
-    >>> pred = torch.tensor([[[[50.0, 58.0, 49.0, 50.0, 50.0]]]])
-    >>> {k: round(v.item(), 3) for k, v in memorisation(pred, label, truth).items()}
-    {'memorisation': 0.5}
+    Returns:
+        ``memorisation`` overall and ``<name>/memorisation`` per region and for ``clean``; a
+        region without a wrong label is absent.
+
+    Raises:
+        ValueError: ``pred``, ``label`` and ``truth`` have different batch sizes.
+
+    Examples:
+        Truth 50 mm everywhere; two labels are wrong (60 and 40 mm, 20 % off), the prediction
+        follows the first (58 mm after the median alignment) and not the second:
+
+        >>> truth = torch.full((1, 1, 1, 5), 50.0)
+        >>> label = torch.tensor([[[[50.0, 60.0, 40.0, 50.0, 50.0]]]])
+        >>> pred = torch.tensor([[[[50.0, 58.0, 49.0, 50.0, 50.0]]]])
+        >>> {k: round(v.item(), 3) for k, v in memorisation(pred, label, truth).items()}
+        {'memorisation': 0.5}
     """
     bits = len(names)
     counts = _memorisation_update(pred, label, truth, regions, bits, min_depth, max_depth, alignment, outlier)
@@ -92,8 +114,19 @@ def memorisation(
 
 
 class Memorisation(Metric):
-    """The share of wrongly labelled pixels a model fits closer to the label than to the truth,
-    overall and per region (``update(pred, label, truth, regions=None)``)."""
+    """The share of wrongly labelled pixels a model fits closer to the label than to the truth.
+
+    Overall and per region (``update(pred, label, truth, regions=None)``).
+
+    Args:
+        names: The regions' names, one per bit of the region masks.
+        min_depth: Lower end of the valid depth range (mm, exclusive).
+        max_depth: Upper end of the valid depth range (mm, exclusive).
+        alignment: How each image's prediction is aligned to the truth: ``"median"``,
+            ``"scale_shift"`` or ``"none"``.
+        outlier: The relative label error above which a label pixel is wrong.
+        **kwargs: Passed on to torchmetrics' ``Metric`` (e.g. ``dist_sync_on_step``).
+    """
 
     is_differentiable = False
     higher_is_better = False
@@ -116,6 +149,17 @@ class Memorisation(Metric):
     def update(
         self, pred: torch.Tensor, label: torch.Tensor, truth: torch.Tensor, regions: torch.Tensor | None = None
     ) -> None:
+        """Add a batch's wrong and memorised label pixels.
+
+        Args:
+            pred: B×1×H×W predicted depth (mm).
+            label: B×1×H×W training label (mm).
+            truth: B×1×H×W true depth (mm).
+            regions: Optional B×1×H×W region bit mask (a negative mask counts only overall).
+
+        Raises:
+            ValueError: The tensors have different batch sizes.
+        """
         wrong, memorised = _memorisation_update(
             pred, label, truth, regions, len(self.names), *self.range, self.alignment, self.outlier
         )
@@ -123,4 +167,10 @@ class Memorisation(Metric):
         self.memorised += memorised
 
     def compute(self) -> dict[str, torch.Tensor]:
+        """The memorisation rates over every pixel seen.
+
+        Returns:
+            ``memorisation`` and ``<name>/memorisation`` per region and ``clean``, as
+            :func:`memorisation`; a region without a wrong label is absent.
+        """
         return _memorisation_compute(self.wrong, self.memorised, self.names)

@@ -1,5 +1,6 @@
-"""ARE and δ1 inside each region of a bit mask (artifacts of the synthetic benchmark) and in
-the pixels of no region ("clean").
+"""ARE and δ1 inside each region of a bit mask and in the pixels of no region ("clean").
+
+The regions are the synthetic benchmark's artifacts.
 
 The protocol is :class:`~cmde.metrics.depth.DepthErrors`' restricted to a region: per image the
 prediction is aligned on *all* its valid pixels (so a region is judged by the prediction the
@@ -30,8 +31,10 @@ def _region_errors_update(
     max_depth: float,
     alignment: str = "median",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Per-batch sums over images, one entry per bit and a last one for clean pixels:
-    (Σ ARE_r, Σ δ1_r, number of images with a valid pixel in r)."""
+    """Per-batch sums over images: (Σ ARE_r, Σ δ1_r, number of images with a valid pixel in r).
+
+    One entry per bit and a last one for clean pixels.
+    """
     check_batch(pred=pred, target=target, regions=regions)
     if pred.shape[-2:] != target.shape[-2:]:
         pred = F.interpolate(pred, size=target.shape[-2:], mode="bilinear", align_corners=False)
@@ -58,6 +61,7 @@ def _region_errors_update(
 def _region_errors_compute(
     are_sum: torch.Tensor, d1_sum: torch.Tensor, images: torch.Tensor, names: tuple[str, ...]
 ) -> dict[str, torch.Tensor]:
+    """Per-region means over images from :func:`_region_errors_update`'s sums; unseen regions left out."""
     out = {}
     for i, name in enumerate((*names, CLEAN)):
         if images[i] > 0:
@@ -77,18 +81,47 @@ def region_errors(
 ) -> dict[str, torch.Tensor]:
     """Functional per-region ARE and δ1 (see the module docstring).
 
-    >>> y = torch.tensor([[[[10.0, 20.0], [40.0, 80.0]]]])
-    >>> p = y.clone(); p[..., 0, 0] = 20.0  # one pixel 2× too far, the median unchanged
-    >>> mask = torch.tensor([[[[1, 0], [0, 0]]]])  # that pixel is in region "smoke"
-    >>> {k: round(v.item(), 3) for k, v in region_errors(p, y, mask, ("smoke", "glare"), 1.0, 150.0).items()}
-    {'smoke/are': 1.0, 'smoke/delta1': 0.0, 'clean/are': 0.0, 'clean/delta1': 1.0}
+    Args:
+        pred: B×1×H×W predicted depth (mm), resized bilinearly to ``target`` if needed.
+        target: B×1×H×W label depth (mm); only pixels inside (``min_depth``, ``max_depth``) count.
+        regions: B×1×H×W integer bit mask (bit i: ``names[i]``; 0 clean; negative: no mask).
+        names: The regions' names, one per bit.
+        min_depth: Lower end of the valid label range (mm, exclusive).
+        max_depth: Upper end of the valid label range (mm, exclusive).
+        alignment: ``"median"``, ``"scale_shift"`` or ``"none"``.
+
+    Returns:
+        ``<name>/are`` and ``<name>/delta1`` for each region an image showed, and for ``clean``;
+        a region no image showed is absent.
+
+    Raises:
+        ValueError: ``pred``, ``target`` and ``regions`` have different batch sizes.
+
+    Examples:
+        >>> y = torch.tensor([[[[10.0, 20.0], [40.0, 80.0]]]])
+        >>> p = y.clone(); p[..., 0, 0] = 20.0  # one pixel 2× too far, the median unchanged
+        >>> mask = torch.tensor([[[[1, 0], [0, 0]]]])  # that pixel is in region "smoke"
+        >>> out = region_errors(p, y, mask, ("smoke", "glare"), 1.0, 150.0)
+        >>> {k: round(v.item(), 3) for k, v in out.items()}
+        {'smoke/are': 1.0, 'smoke/delta1': 0.0, 'clean/are': 0.0, 'clean/delta1': 1.0}
     """
     sums = _region_errors_update(pred, target, regions, len(names), min_depth, max_depth, alignment)
     return _region_errors_compute(*sums, tuple(names))
 
 
 class RegionDepthErrors(RangeMetric):
-    """ARE and δ1 per region of a bit mask and in clean pixels (``<name>/are``, ``clean/delta1``)."""
+    """ARE and δ1 per region of a bit mask and in clean pixels (``<name>/are``, ``clean/delta1``).
+
+    Args:
+        names: The regions' names, one per bit of the masks.
+        min_depth: Lower end of the valid label range (mm, exclusive).
+        max_depth: Upper end of the valid label range (mm, exclusive).
+        alignment: ``"median"``, ``"scale_shift"`` or ``"none"``.
+        **kwargs: Passed on to torchmetrics' ``Metric`` (e.g. ``dist_sync_on_step``).
+
+    Raises:
+        ConfigError: A depth bound that is not a number, or another ``alignment``.
+    """
 
     is_differentiable = False
     higher_is_better = None  # ARE lower, δ1 higher
@@ -110,6 +143,16 @@ class RegionDepthErrors(RangeMetric):
         self.add_state("images", torch.zeros(n, dtype=torch.long), dist_reduce_fx="sum")
 
     def update(self, pred: torch.Tensor, target: torch.Tensor, regions: torch.Tensor) -> None:
+        """Add a batch's per-image, per-region ARE and δ1.
+
+        Args:
+            pred: B×1×H×W predicted depth (mm).
+            target: B×1×H×W label depth (mm).
+            regions: B×1×H×W region bit mask (−1: no mask for that image).
+
+        Raises:
+            ValueError: The tensors have different batch sizes.
+        """
         are, d1, n = _region_errors_update(
             pred, target, regions, len(self.names), self.min_depth, self.max_depth, self.alignment
         )
@@ -118,4 +161,10 @@ class RegionDepthErrors(RangeMetric):
         self.images += n
 
     def compute(self) -> dict[str, torch.Tensor]:
+        """Per-region ARE and δ1 over every image seen.
+
+        Returns:
+            ``<name>/are`` and ``<name>/delta1`` per region shown and for ``clean``, as
+            :func:`region_errors`.
+        """
         return _region_errors_compute(self.are_sum, self.delta1_sum, self.images, self.names)

@@ -11,10 +11,18 @@ SPARSIFICATION_STEPS = 50  # removal fractions 0, 2, ..., 98 %; the curve ends w
 
 
 def rank_key(x: torch.Tensor) -> torch.Tensor:
-    """Integers that sort as the finite floats ``x`` do (equal where the floats are equal, −0
-    included): a CPU sort orders integers by radix, about 4× faster than floats. Only an
-    ascending sort is fast: sort ``~rank_key(x)`` for a descending order (ties keep their order
-    under ``stable=True`` either way)."""
+    """Integers that sort as the finite floats ``x`` do (equal where the floats are equal, −0 included).
+
+    A CPU sort orders integers by radix, faster than floats (timings: docs/benchmarks.md). Only
+    an ascending sort is fast: sort ``~rank_key(x)`` for a descending order (ties keep their
+    order under ``stable=True`` either way).
+
+    Args:
+        x: Finite floats (float32 or float64).
+
+    Returns:
+        Integers of ``x``'s shape and width (int32 or int64) in the same order.
+    """
     bits = (x + 0.0).view(torch.int64 if x.element_size() == 8 else torch.int32)
     return torch.where(bits < 0, bits ^ torch.iinfo(bits.dtype).max, bits)
 
@@ -31,8 +39,11 @@ def _kept(n: int, device: torch.device) -> torch.Tensor:
 
 
 def _removal_curve(values: torch.Tensor, order: torch.Tensor, root: bool) -> torch.Tensor:
-    """Mean of ``values`` over the pixels kept after removing k_i = ⌊2i·n/100⌋ pixels from the
-    end of ``order`` (kept first … removed first), i = 0..49, then 0 (51 points)."""
+    """Mean of ``values`` over the pixels kept after removing k_i = ⌊2i·n/100⌋ pixels, i = 0..49.
+
+    The pixels are removed from the end of ``order`` (kept first … removed first); the curve
+    ends with 0 (51 points).
+    """
     kept = _kept(values.numel(), values.device)
     # index_select, not values[order]: advanced indexing stalls for milliseconds with 2 busy CPU threads
     means = values.index_select(0, order).cumsum(0).index_select(0, kept - 1) / kept
@@ -42,8 +53,11 @@ def _removal_curve(values: torch.Tensor, order: torch.Tensor, root: bool) -> tor
 
 
 def _outlier_oracle(outlier: torch.Tensor) -> torch.Tensor:
-    """The outlier rate's oracle curve without a sort: removing the largest δ ratios first removes
-    every outlier (ratio ≥ 1.25, not δ1) before any inlier, so max(kept − inliers, 0) outliers remain."""
+    """The outlier rate's oracle curve without a sort.
+
+    Removing the largest δ ratios first removes every outlier (ratio ≥ 1.25, not δ1) before any
+    inlier, so max(kept − inliers, 0) outliers remain.
+    """
     kept = _kept(outlier.numel(), outlier.device)
     means = (kept - (outlier.numel() - outlier.sum())).clamp(min=0) / kept
     return torch.cat([means, means.new_zeros(1)])
@@ -92,6 +106,7 @@ def _sparsification_update(
 def _sparsification_compute(
     ause_sum, aurg_sum, curve_sum=None, oracle_sum=None, n=None, return_curves: bool = False
 ) -> dict[str, torch.Tensor]:
+    """Mean AUSE / AURG (and curves) over images from :func:`_sparsification_update`'s sums."""
     images = n.clamp(min=1).double()
     out = {}
     for i, name in enumerate(SPARSIFICATION_METRICS):
@@ -123,15 +138,37 @@ def sparsification_errors(
     error instead. With x = 0, 0.02, …, 1 and trapezoidal areas A(·):
     AUSE = A(curve) − A(oracle) ≥ 0, AURG = metric(all pixels) − A(curve); both averaged over images.
 
-    Four pixels, label 10, prediction 11, 12, 13, 15 (abs_rel 0.1, 0.2, 0.3, 0.5), confidence
-    4, 1, 3, 2 — curve 0.275 (q < 25 %), 0.3, 0.2, 0.1 (q ≥ 76 %); oracle 0.275, 0.2, 0.15, 0.1:
+    Args:
+        pred: B×1×H×W (or B×H×W) predicted depth (mm), resized bilinearly to ``target`` if needed.
+        target: B×1×H×W (or B×H×W) label depth (mm); only pixels inside (``min_depth``,
+            ``max_depth``) count.
+        confidence: B×1×H×W (or B×H×W) confidence, higher = more certain (only its per-image
+            ranking matters), resized bilinearly to ``target`` if needed.
+        mask: Optional boolean map of ``target``'s shape that restricts the valid pixels further.
+        min_depth: Lower end of the valid label range (mm, exclusive).
+        max_depth: Upper end of the valid label range (mm, exclusive).
+        alignment: How each image's prediction is aligned to its label first: ``"median"``,
+            ``"scale_shift"`` or ``"none"`` (``pred`` already aligned).
+        return_curves: Also return the mean curves (for plotting).
 
-    >>> y = torch.full((1, 1, 1, 4), 10.0)
-    >>> p = torch.tensor([[[[11.0, 12.0, 13.0, 15.0]]]])
-    >>> c = torch.tensor([[[[4.0, 1.0, 3.0, 2.0]]]])
-    >>> out = sparsification_errors(p, y, c, alignment="none")
-    >>> round(out["ause_abs_rel"].item(), 5), round(out["aurg_abs_rel"].item(), 5)
-    (0.037, 0.05825)
+    Returns:
+        ``ause_{abs_rel,rmse,outlier}`` and ``aurg_{abs_rel,rmse,outlier}`` (scalars); with
+        ``return_curves`` also ``fraction_removed`` and ``curve_*``, ``oracle_*`` (51 points each).
+
+    Raises:
+        ValueError: Batch sizes (or the mask's shape) that do not match the target.
+        ConfigError: ``alignment`` is not one of the three.
+
+    Examples:
+        Four pixels, label 10, prediction 11, 12, 13, 15 (abs_rel 0.1, 0.2, 0.3, 0.5), confidence
+        4, 1, 3, 2 — curve 0.275 (q < 25 %), 0.3, 0.2, 0.1 (q ≥ 76 %); oracle 0.275, 0.2, 0.15, 0.1:
+
+        >>> y = torch.full((1, 1, 1, 4), 10.0)
+        >>> p = torch.tensor([[[[11.0, 12.0, 13.0, 15.0]]]])
+        >>> c = torch.tensor([[[[4.0, 1.0, 3.0, 2.0]]]])
+        >>> out = sparsification_errors(p, y, c, alignment="none")
+        >>> round(out["ause_abs_rel"].item(), 5), round(out["aurg_abs_rel"].item(), 5)
+        (0.037, 0.05825)
     """
     return _sparsification_compute(
         *_sparsification_update(pred, target, confidence, mask, min_depth, max_depth, alignment),
@@ -156,6 +193,16 @@ class SparsificationErrors(RangeMetric):
 
     States: per-metric sums of AUSE, AURG and of the 51-point curves, and the image count, all with
     sum reduction — their size is independent of the number of pixels.
+
+    Args:
+        min_depth: Lower end of the valid label range (mm, exclusive).
+        max_depth: Upper end of the valid label range (mm, exclusive).
+        alignment: ``"median"``, ``"scale_shift"`` or ``"none"``.
+        return_curves: :meth:`compute` also returns the mean curves.
+        **kwargs: Passed on to torchmetrics' ``Metric`` (e.g. ``dist_sync_on_step``).
+
+    Raises:
+        ConfigError: A depth bound that is not a number, or another ``alignment``.
     """
 
     is_differentiable = False
@@ -182,6 +229,17 @@ class SparsificationErrors(RangeMetric):
     def update(
         self, pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor, mask: torch.Tensor | None = None
     ) -> None:
+        """Add a batch's per-image AUSE, AURG and curves.
+
+        Args:
+            pred: B×1×H×W (or B×H×W) predicted depth (mm).
+            target: B×1×H×W (or B×H×W) label depth (mm).
+            confidence: B×1×H×W (or B×H×W) confidence, higher = more certain.
+            mask: Optional boolean map that restricts the valid pixels further.
+
+        Raises:
+            ValueError: Shapes that do not match the target.
+        """
         ause, aurg, curve, oracle, n = _sparsification_update(
             pred, target, confidence, mask, self.min_depth, self.max_depth, self.alignment
         )
@@ -192,6 +250,12 @@ class SparsificationErrors(RangeMetric):
         self.images += n.to(self.images.device)
 
     def compute(self) -> dict[str, torch.Tensor]:
+        """AUSE and AURG averaged over every image seen.
+
+        Returns:
+            ``ause_*`` and ``aurg_*`` for abs_rel, rmse and outlier, with ``return_curves`` also
+            the mean curves, as :func:`sparsification_errors`.
+        """
         return _sparsification_compute(
             self.ause_sum, self.aurg_sum, self.curve_sum, self.oracle_sum, self.images, self.return_curves
         )

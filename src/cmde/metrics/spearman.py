@@ -39,6 +39,7 @@ def _spearman_update(
 
 
 def _spearman_compute(rho_sum: torch.Tensor, n: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Mean ρ over images from :func:`_spearman_update`'s sums."""
     return {"spearman": (rho_sum / n.clamp(min=1).double()).float()}
 
 
@@ -58,11 +59,31 @@ def confidence_error_spearman(
     **Sign:** a useful confidence is high where the error is low, so good is NEGATIVE (−1 =
     perfectly reversed ranking, 0 = unrelated).
 
-    >>> y = torch.full((1, 1, 1, 4), 10.0)
-    >>> p = torch.tensor([[[[11.0, 12.0, 13.0, 15.0]]]])
-    >>> c = torch.tensor([[[[0.9, 0.8, 0.7, 0.1]]]])
-    >>> confidence_error_spearman(p, y, c, alignment="none")["spearman"].item()
-    -1.0
+    Args:
+        pred: B×1×H×W (or B×H×W) predicted depth (mm), resized bilinearly to ``target`` if needed.
+        target: B×1×H×W (or B×H×W) label depth (mm); only pixels inside (``min_depth``,
+            ``max_depth``) count.
+        confidence: B×1×H×W (or B×H×W) confidence, higher = more certain, resized bilinearly to
+            ``target`` if needed.
+        mask: Optional boolean map of ``target``'s shape that restricts the valid pixels further.
+        min_depth: Lower end of the valid label range (mm, exclusive).
+        max_depth: Upper end of the valid label range (mm, exclusive).
+        alignment: How each image's prediction is aligned to its label first: ``"median"``,
+            ``"scale_shift"`` or ``"none"`` (``pred`` already aligned).
+
+    Returns:
+        ``spearman``: the mean ρ over images with a defined ρ (0 if there is none).
+
+    Raises:
+        ValueError: Batch sizes (or the mask's shape) that do not match the target.
+        ConfigError: ``alignment`` is not one of the three.
+
+    Examples:
+        >>> y = torch.full((1, 1, 1, 4), 10.0)
+        >>> p = torch.tensor([[[[11.0, 12.0, 13.0, 15.0]]]])
+        >>> c = torch.tensor([[[[0.9, 0.8, 0.7, 0.1]]]])
+        >>> confidence_error_spearman(p, y, c, alignment="none")["spearman"].item()
+        -1.0
     """
     return _spearman_compute(*_spearman_update(pred, target, confidence, mask, min_depth, max_depth, alignment))
 
@@ -77,6 +98,15 @@ class ConfidenceErrorSpearman(RangeMetric):
 
     ``update(pred, target, confidence, mask=None)`` as :class:`SparsificationErrors`.
     States: Σ ρ and the image count (sum reduction).
+
+    Args:
+        min_depth: Lower end of the valid label range (mm, exclusive).
+        max_depth: Upper end of the valid label range (mm, exclusive).
+        alignment: ``"median"``, ``"scale_shift"`` or ``"none"``.
+        **kwargs: Passed on to torchmetrics' ``Metric`` (e.g. ``dist_sync_on_step``).
+
+    Raises:
+        ConfigError: A depth bound that is not a number, or another ``alignment``.
     """
 
     is_differentiable = False
@@ -91,9 +121,25 @@ class ConfidenceErrorSpearman(RangeMetric):
     def update(
         self, pred: torch.Tensor, target: torch.Tensor, confidence: torch.Tensor, mask: torch.Tensor | None = None
     ) -> None:
+        """Add a batch's per-image ρ.
+
+        Args:
+            pred: B×1×H×W (or B×H×W) predicted depth (mm).
+            target: B×1×H×W (or B×H×W) label depth (mm).
+            confidence: B×1×H×W (or B×H×W) confidence, higher = more certain.
+            mask: Optional boolean map that restricts the valid pixels further.
+
+        Raises:
+            ValueError: Shapes that do not match the target.
+        """
         rho, n = _spearman_update(pred, target, confidence, mask, self.min_depth, self.max_depth, self.alignment)
         self.rho_sum += rho.to(self.rho_sum.device)
         self.images += n.to(self.images.device)
 
     def compute(self) -> dict[str, torch.Tensor]:
+        """The mean ρ over every image with a defined ρ.
+
+        Returns:
+            ``spearman`` (a scalar; good ⇒ negative).
+        """
         return _spearman_compute(self.rho_sum, self.images)

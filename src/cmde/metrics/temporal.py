@@ -1,5 +1,6 @@
-"""Temporal consistency over a video: TAE of depth, its scale drift, sequence-aligned AbsRel,
-and the change of the confidence map.
+"""Temporal consistency over a video: TAE of depth, its scale drift, sequence-aligned AbsRel, ΔP̂.
+
+ΔP̂ is the change of the confidence map.
 
 **TAE**, the temporal alignment error as Video Depth Anything defines it (Chen et al. 2025,
 ``benchmark/eval/eval_tae.py``), of one sequence of N frames:
@@ -47,7 +48,15 @@ from torchmetrics import Metric
 
 
 def check_sequence(motions: torch.Tensor, **frames: torch.Tensor) -> None:
-    """N frames of equal shape and N − 1 motions, or one error naming every shape."""
+    """N frames of equal shape and N − 1 motions, or one error naming every shape.
+
+    Args:
+        motions: (N − 1)×4×4 motions between adjacent frames.
+        **frames: N×H×W tensors of one sequence by name (the names appear in the message).
+
+    Raises:
+        ValueError: The frames' shapes differ, or there are not N − 1 motions of 4 × 4.
+    """
     shapes = {tuple(v.shape) for v in frames.values()}
     if len(shapes) > 1 or motions.shape != (len(next(iter(frames.values()))) - 1, 4, 4):
         raise ValueError(
@@ -59,7 +68,17 @@ def check_sequence(motions: torch.Tensor, **frames: torch.Tensor) -> None:
 def align_sequence(
     pred_disparity: torch.Tensor, gt_depth: torch.Tensor, valid: torch.Tensor, max_depth: float
 ) -> torch.Tensor:
-    """Step 1: the sequence's prediction as aligned depth (N×H×W), one scale and shift in disparity."""
+    """Step 1: the sequence's prediction as aligned depth (N×H×W), one scale and shift in disparity.
+
+    Args:
+        pred_disparity: N×H×W predicted disparity (``1 / depth`` for a metric model).
+        gt_depth: N×H×W true depth.
+        valid: N×H×W boolean map of the pixels the fit uses.
+        max_depth: The aligned depth is clipped to [1e-3, ``max_depth``].
+
+    Returns:
+        The aligned depth, N×H×W in ``pred_disparity``'s dtype.
+    """
     p = pred_disparity[valid].double()
     a = torch.stack([p, torch.ones_like(p)], dim=1)
     s, b = torch.linalg.lstsq(a, (1.0 / (gt_depth[valid].double() + 1e-8))[:, None]).solution[:, 0]
@@ -70,10 +89,22 @@ def align_sequence(
 def correspondences(
     depth: torch.Tensor, K: torch.Tensor, motion: torch.Tensor, mask: torch.Tensor, rounded: bool = True
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Where each masked pixel of a frame (its ``depth``, H×W) lands in the next: (source flat
-    index, target row, target column, depth in the target camera), inside the image only; rows
-    and columns rounded to the nearest pixel (long), or with ``rounded=False`` the exact
-    sub-pixel position (float)."""
+    """Where each masked pixel of a frame lands in the next.
+
+    Each masked pixel of a frame (its ``depth``, H×W) gives (source flat index, target row,
+    target column, depth in the target camera), inside the image only; rows and columns rounded
+    to the nearest pixel (long), or with ``rounded=False`` the exact sub-pixel position (float).
+
+    Args:
+        depth: H×W depth of the source frame.
+        K: 3×3 camera intrinsics.
+        motion: 4×4 rigid transform from the source camera's coordinates to the target's.
+        mask: H×W boolean map of the source pixels to move.
+        rounded: Round the target positions to whole pixels.
+
+    Returns:
+        ``(index, rows, cols, z)``, one entry per pixel that lands inside the target image.
+    """
     h, w = depth.shape
     ys, xs = torch.meshgrid(torch.arange(h, dtype=depth.dtype), torch.arange(w, dtype=depth.dtype), indexing="ij")
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -99,7 +130,19 @@ def pair_error(
     source_mask: torch.Tensor,
     target_mask: torch.Tensor,
 ) -> torch.Tensor | None:
-    """Step 2 for one direction: AbsRel of the source's depth moved into the target (None: no overlap)."""
+    """Step 2 for one direction: AbsRel of the source's depth moved into the target (None: no overlap).
+
+    Args:
+        source: H×W aligned depth of the source frame.
+        target: H×W aligned depth of the target frame.
+        K: 3×3 camera intrinsics.
+        motion: 4×4 rigid transform from the source camera's coordinates to the target's.
+        source_mask: H×W boolean map of the source pixels to move.
+        target_mask: H×W boolean map of the target pixels to compare.
+
+    Returns:
+        The mean AbsRel over the overlap, or None where nothing lands on a valid target pixel.
+    """
     _, rows, cols, z = correspondences(source, K, motion, source_mask)
     projected = torch.zeros_like(target)
     projected[rows, cols] = z  # later points overwrite earlier ones
@@ -117,8 +160,11 @@ def _tae_update(
     masks: torch.Tensor,
     max_depth: float = 1e9,
 ) -> tuple[torch.Tensor, int]:
-    """(Σ pair errors, number of pairs) of one sequence: N×H×W predicted depth (> 0), true depth
-    (0 where unknown), ``motions`` (N−1)×4×4 from frame t to t+1, ``masks`` N×H×W bool."""
+    """(Σ pair errors, number of pairs) of one sequence.
+
+    The arguments: N×H×W predicted depth (> 0), true depth (0 where unknown), ``motions``
+    (N−1)×4×4 from frame t to t+1, ``masks`` N×H×W bool.
+    """
     check_sequence(pred_depth=pred_depth, gt_depth=gt_depth, masks=masks, motions=motions)
     valid = masks & (gt_depth > 1e-3) & (gt_depth < max_depth) & torch.isfinite(pred_depth) & (pred_depth > 0)
     aligned = align_sequence(1.0 / pred_depth.clamp(min=1e-12), gt_depth, valid, max_depth)
@@ -140,13 +186,37 @@ def temporal_alignment_error(
     masks: torch.Tensor,
     max_depth: float = 1e9,
 ) -> torch.Tensor:
-    """TAE (× 100) of one sequence (module docstring; arguments as :func:`_tae_update`)."""
+    """TAE (× 100) of one sequence (module docstring; arguments as :func:`_tae_update`).
+
+    Args:
+        pred_depth: N×H×W predicted depth (> 0).
+        gt_depth: N×H×W true depth (0 where unknown).
+        K: 3×3 camera intrinsics.
+        motions: (N − 1)×4×4 true motions from frame t to t + 1.
+        masks: N×H×W boolean maps of the pixels to judge.
+        max_depth: The aligned depth is clipped to [1e-3, ``max_depth``].
+
+    Returns:
+        The TAE, a scalar (0 for a single frame).
+
+    Raises:
+        ValueError: Frames of different shapes, or not N − 1 motions.
+    """
     total, pairs = _tae_update(pred_depth, gt_depth, K, motions, masks, max_depth)
     return 100.0 * total / max(pairs, 1)
 
 
 def frame_scales(pred_depth: torch.Tensor, gt_depth: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """The per-frame median of prediction / truth over ``valid`` (N; NaN for a frame without any)."""
+    """The per-frame median of prediction / truth over ``valid`` (N; NaN for a frame without any).
+
+    Args:
+        pred_depth: N×H×W predicted depth.
+        gt_depth: N×H×W true depth.
+        valid: N×H×W boolean map of the pixels to use.
+
+    Returns:
+        The N medians m_t.
+    """
     return torch.stack(
         [
             (p[v] / g[v]).median() if v.any() else p.new_tensor(float("nan"))
@@ -158,9 +228,18 @@ def frame_scales(pred_depth: torch.Tensor, gt_depth: torch.Tensor, valid: torch.
 def scale_drift(pred_depth: torch.Tensor, gt_depth: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """The range of :func:`frame_scales` over a sequence, ``100 · (max / min − 1)`` (%).
 
-    >>> z = torch.full((3, 2, 2), 50.0)
-    >>> round(float(scale_drift(z * torch.tensor([1.0, 1.1, 1.21])[:, None, None], z, z > 0)), 4)
-    21.0
+    Args:
+        pred_depth: N×H×W predicted depth.
+        gt_depth: N×H×W true depth.
+        valid: N×H×W boolean map of the pixels to use.
+
+    Returns:
+        The drift in %, a scalar; NaN where no frame has a valid pixel.
+
+    Examples:
+        >>> z = torch.full((3, 2, 2), 50.0)
+        >>> round(float(scale_drift(z * torch.tensor([1.0, 1.1, 1.21])[:, None, None], z, z > 0)), 4)
+        21.0
     """
     m = frame_scales(pred_depth, gt_depth, valid)
     m = m[torch.isfinite(m)]
@@ -172,9 +251,22 @@ def sequence_abs_rel(
 ) -> torch.Tensor:
     """AbsRel after one scale and shift in disparity for the whole sequence (module docstring).
 
-    >>> z = 40 + 10 * torch.rand(2, 4, 4, dtype=torch.float64)
-    >>> round(float(sequence_abs_rel(2.0 / (1.0 / z + 0.01), z, z > 0)), 6)  # an affine disparity: 0
-    0.0
+    Args:
+        pred_depth: N×H×W predicted depth.
+        gt_depth: N×H×W true depth (0 where unknown).
+        valid: N×H×W boolean map of the pixels to judge.
+        max_depth: The aligned depth is clipped to [1e-3, ``max_depth``].
+
+    Returns:
+        The mean AbsRel over the valid pixels of every frame, a scalar.
+
+    Raises:
+        ValueError: The three do not have one shape.
+
+    Examples:
+        >>> z = 40 + 10 * torch.rand(2, 4, 4, dtype=torch.float64)
+        >>> round(float(sequence_abs_rel(2.0 / (1.0 / z + 0.01), z, z > 0)), 6)  # an affine disparity: 0
+        0.0
     """
     check_sequence(
         pred_depth=pred_depth, gt_depth=gt_depth, valid=valid, motions=pred_depth.new_zeros(len(pred_depth) - 1, 4, 4)
@@ -202,14 +294,33 @@ def _confidence_change_update(
 def confidence_change(
     confidence: torch.Tensor, gt_depth: torch.Tensor, K: torch.Tensor, motions: torch.Tensor, masks: torch.Tensor
 ) -> torch.Tensor:
-    """Mean |P̂_b(q) − P̂_a(p)| over true correspondences of adjacent frames (module docstring)."""
+    """Mean |P̂_b(q) − P̂_a(p)| over true correspondences of adjacent frames (module docstring).
+
+    Args:
+        confidence: N×H×W confidence maps of the sequence's frames.
+        gt_depth: N×H×W true depth (0 where unknown), which builds the correspondences.
+        K: 3×3 camera intrinsics.
+        motions: (N − 1)×4×4 true motions from frame t to t + 1.
+        masks: N×H×W boolean maps of the pixels to compare.
+
+    Returns:
+        The mean change, a scalar (0 without any correspondence).
+
+    Raises:
+        ValueError: Frames of different shapes, or not N − 1 motions.
+    """
     total, count = _confidence_change_update(confidence, gt_depth, K, motions, masks)
     return total / max(count, 1)
 
 
 class SequenceMean(Metric):
-    """A per-sequence value (:meth:`value`) averaged over sequences, each ``update`` one whole
-    sequence (lower is better)."""
+    """A per-sequence value (:meth:`value`) averaged over sequences (lower is better).
+
+    Each ``update`` is one whole sequence.
+
+    Args:
+        **kwargs: Passed on to torchmetrics' ``Metric`` (e.g. ``dist_sync_on_step``).
+    """
 
     higher_is_better = False
     full_state_update = False
@@ -221,47 +332,120 @@ class SequenceMean(Metric):
         self.add_state("sequences", torch.tensor(0), dist_reduce_fx="sum")
 
     def value(self, *args) -> torch.Tensor:
+        """The metric of one sequence; each subclass defines it.
+
+        Args:
+            *args: One sequence's tensors, as the subclass's ``update`` takes them.
+
+        Returns:
+            A scalar.
+
+        Raises:
+            NotImplementedError: Here, in the base.
+        """
         raise NotImplementedError
 
     def update(self, *args) -> None:
+        """Add one whole sequence's :meth:`value`.
+
+        Args:
+            *args: The sequence's tensors, as :meth:`value` takes them.
+        """
         self.total += self.value(*args).double()
         self.sequences += 1
 
     def compute(self) -> torch.Tensor:
+        """The mean value over every sequence seen.
+
+        Returns:
+            A scalar (0 before any sequence).
+        """
         return self.total / self.sequences.clamp(min=1)
 
 
 class TemporalAlignmentError(SequenceMean):
-    """TAE (× 100) averaged over sequences; ``update(pred_depth, gt_depth, K, motions, masks)``."""
+    """TAE (× 100) averaged over sequences; ``update(pred_depth, gt_depth, K, motions, masks)``.
+
+    Args:
+        max_depth: The aligned depth is clipped to [1e-3, ``max_depth``].
+        **kwargs: Passed on to torchmetrics' ``Metric`` (e.g. ``dist_sync_on_step``).
+    """
 
     def __init__(self, max_depth: float = 1e9, **kwargs):
         super().__init__(**kwargs)
         self.max_depth = max_depth
 
     def value(self, pred_depth, gt_depth, K, motions, masks) -> torch.Tensor:
+        """The TAE of one sequence (:func:`temporal_alignment_error`).
+
+        Args:
+            pred_depth: N×H×W predicted depth (> 0).
+            gt_depth: N×H×W true depth (0 where unknown).
+            K: 3×3 camera intrinsics.
+            motions: (N − 1)×4×4 true motions from frame t to t + 1.
+            masks: N×H×W boolean maps of the pixels to judge.
+
+        Returns:
+            The sequence's TAE, a scalar.
+        """
         return temporal_alignment_error(pred_depth, gt_depth, K, motions, masks, self.max_depth)
 
 
 class ScaleDrift(SequenceMean):
-    """:func:`scale_drift` (%) averaged over sequences; ``update(pred_depth, gt_depth, valid)``."""
+    """:func:`scale_drift` (%) averaged over sequences; ``update(pred_depth, gt_depth, valid)``.
+
+    Args:
+        **kwargs: Passed on to torchmetrics' ``Metric`` (e.g. ``dist_sync_on_step``).
+    """
 
     def value(self, pred_depth, gt_depth, valid) -> torch.Tensor:
+        """The scale drift of one sequence (:func:`scale_drift`).
+
+        Args:
+            pred_depth: N×H×W predicted depth.
+            gt_depth: N×H×W true depth.
+            valid: N×H×W boolean map of the pixels to use.
+
+        Returns:
+            The sequence's drift in %, a scalar.
+        """
         return scale_drift(pred_depth, gt_depth, valid)
 
 
 class SequenceAbsRel(SequenceMean):
-    """:func:`sequence_abs_rel` averaged over sequences; ``update(pred_depth, gt_depth, valid)``."""
+    """:func:`sequence_abs_rel` averaged over sequences; ``update(pred_depth, gt_depth, valid)``.
+
+    Args:
+        max_depth: The aligned depth is clipped to [1e-3, ``max_depth``].
+        **kwargs: Passed on to torchmetrics' ``Metric`` (e.g. ``dist_sync_on_step``).
+    """
 
     def __init__(self, max_depth: float = 1e9, **kwargs):
         super().__init__(**kwargs)
         self.max_depth = max_depth
 
     def value(self, pred_depth, gt_depth, valid) -> torch.Tensor:
+        """The sequence-aligned AbsRel of one sequence (:func:`sequence_abs_rel`).
+
+        Args:
+            pred_depth: N×H×W predicted depth.
+            gt_depth: N×H×W true depth (0 where unknown).
+            valid: N×H×W boolean map of the pixels to judge.
+
+        Returns:
+            The sequence's AbsRel, a scalar.
+        """
         return sequence_abs_rel(pred_depth, gt_depth, valid, self.max_depth)
 
 
 class ConfidenceTemporalChange(Metric):
-    """Mean |ΔP̂| between truly corresponding pixels of adjacent frames (lower is steadier)."""
+    """Mean |ΔP̂| between truly corresponding pixels of adjacent frames (lower is steadier).
+
+    Pooled over the corresponding pixels of every sequence (:func:`confidence_change`).
+
+    Args:
+        **kwargs: Passed on to torchmetrics' ``Metric`` (e.g. ``dist_sync_on_step``).
+    """
 
     higher_is_better = False
     full_state_update = False
@@ -273,9 +457,26 @@ class ConfidenceTemporalChange(Metric):
         self.add_state("count", torch.tensor(0), dist_reduce_fx="sum")
 
     def update(self, confidence, gt_depth, K, motions, masks) -> None:
+        """Add one whole sequence's confidence changes.
+
+        Args:
+            confidence: N×H×W confidence maps of the sequence's frames.
+            gt_depth: N×H×W true depth (0 where unknown).
+            K: 3×3 camera intrinsics.
+            motions: (N − 1)×4×4 true motions from frame t to t + 1.
+            masks: N×H×W boolean maps of the pixels to compare.
+
+        Raises:
+            ValueError: Frames of different shapes, or not N − 1 motions.
+        """
         total, count = _confidence_change_update(confidence, gt_depth, K, motions, masks)
         self.total += total
         self.count += count
 
     def compute(self) -> torch.Tensor:
+        """The mean |ΔP̂| over every corresponding pixel seen.
+
+        Returns:
+            A scalar (0 without any correspondence).
+        """
         return self.total / self.count.clamp(min=1)

@@ -1,6 +1,7 @@
-"""A depth model ready to predict: :class:`Predictor` (the net, its preprocessing and its units)
-and the one file :func:`save` writes for :func:`cmde.load` to read back the same
-(``cmde.export format=safetensors``, the prior's cache).
+"""A depth model ready to predict, and the one file that stores it.
+
+:class:`Predictor` is the net, its preprocessing and its units; :func:`save` writes the one file
+for :func:`cmde.load` to read back the same (``cmde.export format=safetensors``, the prior's cache).
 
 :meth:`Predictor.predict` applies the model's own preprocessing — the frame resized (bicubic)
 to multiples of 14: its own size for cmde models, 518 on the shorter side for official and hub
@@ -34,11 +35,21 @@ OFFICIAL_SIZE = 518  # the shorter side relative (official) models are run at
 
 
 def model_size(h: int, w: int, size: int | None) -> tuple[int, int]:
-    """The model's input size for an ``h × w`` frame: multiples of 14 of the frame's own size,
-    or with ``size`` as the shorter side (DAv1's rule).
+    """The model's input size for an ``h × w`` frame.
 
-    >>> model_size(480, 640, None), model_size(480, 640, 518)
-    ((476, 644), (518, 686))
+    Multiples of 14 of the frame's own size, or with ``size`` as the shorter side (DAv1's rule).
+
+    Args:
+        h: The frame's height (px).
+        w: The frame's width (px).
+        size: The shorter side of the model's input, or None for the frame's own size.
+
+    Returns:
+        The model's input ``(height, width)``, both multiples of 14.
+
+    Examples:
+        >>> model_size(480, 640, None), model_size(480, 640, 518)
+        ((476, 644), (518, 686))
     """
     if size is not None:
         return official_resize(h, w, size)
@@ -47,8 +58,15 @@ def model_size(h: int, w: int, size: int | None) -> tuple[int, int]:
 
 @dataclass
 class Predictor:
-    """A loaded model with its preprocessing: ``net`` (eval mode, on ``device``), whether its
-    depth is metric (mm), the shorter side frames are resized to (None: their own size)."""
+    """A loaded model with its preprocessing.
+
+    Args:
+        net: The depth network, in eval mode, on ``device``.
+        metric: Whether its depth is metric (mm); else it is relative inverse depth.
+        input_size: The shorter side frames are resized to (None: their own size).
+        device: Where the net runs, and where :meth:`predict` returns a batch's tensors.
+        source: Where the model was loaded from (a path or hub name), recorded by :func:`describe`.
+    """
 
     net: DepthAnything
     metric: bool
@@ -63,10 +81,23 @@ class Predictor:
 
     @torch.inference_mode()
     def predict(self, image: np.ndarray | torch.Tensor, size: int | None = None):
-        """Depth and confidence of one H×W×3 uint8 RGB image (NumPy arrays back, H×W float32)
-        or of a B×3×H×W float batch in [0, 1] (tensors back, B×H×W, on the model's device).
-        ``size`` overrides the shorter side frames are resized to. The confidence is None
-        without a head."""
+        """Depth and confidence of one image or of a batch, at the input's own size.
+
+        One H×W×3 uint8 RGB image gives NumPy arrays back (H×W float32); a B×3×H×W float batch
+        in [0, 1] gives tensors back (B×H×W, on the model's device). The confidence is None
+        without a head.
+
+        Args:
+            image: One H×W×3 uint8 RGB image (NumPy), or a B×3×H×W float RGB batch in [0, 1] (torch).
+            size: Overrides the shorter side frames are resized to (default: :attr:`input_size`).
+
+        Returns:
+            ``(depth, confidence)``: depth in mm for a metric model, relative inverse depth for a
+            relative one; the confidence head's calibrated P̂ in [0, 1], or None without a head.
+
+        Raises:
+            ValueError: ``image`` is neither an H×W×3 uint8 array nor a B×3×H×W float tensor.
+        """
         single = isinstance(image, np.ndarray)
         if single:
             if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
@@ -94,7 +125,18 @@ class Predictor:
 
 
 def export_metadata(path: Path) -> dict:
-    """The JSON a ``cmde.cli.export format=safetensors`` file carries ({} for other files)."""
+    """The JSON a ``cmde.cli.export format=safetensors`` file carries ({} for other files).
+
+    Args:
+        path: The model file.
+
+    Returns:
+        The :func:`describe` dict stored in the file's metadata; {} for a file that is not
+        ``.safetensors`` or not there, or a ``.safetensors`` file without cmde metadata.
+
+    Raises:
+        DataError: A ``.safetensors`` file with a bad header or metadata that is not JSON.
+    """
     if path.suffix != ".safetensors" or not path.is_file():
         return {}
     try:
@@ -105,7 +147,15 @@ def export_metadata(path: Path) -> dict:
 
 
 def describe(model: Predictor) -> dict:
-    """What :func:`load` needs to rebuild ``model`` from its weights, as plain JSON values."""
+    """What :func:`load` needs to rebuild ``model`` from its weights, as plain JSON values.
+
+    Args:
+        model: The model to describe.
+
+    Returns:
+        The description: format, cmde version, source, the model's architecture and output,
+        its confidence head and calibration, its preprocessing and its units.
+    """
     net = model.net
     head = net.confidence_head
     return {
@@ -136,9 +186,21 @@ def describe(model: Predictor) -> dict:
 
 
 def save(model: Predictor, out: str | os.PathLike) -> dict:
-    """Write ``model`` to ``out`` (a ``.safetensors`` file: weights under cmde's keys, the
-    :func:`describe` JSON in its metadata) and that description to ``<out>.json`` for people to
-    read, atomically; returns the description."""
+    """Write ``model`` to ``out`` and its description beside it, atomically.
+
+    ``out`` is a ``.safetensors`` file: weights under cmde's keys, the :func:`describe` JSON in
+    its metadata; that description also goes to ``<out>.json`` for people to read.
+
+    Args:
+        model: The model to write.
+        out: The ``.safetensors`` file to write.
+
+    Returns:
+        The description (:func:`describe`).
+
+    Raises:
+        DataError: ``out`` or its ``.json`` cannot be written (a full disk, a read-only folder).
+    """
     out = Path(out)
     description = describe(model)
     write_safetensors(out, model.net.state_dict(), {METADATA_KEY: json.dumps(description), "format": "pt"})

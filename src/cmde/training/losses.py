@@ -65,12 +65,23 @@ def silog_loss(
 ) -> torch.Tensor:
     """Scale-invariant log loss with optional per-pixel weights (module docstring).
 
-    >>> p = torch.tensor([[[[2.0, 4.0]]]]); y = torch.tensor([[[[1.0, 2.0]]]])
-    >>> m = torch.ones_like(p, dtype=torch.bool)
-    >>> round(silog_loss(p, y, m).item(), 4)  # 10·sqrt(0.15)·log 2
-    2.6845
-    >>> round(silog_loss(p, y, m, torch.full_like(p, 0.25)).item(), 4)  # D = ¼·log²2 − 0.85·(¼·log 2)²
-    3.0755
+    Args:
+        pred: B×1×H×W predicted depth (> 0).
+        target: B×1×H×W label depth.
+        mask: B×1×H×W boolean label-validity map.
+        weight: Optional B×1×H×W per-pixel CAL weights (None: all ones).
+        variance_focus: λ, the share of the squared mean log error taken away.
+
+    Returns:
+        The loss, a scalar (0, still attached to ``pred``'s graph, without a valid pixel).
+
+    Examples:
+        >>> p = torch.tensor([[[[2.0, 4.0]]]]); y = torch.tensor([[[[1.0, 2.0]]]])
+        >>> m = torch.ones_like(p, dtype=torch.bool)
+        >>> round(silog_loss(p, y, m).item(), 4)  # 10·sqrt(0.15)·log 2
+        2.6845
+        >>> round(silog_loss(p, y, m, torch.full_like(p, 0.25)).item(), 4)  # D = ¼·log²2 − 0.85·(¼·log 2)²
+        3.0755
     """
     n = mask.float().sum()
     if n <= 0:
@@ -96,9 +107,11 @@ def _align(pred: torch.Tensor, target: torch.Tensor, w: torch.Tensor) -> torch.T
 def _weighted_gradients(
     x: torch.Tensor, w: torch.Tensor, edges: tuple[torch.Tensor, torch.Tensor] | None = None
 ) -> torch.Tensor:
-    """Σ |∂x x|·w_x + Σ |∂y x|·w_y with pair weights w_x = min(w_left, w_right) (0 where either
-    pixel is invalid: ``w`` is 0 there), each gradient also multiplied by ``edges`` (its x and y
-    factors) if given."""
+    """Σ |∂x x|·w_x + Σ |∂y x|·w_y with pair weights w_x = min(w_left, w_right).
+
+    A pair weight is 0 where either pixel is invalid (``w`` is 0 there); each gradient is also
+    multiplied by ``edges`` (its x and y factors) if given.
+    """
     gx = (x[..., :, 1:] - x[..., :, :-1]).abs() * torch.minimum(w[..., :, 1:], w[..., :, :-1])
     gy = (x[..., 1:, :] - x[..., :-1, :]).abs() * torch.minimum(w[..., 1:, :], w[..., :-1, :])
     if edges is not None:
@@ -111,9 +124,20 @@ def gradient_matching_loss(
 ) -> torch.Tensor:
     """MiDaS multi-scale gradient matching on aligned inverse depth (module docstring).
 
-    >>> y = torch.full((1, 1, 2, 2), 100.0); m = torch.ones_like(y, dtype=torch.bool)
-    >>> gradient_matching_loss(y * 2.0, y, m).item()  # a pure scale is aligned away
-    0.0
+    Args:
+        pred: B×1×H×W predicted depth (mm, > 0).
+        target: B×1×H×W label depth (mm).
+        mask: B×1×H×W boolean label-validity map.
+        weight: Optional B×1×H×W per-pixel CAL weights (None: all ones).
+        scales: The number of scales (strides 1, 2, …, 2^(scales − 1)).
+
+    Returns:
+        The loss, a scalar (0, still attached to ``pred``'s graph, without a valid pixel).
+
+    Examples:
+        >>> y = torch.full((1, 1, 2, 2), 100.0); m = torch.ones_like(y, dtype=torch.bool)
+        >>> gradient_matching_loss(y * 2.0, y, m).item()  # a pure scale is aligned away
+        0.0
     """
     m = mask.float()
     n = m.sum()
@@ -135,13 +159,24 @@ def edge_aware_smoothness(
 ) -> torch.Tensor:
     """monodepth2's edge-aware smoothness of the mean-normalised inverse depth, on valid pixels.
 
-    Inverse depth [[1, 2], [1, 2]] (mean 1.5) with an image edge between the columns: the two
-    x-gradients are 2/3 each, weighted exp(−0.5); four valid pixels.
+    Args:
+        pred: B×1×H×W predicted depth (> 0).
+        image: B×3×H×W RGB image in [0, 1], whose edges lower the penalty.
+        mask: B×1×H×W boolean label-validity map.
+        weight: Optional B×1×H×W per-pixel CAL weights (None: all ones).
 
-    >>> pred = 1.0 / torch.tensor([[[[1.0, 2.0], [1.0, 2.0]]]])
-    >>> image = torch.zeros(1, 3, 2, 2); image[..., 1] = 0.5
-    >>> round(edge_aware_smoothness(pred, image, torch.ones_like(pred, dtype=torch.bool)).item(), 5)  # (4/3)·e^−½ / 4
-    0.20218
+    Returns:
+        The loss, a scalar (0, still attached to ``pred``'s graph, without a valid pixel).
+
+    Examples:
+        Inverse depth [[1, 2], [1, 2]] (mean 1.5) with an image edge between the columns: the two
+        x-gradients are 2/3 each, weighted exp(−0.5); four valid pixels.
+
+        >>> pred = 1.0 / torch.tensor([[[[1.0, 2.0], [1.0, 2.0]]]])
+        >>> image = torch.zeros(1, 3, 2, 2); image[..., 1] = 0.5
+        >>> m = torch.ones_like(pred, dtype=torch.bool)
+        >>> round(edge_aware_smoothness(pred, image, m).item(), 5)  # (4/3)·e^−½ / 4
+        0.20218
     """
     n = mask.float().sum()
     if n <= 0:
@@ -159,21 +194,39 @@ def edge_aware_smoothness(
 def frame_seed(key: str) -> int:
     """A seed that depends on a frame's name only (the same in every process and epoch).
 
-    >>> frame_seed("seq_000/000003") == frame_seed("seq_000/000003") != frame_seed("seq_000/000004")
-    True
+    Args:
+        key: The frame's name, e.g. ``dataset/sequence/frame``.
+
+    Returns:
+        Its CRC-32, a non-negative int.
+
+    Examples:
+        >>> frame_seed("seq_000/000003") == frame_seed("seq_000/000003") != frame_seed("seq_000/000004")
+        True
     """
     return zlib.crc32(key.encode())
 
 
 def shuffled_weights(confidence: torch.Tensor, mask: torch.Tensor, keys: Sequence[str]) -> torch.Tensor:
-    """P_c permuted among each image's valid pixels: every image keeps its histogram of P_c and
-    its mean, but a value no longer says where that pixel's label is wrong. The permutation of
-    image ``i`` is drawn from ``frame_seed(keys[i])``, so a frame gets the same one every epoch.
+    """P_c permuted among each image's valid pixels.
 
-    >>> c = torch.tensor([[[[0.1, 0.2, 0.9, 0.5]]]]); m = torch.tensor([[[[True, True, True, False]]]])
-    >>> s = shuffled_weights(c, m, ["seq/000"])
-    >>> sorted(s[m].tolist()) == sorted(c[m].tolist()), s[0, 0, 0, 3].item()
-    (True, 0.5)
+    Every image keeps its histogram of P_c and its mean, but a value no longer says where that
+    pixel's label is wrong. The permutation of image ``i`` is drawn from ``frame_seed(keys[i])``,
+    so a frame gets the same one every epoch.
+
+    Args:
+        confidence: B×1×H×W label confidence P_c.
+        mask: B×1×H×W boolean label-validity map.
+        keys: One name per image of the batch (:func:`frame_seed`).
+
+    Returns:
+        A permuted copy of ``confidence``; invalid pixels keep their values.
+
+    Examples:
+        >>> c = torch.tensor([[[[0.1, 0.2, 0.9, 0.5]]]]); m = torch.tensor([[[[True, True, True, False]]]])
+        >>> s = shuffled_weights(c, m, ["seq/000"])
+        >>> sorted(s[m].tolist()) == sorted(c[m].tolist()), s[0, 0, 0, 3].item()
+        (True, 0.5)
     """
     out = confidence.clone()
     for i, key in enumerate(keys):
@@ -186,11 +239,23 @@ def shuffled_weights(confidence: torch.Tensor, mask: torch.Tensor, keys: Sequenc
 def oracle_weights(
     label: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor, tolerance: float = ORACLE_TOLERANCE
 ) -> torch.Tensor:
-    """1 where the label is within ``tolerance`` (relative) of the true depth, else 0 (also where
-    the truth is missing, 0).
+    """1 where the label is within ``tolerance`` (relative) of the true depth, else 0.
 
-    >>> oracle_weights(torch.tensor([50.0, 54.0, 40.0]), torch.tensor([50.0, 50.0, 0.0]), torch.tensor([True] * 3))
-    tensor([1., 0., 0.])
+    Also 0 where the truth is missing (0) and outside ``mask``.
+
+    Args:
+        label: The label depth (any shape).
+        truth: The true depth, ``label``'s shape (0 where unknown).
+        mask: The boolean label-validity map, ``label``'s shape.
+        tolerance: The largest relative error |y − t| / t of a correct label.
+
+    Returns:
+        The weights, float 0/1 of ``label``'s shape.
+
+    Examples:
+        >>> label, truth = torch.tensor([50.0, 54.0, 40.0]), torch.tensor([50.0, 50.0, 0.0])
+        >>> oracle_weights(label, truth, torch.tensor([True] * 3))
+        tensor([1., 0., 0.])
     """
     known = mask & (truth > 0)
     correct = (label - truth).abs() <= tolerance * truth
@@ -198,7 +263,16 @@ def oracle_weights(
 
 
 def confidence_bce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """BCE of confidence logits against the soft target P_c on valid pixels."""
+    """BCE of confidence logits against the soft target P_c on valid pixels.
+
+    Args:
+        logits: B×1×H×W logits of the confidence head.
+        target: B×1×H×W soft target P_c (clamped to [0, 1]).
+        mask: B×1×H×W boolean label-validity map.
+
+    Returns:
+        The BCE averaged over the valid pixels, a scalar (0 without a valid pixel).
+    """
     n = mask.sum()
     if n <= 0:
         return logits.sum() * 0.0
@@ -215,6 +289,19 @@ class ConfidenceAwareLoss(nn.Module):
     batches: :attr:`needs_truth`). The BCE term is added when the model outputs confidence logits
     (its confidence head is on); its target is always P_c. Returns a dict with ``loss`` (the
     total) and each term.
+
+    Args:
+        cal: Multiply every depth term per pixel by a weight (confidence-aware loss).
+        cal_weights: Which weights CAL uses: ``"confidence"`` (P_c), ``"shuffled"`` or ``"oracle"``.
+        silog: Weight of :func:`silog_loss` in the total.
+        gradient: Weight of :func:`gradient_matching_loss` in the total.
+        smoothness: Weight of :func:`edge_aware_smoothness` in the total.
+        bce: Weight of :func:`confidence_bce` in the total.
+        variance_focus: λ of :func:`silog_loss`, in [0, 1].
+        scales: The scales of :func:`gradient_matching_loss` (≥ 1).
+
+    Raises:
+        ConfigError: An argument out of its range or of the wrong kind.
     """
 
     @checked
@@ -240,7 +327,18 @@ class ConfidenceAwareLoss(nn.Module):
         return self.cal and self.cal_weights == "oracle"
 
     def pixel_weights(self, batch: dict) -> torch.Tensor | None:
-        """The per-pixel CAL weights of ``batch`` (None with CAL off)."""
+        """The per-pixel CAL weights of ``batch`` (None with CAL off).
+
+        Args:
+            batch: A collated batch (:mod:`cmde.data.sample`): ``confidence``, ``valid`` and
+                ``meta``, with ``depth`` and ``eval_depth`` for the oracle.
+
+        Returns:
+            B×1×H×W weights as ``cal_weights`` says, or None with CAL off.
+
+        Raises:
+            ConfigError: ``cal_weights="oracle"`` and the batch has no true depth (``eval_depth``).
+        """
         if not self.cal:
             return None
         if self.cal_weights == "shuffled":
@@ -265,14 +363,38 @@ class ConfidenceAwareLoss(nn.Module):
         }
 
     def confidence_weighted(self, outputs: dict, batch: dict) -> torch.Tensor:
-        """The depth terms weighted by P_c and summed, whatever ``cal`` and ``cal_weights`` say:
-        one criterion that judges every run of a study alike (checkpoint selection on the labels,
-        trusting each pixel as much as the ensemble does)."""
+        """The depth terms weighted by P_c and summed, whatever ``cal`` and ``cal_weights`` say.
+
+        One criterion that judges every run of a study alike (checkpoint selection on the labels,
+        trusting each pixel as much as the ensemble does).
+
+        Args:
+            outputs: The model's outputs (``depth``, B×1×H×W).
+            batch: A collated batch: ``depth``, ``valid``, ``confidence`` and ``image``.
+
+        Returns:
+            The weighted sum of the three depth terms, a scalar.
+        """
         with torch.autocast(device_type=batch["depth"].device.type, enabled=False):
             terms = self._depth_terms(outputs, batch, batch["confidence"])
             return sum(self.weights[k] * v for k, v in terms.items())
 
     def forward(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
+        """The training loss of one batch, in float32 with autocast off.
+
+        Args:
+            outputs: The model's outputs: ``depth`` (B×1×H×W) and, with a confidence head,
+                ``confidence_logits``.
+            batch: A collated batch: ``depth``, ``valid``, ``confidence``, ``image``, ``meta``
+                (and ``eval_depth`` for the oracle's weights).
+
+        Returns:
+            ``silog``, ``gradient``, ``smoothness``, ``bce`` (with confidence logits) and ``loss``,
+            their weighted sum.
+
+        Raises:
+            ConfigError: ``cal_weights="oracle"`` and the batch has no true depth.
+        """
         with torch.autocast(device_type=batch["depth"].device.type, enabled=False):
             mask = batch["valid"]
             terms = self._depth_terms(outputs, batch, self.pixel_weights(batch))

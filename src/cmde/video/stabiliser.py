@@ -48,7 +48,31 @@ MIN_OUTLIER, MIN_NOISE = 0.05, 0.01  # log units: the floors of the outlier and 
 
 @dataclass
 class Stabiliser:
-    """The online fusion of the module docstring; call it once per frame, in order."""
+    """The online fusion of the module docstring; call it once per frame, in order.
+
+    Args:
+        memory: m, the share of the past's weight W that carries into each frame's fusion (step 4),
+            in [0, 1].
+        follow: The share of a frame's global log-offset δ that the output takes (step 3), in [0, 1].
+        cap: The past's weight is capped at ``cap`` times the frame's (step 4); > 0.
+        gate: The past's weight falls off with the pixel's disagreement in units of ``gate``·σ
+            (step 4); > 0.
+        outlier: An offset more than ``outlier`` robust σ of the recent ones (at least 5 %) away
+            is taken at rate ``follow / 10`` (step 3); > 0.
+        persist: The frames in a row an outlying offset lasts before it is taken in full
+            (step 3), and a lost state before it starts again (step 5).
+        min_consistent: The least share of consistent and matching pixels with which a frame is
+            followed, not lost (step 5), in [0, 1].
+        preset: The DIS optical flow preset: ``"ultrafast"``, ``"fast"`` or ``"medium"``.
+
+    Attributes:
+        flow: The optical flow estimator (:class:`~cmde.video.flow.FlowEstimator` of ``preset``).
+
+    Raises:
+        ValueError: ``memory``, ``follow`` or ``min_consistent`` outside [0, 1], or ``cap``,
+            ``gate`` or ``outlier`` not > 0.
+        KeyError: An unknown ``preset``.
+    """
 
     memory: float = 0.9
     follow: float = 0.35
@@ -79,8 +103,20 @@ class Stabiliser:
     def __call__(
         self, rgb: np.ndarray, depth: np.ndarray, confidence: np.ndarray | None = None, flow: Flow | None = None
     ) -> tuple[np.ndarray, np.ndarray | None, Flow | None]:
-        """(stabilised depth, stabilised confidence, the flow from the previous frame) of one frame;
-        ``flow``: that flow if the caller has it already (else it is estimated here)."""
+        """(stabilised depth, stabilised confidence, the flow from the previous frame) of one frame.
+
+        Args:
+            rgb: The frame, H×W×3 uint8 RGB.
+            depth: The model's depth of the frame, H×W (not finite or ≤ 0 where it has none).
+            confidence: The model's confidence P̂, H×W in [0, 1], or None without a head (then 1).
+            flow: That flow if the caller has it already (else it is estimated here).
+
+        Returns:
+            ``(depth, confidence, flow)``: the stabilised depth (H×W float32; the model's own
+            value where it has none); the stabilised confidence, or None when ``confidence`` is
+            None; the flow from the previous frame that was followed (None for a first frame
+            unless given). A first or lost frame passes through as the model gave it.
+        """
         g = grey(rgb)
         c = np.ones_like(depth, dtype=np.float32) if confidence is None else confidence.astype(np.float32)
         log_d = log_depth(depth)

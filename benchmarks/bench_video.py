@@ -55,6 +55,7 @@ from cmde.video.sequences import (
     read_sequence,
     sequence_metrics,
     split_sequences,
+    stabilised_key,
 )
 
 RESULTS = Path(__file__).parent / "results"
@@ -88,15 +89,15 @@ def split_metrics(model, root: Path, split: str, **stabiliser) -> dict[str, dict
 def change(per_sequence: dict[str, dict[str, float]], key: str) -> float:
     """Stabilised / raw − 1 of the mean of ``key`` over sequences."""
     raw = np.mean([m[key] for m in per_sequence.values()])
-    return float(np.mean([m[f"stabilised/{key}"] for m in per_sequence.values()]) / raw - 1.0)
+    return float(np.mean([m[stabilised_key(key)] for m in per_sequence.values()]) / raw - 1.0)
 
 
 def costs(per_sequence: dict[str, dict[str, float]]) -> dict[str, float]:
     """What the stabiliser may cost: the AbsRel changes (≤ 1 %) and the largest change of a
     frame's median depth (≤ 2 %)."""
     return {
-        "are_sequence_change": change(per_sequence, "true/are_sequence"),
-        "are_unaligned_change": change(per_sequence, "true/are_unaligned"),
+        "are_sequence_change": change(per_sequence, "video/true/are_sequence"),
+        "are_unaligned_change": change(per_sequence, "video/true/are_unaligned"),
         "scale_vs_raw_max": max(m["stabilised/scale_vs_raw"] for m in per_sequence.values()),
     }
 

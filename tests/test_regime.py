@@ -11,7 +11,8 @@ import pytest
 import yaml
 
 from cmde import files
-from cmde.studies.regime import Gate, arm_of, gap_closed
+from cmde.studies.arms import declared, legacy_option
+from cmde.studies.regime import Gate, gap_closed
 from cmde.studies.report import report, tables
 from cmde.studies.runs import collect
 
@@ -62,16 +63,17 @@ def test_the_gate():
         ({"trainer.max_epochs": "0", "model.ch": "false", "loss.cal": "false"}, "A"),
         ({"model.ch": "False", "loss.cal": "False"}, "B"),
         ({"model.ch": "True", "loss.cal": "True"}, "C"),
-        ({"model.ch": "false", "loss.cal": "true", "loss.cal_weights": "confidence"}, "C′"),
+        ({"model.ch": "false", "loss.cal": "true", "loss.cal_weights": "confidence"}, "C_cal"),
         ({"data.reader.label": "depth", "data.reader.label_mask": "ensemble"}, "D"),
-        ({"data.reader.label": "depth", "data.reader.label_mask": "all"}, "D′"),
+        ({"data.reader.label": "depth", "data.reader.label_mask": "all"}, "D_all"),
         ({"loss.cal": "true", "loss.cal_weights": "oracle"}, "E"),
         ({"loss.cal": "true", "loss.cal_weights": "shuffled"}, "F"),
         ({"model.ch": "true", "loss.cal": "false"}, None),
     ],
 )
-def test_arms_are_told_from_the_config(config, arm):
-    assert arm_of(lambda key: config.get(key, "")) == arm
+def test_the_arms_of_runs_that_declared_none_are_told_from_their_config(config, arm):
+    option = legacy_option(lambda key: config.get(key, ""))
+    assert (option and declared(option)["arm"]) == arm
 
 
 ARMS = {  # arm → (overrides, config)

@@ -45,7 +45,10 @@ def rows(markdown: str, title: str) -> list[list[str]]:
 def test_a_run_prints_its_folder_and_headline_metrics(grid):
     sweep, proc = grid
     assert f"run: {sweep / '0'}" in proc.stdout
-    assert "| split | ARE | δ1 | ARE true | δ1 true | kp MAE mm | Acc@2mm | CH ECE |" in proc.stdout
+    heads = (
+        "| split | ARE (labels) | δ1 (labels) | ARE (true depth) | δ1 (true depth) | kp MAE (mm) | Acc@2mm | CH ECE |"
+    )
+    assert heads in proc.stdout  # the registry's headings, as the report's
     assert f"report: cmde-report {sweep}" in proc.stdout  # the multirun's last word
 
 
@@ -87,8 +90,8 @@ def test_the_ablation_table_of_a_grid(grid, tmp_path):
     regions = rows(text, "CH × CAL ablation: ARE against the true depth per region")
     assert [r[:2] for r in regions] == [r[:2] for r in table]
     region_heads = text.split("per region")[1].strip().splitlines()[0]
-    assert region_heads.startswith("| CH | CAL | clean |")
-    column = region_heads.strip("|").split("|").index(" clean ")
+    assert region_heads.startswith("| CH | CAL | ARE (true depth, clean) |")
+    column = region_heads.strip("|").split("|").index(" ARE (true depth, clean) ")
     for row, key in zip(regions, [(False, False), (False, True), (True, False), (True, True)], strict=True):
         clean = {k: v["test/true/clean/are"] for k, v in metrics.items()}
         assert row[column].strip("*") == f"{clean[key]:.4f}"
@@ -139,6 +142,51 @@ def test_a_sigma_sweep_of_an_earlier_format_reports_its_sigma(tmp_path, version)
     assert (out / "sigma.csv").read_text().startswith("label_confidence.sigma,are")
     assert "**Warning**" not in text
     assert all(j.value("label_confidence.sigma") in ("0.5", "1.0") for j in collect([FORMATS / f"format{version}"]))
+
+
+def test_the_arms_of_a_format_3_sweep_are_told_from_its_config(tmp_path):
+    """Format 3 recorded no arm: ``arm=baseline,true_labelled`` reads as B and D, named as the
+    packaged arm files name them, and makes the regime tables."""
+    jobs = collect([FORMATS / "format3"])
+    assert [(j.value("study.arm"), j.value("study.arm_name")) for j in jobs] == [
+        ("B", "baseline (ensemble labels)"),
+        ("D", "true depth, ensemble's pixels (ceiling)"),
+    ]
+    text, _ = report([FORMATS / "format3"], tmp_path / "report")
+    assert [t.name for t in tables(jobs)][:4] == ["gate", "regime", "gap", "regime_paired"]
+    regime = rows(text, "The regime study: every arm")
+    assert [r[1] for r in regime] == ["B: baseline (ensemble labels)", "D: true depth, ensemble's pixels (ceiling)"]
+
+
+def test_an_arm_added_by_one_yaml_file_appears_in_the_report(grid, tmp_path):
+    """An arm of one's own is one option file in a config folder of one's own (``--config-dir``):
+    it runs, declares itself in metrics.json, and has its rows in the regime tables. (The jobs
+    read the grid's rendered benchmark.)"""
+    (tmp_path / "conf" / "arm").mkdir(parents=True)
+    (tmp_path / "conf" / "arm" / "mine.yaml").write_text(
+        "# @package _global_\nstudy:\n  arm: X_mine\n  arm_name: my own arm\nmodel:\n  ch: false\n"
+        "loss:\n  cal: true\n  cal_weights: shuffled\n"
+    )
+    overrides = ["trainer.max_epochs=1", "arm=baseline,true_labelled,mine", "video_metrics=false"]
+    overrides += ["memorisation=false", "calibrate=false", f"paths.log_dir={tmp_path}"]
+    overrides += [f"paths.cache_dir={grid[0].parents[2] / 'cache'}"]
+    proc = commands.run(
+        [commands.TRAIN, "-m", f"--config-dir={tmp_path / 'conf'}", *commands.SMOKE, *overrides], tmp_path
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    (sweep,) = (tmp_path / "train" / "multiruns").iterdir()
+    assert json.loads((sweep / "2" / "metrics.json").read_text())["config"]["study"] == {
+        "arm": "X_mine",
+        "arm_name": "my own arm",
+    }
+    text, _ = report([sweep], tmp_path / "report")
+    assert [r[1] for r in rows(text, "The regime study: every arm")] == [
+        "B: baseline (ensemble labels)",
+        "D: true depth, ensemble's pixels (ceiling)",
+        "X_mine: my own arm",
+    ]
+    gap = rows(text, "Share of the label-noise gap closed, G = (B − X)/(B − D)")
+    assert [r[1] for r in gap] == ["X_mine: my own arm"] and gap[0][2] != "–"
 
 
 def test_a_run_of_a_newer_format_is_refused_naming_its_file(tmp_path):

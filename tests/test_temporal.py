@@ -167,15 +167,17 @@ def test_the_stabiliser_is_causal_and_passes_the_first_frame_through():
 
 
 def test_video_metrics_of_a_model_on_the_benchmark(benchmark):
+    from cmde.metrics.registry import ENTRIES
     from cmde.models import DepthAnything, Predictor
-    from cmde.video.sequences import video_metrics
+    from cmde.video.sequences import stabilised_key, video_metrics
 
     torch.manual_seed(0)
     model = Predictor(DepthAnything("tiny", confidence_head=True).eval(), True, None, torch.device("cpu"), "tiny")
     result = video_metrics(model, benchmark, "test")
-    keys = {"tae", "flicker", "scale_drift", "true/are", "true/delta1", "true/are_sequence", "true/are_unaligned"}
-    keys |= {"ch/temporal_change"}
-    assert set(result) == keys | {f"stabilised/{k}" for k in keys} | {"stabilised/scale_vs_raw"}
+    keys = {"tae", "flicker", "scale_drift", "video/true/are", "video/true/delta1", "video/true/are_sequence"}
+    keys |= {"video/true/are_unaligned", "ch/temporal_change"}
+    assert set(result) == keys | {stabilised_key(k) for k in keys} | {"stabilised/scale_vs_raw"}
+    assert set(result) <= set(ENTRIES)  # every one is in the registry
     assert all(np.isfinite(v) and v >= 0 for v in result.values()), result
     assert result["stabilised/flicker"] <= result["flicker"]  # fused along the flow it is measured along
 

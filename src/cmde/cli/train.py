@@ -30,10 +30,13 @@ from torch.utils.data import DataLoader
 
 from cmde import files
 from cmde.config.runner import Paths, hydra_main, parse_overrides
+from cmde.config.values import ArmId
 from cmde.data.sample import REGIONS, collate
+from cmde.files import tables
 from cmde.files.checkpoint import read_checkpoint
 from cmde.files.run_format import RUN_FORMAT
 from cmde.metrics import Memorisation
+from cmde.metrics.registry import entry
 from cmde.models import Predictor
 from cmde.training import prior
 from cmde.training.calibration import calibration_pixels, fit_platt
@@ -42,16 +45,7 @@ from cmde.training.resume import fit
 from cmde.training.trainer import instantiate_trainer
 from cmde.video.sequences import has_motion, video_metrics
 
-HEADLINE = [
-    ("are", "ARE"),
-    ("delta1", "δ1"),
-    ("true/are", "ARE true"),
-    ("true/delta1", "δ1 true"),
-    ("kp_mae", "kp MAE mm"),
-    ("kp_acc2mm", "Acc@2mm"),
-    ("ch/ece", "CH ECE"),
-    ("ch_raw/ece", "CH ECE raw"),
-]
+HEADLINE = ["are", "delta1", "true/are", "true/delta1", "kp_mae", "kp_acc2mm", "ch/ece", "ch_raw/ece"]
 SPLITS = ("val", "test", "test_last")  # test_last: the weights at the end of fitting
 HPARAMS = (
     "data.name",
@@ -64,6 +58,15 @@ HPARAMS = (
     "model.lr",
     "trainer.max_epochs",
 )
+
+
+@dataclass
+class Study:
+    """``study``: the arm of a study this run is, as ``conf/arm/*.yaml`` declare it (null: none);
+    recorded in ``metrics.json``'s config, grouped by in ``cmde-report``."""
+
+    arm: ArmId | None
+    arm_name: str | None
 
 
 @dataclass
@@ -91,6 +94,7 @@ class TrainConfig:
     optimized_metric: str | None = None
     prior: PriorRecipe | None = None
     build_prior: bool = False
+    study: Study | None = None
 
 
 def _scalars(per_dataloader: list[dict]) -> dict[str, float]:
@@ -113,19 +117,13 @@ def hparams(cfg: DictConfig) -> dict:
 
 def summary(out_dir: Path, results: dict) -> str:
     """The run directory and a small table of the headline metrics of each split."""
-    columns = [(m, h) for m, h in HEADLINE if any(f"{s}/{m}" in results.get(s, {}) for s in SPLITS)]
-    lines = [
-        f"run: {out_dir}",
-        "| split | " + " | ".join(h for _, h in columns) + " |",
-        "|" + "---|" * (len(columns) + 1),
+    columns = [m for m in HEADLINE if any(f"{s}/{m}" in results.get(s, {}) for s in SPLITS)]
+    rows = [
+        [split, *(entry(m).show(results[split].get(f"{split}/{m}")) for m in columns)]
+        for split in SPLITS
+        if split in results
     ]
-    for split in SPLITS:
-        if split in results:
-            cells = [
-                f"{results[split][f'{split}/{m}']:.4f}" if f"{split}/{m}" in results[split] else "–" for m, _ in columns
-            ]
-            lines.append(f"| {split} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    return f"run: {out_dir}\n" + tables.markdown(["split", *(entry(m).heading for m in columns)], rows)
 
 
 def calibrate_head(module, datamodule, trainer, checkpoint: str) -> dict[str, float]:
@@ -238,7 +236,7 @@ def train(cfg: DictConfig) -> float | None:
             f"final/{k}": v
             for split in SPLITS
             for k, v in results.get(split, {}).items()
-            if any(k == f"{split}/{m}" for m, _ in HEADLINE)
+            if any(k == f"{split}/{m}" for m in HEADLINE)
         }
         if trainer.logger is not None:
             trainer.logger.log_hyperparams(hparams(cfg), final)

@@ -33,3 +33,6 @@ memorisation: true              # the share of the training frames' wrong labels
 build_prior: false              # experiment=prior: store this run as the prior (cmde.training.prior)
 ckpt_path: null                 # resume: 'last' (this run directory's checkpoints/last.ckpt, if any) or a path
 optimized_metric: val/are       # returned to Hydra sweepers
+study:                          # which arm of a study this run is: set by conf/arm/*.yaml (arm=…), recorded in metrics.json
+  arm: null                     # an ASCII id (B, C, C_cal, …): cmde-report groups runs by it
+  arm_name: null                # what the arm is, as the report's tables show it

@@ -82,6 +82,25 @@ class Ordered(annotated_types.GroupedMetadata):
         return f"[lo, hi] with lo < hi{inner}"
 
 
+@dataclass(frozen=True)
+class Matches(annotated_types.GroupedMetadata):
+    """A string that matches ``pattern`` whole; ``what`` says in words what that is.
+
+    >>> mismatch("C_cal", ArmId), mismatch("C′", ArmId)
+    (None, 'a string that is an ASCII id (a letter, then letters, digits or _)')
+    """
+
+    pattern: str
+    what: str
+
+    def __iter__(self) -> Iterator[Any]:
+        yield annotated_types.Predicate(lambda value: re.fullmatch(self.pattern, value) is not None)
+        yield pydantic.WithJsonSchema({"type": "string", "pattern": f"^{self.pattern}$"})
+
+    def __str__(self) -> str:
+        return f"that is {self.what}"
+
+
 def _number(x: float) -> str:
     return f"{x:g}"
 
@@ -97,6 +116,7 @@ PositiveFloat = Annotated[float, Range(0, lo_open=True)]  # > 0
 NonNegative = Annotated[float, Range(0)]  # ≥ 0
 Probability = Annotated[float, Range(0, 1)]  # in [0, 1]
 DepthRange = Annotated[tuple[float, float], Ordered(Range(0))]  # mm, 0 ≤ lo < hi
+ArmId = Annotated[str, Matches(r"[A-Za-z][A-Za-z0-9_]*", "an ASCII id (a letter, then letters, digits or _)")]
 
 
 def show(value: Any) -> str:

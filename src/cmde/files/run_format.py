@@ -9,8 +9,12 @@ format    written       what changed
 ========  ============  ==================================================================
 1         to 2026-12-18  the P_c rule's keys under ``confidence.`` (group ``confidence=``)
 2         to 2026-12-22  renamed ``label_confidence.``; no ``format_version``
-3         since          ``format_version`` in ``metrics.json``; each run's resolved config
+3         to 2026-12-23  ``format_version`` in ``metrics.json``; each run's resolved config
                          and its config tree's hash
+4         since          the arm of a study the run is, declared: ``study.arm`` and
+                         ``study.arm_name`` in its config (``conf/arm/*.yaml`` set them);
+                         the runs of formats 1–3 have theirs told from their config
+                         (:mod:`cmde.studies.arms`)
 ========  ============  ==================================================================
 
 A key of an older run reads under its current name (:data:`RENAMES`): in its overrides (the
@@ -27,7 +31,7 @@ from typing import Any
 
 from cmde.core.errors import DataError
 
-RUN_FORMAT = 3
+RUN_FORMAT = 4
 RENAMES: dict[int, dict[str, str]] = {  # format → {old key: new key}, the renames that format made
     2: {"confidence": "label_confidence"},
 }
@@ -35,7 +39,19 @@ RENAMES: dict[int, dict[str, str]] = {  # format → {old key: new key}, the ren
 
 def format_of(results: dict[str, Any], path: Path) -> int | None:
     """The format of a run's ``metrics.json`` content; None where it has no version (1 or 2).
-    A run of a newer cmde is refused, naming the file."""
+
+    A run of a newer cmde is refused, naming the file.
+
+    Args:
+        results: The content of the run's ``metrics.json``.
+        path: That file, for messages.
+
+    Returns:
+        Its ``format_version``, or None where it has none (format 1 or 2).
+
+    Raises:
+        DataError: A ``format_version`` that is not a whole number from 1 to :data:`RUN_FORMAT`.
+    """
     version = results.get("format_version")
     if version is None:
         return None
@@ -56,8 +72,16 @@ def _renames(version: int | None) -> list[tuple[str, str]]:
 def upgrade_key(key: str, version: int | None = None) -> str:
     """A key (or config group) of a run of format ``version`` under its current name.
 
-    >>> upgrade_key("confidence.sigma"), upgrade_key("data.confidence"), upgrade_key("confidence.sigma", 3)
-    ('label_confidence.sigma', 'data.confidence', 'confidence.sigma')
+    Args:
+        key: The dotted key or config group.
+        version: The run's format (None: 1 or 2, every rename applies).
+
+    Returns:
+        The key under its current name.
+
+    Examples:
+        >>> upgrade_key("confidence.sigma"), upgrade_key("data.confidence"), upgrade_key("confidence.sigma", 3)
+        ('label_confidence.sigma', 'data.confidence', 'confidence.sigma')
     """
     for old, new in _renames(version):
         if key == old or key.startswith(f"{old}."):
@@ -68,8 +92,16 @@ def upgrade_key(key: str, version: int | None = None) -> str:
 def upgrade_overrides(items: list[Any], version: int | None = None) -> list[str]:
     """Command-line overrides (``+key=value``, ``~key``, ``group=option``) with their keys renamed.
 
-    >>> upgrade_overrides(["confidence.sigma=0.5,0.7", "+confidence.x=1", "model.ch=true"])
-    ['label_confidence.sigma=0.5,0.7', '+label_confidence.x=1', 'model.ch=true']
+    Args:
+        items: The overrides (sweep parameters too); each is read as a string.
+        version: The run's format (None: 1 or 2).
+
+    Returns:
+        The overrides with :func:`upgrade_key` applied to each key, values unchanged.
+
+    Examples:
+        >>> upgrade_overrides(["confidence.sigma=0.5,0.7", "+confidence.x=1", "model.ch=true"])
+        ['label_confidence.sigma=0.5,0.7', '+label_confidence.x=1', 'model.ch=true']
     """
     upgraded = []
     for item in map(str, items):
@@ -81,11 +113,20 @@ def upgrade_overrides(items: list[Any], version: int | None = None) -> list[str]
 
 
 def upgrade_config(config: dict[str, Any], version: int | None = None) -> dict[str, Any]:
-    """A run's config (nested dict) with its renamed nodes moved to their current keys; a new
-    key already there wins (a rename applies only where the old key stands alone).
+    """A run's config (nested dict) with its renamed nodes moved to their current keys.
 
-    >>> upgrade_config({"confidence": {"sigma": 0.5}, "seed": 1})
-    {'seed': 1, 'label_confidence': {'sigma': 0.5}}
+    A new key already there wins (a rename applies only where the old key stands alone).
+
+    Args:
+        config: The run's config as a nested dict (not modified).
+        version: The run's format (None: 1 or 2).
+
+    Returns:
+        An upgraded deep copy.
+
+    Examples:
+        >>> upgrade_config({"confidence": {"sigma": 0.5}, "seed": 1})
+        {'seed': 1, 'label_confidence': {'sigma': 0.5}}
     """
     config = copy.deepcopy(config)
     for old, new in _renames(version):

@@ -1,11 +1,10 @@
-"""The regime study's arithmetic (docs/science.md): which arm a run is, the share of the
-label-noise gap an arm closes, and the regime gate. ``cmde-report`` builds its tables from these.
+"""The regime study's arithmetic (docs/science.md): the share of the label-noise gap an arm
+closes, and the regime gate. ``cmde-report`` builds its tables from these.
 
-**Arms**, told from a run's configuration (so runs made by hand count too): A the starting
-weights as they are (``trainer.max_epochs=0``), B the baseline (no CH, no CAL), C CH + CAL,
-C′ CAL alone, D the true depth on the ensemble's labelled pixels (``data.reader.label=depth
-label_mask=ensemble``), D′ the true depth on every pixel, E CAL with oracle weights, F CAL with
-shuffled P_c.
+**Arms** are what runs declare (``study.arm``, :mod:`cmde.studies.arms`). Four have a role in the
+arithmetic: A the starting weights as they are (:data:`PRIOR`), B the baseline (:data:`BASELINE`),
+D the true depth on the ensemble's labelled pixels, the ceiling (:data:`CEILING`), and E CAL with
+oracle weights (:data:`ORACLE`); every other arm is measured against them.
 
 **The share of the gap closed.** With ARE against the true depth of the baseline ``b``, the arm
 ``x`` and the ceiling ``d`` paired by seed, G = mean(b − x) / mean(b − d): 1 = the arm does as
@@ -23,46 +22,14 @@ itself, mean(b − d) ≥ 3 · std(b − d).
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-ARMS = {
-    "A": "the prior, zero-shot",
-    "B": "baseline (ensemble labels)",
-    "C": "CA (CH + CAL)",
-    "C′": "CAL alone",
-    "D": "true depth, ensemble's pixels (ceiling)",
-    "D′": "true depth, every pixel",
-    "E": "CAL, oracle weights",
-    "F": "CAL, shuffled P_c",
-}
+PRIOR, BASELINE, CEILING, ORACLE = "A", "B", "D", "E"
 RESAMPLES = 10_000
 BOOTSTRAP_SEED = 0
 GATE_PRIOR, GATE_BASELINE, GATE_GAP, GATE_SIGMAS = 0.08, 0.06, 0.20, 3.0
-
-
-def _true(value: str) -> bool:
-    return str(value).lower() in ("true", "1")
-
-
-def arm_of(value: Callable[[str], str]) -> str | None:
-    """The arm of a run whose config values ``value(key)`` gives (strings; "" when absent), or
-    None for a run that is no arm (e.g. CH alone).
-
-    >>> config = {"model.ch": "False", "loss.cal": "True", "loss.cal_weights": "shuffled"}
-    >>> arm_of(lambda key: config.get(key, ""))
-    'F'
-    """
-    if value("trainer.max_epochs") == "0":
-        return "A"
-    if value("data.reader.label") == "depth":
-        return "D" if value("data.reader.label_mask") == "ensemble" else "D′"
-    ch, cal, weights = _true(value("model.ch")), _true(value("loss.cal")), value("loss.cal_weights") or "confidence"
-    if cal:
-        return {"oracle": "E", "shuffled": "F"}.get(weights, "C" if ch else "C′")
-    return None if ch else "B"
 
 
 def gap_closed(

@@ -19,8 +19,9 @@ report chooses its tables by what the jobs vary:
 * where runs report per-region metrics (the synthetic benchmark's artifact masks), each table
   but the per-dataset one gets a twin with the ARE against the true depth in clean pixels and
   inside each artifact;
-* runs that are arms of the regime study (:mod:`cmde.studies.regime`: told from their configuration, so
-  ``sweep=regime`` or runs made by hand) → the regime tables instead of the σ and ablation ones:
+* runs that declare arms of the regime study (``study.arm``, set by ``conf/arm/*.yaml``:
+  ``sweep=regime``, ``arm=…`` by hand, or an arm of one's own; :mod:`cmde.studies.arms`; runs of
+  formats 1–3 told from their configuration) → the regime tables instead of the σ and ablation ones:
   the regime gate per benchmark seed, printed first; one row per benchmark seed and arm (ARE
   against the true depth and — the paper's protocol — against the labels, the instruments'
   ARE, keypoint MAE raw and after the image's alignment, the memorisation rate); the share of
@@ -58,9 +59,12 @@ from cmde import files
 from cmde.core.errors import UserError
 from cmde.data.sample import REGIONS
 from cmde.metrics.regions import CLEAN
+from cmde.metrics.registry import entry
+from cmde.studies.arms import LEGACY_ABLATION
 from cmde.studies.provenance import unexplained
+from cmde.studies.regime import BASELINE, CEILING
 from cmde.studies.regime_tables import REGIME, GapTable, GateTable, RegimePairedTable
-from cmde.studies.runs import BENCHMARK_SEED, CHECKPOINTS, STUDY_KEYS, Job, collect, is_run, varying
+from cmde.studies.runs import ARM, BENCHMARK_SEED, CHECKPOINTS, STUDY_KEYS, Job, collect, is_run, varying
 from cmde.studies.tables import (
     HEAD,
     KEYPOINTS,
@@ -70,30 +74,37 @@ from cmde.studies.tables import (
     DatasetTable,
     PairedTable,
     Table,
-    column_specs,
     jobs_table,
-    key_cell,
 )
 
 
 def is_regime(jobs: list[Job]) -> bool:
-    """Whether the jobs are a regime study: a baseline and an arm that the ablation has not."""
-    arms = {j.value("arm") for j in jobs if j.status == "done"}
-    return "B" in arms and bool(arms & {"A", "D", "D′", "E", "F"})
+    """Whether the jobs are a regime study: they declare arms, the baseline among them. Runs of
+    formats 1–3 declared none; theirs, told from their configs, make one only with an arm beyond
+    the CH × CAL grid (as those versions' reports decided)."""
+    done = [j for j in jobs if j.status == "done"]
+    if BASELINE not in {j.value(ARM) for j in done}:
+        return False
+    legacy = [j for j in done if j.legacy_arm]
+    return len(legacy) < len(done) or any(j.legacy_arm not in LEGACY_ABLATION for j in legacy)
 
 
 def tables(jobs: list[Job]) -> list[Table]:
     """The tables the jobs call for (module docstring)."""
-    vary = [k for k in varying(jobs) if k != "arm"]
-    metrics = column_specs((LABEL, "labels"), (TRUE, "true depth"))
+    vary = [k for k in varying(jobs) if k not in ("arm", ARM, "study.arm_name")]
+    metrics = LABEL + TRUE
     found = []
     if is_regime(jobs):
-        keys = [(BENCHMARK_SEED, "benchmark seed"), ("arm", "arm")]
+        keys = [(BENCHMARK_SEED, "benchmark seed"), (ARM, "arm")]
         found += [
             GateTable("gate", "The regime gate (ARE against the true depth)", keys[:1], []),
             Table("regime", "The regime study: every arm", keys, list(REGIME)),
-            GapTable("gap", "Share of the label-noise gap closed, G = (B − X)/(B − D)", keys, []),
-            RegimePairedTable("regime_paired", "Against the baseline (B) of the same seed (change in %)", keys, []),
+            GapTable(
+                "gap", f"Share of the label-noise gap closed, G = ({BASELINE} − X)/({BASELINE} − {CEILING})", keys, []
+            ),
+            RegimePairedTable(
+                "regime_paired", f"Against the baseline ({BASELINE}) of the same seed (change in %)", keys, []
+            ),
         ]
     elif "data" in vary:  # pooling σ or CH × CAL over datasets would mix unlike numbers: one row per dataset
         found.append(DatasetTable("datasets", "Per dataset (Table 4)", [("data", "dataset")], metrics))
@@ -106,7 +117,7 @@ def tables(jobs: list[Job]) -> list[Table]:
                     "ablation",
                     "CH × CAL ablation (Table 3)",
                     [("model.ch", "CH"), ("loss.cal", "CAL")],
-                    column_specs((KEYPOINTS, "")) + metrics + column_specs((VIDEO, "video")),
+                    KEYPOINTS + metrics + VIDEO,
                 )
             )
     if not found:
@@ -116,20 +127,15 @@ def tables(jobs: list[Job]) -> list[Table]:
                 "runs",
                 "Runs" + (" (seeds pooled)" if "seed" in vary else ""),
                 keys,
-                column_specs((KEYPOINTS, "")) + metrics + column_specs((HEAD, ""), (VIDEO, "video")),
+                KEYPOINTS + metrics + HEAD + VIDEO,
             )
         )
     ablation = next((t for t in found if t.name == "ablation"), None)
     has_base = any(j.value("model.ch").lower() == j.value("loss.cal").lower() == "false" for j in jobs)
     if ablation is not None and "seed" in vary and has_base:
-        are = ("true/are", "ARE true", False) if any("true/are" in j.metrics for j in jobs) else ("are", "ARE", False)
+        are = "true/are" if any("true/are" in j.metrics for j in jobs) else "are"
         found.append(
-            PairedTable(
-                "paired",
-                "Against the baseline of the same seed (change in %)",
-                ablation.keys,
-                [(*are, ""), ("kp_mae", "kp MAE", False, "")],
-            )
+            PairedTable("paired", "Against the baseline of the same seed (change in %)", ablation.keys, [are, "kp_mae"])
         )
     regions = [r for r in (CLEAN, *REGIONS) if any(f"true/{r}/are" in j.metrics for j in jobs)]
     for table in [t for t in found if regions and type(t) is Table]:
@@ -138,7 +144,7 @@ def tables(jobs: list[Job]) -> list[Table]:
                 f"{table.name}_regions",
                 f"{table.title.split(' (')[0]}: ARE against the true depth per region",
                 table.keys,
-                [(f"true/{r}/are", r, False, "") for r in regions],
+                [f"true/{r}/are" for r in regions],
             )
         )
     return [t.fill(jobs) for t in found]
@@ -156,25 +162,25 @@ def plots(jobs: list[Job], found: list[Table], out: Path) -> list[Path]:
     if sigma is not None and sigma.rows:
         fig, axes = plt.subplots(1, 2, figsize=(8, 3))
         xs = [float(r["key"][0]) for r in sigma.rows]
-        for ax, (metric, heading) in zip(axes, (("are", "ARE"), ("delta1", "δ1")), strict=True):
+        for ax, metric in zip(axes, ("are", "delta1"), strict=True):
             for prefix, label in (("", "labels"), ("true/", "true depth")):
                 ys = [statistics.mean(r[prefix + metric]) if r.get(prefix + metric) else math.nan for r in sigma.rows]
                 if not all(math.isnan(y) for y in ys):
                     ax.plot(xs, ys, "o-", label=label)
-            ax.set(xlabel="σ (px at W_ref)", ylabel=heading)
+            ax.set(xlabel="σ (px at W_ref)", ylabel=entry(metric).label)
             ax.legend()
         written.append(_save(fig, out / "sigma.png"))
     for table in (t for t in found if t.name.endswith("_regions") and t.rows):
         fig, ax = plt.subplots(figsize=(10, 3.4))
         width = 0.8 / len(table.rows)
         for i, row in enumerate(table.rows):
-            label = " ".join(f"{h} {key_cell(k, v)}" for (k, h), v in zip(table.keys, row["key"], strict=True))
-            means = [statistics.mean(row[m]) if row[m] else math.nan for m, *_ in table.columns]
-            spread = [statistics.stdev(row[m]) if len(row[m]) > 1 else 0.0 for m, *_ in table.columns]
+            label = " ".join(f"{h} {c}" for (_, h), c in zip(table.keys, table.key_cells(row), strict=True))
+            means = [statistics.mean(row[m]) if row[m] else math.nan for m in table.columns]
+            spread = [statistics.stdev(row[m]) if len(row[m]) > 1 else 0.0 for m in table.columns]
             ax.bar([x + i * width for x in range(len(means))], means, width, yerr=spread, capsize=2, label=label)
         ax.set_xticks(
             [x + width * (len(table.rows) - 1) / 2 for x in range(len(table.columns))],
-            [h for _, h, *_ in table.columns],
+            [entry(m).against.split(", ")[-1] for m in table.columns],
             rotation=15,
         )
         ax.set(

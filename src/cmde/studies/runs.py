@@ -13,9 +13,10 @@ from cmde import files
 from cmde.config.runner import ERROR_FILE, STOPPED_FILE, parse_overrides
 from cmde.core.errors import DataError
 from cmde.files.run_format import format_of, upgrade_config, upgrade_overrides
-from cmde.studies.regime import arm_of
+from cmde.studies.arms import declared, legacy_option
 
-STUDY_KEYS = ("label_confidence.sigma", "model.ch", "loss.cal", "data", "arm")
+ARM = "study.arm"  # the arm a run declares (cmde.studies.arms)
+STUDY_KEYS = ("label_confidence.sigma", "model.ch", "loss.cal", "data", ARM)
 BENCHMARK_SEED = "data.prepare.benchmark.seed"
 
 
@@ -31,12 +32,10 @@ class Job:
     split: str = "test"
     curves: dict[str, list] = field(default_factory=dict)
     config: dict = field(default_factory=dict)
+    legacy_arm: str | None = None  # a run of format 1–3: the conf/arm option told from its config
 
     def value(self, key: str) -> str:
-        """The key's override, else its value in the resolved config ("" if neither has it);
-        ``arm``: the regime study's arm the run is (:func:`cmde.studies.regime.arm_of`, "" if none)."""
-        if key == "arm":
-            return arm_of(self.value) or ""
+        """The key's override, else its value in the resolved config ("" if neither has it)."""
         if key in self.overrides:
             return self.overrides[key]
         node = self.config
@@ -77,15 +76,12 @@ def read_job(path: Path, checkpoint: str = "best") -> Job:
         metrics = {k[len(split) + 1 :]: v for k, v in results.get(split, {}).items()}
         curves = files.read_json(path / "curves.json") if (path / "curves.json").is_file() else {}
         curves = {k[len("test/") :]: v for k, v in curves.items() if k.startswith("test/") and checkpoint == "best"}
-        return Job(
-            path,
-            overrides,
-            "done",
-            metrics=metrics,
-            split=split,
-            curves=curves,
-            config=upgrade_config(results.get("config") or {}, version),
-        )
+        config = upgrade_config(results.get("config") or {}, version)
+        job = Job(path, overrides, "done", metrics=metrics, split=split, curves=curves, config=config)
+        if (version or 0) < 4 and (option := legacy_option(job.value)):  # an arm declared nothing then
+            config["study"] = declared(option)
+            job.legacy_arm = option
+        return job
     if (path / ERROR_FILE).is_file():
         return Job(path, overrides, "failed", error=(path / ERROR_FILE).read_text().strip())
     if (path / STOPPED_FILE).is_file():

@@ -9,12 +9,16 @@ online :class:`~cmde.video.stabiliser.Stabiliser`, averaged over sequences:
 * ``scale_drift`` — the range of the per-frame median of prediction / truth over a sequence (%);
 * ``ch/temporal_change`` — the mean |ΔP̂| between truly corresponding tissue pixels;
 * ``flicker`` — the ground-truth-free flicker (%, :mod:`cmde.video.flicker`, optical flow);
-* ``true/are``, ``true/delta1`` — against the true depth after per-image median alignment over
-  the benchmark's depth range (every pixel, as the test split's ``true/*``);
-  ``true/are_sequence`` after one scale and shift per sequence (Video Depth Anything's
-  protocol); ``true/are_unaligned`` as predicted (a metric model's own scale);
+* ``video/true/are``, ``video/true/delta1`` — against the true depth after per-image median
+  alignment over the benchmark's depth range (every pixel of whole sequences in order: not the
+  test split's ``true/*``); ``video/true/are_sequence`` after one scale and shift per sequence
+  (Video Depth Anything's protocol); ``video/true/are_unaligned`` as predicted (a metric model's
+  own scale);
 * ``stabilised/scale_vs_raw`` — the largest change the stabiliser makes to a frame's median
   depth, over every frame of every sequence (%).
+
+The stabilised output's keys are :func:`stabilised_key`'s; every key is an entry of
+:mod:`cmde.metrics.registry`.
 
 Only the synthetic benchmark knows its motion; other datasets get flicker through
 ``cmde-predict``.
@@ -38,6 +42,15 @@ from cmde.synth import ARTIFACT_BITS, tissue_motions
 from cmde.video import FlowEstimator, Stabiliser, flicker, grey
 
 TRUE_DEPTH_RANGE = (1.0, 200.0)  # mm, as data=synthetic's depth_range
+
+
+def stabilised_key(key: str) -> str:
+    """The key of a raw video metric's stabilised twin.
+
+    >>> stabilised_key("tae"), stabilised_key("video/true/are_sequence")
+    ('stabilised/tae', 'video/stabilised/true/are_sequence')
+    """
+    return key.replace("video/", "video/stabilised/", 1) if key.startswith("video/") else f"stabilised/{key}"
 
 
 def has_motion(root: str | Path) -> bool:
@@ -124,21 +137,22 @@ def sequence_metrics(model: Predictor, root: str | Path, sequence: str, **stabil
     valid = (truth > lo) & (truth < hi)
     ratio = frame_scales(torch.from_numpy(steady.depth), torch.from_numpy(raw.depth), valid).numpy()
     out = {"stabilised/scale_vs_raw": 100.0 * float(np.nanmax(np.abs(ratio - 1.0)))}
-    for kind, clip in (("", raw), ("stabilised/", steady)):
+    for stabilised, clip in ((False, raw), (True, steady)):
         pred = torch.from_numpy(clip.depth).double()
         found = {
             "tae": temporal_alignment_error(pred, truth, K, motions, masks, hi),
             "scale_drift": scale_drift(pred, truth, valid),
-            "true/are_sequence": sequence_abs_rel(pred, truth, valid, hi),
-            "true/are_unaligned": depth_errors(pred[:, None].float(), true_depth[:, None], lo, hi, "none")["are"],
+            "video/true/are_sequence": sequence_abs_rel(pred, truth, valid, hi),
+            "video/true/are_unaligned": depth_errors(pred[:, None].float(), true_depth[:, None], lo, hi, "none")["are"],
             "flicker": float(np.nanmean(clip.flicker)),
         }
-        found |= {f"true/{k}": v for k, v in depth_errors(pred[:, None].float(), true_depth[:, None], lo, hi).items()}
+        aligned = depth_errors(pred[:, None].float(), true_depth[:, None], lo, hi)
+        found |= {f"video/true/{k}": v for k, v in aligned.items()}
         if clip.confidence is not None:
             found["ch/temporal_change"] = confidence_change(
                 torch.from_numpy(clip.confidence).double(), truth, K, motions, masks
             )
-        out |= {f"{kind}{k}": float(v) for k, v in found.items()}
+        out |= {(stabilised_key(k) if stabilised else k): float(v) for k, v in found.items()}
     return out
 
 

@@ -1,5 +1,8 @@
 # @package _global_
-# Arm D′: the baseline trained on the true depth of every pixel.
+# Arm D_all: the baseline trained on the true depth of every pixel.
+study:
+  arm: D_all
+  arm_name: true depth, every pixel
 model:
   ch: false
 loss:

@@ -1,9 +1,9 @@
 # @package _global_
 # The paper's regime on a CPU (docs/science.md): every arm of the study × 5 training seeds on the
-# wild benchmark, fine-tuned from the prior (experiment=wild). The arms (conf/arm/): A zero_shot
-# (the prior as it is), B baseline, C ca (CH + CAL), C′ cal (CAL alone), D true_labelled (the true
-# depth on the ensemble's labelled pixels: the ceiling), D′ true_all, E oracle (diagnostic),
-# F shuffled (the control).
+# wild benchmark, fine-tuned from the prior (experiment=wild). The arms (conf/arm/, each sets its
+# study.arm): A zero_shot (the prior as it is), B baseline, C ca (CH + CAL), C_cal cal (CAL alone),
+# D true_labelled (the true depth on the ensemble's labelled pixels: the ceiling), D_all true_all,
+# E oracle (diagnostic), F shuffled (the control).
 #   python train.py -m sweep=regime                                                 (40 jobs)
 #   python train.py -m sweep=regime arm=baseline,ca,true_labelled data.prepare.benchmark.seed=1,2   (30 jobs)
 #   cmde-report logs/regime/multiruns/<time> [<time> …] --checkpoint last   (the regime gate, G and the

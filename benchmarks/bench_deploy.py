@@ -35,8 +35,8 @@ import torch
 from cmde import files
 from cmde.api import load
 from cmde.cli.export import export_onnx
-from cmde.cli.predict import predict
-from cmde.config.runner import compose
+from cmde.cli.predict import PredictConfig, predict
+from cmde.config.runner import compose, configured
 from cmde.data.transforms import official_resize
 from cmde.models import DepthAnything
 from cmde.models.predictor import model_size
@@ -163,7 +163,15 @@ def main() -> None:
             model, metric = predictor.net, predictor.metric
             size = model_size(h, w, None) if metric else official_resize(h, w)
             result = predict(
-                str(ckpt), clip, tmp / f"out_{name}", batch_size=args.batch_size, size=None if metric else 518
+                configured(
+                    "predict",
+                    PredictConfig,
+                    ckpt=str(ckpt),
+                    input=clip,
+                    out=tmp / f"out_{name}",
+                    batch_size=args.batch_size,
+                    size=None if metric else 518,
+                )
             )
             row = {
                 "model": name,

@@ -45,7 +45,7 @@ import torch
 
 import cmde
 from cmde.metrics import temporal_alignment_error
-from cmde.metrics.temporal import frame_scales
+from cmde.metrics.drift import frame_scales
 from cmde.synth import tissue_motions
 from cmde.video import FlowEstimator, Stabiliser, flicker, grey
 from cmde.video.sequences import (
@@ -233,7 +233,8 @@ def cloud_figure(checkpoint: str, lefts: Path, path: Path) -> None:
     import matplotlib
     import plyfile
 
-    from cmde.cli.predict import predict
+    from cmde.cli.predict import PredictConfig, predict
+    from cmde.config.runner import configured
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -242,7 +243,11 @@ def cloud_figure(checkpoint: str, lefts: Path, path: Path) -> None:
         frame = Path(tmp) / "frame"
         frame.mkdir()
         (frame / "f.png").write_bytes(sorted(lefts.glob("*.png"))[0].read_bytes())
-        predict(checkpoint, frame, Path(tmp) / "out", pointcloud=True)
+        predict(
+            configured(
+                "predict", PredictConfig, ckpt=str(checkpoint), input=frame, out=Path(tmp) / "out", pointcloud=True
+            )
+        )
         v = plyfile.PlyData.read(str(Path(tmp) / "out" / "pointcloud" / "f.ply"))["vertex"]
     xyz = np.stack([v["x"], v["z"], -v["y"]], axis=1)[::3]  # depth away from the viewer, up = −y
     colours = np.stack([v["red"], v["green"], v["blue"]], axis=1)[::3] / 255

@@ -14,7 +14,8 @@ import torch
 from cmde import files
 from cmde.api import load
 from cmde.cli.export import export_onnx
-from cmde.cli.predict import predict
+from cmde.cli.predict import PredictConfig, predict
+from cmde.config.runner import configured
 from cmde.metrics import calibration_error
 from cmde.training.calibration import fit_platt
 from cmde.training.depth_module import StageMetrics
@@ -84,4 +85,12 @@ def test_calibrate_false_leaves_the_head_as_trained(tmp_path):
     assert "calibration" not in results and results["test"]["test/ch/ece"] == results["test"]["test/ch_raw/ece"]
     files.write_image(tmp_path / "f.png", np.zeros((98, 126, 3), np.uint8))
     with pytest.warns(UserWarning, match="no post-hoc calibration"):
-        predict(results["checkpoint"], tmp_path / "f.png", tmp_path / "out")
+        predict(
+            configured(
+                "predict",
+                PredictConfig,
+                ckpt=str(results["checkpoint"]),
+                input=tmp_path / "f.png",
+                out=tmp_path / "out",
+            )
+        )

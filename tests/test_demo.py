@@ -58,18 +58,24 @@ def assert_matches_predict(ckpt: Path, image: Path, depth_png: Path, confidence_
 
 def test_the_page_s_actions_give_predict_s_depth_and_confidence(smoke_checkpoints, frame, tmp_path):
     ckpt = smoke_checkpoints[True]
-    demo = Demo(load(ckpt), tmp_path)
-    out, names, flicker, video, note, scale_bar, shown, masked, cloud, downloads = demo.run(frame, 0.5, "image")
+    demo = Demo(load(ckpt), tmp_path, 300, 70.0)
+    out, names, flicker, video, note, image, scale_bar, shown, masked, cloud, downloads = demo.run(frame, 0.5, "image")
     assert names == ["frame"] and flicker is None and video is None
     assert note.startswith("1 frame(s) of frame.png: ") and note.endswith(" ms a frame on CPU")
+    np.testing.assert_array_equal(files.read_image(image), files.read_image(frame))  # what the camera saw
     depth_png, confidence_png, ply = map(Path, downloads)
+    assert [p.name for p in (depth_png, confidence_png, ply)] == [
+        "frame_depth_0.1mm.png",
+        "frame_confidence.png",
+        "frame.ply",
+    ]
     assert_matches_predict(ckpt, frame, depth_png, confidence_png)
     confidence = files.read_mask(confidence_png) / 255
     levels = np.unique(confidence)  # a smoke model's calibrated P̂ may be one value: then all of it is masked
     above = float(levels[len(levels) // 2]) if len(levels) > 1 else float(levels[0]) + 0.002
     colour = files.read_image(Path(out) / "depth_color" / "frame.png")
     for threshold in (0.0, above):
-        _, _, masked, cloud, _ = demo.view(out, "frame", threshold, "confidence")
+        _, _, _, masked, cloud, _ = demo.view(out, "frame", threshold, "confidence")
         below, shown_depth = confidence < threshold, files.read_image(masked)
         assert (shown_depth[below] == MASKED).all() and (shown_depth[~below] == colour[~below]).all()
         vertex = PlyData.read(cloud)["vertex"].data  # predict's PLY, its points with P̂ ≥ the threshold
@@ -88,7 +94,7 @@ def test_a_video_longer_than_the_page_takes_is_one_line(smoke_checkpoints, galle
     frames, clip = gallery
     assert len(frames) == 3 and cv2.VideoCapture(str(clip)).get(cv2.CAP_PROP_FRAME_COUNT) == 8
     with pytest.raises(DataError, match=r"^video 'clip.mp4': 8 frames; this page takes at most 5 \(max_video_frames"):
-        Demo(load(smoke_checkpoints[True]), tmp_path, max_video_frames=5).run(clip, 0.5, "image")
+        Demo(load(smoke_checkpoints[True]), tmp_path, max_video_frames=5, fov=70.0).run(clip, 0.5, "image")
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +102,7 @@ def served(smoke_checkpoints, gallery, tmp_path_factory):
     """The page, launched on a free local port; its Gradio client."""
     folder = tmp_path_factory.mktemp("demo")
     frames, clip = gallery
-    app = page(Demo(load(smoke_checkpoints[True]), folder / "runs", max_video_frames=20), frames, clip)
+    app = page(Demo(load(smoke_checkpoints[True]), folder / "runs", max_video_frames=20, fov=70.0), frames, clip)
     port = free_port()
     app.launch(server_port=port, prevent_thread_lock=True, quiet=True, allowed_paths=[str(folder), str(clip.parent)])
     yield Client(f"http://127.0.0.1:{port}", verbose=False), clip
@@ -105,11 +111,11 @@ def served(smoke_checkpoints, gallery, tmp_path_factory):
 
 def test_the_served_page_round_trips_an_image(served, smoke_checkpoints, frame):
     client, _ = served
-    slider, _, _, note, depth, confidence, masked, cloud, downloads = client.predict(
+    slider, _, _, note, image, depth, confidence, masked, cloud, downloads = client.predict(
         handle_file(str(frame)), 0.5, "image", api_name="/predict"
     )
     assert slider["visible"] is False and note.startswith("1 frame(s) of frame.png")
-    assert all(Path(p).is_file() for p in (depth, confidence, masked, cloud))
+    assert all(Path(p).is_file() for p in (image, depth, confidence, masked, cloud))
     assert_matches_predict(smoke_checkpoints[True], frame, Path(downloads[0]), Path(downloads[1]))
 
 

@@ -40,10 +40,11 @@ def _run(code: str, tmp_path: Path) -> subprocess.CompletedProcess:
 def test_a_user_error_is_one_line_and_exit_2(tmp_path):
     proc = _run(
         """
+        from cmde.cli.synth import SynthCommand
         from cmde.config.runner import hydra_main
         from cmde.core.errors import DataError
 
-        @hydra_main("synth")
+        @hydra_main("synth", SynthCommand)
         def main(cfg):
             raise DataError("depth map '/data/x.png': expected uint16 or float values, got int8")
 
@@ -89,6 +90,7 @@ def test_a_user_error_in_a_dataloader_worker_is_still_one_line(tmp_path):
         """
         from torch.utils.data import DataLoader, Dataset
 
+        from cmde.cli.synth import SynthCommand
         from cmde.config.runner import hydra_main
         from cmde.core.errors import DataError
 
@@ -99,7 +101,7 @@ def test_a_user_error_in_a_dataloader_worker_is_still_one_line(tmp_path):
             def __getitem__(self, i):
                 raise DataError(f"image '/data/{i:06d}.png': could not be read or decoded (corrupt or unsupported)")
 
-        @hydra_main("synth")
+        @hydra_main("synth", SynthCommand)
         def main(cfg):
             list(DataLoader(Broken(), num_workers=1))
 

@@ -23,8 +23,8 @@ from omegaconf import DictConfig, OmegaConf
 from videos import read_video, rendered, write_video
 
 from cmde import files
-from cmde.cli.predict import predict
-from cmde.config.runner import CONFIG_DIR
+from cmde.cli.predict import PredictConfig, predict
+from cmde.config.runner import CONFIG_DIR, configured
 from cmde.core.errors import DataError
 from cmde.data.base import FrameRef
 from cmde.studies import provenance
@@ -219,7 +219,7 @@ def test_a_full_disk_while_the_mp4_is_written_keeps_every_frame_and_names_it(smo
     size and above every PNG's, so OpenCV's writer fails (it reports nothing) and the PNGs do not."""
     write_video(tmp_path / "clip.mp4", clip_frames)
     ckpt, clip = smoke_checkpoints[True], tmp_path / "clip.mp4"
-    predict(ckpt, clip, tmp_path / "whole", temporal=False)
+    predict(configured("predict", PredictConfig, ckpt=str(ckpt), input=clip, out=tmp_path / "whole", temporal=False))
     whole = tmp_path / "whole"
     limit = (whole / "clip.mp4").stat().st_size // 2
     pngs = sorted(p.relative_to(whole) for p in whole.rglob("*.png") if p.parent != whole)
@@ -228,7 +228,9 @@ def test_a_full_disk_while_the_mp4_is_written_keeps_every_frame_and_names_it(smo
     resource.setrlimit(resource.RLIMIT_FSIZE, (limit, hard))
     try:
         with pytest.raises(DataError) as err:
-            predict(ckpt, clip, tmp_path / "out", temporal=False)
+            predict(
+                configured("predict", PredictConfig, ckpt=str(ckpt), input=clip, out=tmp_path / "out", temporal=False)
+            )
     finally:
         resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
     out = tmp_path / "out"

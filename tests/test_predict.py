@@ -16,7 +16,8 @@ from videos import H, W, read_video, rendered, write_video
 
 from cmde import files
 from cmde.api import load
-from cmde.cli.predict import predict
+from cmde.cli.predict import PredictConfig, predict
+from cmde.config.runner import configured
 from cmde.core.errors import ConfigError, DataError
 from cmde.data.sample import image_tensor
 from cmde.files.scene3d import cloud
@@ -80,11 +81,15 @@ def test_a_stabilised_video_passes_its_first_frame_through_and_flickers_less(smo
     runs = {}
     for temporal in ("false", "true"):
         result = predict(
-            smoke_checkpoints[True],
-            tmp_path / "clip.mp4",
-            tmp_path / temporal,
-            batch_size=4,
-            temporal=temporal == "true",
+            configured(
+                "predict",
+                PredictConfig,
+                ckpt=str(smoke_checkpoints[True]),
+                input=tmp_path / "clip.mp4",
+                out=tmp_path / temporal,
+                batch_size=4,
+                temporal=temporal == "true",
+            )
         )
         runs[temporal] = result
     assert runs["true"]["temporal"] and not runs["false"]["temporal"]
@@ -101,7 +106,17 @@ def test_a_folder_of_two_sizes_without_confidence_head(smoke_checkpoints, lefts,
         files.write_image(frames / f"f{i}.png", rgb)
     files.write_image(frames / "f3.png", cv2.resize(lefts[3], (2 * W, 2 * H)))  # its own batch, its own size
     with pytest.warns(UserWarning, match="no confidence head"):
-        result = predict(str(smoke_checkpoints[False]), frames, tmp_path / "out", batch_size=8, png_scale=4)
+        result = predict(
+            configured(
+                "predict",
+                PredictConfig,
+                ckpt=str(smoke_checkpoints[False]),
+                input=frames,
+                out=tmp_path / "out",
+                batch_size=8,
+                depth_png_scale=4,
+            )
+        )
     assert result == {
         "frames": 4,
         "frames_per_s": result["frames_per_s"],
@@ -129,12 +144,29 @@ def test_an_official_checkpoint_gives_relative_depth(lefts, tmp_path):
     torch.save(state, tmp_path / "depth_anything_vits14.pth")
     files.write_image(tmp_path / "frame.png", lefts[0])
     with pytest.warns(UserWarning, match="no confidence head"):
-        result = predict(str(tmp_path / "depth_anything_vits14.pth"), tmp_path / "frame.png", tmp_path / "out")
+        result = predict(
+            configured(
+                "predict",
+                PredictConfig,
+                ckpt=str(tmp_path / "depth_anything_vits14.pth"),
+                input=tmp_path / "frame.png",
+                out=tmp_path / "out",
+            )
+        )
     assert result["frames"] == 1 and not result["metric"]
     depth = cv2.imread(str(tmp_path / "out" / "depth" / "frame.png"), cv2.IMREAD_UNCHANGED)
     assert depth.shape == (H, W) and depth.min() == 0 and depth.max() == 65535  # normalised per frame
     with pytest.raises(ConfigError, match="pointcloud=true: .* gives relative depth"):
-        predict(str(tmp_path / "depth_anything_vits14.pth"), tmp_path / "frame.png", tmp_path / "3d", pointcloud=True)
+        predict(
+            configured(
+                "predict",
+                PredictConfig,
+                ckpt=str(tmp_path / "depth_anything_vits14.pth"),
+                input=tmp_path / "frame.png",
+                out=tmp_path / "3d",
+                pointcloud=True,
+            )
+        )
     assert not (tmp_path / "3d").exists()
 
 
@@ -150,7 +182,11 @@ def test_bad_input_is_one_clear_error(smoke_checkpoints, tmp_path, name, content
     if content is not None:
         (tmp_path / name).write_bytes(content)
     with pytest.raises(DataError, match=message) as info:
-        predict(str(smoke_checkpoints[True]), tmp_path / name, tmp_path / "out")
+        predict(
+            configured(
+                "predict", PredictConfig, ckpt=str(smoke_checkpoints[True]), input=tmp_path / name, out=tmp_path / "out"
+            )
+        )
     assert name in str(info.value)
     assert not (tmp_path / "out").exists()
 
@@ -179,7 +215,17 @@ def test_a_point_cloud_per_frame_back_projects_the_depth_png(smoke_checkpoints, 
     K = np.array([[90.0, 0, 60.0], [0, 88.0, 47.0], [0, 0, 1]])
     files.write_camera(tmp_path / "cam.yaml", K1=K, K2=K, baseline_mm=4.0, width=W, height=H)
     out = tmp_path / "out"
-    predict(smoke_checkpoints[True], tmp_path / "frames", out, pointcloud=True, camera=tmp_path / "cam.yaml")
+    predict(
+        configured(
+            "predict",
+            PredictConfig,
+            ckpt=str(smoke_checkpoints[True]),
+            input=tmp_path / "frames",
+            out=out,
+            pointcloud=True,
+            camera=str(tmp_path / "cam.yaml"),
+        )
+    )
     vertex = plyfile.PlyData.read(str(out / "pointcloud" / "f0.ply"))["vertex"]
     assert vertex.count == H * W
     assert {p.name for p in vertex.properties} == {"x", "y", "z", "red", "green", "blue", "confidence"}
@@ -192,7 +238,17 @@ def test_a_point_cloud_per_frame_back_projects_the_depth_png(smoke_checkpoints, 
     assert (vertex["red"][i], vertex["green"][i], vertex["blue"][i]) == tuple(lefts[0][row, col])
     confidence = np.asarray(vertex["confidence"])
     threshold = float(np.nextafter(confidence.max(), 1.0))  # above every point (this smoke head is near constant)
-    predict(smoke_checkpoints[True], tmp_path / "frames", tmp_path / "sure", pointcloud=True, min_confidence=threshold)
+    predict(
+        configured(
+            "predict",
+            PredictConfig,
+            ckpt=str(smoke_checkpoints[True]),
+            input=tmp_path / "frames",
+            out=tmp_path / "sure",
+            pointcloud=True,
+            min_confidence=threshold,
+        )
+    )
     assert plyfile.PlyData.read(str(tmp_path / "sure" / "pointcloud" / "f0.ply"))["vertex"].count == 0
 
 
@@ -210,7 +266,16 @@ def test_the_cloud_keeps_the_finite_points_at_or_above_min_confidence():
 def test_a_rerun_recording_of_a_video_opens_with_reruns_reader(smoke_checkpoints, lefts, tmp_path):
     chunk = pytest.importorskip("rerun.chunk")
     write_video(tmp_path / "clip.mp4", lefts)
-    predict(smoke_checkpoints[True], tmp_path / "clip.mp4", tmp_path / "out", viewer="rerun")
+    predict(
+        configured(
+            "predict",
+            PredictConfig,
+            ckpt=str(smoke_checkpoints[True]),
+            input=tmp_path / "clip.mp4",
+            out=tmp_path / "out",
+            viewer="rerun",
+        )
+    )
     reader = chunk.RrdReader(tmp_path / "out" / "clip.rrd")
     assert [r.application_id for r in reader.recordings()] == ["cmde-predict"]
     rows: dict[str, int] = {}
@@ -225,4 +290,13 @@ def test_a_rerun_recording_of_a_video_opens_with_reruns_reader(smoke_checkpoints
 def test_3d_outputs_refuse_what_they_cannot_show(smoke_checkpoints, lefts, tmp_path):
     files.write_image(tmp_path / "frames" / "f0.png", lefts[0])
     with pytest.raises(ConfigError, match="min_confidence=0.5: .* has no confidence head"):
-        predict(smoke_checkpoints[False], tmp_path / "frames", tmp_path / "out", min_confidence=0.5)
+        predict(
+            configured(
+                "predict",
+                PredictConfig,
+                ckpt=str(smoke_checkpoints[False]),
+                input=tmp_path / "frames",
+                out=tmp_path / "out",
+                min_confidence=0.5,
+            )
+        )

@@ -17,7 +17,6 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
-from omegaconf import OmegaConf
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from torch.utils.data import DataLoader, TensorDataset
 
@@ -158,7 +157,7 @@ def test_a_missing_ckpt_path_is_one_error(tmp_path):
     """(``ckpt_path=last`` without a checkpoint starts afresh: tests/test_train.py's smoke run.)"""
     missing = tmp_path / "nowhere.ckpt"  # (the one-line exit of a ConfigError: tests/test_bad_inputs.py)
     with pytest.raises(ConfigError) as err:
-        resume_from(OmegaConf.create({"ckpt_path": str(missing), "paths": {"output_dir": str(tmp_path / "bad")}}))
+        resume_from(str(missing), tmp_path / "bad")
     assert str(err.value) == f"ckpt_path='{missing}': not found (a Lightning checkpoint, or 'last' for this run's own)"
 
 

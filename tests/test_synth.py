@@ -22,9 +22,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import yaml
 
 import cmde.synth as synth
 from cmde import files
+from cmde.config.runner import CONFIG_DIR
 from cmde.core import geometry
 from cmde.stereo.sgbm import SGBM
 from cmde.synth import ARTIFACT_BITS, ARTIFACTS, Renderer, SynthConfig, generate, sample_sequence
@@ -542,6 +544,18 @@ def _cli(out: Path, *overrides: str, cwd: Path) -> subprocess.CompletedProcess:
 
 def _stamps(root: Path) -> dict[str, int]:
     return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in root.rglob("*")}
+
+
+def test_cli_renders_another_benchmark_by_its_name(tmp_path: Path) -> None:
+    """``cmde-synth benchmark=wild`` renders the wild benchmark (its file's values), with the
+    command line's own values over them."""
+    out = tmp_path / "wild"
+    done = _cli(out, "benchmark=wild", "sequences=2", "frames=1", "width=64", "height=48", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    recorded = json.loads((out / "benchmark.json").read_text())["config"]
+    wild = yaml.safe_load((CONFIG_DIR / "benchmark" / "wild.yaml").read_text())
+    assert recorded["artifacts"] == wild["artifacts"] and recorded["motion_blur_px"] == wild["motion_blur_px"]
+    assert (recorded["sequences"], recorded["frames"], recorded["width"]) == (2, 1, 64)
 
 
 def test_cli_writes_the_layout_and_caches(tmp_path: Path) -> None:

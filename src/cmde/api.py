@@ -40,7 +40,7 @@ def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Predict
             official Depth Anything ``.pth``, a transformers folder or ``.safetensors`` file, or an
             ``hf://<owner>/<repository>[/<file>]`` name.
         device: Where the model runs and its tensor outputs live (``"cpu"``, ``"cuda"``, a
-            :class:`torch.device`).
+            :class:`torch.device`; ``"auto"``: CUDA where there is one, else the CPU).
 
     Returns:
         The :class:`~cmde.models.Predictor`: the net in eval mode on ``device``, whether its depth is
@@ -65,7 +65,7 @@ def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Predict
         >>> depth_mm.shape, confidence.shape, bool((depth_mm > 0).all() and (confidence < 1).all())
         ((100, 130), (100, 130), True)
     """
-    device = torch.device(device)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else torch.device(device)
     local = None if is_hub_name(path) else Path(path)
     if local is not None and local.is_file() and local.suffix != ".safetensors":  # a PyTorch file: read once
         source = f"checkpoint '{path}'"

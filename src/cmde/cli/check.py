@@ -17,7 +17,6 @@ from typing import Any
 
 import numpy as np
 from hydra.utils import instantiate
-from omegaconf import DictConfig
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
@@ -32,14 +31,14 @@ LISTED = 30  # problems printed in full
 
 @dataclass
 class CheckConfig:
-    """``conf/check.yaml``'s own keys."""
+    """``conf/check.yaml``'s own keys (their values are the YAML's)."""
 
     task_name: str
     paths: Paths
     data: Any
     label_confidence: Any
-    ensemble: Any = None
-    num_workers: Count = 2
+    num_workers: Count
+    ensemble: Any = None  # only names data=synthetic's sidecar folder; ensemble=null leaves it out
 
 
 @dataclass
@@ -118,7 +117,7 @@ def table(rows: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def report(cfg: DictConfig) -> tuple[str, list[str]]:
+def report(cfg: CheckConfig) -> tuple[str, list[str]]:
     """(the report's text, its problems) for the ``check`` config."""
     data = cfg.data
     if "root" not in data:
@@ -147,7 +146,7 @@ def report(cfg: DictConfig) -> tuple[str, list[str]]:
 
 
 @hydra_main("check", CheckConfig)
-def main(cfg: DictConfig) -> None:
+def main(cfg: CheckConfig) -> None:
     text, problems = report(cfg)
     print(text)
     if problems:

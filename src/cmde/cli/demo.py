@@ -6,15 +6,17 @@ run folder (``logs/demo/runs/<time>/<n>-<input>/``). Drop in an image or a short
 one of the synthetic benchmark's frames or its clip, rendered into the cache on first use) and
 the page shows, for the frame the slider picks:
 
-* the depth, colour-mapped with a scale bar (mm for a metric model, relative inverse depth
-  otherwise), the confidence P̂, and the depth masked where P̂ is below the threshold slider;
+* the input frame (for a video, the frame the slider picks), beside its depth, colour-mapped with a
+  scale bar (mm for a metric model, relative inverse depth otherwise; for a video the stabilised
+  depth), the confidence P̂, and the depth masked where P̂ is below the threshold slider;
 * the scene in 3D: the frame's point cloud (``cmde-predict pointcloud=true``'s PLY, the same
   back-projection: a pinhole camera of ``fov``), its points with P̂ ≥ the threshold, coloured
   by the image or by P̂;
 * for a video, the stabilised side-by-side video (webm) and its flicker curve;
-* downloads: the depth (16-bit PNG in 0.1 mm, ``depth_mm = png / 10``, as ``cmde-predict``
-  writes it: whole millimetres would band a 5 mm deep scene into five colours), the confidence
-  (8-bit PNG, ``round(255 · P̂)``) and the PLY;
+* downloads, named by what they hold: ``<frame>_depth_0.1mm.png`` (16-bit PNG in 0.1 mm,
+  ``depth_mm = png / 10``, as ``cmde-predict`` writes it: whole millimetres would band a 5 mm deep
+  scene into five colours), ``<frame>_confidence.png`` (8-bit PNG, ``round(255 · P̂)``) and
+  ``<frame>.ply``;
 * the frame's inference time and the device (CUDA when available, else the CPU).
 
 Bad input (not an image or video, a video longer than ``max_video_frames``) gets the one line
@@ -25,22 +27,21 @@ that cannot be read ends ``cmde-demo`` with that line (exit 2).
 from __future__ import annotations
 
 import itertools
+import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated
 
 import numpy as np
-import torch
-from omegaconf import DictConfig
 
 from cmde import files
 from cmde.api import load
-from cmde.cli.predict import VIDEOS, Frames, colorize, predict, quiet_decoder
-from cmde.config.runner import Paths, hydra_main, user_message
-from cmde.config.values import PositiveInt, Range
+from cmde.cli.predict import VIDEOS, Frames, PredictConfig, colorize, predict, quiet_decoder
+from cmde.config.runner import Paths, configured, hydra_main, user_message
+from cmde.config.values import Device, FieldOfView, PositiveInt, Range
 from cmde.core.errors import ConfigError, DataError, UserError
 from cmde.core.extras import extra
-from cmde.core.geometry import DEFAULT_FOV_DEG
 from cmde.files.scene3d import write_ply
 from cmde.models import Predictor
 from cmde.synth import SynthConfig, ensure_benchmark
@@ -53,17 +54,17 @@ PNG_SCALE = 10.0  # the depth PNGs in 0.1 mm, as cmde-predict's: depth_mm = png 
 
 @dataclass
 class DemoConfig:
-    """``conf/demo.yaml``'s own keys."""
+    """``conf/demo.yaml``'s own keys (their values are the YAML's)."""
 
     task_name: str
     paths: Paths
     ckpt: str
-    port: Annotated[int, Range(1, 65535)] = 7860
-    host: str = "127.0.0.1"
-    share: bool = False
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    max_video_frames: PositiveInt = 300
-    fov: Annotated[float, Range(1, 179)] = DEFAULT_FOV_DEG
+    port: Annotated[int, Range(1, 65535)]
+    host: str
+    share: bool
+    device: Device
+    max_video_frames: PositiveInt
+    fov: FieldOfView
 
 
 def examples(cache: Path) -> tuple[list[Path], Path]:
@@ -92,7 +93,7 @@ class Demo:
     frames (at a threshold, coloured by the image or P̂). A run's outputs go into a folder of
     their own under ``folder``."""
 
-    def __init__(self, model: Predictor, folder: Path, max_video_frames: int = 300, fov: float = DEFAULT_FOV_DEG):
+    def __init__(self, model: Predictor, folder: Path, max_video_frames: int, fov: float):
         self.model, self.folder, self.max_video_frames, self.fov = model, Path(folder), max_video_frames, fov
         self.runs = itertools.count()
 
@@ -107,16 +108,20 @@ class Demo:
                 "(max_video_frames; cmde-predict takes any length)"
             )
         out = self.folder / f"{next(self.runs):03d}-{source.stem}"
-        result = predict(
-            self.model,
-            source,
-            out,
-            png_scale=PNG_SCALE,
-            device=str(self.model.device),
+        cfg = configured(
+            "predict",
+            PredictConfig,
+            ckpt=self.model.source,
+            input=source,
+            out=out,
+            depth_png_scale=PNG_SCALE,
             pointcloud=self.model.metric,
             fov=self.fov,
             video_format="webm",
         )
+        result = predict(cfg, self.model)
+        for name, rgb in Frames(source):  # what the camera saw, beside what the model made of it
+            files.write_image(out / "input" / f"{name}.png", rgb)
         names = sorted(p.stem for p in (out / "depth").glob("*.png"))
         video = result["video"]
         note = (
@@ -139,8 +144,9 @@ class Demo:
         )
 
     def view(self, out: str, name: str, threshold: float, colour_by: str) -> tuple:
-        """(the depth with its scale bar, the confidence, the masked depth, the point cloud, the
-        downloads) of frame ``name`` of the run in ``out``; paths of PNG and PLY files."""
+        """(the input frame, the depth with its scale bar, the confidence, the masked depth, the
+        point cloud, the downloads) of frame ``name`` of the run in ``out``; paths of PNG and PLY
+        files, the downloads named by what they hold (module docstring)."""
         if colour_by not in COLOUR_BY:
             raise ConfigError(f"colour_by='{colour_by}': expected one of {', '.join(COLOUR_BY)}")
         out = Path(out)
@@ -149,9 +155,10 @@ class Demo:
         scale_bar = views / f"{name}_depth.png"
         if not scale_bar.is_file():  # once per frame: the threshold and colouring leave it as it is
             _plot_depth(files.read_depth(depth_png, 1 / PNG_SCALE), self.model.metric, scale_bar)
-        downloads = [depth_png]
+        image = str(out / "input" / f"{name}.png")
+        downloads = [_download(depth_png, views / "downloads" / f"{name}_depth_0.1mm.png")]
         if not conf_png.is_file():  # no confidence head
-            return str(scale_bar), None, None, None, [str(p) for p in downloads]
+            return image, str(scale_bar), None, None, None, downloads
         confidence = files.read_mask(conf_png).astype(np.float32) / 255
         shown = views / f"{name}_confidence.png"
         if not shown.is_file():
@@ -159,14 +166,26 @@ class Demo:
         masked = files.read_image(out / "depth_color" / f"{name}.png")
         masked[confidence < threshold] = MASKED
         masked_png = files.write_image(views / f"{name}_masked.png", masked)  # one per frame, rewritten
-        downloads.append(conf_png)
+        downloads.append(_download(conf_png, views / "downloads" / f"{name}_confidence.png"))
         cloud = None
         if self.model.metric:
             ply = out / "pointcloud" / f"{name}.ply"
             cloud = views / f"{name}_cloud.ply"
             _recolour(ply, cloud, threshold, colour_by)
-            downloads.append(ply)
-        return str(scale_bar), str(shown), str(masked_png), cloud and str(cloud), [str(p) for p in downloads]
+            downloads.append(_download(ply, views / "downloads" / f"{name}.ply"))
+        return image, str(scale_bar), str(shown), str(masked_png), cloud and str(cloud), downloads
+
+
+def _download(made: Path, named: Path) -> str:
+    """``made`` (a file of ``cmde-predict``'s layout) as ``named`` for the page's downloads: a hard
+    link where the folder's file system allows it, else a copy."""
+    if not named.is_file():
+        named.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.link(made, named)
+        except OSError:
+            files.atomic_write(named, lambda tmp: shutil.copyfile(made, tmp))
+    return str(named)
 
 
 def _plot_depth(depth: np.ndarray, metric: bool, path: Path) -> None:
@@ -228,7 +247,7 @@ def page(demo: Demo, gallery: list[Path], clip: Path):
 
     def view(out, names, index, threshold, colour_by):
         if not out:
-            return (None,) * 5
+            return (None,) * 6
         return demo.view(out, names[int(index)], threshold, colour_by)
 
     with gr.Blocks(title="cmde: depth and confidence") as app:
@@ -249,6 +268,7 @@ def page(demo: Demo, gallery: list[Path], clip: Path):
                 note = gr.Markdown()
         frame = gr.Slider(0, 1, value=0, step=1, label="frame", visible=False)
         with gr.Row():
+            image = gr.Image(label="input frame", format="png", elem_id="input")
             depth = gr.Image(label="depth", format="png", elem_id="depth")
             confidence = gr.Image(label="confidence P̂", format="png", elem_id="confidence")
             masked = gr.Image(label="depth where P̂ ≥ threshold", format="png", elem_id="masked")
@@ -258,7 +278,7 @@ def page(demo: Demo, gallery: list[Path], clip: Path):
                 video = gr.Video(label="stabilised video: image | depth | confidence")
                 flicker = gr.Image(label="flicker per frame", format="png")
         downloads = gr.File(label="downloads: depth (16-bit PNG, 0.1 mm), confidence, PLY", file_count="multiple")
-        views = [depth, confidence, masked, cloud, downloads]
+        views = [image, depth, confidence, masked, cloud, downloads]
         button.click(
             guarded(run),
             [source, threshold, colour_by],
@@ -271,13 +291,12 @@ def page(demo: Demo, gallery: list[Path], clip: Path):
 
 
 @hydra_main("demo", DemoConfig)
-def main(cfg: DictConfig) -> None:
+def main(cfg: DemoConfig) -> None:
     """``cmde-demo ckpt=…`` (or ``python -m cmde.cli.demo``)."""
     with extra("demo", "cmde-demo"):
         import gradio  # noqa: F401
     quiet_decoder()
-    device = cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
-    model = load(cfg.ckpt, device)
+    model = load(cfg.ckpt, cfg.device)
     folder = Path(cfg.paths.output_dir)
     gallery, clip = examples(Path(cfg.paths.cache_dir))
     app = page(Demo(model, folder, cfg.max_video_frames, cfg.fov), gallery, clip)

@@ -12,8 +12,6 @@ per-image alignment; the rows are written to ``results.md``, ``results.csv`` and
 
 from __future__ import annotations
 
-import csv
-import io
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, ClassVar
@@ -29,12 +27,14 @@ from omegaconf import DictConfig
 from cmde import files
 from cmde.api import load
 from cmde.cli.train import TrainConfig
-from cmde.config.runner import Paths, hydra_main, to_dict
+from cmde.config.runner import Paths, hydra_main
 from cmde.config.schema import KwargsOf, Unchecked, check
 from cmde.core.errors import DataError
+from cmde.files import tables
 from cmde.metrics.depth import Alignment
-from cmde.models import Predictor
-from cmde.video.sequences import has_motion, video_metrics
+from cmde.metrics.registry import entry
+from cmde.training.steps import VideoMetrics
+from cmde.video.sequences import stabilised_key
 
 COLUMNS = (
     "are",
@@ -51,10 +51,17 @@ COLUMNS = (
     "ensemble/ece",
 )
 VIDEO_COLUMNS = tuple(
-    f"{kind}{name}"
-    for kind in ("", "stabilised/")
-    for name in ("tae", "flicker", "scale_drift", "true/are_sequence", "true/are_unaligned", "ch/temporal_change")
-) + ("stabilised/true/are", "stabilised/scale_vs_raw")
+    key
+    for raw in (
+        "tae",
+        "flicker",
+        "scale_drift",
+        "video/true/are_sequence",
+        "video/true/are_unaligned",
+        "ch/temporal_change",
+    )
+    for key in (raw, stabilised_key(raw))
+) + ("video/stabilised/true/are", "stabilised/scale_vs_raw")
 DEFAULT_DATASETS = ["synthetic"]  # as in conf/evaluate.yaml
 PASSED_ON = ("paths.", "label_confidence.", "data.", "ensemble", "benchmark=")  # overrides that shape each dataset
 
@@ -70,7 +77,7 @@ class EvaluateConfig:
     ckpt: str
     data: Annotated[Any, Unchecked("the selected datasets' merged node is not used; each is checked alone")]
     trainer: Annotated[dict, KwargsOf(L.Trainer)]  # Lightning Trainer arguments
-    alignment: Alignment = "median"
+    alignment: Alignment
 
 
 def _dataset_config(name: str, overrides: list[str]) -> DictConfig:
@@ -114,53 +121,41 @@ def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, 
             enable_checkpointing=False,
             enable_model_summary=False,
             enable_progress_bar=False,
+            callbacks=[VideoMetrics(cfg.data.get("root"))],  # the benchmark's test sequences in order (rank 0)
             **trainer_cfg,
         )
         metrics = trainer.test(module, datamodule=instantiate(cfg.data), verbose=False)[0]
         row = {"dataset": name, "alignment": alignment, "depth_range_mm": f"{lo:g}-{hi:g}"}
-        row |= {c: float(metrics[f"test/{c}"]) for c in COLUMNS if f"test/{c}" in metrics}
-        root = cfg.data.get("root")
-        if root and has_motion(root) and trainer.is_global_zero:  # the synthetic benchmark's test sequences in order,
-            # raw and stabilised (rank 0 alone writes the table)
-            video = Predictor(net.eval(), True, None, next(net.parameters()).device, ckpt)
-            row |= {c: v for c, v in video_metrics(video, root, "test").items() if c in VIDEO_COLUMNS}
+        row |= {c: float(metrics[f"test/{c}"]) for c in COLUMNS + VIDEO_COLUMNS if f"test/{c}" in metrics}
         rows.append(row)
     return rows
 
 
 def write_table(rows: list[dict], out_dir: Path, ckpt: str) -> None:
-    columns = [
-        "dataset",
-        "alignment",
-        "depth_range_mm",
-        *[c for c in COLUMNS + VIDEO_COLUMNS if any(c in r for r in rows)],
+    """``results.md`` (the registry's headings), ``results.csv`` and ``results.json`` (the keys)."""
+    keys = [c for c in COLUMNS + VIDEO_COLUMNS if any(c in r for r in rows)]
+    heads = ["dataset", "alignment", "depth range (mm)", *(entry(c).heading for c in keys)]
+    cells = [
+        [r["dataset"], r["alignment"], r["depth_range_mm"], *(entry(c).show(r.get(c)) for c in keys)] for r in rows
     ]
-    cell = lambda v: "–" if v is None else (f"{v:.4f}" if isinstance(v, float) else str(v))  # noqa: E731
-    lines = [
+    intro = (
         f"Checkpoint: `{ckpt}`. ARE and δ1 after per-image {rows[0]['alignment']} alignment on label pixels "
-        "inside the depth range; `true/` against the evaluation reference depth; kp_* metric (mm).",
-        "",
-        "| " + " | ".join(columns) + " |",
-        "|" + "---|" * len(columns),
-    ]
-    lines += ["| " + " | ".join(cell(r.get(c)) for c in columns) + " |" for r in rows]
-    files.write_text(out_dir / "results.md", "\n".join(lines) + "\n")
-    buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=columns)
-    writer.writeheader()
-    writer.writerows(rows)
-    files.write_text(out_dir / "results.csv", buffer.getvalue())
+        "inside the depth range; true depth: the evaluation reference depth; kp metrics of the metric output."
+    )
+    files.write_text(out_dir / "results.md", f"{intro}\n\n{tables.markdown(heads, cells)}\n")
+    columns = ["dataset", "alignment", "depth_range_mm", *keys]
+    files.write_text(out_dir / "results.csv", tables.csv_text(columns, [[r.get(c) for c in columns] for r in rows]))
     files.write_json(out_dir / "results.json", {"checkpoint": ckpt, "rows": rows})
 
 
 @hydra_main("evaluate", EvaluateConfig)
-def main(cfg: DictConfig) -> None:
+def main(cfg: EvaluateConfig) -> None:
     task = list(HydraConfig.get().overrides.task)
     selected = [o for o in OverridesParser.create().parse_overrides(task) if o.key_or_group == "data"]
     value = selected[-1].value() if selected else DEFAULT_DATASETS  # data=[a,b] selects several configs
     datasets = [str(v) for v in value] if isinstance(value, list) else [str(value)]
     overrides = [o for o in task if not o.startswith("data=")]
-    rows = evaluate(cfg.ckpt, datasets, cfg.alignment, to_dict(cfg.trainer), overrides)
+    rows = evaluate(cfg.ckpt, datasets, cfg.alignment, cfg.trainer, overrides)
     if rank_zero_only.rank != 0:  # under DDP every rank runs this; rank 0 alone has the video columns and writes
         return
     out_dir = Path(cfg.paths.output_dir)

@@ -33,7 +33,6 @@ from typing import Literal, get_args
 
 import numpy as np
 import torch
-from omegaconf import DictConfig
 from torch import nn
 
 from cmde import files
@@ -50,15 +49,15 @@ FORMATS = get_args(Format)
 
 @dataclass
 class ExportConfig:
-    """``conf/export.yaml``'s own keys."""
+    """``conf/export.yaml``'s own keys (their values are the YAML's)."""
 
     task_name: str
     paths: Paths
     ckpt: str
-    format: Format = "onnx"
-    out: str | None = None
-    check_sizes: list[tuple[PositiveInt, PositiveInt]] | None = None  # H, W, multiples of 14
-    tolerance: PositiveFloat = 1e-4
+    format: Format
+    out: str | None
+    check_sizes: list[tuple[PositiveInt, PositiveInt]]  # H, W, multiples of 14
+    tolerance: PositiveFloat
 
 
 class Exported(nn.Module):
@@ -146,7 +145,7 @@ def check_environment() -> None:
 
 
 @hydra_main("export", ExportConfig)
-def main(cfg: DictConfig) -> None:
+def main(cfg: ExportConfig) -> None:
     if cfg.format == "onnx":
         check_environment()
     sizes = [tuple(int(v) for v in s) for s in cfg.check_sizes]

@@ -37,7 +37,6 @@ from typing import Annotated, Any
 import numpy as np
 import torch
 from hydra.utils import instantiate
-from omegaconf import DictConfig
 from torch.utils.data import ConcatDataset, DataLoader, Dataset
 from torchmetrics import MetricCollection
 from tqdm import tqdm
@@ -58,18 +57,18 @@ Threshold = Annotated[float, Range(0, 10, lo_open=True, hi_open=True)]  # an abs
 
 @dataclass
 class LabelQualityConfig:
-    """``conf/label_quality.yaml``'s own keys."""
+    """``conf/label_quality.yaml``'s own keys (their values are the YAML's)."""
 
     task_name: str
     paths: Paths
     data: Any
     label_confidence: Any
     out: str
-    ensemble: Any = None
-    split: str | list[str] = "all"
-    outlier: Threshold = 0.1
-    correct: Threshold = 0.05
-    num_workers: Count = 2
+    split: str | list[str]
+    outlier: Threshold
+    correct: Threshold
+    num_workers: Count
+    ensemble: Any = None  # data=synthetic: the ensemble whose sidecars are judged; ensemble=null leaves it out
 
 
 POOLED = ("abs_rel", "confidence", "answered", "variance_spread", "variance_missing")  # per covered pixel
@@ -272,7 +271,7 @@ def plot(rows: dict[str, dict], title: str, path: Path) -> None:
 
 
 @hydra_main("label_quality", LabelQualityConfig)
-def main(cfg: DictConfig) -> None:
+def main(cfg: LabelQualityConfig) -> None:
     data = cfg.data
     if "root" not in data:
         raise ConfigError(f"data={data.get('name')}: judge one dataset's labels at a time (data=<name>)")

@@ -51,28 +51,27 @@ import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Literal
 
 import cv2
 import numpy as np
 import torch
 from matplotlib import colormaps
-from omegaconf import DictConfig
 from tqdm import tqdm
 
 from cmde import files
 from cmde.api import load
 from cmde.config.runner import Paths, hydra_main
-from cmde.config.schema import checked
-from cmde.config.values import PositiveFloat, PositiveInt, Probability, Range
+from cmde.config.values import Device, FieldOfView, PositiveFloat, PositiveInt, Probability
 from cmde.core.errors import ConfigError, DataError
-from cmde.core.geometry import DEFAULT_FOV_DEG, backproject, pinhole
+from cmde.core.geometry import backproject, pinhole
 from cmde.data.sample import image_tensor
 from cmde.files import read_intrinsics
 from cmde.files.images import imwrite
 from cmde.files.scene3d import Recording, cloud, write_ply
 from cmde.models import Predictor
 from cmde.video import FlowEstimator, Stabiliser, flicker, grey
+from cmde.video.stabiliser import Memory
 
 IMAGES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 VIDEOS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
@@ -82,26 +81,35 @@ CODECS = {".mp4": "mp4v", ".webm": "VP80"}  # the side-by-side video: mp4 for pl
 
 @dataclass
 class PredictConfig:
-    """``conf/predict.yaml``'s own keys."""
+    """What ``cmde-predict`` does: ``conf/predict.yaml``'s keys but ``task_name`` and ``paths``,
+    their values the YAML's (module docstring). From Python,
+    ``configured("predict", PredictConfig, ckpt=…, input=…, out=…)``
+    (:func:`cmde.config.runner.configured`) gives it with the YAML's values for the rest."""
 
-    task_name: str
-    paths: Paths
     ckpt: str
     input: str
     out: str
-    batch_size: PositiveInt = 4
-    size: PositiveInt | None = None
-    depth_png_scale: PositiveFloat = 10
-    fps: PositiveFloat | None = None
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    temporal: bool | None = None
-    memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.9
-    pointcloud: bool = False
-    min_confidence: Probability = 0.0
-    camera: str | None = None
-    fov: Annotated[float, Range(1, 179)] = DEFAULT_FOV_DEG
-    viewer: Literal["none", "rerun"] = "none"
-    video_format: Literal["mp4", "webm"] = "mp4"
+    batch_size: PositiveInt
+    size: PositiveInt | None
+    depth_png_scale: PositiveFloat
+    fps: PositiveFloat | None
+    device: Device
+    temporal: bool | None
+    memory: Memory
+    pointcloud: bool
+    min_confidence: Probability
+    camera: str | None
+    fov: FieldOfView
+    viewer: Literal["none", "rerun"]
+    video_format: Literal["mp4", "webm"]
+
+
+@dataclass(kw_only=True)
+class PredictCommand(PredictConfig):
+    """``conf/predict.yaml``'s keys."""
+
+    task_name: str
+    paths: Paths
 
 
 def quiet_decoder() -> None:
@@ -242,63 +250,56 @@ class Writer:
 
 
 @torch.no_grad()
-@checked
-def predict(
-    ckpt: str | Path | Predictor,
-    source: Path,
-    out: Path,
-    batch_size: PositiveInt = 4,
-    size: PositiveInt | None = None,
-    png_scale: PositiveFloat = 10.0,
-    device: str = "cpu",
-    fps: PositiveFloat | None = None,
-    temporal: bool | None = None,
-    memory: Annotated[float, Range(0, 1, hi_open=True)] = 0.9,
-    pointcloud: bool = False,
-    min_confidence: Probability = 0.0,
-    camera: str | Path | None = None,
-    fov: Annotated[float, Range(1, 179)] = DEFAULT_FOV_DEG,
-    viewer: Literal["none", "rerun"] = "none",
-    video_format: Literal["mp4", "webm"] = "mp4",
-) -> dict:
-    """Run the model of ``ckpt`` (a path :func:`cmde.load` takes, or a model it loaded) over
-    ``source`` into ``out``; returns counts, the frame rate and, for a video, the flicker
-    (module docstring)."""
-    model = ckpt if isinstance(ckpt, Predictor) else load(ckpt, device)
-    ckpt = model.source
+def predict(cfg: PredictConfig, model: Predictor | None = None) -> dict:
+    """Run the model over ``cfg.input`` into ``cfg.out`` (module docstring).
+
+    Args:
+        cfg: What to do; :func:`cmde.config.runner.configured` gives it from Python.
+        model: A model :func:`cmde.load` gave (``cmde-demo`` keeps one loaded); None: load ``cfg.ckpt``.
+
+    Returns:
+        Counts, the frame rate and, for a video, the flicker (also ``predict.json``).
+
+    Raises:
+        DataError: The checkpoint or the input cannot be read, a video stops decoding (after every
+            frame before the fault is written), or the side-by-side video does not read back whole.
+        ConfigError: A point cloud of a relative model, or ``min_confidence`` without a confidence head.
+    """
+    model = model if model is not None else load(cfg.ckpt, cfg.device)
+    ckpt, source, out = model.source, Path(cfg.input), Path(cfg.out)
     has_head, metric = model.confidence, model.metric
-    if pointcloud and not metric:
+    if cfg.pointcloud and not metric:
         raise ConfigError(f"pointcloud=true: '{ckpt}' gives relative depth; a point cloud needs metric depth")
-    if min_confidence > 0 and not has_head:
-        raise ConfigError(f"min_confidence={min_confidence:g}: '{ckpt}' has no confidence head")
-    intrinsics = read_intrinsics(camera) if camera is not None else None
+    if cfg.min_confidence > 0 and not has_head:
+        raise ConfigError(f"min_confidence={cfg.min_confidence:g}: '{ckpt}' has no confidence head")
+    intrinsics = read_intrinsics(cfg.camera) if cfg.camera is not None else None
     if not has_head:
-        warnings.warn(f"'{ckpt}' has no confidence head: depth only, no confidence outputs", stacklevel=3)
+        warnings.warn(f"'{ckpt}' has no confidence head: depth only, no confidence outputs", stacklevel=2)
     elif model.net.confidence_head.calibration.tolist() == [1.0, 0.0]:
         warnings.warn(
             f"'{ckpt}': the confidence head has no post-hoc calibration (P̂ tracks P_c, not the chance "
             "that the depth is right); the best checkpoint of a run (metrics.json: checkpoint) holds it",
-            stacklevel=3,
+            stacklevel=2,
         )
     stream = Frames(source)
     count, video_fps = stream.count, stream.fps
     is_video = video_fps is not None
-    temporal = is_video if temporal is None else temporal
+    temporal = is_video if cfg.temporal is None else cfg.temporal
     writer = Writer(
         out,
         metric,
         has_head,
-        png_scale,
-        out / f"{source.stem}.{video_format}" if is_video else None,
-        fps or video_fps or 25.0,
+        cfg.depth_png_scale,
+        out / f"{source.stem}.{cfg.video_format}" if is_video else None,
+        cfg.fps or video_fps or 25.0,
     )
-    stabiliser, estimator, previous, last, flickers = Stabiliser(memory=memory), FlowEstimator(), None, None, []
-    recording = Recording(out / f"{source.stem}.rrd") if viewer == "rerun" else None
+    stabiliser, estimator, previous, last, flickers = Stabiliser(memory=cfg.memory), FlowEstimator(), None, None, []
+    recording = Recording(out / f"{source.stem}.rrd") if cfg.viewer == "rerun" else None
     done, start, finished = 0, time.perf_counter(), False
     try:
         with tqdm(total=count, desc="predict", unit="frame") as bar:
-            for batch in batches(stream, batch_size):
-                depth, conf = model.predict(torch.stack([image_tensor(rgb) for _, rgb in batch]), size)
+            for batch in batches(stream, cfg.batch_size):
+                depth, conf = model.predict(torch.stack([image_tensor(rgb) for _, rgb in batch]), cfg.size)
                 depth = depth.cpu().numpy()
                 conf = conf.cpu().numpy() if has_head else [None] * len(batch)
                 for (name, rgb), d, c in zip(batch, depth, conf, strict=True):
@@ -316,10 +317,10 @@ def predict(
                         flickers.append(change)
                     last = d
                     writer(name, rgb, d, c)
-                    cam = (intrinsics or pinhole(d.shape[1], d.shape[0], fov)) if metric else None
-                    in_3d = cam is not None and (pointcloud or recording is not None)
-                    points = cloud(backproject(d, cam), rgb, c, min_confidence) if in_3d else None
-                    if pointcloud:
+                    cam = (intrinsics or pinhole(d.shape[1], d.shape[0], cfg.fov)) if metric else None
+                    in_3d = cam is not None and (cfg.pointcloud or recording is not None)
+                    points = cloud(backproject(d, cam), rgb, c, cfg.min_confidence) if in_3d else None
+                    if cfg.pointcloud:
                         write_ply(out / "pointcloud" / f"{name}.ply", *points)
                     if recording is not None:
                         recording.log(rgb, d, c, cam, points, change)
@@ -375,29 +376,11 @@ def plot_flicker(values: list[float], path: Path, temporal: bool) -> None:
     plt.close(fig)
 
 
-@hydra_main("predict", PredictConfig)
-def main(cfg: DictConfig) -> None:
+@hydra_main("predict", PredictCommand)
+def main(cfg: PredictCommand) -> None:
     quiet_decoder()
-    device = cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
+    result = predict(cfg)
     out = Path(cfg.out)
-    result = predict(
-        cfg.ckpt,
-        Path(cfg.input),
-        out,
-        cfg.batch_size,
-        cfg.size,
-        cfg.depth_png_scale,
-        device,
-        cfg.fps,
-        cfg.temporal,
-        cfg.memory,
-        cfg.pointcloud,
-        cfg.min_confidence,
-        cfg.camera,
-        cfg.fov,
-        cfg.viewer,
-        cfg.video_format,
-    )
     print(
         f"{result['frames']} frame(s) at {result['frames_per_s']:.2f} frames/s → {out}"
         + (f" (video: {result['video']})" if result["video"] else "")

@@ -16,9 +16,8 @@ from typing import Annotated, Any
 
 import lightning as L
 from hydra.utils import instantiate
-from omegaconf import DictConfig
 
-from cmde.config.runner import Paths, hydra_main, to_dict
+from cmde.config.runner import Paths, hydra_main
 from cmde.config.schema import KwargsOf
 from cmde.config.values import Count, PositiveInt
 from cmde.core.errors import ConfigError
@@ -29,19 +28,19 @@ from cmde.training.derived_data import stereo_pairs, write_sidecars
 
 @dataclass
 class SidecarsConfig:
-    """``conf/sidecars.yaml``'s own keys."""
+    """``conf/sidecars.yaml``'s own keys (their values are the YAML's)."""
 
     task_name: str
     paths: Paths
     data: Any
     ensemble: Any
     trainer: Annotated[dict, KwargsOf(L.Trainer)]  # Lightning Trainer arguments
-    overwrite: bool = False
-    batch_size: PositiveInt = 1
-    num_workers: Count = 1
+    overwrite: bool
+    batch_size: PositiveInt
+    num_workers: Count
 
 
-def build(cfg: DictConfig) -> tuple[DepthReader, Ensemble]:
+def build(cfg: SidecarsConfig) -> tuple[DepthReader, Ensemble]:
     """The all-splits reader of ``cfg.data`` and the ensemble of ``cfg.ensemble``. The data
     config's preparer runs first without its ensemble (the sidecars are this command's job),
     so a synthetic benchmark is rendered if it is missing."""
@@ -56,7 +55,7 @@ def build(cfg: DictConfig) -> tuple[DepthReader, Ensemble]:
 
 
 @hydra_main("sidecars", SidecarsConfig)
-def main(cfg: DictConfig) -> None:
+def main(cfg: SidecarsConfig) -> None:
     reader, ensemble = build(cfg)
     written = write_sidecars(
         reader,
@@ -64,7 +63,7 @@ def main(cfg: DictConfig) -> None:
         overwrite=cfg.overwrite,
         batch_size=cfg.batch_size,
         num_workers=cfg.num_workers,
-        trainer=to_dict(cfg.trainer),
+        trainer=cfg.trainer,
     )
     total = len(stereo_pairs(reader))
     print(

@@ -17,10 +17,10 @@ from typing import Any
 import lightning as L
 import torch
 from hydra.utils import instantiate
-from omegaconf import DictConfig, OmegaConf
 
 from cmde import files
 from cmde.config.runner import Paths, hydra_main
+from cmde.config.typed import plain
 from cmde.files.run_format import RUN_FORMAT
 from cmde.training.resume import fit
 from cmde.training.trainer import instantiate_trainer
@@ -28,7 +28,8 @@ from cmde.training.trainer import instantiate_trainer
 
 @dataclass
 class TrainStereoConfig:
-    """``conf/train_stereo.yaml``'s own keys."""
+    """``conf/train_stereo.yaml``'s own keys (their values are the YAML's); a group that may be
+    left out (``logger=null``) is None then."""
 
     task_name: str
     paths: Paths
@@ -37,18 +38,18 @@ class TrainStereoConfig:
     stereo_data: Any
     trainer: Any
     seed: int
+    ckpt_path: str | None
     logger: Any = None
     callbacks: dict[str, Any] | None = None
-    ckpt_path: str | None = None
 
 
 @hydra_main("train_stereo", TrainStereoConfig)
-def main(cfg: DictConfig) -> float:
+def main(cfg: TrainStereoConfig) -> float:
     L.seed_everything(cfg.seed, workers=True)
     out_dir = Path(cfg.paths.output_dir)
     datamodule = instantiate(cfg.stereo_data)
     member = instantiate(cfg.member)
-    trainer, resume = instantiate_trainer(cfg)
+    trainer, resume = instantiate_trainer(cfg.trainer, cfg.callbacks, cfg.logger, cfg.ckpt_path, out_dir)
     start = out_dir / "before.json"  # the starting weights' validation, kept for a resumed run
     if resume and start.is_file():
         before = files.read_json(start)
@@ -74,7 +75,7 @@ def main(cfg: DictConfig) -> float:
                 "after": {k: float(v) for k, v in after.items()},
                 "member": str(path),
                 "seed": cfg.seed,
-                "config": OmegaConf.to_container(cfg, resolve=True),
+                "config": plain(cfg),
             },
         )
     return float(after["val/epe"])

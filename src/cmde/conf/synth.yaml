@@ -1,8 +1,8 @@
-# cmde-synth out=DIR [sequences=8 frames=50 width=320 height=256 seed=0 ...]   (defaults: benchmark/default.yaml)
+# cmde-synth out=DIR [benchmark=wild] [sequences=8 frames=50 width=320 height=256 seed=0 ...]   (benchmark: conf/benchmark/)
 defaults:
   - paths: default
   - hydra: default
-  - benchmark@_here_: default
+  - benchmark@_here_: default   # benchmark=wild (cmde-synth names this entry so: cmde.cli.synth)
   - _self_
 
 task_name: synth

@@ -4,6 +4,7 @@ one-line message."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import json
@@ -12,21 +13,23 @@ import signal
 import sys
 import tempfile
 import threading
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, NoReturn, TypeVar
 
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from cmde.config import snapshot
 from cmde.config.schema import check, plain, problems
+from cmde.config.typed import typed
 from cmde.core.allocator import keep_freed_memory
 from cmde.core.errors import UserError
 from cmde.files.atomic import process_running
 
+T = TypeVar("T")
 CONFIG_DIR = Path(os.environ.get("CMDE_CONFIG_DIR", Path(__file__).resolve().parents[1] / "conf"))  # in the package
 _CHECKOUT = Path(__file__).resolve().parents[3]  # the source checkout, when the package runs from one
 
@@ -77,7 +80,7 @@ _warned_busy = False
 def announce_run(command: str) -> Path | None:
     """Record this process as a running cmde command (``RUNNING/<pid>``) and, on a machine of at
     most :data:`SMALL_MACHINE` cores, warn once per process when another one runs already
-    (measured here: two jobs side by side on 2 cores run ~8× slower). Returns the record to
+    (two jobs side by side run several times slower: docs/benchmarks.md). Returns the record to
     remove when the run ends (entries of killed processes are ignored and cleared)."""
     global _warned_busy
     try:
@@ -123,16 +126,21 @@ class Paths:
     output_dir: str
 
 
-ENTRY_POINTS: dict[str, type | None] = {}  # config name → the schema of its entry point's own keys
+ENTRY_POINTS: dict[str, type] = {}  # config name → the schema of its entry point's own keys
 
 
-def hydra_main(config_name: str, schema: type | None = None) -> Callable:
+def hydra_main(config_name: str, schema: type, aliases: Mapping[str, str] | None = None) -> Callable:
     """``@hydra.main`` bound to the project's ``conf/`` folder (Hydra 1.3 semantics, no chdir).
 
     Before the function runs, the composed config is checked (:func:`cmde.config.schema.check`; ``schema``
     is the dataclass of the entry point's own top-level keys): a bad value stops the run before
     anything is rendered, written or built. In a multirun, a bad value that every job shares
-    (not one of the swept keys) stops the sweep once, before its first job.
+    (not one of the swept keys) stops the sweep once, before its first job. The function then
+    gets the config as ``schema``'s typed object (:func:`cmde.config.typed.typed`).
+
+    ``aliases`` name a config group's defaults entry by its group alone on the command line
+    (``{"benchmark": "benchmark@_global_"}``: ``benchmark=wild`` for ``benchmark@_global_=wild``),
+    for a command whose defaults list places a group outside the group's own package.
 
     A :class:`~cmde.core.errors.UserError` ends the run with ``error: <message>`` on stderr and exit
     status 2; any other exception is a bug and keeps its traceback. In a multirun a job's user
@@ -155,7 +163,7 @@ def hydra_main(config_name: str, schema: type | None = None) -> Callable:
             try:
                 check(cfg, schema)
                 snapshot.record(cfg)
-                return fn(cfg)
+                return fn(typed(cfg, schema))
             except Stopped as stop:
                 from hydra.core.hydra_config import HydraConfig
 
@@ -187,9 +195,28 @@ def hydra_main(config_name: str, schema: type | None = None) -> Callable:
                 f"{CONFIG_DIR / (config_name + '.yaml')} not found: CMDE_CONFIG_DIR names a folder "
                 "without cmde's configs (unset it to use the packaged ones)"
             )
-        return hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name=config_name)(clean_errors)
+        hydra_entry = hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name=config_name)(clean_errors)
+        if not aliases:
+            return hydra_entry
+
+        @functools.wraps(hydra_entry)
+        def aliased() -> Any:
+            sys.argv[1:] = [_alias(arg, aliases) for arg in sys.argv[1:]]
+            return hydra_entry()
+
+        return aliased
 
     return wrap
+
+
+def _alias(arg: str, aliases: Mapping[str, str]) -> str:
+    """A command-line override with its group named as the defaults list names it.
+
+    >>> _alias("benchmark=wild", {"benchmark": "benchmark@_global_"}), _alias("seed=1", {"benchmark": "x"})
+    ('benchmark@_global_=wild', 'seed=1')
+    """
+    key, eq, value = arg.partition("=")
+    return f"{aliases[key]}={value}" if eq and key in aliases else arg
 
 
 def _user_error(err: BaseException | None) -> UserError | None:
@@ -243,6 +270,33 @@ def compose(config_name: str, overrides: list[str] | None = None) -> DictConfig:
 
     with initialize_config_dir(version_base="1.3", config_dir=str(CONFIG_DIR)):
         return hydra_compose(config_name=config_name, overrides=overrides or [])
+
+
+def configured(config_name: str, schema: type[T], **values: Any) -> T:
+    """A command's config as Python code gets it: the keys of ``schema`` with the values that
+    ``conf/<config_name>.yaml`` writes, ``values`` set over them, checked (one
+    :class:`~cmde.core.errors.ConfigError` naming the key) and typed
+    (:func:`cmde.config.typed.typed`). Read from the file itself, not composed by Hydra, so it
+    works inside a running command too; a key whose value there refers to another group
+    (``out: ${paths.output_dir}``) must be given.
+
+    Args:
+        config_name: The command's config (``predict``).
+        schema: The dataclass of the keys wanted (:class:`cmde.cli.predict.PredictConfig`).
+        **values: Values over the file's (a path may be a ``Path``).
+
+    Returns:
+        The typed config.
+
+    Raises:
+        ConfigError: A value out of its range, or a key of neither the file nor ``schema``.
+    """
+    written = OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / f"{config_name}.yaml"), resolve=False)
+    node = OmegaConf.create({f.name: written[f.name] for f in dataclasses.fields(schema) if f.name in written})
+    for key, value in values.items():
+        node[key] = str(value) if isinstance(value, os.PathLike) else value
+    check(node, schema)
+    return typed(node, schema)
 
 
 def to_dict(node: Any) -> Any:

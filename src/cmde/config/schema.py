@@ -332,7 +332,9 @@ def _is_schema_class(hint: Any) -> bool:
 def check_fields(obj: Any) -> None:
     """A dataclass instance against its own annotations (call it in ``__post_init__``): a
     :class:`ConfigError` naming the class, the field and what is allowed."""
-    found = problems(dataclasses.asdict(obj), type(obj))
+    values = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj) if f.init}  # not its own state
+    values = {k: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v for k, v in values.items()}
+    found = problems(values, type(obj))
     if found:
         raise ConfigError(f"{type(obj).__name__}: {found[0]}")
 

@@ -116,6 +116,8 @@ PositiveFloat = Annotated[float, Range(0, lo_open=True)]  # > 0
 NonNegative = Annotated[float, Range(0)]  # ≥ 0
 Probability = Annotated[float, Range(0, 1)]  # in [0, 1]
 DepthRange = Annotated[tuple[float, float], Ordered(Range(0))]  # mm, 0 ≤ lo < hi
+FieldOfView = Annotated[float, Range(1, 179)]  # degrees, a pinhole camera's horizontal field of view
+Device = Literal["auto", "cpu", "cuda"]  # auto: cuda if there is one
 ArmId = Annotated[str, Matches(r"[A-Za-z][A-Za-z0-9_]*", "an ASCII id (a letter, then letters, digits or _)")]
 
 

@@ -5,7 +5,7 @@ default glibc serves blocks above a (dynamic, at most 32 MB) threshold with ``mm
 freed memory at the top of the heap to the system once it exceeds 128 KB, so each step maps
 fresh pages and the kernel zero-fills them again. :func:`keep_freed_memory` raises both limits
 (``mallopt(M_MMAP_THRESHOLD)``, ``mallopt(M_TRIM_THRESHOLD)``) so freed buffers are reused:
-the tiny model's training step on 2 cores goes from about 620 to 540 ms, with bit-identical
+the tiny model's training step is faster (timings: docs/benchmarks.md), with bit-identical
 results (only where memory comes from changes; ``benchmarks/bench_job.py``). The process keeps
 its peak memory instead of handing it back between steps. It does nothing where the C library
 is not glibc (macOS, musl) and can be turned off with ``CMDE_MALLOC_TUNING=0``.

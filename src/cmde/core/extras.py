@@ -1,5 +1,6 @@
-"""cmde's optional extras (``pip install 'cmde[<extra>]'``): the imports of a feature that the bare
-package does not install.
+"""cmde's optional extras (``pip install 'cmde[<extra>]'``).
+
+The imports of a feature that the bare package does not install.
 
 Such an import stands inside the function of its feature, in a ``with extra(...)`` block, so the
 bare package imports without it and a missing extra is one line naming the feature, the module

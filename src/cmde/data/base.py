@@ -33,17 +33,14 @@ once per process. A sidecar root whose manifest disagrees with the frames
 from __future__ import annotations
 
 import copy
-import hashlib
 import logging
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import torch
-from lightning.pytorch.utilities.rank_zero import rank_zero_warn
 from torch.utils.data import Dataset
 
 from cmde import files
@@ -52,69 +49,20 @@ from cmde.config.schema import checked
 from cmde.config.values import NonNegative, PositiveFloat
 from cmde.core.errors import ConfigError, DataError
 from cmde.core.geometry import Camera, as_camera, disparity_to_depth
+from cmde.data.frames import IMAGE_SUFFIXES, FrameRef
 from cmde.data.sample import check_sample, image_tensor
+from cmde.data.stereo_views import StereoViews
 
 Label = Literal["auto", "depth", "ensemble"]  # where labels come from (the module docstring)
 LabelMask = Literal["all", "ensemble"]  # which pixels a label keeps (the module docstring)
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 log = logging.getLogger(__name__)
-_SAID: set[tuple] = set()  # what has been said in this process
-
-
-def say_once(key: tuple, message: str) -> None:
-    """Warn with ``message`` (on rank 0: Lightning's ``rank_zero_warn``) the first time this process meets ``key``.
-
-    Args:
-        key: What the message is about; a later call with the same key says nothing.
-        message: The warning.
-    """
-    if key not in _SAID:
-        _SAID.add(key)
-        rank_zero_warn(message, stacklevel=5)
 
 
 def _plane(a: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(a))[None]
 
 
-def find(folder: Path, stem: str, suffixes: tuple[str, ...]) -> Path | None:
-    """``folder/<stem><suffix>`` for the first of ``suffixes`` that exists, else None.
-
-    Args:
-        folder: Where to look.
-        stem: The file name without its suffix.
-        suffixes: The suffixes to try, in order.
-
-    Returns:
-        The first file that exists, or None.
-    """
-    return next((folder / f"{stem}{s}" for s in suffixes if (folder / f"{stem}{s}").is_file()), None)
-
-
-@dataclass(frozen=True)
-class FrameRef:
-    """Where one frame's files are.
-
-    Args:
-        sequence: The sequence's name.
-        frame: The frame's name within the sequence (its left image's stem).
-        left: The left (or only) view's image.
-        right: The right view's image (None or absent: no right view).
-        depth: The label depth file, if the frame has one.
-        eval_depth: The separate evaluation reference depth, if any (e.g. synthetic true depth).
-        regions: The 8- or 16-bit artifact mask of ``REGIONS`` bits, if any.
-    """
-
-    sequence: str
-    frame: str
-    left: Path
-    right: Path | None = None
-    depth: Path | None = None
-    eval_depth: Path | None = None
-    regions: Path | None = None  # 8- or 16-bit mask of REGIONS bits
-
-
-class DepthReader(Dataset):
+class DepthReader(StereoViews, Dataset):
     """Base class of the dataset readers (a map-style torch Dataset of Samples).
 
     ``name`` (default: the layout's) is the dataset name written to ``meta`` and used in messages;
@@ -196,8 +144,6 @@ class DepthReader(Dataset):
                 f"{self.dataset} root '{self.root}': no frames for split {split!r} (sequences {self.sequences})"
             )
         self._check_right_views()
-        self._disparity_scale: float | None = None  # set once the sidecar manifest is checked
-        self._members: int | None = None  # the manifest's K
 
     # -- what a layout provides ---------------------------------------------------------
     def index(self) -> list[FrameRef]:
@@ -382,157 +328,6 @@ class DepthReader(Dataset):
         everything = copy.copy(self)
         everything.split, everything.sequences = "all", self.available_sequences()
         return everything.index()
-
-    # -- stereo -------------------------------------------------------------------------
-    def _check_right_views(self) -> None:
-        missing = [ref for ref in self.frames if ref.right is None or not ref.right.is_file()]
-        if self.needs_right and missing:
-            ref = missing[0]
-            raise DataError(
-                f"right image '{ref.right}': not found (the right view of '{ref.left}'; "
-                f"{len(missing)} frame(s) of {self.dataset} lack theirs)"
-            )
-        if missing:
-            say_once(
-                ("no right view", str(self.root)),
-                f"{self.dataset} '{self.root}': {len(missing)} of {len(self.frames)} {self.split} frames have no "
-                "right view; they get P_c = 1 (no ensemble)",
-            )
-
-    def stereo_frames(self) -> list[FrameRef]:
-        """The frames that have a right view (what stereo matching needs).
-
-        Returns:
-            The frames, in order.
-
-        Raises:
-            DataError: No frame has a right view.
-        """
-        frames = [ref for ref in self.frames if ref.right is not None and ref.right.is_file()]
-        if not frames:
-            raise DataError(
-                f"{self.dataset} root '{self.root}': no frame has a right view, so there is nothing "
-                "for a stereo ensemble to match"
-            )
-        return frames
-
-    def rectifying_files(self, ref: FrameRef) -> list[Path]:
-        """Files the frame's rectified views are computed from besides the images.
-
-        A layout that rectifies names its calibration.
-
-        Args:
-            ref: The frame.
-
-        Returns:
-            The files (none by default).
-        """
-        return []
-
-    def fingerprint(self) -> dict:
-        """What sidecars are computed from, as the manifest records it.
-
-        The stereo frame count and a hash of the relative path and size of every view, the content
-        of every :meth:`rectifying_files` and a synthetic benchmark's ``benchmark.json``, over
-        every sequence the root holds, so that choosing other splits or exclusions keeps the
-        sidecars current. Images are compared by size, not content: a copied dataset stays
-        current; an edited one that keeps its sizes is not noticed.
-
-        Returns:
-            ``{"frames": the stereo frame count, "sha256": the hash}``.
-        """
-        digest = hashlib.sha256()
-        frames = [ref for ref in self.all_frames() if ref.right is not None and ref.right.is_file()]
-        for ref in frames:
-            for path in (ref.left, ref.right):
-                digest.update(f"{path.relative_to(self.root)}:{path.stat().st_size};".encode())
-            for path in self.rectifying_files(ref):
-                digest.update(path.read_bytes())
-        recorded = self.root / "benchmark.json"
-        if recorded.is_file():
-            digest.update(recorded.read_bytes())
-        return {"frames": len(frames), "sha256": digest.hexdigest()}
-
-    # -- sidecars -----------------------------------------------------------------------
-    def sidecar_file(self, ref: FrameRef) -> Path:
-        """Where the frame's sidecar is (its left image's relative path under ``sidecar_root``).
-
-        Args:
-            ref: The frame.
-
-        Returns:
-            The sidecar's path (it may not exist).
-
-        Raises:
-            ConfigError: No ``sidecar_root`` is configured.
-        """
-        if self.sidecar_root is None:
-            raise ConfigError(f"data '{self.dataset}': no sidecar root configured; set data.sidecar_root")
-        return files.sidecar_path(self.sidecar_root, ref.left.relative_to(self.root))
-
-    def _command(self, *extra: str) -> str:
-        return " ".join(
-            [
-                "cmde-sidecars",
-                f"data={self.dataset}",
-                f"data.root={self.root}",
-                f"data.sidecar_root={self.sidecar_root}",
-                *extra,
-            ]
-        )
-
-    def check_sidecars(self) -> None:
-        """Check the sidecar root's manifest against the frames, once.
-
-        A DataModule calls this in the main process, so its workers inherit the result. A root
-        without a manifest is checked frame by frame instead (missing sidecars).
-
-        Raises:
-            DataError: The manifest is unreadable, was made from other frames (its ``source``
-                differs from :meth:`fingerprint`), or has a bad ``disparity_scale`` or ``K``.
-        """
-        if self._disparity_scale is not None or self.sidecar_root is None:
-            return
-        path = self.sidecar_root / files.MANIFEST_NAME
-        if not path.is_file():
-            return
-        manifest = files.read_manifest(self.sidecar_root)
-        if "source" in manifest and manifest["source"] != self.fingerprint():
-            raise DataError(
-                f"manifest '{path}': its sidecars were made from other frames than {self.dataset} now "
-                f"holds under '{self.root}'; rerun `{self._command('overwrite=true')}`"
-            )
-        self._disparity_scale = files.manifest_disparity_scale(manifest, path)
-        k = manifest.get("K")
-        if k is not None and not (isinstance(k, int) and not isinstance(k, bool) and k >= 1):
-            raise DataError(f"manifest '{path}': K must be the number of members (a whole number ≥ 1), got {k!r}")
-        self._members = k
-
-    def _sidecar(self, ref: FrameRef, shape: tuple[int, int]) -> dict[str, np.ndarray] | None:
-        """The frame's sidecar, or None where it gets P_c = 1 (no right view; missing and not required)."""
-        if ref.right is None or not ref.right.is_file():
-            return None
-        path = self.sidecar_file(ref)
-        if not path.is_file():
-            if not self.confidence.required:
-                say_once(
-                    ("no sidecar", str(self.sidecar_root)),
-                    f"{self.dataset}: frames without a sidecar under '{self.sidecar_root}' get P_c = 1 "
-                    "(label_confidence.required=false)",
-                )
-                return None
-            raise DataError(
-                f"sidecar '{path}': not found; run `{self._command()}` to write the ensemble's sidecars "
-                "(or set label_confidence.required=false for P_c = 1)"
-            )
-        self.check_sidecars()
-        side = files.read_sidecar(path, self._disparity_scale)
-        if side["disparity_mean"].shape != shape:
-            raise DataError(
-                f"sidecar '{path}': {side['disparity_mean'].shape[1]}×{side['disparity_mean'].shape[0]}, "
-                f"expected the image's {shape[1]}×{shape[0]}; rerun `{self._command('overwrite=true')}`"
-            )
-        return side
 
     # -- loading ------------------------------------------------------------------------
     def _label(self, ref: FrameRef, cam: Camera, shape: tuple[int, int], mean_disparity: np.ndarray | None):

@@ -21,7 +21,8 @@ from cmde import files
 from cmde.config.values import PositiveFloat, Range
 from cmde.core.errors import ConfigError
 from cmde.core.geometry import Camera
-from cmde.data.base import DepthReader, FrameRef
+from cmde.data.base import DepthReader
+from cmde.data.frames import FrameRef
 
 SPLITS = {"train": ["train"], "val": ["train"], "test": ["test"], "all": ["train", "test"]}
 

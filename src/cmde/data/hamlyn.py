@@ -23,7 +23,8 @@ import numpy as np
 from cmde import files
 from cmde.core.errors import DataError
 from cmde.core.geometry import Camera
-from cmde.data.base import DepthReader, FrameRef
+from cmde.data.base import DepthReader
+from cmde.data.frames import FrameRef
 
 SEQUENCE = re.compile(r"rectified(\d+)$")
 

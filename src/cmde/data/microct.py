@@ -19,7 +19,8 @@ from __future__ import annotations
 from cmde import files
 from cmde.core.errors import DataError
 from cmde.core.geometry import Camera
-from cmde.data.base import DepthReader, FrameRef, find
+from cmde.data.base import DepthReader
+from cmde.data.frames import FrameRef, find
 from cmde.files.images import DEPTH_SUFFIXES
 
 

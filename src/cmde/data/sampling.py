@@ -16,9 +16,9 @@ Evaluation (:class:`EvalShard`): rank ``r`` reads frames ``r, r + world, …`` i
 exactly once over all ranks (shards may differ by one frame), none padded or dropped.
 
 **Loader workers on CPU** run at the lowest scheduling priority (:func:`yield_to_training`):
-when the model itself runs on the CPU, loading is far ahead of training (about 15× on 2 cores)
-and a worker preparing the next batch would otherwise take cores from the training step (on 2
-cores a step took 9 % longer). The samples are the same (each is seeded by its item); on GPU the
+when the model itself runs on the CPU, loading is far ahead of training and a worker preparing
+the next batch would otherwise take cores from the training step (timings: docs/benchmarks.md).
+The samples are the same (each is seeded by its item); on GPU the
 workers keep their priority, since there the loader may be what the step waits for.
 """
 

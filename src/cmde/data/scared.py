@@ -25,7 +25,8 @@ import numpy as np
 from cmde import files
 from cmde.core.errors import DataError
 from cmde.core.geometry import Camera, Rectification
-from cmde.data.base import DepthReader, FrameRef
+from cmde.data.base import DepthReader
+from cmde.data.frames import FrameRef
 from cmde.files.images import imread
 
 DATASET = re.compile(r"dataset_?(\d+)$")

@@ -27,7 +27,8 @@ import numpy as np
 from cmde import files
 from cmde.core.errors import DataError
 from cmde.core.geometry import Camera, triangulate
-from cmde.data.base import IMAGE_SUFFIXES, DepthReader, FrameRef, find
+from cmde.data.base import DepthReader
+from cmde.data.frames import IMAGE_SUFFIXES, FrameRef, find
 from cmde.data.sample import REGION_BITS
 from cmde.files.images import DEPTH_SUFFIXES
 

@@ -1,5 +1,6 @@
-"""Tables as text: one writer for every Markdown table and CSV file cmde prints or writes (the run
-summary, ``cmde-report``, ``cmde-evaluate``, ``cmde-check``, ``cmde-label-quality``, the key docs).
+"""Tables as text: one writer for every Markdown table and CSV file cmde prints or writes.
+
+The run summary, ``cmde-report``, ``cmde-evaluate``, ``cmde-check``, ``cmde-label-quality``.
 
 A table is its headings and its rows; a Markdown cell is what the row gives, as text (the caller
 formats numbers: :attr:`cmde.metrics.registry.Metric.format`), a CSV cell the value itself. Written
@@ -51,8 +52,9 @@ def _row(cells: Sequence[Any]) -> str:
 
 
 def csv_text(headings: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
-    """A CSV file's text (the ``csv`` module's dialect: comma-separated, quoted where needed,
-    ``\\r\\n`` line ends); None is an empty cell.
+    """A CSV file's text, in the ``csv`` module's dialect; None is an empty cell.
+
+    Comma-separated, quoted where needed, each line ended by a carriage return and a line feed.
 
     Args:
         headings: The header row.

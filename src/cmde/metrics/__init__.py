@@ -11,12 +11,16 @@ states of fixed size (DDP-correct, ``full_state_update=False``).
 * :mod:`~cmde.metrics.sparsification` — :class:`SparsificationErrors`: AUSE / AURG;
 * :mod:`~cmde.metrics.calibration` — :class:`CalibrationError`: ECE and reliability bins;
 * :mod:`~cmde.metrics.spearman` — :class:`ConfidenceErrorSpearman`: ρ(confidence, error);
-* :mod:`~cmde.metrics.temporal` — :class:`TemporalAlignmentError` (TAE), :class:`ScaleDrift`,
-  :class:`SequenceAbsRel` and :class:`ConfidenceTemporalChange` (|ΔP̂|): consistency over a video.
+* :mod:`~cmde.metrics.temporal` — :class:`TemporalAlignmentError` (TAE) and
+  :class:`ConfidenceTemporalChange` (|ΔP̂|): consistency over a video along the true motion;
+* :mod:`~cmde.metrics.drift` — :class:`ScaleDrift` and :class:`SequenceAbsRel`: a video's scale
+  over time;
+* :mod:`~cmde.metrics.registry` — every reported metric's key, heading, unit and direction.
 """
 
 from cmde.metrics.calibration import ECE_BINS, CalibrationError, calibration_error
 from cmde.metrics.depth import ALIGNMENTS, DepthErrors, RangeMetric, align_batch, depth_errors
+from cmde.metrics.drift import ScaleDrift, SequenceAbsRel, scale_drift, sequence_abs_rel
 from cmde.metrics.keypoints import KeypointErrors, keypoint_errors, sample_at
 from cmde.metrics.memorisation import Memorisation, memorisation
 from cmde.metrics.regions import RegionDepthErrors, region_errors
@@ -29,12 +33,8 @@ from cmde.metrics.sparsification import (
 from cmde.metrics.spearman import ConfidenceErrorSpearman, confidence_error_spearman
 from cmde.metrics.temporal import (
     ConfidenceTemporalChange,
-    ScaleDrift,
-    SequenceAbsRel,
     TemporalAlignmentError,
     confidence_change,
-    scale_drift,
-    sequence_abs_rel,
     temporal_alignment_error,
 )
 

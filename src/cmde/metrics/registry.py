@@ -1,6 +1,8 @@
-"""Every metric cmde reports, one entry each: its key, label, unit, number format and which direction
-is better. The run summary (``cmde-train``), ``cmde-report``, ``cmde-evaluate`` and
-``docs/metrics.md`` take their headings and formats from here, so a metric has one name.
+"""Every metric cmde reports, one entry each.
+
+An entry has its key, label, unit, number format and which direction is better. The run summary
+(``cmde-train``), ``cmde-report``, ``cmde-evaluate`` and ``docs/metrics.md`` take their headings
+and formats from here, so a metric has one name.
 
 A key is the metric's name in ``metrics.json`` after the split (``test/true/are`` is the entry
 ``true/are``): ``are`` against the labels, ``true/…`` against the true depth, ``true/<region>/…``

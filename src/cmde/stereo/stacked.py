@@ -8,9 +8,8 @@ result equals running the members one by one up to float round-off (float64: ≤
 
 When it pays: on a GPU, a member at batch 1 is a long chain of small kernels, and stacking
 issues K× fewer, larger ones. On CPU each member's kernels already keep every core busy and
-the grouped/batched kernels are slower than K plain ones (``benchmarks/bench_ensemble.py``, K = 5,
-2 threads: scale1 at 384×480 takes 1.75× the time of K single members stacked, 1.05× one by
-one), which is why :class:`cmde.stereo.ensemble.Ensemble` stacks only on CUDA unless told
+the grouped/batched kernels are slower than K plain ones (``benchmarks/bench_ensemble.py``;
+timings: docs/benchmarks.md), which is why :class:`cmde.stereo.ensemble.Ensemble` stacks only on CUDA unless told
 otherwise (``batched``). The stacked call holds K members' activations at once.
 
 Not under autocast: inside ``vmap`` convolutions and linear layers skip autocast while other

@@ -16,47 +16,105 @@ with many free levels would fit the validation images' quirks.
 
 from __future__ import annotations
 
-import contextlib
-
 import torch
 import torch.nn.functional as F
+from lightning.pytorch import Callback, LightningModule, Trainer
+from lightning.pytorch.trainer.states import TrainerFn
 
+from cmde import files
+from cmde.files.checkpoint import read_checkpoint
 from cmde.metrics.depth import aligned_pixels, delta1_event
 from cmde.training.depth_module import head_reference
 
 MAX_PIXELS = 2_000_000  # a uniform subsample of the validation pixels is fitted
+CALIBRATION_KEY = "net.confidence_head.calibration"  # the buffer in a checkpoint's state dict
 
 
 @torch.no_grad()
-def calibration_pixels(
-    model: torch.nn.Module,
-    batches,
-    min_depth: float,
-    max_depth: float,
-    alignment: str,
-    device: torch.device | str = "cpu",
-    forward_context=contextlib.nullcontext,
-    max_pixels: int = MAX_PIXELS,
-    seed: int = 0,
+def batch_pixels(
+    out: dict[str, torch.Tensor], batch: dict, min_depth: float, max_depth: float, alignment: str
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(logits, δ1 events) of the valid pixels of ``batches`` (at most ``max_pixels``, uniformly)."""
+    """(logits, δ1 events) of the valid pixels of one batch, on the CPU: ``out`` is the model's
+    output for ``batch`` (with ``confidence_logits``)."""
+    reference = head_reference(batch).to(out["depth"].device)
     logits, events = [], []
-    for batch in batches:
-        with forward_context():
-            out = model(batch["image"].to(device))
-        reference = head_reference(batch).to(device)
-        for p, y, z in aligned_pixels(
-            out["depth"].float(), reference, out["confidence_logits"].float(), None, min_depth, max_depth, alignment
-        ):
-            logits.append(z.float().cpu())
-            events.append(delta1_event(p, y).float().cpu())
-    if not logits:
-        raise ValueError("calibration: the validation batches have no valid pixel")
-    z, e = torch.cat(logits), torch.cat(events)
-    if len(z) > max_pixels:
-        keep = torch.randperm(len(z), generator=torch.Generator().manual_seed(seed))[:max_pixels]
-        z, e = z[keep], e[keep]
-    return z, e
+    for p, y, z in aligned_pixels(
+        out["depth"].float(), reference, out["confidence_logits"].float(), None, min_depth, max_depth, alignment
+    ):
+        logits.append(z.float().cpu())
+        events.append(delta1_event(p, y).float().cpu())
+    empty = torch.empty(0)
+    return (torch.cat(logits), torch.cat(events)) if logits else (empty, empty)
+
+
+def subsample(
+    logits: torch.Tensor, events: torch.Tensor, max_pixels: int = MAX_PIXELS, seed: int = 0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """At most ``max_pixels`` of the pixels, drawn uniformly without replacement (seeded)."""
+    if len(logits) > max_pixels:
+        keep = torch.randperm(len(logits), generator=torch.Generator().manual_seed(seed))[:max_pixels]
+        return logits[keep], events[keep]
+    return logits, events
+
+
+class PlattCalibration(Callback):
+    """The post-hoc calibration as a Lightning callback: in ``trainer.validate`` (not in the
+    validation of fitting) it collects each validation batch's logits and δ1 events from the
+    module's own output (``validation_step`` returns it; Lightning's precision context made it),
+    gathers them from every process, fits (a, b), sets the head's ``calibration`` on every process
+    and, on rank 0, writes it into the checkpoint that ``trainer.validate`` loaded
+    (``trainer.ckpt_path``: a run's best) through the strategy's ``CheckpointIO``, to a temporary
+    file renamed into place. :attr:`result` then holds (a, b), the pixels fitted and their δ1 rate.
+    A module without a confidence head is left as it is.
+    """
+
+    def __init__(self, max_pixels: int = MAX_PIXELS, seed: int = 0):
+        self.max_pixels, self.seed = max_pixels, seed
+        self.logits: list[torch.Tensor] = []
+        self.events: list[torch.Tensor] = []
+        self.result: dict[str, float] = {}
+
+    def _active(self, trainer: Trainer, module: LightningModule) -> bool:
+        return trainer.state.fn == TrainerFn.VALIDATING and module.net.confidence_head is not None
+
+    def on_validation_epoch_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        self.logits, self.events = [], []
+
+    def on_validation_batch_end(
+        self, trainer: Trainer, pl_module: LightningModule, outputs, batch, batch_idx: int, dataloader_idx: int = 0
+    ) -> None:
+        if self._active(trainer, pl_module):
+            z, e = batch_pixels(outputs, batch, *pl_module.hparams.depth_range, pl_module.hparams.alignment)
+            self.logits.append(z)
+            self.events.append(e)
+
+    def on_validation_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        if not self._active(trainer, pl_module):
+            return
+        logits, events = (_gather(torch.cat(x) if x else torch.empty(0), pl_module) for x in (self.logits, self.events))
+        if not len(logits):
+            raise ValueError("calibration: the validation batches have no valid pixel")
+        logits, events = subsample(logits, events, self.max_pixels, self.seed)
+        a, b = fit_platt(logits, events)
+        head = pl_module.net.confidence_head
+        head.calibration.copy_(torch.tensor([a, b]))
+        self.result = {"a": a, "b": b, "pixels": len(logits), "val_event_rate": float(events.mean())}
+        if trainer.is_global_zero and trainer.ckpt_path:
+            saved = read_checkpoint(trainer.ckpt_path)
+            saved["state_dict"][CALIBRATION_KEY] = head.calibration.detach().cpu().clone()
+            io = trainer.strategy.checkpoint_io
+            files.atomic_write(trainer.ckpt_path, lambda tmp: io.save_checkpoint(saved, tmp))
+
+
+def _gather(values: torch.Tensor, module: LightningModule) -> torch.Tensor:
+    """``values`` (1-D, any length on each process) of every process, in rank order."""
+    if module.trainer.world_size == 1:
+        return values
+    counts = module.all_gather(torch.tensor(len(values), device=module.device))
+    padded = torch.full((int(counts.max()),), float("nan"), device=module.device)
+    padded[: len(values)] = values.to(module.device)
+    gathered = module.all_gather(padded).cpu()
+    return torch.cat([row[: int(n)] for row, n in zip(gathered, counts.cpu(), strict=True)])
 
 
 def fit_platt(logits: torch.Tensor, events: torch.Tensor, steps: int = 100) -> tuple[float, float]:
@@ -68,16 +126,17 @@ def fit_platt(logits: torch.Tensor, events: torch.Tensor, steps: int = 100) -> t
     >>> round(a, 1), round(b, 1)
     (2.0, -1.0)
     """
-    log_a = torch.zeros((), dtype=torch.float64, requires_grad=True)
-    b = torch.zeros((), dtype=torch.float64, requires_grad=True)
-    z, e = logits.double(), events.double()
-    opt = torch.optim.LBFGS([log_a, b], lr=1.0, max_iter=steps, line_search_fn="strong_wolfe")
+    with torch.inference_mode(False), torch.enable_grad():  # also from inside an evaluation loop
+        log_a = torch.zeros((), dtype=torch.float64, requires_grad=True)
+        b = torch.zeros((), dtype=torch.float64, requires_grad=True)
+        z, e = logits.double(), events.double()
+        opt = torch.optim.LBFGS([log_a, b], lr=1.0, max_iter=steps, line_search_fn="strong_wolfe")
 
-    def closure() -> torch.Tensor:
-        opt.zero_grad()
-        loss = F.binary_cross_entropy_with_logits(log_a.exp() * z + b, e)
-        loss.backward()
-        return loss
+        def closure() -> torch.Tensor:
+            opt.zero_grad()
+            loss = F.binary_cross_entropy_with_logits(log_a.exp() * z + b, e)
+            loss.backward()
+            return loss
 
-    opt.step(closure)
-    return log_a.exp().item(), b.item()
+        opt.step(closure)
+        return log_a.exp().item(), b.item()

@@ -19,8 +19,8 @@ run trains with, so that a study's runs can pick their checkpoints alike (``docs
 **Which metrics when** (``fit_metrics``). The validation inside ``fit`` runs every epoch and
 picks the best checkpoint (by ``val/are``, the checkpoint callback's monitor); by default
 (``depth``) it computes the depth metrics only (ARE, δ1 against the labels, the true depth and
-per region; keypoints), and the confidence metrics — three quarters of the metrics' time (189 of
-250 ms per validation batch on 2 cores), sorting every pixel — run where a result is reported:
+per region; keypoints), and the confidence metrics — most of the metrics' time, sorting every pixel (timings:
+docs/benchmarks.md) — run where a result is reported:
 ``trainer.validate`` and ``trainer.test`` (:mod:`cmde-train` validates the best checkpoint after
 fitting). ``all`` computes everything every epoch (their TensorBoard curves); ``loss`` only the
 losses (the cheapest: a checkpoint monitor of ``val/weighted_loss`` or ``val/loss``). The
@@ -351,7 +351,9 @@ class DepthModule(L.LightningModule):
         self.log("train/loss", terms["loss"], prog_bar=True, batch_size=n)
         return terms["loss"]
 
-    def _eval_step(self, batch: dict, batch_idx: int, stage: str, dataloader_idx: int) -> None:
+    def _eval_step(self, batch: dict, batch_idx: int, stage: str, dataloader_idx: int) -> dict[str, torch.Tensor]:
+        """Log the batch's losses, update the stage's metrics; returns the model's output (for
+        callbacks: :class:`~cmde.training.calibration.PlattCalibration`)."""
         out = self(batch["image"])
         terms = self.loss(out, batch) | {"weighted_loss": self.loss.confidence_weighted(out, batch)}
         prefix = f"{stage}/{self.members[dataloader_idx]}" if self.members else stage
@@ -364,11 +366,12 @@ class DepthModule(L.LightningModule):
         if batch_idx == 0:
             self._log_panels(batch, out, prefix)
         if not self.depth_metrics():
-            return
+            return out
         confidence = self.confidence_metrics(stage)
         self.metrics[stage].update(out, batch, confidence)
         if self.members:
             self.member_metrics[stage][self.members[dataloader_idx]].update(out, batch, confidence)
+        return out
 
     def _log_epoch(self, stage: str) -> None:
         """Log the stage's scalars; keep its curves and bins (the test stage's, for curves.json)."""
@@ -379,11 +382,11 @@ class DepthModule(L.LightningModule):
             self.curves |= {k: v.tolist() for k, v in values.items() if v.ndim > 0}
             metrics.reset()
 
-    def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
-        self._eval_step(batch, batch_idx, "val", dataloader_idx)
+    def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> dict[str, torch.Tensor]:
+        return self._eval_step(batch, batch_idx, "val", dataloader_idx)
 
-    def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
-        self._eval_step(batch, batch_idx, self.test_stage, dataloader_idx)
+    def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> dict[str, torch.Tensor]:
+        return self._eval_step(batch, batch_idx, self.test_stage, dataloader_idx)
 
     def on_validation_epoch_end(self) -> None:
         self._log_epoch("val")

@@ -41,7 +41,8 @@ from cmde.config.runner import to_dict
 from cmde.config.schema import checked
 from cmde.config.values import PositiveInt
 from cmde.core.errors import DataError
-from cmde.data.base import DepthReader, FrameRef
+from cmde.data.base import DepthReader
+from cmde.data.frames import FrameRef
 from cmde.data.sample import image_tensor
 from cmde.stereo.ensemble import Ensemble
 from cmde.synth import SynthConfig, ensure_benchmark, remove_partial_renders

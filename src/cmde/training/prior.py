@@ -9,9 +9,9 @@ under ``logs/cache/prior/<digest>/`` (``paths.cache_dir``), built on first use a
   that run takes every training value from ``prior.*`` and refuses other overrides that would
   change the weights without changing the key;
 * ``model.pretrained=prior`` (any training run) resolves to the stored weights
-  (:func:`ensure_prior`), building them first — ``experiment=prior`` in a child process with the
-  run's ``prior.*`` and ``paths.*`` overrides, under a lock, so that parallel jobs and DDP ranks
-  build it once.
+  (:func:`ensure`), building them first with the caller's build (``cmde-train`` runs
+  ``experiment=prior`` in a child process with the run's ``prior.*`` and ``paths.*`` overrides),
+  under a lock, so that parallel jobs and DDP ranks build it once.
 
 An entry is complete when its folder exists: a build writes into a hidden
 ``.<digest>.partial-<host>-<pid>-<id>`` sibling and renames it when done, so a killed build leaves
@@ -25,16 +25,13 @@ import logging
 import os
 import secrets
 import shutil
-import subprocess
-import sys
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from omegaconf import DictConfig
-
 from cmde import files
-from cmde.config.runner import digest, parse_overrides, to_dict
+from cmde.config.runner import digest
 from cmde.config.values import PositiveFloat, PositiveInt
 from cmde.core.errors import ConfigError, DataError
 from cmde.files.atomic import HOST, process_running
@@ -60,8 +57,6 @@ FREE = (
     "data.num_workers",
     "data.prepare.render_workers",
 )
-#: variables of a distributed launch that the child build must not inherit (it is one process)
-LAUNCH = ("RANK", "LOCAL_RANK", "WORLD_SIZE", "NODE_RANK", "GROUP_RANK", "MASTER_ADDR", "MASTER_PORT")
 log = logging.getLogger(__name__)
 
 
@@ -80,21 +75,21 @@ class PriorRecipe:
     seed: int = 0
 
 
-def key(cfg: DictConfig) -> str:
-    """The cache key of the run's prior: a digest of its recipe and :data:`PRIOR_VERSION`."""
-    if cfg.get("prior") is None:
+def key(recipe: PriorRecipe | None) -> str:
+    """The cache key of a prior: a digest of its recipe and :data:`PRIOR_VERSION`."""
+    if recipe is None:
         raise ConfigError("model.pretrained=prior: the run has no prior recipe (the prior config group is null)")
-    return digest({"version": PRIOR_VERSION, "recipe": to_dict(cfg.prior)})
+    return digest({"version": PRIOR_VERSION, "recipe": asdict(recipe)})
 
 
-def entry(cfg: DictConfig) -> Path:
-    """The folder of the run's prior in the cache (complete if it exists)."""
-    return Path(cfg.paths.cache_dir) / NAME / key(cfg)
+def entry(recipe: PriorRecipe | None, cache_dir: str | Path) -> Path:
+    """The folder of the prior of ``recipe`` in the cache under ``cache_dir`` (complete if it exists)."""
+    return Path(cache_dir) / NAME / key(recipe)
 
 
-def weights(cfg: DictConfig) -> Path | None:
-    """The stored weights of the run's prior, or None if it has not been built."""
-    path = entry(cfg) / WEIGHTS
+def weights(recipe: PriorRecipe | None, cache_dir: str | Path) -> Path | None:
+    """The stored weights of the prior of ``recipe``, or None if it has not been built."""
+    path = entry(recipe, cache_dir) / WEIGHTS
     return path if path.is_file() else None
 
 
@@ -116,17 +111,17 @@ def check_build_overrides(overrides: list[str]) -> None:
         )
 
 
-def store(cfg: DictConfig, net, metrics: dict[str, Any]) -> Path:
-    """Store ``net`` (a :class:`~cmde.models.DepthAnything`) as the run's prior; returns the weights'
-    path. If another run stored the same prior meanwhile, that one is kept."""
-    target = entry(cfg)
+def store(recipe: PriorRecipe, cache_dir: str | Path, net, metrics: dict[str, Any]) -> Path:
+    """Store ``net`` (a :class:`~cmde.models.DepthAnything`) as the prior of ``recipe``; returns the
+    weights' path. If another run stored the same prior meanwhile, that one is kept."""
+    target = entry(recipe, cache_dir)
     target.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_partials(target)
     partial = target.parent / f".{target.name}{PARTIAL}{HOST}-{os.getpid()}-{secrets.token_hex(4)}"
     try:
         predictor = Predictor(net.eval(), net.output == "metric", None, next(net.parameters()).device, NAME)
         save(predictor, partial / WEIGHTS)
-        files.write_json(partial / "recipe.json", {"version": PRIOR_VERSION, "recipe": to_dict(cfg.prior)})
+        files.write_json(partial / "recipe.json", {"version": PRIOR_VERSION, "recipe": asdict(recipe)})
         files.write_json(partial / "metrics.json", metrics)
         try:
             os.replace(partial, target)
@@ -139,29 +134,18 @@ def store(cfg: DictConfig, net, metrics: dict[str, Any]) -> Path:
     return target / WEIGHTS
 
 
-def _child_overrides(overrides: list[str]) -> list[str]:
-    keep = [o.key == "prior" or o.key.startswith(("prior.", "paths.")) for o in parse_overrides(overrides)]
-    return [o for o, k in zip(overrides, keep, strict=True) if k]
-
-
-def ensure_prior(cfg: DictConfig, overrides: list[str]) -> Path:
-    """The weights of the run's prior (``overrides``: the run's, whose ``prior.*`` and ``paths.*``
-    the build takes), built first if missing (module docstring)."""
-    SynthConfig.from_dict(to_dict(cfg.prior.benchmark))  # a bad domain stops here, before a child starts
-    folder = entry(cfg)
+def ensure(recipe: PriorRecipe | None, cache_dir: str | Path, build: Callable[[Path], str]) -> Path:
+    """The weights of the prior of ``recipe``, built first if missing (module docstring): under
+    the entry's lock, ``build(folder)`` runs the build into the entry's folder and returns how it
+    ran (its command line, for the message if it stored nothing)."""
+    folder = entry(recipe, cache_dir)
     with file_lock(folder.parent / f".{folder.name}.lock"):
-        found = weights(cfg)
+        found = weights(recipe, cache_dir)
         if found is not None:
             return found
         remove_stale_partials(folder)
-        command = [sys.executable, "-m", "cmde.cli.train", "experiment=prior", *_child_overrides(overrides)]
-        print(f"building the prior {folder} (once; ≈ 30 min on 2 CPU cores): {' '.join(command[1:])}", file=sys.stderr)
-        env = {k: v for k, v in os.environ.items() if k not in LAUNCH and not k.startswith("SLURM_")}
-        done = subprocess.run(command, env=env, check=False)
-        found = weights(cfg)
-        if done.returncode != 0 or found is None:
-            raise DataError(
-                f"the prior was not built ({' '.join(command[1:])} exited with status {done.returncode}; "
-                "its messages are above)"
-            )
+        command = build(folder)
+        found = weights(recipe, cache_dir)
+        if found is None:
+            raise DataError(f"the prior was not built ({command} stored no weights; its messages are above)")
         return found

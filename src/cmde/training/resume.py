@@ -24,7 +24,6 @@ from pathlib import Path
 
 import lightning as L
 from lightning.pytorch.callbacks import Checkpoint
-from omegaconf import DictConfig
 
 from cmde.config.schema import checked
 from cmde.config.values import PositiveInt
@@ -34,14 +33,13 @@ from cmde.files.checkpoint import read_checkpoint
 LAST_CHECKPOINT = "checkpoints/last.ckpt"  # in the run directory
 
 
-def resume_from(cfg: DictConfig) -> tuple[str | None, int]:
-    """The checkpoint ``cfg.ckpt_path`` names and its global step. ``last`` is this run
+def resume_from(given: str | None, run_dir: str | Path) -> tuple[str | None, int]:
+    """The checkpoint ``ckpt_path=given`` names and its global step. ``last`` is the run
     directory's own ``checkpoints/last.ckpt`` if there is one, else a fresh start (so a requeued
     job resumes and a new one starts); any other value is a path that must exist. The file is
     read with ``weights_only=True`` (a pickle payload is refused, naming the file)."""
-    given = cfg.get("ckpt_path")
     if given == "last":
-        last = Path(cfg.paths.output_dir) / LAST_CHECKPOINT
+        last = Path(run_dir) / LAST_CHECKPOINT
         given = str(last) if last.is_file() else None
     elif given and not Path(given).is_file():
         raise ConfigError(f"ckpt_path='{given}': not found (a Lightning checkpoint, or 'last' for this run's own)")

@@ -36,7 +36,7 @@ import torch
 from cmde import files
 from cmde.data.sample import image_tensor
 from cmde.metrics import confidence_change, depth_errors, scale_drift, sequence_abs_rel, temporal_alignment_error
-from cmde.metrics.temporal import frame_scales
+from cmde.metrics.drift import frame_scales
 from cmde.models import Predictor
 from cmde.synth import ARTIFACT_BITS, tissue_motions
 from cmde.video import FlowEstimator, Stabiliser, flicker, grey

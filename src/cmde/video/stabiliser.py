@@ -40,10 +40,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cmde.config.schema import check_fields
+from cmde.config.values import PositiveFloat, PositiveInt, Probability
 from cmde.video.flicker import log_depth
 from cmde.video.flow import Flow, FlowEstimator, grey
 
 MIN_OUTLIER, MIN_NOISE = 0.05, 0.01  # log units: the floors of the outlier and the per-pixel gates
+Memory = Probability  # the past's weight in the fusion, in [0, 1] (cmde-predict's memory)
 
 
 @dataclass
@@ -69,18 +72,18 @@ class Stabiliser:
         flow: The optical flow estimator (:class:`~cmde.video.flow.FlowEstimator` of ``preset``).
 
     Raises:
-        ValueError: ``memory``, ``follow`` or ``min_consistent`` outside [0, 1], or ``cap``,
-            ``gate`` or ``outlier`` not > 0.
+        ConfigError: A value out of its range (``memory``, ``follow`` and ``min_consistent`` in [0, 1],
+            ``cap``, ``gate`` and ``outlier`` > 0, ``persist`` ≥ 1); it is a ``ValueError``.
         KeyError: An unknown ``preset``.
     """
 
-    memory: float = 0.9
-    follow: float = 0.35
-    cap: float = 4.0
-    gate: float = 3.0
-    outlier: float = 4.0
-    persist: int = 3
-    min_consistent: float = 0.3
+    memory: Memory = 0.9
+    follow: Probability = 0.35
+    cap: PositiveFloat = 4.0
+    gate: PositiveFloat = 3.0
+    outlier: PositiveFloat = 4.0
+    persist: PositiveInt = 3
+    min_consistent: Probability = 0.3
     preset: str = "fast"
     flow: FlowEstimator = field(init=False)
     _grey: np.ndarray | None = field(default=None, init=False)
@@ -92,12 +95,7 @@ class Stabiliser:
     _lost: int = field(default=0, init=False)  # frames lost in a row
 
     def __post_init__(self):
-        for name, lo, hi in (("memory", 0, 1), ("follow", 0, 1), ("min_consistent", 0, 1)):
-            if not lo <= getattr(self, name) <= hi:
-                raise ValueError(f"{name}={getattr(self, name)}: expected a number in [{lo}, {hi}]")
-        for name in ("cap", "gate", "outlier"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}={getattr(self, name)}: expected a number > 0")
+        check_fields(self)
         self.flow = FlowEstimator(self.preset)
 
     def __call__(

@@ -1,0 +1,77 @@
+"""What a test measures beyond the test split's own metrics, as Lightning callbacks that
+``cmde-train`` and ``cmde-evaluate`` put in their trainers: at the end of a test, on rank 0, each
+logs its values as ``<stage>/<key>`` (the keys of :mod:`cmde.metrics.registry`), so they come back
+from ``trainer.test`` with the rest.
+
+* :class:`VideoMetrics` — the model over the synthetic benchmark's test sequences in order, raw and
+  stabilised (:func:`cmde.video.sequences.video_metrics`): TAE, flicker, scale drift, …; only the
+  test of the best weights (``test``), only where the motion is known;
+* :class:`TrainingMemorisation` — the share of the training frames' wrong labels the tested
+  weights learnt (:class:`~cmde.metrics.Memorisation`), where the training frames have a true
+  depth (the synthetic benchmark).
+"""
+
+from __future__ import annotations
+
+import torch
+from lightning.pytorch import Callback, LightningModule, Trainer
+from torch.utils.data import DataLoader
+
+from cmde.data.sample import REGIONS, collate
+from cmde.metrics import Memorisation
+from cmde.models import Predictor
+from cmde.video.sequences import has_motion, video_metrics
+
+
+def _log(module: LightningModule, stage: str, values: dict[str, float]) -> None:
+    """Log ``values`` from rank 0 alone, in float64 (so they come back as computed)."""
+    module.log_dict(
+        {f"{stage}/{k}": torch.tensor(float(v), dtype=torch.float64) for k, v in values.items()},
+        rank_zero_only=True,
+        add_dataloader_idx=False,
+    )
+
+
+class VideoMetrics(Callback):
+    """The video metrics of the best weights' test (module docstring).
+
+    Args:
+        root: The dataset's folder: a synthetic benchmark (``benchmark.json``) has known motion;
+            any other, or None, gets nothing.
+        split: Whose sequences are run.
+    """
+
+    def __init__(self, root: str | None, split: str = "test"):
+        self.root, self.split = root, split
+
+    def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        if pl_module.test_stage != "test" or not self.root or not has_motion(self.root) or not trainer.is_global_zero:
+            return
+        net = pl_module.net
+        model = Predictor(net.eval(), net.output == "metric", None, pl_module.device, trainer.ckpt_path or "tested")
+        _log(pl_module, pl_module.test_stage, video_metrics(model, self.root, self.split))
+
+
+class TrainingMemorisation(Callback):
+    """The memorisation rate of the tested weights on the training frames (module docstring),
+    against their evaluation labels: ``<stage>/memorisation`` and, per region,
+    ``<stage>/<region>/memorisation``; nothing where the frames have no true depth or the
+    datamodule has no single training reader (``data=mix``)."""
+
+    def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        datamodule = trainer.datamodule
+        if not trainer.is_global_zero or not hasattr(datamodule, "evaluation_reader"):
+            return
+        reader = datamodule.evaluation_reader(datamodule.splits["train"])
+        reader.check_sidecars()
+        loader = DataLoader(reader, datamodule.batch_size, num_workers=datamodule.num_workers, collate_fn=collate)
+        device = pl_module.device
+        metric = Memorisation(REGIONS, *pl_module.hparams.depth_range, pl_module.hparams.alignment).to(device)
+        with torch.inference_mode(), trainer.precision_plugin.forward_context():  # the test's precision
+            for batch in loader:
+                if "eval_depth" not in batch:
+                    return
+                out = pl_module(batch["image"].to(device))
+                regions = batch["regions"].to(device) if "regions" in batch else None
+                metric.update(out["depth"].float(), batch["depth"].to(device), batch["eval_depth"].to(device), regions)
+        _log(pl_module, pl_module.test_stage, {k: float(v) for k, v in metric.compute().items()})

@@ -16,7 +16,9 @@ import numpy as np
 import pytest
 
 import cmde
+from cmde.cli.train import TrainConfig
 from cmde.config.runner import compose
+from cmde.config.typed import typed
 from cmde.core.errors import ConfigError
 from cmde.files.atomic import HOST
 from cmde.models import DepthAnything
@@ -32,50 +34,53 @@ TINY = [  # a prior that builds in seconds: 3 sequences × 2 frames at 64×48, o
 ]
 
 
-def _cfg(tmp: Path, *overrides: str):
-    return compose("train", [f"paths.log_dir={tmp}", *TINY, *overrides])
+def _cfg(tmp: Path, *overrides: str) -> tuple[prior.PriorRecipe, str]:
+    """The run's prior recipe and its cache folder, as ``cmde-train`` gives them to the cache."""
+    cfg = typed(compose("train", [f"paths.log_dir={tmp}", f"paths.output_dir={tmp}", *TINY, *overrides]), TrainConfig)
+    return cfg.prior, cfg.paths.cache_dir
 
 
 def test_the_key_is_the_recipe(tmp_path):
-    same = prior.entry(_cfg(tmp_path)), prior.entry(_cfg(tmp_path))
+    same = prior.entry(*_cfg(tmp_path)), prior.entry(*_cfg(tmp_path))
     assert same[0] == same[1] and same[0].parent == tmp_path / "cache" / "prior"
-    others = {prior.entry(_cfg(tmp_path, o)) for o in ("prior.epochs=2", "prior.benchmark.seed=7", "prior.lr=0.01")}
+    others = {prior.entry(*_cfg(tmp_path, o)) for o in ("prior.epochs=2", "prior.benchmark.seed=7", "prior.lr=0.01")}
     assert len(others) == 3 and same[0] not in others
-    assert prior.entry(_cfg(tmp_path, "model.lr=0.01")) == same[0]  # the fine-tuning run's own keys are not the prior's
+    assert (
+        prior.entry(*_cfg(tmp_path, "model.lr=0.01")) == same[0]
+    )  # the fine-tuning run's own keys are not the prior's
 
 
-def test_a_stored_prior_is_reused_and_loads(tmp_path, monkeypatch):
+def test_a_stored_prior_is_reused_and_loads(tmp_path):
     cfg = _cfg(tmp_path)
-    assert prior.weights(cfg) is None
+    assert prior.weights(*cfg) is None
     net = DepthAnything("tiny", confidence_head=False, output="metric", max_depth=200.0)
-    path = prior.store(cfg, net, {"val": {"val/true/are": 0.1}})
-    assert path == prior.entry(cfg) / prior.WEIGHTS and prior.weights(cfg) == path
+    path = prior.store(*cfg, net, {"val": {"val/true/are": 0.1}})
+    assert path == prior.entry(*cfg) / prior.WEIGHTS and prior.weights(*cfg) == path
     assert (path.parent / "recipe.json").is_file() and (path.parent / "metrics.json").is_file()
 
-    def no_child(*args, **kwargs):
-        raise AssertionError(f"a second request started a build: {args}")
+    def no_build(folder):
+        raise AssertionError(f"a second request started a build of {folder}")
 
-    monkeypatch.setattr(subprocess, "run", no_child)
-    assert prior.ensure_prior(cfg, []) == path  # reused, no child process
+    assert prior.ensure(*cfg, no_build) == path  # reused, no build
     depth, confidence = cmde.load(path).predict(np.zeros((48, 64, 3), np.uint8))
     assert depth.shape == (48, 64) and confidence is None
     other = _cfg(tmp_path, "prior.epochs=3")
-    assert prior.weights(other) is None  # a changed recipe is another entry
+    assert prior.weights(*other) is None  # a changed recipe is another entry
 
 
 def test_a_partial_build_is_never_read_as_complete(tmp_path):
     cfg = _cfg(tmp_path)
-    folder = prior.entry(cfg)
+    folder = prior.entry(*cfg)
     dead = folder.parent / f".{folder.name}{prior.PARTIAL}{HOST}-{2**22 + 17}-deadbeef"  # no such process
     alive = folder.parent / f".{folder.name}{prior.PARTIAL}{HOST}-{os.getpid()}-cafecafe"
     for partial in (dead, alive):
         (partial / prior.WEIGHTS).parent.mkdir(parents=True)
         (partial / prior.WEIGHTS).write_bytes(b"half a file")
-    assert prior.weights(cfg) is None
+    assert prior.weights(*cfg) is None
     net = DepthAnything("tiny", confidence_head=False)
-    prior.store(cfg, net, {})
+    prior.store(*cfg, net, {})
     assert not dead.exists() and alive.exists()  # the dead writer's is removed, a running one's kept
-    assert prior.weights(cfg) is not None
+    assert prior.weights(*cfg) is not None
 
 
 def test_a_prior_build_takes_its_training_from_the_recipe_only():
@@ -124,5 +129,5 @@ def test_a_killed_build_leaves_nothing_read_as_complete(tmp_path):
     os.killpg(build.pid, signal.SIGKILL)
     build.wait()
     cfg = _cfg(tmp_path, "prior.epochs=200")
-    assert prior.weights(cfg) is None and not prior.entry(cfg).exists()
+    assert prior.weights(*cfg) is None and not prior.entry(*cfg).exists()
     assert _weights_under(tmp_path) == []

@@ -158,35 +158,55 @@ def test_the_arms_of_a_format_3_sweep_are_told_from_its_config(tmp_path):
     assert [r[1] for r in regime] == ["B: baseline (ensemble labels)", "D: true depth, ensemble's pixels (ceiling)"]
 
 
-def test_an_arm_added_by_one_yaml_file_appears_in_the_report(grid, tmp_path):
-    """An arm of one's own is one option file in a config folder of one's own (``--config-dir``):
-    it runs, declares itself in metrics.json, and has its rows in the regime tables. (The jobs
-    read the grid's rendered benchmark.)"""
-    (tmp_path / "conf" / "arm").mkdir(parents=True)
-    (tmp_path / "conf" / "arm" / "mine.yaml").write_text(
+@pytest.fixture(scope="module")
+def regime_arms(grid, tmp_path_factory):
+    """A regime sweep of the starting weights (``trainer.max_epochs=0``, the grid's rendered
+    benchmark) over ``seed=0,1``: the zero-shot arm (``study.only_seed: 0``), B, D and an arm of
+    one's own, ``X_mine``, which is one option file in a config folder of one's own
+    (``--config-dir``) and nothing else. Returns the sweep folder."""
+    tmp = tmp_path_factory.mktemp("regime_arms")
+    (tmp / "conf" / "arm").mkdir(parents=True)
+    (tmp / "conf" / "arm" / "mine.yaml").write_text(
         "# @package _global_\nstudy:\n  arm: X_mine\n  arm_name: my own arm\nmodel:\n  ch: false\n"
         "loss:\n  cal: true\n  cal_weights: shuffled\n"
     )
-    overrides = ["trainer.max_epochs=1", "arm=baseline,true_labelled,mine", "video_metrics=false"]
-    overrides += ["memorisation=false", "calibrate=false", f"paths.log_dir={tmp_path}"]
+    overrides = ["arm=zero_shot,baseline,true_labelled,mine", "seed=0,1", "trainer.max_epochs=0"]
+    overrides += ["video_metrics=false", "memorisation=false", "calibrate=false", f"paths.log_dir={tmp}"]
     overrides += [f"paths.cache_dir={grid[0].parents[2] / 'cache'}"]
-    proc = commands.run(
-        [commands.TRAIN, "-m", f"--config-dir={tmp_path / 'conf'}", *commands.SMOKE, *overrides], tmp_path
-    )
+    proc = commands.run([commands.TRAIN, "-m", f"--config-dir={tmp / 'conf'}", *commands.SMOKE, *overrides], tmp)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    (sweep,) = (tmp_path / "train" / "multiruns").iterdir()
-    assert json.loads((sweep / "2" / "metrics.json").read_text())["config"]["study"] == {
-        "arm": "X_mine",
-        "arm_name": "my own arm",
-    }
-    text, _ = report([sweep], tmp_path / "report")
+    (sweep,) = (tmp / "train" / "multiruns").iterdir()
+    return sweep
+
+
+def test_an_arm_added_by_one_yaml_file_appears_in_the_report(regime_arms, tmp_path):
+    """The arm of one's own runs, declares itself in metrics.json, and has its rows in the regime
+    tables, named as its file names it."""
+    mine = [p for p in regime_arms.glob("*/metrics.json") if "X_mine" in p.read_text()]
+    assert len(mine) == 2 and json.loads(mine[0].read_text())["config"]["study"]["arm_name"] == "my own arm"
+    text, _ = report([regime_arms], tmp_path / "report")
     assert [r[1] for r in rows(text, "The regime study: every arm")] == [
+        "A: the prior, zero-shot",
         "B: baseline (ensemble labels)",
         "D: true depth, ensemble's pixels (ceiling)",
         "X_mine: my own arm",
     ]
     gap = rows(text, "Share of the label-noise gap closed, G = (B − X)/(B − D)")
-    assert [r[1] for r in gap] == ["X_mine: my own arm"] and gap[0][2] != "–"
+    assert [r[1] for r in gap] == ["A: the prior, zero-shot", "X_mine: my own arm"]
+
+
+def test_an_arm_no_seed_changes_runs_once_and_is_paired_with_every_seed(regime_arms, tmp_path):
+    """The zero-shot arm's seed-1 job is skipped (``skipped.txt``, no metrics), the report says
+    so, and its one run meets both of B's seeds."""
+    skipped = sorted(p.parent.name for p in regime_arms.glob("*/skipped.txt"))
+    assert len(skipped) == 1 and not (regime_arms / skipped[0] / "metrics.json").exists()
+    assert "it runs at seed=0 only" in (regime_arms / skipped[0] / "skipped.txt").read_text()
+    text, _ = report([regime_arms], tmp_path / "report")
+    assert "8 job(s): 7 done, 1 skipped (an arm no seed changes, run once), 0 failed" in text
+    regime = {r[1]: r for r in rows(text, "The regime study: every arm")}
+    assert regime["A: the prior, zero-shot"][-1] == "1" and regime["B: baseline (ensemble labels)"][-1] == "2"
+    paired = {r[1]: r for r in rows(text, "Against the baseline (B) of the same seed (change in %)")}
+    assert paired["A: the prior, zero-shot"][-1] == "2"  # both of B's seeds
 
 
 def test_a_run_of_a_newer_format_is_refused_naming_its_file(tmp_path):

@@ -17,6 +17,7 @@ first if missing, by ``experiment=prior`` in a child process); ``experiment=prio
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import subprocess
@@ -32,7 +33,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from omegaconf import OmegaConf, open_dict
 
 from cmde import files
-from cmde.config.runner import Paths, hydra_main, parse_overrides
+from cmde.config.runner import SKIPPED_FILE, Paths, hydra_main, parse_overrides
 from cmde.config.typed import plain
 from cmde.config.values import ArmId
 from cmde.core.errors import DataError
@@ -59,6 +60,7 @@ HPARAMS = (
     "model.lr",
     "trainer.max_epochs",
 )
+log = logging.getLogger(__name__)
 #: variables of a distributed launch that the prior's child build must not inherit (it is one process)
 LAUNCH = ("RANK", "LOCAL_RANK", "WORLD_SIZE", "NODE_RANK", "GROUP_RANK", "MASTER_ADDR", "MASTER_PORT")
 
@@ -66,10 +68,14 @@ LAUNCH = ("RANK", "LOCAL_RANK", "WORLD_SIZE", "NODE_RANK", "GROUP_RANK", "MASTER
 @dataclass
 class Study:
     """``study``: the arm of a study this run is, as ``conf/arm/*.yaml`` declare it (null: none);
-    recorded in ``metrics.json``'s config, grouped by in ``cmde-report``."""
+    recorded in ``metrics.json``'s config, grouped by in ``cmde-report``. ``only_seed``: an arm
+    whose result no seed changes (the zero-shot prior) runs at that seed only; a job of another
+    seed ends at once, leaving ``skipped.txt`` (the report lists it as skipped, and pairs the
+    arm's one run with every seed)."""
 
     arm: ArmId | None
     arm_name: str | None
+    only_seed: int | None
 
 
 @dataclass
@@ -194,6 +200,12 @@ def record(cfg: TrainConfig, trainer: L.Trainer, module, results: dict, best: st
 def train(cfg: TrainConfig) -> float | None:
     L.seed_everything(cfg.seed, workers=True)
     out_dir = Path(cfg.paths.output_dir)
+    log.info("run %s: started", out_dir)  # (the run's log: each phase's end is a line; bench_first_run.py)
+    if cfg.study.only_seed is not None and cfg.seed != cfg.study.only_seed:
+        reason = f"arm {cfg.study.arm}: no seed changes its result; it runs at seed={cfg.study.only_seed} only"
+        files.write_text(out_dir / SKIPPED_FILE, reason + "\n")
+        print(f"skipped: {reason}")
+        return None
     if cfg.build_prior:
         prior.check_build_overrides(_overrides())
         built = prior.weights(cfg.prior, cfg.paths.cache_dir)
@@ -212,6 +224,7 @@ def train(cfg: TrainConfig) -> float | None:
     trainer, resume = instantiate_trainer(cfg.trainer, cfg.callbacks, cfg.logger, cfg.ckpt_path, out_dir, steps)
     if cfg.trainer.max_epochs != 0:  # 0: the starting weights as they are (zero-shot)
         fit(trainer, module, datamodule, resume, out_dir)
+        log.info("fitted: %d steps", trainer.global_step)
     results = {}
     if cfg.test and cfg.test_last:  # the weights at the end of fitting, before the best load
         with module.last_weights_test():
@@ -220,12 +233,15 @@ def train(cfg: TrainConfig) -> float | None:
     # and cmde's ResumeCheckpoint is one too)
     best = next((c.best_model_path for c in trainer.checkpoint_callbacks if isinstance(c, ModelCheckpoint)), "")
     results["val"] = _scalars(trainer.validate(module, datamodule=datamodule, ckpt_path=best or None, verbose=False))
+    log.info("validated %s", best or "the starting weights")
     if calibration is not None and calibration.result:  # fitted on the best weights' validation
         results["calibration"] = calibration.result
     if cfg.test:
         results["test"] = _scalars(trainer.test(module, datamodule=datamodule, verbose=False))
+        log.info("tested")
     if trainer.is_global_zero:
         record(cfg, trainer, module, results, best)
+        log.info("recorded %s", out_dir / "metrics.json")
         if cfg.build_prior:
             print(f"prior: {prior.store(cfg.prior, cfg.paths.cache_dir, module.net, results)}")
     return results["val"].get(cfg.optimized_metric) if cfg.optimized_metric else None

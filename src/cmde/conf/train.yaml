@@ -36,3 +36,4 @@ optimized_metric: val/are       # returned to Hydra sweepers
 study:                          # which arm of a study this run is: set by conf/arm/*.yaml (arm=…), recorded in metrics.json
   arm: null                     # an ASCII id (B, C, C_cal, …): cmde-report groups runs by it
   arm_name: null                # what the arm is, as the report's tables show it
+  only_seed: null               # an arm no seed changes runs at this seed only; other seeds' jobs are skipped

@@ -69,6 +69,7 @@ if not OmegaConf.has_resolver("cmde.root"):
 
 
 ERROR_FILE = "error.txt"  # a multirun job that stopped on a user error leaves its message here
+SKIPPED_FILE = "skipped.txt"  # a job its study runs at another seed only (study.only_seed) says so here
 STOPPED_FILE = "stopped.txt"  # a run stopped by SIGTERM (a cluster's time limit, pre-emption, kill) says so here
 
 

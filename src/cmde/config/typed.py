@@ -34,16 +34,9 @@ def typed(node: DictConfig, schema: type[T]) -> T:
     Returns:
         The instance.
 
-    >>> from dataclasses import dataclass
-    >>> @dataclass
-    ... class Inner:
-    ...     size: int
-    >>> @dataclass
-    ... class Outer:
-    ...     inner: Inner
-    ...     data: Any
-    ...     sizes: list[int]
-    ...     logger: Any = None
+    >>> from dataclasses import make_dataclass
+    >>> Inner = make_dataclass("Inner", [("size", int)])
+    >>> Outer = make_dataclass("Outer", [("inner", Inner), ("data", Any), ("sizes", list[int]), ("logger", Any, None)])
     >>> cfg = OmegaConf.create({"inner": {"size": "${sizes[1]}"}, "data": {"_target_": "x.Y"}, "sizes": [1, 2]})
     >>> out = typed(cfg, Outer)
     >>> out.inner, type(out.data).__name__, out.sizes, out.logger
@@ -86,11 +79,8 @@ def plain(obj: Any) -> Any:
 
     What a run records as its config.
 
-    >>> from dataclasses import dataclass
-    >>> @dataclass
-    ... class Run:
-    ...     seed: int
-    ...     data: Any
+    >>> from dataclasses import make_dataclass
+    >>> Run = make_dataclass("Run", [("seed", int), ("data", Any)])
     >>> plain(Run(3, OmegaConf.create({"root": "x"})))
     {'seed': 3, 'data': {'root': 'x'}}
     """

@@ -24,13 +24,21 @@ GAP_REGIONS = ("clean", "smoke", "specular", "instrument", "fluid")
 
 
 def _paired(jobs: list[Job], metric: str) -> dict[str, dict[str, dict[str, float]]]:
-    """benchmark seed → arm → training seed → the metric, of the finished jobs that have it."""
+    """benchmark seed → arm → training seed → the metric, of the finished jobs that have it; an
+    arm run once (``study.only_seed``: no seed changes it) stands for every seed of its benchmark."""
     out: dict[str, dict[str, dict[str, float]]] = {}
+    once: set[tuple[str, str]] = set()
     for job in jobs:
         if job.status == "done" and metric in job.metrics and job.value(ARM):
-            out.setdefault(job.value(BENCHMARK_SEED), {}).setdefault(job.value(ARM), {})[job.value("seed")] = (
-                job.metrics[metric]
-            )
+            bench, arm = job.value(BENCHMARK_SEED), job.value(ARM)
+            out.setdefault(bench, {}).setdefault(arm, {})[job.value("seed")] = job.metrics[metric]
+            if job.value("study.only_seed") not in ("", "None"):
+                once.add((bench, arm))
+    for bench, arm in once:
+        if len(out[bench][arm]) == 1:  # (runs of formats 1–3 ran it at every seed)
+            (value,) = out[bench][arm].values()
+            seeds = {s for runs in out[bench].values() for s in runs}
+            out[bench][arm] = dict.fromkeys(sorted(seeds, key=sortable), value)
     return out
 
 

@@ -43,6 +43,9 @@ training (``--checkpoint last``: each job's ``test_last`` metrics, depth only; a
 is listed as failed). The best
 value of each column is bold. Every job is listed with its overrides (long values shortened)
 and status; a failed, stopped (SIGTERM: ``stopped.txt``) or unfinished one is never dropped
+silently, and a skipped one (``skipped.txt``: an arm whose result no seed changes, such as the
+zero-shot prior, ``study.only_seed``, runs once) is listed as such; its one run is paired with
+every seed of the arms it is compared with
 silently. Plots (PNG): ARE and δ1 against σ, the per-region ARE
 of each row as bars (mean ± std over seeds), the sparsification curves (and oracle) of the
 confidence head and of the ensemble's P_c, the reliability diagram.
@@ -239,12 +242,12 @@ def report(dirs: list[Path], out: Path | None = None, checkpoint: str = "best") 
     out = out or dirs[0] / ("report" if checkpoint == "best" else f"report-{checkpoint}")
     found = tables(jobs)
     split = {j.split for j in jobs if j.status == "done"} or {"test"}
+    count = {status: sum(j.status == status for j in jobs) for status in ("done", "skipped", "failed", "stopped")}
+    skipped = f"{count['skipped']} skipped (an arm no seed changes, run once), " if count["skipped"] else ""
     lines = [
         f"# Report: {', '.join(str(d) for d in dirs)}",
         "",
-        f"{len(jobs)} job(s): {sum(j.status == 'done' for j in jobs)} done, "
-        f"{sum(j.status == 'failed' for j in jobs)} failed, "
-        f"{sum(j.status == 'stopped' for j in jobs)} stopped, "
+        f"{len(jobs)} job(s): {count['done']} done, {skipped}{count['failed']} failed, {count['stopped']} stopped, "
         f"{sum(j.status == 'unfinished' for j in jobs)} unfinished. "
         f"Metrics of the {'/'.join(sorted(split))} split, {checkpoint} checkpoint; ARE and δ1 after per-image "
         "median scaling, against "

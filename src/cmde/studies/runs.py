@@ -10,7 +10,7 @@ import yaml
 from hydra.errors import HydraException
 
 from cmde import files
-from cmde.config.runner import ERROR_FILE, STOPPED_FILE, parse_overrides
+from cmde.config.runner import ERROR_FILE, SKIPPED_FILE, STOPPED_FILE, parse_overrides
 from cmde.core.errors import DataError
 from cmde.files.run_format import format_of, upgrade_config, upgrade_overrides
 from cmde.studies.arms import declared, legacy_option
@@ -26,7 +26,7 @@ class Job:
 
     path: Path
     overrides: dict[str, str]
-    status: str  # done | failed | stopped (SIGTERM) | unfinished
+    status: str  # done | skipped (study.only_seed) | failed | stopped (SIGTERM) | unfinished
     error: str = ""
     metrics: dict[str, float] = field(default_factory=dict)  # "are", "true/are", … of the reported split
     split: str = "test"
@@ -82,6 +82,8 @@ def read_job(path: Path, checkpoint: str = "best") -> Job:
             config["study"] = declared(option)
             job.legacy_arm = option
         return job
+    if (path / SKIPPED_FILE).is_file():
+        return Job(path, overrides, "skipped", error=(path / SKIPPED_FILE).read_text().strip())
     if (path / ERROR_FILE).is_file():
         return Job(path, overrides, "failed", error=(path / ERROR_FILE).read_text().strip())
     if (path / STOPPED_FILE).is_file():

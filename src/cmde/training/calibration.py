@@ -16,6 +16,8 @@ with many free levels would fit the validation images' quirks.
 
 from __future__ import annotations
 
+import logging
+
 import torch
 import torch.nn.functional as F
 from lightning.pytorch import Callback, LightningModule, Trainer
@@ -26,6 +28,7 @@ from cmde.files.checkpoint import read_checkpoint
 from cmde.metrics.depth import aligned_pixels, delta1_event
 from cmde.training.depth_module import head_reference
 
+log = logging.getLogger(__name__)
 MAX_PIXELS = 2_000_000  # a uniform subsample of the validation pixels is fitted
 CALIBRATION_KEY = "net.confidence_head.calibration"  # the buffer in a checkpoint's state dict
 
@@ -99,6 +102,7 @@ class PlattCalibration(Callback):
         head = pl_module.net.confidence_head
         head.calibration.copy_(torch.tensor([a, b]))
         self.result = {"a": a, "b": b, "pixels": len(logits), "val_event_rate": float(events.mean())}
+        log.info("calibration fitted on %d pixels: a=%.4g, b=%.4g", len(logits), a, b)
         if trainer.is_global_zero and trainer.ckpt_path:
             saved = read_checkpoint(trainer.ckpt_path)
             saved["state_dict"][CALIBRATION_KEY] = head.calibration.detach().cpu().clone()

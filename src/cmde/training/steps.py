@@ -13,6 +13,9 @@ from ``trainer.test`` with the rest.
 
 from __future__ import annotations
 
+import logging
+import time
+
 import torch
 from lightning.pytorch import Callback, LightningModule, Trainer
 from torch.utils.data import DataLoader
@@ -21,6 +24,8 @@ from cmde.data.sample import REGIONS, collate
 from cmde.metrics import Memorisation
 from cmde.models import Predictor
 from cmde.video.sequences import has_motion, video_metrics
+
+log = logging.getLogger(__name__)
 
 
 def _log(module: LightningModule, stage: str, values: dict[str, float]) -> None:
@@ -47,9 +52,10 @@ class VideoMetrics(Callback):
     def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if pl_module.test_stage != "test" or not self.root or not has_motion(self.root) or not trainer.is_global_zero:
             return
-        net = pl_module.net
+        start, net = time.perf_counter(), pl_module.net
         model = Predictor(net.eval(), net.output == "metric", None, pl_module.device, trainer.ckpt_path or "tested")
         _log(pl_module, pl_module.test_stage, video_metrics(model, self.root, self.split))
+        log.info("video metrics of the %s sequences of %s (%.1f s)", self.split, self.root, time.perf_counter() - start)
 
 
 class TrainingMemorisation(Callback):
@@ -59,7 +65,7 @@ class TrainingMemorisation(Callback):
     datamodule has no single training reader (``data=mix``)."""
 
     def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
-        datamodule = trainer.datamodule
+        datamodule, start = trainer.datamodule, time.perf_counter()
         if not trainer.is_global_zero or not hasattr(datamodule, "evaluation_reader"):
             return
         reader = datamodule.evaluation_reader(datamodule.splits["train"])
@@ -75,3 +81,5 @@ class TrainingMemorisation(Callback):
                 regions = batch["regions"].to(device) if "regions" in batch else None
                 metric.update(out["depth"].float(), batch["depth"].to(device), batch["eval_depth"].to(device), regions)
         _log(pl_module, pl_module.test_stage, {k: float(v) for k, v in metric.compute().items()})
+        seconds = time.perf_counter() - start
+        log.info("memorisation of %s: %d training frames (%.1f s)", pl_module.test_stage, len(reader), seconds)

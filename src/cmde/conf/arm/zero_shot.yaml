@@ -3,6 +3,7 @@
 study:
   arm: A
   arm_name: the prior, zero-shot
+  only_seed: 0            # no seed changes the starting weights' result: the jobs of other seeds are skipped
 trainer:
   max_epochs: 0
 model:

@@ -31,6 +31,11 @@ def lefts(tmp_path_factory) -> list[np.ndarray]:
     return rendered(tmp_path_factory.mktemp("bench"))
 
 
+def run_predict(**values) -> dict:
+    """``cmde-predict`` from Python: its config with the YAML's values for the keys not given."""
+    return predict(configured("predict", PredictConfig, **values))
+
+
 def model_output(ckpt: Path, rgb: np.ndarray) -> dict[str, np.ndarray]:
     model = load(ckpt).net
     with torch.no_grad():
@@ -80,16 +85,12 @@ def test_a_stabilised_video_passes_its_first_frame_through_and_flickers_less(smo
     write_video(tmp_path / "clip.mp4", lefts)
     runs = {}
     for temporal in ("false", "true"):
-        result = predict(
-            configured(
-                "predict",
-                PredictConfig,
-                ckpt=str(smoke_checkpoints[True]),
-                input=tmp_path / "clip.mp4",
-                out=tmp_path / temporal,
-                batch_size=4,
-                temporal=temporal == "true",
-            )
+        result = run_predict(
+            ckpt=str(smoke_checkpoints[True]),
+            input=tmp_path / "clip.mp4",
+            out=tmp_path / temporal,
+            batch_size=4,
+            temporal=temporal == "true",
         )
         runs[temporal] = result
     assert runs["true"]["temporal"] and not runs["false"]["temporal"]
@@ -106,16 +107,8 @@ def test_a_folder_of_two_sizes_without_confidence_head(smoke_checkpoints, lefts,
         files.write_image(frames / f"f{i}.png", rgb)
     files.write_image(frames / "f3.png", cv2.resize(lefts[3], (2 * W, 2 * H)))  # its own batch, its own size
     with pytest.warns(UserWarning, match="no confidence head"):
-        result = predict(
-            configured(
-                "predict",
-                PredictConfig,
-                ckpt=str(smoke_checkpoints[False]),
-                input=frames,
-                out=tmp_path / "out",
-                batch_size=8,
-                depth_png_scale=4,
-            )
+        result = run_predict(
+            ckpt=str(smoke_checkpoints[False]), input=frames, out=tmp_path / "out", batch_size=8, depth_png_scale=4
         )
     assert result == {
         "frames": 4,
@@ -144,28 +137,18 @@ def test_an_official_checkpoint_gives_relative_depth(lefts, tmp_path):
     torch.save(state, tmp_path / "depth_anything_vits14.pth")
     files.write_image(tmp_path / "frame.png", lefts[0])
     with pytest.warns(UserWarning, match="no confidence head"):
-        result = predict(
-            configured(
-                "predict",
-                PredictConfig,
-                ckpt=str(tmp_path / "depth_anything_vits14.pth"),
-                input=tmp_path / "frame.png",
-                out=tmp_path / "out",
-            )
+        result = run_predict(
+            ckpt=str(tmp_path / "depth_anything_vits14.pth"), input=tmp_path / "frame.png", out=tmp_path / "out"
         )
     assert result["frames"] == 1 and not result["metric"]
     depth = cv2.imread(str(tmp_path / "out" / "depth" / "frame.png"), cv2.IMREAD_UNCHANGED)
     assert depth.shape == (H, W) and depth.min() == 0 and depth.max() == 65535  # normalised per frame
     with pytest.raises(ConfigError, match="pointcloud=true: .* gives relative depth"):
-        predict(
-            configured(
-                "predict",
-                PredictConfig,
-                ckpt=str(tmp_path / "depth_anything_vits14.pth"),
-                input=tmp_path / "frame.png",
-                out=tmp_path / "3d",
-                pointcloud=True,
-            )
+        run_predict(
+            ckpt=str(tmp_path / "depth_anything_vits14.pth"),
+            input=tmp_path / "frame.png",
+            out=tmp_path / "3d",
+            pointcloud=True,
         )
     assert not (tmp_path / "3d").exists()
 
@@ -182,11 +165,7 @@ def test_bad_input_is_one_clear_error(smoke_checkpoints, tmp_path, name, content
     if content is not None:
         (tmp_path / name).write_bytes(content)
     with pytest.raises(DataError, match=message) as info:
-        predict(
-            configured(
-                "predict", PredictConfig, ckpt=str(smoke_checkpoints[True]), input=tmp_path / name, out=tmp_path / "out"
-            )
-        )
+        run_predict(ckpt=str(smoke_checkpoints[True]), input=tmp_path / name, out=tmp_path / "out")
     assert name in str(info.value)
     assert not (tmp_path / "out").exists()
 
@@ -215,16 +194,12 @@ def test_a_point_cloud_per_frame_back_projects_the_depth_png(smoke_checkpoints, 
     K = np.array([[90.0, 0, 60.0], [0, 88.0, 47.0], [0, 0, 1]])
     files.write_camera(tmp_path / "cam.yaml", K1=K, K2=K, baseline_mm=4.0, width=W, height=H)
     out = tmp_path / "out"
-    predict(
-        configured(
-            "predict",
-            PredictConfig,
-            ckpt=str(smoke_checkpoints[True]),
-            input=tmp_path / "frames",
-            out=out,
-            pointcloud=True,
-            camera=str(tmp_path / "cam.yaml"),
-        )
+    run_predict(
+        ckpt=str(smoke_checkpoints[True]),
+        input=tmp_path / "frames",
+        out=out,
+        pointcloud=True,
+        camera=str(tmp_path / "cam.yaml"),
     )
     vertex = plyfile.PlyData.read(str(out / "pointcloud" / "f0.ply"))["vertex"]
     assert vertex.count == H * W
@@ -238,16 +213,12 @@ def test_a_point_cloud_per_frame_back_projects_the_depth_png(smoke_checkpoints, 
     assert (vertex["red"][i], vertex["green"][i], vertex["blue"][i]) == tuple(lefts[0][row, col])
     confidence = np.asarray(vertex["confidence"])
     threshold = float(np.nextafter(confidence.max(), 1.0))  # above every point (this smoke head is near constant)
-    predict(
-        configured(
-            "predict",
-            PredictConfig,
-            ckpt=str(smoke_checkpoints[True]),
-            input=tmp_path / "frames",
-            out=tmp_path / "sure",
-            pointcloud=True,
-            min_confidence=threshold,
-        )
+    run_predict(
+        ckpt=str(smoke_checkpoints[True]),
+        input=tmp_path / "frames",
+        out=tmp_path / "sure",
+        pointcloud=True,
+        min_confidence=threshold,
     )
     assert plyfile.PlyData.read(str(tmp_path / "sure" / "pointcloud" / "f0.ply"))["vertex"].count == 0
 
@@ -266,16 +237,7 @@ def test_the_cloud_keeps_the_finite_points_at_or_above_min_confidence():
 def test_a_rerun_recording_of_a_video_opens_with_reruns_reader(smoke_checkpoints, lefts, tmp_path):
     chunk = pytest.importorskip("rerun.chunk")
     write_video(tmp_path / "clip.mp4", lefts)
-    predict(
-        configured(
-            "predict",
-            PredictConfig,
-            ckpt=str(smoke_checkpoints[True]),
-            input=tmp_path / "clip.mp4",
-            out=tmp_path / "out",
-            viewer="rerun",
-        )
-    )
+    run_predict(ckpt=str(smoke_checkpoints[True]), input=tmp_path / "clip.mp4", out=tmp_path / "out", viewer="rerun")
     reader = chunk.RrdReader(tmp_path / "out" / "clip.rrd")
     assert [r.application_id for r in reader.recordings()] == ["cmde-predict"]
     rows: dict[str, int] = {}
@@ -290,13 +252,6 @@ def test_a_rerun_recording_of_a_video_opens_with_reruns_reader(smoke_checkpoints
 def test_3d_outputs_refuse_what_they_cannot_show(smoke_checkpoints, lefts, tmp_path):
     files.write_image(tmp_path / "frames" / "f0.png", lefts[0])
     with pytest.raises(ConfigError, match="min_confidence=0.5: .* has no confidence head"):
-        predict(
-            configured(
-                "predict",
-                PredictConfig,
-                ckpt=str(smoke_checkpoints[False]),
-                input=tmp_path / "frames",
-                out=tmp_path / "out",
-                min_confidence=0.5,
-            )
+        run_predict(
+            ckpt=str(smoke_checkpoints[False]), input=tmp_path / "frames", out=tmp_path / "out", min_confidence=0.5
         )

@@ -9,7 +9,7 @@ from typing import Any
 from cmde.metrics.registry import entry
 from cmde.studies.regime import BASELINE, CEILING, ORACLE, PRIOR, Gate, gap_closed
 from cmde.studies.runs import ARM, BENCHMARK_SEED, Job
-from cmde.studies.tables import Table, arm_names, changes, key_cell, sortable
+from cmde.studies.tables import Table, arm_names, change_records, changes, key_cell, sortable
 
 REGIME = [
     "true/are",
@@ -179,11 +179,4 @@ class RegimePairedTable(RegimeTable):
         return [*heads, "ARE ranges apart", "pairs"], cells
 
     def records(self) -> tuple[list[str], list[list[Any]]]:
-        heads = ["benchmark_seed", "arm", "metric", "seed", "change_percent"]
-        values = [
-            [*row["key"], metric, seed, change]
-            for row in self.rows
-            for metric in self.columns
-            for seed, change in row[metric].items()
-        ]
-        return heads, values
+        return ["benchmark_seed", "arm", "metric", "seed", "change_percent"], change_records(self)

@@ -234,14 +234,17 @@ class PairedTable(Table):
         return [*heads, "pairs"], [[*self.key_cells(row), *changes(row, self.columns), row["n"]] for row in self.rows]
 
     def records(self) -> tuple[list[str], list[list[Any]]]:
-        heads = [k for k, _ in self.keys] + ["metric", "seed", "change_percent"]
-        values = [
-            [*row["key"], metric, seed, change]
-            for row in self.rows
-            for metric in self.columns
-            for seed, change in row[metric].items()
-        ]
-        return heads, values
+        return [k for k, _ in self.keys] + ["metric", "seed", "change_percent"], change_records(self)
+
+
+def change_records(table: Table) -> list[list[Any]]:
+    """A paired table's CSV rows: its key, the metric, the seed and the change (%) of each pair."""
+    return [
+        [*row["key"], metric, seed, change]
+        for row in table.rows
+        for metric in table.columns
+        for seed, change in row[metric].items()
+    ]
 
 
 def changes(row: dict, metrics: list[str]) -> list[str]:

@@ -9,8 +9,9 @@ the millisecond): start-up (imports, composing and checking the config), renderi
 fitting (training and the validation of each epoch), the validation of the best checkpoint with
 the calibration fitted on it, the test (the video metrics and the memorisation inside it, which
 time themselves), the run record.
-``python -c "import cmde.cli.train"`` is timed apart (the imports inside the start-up). Run it on
-an idle machine: two jobs at once on 2 cores each run several times slower.
+``python -c "import cmde.cli.train"`` is timed apart (the imports inside the start-up). The run's
+final metrics are kept beside the times, so that two versions' first runs can be compared value
+for value. Run it on an idle machine: two jobs at once on 2 cores each run several times slower.
 """
 
 from __future__ import annotations
@@ -93,11 +94,13 @@ def main() -> None:
             sys.exit(f"the run failed:\n{proc.stderr[-3000:]}")
         (log,) = Path(tmp).glob("train/runs/*/train.log")
         parts = phases(start, end, stamps(log))
+        recorded = files.read_json(log.parent / "metrics.json")
     result = {
         "total_s": end - start,
         "import_cmde_cli_train_s": imports,
         "phases_s": parts,
         "overrides": args.overrides,
+        "metrics": {split: recorded[split] for split in ("val", "test")},  # to compare two runs' results
     }
     files.write_json(args.out, result)
     print(f"first run: {end - start:.1f} s (import cmde.cli.train alone: {imports:.1f} s)")

@@ -237,6 +237,17 @@ def test_sidecars_equal_members_run_directly(written, ensemble, bench) -> None:
     assert n_inf > 0 and n_checked > 1000  # both the "no confidence" and the normal case occur
 
 
+def test_members_run_side_by_side_answer_as_each_alone(written, ensemble) -> None:
+    """The SGBM members run in threads at once (as many as cores); each answers bit for bit
+    what it answers called alone."""
+    reader, _, _ = written
+    ref = stereo_pairs(reader)[0][0]
+    left, right = (as_batch(files.read_image(p)) for p in (ref.left, ref.right))
+    together = ensemble.member_disparities(left, right)
+    alone = torch.stack([m.predict_disparity(left, right)[:, 0].float() for m in ensemble.members])
+    torch.testing.assert_close(together, alone, rtol=0, atol=0, equal_nan=True)
+
+
 def test_manifest_records_the_ensemble(written, ensemble, bench) -> None:
     reader, root, _ = written
     manifest = files.read_manifest(root)

@@ -27,6 +27,7 @@ from cmde.config.schema import check, plain, problems
 from cmde.config.typed import typed
 from cmde.core.allocator import keep_freed_memory
 from cmde.core.errors import UserError
+from cmde.core.machine import cores
 from cmde.files.atomic import process_running
 
 T = TypeVar("T")
@@ -97,11 +98,10 @@ def announce_run(command: str) -> Path | None:
         record.write_text(command)
     except OSError:  # a read-only or shared temp folder: no bookkeeping, no warning
         return None
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    if others and cores <= SMALL_MACHINE and not _warned_busy:
+    if others and cores() <= SMALL_MACHINE and not _warned_busy:
         _warned_busy = True
         print(
-            f"warning: another cmde command is running on this {cores}-core machine ({'; '.join(others)}); two "
+            f"warning: another cmde command is running on this {cores()}-core machine ({'; '.join(others)}); two "
             "at once run several times slower each (~8× measured on 2 cores)",
             file=sys.stderr,
         )

@@ -19,6 +19,7 @@ rectified pairs; :mod:`cmde.training.derived_data` runs it over a dataset and wr
 from __future__ import annotations
 
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from typing import Literal
 
 import lightning as L
@@ -29,6 +30,7 @@ from torch.func import stack_module_state
 from cmde.config.schema import checked
 from cmde.config.values import PositiveInt
 from cmde.core.errors import ConfigError
+from cmde.core.machine import cores
 from cmde.stereo import stacked
 from cmde.stereo.unimatch import GMStereo, load_unimatch
 
@@ -57,9 +59,10 @@ class Ensemble(L.LightningModule):
 
     ``batched``: GMStereo members of one config run as one stacked, vmapped call
     (:mod:`cmde.stereo.stacked`) when True, one by one when False; ``"auto"`` stacks on CUDA
-    only (measured slower on CPU), and never under autocast. Other members (SGBM) always run
-    one by one. If the stacked call runs out of memory, the ensemble warns and runs its members
-    one by one from then on.
+    only (measured slower on CPU), and never under autocast. Other members (SGBM) run side by
+    side in threads, as many as the process has cores (OpenCV's matcher releases the GIL and runs
+    on one core; each member's answer is the same either way). If the stacked call runs out of
+    memory, the ensemble warns and runs its members one by one from then on.
     """
 
     @checked
@@ -135,6 +138,11 @@ class Ensemble(L.LightningModule):
             self.batched = False
             self._stacked_weights.clear()
             torch.cuda.empty_cache()
+        plain = [i for i, m in enumerate(self.members) if out[i] is None and not isinstance(m, nn.Module)]
+        with ThreadPoolExecutor(max(1, min(len(plain), cores()))) as pool:  # OpenCV releases the GIL
+            found = pool.map(lambda i: self.members[i].predict_disparity(left, right), plain)
+            for i, d in zip(plain, found, strict=True):
+                out[i] = d
         for i, m in enumerate(self.members):
             if out[i] is None:
                 out[i] = m.predict_disparity(left, right)

@@ -41,6 +41,7 @@ from cmde.config.runner import to_dict
 from cmde.config.schema import checked
 from cmde.config.values import PositiveInt
 from cmde.core.errors import DataError
+from cmde.core.machine import cores
 from cmde.data.base import DepthReader
 from cmde.data.frames import FrameRef
 from cmde.data.sample import image_tensor
@@ -269,10 +270,11 @@ class Preparer:
         benchmark: SynthConfig | None = None,
         ensemble: Ensemble | DictConfig | None = None,
         overwrite: bool = False,
-        render_workers: PositiveInt = 1,
+        render_workers: PositiveInt | None = 1,
     ):
         self.benchmark = None if benchmark is None else SynthConfig.from_dict(to_dict(benchmark))
-        self.ensemble, self.overwrite, self.render_workers = ensemble, bool(overwrite), render_workers
+        self.ensemble, self.overwrite = ensemble, bool(overwrite)
+        self.render_workers = cores() if render_workers is None else render_workers  # None: one per core
 
     def __call__(self, root: str | Path, make_reader: Callable[[], DepthReader]) -> None:
         if self.benchmark is None and self.ensemble is None:

@@ -18,7 +18,7 @@ prepare:                      # derived data, built in prepare_data (cmde.traini
   _recursive_: false          # the ensemble is built only when sidecars are written
   ensemble: ${oc.select:ensemble,null}   # the entry point's ensemble writes the missing sidecars
   overwrite: false            # true: replace a benchmark / sidecars that disagree with this config
-  render_workers: 2
+  render_workers: null        # render processes; null: one per core of this process
 eval_label: ensemble          # val/test are judged against the ensemble's labels (and eval_depth), whatever trains
 reader:
   _target_: cmde.data.stereokp.StereoKP

@@ -24,6 +24,7 @@ from cmde.config.runner import Paths, hydra_main
 from cmde.config.values import Count
 from cmde.core.errors import ConfigError, UserError
 from cmde.data.base import DepthReader
+from cmde.files import tables
 
 SPLITS = ("train", "val", "test")
 LISTED = 30  # problems printed in full
@@ -112,9 +113,7 @@ def check_split(reader: DepthReader, workers: int) -> tuple[dict, list[str]]:
 
 def table(rows: dict[str, dict]) -> str:
     columns = ["split", *next(iter(rows.values()))]
-    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join([split, *map(str, row.values())]) + " |" for split, row in rows.items()]
-    return "\n".join(lines)
+    return tables.markdown(columns, [[split, *row.values()] for split, row in rows.items()])
 
 
 def report(cfg: CheckConfig) -> tuple[str, list[str]]:

@@ -20,6 +20,7 @@ from cmde.config.runner import CONFIG_DIR, ENTRY_POINTS, compose, exit_with_erro
 from cmde.config.schema import HYDRA_KEYS, MISSING, UNRESOLVED, Call, Leaf, node_hint, plain, walk
 from cmde.config.values import describe, json_schema, mismatch
 from cmde.core.errors import ConfigError, UserError
+from cmde.files import tables
 
 ENTRY_MODULES = (
     "cmde.cli.train",
@@ -86,11 +87,11 @@ def _items(config_name: str, overrides: list[str] | None = None, only: str = "",
 
 def _section(config_name: str, overrides: list[str] | None = None, only: str = "", skip: tuple = ()) -> list[str]:
     items, raw = _items(config_name, overrides, only, skip)
-    rows = ["| key | accepts | default |", "|---|---|---|"]
-    for leaf in (item for item in items if isinstance(item, Leaf) and _listed(item)):
-        default = leaf.value if leaf.value is MISSING else _raw(raw, leaf.key)
-        rows.append(f"| `{leaf.key}` | {describe(leaf.hint)} | {_show(default)} |".replace("\n", " "))
-    return [*rows, ""]
+    rows = [
+        [f"`{leaf.key}`", describe(leaf.hint), _show(leaf.value if leaf.value is MISSING else _raw(raw, leaf.key))]
+        for leaf in (item for item in items if isinstance(item, Leaf) and _listed(item))
+    ]
+    return [tables.markdown(["key", "accepts", "default"], rows), ""]
 
 
 def _node(parent: dict, part: str) -> dict:

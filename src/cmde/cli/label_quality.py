@@ -48,6 +48,7 @@ from cmde.config.values import Count, Range
 from cmde.core.errors import ConfigError, DataError
 from cmde.data.base import DepthReader
 from cmde.data.sample import REGIONS
+from cmde.files import tables
 from cmde.metrics import ConfidenceErrorSpearman, SparsificationErrors
 
 ALL, CLEAN = "all", "clean"
@@ -242,14 +243,18 @@ COLUMNS = [
 
 
 def markdown(rows: dict[str, dict], title: str, outlier: float, correct: float) -> str:
-    heads = [h.format(outlier=100 * outlier, correct=100 * correct) for _, h, _ in COLUMNS]
-    lines = [f"### {title}", "", "| region | " + " | ".join(heads) + " |", "|---|" + "---|" * len(heads)]
-    for name, row in rows.items():
-        cells = [
-            "–" if math.isnan(row[k]) else (f"{row[k] * f:.1f}" if f == 100 else f"{row[k]:.4f}") for k, _, f in COLUMNS
+    heads = ["region", *(h.format(outlier=100 * outlier, correct=100 * correct) for _, h, _ in COLUMNS)]
+    cells = [
+        [
+            name,
+            *(
+                "–" if math.isnan(row[k]) else (f"{row[k] * f:.1f}" if f == 100 else f"{row[k]:.4f}")
+                for k, _, f in COLUMNS
+            ),
         ]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+        for name, row in rows.items()
+    ]
+    return tables.markdown(heads, cells, title=title)
 
 
 def plot(rows: dict[str, dict], title: str, path: Path) -> None:

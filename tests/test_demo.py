@@ -140,8 +140,9 @@ def test_a_bad_upload_gets_the_command_line_s_one_line(served, tmp_path):
 @pytest.mark.slow
 def test_the_page_in_a_real_browser(smoke_checkpoints, frame, tmp_path):
     """``cmde-demo`` as a command, Debian's headless chromium driven by selenium: upload a
-    frame, run, and see the depth image and the 3D view drawn. The screenshot is saved (and
-    copied to ``$CMDE_DEMO_SCREENSHOT`` when set: docs/guide.md's picture)."""
+    frame, run, and see the input frame, the depth image and the 3D view drawn. The screenshot is
+    saved (and copied to ``$CMDE_DEMO_SCREENSHOT`` when set: docs/guide.md's picture, taken with
+    ``$CMDE_DEMO_CKPT``, a checkpoint that has learnt a confidence, in place of the smoke one)."""
     webdriver = pytest.importorskip("selenium.webdriver")
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
@@ -154,7 +155,7 @@ def test_the_page_in_a_real_browser(smoke_checkpoints, frame, tmp_path):
             sys.executable,
             "-m",
             "cmde.cli.demo",
-            f"ckpt={smoke_checkpoints[True]}",
+            f"ckpt={os.environ.get('CMDE_DEMO_CKPT') or smoke_checkpoints[True]}",
             f"port={port}",
             f"paths.log_dir={tmp_path / 'logs'}",
         ],
@@ -185,7 +186,7 @@ def test_the_page_in_a_real_browser(smoke_checkpoints, frame, tmp_path):
         WebDriverWait(driver, 120).until(lambda d: d.find_elements(By.CSS_SELECTOR, "#depth img, #cloud canvas"))
         WebDriverWait(driver, 120).until(lambda d: d.find_elements(By.CSS_SELECTOR, "#masked img"))
         time.sleep(5)  # the 3D view loads its PLY and draws
-        for element in ("#depth img", "#cloud canvas"):
+        for element in ("#input img", "#depth img", "#cloud canvas"):
             shot = driver.find_element(By.CSS_SELECTOR, element).screenshot_as_png
             pixels = cv2.imdecode(np.frombuffer(shot, np.uint8), cv2.IMREAD_COLOR)
             assert pixels.std() > 10, f"{element} looks blank"

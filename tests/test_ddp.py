@@ -62,6 +62,41 @@ def test_two_process_ddp_test_metrics_equal_one_process_on_an_uneven_split(smoke
     assert video and all(two[k] == pytest.approx(one[k], rel=1e-5) for k in video), {k: (one[k], two[k]) for k in video}
 
 
+@pytest.mark.slow
+def test_a_two_process_ddp_training_fits_one_calibration_from_every_rank_s_pixels(tmp_path):
+    """Under 2-process CPU DDP the post-fit validation's calibration gathers both ranks' pixels
+    (each rank validates its half of the split), fits once, and the best checkpoint holds what
+    metrics.json reports; the test of the calibrated model and its callbacks run on both ranks."""
+    import torch
+
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "train.py"),
+            "experiment=smoke",
+            "trainer.max_epochs=1",
+            "trainer.enable_progress_bar=false",
+            "trainer.accelerator=cpu",
+            "trainer.devices=2",
+            "trainer.strategy=ddp",
+            f"paths.log_dir={tmp_path}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (metrics,) = tmp_path.glob("train/runs/*/metrics.json")
+    results = json.loads(metrics.read_text())
+    fitted = results["calibration"]
+    one_rank = 4 * 98 * 126  # at most this many valid pixels a rank's half of the 4 validation frames holds
+    assert fitted["a"] > 0 and fitted["pixels"] > one_rank / 2
+    stored = torch.load(results["checkpoint"], map_location="cpu", weights_only=True)["state_dict"]
+    assert stored["net.confidence_head.calibration"].tolist() == pytest.approx([fitted["a"], fitted["b"]])
+    assert "test/ch/ece" in results["test"] and "test/memorisation" in results["test"]
+
+
 def test_the_slurm_multirun_of_ddp_jobs_composes():
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
     with initialize_config_dir(version_base="1.3", config_dir=str(CONFIG_DIR)):

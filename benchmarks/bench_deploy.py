@@ -171,7 +171,8 @@ def main() -> None:
                     out=tmp / f"out_{name}",
                     batch_size=args.batch_size,
                     size=None if metric else 518,
-                )
+                ),
+                predictor,  # the loaded model, on the CPU as the forward-only timing beside it
             )
             row = {
                 "model": name,

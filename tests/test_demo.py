@@ -19,7 +19,9 @@ from videos import rendered
 
 from cmde import files
 from cmde.api import load
-from cmde.cli.demo import MASKED, PNG_SCALE, Demo, examples, page
+from cmde.cli.demo import MASKED, Demo, examples, page
+from cmde.cli.predict import PredictConfig
+from cmde.config.runner import configured
 from cmde.core.errors import DataError
 
 gradio = pytest.importorskip("gradio")
@@ -50,7 +52,8 @@ def assert_matches_predict(ckpt: Path, image: Path, depth_png: Path, confidence_
     depth, confidence = load(ckpt).predict(files.read_image(image))
     stored = cv2.imread(str(depth_png), cv2.IMREAD_UNCHANGED)
     assert stored.dtype == np.uint16 and stored.shape == (H, W)
-    np.testing.assert_allclose(stored / PNG_SCALE, depth, atol=0.05 + 1e-3)
+    scale = configured("predict", PredictConfig, ckpt="", input="", out="").depth_png_scale  # 10: 0.1 mm
+    np.testing.assert_allclose(stored / scale, depth, atol=0.5 / scale + 1e-3)
     shown = cv2.imread(str(confidence_png), cv2.IMREAD_UNCHANGED)
     assert shown.dtype == np.uint8 and shown.shape == (H, W)
     np.testing.assert_allclose(shown / 255, confidence, atol=0.5 / 255 + 1e-3)

@@ -13,8 +13,8 @@ the page shows, for the frame the slider picks:
   back-projection: a pinhole camera of ``fov``), its points with P̂ ≥ the threshold, coloured
   by the image or by P̂;
 * for a video, the stabilised side-by-side video (webm) and its flicker curve;
-* downloads, named by what they hold: ``<frame>_depth_0.1mm.png`` (16-bit PNG in 0.1 mm,
-  ``depth_mm = png / 10``, as ``cmde-predict`` writes it: whole millimetres would band a 5 mm deep
+* downloads, named by what they hold: ``<frame>_depth_0.1mm.png`` (16-bit PNG in the units of
+  ``cmde-predict``'s ``depth_png_scale``, 0.1 mm: ``depth_mm = png / 10``; whole millimetres would band a 5 mm deep
   scene into five colours), ``<frame>_confidence.png`` (8-bit PNG, ``round(255 · P̂)``) and
   ``<frame>.ply``;
 * the frame's inference time and the device (CUDA when available, else the CPU).
@@ -49,7 +49,6 @@ from cmde.synth import SynthConfig, ensure_benchmark
 COLOUR_BY = ("image", "confidence")
 EXAMPLES = SynthConfig(sequences=1, frames=8, width=320, height=256, seed=0)  # the gallery's frames and clip
 MASKED = np.array([40, 40, 40], np.uint8)  # where P̂ is below the threshold
-PNG_SCALE = 10.0  # the depth PNGs in 0.1 mm, as cmde-predict's: depth_mm = png / 10
 
 
 @dataclass
@@ -96,6 +95,7 @@ class Demo:
     def __init__(self, model: Predictor, folder: Path, max_video_frames: int, fov: float):
         self.model, self.folder, self.max_video_frames, self.fov = model, Path(folder), max_video_frames, fov
         self.runs = itertools.count()
+        self.png_scale = 1.0  # cmde-predict's depth_png_scale (its YAML's), set by run()
 
     def run(self, source: str | Path, threshold: float, colour_by: str) -> tuple:
         """Predict ``source``; returns (its output folder, the frame names, the flicker plot or
@@ -114,12 +114,12 @@ class Demo:
             ckpt=self.model.source,
             input=source,
             out=out,
-            depth_png_scale=PNG_SCALE,
             pointcloud=self.model.metric,
             fov=self.fov,
             video_format="webm",
         )
         result = predict(cfg, self.model)
+        self.png_scale = cfg.depth_png_scale
         for name, rgb in Frames(source):  # what the camera saw, beside what the model made of it
             files.write_image(out / "input" / f"{name}.png", rgb)
         names = sorted(p.stem for p in (out / "depth").glob("*.png"))
@@ -154,9 +154,9 @@ class Demo:
         depth_png, conf_png = out / "depth" / f"{name}.png", out / "confidence" / f"{name}.png"
         scale_bar = views / f"{name}_depth.png"
         if not scale_bar.is_file():  # once per frame: the threshold and colouring leave it as it is
-            _plot_depth(files.read_depth(depth_png, 1 / PNG_SCALE), self.model.metric, scale_bar)
+            _plot_depth(files.read_depth(depth_png, 1 / self.png_scale), self.model.metric, scale_bar)
         image = str(out / "input" / f"{name}.png")
-        downloads = [_download(depth_png, views / "downloads" / f"{name}_depth_0.1mm.png")]
+        downloads = [_download(depth_png, views / "downloads" / f"{name}_depth_{1 / self.png_scale:g}mm.png")]
         if not conf_png.is_file():  # no confidence head
             return image, str(scale_bar), None, None, None, downloads
         confidence = files.read_mask(conf_png).astype(np.float32) / 255
@@ -199,7 +199,7 @@ def _plot_depth(depth: np.ndarray, metric: bool, path: Path) -> None:
     height, width = depth.shape
     fig, ax = plt.subplots(figsize=(5.2, 5.2 * height / width), dpi=100)
     shown = np.where(valid, depth, np.nan)
-    image = ax.imshow(shown if metric else shown * PNG_SCALE / 65535, cmap="turbo_r" if metric else "turbo")
+    image = ax.imshow(shown if metric else shown / np.nanmax(shown), cmap="turbo_r" if metric else "turbo")
     ax.set_axis_off()
     bar = fig.colorbar(image, ax=ax, fraction=0.046, pad=0.02)
     bar.set_label("depth (mm)" if metric else "relative inverse depth")

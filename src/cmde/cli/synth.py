@@ -1,6 +1,6 @@
 """``cmde-synth out=DIR [benchmark=wild] [sequences=4 frames=50 width=320 height=256 seed=0 …]``."""
 
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass
 
 from cmde.config.runner import Paths, hydra_main
 from cmde.config.values import PositiveInt
@@ -25,7 +25,7 @@ class SynthCommand(SynthConfig):
 def main(cfg: SynthCommand) -> None:
     from cmde.synth import ensure_benchmark
 
-    synth = SynthConfig(**{f.name: getattr(cfg, f.name) for f in fields(SynthConfig)})
+    synth = SynthConfig.from_dict(asdict(cfg))
     made = ensure_benchmark(cfg.out, synth, workers=cfg.workers, rebuild=cfg.overwrite)
     print(f"{'wrote' if made else 'up to date:'} {cfg.out} ({synth.sequences} sequences × {synth.frames} frames)")
 

@@ -28,13 +28,14 @@ from typing import Any
 
 import lightning as L
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import ModelCheckpoint
 from omegaconf import OmegaConf, open_dict
 
 from cmde import files
 from cmde.config.runner import SKIPPED_FILE, Paths, hydra_main, parse_overrides
-from cmde.config.typed import plain
+from cmde.config.typed import untyped
 from cmde.config.values import ArmId
 from cmde.core.errors import DataError
 from cmde.files import tables
@@ -69,9 +70,9 @@ LAUNCH = ("RANK", "LOCAL_RANK", "WORLD_SIZE", "NODE_RANK", "GROUP_RANK", "MASTER
 class Study:
     """``study``: the arm of a study this run is, as ``conf/arm/*.yaml`` declare it (null: none);
     recorded in ``metrics.json``'s config, grouped by in ``cmde-report``. ``only_seed``: an arm
-    whose result no seed changes (the zero-shot prior) runs at that seed only; a job of another
-    seed ends at once, leaving ``skipped.txt`` (the report lists it as skipped, and pairs the
-    arm's one run with every seed)."""
+    whose result no seed changes (the zero-shot prior) runs at that seed only in a multirun over
+    seeds; a job of another seed ends at once, leaving ``skipped.txt`` (the report lists it as
+    skipped, and pairs the arm's one run with every seed). A single run always runs."""
 
     arm: ArmId | None
     arm_name: str | None
@@ -114,6 +115,12 @@ def _scalars(per_dataloader: list[dict]) -> dict[str, float]:
 
 def _overrides() -> list[str]:
     return list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
+
+
+def _sweeps_seeds() -> bool:
+    """Whether this run is a job of a multirun whose jobs set ``seed`` (a sweep over seeds)."""
+    multirun = HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
+    return multirun and any(o.key == "seed" for o in parse_overrides(_overrides()))
 
 
 def hparams(config: dict) -> dict:
@@ -171,7 +178,7 @@ def resolve_prior(cfg: TrainConfig) -> TrainConfig:
 def record(cfg: TrainConfig, trainer: L.Trainer, module, results: dict, best: str) -> None:
     """The run record (module docstring), on rank 0."""
     out_dir = Path(cfg.paths.output_dir)
-    config = plain(cfg)
+    config = untyped(cfg)
     results |= {
         "format_version": RUN_FORMAT,
         "checkpoint": best,
@@ -201,7 +208,7 @@ def train(cfg: TrainConfig) -> float | None:
     L.seed_everything(cfg.seed, workers=True)
     out_dir = Path(cfg.paths.output_dir)
     log.info("run %s: started", out_dir)  # (the run's log: each phase's end is a line; bench_first_run.py)
-    if cfg.study.only_seed is not None and cfg.seed != cfg.study.only_seed:
+    if cfg.study.only_seed is not None and cfg.seed != cfg.study.only_seed and _sweeps_seeds():
         reason = f"arm {cfg.study.arm}: no seed changes its result; it runs at seed={cfg.study.only_seed} only"
         files.write_text(out_dir / SKIPPED_FILE, reason + "\n")
         print(f"skipped: {reason}")

@@ -20,7 +20,7 @@ from hydra.utils import instantiate
 
 from cmde import files
 from cmde.config.runner import Paths, hydra_main
-from cmde.config.typed import plain
+from cmde.config.typed import untyped
 from cmde.files.run_format import RUN_FORMAT
 from cmde.training.resume import fit
 from cmde.training.trainer import instantiate_trainer
@@ -75,7 +75,7 @@ def main(cfg: TrainStereoConfig) -> float:
                 "after": {k: float(v) for k, v in after.items()},
                 "member": str(path),
                 "seed": cfg.seed,
-                "config": plain(cfg),
+                "config": untyped(cfg),
             },
         )
     return float(after["val/epe"])

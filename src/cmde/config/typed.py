@@ -74,22 +74,22 @@ def _dataclass(hint: Any) -> type | None:
     return bare if isinstance(bare, type) and dataclasses.is_dataclass(bare) else None
 
 
-def plain(obj: Any) -> Any:
+def untyped(obj: Any) -> Any:
     """A typed config back as plain Python: nested dicts and lists, every node resolved.
 
     What a run records as its config.
 
     >>> from dataclasses import make_dataclass
     >>> Run = make_dataclass("Run", [("seed", int), ("data", Any)])
-    >>> plain(Run(3, OmegaConf.create({"root": "x"})))
+    >>> untyped(Run(3, OmegaConf.create({"root": "x"})))
     {'seed': 3, 'data': {'root': 'x'}}
     """
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.init}
+        return {f.name: untyped(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.init}
     if isinstance(obj, (DictConfig, ListConfig)):
         return OmegaConf.to_container(obj, resolve=True)
     if isinstance(obj, dict):
-        return {k: plain(v) for k, v in obj.items()}
+        return {k: untyped(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [plain(v) for v in obj]
+        return [untyped(v) for v in obj]
     return obj

@@ -37,10 +37,7 @@ def as_camera(values: Mapping[str, float]) -> Camera:
     return Camera(**{k: float(values[k]) for k in CAMERA_FIELDS})
 
 
-DEFAULT_FOV_DEG = 70.0  # horizontal field of view assumed when no camera is given: a typical laparoscope's
-
-
-def pinhole(width: int, height: int, fov_deg: float = DEFAULT_FOV_DEG) -> Camera:
+def pinhole(width: int, height: int, fov_deg: float) -> Camera:
     """A camera with square pixels, the principal point at the image centre and horizontal field
     of view ``fov_deg`` (no baseline).
 

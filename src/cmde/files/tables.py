@@ -3,7 +3,7 @@
 The run summary, ``cmde-report``, ``cmde-evaluate``, ``cmde-check``, ``cmde-label-quality``.
 
 A table is its headings and its rows; a Markdown cell is what the row gives, as text (the caller
-formats numbers: :attr:`cmde.metrics.registry.Metric.format`), a CSV cell the value itself. Written
+formats numbers: :meth:`cmde.metrics.registry.Entry.show`), a CSV cell the value itself. Written
 here rather than with pandas (``DataFrame.to_markdown`` needs tabulate as well): two functions of a
 few lines against two dependencies of tens of MB for every install.
 """

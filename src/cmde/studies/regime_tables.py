@@ -32,7 +32,7 @@ def _paired(jobs: list[Job], metric: str) -> dict[str, dict[str, dict[str, float
         if job.status == "done" and metric in job.metrics and job.value(ARM):
             bench, arm = job.value(BENCHMARK_SEED), job.value(ARM)
             out.setdefault(bench, {}).setdefault(arm, {})[job.value("seed")] = job.metrics[metric]
-            if job.value("study.only_seed") not in ("", "None"):
+            if job.value("study.only_seed"):
                 once.add((bench, arm))
     for bench, arm in once:
         if len(out[bench][arm]) == 1:  # (runs of formats 1–3 ran it at every seed)

@@ -45,8 +45,7 @@ value of each column is bold. Every job is listed with its overrides (long value
 and status; a failed, stopped (SIGTERM: ``stopped.txt``) or unfinished one is never dropped
 silently, and a skipped one (``skipped.txt``: an arm whose result no seed changes, such as the
 zero-shot prior, ``study.only_seed``, runs once) is listed as such; its one run is paired with
-every seed of the arms it is compared with
-silently. Plots (PNG): ARE and δ1 against σ, the per-region ARE
+every seed of the arms it is compared with. Plots (PNG): ARE and δ1 against σ, the per-region ARE
 of each row as bars (mean ± std over seeds), the sparsification curves (and oracle) of the
 confidence head and of the ensemble's P_c, the reliability diagram.
 Writes ``report.md``, one CSV per table and the plots into ``out`` (default ``DIR/report``).
@@ -88,8 +87,8 @@ def is_regime(jobs: list[Job]) -> bool:
     done = [j for j in jobs if j.status == "done"]
     if BASELINE not in {j.value(ARM) for j in done}:
         return False
-    legacy = [j for j in done if j.legacy_arm]
-    return len(legacy) < len(done) or any(j.legacy_arm not in LEGACY_ABLATION for j in legacy)
+    declared = any(j.value(ARM) for j in done if not j.legacy_arm)
+    return declared or any(j.legacy_arm not in LEGACY_ABLATION for j in done if j.legacy_arm)
 
 
 def tables(jobs: list[Job]) -> list[Table]:

@@ -35,13 +35,13 @@ class Job:
     legacy_arm: str | None = None  # a run of format 1–3: the conf/arm option told from its config
 
     def value(self, key: str) -> str:
-        """The key's override, else its value in the resolved config ("" if neither has it)."""
+        """The key's override, else its value in the resolved config ("" if neither has it, or null)."""
         if key in self.overrides:
             return self.overrides[key]
         node = self.config
         for part in ("data", "name") if key == "data" else key.split("."):
             node = node.get(part, {}) if isinstance(node, dict) else {}
-        return "" if node == {} else str(node)
+        return "" if node == {} or node is None else str(node)
 
 
 def _overrides(path: Path, version: int | None) -> dict[str, str]:

@@ -61,14 +61,22 @@ def subsample(
 
 
 class PlattCalibration(Callback):
-    """The post-hoc calibration as a Lightning callback: in ``trainer.validate`` (not in the
-    validation of fitting) it collects each validation batch's logits and δ1 events from the
-    module's own output (``validation_step`` returns it; Lightning's precision context made it),
-    gathers them from every process, fits (a, b), sets the head's ``calibration`` on every process
-    and, on rank 0, writes it into the checkpoint that ``trainer.validate`` loaded
-    (``trainer.ckpt_path``: a run's best) through the strategy's ``CheckpointIO``, to a temporary
-    file renamed into place. :attr:`result` then holds (a, b), the pixels fitted and their δ1 rate.
-    A module without a confidence head is left as it is.
+    """The post-hoc calibration as a Lightning callback.
+
+    In ``trainer.validate`` (not in the validation of fitting) it collects each validation batch's
+    logits and δ1 events from the module's own output (``validation_step`` returns it: the batches
+    the validation runs, ``limit_val_batches`` included, every dataloader of ``data=mix``, through
+    the module's forward under Lightning's precision context). Each process keeps a uniform share
+    of at most ``max_pixels`` (its share under DDP) and the shares are gathered; (a, b) is fitted
+    once from them and set as the head's ``calibration`` on every process, and rank 0 writes it
+    into the checkpoint that ``trainer.validate`` loaded (``trainer.ckpt_path``: a run's best)
+    through the strategy's ``CheckpointIO``, to a temporary file renamed into place.
+    :attr:`result` then holds (a, b), the pixels fitted and their δ1 rate. A module without a
+    confidence head is left as it is.
+
+    Args:
+        max_pixels: The most pixels fitted (uniformly drawn).
+        seed: The draw's seed (rank r draws with ``seed + r``).
     """
 
     def __init__(self, max_pixels: int = MAX_PIXELS, seed: int = 0):
@@ -94,10 +102,12 @@ class PlattCalibration(Callback):
     def on_validation_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if not self._active(trainer, pl_module):
             return
-        logits, events = (_gather(torch.cat(x) if x else torch.empty(0), pl_module) for x in (self.logits, self.events))
+        logits, events = (torch.cat(x) if x else torch.empty(0) for x in (self.logits, self.events))
+        share = -(-self.max_pixels // trainer.world_size)  # each rank's part of the subsample
+        logits, events = subsample(logits, events, share, self.seed + trainer.global_rank)
+        logits, events = _gather(logits, pl_module), _gather(events, pl_module)
         if not len(logits):
             raise ValueError("calibration: the validation batches have no valid pixel")
-        logits, events = subsample(logits, events, self.max_pixels, self.seed)
         a, b = fit_platt(logits, events)
         head = pl_module.net.confidence_head
         head.calibration.copy_(torch.tensor([a, b]))

@@ -270,7 +270,7 @@ class Preparer:
         benchmark: SynthConfig | None = None,
         ensemble: Ensemble | DictConfig | None = None,
         overwrite: bool = False,
-        render_workers: PositiveInt | None = 1,
+        render_workers: PositiveInt | None = None,
     ):
         self.benchmark = None if benchmark is None else SynthConfig.from_dict(to_dict(benchmark))
         self.ensemble, self.overwrite = ensemble, bool(overwrite)

@@ -72,7 +72,10 @@ class TrainingMemorisation(Callback):
         reader.check_sidecars()
         loader = DataLoader(reader, datamodule.batch_size, num_workers=datamodule.num_workers, collate_fn=collate)
         device = pl_module.device
-        metric = Memorisation(REGIONS, *pl_module.hparams.depth_range, pl_module.hparams.alignment).to(device)
+        # rank 0 alone: its compute() must not sync (the other ranks are in the module's own gathers)
+        metric = Memorisation(
+            REGIONS, *pl_module.hparams.depth_range, pl_module.hparams.alignment, sync_on_compute=False
+        ).to(device)
         with torch.inference_mode(), trainer.precision_plugin.forward_context():  # the test's precision
             for batch in loader:
                 if "eval_depth" not in batch:

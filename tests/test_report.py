@@ -209,6 +209,17 @@ def test_an_arm_no_seed_changes_runs_once_and_is_paired_with_every_seed(regime_a
     assert paired["A: the prior, zero-shot"][-1] == "2"  # both of B's seeds
 
 
+def test_a_single_run_of_an_arm_run_once_always_runs(grid, tmp_path):
+    """``study.only_seed`` skips only jobs of a multirun over seeds: ``arm=zero_shot`` alone, at the
+    default seed, evaluates the starting weights."""
+    cache = f"paths.cache_dir={grid[0].parents[2] / 'cache'}"
+    proc = commands.smoke_training(tmp_path, "arm=zero_shot", "video_metrics=false", "memorisation=false", cache)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    (metrics,) = tmp_path.glob("train/runs/*/metrics.json")
+    results = json.loads(metrics.read_text())
+    assert results["config"]["seed"] != 0 and results["config"]["study"]["arm"] == "A" and results["test"]
+
+
 def test_a_run_of_a_newer_format_is_refused_naming_its_file(tmp_path):
     shutil.copytree(FORMATS / "format2", tmp_path / "sweep")
     metrics = tmp_path / "sweep" / "1" / "metrics.json"

@@ -5,6 +5,7 @@ themselves on bad values (exit 2, the key named, nothing rendered or written).""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import functools
 import importlib
 import json
@@ -17,13 +18,14 @@ from typing import Annotated, Any, Literal
 
 import commands
 import jsonschema
+import pydantic
 import pytest
 import torch
 from omegaconf import OmegaConf
 
 from cmde.cli import config_keys
 from cmde.config.runner import CONFIG_DIR, ENTRY_POINTS, compose
-from cmde.config.schema import MISSING, UNRESOLVED, Leaf, check, plain, problems, walk
+from cmde.config.schema import MISSING, UNRESOLVED, Leaf, check, checked, plain, problems, walk
 from cmde.config.values import DepthRange, Ordered, PositiveInt, Range, mismatch
 from cmde.core.errors import ConfigError
 
@@ -277,3 +279,36 @@ def test_the_schema_of_one_composition_is_printed(capsys) -> None:
     with pytest.raises(SystemExit) as exit_:
         config_keys.main(["schema=trian"])
     assert exit_.value.code == 2 and "schema=trian: not a command's config" in capsys.readouterr().err
+
+
+@checked
+def _pair(span: DepthRange, depth: float = 1.0, *, name: str = "x") -> tuple:
+    if name == "body":  # a ValidationError of the body's own: not a wrong argument
+        pydantic.TypeAdapter(int).validate_python("a")
+    return span, depth
+
+
+@checked
+@dataclasses.dataclass
+class _Settings:
+    count: PositiveInt = 1
+    span: DepthRange = (1.0, 2.0)
+
+
+def test_a_python_caller_gets_the_config_rules_through_pydantic_validate_call():
+    """``@checked`` is pydantic's ``validate_call`` over the hints as a config reads them: the
+    function runs on the validated arguments (a list for a tuple, an integer for a float), a
+    wrong value is one line naming the owner and the parameter, a wrong call stays a TypeError,
+    and a ValidationError raised inside the body is not mistaken for a wrong argument."""
+    assert _pair([1, 2], 3) == ((1.0, 2.0), 3.0)
+    with pytest.raises(ConfigError, match=r"^_pair: span=\[2, 1\]: expected a list \[lo, hi\] with lo < hi, both ≥ 0$"):
+        _pair([2, 1])  # the pair's order: a predicate pydantic 2.14 drops if its group also yields a JSON Schema
+    with pytest.raises(ConfigError, match=r"^_pair: depth=true: expected a number$"):
+        _pair((1, 2), depth=True)
+    with pytest.raises(TypeError, match="missing 1 required positional argument: 'span'"):
+        _pair()
+    with pytest.raises(pydantic.ValidationError, match="int_parsing"):
+        _pair((1, 2), name="body")
+    assert _Settings(2, [0, 5]) == _Settings(count=2, span=(0.0, 5.0))
+    with pytest.raises(ConfigError, match=r"^_Settings: count=0: expected an integer ≥ 1$"):
+        _Settings(count=0)

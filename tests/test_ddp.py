@@ -4,6 +4,7 @@ split, and the SLURM multirun of multi-GPU DDP jobs composes."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -37,6 +38,7 @@ def evaluate(tmp: Path, ckpt: Path, *extra: str) -> dict:
         text=True,
         timeout=900,
         cwd=tmp,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},  # one thread a process, however many processes
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (row,) = json.loads((out / "results.json").read_text())["rows"]
@@ -53,11 +55,12 @@ def test_two_process_ddp_test_metrics_equal_one_process_on_an_uneven_split(smoke
     relative = {k: abs(one[k] - two[k]) / max(abs(one[k]), 1.0) for k in numbers}
     worst = max(relative.values())
     print(f"2-process DDP vs 1 process: max relative |Δ| over {len(numbers)} metrics = {worst:.3g}")  # with -s
-    # Lightning gives each of the 2 processes half the CPU threads, so float32 convolutions round
-    # differently (kp_mae ~50 mm moved by 4e-6 mm, 8e-8 relative); a dropped or repeated frame of 5 moves far more
+    # one thread in each process (as under pytest -n; evaluate), yet a rank's batches hold other frames, so
+    # float32 convolutions round differently (8e-8 relative); a dropped or repeated frame of 5 moves far more
     assert worst <= 1e-6, {k: (one[k], two[k]) for k, r in relative.items() if r > 1e-6}
     # the video metrics run whole sequences on rank 0 alone: nothing is split, but the same rounding
-    # compounds over the frames of a sequence (~3e-6 relative)
+    # compounds over the frames of a sequence (~3e-6 relative; with Lightning's half of the threads for each
+    # of 2 processes instead of one each, the stabiliser's gates made it 2e-4)
     video = [k for k in VIDEO_COLUMNS if k in one]
     assert video and all(two[k] == pytest.approx(one[k], rel=1e-5) for k in video), {k: (one[k], two[k]) for k in video}
 
@@ -76,9 +79,10 @@ def test_a_two_process_ddp_training_fits_one_calibration_from_every_rank_s_pixel
             "experiment=smoke",
             "trainer.max_epochs=1",
             "trainer.enable_progress_bar=false",
+            "trainer=ddp",  # the multi-GPU option, on CPU at 32-bit
             "trainer.accelerator=cpu",
             "trainer.devices=2",
-            "trainer.strategy=ddp",
+            "trainer.precision=32-true",
             f"paths.log_dir={tmp_path}",
         ],
         capture_output=True,

@@ -46,7 +46,7 @@ from typing import Literal, get_args
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cmde.config.schema import check_fields, checked
+from cmde.config.schema import checked
 from cmde.config.values import NonNegative, PositiveFloat
 
 MissingRule = Literal["penalty", "answers", "fraction"]  # how members without an answer lower P_c
@@ -149,6 +149,7 @@ def label_confidence(
     )
 
 
+@checked
 @dataclass(frozen=True)
 class ConfidenceRule:
     """σ, W_ref and the missing-answer rule of a run (the ``confidence`` config group), validated once, here.
@@ -176,9 +177,6 @@ class ConfidenceRule:
     missing: MissingRule = "fraction"
     missing_disagreement: NonNegative = 8.0
     required: bool = True
-
-    def __post_init__(self) -> None:
-        check_fields(self)
 
     def missing_disagreement_eff(self, width: int) -> float:
         """``missing_disagreement`` in px at image width ``width``.

@@ -26,7 +26,6 @@ import dataclasses
 import difflib
 import functools
 import inspect
-import itertools
 import re
 import types
 import typing
@@ -35,7 +34,6 @@ from dataclasses import dataclass
 from typing import Annotated, Any, Literal, Union
 
 import pydantic
-import typing_extensions
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import InterpolationResolutionError
 
@@ -329,48 +327,71 @@ def _is_schema_class(hint: Any) -> bool:
     return inspect.isclass(hint) and dataclasses.is_dataclass(hint)
 
 
-def check_fields(obj: Any) -> None:
-    """A dataclass instance against its own annotations (call it in ``__post_init__``): a
-    :class:`ConfigError` naming the class, the field and what is allowed."""
-    values = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj) if f.init}  # not its own state
-    values = {k: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v for k, v in values.items()}
-    found = problems(values, type(obj))
-    if found:
-        raise ConfigError(f"{type(obj).__name__}: {found[0]}")
+def checked(target: Callable) -> Callable:
+    """Check a function's arguments, or a dataclass's fields, against their annotations on every
+    call or construction, with the same rules as a config: a Python caller gets the same
+    :class:`ConfigError`, naming the owner, the parameter and what is allowed.
+
+    The check is :func:`pydantic.validate_call` over a twin of the signature whose annotations
+    are the hints as a config value reads them (:func:`~cmde.config.values.strict`: scalars
+    strict, a path a string or a ``Path``, a list for a tuple); the function itself then runs on
+    the arguments as given. pydantic's error becomes cmde's one line in one place
+    (:func:`~cmde.config.values.mismatch`'s words). Left to others: a wrong call (a missing or
+    unexpected argument) is the call's own ``TypeError``, and a mapping given where the hint
+    takes a node (a dataclass, :class:`KwargsOf`) is the pre-flight walk's (:func:`check`).
+    """
+    if inspect.isclass(target):  # a dataclass: its generated __init__, with the class's hints
+        target.__init__ = _checked(
+            target.__init__, target.__name__, lambda: typing.get_type_hints(target, include_extras=True)
+        )
+        return target
+    return _checked(
+        target, target.__qualname__.split(".")[0], lambda: typing.get_type_hints(target, include_extras=True)
+    )
 
 
-def checked(fn: Callable) -> Callable:
-    """Check a function's (or ``__init__``'s) arguments against its annotations on every call,
-    with the same rules as a config: a Python caller gets the same :class:`ConfigError`, naming
-    the parameter. The arguments of one call are one pydantic validation (a ``TypedDict`` of the
-    annotated parameters, built once); the words come from :func:`mismatch` only on a failure."""
-    parameters = inspect.signature(fn).parameters.values()
-    positional = [p.name for p in itertools.takewhile(lambda p: p.kind in _POSITIONAL, parameters)]
-    owner = fn.__qualname__.split(".")[0]
+def _checked(fn: Callable, owner: str, hints: Callable[[], dict[str, Any]]) -> Callable:
+    names = list(inspect.signature(fn).parameters)
 
     @functools.cache  # on the first call: the hints may name classes defined after ``fn``
-    def arguments() -> tuple[dict[str, Any], pydantic.TypeAdapter]:
-        hints = typing.get_type_hints(fn, include_extras=True)
-        fields = {p.name: strict(hints[p.name]) for p in parameters if p.name in hints}
-        fields = {name: hint for name, hint in fields.items() if hint is not Any}
-        return fields, pydantic.TypeAdapter(typing_extensions.TypedDict(f"{owner}Arguments", fields, total=False))
+    def validated() -> tuple[dict[str, Any], Callable]:
+        found = {name: hint for name, hint in hints().items() if name in names}
+        twin = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__)
+        twin.__kwdefaults__, twin.__qualname__, twin.__module__ = fn.__kwdefaults__, fn.__qualname__, fn.__module__
+        twin.__annotations__ = {name: _argument(hint) for name, hint in found.items()}
+        return found, pydantic.validate_call(twin)
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        fields, adapter = arguments()
-        given = {**dict(zip(positional, args, strict=False)), **kwargs}  # a wrong call is the call's own TypeError
-        values = {name: as_python(v) for name, v in given.items() if name in fields and not isinstance(v, Mapping)}
+        found, call = validated()
+        args, kwargs = tuple(map(as_python, args)), {k: as_python(v) for k, v in kwargs.items()}
         try:
-            adapter.validate_python(values)
+            return call(*args, **kwargs)
         except pydantic.ValidationError as err:
-            name = err.errors()[0]["loc"][0]
-            hint = typing.get_type_hints(fn, include_extras=True)[name]
-            raise ConfigError(
-                f"{owner}: {name}={show(values[name])}: expected {mismatch(values[name], hint)}"
-            ) from None
-        return fn(*args, **kwargs)
+            first = err.errors()[0]
+            if err.title != fn.__qualname__:  # the body's own
+                raise
+            if first["type"] in _BINDING:  # a wrong call: the function's own TypeError
+                return fn(*args, **kwargs)
+            where = first["loc"][0]
+            name, value = (names[where], args[where]) if isinstance(where, int) else (where, kwargs[where])
+            raise ConfigError(f"{owner}: {name}={show(value)}: expected {mismatch(value, found[name])}") from None
 
     return wrapper
 
 
-_POSITIONAL = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+def _argument(hint: Any) -> Any:
+    """A parameter's hint as :func:`checked` validates it: :func:`strict`, and any mapping where
+    the hint takes a node."""
+    taken = strict(hint)
+    return taken if node_hint(hint) is None or taken is Any else Union[pydantic.InstanceOf[Mapping], taken]  # noqa: UP007
+
+
+_BINDING = {  # pydantic's errors of a wrong call, not of a wrong value
+    "missing_argument",
+    "missing_positional_only_argument",
+    "missing_keyword_only_argument",
+    "unexpected_keyword_argument",
+    "unexpected_positional_argument",
+    "multiple_argument_values",
+}

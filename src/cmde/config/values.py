@@ -74,8 +74,12 @@ class Ordered(annotated_types.GroupedMetadata):
 
     def __iter__(self) -> Iterator[Any]:
         yield annotated_types.Predicate(self.allows)
+
+    def schema(self) -> dict[str, Any]:
+        """The JSON Schema of the pair (as its own metadata in :func:`strict`: pydantic 2.14's
+        ``validate_call`` drops a group's predicate when the group also yields a JSON Schema)."""
         item = json_schema(Annotated[float, self.within])
-        yield pydantic.WithJsonSchema({"type": "array", "prefixItems": [item, item], "minItems": 2, "maxItems": 2})
+        return {"type": "array", "prefixItems": [item, item], "minItems": 2, "maxItems": 2}
 
     def __str__(self) -> str:
         inner = "" if self.within == Range() else f", both {self.within}"
@@ -95,7 +99,10 @@ class Matches(annotated_types.GroupedMetadata):
 
     def __iter__(self) -> Iterator[Any]:
         yield annotated_types.Predicate(lambda value: re.fullmatch(self.pattern, value) is not None)
-        yield pydantic.WithJsonSchema({"type": "string", "pattern": f"^{self.pattern}$"})
+
+    def schema(self) -> dict[str, Any]:
+        """The JSON Schema of the string (as :meth:`Ordered.schema`)."""
+        return {"type": "string", "pattern": f"^{self.pattern}$"}
 
     def __str__(self) -> str:
         return f"that is {self.what}"
@@ -177,7 +184,8 @@ def strict(hint: Any) -> Any:
                 Annotated[(strict(a), *constraints)] if a in (int, float) else strict(a) for a in typing.get_args(base)
             ]
             return Union[tuple(options)]  # noqa: UP007 — built from a tuple
-        return Annotated[(strict(base), *constraints)]
+        schemas = [pydantic.WithJsonSchema(c.schema()) for c in constraints if isinstance(c, (Ordered, Matches))]
+        return Annotated[(strict(base), *constraints, *schemas)]
     if origin in (Union, types.UnionType):
         options = tuple(strict(a) for a in args)
         return Any if Any in options else Union[options]  # noqa: UP007 — built from a tuple

@@ -25,7 +25,7 @@ from typing import Literal
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
-from cmde.config.schema import check_fields
+from cmde.config.schema import checked
 from cmde.config.values import PositiveFloat, PositiveInt, Probability
 from cmde.core.errors import ConfigError
 from cmde.core.extras import extra
@@ -33,6 +33,7 @@ from cmde.core.extras import extra
 Finetune = Literal["full", "lora", "frozen_encoder"]
 
 
+@checked
 @dataclass
 class LoraSettings:
     """``model.lora``: the adapters' rank, scale ``alpha`` (the update is ``alpha / rank · BA``),
@@ -46,7 +47,6 @@ class LoraSettings:
     decoder: bool = False
 
     def __post_init__(self):
-        check_fields(self)
         if not self.target_modules:
             raise ConfigError(
                 "model.lora.target_modules: expected at least one of attn.qkv, attn.proj, mlp.fc1, mlp.fc2"

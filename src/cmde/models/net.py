@@ -16,13 +16,14 @@ from typing import Literal
 
 import torch
 
-from cmde.config.schema import check_fields
+from cmde.config.schema import checked
 from cmde.config.values import PositiveFloat
 from cmde.models.depth_anything import DepthAnything, Encoder, Output, PositionRule
 from cmde.models.finetune import Finetune, LoraSettings, apply_finetune, merge_lora
 from cmde.models.weights import from_state_dict, load_depth_anything
 
 
+@checked
 @dataclass(frozen=True)
 class NetConfig:
     """Which net a run trains (the ``model.*`` keys of the same names; ``confidence_head`` is
@@ -42,9 +43,6 @@ class NetConfig:
     position_rule: PositionRule | None = None
     finetune: Finetune = "full"
     lora: LoraSettings = field(default_factory=LoraSettings)
-
-    def __post_init__(self):
-        check_fields(self)
 
     @classmethod
     def of_hparams(cls, hp: Mapping) -> NetConfig:

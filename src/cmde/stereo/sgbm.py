@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import torch
 
-from cmde.config.schema import check_fields
+from cmde.config.schema import checked
 from cmde.config.values import PositiveFloat, PositiveInt
 from cmde.core.errors import ConfigError
 
@@ -28,6 +28,7 @@ MODES = {
 }
 
 
+@checked
 @dataclass
 class SGBM:
     """One SGBM matcher. ``max_disparity`` (px) is rounded up to a multiple of 16 for OpenCV;
@@ -46,7 +47,6 @@ class SGBM:
     mode: Literal["sgbm", "hh", "3way", "hh4"] = "sgbm"  # the keys of MODES
 
     def __post_init__(self):
-        check_fields(self)
         if self.block_size % 2 == 0:
             raise ConfigError(f"SGBM: block_size={self.block_size}: expected an odd number")
         self._matchers: dict[int, cv2.StereoSGBM] = {}

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from cmde import files
-from cmde.config.schema import check_fields
+from cmde.config.schema import checked
 from cmde.config.values import Count, Ordered, PositiveFloat, PositiveInt, Probability, Range
 from cmde.core.errors import ConfigError, DataError
 from cmde.synth.render import ARTIFACT_BITS, DEFAULT_PROBABILITIES, Renderer
@@ -38,6 +38,7 @@ Colour = tuple[Probability, Probability, Probability]  # linear RGB
 Lengths = Annotated[tuple[float, float], Ordered(Range(0, lo_open=True))]
 
 
+@checked
 @dataclass
 class SynthConfig:
     """Everything that determines the benchmark's files (the cache key). The scene keys
@@ -73,7 +74,6 @@ class SynthConfig:
         self.motion_blur_px = tuple(float(r) for r in self.motion_blur_px)
         self.tissue_colours = [tuple(float(c) for c in colour) for colour in self.tissue_colours]
         self.artifacts = {str(k): float(v) for k, v in dict(self.artifacts).items()}
-        check_fields(self)
         if not self.tissue_colours:
             raise ConfigError("SynthConfig: tissue_colours=[]: expected at least one colour")
         Renderer.check_probabilities(self.artifacts)

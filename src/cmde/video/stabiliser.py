@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cmde.config.schema import check_fields
+from cmde.config.schema import checked
 from cmde.config.values import PositiveFloat, PositiveInt, Probability
 from cmde.video.flicker import log_depth
 from cmde.video.flow import Flow, FlowEstimator, grey
@@ -49,6 +49,7 @@ MIN_OUTLIER, MIN_NOISE = 0.05, 0.01  # log units: the floors of the outlier and 
 Memory = Probability  # the past's weight in the fusion, in [0, 1] (cmde-predict's memory)
 
 
+@checked
 @dataclass
 class Stabiliser:
     """The online fusion of the module docstring; call it once per frame, in order.
@@ -95,7 +96,6 @@ class Stabiliser:
     _lost: int = field(default=0, init=False)  # frames lost in a row
 
     def __post_init__(self):
-        check_fields(self)
         self.flow = FlowEstimator(self.preset)
 
     def __call__(

@@ -293,6 +293,7 @@ def _pair(span: DepthRange, depth: float = 1.0, *, name: str = "x") -> tuple:
 class _Settings:
     count: PositiveInt = 1
     span: DepthRange = (1.0, 2.0)
+    weights: dict[str, PositiveInt] = dataclasses.field(default_factory=dict)
 
 
 def test_a_python_caller_gets_the_config_rules_through_pydantic_validate_call():
@@ -312,3 +313,5 @@ def test_a_python_caller_gets_the_config_rules_through_pydantic_validate_call():
     assert _Settings(2, [0, 5]) == _Settings(count=2, span=(0.0, 5.0))
     with pytest.raises(ConfigError, match=r"^_Settings: count=0: expected an integer ≥ 1$"):
         _Settings(count=0)
+    with pytest.raises(ConfigError, match=r"^_Settings: weights\.a=0: expected an integer ≥ 1$"):
+        _Settings(weights=OmegaConf.create({"a": 0}))  # a mapping: the walk's keys and words

@@ -182,8 +182,12 @@ def walk(values: Mapping, schema: type | None = None) -> Iterator[Leaf | Call | 
 
 def problems(values: Mapping, schema: type | None = None) -> list[str]:
     """Every bad value of a plain config: one message per key."""
+    return _messages(walk(values, schema))
+
+
+def _messages(items: Iterator[Leaf | Call | str]) -> list[str]:
     out = []
-    for item in walk(values, schema):
+    for item in items:
         if isinstance(item, str):
             out.append(item)
         elif isinstance(item, Call):
@@ -336,9 +340,10 @@ def checked(target: Callable) -> Callable:
     are the hints as a config value reads them (:func:`~cmde.config.values.strict`: scalars
     strict, a path a string or a ``Path``, a list for a tuple); the function itself then runs on
     the arguments as given. pydantic's error becomes cmde's one line in one place
-    (:func:`~cmde.config.values.mismatch`'s words). Left to others: a wrong call (a missing or
-    unexpected argument) is the call's own ``TypeError``, and a mapping given where the hint
-    takes a node (a dataclass, :class:`KwargsOf`) is the pre-flight walk's (:func:`check`).
+    (:func:`~cmde.config.values.mismatch`'s words). A mapping given where the hint takes a node
+    (a dataclass, :class:`KwargsOf`, a ``dict``) is checked key by key by the walk of
+    :func:`check` first, as in a config; a wrong call (a missing or unexpected argument) is left
+    to the call's own ``TypeError``.
     """
     if inspect.isclass(target):  # a dataclass: its generated __init__, with the class's hints
         target.__init__ = _checked(
@@ -365,6 +370,11 @@ def _checked(fn: Callable, owner: str, hints: Callable[[], dict[str, Any]]) -> C
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         found, call = validated()
         args, kwargs = tuple(map(as_python, args)), {k: as_python(v) for k, v in kwargs.items()}
+        for name, value in {**dict(zip(names, args, strict=False)), **kwargs}.items():
+            if isinstance(value, Mapping) and name in found and node_hint(found[name]) is not None:
+                value = plain(value) if isinstance(value, DictConfig) else value
+                if bad := _messages(_walk_value(value, found[name], name)):
+                    raise ConfigError(f"{owner}: {bad[0]}")
         try:
             return call(*args, **kwargs)
         except pydantic.ValidationError as err:

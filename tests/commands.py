@@ -164,9 +164,23 @@ def run(
     return served
 
 
-def smoke_training(tmp: Path, *overrides: str, multirun: bool = False, timeout: float = 900):
-    """``python train.py [-m] experiment=smoke paths.log_dir=<tmp> <overrides>`` run in ``tmp``."""
-    return run([TRAIN, *(["-m"] if multirun else []), *SMOKE, f"paths.log_dir={tmp}", *overrides], tmp, timeout)
+CACHE: Path | None = None  # the test session's shared benchmark cache (conftest.py's smoke_cache)
+
+
+def shared_cache(*overrides: str) -> list[str]:
+    """``paths.cache_dir=`` the session's shared cache, unless ``overrides`` name a cache of their
+    own (or there is no session): the smoke benchmark is rendered once, by whichever command needs
+    it first, while the cache's lock holds the others back."""
+    if CACHE is None or any(o.startswith("paths.cache_dir=") for o in overrides):
+        return []
+    return [f"paths.cache_dir={CACHE}"]
+
+
+def smoke_training(tmp: Path, *overrides: str, multirun: bool = False, timeout: float = 900, own_cache: bool = False):
+    """``python train.py [-m] experiment=smoke paths.log_dir=<tmp> <overrides>`` run in ``tmp``,
+    with the session's shared benchmark cache unless ``own_cache`` (then ``<tmp>/cache``)."""
+    cache = [] if own_cache else shared_cache(*overrides)
+    return run([TRAIN, *(["-m"] if multirun else []), *SMOKE, f"paths.log_dir={tmp}", *cache, *overrides], tmp, timeout)
 
 
 def entry_modules() -> list[str]:

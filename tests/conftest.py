@@ -44,6 +44,16 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def smoke_cache(tmp_path_factory, worker_id) -> Path:
+    """The session's one benchmark cache, shared by every worker (:func:`commands.shared_cache`):
+    the smoke trainings and commands read the benchmark rendered by the first of them. A test of
+    the cache itself, or of a prior's, gives its command a cache of its own."""
+    session = tmp_path_factory.getbasetemp() if worker_id == "master" else tmp_path_factory.getbasetemp().parent
+    commands.CACHE = session / "smoke-cache"
+    return commands.CACHE
+
+
 def built_once(tmp_path_factory, worker_id: str, name: str, command: list[str]) -> tuple[Path, CompletedProcess]:
     """``python command`` run once per test session in a folder of its own, whichever
     pytest-xdist worker asks first; the others wait for it and share its folder (to read, not to
@@ -58,7 +68,7 @@ def built_once(tmp_path_factory, worker_id: str, name: str, command: list[str]) 
         if not record.exists():
             folder.mkdir(exist_ok=True)
             done = subprocess.run(
-                [sys.executable, *command, f"paths.log_dir={folder}"],
+                [sys.executable, *command, f"paths.log_dir={folder}", *commands.shared_cache(*command)],
                 capture_output=True,
                 text=True,
                 cwd=folder,

@@ -1,5 +1,5 @@
 """Post-hoc calibration of the confidence head: fitted on validation by a real smoke run, stored
-in its best checkpoint, applied by evaluation, predict and the ONNX graph; rankings unchanged."""
+in its best checkpoint, applied by evaluation, predict and the ONNX graph (tests/test_export.py); rankings unchanged."""
 
 from __future__ import annotations
 
@@ -7,13 +7,11 @@ import json
 
 import commands
 import numpy as np
-import onnxruntime
 import pytest
 import torch
 
 from cmde import files
 from cmde.api import load
-from cmde.cli.export import export_onnx
 from cmde.cli.predict import PredictConfig, predict
 from cmde.config.runner import configured
 from cmde.metrics import calibration_error
@@ -56,7 +54,7 @@ def test_calibration_moves_ece_only():
     assert calibrated["val/ch/ece"] == want != raw["val/ch/ece"]
 
 
-def test_a_run_fits_stores_and_applies_the_calibration(smoke_checkpoints, tmp_path):
+def test_a_run_fits_stores_and_applies_the_calibration(smoke_checkpoints):
     ckpt = smoke_checkpoints[True]
     results = json.loads((ckpt.parents[1] / "metrics.json").read_text())
     fitted = results["calibration"]
@@ -70,10 +68,7 @@ def test_a_run_fits_stores_and_applies_the_calibration(smoke_checkpoints, tmp_pa
     with torch.no_grad():
         out = model(image)
     torch.testing.assert_close(out["confidence"], torch.sigmoid(fitted["a"] * out["confidence_logits"] + fitted["b"]))
-    export_onnx(model, tmp_path / "m.onnx")
-    session = onnxruntime.InferenceSession(str(tmp_path / "m.onnx"), providers=["CPUExecutionProvider"])
-    _, confidence = session.run(None, {"image": image.numpy()})
-    np.testing.assert_allclose(confidence, out["confidence"].numpy(), atol=1e-5)
+    # (into ONNX: tests/test_export.py::test_the_calibrated_confidence_head_exports_and_matches_pytorch_at_other_sizes)
 
 
 @pytest.mark.slow  # a run of its own; the fit itself is covered by the test above

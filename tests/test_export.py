@@ -21,7 +21,7 @@ def run_export(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     return commands.run(["-m", "cmde.cli.export", *args, f"paths.log_dir={cwd / 'logs'}"], cwd=cwd, timeout=600)
 
 
-@pytest.mark.slow  # 36 s: the default suite keeps the no-head export, CI runs this one
+@pytest.mark.slow  # the command; the default suite exports the calibrated head below
 def test_export_with_confidence_head_matches_pytorch_at_other_sizes(smoke_checkpoints, tmp_path):
     out = tmp_path / "model.onnx"
     proc = run_export(f"ckpt={smoke_checkpoints[True]}", f"out={out}", cwd=tmp_path)
@@ -31,16 +31,22 @@ def test_export_with_confidence_head_matches_pytorch_at_other_sizes(smoke_checkp
     session = onnxruntime.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == ["image"]
     assert [o.name for o in session.get_outputs()] == ["depth", "confidence"]
+
+
+def test_the_calibrated_confidence_head_exports_and_matches_pytorch_at_other_sizes(smoke_checkpoints, tmp_path):
+    """One ONNX graph of depth and calibrated confidence, at batch sizes and multiples of 14 other
+    than its example's, equal to PyTorch: the stored Platt parameters travel into the graph."""
     model = load(smoke_checkpoints[True]).net
     # the smoke head's Platt slope is ~0 (nothing to rank after one epoch), so its confidence is
     # nearly constant; a slope of 2 makes the exported calibration visible in the outputs
     model.confidence_head.calibration.copy_(torch.tensor([2.0, 0.5]))
-    export_onnx(model, tmp_path / "sloped.onnx")
+    assert export_onnx(model, tmp_path / "sloped.onnx") == ["depth", "confidence"]
     sloped = onnxruntime.InferenceSession(str(tmp_path / "sloped.onnx"), providers=["CPUExecutionProvider"])
     for batch, h, w in [(1, 140, 182), (3, 98, 126)]:  # neither the example nor the checked sizes
         image = torch.rand(batch, 3, h, w, generator=torch.Generator().manual_seed(h))
         with torch.no_grad():
             ref = model(image)
+        torch.testing.assert_close(ref["confidence"], torch.sigmoid(2.0 * ref["confidence_logits"] + 0.5))
         depth, confidence = sloped.run(None, {"image": image.numpy()})
         assert depth.shape == confidence.shape == (batch, 1, h, w)
         want = ref["depth"].numpy()
@@ -50,6 +56,7 @@ def test_export_with_confidence_head_matches_pytorch_at_other_sizes(smoke_checkp
         assert 0 < confidence.min() and confidence.max() < 1
 
 
+@pytest.mark.slow  # the default suite exports the head's model above
 def test_export_without_confidence_head_has_depth_only(smoke_checkpoints, tmp_path):
     model = load(smoke_checkpoints[False]).net
     assert export_onnx(model, tmp_path / "depth.onnx") == ["depth"]

@@ -162,6 +162,7 @@ def test_the_command_writes_table_json_and_plot(tmp_path):
             f"out={tmp_path / 'lq'}",
             "split=[train,val]",
             "num_workers=0",
+            *commands.shared_cache(),
         ],
         cwd=tmp_path,
         timeout=600,

@@ -322,6 +322,7 @@ def test_evaluate_covers_every_layout(fx, with_sidecars, smoke_checkpoints, tmp_
             *roots,
             "+scared.eval_transform.transforms.0.scale=1.0",
             "alignment=scale_shift",
+            *commands.shared_cache(),
         ],
         cwd=tmp_path,
         timeout=600,

@@ -98,17 +98,19 @@ def _weights_under(log_dir: Path) -> list[Path]:
 
 @pytest.mark.slow
 def test_fine_tuning_from_the_prior_builds_it_once_and_a_new_recipe_builds_another(tmp_path):
-    first = commands.smoke_training(tmp_path, "model.pretrained=prior", "trainer.max_epochs=1", *TINY)
+    first = commands.smoke_training(tmp_path, "model.pretrained=prior", "trainer.max_epochs=1", *TINY, own_cache=True)
     assert first.returncode == 0, first.stderr[-3000:]
     assert "building the prior" in first.stderr
     (built,) = _weights_under(tmp_path)
     stamp = built.stat().st_mtime_ns
-    again = commands.smoke_training(tmp_path, "model.pretrained=prior", "trainer.max_epochs=1", *TINY)
+    again = commands.smoke_training(tmp_path, "model.pretrained=prior", "trainer.max_epochs=1", *TINY, own_cache=True)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "building the prior" not in again.stderr and built.stat().st_mtime_ns == stamp
     direct = commands.run([commands.TRAIN, "experiment=prior", f"paths.log_dir={tmp_path}", *TINY], tmp_path)
     assert direct.returncode == 0 and f"prior: {built} (built before" in direct.stdout
-    changed = commands.smoke_training(tmp_path, "model.pretrained=prior", "trainer.max_epochs=1", *TINY, "prior.seed=1")
+    changed = commands.smoke_training(
+        tmp_path, "model.pretrained=prior", "trainer.max_epochs=1", *TINY, "prior.seed=1", own_cache=True
+    )
     assert changed.returncode == 0, changed.stderr[-3000:]
     assert len(_weights_under(tmp_path)) == 2
 

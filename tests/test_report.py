@@ -159,8 +159,8 @@ def test_the_arms_of_a_format_3_sweep_are_told_from_its_config(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def regime_arms(grid, tmp_path_factory):
-    """A regime sweep of the starting weights (``trainer.max_epochs=0``, the grid's rendered
+def regime_arms(tmp_path_factory):
+    """A regime sweep of the starting weights (``trainer.max_epochs=0``, the session's rendered
     benchmark) over ``seed=0,1``: the zero-shot arm (``study.only_seed: 0``), B, D and an arm of
     one's own, ``X_mine``, which is one option file in a config folder of one's own
     (``--config-dir``) and nothing else. Returns the sweep folder."""
@@ -172,8 +172,10 @@ def regime_arms(grid, tmp_path_factory):
     )
     overrides = ["arm=zero_shot,baseline,true_labelled,mine", "seed=0,1", "trainer.max_epochs=0"]
     overrides += ["video_metrics=false", "memorisation=false", "calibrate=false", f"paths.log_dir={tmp}"]
-    overrides += [f"paths.cache_dir={grid[0].parents[2] / 'cache'}"]
-    proc = commands.run([commands.TRAIN, "-m", f"--config-dir={tmp / 'conf'}", *commands.SMOKE, *overrides], tmp)
+    proc = commands.run(
+        [commands.TRAIN, "-m", f"--config-dir={tmp / 'conf'}", *commands.SMOKE, *overrides, *commands.shared_cache()],
+        tmp,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     (sweep,) = (tmp / "train" / "multiruns").iterdir()
     return sweep
@@ -209,11 +211,10 @@ def test_an_arm_no_seed_changes_runs_once_and_is_paired_with_every_seed(regime_a
     assert paired["A: the prior, zero-shot"][-1] == "2"  # both of B's seeds
 
 
-def test_a_single_run_of_an_arm_run_once_always_runs(grid, tmp_path):
+def test_a_single_run_of_an_arm_run_once_always_runs(tmp_path):
     """``study.only_seed`` skips only jobs of a multirun over seeds: ``arm=zero_shot`` alone, at the
     default seed, evaluates the starting weights."""
-    cache = f"paths.cache_dir={grid[0].parents[2] / 'cache'}"
-    proc = commands.smoke_training(tmp_path, "arm=zero_shot", "video_metrics=false", "memorisation=false", cache)
+    proc = commands.smoke_training(tmp_path, "arm=zero_shot", "video_metrics=false", "memorisation=false")
     assert proc.returncode == 0, proc.stderr[-2000:]
     (metrics,) = tmp_path.glob("train/runs/*/metrics.json")
     results = json.loads(metrics.read_text())

@@ -300,10 +300,6 @@ def configured(config_name: str, schema: type[T], **values: Any) -> T:
     return typed(node, schema)
 
 
-def to_dict(node: Any) -> Any:
-    return OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node
-
-
 @dataclass(frozen=True)
 class Override:
     """One command-line override as Hydra's own parser reads it (``+key=``, ``~key``,

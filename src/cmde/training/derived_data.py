@@ -37,8 +37,8 @@ from omegaconf import DictConfig
 from torch.utils.data import DataLoader, Dataset
 
 from cmde import files
-from cmde.config.runner import to_dict
 from cmde.config.schema import checked
+from cmde.config.typed import untyped
 from cmde.config.values import PositiveInt
 from cmde.core.errors import DataError
 from cmde.core.machine import cores
@@ -272,7 +272,7 @@ class Preparer:
         overwrite: bool = False,
         render_workers: PositiveInt | None = None,
     ):
-        self.benchmark = None if benchmark is None else SynthConfig.from_dict(to_dict(benchmark))
+        self.benchmark = None if benchmark is None else SynthConfig.from_dict(untyped(benchmark))
         self.ensemble, self.overwrite = ensemble, bool(overwrite)
         self.render_workers = cores() if render_workers is None else render_workers  # None: one per core
 

@@ -57,7 +57,7 @@ def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Predict
         >>> import tempfile, numpy as np, cmde
         >>> from cmde.models import DepthAnything, save
         >>> net = DepthAnything("tiny", confidence_head=True).eval()
-        >>> tiny = Predictor(net, True, None, torch.device("cpu"), "tiny")
+        >>> tiny = Predictor.of(net, "tiny")
         >>> with tempfile.TemporaryDirectory() as folder:
         ...     _ = save(tiny, Path(folder) / "tiny.safetensors")
         ...     model = cmde.load(Path(folder) / "tiny.safetensors")
@@ -74,10 +74,10 @@ def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Predict
         state = unwrap_state_dict(obj, source, ("module.", "net."))
         if hp is not None:  # a cmde training checkpoint: frames at their own size
             net = NetConfig.of_hparams(hp).load(state, source)
-            return Predictor(net.eval().to(device), hp["output"] == "metric", None, device, str(path))
+            return Predictor.of(net, str(path), None, device)
         net = from_state_dict(state, source, confidence_head=None)  # an official (or any bare) state dict
-        return Predictor(net.eval().to(device), net.output == "metric", OFFICIAL_SIZE, device, str(path))
+        return Predictor.of(net, str(path), OFFICIAL_SIZE, device)
     meta = export_metadata(local) if local is not None else {}
     net = load_depth_anything(path, confidence_head=None)
     size = meta["preprocessing"]["input_size"] if meta else OFFICIAL_SIZE  # a cmde export says its rule; hub: 518
-    return Predictor(net.eval().to(device), net.output == "metric", size, device, str(path))
+    return Predictor.of(net, str(path), size, device)

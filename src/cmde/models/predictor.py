@@ -74,6 +74,24 @@ class Predictor:
     device: torch.device
     source: str
 
+    @classmethod
+    def of(
+        cls, net: DepthAnything, source: str, input_size: int | None = None, device: torch.device | None = None
+    ) -> Predictor:
+        """``net`` in eval mode on ``device`` (None: where its weights are), metric as its output says.
+
+        Args:
+            net: The depth network.
+            source: Where it came from (:attr:`source`).
+            input_size: The shorter side frames are resized to (None: their own size).
+            device: Where it runs.
+
+        Returns:
+            The predictor.
+        """
+        device = next(net.parameters()).device if device is None else device
+        return cls(net.eval().to(device), net.output == "metric", input_size, device, source)
+
     @property
     def confidence(self) -> bool:
         """Whether the model has a confidence head."""

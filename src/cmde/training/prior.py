@@ -119,7 +119,7 @@ def store(recipe: PriorRecipe, cache_dir: str | Path, net, metrics: dict[str, An
     remove_stale_partials(target)
     partial = target.parent / f".{target.name}{PARTIAL}{HOST}-{os.getpid()}-{secrets.token_hex(4)}"
     try:
-        predictor = Predictor(net.eval(), net.output == "metric", None, next(net.parameters()).device, NAME)
+        predictor = Predictor.of(net, NAME)
         save(predictor, partial / WEIGHTS)
         files.write_json(partial / "recipe.json", {"version": PRIOR_VERSION, "recipe": asdict(recipe)})
         files.write_json(partial / "metrics.json", metrics)

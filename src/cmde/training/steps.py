@@ -53,7 +53,7 @@ class VideoMetrics(Callback):
         if pl_module.test_stage != "test" or not self.root or not has_motion(self.root) or not trainer.is_global_zero:
             return
         start, net = time.perf_counter(), pl_module.net
-        model = Predictor(net.eval(), net.output == "metric", None, pl_module.device, trainer.ckpt_path or "tested")
+        model = Predictor.of(net, trainer.ckpt_path or "the weights under test", None, pl_module.device)
         _log(pl_module, pl_module.test_stage, video_metrics(model, self.root, self.split))
         log.info("video metrics of the %s sequences of %s (%.1f s)", self.split, self.root, time.perf_counter() - start)
 

@@ -336,45 +336,43 @@ def checked(target: Callable) -> Callable:
     call or construction, with the same rules as a config: a Python caller gets the same
     :class:`ConfigError`, naming the owner, the parameter and what is allowed.
 
-    The check is :func:`pydantic.validate_call` over a twin of the signature whose annotations
-    are the hints as a config value reads them (:func:`~cmde.config.values.strict`: scalars
-    strict, a path a string or a ``Path``, a list for a tuple); the function itself then runs on
-    the arguments as given. pydantic's error becomes cmde's one line in one place
-    (:func:`~cmde.config.values.mismatch`'s words). A mapping given where the hint takes a node
-    (a dataclass, :class:`KwargsOf`, a ``dict``) is checked key by key by the walk of
-    :func:`check` first, as in a config; a wrong call (a missing or unexpected argument) is left
-    to the call's own ``TypeError``.
+    The check is :func:`pydantic.validate_call` of a copy of the function whose annotations are
+    the hints as a config value reads them (:func:`~cmde.config.values.strict`: scalars strict, a
+    path a string or a ``Path``, a list for a tuple), so the body runs on the validated arguments.
+    pydantic's error becomes cmde's one line in one place (:func:`~cmde.config.values.mismatch`'s
+    words). A mapping given where the hint takes a node (a dataclass, :class:`KwargsOf`, a
+    ``dict``) is checked key by key by the walk of :func:`check` first, as in a config; a wrong
+    call (a missing or unexpected argument) is left to the call's own ``TypeError``.
     """
+    hints = functools.partial(typing.get_type_hints, target, include_extras=True)
     if inspect.isclass(target):  # a dataclass: its generated __init__, with the class's hints
-        target.__init__ = _checked(
-            target.__init__, target.__name__, lambda: typing.get_type_hints(target, include_extras=True)
-        )
+        target.__init__ = _checked(target.__init__, target.__name__, hints)
         return target
-    return _checked(
-        target, target.__qualname__.split(".")[0], lambda: typing.get_type_hints(target, include_extras=True)
-    )
+    return _checked(target, target.__qualname__.split(".")[0], hints)
 
 
 def _checked(fn: Callable, owner: str, hints: Callable[[], dict[str, Any]]) -> Callable:
     names = list(inspect.signature(fn).parameters)
 
     @functools.cache  # on the first call: the hints may name classes defined after ``fn``
-    def validated() -> tuple[dict[str, Any], Callable]:
+    def validated() -> tuple[dict[str, Any], set[str], Callable]:
         found = {name: hint for name, hint in hints().items() if name in names}
+        nodes = {name for name, hint in found.items() if node_hint(hint) is not None}  # may take a mapping
         twin = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__)
         twin.__kwdefaults__, twin.__qualname__, twin.__module__ = fn.__kwdefaults__, fn.__qualname__, fn.__module__
-        twin.__annotations__ = {name: _argument(hint) for name, hint in found.items()}
-        return found, pydantic.validate_call(twin)
+        twin.__annotations__ = {name: _argument(hint, name in nodes) for name, hint in found.items()}
+        return found, nodes, pydantic.validate_call(twin)
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        found, call = validated()
+        found, nodes, call = validated()
         args, kwargs = tuple(map(as_python, args)), {k: as_python(v) for k, v in kwargs.items()}
-        for name, value in {**dict(zip(names, args, strict=False)), **kwargs}.items():
-            if isinstance(value, Mapping) and name in found and node_hint(found[name]) is not None:
-                value = plain(value) if isinstance(value, DictConfig) else value
-                if bad := _messages(_walk_value(value, found[name], name)):
-                    raise ConfigError(f"{owner}: {bad[0]}")
+        if nodes:
+            for name, value in {**dict(zip(names, args, strict=False)), **kwargs}.items():
+                if name in nodes and isinstance(value, Mapping):
+                    value = plain(value) if isinstance(value, DictConfig) else value
+                    if bad := _messages(_walk_value(value, found[name], name)):
+                        raise ConfigError(f"{owner}: {bad[0]}")
         try:
             return call(*args, **kwargs)
         except pydantic.ValidationError as err:
@@ -390,11 +388,11 @@ def _checked(fn: Callable, owner: str, hints: Callable[[], dict[str, Any]]) -> C
     return wrapper
 
 
-def _argument(hint: Any) -> Any:
+def _argument(hint: Any, node: bool) -> Any:
     """A parameter's hint as :func:`checked` validates it: :func:`strict`, and any mapping where
-    the hint takes a node."""
+    the hint takes a ``node`` (the walk checks its keys)."""
     taken = strict(hint)
-    return taken if node_hint(hint) is None or taken is Any else Union[pydantic.InstanceOf[Mapping], taken]  # noqa: UP007
+    return Union[pydantic.InstanceOf[Mapping], taken] if node and taken is not Any else taken  # noqa: UP007
 
 
 _BINDING = {  # pydantic's errors of a wrong call, not of a wrong value

@@ -33,6 +33,7 @@ def test_export_with_confidence_head_matches_pytorch_at_other_sizes(smoke_checkp
     assert [o.name for o in session.get_outputs()] == ["depth", "confidence"]
 
 
+@pytest.mark.slow  # 35 s: torch.export and its ONNX translation; the default suite stays ≤ 6 min
 def test_the_calibrated_confidence_head_exports_and_matches_pytorch_at_other_sizes(smoke_checkpoints, tmp_path):
     """One ONNX graph of depth and calibrated confidence, at batch sizes and multiples of 14 other
     than its example's, equal to PyTorch: the stored Platt parameters travel into the graph."""

@@ -162,6 +162,7 @@ def _ddp_worker(rank: int, init: str, out: str) -> None:
     dist.destroy_process_group()
 
 
+@pytest.mark.slow  # 19 s: two processes; with the other DDP tests
 @pytest.mark.timeout(180)  # a regression hangs in the reduction: fail instead
 def test_stage_metrics_under_ddp_when_one_shard_lacks_a_reference(tmp_path):
     """Rank 1 never sees keypoints: it must still take part in their reduction (no hang), and

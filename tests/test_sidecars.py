@@ -6,6 +6,7 @@ import re
 from pathlib import Path
 
 import commands
+import pytest
 
 from cmde import files
 
@@ -29,6 +30,7 @@ def run_cli(tmp_path: Path) -> str:
     return output
 
 
+@pytest.mark.slow  # 24 s: two runs of the command; test_ensemble and test_label_quality write sidecars
 def test_sidecars_writes_sidecars_and_resumes(tmp_path: Path) -> None:
     output = run_cli(tmp_path)
     (bench,) = (tmp_path / "cache" / "synthetic").glob("[!.]*")  # one folder per benchmark config (+ its lock)

@@ -71,6 +71,7 @@ def tiny(tmp_path_factory):
     )
 
 
+@pytest.mark.slow  # 20 s; the default suite fine-tunes the members per seed (below)
 def test_fine_tuning_from_scratch_lowers_loss_and_epe(tiny):
     torch.manual_seed(0)
     data = StereoPairsWithDisparity(StereoKP(tiny, split="train"))

@@ -50,6 +50,19 @@ def test_the_key_is_the_recipe(tmp_path):
     )  # the fine-tuning run's own keys are not the prior's
 
 
+def test_each_prior_seed_is_its_own_prior_trained_and_rendered_with_its_seed(tmp_path):
+    """prior.seed=0,1,2 are three priors: each its own training seed and its own rendering of the
+    domain (generator seed 1000 + prior.seed), so each its own cache entry; prior 0 is the one
+    docs/science.md R2 built (its key is pinned: a change would silently rebuild it)."""
+    recipes = [_cfg(tmp_path, f"prior.seed={s}")[0] for s in (0, 1, 2)]
+    assert [(r.seed, r.benchmark.seed) for r in recipes] == [(0, 1000), (1, 1001), (2, 1002)]
+    assert len({prior.key(r) for r in recipes}) == 3
+    here = [f"paths.log_dir={tmp_path}", f"paths.output_dir={tmp_path}"]
+    build = typed(compose("train", [*here, "experiment=prior", "prior.seed=2"]), TrainConfig)
+    assert (build.seed, build.data["prepare"]["benchmark"]["seed"]) == (2, 1002)
+    assert prior.key(typed(compose("train", [*here, "experiment=wild"]), TrainConfig).prior) == "ada4d5aa59"
+
+
 def test_a_stored_prior_is_reused_and_loads(tmp_path):
     cfg = _cfg(tmp_path)
     assert prior.weights(*cfg) is None

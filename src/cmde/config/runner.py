@@ -60,6 +60,8 @@ if not OmegaConf.has_resolver("cmde.root"):
     # depth (mm) at disparity d (px) for focal length f (px) and baseline b (mm): a dataset
     # without a published camera (DaVinci) states its depth range as disparities
     OmegaConf.register_new_resolver("cmde.depth", lambda f, b, d: float(f) * float(b) / float(d))
+    # a generator seed offset by another seed: the prior's domain, rendered once per prior.seed
+    OmegaConf.register_new_resolver("cmde.sum", lambda *terms: sum(int(t) for t in terms))
     # the depth range that spans every member of data=mix: [min of the minima, max of the maxima]
     OmegaConf.register_new_resolver(
         "cmde.min_depth", lambda members: min(float(m["depth_range"][0]) for m in members.values())

@@ -1,7 +1,7 @@
 # @package data.prepare.benchmark
 # The prior's synthetic domain (conf/prior/default.yaml): the stand-in for the pretraining data of
-# Depth Anything, trained on its exact depth. Disjoint from every benchmark — generator seed 1000
-# (the benchmarks use 0, 1, 2) — and unlike them: other tissue palettes and textures, a wider
+# Depth Anything, trained on its exact depth. Disjoint from every benchmark — generator seed
+# 1000 + prior.seed, one rendering per prior (the benchmarks use 0, 1, 2) — and unlike them: other tissue palettes and textures, a wider
 # range of focal lengths and depths, 0–4 instruments of other sizes, and no smoke, fluid or lens
 # artifacts (only highlights, noise, a little blur and exposure).
 defaults:
@@ -12,7 +12,7 @@ sequences: 66        # 64 train × 8 frames, 2 validate
 frames: 8
 width: 256
 height: 192
-seed: 1000
+seed: ${cmde.sum:1000,${oc.select:prior.seed,0}}
 depth_range: [20.0, 180.0]
 val_sequences: 2
 test_sequences: 0

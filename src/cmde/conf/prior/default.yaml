@@ -10,4 +10,4 @@ encoder: tiny
 epochs: 28             # over the domain's 512 training frames: 3584 steps; the build took 30 min on 2 CPU cores
 batch_size: 4
 lr: 5.0e-4             # OneCycleLR's peak, 1 % linear warm-up
-seed: 0
+seed: 0               # the training seed, and the domain's rendering (generator seed 1000 + seed): prior.seed=0,1,2 are three priors

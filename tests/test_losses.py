@@ -1,11 +1,13 @@
 """Losses: hand-computed values, CAL with all-ones confidence equals the plain loss, a
 zero-confidence pixel contributes zero gradient, every term is linear in the weights' level (the
-paper's 1/N Σ P_c·l), and the controls' weights (shuffled, oracle)."""
+paper's 1/N Σ P_c·l; SiLog in its ``sum_w`` form, not in ``paper_1n``), and the controls' weights
+(shuffled, swapped, oracle)."""
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -18,6 +20,7 @@ from cmde.training.losses import (
     oracle_weights,
     shuffled_weights,
     silog_loss,
+    swapped_weights,
 )
 
 
@@ -45,8 +48,8 @@ def test_silog_hand_computed():
     assert silog_loss(pred, target, torch.ones_like(pred, dtype=torch.bool)).item() == pytest.approx(expected, rel=1e-5)
 
 
-def test_silog_weighted_as_the_paper_writes_it():
-    """D = 1/N Σ w g² − λ (1/N Σ w g)² over the N valid pixels: linear in the weights' level."""
+def test_silog_paper_1n_normalises_both_moments_by_n():
+    """paper_1n: D = 1/N Σ w g² − λ (1/N Σ w g)² over the N valid pixels."""
     pred = torch.tensor([[[[2.0, 3.0, 8.0, 5.0]]]])
     target = torch.tensor([[[[1.0, 3.0, 4.0, 1.0]]]])
     mask = torch.tensor([[[[True, True, True, False]]]])
@@ -56,7 +59,42 @@ def test_silog_weighted_as_the_paper_writes_it():
     mean_square = sum(a * x * x for a, x in zip(ww, g, strict=True)) / 3
     mean = sum(a * x for a, x in zip(ww, g, strict=True)) / 3
     expected = 10 * math.sqrt(mean_square - 0.85 * mean**2)
-    assert silog_loss(pred, target, mask, w).item() == pytest.approx(expected, rel=1e-5)
+    assert silog_loss(pred, target, mask, w, norm="paper_1n").item() == pytest.approx(expected, rel=1e-5)
+
+
+def _weighted_silog(g: np.ndarray, w: np.ndarray, lam: float = 0.85) -> float:
+    """The sum_w form from numpy: w̄ · 10 · sqrt(weighted variance + (1 − λ) · weighted mean²)."""
+    mean = (w * g).sum() / w.sum()
+    variance = (w * (g - mean) ** 2).sum() / w.sum()
+    return w.mean() * 10 * math.sqrt(variance + (1 - lam) * mean**2)
+
+
+def test_silog_sum_w_is_the_unweighted_form_under_any_weights_and_paper_1n_is_not():
+    """A uniform weight w gives w × the unweighted loss; any weights give the weighted variance
+    plus (1 − λ) × the squared weighted mean, the unweighted balance (numpy, independently); on a
+    pure scale error the loss is w̄ × the unweighted one. paper_1n does neither."""
+    gen = torch.Generator().manual_seed(0)
+    target = 30 + 70 * torch.rand(2, 1, 12, 16, generator=gen)
+    pred = target * torch.exp(0.3 + 0.2 * torch.randn(target.shape, generator=gen))
+    mask = torch.ones_like(target, dtype=torch.bool)
+    scaled = target * 1.5  # a pure scale error
+    for level in (1.0, 0.8, 0.25):
+        uniform = torch.full_like(target, level)
+        for p in (pred, scaled):
+            plain = silog_loss(p, target, mask).item()
+            assert silog_loss(p, target, mask, uniform).item() == pytest.approx(level * plain, rel=1e-5)
+            if level < 1:
+                assert silog_loss(p, target, mask, uniform, norm="paper_1n").item() > 1.05 * level * plain
+    weights = torch.rand(target.shape, generator=gen)
+    g = (torch.log(pred) - torch.log(target)).double().numpy()
+    got = silog_loss(pred, target, mask, weights).item()
+    assert got == pytest.approx(_weighted_silog(g, weights.double().numpy()), rel=1e-4)
+    plain = silog_loss(scaled, target, mask).item()
+    w_bar = weights.mean().item()
+    assert silog_loss(scaled, target, mask, weights).item() == pytest.approx(w_bar * plain, rel=1e-5)
+    paper = silog_loss(scaled, target, mask, weights, norm="paper_1n").item()  # c²·(E[w] − λ E[w]²)
+    assert paper == pytest.approx(10 * math.log(1.5) * math.sqrt(w_bar - 0.85 * w_bar**2), rel=1e-4)
+    assert abs(paper / (w_bar * plain) - 1) > 0.5
 
 
 def test_gradient_matching_hand_computed():
@@ -181,10 +219,11 @@ def test_loss_runs_in_float32_under_autocast():
     assert out["loss"].dtype == torch.float32
 
 
-@pytest.mark.parametrize("term", ["gradient", "smoothness"])
-def test_gradient_terms_scale_with_the_weights_level_not_its_square(term):
+@pytest.mark.parametrize("term", ["silog", "gradient", "smoothness"])
+def test_every_term_scales_with_the_weights_level_not_its_square(term):
     """Halving every weight halves the term (1/N Σ w·l): a gradient weighs the smaller of its two
-    pixels' weights, not their product (which made CAL weigh these terms by P_c²)."""
+    pixels' weights, not their product (which made CAL weigh these terms by P_c²), and SiLog's
+    sum_w form is w̄ × a loss of the weights' shape only."""
     pred, batch = _batch(5)
     weights = {"silog": 0.0, "gradient": 0.0, "smoothness": 0.0, "bce": 0.0} | {term: 1.0}
     full = dict(batch, confidence=torch.ones_like(batch["confidence"]))
@@ -231,6 +270,42 @@ def test_the_shuffled_loss_uses_the_permuted_values():
     assert loss({"depth": pred}, batch)["loss"].item() == pytest.approx(
         ConfidenceAwareLoss(cal=True)({"depth": pred}, dict(batch, confidence=by_hand))["loss"].item()
     )
+
+
+def _autocorrelation(x: torch.Tensor) -> tuple[float, float]:
+    """The lag-1 correlation of a map along x and along y."""
+    a = torch.corrcoef(torch.stack([x[..., :, 1:].flatten(), x[..., :, :-1].flatten()]))[0, 1]
+    b = torch.corrcoef(torch.stack([x[..., 1:, :].flatten(), x[..., :-1, :].flatten()]))[0, 1]
+    return a.item(), b.item()
+
+
+def test_swapped_weights_give_each_frame_another_frames_whole_map():
+    """Each frame takes the next frame's map: no frame keeps its own, the histogram and the
+    spatial correlation are the other map's; where that map has no value, its mean."""
+    gen = torch.Generator().manual_seed(3)
+    smooth = torch.nn.functional.avg_pool2d(torch.rand(3, 1, 28, 36, generator=gen), 5, 1, 2)  # correlated maps
+    everywhere = torch.ones_like(smooth, dtype=torch.bool)
+    swapped = swapped_weights(smooth, everywhere)
+    for i in range(3):
+        other = (i + 1) % 3
+        assert not torch.equal(swapped[i], smooth[i])
+        assert torch.equal(torch.sort(swapped[i].flatten()).values, torch.sort(smooth[other].flatten()).values)
+        assert _autocorrelation(swapped[i]) == pytest.approx(_autocorrelation(smooth[other]))
+        assert min(_autocorrelation(swapped[i])) > 0.5  # the structure a pixel shuffle destroys
+    holes = torch.rand(smooth.shape, generator=gen) > 0.3
+    partial = swapped_weights(smooth, holes)
+    for i in range(3):
+        other = (i + 1) % 3
+        both, fill = holes[i] & holes[other], holes[i] & ~holes[other]
+        assert torch.equal(partial[i][both], smooth[other][both])
+        assert torch.allclose(partial[i][fill], smooth[other][holes[other]].mean().expand(int(fill.sum())))
+        assert torch.equal(partial[i][~holes[i]], smooth[i][~holes[i]])
+    loss = ConfidenceAwareLoss(cal=True, cal_weights="swapped")
+    pred, batch = _batch(9)
+    assert torch.equal(loss.pixel_weights(batch), swapped_weights(batch["confidence"], batch["valid"]))
+    one = {k: v[:1] for k, v in batch.items()}
+    with pytest.raises(ConfigError, match="loss.cal_weights=swapped: a training batch of one frame"):
+        loss({"depth": pred[:1]}, one)
 
 
 def test_oracle_weights_equal_the_hand_computed_mask():

@@ -5,14 +5,20 @@ holds the configuration and sums them. ``weight`` is the per-pixel CAL weight wh
 confidence-aware loss (CAL) is on and None (all ones) otherwise, so CAL-off equals the plain
 loss exactly. Every term is normalised by N, the number of valid pixels, and is linear in the
 weights, as the paper writes it: lowering every weight lowers every term alike, so turning CAL
-on does not also re-weight the terms against each other (the shuffled-weight control measures
-what is left of that, ``docs/science.md``). All losses run in float32 with autocast off (logs
+on does not also re-weight the terms against each other (the shuffled-weight controls measure
+what is left of that, ``docs/science.md``); SiLog, which is not a mean of per-pixel terms, is
+made so by its ``sum_w`` form. All losses run in float32 with autocast off (logs
 and square roots in bf16 are not accurate enough). Shapes: B×1×H×W; ``mask`` is the boolean
 label-validity map.
 
 * :func:`silog_loss` — scale-invariant log loss (ZoeDepth / DAv1 metric):
-  g = log p − log y on valid pixels of the batch, D = 1/N Σ w g² − λ·(1/N Σ w g)² and
-  L = 10·sqrt(D), λ = 0.85 (unweighted: D = σ² + (1 − λ)·μ² of g).
+  g = log p − log y on the N valid pixels of the batch; unweighted, L = 10·sqrt(D) with
+  D = mean(g²) − λ·mean(g)² = σ² + (1 − λ)·μ² of g, λ = 0.85. Weighted (``norm``): ``sum_w``
+  takes the moments weighted and normalised by Σw and scales by the mean weight w̄ = Σw / N,
+  L = w̄·10·sqrt(E_w[g²] − λ·E_w[g]²), so a uniform weight w gives w × the unweighted loss and
+  any weights keep its balance of variance and scale; ``paper_1n`` normalises both moments by N,
+  D = 1/N Σ w g² − λ·(1/N Σ w g)², whose scale term shrinks as w² and its variance term as w,
+  so a lower weight raises the share of a global scale error (the doctest).
 * :func:`gradient_matching_loss` — MiDaS (Ranftl et al. 2020) scale-and-shift-invariant
   gradient matching in inverse depth (m⁻¹): per image the (weighted) least-squares s, t align
   the prediction to the label, R = m·(s·p̂ + t − ŷ), and
@@ -26,10 +32,11 @@ label-validity map.
   averaged over valid pixels.
 
 Which weights CAL uses (``cal_weights``): the label confidence P_c (``confidence``, the paper's),
-or two controls of the studies — :func:`shuffled_weights` (the same P_c values permuted among
-each image's valid pixels: what re-weighting does without knowing where the labels are wrong)
-and :func:`oracle_weights` (1 where the label is within 5 % of the true depth, else 0: what
-knowing it exactly would give).
+or three controls of the studies — :func:`shuffled_weights` (the same P_c values permuted among
+each image's valid pixels: what re-weighting does without knowing where the labels are wrong),
+:func:`swapped_weights` (another frame's whole P_c map: its histogram and spatial correlation
+kept, only its place wrong) and :func:`oracle_weights` (1 where the label is within 5 % of the
+true depth, else 0: what knowing it exactly would give).
 """
 
 from __future__ import annotations
@@ -47,7 +54,8 @@ from cmde.config.values import NonNegative, PositiveInt, Probability
 from cmde.core.errors import ConfigError
 
 EPS = 1e-7
-CalWeights = Literal["confidence", "shuffled", "oracle"]  # the weights CAL multiplies the terms by
+CalWeights = Literal["confidence", "shuffled", "swapped", "oracle"]  # the weights CAL multiplies the terms by
+CalNorm = Literal["sum_w", "paper_1n"]  # how SiLog's moments take the weights (module docstring)
 ORACLE_TOLERANCE = 0.05  # a label within this relative error of the true depth is correct
 
 
@@ -62,6 +70,7 @@ def silog_loss(
     mask: torch.Tensor,
     weight: torch.Tensor | None = None,
     variance_focus: float = 0.85,
+    norm: CalNorm = "sum_w",
 ) -> torch.Tensor:
     """Scale-invariant log loss with optional per-pixel weights (module docstring).
 
@@ -71,25 +80,35 @@ def silog_loss(
         mask: B×1×H×W boolean label-validity map.
         weight: Optional B×1×H×W per-pixel CAL weights (None: all ones).
         variance_focus: λ, the share of the squared mean log error taken away.
+        norm: How the moments take the weights: ``"sum_w"`` or ``"paper_1n"`` (module docstring).
 
     Returns:
-        The loss, a scalar (0, still attached to ``pred``'s graph, without a valid pixel).
+        The loss, a scalar (0, still attached to ``pred``'s graph, without a valid pixel or weight).
 
     Examples:
+        A pure scale error (p = 2y) under a uniform weight ¼: ``sum_w`` gives ¼ of the unweighted
+        loss, ``paper_1n`` more than the unweighted loss itself:
+
         >>> p = torch.tensor([[[[2.0, 4.0]]]]); y = torch.tensor([[[[1.0, 2.0]]]])
-        >>> m = torch.ones_like(p, dtype=torch.bool)
-        >>> round(silog_loss(p, y, m).item(), 4)  # 10·sqrt(0.15)·log 2
+        >>> m, quarter = torch.ones_like(p, dtype=torch.bool), torch.full_like(p, 0.25)
+        >>> round(silog_loss(p, y, m).item(), 4)  # 10·sqrt(1 − 0.85)·log 2
         2.6845
-        >>> round(silog_loss(p, y, m, torch.full_like(p, 0.25)).item(), 4)  # D = ¼·log²2 − 0.85·(¼·log 2)²
+        >>> round(silog_loss(p, y, m, quarter).item(), 4)  # ¼ · 2.6845
+        0.6711
+        >>> round(silog_loss(p, y, m, quarter, norm="paper_1n").item(), 4)  # 10·sqrt(¼ − 0.85·¼²)·log 2
         3.0755
     """
     n = mask.float().sum()
-    if n <= 0:
-        return pred.sum() * 0.0
     w = _weights(mask, weight)
+    total = w.sum()
+    if n <= 0 or total <= 0:
+        return pred.sum() * 0.0
     g = torch.where(mask, torch.log(pred.float() + EPS) - torch.log(target.float() + EPS), 0.0)
+    scale = 1.0
+    if norm == "sum_w":
+        scale, n = total / n, total
     mean_square, mean = (w * g * g).sum() / n, (w * g).sum() / n
-    return 10.0 * torch.sqrt((mean_square - variance_focus * mean**2).clamp(min=1e-12))
+    return scale * 10.0 * torch.sqrt((mean_square - variance_focus * mean**2).clamp(min=1e-12))
 
 
 def _align(pred: torch.Tensor, target: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -236,6 +255,39 @@ def shuffled_weights(confidence: torch.Tensor, mask: torch.Tensor, keys: Sequenc
     return out
 
 
+def swapped_weights(confidence: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Each image's P_c map replaced by the next image's of the batch (a cyclic shift).
+
+    No image keeps its own map, and each gets a whole map of a real frame, so P_c's histogram and
+    spatial correlation are kept while where it falls is wrong. On the image's valid pixels where
+    the other image's map has no valid value, the other image's mean over its valid pixels.
+    The batches are the training loader's, so the pairing is fixed by the run's seed.
+
+    Args:
+        confidence: B×1×H×W label confidence P_c, B ≥ 2.
+        mask: B×1×H×W boolean label-validity map.
+
+    Returns:
+        The swapped maps; invalid pixels keep the image's own values.
+
+    Raises:
+        ConfigError: A batch of one image (there is no other map to take).
+
+    Examples:
+        >>> c = torch.tensor([[[[0.1, 0.2]]], [[[0.9, 0.7]]]]); m = torch.tensor([[[[True, True]]], [[[True, False]]]])
+        >>> [round(v, 2) for v in swapped_weights(c, m).flatten().tolist()]  # image 0: image 1's 0.9, its mean 0.9
+        [0.9, 0.9, 0.1, 0.7]
+    """
+    if confidence.shape[0] < 2:
+        raise ConfigError(
+            "loss.cal_weights=swapped: a training batch of one frame has no other frame's P_c map to take; "
+            "expected data.batch_size ≥ 2"
+        )
+    other, valid = confidence.roll(-1, 0), mask.roll(-1, 0)
+    mean = (other * valid).sum((1, 2, 3), keepdim=True) / valid.sum((1, 2, 3), keepdim=True).clamp(min=1)
+    return torch.where(mask, torch.where(valid, other, mean), confidence)
+
+
 def oracle_weights(
     label: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor, tolerance: float = ORACLE_TOLERANCE
 ) -> torch.Tensor:
@@ -284,15 +336,18 @@ class ConfidenceAwareLoss(nn.Module):
     """The paper's training loss: weighted sum of the terms above.
 
     ``cal``: multiply every depth term per pixel by a weight — ``cal_weights``: the label
-    confidence P_c (``confidence``), or a control: ``shuffled`` (:func:`shuffled_weights`) or
-    ``oracle`` (:func:`oracle_weights`, which needs the true depth, ``eval_depth``, in the training
-    batches: :attr:`needs_truth`). The BCE term is added when the model outputs confidence logits
+    confidence P_c (``confidence``), or a control: ``shuffled`` (:func:`shuffled_weights`),
+    ``swapped`` (:func:`swapped_weights`) or ``oracle`` (:func:`oracle_weights`, which needs the
+    true depth, ``eval_depth``, in the training batches: :attr:`needs_truth`); ``cal_norm``: how
+    SiLog takes them (:func:`silog_loss`). The BCE term is added when the model outputs confidence logits
     (its confidence head is on); its target is always P_c. Returns a dict with ``loss`` (the
     total) and each term.
 
     Args:
         cal: Multiply every depth term per pixel by a weight (confidence-aware loss).
-        cal_weights: Which weights CAL uses: ``"confidence"`` (P_c), ``"shuffled"`` or ``"oracle"``.
+        cal_weights: Which weights CAL uses: ``"confidence"`` (P_c), ``"shuffled"``, ``"swapped"`` or
+            ``"oracle"``.
+        cal_norm: How SiLog's moments take the weights: ``"sum_w"`` or ``"paper_1n"``.
         silog: Weight of :func:`silog_loss` in the total.
         gradient: Weight of :func:`gradient_matching_loss` in the total.
         smoothness: Weight of :func:`edge_aware_smoothness` in the total.
@@ -309,6 +364,7 @@ class ConfidenceAwareLoss(nn.Module):
         self,
         cal: bool = True,
         cal_weights: CalWeights = "confidence",
+        cal_norm: CalNorm = "sum_w",
         silog: NonNegative = 1.0,
         gradient: NonNegative = 1.0,
         smoothness: NonNegative = 1.0,
@@ -318,7 +374,8 @@ class ConfidenceAwareLoss(nn.Module):
     ):
         super().__init__()
         weights = {"silog": silog, "gradient": gradient, "smoothness": smoothness, "bce": bce}
-        self.cal, self.cal_weights, self.variance_focus, self.scales = cal, cal_weights, variance_focus, scales
+        self.cal, self.cal_weights, self.cal_norm = cal, cal_weights, cal_norm
+        self.variance_focus, self.scales = variance_focus, scales
         self.weights = weights
 
     @property
@@ -345,6 +402,8 @@ class ConfidenceAwareLoss(nn.Module):
             meta = batch["meta"]
             keys = [f"{d}/{s}/{f}" for d, s, f in zip(meta["dataset"], meta["sequence"], meta["frame"], strict=True)]
             return shuffled_weights(batch["confidence"], batch["valid"], keys)
+        if self.cal_weights == "swapped":
+            return swapped_weights(batch["confidence"], batch["valid"])
         if self.cal_weights == "oracle":
             if "eval_depth" not in batch:
                 raise ConfigError(
@@ -354,10 +413,12 @@ class ConfidenceAwareLoss(nn.Module):
             return oracle_weights(batch["depth"], batch["eval_depth"], batch["valid"])
         return batch["confidence"]
 
-    def _depth_terms(self, outputs: dict, batch: dict, weight: torch.Tensor | None) -> dict[str, torch.Tensor]:
+    def _depth_terms(
+        self, outputs: dict, batch: dict, weight: torch.Tensor | None, norm: CalNorm
+    ) -> dict[str, torch.Tensor]:
         pred, target, mask = outputs["depth"].float(), batch["depth"], batch["valid"]
         return {
-            "silog": silog_loss(pred, target, mask, weight, self.variance_focus),
+            "silog": silog_loss(pred, target, mask, weight, self.variance_focus, norm),
             "gradient": gradient_matching_loss(pred, target, mask, weight, self.scales),
             "smoothness": edge_aware_smoothness(pred, batch["image"], mask, weight),
         }
@@ -366,7 +427,8 @@ class ConfidenceAwareLoss(nn.Module):
         """The depth terms weighted by P_c and summed, whatever ``cal`` and ``cal_weights`` say.
 
         One criterion that judges every run of a study alike (checkpoint selection on the labels,
-        trusting each pixel as much as the ensemble does).
+        trusting each pixel as much as the ensemble does): SiLog in its ``sum_w`` form whatever
+        ``cal_norm`` trains with.
 
         Args:
             outputs: The model's outputs (``depth``, B×1×H×W).
@@ -376,7 +438,7 @@ class ConfidenceAwareLoss(nn.Module):
             The weighted sum of the three depth terms, a scalar.
         """
         with torch.autocast(device_type=batch["depth"].device.type, enabled=False):
-            terms = self._depth_terms(outputs, batch, batch["confidence"])
+            terms = self._depth_terms(outputs, batch, batch["confidence"], "sum_w")
             return sum(self.weights[k] * v for k, v in terms.items())
 
     def forward(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
@@ -397,7 +459,7 @@ class ConfidenceAwareLoss(nn.Module):
         """
         with torch.autocast(device_type=batch["depth"].device.type, enabled=False):
             mask = batch["valid"]
-            terms = self._depth_terms(outputs, batch, self.pixel_weights(batch))
+            terms = self._depth_terms(outputs, batch, self.pixel_weights(batch), self.cal_norm)
             if "confidence_logits" in outputs:
                 terms["bce"] = confidence_bce(outputs["confidence_logits"], batch["confidence"], mask)
             terms["loss"] = sum(self.weights[k] * v for k, v in terms.items())

@@ -1,7 +1,8 @@
 # The paper's loss: plain sum of the terms; cal multiplies each depth term per pixel by P_c.
 _target_: cmde.training.losses.ConfidenceAwareLoss
 cal: true
-cal_weights: confidence   # confidence (P_c, the paper) | shuffled | oracle: the controls of the regime study
+cal_weights: confidence   # confidence (P_c, the paper) | shuffled | swapped | oracle: the controls of the regime study
+cal_norm: sum_w           # SiLog's weighted moments over Σw, times the mean weight | paper_1n: both over N (docs/science.md P6)
 silog: 1.0
 gradient: 1.0
 smoothness: 1.0

@@ -3,7 +3,8 @@ weights (depth metrics, ``test_last/*``); validate the best checkpoint, fitting 
 head's post-hoc calibration on it (:class:`~cmde.training.calibration.PlattCalibration`, stored
 in the best checkpoint; ``calibrate=false`` skips it); test the calibrated model; then write the
 run record: ``metrics.json`` (final metrics, the overrides, the resolved config), ``curves.json``
-(the test split's sparsification curves and reliability bins), the hyper-parameters with the final
+(the test split's sparsification curves and reliability bins), ``sequences.json`` (each test
+sequence's sums, for intervals over sequences: :mod:`cmde.metrics.per_sequence`), the hyper-parameters with the final
 metrics for TensorBoard's HPARAMS tab, and the run directory with its headline metrics printed.
 
 What a test measures beyond its split are callbacks of the trainer (:mod:`cmde.training.steps`):
@@ -39,10 +40,11 @@ from cmde.config.typed import untyped
 from cmde.config.values import ArmId
 from cmde.core.errors import DataError
 from cmde.files import tables
-from cmde.files.run_format import RUN_FORMAT
+from cmde.files.run_format import RUN_FORMAT, SEQUENCES_FILE
 from cmde.metrics.registry import entry
 from cmde.training import prior
 from cmde.training.calibration import PlattCalibration
+from cmde.training.depth_module import SEQUENCE_COLUMNS
 from cmde.training.prior import PriorRecipe
 from cmde.training.resume import fit
 from cmde.training.steps import TrainingMemorisation, VideoMetrics
@@ -192,6 +194,9 @@ def record(cfg: TrainConfig, trainer: L.Trainer, module, results: dict, best: st
         out_dir / "curves.json",
         {k: [None if isinstance(x, float) and math.isnan(x) else x for x in v] for k, v in module.curves.items()},
     )
+    sums = {stage: by_sequence for stage, by_sequence in module.sequence_sums.items() if by_sequence}
+    if sums:
+        files.write_json(out_dir / SEQUENCES_FILE, {"columns": list(SEQUENCE_COLUMNS), **sums})
     final = {
         f"final/{k}": v
         for split in SPLITS

@@ -11,10 +11,14 @@ format    written       what changed
 2         to 2026-12-22  renamed ``label_confidence.``; no ``format_version``
 3         to 2026-12-23  ``format_version`` in ``metrics.json``; each run's resolved config
                          and its config tree's hash
-4         since          the arm of a study the run is, declared: ``study.arm`` and
+4         to 2026-12-23  the arm of a study the run is, declared: ``study.arm`` and
                          ``study.arm_name`` in its config (``conf/arm/*.yaml`` set them);
                          the runs of formats 1–3 have theirs told from their config
                          (:mod:`cmde.studies.arms`)
+5         since          ``sequences.json``: each test sequence's sums (ARE, δ1 and keypoint
+                         error against the true depth), per tested weights (``test``,
+                         ``test_last``); ``cmde-report``'s intervals resample them, and
+                         fall back to the seeds alone for a run without the file
 ========  ============  ==================================================================
 
 A key of an older run reads under its current name (:data:`RENAMES`): in its overrides (the
@@ -31,7 +35,8 @@ from typing import Any
 
 from cmde.core.errors import DataError
 
-RUN_FORMAT = 4
+RUN_FORMAT = 5
+SEQUENCES_FILE = "sequences.json"  # each test sequence's sums (format 5)
 RENAMES: dict[int, dict[str, str]] = {  # format → {old key: new key}, the renames that format made
     2: {"confidence": "label_confidence"},
 }

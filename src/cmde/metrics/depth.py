@@ -141,24 +141,46 @@ def align_batch(
     return aligned
 
 
-def _depth_errors_update(
+def image_errors(
     pred: torch.Tensor, target: torch.Tensor, min_depth: float, max_depth: float, alignment: str = "median"
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Per-batch sums: (Σ_images ARE, Σ_images δ1, number of images with a valid pixel)."""
+    """Each image's ARE and δ1 (module docstring).
+
+    Args:
+        pred: B×1×H×W predicted depth (mm), resized bilinearly to ``target`` if needed.
+        target: B×1×H×W label depth (mm); only pixels inside (``min_depth``, ``max_depth``) count.
+        min_depth: Lower end of the valid label range (mm, exclusive).
+        max_depth: Upper end of the valid label range (mm, exclusive).
+        alignment: ``"median"``, ``"scale_shift"`` or ``"none"``.
+
+    Returns:
+        (ARE, δ1, has a valid pixel), each of B values (float64, float64, bool); 0 where an image
+        has no valid pixel.
+
+    Raises:
+        ValueError: ``pred`` and ``target`` have different batch sizes.
+    """
     check_batch(pred=pred, target=target)
     if pred.shape[-2:] != target.shape[-2:]:
         pred = F.interpolate(pred, size=target.shape[-2:], mode="bilinear", align_corners=False)
-    are_sum, d1_sum, n = pred.new_zeros((), dtype=torch.float64), pred.new_zeros((), dtype=torch.float64), 0
-    for p_img, y_img in zip(pred.float(), target.float(), strict=True):
+    are = pred.new_zeros(len(pred), dtype=torch.float64)
+    d1, has = torch.zeros_like(are), torch.zeros_like(are, dtype=torch.bool)
+    for i, (p_img, y_img) in enumerate(zip(pred.float(), target.float(), strict=True)):
         valid = (y_img > min_depth) & (y_img < max_depth) & torch.isfinite(p_img)
         if not valid.any():
             continue
         y, p = y_img[valid], p_img[valid]
         p = align_image(p, y, alignment).clamp(min_depth, max_depth)
-        are_sum += ((y - p).abs() / y).mean().double()
-        d1_sum += delta1_event(p, y).float().mean().double()
-        n += 1
-    return are_sum, d1_sum, pred.new_tensor(n, dtype=torch.long)
+        are[i], d1[i], has[i] = ((y - p).abs() / y).mean(), delta1_event(p, y).float().mean(), True
+    return are, d1, has
+
+
+def _depth_errors_update(
+    pred: torch.Tensor, target: torch.Tensor, min_depth: float, max_depth: float, alignment: str = "median"
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-batch sums: (Σ_images ARE, Σ_images δ1, number of images with a valid pixel)."""
+    are, d1, has = image_errors(pred, target, min_depth, max_depth, alignment)
+    return are.sum(), d1.sum(), has.sum()
 
 
 def _depth_errors_compute(are_sum: torch.Tensor, d1_sum: torch.Tensor, n: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -28,23 +28,40 @@ def sample_at(depth: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(depth[None].float(), grid[None, None].float(), mode="bilinear", align_corners=True)[0, 0, 0]
 
 
-def _keypoint_errors_update(
+def image_keypoint_errors(
     pred: torch.Tensor, keypoints: torch.Tensor, threshold_mm: float = 2.0
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Sums over a batch: (Σ |Z − p|, #(|Z − p| < threshold), #keypoints); NaN rows are padding."""
+    """Each image's keypoint errors (module docstring).
+
+    Args:
+        pred: B×1×H×W predicted metric depth (mm).
+        keypoints: B×K×3 (u, v, Z mm) per image; NaN rows are padding.
+        threshold_mm: The error below which a keypoint is a hit.
+
+    Returns:
+        (Σ |Z − p|, #hits, #keypoints), B values each.
+
+    Raises:
+        ValueError: ``pred`` and ``keypoints`` have different batch sizes.
+    """
     check_batch(pred=pred, keypoints=keypoints)
-    abs_sum = pred.new_zeros((), dtype=torch.float64)
-    hits = pred.new_zeros((), dtype=torch.long)
-    count = pred.new_zeros((), dtype=torch.long)
-    for p_img, kp in zip(pred, keypoints, strict=True):
+    abs_sum = pred.new_zeros(len(pred), dtype=torch.float64)
+    hits = pred.new_zeros(len(pred), dtype=torch.long)
+    count = torch.zeros_like(hits)
+    for i, (p_img, kp) in enumerate(zip(pred, keypoints, strict=True)):
         kp = kp[torch.isfinite(kp).all(dim=1)]
         if len(kp) == 0:
             continue
         err = (sample_at(p_img, kp[:, :2]) - kp[:, 2]).abs()
-        abs_sum += err.double().sum()
-        hits += (err < threshold_mm).sum()
-        count += len(kp)
+        abs_sum[i], hits[i], count[i] = err.double().sum(), (err < threshold_mm).sum(), len(kp)
     return abs_sum, hits, count
+
+
+def _keypoint_errors_update(
+    pred: torch.Tensor, keypoints: torch.Tensor, threshold_mm: float = 2.0
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Sums over a batch: (Σ |Z − p|, #(|Z − p| < threshold), #keypoints); NaN rows are padding."""
+    return tuple(x.sum() for x in image_keypoint_errors(pred, keypoints, threshold_mm))
 
 
 def _keypoint_errors_compute(abs_sum, hits, count, threshold_mm: float = 2.0) -> dict[str, torch.Tensor]:

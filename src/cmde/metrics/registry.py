@@ -102,6 +102,10 @@ _ALL = [
     Entry("kp_acc2mm", "Acc@2mm", True, "share of keypoints within 2 mm (metric output)"),
     Entry("aligned/kp_mae", "kp MAE aligned", False, "kp MAE after the image's alignment to its label", unit="mm"),
     Entry("aligned/kp_acc2mm", "Acc@2mm aligned", True, "Acc@2mm after the image's alignment to its label"),
+    Entry(
+        "true/kp_mae", "kp MAE aligned true", False, "kp MAE after the image's alignment to the true depth", unit="mm"
+    ),
+    Entry("true/kp_acc2mm", "Acc@2mm aligned true", True, "Acc@2mm after the image's alignment to the true depth"),
     Entry("memorisation", "memorisation", False, "share of the training frames' wrong labels the model learnt"),
     Entry("ch/ece", "CH ECE", False, "expected calibration error of the confidence head's P̂ (δ1 events)"),
     Entry("ch_raw/ece", "CH ECE raw", False, "the head's ECE before its post-hoc calibration"),

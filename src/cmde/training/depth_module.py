@@ -58,7 +58,9 @@ from cmde.metrics import (
     SparsificationErrors,
     align_batch,
 )
-from cmde.metrics.depth import Alignment
+from cmde.metrics.depth import Alignment, image_errors
+from cmde.metrics.keypoints import image_keypoint_errors
+from cmde.metrics.per_sequence import PerSequence
 from cmde.models.depth_anything import Encoder, Output, PositionRule
 from cmde.models.finetune import Finetune, LoraSettings
 from cmde.models.net import NetConfig
@@ -67,6 +69,9 @@ from cmde.training.optim import one_cycle, optimizer_partial, optimizer_record
 
 FitMetrics = Literal["depth", "all", "loss"]  # what the validation inside fit computes
 STAGES = ("val", "test", "test_last")
+#: each test sequence's sums (StageMetrics.sequence_sums): ARE = Σ true/are / Σ images, keypoint
+#: MAE = Σ kp_abs / Σ kp_count (raw; true/kp_abs: aligned to the true depth)
+SEQUENCE_COLUMNS = ("images", "true/are", "true/delta1", "kp_count", "kp_abs", "true/kp_abs")
 
 
 def confidence_ranking(min_depth: float, max_depth: float, alignment: str, prefix: str) -> MetricCollection:
@@ -107,9 +112,11 @@ class StageMetrics(nn.Module):
     * ``regions`` — the same inside each artifact region and in clean pixels, where samples have
       ``eval_depth`` and ``regions`` (``<stage>/true/smoke/are``, ``<stage>/true/clean/delta1``);
       a region the split never shows is absent;
-    * ``keypoints`` — keypoint MAE and Acc@2mm of the metric output (``<stage>/kp_mae``), and
+    * ``keypoints`` — keypoint MAE and Acc@2mm of the metric output (``<stage>/kp_mae``),
       ``keypoints_aligned`` — the same after the image's alignment to its label, so that a global
-      scale error is not counted as an instrument's (``<stage>/aligned/kp_mae``);
+      scale error is not counted as an instrument's (``<stage>/aligned/kp_mae``), and
+      ``keypoints_true`` — after its alignment to ``eval_depth`` where samples have it, which no
+      label error can bias (``<stage>/true/kp_mae``);
     * ``head``, ``head_calibration``, ``head_raw`` — confidence quality of the confidence head
       against the best reference each sample has (its ``eval_depth``, else its label): the
       ranking of its logits (AUSE/AURG, Spearman; a post-hoc calibration cannot change it) and the
@@ -123,6 +130,11 @@ class StageMetrics(nn.Module):
     metrics that align themselves; the alignment of a confidence metric's prediction is fitted on
     all valid pixels, also those whose confidence is not finite, which the metric then leaves out).
 
+    With ``per_sequence`` (the test stages), :attr:`sequences` also keeps each test sequence's
+    sums (:class:`~cmde.metrics.per_sequence.PerSequence`, :data:`SEQUENCE_COLUMNS`): images with
+    a true depth, their ARE and δ1 against it, keypoints, and their summed error raw and aligned to
+    the truth; :meth:`sequence_sums` returns and resets them (what ``sequences.json`` holds).
+
     :meth:`compute` returns the values (scalars, and the sparsification curves and reliability
     bins of the confidence metrics) of the collections that were updated since the last
     :meth:`reset` on any process (under DDP every rank then computes them, so that all take part
@@ -131,7 +143,7 @@ class StageMetrics(nn.Module):
     epoch's end.
     """
 
-    def __init__(self, stage: str, min_depth: float, max_depth: float, alignment: str):
+    def __init__(self, stage: str, min_depth: float, max_depth: float, alignment: str, per_sequence: bool = False):
         super().__init__()
         lo, hi = min_depth, max_depth  # ``stage`` is the key prefix: "val", or "val/<dataset>" per dataset
         self.range, self.alignment = (lo, hi), alignment  # applied by update(), so every metric gets "none"
@@ -140,6 +152,8 @@ class StageMetrics(nn.Module):
         self.regions = MetricCollection([RegionDepthErrors(REGIONS, lo, hi, "none")], prefix=f"{stage}/true/")
         self.keypoints = MetricCollection([KeypointErrors()], prefix=f"{stage}/")
         self.keypoints_aligned = MetricCollection([KeypointErrors()], prefix=f"{stage}/aligned/")
+        self.keypoints_true = MetricCollection([KeypointErrors()], prefix=f"{stage}/true/")
+        self.sequences = PerSequence(SEQUENCE_COLUMNS) if per_sequence else None
         self.head = confidence_ranking(lo, hi, "none", f"{stage}/ch/")
         self.head_calibration = confidence_calibration(lo, hi, "none", f"{stage}/ch/")
         self.head_raw = confidence_calibration(lo, hi, "none", f"{stage}/ch_raw/")
@@ -153,6 +167,7 @@ class StageMetrics(nn.Module):
             self.regions,
             self.keypoints,
             self.keypoints_aligned,
+            self.keypoints_true,
             self.head,
             self.head_calibration,
             self.head_raw,
@@ -179,6 +194,10 @@ class StageMetrics(nn.Module):
         if "keypoints" in batch:
             self.keypoints.update(depth, batch["keypoints"])
             self.keypoints_aligned.update(on(batch["depth"]), batch["keypoints"])
+            if "eval_depth" in batch:
+                self.keypoints_true.update(on(batch["eval_depth"]), batch["keypoints"])
+        if self.sequences is not None and "eval_depth" in batch:
+            self._update_sequences(depth, on(batch["eval_depth"]), batch)
         if not confidence:
             return
         if "confidence" in out:
@@ -194,6 +213,27 @@ class StageMetrics(nn.Module):
             label = align_batch(batch["depth"], batch["eval_depth"], *self.range, self.alignment, mask)
             self.ensemble.update(label, batch["eval_depth"], batch["confidence"], mask)
             self.ensemble_calibration.update(label, batch["eval_depth"], batch["confidence"], mask)
+
+    def _update_sequences(self, depth: torch.Tensor, on_truth: torch.Tensor, batch: dict) -> None:
+        are, delta1, has = image_errors(on_truth, batch["eval_depth"], *self.range, "none")
+        zeros = torch.zeros_like(are)
+        kp_raw = kp_true = kp_count = zeros
+        if "keypoints" in batch:
+            kp_raw, _, kp_count = image_keypoint_errors(depth, batch["keypoints"])
+            kp_true = image_keypoint_errors(on_truth, batch["keypoints"])[0]
+        meta = batch["meta"]
+        keys = [f"{d}/{q}" for d, q in zip(meta["dataset"], meta["sequence"], strict=True)]
+        values = {"images": has, "true/are": are, "true/delta1": delta1, "kp_count": kp_count}
+        self.sequences.update(keys, **values, kp_abs=kp_raw, **{"true/kp_abs": kp_true})
+
+    def sequence_sums(self) -> dict[str, dict[str, float]]:
+        """Each sequence's sums since the last call ({} without ``per_sequence``); resets them.
+        Under DDP every rank calls it (the sums are gathered)."""
+        if self.sequences is None:
+            return {}
+        sums = self.sequences.compute() if self.sequences.update_called else {}
+        self.sequences.reset()
+        return sums
 
     def compute(self) -> dict[str, torch.Tensor]:
         collections = self.collections()
@@ -293,10 +333,13 @@ class DepthModule(L.LightningModule):
             self.net.to(memory_format=torch.channels_last)
         self._compiled = torch.compile(self.net.forward) if compile else None  # a function: no second set of weights
         self.loss = loss
-        self.metrics = nn.ModuleDict({stage: StageMetrics(stage, *depth_range, alignment) for stage in STAGES})
+        self.metrics = nn.ModuleDict(
+            {stage: StageMetrics(stage, *depth_range, alignment, stage != "val") for stage in STAGES}
+        )
         self.members: list[str] = []
         self.member_metrics = nn.ModuleDict()
         self.curves: dict[str, list] = {}  # the last epoch's curves and reliability bins
+        self.sequence_sums: dict[str, dict] = {}  # test stage → each test sequence's sums (sequences.json)
         self.test_stage = "test"  # "test_last" inside last_weights_test()
 
     def setup(self, stage: str) -> None:
@@ -393,6 +436,7 @@ class DepthModule(L.LightningModule):
 
     def on_test_epoch_end(self) -> None:
         self._log_epoch(self.test_stage)
+        self.sequence_sums[self.test_stage] = self.metrics[self.test_stage].sequence_sums()
 
     @torch.no_grad()
     def _log_panels(self, batch: dict, out: dict, prefix: str) -> None:

@@ -35,7 +35,8 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from cmde import files
 from cmde.config.runner import compose
-from cmde.training.depth_module import DepthModule, StageMetrics
+from cmde.training.depth_module import DepthModule
+from cmde.training.stage_metrics import StageMetrics
 
 
 def timed(fn, runs: int, warmup: int) -> dict[str, float]:

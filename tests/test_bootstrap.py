@@ -27,7 +27,8 @@ def _loop(sums, resamples, seed, levels):
                 for k in range(s):
                     prior, run_seed = priors[r, j], seeds[r, j, k]
                     runs.append(
-                        sum(num[prior, run_seed, i] for i in picked[r]) / sum(den[prior, run_seed, i] for i in picked[r])
+                        sum(num[prior, run_seed, i] for i in picked[r])
+                        / sum(den[prior, run_seed, i] for i in picked[r])
                     )
             values.append(sum(runs) / len(runs))
         out[arm] = np.array(values)
@@ -36,7 +37,10 @@ def _loop(sums, resamples, seed, levels):
 
 def _made(rng, p=2, s=3, q=5):
     images = rng.integers(6, 9, (p, s, q)).astype(float)  # unequal sequence lengths: a ratio, not a mean
-    return {arm: (images * rng.uniform(lo, lo + 0.03, (p, s, q)), images) for arm, lo in (("B", 0.1), ("C", 0.08), ("D", 0.06))}
+    return {
+        arm: (images * rng.uniform(lo, lo + 0.03, (p, s, q)), images)
+        for arm, lo in (("B", 0.1), ("C", 0.08), ("D", 0.06))
+    }
 
 
 @pytest.mark.parametrize("levels", [("prior", "sequence", "seed"), ("sequence", "seed"), ("seed",)])

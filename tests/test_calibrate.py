@@ -16,7 +16,7 @@ from cmde.cli.predict import PredictConfig, predict
 from cmde.config.runner import configured
 from cmde.metrics import calibration_error
 from cmde.training.calibration import fit_platt
-from cmde.training.depth_module import StageMetrics
+from cmde.training.stage_metrics import StageMetrics
 
 
 def test_platt_fit_recovers_a_known_map_and_keeps_a_positive():

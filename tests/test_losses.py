@@ -12,15 +12,13 @@ import pytest
 import torch
 
 from cmde.core.errors import ConfigError
+from cmde.training.cal_weights import oracle_weights, shuffled_weights, swapped_weights
 from cmde.training.losses import (
     ConfidenceAwareLoss,
     confidence_bce,
     edge_aware_smoothness,
     gradient_matching_loss,
-    oracle_weights,
-    shuffled_weights,
     silog_loss,
-    swapped_weights,
 )
 
 

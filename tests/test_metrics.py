@@ -86,7 +86,7 @@ def test_stage_metrics_report_what_the_batches_had():
     """The module's metric collections: each reference is computed only where batches had it,
     the ensemble's P_c only for samples whose ``ensemble`` flag is set, and a reset forgets."""
     from cmde.metrics import calibration_error
-    from cmde.training.depth_module import StageMetrics
+    from cmde.training.stage_metrics import StageMetrics
 
     g = torch.Generator().manual_seed(0)
     label = torch.rand(2, 1, 12, 16, generator=g) * 100 + 20
@@ -153,7 +153,7 @@ def _stage_batches():
 def _ddp_worker(rank: int, init: str, out: str) -> None:
     import torch.distributed as dist
 
-    from cmde.training.depth_module import StageMetrics
+    from cmde.training.stage_metrics import StageMetrics
 
     dist.init_process_group("gloo", init_method=init, rank=rank, world_size=2)
     metrics = StageMetrics("val", 1.0, 200.0, "median")
@@ -169,7 +169,7 @@ def test_stage_metrics_under_ddp_when_one_shard_lacks_a_reference(tmp_path):
     both ranks report what one process reports on both shards."""
     import torch.multiprocessing as mp
 
-    from cmde.training.depth_module import StageMetrics
+    from cmde.training.stage_metrics import StageMetrics
 
     mp.start_processes(
         _ddp_worker,
@@ -256,7 +256,7 @@ def test_region_metric_accumulates_batches_like_one_shot():
 
 def test_stage_metrics_report_the_regions_a_split_shows():
     from cmde.data.sample import REGIONS
-    from cmde.training.depth_module import StageMetrics
+    from cmde.training.stage_metrics import StageMetrics
 
     p, y, masks = _region_case()
     masks[masks >= 0] &= 0b010  # smoke (bit 1 of REGIONS) or clean only

@@ -18,6 +18,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from cmde.config.runner import CONFIG_DIR
 from cmde.config.snapshot import tree_hash
 from cmde.files.run_format import RUN_FORMAT, SEQUENCES_FILE
+from cmde.training.stage_metrics import SEQUENCE_COLUMNS
 
 SCALARS = {
     "train/loss",
@@ -91,11 +92,15 @@ def test_smoke_run_writes_metrics_and_tensorboard(tmp_path):
     # each test sequence's sums (sequences.json) add up to the split's metrics, for both weights
     by_sequence = json.loads((metrics_file.parent / SEQUENCES_FILE).read_text())
     for stage in ("test", "test_last"):
-        sums = {c: sum(seq[c] for seq in by_sequence[stage].values()) for c in by_sequence["columns"]}
+        sums = {c: sum(seq[c] for seq in by_sequence[stage].values()) for c in SEQUENCE_COLUMNS}
         assert len(by_sequence[stage]) >= 1 and all(k.startswith("synthetic/seq_") for k in by_sequence[stage])
         assert sums["true/are"] / sums["images"] == pytest.approx(metrics[stage][f"{stage}/true/are"], rel=1e-5)
         assert sums["kp_abs"] / sums["kp_count"] == pytest.approx(metrics[stage][f"{stage}/kp_mae"], rel=1e-5)
         assert sums["true/kp_abs"] / sums["kp_count"] == pytest.approx(metrics[stage][f"{stage}/true/kp_mae"], rel=1e-5)
+        slope = by_sequence[f"{stage}/memorisation"].values()  # the training sequences' sums
+        assert sum(q["products"] for q in slope) / sum(q["squares"] for q in slope) == pytest.approx(
+            metrics[stage][f"{stage}/memorisation_slope"], rel=1e-5
+        )
     assert metrics["overrides"][0] == "experiment=smoke"
     assert Path(metrics["checkpoint"]).is_file()
     scalars, images = tags(metrics_file.parent)

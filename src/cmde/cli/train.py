@@ -44,7 +44,6 @@ from cmde.files.run_format import RUN_FORMAT, SEQUENCES_FILE
 from cmde.metrics.registry import entry
 from cmde.training import prior
 from cmde.training.calibration import PlattCalibration
-from cmde.training.depth_module import SEQUENCE_COLUMNS
 from cmde.training.prior import PriorRecipe
 from cmde.training.resume import fit
 from cmde.training.steps import TrainingMemorisation, VideoMetrics
@@ -196,7 +195,7 @@ def record(cfg: TrainConfig, trainer: L.Trainer, module, results: dict, best: st
     )
     sums = {stage: by_sequence for stage, by_sequence in module.sequence_sums.items() if by_sequence}
     if sums:
-        files.write_json(out_dir / SEQUENCES_FILE, {"columns": list(SEQUENCE_COLUMNS), **sums})
+        files.write_json(out_dir / SEQUENCES_FILE, sums)
     final = {
         f"final/{k}": v
         for split in SPLITS

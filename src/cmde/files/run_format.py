@@ -17,8 +17,9 @@ format    written       what changed
                          (:mod:`cmde.studies.arms`)
 5         since          ``sequences.json``: each test sequence's sums (ARE, δ1 and keypoint
                          error against the true depth), per tested weights (``test``,
-                         ``test_last``); ``cmde-report``'s intervals resample them, and
-                         fall back to the seeds alone for a run without the file
+                         ``test_last``), and each training sequence's memorisation-slope
+                         sums (``test/memorisation``, …); ``cmde-report``'s intervals
+                         resample them, and fall back to the seeds alone without the file
 ========  ============  ==================================================================
 
 A key of an older run reads under its current name (:data:`RENAMES`): in its overrides (the

@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from cmde.data.sample import REGIONS
+from cmde.metrics.keypoint_bands import BANDS, band_name
 from cmde.metrics.regions import CLEAN
 
 
@@ -27,7 +28,8 @@ class Entry:
     Args:
         key: Its name in ``metrics.json`` after the split (``true/are``).
         label: What it is (``ARE``); with ``against`` and ``unit`` it makes the heading.
-        higher_is_better: Whether a larger value is the better one (bold in the report).
+        higher_is_better: Whether a larger value is the better one (bold in the report); None for a
+            value with no better direction (a bias, a share).
         about: What it measures, in one sentence (``docs/metrics.md``).
         against: What it is measured against or on, where the label does not say (``true depth``).
         unit: Its unit (``mm``, ``%``), or "" for a ratio.
@@ -36,7 +38,7 @@ class Entry:
 
     key: str
     label: str
-    higher_is_better: bool
+    higher_is_better: bool | None
     about: str
     against: str = ""
     unit: str = ""
@@ -106,7 +108,39 @@ _ALL = [
         "true/kp_mae", "kp MAE aligned true", False, "kp MAE after the image's alignment to the true depth", unit="mm"
     ),
     Entry("true/kp_acc2mm", "Acc@2mm aligned true", True, "Acc@2mm after the image's alignment to the true depth"),
+    *[
+        e
+        for lo, hi in BANDS
+        for e in (
+            Entry(
+                f"true/kp_mae/{band_name(lo, hi)}",
+                f"kp MAE {lo:g}–{hi:g} px" if hi < float("inf") else f"kp MAE > {lo:g} px",
+                False,
+                f"kp MAE aligned to the true depth, keypoints {lo:g}–{hi:g} px inside the silhouette",
+                unit="mm",
+            ),
+            Entry(
+                f"true/kp_bias/{band_name(lo, hi)}",
+                f"kp bias {lo:g}–{hi:g} px" if hi < float("inf") else f"kp bias > {lo:g} px",
+                None,
+                f"mean signed keypoint error p − Z (negative: nearer), {lo:g}–{hi:g} px inside",
+                unit="mm",
+            ),
+            Entry(
+                f"true/kp_nearer/{band_name(lo, hi)}",
+                f"kp nearer {lo:g}–{hi:g} px" if hi < float("inf") else f"kp nearer > {lo:g} px",
+                None,
+                f"share of keypoints predicted nearer than the truth, {lo:g}–{hi:g} px inside",
+            ),
+        )
+    ],
     Entry("memorisation", "memorisation", False, "share of the training frames' wrong labels the model learnt"),
+    Entry(
+        "memorisation_slope",
+        "memorisation slope",
+        False,
+        "slope of the prediction's relative error on the label's over the wrong training labels: 0 ignores, 1 copies",
+    ),
     Entry("ch/ece", "CH ECE", False, "expected calibration error of the confidence head's P̂ (δ1 events)"),
     Entry("ch_raw/ece", "CH ECE raw", False, "the head's ECE before its post-hoc calibration"),
     Entry("ch/ause_abs_rel", "CH AUSE", False, "area between the head's sparsification curve and the oracle's"),
@@ -142,7 +176,8 @@ def document() -> str:
     """``docs/metrics.md``: every entry as a table (a test keeps the file equal to it)."""
     from cmde.files.tables import markdown
 
-    rows = [[f"`{e.key}`", e.heading, "higher" if e.higher_is_better else "lower", e.about] for e in _ALL]
+    better = {True: "higher", False: "lower", None: "–"}
+    rows = [[f"`{e.key}`", e.heading, better[e.higher_is_better], e.about] for e in _ALL]
     return (
         "# Metrics\n\nEvery metric cmde reports (`cmde.metrics.registry`): its key in `metrics.json` after the "
         "split (`test/true/are` is `true/are`), its heading in every table, which direction is better, and what "

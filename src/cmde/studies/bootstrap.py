@@ -73,7 +73,9 @@ def draws(
         counts = np.stack([np.bincount(row, minlength=q) for row in picked]).astype(np.float64)
     else:
         counts = np.ones((resamples, q))
-    seeds = rng.integers(0, s, (resamples, p, s)) if "seed" in levels else np.broadcast_to(np.arange(s), (resamples, p, s))
+    seeds = (
+        rng.integers(0, s, (resamples, p, s)) if "seed" in levels else np.broadcast_to(np.arange(s), (resamples, p, s))
+    )
     out = {}
     for arm, (num, den) in sums.items():
         ratio = np.einsum("psq,rq->rps", num, counts) / np.einsum("psq,rq->rps", den, counts)

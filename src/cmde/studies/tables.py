@@ -102,7 +102,9 @@ class Table:
     def best(self, metric: str) -> float | None:
         """The column's best mean, or None when there is nothing to choose (all rows equal)."""
         means = [statistics.mean(r[metric]) for r in self.rows if r[metric]]
-        return (max if entry(metric).higher_is_better else min)(means) if len(set(means)) > 1 else None
+        if entry(metric).higher_is_better is None or len(set(means)) < 2:
+            return None
+        return (max if entry(metric).higher_is_better else min)(means)
 
     def grid(self) -> tuple[list[str], list[list[Any]]]:
         """The Markdown table's headings and cells."""

@@ -26,7 +26,7 @@ from lightning.pytorch.trainer.states import TrainerFn
 from cmde import files
 from cmde.files.checkpoint import read_checkpoint
 from cmde.metrics.depth import aligned_pixels, delta1_event
-from cmde.training.depth_module import head_reference
+from cmde.training.stage_metrics import head_reference
 
 log = logging.getLogger(__name__)
 MAX_PIXELS = 2_000_000  # a uniform subsample of the validation pixels is fitted

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import warnings
 from collections.abc import Callable, Iterator
 from typing import Annotated, Literal
 
@@ -43,218 +42,20 @@ import torch
 from lightning.pytorch.trainer.states import TrainerFn
 from matplotlib import colormaps
 from torch import nn
-from torchmetrics import MetricCollection
 
 from cmde.config.schema import KwargsOf, checked
 from cmde.config.values import Count, DepthRange, PositiveFloat, Range
 from cmde.core.errors import ConfigError
-from cmde.data.sample import REGIONS
-from cmde.metrics import (
-    CalibrationError,
-    ConfidenceErrorSpearman,
-    DepthErrors,
-    KeypointErrors,
-    RegionDepthErrors,
-    SparsificationErrors,
-    align_batch,
-)
-from cmde.metrics.depth import Alignment, image_errors
-from cmde.metrics.keypoints import image_keypoint_errors
-from cmde.metrics.per_sequence import PerSequence
+from cmde.metrics.depth import Alignment
 from cmde.models.depth_anything import Encoder, Output, PositionRule
 from cmde.models.finetune import Finetune, LoraSettings
 from cmde.models.net import NetConfig
 from cmde.training.losses import ConfidenceAwareLoss
 from cmde.training.optim import one_cycle, optimizer_partial, optimizer_record
+from cmde.training.stage_metrics import StageMetrics
 
 FitMetrics = Literal["depth", "all", "loss"]  # what the validation inside fit computes
 STAGES = ("val", "test", "test_last")
-#: each test sequence's sums (StageMetrics.sequence_sums): ARE = Σ true/are / Σ images, keypoint
-#: MAE = Σ kp_abs / Σ kp_count (raw; true/kp_abs: aligned to the true depth)
-SEQUENCE_COLUMNS = ("images", "true/are", "true/delta1", "kp_count", "kp_abs", "true/kp_abs")
-
-
-def confidence_ranking(min_depth: float, max_depth: float, alignment: str, prefix: str) -> MetricCollection:
-    """AUSE/AURG and Spearman ρ of a confidence map (``update(pred, target, confidence, mask)``):
-    they depend only on its ranking."""
-    return MetricCollection(
-        [
-            SparsificationErrors(min_depth, max_depth, alignment, return_curves=True),
-            ConfidenceErrorSpearman(min_depth, max_depth, alignment),
-        ],
-        prefix=prefix,
-        compute_groups=False,
-    )
-
-
-def confidence_calibration(min_depth: float, max_depth: float, alignment: str, prefix: str) -> MetricCollection:
-    """ECE and reliability bins of a confidence in [0, 1] (``update(pred, target, confidence, mask)``)."""
-    return MetricCollection(
-        [CalibrationError(min_depth=min_depth, max_depth=max_depth, alignment=alignment)], prefix=prefix
-    )
-
-
-def head_reference(batch: dict) -> torch.Tensor:
-    """What the confidence head is judged against, per sample: its ``eval_depth`` where it has
-    one (collate fills a missing one with zeros), else its label."""
-    if "eval_depth" not in batch:
-        return batch["depth"]
-    has_eval = (batch["eval_depth"] > 0).flatten(1).any(1).view(-1, 1, 1, 1)
-    return batch["eval_depth"] if has_eval.all() else torch.where(has_eval, batch["eval_depth"], batch["depth"])
-
-
-class StageMetrics(nn.Module):
-    """The metrics of one evaluation stage (``val`` or ``test``), one torchmetrics collection per
-    reference, since each reference's ``update`` takes other inputs:
-
-    * ``label`` — ARE, δ1 against the training label (``<stage>/are``);
-    * ``true`` — the same against ``eval_depth`` where samples have it (``<stage>/true/are``);
-    * ``regions`` — the same inside each artifact region and in clean pixels, where samples have
-      ``eval_depth`` and ``regions`` (``<stage>/true/smoke/are``, ``<stage>/true/clean/delta1``);
-      a region the split never shows is absent;
-    * ``keypoints`` — keypoint MAE and Acc@2mm of the metric output (``<stage>/kp_mae``),
-      ``keypoints_aligned`` — the same after the image's alignment to its label, so that a global
-      scale error is not counted as an instrument's (``<stage>/aligned/kp_mae``), and
-      ``keypoints_true`` — after its alignment to ``eval_depth`` where samples have it, which no
-      label error can bias (``<stage>/true/kp_mae``);
-    * ``head``, ``head_calibration``, ``head_raw`` — confidence quality of the confidence head
-      against the best reference each sample has (its ``eval_depth``, else its label): the
-      ranking of its logits (AUSE/AURG, Spearman; a post-hoc calibration cannot change it) and the
-      calibration of its P̂ (``<stage>/ch/*``), and of sigmoid(logits), the head before its
-      post-hoc calibration (``<stage>/ch_raw/ece``, bins);
-    * ``ensemble`` — confidence quality of the ensemble's P_c as a confidence of the label itself,
-      against ``eval_depth``, on samples whose ``ensemble`` flag is set (``<stage>/ensemble/*``).
-
-    The prediction is aligned once per reference (:func:`~cmde.metrics.align_batch`) and every
-    metric of that reference takes it with ``alignment="none"`` (the values equal those of
-    metrics that align themselves; the alignment of a confidence metric's prediction is fitted on
-    all valid pixels, also those whose confidence is not finite, which the metric then leaves out).
-
-    With ``per_sequence`` (the test stages), :attr:`sequences` also keeps each test sequence's
-    sums (:class:`~cmde.metrics.per_sequence.PerSequence`, :data:`SEQUENCE_COLUMNS`): images with
-    a true depth, their ARE and δ1 against it, keypoints, and their summed error raw and aligned to
-    the truth; :meth:`sequence_sums` returns and resets them (what ``sequences.json`` holds).
-
-    :meth:`compute` returns the values (scalars, and the sparsification curves and reliability
-    bins of the confidence metrics) of the collections that were updated since the last
-    :meth:`reset` on any process (under DDP every rank then computes them, so that all take part
-    in the same state reductions). The metrics return dicts (several values each), which
-    Lightning cannot log as metric objects, so the module computes and resets them at the
-    epoch's end.
-    """
-
-    def __init__(self, stage: str, min_depth: float, max_depth: float, alignment: str, per_sequence: bool = False):
-        super().__init__()
-        lo, hi = min_depth, max_depth  # ``stage`` is the key prefix: "val", or "val/<dataset>" per dataset
-        self.range, self.alignment = (lo, hi), alignment  # applied by update(), so every metric gets "none"
-        self.label = MetricCollection([DepthErrors(lo, hi, "none")], prefix=f"{stage}/")
-        self.true = MetricCollection([DepthErrors(lo, hi, "none")], prefix=f"{stage}/true/")
-        self.regions = MetricCollection([RegionDepthErrors(REGIONS, lo, hi, "none")], prefix=f"{stage}/true/")
-        self.keypoints = MetricCollection([KeypointErrors()], prefix=f"{stage}/")
-        self.keypoints_aligned = MetricCollection([KeypointErrors()], prefix=f"{stage}/aligned/")
-        self.keypoints_true = MetricCollection([KeypointErrors()], prefix=f"{stage}/true/")
-        self.sequences = PerSequence(SEQUENCE_COLUMNS) if per_sequence else None
-        self.head = confidence_ranking(lo, hi, "none", f"{stage}/ch/")
-        self.head_calibration = confidence_calibration(lo, hi, "none", f"{stage}/ch/")
-        self.head_raw = confidence_calibration(lo, hi, "none", f"{stage}/ch_raw/")
-        self.ensemble = confidence_ranking(lo, hi, "none", f"{stage}/ensemble/")
-        self.ensemble_calibration = confidence_calibration(lo, hi, "none", f"{stage}/ensemble/")
-
-    def collections(self) -> list[MetricCollection]:
-        return [
-            self.label,
-            self.true,
-            self.regions,
-            self.keypoints,
-            self.keypoints_aligned,
-            self.keypoints_true,
-            self.head,
-            self.head_calibration,
-            self.head_raw,
-            self.ensemble,
-            self.ensemble_calibration,
-        ]
-
-    def update(self, out: dict, batch: dict, confidence: bool = True) -> None:
-        """Update every collection the batch has inputs for; ``confidence=False`` leaves out the
-        confidence metrics (head and ensemble)."""
-        depth = out["depth"].float()
-        aligned: dict[int, torch.Tensor] = {}  # the prediction aligned to each reference, once
-
-        def on(reference: torch.Tensor) -> torch.Tensor:
-            if id(reference) not in aligned:
-                aligned[id(reference)] = align_batch(depth, reference, *self.range, self.alignment)
-            return aligned[id(reference)]
-
-        self.label.update(on(batch["depth"]), batch["depth"])
-        if "eval_depth" in batch:
-            self.true.update(on(batch["eval_depth"]), batch["eval_depth"])
-            if "regions" in batch:
-                self.regions.update(on(batch["eval_depth"]), batch["eval_depth"], batch["regions"])
-        if "keypoints" in batch:
-            self.keypoints.update(depth, batch["keypoints"])
-            self.keypoints_aligned.update(on(batch["depth"]), batch["keypoints"])
-            if "eval_depth" in batch:
-                self.keypoints_true.update(on(batch["eval_depth"]), batch["keypoints"])
-        if self.sequences is not None and "eval_depth" in batch:
-            self._update_sequences(depth, on(batch["eval_depth"]), batch)
-        if not confidence:
-            return
-        if "confidence" in out:
-            reference = head_reference(batch)  # the label or eval_depth tensor itself where it can
-            on_reference = on(reference)
-            logits = out.get("confidence_logits")
-            self.head.update(on_reference, reference, (out["confidence"] if logits is None else logits).float())
-            self.head_calibration.update(on_reference, reference, out["confidence"].float())
-            if logits is not None:
-                self.head_raw.update(on_reference, reference, torch.sigmoid(logits.float()))
-        if "eval_depth" in batch and batch["ensemble"].any():
-            mask = batch["valid"] & batch["ensemble"].view(-1, 1, 1, 1)
-            label = align_batch(batch["depth"], batch["eval_depth"], *self.range, self.alignment, mask)
-            self.ensemble.update(label, batch["eval_depth"], batch["confidence"], mask)
-            self.ensemble_calibration.update(label, batch["eval_depth"], batch["confidence"], mask)
-
-    def _update_sequences(self, depth: torch.Tensor, on_truth: torch.Tensor, batch: dict) -> None:
-        are, delta1, has = image_errors(on_truth, batch["eval_depth"], *self.range, "none")
-        zeros = torch.zeros_like(are)
-        kp_raw = kp_true = kp_count = zeros
-        if "keypoints" in batch:
-            kp_raw, _, kp_count = image_keypoint_errors(depth, batch["keypoints"])
-            kp_true = image_keypoint_errors(on_truth, batch["keypoints"])[0]
-        meta = batch["meta"]
-        keys = [f"{d}/{q}" for d, q in zip(meta["dataset"], meta["sequence"], strict=True)]
-        values = {"images": has, "true/are": are, "true/delta1": delta1, "kp_count": kp_count}
-        self.sequences.update(keys, **values, kp_abs=kp_raw, **{"true/kp_abs": kp_true})
-
-    def sequence_sums(self) -> dict[str, dict[str, float]]:
-        """Each sequence's sums since the last call ({} without ``per_sequence``); resets them.
-        Under DDP every rank calls it (the sums are gathered)."""
-        if self.sequences is None:
-            return {}
-        sums = self.sequences.compute() if self.sequences.update_called else {}
-        self.sequences.reset()
-        return sums
-
-    def compute(self) -> dict[str, torch.Tensor]:
-        collections = self.collections()
-        updated = torch.tensor(
-            [any(m.update_called for m in c.values()) for c in collections],
-            dtype=torch.int32,
-            device=self.label["DepthErrors"].device,
-        )
-        if torch.distributed.is_available() and torch.distributed.is_initialized():
-            torch.distributed.all_reduce(updated, op=torch.distributed.ReduceOp.MAX)
-        values = {}
-        with warnings.catch_warnings():  # a rank whose shard had none of a reference computes it too
-            warnings.filterwarnings("ignore", message=".*compute.*before.*update.*")
-            for collection, used in zip(collections, updated.tolist(), strict=True):
-                if used:
-                    values |= collection.compute()
-        return values
-
-    def reset(self) -> None:
-        for collection in self.collections():
-            collection.reset()
 
 
 def colorize(x: torch.Tensor, lo: float, hi: float, cmap: str, valid: torch.Tensor | None = None) -> torch.Tensor:

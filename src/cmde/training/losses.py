@@ -32,17 +32,11 @@ label-validity map.
   averaged over valid pixels.
 
 Which weights CAL uses (``cal_weights``): the label confidence P_c (``confidence``, the paper's),
-or three controls of the studies — :func:`shuffled_weights` (the same P_c values permuted among
-each image's valid pixels: what re-weighting does without knowing where the labels are wrong),
-:func:`swapped_weights` (another frame's whole P_c map: its histogram and spatial correlation
-kept, only its place wrong) and :func:`oracle_weights` (1 where the label is within 5 % of the
-true depth, else 0: what knowing it exactly would give).
+or a control of the studies (``shuffled``, ``swapped``, ``oracle``: :mod:`cmde.training.cal_weights`).
 """
 
 from __future__ import annotations
 
-import zlib
-from collections.abc import Sequence
 from typing import Literal
 
 import torch
@@ -52,11 +46,10 @@ from torch import nn
 from cmde.config.schema import checked
 from cmde.config.values import NonNegative, PositiveInt, Probability
 from cmde.core.errors import ConfigError
+from cmde.training.cal_weights import CalWeights, oracle_weights, shuffled_weights, swapped_weights
 
 EPS = 1e-7
-CalWeights = Literal["confidence", "shuffled", "swapped", "oracle"]  # the weights CAL multiplies the terms by
 CalNorm = Literal["sum_w", "paper_1n"]  # how SiLog's moments take the weights (module docstring)
-ORACLE_TOLERANCE = 0.05  # a label within this relative error of the true depth is correct
 
 
 def _weights(mask: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
@@ -208,110 +201,6 @@ def edge_aware_smoothness(
     ex = torch.exp(-(img[..., :, 1:] - img[..., :, :-1]).abs().mean(1, keepdim=True))
     ey = torch.exp(-(img[..., 1:, :] - img[..., :-1, :]).abs().mean(1, keepdim=True))
     return _weighted_gradients(disp, w, (ex, ey)) / n
-
-
-def frame_seed(key: str) -> int:
-    """A seed that depends on a frame's name only (the same in every process and epoch).
-
-    Args:
-        key: The frame's name, e.g. ``dataset/sequence/frame``.
-
-    Returns:
-        Its CRC-32, a non-negative int.
-
-    Examples:
-        >>> frame_seed("seq_000/000003") == frame_seed("seq_000/000003") != frame_seed("seq_000/000004")
-        True
-    """
-    return zlib.crc32(key.encode())
-
-
-def shuffled_weights(confidence: torch.Tensor, mask: torch.Tensor, keys: Sequence[str]) -> torch.Tensor:
-    """P_c permuted among each image's valid pixels.
-
-    Every image keeps its histogram of P_c and its mean, but a value no longer says where that
-    pixel's label is wrong. The permutation of image ``i`` is drawn from ``frame_seed(keys[i])``,
-    so a frame gets the same one every epoch.
-
-    Args:
-        confidence: B×1×H×W label confidence P_c.
-        mask: B×1×H×W boolean label-validity map.
-        keys: One name per image of the batch (:func:`frame_seed`).
-
-    Returns:
-        A permuted copy of ``confidence``; invalid pixels keep their values.
-
-    Examples:
-        >>> c = torch.tensor([[[[0.1, 0.2, 0.9, 0.5]]]]); m = torch.tensor([[[[True, True, True, False]]]])
-        >>> s = shuffled_weights(c, m, ["seq/000"])
-        >>> sorted(s[m].tolist()) == sorted(c[m].tolist()), s[0, 0, 0, 3].item()
-        (True, 0.5)
-    """
-    out = confidence.clone()
-    for i, key in enumerate(keys):
-        values = confidence[i][mask[i]]
-        order = torch.randperm(len(values), generator=torch.Generator().manual_seed(frame_seed(key)))
-        out[i][mask[i]] = values[order.to(values.device)]
-    return out
-
-
-def swapped_weights(confidence: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Each image's P_c map replaced by the next image's of the batch (a cyclic shift).
-
-    No image keeps its own map, and each gets a whole map of a real frame, so P_c's histogram and
-    spatial correlation are kept while where it falls is wrong. On the image's valid pixels where
-    the other image's map has no valid value, the other image's mean over its valid pixels.
-    The batches are the training loader's, so the pairing is fixed by the run's seed.
-
-    Args:
-        confidence: B×1×H×W label confidence P_c, B ≥ 2.
-        mask: B×1×H×W boolean label-validity map.
-
-    Returns:
-        The swapped maps; invalid pixels keep the image's own values.
-
-    Raises:
-        ConfigError: A batch of one image (there is no other map to take).
-
-    Examples:
-        >>> c = torch.tensor([[[[0.1, 0.2]]], [[[0.9, 0.7]]]]); m = torch.tensor([[[[True, True]]], [[[True, False]]]])
-        >>> [round(v, 2) for v in swapped_weights(c, m).flatten().tolist()]  # image 0: image 1's 0.9, its mean 0.9
-        [0.9, 0.9, 0.1, 0.7]
-    """
-    if confidence.shape[0] < 2:
-        raise ConfigError(
-            "loss.cal_weights=swapped: a training batch of one frame has no other frame's P_c map to take; "
-            "expected data.batch_size ≥ 2"
-        )
-    other, valid = confidence.roll(-1, 0), mask.roll(-1, 0)
-    mean = (other * valid).sum((1, 2, 3), keepdim=True) / valid.sum((1, 2, 3), keepdim=True).clamp(min=1)
-    return torch.where(mask, torch.where(valid, other, mean), confidence)
-
-
-def oracle_weights(
-    label: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor, tolerance: float = ORACLE_TOLERANCE
-) -> torch.Tensor:
-    """1 where the label is within ``tolerance`` (relative) of the true depth, else 0.
-
-    Also 0 where the truth is missing (0) and outside ``mask``.
-
-    Args:
-        label: The label depth (any shape).
-        truth: The true depth, ``label``'s shape (0 where unknown).
-        mask: The boolean label-validity map, ``label``'s shape.
-        tolerance: The largest relative error |y − t| / t of a correct label.
-
-    Returns:
-        The weights, float 0/1 of ``label``'s shape.
-
-    Examples:
-        >>> label, truth = torch.tensor([50.0, 54.0, 40.0]), torch.tensor([50.0, 50.0, 0.0])
-        >>> oracle_weights(label, truth, torch.tensor([True] * 3))
-        tensor([1., 0., 0.])
-    """
-    known = mask & (truth > 0)
-    correct = (label - truth).abs() <= tolerance * truth
-    return (known & correct).float()
 
 
 def confidence_bce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -7,8 +7,9 @@ from ``trainer.test`` with the rest.
   stabilised (:func:`cmde.video.sequences.video_metrics`): TAE, flicker, scale drift, …; only the
   test of the best weights (``test``), only where the motion is known;
 * :class:`TrainingMemorisation` — the share of the training frames' wrong labels the tested
-  weights learnt (:class:`~cmde.metrics.Memorisation`), where the training frames have a true
-  depth (the synthetic benchmark).
+  weights learnt and the slope of their error on the labels' (:class:`~cmde.metrics.Memorisation`),
+  where the training frames have a true depth (the synthetic benchmark); the slope's sums per
+  training sequence go into the module's ``sequence_sums`` (``<stage>/memorisation``).
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from torch.utils.data import DataLoader
 
 from cmde.data.sample import REGIONS, collate
 from cmde.metrics import Memorisation
+from cmde.metrics.memorisation import image_slope_sums
+from cmde.metrics.per_sequence import PerSequence
 from cmde.models import Predictor
 from cmde.video.sequences import has_motion, video_metrics
 
@@ -76,13 +79,20 @@ class TrainingMemorisation(Callback):
         metric = Memorisation(
             REGIONS, *pl_module.hparams.depth_range, pl_module.hparams.alignment, sync_on_compute=False
         ).to(device)
+        by_sequence = PerSequence(("products", "squares"), sync_on_compute=False).to(device)
         with torch.inference_mode(), trainer.precision_plugin.forward_context():  # the test's precision
             for batch in loader:
                 if "eval_depth" not in batch:
                     return
                 out = pl_module(batch["image"].to(device))
                 regions = batch["regions"].to(device) if "regions" in batch else None
-                metric.update(out["depth"].float(), batch["depth"].to(device), batch["eval_depth"].to(device), regions)
+                pred, label, truth = out["depth"].float(), batch["depth"].to(device), batch["eval_depth"].to(device)
+                metric.update(pred, label, truth, regions)
+                products, squares = image_slope_sums(pred, label, truth, *metric.range, metric.alignment)
+                meta = batch["meta"]
+                keys = [f"{d}/{q}" for d, q in zip(meta["dataset"], meta["sequence"], strict=True)]
+                by_sequence.update(keys, products=products, squares=squares)
         _log(pl_module, pl_module.test_stage, {k: float(v) for k, v in metric.compute().items()})
+        pl_module.sequence_sums[f"{pl_module.test_stage}/memorisation"] = by_sequence.compute()
         seconds = time.perf_counter() - start
         log.info("memorisation of %s: %d training frames (%.1f s)", pl_module.test_stage, len(reader), seconds)

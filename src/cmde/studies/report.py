@@ -27,7 +27,10 @@ report chooses its tables by what the jobs vary:
   ARE, keypoint MAE raw and after the image's alignment, the memorisation rate); the share of
   the label-noise gap each arm closes, G = (B − X)/(B − D) paired by seed with its bootstrap 95 %
   interval, overall and per region, and G/G_E against the oracle; and each arm against the
-  baseline of the same seed (change per seed, whether the ranges are apart).
+  baseline of the same seed (change per seed, whether the ranges are apart); where runs wrote
+  their per-sequence sums (``sequences.json``), the intervals that also resample the test
+  sequences and the priors (``prior.seed``), beside the seed-only one, and the memorisation
+  slope (:mod:`cmde.studies.interval_tables`).
 
 A key's value is the job's override, else its resolved config (``metrics.json``), so a sweep that
 ties CAL to CH (``sweeps/datasets.yaml``) still shows both; keys of runs written by earlier cmde
@@ -63,6 +66,7 @@ from cmde.data.sample import REGIONS
 from cmde.metrics.regions import CLEAN
 from cmde.metrics.registry import entry
 from cmde.studies.arms import LEGACY_ABLATION
+from cmde.studies.interval_tables import IntervalTable
 from cmde.studies.provenance import unexplained
 from cmde.studies.regime import BASELINE, CEILING
 from cmde.studies.regime_tables import REGIME, GapTable, GateTable, RegimePairedTable
@@ -108,6 +112,9 @@ def tables(jobs: list[Job]) -> list[Table]:
                 "regime_paired", f"Against the baseline ({BASELINE}) of the same seed (change in %)", keys, []
             ),
         ]
+        if any(j.sequences for j in jobs):
+            title = "Intervals over test sequences, seeds and priors (docs/science.md P4)"
+            found.append(IntervalTable("intervals", title, keys, []))
     elif "data" in vary:  # pooling σ or CH × CAL over datasets would mix unlike numbers: one row per dataset
         found.append(DatasetTable("datasets", "Per dataset (Table 4)", [("data", "dataset")], metrics))
     else:

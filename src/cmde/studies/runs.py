@@ -1,5 +1,5 @@
 """The runs of a study as :class:`Job` records: a folder's overrides, how it ended and what it
-measured (``metrics.json``, ``curves.json``), for :mod:`cmde.studies.report`."""
+measured (``metrics.json``, ``curves.json``, ``sequences.json``), for :mod:`cmde.studies.report`."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from hydra.errors import HydraException
 from cmde import files
 from cmde.config.runner import ERROR_FILE, SKIPPED_FILE, STOPPED_FILE, parse_overrides
 from cmde.core.errors import DataError
-from cmde.files.run_format import format_of, upgrade_config, upgrade_overrides
+from cmde.files.run_format import SEQUENCES_FILE, format_of, upgrade_config, upgrade_overrides
 from cmde.studies.arms import declared, legacy_option
 
 ARM = "study.arm"  # the arm a run declares (cmde.studies.arms)
@@ -33,6 +33,7 @@ class Job:
     curves: dict[str, list] = field(default_factory=dict)
     config: dict = field(default_factory=dict)
     legacy_arm: str | None = None  # a run of format 1–3: the conf/arm option told from its config
+    sequences: dict = field(default_factory=dict)  # sequences.json (format 5): per-sequence sums
 
     def value(self, key: str) -> str:
         """The key's override, else its value in the resolved config ("" if neither has it, or null)."""
@@ -77,7 +78,8 @@ def read_job(path: Path, checkpoint: str = "best") -> Job:
         curves = files.read_json(path / "curves.json") if (path / "curves.json").is_file() else {}
         curves = {k[len("test/") :]: v for k, v in curves.items() if k.startswith("test/") and checkpoint == "best"}
         config = upgrade_config(results.get("config") or {}, version)
-        job = Job(path, overrides, "done", metrics=metrics, split=split, curves=curves, config=config)
+        sums = files.read_json(path / SEQUENCES_FILE) if (path / SEQUENCES_FILE).is_file() else {}
+        job = Job(path, overrides, "done", metrics=metrics, split=split, curves=curves, config=config, sequences=sums)
         if (version or 0) < 4 and (option := legacy_option(job.value)):  # an arm declared nothing then
             config["study"] = declared(option)
             job.legacy_arm = option

@@ -1,0 +1,155 @@
+"""The regime study's intervals over test scenes, seeds and priors (docs/science.md P4): for runs
+that wrote their per-sequence sums (``sequences.json``, run format 5), each arm's ARE against the
+true depth, its change against the baseline B and the share of the label-noise gap it closes,
+G = (B − X)/(B − D), with the nested paired bootstrap of :mod:`cmde.studies.bootstrap` — per
+benchmark seed and prior over test sequences and training seeds, and pooled over the priors with
+the priors resampled too — beside the seed-only interval it replaces; and the memorisation slope
+with its interval over training sequences and seeds.
+
+Runs pair by benchmark seed, prior (``prior.seed``) and training seed; an arm's row uses the
+seeds it shares with B and D and the sequences every one of their runs has.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from cmde.studies import bootstrap
+from cmde.studies.regime import BASELINE, CEILING
+from cmde.studies.regime_tables import RegimeTable
+from cmde.studies.runs import ARM, BENCHMARK_SEED, Job
+from cmde.studies.tables import Table, sortable
+
+PRIOR_SEED = "prior.seed"
+POOLED = "all"  # the prior column of the rows pooled over priors
+ARE = ("true/are", "images")  # sequences.json columns: numerator, denominator
+SLOPE = ("products", "squares")
+
+
+def _runs(jobs: list[Job]) -> dict[tuple[str, str], dict[str, dict[str, dict]]]:
+    """(benchmark seed, prior) → arm → training seed → its ``sequences.json``."""
+    out: dict[tuple[str, str], dict[str, dict[str, dict]]] = {}
+    for job in jobs:
+        if job.status == "done" and job.sequences and job.value(ARM):
+            group = out.setdefault((job.value(BENCHMARK_SEED), job.value(PRIOR_SEED) or "0"), {})
+            group.setdefault(job.value(ARM), {})[job.value("seed")] = job.sequences
+    return out
+
+
+def _arrays(
+    groups: list[dict[str, dict[str, dict]]], arms: list[str], stage: str, columns: tuple[str, str]
+) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], int, int] | None:
+    """The arms' P × S × Q (numerators, denominators) of ``stage`` over ``groups`` (one per
+    prior): the seeds every arm has in every group, the sequences every one of those runs has;
+    None if there are none."""
+    if any(arm not in g for g in groups for arm in arms):
+        return None
+    groups = [{a: {s: r[stage] for s, r in g[a].items() if r.get(stage)} for a in arms} for g in groups]
+    seeds = sorted(set.intersection(*(set(g[a]) for g in groups for a in arms)), key=sortable)
+    if not seeds:
+        return None
+    sequences = sorted(set.intersection(*(set(g[a][s]) for g in groups for a in arms for s in seeds)))
+    if not sequences:
+        return None
+    out = {}
+    for arm in arms:
+        cube = np.array([[[[g[arm][s][q][c] for c in columns] for q in sequences] for s in seeds] for g in groups])
+        out[arm] = (cube[..., 0], cube[..., 1])
+    return out, len(seeds), len(sequences)
+
+
+def _change(arm: str):
+    return lambda v: 100.0 * (v[arm] / v[BASELINE] - 1.0)
+
+
+def _gap(arm: str):
+    return lambda v: (v[BASELINE] - v[arm]) / (v[BASELINE] - v[CEILING])
+
+
+def _show(interval: tuple[float, float, float] | None, spec: str) -> str:
+    if interval is None:
+        return "–"
+    value, lo, hi = interval
+    return f"{value:{spec}} [{lo:{spec}}, {hi:{spec}}]"
+
+
+class IntervalTable(RegimeTable):
+    """Rows: (benchmark seed, prior) × arm, then each benchmark seed's arms pooled over its priors
+    (module docstring)."""
+
+    stage = "test"  # the tested weights' sums: "test" (best checkpoint) or "test_last"
+
+    def fill(self, jobs: list[Job]) -> Table:
+        super().fill(jobs)
+        self.stage = next((j.split for j in jobs if j.status == "done"), "test")
+        runs = _runs(jobs)
+        by_bench: dict[str, list[str]] = {}
+        for bench, prior in sorted(runs, key=lambda k: (sortable(k[0]), sortable(k[1]))):
+            by_bench.setdefault(bench, []).append(prior)
+        for bench, priors in by_bench.items():
+            for prior in [*priors, *([POOLED] if len(priors) > 1 else [])]:
+                groups = [runs[(bench, p)] for p in (priors if prior == POOLED else [prior])]
+                for arm in sorted(set.intersection(*(set(g) for g in groups)), key=sortable):
+                    self.rows.append(self._row(bench, prior, arm, groups))
+        return self
+
+    def _row(self, bench: str, prior: str, arm: str, groups: list[dict]) -> dict[str, Any]:
+        row: dict[str, Any] = {"key": (bench, prior, arm)}
+        levels = bootstrap.LEVELS if prior == POOLED else ("sequence", "seed")
+        alone = _arrays(groups, [arm], self.stage, ARE)
+        row["are"] = None if alone is None else bootstrap.statistic(alone[0], lambda v: v[arm], levels)
+        row["seeds"], row["sequences"] = (alone[1], alone[2]) if alone else (0, 0)
+        paired = _arrays(groups, [BASELINE, arm], self.stage, ARE) if arm != BASELINE else None
+        row["change"] = None if paired is None else bootstrap.statistic(paired[0], _change(arm), levels)
+        trio = _arrays(groups, [BASELINE, arm, CEILING], self.stage, ARE) if arm not in (BASELINE, CEILING) else None
+        row["gap"] = row["gap_seeds"] = None
+        if trio is not None:
+            row["gap"] = bootstrap.statistic(trio[0], _gap(arm), levels)
+            seed_levels = ("prior", "seed") if prior == POOLED else ("seed",)
+            row["gap_seeds"] = bootstrap.statistic(trio[0], _gap(arm), seed_levels)
+        slope = _arrays(groups, [arm], f"{self.stage}/memorisation", SLOPE)
+        row["slope"] = None if slope is None else bootstrap.statistic(slope[0], lambda v: v[arm], levels)
+        return row
+
+    def grid(self) -> tuple[list[str], list[list[Any]]]:
+        heads = [
+            "benchmark seed",
+            "prior",
+            "arm",
+            "ARE true [95 %]",
+            f"vs {BASELINE} % [95 %]",
+            f"G [95 %: sequences × seeds{', priors' if any(r['key'][1] == POOLED for r in self.rows) else ''}]",
+            "G [95 %: seeds only]",
+            "memorisation slope [95 %]",
+            "seeds",
+            "sequences",
+        ]
+        cells = []
+        for row in self.rows:
+            bench, prior, arm = row["key"]
+            cells.append(
+                [
+                    bench,
+                    prior,
+                    *self.arm_cells({"key": (bench, arm)})[1:],
+                    _show(row["are"], ".4f"),
+                    _show(row["change"], "+.1f"),
+                    _show(row["gap"], "+.2f"),
+                    _show(row["gap_seeds"], "+.2f"),
+                    _show(row["slope"], ".3f"),
+                    row["seeds"],
+                    row["sequences"],
+                ]
+            )
+        return heads, cells
+
+    def records(self) -> tuple[list[str], list[list[Any]]]:
+        heads = ["benchmark_seed", "prior", "arm", "statistic", "value", "low", "high", "seeds", "sequences"]
+        values = []
+        for row in self.rows:
+            for name in ("are", "change", "gap", "gap_seeds", "slope"):
+                if row[name] is not None:
+                    values.append([*row["key"], name, *row[name], row["seeds"], row["sequences"]])
+        return heads, values

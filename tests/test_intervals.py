@@ -1,0 +1,91 @@
+"""The report's intervals over test sequences, seeds and priors (cmde.studies.interval_tables) on
+hand-made runs of format 5 (``sequences.json``): each value recomputed here from the sums, the
+pooled rows resample the priors too, and a run without the file leaves the table out."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cmde import files
+from cmde.files.run_format import RUN_FORMAT, SEQUENCES_FILE
+from cmde.studies.report import report
+
+ARMS = {"B": ("baseline", 0.10), "C": ("ca", 0.08), "D": ("true_labelled", 0.06)}
+SEQUENCES = [f"synthetic/seq_{i:03d}" for i in range(49, 54)]
+
+
+def _run(folder: Path, arm: str, prior: int, seed: int, rng: np.random.Generator) -> dict:
+    option, level = ARMS[arm]
+    images = rng.integers(6, 9, len(SEQUENCES)).astype(float)
+    are = images * (level + 0.01 * prior + rng.uniform(0, 0.01, len(SEQUENCES)))
+    products, squares = rng.uniform(0.1, 0.5, 3), rng.uniform(0.8, 1.0, 3)
+    sums = {
+        "test": {q: {"images": n, "true/are": a} for q, n, a in zip(SEQUENCES, images, are, strict=True)},
+        "test/memorisation": {
+            f"synthetic/seq_{i:03d}": {"products": p, "squares": s}
+            for i, p, s in zip(range(3), products, squares, strict=True)
+        },
+    }
+    config = {
+        "seed": seed,
+        "study": {"arm": arm, "arm_name": option},
+        "prior": {"seed": prior},
+        "data": {"prepare": {"benchmark": {"seed": 0}}},
+    }
+    (folder / ".hydra").mkdir(parents=True)
+    (folder / ".hydra" / "overrides.yaml").write_text(f"- arm={option}\n- seed={seed}\n- prior.seed={prior}\n")
+    metrics = {"test/true/are": float(are.sum() / images.sum()), "test/are": 0.1}
+    files.write_json(
+        folder / "metrics.json", {"format_version": RUN_FORMAT, "val": {}, "test": metrics, "config": config}
+    )
+    files.write_json(folder / SEQUENCES_FILE, sums)
+    return {"are": are.sum() / images.sum(), "slope": products.sum() / squares.sum()}
+
+
+def _rows(out: Path) -> dict[tuple[str, str, str, str], list[float]]:
+    with (out / "intervals.csv").open() as f:
+        return {
+            (r["prior"], r["arm"], r["statistic"], ""): [float(r["value"]), float(r["low"]), float(r["high"])]
+            for r in csv.DictReader(f)
+        }
+
+
+def test_the_interval_table_recomputed_from_the_sums(tmp_path):
+    rng, truth, n = np.random.default_rng(0), {}, 0
+    for prior in (0, 1):
+        for seed in (0, 1, 2):
+            for arm in ARMS:
+                truth[(prior, arm, seed)] = _run(tmp_path / "sweep" / str(n), arm, prior, seed, rng)
+                n += 1
+    text, out = report([tmp_path / "sweep"])
+    assert "### Intervals over test sequences, seeds and priors" in text
+    rows = _rows(out)
+
+    def mean(arm: str, priors=(0, 1), what: str = "are") -> float:
+        return float(np.mean([truth[(p, arm, s)][what] for p in priors for s in (0, 1, 2)]))
+
+    for prior, priors in (("0", (0,)), ("1", (1,)), ("all", (0, 1))):
+        b, c, d = (mean(a, priors) for a in "BCD")
+        assert rows[(prior, "C", "are", "")][0] == pytest.approx(c)
+        assert rows[(prior, "C", "change", "")][0] == pytest.approx(100 * (c / b - 1))
+        g = rows[(prior, "C", "gap", "")]
+        assert g[0] == pytest.approx((b - c) / (b - d)) and g[1] <= g[0] <= g[2]
+        assert rows[(prior, "C", "slope", "")][0] == pytest.approx(mean("C", priors, "slope"))
+        seeds_only = rows[(prior, "C", "gap_seeds", "")]
+        assert seeds_only[0] == pytest.approx(g[0])
+    # the pooled row resamples priors, sequences and seeds: its interval holds both priors' values
+    pooled = rows[("all", "C", "are", "")]
+    assert pooled[1] < mean("C", (0,)) < mean("C", (1,)) < pooled[2]
+
+
+def test_runs_without_their_sums_leave_the_table_out(tmp_path):
+    rng = np.random.default_rng(1)
+    for n, arm in enumerate(ARMS):
+        _run(tmp_path / "sweep" / str(n), arm, 0, 0, rng)
+        (tmp_path / "sweep" / str(n) / SEQUENCES_FILE).unlink()
+    text, out = report([tmp_path / "sweep"])
+    assert "Intervals over test sequences" not in text and not (out / "intervals.csv").exists()

@@ -87,6 +87,17 @@ def _ranks(x: np.ndarray) -> np.ndarray:
     return (ends - (counts - 1) / 2)[inverse]
 
 
+def _band(mask: np.ndarray) -> np.ndarray:
+    """Pixels outside the instruments within 4 px of one, by brute force over the instrument pixels."""
+    instrument = (mask >= 0) & (mask & REGION_BITS["instrument"] > 0)
+    rows, cols = np.nonzero(instrument)
+    yy, xx = np.mgrid[: mask.shape[0], : mask.shape[1]]
+    if not len(rows):
+        return np.zeros_like(instrument)
+    nearest = np.min((yy[..., None] - rows) ** 2 + (xx[..., None] - cols) ** 2, axis=-1)
+    return (mask >= 0) & ~instrument & (nearest <= 16)
+
+
 @pytest.mark.parametrize("rule", ["penalty", "answers", "fraction"])
 def test_every_number_matches_numpy(bench, rule):
     root, sidecars = bench
@@ -109,8 +120,9 @@ def test_every_number_matches_numpy(bench, rule):
         ("clean", lambda m: m == 0),
         ("smoke", lambda m: m & REGION_BITS["smoke"] > 0),
         ("instrument", lambda m: m & REGION_BITS["instrument"] > 0),
+        ("instrument_band", _band),
     ]:
-        errs, confs, fs, spread, inside_n, covered_n, ause, aurg, rho = [], [], [], [], 0, 0, [], [], []
+        errs, confs, fs, spread, inside_n, covered_n, ause, aurg, rho, nearer = [], [], [], [], 0, 0, [], [], [], []
         for label, p_c, y, mask, f, v in frames:
             inside = (y > LO) & (y < HI) & select(mask)
             covered = inside & (label > LO) & (label < HI)
@@ -119,6 +131,7 @@ def test_every_number_matches_numpy(bench, rule):
                 continue
             e = np.abs(y[covered].astype(np.float64) - label[covered]) / y[covered]
             errs.append(e)
+            nearer.append(label[covered] < 0.9 * y[covered].astype(np.float64))
             confs.append(p_c[covered])
             fs.append(f[covered])
             spread.append(f[covered] * v[covered])
@@ -136,6 +149,7 @@ def test_every_number_matches_numpy(bench, rule):
             "abs_rel_mean": err.mean(),
             "abs_rel_median": np.median(err),
             "outlier_share": (err > 0.1).mean(),
+            "nearer_share": np.concatenate(nearer).mean(),
             "confidence_mean": conf.mean(),
             "confidence_correct": conf[err < 0.05].mean(),
             "partial_share": (f < 1).mean(),
@@ -150,6 +164,7 @@ def test_every_number_matches_numpy(bench, rule):
         for key, value in expected.items():
             assert row[key] == pytest.approx(value, rel=2e-4, abs=1e-6), (name, key)
     assert rows["smoke"]["abs_rel_mean"] > rows["clean"]["abs_rel_mean"]  # the benchmark's premise
+    assert list(rows)[-1] == "instrument_band" and rows["instrument_band"]["nearer_share"] > 0
 
 
 def test_the_command_writes_table_json_and_plot(tmp_path):

@@ -5,13 +5,16 @@ depth; else the dataset's own depth files), every frame of ``split`` (one split,
 list such as ``[train,val]``) at its stored resolution: the label is the ensemble's
 ``Z = fx·B / mean disparity``, P_c the run's confidence rule (σ and the missing-answer rule,
 ``label_confidence.missing``). On the pixels where the reference is inside the depth range, per region
-(every pixel; clean pixels; each artifact of the frame's mask, where the dataset has masks):
+(every pixel; clean pixels; each artifact of the frame's mask, where the dataset has masks; and
+``instrument_band``, the pixels within 4 px outside the instrument masks, where a stereo matcher
+fattens the instruments with labels nearer than the tissue behind them):
 
 * ``share``: the region's fraction of those pixels; ``coverage``: the fraction of them with a
   label inside the range;
 * the label's error against the reference on covered pixels, pooled over pixels (labels are
-  metric, so no alignment): abs_rel mean and median, the share above ``outlier`` (10 %), mean P_c,
-  and mean P_c on the correctly labelled pixels (abs_rel < ``correct``, 5 %);
+  metric, so no alignment): abs_rel mean and median, the share above ``outlier`` (10 %) and the
+  share more than ``outlier`` *nearer* than the reference, mean P_c, and mean P_c on the correctly
+  labelled pixels (abs_rel < ``correct``, 5 %);
 * where the variance comes from, on covered pixels: the share with fewer than K answers, and
   the two terms of the ``penalty`` rule's variance, ``f·v`` from the spread of the answers and
   ``(1 − f)·m_eff²`` from the members without one (f = n / K; :mod:`cmde.confidence.rule`),
@@ -34,6 +37,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
+import cv2
 import numpy as np
 import torch
 from hydra.utils import instantiate
@@ -47,11 +51,12 @@ from cmde.config.runner import Paths, hydra_main
 from cmde.config.values import Count, Range
 from cmde.core.errors import ConfigError, DataError
 from cmde.data.base import DepthReader
-from cmde.data.sample import REGIONS
+from cmde.data.sample import REGION_BITS, REGIONS
 from cmde.files import tables
 from cmde.metrics import ConfidenceErrorSpearman, SparsificationErrors
 
 ALL, CLEAN = "all", "clean"
+BAND, BAND_PX = "instrument_band", 4.0  # the ring of pixels at most BAND_PX outside the instruments
 BINS = 20  # P_c bins of the plot
 Threshold = Annotated[float, Range(0, 10, lo_open=True, hi_open=True)]  # an abs_rel
 
@@ -72,7 +77,7 @@ class LabelQualityConfig:
     ensemble: Any = None  # data=synthetic: the ensemble whose sidecars are judged; ensemble=null leaves it out
 
 
-POOLED = ("abs_rel", "confidence", "answered", "variance_spread", "variance_missing")  # per covered pixel
+POOLED = ("abs_rel", "signed", "confidence", "answered", "variance_spread", "variance_missing")  # per covered pixel
 
 
 class LabelFrames(Dataset):
@@ -134,6 +139,7 @@ class Region:
                 POOLED,
                 (
                     (np.abs(y - p) / y).astype(np.float32),
+                    ((p - y) / y).astype(np.float32),
                     confidence[covered],
                     f,
                     f * variance[covered],
@@ -146,7 +152,7 @@ class Region:
             self.ranking.update(t[0], t[1], t[2], t[3])
 
     def summary(self, total_pixels: int, outlier: float, correct: float) -> dict[str, float]:
-        err, conf, answered, spread, missing = (
+        err, signed, conf, answered, spread, missing = (
             np.concatenate(v) if v else np.zeros(0, np.float32) for v in self.pooled.values()
         )
 
@@ -160,6 +166,7 @@ class Region:
             "abs_rel_mean": mean(err),
             "abs_rel_median": float(np.median(err)) if err.size else math.nan,
             "outlier_share": mean(err > outlier),
+            "nearer_share": mean(signed < -outlier),
             "confidence_mean": mean(conf),
             "confidence_correct": mean(conf[right]),
             "partial_share": mean(answered < 1.0),
@@ -182,6 +189,19 @@ class Region:
             curve = np.where(counts > 0, sums / np.maximum(counts, 1), math.nan)
         row["abs_rel_by_confidence_bin"] = [None if math.isnan(v) else float(v) for v in curve]
         return row
+
+
+def instrument_band(instrument: np.ndarray, width: float = BAND_PX) -> np.ndarray:
+    """The pixels outside ``instrument`` (H×W bool) at most ``width`` px from it (Euclidean).
+
+    >>> m = np.zeros((1, 9), bool); m[0, 4] = True
+    >>> instrument_band(m, 2.0).astype(int).tolist()
+    [[0, 0, 1, 1, 0, 1, 1, 0, 0]]
+    """
+    if not instrument.any():
+        return np.zeros_like(instrument)
+    distance = cv2.distanceTransform((~instrument).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return ~instrument & (distance <= width)
 
 
 def _as_is(frame: tuple) -> tuple:
@@ -215,12 +235,17 @@ def label_quality(
                 regions.setdefault(name, Region(lo, hi)).update(
                     label, confidence, reference, inside & where, covered & where, *ensemble
                 )
+        band = known & instrument_band(known & ((mask & REGION_BITS["instrument"]) > 0))
+        if band.any() or BAND in regions:
+            regions.setdefault(BAND, Region(lo, hi)).update(
+                label, confidence, reference, inside & band, covered & band, *ensemble
+            )
     total = regions[ALL].reference_pixels
     if total == 0:
         splits = "+".join(r.split for r in readers)
         raise DataError(f"{readers[0].dataset} ({splits}): no reference pixel inside ({lo:g}, {hi:g}) mm")
     order = [ALL, CLEAN] if masked else [ALL]
-    order += [n for n in REGIONS if n in regions]
+    order += [n for n in (*REGIONS, BAND) if n in regions]
     return {name: regions.setdefault(name, Region(lo, hi)).summary(total, outlier, correct) for name in order}
 
 
@@ -230,6 +255,7 @@ COLUMNS = [
     ("abs_rel_mean", "abs_rel mean", 1),
     ("abs_rel_median", "abs_rel median", 1),
     ("outlier_share", "> {outlier:g} %", 100),
+    ("nearer_share", "> {outlier:g} % nearer", 100),
     ("confidence_mean", "mean P_c", 1),
     ("confidence_correct", "P_c, abs_rel < {correct:g} %", 1),
     ("partial_share", "< K answers %", 100),

@@ -82,3 +82,12 @@ def test_bad_shapes_and_levels_are_refused():
     with pytest.raises(ValueError, match="bootstrap levels \\['scene'\\]"):
         draws(sums, ("scene",))
     assert np.isnan(interval(np.full(4, np.nan))).all()
+
+
+def test_a_gap_of_zero_is_nan_not_an_error():
+    """Arms that are one model (zero-epoch runs of one prior): G over a gap of 0 has no value."""
+    same = (np.full((1, 2, 3), 0.09), np.ones((1, 2, 3)))
+    value, lo, hi = statistic(
+        {"B": same, "C": same, "D": same}, lambda v: (v["B"] - v["C"]) / (v["B"] - v["D"]), resamples=50
+    )
+    assert np.isnan([value, lo, hi]).all()

@@ -108,7 +108,8 @@ def statistic(
         seed: The generator's seed.
 
     Returns:
-        The statistic of the arms' values, and its 95 % interval over the draws.
+        The statistic of the arms' values, and its 95 % interval over the draws (a draw whose
+        statistic is not finite, such as a ratio over a gap of 0, is left out; NaN if all are).
 
     Examples:
         The share of B's gap to D that C closes, G = (B − C) / (B − D), over 2 seeds × 3
@@ -121,7 +122,7 @@ def statistic(
         >>> [round(x, 3) for x in statistic(sums, g)]
         [0.5, 0.5, 0.5]
     """
-    value = of({arm: point(num, den) for arm, (num, den) in sums.items()})
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):  # a gap of 0: NaN, not an error
+        value = of({arm: np.float64(point(num, den)) for arm, (num, den) in sums.items()})
         drawn = np.asarray(of(draws(sums, levels, resamples, seed)), dtype=np.float64)
-    return float(value), *interval(drawn)
+    return float(value), *interval(np.where(np.isfinite(drawn), drawn, np.nan))

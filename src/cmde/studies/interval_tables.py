@@ -29,12 +29,20 @@ SLOPE = ("products", "squares")
 
 
 def _runs(jobs: list[Job]) -> dict[tuple[str, str], dict[str, dict[str, dict]]]:
-    """(benchmark seed, prior) → arm → training seed → its ``sequences.json``."""
+    """(benchmark seed, prior) → arm → training seed → its ``sequences.json``; an arm run once
+    (``study.only_seed``: no seed changes it) stands for every seed of its group."""
     out: dict[tuple[str, str], dict[str, dict[str, dict]]] = {}
+    once: set[tuple[tuple[str, str], str]] = set()
     for job in jobs:
         if job.status == "done" and job.sequences and job.value(ARM):
-            group = out.setdefault((job.value(BENCHMARK_SEED), job.value(PRIOR_SEED) or "0"), {})
-            group.setdefault(job.value(ARM), {})[job.value("seed")] = job.sequences
+            key = (job.value(BENCHMARK_SEED), job.value(PRIOR_SEED) or "0")
+            out.setdefault(key, {}).setdefault(job.value(ARM), {})[job.value("seed")] = job.sequences
+            if job.value("study.only_seed"):
+                once.add((key, job.value(ARM)))
+    for key, arm in once:
+        if len(out[key][arm]) == 1:
+            (sums,) = out[key][arm].values()
+            out[key][arm] = dict.fromkeys({s for runs in out[key].values() for s in runs}, sums)
     return out
 
 
@@ -69,7 +77,7 @@ def _gap(arm: str):
 
 
 def _show(interval: tuple[float, float, float] | None, spec: str) -> str:
-    if interval is None:
+    if interval is None or not np.isfinite(interval[0]):
         return "–"
     value, lo, hi = interval
     return f"{value:{spec}} [{lo:{spec}}, {hi:{spec}}]"

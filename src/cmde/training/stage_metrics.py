@@ -195,7 +195,10 @@ class StageMetrics(nn.Module):
         Under DDP every rank calls it (the sums are gathered)."""
         if self.sequences is None:
             return {}
-        sums = self.sequences.compute() if self.sequences.update_called else {}
+        if not self.sequences.update_called:  # zero rows: a rank whose shard had no image still takes part
+            empty = torch.zeros(0, device=self.sequences.device)
+            self.sequences.update([], **dict.fromkeys(self.sequences.columns, empty))
+        sums = self.sequences.compute()
         self.sequences.reset()
         return sums
 

@@ -96,6 +96,23 @@ def _video(kind: str) -> list[Entry]:
     ]
 
 
+def _keypoint_band(lo: float, hi: float) -> list[Entry]:
+    """The entries of one band of :mod:`~cmde.metrics.keypoint_bands` (keypoints aligned to the true depth)."""
+    name, span = band_name(lo, hi), f"{lo:g}–{hi:g} px" if hi < float("inf") else f"> {lo:g} px"
+    where = f"keypoints {span} inside the silhouette"
+    return [
+        Entry(f"true/kp_mae/{name}", f"kp MAE {span}", False, f"kp MAE aligned to the true depth, {where}", unit="mm"),
+        Entry(
+            f"true/kp_bias/{name}",
+            f"kp bias {span}",
+            None,
+            f"mean signed error p − Z (< 0: nearer), {where}",
+            unit="mm",
+        ),
+        Entry(f"true/kp_nearer/{name}", f"kp nearer {span}", None, f"share predicted nearer than the truth, {where}"),
+    ]
+
+
 _ALL = [
     *_depth("", "labels", "the labels (the paper's protocol)"),
     *_depth("true/", "true depth", "the true depth"),
@@ -108,32 +125,7 @@ _ALL = [
         "true/kp_mae", "kp MAE aligned true", False, "kp MAE after the image's alignment to the true depth", unit="mm"
     ),
     Entry("true/kp_acc2mm", "Acc@2mm aligned true", True, "Acc@2mm after the image's alignment to the true depth"),
-    *[
-        e
-        for lo, hi in BANDS
-        for e in (
-            Entry(
-                f"true/kp_mae/{band_name(lo, hi)}",
-                f"kp MAE {lo:g}–{hi:g} px" if hi < float("inf") else f"kp MAE > {lo:g} px",
-                False,
-                f"kp MAE aligned to the true depth, keypoints {lo:g}–{hi:g} px inside the silhouette",
-                unit="mm",
-            ),
-            Entry(
-                f"true/kp_bias/{band_name(lo, hi)}",
-                f"kp bias {lo:g}–{hi:g} px" if hi < float("inf") else f"kp bias > {lo:g} px",
-                None,
-                f"mean signed keypoint error p − Z (negative: nearer), {lo:g}–{hi:g} px inside",
-                unit="mm",
-            ),
-            Entry(
-                f"true/kp_nearer/{band_name(lo, hi)}",
-                f"kp nearer {lo:g}–{hi:g} px" if hi < float("inf") else f"kp nearer > {lo:g} px",
-                None,
-                f"share of keypoints predicted nearer than the truth, {lo:g}–{hi:g} px inside",
-            ),
-        )
-    ],
+    *[e for lo, hi in BANDS for e in _keypoint_band(lo, hi)],
     Entry("memorisation", "memorisation", False, "share of the training frames' wrong labels the model learnt"),
     Entry(
         "memorisation_slope",

@@ -18,8 +18,11 @@ ARMS = {"B": ("baseline", 0.10), "C": ("ca", 0.08), "D": ("true_labelled", 0.06)
 SEQUENCES = [f"synthetic/seq_{i:03d}" for i in range(49, 54)]
 
 
-def _run(folder: Path, arm: str, prior: int, seed: int, rng: np.random.Generator) -> dict:
+def _run(
+    folder: Path, arm: str, prior: int, seed: int, rng: np.random.Generator, lr: float = 3e-5, val: float = 1.0
+) -> dict:
     option, level = ARMS[arm]
+    level += 0.2 * (lr - 3e-5) * (arm != "B")  # a higher rate helps C and D here
     images = rng.integers(6, 9, len(SEQUENCES)).astype(float)
     are = images * (level + 0.01 * prior + rng.uniform(0, 0.01, len(SEQUENCES)))
     products, squares = rng.uniform(0.1, 0.5, 3), rng.uniform(0.8, 1.0, 3)
@@ -34,22 +37,23 @@ def _run(folder: Path, arm: str, prior: int, seed: int, rng: np.random.Generator
         "seed": seed,
         "study": {"arm": arm, "arm_name": option},
         "prior": {"seed": prior},
+        "model": {"lr": lr},
         "data": {"prepare": {"benchmark": {"seed": 0}}},
     }
     (folder / ".hydra").mkdir(parents=True)
     (folder / ".hydra" / "overrides.yaml").write_text(f"- arm={option}\n- seed={seed}\n- prior.seed={prior}\n")
     metrics = {"test/true/are": float(are.sum() / images.sum()), "test/are": 0.1}
-    files.write_json(
-        folder / "metrics.json", {"format_version": RUN_FORMAT, "val": {}, "test": metrics, "config": config}
-    )
+    results = {"format_version": RUN_FORMAT, "val": {"val/weighted_loss": val}, "test": metrics, "config": config}
+    files.write_json(folder / "metrics.json", results)
     files.write_json(folder / SEQUENCES_FILE, sums)
     return {"are": are.sum() / images.sum(), "slope": products.sum() / squares.sum()}
 
 
 def _rows(out: Path) -> dict[tuple[str, str, str, str], list[float]]:
+    """(prior, arm, statistic, lr) → [value, low, high] from the table's CSV."""
     with (out / "intervals.csv").open() as f:
         return {
-            (r["prior"], r["arm"], r["statistic"], ""): [float(r["value"]), float(r["low"]), float(r["high"])]
+            (r["prior"], r["arm"], r["statistic"], r["lr"]): [float(r["value"]), float(r["low"]), float(r["high"])]
             for r in csv.DictReader(f)
         }
 
@@ -70,16 +74,40 @@ def test_the_interval_table_recomputed_from_the_sums(tmp_path):
 
     for prior, priors in (("0", (0,)), ("1", (1,)), ("all", (0, 1))):
         b, c, d = (mean(a, priors) for a in "BCD")
-        assert rows[(prior, "C", "are", "")][0] == pytest.approx(c)
-        assert rows[(prior, "C", "change", "")][0] == pytest.approx(100 * (c / b - 1))
-        g = rows[(prior, "C", "gap", "")]
+        assert rows[(prior, "C", "are", "3e-05")][0] == pytest.approx(c)
+        assert rows[(prior, "C", "change", "3e-05")][0] == pytest.approx(100 * (c / b - 1))
+        g = rows[(prior, "C", "gap", "3e-05")]
         assert g[0] == pytest.approx((b - c) / (b - d)) and g[1] <= g[0] <= g[2]
-        assert rows[(prior, "C", "slope", "")][0] == pytest.approx(mean("C", priors, "slope"))
-        seeds_only = rows[(prior, "C", "gap_seeds", "")]
+        assert rows[(prior, "C", "slope", "3e-05")][0] == pytest.approx(mean("C", priors, "slope"))
+        seeds_only = rows[(prior, "C", "gap_seeds", "3e-05")]
         assert seeds_only[0] == pytest.approx(g[0])
     # the pooled row resamples priors, sequences and seeds: its interval holds both priors' values
-    pooled = rows[("all", "C", "are", "")]
+    pooled = rows[("all", "C", "are", "3e-05")]
     assert pooled[1] < mean("C", (0,)) < mean("C", (1,)) < pooled[2]
+
+
+def test_each_arm_at_its_own_rate_chosen_by_the_validation_criterion(tmp_path):
+    """B's lowest val/weighted_loss is at 3e-5, C's and D's at 1e-4: the own-rate rows pair B at
+    3e-5 with C and D at 1e-4, and the rows per rate keep every arm at that rate."""
+    rng, truth, n = np.random.default_rng(2), {}, 0
+    for lr in (3e-5, 1e-4):
+        for seed in (0, 1):
+            for arm in ARMS:
+                val = 1.0 + (lr == 1e-4) * (0.1 if arm == "B" else -0.1)
+                truth[(arm, lr, seed)] = _run(tmp_path / "sweep" / str(n), arm, 0, seed, rng, lr, val)["are"]
+                n += 1
+    _, out = report([tmp_path / "sweep"])
+    rows = _rows(out)
+
+    def mean(arm: str, lr: float) -> float:
+        return float(np.mean([truth[(arm, lr, s)] for s in (0, 1)]))
+
+    for lr, shown in ((3e-5, "3e-05"), (1e-4, "0.0001")):
+        b, c, d = mean("B", lr), mean("C", lr), mean("D", lr)
+        assert rows[("0", "C", "gap", shown)][0] == pytest.approx((b - c) / (b - d))
+    b, c, d = mean("B", 3e-5), mean("C", 1e-4), mean("D", 1e-4)
+    assert rows[("0", "C", "gap", "own: 0.0001")][0] == pytest.approx((b - c) / (b - d))
+    assert rows[("0", "B", "are", "own: 3e-05")][0] == pytest.approx(b)
 
 
 def test_runs_without_their_sums_leave_the_table_out(tmp_path):

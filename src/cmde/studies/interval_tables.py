@@ -6,8 +6,11 @@ benchmark seed and prior over test sequences and training seeds, and pooled over
 the priors resampled too — beside the seed-only interval it replaces; and the memorisation slope
 with its interval over training sequences and seeds.
 
-Runs pair by benchmark seed, prior (``prior.seed``) and training seed; an arm's row uses the
-seeds it shares with B and D and the sequences every one of their runs has.
+Runs pair by benchmark seed, prior (``prior.seed``), peak learning rate (``model.lr``) and
+training seed; an arm's row uses the seeds it shares with B and D and the sequences every one of
+their runs has. Where the runs try several learning rates (docs/science.md P5), each prior also
+gets rows at every arm's *own* rate: the one with the lowest mean ``val/weighted_loss`` over the
+arm's seeds (a criterion that needs no true depth), G then pairing B, X and D each at its own.
 """
 
 from __future__ import annotations
@@ -23,19 +26,22 @@ from cmde.studies.runs import ARM, BENCHMARK_SEED, Job
 from cmde.studies.tables import Table, sortable
 
 PRIOR_SEED = "prior.seed"
+LR = "model.lr"
 POOLED = "all"  # the prior column of the rows pooled over priors
+OWN = "own"  # the learning-rate column of the rows at each arm's chosen rate
+CRITERION = "weighted_loss"  # the validation metric that chooses an arm's rate
 ARE = ("true/are", "images")  # sequences.json columns: numerator, denominator
 SLOPE = ("products", "squares")
 
 
-def _runs(jobs: list[Job]) -> dict[tuple[str, str], dict[str, dict[str, dict]]]:
-    """(benchmark seed, prior) → arm → training seed → its ``sequences.json``; an arm run once
+def _runs(jobs: list[Job]) -> dict[tuple[str, str, str], dict[str, dict[str, dict]]]:
+    """(benchmark seed, prior, lr) → arm → training seed → its ``sequences.json``; an arm run once
     (``study.only_seed``: no seed changes it) stands for every seed of its group."""
-    out: dict[tuple[str, str], dict[str, dict[str, dict]]] = {}
-    once: set[tuple[tuple[str, str], str]] = set()
+    out: dict[tuple[str, str, str], dict[str, dict[str, dict]]] = {}
+    once: set[tuple[tuple[str, str, str], str]] = set()
     for job in jobs:
         if job.status == "done" and job.sequences and job.value(ARM):
-            key = (job.value(BENCHMARK_SEED), job.value(PRIOR_SEED) or "0")
+            key = (job.value(BENCHMARK_SEED), job.value(PRIOR_SEED) or "0", job.value(LR))
             out.setdefault(key, {}).setdefault(job.value(ARM), {})[job.value("seed")] = job.sequences
             if job.value("study.only_seed"):
                 once.add((key, job.value(ARM)))
@@ -44,6 +50,21 @@ def _runs(jobs: list[Job]) -> dict[tuple[str, str], dict[str, dict[str, dict]]]:
             (sums,) = out[key][arm].values()
             out[key][arm] = dict.fromkeys({s for runs in out[key].values() for s in runs}, sums)
     return out
+
+
+def own_rates(jobs: list[Job]) -> dict[tuple[str, str], dict[str, str]]:
+    """(benchmark seed, prior) → arm → the learning rate whose runs have the lowest mean
+    ``val/weighted_loss`` (module docstring), where some arm of that prior ran at several rates."""
+    losses: dict[tuple[str, str], dict[str, dict[str, list[float]]]] = {}
+    for job in jobs:
+        if job.status == "done" and job.value(ARM) and CRITERION in job.validation:
+            by_arm = losses.setdefault((job.value(BENCHMARK_SEED), job.value(PRIOR_SEED) or "0"), {})
+            by_arm.setdefault(job.value(ARM), {}).setdefault(job.value(LR), []).append(job.validation[CRITERION])
+    return {
+        key: {arm: min(by, key=lambda lr: np.mean(by[lr])) for arm, by in by_arm.items()}
+        for key, by_arm in losses.items()
+        if any(len(by) > 1 for by in by_arm.values())
+    }
 
 
 def _arrays(
@@ -84,27 +105,34 @@ def _show(interval: tuple[float, float, float] | None, spec: str) -> str:
 
 
 class IntervalTable(RegimeTable):
-    """Rows: (benchmark seed, prior) × arm, then each benchmark seed's arms pooled over its priors
-    (module docstring)."""
+    """Rows: (benchmark seed, prior, lr) × arm, each benchmark seed and lr's arms pooled over its
+    priors, and the arms at their own rates (module docstring)."""
 
     stage = "test"  # the tested weights' sums: "test" (best checkpoint) or "test_last"
 
     def fill(self, jobs: list[Job]) -> Table:
         super().fill(jobs)
         self.stage = next((j.split for j in jobs if j.status == "done"), "test")
-        runs = _runs(jobs)
-        by_bench: dict[str, list[str]] = {}
-        for bench, prior in sorted(runs, key=lambda k: (sortable(k[0]), sortable(k[1]))):
-            by_bench.setdefault(bench, []).append(prior)
-        for bench, priors in by_bench.items():
+        runs, chosen = _runs(jobs), own_rates(jobs)
+        cells: dict[tuple[str, str], list[str]] = {}  # (benchmark seed, lr) → its priors
+        for bench, prior, lr in sorted(runs, key=lambda k: tuple(sortable(v) for v in k)):
+            cells.setdefault((bench, lr), []).append(prior)
+        for (bench, lr), priors in cells.items():
             for prior in [*priors, *([POOLED] if len(priors) > 1 else [])]:
-                groups = [runs[(bench, p)] for p in (priors if prior == POOLED else [prior])]
+                groups = [runs[(bench, p, lr)] for p in (priors if prior == POOLED else [prior])]
                 for arm in sorted(set.intersection(*(set(g) for g in groups)), key=sortable):
-                    self.rows.append(self._row(bench, prior, arm, groups))
+                    self.rows.append(self._row((bench, prior, lr, arm), groups))
+        for (bench, prior), own in chosen.items():
+            group = {
+                arm: runs[(bench, prior, lr)][arm] for arm, lr in own.items() if arm in runs.get((bench, prior, lr), {})
+            }
+            for arm in sorted(group, key=sortable):
+                self.rows.append(self._row((bench, prior, f"{OWN}: {own[arm]}", arm), [group]))
         return self
 
-    def _row(self, bench: str, prior: str, arm: str, groups: list[dict]) -> dict[str, Any]:
-        row: dict[str, Any] = {"key": (bench, prior, arm)}
+    def _row(self, key: tuple[str, str, str, str], groups: list[dict]) -> dict[str, Any]:
+        row: dict[str, Any] = {"key": key}
+        prior, arm = key[1], key[3]
         levels = bootstrap.LEVELS if prior == POOLED else ("sequence", "seed")
         alone = _arrays(groups, [arm], self.stage, ARE)
         row["are"] = None if alone is None else bootstrap.statistic(alone[0], lambda v: v[arm], levels)
@@ -125,6 +153,7 @@ class IntervalTable(RegimeTable):
         heads = [
             "benchmark seed",
             "prior",
+            "peak lr",
             "arm",
             "ARE true [95 %]",
             f"vs {BASELINE} % [95 %]",
@@ -136,11 +165,12 @@ class IntervalTable(RegimeTable):
         ]
         cells = []
         for row in self.rows:
-            bench, prior, arm = row["key"]
+            bench, prior, lr, arm = row["key"]
             cells.append(
                 [
                     bench,
                     prior,
+                    lr,
                     *self.arm_cells({"key": (bench, arm)})[1:],
                     _show(row["are"], ".4f"),
                     _show(row["change"], "+.1f"),
@@ -154,7 +184,7 @@ class IntervalTable(RegimeTable):
         return heads, cells
 
     def records(self) -> tuple[list[str], list[list[Any]]]:
-        heads = ["benchmark_seed", "prior", "arm", "statistic", "value", "low", "high", "seeds", "sequences"]
+        heads = ["benchmark_seed", "prior", "lr", "arm", "statistic", "value", "low", "high", "seeds", "sequences"]
         values = []
         for row in self.rows:
             for name in ("are", "change", "gap", "gap_seeds", "slope"):

@@ -34,6 +34,7 @@ class Job:
     config: dict = field(default_factory=dict)
     legacy_arm: str | None = None  # a run of format 1–3: the conf/arm option told from its config
     sequences: dict = field(default_factory=dict)  # sequences.json (format 5): per-sequence sums
+    validation: dict[str, float] = field(default_factory=dict)  # the best checkpoint's val/* (prefix dropped)
 
     def value(self, key: str) -> str:
         """The key's override, else its value in the resolved config ("" if neither has it, or null)."""
@@ -79,7 +80,9 @@ def read_job(path: Path, checkpoint: str = "best") -> Job:
         curves = {k[len("test/") :]: v for k, v in curves.items() if k.startswith("test/") and checkpoint == "best"}
         config = upgrade_config(results.get("config") or {}, version)
         sums = files.read_json(path / SEQUENCES_FILE) if (path / SEQUENCES_FILE).is_file() else {}
-        job = Job(path, overrides, "done", metrics=metrics, split=split, curves=curves, config=config, sequences=sums)
+        validation = {k[len("val/") :]: v for k, v in results.get("val", {}).items()}
+        job = Job(path, overrides, "done", metrics=metrics, split=split, curves=curves, config=config)
+        job.sequences, job.validation = sums, validation
         if (version or 0) < 4 and (option := legacy_option(job.value)):  # an arm declared nothing then
             config["study"] = declared(option)
             job.legacy_arm = option

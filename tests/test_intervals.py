@@ -67,6 +67,9 @@ def test_the_interval_table_recomputed_from_the_sums(tmp_path):
                 n += 1
     text, out = report([tmp_path / "sweep"])
     assert "### Intervals over test sequences, seeds and priors" in text
+    gap = text.split("### Share of the label-noise gap")[1].split("###")[0]  # paired within each prior
+    assert "| 0, prior 0 | C" in gap and "| 0, prior 1 | C" in gap
+    assert "| benchmark seed | prior | arm |" in text.split("### The regime study: every arm")[1]
     rows = _rows(out)
 
     def mean(arm: str, priors=(0, 1), what: str = "are") -> float:

@@ -22,10 +22,9 @@ import numpy as np
 from cmde.studies import bootstrap
 from cmde.studies.regime import BASELINE, CEILING
 from cmde.studies.regime_tables import RegimeTable
-from cmde.studies.runs import ARM, BENCHMARK_SEED, Job
+from cmde.studies.runs import ARM, BENCHMARK_SEED, PRIOR_SEED, Job
 from cmde.studies.tables import Table, sortable
 
-PRIOR_SEED = "prior.seed"
 LR = "model.lr"
 POOLED = "all"  # the prior column of the rows pooled over priors
 OWN = "own"  # the learning-rate column of the rows at each arm's chosen rate

@@ -8,7 +8,7 @@ from typing import Any
 
 from cmde.metrics.registry import entry
 from cmde.studies.regime import BASELINE, CEILING, ORACLE, PRIOR, Gate, gap_closed
-from cmde.studies.runs import ARM, BENCHMARK_SEED, Job
+from cmde.studies.runs import ARM, Job, scene_set
 from cmde.studies.tables import Table, arm_names, change_records, changes, key_cell, sortable
 
 REGIME = [
@@ -24,13 +24,15 @@ GAP_REGIONS = ("clean", "smoke", "specular", "instrument", "fluid")
 
 
 def _paired(jobs: list[Job], metric: str) -> dict[str, dict[str, dict[str, float]]]:
-    """benchmark seed → arm → training seed → the metric, of the finished jobs that have it; an
-    arm run once (``study.only_seed``: no seed changes it) stands for every seed of its benchmark."""
+    """benchmark seed (and prior, where the jobs start from several: :func:`scene_set`) → arm →
+    training seed → the metric, of the finished jobs that have it; an arm run once
+    (``study.only_seed``: no seed changes it) stands for every seed of its benchmark."""
     out: dict[str, dict[str, dict[str, float]]] = {}
     once: set[tuple[str, str]] = set()
+    scenes = scene_set(jobs)
     for job in jobs:
         if job.status == "done" and metric in job.metrics and job.value(ARM):
-            bench, arm = job.value(BENCHMARK_SEED), job.value(ARM)
+            bench, arm = scenes[job.path], job.value(ARM)
             out.setdefault(bench, {}).setdefault(arm, {})[job.value("seed")] = job.metrics[metric]
             if job.value("study.only_seed"):
                 once.add((bench, arm))

@@ -70,7 +70,17 @@ from cmde.studies.interval_tables import IntervalTable
 from cmde.studies.provenance import unexplained
 from cmde.studies.regime import BASELINE, CEILING
 from cmde.studies.regime_tables import REGIME, GapTable, GateTable, RegimePairedTable
-from cmde.studies.runs import ARM, BENCHMARK_SEED, CHECKPOINTS, STUDY_KEYS, Job, collect, is_run, varying
+from cmde.studies.runs import (
+    ARM,
+    BENCHMARK_SEED,
+    CHECKPOINTS,
+    PRIOR_SEED,
+    STUDY_KEYS,
+    Job,
+    collect,
+    is_run,
+    varying,
+)
 from cmde.studies.tables import (
     HEAD,
     KEYPOINTS,
@@ -101,7 +111,11 @@ def tables(jobs: list[Job]) -> list[Table]:
     metrics = LABEL + TRUE
     found = []
     if is_regime(jobs):
-        keys = [(BENCHMARK_SEED, "benchmark seed"), (ARM, "arm")]
+        keys = [
+            (BENCHMARK_SEED, "benchmark seed"),
+            *([(PRIOR_SEED, "prior")] if PRIOR_SEED in vary else []),
+            (ARM, "arm"),
+        ]
         found += [
             GateTable("gate", "The regime gate (ARE against the true depth)", keys[:1], []),
             Table("regime", "The regime study: every arm", keys, list(REGIME)),

@@ -18,6 +18,17 @@ from cmde.studies.arms import declared, legacy_option
 ARM = "study.arm"  # the arm a run declares (cmde.studies.arms)
 STUDY_KEYS = ("label_confidence.sigma", "model.ch", "loss.cal", "data", ARM)
 BENCHMARK_SEED = "data.prepare.benchmark.seed"
+PRIOR_SEED = "prior.seed"  # which prior a fine-tuning run starts from (model.pretrained=prior)
+
+
+def scene_set(jobs: list[Job]) -> dict[Path, str]:
+    """Each job's benchmark seed, with its prior (``"0, prior 1"``) where the jobs start from
+    several: the unit the regime tables pair seeds within."""
+    several = len({j.value(PRIOR_SEED) or "0" for j in jobs if j.status == "done"}) > 1
+    return {
+        j.path: f"{j.value(BENCHMARK_SEED)}, prior {j.value(PRIOR_SEED) or '0'}" if several else j.value(BENCHMARK_SEED)
+        for j in jobs
+    }
 
 
 @dataclass

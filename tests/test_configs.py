@@ -109,7 +109,12 @@ def test_every_sweep_composes_and_each_job_passes_the_check(sweep):
     jobs = list(itertools.product(*[[f"{o.key_or_group}={v}" for v in o.sweep_string_iterator()] for o in swept]))
     grid = math.prod(len(str(v).split(",")) for v in cfg.hydra.sweeper.params.values())
     assert len(jobs) == grid == stated_jobs(sweep)
-    for job in jobs:
+    # every combination of the other parameters at one seed, and every seed with one of them: a
+    # training seed changes no other value, and each composition costs 0.3 s (45 jobs in regime)
+    seeds = [i for i, o in enumerate(swept) if o.key_or_group == "seed"]
+    checked = {tuple(v for i, v in enumerate(job) if i not in seeds): job for job in reversed(jobs)}
+    checked |= {tuple(job[i] for i in seeds): job for job in reversed(jobs)} if seeds else {}
+    for job in checked.values():
         assert bad_values(command, [f"sweep={sweep}", *job]) == [], job
 
 

@@ -304,6 +304,8 @@ def test_swapped_weights_give_each_frame_another_frames_whole_map():
     one = {k: v[:1] for k, v in batch.items()}
     with pytest.raises(ConfigError, match="loss.cal_weights=swapped: a training batch of one frame"):
         loss({"depth": pred[:1]}, one)
+    loss.eval()  # a validation's last batch of one frame keeps its own map instead of stopping the run
+    assert torch.equal(loss.pixel_weights(one), one["confidence"])
 
 
 def test_oracle_weights_equal_the_hand_computed_mask():

@@ -226,7 +226,8 @@ class ConfidenceAwareLoss(nn.Module):
 
     ``cal``: multiply every depth term per pixel by a weight — ``cal_weights``: the label
     confidence P_c (``confidence``), or a control: ``shuffled`` (:func:`shuffled_weights`),
-    ``swapped`` (:func:`swapped_weights`) or ``oracle`` (:func:`oracle_weights`, which needs the
+    ``swapped`` (:func:`swapped_weights`; an evaluation batch of one frame, which has no other map,
+    keeps its own: it weighs only the logged ``val/loss``) or ``oracle`` (:func:`oracle_weights`, which needs the
     true depth, ``eval_depth``, in the training batches: :attr:`needs_truth`); ``cal_norm``: how
     SiLog takes them (:func:`silog_loss`). The BCE term is added when the model outputs confidence logits
     (its confidence head is on); its target is always P_c. Returns a dict with ``loss`` (the
@@ -292,6 +293,8 @@ class ConfidenceAwareLoss(nn.Module):
             keys = [f"{d}/{s}/{f}" for d, s, f in zip(meta["dataset"], meta["sequence"], meta["frame"], strict=True)]
             return shuffled_weights(batch["confidence"], batch["valid"], keys)
         if self.cal_weights == "swapped":
+            if not self.training and len(batch["confidence"]) < 2:  # an evaluation's last batch: its own map
+                return batch["confidence"]
             return swapped_weights(batch["confidence"], batch["valid"])
         if self.cal_weights == "oracle":
             if "eval_depth" not in batch:

@@ -41,6 +41,13 @@ def _image_pixels(
     return labelled & ((y_img - t_img).abs() > outlier * t_img), p, t_img
 
 
+def _slope_terms(
+    bad: torch.Tensor, p: torch.Tensor, y: torch.Tensor, t: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The prediction's and the label's relative errors e_p, e_y on the wrong pixels (0 elsewhere)."""
+    return torch.where(bad, (p - t) / t, 0.0).double(), torch.where(bad, (y - t) / t, 0.0).double()
+
+
 def _memorisation_update(
     pred: torch.Tensor,
     label: torch.Tensor,
@@ -66,7 +73,7 @@ def _memorisation_update(
             continue
         bad, p, t = pixels
         kept = bad & ((p - y_img).abs() < (p - t).abs())
-        e_p, e_y = torch.where(bad, (p - t) / t, 0.0).double(), torch.where(bad, (y_img - t) / t, 0.0).double()
+        e_p, e_y = _slope_terms(bad, p, y_img, t)
         member = [bad.new_ones(bad.shape)]
         if regions is not None and (regions[i] >= 0).all():
             m = regions[i].long()
@@ -105,13 +112,16 @@ def image_slope_sums(
         Two float64 tensors of B values; the slope of any set of images is Σ of the first over Σ
         of the second.
     """
+    check_batch(pred=pred, target=label)
+    check_batch(pred=pred, target=truth)
     products = torch.zeros(len(pred), dtype=torch.float64, device=pred.device)
     squares = torch.zeros_like(products)
-    for i, (p, y, t) in enumerate(zip(pred, label, truth, strict=True)):
-        _, _, xy, xx = _memorisation_update(
-            p[None], y[None], t[None], None, 0, min_depth, max_depth, alignment, outlier
-        )
-        products[i], squares[i] = xy[-1], xx[-1]
+    for i, (p_img, y_img, t_img) in enumerate(zip(pred.float(), label.float(), truth.float(), strict=True)):
+        pixels = _image_pixels(p_img, y_img, t_img, min_depth, max_depth, alignment, outlier)
+        if pixels is not None:
+            bad, p, t = pixels
+            e_p, e_y = _slope_terms(bad, p, y_img, t)
+            products[i], squares[i] = (e_p * e_y).sum(), (e_y * e_y).sum()
     return products, squares
 
 

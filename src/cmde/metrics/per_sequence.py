@@ -20,6 +20,15 @@ from torchmetrics.utilities import dim_zero_cat
 KEY_BYTES = 128  # the longest sequence key, in UTF-8 bytes
 
 
+def sequence_keys(meta: dict[str, Sequence[str]]) -> list[str]:
+    """Each image's sequence key, ``<dataset>/<sequence>``, from a collated batch's ``meta``.
+
+    >>> sequence_keys({"dataset": ["synthetic", "synthetic"], "sequence": ["seq_049", "seq_050"]})
+    ['synthetic/seq_049', 'synthetic/seq_050']
+    """
+    return [f"{d}/{q}" for d, q in zip(meta["dataset"], meta["sequence"], strict=True)]
+
+
 def encode_keys(keys: Sequence[str]) -> torch.Tensor:
     """``keys`` as a len(keys)×KEY_BYTES uint8 tensor, zero-padded.
 

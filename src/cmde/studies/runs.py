@@ -92,8 +92,17 @@ def read_job(path: Path, checkpoint: str = "best") -> Job:
         config = upgrade_config(results.get("config") or {}, version)
         sums = files.read_json(path / SEQUENCES_FILE) if (path / SEQUENCES_FILE).is_file() else {}
         validation = {k[len("val/") :]: v for k, v in results.get("val", {}).items()}
-        job = Job(path, overrides, "done", metrics=metrics, split=split, curves=curves, config=config)
-        job.sequences, job.validation = sums, validation
+        job = Job(
+            path,
+            overrides,
+            "done",
+            metrics=metrics,
+            split=split,
+            curves=curves,
+            config=config,
+            sequences=sums,
+            validation=validation,
+        )
         if (version or 0) < 4 and (option := legacy_option(job.value)):  # an arm declared nothing then
             config["study"] = declared(option)
             job.legacy_arm = option

@@ -24,7 +24,7 @@ from cmde.metrics import (
 from cmde.metrics.depth import image_errors
 from cmde.metrics.keypoint_bands import KeypointBands
 from cmde.metrics.keypoints import image_keypoint_errors
-from cmde.metrics.per_sequence import PerSequence
+from cmde.metrics.per_sequence import PerSequence, sequence_keys
 
 #: each test sequence's sums (StageMetrics.sequence_sums): ARE = Σ true/are / Σ images, keypoint
 #: MAE = Σ kp_abs / Σ kp_count (raw; true/kp_abs: aligned to the true depth)
@@ -186,7 +186,7 @@ class StageMetrics(nn.Module):
             kp_raw, _, kp_count = image_keypoint_errors(depth, batch["keypoints"])
             kp_true = image_keypoint_errors(on_truth, batch["keypoints"])[0]
         meta = batch["meta"]
-        keys = [f"{d}/{q}" for d, q in zip(meta["dataset"], meta["sequence"], strict=True)]
+        keys = sequence_keys(meta)
         values = {"images": has, "true/are": are, "true/delta1": delta1, "kp_count": kp_count}
         self.sequences.update(keys, **values, kp_abs=kp_raw, **{"true/kp_abs": kp_true})
 

@@ -24,7 +24,7 @@ from torch.utils.data import DataLoader
 from cmde.data.sample import REGIONS, collate
 from cmde.metrics import Memorisation
 from cmde.metrics.memorisation import image_slope_sums
-from cmde.metrics.per_sequence import PerSequence
+from cmde.metrics.per_sequence import PerSequence, sequence_keys
 from cmde.models import Predictor
 from cmde.video.sequences import has_motion, video_metrics
 
@@ -90,7 +90,7 @@ class TrainingMemorisation(Callback):
                 metric.update(pred, label, truth, regions)
                 products, squares = image_slope_sums(pred, label, truth, *metric.range, metric.alignment)
                 meta = batch["meta"]
-                keys = [f"{d}/{q}" for d, q in zip(meta["dataset"], meta["sequence"], strict=True)]
+                keys = sequence_keys(meta)
                 by_sequence.update(keys, products=products, squares=squares)
         _log(pl_module, pl_module.test_stage, {k: float(v) for k, v in metric.compute().items()})
         pl_module.sequence_sums[f"{pl_module.test_stage}/memorisation"] = by_sequence.compute()

@@ -14,15 +14,24 @@ from cmde import files
 from cmde.files.run_format import RUN_FORMAT, SEQUENCES_FILE
 from cmde.studies.report import report
 
-ARMS = {"B": ("baseline", 0.10), "C": ("ca", 0.08), "D": ("true_labelled", 0.06)}
+ARMS = {"B": ("baseline", 0.10), "C": ("ca", 0.08), "D": ("true_labelled", 0.06), "F_swap": ("swapped", 0.095)}
+TRUST = ("B", "C", "D")
 SEQUENCES = [f"synthetic/seq_{i:03d}" for i in range(49, 54)]
 
 
 def _run(
-    folder: Path, arm: str, prior: int, seed: int, rng: np.random.Generator, lr: float = 3e-5, val: float = 1.0
+    folder: Path,
+    arm: str,
+    prior: int,
+    seed: int,
+    rng: np.random.Generator,
+    lr: float = 3e-5,
+    val: float = 1.0,
+    sigma: float = 0.7,
 ) -> dict:
     option, level = ARMS[arm]
     level += 0.2 * (lr - 3e-5) * (arm != "B")  # a higher rate helps C and D here
+    level -= 0.02 * (0.7 - sigma) * (arm == "C")  # a sharper P_c helps C only
     images = rng.integers(6, 9, len(SEQUENCES)).astype(float)
     are = images * (level + 0.01 * prior + rng.uniform(0, 0.01, len(SEQUENCES)))
     products, squares = rng.uniform(0.1, 0.5, 3), rng.uniform(0.8, 1.0, 3)
@@ -37,7 +46,9 @@ def _run(
         "seed": seed,
         "study": {"arm": arm, "arm_name": option},
         "prior": {"seed": prior},
-        "model": {"lr": lr},
+        "model": {"lr": lr, "ch": arm == "C"},
+        "loss": {"cal": arm in ("C", "F_swap")},
+        "label_confidence": {"sigma": sigma},
         "data": {"prepare": {"benchmark": {"seed": 0}}},
     }
     (folder / ".hydra").mkdir(parents=True)
@@ -62,7 +73,7 @@ def test_the_interval_table_recomputed_from_the_sums(tmp_path):
     rng, truth, n = np.random.default_rng(0), {}, 0
     for prior in (0, 1):
         for seed in (0, 1, 2):
-            for arm in ARMS:
+            for arm in TRUST:
                 truth[(prior, arm, seed)] = _run(tmp_path / "sweep" / str(n), arm, prior, seed, rng)
                 n += 1
     text, out = report([tmp_path / "sweep"])
@@ -95,7 +106,7 @@ def test_each_arm_at_its_own_rate_chosen_by_the_validation_criterion(tmp_path):
     rng, truth, n = np.random.default_rng(2), {}, 0
     for lr in (3e-5, 1e-4):
         for seed in (0, 1):
-            for arm in ARMS:
+            for arm in TRUST:
                 val = 1.0 + (lr == 1e-4) * (0.1 if arm == "B" else -0.1)
                 truth[(arm, lr, seed)] = _run(tmp_path / "sweep" / str(n), arm, 0, seed, rng, lr, val)["are"]
                 n += 1
@@ -113,9 +124,55 @@ def test_each_arm_at_its_own_rate_chosen_by_the_validation_criterion(tmp_path):
     assert rows[("0", "B", "are", "own: 3e-05")][0] == pytest.approx(b)
 
 
+def test_arms_that_train_with_pc_pair_within_their_sigma(tmp_path):
+    """C and F_swap at σ 0.2 and 0.7, B and D (no P_c in training) at 0.7 only: each σ is its own
+    arm id (``C@0.2``), paired with the one B and D for G and with the swapped control of its own
+    σ; arms at one σ keep their ids."""
+    rng, truth, n = np.random.default_rng(3), {}, 0
+    for seed in (0, 1):
+        for arm, sigma in [("B", 0.7), ("D", 0.7), *[(a, s) for a in ("C", "F_swap") for s in (0.2, 0.7)]]:
+            truth[(arm, sigma, seed)] = _run(tmp_path / "sweep" / str(n), arm, 0, seed, rng, sigma=sigma)["are"]
+            n += 1
+    text, out = report([tmp_path / "sweep"])
+    rows = _rows(out)
+
+    def mean(arm: str, sigma: float = 0.7) -> float:
+        return float(np.mean([truth[(arm, sigma, s)] for s in (0, 1)]))
+
+    b, d = mean("B"), mean("D")
+    for sigma in (0.2, 0.7):
+        c, swapped = mean("C", sigma), mean("F_swap", sigma)
+        assert rows[("0", f"C@{sigma}", "gap", "3e-05")][0] == pytest.approx((b - c) / (b - d))
+        assert rows[("0", f"F_swap@{sigma}", "gap", "3e-05")][0] == pytest.approx((b - swapped) / (b - d))
+        assert rows[("0", f"C@{sigma}", "vs_swapped", "3e-05")][0] == pytest.approx(100 * (c / swapped - 1))
+    assert ("0", "B", "are", "3e-05") in rows and ("0", "C", "are", "3e-05") not in rows
+    assert "| C@0.2: ca, σ 0.2 |" in text and "vs F_swap % [95 %]" in text
+
+
+def test_the_protocol_table_sets_the_labels_beside_the_truth_per_region(tmp_path):
+    """An arm better than B on the truth but worse on the labels in a region shows both signs."""
+    rng = np.random.default_rng(4)
+    values = {"B": (0.10, 0.20), "C": (0.12, 0.15)}  # (smoke ARE against the labels, against the truth)
+    for n, arm in enumerate(("B", "C", "D")):
+        folder = tmp_path / "sweep" / str(n)
+        _run(folder, arm, 0, 0, rng)
+        results = files.read_json(folder / "metrics.json")
+        labels, truth = values.get(arm, (0.11, 0.12))
+        results["test"] |= {"test/clean/are": 0.05, "test/smoke/are": labels, "test/true/smoke/are": truth}
+        files.write_json(folder / "metrics.json", results)
+    text, out = report([tmp_path / "sweep"])
+    table = text.split("### Against the labels and against the truth, per region")[1].split("###")[0]
+    heads = [h.strip() for h in next(line for line in table.splitlines() if line.startswith("|")).strip("|").split("|")]
+    row = next(line for line in table.splitlines() if line.startswith("| 0 | C"))
+    cells = dict(zip(heads, (c.strip() for c in row.strip("|").split("|")), strict=True))
+    assert cells["ARE (labels, smoke): per seed; mean; better in"] == "+20.0; +20.0 %; 0/1"
+    assert cells["ARE (true depth, smoke): per seed; mean; better in"] == "-25.0; -25.0 %; 1/1"
+    assert (out / "protocol.csv").is_file()
+
+
 def test_runs_without_their_sums_leave_the_table_out(tmp_path):
     rng = np.random.default_rng(1)
-    for n, arm in enumerate(ARMS):
+    for n, arm in enumerate(TRUST):
         _run(tmp_path / "sweep" / str(n), arm, 0, 0, rng)
         (tmp_path / "sweep" / str(n) / SEQUENCES_FILE).unlink()
     text, out = report([tmp_path / "sweep"])

@@ -254,15 +254,16 @@ def test_region_metric_accumulates_batches_like_one_shot():
         assert got[key].item() == pytest.approx(once[key].item(), rel=1e-6)
 
 
-def test_stage_metrics_report_the_regions_a_split_shows():
+def test_stage_metrics_report_the_regions_a_split_shows_against_the_truth_and_the_labels():
     from cmde.data.sample import REGIONS
     from cmde.training.stage_metrics import StageMetrics
 
     p, y, masks = _region_case()
     masks[masks >= 0] &= 0b010  # smoke (bit 1 of REGIONS) or clean only
+    truth = y * (1 + 0.05 * torch.randn(y.shape, generator=torch.Generator().manual_seed(4)))
     batch = {
         "depth": y,
-        "eval_depth": y,
+        "eval_depth": truth,
         "regions": masks,
         "valid": y > 0,
         "confidence": torch.ones_like(y),
@@ -271,9 +272,11 @@ def test_stage_metrics_report_the_regions_a_split_shows():
     metrics = StageMetrics("test", 1.0, 150.0, "median")
     metrics.update({"depth": p}, batch)
     values = metrics.compute()
-    assert {"test/true/smoke/are", "test/true/clean/delta1"} <= set(values)
-    assert not any(k.startswith(("test/true/specular", "test/true/instrument")) for k in values)
-    assert values["test/true/smoke/are"] == region_errors(p, y, masks, REGIONS, 1.0, 150.0)["smoke/are"]
+    assert {"test/true/smoke/are", "test/true/clean/delta1", "test/smoke/are", "test/clean/delta1"} <= set(values)
+    assert not any(k.startswith(("test/true/specular", "test/true/instrument", "test/specular")) for k in values)
+    assert values["test/true/smoke/are"] == region_errors(p, truth, masks, REGIONS, 1.0, 150.0)["smoke/are"]
+    assert values["test/smoke/are"] == region_errors(p, y, masks, REGIONS, 1.0, 150.0)["smoke/are"]  # the label's
+    assert values["test/smoke/are"] != values["test/true/smoke/are"]
 
 
 @pytest.mark.parametrize("alignment", ["median", "scale_shift", "none"])

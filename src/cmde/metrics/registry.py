@@ -6,7 +6,7 @@ and formats from here, so a metric has one name.
 
 A key is the metric's name in ``metrics.json`` after the split (``test/true/are`` is the entry
 ``true/are``): ``are`` against the labels, ``true/…`` against the true depth, ``true/<region>/…``
-inside an artifact region of the synthetic benchmark, ``aligned/…`` after the image's alignment,
+inside an artifact region of the synthetic benchmark (``<region>/…`` against the labels there), ``aligned/…`` after the image's alignment,
 ``ch/…`` of the confidence head (``ch_raw/…`` before its post-hoc calibration), ``ensemble/…`` of
 the ensemble's P_c, ``stabilised/…`` through the video stabiliser, ``video/…`` of whole test
 sequences in order.
@@ -117,6 +117,7 @@ _ALL = [
     *_depth("", "labels", "the labels (the paper's protocol)"),
     *_depth("true/", "true depth", "the true depth"),
     *[e for r in (CLEAN, *REGIONS) for e in _depth(f"true/{r}/", f"true depth, {r}", f"the true depth in {r} pixels")],
+    *[e for r in (CLEAN, *REGIONS) for e in _depth(f"{r}/", f"labels, {r}", f"the labels in {r} pixels")],
     Entry("kp_mae", "kp MAE", False, "mean |depth error| at the instrument keypoints (metric output)", unit="mm"),
     Entry("kp_acc2mm", "Acc@2mm", True, "share of keypoints within 2 mm (metric output)"),
     Entry("aligned/kp_mae", "kp MAE aligned", False, "kp MAE after the image's alignment to its label", unit="mm"),

@@ -11,6 +11,8 @@ training seed; an arm's row uses the seeds it shares with B and D and the sequen
 their runs has. Where the runs try several learning rates (docs/science.md P5), each prior also
 gets rows at every arm's *own* rate: the one with the lowest mean ``val/weighted_loss`` over the
 arm's seeds (a criterion that needs no true depth), G then pairing B, X and D each at its own.
+Where a group has the swapped control F_swap (at the arm's σ: ``C@0.2`` beside ``F_swap@0.2``),
+each other arm's ARE is also compared with it, paired like the rest.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from cmde.studies import bootstrap
-from cmde.studies.regime import BASELINE, CEILING
+from cmde.studies.regime import BASELINE, CEILING, SWAPPED
 from cmde.studies.regime_tables import RegimeTable
 from cmde.studies.runs import ARM, BENCHMARK_SEED, PRIOR_SEED, Job
 from cmde.studies.tables import Table, sortable
@@ -88,8 +90,8 @@ def _arrays(
     return out, len(seeds), len(sequences)
 
 
-def _change(arm: str):
-    return lambda v: 100.0 * (v[arm] / v[BASELINE] - 1.0)
+def _change(arm: str, against: str = BASELINE):
+    return lambda v: 100.0 * (v[arm] / v[against] - 1.0)
 
 
 def _gap(arm: str):
@@ -138,6 +140,10 @@ class IntervalTable(RegimeTable):
         row["seeds"], row["sequences"] = (alone[1], alone[2]) if alone else (0, 0)
         paired = _arrays(groups, [BASELINE, arm], self.stage, ARE) if arm != BASELINE else None
         row["change"] = None if paired is None else bootstrap.statistic(paired[0], _change(arm), levels)
+        base, _, sigma = arm.partition("@")
+        control = f"{SWAPPED}@{sigma}" if sigma else SWAPPED
+        swapped = _arrays(groups, [control, arm], self.stage, ARE) if base not in (BASELINE, CEILING, SWAPPED) else None
+        row["vs_swapped"] = None if swapped is None else bootstrap.statistic(swapped[0], _change(arm, control), levels)
         trio = _arrays(groups, [BASELINE, arm, CEILING], self.stage, ARE) if arm not in (BASELINE, CEILING) else None
         row["gap"] = row["gap_seeds"] = None
         if trio is not None:
@@ -162,6 +168,9 @@ class IntervalTable(RegimeTable):
             "seeds",
             "sequences",
         ]
+        swapped = any(row["vs_swapped"] for row in self.rows)
+        if swapped:
+            heads.insert(6, f"vs {SWAPPED} % [95 %]")
         cells = []
         for row in self.rows:
             bench, prior, lr, arm = row["key"]
@@ -173,6 +182,7 @@ class IntervalTable(RegimeTable):
                     *self.arm_cells({"key": (bench, arm)})[1:],
                     _show(row["are"], ".4f"),
                     _show(row["change"], "+.1f"),
+                    *([_show(row["vs_swapped"], "+.1f")] if swapped else []),
                     _show(row["gap"], "+.2f"),
                     _show(row["gap_seeds"], "+.2f"),
                     _show(row["slope"], ".3f"),
@@ -186,7 +196,7 @@ class IntervalTable(RegimeTable):
         heads = ["benchmark_seed", "prior", "lr", "arm", "statistic", "value", "low", "high", "seeds", "sequences"]
         values = []
         for row in self.rows:
-            for name in ("are", "change", "gap", "gap_seeds", "slope"):
+            for name in ("are", "change", "vs_swapped", "gap", "gap_seeds", "slope"):
                 if row[name] is not None:
                     values.append([*row["key"], name, *row[name], row["seeds"], row["sequences"]])
         return heads, values

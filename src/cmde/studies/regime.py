@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 PRIOR, BASELINE, CEILING, ORACLE = "A", "B", "D", "E"
+SWAPPED = "F_swap"  # the control whose P_c maps are other frames' (docs/science.md P7)
 RESAMPLES = 10_000
 BOOTSTRAP_SEED = 0
 GATE_PRIOR, GATE_BASELINE, GATE_GAP, GATE_SIGMAS = 0.08, 0.06, 0.20, 3.0

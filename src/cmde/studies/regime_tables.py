@@ -182,3 +182,15 @@ class RegimePairedTable(RegimeTable):
 
     def records(self) -> tuple[list[str], list[list[Any]]]:
         return ["benchmark_seed", "arm", "metric", "seed", "change_percent"], change_records(self)
+
+
+class ProtocolTable(RegimePairedTable):
+    """Rows: benchmark seed × arm (not B); overall and per region, the change against B of the
+    same training seed against the labels (the paper's protocol) beside the same against the true
+    depth: where an arm that ignores wrong labels scores worse on them than it is."""
+
+    METRICS = [
+        "true/are",
+        "are",
+        *[f"{where}{r}/are" for r in GAP_REGIONS for where in ("true/", "")],
+    ]

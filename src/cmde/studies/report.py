@@ -30,7 +30,11 @@ report chooses its tables by what the jobs vary:
   baseline of the same seed (change per seed, whether the ranges are apart); where runs wrote
   their per-sequence sums (``sequences.json``), the intervals that also resample the test
   sequences and the priors (``prior.seed``), beside the seed-only one, and the memorisation
-  slope (:mod:`cmde.studies.interval_tables`).
+  slope (:mod:`cmde.studies.interval_tables`); where runs report ARE against the labels per
+  region, each arm's change against B per region against the labels beside the true depth (what
+  the paper's protocol rewards). Where the arms ran at several σ, an arm that trains with P_c is
+  one arm per σ (``C@0.2``: :func:`cmde.studies.runs.arms_per_sigma`), paired with the B and D
+  that do not use it.
 
 A key's value is the job's override, else its resolved config (``metrics.json``), so a sweep that
 ties CAL to CH (``sweeps/datasets.yaml``) still shows both; keys of runs written by earlier cmde
@@ -69,7 +73,7 @@ from cmde.studies.arms import LEGACY_ABLATION
 from cmde.studies.interval_tables import IntervalTable
 from cmde.studies.provenance import unexplained
 from cmde.studies.regime import BASELINE, CEILING
-from cmde.studies.regime_tables import REGIME, GapTable, GateTable, RegimePairedTable
+from cmde.studies.regime_tables import REGIME, GapTable, GateTable, ProtocolTable, RegimePairedTable
 from cmde.studies.runs import (
     ARM,
     BENCHMARK_SEED,
@@ -77,6 +81,7 @@ from cmde.studies.runs import (
     PRIOR_SEED,
     STUDY_KEYS,
     Job,
+    arms_per_sigma,
     collect,
     is_run,
     varying,
@@ -111,6 +116,7 @@ def tables(jobs: list[Job]) -> list[Table]:
     metrics = LABEL + TRUE
     found = []
     if is_regime(jobs):
+        jobs = arms_per_sigma(jobs)
         keys = [
             (BENCHMARK_SEED, "benchmark seed"),
             *([(PRIOR_SEED, "prior")] if PRIOR_SEED in vary else []),
@@ -129,6 +135,9 @@ def tables(jobs: list[Job]) -> list[Table]:
         if any(j.sequences for j in jobs):
             title = "Intervals over test sequences, seeds and priors (docs/science.md P4)"
             found.append(IntervalTable("intervals", title, keys, []))
+        if any(f"{CLEAN}/are" in j.metrics for j in jobs):
+            title = f"Against the labels and against the truth, per region (change against {BASELINE}, %)"
+            found.append(ProtocolTable("protocol", title, keys, []))
     elif "data" in vary:  # pooling σ or CH × CAL over datasets would mix unlike numbers: one row per dataset
         found.append(DatasetTable("datasets", "Per dataset (Table 4)", [("data", "dataset")], metrics))
     else:

@@ -3,7 +3,7 @@ measured (``metrics.json``, ``curves.json``, ``sequences.json``), for :mod:`cmde
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import yaml
@@ -19,6 +19,7 @@ ARM = "study.arm"  # the arm a run declares (cmde.studies.arms)
 STUDY_KEYS = ("label_confidence.sigma", "model.ch", "loss.cal", "data", ARM)
 BENCHMARK_SEED = "data.prepare.benchmark.seed"
 PRIOR_SEED = "prior.seed"  # which prior a fine-tuning run starts from (model.pretrained=prior)
+SIGMA = "label_confidence.sigma"
 
 
 def scene_set(jobs: list[Job]) -> dict[Path, str]:
@@ -29,6 +30,37 @@ def scene_set(jobs: list[Job]) -> dict[Path, str]:
         j.path: f"{j.value(BENCHMARK_SEED)}, prior {j.value(PRIOR_SEED) or '0'}" if several else j.value(BENCHMARK_SEED)
         for j in jobs
     }
+
+
+def arms_per_sigma(jobs: list[Job]) -> list[Job]:
+    """The jobs with each arm split by σ where the finished jobs ran at several: an arm that
+    trains with P_c (CH or CAL) or was itself run at several σ gets the id ``<arm>@<σ>`` and the
+    name ``<name>, σ <σ>`` (``C@0.2``), so that the tables pair it within its σ; an arm that does
+    not use P_c and ran at one σ (B, D, A) keeps its id and pairs with every σ.
+
+    >>> def job(arm, sigma, cal):
+    ...     config = {"label_confidence": {"sigma": sigma}, "model": {"ch": False}, "loss": {"cal": cal}}
+    ...     return Job(Path(arm + str(sigma)), {ARM: arm}, "done", config=config)
+    >>> [j.value(ARM) for j in arms_per_sigma([job("B", 0.7, False), job("C", 0.7, True), job("C", 0.2, True)])]
+    ['B', 'C@0.7', 'C@0.2']
+    """
+    done = [j for j in jobs if j.status == "done" and j.value(ARM)]
+    if len({j.value(SIGMA) for j in done}) < 2:
+        return jobs
+    sigmas: dict[str, set[str]] = {}
+    for job in done:
+        sigmas.setdefault(job.value(ARM), set()).add(job.value(SIGMA))
+
+    def split(job: Job) -> Job:
+        arm = job.value(ARM)
+        trains_on_pc = any(job.value(k).lower() == "true" for k in ("model.ch", "loss.cal"))
+        if not arm or not (trains_on_pc or len(sigmas.get(arm, ())) > 1):
+            return job
+        sigma, name = job.value(SIGMA), job.value("study.arm_name")
+        named = {ARM: f"{arm}@{sigma}", **({"study.arm_name": f"{name}, σ {sigma}"} if name else {})}
+        return replace(job, overrides={**job.overrides, **named})
+
+    return [split(j) for j in jobs]
 
 
 @dataclass

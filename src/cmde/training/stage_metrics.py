@@ -68,7 +68,9 @@ class StageMetrics(nn.Module):
     * ``true`` — the same against ``eval_depth`` where samples have it (``<stage>/true/are``);
     * ``regions`` — the same inside each artifact region and in clean pixels, where samples have
       ``eval_depth`` and ``regions`` (``<stage>/true/smoke/are``, ``<stage>/true/clean/delta1``);
-      a region the split never shows is absent;
+      a region the split never shows is absent; ``label_regions`` — the same against the label,
+      where samples have ``regions`` (``<stage>/smoke/are``: what a protocol against stereo labels
+      sees in each region);
     * ``keypoints`` — keypoint MAE and Acc@2mm of the metric output (``<stage>/kp_mae``),
       ``keypoints_aligned`` — the same after the image's alignment to its label, so that a global
       scale error is not counted as an instrument's (``<stage>/aligned/kp_mae``), and
@@ -109,6 +111,7 @@ class StageMetrics(nn.Module):
         self.label = MetricCollection([DepthErrors(lo, hi, "none")], prefix=f"{stage}/")
         self.true = MetricCollection([DepthErrors(lo, hi, "none")], prefix=f"{stage}/true/")
         self.regions = MetricCollection([RegionDepthErrors(REGIONS, lo, hi, "none")], prefix=f"{stage}/true/")
+        self.label_regions = MetricCollection([RegionDepthErrors(REGIONS, lo, hi, "none")], prefix=f"{stage}/")
         self.keypoints = MetricCollection([KeypointErrors()], prefix=f"{stage}/")
         self.keypoints_aligned = MetricCollection([KeypointErrors()], prefix=f"{stage}/aligned/")
         self.keypoints_true = MetricCollection([KeypointErrors()], prefix=f"{stage}/true/")
@@ -125,6 +128,7 @@ class StageMetrics(nn.Module):
             self.label,
             self.true,
             self.regions,
+            self.label_regions,
             self.keypoints,
             self.keypoints_aligned,
             self.keypoints_true,
@@ -148,6 +152,8 @@ class StageMetrics(nn.Module):
             return aligned[id(reference)]
 
         self.label.update(on(batch["depth"]), batch["depth"])
+        if "regions" in batch:
+            self.label_regions.update(on(batch["depth"]), batch["depth"], batch["regions"])
         if "eval_depth" in batch:
             self.true.update(on(batch["eval_depth"]), batch["eval_depth"])
             if "regions" in batch:

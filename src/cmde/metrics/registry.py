@@ -7,10 +7,9 @@ and formats from here, so a metric has one name.
 A key is the metric's name in ``metrics.json`` after the split (``test/true/are`` is the entry
 ``true/are``): ``are`` against the labels, ``true/…`` against the true depth, ``true/<region>/…``
 inside an artifact region of the synthetic benchmark (``<region>/…`` against the labels there),
-``aligned/…`` after the image's alignment,
-``ch/…`` of the confidence head (``ch_raw/…`` before its post-hoc calibration), ``ensemble/…`` of
-the ensemble's P_c, ``stabilised/…`` through the video stabiliser, ``video/…`` of whole test
-sequences in order.
+``aligned/…`` after the image's alignment, ``ch/…`` of the confidence head (``ch_raw/…`` before
+its post-hoc calibration), ``ensemble/…`` of the ensemble's P_c, ``stabilised/…`` through the
+video stabiliser, ``video/…`` of whole test sequences in order.
 """
 
 from __future__ import annotations

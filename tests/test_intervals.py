@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from cmde import files
+from cmde.core.errors import DataError
 from cmde.files.run_format import RUN_FORMAT, SEQUENCES_FILE
 from cmde.studies.report import report
 
@@ -146,7 +147,28 @@ def test_arms_that_train_with_pc_pair_within_their_sigma(tmp_path):
         assert rows[("0", f"F_swap@{sigma}", "gap", "3e-05")][0] == pytest.approx((b - swapped) / (b - d))
         assert rows[("0", f"C@{sigma}", "vs_swapped", "3e-05")][0] == pytest.approx(100 * (c / swapped - 1))
     assert ("0", "B", "are", "3e-05") in rows and ("0", "C", "are", "3e-05") not in rows
+    assert ("0", "D", "vs_swapped", "3e-05") not in rows  # D trains without P_c: no such comparison
     assert "| C@0.2: ca, σ 0.2 |" in text and "vs F_swap % [95 %]" in text
+
+
+def test_sigma_is_read_as_a_number_and_an_arm_without_pc_at_two_refused(tmp_path):
+    """A σ written 0.70 on the command line is the config's 0.7 (one arm id, paired with F_swap
+    of 0.7); the baseline run at two σ is refused with the arm and the values named."""
+    rng = np.random.default_rng(5)
+    runs = [("B", 0.7), ("D", 0.7), ("C", 0.2), ("C", 0.7), ("F_swap", 0.7)]
+    for n, (arm, sigma) in enumerate(runs):
+        folder = tmp_path / "sweep" / str(n)
+        _run(folder, arm, 0, 0, rng, sigma=sigma)
+        if (arm, sigma) == ("C", 0.7):
+            listing = folder / ".hydra" / "overrides.yaml"
+            listing.write_text(listing.read_text() + "- label_confidence.sigma=0.70\n")
+    rows = _rows(report([tmp_path / "sweep"])[1])
+    assert ("0", "C@0.7", "vs_swapped", "3e-05") in rows and ("0", "C@0.2", "are", "3e-05") in rows
+    _run(tmp_path / "sweep" / "5", "B", 0, 1, rng, sigma=0.2)
+    with pytest.raises(
+        DataError, match=r"arm B does not train with P_c but ran at several label_confidence.sigma \(0.2, 0.7\)"
+    ):
+        report([tmp_path / "sweep"])
 
 
 def test_the_protocol_table_sets_the_labels_beside_the_truth_per_region(tmp_path):

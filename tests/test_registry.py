@@ -17,6 +17,7 @@ PRINTED = {
     "the report": tables.LABEL + tables.TRUE + tables.KEYPOINTS + tables.HEAD + tables.VIDEO,
     "the regime tables": regime_tables.REGIME + regime_tables.RegimePairedTable.METRICS,
     "the gap table": [f"true/{r}/are" for r in regime_tables.GAP_REGIONS],
+    "the protocol table": regime_tables.ProtocolTable.METRICS,
     "cmde-evaluate": list(evaluate.COLUMNS + evaluate.VIDEO_COLUMNS),
 }
 

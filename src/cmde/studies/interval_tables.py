@@ -12,7 +12,7 @@ their runs has. Where the runs try several learning rates (docs/science.md P5), 
 gets rows at every arm's *own* rate: the one with the lowest mean ``val/weighted_loss`` over the
 arm's seeds (a criterion that needs no true depth), G then pairing B, X and D each at its own.
 Where a group has the swapped control F_swap (at the arm's σ: ``C@0.2`` beside ``F_swap@0.2``),
-each other arm's ARE is also compared with it, paired like the rest.
+the ARE of each other arm that trains with P_c is also compared with it, paired like the rest.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import numpy as np
 from cmde.studies import bootstrap
 from cmde.studies.regime import BASELINE, CEILING, SWAPPED
 from cmde.studies.regime_tables import RegimeTable
-from cmde.studies.runs import ARM, BENCHMARK_SEED, PRIOR_SEED, Job
+from cmde.studies.runs import ARM, BENCHMARK_SEED, PRIOR_SEED, Job, trains_on_pc
 from cmde.studies.tables import Table, sortable
 
 LR = "model.lr"
@@ -115,6 +115,11 @@ class IntervalTable(RegimeTable):
         super().fill(jobs)
         self.stage = next((j.split for j in jobs if j.status == "done"), "test")
         runs, chosen = _runs(jobs), own_rates(jobs)
+        self.on_pc = {  # the arms compared with the swapped control
+            j.value(ARM)
+            for j in jobs
+            if j.status == "done" and trains_on_pc(j) and not j.value(ARM).startswith(SWAPPED)
+        }
         cells: dict[tuple[str, str], list[str]] = {}  # (benchmark seed, lr) → its priors
         for bench, prior, lr in sorted(runs, key=lambda k: tuple(sortable(v) for v in k)):
             cells.setdefault((bench, lr), []).append(prior)
@@ -140,9 +145,9 @@ class IntervalTable(RegimeTable):
         row["seeds"], row["sequences"] = (alone[1], alone[2]) if alone else (0, 0)
         paired = _arrays(groups, [BASELINE, arm], self.stage, ARE) if arm != BASELINE else None
         row["change"] = None if paired is None else bootstrap.statistic(paired[0], _change(arm), levels)
-        base, _, sigma = arm.partition("@")
+        sigma = arm.partition("@")[2]
         control = f"{SWAPPED}@{sigma}" if sigma else SWAPPED
-        swapped = _arrays(groups, [control, arm], self.stage, ARE) if base not in (BASELINE, CEILING, SWAPPED) else None
+        swapped = _arrays(groups, [control, arm], self.stage, ARE) if arm in self.on_pc else None
         row["vs_swapped"] = None if swapped is None else bootstrap.statistic(swapped[0], _change(arm, control), levels)
         trio = _arrays(groups, [BASELINE, arm, CEILING], self.stage, ARE) if arm not in (BASELINE, CEILING) else None
         row["gap"] = row["gap_seeds"] = None

@@ -135,7 +135,7 @@ def tables(jobs: list[Job]) -> list[Table]:
         if any(j.sequences for j in jobs):
             title = "Intervals over test sequences, seeds and priors (docs/science.md P4)"
             found.append(IntervalTable("intervals", title, keys, []))
-        if any(f"{CLEAN}/are" in j.metrics for j in jobs):
+        if any(f"{CLEAN}/are" in j.metrics for j in jobs if j.value(ARM) == BASELINE):
             title = f"Against the labels and against the truth, per region (change against {BASELINE}, %)"
             found.append(ProtocolTable("protocol", title, keys, []))
     elif "data" in vary:  # pooling σ or CH × CAL over datasets would mix unlike numbers: one row per dataset

@@ -32,11 +32,25 @@ def scene_set(jobs: list[Job]) -> dict[Path, str]:
     }
 
 
+def trains_on_pc(job: Job) -> bool:
+    """Whether the job's training uses the ensemble's P_c: a confidence head, or CAL with weights
+    from P_c (the oracle's come from the true error instead)."""
+    if job.value("loss.cal").lower() == "true" and job.value("loss.cal_weights") != "oracle":
+        return True
+    return job.value("model.ch").lower() == "true"
+
+
+def _sigma(job: Job) -> str:
+    value = job.value(SIGMA)
+    return f"{float(value):g}" if value else ""
+
+
 def arms_per_sigma(jobs: list[Job]) -> list[Job]:
-    """The jobs with each arm split by σ where the finished jobs ran at several: an arm that
-    trains with P_c (CH or CAL) or was itself run at several σ gets the id ``<arm>@<σ>`` and the
-    name ``<name>, σ <σ>`` (``C@0.2``), so that the tables pair it within its σ; an arm that does
-    not use P_c and ran at one σ (B, D, A) keeps its id and pairs with every σ.
+    """The jobs with each arm that trains with P_c (:func:`trains_on_pc`) split by σ, where the
+    finished jobs ran at several: its id becomes ``<arm>@<σ>`` and its name ``<name>, σ <σ>``
+    (``C@0.2``), so that the tables pair it within its σ; an arm that does not use P_c (B, D, A,
+    the oracle E) keeps its id and pairs with every σ, and is refused if it ran at several (which
+    of its runs would pair with which σ?).
 
     >>> def job(arm, sigma, cal):
     ...     config = {"label_confidence": {"sigma": sigma}, "model": {"ch": False}, "loss": {"cal": cal}}
@@ -45,19 +59,24 @@ def arms_per_sigma(jobs: list[Job]) -> list[Job]:
     ['B', 'C@0.7', 'C@0.2']
     """
     done = [j for j in jobs if j.status == "done" and j.value(ARM)]
-    if len({j.value(SIGMA) for j in done}) < 2:
+    if len({_sigma(j) for j in done}) < 2:
         return jobs
     sigmas: dict[str, set[str]] = {}
     for job in done:
-        sigmas.setdefault(job.value(ARM), set()).add(job.value(SIGMA))
+        if not trains_on_pc(job):
+            sigmas.setdefault(job.value(ARM), set()).add(_sigma(job))
+    for arm, values in sigmas.items():
+        if len(values) > 1:
+            raise DataError(
+                f"arm {arm} does not train with P_c but ran at several {SIGMA} ({', '.join(sorted(values))}): "
+                "run it at one σ, or report each σ's runs on their own"
+            )
 
     def split(job: Job) -> Job:
-        arm = job.value(ARM)
-        trains_on_pc = any(job.value(k).lower() == "true" for k in ("model.ch", "loss.cal"))
-        if not arm or not (trains_on_pc or len(sigmas.get(arm, ())) > 1):
+        if job.status != "done" or not job.value(ARM) or not trains_on_pc(job):
             return job
-        sigma, name = job.value(SIGMA), job.value("study.arm_name")
-        named = {ARM: f"{arm}@{sigma}", **({"study.arm_name": f"{name}, σ {sigma}"} if name else {})}
+        sigma, name = _sigma(job), job.value("study.arm_name")
+        named = {ARM: f"{job.value(ARM)}@{sigma}", **({"study.arm_name": f"{name}, σ {sigma}"} if name else {})}
         return replace(job, overrides={**job.overrides, **named})
 
     return [split(j) for j in jobs]

@@ -118,7 +118,7 @@ class IntervalTable(RegimeTable):
         self.on_pc = {  # the arms compared with the swapped control
             j.value(ARM)
             for j in jobs
-            if j.status == "done" and trains_on_pc(j) and not j.value(ARM).startswith(SWAPPED)
+            if j.status == "done" and trains_on_pc(j) and j.value(ARM).partition("@")[0] != SWAPPED
         }
         cells: dict[tuple[str, str], list[str]] = {}  # (benchmark seed, lr) → its priors
         for bench, prior, lr in sorted(runs, key=lambda k: tuple(sortable(v) for v in k)):

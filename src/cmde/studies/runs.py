@@ -16,10 +16,10 @@ from cmde.files.run_format import SEQUENCES_FILE, format_of, upgrade_config, upg
 from cmde.studies.arms import declared, legacy_option
 
 ARM = "study.arm"  # the arm a run declares (cmde.studies.arms)
-STUDY_KEYS = ("label_confidence.sigma", "model.ch", "loss.cal", "data", ARM)
+SIGMA = "label_confidence.sigma"
+STUDY_KEYS = (SIGMA, "model.ch", "loss.cal", "data", ARM)
 BENCHMARK_SEED = "data.prepare.benchmark.seed"
 PRIOR_SEED = "prior.seed"  # which prior a fine-tuning run starts from (model.pretrained=prior)
-SIGMA = "label_confidence.sigma"
 
 
 def scene_set(jobs: list[Job]) -> dict[Path, str]:

@@ -125,6 +125,27 @@ def test_each_arm_at_its_own_rate_chosen_by_the_validation_criterion(tmp_path):
     assert rows[("0", "B", "are", "own: 3e-05")][0] == pytest.approx(b)
 
 
+def test_an_arms_rate_is_chosen_over_the_seeds_it_ran_at_every_rate(tmp_path):
+    """B's seed 2 ran at 3e-5 only, with a validation loss that would tip the mean: the choice
+    compares the rates over seeds 0 and 1, which every rate has. An arm with no seed in common
+    between its rates is refused."""
+    rng, n = np.random.default_rng(4), 0
+    for lr, seeds in ((3e-5, (0, 1, 2)), (1e-4, (0, 1))):
+        for seed in seeds:
+            for arm in TRUST:
+                val = 1.0 + (lr == 1e-4) * 0.1 + (seed == 2) * 5.0
+                _run(tmp_path / "sweep" / str(n), arm, 0, seed, rng, lr, val)
+                n += 1
+    _, out = report([tmp_path / "sweep"])
+    assert ("0", "B", "are", "own: 3e-05") in _rows(out)
+    (tmp_path / "apart").mkdir()
+    for n, (lr, seed) in enumerate(((3e-5, 0), (1e-4, 1))):
+        for arm in TRUST:
+            _run(tmp_path / "apart" / f"{n}{arm}", arm, 0, seed, rng, lr)
+    with pytest.raises(DataError, match="no training seed ran at every one of its learning rates"):
+        report([tmp_path / "apart"])
+
+
 def test_arms_that_train_with_pc_pair_within_their_sigma(tmp_path):
     """C and F_swap at σ 0.2 and 0.7, B and D (no P_c in training) at 0.7 only: each σ is its own
     arm id (``C@0.2``), paired with the one B and D for G and with the swapped control of its own

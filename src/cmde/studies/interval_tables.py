@@ -10,7 +10,8 @@ Runs pair by benchmark seed, prior (``prior.seed``), peak learning rate (``model
 training seed; an arm's row uses the seeds it shares with B and D and the sequences every one of
 their runs has. Where the runs try several learning rates (docs/science.md P5), each prior also
 gets rows at every arm's *own* rate: the one with the lowest mean ``val/weighted_loss`` over the
-arm's seeds (a criterion that needs no true depth), G then pairing B, X and D each at its own.
+seeds the arm ran at every rate (a criterion that needs no true depth), G then pairing B, X and D
+each at its own.
 Where a group has the swapped control F_swap (at the arm's σ: ``C@0.2`` beside ``F_swap@0.2``),
 the ARE of each other arm that trains with P_c is also compared with it, paired like the rest.
 """
@@ -21,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from cmde.core.errors import DataError
 from cmde.studies import bootstrap
 from cmde.studies.regime import BASELINE, CEILING, SWAPPED
 from cmde.studies.regime_tables import RegimeTable
@@ -55,17 +57,28 @@ def _runs(jobs: list[Job]) -> dict[tuple[str, str, str], dict[str, dict[str, dic
 
 def own_rates(jobs: list[Job]) -> dict[tuple[str, str], dict[str, str]]:
     """(benchmark seed, prior) → arm → the learning rate whose runs have the lowest mean
-    ``val/weighted_loss`` (module docstring), where some arm of that prior ran at several rates."""
-    losses: dict[tuple[str, str], dict[str, dict[str, list[float]]]] = {}
+    ``val/weighted_loss`` over the seeds the arm ran at every one of its rates (module docstring),
+    where some arm of that prior ran at several rates."""
+    losses: dict[tuple[str, str], dict[str, dict[str, dict[str, float]]]] = {}
     for job in jobs:
         if job.status == "done" and job.value(ARM) and CRITERION in job.validation:
             by_arm = losses.setdefault((job.value(BENCHMARK_SEED), job.value(PRIOR_SEED) or "0"), {})
-            by_arm.setdefault(job.value(ARM), {}).setdefault(job.value(LR), []).append(job.validation[CRITERION])
-    return {
-        key: {arm: min(by, key=lambda lr: np.mean(by[lr])) for arm, by in by_arm.items()}
-        for key, by_arm in losses.items()
-        if any(len(by) > 1 for by in by_arm.values())
-    }
+            by_lr = by_arm.setdefault(job.value(ARM), {}).setdefault(job.value(LR), {})
+            by_lr[job.value("seed")] = job.validation[CRITERION]
+    chosen = {}
+    for key, by_arm in losses.items():
+        if all(len(by) == 1 for by in by_arm.values()):
+            continue
+        chosen[key] = {}
+        for arm, by in by_arm.items():
+            seeds = set.intersection(*(set(runs) for runs in by.values()))
+            if not seeds:
+                raise DataError(
+                    f"arm {arm}: no training seed ran at every one of its learning rates {sorted(by)}, "
+                    "so their validation losses cannot be compared; run one seed at each rate"
+                )
+            chosen[key][arm] = min(by, key=lambda lr: np.mean([by[lr][s] for s in seeds]))
+    return chosen
 
 
 def _arrays(

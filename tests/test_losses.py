@@ -19,6 +19,7 @@ from cmde.training.losses import (
     edge_aware_smoothness,
     gradient_matching_loss,
     silog_loss,
+    trim_mask,
 )
 
 
@@ -330,3 +331,33 @@ def test_the_confidence_weighted_criterion_ignores_the_runs_own_weights():
     terms = criterion["silog"] + criterion["gradient"] + criterion["smoothness"]
     for loss in (ConfidenceAwareLoss(cal=False), ConfidenceAwareLoss(cal=True, cal_weights="oracle")):
         assert loss.confidence_weighted({"depth": pred}, batch).item() == pytest.approx(terms.item(), rel=1e-6)
+
+
+@pytest.mark.parametrize("fraction", [0.1, 0.25, 0.0])
+def test_trimming_keeps_the_floor_share_of_each_images_pixels_with_the_smallest_residuals(fraction):
+    pred, batch = _batch(seed=5)
+    keep = trim_mask(pred, batch["depth"], batch["valid"], fraction)
+    for i in range(len(pred)):
+        valid = batch["valid"][i]
+        n = int(valid.sum())
+        assert int(keep[i].sum()) == math.floor((1 - fraction) * n + 1e-9)
+        assert not (keep[i] & ~valid).any()
+        g = (torch.log(pred[i]) - torch.log(batch["depth"][i].clamp(min=1e-7)))[valid].detach()
+        residual = np.abs(g.numpy() - g.numpy().mean())
+        kept = keep[i][valid].numpy()
+        if not kept.all():
+            assert residual[kept].max() <= residual[~kept].min()
+
+
+def test_trimmed_pixels_have_zero_gradient_and_trimming_combines_with_cal():
+    pred, batch = _batch(seed=6)
+    keep = trim_mask(pred, batch["depth"], batch["valid"], 0.1)
+    trim, ca_trim = ConfidenceAwareLoss(cal=False, trim=0.1), ConfidenceAwareLoss(cal=True, trim=0.1)
+    (grad,) = torch.autograd.grad(trim({"depth": pred}, batch)["loss"], pred)
+    dropped = batch["valid"] & ~keep
+    assert dropped.any() and (grad[dropped] == 0).all() and (grad[keep] != 0).any()
+    weights = ca_trim.training_weights({"depth": pred}, batch)
+    assert torch.equal(weights, batch["confidence"] * keep.float())
+    assert ConfidenceAwareLoss(cal=False).training_weights({"depth": pred}, batch) is None
+    with pytest.raises(ConfigError, match="trim"):
+        ConfidenceAwareLoss(trim=1.0)

@@ -30,6 +30,10 @@ label-validity map.
   L = Σ (|∂x d̄|·e^{−|∂x I|}·w_x + |∂y d̄|·e^{−|∂y I|}·w_y) / N, each gradient weighted as above.
 * :func:`confidence_bce` — BCE of the confidence head's logits against the soft target P_c,
   averaged over valid pixels.
+* :func:`trim_mask` — Depth Anything V2's rule for pseudo-labels (``trim``): per image, the
+  ⌈f·n⌉ labelled pixels with the largest SiLog residual |g − ḡ| (ḡ the image's mean log error,
+  the scale SiLog forgives) get weight 0 in every depth term; ⌊(1 − f)·n⌋ are kept. It needs no
+  ensemble, and combines with CAL (its weights times the kept map).
 
 Which weights CAL uses (``cal_weights``): the label confidence P_c (``confidence``, the paper's),
 or a control of the studies (``shuffled``, ``swapped``, ``oracle``: :mod:`cmde.training.cal_weights`).
@@ -37,19 +41,21 @@ or a control of the studies (``shuffled``, ``swapped``, ``oracle``: :mod:`cmde.t
 
 from __future__ import annotations
 
-from typing import Literal
+import math
+from typing import Annotated, Literal
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from cmde.config.schema import checked
-from cmde.config.values import NonNegative, PositiveInt, Probability
+from cmde.config.values import NonNegative, PositiveInt, Probability, Range
 from cmde.core.errors import ConfigError
 from cmde.training.cal_weights import CalWeights, oracle_weights, shuffled_weights, swapped_weights
 
 EPS = 1e-7
 CalNorm = Literal["sum_w", "paper_1n"]  # how SiLog's moments take the weights (module docstring)
+Trim = Annotated[float, Range(0, 1, hi_open=True)]  # the share of each image's labelled pixels trimmed
 
 
 def _weights(mask: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
@@ -203,6 +209,41 @@ def edge_aware_smoothness(
     return _weighted_gradients(disp, w, (ex, ey)) / n
 
 
+def trim_mask(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, fraction: float) -> torch.Tensor:
+    """The labelled pixels Depth Anything V2's trimming keeps (module docstring).
+
+    Args:
+        pred: B×1×H×W predicted depth (> 0); not differentiated.
+        target: B×1×H×W label depth.
+        mask: B×1×H×W boolean label-validity map.
+        fraction: f, the share of each image's n labelled pixels left out, in [0, 1).
+
+    Returns:
+        B×1×H×W boolean map: per image the ⌊(1 − f)·n⌋ labelled pixels of smallest residual
+        |g − ḡ| (ties kept in raster order), False elsewhere.
+
+    Examples:
+        Ten labelled pixels, one 3× too far: f = 0.1 leaves out that one (⌊0.9·10⌋ = 9 kept).
+
+        >>> y = torch.full((1, 1, 1, 10), 50.0); p = y.clone(); p[..., 4] = 150.0
+        >>> trim_mask(p, y, y > 0, 0.1).flatten().tolist().index(False)
+        4
+    """
+    with torch.no_grad():
+        g = torch.log(pred.float().clamp(min=EPS)) - torch.log(target.float().clamp(min=EPS))
+        keep = torch.zeros_like(mask)
+        for i in range(len(mask)):
+            valid = mask[i].flatten()
+            n = int(valid.sum())
+            kept = math.floor(round((1.0 - fraction) * n, 9))
+            residual = g[i].flatten()[valid]
+            order = torch.argsort((residual - residual.mean()).abs(), stable=True)[:kept]
+            flat = keep[i].flatten()
+            flat[valid.nonzero().flatten()[order]] = True
+            keep[i] = flat.view_as(keep[i])
+    return keep
+
+
 def confidence_bce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """BCE of confidence logits against the soft target P_c on valid pixels.
 
@@ -229,15 +270,17 @@ class ConfidenceAwareLoss(nn.Module):
     ``swapped`` (:func:`swapped_weights`; an evaluation batch of one frame, which has no other map,
     keeps its own: it weighs only the logged ``val/loss``) or ``oracle`` (:func:`oracle_weights`, which needs the
     true depth, ``eval_depth``, in the training batches: :attr:`needs_truth`); ``cal_norm``: how
-    SiLog takes them (:func:`silog_loss`). The BCE term is added when the model outputs confidence logits
-    (its confidence head is on); its target is always P_c. Returns a dict with ``loss`` (the
-    total) and each term.
+    SiLog takes them (:func:`silog_loss`); ``trim``: the share of each image's labelled pixels
+    :func:`trim_mask` leaves out of every depth term (0: none). The BCE term is added when the
+    model outputs confidence logits (its confidence head is on); its target is always P_c.
+    Returns a dict with ``loss`` (the total) and each term.
 
     Args:
         cal: Multiply every depth term per pixel by a weight (confidence-aware loss).
         cal_weights: Which weights CAL uses: ``"confidence"`` (P_c), ``"shuffled"``, ``"swapped"`` or
             ``"oracle"``.
         cal_norm: How SiLog's moments take the weights: ``"sum_w"`` or ``"paper_1n"``.
+        trim: The share of each image's labelled pixels left out by their SiLog residual, in [0, 1).
         silog: Weight of :func:`silog_loss` in the total.
         gradient: Weight of :func:`gradient_matching_loss` in the total.
         smoothness: Weight of :func:`edge_aware_smoothness` in the total.
@@ -255,6 +298,7 @@ class ConfidenceAwareLoss(nn.Module):
         cal: bool = True,
         cal_weights: CalWeights = "confidence",
         cal_norm: CalNorm = "sum_w",
+        trim: Trim = 0.0,
         silog: NonNegative = 1.0,
         gradient: NonNegative = 1.0,
         smoothness: NonNegative = 1.0,
@@ -265,13 +309,30 @@ class ConfidenceAwareLoss(nn.Module):
         super().__init__()
         weights = {"silog": silog, "gradient": gradient, "smoothness": smoothness, "bce": bce}
         self.cal, self.cal_weights, self.cal_norm = cal, cal_weights, cal_norm
-        self.variance_focus, self.scales = variance_focus, scales
+        self.variance_focus, self.scales, self.trim = variance_focus, scales, trim
         self.weights = weights
 
     @property
     def needs_truth(self) -> bool:
         """Whether the training batches must carry the true depth (the oracle's weights)."""
         return self.cal and self.cal_weights == "oracle"
+
+    def training_weights(self, outputs: dict, batch: dict) -> torch.Tensor | None:
+        """The per-pixel weights the depth terms train with.
+
+        Args:
+            outputs: The model's outputs (``depth``, B×1×H×W).
+            batch: A collated batch (:meth:`pixel_weights`).
+
+        Returns:
+            CAL's weights (:meth:`pixel_weights`) times the pixels :func:`trim_mask` keeps; None
+            (all ones) with neither.
+        """
+        weight = self.pixel_weights(batch)
+        if not self.trim:
+            return weight
+        keep = trim_mask(outputs["depth"], batch["depth"], batch["valid"], self.trim).float()
+        return keep if weight is None else weight * keep
 
     def pixel_weights(self, batch: dict) -> torch.Tensor | None:
         """The per-pixel CAL weights of ``batch`` (None with CAL off).
@@ -351,7 +412,7 @@ class ConfidenceAwareLoss(nn.Module):
         """
         with torch.autocast(device_type=batch["depth"].device.type, enabled=False):
             mask = batch["valid"]
-            terms = self._depth_terms(outputs, batch, self.pixel_weights(batch), self.cal_norm)
+            terms = self._depth_terms(outputs, batch, self.training_weights(outputs, batch), self.cal_norm)
             if "confidence_logits" in outputs:
                 terms["bce"] = confidence_bce(outputs["confidence_logits"], batch["confidence"], mask)
             terms["loss"] = sum(self.weights[k] * v for k, v in terms.items())

@@ -256,3 +256,23 @@ def test_official_resize_transform_and_resize_back():
     assert resize_back(depth[:, 0], (480, 640)).shape == (2, 480, 640)
     with pytest.raises(ValueError):
         OfficialResize()(torch.rand(480, 640))
+
+
+def test_a_variance_head_outputs_log_variance_round_trips_and_starts_fresh_where_a_file_lacks_it(tmp_path):
+    torch.manual_seed(0)
+    model = DepthAnything("tiny", variance_head=True).eval()
+    with torch.no_grad():
+        out = model(torch.rand(2, 3, 56, 70))
+    assert out["log_variance"].shape == out["depth"].shape and "confidence" not in out
+    torch.save({"state_dict": {f"net.{k}": v for k, v in model.state_dict().items()}}, tmp_path / "own.ckpt")
+    loaded = load_depth_anything(
+        tmp_path / "own.ckpt", encoder="tiny", output="metric", max_depth=200.0, variance_head=None
+    )
+    assert torch.equal(loaded.variance_head.conv1.weight, model.variance_head.conv1.weight)
+    with pytest.raises(DataError, match="unexpected keys: variance_head.conv1.bias"):
+        load_depth_anything(tmp_path / "own.ckpt", encoder="tiny", output="metric", max_depth=200.0)
+    plain = DepthAnything("tiny")
+    torch.save({"state_dict": {f"net.{k}": v for k, v in plain.state_dict().items()}}, tmp_path / "plain.ckpt")
+    fresh = load_depth_anything(tmp_path / "plain.ckpt", "tiny", "metric", 200.0, variance_head=True)
+    assert torch.equal(fresh.depth_head.scratch.output_conv1.weight, plain.depth_head.scratch.output_conv1.weight)
+    assert fresh.variance_head is not None

@@ -17,6 +17,7 @@ from cmde.training.losses import (
     ConfidenceAwareLoss,
     confidence_bce,
     edge_aware_smoothness,
+    gaussian_nll_loss,
     gradient_matching_loss,
     silog_loss,
     trim_mask,
@@ -361,3 +362,49 @@ def test_trimmed_pixels_have_zero_gradient_and_trimming_combines_with_cal():
     assert ConfidenceAwareLoss(cal=False).training_weights({"depth": pred}, batch) is None
     with pytest.raises(ConfigError, match="trim"):
         ConfidenceAwareLoss(trim=1.0)
+
+
+def test_gaussian_nll_with_unit_sigma_is_half_the_mean_squared_log_error():
+    pred, batch = _batch(seed=7)
+    mask = batch["valid"]
+    g = torch.log(pred) - torch.log(batch["depth"].clamp(min=1e-7))
+    expected = 0.5 * (g[mask] ** 2).mean()
+    got = gaussian_nll_loss(pred, batch["depth"], mask, torch.zeros_like(pred))
+    assert got.item() == pytest.approx(expected.item(), rel=1e-5)
+    weight = batch["confidence"]
+    weighted = gaussian_nll_loss(pred, batch["depth"], mask, torch.zeros_like(pred), weight)
+    assert weighted.item() == pytest.approx(
+        (0.5 * weight[mask] * g[mask] ** 2).sum().item() / mask.sum().item(), rel=1e-5
+    )
+
+
+def test_gaussian_nll_gradient_moves_sigma_toward_the_residual():
+    """Descending the NLL in s = log σ² brings σ to |g| at each pixel, from above and below."""
+    pred = torch.tensor([[[[1.2, 0.7, 3.0]]]])
+    target = torch.ones_like(pred)
+    residual = torch.log(pred).abs()
+    mask = target > 0
+    for start in (-4.0, 3.0):
+        s = torch.full_like(pred, start, requires_grad=True)
+        gap = (s.detach() / 2).exp().sub(residual).abs()
+        (grad,) = torch.autograd.grad(gaussian_nll_loss(pred, target, mask, s), s)
+        assert (grad.sign() == (1.0 if start > 0 else -1.0)).all()  # descent: toward log g²
+        optimiser = torch.optim.SGD([s], lr=0.5)
+        for _ in range(1000):
+            optimiser.zero_grad()
+            gaussian_nll_loss(pred, target, mask, s).backward()
+            optimiser.step()
+        sigma = (s.detach() / 2).exp()
+        assert torch.allclose(sigma, residual, rtol=1e-3)
+        assert ((sigma - residual).abs() < gap).all()
+
+
+def test_the_gnll_arm_replaces_silog_and_needs_a_variance_output():
+    pred, batch = _batch(seed=8)
+    s = torch.zeros_like(pred)
+    terms = ConfidenceAwareLoss(cal=False, robust="gnll")({"depth": pred, "log_variance": s}, batch)
+    assert "silog" not in terms
+    assert terms["gnll"].item() == pytest.approx(gaussian_nll_loss(pred, batch["depth"], batch["valid"], s).item())
+    assert terms["loss"].item() == pytest.approx((terms["gnll"] + terms["gradient"] + terms["smoothness"]).item())
+    with pytest.raises(ConfigError, match="model.variance_head=true"):
+        ConfidenceAwareLoss(cal=False, robust="gnll")({"depth": pred}, batch)

@@ -180,3 +180,22 @@ def test_the_traceable_position_rule_equals_the_exact_one(rule, grid):
     if grid != (37, 37):
         other = "transformers" if rule == "dinov2" else "dinov2"
         assert (dinov2_position_embedding(pos, *grid, other) - exact).abs().max() > 1e-3
+
+
+def test_the_variance_head_is_trained_by_the_gaussian_nll_and_refused_without_it():
+    from cmde.core.errors import ConfigError
+    from cmde.training.depth_module import DepthModule
+    from cmde.training.losses import ConfidenceAwareLoss
+
+    module = DepthModule(
+        loss=ConfidenceAwareLoss(cal=False, robust="gnll"), encoder="tiny", ch=False, variance_head=True
+    )
+    g = torch.Generator().manual_seed(0)
+    image, depth = torch.rand(2, 3, 56, 70, generator=g), 40 + 60 * torch.rand(2, 1, 56, 70, generator=g)
+    batch = {"image": image, "depth": depth, "valid": depth > 0, "confidence": torch.ones_like(depth)}
+    terms = module.loss(module(image), batch)
+    terms["loss"].backward()
+    assert "gnll" in terms and module.net.variance_head.conv2.weight.grad.abs().sum() > 0
+    for head, robust in ((True, "none"), (False, "gnll")):
+        with pytest.raises(ConfigError, match=f"model.variance_head={str(head).lower()} with loss.robust={robust}"):
+            DepthModule(loss=ConfidenceAwareLoss(robust=robust), encoder="tiny", variance_head=head)

@@ -75,9 +75,11 @@ def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Predict
         if hp is not None:  # a cmde training checkpoint: frames at their own size
             net = NetConfig.of_hparams(hp).load(state, source)
             return Predictor.of(net, str(path), None, device)
-        net = from_state_dict(state, source, confidence_head=None)  # an official (or any bare) state dict
+        net = from_state_dict(
+            state, source, confidence_head=None, variance_head=None
+        )  # an official (or any bare) state dict
         return Predictor.of(net, str(path), OFFICIAL_SIZE, device)
     meta = export_metadata(local) if local is not None else {}
-    net = load_depth_anything(path, confidence_head=None)
+    net = load_depth_anything(path, confidence_head=None, variance_head=None)
     size = meta["preprocessing"]["input_size"] if meta else OFFICIAL_SIZE  # a cmde export says its rule; hub: 518
     return Predictor.of(net, str(path), size, device)

@@ -27,7 +27,7 @@ from torch.utils.checkpoint import checkpoint
 
 from cmde.config.schema import checked
 from cmde.config.values import PositiveFloat
-from cmde.models.heads import ConfidenceHead, FeatureFusionBlock
+from cmde.models.heads import ConfidenceHead, FeatureFusionBlock, VarianceHead
 
 PATCH = 14
 
@@ -191,10 +191,11 @@ class DPTHead(nn.Module):
 class DepthAnything(nn.Module):
     """Image in [0, 1], B×3×H×W (H, W multiples of 14) → {"depth": B×1×H×W} plus, with the
     confidence head, "confidence" (P̂ in (0, 1), after the head's calibration) and its raw
-    "confidence_logits".
+    "confidence_logits", and with the variance head, "log_variance" (s = log σ² of log depth).
 
     ``encoder``: vits / vitb / vitl (official) or tiny (CPU). ``confidence_head`` adds the
-    paper's CH. ``output``: "metric" (mm, ``max_depth·sigmoid``) or "relative" (official ReLU).
+    paper's CH; ``variance_head`` a learned variance of log depth (:class:`VarianceHead`, the
+    Gaussian-NLL arm's). ``output``: "metric" (mm, ``max_depth·sigmoid``) or "relative" (official ReLU).
     ``version``: 1 decodes the last four blocks (Depth Anything V1), 2 the blocks V2 uses; the
     checkpoints of both have the same keys. ``position_rule``: how the position embedding is
     resized to the input's patch grid (:func:`dinov2_position_embedding`).
@@ -209,6 +210,7 @@ class DepthAnything(nn.Module):
         max_depth: PositiveFloat = 200.0,
         version: Literal[1, 2] = 1,
         position_rule: PositionRule = "dinov2",
+        variance_head: bool = False,
     ):
         super().__init__()
         size = SIZES[encoder]
@@ -222,6 +224,7 @@ class DepthAnything(nn.Module):
             self.pretrained.embed_dim, size.features, size.out_channels, metric=output == "metric", max_depth=max_depth
         )
         self.confidence_head = ConfidenceHead(self.depth_head.feature_channels) if confidence_head else None
+        self.variance_head = VarianceHead(self.depth_head.feature_channels) if variance_head else None
         self.register_buffer("mean", torch.tensor(IMAGENET_DEFAULT_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_DEFAULT_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -253,4 +256,6 @@ class DepthAnything(nn.Module):
         if self.confidence_head is not None:
             logits = self.confidence_head.logits(features)
             out["confidence_logits"], out["confidence"] = logits, self.confidence_head.calibrated(logits)
+        if self.variance_head is not None:
+            out["log_variance"] = self.variance_head(features)
         return out

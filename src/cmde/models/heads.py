@@ -1,4 +1,5 @@
-"""Small reusable decoder blocks (DPT, Ranftl et al. 2021) and the paper's confidence head.
+"""Small reusable decoder blocks (DPT, Ranftl et al. 2021), the paper's confidence head and a
+learned variance head.
 
 Module and parameter names follow the official Depth Anything ``depth_head`` so that its
 checkpoints load unchanged (``docs/checkpoints.md``).
@@ -9,6 +10,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+LOG_VARIANCE_RANGE = (-12.0, 6.0)  # the log-variance a VarianceHead outputs is kept in
 
 
 class ResidualConvUnit(nn.Module):
@@ -49,8 +52,24 @@ class FeatureFusionBlock(nn.Module):
         return self.out_conv(path)
 
 
-class ConfidenceHead(nn.Module):
-    """The paper's confidence head: conv3×3 (32 ch) → ReLU → conv1×1 → sigmoid.
+class PixelHead(nn.Module):
+    """A per-pixel output on the decoder's last feature map: conv3×3 (``hidden`` ch) → ReLU →
+    conv1×1 → one channel, the raw value (:meth:`logits`)."""
+
+    def __init__(self, in_channels: int, hidden: int = 32):
+        super().__init__()
+        self.conv1 = nn.Conv2d(in_channels, hidden, 3, padding=1)
+        self.conv2 = nn.Conv2d(hidden, 1, 1)
+
+    def logits(self, features: torch.Tensor) -> torch.Tensor:
+        return self.conv2(F.relu(self.conv1(features), inplace=True))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.logits(features)
+
+
+class ConfidenceHead(PixelHead):
+    """The paper's confidence head: a :class:`PixelHead` → sigmoid.
 
     It reads the decoder's last feature map (the input of the depth output convolutions) and
     returns P̂ in (0, 1); its logits z are trained with BCE against the ensemble's P_c. The
@@ -62,16 +81,12 @@ class ConfidenceHead(nn.Module):
     """
 
     def __init__(self, in_channels: int, hidden: int = 32, detach: bool = False):
-        super().__init__()
+        super().__init__(in_channels, hidden)
         self.detach = detach
-        self.conv1 = nn.Conv2d(in_channels, hidden, 3, padding=1)
-        self.conv2 = nn.Conv2d(hidden, 1, 1)
         self.register_buffer("calibration", torch.tensor([1.0, 0.0]))
 
     def logits(self, features: torch.Tensor) -> torch.Tensor:
-        if self.detach:
-            features = features.detach()
-        return self.conv2(F.relu(self.conv1(features), inplace=True))
+        return super().logits(features.detach() if self.detach else features)
 
     def calibrated(self, logits: torch.Tensor) -> torch.Tensor:
         a, b = self.calibration.to(logits.dtype)
@@ -79,3 +94,13 @@ class ConfidenceHead(nn.Module):
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return self.calibrated(self.logits(features))
+
+
+class VarianceHead(PixelHead):
+    """A learned aleatoric variance (Kendall & Gal 2017): a :class:`PixelHead` whose output is
+    s = log σ², σ the spread of log depth the model expects at each pixel (σ ≈ its relative error),
+    trained with the Gaussian NLL (:func:`cmde.training.losses.gaussian_nll_loss`; ``loss.robust=gnll``).
+    s is kept in :data:`LOG_VARIANCE_RANGE` (σ from 0.25 % to 20×) so that the NLL stays finite."""
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.logits(features).clamp(*LOG_VARIANCE_RANGE)

@@ -43,6 +43,7 @@ class NetConfig:
     position_rule: PositionRule | None = None
     finetune: Finetune = "full"
     lora: LoraSettings = field(default_factory=LoraSettings)
+    variance_head: bool = False
 
     @classmethod
     def of_hparams(cls, hp: Mapping) -> NetConfig:
@@ -57,6 +58,7 @@ class NetConfig:
             position_rule=hp.get("position_rule"),
             finetune=hp.get("finetune", "full"),
             lora=LoraSettings.of(hp.get("lora")),
+            variance_head=hp.get("variance_head", False),
         )
 
     def build(self, pretrained: str | None = None) -> DepthAnything:
@@ -71,6 +73,7 @@ class NetConfig:
                 max_depth=self.max_depth,
                 confidence_head=self.confidence_head,
                 version=self.version,
+                variance_head=self.variance_head,
             )
             if self.position_rule is not None:
                 net.position_rule = self.position_rule
@@ -82,6 +85,7 @@ class NetConfig:
                 max_depth=self.max_depth,
                 version=self.version or 1,
                 position_rule=self.position_rule or "dinov2",
+                variance_head=self.variance_head,
             )
         return apply_finetune(net, self.finetune, self.lora)
 
@@ -99,6 +103,7 @@ class NetConfig:
             position_rule=self.position_rule,
             finetune=self.finetune,
             lora=dataclasses.asdict(self.lora),
+            variance_head=self.variance_head,
         )
         if self.finetune == "lora":
             merge_lora(net)

@@ -23,8 +23,8 @@ relative model fine-tuned with a metric head). Unused mask tokens are dropped an
 key is loaded strictly (:func:`cmde.files.checkpoint.load_strict`): any missing key, unexpected
 key or shape mismatch raises one :class:`~cmde.core.errors.DataError` that names the file and lists
 the offending keys in the file's own names. The only keys allowed to be absent are those of a
-freshly initialised confidence head (``confidence_head=True`` with a file that has no
-``confidence_head.*`` keys, as every official one).
+freshly initialised head (``confidence_head=True`` with a file that has no
+``confidence_head.*`` keys, as every official one; the same for ``variance_head``).
 
 ``output="metric"`` loads the same encoder and decoder weights; only the parameter-free last
 activation changes (``max_depth · sigmoid`` instead of ReLU), so strict loading is unaffected.
@@ -53,7 +53,7 @@ from cmde.models.hub import is_hub_name, resolve
 WIDTHS = {384: "vits", 768: "vitb", 1024: "vitl"}
 PREFIXES = ("pretrained.", "depth_head.")
 DROPPED = ("pretrained.mask_token", *hf.IGNORED)  # DINOv2's masked-token embedding, unused at inference
-FRESH_PREFIX = "confidence_head."
+HEADS = ("confidence_head", "variance_head")  # the heads a file may lack: they start fresh
 METADATA_KEY = "cmde"  # the safetensors metadata entry of a cmde export: JSON (cmde-export)
 
 
@@ -132,6 +132,7 @@ def load_depth_anything(
     max_depth: float | None = None,
     confidence_head: bool | None = False,
     version: int | None = None,
+    variance_head: bool | None = False,
 ) -> DepthAnything:
     """A :class:`DepthAnything` with the weights at ``path`` (a file, a transformers folder or an
     ``hf://`` name).
@@ -141,12 +142,22 @@ def load_depth_anything(
     (``max_depth · sigmoid``, mm; ``max_depth`` required unless the file declares it); ``None``:
     as the file declares, else relative. ``confidence_head``: add the paper's confidence head; it
     starts fresh unless the checkpoint holds its keys; ``None``: if and only if it holds them.
+    ``variance_head``: the same for the learned variance head (:class:`~cmde.models.heads.VarianceHead`).
     ``version``: 1 or 2 (Depth Anything V1 / V2: same keys, other decoded blocks); ``None``: as the
     file declares, else 1.
     """
     state, source, config, declared = read_weights(path)
     return from_state_dict(
-        state, source, encoder, output, max_depth, confidence_head, version, config=config, declared=declared
+        state,
+        source,
+        encoder,
+        output,
+        max_depth,
+        confidence_head,
+        version,
+        config=config,
+        declared=declared,
+        variance_head=variance_head,
     )
 
 
@@ -163,6 +174,7 @@ def from_state_dict(
     lora: Mapping | None = None,
     config: Path | None = None,
     declared: hf.Declared = hf.Declared(),
+    variance_head: bool | None = False,
 ) -> DepthAnything:
     """:func:`load_depth_anything` on a state dict already read (``source`` names its file).
     ``finetune``/``lora``: the adapters a LoRA run's checkpoint holds (they stay unmerged:
@@ -191,18 +203,19 @@ def from_state_dict(
     if output == "metric" and max_depth is None:
         raise ConfigError(f"{source}: output='metric' needs max_depth (mm)")
     state = {k: v for k, v in state.items() if k not in DROPPED}
-    has_head = any(k.startswith(FRESH_PREFIX) for k in state)
-    confidence_head = has_head if confidence_head is None else confidence_head
+    held = {head: any(k.startswith(f"{head}.") for k in state) for head in HEADS}
+    asked = {"confidence_head": confidence_head, "variance_head": variance_head}
+    heads = {head: held[head] if asked[head] is None else asked[head] for head in HEADS}
 
     kwargs = dict(
-        confidence_head=confidence_head,
+        **heads,
         output=output,
         max_depth=200.0 if max_depth is None else max_depth,
         version=version,
         position_rule=position_rule or declared.position_rule or "dinov2",
     )
     name = (
-        f"DepthAnything(encoder={encoder!r}{', confidence_head=True' if confidence_head else ''}"
+        f"DepthAnything(encoder={encoder!r}{''.join(f', {head}=True' for head in HEADS if heads[head])}"
         f"{', finetune=' + repr(finetune) if finetune != 'full' else ''})"
     )
     hint = f" (the checkpoint looks like {inferred})" if inferred != encoder else ""
@@ -211,10 +224,8 @@ def from_state_dict(
         return load_strict(model, state, source, name, hint=hint)
     with torch.device("meta"):  # check the keys on a skeleton first: no init cost on the error path
         skeleton = shapes(DepthAnything(encoder, **kwargs).state_dict())
-    fresh = (
-        frozenset(k for k in skeleton if k.startswith(FRESH_PREFIX))
-        if confidence_head and not has_head
-        else frozenset()
+    fresh = frozenset(
+        k for k in skeleton for head in HEADS if heads[head] and not held[head] and k.startswith(f"{head}.")
     )
     if transformers:
         name = f"Depth Anything {encoder} in the transformers layout"

@@ -84,7 +84,9 @@ class DepthModule(L.LightningModule):
     linear warm-up, stepped per optimizer step over ``trainer.estimated_stepping_batches``).
     ``fit_metrics`` (``depth`` | ``all``): what the validation inside ``fit`` computes (module
     docstring). ``ch_detach``: the confidence head's BCE does not reach the shared decoder
-    (:class:`~cmde.models.heads.ConfidenceHead`). ``compile`` runs the network's forward through
+    (:class:`~cmde.models.heads.ConfidenceHead`). ``variance_head`` adds a learned variance of
+    log depth (:class:`~cmde.models.heads.VarianceHead`), which ``loss.robust=gnll`` trains and
+    needs; one without the other is refused. ``compile`` runs the network's forward through
     ``torch.compile`` and ``channels_last`` keeps its convolutions in channels-last memory format;
     both off by default (on this project's CPU benchmark neither wins, ``benchmarks/bench_speed.py``);
     neither changes the weights' names."""
@@ -113,19 +115,25 @@ class DepthModule(L.LightningModule):
         channels_last: bool = False,
         fit_metrics: FitMetrics = "depth",
         ch_detach: bool = False,
+        variance_head: bool = False,
     ):
         super().__init__()
         depth_range = tuple(float(d) for d in depth_range)  # plain values: checkpoints load with weights_only
         lora_settings = LoraSettings.of(lora)
         lora = dataclasses.asdict(lora_settings)
+        if variance_head != (loss.robust == "gnll"):
+            raise ConfigError(
+                f"model.variance_head={str(variance_head).lower()} with loss.robust={loss.robust}: the variance "
+                "head is trained by the Gaussian NLL only; set both (variance_head=true, robust=gnll) or neither"
+            )
         self.build_optimizer = optimizer_partial(optimizer or {"_target_": "torch.optim.AdamW", "weight_decay": 0.01})
         if "lr" in self.build_optimizer.keywords:
             raise ConfigError("optimizer.lr: the learning rate is model.lr (OneCycleLR's peak); remove optimizer.lr")
         self.save_hyperparameters(ignore=["loss", "optimizer"])
         self.hparams.optimizer = optimizer_record(self.build_optimizer)  # plain values: checkpoints load weights_only
-        self.net = NetConfig(encoder, ch, output, max_depth, version, position_rule, finetune, lora_settings).build(
-            pretrained
-        )
+        self.net = NetConfig(
+            encoder, ch, output, max_depth, version, position_rule, finetune, lora_settings, variance_head
+        ).build(pretrained)
         self.hparams.version, self.hparams.position_rule = self.net.version, self.net.position_rule
         self.net.pretrained.set_grad_checkpointing(grad_checkpointing)
         if self.net.confidence_head is not None:

@@ -30,6 +30,11 @@ label-validity map.
   L = Σ (|∂x d̄|·e^{−|∂x I|}·w_x + |∂y d̄|·e^{−|∂y I|}·w_y) / N, each gradient weighted as above.
 * :func:`confidence_bce` — BCE of the confidence head's logits against the soft target P_c,
   averaged over valid pixels.
+* :func:`gaussian_nll_loss` — a learned aleatoric variance (Kendall & Gal 2017; ``robust=gnll``,
+  in place of SiLog): with s = log σ² from the model's variance head,
+  L = 1/N Σ w·½(g²·e^{−s} + s); a pixel it cannot fit can be given a large σ and so a small
+  weight, at the price of the ½·s term. Unlike SiLog it forgives no global scale (the
+  evaluation's median scaling does).
 * :func:`trim_mask` — Depth Anything V2's rule for pseudo-labels (``trim``): per image, the
   ⌈f·n⌉ labelled pixels with the largest SiLog residual |g − ḡ| (ḡ the image's mean log error,
   the scale SiLog forgives) get weight 0 in every depth term; ⌊(1 − f)·n⌋ are kept. It needs no
@@ -56,6 +61,7 @@ from cmde.training.cal_weights import CalWeights, oracle_weights, shuffled_weigh
 EPS = 1e-7
 CalNorm = Literal["sum_w", "paper_1n"]  # how SiLog's moments take the weights (module docstring)
 Trim = Annotated[float, Range(0, 1, hi_open=True)]  # the share of each image's labelled pixels trimmed
+Robust = Literal["none", "gnll"]  # the per-pixel depth term: SiLog, or the Gaussian NLL of a learned variance
 
 
 def _weights(mask: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
@@ -209,6 +215,41 @@ def edge_aware_smoothness(
     return _weighted_gradients(disp, w, (ex, ey)) / n
 
 
+def gaussian_nll_loss(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor,
+    log_variance: torch.Tensor,
+    weight: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Gaussian negative log-likelihood of log depth under a per-pixel variance (module docstring).
+
+    Args:
+        pred: B×1×H×W predicted depth (> 0).
+        target: B×1×H×W label depth.
+        mask: B×1×H×W boolean label-validity map.
+        log_variance: B×1×H×W s = log σ², σ the expected spread of log depth.
+        weight: Optional B×1×H×W per-pixel weights (None: all ones).
+
+    Returns:
+        1/N Σ w·½(g²·e^{−s} + s), a scalar (0, still attached to the graph, without a valid pixel).
+
+    Examples:
+        With σ = 1 (s = 0) it is half the mean squared log error:
+
+        >>> p = torch.tensor([[[[2.0, 1.0]]]]); y = torch.ones_like(p); m = y > 0
+        >>> round(gaussian_nll_loss(p, y, m, torch.zeros_like(p)).item(), 4)  # ½·(log² 2 + 0)/2
+        0.1201
+    """
+    n = mask.float().sum()
+    if n <= 0:
+        return pred.sum() * 0.0 + log_variance.sum() * 0.0
+    w = _weights(mask, weight)
+    g = torch.where(mask, torch.log(pred.float() + EPS) - torch.log(target.float() + EPS), 0.0)
+    s = log_variance.float()
+    return (w * 0.5 * (g * g * torch.exp(-s) + s)).sum() / n
+
+
 def trim_mask(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, fraction: float) -> torch.Tensor:
     """The labelled pixels Depth Anything V2's trimming keeps (module docstring).
 
@@ -271,7 +312,9 @@ class ConfidenceAwareLoss(nn.Module):
     keeps its own: it weighs only the logged ``val/loss``) or ``oracle`` (:func:`oracle_weights`, which needs the
     true depth, ``eval_depth``, in the training batches: :attr:`needs_truth`); ``cal_norm``: how
     SiLog takes them (:func:`silog_loss`); ``trim``: the share of each image's labelled pixels
-    :func:`trim_mask` leaves out of every depth term (0: none). The BCE term is added when the
+    :func:`trim_mask` leaves out of every depth term (0: none); ``robust="gnll"``: the per-pixel
+    depth term is :func:`gaussian_nll_loss` of the model's ``log_variance`` instead of SiLog (the
+    model needs its variance head). The BCE term is added when the
     model outputs confidence logits (its confidence head is on); its target is always P_c.
     Returns a dict with ``loss`` (the total) and each term.
 
@@ -281,10 +324,12 @@ class ConfidenceAwareLoss(nn.Module):
             ``"oracle"``.
         cal_norm: How SiLog's moments take the weights: ``"sum_w"`` or ``"paper_1n"``.
         trim: The share of each image's labelled pixels left out by their SiLog residual, in [0, 1).
+        robust: The per-pixel depth term: ``"none"`` (SiLog) or ``"gnll"`` (:func:`gaussian_nll_loss`).
         silog: Weight of :func:`silog_loss` in the total.
         gradient: Weight of :func:`gradient_matching_loss` in the total.
         smoothness: Weight of :func:`edge_aware_smoothness` in the total.
         bce: Weight of :func:`confidence_bce` in the total.
+        gnll: Weight of :func:`gaussian_nll_loss` in the total (``robust="gnll"``).
         variance_focus: λ of :func:`silog_loss`, in [0, 1].
         scales: The scales of :func:`gradient_matching_loss` (≥ 1).
 
@@ -299,17 +344,19 @@ class ConfidenceAwareLoss(nn.Module):
         cal_weights: CalWeights = "confidence",
         cal_norm: CalNorm = "sum_w",
         trim: Trim = 0.0,
+        robust: Robust = "none",
         silog: NonNegative = 1.0,
         gradient: NonNegative = 1.0,
         smoothness: NonNegative = 1.0,
         bce: NonNegative = 1.0,
+        gnll: NonNegative = 1.0,
         variance_focus: Probability = 0.85,
         scales: PositiveInt = 4,
     ):
         super().__init__()
-        weights = {"silog": silog, "gradient": gradient, "smoothness": smoothness, "bce": bce}
+        weights = {"silog": silog, "gradient": gradient, "smoothness": smoothness, "bce": bce, "gnll": gnll}
         self.cal, self.cal_weights, self.cal_norm = cal, cal_weights, cal_norm
-        self.variance_focus, self.scales, self.trim = variance_focus, scales, trim
+        self.variance_focus, self.scales, self.trim, self.robust = variance_focus, scales, trim, robust
         self.weights = weights
 
     @property
@@ -367,11 +414,16 @@ class ConfidenceAwareLoss(nn.Module):
         return batch["confidence"]
 
     def _depth_terms(
-        self, outputs: dict, batch: dict, weight: torch.Tensor | None, norm: CalNorm
+        self, outputs: dict, batch: dict, weight: torch.Tensor | None, norm: CalNorm, robust: Robust = "none"
     ) -> dict[str, torch.Tensor]:
         pred, target, mask = outputs["depth"].float(), batch["depth"], batch["valid"]
-        return {
-            "silog": silog_loss(pred, target, mask, weight, self.variance_focus, norm),
+        if robust == "gnll":
+            if "log_variance" not in outputs:
+                raise ConfigError("loss.robust=gnll: the model outputs no log_variance; set model.variance_head=true")
+            per_pixel = {"gnll": gaussian_nll_loss(pred, target, mask, outputs["log_variance"], weight)}
+        else:
+            per_pixel = {"silog": silog_loss(pred, target, mask, weight, self.variance_focus, norm)}
+        return per_pixel | {
             "gradient": gradient_matching_loss(pred, target, mask, weight, self.scales),
             "smoothness": edge_aware_smoothness(pred, batch["image"], mask, weight),
         }
@@ -404,15 +456,17 @@ class ConfidenceAwareLoss(nn.Module):
                 (and ``eval_depth`` for the oracle's weights).
 
         Returns:
-            ``silog``, ``gradient``, ``smoothness``, ``bce`` (with confidence logits) and ``loss``,
-            their weighted sum.
+            ``silog`` (``gnll`` with ``robust="gnll"``), ``gradient``, ``smoothness``, ``bce``
+            (with confidence logits) and ``loss``, their weighted sum.
 
         Raises:
-            ConfigError: ``cal_weights="oracle"`` and the batch has no true depth.
+            ConfigError: ``cal_weights="oracle"`` and the batch has no true depth; ``robust="gnll"``
+                and the outputs have no ``log_variance``.
         """
         with torch.autocast(device_type=batch["depth"].device.type, enabled=False):
             mask = batch["valid"]
-            terms = self._depth_terms(outputs, batch, self.training_weights(outputs, batch), self.cal_norm)
+            weight = self.training_weights(outputs, batch)
+            terms = self._depth_terms(outputs, batch, weight, self.cal_norm, self.robust)
             if "confidence_logits" in outputs:
                 terms["bce"] = confidence_bce(outputs["confidence_logits"], batch["confidence"], mask)
             terms["loss"] = sum(self.weights[k] * v for k, v in terms.items())

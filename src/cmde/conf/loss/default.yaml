@@ -4,7 +4,9 @@ cal: true
 cal_weights: confidence   # confidence (P_c, the paper) | shuffled | swapped | oracle: the controls of the regime study
 cal_norm: sum_w           # SiLog's weighted moments over Σw, times the mean weight | paper_1n: both over N (docs/science.md P6)
 trim: 0.0                 # share of each image's labelled pixels left out by SiLog residual (DAv2's rule: 0.1)
+robust: none              # none (SiLog) | gnll: Gaussian NLL of a learned variance instead (model.variance_head=true)
 silog: 1.0
 gradient: 1.0
 smoothness: 1.0
 bce: 1.0               # confidence head only (model.ch=true)
+gnll: 1.0              # loss.robust=gnll only

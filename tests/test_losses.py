@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from cmde.core.errors import ConfigError
-from cmde.training.cal_weights import oracle_weights, shuffled_weights, swapped_weights
+from cmde.training.cal_weights import agreement_weights, oracle_weights, shuffled_weights, swapped_weights
 from cmde.training.losses import (
     ConfidenceAwareLoss,
     confidence_bce,
@@ -408,3 +408,22 @@ def test_the_gnll_arm_replaces_silog_and_needs_a_variance_output():
     assert terms["loss"].item() == pytest.approx((terms["gnll"] + terms["gradient"] + terms["smoothness"]).item())
     with pytest.raises(ConfigError, match="model.variance_head=true"):
         ConfidenceAwareLoss(cal=False, robust="gnll")({"depth": pred}, batch)
+
+
+def test_agreement_weights_forgive_the_teachers_scale_and_fall_with_the_disagreement():
+    _, batch = _batch(seed=9)
+    label, mask = batch["depth"], batch["valid"]
+    g = torch.Generator().manual_seed(1)
+    teacher = label.clamp(min=1.0) * torch.exp(0.1 * torch.randn(label.shape, generator=g))
+    weights = agreement_weights(label, teacher, mask, 0.1)
+    assert torch.allclose(weights, agreement_weights(label, 3.0 * teacher, mask, 0.1), atol=1e-6)  # scale forgiven
+    for i in range(len(label)):  # by hand: d = log y − log t minus its median over the image's labels
+        d = (np.log(label[i][mask[i]].numpy()) - np.log(teacher[i][mask[i]].numpy())).astype(np.float64)
+        d -= np.sort(d)[(len(d) - 1) // 2]  # torch's median: the lower middle value
+        np.testing.assert_allclose(weights[i][mask[i]].numpy(), np.exp(-(d**2) / (2 * 0.1**2)), rtol=1e-4, atol=1e-6)
+    assert (weights[~mask] == 0).all()
+    loss = ConfidenceAwareLoss(cal=True, cal_weights="prior_agreement", agreement_tau=0.1)
+    assert loss.needs_teacher and not ConfidenceAwareLoss(cal=False, cal_weights="prior_agreement").needs_teacher
+    assert torch.equal(loss.pixel_weights(batch | {"teacher_depth": teacher}), weights)
+    with pytest.raises(ConfigError, match="teacher_depth"):
+        loss.pixel_weights(batch)

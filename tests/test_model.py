@@ -7,6 +7,7 @@ import functools
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import timm
 import torch
@@ -199,3 +200,42 @@ def test_the_variance_head_is_trained_by_the_gaussian_nll_and_refused_without_it
     for head, robust in ((True, "none"), (False, "gnll")):
         with pytest.raises(ConfigError, match=f"model.variance_head={str(head).lower()} with loss.robust={robust}"):
             DepthModule(loss=ConfidenceAwareLoss(robust=robust), encoder="tiny", variance_head=head)
+
+
+def test_the_prior_agreement_teacher_is_the_frozen_prior_outside_the_checkpoint(tmp_path):
+    """The teacher is the net as it starts, frozen and not in the state dict; τ is 1.4826 × the
+    median absolute deviation of the validation labels' disagreement with it (numpy, by hand)."""
+    from cmde.core.errors import ConfigError
+    from cmde.models import Predictor, save
+    from cmde.training.depth_module import DepthModule
+    from cmde.training.losses import ConfidenceAwareLoss
+
+    torch.manual_seed(0)
+    prior = tmp_path / "prior.safetensors"
+    save(Predictor.of(DepthAnything("tiny", max_depth=200.0).eval(), "prior"), prior)
+    loss = ConfidenceAwareLoss(cal=True, cal_weights="prior_agreement")
+    with pytest.raises(ConfigError, match="model.pretrained"):
+        DepthModule(loss=loss, encoder="tiny", ch=False)
+    module = DepthModule(loss=loss, encoder="tiny", ch=False, pretrained=str(prior))
+    assert not any(k.startswith("teacher") for k in module.state_dict())
+    assert not any(p.requires_grad for p in module.teacher.net.parameters())
+    g = torch.Generator().manual_seed(2)
+    batches = [
+        {"image": torch.rand(2, 3, 56, 70, generator=g), "depth": 40 + 80 * torch.rand(2, 1, 56, 70, generator=g)}
+        for _ in range(2)
+    ]
+    for b in batches:
+        b["valid"] = b["depth"] > 50
+    with torch.no_grad():
+        start = module(batches[0]["image"])["depth"]
+    assert torch.equal(module.teacher.depth(batches[0]["image"]), start)  # the net as it starts
+    tau = module.teacher.choose_tau([batches], torch.device("cpu"))
+    d = []
+    for b in batches:
+        t = module.teacher.depth(b["image"])
+        for i in range(2):
+            m = b["valid"][i]
+            x = np.log(b["depth"][i][m].numpy()) - np.log(t[i][m].numpy())
+            d.append(x - np.sort(x)[(len(x) - 1) // 2])
+    d = np.concatenate(d)
+    assert tau == pytest.approx(1.4826 * np.median(np.abs(d - np.median(d))), rel=1e-3)

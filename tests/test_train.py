@@ -154,3 +154,35 @@ def test_zero_epochs_evaluate_the_starting_weights(tmp_path):
     for key in ("true/are", "true/delta1", "are", "kp_mae", "memorisation"):
         assert metrics["test"][f"test/{key}"] == metrics["test_last"][f"test_last/{key}"], key
     assert metrics["test"]["test/video/true/are"] != metrics["test"]["test/true/are"]
+
+
+def test_the_ensemble_free_arms_train_end_to_end(tmp_path):
+    """Trimming, the Gaussian NLL of a variance head and the prior-agreement weights in one smoke
+    run from a saved prior: each term is logged, τ is chosen and logged, and the checkpoint loads
+    with its variance head."""
+    import cmde
+    from cmde.models import DepthAnything, Predictor, save
+
+    torch.manual_seed(0)
+    prior = tmp_path / "prior.safetensors"
+    save(Predictor.of(DepthAnything("tiny", max_depth=200.0).eval(), "prior"), prior)
+    run_train(
+        tmp_path,
+        f"model.pretrained={prior}",
+        "model.ch=false",
+        "model.variance_head=true",
+        "loss.robust=gnll",
+        "loss.trim=0.1",
+        "loss.cal_weights=prior_agreement",
+        "trainer.max_epochs=1",
+        "video_metrics=false",
+        "memorisation=false",
+        "calibrate=false",
+    )
+    (metrics_file,) = tmp_path.glob("train/runs/*/metrics.json")
+    scalars, _ = tags(metrics_file.parent)
+    assert {"train/gnll", "train/agreement_tau", "train/gradient"} <= scalars and "train/silog" not in scalars
+    model = cmde.load(json.loads(metrics_file.read_text())["checkpoint"])
+    with torch.no_grad():
+        out = model.net(torch.rand(1, 3, 56, 70))
+    assert out["log_variance"].shape == out["depth"].shape

@@ -34,8 +34,8 @@ def scene_set(jobs: list[Job]) -> dict[Path, str]:
 
 def trains_on_pc(job: Job) -> bool:
     """Whether the job's training uses the ensemble's P_c: a confidence head, or CAL with weights
-    from P_c (the oracle's come from the true error instead)."""
-    if job.value("loss.cal").lower() == "true" and job.value("loss.cal_weights") != "oracle":
+    from P_c (the oracle's come from the true error instead, prior_agreement's from a teacher)."""
+    if job.value("loss.cal").lower() == "true" and job.value("loss.cal_weights") not in ("oracle", "prior_agreement"):
         return True
     return job.value("model.ch").lower() == "true"
 

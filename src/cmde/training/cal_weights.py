@@ -7,7 +7,10 @@
 * :func:`swapped_weights` — another frame's whole P_c map (``swapped``, arm F_swap): histogram
   and spatial structure kept, only the place wrong;
 * :func:`oracle_weights` — 1 where the label is within 5 % of the true depth, else 0
-  (``oracle``, arm E): what knowing it exactly would give.
+  (``oracle``, arm E): what knowing it exactly would give;
+* :func:`agreement_weights` — how far the label is from a frozen teacher's prediction
+  (``prior_agreement``, arm B_agree, EndoOmni-like): no ensemble, no P_c, the prior the run
+  starts from as the teacher.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import torch
 
 from cmde.core.errors import ConfigError
 
-CalWeights = Literal["confidence", "shuffled", "swapped", "oracle"]  # the weights CAL multiplies the terms by
+CalWeights = Literal["confidence", "shuffled", "swapped", "oracle", "prior_agreement"]  # what CAL weighs by
 ORACLE_TOLERANCE = 0.05  # a label within this relative error of the true depth is correct
 
 
@@ -126,3 +129,66 @@ def oracle_weights(
     known = mask & (truth > 0)
     correct = (label - truth).abs() <= tolerance * truth
     return (known & correct).float()
+
+
+def log_disagreement(label: torch.Tensor, teacher: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """d = log y − log p_teacher − its median over each image's labelled pixels: the label's
+    disagreement with the teacher once the teacher's global scale is forgiven.
+
+    Args:
+        label: B×1×H×W label depth.
+        teacher: B×1×H×W the teacher's predicted depth (> 0).
+        mask: B×1×H×W boolean label-validity map.
+
+    Returns:
+        d, B×1×H×W (0 outside ``mask``).
+
+    Examples:
+        >>> y = torch.tensor([[[[10.0, 20.0, 40.0]]]]); t = torch.full_like(y, 20.0)
+        >>> [round(v, 3) for v in log_disagreement(y, t, y > 0).flatten().tolist()]  # log ½, 0, log 2
+        [-0.693, 0.0, 0.693]
+    """
+    d = torch.log(label.float().clamp(min=1e-7)) - torch.log(teacher.float().clamp(min=1e-7))
+    out = torch.zeros_like(d)
+    for i in range(len(d)):
+        values = d[i][mask[i]]
+        if len(values):
+            out[i][mask[i]] = values - values.median()
+    return out
+
+
+def agreement_weights(label: torch.Tensor, teacher: torch.Tensor, mask: torch.Tensor, tau: float) -> torch.Tensor:
+    """w = exp(−d² / (2τ²)), d the label's :func:`log_disagreement` with the teacher.
+
+    Args:
+        label: B×1×H×W label depth.
+        teacher: B×1×H×W the teacher's predicted depth (> 0).
+        mask: B×1×H×W boolean label-validity map.
+        tau: τ > 0, the disagreement (in log depth) at which the weight is e^{−½}.
+
+    Returns:
+        The weights in (0, 1], 0 outside ``mask``.
+
+    Examples:
+        >>> y = torch.tensor([[[[10.0, 20.0, 40.0]]]]); t = torch.full_like(y, 20.0)
+        >>> [round(v, 3) for v in agreement_weights(y, t, y > 0, 0.693).flatten().tolist()]
+        [0.607, 1.0, 0.607]
+    """
+    d = log_disagreement(label, teacher, mask)
+    return torch.exp(-(d * d) / (2.0 * tau * tau)) * mask.float()
+
+
+def robust_spread(values: torch.Tensor) -> float:
+    """1.4826 · the median absolute deviation: a Gaussian's σ, robust to the labels that are wrong.
+
+    Args:
+        values: Any 1-D tensor of disagreements (:func:`log_disagreement`).
+
+    Returns:
+        The spread, a float.
+
+    Examples:
+        >>> round(robust_spread(torch.tensor([-1.0, 0.0, 1.0, 50.0])), 4)  # the outlier barely counts
+        1.4826
+    """
+    return float(1.4826 * (values - values.median()).abs().median())

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import logging
 from collections.abc import Callable, Iterator
 from typing import Annotated, Literal
 
@@ -53,7 +54,9 @@ from cmde.models.net import NetConfig
 from cmde.training.losses import ConfidenceAwareLoss
 from cmde.training.optim import one_cycle, optimizer_partial, optimizer_record
 from cmde.training.stage_metrics import StageMetrics
+from cmde.training.teacher import Teacher
 
+log = logging.getLogger(__name__)
 FitMetrics = Literal["depth", "all", "loss"]  # what the validation inside fit computes
 STAGES = ("val", "test", "test_last")
 
@@ -86,7 +89,10 @@ class DepthModule(L.LightningModule):
     docstring). ``ch_detach``: the confidence head's BCE does not reach the shared decoder
     (:class:`~cmde.models.heads.ConfidenceHead`). ``variance_head`` adds a learned variance of
     log depth (:class:`~cmde.models.heads.VarianceHead`), which ``loss.robust=gnll`` trains and
-    needs; one without the other is refused. ``compile`` runs the network's forward through
+    needs; one without the other is refused. With ``loss.cal_weights=prior_agreement`` the net as
+    it starts (``pretrained``, which it then needs) is kept frozen as the teacher whose prediction
+    each batch carries (:mod:`cmde.training.teacher`; τ chosen when fitting starts unless
+    ``loss.agreement_tau`` is set). ``compile`` runs the network's forward through
     ``torch.compile`` and ``channels_last`` keeps its convolutions in channels-last memory format;
     both off by default (on this project's CPU benchmark neither wins, ``benchmarks/bench_speed.py``);
     neither changes the weights' names."""
@@ -142,6 +148,16 @@ class DepthModule(L.LightningModule):
             self.net.to(memory_format=torch.channels_last)
         self._compiled = torch.compile(self.net.forward) if compile else None  # a function: no second set of weights
         self.loss = loss
+        self.teacher = None
+        if loss.needs_teacher:
+            if not pretrained:
+                raise ConfigError(
+                    "loss.cal_weights=prior_agreement: the teacher is the prior the run starts from; "
+                    "set model.pretrained"
+                )
+            self.teacher = Teacher(
+                NetConfig(encoder, False, output, max_depth, version, position_rule).build(pretrained)
+            )
         self.metrics = nn.ModuleDict(
             {stage: StageMetrics(stage, *depth_range, alignment, stage != "val") for stage in STAGES}
         )
@@ -171,6 +187,25 @@ class DepthModule(L.LightningModule):
                 }
             ).to(self.device)
 
+    def on_fit_start(self) -> None:
+        """With a teacher and no ``loss.agreement_tau``: choose τ on the validation labels."""
+        if self.teacher is None or self.loss.agreement_tau is not None:
+            return
+        datamodule = getattr(self.trainer, "datamodule", None)
+        if datamodule is None:
+            raise ConfigError("loss.cal_weights=prior_agreement without a datamodule: set loss.agreement_tau")
+        loaders = datamodule.val_dataloader()
+        self.loss.agreement_tau = self.teacher.choose_tau(
+            loaders if isinstance(loaders, list) else [loaders], self.device
+        )
+        log.info("prior_agreement: τ = %.4f, chosen on the validation labels", self.loss.agreement_tau)
+        if self.logger is not None:
+            self.logger.log_metrics({"train/agreement_tau": self.loss.agreement_tau}, step=0)
+
+    def _batch(self, batch: dict) -> dict:
+        """The batch the loss sees: with the teacher's depth where the loss needs it."""
+        return batch if self.teacher is None else self.teacher.with_depth(batch)
+
     @contextlib.contextmanager
     def last_weights_test(self) -> Iterator[None]:
         """Inside this block a test logs and returns ``test_last/*``, depth metrics only."""
@@ -197,7 +232,7 @@ class DepthModule(L.LightningModule):
         return self.net(image) if self._compiled is None else self._compiled(image)
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        terms = self.loss(self(batch["image"]), batch)
+        terms = self.loss(self(batch["image"]), self._batch(batch))
         n = len(batch["image"])
         self.log_dict({f"train/{k}": v for k, v in terms.items() if k != "loss"}, batch_size=n)
         self.log("train/loss", terms["loss"], prog_bar=True, batch_size=n)
@@ -207,7 +242,7 @@ class DepthModule(L.LightningModule):
         """Log the batch's losses, update the stage's metrics; returns the model's output (for
         callbacks: :class:`~cmde.training.calibration.PlattCalibration`)."""
         out = self(batch["image"])
-        terms = self.loss(out, batch) | {"weighted_loss": self.loss.confidence_weighted(out, batch)}
+        terms = self.loss(out, self._batch(batch)) | {"weighted_loss": self.loss.confidence_weighted(out, batch)}
         prefix = f"{stage}/{self.members[dataloader_idx]}" if self.members else stage
         self.log_dict(
             {f"{prefix}/{k}": v for k, v in terms.items()},

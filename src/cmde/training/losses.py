@@ -41,7 +41,8 @@ label-validity map.
   ensemble, and combines with CAL (its weights times the kept map).
 
 Which weights CAL uses (``cal_weights``): the label confidence P_c (``confidence``, the paper's),
-or a control of the studies (``shuffled``, ``swapped``, ``oracle``: :mod:`cmde.training.cal_weights`).
+a control of the studies (``shuffled``, ``swapped``, ``oracle``) or a weighting that needs no
+ensemble (``prior_agreement``): :mod:`cmde.training.cal_weights`.
 """
 
 from __future__ import annotations
@@ -54,9 +55,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from cmde.config.schema import checked
-from cmde.config.values import NonNegative, PositiveInt, Probability, Range
+from cmde.config.values import NonNegative, PositiveFloat, PositiveInt, Probability, Range
 from cmde.core.errors import ConfigError
-from cmde.training.cal_weights import CalWeights, oracle_weights, shuffled_weights, swapped_weights
+from cmde.training.cal_weights import (
+    CalWeights,
+    agreement_weights,
+    oracle_weights,
+    shuffled_weights,
+    swapped_weights,
+)
 
 EPS = 1e-7
 CalNorm = Literal["sum_w", "paper_1n"]  # how SiLog's moments take the weights (module docstring)
@@ -310,7 +317,9 @@ class ConfidenceAwareLoss(nn.Module):
     confidence P_c (``confidence``), or a control: ``shuffled`` (:func:`shuffled_weights`),
     ``swapped`` (:func:`swapped_weights`; an evaluation batch of one frame, which has no other map,
     keeps its own: it weighs only the logged ``val/loss``) or ``oracle`` (:func:`oracle_weights`, which needs the
-    true depth, ``eval_depth``, in the training batches: :attr:`needs_truth`); ``cal_norm``: how
+    true depth, ``eval_depth``, in the training batches: :attr:`needs_truth`) or ``prior_agreement``
+    (:func:`agreement_weights` with ``agreement_tau``, against a frozen teacher's prediction,
+    ``teacher_depth``, in the batches: :attr:`needs_teacher`); ``cal_norm``: how
     SiLog takes them (:func:`silog_loss`); ``trim``: the share of each image's labelled pixels
     :func:`trim_mask` leaves out of every depth term (0: none); ``robust="gnll"``: the per-pixel
     depth term is :func:`gaussian_nll_loss` of the model's ``log_variance`` instead of SiLog (the
@@ -320,8 +329,10 @@ class ConfidenceAwareLoss(nn.Module):
 
     Args:
         cal: Multiply every depth term per pixel by a weight (confidence-aware loss).
-        cal_weights: Which weights CAL uses: ``"confidence"`` (P_c), ``"shuffled"``, ``"swapped"`` or
-            ``"oracle"``.
+        cal_weights: Which weights CAL uses: ``"confidence"`` (P_c), ``"shuffled"``, ``"swapped"``,
+            ``"oracle"`` or ``"prior_agreement"``.
+        agreement_tau: τ of ``prior_agreement``; None: chosen on the validation labels when fitting
+            starts (:class:`~cmde.training.depth_module.DepthModule`).
         cal_norm: How SiLog's moments take the weights: ``"sum_w"`` or ``"paper_1n"``.
         trim: The share of each image's labelled pixels left out by their SiLog residual, in [0, 1).
         robust: The per-pixel depth term: ``"none"`` (SiLog) or ``"gnll"`` (:func:`gaussian_nll_loss`).
@@ -345,6 +356,7 @@ class ConfidenceAwareLoss(nn.Module):
         cal_norm: CalNorm = "sum_w",
         trim: Trim = 0.0,
         robust: Robust = "none",
+        agreement_tau: PositiveFloat | None = None,
         silog: NonNegative = 1.0,
         gradient: NonNegative = 1.0,
         smoothness: NonNegative = 1.0,
@@ -357,12 +369,18 @@ class ConfidenceAwareLoss(nn.Module):
         weights = {"silog": silog, "gradient": gradient, "smoothness": smoothness, "bce": bce, "gnll": gnll}
         self.cal, self.cal_weights, self.cal_norm = cal, cal_weights, cal_norm
         self.variance_focus, self.scales, self.trim, self.robust = variance_focus, scales, trim, robust
+        self.agreement_tau = agreement_tau
         self.weights = weights
 
     @property
     def needs_truth(self) -> bool:
         """Whether the training batches must carry the true depth (the oracle's weights)."""
         return self.cal and self.cal_weights == "oracle"
+
+    @property
+    def needs_teacher(self) -> bool:
+        """Whether the batches must carry a frozen teacher's prediction (``teacher_depth``)."""
+        return self.cal and self.cal_weights == "prior_agreement"
 
     def training_weights(self, outputs: dict, batch: dict) -> torch.Tensor | None:
         """The per-pixel weights the depth terms train with.
@@ -386,16 +404,25 @@ class ConfidenceAwareLoss(nn.Module):
 
         Args:
             batch: A collated batch (:mod:`cmde.data.sample`): ``confidence``, ``valid`` and
-                ``meta``, with ``depth`` and ``eval_depth`` for the oracle.
+                ``meta``, with ``depth`` and ``eval_depth`` for the oracle, ``depth`` and
+                ``teacher_depth`` for ``prior_agreement``.
 
         Returns:
             B×1×H×W weights as ``cal_weights`` says, or None with CAL off.
 
         Raises:
-            ConfigError: ``cal_weights="oracle"`` and the batch has no true depth (``eval_depth``).
+            ConfigError: ``cal_weights="oracle"`` and the batch has no true depth (``eval_depth``);
+                ``"prior_agreement"`` without a teacher's prediction (``teacher_depth``) or τ.
         """
         if not self.cal:
             return None
+        if self.cal_weights == "prior_agreement":
+            if "teacher_depth" not in batch or self.agreement_tau is None:
+                raise ConfigError(
+                    "loss.cal_weights=prior_agreement: the batch has no teacher_depth or loss.agreement_tau is "
+                    "unset; train it through DepthModule with model.pretrained (the frozen prior is the teacher)"
+                )
+            return agreement_weights(batch["depth"], batch["teacher_depth"], batch["valid"], self.agreement_tau)
         if self.cal_weights == "shuffled":
             meta = batch["meta"]
             keys = [f"{d}/{s}/{f}" for d, s, f in zip(meta["dataset"], meta["sequence"], meta["frame"], strict=True)]

@@ -15,7 +15,13 @@ from cmde.core.errors import DataError
 from cmde.files.run_format import RUN_FORMAT, SEQUENCES_FILE
 from cmde.studies.report import report
 
-ARMS = {"B": ("baseline", 0.10), "C": ("ca", 0.08), "D": ("true_labelled", 0.06), "F_swap": ("swapped", 0.095)}
+ARMS = {
+    "B": ("baseline", 0.10),
+    "C": ("ca", 0.08),
+    "D": ("true_labelled", 0.06),
+    "F_swap": ("swapped", 0.095),
+    "B_trim": ("trim", 0.09),
+}
 TRUST = ("B", "C", "D")
 SEQUENCES = [f"synthetic/seq_{i:03d}" for i in range(49, 54)]
 
@@ -220,3 +226,27 @@ def test_runs_without_their_sums_leave_the_table_out(tmp_path):
         (tmp_path / "sweep" / str(n) / SEQUENCES_FILE).unlink()
     text, out = report([tmp_path / "sweep"])
     assert "Intervals over test sequences" not in text and not (out / "intervals.csv").exists()
+
+
+def test_every_other_arms_gap_is_set_against_cas_from_one_draw(tmp_path):
+    """G_C − G_X of an ensemble-free arm, per prior and pooled, equals the difference of the two
+    G recomputed from the sums, and its interval holds it."""
+    rng, truth, n = np.random.default_rng(5), {}, 0
+    for prior in (0, 1):
+        for seed in (0, 1, 2):
+            for arm in (*TRUST, "B_trim"):
+                truth[(prior, arm, seed)] = _run(tmp_path / "sweep" / str(n), arm, prior, seed, rng)["are"]
+                n += 1
+    text, out = report([tmp_path / "sweep"])
+    assert "G_C − G [95 %]" in text
+    rows = _rows(out)
+
+    def mean(arm: str, priors) -> float:
+        return float(np.mean([truth[(p, arm, s)] for p in priors for s in (0, 1, 2)]))
+
+    for prior, priors in (("0", (0,)), ("1", (1,)), ("all", (0, 1))):
+        b, c, x, d = (mean(a, priors) for a in ("B", "C", "B_trim", "D"))
+        diff = rows[(prior, "B_trim", "vs_ca", "3e-05")]
+        assert diff[0] == pytest.approx((b - c) / (b - d) - (b - x) / (b - d))
+        assert diff[1] <= diff[0] <= diff[2]
+    assert ("0", "C", "vs_ca", "3e-05") not in rows and ("0", "D", "vs_ca", "3e-05") not in rows

@@ -14,6 +14,8 @@ seeds the arm ran at every rate (a criterion that needs no true depth), G then p
 each at its own.
 Where a group has the swapped control F_swap (at the arm's σ: ``C@0.2`` beside ``F_swap@0.2``),
 the ARE of each other arm that trains with P_c is also compared with it, paired like the rest.
+Where it has CA (C), every other arm X's G is also set against C's: G_C − G_X, from one draw for
+B, C, X and D (docs/science.md Part III: is the ensemble needed?).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import numpy as np
 
 from cmde.core.errors import DataError
 from cmde.studies import bootstrap
-from cmde.studies.regime import BASELINE, CEILING, SWAPPED
+from cmde.studies.regime import BASELINE, CA, CEILING, SWAPPED
 from cmde.studies.regime_tables import RegimeTable
 from cmde.studies.runs import ARM, BENCHMARK_SEED, PRIOR_SEED, Job, trains_on_pc
 from cmde.studies.tables import Table, sortable
@@ -163,7 +165,14 @@ class IntervalTable(RegimeTable):
         swapped = _arrays(groups, [control, arm], self.stage, ARE) if arm in self.on_pc else None
         row["vs_swapped"] = None if swapped is None else bootstrap.statistic(swapped[0], _change(arm, control), levels)
         trio = _arrays(groups, [BASELINE, arm, CEILING], self.stage, ARE) if arm not in (BASELINE, CEILING) else None
-        row["gap"] = row["gap_seeds"] = None
+        row["gap"] = row["gap_seeds"] = row["vs_ca"] = None
+        quad = (
+            _arrays(groups, [BASELINE, CA, arm, CEILING], self.stage, ARE)
+            if arm not in (BASELINE, CA, CEILING)
+            else None
+        )
+        if quad is not None:
+            row["vs_ca"] = bootstrap.statistic(quad[0], lambda v: _gap(CA)(v) - _gap(arm)(v), levels)
         if trio is not None:
             row["gap"] = bootstrap.statistic(trio[0], _gap(arm), levels)
             seed_levels = ("prior", "seed") if prior == POOLED else ("seed",)
@@ -189,6 +198,9 @@ class IntervalTable(RegimeTable):
         swapped = any(row["vs_swapped"] for row in self.rows)
         if swapped:
             heads.insert(6, f"vs {SWAPPED} % [95 %]")
+        against_ca = any(row["vs_ca"] for row in self.rows)
+        if against_ca:
+            heads.insert(heads.index("G [95 %: seeds only]"), f"G_{CA} − G [95 %]")
         cells = []
         for row in self.rows:
             bench, prior, lr, arm = row["key"]
@@ -202,6 +214,7 @@ class IntervalTable(RegimeTable):
                     _show(row["change"], "+.1f"),
                     *([_show(row["vs_swapped"], "+.1f")] if swapped else []),
                     _show(row["gap"], "+.2f"),
+                    *([_show(row["vs_ca"], "+.2f")] if against_ca else []),
                     _show(row["gap_seeds"], "+.2f"),
                     _show(row["slope"], ".3f"),
                     row["seeds"],
@@ -214,7 +227,7 @@ class IntervalTable(RegimeTable):
         heads = ["benchmark_seed", "prior", "lr", "arm", "statistic", "value", "low", "high", "seeds", "sequences"]
         values = []
         for row in self.rows:
-            for name in ("are", "change", "vs_swapped", "gap", "gap_seeds", "slope"):
+            for name in ("are", "change", "vs_swapped", "gap", "vs_ca", "gap_seeds", "slope"):
                 if row[name] is not None:
                     values.append([*row["key"], name, *row[name], row["seeds"], row["sequences"]])
         return heads, values

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 PRIOR, BASELINE, CEILING, ORACLE = "A", "B", "D", "E"
+CA = "C"  # the paper's method, which every other arm's G is set against (docs/science.md Part III)
 SWAPPED = "F_swap"  # the control whose P_c maps are other frames' (docs/science.md P7)
 RESAMPLES = 10_000
 BOOTSTRAP_SEED = 0

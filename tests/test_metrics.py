@@ -344,3 +344,34 @@ def test_a_batch_size_mismatch_names_both_shapes(metric, args):
     }[metric]
     with pytest.raises(ValueError, match=r"\(\d, 1, 4, 4\).*\(\d, [\d, ]+\).*(batch sizes|must match)"):
         make().update(*args())
+
+
+def test_a_variance_heads_sigma_is_scored_as_an_uncertainty_against_the_truth():
+    """``<stage>/gnll/*`` ranks pixels by −log σ², the same values as the sparsification metric
+    given that confidence against the true depth directly; without the head there is none."""
+    from cmde.metrics import sparsification_errors
+    from cmde.metrics.depth import align_batch
+    from cmde.training.stage_metrics import StageMetrics
+
+    g = torch.Generator().manual_seed(3)
+    truth = torch.rand(2, 1, 12, 16, generator=g) * 100 + 20
+    noise = 0.1 * torch.randn(2, 1, 12, 16, generator=g)
+    pred = truth * (1 + noise)
+    log_variance = torch.log(noise**2 + 0.01 * torch.rand(2, 1, 12, 16, generator=g))  # knows its error, roughly
+    batch = {
+        "depth": truth,
+        "eval_depth": truth,
+        "valid": truth > 0,
+        "confidence": torch.ones_like(truth),
+        "ensemble": torch.tensor([False, False]),
+    }
+    metrics = StageMetrics("test", 1.0, 200.0, "median")
+    metrics.update({"depth": pred, "log_variance": log_variance}, batch)
+    values = metrics.compute()
+    aligned = align_batch(pred, truth, 1.0, 200.0, "median")
+    direct = sparsification_errors(aligned, truth, -log_variance, min_depth=1.0, max_depth=200.0, alignment="none")
+    assert values["test/gnll/aurg_abs_rel"].item() == pytest.approx(direct["aurg_abs_rel"].item(), rel=1e-6)
+    assert values["test/gnll/aurg_abs_rel"].item() > 0 and values["test/gnll/spearman"].item() < -0.5
+    metrics.reset()
+    metrics.update({"depth": pred}, batch)
+    assert not any("/gnll/" in k for k in metrics.compute())

@@ -8,8 +8,8 @@ A key is the metric's name in ``metrics.json`` after the split (``test/true/are`
 ``true/are``): ``are`` against the labels, ``true/…`` against the true depth, ``true/<region>/…``
 inside an artifact region of the synthetic benchmark (``<region>/…`` against the labels there),
 ``aligned/…`` after the image's alignment, ``ch/…`` of the confidence head (``ch_raw/…`` before
-its post-hoc calibration), ``ensemble/…`` of the ensemble's P_c, ``stabilised/…`` through the
-video stabiliser, ``video/…`` of whole test sequences in order.
+its post-hoc calibration), ``gnll/…`` of a variance head's σ, ``ensemble/…`` of the ensemble's
+P_c, ``stabilised/…`` through the video stabiliser, ``video/…`` of whole test sequences in order.
 """
 
 from __future__ import annotations
@@ -138,7 +138,10 @@ _ALL = [
     Entry("ch_raw/ece", "CH ECE raw", False, "the head's ECE before its post-hoc calibration"),
     Entry("ch/ause_abs_rel", "CH AUSE", False, "area between the head's sparsification curve and the oracle's"),
     Entry("ch/aurg_abs_rel", "CH AURG", True, "area between random removal's curve and the head's"),
-    Entry("ch/spearman", "CH ρ", True, "Spearman ρ between the head's confidence and the negative error"),
+    Entry("ch/spearman", "CH ρ", False, "Spearman ρ between the head's confidence and its error (good: negative)"),
+    Entry("gnll/ause_abs_rel", "σ AUSE", False, "AUSE of a variance head's σ (Gaussian NLL) as an uncertainty"),
+    Entry("gnll/aurg_abs_rel", "σ AURG", True, "AURG of a variance head's σ (Gaussian NLL) as an uncertainty"),
+    Entry("gnll/spearman", "σ ρ", False, "Spearman ρ between a variance head's −σ and the error (good: negative)"),
     Entry("ensemble/ause_abs_rel", "P_c AUSE", False, "AUSE of the ensemble's P_c as a confidence of its labels"),
     Entry("ensemble/ece", "P_c ECE", False, "ECE of the ensemble's P_c as a confidence of its labels"),
     *_video(""),

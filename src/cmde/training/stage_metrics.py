@@ -83,6 +83,8 @@ class StageMetrics(nn.Module):
       ranking of its logits (AUSE/AURG, Spearman; a post-hoc calibration cannot change it) and the
       calibration of its P̂ (``<stage>/ch/*``), and of sigmoid(logits), the head before its
       post-hoc calibration (``<stage>/ch_raw/ece``, bins);
+    * ``variance`` — the same ranking metrics for a variance head's σ (its −log σ² as the
+      confidence; ``<stage>/gnll/*``), where the model has one;
     * ``ensemble`` — confidence quality of the ensemble's P_c as a confidence of the label itself,
       against ``eval_depth``, on samples whose ``ensemble`` flag is set (``<stage>/ensemble/*``).
 
@@ -120,6 +122,7 @@ class StageMetrics(nn.Module):
         self.head = confidence_ranking(lo, hi, "none", f"{stage}/ch/")
         self.head_calibration = confidence_calibration(lo, hi, "none", f"{stage}/ch/")
         self.head_raw = confidence_calibration(lo, hi, "none", f"{stage}/ch_raw/")
+        self.variance = confidence_ranking(lo, hi, "none", f"{stage}/gnll/")
         self.ensemble = confidence_ranking(lo, hi, "none", f"{stage}/ensemble/")
         self.ensemble_calibration = confidence_calibration(lo, hi, "none", f"{stage}/ensemble/")
 
@@ -136,6 +139,7 @@ class StageMetrics(nn.Module):
             self.head,
             self.head_calibration,
             self.head_raw,
+            self.variance,
             self.ensemble,
             self.ensemble_calibration,
         ]
@@ -170,8 +174,10 @@ class StageMetrics(nn.Module):
             self._update_sequences(depth, on(batch["eval_depth"]), batch)
         if not confidence:
             return
+        reference = head_reference(batch)  # the label or eval_depth tensor itself where it can
+        if "log_variance" in out:
+            self.variance.update(on(reference), reference, -out["log_variance"].float())
         if "confidence" in out:
-            reference = head_reference(batch)  # the label or eval_depth tensor itself where it can
             on_reference = on(reference)
             logits = out.get("confidence_logits")
             self.head.update(on_reference, reference, (out["confidence"] if logits is None else logits).float())

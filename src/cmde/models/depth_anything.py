@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Annotated, Literal
 
 import timm
 import torch
@@ -26,7 +26,7 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint
 
 from cmde.config.schema import checked
-from cmde.config.values import PositiveFloat
+from cmde.config.values import PositiveFloat, Range
 from cmde.models.heads import ConfidenceHead, FeatureFusionBlock, VarianceHead
 
 PATCH = 14
@@ -141,9 +141,18 @@ def build_encoder(size: Size) -> nn.Module:
 
 # --------------------------------------------------------------------------- decoder
 class DPTHead(nn.Module):
-    """DPT decoder on four ViT feature maps; returns (last feature map, head output)."""
+    """DPT decoder on four ViT feature maps; returns (last feature map, head output). ``dropout``:
+    the probability of zeroing each element of the finest fused feature map (no weights; 0: none)."""
 
-    def __init__(self, in_channels: int, features: int, out_channels: tuple[int, ...], metric: bool, max_depth: float):
+    def __init__(
+        self,
+        in_channels: int,
+        features: int,
+        out_channels: tuple[int, ...],
+        metric: bool,
+        max_depth: float,
+        dropout: float = 0.0,
+    ):
         super().__init__()
         self.projects = nn.ModuleList(nn.Conv2d(in_channels, c, 1) for c in out_channels)
         self.resize_layers = nn.ModuleList(
@@ -168,6 +177,7 @@ class DPTHead(nn.Module):
         )  # in place: a full-resolution map not allocated twice
         self.scale = float(max_depth) if metric else 1.0
         self.feature_channels = half
+        self.dropout = nn.Dropout(dropout)
 
     def forward(self, tokens: list[torch.Tensor], grid: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
         gh, gw = grid
@@ -180,7 +190,7 @@ class DPTHead(nn.Module):
         path = s.refinenet4(layers[3], size=layers[2].shape[-2:])
         path = s.refinenet3(path, layers[2], size=layers[1].shape[-2:])
         path = s.refinenet2(path, layers[1], size=layers[0].shape[-2:])
-        path = s.refinenet1(path, layers[0])
+        path = self.dropout(s.refinenet1(path, layers[0]))
         features = F.interpolate(
             s.output_conv1(path), size=(gh * PATCH, gw * PATCH), mode="bilinear", align_corners=True
         )
@@ -195,7 +205,8 @@ class DepthAnything(nn.Module):
 
     ``encoder``: vits / vitb / vitl (official) or tiny (CPU). ``confidence_head`` adds the
     paper's CH; ``variance_head`` a learned variance of log depth (:class:`VarianceHead`, the
-    Gaussian-NLL arm's). ``output``: "metric" (mm, ``max_depth·sigmoid``) or "relative" (official ReLU).
+    Gaussian-NLL arm's); ``head_dropout`` dropout in the DPT decoder (MC dropout's). ``output``:
+    "metric" (mm, ``max_depth·sigmoid``) or "relative" (official ReLU).
     ``version``: 1 decodes the last four blocks (Depth Anything V1), 2 the blocks V2 uses; the
     checkpoints of both have the same keys. ``position_rule``: how the position embedding is
     resized to the input's patch grid (:func:`dinov2_position_embedding`).
@@ -211,6 +222,7 @@ class DepthAnything(nn.Module):
         version: Literal[1, 2] = 1,
         position_rule: PositionRule = "dinov2",
         variance_head: bool = False,
+        head_dropout: Annotated[float, Range(0, 1, hi_open=True)] = 0.0,
     ):
         super().__init__()
         size = SIZES[encoder]
@@ -221,7 +233,12 @@ class DepthAnything(nn.Module):
         self.position_rule: PositionRule = position_rule
         self.traceable = False  # set by cmde-export: the position rule as tensor operations
         self.depth_head = DPTHead(
-            self.pretrained.embed_dim, size.features, size.out_channels, metric=output == "metric", max_depth=max_depth
+            self.pretrained.embed_dim,
+            size.features,
+            size.out_channels,
+            metric=output == "metric",
+            max_depth=max_depth,
+            dropout=head_dropout,
         )
         self.confidence_head = ConfidenceHead(self.depth_head.feature_channels) if confidence_head else None
         self.variance_head = VarianceHead(self.depth_head.feature_channels) if variance_head else None

@@ -44,6 +44,7 @@ class NetConfig:
     finetune: Finetune = "full"
     lora: LoraSettings = field(default_factory=LoraSettings)
     variance_head: bool = False
+    head_dropout: float = 0.0
 
     @classmethod
     def of_hparams(cls, hp: Mapping) -> NetConfig:
@@ -59,6 +60,7 @@ class NetConfig:
             finetune=hp.get("finetune", "full"),
             lora=LoraSettings.of(hp.get("lora")),
             variance_head=hp.get("variance_head", False),
+            head_dropout=hp.get("head_dropout", 0.0),
         )
 
     def build(self, pretrained: str | None = None) -> DepthAnything:
@@ -74,6 +76,7 @@ class NetConfig:
                 confidence_head=self.confidence_head,
                 version=self.version,
                 variance_head=self.variance_head,
+                head_dropout=self.head_dropout,
             )
             if self.position_rule is not None:
                 net.position_rule = self.position_rule
@@ -86,6 +89,7 @@ class NetConfig:
                 version=self.version or 1,
                 position_rule=self.position_rule or "dinov2",
                 variance_head=self.variance_head,
+                head_dropout=self.head_dropout,
             )
         return apply_finetune(net, self.finetune, self.lora)
 
@@ -104,6 +108,7 @@ class NetConfig:
             finetune=self.finetune,
             lora=dataclasses.asdict(self.lora),
             variance_head=self.variance_head,
+            head_dropout=self.head_dropout,
         )
         if self.finetune == "lora":
             merge_lora(net)

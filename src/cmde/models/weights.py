@@ -133,6 +133,7 @@ def load_depth_anything(
     confidence_head: bool | None = False,
     version: int | None = None,
     variance_head: bool | None = False,
+    head_dropout: float = 0.0,
 ) -> DepthAnything:
     """A :class:`DepthAnything` with the weights at ``path`` (a file, a transformers folder or an
     ``hf://`` name).
@@ -142,7 +143,8 @@ def load_depth_anything(
     (``max_depth · sigmoid``, mm; ``max_depth`` required unless the file declares it); ``None``:
     as the file declares, else relative. ``confidence_head``: add the paper's confidence head; it
     starts fresh unless the checkpoint holds its keys; ``None``: if and only if it holds them.
-    ``variance_head``: the same for the learned variance head (:class:`~cmde.models.heads.VarianceHead`).
+    ``variance_head``: the same for the learned variance head (:class:`~cmde.models.heads.VarianceHead`);
+    ``head_dropout``: dropout in the decoder (no weights: any file loads with any value).
     ``version``: 1 or 2 (Depth Anything V1 / V2: same keys, other decoded blocks); ``None``: as the
     file declares, else 1.
     """
@@ -158,6 +160,7 @@ def load_depth_anything(
         config=config,
         declared=declared,
         variance_head=variance_head,
+        head_dropout=head_dropout,
     )
 
 
@@ -175,6 +178,7 @@ def from_state_dict(
     config: Path | None = None,
     declared: hf.Declared = hf.Declared(),
     variance_head: bool | None = False,
+    head_dropout: float = 0.0,
 ) -> DepthAnything:
     """:func:`load_depth_anything` on a state dict already read (``source`` names its file).
     ``finetune``/``lora``: the adapters a LoRA run's checkpoint holds (they stay unmerged:
@@ -213,6 +217,7 @@ def from_state_dict(
         max_depth=200.0 if max_depth is None else max_depth,
         version=version,
         position_rule=position_rule or declared.position_rule or "dinov2",
+        head_dropout=head_dropout,
     )
     name = (
         f"DepthAnything(encoder={encoder!r}{''.join(f', {head}=True' for head in HEADS if heads[head])}"

@@ -89,7 +89,8 @@ class DepthModule(L.LightningModule):
     docstring). ``ch_detach``: the confidence head's BCE does not reach the shared decoder
     (:class:`~cmde.models.heads.ConfidenceHead`). ``variance_head`` adds a learned variance of
     log depth (:class:`~cmde.models.heads.VarianceHead`), which ``loss.robust=gnll`` trains and
-    needs; one without the other is refused. With ``loss.cal_weights=prior_agreement`` the net as
+    needs; one without the other is refused. ``head_dropout``: dropout in the DPT decoder, the
+    MC-dropout arm's (:mod:`cmde.models.uncertainty`). With ``loss.cal_weights=prior_agreement`` the net as
     it starts (``pretrained``, which it then needs) is kept frozen as the teacher whose prediction
     each batch carries (:mod:`cmde.training.teacher`; τ chosen when fitting starts unless
     ``loss.agreement_tau`` is set). ``compile`` runs the network's forward through
@@ -122,6 +123,7 @@ class DepthModule(L.LightningModule):
         fit_metrics: FitMetrics = "depth",
         ch_detach: bool = False,
         variance_head: bool = False,
+        head_dropout: Annotated[float, Range(0, 1, hi_open=True)] = 0.0,
     ):
         super().__init__()
         depth_range = tuple(float(d) for d in depth_range)  # plain values: checkpoints load with weights_only
@@ -138,7 +140,7 @@ class DepthModule(L.LightningModule):
         self.save_hyperparameters(ignore=["loss", "optimizer"])
         self.hparams.optimizer = optimizer_record(self.build_optimizer)  # plain values: checkpoints load weights_only
         self.net = NetConfig(
-            encoder, ch, output, max_depth, version, position_rule, finetune, lora_settings, variance_head
+            encoder, ch, output, max_depth, version, position_rule, finetune, lora_settings, variance_head, head_dropout
         ).build(pretrained)
         self.hparams.version, self.hparams.position_rule = self.net.version, self.net.position_rule
         self.net.pretrained.set_grad_checkpointing(grad_checkpointing)

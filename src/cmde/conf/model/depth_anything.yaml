@@ -4,6 +4,7 @@ encoder: tiny          # tiny (CPU) | vits | vitb | vitl
 ch: true               # confidence head (BCE against P_c)
 ch_detach: false       # true: the head's BCE trains the head only, not the shared decoder (docs/science.md §5)
 variance_head: false   # a learned variance of log depth (log σ² per pixel), trained by loss.robust=gnll
+head_dropout: 0.0      # dropout in the DPT decoder (MC dropout: 0.1, arm=mc_dropout)
 output: metric         # metric (mm) | relative (official inverse-depth head)
 max_depth: ${data.depth_range.1}     # metric output: depth = max_depth · sigmoid(x), mm
 depth_range: ${data.depth_range}     # evaluation range, mm

@@ -99,3 +99,28 @@ def test_pretrained_official_checkpoint_starts_the_module(tmp_path):
     with torch.no_grad():
         depth = module(torch.rand(1, 3, 56, 70))["depth"]
     assert ((depth > 0) & (depth < cfg.model.max_depth)).all()
+
+
+def test_the_uncertainty_estimators_of_a_checkpoint_are_scored_against_the_truth(smoke_checkpoints, tmp_path):
+    """Flip and a deep ensemble (the CA checkpoint with the baseline's) over the test split: each
+    estimator's AUSE, AURG, ρ and cost in the table; MC dropout on a model without dropout is one
+    clear error before anything runs."""
+    common = [
+        "-m",
+        "cmde.cli.evaluate",
+        f"ckpt={smoke_checkpoints[True]}",
+        f"paths.log_dir={tmp_path}/logs",
+        *commands.shared_cache(),
+        "data=synthetic_smoke",
+        "+synthetic_smoke.num_workers=0",
+    ]
+    _run([*common, "uncertainty=[flip,deep_ensemble]", f"members=[{smoke_checkpoints[False]}]"], tmp_path)
+    (results,) = tmp_path.glob("logs/evaluate/runs/*/results.json")
+    (row,) = json.loads(results.read_text())["rows"]
+    for name in ("flip", "deep_ensemble"):
+        assert row[f"{name}/ms_per_frame"] > 0 and -1 <= row[f"{name}/spearman"] <= 1
+        assert row[f"{name}/ause_abs_rel"] >= 0 and f"{name}/aurg_abs_rel" in row
+    assert "mc_dropout/aurg_abs_rel" not in row and "gnll/aurg_abs_rel" not in row
+    assert "flip AURG" in (results.parent / "results.md").read_text()
+    proc = commands.run([*common, "uncertainty=[mc_dropout]"], cwd=tmp_path, timeout=300)
+    assert proc.returncode == 2 and "has no dropout" in proc.stderr and "model.head_dropout" in proc.stderr

@@ -2,12 +2,20 @@
 
     cmde-evaluate ckpt=PATH data=[synthetic,stereokp] [alignment=median|scale_shift|none]
         [+stereokp.root=/data/stereokp]        # a setting of one dataset only
+        [uncertainty=[flip,mc_dropout,deep_ensemble] passes=10 members=[PATH,…]]
 
 ``ckpt`` is any metric model :func:`cmde.load` takes (a training checkpoint or its
 safetensors export), read once. For each dataset the test split is run through the model (a Lightning test loop, so
 ``trainer.devices`` works as in training) with that dataset's depth range and the chosen
 per-image alignment; the rows are written to ``results.md``, ``results.csv`` and
 ``results.json`` in the run directory, which also state the alignment and the depth range.
+
+Beside the confidence head's P̂ (``ch/*``) and a variance head's σ (``gnll/*``), which the test
+scores where the model has them, ``uncertainty`` runs the inference-time estimators of the
+model's own error over each test split (:class:`~cmde.training.steps.UncertaintyEstimators`):
+flip test-time augmentation, MC dropout (``passes``; the model needs ``model.head_dropout`` > 0)
+and a deep ensemble of ``ckpt`` with the ``members`` checkpoints; each with its AUSE, AURG,
+Spearman ρ against the true depth and its cost per frame.
 """
 
 from __future__ import annotations
@@ -29,11 +37,13 @@ from cmde.api import load
 from cmde.cli.train import TrainConfig
 from cmde.config.runner import Paths, hydra_main
 from cmde.config.schema import KwargsOf, Unchecked, check
-from cmde.core.errors import DataError
+from cmde.config.values import Range
+from cmde.core.errors import ConfigError, DataError
 from cmde.files import tables
 from cmde.metrics.depth import Alignment
 from cmde.metrics.registry import entry
-from cmde.training.steps import VideoMetrics
+from cmde.models import Predictor, uncertainty
+from cmde.training.steps import ESTIMATORS, Estimator, UncertaintyEstimators, VideoMetrics
 from cmde.video.sequences import stabilised_key
 
 COLUMNS = (
@@ -47,6 +57,8 @@ COLUMNS = (
     "ch/aurg_abs_rel",
     "ch/ece",
     "ch/spearman",
+    *(f"{name}/{key}" for name in ("gnll", *ESTIMATORS) for key in ("ause_abs_rel", "aurg_abs_rel", "spearman")),
+    *(f"{name}/ms_per_frame" for name in ESTIMATORS),
     "ensemble/ause_abs_rel",
     "ensemble/ece",
 )
@@ -78,6 +90,9 @@ class EvaluateConfig:
     data: Annotated[Any, Unchecked("the selected datasets' merged node is not used; each is checked alone")]
     trainer: Annotated[dict, KwargsOf(L.Trainer)]  # Lightning Trainer arguments
     alignment: Alignment
+    uncertainty: list[Estimator]
+    passes: Annotated[int, Range(2)]
+    members: list[str]
 
 
 def _dataset_config(name: str, overrides: list[str]) -> DictConfig:
@@ -87,15 +102,28 @@ def _dataset_config(name: str, overrides: list[str]) -> DictConfig:
     return compose("train", overrides=[f"data={name}", *[o for o in overrides if o.startswith(PASSED_ON)], *own])
 
 
-def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, overrides: list[str]) -> list[dict]:
-    from cmde.training.depth_module import DepthModule
-
+def metric_model(ckpt: str) -> Predictor:
+    """The model at ``ckpt``, refused unless it is metric (mm)."""
     model = load(ckpt)  # missing, unreadable or foreign: one error naming the file
     if not model.metric:
         raise DataError(
             f"checkpoint '{ckpt}': a relative model (inverse depth up to scale and shift); cmde-evaluate "
             "needs a metric one (mm): a cmde training checkpoint or its export"
         )
+    return model
+
+
+def evaluate(
+    ckpt: str,
+    datasets: list[str],
+    alignment: str,
+    trainer_cfg: dict,
+    overrides: list[str],
+    estimators: UncertaintyEstimators | None = None,
+) -> list[dict]:
+    from cmde.training.depth_module import DepthModule
+
+    model = metric_model(ckpt)
     net = model.net
     configs = {name: _dataset_config(name, overrides) for name in datasets}
     for cfg in configs.values():  # every dataset's config, before any is evaluated
@@ -121,7 +149,8 @@ def evaluate(ckpt: str, datasets: list[str], alignment: str, trainer_cfg: dict, 
             enable_checkpointing=False,
             enable_model_summary=False,
             enable_progress_bar=False,
-            callbacks=[VideoMetrics(cfg.data.get("root"))],  # the benchmark's test sequences in order (rank 0)
+            # the benchmark's test sequences in order, the estimators (rank 0)
+            callbacks=[VideoMetrics(cfg.data.get("root")), *([estimators] if estimators else [])],
             **trainer_cfg,
         )
         metrics = trainer.test(module, datamodule=instantiate(cfg.data), verbose=False)[0]
@@ -155,7 +184,15 @@ def main(cfg: EvaluateConfig) -> None:
     value = selected[-1].value() if selected else DEFAULT_DATASETS  # data=[a,b] selects several configs
     datasets = [str(v) for v in value] if isinstance(value, list) else [str(value)]
     overrides = [o for o in task if not o.startswith("data=")]
-    rows = evaluate(cfg.ckpt, datasets, cfg.alignment, cfg.trainer, overrides)
+    if "deep_ensemble" in cfg.uncertainty and not cfg.members:
+        raise ConfigError("uncertainty=[deep_ensemble]: members is empty; expected the ensemble's other checkpoints")
+    if "mc_dropout" in cfg.uncertainty and not uncertainty.has_dropout(metric_model(cfg.ckpt).net):
+        raise ConfigError(
+            f"uncertainty=[mc_dropout]: checkpoint '{cfg.ckpt}' has no dropout; train it with model.head_dropout > 0"
+        )
+    members = [metric_model(m).net for m in cfg.members] if "deep_ensemble" in cfg.uncertainty else []
+    estimators = UncertaintyEstimators(cfg.uncertainty, cfg.passes, members)
+    rows = evaluate(cfg.ckpt, datasets, cfg.alignment, cfg.trainer, overrides, estimators)
     if rank_zero_only.rank != 0:  # under DDP every rank runs this; rank 0 alone has the video columns and writes
         return
     out_dir = Path(cfg.paths.output_dir)

@@ -11,6 +11,9 @@ defaults:
 task_name: evaluate
 ckpt: ???
 alignment: median       # median | scale_shift | none (per image, before ARE / δ1)
+uncertainty: []         # estimators of the model's own error: flip | mc_dropout | deep_ensemble (cmde.models.uncertainty)
+passes: 10              # MC dropout's passes (the model needs model.head_dropout > 0)
+members: []             # deep_ensemble: the other checkpoints (ckpt is the first member)
 trainer:
   accelerator: auto
   devices: 1

@@ -8,8 +8,9 @@ A key is the metric's name in ``metrics.json`` after the split (``test/true/are`
 ``true/are``): ``are`` against the labels, ``true/…`` against the true depth, ``true/<region>/…``
 inside an artifact region of the synthetic benchmark (``<region>/…`` against the labels there),
 ``aligned/…`` after the image's alignment, ``ch/…`` of the confidence head (``ch_raw/…`` before
-its post-hoc calibration), ``gnll/…`` of a variance head's σ, ``ensemble/…`` of the ensemble's
-P_c, ``stabilised/…`` through the video stabiliser, ``video/…`` of whole test sequences in order.
+its post-hoc calibration), ``gnll/…``, ``flip/…``, ``mc_dropout/…``, ``deep_ensemble/…`` of the
+estimators of the model's own error, ``ensemble/…`` of the ensemble's P_c, ``stabilised/…``
+through the video stabiliser, ``video/…`` of whole test sequences in order.
 """
 
 from __future__ import annotations
@@ -96,6 +97,32 @@ def _video(kind: str) -> list[Entry]:
     ]
 
 
+def _uncertainty(prefix: str, label: str, what: str, cost: bool = True) -> list[Entry]:
+    """The entries of an estimator of the model's own error (``prefix``: ``gnll/``, ``flip/``, …).
+
+    Each is ranked against the true depth (:mod:`cmde.training.steps`), with its cost if ``cost``.
+    """
+    return [
+        Entry(f"{prefix}ause_abs_rel", f"{label} AUSE", False, f"AUSE of {what} as an uncertainty of the depth"),
+        Entry(f"{prefix}aurg_abs_rel", f"{label} AURG", True, f"AURG of {what}: random removal's area minus its own"),
+        Entry(f"{prefix}spearman", f"{label} ρ", False, f"Spearman ρ between −({what}) and the error (good: negative)"),
+        *(
+            [
+                Entry(
+                    f"{prefix}ms_per_frame",
+                    f"{label} cost",
+                    False,
+                    f"time of {what} per frame",
+                    unit="ms",
+                    format=".1f",
+                )
+            ]
+            if cost
+            else []
+        ),
+    ]
+
+
 def _keypoint_band(lo: float, hi: float) -> list[Entry]:
     """The entries of one band of :mod:`~cmde.metrics.keypoint_bands` (keypoints aligned to the true depth)."""
     name, span = band_name(lo, hi), f"{lo:g}–{hi:g} px" if hi < float("inf") else f"> {lo:g} px"
@@ -139,9 +166,10 @@ _ALL = [
     Entry("ch/ause_abs_rel", "CH AUSE", False, "area between the head's sparsification curve and the oracle's"),
     Entry("ch/aurg_abs_rel", "CH AURG", True, "area between random removal's curve and the head's"),
     Entry("ch/spearman", "CH ρ", False, "Spearman ρ between the head's confidence and its error (good: negative)"),
-    Entry("gnll/ause_abs_rel", "σ AUSE", False, "AUSE of a variance head's σ (Gaussian NLL) as an uncertainty"),
-    Entry("gnll/aurg_abs_rel", "σ AURG", True, "AURG of a variance head's σ (Gaussian NLL) as an uncertainty"),
-    Entry("gnll/spearman", "σ ρ", False, "Spearman ρ between a variance head's −σ and the error (good: negative)"),
+    *_uncertainty("gnll/", "σ", "a variance head's σ (Gaussian NLL)", cost=False),
+    *_uncertainty("flip/", "flip", "the flip test-time augmentation's disagreement"),
+    *_uncertainty("mc_dropout/", "MC", "MC dropout's std of log depth"),
+    *_uncertainty("deep_ensemble/", "ens.", "a deep ensemble's std of log depth"),
     Entry("ensemble/ause_abs_rel", "P_c AUSE", False, "AUSE of the ensemble's P_c as a confidence of its labels"),
     Entry("ensemble/ece", "P_c ECE", False, "ECE of the ensemble's P_c as a confidence of its labels"),
     *_video(""),

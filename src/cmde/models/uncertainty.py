@@ -40,16 +40,20 @@ def flip(net: DepthAnything, image: torch.Tensor) -> tuple[torch.Tensor, torch.T
     return depth, (depth - mirrored).abs() / depth.clamp(min=1e-6)
 
 
+def has_dropout(net: nn.Module) -> bool:
+    """Whether ``net`` has a dropout layer with a non-zero probability (MC dropout needs one)."""
+    return any(isinstance(m, nn.Dropout) and m.p > 0 for m in net.modules())
+
+
 @contextlib.contextmanager
-def dropout_on(net: nn.Module) -> Iterator[int]:
-    """Every dropout layer of ``net`` in training mode inside the block (the rest as it was);
-    yields how many have a non-zero probability."""
+def dropout_on(net: nn.Module) -> Iterator[None]:
+    """Every dropout layer of ``net`` in training mode inside the block (the rest as it was)."""
     layers = [m for m in net.modules() if isinstance(m, nn.Dropout)]
     modes = [m.training for m in layers]
     for m in layers:
         m.train()
     try:
-        yield sum(m.p > 0 for m in layers)
+        yield
     finally:
         for m, mode in zip(layers, modes, strict=True):
             m.train(mode)
@@ -80,10 +84,10 @@ def mc_dropout(
     """
     if passes < 2:
         raise ConfigError(f"MC dropout: passes={passes}; expected at least 2")
+    if not has_dropout(net):
+        raise ConfigError("MC dropout: the model has no dropout; train it with model.head_dropout > 0")
     devices = [image.device] if image.device.type == "cuda" else []
-    with dropout_on(net) as active, torch.random.fork_rng(devices=devices):
-        if not active:
-            raise ConfigError("MC dropout: the model has no dropout; train it with model.head_dropout > 0")
+    with dropout_on(net), torch.random.fork_rng(devices=devices):
         torch.manual_seed(seed)
         return _spread([net(image)["depth"] for _ in range(passes)])
 

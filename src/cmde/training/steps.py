@@ -9,23 +9,31 @@ from ``trainer.test`` with the rest.
 * :class:`TrainingMemorisation` — the share of the training frames' wrong labels the tested
   weights learnt and the slope of their error on the labels' (:class:`~cmde.metrics.Memorisation`),
   where the training frames have a true depth (the synthetic benchmark); the slope's sums per
-  training sequence go into the module's ``sequence_sums`` (``<stage>/memorisation``).
+  training sequence go into the module's ``sequence_sums`` (``<stage>/memorisation``);
+* :class:`UncertaintyEstimators` — the inference-time estimators of the tested model's own error
+  (:mod:`cmde.models.uncertainty`: flip, MC dropout, a deep ensemble with other checkpoints) over
+  the test split, scored against its true depth as the confidence head is
+  (``<stage>/<estimator>/aurg_abs_rel``, AUSE, Spearman ρ) with their cost per frame
+  (``<stage>/<estimator>/ms_per_frame``); only the test of the best weights (``test``).
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
+from typing import Literal, get_args
 
 import torch
 from lightning.pytorch import Callback, LightningModule, Trainer
 from torch.utils.data import DataLoader
 
 from cmde.data.sample import REGIONS, collate
-from cmde.metrics import Memorisation
+from cmde.metrics import Memorisation, align_batch
 from cmde.metrics.memorisation import image_slope_sums
 from cmde.metrics.per_sequence import PerSequence, sequence_keys
-from cmde.models import Predictor
+from cmde.models import DepthAnything, Predictor, uncertainty
+from cmde.training.stage_metrics import confidence_ranking, head_reference
 from cmde.video.sequences import has_motion, video_metrics
 
 log = logging.getLogger(__name__)
@@ -96,3 +104,57 @@ class TrainingMemorisation(Callback):
         pl_module.sequence_sums[f"{pl_module.test_stage}/memorisation"] = by_sequence.compute()
         seconds = time.perf_counter() - start
         log.info("memorisation of %s: %d training frames (%.1f s)", pl_module.test_stage, len(reader), seconds)
+
+
+Estimator = Literal["flip", "mc_dropout", "deep_ensemble"]  # what UncertaintyEstimators can run
+ESTIMATORS: tuple[str, ...] = get_args(Estimator)
+
+
+class UncertaintyEstimators(Callback):
+    """The tested model's inference-time uncertainty estimators (module docstring).
+
+    Args:
+        estimators: Which of :data:`ESTIMATORS` to run.
+        passes: MC dropout's passes.
+        members: The deep ensemble's other nets (the tested one is its first member).
+    """
+
+    def __init__(self, estimators: Sequence[Estimator], passes: int = 10, members: Sequence[DepthAnything] = ()):
+        self.estimators, self.passes, self.members = tuple(estimators), passes, list(members)
+
+    def _run(self, name: str, net: DepthAnything, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if name == "flip":
+            return uncertainty.flip(net, image)
+        if name == "mc_dropout":
+            return uncertainty.mc_dropout(net, image, self.passes)
+        return uncertainty.deep_ensemble([net, *(m.to(image.device).eval() for m in self.members)], image)
+
+    def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        if pl_module.test_stage != "test" or not self.estimators or not trainer.is_global_zero:
+            return
+        stage, device, (lo, hi) = pl_module.test_stage, pl_module.device, pl_module.hparams.depth_range
+        alignment = pl_module.hparams.alignment
+        ranking = {name: confidence_ranking(lo, hi, "none", f"{stage}/{name}/").to(device) for name in self.estimators}
+        for metrics in ranking.values():
+            for metric in metrics.values():
+                metric.sync_on_compute = False  # rank 0 alone (the other ranks are in the module's gathers)
+        seconds, frames = dict.fromkeys(self.estimators, 0.0), 0
+        with torch.inference_mode(), trainer.precision_plugin.forward_context():
+            for batch in trainer.datamodule.test_dataloader():
+                image = batch["image"].to(device)
+                reference = head_reference({k: v.to(device) for k, v in batch.items() if k in ("depth", "eval_depth")})
+                frames += len(image)
+                for name in self.estimators:
+                    start = time.perf_counter()
+                    depth, spread = self._run(name, pl_module.net, image)
+                    if device.type == "cuda":
+                        torch.cuda.synchronize(device)
+                    seconds[name] += time.perf_counter() - start
+                    aligned = align_batch(depth, reference, lo, hi, alignment)
+                    ranking[name].update(aligned, reference, -spread.float())
+        values = {}
+        for name, metrics in ranking.items():
+            values |= {k[len(stage) + 1 :]: float(v) for k, v in metrics.compute().items() if v.ndim == 0}
+            values[f"{name}/ms_per_frame"] = 1000.0 * seconds[name] / max(frames, 1)
+        _log(pl_module, stage, values)
+        log.info("uncertainty estimators %s on %d test frames", ", ".join(self.estimators), frames)

@@ -26,8 +26,13 @@ def test_flip_is_the_relative_disagreement_with_the_mirror_images_depth():
     assert torch.equal(depth, net(IMAGE)["depth"])
     mirrored = net(IMAGE.flip(-1))["depth"].flip(-1)
     assert torch.allclose(uncertainty, (depth - mirrored).abs() / depth)
-    symmetric = torch.cat([IMAGE[..., :35], IMAGE[..., :35].flip(-1)], dim=-1)  # its own mirror image
-    assert flip(net, symmetric)[1].max() < uncertainty.max()
+    assert uncertainty.max() > 0  # a trained-from-nothing net is not mirror-symmetric
+
+    class Brightness(torch.nn.Module):  # depth from each pixel's own colour: equivariant under a flip
+        def forward(self, image):
+            return {"depth": 10.0 + image.mean(1, keepdim=True)}
+
+    assert torch.equal(flip(Brightness(), IMAGE)[1], torch.zeros(2, 1, 56, 70))
 
 
 @torch.no_grad()

@@ -51,6 +51,7 @@ from cmde.metrics.depth import Alignment
 from cmde.models.depth_anything import Encoder, Output, PositionRule
 from cmde.models.finetune import Finetune, LoraSettings
 from cmde.models.net import NetConfig
+from cmde.models.weights import load_depth_anything
 from cmde.training.losses import ConfidenceAwareLoss
 from cmde.training.optim import one_cycle, optimizer_partial, optimizer_record
 from cmde.training.stage_metrics import StageMetrics
@@ -157,9 +158,14 @@ class DepthModule(L.LightningModule):
                     "loss.cal_weights=prior_agreement: the teacher is the prior the run starts from; "
                     "set model.pretrained"
                 )
-            self.teacher = Teacher(
-                NetConfig(encoder, False, output, max_depth, version, position_rule).build(pretrained)
-            )
+            with torch.random.fork_rng():  # the run's own random stream as without a teacher
+                teacher = load_depth_anything(pretrained, encoder=encoder, version=version)
+            if teacher.output != "metric":
+                raise ConfigError(
+                    f"loss.cal_weights=prior_agreement: model.pretrained={pretrained} is a relative model; the "
+                    "teacher's depth must be metric (a prior cmde trained, e.g. model.pretrained=prior)"
+                )
+            self.teacher = Teacher(teacher)
         self.metrics = nn.ModuleDict(
             {stage: StageMetrics(stage, *depth_range, alignment, stage != "val") for stage in STAGES}
         )
@@ -190,7 +196,17 @@ class DepthModule(L.LightningModule):
             ).to(self.device)
 
     def on_fit_start(self) -> None:
-        """With a teacher and no ``loss.agreement_tau``: choose τ on the validation labels."""
+        self._choose_tau()
+
+    def on_validation_start(self) -> None:
+        self._choose_tau()
+
+    def on_test_start(self) -> None:
+        self._choose_tau()
+
+    def _choose_tau(self) -> None:
+        """With a teacher and no ``loss.agreement_tau`` yet: choose τ on the validation labels
+        (before the first loss that needs it: fitting, or a validation or test without one)."""
         if self.teacher is None or self.loss.agreement_tau is not None:
             return
         datamodule = getattr(self.trainer, "datamodule", None)

@@ -14,7 +14,9 @@ from ``trainer.test`` with the rest.
   (:mod:`cmde.models.uncertainty`: flip, MC dropout, a deep ensemble with other checkpoints) over
   the test split, scored against its true depth as the confidence head is
   (``<stage>/<estimator>/aurg_abs_rel``, AUSE, Spearman ρ) with their cost per frame
-  (``<stage>/<estimator>/ms_per_frame``); only the test of the best weights (``test``).
+  (``<stage>/<estimator>/ms_per_frame``, after one untimed pass); only the test of the best
+  weights (``test``). Like :class:`VideoMetrics` it runs on rank 0 while the other ranks wait:
+  under DDP a long run (many MC passes, a large split) wants ``trainer.devices=1``.
 """
 
 from __future__ import annotations
@@ -127,7 +129,14 @@ class UncertaintyEstimators(Callback):
             return uncertainty.flip(net, image)
         if name == "mc_dropout":
             return uncertainty.mc_dropout(net, image, self.passes)
-        return uncertainty.deep_ensemble([net, *(m.to(image.device).eval() for m in self.members)], image)
+        return uncertainty.deep_ensemble([net, *self.members], image)
+
+    @staticmethod
+    def _batches(trainer: Trainer):
+        """The test split's batches, over every dataloader (``data=mix`` has one per dataset)."""
+        loaders = trainer.datamodule.test_dataloader()
+        for loader in loaders if isinstance(loaders, list) else [loaders]:
+            yield from loader
 
     def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if pl_module.test_stage != "test" or not self.estimators or not trainer.is_global_zero:
@@ -138,11 +147,15 @@ class UncertaintyEstimators(Callback):
         for metrics in ranking.values():
             for metric in metrics.values():
                 metric.sync_on_compute = False  # rank 0 alone (the other ranks are in the module's gathers)
+        self.members = [m.to(device).eval() for m in self.members]
         seconds, frames = dict.fromkeys(self.estimators, 0.0), 0
         with torch.inference_mode(), trainer.precision_plugin.forward_context():
-            for batch in trainer.datamodule.test_dataloader():
+            for i, batch in enumerate(self._batches(trainer)):
                 image = batch["image"].to(device)
                 reference = head_reference({k: v.to(device) for k, v in batch.items() if k in ("depth", "eval_depth")})
+                if i == 0:  # one untimed pass of each: the first call's set-up is no cost per frame
+                    for name in self.estimators:
+                        self._run(name, pl_module.net, image)
                 frames += len(image)
                 for name in self.estimators:
                     start = time.perf_counter()

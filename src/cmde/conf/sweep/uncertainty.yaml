@@ -1,15 +1,15 @@
 # @package _global_
 # The models of the uncertainty estimators' table (docs/science.md Part III, Q2), prior 0: B_mc (the
-# baseline with dropout 0.1 in the DPT decoder, for MC dropout) × training seeds 0–4. The deep
-# ensemble's two more baselines: python train.py -m sweep=trust arm=baseline seed=3,4 prior.seed=0
-#   python train.py -m sweep=uncertainty      (5 jobs, ≈ 17 min on 2 CPU cores)
-#   cmde-evaluate ckpt=<C's best> data=synthetic benchmark=wild uncertainty=[flip] …
+# baseline with dropout 0.1 in the DPT decoder, for MC dropout) and B (the deep ensemble's five
+# members, from one commit) × training seeds 0–4.
+#   python train.py -m sweep=uncertainty      (10 jobs, ≈ 35 min on 2 CPU cores)
+#   cmde-evaluate ckpt=<a checkpoint> data=synthetic benchmark=wild uncertainty=[flip,mc_dropout] …
 defaults:
   - /experiment/wild
 
 task_name: uncertainty
 hydra:
-  sweeper:                  # 5 jobs
+  sweeper:                  # 10 jobs
     params:
-      arm: mc_dropout
+      arm: mc_dropout,baseline
       seed: 0,1,2,3,4

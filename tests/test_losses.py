@@ -1,7 +1,8 @@
-"""Losses: hand-computed values, CAL with all-ones confidence equals the plain loss, a
-zero-confidence pixel contributes zero gradient, every term is linear in the weights' level (the
-paper's 1/N Σ P_c·l; SiLog in its ``sum_w`` form, not in ``paper_1n``), and the controls' weights
-(shuffled, swapped, oracle)."""
+"""Losses (cmde.training.losses, cmde.training.robust): hand-computed values, CAL with all-ones
+confidence equals the plain loss, a zero-confidence pixel contributes zero gradient, every term is
+linear in the weights' level (the paper's 1/N Σ P_c·l; SiLog in its ``sum_w`` form, not in
+``paper_1n``), the controls' weights (shuffled, swapped, oracle), and the ensemble-free terms
+(trimming, the Gaussian NLL, the prior-agreement weights)."""
 
 from __future__ import annotations
 
@@ -17,11 +18,10 @@ from cmde.training.losses import (
     ConfidenceAwareLoss,
     confidence_bce,
     edge_aware_smoothness,
-    gaussian_nll_loss,
     gradient_matching_loss,
     silog_loss,
-    trim_mask,
 )
+from cmde.training.robust import gaussian_nll_loss, trim_mask
 
 
 def _batch(seed: int = 0, h: int = 16, w: int = 20) -> tuple[torch.Tensor, dict]:

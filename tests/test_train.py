@@ -156,6 +156,7 @@ def test_zero_epochs_evaluate_the_starting_weights(tmp_path):
     assert metrics["test"]["test/video/true/are"] != metrics["test"]["test/true/are"]
 
 
+@pytest.mark.slow  # a minute; the terms themselves: tests/test_losses.py, tests/test_model.py
 def test_the_ensemble_free_arms_train_end_to_end(tmp_path):
     """Trimming, the Gaussian NLL of a variance head and the prior-agreement weights in one smoke
     run from a saved prior: each term is logged, τ is chosen and logged, and the checkpoint loads

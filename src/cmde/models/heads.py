@@ -99,7 +99,7 @@ class ConfidenceHead(PixelHead):
 class VarianceHead(PixelHead):
     """A learned aleatoric variance (Kendall & Gal 2017): a :class:`PixelHead` whose output is
     s = log σ², σ the spread of log depth the model expects at each pixel (σ ≈ its relative error),
-    trained with the Gaussian NLL (:func:`cmde.training.losses.gaussian_nll_loss`; ``loss.robust=gnll``).
+    trained with the Gaussian NLL (:func:`cmde.training.robust.gaussian_nll_loss`; ``loss.robust=gnll``).
     s is kept in :data:`LOG_VARIANCE_RANGE` (σ from 0.25 % to 20×) so that the NLL stays finite."""
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:

@@ -171,7 +171,7 @@ def agreement_weights(label: torch.Tensor, teacher: torch.Tensor, mask: torch.Te
 
     Examples:
         >>> y = torch.tensor([[[[10.0, 20.0, 40.0]]]]); t = torch.full_like(y, 20.0)
-        >>> [round(v, 3) for v in agreement_weights(y, t, y > 0, 0.693).flatten().tolist()]
+        >>> [round(v, 3) for v in agreement_weights(y, t, y > 0, 0.6931472).flatten().tolist()]
         [0.607, 1.0, 0.607]
     """
     d = log_disagreement(label, teacher, mask)

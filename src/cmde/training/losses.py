@@ -30,15 +30,9 @@ label-validity map.
   L = Σ (|∂x d̄|·e^{−|∂x I|}·w_x + |∂y d̄|·e^{−|∂y I|}·w_y) / N, each gradient weighted as above.
 * :func:`confidence_bce` — BCE of the confidence head's logits against the soft target P_c,
   averaged over valid pixels.
-* :func:`gaussian_nll_loss` — a learned aleatoric variance (Kendall & Gal 2017; ``robust=gnll``,
-  in place of SiLog): with s = log σ² from the model's variance head,
-  L = 1/N Σ w·½(g²·e^{−s} + s); a pixel it cannot fit can be given a large σ and so a small
-  weight, at the price of the ½·s term. Unlike SiLog it forgives no global scale (the
-  evaluation's median scaling does).
-* :func:`trim_mask` — Depth Anything V2's rule for pseudo-labels (``trim``): per image, the
-  ⌈f·n⌉ labelled pixels with the largest SiLog residual |g − ḡ| (ḡ the image's mean log error,
-  the scale SiLog forgives) get weight 0 in every depth term; ⌊(1 − f)·n⌋ are kept. It needs no
-  ensemble, and combines with CAL (its weights times the kept map).
+* :func:`~cmde.training.robust.gaussian_nll_loss` (``robust=gnll``, in place of SiLog) and
+  :func:`~cmde.training.robust.trim_mask` (``trim``): noise-robust training that needs no
+  ensemble (:mod:`cmde.training.robust`).
 
 Which weights CAL uses (``cal_weights``): the label confidence P_c (``confidence``, the paper's),
 a control of the studies (``shuffled``, ``swapped``, ``oracle``) or a weighting that needs no
@@ -47,15 +41,14 @@ ensemble (``prior_agreement``): :mod:`cmde.training.cal_weights`.
 
 from __future__ import annotations
 
-import math
-from typing import Annotated, Literal
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from cmde.config.schema import checked
-from cmde.config.values import NonNegative, PositiveFloat, PositiveInt, Probability, Range
+from cmde.config.values import NonNegative, PositiveFloat, PositiveInt, Probability
 from cmde.core.errors import ConfigError
 from cmde.training.cal_weights import (
     CalWeights,
@@ -64,16 +57,9 @@ from cmde.training.cal_weights import (
     shuffled_weights,
     swapped_weights,
 )
+from cmde.training.robust import EPS, Robust, Trim, gaussian_nll_loss, masked_weights, trim_mask
 
-EPS = 1e-7
 CalNorm = Literal["sum_w", "paper_1n"]  # how SiLog's moments take the weights (module docstring)
-Trim = Annotated[float, Range(0, 1, hi_open=True)]  # the share of each image's labelled pixels trimmed
-Robust = Literal["none", "gnll"]  # the per-pixel depth term: SiLog, or the Gaussian NLL of a learned variance
-
-
-def _weights(mask: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
-    m = mask.float()
-    return m if weight is None else m * weight.float()
 
 
 def silog_loss(
@@ -111,7 +97,7 @@ def silog_loss(
         3.0755
     """
     n = mask.float().sum()
-    w = _weights(mask, weight)
+    w = masked_weights(mask, weight)
     total = w.sum()
     if n <= 0 or total <= 0:
         return pred.sum() * 0.0
@@ -174,7 +160,7 @@ def gradient_matching_loss(
     n = m.sum()
     if n <= 0:
         return pred.sum() * 0.0
-    w = _weights(mask, weight)
+    w = masked_weights(mask, weight)
     inv_pred = 1000.0 / pred.float().clamp(min=EPS)
     inv_target = torch.where(mask, 1000.0 / target.float().clamp(min=EPS), 0.0)
     residual = m * (_align(inv_pred, inv_target, w) - inv_target)
@@ -212,7 +198,7 @@ def edge_aware_smoothness(
     n = mask.float().sum()
     if n <= 0:
         return pred.sum() * 0.0
-    w = _weights(mask, weight)
+    w = masked_weights(mask, weight)
     disp = 1.0 / pred.float().clamp(min=EPS)
     scale = (w * disp).sum((2, 3), keepdim=True) / w.sum((2, 3), keepdim=True).clamp(min=EPS)
     disp = disp / (scale + EPS)
@@ -220,76 +206,6 @@ def edge_aware_smoothness(
     ex = torch.exp(-(img[..., :, 1:] - img[..., :, :-1]).abs().mean(1, keepdim=True))
     ey = torch.exp(-(img[..., 1:, :] - img[..., :-1, :]).abs().mean(1, keepdim=True))
     return _weighted_gradients(disp, w, (ex, ey)) / n
-
-
-def gaussian_nll_loss(
-    pred: torch.Tensor,
-    target: torch.Tensor,
-    mask: torch.Tensor,
-    log_variance: torch.Tensor,
-    weight: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """Gaussian negative log-likelihood of log depth under a per-pixel variance (module docstring).
-
-    Args:
-        pred: B×1×H×W predicted depth (> 0).
-        target: B×1×H×W label depth.
-        mask: B×1×H×W boolean label-validity map.
-        log_variance: B×1×H×W s = log σ², σ the expected spread of log depth.
-        weight: Optional B×1×H×W per-pixel weights (None: all ones).
-
-    Returns:
-        1/N Σ w·½(g²·e^{−s} + s), a scalar (0, still attached to the graph, without a valid pixel).
-
-    Examples:
-        With σ = 1 (s = 0) it is half the mean squared log error:
-
-        >>> p = torch.tensor([[[[2.0, 1.0]]]]); y = torch.ones_like(p); m = y > 0
-        >>> round(gaussian_nll_loss(p, y, m, torch.zeros_like(p)).item(), 4)  # ½·(log² 2 + 0)/2
-        0.1201
-    """
-    n = mask.float().sum()
-    if n <= 0:
-        return pred.sum() * 0.0 + log_variance.sum() * 0.0
-    w = _weights(mask, weight)
-    g = torch.where(mask, torch.log(pred.float() + EPS) - torch.log(target.float() + EPS), 0.0)
-    s = log_variance.float()
-    return (w * 0.5 * (g * g * torch.exp(-s) + s)).sum() / n
-
-
-def trim_mask(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, fraction: float) -> torch.Tensor:
-    """The labelled pixels Depth Anything V2's trimming keeps (module docstring).
-
-    Args:
-        pred: B×1×H×W predicted depth (> 0); not differentiated.
-        target: B×1×H×W label depth.
-        mask: B×1×H×W boolean label-validity map.
-        fraction: f, the share of each image's n labelled pixels left out, in [0, 1).
-
-    Returns:
-        B×1×H×W boolean map: per image the ⌊(1 − f)·n⌋ labelled pixels of smallest residual
-        |g − ḡ| (ties kept in raster order), False elsewhere.
-
-    Examples:
-        Ten labelled pixels, one 3× too far: f = 0.1 leaves out that one (⌊0.9·10⌋ = 9 kept).
-
-        >>> y = torch.full((1, 1, 1, 10), 50.0); p = y.clone(); p[..., 4] = 150.0
-        >>> trim_mask(p, y, y > 0, 0.1).flatten().tolist().index(False)
-        4
-    """
-    with torch.no_grad():
-        g = torch.log(pred.float().clamp(min=EPS)) - torch.log(target.float().clamp(min=EPS))
-        keep = torch.zeros_like(mask)
-        for i in range(len(mask)):
-            valid = mask[i].flatten()
-            n = int(valid.sum())
-            kept = math.floor(round((1.0 - fraction) * n, 9))
-            residual = g[i].flatten()[valid]
-            order = torch.argsort((residual - residual.mean()).abs(), stable=True)[:kept]
-            flat = keep[i].flatten()
-            flat[valid.nonzero().flatten()[order]] = True
-            keep[i] = flat.view_as(keep[i])
-    return keep
 
 
 def confidence_bce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

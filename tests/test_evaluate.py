@@ -101,6 +101,7 @@ def test_pretrained_official_checkpoint_starts_the_module(tmp_path):
     assert ((depth > 0) & (depth < cfg.model.max_depth)).all()
 
 
+@pytest.mark.slow  # two evaluations in subprocesses; the estimators themselves: tests/test_uncertainty.py
 def test_the_uncertainty_estimators_of_a_checkpoint_are_scored_against_the_truth(smoke_checkpoints, tmp_path):
     """Flip and a deep ensemble (the CA checkpoint with the baseline's) over the test split: each
     estimator's AUSE, AURG, ρ and cost in the table; MC dropout on a model without dropout is one

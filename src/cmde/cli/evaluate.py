@@ -123,8 +123,12 @@ def evaluate(
 ) -> list[dict]:
     from cmde.training.depth_module import DepthModule
 
-    model = metric_model(ckpt)
+    model = metric_model(ckpt)  # read once
     net = model.net
+    if estimators and "mc_dropout" in estimators.estimators and not uncertainty.has_dropout(net):
+        raise ConfigError(
+            f"uncertainty=[mc_dropout]: checkpoint '{ckpt}' has no dropout; train it with model.head_dropout > 0"
+        )
     configs = {name: _dataset_config(name, overrides) for name in datasets}
     for cfg in configs.values():  # every dataset's config, before any is evaluated
         check(cfg, TrainConfig)
@@ -186,10 +190,6 @@ def main(cfg: EvaluateConfig) -> None:
     overrides = [o for o in task if not o.startswith("data=")]
     if "deep_ensemble" in cfg.uncertainty and not cfg.members:
         raise ConfigError("uncertainty=[deep_ensemble]: members is empty; expected the ensemble's other checkpoints")
-    if "mc_dropout" in cfg.uncertainty and not uncertainty.has_dropout(metric_model(cfg.ckpt).net):
-        raise ConfigError(
-            f"uncertainty=[mc_dropout]: checkpoint '{cfg.ckpt}' has no dropout; train it with model.head_dropout > 0"
-        )
     members = [metric_model(m).net for m in cfg.members] if "deep_ensemble" in cfg.uncertainty else []
     estimators = UncertaintyEstimators(cfg.uncertainty, cfg.passes, members)
     rows = evaluate(cfg.ckpt, datasets, cfg.alignment, cfg.trainer, overrides, estimators)

@@ -62,13 +62,16 @@ def assert_matches_predict(ckpt: Path, image: Path, depth_png: Path, confidence_
 def test_the_page_s_actions_give_predict_s_depth_and_confidence(smoke_checkpoints, frame, tmp_path):
     ckpt = smoke_checkpoints[True]
     demo = Demo(load(ckpt), tmp_path, 300, 70.0)
-    out, names, flicker, video, note, image, scale_bar, shown, masked, cloud, downloads = demo.run(frame, 0.5, "image")
+    out, names, flicker, video, note, image, scale_bar, shown, masked, interval, cloud, downloads = demo.run(
+        frame, 0.5, "image"
+    )
     assert names == ["frame"] and flicker is None and video is None
     assert note.startswith("1 frame(s) of frame.png: ") and note.endswith(" ms a frame on CPU")
     np.testing.assert_array_equal(files.read_image(image), files.read_image(frame))  # what the camera saw
-    depth_png, confidence_png, ply = map(Path, downloads)
-    assert [p.name for p in (depth_png, confidence_png, ply)] == [
+    depth_png, interval_png, confidence_png, ply = map(Path, downloads)
+    assert [p.name for p in (depth_png, interval_png, confidence_png, ply)] == [
         "frame_depth_0.1mm.png",
+        "frame_interval90_0.1mm.png",
         "frame_confidence.png",
         "frame.ply",
     ]
@@ -78,13 +81,28 @@ def test_the_page_s_actions_give_predict_s_depth_and_confidence(smoke_checkpoint
     above = float(levels[len(levels) // 2]) if len(levels) > 1 else float(levels[0]) + 0.002
     colour = files.read_image(Path(out) / "depth_color" / "frame.png")
     for threshold in (0.0, above):
-        _, _, _, masked, cloud, _ = demo.view(out, "frame", threshold, "confidence")
+        _, _, _, masked, _, cloud, _ = demo.view(out, "frame", threshold, "confidence")
         below, shown_depth = confidence < threshold, files.read_image(masked)
         assert (shown_depth[below] == MASKED).all() and (shown_depth[~below] == colour[~below]).all()
         vertex = PlyData.read(cloud)["vertex"].data  # predict's PLY, its points with P̂ ≥ the threshold
         assert len(vertex) == (~below).sum() and (vertex["confidence"] >= threshold).all()
     assert len(PlyData.read(str(ply))["vertex"].data) == H * W
     assert files.read_image(scale_bar).shape[2] == 3 and files.read_image(shown).shape == (H, W, 3)
+    assert files.read_image(interval).shape[2] == 3  # the ± q map with its scale bar
+    model = load(ckpt)  # the readout: predict's depth ± the half-width of the pixel's confidence bin
+    depth, conf = model.predict(files.read_image(frame))
+    q = model.half_width(conf, 0.1, depth.shape)
+    stored_depth, stored_q = (files.read_depth(p, 0.1) for p in (depth_png, interval_png))
+    y, x = 30, 50
+    assert stored_q[y, x] == pytest.approx(min(q[y, x], 6553.5), abs=0.051)
+    assert (
+        demo.readout(out, "frame", x, y)
+        == f"pixel ({x}, {y}): depth {stored_depth[y, x]:.1f} mm ± "
+        + ("unbounded" if stored_q[y, x] >= 6553.5 else f"{stored_q[y, x]:.1f} mm")
+        + " at 90 %"
+    )
+    with pytest.raises(DataError, match=rf"^pixel \({W}, 0\): outside the {W}×{H} frame"):
+        demo.readout(out, "frame", W, 0)
 
 
 @pytest.fixture(scope="module")
@@ -114,12 +132,12 @@ def served(smoke_checkpoints, gallery, tmp_path_factory):
 
 def test_the_served_page_round_trips_an_image(served, smoke_checkpoints, frame):
     client, _ = served
-    slider, _, _, note, image, depth, confidence, masked, cloud, downloads = client.predict(
+    slider, _, _, note, image, depth, confidence, masked, interval, cloud, downloads = client.predict(
         handle_file(str(frame)), 0.5, "image", api_name="/predict"
     )
     assert slider["visible"] is False and note.startswith("1 frame(s) of frame.png")
-    assert all(Path(p).is_file() for p in (image, depth, confidence, masked, cloud))
-    assert_matches_predict(smoke_checkpoints[True], frame, Path(downloads[0]), Path(downloads[1]))
+    assert all(Path(p).is_file() for p in (image, depth, confidence, masked, interval, cloud))
+    assert_matches_predict(smoke_checkpoints[True], frame, Path(downloads[0]), Path(downloads[2]))
 
 
 def test_the_served_page_stabilises_a_video(served):

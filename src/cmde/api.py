@@ -22,6 +22,7 @@ from pathlib import Path
 
 import torch
 
+from cmde.confidence.depth_intervals import read_intervals
 from cmde.files.checkpoint import read_checkpoint, unwrap_state_dict
 from cmde.models import Predictor, load_depth_anything
 from cmde.models.hub import is_hub_name
@@ -74,7 +75,7 @@ def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Predict
         state = unwrap_state_dict(obj, source, ("module.", "net."))
         if hp is not None:  # a cmde training checkpoint: frames at their own size
             net = NetConfig.of_hparams(hp).load(state, source)
-            return Predictor.of(net, str(path), None, device)
+            return Predictor.of(net, str(path), None, device, read_intervals(obj.get("conformal"), source))
         net = from_state_dict(
             state, source, confidence_head=None, variance_head=None
         )  # an official (or any bare) state dict
@@ -82,4 +83,4 @@ def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Predict
     meta = export_metadata(local) if local is not None else {}
     net = load_depth_anything(path, confidence_head=None, variance_head=None)
     size = meta["preprocessing"]["input_size"] if meta else OFFICIAL_SIZE  # a cmde export says its rule; hub: 518
-    return Predictor.of(net, str(path), size, device)
+    return Predictor.of(net, str(path), size, device, read_intervals(meta.get("conformal"), f"checkpoint '{path}'"))

@@ -9,6 +9,10 @@ the page shows, for the frame the slider picks:
 * the input frame (for a video, the frame the slider picks), beside its depth, colour-mapped with a
   scale bar (mm for a metric model, relative inverse depth otherwise; for a video the stabilised
   depth), the confidence P̂, and the depth masked where P̂ is below the threshold slider;
+* with a checkpoint that holds depth intervals (:mod:`cmde.training.depth_intervals`), the
+  "± q mm at 90 %" map (``cmde-predict intervals=true alpha=0.1``'s) and, for a pixel clicked on
+  the input frame, its depth ± q (:meth:`Demo.readout`); for a video, the intervals are around the
+  stabilised depth, though fitted on single frames (the page says so);
 * the scene in 3D: the frame's point cloud (``cmde-predict pointcloud=true``'s PLY, the same
   back-projection: a pinhole camera of ``fov``), its points with P̂ ≥ the threshold, coloured
   by the image or by P̂;
@@ -16,7 +20,7 @@ the page shows, for the frame the slider picks:
 * downloads, named by what they hold: ``<frame>_depth_0.1mm.png`` (16-bit PNG in the units of
   ``cmde-predict``'s ``depth_png_scale``, 0.1 mm: ``depth_mm = png / 10``; whole millimetres would band a 5 mm deep
   scene into five colours), ``<frame>_confidence.png`` (8-bit PNG, ``round(255 · P̂)``) and
-  ``<frame>.ply``;
+  ``<frame>_interval90_0.1mm.png`` (the half-width q, 16-bit as the depth) and ``<frame>.ply``;
 * the frame's inference time and the device (CUDA when available, else the CPU).
 
 Bad input (not an image or video, a video longer than ``max_video_frames``) gets the one line
@@ -49,6 +53,7 @@ from cmde.synth import SynthConfig, ensure_benchmark
 COLOUR_BY = ("image", "confidence")
 EXAMPLES = SynthConfig(sequences=1, frames=8, width=320, height=256, seed=0)  # the gallery's frames and clip
 MASKED = np.array([40, 40, 40], np.uint8)  # where P̂ is below the threshold
+ALPHA = 0.1  # the page's intervals: 90 %
 
 
 @dataclass
@@ -96,6 +101,8 @@ class Demo:
         self.model, self.folder, self.max_video_frames, self.fov = model, Path(folder), max_video_frames, fov
         self.runs = itertools.count()
         self.png_scale = 1.0  # cmde-predict's depth_png_scale (its YAML's), set by run()
+        self.intervals = any(abs(f.alpha - ALPHA) < 1e-9 for f in model.intervals)
+        self.stabilised = False  # whether the last run's video was stabilised
 
     def run(self, source: str | Path, threshold: float, colour_by: str) -> tuple:
         """Predict ``source``; returns (its output folder, the frame names, the flicker plot or
@@ -108,6 +115,7 @@ class Demo:
                 "(max_video_frames; cmde-predict takes any length)"
             )
         out = self.folder / f"{next(self.runs):03d}-{source.stem}"
+        is_video = source.suffix.lower() in VIDEOS
         cfg = configured(
             "predict",
             PredictConfig,
@@ -117,7 +125,11 @@ class Demo:
             pointcloud=self.model.metric,
             fov=self.fov,
             video_format="webm",
+            intervals=self.intervals,
+            alpha=ALPHA,
+            temporal=is_video or None,
         )
+        self.stabilised = is_video
         result = predict(cfg, self.model)
         self.png_scale = cfg.depth_png_scale
         for name, rgb in Frames(source):  # what the camera saw, beside what the model made of it
@@ -145,8 +157,9 @@ class Demo:
 
     def view(self, out: str, name: str, threshold: float, colour_by: str) -> tuple:
         """(the input frame, the depth with its scale bar, the confidence, the masked depth, the
-        point cloud, the downloads) of frame ``name`` of the run in ``out``; paths of PNG and PLY
-        files, the downloads named by what they hold (module docstring)."""
+        interval map, the point cloud, the downloads) of frame ``name`` of the run in ``out``; paths
+        of PNG and PLY files (None where the model has none), the downloads named by what they hold
+        (module docstring)."""
         if colour_by not in COLOUR_BY:
             raise ConfigError(f"colour_by='{colour_by}': expected one of {', '.join(COLOUR_BY)}")
         out = Path(out)
@@ -157,8 +170,17 @@ class Demo:
             _plot_depth(files.read_depth(depth_png, 1 / self.png_scale), self.model.metric, scale_bar)
         image = str(out / "input" / f"{name}.png")
         downloads = [_download(depth_png, views / "downloads" / f"{name}_depth_{1 / self.png_scale:g}mm.png")]
+        interval_png, interval = out / "interval" / f"{name}.png", None
+        if interval_png.is_file():
+            interval = views / f"{name}_interval.png"
+            if not interval.is_file():
+                label = f"± q (mm) at {100 * (1 - ALPHA):.0f} %"
+                _plot_depth(files.read_depth(interval_png, 1 / self.png_scale), True, interval, label, "magma")
+            name_q = f"{name}_interval{100 * (1 - ALPHA):.0f}_{1 / self.png_scale:g}mm.png"
+            downloads.append(_download(interval_png, views / "downloads" / name_q))
+            interval = str(interval)
         if not conf_png.is_file():  # no confidence head
-            return image, str(scale_bar), None, None, None, downloads
+            return image, str(scale_bar), None, None, interval, None, downloads
         confidence = files.read_mask(conf_png).astype(np.float32) / 255
         shown = views / f"{name}_confidence.png"
         if not shown.is_file():
@@ -173,7 +195,25 @@ class Demo:
             cloud = views / f"{name}_cloud.ply"
             _recolour(ply, cloud, threshold, colour_by)
             downloads.append(_download(ply, views / "downloads" / f"{name}.ply"))
-        return image, str(scale_bar), str(shown), str(masked_png), cloud and str(cloud), downloads
+        return image, str(scale_bar), str(shown), str(masked_png), interval, cloud and str(cloud), downloads
+
+    def readout(self, out: str, name: str, x: int, y: int) -> str:
+        """Depth ± q at pixel (``x``, ``y``) of frame ``name`` of the run in ``out``, from the PNGs
+        ``cmde-predict`` wrote (depth alone where there are no intervals)."""
+        out = Path(out)
+        depth = files.read_depth(out / "depth" / f"{name}.png", 1 / self.png_scale)
+        h, w = depth.shape
+        if not (0 <= x < w and 0 <= y < h):
+            raise DataError(f"pixel ({x}, {y}): outside the {w}×{h} frame")
+        unit = "mm" if self.model.metric else "(relative)"
+        text = f"pixel ({x}, {y}): depth {depth[y, x]:.1f} {unit}"
+        interval_png = out / "interval" / f"{name}.png"
+        if not interval_png.is_file():
+            return text
+        q = files.read_depth(interval_png, 1 / self.png_scale)[y, x]
+        shown = "unbounded" if q >= 65535 / self.png_scale else f"{q:.1f} mm"
+        fitted = " (intervals fitted on single frames; this video is stabilised)" if self.stabilised else ""
+        return f"{text} ± {shown} at {100 * (1 - ALPHA):.0f} %{fitted}"
 
 
 def _download(made: Path, named: Path) -> str:
@@ -188,8 +228,9 @@ def _download(made: Path, named: Path) -> str:
     return str(named)
 
 
-def _plot_depth(depth: np.ndarray, metric: bool, path: Path) -> None:
-    """The depth colour-mapped as ``cmde-predict`` does (turbo, near = warm), with a scale bar."""
+def _plot_depth(depth: np.ndarray, metric: bool, path: Path, label: str | None = None, cmap: str | None = None) -> None:
+    """The depth colour-mapped as ``cmde-predict`` does (turbo, near = warm), with a scale bar;
+    ``label`` and ``cmap`` plot another map of mm (the half-width q) instead."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -199,10 +240,10 @@ def _plot_depth(depth: np.ndarray, metric: bool, path: Path) -> None:
     height, width = depth.shape
     fig, ax = plt.subplots(figsize=(5.2, 5.2 * height / width), dpi=100)
     shown = np.where(valid, depth, np.nan)
-    image = ax.imshow(shown if metric else shown / np.nanmax(shown), cmap="turbo_r" if metric else "turbo")
+    image = ax.imshow(shown if metric else shown / np.nanmax(shown), cmap=cmap or ("turbo_r" if metric else "turbo"))
     ax.set_axis_off()
     bar = fig.colorbar(image, ax=ax, fraction=0.046, pad=0.02)
-    bar.set_label("depth (mm)" if metric else "relative inverse depth")
+    bar.set_label(label or ("depth (mm)" if metric else "relative inverse depth"))
     fig.tight_layout()
     files.atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
     plt.close(fig)
@@ -216,12 +257,12 @@ def _recolour(ply: Path, out: Path, threshold: float, colour_by: str) -> None:
     vertex = PlyData.read(str(ply))["vertex"].data
     keep = vertex["confidence"] >= threshold
     points = np.stack([vertex[a][keep] for a in "xyz"], axis=1)
-    confidence = vertex["confidence"][keep]
+    scalars = {n: vertex[n][keep] for n in vertex.dtype.names if n not in ("x", "y", "z", "red", "green", "blue")}
     if colour_by == "confidence":
-        colours = colorize(confidence, "viridis", 0.0, 1.0)
+        colours = colorize(scalars["confidence"], "viridis", 0.0, 1.0)
     else:
         colours = np.stack([vertex[c][keep] for c in ("red", "green", "blue")], axis=1)
-    write_ply(out, points, colours, confidence)
+    write_ply(out, points, colours, scalars)
 
 
 def page(demo: Demo, gallery: list[Path], clip: Path):
@@ -247,8 +288,14 @@ def page(demo: Demo, gallery: list[Path], clip: Path):
 
     def view(out, names, index, threshold, colour_by):
         if not out:
-            return (None,) * 6
+            return (None,) * 7
         return demo.view(out, names[int(index)], threshold, colour_by)
+
+    def readout(out, names, index, evt: gr.SelectData):
+        if not out:
+            return ""
+        x, y = evt.index
+        return demo.readout(out, names[int(index)], int(x), int(y))
 
     with gr.Blocks(title="cmde: depth and confidence") as app:
         gr.Markdown(
@@ -272,13 +319,17 @@ def page(demo: Demo, gallery: list[Path], clip: Path):
             depth = gr.Image(label="depth", format="png", elem_id="depth")
             confidence = gr.Image(label="confidence P̂", format="png", elem_id="confidence")
             masked = gr.Image(label="depth where P̂ ≥ threshold", format="png", elem_id="masked")
+            interval = gr.Image(
+                label=f"± q mm at {100 * (1 - ALPHA):.0f} %", format="png", elem_id="interval", visible=demo.intervals
+            )
+        pixel = gr.Markdown("click a pixel of the input frame for its depth" + (" ± q" if demo.intervals else ""))
         with gr.Row():
             cloud = gr.Model3D(label="point cloud", display_mode="point_cloud", elem_id="cloud", height=420)
             with gr.Column():
                 video = gr.Video(label="stabilised video: image | depth | confidence")
                 flicker = gr.Image(label="flicker per frame", format="png")
         downloads = gr.File(label="downloads: depth (16-bit PNG, 0.1 mm), confidence, PLY", file_count="multiple")
-        views = [image, depth, confidence, masked, cloud, downloads]
+        views = [image, depth, confidence, masked, interval, cloud, downloads]
         button.click(
             guarded(run),
             [source, threshold, colour_by],
@@ -287,6 +338,7 @@ def page(demo: Demo, gallery: list[Path], clip: Path):
         )
         for control in (frame, threshold, colour_by):
             control.change(guarded(view), [out, names, frame, threshold, colour_by], views, api_name=False)
+        image.select(guarded(readout), [out, names, frame], pixel, api_name=False)
     return app
 
 

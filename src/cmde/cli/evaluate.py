@@ -15,7 +15,9 @@ scores where the model has them, ``uncertainty`` runs the inference-time estimat
 model's own error over each test split (:class:`~cmde.training.steps.UncertaintyEstimators`):
 flip test-time augmentation, MC dropout (``passes``; the model needs ``model.head_dropout`` > 0)
 and a deep ensemble of ``ckpt`` with the ``members`` checkpoints; each with its AUSE, AURG,
-Spearman ρ against the true depth and its cost per frame.
+Spearman ρ against the true depth and its cost per frame. A checkpoint with depth intervals
+(:mod:`cmde.training.depth_intervals`) gets their coverage on each test split's true depth
+(``pi90/*``: α = 0.1; every fitted α and each region and confidence bin in ``results.json``).
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from cmde.files import tables
 from cmde.metrics.depth import Alignment
 from cmde.metrics.registry import entry
 from cmde.models import Predictor, uncertainty
+from cmde.training.depth_intervals import INTERVAL_COLUMNS, IntervalTest
 from cmde.training.steps import ESTIMATORS, Estimator, UncertaintyEstimators, VideoMetrics
 from cmde.video.sequences import stabilised_key
 
@@ -61,6 +64,7 @@ COLUMNS = (
     *(f"{name}/ms_per_frame" for name in ESTIMATORS),
     "ensemble/ause_abs_rel",
     "ensemble/ece",
+    *(f"pi90/{key}" for key in INTERVAL_COLUMNS),
 )
 VIDEO_COLUMNS = tuple(
     key
@@ -147,19 +151,20 @@ def evaluate(
             position_rule=net.position_rule,
             panels=0,
         )
-        module.net = net
+        module.net, module.intervals = net, model.intervals
         trainer = L.Trainer(
             logger=False,
             enable_checkpointing=False,
             enable_model_summary=False,
             enable_progress_bar=False,
             # the benchmark's test sequences in order, the estimators (rank 0)
-            callbacks=[VideoMetrics(cfg.data.get("root")), *([estimators] if estimators else [])],
+            callbacks=[VideoMetrics(cfg.data.get("root")), IntervalTest(), *([estimators] if estimators else [])],
             **trainer_cfg,
         )
         metrics = trainer.test(module, datamodule=instantiate(cfg.data), verbose=False)[0]
         row = {"dataset": name, "alignment": alignment, "depth_range_mm": f"{lo:g}-{hi:g}"}
         row |= {c: float(metrics[f"test/{c}"]) for c in COLUMNS + VIDEO_COLUMNS if f"test/{c}" in metrics}
+        row["intervals"] = {k[len("test/") :]: float(v) for k, v in metrics.items() if k.startswith("test/pi")}
         rows.append(row)
     return rows
 

@@ -16,6 +16,13 @@ Per frame ``<name>``, under ``out``:
 * ``depth_color/<name>.png`` — the depth colour-mapped (turbo, near = warm);
 * ``confidence/<name>.png`` — 8-bit P̂ (``round(255 · P̂)``), with a confidence head only;
 * ``overlay/<name>.png`` — the colour-mapped depth over the image, half and half;
+* ``interval/<name>.png`` — with ``intervals=true`` (a metric model whose checkpoint holds depth
+  intervals, :mod:`cmde.training.depth_intervals`): the half-width q of the (1 − ``alpha``)
+  interval, 16-bit as the depth (``q_mm = png / depth_png_scale``; 65535: unbounded, a bin with
+  too few validation pixels for α): depth ± q held the true depth for (1 − α) of the validation
+  pixels of the pixel's confidence bin. It is fitted on single frames, so with ``intervals=true``
+  a video runs unstabilised unless ``temporal=true`` says otherwise (then a warning: the coverage
+  of the stabilised depth is not what was fitted, and ``predict.json`` says so);
 
 and for a video, ``<video>.mp4`` (``video_format=webm``: ``<video>.webm``, VP8, which browsers
 play) with the image | depth | confidence side by side at the input's frame rate,
@@ -31,8 +38,9 @@ In 3D (``pip install 'cmde[viz]'``, :mod:`cmde.files.scene3d`), for a metric mod
 ``pointcloud=true`` writes ``pointcloud/<name>.ply`` per frame — every pixel back-projected with
 the intrinsics of ``camera`` (a camera file, :func:`cmde.files.read_intrinsics`, for the frames'
 own size) or else a pinhole camera of horizontal field of view ``fov`` (default 70°, a typical
-laparoscope's), coloured by the image, P̂ as a per-vertex ``confidence``, points with
-P̂ < ``min_confidence`` left out; ``viewer=rerun`` writes ``<input>.rrd``, one Rerun recording
+laparoscope's), coloured by the image, P̂ as a per-vertex ``confidence`` (and q as
+``interval_mm`` with ``intervals=true``), points with P̂ < ``min_confidence`` left out;
+``viewer=rerun`` writes ``<input>.rrd``, one Rerun recording
 (``rerun <input>.rrd``) of the image, depth, confidence, camera and point cloud per frame and the
 flicker curve.
 
@@ -51,7 +59,7 @@ import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import cv2
 import numpy as np
@@ -61,8 +69,9 @@ from tqdm import tqdm
 
 from cmde import files
 from cmde.api import load
+from cmde.confidence.depth_intervals import for_alpha
 from cmde.config.runner import Paths, hydra_main
-from cmde.config.values import Device, FieldOfView, PositiveFloat, PositiveInt, Probability
+from cmde.config.values import Device, FieldOfView, PositiveFloat, PositiveInt, Probability, Range
 from cmde.core.errors import ConfigError, DataError
 from cmde.core.geometry import backproject, pinhole
 from cmde.data.sample import image_tensor
@@ -102,6 +111,8 @@ class PredictConfig:
     fov: FieldOfView
     viewer: Literal["none", "rerun"]
     video_format: Literal["mp4", "webm"]
+    intervals: bool
+    alpha: Annotated[float, Range(0, 1, lo_open=True, hi_open=True)]
 
 
 @dataclass(kw_only=True)
@@ -193,7 +204,14 @@ class Writer:
         self.out, self.metric, self.confidence, self.png_scale = out, metric, confidence, png_scale
         self.video_path, self.fps, self.video, self.written = video, fps, None, 0
 
-    def __call__(self, name: str, rgb: np.ndarray, depth: np.ndarray, confidence: np.ndarray | None) -> None:
+    def __call__(
+        self,
+        name: str,
+        rgb: np.ndarray,
+        depth: np.ndarray,
+        confidence: np.ndarray | None,
+        half_width: np.ndarray | None = None,
+    ) -> None:
         if self.metric:
             stored = np.clip(np.rint(depth * self.png_scale), 0, 65535).astype(np.uint16)
             colour = colorize(-depth, "turbo")  # near = warm
@@ -202,6 +220,9 @@ class Writer:
             stored = np.rint(65535 * (depth - lo) / max(hi - lo, 1e-12)).astype(np.uint16)
             colour = colorize(depth, "turbo")  # inverse depth: near = high = warm
         imwrite(self.out / "depth" / f"{name}.png", stored, "depth map")
+        if half_width is not None:  # ∞ (a bin too small for α) saturates to 65535
+            q = np.clip(np.rint(np.nan_to_num(half_width * self.png_scale, posinf=65535)), 0, 65535)
+            imwrite(self.out / "interval" / f"{name}.png", q.astype(np.uint16), "interval map")
         files.write_image(self.out / "depth_color" / f"{name}.png", colour)
         files.write_image(self.out / "overlay" / f"{name}.png", (rgb // 2 + colour // 2).astype(np.uint8))
         tiles = [rgb, colour]
@@ -272,6 +293,14 @@ def predict(cfg: PredictConfig, model: Predictor | None = None) -> dict:
         raise ConfigError(f"pointcloud=true: '{ckpt}' gives relative depth; a point cloud needs metric depth")
     if cfg.min_confidence > 0 and not has_head:
         raise ConfigError(f"min_confidence={cfg.min_confidence:g}: '{ckpt}' has no confidence head")
+    if cfg.intervals:
+        model.half_width(None, cfg.alpha, (1, 1))  # refused here if the model has none for alpha
+        if cfg.temporal:
+            warnings.warn(
+                "intervals=true with temporal=true: the intervals were fitted on single frames, not on the "
+                "stabilised depth; their coverage there is not measured",
+                stacklevel=2,
+            )
     intrinsics = read_intrinsics(cfg.camera) if cfg.camera is not None else None
     if not has_head:
         warnings.warn(f"'{ckpt}' has no confidence head: depth only, no confidence outputs", stacklevel=2)
@@ -284,7 +313,7 @@ def predict(cfg: PredictConfig, model: Predictor | None = None) -> dict:
     stream = Frames(source)
     count, video_fps = stream.count, stream.fps
     is_video = video_fps is not None
-    temporal = is_video if cfg.temporal is None else cfg.temporal
+    temporal = is_video and not cfg.intervals if cfg.temporal is None else cfg.temporal
     writer = Writer(
         out,
         metric,
@@ -316,10 +345,12 @@ def predict(cfg: PredictConfig, model: Predictor | None = None) -> dict:
                     if change is not None:
                         flickers.append(change)
                     last = d
-                    writer(name, rgb, d, c)
+                    q = model.half_width(c, cfg.alpha, d.shape) if cfg.intervals else None
+                    writer(name, rgb, d, c, q)
                     cam = (intrinsics or pinhole(d.shape[1], d.shape[0], cfg.fov)) if metric else None
                     in_3d = cam is not None and (cfg.pointcloud or recording is not None)
-                    points = cloud(backproject(d, cam), rgb, c, cfg.min_confidence) if in_3d else None
+                    fields = {"interval_mm": q} if q is not None else None
+                    points = cloud(backproject(d, cam), rgb, c, cfg.min_confidence, fields) if in_3d else None
                     if cfg.pointcloud:
                         write_ply(out / "pointcloud" / f"{name}.ply", *points)
                     if recording is not None:
@@ -342,6 +373,14 @@ def predict(cfg: PredictConfig, model: Predictor | None = None) -> dict:
         "video": str(writer.video_path) if is_video else None,
         "temporal": temporal,
     }
+    if cfg.intervals:
+        fitted = for_alpha(model.intervals, cfg.alpha, ckpt)
+        result["intervals"] = {
+            "alpha": cfg.alpha,
+            "reference": fitted.reference,
+            "half_widths_mm": [None if np.isinf(q) else q for q in fitted.half_widths],
+            "fitted_on": "single frames" + (" (this video was stabilised)" if temporal else ""),
+        }
     if is_video:
         result["flicker"] = {
             "mean": float(np.nanmean(flickers)) if flickers else None,

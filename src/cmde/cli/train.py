@@ -25,7 +25,7 @@ import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import lightning as L
 from hydra.core.hydra_config import HydraConfig
@@ -37,13 +37,14 @@ from omegaconf import OmegaConf, open_dict
 from cmde import files
 from cmde.config.runner import SKIPPED_FILE, Paths, hydra_main, parse_overrides
 from cmde.config.typed import untyped
-from cmde.config.values import ArmId
+from cmde.config.values import ArmId, Range
 from cmde.core.errors import DataError
 from cmde.files import tables
 from cmde.files.run_format import RUN_FORMAT, SEQUENCES_FILE
 from cmde.metrics.registry import entry
 from cmde.training import prior
 from cmde.training.calibration import PlattCalibration
+from cmde.training.depth_intervals import ConformalCalibration, IntervalTest
 from cmde.training.prior import PriorRecipe
 from cmde.training.resume import fit
 from cmde.training.steps import TrainingMemorisation, VideoMetrics
@@ -81,6 +82,15 @@ class Study:
 
 
 @dataclass
+class Intervals:
+    """``intervals``: the split-conformal depth intervals' miscoverages and confidence bins
+    (:mod:`cmde.training.depth_intervals`)."""
+
+    alphas: list[Annotated[float, Range(0, 1, lo_open=True, hi_open=True)]]
+    bins: Annotated[int, Range(1)]
+
+
+@dataclass
 class TrainConfig:
     """``conf/train.yaml``'s own keys (their values are the YAML's); each group is checked against
     what it builds. A group that may be left out (``logger=null``) is None then."""
@@ -97,6 +107,7 @@ class TrainConfig:
     test: bool
     test_last: bool
     calibrate: bool
+    intervals: Intervals
     video_metrics: bool
     memorisation: bool
     ckpt_path: str | None
@@ -229,7 +240,8 @@ def train(cfg: TrainConfig) -> float | None:
     if module.loss.needs_truth and hasattr(datamodule, "train_references"):
         datamodule.train_references = True  # the oracle's weights come from the training frames' true depth
     calibration = PlattCalibration() if cfg.calibrate else None
-    steps = [calibration] if calibration else []
+    conformal = ConformalCalibration(tuple(cfg.intervals.alphas), cfg.intervals.bins) if cfg.calibrate else None
+    steps = [calibration, conformal, IntervalTest()] if cfg.calibrate else [IntervalTest()]  # P̂, then its intervals
     steps += [VideoMetrics(cfg.data.get("root"))] if cfg.video_metrics else []
     steps += [TrainingMemorisation()] if cfg.memorisation else []
     trainer, resume = instantiate_trainer(cfg.trainer, cfg.callbacks, cfg.logger, cfg.ckpt_path, out_dir, steps)
@@ -247,6 +259,8 @@ def train(cfg: TrainConfig) -> float | None:
     log.info("validated %s", best or "the starting weights")
     if calibration is not None and calibration.result:  # fitted on the best weights' validation
         results["calibration"] = calibration.result
+    if conformal is not None and conformal.result:
+        results["intervals"] = conformal.result
     if cfg.test:
         results["test"] = _scalars(trainer.test(module, datamodule=datamodule, verbose=False))
         log.info("tested")

@@ -21,3 +21,5 @@ camera: null          # a camera file (K) for the point cloud; null: a pinhole c
 fov: 70.0             # degrees, horizontal, when no camera is given
 viewer: none          # rerun: one <input>.rrd recording (rerun <input>.rrd) of the frames in 2D and 3D
 video_format: mp4     # the side-by-side video: mp4 (mp4v, for players) | webm (VP8, plays in browsers)
+intervals: false      # depth ± q mm: interval/<name>.png (16-bit, as depth) and the PLY's interval_mm (a checkpoint with intervals)
+alpha: 0.1            # the intervals' miscoverage: q holds the truth for (1 − alpha) of the pixels (one the checkpoint fitted)

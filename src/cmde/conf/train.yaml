@@ -27,7 +27,10 @@ data:
 seed: 42
 test: true                      # test the best checkpoint after training
 test_last: false                # also test the last weights (test_last/*, depth metrics; the studies' sweeps do)
-calibrate: true                 # fit the confidence head's post-hoc calibration on val (cmde.training.calibration)
+calibrate: true                 # fit the confidence head's post-hoc calibration and the depth intervals on val (cmde.training.calibration, cmde.training.depth_intervals)
+intervals:                      # depth ± q mm, split-conformal on val (calibrate=true), measured on test (test/pi90/…)
+  alphas: [0.05, 0.1, 0.2]      # the miscoverages fitted: cmde-predict intervals=true alpha=… takes one of them
+  bins: 10                      # confidence bins of equal count (a model without a confidence head: one)
 video_metrics: true             # the synthetic benchmark's test sequences in order: TAE, flicker (cmde.video.sequences)
 memorisation: true              # the share of the training frames' wrong labels each tested model learnt (needs their true depth)
 build_prior: false              # experiment=prior: store this run as the prior (cmde.training.prior)

@@ -4,8 +4,9 @@ Both are written with the field's libraries (``pip install cmde[viz]``: ``plyfil
 
 * :func:`write_ply` — binary little-endian PLY, one ``vertex`` element with ``x y z`` (float32,
   mm, camera coordinates: x right, y down, z forward), ``red green blue`` (uint8) and, with a
-  confidence map, ``confidence`` (float32 in [0, 1]): MeshLab, CloudCompare, Open3D and plyfile
-  read it; the confidence is one more per-vertex scalar field.
+  confidence map, ``confidence`` (float32 in [0, 1]), with depth intervals ``interval_mm`` (float32,
+  the half-width q: depth ± q mm): MeshLab, CloudCompare, Open3D and plyfile read them as
+  per-vertex scalar fields.
 * :class:`Recording` — a ``.rrd`` file that ``rerun`` opens: per frame (timeline ``frame``) the
   RGB image, the depth image (mm), the confidence, the camera (``world/camera``, a pinhole) and
   the point cloud in front of it (``world/points``), and the flicker curve (``flicker``, %).
@@ -28,9 +29,13 @@ from cmde.files.atomic import PathLike, atomic_write
 
 
 def cloud(
-    points: np.ndarray, rgb: np.ndarray, confidence: np.ndarray | None = None, min_confidence: float = 0.0
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """(points N×3, colours N×3 uint8, confidence N or None) of the pixels of an H×W×3 point map.
+    points: np.ndarray,
+    rgb: np.ndarray,
+    confidence: np.ndarray | None = None,
+    min_confidence: float = 0.0,
+    fields: dict[str, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """(points N×3, colours N×3 uint8, per-vertex scalars) of the pixels of an H×W×3 point map.
 
     The pixels kept have a finite point and, with a confidence map, P̂ ≥ ``min_confidence``.
 
@@ -39,25 +44,30 @@ def cloud(
         rgb: H×W×3 uint8 colours.
         confidence: Optional H×W confidence map P̂.
         min_confidence: The least P̂ of a pixel kept (with a confidence map).
+        fields: More H×W maps, each one more per-vertex scalar (``interval_mm``).
 
     Returns:
-        ``(points, colours, confidence)`` of the N pixels kept; the confidence (float32) is None
-        without a confidence map.
+        ``(points, colours, scalars)`` of the N pixels kept; ``scalars`` (float32, N each) holds
+        ``confidence`` with a confidence map, and each of ``fields``.
     """
     keep = np.isfinite(points).all(axis=-1)
     if confidence is not None:
         keep &= confidence >= min_confidence
-    return points[keep], rgb[keep], None if confidence is None else confidence[keep].astype(np.float32)
+    maps = ({"confidence": confidence} if confidence is not None else {}) | (fields or {})
+    return points[keep], rgb[keep], {name: m[keep].astype(np.float32) for name, m in maps.items()}
 
 
-def write_ply(path: PathLike, points: np.ndarray, colours: np.ndarray, confidence: np.ndarray | None = None) -> None:
+def write_ply(
+    path: PathLike, points: np.ndarray, colours: np.ndarray, scalars: dict[str, np.ndarray] | None = None
+) -> None:
     """A coloured point cloud (module docstring) at ``path``.
 
     Args:
         path: The ``.ply`` file to write (atomically).
         points: N×3 points (mm, camera coordinates: x right, y down, z forward).
         colours: N×3 uint8 RGB colours.
-        confidence: Optional N confidences in [0, 1], one more per-vertex field.
+        scalars: Optional per-vertex float32 fields by name, N values each (``confidence`` in
+            [0, 1], ``interval_mm``).
 
     Raises:
         ConfigError: ``plyfile`` is not installed (``pip install cmde[viz]``).
@@ -66,15 +76,16 @@ def write_ply(path: PathLike, points: np.ndarray, colours: np.ndarray, confidenc
     with extra("viz", "pointcloud=true"):
         import plyfile
 
+    scalars = scalars or {}
     fields = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    fields += [] if confidence is None else [("confidence", "f4")]
+    fields += [(name, "f4") for name in scalars]
     vertex = np.empty(len(points), dtype=fields)
     for i, axis in enumerate("xyz"):
         vertex[axis] = points[:, i]
     for i, channel in enumerate(("red", "green", "blue")):
         vertex[channel] = colours[:, i]
-    if confidence is not None:
-        vertex["confidence"] = confidence
+    for name, values in scalars.items():
+        vertex[name] = values
     data = plyfile.PlyData([plyfile.PlyElement.describe(vertex, "vertex")], text=False, byte_order="<")
     atomic_write(Path(path), lambda tmp: data.write(str(tmp)))
 
@@ -109,7 +120,7 @@ class Recording:
         depth: np.ndarray,
         confidence: np.ndarray | None,
         camera: Camera | None,
-        points: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None,
+        points: tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]] | None,
         flicker: float | None,
     ) -> None:
         """Log the next frame (timeline ``frame``).
@@ -120,7 +131,7 @@ class Recording:
                 as a grey image of its own range).
             confidence: Optional H×W confidence P̂ in [0, 1].
             camera: The frame's camera (a metric model), or None (a relative model: no pinhole).
-            points: Optional ``(points, colours, confidence)`` of the point cloud (:func:`cloud`).
+            points: Optional ``(points, colours, scalars)`` of the point cloud (:func:`cloud`).
             flicker: The frame's flicker (%), or None / NaN where there is none.
         """
         rr, s = self.rr, self.stream

@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from cmde import files
+from cmde.confidence.depth_intervals import ConformalIntervals, for_alpha
 from cmde.core.errors import DataError
 from cmde.data.sample import image_tensor
 from cmde.data.transforms import official_resize, resize_back
@@ -66,6 +67,8 @@ class Predictor:
         input_size: The shorter side frames are resized to (None: their own size).
         device: Where the net runs, and where :meth:`predict` returns a batch's tensors.
         source: Where the model was loaded from (a path or hub name), recorded by :func:`describe`.
+        intervals: Its depth intervals, one per miscoverage α (:mod:`cmde.confidence.depth_intervals`;
+            fitted on a run's validation split: () for other models).
     """
 
     net: DepthAnything
@@ -73,10 +76,16 @@ class Predictor:
     input_size: int | None
     device: torch.device
     source: str
+    intervals: tuple[ConformalIntervals, ...] = ()
 
     @classmethod
     def of(
-        cls, net: DepthAnything, source: str, input_size: int | None = None, device: torch.device | None = None
+        cls,
+        net: DepthAnything,
+        source: str,
+        input_size: int | None = None,
+        device: torch.device | None = None,
+        intervals: tuple[ConformalIntervals, ...] = (),
     ) -> Predictor:
         """``net`` in eval mode on ``device`` (None: where its weights are), metric as its output says.
 
@@ -85,12 +94,36 @@ class Predictor:
             source: Where it came from (:attr:`source`).
             input_size: The shorter side frames are resized to (None: their own size).
             device: Where it runs.
+            intervals: Its depth intervals (:attr:`intervals`).
 
         Returns:
             The predictor.
         """
         device = next(net.parameters()).device if device is None else device
-        return cls(net.eval().to(device), net.output == "metric", input_size, device, source)
+        return cls(net.eval().to(device), net.output == "metric", input_size, device, source, tuple(intervals))
+
+    def half_width(self, confidence: torch.Tensor | np.ndarray | None, alpha: float, shape: tuple[int, ...]):
+        """Each pixel's half-width q (mm) at miscoverage ``alpha``.
+
+        depth ± q held the truth for (1 − α) of the validation pixels of its confidence bin.
+
+        Args:
+            confidence: :meth:`predict`'s confidence (None without a head: one constant q).
+            alpha: One of the fitted miscoverages.
+            shape: The depth's shape (for a model without a head).
+
+        Returns:
+            q, ``shape``'s, of ``confidence``'s kind (a NumPy array for NumPy, a tensor on its device).
+
+        Raises:
+            ConfigError: No intervals, or none for ``alpha``.
+        """
+        fitted = for_alpha(self.intervals, alpha, self.source)
+        if confidence is None:
+            return np.full(shape, fitted.half_widths[0], np.float32)
+        if isinstance(confidence, np.ndarray):
+            return fitted.half_width(torch.from_numpy(confidence)).numpy()
+        return fitted.half_width(confidence)
 
     @property
     def confidence(self) -> bool:
@@ -189,6 +222,7 @@ def describe(model: Predictor) -> dict:
         },
         "confidence_head": head is not None,
         "calibration": None if head is None else [float(v) for v in head.calibration],
+        "conformal": [f.as_dict() for f in model.intervals] or None,
         "preprocessing": {
             "input": "RGB in [0, 1], B×3×H×W",
             "input_size": model.input_size,

@@ -17,6 +17,7 @@ with many free levels would fit the validation images' quirks.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -50,14 +51,13 @@ def batch_pixels(
     return (torch.cat(logits), torch.cat(events)) if logits else (empty, empty)
 
 
-def subsample(
-    logits: torch.Tensor, events: torch.Tensor, max_pixels: int = MAX_PIXELS, seed: int = 0
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """At most ``max_pixels`` of the pixels, drawn uniformly without replacement (seeded)."""
-    if len(logits) > max_pixels:
-        keep = torch.randperm(len(logits), generator=torch.Generator().manual_seed(seed))[:max_pixels]
-        return logits[keep], events[keep]
-    return logits, events
+def subsample(*values: torch.Tensor, max_pixels: int = MAX_PIXELS, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    """At most ``max_pixels`` of the pixels (the same ones of each of ``values``, 1-D tensors of
+    one length), drawn uniformly without replacement (seeded)."""
+    if len(values[0]) > max_pixels:
+        keep = torch.randperm(len(values[0]), generator=torch.Generator().manual_seed(seed))[:max_pixels]
+        return tuple(v[keep] for v in values)
+    return values
 
 
 class PlattCalibration(Callback):
@@ -103,9 +103,7 @@ class PlattCalibration(Callback):
         if not self._active(trainer, pl_module):
             return
         logits, events = (torch.cat(x) if x else torch.empty(0) for x in (self.logits, self.events))
-        share = -(-self.max_pixels // trainer.world_size)  # each rank's part of the subsample
-        logits, events = subsample(logits, events, share, self.seed + trainer.global_rank)
-        logits, events = _gather(logits, pl_module), _gather(events, pl_module)
+        logits, events = gathered_share(pl_module, self.max_pixels, self.seed, logits, events)
         if not len(logits):
             raise ValueError("calibration: the validation batches have no valid pixel")
         a, b = fit_platt(logits, events)
@@ -113,11 +111,30 @@ class PlattCalibration(Callback):
         head.calibration.copy_(torch.tensor([a, b]))
         self.result = {"a": a, "b": b, "pixels": len(logits), "val_event_rate": float(events.mean())}
         log.info("calibration fitted on %d pixels: a=%.4g, b=%.4g", len(logits), a, b)
-        if trainer.is_global_zero and trainer.ckpt_path:
-            saved = read_checkpoint(trainer.ckpt_path)
-            saved["state_dict"][CALIBRATION_KEY] = head.calibration.detach().cpu().clone()
-            io = trainer.strategy.checkpoint_io
-            files.atomic_write(trainer.ckpt_path, lambda tmp: io.save_checkpoint(saved, tmp))
+        calibration = head.calibration.detach().cpu().clone()
+        update_checkpoint(trainer, lambda saved: saved["state_dict"].__setitem__(CALIBRATION_KEY, calibration))
+
+
+def update_checkpoint(trainer: Trainer, change: Callable[[dict], None]) -> None:
+    """On rank 0, ``change`` the checkpoint ``trainer.validate`` loaded (``trainer.ckpt_path``; none:
+    nothing), written back through the strategy's ``CheckpointIO`` to a temporary file renamed
+    into place."""
+    if trainer.is_global_zero and trainer.ckpt_path:
+        saved = read_checkpoint(trainer.ckpt_path)
+        change(saved)
+        io = trainer.strategy.checkpoint_io
+        files.atomic_write(trainer.ckpt_path, lambda tmp: io.save_checkpoint(saved, tmp))
+
+
+def gathered_share(
+    module: LightningModule, max_pixels: int, seed: int, *values: torch.Tensor
+) -> tuple[torch.Tensor, ...]:
+    """Each process's uniform share of at most ``max_pixels`` of its pixels (rank r draws with
+    ``seed + r``), gathered from every process in rank order."""
+    trainer = module.trainer
+    share = -(-max_pixels // trainer.world_size)  # each rank's part of the subsample
+    kept = subsample(*values, max_pixels=share, seed=seed + trainer.global_rank)
+    return tuple(_gather(v, module) for v in kept)
 
 
 def _gather(values: torch.Tensor, module: LightningModule) -> torch.Tensor:

@@ -44,6 +44,7 @@ from lightning.pytorch.trainer.states import TrainerFn
 from matplotlib import colormaps
 from torch import nn
 
+from cmde.confidence.depth_intervals import ConformalIntervals, read_intervals
 from cmde.config.schema import KwargsOf, checked
 from cmde.config.values import Count, DepthRange, PositiveFloat, Range
 from cmde.core.errors import ConfigError
@@ -174,6 +175,14 @@ class DepthModule(L.LightningModule):
         self.curves: dict[str, list] = {}  # the last epoch's curves and reliability bins
         self.sequence_sums: dict[str, dict] = {}  # test stage → each test sequence's sums (sequences.json)
         self.test_stage = "test"  # "test_last" inside last_weights_test()
+        self.intervals: tuple[ConformalIntervals, ...] = ()  # fitted on val: cmde.training.depth_intervals
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        if self.intervals:
+            checkpoint["conformal"] = [f.as_dict() for f in self.intervals]
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        self.intervals = read_intervals(checkpoint.get("conformal"), "checkpoint")
 
     def setup(self, stage: str) -> None:
         """With several datasets (``data=mix``: one dataloader each, ``datamodule.names``), also

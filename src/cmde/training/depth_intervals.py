@@ -1,0 +1,160 @@
+"""Depth ± q mm with a coverage guarantee: the split-conformal intervals of a model's own depth,
+fitted on the validation split and measured on the test split (:mod:`cmde.metrics.conformal`).
+
+:class:`ConformalCalibration` (a callback, in ``trainer.validate``, after
+:class:`~cmde.training.calibration.PlattCalibration`) collects each validation pixel's confidence
+and the absolute error of the model's depth, unaligned (the depth ``cmde-predict`` writes),
+against the sample's true depth (``eval_depth``), or where a sample has none against its label
+where P_c ≥ 0.9 (a weaker reference, recorded as such). The confidence is the head's calibrated
+P̂ (so the bins' edges are in what ``cmde-predict`` writes); a model without a confidence head gets
+one bin, one constant half-width. For each α of ``alphas`` it fits one
+:class:`~cmde.confidence.depth_intervals.ConformalIntervals`, sets them as the module's ``intervals``
+and writes them into the checkpoint ``trainer.validate`` loaded (its ``conformal`` entry, beside
+the weights: old checkpoints load as before). :attr:`ConformalCalibration.result` then says what
+was fitted.
+
+:class:`IntervalTest` (a callback, in ``trainer.test``) measures the module's intervals on the test
+pixels with a true depth: ``test/pi<100(1 − α)>/coverage`` overall, per confidence bin and per
+region, the mean half-width against one constant half-width of the same coverage
+(:class:`~cmde.metrics.conformal.IntervalCoverage`).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import torch
+import torch.nn.functional as F
+from lightning.pytorch import Callback, LightningModule, Trainer
+from lightning.pytorch.trainer.states import TrainerFn
+
+from cmde.confidence.depth_intervals import CONFIDENT, CONFIDENT_LABELS, TRUTH
+from cmde.metrics.conformal import IntervalCoverage, fit_conformal
+from cmde.training.calibration import MAX_PIXELS, gathered_share, update_checkpoint
+
+log = logging.getLogger(__name__)
+ALPHAS = (0.05, 0.1, 0.2)
+BINS = 10
+INTERVAL_COLUMNS = ("coverage", "width_mm", "constant_width_mm", "narrower")  # the tables' columns of one α
+MIXED = f"{TRUTH}, else {CONFIDENT_LABELS}"  # a validation split of samples with and without a true depth
+
+
+def interval_key(alpha: float) -> str:
+    """The metrics' prefix of the intervals for ``alpha`` (``pi90`` for α = 0.1).
+
+    >>> interval_key(0.1), interval_key(0.05)
+    ('pi90', 'pi95')
+    """
+    return f"pi{round(100 * (1 - alpha)):d}"
+
+
+def _as_target(x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """``x`` (B×1×h×w) at ``target``'s size (bilinear where it differs)."""
+    x = x.float()
+    return x if x.shape[-2:] == target.shape[-2:] else F.interpolate(x, target.shape[-2:], mode="bilinear")
+
+
+def calibration_pixels(
+    out: dict[str, torch.Tensor], batch: dict, min_depth: float, max_depth: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(score, |depth − reference|, from the truth) of one batch's calibration pixels, 1-D on the
+    CPU: the score is the head's logit (0 without a head), the reference the sample's true depth
+    where it has one, else its label where ``valid`` and P_c ≥ 0.9."""
+    truth = batch.get("eval_depth")
+    has_truth = torch.zeros(len(batch["depth"]), dtype=torch.bool, device=batch["depth"].device)
+    if truth is not None:
+        has_truth = (truth > 0).flatten(1).any(1)
+    per_sample = has_truth.view(-1, 1, 1, 1)
+    reference = torch.where(per_sample, truth, batch["depth"]) if truth is not None else batch["depth"]
+    confident = batch["valid"] & (batch["confidence"] >= CONFIDENT)
+    keep = (reference > min_depth) & (reference < max_depth) & (per_sample | confident)
+    depth = _as_target(out["depth"], reference)
+    logits = out.get("confidence_logits")
+    score = torch.zeros_like(depth) if logits is None else _as_target(logits, reference)
+    keep &= torch.isfinite(depth) & torch.isfinite(score)
+    error = (depth - reference).abs()
+    return score[keep].cpu(), error[keep].cpu(), per_sample.expand_as(keep)[keep].float().cpu()
+
+
+class ConformalCalibration(Callback):
+    """The intervals' fit as a Lightning callback (module docstring).
+
+    Args:
+        alphas: The miscoverages α to fit, each in (0, 1).
+        bins: The confidence bins (equal count) of a model with a confidence head.
+        max_pixels: The most pixels fitted (uniformly drawn; each process its share under DDP).
+        seed: The draw's seed.
+    """
+
+    def __init__(
+        self, alphas: tuple[float, ...] = ALPHAS, bins: int = BINS, max_pixels: int = MAX_PIXELS, seed: int = 0
+    ):
+        self.alphas, self.bins, self.max_pixels, self.seed = tuple(alphas), bins, max_pixels, seed
+        self.pixels: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
+        self.result: dict = {}
+
+    def on_validation_epoch_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        self.pixels = []
+
+    def on_validation_batch_end(
+        self, trainer: Trainer, pl_module: LightningModule, outputs, batch, batch_idx: int, dataloader_idx: int = 0
+    ) -> None:
+        if trainer.state.fn == TrainerFn.VALIDATING:
+            self.pixels.append(calibration_pixels(outputs, batch, *pl_module.hparams.depth_range))
+
+    def on_validation_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        if trainer.state.fn != TrainerFn.VALIDATING:
+            return
+        columns = [torch.cat(c) for c in zip(*self.pixels, strict=True)] or [torch.empty(0)] * 3
+        score, error, from_truth = gathered_share(pl_module, self.max_pixels, self.seed, *columns)
+        if not len(score):
+            raise ValueError("conformal intervals: the validation batches have no pixel with a reference depth")
+        head = pl_module.net.confidence_head
+        if head is not None:  # P̂ as cmde-predict writes it: after the post-hoc calibration
+            a, b = head.calibration.float()  # as the head computes it, so that the bins' edges are its values
+            score = torch.sigmoid(a * score.float() + b)
+        share = float(from_truth.mean())
+        reference = TRUTH if share == 1 else CONFIDENT_LABELS if share == 0 else MIXED
+        bins = self.bins if head is not None else 1
+        fits = tuple(fit_conformal(score, error, alpha, bins, reference) for alpha in self.alphas)
+        pl_module.intervals = fits
+        self.result = {"reference": reference, "pixels": len(score), "bins": bins}
+        self.result |= {interval_key(f.alpha): list(f.half_widths) for f in fits}
+        log.info("conformal intervals fitted on %d pixels against %s", len(score), reference)
+        stored = [f.as_dict() for f in fits]
+        update_checkpoint(trainer, lambda saved: saved.__setitem__("conformal", stored))
+
+
+class IntervalTest(Callback):
+    """The coverage of the module's ``intervals`` on the test split, as a Lightning callback
+    (module docstring); a module without intervals, and ``test_last``, are left as they are."""
+
+    def __init__(self):
+        self.metrics: dict[float, IntervalCoverage] = {}
+
+    def on_test_epoch_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        fitted = getattr(pl_module, "intervals", ()) if pl_module.test_stage == "test" else ()
+        lo, hi = pl_module.hparams.depth_range
+        self.metrics = {f.alpha: IntervalCoverage(f, lo, hi).to(pl_module.device) for f in fitted}
+
+    def on_test_batch_end(
+        self, trainer: Trainer, pl_module: LightningModule, outputs, batch, batch_idx: int, dataloader_idx: int = 0
+    ) -> None:
+        if not self.metrics or "eval_depth" not in batch:
+            return
+        truth = batch["eval_depth"]
+        has = (truth > 0).flatten(1).any(1)
+        if not has.any():
+            return
+        depth = _as_target(outputs["depth"], truth)
+        confidence = outputs.get("confidence")
+        score = torch.zeros_like(depth) if confidence is None else _as_target(confidence, truth)
+        regions = batch["regions"][has] if "regions" in batch else None
+        for metric in self.metrics.values():
+            metric.update(depth[has], truth[has], score[has], regions)
+
+    def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        for alpha, metric in self.metrics.items():
+            values = metric.compute()
+            pl_module.log_dict({f"test/{interval_key(alpha)}/{k}": v for k, v in values.items()}, sync_dist=False)
+        self.metrics = {}

@@ -17,7 +17,8 @@ flip test-time augmentation, MC dropout (``passes``; the model needs ``model.hea
 and a deep ensemble of ``ckpt`` with the ``members`` checkpoints; each with its AUSE, AURG,
 Spearman ρ against the true depth and its cost per frame. A checkpoint with depth intervals
 (:mod:`cmde.training.depth_intervals`) gets their coverage on each test split's true depth
-(``pi90/*``: α = 0.1; every fitted α and each region and confidence bin in ``results.json``).
+(``pi90/*``: α = 0.1). ``results.json``'s rows also hold every value the test logged (``all``: each
+fitted α, region and confidence bin, each estimator's ranking per region).
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ COLUMNS = (
     "ch/aurg_abs_rel",
     "ch/ece",
     "ch/spearman",
-    *(f"{name}/{key}" for name in ("gnll", *ESTIMATORS) for key in ("ause_abs_rel", "aurg_abs_rel", "spearman")),
+    *(f"{name}/{key}" for name in ("gnll", "pc", *ESTIMATORS) for key in ("ause_abs_rel", "aurg_abs_rel", "spearman")),
     *(f"{name}/ms_per_frame" for name in ESTIMATORS),
     "ensemble/ause_abs_rel",
     "ensemble/ece",
@@ -164,7 +165,7 @@ def evaluate(
         metrics = trainer.test(module, datamodule=instantiate(cfg.data), verbose=False)[0]
         row = {"dataset": name, "alignment": alignment, "depth_range_mm": f"{lo:g}-{hi:g}"}
         row |= {c: float(metrics[f"test/{c}"]) for c in COLUMNS + VIDEO_COLUMNS if f"test/{c}" in metrics}
-        row["intervals"] = {k[len("test/") :]: float(v) for k, v in metrics.items() if k.startswith("test/pi")}
+        row["all"] = {k[len("test/") :]: float(v) for k, v in metrics.items()}  # per region, bin, α: results.json
         rows.append(row)
     return rows
 

@@ -167,6 +167,7 @@ _ALL = [
     Entry("ch/aurg_abs_rel", "CH AURG", True, "area between random removal's curve and the head's"),
     Entry("ch/spearman", "CH ρ", False, "Spearman ρ between the head's confidence and its error (good: negative)"),
     *_uncertainty("gnll/", "σ", "a variance head's σ (Gaussian NLL)", cost=False),
+    *_uncertainty("pc/", "frame P_c", "the test frame's stereo 1 − P_c", cost=False),
     *_uncertainty("flip/", "flip", "the flip test-time augmentation's disagreement"),
     *_uncertainty("mc_dropout/", "MC", "MC dropout's std of log depth"),
     *_uncertainty("deep_ensemble/", "ens.", "a deep ensemble's std of log depth"),

@@ -10,13 +10,16 @@ P̂ (so the bins' edges are in what ``cmde-predict`` writes); a model without a 
 one bin, one constant half-width. For each α of ``alphas`` it fits one
 :class:`~cmde.confidence.depth_intervals.ConformalIntervals`, sets them as the module's ``intervals``
 and writes them into the checkpoint ``trainer.validate`` loaded (its ``conformal`` entry, beside
-the weights: old checkpoints load as before). :attr:`ConformalCalibration.result` then says what
+the weights: old checkpoints load as before); and, to compare with, one constant half-width per α
+fitted on the same pixels (one bin: ``constant_intervals``, the checkpoint's
+``conformal_constant``). :attr:`ConformalCalibration.result` then says what
 was fitted.
 
 :class:`IntervalTest` (a callback, in ``trainer.test``) measures the module's intervals on the test
 pixels with a true depth: ``test/pi<100(1 − α)>/coverage`` overall, per confidence bin and per
 region, the mean half-width against one constant half-width of the same coverage
-(:class:`~cmde.metrics.conformal.IntervalCoverage`).
+(:class:`~cmde.metrics.conformal.IntervalCoverage`); and the constant intervals' coverage and
+half-width (``test/pi90/val_constant/coverage``, ``…/width_mm``).
 """
 
 from __future__ import annotations
@@ -117,12 +120,13 @@ class ConformalCalibration(Callback):
         reference = TRUTH if share == 1 else CONFIDENT_LABELS if share == 0 else MIXED
         bins = self.bins if head is not None else 1
         fits = tuple(fit_conformal(score, error, alpha, bins, reference) for alpha in self.alphas)
-        pl_module.intervals = fits
+        constant = tuple(fit_conformal(score, error, alpha, 1, reference) for alpha in self.alphas)
+        pl_module.intervals, pl_module.constant_intervals = fits, constant
         self.result = {"reference": reference, "pixels": len(score), "bins": bins}
         self.result |= {interval_key(f.alpha): list(f.half_widths) for f in fits}
         log.info("conformal intervals fitted on %d pixels against %s", len(score), reference)
-        stored = [f.as_dict() for f in fits]
-        update_checkpoint(trainer, lambda saved: saved.__setitem__("conformal", stored))
+        stored = {"conformal": [f.as_dict() for f in fits], "conformal_constant": [f.as_dict() for f in constant]}
+        update_checkpoint(trainer, lambda saved: saved.update(stored))
 
 
 class IntervalTest(Callback):
@@ -130,12 +134,17 @@ class IntervalTest(Callback):
     (module docstring); a module without intervals, and ``test_last``, are left as they are."""
 
     def __init__(self):
-        self.metrics: dict[float, IntervalCoverage] = {}
+        self.metrics: dict[str, IntervalCoverage] = {}
 
     def on_test_epoch_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
-        fitted = getattr(pl_module, "intervals", ()) if pl_module.test_stage == "test" else ()
+        self.metrics = {}
+        if pl_module.test_stage != "test":
+            return
         lo, hi = pl_module.hparams.depth_range
-        self.metrics = {f.alpha: IntervalCoverage(f, lo, hi).to(pl_module.device) for f in fitted}
+        for f in pl_module.intervals:
+            self.metrics[interval_key(f.alpha)] = IntervalCoverage(f, lo, hi).to(pl_module.device)
+        for f in pl_module.constant_intervals:
+            self.metrics[f"{interval_key(f.alpha)}/val_constant"] = IntervalCoverage(f, lo, hi).to(pl_module.device)
 
     def on_test_batch_end(
         self, trainer: Trainer, pl_module: LightningModule, outputs, batch, batch_idx: int, dataloader_idx: int = 0
@@ -154,7 +163,9 @@ class IntervalTest(Callback):
             metric.update(depth[has], truth[has], score[has], regions)
 
     def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
-        for alpha, metric in self.metrics.items():
+        for key, metric in self.metrics.items():
             values = metric.compute()
-            pl_module.log_dict({f"test/{interval_key(alpha)}/{k}": v for k, v in values.items()}, sync_dist=False)
+            if key.endswith("/val_constant"):  # one bin: its coverage and width are what it adds
+                values = {k: values[k] for k in ("coverage", "width_mm")}
+            pl_module.log_dict({f"test/{key}/{k}": v for k, v in values.items()}, sync_dist=False)
         self.metrics = {}

@@ -176,13 +176,16 @@ class DepthModule(L.LightningModule):
         self.sequence_sums: dict[str, dict] = {}  # test stage → each test sequence's sums (sequences.json)
         self.test_stage = "test"  # "test_last" inside last_weights_test()
         self.intervals: tuple[ConformalIntervals, ...] = ()  # fitted on val: cmde.training.depth_intervals
+        self.constant_intervals: tuple[ConformalIntervals, ...] = ()  # one bin, on the same pixels
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
-        if self.intervals:
-            checkpoint["conformal"] = [f.as_dict() for f in self.intervals]
+        for key, fitted in (("conformal", self.intervals), ("conformal_constant", self.constant_intervals)):
+            if fitted:
+                checkpoint[key] = [f.as_dict() for f in fitted]
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         self.intervals = read_intervals(checkpoint.get("conformal"), "checkpoint")
+        self.constant_intervals = read_intervals(checkpoint.get("conformal_constant"), "checkpoint")
 
     def setup(self, stage: str) -> None:
         """With several datasets (``data=mix``: one dataloader each, ``datamodule.names``), also

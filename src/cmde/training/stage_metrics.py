@@ -29,14 +29,17 @@ from cmde.metrics.per_sequence import PerSequence, sequence_keys
 #: each test sequence's sums (StageMetrics.sequence_sums): ARE = Σ true/are / Σ images, keypoint
 #: MAE = Σ kp_abs / Σ kp_count (raw; true/kp_abs: aligned to the true depth)
 SEQUENCE_COLUMNS = ("images", "true/are", "true/delta1", "kp_count", "kp_abs", "true/kp_abs")
+RANKED_AREAS = ("clean", "smoke", "specular", "fluid", "instrument")  # a confidence's ranking per area too
 
 
-def confidence_ranking(min_depth: float, max_depth: float, alignment: str, prefix: str) -> MetricCollection:
+def confidence_ranking(
+    min_depth: float, max_depth: float, alignment: str, prefix: str, curves: bool = True
+) -> MetricCollection:
     """AUSE/AURG and Spearman ρ of a confidence map (``update(pred, target, confidence, mask)``):
-    they depend only on its ranking."""
+    they depend only on its ranking; ``curves``: also the sparsification curves."""
     return MetricCollection(
         [
-            SparsificationErrors(min_depth, max_depth, alignment, return_curves=True),
+            SparsificationErrors(min_depth, max_depth, alignment, return_curves=curves),
             ConfidenceErrorSpearman(min_depth, max_depth, alignment),
         ],
         prefix=prefix,
@@ -49,6 +52,37 @@ def confidence_calibration(min_depth: float, max_depth: float, alignment: str, p
     return MetricCollection(
         [CalibrationError(min_depth=min_depth, max_depth=max_depth, alignment=alignment)], prefix=prefix
     )
+
+
+class AreaRanking(nn.Module):
+    """:func:`confidence_ranking` inside each of :data:`RANKED_AREAS` (``<prefix><area>/…``: the
+    pixels of a region of the synthetic benchmark, or those in none, ``clean``), no curves."""
+
+    def __init__(self, min_depth: float, max_depth: float, alignment: str, prefix: str):
+        super().__init__()
+        self.areas = nn.ModuleDict(
+            {a: confidence_ranking(min_depth, max_depth, alignment, f"{prefix}{a}/", False) for a in RANKED_AREAS}
+        )
+
+    def values(self) -> list[MetricCollection]:
+        """Each area's collection."""
+        return list(self.areas.values())
+
+    def update(
+        self,
+        pred: torch.Tensor,
+        target: torch.Tensor,
+        confidence: torch.Tensor,
+        regions: torch.Tensor,
+        mask: torch.Tensor | None = None,
+    ) -> None:
+        """Update each area's collection with its pixels (``regions``: the Sample's bit mask, −1: none)."""
+        r = regions.long()
+        for area, collection in self.areas.items():
+            inside = (r == 0) if area == "clean" else (r >= 0) & (r & REGION_BITS[area] > 0)
+            inside = inside if mask is None else inside & mask
+            if inside.any():
+                collection.update(pred, target, confidence, inside)
 
 
 def head_reference(batch: dict) -> torch.Tensor:
@@ -85,6 +119,11 @@ class StageMetrics(nn.Module):
       post-hoc calibration (``<stage>/ch_raw/ece``, bins);
     * ``variance`` — the same ranking metrics for a variance head's σ (its −log σ² as the
       confidence; ``<stage>/gnll/*``), where the model has one;
+    * ``label_pc`` — the same for the test frame's own P_c as a confidence of the model's error,
+      against ``eval_depth`` on the label's valid pixels of samples with an ensemble
+      (``<stage>/pc/*``: it needs stereo at test time, a reference rather than a model's);
+    * ``head_areas``, ``variance_areas``, ``label_pc_areas`` — those rankings inside each area of
+      :data:`RANKED_AREAS`, where samples have ``regions`` (``<stage>/ch/smoke/aurg_abs_rel``);
     * ``ensemble`` — confidence quality of the ensemble's P_c as a confidence of the label itself,
       against ``eval_depth``, on samples whose ``ensemble`` flag is set (``<stage>/ensemble/*``).
 
@@ -125,6 +164,10 @@ class StageMetrics(nn.Module):
         self.variance = confidence_ranking(lo, hi, "none", f"{stage}/gnll/")
         self.ensemble = confidence_ranking(lo, hi, "none", f"{stage}/ensemble/")
         self.ensemble_calibration = confidence_calibration(lo, hi, "none", f"{stage}/ensemble/")
+        self.label_pc = confidence_ranking(lo, hi, "none", f"{stage}/pc/")
+        self.head_areas = AreaRanking(lo, hi, "none", f"{stage}/ch/")
+        self.variance_areas = AreaRanking(lo, hi, "none", f"{stage}/gnll/")
+        self.label_pc_areas = AreaRanking(lo, hi, "none", f"{stage}/pc/")
 
     def collections(self) -> list[MetricCollection]:
         return [
@@ -142,6 +185,10 @@ class StageMetrics(nn.Module):
             self.variance,
             self.ensemble,
             self.ensemble_calibration,
+            self.label_pc,
+            *self.head_areas.values(),
+            *self.variance_areas.values(),
+            *self.label_pc_areas.values(),
         ]
 
     def update(self, out: dict, batch: dict, confidence: bool = True) -> None:
@@ -175,12 +222,18 @@ class StageMetrics(nn.Module):
         if not confidence:
             return
         reference = head_reference(batch)  # the label or eval_depth tensor itself where it can
+        regions = batch.get("regions")
         if "log_variance" in out:
             self.variance.update(on(reference), reference, -out["log_variance"].float())
+            if regions is not None:
+                self.variance_areas.update(on(reference), reference, -out["log_variance"].float(), regions)
         if "confidence" in out:
             on_reference = on(reference)
             logits = out.get("confidence_logits")
-            self.head.update(on_reference, reference, (out["confidence"] if logits is None else logits).float())
+            ranked = (out["confidence"] if logits is None else logits).float()
+            self.head.update(on_reference, reference, ranked)
+            if regions is not None:
+                self.head_areas.update(on_reference, reference, ranked, regions)
             self.head_calibration.update(on_reference, reference, out["confidence"].float())
             if logits is not None:
                 self.head_raw.update(on_reference, reference, torch.sigmoid(logits.float()))
@@ -189,6 +242,10 @@ class StageMetrics(nn.Module):
             label = align_batch(batch["depth"], batch["eval_depth"], *self.range, self.alignment, mask)
             self.ensemble.update(label, batch["eval_depth"], batch["confidence"], mask)
             self.ensemble_calibration.update(label, batch["eval_depth"], batch["confidence"], mask)
+            on_truth = on(batch["eval_depth"])
+            self.label_pc.update(on_truth, batch["eval_depth"], batch["confidence"], mask)
+            if regions is not None:
+                self.label_pc_areas.update(on_truth, batch["eval_depth"], batch["confidence"], regions, mask)
 
     def _update_sequences(self, depth: torch.Tensor, on_truth: torch.Tensor, batch: dict) -> None:
         are, delta1, has = image_errors(on_truth, batch["eval_depth"], *self.range, "none")

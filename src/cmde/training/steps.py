@@ -13,7 +13,8 @@ from ``trainer.test`` with the rest.
 * :class:`UncertaintyEstimators` — the inference-time estimators of the tested model's own error
   (:mod:`cmde.models.uncertainty`: flip, MC dropout, a deep ensemble with other checkpoints) over
   the test split, scored against its true depth as the confidence head is
-  (``<stage>/<estimator>/aurg_abs_rel``, AUSE, Spearman ρ) with their cost per frame
+  (``<stage>/<estimator>/aurg_abs_rel``, AUSE, Spearman ρ; and inside each region,
+  ``<stage>/<estimator>/<area>/…``, :class:`~cmde.training.stage_metrics.AreaRanking`) with their cost per frame
   (``<stage>/<estimator>/ms_per_frame``, after one untimed pass); only the test of the best
   weights (``test``). Like :class:`VideoMetrics` it runs on rank 0 while the other ranks wait:
   under DDP a long run (many MC passes, a large split) wants ``trainer.devices=1``.
@@ -35,7 +36,7 @@ from cmde.metrics import Memorisation, align_batch
 from cmde.metrics.memorisation import image_slope_sums
 from cmde.metrics.per_sequence import PerSequence, sequence_keys
 from cmde.models import DepthAnything, Predictor, uncertainty
-from cmde.training.stage_metrics import confidence_ranking, head_reference
+from cmde.training.stage_metrics import AreaRanking, confidence_ranking, head_reference
 from cmde.video.sequences import has_motion, video_metrics
 
 log = logging.getLogger(__name__)
@@ -144,9 +145,10 @@ class UncertaintyEstimators(Callback):
         stage, device, (lo, hi) = pl_module.test_stage, pl_module.device, pl_module.hparams.depth_range
         alignment = pl_module.hparams.alignment
         ranking = {name: confidence_ranking(lo, hi, "none", f"{stage}/{name}/").to(device) for name in self.estimators}
-        for metrics in ranking.values():
-            for metric in metrics.values():
-                metric.sync_on_compute = False  # rank 0 alone (the other ranks are in the module's gathers)
+        areas = {name: AreaRanking(lo, hi, "none", f"{stage}/{name}/").to(device) for name in self.estimators}
+        collections = [*ranking.values(), *(c for a in areas.values() for c in a.values())]
+        for metric in (m for c in collections for m in c.values()):
+            metric.sync_on_compute = False  # rank 0 alone (the other ranks are in the module's gathers)
         self.members = [m.to(device).eval() for m in self.members]
         seconds, frames = dict.fromkeys(self.estimators, 0.0), 0
         with torch.inference_mode(), trainer.precision_plugin.forward_context():
@@ -165,9 +167,12 @@ class UncertaintyEstimators(Callback):
                     seconds[name] += time.perf_counter() - start
                     aligned = align_batch(depth, reference, lo, hi, alignment)
                     ranking[name].update(aligned, reference, -spread.float())
+                    if "regions" in batch:
+                        areas[name].update(aligned, reference, -spread.float(), batch["regions"].to(device))
         values = {}
-        for name, metrics in ranking.items():
+        for metrics in (c for c in collections if any(m.update_called for m in c.values())):
             values |= {k[len(stage) + 1 :]: float(v) for k, v in metrics.compute().items() if v.ndim == 0}
+        for name in self.estimators:
             values[f"{name}/ms_per_frame"] = 1000.0 * seconds[name] / max(frames, 1)
         _log(pl_module, stage, values)
         log.info("uncertainty estimators %s on %d test frames", ", ".join(self.estimators), frames)

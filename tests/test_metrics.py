@@ -136,6 +136,47 @@ def test_stage_metrics_report_what_the_batches_had():
     assert values["val/ensemble/ece"].item() == pytest.approx(alone.item(), rel=1e-6)
 
 
+def test_confidence_rankings_per_region_and_the_frame_s_p_c_against_the_model_s_error():
+    """``<stage>/ch/<area>/…`` is the ranking of the head's logits on that area's pixels alone;
+    ``<stage>/pc/…`` ranks the frame's P_c against the model's error on the flagged sample's labels."""
+    from cmde.data.sample import REGION_BITS
+    from cmde.training.stage_metrics import StageMetrics, confidence_ranking
+
+    g = torch.Generator().manual_seed(2)
+    truth = torch.rand(2, 1, 12, 16, generator=g) * 100 + 20
+    label = truth * (1 + 0.05 * torch.randn(2, 1, 12, 16, generator=g))
+    pred = truth * (1 + 0.1 * torch.randn(2, 1, 12, 16, generator=g))
+    regions = torch.zeros(2, 1, 12, 16, dtype=torch.int16)
+    regions[:, :, :5] = REGION_BITS["smoke"]
+    regions[:, :, 5:7] = REGION_BITS["fluid"] | REGION_BITS["smoke"]
+    p_c, logits = torch.rand(2, 1, 12, 16, generator=g), torch.randn(2, 1, 12, 16, generator=g)
+    batch = {
+        "depth": label,
+        "valid": label > 0,
+        "eval_depth": truth,
+        "regions": regions,
+        "confidence": p_c,
+        "ensemble": torch.tensor([True, False]),
+    }
+    metrics = StageMetrics("test", 1.0, 200.0, "none")
+    metrics.update({"depth": pred, "confidence": torch.sigmoid(logits), "confidence_logits": logits}, batch)
+    values = metrics.compute()
+    for area, inside in (
+        ("smoke", regions > 0),
+        ("fluid", (regions & REGION_BITS["fluid"]) > 0),
+        ("clean", regions == 0),
+    ):
+        alone = confidence_ranking(1.0, 200.0, "none", "")
+        alone.update(pred, truth, logits, inside)
+        for key, value in alone.compute().items():
+            if value.ndim == 0:
+                assert values[f"test/ch/{area}/{key}"].item() == pytest.approx(value.item(), rel=1e-6), (area, key)
+    assert "test/ch/specular/aurg_abs_rel" not in values  # an area the batch lacks
+    alone = confidence_ranking(1.0, 200.0, "none", "")
+    alone.update(pred[:1], truth[:1], p_c[:1])
+    assert values["test/pc/aurg_abs_rel"].item() == pytest.approx(alone.compute()["aurg_abs_rel"].item(), rel=1e-6)
+
+
 def _stage_batches():
     g = torch.Generator().manual_seed(1)
     label = torch.rand(2, 1, 10, 12, generator=g) * 100 + 20

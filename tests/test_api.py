@@ -79,8 +79,10 @@ def test_safetensors_export_round_trips(smoke_checkpoints, frame, tmp_path):
         "output": "metric",
         "max_depth": 200.0,
         "position_rule": "dinov2",
+        "head_dropout": 0.0,
     }
     assert description["preprocessing"]["input_size"] is None and description["confidence_head"] is True
+    assert description["conformal"] == torch.load(smoke_checkpoints[True], weights_only=True)["conformal"]
     original, exported = cmde.load(smoke_checkpoints[True]), cmde.load(out)
     assert exported.metric and exported.confidence and exported.input_size is None
     for a, b in zip(original.predict(rgb), exported.predict(rgb), strict=True):

@@ -136,3 +136,13 @@ def test_intervals_the_model_lacks_are_one_line(smoke_checkpoints, tmp_path):
     with pytest.raises(ConfigError, match=r"^intervals=true: '.*' has no conformal intervals"):
         predict(cfg, model)
     assert not (tmp_path / "out").exists()
+
+
+def test_the_export_keeps_the_decoder_s_dropout(tmp_path):
+    from cmde.models import DepthAnything, Predictor
+    from cmde.models.uncertainty import has_dropout
+
+    net = DepthAnything("tiny", output="metric", max_depth=200.0, head_dropout=0.1, variance_head=True)
+    save(Predictor.of(net.eval(), "mc"), tmp_path / "mc.safetensors")
+    reloaded = load(tmp_path / "mc.safetensors").net
+    assert has_dropout(reloaded) and reloaded.depth_head.dropout.p == 0.1 and reloaded.variance_head is not None

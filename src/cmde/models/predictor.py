@@ -219,6 +219,7 @@ def describe(model: Predictor) -> dict:
             "output": net.output,
             "max_depth": net.max_depth if net.output == "metric" else None,
             "position_rule": net.position_rule,
+            "head_dropout": net.depth_head.dropout.p,
         },
         "confidence_head": head is not None,
         "calibration": None if head is None else [float(v) for v in head.calibration],

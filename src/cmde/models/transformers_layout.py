@@ -114,6 +114,7 @@ class Declared:
     max_depth: float | None = None  # mm
     position_rule: str | None = None
     encoder: str | None = None
+    head_dropout: float | None = None  # a cmde export's decoder dropout (it has no weights to show it)
 
 
 def read_config(path: Path, encoder: str) -> Declared:

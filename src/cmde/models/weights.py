@@ -217,7 +217,7 @@ def from_state_dict(
         max_depth=200.0 if max_depth is None else max_depth,
         version=version,
         position_rule=position_rule or declared.position_rule or "dinov2",
-        head_dropout=head_dropout,
+        head_dropout=head_dropout or declared.head_dropout or 0.0,
     )
     name = (
         f"DepthAnything(encoder={encoder!r}{''.join(f', {head}=True' for head in HEADS if heads[head])}"

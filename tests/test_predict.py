@@ -228,10 +228,13 @@ def test_the_cloud_keeps_the_finite_points_at_or_above_min_confidence():
     points[0, 1] = np.nan  # no depth there
     rgb = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
     confidence = np.array([[0.9, 0.9, 0.2], [0.5, 0.6, 0.4]], np.float32)
-    kept, colours, kept_confidence = cloud(points, rgb, confidence, min_confidence=0.5)
+    interval = np.arange(6, dtype=np.float32).reshape(2, 3)
+    kept, colours, scalars = cloud(points, rgb, confidence, min_confidence=0.5, fields={"interval_mm": interval})
     np.testing.assert_array_equal(kept, points[[0, 1, 1], [0, 0, 1]])
     np.testing.assert_array_equal(colours, rgb[[0, 1, 1], [0, 0, 1]])
-    np.testing.assert_array_equal(kept_confidence, confidence[[0, 1, 1], [0, 0, 1]])
+    assert list(scalars) == ["confidence", "interval_mm"]  # the PLY's per-vertex fields, in this order
+    np.testing.assert_array_equal(scalars["confidence"], confidence[[0, 1, 1], [0, 0, 1]])
+    np.testing.assert_array_equal(scalars["interval_mm"], interval[[0, 1, 1], [0, 0, 1]])
 
 
 def test_a_rerun_recording_of_a_video_opens_with_reruns_reader(smoke_checkpoints, lefts, tmp_path):

@@ -57,3 +57,12 @@ def test_the_kth_smallest_error_of_each_bin_and_bad_input():
         fit_conformal(confidence, error, alpha=1.5)
     with pytest.raises(DataError, match="6 calibration pixels for 10 bins"):
         fit_conformal(confidence, error, bins=10)
+
+
+def test_tied_confidences_share_one_bin_instead_of_leaving_empty_ones():
+    confidence = torch.cat([torch.linspace(0, 0.5, 100), torch.ones(400)])  # 80 % saturated at 1
+    error = torch.rand(500, generator=torch.Generator().manual_seed(0))
+    fitted = fit_conformal(confidence, error, alpha=0.1, bins=10)
+    assert fitted.edges == tuple(sorted(set(fitted.edges))) and fitted.edges[-1] == 1.0
+    assert len(fitted.half_widths) == len(fitted.edges) + 1 < 10 and all(math.isfinite(q) for q in fitted.half_widths)
+    assert fitted.half_width(torch.ones(1)).item() == fitted.half_widths[-1]  # the tie's own bin

@@ -83,9 +83,8 @@ def test_a_run_fits_its_intervals_on_val_and_its_test_coverage_equals_numpy(abla
         assert [f.alpha for f in model.intervals] == [0.05, 0.1, 0.2]
         assert metrics["intervals"]["reference"] == "truth" and metrics["intervals"]["bins"] == (10 if head else 1)
         fitted = for_alpha(model.intervals, 0.1, "run")
-        assert metrics["intervals"]["pi90"] == list(fitted.half_widths) and len(fitted.half_widths) == (
-            10 if head else 1
-        )
+        assert metrics["intervals"]["pi90"] == fitted.as_dict()["half_widths"]  # ∞ (a bin too small) as None
+        assert 1 < len(fitted.half_widths) <= 10 if head else len(fitted.half_widths) == 1
         lo, hi = metrics["config"]["data"]["depth_range"]
         depth, truth, confidence = [], [], []
         for batch in _test_split(metrics):

@@ -35,7 +35,8 @@ def fit_conformal(
         confidence: The calibration pixels' confidence (any shape; larger: more trusted).
         error: Their absolute error |depth − truth| (mm), ``confidence``'s shape.
         alpha: The miscoverage α, in (0, 1).
-        bins: How many bins of equal count (≥ 1; 1: one constant q).
+        bins: How many bins of equal count (≥ 1; 1: one constant q); fewer where many pixels share
+            one confidence (a tie stays in one bin).
         reference: What ``error`` was measured against (:mod:`cmde.confidence.depth_intervals`).
 
     Returns:
@@ -62,10 +63,10 @@ def fit_conformal(
     order = torch.argsort(c, stable=True)
     c, e = c[order], e[order]
     cuts = [len(c) * i // bins for i in range(bins + 1)]
-    edges = tuple(float(c[cut]) for cut in cuts[1:-1])
+    edges = tuple(sorted({float(c[cut]) for cut in cuts[1:-1]} - {float(c[0])}))  # ties: one bin (fewer bins)
     widths = []
     bin_of = torch.bucketize(c, torch.tensor(edges, dtype=c.dtype), right=True)  # ties: one bin, as half_width
-    for b in range(bins):
+    for b in range(len(edges) + 1):
         inside = torch.sort(e[bin_of == b]).values
         k = math.ceil((len(inside) + 1) * (1 - alpha))
         widths.append(float(inside[k - 1]) if 0 < k <= len(inside) else math.inf)

@@ -133,7 +133,7 @@ def load_depth_anything(
     confidence_head: bool | None = False,
     version: int | None = None,
     variance_head: bool | None = False,
-    head_dropout: float = 0.0,
+    head_dropout: float | None = None,
 ) -> DepthAnything:
     """A :class:`DepthAnything` with the weights at ``path`` (a file, a transformers folder or an
     ``hf://`` name).
@@ -144,7 +144,8 @@ def load_depth_anything(
     as the file declares, else relative. ``confidence_head``: add the paper's confidence head; it
     starts fresh unless the checkpoint holds its keys; ``None``: if and only if it holds them.
     ``variance_head``: the same for the learned variance head (:class:`~cmde.models.heads.VarianceHead`);
-    ``head_dropout``: dropout in the decoder (no weights: any file loads with any value).
+    ``head_dropout``: dropout in the decoder (no weights: any file loads with any value); ``None``:
+    as a cmde export declares, else none.
     ``version``: 1 or 2 (Depth Anything V1 / V2: same keys, other decoded blocks); ``None``: as the
     file declares, else 1.
     """
@@ -178,7 +179,7 @@ def from_state_dict(
     config: Path | None = None,
     declared: hf.Declared = hf.Declared(),
     variance_head: bool | None = False,
-    head_dropout: float = 0.0,
+    head_dropout: float | None = None,
 ) -> DepthAnything:
     """:func:`load_depth_anything` on a state dict already read (``source`` names its file).
     ``finetune``/``lora``: the adapters a LoRA run's checkpoint holds (they stay unmerged:
@@ -217,7 +218,7 @@ def from_state_dict(
         max_depth=200.0 if max_depth is None else max_depth,
         version=version,
         position_rule=position_rule or declared.position_rule or "dinov2",
-        head_dropout=head_dropout or declared.head_dropout or 0.0,
+        head_dropout=(declared.head_dropout or 0.0) if head_dropout is None else head_dropout,
     )
     name = (
         f"DepthAnything(encoder={encoder!r}{''.join(f', {head}=True' for head in HEADS if heads[head])}"

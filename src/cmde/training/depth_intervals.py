@@ -7,13 +7,19 @@ and the absolute error of the model's depth, unaligned (the depth ``cmde-predict
 against the sample's true depth (``eval_depth``), or where a sample has none against its label
 where P_c ≥ 0.9 (a weaker reference, recorded as such). The confidence is the head's calibrated
 P̂ (so the bins' edges are in what ``cmde-predict`` writes); a model without a confidence head gets
-one bin, one constant half-width. For each α of ``alphas`` it fits one
+one bin, one constant half-width; a relative model (inverse depth up to scale) gets none. For
+each α of ``alphas`` it fits one
 :class:`~cmde.confidence.depth_intervals.ConformalIntervals`, sets them as the module's ``intervals``
 and writes them into the checkpoint ``trainer.validate`` loaded (its ``conformal`` entry, beside
 the weights: old checkpoints load as before); and, to compare with, one constant half-width per α
 fitted on the same pixels (one bin: ``constant_intervals``, the checkpoint's
 ``conformal_constant``). :attr:`ConformalCalibration.result` then says what
 was fitted.
+
+What the guarantee assumes: new pixels exchangeable with the validation split's. The validation
+split also chose the best checkpoint, so its errors may be a little smaller than a fresh split's
+(the test split measures by how much), and under bf16 the depth the errors are measured on has
+bf16's steps (0.4 %) while ``cmde-predict`` runs float32.
 
 :class:`IntervalTest` (a callback, in ``trainer.test``) measures the module's intervals on the test
 pixels with a true depth: ``test/pi<100(1 − α)>/coverage`` overall, per confidence bin and per
@@ -45,16 +51,28 @@ MIXED = f"{TRUTH}, else {CONFIDENT_LABELS}"  # a validation split of samples wit
 def interval_key(alpha: float) -> str:
     """The metrics' prefix of the intervals for ``alpha`` (``pi90`` for α = 0.1).
 
-    >>> interval_key(0.1), interval_key(0.05)
-    ('pi90', 'pi95')
+    >>> interval_key(0.1), interval_key(0.05), interval_key(0.025)
+    ('pi90', 'pi95', 'pi97.5')
     """
-    return f"pi{round(100 * (1 - alpha)):d}"
+    return f"pi{round(100 * (1 - alpha), 6):g}"
 
 
 def _as_target(x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """``x`` (B×1×h×w) at ``target``'s size (bilinear where it differs)."""
     x = x.float()
     return x if x.shape[-2:] == target.shape[-2:] else F.interpolate(x, target.shape[-2:], mode="bilinear")
+
+
+def calibrated_confidence(
+    head: torch.nn.Module | None, logits: torch.Tensor | None, like: torch.Tensor
+) -> torch.Tensor:
+    """The score the intervals are binned by: the head's P̂ = sigmoid(a·z + b) from its logits in
+    float32 (as ``cmde-predict``'s float32 forward gives it, also when the run computed them in
+    bf16), on the logits' device; zeros like ``like`` without a head."""
+    if head is None or logits is None:
+        return torch.zeros_like(like, dtype=torch.float32)
+    a, b = head.calibration.detach().float().to(logits.device)
+    return torch.sigmoid(a * logits.float() + b)
 
 
 def calibration_pixels(
@@ -102,20 +120,18 @@ class ConformalCalibration(Callback):
     def on_validation_batch_end(
         self, trainer: Trainer, pl_module: LightningModule, outputs, batch, batch_idx: int, dataloader_idx: int = 0
     ) -> None:
-        if trainer.state.fn == TrainerFn.VALIDATING:
+        if trainer.state.fn == TrainerFn.VALIDATING and pl_module.net.output == "metric":
             self.pixels.append(calibration_pixels(outputs, batch, *pl_module.hparams.depth_range))
 
     def on_validation_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
-        if trainer.state.fn != TrainerFn.VALIDATING:
+        if trainer.state.fn != TrainerFn.VALIDATING or pl_module.net.output != "metric":  # intervals in mm only
             return
         columns = [torch.cat(c) for c in zip(*self.pixels, strict=True)] or [torch.empty(0)] * 3
         score, error, from_truth = gathered_share(pl_module, self.max_pixels, self.seed, *columns)
         if not len(score):
             raise ValueError("conformal intervals: the validation batches have no pixel with a reference depth")
-        head = pl_module.net.confidence_head
-        if head is not None:  # P̂ as cmde-predict writes it: after the post-hoc calibration
-            a, b = head.calibration.float()  # as the head computes it, so that the bins' edges are its values
-            score = torch.sigmoid(a * score.float() + b)
+        head = pl_module.net.confidence_head  # P̂ after the post-hoc calibration Platt just fitted
+        score = calibrated_confidence(head, score if head is not None else None, score)
         share = float(from_truth.mean())
         reference = TRUTH if share == 1 else CONFIDENT_LABELS if share == 0 else MIXED
         bins = self.bins if head is not None else 1
@@ -123,10 +139,11 @@ class ConformalCalibration(Callback):
         constant = tuple(fit_conformal(score, error, alpha, 1, reference) for alpha in self.alphas)
         pl_module.intervals, pl_module.constant_intervals = fits, constant
         self.result = {"reference": reference, "pixels": len(score), "bins": bins}
-        self.result |= {interval_key(f.alpha): list(f.half_widths) for f in fits}
+        self.result |= {interval_key(f.alpha): f.as_dict()["half_widths"] for f in fits}  # ∞ as None
         log.info("conformal intervals fitted on %d pixels against %s", len(score), reference)
         stored = {"conformal": [f.as_dict() for f in fits], "conformal_constant": [f.as_dict() for f in constant]}
         update_checkpoint(trainer, lambda saved: saved.update(stored))
+        self.pixels = []
 
 
 class IntervalTest(Callback):
@@ -156,8 +173,9 @@ class IntervalTest(Callback):
         if not has.any():
             return
         depth = _as_target(outputs["depth"], truth)
-        confidence = outputs.get("confidence")
-        score = torch.zeros_like(depth) if confidence is None else _as_target(confidence, truth)
+        logits = outputs.get("confidence_logits")
+        score = calibrated_confidence(pl_module.net.confidence_head, logits, depth)
+        score = score if logits is None else _as_target(score, truth)
         regions = batch["regions"][has] if "regions" in batch else None
         for metric in self.metrics.values():
             metric.update(depth[has], truth[has], score[has], regions)
@@ -165,6 +183,8 @@ class IntervalTest(Callback):
     def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         for key, metric in self.metrics.items():
             values = metric.compute()
+            if not torch.isfinite(values["coverage"]):  # no test pixel with a true depth: nothing measured
+                continue
             if key.endswith("/val_constant"):  # one bin: its coverage and width are what it adds
                 values = {k: values[k] for k in ("coverage", "width_mm")}
             pl_module.log_dict({f"test/{key}/{k}": v for k, v in values.items()}, sync_dist=False)

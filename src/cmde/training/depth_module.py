@@ -208,6 +208,7 @@ class DepthModule(L.LightningModule):
             ).to(self.device)
 
     def on_fit_start(self) -> None:
+        self.intervals = self.constant_intervals = ()  # a checkpoint's intervals are for its weights, not the new ones
         self._choose_tau()
 
     def on_validation_start(self) -> None:

@@ -106,7 +106,8 @@ def _interval_coverage_update(
     valid = (truth > min_depth) & (truth < max_depth) & torch.isfinite(depth) & torch.isfinite(confidence)
     error = (depth.double() - truth.double()).abs()[valid]
     c = confidence[valid]
-    b, q = intervals.bin_of(c), intervals.half_width(c).double()
+    b = intervals.bin_of(c)
+    q = torch.tensor(intervals.half_widths, dtype=torch.float32, device=c.device)[b].double()  # as half_width(), once
     hit = (error <= q).double()
     n = len(intervals.half_widths)
     per_bin = (torch.bincount(b, hit, n), torch.bincount(b, minlength=n).double(), torch.bincount(b, q, n))

@@ -64,13 +64,15 @@ class Range(annotated_types.GroupedMetadata):
 
 @dataclass(frozen=True)
 class Ordered(annotated_types.GroupedMetadata):
-    """A pair [lo, hi] with lo < hi, each within ``within``."""
+    """A pair [lo, hi] with lo < hi (``strict``; else lo ≤ hi: one value), each within ``within``."""
 
     within: Range = Range()
+    strict: bool = True
 
     def allows(self, value: Sequence[float]) -> bool:
         inside = Annotated[float, self.within]
-        return len(value) == 2 and all(mismatch(v, inside) is None for v in value) and value[0] < value[1]
+        ordered = len(value) == 2 and (value[0] < value[1] if self.strict else value[0] <= value[1])
+        return ordered and all(mismatch(v, inside) is None for v in value)
 
     def __iter__(self) -> Iterator[Any]:
         yield annotated_types.Predicate(self.allows)
@@ -83,7 +85,7 @@ class Ordered(annotated_types.GroupedMetadata):
 
     def __str__(self) -> str:
         inner = "" if self.within == Range() else f", both {self.within}"
-        return f"[lo, hi] with lo < hi{inner}"
+        return f"[lo, hi] with lo {'<' if self.strict else '≤'} hi{inner}"
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ import multiprocessing
 import os
 import shutil
 import uuid
+from collections.abc import Mapping
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -26,6 +27,8 @@ from cmde import files
 from cmde.config.schema import checked
 from cmde.config.values import Count, Ordered, PositiveFloat, PositiveInt, Probability, Range
 from cmde.core.errors import ConfigError, DataError
+from cmde.files.flow import write_flow
+from cmde.synth.deform import Deformation
 from cmde.synth.render import ARTIFACT_BITS, DEFAULT_PROBABILITIES, Renderer
 from cmde.synth.scene import SceneStyle, Sequence, sample_sequence
 
@@ -43,8 +46,10 @@ Lengths = Annotated[tuple[float, float], Ordered(Range(0, lo_open=True))]
 class SynthConfig:
     """Everything that determines the benchmark's files (the cache key). The scene keys
     (``focal`` … ``texture_contrast``) are :class:`~cmde.synth.scene.SceneStyle`'s;
-    ``motion_blur_px`` is the range of the motion-blur kernel's length at 320 px width and
-    ``specular_exponent`` wet tissue's Blinn-Phong exponent (lower: broader highlights)."""
+    ``motion_blur_px`` is the range of the motion-blur kernel's length at 320 px width,
+    ``specular_exponent`` wet tissue's Blinn-Phong exponent (lower: broader highlights),
+    ``deform`` the tissue's non-rigid motion (:class:`~cmde.synth.deform.Deformation`; off by
+    default) and ``gt_flow`` whether the left view's true forward flow is written (``gt_flow/``)."""
 
     sequences: PositiveInt = 8
     frames: PositiveInt = 50
@@ -67,8 +72,12 @@ class SynthConfig:
     texture_contrast: Annotated[float, Range(0, 1)] = 0.22
     motion_blur_px: Lengths = (4.0, 10.0)
     specular_exponent: Annotated[float, Range(1)] = 8000.0
+    deform: Deformation = field(default_factory=Deformation)
+    gt_flow: bool = False
 
     def __post_init__(self):
+        if isinstance(self.deform, Mapping):
+            self.deform = Deformation(**self.deform)
         self.depth_range = tuple(float(d) for d in self.depth_range)
         self.instrument_radius = tuple(float(r) for r in self.instrument_radius)
         self.motion_blur_px = tuple(float(r) for r in self.motion_blur_px)
@@ -93,7 +102,7 @@ class SynthConfig:
 
     def sequence(self, index: int) -> Sequence:
         """The scene and motion of sequence ``index``."""
-        return sample_sequence(self.seed, index, self.width, self.height, self.depth_range, self.style())
+        return sample_sequence(self.seed, index, self.width, self.height, self.depth_range, self.style(), self.deform)
 
     def renderer(self, index: int) -> Renderer:
         """The renderer of sequence ``index``."""
@@ -157,6 +166,11 @@ def tissue_motions(root: str | Path, sequence: str) -> np.ndarray:
             f"this code knows the motion of version {GENERATOR_VERSION}"
         )
     cfg = SynthConfig.from_dict(recorded["config"])
+    if cfg.deform.on:
+        raise DataError(
+            f"'{root}': its tissue deforms (benchmark.json: deform), so no rigid motion describes it; "
+            "its true motion is the forward flow in gt_flow/"
+        )
     seq = cfg.sequence(int(sequence.removeprefix("seq_")))
     shifts = np.stack([seq.state(t).shift for t in range(cfg.frames)])
     motions = np.tile(np.eye(4), (cfg.frames - 1, 1, 1))
@@ -191,6 +205,8 @@ def _render_chunk(args: tuple) -> list[dict]:
         dtype = np.uint16 if cfg.wide_masks else np.uint8
         files.write_mask(seq_dir / "masks" / "left" / f"{name}.png", f.mask.astype(dtype))
         files.write_mask(seq_dir / "masks" / "right" / f"{name}.png", f.mask_right.astype(dtype))
+        if cfg.gt_flow and t < cfg.frames - 1:  # to the next frame: none from the last
+            write_flow(seq_dir / "gt_flow" / f"{name}.png", *renderer.forward_flow(t))
         out.append(
             {
                 "frame": name,

@@ -27,7 +27,7 @@ import numpy as np
 
 from cmde.core.errors import ConfigError
 from cmde.synth import smoke
-from cmde.synth.scene import Instrument, Sequence, noise_tile, sample_tile, smoothstep
+from cmde.synth.scene import Instrument, Sequence, noise_tile, rigid, sample_tile, smoothstep
 
 MASK_LAYERS = ("specular", "smoke", "motion_blur", "defocus", "smudge", "exposure", "noise", "instrument", "fluid")
 ARTIFACT_BITS = {name: 1 << i for i, name in enumerate(MASK_LAYERS)}
@@ -48,6 +48,8 @@ SPECULAR_MASK_LEVEL = 0.1  # linear radiance a highlight must add to count as on
 FLUID_COLOUR = np.array([0.30, 0.03, 0.03], np.float32)  # linear albedo of a thin blood film
 FLUID_MASK_LEVEL = 0.5  # film coverage of a pixel that counts as fluid
 FLUID_EXPONENT = 1500.0  # Blinn-Phong exponent of the film's glints
+SLOPE_STEP_MM = 0.05  # central differences of a displacement's height, for the shading normal
+OCCLUSION_TOLERANCE = 0.01  # a point seen 1 % nearer than where it is one frame later is hidden there
 
 
 @dataclass
@@ -174,7 +176,10 @@ class Renderer:
 
     def _depth(self, camera_x: float, dx: np.ndarray, dy: np.ndarray, state) -> tuple[np.ndarray, np.ndarray]:
         """z of the first hit and the instrument mask, geometry only."""
-        z = self.seq.tissue.intersect(camera_x, dx, dy, state.shift)
+        if state.displacement is None:
+            z = self.seq.tissue.intersect(camera_x, dx, dy, state.shift)
+        else:
+            z = self.seq.tissue.intersect_deformed(camera_x, dx, dy, state.shift, state.displacement)[0]
         on_instrument = np.zeros(z.shape, bool)
         if self.instruments:
             origin = np.array([camera_x, 0.0, 0.0], np.float32)
@@ -190,10 +195,19 @@ class Renderer:
     def _hit(self, camera_x: float, dx: np.ndarray, dy: np.ndarray, state, fluid: bool = False) -> _Hit:
         tissue = self.seq.tissue
         shift = state.shift
-        z_t = tissue.intersect(camera_x, dx, dy, shift)
-        tx, ty = (camera_x - float(shift[0])) + dx * z_t, dy * z_t - float(shift[1])
+        slope = None
+        if state.displacement is None:
+            z_t = tissue.intersect(camera_x, dx, dy, shift)
+            tx, ty = (camera_x - float(shift[0])) + dx * z_t, dy * z_t - float(shift[1])
+        else:  # the texture rides on the material point; the bumps tilt the normal
+            z_t, tx, ty = tissue.intersect_deformed(camera_x, dx, dy, shift, state.displacement)
+            e, height = np.float32(SLOPE_STEP_MM), lambda x, y: state.displacement(x, y)[2]
+            slope = (
+                (height(tx + e, ty) - height(tx - e, ty)) / (2 * e),
+                (height(tx, ty + e) - height(tx, ty - e)) / (2 * e),
+            )
         t_albedo = tissue.albedo(tx, ty, z_t / self.cam.fx)
-        t_normal = tissue.normal(tx, ty)
+        t_normal = tissue.normal(tx, ty, slope)
         t_shiny = tissue.bump_normal(t_normal, tx, ty, strength=0.3)
         film = np.zeros(z_t.shape, np.float32)
         if fluid:  # the film hides the tissue's texture and bumps; its own ripples catch the light
@@ -420,6 +434,33 @@ class Renderer:
             params=params,
             **kp,
         )
+
+    def forward_flow(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """The left view's exact optical flow from ``frame`` to ``frame + 1``: where each pixel's
+        tissue point is seen one frame later (H×W×2 float32, px) and where that holds (H×W bool:
+        tissue, not an instrument, at ``frame``; inside the image and not hidden one frame later).
+
+        The point is the pixel centre's ray hit (as the depth), moved by the rigid shift and the
+        displacement (:mod:`cmde.synth.deform`) to the next frame's state and projected.
+        """
+        dx, dy = self._rays[1]
+        now, after = self.seq.state(frame), self.seq.state(frame + 1)
+        z, u, v = self.seq.tissue.intersect_deformed(0.0, dx, dy, now.shift, now.displacement or rigid)
+        instrument = self._depth(0.0, dx, dy, now)[1]
+        moved = (after.displacement or rigid)(u, v)
+        x = u + float(after.shift[0]) + moved[0]
+        y = v + float(after.shift[1]) + moved[1]
+        z_next = self.seq.tissue.sample(self.seq.tissue.height, u, v) + float(after.shift[2]) + moved[2]
+        px, py = self.cam.fx * x / z_next + self.cam.cx, self.cam.fy * y / z_next + self.cam.cy
+        h, w = z.shape
+        grid_x, grid_y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        seen = cv2.remap(
+            self._depth(0.0, dx, dy, after)[0], px.astype(np.float32), py.astype(np.float32), cv2.INTER_LINEAR
+        )
+        inside = (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
+        visible = np.abs(seen - z_next) < OCCLUSION_TOLERANCE * z_next
+        flow = np.stack([px - grid_x, py - grid_y], axis=-1).astype(np.float32)
+        return flow, ~instrument & inside & visible
 
     def _keypoints(self, state) -> dict:
         if not (self.instruments and state.instruments):

@@ -10,17 +10,22 @@ endoscope light sits between the two lenses, at (baseline / 2, 0, 0).
 * :class:`Instrument` -- a rigid shaft (capsule) from outside the field of view to a tip in
   front of the tissue, with a keypoint at the tip and one on the shaft.
 * :class:`Sequence` -- one sampled scene plus its motion over the frames (camera drift over
-  the tissue, breathing, instrument motion), deterministic in (seed, sequence index).
+  the tissue, breathing, instrument motion and, when it is on, the tissue's non-rigid motion,
+  :mod:`cmde.synth.deform`), deterministic in (seed, sequence index).
 * :class:`SceneStyle` -- what a domain's scenes look like (focal length, tool count and size,
   tissue palette, texture): the benchmark's defaults, or another domain such as the prior's.
 """
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from cmde.synth.deform import LIFT_MM, Deformation, DeformationField
 
 TILE = 256  # texels per side of every periodic noise tile
 DETAIL_CYCLES = 24.0  # band limit of the albedo detail tiles, cycles per tile
@@ -114,11 +119,38 @@ class Tissue:
                 break
         return z
 
-    def normal(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Unit normal facing the camera (−z side), [..., 3]."""
-        n = np.stack(
-            [self.sample(self.grad_x, x, y), self.sample(self.grad_y, x, y), -np.ones(x.shape, np.float32)], axis=-1
-        )
+    def intersect_deformed(
+        self,
+        origin_x: float,
+        dx: np.ndarray,
+        dy: np.ndarray,
+        shift: np.ndarray,
+        displacement: Displacement,
+        iterations: int = 60,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(z, u, v): the depth where the rays meet the displaced surface and the material point
+        they meet (cmde.synth.deform); the fixed point of ``z = h(u, v) + s_z + D_z(u, v)``,
+        ``(u, v) = ray(z) − s − D_xy(u, v)``, a contraction for the smooth fields it is given."""
+        sx, sy, sz = (float(s) for s in shift)
+        z = np.full(dx.shape, float(np.median(self.height)) + sz, np.float32)
+        u, v = (origin_x - sx) + dx * z, dy * z - sy
+        for k in range(iterations):
+            shift_x, shift_y, shift_z = displacement(u, v)
+            z_new = self.sample(self.height, u, v) + sz + shift_z
+            u, v = (origin_x - sx) + dx * z_new - shift_x, dy * z_new - sy - shift_y
+            converged = k % 4 == 3 and float(np.max(np.abs(z_new - z))) < 1e-4
+            z = z_new
+            if converged:
+                break
+        return z, u.astype(np.float32), v.astype(np.float32)
+
+    def normal(self, x: np.ndarray, y: np.ndarray, slope: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """Unit normal facing the camera (−z side), [..., 3]; ``slope`` adds a displacement's
+        (∂D_z/∂u, ∂D_z/∂v) to the height field's."""
+        gx, gy = self.sample(self.grad_x, x, y), self.sample(self.grad_y, x, y)
+        if slope is not None:
+            gx, gy = gx + slope[0], gy + slope[1]
+        n = np.stack([gx, gy, -np.ones(x.shape, np.float32)], axis=-1)
         return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
     def bump_normal(self, n: np.ndarray, x: np.ndarray, y: np.ndarray, strength: float) -> np.ndarray:
@@ -270,12 +302,22 @@ class Endoscope:
         )
 
 
+Displacement = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+def rigid(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """No displacement: the tissue moves rigidly."""
+    zero = np.zeros(np.shape(u), np.float32)
+    return zero, zero, zero
+
+
 @dataclass
 class FrameState:
     """Where everything is at one frame."""
 
     shift: np.ndarray  # tissue offset (x, y, z) in the camera frame, mm
     instruments: list[Instrument]
+    displacement: Displacement | None = None  # the non-rigid motion of material (u, v) (cmde.synth.deform)
 
 
 @dataclass
@@ -287,6 +329,7 @@ class Sequence:
     drift: np.ndarray  # mm per frame (x, y)
     breathing: tuple[float, float, float]  # amplitude mm, period frames, phase
     tools: list[dict]  # per instrument: base entry/tip, radius, motion amplitude/phase
+    deformation: DeformationField | None = None  # non-rigid tissue (None: rigid)
 
     def state(self, frame: int) -> FrameState:
         amp, period, phase = self.breathing
@@ -297,7 +340,28 @@ class Sequence:
         for tool in self.tools:
             wobble = tool["motion"] * np.sin(2 * np.pi * frame / tool["period"] + tool["phase"])
             instruments.append(Instrument(entry=tool["entry"], tip=tool["tip"] + wobble, radius=tool["radius"]))
-        return FrameState(shift=shift, instruments=instruments)
+        if self.deformation is None:
+            return FrameState(shift=shift, instruments=instruments)
+        tip = None
+        if self.deformation.push[0] > 0 and instruments:  # the first instrument probes the tissue
+            tip, instruments[0] = self._probe(frame, shift, instruments[0])
+        return FrameState(shift, instruments, functools.partial(self.deformation.displacement, frame, tip=tip))
+
+    def _probe(self, frame: int, shift: np.ndarray, tool: Instrument) -> tuple[tuple[float, float], Instrument]:
+        """The material (u, v) under the probing tip, and the tool with its tip on (or above) the
+        surface it presses (cmde.synth.deform)."""
+        field, x, y = self.deformation, float(tool.tip[0]), float(tool.tip[1])
+        u, v = np.array([x - shift[0]], np.float32), np.array([y - shift[1]], np.float32)
+        for _ in range(8):  # u = x − s_x − D_x(u, v): the sideways motion is small and smooth
+            dx, dy, _ = field.displacement(frame, u, v)
+            u, v = (x - shift[0] - dx).astype(np.float32), (y - shift[1] - dy).astype(np.float32)
+        at = (float(u[0]), float(v[0]))
+        surface = float(self.tissue.sample(self.tissue.height, u, v)[0] + shift[2])
+        surface += float(field.displacement(frame, u, v, tip=at)[2][0])
+        cycle = field.cycle(frame)
+        hover = LIFT_MM * max(0.0, -cycle)
+        tip = np.array([x, y, surface - tool.radius - hover])
+        return at, Instrument(entry=tool.entry, tip=tip, radius=tool.radius)
 
 
 @dataclass(frozen=True)
@@ -424,6 +488,7 @@ def sample_sequence(
     height: int,
     depth_range: tuple[float, float] = (30.0, 150.0),
     style: SceneStyle = SceneStyle(),
+    deformation: Deformation | None = None,
 ) -> Sequence:
     rng = np.random.default_rng([seed, index, 0])
     camera = sample_camera(rng, width, height, style)
@@ -442,4 +507,5 @@ def sample_sequence(
         drift=rng.uniform(-0.4, 0.4, size=2),
         breathing=(float(rng.uniform(0.5, 2.0)), float(rng.uniform(25, 60)), float(rng.uniform(0, 6.3))),
         tools=tools,
+        deformation=None if deformation is None else deformation.field(seed, index, tissue_depth),
     )

@@ -6,7 +6,7 @@
 
 For the best checkpoint of every run (``metrics.json``: ``checkpoint``) on the synthetic benchmark
 the run trained on (its resolved ``data.root``), every sequence of ``--split`` through
-:func:`cmde.video.sequences.sequence_metrics` (raw and stabilised). Then:
+:func:`cmde.training.sequences.sequence_metrics` (raw and stabilised). Then:
 
 * ``tuning`` (``--tune``): the stabiliser's ``min_consistent``, ``gate`` and ``memory`` chosen on
   the *validation* split with the first checkpoint — the lowest TAE among the settings whose sequence-aligned and
@@ -48,7 +48,7 @@ from cmde.metrics import temporal_alignment_error
 from cmde.metrics.drift import frame_scales
 from cmde.synth import tissue_motions
 from cmde.video import FlowEstimator, Stabiliser, flicker, grey
-from cmde.video.sequences import (
+from cmde.training.sequences import (
     TRUE_DEPTH_RANGE,
     frame_predictions,
     predict_sequence,

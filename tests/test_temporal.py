@@ -169,7 +169,7 @@ def test_the_stabiliser_is_causal_and_passes_the_first_frame_through():
 def test_video_metrics_of_a_model_on_the_benchmark(benchmark):
     from cmde.metrics.registry import ENTRIES
     from cmde.models import DepthAnything, Predictor
-    from cmde.video.sequences import stabilised_key, video_metrics
+    from cmde.training.sequences import stabilised_key, video_metrics
 
     torch.manual_seed(0)
     model = Predictor(DepthAnything("tiny", confidence_head=True).eval(), True, None, torch.device("cpu"), "tiny")

@@ -41,11 +41,13 @@ import numpy as np
 
 from cmde import files
 from cmde.api import load
-from cmde.cli.predict import VIDEOS, Frames, PredictConfig, colorize, predict, quiet_decoder
+from cmde.cli.predict import PredictConfig, predict
 from cmde.config.runner import Paths, configured, hydra_main, user_message
 from cmde.config.values import Device, FieldOfView, PositiveInt, Range
 from cmde.core.errors import ConfigError, DataError, UserError
 from cmde.core.extras import extra
+from cmde.files.frames import VIDEOS, Frames, quiet_decoder
+from cmde.files.predictions import colorize
 from cmde.files.scene3d import write_ply
 from cmde.models import Predictor
 from cmde.synth import SynthConfig, ensure_benchmark

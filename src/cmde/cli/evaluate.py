@@ -47,8 +47,8 @@ from cmde.metrics.depth import Alignment
 from cmde.metrics.registry import entry
 from cmde.models import Predictor, uncertainty
 from cmde.training.depth_intervals import INTERVAL_COLUMNS, IntervalTest
+from cmde.training.sequences import stabilised_key
 from cmde.training.steps import ESTIMATORS, Estimator, UncertaintyEstimators, VideoMetrics
-from cmde.video.sequences import stabilised_key
 
 COLUMNS = (
     "are",

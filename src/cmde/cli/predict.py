@@ -1,12 +1,27 @@
-"""Depth and confidence for your own images and videos:
-``cmde-predict ckpt=PATH input=IMAGE|DIR|VIDEO [out=DIR]``.
+"""Depth and confidence for your own images, videos and live video:
+``cmde-predict ckpt=PATH input=IMAGE|DIR|VIDEO|CAMERA|URL [out=DIR] [stream=true]``.
 
 ``ckpt`` is anything :func:`cmde.load` takes: a cmde training checkpoint (``checkpoints/*.ckpt``:
 metric depth in mm, and the confidence head's P̂ if it has one — calibrated in a run's best
 checkpoint, :mod:`cmde.training.calibration`), its ``cmde-export format=safetensors`` file, or an official
 or Hugging Face Depth Anything model (relative inverse depth, no confidence). ``input`` is
-an image, a folder of images (PNG/JPEG, name order) or a video (anything OpenCV reads: mp4,
-avi, mov, mkv). Frames go through the model in batches (``batch_size``) with a progress bar.
+an image, a folder of images (PNG/JPEG, name order), a video (anything OpenCV reads: mp4,
+avi, mov, mkv), a camera's device index (``0``) or a stream URL (``rtsp://``, ``http://``:
+whatever OpenCV's FFmpeg capture opens). Files go through the model in batches
+(``batch_size``) with a progress bar.
+
+**Live** (``stream=true``; the default for a camera or a URL): the frames are read as they arrive
+and processed one at a time (:meth:`cmde.models.Predictor.stream`, :mod:`cmde.video.stream`):
+each is written before the next is taken, ``frames.csv`` gets a row per frame (its latency from
+arrival, its wait, the model's and the stabiliser's time, the writing's, the frames dropped so
+far, its flicker), and ``predict.json`` the summary (median and p95 of each). With
+``latency_budget_ms``, a frame that would be later than the budget is dropped while a newer one
+waits (counted, and logged a line per run of them); the newest is always shown. SIGINT (Ctrl-C)
+or SIGTERM ends a stream after the frame in hand, every output complete: the PNGs of every frame
+before it, a playable video with as many frames, ``predict.json`` saying what stopped it (exit
+status 0; a second Ctrl-C interrupts at once). Memory stays that of the stabiliser's state. With
+``viewer=rerun``, the frames also go live to a Rerun viewer: one spawned, or the one at
+``rerun_url``.
 
 Per frame ``<name>``, under ``out``:
 
@@ -24,11 +39,13 @@ Per frame ``<name>``, under ``out``:
   a video runs unstabilised unless ``temporal=true`` says otherwise (then a warning: the coverage
   of the stabilised depth is not what was fitted, and ``predict.json`` says so);
 
-and for a video, ``<video>.mp4`` (``video_format=webm``: ``<video>.webm``, VP8, which browsers
-play) with the image | depth | confidence side by side at the input's frame rate,
+(``save_png=false`` writes none of these) and for a video, ``<video>.mp4`` (``video_format=webm``:
+``<video>.webm``, VP8, which browsers play; a camera's is ``camera<index>.mp4``, a URL's
+``stream.mp4``) with the image | depth | confidence side by side at the input's frame rate,
 ``predict.json`` (frame rate, and the flicker of every frame: the mean relative change of depth
 from the previous frame along the optical flow, %, on the pixels the flow can follow,
-:func:`cmde.video.flicker`) and ``flicker.png`` (it per frame). With
+:func:`cmde.video.flicker`) and ``flicker.png`` (it per frame; a stream's is in ``frames.csv``, and
+an unstabilised stream has none: its flow would cost the frame's time). With
 ``temporal=true`` (default: on for a video, off otherwise) each frame is fused online with the
 flow-warped past (:class:`cmde.video.Stabiliser`; ``memory``: the past's weight). Frames are
 sized to multiples of 14 for the model (``size``: the shorter side, default: the model's own
@@ -53,18 +70,18 @@ OpenCV's writer fail silently); otherwise it is removed and named, the PNGs kept
 
 from __future__ import annotations
 
-import os
+import contextlib
+import signal
+import threading
 import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
-import cv2
 import numpy as np
 import torch
-from matplotlib import colormaps
 from tqdm import tqdm
 
 from cmde import files
@@ -76,16 +93,13 @@ from cmde.core.errors import ConfigError, DataError
 from cmde.core.geometry import backproject, pinhole
 from cmde.data.sample import image_tensor
 from cmde.files import read_intrinsics
-from cmde.files.images import imwrite
+from cmde.files.frames import Frames, is_live, quiet_decoder
+from cmde.files.predictions import FrameLog, Writer, plot_flicker
 from cmde.files.scene3d import Recording, cloud, write_ply
 from cmde.models import Predictor
 from cmde.video import FlowEstimator, Stabiliser, flicker, grey
 from cmde.video.stabiliser import Memory
-
-IMAGES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-VIDEOS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
-INDEXED = (".mp4", ".avi", ".mov", ".m4v")  # containers whose frame count is exact
-CODECS = {".mp4": "mp4v", ".webm": "VP80"}  # the side-by-side video: mp4 for players, webm (VP8) for browsers
+from cmde.video.stream import Histogram
 
 
 @dataclass
@@ -110,7 +124,11 @@ class PredictConfig:
     camera: str | None
     fov: FieldOfView
     viewer: Literal["none", "rerun"]
+    rerun_url: str | None
     video_format: Literal["mp4", "webm"]
+    save_png: bool
+    stream: bool | None
+    latency_budget_ms: PositiveFloat | None
     intervals: bool
     alpha: Annotated[float, Range(0, 1, lo_open=True, hi_open=True)]
 
@@ -123,57 +141,27 @@ class PredictCommand(PredictConfig):
     paths: Paths
 
 
-def quiet_decoder() -> None:
-    """A broken video gets cmde's one line, not FFmpeg's hundreds (the command's process only:
-    OpenCV reads this when it first opens a video; set it yourself to see FFmpeg's)."""
-    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+@contextlib.contextmanager
+def stop_on_signals(stop: Callable[[], None]) -> Iterator[list[str]]:
+    """Within it, the first SIGINT or SIGTERM calls ``stop`` and is listed (by name) in what it
+    gives; a second SIGINT interrupts as usual. Only the main thread can catch signals: elsewhere
+    it does nothing."""
+    caught: list[str] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield caught
+        return
 
+    def handler(signum: int, _frame) -> None:
+        caught.append(signal.Signals(signum).name)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        stop()
 
-class Frames:
-    """(name, RGB uint8) of every frame of an image, a folder or a video, with their count and,
-    for a video, its frame rate. A video whose frames stop decoding before the count its
-    container's index gives (mp4, mov, m4v, avi; mkv and webm give estimates) ends the
-    iteration there and says so in ``fault``: the frames before it are still processed."""
-
-    def __init__(self, source: Path):
-        self.source, self.fps, self.fault = source, None, None
-        if not source.exists():
-            raise DataError(f"input '{source}': not found")
-        if source.is_dir():
-            paths = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGES)
-            if not paths:
-                raise DataError(f"input '{source}': no images ({', '.join(IMAGES)})")
-            self.items, self.count = ((p.stem, files.read_image(p)) for p in paths), len(paths)
-        elif source.suffix.lower() in IMAGES:
-            self.items, self.count = iter([(source.stem, files.read_image(source))]), 1
-        elif source.suffix.lower() in VIDEOS:
-            video = cv2.VideoCapture(str(source))
-            if not video.isOpened():
-                raise DataError(f"video '{source}': OpenCV cannot open it (not a video, or truncated)")
-            self.count, self.fps = int(video.get(cv2.CAP_PROP_FRAME_COUNT)), video.get(cv2.CAP_PROP_FPS) or 25.0
-            self.items = self._decode(video)
-        else:
-            raise DataError(
-                f"input '{source}': expected an image ({', '.join(IMAGES)}), a folder or a video ({', '.join(VIDEOS)})"
-            )
-
-    def _decode(self, video: cv2.VideoCapture) -> Iterator[tuple[str, np.ndarray]]:
-        index = 0
-        while True:
-            ok, bgr = video.read()
-            if not ok:
-                break
-            yield f"{index:06d}", cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-            index += 1
-        video.release()
-        if index < self.count and self.source.suffix.lower() in INDEXED:
-            self.fault = (
-                f"video '{self.source}': frame {index} of {self.count} cannot be decoded (the file is truncated "
-                f"or corrupt); the {index} frame(s) before it were written"
-            )
-
-    def __iter__(self) -> Iterator[tuple[str, np.ndarray]]:
-        return self.items
+    before = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield caught
+    finally:
+        for s, h in before.items():
+            signal.signal(s, h)
 
 
 def batches(stream: Iterator[tuple[str, np.ndarray]], batch_size: int):
@@ -188,88 +176,6 @@ def batches(stream: Iterator[tuple[str, np.ndarray]], batch_size: int):
         yield batch
 
 
-def colorize(values: np.ndarray, cmap: str, lo: float | None = None, hi: float | None = None) -> np.ndarray:
-    """H×W floats → uint8 RGB with a matplotlib colour map over [lo, hi] (default: the values' range)."""
-    lo = float(np.nanmin(values)) if lo is None else lo
-    hi = float(np.nanmax(values)) if hi is None else hi
-    scaled = np.clip((values - lo) / max(hi - lo, 1e-12), 0, 1)
-    return (colormaps[cmap](scaled)[..., :3] * 255).astype(np.uint8)
-
-
-class Writer:
-    """Writes each frame's outputs (module docstring) and, for a video, the side-by-side mp4."""
-
-    def __init__(self, out: Path, metric: bool, confidence: bool, png_scale: float, video: Path | None, fps: float):
-        """``video``'s suffix picks the codec (:data:`CODECS`)."""
-        self.out, self.metric, self.confidence, self.png_scale = out, metric, confidence, png_scale
-        self.video_path, self.fps, self.video, self.written = video, fps, None, 0
-
-    def __call__(
-        self,
-        name: str,
-        rgb: np.ndarray,
-        depth: np.ndarray,
-        confidence: np.ndarray | None,
-        half_width: np.ndarray | None = None,
-    ) -> None:
-        if self.metric:
-            stored = np.clip(np.rint(depth * self.png_scale), 0, 65535).astype(np.uint16)
-            colour = colorize(-depth, "turbo")  # near = warm
-        else:
-            lo, hi = float(depth.min()), float(depth.max())
-            stored = np.rint(65535 * (depth - lo) / max(hi - lo, 1e-12)).astype(np.uint16)
-            colour = colorize(depth, "turbo")  # inverse depth: near = high = warm
-        imwrite(self.out / "depth" / f"{name}.png", stored, "depth map")
-        if half_width is not None:  # ∞ (a bin too small for α) saturates to 65535
-            q = np.clip(np.rint(np.nan_to_num(half_width * self.png_scale, posinf=65535)), 0, 65535)
-            imwrite(self.out / "interval" / f"{name}.png", q.astype(np.uint16), "interval map")
-        files.write_image(self.out / "depth_color" / f"{name}.png", colour)
-        files.write_image(self.out / "overlay" / f"{name}.png", (rgb // 2 + colour // 2).astype(np.uint8))
-        tiles = [rgb, colour]
-        if confidence is not None:
-            imwrite(
-                self.out / "confidence" / f"{name}.png", np.rint(confidence * 255).astype(np.uint8), "confidence map"
-            )
-            tiles.append(colorize(confidence, "viridis", 0.0, 1.0))
-        if self.video_path is not None:
-            self._video_frame(np.concatenate(tiles, axis=1))
-
-    def _video_frame(self, rgb: np.ndarray) -> None:
-        if self.video is None:
-            suffix = self.video_path.suffix
-            self.tmp = self.video_path.with_name(f".{self.video_path.name}.tmp-{time.time_ns()}{suffix}")
-            self.video = cv2.VideoWriter(
-                str(self.tmp), cv2.VideoWriter_fourcc(*CODECS[suffix]), self.fps, (rgb.shape[1], rgb.shape[0])
-            )
-            if not self.video.isOpened():
-                raise DataError(f"video '{self.video_path}': OpenCV cannot write {suffix[1:]} here")
-        self.video.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        self.written += 1
-
-    def close(self) -> str | None:
-        """Finish the mp4: it takes its name when it reads back with every frame written, else
-        it is removed (OpenCV's writer reports no failed write, a full disk included). Returns
-        what went wrong, or None."""
-        if self.video is None:
-            return None
-        self.video.release()
-        check, readable = cv2.VideoCapture(str(self.tmp)), 0
-        if check.isOpened() and self.tmp.suffix in INDEXED:
-            readable = int(check.get(cv2.CAP_PROP_FRAME_COUNT))
-        elif check.isOpened():  # webm: its count is an estimate, so count what decodes
-            while check.grab():
-                readable += 1
-        check.release()
-        if readable != self.written:
-            self.tmp.unlink(missing_ok=True)
-            return (
-                f"video '{self.video_path}': not written ({readable} of {self.written} frames read back: is the "
-                f"disk full?); every frame's PNGs under '{self.out}' are complete"
-            )
-        self.tmp.replace(self.video_path)  # complete, or absent
-        return None
-
-
 @torch.no_grad()
 def predict(cfg: PredictConfig, model: Predictor | None = None) -> dict:
     """Run the model over ``cfg.input`` into ``cfg.out`` (module docstring).
@@ -279,23 +185,32 @@ def predict(cfg: PredictConfig, model: Predictor | None = None) -> dict:
         model: A model :func:`cmde.load` gave (``cmde-demo`` keeps one loaded); None: load ``cfg.ckpt``.
 
     Returns:
-        Counts, the frame rate and, for a video, the flicker (also ``predict.json``).
+        Counts, the frame rate and, for a video, the flicker; for a stream, its latencies and the
+        frames dropped (also ``predict.json``).
 
     Raises:
         DataError: The checkpoint or the input cannot be read, a video stops decoding (after every
             frame before the fault is written), or the side-by-side video does not read back whole.
-        ConfigError: A point cloud of a relative model, or ``min_confidence`` without a confidence head.
+        ConfigError: A point cloud of a relative model, ``min_confidence`` without a confidence
+            head, a live input with ``stream=false``, or ``latency_budget_ms`` without a stream.
     """
     model = model if model is not None else load(cfg.ckpt, cfg.device)
-    ckpt, source, out = model.source, Path(cfg.input), Path(cfg.out)
+    ckpt, out = model.source, Path(cfg.out)
     has_head, metric = model.confidence, model.metric
     if cfg.pointcloud and not metric:
         raise ConfigError(f"pointcloud=true: '{ckpt}' gives relative depth; a point cloud needs metric depth")
     if cfg.min_confidence > 0 and not has_head:
         raise ConfigError(f"min_confidence={cfg.min_confidence:g}: '{ckpt}' has no confidence head")
+    live = is_live(cfg.input) if cfg.stream is None else cfg.stream
+    if is_live(cfg.input) and not live:
+        raise ConfigError(f"stream=false: input '{cfg.input}' is a camera or a stream URL; it is read live only")
+    if cfg.latency_budget_ms is not None and not live:
+        raise ConfigError(f"latency_budget_ms={cfg.latency_budget_ms:g}: only a stream drops frames (stream=true)")
+    frames = Frames(cfg.input)
+    temporal = frames.is_video and not cfg.intervals if cfg.temporal is None else cfg.temporal
     if cfg.intervals:
         model.half_width(None, cfg.alpha, (1, 1))  # refused here if the model has none for alpha
-        if cfg.temporal:
+        if temporal:
             warnings.warn(
                 "intervals=true with temporal=true: the intervals were fitted on single frames, not on the "
                 "stabilised depth; their coverage there is not measured",
@@ -310,53 +225,38 @@ def predict(cfg: PredictConfig, model: Predictor | None = None) -> dict:
             "that the depth is right); the best checkpoint of a run (metrics.json: checkpoint) holds it",
             stacklevel=2,
         )
-    stream = Frames(source)
-    count, video_fps = stream.count, stream.fps
-    is_video = video_fps is not None
-    temporal = is_video and not cfg.intervals if cfg.temporal is None else cfg.temporal
-    writer = Writer(
-        out,
-        metric,
-        has_head,
-        cfg.depth_png_scale,
-        out / f"{source.stem}.{cfg.video_format}" if is_video else None,
-        cfg.fps or video_fps or 25.0,
-    )
-    stabiliser, estimator, previous, last, flickers = Stabiliser(memory=cfg.memory), FlowEstimator(), None, None, []
-    recording = Recording(out / f"{source.stem}.rrd") if cfg.viewer == "rerun" else None
-    done, start, finished = 0, time.perf_counter(), False
+    video = out / f"{frames.stem}.{cfg.video_format}" if frames.is_video else None
+    writer = Writer(out, metric, has_head, cfg.depth_png_scale, video, cfg.fps or frames.fps or 25.0, cfg.save_png)
+    stabiliser = Stabiliser(memory=cfg.memory)
+    recording = None
+    if cfg.viewer == "rerun":
+        recording = Recording(out / f"{frames.stem}.rrd", live=(cfg.rerun_url or "spawn") if live else None)
+    flickers: list[float] = []
+    last = None
+
+    def emit(name: str, rgb: np.ndarray, d: np.ndarray, c: np.ndarray | None, flow) -> float | None:
+        """Write one frame's outputs; its flicker (None for a first frame or without a flow)."""
+        nonlocal last
+        change = flicker(d, last, flow, c) if flow is not None else None
+        last = d
+        q = model.half_width(c, cfg.alpha, d.shape) if cfg.intervals else None
+        writer(name, rgb, d, c, q)
+        cam = (intrinsics or pinhole(d.shape[1], d.shape[0], cfg.fov)) if metric else None
+        in_3d = cam is not None and (cfg.pointcloud or recording is not None)
+        fields = {"interval_mm": q} if q is not None else None
+        points = cloud(backproject(d, cam), rgb, c, cfg.min_confidence, fields) if in_3d else None
+        if cfg.pointcloud:
+            write_ply(out / "pointcloud" / f"{name}.ply", *points)
+        if recording is not None:
+            recording.log(rgb, d, c, cam, points, change)
+        return change
+
+    start, finished, result = time.perf_counter(), False, {}
     try:
-        with tqdm(total=count, desc="predict", unit="frame") as bar:
-            for batch in batches(stream, cfg.batch_size):
-                depth, conf = model.predict(torch.stack([image_tensor(rgb) for _, rgb in batch]), cfg.size)
-                depth = depth.cpu().numpy()
-                conf = conf.cpu().numpy() if has_head else [None] * len(batch)
-                for (name, rgb), d, c in zip(batch, depth, conf, strict=True):
-                    flow = None
-                    if temporal:
-                        d, c, flow = stabiliser(rgb, d, c)
-                    elif is_video:
-                        g = grey(rgb)
-                        flow, previous = (
-                            (None if previous is None or previous.shape != g.shape else estimator(previous, g)),
-                            g,
-                        )
-                    change = flicker(d, last, flow, c) if is_video and flow is not None else None
-                    if change is not None:
-                        flickers.append(change)
-                    last = d
-                    q = model.half_width(c, cfg.alpha, d.shape) if cfg.intervals else None
-                    writer(name, rgb, d, c, q)
-                    cam = (intrinsics or pinhole(d.shape[1], d.shape[0], cfg.fov)) if metric else None
-                    in_3d = cam is not None and (cfg.pointcloud or recording is not None)
-                    fields = {"interval_mm": q} if q is not None else None
-                    points = cloud(backproject(d, cam), rgb, c, cfg.min_confidence, fields) if in_3d else None
-                    if cfg.pointcloud:
-                        write_ply(out / "pointcloud" / f"{name}.ply", *points)
-                    if recording is not None:
-                        recording.log(rgb, d, c, cam, points, change)
-                done += len(batch)
-                bar.update(len(batch))
+        if live:
+            result["stream"] = run_stream(cfg, model, frames, stabiliser if temporal else None, emit, out)
+        else:
+            flickers = run_frames(cfg, model, frames, stabiliser if temporal else None, emit)
         finished = True
     finally:
         unwritten = writer.close()
@@ -366,13 +266,13 @@ def predict(cfg: PredictConfig, model: Predictor | None = None) -> dict:
         raise DataError(unwritten)
     seconds = time.perf_counter() - start
     result = {
-        "frames": done,
-        "frames_per_s": done / max(seconds, 1e-9),
+        "frames": writer.frames,
+        "frames_per_s": writer.frames / max(seconds, 1e-9),
         "metric": metric,
         "confidence": has_head,
-        "video": str(writer.video_path) if is_video else None,
+        "video": str(video) if video is not None else None,
         "temporal": temporal,
-    }
+    } | result
     if cfg.intervals:
         fitted = for_alpha(model.intervals, cfg.alpha, ckpt)
         result["intervals"] = {
@@ -381,38 +281,72 @@ def predict(cfg: PredictConfig, model: Predictor | None = None) -> dict:
             "half_widths_mm": [None if np.isinf(q) else q for q in fitted.half_widths],
             "fitted_on": "single frames" + (" (this video was stabilised)" if temporal else ""),
         }
-    if is_video:
+    if live:
+        result["flicker"] = {"mean": result["stream"].pop("flicker_mean"), "per_frame": "frames.csv"}
+    elif frames.is_video:
         result["flicker"] = {
             "mean": float(np.nanmean(flickers)) if flickers else None,
             "per_frame": [None if np.isnan(f) else f for f in flickers],
         }
-        if stream.fault:
-            result["fault"] = stream.fault
-        files.write_json(out / "predict.json", result)
         plot_flicker(flickers, out / "flicker.png", temporal)
-    if stream.fault:
-        raise DataError(stream.fault)
+    if frames.fault:
+        result["fault"] = frames.fault
+    if frames.is_video or live:
+        files.write_json(out / "predict.json", result)
+    if frames.fault:
+        raise DataError(frames.fault)
     return result
 
 
-def plot_flicker(values: list[float], path: Path, temporal: bool) -> None:
-    """The per-frame flicker as a line plot (PNG, written atomically)."""
-    import matplotlib
+def run_frames(cfg: PredictConfig, model: Predictor, frames: Frames, stabiliser: Stabiliser | None, emit) -> list:
+    """A file's frames in batches, each stabilised in order (``stabiliser``); their flickers."""
+    estimator, previous, flickers = FlowEstimator(), None, []
+    with tqdm(total=frames.count, desc="predict", unit="frame") as bar:
+        for batch in batches(frames, cfg.batch_size):
+            depth, conf = model.predict(torch.stack([image_tensor(rgb) for _, rgb in batch]), cfg.size)
+            depth = depth.cpu().numpy()
+            conf = conf.cpu().numpy() if model.confidence else [None] * len(batch)
+            for (name, rgb), d, c in zip(batch, depth, conf, strict=True):
+                flow = None
+                if stabiliser is not None:
+                    d, c, flow = stabiliser(rgb, d, c)
+                elif frames.is_video:
+                    g = grey(rgb)
+                    flow = None if previous is None or previous.shape != g.shape else estimator(previous, g)
+                    previous = g
+                change = emit(name, rgb, d, c, flow)
+                if change is not None:
+                    flickers.append(change)
+            bar.update(len(batch))
+    return flickers
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 2.6), dpi=120)
-    ax.plot(range(1, len(values) + 1), values, lw=1.2)
-    ax.set_xlabel("frame")
-    ax.set_ylabel("flicker (%)")
-    ax.set_title(
-        f"relative change from the previous frame along the flow{' (stabilised)' if temporal else ''}", fontsize=9
+def run_stream(
+    cfg: PredictConfig, model: Predictor, frames: Frames, stabiliser: Stabiliser | None, emit, out: Path
+) -> dict:
+    """The frames as they arrive (:meth:`Predictor.stream`), each written before the next is taken,
+    one row per frame in ``frames.csv``; SIGINT or SIGTERM ends it after the frame in hand. The
+    stream's summary, with its flickers and what stopped it."""
+    stream = model.stream(
+        (rgb for _, rgb in frames), stabiliser or False, size=cfg.size, latency_budget_ms=cfg.latency_budget_ms
     )
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    files.atomic_write(path, lambda tmp: fig.savefig(tmp))
-    plt.close(fig)
+    write, flicker_sum, flicker_count = Histogram(), 0.0, 0
+    with stop_on_signals(stream.close) as signals, FrameLog(out / "frames.csv") as rows:
+        with tqdm(total=frames.count, desc="stream", unit="frame") as bar:
+            for d, c, info in stream:
+                began = time.perf_counter()
+                change = emit(frames.name(info.index), info.rgb, d, c, info.flow)
+                write_ms = (time.perf_counter() - began) * 1e3
+                write.add(write_ms)
+                rows.add(frames.name(info.index), info, write_ms, change)
+                if change is not None and np.isfinite(change):
+                    flicker_sum, flicker_count = flicker_sum + change, flicker_count + 1
+                bar.update(1)
+    return stream.summary() | {
+        "write_ms": write.summary(),
+        "stopped_by": signals[0] if signals else None,
+        "flicker_mean": flicker_sum / flicker_count if flicker_count else None,
+    }
 
 
 @hydra_main("predict", PredictCommand)
@@ -424,11 +358,18 @@ def main(cfg: PredictCommand) -> None:
         f"{result['frames']} frame(s) at {result['frames_per_s']:.2f} frames/s → {out}"
         + (f" (video: {result['video']})" if result["video"] else "")
     )
+    if stream := result.get("stream"):
+        latency, model = stream["latency_ms"], stream["model_ms"]
+        print(
+            f"stream: latency {latency['median']} ms median, {latency['p95']} ms p95 (the model {model['median']} ms); "
+            f"{stream['dropped']} frame(s) dropped; per frame in frames.csv"
+            + (f"; stopped by {stream['stopped_by']}" if stream["stopped_by"] else "")
+        )
     if result.get("flicker") and result["flicker"]["mean"] is not None:
         print(
             f"flicker: {result['flicker']['mean']:.2f} % mean relative change from frame to frame along the optical "
             f"flow{' (stabilised, temporal=true)' if result['temporal'] else ''}; "
-            "per frame in predict.json, flicker.png"
+            + ("per frame in frames.csv" if stream else "per frame in predict.json, flicker.png")
         )
 
 

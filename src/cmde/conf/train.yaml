@@ -31,7 +31,7 @@ calibrate: true                 # fit the confidence head's post-hoc calibration
 intervals:                      # depth ± q mm, split-conformal on val (calibrate=true), measured on test (test/pi90/…)
   alphas: [0.05, 0.1, 0.2]      # the miscoverages fitted: cmde-predict intervals=true alpha=… takes one of them
   bins: 10                      # confidence bins of equal count (a model without a confidence head: one)
-video_metrics: true             # the synthetic benchmark's test sequences in order: TAE, flicker (cmde.video.sequences)
+video_metrics: true             # the synthetic benchmark's test sequences in order: TAE, flicker (cmde.training.sequences)
 memorisation: true              # the share of the training frames' wrong labels each tested model learnt (needs their true depth)
 build_prior: false              # experiment=prior: store this run as the prior (cmde.training.prior)
 ckpt_path: null                 # resume: 'last' (this run directory's checkpoints/last.ckpt, if any) or a path

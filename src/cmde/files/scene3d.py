@@ -7,9 +7,10 @@ Both are written with the field's libraries (``pip install cmde[viz]``: ``plyfil
   confidence map, ``confidence`` (float32 in [0, 1]), with depth intervals ``interval_mm`` (float32,
   the half-width q: depth ± q mm): MeshLab, CloudCompare, Open3D and plyfile read them as
   per-vertex scalar fields.
-* :class:`Recording` — a ``.rrd`` file that ``rerun`` opens: per frame (timeline ``frame``) the
-  RGB image, the depth image (mm), the confidence, the camera (``world/camera``, a pinhole) and
-  the point cloud in front of it (``world/points``), and the flicker curve (``flicker``, %).
+* :class:`Recording` — a ``.rrd`` file that ``rerun`` opens (and, live, a viewer it is sent to):
+  per frame (timeline ``frame``) the RGB image, the depth image (mm), the confidence, the camera
+  (``world/camera``, a pinhole) and the point cloud in front of it (``world/points``), and the
+  flicker curve (``flicker``, %).
 
 Both write to a temporary file and rename it when complete (:func:`~cmde.files.atomic.atomic_write`).
 """
@@ -98,12 +99,14 @@ class Recording:
     Args:
         path: The ``.rrd`` file; it gets its name when :meth:`close` completes it.
         camera_name: The entity path of the camera (the pinhole) in the recording.
+        live: Also send each frame as it is logged to a Rerun viewer: ``"spawn"`` starts one, a
+            URL (``rerun+http://host:9876/proxy``) connects to a running one; None: the file only.
 
     Raises:
         ConfigError: ``rerun-sdk`` is not installed (``pip install cmde[viz]``).
     """
 
-    def __init__(self, path: PathLike, camera_name: str = "world/camera"):
+    def __init__(self, path: PathLike, camera_name: str = "world/camera", live: str | None = None):
         with extra("viz", "viewer=rerun"):
             import rerun as rr
 
@@ -111,7 +114,12 @@ class Recording:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}-{time.time_ns()}.rrd")
         self.stream = rr.RecordingStream("cmde-predict")
-        self.stream.save(str(self.tmp))
+        if live is None:
+            self.stream.save(str(self.tmp))
+            return
+        if live == "spawn":  # a viewer of its own, at Rerun's default address
+            self.stream.spawn(connect=False)
+        self.stream.set_sinks(rr.GrpcSink(None if live == "spawn" else live), rr.FileSink(str(self.tmp)))
         self.frame = 0
 
     def log(

@@ -15,6 +15,7 @@ from __future__ import annotations
 import importlib.metadata
 import json
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,6 +32,8 @@ from cmde.data.transforms import official_resize, resize_back
 from cmde.files.checkpoint import write_safetensors
 from cmde.models.depth_anything import DepthAnything
 from cmde.models.weights import METADATA_KEY
+from cmde.video.stabiliser import Stabiliser
+from cmde.video.stream import Stream
 
 OFFICIAL_SIZE = 518  # the shorter side relative (official) models are run at
 
@@ -173,6 +176,44 @@ class Predictor:
         if single:
             return depth[0].cpu().numpy(), None if confidence is None else confidence[0].cpu().numpy()
         return depth, confidence
+
+    def stream(
+        self,
+        frames: Iterable[np.ndarray],
+        stabilise: bool | Stabiliser = True,
+        *,
+        size: int | None = None,
+        latency_budget_ms: float | None = None,
+    ) -> Stream:
+        """Depth and confidence over a live source, each frame as it arrives (:mod:`cmde.video.stream`).
+
+        Args:
+            frames: Any iterable of H×W×3 uint8 RGB frames: a list, a generator,
+                :class:`cmde.files.frames.Capture` of a camera, a video file or a URL.
+            stabilise: Fuse each frame online with the flow-warped past: True (a default
+                :class:`~cmde.video.stabiliser.Stabiliser`), False, or your own stabiliser.
+            size: As :meth:`predict`'s.
+            latency_budget_ms: Drop a frame that would be later than this while a newer one waits
+                (None: keep every frame).
+
+        Returns:
+            The :class:`~cmde.video.stream.Stream`: iterate it for ``(depth, confidence, info)`` per
+            frame, in order (``info``: :class:`~cmde.video.stream.FrameInfo`); its
+            :meth:`~cmde.video.stream.Stream.summary` has the latencies and the frames dropped.
+
+        Examples:
+            >>> import numpy as np
+            >>> from cmde.models import DepthAnything
+            >>> model = Predictor.of(DepthAnything("tiny", confidence_head=True), "tiny")
+            >>> frames = [np.full((56, 70, 3), 60 + 10 * t, np.uint8) for t in range(3)]
+            >>> stream = model.stream(frames)
+            >>> [(depth.shape, info.index) for depth, confidence, info in stream]
+            [((56, 70), 0), ((56, 70), 1), ((56, 70), 2)]
+            >>> stream.summary()["frames"], stream.summary()["dropped"]
+            (3, 0)
+        """
+        stabiliser = stabilise if isinstance(stabilise, Stabiliser) else Stabiliser() if stabilise else None
+        return Stream(frames, lambda rgb: self.predict(rgb, size), stabiliser, latency_budget_ms)
 
 
 def export_metadata(path: Path) -> dict:

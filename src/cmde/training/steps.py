@@ -4,7 +4,7 @@ logs its values as ``<stage>/<key>`` (the keys of :mod:`cmde.metrics.registry`),
 from ``trainer.test`` with the rest.
 
 * :class:`VideoMetrics` — the model over the synthetic benchmark's test sequences in order, raw and
-  stabilised (:func:`cmde.video.sequences.video_metrics`): TAE, flicker, scale drift, …; only the
+  stabilised (:func:`cmde.training.sequences.video_metrics`): TAE, flicker, scale drift, …; only the
   test of the best weights (``test``), only where the motion is known;
 * :class:`TrainingMemorisation` — the share of the training frames' wrong labels the tested
   weights learnt and the slope of their error on the labels' (:class:`~cmde.metrics.Memorisation`),
@@ -36,8 +36,8 @@ from cmde.metrics import Memorisation, align_batch
 from cmde.metrics.memorisation import image_slope_sums
 from cmde.metrics.per_sequence import PerSequence, sequence_keys
 from cmde.models import DepthAnything, Predictor, uncertainty
+from cmde.training.sequences import has_motion, video_metrics
 from cmde.training.stage_metrics import AreaRanking, confidence_ranking, head_reference
-from cmde.video.sequences import has_motion, video_metrics
 
 log = logging.getLogger(__name__)
 

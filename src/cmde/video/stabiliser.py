@@ -94,6 +94,7 @@ class Stabiliser:
     _offsets: deque = field(default_factory=lambda: deque(maxlen=20), init=False)
     _jumps: int = field(default=0, init=False)
     _lost: int = field(default=0, init=False)  # frames lost in a row
+    _planned: Flow | None = field(default=None, init=False)  # flow_for's last flow
 
     def __post_init__(self):
         self.flow = FlowEstimator(self.preset)
@@ -107,7 +108,9 @@ class Stabiliser:
             rgb: The frame, H×W×3 uint8 RGB.
             depth: The model's depth of the frame, H×W (not finite or ≤ 0 where it has none).
             confidence: The model's confidence P̂, H×W in [0, 1], or None without a head (then 1).
-            flow: That flow if the caller has it already (else it is estimated here).
+            flow: The flow from the previous frame if the caller has it already (else it is
+                estimated here; after a lost frame, again from the last frame followed, unless it
+                is :meth:`flow_for`'s of this frame).
 
         Returns:
             ``(depth, confidence, flow)``: the stabilised depth (H×W float32; the model's own
@@ -120,7 +123,7 @@ class Stabiliser:
         log_d = log_depth(depth)
         valid = np.isfinite(log_d)
         first = self._grey is None or self._grey.shape != g.shape
-        if not first and (flow is None or self._lost):  # after a lost frame: from the last one followed
+        if not first and (flow is None or (self._lost and flow is not self._planned)):  # from the last one followed
             flow = self.flow(self._grey, g)
         if first or (flow.consistent & flow.matching).mean() < self.min_consistent:
             self._lost += 1
@@ -153,6 +156,16 @@ class Stabiliser:
         self._grey, self._log_depth, self._weight, self._confidence = g, fused, c + w, fused_confidence
         out = np.where(valid, np.exp(np.nan_to_num(fused)), depth).astype(np.float32)
         return out, None if confidence is None else fused_confidence, flow
+
+    def flow_for(self, rgb: np.ndarray) -> Flow | None:
+        """The flow :meth:`__call__` will follow ``rgb`` with, from the last frame followed.
+
+        Estimate it beforehand (in another thread, say) and pass it to the call; None for a first
+        frame or one of a new size.
+        """
+        g = grey(rgb)
+        self._planned = None if self._grey is None or self._grey.shape != g.shape else self.flow(self._grey, g)
+        return self._planned
 
     def _start(self, g: np.ndarray, log_d: np.ndarray, c: np.ndarray) -> None:
         self._grey, self._log_depth, self._weight, self._confidence = g, log_d, c, c

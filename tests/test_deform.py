@@ -10,16 +10,19 @@ import dataclasses
 import cv2
 import numpy as np
 import pytest
+import torch
 from omegaconf import OmegaConf
 
 from cmde import files
 from cmde.config.runner import compose
-from cmde.core.errors import DataError
 from cmde.files.flow import read_flow
+from cmde.metrics import temporal_alignment_error
+from cmde.metrics.temporal import correspondences
 from cmde.synth import SynthConfig, generate, tissue_motions
 from cmde.synth.deform import PUSH_SIGMA_MM, Deformation
 from cmde.synth.render import ARTIFACTS, Renderer
 from cmde.synth.scene import sample_sequence
+from cmde.training.sequences import read_sequence
 
 OFF = dict.fromkeys(ARTIFACTS, False)
 DEFORMING = Deformation(
@@ -117,13 +120,38 @@ def test_breathing_pulse_and_push_have_the_amplitudes_and_rates_they_are_given()
     assert field.displacement(pressing, *far, tip=(u, v))[2][0] - field.displacement(pressing, *far)[2][0] < 1e-3
 
 
-def test_benchmark_deforming_composes_and_its_motion_is_not_called_rigid(tmp_path):
+def test_benchmark_deforming_composes(tmp_path):
     def benchmark(*overrides: str) -> SynthConfig:
         return SynthConfig.from_dict(OmegaConf.to_container(compose("train", list(overrides)).data.prepare.benchmark))
 
     deforming = benchmark("benchmark=deforming")
     assert deforming.gt_flow and deforming.deform.on and deforming.deform.breathing_mm == (1.0, 3.0)
     assert not benchmark().deform.on and not benchmark().gt_flow
-    root = generate(tmp_path / "b", SynthConfig(sequences=1, frames=2, width=64, height=48, deform=DEFORMING))
-    with pytest.raises(DataError, match="its tissue deforms .* gt_flow/"):
-        tissue_motions(root, "seq_000")
+
+
+def test_the_temporal_metrics_follow_deforming_tissue_point_by_point(tmp_path):
+    """Each tissue point moved by its true displacement lands where the next frame's true depth
+    says, to 1e-4; moved by the rigid shift alone, as if the tissue were rigid, it misses by far
+    more, and TAE, which the true motion drives, scores the truth better with the true motion."""
+    root = generate(tmp_path / "b", SynthConfig(sequences=1, frames=4, width=96, height=80, seed=2, deform=DEFORMING))
+    motions = torch.from_numpy(tissue_motions(root, "seq_000"))
+    assert motions.shape == (3, 2, 80, 96, 3) and 0.5 < float(torch.isfinite(motions[..., 0]).double().mean()) < 1
+    _, depth, masks, K = read_sequence(root, "seq_000")
+    truth = depth.double()
+    as_rigid = torch.eye(4, dtype=torch.float64).repeat(3, 1, 1)
+    as_rigid[:, :3, 3] = torch.from_numpy(np.nanmedian(motions[:, 0].numpy(), axis=(1, 2)))
+    misses = {}
+    for name, motion in (("true", motions[1, 0]), ("rigid", as_rigid[1])):
+        _, rows, cols, z = correspondences(truth[1], K, motion, masks[1], rounded=False)
+        seen = cv2.remap(
+            truth[2].numpy().astype(np.float32),
+            cols.numpy()[None].astype(np.float32),
+            rows.numpy()[None].astype(np.float32),
+            cv2.INTER_LINEAR,
+        )[0]
+        misses[name] = np.abs(seen - z.numpy()) / z.numpy()
+    assert np.median(misses["true"]) < 1e-5 and np.percentile(misses["true"], 95) < 1e-4
+    assert np.median(misses["rigid"]) > 20 * np.median(misses["true"])
+    assert temporal_alignment_error(truth, truth, K, motions, masks) < temporal_alignment_error(
+        truth, truth, K, as_rigid, masks
+    )

@@ -12,13 +12,14 @@ use the same sequence alignment, are :mod:`cmde.metrics.drift`'s.
    ≥ 1e-3 and inverted, the depth clipped to [1e-3, ``max_depth``];
 2. for each pair of adjacent frames, in both directions: every pixel of the source frame is
    back-projected with K and its aligned predicted depth, moved by the true motion (a 4 × 4 rigid
-   transform from the source camera's coordinates to the target's), projected into the target
+   transform from the source camera's coordinates to the target's; for non-rigid tissue, cmde's
+   extension, the true 3D displacement of the pixel's tissue point), projected into the target
    and rounded to the nearest pixel (a later point overwrites an earlier one, as in the original);
    AbsRel ``mean |z_t − z_proj| / z_t`` against the aligned prediction ``z_t`` of the target over
    the pixels where both are > 0 and the target's mask holds;
 3. the mean over the 2(N − 1) pair errors, × 100.
 
-cmde departs from the original in one place: the **source** pixels are masked too, since on the
+cmde departs from the original in one more place: the **source** pixels are masked too, since on the
 synthetic benchmark only the tissue moves with the known motion (instruments move on their own and
 are excluded in both frames; the original's masks only select valid target pixels).
 
@@ -43,18 +44,37 @@ def check_sequence(motions: torch.Tensor, **frames: torch.Tensor) -> None:
     """N frames of equal shape and N − 1 motions, or one error naming every shape.
 
     Args:
-        motions: (N − 1)×4×4 motions between adjacent frames.
+        motions: The motions between adjacent frames: (N − 1)×4×4 rigid transforms, or
+            (N − 1)×2×H×W×3 displacements (:func:`pair_motions`).
         **frames: N×H×W tensors of one sequence by name (the names appear in the message).
 
     Raises:
-        ValueError: The frames' shapes differ, or there are not N − 1 motions of 4 × 4.
+        ValueError: The frames' shapes differ, or the motions are not N − 1 of either form.
     """
     shapes = {tuple(v.shape) for v in frames.values()}
-    if len(shapes) > 1 or motions.shape != (len(next(iter(frames.values()))) - 1, 4, 4):
+    n, hw = len(next(iter(frames.values()))), next(iter(shapes))[1:]
+    if len(shapes) > 1 or tuple(motions.shape) not in ((n - 1, 4, 4), (n - 1, 2, *hw, 3)):
         raise ValueError(
             ", ".join(f"{k} {tuple(v.shape)}" for k, v in {**frames, "motions": motions}.items())
-            + ": expected N×H×W frames of one shape and (N − 1)×4×4 motions"
+            + ": expected N×H×W frames of one shape and (N − 1)×4×4 motions or (N − 1)×2×H×W×3 displacements"
         )
+
+
+def pair_motions(motions: torch.Tensor, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The motions from frame t to t + 1 and back.
+
+    Args:
+        motions: A sequence's motions (:func:`check_sequence`).
+        t: The first frame of the pair.
+
+    Returns:
+        ``(forward, backward)``: a rigid transform and its inverse, or a non-rigid scene's two
+        displacement fields (``motions[t, 0]``, of frame t's pixels' points to frame t + 1;
+        ``motions[t, 1]``, of frame t + 1's back to frame t; NaN where a point is hidden).
+    """
+    if motions.shape[1:] == (4, 4):
+        return motions[t], torch.linalg.inv(motions[t].double()).to(motions.dtype)
+    return motions[t, 0], motions[t, 1]
 
 
 def align_sequence(
@@ -90,7 +110,8 @@ def correspondences(
     Args:
         depth: H×W depth of the source frame.
         K: 3×3 camera intrinsics.
-        motion: 4×4 rigid transform from the source camera's coordinates to the target's.
+        motion: 4×4 rigid transform from the source camera's coordinates to the target's, or an
+            H×W×3 displacement of each source pixel's point (mm; NaN: it has none).
         mask: H×W boolean map of the source pixels to move.
         rounded: Round the target positions to whole pixels.
 
@@ -101,7 +122,10 @@ def correspondences(
     ys, xs = torch.meshgrid(torch.arange(h, dtype=depth.dtype), torch.arange(w, dtype=depth.dtype), indexing="ij")
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     points = torch.stack([(xs - cx) * depth / fx, (ys - cy) * depth / fy, depth], dim=-1).reshape(-1, 3)
-    moved = points @ motion[:3, :3].T.to(depth.dtype) + motion[:3, 3].to(depth.dtype)
+    if motion.shape == (4, 4):
+        moved = points @ motion[:3, :3].T.to(depth.dtype) + motion[:3, 3].to(depth.dtype)
+    else:
+        moved = points + motion.reshape(-1, 3).to(depth.dtype)
     z = moved[:, 2]
     with torch.no_grad():
         u = torch.round(moved[:, 0] * fx / z + cx)
@@ -128,7 +152,7 @@ def pair_error(
         source: H×W aligned depth of the source frame.
         target: H×W aligned depth of the target frame.
         K: 3×3 camera intrinsics.
-        motion: 4×4 rigid transform from the source camera's coordinates to the target's.
+        motion: As :func:`correspondences`' (from the source to the target).
         source_mask: H×W boolean map of the source pixels to move.
         target_mask: H×W boolean map of the target pixels to compare.
 
@@ -155,14 +179,14 @@ def _tae_update(
     """(Σ pair errors, number of pairs) of one sequence.
 
     The arguments: N×H×W predicted depth (> 0), true depth (0 where unknown), ``motions``
-    (N−1)×4×4 from frame t to t+1, ``masks`` N×H×W bool.
+    from frame t to t+1 (:func:`check_sequence`), ``masks`` N×H×W bool.
     """
     check_sequence(pred_depth=pred_depth, gt_depth=gt_depth, masks=masks, motions=motions)
     valid = masks & (gt_depth > 1e-3) & (gt_depth < max_depth) & torch.isfinite(pred_depth) & (pred_depth > 0)
     aligned = align_sequence(1.0 / pred_depth.clamp(min=1e-12), gt_depth, valid, max_depth)
     total, pairs = pred_depth.new_zeros((), dtype=torch.float64), 0
     for t in range(len(pred_depth) - 1):
-        forward, backward = motions[t], torch.linalg.inv(motions[t].double()).to(motions.dtype)
+        forward, backward = pair_motions(motions, t)
         for a, b, m in ((t, t + 1, forward), (t + 1, t, backward)):
             error = pair_error(aligned[a], aligned[b], K, m, masks[a], masks[b])
             total = total + (0.0 if error is None else error.double())
@@ -184,7 +208,7 @@ def temporal_alignment_error(
         pred_depth: N×H×W predicted depth (> 0).
         gt_depth: N×H×W true depth (0 where unknown).
         K: 3×3 camera intrinsics.
-        motions: (N − 1)×4×4 true motions from frame t to t + 1.
+        motions: The true motions from frame t to t + 1 (:func:`check_sequence`).
         masks: N×H×W boolean maps of the pixels to judge.
         max_depth: The aligned depth is clipped to [1e-3, ``max_depth``].
 
@@ -205,7 +229,8 @@ def _confidence_change_update(
     check_sequence(confidence=confidence, gt_depth=gt_depth, masks=masks, motions=motions)
     total, count = confidence.new_zeros((), dtype=torch.float64), 0
     for t in range(len(confidence) - 1):
-        for a, b, m in ((t, t + 1, motions[t]), (t + 1, t, torch.linalg.inv(motions[t].double()).to(motions.dtype))):
+        forward, backward = pair_motions(motions, t)
+        for a, b, m in ((t, t + 1, forward), (t + 1, t, backward)):
             index, rows, cols, _ = correspondences(gt_depth[a], K, m, masks[a] & (gt_depth[a] > 0))
             keep = masks[b][rows, cols]
             change = (confidence[b][rows[keep], cols[keep]] - confidence[a].reshape(-1)[index[keep]]).abs()
@@ -222,7 +247,7 @@ def confidence_change(
         confidence: N×H×W confidence maps of the sequence's frames.
         gt_depth: N×H×W true depth (0 where unknown), which builds the correspondences.
         K: 3×3 camera intrinsics.
-        motions: (N − 1)×4×4 true motions from frame t to t + 1.
+        motions: The true motions from frame t to t + 1 (:func:`check_sequence`).
         masks: N×H×W boolean maps of the pixels to compare.
 
     Returns:
@@ -304,7 +329,7 @@ class TemporalAlignmentError(SequenceMean):
             pred_depth: N×H×W predicted depth (> 0).
             gt_depth: N×H×W true depth (0 where unknown).
             K: 3×3 camera intrinsics.
-            motions: (N − 1)×4×4 true motions from frame t to t + 1.
+            motions: The true motions from frame t to t + 1 (:func:`check_sequence`).
             masks: N×H×W boolean maps of the pixels to judge.
 
         Returns:
@@ -338,7 +363,7 @@ class ConfidenceTemporalChange(Metric):
             confidence: N×H×W confidence maps of the sequence's frames.
             gt_depth: N×H×W true depth (0 where unknown).
             K: 3×3 camera intrinsics.
-            motions: (N − 1)×4×4 true motions from frame t to t + 1.
+            motions: The true motions from frame t to t + 1 (:func:`check_sequence`).
             masks: N×H×W boolean maps of the pixels to compare.
 
         Raises:

@@ -154,10 +154,16 @@ def frame_name(index: int) -> str:
 
 def tissue_motions(root: str | Path, sequence: str) -> np.ndarray:
     """The true motion of the tissue between adjacent frames of ``sequence`` in the benchmark at
-    ``root``: (frames − 1) × 4 × 4 rigid transforms from frame t's camera coordinates to frame
-    t + 1's. The camera is still and the tissue translates (drift and breathing,
-    :meth:`cmde.synth.scene.Sequence.state`), so each is a translation; recomputed from the
-    generator's config in ``benchmark.json``. Instruments move on their own (not described here)."""
+    ``root``, recomputed from the generator's config in ``benchmark.json``.
+
+    Rigid tissue: (frames − 1) × 4 × 4 rigid transforms from frame t's camera coordinates to
+    frame t + 1's; the camera is still and the tissue translates (drift and breathing,
+    :meth:`cmde.synth.scene.Sequence.state`), so each is a translation. Deforming tissue
+    (``deform``, :mod:`cmde.synth.deform`): (frames − 1) × 2 × H × W × 3 displacements (mm) of
+    the left view's tissue points, ``[t, 0]`` of frame t's pixels to frame t + 1, ``[t, 1]`` of
+    frame t + 1's back to frame t, NaN where the point is hidden or leaves the image
+    (:meth:`cmde.synth.render.Renderer.scene_flow`). Instruments move on their own (not
+    described here; NaN in the displacements)."""
     root = Path(root)
     recorded = files.read_json(root / "benchmark.json")
     if recorded.get("generator_version") != GENERATOR_VERSION:
@@ -166,12 +172,18 @@ def tissue_motions(root: str | Path, sequence: str) -> np.ndarray:
             f"this code knows the motion of version {GENERATOR_VERSION}"
         )
     cfg = SynthConfig.from_dict(recorded["config"])
+    index = int(sequence.removeprefix("seq_"))
     if cfg.deform.on:
-        raise DataError(
-            f"'{root}': its tissue deforms (benchmark.json: deform), so no rigid motion describes it; "
-            "its true motion is the forward flow in gt_flow/"
-        )
-    seq = cfg.sequence(int(sequence.removeprefix("seq_")))
+        renderer = cfg.renderer(index)
+        steps = []
+        for t in range(cfg.frames - 1):
+            pair = []
+            for a, b in ((t, t + 1), (t + 1, t)):
+                points, moved, visible = renderer.scene_flow(a, b)
+                pair.append(np.where(visible[..., None], moved - points, np.nan))
+            steps.append(np.stack(pair))
+        return np.stack(steps).astype(np.float64)
+    seq = cfg.sequence(index)
     shifts = np.stack([seq.state(t).shift for t in range(cfg.frames)])
     motions = np.tile(np.eye(4), (cfg.frames - 1, 1, 1))
     motions[:, :3, 3] = shifts[1:] - shifts[:-1]

@@ -435,32 +435,45 @@ class Renderer:
             **kp,
         )
 
-    def forward_flow(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
-        """The left view's exact optical flow from ``frame`` to ``frame + 1``: where each pixel's
-        tissue point is seen one frame later (H×W×2 float32, px) and where that holds (H×W bool:
-        tissue, not an instrument, at ``frame``; inside the image and not hidden one frame later).
+    def scene_flow(self, frame: int, to: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Where the left view's tissue points of ``frame`` are at frame ``to``.
 
-        The point is the pixel centre's ray hit (as the depth), moved by the rigid shift and the
-        displacement (:mod:`cmde.synth.deform`) to the next frame's state and projected.
+        The point of a pixel is its centre's ray hit (as the depth); it moves with the rigid
+        shift and the displacement (:mod:`cmde.synth.deform`) from ``frame``'s state to ``to``'s.
+
+        Returns:
+            ``(points, moved, visible)``: the points at ``frame`` and at ``to`` (H×W×3 float32,
+            mm, camera coordinates) and where the pixel is tissue at ``frame`` (not an instrument)
+            and its point, at ``to``, inside the image and not hidden (H×W bool).
         """
         dx, dy = self._rays[1]
-        now, after = self.seq.state(frame), self.seq.state(frame + 1)
-        z, u, v = self.seq.tissue.intersect_deformed(0.0, dx, dy, now.shift, now.displacement or rigid)
+        now, then = self.seq.state(frame), self.seq.state(to)
+        tissue = self.seq.tissue
+        z, u, v = tissue.intersect_deformed(0.0, dx, dy, now.shift, now.displacement or rigid)
         instrument = self._depth(0.0, dx, dy, now)[1]
-        moved = (after.displacement or rigid)(u, v)
-        x = u + float(after.shift[0]) + moved[0]
-        y = v + float(after.shift[1]) + moved[1]
-        z_next = self.seq.tissue.sample(self.seq.tissue.height, u, v) + float(after.shift[2]) + moved[2]
-        px, py = self.cam.fx * x / z_next + self.cam.cx, self.cam.fy * y / z_next + self.cam.cy
+        moved = (then.displacement or rigid)(u, v)
+        x, y = u + float(then.shift[0]) + moved[0], v + float(then.shift[1]) + moved[1]
+        z_then = tissue.sample(tissue.height, u, v) + float(then.shift[2]) + moved[2]
+        px, py = self.cam.fx * x / z_then + self.cam.cx, self.cam.fy * y / z_then + self.cam.cy
         h, w = z.shape
-        grid_x, grid_y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         seen = cv2.remap(
-            self._depth(0.0, dx, dy, after)[0], px.astype(np.float32), py.astype(np.float32), cv2.INTER_LINEAR
+            self._depth(0.0, dx, dy, then)[0], px.astype(np.float32), py.astype(np.float32), cv2.INTER_LINEAR
         )
         inside = (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
-        visible = np.abs(seen - z_next) < OCCLUSION_TOLERANCE * z_next
-        flow = np.stack([px - grid_x, py - grid_y], axis=-1).astype(np.float32)
-        return flow, ~instrument & inside & visible
+        visible = ~instrument & inside & (np.abs(seen - z_then) < OCCLUSION_TOLERANCE * z_then)
+        points = np.stack([dx * z, dy * z, z], axis=-1).astype(np.float32)
+        return points, np.stack([x, y, z_then], axis=-1).astype(np.float32), visible
+
+    def forward_flow(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """The left view's exact optical flow from ``frame`` to ``frame + 1``: where each pixel's
+        tissue point is seen one frame later (H×W×2 float32, px) and where that holds
+        (:meth:`scene_flow`'s ``visible``)."""
+        _, moved, visible = self.scene_flow(frame, frame + 1)
+        h, w = visible.shape
+        grid_x, grid_y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        px = self.cam.fx * moved[..., 0] / moved[..., 2] + self.cam.cx
+        py = self.cam.fy * moved[..., 1] / moved[..., 2] + self.cam.cy
+        return np.stack([px - grid_x, py - grid_y], axis=-1).astype(np.float32), visible
 
     def _keypoints(self, state) -> dict:
         if not (self.instruments and state.instruments):

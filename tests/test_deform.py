@@ -16,13 +16,14 @@ from omegaconf import OmegaConf
 from cmde import files
 from cmde.config.runner import compose
 from cmde.files.flow import read_flow
-from cmde.metrics import temporal_alignment_error
+from cmde.metrics import FlowEPE, flow_epe, temporal_alignment_error
 from cmde.metrics.temporal import correspondences
 from cmde.synth import SynthConfig, generate, tissue_motions
 from cmde.synth.deform import PUSH_SIGMA_MM, Deformation
 from cmde.synth.render import ARTIFACTS, Renderer
 from cmde.synth.scene import sample_sequence
 from cmde.training.sequences import read_sequence
+from cmde.video import FlowEstimator
 
 OFF = dict.fromkeys(ARTIFACTS, False)
 DEFORMING = Deformation(
@@ -155,3 +156,22 @@ def test_the_temporal_metrics_follow_deforming_tissue_point_by_point(tmp_path):
     assert temporal_alignment_error(truth, truth, K, motions, masks) < temporal_alignment_error(
         truth, truth, K, as_rigid, masks
     )
+
+
+def test_the_stabilisers_flow_is_scored_against_the_true_flow(tmp_path):
+    root = generate(
+        tmp_path / "b",
+        SynthConfig(sequences=1, frames=3, width=160, height=128, seed=5, deform=DEFORMING, gt_flow=True),
+    )
+    seq = root / "seq_000"
+    frames = [grey(files.read_image(seq / "left" / f"{t:06d}.png")).astype(np.uint8) for t in range(3)]
+    metric, estimator = FlowEPE(), FlowEstimator()
+    for t in range(2):
+        true, valid = (torch.from_numpy(a) for a in read_flow(seq / "gt_flow" / f"{t:06d}.png"))
+        flow = estimator(frames[t], frames[t + 1])
+        found = flow_epe(torch.from_numpy(flow.map_x), torch.from_numpy(flow.map_y), true, valid)
+        ys, xs = torch.meshgrid(torch.arange(128.0), torch.arange(160.0), indexing="ij")
+        still = flow_epe(xs, ys, true, valid)  # no motion at all
+        assert float(found["epe"]) < 0.5 * float(still["epe"]) and float(still["epe"]) > 0.2
+        metric.update(torch.from_numpy(flow.map_x), torch.from_numpy(flow.map_y), true, valid)
+    assert 0 < float(metric.compute()["epe"]) < 1.0 and 0 <= float(metric.compute()["outliers"]) < 0.2

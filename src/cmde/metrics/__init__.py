@@ -15,12 +15,14 @@ states of fixed size (DDP-correct, ``full_state_update=False``).
   :class:`ConfidenceTemporalChange` (|ΔP̂|): consistency over a video along the true motion;
 * :mod:`~cmde.metrics.drift` — :class:`ScaleDrift` and :class:`SequenceAbsRel`: a video's scale
   over time;
+* :mod:`~cmde.metrics.flow` — :class:`FlowEPE`: an optical flow's end-point error against the truth;
 * :mod:`~cmde.metrics.registry` — every reported metric's key, heading, unit and direction.
 """
 
 from cmde.metrics.calibration import ECE_BINS, CalibrationError, calibration_error
 from cmde.metrics.depth import ALIGNMENTS, DepthErrors, RangeMetric, align_batch, depth_errors
 from cmde.metrics.drift import ScaleDrift, SequenceAbsRel, scale_drift, sequence_abs_rel
+from cmde.metrics.flow import FlowEPE, flow_epe
 from cmde.metrics.keypoints import KeypointErrors, keypoint_errors, sample_at
 from cmde.metrics.memorisation import Memorisation, memorisation
 from cmde.metrics.regions import RegionDepthErrors, region_errors
@@ -47,6 +49,7 @@ __all__ = [
     "ConfidenceErrorSpearman",
     "ConfidenceTemporalChange",
     "DepthErrors",
+    "FlowEPE",
     "KeypointErrors",
     "Memorisation",
     "RangeMetric",
@@ -60,6 +63,7 @@ __all__ = [
     "confidence_change",
     "confidence_error_spearman",
     "depth_errors",
+    "flow_epe",
     "keypoint_errors",
     "memorisation",
     "region_errors",

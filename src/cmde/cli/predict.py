@@ -237,7 +237,7 @@ def predict(cfg: PredictConfig, model: Predictor | None = None) -> dict:
     def emit(name: str, rgb: np.ndarray, d: np.ndarray, c: np.ndarray | None, flow) -> float | None:
         """Write one frame's outputs; its flicker (None for a first frame or without a flow)."""
         nonlocal last
-        change = flicker(d, last, flow, c) if flow is not None else None
+        change = flicker(d, last, flow, c) if frames.is_video and flow is not None else None
         last = d
         q = model.half_width(c, cfg.alpha, d.shape) if cfg.intervals else None
         writer(name, rgb, d, c, q)

@@ -38,6 +38,16 @@ from cmde.synth import SynthConfig, ensure_benchmark, tissue_motions
 from cmde.video import FlowEstimator, grey
 
 
+def render(name: str, cache: Path, *overrides: str, workers: int = 2) -> tuple[Path, SynthConfig]:
+    """``conf/benchmark/<name>.yaml`` (with ``overrides`` of its keys) rendered into ``cache``, once."""
+    node = compose("train", [f"benchmark={name}", *(f"data.prepare.benchmark.{o}" for o in overrides)])
+    node = node.data.prepare.benchmark
+    cfg = SynthConfig.from_dict(OmegaConf.to_container(node, resolve=True))
+    root = Path(cache) / f"{name}-{digest(node)}"
+    ensure_benchmark(root, cfg, workers=workers)
+    return root, cfg
+
+
 def true_zoom(motion: np.ndarray, depth: np.ndarray) -> float:
     """The median over tissue points of z(t + 1) / z(t), from a rigid translation or a displacement field."""
     if motion.shape == (4, 4):
@@ -57,10 +67,7 @@ def main() -> None:
     args = parser.parse_args()
     result = {"machine": {"platform": platform.platform(), "torch": torch.__version__}, "benchmarks": {}}
     for name in args.benchmarks:
-        node = compose("train", [f"benchmark={name}", "data.prepare.benchmark.gt_flow=true"]).data.prepare.benchmark
-        cfg = SynthConfig.from_dict(OmegaConf.to_container(node, resolve=True))
-        root = Path(args.cache) / f"{name}-{digest(node)}"
-        ensure_benchmark(root, cfg, workers=args.workers)
+        root, cfg = render(name, Path(args.cache), "gt_flow=true", workers=args.workers)
         sequences = cfg.splits()[args.split]
         rows, per_sequence = [], {}
         for sequence in sequences:

@@ -6,7 +6,10 @@
 
 For the best checkpoint of every run (``metrics.json``: ``checkpoint``) on the synthetic benchmark
 the run trained on (its resolved ``data.root``), every sequence of ``--split`` through
-:func:`cmde.training.sequences.sequence_metrics` (raw and stabilised). Then:
+:func:`cmde.training.sequences.sequence_metrics` (raw and stabilised).
+``--benchmark deforming`` (any ``conf/benchmark/`` name) runs every checkpoint on that benchmark
+instead of its own (rendered once into ``--cache``); ``--tune`` still chooses on the runs' own
+validation split. Then:
 
 * ``tuning`` (``--tune``): the stabiliser's ``min_consistent``, ``gate`` and ``memory`` chosen on
   the *validation* split with the first checkpoint — the lowest TAE among the settings whose sequence-aligned and
@@ -42,12 +45,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from bench_flow import render
 
 import cmde
 from cmde.metrics import temporal_alignment_error
 from cmde.metrics.drift import frame_scales
 from cmde.synth import tissue_motions
-from cmde.video import FlowEstimator, Stabiliser, flicker, grey
 from cmde.training.sequences import (
     TRUE_DEPTH_RANGE,
     frame_predictions,
@@ -57,6 +60,7 @@ from cmde.training.sequences import (
     split_sequences,
     stabilised_key,
 )
+from cmde.video import FlowEstimator, Stabiliser, flicker, grey
 
 RESULTS = Path(__file__).parent / "results"
 GRID = {"min_consistent": (0.3, 0.5), "gate": (3.0, 10.0), "memory": (0.8, 0.9)}  # each passes the drift tests
@@ -277,6 +281,8 @@ def main() -> None:
     parser.add_argument("--figure", type=Path, default=None)
     parser.add_argument("--drift-figure", type=Path, default=None)
     parser.add_argument("--cloud-figure", type=Path, default=None)
+    parser.add_argument("--benchmark", default=None, help="evaluate on this benchmark (conf/benchmark/) instead")
+    parser.add_argument("--cache", type=Path, default=Path("logs/cache/video"))
     args = parser.parse_args()
     jobs = runs(args.folders)
     if not jobs:
@@ -291,9 +297,12 @@ def main() -> None:
         result["tuning"] = tune(model, root)
         stabiliser = result["tuning"]["chosen"]
     result["stabiliser"] = stabiliser
+    if args.benchmark is not None:  # every checkpoint on another benchmark (the choice stays the runs' own)
+        root = render(args.benchmark, args.cache)[0]
+        result["benchmark"] = {"name": args.benchmark, "root": str(root)}
     for job in jobs:
         metrics = json.loads((job / "metrics.json").read_text())
-        job_root = Path(metrics["config"]["data"]["root"])
+        job_root = root if args.benchmark is not None else Path(metrics["config"]["data"]["root"])
         per_sequence = split_metrics(cmde.load(metrics["checkpoint"]), job_root, args.split, **stabiliser)
         summary = {"tae_change": change(per_sequence, "tae")} | costs(per_sequence)
         result["runs"].append({"run": str(job), "checkpoint": metrics["checkpoint"], "per_sequence": per_sequence})

@@ -6,6 +6,7 @@ the rest; SIGINT leaves every frame before it written and an mp4 that plays with
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import logging
 import os
@@ -13,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -25,7 +27,8 @@ from videos import read_video, rendered, write_video
 from cmde.api import load
 from cmde.cli.predict import PredictConfig, predict
 from cmde.config.runner import configured
-from cmde.core.errors import ConfigError
+from cmde.core.errors import ConfigError, DataError
+from cmde.video.stream import Stream
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +48,8 @@ def rows(path: Path) -> list[dict[str, str]]:
 
 def test_a_stream_of_frames_equals_predict_of_the_same_video_frame_for_frame(smoke_checkpoints, lefts, tmp_path):
     ckpt = smoke_checkpoints[True]
-    decoded = write_video(tmp_path / "clip.mp4", lefts)
+    clip = lefts[:3] + [np.zeros_like(lefts[0])] + lefts[3:6]  # a black frame: the flow loses it
+    decoded = write_video(tmp_path / "clip.mp4", clip)
     run_predict(ckpt=str(ckpt), input=str(tmp_path / "clip.mp4"), out=str(tmp_path / "out"), batch_size=1)
     stream = load(ckpt).stream(decoded)  # stabilised, as cmde-predict stabilises a video by default
     outputs = list(stream)
@@ -94,8 +98,8 @@ def test_a_budget_below_the_models_time_drops_frames_counts_and_logs_them(smoke_
     indices = [int(r["index"]) for r in table]
     assert len(table) == kept == result["frames"] and indices == sorted(set(indices))
     counts = [int(r["dropped"]) for r in table]
-    assert counts == sorted(counts) and counts[-1] <= dropped
-    assert counts[-1] + kept - 1 <= indices[-1] <= 27  # every frame before the last kept: kept or dropped
+    assert counts == sorted(counts)
+    assert [i - k for k, i in enumerate(indices)] == counts  # each frame's index: the kept and dropped before it
     assert sorted(p.stem for p in (out / "depth").iterdir()) == [r["name"] for r in table]
     logged = [r.getMessage() for r in caplog.records if r.name == "cmde.video.stream"]
     assert logged and all("later than the 1 ms budget" in m for m in logged)
@@ -118,7 +122,7 @@ def test_sigint_ends_a_stream_with_every_frame_written_and_a_playable_mp4(smoke_
             ],
             env=env,
             stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
+            stderr=(tmp_path / "stderr.txt").open("w"),  # a file: a pipe nobody reads could fill and block it
             text=True,
         )
         deadline = time.monotonic() + 120
@@ -127,8 +131,8 @@ def test_sigint_ends_a_stream_with_every_frame_written_and_a_playable_mp4(smoke_
                 break
             time.sleep(0.05)
         proc.send_signal(signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 0, stderr[-3000:]
+        stdout, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, (tmp_path / "stderr.txt").read_text()[-3000:]
     report = json.loads((out / "predict.json").read_text())
     table = rows(out / "frames.csv")
     n = len(table)
@@ -148,10 +152,12 @@ def test_live_input_and_budgets_are_refused_where_they_cannot_work(smoke_checkpo
 
 def test_a_stream_goes_live_to_a_rerun_viewer_and_to_its_recording(smoke_checkpoints, lefts, tmp_path):
     chunk = pytest.importorskip("rerun.chunk")
+    rerun = Path(sys.executable).with_name("rerun")
+    if not rerun.is_file():
+        pytest.skip("no rerun command beside this Python (pip install 'cmde[viz]')")
     with socket.socket() as s:  # a free port for the viewer's gRPC server
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    rerun = Path(sys.executable).with_name("rerun")
     viewer = subprocess.Popen(  # Rerun's own server, headless: what it receives goes to live.rrd
         [str(rerun), "--save", str(tmp_path / "live.rrd"), "--port", str(port)],
         stdout=subprocess.DEVNULL,
@@ -160,10 +166,12 @@ def test_a_stream_goes_live_to_a_rerun_viewer_and_to_its_recording(smoke_checkpo
     )
     try:
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:  # until it listens
+        while True:  # until it listens
             with socket.socket() as s:
                 if s.connect_ex(("127.0.0.1", port)) == 0:
                     break
+            if time.monotonic() > deadline:
+                pytest.fail(f"rerun --save did not listen on port {port} within 60 s")
             time.sleep(0.1)
         with mjpeg_server(lefts, fps=25) as url:
             run_predict(
@@ -173,10 +181,65 @@ def test_a_stream_goes_live_to_a_rerun_viewer_and_to_its_recording(smoke_checkpo
                 viewer="rerun",
                 rerun_url=f"rerun+http://127.0.0.1:{port}/proxy",
             )
-        time.sleep(1.0)  # the server writes what it got
     finally:
-        viewer.send_signal(signal.SIGINT)
+        viewer.send_signal(signal.SIGINT)  # it finishes its file and exits
         viewer.communicate(timeout=60)
-    for recording in (tmp_path / "live.rrd", tmp_path / "out" / "stream.rrd"):
-        images = sum(c.num_rows for c in chunk.RrdReader(recording).stream() if str(c.entity_path) == "/camera/image")
-        assert images == len(lefts), recording
+
+    def images(recording: Path) -> int:
+        return sum(c.num_rows for c in chunk.RrdReader(recording).stream() if str(c.entity_path) == "/camera/image")
+
+    assert images(tmp_path / "live.rrd") == images(tmp_path / "out" / "stream.rrd") == len(lefts)
+
+
+def test_without_pngs_a_stream_writes_its_video_and_tables_only(smoke_checkpoints, lefts, tmp_path):
+    out = tmp_path / "new" / "out"  # a folder that does not exist yet
+    write_video(tmp_path / "clip.mp4", lefts)
+    result = run_predict(
+        ckpt=str(smoke_checkpoints[True]), input=str(tmp_path / "clip.mp4"), out=str(out), save_png=False
+    )
+    assert result["frames"] == 7 and sorted(p.name for p in out.iterdir()) == [
+        "clip.mp4",
+        "flicker.png",
+        "predict.json",
+    ]
+    assert len(read_video(out / "clip.mp4")) == 7
+
+
+FRAME = np.full((8, 10, 3), 100, np.uint8)
+
+
+def flat(rgb: np.ndarray) -> tuple[np.ndarray, None]:
+    """A model of the stream's own tests: 50 mm everywhere, no confidence."""
+    return np.full(rgb.shape[:2], 50.0, np.float32), None
+
+
+def test_an_error_of_the_source_reaches_the_consumer_after_the_frames_before_it():
+    def source():
+        yield from (FRAME,) * 3
+        raise DataError("video 'clip.mp4': frame 3 of 9 cannot be decoded")
+
+    seen = []
+    with pytest.raises(DataError, match="frame 3 of 9"):
+        for _, _, info in Stream(source(), flat):
+            seen.append(info.index)
+    assert seen == [0, 1, 2]
+
+
+def test_close_ends_a_stream_whose_source_stalls_and_breaking_out_stops_the_reader():
+    stalled = threading.Event()
+
+    def source():
+        yield FRAME
+        stalled.wait(60)  # a camera that stops sending
+        yield FRAME
+
+    stream = Stream(source(), flat)
+    threading.Timer(0.3, stream.close).start()
+    start = time.monotonic()
+    assert [info.index for _, _, info in stream] == [0] and time.monotonic() - start < 3
+    stalled.set()
+    for k, _ in enumerate(Stream(itertools.repeat(FRAME), flat)):
+        if k == 5:
+            break
+    time.sleep(0.2)
+    assert not [t for t in threading.enumerate() if t.name == "cmde-stream-reader" and t.is_alive()]

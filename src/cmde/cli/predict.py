@@ -144,24 +144,29 @@ class PredictCommand(PredictConfig):
 @contextlib.contextmanager
 def stop_on_signals(stop: Callable[[], None]) -> Iterator[list[str]]:
     """Within it, the first SIGINT or SIGTERM calls ``stop`` and is listed (by name) in what it
-    gives; a second SIGINT interrupts as usual. Only the main thread can catch signals: elsewhere
-    it does nothing."""
+    gives; the handlers before it are back from then on, so a second signal acts as it would have
+    (a second Ctrl-C interrupts). Only the main thread can catch signals: elsewhere it does nothing."""
     caught: list[str] = []
     if threading.current_thread() is not threading.main_thread():
         yield caught
         return
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore() -> None:
+        for s, h in before.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)  # None: not set from Python
 
     def handler(signum: int, _frame) -> None:
         caught.append(signal.Signals(signum).name)
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        restore()
         stop()
 
-    before = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in before:
+        signal.signal(s, handler)
     try:
         yield caught
     finally:
-        for s, h in before.items():
-            signal.signal(s, h)
+        restore()
 
 
 def batches(stream: Iterator[tuple[str, np.ndarray]], batch_size: int):
@@ -206,17 +211,17 @@ def predict(cfg: PredictConfig, model: Predictor | None = None) -> dict:
         raise ConfigError(f"stream=false: input '{cfg.input}' is a camera or a stream URL; it is read live only")
     if cfg.latency_budget_ms is not None and not live:
         raise ConfigError(f"latency_budget_ms={cfg.latency_budget_ms:g}: only a stream drops frames (stream=true)")
-    frames = Frames(cfg.input)
-    temporal = frames.is_video and not cfg.intervals if cfg.temporal is None else cfg.temporal
     if cfg.intervals:
         model.half_width(None, cfg.alpha, (1, 1))  # refused here if the model has none for alpha
-        if temporal:
-            warnings.warn(
-                "intervals=true with temporal=true: the intervals were fitted on single frames, not on the "
-                "stabilised depth; their coverage there is not measured",
-                stacklevel=2,
-            )
     intrinsics = read_intrinsics(cfg.camera) if cfg.camera is not None else None
+    frames = Frames(cfg.input)  # a camera or a stream opens here, after every check
+    temporal = frames.is_video and not cfg.intervals if cfg.temporal is None else cfg.temporal
+    if cfg.intervals and temporal:
+        warnings.warn(
+            "intervals=true with temporal=true: the intervals were fitted on single frames, not on the "
+            "stabilised depth; their coverage there is not measured",
+            stacklevel=2,
+        )
     if not has_head:
         warnings.warn(f"'{ckpt}' has no confidence head: depth only, no confidence outputs", stacklevel=2)
     elif model.net.confidence_head.calibration.tolist() == [1.0, 0.0]:
@@ -259,6 +264,7 @@ def predict(cfg: PredictConfig, model: Predictor | None = None) -> dict:
             flickers = run_frames(cfg, model, frames, stabiliser if temporal else None, emit)
         finished = True
     finally:
+        frames.close()
         unwritten = writer.close()
         if recording is not None:
             recording.close(finished)
@@ -298,6 +304,14 @@ def predict(cfg: PredictConfig, model: Predictor | None = None) -> dict:
     return result
 
 
+def paced(frames: Iterator[np.ndarray], fps: float) -> Iterator[np.ndarray]:
+    """``frames``, each at its time ``1 / fps`` after the one before it (as a camera gives them)."""
+    start = time.perf_counter()
+    for i, rgb in enumerate(frames):
+        time.sleep(max(0.0, start + i / fps - time.perf_counter()))
+        yield rgb
+
+
 def run_frames(cfg: PredictConfig, model: Predictor, frames: Frames, stabiliser: Stabiliser | None, emit) -> list:
     """A file's frames in batches, each stabilised in order (``stabiliser``); their flickers."""
     estimator, previous, flickers = FlowEstimator(), None, []
@@ -327,9 +341,10 @@ def run_stream(
     """The frames as they arrive (:meth:`Predictor.stream`), each written before the next is taken,
     one row per frame in ``frames.csv``; SIGINT or SIGTERM ends it after the frame in hand. The
     stream's summary, with its flickers and what stopped it."""
-    stream = model.stream(
-        (rgb for _, rgb in frames), stabiliser or False, size=cfg.size, latency_budget_ms=cfg.latency_budget_ms
-    )
+    source = (rgb for _, rgb in frames)
+    if not frames.live and cfg.latency_budget_ms is not None:  # a file replayed as if live, at its frame rate
+        source = paced(source, frames.fps or 25.0)
+    stream = model.stream(source, stabiliser or False, size=cfg.size, latency_budget_ms=cfg.latency_budget_ms)
     write, flicker_sum, flicker_count = Histogram(), 0.0, 0
     with stop_on_signals(stream.close) as signals, FrameLog(out / "frames.csv") as rows:
         with tqdm(total=frames.count, desc="stream", unit="frame") as bar:

@@ -22,6 +22,7 @@ from cmde.files.images import read_image
 IMAGES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 VIDEOS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
 INDEXED = (".mp4", ".avi", ".mov", ".m4v")  # containers whose frame count is exact
+MAX_FPS = 240.0  # a frame rate above this is a source's clock rate, not its frames'
 
 
 def quiet_decoder() -> None:
@@ -58,8 +59,10 @@ class Capture:
             raise DataError(
                 f"{kind} '{source}': OpenCV cannot open it (not a video, truncated, no such camera or stream)"
             )
-        self.fps = self.video.get(cv2.CAP_PROP_FPS) or 25.0
-        self.count = max(0, int(self.video.get(cv2.CAP_PROP_FRAME_COUNT)))
+        fps = self.video.get(cv2.CAP_PROP_FPS)
+        self.fps = fps if np.isfinite(fps) and 0 < fps <= MAX_FPS else 25.0  # RTSP often says 90000
+        count = self.video.get(cv2.CAP_PROP_FRAME_COUNT)
+        self.count = int(count) if np.isfinite(count) and count > 0 else 0
 
     def __iter__(self) -> Iterator[np.ndarray]:
         try:
@@ -69,7 +72,11 @@ class Capture:
                     return
                 yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         finally:
-            self.video.release()
+            self.close()
+
+    def close(self) -> None:
+        """Release the file, camera or stream (again: nothing)."""
+        self.video.release()
 
 
 class Frames:
@@ -81,7 +88,7 @@ class Frames:
     their index (``000000``, …), images by their file's stem."""
 
     def __init__(self, source: str | os.PathLike):
-        self.live = is_live(str(source))
+        self.live, self.capture = is_live(str(source)), None
         self.source, self.fps, self.fault = str(source) if self.live else Path(source), None, None
         if self.live:
             self.capture = Capture(self.source)
@@ -137,3 +144,8 @@ class Frames:
 
     def __iter__(self) -> Iterator[tuple[str, np.ndarray]]:
         return self.items
+
+    def close(self) -> None:
+        """Release a video, camera or stream (images hold nothing open)."""
+        if self.capture is not None:
+            self.capture.close()

@@ -89,12 +89,14 @@ class Writer:
     def _video_frame(self, rgb: np.ndarray) -> None:
         if self.video is None:
             suffix = self.video_path.suffix
+            self.video_path.parent.mkdir(parents=True, exist_ok=True)
             self.tmp = self.video_path.with_name(f".{self.video_path.name}.tmp-{time.time_ns()}{suffix}")
-            self.video = cv2.VideoWriter(
+            video = cv2.VideoWriter(
                 str(self.tmp), cv2.VideoWriter_fourcc(*CODECS[suffix]), self.fps, (rgb.shape[1], rgb.shape[0])
             )
-            if not self.video.isOpened():
+            if not video.isOpened():
                 raise DataError(f"video '{self.video_path}': OpenCV cannot write {suffix[1:]} here")
+            self.video = video
         self.video.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         self.written += 1
 

@@ -14,7 +14,10 @@ camera, a file or a URL) and yields ``(depth, confidence, info)`` per frame, in 
    median of the last 16) is more. The newest frame is never dropped for lateness: with a budget
    below the model's own time the stream shows the latest frame at the model's pace, not nothing.
    Dropped frames are counted (:attr:`FrameInfo.dropped`, :meth:`Stream.summary`) and logged,
-   one line per run of them (logger ``cmde.video.stream``).
+   one line per run of them and its reason (logger ``cmde.video.stream``). A source read faster
+   than the model (a file, a list: they arrive at once) fills the buffer: with a budget its
+   frames are dropped as they come, so give a budget to live sources only, or pace a file at its
+   frame rate (``cmde-predict`` does).
 3. **Overlap.** With a stabiliser, the optical flow from the last frame followed runs in a second
    thread while the model computes the depth (the flow needs only the images); the fusion then
    follows (:class:`~cmde.video.stabiliser.Stabiliser`). Frames are processed one at a time: a
@@ -58,8 +61,9 @@ class FrameInfo:
         waited_ms: Its time in the buffer, waiting for the model.
         model_ms: The model's forward pass.
         stabiliser_ms: What the stabiliser added after the model (0 without one).
-        dropped: The frames dropped so far, before this one.
-        flow: The optical flow it was followed with (None: no stabiliser, a first or a lost frame).
+        dropped: The frames dropped before it was taken.
+        flow: The optical flow from the last frame followed (None: no stabiliser, or a first
+            frame; a lost frame's is the flow that failed to follow it).
     """
 
     index: int
@@ -143,10 +147,10 @@ class Stream:
         self.dropped = self.processed = 0
         self._waiting: deque[tuple[int, float, np.ndarray]] = deque()
         self._recent: deque[float] = deque(maxlen=RECENT)
-        self._run: list[int] = []  # the indices of the current run of dropped frames (logged as one)
-        self._cond = threading.Condition()
-        self._stop = threading.Event()
-        self._done = False
+        self._runs = {"late": Run(), "overflow": Run()}  # dropped frames not yet logged, by why
+        # reentrant (the default): close() may run in a signal handler while this thread holds it
+        self._cond = threading.Condition(threading.RLock())
+        self._stopping = self._done = False  # plain flags, read and written under _cond only
         self._error: BaseException | None = None
 
     def __iter__(self) -> Iterator[tuple[np.ndarray, np.ndarray | None, FrameInfo]]:
@@ -156,17 +160,20 @@ class Stream:
             with ThreadPoolExecutor(1, thread_name_prefix="cmde-stream-flow") as flows:
                 while (item := self._take()) is not None:
                     yield self._process(*item, flows)
-            if self._error is not None:
-                raise self._error
+            with self._cond:
+                error, self._error = self._error, None
+            if error is not None:
+                raise error
         finally:
             self.close()
-            reader.join(timeout=5)
-            self._log_run()
+            reader.join(timeout=1)  # a source stuck in a read is left to its daemon thread
+            self._log_runs()
 
     def close(self) -> None:
-        """Stop reading the source (the iteration ends after the frame in hand)."""
-        self._stop.set()
+        """Stop reading the source (the iteration ends after the frame in hand). Safe to call
+        from a signal handler: it takes only the stream's reentrant lock."""
         with self._cond:
+            self._stopping = True
             self._cond.notify_all()
 
     def summary(self) -> dict:
@@ -184,49 +191,58 @@ class Stream:
         try:
             for index, frame in enumerate(self.frames):
                 with self._cond:
-                    while self.budget is None and len(self._waiting) >= self.buffer and not self._stop.is_set():
+                    while self.budget is None and len(self._waiting) >= self.buffer and not self._stopping:
                         self._cond.wait()
-                    if self._stop.is_set():
+                    if self._stopping:
                         return
-                    if len(self._waiting) >= self.buffer:
-                        self._drop(self._waiting.popleft())
+                    if len(self._waiting) >= self.buffer:  # with a budget: the oldest gives way
+                        self._drop(self._waiting.popleft(), "overflow")
                     self._waiting.append((index, time.perf_counter(), frame))
                     self._cond.notify_all()
         except BaseException as error:  # re-raised in the consumer, after the frames before it
-            self._error = error
+            with self._cond:
+                self._error = error
         finally:
             with self._cond:
                 self._done = True
                 self._cond.notify_all()
 
-    def _take(self) -> tuple[int, float, np.ndarray] | None:
+    def _take(self) -> tuple[int, float, np.ndarray, int] | None:
+        """The next frame to process (index, arrival, frame, the frames dropped before it), or None."""
         with self._cond:
-            while not self._waiting and not self._done and not self._stop.is_set():
+            while not self._waiting and not self._done and not self._stopping:
                 self._cond.wait()
-            if not self._waiting or self._stop.is_set():
+            if not self._waiting or self._stopping:
                 return None
             if self.budget is not None:
                 expected = float(np.median(self._recent)) if self._recent else 0.0
                 now = time.perf_counter()
                 while len(self._waiting) > 1 and (now - self._waiting[0][1]) * 1e3 + expected > self.budget:
-                    self._drop(self._waiting.popleft())
-            item = self._waiting.popleft()
+                    self._drop(self._waiting.popleft(), "late")
+            index, arrived, frame = self._waiting.popleft()
+            dropped = self.dropped
             self._cond.notify_all()
-        self._log_run()
-        return item
+        self._log_runs()
+        return index, arrived, frame, dropped
 
-    def _drop(self, item: tuple[int, float, np.ndarray]) -> None:
+    def _drop(self, item: tuple[int, float, np.ndarray], why: str) -> None:
         self.dropped += 1
-        self._run.append(item[0])
+        self._runs[why].add(item[0])
 
-    def _log_run(self) -> None:
+    def _log_runs(self) -> None:
         with self._cond:
-            run, self._run = self._run, []
-        if run:
-            log.info("dropped %d frame(s), %d–%d: later than the %g ms budget", len(run), run[0], run[-1], self.budget)
+            runs, self._runs = self._runs, {"late": Run(), "overflow": Run()}
+        for why, run in runs.items():
+            if run.count:
+                reason = (
+                    f"later than the {self.budget:g} ms budget"
+                    if why == "late"
+                    else f"the buffer of {self.buffer} was full (the source outruns the model)"
+                )
+                log.info("dropped %d frame(s), %d–%d: %s", run.count, run.first, run.last, reason)
 
     def _process(
-        self, index: int, arrived: float, rgb: np.ndarray, flows: ThreadPoolExecutor
+        self, index: int, arrived: float, rgb: np.ndarray, dropped: int, flows: ThreadPoolExecutor
     ) -> tuple[np.ndarray, np.ndarray | None, FrameInfo]:
         start = time.perf_counter()
         flow = flows.submit(self.stabiliser.flow_for, rgb) if self.stabiliser is not None else None
@@ -242,7 +258,7 @@ class Stream:
             waited_ms=(start - arrived) * 1e3,
             model_ms=(modelled - start) * 1e3,
             stabiliser_ms=(end - modelled) * 1e3,
-            dropped=self.dropped,
+            dropped=dropped,
             flow=flow,
         )
         self._recent.append((end - start) * 1e3)
@@ -251,3 +267,16 @@ class Stream:
         self.added.add(info.stabiliser_ms)
         self.processed += 1
         return depth, confidence, info
+
+
+@dataclass
+class Run:
+    """A run of dropped frames, logged as one line: how many, the first and the last index."""
+
+    count: int = 0
+    first: int = -1
+    last: int = -1
+
+    def add(self, index: int) -> None:
+        self.first = index if self.count == 0 else self.first
+        self.last, self.count = index, self.count + 1

@@ -20,6 +20,7 @@ from cmde.metrics import FlowEPE, flow_epe, temporal_alignment_error
 from cmde.metrics.temporal import correspondences
 from cmde.synth import SynthConfig, generate, tissue_motions
 from cmde.synth.deform import PUSH_SIGMA_MM, Deformation
+from cmde.synth.motion import forward_flow
 from cmde.synth.render import ARTIFACTS, Renderer
 from cmde.synth.scene import sample_sequence
 from cmde.training.sequences import read_sequence
@@ -37,11 +38,11 @@ def grey(rgb: np.ndarray) -> np.ndarray:
 
 def chained(renderer: Renderer, first: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
     """The true flow from frame ``first`` to ``first + steps``: the forward flows composed."""
-    total, valid = renderer.forward_flow(first)
+    total, valid = forward_flow(renderer, first)
     h, w = valid.shape
     xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     for t in range(first + 1, first + steps):
-        flow, ok = renderer.forward_flow(t)
+        flow, ok = forward_flow(renderer, t)
         at_x, at_y = xs + total[..., 0], ys + total[..., 1]
         total = total + cv2.remap(flow, at_x, at_y, cv2.INTER_LINEAR)
         valid &= cv2.remap(ok.astype(np.uint8), at_x, at_y, cv2.INTER_NEAREST, borderValue=0) > 0

@@ -55,7 +55,7 @@ def test_each_prior_seed_is_its_own_prior_trained_and_rendered_with_its_seed(tmp
     domain (generator seed 1000 + prior.seed), so each its own cache entry; prior 0 is the one
     docs/science.md R2 built (its key is pinned: a change would silently rebuild it)."""
     recipes = [_cfg(tmp_path, f"prior.seed={s}")[0] for s in (0, 1, 2)]
-    assert [(r.seed, r.benchmark.seed) for r in recipes] == [(0, 1000), (1, 1001), (2, 1002)]
+    assert [(r.seed, r.benchmark["seed"]) for r in recipes] == [(0, 1000), (1, 1001), (2, 1002)]
     assert len({prior.key(r) for r in recipes}) == 3
     here = [f"paths.log_dir={tmp_path}", f"paths.output_dir={tmp_path}"]
     build = typed(compose("train", [*here, "experiment=prior", "prior.seed=2"]), TrainConfig)

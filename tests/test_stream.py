@@ -102,7 +102,8 @@ def test_a_budget_below_the_models_time_drops_frames_counts_and_logs_them(smoke_
     assert [i - k for k, i in enumerate(indices)] == counts  # each frame's index: the kept and dropped before it
     assert sorted(p.stem for p in (out / "depth").iterdir()) == [r["name"] for r in table]
     logged = [r.getMessage() for r in caplog.records if r.name == "cmde.video.stream"]
-    assert logged and all("later than the 1 ms budget" in m for m in logged)
+    reasons = ("later than the 1 ms budget", "the buffer of 8 was full (the source outruns the model)")
+    assert any(reasons[0] in m for m in logged) and all(m.endswith(reasons) for m in logged)
     assert sum(int(m.split()[1]) for m in logged) == dropped
 
 
@@ -147,9 +148,15 @@ def test_live_input_and_budgets_are_refused_where_they_cannot_work(smoke_checkpo
     with pytest.raises(ConfigError, match=r"stream=false: input '0' is a camera or a stream URL"):
         run_predict(ckpt=str(smoke_checkpoints[True]), input="0", out=str(tmp_path / "a"), stream=False)
     with pytest.raises(ConfigError, match=r"latency_budget_ms=5: only a stream drops frames \(stream=true\)"):
-        run_predict(ckpt=str(smoke_checkpoints[True]), input=str(tmp_path / "clip.mp4"), latency_budget_ms=5)
+        run_predict(
+            ckpt=str(smoke_checkpoints[True]),
+            input=str(tmp_path / "clip.mp4"),
+            out=str(tmp_path / "b"),
+            latency_budget_ms=5,
+        )
 
 
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # rerun --save's file, ended by SIGINT
 def test_a_stream_goes_live_to_a_rerun_viewer_and_to_its_recording(smoke_checkpoints, lefts, tmp_path):
     chunk = pytest.importorskip("rerun.chunk")
     rerun = Path(sys.executable).with_name("rerun")

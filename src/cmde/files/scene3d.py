@@ -113,14 +113,13 @@ class Recording:
         self.rr, self.path, self.camera_name = rr, Path(path), camera_name
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}-{time.time_ns()}.rrd")
-        self.stream = rr.RecordingStream("cmde-predict")
+        self.stream, self.frame = rr.RecordingStream("cmde-predict"), 0
         if live is None:
             self.stream.save(str(self.tmp))
             return
         if live == "spawn":  # a viewer of its own, at Rerun's default address
             self.stream.spawn(connect=False)
         self.stream.set_sinks(rr.GrpcSink(None if live == "spawn" else live), rr.FileSink(str(self.tmp)))
-        self.frame = 0
 
     def log(
         self,

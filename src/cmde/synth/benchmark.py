@@ -29,6 +29,7 @@ from cmde.config.values import Count, Ordered, PositiveFloat, PositiveInt, Proba
 from cmde.core.errors import ConfigError, DataError
 from cmde.files.flow import write_flow
 from cmde.synth.deform import Deformation
+from cmde.synth.motion import forward_flow, scene_flow
 from cmde.synth.render import ARTIFACT_BITS, DEFAULT_PROBABILITIES, Renderer
 from cmde.synth.scene import SceneStyle, Sequence, sample_sequence
 
@@ -162,7 +163,7 @@ def tissue_motions(root: str | Path, sequence: str) -> np.ndarray:
     (``deform``, :mod:`cmde.synth.deform`): (frames − 1) × 2 × H × W × 3 displacements (mm) of
     the left view's tissue points, ``[t, 0]`` of frame t's pixels to frame t + 1, ``[t, 1]`` of
     frame t + 1's back to frame t, NaN where the point is hidden or leaves the image
-    (:meth:`cmde.synth.render.Renderer.scene_flow`). Instruments move on their own (not
+    (:func:`cmde.synth.motion.scene_flow`). Instruments move on their own (not
     described here; NaN in the displacements)."""
     root = Path(root)
     recorded = files.read_json(root / "benchmark.json")
@@ -179,7 +180,7 @@ def tissue_motions(root: str | Path, sequence: str) -> np.ndarray:
         for t in range(cfg.frames - 1):
             pair = []
             for a, b in ((t, t + 1), (t + 1, t)):
-                points, moved, visible = renderer.scene_flow(a, b)
+                points, moved, visible = scene_flow(renderer, a, b)
                 pair.append(np.where(visible[..., None], moved - points, np.nan))
             steps.append(np.stack(pair))
         return np.stack(steps).astype(np.float64)
@@ -218,7 +219,7 @@ def _render_chunk(args: tuple) -> list[dict]:
         files.write_mask(seq_dir / "masks" / "left" / f"{name}.png", f.mask.astype(dtype))
         files.write_mask(seq_dir / "masks" / "right" / f"{name}.png", f.mask_right.astype(dtype))
         if cfg.gt_flow and t < cfg.frames - 1:  # to the next frame: none from the last
-            write_flow(seq_dir / "gt_flow" / f"{name}.png", *renderer.forward_flow(t))
+            write_flow(seq_dir / "gt_flow" / f"{name}.png", *forward_flow(renderer, t))
         out.append(
             {
                 "frame": name,

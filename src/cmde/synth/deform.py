@@ -23,6 +23,7 @@ exact. The motion is timed at ``fps`` frames per second.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -35,6 +36,13 @@ Amplitudes = Annotated[tuple[float, float], Ordered(Range(0), strict=False)]  # 
 Frequencies = Annotated[tuple[float, float], Ordered(Range(0, lo_open=True), strict=False)]  # Hz
 PUSH_SIGMA_MM, PULSE_SIGMA_MM, BREATHING_SIGMA_MM = 6.0, (4.0, 8.0), (30.0, 60.0)
 LIFT_MM = 8.0  # how far above the surface the probing tip rests between pushes
+Displacement = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]  # (u, v) → D
+
+
+def rigid(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """No displacement: the tissue moves rigidly."""
+    zero = np.zeros(np.shape(u), np.float32)
+    return zero, zero, zero
 
 
 @checked
@@ -144,3 +152,30 @@ class DeformationField:
             pressed = self.push[0] * self.contact(frame)
             dz = dz + pressed * np.exp(-((u - tip[0]) ** 2 + (v - tip[1]) ** 2) / (2 * PUSH_SIGMA_MM**2))
         return dx.astype(np.float32), dy.astype(np.float32), dz.astype(np.float32)
+
+
+def intersect_deformed(
+    tissue,
+    origin_x: float,
+    dx: np.ndarray,
+    dy: np.ndarray,
+    shift: np.ndarray,
+    displacement: Displacement,
+    iterations: int = 60,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(z, u, v): where the rays ``(origin_x + dx·z, dy·z, z)`` meet the displaced surface of
+    ``tissue`` (a :class:`cmde.synth.scene.Tissue` moved by ``shift``), and the material point they
+    meet: the fixed point of ``z = h(u, v) + s_z + D_z(u, v)``, ``(u, v) = ray(z) − s − D_xy(u, v)``,
+    a contraction for the smooth fields :class:`DeformationField` gives."""
+    sx, sy, sz = (float(s) for s in shift)
+    z = np.full(dx.shape, float(np.median(tissue.height)) + sz, np.float32)
+    u, v = (origin_x - sx) + dx * z, dy * z - sy
+    for k in range(iterations):
+        shift_x, shift_y, shift_z = displacement(u, v)
+        z_new = tissue.sample(tissue.height, u, v) + sz + shift_z
+        u, v = (origin_x - sx) + dx * z_new - shift_x, dy * z_new - sy - shift_y
+        converged = k % 4 == 3 and float(np.max(np.abs(z_new - z))) < 1e-4
+        z = z_new
+        if converged:
+            break
+    return z, u.astype(np.float32), v.astype(np.float32)

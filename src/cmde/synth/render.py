@@ -27,7 +27,10 @@ import numpy as np
 
 from cmde.core.errors import ConfigError
 from cmde.synth import smoke
-from cmde.synth.scene import Instrument, Sequence, noise_tile, rigid, sample_tile, smoothstep
+from cmde.synth.deform import intersect_deformed
+from cmde.synth.fluid import Film
+from cmde.synth.scene import Instrument, Sequence
+from cmde.synth.texture import noise_tile, sample_tile, smoothstep
 
 MASK_LAYERS = ("specular", "smoke", "motion_blur", "defocus", "smudge", "exposure", "noise", "instrument", "fluid")
 ARTIFACT_BITS = {name: 1 << i for i, name in enumerate(MASK_LAYERS)}
@@ -49,43 +52,6 @@ FLUID_COLOUR = np.array([0.30, 0.03, 0.03], np.float32)  # linear albedo of a th
 FLUID_MASK_LEVEL = 0.5  # film coverage of a pixel that counts as fluid
 FLUID_EXPONENT = 1500.0  # Blinn-Phong exponent of the film's glints
 SLOPE_STEP_MM = 0.05  # central differences of a displacement's height, for the shading normal
-OCCLUSION_TOLERANCE = 0.01  # a point seen 1 % nearer than where it is one frame later is hidden there
-
-
-@dataclass
-class Film:
-    """Pools of fluid on the tissue: soft blobs at world (x, y) positions (mm) on the surface, with
-    ragged rims and surface ripples, so both views see one film on one surface.
-    :meth:`coverage` is the film's opacity at tissue points, :meth:`ripple` its surface slope."""
-
-    centres: np.ndarray  # [n, 2] mm, tissue coordinates
-    radii: np.ndarray  # [n] mm
-    rim: np.ndarray  # noise tile that makes the rims ragged
-    waves: np.ndarray  # 2-channel tile: the ripples' slope
-
-    @classmethod
-    def sample(cls, rng: np.random.Generator, half_view: tuple[float, float]) -> Film:
-        """1–3 pools centred inside the middle 70 % of the view (``half_view``: half its width and
-        height on the tissue, mm), 6–16 mm in radius."""
-        n = int(rng.integers(1, 4))
-        waves = noise_tile(rng, 2, 10.0)
-        reach = 0.7 * np.asarray(half_view)
-        return cls(
-            centres=rng.uniform(-reach, reach, size=(n, 2)),
-            radii=rng.uniform(6.0, 16.0, size=n),
-            rim=noise_tile(rng, 1, 4.0),
-            waves=waves,
-        )
-
-    def coverage(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        ragged = 1.0 + 0.25 * sample_tile(self.rim, x, y, 80.0, 0.0)[..., 0]
-        distance = np.full(x.shape, np.inf, np.float32)
-        for (cx, cy), r in zip(self.centres, self.radii, strict=True):
-            distance = np.minimum(distance, np.sqrt((x - cx) ** 2 + (y - cy) ** 2) / (r * ragged))
-        return (1.0 - smoothstep(0.85, 1.0, distance)).astype(np.float32)
-
-    def ripple(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        return 0.12 * sample_tile(self.waves, x, y, 12.0, 0.0)
 
 
 @dataclass
@@ -174,12 +140,13 @@ class Renderer:
         grey = np.where(ring, 0.04, grey)
         return (grey[..., None] * np.array([0.95, 0.98, 1.0])).astype(np.float32)
 
-    def _depth(self, camera_x: float, dx: np.ndarray, dy: np.ndarray, state) -> tuple[np.ndarray, np.ndarray]:
-        """z of the first hit and the instrument mask, geometry only."""
+    def geometry(self, camera_x: float, dx: np.ndarray, dy: np.ndarray, state) -> tuple[np.ndarray, np.ndarray]:
+        """z of the first hit and the instrument mask of the rays (slopes ``dx``, ``dy``) from the
+        camera at ``camera_x`` in ``state``: geometry only."""
         if state.displacement is None:
             z = self.seq.tissue.intersect(camera_x, dx, dy, state.shift)
         else:
-            z = self.seq.tissue.intersect_deformed(camera_x, dx, dy, state.shift, state.displacement)[0]
+            z = intersect_deformed(self.seq.tissue, camera_x, dx, dy, state.shift, state.displacement)[0]
         on_instrument = np.zeros(z.shape, bool)
         if self.instruments:
             origin = np.array([camera_x, 0.0, 0.0], np.float32)
@@ -200,7 +167,7 @@ class Renderer:
             z_t = tissue.intersect(camera_x, dx, dy, shift)
             tx, ty = (camera_x - float(shift[0])) + dx * z_t, dy * z_t - float(shift[1])
         else:  # the texture rides on the material point; the bumps tilt the normal
-            z_t, tx, ty = tissue.intersect_deformed(camera_x, dx, dy, shift, state.displacement)
+            z_t, tx, ty = intersect_deformed(tissue, camera_x, dx, dy, shift, state.displacement)
             e, height = np.float32(SLOPE_STEP_MM), lambda x, y: state.displacement(x, y)[2]
             slope = (
                 (height(tx + e, ty) - height(tx - e, ty)) / (2 * e),
@@ -274,6 +241,11 @@ class Renderer:
         spec = (gain * np.exp(exponent * np.log(cos_h)))[..., None] * falloff
         return diffuse, np.repeat(spec, 3, axis=-1).astype(np.float32)
 
+    @property
+    def pixel_rays(self) -> tuple[np.ndarray, np.ndarray]:
+        """The ray slopes (x/z, y/z) through the pixel centres, as the depth is cast."""
+        return self._rays[1]
+
     def _down(self, image: np.ndarray) -> np.ndarray:
         s = self.supersample
         if s == 1:
@@ -286,7 +258,7 @@ class Renderer:
         diffuse, specular = self._shade(
             camera_x, dx, dy, hit.z, hit.albedo, hit.normal, hit.shiny_normal, hit.instrument, hit.film
         )
-        depth, instrument = self._depth(camera_x, *self._rays[1], state)
+        depth, instrument = self.geometry(camera_x, *self._rays[1], state)
         view = {
             "diffuse": self._down(diffuse),
             "specular": self._down(specular),
@@ -435,46 +407,6 @@ class Renderer:
             **kp,
         )
 
-    def scene_flow(self, frame: int, to: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Where the left view's tissue points of ``frame`` are at frame ``to``.
-
-        The point of a pixel is its centre's ray hit (as the depth); it moves with the rigid
-        shift and the displacement (:mod:`cmde.synth.deform`) from ``frame``'s state to ``to``'s.
-
-        Returns:
-            ``(points, moved, visible)``: the points at ``frame`` and at ``to`` (H×W×3 float32,
-            mm, camera coordinates) and where the pixel is tissue at ``frame`` (not an instrument)
-            and its point, at ``to``, inside the image and not hidden (H×W bool).
-        """
-        dx, dy = self._rays[1]
-        now, then = self.seq.state(frame), self.seq.state(to)
-        tissue = self.seq.tissue
-        z, u, v = tissue.intersect_deformed(0.0, dx, dy, now.shift, now.displacement or rigid)
-        instrument = self._depth(0.0, dx, dy, now)[1]
-        moved = (then.displacement or rigid)(u, v)
-        x, y = u + float(then.shift[0]) + moved[0], v + float(then.shift[1]) + moved[1]
-        z_then = tissue.sample(tissue.height, u, v) + float(then.shift[2]) + moved[2]
-        px, py = self.cam.fx * x / z_then + self.cam.cx, self.cam.fy * y / z_then + self.cam.cy
-        h, w = z.shape
-        seen = cv2.remap(
-            self._depth(0.0, dx, dy, then)[0], px.astype(np.float32), py.astype(np.float32), cv2.INTER_LINEAR
-        )
-        inside = (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
-        visible = ~instrument & inside & (np.abs(seen - z_then) < OCCLUSION_TOLERANCE * z_then)
-        points = np.stack([dx * z, dy * z, z], axis=-1).astype(np.float32)
-        return points, np.stack([x, y, z_then], axis=-1).astype(np.float32), visible
-
-    def forward_flow(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
-        """The left view's exact optical flow from ``frame`` to ``frame + 1``: where each pixel's
-        tissue point is seen one frame later (H×W×2 float32, px) and where that holds
-        (:meth:`scene_flow`'s ``visible``)."""
-        _, moved, visible = self.scene_flow(frame, frame + 1)
-        h, w = visible.shape
-        grid_x, grid_y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-        px = self.cam.fx * moved[..., 0] / moved[..., 2] + self.cam.cx
-        py = self.cam.fy * moved[..., 1] / moved[..., 2] + self.cam.cy
-        return np.stack([px - grid_x, py - grid_y], axis=-1).astype(np.float32), visible
-
     def _keypoints(self, state) -> dict:
         if not (self.instruments and state.instruments):
             none = np.zeros((0, 2))
@@ -490,7 +422,7 @@ class Renderer:
             p = self.cam.project(xyz, cam_x)
             dx = ((p[:, 0] - self.cam.cx) / self.cam.fx).astype(np.float32)
             dy = ((p[:, 1] - self.cam.cy) / self.cam.fy).astype(np.float32)
-            hit_z = self._depth(cam_x, dx, dy, state)[0]
+            hit_z = self.geometry(cam_x, dx, dy, state)[0]
             inside = (
                 (p[:, 0] >= 0) & (p[:, 0] <= self.cam.width - 1) & (p[:, 1] >= 0) & (p[:, 1] <= self.cam.height - 1)
             )

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from cmde.synth.scene import noise_tile, sample_tile, smoothstep
+from cmde.synth.texture import noise_tile, sample_tile, smoothstep
 
 AIRLIGHT = 0.3  # single-scattering albedo × the phase function towards the camera
 FORWARD_SCATTER = 0.35  # η: share of the extinguished light that arrives forward-scattered (blurred)

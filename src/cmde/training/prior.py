@@ -28,10 +28,11 @@ import shutil
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 from cmde import files
 from cmde.config.runner import digest
+from cmde.config.schema import KwargsOf
 from cmde.config.values import PositiveFloat, PositiveInt
 from cmde.core.errors import ConfigError, DataError
 from cmde.files.atomic import HOST, process_running
@@ -67,7 +68,7 @@ class PriorRecipe:
     ``batch_size``, OneCycleLR peaking at ``lr``, ``seed``; exact depth labels, no confidence
     head, no CAL."""
 
-    benchmark: SynthConfig
+    benchmark: Annotated[dict, KwargsOf(SynthConfig)]  # as written (the cache key), checked as SynthConfig's
     encoder: Encoder = "tiny"
     epochs: PositiveInt = 28
     batch_size: PositiveInt = 4

@@ -90,6 +90,7 @@ def test_safetensors_export_round_trips(smoke_checkpoints, frame, tmp_path):
     assert exported.net.confidence_head.calibration.tolist() == description["calibration"]
 
 
+@pytest.mark.slow  # DAv1-S at 518 (7 s); tests/test_predict.py runs an official file through cmde-predict by default
 def test_an_official_file_is_relative_at_518(tmp_path):
     torch.manual_seed(0)
     from cmde.models import DepthAnything

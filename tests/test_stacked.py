@@ -22,7 +22,9 @@ def views(h: int, w: int, batch: int = 2, dtype=torch.float32) -> tuple[torch.Te
     return left, torch.roll(left, -6, dims=3)
 
 
-@pytest.mark.parametrize("config", ["scale1", "scale2", "scale2-regrefine3"])
+@pytest.mark.parametrize(
+    "config", ["scale1", "scale2", pytest.param("scale2-regrefine3", marks=pytest.mark.slow)]
+)  # the refinement's own case (7 s) in the slow suite
 def test_stacked_equals_members_one_by_one(config):
     # float64 separates an indexing or ordering mistake (O(1) px) from round-off (~1e-11 px)
     members = [GMStereo(config, seed=s).double().eval() for s in (0, 1, 2)]

@@ -156,6 +156,7 @@ def test_live_input_and_budgets_are_refused_where_they_cannot_work(smoke_checkpo
         )
 
 
+@pytest.mark.slow  # a Rerun server process (the viz extra)
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # rerun --save's file, ended by SIGINT
 def test_a_stream_goes_live_to_a_rerun_viewer_and_to_its_recording(smoke_checkpoints, lefts, tmp_path):
     chunk = pytest.importorskip("rerun.chunk")

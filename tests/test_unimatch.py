@@ -215,7 +215,9 @@ def test_predict_disparity_any_size(loaded, size):
     assert not model.training
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=pytest.mark.slow) if n == "scale2-regrefine3" else n for n in NAMES]
+)  # the refinement's bf16 path is also scale2's; its own run (9 s) is in the slow suite
 def test_bf16_weights_run(name):
     """``precision=bf16-true``: every op, the shifted-window attention bias included, follows the weights' dtype."""
     model = GMStereo(name, seed=0).eval().to(torch.bfloat16)

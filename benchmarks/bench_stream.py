@@ -15,7 +15,8 @@ weights (its time does not depend on them), on frames of one synthetic-benchmark
 * ``stream``: ``--frames`` frames from a source paced at 1.5 × the forward's median interval
   (the model keeps up, so the latency is the model's and the stabiliser's, not a queue's),
   without and with the stabiliser: latency median and p95, and the stabilised median over the
-  forward's median (the goal: ≤ 1.15);
+  forward's median (the goal: ≤ 1.15) and over the unstabilised stream's (the model alone,
+  paced alike: idle threads wake slower than back-to-back forwards);
 * ``memory``: a ``--memory-frames`` stream (the sequence's frames cycled, as fast as the model
   goes, stabilised), the process's resident memory every 250 frames; its spread after the first
   1000 frames relative to their median (the goal: within ±5 %).
@@ -108,7 +109,8 @@ def main() -> None:
             pass
         streams[name] = stream.summary()
     ratio = streams["stabilised"]["latency_ms"]["median"] / float(np.median(forward))
-    rss, stream = [], model.stream(paced(frames, args.memory_frames, 0.0), True)
+    paced_ratio = streams["stabilised"]["latency_ms"]["median"] / streams["raw"]["latency_ms"]["median"]
+    rss, stream = [], model.stream(paced(frames, args.memory_frames, 0.0), True)  # --memory-frames 0: skipped
     for k, _ in enumerate(stream):
         if k % 250 == 0:
             rss.append((k, resident_mb()))
@@ -130,6 +132,7 @@ def main() -> None:
         "source_interval_ms": interval * 1e3,
         "stream": streams,
         "stabilised_latency_over_forward": ratio,
+        "stabilised_latency_over_raw_stream": paced_ratio,
         "memory": {
             "frames": args.memory_frames,
             "resident_mb": rss,
@@ -142,7 +145,8 @@ def main() -> None:
         f"forward {result['forward_ms']['median']:.1f} ms; flow {result['flow_ms']['median']:.1f} + fusion "
         f"{result['fusion_ms']['median']:.1f} ms; stream latency raw {streams['raw']['latency_ms']['median']} / "
         f"stabilised {streams['stabilised']['latency_ms']['median']} ms (p95 "
-        f"{streams['stabilised']['latency_ms']['p95']}): {ratio:.3f} × the forward; memory spread "
+        f"{streams['stabilised']['latency_ms']['p95']}): {ratio:.3f} × the forward, {paced_ratio:.3f} × the raw "
+        f"stream; memory spread "
         f"{spread if spread is None else f'{100 * spread:.1f} %'} over {args.memory_frames} frames → {args.out}"
     )
 

@@ -160,11 +160,14 @@ class Stabiliser:
     def flow_for(self, rgb: np.ndarray) -> Flow | None:
         """The flow :meth:`__call__` will follow ``rgb`` with, from the last frame followed.
 
-        Estimate it beforehand (in another thread, say) and pass it to the call; None for a first
-        frame or one of a new size.
+        Estimate it beforehand (in another thread, say, but not while a call runs: they share the
+        flow estimator) and pass it to the call; it comes with its global motion fitted
+        (:attr:`~cmde.video.flow.Flow.similarity`). None for a first frame or one of a new size.
         """
         g = grey(rgb)
         self._planned = None if self._grey is None or self._grey.shape != g.shape else self.flow(self._grey, g)
+        if self._planned is not None:
+            _ = self._planned.similarity  # the global motion's fit too (cached): the call needs it
         return self._planned
 
     def _start(self, g: np.ndarray, log_d: np.ndarray, c: np.ndarray) -> None:

@@ -40,7 +40,7 @@ from cmde.video import FlowEstimator, grey
 
 def render(name: str, cache: Path, *overrides: str, workers: int = 2) -> tuple[Path, SynthConfig]:
     """``conf/benchmark/<name>.yaml`` (with ``overrides`` of its keys) rendered into ``cache``, once."""
-    node = compose("train", [f"benchmark={name}", *(f"data.prepare.benchmark.{o}" for o in overrides)])
+    node = compose("train", [f"benchmark={name}", *(f"++data.prepare.benchmark.{o}" for o in overrides)])
     node = node.data.prepare.benchmark
     cfg = SynthConfig.from_dict(OmegaConf.to_container(node, resolve=True))
     root = Path(cache) / f"{name}-{digest(node)}"

@@ -27,10 +27,12 @@ Writes one JSON (``--out``) with the machine, the versions and every number.
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import platform
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +42,7 @@ from cmde import files
 from cmde.models import DepthAnything, Predictor
 from cmde.synth import SynthConfig, generate
 from cmde.video import Stabiliser
+from cmde.video.stream import paced
 
 
 def frames_of(folder: Path, h: int, w: int, n: int = 24) -> list[np.ndarray]:
@@ -51,12 +54,9 @@ def stats(ms: list[float]) -> dict[str, float]:
     return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "mean": float(np.mean(ms))}
 
 
-def paced(frames: list[np.ndarray], count: int, interval_s: float):
-    """``count`` frames, cycled, each at its own time ``interval_s`` apart (a camera)."""
-    start = time.perf_counter()
-    for i in range(count):
-        time.sleep(max(0.0, start + i * interval_s - time.perf_counter()))
-        yield frames[i % len(frames)]
+def cycled(frames: list[np.ndarray], count: int) -> Iterator[np.ndarray]:
+    """``count`` frames, ``frames`` over and over."""
+    return itertools.islice(itertools.cycle(frames), count)
 
 
 def resident_mb() -> float:
@@ -104,13 +104,13 @@ def main() -> None:
     interval = 1.5 * float(np.median(forward)) / 1e3
     streams = {}
     for name, stabilise in (("raw", False), ("stabilised", True)):
-        stream = model.stream(paced(frames, args.frames, interval), stabilise)
+        stream = model.stream(paced(cycled(frames, args.frames), 1.0 / interval), stabilise)
         for _ in stream:
             pass
         streams[name] = stream.summary()
     ratio = streams["stabilised"]["latency_ms"]["median"] / float(np.median(forward))
     paced_ratio = streams["stabilised"]["latency_ms"]["median"] / streams["raw"]["latency_ms"]["median"]
-    rss, stream = [], model.stream(paced(frames, args.memory_frames, 0.0), True)  # --memory-frames 0: skipped
+    rss, stream = [], model.stream(cycled(frames, args.memory_frames), True)  # --memory-frames 0: skipped
     for k, _ in enumerate(stream):
         if k % 250 == 0:
             rss.append((k, resident_mb()))

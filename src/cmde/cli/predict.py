@@ -99,7 +99,7 @@ from cmde.files.scene3d import Recording, cloud, write_ply
 from cmde.models import Predictor
 from cmde.video import FlowEstimator, Stabiliser, flicker, grey
 from cmde.video.stabiliser import Memory
-from cmde.video.stream import Histogram
+from cmde.video.stream import Histogram, paced
 
 
 @dataclass
@@ -232,7 +232,7 @@ def predict(cfg: PredictConfig, model: Predictor | None = None) -> dict:
         )
     video = out / f"{frames.stem}.{cfg.video_format}" if frames.is_video else None
     writer = Writer(out, metric, has_head, cfg.depth_png_scale, video, cfg.fps or frames.fps or 25.0, cfg.save_png)
-    stabiliser = Stabiliser(memory=cfg.memory)
+    stabiliser = Stabiliser(memory=cfg.memory) if temporal else None
     recording = None
     if cfg.viewer == "rerun":
         recording = Recording(out / f"{frames.stem}.rrd", live=(cfg.rerun_url or "spawn") if live else None)
@@ -259,9 +259,9 @@ def predict(cfg: PredictConfig, model: Predictor | None = None) -> dict:
     start, finished, result = time.perf_counter(), False, {}
     try:
         if live:
-            result["stream"] = run_stream(cfg, model, frames, stabiliser if temporal else None, emit, out)
+            result["stream"] = run_stream(cfg, model, frames, stabiliser, emit, out)
         else:
-            flickers = run_frames(cfg, model, frames, stabiliser if temporal else None, emit)
+            flickers = run_frames(cfg, model, frames, stabiliser, emit)
         finished = True
     finally:
         frames.close()
@@ -304,14 +304,6 @@ def predict(cfg: PredictConfig, model: Predictor | None = None) -> dict:
     return result
 
 
-def paced(frames: Iterator[np.ndarray], fps: float) -> Iterator[np.ndarray]:
-    """``frames``, each at its time ``1 / fps`` after the one before it (as a camera gives them)."""
-    start = time.perf_counter()
-    for i, rgb in enumerate(frames):
-        time.sleep(max(0.0, start + i / fps - time.perf_counter()))
-        yield rgb
-
-
 def run_frames(cfg: PredictConfig, model: Predictor, frames: Frames, stabiliser: Stabiliser | None, emit) -> list:
     """A file's frames in batches, each stabilised in order (``stabiliser``); their flickers."""
     estimator, previous, flickers = FlowEstimator(), None, []
@@ -349,11 +341,11 @@ def run_stream(
     with stop_on_signals(stream.close) as signals, FrameLog(out / "frames.csv") as rows:
         with tqdm(total=frames.count, desc="stream", unit="frame") as bar:
             for d, c, info in stream:
-                began = time.perf_counter()
-                change = emit(frames.name(info.index), info.rgb, d, c, info.flow)
+                began, name = time.perf_counter(), frames.name(info.index)
+                change = emit(name, info.rgb, d, c, info.flow)
                 write_ms = (time.perf_counter() - began) * 1e3
                 write.add(write_ms)
-                rows.add(frames.name(info.index), info, write_ms, change)
+                rows.add(name, info, write_ms, change)
                 if change is not None and np.isfinite(change):
                     flicker_sum, flicker_count = flicker_sum + change, flicker_count + 1
                 bar.update(1)

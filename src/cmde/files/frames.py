@@ -102,10 +102,10 @@ class Frames:
             if not paths:
                 raise DataError(f"input '{source}': no images ({', '.join(IMAGES)})")
             self.paths = paths
-            self.items, self.count = ((p.stem, read_image(p)) for p in paths), len(paths)
+            self.items, self.count = ((self.name(i), read_image(p)) for i, p in enumerate(paths)), len(paths)
         elif source.suffix.lower() in IMAGES:
             self.paths = [source]
-            self.items, self.count = iter([(source.stem, read_image(source))]), 1
+            self.items, self.count = iter([(self.name(0), read_image(source))]), 1
         elif source.suffix.lower() in VIDEOS:
             self.capture = Capture(source)
             self.count, self.fps, self.items = self.capture.count, self.capture.fps, self._decode()
@@ -134,7 +134,7 @@ class Frames:
     def _decode(self) -> Iterator[tuple[str, np.ndarray]]:
         index = 0
         for rgb in self.capture:
-            yield f"{index:06d}", rgb
+            yield self.name(index), rgb
             index += 1
         if not self.live and index < self.count and self.source.suffix.lower() in INDEXED:
             self.fault = (

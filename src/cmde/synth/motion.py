@@ -8,7 +8,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from cmde.synth.deform import intersect_deformed, rigid
+from cmde.synth.deform import rigid
 from cmde.synth.render import Renderer
 
 OCCLUSION_TOLERANCE = 0.01  # a point seen 1 % nearer than where it is one frame later is hidden there
@@ -28,8 +28,8 @@ def scene_flow(renderer: Renderer, frame: int, to: int) -> tuple[np.ndarray, np.
     dx, dy = renderer.pixel_rays
     now, then = renderer.seq.state(frame), renderer.seq.state(to)
     tissue = renderer.seq.tissue
-    z, u, v = intersect_deformed(tissue, 0.0, dx, dy, now.shift, now.displacement or rigid)
-    instrument = renderer.geometry(0.0, dx, dy, now)[1]
+    z, u, v = renderer.tissue_hit(0.0, dx, dy, now)
+    instrument = renderer.geometry(0.0, dx, dy, now, z)[1]
     moved = (then.displacement or rigid)(u, v)
     x, y = u + float(then.shift[0]) + moved[0], v + float(then.shift[1]) + moved[1]
     z_then = tissue.sample(tissue.height, u, v) + float(then.shift[2]) + moved[2]

@@ -140,13 +140,20 @@ class Renderer:
         grey = np.where(ring, 0.04, grey)
         return (grey[..., None] * np.array([0.95, 0.98, 1.0])).astype(np.float32)
 
-    def geometry(self, camera_x: float, dx: np.ndarray, dy: np.ndarray, state) -> tuple[np.ndarray, np.ndarray]:
-        """z of the first hit and the instrument mask of the rays (slopes ``dx``, ``dy``) from the
-        camera at ``camera_x`` in ``state``: geometry only."""
+    def tissue_hit(self, camera_x: float, dx: np.ndarray, dy: np.ndarray, state) -> tuple[np.ndarray, ...]:
+        """(z, u, v): where the rays (slopes ``dx``, ``dy``) from the camera at ``camera_x`` meet
+        the tissue in ``state``, and the material point (u, v) they meet (instruments ignored)."""
         if state.displacement is None:
             z = self.seq.tissue.intersect(camera_x, dx, dy, state.shift)
-        else:
-            z = intersect_deformed(self.seq.tissue, camera_x, dx, dy, state.shift, state.displacement)[0]
+            return z, (camera_x - float(state.shift[0])) + dx * z, dy * z - float(state.shift[1])
+        return intersect_deformed(self.seq.tissue, camera_x, dx, dy, state.shift, state.displacement)
+
+    def geometry(
+        self, camera_x: float, dx: np.ndarray, dy: np.ndarray, state, tissue_z: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """z of the first hit and the instrument mask of the rays (as :meth:`tissue_hit`'s):
+        geometry only; ``tissue_z``: the rays' tissue depth if the caller has it already."""
+        z = self.tissue_hit(camera_x, dx, dy, state)[0] if tissue_z is None else tissue_z.copy()
         on_instrument = np.zeros(z.shape, bool)
         if self.instruments:
             origin = np.array([camera_x, 0.0, 0.0], np.float32)
@@ -161,13 +168,9 @@ class Renderer:
 
     def _hit(self, camera_x: float, dx: np.ndarray, dy: np.ndarray, state, fluid: bool = False) -> _Hit:
         tissue = self.seq.tissue
-        shift = state.shift
+        z_t, tx, ty = self.tissue_hit(camera_x, dx, dy, state)  # the texture rides on the material point
         slope = None
-        if state.displacement is None:
-            z_t = tissue.intersect(camera_x, dx, dy, shift)
-            tx, ty = (camera_x - float(shift[0])) + dx * z_t, dy * z_t - float(shift[1])
-        else:  # the texture rides on the material point; the bumps tilt the normal
-            z_t, tx, ty = intersect_deformed(tissue, camera_x, dx, dy, shift, state.displacement)
+        if state.displacement is not None:  # the displacement's bumps tilt the normal
             e, height = np.float32(SLOPE_STEP_MM), lambda x, y: state.displacement(x, y)[2]
             slope = (
                 (height(tx + e, ty) - height(tx - e, ty)) / (2 * e),

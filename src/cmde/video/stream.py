@@ -50,6 +50,15 @@ FramePredict = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray | None]]  # R
 RECENT = 16  # frames whose median processing time predicts the next one's
 
 
+def paced(frames: Iterable[np.ndarray], fps: float) -> Iterator[np.ndarray]:
+    """``frames``, each at its time ``1 / fps`` after the one before it, as a camera gives them
+    (a file or a list replayed as if live)."""
+    start = time.perf_counter()
+    for i, rgb in enumerate(frames):
+        time.sleep(max(0.0, start + i / fps - time.perf_counter()))
+        yield rgb
+
+
 @dataclass(frozen=True)
 class FrameInfo:
     """One frame of a :class:`Stream`: where it came from and how long it took (ms).

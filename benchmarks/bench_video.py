@@ -11,10 +11,11 @@ the run trained on (its resolved ``data.root``), every sequence of ``--split`` t
 instead of its own (rendered once into ``--cache``); ``--tune`` still chooses on the runs' own
 validation split. Then:
 
-* ``tuning`` (``--tune``): the stabiliser's ``min_consistent``, ``gate`` and ``memory`` chosen on
-  the *validation* split with the first checkpoint — the lowest TAE among the settings whose sequence-aligned and
-  unaligned AbsRel are no worse than raw + 1 % and whose frames keep the raw median depth within
-  2 % — and used on ``--split``; else the stabiliser's defaults;
+* ``tuning`` (``--tune``): the stabiliser's ``min_consistent``, ``gate``, ``memory`` and ``zoom``
+  chosen on the *validation* split with the first checkpoint — the lowest TAE among the settings
+  whose sequence-aligned and unaligned AbsRel are no worse than raw + 1 % and whose frames keep
+  the raw median depth within 2 % (all settings when none does); within 1 point of that TAE, the
+  cheaper (``zoom=similarity``) — and used on ``--split``; else the stabiliser's defaults;
 * ``summary``: per checkpoint the TAE change (mean over its sequences), the AbsRel changes and
   the largest per-frame change of the median depth; the mean and worst over checkpoints;
 * ``flicker``: Spearman's ρ between the raw flicker and the raw TAE over the (checkpoint,
@@ -63,7 +64,13 @@ from cmde.training.sequences import (
 from cmde.video import FlowEstimator, Stabiliser, flicker, grey
 
 RESULTS = Path(__file__).parent / "results"
-GRID = {"min_consistent": (0.3, 0.5), "gate": (3.0, 10.0), "memory": (0.8, 0.9)}  # each passes the drift tests
+GRID = {  # each setting passes the drift tests (docs/science.md §8.1)
+    "min_consistent": (0.3, 0.5),
+    "gate": (3.0, 10.0),
+    "memory": (0.8, 0.9),
+    "zoom": ("similarity", "depth"),
+}
+CHEAPER, TIE = {"zoom": "similarity"}, 0.01  # within 1 point of the best val TAE, the cheaper setting
 NOISE = (0.0, 0.01, 0.02, 0.03, 0.04)
 
 
@@ -112,7 +119,7 @@ def admissible(cost: dict[str, float]) -> bool:
 
 
 def tune(model, root: Path) -> dict:
-    """The module docstring's choice of ``memory`` and ``follow`` on the validation split."""
+    """The module docstring's choice of the stabiliser's setting on the validation split."""
     trials = []
     for values in itertools.product(*GRID.values()):
         setting = dict(zip(GRID, values, strict=True))
@@ -121,7 +128,11 @@ def tune(model, root: Path) -> dict:
         trials.append({"setting": setting, "tae_change": change(per_sequence, "tae"), "costs": cost})
         trials[-1] |= {"admissible": admissible(cost), "per_sequence": per_sequence}
         print(f"  val {setting}: TAE {100 * trials[-1]['tae_change']:+.1f} %, {cost}", flush=True)
-    best = min([t for t in trials if t["admissible"]] or trials, key=lambda t: t["tae_change"])
+    candidates = [t for t in trials if t["admissible"]] or trials
+    best = min(candidates, key=lambda t: t["tae_change"])
+    pool = [t for t in candidates if t["tae_change"] <= best["tae_change"] + TIE]
+    cheap = [t for t in pool if all(t["setting"][k] == v for k, v in CHEAPER.items())]
+    best = min(cheap or pool, key=lambda t: t["tae_change"])
     return {"split": "val", "grid": GRID, "trials": trials, "chosen": best["setting"]}
 
 

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cmde.video import Stabiliser
+from cmde.video import FlowEstimator, Stabiliser, grey
 
 H, W = 192, 256
 
@@ -112,3 +112,46 @@ def test_a_flash_frame_stays_within_2_percent():
     frames[15] = np.clip(frames[15].astype(np.int16) * 3 + 60, 0, 255).astype(np.uint8)
     errors = relative_errors(run(frames, truth), truth)
     assert errors.max() <= 0.02, errors.round(4)
+
+
+def test_a_cut_to_a_scene_at_the_same_depth_is_detected_without_an_offset():
+    """The new scene's median depth is the old one's, so its offset does not jump: the flow's
+    global motion alone (module docstring of cmde.video.stabiliser, step 5) tells the cut."""
+    first, first_truth = plane([80.0] * 20, seed=0)
+    second, _ = plane([80.0] * 20, seed=7, pan=0.0)
+    ramp = np.tile(np.linspace(60.0, 100.0, W, dtype=np.float32), (H, 1))  # median 80 mm
+    truth = first_truth + [ramp.copy() for _ in second]
+    errors = relative_errors(run(first + second, truth), truth)
+    assert errors[21:].max() <= 0.02, errors[20:].round(4)
+
+
+def test_frames_the_flow_mostly_loses_are_fused_through():
+    """Every other frame of 30–39 is over-exposed on its left 80 % (a specular flood): the flow
+    follows under 5 % of those pairs' pixels, but what it follows moves with the camera, so they
+    are fused (with 3 % per-frame scale noise: damped), not passed through as a cut's would be —
+    all but the two pairs in which it follows no pixel at all."""
+    frames, truth = plane([80.0] * 60)
+    for t in range(30, 40, 2):
+        frames[t][:, : int(0.8 * W)] = np.clip(frames[t][:, : int(0.8 * W)].astype(np.int16) * 3 + 60, 0, 255)
+    noise = 1.0 + 0.03 * np.random.default_rng(0).standard_normal(60)
+    noisy = [t * np.float32(n) for t, n in zip(truth, noise, strict=True)]
+    out = run(frames, noisy)
+    passed = [t for t in range(30, 41) if np.allclose(out[t], noisy[t])]
+    assert len(passed) <= 2, passed
+    level = np.array([np.median(o) for o in out]) / 80.0
+    assert np.std(np.diff(level[29:42])) <= 0.4 * np.std(np.diff(noise[29:42]))
+    errors = relative_errors(run(frames, truth), truth)
+    assert errors.max() <= 0.02, errors.round(4)
+
+
+@pytest.mark.parametrize("end", [79.2, 80.8], ids=["closer", "farther"])
+def test_the_depth_change_from_the_flow_and_the_previous_depth_is_the_cameras(end):
+    """A plane at 80 mm that the camera approaches or leaves by 1 % (and pans across): the depth
+    change fitted to the flow and the previous depth (``zoom="depth"``) is the true ratio on every
+    pixel to 0.1 % (the flow's own error at a 1 % zoom: 0.07 %)."""
+    frames, _ = plane([80.0, end])
+    flow = FlowEstimator()(grey(frames[0]), grey(frames[1]))
+    previous = np.full((H, W), np.log(80.0), np.float32)
+    change = flow.depth_change(previous, flow.consistent & flow.similarity[1])
+    inside = change[20:-20, 20:-20]
+    assert np.abs(inside - np.log(end / 80.0)).max() <= 0.001, (inside.min(), inside.max(), np.log(end / 80.0))

@@ -5,8 +5,10 @@ frames ≤ t). Its state is a log-depth map S, a weight W per pixel and a confid
 frame, with the flow from the previous frame (:mod:`cmde.video.flow`):
 
 1. **Predict.** The state is warped into the current frame along the flow and its depth
-   multiplied by the flow's global zoom (a camera that comes closer sees the scene nearer):
-   ``P = w(S) + log s``.
+   changed by the camera's motion (a camera that comes closer sees the scene nearer):
+   ``P = w(S) + log s`` with the flow's global zoom s (``zoom="similarity"``), or
+   ``P = w(S) + log(1 − T_z / exp w(S))`` per pixel with the camera's translation fitted to the
+   flow and w(S) (``zoom="depth"``, :meth:`~cmde.video.flow.Flow.depth_change`).
 2. **Offset.** The frame's global log-offset ``δ = median(log d − P)`` is measured on pixels that
    the flow follows (consistent and matching), that the global motion explains (its inliers: an instrument,
    which moves on its own, sets nothing), that are off motion boundaries and at least as
@@ -26,9 +28,12 @@ frame, with the flow from the previous frame (:mod:`cmde.video.flow`):
    spread of the frame's residuals (at least 1 %): a tool that moves in depth takes the model's
    value instead of lagging. The confidence is fused with the same weights.
 5. **Lost and reset.** When fewer than ``min_consistent`` of the pixels are consistent and
-   match (a cut, a flash, a burst of smoke), the frame passes through as the model gave it and the
-   state waits: the next frame is followed from the last frame that was. After ``persist`` such
-   frames in a row the scene has changed (a cut): the state starts again from the current frame.
+   match (a cut, a flash, a burst of smoke), the frame is fused all the same if what the flow
+   follows moves with the camera; it is lost when it looks like a cut: under 60 % of the
+   consistent pixels move with the global motion, the global zoom exceeds 1 %, or δ is an outlier
+   (step 3). A lost frame passes through as the model gave it and the state waits: the next frame
+   is followed from the last frame that was. After ``persist`` lost frames in a row the scene has
+   changed: the state starts again from the current frame.
 
 The first frame passes through unchanged. Defaults are measured in docs/science.md.
 """
@@ -37,15 +42,17 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
 from cmde.config.schema import checked
 from cmde.config.values import PositiveFloat, PositiveInt, Probability
 from cmde.video.flicker import log_depth
-from cmde.video.flow import Flow, FlowEstimator, grey
+from cmde.video.flow import Flow, FlowEstimator, Preset, grey
 
 MIN_OUTLIER, MIN_NOISE = 0.05, 0.01  # log units: the floors of the outlier and the per-pixel gates
+CUT_INLIERS, CUT_ZOOM = 0.6, 0.01  # a cut: under 60 % of the followed pixels move alike, or a zoom of over 1 %
 Memory = Probability  # the past's weight in the fusion, in [0, 1] (cmde-predict's memory)
 
 
@@ -68,14 +75,16 @@ class Stabiliser:
         min_consistent: The least share of consistent and matching pixels with which a frame is
             followed, not lost (step 5), in [0, 1].
         preset: The DIS optical flow preset: ``"ultrafast"``, ``"fast"`` or ``"medium"``.
+        zoom: How the state's depth follows the camera (step 1): ``"similarity"`` (one zoom) or
+            ``"depth"`` (per pixel, from the previous depth).
 
     Attributes:
         flow: The optical flow estimator (:class:`~cmde.video.flow.FlowEstimator` of ``preset``).
 
     Raises:
         ConfigError: A value out of its range (``memory``, ``follow`` and ``min_consistent`` in [0, 1],
-            ``cap``, ``gate`` and ``outlier`` > 0, ``persist`` ≥ 1); it is a ``ValueError``.
-        KeyError: An unknown ``preset``.
+            ``cap``, ``gate`` and ``outlier`` > 0, ``persist`` ≥ 1) or an unknown ``preset`` or
+            ``zoom``; it is a ``ValueError``.
     """
 
     memory: Memory = 0.9
@@ -85,7 +94,8 @@ class Stabiliser:
     outlier: PositiveFloat = 4.0
     persist: PositiveInt = 3
     min_consistent: Probability = 0.3
-    preset: str = "fast"
+    preset: Preset = "fast"
+    zoom: Literal["similarity", "depth"] = "similarity"
     flow: FlowEstimator = field(init=False)
     _grey: np.ndarray | None = field(default=None, init=False)
     _log_depth: np.ndarray | None = field(default=None, init=False)
@@ -122,30 +132,35 @@ class Stabiliser:
         c = np.ones_like(depth, dtype=np.float32) if confidence is None else confidence.astype(np.float32)
         log_d = log_depth(depth)
         valid = np.isfinite(log_d)
-        first = self._grey is None or self._grey.shape != g.shape
-        if not first and (flow is None or (self._lost and flow is not self._planned)):  # from the last one followed
+        if self._grey is None or self._grey.shape != g.shape:  # a first frame
+            self._start(g, log_d, c)
+            return depth, confidence, flow
+        if flow is None or (self._lost and flow is not self._planned):  # from the last one followed
             flow = self.flow(self._grey, g)
-        if first or (flow.consistent & flow.matching).mean() < self.min_consistent:
-            self._lost += 1
-            if first or self._lost >= self.persist:  # lost for ``persist`` frames: a new scene, from here
-                self._start(g, log_d, c)
-            return depth, confidence, flow  # as the model gave it; the state waits
-        self._lost = 0
         scale, inliers = flow.similarity
         known_depth = np.isfinite(self._log_depth)
         state = np.dstack([np.nan_to_num(self._log_depth, nan=0.0), self._weight, self._confidence, known_depth])
         past, past_weight, past_confidence, known = np.moveaxis(flow.warp(state), -1, 0)
-        past = past + np.float32(np.log(scale))
         follows = flow.consistent & (known > 0.999) & valid
         steady = follows & flow.matching & inliers & ~flow.boundary
-        if valid.any():
-            steady &= c >= np.median(c[valid])
-        delta = float(np.median((log_d - past)[steady])) if steady.sum() >= 16 else 0.0
+        past = past + (np.float32(np.log(scale)) if self.zoom == "similarity" else flow.depth_change(past, steady))
+        sampled = c[::2, ::2][valid[::2, ::2]]  # every 4th pixel: a median as good, 4 × faster
+        if len(sampled):
+            steady &= c >= np.median(sampled)
+        residual = (log_d - past)[::2, ::2][steady[::2, ::2]]
+        delta = float(np.median(residual)) if len(residual) >= 16 else 0.0
+        if self._cut(flow, scale, inliers, delta):
+            self._lost += 1
+            if self._lost >= self.persist:  # lost for ``persist`` frames: a new scene, from here
+                self._start(g, log_d, c)
+            return depth, confidence, flow  # as the model gave it; the state waits
+        self._lost = 0
         share = self._share(delta)
         past = past + np.float32(share * delta)
         frame = log_d - np.float32((1.0 - share) * delta)
         disagreement = np.abs(frame - past)
-        noise = max(MIN_NOISE, 1.4826 * float(np.median(disagreement[steady]))) if steady.any() else MIN_NOISE
+        spread = disagreement[::2, ::2][steady[::2, ::2]]
+        noise = max(MIN_NOISE, 1.4826 * float(np.median(spread))) if len(spread) else MIN_NOISE
         w = np.minimum(self.memory * past_weight, self.cap * c) * np.exp(
             -0.5 * (disagreement / (self.gate * noise)) ** 2
         )
@@ -175,16 +190,31 @@ class Stabiliser:
         self._offsets.clear()
         self._jumps = self._lost = 0
 
-    def _share(self, delta: float) -> float:
-        """How much of the frame's global offset ``delta`` the output takes (module docstring, step 3)."""
+    def _cut(self, flow: Flow, scale: float, inliers: np.ndarray, delta: float) -> bool:
+        """Whether the frame is lost: followed on too few pixels, and like a cut (module docstring, step 5)."""
+        if (flow.consistent & flow.matching).mean() >= self.min_consistent:
+            return False
+        explained = inliers.sum() / max(1, flow.consistent.sum())
+        return explained < CUT_INLIERS or abs(np.log(scale)) > CUT_ZOOM or self._outlying(delta)
+
+    def _outlying(self, delta: float) -> bool:
+        """Whether ``delta`` is far beyond the recent offsets (module docstring, step 3)."""
         recent = np.asarray(self._offsets)
-        self._offsets.append(delta)
         if len(recent) < 5:
-            self._jumps = 0
-            return self.follow
+            return False
         centre = float(np.median(recent))
         spread = 1.4826 * float(np.median(np.abs(recent - centre)))
-        self._jumps = self._jumps + 1 if abs(delta - centre) > max(MIN_OUTLIER, self.outlier * spread) else 0
+        return abs(delta - centre) > max(MIN_OUTLIER, self.outlier * spread)
+
+    def _share(self, delta: float) -> float:
+        """How much of the frame's global offset ``delta`` the output takes (module docstring, step 3)."""
+        outlying = self._outlying(delta)
+        warming = len(self._offsets) < 5
+        self._offsets.append(delta)
+        if warming:
+            self._jumps = 0
+            return self.follow
+        self._jumps = self._jumps + 1 if outlying else 0
         if self._jumps == 0:
             return self.follow
         if self._jumps >= self.persist:  # not one frame: the model's new scale

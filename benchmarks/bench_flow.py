@@ -13,6 +13,9 @@ stabiliser's: DIS ``fast`` at half size, both directions) is scored:
 * ``zoom_error``: the flow's global zoom (:attr:`cmde.video.Flow.similarity`, the scale the
   stabiliser multiplies the past's depth by) against the true one, the median over tissue points
   of z(t + 1) / z(t) (:func:`cmde.synth.tissue_motions` and the true depth), in % per frame;
+* ``pixel_zoom_error_similarity`` / ``pixel_zoom_error_depth``: per pixel, the global zoom and the
+  depth change fitted to the flow and the true previous depth (``zoom=depth``) against the pixel's
+  own true depth ratio (:func:`pixel_zoom_errors`);
 * ``ms``: the estimator's time per pair on this machine (median), and its parts: one DIS pass and
   the global motion's fit.
 
@@ -57,6 +60,24 @@ def true_zoom(motion: np.ndarray, depth: np.ndarray) -> float:
     return float(np.median((depth[keep] + dz[keep]) / depth[keep]))
 
 
+def pixel_zoom_errors(flow, scale: float, inliers: np.ndarray, motion: np.ndarray, depth: np.ndarray) -> dict:
+    """The median over the pixels the stabiliser fits to (consistent, matching, explained, off
+    motion boundaries) of |estimated − true depth ratio| (% per frame), the true ratio that of the
+    pixel's own tissue point, 1 + Δz / z, with z the true previous depth seen along the flow — for
+    the global zoom (``similarity``) and for :meth:`cmde.video.Flow.depth_change` (``depth``)."""
+    previous = flow.warp(np.log(np.where(depth > 0, depth, np.nan)))
+    dz = np.float32(motion[2, 3]) if motion.shape == (4, 4) else flow.warp(np.nan_to_num(motion[0][..., 2]))
+    true = 1.0 + dz / np.exp(previous)
+    pixels = flow.consistent & flow.matching & inliers & ~flow.boundary & np.isfinite(true)
+    if not pixels.any():
+        return {"pixel_zoom_error_similarity": float("nan"), "pixel_zoom_error_depth": float("nan")}
+    fitted = np.exp(flow.depth_change(previous, pixels))
+    return {
+        "pixel_zoom_error_similarity": 100 * float(np.median(np.abs(scale - true[pixels]))),
+        "pixel_zoom_error_depth": 100 * float(np.median(np.abs(fitted - true)[pixels])),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--benchmarks", nargs="+", default=["default", "deforming"])
@@ -80,8 +101,9 @@ def main() -> None:
             for t in range(len(names) - 1):
                 start = time.perf_counter()
                 flow = estimator(frames[t], frames[t + 1])
-                scale, _ = flow.similarity
+                scale, inliers = flow.similarity
                 ms = (time.perf_counter() - start) * 1e3
+                pixel_errors = pixel_zoom_errors(flow, scale, inliers, motions[t], depth[t])
                 true, valid = read_flow(folder / "gt_flow" / f"{names[t]}.png")
                 score = flow_epe(
                     torch.from_numpy(flow.map_x),
@@ -95,17 +117,18 @@ def main() -> None:
                         "epe": float(score["epe"]),
                         "outliers": float(score["outliers"]),
                         "zoom_error": 100 * abs(scale - zoom),
+                        **pixel_errors,
                         "ms": ms,
                     }
                 )
             rows += mine
-            per_sequence[sequence] = {k: float(np.mean([r[k] for r in mine])) for k in mine[0]}
+            per_sequence[sequence] = {k: float(np.nanmean([r[k] for r in mine])) for k in mine[0]}
         dis = FlowEstimator()
         a, b = frames[0], frames[1]
         timings = {"one_dis_pass_ms": [], "global_motion_ms": []}
         for _ in range(20):
             start = time.perf_counter()
-            dis._flow(b, a)
+            dis.dis.calc(dis.resized(b), dis.resized(a), None)
             timings["one_dis_pass_ms"].append((time.perf_counter() - start) * 1e3)
             flow = dis(a, b)
             start = time.perf_counter()
@@ -113,7 +136,7 @@ def main() -> None:
             timings["global_motion_ms"].append((time.perf_counter() - start) * 1e3)
         result["benchmarks"][name] = {
             "pairs": len(rows),
-            "mean": {k: float(np.mean([r[k] for r in rows])) for k in rows[0]},
+            "mean": {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]},
             "ms_median": float(np.median([r["ms"] for r in rows])),
             "parts_ms_median": {k: float(np.median(v)) for k, v in timings.items()},
             "per_sequence": per_sequence,

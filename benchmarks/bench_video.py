@@ -1,7 +1,7 @@
 """Depth as video: TAE, scale drift, flicker and accuracy with and without the stabiliser.
 
     python benchmarks/bench_video.py logs/<task>/multiruns/<time> [more multirun or run dirs…]
-        [--split test] [--tune] [--out benchmarks/results/video.json]
+        [--split test] [--tune] [--speed-only] [--out benchmarks/results/video.json]
         [--figure docs/science/video_row.png] [--drift-figure docs/science/video_drift.png]
 
 For the best checkpoint of every run (``metrics.json``: ``checkpoint``) on the synthetic benchmark
@@ -23,7 +23,9 @@ validation split. Then:
   *true* depth of each sequence with 0–4 % i.i.d. per-frame scale noise injected: flicker and TAE
   per noise level and ρ between them (the flicker of the true depth is its level 0);
 * ``speed``: frames/s of the predict loop (batches of 4, the model only) against the same loop
-  with the stabiliser, on the first sequence, best of 3, on this machine;
+  with the stabiliser, on the first sequence, best of 5 alternating rounds, on this machine, and
+  the model's and the stabiliser's own time inside the stabilised loop (``--speed-only``: this
+  alone);
 * ``still_scene``: a real image no one here made — Middlebury's motorcycle, as scikit-image ships
   it (skipped without it) — as two 30-frame clips of a still scene: the same frame with fresh
   sensor noise (σ = 2 grey levels) each time, and a slow pan (1 px per frame); the flicker (%) of
@@ -156,17 +158,50 @@ def true_depth_flicker(root: Path, split: str) -> dict:
     return {"levels": means, "spearman": rho, "per_sequence_flicker_true": levels[0.0]["flicker"]}
 
 
-def loop_rate(model, frames: list[np.ndarray], stabiliser: dict | None, batch_size: int = 4) -> float:
-    """Frames/s of the predict loop over ``frames`` (best of 3)."""
-    best = 0.0
-    for _ in range(3):
-        fuse = None if stabiliser is None else Stabiliser(**stabiliser)
-        start = time.perf_counter()
-        for rgb, depth, confidence in frame_predictions(model, frames, batch_size):
+def loop_rate(model, frames: list[np.ndarray], stabiliser: dict, rounds: int = 5, batch_size: int = 4) -> dict:
+    """The predict loop over ``frames`` without and with the stabiliser, ``rounds`` times each,
+    alternating (so that the machine's drift hits both alike): the best frames/s of each and their
+    ratio; and, inside the stabilised loop, the model's and the stabiliser's own time per frame
+    (median over the rounds) and the ratio model / (model + stabiliser), which the machine's drift
+    cannot bias."""
+    rates: dict[str, list[float]] = {"raw": [], "stabilised": []}
+    model_ms, stabiliser_ms = [], []
+    for _ in range(rounds):
+        for name in rates:
+            fuse = Stabiliser(**stabiliser) if name == "stabilised" else None
+            spent, start = 0.0, time.perf_counter()
+            for rgb, depth, confidence in frame_predictions(model, frames, batch_size):
+                if fuse is not None:
+                    begin = time.perf_counter()
+                    fuse(rgb, depth, confidence)
+                    spent += time.perf_counter() - begin
+            total = time.perf_counter() - start
+            rates[name].append(len(frames) / total)
             if fuse is not None:
-                fuse(rgb, depth, confidence)
-        best = max(best, len(frames) / (time.perf_counter() - start))
-    return best
+                model_ms.append((total - spent) / len(frames) * 1e3)
+                stabiliser_ms.append(spent / len(frames) * 1e3)
+    model, fusion = float(np.median(model_ms)), float(np.median(stabiliser_ms))
+    best = {name: max(v) for name, v in rates.items()}
+    return best | {
+        "ratio": best["stabilised"] / best["raw"],
+        "model_ms": model,
+        "stabiliser_ms": fusion,
+        "ratio_in_loop": model / (model + fusion),
+        "rounds": rates,
+        "frames": len(frames),
+    }
+
+
+def sequence_speed(model, root: Path, split: str, stabiliser: dict) -> dict:
+    """:func:`loop_rate` on the first sequence of ``split``."""
+    return loop_rate(model, read_sequence(root, split_sequences(root, split)[0])[0], stabiliser)
+
+
+def save(result: dict, out: Path, shown: tuple[str, ...]) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    print(json.dumps({k: result[k] for k in shown}, indent=1))
+    print(f"→ {out}")
 
 
 def still_scene(model, stabiliser: dict, frames: int = 30) -> dict | None:
@@ -288,6 +323,7 @@ def main() -> None:
     parser.add_argument("folders", nargs="+", type=Path)
     parser.add_argument("--split", default="test")
     parser.add_argument("--tune", action="store_true")
+    parser.add_argument("--speed-only", action="store_true", help="the speed alone, with the stabiliser's defaults")
     parser.add_argument("--out", type=Path, default=RESULTS / "video.json")
     parser.add_argument("--figure", type=Path, default=None)
     parser.add_argument("--drift-figure", type=Path, default=None)
@@ -308,6 +344,10 @@ def main() -> None:
         result["tuning"] = tune(model, root)
         stabiliser = result["tuning"]["chosen"]
     result["stabiliser"] = stabiliser
+    if args.speed_only:
+        result["speed"] = sequence_speed(model, root, args.split, stabiliser)
+        save(result, args.out, ("stabiliser", "speed"))
+        return
     if args.benchmark is not None:  # every checkpoint on another benchmark (the choice stays the runs' own)
         root = render(args.benchmark, args.cache)[0]
         result["benchmark"] = {"name": args.benchmark, "root": str(root)}
@@ -328,18 +368,12 @@ def main() -> None:
     flickers, taes = [m["flicker"] for m in pairs], [m["tae"] for m in pairs]
     result["flicker"] = {"pairs": len(pairs), "spearman_tae": spearman(flickers, taes)}
     result["flicker"] |= {"interval": bootstrap(flickers, taes), "true_depth": true_depth_flicker(root, args.split)}
-    frames, _, _, _ = read_sequence(root, split_sequences(root, args.split)[0])
-    speed = {"raw": loop_rate(model, frames, None), "stabilised": loop_rate(model, frames, stabiliser)}
-    result["speed"] = speed | {"ratio": speed["stabilised"] / speed["raw"], "frames": len(frames)}
+    result["speed"] = sequence_speed(model, root, args.split, stabiliser)
     result["still_scene"] = still_scene(model, stabiliser)
     figures(model, root, args.split, stabiliser, args.figure, args.drift_figure)
     if args.cloud_figure:
         cloud_figure(first["checkpoint"], root / split_sequences(root, args.split)[0] / "left", args.cloud_figure)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
-    print(json.dumps({k: result[k] for k in ("stabiliser", "summary", "speed", "still_scene")}, indent=1))
-    print(json.dumps({k: v for k, v in result["flicker"].items()}, indent=1))
-    print(f"→ {args.out}")
+    save(result, args.out, ("stabiliser", "summary", "speed", "still_scene", "flicker"))
 
 
 if __name__ == "__main__":

@@ -149,7 +149,7 @@ class FlowEstimator:
         self.check_dis = cv2.DISOpticalFlow_create(self.PRESETS[check_preset or preset])
         self.scale = scale
 
-    def _resized(self, image: np.ndarray) -> np.ndarray:
+    def resized(self, image: np.ndarray) -> np.ndarray:
         if self.scale == 1:
             return image
         h, w = image.shape
@@ -159,7 +159,7 @@ class FlowEstimator:
     def __call__(self, previous: np.ndarray, current: np.ndarray) -> Flow:
         """Flow between two grey uint8 frames of one size (module docstring)."""
         h, w = current.shape
-        before, now_grey = self._resized(previous), self._resized(current)
+        before, now_grey = self.resized(previous), self.resized(current)
         hs, ws = now_grey.shape
         kx, ky = w / ws, h / hs  # full-size pixels per working pixel
         bx, by = cv2.split(self.dis.calc(now_grey, before, None))  # current → previous

@@ -90,7 +90,7 @@ class Stabiliser:
     memory: Memory = 0.9
     follow: Probability = 0.35
     cap: PositiveFloat = 4.0
-    gate: PositiveFloat = 3.0
+    gate: PositiveFloat = 10.0
     outlier: PositiveFloat = 4.0
     persist: PositiveInt = 3
     min_consistent: Probability = 0.3

@@ -1,6 +1,8 @@
 """The stabiliser fed *perfect* depth (no model) on textured planes that OpenCV moves: whatever
-it changes is its own error. Camera approach and retreat, breathing, a cut, a tool moving in depth,
-i.i.d. per-frame scale noise and a flash frame, each against its target."""
+it changes is its own error. Camera approach and retreat, breathing, a cut (to another depth and
+to the same one), a tool moving in depth, i.i.d. per-frame scale noise, a flash frame and partial
+flashes the flow mostly loses, each against its target; and the depth change that ``zoom="depth"``
+fits to the flow."""
 
 from __future__ import annotations
 

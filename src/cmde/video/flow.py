@@ -136,7 +136,7 @@ class Flow:
 
 class FlowEstimator:
     """DIS optical flow (``preset``: ultrafast | fast | medium) with its checks (module docstring)
-    at ``scale`` of the frame; the check's forward flow with ``check_preset`` (``preset`` if None)."""
+    at ``scale`` of the frame."""
 
     PRESETS = {
         "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -144,9 +144,8 @@ class FlowEstimator:
         "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
     }
 
-    def __init__(self, preset: Preset = "fast", scale: float = 0.5, check_preset: Preset | None = None):
+    def __init__(self, preset: Preset = "fast", scale: float = 0.5):
         self.dis = cv2.DISOpticalFlow_create(self.PRESETS[preset])
-        self.check_dis = cv2.DISOpticalFlow_create(self.PRESETS[check_preset or preset])
         self.scale = scale
 
     def resized(self, image: np.ndarray) -> np.ndarray:
@@ -163,7 +162,7 @@ class FlowEstimator:
         hs, ws = now_grey.shape
         kx, ky = w / ws, h / hs  # full-size pixels per working pixel
         bx, by = cv2.split(self.dis.calc(now_grey, before, None))  # current → previous
-        forward = self.check_dis.calc(before, now_grey, None)  # previous → current
+        forward = self.dis.calc(before, now_grey, None)  # previous → current
         xs, ys = _grid(hs, ws)
         map_x, map_y = xs + bx, ys + by
         fx, fy = cv2.split(cv2.remap(forward, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
